@@ -1,0 +1,1 @@
+"""localcal calibration engine: pure, vectorized math on arrays of poses (mm, radians)."""

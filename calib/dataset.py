@@ -1,0 +1,68 @@
+"""The measured data every calibration is built from: joints, sensor-frame poses, and their grouping.
+
+One `PoseSet` holds a whole campaign (targets with their fiducials) or a dense set of poses (no
+targets). Importers and session readers produce it; the engine consumes it. mm and radians.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calib.se3 import Array
+
+NO_TARGET = -1
+
+
+@dataclass
+class PoseSet:
+    """J measured poses.
+
+    q_rad: (J, n) joint angles as read back from the controller.
+    S: (J, 4, 4) end-effector pose in the sensor frame (from an SMR triplet or a 6-DOF probe).
+    target: (J,) target id, NO_TARGET for dense data without targets.
+    fiducial: (J,) index within the target's group; 0 is the target pose itself.
+    smr_mm: (J, 3, 3) raw SMR centres (rows SMR 1..3) when the sensor measured points, else None.
+    """
+
+    q_rad: Array
+    S: Array
+    target: np.ndarray
+    fiducial: np.ndarray
+    smr_mm: Array | None = None
+    source: str = ""
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        J = len(self.q_rad)
+        if self.S.shape != (J, 4, 4) or self.target.shape != (J,) or self.fiducial.shape != (J,):
+            raise ValueError(
+                f"inconsistent pose set: q {self.q_rad.shape}, S {self.S.shape}, target {self.target.shape}"
+            )
+        if self.smr_mm is not None and self.smr_mm.shape != (J, 3, 3):
+            raise ValueError(f"SMR points must be (J, 3, 3), got {self.smr_mm.shape}")
+
+    def __len__(self) -> int:
+        return len(self.q_rad)
+
+    @property
+    def has_targets(self) -> bool:
+        return bool(np.any(self.target != NO_TARGET))
+
+    @property
+    def target_ids(self) -> np.ndarray:
+        """Distinct target ids in order of first appearance."""
+        t = self.target[self.target != NO_TARGET]
+        _, first = np.unique(t, return_index=True)
+        return t[np.sort(first)]
+
+    @property
+    def is_target_pose(self) -> np.ndarray:
+        return (self.fiducial == 0) & (self.target != NO_TARGET)
+
+    def subset(self, mask: np.ndarray) -> PoseSet:
+        return PoseSet(
+            self.q_rad[mask], self.S[mask], self.target[mask], self.fiducial[mask],
+            None if self.smr_mm is None else self.smr_mm[mask], self.source, dict(self.meta),
+        )

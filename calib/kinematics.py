@@ -1,0 +1,200 @@
+"""Serial-arm kinematics: a URDF parsed by pinocchio, evaluated batched in numpy.
+
+Pinocchio reads the URDF and gives the chain (joint placements, axes, limits, flange frame); forward
+kinematics, Jacobians and IK are then evaluated for J poses at once with numpy, looping over joints
+only, never over poses. Lengths in mm, angles in radians.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from calib import se3
+from calib.dh import FLANGE_FRAME, MODELS
+from calib.se3 import Array
+
+MODEL_DIR = Path(__file__).parent / "models"
+BUILTIN_MODELS = tuple(sorted(MODELS))
+
+
+class KinematicsError(ValueError):
+    """A model cannot be loaded or used as asked (unknown name, missing frame, non-serial chain)."""
+
+
+@dataclass(frozen=True)
+class RobotModel:
+    """A serial chain of revolute joints: T(q) = M_0 Rot(a_0, q_0) M_1 ... Rot(a_{n-1}, q_{n-1}) M_n."""
+
+    name: str
+    urdf_sha256: str
+    flange: str
+    joint_names: tuple[str, ...]
+    placements: Array  # (n+1, 4, 4), mm; the last one is last joint → flange
+    axes: Array  # (n, 3) unit axes in each joint's frame
+    lower_rad: Array
+    upper_rad: Array
+    velocity_rad_s: Array
+    joint_offsets_rad: Array | None = None  # only for perturbed ("true") models of the simulator
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_names)
+
+    # ---- loading -------------------------------------------------------------------------
+    @classmethod
+    def load(cls, model: str | Path, flange: str | None = None) -> RobotModel:
+        """A built-in model by name (see BUILTIN_MODELS) or a URDF file with its flange frame name."""
+        path = MODEL_DIR / f"{model}.urdf" if str(model) in MODELS else Path(model)
+        if not path.is_file():
+            raise KinematicsError(
+                f"unknown robot model '{model}': not a built-in ({', '.join(BUILTIN_MODELS)}) nor a URDF file"
+            )
+        return cls.from_urdf_string(path.read_text(), flange or FLANGE_FRAME, name=path.stem)
+
+    @classmethod
+    def from_urdf_string(cls, xml: str, flange: str, name: str = "urdf") -> RobotModel:
+        import pinocchio as pin  # heavy import kept off the CLI's start-up path
+
+        try:
+            model = pin.buildModelFromXML(xml)
+        except (RuntimeError, ValueError) as exc:
+            raise KinematicsError(f"cannot parse URDF '{name}': {exc}") from exc
+        if not model.existFrame(flange):
+            frames = ", ".join(f.name for f in model.frames)
+            raise KinematicsError(f"URDF '{name}' has no frame '{flange}' (frames: {frames})")
+        n = model.njoints - 1
+        placements, axes = [], []
+        for i in range(1, n + 1):
+            if model.parents[i] != i - 1:
+                raise KinematicsError(f"URDF '{name}' is not a serial chain at joint {model.names[i]}")
+            if model.nqs[i] != 1:
+                raise KinematicsError(f"joint {model.names[i]} is not a revolute joint")
+            placements.append(model.jointPlacements[i].homogeneous)
+            axes.append(_joint_axis(model.joints[i]))
+        frame = model.frames[model.getFrameId(flange)]
+        if frame.parentJoint != n:
+            raise KinematicsError(f"frame '{flange}' is not attached to the last joint of '{name}'")
+        placements.append(frame.placement.homogeneous)
+        P = np.array(placements)
+        P[:, :3, 3] *= 1000.0
+        return cls(
+            name=name,
+            urdf_sha256=hashlib.sha256(xml.encode()).hexdigest(),
+            flange=flange,
+            joint_names=tuple(model.names[1:]),
+            placements=P,
+            axes=np.array(axes),
+            lower_rad=np.array(model.lowerPositionLimit, dtype=float),
+            upper_rad=np.array(model.upperPositionLimit, dtype=float),
+            velocity_rad_s=np.array(model.velocityLimit, dtype=float),
+        )
+
+    # ---- kinematics ---------------------------------------------------------------------
+    def _q(self, q: ArrayLike) -> Array:
+        q = np.asarray(q, dtype=float)
+        if q.shape[-1] != self.n_joints:
+            raise KinematicsError(f"{self.name} has {self.n_joints} joints, got arrays of {q.shape[-1]}")
+        return q if self.joint_offsets_rad is None else q + self.joint_offsets_rad
+
+    def joint_frames(self, q: ArrayLike) -> tuple[Array, Array]:
+        """Frames of every joint (..., n, 4, 4) after its rotation, and the flange (..., 4, 4)."""
+        q = self._q(q)
+        R = se3.exp_so3(self.axes * q[..., :, None])  # (..., n, 3, 3)
+        T = np.broadcast_to(self.placements[0], q.shape[:-1] + (4, 4)).copy()
+        frames = np.empty(q.shape[:-1] + (self.n_joints, 4, 4))
+        for i in range(self.n_joints):
+            if i:
+                T = T @ self.placements[i]
+            # rotate in place: T[:3,:3] @= R_i (translation unchanged)
+            T = T.copy()
+            T[..., :3, :3] = T[..., :3, :3] @ R[..., i, :, :]
+            frames[..., i, :, :] = T
+        return frames, T @ self.placements[-1]
+
+    def fk(self, q: ArrayLike) -> Array:
+        """Flange poses (..., 4, 4) in the base frame, translations in mm."""
+        return self.joint_frames(q)[1]
+
+    def jacobian(self, q: ArrayLike) -> tuple[Array, Array]:
+        """Flange poses and geometric Jacobians (..., 6, n), base frame: rows v (mm/rad) then w."""
+        frames, T = self.joint_frames(q)
+        z = np.einsum("...nij,nj->...ni", frames[..., :3, :3], self.axes)
+        p = frames[..., :3, 3]
+        lin = np.cross(z, T[..., None, :3, 3] - p)
+        return T, np.concatenate([np.swapaxes(lin, -1, -2), np.swapaxes(z, -1, -2)], axis=-2)
+
+    def ik(
+        self,
+        T_target: ArrayLike,
+        seed: ArrayLike,
+        *,
+        tol_mm: float = 1e-6,
+        tol_rad: float = 1e-9,
+        max_iter: int = 50,
+        rad_weight_mm: float = 1000.0,
+    ) -> tuple[Array, Array]:
+        """Joint angles reaching T_target, found by damped Gauss-Newton from `seed` (batched).
+
+        Seeding at a known configuration keeps the solution in that arm configuration. Returns the
+        joints (..., n) and a boolean mask of poses that converged within tolerance and joint limits.
+        """
+        T_target = np.asarray(T_target, dtype=float)
+        q = np.array(np.broadcast_to(seed, T_target.shape[:-2] + (self.n_joints,)), dtype=float)
+        w = np.array([1.0, 1.0, 1.0, rad_weight_mm, rad_weight_mm, rad_weight_mm])
+        lam = 1e-6 * rad_weight_mm**2
+        done = np.zeros(q.shape[:-1], dtype=bool)
+        for _ in range(max_iter):
+            T, J = self.jacobian(q)
+            e_p = T_target[..., :3, 3] - T[..., :3, 3]
+            e_r = se3.rotvec_of(T_target[..., :3, :3] @ np.swapaxes(T[..., :3, :3], -1, -2))
+            done = (np.linalg.norm(e_p, axis=-1) < tol_mm) & (np.linalg.norm(e_r, axis=-1) < tol_rad)
+            if done.all():
+                break
+            e = np.concatenate([e_p, e_r], axis=-1) * w
+            Jw = J * w[:, None]
+            JT = np.swapaxes(Jw, -1, -2)
+            H = JT @ Jw + lam * np.eye(self.n_joints)
+            dq = np.linalg.solve(H, np.einsum("...ij,...j->...i", JT, e)[..., None])[..., 0]
+            q = q + np.where(done[..., None], 0.0, dq)
+        ok = done & self.within_limits(q)
+        return q, ok
+
+    def within_limits(self, q: ArrayLike, margin_rad: float = 0.0) -> Array:
+        """True where every joint is inside the model's limits, shrunk by margin_rad."""
+        q = np.asarray(q, dtype=float)
+        return np.all((q >= self.lower_rad + margin_rad) & (q <= self.upper_rad - margin_rad), axis=-1)
+
+    def perturbed(self, joint_offsets_rad: ArrayLike, placement_errors: ArrayLike) -> RobotModel:
+        """A 'true' robot for the simulator: joint zero offsets and small errors of every placement.
+
+        placement_errors is (n+1, 6): translation error in mm then rotation vector in radians, applied
+        on the right of each nominal placement (link length and twist errors of the DH chain).
+        """
+        err = np.asarray(placement_errors, dtype=float)
+        dT = se3.from_rotvec(err[:, 3:], err[:, :3])
+        return replace(
+            self,
+            name=f"{self.name}+errors",
+            placements=self.placements @ dT,
+            joint_offsets_rad=np.asarray(joint_offsets_rad, dtype=float),
+        )
+
+
+def _joint_axis(joint: object) -> Array:
+    kind = joint.shortname()
+    fixed = {"JointModelRX": (1, 0, 0), "JointModelRY": (0, 1, 0), "JointModelRZ": (0, 0, 1)}
+    if kind in fixed:
+        return np.array(fixed[kind], dtype=float)
+    if kind == "JointModelRevoluteUnaligned":
+        return np.asarray(joint.extract().axis, dtype=float)
+    raise KinematicsError(f"unsupported joint type {kind}: only revolute joints are handled")
+
+
+def joint_distance(qa: ArrayLike, qb: ArrayLike) -> Array:
+    """Sum of absolute joint differences (radians), the paper's Eq. 10 measure, broadcast."""
+    return np.abs(np.asarray(qa, dtype=float) - np.asarray(qb, dtype=float)).sum(axis=-1)

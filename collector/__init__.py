@@ -1,0 +1,1 @@
+"""localcal application: plans, campaigns, session files and the command line."""

@@ -1,0 +1,64 @@
+"""The `localcal` command line: one root app, sub-apps per noun, each command a thin wrapper.
+
+Every known failure (bad file, degenerate data, device fault) ends as one line on stderr and a
+non-zero exit code; tracebacks are for bugs only (set LOCALCAL_DEBUG=1 to see them for any error).
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+import typer
+
+from collector.errors import UserError, one_line
+
+app = typer.Typer(
+    name="localcal",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    help="Local hand-eye calibrations for accurate robot positioning with a laser tracker.",
+)
+
+
+def _register() -> None:
+    # Each module adds its commands; imported here so `localcal --help` lists them all.
+    from collector import cli_hardware, cli_offline, cli_sim
+
+    cli_offline.register(app)
+    cli_hardware.register(app)
+    cli_sim.register(app)
+
+
+def _known_errors() -> tuple[type[BaseException], ...]:
+    from calib.kinematics import KinematicsError
+    from drivers.base import DriverError
+
+    return (UserError, DriverError, KinematicsError, FileNotFoundError, PermissionError, ValueError)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console-script entry point."""
+    _register()
+    try:
+        app(args=argv, standalone_mode=False)
+    except SystemExit as exc:
+        raise
+    except KeyboardInterrupt:
+        typer.echo("localcal: interrupted; everything measured so far is kept", err=True)
+        sys.exit(130)
+    except Exception as exc:  # noqa: BLE001 - mapped below, re-raised when unknown
+        import click
+
+        if isinstance(exc, click.exceptions.Abort):
+            typer.echo("localcal: aborted", err=True)
+            sys.exit(1)
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            sys.exit(exc.exit_code)
+        if os.environ.get("LOCALCAL_DEBUG") or not isinstance(exc, _known_errors()):
+            raise
+        typer.echo(f"localcal: error: {one_line(exc)}", err=True)
+        sys.exit(2)
+    sys.exit(0)

@@ -1,0 +1,13 @@
+"""Errors the operator caused or the hardware raised: shown as one line, never as a traceback."""
+
+from __future__ import annotations
+
+
+class UserError(Exception):
+    """Bad input (file, option, value): the message names the file, line and column where it can."""
+
+
+def one_line(exc: BaseException) -> str:
+    """The exception's message folded to one line, prefixed by its kind when that adds information."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return text

@@ -1,0 +1,1 @@
+"""Hardware boundary: robot and tracker protocols, their backends, and the simulated cell."""

@@ -1,0 +1,125 @@
+"""What the campaign engine needs of a robot and a tracker: two small runtime-checkable protocols.
+
+Backends (fake, ur-rtde, serial) implement these; nothing above drivers/ knows which one it has.
+Joint angles in radians, lengths in mm, speeds in rad/s and rad/s^2.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+class DriverError(RuntimeError):
+    """A device fault the operator must see: the message is one line and says what to do."""
+
+
+class ConnectionLost(DriverError):
+    """The link to the device dropped; what was measured before it is kept, the session can resume."""
+
+
+class ProtectiveStop(DriverError):
+    """The robot is in protective or emergency stop: no further motion until the operator clears it."""
+
+
+class MotionRejected(DriverError):
+    """A motion was refused before it was sent: outside limits or envelope, or speed/accel over caps."""
+
+
+class MeasurementFailed(DriverError):
+    """The tracker could not give a valid point (beam broken, not locked, out of range, bad replies)."""
+
+
+class SafetyMode(StrEnum):
+    NORMAL = "normal"
+    REDUCED = "reduced"
+    PROTECTIVE_STOP = "protective_stop"
+    EMERGENCY_STOP = "emergency_stop"
+    FAULT = "fault"
+    UNKNOWN = "unknown"
+
+
+@dataclass(frozen=True)
+class RobotStatus:
+    connected: bool
+    moving: bool
+    safety: SafetyMode
+    mode: str  # controller's robot mode, e.g. "running", "idle", "power_off"
+    q_rad: np.ndarray | None = None
+
+    @property
+    def can_move(self) -> bool:
+        return self.connected and self.safety in (SafetyMode.NORMAL, SafetyMode.REDUCED)
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """Caps every motion is checked against before it is sent (the plan narrows, never widens, them)."""
+
+    lower_rad: np.ndarray
+    upper_rad: np.ndarray
+    max_speed_rad_s: float = 0.5
+    max_accel_rad_s2: float = 1.0
+
+
+@runtime_checkable
+class Robot(Protocol):
+    limits: MotionLimits
+
+    def connect(self) -> None: ...
+    def close(self) -> None: ...
+    def __enter__(self) -> Robot: ...
+    def __exit__(self, *exc: object) -> None: ...
+    def move_joints(
+        self, q_rad: np.ndarray, speed_rad_s: float, accel_rad_s2: float, timeout_s: float = 60.0
+    ) -> np.ndarray:
+        """Block until the arm has reached and settled at q_rad; return the joints read back."""
+        ...
+    def read_joints(self) -> np.ndarray: ...
+    def status(self) -> RobotStatus: ...
+    def stop(self) -> None: ...
+
+
+class TrackerState(StrEnum):
+    OK = "ok"
+    BEAM_BROKEN = "beam_broken"
+    NOT_LOCKED = "not_locked"
+    OUT_OF_RANGE = "out_of_range"
+    BUSY = "busy"
+    ERROR = "error"
+
+
+@dataclass(frozen=True)
+class TrackerStatus:
+    connected: bool
+    state: TrackerState
+    identity: str = ""
+    temperature_c: float | None = None
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """An averaged SMR centre (mm) with its per-axis std (mm), over n_samples valid samples."""
+
+    point_mm: np.ndarray
+    std_mm: np.ndarray
+    n_samples: int
+    state: TrackerState
+    holder: int
+    samples_mm: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))  # raw, for recording
+    faults: tuple[str, ...] = ()  # recoverable faults seen (retried lines, etc.), for the record
+
+
+@runtime_checkable
+class Tracker(Protocol):
+    def connect(self) -> None: ...
+    def close(self) -> None: ...
+    def __enter__(self) -> Tracker: ...
+    def __exit__(self, *exc: object) -> None: ...
+    def status(self) -> TrackerStatus: ...
+    def measure(self, holder: int, n_samples: int = 50) -> Measurement:
+        """Average n_samples valid samples of the SMR in `holder` (1..3); raise MeasurementFailed."""
+        ...

@@ -1,0 +1,1 @@
+"""The simulated cell and the simulators that serve it over real transports."""
