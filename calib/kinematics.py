@@ -8,7 +8,9 @@ only, never over poses. Lengths in mm, angles in radians.
 from __future__ import annotations
 
 import hashlib
+import math
 from dataclasses import dataclass, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -101,20 +103,31 @@ class RobotModel:
             raise KinematicsError(f"{self.name} has {self.n_joints} joints, got arrays of {q.shape[-1]}")
         return q if self.joint_offsets_rad is None else q + self.joint_offsets_rad
 
+    @cached_property
+    def _rodrigues_terms(self) -> tuple[Array, Array]:
+        """P_i K_i and P_i K_i^2 (n, 4, 4): P_i Rot(a_i, q) = P_i + sin q P_i K_i + (1 - cos q) P_i K_i^2."""
+        K = np.zeros((self.n_joints, 4, 4))
+        K[:, :3, :3] = se3.skew(self.axes)
+        P = self.placements[:-1]
+        return P @ K, P @ (K @ K)
+
     def joint_frames(self, q: ArrayLike) -> tuple[Array, Array]:
         """Frames of every joint (..., n, 4, 4) after its rotation, and the flange (..., 4, 4)."""
         q = self._q(q)
-        R = se3.exp_so3(self.axes * q[..., :, None])  # (..., n, 3, 3)
-        T = np.broadcast_to(self.placements[0], q.shape[:-1] + (4, 4)).copy()
-        frames = np.empty(q.shape[:-1] + (self.n_joints, 4, 4))
-        for i in range(self.n_joints):
-            if i:
-                T = T @ self.placements[i]
-            # rotate in place: T[:3,:3] @= R_i (translation unchanged)
-            T = T.copy()
-            T[..., :3, :3] = T[..., :3, :3] @ R[..., i, :, :]
-            frames[..., i, :, :] = T
-        return frames, T @ self.placements[-1]
+        PK, PK2 = self._rodrigues_terms
+        # every joint's local transform at once (Rodrigues), then the chain product: n small matmuls
+        A = self.placements[:-1] + np.sin(q)[..., None, None] * PK + (1.0 - np.cos(q))[..., None, None] * PK2
+        if q.ndim == 1:  # one pose: plain 2-D products are cheaper than broadcast matmul on views
+            F = np.empty_like(A)
+            T = F[0] = A[0]
+            for i in range(1, self.n_joints):
+                T = F[i] = T.dot(A[i])
+            return F, T.dot(self.placements[-1])
+        F = np.empty_like(A)
+        F[..., 0, :, :] = A[..., 0, :, :]
+        for i in range(1, self.n_joints):
+            np.matmul(F[..., i - 1, :, :], A[..., i, :, :], out=F[..., i, :, :])
+        return F, F[..., -1, :, :] @ self.placements[-1]
 
     def fk(self, q: ArrayLike) -> Array:
         """Flange poses (..., 4, 4) in the base frame, translations in mm."""
@@ -123,10 +136,18 @@ class RobotModel:
     def jacobian(self, q: ArrayLike) -> tuple[Array, Array]:
         """Flange poses and geometric Jacobians (..., 6, n), base frame: rows v (mm/rad) then w."""
         frames, T = self.joint_frames(q)
-        z = np.einsum("...nij,nj->...ni", frames[..., :3, :3], self.axes)
-        p = frames[..., :3, 3]
-        lin = np.cross(z, T[..., None, :3, 3] - p)
-        return T, np.concatenate([np.swapaxes(lin, -1, -2), np.swapaxes(z, -1, -2)], axis=-2)
+        return T, self._jacobian_from(frames, T)
+
+    def _jacobian_from(self, frames: Array, T: Array) -> Array:
+        z = (frames[..., :3, :3] @ self.axes[:, :, None])[..., 0]  # (..., n, 3) joint axes in the base
+        d = T[..., None, :3, 3] - frames[..., :3, 3]
+        J = np.empty(T.shape[:-2] + (6, self.n_joints))
+        # z x d written out: np.cross costs more than the whole product on small batches
+        J[..., 0, :] = z[..., 1] * d[..., 2] - z[..., 2] * d[..., 1]
+        J[..., 1, :] = z[..., 2] * d[..., 0] - z[..., 0] * d[..., 2]
+        J[..., 2, :] = z[..., 0] * d[..., 1] - z[..., 1] * d[..., 0]
+        J[..., 3:, :] = np.swapaxes(z, -1, -2)
+        return J
 
     def ik(
         self,
@@ -146,21 +167,22 @@ class RobotModel:
         T_target = np.asarray(T_target, dtype=float)
         q = np.array(np.broadcast_to(seed, T_target.shape[:-2] + (self.n_joints,)), dtype=float)
         w = np.array([1.0, 1.0, 1.0, rad_weight_mm, rad_weight_mm, rad_weight_mm])
-        lam = 1e-6 * rad_weight_mm**2
+        w2 = w * w
+        damp = 1e-6 * rad_weight_mm**2 * np.eye(self.n_joints)
+        p_t, R_t = T_target[..., :3, 3], T_target[..., :3, :3]
+        single = T_target.ndim == 2
         done = np.zeros(q.shape[:-1], dtype=bool)
         for _ in range(max_iter):
-            T, J = self.jacobian(q)
-            e_p = T_target[..., :3, 3] - T[..., :3, 3]
-            e_r = se3.rotvec_of(T_target[..., :3, :3] @ np.swapaxes(T[..., :3, :3], -1, -2))
-            done = (np.linalg.norm(e_p, axis=-1) < tol_mm) & (np.linalg.norm(e_r, axis=-1) < tol_rad)
+            frames, T = self.joint_frames(q)
+            e, done = _pose_error(p_t, R_t, T, tol_mm, tol_rad, single)
             if done.all():
                 break
-            e = np.concatenate([e_p, e_r], axis=-1) * w
-            Jw = J * w[:, None]
-            JT = np.swapaxes(Jw, -1, -2)
-            H = JT @ Jw + lam * np.eye(self.n_joints)
-            dq = np.linalg.solve(H, np.einsum("...ij,...j->...i", JT, e)[..., None])[..., 0]
-            q = q + np.where(done[..., None], 0.0, dq)
+            J = self._jacobian_from(frames, T)
+            JT = np.swapaxes(J, -1, -2) * w2  # J^T W^2
+            dq = np.linalg.solve(JT @ J + damp, (JT @ e[..., None]))[..., 0]
+            if done.any():
+                dq[done] = 0.0
+            q += dq
         ok = done & self.within_limits(q)
         return q, ok
 
@@ -183,6 +205,28 @@ class RobotModel:
             placements=self.placements @ dT,
             joint_offsets_rad=np.asarray(joint_offsets_rad, dtype=float),
         )
+
+
+def _pose_error(
+    p_t: Array, R_t: Array, T: Array, tol_mm: float, tol_rad: float, single: bool
+) -> tuple[Array, Array]:
+    """IK error (..., 6): position (mm) then rotation vector of R_t R^T (rad), and the converged mask.
+
+    One pose takes a scalar path: at 6x6 sizes numpy's per-call overhead dominates the arithmetic.
+    """
+    M = R_t @ np.swapaxes(T[..., :3, :3], -1, -2)
+    if single:
+        (a, b, c), (d, e_, f), (g, h, i) = M.tolist()
+        wx, wy, wz = h - f, c - g, d - b
+        s = math.sqrt(wx * wx + wy * wy + wz * wz)
+        k = 0.5 if s < 1e-12 else math.atan2(s, a + e_ + i - 1.0) / s
+        ep = p_t - T[:3, 3]
+        e = np.array([ep[0], ep[1], ep[2], wx * k, wy * k, wz * k])
+        ok = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2) < tol_mm and s * k < tol_rad
+        return e, np.array(ok)
+    e = np.concatenate([p_t - T[..., :3, 3], se3.rotvec_of(M)], axis=-1)
+    done = (np.linalg.norm(e[..., :3], axis=-1) < tol_mm) & (np.linalg.norm(e[..., 3:], axis=-1) < tol_rad)
+    return e, done
 
 
 def _joint_axis(joint: object) -> Array:

@@ -39,26 +39,15 @@ def _known_errors() -> tuple[type[BaseException], ...]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console-script entry point."""
+    """Console-script entry point: typer handles usage errors (exit 2); we map known runtime errors."""
     _register()
     try:
-        app(args=argv, standalone_mode=False)
-    except SystemExit as exc:
-        raise
+        app(args=argv)
     except KeyboardInterrupt:
         typer.echo("localcal: interrupted; everything measured so far is kept", err=True)
         sys.exit(130)
-    except Exception as exc:  # noqa: BLE001 - mapped below, re-raised when unknown
-        import click
-
-        if isinstance(exc, click.exceptions.Abort):
-            typer.echo("localcal: aborted", err=True)
-            sys.exit(1)
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            sys.exit(exc.exit_code)
+    except Exception as exc:
         if os.environ.get("LOCALCAL_DEBUG") or not isinstance(exc, _known_errors()):
             raise
         typer.echo(f"localcal: error: {one_line(exc)}", err=True)
         sys.exit(2)
-    sys.exit(0)

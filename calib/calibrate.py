@@ -1,0 +1,302 @@
+"""Global and local hand-eye calibrations (Sect. 4.2 of the paper) and the calibration table they make.
+
+Global: one (X_0, Y_0) from every fiducial. Local: one (X_k, Y_k) per target from its own fiducials,
+all targets solved in ONE batched Shah call (groups padded to equal size with zero weights). Dense
+data without targets: each centre's N nearest poses by the Eq.-10 joint distance (sum |dq|).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.spatial import cKDTree
+
+from calib import handeye, se3
+from calib.dataset import NO_TARGET, PoseSet
+from calib.kinematics import RobotModel
+from calib.se3 import Array
+
+Solver = Literal["shah", "shah+refine"]
+SOLVERS = ("shah", "shah+refine")
+
+
+def _check_solver(solver: str) -> None:
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver '{solver}' (choose from {', '.join(SOLVERS)})")
+
+
+def global_calibration(
+    R: ArrayLike,
+    S: ArrayLike,
+    fiducial_mask: ArrayLike | None = None,
+    solver: Solver = "shah",
+    *,
+    smr_mm: ArrayLike | None = None,
+    plate: object | None = None,
+    loss: str = "linear",
+    f_scale: float = 1.0,
+) -> handeye.HandEye:
+    """(X_0, Y_0) from the poses selected by fiducial_mask (all poses if None); raises if degenerate."""
+    _check_solver(solver)
+    R, S = np.asarray(R, dtype=float), np.asarray(S, dtype=float)
+    m = np.ones(len(R), dtype=bool) if fiducial_mask is None else np.asarray(fiducial_mask, dtype=bool)
+    if m.sum() < 3:
+        raise ValueError(f"a global calibration needs at least 3 poses, got {int(m.sum())}")
+    he = handeye.shah(R[m], S[m], on_degenerate="raise")
+    if solver == "shah+refine":
+        smr = None if smr_mm is None else np.asarray(smr_mm)[m]
+        he = handeye.refine(R[m], S[m], he.X, he.Y, smr_mm=smr, plate=plate, loss=loss, f_scale=f_scale)
+    return he
+
+
+@dataclass
+class LocalCalibrations:
+    """K local calibrations: for target k, the poses members[k][weights[k] > 0] and the result he[k]."""
+
+    target_ids: np.ndarray  # (K,)
+    target_index: np.ndarray  # (K,) index of the target pose (fiducial 0) in the pose set, -1 if absent
+    members: np.ndarray  # (K, F) pose indices, padded
+    weights: Array  # (K, F) 1 for members, 0 for padding
+    he: handeye.HandEye  # batched over K
+
+
+def group_members(poses: PoseSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, Array]:
+    """Per target: ids (K,), target pose index (K,), fiducial indices padded to (K, F), weights (K, F)."""
+    ids = poses.target_ids
+    if len(ids) == 0:
+        raise ValueError(f"pose set '{poses.source}' has no targets (dense data: use dense_local)")
+    fid = (poses.target != NO_TARGET) & (poses.fiducial > 0)
+    k_of = np.searchsorted(np.sort(ids), poses.target)  # row of each pose's target in sorted ids
+    order = np.argsort(ids)
+    row = np.where(fid, order[np.clip(k_of, 0, len(ids) - 1)], -1)
+    idx = np.flatnonzero(fid)
+    rows = row[idx]
+    srt = np.argsort(rows, kind="stable")
+    idx, rows = idx[srt], rows[srt]
+    counts = np.bincount(rows, minlength=len(ids))
+    F = int(counts.max()) if len(counts) else 0
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    col = np.arange(len(idx)) - start[rows]
+    members = np.zeros((len(ids), max(F, 1)), dtype=int)
+    weights = np.zeros(members.shape)
+    members[rows, col] = idx
+    weights[rows, col] = 1.0
+    # padding points at the group's first member so the batch stays well formed (weight 0 ignores it)
+    members = np.where(weights > 0, members, members[:, :1])
+    tgt = np.full(len(ids), -1)
+    is_t = np.flatnonzero(poses.is_target_pose)
+    tgt[order[np.searchsorted(np.sort(ids), poses.target[is_t])]] = is_t
+    return ids, tgt, members, weights
+
+
+def local_calibrations(
+    R: ArrayLike,
+    S: ArrayLike,
+    poses: PoseSet,
+    solver: Solver = "shah",
+    *,
+    min_poses: int = 3,
+    loss: str = "linear",
+    f_scale: float = 1.0,
+    plate: object | None = None,
+) -> LocalCalibrations:
+    """(X_k, Y_k) for every target from its own fiducials (fiducial > 0); degenerate groups are flagged."""
+    _check_solver(solver)
+    R, S = np.asarray(R, dtype=float), np.asarray(S, dtype=float)
+    ids, tgt, members, weights = group_members(poses)
+    if np.any(weights.sum(axis=1) < min_poses):
+        bad = ids[weights.sum(axis=1) < min_poses]
+        raise ValueError(f"targets {bad.tolist()} have fewer than {min_poses} fiducials")
+    he = handeye.shah(R[members], S[members], weights=weights, on_degenerate="flag")
+    if solver == "shah+refine":
+        he = _refine_groups(R, S, poses, members, weights, he, loss, f_scale, plate)
+    return LocalCalibrations(ids, tgt, members, weights, he)
+
+
+def _refine_groups(R, S, poses, members, weights, he, loss, f_scale, plate) -> handeye.HandEye:
+    """Per-group nonlinear refinement (a loop over K groups, each a small least-squares problem)."""
+    X, Y = he.X.copy(), he.Y.copy()
+    rot, pos = np.array(he.rot_rms_rad, dtype=float), np.array(he.pos_rms_mm, dtype=float)
+    for k in range(len(members)):
+        if he.degenerate[k]:
+            continue  # keep the flagged linear solution; refining an unobservable problem means nothing
+        m = members[k][weights[k] > 0]
+        smr = None if poses.smr_mm is None or plate is None else poses.smr_mm[m]
+        r = handeye.refine(R[m], S[m], X[k], Y[k], smr_mm=smr, plate=plate, loss=loss, f_scale=f_scale)
+        X[k], Y[k], rot[k], pos[k] = r.X, r.Y, r.rot_rms_rad, r.pos_rms_mm
+    return handeye.HandEye(X, Y, rot, pos, he.n_poses, he.degenerate, he.reasons, "shah+refine")
+
+
+def neighbours(
+    q: ArrayLike,
+    query: ArrayLike,
+    N: int = 16,
+    exclude_self: bool = True,
+) -> np.ndarray:
+    """(M, N) indices into q of the N nearest poses by the Eq.-10 distance sum_n |dq_n|, nearest first.
+
+    query is either integer indices into q (M,) or joint vectors (M, n); exclude_self drops the query pose
+    itself (only meaningful for indices). A k-d tree in the L1 metric gives the exact answer without an
+    (M, J) distance matrix, so 10,000 x 10,000 stays in milliseconds and in bounded memory.
+    """
+    q = np.asarray(q, dtype=float)
+    query = np.asarray(query)
+    by_index = np.issubdtype(query.dtype, np.integer)
+    qq = q[query] if by_index else np.asarray(query, dtype=float).reshape(-1, q.shape[1])
+    drop = exclude_self and by_index
+    k = N + int(drop)
+    if k > len(q):
+        raise ValueError(f"asked for {N} neighbours among {len(q) - int(drop)} poses")
+    _, idx = cKDTree(q).query(qq, k=k, p=1)
+    idx = idx.reshape(len(qq), k)
+    if not drop:
+        return idx
+    is_self = idx == query.reshape(-1)[:, None]
+    # rows where ties pushed self out of the list lose their farthest neighbour instead
+    is_self[~is_self.any(axis=1), -1] = True
+    keep = ~is_self
+    keep[keep.sum(axis=1) > N, -1] = False  # duplicate self hits (identical joints) keep N entries
+    return idx[keep].reshape(len(qq), N)
+
+
+def dense_local(
+    R: ArrayLike,
+    S: ArrayLike,
+    q: ArrayLike,
+    centres: ArrayLike,
+    N: int = 16,
+    *,
+    exclude_self: bool = False,
+    candidates: ArrayLike | None = None,
+) -> tuple[handeye.HandEye, np.ndarray]:
+    """Local calibrations of each centre (indices or joint vectors) from its N nearest poses.
+
+    candidates (indices) restricts the poses that may serve as neighbours (holdout: the non-test poses).
+    Returns the batched HandEye (degenerate groups flagged) and the (M, N) neighbour indices.
+    """
+    R, S, q = np.asarray(R, dtype=float), np.asarray(S, dtype=float), np.asarray(q, dtype=float)
+    pool = np.arange(len(q)) if candidates is None else np.asarray(candidates, dtype=int)
+    centres = np.asarray(centres)
+    qc = q[centres] if np.issubdtype(centres.dtype, np.integer) else centres
+    if exclude_self and candidates is None and np.issubdtype(centres.dtype, np.integer):
+        idx = neighbours(q, centres, N, exclude_self=True)
+    else:
+        idx = pool[neighbours(q[pool], qc, N, exclude_self=False)]
+    return handeye.shah(R[idx], S[idx], on_degenerate="flag"), idx
+
+
+def delta_theta(q_centre: ArrayLike, q_members: ArrayLike, weights: ArrayLike | None = None) -> Array:
+    """Delta theta_k of the paper (second Eq. 10): mean over members of sum_n |q_k(n) - q_kj(n)|, radians."""
+    d = np.abs(np.asarray(q_members, dtype=float) - np.asarray(q_centre, dtype=float)[..., None, :]).sum(-1)
+    w = np.ones(d.shape) if weights is None else np.asarray(weights, dtype=float)
+    return (d * w).sum(-1) / w.sum(-1)
+
+
+def build_table(
+    poses: PoseSet,
+    model: RobotModel,
+    plate: object | None = None,
+    *,
+    solver: Solver = "shah",
+    loss: str = "linear",
+    f_scale: float = 1.0,
+    provenance: dict | str | None = None,
+    sigma_threshold_deg: float = 0.04,
+    end_effector: str = "",
+):
+    """The calibration table of a target campaign: global calibration plus one entry per target.
+
+    Entry k: centre = the target's joints and measured pose, (X_k, Y_k) from its own fiducials, domain =
+    joint ranges of target + fiducials, sigma_k of Fig. 13; flags "degenerate" (never used by the
+    correction), "no_target_pose", "sigma_above_<t>_deg"."""
+    R = model.fk(poses.q_rad)
+    fid = (poses.fiducial > 0) & (poses.target != NO_TARGET)
+    smr = poses.smr_mm if solver == "shah+refine" and plate is not None else None
+    g = global_calibration(R, poses.S, fid, solver, smr_mm=smr, plate=plate, loss=loss, f_scale=f_scale)
+    loc = local_calibrations(R, poses.S, poses, solver, loss=loss, f_scale=f_scale, plate=plate)
+    opts = {"name": solver, "loss": loss, "f_scale": f_scale, "sigma_threshold_deg": sigma_threshold_deg}
+    return _assemble(poses, model, plate, R, g, loc.target_ids, loc.target_index, loc.members, loc.weights,
+                     loc.he, opts, provenance, sigma_threshold_deg, end_effector)
+
+
+def build_dense_table(
+    poses: PoseSet,
+    model: RobotModel,
+    plate: object | None = None,
+    *,
+    N: int = 16,
+    centres: ArrayLike | None = None,
+    solver: Solver = "shah",
+    provenance: dict | str | None = None,
+    sigma_threshold_deg: float = 0.04,
+    end_effector: str = "",
+):
+    """A table from dense data (no targets): one entry per centre pose (all poses by default) from its N
+    nearest poses by the Eq.-10 joint distance (the centre included); entry ids are pose indices."""
+    if solver != "shah":
+        raise ValueError(f"dense tables support solver 'shah' only, got '{solver}'")
+    R = model.fk(poses.q_rad)
+    g = global_calibration(R, poses.S)
+    c = np.arange(len(poses)) if centres is None else np.asarray(centres, dtype=int)
+    he, nb = dense_local(R, poses.S, poses.q_rad, c, N)
+    opts = {"name": solver, "neighbours": N, "sigma_threshold_deg": sigma_threshold_deg}
+    return _assemble(poses, model, plate, R, g, c, c, nb, np.ones(nb.shape), he, opts, provenance,
+                     sigma_threshold_deg, end_effector)
+
+
+def _assemble(poses, model, plate, R, g, ids, centre_index, members, weights, he, solver_opts, provenance,
+              sigma_threshold_deg, end_effector):
+    """Table entries from groups: centre pose (or -1), member poses (K, F) with weights, their solution."""
+    from calib import metrics, table  # both import this module
+
+    K = len(ids)
+    has_t = centre_index >= 0
+    ti = np.where(has_t, centre_index, members[:, 0])
+    qm = poses.q_rad[members]  # (K, F, n)
+    w = weights > 0
+    q_centre = np.where(has_t[:, None], poses.q_rad[ti], (qm * w[..., None]).sum(1) / w.sum(1)[:, None])
+    # a target without its own measurement: its sensor pose predicted by the local calibration
+    S_pred = se3.inv(he.Y) @ model.fk(q_centre) @ he.X
+    S_t = np.where(has_t[:, None, None], poses.S[ti], S_pred)
+    lo = np.minimum(np.where(w[..., None], qm, np.inf).min(1), q_centre)
+    hi = np.maximum(np.where(w[..., None], qm, -np.inf).max(1), q_centre)
+    Sm = poses.S[members]
+    radius = np.where(w, np.linalg.norm(Sm[..., :3, 3] - S_t[:, None, :3, 3], axis=-1), 0.0).max(1)
+    # sigma_k: sample std of beta between the centre and each other member (Fig. 13)
+    pw = w & (members != ti[:, None])
+    b = metrics.beta_pairs(R, poses.S, np.broadcast_to(ti[:, None], members.shape), members)
+    n = pw.sum(1)
+    mean = np.where(pw, b, 0.0).sum(1) / np.maximum(n, 1)
+    var = np.where(pw, (b - mean[:, None]) ** 2, 0.0).sum(1) / np.maximum(n - 1, 1)
+    sigma = np.where(has_t & (n > 1), np.sqrt(var), np.nan)
+    flags: list[list[str]] = [[] for _ in range(K)]
+    for k in np.flatnonzero(he.degenerate):
+        flags[k].append("degenerate")
+    for k in np.flatnonzero(~has_t):
+        flags[k].append("no_target_pose")
+    for k in np.flatnonzero(sigma > np.radians(sigma_threshold_deg)):
+        flags[k].append(f"sigma_above_{sigma_threshold_deg:g}_deg")
+    return table.CalibrationTable(
+        robot=table.robot_info(model),
+        plate=None if plate is None else plate.to_dict(),
+        end_effector=table.end_effector_info(plate, end_effector),
+        solver=solver_opts,
+        provenance=table.provenance_info(provenance or poses.source),
+        X0=g.X, Y0=g.Y,
+        global_quality={"rot_rms_deg": float(np.degrees(g.rot_rms_rad)), "pos_rms_mm": float(g.pos_rms_mm),
+                        "n_poses": int(g.n_poses), "flags": []},
+        target_id=np.asarray(ids, dtype=int),
+        q_centre_rad=q_centre,
+        S_target=S_t,
+        X=he.X, Y=he.Y,
+        domain_lo_rad=lo, domain_hi_rad=hi,
+        radius_mm=radius,
+        sigma_rad=sigma,
+        rot_rms_rad=np.asarray(he.rot_rms_rad, dtype=float),
+        pos_rms_mm=np.asarray(he.pos_rms_mm, dtype=float),
+        n_poses=np.asarray(he.n_poses, dtype=int),
+        flags=flags,
+    )

@@ -1,0 +1,212 @@
+"""The modified cycle of the paper's Fig. 1: a commanded world/sensor pose becomes a robot pose through
+the local calibration closest to it, T_R = Y_k T_S X_k^-1, and optionally joints by IK.
+
+Entry choice:
+- "cartesian": the entry whose target position (sensor frame) is nearest, optionally adding
+  orient_weight_mm_per_rad times the orientation difference; its domain is the ball of its fiducials
+  (domain.radius_mm).
+- "joint": IK with the global calibration (seeded at the Cartesian-nearest entry's joints) gives q, then
+  the entry nearest by the Eq.-10 joint distance sum |dq| among those whose joint domain (widened by
+  domain_margin_deg) contains q. The paper's lesson: similar joints, similar errors.
+A pose outside every entry's domain uses the global calibration (entry -1, in_domain False).
+Degenerate entries (quality flag "degenerate") are never chosen.
+
+IK (ik=True) is seeded at the chosen entry's target joints ("cartesian"; the nearest entry's for a
+global fallback) or at the global-calibration joints of stage 1 ("joint", which were themselves seeded
+at an entry), so the solution stays in the arm configuration the entry was measured in. Per-table
+constants (stacked Y_k, X_k^-1, centred target positions) are built once per table object.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from calib.kinematics import RobotModel
+from calib.se3 import Array
+from calib.table import CalibrationTable
+
+Choice = Literal["joint", "cartesian"]
+
+
+@dataclass
+class Correction:
+    """Corrected robot-frame flange poses; entry -1 means the global calibration was used.
+
+    q_rad is NaN and ik_ok False where IK was not asked for (ik=False)."""
+
+    T_R: Array  # (..., 4, 4)
+    q_rad: Array  # (..., n)
+    entry: np.ndarray  # (...,) index into the table's entries, -1 = global
+    in_domain: np.ndarray  # (...,) bool
+    ik_ok: np.ndarray  # (...,) bool
+    warnings: list[str] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """Per-table constants of the correction, built once per table object."""
+
+    p_c: Array  # (K, 3) target positions, centred on their mean (keeps the distance expansion exact)
+    centre: Array  # (3,)
+    p2: Array  # (K,) squared norms of p_c
+    R_t: Array  # (K, 3, 3)
+    Y: Array  # (K+1, 4, 4); the last row is the global Y_0
+    X_inv: Array  # (K+1, 4, 4); the last row is X_0^-1
+    q_c: Array  # (K, n)
+    lo: Array
+    hi: Array
+    r2: Array  # (K,) squared domain radii; -1 for unusable entries
+    usable: np.ndarray
+
+
+def _prepare(table: CalibrationTable) -> _Prepared:
+    cached = table.__dict__.get("_correct_prepared")
+    if cached is not None:
+        return cached
+    p = table.S_target[:, :3, 3]
+    centre = p.mean(axis=0) if len(p) else np.zeros(3)
+    p_c = p - centre
+    usable = table.usable
+    prep = _Prepared(
+        p_c=p_c, centre=centre, p2=np.einsum("ki,ki->k", p_c, p_c), R_t=table.S_target[:, :3, :3],
+        Y=np.concatenate([table.Y, table.Y0[None]]), X_inv=np.concatenate([table.X_inv, table.X0_inv[None]]),
+        q_c=table.q_centre_rad, lo=table.domain_lo_rad, hi=table.domain_hi_rad,
+        r2=np.where(usable, table.radius_mm**2, -1.0), usable=usable,
+    )
+    table.__dict__["_correct_prepared"] = prep
+    return prep
+
+
+def _cartesian_cost(prep: _Prepared, T: Array, orient_weight_mm_per_rad: float) -> tuple[Array, Array]:
+    """Squared distances (M, K) of the poses to every target, and the cost used for the choice."""
+    p = T[:, :3, 3] - prep.centre
+    d2 = np.maximum(np.einsum("mi,mi->m", p, p)[:, None] - 2.0 * (p @ prep.p_c.T) + prep.p2, 0.0)
+    if not orient_weight_mm_per_rad:
+        return d2, d2
+    # angle between orientations from tr(R_k^T R) = sum of elementwise products
+    c = (np.einsum("mij,kij->mk", T[:, :3, :3], prep.R_t) - 1.0) / 2.0
+    ang = np.arccos(np.clip(c, -1.0, 1.0))
+    return d2, (np.sqrt(d2) + orient_weight_mm_per_rad * ang) ** 2
+
+
+def _pick(cost: Array, inside: Array) -> tuple[np.ndarray, np.ndarray]:
+    """Best entry among those whose domain holds the pose; K (= global) where none does."""
+    K = cost.shape[1]
+    masked = np.where(inside, cost, np.inf)
+    k = np.argmin(masked, axis=1) if K else np.zeros(len(cost), dtype=int)
+    found = inside.any(axis=1) if K else np.zeros(len(cost), dtype=bool)
+    return np.where(found, k, K), found
+
+
+def _joint_domain(prep: _Prepared, q: Array, margin_rad: float) -> tuple[Array, Array]:
+    """Eq.-10 distances (M, K) of joints q to every entry centre, and whether q lies in each domain."""
+    M, K = len(q), len(prep.q_c)
+    if M * K * q.shape[1] < 1_000_000:  # small batches: one (M, K, n) pass
+        qm = q[:, None, :]
+        dist = np.abs(qm - prep.q_c).sum(axis=-1)
+        inside = ((qm >= prep.lo - margin_rad) & (qm <= prep.hi + margin_rad)).all(axis=-1) & prep.usable
+        return dist, inside
+    dist = np.zeros((M, K))
+    inside = np.broadcast_to(prep.usable, (M, K)).copy()
+    for j in range(q.shape[1]):  # loop over joints keeps the temporaries at (M, K)
+        qj = q[:, j : j + 1]
+        dist += np.abs(qj - prep.q_c[:, j])
+        inside &= (qj >= prep.lo[:, j] - margin_rad) & (qj <= prep.hi[:, j] + margin_rad)
+    return dist, inside
+
+
+def _ik(model: RobotModel, T: Array, seed: Array, **kw: float) -> tuple[Array, Array]:
+    """Batched IK; a single pose goes through the model's unbatched fast path."""
+    if len(T) == 1:
+        q, ok = model.ik(T[0], seed[0], **kw)
+        return q[None], ok.reshape(1)
+    return model.ik(T, seed, **kw)
+
+
+def correct(
+    table: CalibrationTable,
+    T_S: ArrayLike,
+    model: RobotModel,
+    choice: Choice = "joint",
+    ik: bool = True,
+    *,
+    orient_weight_mm_per_rad: float = 0.0,
+    domain_margin_deg: float = 1.0,
+    ik_tol_mm: float = 1e-6,
+    ik_tol_rad: float = 1e-9,
+) -> Correction:
+    """Robot-frame flange poses (and joints) for commanded end-effector poses T_S (..., 4, 4) in the
+    sensor/world frame. See the module docstring for how the entry is chosen."""
+    if choice not in ("joint", "cartesian"):
+        raise ValueError(f"unknown entry choice '{choice}' (choose 'joint' or 'cartesian')")
+    table.check_model(model)
+    T_S = np.asarray(T_S, dtype=float)
+    if T_S.shape[-2:] != (4, 4):
+        raise ValueError(f"commanded poses must be (..., 4, 4) transforms, got shape {T_S.shape}")
+    if T_S.ndim == 2 and choice == "cartesian" and not ik and not orient_weight_mm_per_rad:
+        return _cartesian_one(_prepare(table), T_S, model.n_joints)
+    lead = T_S.shape[:-2]
+    T = T_S.reshape(-1, 4, 4)
+    M, n = len(T), model.n_joints
+    prep = _prepare(table)
+    K = len(prep.q_c)
+    warnings: list[str] = []
+    d2, cost = _cartesian_cost(prep, T, orient_weight_mm_per_rad)
+    if choice == "cartesian":
+        k, found = _pick(cost, d2 <= prep.r2)
+        seed_k = k
+    else:
+        # stage 1: joints of the global solution, seeded at the nearest usable entry's joints
+        k0 = np.argmin(np.where(prep.usable, cost, np.inf), axis=1) if prep.usable.any() else None
+        seed = prep.q_c[k0] if k0 is not None else np.zeros((M, n))
+        q0, ok0 = _ik(model, prep.Y[K] @ T @ prep.X_inv[K], seed, tol_mm=1e-3, tol_rad=1e-6, max_iter=20)
+        dist, inside = _joint_domain(prep, q0, np.radians(domain_margin_deg))
+        k, found = _pick(dist, inside)
+        seed_k = None
+        if not ok0.all():
+            warnings.append(f"{int((~ok0).sum())} of {M} poses: IK with the global calibration failed;"
+                            " entry chosen from unconverged joints")
+    T_R = prep.Y[k] @ T @ prep.X_inv[k]
+    if ik:
+        if choice == "joint":
+            seed = q0
+        else:
+            k_near = np.argmin(np.where(prep.usable, cost, np.inf), axis=1) if prep.usable.any() else None
+            seed = prep.q_c[np.where(seed_k < K, seed_k, k_near)] if k_near is not None else np.zeros((M, n))
+        q, ik_ok = _ik(model, T_R, seed, tol_mm=ik_tol_mm, tol_rad=ik_tol_rad)
+        if not ik_ok.all():
+            warnings.append(f"{int((~ik_ok).sum())} of {M} poses: IK did not converge within joint limits")
+        if choice == "cartesian" and K:
+            kk = np.minimum(k, K - 1)
+            out = found & np.any((q < prep.lo[kk] - np.radians(domain_margin_deg))
+                                 | (q > prep.hi[kk] + np.radians(domain_margin_deg)), axis=1)
+            if out.any():
+                warnings.append(f"{int(out.sum())} of {M} poses: joints outside their entry's joint domain")
+    else:
+        q, ik_ok = np.full((M, n), np.nan), np.zeros(M, dtype=bool)
+    if not found.all():
+        warnings.append(
+            f"{int((~found).sum())} of {M} poses outside every entry's domain: global calibration used"
+        )
+    entry = np.where(found, k, -1)
+    return Correction(
+        T_R=T_R.reshape(lead + (4, 4)), q_rad=q.reshape(lead + (n,)), entry=entry.reshape(lead),
+        in_domain=found.reshape(lead), ik_ok=ik_ok.reshape(lead), warnings=warnings,
+    )
+
+
+def _cartesian_one(prep: _Prepared, T: Array, n: int) -> Correction:
+    """The runtime hot path, one pose, Cartesian choice, no IK: a dozen numpy calls."""
+    d = prep.p_c - (T[:3, 3] - prep.centre)
+    d2 = np.einsum("ki,ki->k", d, d)
+    inside = d2 <= prep.r2
+    found = bool(inside.any())
+    k = int(np.argmin(np.where(inside, d2, np.inf))) if found else len(prep.q_c)
+    T_R = prep.Y[k] @ T @ prep.X_inv[k]
+    warnings = [] if found else ["1 of 1 poses outside every entry's domain: global calibration used"]
+    return Correction(T_R, np.full(n, np.nan), np.array(k if found else -1), np.array(found), np.array(False),
+                      warnings)

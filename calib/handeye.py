@@ -1,0 +1,446 @@
+"""Hand-eye (robot-world) calibration R_j X ≈ Y S_j: the paper's Eqs. 1, 3a, 3b and 4.
+
+R_j flange pose in the robot base (forward kinematics), X flange → end effector, Y sensor → robot base,
+S_j end effector in the sensor frame.
+
+shah: the closed form of Shah (2013), "Solving the robot-world/hand-eye calibration problem using the
+Kronecker product", J. Mech. Robot. 5(3). From R_j X = Y S_j, Y = R_j X S_j^T, and with column-major
+vec(A B C) = (C^T ⊗ A) vec(B):  vec(Y) = (S_j ⊗ R_j) vec(X). Summed over poses, K = sum_j w_j S_j ⊗ R_j
+satisfies K vec(X) = W vec(Y): vec(X), vec(Y) are the leading right/left singular vectors of K. X is
+scaled to det +1 and projected on SO(3); Y is then the orthogonal Procrustes fit of sum_j w_j R_j X S_j^T.
+The translations solve Eq. 3b, R_j x - y = Y s_j - r_j, by linear least squares (6x6 normal equations).
+Everything is batched over leading axes (groups), padded groups carry weight 0.
+
+Observability: if all relative rotations R_i^-1 R_j share one axis a (flange frame), the rotation about
+a and the translation along a are not determined; with nearly identical rotations nothing is. Such
+problems are reported (DegenerateCalibration / flags) instead of returning a silently wrong answer.
+
+refine: joint nonlinear least squares (scipy least_squares) over X and Y on raw SMR points or on 6-DOF
+residuals; positions then also fix rotations that the decoupled closed form leaves weak.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.optimize import least_squares
+
+from calib import se3
+from calib.se3 import Array
+from calib.triplet import PlateGeometry
+
+TRANSLATION_RCOND = 1e-9  # eigenvalue ratio of the translation normal equations at which a direction is lost
+MIN_ROTATION_DEG = 0.5  # rms relative rotation below which no rotation is observable
+
+
+class DegenerateCalibration(ValueError):
+    """The poses cannot determine X and Y; `direction` is the unobservable axis (flange frame) if known."""
+
+    def __init__(self, message: str, direction: ArrayLike | None = None) -> None:
+        super().__init__(message)
+        self.direction = None if direction is None else np.asarray(direction, dtype=float)
+
+
+@dataclass
+class HandEye:
+    """Solutions X (..., 4, 4), Y (..., 4, 4) with their fit quality over the poses used."""
+
+    X: Array
+    Y: Array
+    rot_rms_rad: Array
+    pos_rms_mm: Array
+    n_poses: np.ndarray
+    degenerate: np.ndarray
+    reasons: list[str]
+    method: str
+    directions: Array | None = None  # (..., 3) unobservable axis in the flange frame, NaN where none
+
+
+# ---- inputs ---------------------------------------------------------------------------------------
+def _inputs(R: ArrayLike, S: ArrayLike, weights: ArrayLike | None) -> tuple[Array, Array, Array]:
+    R = np.asarray(R, dtype=float)
+    S = np.asarray(S, dtype=float)
+    if R.ndim < 3 or R.shape[-2:] != (4, 4) or S.shape != R.shape:
+        raise ValueError(f"R and S must both be (..., J, 4, 4); got R {R.shape}, S {S.shape}")
+    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(S))):
+        raise ValueError("R and S contain non-finite values")
+    w = np.ones(R.shape[:-2]) if weights is None else np.asarray(weights, dtype=float)
+    if w.shape != R.shape[:-2]:
+        raise ValueError(f"weights must be {R.shape[:-2]}, got {w.shape}")
+    if np.any(w < 0) or not np.all(np.isfinite(w)):
+        raise ValueError("weights must be finite and non-negative")
+    return R, S, w
+
+
+def _rmul(A: Array, M: Array) -> Array:
+    """A_j @ M for stacks A (..., J, k, k), M (..., k, k): one (Jk, k) @ (k, k) product per problem.
+
+    numpy's broadcast matmul of many tiny matrices is several times slower than this reshaped form.
+    """
+    return (A.reshape(A.shape[:-3] + (-1, A.shape[-1])) @ M).reshape(A.shape)
+
+
+def _lmul(M: Array, A: Array) -> Array:
+    """M @ A_j for stacks A (..., J, k, k), M (..., k, k)."""
+    return np.swapaxes(_rmul(np.swapaxes(A, -1, -2), np.swapaxes(M, -1, -2)), -1, -2)
+
+
+def _fmt(v: Array) -> str:
+    return "[" + ", ".join(f"{x:.2f}" for x in v) + "]"
+
+
+# ---- observability of the rotation part ------------------------------------------------------------
+def rotation_spread(R: ArrayLike, weights: ArrayLike | None = None) -> tuple[Array, Array, Array]:
+    """How widely the flange rotations (..., J, 3|4, 3|4) differ, from the scatter of log(M^T R_j).
+
+    M is the chordal mean. Returns (rms angle (...,) rad, axis spread (...,) rad = atan(sqrt(l2/l1)) of
+    the scatter eigenvalues l1 >= l2, dominant axis (..., 3) in the flange frame).
+    """
+    rms, spread, axis, _ = _spread(R, weights)
+    return rms, spread, axis
+
+
+def _spread(R: ArrayLike, weights: ArrayLike | None = None) -> tuple[Array, Array, Array, Array]:
+    """rotation_spread and the chordal mean M it is measured from."""
+    R = np.asarray(R, dtype=float)[..., :3, :3]
+    w = np.ones(R.shape[:-2]) if weights is None else np.asarray(weights, dtype=float)
+    W = np.maximum(w.sum(axis=-1), 1e-300)
+    M = se3.project_to_so3(np.einsum("...j,...jab->...ab", w, R))
+    v = se3.rotvec_of(_lmul(np.swapaxes(M, -1, -2), R))
+    C = np.einsum("...j,...ja,...jb->...ab", w, v, v) / W[..., None, None]
+    lam, vec = np.linalg.eigh(C)
+    lam = np.maximum(lam, 0.0)
+    rms = np.sqrt(lam.sum(axis=-1))
+    spread = np.arctan2(np.sqrt(lam[..., 1]), np.sqrt(lam[..., 2]))
+    return rms, spread, _canonical(vec[..., :, 2]), M
+
+
+def _canonical(axis: Array) -> Array:
+    """Sign convention for reported axes: largest component positive."""
+    k = np.argmax(np.abs(axis), axis=-1)
+    s = np.sign(np.take_along_axis(axis, k[..., None], axis=-1))
+    return axis * np.where(s == 0, 1.0, s)
+
+
+# ---- the closed form -------------------------------------------------------------------------------
+def shah(
+    R: ArrayLike,
+    S: ArrayLike,
+    weights: ArrayLike | None = None,
+    on_degenerate: Literal["raise", "flag"] = "raise",
+    min_axis_spread_deg: float = 2.0,
+    *,
+    min_rotation_deg: float = MIN_ROTATION_DEG,
+    translation_rcond: float = TRANSLATION_RCOND,
+) -> HandEye:
+    """Shah's Kronecker solution of R_j X = Y S_j for R, S (..., J, 4, 4), batched over leading axes.
+
+    weights (..., J) >= 0 (0 drops a pose). on_degenerate="raise" raises DegenerateCalibration for the
+    first degenerate problem; "flag" returns every solution with degenerate/reasons set (the translation
+    along an unobservable axis is then set so that the tool offset has no component along it).
+    """
+    if on_degenerate not in ("raise", "flag"):
+        raise ValueError(f"on_degenerate must be 'raise' or 'flag', got {on_degenerate!r}")
+    R, S, w = _inputs(R, S, weights)
+    lead = R.shape[:-3]
+    J = R.shape[-3]
+    if J == 0 or 0 in lead:
+        raise DegenerateCalibration(f"degenerate hand-eye calibration: no poses (R has shape {R.shape})")
+    R = R.reshape((-1, J, 4, 4))
+    S = S.reshape((-1, J, 4, 4))
+    w = w.reshape((-1, J))
+    B = len(R)
+    Rr, Sr = R[..., :3, :3], S[..., :3, :3]
+    W = w.sum(axis=-1)
+    n = np.count_nonzero(w > 0, axis=-1)
+
+    # rotations: K vec(X) = W vec(Y) with K = sum_j w_j S_j ⊗ R_j (column-major vec)
+    # (a stacked matmul over the pose axis, then the Kronecker index order (a, c), (b, d))
+    K = np.swapaxes((w[..., None] * Sr.reshape(B, J, 9)), -1, -2) @ Rr.reshape(B, J, 9)
+    K = K.reshape(B, 3, 3, 3, 3).transpose(0, 1, 3, 2, 4).reshape(B, 9, 9)
+    # leading right singular vector = top eigenvector of K^T K (a 9x9 eigh is much cheaper than an SVD)
+    _, E = np.linalg.eigh(np.swapaxes(K, -1, -2) @ K)
+    Xm = E[:, :, -1].reshape(B, 3, 3).transpose(0, 2, 1)  # un-vec (column-major)
+    det = np.linalg.det(Xm)
+    Xm = Xm * (np.sign(det) / np.cbrt(np.maximum(np.abs(det), 1e-300)))[:, None, None]
+    Xr = se3.project_to_so3(Xm)
+    # Y: orthogonal Procrustes fit of sum_j w_j R_j X S_j^T (the sum as one (3, 3J) @ (3J, 3) product)
+    A = w[..., None, None] * _rmul(Rr, Xr)
+    Yr = se3.project_to_so3(
+        A.transpose(0, 2, 1, 3).reshape(B, 3, 3 * J) @ Sr.transpose(0, 1, 3, 2).reshape(B, 3 * J, 3)
+    )
+
+    # translations: [R_j, -I] [x; y] = Y s_j - r_j, normal equations per problem
+    rhs = np.einsum("bac,bjc->bja", Yr, S[..., :3, 3]) - R[..., :3, 3]
+    sumRt = np.einsum("bj,bjca->bac", w, Rr)  # sum w R_j^T
+    N = np.zeros((B, 6, 6))
+    N[:, :3, :3] = W[:, None, None] * np.eye(3)
+    N[:, 3:, 3:] = W[:, None, None] * np.eye(3)
+    N[:, :3, 3:] = -sumRt
+    N[:, 3:, :3] = -np.swapaxes(sumRt, -1, -2)
+    g = np.concatenate(
+        [np.einsum("bj,bjca,bjc->ba", w, Rr, rhs), -np.einsum("bj,bja->ba", w, rhs)], axis=-1
+    )
+    lam, V = np.linalg.eigh(N)  # ascending
+    lmax = np.maximum(lam[:, -1], 1e-300)
+    keep = lam > translation_rcond * lmax[:, None]
+    coef = np.where(keep, np.einsum("bki,bk->bi", V, g) / np.where(keep, lam, 1.0), 0.0)
+    sol = np.einsum("bki,bi->bk", V, coef)
+    # a lost direction v = (a, R a): choose its amount so that x has no component along a
+    lost_x = V[:, :3, 0]
+    lost = ~keep[:, 0]
+    c = -np.einsum("ba,ba->b", sol[:, :3], lost_x) / np.maximum(np.einsum("ba,ba->b", lost_x, lost_x), 1e-300)
+    sol = sol + np.where(lost, c, 0.0)[:, None] * V[:, :, 0]
+
+    # rotations about one axis a: the translation along (a, M a) is (nearly) free; put x · a = 0 rather
+    # than fitting noise (that is what sends the tool hundreds of metres away on real data)
+    rms, spread, axis, M = _spread(Rr, w)
+    min_spread = np.deg2rad(min_axis_spread_deg)
+    one_axis = (spread < min_spread) & ~lost
+    c = np.where(one_axis, -np.einsum("ba,ba->b", sol[:, :3], axis), 0.0)
+    sol = sol + c[:, None] * np.concatenate([axis, np.einsum("bac,bc->ba", M, axis)], axis=-1)
+
+    X = se3.make(Xr, sol[:, :3])
+    Y = se3.make(Yr, sol[:, 3:])
+
+    # observability verdicts
+    reasons = [""] * B
+    directions = np.full((B, 3), np.nan)
+    for b in np.flatnonzero((n < 3) | (rms < np.deg2rad(min_rotation_deg)) | (spread < min_spread) | lost):
+        if n[b] < 3:
+            reasons[b] = f"only {n[b]} poses (at least 3 with different rotations are needed)"
+        elif rms[b] < np.deg2rad(min_rotation_deg):
+            reasons[b] = (
+                f"rotations are nearly identical (rms {np.rad2deg(rms[b]):.3f} deg < {min_rotation_deg} deg):"
+                " neither the rotations nor the translations of X and Y are observable; add poses that"
+                " rotate the tool"
+            )
+        elif spread[b] < min_spread:
+            a = _canonical(axis[b])
+            directions[b] = a
+            reasons[b] = (
+                f"rotations share one axis (spread {np.rad2deg(spread[b]):.2f} deg"
+                f" < {min_axis_spread_deg} deg): the rotation about and the translation along {_fmt(a)}"
+                " (flange frame) are not observable; add poses that tilt the tool"
+            )
+        else:
+            a = _canonical(lost_x[b] / max(np.linalg.norm(lost_x[b]), 1e-300))
+            directions[b] = a
+            reasons[b] = (
+                f"the translation system is rank deficient (eigenvalue ratio {lam[b, 0] / lmax[b]:.1e}):"
+                f" the translation along {_fmt(a)} (flange frame) is not observable; add poses that tilt"
+                " the tool"
+            )
+    degenerate = np.array([r != "" for r in reasons], dtype=bool)
+    if on_degenerate == "raise" and degenerate.any():
+        b = int(np.flatnonzero(degenerate)[0])
+        where = f"problem {b}: " if B > 1 or lead else ""
+        d = None if np.isnan(directions[b, 0]) else directions[b]
+        raise DegenerateCalibration(f"degenerate hand-eye calibration: {where}{reasons[b]}", d)
+
+    eta, p = residuals(R, S, X, Y)
+    Wsafe = np.maximum(W, 1e-300)
+    return HandEye(
+        X=X.reshape(lead + (4, 4)),
+        Y=Y.reshape(lead + (4, 4)),
+        rot_rms_rad=np.sqrt(np.einsum("bj,bj->b", w, eta**2) / Wsafe).reshape(lead),
+        pos_rms_mm=np.sqrt(np.einsum("bj,bj->b", w, p**2) / Wsafe).reshape(lead),
+        n_poses=n.reshape(lead),
+        degenerate=degenerate.reshape(lead),
+        reasons=reasons,
+        method="shah",
+        directions=directions.reshape(lead + (3,)),
+    )
+
+
+# ---- errors of Eq. 4 -------------------------------------------------------------------------------
+def residuals(R: ArrayLike, S: ArrayLike, X: ArrayLike, Y: ArrayLike) -> tuple[Array, Array]:
+    """Per-pose orientation error eta (..., J) rad (Eq. 4a) and position error p (..., J) mm (Eq. 4b).
+
+    R, S (..., J, 4, 4); X, Y (..., 4, 4) broadcast over the pose axis.
+    """
+    R = np.asarray(R, dtype=float)
+    S = np.asarray(S, dtype=float)
+    RX = _rmul(R, np.asarray(X, dtype=float))
+    YS = _lmul(np.asarray(Y, dtype=float), S)
+    eta = _angle_between(YS[..., :3, :3], RX[..., :3, :3])
+    p = np.linalg.norm(RX[..., :3, 3] - YS[..., :3, 3], axis=-1)
+    return eta, p
+
+
+def _angle_between(A: Array, B: Array) -> Array:
+    """Rotation angle of A B^T without forming the products (trace and vee part elementwise)."""
+    c = (np.sum(A * B, axis=(-1, -2)) - 1.0) / 2.0
+    w = [
+        np.sum(B[..., i, :] * A[..., k, :] - B[..., k, :] * A[..., i, :], axis=-1)
+        for i, k in ((1, 2), (2, 0), (0, 1))
+    ]
+    s = np.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2) / 2.0
+    return np.arctan2(s, c)
+
+
+# ---- joint nonlinear refinement --------------------------------------------------------------------
+# Parameters z = [wx, tx, wy, ty]: X = (exp(wx) X0_R, X0_t + tx), Y = (exp(wy) Y0_R, Y0_t + ty).
+def _unpack(z: Array, X0: Array, Y0: Array) -> tuple[Array, Array]:
+    X = se3.make(se3.exp_so3(z[0:3]) @ X0[:3, :3], X0[:3, 3] + z[3:6])
+    Y = se3.make(se3.exp_so3(z[6:9]) @ Y0[:3, :3], Y0[:3, 3] + z[9:12])
+    return X, Y
+
+
+def _left_jacobian(w: Array) -> Array:
+    """d exp(w + d) = [J_l(w) d]^ exp(w): the left Jacobian of SO(3)."""
+    th = float(np.linalg.norm(w))
+    K = se3.skew(w)
+    if th < 1e-8:
+        return np.eye(3) + 0.5 * K
+    return np.eye(3) + (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * (K @ K)
+
+
+class _Problem:
+    """Residuals and their analytic Jacobian for one refinement problem (all poses at once)."""
+
+    def __init__(self, R: Array, S: Array, X0: Array, Y0: Array, sw: Array, rot_weight_mm: float,
+                 P: Array | None, g: Array | None) -> None:
+        self.R, self.S, self.X0, self.Y0, self.sw = R, S, X0, Y0, sw
+        self.k, self.P, self.g = rot_weight_mm, P, g
+
+    def fun(self, z: Array) -> Array:
+        X, Y = _unpack(z, self.X0, self.Y0)
+        if self.P is not None:
+            T = _lmul(se3.inv(Y), _rmul(self.R, X))  # predicted S_j
+            r = se3.apply(T[:, None], self.g) - self.P
+            return (r * self.sw[:, None, None]).ravel()
+        RX, YS = _rmul(self.R, X), _lmul(Y, self.S)
+        e_p = RX[:, :3, 3] - YS[:, :3, 3]
+        e_r = se3.rotvec_of(YS[:, :3, :3] @ np.swapaxes(RX[:, :3, :3], -1, -2)) * self.k
+        return (np.concatenate([e_p, e_r], axis=-1) * self.sw[:, None]).ravel()
+
+    def jac(self, z: Array) -> Array:
+        X, Y = _unpack(z, self.X0, self.Y0)
+        Jx, Jy = _left_jacobian(z[0:3]), _left_jacobian(z[6:9])
+        Rr, Yr = self.R[:, :3, :3], Y[:3, :3]
+        n = len(Rr)
+        if self.P is not None:
+            m = len(self.g)
+            Xg = self.g @ X[:3, :3].T  # (m, 3)
+            u = np.einsum("jab,ib->jia", Rr, Xg + X[:3, 3]) + (self.R[:, None, :3, 3] - Y[:3, 3])
+            YtR = Yr.T @ Rr  # (n, 3, 3)
+            D = np.empty((n, m, 3, 12))
+            D[..., 0:3] = -np.einsum("jab,ibc->jiac", YtR, se3.skew(Xg)) @ Jx
+            D[..., 3:6] = YtR[:, None]
+            D[..., 6:9] = np.einsum("ab,jibc->jiac", Yr.T, se3.skew(u)) @ Jy
+            D[..., 9:12] = -Yr.T
+            return (D * self.sw[:, None, None, None]).reshape(n * m * 3, 12)
+        RX, YS = _rmul(self.R, X), _lmul(Y, self.S)
+        e = se3.rotvec_of(YS[:, :3, :3] @ np.swapaxes(RX[:, :3, :3], -1, -2))
+        E = se3.skew(e)
+        th = np.linalg.norm(e, axis=-1)[:, None, None]
+        small = th < 1e-6
+        ths = np.where(small, 1.0, th)
+        c2 = np.where(small, 1.0 / 12.0, 1.0 / ths**2 - (1 + np.cos(ths)) / (2 * ths * np.sin(ths)))
+        EE = c2 * (E @ E)
+        D = np.zeros((n, 2, 3, 12))
+        D[:, 0, :, 3:6] = Rr
+        D[:, 0, :, 6:9] = se3.skew(YS[:, :3, 3] - Y[:3, 3]) @ Jy
+        D[:, 0, :, 9:12] = -np.eye(3)
+        # M = Y_R S_R X_R^T R_R^T = exp([e]): rotvec(exp(a) M) ~ e + J_l^-1(e) a,
+        # rotvec(M exp(c)) ~ e + J_r^-1(e) c, and turning X_R by exp(phi) gives c = -R_j phi
+        D[:, 1, :, 0:3] = -self.k * ((np.eye(3) + 0.5 * E + EE) @ Rr @ Jx)
+        D[:, 1, :, 6:9] = self.k * ((np.eye(3) - 0.5 * E + EE) @ Jy)
+        return (D * self.sw[:, None, None, None]).reshape(n * 6, 12)
+
+
+def refine(
+    R: ArrayLike,
+    S: ArrayLike,
+    X0: ArrayLike,
+    Y0: ArrayLike,
+    *,
+    smr_mm: ArrayLike | None = None,
+    plate: PlateGeometry | None = None,
+    loss: str = "linear",
+    f_scale: float = 1.0,
+    rot_weight_mm: float = 1000.0,
+    prior: HandEye | tuple[ArrayLike, ArrayLike] | None = None,
+    weights: ArrayLike | None = None,
+    min_axis_spread_deg: float = 2.0,
+    max_nfev: int = 100,
+) -> HandEye:
+    """Joint least-squares refinement of one problem R, S (J, 4, 4) from X0, Y0 (4, 4).
+
+    With smr_mm (J, 3, 3) and plate, residuals are SMR positions Y^-1 R_j X g_i - P_ji (mm, tracker =
+    sensor frame, g_i the plate points in the EE frame of S, i.e. relative to the tool point); otherwise
+    the position error (mm) and rotation vector (rad x rot_weight_mm) of R_j X vs Y S_j. loss/f_scale are
+    scipy's robust losses. If the rotations share one axis, the translation along it (x along a, y along
+    the matching base direction) is not observable: it is kept at its value in `prior` (else X0, Y0) and
+    said so in reasons, never fitted to noise.
+    """
+    R, S, w = _inputs(R, S, weights)
+    if R.ndim != 3:
+        raise ValueError(f"refine solves one problem: R and S must be (J, 4, 4), got {R.shape}")
+    X0 = np.asarray(X0, dtype=float).reshape(4, 4)
+    Y0 = np.asarray(Y0, dtype=float).reshape(4, 4)
+    use = w > 0
+    n = int(use.sum())
+    if n < 3:
+        raise DegenerateCalibration(f"degenerate hand-eye calibration: only {n} poses (at least 3 needed)")
+    if (smr_mm is None) != (plate is None):
+        raise ValueError("refine on SMR points needs both smr_mm and plate")
+    P = g = None
+    if smr_mm is not None:
+        P = np.asarray(smr_mm, dtype=float)
+        if P.shape != (len(R), 3, 3):
+            raise ValueError(f"smr_mm must be ({len(R)}, 3, 3), got {P.shape}")
+        P = P[use]
+        g = plate.points_mm - plate.tool_mm  # points in the EE frame whose origin is the tool point
+    Ru, Su = R[use], S[use]
+    prob = _Problem(Ru, Su, X0, Y0, np.sqrt(w[use]), rot_weight_mm, P, g)
+
+    # unobservable translation along a shared rotation axis: keep it at the prior
+    z0 = np.zeros(12)
+    basis = np.eye(12)
+    reason = ""
+    direction = np.full(3, np.nan)
+    rms, spread, axis = rotation_spread(Ru)
+    if spread < np.deg2rad(min_axis_spread_deg) or rms < np.deg2rad(MIN_ROTATION_DEG):
+        a = axis
+        # x · a is held; y moves freely, so the nearly free pair (x along a, y along R_j a) is pinned
+        fixed = np.concatenate([np.zeros(3), a, np.zeros(6)])
+        source = "initial value"
+        if prior is not None:
+            Xp, _ = (prior.X, prior.Y) if isinstance(prior, HandEye) else prior
+            shift = (np.asarray(Xp, dtype=float).reshape(4, 4)[:3, 3] - X0[:3, 3]) @ a
+            z0 = z0 + shift * fixed
+            source = "prior"
+        kept = (X0[:3, 3] + z0[3:6]) @ a
+        U, _, _ = np.linalg.svd(np.eye(12) - np.outer(fixed, fixed))
+        basis = U[:, :11]
+        direction = a
+        reason = (
+            f"rotations share one axis (spread {np.rad2deg(spread):.2f} deg < {min_axis_spread_deg} deg):"
+            f" the translation along {_fmt(a)} (flange frame) is not observable; kept the tool offset"
+            f" along it at {kept:.3f} mm ({source}); add poses that tilt the tool"
+        )
+
+    res = least_squares(
+        lambda u: prob.fun(z0 + basis @ u), np.zeros(basis.shape[1]),
+        jac=lambda u: prob.jac(z0 + basis @ u) @ basis,
+        loss=loss, f_scale=f_scale, method="trf", x_scale="jac", max_nfev=max_nfev,
+    )
+    X, Y = _unpack(z0 + basis @ res.x, X0, Y0)
+    eta, p = residuals(Ru, Su, X, Y)
+    W = w[use].sum()
+    return HandEye(
+        X=X,
+        Y=Y,
+        rot_rms_rad=np.asarray(np.sqrt(np.sum(w[use] * eta**2) / W)),
+        pos_rms_mm=np.asarray(np.sqrt(np.sum(w[use] * p**2) / W)),
+        n_poses=np.asarray(n),
+        degenerate=np.asarray(reason != ""),
+        reasons=[reason],
+        method=f"refine-{'points' if smr_mm is not None else '6dof'}-{loss}",
+        directions=direction,
+    )

@@ -1,0 +1,275 @@
+"""The paper's metrics, vectorized: target errors (Eq. 4), relative-angle misalignment beta (Eq. 5),
+deviation of local from global calibrations (Eq. 9, 10a-b), joint spread Delta theta (second Eq. 10),
+the global-vs-local comparison of Sect. 5, and a holdout evaluation for dense data.
+
+Radians and mm inside; `to_dict()` gives degrees and mm with unit-suffixed keys.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.spatial.transform import Rotation
+
+from calib import calibrate, handeye, se3, triplet
+from calib.dataset import NO_TARGET, PoseSet
+from calib.kinematics import RobotModel
+from calib.se3 import Array
+
+SIGMA_THRESHOLD_DEG = 0.04  # Fig. 13 of the paper
+
+
+# ---- Eq. 4 ------------------------------------------------------------------------------------
+def target_errors(R_t: ArrayLike, S_t: ArrayLike, X: ArrayLike, Y: ArrayLike) -> tuple[Array, Array]:
+    """eta_k (rad) and p_k (mm) at target poses (K, 4, 4) for one (X, Y) or one per target (K, 4, 4)."""
+    R_t, S_t = np.asarray(R_t, dtype=float), np.asarray(S_t, dtype=float)
+    X, Y = np.asarray(X, dtype=float), np.asarray(Y, dtype=float)
+    if X.ndim == 2:
+        return handeye.residuals(R_t, S_t, X, Y)
+    eta, p = handeye.residuals(R_t[:, None], S_t[:, None], X, Y)
+    return eta[:, 0], p[:, 0]
+
+
+# ---- Eq. 5 ------------------------------------------------------------------------------------
+def quaternions(T: ArrayLike) -> Array:
+    """Unit quaternions (..., 4) of the rotation parts of transforms or rotation matrices."""
+    T = np.asarray(T, dtype=float)
+    R = T[..., :3, :3]
+    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat().reshape(R.shape[:-2] + (4,))
+
+
+def quat_angle(qa: ArrayLike, qb: ArrayLike) -> Array:
+    """Angle (rad) of the rotation between unit quaternions, 4 atan2(|a - b|, |a + b|) with b's sign
+    chosen on a's side: exact near zero, where 2 acos(|a.b|) loses half the digits."""
+    qa, qb = np.asarray(qa, dtype=float), np.asarray(qb, dtype=float)
+    s = np.where(np.einsum("...i,...i->...", qa, qb) < 0.0, -1.0, 1.0)[..., None]
+    return 4.0 * np.arctan2(np.linalg.norm(qa - s * qb, axis=-1), np.linalg.norm(qa + s * qb, axis=-1))
+
+
+def beta_pairs(R: ArrayLike, S: ArrayLike, i: ArrayLike, j: ArrayLike) -> Array:
+    """beta_ij = phi_ij - omega_ij (Eq. 5c) for given index pairs; no hand-eye calibration needed."""
+    qR, qS = quaternions(R), quaternions(S)
+    i, j = np.asarray(i), np.asarray(j)
+    return quat_angle(qS[i], qS[j]) - quat_angle(qR[i], qR[j])
+
+
+def beta_all_pairs(R: ArrayLike, S: ArrayLike, block_pairs: int = 2_000_000) -> Array:
+    """Strategy 1: beta of all J(J-1)/2 pairs i < j (rad), computed in blocks of rows to bound memory."""
+    qR, qS = quaternions(R), quaternions(S)
+    J = len(qR)
+    cum = np.concatenate([[0], np.cumsum(J - 1 - np.arange(J))])  # first pair index of each row
+    out = np.empty(cum[-1])
+    start = 0
+    while start < J - 1:
+        stop = int(np.searchsorted(cum, cum[start] + block_pairs, side="right")) - 1
+        stop = min(max(stop, start + 1), J - 1)
+        i, j = _rows_pairs(start, stop, J)
+        out[cum[start] : cum[stop]] = quat_angle(qS[i], qS[j]) - quat_angle(qR[i], qR[j])
+        start = stop
+    return out
+
+
+def _rows_pairs(start: int, stop: int, J: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i, j), i in [start, stop), j > i, in row-major (triu) order."""
+    counts = J - 1 - np.arange(start, stop)
+    i = np.repeat(np.arange(start, stop), counts)
+    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    j = np.arange(len(i)) - np.repeat(first, counts) + i + 1
+    return i, j
+
+
+def beta_target_pairs(R: ArrayLike, S: ArrayLike, poses: PoseSet) -> tuple[Array, Array, np.ndarray]:
+    """Strategy 2: beta_kj (K, F) of each target with its own fiducials, their weights (K, F), and ids."""
+    ids, tgt, members, weights = calibrate.group_members(poses)
+    if np.any(tgt < 0):
+        raise ValueError(f"targets {ids[tgt < 0].tolist()} have no target pose (fiducial 0)")
+    b = beta_pairs(R, S, np.broadcast_to(tgt[:, None], members.shape), members)
+    return np.where(weights > 0, b, np.nan), weights, ids
+
+
+def sigma_per_target(R: ArrayLike, S: ArrayLike, poses: PoseSet) -> tuple[np.ndarray, Array]:
+    """Target ids and sigma_k (rad): the sample std of beta_kj over target k's fiducials (Fig. 13).
+
+    Targets without a target pose get NaN."""
+    ids, tgt, members, weights = calibrate.group_members(poses)
+    ti = np.where(tgt >= 0, tgt, members[:, 0])
+    b = beta_pairs(R, S, np.broadcast_to(ti[:, None], members.shape), members)
+    n = weights.sum(1)
+    mean = (b * weights).sum(1) / n
+    var = (((b - mean[:, None]) ** 2) * weights).sum(1) / np.maximum(n - 1, 1)
+    return ids, np.where(tgt >= 0, np.sqrt(var), np.nan)
+
+
+# ---- Eq. 9 and 10 -----------------------------------------------------------------------------
+def deviations(X_k: ArrayLike, Y_k: ArrayLike, X0: ArrayLike, Y0: ArrayLike) -> dict[str, Array]:
+    """kappa_X, kappa_Y (rad, Eq. 9) and Delta x, Delta y (mm, Eq. 10a,b) of local vs global."""
+    X_k, Y_k = np.asarray(X_k, dtype=float), np.asarray(Y_k, dtype=float)
+    X0, Y0 = np.asarray(X0, dtype=float), np.asarray(Y0, dtype=float)
+    return {
+        "kappa_X_rad": se3.relative_angle(X_k[..., :3, :3], X0[:3, :3]),
+        "kappa_Y_rad": se3.relative_angle(Y_k[..., :3, :3], Y0[:3, :3]),
+        "dx_mm": np.linalg.norm(X_k[..., :3, 3] - X0[:3, 3], axis=-1),
+        "dy_mm": np.linalg.norm(Y_k[..., :3, 3] - Y0[:3, 3], axis=-1),
+    }
+
+
+delta_theta = calibrate.delta_theta
+
+
+# ---- the comparison of Sect. 5 ----------------------------------------------------------------
+@dataclass
+class Comparison:
+    """Global vs local at each target (radians/mm); to_dict() is the report-ready summary."""
+
+    target_ids: np.ndarray
+    eta_global_rad: Array
+    p_global_mm: Array
+    eta_local_rad: Array
+    p_local_mm: Array
+    kappa_X_rad: Array
+    kappa_Y_rad: Array
+    dx_mm: Array
+    dy_mm: Array
+    delta_theta_rad: Array
+    sigma_rad: Array
+    sigma_threshold_rad: float
+    beta_all_std_rad: float
+    beta_target_std_rad: float
+    n_pairs_all: int
+    degenerate: np.ndarray
+    rigid: dict | None = None
+
+    @property
+    def flagged(self) -> np.ndarray:
+        return (self.sigma_rad > self.sigma_threshold_rad) | self.degenerate
+
+    @property
+    def local_worse(self) -> np.ndarray:
+        return (self.eta_local_rad > self.eta_global_rad) | (self.p_local_mm > self.p_global_mm)
+
+    def to_dict(self) -> dict:
+        deg = np.degrees
+        med = lambda a: float(np.nanmedian(a))  # noqa: E731
+        return {
+            "n_targets": len(self.target_ids),
+            "eta_global_median_deg": med(deg(self.eta_global_rad)),
+            "p_global_median_mm": med(self.p_global_mm),
+            "eta_local_median_deg": med(deg(self.eta_local_rad)),
+            "p_local_median_mm": med(self.p_local_mm),
+            "n_local_worse": int(self.local_worse.sum()),
+            "local_worse_targets": self.target_ids[self.local_worse].tolist(),
+            "flagged_targets": self.target_ids[self.flagged].tolist(),
+            "sigma_threshold_deg": float(deg(self.sigma_threshold_rad)),
+            "beta_all_pairs_std_deg": float(deg(self.beta_all_std_rad)),
+            "beta_target_pairs_std_deg": float(deg(self.beta_target_std_rad)),
+            "n_pairs_all": self.n_pairs_all,
+            "kappa_X_median_deg": med(deg(self.kappa_X_rad)),
+            "kappa_Y_median_deg": med(deg(self.kappa_Y_rad)),
+            "dx_median_mm": med(self.dx_mm),
+            "dy_median_mm": med(self.dy_mm),
+            "delta_theta_median_deg": med(deg(self.delta_theta_rad)),
+            "rigid_body": self.rigid,
+            "targets": [
+                {"target": int(t), "eta_global_deg": float(deg(eg)), "p_global_mm": float(pg),
+                 "eta_local_deg": float(deg(el)), "p_local_mm": float(pl), "sigma_deg": float(deg(s)),
+                 "delta_theta_deg": float(deg(dt)), "flagged": bool(f)}
+                for t, eg, pg, el, pl, s, dt, f in zip(
+                    self.target_ids, self.eta_global_rad, self.p_global_mm, self.eta_local_rad,
+                    self.p_local_mm, self.sigma_rad, self.delta_theta_rad, self.flagged, strict=True)
+            ],
+        }
+
+
+def rigid_summary(smr_mm: ArrayLike) -> dict:
+    """Rigid-body check of the SMR triplets (Figs. 6-7) in report units."""
+    rb = triplet.rigid_body(smr_mm)
+    return {
+        "distance_mean_mm": np.asarray(rb.mean_mm).tolist(),
+        "distance_std_mm": np.asarray(rb.std_mm).tolist(),
+        "std_over_mean": np.asarray(rb.ratio).tolist(),
+        "psi_median_deg": float(np.degrees(rb.psi_median_rad)),
+        "n_psi_outliers": int(np.size(rb.outliers)),
+    }
+
+
+def compare(
+    poses: PoseSet,
+    model: RobotModel,
+    solver: calibrate.Solver = "shah",
+    *,
+    sigma_threshold_deg: float = SIGMA_THRESHOLD_DEG,
+    plate: object | None = None,
+) -> Comparison:
+    """The paper's experiment on a target campaign: global from all fiducials vs each target's local."""
+    R = model.fk(poses.q_rad)
+    fid = (poses.fiducial > 0) & (poses.target != NO_TARGET)
+    g = calibrate.global_calibration(R, poses.S, fid, solver, smr_mm=poses.smr_mm, plate=plate)
+    loc = calibrate.local_calibrations(R, poses.S, poses, solver, plate=plate)
+    if np.any(loc.target_index < 0):
+        raise ValueError(f"targets {loc.target_ids[loc.target_index < 0].tolist()} have no target pose")
+    ti = loc.target_index
+    eg, pg = target_errors(R[ti], poses.S[ti], g.X, g.Y)
+    el, pl = target_errors(R[ti], poses.S[ti], loc.he.X, loc.he.Y)
+    dev = deviations(loc.he.X, loc.he.Y, g.X, g.Y)
+    b2, w2, _ = beta_target_pairs(R, poses.S, poses)
+    _, sigma = sigma_per_target(R, poses.S, poses)
+    b1 = beta_all_pairs(R[fid], poses.S[fid])
+    dth = delta_theta(poses.q_rad[ti], poses.q_rad[loc.members], loc.weights)
+    return Comparison(
+        target_ids=loc.target_ids, eta_global_rad=eg, p_global_mm=pg, eta_local_rad=el, p_local_mm=pl,
+        kappa_X_rad=dev["kappa_X_rad"], kappa_Y_rad=dev["kappa_Y_rad"],
+        dx_mm=dev["dx_mm"], dy_mm=dev["dy_mm"],
+        delta_theta_rad=dth, sigma_rad=sigma, sigma_threshold_rad=float(np.radians(sigma_threshold_deg)),
+        beta_all_std_rad=float(np.std(b1, ddof=1)) if len(b1) > 1 else float("nan"),
+        beta_target_std_rad=float(np.nanstd(b2[w2 > 0], ddof=1)),
+        n_pairs_all=len(b1),
+        degenerate=np.asarray(loc.he.degenerate, dtype=bool),
+        rigid=None if poses.smr_mm is None else rigid_summary(poses.smr_mm),
+    )
+
+
+# ---- holdout on dense data --------------------------------------------------------------------
+@dataclass
+class Holdout:
+    """Errors at H held-out poses: global (from all other poses) vs local (N nearest other poses)."""
+
+    test_index: np.ndarray
+    eta_global_rad: Array
+    p_global_mm: Array
+    eta_local_rad: Array
+    p_local_mm: Array
+    delta_theta_rad: Array
+    degenerate: np.ndarray
+
+    def to_dict(self) -> dict:
+        ok = ~self.degenerate
+        med_eta = float(np.degrees(np.median(self.eta_local_rad[ok]))) if ok.any() else None
+        worse = (self.eta_local_rad > self.eta_global_rad) | (self.p_local_mm > self.p_global_mm)
+        return {
+            "n_test": len(self.test_index),
+            "eta_global_median_deg": float(np.degrees(np.median(self.eta_global_rad))),
+            "p_global_median_mm": float(np.median(self.p_global_mm)),
+            "eta_local_median_deg": med_eta,
+            "p_local_median_mm": float(np.median(self.p_local_mm[ok])) if ok.any() else None,
+            "n_local_worse": int((worse & ok).sum()),
+            "n_degenerate": int(self.degenerate.sum()),
+            "delta_theta_median_deg": float(np.degrees(np.median(self.delta_theta_rad))),
+        }
+
+
+def holdout_evaluation(poses: PoseSet, model: RobotModel, H: int, seed: int = 0, N: int = 16) -> Holdout:
+    """H random test poses; global from all others; each test pose's local from its N nearest others."""
+    if not 0 < H <= len(poses) - max(N, 3):
+        raise ValueError(f"holdout of {H} poses needs at least {H + max(N, 3)} poses, have {len(poses)}")
+    rng = np.random.default_rng(seed)
+    test = np.sort(rng.choice(len(poses), size=H, replace=False))
+    train = np.setdiff1d(np.arange(len(poses)), test)
+    R = model.fk(poses.q_rad)
+    g = calibrate.global_calibration(R, poses.S, np.isin(np.arange(len(poses)), train))
+    he, nb = calibrate.dense_local(R, poses.S, poses.q_rad, test, N, candidates=train)
+    eg, pg = target_errors(R[test], poses.S[test], g.X, g.Y)
+    el, pl = target_errors(R[test], poses.S[test], he.X, he.Y)
+    dth = delta_theta(poses.q_rad[test], poses.q_rad[nb])
+    return Holdout(test, eg, pg, el, pl, dth, np.asarray(he.degenerate, dtype=bool))

@@ -1,0 +1,305 @@
+"""Synthetic campaigns with known truth: the paper's experiment (Sect. 4.1) replayed in simulation.
+
+A "true" robot differs from the nominal model by hidden kinematic errors (joint zero offsets, placement
+errors) and a configuration-dependent non-kinematic error (gravity-like joint compliance). The tracker
+measures three SMRs on a plate; S_j comes from `triplet.register`, R_j from the nominal FK of the joints
+the controller reports. Fiducials are generated in joint space around each target (the paper's lesson,
+Sect. 6), so every fiducial shares its target's arm configuration.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from calib import se3, triplet
+from calib.dataset import NO_TARGET, PoseSet
+from calib.kinematics import RobotModel
+from calib.se3 import Array
+
+GRAVITY_M_S2 = np.array([0.0, 0.0, -9.81])  # m/s^2 in the robot base frame (z up)
+PAPER_DELTAS_DEG = (2.0, -2.0, 2.0, 3.0, 3.0, 4.0)  # Sect. 4.1: [2, -2, ±2, ±3, ±3, ±4]
+
+
+@dataclass(frozen=True)
+class Truth:
+    """What the simulation knows and the calibration must not: the real robot and frames."""
+
+    robot: RobotModel  # nominal model + hidden kinematic errors
+    X: Array  # (4, 4) flange -> end-effector
+    Y: Array  # (4, 4) sensor -> robot base
+    compliance_rad_per_nm: Array  # (n,) joint compliance of the gravity model
+    link_mass_kg: Array  # (n,) point mass at each joint's child frame origin (last one includes payload)
+
+    def deflection(self, q: ArrayLike) -> Array:
+        """Gravity-induced joint deflections (..., n) in radians at commanded joints q."""
+        frames, T = self.robot.joint_frames(q)
+        z = np.einsum("...nij,nj->...ni", frames[..., :3, :3], self.robot.axes)
+        p = frames[..., :3, 3] / 1000.0  # m
+        # point masses sit at the next joint's origin; the last one at the flange
+        mass_pos = np.concatenate([p[..., 1:, :], T[..., None, :3, 3] / 1000.0], axis=-2)
+        force = self.link_mass_kg[:, None] * GRAVITY_M_S2  # (n, 3) N
+        n = self.robot.n_joints
+        tau = np.empty(np.shape(q))
+        for i in range(n):  # loop over joints only
+            arm = mass_pos[..., i:, :] - p[..., i : i + 1, :]
+            moment = np.cross(arm, force[i:]).sum(axis=-2)
+            tau[..., i] = np.einsum("...j,...j->...", moment, z[..., i, :])
+        return tau * self.compliance_rad_per_nm
+
+    def flange(self, q: ArrayLike) -> Array:
+        """True flange poses (..., 4, 4) in the robot base for commanded joints q (noise-free)."""
+        q = np.asarray(q, dtype=float)
+        return self.robot.fk(q + self.deflection(q))
+
+    def sensor_pose(self, q: ArrayLike) -> Array:
+        """True end-effector poses in the sensor frame, S = Y^-1 R_true X."""
+        return se3.inv(self.Y) @ self.flange(q) @ self.X
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """A simulated measurement campaign: what the engine sees (poses) and the truth behind it."""
+
+    poses: PoseSet
+    model: RobotModel  # nominal model the engine uses
+    truth: Truth
+    plate: triplet.PlateGeometry
+    holders_flange_mm: Array  # (3, 3) SMR centres in the flange frame
+
+
+def default_sensor_frame() -> Array:
+    """A tracker 2.5 m in front of the robot, 0.4 m up, its z up and x pointing back at the robot."""
+    return se3.make(se3.exp_so3(np.array([0.0, 0.0, np.pi])), np.array([2500.0, 300.0, 400.0]))
+
+
+def default_holders_mm() -> Array:
+    """Three 12.7 mm SMR holders on a plate 40 mm off the flange, 70-90 mm apart (flange frame)."""
+    return np.array([[45.0, 0.0, 40.0], [-25.0, 40.0, 40.0], [-20.0, -45.0, 40.0]])
+
+
+def fiducial_offsets(
+    n_joints: int,
+    n_fiducials: int = 16,
+    deltas_deg: Sequence[float] | None = None,
+    fixed_joints: Sequence[int] = (),
+    n_fixed_sign: int = 2,
+) -> Array:
+    """Joint offsets (F, n) in radians of the fiducials around a target.
+
+    The paper moves the six free joints by [2, -2, ±2, ±3, ±3, ±4] deg (the first two with fixed signs),
+    giving 2^4 = 16 fiducials. For m free joints the magnitudes are the paper's, extended with 4 deg; the
+    first n_fixed_sign keep their sign, the others take every sign combination (the first n_fiducials).
+    """
+    free = [i for i in range(n_joints) if i not in set(fixed_joints)]
+    m = len(free)
+    if deltas_deg is None:
+        deltas_deg = (PAPER_DELTAS_DEG + (4.0,) * m)[:m]
+    d = np.asarray(deltas_deg, dtype=float)
+    if d.shape != (m,):
+        raise ValueError(f"deltas_deg needs {m} values (free joints {free}), got {d.shape[0]}")
+    n_var = m - n_fixed_sign
+    combos = np.array(list(itertools.product((1.0, -1.0), repeat=n_var))).reshape(-1, n_var)
+    if n_fiducials > len(combos):
+        raise ValueError(f"{n_fiducials} fiducials asked but only {len(combos)} sign patterns exist")
+    signs = np.concatenate([np.ones((n_fiducials, n_fixed_sign)), combos[:n_fiducials]], axis=1)
+    out = np.zeros((n_fiducials, n_joints))
+    out[:, free] = np.radians(signs * d)
+    return out
+
+
+def random_errors(n_joints: int, rng: np.random.Generator, scale: float = 1.0) -> tuple[Array, Array]:
+    """Joint zero offsets (n,) ~0.02-0.2 deg and placement errors (n+1, 6) ~0.1-0.5 mm / 0.01-0.05 deg."""
+    sign = rng.choice([-1.0, 1.0], size=n_joints)
+    offsets = np.radians(sign * rng.uniform(0.02, 0.2, n_joints)) * scale
+    t = rng.uniform(0.1, 0.5, (n_joints + 1, 1)) * _unit(rng.normal(size=(n_joints + 1, 3)))
+    r = np.radians(rng.uniform(0.01, 0.05, (n_joints + 1, 1))) * _unit(rng.normal(size=(n_joints + 1, 3)))
+    return offsets, np.concatenate([t, r], axis=1) * scale
+
+
+def make_truth(
+    model: RobotModel,
+    rng: np.random.Generator,
+    *,
+    errors: bool = True,
+    error_scale: float = 1.0,
+    compliance_rad_per_nm: float = 5e-6,
+    link_mass_kg: ArrayLike | None = None,
+    Y: ArrayLike | None = None,
+    holders_flange_mm: ArrayLike | None = None,
+) -> tuple[Truth, triplet.PlateGeometry, Array]:
+    """The hidden truth of a cell; X is derived from the plate geometry's end-effector frame."""
+    n = model.n_joints
+    offsets, placement = random_errors(n, rng, error_scale)
+    if not errors:
+        offsets, placement, compliance_rad_per_nm = np.zeros(n), np.zeros((n + 1, 6)), 0.0
+    robot = model.perturbed(offsets, placement)
+    masses = np.full(n, 4.0) if link_mass_kg is None else np.asarray(link_mass_kg, dtype=float)
+    holders = default_holders_mm() if holders_flange_mm is None else np.asarray(holders_flange_mm, float)
+    plate = triplet.PlateGeometry.from_nominal(holders)
+    # the end-effector frame is whatever register() reports for the noise-free points at the flange
+    X, _ = triplet.register(plate, holders)
+    truth = Truth(
+        robot=robot,
+        X=X,
+        Y=default_sensor_frame() if Y is None else np.asarray(Y, dtype=float),
+        compliance_rad_per_nm=np.full(n, float(compliance_rad_per_nm)),
+        link_mass_kg=masses,
+    )
+    return truth, plate, holders
+
+
+def _unit(v: Array) -> Array:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def sample_targets(
+    model: RobotModel,
+    truth: Truth,
+    holders_flange_mm: Array,
+    n: int,
+    rng: np.random.Generator,
+    *,
+    margin_rad: float = 0.0,
+    fixed_joints: Sequence[int] = (),
+    max_view_deg: float = 60.0,
+    min_dexterity: float = 0.03,
+) -> Array:
+    """Random joint targets (n, n_joints): inside limits by margin, plate above the floor, in reach,
+    facing the tracker (plate normal within max_view_deg of the line of sight), and away from
+    singularities (smallest singular value of the reach-scaled Jacobian / reach > min_dexterity), where
+    IK seeded at the target would wander off to another branch."""
+    lo = np.maximum(model.lower_rad + margin_rad, -np.pi)
+    hi = np.minimum(model.upper_rad - margin_rad, np.pi)
+    if np.any(lo >= hi):
+        raise ValueError("joint limits too narrow for the fiducial pattern")
+    reach = np.linalg.norm(model.placements[:, :3, 3], axis=-1).sum()
+    tracker = truth.Y[:3, 3]
+    out: list[Array] = []
+    batch = max(2000, 4 * n)
+    for _ in range(100):  # rejection sampling in batches, sized by the acceptance seen so far
+        q = rng.uniform(lo, hi, (batch, model.n_joints))
+        q[:, list(fixed_joints)] = 0.0
+        T = model.fk(q)
+        centre = se3.apply(T, holders_flange_mm.mean(axis=0))
+        normal = T[:, :3, 2]
+        sight = _unit(tracker - centre)
+        r = np.linalg.norm(centre[:, :2], axis=-1)
+        ok = (
+            (np.einsum("ij,ij->i", normal, sight) > np.cos(np.radians(max_view_deg)))
+            & (centre[:, 2] > 100.0)
+            & (r > 0.3 * reach)
+            & (np.linalg.norm(centre, axis=-1) < 0.85 * reach)
+            & (centre[:, 0] > 0.0)  # the half-space on the tracker's side
+        )
+        ok[ok] = _dexterity(model, q[ok], reach) > min_dexterity
+        out.extend(q[ok])
+        if len(out) >= n:
+            return np.array(out[:n])
+        rate = max(ok.mean(), 1e-3)
+        batch = int(min(max(2000, 1.3 * (n - len(out)) / rate), 200_000))
+    raise ValueError(f"could not find {n} reachable, tracker-visible targets for {model.name}")
+
+
+def _dexterity(model: RobotModel, q: Array, reach_mm: float) -> Array:
+    """Smallest singular value of the Jacobian with rotation rows scaled by the reach, over the reach."""
+    _, J = model.jacobian(q)
+    J[..., 3:, :] *= reach_mm
+    return np.linalg.svd(J, compute_uv=False)[..., -1] / reach_mm
+
+
+def measure(
+    truth: Truth,
+    plate: triplet.PlateGeometry,
+    holders_flange_mm: Array,
+    q: Array,
+    rng: np.random.Generator,
+    *,
+    noise_mm: float = 0.025,
+    repeatability_rad: float = 0.0,
+) -> tuple[Array, Array]:
+    """Tracker measurement at commanded joints q: SMR centres (J, 3, 3) and S (J, 4, 4) from register()."""
+    q_actual = q + rng.normal(0.0, repeatability_rad, q.shape) if repeatability_rad else q
+    T = se3.inv(truth.Y) @ truth.flange(q_actual)
+    P = se3.apply(T[:, None], holders_flange_mm[None])
+    if noise_mm:
+        P = P + rng.normal(0.0, noise_mm, P.shape)
+    S, _ = triplet.register(plate, P)
+    return P, S
+
+
+def make_campaign(
+    model: RobotModel,
+    n_targets: int = 50,
+    n_fiducials: int = 16,
+    *,
+    deltas_deg: Sequence[float] | None = None,
+    fixed_joints: Sequence[int] | None = None,
+    seed: int = 0,
+    errors: bool = True,
+    error_scale: float = 1.0,
+    compliance_rad_per_nm: float = 5e-6,
+    noise_mm: float = 0.025,
+    repeatability_rad: float = 2e-6,
+    Y: ArrayLike | None = None,
+    holders_flange_mm: ArrayLike | None = None,
+) -> Campaign:
+    """The paper's campaign: K targets, each followed by its F fiducials (target 0..K-1, fiducial 0..F).
+
+    fixed_joints defaults to joint 3 for a 7-dof arm (the paper's KUKA LWR), none otherwise.
+    errors=False, noise_mm=0 and repeatability_rad=0 give exact data (the truth is then recoverable).
+    """
+    rng = np.random.default_rng(seed)
+    n = model.n_joints
+    fixed = ((2,) if n == 7 else ()) if fixed_joints is None else tuple(fixed_joints)
+    truth, plate, holders = make_truth(
+        model, rng, errors=errors, error_scale=error_scale, compliance_rad_per_nm=compliance_rad_per_nm,
+        Y=Y, holders_flange_mm=holders_flange_mm,
+    )
+    offs = fiducial_offsets(n, n_fiducials, deltas_deg, fixed)
+    margin = float(np.abs(offs).max()) + np.radians(1.0)
+    qk = sample_targets(model, truth, holders, n_targets, rng, margin_rad=margin, fixed_joints=fixed)
+    offs = np.concatenate([np.zeros((1, n)), offs])  # fiducial 0 = the target itself
+    q = (qk[:, None, :] + offs[None]).reshape(-1, n)
+    P, S = measure(truth, plate, holders, q, rng, noise_mm=noise_mm,
+                   repeatability_rad=repeatability_rad if errors else 0.0)
+    target = np.repeat(np.arange(n_targets), n_fiducials + 1)
+    fiducial = np.tile(np.arange(n_fiducials + 1), n_targets)
+    poses = PoseSet(q, S, target, fiducial, P, source=f"synthetic:{model.name}:seed={seed}",
+                    meta={"noise_mm": noise_mm, "errors": errors})
+    return Campaign(poses, model, truth, plate, holders)
+
+
+def make_dense(
+    model: RobotModel,
+    n_poses: int,
+    *,
+    seed: int = 0,
+    errors: bool = True,
+    error_scale: float = 1.0,
+    compliance_rad_per_nm: float = 5e-6,
+    noise_mm: float = 0.025,
+    repeatability_rad: float = 2e-6,
+    fixed_joints: Sequence[int] | None = None,
+    Y: ArrayLike | None = None,
+    holders_flange_mm: ArrayLike | None = None,
+) -> Campaign:
+    """A dense set of random tracker-visible poses without targets (for holdout evaluation)."""
+    rng = np.random.default_rng(seed)
+    n = model.n_joints
+    fixed = ((2,) if n == 7 else ()) if fixed_joints is None else tuple(fixed_joints)
+    truth, plate, holders = make_truth(
+        model, rng, errors=errors, error_scale=error_scale, compliance_rad_per_nm=compliance_rad_per_nm,
+        Y=Y, holders_flange_mm=holders_flange_mm,
+    )
+    q = sample_targets(model, truth, holders, n_poses, rng, fixed_joints=fixed)
+    P, S = measure(truth, plate, holders, q, rng, noise_mm=noise_mm,
+                   repeatability_rad=repeatability_rad if errors else 0.0)
+    none = np.full(n_poses, NO_TARGET)
+    poses = PoseSet(q, S, none, np.zeros(n_poses, dtype=int), P,
+                    source=f"synthetic-dense:{model.name}:seed={seed}", meta={"noise_mm": noise_mm})
+    return Campaign(poses, model, truth, plate, holders)

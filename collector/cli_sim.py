@@ -1,0 +1,140 @@
+"""`localcal sim ...`: serve the simulated cell's devices on real transports until killed.
+
+  sim tracker  the tracker emulator on a pseudo-terminal (first stdout line: its /dev/pts/N)
+  sim ur       the loopback UR controller on 127.0.0.N (ur-rtde talks to it unmodified)
+  sim cell     both on one Cell in one process (prints the two URLs to open)
+
+Two processes share one arm through --state FILE (the Cell's memory-mapped dynamic state).
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+from pathlib import Path
+
+import typer
+
+from collector.errors import UserError
+from drivers.registry import is_loopback
+
+sim_app = typer.Typer(no_args_is_help=True, help="Serve simulated devices: tracker on a pty, UR on loopback.")
+
+CELL_OPT = typer.Option(None, "--cell", help="cell config TOML (default: the shipped cell)")
+STATE_OPT = typer.Option(None, "--state", help="shared state file: the same arm in another process")
+FAULT_OPT = typer.Option(None, "--fault", help="KEY=VALUE fault setting (repeatable)")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(sim_app, name="sim")
+
+
+def build_cell(cell: Path | None, state: Path | None):  # -> drivers.sim.cell.Cell
+    from drivers.sim.cell import Cell, CellConfig
+
+    return Cell(CellConfig.load(cell), shared_state=state)
+
+
+def parse_faults(items: list[str]):  # -> drivers.sim.tracker_emulator.FaultPlan | None
+    """--fault KEY=VALUE items into a FaultPlan: seed=3, p_drop=0.01, latency_s=0.2,
+    at_command=N:KIND, at_line=N:KIND (repeatable)."""
+    from drivers.sim.tracker_emulator import FaultPlan
+
+    if not items:
+        return None
+    fields = {"seed": int, **{n: float for n in FaultPlan.__dataclass_fields__ if n.startswith("p_")},
+              "latency_s": float}
+    kwargs: dict[str, object] = {"at_line": {}, "at_command": {}}
+    for item in items:
+        key, eq, value = item.partition("=")
+        try:
+            if not eq:
+                raise ValueError
+            if key in ("at_line", "at_command"):
+                n, _, kind = value.partition(":")
+                kwargs[key][int(n)] = kind  # type: ignore[index]
+            elif key in fields:
+                kwargs[key] = fields[key](value)
+            else:
+                raise KeyError
+        except KeyError:
+            known = ", ".join([*fields, "at_line", "at_command"])
+            raise UserError(f"--fault {item}: unknown fault setting '{key}' (known: {known})") from None
+        except ValueError:
+            msg = f"--fault {item}: use KEY=VALUE, e.g. p_drop=0.01 or at_command=5:disconnect"
+            raise UserError(msg) from None
+    return FaultPlan(**kwargs)
+
+
+def check_host(host: str) -> str:
+    if not is_loopback(host):
+        raise UserError(f"--host {host}: the simulated UR controller binds to 127.0.0.0/8 only")
+    return host
+
+
+def _interrupt(*_: object) -> None:
+    raise KeyboardInterrupt  # leave serve_forever() cleanly; closing its fds under select() would crash it
+
+
+def _serve_until_killed(server) -> None:
+    """Run server.serve_forever() in this thread; SIGTERM/SIGINT end it and close the server."""
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.close()
+
+
+@sim_app.command("tracker")
+def sim_tracker(
+    cell: Path = CELL_OPT,
+    state: Path = STATE_OPT,
+    baud: int = typer.Option(115200, "--baud", help="nominal baud rate of the pty"),
+    fault: list[str] | None = FAULT_OPT,
+) -> None:
+    """Serve the tracker emulator on a pseudo-terminal; prints its path first, serves until killed."""
+    from drivers.sim.tracker_emulator import serve_pty
+
+    faults = parse_faults(fault or [])
+    server = serve_pty(build_cell(cell, state), faults=faults, baud=baud)
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)  # before the path is printed: killable from then on
+    typer.echo(server.path)
+    _serve_until_killed(server)
+
+
+@sim_app.command("ur")
+def sim_ur(
+    host: str = typer.Option(..., "--host", help="loopback address to bind, 127.0.0.N"),
+    cell: Path = CELL_OPT,
+    state: Path = STATE_OPT,
+    version: str = typer.Option("5.11.0", "--version", help="reported UR software version (5.11.0 | 10.7.0)"),
+) -> None:
+    """Serve the loopback UR controller on HOST until killed (prints a ready line)."""
+    from drivers.sim import ur_controller
+
+    check_host(host)
+    ur_controller.serve(host, build_cell(cell, state), version)
+
+
+@sim_app.command("cell")
+def sim_cell(
+    host: str = typer.Option(..., "--host", help="loopback address for the UR controller, 127.0.0.N"),
+    cell: Path = CELL_OPT,
+    version: str = typer.Option("5.11.0", "--version", help="reported UR software version"),
+    baud: int = typer.Option(115200, "--baud", help="nominal baud rate of the tracker pty"),
+) -> None:
+    """Both devices on one Cell: prints `tracker serial:/dev/pts/N`, `robot ur://HOST`, serves till killed."""
+    from drivers.sim import ur_controller
+    from drivers.sim.tracker_emulator import serve_pty
+
+    check_host(host)
+    the_cell = build_cell(cell, None)
+    server = serve_pty(the_cell, baud=baud).start()
+    try:
+        typer.echo(f"tracker serial:{server.path}")
+        typer.echo(f"robot ur://{host}")
+        ur_controller.serve(host, the_cell, version)
+    finally:
+        server.close()

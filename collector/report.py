@@ -1,0 +1,227 @@
+"""What the offline commands print: plain dict summaries (also the --json output) and their rich tables.
+
+The summaries are computed here from calib results; rendering never computes anything, so the JSON
+and the tables always say the same thing. Degrees and mm at this edge.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Iterable, Mapping
+
+import numpy as np
+from rich import box
+from rich.console import Console, Group
+from rich.table import Table
+
+from calib.dataset import NO_TARGET, PoseSet
+
+
+# ---- JSON ---------------------------------------------------------------------------------------
+def jsonable(obj: object) -> object:
+    """numpy scalars/arrays and dataclass-free containers → plain JSON types (NaN → None)."""
+    if isinstance(obj, Mapping):
+        return {str(k): jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return jsonable(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return None if not math.isfinite(float(obj)) else float(obj)
+    return obj
+
+
+# ---- the data summary (localcal import) ---------------------------------------------------------
+def data_summary(poses: PoseSet) -> dict:
+    """Poses, targets, fiducials per target, joint ranges (deg) and, for SMR data, the rigid-body check."""
+    grouped = poses.target != NO_TARGET
+    ids, counts = np.unique(poses.target[grouped], return_counts=True)
+    q = np.rad2deg(poses.q_rad)
+    out: dict = {
+        "source": poses.source,
+        "format": poses.meta.get("format", ""),
+        "poses": len(poses),
+        "targets": len(ids),
+        "dense_poses": int((~grouped).sum()),
+        "fiducials_per_target": (
+            {"min": int(counts.min() - 1), "max": int(counts.max() - 1)} if len(ids) else None
+        ),
+        "joint_range_deg": [
+            {"joint": f"q{i + 1}", "min_deg": float(lo), "max_deg": float(hi)}
+            for i, (lo, hi) in enumerate(zip(q.min(axis=0), q.max(axis=0), strict=True))
+        ],
+    }
+    if poses.smr_mm is not None and len(poses) >= 2:
+        out["rigid_body"] = rigid_body_summary(poses.smr_mm)
+    if "register_rms_mm" in poses.meta:
+        out["register_rms_median_mm"] = float(np.median(poses.meta["register_rms_mm"]))
+    return out
+
+
+def rigid_body_summary(smr_mm: np.ndarray) -> dict:
+    """The paper's Sect. 5 figures: SMR distance mean/std/ratio per pair, median psi, psi outliers."""
+    from calib import triplet
+
+    rb = triplet.rigid_body(smr_mm)
+    return {
+        "pairs": [
+            {"pair": name, "mean_mm": float(m), "std_um": float(s * 1000.0), "ratio_pct": float(r * 100.0)}
+            for name, m, s, r in zip(triplet.PAIR_NAMES, rb.mean_mm, rb.std_mm, rb.ratio, strict=True)
+        ],
+        "psi_median_deg": float(np.degrees(rb.psi_median_rad)),
+        "psi_max_deg": float(np.degrees(rb.psi_rad.max())),
+        "psi_outliers": [int(i) for i in rb.outliers],
+    }
+
+
+def _kv_table(title: str, rows: Iterable[tuple[str, str]]) -> Table:
+    t = Table(title=title, show_header=False, title_justify="left")
+    t.add_column(style="bold")
+    t.add_column()
+    for k, v in rows:
+        t.add_row(k, v)
+    return t
+
+
+def render_data_summary(s: dict) -> Group:
+    fpt = s["fiducials_per_target"]
+    rows = [("source", s["source"]), ("format", s["format"]), ("poses", str(s["poses"])),
+            ("targets", str(s["targets"]))]
+    if fpt:
+        rows.append(("fiducials per target", f"{fpt['min']}" if fpt["min"] == fpt["max"]
+                     else f"{fpt['min']}-{fpt['max']}"))
+    if s["dense_poses"]:
+        rows.append(("poses without target", str(s["dense_poses"])))
+    if "register_rms_median_mm" in s:
+        rows.append(("plate fit rms (median)", f"{s['register_rms_median_mm'] * 1000:.1f} µm"))
+    parts: list = [_kv_table("Data", rows)]
+    jt = Table(title="Joint ranges", title_justify="left")
+    for c in ("joint", "min_deg", "max_deg"):
+        jt.add_column(c, justify="right")
+    for r in s["joint_range_deg"]:
+        jt.add_row(r["joint"], f"{r['min_deg']:.2f}", f"{r['max_deg']:.2f}")
+    parts.append(jt)
+    if "rigid_body" in s:
+        parts.append(render_rigid_body(s["rigid_body"]))
+    return Group(*parts)
+
+
+def render_rigid_body(rb: dict) -> Table:
+    caption = (f"psi median {rb['psi_median_deg']:.4f}°, max {rb['psi_max_deg']:.4f}°, "
+               f"{len(rb['psi_outliers'])} outlier(s)")
+    t = Table(title="Rigid body (SMR distances)", caption=caption, title_justify="left",
+              caption_justify="left")
+    for c in ("pair", "mean_mm", "std_um", "std/mean %"):
+        t.add_column(c, justify="right")
+    for p in rb["pairs"]:
+        t.add_row(p["pair"], f"{p['mean_mm']:.3f}", f"{p['std_um']:.1f}", f"{p['ratio_pct']:.3f}")
+    return t
+
+
+# ---- the calibration comparison (localcal eval) -------------------------------------------------
+def render_comparison(s: dict) -> Group:
+    """Global vs local target errors (medians), local-worse count, flags, beta, kappa and rigid body.
+
+    s is metrics.Comparison.to_dict() (mode 'campaign') or metrics.Holdout.to_dict() (mode 'holdout')
+    with the command's header fields.
+    """
+    n = s["n_targets"] if s["mode"] == "campaign" else s["n_test"]
+    what = "targets" if s["mode"] == "campaign" else "held-out poses"
+    t = Table(title=f"Target errors, {s['robot']}, {n} {what}", title_justify="left")
+    for c in ("calibration", "median eta_deg", "median p_mm"):
+        t.add_column(c, justify="right")
+    t.add_row("global", _num(s["eta_global_median_deg"], 4), _num(s["p_global_median_mm"], 3))
+    t.add_row("local", _num(s["eta_local_median_deg"], 4), _num(s["p_local_median_mm"], 3))
+    parts: list = [t]
+    rows = [("local worse than global (eta or p)", f"{s['n_local_worse']} of {n}"),
+            ("median joint spread Δθ", _deg(s.get("delta_theta_median_deg")))]
+    if s["mode"] == "campaign":
+        rows += [
+            (f"flagged (sigma_k > {s['sigma_threshold_deg']:g}° or degenerate)", _ids(s["flagged_targets"])),
+            ("beta std, all fiducial pairs", _deg(s["beta_all_pairs_std_deg"])),
+            ("beta std, target-fiducial pairs", _deg(s["beta_target_pairs_std_deg"])),
+            ("median kappa_X / kappa_Y", _pair(s["kappa_X_median_deg"], s["kappa_Y_median_deg"])),
+            ("median Δx / Δy", f"{s['dx_median_mm']:.3f} / {s['dy_median_mm']:.3f} mm"),
+        ]
+    else:
+        rows.append(("holdout seed / neighbours per local", f"{s['seed']} / {s['neighbours']}"))
+        rows.append(("degenerate local calibrations", str(s["n_degenerate"])))
+    parts.append(_kv_table("Comparison", rows))
+    rb = s.get("rigid_body")
+    if rb:
+        pairs = ", ".join(f"{m:.3f}±{sd * 1000:.1f}µm" for m, sd in
+                          zip(rb["distance_mean_mm"], rb["distance_std_mm"], strict=True))
+        parts.append(_kv_table("Rigid body", [("SMR distances", pairs),
+                                              ("median psi", _deg(rb["psi_median_deg"])),
+                                              ("psi outliers", str(rb["n_psi_outliers"]))]))
+    return Group(*parts)
+
+
+def render_table_data(d: dict) -> Table:
+    rows = [("data", f"{d['source']} ({d['n_poses']} poses)"),
+            ("median eta global / local", _pair(d["eta_global_median_deg"], d["eta_local_median_deg"])),
+            ("median p global / local", f"{d['p_global_median_mm']:.3f} / {d['p_local_median_mm']:.3f} mm"),
+            ("local worse than global", f"{d['n_local_worse']} of {d['n_poses']}")]
+    return _kv_table("Table on data", rows)
+
+
+def _pair(a: float | None, b: float | None) -> str:
+    return f"{_deg(a)} / {_deg(b)}"
+
+
+def _num(v: float | None, digits: int) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def _deg(v: float | None) -> str:
+    return "-" if v is None else f"{v:.4f}°"
+
+
+def _ids(ids: list) -> str:
+    if not ids:
+        return "none"
+    shown = ", ".join(str(i) for i in ids[:12])
+    return f"{len(ids)}: {shown}{' …' if len(ids) > 12 else ''}"
+
+
+def render_table_summary(s: dict) -> Table:
+    """A calibration table's global and per-entry stored quality."""
+    g = s["global"]
+    rows = [("robot", s["robot"]), ("solver", s["solver"]), ("entries", str(s["entries"])),
+            ("global rot rms", _deg(g["rot_rms_deg"])), ("global pos rms", f"{g['pos_rms_mm']:.3f} mm"),
+            ("entry rot rms (median / max)", _pair(s["rot_rms_median_deg"], s["rot_rms_max_deg"])),
+            ("entry pos rms (median / max)", f"{s['pos_rms_median_mm']:.3f} / {s['pos_rms_max_mm']:.3f} mm"),
+            ("flagged entries", _ids(s["flagged"]))]
+    return _kv_table("Calibration table", rows)
+
+
+def render_corrections(rows: list[dict]) -> Group:
+    """Corrected poses (and joints when IK ran): one row per pose."""
+    t = Table(title="Corrected poses (robot base frame)", title_justify="left", box=box.SIMPLE)
+    cols = ["x_mm", "y_mm", "z_mm", "rx_deg", "ry_deg", "rz_deg"]
+    for c in ["#", *cols, "entry", "in_domain", "ik_ok"]:
+        t.add_column(c, justify="right", no_wrap=True)
+    for i, r in enumerate(rows):
+        t.add_row(str(i), *(f"{r[c]:.3f}" for c in cols), str(r["entry"]), str(r["in_domain"]),
+                  "-" if r.get("ik_ok") is None else str(r["ik_ok"]))
+    parts: list = [t]
+    qcols = [c for c in rows[0] if c.startswith("q") and c.endswith("_deg")] if rows else []
+    if qcols:
+        jt = Table(title="Joints (deg)", title_justify="left", box=box.SIMPLE)
+        for c in ["#", *qcols]:
+            jt.add_column(c, justify="right", no_wrap=True)
+        for i, r in enumerate(rows):
+            jt.add_row(str(i), *(f"{r[c]:.4f}" for c in qcols))
+        parts.append(jt)
+    return Group(*parts)
+
+
+def print_renderable(obj: object, err: bool = False) -> None:
+    """Print to stdout (or stderr); 120 columns when not a terminal, so piped tables keep their digits."""
+    stream = sys.stderr if err else sys.stdout
+    Console(stderr=err, width=None if stream.isatty() else 120).print(obj)

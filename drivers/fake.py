@@ -1,0 +1,152 @@
+"""In-process fake robot and tracker on one simulated Cell: what the tracker reads follows the arm.
+
+They implement drivers.base.Robot / Tracker, run every move through drivers.guard first, and report
+faults with the same exceptions the real backends raise.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from drivers.base import (
+    DriverError,
+    Measurement,
+    MeasurementFailed,
+    MotionLimits,
+    ProtectiveStop,
+    RobotStatus,
+    SafetyMode,
+    TrackerState,
+    TrackerStatus,
+)
+from drivers.guard import JointEnvelope, check_motion
+from drivers.sim.cell import Cell
+
+
+def default_limits(cell: Cell, max_speed_rad_s: float = 0.5, max_accel_rad_s2: float = 1.0) -> MotionLimits:
+    """The model's joint limits with the default speed and acceleration caps."""
+    m = cell.model
+    return MotionLimits(m.lower_rad.copy(), m.upper_rad.copy(), max_speed_rad_s, max_accel_rad_s2)
+
+
+class FakeRobot:
+    """drivers.base.Robot on a Cell; move_joints blocks until the arm has settled."""
+
+    def __init__(
+        self,
+        cell: Cell,
+        limits: MotionLimits | None = None,
+        envelope: JointEnvelope | tuple[ArrayLike, ArrayLike] | None = None,
+    ):
+        self.cell = cell
+        self.limits = limits or default_limits(cell)
+        self.envelope = JointEnvelope.of(envelope)
+        self.url = "fake://"
+        self._connected = False
+
+    def connect(self) -> None:
+        self._connected = True
+
+    def close(self) -> None:
+        self._connected = False
+
+    def __enter__(self) -> FakeRobot:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _need_connection(self) -> None:
+        if not self._connected:
+            raise DriverError("fake robot is not connected: use it as a context manager or call connect()")
+
+    def move_joints(
+        self, q_rad: np.ndarray, speed_rad_s: float, accel_rad_s2: float, timeout_s: float = 60.0
+    ) -> np.ndarray:
+        self._need_connection()
+        if self.cell.in_protective_stop:
+            raise ProtectiveStop("robot is in protective stop: clear it on the teach pendant, then resume")
+        check_motion(q_rad, self.cell.actual_joints(), speed_rad_s, accel_rad_s2, self.limits, self.envelope,
+                     self.cell.model.joint_names)
+        self.cell.command_joints(np.asarray(q_rad, dtype=float), speed_rad_s, accel_rad_s2)
+        if not self.cell.wait_until_settled(timeout_s):
+            self.cell.halt()
+            raise DriverError(f"move did not finish within {timeout_s:g} s; the arm was stopped")
+        if self.cell.in_protective_stop:
+            q = np.degrees(self.cell.actual_joints())
+            raise ProtectiveStop(
+                "protective stop during the move; arm stopped at ["
+                + ", ".join(f"{v:.2f}" for v in q)
+                + "] deg"
+            )
+        return self.cell.actual_joints()
+
+    def read_joints(self) -> np.ndarray:
+        self._need_connection()
+        return self.cell.actual_joints()
+
+    def status(self) -> RobotStatus:
+        if not self._connected:
+            return RobotStatus(connected=False, moving=False, safety=SafetyMode.UNKNOWN, mode="disconnected")
+        stopped = self.cell.in_protective_stop
+        moving = self.cell.is_moving()
+        return RobotStatus(
+            connected=True,
+            moving=moving,
+            safety=SafetyMode.PROTECTIVE_STOP if stopped else SafetyMode.NORMAL,
+            mode="running" if moving else "idle",
+            q_rad=self.cell.actual_joints(),
+        )
+
+    def stop(self) -> None:
+        self.cell.halt()
+
+
+class FakeTracker:
+    """drivers.base.Tracker on a Cell: averages n samples, keeps them raw, waits briefly for lock."""
+
+    def __init__(self, cell: Cell, lock_timeout_s: float = 10.0):
+        self.cell = cell
+        self.lock_timeout_s = lock_timeout_s
+        self.url = "fake://"
+        self._connected = False
+
+    def connect(self) -> None:
+        self._connected = True
+
+    def close(self) -> None:
+        self._connected = False
+
+    def __enter__(self) -> FakeTracker:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def status(self) -> TrackerStatus:
+        ident = self.cell.config.identity
+        if not self._connected:
+            return TrackerStatus(connected=False, state=TrackerState.ERROR, identity=ident)
+        _, state = self.cell.measure(1, 1)
+        return TrackerStatus(connected=True, state=state, identity=ident, temperature_c=20.0)
+
+    def measure(self, holder: int, n_samples: int = 50) -> Measurement:
+        if not self._connected:
+            raise DriverError("fake tracker is not connected: use it as a context manager or call connect()")
+        faults: tuple[str, ...] = ()
+        samples, state = self.cell.measure(holder, n_samples)
+        if state == TrackerState.NOT_LOCKED and self.cell.wait_until_settled(self.lock_timeout_s):
+            faults = ("not_locked: waited for the arm to settle",)
+            samples, state = self.cell.measure(holder, n_samples)
+        if state != TrackerState.OK:
+            exc = MeasurementFailed(f"holder {holder}: tracker reports {state.value}")
+            exc.state = state  # type: ignore[attr-defined]
+            raise exc
+        std = samples.std(axis=0, ddof=1) if len(samples) > 1 else np.zeros(3)
+        return Measurement(
+            point_mm=samples.mean(axis=0), std_mm=std, n_samples=len(samples), state=state, holder=holder,
+            samples_mm=samples, faults=faults,
+        )

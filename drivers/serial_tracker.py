@@ -1,0 +1,249 @@
+"""SerialTracker: drivers.base.Tracker over the ASCII line protocol (docs/tracker-protocol.md).
+
+Instrument logic only (what to ask, what a reply means, when to retry); the line transport is SerialAdapter.
+A line that fails framing, CRC or field formats is never data: it is noted in Measurement.faults and the
+missing samples are asked for again, at most `retries` times per call. Beam broken / not locked / busy are
+retried after `state_wait_s` (the samples of that burst are dropped: the SMR may have moved); out of range
+is final. Nothing but timeouts on every attempt means the tracker stopped answering: ConnectionLost.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from drivers.base import (
+    ConnectionLost,
+    DriverError,
+    Measurement,
+    MeasurementFailed,
+    TrackerState,
+    TrackerStatus,
+)
+from drivers.serial_adapter import NoValidReply, SerialAdapter
+from drivers.tracker_protocol import (
+    HOLDERS,
+    MAX_SAMPLES,
+    SEQ_MOD,
+    Ack,
+    End,
+    Error,
+    FrameError,
+    Identity,
+    Point,
+    Status,
+    decode_reply,
+    encode_command,
+)
+
+
+class SerialTracker:
+    """A laser tracker on a serial line. Use as a context manager, or connect() / close()."""
+
+    def __init__(
+        self,
+        url: str,
+        baudrate: int = 115200,
+        timeout_s: float = 1.0,
+        retries: int = 3,
+        state_wait_s: float = 0.2,
+    ) -> None:
+        if retries < 0:
+            raise ValueError(f"retries must be >= 0, got {retries}")
+        self.url = url
+        self.retries = retries
+        self.state_wait_s = state_wait_s
+        self.link = SerialAdapter(url, baudrate=baudrate, timeout_s=timeout_s)
+        self.identity = ""
+        self._seq = 0
+
+    # ---- lifecycle ----------------------------------------------------------------------------------------
+    def connect(self) -> None:
+        self.link.open()
+        try:
+            ident, _ = self._query("ID", Identity)
+        except NoValidReply as e:
+            self.link.close()
+            if e.silent:
+                waited = self.link.timeout_s * (self.retries + 1)
+                raise DriverError(
+                    f"no answer from tracker on {self.url} within {waited:g} s "
+                    f"(is it powered, on this port, at {self.link.baudrate} baud?)"
+                ) from None
+            raise DriverError(f"tracker on {self.url} does not speak the protocol: {e}") from None
+        self.identity = ident.text
+
+    def close(self) -> None:
+        self.link.close()
+
+    def __enter__(self) -> SerialTracker:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ---- queries ------------------------------------------------------------------------------------------
+    def _next_seq(self) -> int:
+        self._seq = (self._seq + 1) % SEQ_MOD
+        return self._seq
+
+    def _query(self, name: str, kind: type, *args: int) -> tuple:
+        """Single-line request/reply; a reply of another kind or sequence is skipped as stale."""
+        seqs: list[int] = []
+
+        def make(_attempt: int) -> bytes:
+            seqs.append(self._next_seq())
+            return encode_command(name, seqs[-1], *args)
+
+        def accept(raw: bytes):
+            msg, _ = decode_reply(raw)
+            if msg.seq != seqs[-1]:
+                return None
+            if isinstance(msg, Error):
+                raise FrameError(f"tracker refused {name}: {msg.code} {msg.message}")
+            return msg if isinstance(msg, kind) else None
+
+        return self.link.query(make, accept, self.retries)
+
+    def status(self) -> TrackerStatus:
+        if not self.link.is_open:
+            return TrackerStatus(connected=False, state=TrackerState.ERROR, identity=self.identity)
+        try:
+            st, _ = self._query("ST", Status)
+        except NoValidReply as e:
+            if e.silent:
+                raise ConnectionLost(f"tracker on {self.url} stopped answering: {e}") from None
+            raise DriverError(f"tracker on {self.url}: status: {e}") from None
+        return TrackerStatus(True, st.state, self.identity, st.temperature_c)
+
+    # ---- measurement --------------------------------------------------------------------------------------
+    def measure(self, holder: int, n_samples: int = 50) -> Measurement:
+        """Average n_samples valid samples of the SMR in `holder` (1..3). Raises MeasurementFailed."""
+        if holder not in HOLDERS:
+            raise ValueError(f"holder must be one of {HOLDERS}, got {holder}")
+        if not 1 <= n_samples <= MAX_SAMPLES:
+            raise ValueError(f"n_samples must be 1..{MAX_SAMPLES}, got {n_samples}")
+        samples: list[tuple[float, float, float]] = []
+        faults: list[str] = []
+        silent_bursts = 0
+        for attempt in range(self.retries + 1):
+            if attempt and self.state_wait_s > 0 and faults and faults[-1].startswith("state"):
+                time.sleep(self.state_wait_s)
+            got, state, silent = self._burst(holder, n_samples - len(samples), faults)
+            silent_bursts += silent
+            if state is TrackerState.OUT_OF_RANGE or state is TrackerState.ERROR:
+                raise MeasurementFailed(f"tracker: holder {holder}: {faults[-1]}")
+            if state is TrackerState.OK:
+                samples += got
+            if len(samples) == n_samples:
+                pts = np.asarray(samples, dtype=float)
+                return Measurement(
+                    point_mm=pts.mean(axis=0),
+                    std_mm=pts.std(axis=0, ddof=1) if n_samples > 1 else np.zeros(3),
+                    n_samples=n_samples,
+                    state=TrackerState.OK,
+                    holder=holder,
+                    samples_mm=pts,
+                    faults=tuple(faults),
+                )
+        if silent_bursts == self.retries + 1:
+            raise ConnectionLost(
+                f"tracker on {self.url} stopped answering (no bytes in {self.retries + 1} tries of "
+                f"{self.link.timeout_s:g} s) while measuring holder {holder}"
+            )
+        raise MeasurementFailed(
+            f"tracker: holder {holder}: {len(samples)} of {n_samples} valid samples after "
+            f"{self.retries + 1} tries; last fault: {faults[-1] if faults else 'none'}"
+        )
+
+    def stream(self, holder: int, n_samples: int, rate_hz: int = 1000) -> Measurement:
+        """n_samples streamed samples of holder, in time order (e.g. to watch a moving SMR).
+
+        Bad lines are skipped and noted; state errors during the stream are noted and the stream goes on;
+        more than `retries` consecutive timeouts end it with MeasurementFailed / ConnectionLost.
+        """
+        if holder not in HOLDERS or not 1 <= rate_hz <= 10_000 or n_samples < 1:
+            raise ValueError(f"stream: bad holder {holder}, rate {rate_hz}/s or count {n_samples}")
+        try:
+            ack, faults = self._query("SS", Ack, holder, rate_hz)
+        except NoValidReply as e:
+            raise MeasurementFailed(f"tracker: holder {holder}: stream not started: {e}") from None
+        got: list[tuple[float, float, float]] = []
+        misses = 0
+        try:
+            while len(got) < n_samples:
+                raw = self.link.read_line()
+                if raw is None:
+                    misses += 1
+                    faults.append(f"holder {holder}: stream timeout after {len(got)} samples")
+                    if misses > self.retries:
+                        raise MeasurementFailed(f"tracker: holder {holder}: stream stalled; {faults[-1]}")
+                    continue
+                misses = 0
+                try:
+                    msg, _ = decode_reply(raw)
+                except FrameError as e:
+                    faults.append(f"holder {holder}: discarded line ({e}): {raw[:48]!r}")
+                    continue
+                if isinstance(msg, Point) and msg.seq == ack.seq and msg.holder == holder:
+                    got.append(msg.xyz_mm)
+                elif isinstance(msg, Error):
+                    faults.append(f"state {msg.code}: holder {holder}: {msg.message}")
+        finally:
+            if self.link.is_open:
+                try:  # samples still in flight are skipped there: not faults of this data
+                    self._query("SX", Ack)
+                except NoValidReply as e:
+                    faults.append(f"stream stop not acknowledged: {e}")
+        pts = np.asarray(got, dtype=float)
+        std = pts.std(axis=0, ddof=1) if n_samples > 1 else np.zeros(3)
+        return Measurement(pts.mean(axis=0), std, n_samples, TrackerState.OK, holder, pts, tuple(faults))
+
+    def _burst(
+        self, holder: int, k: int, faults: list[str]
+    ) -> tuple[list[tuple[float, float, float]], TrackerState, bool]:
+        """Ask for k samples once; return (valid samples, outcome state, silent?), faults appended.
+
+        Outcome OK means the burst ended (EN) or timed out: the caller keeps the valid samples and asks
+        again for the missing ones. Any other state means the burst's samples must not be used.
+        """
+        if self.link.reset_input():
+            faults.append("stale input discarded")
+        seq = self._next_seq()
+        before = self.link.bytes_in
+        self.link.write_line(encode_command("MS", seq, holder, k))
+        got: dict[int, tuple[float, float, float]] = {}
+        while True:
+            raw = self.link.read_line()
+            if raw is None:
+                faults.append(f"holder {holder}: timeout after {len(got)} of {k} samples")
+                return list(got.values()), TrackerState.OK, self.link.bytes_in == before
+            try:
+                msg, garbage = decode_reply(raw)
+            except FrameError as e:
+                faults.append(f"holder {holder}: discarded line ({e}): {raw[:48]!r}")
+                continue
+            if garbage:
+                faults.append(f"holder {holder}: garbage before frame skipped")
+            if msg.seq != seq:
+                faults.append(f"holder {holder}: stale reply skipped (seq {msg.seq}, want {seq})")
+            elif isinstance(msg, Point) and msg.holder == holder and 0 <= msg.index < k:
+                if msg.index in got:
+                    faults.append(f"holder {holder}: duplicate sample {msg.index} skipped")
+                else:
+                    got[msg.index] = msg.xyz_mm
+            elif isinstance(msg, End) and msg.holder == holder:
+                if len(got) < k:
+                    faults.append(f"holder {holder}: {k - len(got)} of {k} samples lost in transit")
+                return list(got.values()), TrackerState.OK, False
+            elif isinstance(msg, Error):
+                state = msg.state
+                if state is None:  # our command was garbled on the way: resend
+                    faults.append(f"holder {holder}: tracker rejected command: {msg.code} {msg.message}")
+                    return [], TrackerState.OK, False
+                faults.append(f"state {state.value}: holder {holder}: {msg.message}")
+                return [], state, False
+            else:
+                faults.append(f"holder {holder}: unexpected reply skipped: {raw[:48]!r}")

@@ -1,0 +1,611 @@
+"""One simulated robot cell: an arm with hidden kinematic errors, a plate of three SMRs, a laser tracker.
+
+The fake robot, the loopback UR controller, the fake tracker and the serial tracker emulator all sit on
+a `Cell`, so what the tracker reads is what the arm's *true* pose implies (ophyd-sim style coupling).
+
+Physics, in the order it is applied to a commanded joint vector q (encoder reading):
+  1. gravity compliance: joints deflect by compliance * gravity torque (lumped link masses), dq(q);
+  2. hidden kinematic errors: the true arm is `model.perturbed(joint offsets, placement errors)`,
+     all drawn from `config.seed`, so two processes built from the same config have the same arm;
+  3. repeatability: a small random flange displacement per move, drawn from (seed, move counter);
+  4. the tracker sees the SMR centres through Y^-1 (Y: tracker frame -> robot base), with a
+     per-measurement error (point noise + ppm of range) and per-sample noise on top.
+
+API (what the fakes, the UR controller and the tracker emulator use):
+  CellConfig.load(path | None) / .default() / .replace(**fields); Cell(config, shared_state=None)
+  .model (nominal RobotModel), .true_model, .n_joints, .X, .Y, .holders_mm
+  .command_joints(q, speed, accel) -> wall duration s   .set_joints(q)   .halt()
+  .actual_joints()  .target_joints()  .is_moving()  .is_settled()  .wait_until_settled(timeout_s)  .move_count
+  .trigger_protective_stop()  .clear_protective_stop()  .in_protective_stop
+  .measure(holder, n_samples, rng=None) -> (samples_mm (n, 3), TrackerState)   .set_beam_blocked(bool)
+  .smr_visible(q (..., n)) -> (..., 3) bool   .deflection(q)   .true_flange(q)   .truth() -> CellTruth
+  .close()
+
+Shared state: with `shared_state=path` the dynamic state (joints, motion timing, move counter, stop
+flags) lives in a small memory-mapped file guarded by flock, so two processes see the same arm. An
+existing file of the right size is attached as it is; a missing or foreign one is initialised at home.
+set_beam_blocked() and the measurement counter stay per process.
+Times use time.monotonic(), which is system-wide on Linux. Units: mm and radians inside; the TOML
+file uses mm and degrees (field names say so).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fcntl
+import mmap
+import os
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from calib import se3
+from calib.kinematics import RobotModel
+from calib.triplet import plate_frame  # X is the EE frame of this function on the true holders
+from drivers.base import MotionRejected, ProtectiveStop, TrackerState
+
+DEFAULT_CONFIG = Path(__file__).with_name("default_cell.toml")
+GRAVITY_MM_S2 = np.array([0.0, 0.0, -9.81])  # m/s^2 in the base frame (base mounted upright)
+_MAGIC = float(0x10CA1CE11)
+
+
+@dataclass
+class CellConfig:
+    """Everything about a simulated cell; the TOML file has sections [robot] [plate] [tracker] [motion]."""
+
+    # [robot]
+    model: str = "ur10"
+    seed: int = 1
+    joint_offset_std_deg: float = 0.02
+    link_length_std_mm: float = 0.3
+    twist_std_deg: float = 0.02
+    compliance_deg_per_nm: float = 2.0e-4  # joint deflection per N·m of gravity torque
+    link_masses_kg: list[float] = field(default_factory=list)  # per link, at its distal joint; [] = 3 kg
+    payload_kg: float = 0.8  # plate + SMRs, at the flange
+    repeatability_mm: float = 0.05  # ISO 9283 RP (mean + 3 std of distance to the mean)
+    home_deg: list[float] = field(default_factory=list)  # start joints; [] = all zero
+    # [plate]
+    holders_mm: list[list[float]] = field(
+        default_factory=lambda: [[70.0, 0.0, 30.0], [-35.0, 62.0, 30.0], [-42.0, -50.0, 30.0]]
+    )  # three 12.7 mm SMR holder centres in the flange frame
+    smr_facing: list[float] = field(default_factory=lambda: [0.0, 0.0, 1.0])  # SMR aperture axis (flange)
+    # [tracker]
+    tracker_position_mm: list[float] = field(default_factory=lambda: [2200.0, 400.0, 600.0])
+    tracker_rpy_deg: list[float] = field(default_factory=lambda: [0.0, 0.0, 170.0])  # Rz(y) Ry(p) Rx(r)
+    point_noise_mm: float = 0.010  # per-measurement error std per axis (does not average away)
+    ppm: float = 2.0  # distance-dependent error std, parts per million of the range (radial)
+    sample_noise_mm: float = 0.020  # per-sample noise std per axis (averages away)
+    acceptance_half_angle_deg: float = 30.0
+    min_range_mm: float = 500.0
+    max_range_mm: float = 20000.0
+    link_radius_mm: float = 60.0  # links as capsules for line-of-sight blocking
+    los_clearance_mm: float = 150.0  # the first part of the beam (near the plate) is not checked
+    beam_break_probability: float = 0.0  # random beam breaks per measurement
+    identity: str = "SIMTRACKER,localcal-sim,0001"
+    # [motion]
+    time_scale: float = 0.0  # wall seconds per simulated second; 0 = instantaneous
+    settle_s: float = 0.3  # after motion the tracker is NOT_LOCKED this long (scaled by time_scale)
+    protective_stop_every: int = 0  # every Nth move stops halfway in protective stop; 0 = never
+    protective_stop_probability: float = 0.0  # per-move chance of the same
+
+    @classmethod
+    def default(cls) -> CellConfig:
+        return cls.load(DEFAULT_CONFIG)
+
+    @classmethod
+    def load(cls, path: str | Path | None = None) -> CellConfig:
+        """Read a TOML cell file (sections [robot] [plate] [tracker] [motion]); None = the shipped default."""
+        if path is None:
+            return cls.default()
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"cell config {path} not found") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"{path}: not valid TOML: {exc}") from None
+        flat: dict[str, object] = {}
+        for section, body in data.items():
+            if section == "seed" and not isinstance(body, dict):
+                flat["seed"] = body
+                continue
+            if section not in _SECTIONS or not isinstance(body, dict):
+                raise ValueError(f"{path}: unknown section [{section}] (known: {', '.join(_SECTIONS)})")
+            for key, value in body.items():
+                if key not in _SECTIONS[section]:
+                    raise ValueError(f"{path}: [{section}] has no key '{key}'")
+                flat[_tracker_key(key) if section == "tracker" else key] = value
+        return cls.from_dict(flat, source=str(path))
+
+    @classmethod
+    def from_dict(cls, values: dict[str, object], source: str = "config") -> CellConfig:
+        """Build from field names, checking types and shapes (one-line ValueError naming the field)."""
+        cfg = cls()
+        for name, value in values.items():
+            default = getattr(cfg, name, None)
+            if name not in _FIELDS:
+                raise ValueError(f"{source}: unknown cell setting '{name}'")
+            if isinstance(default, bool) or isinstance(default, str):
+                ok = isinstance(value, type(default))
+            elif isinstance(default, int):
+                ok = isinstance(value, int) and not isinstance(value, bool)
+            elif isinstance(default, float):
+                ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+                value = float(value) if ok else value
+            else:
+                ok = isinstance(value, list)
+            if not ok:
+                raise ValueError(f"{source}: '{name}' = {value!r} has the wrong type")
+            setattr(cfg, name, value)
+        cfg.validate(source)
+        return cfg
+
+    def validate(self, source: str = "config") -> None:
+        def need(cond: bool, what: str) -> None:
+            if not cond:
+                raise ValueError(f"{source}: {what}")
+
+        need(np.shape(self.holders_mm) == (3, 3), f"holders_mm must be 3 [x, y, z] points: {self.holders_mm}")
+        need(len(self.smr_facing) == 3 and np.linalg.norm(self.smr_facing) > 0, "bad smr_facing")
+        need(len(self.tracker_position_mm) == 3, "tracker position_mm must be [x, y, z]")
+        need(len(self.tracker_rpy_deg) == 3, "tracker rpy_deg must be [roll, pitch, yaw]")
+        for name in ("joint_offset_std_deg", "link_length_std_mm", "twist_std_deg", "compliance_deg_per_nm",
+                     "repeatability_mm", "point_noise_mm", "ppm", "sample_noise_mm", "time_scale", "settle_s",
+                     "payload_kg", "link_radius_mm", "los_clearance_mm"):
+            need(getattr(self, name) >= 0, f"{name} must be >= 0, got {getattr(self, name)}")
+        need(0 < self.acceptance_half_angle_deg <= 90, "acceptance_half_angle_deg must be in (0, 90]")
+        need(0 <= self.min_range_mm < self.max_range_mm, "need 0 <= min_range_mm < max_range_mm")
+        need(0 <= self.beam_break_probability <= 1, "beam_break_probability must be in [0, 1]")
+        need(0 <= self.protective_stop_probability <= 1, "protective_stop_probability must be in [0, 1]")
+        need(self.protective_stop_every >= 0, "protective_stop_every must be >= 0")
+
+    def replace(self, **changes: object) -> CellConfig:
+        """A copy with some fields changed (validated)."""
+        cfg = dataclasses.replace(self, **changes)
+        cfg.validate("replace()")
+        return cfg
+
+
+_FIELDS = {f.name for f in dataclasses.fields(CellConfig)}
+_SECTIONS = {
+    "robot": {"model", "seed", "joint_offset_std_deg", "link_length_std_mm", "twist_std_deg",
+              "compliance_deg_per_nm", "link_masses_kg", "payload_kg", "repeatability_mm", "home_deg"},
+    "plate": {"holders_mm", "smr_facing"},
+    "tracker": {"position_mm", "rpy_deg", "point_noise_mm", "ppm", "sample_noise_mm",
+                "acceptance_half_angle_deg", "min_range_mm", "max_range_mm", "link_radius_mm",
+                "los_clearance_mm", "beam_break_probability", "identity"},
+    "motion": {"time_scale", "settle_s", "protective_stop_every", "protective_stop_probability"},
+}
+
+
+def _tracker_key(key: str) -> str:
+    return {"position_mm": "tracker_position_mm", "rpy_deg": "tracker_rpy_deg"}.get(key, key)
+
+
+@dataclass(frozen=True)
+class CellTruth:
+    """What the simulator knows and a calibration must estimate (mm, radians)."""
+
+    X: np.ndarray  # (4,4) flange -> plate end-effector frame
+    Y: np.ndarray  # (4,4) tracker (sensor) frame -> robot base
+    true_model: RobotModel  # the arm with its hidden errors (compliance not included)
+    holders_mm: np.ndarray  # (3,3) holder centres in the flange frame
+    smr_true_mm: np.ndarray  # (3,3) current true SMR centres in the tracker frame
+    flange_true: np.ndarray  # (4,4) current true flange pose in the base (compliance + repeatability)
+    q_rad: np.ndarray  # (n,) current encoder joints
+    deflection_rad: np.ndarray  # (n,) current gravity deflection
+    joint_offsets_rad: np.ndarray  # (n,) hidden joint zero offsets
+    placement_errors: np.ndarray  # (n+1, 6) hidden placement errors [mm, rotvec rad]
+
+
+def rpy_matrix(rpy_rad: ArrayLike) -> np.ndarray:
+    """Rz(yaw) Ry(pitch) Rx(roll)."""
+    r, p, y = np.asarray(rpy_rad, dtype=float)
+    return se3.exp_so3([0, 0, y]) @ se3.exp_so3([0, p, 0]) @ se3.exp_so3([r, 0, 0])
+
+
+class _State:
+    """The dynamic state as a float64 vector, in memory or in a shared memory-mapped file (flock'ed)."""
+
+    HEAD = 8  # magic, n, move_counter, pstop, stop_pending, t_start, duration, settle
+
+    def __init__(self, n: int, path: Path | None, home: np.ndarray):
+        self.n = n
+        size = self.HEAD + 2 * n
+        self._fd: int | None = None
+        if path is None:
+            self.buf = np.zeros(size)
+            self._init(home)
+            return
+        path = Path(path)
+        self._fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        fcntl.flock(self._fd, fcntl.LOCK_EX)
+        try:
+            fresh = os.fstat(self._fd).st_size != size * 8
+            if fresh:
+                os.ftruncate(self._fd, size * 8)
+            self._mm = mmap.mmap(self._fd, size * 8)
+            self.buf = np.frombuffer(self._mm, dtype=np.float64, count=size)
+            if fresh or self.buf[0] != _MAGIC or int(self.buf[1]) != n:
+                self._init(home)
+        finally:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+
+    def _init(self, home: np.ndarray) -> None:
+        self.buf[:] = 0.0
+        self.buf[self.HEAD : self.HEAD + self.n] = home
+        self.buf[self.HEAD + self.n :] = home
+        self.buf[1] = self.n
+        self.buf[0] = _MAGIC
+
+    def lock(self, exclusive: bool) -> _FileLock:
+        return _FileLock(self._fd, exclusive)
+
+    def close(self) -> None:
+        if self._fd is not None:
+            del self.buf
+            self._mm.close()
+            os.close(self._fd)
+            self._fd = None
+
+    # views
+    @property
+    def q_start(self) -> np.ndarray:
+        return self.buf[self.HEAD : self.HEAD + self.n]
+
+    @property
+    def q_target(self) -> np.ndarray:
+        return self.buf[self.HEAD + self.n :]
+
+
+class _FileLock:
+    def __init__(self, fd: int | None, exclusive: bool):
+        self.fd, self.mode = fd, fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
+
+    def __enter__(self) -> None:
+        if self.fd is not None:
+            fcntl.flock(self.fd, self.mode)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.fd is not None:
+            fcntl.flock(self.fd, fcntl.LOCK_UN)
+
+
+# state vector slots
+_MOVES, _PSTOP, _PENDING, _T0, _DUR, _SETTLE = 2, 3, 4, 5, 6, 7
+
+
+class Cell:
+    """The simulated cell (thread-safe; optionally shared between processes through a state file)."""
+
+    def __init__(self, config: CellConfig | None = None, shared_state: str | Path | None = None):
+        self.config = config or CellConfig.default()
+        cfg = self.config
+        self.model = RobotModel.load(cfg.model)
+        n = self.model.n_joints
+        self._lock = threading.RLock()
+        rng = np.random.default_rng([cfg.seed, 0])
+        self._joint_offsets = np.radians(rng.normal(0.0, cfg.joint_offset_std_deg, n))
+        perr = np.zeros((n + 1, 6))
+        perr[:, :3] = rng.normal(0.0, cfg.link_length_std_mm, (n + 1, 3))
+        perr[:, 3:] = np.radians(rng.normal(0.0, cfg.twist_std_deg, (n + 1, 3)))
+        self._placement_errors = perr
+        self.true_model = self.model.perturbed(self._joint_offsets, perr)
+        masses = list(cfg.link_masses_kg) or [3.0] * n
+        if len(masses) != n:
+            raise ValueError(f"link_masses_kg has {len(masses)} values, the {cfg.model} has {n} links")
+        self._masses = np.array(masses, dtype=float)
+        self._masses[-1] += cfg.payload_kg
+        home = np.radians(cfg.home_deg) if cfg.home_deg else np.zeros(n)
+        if home.shape != (n,):
+            raise ValueError(f"home_deg has {home.size} values, the {cfg.model} has {n} joints")
+        self.holders_mm = np.asarray(cfg.holders_mm, dtype=float)
+        self._facing = np.asarray(cfg.smr_facing, dtype=float) / np.linalg.norm(cfg.smr_facing)
+        self.Y = se3.make(rpy_matrix(np.radians(cfg.tracker_rpy_deg)), cfg.tracker_position_mm)
+        self._Y_inv = se3.inv(self.Y)
+        self.X = plate_frame(self.holders_mm)
+        self._state = _State(n, Path(shared_state) if shared_state else None, home)
+        self._beam_blocked = False
+        self._n_measures = 0
+
+    @property
+    def n_joints(self) -> int:
+        return self.model.n_joints
+
+    def close(self) -> None:
+        """Release the shared state file (the file itself stays for the other process)."""
+        self._state.close()
+
+    # ---- motion -------------------------------------------------------------------------
+    def command_joints(self, q_rad: ArrayLike, speed_rad_s: float, accel_rad_s2: float) -> float:
+        """Start a synchronized trapezoidal joint move; return its wall-clock duration in seconds.
+
+        Refuses (ProtectiveStop) while stopped and (MotionRejected) outside the model's joint limits.
+        A move chosen by the protective-stop simulation stops halfway and leaves the arm stopped.
+        """
+        q = np.asarray(q_rad, dtype=float)
+        if q.shape != (self.n_joints,) or not np.all(np.isfinite(q)):
+            raise MotionRejected(f"target must be {self.n_joints} finite joint angles, got {q_rad!r}")
+        bad = np.flatnonzero((q < self.model.lower_rad) | (q > self.model.upper_rad))
+        if bad.size:
+            i = int(bad[0])
+            raise MotionRejected(
+                f"joint {i + 1} target {np.degrees(q[i]):.3f} deg outside the {self.model.name} limits "
+                f"[{np.degrees(self.model.lower_rad[i]):.1f}, {np.degrees(self.model.upper_rad[i]):.1f}] deg")
+        if not (speed_rad_s > 0 and accel_rad_s2 > 0):
+            raise MotionRejected(f"speed and acceleration must be > 0, got {speed_rad_s}, {accel_rad_s2}")
+        cfg = self.config
+        with self._lock, self._state.lock(True):
+            buf = self._state.buf
+            if self._pstop_locked():
+                raise ProtectiveStop("robot is in protective stop: clear it before moving")
+            now = time.monotonic()
+            q_now = self._actual_locked(now)
+            moves = int(buf[_MOVES]) + 1
+            stop_rng = np.random.default_rng([cfg.seed, 3, moves])
+            stops = (cfg.protective_stop_every and moves % cfg.protective_stop_every == 0) or (
+                stop_rng.random() < cfg.protective_stop_probability)
+            if stops:
+                q = q_now + 0.5 * (q - q_now)
+            duration = _trapezoid_duration(np.abs(q - q_now).max(), speed_rad_s, accel_rad_s2)
+            self._state.q_start[:] = q_now
+            self._state.q_target[:] = q
+            buf[_MOVES] = moves
+            buf[_PENDING] = 1.0 if stops else 0.0
+            buf[_T0] = now
+            buf[_DUR] = duration * cfg.time_scale
+            buf[_SETTLE] = cfg.settle_s * cfg.time_scale
+            return float(buf[_DUR])
+
+    def set_joints(self, q_rad: ArrayLike) -> None:
+        """Put the arm at q instantly (tests, initial state); counts as a move for repeatability noise."""
+        q = np.asarray(q_rad, dtype=float)
+        if q.shape != (self.n_joints,):
+            raise ValueError(f"set_joints needs {self.n_joints} joints, got shape {q.shape}")
+        with self._lock, self._state.lock(True):
+            buf = self._state.buf
+            self._state.q_start[:] = q
+            self._state.q_target[:] = q
+            buf[_MOVES] += 1
+            buf[_PENDING] = 0.0
+            buf[_T0] = time.monotonic()
+            buf[_DUR] = 0.0
+            buf[_SETTLE] = 0.0
+
+    def halt(self) -> None:
+        """Stop the current motion where the arm is now (a normal stop, not a protective one)."""
+        with self._lock, self._state.lock(True):
+            self._freeze_locked()
+
+    def actual_joints(self) -> np.ndarray:
+        """Encoder joints (n,) in rad, interpolated along the motion when time_scale > 0."""
+        with self._lock, self._state.lock(False):
+            return self._actual_locked(time.monotonic())
+
+    def target_joints(self) -> np.ndarray:
+        """The joints of the current (or last) motion's end."""
+        with self._lock, self._state.lock(False):
+            return self._state.q_target.copy()
+
+    @property
+    def move_count(self) -> int:
+        with self._lock, self._state.lock(False):
+            return int(self._state.buf[_MOVES])
+
+    def is_moving(self) -> bool:
+        with self._lock, self._state.lock(False):
+            buf = self._state.buf
+            return bool(time.monotonic() < buf[_T0] + buf[_DUR])
+
+    def is_settled(self) -> bool:
+        with self._lock, self._state.lock(False):
+            buf = self._state.buf
+            return bool(time.monotonic() >= buf[_T0] + buf[_DUR] + buf[_SETTLE])
+
+    def wait_until_settled(self, timeout_s: float = 60.0) -> bool:
+        """Sleep until the motion has ended and settled; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            with self._lock, self._state.lock(False):
+                buf = self._state.buf
+                t_settled = buf[_T0] + buf[_DUR] + buf[_SETTLE]
+            now = time.monotonic()
+            if now >= t_settled:
+                return True
+            if now >= deadline:
+                return False
+            time.sleep(min(t_settled - now, deadline - now, 0.05))
+
+    # ---- protective stop ----------------------------------------------------------------
+    def trigger_protective_stop(self) -> None:
+        with self._lock, self._state.lock(True):
+            self._freeze_locked()
+            self._state.buf[_PSTOP] = 1.0
+
+    def clear_protective_stop(self) -> None:
+        with self._lock, self._state.lock(True):
+            if self._pstop_locked():
+                self._freeze_locked()
+            self._state.buf[_PSTOP] = 0.0
+            self._state.buf[_PENDING] = 0.0
+
+    @property
+    def in_protective_stop(self) -> bool:
+        with self._lock, self._state.lock(False):
+            return self._pstop_locked()
+
+    def _pstop_locked(self) -> bool:
+        buf = self._state.buf
+        return bool(buf[_PSTOP]) or (bool(buf[_PENDING]) and time.monotonic() >= buf[_T0] + buf[_DUR])
+
+    def _freeze_locked(self) -> None:
+        buf = self._state.buf
+        now = time.monotonic()
+        q = self._actual_locked(now)
+        if buf[_PENDING] and now >= buf[_T0] + buf[_DUR]:
+            buf[_PSTOP] = 1.0
+        self._state.q_start[:] = q
+        self._state.q_target[:] = q
+        buf[_PENDING] = 0.0
+        buf[_T0], buf[_DUR] = now, 0.0
+
+    def _actual_locked(self, now: float) -> np.ndarray:
+        buf = self._state.buf
+        qs, qt = self._state.q_start.copy(), self._state.q_target.copy()
+        dur = buf[_DUR]
+        if dur <= 0 or now >= buf[_T0] + dur:
+            return qt
+        s = _trapezoid_fraction(max(now - buf[_T0], 0.0) / dur)
+        return qs + s * (qt - qs)
+
+    # ---- physics ------------------------------------------------------------------------
+    def deflection(self, q_rad: ArrayLike) -> np.ndarray:
+        """Gravity deflection of each joint (..., n) rad: compliance x gravity torque of lumped masses."""
+        frames, flange = self.true_model.joint_frames(q_rad)
+        p = frames[..., :3, 3]  # (..., n, 3) joint origins
+        z = np.einsum("...nij,nj->...ni", frames[..., :3, :3], self.true_model.axes)
+        # link k's mass sits at the next joint's origin (the flange for the last link)
+        c = np.concatenate([p[..., 1:, :], flange[..., None, :3, 3]], axis=-2) / 1000.0  # m
+        f = self._masses[:, None] * GRAVITY_MM_S2  # (n, 3) N
+        tau = np.empty(p.shape[:-1])
+        for i in range(self.n_joints):
+            lever = c[..., i:, :] - p[..., i : i + 1, :] / 1000.0
+            tau[..., i] = np.einsum("...j,...j->...", z[..., i, :], np.cross(lever, f[i:]).sum(axis=-2))
+        return np.radians(self.config.compliance_deg_per_nm) * tau
+
+    def true_flange(self, q_rad: ArrayLike) -> np.ndarray:
+        """True flange poses (..., 4, 4) for encoder joints q: hidden errors and compliance."""
+        q = np.asarray(q_rad, dtype=float)
+        return self.true_model.fk(q + self.deflection(q))
+
+    def _repeat_offset(self, moves: int) -> np.ndarray:
+        """The per-move flange displacement: RP = mean + 3 std of |d| gives sigma ~ RP / 3.6 per axis."""
+        sigma = self.config.repeatability_mm / 3.6
+        rng = np.random.default_rng([self.config.seed, 1, moves])
+        d = rng.normal(0.0, sigma, 3)
+        w = rng.normal(0.0, sigma / 500.0, 3)  # the same displacement over a ~0.5 m lever
+        return se3.from_rotvec(w, d)
+
+    def _snapshot(self) -> tuple[np.ndarray, int, bool, bool]:
+        with self._lock, self._state.lock(False):
+            now = time.monotonic()
+            buf = self._state.buf
+            return (self._actual_locked(now), int(buf[_MOVES]), now < buf[_T0] + buf[_DUR],
+                    now >= buf[_T0] + buf[_DUR] + buf[_SETTLE])
+
+    def _smr_now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        q, moves, _, _ = self._snapshot()
+        T = self.true_flange(q) @ self._repeat_offset(moves)
+        return q, T, se3.apply(self._Y_inv, se3.apply(T, self.holders_mm)), self.deflection(q)
+
+    def smr_visible(self, q_rad: ArrayLike) -> np.ndarray:
+        """(..., 3) bool: each SMR faces the tracker within the acceptance angle, in range, beam unblocked.
+
+        Deterministic (no repeatability, no random beam breaks): for planners choosing poses.
+        """
+        q = np.asarray(q_rad, dtype=float)
+        return self._beam_states(q, self.true_flange(q)) == 0
+
+    def _beam_states(self, q: np.ndarray, T_flange: np.ndarray) -> np.ndarray:
+        """(..., 3) codes: 0 ok, 1 faces away / blocked, 2 out of range."""
+        cfg = self.config
+        smr = se3.apply(T_flange[..., None, :, :], self.holders_mm)  # (..., 3, 3) base frame
+        tracker = self.Y[:3, 3]
+        beam = tracker - smr
+        rng_mm = np.linalg.norm(beam, axis=-1)
+        u = beam / rng_mm[..., None]
+        facing = np.einsum("...ij,j->...i", T_flange[..., :3, :3], self._facing)
+        cos = np.einsum("...ki,...i->...k", u, facing)
+        faces = cos >= np.cos(np.radians(cfg.acceptance_half_angle_deg))
+        blocked = self._blocked(q, smr, u, rng_mm)
+        code = np.where(faces & ~blocked, 0, 1)
+        return np.where((rng_mm < cfg.min_range_mm) | (rng_mm > cfg.max_range_mm), 2, code)
+
+    def _blocked(self, q: np.ndarray, smr: np.ndarray, u: np.ndarray, rng_mm: np.ndarray) -> np.ndarray:
+        """Line of sight through a link capsule (joint origin to next joint origin), sampled on the beam."""
+        cfg = self.config
+        if cfg.link_radius_mm <= 0:
+            return np.zeros(smr.shape[:-1], dtype=bool)
+        frames, _ = self.true_model.joint_frames(q + self.deflection(q))
+        a = frames[..., :-1, :3, 3]  # (..., n-1, 3) segment starts
+        b = frames[..., 1:, :3, 3]
+        s = np.linspace(0.0, 1.0, 96)
+        L = np.maximum(rng_mm - cfg.los_clearance_mm, 0.0)  # (..., 3)
+        pts = smr[..., None, :] + u[..., None, :] * (cfg.los_clearance_mm + s[:, None] * L[..., None, None])
+        # pts (..., 3, S, 3) against segments (..., n-1, 3)
+        P = pts[..., :, :, None, :]
+        A = a[..., None, None, :, :]
+        B = b[..., None, None, :, :]
+        AB = B - A
+        den = np.maximum(np.einsum("...i,...i->...", AB, AB), 1e-9)
+        t = np.clip(np.einsum("...i,...i->...", P - A, AB) / den, 0.0, 1.0)
+        d = np.linalg.norm(P - (A + t[..., None] * AB), axis=-1)  # (..., 3, S, n-1)
+        return (d < cfg.link_radius_mm).any(axis=(-1, -2))
+
+    def set_beam_blocked(self, blocked: bool) -> None:
+        """Test hook: an obstacle in the beam (every holder reads BEAM_BROKEN until cleared)."""
+        with self._lock:
+            self._beam_blocked = bool(blocked)
+
+    # ---- tracker ------------------------------------------------------------------------
+    def measure(
+        self, holder: int, n_samples: int, rng: np.random.Generator | None = None
+    ) -> tuple[np.ndarray, TrackerState]:
+        """The tracker's view of the SMR in `holder` (1..3): samples (n_samples, 3) mm in the tracker frame.
+
+        The state is NOT_LOCKED until the arm has settled, BEAM_BROKEN when the SMR faces away, the line of
+        sight is blocked or a random beam break happens, OUT_OF_RANGE beyond the range; samples are then
+        empty. The per-measurement error (point noise, ppm) is shared by the samples; sample noise is not.
+        """
+        if holder not in (1, 2, 3):
+            raise ValueError(f"holder must be 1, 2 or 3, got {holder!r}")
+        if n_samples < 1:
+            raise ValueError(f"n_samples must be >= 1, got {n_samples!r}")
+        cfg = self.config
+        q, moves, _, settled = self._snapshot()
+        with self._lock:
+            self._n_measures += 1
+            k = self._n_measures
+            blocked_by_hook = self._beam_blocked
+        rng = rng or np.random.default_rng([cfg.seed, 2, moves, holder, k])
+        empty = np.empty((0, 3))
+        if not settled:
+            return empty, TrackerState.NOT_LOCKED
+        T = self.true_flange(q) @ self._repeat_offset(moves)
+        code = int(self._beam_states(q, T)[holder - 1])
+        if code == 2:
+            return empty, TrackerState.OUT_OF_RANGE
+        if code == 1 or blocked_by_hook or rng.random() < cfg.beam_break_probability:
+            return empty, TrackerState.BEAM_BROKEN
+        p = se3.apply(self._Y_inv, se3.apply(T, self.holders_mm[holder - 1]))
+        r = np.linalg.norm(p)
+        bias = rng.normal(0.0, cfg.point_noise_mm, 3) + (p / r) * rng.normal(0.0, cfg.ppm * 1e-6 * r)
+        samples = p + bias + rng.normal(0.0, cfg.sample_noise_mm, (n_samples, 3))
+        return samples, TrackerState.OK
+
+    # ---- truth --------------------------------------------------------------------------
+    def truth(self) -> CellTruth:
+        q, T, smr, dq = self._smr_now()
+        return CellTruth(
+            X=self.X.copy(), Y=self.Y.copy(), true_model=self.true_model, holders_mm=self.holders_mm.copy(),
+            smr_true_mm=smr, flange_true=T, q_rad=q, deflection_rad=dq,
+            joint_offsets_rad=self._joint_offsets.copy(), placement_errors=self._placement_errors.copy(),
+        )
+
+
+def _trapezoid_duration(d: float, v: float, a: float) -> float:
+    """Time to travel d with a symmetric trapezoidal (or triangular) velocity profile."""
+    if d <= 0:
+        return 0.0
+    return d / v + v / a if d >= v * v / a else 2.0 * np.sqrt(d / a)
+
+
+def _trapezoid_fraction(x: float) -> float:
+    """Path fraction at normalized time x in [0, 1] (smoothstep: close enough to a trapezoid for display)."""
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)

@@ -1,0 +1,160 @@
+"""The in-process fakes and the URL registry: protocols, guard in the loop, errors, shared cells."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.base import (
+    DriverError,
+    MeasurementFailed,
+    MotionRejected,
+    Robot,
+    SafetyMode,
+    Tracker,
+    TrackerState,
+)
+from drivers.fake import FakeRobot, FakeTracker
+from drivers.guard import JointEnvelope
+from drivers.registry import is_loopback, open_robot, open_tracker, parse_ur_url, shared_cell
+from drivers.sim.cell import Cell, CellConfig
+
+
+@pytest.fixture
+def cell() -> Cell:
+    return Cell(CellConfig.default())
+
+
+def test_fakes_implement_the_protocols(cell: Cell) -> None:
+    assert isinstance(FakeRobot(cell), Robot)
+    assert isinstance(FakeTracker(cell), Tracker)
+
+
+def test_robot_needs_connection_and_reports_status(cell: Cell) -> None:
+    robot = FakeRobot(cell)
+    assert not robot.status().connected
+    with pytest.raises(DriverError, match="not connected"):
+        robot.read_joints()
+    with robot:
+        st = robot.status()
+        assert st.connected and st.can_move and st.safety == SafetyMode.NORMAL and st.mode == "idle"
+        np.testing.assert_allclose(st.q_rad, np.radians(cell.config.home_deg))
+
+
+def test_robot_move_goes_through_the_guard(cell: Cell) -> None:
+    home = cell.actual_joints()
+    env = JointEnvelope.around(home, np.radians(5.0))
+    with FakeRobot(cell, envelope=env) as robot:
+        q = robot.move_joints(home + np.radians(4.0), 0.2, 0.5)
+        np.testing.assert_allclose(q, home + np.radians(4.0))
+        with pytest.raises(MotionRejected, match="outside the envelope"):
+            robot.move_joints(home + np.radians(6.0), 0.2, 0.5)
+        with pytest.raises(MotionRejected, match="over the cap"):
+            robot.move_joints(home, 10.0, 0.5)
+        np.testing.assert_allclose(robot.read_joints(), home + np.radians(4.0))  # nothing was sent
+
+
+def test_robot_stop_halts_a_real_time_move() -> None:
+    cell = Cell(CellConfig.default().replace(time_scale=1.0, settle_s=0.0))
+    home = cell.actual_joints()
+    with FakeRobot(cell) as robot:
+        cell.command_joints(home + 0.3, 0.5, 1.0)
+        assert robot.status().moving
+        robot.stop()
+        assert not robot.status().moving
+        assert np.all(np.abs(robot.read_joints() - home) < 0.3)
+
+
+def test_robot_move_timeout_stops_the_arm() -> None:
+    cell = Cell(CellConfig.default().replace(time_scale=1.0))
+    with FakeRobot(cell) as robot, pytest.raises(DriverError, match="did not finish within 0.05 s"):
+        robot.move_joints(cell.actual_joints() + 0.2, 0.5, 1.0, timeout_s=0.05)
+    assert not cell.is_moving()
+
+
+def test_tracker_averages_and_keeps_samples(cell: Cell) -> None:
+    with FakeTracker(cell) as tracker:
+        m = tracker.measure(2, 40)
+        st = tracker.status()
+    assert st.connected and st.state == TrackerState.OK and st.identity.startswith("SIMTRACKER")
+    assert m.holder == 2 and m.n_samples == 40 and m.samples_mm.shape == (40, 3)
+    np.testing.assert_allclose(m.point_mm, m.samples_mm.mean(axis=0))
+    np.testing.assert_allclose(m.std_mm, m.samples_mm.std(axis=0, ddof=1))
+    assert np.all((m.std_mm > 0.01) & (m.std_mm < 0.03))  # configured sample noise 0.02 mm
+    assert np.linalg.norm(m.point_mm - cell.truth().smr_true_mm[1]) < 0.06
+
+
+def test_tracker_beam_break_raises_with_state(cell: Cell) -> None:
+    cell.set_beam_blocked(True)
+    with FakeTracker(cell) as tracker, pytest.raises(MeasurementFailed, match="holder 3: .*beam_broken") as e:
+        tracker.measure(3, 10)
+    assert e.value.state == TrackerState.BEAM_BROKEN
+
+
+def test_tracker_waits_for_lock_after_a_move() -> None:
+    cell = Cell(CellConfig.default().replace(time_scale=1.0, settle_s=0.05))
+    cell.command_joints(cell.actual_joints() + 0.01, 1.0, 10.0)
+    with FakeTracker(cell) as tracker:
+        m = tracker.measure(1, 5)
+    assert m.state == TrackerState.OK and m.faults and "not_locked" in m.faults[0]
+
+
+def test_registry_fakes_share_one_cell() -> None:
+    with open_robot("fake") as robot, open_tracker("fake://") as tracker:
+        assert robot.cell is tracker.cell is shared_cell()
+        before = tracker.measure(1, 5).point_mm
+        robot.move_joints(robot.read_joints() + np.radians(1.0), 0.2, 0.5)
+        after = tracker.measure(1, 5).point_mm
+    assert np.linalg.norm(after - before) > 5.0  # the tracker saw the arm move
+
+
+def test_registry_fake_options(tmp_path) -> None:
+    state = tmp_path / "s.state"
+    r = open_robot(f"fake://?state={state}")
+    t = open_tracker(f"fake://?state={state}")
+    assert r.cell is t.cell and r.cell is not shared_cell() and state.exists()
+    with pytest.raises(DriverError, match="unknown option"):
+        open_robot("fake://?speed=3")
+    own = Cell(CellConfig.default())
+    assert open_robot("fake", cell=own).cell is own
+
+
+def test_registry_real_robot_needs_confirmation() -> None:
+    with pytest.raises(DriverError, match="refusing to drive a real robot at 192.168.1.10 without confirm"):
+        open_robot("ur://192.168.1.10")
+    with pytest.raises(DriverError, match="without confirmation"):
+        open_robot("ur://192.168.1.10", confirm=lambda host: False)
+    with pytest.raises(DriverError, match="without confirmation"):
+        open_robot("ur://robot.local", confirm="yes")
+    with pytest.raises(DriverError, match="has no host"):
+        open_robot("ur://")
+    assert is_loopback("127.0.0.5") and is_loopback("localhost") and not is_loopback("10.0.0.1")
+    host, opts = parse_ur_url("ur://127.0.0.2:frequency=125,name=x")
+    assert (host, opts) == ("127.0.0.2", {"frequency": 125, "name": "x"})
+
+
+def test_registry_missing_ur_extra_is_one_clear_line(monkeypatch) -> None:
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda n, *a: None if "rtde" in n else real(n, *a))
+    with pytest.raises(DriverError, match=r"ur-rtde extra is not installed: pip install 'localcal\[ur\]'"):
+        open_robot("ur://127.0.0.2")
+
+
+def test_registry_unknown_schemes_list_the_known_ones() -> None:
+    with pytest.raises(DriverError, match="unknown robot URL 'kuka://x': use one of fake, fake://, ur://HOST"):
+        open_robot("kuka://x")
+    with pytest.raises(DriverError, match="unknown tracker URL '/dev/ttyUSB0': use one of .*serial:PORT"):
+        open_tracker("/dev/ttyUSB0")
+    with pytest.raises(DriverError, match="needs a port"):
+        open_tracker("serial:")
+
+
+def test_fake_serial_tracker_reads_the_same_cell(cell: Cell) -> None:
+    with open_tracker("fake-serial", cell=cell) as serial_tracker, FakeTracker(cell) as fake:
+        a = serial_tracker.measure(1, 20)
+        b = fake.measure(1, 20)
+    assert a.state == TrackerState.OK
+    assert np.linalg.norm(a.point_mm - b.point_mm) < 0.08
+    assert np.linalg.norm(a.point_mm - cell.truth().smr_true_mm[0]) < 0.06

@@ -1,0 +1,203 @@
+"""Importers: good files give the right PoseSet; every bad file gives one line naming file:line and column."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from calib import se3
+from calib.dataset import NO_TARGET, PoseSet
+from collector import importers as imp
+from collector.errors import UserError
+
+DATA = Path(__file__).parent / "data"
+SERIES_B = DATA / "ipa-ur10" / "series_B_joint_configurations.csv"
+
+
+def _poses(n: int = 6, J: int = 12, seed: int = 1, smr: bool = True) -> PoseSet:
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-np.pi, np.pi, (J, n))
+    S = se3.from_rotvec(rng.normal(0, 1, (J, 3)), rng.uniform(-2000, 2000, (J, 3)))
+    holders = np.array([[45.0, 0.0, 40.0], [-25.0, 40.0, 40.0], [-20.0, -45.0, 40.0]])
+    P = se3.apply(S[:, None], holders[None]) if smr else None
+    target = np.repeat(np.arange(J // 3), 3)
+    fiducial = np.tile(np.arange(3), J // 3)
+    return PoseSet(q, S, target, fiducial, P)
+
+
+# ---- canonical and mapped 6-DOF -----------------------------------------------------------------
+def test_canonical_6dof_round_trip(tmp_path: Path) -> None:
+    poses = _poses(smr=False)
+    out = tmp_path / "six.csv"
+    imp.write_6dof_csv(poses, out)
+    back = imp.read_poses(out)
+    assert back.meta["format"] == "6dof"
+    np.testing.assert_allclose(back.q_rad, poses.q_rad, atol=1e-10)
+    np.testing.assert_allclose(back.S, poses.S, atol=1e-6)
+    np.testing.assert_array_equal(back.target, poses.target)
+    np.testing.assert_array_equal(back.fiducial, poses.fiducial)
+
+
+def test_ipa_preset_reads_series_b_like_scipy() -> None:
+    poses = imp.read_poses(SERIES_B, preset="ipa-ur10")
+    assert len(poses) == 1495 and poses.q_rad.shape == (1495, 6)
+    assert not poses.has_targets and poses.meta["model"] == "ur10"
+    # row 2 of the file (first data row), decoded by hand from its decimal-comma cells
+    np.testing.assert_allclose(poses.q_rad[0], [-3.14159, -1.5708, 0, -1.5708, 0, 0])
+    np.testing.assert_allclose(poses.S[0, :3, 3], [383.76294, -3240.8734, 201.93157])
+    R = Rotation.from_euler("XYZ", [-90.179302, -20.118749, -90.169308], degrees=True).as_matrix()
+    np.testing.assert_allclose(poses.S[0, :3, :3], R, atol=1e-12)
+    assert poses.meta["position_std_mm"].shape == (1495, 3)
+    np.testing.assert_allclose(poses.meta["position_std_mm"][0], [0.031674, 0.013252, 0.0037622])
+
+
+def test_mapping_with_groups_and_units(tmp_path: Path) -> None:
+    mapping = tmp_path / "m.toml"
+    mapping.write_text(
+        'separator = "\\t"\n[joints]\ncolumns = ["a", "b"]\nunit = "deg"\n'
+        '[position]\ncolumns = ["px", "py", "pz"]\nunit = "m"\n'
+        '[rotation]\ncolumns = ["r1", "r2", "r3"]\nunit = "rad"\nconvention = "zyx"\n'
+        '[groups]\ntarget = "tgt"\nfiducial = "fid"\n'
+    )
+    data = tmp_path / "d.tsv"
+    data.write_text("tgt\tfid\ta\tb\tpx\tpy\tpz\tr1\tr2\tr3\n0\t0\t90\t-45\t1\t2\t3\t0.1\t0.2\t0.3\n"
+                    "0\t1\t10\t20\t0.5\t0\t0\t0\t0\t0\n")
+    poses = imp.read_poses(data, fmt="6dof", mapping=mapping)
+    np.testing.assert_allclose(poses.q_rad[0], np.radians([90, -45]))
+    np.testing.assert_allclose(poses.S[0, :3, 3], [1000, 2000, 3000])
+    np.testing.assert_allclose(poses.S[0, :3, :3], Rotation.from_euler("zyx", [0.1, 0.2, 0.3]).as_matrix())
+    assert list(poses.target) == [0, 0] and list(poses.fiducial) == [0, 1]
+
+
+@pytest.mark.parametrize(
+    ("toml", "message"),
+    [
+        ('[joints]\ncolumns = ["a"]\n[position]\ncolumns = ["x", "y"]\n[rotation]\ncolumns = ["a","b","c"]\n',
+         "[position] columns must be a list of 3"),
+        ('[joints]\ncolumns = ["a"]\nunit = "grad"\n[position]\ncolumns = ["x","y","z"]\n'
+         '[rotation]\ncolumns = ["a","b","c"]\n', "unit 'grad' is not one of rad, deg"),
+        ('[joints]\ncolumns = ["a"]\n[position]\ncolumns = ["x","y","z"]\n'
+         '[rotation]\ncolumns = ["a","b","c"]\nconvention = "XYQ"\n', "convention 'XYQ'"),
+        ('colour = 1\n[joints]\ncolumns = ["a"]\n', "unknown key(s) colour"),
+        ('[joints]\ncolumns = ["a"\n', "not valid TOML"),
+    ],
+)
+def test_bad_mapping_files(tmp_path: Path, toml: str, message: str) -> None:
+    path = tmp_path / "bad.toml"
+    path.write_text(toml)
+    with pytest.raises(UserError, match=None) as err:
+        imp.load_mapping(path)
+    assert message in str(err.value) and "bad.toml" in str(err.value)
+
+
+def test_unknown_preset_lists_known_ones() -> None:
+    with pytest.raises(UserError, match="unknown preset 'nope'.*ipa-ur10"):
+        imp.load_mapping("nope")
+
+
+# ---- campaign CSV: bad files --------------------------------------------------------------------
+GOOD_HEADER = ",".join(imp.campaign_header(6))
+ROW = "0,{f},10,20,30,40,50,60," + ",".join(str(v) for v in range(1, 10))
+
+
+def _write(tmp_path: Path, lines: list[str], name: str = "campaign.csv") -> Path:
+    path = tmp_path / name
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.mark.parametrize(
+    ("lines", "message"),
+    [
+        ([GOOD_HEADER, ROW.format(f=0), ROW.format(f=1).replace(",30,", ",abc,", 1)],
+         "campaign.csv:3: column q3_deg: 'abc' is not a number"),
+        ([GOOD_HEADER, ROW.format(f=0).replace(",40,", ",nan,", 1)],
+         "campaign.csv:2: column q4_deg: 'nan' is not a finite number"),
+        ([GOOD_HEADER, ROW.format(f=0), ROW.format(f=0)],
+         "campaign.csv:3: duplicate (target 0, fiducial 0), first on line 2"),
+        ([GOOD_HEADER.replace("smr2_y_mm", "smr2_yy_mm"), ROW.format(f=0)],
+         "campaign.csv:1: not a campaign CSV header: missing columns smr2_y_mm; "
+         "unexpected columns smr2_yy_mm"),
+        ([GOOD_HEADER, ROW.format(f=0) + ",7"], "campaign.csv:2: expected 17 fields"),
+        ([GOOD_HEADER, ROW.format(f=0).replace("0,0,", "0,1.5,", 1)],
+         "campaign.csv:2: column fiducial: '1.5' is not an integer"),
+        ([GOOD_HEADER, ROW.format(f=1)], "target 0 has no fiducial 0"),
+        ([GOOD_HEADER], "campaign.csv: header but no data rows"),
+        ([""], "campaign.csv: empty file"),
+        (["# only a comment"], "campaign.csv: empty file"),
+    ],
+)
+def test_bad_campaign_files(tmp_path: Path, lines: list[str], message: str) -> None:
+    path = _write(tmp_path, lines)
+    with pytest.raises(UserError) as err:
+        imp.read_campaign_csv(path)
+    assert message in str(err.value)
+    assert "\n" not in str(err.value)
+
+
+def test_joint_count_must_match_model(tmp_path: Path) -> None:
+    path = _write(tmp_path, [GOOD_HEADER, ROW.format(f=0)])
+    with pytest.raises(UserError, match="has 6 joint columns .* robot model has 7 joints"):
+        imp.read_campaign_csv(path, n_joints=7)
+    with pytest.raises(UserError, match="robot model has 7 joints"):
+        imp.read_poses(SERIES_B, preset="ipa-ur10", n_joints=7)
+
+
+def test_bad_6dof_cells_name_line_and_column(tmp_path: Path) -> None:
+    lines = SERIES_B.read_text().splitlines()[:5]
+    cells = lines[3].split(";")
+    cells[16] = "1,2,3"  # measurement_y: decimal comma twice
+    lines[3] = ";".join(cells)
+    path = _write(tmp_path, lines, "b.csv")
+    with pytest.raises(UserError, match=r"b\.csv:4: column measurement_y: '1,2,3' is not a number"):
+        imp.read_poses(path, preset="ipa-ur10")
+    with pytest.raises(UserError, match="missing columns measurement_rz"):
+        _write(tmp_path, [lines[0].replace("measurement_rz;", "rz;"), lines[1]], "c.csv")
+        imp.read_poses(tmp_path / "c.csv", preset="ipa-ur10")
+
+
+def test_unknown_header_says_what_to_do(tmp_path: Path) -> None:
+    path = _write(tmp_path, ["a,b,c", "1,2,3"], "x.csv")
+    with pytest.raises(UserError, match="--format 6dof with --preset or --mapping"):
+        imp.read_poses(path)
+
+
+# ---- poses to correct ---------------------------------------------------------------------------
+def test_world_poses_csv_and_json_agree(tmp_path: Path) -> None:
+    T = se3.from_rotvec(np.radians([[10.0, -20, 30], [0, 0, 1]]), [[1.0, 2, 3], [-4, 5, 6]])
+    imp.write_world_poses(T, tmp_path / "p.csv")
+    rows = [dict(zip(imp.POSE_COLUMNS, [1, 2, 3, 10, -20, 30], strict=True)), [-4, 5, 6, 0, 0, 1]]
+    (tmp_path / "p.json").write_text(__import__("json").dumps(rows))
+    np.testing.assert_allclose(imp.read_world_poses(tmp_path / "p.csv"), T, atol=1e-9)
+    np.testing.assert_allclose(imp.read_world_poses(tmp_path / "p.json"), T, atol=1e-12)
+    (tmp_path / "bad.json").write_text('[{"x_mm": 1}]')
+    with pytest.raises(UserError, match="bad.json: pose 0: needs x_mm"):
+        imp.read_world_poses(tmp_path / "bad.json")
+
+
+# ---- campaign CSV: good file (needs calib.triplet) -----------------------------------------------
+def test_campaign_round_trip_recovers_poses(tmp_path: Path) -> None:
+    poses = _poses()
+    out = tmp_path / "c.csv"
+    imp.write_campaign_csv(poses, out)
+    back = imp.read_poses(out)
+    assert back.meta["format"] == "campaign"
+    np.testing.assert_allclose(back.smr_mm, poses.smr_mm, atol=1e-6)
+    np.testing.assert_allclose(back.q_rad, poses.q_rad, atol=1e-10)
+    # the mean-shape frame differs from the holders' frame by one fixed transform: S_i S_j^-1 agrees
+    rel_true = poses.S[1:] @ se3.inv(poses.S[:1])
+    rel_back = back.S[1:] @ se3.inv(back.S[:1])
+    np.testing.assert_allclose(rel_back, rel_true, atol=1e-4)  # SMRs written to 1e-6 mm
+    assert back.target_ids.tolist() == [0, 1, 2, 3] and NO_TARGET not in back.target
+
+
+def test_group_ids_are_checked(tmp_path: Path) -> None:
+    path = _write(tmp_path, [GOOD_HEADER, ROW.format(f=0).replace("0,0,", "-2,0,", 1)])
+    with pytest.raises(UserError, match=r"campaign.csv:2: column target: -2 is below -1"):
+        imp.read_campaign_csv(path)
+    path = _write(tmp_path, [GOOD_HEADER, ROW.format(f=0).replace("0,0,", "0,-1,", 1)])
+    with pytest.raises(UserError, match=r"campaign.csv:2: column fiducial: -1 is negative"):
+        imp.read_campaign_csv(path)

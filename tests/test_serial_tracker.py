@@ -1,0 +1,227 @@
+"""SerialTracker against the emulator on a REAL pseudo-terminal, with every injected fault.
+
+Truth: the simulated cell knows where each SMR is (truth().smr_true_mm) and the emulator logs every sample
+it generated, so "no bad sample accepted" is checked sample by sample, and the averages against the truth.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import numpy as np
+import pytest
+
+from drivers.base import (
+    ConnectionLost,
+    DriverError,
+    Measurement,
+    MeasurementFailed,
+    Tracker,
+    TrackerState,
+)
+from drivers.serial_tracker import SerialTracker
+from drivers.sim.cell import Cell
+from drivers.sim.tracker_emulator import (
+    LINE_FAULTS,
+    FaultPlan,
+    TrackerEmulator,
+    bind,
+    serve_pty,
+    unbind,
+)
+from drivers.tracker_protocol import encode_command
+
+pytestmark = [pytest.mark.sim, pytest.mark.timeout(60)]
+
+TOL_MM = 0.06  # > 5 sigma of an averaged point: point noise 10 um, 2 ppm at ~1.3 m, 20 um / sqrt(50)
+
+
+@pytest.fixture(scope="module")
+def cell() -> Cell:
+    return Cell()
+
+
+@contextmanager
+def on_pty(cell: object, plan: FaultPlan | None = None, baud: int = 115200, byte_time: bool = False,
+           emu: dict | None = None, **opts: object) -> Iterator[tuple[SerialTracker, TrackerEmulator]]:
+    server = serve_pty(cell, plan, baud=baud, byte_time=byte_time, **(emu or {})).start()
+    options = {"timeout_s": 0.1, "retries": 4, "state_wait_s": 0.0} | opts
+    try:
+        with SerialTracker(server.path, **options) as tracker:
+            yield tracker, server.emulator
+    finally:
+        server.close()
+
+
+def check(m: Measurement, emu: TrackerEmulator, cell: Cell, holder: int, n: int) -> None:
+    """Complete, made only of samples the instrument really produced, and true within noise."""
+    assert m.n_samples == n and m.samples_mm.shape == (n, 3) and m.state is TrackerState.OK
+    produced = {tuple(np.round(p, 4)) for p in emu.generated}
+    bad = [s for s in m.samples_mm if tuple(np.round(s, 4)) not in produced]
+    assert not bad, f"accepted samples the tracker never sent: {bad[:3]}"
+    np.testing.assert_allclose(m.point_mm, m.samples_mm.mean(axis=0))
+    truth = cell.truth().smr_true_mm[holder - 1]
+    assert np.abs(m.point_mm - truth).max() < TOL_MM
+    assert np.all((m.std_mm > 0.005) & (m.std_mm < 0.05))  # 20 um sample noise
+
+
+def test_is_a_tracker_and_clean_measurements_match_truth(cell: Cell) -> None:
+    with on_pty(cell) as (t, emu):
+        assert isinstance(t, Tracker)
+        st = t.status()
+        assert st.connected and st.state is TrackerState.OK and st.identity.startswith("SIMTRACKER")
+        for h in (1, 2, 3):
+            m = t.measure(h, 50)
+            check(m, emu, cell, h, 50)
+            assert m.faults == () and m.holder == h
+    assert not t.status().connected
+
+
+@pytest.mark.parametrize("kind", LINE_FAULTS)
+def test_random_line_faults_never_give_bad_samples(cell: Cell, kind: str) -> None:
+    plan = FaultPlan(seed=LINE_FAULTS.index(kind), **{f"p_{kind}": 0.1})
+    with on_pty(cell, plan, retries=6) as (t, emu):
+        for h in (1, 2, 3, 1, 2, 3):
+            before = len(emu.injected)
+            m = t.measure(h, 50)
+            check(m, emu, cell, h, 50)
+            if len(emu.injected) > before:  # every injected fault shows up in the record
+                assert m.faults
+        assert any(k == kind for _, k in emu.injected)
+
+
+@pytest.mark.parametrize("kind", LINE_FAULTS)
+def test_a_scheduled_line_fault_is_reported_and_recovered(cell: Cell, kind: str) -> None:
+    with on_pty(cell, FaultPlan(at_line={5: kind})) as (t, emu):  # line 0 is the ID reply
+        m = t.measure(2, 20)
+        check(m, emu, cell, 2, 20)
+        assert emu.injected == [(1, kind)]
+        assert m.faults, kind
+
+
+@pytest.mark.parametrize(("kind", "expect"), [("beam", "beam_broken"), ("latency", "timeout"),
+                                              ("ignore", "timeout")])
+def test_command_faults_are_reported_and_recovered(cell: Cell, kind: str, expect: str) -> None:
+    with on_pty(cell, FaultPlan(at_command={1: kind}, latency_s=0.3)) as (t, emu):
+        m = t.measure(3, 50)
+        check(m, emu, cell, 3, 50)
+        assert any(expect in f for f in m.faults), m.faults
+        if kind == "latency":
+            time.sleep(0.35)  # the late reply lands in the input buffer before the next command
+        m = t.measure(1, 50)  # and is never taken for the next measurement
+        check(m, emu, cell, 1, 50)
+
+
+def test_everything_at_once(cell: Cell) -> None:
+    plan = FaultPlan(seed=11, p_drop=0.02, p_garbage=0.02, p_truncate=0.02, p_bad_crc=0.02, p_corrupt=0.02,
+                     p_beam=0.05, p_latency=0.05, latency_s=0.02, p_ignore=0.02)
+    with on_pty(cell, plan, retries=8) as (t, emu):
+        for i in range(12):
+            check(t.measure(1 + i % 3, 50), emu, cell, 1 + i % 3, 50)
+        assert {k for _, k in emu.injected} >= set(LINE_FAULTS)
+
+
+def test_disconnect_is_connection_lost(cell: Cell) -> None:
+    with on_pty(cell, FaultPlan(at_command={2: "disconnect"})) as (t, emu):
+        check(t.measure(1, 10), emu, cell, 1, 10)
+        with pytest.raises(ConnectionLost, match=f"^lost serial port {t.url}: ") as e:
+            t.measure(1, 10)
+        assert "\n" not in str(e.value)
+
+
+def test_a_tracker_that_stops_answering_is_connection_lost(cell: Cell) -> None:
+    with on_pty(cell, FaultPlan(at_command={2: "silent"}), retries=2) as (t, emu):
+        check(t.measure(2, 10), emu, cell, 2, 10)
+        with pytest.raises(ConnectionLost, match="stopped answering.*holder 2"):
+            t.measure(2, 10)
+
+
+def test_no_answer_at_all(cell: Cell) -> None:
+    with pytest.raises(DriverError, match=r"^no answer from tracker on /dev/pts/\d+ within 0.3 s"):
+        with on_pty(cell, FaultPlan(at_command={0: "silent"}), retries=2):
+            pass
+
+
+def test_beam_broken_fails_naming_the_holder(cell: Cell) -> None:
+    with on_pty(cell, retries=2) as (t, _):
+        cell.set_beam_blocked(True)
+        try:
+            with pytest.raises(MeasurementFailed, match="^tracker: holder 2: 0 of 50 .*beam broken"):
+                t.measure(2, 50)
+        finally:
+            cell.set_beam_blocked(False)
+
+
+class FarCell:
+    """Stand-in for a cell whose SMR is beyond the tracker's range."""
+
+    def measure(self, holder: int, n_samples: int, rng: object = None) -> tuple[np.ndarray, TrackerState]:
+        return np.empty((0, 3)), TrackerState.OUT_OF_RANGE
+
+
+def test_out_of_range_fails_at_once() -> None:
+    with on_pty(FarCell()) as (t, emu):
+        with pytest.raises(MeasurementFailed, match="holder 3.*out of range"):
+            t.measure(3, 5)
+        assert emu.commands == 2  # ID and one MS: not retried
+
+
+def test_warm_up_reports_busy_then_measures(cell: Cell) -> None:
+    with on_pty(cell, emu={"warmup_s": 0.6}, retries=10, state_wait_s=0.1) as (t, emu):
+        assert t.status().state is TrackerState.BUSY
+        m = t.measure(1, 20)
+        check(m, emu, cell, 1, 20)
+        assert any("busy" in f and "warming up" in f for f in m.faults)
+        assert t.status().state is TrackerState.OK
+
+
+def test_byte_time_makes_the_baud_rate_real(cell: Cell) -> None:
+    with on_pty(cell, baud=115200, byte_time=True) as (t, _):
+        n0 = t.link.bytes_in
+        t0 = time.perf_counter()
+        t.measure(1, 50)
+        elapsed = time.perf_counter() - t0
+        wire_s = (t.link.bytes_in - n0) * 10 / 115200
+    assert wire_s > 0.2 and 0.9 * wire_s < elapsed < wire_s + 0.5
+
+
+def test_in_process_url_handler(cell: Cell) -> None:
+    emu = TrackerEmulator(cell, FaultPlan(seed=2, p_bad_crc=0.1))
+    url = bind("unit", emu)
+    try:
+        with SerialTracker(url, timeout_s=0.1, retries=6) as t:
+            check(t.measure(3, 50), emu, cell, 3, 50)
+    finally:
+        unbind("unit")
+    with pytest.raises(DriverError, match="^cannot open serial port simtracker://unit: no emulator bound"):
+        SerialTracker(url).connect()
+
+
+def test_streaming_and_busy_transport_free(cell: Cell) -> None:
+    now = [0.0]
+    emu = TrackerEmulator(cell, clock=lambda: now[0])
+    assert emu.handle_line(encode_command("SS", 1, 2, 100)).startswith(b"$OK,001,SS*")
+    assert emu.handle_line(encode_command("MS", 2, 2, 5)).startswith(b"$ER,002,BUSY,")
+    now[0] = 0.095  # 10 samples due at 100 Hz
+    lines = emu.poll_stream().split(b"\r\n")[:-1]
+    assert len(lines) == 10 and all(ln.startswith(b"$PT,001,2,") for ln in lines)
+    assert emu.handle_line(encode_command("SX", 3)).startswith(b"$OK,003,SX*")
+    assert emu.poll_stream() == b""
+    assert emu.handle_line(b"garbage").startswith(b"$ER,---,CRC,")
+
+
+def test_bad_fault_plan_is_named() -> None:
+    with pytest.raises(ValueError, match="at_line: unknown fault 'fire'"):
+        FaultPlan(at_line={1: "fire"})
+    with pytest.raises(ValueError, match="p_drop must be in"):
+        FaultPlan(p_drop=2.0)
+
+
+def test_stream_over_the_pty(cell: Cell) -> None:
+    with on_pty(cell, FaultPlan(seed=4, p_bad_crc=0.05, p_truncate=0.05)) as (t, emu):
+        m = t.stream(1, 100, rate_hz=2000)
+        check(m, emu, cell, 1, 100)
+        assert m.faults
+        check(t.measure(2, 20), emu, cell, 2, 20)  # the stream was stopped: no BUSY

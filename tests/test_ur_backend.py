@@ -1,0 +1,171 @@
+"""URRobot without a controller: ur-rtde replaced by recording stand-ins, so we see exactly what is sent."""
+
+from __future__ import annotations
+
+import sys
+import types
+
+import numpy as np
+import pytest
+
+from drivers.base import DriverError, MotionLimits, MotionRejected, ProtectiveStop, Robot, SafetyMode
+from drivers.guard import JointEnvelope
+from drivers.ur_backend import URRobot, import_rtde
+
+LIMITS = MotionLimits(np.full(6, -np.pi), np.full(6, np.pi), max_speed_rad_s=0.5, max_accel_rad_s2=1.0)
+
+
+class FakeArm:
+    """Shared state of the stand-in interfaces: moveJ teleports the arm, every call is recorded."""
+
+    def __init__(self) -> None:
+        self.q = np.zeros(6)
+        self.sent: list[tuple] = []
+        self.safety_mode = 1
+        self.protective = False
+        self.stop_on_move = False
+
+
+def fake_modules(arm: FakeArm) -> tuple[types.ModuleType, types.ModuleType]:
+    class Control:
+        def __init__(self, host: str, frequency: float = -1.0) -> None:
+            self.host = host
+
+        def isConnected(self) -> bool:  # noqa: N802 - ur-rtde names
+            return True
+
+        def isProgramRunning(self) -> bool:  # noqa: N802
+            return True
+
+        def moveJ(self, q: list, speed: float, accel: float, asynchronous: bool = False) -> bool:  # noqa: N802
+            arm.sent.append(("moveJ", tuple(q), speed, accel, asynchronous))
+            if arm.stop_on_move:
+                arm.protective, arm.safety_mode = True, 3
+            if arm.protective:
+                return False
+            arm.q = np.array(q)
+            return True
+
+        def stopJ(self, a: float = 2.0, asynchronous: bool = False) -> None:  # noqa: N802
+            arm.sent.append(("stopJ", a))
+
+        def stopScript(self) -> None:  # noqa: N802
+            arm.sent.append(("stopScript",))
+
+        def disconnect(self) -> None:
+            pass
+
+    class Receive:
+        def __init__(self, host: str, frequency: float = -1.0, variables: list | None = None) -> None:
+            self.variables = variables
+
+        def isConnected(self) -> bool:  # noqa: N802
+            return True
+
+        def getActualQ(self) -> list:  # noqa: N802
+            return arm.q.tolist()
+
+        def getActualQd(self) -> list:  # noqa: N802
+            return [0.0] * 6
+
+        def getSafetyMode(self) -> int:  # noqa: N802
+            return arm.safety_mode
+
+        def getRobotMode(self) -> int:  # noqa: N802
+            return 7
+
+        def isProtectiveStopped(self) -> bool:  # noqa: N802
+            return arm.protective
+
+        def isEmergencyStopped(self) -> bool:  # noqa: N802
+            return False
+
+        def disconnect(self) -> None:
+            pass
+
+    ctrl_mod = types.ModuleType("rtde_control")
+    ctrl_mod.RTDEControlInterface = Control
+    rcv_mod = types.ModuleType("rtde_receive")
+    rcv_mod.RTDEReceiveInterface = Receive
+    return ctrl_mod, rcv_mod
+
+
+@pytest.fixture
+def arm(monkeypatch: pytest.MonkeyPatch) -> FakeArm:
+    arm = FakeArm()
+    ctrl_mod, rcv_mod = fake_modules(arm)
+    monkeypatch.setitem(sys.modules, "rtde_control", ctrl_mod)
+    monkeypatch.setitem(sys.modules, "rtde_receive", rcv_mod)
+    return arm
+
+
+def connected(envelope: object = None) -> URRobot:
+    robot = URRobot("192.0.2.10", LIMITS, envelope=envelope, arrive_tol_rad=1e-9)
+    robot.connect()
+    return robot
+
+
+def test_is_a_robot_and_moves_with_async_movej(arm: FakeArm) -> None:
+    robot = connected()
+    assert isinstance(robot, Robot)
+    q = np.array([0.1, -0.2, 0.3, -0.4, 0.5, -0.6])
+    np.testing.assert_array_equal(robot.move_joints(q, 0.4, 0.8), q)
+    assert arm.sent == [("moveJ", tuple(q), 0.4, 0.8, True)]
+    s = robot.status()
+    assert s.connected and s.safety is SafetyMode.NORMAL and s.mode == "running" and not s.moving
+
+
+@pytest.mark.parametrize("q, speed, accel, envelope, message", [
+    ([0, 0, 4.0, 0, 0, 0], 0.1, 0.1, None, "joint 3 target 229.183 deg is outside the joint limits"),
+    ([0.0] * 5, 0.1, 0.1, None, "has 5 joint values"),
+    ([0, 0, 0, np.nan, 0, 0], 0.1, 0.1, None, "joint 4 is not a finite number"),
+    ([0.0] * 6, 0.6, 0.1, None, "speed 34.377 deg/s is over the cap"),
+    ([0.0] * 6, 0.1, 1.5, None, r"acceleration 85.944 deg/s\^2 is over the cap"),
+    ([0.3, 0, 0, 0, 0, 0], 0.1, 0.1, JointEnvelope(np.full(6, -0.2), np.full(6, 0.2)),
+     "outside the envelope"),
+])
+def test_guard_rejects_before_anything_is_sent(arm: FakeArm, q: list, speed: float, accel: float,
+                                                envelope: object, message: str) -> None:
+    robot = connected(envelope)
+    with pytest.raises(MotionRejected, match=message):
+        robot.move_joints(np.array(q, dtype=float), speed, accel)
+    assert arm.sent == []
+    np.testing.assert_array_equal(arm.q, 0.0)
+
+
+def test_protective_stop_is_reported_and_nothing_is_sent(arm: FakeArm) -> None:
+    robot = connected()
+    arm.protective, arm.safety_mode = True, 3
+    with pytest.raises(ProtectiveStop, match="protective stop before the move"):
+        robot.move_joints(np.full(6, 0.1), 0.1, 0.1)
+    assert arm.sent == []
+    assert robot.status().safety is SafetyMode.PROTECTIVE_STOP and not robot.status().can_move
+
+
+def test_movej_refused_by_a_stop_raises_protective_stop(arm: FakeArm) -> None:
+    """moveJ returning False: the safety state decides the error (here a stop that came as it was sent)."""
+    robot = connected()
+    arm.stop_on_move = True
+    with pytest.raises(ProtectiveStop, match="refused the move"):
+        robot.move_joints(np.full(6, 0.1), 0.1, 0.1)
+    assert len(arm.sent) == 1
+    np.testing.assert_array_equal(arm.q, 0.0)
+
+
+def test_close_stops_the_control_script(arm: FakeArm) -> None:
+    robot = connected()
+    robot.close()
+    assert arm.sent == [("stopScript",)]
+    with pytest.raises(DriverError, match="not connected"):
+        robot.read_joints()
+
+
+def test_missing_extra_is_one_clear_line(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "rtde_control", None)  # import raises ImportError
+    with pytest.raises(DriverError) as err:
+        import_rtde()
+    msg = str(err.value)
+    assert "\n" not in msg and "pip install 'localcal[ur]'" in msg and "rtde_control" in msg
+    robot = URRobot("192.0.2.10", LIMITS)  # constructing needs nothing; connecting names the extra
+    with pytest.raises(DriverError, match=r"localcal\[ur\]"):
+        robot.connect()
