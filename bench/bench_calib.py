@@ -6,6 +6,7 @@ Run from the repository root: `.venv/bin/python bench/bench_calib.py [--quick]`.
   (KUKA LWR 4+, 50 targets x 17 poses) — calibrate.build_table + metrics.compare;
 - global Shah over the 800 fiducials vs OpenCV's calibrateRobotWorldHandEye (SHAH), same arrays,
   same process (the results are checked to agree before timing means anything);
+- batched Shah: 10,000 independent groups of 16 poses in one handeye.shah call (the local solver's core);
 - a dense local table: 10,000 poses, each with its 16 nearest neighbours (calibrate.dense_local);
 - correction of one pose (Cartesian choice without IK; joint choice with IK), median per call;
 - 100,000 poses corrected at once without IK (poses/s).
@@ -47,6 +48,17 @@ def opencv_shah(R: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         method=cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH,
     )
     return se3.make(Rx, tx[:, 0]), se3.make(Ry, ty[:, 0])
+
+
+X_BENCH = se3.from_rotvec([0.2, -0.5, 0.9], [12.0, -30.0, 180.0])
+Y_BENCH = se3.from_rotvec([-1.0, 0.4, 2.2], [1500.0, -700.0, 300.0])
+
+
+def _exact_groups(model: RobotModel, n_groups: int, n_poses: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Flange poses over random joints and exact sensor poses S = Y^-1 R X, each (n_groups, n_poses, 4, 4)."""
+    rng = np.random.default_rng(seed)
+    R = model.fk(rng.uniform(-np.pi, np.pi, (n_groups, n_poses, model.n_joints)))
+    return R, se3.inv(Y_BENCH) @ R @ X_BENCH
 
 
 def main() -> None:
@@ -92,6 +104,13 @@ def main() -> None:
                  t_cv / t_shah >= 5.0 and agree_rot < 1e-3 and agree_mm < 1e-2))
 
     ur = RobotModel.load("ur10")
+    Rg, Sg = _exact_groups(ur, 10_000, 16, seed=4)
+    batched = handeye.shah(Rg, Sg)
+    exact = not batched.degenerate.any() and float(np.abs(batched.X - X_BENCH).max()) < 1e-8
+    t_groups = timed(lambda: handeye.shah(Rg, Sg), max(1, rep // 3))
+    rows.append((f"batched Shah, 10,000 groups x 16 poses (exact: {'yes' if exact else 'NO'})",
+                 f"{t_groups:.2f} s", "< 1 s", t_groups < 1.0 and exact))
+
     dense = make_dense(ur, 10_000, seed=2).poses
     Rd = ur.fk(dense.q_rad)
     centres = np.arange(len(dense))

@@ -7,8 +7,10 @@ Tracker section: SerialTracker <-> TrackerEmulator over a real pseudo-terminal. 
 own, so "paced" rows make the emulator pace its writes at 10 bits per byte of the nominal baud (what a real
 RS-232 line at that rate would carry); "unpaced" rows show what the pty and the two sides can do at most.
 samples/s counts valid samples accepted by the client (wall clock, 50-sample measurements cycling over the
-three holders). CPU is time.thread_time of each side's thread (client = this thread, server = the pty
-thread); process CPU is time.process_time of the whole process (both sides plus the rest).
+three holders). wall/wire = wall time over the wire time of the bytes the client received (10 bits a byte
+at the nominal baud): paced rows must be >= 1 (tests/test_serial_tracker.py checks >= 0.9 with slack).
+CPU is time.thread_time of each side's thread (client = this thread, server = the pty thread); process CPU
+is time.process_time of the whole process (both sides plus the rest).
 """
 
 from __future__ import annotations
@@ -33,6 +35,11 @@ class TrackerRow:
     process_cpu_s: float
     faults_seen: int
     faults_injected: int
+    bytes_in: int
+
+    @property
+    def wire_s(self) -> float:
+        return self.bytes_in * 10 / self.baud
 
     @property
     def rate(self) -> float:
@@ -51,16 +58,17 @@ def run_tracker_link(
     try:
         timeout = max(0.2, 3 * 60 * 10 / baud)  # a few line times, never below 0.2 s
         with SerialTracker(server.path, baudrate=baud, timeout_s=timeout, retries=6, state_wait_s=0.0) as t:
-            seen = 0
+            seen, n0 = 0, t.link.bytes_in
             c0, p0, s0, w0 = time.thread_time(), time.process_time(), server.cpu_s, time.perf_counter()
             for i in range(n_measures):
                 seen += len(t.measure(1 + i % 3, n_samples).faults)
             wall = time.perf_counter() - w0
             client, proc, srv = time.thread_time() - c0, time.process_time() - p0, server.cpu_s - s0
+            received = t.link.bytes_in - n0
     finally:
         server.close()
     return TrackerRow(baud, paced, "mixed 1-2 %" if faulty else "none", n_measures * n_samples, wall,
-                      client, srv, proc, seen, len(server.emulator.injected))
+                      client, srv, proc, seen, len(server.emulator.injected), received)
 
 
 def bench_tracker(n_measures: int = 12) -> list[TrackerRow]:
@@ -72,14 +80,14 @@ def bench_tracker(n_measures: int = 12) -> list[TrackerRow]:
     print("\nTracker link: SerialTracker <-> emulator on a pseudo-terminal, 50-sample measurements")
     head = (f"{'baud':>8} {'paced':>6} {'faults':>12} {'samples':>8} {'wall_s':>7} {'samples/s':>10} "
             f"{'client_cpu_s':>12} {'server_cpu_s':>12} {'proc_cpu_s':>10} {'us_cpu/sample':>13} "
-            f"{'faults seen/inj':>15}")
+            f"{'faults seen/inj':>15} {'wall/wire':>9}")
     print(head)
     print("-" * len(head))
     for r in rows:
         per = 1e6 * (r.client_cpu_s + r.server_cpu_s) / r.samples
         print(f"{r.baud:>8} {'yes' if r.paced else 'no':>6} {r.faults:>12} {r.samples:>8} {r.wall_s:>7.2f} "
               f"{r.rate:>10.0f} {r.client_cpu_s:>12.3f} {r.server_cpu_s:>12.3f} {r.process_cpu_s:>10.3f} "
-              f"{per:>13.1f} {r.faults_seen:>7}/{r.faults_injected:<7}")
+              f"{per:>13.1f} {r.faults_seen:>7}/{r.faults_injected:<7} {r.wall_s / r.wire_s:>9.2f}")
     return rows
 
 

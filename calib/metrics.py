@@ -56,28 +56,31 @@ def beta_pairs(R: ArrayLike, S: ArrayLike, i: ArrayLike, j: ArrayLike) -> Array:
 
 
 def beta_all_pairs(R: ArrayLike, S: ArrayLike, block_pairs: int = 2_000_000) -> Array:
-    """Strategy 1: beta of all J(J-1)/2 pairs i < j (rad), computed in blocks of rows to bound memory."""
+    """Strategy 1: beta of all J(J-1)/2 pairs i < j (rad), in triu row-major order.
+
+    The angles come from one Gram matrix of quaternion dot products per block of rows (BLAS), as
+    2 acos|q_i.q_j|; pairs closer than 1 deg, where acos loses digits, are recomputed exactly.
+    """
     qR, qS = quaternions(R), quaternions(S)
     J = len(qR)
-    cum = np.concatenate([[0], np.cumsum(J - 1 - np.arange(J))])  # first pair index of each row
-    out = np.empty(cum[-1])
-    start = 0
-    while start < J - 1:
-        stop = int(np.searchsorted(cum, cum[start] + block_pairs, side="right")) - 1
-        stop = min(max(stop, start + 1), J - 1)
-        i, j = _rows_pairs(start, stop, J)
-        out[cum[start] : cum[stop]] = quat_angle(qS[i], qS[j]) - quat_angle(qR[i], qR[j])
-        start = stop
-    return out
+    rows = max(1, block_pairs // max(J, 1))
+    parts = []
+    for start in range(0, J - 1, rows):  # loop over blocks of rows, not over pairs
+        stop = min(start + rows, J - 1)
+        upper = np.triu(np.ones((stop - start, J), dtype=bool), k=start + 1)
+        gS, gR = np.abs(qS[start:stop] @ qS.T), np.abs(qR[start:stop] @ qR.T)
+        dS, dR = gS[upper], gR[upper]
+        b = 2.0 * (np.arccos(np.minimum(dS, 1.0)) - np.arccos(np.minimum(dR, 1.0)))
+        near = (dS > _COS_HALF_DEG) | (dR > _COS_HALF_DEG)
+        if near.any():  # same row-major order as the masked values, so positions line up
+            i, j = np.nonzero(upper & ((gS > _COS_HALF_DEG) | (gR > _COS_HALF_DEG)))
+            i = i + start
+            b[near] = quat_angle(qS[i], qS[j]) - quat_angle(qR[i], qR[j])
+        parts.append(b)
+    return np.concatenate(parts) if parts else np.empty(0)
 
 
-def _rows_pairs(start: int, stop: int, J: int) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs (i, j), i in [start, stop), j > i, in row-major (triu) order."""
-    counts = J - 1 - np.arange(start, stop)
-    i = np.repeat(np.arange(start, stop), counts)
-    first = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    j = np.arange(len(i)) - np.repeat(first, counts) + i + 1
-    return i, j
+_COS_HALF_DEG = np.cos(np.radians(0.5))  # |q_i.q_j| above this: the pair is within 1 deg
 
 
 def beta_target_pairs(R: ArrayLike, S: ArrayLike, poses: PoseSet) -> tuple[Array, Array, np.ndarray]:

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -29,6 +31,23 @@ def _register() -> None:
     cli_offline.register(app)
     cli_hardware.register(app)
     cli_sim.register(app)
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder for the campaign CSV and table")] = Path(
+        "sessions/demo"
+    ),
+    targets: Annotated[int, typer.Option(min=1, help="number of targets (17 poses each)")] = 12,
+    seed: Annotated[int, typer.Option(help="seed of the target choice")] = 7,
+    samples: Annotated[int, typer.Option(min=1, help="tracker samples averaged per SMR")] = 20,
+    robot: Annotated[str, typer.Option(help="robot URL: fake, ur://127.0.0.N (localcal sim cell)")] = "fake",
+    tracker: Annotated[str, typer.Option(help="tracker URL: fake, serial:/dev/pts/N")] = "fake",
+) -> None:
+    """The whole job on the simulated cell (campaign, calibrations, corrected moves), then real data."""
+    from collector.demo import run_demo
+
+    run_demo(out, n_targets=targets, seed=seed, n_samples=samples, robot_url=robot, tracker_url=tracker)
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:

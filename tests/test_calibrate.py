@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -127,20 +125,17 @@ def test_neighbours_match_brute_force() -> None:
         calibrate.neighbours(q[:5], np.array([0]), N=5)
 
 
-def test_dense_local_10000_centres_fast_and_right(ur10: RobotModel) -> None:
+def test_dense_local_10000_centres_right(ur10: RobotModel) -> None:
     d = synthetic.make_dense(ur10, 1000, seed=3, noise_mm=0.0, errors=False)
     rng = np.random.default_rng(1)
     q = d.poses.q_rad[rng.integers(0, 1000, 10_000)] + rng.normal(0, np.radians(2.0), (10_000, 6))
     S = d.truth.sensor_pose(q)
     R = ur10.fk(q)
     centres = np.arange(10_000)
-    t = time.perf_counter()
-    he, nb = calibrate.dense_local(R, S, q, centres, N=16)
-    dt = time.perf_counter() - t
+    he, nb = calibrate.dense_local(R, S, q, centres, N=16)  # its speed: bench/bench_calib.py
     assert nb.shape == (10_000, 16) and np.array_equal(nb[:, 0], centres)  # self is its own nearest
     assert np.abs(he.X[~he.degenerate] - d.truth.X).max() < 1e-6  # exact data: every local is the truth
     assert he.degenerate.mean() < 0.01
-    assert dt < 4.0, f"dense_local took {dt:.2f} s"  # budget 2 s; slack for loaded CI machines
 
 
 def test_target_ids_in_any_order(ur10: RobotModel) -> None:

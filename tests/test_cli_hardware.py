@@ -32,11 +32,8 @@ def app() -> typer.Typer:
 
 
 @pytest.fixture
-def run_main(app: typer.Typer, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture):
-    """collector.cli.main with only these sub-apps: returns (exit code, stdout, stderr)."""
-    monkeypatch.setattr(cli, "app", app)
-    monkeypatch.setattr(cli, "_register", lambda: None)
-    _click_shim(monkeypatch)
+def run_main(capsys: pytest.CaptureFixture):
+    """The real collector.cli.main, as the console script runs it: returns (exit code, stdout, stderr)."""
 
     def run(*argv: str) -> tuple[int, str, str]:
         with pytest.raises(SystemExit) as exc:
@@ -45,21 +42,6 @@ def run_main(app: typer.Typer, monkeypatch: pytest.MonkeyPatch, capsys: pytest.C
         return exc.value.code, out.out, out.err
 
     return run
-
-
-def _click_shim(monkeypatch: pytest.MonkeyPatch) -> None:
-    """collector.cli.main imports `click`, which typer >= 0.24 no longer ships: stand in for it if missing."""
-    try:
-        import click  # noqa: F401
-    except ImportError:
-        import types
-
-        from typer._click import ClickException
-
-        shim = types.ModuleType("click")
-        shim.ClickException = ClickException
-        shim.exceptions = types.SimpleNamespace(Abort=typer.Abort)
-        monkeypatch.setitem(sys.modules, "click", shim)
 
 
 @pytest.fixture(autouse=True)

@@ -11,40 +11,21 @@ import json
 import shutil
 import subprocess
 import sys
-import types
 from pathlib import Path
 
 import numpy as np
 import pytest
-import typer
 
 from calib import se3
 from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign
-from collector import cli, cli_offline, importers
+from collector import cli_offline, importers
 from collector.cli import main
 from collector.errors import UserError
 
 DATA = Path(__file__).parent / "data"
 CAMPAIGN = DATA / "campaign_small.csv"
 SERIES_B = DATA / "ipa-ur10" / "series_B_joint_configurations.csv"
-
-
-# collector/cli.py's main() imports `click`, which typer >= 0.24 no longer ships (it vendors it as
-# typer._click): until main() is fixed, in-process runs stand in for it and the console-script test xfails.
-CLICK_MISSING = importlib.util.find_spec("click") is None
-CLI_NEEDS_CLICK = CLICK_MISSING and "import click" in (Path(cli.__file__).read_text())
-
-
-@pytest.fixture(autouse=True)
-def _click_shim(monkeypatch: pytest.MonkeyPatch) -> None:
-    if CLICK_MISSING:
-        from typer._click import ClickException
-
-        shim = types.ModuleType("click")
-        shim.ClickException = ClickException
-        shim.exceptions = types.SimpleNamespace(Abort=typer.Abort)
-        monkeypatch.setitem(sys.modules, "click", shim)
 
 
 def run(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
@@ -194,7 +175,6 @@ def test_bad_input_is_one_line_and_exit_2(
     assert "Traceback" not in err and out == ""
 
 
-@pytest.mark.xfail(CLI_NEEDS_CLICK, strict=True, reason="collector/cli.py main() imports click (absent)")
 def test_console_script_maps_errors(tmp_path: Path) -> None:
     exe = Path(sys.executable).parent / "localcal"
     if not exe.exists():

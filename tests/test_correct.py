@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import pytest
 
@@ -102,14 +100,17 @@ def test_ik_single_and_batched_paths_agree(cell) -> None:
         assert oks and np.abs(qs - qb[i]).max() < 1e-10
 
 
-def test_throughput_without_ik(cell) -> None:
+def test_100000_poses_at_once_equal_one_by_one(cell) -> None:
+    """The batch path (its speed: bench/bench_calib.py) gives each pose what correcting it alone gives."""
     c, model, tab = cell
     T_S = np.repeat(c.poses.S, 200, axis=0)[:100_000]
-    t = time.perf_counter()
     cr = correct.correct(tab, T_S, model, choice="cartesian", ik=False)
-    dt = time.perf_counter() - t
     assert cr.T_R.shape == (100_000, 4, 4)
-    assert 100_000 / dt > 50_000, f"{100_000 / dt:.0f} poses/s"  # target 1e5/s; slack for loaded machines
+    each = correct.correct(tab, c.poses.S[:500], model, choice="cartesian", ik=False)
+    assert np.abs(cr.T_R - np.repeat(each.T_R, 200, axis=0)).max() < 1e-9
+    for i in (0, 123, 499):
+        one = correct.correct(tab, c.poses.S[i], model, choice="cartesian", ik=False)
+        assert np.abs(one.T_R - cr.T_R[200 * i]).max() < 1e-9
 
 
 def test_fast_kinematics_equal_the_plain_chain_product(cell) -> None:

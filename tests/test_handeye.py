@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import cv2
@@ -102,15 +101,13 @@ def test_paper_style_local_groups_are_observable(ur10):
     assert np.abs(h.X - X_TRUE).max() < 1e-7 and np.abs(h.Y - Y_TRUE).max() < 1e-6
 
 
-def test_shah_many_groups_fast(ur10):
+def test_shah_many_groups(ur10):
+    """10,000 groups of 16 in one call (its speed: bench/bench_calib.py), each solved exactly."""
     rng = np.random.default_rng(3)
     R, S = _poses(ur10, rng, (10_000, 16))
-    shah(R[:10], S[:10])  # warm-up
-    t = time.perf_counter()
     h = shah(R, S)
-    elapsed = time.perf_counter() - t
+    assert h.X.shape == (10_000, 4, 4) and not h.degenerate.any()
     assert np.abs(h.X - X_TRUE).max() < 1e-8
-    assert elapsed < 2.5, f"10,000 groups of 16 took {elapsed:.2f} s (target < 1 s on an idle machine)"
 
 
 # ---- OpenCV as a peer ----------------------------------------------------------------------------
@@ -144,22 +141,16 @@ def test_opencv_agrees(ur10, method):
     assert np.abs(h.X[:3, 3] - Xc[:3, 3]).max() < 0.05
 
 
-def test_faster_than_opencv(ur10):
-    R, S = _poses(ur10, np.random.default_rng(6), (800,))
-    args = ([r[:3, :3] for r in R], [r[:3, 3].reshape(3, 1) for r in R],
-            [s[:3, :3] for s in S], [s[:3, 3].reshape(3, 1) for s in S])
-
-    def best(f, n=5):
-        times = []
-        for _ in range(n):
-            t = time.perf_counter()
-            f()
-            times.append(time.perf_counter() - t)
-        return min(times)
-
-    ours = best(lambda: shah(R, S))
-    theirs = best(lambda: cv2.calibrateRobotWorldHandEye(*args, method=cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH))
-    assert ours * 3 < theirs, f"shah {ours * 1e3:.2f} ms vs OpenCV {theirs * 1e3:.2f} ms"
+def test_opencv_agrees_at_benchmark_size(ur10):
+    """800 noisy poses, the size bench/bench_calib.py times us against OpenCV at: the same answer."""
+    rng = np.random.default_rng(6)
+    R, S = _poses(ur10, rng, (800,))
+    S = _noisy(S, rng, 2e-4, 0.05)
+    Xc, Yc = _opencv(R, S, cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH)
+    h = shah(R, S)
+    assert se3.relative_angle(h.X, Xc) < 1e-9 and se3.relative_angle(h.Y, Yc) < 1e-9
+    assert np.abs(h.X[:3, 3] - Xc[:3, 3]).max() < 1e-6 and np.abs(h.Y[:3, 3] - Yc[:3, 3]).max() < 1e-6
+    assert se3.relative_angle(h.X, X_TRUE) < 1e-4 and np.abs(h.X[:3, 3] - X_TRUE[:3, 3]).max() < 0.05
 
 
 # ---- degeneracy ----------------------------------------------------------------------------------

@@ -178,13 +178,15 @@ def test_warm_up_reports_busy_then_measures(cell: Cell) -> None:
 
 
 def test_byte_time_makes_the_baud_rate_real(cell: Cell) -> None:
+    """Behaviour, not speed: paced at 115200 baud a transfer cannot beat the wire time (its figures:
+    bench/bench_link.py). The upper bound only catches "not paced by the baud at all" (e.g. 10x slow)."""
     with on_pty(cell, baud=115200, byte_time=True) as (t, _):
         n0 = t.link.bytes_in
         t0 = time.perf_counter()
         t.measure(1, 50)
         elapsed = time.perf_counter() - t0
         wire_s = (t.link.bytes_in - n0) * 10 / 115200
-    assert wire_s > 0.2 and 0.9 * wire_s < elapsed < wire_s + 0.5
+    assert wire_s > 0.2 and 0.9 * wire_s <= elapsed < 3.0 * wire_s + 2.0
 
 
 def test_in_process_url_handler(cell: Cell) -> None:
