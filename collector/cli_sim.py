@@ -92,12 +92,15 @@ def sim_tracker(
     state: Path = STATE_OPT,
     baud: int = typer.Option(115200, "--baud", help="nominal baud rate of the pty"),
     fault: list[str] | None = FAULT_OPT,
+    byte_time: bool = typer.Option(False, "--byte-time", help="pace replies at 10 bits per byte of --baud"),
+    warmup_s: float = typer.Option(0.0, "--warmup-s", help="answer BUSY for this long after start"),
 ) -> None:
     """Serve the tracker emulator on a pseudo-terminal; prints its path first, serves until killed."""
     from drivers.sim.tracker_emulator import serve_pty
 
     faults = parse_faults(fault or [])
-    server = serve_pty(build_cell(cell, state), faults=faults, baud=baud)
+    server = serve_pty(build_cell(cell, state), faults=faults, baud=baud, byte_time=byte_time,
+                       warmup_s=warmup_s)
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _interrupt)  # before the path is printed: killable from then on
     typer.echo(server.path)

@@ -6,12 +6,11 @@ bytes: `handle_line(bytes) -> bytes` is the transport-free core, with seeded fau
 Two transports serve it: PtyServer on a real pseudo-terminal (os.openpty, raw mode, optional byte-time
 pacing so a nominal baud rate means something), and the in-process pyserial URL `simtracker://NAME`
 (importing this module registers it; bind(NAME, emulator) attaches an emulator) for fast unit tests.
-Run standalone: `python -m drivers.sim.tracker_emulator [--config cell.toml] [--shared-state FILE]`.
+Run standalone: `localcal sim tracker [--cell cell.toml] [--state FILE]`.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import select
 import sys
@@ -531,31 +530,3 @@ def register_url_handler() -> None:
 
 register_url_handler()
 
-
-# ---- standalone process -----------------------------------------------------------------------------------
-
-
-def main(argv: list[str] | None = None) -> None:
-    from drivers.sim.cell import Cell, CellConfig
-
-    ap = argparse.ArgumentParser(description="Serve the simulated tracker on a pseudo-terminal.")
-    ap.add_argument("--config", help="cell TOML file (default: the shipped cell)")
-    ap.add_argument("--shared-state", help="state file shared with the fake robot controller")
-    ap.add_argument("--baud", type=int, default=115200)
-    ap.add_argument("--byte-time", action="store_true", help="pace replies at 10 bits/byte of --baud")
-    ap.add_argument("--warmup-s", type=float, default=0.0)
-    args = ap.parse_args(argv)
-    cell = Cell(CellConfig.load(args.config), shared_state=args.shared_state)
-    emulator = TrackerEmulator(cell, warmup_s=args.warmup_s)
-    server = PtyServer(emulator, baud=args.baud, byte_time=args.byte_time)
-    print(server.path, flush=True)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.close()
-
-
-if __name__ == "__main__":
-    main()
