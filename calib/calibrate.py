@@ -195,6 +195,63 @@ def delta_theta(q_centre: ArrayLike, q_members: ArrayLike, weights: ArrayLike | 
     return (d * w).sum(-1) / w.sum(-1)
 
 
+@dataclass
+class CampaignSolution:
+    """One solve of a target campaign, shared by its table and its comparison (no calibration solved twice).
+
+    fiducials masks the poses of the global calibration; q_R, q_S are the quaternions (J, 4) of every
+    flange and sensor pose, the inputs of every beta of Eq. 5; sigma_rad is sigma_k of Fig. 13."""
+
+    poses: PoseSet
+    R: Array  # (J, 4, 4) flange poses by FK
+    fiducials: np.ndarray
+    g: handeye.HandEye
+    local: LocalCalibrations
+    q_R: Array
+    q_S: Array
+    sigma_rad: Array  # (K,)
+    solver_opts: dict
+
+
+def solve_campaign(
+    poses: PoseSet,
+    model: RobotModel,
+    plate: object | None = None,
+    *,
+    solver: Solver = "shah",
+    loss: str = "linear",
+    f_scale: float = 1.0,
+) -> CampaignSolution:
+    """The global calibration (all fiducials) and one local calibration per target, solved once."""
+    from calib import metrics  # it imports this module
+
+    R = model.fk(poses.q_rad)
+    fid = (poses.fiducial > 0) & (poses.target != NO_TARGET)
+    smr = poses.smr_mm if solver == "shah+refine" and plate is not None else None
+    g = global_calibration(R, poses.S, fid, solver, smr_mm=smr, plate=plate, loss=loss, f_scale=f_scale)
+    loc = local_calibrations(R, poses.S, poses, solver, loss=loss, f_scale=f_scale, plate=plate)
+    q_R, q_S = metrics.quaternions(R), metrics.quaternions(poses.S)
+    sigma = metrics.group_sigma(q_R, q_S, loc.target_index, loc.members, loc.weights)
+    opts = {"name": solver, "loss": loss, "f_scale": f_scale}
+    return CampaignSolution(poses, R, fid, g, loc, q_R, q_S, sigma, opts)
+
+
+def table_of(
+    sol: CampaignSolution,
+    model: RobotModel,
+    plate: object | None = None,
+    *,
+    provenance: dict | str | None = None,
+    sigma_threshold_deg: float = 0.04,
+    end_effector: str = "",
+):
+    """The calibration table of a solved campaign (see build_table)."""
+    loc = sol.local
+    opts = {**sol.solver_opts, "sigma_threshold_deg": sigma_threshold_deg}
+    return _assemble(sol.poses, model, plate, sol.g, loc.target_ids, loc.target_index, loc.members,
+                     loc.weights, loc.he, sol.sigma_rad, opts, provenance, sigma_threshold_deg, end_effector)
+
+
 def build_table(
     poses: PoseSet,
     model: RobotModel,
@@ -212,14 +269,9 @@ def build_table(
     Entry k: centre = the target's joints and measured pose, (X_k, Y_k) from its own fiducials, domain =
     joint ranges of target + fiducials, sigma_k of Fig. 13; flags "degenerate" (never used by the
     correction), "no_target_pose", "sigma_above_<t>_deg"."""
-    R = model.fk(poses.q_rad)
-    fid = (poses.fiducial > 0) & (poses.target != NO_TARGET)
-    smr = poses.smr_mm if solver == "shah+refine" and plate is not None else None
-    g = global_calibration(R, poses.S, fid, solver, smr_mm=smr, plate=plate, loss=loss, f_scale=f_scale)
-    loc = local_calibrations(R, poses.S, poses, solver, loss=loss, f_scale=f_scale, plate=plate)
-    opts = {"name": solver, "loss": loss, "f_scale": f_scale, "sigma_threshold_deg": sigma_threshold_deg}
-    return _assemble(poses, model, plate, R, g, loc.target_ids, loc.target_index, loc.members, loc.weights,
-                     loc.he, opts, provenance, sigma_threshold_deg, end_effector)
+    sol = solve_campaign(poses, model, plate, solver=solver, loss=loss, f_scale=f_scale)
+    return table_of(sol, model, plate, provenance=provenance, sigma_threshold_deg=sigma_threshold_deg,
+                    end_effector=end_effector)
 
 
 def build_dense_table(
@@ -236,21 +288,26 @@ def build_dense_table(
 ):
     """A table from dense data (no targets): one entry per centre pose (all poses by default) from its N
     nearest poses by the Eq.-10 joint distance (the centre included); entry ids are pose indices."""
+    from calib import metrics  # it imports this module
+
     if solver != "shah":
         raise ValueError(f"dense tables support solver 'shah' only, got '{solver}'")
     R = model.fk(poses.q_rad)
     g = global_calibration(R, poses.S)
     c = np.arange(len(poses)) if centres is None else np.asarray(centres, dtype=int)
     he, nb = dense_local(R, poses.S, poses.q_rad, c, N)
+    w = np.ones(nb.shape)
+    sigma = metrics.group_sigma(metrics.quaternions(R), metrics.quaternions(poses.S), c, nb, w)
     opts = {"name": solver, "neighbours": N, "sigma_threshold_deg": sigma_threshold_deg}
-    return _assemble(poses, model, plate, R, g, c, c, nb, np.ones(nb.shape), he, opts, provenance,
-                     sigma_threshold_deg, end_effector)
+    return _assemble(poses, model, plate, g, c, c, nb, w, he, sigma, opts, provenance, sigma_threshold_deg,
+                     end_effector)
 
 
-def _assemble(poses, model, plate, R, g, ids, centre_index, members, weights, he, solver_opts, provenance,
+def _assemble(poses, model, plate, g, ids, centre_index, members, weights, he, sigma, solver_opts, provenance,
               sigma_threshold_deg, end_effector):
-    """Table entries from groups: centre pose (or -1), member poses (K, F) with weights, their solution."""
-    from calib import metrics, table  # both import this module
+    """Table entries from groups: centre pose (or -1), member poses (K, F) with weights, their solution
+    and sigma_k (metrics.group_sigma)."""
+    from calib import table
 
     K = len(ids)
     has_t = centre_index >= 0
@@ -258,20 +315,14 @@ def _assemble(poses, model, plate, R, g, ids, centre_index, members, weights, he
     qm = poses.q_rad[members]  # (K, F, n)
     w = weights > 0
     q_centre = np.where(has_t[:, None], poses.q_rad[ti], (qm * w[..., None]).sum(1) / w.sum(1)[:, None])
-    # a target without its own measurement: its sensor pose predicted by the local calibration
-    S_pred = se3.inv(he.Y) @ model.fk(q_centre) @ he.X
-    S_t = np.where(has_t[:, None, None], poses.S[ti], S_pred)
+    S_t = poses.S[ti]
+    if not has_t.all():  # a target without its own measurement: its sensor pose by the local calibration
+        m = ~has_t
+        S_t[m] = se3.inv(he.Y[m]) @ model.fk(q_centre[m]) @ he.X[m]
     lo = np.minimum(np.where(w[..., None], qm, np.inf).min(1), q_centre)
     hi = np.maximum(np.where(w[..., None], qm, -np.inf).max(1), q_centre)
     Sm = poses.S[members]
     radius = np.where(w, np.linalg.norm(Sm[..., :3, 3] - S_t[:, None, :3, 3], axis=-1), 0.0).max(1)
-    # sigma_k: sample std of beta between the centre and each other member (Fig. 13)
-    pw = w & (members != ti[:, None])
-    b = metrics.beta_pairs(R, poses.S, np.broadcast_to(ti[:, None], members.shape), members)
-    n = pw.sum(1)
-    mean = np.where(pw, b, 0.0).sum(1) / np.maximum(n, 1)
-    var = np.where(pw, (b - mean[:, None]) ** 2, 0.0).sum(1) / np.maximum(n - 1, 1)
-    sigma = np.where(has_t & (n > 1), np.sqrt(var), np.nan)
     flags: list[list[str]] = [[] for _ in range(K)]
     for k in np.flatnonzero(he.degenerate):
         flags[k].append("degenerate")

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy.linalg.lapack import dposv as _dposv
 
 from calib import se3
 from calib.dh import FLANGE_FRAME, MODELS
@@ -114,20 +115,29 @@ class RobotModel:
     def joint_frames(self, q: ArrayLike) -> tuple[Array, Array]:
         """Frames of every joint (..., n, 4, 4) after its rotation, and the flange (..., 4, 4)."""
         q = self._q(q)
+        if q.ndim == 1:
+            F, T = self._frames_one(q)
+            return np.array(F), T
         PK, PK2 = self._rodrigues_terms
         # every joint's local transform at once (Rodrigues), then the chain product: n small matmuls
         A = self.placements[:-1] + np.sin(q)[..., None, None] * PK + (1.0 - np.cos(q))[..., None, None] * PK2
-        if q.ndim == 1:  # one pose: plain 2-D products are cheaper than broadcast matmul on views
-            F = np.empty_like(A)
-            T = F[0] = A[0]
-            for i in range(1, self.n_joints):
-                T = F[i] = T.dot(A[i])
-            return F, T.dot(self.placements[-1])
         F = np.empty_like(A)
         F[..., 0, :, :] = A[..., 0, :, :]
         for i in range(1, self.n_joints):
             np.matmul(F[..., i - 1, :, :], A[..., i, :, :], out=F[..., i, :, :])
         return F, F[..., -1, :, :] @ self.placements[-1]
+
+    def _frames_one(self, q: Array) -> tuple[list[Array], Array]:
+        """Joint frames of one pose (offsets applied) as a list of (4, 4), and the flange: plain 2-D
+        products, cheaper than broadcast matmul; stacked only where a Jacobian needs them."""
+        PK, PK2 = self._rodrigues_terms
+        A = self.placements[:-1] + np.sin(q)[:, None, None] * PK + (1.0 - np.cos(q))[:, None, None] * PK2
+        T = A[0]
+        F = [T]
+        for a in A[1:]:
+            T = T.dot(a)
+            F.append(T)
+        return F, T.dot(self.placements[-1])
 
     def fk(self, q: ArrayLike) -> Array:
         """Flange poses (..., 4, 4) in the base frame, translations in mm."""
@@ -149,6 +159,13 @@ class RobotModel:
         J[..., 3:, :] = np.swapaxes(z, -1, -2)
         return J
 
+    def _jacobian_one(self, frames: list[Array], T: Array) -> Array:
+        """_jacobian_from for one pose (frames as _frames_one gives them), on (3, n) rows: fewer calls."""
+        F = np.array(frames)
+        z = np.einsum("nij,nj->in", F[:, :3, :3], self.axes)  # (3, n)
+        d = T[:3, 3:] - F[:, :3, 3].T
+        return np.concatenate([z[_CYC1] * d[_CYC2] - z[_CYC2] * d[_CYC1], z])
+
     def ik(
         self,
         T_target: ArrayLike,
@@ -165,16 +182,19 @@ class RobotModel:
         joints (..., n) and a boolean mask of poses that converged within tolerance and joint limits.
         """
         T_target = np.asarray(T_target, dtype=float)
-        q = np.array(np.broadcast_to(seed, T_target.shape[:-2] + (self.n_joints,)), dtype=float)
-        w = np.array([1.0, 1.0, 1.0, rad_weight_mm, rad_weight_mm, rad_weight_mm])
-        w2 = w * w
+        w2 = np.array([1.0, 1.0, 1.0, rad_weight_mm**2, rad_weight_mm**2, rad_weight_mm**2])
         damp = 1e-6 * rad_weight_mm**2 * np.eye(self.n_joints)
+        if T_target.ndim == 2 and np.shape(seed) == (self.n_joints,):
+            q = np.array(seed, dtype=float)
+            return self._ik_one(T_target, q, tol_mm, tol_rad, max_iter, w2, damp)
+        q = np.array(np.broadcast_to(seed, T_target.shape[:-2] + (self.n_joints,)), dtype=float)
+        if T_target.ndim == 2:
+            return self._ik_one(T_target, q, tol_mm, tol_rad, max_iter, w2, damp)
         p_t, R_t = T_target[..., :3, 3], T_target[..., :3, :3]
-        single = T_target.ndim == 2
         done = np.zeros(q.shape[:-1], dtype=bool)
         for _ in range(max_iter):
             frames, T = self.joint_frames(q)
-            e, done = _pose_error(p_t, R_t, T, tol_mm, tol_rad, single)
+            e, done = _pose_error(p_t, R_t, T, tol_mm, tol_rad)
             if done.all():
                 break
             J = self._jacobian_from(frames, T)
@@ -185,6 +205,24 @@ class RobotModel:
             q += dq
         ok = done & self.within_limits(q)
         return q, ok
+
+    def _ik_one(
+        self, T_target: Array, q: Array, tol_mm: float, tol_rad: float, max_iter: int, w2: Array, damp: Array
+    ) -> tuple[Array, Array]:
+        """ik of one pose: the same Gauss-Newton steps, with numpy's per-call overhead cut (scalar error,
+        a Cholesky solve of the normal equations straight through LAPACK)."""
+        p_t, R_t = T_target[:3, 3], T_target[:3, :3]
+        done = False
+        for _ in range(max_iter):
+            frames, T = self._frames_one(q if self.joint_offsets_rad is None else q + self.joint_offsets_rad)
+            e, done = _pose_error_one(p_t, R_t, T, tol_mm, tol_rad)
+            if done:
+                break
+            J = self._jacobian_one(frames, T)
+            JT = J.T * w2
+            _, dq, info = _dposv(JT @ J + damp, JT @ e)
+            q = q + (dq if info == 0 else np.linalg.lstsq(JT @ J + damp, JT @ e)[0])
+        return q, np.array(done and bool((q >= self.lower_rad).all() and (q <= self.upper_rad).all()))
 
     def within_limits(self, q: ArrayLike, margin_rad: float = 0.0) -> Array:
         """True where every joint is inside the model's limits, shrunk by margin_rad."""
@@ -207,26 +245,26 @@ class RobotModel:
         )
 
 
-def _pose_error(
-    p_t: Array, R_t: Array, T: Array, tol_mm: float, tol_rad: float, single: bool
-) -> tuple[Array, Array]:
-    """IK error (..., 6): position (mm) then rotation vector of R_t R^T (rad), and the converged mask.
-
-    One pose takes a scalar path: at 6x6 sizes numpy's per-call overhead dominates the arithmetic.
-    """
+def _pose_error(p_t: Array, R_t: Array, T: Array, tol_mm: float, tol_rad: float) -> tuple[Array, Array]:
+    """IK error (..., 6): position (mm) then rotation vector of R_t R^T (rad), and the converged mask."""
     M = R_t @ np.swapaxes(T[..., :3, :3], -1, -2)
-    if single:
-        (a, b, c), (d, e_, f), (g, h, i) = M.tolist()
-        wx, wy, wz = h - f, c - g, d - b
-        s = math.sqrt(wx * wx + wy * wy + wz * wz)
-        k = 0.5 if s < 1e-12 else math.atan2(s, a + e_ + i - 1.0) / s
-        ep = p_t - T[:3, 3]
-        e = np.array([ep[0], ep[1], ep[2], wx * k, wy * k, wz * k])
-        ok = math.sqrt(e[0] ** 2 + e[1] ** 2 + e[2] ** 2) < tol_mm and s * k < tol_rad
-        return e, np.array(ok)
     e = np.concatenate([p_t - T[..., :3, 3], se3.rotvec_of(M)], axis=-1)
     done = (np.linalg.norm(e[..., :3], axis=-1) < tol_mm) & (np.linalg.norm(e[..., 3:], axis=-1) < tol_rad)
     return e, done
+
+
+def _pose_error_one(p_t: Array, R_t: Array, T: Array, tol_mm: float, tol_rad: float) -> tuple[Array, bool]:
+    """_pose_error of one pose in scalar Python: at 6-vector sizes numpy's per-call overhead dominates."""
+    (a, b, c), (d, e_, f), (g, h, i) = R_t.dot(T[:3, :3].T).tolist()
+    wx, wy, wz = h - f, c - g, d - b
+    s = math.sqrt(wx * wx + wy * wy + wz * wz)
+    k = 0.5 if s < 1e-12 else math.atan2(s, a + e_ + i - 1.0) / s
+    ex, ey, ez = (p_t - T[:3, 3]).tolist()
+    ok = math.sqrt(ex * ex + ey * ey + ez * ez) < tol_mm and s * k < tol_rad
+    return np.array([ex, ey, ez, wx * k, wy * k, wz * k]), ok
+
+
+_CYC1, _CYC2 = np.array([1, 2, 0]), np.array([2, 0, 1])  # rows of z x d: z[CYC1] d[CYC2] - z[CYC2] d[CYC1]
 
 
 def _joint_axis(joint: object) -> Array:

@@ -14,7 +14,7 @@ from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 from calib import calibrate, handeye, se3, triplet
-from calib.dataset import NO_TARGET, PoseSet
+from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -50,31 +50,43 @@ def quat_angle(qa: ArrayLike, qb: ArrayLike) -> Array:
 
 def beta_pairs(R: ArrayLike, S: ArrayLike, i: ArrayLike, j: ArrayLike) -> Array:
     """beta_ij = phi_ij - omega_ij (Eq. 5c) for given index pairs; no hand-eye calibration needed."""
-    qR, qS = quaternions(R), quaternions(S)
+    return _beta_q(quaternions(R), quaternions(S), i, j)
+
+
+def _beta_q(qR: Array, qS: Array, i: ArrayLike, j: ArrayLike) -> Array:
+    """beta_ij from the quaternions of the flange and sensor poses."""
     i, j = np.asarray(i), np.asarray(j)
     return quat_angle(qS[i], qS[j]) - quat_angle(qR[i], qR[j])
 
 
-def beta_all_pairs(R: ArrayLike, S: ArrayLike, block_pairs: int = 2_000_000) -> Array:
+def beta_all_pairs(R: ArrayLike, S: ArrayLike, block_pairs: int = 65_536) -> Array:
     """Strategy 1: beta of all J(J-1)/2 pairs i < j (rad), in triu row-major order.
 
-    The angles come from one Gram matrix of quaternion dot products per block of rows (BLAS), as
-    2 acos|q_i.q_j|; pairs closer than 1 deg, where acos loses digits, are recomputed exactly.
-    """
-    qR, qS = quaternions(R), quaternions(S)
+    The angles come from Gram matrices of quaternion dot products (BLAS), as 2 acos|q_i.q_j|; pairs
+    closer than 1 deg, where acos loses digits, are recomputed exactly."""
+    return _beta_all_q(quaternions(R), quaternions(S), block_pairs)
+
+
+def _beta_all_q(qR: Array, qS: Array, block_pairs: int = 65_536) -> Array:
+    """beta_all_pairs from quaternions, by blocks of rows i against columns j > i only.
+
+    Small blocks halve the work (the lower triangle is never formed) and keep each product below the
+    size at which the BLAS starts threads, whose start-up and contention cost more than the product."""
     J = len(qR)
     rows = max(1, block_pairs // max(J, 1))
     parts = []
     for start in range(0, J - 1, rows):  # loop over blocks of rows, not over pairs
         stop = min(start + rows, J - 1)
-        upper = np.triu(np.ones((stop - start, J), dtype=bool), k=start + 1)
-        gS, gR = np.abs(qS[start:stop] @ qS.T), np.abs(qR[start:stop] @ qR.T)
-        dS, dR = gS[upper], gR[upper]
-        b = 2.0 * (np.arccos(np.minimum(dS, 1.0)) - np.arccos(np.minimum(dR, 1.0)))
+        upper = np.triu(np.ones((stop - start, J - start - 1), dtype=bool))  # column c is pose start+1+c
+        gS, gR = qS[start:stop] @ qS[start + 1 :].T, qR[start:stop] @ qR[start + 1 :].T
+        dS, dR = np.abs(gS[upper]), np.abs(gR[upper])
+        b = np.arccos(np.minimum(dS, 1.0))
+        b -= np.arccos(np.minimum(dR, 1.0))
+        b *= 2.0
         near = (dS > _COS_HALF_DEG) | (dR > _COS_HALF_DEG)
         if near.any():  # same row-major order as the masked values, so positions line up
-            i, j = np.nonzero(upper & ((gS > _COS_HALF_DEG) | (gR > _COS_HALF_DEG)))
-            i = i + start
+            i, j = np.nonzero(upper)
+            i, j = i[near] + start, j[near] + start + 1
             b[near] = quat_angle(qS[i], qS[j]) - quat_angle(qR[i], qR[j])
         parts.append(b)
     return np.concatenate(parts) if parts else np.empty(0)
@@ -88,21 +100,37 @@ def beta_target_pairs(R: ArrayLike, S: ArrayLike, poses: PoseSet) -> tuple[Array
     ids, tgt, members, weights = calibrate.group_members(poses)
     if np.any(tgt < 0):
         raise ValueError(f"targets {ids[tgt < 0].tolist()} have no target pose (fiducial 0)")
-    b = beta_pairs(R, S, np.broadcast_to(tgt[:, None], members.shape), members)
-    return np.where(weights > 0, b, np.nan), weights, ids
+    return _beta_groups(quaternions(R), quaternions(S), tgt, members, weights), weights, ids
+
+
+def _beta_groups(qR: Array, qS: Array, centre: np.ndarray, members: np.ndarray, weights: Array) -> Array:
+    """beta (K, F) between each group's centre pose and its members, NaN at padding."""
+    b = _beta_q(qR, qS, np.broadcast_to(centre[:, None], members.shape), members)
+    return np.where(weights > 0, b, np.nan)
+
+
+def group_sigma(qR: Array, qS: Array, centre: np.ndarray, members: np.ndarray, weights: Array) -> Array:
+    """sigma_k (rad, Fig. 13): sample std of beta between each group's centre pose and its other members.
+
+    qR, qS are the quaternions (J, 4) of all flange and sensor poses (see quaternions); centre (K,) is a
+    pose index or -1, members (K, F) pose indices with weights (K, F). NaN where there is no centre or
+    fewer than two members besides it. The table's sigma and the comparison's are this one function."""
+    has_c = centre >= 0
+    c = np.where(has_c, centre, members[:, 0])
+    pw = (weights > 0) & (members != c[:, None])
+    b = _beta_q(qR, qS, np.broadcast_to(c[:, None], members.shape), members)
+    n = pw.sum(1)
+    mean = np.where(pw, b, 0.0).sum(1) / np.maximum(n, 1)
+    var = np.where(pw, (b - mean[:, None]) ** 2, 0.0).sum(1) / np.maximum(n - 1, 1)
+    return np.where(has_c & (n > 1), np.sqrt(var), np.nan)
 
 
 def sigma_per_target(R: ArrayLike, S: ArrayLike, poses: PoseSet) -> tuple[np.ndarray, Array]:
     """Target ids and sigma_k (rad): the sample std of beta_kj over target k's fiducials (Fig. 13).
 
-    Targets without a target pose get NaN."""
+    Targets without a target pose (or with fewer than two fiducials) get NaN."""
     ids, tgt, members, weights = calibrate.group_members(poses)
-    ti = np.where(tgt >= 0, tgt, members[:, 0])
-    b = beta_pairs(R, S, np.broadcast_to(ti[:, None], members.shape), members)
-    n = weights.sum(1)
-    mean = (b * weights).sum(1) / n
-    var = (((b - mean[:, None]) ** 2) * weights).sum(1) / np.maximum(n - 1, 1)
-    return ids, np.where(tgt >= 0, np.sqrt(var), np.nan)
+    return ids, group_sigma(quaternions(R), quaternions(S), tgt, members, weights)
 
 
 # ---- Eq. 9 and 10 -----------------------------------------------------------------------------
@@ -206,27 +234,50 @@ def compare(
     plate: object | None = None,
 ) -> Comparison:
     """The paper's experiment on a target campaign: global from all fiducials vs each target's local."""
-    R = model.fk(poses.q_rad)
-    fid = (poses.fiducial > 0) & (poses.target != NO_TARGET)
-    g = calibrate.global_calibration(R, poses.S, fid, solver, smr_mm=poses.smr_mm, plate=plate)
-    loc = calibrate.local_calibrations(R, poses.S, poses, solver, plate=plate)
+    sol = calibrate.solve_campaign(poses, model, plate, solver=solver)
+    return comparison_of(sol, sigma_threshold_deg=sigma_threshold_deg)
+
+
+def build_and_compare(
+    poses: PoseSet,
+    model: RobotModel,
+    plate: object | None = None,
+    *,
+    solver: calibrate.Solver = "shah",
+    loss: str = "linear",
+    f_scale: float = 1.0,
+    provenance: dict | str | None = None,
+    sigma_threshold_deg: float = SIGMA_THRESHOLD_DEG,
+    end_effector: str = "",
+) -> tuple[object, Comparison]:
+    """calibrate.build_table and compare from one solve: (CalibrationTable, Comparison)."""
+    sol = calibrate.solve_campaign(poses, model, plate, solver=solver, loss=loss, f_scale=f_scale)
+    tab = calibrate.table_of(sol, model, plate, provenance=provenance,
+                             sigma_threshold_deg=sigma_threshold_deg, end_effector=end_effector)
+    return tab, comparison_of(sol, sigma_threshold_deg=sigma_threshold_deg)
+
+
+def comparison_of(sol: calibrate.CampaignSolution, *, sigma_threshold_deg: float = SIGMA_THRESHOLD_DEG
+                  ) -> Comparison:
+    """The comparison of Sect. 5 from an already solved campaign."""
+    poses, R, g, loc = sol.poses, sol.R, sol.g, sol.local
     if np.any(loc.target_index < 0):
         raise ValueError(f"targets {loc.target_ids[loc.target_index < 0].tolist()} have no target pose")
     ti = loc.target_index
     eg, pg = target_errors(R[ti], poses.S[ti], g.X, g.Y)
     el, pl = target_errors(R[ti], poses.S[ti], loc.he.X, loc.he.Y)
     dev = deviations(loc.he.X, loc.he.Y, g.X, g.Y)
-    b2, w2, _ = beta_target_pairs(R, poses.S, poses)
-    _, sigma = sigma_per_target(R, poses.S, poses)
-    b1 = beta_all_pairs(R[fid], poses.S[fid])
+    b2 = _beta_groups(sol.q_R, sol.q_S, ti, loc.members, loc.weights)
+    b1 = _beta_all_q(sol.q_R[sol.fiducials], sol.q_S[sol.fiducials])
     dth = delta_theta(poses.q_rad[ti], poses.q_rad[loc.members], loc.weights)
     return Comparison(
         target_ids=loc.target_ids, eta_global_rad=eg, p_global_mm=pg, eta_local_rad=el, p_local_mm=pl,
         kappa_X_rad=dev["kappa_X_rad"], kappa_Y_rad=dev["kappa_Y_rad"],
         dx_mm=dev["dx_mm"], dy_mm=dev["dy_mm"],
-        delta_theta_rad=dth, sigma_rad=sigma, sigma_threshold_rad=float(np.radians(sigma_threshold_deg)),
+        delta_theta_rad=dth, sigma_rad=sol.sigma_rad,
+        sigma_threshold_rad=float(np.radians(sigma_threshold_deg)),
         beta_all_std_rad=float(np.std(b1, ddof=1)) if len(b1) > 1 else float("nan"),
-        beta_target_std_rad=float(np.nanstd(b2[w2 > 0], ddof=1)),
+        beta_target_std_rad=float(np.nanstd(b2[loc.weights > 0], ddof=1)),
         n_pairs_all=len(b1),
         degenerate=np.asarray(loc.he.degenerate, dtype=bool),
         rigid=None if poses.smr_mm is None else rigid_summary(poses.smr_mm),

@@ -88,9 +88,8 @@ def next_json(proc: subprocess.Popen) -> dict:
 BACKEND_PRELUDE = """
 from drivers.base import MotionLimits, ProtectiveStop, ConnectionLost, DriverError
 from drivers.ur_backend import URRobot
-from calib.kinematics import RobotModel
-m = RobotModel.load("ur10")
-robot = URRobot(HOST, MotionLimits(m.lower_rad, m.upper_rad, 3.0, 10.0), reconnect_timeout_s=3.0)
+LIMITS = MotionLimits(np.full(6, -2 * np.pi), np.full(6, 2 * np.pi), 3.0, 10.0)  # the UR10's joint range
+robot = URRobot(HOST, LIMITS, reconnect_timeout_s=3.0)
 robot.connect()
 def emit(**kw):
     print(json.dumps(kw), flush=True)
@@ -256,3 +255,117 @@ def test_controller_refuses_bad_arguments_in_one_line(args: list[str], message: 
                           capture_output=True, text=True, timeout=20)
     assert proc.returncode == 2
     assert message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+# ---- dropped connections (SIGUSR2 closes every socket; the controller and its control script stay up) ----
+# ur-rtde 1.6.5's control interface segfaults in its own receive thread after such a drop (see
+# drivers/ur_backend.py), so these tests check the client's exit code: -11 / 139 would fail them.
+
+@pytest.mark.parametrize("wait_s", [0.0, 0.5], ids=["move-at-once", "move-later"])
+def test_drop_while_idle_then_move_reconnects(tmp_path: Path, wait_s: float) -> None:
+    """Drop while idle: the next move reconnects, runs, and the arm state read back is the Cell's."""
+    host = f"{_NET}.{30 + int(wait_s > 0)}"
+    with controller(host, tmp_path) as (ctl, cell):
+        proc = backend_client(f"""
+            robot.move_joints(np.array({Q_TARGET}), 1.0, 2.0)
+            emit(step="dropme")
+            sys.stdin.readline()
+            try:
+                q = robot.move_joints(np.zeros(6), 1.0, 2.0)
+                time.sleep(0.5)  # a client stuck in a reconnect loop would stop the script meanwhile
+                s = robot.status()
+                emit(q=q.tolist(), reconnects=robot.reconnects, running=robot._ctrl.isProgramRunning(),
+                     connected=s.connected, safety=str(s.safety), q_status=s.q_rad.tolist())
+            except ConnectionLost as exc:
+                emit(raised=str(exc))
+            robot.close()
+        """, host, stdin=True)
+        assert next_json(proc) == {"step": "dropme"}
+        moves = cell.move_count
+        ctl.send_signal(signal.SIGUSR2)
+        time.sleep(wait_s)
+        proc.stdin.write("\n")
+        proc.stdin.flush()
+        (res,) = results(proc)
+        assert "raised" not in res, res["raised"]  # the fake is back at once: reconnecting must work
+        assert cell.move_count == moves + 1
+        np.testing.assert_allclose(cell.actual_joints(), 0.0, atol=1e-12)
+    assert res["reconnects"] == 1 and res["running"] and res["connected"] and res["safety"] == "normal"
+    np.testing.assert_allclose(res["q"], 0.0, atol=1e-9)
+    np.testing.assert_allclose(res["q_status"], 0.0, atol=1e-9)
+
+
+def test_drop_mid_move_is_connection_lost_or_completion_then_moves_again(tmp_path: Path) -> None:
+    """Drop halfway through a real-time move: ConnectionLost (arm at rest short of the target) or the move
+    completed; either way the same robot object moves again and reads back the simulated arm."""
+    with controller(f"{_NET}.32", tmp_path, time_scale=1.0) as (ctl, cell):
+        proc = backend_client(f"""
+            emit(step="moving")
+            try:
+                q = robot.move_joints(np.array({Q_TARGET}), 1.0, 2.0)
+                emit(first="completed", q=q.tolist())
+            except ConnectionLost as exc:
+                emit(first=str(exc), q=robot.read_joints().tolist())
+            q = robot.move_joints(np.array({Q_TARGET}), 3.0, 10.0)
+            emit(q=q.tolist(), reconnects=robot.reconnects)
+            robot.close()
+        """, f"{_NET}.32")
+        assert next_json(proc) == {"step": "moving"}
+        time.sleep(0.6)
+        assert cell.is_moving()
+        ctl.send_signal(signal.SIGUSR2)
+        first, second = results(proc)
+        np.testing.assert_allclose(cell.actual_joints(), Q_TARGET, atol=1e-12)
+    if first["first"] != "completed":
+        assert first["first"].startswith(f"the connection to the UR controller at {_NET}.32 dropped during")
+        assert "\n" not in first["first"] and not np.allclose(first["q"], Q_TARGET, atol=1e-3)
+    assert second["reconnects"] == 1
+    np.testing.assert_allclose(second["q"], Q_TARGET, atol=1e-9)
+
+
+def test_after_connection_lost_connect_again_and_a_new_robot_move(tmp_path: Path) -> None:
+    """Controller gone: ConnectionLost, the robot refuses to move; once it is back, connect() again moves,
+    and so does a new URRobot in the same process."""
+    host = f"{_NET}.33"
+    with controller(host, tmp_path) as (ctl, _):
+        proc = backend_client(f"""
+            robot.move_joints(np.array({Q_TARGET}), 1.0, 2.0)
+            emit(step="killme")
+            sys.stdin.readline()
+            try:
+                robot.move_joints(np.zeros(6), 1.0, 2.0)
+                emit(lost=None)
+            except ConnectionLost as exc:
+                emit(lost=str(exc))
+            try:
+                robot.read_joints()
+            except DriverError as exc:
+                emit(after=str(exc))
+            emit(step="restartme")
+            sys.stdin.readline()
+            robot.connect()
+            q1 = robot.move_joints(np.array({Q_TARGET}), 1.0, 2.0)
+            robot.close()
+            other = URRobot(HOST, robot.limits)
+            other.connect()
+            q2 = other.move_joints(np.zeros(6), 1.0, 2.0)
+            other.close()
+            emit(q1=q1.tolist(), q2=q2.tolist())
+        """, host, stdin=True)
+        assert next_json(proc) == {"step": "killme"}
+        ctl.send_signal(signal.SIGTERM)
+        ctl.wait(timeout=5)
+        proc.stdin.write("\n")
+        proc.stdin.flush()
+        lost, after, restart = next_json(proc), next_json(proc), next_json(proc)
+        assert restart == {"step": "restartme"}
+        with controller(host, tmp_path) as (_, cell):
+            proc.stdin.write("\n")
+            proc.stdin.flush()
+            (moved,) = results(proc)
+            q_end = cell.actual_joints()
+    assert lost["lost"].startswith(f"lost the connection to the UR controller at {host}")
+    assert after["after"] == f"the UR robot at {host} is not connected: call connect() first"
+    np.testing.assert_allclose(moved["q1"], Q_TARGET, atol=1e-9)
+    np.testing.assert_allclose(moved["q2"], 0.0, atol=1e-9)
+    np.testing.assert_allclose(q_end, 0.0, atol=1e-12)

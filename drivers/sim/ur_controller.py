@@ -23,8 +23,10 @@ Simulation control, across processes (POSIX signals to the controller's pid):
   * SIGUSR1: protective stop (cell.trigger_protective_stop; the arm halts, the program pauses);
     cleared with the dashboard command `unlock protective stop` (the paused program is then stopped, as the
     operator would have to press play again; ur-rtde re-uploads it on reconnect / reuploadScript).
-  * SIGUSR2: drop every client connection now (listeners stay open, the control script keeps running), the
-    way a pulled network cable looks to the client.
+  * SIGUSR2: drop every client connection now (listeners stay open, the control script keeps running, an
+    async move it runs goes on), the way a pulled network cable looks to the client. As on a real
+    controller, the arm comes to rest when the program ends or is replaced (stopScript, dashboard stop,
+    the client re-uploading its script after reconnecting).
   * SIGTERM / SIGINT: close everything and exit 0.
 With --state FILE the Cell's dynamic state lives in that shared file, so a tracker emulator built from the
 same config measures the arm this controller moves (and sees a protective stop set by either side).
@@ -379,9 +381,15 @@ class _ControlScript(threading.Thread):
         self._async_running = False
 
     def terminate(self) -> None:
+        """End the program (stopped from the dashboard or replaced by an upload): its motion stops too."""
         self._quit.set()
         if self.is_alive() and threading.current_thread() is not self:
             self.join(timeout=2.0)
+        self._halt_motion()
+
+    def _halt_motion(self) -> None:
+        if self.ctl.cell.is_moving():  # a real controller brings the arm to rest when a program ends
+            self.ctl.halt()
 
     # registers, with the upper-range offset the client injected into the script
     def _in_int(self, i: int) -> int:
@@ -444,6 +452,7 @@ class _ControlScript(threading.Thread):
         """Run one command; False when the program ends (stopScript, runtime error, protective stop)."""
         if cmd == CMD_STOP_SCRIPT:
             log.info("stopScript")
+            self._halt_motion()
             self.ctl.set_runtime_state(STOPPED)
             return False
         if cmd == CMD_MOVEJ:
