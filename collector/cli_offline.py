@@ -295,8 +295,26 @@ def cmd_build(
     table = build(poses, model, solver=solver, loss=loss, neighbours=neighbours,
                   sigma_threshold_deg=sigma_threshold_deg, provenance={"data": str(data)})
     tbl.save(table, out)
-    report.print_renderable(report.render_table_summary(table_summary(table)))
+    summary = table_summary(table)
+    report.print_renderable(report.render_table_summary(summary))
+    for warning in fit_warnings(summary):
+        typer.echo(f"warning: {warning}", err=True)
     typer.echo(f"wrote {out}")
+
+
+# A global fit this poor is no robot error: the model, the joint units or the data are wrong.
+IMPLAUSIBLE_POS_RMS_MM = 20.0
+IMPLAUSIBLE_ROT_RMS_DEG = 1.0
+
+
+def fit_warnings(summary: dict) -> list[str]:
+    """Warnings for a global fit too poor to come from robot errors (wrong model, units or data)."""
+    g = summary["global"]
+    if g["pos_rms_mm"] > IMPLAUSIBLE_POS_RMS_MM or g["rot_rms_deg"] > IMPLAUSIBLE_ROT_RMS_DEG:
+        fit = f"{g['pos_rms_mm']:.1f} mm, {g['rot_rms_deg']:.2f} deg rms"
+        return [f"the global calibration fits poorly ({fit}): check the robot model ({summary['robot']}), "
+                "the joint units and the data"]
+    return []
 
 
 def cmd_eval(

@@ -205,3 +205,13 @@ def test_nominal_plate_and_tool_point_give_the_true_end_effector_frame(tmp_path:
     bad.write_text('{"holders_mm": [[0, 0, 0], [1, 0, 0]]}')
     with pytest.raises(UserError, match="bad_plate.json: holders_mm must be three"):
         cli_offline.load_data(data, plate=bad)
+
+
+def test_build_warns_when_the_robot_model_cannot_be_right() -> None:
+    """campaign_small was measured on a UR10: with a UR5e model the global fit is off by ~0.1 m."""
+    poses = importers.read_poses(CAMPAIGN)
+    wrong = cli_offline.table_summary(cli_offline.build(poses, RobotModel.load("ur5e")))
+    right = cli_offline.table_summary(cli_offline.build(poses, RobotModel.load("ur10")))
+    assert cli_offline.fit_warnings(right) == []
+    (warning,) = cli_offline.fit_warnings(wrong)
+    assert "robot model (ur5e)" in warning
