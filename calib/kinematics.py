@@ -112,6 +112,13 @@ class RobotModel:
         P = self.placements[:-1]
         return P @ K, P @ (K @ K)
 
+    @cached_property
+    def _rodrigues_one(self) -> tuple[Array, Array]:
+        """The same terms for one pose: P_i Rot(a_i, q) = (P_i + P_i K_i^2) + [sin q, cos q] B_i, with
+        B_i = [P_i K_i; -P_i K_i^2] (n, 2, 16), so all n local transforms come from one small matmul."""
+        PK, PK2 = self._rodrigues_terms
+        return self.placements[:-1] + PK2, np.stack([PK, -PK2], axis=1).reshape(self.n_joints, 2, 16)
+
     def joint_frames(self, q: ArrayLike) -> tuple[Array, Array]:
         """Frames of every joint (..., n, 4, 4) after its rotation, and the flange (..., 4, 4)."""
         q = self._q(q)
@@ -130,8 +137,10 @@ class RobotModel:
     def _frames_one(self, q: Array) -> tuple[list[Array], Array]:
         """Joint frames of one pose (offsets applied) as a list of (4, 4), and the flange: plain 2-D
         products, cheaper than broadcast matmul; stacked only where a Jacobian needs them."""
-        PK, PK2 = self._rodrigues_terms
-        A = self.placements[:-1] + np.sin(q)[:, None, None] * PK + (1.0 - np.cos(q))[:, None, None] * PK2
+        P1, B = self._rodrigues_one
+        sc = np.empty((len(q), 1, 2))
+        sc[:, 0, 0], sc[:, 0, 1] = np.sin(q), np.cos(q)
+        A = P1 + (sc @ B).reshape(P1.shape)
         T = A[0]
         F = [T]
         for a in A[1:]:
@@ -222,7 +231,15 @@ class RobotModel:
             JT = J.T * w2
             _, dq, info = _dposv(JT @ J + damp, JT @ e)
             q = q + (dq if info == 0 else np.linalg.lstsq(JT @ J + damp, JT @ e)[0])
-        return q, np.array(done and bool((q >= self.lower_rad).all() and (q <= self.upper_rad).all()))
+        return q, np.array(done and self._within_one(q))
+
+    def _within_one(self, q: Array) -> bool:
+        """within_limits(q) of one pose in plain Python (a third of the numpy version's time)."""
+        return all(lo <= x <= hi for lo, x, hi in zip(self._limits[0], q.tolist(), self._limits[1], strict=True))
+
+    @cached_property
+    def _limits(self) -> tuple[list[float], list[float]]:
+        return self.lower_rad.tolist(), self.upper_rad.tolist()
 
     def within_limits(self, q: ArrayLike, margin_rad: float = 0.0) -> Array:
         """True where every joint is inside the model's limits, shrunk by margin_rad."""

@@ -31,6 +31,7 @@ from drivers.sim.cell import Cell
 REAL_DATA = Path(__file__).resolve().parents[1] / "tests/data/ipa-ur10/series_B_joint_configurations.csv"
 SPEED_RAD_S = np.radians(20.0)
 ACCEL_RAD_S2 = np.radians(40.0)
+ENVELOPE_MARGIN_DEG = 0.5
 
 
 @dataclass
@@ -127,7 +128,11 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
     targets = choose_targets(cell, n_targets, rng)
     plan = plan_campaign(targets)
     console.rule(f"[bold]1-2. Campaign on the simulated cell: {n_targets} targets x 17 poses, {model.name}")
-    with open_robot(robot_url, cell=cell) as robot, open_tracker(tracker_url, cell=cell) as tracker:
+    # No motion outside the plan: every pose (job poses too) lies in the box of the planned joints.
+    margin = np.radians(ENVELOPE_MARGIN_DEG)
+    envelope = (plan.q_rad.min(0) - margin, plan.q_rad.max(0) + margin)
+    with (open_robot(robot_url, cell=cell, envelope=envelope) as robot,
+          open_tracker(tracker_url, cell=cell) as tracker):
         poses = run_campaign(robot, tracker, plan, n_samples, console)
         out_dir.mkdir(parents=True, exist_ok=True)
         from collector.importers import write_campaign_csv
