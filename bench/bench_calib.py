@@ -3,7 +3,8 @@
 Run from the repository root: `.venv/bin/python bench/bench_calib.py [--quick]`.
 
 - build: global + 50 local calibrations + every metric of the paper, on a paper-sized campaign
-  (KUKA LWR 4+, 50 targets x 17 poses) — calibrate.build_table + metrics.compare;
+  (KUKA LWR 4+, 50 targets x 17 poses) — metrics.build_and_compare: the table `localcal build` writes
+  and the comparison `localcal eval` reports, from one solve;
 - global Shah over the 800 fiducials vs OpenCV's calibrateRobotWorldHandEye (SHAH), same arrays,
   same process (the results are checked to agree before timing means anything);
 - batched Shah: 10,000 independent groups of 16 poses in one handeye.shah call (the local solver's core);
@@ -72,20 +73,20 @@ def main() -> None:
     camp = make_campaign(lwr, n_targets=50, n_fiducials=16, seed=1)
     poses = camp.poses
 
-    def build() -> None:
-        calibrate.build_table(poses, lwr, camp.plate)
-        metrics.compare(poses, lwr)
-
-    t_build = timed(build, rep)
-    rows.append(("build: global + 50 local + metrics (850 poses)", f"{t_build * 1e3:.1f} ms", "< 50 ms",
+    t_build = timed(lambda: metrics.build_and_compare(poses, lwr, camp.plate), rep)
+    rows.append(("build: global + 50 local + all metrics (850 poses)", f"{t_build * 1e3:.1f} ms", "< 50 ms",
                  t_build < 0.050))
     # where the time goes (printed so a miss names its function)
     R = lwr.fk(poses.q_rad)
     fid = poses.fiducial > 0
+    sol = calibrate.solve_campaign(poses, lwr, camp.plate)
     parts = {
-        "calibrate.build_table": lambda: calibrate.build_table(poses, lwr, camp.plate),
-        "metrics.compare": lambda: metrics.compare(poses, lwr),
+        "calibrate.solve_campaign (FK, global, 50 local, sigma)": lambda: calibrate.solve_campaign(
+            poses, lwr, camp.plate),
+        "calibrate.table_of": lambda: calibrate.table_of(sol, lwr, camp.plate),
+        "metrics.comparison_of": lambda: metrics.comparison_of(sol),
         "  of it metrics.beta_all_pairs": lambda: metrics.beta_all_pairs(R[fid], poses.S[fid]),
+        "  of it metrics.rigid_summary": lambda: metrics.rigid_summary(poses.smr_mm),
     }
     for name, fn in parts.items():
         rows.append((f"  {name}", f"{timed(fn, rep) * 1e3:.1f} ms", "", None))

@@ -61,6 +61,8 @@ class _Prepared:
     hi: Array
     r2: Array  # (K,) squared domain radii; -1 for unusable entries
     usable: np.ndarray
+    unusable_inf: Array  # (K,) 0 for usable entries, inf for the others: argmin(cost + it) skips them
+    nan_q: Array  # (n,) NaN joints of a pose without IK (copied, never handed out)
 
 
 def _prepare(table: CalibrationTable) -> _Prepared:
@@ -76,6 +78,7 @@ def _prepare(table: CalibrationTable) -> _Prepared:
         Y=np.concatenate([table.Y, table.Y0[None]]), X_inv=np.concatenate([table.X_inv, table.X0_inv[None]]),
         q_c=table.q_centre_rad, lo=table.domain_lo_rad, hi=table.domain_hi_rad,
         r2=np.where(usable, table.radius_mm**2, -1.0), usable=usable,
+        unusable_inf=np.where(usable, 0.0, np.inf), nan_q=np.full(table.q_centre_rad.shape[1], np.nan),
     )
     table.__dict__["_correct_prepared"] = prep
     return prep
@@ -119,6 +122,12 @@ def _joint_domain(prep: _Prepared, q: Array, margin_rad: float) -> tuple[Array, 
     return dist, inside
 
 
+# Stage 1 only decides which joint domain (widened by domain_margin_deg) holds the pose: 0.01 mm and
+# 1e-5 rad put q within ~1e-5 rad, far inside any margin, and spare the Gauss-Newton step a tighter
+# tolerance would cost; the final IK (ik_tol_mm, ik_tol_rad) starts from there.
+_STAGE1_IK = {"tol_mm": 1e-2, "tol_rad": 1e-5, "max_iter": 20}
+
+
 def _ik(model: RobotModel, T: Array, seed: Array, **kw: float) -> tuple[Array, Array]:
     """Batched IK; a single pose goes through the model's unbatched fast path."""
     if len(T) == 1:
@@ -147,8 +156,12 @@ def correct(
     T_S = np.asarray(T_S, dtype=float)
     if T_S.shape[-2:] != (4, 4):
         raise ValueError(f"commanded poses must be (..., 4, 4) transforms, got shape {T_S.shape}")
-    if T_S.ndim == 2 and choice == "cartesian" and not ik and not orient_weight_mm_per_rad:
-        return _cartesian_one(_prepare(table), T_S, model.n_joints)
+    if T_S.ndim == 2 and not orient_weight_mm_per_rad:
+        if choice == "cartesian" and not ik:
+            return _cartesian_one(_prepare(table), T_S)
+        if choice == "joint":
+            margin = np.radians(domain_margin_deg)
+            return _joint_one(_prepare(table), T_S, model, ik, margin, ik_tol_mm, ik_tol_rad)
     lead = T_S.shape[:-2]
     T = T_S.reshape(-1, 4, 4)
     M, n = len(T), model.n_joints
@@ -161,9 +174,9 @@ def correct(
         seed_k = k
     else:
         # stage 1: joints of the global solution, seeded at the nearest usable entry's joints
-        k0 = np.argmin(np.where(prep.usable, cost, np.inf), axis=1) if prep.usable.any() else None
+        k0 = np.argmin(cost + prep.unusable_inf, axis=1) if prep.usable.any() else None
         seed = prep.q_c[k0] if k0 is not None else np.zeros((M, n))
-        q0, ok0 = _ik(model, prep.Y[K] @ T @ prep.X_inv[K], seed, tol_mm=1e-3, tol_rad=1e-6, max_iter=20)
+        q0, ok0 = _ik(model, prep.Y[K] @ T @ prep.X_inv[K], seed, **_STAGE1_IK)
         dist, inside = _joint_domain(prep, q0, np.radians(domain_margin_deg))
         k, found = _pick(dist, inside)
         seed_k = None
@@ -199,14 +212,48 @@ def correct(
     )
 
 
-def _cartesian_one(prep: _Prepared, T: Array, n: int) -> Correction:
-    """The runtime hot path, one pose, Cartesian choice, no IK: a dozen numpy calls."""
+def _cartesian_one(prep: _Prepared, T: Array) -> Correction:
+    """The runtime hot path, one pose, Cartesian choice, no IK: a dozen numpy calls, Python scalars."""
     d = prep.p_c - (T[:3, 3] - prep.centre)
     d2 = np.einsum("ki,ki->k", d, d)
-    inside = d2 <= prep.r2
-    found = bool(inside.any())
-    k = int(np.argmin(np.where(inside, d2, np.inf))) if found else len(prep.q_c)
-    T_R = prep.Y[k] @ T @ prep.X_inv[k]
+    masked = np.where(d2 <= prep.r2, d2, np.inf)
+    k = int(masked.argmin()) if len(masked) else 0
+    found = bool(len(masked)) and masked[k] < np.inf
+    if not found:
+        k = len(prep.q_c)
+    T_R = prep.Y[k].dot(T).dot(prep.X_inv[k])
     warnings = [] if found else ["1 of 1 poses outside every entry's domain: global calibration used"]
-    return Correction(T_R, np.full(n, np.nan), np.array(k if found else -1), np.array(found), np.array(False),
+    return Correction(T_R, prep.nan_q.copy(), np.array(k if found else -1), np.array(found), np.array(False),
+                      warnings)
+
+
+def _joint_one(prep: _Prepared, T: Array, model: RobotModel, ik: bool, margin_rad: float, tol_mm: float,
+               tol_rad: float) -> Correction:
+    """correct(choice="joint") of one pose without orientation weight: the batched steps on 1-D arrays
+    with Python scalars (the runtime hot path; the batched path gives the same result)."""
+    K = len(prep.q_c)
+    d = prep.p_c - (T[:3, 3] - prep.centre)
+    cost = np.einsum("ki,ki->k", d, d) + prep.unusable_inf
+    seed = prep.q_c[int(cost.argmin())] if K and prep.usable.any() else np.zeros(model.n_joints)
+    q0, ok0 = model.ik(prep.Y[K].dot(T).dot(prep.X_inv[K]), seed, **_STAGE1_IK)
+    inside = ((q0 >= prep.lo - margin_rad) & (q0 <= prep.hi + margin_rad)).all(axis=1) & prep.usable
+    masked = np.where(inside, np.abs(q0 - prep.q_c).sum(axis=1), np.inf)
+    k = int(masked.argmin()) if K else 0
+    found = bool(K) and masked[k] < np.inf
+    if not found:
+        k = K
+    warnings = []
+    if not ok0:
+        warnings.append("1 of 1 poses: IK with the global calibration failed;"
+                        " entry chosen from unconverged joints")
+    T_R = prep.Y[k].dot(T).dot(prep.X_inv[k])
+    if ik:
+        q, ik_ok = model.ik(T_R, q0, tol_mm=tol_mm, tol_rad=tol_rad)
+        if not ik_ok:
+            warnings.append("1 of 1 poses: IK did not converge within joint limits")
+    else:
+        q, ik_ok = prep.nan_q.copy(), np.array(False)
+    if not found:
+        warnings.append("1 of 1 poses outside every entry's domain: global calibration used")
+    return Correction(T_R, q, np.array(k if found else -1), np.array(found), np.asarray(ik_ok, dtype=bool),
                       warnings)

@@ -168,13 +168,6 @@ class RobotModel:
         J[..., 3:, :] = np.swapaxes(z, -1, -2)
         return J
 
-    def _jacobian_one(self, frames: list[Array], T: Array) -> Array:
-        """_jacobian_from for one pose (frames as _frames_one gives them), on (3, n) rows: fewer calls."""
-        F = np.array(frames)
-        z = np.einsum("nij,nj->in", F[:, :3, :3], self.axes)  # (3, n)
-        d = T[:3, 3:] - F[:, :3, 3].T
-        return np.concatenate([z[_CYC1] * d[_CYC2] - z[_CYC2] * d[_CYC1], z])
-
     def ik(
         self,
         T_target: ArrayLike,
@@ -193,12 +186,11 @@ class RobotModel:
         T_target = np.asarray(T_target, dtype=float)
         w2 = np.array([1.0, 1.0, 1.0, rad_weight_mm**2, rad_weight_mm**2, rad_weight_mm**2])
         damp = 1e-6 * rad_weight_mm**2 * np.eye(self.n_joints)
-        if T_target.ndim == 2 and np.shape(seed) == (self.n_joints,):
+        if T_target.ndim == 2:
             q = np.array(seed, dtype=float)
+            q = q if q.shape == (self.n_joints,) else np.array(np.broadcast_to(q, (self.n_joints,)))
             return self._ik_one(T_target, q, tol_mm, tol_rad, max_iter, w2, damp)
         q = np.array(np.broadcast_to(seed, T_target.shape[:-2] + (self.n_joints,)), dtype=float)
-        if T_target.ndim == 2:
-            return self._ik_one(T_target, q, tol_mm, tol_rad, max_iter, w2, damp)
         p_t, R_t = T_target[..., :3, 3], T_target[..., :3, :3]
         done = np.zeros(q.shape[:-1], dtype=bool)
         for _ in range(max_iter):
@@ -218,8 +210,8 @@ class RobotModel:
     def _ik_one(
         self, T_target: Array, q: Array, tol_mm: float, tol_rad: float, max_iter: int, w2: Array, damp: Array
     ) -> tuple[Array, Array]:
-        """ik of one pose: the same Gauss-Newton steps, with numpy's per-call overhead cut (scalar error,
-        a Cholesky solve of the normal equations straight through LAPACK)."""
+        """ik of one pose: the same damped Gauss-Newton steps with numpy's per-call overhead cut (scalar
+        error, a Cholesky solve of the normal equations straight through LAPACK)."""
         p_t, R_t = T_target[:3, 3], T_target[:3, :3]
         done = False
         for _ in range(max_iter):
@@ -227,15 +219,16 @@ class RobotModel:
             e, done = _pose_error_one(p_t, R_t, T, tol_mm, tol_rad)
             if done:
                 break
-            J = self._jacobian_one(frames, T)
-            JT = J.T * w2
-            _, dq, info = _dposv(JT @ J + damp, JT @ e)
-            q = q + (dq if info == 0 else np.linalg.lstsq(JT @ J + damp, JT @ e)[0])
+            J = self._jacobian_from(np.array(frames), T)
+            JT = J.T * w2  # J^T W^2
+            H, g = JT @ J + damp, JT @ e
+            _, dq, info = _dposv(H, g)
+            q = q + (dq if info == 0 else np.linalg.lstsq(H, g)[0])
         return q, np.array(done and self._within_one(q))
 
     def _within_one(self, q: Array) -> bool:
         """within_limits(q) of one pose in plain Python (a third of the numpy version's time)."""
-        return all(lo <= x <= hi for lo, x, hi in zip(self._limits[0], q.tolist(), self._limits[1], strict=True))
+        return all(lo <= x <= hi for lo, hi, x in zip(*self._limits, q.tolist(), strict=True))
 
     @cached_property
     def _limits(self) -> tuple[list[float], list[float]]:
@@ -279,9 +272,6 @@ def _pose_error_one(p_t: Array, R_t: Array, T: Array, tol_mm: float, tol_rad: fl
     ex, ey, ez = (p_t - T[:3, 3]).tolist()
     ok = math.sqrt(ex * ex + ey * ey + ez * ez) < tol_mm and s * k < tol_rad
     return np.array([ex, ey, ez, wx * k, wy * k, wz * k]), ok
-
-
-_CYC1, _CYC2 = np.array([1, 2, 0]), np.array([2, 0, 1])  # rows of z x d: z[CYC1] d[CYC2] - z[CYC2] d[CYC1]
 
 
 def _joint_axis(joint: object) -> Array:

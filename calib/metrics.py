@@ -11,7 +11,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.spatial.transform import Rotation
 
 from calib import calibrate, handeye, se3, triplet
 from calib.dataset import PoseSet
@@ -34,10 +33,24 @@ def target_errors(R_t: ArrayLike, S_t: ArrayLike, X: ArrayLike, Y: ArrayLike) ->
 
 # ---- Eq. 5 ------------------------------------------------------------------------------------
 def quaternions(T: ArrayLike) -> Array:
-    """Unit quaternions (..., 4) of the rotation parts of transforms or rotation matrices."""
-    T = np.asarray(T, dtype=float)
-    R = T[..., :3, :3]
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_quat().reshape(R.shape[:-2] + (4,))
+    """Unit quaternions (..., 4), (x, y, z, w), of the rotation parts of transforms or rotation matrices.
+
+    Shepperd's method (as scipy's Rotation.from_matrix, without its per-call object overhead): of the
+    four unnormalised candidates, the one with the largest diagonal term is well conditioned."""
+    R = np.asarray(T, dtype=float)[..., :3, :3]
+    m = {f"{i}{j}": R[..., i, j] for i in range(3) for j in range(3)}
+    tr = m["00"] + m["11"] + m["22"]
+    a, b, c = m["21"] - m["12"], m["02"] - m["20"], m["10"] - m["01"]
+    e, f, g = m["01"] + m["10"], m["02"] + m["20"], m["12"] + m["21"]
+    cand = np.stack([
+        np.stack([1.0 + 2.0 * m["00"] - tr, e, f, a], axis=-1),
+        np.stack([e, 1.0 + 2.0 * m["11"] - tr, g, b], axis=-1),
+        np.stack([f, g, 1.0 + 2.0 * m["22"] - tr, c], axis=-1),
+        np.stack([a, b, c, 1.0 + tr], axis=-1),
+    ], axis=-2)  # (..., 4, 4): candidate k has 4 q_k^2 (times a common factor) at position k
+    k = np.argmax(np.stack([m["00"], m["11"], m["22"], tr], axis=-1), axis=-1)
+    q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def quat_angle(qa: ArrayLike, qb: ArrayLike) -> Array:
@@ -59,7 +72,7 @@ def _beta_q(qR: Array, qS: Array, i: ArrayLike, j: ArrayLike) -> Array:
     return quat_angle(qS[i], qS[j]) - quat_angle(qR[i], qR[j])
 
 
-def beta_all_pairs(R: ArrayLike, S: ArrayLike, block_pairs: int = 65_536) -> Array:
+def beta_all_pairs(R: ArrayLike, S: ArrayLike, block_pairs: int = 32_768) -> Array:
     """Strategy 1: beta of all J(J-1)/2 pairs i < j (rad), in triu row-major order.
 
     The angles come from Gram matrices of quaternion dot products (BLAS), as 2 acos|q_i.q_j|; pairs
@@ -67,19 +80,22 @@ def beta_all_pairs(R: ArrayLike, S: ArrayLike, block_pairs: int = 65_536) -> Arr
     return _beta_all_q(quaternions(R), quaternions(S), block_pairs)
 
 
-def _beta_all_q(qR: Array, qS: Array, block_pairs: int = 65_536) -> Array:
+def _beta_all_q(qR: Array, qS: Array, block_pairs: int = 32_768) -> Array:
     """beta_all_pairs from quaternions, by blocks of rows i against columns j > i only.
 
     Small blocks halve the work (the lower triangle is never formed) and keep each product below the
     size at which the BLAS starts threads, whose start-up and contention cost more than the product."""
     J = len(qR)
-    rows = max(1, block_pairs // max(J, 1))
+    if J < 2:
+        return np.empty(0)
+    rows = max(1, min(block_pairs // J, J - 1))
+    tri = np.triu(np.ones((rows, J - 1), dtype=bool))  # in a block from row s, column c is pose s + 1 + c
     parts = []
     for start in range(0, J - 1, rows):  # loop over blocks of rows, not over pairs
         stop = min(start + rows, J - 1)
-        upper = np.triu(np.ones((stop - start, J - start - 1), dtype=bool))  # column c is pose start+1+c
-        gS, gR = qS[start:stop] @ qS[start + 1 :].T, qR[start:stop] @ qR[start + 1 :].T
-        dS, dR = np.abs(gS[upper]), np.abs(gR[upper])
+        upper = tri[: stop - start, : J - start - 1]
+        dS = np.abs((qS[start:stop] @ qS[start + 1 :].T)[upper])  # |q_i.q_j| = cos of half the angle
+        dR = np.abs((qR[start:stop] @ qR[start + 1 :].T)[upper])
         b = np.arccos(np.minimum(dS, 1.0))
         b -= np.arccos(np.minimum(dR, 1.0))
         b *= 2.0
@@ -89,7 +105,7 @@ def _beta_all_q(qR: Array, qS: Array, block_pairs: int = 65_536) -> Array:
             i, j = i[near] + start, j[near] + start + 1
             b[near] = quat_angle(qS[i], qS[j]) - quat_angle(qR[i], qR[j])
         parts.append(b)
-    return np.concatenate(parts) if parts else np.empty(0)
+    return np.concatenate(parts)
 
 
 _COS_HALF_DEG = np.cos(np.radians(0.5))  # |q_i.q_j| above this: the pair is within 1 deg
@@ -271,10 +287,10 @@ def comparison_of(sol: calibrate.CampaignSolution, *, sigma_threshold_deg: float
     b1 = _beta_all_q(sol.q_R[sol.fiducials], sol.q_S[sol.fiducials])
     dth = delta_theta(poses.q_rad[ti], poses.q_rad[loc.members], loc.weights)
     return Comparison(
-        target_ids=loc.target_ids, eta_global_rad=eg, p_global_mm=pg, eta_local_rad=el, p_local_mm=pl,
+        target_ids=loc.target_ids.copy(), eta_global_rad=eg, p_global_mm=pg, eta_local_rad=el, p_local_mm=pl,
         kappa_X_rad=dev["kappa_X_rad"], kappa_Y_rad=dev["kappa_Y_rad"],
         dx_mm=dev["dx_mm"], dy_mm=dev["dy_mm"],
-        delta_theta_rad=dth, sigma_rad=sol.sigma_rad,
+        delta_theta_rad=dth, sigma_rad=sol.sigma_rad.copy(),  # the table holds the same sigma
         sigma_threshold_rad=float(np.radians(sigma_threshold_deg)),
         beta_all_std_rad=float(np.std(b1, ddof=1)) if len(b1) > 1 else float("nan"),
         beta_target_std_rad=float(np.nanstd(b2[loc.weights > 0], ddof=1)),

@@ -58,6 +58,13 @@ def kabsch(A: ArrayLike, B: ArrayLike) -> tuple[Array, Array]:
     """
     A = np.asarray(A, dtype=float)
     B = np.asarray(B, dtype=float)
+    T = _kabsch(A, B)
+    res = se3.apply(T[..., None, :, :], A) - B
+    return T, np.sqrt(np.mean(np.sum(res**2, axis=-1), axis=-1))
+
+
+def _kabsch(A: Array, B: Array) -> Array:
+    """The transforms of kabsch without the residual (callers that only need the fit)."""
     ca, cb = A.mean(axis=-2), B.mean(axis=-2)
     H = np.swapaxes(A - ca[..., None, :], -1, -2) @ (B - cb[..., None, :])  # (..., 3, 3)
     U, _, Vt = np.linalg.svd(H)
@@ -65,10 +72,7 @@ def kabsch(A: ArrayLike, B: ArrayLike) -> tuple[Array, Array]:
     D = np.ones(H.shape[:-1])
     D[..., -1] = np.where(d == 0, 1.0, d)
     Rm = np.swapaxes(Vt, -1, -2) @ (D[..., :, None] * np.swapaxes(U, -1, -2))
-    t = cb - np.einsum("...ij,...j->...i", Rm, ca)
-    T = se3.make(Rm, t)
-    res = se3.apply(T[..., None, :, :], A) - B
-    return T, np.sqrt(np.mean(np.sum(res**2, axis=-1), axis=-1))
+    return se3.make(Rm, cb - np.einsum("...ij,...j->...i", Rm, ca))
 
 
 @dataclass
@@ -157,7 +161,7 @@ def rigid_body(P: ArrayLike, psi_threshold_deg: float = PSI_OUTLIER_DEG) -> Rigi
     d = np.stack([np.linalg.norm(P[:, a] - P[:, b], axis=-1) for a, b in PAIRS], axis=-1)
     mean = d.mean(axis=0)
     std = d.std(axis=0, ddof=1)
-    T, _ = kabsch(P, P[0])  # every triplet into the frame of the first one
+    T = _kabsch(P, P[0])  # every triplet into the frame of the first one
     C = plate_frame(se3.apply(T[:, None], P))[:, :3, :3]
     psi = psi_angles(C, karcher_mean(C))
     return RigidBody(

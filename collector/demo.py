@@ -21,7 +21,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from calib import calibrate, correct, metrics, se3, table, triplet
+from calib import correct, metrics, se3, table, triplet
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.synthetic import fiducial_offsets, sample_targets
@@ -142,9 +142,10 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
 
         console.rule("[bold]3. Global vs local hand-eye calibration (the paper's comparison)")
         plate = poses.meta["plate"]
-        tab = calibrate.build_table(poses, model, plate, provenance=str(out_dir / "campaign.csv"))
+        csv_path = out_dir / "campaign.csv"
+        tab, comparison = metrics.build_and_compare(poses, model, plate, provenance=str(csv_path))
         table.save(tab, out_dir / "table.json")
-        cmp = metrics.compare(poses, model, "shah", plate=plate).to_dict()
+        cmp = comparison.to_dict()
         report.print_renderable(report.render_comparison({"mode": "campaign", "robot": model.name, **cmp}))
         console.print(f"table written to {out_dir / 'table.json'}")
 
