@@ -112,6 +112,17 @@ def fiducial_offsets(
     return out
 
 
+def joint_plan(targets_rad: ArrayLike, offsets_rad: ArrayLike) -> tuple[Array, np.ndarray, np.ndarray]:
+    """Joints (K*(F+1), n), target ids and fiducial numbers: each target, then its F offset fiducials.
+
+    Fiducial 0 is the target itself; targets are numbered 0..K-1 in the given order."""
+    targets = np.asarray(targets_rad, dtype=float)
+    K, n = targets.shape
+    offs = np.concatenate([np.zeros((1, n)), np.asarray(offsets_rad, dtype=float)])
+    q = (targets[:, None, :] + offs[None]).reshape(-1, n)
+    return q, np.repeat(np.arange(K), len(offs)), np.tile(np.arange(len(offs)), K)
+
+
 def random_errors(n_joints: int, rng: np.random.Generator, scale: float = 1.0) -> tuple[Array, Array]:
     """Joint zero offsets (n,) ~0.02-0.2 deg and placement errors (n+1, 6) ~0.1-0.5 mm / 0.01-0.05 deg."""
     sign = rng.choice([-1.0, 1.0], size=n_joints)
@@ -263,12 +274,9 @@ def make_campaign(
     offs = fiducial_offsets(n, n_fiducials, deltas_deg, fixed)
     margin = float(np.abs(offs).max()) + np.radians(1.0)
     qk = sample_targets(model, truth, holders, n_targets, rng, margin_rad=margin, fixed_joints=fixed)
-    offs = np.concatenate([np.zeros((1, n)), offs])  # fiducial 0 = the target itself
-    q = (qk[:, None, :] + offs[None]).reshape(-1, n)
+    q, target, fiducial = joint_plan(qk, offs)
     P, S = measure(truth, plate, holders, q, rng, noise_mm=noise_mm,
                    repeatability_rad=repeatability_rad if errors else 0.0)
-    target = np.repeat(np.arange(n_targets), n_fiducials + 1)
-    fiducial = np.tile(np.arange(n_fiducials + 1), n_targets)
     poses = PoseSet(q, S, target, fiducial, P, source=f"synthetic:{model.name}:seed={seed}",
                     meta={"noise_mm": noise_mm, "errors": errors})
     return Campaign(poses, model, truth, plate, holders)

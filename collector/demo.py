@@ -24,7 +24,7 @@ from rich.table import Table
 from calib import correct, metrics, se3, table, triplet
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
-from calib.synthetic import fiducial_offsets, sample_targets
+from calib.synthetic import fiducial_offsets, joint_plan, sample_targets
 from drivers.base import MeasurementFailed, Robot, Tracker
 from drivers.sim.cell import Cell
 
@@ -45,11 +45,7 @@ class Plan:
 
 def plan_campaign(targets_rad: np.ndarray, n_fiducials: int = 16) -> Plan:
     """Each target followed by its fiducials, offset in joint space (never commanded in Cartesian space)."""
-    K, n = targets_rad.shape
-    offsets = np.concatenate([np.zeros((1, n)), fiducial_offsets(n, n_fiducials)])  # (F+1, n)
-    q = (targets_rad[:, None, :] + offsets[None]).reshape(-1, n)
-    F = len(offsets)
-    return Plan(q, np.repeat(np.arange(K), F), np.tile(np.arange(F), K))
+    return Plan(*joint_plan(targets_rad, fiducial_offsets(targets_rad.shape[1], n_fiducials)))
 
 
 def measure_pose(
