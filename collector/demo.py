@@ -26,6 +26,7 @@ from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.synthetic import fiducial_offsets, joint_plan, sample_targets
 from drivers.base import MeasurementFailed, Robot, Tracker
+from drivers.guard import JointEnvelope
 from drivers.sim.cell import Cell
 
 REAL_DATA = Path(__file__).resolve().parents[1] / "tests/data/ipa-ur10/series_B_joint_configurations.csv"
@@ -125,8 +126,7 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
     plan = plan_campaign(targets)
     console.rule(f"[bold]1-2. Campaign on the simulated cell: {n_targets} targets x 17 poses, {model.name}")
     # No motion outside the plan: every pose (job poses too) lies in the box of the planned joints.
-    margin = np.radians(ENVELOPE_MARGIN_DEG)
-    envelope = (plan.q_rad.min(0) - margin, plan.q_rad.max(0) + margin)
+    envelope = JointEnvelope.around(plan.q_rad, np.radians(ENVELOPE_MARGIN_DEG))
     with (open_robot(robot_url, cell=cell, envelope=envelope) as robot,
           open_tracker(tracker_url, cell=cell) as tracker):
         poses = run_campaign(robot, tracker, plan, n_samples, console)
