@@ -18,14 +18,18 @@ has been killed. The receive interface has no self-reconnect and stays in this p
 
 from __future__ import annotations
 
+import contextlib
 import json
+import logging
 import os
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -62,6 +66,32 @@ _ROOT = str(Path(__file__).resolve().parents[1])
 def _one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split()) or type(exc).__name__
     return text.removeprefix("Error: ")
+
+
+log = logging.getLogger("localcal.ur")
+
+
+@contextlib.contextmanager
+def native_output_to_log() -> Iterator[None]:
+    """Send what the C++ client prints on fds 1 and 2 (e.g. "connect: Connection refused") to the
+    debug log instead of the operator's terminal, where the one-line error says it better."""
+    with tempfile.TemporaryFile() as sink:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        saved = [os.dup(1), os.dup(2)]
+        try:
+            os.dup2(sink.fileno(), 1)
+            os.dup2(sink.fileno(), 2)
+            yield
+        finally:
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+            sink.seek(0)
+            text = sink.read().decode(errors="replace").strip()
+            if text:
+                log.debug("ur-rtde: %s", text)
 
 
 def import_rtde() -> tuple[Any, Any]:
@@ -330,7 +360,8 @@ class URRobot:
     def _open_receive(self) -> Any:
         _, rtde_receive = self._modules  # type: ignore[misc]
         try:
-            rcv = rtde_receive.RTDEReceiveInterface(self.host, self.frequency, _RECEIVE_FIELDS)
+            with native_output_to_log():
+                rcv = rtde_receive.RTDEReceiveInterface(self.host, self.frequency, _RECEIVE_FIELDS)
         except RuntimeError as exc:
             raise DriverError(
                 f"cannot connect to the UR controller at {self.host}: {_one_line(exc)}") from None
