@@ -191,8 +191,8 @@ def correct_poses(table: object, T_S: np.ndarray, model: RobotModel, *, choice: 
                   ik: bool = True) -> dict:
     """World/sensor-frame poses → robot-frame poses (and joints) through the table.
 
-    Returns {"poses": one dict per pose (x_mm..rz_deg, q*_deg with IK, entry = target id or -1 for the
-    global calibration, in_domain, ik_ok), "warnings": [calib.correct's warnings]}.
+    Returns {"poses": one dict per pose (x_mm..rz_deg, q*_deg with IK (None where it failed), entry =
+    target id or -1 for the global calibration, in_domain, ik_ok), "warnings": [calib.correct's warnings]}.
     """
     from calib import correct
 
@@ -211,8 +211,8 @@ def correct_poses(table: object, T_S: np.ndarray, model: RobotModel, *, choice: 
     for i in range(n):
         row = dict(zip(("x_mm", "y_mm", "z_mm"), map(float, T_R[i, :3, 3]), strict=True))
         row.update(zip(("rx_deg", "ry_deg", "rz_deg"), map(float, rv[i]), strict=True))
-        if ik:
-            row.update({f"q{j + 1}_deg": float(v) for j, v in enumerate(q[i])})
+        if ik:  # joints of a failed IK are no answer: left empty, never printed as one
+            row.update({f"q{j + 1}_deg": float(v) if ik_ok[i] else None for j, v in enumerate(q[i])})
         row["entry"] = int(ids[entry[i]]) if entry[i] >= 0 else -1
         row["in_domain"] = bool(in_domain[i])
         row["ik_ok"] = bool(ik_ok[i]) if ik else None

@@ -216,7 +216,7 @@ def render_corrections(rows: list[dict]) -> Group:
         for c in ["#", *qcols]:
             jt.add_column(c, justify="right", no_wrap=True)
         for i, r in enumerate(rows):
-            jt.add_row(str(i), *(f"{r[c]:.4f}" for c in qcols))
+            jt.add_row(str(i), *("IK failed" if r[c] is None else f"{r[c]:.4f}" for c in qcols))
         parts.append(jt)
     return Group(*parts)
 

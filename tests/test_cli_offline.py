@@ -215,3 +215,13 @@ def test_build_warns_when_the_robot_model_cannot_be_right() -> None:
     assert cli_offline.fit_warnings(right) == []
     (warning,) = cli_offline.fit_warnings(wrong)
     assert "robot model (ur5e)" in warning
+
+
+def test_unreachable_pose_gets_no_joints() -> None:
+    """A pose 5 m away: global calibration, flagged, and its failed IK joints are never given as an answer."""
+    model = RobotModel.load("ur10")
+    table = cli_offline.build(importers.read_poses(CAMPAIGN), model)
+    far = se3.make(np.eye(3), [5000.0, 0.0, 0.0])[None]
+    (row,) = cli_offline.correct_poses(table, far, model)["poses"]
+    assert row["entry"] == -1 and row["in_domain"] is False and row["ik_ok"] is False
+    assert all(row[f"q{j}_deg"] is None for j in range(1, 7))
