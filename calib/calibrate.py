@@ -16,8 +16,10 @@ from scipy.spatial import cKDTree
 
 from calib import handeye, se3
 from calib.dataset import NO_TARGET, PoseSet
-from calib.kinematics import RobotModel
+from calib.kinematics import RobotModel, joint_distance
 from calib.se3 import Array
+from calib.table import CalibrationTable, end_effector_info, provenance_info, robot_info
+from calib.triplet import PlateGeometry
 
 Solver = Literal["shah", "shah+refine"]
 SOLVERS = ("shah", "shah+refine")
@@ -35,7 +37,7 @@ def global_calibration(
     solver: Solver = "shah",
     *,
     smr_mm: ArrayLike | None = None,
-    plate: object | None = None,
+    plate: PlateGeometry | None = None,
     loss: str = "linear",
     f_scale: float = 1.0,
 ) -> handeye.HandEye:
@@ -47,8 +49,9 @@ def global_calibration(
         raise ValueError(f"a global calibration needs at least 3 poses, got {int(m.sum())}")
     he = handeye.shah(R[m], S[m], on_degenerate="raise")
     if solver == "shah+refine":
-        smr = None if smr_mm is None else np.asarray(smr_mm)[m]
-        he = handeye.refine(R[m], S[m], he.X, he.Y, smr_mm=smr, plate=plate, loss=loss, f_scale=f_scale)
+        smr = None if smr_mm is None or plate is None else np.asarray(smr_mm)[m]
+        he = handeye.refine(R[m], S[m], he.X, he.Y, smr_mm=smr, plate=None if smr is None else plate,
+                            loss=loss, f_scale=f_scale)
     return he
 
 
@@ -101,7 +104,7 @@ def local_calibrations(
     min_poses: int = 3,
     loss: str = "linear",
     f_scale: float = 1.0,
-    plate: object | None = None,
+    plate: PlateGeometry | None = None,
 ) -> LocalCalibrations:
     """(X_k, Y_k) for every target from its own fiducials (fiducial > 0); degenerate groups are flagged."""
     _check_solver(solver)
@@ -125,9 +128,11 @@ def _refine_groups(R, S, poses, members, weights, he, loss, f_scale, plate) -> h
             continue  # keep the flagged linear solution; refining an unobservable problem means nothing
         m = members[k][weights[k] > 0]
         smr = None if poses.smr_mm is None or plate is None else poses.smr_mm[m]
-        r = handeye.refine(R[m], S[m], X[k], Y[k], smr_mm=smr, plate=plate, loss=loss, f_scale=f_scale)
+        r = handeye.refine(R[m], S[m], X[k], Y[k], smr_mm=smr, plate=None if smr is None else plate,
+                           loss=loss, f_scale=f_scale)
         X[k], Y[k], rot[k], pos[k] = r.X, r.Y, r.rot_rms_rad, r.pos_rms_mm
-    return handeye.HandEye(X, Y, rot, pos, he.n_poses, he.degenerate, he.reasons, "shah+refine")
+    return handeye.HandEye(X, Y, rot, pos, he.n_poses, he.degenerate, he.reasons, "shah+refine",
+                           he.directions)
 
 
 def neighbours(
@@ -189,8 +194,10 @@ def dense_local(
 
 
 def delta_theta(q_centre: ArrayLike, q_members: ArrayLike, weights: ArrayLike | None = None) -> Array:
-    """Delta theta_k of the paper (second Eq. 10): mean over members of sum_n |q_k(n) - q_kj(n)|, radians."""
-    d = np.abs(np.asarray(q_members, dtype=float) - np.asarray(q_centre, dtype=float)[..., None, :]).sum(-1)
+    """Delta theta_k of the paper (second Eq. 10), radians: (1/F) sum_j sum_n |q_k(n) - q_kj(n)| over the
+    F members of each group (centre (..., n), members (..., F, n)). The paper's 1/16 is 1/F for its 16
+    fiducials; dividing by the actual count keeps groups with fewer fiducials comparable."""
+    d = joint_distance(q_members, np.asarray(q_centre, dtype=float)[..., None, :])
     w = np.ones(d.shape) if weights is None else np.asarray(weights, dtype=float)
     return (d * w).sum(-1) / w.sum(-1)
 
@@ -216,7 +223,7 @@ class CampaignSolution:
 def solve_campaign(
     poses: PoseSet,
     model: RobotModel,
-    plate: object | None = None,
+    plate: PlateGeometry | None = None,
     *,
     solver: Solver = "shah",
     loss: str = "linear",
@@ -232,19 +239,19 @@ def solve_campaign(
     loc = local_calibrations(R, poses.S, poses, solver, loss=loss, f_scale=f_scale, plate=plate)
     q_R, q_S = metrics.quaternions(R), metrics.quaternions(poses.S)
     sigma = metrics.group_sigma(q_R, q_S, loc.target_index, loc.members, loc.weights)
-    opts = {"name": solver, "loss": loss, "f_scale": f_scale}
+    opts = {"name": solver, "loss": loss, "f_scale_mm": f_scale}  # robust-loss scale, residual units (mm)
     return CampaignSolution(poses, R, fid, g, loc, q_R, q_S, sigma, opts)
 
 
 def table_of(
     sol: CampaignSolution,
     model: RobotModel,
-    plate: object | None = None,
+    plate: PlateGeometry | None = None,
     *,
     provenance: dict | str | None = None,
     sigma_threshold_deg: float = 0.04,
     end_effector: str = "",
-):
+) -> CalibrationTable:
     """The calibration table of a solved campaign (see build_table)."""
     loc = sol.local
     opts = {**sol.solver_opts, "sigma_threshold_deg": sigma_threshold_deg}
@@ -255,7 +262,7 @@ def table_of(
 def build_table(
     poses: PoseSet,
     model: RobotModel,
-    plate: object | None = None,
+    plate: PlateGeometry | None = None,
     *,
     solver: Solver = "shah",
     loss: str = "linear",
@@ -263,12 +270,12 @@ def build_table(
     provenance: dict | str | None = None,
     sigma_threshold_deg: float = 0.04,
     end_effector: str = "",
-):
+) -> CalibrationTable:
     """The calibration table of a target campaign: global calibration plus one entry per target.
 
     Entry k: centre = the target's joints and measured pose, (X_k, Y_k) from its own fiducials, domain =
-    joint ranges of target + fiducials, sigma_k of Fig. 13; flags "degenerate" (never used by the
-    correction), "no_target_pose", "sigma_above_<t>_deg"."""
+    per-joint min/max of its fiducials including fiducial 0 (the target), sigma_k of Fig. 13; flags
+    "degenerate" (never used by the correction), "no_target_pose", "sigma_above_<t>_deg"."""
     sol = solve_campaign(poses, model, plate, solver=solver, loss=loss, f_scale=f_scale)
     return table_of(sol, model, plate, provenance=provenance, sigma_threshold_deg=sigma_threshold_deg,
                     end_effector=end_effector)
@@ -277,7 +284,7 @@ def build_table(
 def build_dense_table(
     poses: PoseSet,
     model: RobotModel,
-    plate: object | None = None,
+    plate: PlateGeometry | None = None,
     *,
     N: int = 16,
     centres: ArrayLike | None = None,
@@ -285,7 +292,7 @@ def build_dense_table(
     provenance: dict | str | None = None,
     sigma_threshold_deg: float = 0.04,
     end_effector: str = "",
-):
+) -> CalibrationTable:
     """A table from dense data (no targets): one entry per centre pose (all poses by default) from its N
     nearest poses by the Eq.-10 joint distance (the centre included); entry ids are pose indices."""
     from calib import metrics  # it imports this module
@@ -307,8 +314,6 @@ def _assemble(poses, model, plate, g, ids, centre_index, members, weights, he, s
               sigma_threshold_deg, end_effector):
     """Table entries from groups: centre pose (or -1), member poses (K, F) with weights, their solution
     and sigma_k (metrics.group_sigma)."""
-    from calib import table
-
     K = len(ids)
     has_t = centre_index >= 0
     ti = np.where(has_t, centre_index, members[:, 0])
@@ -330,12 +335,12 @@ def _assemble(poses, model, plate, g, ids, centre_index, members, weights, he, s
         flags[k].append("no_target_pose")
     for k in np.flatnonzero(sigma > np.radians(sigma_threshold_deg)):
         flags[k].append(f"sigma_above_{sigma_threshold_deg:g}_deg")
-    return table.CalibrationTable(
-        robot=table.robot_info(model),
+    return CalibrationTable(
+        robot=robot_info(model),
         plate=None if plate is None else plate.to_dict(),
-        end_effector=table.end_effector_info(plate, end_effector),
+        end_effector=end_effector_info(plate, end_effector),
         solver=solver_opts,
-        provenance=table.provenance_info(provenance or poses.source),
+        provenance=provenance_info(provenance or poses.source),
         X0=g.X, Y0=g.Y,
         global_quality={"rot_rms_deg": float(np.degrees(g.rot_rms_rad)), "pos_rms_mm": float(g.pos_rms_mm),
                         "n_poses": int(g.n_poses), "flags": []},

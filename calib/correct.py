@@ -8,17 +8,20 @@ Entry choice:
 - "joint": IK with the global calibration (seeded at the Cartesian-nearest entry's joints) gives q, then
   the entry nearest by the Eq.-10 joint distance sum |dq| among those whose joint domain (widened by
   domain_margin_deg) contains q. The paper's lesson: similar joints, similar errors.
-A pose outside every entry's domain uses the global calibration (entry -1, in_domain False).
+A pose outside every entry's domain uses the global calibration (entry -1, in_domain False); so does a
+pose whose stage-1 IK failed ("joint"): unconverged joints cannot place it in any joint domain.
 Degenerate entries (quality flag "degenerate") are never chosen.
 
 IK (ik=True) is seeded at the chosen entry's target joints ("cartesian"; the nearest entry's for a
-global fallback) or at the global-calibration joints of stage 1 ("joint", which were themselves seeded
-at an entry), so the solution stays in the arm configuration the entry was measured in. Per-table
+global fallback) or at the global-calibration joints of stage 1 ("joint": seeded at an entry's target
+joints and lying inside the chosen entry's joint domain; where stage 1 failed, at that entry's target
+joints), so the solution stays in the arm configuration the entry was measured in. Per-table
 constants (stacked Y_k, X_k^-1, centred target positions) are built once per table object.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -36,7 +39,9 @@ Choice = Literal["joint", "cartesian"]
 class Correction:
     """Corrected robot-frame flange poses; entry -1 means the global calibration was used.
 
-    q_rad is NaN and ik_ok False where IK was not asked for (ik=False)."""
+    q_rad is NaN and ik_ok False where IK was not asked for (ik=False). Where IK was asked for but did
+    not converge within joint limits, ik_ok is False and q_rad holds the last iterate (for diagnosis
+    only: never command it)."""
 
     T_R: Array  # (..., 4, 4)
     q_rad: Array  # (..., n)
@@ -156,6 +161,7 @@ def correct(
     T_S = np.asarray(T_S, dtype=float)
     if T_S.shape[-2:] != (4, 4):
         raise ValueError(f"commanded poses must be (..., 4, 4) transforms, got shape {T_S.shape}")
+    _check_rigid(T_S)
     if T_S.ndim == 2 and not orient_weight_mm_per_rad:
         if choice == "cartesian" and not ik:
             return _cartesian_one(_prepare(table), T_S)
@@ -178,15 +184,18 @@ def correct(
         seed = prep.q_c[k0] if k0 is not None else np.zeros((M, n))
         q0, ok0 = _ik(model, prep.Y[K] @ T @ prep.X_inv[K], seed, **_STAGE1_IK)
         dist, inside = _joint_domain(prep, q0, np.radians(domain_margin_deg))
-        k, found = _pick(dist, inside)
+        # unconverged joints say nothing about the joint domain: such poses fall back to the global one
+        k, found = _pick(dist, inside & ok0[:, None])
         seed_k = None
         if not ok0.all():
             warnings.append(f"{int((~ok0).sum())} of {M} poses: IK with the global calibration failed;"
-                            " entry chosen from unconverged joints")
+                            " no joint-space entry chosen, global calibration used")
     T_R = prep.Y[k] @ T @ prep.X_inv[k]
     if ik:
         if choice == "joint":
-            seed = q0
+            # q0 lies in the chosen entry's joint domain, i.e. in its arm configuration, and is closer to
+            # the answer than the entry's target joints; unconverged q0 is no seed: use stage 1's own
+            seed = np.where(ok0[:, None], q0, seed)
         else:
             k_near = np.argmin(np.where(prep.usable, cost, np.inf), axis=1) if prep.usable.any() else None
             seed = prep.q_c[np.where(seed_k < K, seed_k, k_near)] if k_near is not None else np.zeros((M, n))
@@ -212,10 +221,39 @@ def correct(
     )
 
 
+_RIGID_TOL = 1e-5  # |R R^T - I| above this is no rotation (6-decimal rounding stays ~3e-6 below)
+
+
+def _check_rigid(T: Array) -> None:
+    """Reject non-finite or non-rigid commanded poses: they would map to a meaningless robot pose."""
+    if T.ndim == 2:  # one pose: plain Python, a few microseconds (the runtime hot path)
+        a0, a1, a2, _, b0, b1, b2, _, c0, c1, c2, _, *last = v = T.ravel().tolist()
+        # a sum of finite numbers is finite (NaN and inf propagate)
+        if math.isfinite(sum(v)) and last == [0.0, 0.0, 0.0, 1.0]:
+            err = max(abs(a0 * a0 + a1 * a1 + a2 * a2 - 1.0), abs(b0 * b0 + b1 * b1 + b2 * b2 - 1.0),
+                      abs(c0 * c0 + c1 * c1 + c2 * c2 - 1.0), abs(a0 * b0 + a1 * b1 + a2 * b2),
+                      abs(a0 * c0 + a1 * c1 + a2 * c2), abs(b0 * c0 + b1 * c1 + b2 * c2))
+            if err <= _RIGID_TOL:
+                return
+        _check_rigid(T[None])  # the batched check names what is wrong
+        return
+    flat = T.reshape(-1, 16)
+    finite = np.isfinite(flat).all(axis=1)
+    if not finite.all():
+        raise ValueError(f"commanded pose {int(np.argmin(finite))} contains non-finite values")
+    R = T.reshape(-1, 4, 4)[:, :3, :3]
+    err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(1, 2))
+    bad = (err > _RIGID_TOL) | np.any(flat[:, 12:] != [0.0, 0.0, 0.0, 1.0], axis=1)
+    if bad.any():
+        b = int(np.argmax(bad))
+        raise ValueError(f"commanded pose {b} is not a rigid transform (|R R^T - I| = {err[b]:.1e},"
+                         " last row must be 0 0 0 1)")
+
+
 def _cartesian_one(prep: _Prepared, T: Array) -> Correction:
     """The runtime hot path, one pose, Cartesian choice, no IK: a dozen numpy calls, Python scalars."""
-    d = prep.p_c - (T[:3, 3] - prep.centre)
-    d2 = np.einsum("ki,ki->k", d, d)
+    x = T[:3, 3] - prep.centre
+    d2 = prep.p2 - 2.0 * prep.p_c.dot(x) + x.dot(x)  # the batched path's expansion: the same entry
     masked = np.where(d2 <= prep.r2, d2, np.inf)
     k = int(masked.argmin()) if len(masked) else 0
     found = bool(len(masked)) and masked[k] < np.inf
@@ -236,7 +274,9 @@ def _joint_one(prep: _Prepared, T: Array, model: RobotModel, ik: bool, margin_ra
     cost = np.einsum("ki,ki->k", d, d) + prep.unusable_inf
     seed = prep.q_c[int(cost.argmin())] if K and prep.usable.any() else np.zeros(model.n_joints)
     q0, ok0 = model.ik(prep.Y[K].dot(T).dot(prep.X_inv[K]), seed, **_STAGE1_IK)
-    inside = ((q0 >= prep.lo - margin_rad) & (q0 <= prep.hi + margin_rad)).all(axis=1) & prep.usable
+    # unconverged joints say nothing about the joint domain: such a pose falls back to the global one
+    inside = ((q0 >= prep.lo - margin_rad) & (q0 <= prep.hi + margin_rad)).all(axis=1)
+    inside &= prep.usable & bool(ok0)
     masked = np.where(inside, np.abs(q0 - prep.q_c).sum(axis=1), np.inf)
     k = int(masked.argmin()) if K else 0
     found = bool(K) and masked[k] < np.inf
@@ -245,10 +285,10 @@ def _joint_one(prep: _Prepared, T: Array, model: RobotModel, ik: bool, margin_ra
     warnings = []
     if not ok0:
         warnings.append("1 of 1 poses: IK with the global calibration failed;"
-                        " entry chosen from unconverged joints")
+                        " no joint-space entry chosen, global calibration used")
     T_R = prep.Y[k].dot(T).dot(prep.X_inv[k])
     if ik:
-        q, ik_ok = model.ik(T_R, q0, tol_mm=tol_mm, tol_rad=tol_rad)
+        q, ik_ok = model.ik(T_R, q0 if ok0 else seed, tol_mm=tol_mm, tol_rad=tol_rad)
         if not ik_ok:
             warnings.append("1 of 1 poses: IK did not converge within joint limits")
     else:

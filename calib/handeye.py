@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike
 from scipy.optimize import least_squares
 
 from calib import se3
+from calib.rotations import chordal_mean
 from calib.se3 import Array
 from calib.triplet import PlateGeometry
 
@@ -108,7 +109,7 @@ def _spread(R: ArrayLike, weights: ArrayLike | None = None) -> tuple[Array, Arra
     R = np.asarray(R, dtype=float)[..., :3, :3]
     w = np.ones(R.shape[:-2]) if weights is None else np.asarray(weights, dtype=float)
     W = np.maximum(w.sum(axis=-1), 1e-300)
-    M = se3.project_to_so3(np.einsum("...j,...jab->...ab", w, R))
+    M = chordal_mean(R, w)
     v = se3.rotvec_of(_lmul(np.swapaxes(M, -1, -2), R))
     C = np.einsum("...j,...ja,...jb->...ab", w, v, v) / W[..., None, None]
     lam, vec = np.linalg.eigh(C)
@@ -209,7 +210,8 @@ def shah(
     # observability verdicts
     reasons = [""] * B
     directions = np.full((B, 3), np.nan)
-    for b in np.flatnonzero((n < 3) | (rms < np.deg2rad(min_rotation_deg)) | (spread < min_spread) | lost):
+    degenerate = (n < 3) | (rms < np.deg2rad(min_rotation_deg)) | (spread < min_spread) | lost
+    for b in np.flatnonzero(degenerate):  # messages for the flagged problems only
         if n[b] < 3:
             reasons[b] = f"only {n[b]} poses (at least 3 with different rotations are needed)"
         elif rms[b] < np.deg2rad(min_rotation_deg):
@@ -234,7 +236,6 @@ def shah(
                 f" the translation along {_fmt(a)} (flange frame) is not observable; add poses that tilt"
                 " the tool"
             )
-    degenerate = np.array([r != "" for r in reasons], dtype=bool)
     if on_degenerate == "raise" and degenerate.any():
         b = int(np.flatnonzero(degenerate)[0])
         where = f"problem {b}: " if B > 1 or lead else ""
@@ -419,9 +420,14 @@ def refine(
         U, _, _ = np.linalg.svd(np.eye(12) - np.outer(fixed, fixed))
         basis = U[:, :11]
         direction = a
+        if rms < np.deg2rad(MIN_ROTATION_DEG):
+            why = (f"rotations are nearly identical (rms {np.rad2deg(rms):.3f} deg < {MIN_ROTATION_DEG} deg):"
+                   " the rotations of X and Y are not observable either, and")
+        else:
+            why = (f"rotations share one axis (spread {np.rad2deg(spread):.2f} deg"
+                   f" < {min_axis_spread_deg} deg):")
         reason = (
-            f"rotations share one axis (spread {np.rad2deg(spread):.2f} deg < {min_axis_spread_deg} deg):"
-            f" the translation along {_fmt(a)} (flange frame) is not observable; kept the tool offset"
+            f"{why} the translation along {_fmt(a)} (flange frame) is not observable; kept the tool offset"
             f" along it at {kept:.3f} mm ({source}); add poses that tilt the tool"
         )
 

@@ -16,6 +16,8 @@ from calib import calibrate, handeye, se3, triplet
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.se3 import Array
+from calib.table import CalibrationTable
+from calib.triplet import PlateGeometry
 
 SIGMA_THRESHOLD_DEG = 0.04  # Fig. 13 of the paper
 
@@ -194,37 +196,46 @@ class Comparison:
 
     @property
     def local_worse(self) -> np.ndarray:
-        return (self.eta_local_rad > self.eta_global_rad) | (self.p_local_mm > self.p_global_mm)
+        """Targets whose (observable) local calibration does worse than the global one in eta or p."""
+        worse = (self.eta_local_rad > self.eta_global_rad) | (self.p_local_mm > self.p_global_mm)
+        return worse & ~self.degenerate
 
     def to_dict(self) -> dict:
+        """Summary in degrees and mm. Local figures are over the non-degenerate targets only: a degenerate
+        local solve is unobservable, its errors are no measure of the method (they are listed per target)."""
         deg = np.degrees
-        med = lambda a: float(np.nanmedian(a))  # noqa: E731
+        ok = ~self.degenerate
+        med = lambda a: float(np.nanmedian(a)) if np.size(a) else None  # noqa: E731
         return {
             "n_targets": len(self.target_ids),
             "eta_global_median_deg": med(deg(self.eta_global_rad)),
             "p_global_median_mm": med(self.p_global_mm),
-            "eta_local_median_deg": med(deg(self.eta_local_rad)),
-            "p_local_median_mm": med(self.p_local_mm),
+            "eta_local_median_deg": med(deg(self.eta_local_rad[ok])),
+            "p_local_median_mm": med(self.p_local_mm[ok]),
             "n_local_worse": int(self.local_worse.sum()),
             "local_worse_targets": self.target_ids[self.local_worse].tolist(),
+            "n_degenerate": int(self.degenerate.sum()),
+            "degenerate_targets": self.target_ids[self.degenerate].tolist(),
             "flagged_targets": self.target_ids[self.flagged].tolist(),
             "sigma_threshold_deg": float(deg(self.sigma_threshold_rad)),
             "beta_all_pairs_std_deg": float(deg(self.beta_all_std_rad)),
             "beta_target_pairs_std_deg": float(deg(self.beta_target_std_rad)),
             "n_pairs_all": self.n_pairs_all,
-            "kappa_X_median_deg": med(deg(self.kappa_X_rad)),
-            "kappa_Y_median_deg": med(deg(self.kappa_Y_rad)),
-            "dx_median_mm": med(self.dx_mm),
-            "dy_median_mm": med(self.dy_mm),
+            "kappa_X_median_deg": med(deg(self.kappa_X_rad[ok])),
+            "kappa_Y_median_deg": med(deg(self.kappa_Y_rad[ok])),
+            "dx_median_mm": med(self.dx_mm[ok]),
+            "dy_median_mm": med(self.dy_mm[ok]),
             "delta_theta_median_deg": med(deg(self.delta_theta_rad)),
             "rigid_body": self.rigid,
             "targets": [
                 {"target": int(t), "eta_global_deg": float(deg(eg)), "p_global_mm": float(pg),
-                 "eta_local_deg": float(deg(el)), "p_local_mm": float(pl), "sigma_deg": float(deg(s)),
-                 "delta_theta_deg": float(deg(dt)), "flagged": bool(f)}
-                for t, eg, pg, el, pl, s, dt, f in zip(
+                 "eta_local_deg": float(deg(el)), "p_local_mm": float(pl),
+                 "sigma_deg": None if np.isnan(s) else float(deg(s)),
+                 "delta_theta_deg": float(deg(dt)), "flagged": bool(f), "degenerate": bool(dg)}
+                for t, eg, pg, el, pl, s, dt, f, dg in zip(
                     self.target_ids, self.eta_global_rad, self.p_global_mm, self.eta_local_rad,
-                    self.p_local_mm, self.sigma_rad, self.delta_theta_rad, self.flagged, strict=True)
+                    self.p_local_mm, self.sigma_rad, self.delta_theta_rad, self.flagged, self.degenerate,
+                    strict=True)
             ],
         }
 
@@ -247,7 +258,7 @@ def compare(
     solver: calibrate.Solver = "shah",
     *,
     sigma_threshold_deg: float = SIGMA_THRESHOLD_DEG,
-    plate: object | None = None,
+    plate: PlateGeometry | None = None,
 ) -> Comparison:
     """The paper's experiment on a target campaign: global from all fiducials vs each target's local."""
     sol = calibrate.solve_campaign(poses, model, plate, solver=solver)
@@ -257,7 +268,7 @@ def compare(
 def build_and_compare(
     poses: PoseSet,
     model: RobotModel,
-    plate: object | None = None,
+    plate: PlateGeometry | None = None,
     *,
     solver: calibrate.Solver = "shah",
     loss: str = "linear",
@@ -265,7 +276,7 @@ def build_and_compare(
     provenance: dict | str | None = None,
     sigma_threshold_deg: float = SIGMA_THRESHOLD_DEG,
     end_effector: str = "",
-) -> tuple[object, Comparison]:
+) -> tuple[CalibrationTable, Comparison]:
     """calibrate.build_table and compare from one solve: (CalibrationTable, Comparison)."""
     sol = calibrate.solve_campaign(poses, model, plate, solver=solver, loss=loss, f_scale=f_scale)
     tab = calibrate.table_of(sol, model, plate, provenance=provenance,

@@ -20,7 +20,11 @@ from calib.se3 import Array
 def chordal_mean(R: ArrayLike, weights: ArrayLike | None = None) -> Array:
     """Projected arithmetic mean of rotations (..., J, 3, 3): the nearest rotation to sum_j w_j R_j."""
     R = np.asarray(R, dtype=float)
-    w = _weights(R, weights)
+    return _chordal(R, _weights(R, weights))
+
+
+def _chordal(R: Array, w: Array) -> Array:
+    """chordal_mean with checked, normalised weights."""
     return se3.project_to_so3(np.einsum("...j,...jab->...ab", w, R))
 
 
@@ -34,7 +38,7 @@ def karcher_mean(
     """
     R = np.asarray(R, dtype=float)
     w = _weights(R, weights)
-    M = se3.project_to_so3(np.einsum("...j,...jab->...ab", w, R))
+    M = _chordal(R, w)
     for _ in range(max_iter):
         # log(M^T R_j) in the tangent space at M; weighted mean is the Newton step of Moakher's Eq. (3.12)
         v = se3.rotvec_of(np.swapaxes(M, -1, -2)[..., None, :, :] @ R)

@@ -8,20 +8,26 @@ Top level (all keys required unless marked optional)::
 
     schema          "localcal.table"
     schema_version  1
-    robot           {"name", "urdf_sha256", "flange", "joint_names": [n names]}
+    robot           {"name", "urdf_sha256", "flange" (strings), "joint_names": [n names]}
     plate           plate geometry (calib.triplet.PlateGeometry.to_dict(), mm) or null
     end_effector    {"definition": text, "tool_mm": [3]}: where the end-effector frame sits on the plate
-    solver          {"name": "shah" | "shah+refine", ...options}
-    provenance      {"source": file or session, "software_version", "created_utc": ISO 8601}
+    solver          {"name": "shah" | "shah+refine", ...options: "loss", "f_scale_mm", "neighbours" (dense
+                    tables), "sigma_threshold_deg"}
+    provenance      {"source": file or session, "software_version": localcal's version, "created_utc":
+                    ISO 8601} (strings; extra keys kept)
     global          {"X": transform, "Y": transform, "quality": quality}
     entries         list of K entries, each:
         target          int target id
         q_deg           [n] joint centre (the target's joints)
         target_pose     transform: the target pose in the sensor frame (S_k)
         X, Y            transforms: local flange -> end effector, sensor -> robot base
-        domain          {"q_min_deg": [n], "q_max_deg": [n], "radius_mm": r}: joint ranges of the target and
-                        its fiducials; radius of their positions around the target (sensor frame)
-        quality         {"sigma_deg": sigma_k or null, "rot_rms_deg", "pos_rms_mm", "n_poses", "flags": [str]}
+        domain          {"q_min_deg": [n], "q_max_deg": [n], "radius_mm": r}: per-joint min/max over the
+                        group's fiducials including fiducial 0, the target itself (dense tables: the
+                        centre's neighbours, itself included); radius of their positions around the
+                        target (sensor frame)
+        quality         {"sigma_deg": sigma_k or null, "rot_rms_deg", "pos_rms_mm", "n_poses",
+                        "flags": [str]}; flags: "degenerate" (never used by the correction),
+                        "no_target_pose", "sigma_above_<t>_deg"
 
 Hand-eye convention: R X = Y S with R the flange pose in the robot base (FK), X flange -> end effector,
 Y sensor -> robot base, S end effector in the sensor frame. A world/sensor pose T_S maps to the robot as
@@ -30,6 +36,7 @@ T_R = Y T_S X^-1. In memory the entries are stacked arrays (radians, mm) so corr
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import tempfile
@@ -50,6 +57,7 @@ SCHEMA_VERSION = 1
 
 
 def software_version() -> str:
+    """The installed localcal version, recorded in every table's provenance."""
     try:
         return metadata.version("localcal")
     except metadata.PackageNotFoundError:
@@ -57,11 +65,13 @@ def software_version() -> str:
 
 
 def robot_info(model: RobotModel) -> dict:
+    """The table's robot block: the model's name, URDF hash, flange frame and joint names."""
     return {"name": model.name, "urdf_sha256": model.urdf_sha256, "flange": model.flange,
             "joint_names": list(model.joint_names)}
 
 
 def end_effector_info(plate: object | None, definition: str = "") -> dict:
+    """Where the end-effector frame sits: a text definition and the tool point (mm) on the plate."""
     tool = getattr(plate, "tool_mm", np.zeros(3))
     if definition:
         text = definition
@@ -73,6 +83,7 @@ def end_effector_info(plate: object | None, definition: str = "") -> dict:
 
 
 def provenance_info(source: dict | str) -> dict:
+    """Provenance of a table: source file or session, software version and creation time (UTC)."""
     if isinstance(source, dict):
         out = dict(source)
     else:
@@ -193,13 +204,13 @@ class CalibrationTable:
                             "pos_rms_mm": float(self.pos_rms_mm[k]),
                             "n_poses": int(self.n_poses[k]), "flags": list(self.flags[k])},
             })
-        return {
+        # copies: editing the returned document must not change the table
+        return copy.deepcopy({
             "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
             "robot": self.robot, "plate": self.plate, "end_effector": self.end_effector,
             "solver": self.solver, "provenance": self.provenance,
             "global": {"X": _tf(self.X0), "Y": _tf(self.Y0), "quality": self.global_quality},
-            "entries": entries,
-        }
+        }) | {"entries": entries}
 
     @classmethod
     def from_json(cls, d: object, where: str = "table") -> CalibrationTable:
@@ -215,10 +226,17 @@ class CalibrationTable:
                 f"{SCHEMA_VERSION})"
             )
         robot = v.obj(v.key(d, "robot", ""), "robot")
+        for k in ("name", "urdf_sha256", "flange"):
+            v.str(v.key(robot, k, "robot"), f"robot.{k}")
         names = v.key(robot, "joint_names", "robot")
-        if not isinstance(names, list) or not names:
-            raise ValueError(f"{where}: robot.joint_names must be a non-empty list")
+        if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
+            raise ValueError(f"{where}: robot.joint_names must be a non-empty list of strings")
         n = len(names)
+        solver = v.obj(v.key(d, "solver", ""), "solver")
+        v.str(v.key(solver, "name", "solver"), "solver.name")
+        provenance = v.obj(v.key(d, "provenance", ""), "provenance")
+        for k in ("source", "software_version", "created_utc"):
+            v.str(v.key(provenance, k, "provenance"), f"provenance.{k}")
         g = v.obj(v.key(d, "global", ""), "global")
         raw = v.key(d, "entries", "")
         if not isinstance(raw, list):
@@ -260,8 +278,7 @@ class CalibrationTable:
             v.obj(plate, "plate")
         return cls(
             robot=robot, plate=plate, end_effector=ee,
-            solver=v.obj(v.key(d, "solver", ""), "solver"),
-            provenance=v.obj(v.key(d, "provenance", ""), "provenance"),
+            solver=solver, provenance=provenance,
             X0=v.tf(v.key(g, "X", "global"), "global.X"), Y0=v.tf(v.key(g, "Y", "global"), "global.Y"),
             global_quality=v.obj(v.key(g, "quality", "global"), "global.quality"),
             target_id=tid, q_centre_rad=q, S_target=St, X=X, Y=Y, domain_lo_rad=lo, domain_hi_rad=hi,
@@ -301,6 +318,11 @@ class _Validator:
             raise self.fail(f, f"must be a finite number, got {x!r}")
         return float(x)
 
+    def str(self, x: object, f: str) -> str:
+        if not isinstance(x, str):
+            raise self.fail(f, f"must be a string, got {x!r}")
+        return x
+
     def int(self, x: object, f: str) -> int:
         if isinstance(x, bool) or not isinstance(x, int):
             raise self.fail(f, f"must be an integer, got {x!r}")
@@ -323,8 +345,9 @@ def save(table: CalibrationTable, path: str | Path) -> Path:
     """Write the table atomically: a temporary file in the same folder, fsync, then rename over path."""
     path = Path(path)
     text = json.dumps(table.to_json(), indent=1, allow_nan=False)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, _file_mode(path))  # mkstemp makes 0600; a table is for the whole cell to read
         with os.fdopen(fd, "w") as f:
             f.write(text + "\n")
             f.flush()
@@ -342,6 +365,16 @@ def save(table: CalibrationTable, path: str | Path) -> Path:
     except OSError:
         pass
     return path
+
+
+def _file_mode(path: Path) -> int:
+    """The mode open() would give a new file (0666 less the umask), or the replaced file's own mode."""
+    try:
+        return path.stat().st_mode & 0o777
+    except FileNotFoundError:
+        umask = os.umask(0)
+        os.umask(umask)
+        return 0o666 & ~umask
 
 
 def load(path: str | Path) -> CalibrationTable:

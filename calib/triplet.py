@@ -113,10 +113,12 @@ class PlateGeometry:
         return cls(ref, np.zeros(3) if tool_mm is None else tool_mm)
 
     def to_dict(self) -> dict:
+        """JSON form (mm, unit-suffixed keys) for the calibration table."""
         return {"points_mm": [_xyz(p) for p in self.points_mm], "tool_mm": _xyz(self.tool_mm)}
 
     @classmethod
     def from_dict(cls, d: dict) -> PlateGeometry:
+        """Inverse of to_dict; a bad or missing field is a one-line ValueError naming it."""
         try:
             pts = [[float(p[k]) for k in ("x_mm", "y_mm", "z_mm")] for p in d["points_mm"]]
             tool = [float(d.get("tool_mm", {}).get(k, 0.0)) for k in ("x_mm", "y_mm", "z_mm")]

@@ -6,6 +6,7 @@ Device faults surface as DriverError / UserError; collector/cli.py turns them in
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable
 
@@ -13,7 +14,6 @@ import numpy as np
 import typer
 
 from collector.errors import UserError
-from drivers.base import MotionLimits
 from drivers.registry import open_robot, open_tracker
 
 # Caps of a hand-commanded move: slow enough to hit the e-stop in time.
@@ -48,13 +48,10 @@ def parse_joints_deg(text: str, n_joints: int | None = None) -> np.ndarray:
     return np.radians(values)
 
 
-def _always(_host: str) -> bool:
-    return True
-
-
 def robot_status(url: str) -> dict:
-    """Connection, controller mode, safety state and joints (deg). Never moves, so no confirmation."""
-    with open_robot(url, confirm=_always) as robot:
+    """Connection, controller mode, safety state and joints (deg). Read-only (a UR gets no control
+    script, its running program is left alone), so no confirmation is asked."""
+    with open_robot(url, read_only=True) as robot:
         st = robot.status()
     return {
         "url": url,
@@ -66,29 +63,37 @@ def robot_status(url: str) -> dict:
     }
 
 
-def move_limits(model_name: str, speed_cap_deg_s: float, accel_cap_deg_s2: float) -> MotionLimits:
-    from calib.kinematics import RobotModel
-
-    model = RobotModel.load(model_name)
-    caps = float(np.radians(speed_cap_deg_s)), float(np.radians(accel_cap_deg_s2))
-    return MotionLimits(model.lower_rad, model.upper_rad, *caps)
-
-
 def robot_move(
     url: str,
     joints_deg: str,
     speed_deg_s: float = 10.0,
     accel_deg_s2: float = 20.0,
-    model: str = "ur10",
+    model: str | None = None,
     confirm: Callable[[str], bool] | None = None,
 ) -> dict:
-    """One guarded joint move; returns the joints read back (deg). confirm(host) is asked for a real robot."""
-    limits = move_limits(model, MAX_SPEED_DEG_S, MAX_ACCEL_DEG_S2)
-    q = parse_joints_deg(joints_deg, len(limits.lower_rad))
-    with open_robot(url, limits=limits, confirm=confirm) as robot:
+    """One guarded joint move; returns the joints read back (deg). confirm(host) is asked for a real robot.
+
+    Joint limits: the model's (`model`, or the fake cell's), else the backend's default, which the
+    result names; speed and acceleration are capped at MAX_SPEED_DEG_S / MAX_ACCEL_DEG_S2 on top.
+    """
+    q = parse_joints_deg(joints_deg)
+    robot = open_robot(url, model=model, confirm=confirm)
+    n = len(robot.limits.lower_rad)
+    if len(q) != n:
+        raise UserError(f"--joints: got {len(q)} values, the robot has {n} joints")
+    robot.limits = dataclasses.replace(  # the hand-move caps replace the backend's default caps
+        robot.limits,
+        max_speed_rad_s=float(np.radians(MAX_SPEED_DEG_S)),
+        max_accel_rad_s2=float(np.radians(MAX_ACCEL_DEG_S2)),
+    )
+    limits = (f"{getattr(robot, 'limits_source', 'backend limits')}; speed <= "
+              f"{np.degrees(robot.limits.max_speed_rad_s):g} deg/s, accel <= "
+              f"{np.degrees(robot.limits.max_accel_rad_s2):g} deg/s^2")
+    with robot:
         q_back = robot.move_joints(q, float(np.radians(speed_deg_s)), float(np.radians(accel_deg_s2)))
     return {
         "url": url,
+        "limits": limits,
         "target_deg": [round(float(v), 4) for v in np.degrees(q)],
         "joints_deg": [round(float(v), 4) for v in np.degrees(q_back)],
     }
@@ -150,7 +155,9 @@ def robot_move_cmd(
     joints: str = typer.Option(..., "--joints", help="target joints in degrees: 'a,b,c,d,e,f'"),
     speed_deg_s: float = typer.Option(10.0, "--speed-deg-s", help=f"joint speed (cap {MAX_SPEED_DEG_S:g})"),
     accel_deg_s2: float = typer.Option(20.0, "--accel-deg-s2", help=f"accel (cap {MAX_ACCEL_DEG_S2:g})"),
-    model: str = typer.Option("ur10", "--model", help="robot model whose joint limits apply"),
+    model: str | None = typer.Option(
+        None, "--model", help="robot model (ur10, ur5e, ... or URDF) whose joint limits apply; "
+        "default: the fake cell's model, +-360 deg for a UR"),
     yes: bool = typer.Option(False, "--yes", help="do not ask before moving a real (non-loopback) robot"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
@@ -160,7 +167,8 @@ def robot_move_cmd(
         return yes or typer.confirm(f"Move the REAL robot at {host} to [{joints}] deg? Keep the e-stop near")
 
     d = robot_move(url, joints, speed_deg_s, accel_deg_s2, model, confirm)
-    _print(d, as_json, [f"moved {url} to joints_deg " + ", ".join(f"{v:.3f}" for v in d["joints_deg"])])
+    _print(d, as_json, [f"limits {d['limits']}",
+                        f"moved {url} to joints_deg " + ", ".join(f"{v:.3f}" for v in d["joints_deg"])])
 
 
 @tracker_app.command("status")

@@ -164,8 +164,8 @@ def evaluate(
 def evaluate_table(table: object, poses: PoseSet | None = None, model: RobotModel | None = None) -> dict:
     """A table's stored quality and, given data, the errors of its global and local entries on them.
 
-    Each data pose is predicted through the table's global (X0, Y0) and through the entry nearest in
-    joint space (the runtime's 'joint' choice, with the measured joints): eta and p of Eq. 4.
+    Each data pose is predicted through the table's global (X0, Y0) and through the usable (not degenerate)
+    entry nearest in joint space (the runtime's 'joint' choice, with the measured joints): eta and p of Eq. 4.
     """
     from calib import calibrate, metrics
 
@@ -175,7 +175,11 @@ def evaluate_table(table: object, poses: PoseSet | None = None, model: RobotMode
     check_joints(poses, model)
     table.check_model(model)
     R = model.fk(poses.q_rad)
-    k = calibrate.neighbours(np.asarray(table.q_centre_rad), poses.q_rad, 1, exclude_self=False)[:, 0]
+    usable = np.flatnonzero(table.usable)  # degenerate entries are never used, as in the correction
+    if usable.size == 0:
+        raise UserError("every entry of the table is degenerate: only its global calibration is usable")
+    near = calibrate.neighbours(np.asarray(table.q_centre_rad)[usable], poses.q_rad, 1, exclude_self=False)
+    k = usable[near[:, 0]]
     eg, pg = metrics.target_errors(R, poses.S, table.X0, table.Y0)
     el, pl = metrics.target_errors(R, poses.S, np.asarray(table.X)[k], np.asarray(table.Y)[k])
     out["data"] = {

@@ -12,11 +12,15 @@ from __future__ import annotations
 import signal
 import threading
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from collector.errors import UserError
-from drivers.registry import is_loopback
+
+if TYPE_CHECKING:
+    from drivers.sim.cell import Cell
+    from drivers.sim.tracker_emulator import FaultPlan, PtyServer
 
 sim_app = typer.Typer(no_args_is_help=True, help="Serve simulated devices: tracker on a pty, UR on loopback.")
 
@@ -29,13 +33,13 @@ def register(app: typer.Typer) -> None:
     app.add_typer(sim_app, name="sim")
 
 
-def build_cell(cell: Path | None, state: Path | None):  # -> drivers.sim.cell.Cell
+def build_cell(cell: Path | None, state: Path | None) -> Cell:
     from drivers.sim.cell import Cell, CellConfig
 
     return Cell(CellConfig.load(cell), shared_state=state)
 
 
-def parse_faults(items: list[str]):  # -> drivers.sim.tracker_emulator.FaultPlan | None
+def parse_faults(items: list[str]) -> FaultPlan | None:
     """--fault KEY=VALUE items into a FaultPlan: seed=3, p_drop=0.01, latency_s=0.2,
     at_command=N:KIND, at_line=N:KIND (repeatable)."""
     from drivers.sim.tracker_emulator import FaultPlan
@@ -67,16 +71,20 @@ def parse_faults(items: list[str]):  # -> drivers.sim.tracker_emulator.FaultPlan
 
 
 def check_host(host: str) -> str:
-    if not is_loopback(host):
-        raise UserError(f"--host {host}: the simulated UR controller binds to 127.0.0.0/8 only")
-    return host
+    """The controller's own check (IPv4 in 127.0.0.0/8), before any cell is built."""
+    from drivers.sim.ur_controller import check_loopback
+
+    try:
+        return check_loopback(host)
+    except ValueError:
+        raise UserError(f"--host {host}: the simulated UR controller binds to 127.0.0.0/8 only") from None
 
 
 def _interrupt(*_: object) -> None:
     raise KeyboardInterrupt  # leave serve_forever() cleanly; closing its fds under select() would crash it
 
 
-def _serve_until_killed(server) -> None:
+def _serve_until_killed(server: PtyServer) -> None:
     """Run server.serve_forever() in this thread; SIGTERM/SIGINT end it and close the server."""
     try:
         server.serve_forever()

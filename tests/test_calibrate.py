@@ -156,18 +156,32 @@ def test_build_table_with_refinement_on_smr_points(ur10: RobotModel) -> None:
     lin = calibrate.build_table(c.poses, ur10, c.plate)
     ref = calibrate.build_table(c.poses, ur10, c.plate, solver="shah+refine", loss="soft_l1", f_scale=0.05)
     assert ref.solver["name"] == "shah+refine" and ref.solver["loss"] == "soft_l1"
-    # both close to each other (same data), refinement not worse by much on the pose residuals
-    assert np.abs(ref.X[:, :3, 3] - lin.X[:, :3, 3]).max() < 5.0
+    assert ref.solver["f_scale_mm"] == 0.05
+    # both close to each other (same data: ~0.4 mm apart), and the refined locals still land the targets
+    assert np.abs(ref.X[:, :3, 3] - lin.X[:, :3, 3]).max() < 1.0
+    R = ur10.fk(c.poses.q_rad)
+    ti = np.flatnonzero(c.poses.is_target_pose)
+    _, p_lin = handeye.residuals(R[ti][:, None], c.poses.S[ti][:, None], lin.X, lin.Y)
+    _, p_ref = handeye.residuals(R[ti][:, None], c.poses.S[ti][:, None], ref.X, ref.Y)
+    assert np.median(p_ref) < 0.2 and np.median(p_ref) < 1.5 * np.median(p_lin)
+    # 6-DOF data (no SMR points) with a plate declared: refinement on the 6-DOF residuals
+    six = PoseSet(c.poses.q_rad, c.poses.S, c.poses.target, c.poses.fiducial, None, "6dof")
+    ref6 = calibrate.build_table(six, ur10, c.plate, solver="shah+refine")
+    assert np.abs(ref6.X[:, :3, 3] - lin.X[:, :3, 3]).max() < 1.0
 
 
 def test_dense_table_entries_and_sigma(ur10: RobotModel) -> None:
     c = synthetic.make_campaign(ur10, n_targets=5, seed=4)
-    # sigma of the campaign table equals metrics' per-target sigma (same Eq. 5 pairs)
-    from calib import metrics
+    # sigma_k of the table: sample std of Eq. 5 beta between target k and its own fiducials
+    from calib import se3
 
     tab = calibrate.build_table(c.poses, ur10, c.plate)
-    R = ur10.fk(c.poses.q_rad)
-    assert np.allclose(tab.sigma_rad, metrics.sigma_per_target(R, c.poses.S, c.poses)[1], atol=1e-15)
+    R, S, P = ur10.fk(c.poses.q_rad)[:, :3, :3], c.poses.S[:, :3, :3], c.poses
+    for k, t in enumerate(tab.target_id):
+        kt = np.flatnonzero((P.target == t) & (P.fiducial == 0))[0]
+        js = np.flatnonzero((P.target == t) & (P.fiducial > 0))
+        beta = se3.relative_angle(S[kt], S[js]) - se3.relative_angle(R[kt], R[js])
+        assert tab.sigma_rad[k] == pytest.approx(np.std(beta, ddof=1), rel=1e-9)
     d = synthetic.make_dense(ur10, 300, seed=4)
     dt = calibrate.build_dense_table(d.poses, ur10, N=16, centres=np.arange(0, 300, 10))
     assert len(dt) == 30 and dt.target_id.tolist() == list(range(0, 300, 10))

@@ -135,3 +135,60 @@ def test_fast_kinematics_equal_the_plain_chain_product(cell) -> None:
             dq[j] = h
             dp = (m.fk(q[0] + dq)[:3, 3] - m.fk(q[0] - dq)[:3, 3]) / (2 * h)
             assert np.allclose(J[:3, j], dp, atol=1e-4)
+
+
+def test_failed_global_ik_is_never_placed_in_a_joint_domain(cell) -> None:
+    """Unconverged stage-1 joints must not pick an entry: even a domain covering every joint angle is
+    not chosen for an unreachable pose; the global calibration is used and the pose is flagged."""
+    import dataclasses
+
+    c, model, tab = cell
+    wide = dataclasses.replace(tab, domain_lo_rad=np.full_like(tab.domain_lo_rad, -np.inf),
+                               domain_hi_rad=np.full_like(tab.domain_hi_rad, np.inf))
+    far = c.poses.S[0].copy()
+    far[:3, 3] += [0.0, 0.0, 5000.0]  # 5 m above the robot: no joints reach it
+    reach = c.poses.S[c.poses.is_target_pose][:2]
+    T_S = np.concatenate([far[None], reach])
+    for ik in (False, True):
+        cr = correct.correct(wide, T_S, model, choice="joint", ik=ik)
+        assert cr.entry[0] == -1 and not cr.in_domain[0] and not cr.ik_ok[0]
+        assert np.abs(cr.T_R[0] - tab.Y0 @ far @ np.linalg.inv(tab.X0)).max() < 1e-9
+        assert cr.in_domain[1:].all() and (cr.ik_ok[1:].all() if ik else True)
+        assert any("IK with the global calibration failed" in w for w in cr.warnings)
+        one = correct.correct(wide, far, model, choice="joint", ik=ik)  # single-pose fast path
+        assert int(one.entry) == -1 and not one.in_domain and not one.ik_ok
+        if ik:
+            assert any("did not converge" in w for w in one.warnings)
+
+
+def test_shipped_urdfs_equal_their_dh_tables() -> None:
+    """Built-in models against the published DH parameters they were generated from, and the UR10's
+    documented zero pose (x = a2 + a3, y = -(d4 + d6), z = d1 - d5)."""
+    from calib.dh import MODELS, dh_fk
+
+    rng = np.random.default_rng(7)
+    for name, dh in MODELS.items():
+        model = RobotModel.load(name)
+        q = rng.uniform(-np.pi, np.pi, (20, model.n_joints))
+        T, T_dh = model.fk(q), dh_fk(dh, q)  # the URDF text rounds to ~1e-7 mm
+        assert np.abs(T[:, :3, :3] - T_dh[:, :3, :3]).max() < 1e-9, name
+        assert np.abs(T[:, :3, 3] - T_dh[:, :3, 3]).max() < 1e-6, name
+    T0 = RobotModel.load("ur10").fk(np.zeros(6))
+    assert np.allclose(T0[:3, 3], [-612.0 - 572.3, -(163.941 + 92.2), 127.3 - 115.7], atol=1e-9)
+
+
+def test_garbled_commanded_poses_are_one_line_errors(cell) -> None:
+    _, model, tab = cell
+    good = np.tile(tab.S_target[:1], (3, 1, 1))
+    for bad, message in ((np.nan, "pose 1 contains non-finite"), (1.1, "pose 1 is not a rigid transform")):
+        T = good.copy()
+        T[1, 0, 0] = bad
+        for choice in ("joint", "cartesian"):
+            with pytest.raises(ValueError, match=message):
+                correct.correct(tab, T, model, choice=choice, ik=False)
+            with pytest.raises(ValueError, match=message.replace("pose 1", "pose 0")):
+                correct.correct(tab, T[1], model, choice=choice, ik=False)  # single-pose fast path
+    T = good[0].copy()
+    T[3, 0] = 0.5  # not a homogeneous transform
+    with pytest.raises(ValueError, match="last row must be 0 0 0 1"):
+        correct.correct(tab, T, model)

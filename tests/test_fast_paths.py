@@ -70,8 +70,16 @@ def test_build_and_compare_equals_separate_calls(cell) -> None:
     assert np.array_equal(tab.sigma_rad, cmp.sigma_rad) and tab.flags == ref_tab.flags
     a, b = cmp.to_dict(), ref.to_dict()
     assert a == b
-    # the all-pairs std is the one of the explicit pair list
-    R = model.fk(c.poses.q_rad)
-    fid = c.poses.fiducial > 0
-    b1 = metrics.beta_all_pairs(R[fid], c.poses.S[fid])
-    assert cmp.n_pairs_all == len(b1) and cmp.beta_all_std_rad == pytest.approx(np.std(b1, ddof=1))
+    # strategy 1 straight from Eq. 5 on rotation matrices (no quaternions): every pair of FIDUCIALS
+    R = model.fk(c.poses.q_rad)[:, :3, :3]
+    S = c.poses.S[:, :3, :3]
+    fid = np.flatnonzero(c.poses.fiducial > 0)
+    i, j = np.triu_indices(len(fid), k=1)
+    i, j = fid[i], fid[j]
+    b1 = se3.relative_angle(S[i], S[j]) - se3.relative_angle(R[i], R[j])  # phi - omega, Eq. 5a-c
+    assert cmp.n_pairs_all == len(b1) == 192 * 191 // 2
+    assert cmp.beta_all_std_rad == pytest.approx(np.std(b1, ddof=1), rel=1e-9)
+    # strategy 2: each target with its own fiducials, over all J pairs
+    t = np.flatnonzero(c.poses.is_target_pose)[c.poses.target[fid]]
+    b2 = se3.relative_angle(S[t], S[fid]) - se3.relative_angle(R[t], R[fid])
+    assert cmp.beta_target_std_rad == pytest.approx(np.std(b2, ddof=1), rel=1e-9)

@@ -173,11 +173,19 @@ def test_rotations_about_one_axis_name_the_axis(ur10):
         shah(R, S)
     assert abs(err.value.direction @ axis) > 0.9999
     assert "not observable" in str(err.value) and "flange frame" in str(err.value)
+    # with the axis-spread test switched off, the rank test of the translation system still catches it
+    with pytest.raises(DegenerateCalibration, match="rank deficient") as err:
+        shah(R, S, min_axis_spread_deg=0.0)
+    assert abs(err.value.direction @ axis) > 0.9999
+    flagged = shah(R, S, min_axis_spread_deg=0.0, on_degenerate="flag")
+    assert flagged.degenerate and abs(flagged.X[:3, 3] @ axis) < 1e-6  # no made-up offset along it
     # near-identical rotations: nothing observable
     q2 = np.tile(rng.uniform(-1, 1, size=6), (8, 1)) + rng.normal(scale=1e-4, size=(8, 6))
     R2 = ur10.fk(q2)
     with pytest.raises(DegenerateCalibration, match="nearly identical"):
         shah(R2, se3.inv(Y_TRUE) @ R2 @ X_TRUE)
+    r = refine(R2, se3.inv(Y_TRUE) @ R2 @ X_TRUE, X_TRUE, Y_TRUE)  # the refinement says the same
+    assert r.degenerate and "nearly identical" in r.reasons[0]
 
 
 def test_flag_mode_marks_only_the_bad_group_and_raise_names_it(ur10):

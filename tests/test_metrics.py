@@ -128,3 +128,25 @@ def test_holdout_evaluation(ur10: RobotModel) -> None:
     assert out["p_local_median_mm"] < out["p_global_median_mm"]
     with pytest.raises(ValueError, match="holdout of"):
         metrics.holdout_evaluation(d.poses, ur10, H=590)
+
+
+def test_degenerate_local_solves_stay_out_of_the_local_figures(ur10: RobotModel) -> None:
+    """Target 0's fiducials turn only the last joint: its local solve is unobservable, flagged, and kept
+    out of the local medians and the local-worse count (its own row says degenerate)."""
+    from calib.dataset import PoseSet
+
+    c = synthetic.make_campaign(ur10, n_targets=6, seed=2)
+    P = c.poses
+    q = P.q_rad.copy()
+    g0 = (P.target == 0) & (P.fiducial > 0)
+    q[g0] = q[P.is_target_pose][0]
+    q[g0, 5] += np.radians(np.linspace(-8, 8, g0.sum()))
+    S = c.truth.sensor_pose(q)
+    cmp = metrics.compare(PoseSet(q, S, P.target, P.fiducial, None, "degenerate-test"), ur10)
+    assert cmp.degenerate.tolist() == [True] + [False] * 5
+    d = cmp.to_dict()
+    ok = ~cmp.degenerate
+    assert d["eta_local_median_deg"] == pytest.approx(float(np.median(np.degrees(cmp.eta_local_rad[ok]))))
+    assert d["p_local_median_mm"] == pytest.approx(float(np.median(cmp.p_local_mm[ok])))
+    assert d["n_degenerate"] == 1 and d["degenerate_targets"] == [0] and 0 in d["flagged_targets"]
+    assert 0 not in d["local_worse_targets"] and d["targets"][0]["degenerate"]

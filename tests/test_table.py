@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +33,7 @@ def test_round_trip_is_exact(built, tmp_path: Path) -> None:
     assert np.array_equal(back.target_id, tab.target_id) and np.array_equal(back.n_poses, tab.n_poses)
     assert back.flags == tab.flags and back.robot == tab.robot and back.plate == tab.plate
     assert back.provenance["source"] == "session-42" and back.provenance["created_utc"].endswith("Z")
+    assert back.provenance["software_version"] == metadata.version("localcal")
     assert back.entry(2).quality.flags == tab.flags[2]
     # and the JSON is what the docstring says: degrees and mm with unit-suffixed keys
     d = json.loads(path.read_text())
@@ -48,6 +51,13 @@ def test_save_is_atomic_and_overwrites(built, tmp_path: Path) -> None:
     table.save(tab, path)
     assert table.load(path).target_id.tolist() == tab.target_id.tolist()
     assert [p.name for p in tmp_path.iterdir()] == ["t.json"]  # no temporary left behind
+    # a new table gets the mode any new file gets (not mkstemp's owner-only 0600)
+    umask = os.umask(0o022)
+    try:
+        new = table.save(tab, tmp_path / "new.json")
+    finally:
+        os.umask(umask)
+    assert new.stat().st_mode & 0o777 == 0o644
 
 
 def _write(tmp_path: Path, d: dict) -> Path:
@@ -69,6 +79,10 @@ def _write(tmp_path: Path, d: dict) -> Path:
         (lambda d: d["entries"][0]["domain"].update(q_min_deg=[99.0] * 6, q_max_deg=[0.0] * 6),
          "q_min_deg >"),
         (lambda d: d.update(entries={}), "entries must be a list"),
+        (lambda d: d["robot"].update(urdf_sha256=5), "robot.urdf_sha256 must be a string"),
+        (lambda d: d["robot"].update(joint_names=["a", 2, "c", "d", "e", "f"]), "joint_names must be"),
+        (lambda d: d["provenance"].pop("software_version"), "provenance.software_version is missing"),
+        (lambda d: d["solver"].pop("name"), "solver.name is missing"),
     ],
 )
 def test_bad_files_give_one_line_errors(built, tmp_path: Path, mutate, message: str) -> None:
