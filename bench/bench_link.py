@@ -11,6 +11,14 @@ three holders). wall/wire = wall time over the wire time of the bytes the client
 at the nominal baud): paced rows must be >= 1 (tests/test_serial_tracker.py checks >= 0.9 with slack).
 CPU is time.thread_time of each side's thread (client = this thread, server = the pty thread); process CPU
 is time.process_time of the whole process (both sides plus the rest).
+Faults: notes = entries in Measurement.faults, injected = the emulator's log. The two are not meant to be
+equal: a bad line gives two notes (it is discarded, and its sample is counted again in "k of N samples
+lost in transit"), three dropped lines in one burst give one note, a truncated last line gives a timeout
+and then "stale input discarded", a latency fault shorter than the timeout gives none (44 notes for 43
+injected at seed 5 is a coincidence of these, not a miscount nor an extra fault). The check that means
+something is per measurement: "meas det/inj" = measurements with at least one note / measurements with
+at least one damaging fault injected (must be equal), and
+"false" = measurements with notes but nothing injected (must be 0).
 """
 
 from __future__ import annotations
@@ -33,9 +41,12 @@ class TrackerRow:
     client_cpu_s: float
     server_cpu_s: float
     process_cpu_s: float
-    faults_seen: int
+    faults_seen: int  # notes in Measurement.faults
     faults_injected: int
     bytes_in: int
+    meas_injected: int = 0  # measurements with a damaging fault injected
+    meas_detected: int = 0  # ... of those, with at least one note
+    meas_false: int = 0  # measurements with notes but no fault injected
 
     @property
     def wire_s(self) -> float:
@@ -57,18 +68,26 @@ def run_tracker_link(
     server = serve_pty(Cell(), plan, baud=baud, byte_time=paced).start()
     try:
         timeout = max(0.2, 3 * 60 * 10 / baud)  # a few line times, never below 0.2 s
+        emu = server.emulator
         with SerialTracker(server.path, baudrate=baud, timeout_s=timeout, retries=6, state_wait_s=0.0) as t:
             seen, n0 = 0, t.link.bytes_in
+            inj = det = false = 0
             c0, p0, s0, w0 = time.thread_time(), time.process_time(), server.cpu_s, time.perf_counter()
             for i in range(n_measures):
-                seen += len(t.measure(1 + i % 3, n_samples).faults)
+                k0 = len(emu.injected)
+                notes = len(t.measure(1 + i % 3, n_samples).faults)
+                damaged = any(kind != "latency" for _, kind in emu.injected[k0:])
+                seen += notes
+                inj += damaged
+                det += damaged and notes > 0
+                false += notes > 0 and not damaged
             wall = time.perf_counter() - w0
             client, proc, srv = time.thread_time() - c0, time.process_time() - p0, server.cpu_s - s0
             received = t.link.bytes_in - n0
     finally:
         server.close()
     return TrackerRow(baud, paced, "mixed 1-2 %" if faulty else "none", n_measures * n_samples, wall,
-                      client, srv, proc, seen, len(server.emulator.injected), received)
+                      client, srv, proc, seen, len(emu.injected), received, inj, det, false)
 
 
 def bench_tracker(n_measures: int = 12) -> list[TrackerRow]:
@@ -80,14 +99,16 @@ def bench_tracker(n_measures: int = 12) -> list[TrackerRow]:
     print("\nTracker link: SerialTracker <-> emulator on a pseudo-terminal, 50-sample measurements")
     head = (f"{'baud':>8} {'paced':>6} {'faults':>12} {'samples':>8} {'wall_s':>7} {'samples/s':>10} "
             f"{'client_cpu_s':>12} {'server_cpu_s':>12} {'proc_cpu_s':>10} {'us_cpu/sample':>13} "
-            f"{'faults seen/inj':>15} {'wall/wire':>9}")
+            f"{'notes/inj':>11} {'meas det/inj':>12} {'false':>5} {'wall/wire':>9}")
     print(head)
     print("-" * len(head))
     for r in rows:
         per = 1e6 * (r.client_cpu_s + r.server_cpu_s) / r.samples
         print(f"{r.baud:>8} {'yes' if r.paced else 'no':>6} {r.faults:>12} {r.samples:>8} {r.wall_s:>7.2f} "
               f"{r.rate:>10.0f} {r.client_cpu_s:>12.3f} {r.server_cpu_s:>12.3f} {r.process_cpu_s:>10.3f} "
-              f"{per:>13.1f} {r.faults_seen:>7}/{r.faults_injected:<7} {r.wall_s / r.wire_s:>9.2f}")
+              f"{per:>13.1f} {r.faults_seen:>5}/{r.faults_injected:<5} "
+              f"{r.meas_detected:>6}/{r.meas_injected:<5} "
+              f"{r.meas_false:>5} {r.wall_s / r.wire_s:>9.2f}")
     return rows
 
 

@@ -41,6 +41,7 @@ class FakeRobot:
     ):
         self.cell = cell
         self.limits = limits or default_limits(cell)
+        self.limits_source = "caller's limits" if limits else f"{cell.model.name} model joint limits"
         self.envelope = JointEnvelope.of(envelope)
         self.url = "fake://"
         self._connected = False

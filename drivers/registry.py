@@ -9,13 +9,16 @@ Trackers: fake | fake://[?cell=...&state=...]                in-process FakeTrac
 
 The fakes of one process share one Cell per (config, state) pair, so `open_robot("fake")` and
 `open_tracker("fake")` see the same arm; with `state=FILE` separate processes do too. A UR host outside
-127.0.0.0/8 is a real robot: it is opened only when a confirmation callback returned True.
+127.0.0.0/8 is a real robot: it is opened for motion only when a confirmation callback returned True
+(read_only=True, for status, needs none). A UR checks moves against the joint limits of `model` when one
+is given, else +-360 deg; `robot.limits_source` says which.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import ipaddress
+import logging
 import threading
 from collections.abc import Callable
 from pathlib import Path
@@ -24,6 +27,7 @@ from urllib.parse import parse_qs, urlsplit
 import numpy as np
 from numpy.typing import ArrayLike
 
+from calib.kinematics import RobotModel
 from drivers.base import DriverError, MotionLimits, Robot, Tracker
 from drivers.guard import JointEnvelope
 from drivers.sim.cell import Cell, CellConfig
@@ -31,6 +35,10 @@ from drivers.sim.cell import Cell, CellConfig
 ROBOT_SCHEMES = ("fake", "fake://", "ur://HOST")
 TRACKER_SCHEMES = ("fake", "fake://", "serial:PORT_OR_URL", "fake-serial")
 UR_EXTRA_MISSING = "the ur-rtde extra is not installed: pip install 'localcal[ur]'"
+# URRobot settings a ur:// URL may give; limits, envelope and the like come only from code
+UR_URL_OPTIONS = ("frequency", "reconnect_timeout_s", "arrive_tol_rad", "connect_timeout_s")
+UR_DEFAULT_LIMITS = "UR default +-360 deg joint limits (no robot model given)"
+log = logging.getLogger("localcal.registry")
 
 _cells: dict[tuple[str, str], Cell] = {}
 _cells_lock = threading.Lock()
@@ -74,7 +82,7 @@ def is_loopback(host: str) -> bool:
 
 
 def parse_ur_url(url: str) -> tuple[str, dict[str, object]]:
-    """'ur://HOST[:key=value,...]' -> (host, options); values become int/float when they parse as such."""
+    """'ur://HOST[:key=value,...]' -> (host, options): keys from UR_URL_OPTIONS, values numbers."""
     rest = url[len("ur://") :]
     host, _, opts = rest.partition(":")
     if not host:
@@ -84,7 +92,11 @@ def parse_ur_url(url: str) -> tuple[str, dict[str, object]]:
         key, eq, value = item.partition("=")
         if not eq or not key:
             raise DriverError(f"bad option '{item}' in '{url}': use key=value")
+        if key not in UR_URL_OPTIONS:
+            raise DriverError(f"unknown option '{key}' in '{url}' (known: {', '.join(UR_URL_OPTIONS)})")
         options[key] = _number(value)
+        if not isinstance(options[key], (int, float)):
+            raise DriverError(f"option {key}={value} in '{url}' is not a number")
     return host, options
 
 
@@ -104,21 +116,29 @@ def open_robot(
     envelope: JointEnvelope | tuple[ArrayLike, ArrayLike] | None = None,
     cell: Cell | None = None,
     confirm: Callable[[str], bool] | None = None,
+    model: str | None = None,
+    read_only: bool = False,
 ) -> Robot:
     """A robot backend for `url` (not yet connected: use it as a context manager).
 
-    confirm: callable(host) -> bool, asked before a real (non-loopback) robot is opened.
+    confirm: callable(host) -> bool, asked before a real (non-loopback) robot is opened for motion.
+    model: robot model (name or URDF) whose joint limits and names apply when `limits` is not given;
+    without either a UR uses +-360 deg. The robot's `limits_source` says which limits it checks.
+    read_only: status and joints only (UR: no control script uploaded), so no confirmation is asked.
     """
     url = url.strip()
     if _is_fake(url):
         from drivers.fake import FakeRobot
 
         robot = FakeRobot(_fake_cell(url, cell), limits=limits, envelope=envelope)
+        if model is not None and RobotModel.load(model).name != robot.cell.model.name:
+            raise DriverError(
+                f"--model {model} does not match the fake cell's robot ({robot.cell.model.name})")
         robot.url = url
         return robot
     if url.startswith("ur://"):
         host, options = parse_ur_url(url)
-        if not is_loopback(host) and not (callable(confirm) and confirm(host) is True):
+        if not read_only and not is_loopback(host) and not (callable(confirm) and confirm(host) is True):
             raise DriverError(f"refusing to drive a real robot at {host} without confirmation")
         if any(importlib.util.find_spec(m) is None for m in ("rtde_control", "rtde_receive")):
             raise DriverError(UR_EXTRA_MISSING)
@@ -128,9 +148,21 @@ def open_robot(
             if "rtde" in str(exc):
                 raise DriverError(UR_EXTRA_MISSING) from None
             raise
+        source, names = "caller's limits", None
+        if model is not None:
+            m = RobotModel.load(model)
+            if m.n_joints != 6:
+                raise DriverError(f"--model {model} has {m.n_joints} joints; a UR arm has 6")
+            names = m.joint_names
+            if limits is None:  # the model's joint limits with the default speed/accel caps
+                limits = MotionLimits(m.lower_rad.copy(), m.upper_rad.copy())
+                source = f"{m.name} model joint limits"
         if limits is None:  # every UR joint turns +-360 deg; the default speed/accel caps apply
             limits = MotionLimits(np.radians(np.full(6, -360.0)), np.radians(np.full(6, 360.0)))
-        return URRobot(host, limits=limits, envelope=JointEnvelope.of(envelope), **options)
+            source = UR_DEFAULT_LIMITS
+        log.info("ur://%s: checking moves against %s", host, source)
+        return URRobot(host, limits=limits, envelope=JointEnvelope.of(envelope), joint_names=names,
+                       read_only=read_only, limits_source=source, **options)
     raise DriverError(f"unknown robot URL '{url}': use one of {', '.join(ROBOT_SCHEMES)}")
 
 

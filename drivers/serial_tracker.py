@@ -99,6 +99,8 @@ class SerialTracker:
 
         def accept(raw: bytes):
             msg, _ = decode_reply(raw)
+            if _garbled_command(msg):
+                raise FrameError(f"tracker could not read {name}: {msg.code} {msg.message}")
             if msg.seq != seqs[-1]:
                 return None
             if isinstance(msg, Error):
@@ -227,6 +229,9 @@ class SerialTracker:
                 continue
             if garbage:
                 faults.append(f"holder {holder}: garbage before frame skipped")
+            if _garbled_command(msg):  # `---`: our MS arrived unreadable (input was reset before it)
+                faults.append(f"holder {holder}: tracker rejected command: {msg.code} {msg.message}")
+                return [], TrackerState.OK, False
             if msg.seq != seq:
                 faults.append(f"holder {holder}: stale reply skipped (seq {msg.seq}, want {seq})")
             elif isinstance(msg, Point) and msg.holder == holder and 0 <= msg.index < k:
@@ -247,3 +252,12 @@ class SerialTracker:
                 return [], state, False
             else:
                 faults.append(f"holder {holder}: unexpected reply skipped: {raw[:48]!r}")
+
+
+def _garbled_command(msg: object) -> bool:
+    """An `ER,---` reply: the tracker could not read the command's sequence number, so it cannot echo it.
+
+    Input is discarded before every command and host and tracker take turns, so it answers the command
+    just sent: resend at once instead of skipping it as stale and waiting out the timeout.
+    """
+    return isinstance(msg, Error) and msg.seq < 0 and msg.state is None

@@ -31,7 +31,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -45,6 +45,9 @@ from drivers.base import (
     RobotStatus,
     SafetyMode,
 )
+
+if TYPE_CHECKING:
+    from drivers.guard import JointEnvelope
 
 # UR joint speed / acceleration range accepted by the control script (ur-rtde checks the same range)
 UR_MAX_SPEED_RAD_S = 3.14
@@ -306,22 +309,29 @@ class URRobot:
 
     isolate_control: run the control interface in a worker process (see the module docstring). None
     (default) isolates whenever rtde_control is the compiled ur-rtde module, not a stand-in.
+    read_only: open only the receive interface (status, joints): no control script is uploaded, so a
+    program running on the controller is left alone; move_joints is refused.
+    limits_source: what `limits` are, in words, for the operator (e.g. "ur10 model joint limits").
     """
 
     def __init__(
         self,
         host: str,
         limits: MotionLimits,
-        envelope: Any = None,
+        envelope: JointEnvelope | None = None,
         frequency: float = -1.0,
         reconnect_timeout_s: float = 5.0,
         arrive_tol_rad: float = 1e-3,
         joint_names: tuple[str, ...] | None = None,
         isolate_control: bool | None = None,
         connect_timeout_s: float = 15.0,
+        read_only: bool = False,
+        limits_source: str = "caller's limits",
     ) -> None:
         self.host = host
         self.limits = limits
+        self.limits_source = limits_source
+        self.read_only = read_only
         self.envelope = envelope
         self.frequency = frequency  # -1: the client's default (500 Hz e-Series, 125 Hz CB3)
         self.reconnect_timeout_s = reconnect_timeout_s
@@ -347,6 +357,9 @@ class URRobot:
 
     def _open(self) -> None:
         rcv = self._open_receive()
+        if self.read_only:
+            self._rcv = rcv
+            return
         try:
             ctrl = self._open_control()
         except BaseException:
@@ -433,12 +446,14 @@ class URRobot:
         self.close()
 
     def _connected(self) -> bool:
-        return bool(self._ctrl is not None and self._rcv is not None and self._rcv.isConnected()
-                    and self._ctrl.isConnected())
+        return bool(self._rcv is not None and self._rcv.isConnected()
+                    and (self.read_only or (self._ctrl is not None and self._ctrl.isConnected())))
 
     def _healthy(self) -> bool:
         """Both links up and the control script running (or held by a safety stop, reported elsewhere)."""
         try:
+            if self.read_only:
+                return self._connected()
             return self._connected() and (self._ctrl.isProgramRunning() or self._stopped() is not None)
         except ConnectionLost:
             return False
@@ -449,7 +464,7 @@ class URRobot:
         Both old links are shut down (the control worker killed) before fresh ones are opened: the old
         control interface must not reconnect by itself, because it stops the control script it finds.
         """
-        if self._ctrl is None or self._rcv is None:
+        if self._rcv is None or (self._ctrl is None and not self.read_only):
             raise DriverError(f"the UR robot at {self.host} is not connected: call connect() first")
         if self._healthy():
             return
@@ -518,6 +533,8 @@ class URRobot:
         """Check, send, and wait until the arm has arrived at q_rad; return the joints read back."""
         from drivers.guard import check_motion
 
+        if self.read_only:
+            raise MotionRejected(f"the UR robot at {self.host} was opened read-only (status): no motion")
         for _ in range(2):  # a second try only when the link was re-established after a refused send
             q_now = self.read_joints()
             check_motion(q_rad, q_now, speed_rad_s, accel_rad_s2, self.limits, self.envelope,
@@ -577,5 +594,7 @@ class URRobot:
             return
         try:
             self._ctrl.stopJ(max(self.limits.max_accel_rad_s2, 2.0), False)
+        except DriverError:
+            raise  # ConnectionLost from the control worker: keep its type and message
         except RuntimeError as exc:
             raise DriverError(f"stopJ failed on the UR controller at {self.host}: {_one_line(exc)}") from None

@@ -255,8 +255,18 @@ def test_config_file_errors_name_file_and_key(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"bad\.toml: \[robot\] has no key 'speed'"):
         CellConfig.load(bad)
     bad.write_text("[tracker]\nppm = 'high'\n")
-    with pytest.raises(ValueError, match="'ppm' = 'high' has the wrong type"):
+    with pytest.raises(ValueError, match=r"bad\.toml: \[tracker\] ppm = 'high' has the wrong type"):
         CellConfig.load(bad)
+    for text, message in [
+        ("[robot]\nmodel = 'ur11'\n", r"bad\.toml: \[robot\] model: unknown robot model 'ur11'"),
+        ("[robot]\nlink_masses_kg = [1.0, 2.0]\n", r"bad\.toml: \[robot\] link_masses_kg has 2 values"),
+        ("[robot]\nhome_deg = [0, 0, 0, 0, 0, 0, 0]\n", r"bad\.toml: \[robot\] home_deg has 7 values"),
+        ("seed = -3\n", r"bad\.toml: seed must be >= 0"),
+        ("[plate]\nholders_mm = [['a', 0, 0], [1, 2, 3], [4, 5, 6]]\n", r"\[plate\] holders_mm must hold"),
+    ]:
+        bad.write_text(text)
+        with pytest.raises(ValueError, match=message):
+            CellConfig.load(bad)
     bad.write_text("[lasers]\nx = 1\n")
     with pytest.raises(ValueError, match=r"unknown section \[lasers\]"):
         CellConfig.load(bad)

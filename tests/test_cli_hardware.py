@@ -73,6 +73,8 @@ def test_robot_move_then_tracker_sees_it(app: typer.Typer) -> None:
     res = runner.invoke(app, ["robot", "move", "fake", "--joints", ",".join(map(str, target)), "--json"])
     assert res.exit_code == 0, res.output
     np.testing.assert_allclose(json.loads(res.stdout)["joints_deg"], target, atol=1e-4)
+    limits = json.loads(res.stdout)["limits"]
+    assert limits == "ur10 model joint limits; speed <= 30 deg/s, accel <= 60 deg/s^2"
     after = json.loads(runner.invoke(app, ["tracker", "measure", "fake", "--holder", "1", "--json"]).stdout)
     moved = np.linalg.norm([after[k] - before[k] for k in ("x_mm", "y_mm", "z_mm")])
     assert moved > 5.0
@@ -129,7 +131,7 @@ def test_real_robot_move_with_yes_skips_the_question(monkeypatch: pytest.MonkeyP
 
     opened = []
 
-    def fake_open_robot(url, *, limits=None, envelope=None, cell=None, confirm=None):
+    def fake_open_robot(url, *, confirm=None, **_options):
         opened.append(confirm("192.168.1.10"))
         raise DriverError("stop here")
 
@@ -206,5 +208,9 @@ def test_sim_cell_serves_ur_and_tracker_on_one_arm() -> None:
         assert np.abs(measured - twin.truth().smr_true_mm).max() < 0.1  # noise + repeatability
     finally:
         proc.terminate()
-        proc.wait(timeout=10)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:  # never leave it behind; a hang on SIGTERM is a failure
+            proc.kill()
+            proc.wait(timeout=5)
     assert proc.returncode in (0, -15), proc.stderr.read()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from calib.kinematics import RobotModel
 from drivers.base import (
     DriverError,
     MeasurementFailed,
@@ -129,8 +130,34 @@ def test_registry_real_robot_needs_confirmation() -> None:
     with pytest.raises(DriverError, match="has no host"):
         open_robot("ur://")
     assert is_loopback("127.0.0.5") and is_loopback("localhost") and not is_loopback("10.0.0.1")
-    host, opts = parse_ur_url("ur://127.0.0.2:frequency=125,name=x")
-    assert (host, opts) == ("127.0.0.2", {"frequency": 125, "name": "x"})
+    host, opts = parse_ur_url("ur://127.0.0.2:frequency=125,reconnect_timeout_s=2.5")
+    assert (host, opts) == ("127.0.0.2", {"frequency": 125, "reconnect_timeout_s": 2.5})
+    for bad, message in (("name=x", "unknown option 'name'"), ("limits=9", "unknown option 'limits'"),
+                         ("frequency=fast", "is not a number")):
+        with pytest.raises(DriverError, match=message):
+            open_robot(f"ur://127.0.0.2:{bad}")
+
+
+def test_registry_ur_limits_come_from_the_model_and_are_named() -> None:
+    pytest.importorskip("rtde_control")
+    from drivers.registry import UR_DEFAULT_LIMITS
+
+    plain = open_robot("ur://127.0.0.2")  # not connected: nothing is contacted
+    assert plain.limits_source == UR_DEFAULT_LIMITS
+    np.testing.assert_allclose(np.degrees(plain.limits.upper_rad), 360.0)
+    ur5e = open_robot("ur://127.0.0.2", model="ur5e")
+    m = RobotModel.load("ur5e")
+    assert ur5e.limits_source == "ur5e model joint limits" and ur5e.joint_names == m.joint_names
+    np.testing.assert_array_equal(ur5e.limits.lower_rad, m.lower_rad)
+    assert open_robot("fake", model="ur10").limits_source == "ur10 model joint limits"
+    with pytest.raises(DriverError, match=r"--model ur5e does not match the fake cell's robot \(ur10\)"):
+        open_robot("fake", model="ur5e")
+    with pytest.raises(DriverError, match="has 7 joints; a UR arm has 6"):
+        open_robot("ur://127.0.0.2", model="kuka-lwr4p")
+    # status of a real robot is read-only: no confirmation asked, and it refuses to move
+    ro = open_robot("ur://192.168.1.10", read_only=True)
+    with pytest.raises(MotionRejected, match="read-only"):
+        ro.move_joints(np.zeros(6), 0.1, 0.1)
 
 
 def test_registry_missing_ur_extra_is_one_clear_line(monkeypatch) -> None:

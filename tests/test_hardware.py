@@ -31,7 +31,7 @@ def _moves_allowed() -> None:
 
 
 def test_robot_status(robot_host: str) -> None:
-    with open_robot(f"ur://{robot_host}", confirm=lambda host: True) as robot:  # status never moves
+    with open_robot(f"ur://{robot_host}", read_only=True) as robot:  # no control script: nothing can move
         st = robot.status()
         q = robot.read_joints()
     assert st.connected
@@ -56,6 +56,7 @@ def test_robot_small_guarded_move_and_back(robot_host: str) -> None:
         q0 = robot.read_joints()
         robot.limits = MotionLimits(robot.limits.lower_rad, robot.limits.upper_rad, SPEED, ACCEL)
         env = JointEnvelope.around(q0, np.radians(2.0))
+        robot.envelope = env  # the backend refuses anything outside it, whatever this test does
         q1 = q0.copy()
         q1[5] += np.radians(1.0)
         check_motion(q1, q0, SPEED, ACCEL, robot.limits, env, check_start=True)
@@ -69,6 +70,8 @@ def test_base_rotation_moves_smr_along_equal_chords(robot_host: str, tracker_por
     with open_robot(f"ur://{robot_host}", confirm=lambda host: True) as robot, \
             open_tracker(_tracker_url(tracker_port)) as tracker:
         q0 = robot.read_joints()
+        robot.limits = MotionLimits(robot.limits.lower_rad, robot.limits.upper_rad, SPEED, ACCEL)
+        robot.envelope = JointEnvelope.around(q0, np.radians(2.0))
         points = []
         try:
             for k in range(3):

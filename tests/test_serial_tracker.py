@@ -227,3 +227,54 @@ def test_stream_over_the_pty(cell: Cell) -> None:
         check(m, emu, cell, 1, 100)
         assert m.faults
         check(t.measure(2, 20), emu, cell, 2, 20)  # the stream was stopped: no BUSY
+
+
+# ---- pyserial URLs: socket:// (a serial-to-Ethernet bridge), spy:// (traffic log), hwgrep:// -------------
+
+def test_socket_url_to_a_serial_bridge(cell: Cell) -> None:
+    """`serial:socket://HOST:PORT` through the registry: the emulator behind a loopback TCP 'bridge'."""
+    import socket
+    import threading
+
+    from drivers.registry import open_tracker
+    from drivers.sim.tracker_emulator import _split_lines
+
+    emu = TrackerEmulator(cell)
+    srv = socket.create_server(("127.0.0.1", 0))
+    srv.settimeout(10)
+
+    def bridge() -> None:
+        conn, _ = srv.accept()
+        buf = bytearray()
+        with conn:
+            while chunk := conn.recv(4096):
+                buf += chunk
+                for line in _split_lines(buf):
+                    conn.sendall(emu.serve_line(line).data)
+
+    th = threading.Thread(target=bridge, daemon=True)
+    th.start()
+    try:
+        with open_tracker(f"serial:socket://127.0.0.1:{srv.getsockname()[1]}") as t:
+            check(t.measure(2, 30), emu, cell, 2, 30)
+    finally:
+        srv.close()
+        th.join(timeout=5)
+    assert not th.is_alive()
+
+
+def test_spy_url_logs_the_traffic(cell: Cell, tmp_path) -> None:
+    server = serve_pty(cell).start()
+    log = tmp_path / "spy.txt"
+    try:
+        with SerialTracker(f"spy://{server.path}?file={log}", timeout_s=0.2) as t:
+            check(t.measure(1, 5), emu := server.emulator, cell, 1, 5)
+    finally:
+        server.close()
+    text = log.read_text()
+    assert "$MS," in text and "$EN," in text and emu.commands == 2  # ID then MS
+
+
+def test_hwgrep_url_without_a_match_is_one_line() -> None:
+    with pytest.raises(DriverError, match=r"^cannot open serial port hwgrep://no-such-adapter-x: .*no port"):
+        SerialTracker("hwgrep://no-such-adapter-x").connect()

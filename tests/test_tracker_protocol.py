@@ -220,6 +220,26 @@ def test_a_bad_sample_line_is_dropped_and_asked_for_again(monkeypatch: pytest.Mo
     assert any("checksum" in f for f in m.faults) and any("lost in transit" in f for f in m.faults)
 
 
+def test_an_unreadable_command_is_resent_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`ER,---,CRC`: the tracker could not read the command (nor its SEQ); it is resent without waiting
+    out the timeout, and the resend is what counts."""
+    garbled = encode_error(None, "CRC", "bad command line: checksum mismatch")
+    pairs = [ID_PAIR, (encode_command("ST", 2), garbled),
+             (encode_command("ST", 3), encode_status(3, TrackerState.OK, 20.0)),
+             (encode_command("MS", 4, 1, 1), garbled),
+             (encode_command("MS", 5, 1, 1), pts(5, 1, [[2.0, 2.0, 2.0]]) + CRLF + encode_end(5, 1, 1))]
+    with expected_protocol(monkeypatch, pairs) as t:
+        t.link.timeout_s = 2.0  # a skipped `---` reply would cost this twice
+        t0 = time.monotonic()
+        st = t.status()
+        m = t.measure(1, 1)
+        elapsed = time.monotonic() - t0
+    assert st.state is TrackerState.OK
+    np.testing.assert_allclose(m.point_mm, [2.0, 2.0, 2.0])
+    assert any("rejected command: CRC" in f for f in m.faults)
+    assert elapsed < 1.0, elapsed
+
+
 def test_stale_replies_are_skipped_by_sequence_number(monkeypatch: pytest.MonkeyPatch) -> None:
     stale = pts(1, 2, [[9.0, 9.0, 9.0]])  # a late sample of an earlier command, same holder
     burst = CRLF.join([stale, pts(2, 2, [[1.0, 1.0, 1.0]]), encode_end(2, 2, 1)])

@@ -369,3 +369,61 @@ def test_after_connection_lost_connect_again_and_a_new_robot_move(tmp_path: Path
     np.testing.assert_allclose(moved["q1"], Q_TARGET, atol=1e-9)
     np.testing.assert_allclose(moved["q2"], 0.0, atol=1e-9)
     np.testing.assert_allclose(q_end, 0.0, atol=1e-12)
+
+
+# ---- read-only status, signal handling, the controller's own speed limit ---------------------------------
+
+def _dashboard(host: str, command: str) -> str:
+    with socket.create_connection((host, 29999), timeout=5) as s:
+        f = s.makefile("rw")
+        f.readline()
+        f.write(command + "\n")
+        f.flush()
+        return f.readline().strip()
+
+
+def test_robot_status_is_read_only_and_leaves_the_running_program_alone(tmp_path: Path) -> None:
+    """`robot status` on a UR opens only RTDE receive: the program running on the controller keeps
+    running (a control interface would replace it with its own script, and stop it on close)."""
+    host = f"{_NET}.40"
+    with controller(host, tmp_path) as _:
+        with socket.create_connection((host, 30003), timeout=5) as s:  # "the operator's program"
+            s.sendall(b"def rtde_control():\n  sync()\nend\n")
+            deadline = time.monotonic() + 5
+            while _dashboard(host, "programState") != "PLAYING rtde_control" and time.monotonic() < deadline:
+                time.sleep(0.05)
+        assert _dashboard(host, "programState") == "PLAYING rtde_control"
+        proc = client("""
+            from collector.cli_hardware import robot_status
+            print(json.dumps(robot_status("ur://" + HOST)), flush=True)
+        """, host)
+        (status,) = results(proc)
+        assert _dashboard(host, "programState") == "PLAYING rtde_control"
+    assert status["connected"] and status["safety"] == "normal" and len(status["joints_deg"]) == 6
+
+
+def test_controller_survives_a_burst_of_signals_and_ends_on_sigterm(tmp_path: Path) -> None:
+    """Signal handlers only queue work (a handler taking a lock the main thread holds would deadlock)."""
+    with controller(f"{_NET}.41", tmp_path) as (ctl, cell):
+        for _ in range(300):
+            ctl.send_signal(signal.SIGUSR2)
+        ctl.send_signal(signal.SIGUSR1)
+        deadline = time.monotonic() + 5
+        while not cell.in_protective_stop and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert cell.in_protective_stop
+        ctl.send_signal(signal.SIGTERM)
+        assert ctl.wait(timeout=5) == 0
+
+
+def test_controller_moves_no_faster_than_a_ur_joint_may() -> None:
+    from drivers.sim.ur_controller import FakeURController
+    from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
+
+    cell = Cell(CellConfig.default().replace(time_scale=1.0))
+    ctl = FakeURController("127.0.0.1", cell)  # not started: no port is bound
+    q = cell.actual_joints() + np.radians([90.0, 0, 0, 0, 0, 0])
+    d = np.pi / 2
+    expected = d / UR_MAX_SPEED_RAD_S + UR_MAX_SPEED_RAD_S / UR_MAX_ACCEL_RAD_S2
+    assert ctl.command_joints(q, 100.0, 1000.0) == pytest.approx(expected, rel=1e-9)
+    cell.halt()

@@ -50,7 +50,7 @@ from calib.triplet import plate_frame  # X is the EE frame of this function on t
 from drivers.base import MotionRejected, ProtectiveStop, TrackerState
 
 DEFAULT_CONFIG = Path(__file__).with_name("default_cell.toml")
-GRAVITY_MM_S2 = np.array([0.0, 0.0, -9.81])  # m/s^2 in the base frame (base mounted upright)
+GRAVITY_M_S2 = np.array([0.0, 0.0, -9.81])  # in the base frame (base mounted upright)
 _MAGIC = float(0x10CA1CE11)
 
 
@@ -140,9 +140,10 @@ class CellConfig:
             else:
                 ok = isinstance(value, list)
             if not ok:
-                raise ValueError(f"{source}: '{name}' = {value!r} has the wrong type")
+                raise ValueError(f"{source}: {_key(name)} = {value!r} has the wrong type")
             setattr(cfg, name, value)
         cfg.validate(source)
+        cfg.check_robot(source)
         return cfg
 
     def validate(self, source: str = "config") -> None:
@@ -150,10 +151,19 @@ class CellConfig:
             if not cond:
                 raise ValueError(f"{source}: {what}")
 
+        for name in ("link_masses_kg", "home_deg", "holders_mm", "smr_facing", "tracker_position_mm",
+                     "tracker_rpy_deg"):
+            try:
+                values = np.asarray(getattr(self, name), dtype=float)
+            except (TypeError, ValueError):
+                values = np.array([np.nan])
+            need(bool(np.all(np.isfinite(values))), f"{_key(name)} must hold numbers only")
+        need(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
         need(np.shape(self.holders_mm) == (3, 3), f"holders_mm must be 3 [x, y, z] points: {self.holders_mm}")
         need(len(self.smr_facing) == 3 and np.linalg.norm(self.smr_facing) > 0, "bad smr_facing")
         need(len(self.tracker_position_mm) == 3, "tracker position_mm must be [x, y, z]")
         need(len(self.tracker_rpy_deg) == 3, "tracker rpy_deg must be [roll, pitch, yaw]")
+        need(all(m >= 0 for m in self.link_masses_kg), "[robot] link_masses_kg must be >= 0")
         for name in ("joint_offset_std_deg", "link_length_std_mm", "twist_std_deg", "compliance_deg_per_nm",
                      "repeatability_mm", "point_noise_mm", "ppm", "sample_noise_mm", "time_scale", "settle_s",
                      "payload_kg", "link_radius_mm", "los_clearance_mm"):
@@ -164,10 +174,22 @@ class CellConfig:
         need(0 <= self.protective_stop_probability <= 1, "protective_stop_probability must be in [0, 1]")
         need(self.protective_stop_every >= 0, "protective_stop_every must be >= 0")
 
+    def check_robot(self, source: str = "config") -> None:
+        """The model exists and the per-joint lists fit it (one-line ValueError naming the file and key)."""
+        try:
+            n = RobotModel.load(self.model).n_joints
+        except Exception as exc:  # noqa: BLE001 - KinematicsError, URDF parse errors: one line either way
+            raise ValueError(f"{source}: [robot] model: {' '.join(str(exc).split())}") from None
+        for name in ("link_masses_kg", "home_deg"):
+            k = len(getattr(self, name))
+            if k not in (0, n):
+                raise ValueError(f"{source}: [robot] {name} has {k} values, the {self.model} has {n} joints")
+
     def replace(self, **changes: object) -> CellConfig:
         """A copy with some fields changed (validated)."""
         cfg = dataclasses.replace(self, **changes)
         cfg.validate("replace()")
+        cfg.check_robot("replace()")
         return cfg
 
 
@@ -185,6 +207,15 @@ _SECTIONS = {
 
 def _tracker_key(key: str) -> str:
     return {"position_mm": "tracker_position_mm", "rpy_deg": "tracker_rpy_deg"}.get(key, key)
+
+
+def _key(name: str) -> str:
+    """A field as the TOML file names it: '[tracker] position_mm'."""
+    for section, keys in _SECTIONS.items():
+        for key in keys:
+            if (_tracker_key(key) if section == "tracker" else key) == name:
+                return f"[{section}] {key}"
+    return name
 
 
 @dataclass(frozen=True)
@@ -471,7 +502,7 @@ class Cell:
         z = np.einsum("...nij,nj->...ni", frames[..., :3, :3], self.true_model.axes)
         # link k's mass sits at the next joint's origin (the flange for the last link)
         c = np.concatenate([p[..., 1:, :], flange[..., None, :3, 3]], axis=-2) / 1000.0  # m
-        f = self._masses[:, None] * GRAVITY_MM_S2  # (n, 3) N
+        f = self._masses[:, None] * GRAVITY_M_S2  # (n, 3) N
         tau = np.empty(p.shape[:-1])
         for i in range(self.n_joints):
             lever = c[..., i:, :] - p[..., i : i + 1, :] / 1000.0

@@ -214,14 +214,16 @@ class TrackerEmulator:
             return Reply(b"", disconnect=scheduled == "disconnect")
         if self._command_fault("ignore", self.faults.p_ignore):
             return Reply(b"")
+        cmd = None
         try:
             cmd = decode_command(line.rstrip(b"\r"))
             lines = self._handlers[cmd.name](cmd)
         except FrameError as e:
             lines = [encode_error(None, "CRC", f"bad command line: {e}")]
-        except ValueError as e:
+        except ValueError as e:  # a command read whole but refused (ARG) echoes its sequence number
             code, _, text = str(e).partition(": ")
-            lines = [encode_error(None, code if code in ("SYNT", "ARG") else "SYNT", text or str(e))]
+            seq = cmd.seq if cmd is not None else None
+            lines = [encode_error(seq, code if code in ("SYNT", "ARG") else "SYNT", text or str(e))]
         delay = 0.0
         if self._command_fault("latency", self.faults.p_latency):
             delay = self.faults.latency_s

@@ -36,9 +36,12 @@ One line `ur_controller: ready ...` is printed on stdout once all ports listen.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ipaddress
 import logging
+import os
 import re
+import select
 import signal
 import socket
 import struct
@@ -234,8 +237,9 @@ class FakeURController:
             srv.close()
         self.drop_connections()
 
-    def wait(self, timeout: float | None = None) -> bool:
-        return self._stopped.wait(timeout)
+    @property
+    def stopped(self) -> bool:
+        return self._stopped.is_set()
 
     def _accept(self, srv: socket.socket, session: Callable[[FakeURController, socket.socket], Any]) -> None:
         while not self._stopped.is_set():
@@ -301,7 +305,10 @@ class FakeURController:
             self.runtime_state = state
 
     def command_joints(self, q: np.ndarray, speed: float, accel: float) -> float:
-        return self.cell.command_joints(q, speed, accel)
+        """Start a move at most as fast as a UR joint may go (the controller's own limit, whatever it got)."""
+        from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
+
+        return self.cell.command_joints(q, min(speed, UR_MAX_SPEED_RAD_S), min(accel, UR_MAX_ACCEL_RAD_S2))
 
     # ---- state for the RTDE stream -----------------------------------------------------------------
     def snapshot(self) -> _Snapshot:
@@ -701,16 +708,34 @@ def serve(host: str, cell: Any = None, version: str = "5.11.0", state: str | Pat
         cell = _build_cell(cell, state)
     ctl = FakeURController(host, cell, version)
     ctl.start()
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGUSR1, lambda *_: ctl.protective_stop())
-        signal.signal(signal.SIGUSR2, lambda *_: ctl.drop_connections())
-        signal.signal(signal.SIGTERM, lambda *_: ctl.stop())
-        signal.signal(signal.SIGINT, lambda *_: ctl.stop())
+    # A handler only queues its action (list.append takes no lock) and the main loop runs it: run in the
+    # handler, Event.set() or a cell lock could be wanted while the interrupted main thread holds it - a
+    # deadlock that left `sim cell` deaf to SIGTERM. The wakeup fd ends the loop's wait at once.
+    pending: list[Callable[[], None]] = []
+    wake_r, wake_w = os.pipe()
+    os.set_blocking(wake_r, False)
+    os.set_blocking(wake_w, False)
+    in_main = threading.current_thread() is threading.main_thread()
+    if in_main:
+        signal.set_wakeup_fd(wake_w)
+        for sig, action in ((signal.SIGUSR1, ctl.protective_stop), (signal.SIGUSR2, ctl.drop_connections),
+                            (signal.SIGTERM, ctl.stop), (signal.SIGINT, ctl.stop)):
+            signal.signal(sig, lambda *_, act=action: pending.append(act))
     ports = [RTDE_PORT] + [DASHBOARD_PORT] * ctl.has_dashboard + [SCRIPT_PORT] * ctl.has_script_port
     print(f"ur_controller: ready on {ctl.host} ports {','.join(map(str, ports))} "
           f"version {'.'.join(map(str, ctl.version))}", flush=True)
-    while not ctl.wait(0.2):
-        pass
+    try:
+        while not ctl.stopped:
+            select.select([wake_r], [], [], 0.2)
+            with contextlib.suppress(BlockingIOError):
+                os.read(wake_r, 4096)
+            while pending:
+                pending.pop(0)()
+    finally:
+        if in_main:
+            signal.set_wakeup_fd(-1)
+        os.close(wake_r)
+        os.close(wake_w)
 
 
 def main(argv: list[str] | None = None) -> int:
