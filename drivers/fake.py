@@ -6,6 +6,8 @@ faults with the same exceptions the real backends raise.
 
 from __future__ import annotations
 
+from typing import Self
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -30,8 +32,34 @@ def default_limits(cell: Cell, max_speed_rad_s: float = 0.5, max_accel_rad_s2: f
     return MotionLimits(m.lower_rad.copy(), m.upper_rad.copy(), max_speed_rad_s, max_accel_rad_s2)
 
 
-class FakeRobot:
+class _InProcessDevice:
+    """Connection bookkeeping of an in-process fake: nothing to open, but the same usage rules."""
+
+    kind = "device"
+    _connected = False
+
+    def connect(self) -> None:
+        self._connected = True
+
+    def close(self) -> None:
+        self._connected = False
+
+    def __enter__(self) -> Self:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _need_connection(self) -> None:
+        if not self._connected:
+            raise DriverError(f"fake {self.kind} is not connected: use it in a with block or call connect()")
+
+
+class FakeRobot(_InProcessDevice):
     """drivers.base.Robot on a Cell; move_joints blocks until the arm has settled."""
+
+    kind = "robot"
 
     def __init__(
         self,
@@ -45,23 +73,6 @@ class FakeRobot:
         self.envelope = JointEnvelope.of(envelope)
         self.url = "fake://"
         self._connected = False
-
-    def connect(self) -> None:
-        self._connected = True
-
-    def close(self) -> None:
-        self._connected = False
-
-    def __enter__(self) -> FakeRobot:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    def _need_connection(self) -> None:
-        if not self._connected:
-            raise DriverError("fake robot is not connected: use it as a context manager or call connect()")
 
     def move_joints(
         self, q_rad: np.ndarray, speed_rad_s: float, accel_rad_s2: float, timeout_s: float = 60.0
@@ -105,27 +116,16 @@ class FakeRobot:
         self.cell.halt()
 
 
-class FakeTracker:
+class FakeTracker(_InProcessDevice):
     """drivers.base.Tracker on a Cell: averages n samples, keeps them raw, waits briefly for lock."""
+
+    kind = "tracker"
 
     def __init__(self, cell: Cell, lock_timeout_s: float = 10.0):
         self.cell = cell
         self.lock_timeout_s = lock_timeout_s
         self.url = "fake://"
         self._connected = False
-
-    def connect(self) -> None:
-        self._connected = True
-
-    def close(self) -> None:
-        self._connected = False
-
-    def __enter__(self) -> FakeTracker:
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     def status(self) -> TrackerStatus:
         ident = self.cell.config.identity
@@ -135,8 +135,7 @@ class FakeTracker:
         return TrackerStatus(connected=True, state=state, identity=ident, temperature_c=20.0)
 
     def measure(self, holder: int, n_samples: int = 50) -> Measurement:
-        if not self._connected:
-            raise DriverError("fake tracker is not connected: use it as a context manager or call connect()")
+        self._need_connection()
         faults: tuple[str, ...] = ()
         samples, state = self.cell.measure(holder, n_samples)
         if state == TrackerState.NOT_LOCKED and self.cell.wait_until_settled(self.lock_timeout_s):
