@@ -6,6 +6,7 @@ it generated, so "no bad sample accepted" is checked sample by sample, and the a
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -271,8 +272,11 @@ def test_spy_url_logs_the_traffic(cell: Cell, tmp_path) -> None:
             check(t.measure(1, 5), emu := server.emulator, cell, 1, 5)
     finally:
         server.close()
-    text = log.read_text()
-    assert "$MS," in text and "$EN," in text and emu.commands == 2  # ID then MS
+    # spy:// writes a hex dump, 16 bytes a row, split wherever the reads fell: rebuild both byte streams
+    streams: dict[str, bytes] = {"TX": b"", "RX": b""}
+    for m in re.finditer(r"^\S+ (TX|RX) +[0-9A-F]{4}  (.{49})", log.read_text(), re.M):
+        streams[m[1]] += bytes.fromhex(m[2])  # the 16 hex columns (an extra space after the 8th)
+    assert b"$MS," in streams["TX"] and b"$EN," in streams["RX"] and emu.commands == 2  # ID then MS
 
 
 def test_hwgrep_url_without_a_match_is_one_line() -> None:
