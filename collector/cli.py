@@ -25,7 +25,11 @@ app = typer.Typer(
 
 
 def _register() -> None:
-    # Each module adds its commands; imported here so `localcal --help` lists them all.
+    # Each module adds its commands; imported here so `localcal --help` lists them all. Once only: main()
+    # runs many times in one process under the tests, and typer would keep every duplicate.
+    if getattr(app, "_localcal_registered", False):
+        return
+    app._localcal_registered = True
     from collector import cli_hardware, cli_offline, cli_sim
 
     cli_offline.register(app)
@@ -35,9 +39,8 @@ def _register() -> None:
 
 @app.command()
 def demo(
-    out: Annotated[Path, typer.Option("--out", "-o", help="folder for the campaign CSV and table")] = Path(
-        "sessions/demo"
-    ),
+    out: Annotated[Path, typer.Option(
+        "--out", "-o", help="folder for campaign.csv and table.json (overwritten)")] = Path("sessions/demo"),
     targets: Annotated[int, typer.Option(min=1, help="number of targets (17 poses each)")] = 12,
     seed: Annotated[int, typer.Option(help="seed of the target choice")] = 7,
     samples: Annotated[int, typer.Option(min=1, help="tracker samples averaged per SMR")] = 20,
@@ -54,19 +57,33 @@ def _known_errors() -> tuple[type[BaseException], ...]:
     from calib.kinematics import KinematicsError
     from drivers.base import DriverError
 
-    return (UserError, DriverError, KinematicsError, FileNotFoundError, PermissionError, ValueError)
+    # OSError: unreadable/unwritable paths (permission, directory, disk full) are the user's to fix.
+    return (UserError, DriverError, KinematicsError, OSError, ValueError)
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console-script entry point: typer handles usage errors (exit 2); we map known runtime errors."""
+    """Console-script entry point: every known failure, usage errors included, is one line and exit 2."""
+    # typer vendors click as typer._click; its usage errors would otherwise print a multi-line panel.
+    from typer._click import exceptions as click_errors
+
     _register()
     try:
-        app(args=argv)
+        code = app(args=argv, standalone_mode=False)
+    except click_errors.NoArgsIsHelpError:  # typer has printed the help already
+        sys.exit(2)
+    except click_errors.UsageError as exc:
+        hint = f" (see `{exc.ctx.command_path} --help`)" if exc.ctx is not None else ""
+        typer.echo(f"localcal: error: {one_line(exc.format_message())}{hint}", err=True)
+        sys.exit(2)
     except KeyboardInterrupt:
         typer.echo("localcal: interrupted; everything measured so far is kept", err=True)
         sys.exit(130)
+    except typer.Abort:  # a confirmation answered no, or end of input at a prompt
+        typer.echo("localcal: aborted", err=True)
+        sys.exit(1)
     except Exception as exc:
         if os.environ.get("LOCALCAL_DEBUG") or not isinstance(exc, _known_errors()):
             raise
         typer.echo(f"localcal: error: {one_line(exc)}", err=True)
         sys.exit(2)
+    sys.exit(code if isinstance(code, int) else 0)

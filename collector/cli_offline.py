@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import numpy as np
 import typer
@@ -33,6 +33,9 @@ from calib.kinematics import RobotModel
 from collector import importers, report
 from collector.errors import UserError
 
+if TYPE_CHECKING:  # calib.table is imported where used: `localcal --help` stays quick
+    from calib.table import CalibrationTable
+
 DEFAULT_HOLDOUT = 200
 FormatOpt = Annotated[str | None, typer.Option("--format", help="campaign | 6dof (default: from the header)")]
 PresetOpt = Annotated[str | None, typer.Option(help="6-DOF column preset, e.g. ipa-ur10")]
@@ -42,6 +45,13 @@ ToolOpt = Annotated[str | None, typer.Option("--tool-mm", help="tool point 'x,y,
 RobotOpt = Annotated[str | None, typer.Option(help="built-in robot model (ur10, ur10e, ur5e, kuka-lwr4p)")]
 UrdfOpt = Annotated[Path | None, typer.Option(help="URDF file of the robot (with --flange)")]
 FlangeOpt = Annotated[str | None, typer.Option(help="flange frame name in the URDF")]
+SolverOpt = Annotated[str, typer.Option(help="shah | shah+refine")]
+SigmaOpt = Annotated[float, typer.Option(min=0.0, help="flag targets whose sigma_k (deg) is above this")]
+NeighboursOpt = Annotated[int, typer.Option(min=3, help="poses per local calibration (dense data)")]
+LOSSES = ("linear", "soft_l1", "huber", "cauchy")
+# A global fit this poor is no robot error: the model, the joint units or the data are wrong.
+IMPLAUSIBLE_POS_MM = 20.0
+IMPLAUSIBLE_ROT_DEG = 1.0
 
 
 # ---- plain functions ----------------------------------------------------------------------------
@@ -78,17 +88,42 @@ def load_data(
     path: Path, fmt: str | None = None, preset: str | None = None, mapping: Path | None = None,
     plate: Path | None = None, tool: str | None = None,
 ) -> PoseSet:
+    """A measurement file as the command-line options describe it."""
     return importers.read_poses(path, fmt=fmt, preset=preset, mapping=mapping, plate=plate,
                                 tool_mm=parse_tool(tool))
 
 
 def check_joints(poses: PoseSet, model: RobotModel) -> None:
+    """The data's joint count must be the model's."""
     n = poses.q_rad.shape[1]
     if n != model.n_joints:
         raise UserError(
             f"{Path(poses.source).name}: {n} joints per pose but robot model {model.name} "
             f"has {model.n_joints}"
         )
+
+
+def joint_warnings(poses: PoseSet, model: RobotModel) -> list[str]:
+    """Joint values no robot of this model reads back: wrong units (rad vs deg) or wrong model."""
+    out = []
+    q_deg = np.degrees(poses.q_rad)
+    if len(poses) >= 3 and np.all(np.abs(q_deg) <= 2 * np.pi):  # every |q| <= 6.28 'degrees'
+        out.append(f"{Path(poses.source).name}: every joint value is within ±{2 * np.pi:.2f}°: "
+                   "are the joints in radians? q*_deg columns are degrees")
+    outside = ~model.within_limits(poses.q_rad)
+    if outside.any():
+        out.append(f"{Path(poses.source).name}: {int(outside.sum())} of {len(poses)} poses are outside the "
+                   f"{model.name} joint limits (first: pose {int(np.argmax(outside))}): check the "
+                   "joint units and the robot model")
+    return out
+
+
+def fit_warnings(robot: str, p_mm: float | None, eta_deg: float | None) -> list[str]:
+    """A global fit too poor to come from robot errors: the model, the joint units or the data are wrong."""
+    if p_mm is None or eta_deg is None or (p_mm <= IMPLAUSIBLE_POS_MM and eta_deg <= IMPLAUSIBLE_ROT_DEG):
+        return []
+    return [f"the global calibration fits poorly ({p_mm:.1f} mm, {eta_deg:.2f}°): check the robot model "
+            f"({robot}), the joint units and the data"]
 
 
 def import_data(poses: PoseSet, out: Path) -> dict:
@@ -102,36 +137,42 @@ def import_data(poses: PoseSet, out: Path) -> dict:
     return summary
 
 
+def check_loss(solver: str, loss: str) -> None:
+    """--loss names a robust loss of the refinement; with the linear solver it would be silently unused."""
+    if loss not in LOSSES:
+        raise UserError(f"--loss {loss!r}: one of {', '.join(LOSSES)}")
+    if loss != "linear" and solver != "shah+refine":
+        raise UserError(f"--loss {loss} applies to the refinement only: add --solver shah+refine")
+
+
 def build(
     poses: PoseSet, model: RobotModel, *, solver: str = "shah", loss: str = "linear",
     neighbours: int = 16, sigma_threshold_deg: float = 0.04, provenance: dict | None = None,
-) -> object:
-    """The calibration table of a campaign (global + one entry per target)."""
+) -> CalibrationTable:
+    """The calibration table: global + one entry per target, or per pose from its N nearest (dense data)."""
     from calib import calibrate
 
     check_joints(poses, model)
+    check_loss(solver, loss)
     plate = poses.meta.get("plate")
     if not poses.has_targets:
-        dense = getattr(calibrate, "build_dense_table", None)
-        if dense is None:
-            raise UserError(
-                f"{Path(poses.source).name}: dense data without targets: this version builds tables from "
-                "target campaigns only (use `localcal eval --holdout` to assess dense data)"
-            )
-        return dense(poses, model, N=neighbours, solver=solver, provenance=provenance)
+        if loss != "linear":
+            raise UserError("dense data: tables use the linear solver only; drop --loss")
+        return calibrate.build_dense_table(poses, model, plate, N=neighbours, solver=solver,
+                                           provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
     return calibrate.build_table(poses, model, plate, solver=solver, loss=loss,
                                  provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
 
 
-def table_summary(table: object) -> dict:
+def table_summary(table: CalibrationTable) -> dict:
     """A table's stored quality: global rms, per-entry rms (median/max), flagged entries."""
     rot = np.degrees(np.asarray(table.rot_rms_rad))
     pos = np.asarray(table.pos_rms_mm)
     flagged = [int(t) for t, f in zip(table.target_id, table.flags, strict=True) if f]
     g = table.global_quality
     return {
-        "robot": table.robot.get("name", "") if isinstance(table.robot, dict) else str(table.robot),
-        "solver": table.solver.get("name", "") if isinstance(table.solver, dict) else str(table.solver),
+        "robot": table.robot.get("name", ""),
+        "solver": table.solver.get("name", ""),
         "entries": len(table.target_id),
         "global": {"rot_rms_deg": g["rot_rms_deg"], "pos_rms_mm": g["pos_rms_mm"], "n_poses": g["n_poses"]},
         "rot_rms_median_deg": float(np.median(rot)), "rot_rms_max_deg": float(rot.max()),
@@ -145,23 +186,31 @@ def evaluate(
     poses: PoseSet, model: RobotModel, *, solver: str = "shah", holdout: int | None = None, seed: int = 0,
     neighbours: int = 16, sigma_threshold_deg: float = 0.04,
 ) -> dict:
-    """The paper's comparison: per-target global vs local for campaigns, holdout for dense data."""
+    """The paper's comparison: per-target global vs local for campaigns, holdout for dense data.
+
+    "warnings" lists joint values or a global fit that no robot of this model can produce."""
     from calib import metrics
 
     check_joints(poses, model)
-    head = {"data": poses.source, "robot": model.name, "solver": solver}
+    head = {"source": poses.source, "robot": model.name, "solver": solver}
     if poses.has_targets and holdout is None:
         c = metrics.compare(poses, model, solver, sigma_threshold_deg=sigma_threshold_deg,
                             plate=poses.meta.get("plate"))
-        return {"mode": "campaign", **head, **c.to_dict()}
-    h = metrics.holdout_evaluation(poses, model, holdout or DEFAULT_HOLDOUT, seed=seed, N=neighbours)
-    out = {"mode": "holdout", **head, "seed": seed, "neighbours": neighbours, **h.to_dict()}
-    if poses.smr_mm is not None:
-        out["rigid_body"] = metrics.rigid_summary(poses.smr_mm)
+        out = {"mode": "campaign", **head, **c.to_dict()}
+    else:
+        H = DEFAULT_HOLDOUT if holdout is None else holdout
+        h = metrics.holdout_evaluation(poses, model, H, seed=seed, N=neighbours)
+        out = {"mode": "holdout", **head, "seed": seed, "neighbours": neighbours, **h.to_dict()}
+        if poses.smr_mm is not None:
+            out["rigid_body"] = metrics.rigid_summary(poses.smr_mm)
+    out["warnings"] = joint_warnings(poses, model) + fit_warnings(
+        model.name, out["p_global_median_mm"], out["eta_global_median_deg"])
     return out
 
 
-def evaluate_table(table: object, poses: PoseSet | None = None, model: RobotModel | None = None) -> dict:
+def evaluate_table(
+    table: CalibrationTable, poses: PoseSet | None = None, model: RobotModel | None = None
+) -> dict:
     """A table's stored quality and, given data, the errors of its global and local entries on them.
 
     Each data pose is predicted through the table's global (X0, Y0) and through the usable (not degenerate)
@@ -169,7 +218,7 @@ def evaluate_table(table: object, poses: PoseSet | None = None, model: RobotMode
     """
     from calib import calibrate, metrics
 
-    out = {"mode": "table", **table_summary(table)}
+    out = {"mode": "table", **table_summary(table), "warnings": []}
     if poses is None:
         return out
     check_joints(poses, model)
@@ -188,10 +237,13 @@ def evaluate_table(table: object, poses: PoseSet | None = None, model: RobotMode
         "eta_local_median_deg": float(np.degrees(np.median(el))), "p_local_median_mm": float(np.median(pl)),
         "n_local_worse": int(((el > eg) | (pl > pg)).sum()),
     }
+    d = out["data"]
+    out["warnings"] = joint_warnings(poses, model) + fit_warnings(
+        model.name, d["p_global_median_mm"], d["eta_global_median_deg"])
     return out
 
 
-def correct_poses(table: object, T_S: np.ndarray, model: RobotModel, *, choice: str = "joint",
+def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *, choice: str = "joint",
                   ik: bool = True) -> dict:
     """World/sensor-frame poses → robot-frame poses (and joints) through the table.
 
@@ -226,51 +278,61 @@ def correct_poses(table: object, T_S: np.ndarray, model: RobotModel, *, choice: 
 
 def write_corrections(result: dict, out: Path) -> None:
     """JSON (the --json document) for a .json suffix, else CSV: x_mm..rz_deg, q*_deg, entry, in_domain,
-    ik_ok, one row per pose; warnings become '#' comment lines at the top."""
+    ik_ok, one row per pose; warnings become '# warning:' comment lines at the top. Written atomically."""
     if out.suffix.lower() == ".json":
-        out.write_text(json.dumps(report.jsonable(result), indent=1) + "\n")
+        importers.write_atomic(out, to_json(result) + "\n")
         return
     rows = result["poses"]
     cols = list(rows[0])
-    with open(out, "w") as f:
-        for w in result["warnings"]:
-            f.write(f"# warning: {w}\n")
-        f.write(",".join(cols) + "\n")
-        for r in rows:
-            f.write(",".join("" if r[c] is None else f"{r[c]:.9f}" if isinstance(r[c], float) else str(r[c])
-                             for c in cols) + "\n")
+    lines = [f"# warning: {w}" for w in result["warnings"]] + [",".join(cols)]
+    lines += [",".join("" if r[c] is None else f"{r[c]:.9f}" if isinstance(r[c], float) else str(r[c])
+                       for c in cols) for r in rows]
+    importers.write_atomic(out, "\n".join(lines) + "\n")
 
 
-def _load_table(path: Path) -> object:
+def load_table(path: Path) -> CalibrationTable:
+    """A calibration table file (calib.table.load validates it field by field)."""
     from calib import table as tbl
 
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder, not a table file")
     if not path.is_file():
         raise FileNotFoundError(f"no such table file: {path}")
     return tbl.load(path)
 
 
-def _is_table(path: Path) -> bool:
-    if path.suffix.lower() != ".json" or not path.is_file():
-        return False
-    try:
-        with open(path) as f:
-            return f.read(1).strip() == "{"
-    except OSError:
-        return False
+def is_table(path: Path) -> bool:
+    """Measurement data are CSV; a .json DATA argument is a calibration table (and is validated as one)."""
+    return path.suffix.lower() == ".json"
+
+
+def to_json(obj: object) -> str:
+    """The --json document: plain types, NaN/inf as null (strict JSON, never NaN tokens)."""
+    return json.dumps(report.jsonable(obj), indent=1, allow_nan=False)
 
 
 def _emit_json(obj: object) -> None:
-    typer.echo(json.dumps(report.jsonable(obj), indent=1))
+    typer.echo(to_json(obj))
+
+
+def _warn(warnings: list[str]) -> None:
+    for w in warnings:
+        typer.echo(f"localcal: warning: {w}", err=True)
+
+
+OUT_HELP = "overwritten if it exists (written to a temporary file, then renamed)"
 
 
 # ---- commands -----------------------------------------------------------------------------------
 def cmd_import(
     file: Annotated[Path, typer.Argument(help="measurement file (campaign CSV or 6-DOF CSV)")],
-    out: Annotated[Path, typer.Option("-o", "--out", help="normalised CSV to write")],
+    out: Annotated[Path, typer.Option("-o", "--out", help=f"normalised CSV to write; {OUT_HELP}")],
     fmt: FormatOpt = None, preset: PresetOpt = None, mapping: MappingOpt = None, plate: PlateOpt = None,
-    tool: ToolOpt = None, json_out: Annotated[bool, typer.Option("--json", help="summary as JSON")] = False,
+    tool: ToolOpt = None,
+    json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON, nothing else")] = False,
 ) -> None:
     """Check a measurement file and write it in the normalised format; print a one-screen summary."""
+    importers.check_output(out)
     poses = load_data(file, fmt, preset, mapping, plate, tool)
     summary = import_data(poses, out)
     if json_out:
@@ -282,18 +344,19 @@ def cmd_import(
 
 def cmd_build(
     data: Annotated[Path, typer.Argument(help="measurement file (campaign or 6-DOF CSV)")],
-    out: Annotated[Path, typer.Option("-o", "--out", help="calibration table JSON to write")],
-    robot: RobotOpt = None, urdf: UrdfOpt = None, flange: FlangeOpt = None,
-    solver: Annotated[str, typer.Option(help="shah | shah+refine")] = "shah",
-    loss: Annotated[str, typer.Option(help="refinement loss: linear | soft_l1 | huber | cauchy")] = "linear",
-    neighbours: Annotated[int, typer.Option(help="poses per local calibration, dense data")] = 16,
-    sigma_threshold_deg: Annotated[float, typer.Option(help="flag targets with sigma_k above this")] = 0.04,
+    out: Annotated[Path, typer.Option("-o", "--out", help=f"calibration table JSON to write; {OUT_HELP}")],
+    robot: RobotOpt = None, urdf: UrdfOpt = None, flange: FlangeOpt = None, solver: SolverOpt = "shah",
+    loss: Annotated[str, typer.Option(help="robust loss of shah+refine: linear | soft_l1 | huber | cauchy")]
+    = "linear",
+    neighbours: NeighboursOpt = 16, sigma_threshold_deg: SigmaOpt = 0.04,
     fmt: FormatOpt = None, preset: PresetOpt = None, mapping: MappingOpt = None, plate: PlateOpt = None,
     tool: ToolOpt = None,
 ) -> None:
     """Build the calibration table (global + local hand-eye calibrations) and write it as JSON."""
     from calib import table as tbl
 
+    importers.check_output(out)
+    check_loss(solver, loss)
     poses = load_data(data, fmt, preset, mapping, plate, tool)
     model = resolve_model(robot, urdf, flange, poses.meta.get("model"))
     table = build(poses, model, solver=solver, loss=loss, neighbours=neighbours,
@@ -301,86 +364,76 @@ def cmd_build(
     tbl.save(table, out)
     summary = table_summary(table)
     report.print_renderable(report.render_table_summary(summary))
-    for warning in fit_warnings(summary):
-        typer.echo(f"warning: {warning}", err=True)
+    g = summary["global"]
+    _warn(joint_warnings(poses, model) + fit_warnings(model.name, g["pos_rms_mm"], g["rot_rms_deg"]))
     typer.echo(f"wrote {out}")
 
 
-# A global fit this poor is no robot error: the model, the joint units or the data are wrong.
-IMPLAUSIBLE_POS_RMS_MM = 20.0
-IMPLAUSIBLE_ROT_RMS_DEG = 1.0
-
-
-def fit_warnings(summary: dict) -> list[str]:
-    """Warnings for a global fit too poor to come from robot errors (wrong model, units or data)."""
-    g = summary["global"]
-    if g["pos_rms_mm"] > IMPLAUSIBLE_POS_RMS_MM or g["rot_rms_deg"] > IMPLAUSIBLE_ROT_RMS_DEG:
-        fit = f"{g['pos_rms_mm']:.1f} mm, {g['rot_rms_deg']:.2f} deg rms"
-        return [f"the global calibration fits poorly ({fit}): check the robot model ({summary['robot']}), "
-                "the joint units and the data"]
-    return []
-
-
 def cmd_eval(
-    data: Annotated[Path, typer.Argument(help="measurement file, or a calibration table (JSON)")],
+    data: Annotated[Path, typer.Argument(help="measurement file (CSV), or a calibration table (.json)")],
     robot: RobotOpt = None, urdf: UrdfOpt = None, flange: FlangeOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON, nothing else")] = False,
-    holdout: Annotated[int | None, typer.Option(help=f"held-out poses (default {DEFAULT_HOLDOUT})")] = None,
+    holdout: Annotated[int | None, typer.Option(
+        min=1, help=f"held-out test poses (dense data: default {DEFAULT_HOLDOUT}; a campaign: use holdout)")]
+    = None,
     seed: Annotated[int, typer.Option(help="random seed of the holdout split")] = 0,
-    neighbours: Annotated[int, typer.Option(help="poses per local calibration in the holdout")] = 16,
-    sigma_threshold_deg: Annotated[float, typer.Option(help="flag targets with sigma_k above this")] = 0.04,
-    solver: Annotated[str, typer.Option(help="shah | shah+refine")] = "shah",
+    neighbours: NeighboursOpt = 16, sigma_threshold_deg: SigmaOpt = 0.04, solver: SolverOpt = "shah",
     with_data: Annotated[Path | None, typer.Option("--data", help="with a TABLE: data to evaluate it on")]
     = None,
     fmt: FormatOpt = None, preset: PresetOpt = None, mapping: MappingOpt = None, plate: PlateOpt = None,
     tool: ToolOpt = None,
 ) -> None:
     """Global vs local calibration errors (the paper's comparison), or a table's stored quality."""
-    if _is_table(data):
-        table = _load_table(data)
+    if is_table(data):
+        table = load_table(data)
         poses = model = None
         if with_data is not None:
             poses = load_data(with_data, fmt, preset, mapping, plate, tool)
             model = resolve_model(robot, urdf, flange, table.robot.get("name"))
         result = evaluate_table(table, poses, model)
-        if json_out:
-            _emit_json(result)
-            return
+    else:
+        if with_data is not None:
+            raise UserError(f"--data goes with a calibration table; {data.name} is measurement data")
+        poses = load_data(data, fmt, preset, mapping, plate, tool)
+        model = resolve_model(robot, urdf, flange, poses.meta.get("model"))
+        result = evaluate(poses, model, solver=solver, holdout=holdout, seed=seed, neighbours=neighbours,
+                          sigma_threshold_deg=sigma_threshold_deg)
+    _warn(result["warnings"])
+    if json_out:
+        _emit_json(result)
+    elif result["mode"] == "table":
         report.print_renderable(report.render_table_summary(result))
         if "data" in result:
             report.print_renderable(report.render_table_data(result["data"]))
-        return
-    poses = load_data(data, fmt, preset, mapping, plate, tool)
-    model = resolve_model(robot, urdf, flange, poses.meta.get("model"))
-    result = evaluate(poses, model, solver=solver, holdout=holdout, seed=seed, neighbours=neighbours,
-                      sigma_threshold_deg=sigma_threshold_deg)
-    if json_out:
-        _emit_json(result)
     else:
         report.print_renderable(report.render_comparison(result))
 
 
 def cmd_correct(
     table_path: Annotated[Path, typer.Argument(metavar="TABLE", help="calibration table JSON")],
-    poses_path: Annotated[Path, typer.Argument(metavar="POSES", help="poses to correct: CSV or JSON")],
+    poses_path: Annotated[Path, typer.Argument(
+        metavar="POSES", help="sensor/world-frame poses: CSV x_mm,y_mm,z_mm,rx_deg,ry_deg,rz_deg (rotation "
+        "vector) or a JSON list of such objects")],
     choice: Annotated[str, typer.Option(help="entry choice: joint | cartesian")] = "joint",
     no_ik: Annotated[bool, typer.Option("--no-ik", help="skip inverse kinematics (poses only)")] = False,
-    out: Annotated[Path | None, typer.Option("-o", "--out", help="write results (CSV or .json)")] = None,
+    out: Annotated[Path | None, typer.Option("-o", "--out", help=f"results, CSV or .json; {OUT_HELP}")]
+    = None,
     json_out: Annotated[bool, typer.Option("--json", help="print results as JSON, nothing else")] = False,
     robot: RobotOpt = None, urdf: UrdfOpt = None, flange: FlangeOpt = None,
 ) -> None:
     """Turn world/sensor-frame poses into robot-frame poses and joints through the local calibrations."""
-    table = _load_table(table_path)
+    if out is not None:
+        importers.check_output(out)
+    table = load_table(table_path)
     model = resolve_model(robot, urdf, flange, table.robot.get("name"))
     result = correct_poses(table, importers.read_world_poses(poses_path), model, choice=choice, ik=not no_ik)
     if out is not None:
         write_corrections(result, out)
+    _warn(result["warnings"])
     if json_out:
         _emit_json(result)
         return
     report.print_renderable(report.render_corrections(result["poses"]))
-    for w in result["warnings"]:
-        typer.echo(f"localcal: warning: {w}", err=True)
     if out is not None:
         typer.echo(f"wrote {out}")
 

@@ -25,7 +25,9 @@ from calib import correct, metrics, se3, table, triplet
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.synthetic import fiducial_offsets, joint_plan, sample_targets
-from drivers.base import MeasurementFailed, Robot, Tracker
+from collector.errors import UserError
+from collector.importers import read_poses, write_campaign_csv
+from drivers.base import MeasurementFailed, MotionRejected, Robot, Tracker
 from drivers.guard import JointEnvelope
 from drivers.sim.cell import Cell
 
@@ -33,6 +35,7 @@ REAL_DATA = Path(__file__).resolve().parents[1] / "tests/data/ipa-ur10/series_B_
 SPEED_RAD_S = np.radians(20.0)
 ACCEL_RAD_S2 = np.radians(40.0)
 ENVELOPE_MARGIN_DEG = 0.5
+SKIPPABLE = (MeasurementFailed, MotionRejected)  # one pose lost; a protective stop or lost link ends the demo
 
 
 @dataclass
@@ -59,19 +62,21 @@ def measure_pose(
 
 
 def run_campaign(robot: Robot, tracker: Tracker, plan: Plan, n_samples: int, console: Console) -> PoseSet:
-    """Visit every planned pose; a pose whose SMRs cannot all be measured is skipped and reported."""
+    """Visit every planned pose; a pose that cannot be reached or measured is skipped with its reason."""
     q_read, smr, keep = [], [], []
     with console.status("measuring") as status:
         for p, q in enumerate(plan.q_rad):
             status.update(f"pose {p + 1}/{len(plan.q_rad)}: target {plan.target[p]}, fid. {plan.fiducial[p]}")
             try:
                 qr, s = measure_pose(robot, tracker, q, n_samples)
-            except MeasurementFailed as exc:
-                console.print(f"[yellow]pose {p}: skipped ({exc})")
+            except SKIPPABLE as exc:
+                console.print(f"[yellow]target {plan.target[p]} fiducial {plan.fiducial[p]}: skipped ({exc})")
                 continue
             q_read.append(qr)
             smr.append(s)
             keep.append(p)
+    if len(keep) < 3:
+        raise ValueError(f"only {len(keep)} of {len(plan.q_rad)} planned poses could be measured")
     P = np.array(smr)
     plate = triplet.PlateGeometry.from_measurements(P)
     S, _ = triplet.register(plate, P)
@@ -98,11 +103,20 @@ def job_poses(targets_rad: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return targets_rad + rng.uniform(lo, hi, targets_rad.shape)
 
 
-def land(robot: Robot, tracker: Tracker, q_rad: np.ndarray, plate: triplet.PlateGeometry,
-         n_samples: int) -> np.ndarray:
-    """Drive to each joint vector and return the measured end-effector poses (K, 4, 4), sensor frame."""
-    smr = np.array([measure_pose(robot, tracker, q, n_samples)[1] for q in q_rad])
-    return triplet.register(plate, smr)[0]
+def land(robot: Robot, tracker: Tracker, q_rad: np.ndarray, plate: triplet.PlateGeometry, n_samples: int,
+         console: Console, what: str) -> tuple[np.ndarray, np.ndarray]:
+    """Drive to each joint vector, measure where the plate landed: (poses (K, 4, 4) in the sensor frame,
+    NaN where the pose could not be reached or measured (reported), measured mask (K,))."""
+    T = np.full((len(q_rad), 4, 4), np.nan)
+    ok = np.zeros(len(q_rad), dtype=bool)
+    for i, q in enumerate(q_rad):
+        try:
+            smr = measure_pose(robot, tracker, q, n_samples)[1]
+        except SKIPPABLE as exc:
+            console.print(f"[yellow]job pose {i} ({what}): skipped ({exc})")
+            continue
+        T[i], ok[i] = triplet.register(plate, smr[None])[0][0], True
+    return T, ok
 
 
 def accuracy_rows(T_cmd: np.ndarray, T_got: np.ndarray) -> tuple[float, float, float]:
@@ -119,6 +133,9 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
     from drivers.registry import open_robot, open_tracker
 
     console = console or Console()
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(f"--out {out_dir}: is a file, not a folder")
+    out_dir.mkdir(parents=True, exist_ok=True)  # before the campaign, not after it
     cell = Cell()
     model = cell.model
     rng = np.random.default_rng(seed)
@@ -130,11 +147,9 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
     with (open_robot(robot_url, cell=cell, envelope=envelope) as robot,
           open_tracker(tracker_url, cell=cell) as tracker):
         poses = run_campaign(robot, tracker, plan, n_samples, console)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        from collector.importers import write_campaign_csv
-
         write_campaign_csv(poses, out_dir / "campaign.csv")
-        console.print(f"{len(poses)} poses measured, written to {out_dir / 'campaign.csv'}")
+        console.print(f"{len(poses)} of {len(plan.q_rad)} planned poses measured, written to "
+                      f"{out_dir / 'campaign.csv'}")
 
         console.rule("[bold]3. Global vs local hand-eye calibration (the paper's comparison)")
         plate = poses.meta["plate"]
@@ -142,7 +157,8 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
         tab, comparison = metrics.build_and_compare(poses, model, plate, provenance=str(csv_path))
         table.save(tab, out_dir / "table.json")
         cmp = comparison.to_dict()
-        report.print_renderable(report.render_comparison({"mode": "campaign", "robot": model.name, **cmp}))
+        report.print_renderable(report.render_comparison({"mode": "campaign", "robot": model.name, **cmp}),
+                                console=console)
         console.print(f"table written to {out_dir / 'table.json'}")
 
         console.rule("[bold]4. Landing where told: job poses corrected with global vs local calibration")
@@ -150,29 +166,40 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
         q_job = job_poses(targets, rng)
         T_cmd = se3.inv(truth.Y) @ cell.true_flange(q_job) @ truth.X  # where the job wants the plate
         local = correct.correct(tab, T_cmd, model, choice="joint", ik=True)
-        T_R0 = tab.Y0 @ T_cmd @ se3.inv(tab.X0)
-        q_glob, ok_glob = model.ik(T_R0, local.q_rad)
-        T_loc = land(robot, tracker, local.q_rad, plate, n_samples)
-        T_glob = land(robot, tracker, q_glob, plate, n_samples)
-    rows = {"global": accuracy_rows(T_cmd, T_glob), "local": accuracy_rows(T_cmd, T_loc)}
-    t = Table(title=f"Achieved vs commanded pose, {n_targets} job poses (measured by the tracker)",
-              title_justify="left")
-    for c in ("calibration", "median eta_deg", "median p_mm", "max p_mm"):
-        t.add_column(c, justify="right")
-    for name, (e, p, pmax) in rows.items():
-        t.add_row(name, f"{e:.4f}", f"{p:.3f}", f"{pmax:.3f}")
-    console.print(t)
+        # the global calibration's IK from the same seeds as the local one (the targets' joints)
+        q_glob, ok_glob = model.ik(tab.Y0 @ T_cmd @ se3.inv(tab.X0), targets)
+        solved = local.ik_ok & ok_glob  # joints of an unconverged IK are never driven to
+        for i in np.flatnonzero(~solved):
+            status = (("local", local.ik_ok[i]), ("global", ok_glob[i]))
+            failed = " and ".join(name for name, ok in status if not ok)
+            console.print(f"[yellow]job pose {i}: skipped (IK through the {failed} calibration did not "
+                          "converge)")
+        T_loc, got_loc = land(robot, tracker, local.q_rad[solved], plate, n_samples, console, "local")
+        T_glob, got_glob = land(robot, tracker, q_glob[solved], plate, n_samples, console, "global")
+    got = got_loc & got_glob  # compare both calibrations on the same poses
+    T_want = T_cmd[solved][got]
+    figures: dict = {"campaign": cmp, "landing": None}
+    if got.any():
+        rows = {"global": accuracy_rows(T_want, T_glob[got]), "local": accuracy_rows(T_want, T_loc[got])}
+        t = Table(title=f"Achieved vs commanded, {int(got.sum())} of {n_targets} job poses (tracker)",
+                  title_justify="left")
+        for c in ("calibration", "median eta_deg", "median p_mm", "max p_mm"):
+            t.add_column(c, justify="right")
+        for name, (e, p, pmax) in rows.items():
+            t.add_row(name, f"{e:.4f}", f"{p:.3f}", f"{pmax:.3f}")
+        console.print(t)
+        figures["landing"] = {k: dict(zip(("eta_median_deg", "p_median_mm", "p_max_mm"), v, strict=True))
+                              for k, v in rows.items()}
+    else:
+        console.print("[yellow]no job pose could be both corrected and measured: no landing figures")
     console.print(f"local entries used: {int((local.entry >= 0).sum())} of {n_targets}; "
-                  f"IK converged: local {int(local.ik_ok.sum())}, global {int(ok_glob.sum())}")
-    figures = {"campaign": cmp, "landing": {k: dict(zip(("eta_median_deg", "p_median_mm", "p_max_mm"), v,
-                                                        strict=True)) for k, v in rows.items()}}
+                  f"IK converged: local {int(local.ik_ok.sum())}, global {int(ok_glob.sum())} of {n_targets}")
     if REAL_DATA.is_file():
         console.rule("[bold]5. Real data: UR10 + laser tracker (ipa-ur10 series B), 200 held-out poses")
         from collector import cli_offline
-        from collector.importers import read_poses
 
         real = read_poses(REAL_DATA, fmt="6dof", preset="ipa-ur10")
         ev = cli_offline.evaluate(real, RobotModel.load("ur10"), holdout=200, seed=0, neighbours=16)
-        report.print_renderable(report.render_comparison(ev))
+        report.print_renderable(report.render_comparison(ev), console=console)
         figures["real_holdout"] = ev
     return figures

@@ -8,6 +8,5 @@ class UserError(Exception):
 
 
 def one_line(exc: BaseException) -> str:
-    """The exception's message folded to one line, prefixed by its kind when that adds information."""
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text
+    """The exception's message folded to one line (its class name when it has no message)."""
+    return " ".join(str(exc).split()) or type(exc).__name__

@@ -24,8 +24,11 @@ Lines starting with '#' before the header are comments. Parsing is per column wi
 from __future__ import annotations
 
 import csv
+import io
 import json
+import os
 import re
+import tempfile
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,12 +93,7 @@ class Table:
 def read_table(path: str | Path, separator: str = ",") -> Table:
     """Header and rows of a delimited text file; empty files, ragged rows and no data rows raise."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such file: {path}")
-    try:
-        text = path.read_text(encoding="utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise UserError(f"{path.name}: not a text file (UTF-8): {exc.reason} at byte {exc.start}") from None
+    text = read_text(path)
     reader = csv.reader(text.splitlines(), delimiter=separator)
     header: list[str] | None = None
     rows: list[list[str]] = []
@@ -107,6 +105,7 @@ def read_table(path: str | Path, separator: str = ",") -> Table:
             if row[0].lstrip().startswith("#"):
                 continue
             header = [c.strip() for c in row]
+            _check_separator(path, reader.line_num, header, separator)
             dup = sorted({c for c in header if header.count(c) > 1})
             if dup:
                 raise UserError(f"{path.name}:{reader.line_num}: header repeats column(s) {', '.join(dup)}")
@@ -123,6 +122,32 @@ def read_table(path: str | Path, separator: str = ",") -> Table:
     if not rows:
         raise UserError(f"{path.name}: header but no data rows")
     return Table(path, header, rows, lines)
+
+
+def read_text(path: Path) -> str:
+    """A text file's content (UTF-8, a BOM dropped); a missing, unreadable or binary file is one line."""
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder, not a file")
+    if not path.is_file():
+        raise FileNotFoundError(f"no such file: {path}")
+    try:
+        return path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path.name}: not a text file (UTF-8): {exc.reason} at byte {exc.start}") from None
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read: {exc.strerror or exc}") from None
+
+
+def _check_separator(path: Path, line: int, header: list[str], separator: str) -> None:
+    """A header that is one cell holding another separator: say so instead of 'ragged row' later."""
+    if len(header) != 1:
+        return
+    for other in (";", "\t", ",", "|"):
+        if other != separator and other in header[0]:
+            fix = ("localcal CSVs use ',' and '.'; other layouts need --preset or --mapping "
+                   "(separator, decimal)" if separator == "," else "check the mapping's separator")
+            raise UserError(f"{path.name}:{line}: the header is one column split by {other!r}, "
+                            f"not by {separator!r}: {fix}")
 
 
 def _check_header(table: Table, expected: list[str], what: str) -> None:
@@ -269,10 +294,9 @@ def load_mapping(source: str | Path) -> ColumnMapping:
         if not path.is_file():
             known = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
             raise UserError(f"unknown preset '{source}' (known: {known})")
-    if not path.is_file():
-        raise FileNotFoundError(f"no such mapping file: {path}")
+    text = read_text(path)
     try:
-        doc = tomllib.loads(path.read_text())
+        doc = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"{path.name}: not valid TOML: {exc}") from None
     return mapping_from_dict(doc, path.name)
@@ -372,9 +396,38 @@ def write_6dof_csv(poses: PoseSet, path: str | Path) -> None:
 
 def _write(path: str | Path, header: list[str], target: np.ndarray, fiducial: np.ndarray,
            body: Array, fmt: list[str]) -> None:
-    with open(path, "w", newline="") as f:
-        f.write(",".join(header) + "\n")
-        np.savetxt(f, np.column_stack([target, fiducial, body]), delimiter=",", fmt=["%d", "%d", *fmt])
+    f = io.StringIO()
+    f.write(",".join(header) + "\n")
+    np.savetxt(f, np.column_stack([target, fiducial, body]), delimiter=",", fmt=["%d", "%d", *fmt])
+    write_atomic(path, f.getvalue())
+
+
+def check_output(path: str | Path) -> Path:
+    """An output path that can be written: not a folder, its folder exists. Overwriting a file is normal."""
+    path = Path(path)
+    if path.is_dir():
+        raise UserError(f"{path}: is a folder; give a file name to write")
+    if not path.parent.is_dir():
+        raise UserError(f"{path}: folder {path.parent} does not exist")
+    return path
+
+
+def write_atomic(path: str | Path, text: str) -> None:
+    """Write text to a temporary file beside path, fsync, rename over path: never a half-written file."""
+    path = check_output(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # as open() would have made it (mkstemp makes 0600)
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 # ---- one entry point -------------------------------------------------------------------------
@@ -384,9 +437,9 @@ def sniff_format(path: str | Path) -> str:
         header = read_table(path).header
     except UserError:
         return ""
-    if all(c in header for c in SMR_COLUMNS):
+    if any(c in header for c in SMR_COLUMNS):
         return "campaign"
-    if all(c in header for c in POSE_COLUMNS):
+    if any(c in header for c in POSE_COLUMNS):
         return "6dof-canonical"
     return ""
 
@@ -412,9 +465,15 @@ def read_poses(
     if preset or mapping:
         if fmt == "campaign":
             raise UserError("a column mapping/preset describes 6-DOF data, not a campaign CSV")
+        if plate is not None or tool_mm is not None:
+            raise UserError("--plate and --tool-mm apply to SMR (campaign) data, not to 6-DOF data")
         return read_6dof_csv(path, load_mapping(preset or mapping), n_joints=n_joints)
     kind = sniff_format(path)
-    if fmt == "campaign" or (fmt is None and kind == "campaign"):
+    campaign = fmt == "campaign" or (fmt is None and kind == "campaign")
+    if not campaign and (plate is not None or tool_mm is not None):
+        raise UserError(f"{Path(path).name}: --plate and --tool-mm apply to SMR (campaign) data, "
+                        "not to 6-DOF data")
+    if campaign:
         geometry = load_plate(plate, tool_mm) if plate else None
         return read_campaign_csv(path, n_joints=n_joints, plate=geometry, tool_mm=tool_mm)
     if kind == "6dof-canonical" or fmt == "6dof":
@@ -436,10 +495,9 @@ def load_plate(path: str | Path, tool_mm: np.ndarray | None = None) -> object:
     from calib import triplet
 
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no such plate file: {path}")
+    text = read_text(path)
     try:
-        doc = tomllib.loads(path.read_text()) if path.suffix == ".toml" else json.loads(path.read_text())
+        doc = tomllib.loads(text) if path.suffix == ".toml" else json.loads(text)
     except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
         raise UserError(f"{path.name}: cannot parse plate file: {exc}") from None
     try:
@@ -466,10 +524,8 @@ def read_world_poses(path: str | Path) -> Array:
     """
     path = Path(path)
     if path.suffix.lower() == ".json":
-        if not path.is_file():
-            raise FileNotFoundError(f"no such file: {path}")
         try:
-            doc = json.loads(path.read_text())
+            doc = json.loads(read_text(path))
         except json.JSONDecodeError as exc:
             raise UserError(f"{path.name}:{exc.lineno}: not valid JSON: {exc.msg}") from None
         if not isinstance(doc, list) or not doc:
@@ -497,6 +553,7 @@ def read_world_poses(path: str | Path) -> Array:
 def write_world_poses(T: Array, path: str | Path) -> None:
     """Poses (N, 4, 4) as the x_mm..rz_deg CSV that read_world_poses reads."""
     body = np.column_stack([T[:, :3, 3], np.rad2deg(se3.to_rotvec(T))])
-    with open(path, "w", newline="") as f:
-        f.write(",".join(POSE_COLUMNS) + "\n")
-        np.savetxt(f, body, delimiter=",", fmt="%.9f")
+    f = io.StringIO()
+    f.write(",".join(POSE_COLUMNS) + "\n")
+    np.savetxt(f, body, delimiter=",", fmt="%.9f")
+    write_atomic(path, f.getvalue())

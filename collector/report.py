@@ -57,26 +57,12 @@ def data_summary(poses: PoseSet) -> dict:
         ],
     }
     if poses.smr_mm is not None and len(poses) >= 2:
-        out["rigid_body"] = rigid_body_summary(poses.smr_mm)
+        from calib import metrics  # one rigid-body summary for import and eval
+
+        out["rigid_body"] = metrics.rigid_summary(poses.smr_mm)
     if "register_rms_mm" in poses.meta:
         out["register_rms_median_mm"] = float(np.median(poses.meta["register_rms_mm"]))
     return out
-
-
-def rigid_body_summary(smr_mm: np.ndarray) -> dict:
-    """The paper's Sect. 5 figures: SMR distance mean/std/ratio per pair, median psi, psi outliers."""
-    from calib import triplet
-
-    rb = triplet.rigid_body(smr_mm)
-    return {
-        "pairs": [
-            {"pair": name, "mean_mm": float(m), "std_um": float(s * 1000.0), "ratio_pct": float(r * 100.0)}
-            for name, m, s, r in zip(triplet.PAIR_NAMES, rb.mean_mm, rb.std_mm, rb.ratio, strict=True)
-        ],
-        "psi_median_deg": float(np.degrees(rb.psi_median_rad)),
-        "psi_max_deg": float(np.degrees(rb.psi_rad.max())),
-        "psi_outliers": [int(i) for i in rb.outliers],
-    }
 
 
 def _kv_table(title: str, rows: Iterable[tuple[str, str]]) -> Table:
@@ -112,14 +98,18 @@ def render_data_summary(s: dict) -> Group:
 
 
 def render_rigid_body(rb: dict) -> Table:
-    caption = (f"psi median {rb['psi_median_deg']:.4f}°, max {rb['psi_max_deg']:.4f}°, "
-               f"{len(rb['psi_outliers'])} outlier(s)")
+    """metrics.rigid_summary: inter-SMR distances (mean, std, std/mean) and the psi angles of Eq. 8."""
+    from calib.triplet import PAIR_NAMES, PSI_OUTLIER_DEG
+
+    psi = _deg(rb["psi_median_deg"])
+    caption = f"median psi {psi}, {rb['n_psi_outliers']} with psi > {PSI_OUTLIER_DEG:g}°"
     t = Table(title="Rigid body (SMR distances)", caption=caption, title_justify="left",
               caption_justify="left")
     for c in ("pair", "mean_mm", "std_um", "std/mean %"):
         t.add_column(c, justify="right")
-    for p in rb["pairs"]:
-        t.add_row(p["pair"], f"{p['mean_mm']:.3f}", f"{p['std_um']:.1f}", f"{p['ratio_pct']:.3f}")
+    for name, m, sd, r in zip(PAIR_NAMES, rb["distance_mean_mm"], rb["distance_std_mm"], rb["std_over_mean"],
+                              strict=True):
+        t.add_row(name, f"{m:.3f}", f"{sd * 1000:.1f}", f"{r * 100:.3f}")
     return t
 
 
@@ -136,7 +126,9 @@ def render_comparison(s: dict) -> Group:
     for c in ("calibration", "median eta_deg", "median p_mm"):
         t.add_column(c, justify="right")
     t.add_row("global", _num(s["eta_global_median_deg"], 4), _num(s["p_global_median_mm"], 3))
-    t.add_row("local", _num(s["eta_local_median_deg"], 4), _num(s["p_local_median_mm"], 3))
+    nd = s.get("n_degenerate") or 0  # degenerate local calibrations are out of the local medians
+    local = "local" if not nd else f"local ({n - nd} of {n}, not degenerate)"
+    t.add_row(local, _num(s["eta_local_median_deg"], 4), _num(s["p_local_median_mm"], 3))
     parts: list = [t]
     rows = [("local worse than global (eta or p)", f"{s['n_local_worse']} of {n}"),
             ("median joint spread Δθ", _deg(s.get("delta_theta_median_deg")))]
@@ -146,26 +138,21 @@ def render_comparison(s: dict) -> Group:
             ("beta std, all fiducial pairs", _deg(s["beta_all_pairs_std_deg"])),
             ("beta std, target-fiducial pairs", _deg(s["beta_target_pairs_std_deg"])),
             ("median kappa_X / kappa_Y", _pair(s["kappa_X_median_deg"], s["kappa_Y_median_deg"])),
-            ("median Δx / Δy", f"{s['dx_median_mm']:.3f} / {s['dy_median_mm']:.3f} mm"),
+            ("median Δx / Δy", f"{_mm(s['dx_median_mm'])} / {_mm(s['dy_median_mm'])} mm"),
         ]
     else:
         rows.append(("holdout seed / neighbours per local", f"{s['seed']} / {s['neighbours']}"))
         rows.append(("degenerate local calibrations", str(s["n_degenerate"])))
     parts.append(_kv_table("Comparison", rows))
-    rb = s.get("rigid_body")
-    if rb:
-        pairs = ", ".join(f"{m:.3f}±{sd * 1000:.1f}µm" for m, sd in
-                          zip(rb["distance_mean_mm"], rb["distance_std_mm"], strict=True))
-        parts.append(_kv_table("Rigid body", [("SMR distances", pairs),
-                                              ("median psi", _deg(rb["psi_median_deg"])),
-                                              ("psi outliers", str(rb["n_psi_outliers"]))]))
+    if s.get("rigid_body"):
+        parts.append(render_rigid_body(s["rigid_body"]))
     return Group(*parts)
 
 
 def render_table_data(d: dict) -> Table:
     rows = [("data", f"{d['source']} ({d['n_poses']} poses)"),
             ("median eta global / local", _pair(d["eta_global_median_deg"], d["eta_local_median_deg"])),
-            ("median p global / local", f"{d['p_global_median_mm']:.3f} / {d['p_local_median_mm']:.3f} mm"),
+            ("median p global / local", f"{_mm(d['p_global_median_mm'])} / {_mm(d['p_local_median_mm'])} mm"),
             ("local worse than global", f"{d['n_local_worse']} of {d['n_poses']}")]
     return _kv_table("Table on data", rows)
 
@@ -175,11 +162,16 @@ def _pair(a: float | None, b: float | None) -> str:
 
 
 def _num(v: float | None, digits: int) -> str:
-    return "-" if v is None else f"{v:.{digits}f}"
+    """A figure for a table cell; '-' where there is none (degenerate data gives None, never a number)."""
+    return "-" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+
+
+def _mm(v: float | None) -> str:
+    return _num(v, 3)
 
 
 def _deg(v: float | None) -> str:
-    return "-" if v is None else f"{v:.4f}°"
+    return "-" if v is None or not math.isfinite(v) else f"{v:.4f}°"
 
 
 def _ids(ids: list) -> str:
@@ -193,9 +185,10 @@ def render_table_summary(s: dict) -> Table:
     """A calibration table's global and per-entry stored quality."""
     g = s["global"]
     rows = [("robot", s["robot"]), ("solver", s["solver"]), ("entries", str(s["entries"])),
-            ("global rot rms", _deg(g["rot_rms_deg"])), ("global pos rms", f"{g['pos_rms_mm']:.3f} mm"),
+            ("global rot rms", _deg(g["rot_rms_deg"])), ("global pos rms", f"{_mm(g['pos_rms_mm'])} mm"),
             ("entry rot rms (median / max)", _pair(s["rot_rms_median_deg"], s["rot_rms_max_deg"])),
-            ("entry pos rms (median / max)", f"{s['pos_rms_median_mm']:.3f} / {s['pos_rms_max_mm']:.3f} mm"),
+            ("entry pos rms (median / max)",
+             f"{_mm(s['pos_rms_median_mm'])} / {_mm(s['pos_rms_max_mm'])} mm"),
             ("flagged entries", _ids(s["flagged"]))]
     return _kv_table("Calibration table", rows)
 
@@ -207,7 +200,7 @@ def render_corrections(rows: list[dict]) -> Group:
     for c in ["#", *cols, "entry", "in_domain", "ik_ok"]:
         t.add_column(c, justify="right", no_wrap=True)
     for i, r in enumerate(rows):
-        t.add_row(str(i), *(f"{r[c]:.3f}" for c in cols), str(r["entry"]), str(r["in_domain"]),
+        t.add_row(str(i), *(_mm(r[c]) for c in cols), str(r["entry"]), str(r["in_domain"]),
                   "-" if r.get("ik_ok") is None else str(r["ik_ok"]))
     parts: list = [t]
     qcols = [c for c in rows[0] if c.startswith("q") and c.endswith("_deg")] if rows else []
@@ -221,7 +214,10 @@ def render_corrections(rows: list[dict]) -> Group:
     return Group(*parts)
 
 
-def print_renderable(obj: object, err: bool = False) -> None:
-    """Print to stdout (or stderr); 120 columns when not a terminal, so piped tables keep their digits."""
-    stream = sys.stderr if err else sys.stdout
-    Console(stderr=err, width=None if stream.isatty() else 120).print(obj)
+def print_renderable(obj: object, err: bool = False, console: Console | None = None) -> None:
+    """Print to console, else stdout (or stderr); 120 columns when not a terminal, so piped tables keep
+    their digits."""
+    if console is None:
+        stream = sys.stderr if err else sys.stdout
+        console = Console(stderr=err, width=None if stream.isatty() else 120)
+    console.print(obj)

@@ -11,6 +11,7 @@ import json
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +60,7 @@ def test_import_build_eval_correct(tmp_path: Path, capsys: pytest.CaptureFixture
     summary = json.loads(out)
     assert summary["poses"] == 136 and summary["targets"] == 8
     assert summary["fiducials_per_target"] == {"min": 16, "max": 16}
-    assert summary["rigid_body"]["pairs"][0]["std_um"] == pytest.approx(25 * np.sqrt(2), rel=0.5)
+    assert summary["rigid_body"]["distance_std_mm"][0] * 1000 == pytest.approx(25 * np.sqrt(2), rel=0.5)
 
     code, out, err = run(["build", str(norm), "--robot", "ur10", "-o", str(table)], capsys)
     assert code == 0, err
@@ -155,6 +156,31 @@ def test_import_6dof_round_trips_through_canonical_csv(tmp_path: Path, capsys: p
          "--tool-mm '1,2': expected three numbers"),
         (["eval", "{badtable}"], "badtable.json"),
         (["correct", "{badtable}", "{campaign}"], "badtable.json"),
+        # files as users produce them
+        (["build", "{semi}", "--robot", "ur10", "-o", "t.json"], "semi.csv:1: the header is one column"),
+        (["build", "{nocol}", "--robot", "ur10", "-o", "t.json"], "nocol.csv:1: not a campaign CSV header: "
+         "missing columns smr1_y_mm"),
+        (["build", "{nan}", "--robot", "ur10", "-o", "t.json"], "nan.csv:3: column q3_deg: 'nan' is not"),
+        (["build", "{empty}", "--robot", "ur10", "-o", "t.json"], "empty.csv: empty file (no header)"),
+        (["build", "{adir}", "--robot", "ur10", "-o", "t.json"], "adir: is a folder, not a file"),
+        (["eval", "{trunc}"], "trunc.json: invalid JSON"),
+        (["eval", "{table}", "--data", "{campaign}", "--robot", "ur5e"], "table was built for robot 'ur10'"),
+        (["correct", "{table}", "{adir}"], "adir: is a folder, not a file"),
+        (["eval", "{campaign}", "--robot", "ur10", "--data", "{campaign}"], "--data goes with a calibration"),
+        # outputs
+        (["build", "{campaign}", "--robot", "ur10", "-o", "{adir}"], "adir: is a folder; give a file name"),
+        (["build", "{campaign}", "--robot", "ur10", "-o", "nodir/t.json"], "folder"),
+        # option values
+        (["build", "{campaign}", "--robot", "ur10", "--loss", "huber", "-o", "t.json"], "add --solver"),
+        (["build", "{campaign}", "--robot", "ur10", "--loss", "l3", "-o", "t.json"], "--loss 'l3': one of"),
+        (["eval", "{series}", "--preset", "ipa-ur10", "--holdout", "5000"], "holdout of 5000 poses needs"),
+        (["eval", "{series}", "--preset", "ipa-ur10", "--holdout", "0"], "Invalid value for '--holdout'"),
+        (["eval", "{series}", "--preset", "ipa-ur10", "--neighbours", "2"], "value for '--neighbours'"),
+        (["eval", "{campaign}", "--robot", "ur10", "--sigma-threshold-deg", "-1"], "'--sigma-threshold-deg'"),
+        (["demo", "--samples", "-1"], "Invalid value for '--samples'"),
+        (["eval", "{series}", "--preset", "ipa-ur10", "--tool-mm", "0,0,1"], "apply to SMR (campaign) data"),
+        (["eval", "{campaign}", "--bogus"], "No such option: --bogus"),
+        (["evl", "{campaign}"], "No such command 'evl'"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(
@@ -164,8 +190,25 @@ def test_bad_input_is_one_line_and_exit_2(
     lines[2] = lines[2].replace(lines[2].split(",")[4], "abc", 1)
     (tmp_path / "bad.csv").write_text("\n".join(lines) + "\n")
     (tmp_path / "badtable.json").write_text('{"schema": "localcal.table", "schema_version": 99}')
+    text = CAMPAIGN.read_text()
+    head = text.splitlines()
+    (tmp_path / "semi.csv").write_text(text.replace(",", ";"))
+    drop = head[0].split(",").index("smr1_y_mm")
+    (tmp_path / "nocol.csv").write_text("\n".join(",".join(c for i, c in enumerate(r.split(",")) if i != drop)
+                                                  for r in head) + "\n")
+    (tmp_path / "nan.csv").write_text("\n".join(head[:2] + [lines[2].replace("abc", "nan")]) + "\n")
+    (tmp_path / "empty.csv").write_text("")
+    (tmp_path / "adir").mkdir()
+    table_text = tmp_path / "table.json"
+    if "{table}" in argv or "{trunc}" in argv:
+        from calib import table as tbl
+
+        tbl.save(cli_offline.build(importers.read_poses(CAMPAIGN), RobotModel.load("ur10")), table_text)
+        (tmp_path / "trunc.json").write_text(table_text.read_text()[:2000])
     files = {"bad": tmp_path / "bad.csv", "campaign": CAMPAIGN, "missing": tmp_path / "nope.csv",
-             "badtable": tmp_path / "badtable.json"}
+             "badtable": tmp_path / "badtable.json", "series": SERIES_B, "table": table_text,
+             **{k: tmp_path / f"{k}.csv" for k in ("semi", "nocol", "nan", "empty")},
+             "adir": tmp_path / "adir", "trunc": tmp_path / "trunc.json"}
     argv = [a.format(**files) if a.startswith("{") else str(tmp_path / a) if a.endswith((".json", ".csv"))
             else a for a in argv]
     code, out, err = run(argv, capsys)
@@ -210,10 +253,10 @@ def test_nominal_plate_and_tool_point_give_the_true_end_effector_frame(tmp_path:
 def test_build_warns_when_the_robot_model_cannot_be_right() -> None:
     """campaign_small was measured on a UR10: with a UR5e model the global fit is off by ~0.1 m."""
     poses = importers.read_poses(CAMPAIGN)
-    wrong = cli_offline.table_summary(cli_offline.build(poses, RobotModel.load("ur5e")))
-    right = cli_offline.table_summary(cli_offline.build(poses, RobotModel.load("ur10")))
-    assert cli_offline.fit_warnings(right) == []
-    (warning,) = cli_offline.fit_warnings(wrong)
+    wrong = cli_offline.table_summary(cli_offline.build(poses, RobotModel.load("ur5e")))["global"]
+    right = cli_offline.table_summary(cli_offline.build(poses, RobotModel.load("ur10")))["global"]
+    assert cli_offline.fit_warnings("ur10", right["pos_rms_mm"], right["rot_rms_deg"]) == []
+    (warning,) = cli_offline.fit_warnings("ur5e", wrong["pos_rms_mm"], wrong["rot_rms_deg"])
     assert "robot model (ur5e)" in warning
 
 
@@ -225,3 +268,55 @@ def test_unreachable_pose_gets_no_joints() -> None:
     (row,) = cli_offline.correct_poses(table, far, model)["poses"]
     assert row["entry"] == -1 and row["in_domain"] is False and row["ik_ok"] is False
     assert all(row[f"q{j}_deg"] is None for j in range(1, 7))
+
+
+def test_joints_in_radians_warn_and_json_stays_strict(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """Radians written into q*_deg columns: every local fit is degenerate (joints hardly move), the figures
+    that do not exist are null (never NaN tokens), the text report does not crash, and both say why."""
+    poses = importers.read_poses(CAMPAIGN)
+    rad = tmp_path / "rad.csv"
+    importers.write_campaign_csv(replace(poses, q_rad=np.radians(poses.q_rad)), rad)
+
+    def strict(text: str) -> dict:
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON token {c}"))
+
+    code, out, err = run(["eval", str(rad), "--robot", "ur10", "--json"], capsys)
+    assert code == 0, err
+    ev = strict(out)
+    assert ev["eta_local_median_deg"] is None and ev["p_local_median_mm"] is None
+    assert ev["n_degenerate"] == ev["n_targets"] == 8
+    assert any("radians" in w for w in ev["warnings"]) and any("fits poorly" in w for w in ev["warnings"])
+    assert err.count("localcal: warning: ") == len(ev["warnings"])
+    code, out, err = run(["eval", str(rad), "--robot", "ur10"], capsys)
+    assert code == 0 and "Traceback" not in err and "local (0 of 8, not degenerate)" in out
+
+
+def test_degrees_in_a_radian_preset_are_outside_the_joint_limits() -> None:
+    poses = importers.read_poses(SERIES_B, preset="ipa-ur10")
+    model = RobotModel.load("ur10")
+    assert cli_offline.joint_warnings(poses, model) == []
+    (warning,) = cli_offline.joint_warnings(replace(poses, q_rad=np.degrees(poses.q_rad)), model)
+    assert "poses are outside the ur10 joint limits" in warning
+
+
+def test_outputs_are_written_whole_or_not_at_all(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                 capsys: pytest.CaptureFixture) -> None:
+    """A failure while writing leaves the previous file intact and no temporary file behind."""
+    out = tmp_path / "norm.csv"
+    out.write_text("previous\n")
+    import os
+
+    def fail(*_: object) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", fail)
+    code, _, err = run(["import", str(CAMPAIGN), "-o", str(out)], capsys)
+    assert code == 2 and err.startswith("localcal: error: ") and "No space left" in err
+    assert out.read_text() == "previous\n" and sorted(p.name for p in tmp_path.iterdir()) == ["norm.csv"]
+    monkeypatch.undo()
+    code, _, err = run(["import", str(CAMPAIGN), "-o", str(out)], capsys)  # -o overwrites, by design
+    assert code == 0, err
+    assert importers.read_poses(out).q_rad.shape == (136, 6)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # as an ordinary open() makes it

@@ -33,3 +33,36 @@ def test_local_calibration_lands_the_true_robot_where_told(tmp_path: Path) -> No
     assert camp["p_local_median_mm"] < camp["p_global_median_mm"] / 5
     assert table.load(tmp_path / "table.json").target_id.tolist() == [0, 1, 2, 3, 4]
     assert (tmp_path / "campaign.csv").read_text().startswith("target,fiducial,q1_deg")
+
+
+def test_an_unmeasurable_job_pose_is_skipped_with_its_reason() -> None:
+    """land(): a broken beam at one pose loses that pose (reported), never the others or the demo."""
+    from types import SimpleNamespace
+
+    from calib import se3, triplet
+    from collector.demo import land
+    from drivers.base import MeasurementFailed
+
+    holders = np.array([[45.0, 0.0, 40.0], [-25.0, 40.0, 40.0], [-20.0, -45.0, 40.0]])
+    plate = triplet.PlateGeometry.from_nominal(holders)
+    truth = se3.from_rotvec(np.array([[0.1, 0.2, 0.3], [0.0, 0.0, 0.0], [-0.3, 0.1, 0.0]]),
+                            np.array([[1000.0, 0, 0], [0, 1000.0, 0], [0, 0, 1000.0]]))
+    at = {"i": 0}
+
+    def move_joints(q, speed, accel):
+        at["i"] = int(q[0])
+        return q
+
+    def measure(holder, n):
+        if at["i"] == 1:
+            raise MeasurementFailed("beam broken")
+        p = se3.apply(truth[at["i"]], plate.points_mm[holder - 1])  # SMR centres, sensor frame
+        return SimpleNamespace(point_mm=p)
+
+    robot, tracker = SimpleNamespace(move_joints=move_joints), SimpleNamespace(measure=measure)
+    console = Console(record=True, width=120)
+    T, ok = land(robot, tracker, np.arange(3.0)[:, None] * np.ones(6), plate, 5, console, "local")
+    assert ok.tolist() == [True, False, True]
+    assert np.isnan(T[1]).all()
+    np.testing.assert_allclose(T[[0, 2]], truth[[0, 2]], atol=1e-9)
+    assert "job pose 1 (local): skipped (beam broken)" in console.export_text()

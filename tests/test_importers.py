@@ -15,6 +15,7 @@ from collector.errors import UserError
 
 DATA = Path(__file__).parent / "data"
 SERIES_B = DATA / "ipa-ur10" / "series_B_joint_configurations.csv"
+CAMPAIGN = DATA / "campaign_small.csv"
 
 
 def _poses(n: int = 6, J: int = 12, seed: int = 1, smr: bool = True) -> PoseSet:
@@ -201,3 +202,27 @@ def test_group_ids_are_checked(tmp_path: Path) -> None:
     path = _write(tmp_path, [GOOD_HEADER, ROW.format(f=0).replace("0,0,", "0,-1,", 1)])
     with pytest.raises(UserError, match=r"campaign.csv:2: column fiducial: -1 is negative"):
         imp.read_campaign_csv(path)
+
+
+def test_bom_crlf_and_trailing_blank_lines_read_like_the_clean_file(tmp_path: Path) -> None:
+    """What spreadsheet programs and Windows editors write is the same data."""
+    clean = imp.read_poses(CAMPAIGN)
+    text = CAMPAIGN.read_text()
+    dirty = tmp_path / "dirty.csv"
+    dirty.write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode() + b"\r\n\r\n\n")
+    poses = imp.read_poses(dirty)
+    np.testing.assert_array_equal(poses.q_rad, clean.q_rad)
+    np.testing.assert_array_equal(poses.smr_mm, clean.smr_mm)
+
+
+def test_unreadable_file_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """(Tests may run as root, where chmod 000 does not stop reading: the refusal is simulated.)"""
+    f = tmp_path / "locked.csv"
+    f.write_text(CAMPAIGN.read_text())
+
+    def denied(self: Path, *a: object, **k: object) -> str:
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "read_text", denied)
+    with pytest.raises(UserError, match="locked.csv: cannot read: Permission denied"):
+        imp.read_poses(f)
