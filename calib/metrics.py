@@ -212,6 +212,9 @@ class Comparison:
             "p_global_median_mm": med(self.p_global_mm),
             "eta_local_median_deg": med(deg(self.eta_local_rad[ok])),
             "p_local_median_mm": med(self.p_local_mm[ok]),
+            # the global calibration on the same (observable) targets as the local medians
+            "eta_global_median_same_deg": med(deg(self.eta_global_rad[ok])),
+            "p_global_median_same_mm": med(self.p_global_mm[ok]),
             "n_local_worse": int(self.local_worse.sum()),
             "local_worse_targets": self.target_ids[self.local_worse].tolist(),
             "n_degenerate": int(self.degenerate.sum()),
@@ -334,10 +337,17 @@ class Holdout:
             "p_global_median_mm": float(np.median(self.p_global_mm)),
             "eta_local_median_deg": med_eta,
             "p_local_median_mm": float(np.median(self.p_local_mm[ok])) if ok.any() else None,
+            # the global calibration on the same (observable) poses as the local medians
+            "eta_global_median_same_deg": _median_or_none(np.degrees(self.eta_global_rad[ok])),
+            "p_global_median_same_mm": _median_or_none(self.p_global_mm[ok]),
             "n_local_worse": int((worse & ok).sum()),
             "n_degenerate": int(self.degenerate.sum()),
             "delta_theta_median_deg": float(np.degrees(np.median(self.delta_theta_rad))),
         }
+
+
+def _median_or_none(a: Array) -> float | None:
+    return float(np.median(a)) if np.size(a) else None
 
 
 def holdout_evaluation(poses: PoseSet, model: RobotModel, H: int, seed: int = 0, N: int = 16) -> Holdout:

@@ -342,14 +342,21 @@ class _Validator:
 
 
 def save(table: CalibrationTable, path: str | Path) -> Path:
-    """Write the table atomically: a temporary file in the same folder, fsync, then rename over path."""
+    """Write the table atomically (see write_atomic)."""
     path = Path(path)
-    text = json.dumps(table.to_json(), indent=1, allow_nan=False)
+    write_atomic(path, json.dumps(table.to_json(), indent=1, allow_nan=False) + "\n")
+    return path
+
+
+def write_atomic(path: str | Path, text: str) -> None:
+    """A temporary file in the same folder, fsync, rename over path, fsync the folder: a crash leaves the
+    old file or the new one, never half of one. Mode as open() would give (a replaced file keeps its own)."""
+    path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        os.fchmod(fd, _file_mode(path))  # mkstemp makes 0600; a table is for the whole cell to read
-        with os.fdopen(fd, "w") as f:
-            f.write(text + "\n")
+        os.fchmod(fd, _file_mode(path))  # mkstemp makes 0600; results are for the whole cell to read
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -364,7 +371,6 @@ def save(table: CalibrationTable, path: str | Path) -> Path:
             os.close(dfd)
     except OSError:
         pass
-    return path
 
 
 def _file_mode(path: Path) -> int:

@@ -46,11 +46,13 @@ def demo(
     samples: Annotated[int, typer.Option(min=1, help="tracker samples averaged per SMR")] = 20,
     robot: Annotated[str, typer.Option(help="robot URL: fake, ur://127.0.0.N (localcal sim cell)")] = "fake",
     tracker: Annotated[str, typer.Option(help="tracker URL: fake, serial:/dev/pts/N")] = "fake",
+    cell: Annotated[Path | None, typer.Option(help="cell TOML that `localcal sim` was started with")] = None,
 ) -> None:
     """The whole job on the simulated cell (campaign, calibrations, corrected moves), then real data."""
     from collector.demo import run_demo
 
-    run_demo(out, n_targets=targets, seed=seed, n_samples=samples, robot_url=robot, tracker_url=tracker)
+    run_demo(out, n_targets=targets, seed=seed, n_samples=samples, robot_url=robot, tracker_url=tracker,
+             cell_config=cell)
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:

@@ -29,7 +29,7 @@ from collector.errors import UserError
 from collector.importers import read_poses, write_campaign_csv
 from drivers.base import MeasurementFailed, MotionRejected, Robot, Tracker
 from drivers.guard import JointEnvelope
-from drivers.sim.cell import Cell
+from drivers.sim.cell import Cell, CellConfig
 
 REAL_DATA = Path(__file__).resolve().parents[1] / "tests/data/ipa-ur10/series_B_joint_configurations.csv"
 SPEED_RAD_S = np.radians(20.0)
@@ -127,8 +127,10 @@ def accuracy_rows(T_cmd: np.ndarray, T_got: np.ndarray) -> tuple[float, float, f
 
 
 def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int = 20,
-             robot_url: str = "fake", tracker_url: str = "fake", console: Console | None = None) -> dict:
-    """The demo; returns its figures (also printed)."""
+             robot_url: str = "fake", tracker_url: str = "fake", console: Console | None = None,
+             cell_config: Path | None = None) -> dict:
+    """The demo; returns its figures (also printed). cell_config: the cell TOML the simulators were
+    started with, so that the demo's truth (job poses, achieved errors) is theirs."""
     from collector import report
     from drivers.registry import open_robot, open_tracker
 
@@ -136,7 +138,7 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"--out {out_dir}: is a file, not a folder")
     out_dir.mkdir(parents=True, exist_ok=True)  # before the campaign, not after it
-    cell = Cell()
+    cell = Cell(CellConfig.load(cell_config))
     model = cell.model
     rng = np.random.default_rng(seed)
     targets = choose_targets(cell, n_targets, rng)

@@ -26,9 +26,7 @@ from __future__ import annotations
 import csv
 import io
 import json
-import os
 import re
-import tempfile
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -413,21 +411,10 @@ def check_output(path: str | Path) -> Path:
 
 
 def write_atomic(path: str | Path, text: str) -> None:
-    """Write text to a temporary file beside path, fsync, rename over path: never a half-written file."""
-    path = check_output(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.fchmod(fd, 0o666 & ~umask)  # as open() would have made it (mkstemp makes 0600)
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Check the output path, then write it atomically (never a half-written file)."""
+    from calib.table import write_atomic as atomic
+
+    atomic(check_output(path), text)
 
 
 # ---- one entry point -------------------------------------------------------------------------

@@ -125,8 +125,12 @@ def render_comparison(s: dict) -> Group:
     t = Table(title=f"Target errors, {s['robot']}, {n} {what}", title_justify="left")
     for c in ("calibration", "median eta_deg", "median p_mm"):
         t.add_column(c, justify="right")
-    t.add_row("global", _num(s["eta_global_median_deg"], 4), _num(s["p_global_median_mm"], 3))
     nd = s.get("n_degenerate") or 0  # degenerate local calibrations are out of the local medians
+    t.add_row("global" if not nd else f"global (all {n})", _num(s["eta_global_median_deg"], 4),
+              _num(s["p_global_median_mm"], 3))
+    if nd:  # compare like with like: global on the poses whose local calibration is observable
+        t.add_row(f"global ({n - nd} of {n}, same as local)", _num(s["eta_global_median_same_deg"], 4),
+                  _num(s["p_global_median_same_mm"], 3))
     local = "local" if not nd else f"local ({n - nd} of {n}, not degenerate)"
     t.add_row(local, _num(s["eta_local_median_deg"], 4), _num(s["p_local_median_mm"], 3))
     parts: list = [t]

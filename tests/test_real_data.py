@@ -81,3 +81,13 @@ def test_handeye_file_confirms_the_convention() -> None:
     eta_deg, p_mm, offset_mm = residual["XYZ"]
     assert eta_deg < 0.1 and p_mm < 1.5 and 85.0 < offset_mm < 100.0
     assert residual["xyz"][0] > 1.0  # the extrinsic reading is degrees off
+
+
+def test_global_is_also_reported_on_the_same_poses_as_local(series_b: tuple) -> None:
+    """Degenerate local fits leave the local median: the global one is then also given on those poses."""
+    poses, model = series_b
+    h = metrics.holdout_evaluation(poses, model, H=200, seed=0, N=16).to_dict()
+    ok = h["n_test"] - h["n_degenerate"]
+    assert 0 < ok < h["n_test"]
+    assert h["eta_global_median_same_deg"] != h["eta_global_median_deg"]
+    assert h["p_local_median_mm"] < 0.6 * h["p_global_median_same_mm"]
