@@ -6,6 +6,7 @@ non-zero exit code; tracebacks are for bugs only (set LOCALCAL_DEBUG=1 to see th
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from pathlib import Path
@@ -24,12 +25,10 @@ app = typer.Typer(
 )
 
 
+@functools.cache
 def _register() -> None:
     # Each module adds its commands; imported here so `localcal --help` lists them all. Once only: main()
     # runs many times in one process under the tests, and typer would keep every duplicate.
-    if getattr(app, "_localcal_registered", False):
-        return
-    app._localcal_registered = True
     from collector import cli_hardware, cli_offline, cli_sim
 
     cli_offline.register(app)
