@@ -159,7 +159,7 @@ def bench_ur(
     with tempfile.TemporaryDirectory() as tmp:
         toml = Path(tmp) / "cell.toml"
         toml.write_text("[motion]\ntime_scale = 1.0\nsettle_s = 0.0\n")
-        proc = subprocess.Popen([sys.executable, "-m", "drivers.sim.ur_controller", "--host", host, "--cell",
+        proc = subprocess.Popen([sys.executable, "-m", "collector", "sim", "ur", "--host", host, "--cell",
                                  str(toml)], cwd=repo, stdout=subprocess.PIPE, text=True)
         try:
             if not proc.stdout.readline().startswith("ur_controller: ready"):

@@ -76,8 +76,8 @@ def check_host(host: str) -> str:
 
     try:
         return check_loopback(host)
-    except ValueError:
-        raise UserError(f"--host {host}: the simulated UR controller binds to 127.0.0.0/8 only") from None
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
 
 
 def _interrupt(*_: object) -> None:
@@ -121,11 +121,19 @@ def sim_ur(
     cell: Path = CELL_OPT,
     state: Path = STATE_OPT,
     version: str = typer.Option("5.11.0", "--version", help="reported UR software version (5.11.0 | 10.7.0)"),
+    verbose: bool = typer.Option(False, "--verbose", help="log protocol events on stderr"),
 ) -> None:
-    """Serve the loopback UR controller on HOST until killed (prints a ready line)."""
+    """Serve the loopback UR controller on HOST until killed (prints a ready line).
+
+    SIGUSR1 = protective stop, SIGUSR2 = drop every connection, SIGTERM = exit."""
+    import logging
+
     from drivers.sim import ur_controller
 
+    level = logging.INFO if verbose else logging.WARNING
+    logging.basicConfig(level=level, format="ur_controller: %(message)s")
     check_host(host)
+    ur_controller.parse_version(version)  # before the cell is built
     ur_controller.serve(host, build_cell(cell, state), version)
 
 

@@ -42,7 +42,7 @@ def controller(host: str, tmp_path: Path, version: str = "5.11.0", time_scale: f
     toml.write_text(f"[motion]\ntime_scale = {time_scale}\nsettle_s = 0.05\n")
     state = tmp_path / "cell.state"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "drivers.sim.ur_controller", "--host", host, "--cell", str(toml), "--state",
+        [sys.executable, "-m", "collector", "sim", "ur", "--host", host, "--cell", str(toml), "--state",
          str(state), "--version", version],
         cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
@@ -251,7 +251,7 @@ def test_dashboard_lines(tmp_path: Path) -> None:
     (["--host", f"{_NET}.25", "--version", "7.1"], "is not a UR software version"),
 ])
 def test_controller_refuses_bad_arguments_in_one_line(args: list[str], message: str) -> None:
-    proc = subprocess.run([sys.executable, "-m", "drivers.sim.ur_controller", *args], cwd=REPO, env=ENV,
+    proc = subprocess.run([sys.executable, "-m", "collector", "sim", "ur", *args], cwd=REPO, env=ENV,
                           capture_output=True, text=True, timeout=20)
     assert proc.returncode == 2
     assert message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1

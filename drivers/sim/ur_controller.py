@@ -3,8 +3,7 @@
 Run it in its own process (the ur-rtde constructors hold the GIL, so a fake in a thread of the client's
 process deadlocks):
 
-    python -m drivers.sim.ur_controller --host 127.0.0.21 [--cell CONFIG.toml] [--state FILE]
-                                        [--version 5.11.0] [--verbose]
+    localcal sim ur --host 127.0.0.21 [--cell CONFIG.toml] [--state FILE] [--version 5.11.0] [--verbose]
 
 It binds only to 127.0.0.0/8 and serves, on the fixed UR ports of that address:
   * RTDE on 30004 (V v O I S P U): U output packages streamed at the requested frequency (<= 500 Hz) with
@@ -35,7 +34,6 @@ One line `ur_controller: ready ...` is printed on stdout once all ports listen.
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import ipaddress
 import logging
@@ -45,7 +43,6 @@ import select
 import signal
 import socket
 import struct
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -127,7 +124,7 @@ def input_type(name: str) -> str | None:
     return "VECTOR6D" if name == "external_force_torque" else None
 
 
-_ONLY_LOOPBACK = "the fake UR controller binds to 127.0.0.0/8 only"
+_ONLY_LOOPBACK = "the simulated UR controller binds to 127.0.0.0/8 only"
 
 
 def check_loopback(host: str) -> str:
@@ -137,9 +134,9 @@ def check_loopback(host: str) -> str:
     try:
         addr = ipaddress.ip_address(host)
     except ValueError:
-        raise ValueError(f"--host '{host}' is not an IP address; {_ONLY_LOOPBACK}") from None
+        raise ValueError(f"--host {host}: {_ONLY_LOOPBACK} ('{host}' is not an IP address)") from None
     if addr not in LOOPBACK:
-        raise ValueError(f"--host {host} is not a loopback address; {_ONLY_LOOPBACK}")
+        raise ValueError(f"--host {host}: {_ONLY_LOOPBACK} ({host} is not a loopback address)")
     return str(addr)
 
 
@@ -736,28 +733,3 @@ def serve(host: str, cell: Any = None, version: str = "5.11.0", state: str | Pat
             signal.set_wakeup_fd(-1)
         os.close(wake_r)
         os.close(wake_w)
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m drivers.sim.ur_controller",
-                                description=__doc__.split("\n")[0])
-    p.add_argument("--host", required=True, help="loopback address to bind, 127.0.0.N")
-    p.add_argument("--cell", default=None, help="cell config TOML (default config when omitted)")
-    p.add_argument("--state", default=None, help="shared cell-state file (same arm as the tracker emulator)")
-    p.add_argument("--version", default="5.11.0", help="reported UR software version (5.x or 10.x)")
-    p.add_argument("--verbose", action="store_true", help="log protocol events on stderr")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr,
-                        format="ur_controller: %(message)s")
-    try:
-        check_loopback(args.host)
-        parse_version(args.version)
-        serve(args.host, args.cell, args.version, args.state)
-    except (ValueError, OSError) as exc:
-        print(f"ur_controller: error: {' '.join(str(exc).split())}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
