@@ -36,14 +36,6 @@ def inv(T: ArrayLike) -> Array:
     return make(Rt, -np.einsum("...ij,...j->...i", Rt, T[..., :3, 3]))
 
 
-def compose(*Ts: ArrayLike) -> Array:
-    """Product T1 @ T2 @ ... with broadcasting."""
-    out = np.asarray(Ts[0], dtype=float)
-    for T in Ts[1:]:
-        out = out @ np.asarray(T, dtype=float)
-    return out
-
-
 def apply(T: ArrayLike, p: ArrayLike) -> Array:
     """Apply transforms (..., 4, 4) to points (..., 3)."""
     T = np.asarray(T, dtype=float)

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from drivers.base import one_line
+
+__all__ = ["UserError", "one_line"]
+
 
 class UserError(Exception):
     """Bad input (file, option, value): the message names the file, line and column where it can."""
 
 
-def one_line(exc: BaseException) -> str:
-    """The exception's message folded to one line (its class name when it has no message)."""
-    return " ".join(str(exc).split()) or type(exc).__name__

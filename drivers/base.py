@@ -13,6 +13,11 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 
+def one_line(exc: BaseException) -> str:
+    """An exception's message folded to one line (its class name when it has no message)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 class DriverError(RuntimeError):
     """A device fault the operator must see: the message is one line and says what to do."""
 

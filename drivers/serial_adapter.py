@@ -14,7 +14,7 @@ from typing import TypeVar
 
 import serial
 
-from drivers.base import ConnectionLost, DriverError
+from drivers.base import ConnectionLost, DriverError, one_line
 from drivers.tracker_protocol import MAX_LINE, TERMINATOR, FrameError
 
 log = logging.getLogger("localcal.serial")
@@ -26,10 +26,6 @@ try:  # a vanished tty makes pyserial's tcflush/tcsetattr raise termios.error, w
     PORT_ERRORS: tuple[type[BaseException], ...] = (serial.SerialException, OSError, termios.error)
 except ImportError:  # Windows
     PORT_ERRORS = (serial.SerialException, OSError)
-
-
-def _one_line(exc: BaseException) -> str:
-    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 class NoValidReply(DriverError):
@@ -77,7 +73,7 @@ class SerialAdapter:
                 self.url, baudrate=self.baudrate, timeout=self.poll_s, write_timeout=self.timeout_s
             )
         except (*PORT_ERRORS, ValueError) as e:
-            raise DriverError(f"cannot open serial port {self.url}: {_one_line(e)}") from None
+            raise DriverError(f"cannot open serial port {self.url}: {one_line(e)}") from None
         self._buf.clear()
         log.debug("opened %s at %d baud", self.url, self.baudrate)
 
@@ -96,7 +92,7 @@ class SerialAdapter:
 
     def _lost(self, e: BaseException) -> ConnectionLost:
         self.close()
-        return ConnectionLost(f"lost serial port {self.url}: {_one_line(e)}")
+        return ConnectionLost(f"lost serial port {self.url}: {one_line(e)}")
 
     # ---- lines --------------------------------------------------------------------------------------------
     def write_line(self, line: bytes) -> None:

@@ -44,6 +44,7 @@ from drivers.base import (
     ProtectiveStop,
     RobotStatus,
     SafetyMode,
+    one_line,
 )
 
 if TYPE_CHECKING:
@@ -67,8 +68,7 @@ _ROOT = str(Path(__file__).resolve().parents[1])
 
 
 def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split()) or type(exc).__name__
-    return text.removeprefix("Error: ")
+    return one_line(exc).removeprefix("Error: ")  # ur-rtde prefixes its C++ messages
 
 
 log = logging.getLogger("localcal.ur")
