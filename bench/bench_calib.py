@@ -3,7 +3,7 @@
 Run from the repository root: `.venv/bin/python bench/bench_calib.py [--quick]`.
 
 - build: global + 50 local calibrations + every metric of the paper, on a paper-sized campaign
-  (KUKA LWR 4+, 50 targets x 17 poses) — metrics.build_and_compare: the table `localcal build` writes
+  (KUKA LWR 4+, 50 targets x 17 poses) — evaluation.build_and_compare: the table `localcal build` writes
   and the comparison `localcal eval` reports, from one solve;
 - global Shah over the 800 fiducials vs OpenCV's calibrateRobotWorldHandEye (SHAH), same arrays,
   same process (the results are checked to agree before timing means anything);
@@ -24,7 +24,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from calib import calibrate, correct, handeye, metrics, se3
+from calib import calibrate, correct, evaluation, handeye, metrics, se3
 from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign, make_dense
 
@@ -73,7 +73,7 @@ def main() -> None:
     camp = make_campaign(lwr, n_targets=50, n_fiducials=16, seed=1)
     poses = camp.poses
 
-    t_build = timed(lambda: metrics.build_and_compare(poses, lwr, camp.plate), rep)
+    t_build = timed(lambda: evaluation.build_and_compare(poses, lwr, camp.plate), rep)
     rows.append(("build: global + 50 local + all metrics (850 poses)", f"{t_build * 1e3:.1f} ms", "< 50 ms",
                  t_build < 0.050))
     # where the time goes (printed so a miss names its function)
@@ -84,7 +84,7 @@ def main() -> None:
         "calibrate.solve_campaign (FK, global, 50 local, sigma)": lambda: calibrate.solve_campaign(
             poses, lwr, camp.plate),
         "calibrate.table_of": lambda: calibrate.table_of(sol, lwr, camp.plate),
-        "metrics.comparison_of": lambda: metrics.comparison_of(sol),
+        "evaluation.comparison_of": lambda: evaluation.comparison_of(sol),
         "  of it metrics.beta_all_pairs": lambda: metrics.beta_all_pairs(R[fid], poses.S[fid]),
         "  of it metrics.rigid_summary": lambda: metrics.rigid_summary(poses.smr_mm),
     }

@@ -14,9 +14,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.spatial import cKDTree
 
-from calib import handeye, se3
-from calib.dataset import NO_TARGET, PoseSet
-from calib.kinematics import RobotModel, joint_distance
+from calib import handeye, metrics, rotations, se3
+from calib.dataset import NO_TARGET, PoseSet, group_members
+from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable, end_effector_info, provenance_info, robot_info
 from calib.triplet import PlateGeometry
@@ -64,35 +64,6 @@ class LocalCalibrations:
     members: np.ndarray  # (K, F) pose indices, padded
     weights: Array  # (K, F) 1 for members, 0 for padding
     he: handeye.HandEye  # batched over K
-
-
-def group_members(poses: PoseSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, Array]:
-    """Per target: ids (K,), target pose index (K,), fiducial indices padded to (K, F), weights (K, F)."""
-    ids = poses.target_ids
-    if len(ids) == 0:
-        raise ValueError(f"pose set '{poses.source}' has no targets (dense data: use dense_local)")
-    fid = (poses.target != NO_TARGET) & (poses.fiducial > 0)
-    k_of = np.searchsorted(np.sort(ids), poses.target)  # row of each pose's target in sorted ids
-    order = np.argsort(ids)
-    row = np.where(fid, order[np.clip(k_of, 0, len(ids) - 1)], -1)
-    idx = np.flatnonzero(fid)
-    rows = row[idx]
-    srt = np.argsort(rows, kind="stable")
-    idx, rows = idx[srt], rows[srt]
-    counts = np.bincount(rows, minlength=len(ids))
-    F = int(counts.max()) if len(counts) else 0
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    col = np.arange(len(idx)) - start[rows]
-    members = np.zeros((len(ids), max(F, 1)), dtype=int)
-    weights = np.zeros(members.shape)
-    members[rows, col] = idx
-    weights[rows, col] = 1.0
-    # padding points at the group's first member so the batch stays well formed (weight 0 ignores it)
-    members = np.where(weights > 0, members, members[:, :1])
-    tgt = np.full(len(ids), -1)
-    is_t = np.flatnonzero(poses.is_target_pose)
-    tgt[order[np.searchsorted(np.sort(ids), poses.target[is_t])]] = is_t
-    return ids, tgt, members, weights
 
 
 def local_calibrations(
@@ -193,15 +164,6 @@ def dense_local(
     return handeye.shah(R[idx], S[idx], on_degenerate="flag"), idx
 
 
-def delta_theta(q_centre: ArrayLike, q_members: ArrayLike, weights: ArrayLike | None = None) -> Array:
-    """Delta theta_k of the paper (second Eq. 10), radians: (1/F) sum_j sum_n |q_k(n) - q_kj(n)| over the
-    F members of each group (centre (..., n), members (..., F, n)). The paper's 1/16 is 1/F for its 16
-    fiducials; dividing by the actual count keeps groups with fewer fiducials comparable."""
-    d = joint_distance(q_members, np.asarray(q_centre, dtype=float)[..., None, :])
-    w = np.ones(d.shape) if weights is None else np.asarray(weights, dtype=float)
-    return (d * w).sum(-1) / w.sum(-1)
-
-
 @dataclass
 class CampaignSolution:
     """One solve of a target campaign, shared by its table and its comparison (no calibration solved twice).
@@ -230,14 +192,12 @@ def solve_campaign(
     f_scale: float = 1.0,
 ) -> CampaignSolution:
     """The global calibration (all fiducials) and one local calibration per target, solved once."""
-    from calib import metrics  # it imports this module
-
     R = model.fk(poses.q_rad)
     fid = (poses.fiducial > 0) & (poses.target != NO_TARGET)
     smr = poses.smr_mm if solver == "shah+refine" and plate is not None else None
     g = global_calibration(R, poses.S, fid, solver, smr_mm=smr, plate=plate, loss=loss, f_scale=f_scale)
     loc = local_calibrations(R, poses.S, poses, solver, loss=loss, f_scale=f_scale, plate=plate)
-    q_R, q_S = metrics.quaternions(R), metrics.quaternions(poses.S)
+    q_R, q_S = rotations.quaternions(R), rotations.quaternions(poses.S)
     sigma = metrics.group_sigma(q_R, q_S, loc.target_index, loc.members, loc.weights)
     opts = {"name": solver, "loss": loss, "f_scale_mm": f_scale}  # robust-loss scale, residual units (mm)
     return CampaignSolution(poses, R, fid, g, loc, q_R, q_S, sigma, opts)
@@ -295,8 +255,6 @@ def build_dense_table(
 ) -> CalibrationTable:
     """A table from dense data (no targets): one entry per centre pose (all poses by default) from its N
     nearest poses by the Eq.-10 joint distance (the centre included); entry ids are pose indices."""
-    from calib import metrics  # it imports this module
-
     if solver != "shah":
         raise ValueError(f"dense tables support solver 'shah' only, got '{solver}'")
     R = model.fk(poses.q_rad)
@@ -304,7 +262,7 @@ def build_dense_table(
     c = np.arange(len(poses)) if centres is None else np.asarray(centres, dtype=int)
     he, nb = dense_local(R, poses.S, poses.q_rad, c, N)
     w = np.ones(nb.shape)
-    sigma = metrics.group_sigma(metrics.quaternions(R), metrics.quaternions(poses.S), c, nb, w)
+    sigma = metrics.group_sigma(rotations.quaternions(R), rotations.quaternions(poses.S), c, nb, w)
     opts = {"name": solver, "neighbours": N, "sigma_threshold_deg": sigma_threshold_deg}
     return _assemble(poses, model, plate, g, c, c, nb, w, he, sigma, opts, provenance, sigma_threshold_deg,
                      end_effector)

@@ -66,3 +66,32 @@ class PoseSet:
             self.q_rad[mask], self.S[mask], self.target[mask], self.fiducial[mask],
             None if self.smr_mm is None else self.smr_mm[mask], self.source, dict(self.meta),
         )
+
+
+def group_members(poses: PoseSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, Array]:
+    """Per target: ids (K,), target pose index (K,), fiducial indices padded to (K, F), weights (K, F)."""
+    ids = poses.target_ids
+    if len(ids) == 0:
+        raise ValueError(f"pose set '{poses.source}' has no targets (dense data: use dense_local)")
+    fid = (poses.target != NO_TARGET) & (poses.fiducial > 0)
+    k_of = np.searchsorted(np.sort(ids), poses.target)  # row of each pose's target in sorted ids
+    order = np.argsort(ids)
+    row = np.where(fid, order[np.clip(k_of, 0, len(ids) - 1)], -1)
+    idx = np.flatnonzero(fid)
+    rows = row[idx]
+    srt = np.argsort(rows, kind="stable")
+    idx, rows = idx[srt], rows[srt]
+    counts = np.bincount(rows, minlength=len(ids))
+    F = int(counts.max()) if len(counts) else 0
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    col = np.arange(len(idx)) - start[rows]
+    members = np.zeros((len(ids), max(F, 1)), dtype=int)
+    weights = np.zeros(members.shape)
+    members[rows, col] = idx
+    weights[rows, col] = 1.0
+    # padding points at the group's first member so the batch stays well formed (weight 0 ignores it)
+    members = np.where(weights > 0, members, members[:, :1])
+    tgt = np.full(len(ids), -1)
+    is_t = np.flatnonzero(poses.is_target_pose)
+    tgt[order[np.searchsorted(np.sort(ids), poses.target[is_t])]] = is_t
+    return ids, tgt, members, weights

@@ -42,7 +42,6 @@ class RobotModel:
     lower_rad: Array
     upper_rad: Array
     velocity_rad_s: Array
-    joint_offsets_rad: Array | None = None  # only for perturbed ("true") models of the simulator
 
     @property
     def n_joints(self) -> int:
@@ -102,7 +101,7 @@ class RobotModel:
         q = np.asarray(q, dtype=float)
         if q.shape[-1] != self.n_joints:
             raise KinematicsError(f"{self.name} has {self.n_joints} joints, got arrays of {q.shape[-1]}")
-        return q if self.joint_offsets_rad is None else q + self.joint_offsets_rad
+        return q
 
     @cached_property
     def _rodrigues_terms(self) -> tuple[Array, Array]:
@@ -135,7 +134,7 @@ class RobotModel:
         return F, F[..., -1, :, :] @ self.placements[-1]
 
     def _frames_one(self, q: Array) -> tuple[list[Array], Array]:
-        """Joint frames of one pose (offsets applied) as a list of (4, 4), and the flange: plain 2-D
+        """Joint frames of one pose as a list of (4, 4), and the flange: plain 2-D
         products, cheaper than broadcast matmul; stacked only where a Jacobian needs them."""
         P1, B = self._rodrigues_one
         sc = np.empty((len(q), 1, 2))
@@ -215,7 +214,7 @@ class RobotModel:
         p_t, R_t = T_target[:3, 3], T_target[:3, :3]
         done = False
         for _ in range(max_iter):
-            frames, T = self._frames_one(q if self.joint_offsets_rad is None else q + self.joint_offsets_rad)
+            frames, T = self._frames_one(q)
             e, done = _pose_error_one(p_t, R_t, T, tol_mm, tol_rad)
             if done:
                 break
@@ -240,19 +239,18 @@ class RobotModel:
         return np.all((q >= self.lower_rad + margin_rad) & (q <= self.upper_rad - margin_rad), axis=-1)
 
     def perturbed(self, joint_offsets_rad: ArrayLike, placement_errors: ArrayLike) -> RobotModel:
-        """A 'true' robot for the simulator: joint zero offsets and small errors of every placement.
+        """A 'true' robot: joint zero offsets and small errors of every placement, as a plain model.
 
         placement_errors is (n+1, 6): translation error in mm then rotation vector in radians, applied
-        on the right of each nominal placement (link length and twist errors of the DH chain).
+        on the right of each nominal placement (link length and twist errors of the DH chain). A zero
+        offset o_i is folded into its placement, M_i Rot(a_i, q + o_i) = (M_i Rot(a_i, o_i)) Rot(a_i, q),
+        so the true model's fk(q) takes encoder joints and carries no simulator-only fields.
         """
         err = np.asarray(placement_errors, dtype=float)
+        off = np.asarray(joint_offsets_rad, dtype=float)
         dT = se3.from_rotvec(err[:, 3:], err[:, :3])
-        return replace(
-            self,
-            name=f"{self.name}+errors",
-            placements=self.placements @ dT,
-            joint_offsets_rad=np.asarray(joint_offsets_rad, dtype=float),
-        )
+        zero = np.concatenate([se3.from_rotvec(self.axes * off[:, None]), np.eye(4)[None]])
+        return replace(self, name=f"{self.name}+errors", placements=self.placements @ dT @ zero)
 
 
 def _pose_error(p_t: Array, R_t: Array, T: Array, tol_mm: float, tol_rad: float) -> tuple[Array, Array]:

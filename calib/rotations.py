@@ -65,3 +65,32 @@ def _weights(R: Array, weights: ArrayLike | None) -> Array:
         raise ValueError("rotation weights must be finite and non-negative")
     total = w.sum(axis=-1, keepdims=True)
     return np.where(total > 0, w / np.where(total > 0, total, 1.0), 0.0)
+
+
+def quaternions(T: ArrayLike) -> Array:
+    """Unit quaternions (..., 4), (x, y, z, w), of the rotation parts of transforms or rotation matrices.
+
+    Shepperd's method (as scipy's Rotation.from_matrix, without its per-call object overhead): of the
+    four unnormalised candidates, the one with the largest diagonal term is well conditioned."""
+    R = np.asarray(T, dtype=float)[..., :3, :3]
+    m = {f"{i}{j}": R[..., i, j] for i in range(3) for j in range(3)}
+    tr = m["00"] + m["11"] + m["22"]
+    a, b, c = m["21"] - m["12"], m["02"] - m["20"], m["10"] - m["01"]
+    e, f, g = m["01"] + m["10"], m["02"] + m["20"], m["12"] + m["21"]
+    cand = np.stack([
+        np.stack([1.0 + 2.0 * m["00"] - tr, e, f, a], axis=-1),
+        np.stack([e, 1.0 + 2.0 * m["11"] - tr, g, b], axis=-1),
+        np.stack([f, g, 1.0 + 2.0 * m["22"] - tr, c], axis=-1),
+        np.stack([a, b, c, 1.0 + tr], axis=-1),
+    ], axis=-2)  # (..., 4, 4): candidate k has 4 q_k^2 (times a common factor) at position k
+    k = np.argmax(np.stack([m["00"], m["11"], m["22"], tr], axis=-1), axis=-1)
+    q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def quat_angle(qa: ArrayLike, qb: ArrayLike) -> Array:
+    """Angle (rad) of the rotation between unit quaternions, 4 atan2(|a - b|, |a + b|) with b's sign
+    chosen on a's side: exact near zero, where 2 acos(|a.b|) loses half the digits."""
+    qa, qb = np.asarray(qa, dtype=float), np.asarray(qb, dtype=float)
+    s = np.where(np.einsum("...i,...i->...", qa, qb) < 0.0, -1.0, 1.0)[..., None]
+    return 4.0 * np.arctan2(np.linalg.norm(qa - s * qb, axis=-1), np.linalg.norm(qa + s * qb, axis=-1))

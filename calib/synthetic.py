@@ -1,7 +1,8 @@
 """Synthetic campaigns with known truth: the paper's experiment (Sect. 4.1) replayed in simulation.
 
 A "true" robot differs from the nominal model by hidden kinematic errors (joint zero offsets, placement
-errors) and a configuration-dependent non-kinematic error (gravity-like joint compliance). The tracker
+errors) and a configuration-dependent non-kinematic error (gravity-like joint compliance): the one arm
+physics of calib.true_arm, which the live simulated cell (drivers.sim.cell) uses too. The tracker
 measures three SMRs on a plate; S_j comes from `triplet.register`, R_j from the nominal FK of the joints
 the controller reports. Fiducials are generated in joint space around each target (the paper's lesson,
 Sect. 6), so every fiducial shares its target's arm configuration.
@@ -9,7 +10,6 @@ Sect. 6), so every fiducial shares its target's arm configuration.
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -19,42 +19,31 @@ from numpy.typing import ArrayLike
 from calib import se3, triplet
 from calib.dataset import NO_TARGET, PoseSet
 from calib.kinematics import RobotModel
+from calib.plan import fiducial_offsets, joint_plan
 from calib.se3 import Array
-
-GRAVITY_M_S2 = np.array([0.0, 0.0, -9.81])  # m/s^2 in the robot base frame (z up)
-PAPER_DELTAS_DEG = (2.0, -2.0, 2.0, 3.0, 3.0, 4.0)  # Sect. 4.1: [2, -2, ±2, ±3, ±3, ±4]
+from calib.true_arm import TrueArm
 
 
 @dataclass(frozen=True)
 class Truth:
-    """What the simulation knows and the calibration must not: the real robot and frames."""
+    """What the simulation knows and the calibration must not: the real arm and frames."""
 
-    robot: RobotModel  # nominal model + hidden kinematic errors
+    arm: TrueArm  # nominal model + hidden kinematic errors + gravity compliance (calib.true_arm)
     X: Array  # (4, 4) flange -> end-effector
     Y: Array  # (4, 4) sensor -> robot base
-    compliance_rad_per_nm: Array  # (n,) joint compliance of the gravity model
-    link_mass_kg: Array  # (n,) point mass at each joint's child frame origin (last one includes payload)
+
+    @property
+    def robot(self) -> RobotModel:
+        """The true kinematics (compliance not included)."""
+        return self.arm.model
 
     def deflection(self, q: ArrayLike) -> Array:
         """Gravity-induced joint deflections (..., n) in radians at commanded joints q."""
-        frames, T = self.robot.joint_frames(q)
-        z = np.einsum("...nij,nj->...ni", frames[..., :3, :3], self.robot.axes)
-        p = frames[..., :3, 3] / 1000.0  # m
-        # point masses sit at the next joint's origin; the last one at the flange
-        mass_pos = np.concatenate([p[..., 1:, :], T[..., None, :3, 3] / 1000.0], axis=-2)
-        force = self.link_mass_kg[:, None] * GRAVITY_M_S2  # (n, 3) N
-        n = self.robot.n_joints
-        tau = np.empty(np.shape(q))
-        for i in range(n):  # loop over joints only
-            arm = mass_pos[..., i:, :] - p[..., i : i + 1, :]
-            moment = np.cross(arm, force[i:]).sum(axis=-2)
-            tau[..., i] = np.einsum("...j,...j->...", moment, z[..., i, :])
-        return tau * self.compliance_rad_per_nm
+        return self.arm.deflection(q)
 
     def flange(self, q: ArrayLike) -> Array:
         """True flange poses (..., 4, 4) in the robot base for commanded joints q (noise-free)."""
-        q = np.asarray(q, dtype=float)
-        return self.robot.fk(q + self.deflection(q))
+        return self.arm.flange(q)
 
     def sensor_pose(self, q: ArrayLike) -> Array:
         """True end-effector poses in the sensor frame, S = Y^-1 R_true X."""
@@ -82,47 +71,6 @@ def default_holders_mm() -> Array:
     return np.array([[45.0, 0.0, 40.0], [-25.0, 40.0, 40.0], [-20.0, -45.0, 40.0]])
 
 
-def fiducial_offsets(
-    n_joints: int,
-    n_fiducials: int = 16,
-    deltas_deg: Sequence[float] | None = None,
-    fixed_joints: Sequence[int] = (),
-    n_fixed_sign: int = 2,
-) -> Array:
-    """Joint offsets (F, n) in radians of the fiducials around a target.
-
-    The paper moves the six free joints by [2, -2, ±2, ±3, ±3, ±4] deg (the first two with fixed signs),
-    giving 2^4 = 16 fiducials. For m free joints the magnitudes are the paper's, extended with 4 deg; the
-    first n_fixed_sign keep their sign, the others take every sign combination (the first n_fiducials).
-    """
-    free = [i for i in range(n_joints) if i not in set(fixed_joints)]
-    m = len(free)
-    if deltas_deg is None:
-        deltas_deg = (PAPER_DELTAS_DEG + (4.0,) * m)[:m]
-    d = np.asarray(deltas_deg, dtype=float)
-    if d.shape != (m,):
-        raise ValueError(f"deltas_deg needs {m} values (free joints {free}), got {d.shape[0]}")
-    n_var = m - n_fixed_sign
-    combos = np.array(list(itertools.product((1.0, -1.0), repeat=n_var))).reshape(-1, n_var)
-    if n_fiducials > len(combos):
-        raise ValueError(f"{n_fiducials} fiducials asked but only {len(combos)} sign patterns exist")
-    signs = np.concatenate([np.ones((n_fiducials, n_fixed_sign)), combos[:n_fiducials]], axis=1)
-    out = np.zeros((n_fiducials, n_joints))
-    out[:, free] = np.radians(signs * d)
-    return out
-
-
-def joint_plan(targets_rad: ArrayLike, offsets_rad: ArrayLike) -> tuple[Array, np.ndarray, np.ndarray]:
-    """Joints (K*(F+1), n), target ids and fiducial numbers: each target, then its F offset fiducials.
-
-    Fiducial 0 is the target itself; targets are numbered 0..K-1 in the given order."""
-    targets = np.asarray(targets_rad, dtype=float)
-    K, n = targets.shape
-    offs = np.concatenate([np.zeros((1, n)), np.asarray(offsets_rad, dtype=float)])
-    q = (targets[:, None, :] + offs[None]).reshape(-1, n)
-    return q, np.repeat(np.arange(K), len(offs)), np.tile(np.arange(len(offs)), K)
-
-
 def random_errors(n_joints: int, rng: np.random.Generator, scale: float = 1.0) -> tuple[Array, Array]:
     """Joint zero offsets (n,) ~0.02-0.2 deg and placement errors (n+1, 6) ~0.1-0.5 mm / 0.01-0.05 deg."""
     sign = rng.choice([-1.0, 1.0], size=n_joints)
@@ -148,19 +96,13 @@ def make_truth(
     offsets, placement = random_errors(n, rng, error_scale)
     if not errors:
         offsets, placement, compliance_rad_per_nm = np.zeros(n), np.zeros((n + 1, 6)), 0.0
-    robot = model.perturbed(offsets, placement)
     masses = np.full(n, 4.0) if link_mass_kg is None else np.asarray(link_mass_kg, dtype=float)
+    arm = TrueArm.of(model, offsets, placement, masses, compliance_rad_per_nm)
     holders = default_holders_mm() if holders_flange_mm is None else np.asarray(holders_flange_mm, float)
     plate = triplet.PlateGeometry.from_nominal(holders)
     # the end-effector frame is whatever register() reports for the noise-free points at the flange
     X, _ = triplet.register(plate, holders)
-    truth = Truth(
-        robot=robot,
-        X=X,
-        Y=default_sensor_frame() if Y is None else np.asarray(Y, dtype=float),
-        compliance_rad_per_nm=np.full(n, float(compliance_rad_per_nm)),
-        link_mass_kg=masses,
-    )
+    truth = Truth(arm=arm, X=X, Y=default_sensor_frame() if Y is None else np.asarray(Y, dtype=float))
     return truth, plate, holders
 
 
@@ -170,7 +112,7 @@ def _unit(v: Array) -> Array:
 
 def sample_targets(
     model: RobotModel,
-    truth: Truth,
+    tracker_mm: ArrayLike,
     holders_flange_mm: Array,
     n: int,
     rng: np.random.Generator,
@@ -180,16 +122,16 @@ def sample_targets(
     max_view_deg: float = 60.0,
     min_dexterity: float = 0.03,
 ) -> Array:
-    """Random joint targets (n, n_joints): inside limits by margin, plate above the floor, in reach,
-    facing the tracker (plate normal within max_view_deg of the line of sight), and away from
-    singularities (smallest singular value of the reach-scaled Jacobian / reach > min_dexterity), where
-    IK seeded at the target would wander off to another branch."""
+    """Random joint targets (n, n_joints) for a tracker at tracker_mm (robot base): inside limits by
+    margin, plate above the floor, in reach, facing the tracker (plate normal within max_view_deg of
+    the line of sight), and away from singularities (smallest singular value of the reach-scaled
+    Jacobian / reach > min_dexterity), where IK seeded at the target would wander off to another branch."""
     lo = np.maximum(model.lower_rad + margin_rad, -np.pi)
     hi = np.minimum(model.upper_rad - margin_rad, np.pi)
     if np.any(lo >= hi):
         raise ValueError("joint limits too narrow for the fiducial pattern")
     reach = np.linalg.norm(model.placements[:, :3, 3], axis=-1).sum()
-    tracker = truth.Y[:3, 3]
+    tracker = np.asarray(tracker_mm, dtype=float)
     out: list[Array] = []
     batch = max(2000, 4 * n)
     for _ in range(100):  # rejection sampling in batches, sized by the acceptance seen so far
@@ -273,7 +215,7 @@ def make_campaign(
     )
     offs = fiducial_offsets(n, n_fiducials, deltas_deg, fixed)
     margin = float(np.abs(offs).max()) + np.radians(1.0)
-    qk = sample_targets(model, truth, holders, n_targets, rng, margin_rad=margin, fixed_joints=fixed)
+    qk = sample_targets(model, truth.Y[:3, 3], holders, n_targets, rng, margin_rad=margin, fixed_joints=fixed)
     q, target, fiducial = joint_plan(qk, offs)
     P, S = measure(truth, plate, holders, q, rng, noise_mm=noise_mm,
                    repeatability_rad=repeatability_rad if errors else 0.0)
@@ -304,7 +246,7 @@ def make_dense(
         model, rng, errors=errors, error_scale=error_scale, compliance_rad_per_nm=compliance_rad_per_nm,
         Y=Y, holders_flange_mm=holders_flange_mm,
     )
-    q = sample_targets(model, truth, holders, n_poses, rng, fixed_joints=fixed)
+    q = sample_targets(model, truth.Y[:3, 3], holders, n_poses, rng, fixed_joints=fixed)
     P, S = measure(truth, plate, holders, q, rng, noise_mm=noise_mm,
                    repeatability_rad=repeatability_rad if errors else 0.0)
     none = np.full(n_poses, NO_TARGET)

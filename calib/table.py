@@ -38,8 +38,6 @@ from __future__ import annotations
 
 import copy
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from functools import cached_property
@@ -49,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from calib import se3
+from calib.fileio import write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -95,30 +94,6 @@ def provenance_info(source: dict | str) -> dict:
 
 
 @dataclass
-class Entry:
-    """One entry as a read-only view (radians, mm)."""
-
-    target: int
-    q_centre_rad: Array
-    S_target: Array
-    X: Array
-    Y: Array
-    domain_lo_rad: Array
-    domain_hi_rad: Array
-    radius_mm: float
-    quality: Quality
-
-
-@dataclass
-class Quality:
-    sigma_rad: float
-    rot_rms_rad: float
-    pos_rms_mm: float
-    n_poses: int
-    flags: list[str]
-
-
-@dataclass
 class CalibrationTable:
     """Global calibration plus K local entries, stacked: arrays (K, ...) in radians and mm."""
 
@@ -150,14 +125,6 @@ class CalibrationTable:
     @property
     def n_joints(self) -> int:
         return self.q_centre_rad.shape[1]
-
-    def entry(self, k: int) -> Entry:
-        return Entry(
-            int(self.target_id[k]), self.q_centre_rad[k], self.S_target[k], self.X[k], self.Y[k],
-            self.domain_lo_rad[k], self.domain_hi_rad[k], float(self.radius_mm[k]),
-            Quality(float(self.sigma_rad[k]), float(self.rot_rms_rad[k]), float(self.pos_rms_mm[k]),
-                    int(self.n_poses[k]), list(self.flags[k])),
-        )
 
     # precomputed for correction (built once per loaded table)
     @cached_property
@@ -346,41 +313,6 @@ def save(table: CalibrationTable, path: str | Path) -> Path:
     path = Path(path)
     write_atomic(path, json.dumps(table.to_json(), indent=1, allow_nan=False) + "\n")
     return path
-
-
-def write_atomic(path: str | Path, text: str) -> None:
-    """A temporary file in the same folder, fsync, rename over path, fsync the folder: a crash leaves the
-    old file or the new one, never half of one. Mode as open() would give (a replaced file keeps its own)."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, _file_mode(path))  # mkstemp makes 0600; results are for the whole cell to read
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    try:  # make the rename itself durable
-        dfd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
-
-
-def _file_mode(path: Path) -> int:
-    """The mode open() would give a new file (0666 less the umask), or the replaced file's own mode."""
-    try:
-        return path.stat().st_mode & 0o777
-    except FileNotFoundError:
-        umask = os.umask(0)
-        os.umask(umask)
-        return 0o666 & ~umask
 
 
 def load(path: str | Path) -> CalibrationTable:

@@ -1,42 +1,18 @@
-"""`localcal import | build | eval | correct`: the offline side, from measured files to corrected poses.
+"""`localcal import | build | eval | correct`: the offline commands, thin typer wrappers over
+collector.offline (the services: file formats are described there and in the README).
 
-Data files (DATA) are read by collector.importers; every command takes the raw files directly with
---format/--preset/--mapping, so `import` is only a check-and-normalise step. Normalised formats:
-
-- SMR data → campaign CSV, one row per pose, header
-  ``target,fiducial,q1_deg,...,qN_deg,smr1_x_mm,smr1_y_mm,smr1_z_mm,smr2_x_mm,...,smr3_z_mm``;
-  fiducial 0 is the target pose itself, target -1 a pose without target (dense data).
-- 6-DOF data → canonical CSV ``target,fiducial,q1_deg,...,qN_deg,x_mm,y_mm,z_mm,rx_deg,ry_deg,rz_deg``:
-  the end-effector pose in the sensor frame, (rx, ry, rz) its rotation vector in degrees.
-- Plate file (--plate, SMR data): JSON or TOML, ``holders_mm = [[x, y, z], [..], [..]]`` (the three holder
-  centres in any plate frame, e.g. from the drawing) and optional ``tool_mm = [x, y, z]`` (plate frame);
-  without it the plate is the Procrustes mean shape of all measured triplets.
-- Column mapping (--mapping, 6-DOF data): TOML, see collector/presets/ipa-ur10.toml (--preset ipa-ur10).
-- Poses to correct (POSES) → CSV ``x_mm,y_mm,z_mm,rx_deg,ry_deg,rz_deg`` (rotation vector, sensor/world
-  frame) or a JSON list of objects with those keys (or of six-number lists).
-
-Each command is a thin wrapper over the plain functions below (tests call them directly).
+Services are imported inside each command: `localcal --help` must not pay for scipy and pinocchio.
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
-import numpy as np
 import typer
 
-from calib import se3
-from calib.dataset import PoseSet
-from calib.kinematics import RobotModel
-from collector import importers, report
 from collector.errors import UserError
 
-if TYPE_CHECKING:  # calib.table is imported where used: `localcal --help` stays quick
-    from calib.table import CalibrationTable
-
-DEFAULT_HOLDOUT = 200
 FormatOpt = Annotated[str | None, typer.Option("--format", help="campaign | 6dof (default: from the header)")]
 PresetOpt = Annotated[str | None, typer.Option(help="6-DOF column preset, e.g. ipa-ur10")]
 MappingOpt = Annotated[Path | None, typer.Option(help="6-DOF column mapping TOML file")]
@@ -48,270 +24,12 @@ FlangeOpt = Annotated[str | None, typer.Option(help="flange frame name in the UR
 SolverOpt = Annotated[str, typer.Option(help="shah | shah+refine")]
 SigmaOpt = Annotated[float, typer.Option(min=0.0, help="flag targets whose sigma_k (deg) is above this")]
 NeighboursOpt = Annotated[int, typer.Option(min=3, help="poses per local calibration (dense data)")]
-LOSSES = ("linear", "soft_l1", "huber", "cauchy")
-# A global fit this poor is no robot error: the model, the joint units or the data are wrong.
-IMPLAUSIBLE_POS_MM = 20.0
-IMPLAUSIBLE_ROT_DEG = 1.0
-
-
-# ---- plain functions ----------------------------------------------------------------------------
-def parse_tool(text: str | None) -> np.ndarray | None:
-    """'x,y,z' in mm → (3,) array."""
-    if text is None:
-        return None
-    try:
-        v = np.array([float(c) for c in text.split(",")])
-    except ValueError:
-        v = np.array([])
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise UserError(f"--tool-mm {text!r}: expected three numbers 'x,y,z' in mm")
-    return v
-
-
-def resolve_model(
-    robot: str | None = None, urdf: Path | None = None, flange: str | None = None, default: str | None = None
-) -> RobotModel:
-    """The robot model from --robot, --urdf/--flange, or a default (preset or table); one is required."""
-    if robot and urdf:
-        raise UserError("give either --robot or --urdf, not both")
-    if urdf:
-        if not flange:
-            raise UserError("--urdf needs --flange FRAME (the flange frame's name in the URDF)")
-        return RobotModel.load(urdf, flange=flange)
-    name = robot or default
-    if not name:
-        raise UserError("which robot? give --robot MODEL or --urdf FILE --flange FRAME")
-    return RobotModel.load(name)
-
-
-def load_data(
-    path: Path, fmt: str | None = None, preset: str | None = None, mapping: Path | None = None,
-    plate: Path | None = None, tool: str | None = None,
-) -> PoseSet:
-    """A measurement file as the command-line options describe it."""
-    return importers.read_poses(path, fmt=fmt, preset=preset, mapping=mapping, plate=plate,
-                                tool_mm=parse_tool(tool))
-
-
-def check_joints(poses: PoseSet, model: RobotModel) -> None:
-    """The data's joint count must be the model's."""
-    n = poses.q_rad.shape[1]
-    if n != model.n_joints:
-        raise UserError(
-            f"{Path(poses.source).name}: {n} joints per pose but robot model {model.name} "
-            f"has {model.n_joints}"
-        )
-
-
-def joint_warnings(poses: PoseSet, model: RobotModel) -> list[str]:
-    """Joint values no robot of this model reads back: wrong units (rad vs deg) or wrong model."""
-    out = []
-    q_deg = np.degrees(poses.q_rad)
-    if len(poses) >= 3 and np.all(np.abs(q_deg) <= 2 * np.pi):  # every |q| <= 6.28 'degrees'
-        out.append(f"{Path(poses.source).name}: every joint value is within ±{2 * np.pi:.2f}°: "
-                   "are the joints in radians? q*_deg columns are degrees")
-    outside = ~model.within_limits(poses.q_rad)
-    if outside.any():
-        out.append(f"{Path(poses.source).name}: {int(outside.sum())} of {len(poses)} poses are outside the "
-                   f"{model.name} joint limits (first: pose {int(np.argmax(outside))}): check the "
-                   "joint units and the robot model")
-    return out
-
-
-def fit_warnings(robot: str, p_mm: float | None, eta_deg: float | None) -> list[str]:
-    """A global fit too poor to come from robot errors: the model, the joint units or the data are wrong."""
-    if p_mm is None or eta_deg is None or (p_mm <= IMPLAUSIBLE_POS_MM and eta_deg <= IMPLAUSIBLE_ROT_DEG):
-        return []
-    return [f"the global calibration fits poorly ({p_mm:.1f} mm, {eta_deg:.2f}°): check the robot model "
-            f"({robot}), the joint units and the data"]
-
-
-def import_data(poses: PoseSet, out: Path) -> dict:
-    """Write the normalised file (campaign CSV for SMR data, canonical 6-DOF CSV otherwise); summary."""
-    if poses.smr_mm is not None:
-        importers.write_campaign_csv(poses, out)
-    else:
-        importers.write_6dof_csv(poses, out)
-    summary = report.data_summary(poses)
-    summary["written"] = str(out)
-    return summary
-
-
-def check_loss(solver: str, loss: str) -> None:
-    """--loss names a robust loss of the refinement; with the linear solver it would be silently unused."""
-    if loss not in LOSSES:
-        raise UserError(f"--loss {loss!r}: one of {', '.join(LOSSES)}")
-    if loss != "linear" and solver != "shah+refine":
-        raise UserError(f"--loss {loss} applies to the refinement only: add --solver shah+refine")
-
-
-def build(
-    poses: PoseSet, model: RobotModel, *, solver: str = "shah", loss: str = "linear",
-    neighbours: int = 16, sigma_threshold_deg: float = 0.04, provenance: dict | None = None,
-) -> CalibrationTable:
-    """The calibration table: global + one entry per target, or per pose from its N nearest (dense data)."""
-    from calib import calibrate
-
-    check_joints(poses, model)
-    check_loss(solver, loss)
-    plate = poses.meta.get("plate")
-    if not poses.has_targets:
-        if loss != "linear":
-            raise UserError("dense data: tables use the linear solver only; drop --loss")
-        return calibrate.build_dense_table(poses, model, plate, N=neighbours, solver=solver,
-                                           provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
-    return calibrate.build_table(poses, model, plate, solver=solver, loss=loss,
-                                 provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
-
-
-def table_summary(table: CalibrationTable) -> dict:
-    """A table's stored quality: global rms, per-entry rms (median/max), flagged entries."""
-    rot = np.degrees(np.asarray(table.rot_rms_rad))
-    pos = np.asarray(table.pos_rms_mm)
-    flagged = [int(t) for t, f in zip(table.target_id, table.flags, strict=True) if f]
-    g = table.global_quality
-    return {
-        "robot": table.robot.get("name", ""),
-        "solver": table.solver.get("name", ""),
-        "entries": len(table.target_id),
-        "global": {"rot_rms_deg": g["rot_rms_deg"], "pos_rms_mm": g["pos_rms_mm"], "n_poses": g["n_poses"]},
-        "rot_rms_median_deg": float(np.median(rot)), "rot_rms_max_deg": float(rot.max()),
-        "pos_rms_median_mm": float(np.median(pos)), "pos_rms_max_mm": float(pos.max()),
-        "flagged": flagged,
-        "flags": {str(int(t)): list(f) for t, f in zip(table.target_id, table.flags, strict=True) if f},
-    }
-
-
-def evaluate(
-    poses: PoseSet, model: RobotModel, *, solver: str = "shah", holdout: int | None = None, seed: int = 0,
-    neighbours: int = 16, sigma_threshold_deg: float = 0.04,
-) -> dict:
-    """The paper's comparison: per-target global vs local for campaigns, holdout for dense data.
-
-    "warnings" lists joint values or a global fit that no robot of this model can produce."""
-    from calib import metrics
-
-    check_joints(poses, model)
-    head = {"source": poses.source, "robot": model.name, "solver": solver}
-    if poses.has_targets and holdout is None:
-        c = metrics.compare(poses, model, solver, sigma_threshold_deg=sigma_threshold_deg,
-                            plate=poses.meta.get("plate"))
-        out = {"mode": "campaign", **head, **c.to_dict()}
-    else:
-        H = DEFAULT_HOLDOUT if holdout is None else holdout
-        h = metrics.holdout_evaluation(poses, model, H, seed=seed, N=neighbours)
-        out = {"mode": "holdout", **head, "seed": seed, "neighbours": neighbours, **h.to_dict()}
-        if poses.smr_mm is not None:
-            out["rigid_body"] = metrics.rigid_summary(poses.smr_mm)
-    out["warnings"] = joint_warnings(poses, model) + fit_warnings(
-        model.name, out["p_global_median_mm"], out["eta_global_median_deg"])
-    return out
-
-
-def evaluate_table(
-    table: CalibrationTable, poses: PoseSet | None = None, model: RobotModel | None = None
-) -> dict:
-    """A table's stored quality and, given data, the errors of its global and local entries on them.
-
-    Each data pose is predicted through the table's global (X0, Y0) and through the usable (not degenerate)
-    entry nearest in joint space (the runtime's 'joint' choice, with the measured joints): eta and p of Eq. 4.
-    """
-    from calib import calibrate, metrics
-
-    out = {"mode": "table", **table_summary(table), "warnings": []}
-    if poses is None:
-        return out
-    check_joints(poses, model)
-    table.check_model(model)
-    R = model.fk(poses.q_rad)
-    usable = np.flatnonzero(table.usable)  # degenerate entries are never used, as in the correction
-    if usable.size == 0:
-        raise UserError("every entry of the table is degenerate: only its global calibration is usable")
-    near = calibrate.neighbours(np.asarray(table.q_centre_rad)[usable], poses.q_rad, 1, exclude_self=False)
-    k = usable[near[:, 0]]
-    eg, pg = metrics.target_errors(R, poses.S, table.X0, table.Y0)
-    el, pl = metrics.target_errors(R, poses.S, np.asarray(table.X)[k], np.asarray(table.Y)[k])
-    out["data"] = {
-        "source": poses.source, "n_poses": len(poses),
-        "eta_global_median_deg": float(np.degrees(np.median(eg))), "p_global_median_mm": float(np.median(pg)),
-        "eta_local_median_deg": float(np.degrees(np.median(el))), "p_local_median_mm": float(np.median(pl)),
-        "n_local_worse": int(((el > eg) | (pl > pg)).sum()),
-    }
-    d = out["data"]
-    out["warnings"] = joint_warnings(poses, model) + fit_warnings(
-        model.name, d["p_global_median_mm"], d["eta_global_median_deg"])
-    return out
-
-
-def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *, choice: str = "joint",
-                  ik: bool = True) -> dict:
-    """World/sensor-frame poses → robot-frame poses (and joints) through the table.
-
-    Returns {"poses": one dict per pose (x_mm..rz_deg, q*_deg with IK (None where it failed), entry =
-    target id or -1 for the global calibration, in_domain, ik_ok), "warnings": [calib.correct's warnings]}.
-    """
-    from calib import correct
-
-    if choice not in ("joint", "cartesian"):
-        raise UserError(f"--choice {choice!r}: joint or cartesian")
-    c = correct.correct(table, T_S, model, choice=choice, ik=ik)
-    T_R = np.asarray(c.T_R).reshape(-1, 4, 4)
-    n = len(T_R)
-    rv = np.degrees(se3.to_rotvec(T_R))
-    entry = np.asarray(c.entry).reshape(n)
-    in_domain = np.asarray(c.in_domain).reshape(n)
-    q = np.degrees(np.asarray(c.q_rad).reshape(n, -1))
-    ik_ok = np.asarray(c.ik_ok).reshape(n)
-    ids = np.asarray(table.target_id)
-    rows = []
-    for i in range(n):
-        row = dict(zip(("x_mm", "y_mm", "z_mm"), map(float, T_R[i, :3, 3]), strict=True))
-        row.update(zip(("rx_deg", "ry_deg", "rz_deg"), map(float, rv[i]), strict=True))
-        if ik:  # joints of a failed IK are no answer: left empty, never printed as one
-            row.update({f"q{j + 1}_deg": float(v) if ik_ok[i] else None for j, v in enumerate(q[i])})
-        row["entry"] = int(ids[entry[i]]) if entry[i] >= 0 else -1
-        row["in_domain"] = bool(in_domain[i])
-        row["ik_ok"] = bool(ik_ok[i]) if ik else None
-        rows.append(row)
-    return {"poses": rows, "warnings": [str(w) for w in c.warnings]}
-
-
-def write_corrections(result: dict, out: Path) -> None:
-    """JSON (the --json document) for a .json suffix, else CSV: x_mm..rz_deg, q*_deg, entry, in_domain,
-    ik_ok, one row per pose; warnings become '# warning:' comment lines at the top. Written atomically."""
-    if out.suffix.lower() == ".json":
-        importers.write_atomic(out, to_json(result) + "\n")
-        return
-    rows = result["poses"]
-    cols = list(rows[0])
-    lines = [f"# warning: {w}" for w in result["warnings"]] + [",".join(cols)]
-    lines += [",".join("" if r[c] is None else f"{r[c]:.9f}" if isinstance(r[c], float) else str(r[c])
-                       for c in cols) for r in rows]
-    importers.write_atomic(out, "\n".join(lines) + "\n")
-
-
-def load_table(path: Path) -> CalibrationTable:
-    """A calibration table file (calib.table.load validates it field by field)."""
-    from calib import table as tbl
-
-    if path.is_dir():
-        raise UserError(f"{path}: is a folder, not a table file")
-    if not path.is_file():
-        raise FileNotFoundError(f"no such table file: {path}")
-    return tbl.load(path)
-
-
-def is_table(path: Path) -> bool:
-    """Measurement data are CSV; a .json DATA argument is a calibration table (and is validated as one)."""
-    return path.suffix.lower() == ".json"
-
-
-def to_json(obj: object) -> str:
-    """The --json document: plain types, NaN/inf as null (strict JSON, never NaN tokens)."""
-    return json.dumps(report.jsonable(obj), indent=1, allow_nan=False)
+DEFAULT_HOLDOUT = 200  # collector.offline.DEFAULT_HOLDOUT, repeated so that --help imports nothing heavy
 
 
 def _emit_json(obj: object) -> None:
+    from collector.offline import to_json
+
     typer.echo(to_json(obj))
 
 
@@ -332,9 +50,11 @@ def cmd_import(
     json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON, nothing else")] = False,
 ) -> None:
     """Check a measurement file and write it in the normalised format; print a one-screen summary."""
+    from collector import importers, offline, report
+
     importers.check_output(out)
-    poses = load_data(file, fmt, preset, mapping, plate, tool)
-    summary = import_data(poses, out)
+    poses = offline.load_data(file, fmt, preset, mapping, plate, tool)
+    summary = offline.import_data(poses, out)
     if json_out:
         _emit_json(summary)
     else:
@@ -354,18 +74,20 @@ def cmd_build(
 ) -> None:
     """Build the calibration table (global + local hand-eye calibrations) and write it as JSON."""
     from calib import table as tbl
+    from collector import importers, offline, report
 
     importers.check_output(out)
-    check_loss(solver, loss)
-    poses = load_data(data, fmt, preset, mapping, plate, tool)
-    model = resolve_model(robot, urdf, flange, poses.meta.get("model"))
-    table = build(poses, model, solver=solver, loss=loss, neighbours=neighbours,
-                  sigma_threshold_deg=sigma_threshold_deg, provenance={"data": str(data)})
+    offline.check_loss(solver, loss)
+    poses = offline.load_data(data, fmt, preset, mapping, plate, tool)
+    model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
+    table = offline.build(poses, model, solver=solver, loss=loss, neighbours=neighbours,
+                          sigma_threshold_deg=sigma_threshold_deg, provenance={"data": str(data)})
     tbl.save(table, out)
-    summary = table_summary(table)
+    summary = offline.table_summary(table)
     report.print_renderable(report.render_table_summary(summary))
     g = summary["global"]
-    _warn(joint_warnings(poses, model) + fit_warnings(model.name, g["pos_rms_mm"], g["rot_rms_deg"]))
+    _warn(offline.joint_warnings(poses, model)
+          + offline.fit_warnings(model.name, g["pos_rms_mm"], g["rot_rms_deg"]))
     typer.echo(f"wrote {out}")
 
 
@@ -384,20 +106,22 @@ def cmd_eval(
     tool: ToolOpt = None,
 ) -> None:
     """Global vs local calibration errors (the paper's comparison), or a table's stored quality."""
-    if is_table(data):
-        table = load_table(data)
+    from collector import offline, report
+
+    if offline.is_table(data):
+        table = offline.load_table(data)
         poses = model = None
         if with_data is not None:
-            poses = load_data(with_data, fmt, preset, mapping, plate, tool)
-            model = resolve_model(robot, urdf, flange, table.robot.get("name"))
-        result = evaluate_table(table, poses, model)
+            poses = offline.load_data(with_data, fmt, preset, mapping, plate, tool)
+            model = offline.resolve_model(robot, urdf, flange, table.robot.get("name"))
+        result = offline.evaluate_table(table, poses, model)
     else:
         if with_data is not None:
             raise UserError(f"--data goes with a calibration table; {data.name} is measurement data")
-        poses = load_data(data, fmt, preset, mapping, plate, tool)
-        model = resolve_model(robot, urdf, flange, poses.meta.get("model"))
-        result = evaluate(poses, model, solver=solver, holdout=holdout, seed=seed, neighbours=neighbours,
-                          sigma_threshold_deg=sigma_threshold_deg)
+        poses = offline.load_data(data, fmt, preset, mapping, plate, tool)
+        model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
+        result = offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed,
+                                  neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg)
     _warn(result["warnings"])
     if json_out:
         _emit_json(result)
@@ -422,13 +146,16 @@ def cmd_correct(
     robot: RobotOpt = None, urdf: UrdfOpt = None, flange: FlangeOpt = None,
 ) -> None:
     """Turn world/sensor-frame poses into robot-frame poses and joints through the local calibrations."""
+    from collector import importers, offline, report
+
     if out is not None:
         importers.check_output(out)
-    table = load_table(table_path)
-    model = resolve_model(robot, urdf, flange, table.robot.get("name"))
-    result = correct_poses(table, importers.read_world_poses(poses_path), model, choice=choice, ik=not no_ik)
+    table = offline.load_table(table_path)
+    model = offline.resolve_model(robot, urdf, flange, table.robot.get("name"))
+    T_S = importers.read_world_poses(poses_path)
+    result = offline.correct_poses(table, T_S, model, choice=choice, ik=not no_ik)
     if out is not None:
-        write_corrections(result, out)
+        offline.write_corrections(result, out)
     _warn(result["warnings"])
     if json_out:
         _emit_json(result)

@@ -15,20 +15,22 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from calib import correct, metrics, se3, table, triplet
+from calib import correct, evaluation, se3, table, triplet
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
-from calib.synthetic import fiducial_offsets, joint_plan, sample_targets
+from calib.plan import fiducial_offsets, joint_plan
+from calib.synthetic import sample_targets
+from collector import offline, report
 from collector.errors import UserError
 from collector.importers import read_poses, write_campaign_csv
 from drivers.base import MeasurementFailed, MotionRejected, Robot, Tracker
 from drivers.guard import JointEnvelope
+from drivers.registry import open_robot, open_tracker
 from drivers.sim.cell import Cell, CellConfig
 
 REAL_DATA = Path(__file__).resolve().parents[1] / "tests/data/ipa-ur10/series_B_joint_configurations.csv"
@@ -87,7 +89,7 @@ def run_campaign(robot: Robot, tracker: Tracker, plan: Plan, n_samples: int, con
 
 def choose_targets(cell: Cell, n: int, rng: np.random.Generator) -> np.ndarray:
     """Targets are the operator's choice; here: reachable poses whose 17 poses all see the tracker."""
-    cand = sample_targets(cell.model, SimpleNamespace(Y=cell.Y), cell.holders_mm, 20 * n, rng,
+    cand = sample_targets(cell.model, cell.Y[:3, 3], cell.holders_mm, 20 * n, rng,
                           margin_rad=np.radians(5.0), max_view_deg=25.0)
     plan = plan_campaign(cand)
     seen = cell.smr_visible(plan.q_rad).all(axis=-1).reshape(len(cand), -1).all(axis=-1)
@@ -131,9 +133,6 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
              cell_config: Path | None = None) -> dict:
     """The demo; returns its figures (also printed). cell_config: the cell TOML the simulators were
     started with, so that the demo's truth (job poses, achieved errors) is theirs."""
-    from collector import report
-    from drivers.registry import open_robot, open_tracker
-
     console = console or Console()
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"--out {out_dir}: is a file, not a folder")
@@ -156,7 +155,7 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
         console.rule("[bold]3. Global vs local hand-eye calibration (the paper's comparison)")
         plate = poses.meta["plate"]
         csv_path = out_dir / "campaign.csv"
-        tab, comparison = metrics.build_and_compare(poses, model, plate, provenance=str(csv_path))
+        tab, comparison = evaluation.build_and_compare(poses, model, plate, provenance=str(csv_path))
         table.save(tab, out_dir / "table.json")
         cmp = comparison.to_dict()
         report.print_renderable(report.render_comparison({"mode": "campaign", "robot": model.name, **cmp}),
@@ -198,10 +197,8 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
                   f"IK converged: local {int(local.ik_ok.sum())}, global {int(ok_glob.sum())} of {n_targets}")
     if REAL_DATA.is_file():
         console.rule("[bold]5. Real data: UR10 + laser tracker (ipa-ur10 series B), 200 held-out poses")
-        from collector import cli_offline
-
         real = read_poses(REAL_DATA, fmt="6dof", preset="ipa-ur10")
-        ev = cli_offline.evaluate(real, RobotModel.load("ur10"), holdout=200, seed=0, neighbours=16)
+        ev = offline.evaluate(real, RobotModel.load("ur10"), holdout=200, seed=0, neighbours=16)
         report.print_renderable(report.render_comparison(ev), console=console)
         figures["real_holdout"] = ev
     return figures

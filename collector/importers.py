@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from calib import se3
+from calib import fileio, se3, triplet
 from calib.dataset import NO_TARGET, PoseSet
 from calib.se3 import Array
 from collector.errors import UserError, one_line
@@ -220,8 +220,6 @@ def read_campaign_csv(
     plate: a calib.triplet.PlateGeometry (nominal holders); None uses the Procrustes mean shape of all
     triplets, with the end-effector origin at tool_mm (plate frame) if given.
     """
-    from calib import triplet
-
     table = read_table(path)
     n = _joint_count(table, n_joints)
     _check_header(table, campaign_header(n), "campaign CSV")
@@ -412,9 +410,7 @@ def check_output(path: str | Path) -> Path:
 
 def write_atomic(path: str | Path, text: str) -> None:
     """Check the output path, then write it atomically (never a half-written file)."""
-    from calib.table import write_atomic as atomic
-
-    atomic(check_output(path), text)
+    fileio.write_atomic(check_output(path), text)
 
 
 # ---- one entry point -------------------------------------------------------------------------
@@ -479,8 +475,6 @@ def load_plate(path: str | Path, tool_mm: np.ndarray | None = None) -> object:
     Either ``holders_mm = [[x, y, z], ...]`` (three holder centres in any plate frame, e.g. from a
     drawing) or the ``points_mm``/``tool_mm`` form that calib.triplet.PlateGeometry.to_dict writes.
     """
-    from calib import triplet
-
     path = Path(path)
     text = read_text(path)
     try:

@@ -15,7 +15,9 @@ from rich import box
 from rich.console import Console, Group
 from rich.table import Table
 
+from calib import metrics
 from calib.dataset import NO_TARGET, PoseSet
+from calib.triplet import PAIR_NAMES, PSI_OUTLIER_DEG
 
 
 # ---- JSON ---------------------------------------------------------------------------------------
@@ -57,8 +59,6 @@ def data_summary(poses: PoseSet) -> dict:
         ],
     }
     if poses.smr_mm is not None and len(poses) >= 2:
-        from calib import metrics  # one rigid-body summary for import and eval
-
         out["rigid_body"] = metrics.rigid_summary(poses.smr_mm)
     if "register_rms_mm" in poses.meta:
         out["register_rms_median_mm"] = float(np.median(poses.meta["register_rms_mm"]))
@@ -99,8 +99,6 @@ def render_data_summary(s: dict) -> Group:
 
 def render_rigid_body(rb: dict) -> Table:
     """metrics.rigid_summary: inter-SMR distances (mean, std, std/mean) and the psi angles of Eq. 8."""
-    from calib.triplet import PAIR_NAMES, PSI_OUTLIER_DEG
-
     psi = _deg(rb["psi_median_deg"])
     caption = f"median psi {psi}, {rb['n_psi_outliers']} with psi > {PSI_OUTLIER_DEG:g}°"
     t = Table(title="Rigid body (SMR distances)", caption=caption, title_justify="left",
@@ -117,7 +115,7 @@ def render_rigid_body(rb: dict) -> Table:
 def render_comparison(s: dict) -> Group:
     """Global vs local target errors (medians), local-worse count, flags, beta, kappa and rigid body.
 
-    s is metrics.Comparison.to_dict() (mode 'campaign') or metrics.Holdout.to_dict() (mode 'holdout')
+    s is evaluation.Comparison.to_dict() (mode 'campaign') or evaluation.Holdout.to_dict() (mode 'holdout')
     with the command's header fields.
     """
     n = s["n_targets"] if s["mode"] == "campaign" else s["n_test"]

@@ -69,7 +69,7 @@ def test_degenerate_group_is_flagged_not_used(ur10: RobotModel) -> None:
     S = c.truth.sensor_pose(q)
     P2 = PoseSet(q, S, P.target, P.fiducial, None, "degenerate-test")
     tab = calibrate.build_table(P2, ur10, None)
-    assert "degenerate" in tab.entry(0).quality.flags
+    assert "degenerate" in tab.flags[0]
     assert not any("degenerate" in f for f in tab.flags[1:])
     assert not tab.usable[0] and tab.usable[1:].all()
     with pytest.raises(handeye.DegenerateCalibration):

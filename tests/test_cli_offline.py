@@ -20,7 +20,7 @@ import pytest
 from calib import se3
 from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign
-from collector import cli_offline, importers
+from collector import importers, offline
 from collector.cli import main
 from collector.errors import UserError
 
@@ -109,10 +109,10 @@ def test_correct_beats_global_against_the_truth(tmp_path: Path, campaign) -> Non
     from calib import table as tbl
 
     poses, model, truth = campaign.poses, campaign.model, campaign.truth
-    table = cli_offline.build(poses, model)
+    table = offline.build(poses, model)
     t = poses.is_target_pose
     want = truth.sensor_pose(poses.q_rad[t])  # reachable world poses near each target
-    rows = cli_offline.correct_poses(table, want, model, choice="joint", ik=True)["poses"]
+    rows = offline.correct_poses(table, want, model, choice="joint", ik=True)["poses"]
     q = np.radians([[r[f"q{j}_deg"] for j in range(1, 7)] for r in rows])
     got = truth.sensor_pose(q)
     err_local = np.linalg.norm(got[:, :3, 3] - want[:, :3, 3], axis=-1)
@@ -203,7 +203,7 @@ def test_bad_input_is_one_line_and_exit_2(
     if "{table}" in argv or "{trunc}" in argv:
         from calib import table as tbl
 
-        tbl.save(cli_offline.build(importers.read_poses(CAMPAIGN), RobotModel.load("ur10")), table_text)
+        tbl.save(offline.build(importers.read_poses(CAMPAIGN), RobotModel.load("ur10")), table_text)
         (tmp_path / "trunc.json").write_text(table_text.read_text()[:2000])
     files = {"bad": tmp_path / "bad.csv", "campaign": CAMPAIGN, "missing": tmp_path / "nope.csv",
              "badtable": tmp_path / "badtable.json", "series": SERIES_B, "table": table_text,
@@ -240,32 +240,32 @@ def test_nominal_plate_and_tool_point_give_the_true_end_effector_frame(tmp_path:
     plate.write_text(json.dumps({"holders_mm": default_holders_mm().tolist()}))
     data = tmp_path / "campaign.csv"
     importers.write_campaign_csv(campaign.poses, data)
-    poses = cli_offline.load_data(data, plate=plate)
+    poses = offline.load_data(data, plate=plate)
     np.testing.assert_allclose(poses.S, campaign.poses.S, atol=1e-5)
-    tooled = cli_offline.load_data(data, plate=plate, tool="0,0,50")
+    tooled = offline.load_data(data, plate=plate, tool="0,0,50")
     np.testing.assert_allclose(tooled.S, campaign.poses.S @ se3.make(np.eye(3), [0, 0, 50.0]), atol=1e-5)
     bad = tmp_path / "bad_plate.json"
     bad.write_text('{"holders_mm": [[0, 0, 0], [1, 0, 0]]}')
     with pytest.raises(UserError, match="bad_plate.json: holders_mm must be three"):
-        cli_offline.load_data(data, plate=bad)
+        offline.load_data(data, plate=bad)
 
 
 def test_build_warns_when_the_robot_model_cannot_be_right() -> None:
     """campaign_small was measured on a UR10: with a UR5e model the global fit is off by ~0.1 m."""
     poses = importers.read_poses(CAMPAIGN)
-    wrong = cli_offline.table_summary(cli_offline.build(poses, RobotModel.load("ur5e")))["global"]
-    right = cli_offline.table_summary(cli_offline.build(poses, RobotModel.load("ur10")))["global"]
-    assert cli_offline.fit_warnings("ur10", right["pos_rms_mm"], right["rot_rms_deg"]) == []
-    (warning,) = cli_offline.fit_warnings("ur5e", wrong["pos_rms_mm"], wrong["rot_rms_deg"])
+    wrong = offline.table_summary(offline.build(poses, RobotModel.load("ur5e")))["global"]
+    right = offline.table_summary(offline.build(poses, RobotModel.load("ur10")))["global"]
+    assert offline.fit_warnings("ur10", right["pos_rms_mm"], right["rot_rms_deg"]) == []
+    (warning,) = offline.fit_warnings("ur5e", wrong["pos_rms_mm"], wrong["rot_rms_deg"])
     assert "robot model (ur5e)" in warning
 
 
 def test_unreachable_pose_gets_no_joints() -> None:
     """A pose 5 m away: global calibration, flagged, and its failed IK joints are never given as an answer."""
     model = RobotModel.load("ur10")
-    table = cli_offline.build(importers.read_poses(CAMPAIGN), model)
+    table = offline.build(importers.read_poses(CAMPAIGN), model)
     far = se3.make(np.eye(3), [5000.0, 0.0, 0.0])[None]
-    (row,) = cli_offline.correct_poses(table, far, model)["poses"]
+    (row,) = offline.correct_poses(table, far, model)["poses"]
     assert row["entry"] == -1 and row["in_domain"] is False and row["ik_ok"] is False
     assert all(row[f"q{j}_deg"] is None for j in range(1, 7))
 
@@ -294,8 +294,8 @@ def test_joints_in_radians_warn_and_json_stays_strict(tmp_path: Path, capsys: py
 def test_degrees_in_a_radian_preset_are_outside_the_joint_limits() -> None:
     poses = importers.read_poses(SERIES_B, preset="ipa-ur10")
     model = RobotModel.load("ur10")
-    assert cli_offline.joint_warnings(poses, model) == []
-    (warning,) = cli_offline.joint_warnings(replace(poses, q_rad=np.degrees(poses.q_rad)), model)
+    assert offline.joint_warnings(poses, model) == []
+    (warning,) = offline.joint_warnings(replace(poses, q_rad=np.degrees(poses.q_rad)), model)
     assert "poses are outside the ur10 joint limits" in warning
 
 

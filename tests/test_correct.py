@@ -120,7 +120,7 @@ def test_fast_kinematics_equal_the_plain_chain_product(cell) -> None:
     rng = np.random.default_rng(2)
     q = rng.uniform(-3, 3, (5, 6))
     for m in (model, true):
-        qq = q + (0.0 if m.joint_offsets_rad is None else m.joint_offsets_rad)
+        qq = q
         for i in range(5):
             T = np.eye(4)
             for j in range(6):

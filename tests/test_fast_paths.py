@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib import calibrate, correct, metrics, se3, synthetic
+from calib import calibrate, correct, evaluation, se3, synthetic
 from calib.kinematics import RobotModel
 
 
@@ -61,9 +61,9 @@ def test_one_pose_correction_equals_the_batched_one(cell, choice: str, ik: bool)
 
 def test_build_and_compare_equals_separate_calls(cell) -> None:
     c, model, _ = cell
-    tab, cmp = metrics.build_and_compare(c.poses, model, c.plate, provenance="p")
+    tab, cmp = evaluation.build_and_compare(c.poses, model, c.plate, provenance="p")
     ref_tab = calibrate.build_table(c.poses, model, c.plate, provenance="p")
-    ref = metrics.compare(c.poses, model, plate=c.plate)
+    ref = evaluation.compare(c.poses, model, plate=c.plate)
     fields = ("X0", "Y0", "X", "Y", "S_target", "q_centre_rad", "radius_mm", "domain_lo_rad", "domain_hi_rad")
     for f in fields:
         assert np.array_equal(getattr(tab, f), getattr(ref_tab, f)), f

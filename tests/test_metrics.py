@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib import calibrate, metrics, se3, synthetic
+from calib import calibrate, dataset, evaluation, metrics, rotations, se3, synthetic
 from calib.kinematics import RobotModel
 
 
@@ -31,7 +31,7 @@ def test_quat_angle_is_exact_for_tiny_and_large_angles() -> None:
         rv = rv / np.linalg.norm(rv, axis=1, keepdims=True) * scale
         Ra = se3.from_rotvec(rng.normal(size=(50, 3)))[:, :3, :3]
         Rb = se3.exp_so3(rv) @ Ra
-        got = metrics.quat_angle(metrics.quaternions(Ra), metrics.quaternions(Rb))
+        got = rotations.quat_angle(rotations.quaternions(Ra), rotations.quaternions(Rb))
         assert np.allclose(got, scale, rtol=1e-6, atol=1e-15)
 
 
@@ -90,13 +90,13 @@ def test_target_errors_and_deviations_equal_the_equations(campaign: synthetic.Ca
 
 def test_delta_theta_of_the_paper_pattern_is_16_deg(campaign: synthetic.Campaign) -> None:
     P = campaign.poses
-    ids, tgt, members, w = calibrate.group_members(P)
+    ids, tgt, members, w = dataset.group_members(P)
     dth = metrics.delta_theta(P.q_rad[tgt], P.q_rad[members], w)
     assert np.allclose(np.degrees(dth), 16.0)
 
 
 def test_compare_reproduces_the_papers_finding(ur10: RobotModel) -> None:
-    cmp = metrics.compare(synthetic.make_campaign(ur10, n_targets=50, seed=1).poses, ur10)  # the paper's size
+    cmp = evaluation.compare(synthetic.make_campaign(ur10, n_targets=50, seed=1).poses, ur10)  # paper's size
     d = cmp.to_dict()
     assert d["eta_global_median_deg"] > 5 * d["eta_local_median_deg"]
     assert d["p_global_median_mm"] > 5 * d["p_local_median_mm"]
@@ -109,14 +109,14 @@ def test_compare_reproduces_the_papers_finding(ur10: RobotModel) -> None:
 
 def test_compare_on_exact_data_has_zero_local_error(ur10: RobotModel) -> None:
     c = synthetic.make_campaign(ur10, n_targets=5, seed=2, errors=False, noise_mm=0.0)
-    cmp = metrics.compare(c.poses, ur10)
+    cmp = evaluation.compare(c.poses, ur10)
     assert cmp.eta_local_rad.max() < 1e-9 and cmp.p_local_mm.max() < 1e-6
     assert cmp.eta_global_rad.max() < 1e-9 and np.all(cmp.sigma_rad < 1e-9)
 
 
 def test_holdout_evaluation(ur10: RobotModel) -> None:
     d = synthetic.make_dense(ur10, 600, seed=4)
-    h = metrics.holdout_evaluation(d.poses, ur10, H=40, seed=1)
+    h = evaluation.holdout_evaluation(d.poses, ur10, H=40, seed=1)
     assert len(h.test_index) == 40 and len(np.unique(h.test_index)) == 40
     # the global calibration is the one of the other 560 poses
     R = ur10.fk(d.poses.q_rad)
@@ -127,7 +127,7 @@ def test_holdout_evaluation(ur10: RobotModel) -> None:
     out = h.to_dict()
     assert out["p_local_median_mm"] < out["p_global_median_mm"]
     with pytest.raises(ValueError, match="holdout of"):
-        metrics.holdout_evaluation(d.poses, ur10, H=590)
+        evaluation.holdout_evaluation(d.poses, ur10, H=590)
 
 
 def test_degenerate_local_solves_stay_out_of_the_local_figures(ur10: RobotModel) -> None:
@@ -142,7 +142,7 @@ def test_degenerate_local_solves_stay_out_of_the_local_figures(ur10: RobotModel)
     q[g0] = q[P.is_target_pose][0]
     q[g0, 5] += np.radians(np.linspace(-8, 8, g0.sum()))
     S = c.truth.sensor_pose(q)
-    cmp = metrics.compare(PoseSet(q, S, P.target, P.fiducial, None, "degenerate-test"), ur10)
+    cmp = evaluation.compare(PoseSet(q, S, P.target, P.fiducial, None, "degenerate-test"), ur10)
     assert cmp.degenerate.tolist() == [True] + [False] * 5
     d = cmp.to_dict()
     ok = ~cmp.degenerate

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from calib import handeye, metrics, se3
+from calib import evaluation, handeye, se3
 from calib.kinematics import RobotModel
 from collector import importers
 
@@ -32,7 +32,7 @@ def series_b() -> tuple:
 @pytest.mark.parametrize("seed", [0, 1])
 def test_series_b_holdout_matches_the_published_figures(series_b: tuple, seed: int) -> None:
     poses, model = series_b
-    h = metrics.holdout_evaluation(poses, model, H=200, seed=seed, N=16).to_dict()
+    h = evaluation.holdout_evaluation(poses, model, H=200, seed=seed, N=16).to_dict()
     assert 0.5 <= h["p_global_median_mm"] <= 2.0
     assert 0.04 <= h["eta_global_median_deg"] <= 0.15
     assert h["p_local_median_mm"] < h["p_global_median_mm"]
@@ -86,7 +86,7 @@ def test_handeye_file_confirms_the_convention() -> None:
 def test_global_is_also_reported_on_the_same_poses_as_local(series_b: tuple) -> None:
     """Degenerate local fits leave the local median: the global one is then also given on those poses."""
     poses, model = series_b
-    h = metrics.holdout_evaluation(poses, model, H=200, seed=0, N=16).to_dict()
+    h = evaluation.holdout_evaluation(poses, model, H=200, seed=0, N=16).to_dict()
     ok = h["n_test"] - h["n_degenerate"]
     assert 0 < ok < h["n_test"]
     assert h["eta_global_median_same_deg"] != h["eta_global_median_deg"]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from calib import se3, synthetic
+from calib import plan, se3, synthetic
 from calib.kinematics import RobotModel
 
 
@@ -20,7 +20,7 @@ def kuka() -> RobotModel:
 
 
 def test_paper_fiducial_pattern_six_joints() -> None:
-    d = np.degrees(synthetic.fiducial_offsets(6, 16))
+    d = np.degrees(plan.fiducial_offsets(6, 16))
     assert d.shape == (16, 6)
     assert len({tuple(r) for r in d.round(9)}) == 16  # every sign combination once
     assert np.allclose(d[:, 0], 2.0) and np.allclose(d[:, 1], -2.0)
@@ -29,16 +29,16 @@ def test_paper_fiducial_pattern_six_joints() -> None:
 
 
 def test_fiducial_pattern_seven_joints_keeps_joint3_fixed() -> None:
-    d = np.degrees(synthetic.fiducial_offsets(7, 16, fixed_joints=(2,)))
+    d = np.degrees(plan.fiducial_offsets(7, 16, fixed_joints=(2,)))
     assert np.all(d[:, 2] == 0.0)
     assert np.allclose(np.abs(d[:, [0, 1, 3, 4, 5, 6]]), [2, 2, 2, 3, 3, 4])
 
 
 def test_fiducial_pattern_rejects_bad_requests() -> None:
     with pytest.raises(ValueError, match="sign patterns"):
-        synthetic.fiducial_offsets(6, 17)
+        plan.fiducial_offsets(6, 17)
     with pytest.raises(ValueError, match="deltas_deg needs 6"):
-        synthetic.fiducial_offsets(6, 16, deltas_deg=(1, 2, 3))
+        plan.fiducial_offsets(6, 16, deltas_deg=(1, 2, 3))
 
 
 @pytest.mark.parametrize("name", ["ur10", "kuka-lwr4p"])

@@ -34,7 +34,7 @@ def test_round_trip_is_exact(built, tmp_path: Path) -> None:
     assert back.flags == tab.flags and back.robot == tab.robot and back.plate == tab.plate
     assert back.provenance["source"] == "session-42" and back.provenance["created_utc"].endswith("Z")
     assert back.provenance["software_version"] == metadata.version("localcal")
-    assert back.entry(2).quality.flags == tab.flags[2]
+    assert back.flags[2] == tab.flags[2]
     # and the JSON is what the docstring says: degrees and mm with unit-suffixed keys
     d = json.loads(path.read_text())
     assert d["schema"] == "localcal.table" and d["schema_version"] == 1

@@ -15,7 +15,7 @@ API (what the fakes, the UR controller and the tracker emulator use):
   CellConfig.load(path | None) / .default() / .replace(**fields); Cell(config, shared_state=None)
   .model (nominal RobotModel), .true_model, .n_joints, .X, .Y, .holders_mm
   .command_joints(q, speed, accel) -> wall duration s   .set_joints(q)   .halt()
-  .actual_joints()  .target_joints()  .is_moving()  .is_settled()  .wait_until_settled(timeout_s)  .move_count
+  .actual_joints()  .target_joints()  .is_moving()  .wait_until_settled(timeout_s)  .move_count
   .trigger_protective_stop()  .clear_protective_stop()  .in_protective_stop
   .measure(holder, n_samples, rng=None) -> (samples_mm (n, 3), TrackerState)   .set_beam_blocked(bool)
   .smr_visible(q (..., n)) -> (..., 3) bool   .deflection(q)   .true_flange(q)   .truth() -> CellTruth
@@ -47,10 +47,10 @@ from numpy.typing import ArrayLike
 from calib import se3
 from calib.kinematics import RobotModel
 from calib.triplet import plate_frame  # X is the EE frame of this function on the true holders
+from calib.true_arm import TrueArm
 from drivers.base import MotionRejected, ProtectiveStop, TrackerState
 
 DEFAULT_CONFIG = Path(__file__).with_name("default_cell.toml")
-GRAVITY_M_S2 = np.array([0.0, 0.0, -9.81])  # in the base frame (base mounted upright)
 _MAGIC = float(0x10CA1CE11)
 
 
@@ -95,32 +95,24 @@ class CellConfig:
 
     @classmethod
     def default(cls) -> CellConfig:
-        return cls.load(DEFAULT_CONFIG)
+        return cls.from_dict(_read_flat(DEFAULT_CONFIG), source=str(DEFAULT_CONFIG))
 
     @classmethod
     def load(cls, path: str | Path | None = None) -> CellConfig:
-        """Read a TOML cell file (sections [robot] [plate] [tracker] [motion]); None = the shipped default."""
+        """Read a TOML cell file (sections [robot] [plate] [tracker] [motion]); None = the shipped default.
+
+        A partial file changes only what it names: every other value is the shipped cell's. Per-joint
+        lists of the shipped UR10 (home_deg, link_masses_kg) are dropped when the file names another
+        model without giving its own."""
         if path is None:
             return cls.default()
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"cell config {path} not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ValueError(f"{path}: not valid TOML: {exc}") from None
-        flat: dict[str, object] = {}
-        for section, body in data.items():
-            if section == "seed" and not isinstance(body, dict):
-                flat["seed"] = body
-                continue
-            if section not in _SECTIONS or not isinstance(body, dict):
-                raise ValueError(f"{path}: unknown section [{section}] (known: {', '.join(_SECTIONS)})")
-            for key, value in body.items():
-                if key not in _SECTIONS[section]:
-                    raise ValueError(f"{path}: [{section}] has no key '{key}'")
-                flat[_tracker_key(key) if section == "tracker" else key] = value
-        return cls.from_dict(flat, source=str(path))
+        flat = _read_flat(path)
+        base = _read_flat(DEFAULT_CONFIG)
+        if "model" in flat and flat["model"] != base.get("model"):
+            for name in ("home_deg", "link_masses_kg"):
+                base.pop(name, None)
+        return cls.from_dict(base | flat, source=str(path))
 
     @classmethod
     def from_dict(cls, values: dict[str, object], source: str = "config") -> CellConfig:
@@ -191,6 +183,28 @@ class CellConfig:
         cfg.validate("replace()")
         cfg.check_robot("replace()")
         return cfg
+
+
+def _read_flat(path: Path) -> dict[str, object]:
+    """A cell TOML file as field names -> values (sections checked, one-line errors naming file and key)."""
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"cell config {path} not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+    flat: dict[str, object] = {}
+    for section, body in data.items():
+        if section == "seed" and not isinstance(body, dict):
+            flat["seed"] = body
+            continue
+        if section not in _SECTIONS or not isinstance(body, dict):
+            raise ValueError(f"{path}: unknown section [{section}] (known: {', '.join(_SECTIONS)})")
+        for key, value in body.items():
+            if key not in _SECTIONS[section]:
+                raise ValueError(f"{path}: [{section}] has no key '{key}'")
+            flat[_tracker_key(key) if section == "tracker" else key] = value
+    return flat
 
 
 _FIELDS = {f.name for f in dataclasses.fields(CellConfig)}
@@ -320,18 +334,14 @@ class Cell:
         self.model = RobotModel.load(cfg.model)
         n = self.model.n_joints
         self._lock = threading.RLock()
-        rng = np.random.default_rng([cfg.seed, 0])
-        self._joint_offsets = np.radians(rng.normal(0.0, cfg.joint_offset_std_deg, n))
-        perr = np.zeros((n + 1, 6))
-        perr[:, :3] = rng.normal(0.0, cfg.link_length_std_mm, (n + 1, 3))
-        perr[:, 3:] = np.radians(rng.normal(0.0, cfg.twist_std_deg, (n + 1, 3)))
-        self._placement_errors = perr
-        self.true_model = self.model.perturbed(self._joint_offsets, perr)
-        masses = list(cfg.link_masses_kg) or [3.0] * n
-        if len(masses) != n:
-            raise ValueError(f"link_masses_kg has {len(masses)} values, the {cfg.model} has {n} links")
-        self._masses = np.array(masses, dtype=float)
-        self._masses[-1] += cfg.payload_kg
+        masses = np.array(list(cfg.link_masses_kg) or [3.0] * n, dtype=float)
+        masses[-1] += cfg.payload_kg
+        self.arm = TrueArm.draw(
+            self.model, np.random.default_rng([cfg.seed, 0]),
+            joint_offset_std_rad=np.radians(cfg.joint_offset_std_deg),
+            link_length_std_mm=cfg.link_length_std_mm, twist_std_rad=np.radians(cfg.twist_std_deg),
+            masses_kg=masses, compliance_rad_per_nm=np.radians(cfg.compliance_deg_per_nm))
+        self.true_model = self.arm.model
         home = np.radians(cfg.home_deg) if cfg.home_deg else np.zeros(n)
         if home.shape != (n,):
             raise ValueError(f"home_deg has {home.size} values, the {cfg.model} has {n} joints")
@@ -433,11 +443,6 @@ class Cell:
             buf = self._state.buf
             return bool(time.monotonic() < buf[_T0] + buf[_DUR])
 
-    def is_settled(self) -> bool:
-        with self._lock, self._state.lock(False):
-            buf = self._state.buf
-            return bool(time.monotonic() >= buf[_T0] + buf[_DUR] + buf[_SETTLE])
-
     def wait_until_settled(self, timeout_s: float = 60.0) -> bool:
         """Sleep until the motion has ended and settled; False on timeout."""
         deadline = time.monotonic() + timeout_s
@@ -496,23 +501,12 @@ class Cell:
 
     # ---- physics ------------------------------------------------------------------------
     def deflection(self, q_rad: ArrayLike) -> np.ndarray:
-        """Gravity deflection of each joint (..., n) rad: compliance x gravity torque of lumped masses."""
-        frames, flange = self.true_model.joint_frames(q_rad)
-        p = frames[..., :3, 3]  # (..., n, 3) joint origins
-        z = np.einsum("...nij,nj->...ni", frames[..., :3, :3], self.true_model.axes)
-        # link k's mass sits at the next joint's origin (the flange for the last link)
-        c = np.concatenate([p[..., 1:, :], flange[..., None, :3, 3]], axis=-2) / 1000.0  # m
-        f = self._masses[:, None] * GRAVITY_M_S2  # (n, 3) N
-        tau = np.empty(p.shape[:-1])
-        for i in range(self.n_joints):
-            lever = c[..., i:, :] - p[..., i : i + 1, :] / 1000.0
-            tau[..., i] = np.einsum("...j,...j->...", z[..., i, :], np.cross(lever, f[i:]).sum(axis=-2))
-        return np.radians(self.config.compliance_deg_per_nm) * tau
+        """Gravity deflection of each joint (..., n) rad (calib.true_arm, the one arm physics)."""
+        return self.arm.deflection(q_rad)
 
     def true_flange(self, q_rad: ArrayLike) -> np.ndarray:
         """True flange poses (..., 4, 4) for encoder joints q: hidden errors and compliance."""
-        q = np.asarray(q_rad, dtype=float)
-        return self.true_model.fk(q + self.deflection(q))
+        return self.arm.flange(q_rad)
 
     def _repeat_offset(self, moves: int) -> np.ndarray:
         """The per-move flange displacement: RP = mean + 3 std of |d| gives sigma ~ RP / 3.6 per axis."""
@@ -562,7 +556,7 @@ class Cell:
         cfg = self.config
         if cfg.link_radius_mm <= 0:
             return np.zeros(smr.shape[:-1], dtype=bool)
-        frames, _ = self.true_model.joint_frames(q + self.deflection(q))
+        frames, _ = self.arm.joint_frames(q)
         a = frames[..., :-1, :3, 3]  # (..., n-1, 3) segment starts
         b = frames[..., 1:, :3, 3]
         s = np.linspace(0.0, 1.0, 96)
@@ -625,7 +619,8 @@ class Cell:
         return CellTruth(
             X=self.X.copy(), Y=self.Y.copy(), true_model=self.true_model, holders_mm=self.holders_mm.copy(),
             smr_true_mm=smr, flange_true=T, q_rad=q, deflection_rad=dq,
-            joint_offsets_rad=self._joint_offsets.copy(), placement_errors=self._placement_errors.copy(),
+            joint_offsets_rad=self.arm.joint_offsets_rad.copy(),
+            placement_errors=self.arm.placement_errors.copy(),
         )
 
 

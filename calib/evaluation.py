@@ -1,0 +1,223 @@
+"""The paper's evaluation (Sect. 5): global vs local calibrations at the targets of a campaign, the
+hold-out on dense data, and a stored table on measured data. Built on calib.calibrate (solving) and
+calib.metrics (the measures); nothing here solves twice what a table already holds."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from calib import calibrate, metrics
+from calib.dataset import PoseSet
+from calib.kinematics import RobotModel
+from calib.se3 import Array
+from calib.table import CalibrationTable
+from calib.triplet import PlateGeometry
+
+
+@dataclass
+class Comparison:
+    """Global vs local at each target (radians/mm); to_dict() is the report-ready summary."""
+
+    target_ids: np.ndarray
+    eta_global_rad: Array
+    p_global_mm: Array
+    eta_local_rad: Array
+    p_local_mm: Array
+    kappa_X_rad: Array
+    kappa_Y_rad: Array
+    dx_mm: Array
+    dy_mm: Array
+    delta_theta_rad: Array
+    sigma_rad: Array
+    sigma_threshold_rad: float
+    beta_all_std_rad: float
+    beta_target_std_rad: float
+    n_pairs_all: int
+    degenerate: np.ndarray
+    rigid: dict | None = None
+
+    @property
+    def flagged(self) -> np.ndarray:
+        return (self.sigma_rad > self.sigma_threshold_rad) | self.degenerate
+
+    @property
+    def local_worse(self) -> np.ndarray:
+        """Targets whose (observable) local calibration does worse than the global one in eta or p."""
+        worse = (self.eta_local_rad > self.eta_global_rad) | (self.p_local_mm > self.p_global_mm)
+        return worse & ~self.degenerate
+
+    def to_dict(self) -> dict:
+        """Summary in degrees and mm. Local figures are over the non-degenerate targets only: a degenerate
+        local solve is unobservable, its errors are no measure of the method (they are listed per target)."""
+        deg = np.degrees
+        ok = ~self.degenerate
+        med = lambda a: float(np.nanmedian(a)) if np.size(a) else None  # noqa: E731
+        return {
+            "n_targets": len(self.target_ids),
+            "eta_global_median_deg": med(deg(self.eta_global_rad)),
+            "p_global_median_mm": med(self.p_global_mm),
+            "eta_local_median_deg": med(deg(self.eta_local_rad[ok])),
+            "p_local_median_mm": med(self.p_local_mm[ok]),
+            # the global calibration on the same (observable) targets as the local medians
+            "eta_global_median_same_deg": med(deg(self.eta_global_rad[ok])),
+            "p_global_median_same_mm": med(self.p_global_mm[ok]),
+            "n_local_worse": int(self.local_worse.sum()),
+            "local_worse_targets": self.target_ids[self.local_worse].tolist(),
+            "n_degenerate": int(self.degenerate.sum()),
+            "degenerate_targets": self.target_ids[self.degenerate].tolist(),
+            "flagged_targets": self.target_ids[self.flagged].tolist(),
+            "sigma_threshold_deg": float(deg(self.sigma_threshold_rad)),
+            "beta_all_pairs_std_deg": float(deg(self.beta_all_std_rad)),
+            "beta_target_pairs_std_deg": float(deg(self.beta_target_std_rad)),
+            "n_pairs_all": self.n_pairs_all,
+            "kappa_X_median_deg": med(deg(self.kappa_X_rad[ok])),
+            "kappa_Y_median_deg": med(deg(self.kappa_Y_rad[ok])),
+            "dx_median_mm": med(self.dx_mm[ok]),
+            "dy_median_mm": med(self.dy_mm[ok]),
+            "delta_theta_median_deg": med(deg(self.delta_theta_rad)),
+            "rigid_body": self.rigid,
+            "targets": [
+                {"target": int(t), "eta_global_deg": float(deg(eg)), "p_global_mm": float(pg),
+                 "eta_local_deg": float(deg(el)), "p_local_mm": float(pl),
+                 "sigma_deg": None if np.isnan(s) else float(deg(s)),
+                 "delta_theta_deg": float(deg(dt)), "flagged": bool(f), "degenerate": bool(dg)}
+                for t, eg, pg, el, pl, s, dt, f, dg in zip(
+                    self.target_ids, self.eta_global_rad, self.p_global_mm, self.eta_local_rad,
+                    self.p_local_mm, self.sigma_rad, self.delta_theta_rad, self.flagged, self.degenerate,
+                    strict=True)
+            ],
+        }
+
+
+def compare(
+    poses: PoseSet,
+    model: RobotModel,
+    solver: calibrate.Solver = "shah",
+    *,
+    sigma_threshold_deg: float = metrics.SIGMA_THRESHOLD_DEG,
+    plate: PlateGeometry | None = None,
+) -> Comparison:
+    """The paper's experiment on a target campaign: global from all fiducials vs each target's local."""
+    sol = calibrate.solve_campaign(poses, model, plate, solver=solver)
+    return comparison_of(sol, sigma_threshold_deg=sigma_threshold_deg)
+
+
+def build_and_compare(
+    poses: PoseSet,
+    model: RobotModel,
+    plate: PlateGeometry | None = None,
+    *,
+    solver: calibrate.Solver = "shah",
+    loss: str = "linear",
+    f_scale: float = 1.0,
+    provenance: dict | str | None = None,
+    sigma_threshold_deg: float = metrics.SIGMA_THRESHOLD_DEG,
+    end_effector: str = "",
+) -> tuple[CalibrationTable, Comparison]:
+    """calibrate.build_table and compare from one solve: (CalibrationTable, Comparison)."""
+    sol = calibrate.solve_campaign(poses, model, plate, solver=solver, loss=loss, f_scale=f_scale)
+    tab = calibrate.table_of(sol, model, plate, provenance=provenance,
+                             sigma_threshold_deg=sigma_threshold_deg, end_effector=end_effector)
+    return tab, comparison_of(sol, sigma_threshold_deg=sigma_threshold_deg)
+
+
+def comparison_of(sol: calibrate.CampaignSolution, *, sigma_threshold_deg: float = metrics.SIGMA_THRESHOLD_DEG
+                  ) -> Comparison:
+    """The comparison of Sect. 5 from an already solved campaign."""
+    poses, R, g, loc = sol.poses, sol.R, sol.g, sol.local
+    if np.any(loc.target_index < 0):
+        raise ValueError(f"targets {loc.target_ids[loc.target_index < 0].tolist()} have no target pose")
+    ti = loc.target_index
+    eg, pg = metrics.target_errors(R[ti], poses.S[ti], g.X, g.Y)
+    el, pl = metrics.target_errors(R[ti], poses.S[ti], loc.he.X, loc.he.Y)
+    dev = metrics.deviations(loc.he.X, loc.he.Y, g.X, g.Y)
+    b2 = metrics.beta_groups(sol.q_R, sol.q_S, ti, loc.members, loc.weights)
+    b1 = metrics.beta_all_pairs_q(sol.q_R[sol.fiducials], sol.q_S[sol.fiducials])
+    dth = metrics.delta_theta(poses.q_rad[ti], poses.q_rad[loc.members], loc.weights)
+    return Comparison(
+        target_ids=loc.target_ids.copy(), eta_global_rad=eg, p_global_mm=pg, eta_local_rad=el, p_local_mm=pl,
+        kappa_X_rad=dev["kappa_X_rad"], kappa_Y_rad=dev["kappa_Y_rad"],
+        dx_mm=dev["dx_mm"], dy_mm=dev["dy_mm"],
+        delta_theta_rad=dth, sigma_rad=sol.sigma_rad.copy(),  # the table holds the same sigma
+        sigma_threshold_rad=float(np.radians(sigma_threshold_deg)),
+        beta_all_std_rad=float(np.std(b1, ddof=1)) if len(b1) > 1 else float("nan"),
+        beta_target_std_rad=float(np.nanstd(b2[loc.weights > 0], ddof=1)),
+        n_pairs_all=len(b1),
+        degenerate=np.asarray(loc.he.degenerate, dtype=bool),
+        rigid=None if poses.smr_mm is None else metrics.rigid_summary(poses.smr_mm),
+    )
+
+
+# ---- holdout on dense data --------------------------------------------------------------------
+@dataclass
+class Holdout:
+    """Errors at H held-out poses: global (from all other poses) vs local (N nearest other poses)."""
+
+    test_index: np.ndarray
+    eta_global_rad: Array
+    p_global_mm: Array
+    eta_local_rad: Array
+    p_local_mm: Array
+    delta_theta_rad: Array
+    degenerate: np.ndarray
+
+    def to_dict(self) -> dict:
+        ok = ~self.degenerate
+        med_eta = float(np.degrees(np.median(self.eta_local_rad[ok]))) if ok.any() else None
+        worse = (self.eta_local_rad > self.eta_global_rad) | (self.p_local_mm > self.p_global_mm)
+        return {
+            "n_test": len(self.test_index),
+            "eta_global_median_deg": float(np.degrees(np.median(self.eta_global_rad))),
+            "p_global_median_mm": float(np.median(self.p_global_mm)),
+            "eta_local_median_deg": med_eta,
+            "p_local_median_mm": float(np.median(self.p_local_mm[ok])) if ok.any() else None,
+            # the global calibration on the same (observable) poses as the local medians
+            "eta_global_median_same_deg": _median_or_none(np.degrees(self.eta_global_rad[ok])),
+            "p_global_median_same_mm": _median_or_none(self.p_global_mm[ok]),
+            "n_local_worse": int((worse & ok).sum()),
+            "n_degenerate": int(self.degenerate.sum()),
+            "delta_theta_median_deg": float(np.degrees(np.median(self.delta_theta_rad))),
+        }
+
+
+def _median_or_none(a: Array) -> float | None:
+    return float(np.median(a)) if np.size(a) else None
+
+
+def holdout_evaluation(poses: PoseSet, model: RobotModel, H: int, seed: int = 0, N: int = 16) -> Holdout:
+    """H random test poses; global from all others; each test pose's local from its N nearest others."""
+    if not 0 < H <= len(poses) - max(N, 3):
+        raise ValueError(f"holdout of {H} poses needs at least {H + max(N, 3)} poses, have {len(poses)}")
+    rng = np.random.default_rng(seed)
+    test = np.sort(rng.choice(len(poses), size=H, replace=False))
+    train = np.setdiff1d(np.arange(len(poses)), test)
+    R = model.fk(poses.q_rad)
+    g = calibrate.global_calibration(R, poses.S, np.isin(np.arange(len(poses)), train))
+    he, nb = calibrate.dense_local(R, poses.S, poses.q_rad, test, N, candidates=train)
+    eg, pg = metrics.target_errors(R[test], poses.S[test], g.X, g.Y)
+    el, pl = metrics.target_errors(R[test], poses.S[test], he.X, he.Y)
+    dth = metrics.delta_theta(poses.q_rad[test], poses.q_rad[nb])
+    return Holdout(test, eg, pg, el, pl, dth, np.asarray(he.degenerate, dtype=bool))
+
+
+def table_on_data(table: CalibrationTable, poses: PoseSet, model: RobotModel) -> dict:
+    """A stored table's errors on measured data: each pose through the global (X0, Y0) and through the
+    usable (not degenerate) entry nearest in joint space (the runtime's 'joint' choice, with the measured
+    joints): eta and p of Eq. 4. Raises ValueError when no entry is usable."""
+    table.check_model(model)
+    R = model.fk(poses.q_rad)
+    usable = np.flatnonzero(table.usable)  # degenerate entries are never used, as in the correction
+    if usable.size == 0:
+        raise ValueError("every entry of the table is degenerate: only its global calibration is usable")
+    near = calibrate.neighbours(np.asarray(table.q_centre_rad)[usable], poses.q_rad, 1, exclude_self=False)
+    k = usable[near[:, 0]]
+    eg, pg = metrics.target_errors(R, poses.S, table.X0, table.Y0)
+    el, pl = metrics.target_errors(R, poses.S, np.asarray(table.X)[k], np.asarray(table.Y)[k])
+    return {
+        "source": poses.source, "n_poses": len(poses),
+        "eta_global_median_deg": float(np.degrees(np.median(eg))), "p_global_median_mm": float(np.median(pg)),
+        "eta_local_median_deg": float(np.degrees(np.median(el))), "p_local_median_mm": float(np.median(pl)),
+        "n_local_worse": int(((el > eg) | (pl > pg)).sum()),
+    }
