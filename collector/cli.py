@@ -9,8 +9,6 @@ from __future__ import annotations
 import functools
 import os
 import sys
-from pathlib import Path
-from typing import Annotated
 
 import typer
 
@@ -29,29 +27,10 @@ app = typer.Typer(
 def _register() -> None:
     # Each module adds its commands; imported here so `localcal --help` lists them all. Once only: main()
     # runs many times in one process under the tests, and typer would keep every duplicate.
-    from collector import cli_hardware, cli_offline, cli_sim
+    from collector import cli_campaign, cli_demo, cli_hardware, cli_offline, cli_plan, cli_report, cli_sim
 
-    cli_offline.register(app)
-    cli_hardware.register(app)
-    cli_sim.register(app)
-
-
-@app.command()
-def demo(
-    out: Annotated[Path, typer.Option(
-        "--out", "-o", help="folder for campaign.csv and table.json (overwritten)")] = Path("sessions/demo"),
-    targets: Annotated[int, typer.Option(min=1, help="number of targets (17 poses each)")] = 12,
-    seed: Annotated[int, typer.Option(help="seed of the target choice")] = 7,
-    samples: Annotated[int, typer.Option(min=1, help="tracker samples averaged per SMR")] = 20,
-    robot: Annotated[str, typer.Option(help="robot URL: fake, ur://127.0.0.N (localcal sim cell)")] = "fake",
-    tracker: Annotated[str, typer.Option(help="tracker URL: fake, serial:/dev/pts/N")] = "fake",
-    cell: Annotated[Path | None, typer.Option(help="cell TOML that `localcal sim` was started with")] = None,
-) -> None:
-    """The whole job on the simulated cell (campaign, calibrations, corrected moves), then real data."""
-    from collector.demo import run_demo
-
-    run_demo(out, n_targets=targets, seed=seed, n_samples=samples, robot_url=robot, tracker_url=tracker,
-             cell_config=cell)
+    for module in (cli_plan, cli_campaign, cli_offline, cli_report, cli_demo, cli_hardware, cli_sim):
+        module.register(app)
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:

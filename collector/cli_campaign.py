@@ -1,0 +1,9 @@
+"""`localcal run | session`: the measurement campaign and its session folders."""
+
+from __future__ import annotations
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add this module's commands to the root app."""
