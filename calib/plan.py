@@ -38,7 +38,9 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import ArrayLike
 
+from calib import se3
 from calib.fileio import write_atomic
+from calib.kinematics import RobotModel
 from calib.se3 import Array
 
 PLAN_SCHEMA = "localcal.plan"
@@ -87,6 +89,66 @@ def joint_plan(targets_rad: ArrayLike, offsets_rad: ArrayLike) -> tuple[Array, n
     offs = np.concatenate([np.zeros((1, n)), np.asarray(offsets_rad, dtype=float)])
     q = (targets[:, None, :] + offs[None]).reshape(-1, n)
     return q, np.repeat(np.arange(K), len(offs)), np.tile(np.arange(len(offs)), K)
+
+
+def sample_targets(
+    model: RobotModel,
+    tracker_mm: ArrayLike,
+    holders_flange_mm: Array,
+    n: int,
+    rng: np.random.Generator,
+    *,
+    margin_rad: float = 0.0,
+    fixed_joints: Sequence[int] = (),
+    max_view_deg: float = 60.0,
+    min_dexterity: float = 0.03,
+) -> Array:
+    """Random joint targets (n, n_joints) for a tracker at tracker_mm (robot base): inside limits by
+    margin, plate above the floor, in reach, facing the tracker (plate normal within max_view_deg of
+    the line of sight), and away from singularities (smallest singular value of the reach-scaled
+    Jacobian / reach > min_dexterity), where IK seeded at the target would wander off to another branch."""
+    lo = np.maximum(model.lower_rad + margin_rad, -np.pi)
+    hi = np.minimum(model.upper_rad - margin_rad, np.pi)
+    if np.any(lo >= hi):
+        raise ValueError("joint limits too narrow for the fiducial pattern")
+    reach = np.linalg.norm(model.placements[:, :3, 3], axis=-1).sum()
+    tracker = np.asarray(tracker_mm, dtype=float)
+    out: list[Array] = []
+    batch = max(2000, 4 * n)
+    for _ in range(100):  # rejection sampling in batches, sized by the acceptance seen so far
+        q = rng.uniform(lo, hi, (batch, model.n_joints))
+        q[:, list(fixed_joints)] = 0.0
+        T = model.fk(q)
+        centre = se3.apply(T, holders_flange_mm.mean(axis=0))
+        normal = T[:, :3, 2]
+        sight = unit(tracker - centre)
+        r = np.linalg.norm(centre[:, :2], axis=-1)
+        ok = (
+            (np.einsum("ij,ij->i", normal, sight) > np.cos(np.radians(max_view_deg)))
+            & (centre[:, 2] > 100.0)
+            & (r > 0.3 * reach)
+            & (np.linalg.norm(centre, axis=-1) < 0.85 * reach)
+            & (centre[:, 0] > 0.0)  # the half-space on the tracker's side
+        )
+        ok[ok] = _dexterity(model, q[ok], reach) > min_dexterity
+        out.extend(q[ok])
+        if len(out) >= n:
+            return np.array(out[:n])
+        rate = max(ok.mean(), 1e-3)
+        batch = int(min(max(2000, 1.3 * (n - len(out)) / rate), 200_000))
+    raise ValueError(f"could not find {n} reachable, tracker-visible targets for {model.name}")
+
+
+def _dexterity(model: RobotModel, q: Array, reach_mm: float) -> Array:
+    """Smallest singular value of the Jacobian with rotation rows scaled by the reach, over the reach."""
+    _, J = model.jacobian(q)
+    J[..., 3:, :] *= reach_mm
+    return np.linalg.svd(J, compute_uv=False)[..., -1] / reach_mm
+
+
+def unit(v: Array) -> Array:
+    """Unit vectors along the last axis."""
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
 @dataclass

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike
 from calib import se3, triplet
 from calib.dataset import NO_TARGET, PoseSet
 from calib.kinematics import RobotModel
-from calib.plan import fiducial_offsets, joint_plan
+from calib.plan import fiducial_offsets, joint_plan, sample_targets, unit
 from calib.se3 import Array
 from calib.true_arm import TrueArm
 
@@ -75,8 +75,8 @@ def random_errors(n_joints: int, rng: np.random.Generator, scale: float = 1.0) -
     """Joint zero offsets (n,) ~0.02-0.2 deg and placement errors (n+1, 6) ~0.1-0.5 mm / 0.01-0.05 deg."""
     sign = rng.choice([-1.0, 1.0], size=n_joints)
     offsets = np.radians(sign * rng.uniform(0.02, 0.2, n_joints)) * scale
-    t = rng.uniform(0.1, 0.5, (n_joints + 1, 1)) * _unit(rng.normal(size=(n_joints + 1, 3)))
-    r = np.radians(rng.uniform(0.01, 0.05, (n_joints + 1, 1))) * _unit(rng.normal(size=(n_joints + 1, 3)))
+    t = rng.uniform(0.1, 0.5, (n_joints + 1, 1)) * unit(rng.normal(size=(n_joints + 1, 3)))
+    r = np.radians(rng.uniform(0.01, 0.05, (n_joints + 1, 1))) * unit(rng.normal(size=(n_joints + 1, 3)))
     return offsets, np.concatenate([t, r], axis=1) * scale
 
 
@@ -104,65 +104,6 @@ def make_truth(
     X, _ = triplet.register(plate, holders)
     truth = Truth(arm=arm, X=X, Y=default_sensor_frame() if Y is None else np.asarray(Y, dtype=float))
     return truth, plate, holders
-
-
-def _unit(v: Array) -> Array:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def sample_targets(
-    model: RobotModel,
-    tracker_mm: ArrayLike,
-    holders_flange_mm: Array,
-    n: int,
-    rng: np.random.Generator,
-    *,
-    margin_rad: float = 0.0,
-    fixed_joints: Sequence[int] = (),
-    max_view_deg: float = 60.0,
-    min_dexterity: float = 0.03,
-) -> Array:
-    """Random joint targets (n, n_joints) for a tracker at tracker_mm (robot base): inside limits by
-    margin, plate above the floor, in reach, facing the tracker (plate normal within max_view_deg of
-    the line of sight), and away from singularities (smallest singular value of the reach-scaled
-    Jacobian / reach > min_dexterity), where IK seeded at the target would wander off to another branch."""
-    lo = np.maximum(model.lower_rad + margin_rad, -np.pi)
-    hi = np.minimum(model.upper_rad - margin_rad, np.pi)
-    if np.any(lo >= hi):
-        raise ValueError("joint limits too narrow for the fiducial pattern")
-    reach = np.linalg.norm(model.placements[:, :3, 3], axis=-1).sum()
-    tracker = np.asarray(tracker_mm, dtype=float)
-    out: list[Array] = []
-    batch = max(2000, 4 * n)
-    for _ in range(100):  # rejection sampling in batches, sized by the acceptance seen so far
-        q = rng.uniform(lo, hi, (batch, model.n_joints))
-        q[:, list(fixed_joints)] = 0.0
-        T = model.fk(q)
-        centre = se3.apply(T, holders_flange_mm.mean(axis=0))
-        normal = T[:, :3, 2]
-        sight = _unit(tracker - centre)
-        r = np.linalg.norm(centre[:, :2], axis=-1)
-        ok = (
-            (np.einsum("ij,ij->i", normal, sight) > np.cos(np.radians(max_view_deg)))
-            & (centre[:, 2] > 100.0)
-            & (r > 0.3 * reach)
-            & (np.linalg.norm(centre, axis=-1) < 0.85 * reach)
-            & (centre[:, 0] > 0.0)  # the half-space on the tracker's side
-        )
-        ok[ok] = _dexterity(model, q[ok], reach) > min_dexterity
-        out.extend(q[ok])
-        if len(out) >= n:
-            return np.array(out[:n])
-        rate = max(ok.mean(), 1e-3)
-        batch = int(min(max(2000, 1.3 * (n - len(out)) / rate), 200_000))
-    raise ValueError(f"could not find {n} reachable, tracker-visible targets for {model.name}")
-
-
-def _dexterity(model: RobotModel, q: Array, reach_mm: float) -> Array:
-    """Smallest singular value of the Jacobian with rotation rows scaled by the reach, over the reach."""
-    _, J = model.jacobian(q)
-    J[..., 3:, :] *= reach_mm
-    return np.linalg.svd(J, compute_uv=False)[..., -1] / reach_mm
 
 
 def measure(

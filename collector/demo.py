@@ -23,8 +23,7 @@ from rich.table import Table
 from calib import correct, evaluation, se3, table, triplet
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
-from calib.plan import fiducial_offsets, joint_plan
-from calib.synthetic import sample_targets
+from calib.plan import fiducial_offsets, joint_plan, sample_targets
 from collector import offline, report
 from collector.errors import UserError
 from collector.importers import read_poses, write_campaign_csv

@@ -29,6 +29,7 @@ from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.table import CalibrationTable
 from collector import importers, report
+from collector.campaign import session
 from collector.errors import UserError
 
 DEFAULT_HOLDOUT = 200
@@ -71,7 +72,9 @@ def load_data(
     path: Path, fmt: str | None = None, preset: str | None = None, mapping: Path | None = None,
     plate: Path | None = None, tool: str | None = None,
 ) -> PoseSet:
-    """A measurement file as the command-line options describe it."""
+    """A measurement file as the command-line options describe it, or a campaign session folder."""
+    if Path(path).is_dir():
+        return session.read_poses(Path(path))
     return importers.read_poses(path, fmt=fmt, preset=preset, mapping=mapping, plate=plate,
                                 tool_mm=parse_tool(tool))
 

@@ -1,0 +1,1 @@
+"""The measurement campaign: plan interpretation, the engine, crash-safe MCAP session folders."""
