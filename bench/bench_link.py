@@ -139,7 +139,10 @@ def _proc_cpu_s(pid: int) -> float:
 
 
 def _trapezoid_s(d: float, v: float, a: float) -> float:
-    return d / v + v / a if d >= v * v / a else 2.0 * (d / a) ** 0.5
+    """The fake's move time: its path peaks at no more than the commanded speed and acceleration."""
+    from drivers.sim.ur_controller import sim_move_time_s
+
+    return sim_move_time_s(d, v, a)
 
 
 def bench_ur(

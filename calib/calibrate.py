@@ -98,7 +98,7 @@ def _refine_groups(R, S, poses, members, weights, he, loss, f_scale, plate) -> h
         if he.degenerate[k]:
             continue  # keep the flagged linear solution; refining an unobservable problem means nothing
         m = members[k][weights[k] > 0]
-        smr = None if poses.smr_mm is None or plate is None else poses.smr_mm[m]
+        smr = None if poses is None or poses.smr_mm is None or plate is None else poses.smr_mm[m]
         r = handeye.refine(R[m], S[m], X[k], Y[k], smr_mm=smr, plate=None if smr is None else plate,
                            loss=loss, f_scale=f_scale)
         X[k], Y[k], rot[k], pos[k] = r.X, r.Y, r.rot_rms_rad, r.pos_rms_mm
@@ -147,12 +147,15 @@ def dense_local(
     *,
     exclude_self: bool = False,
     candidates: ArrayLike | None = None,
+    solver: Solver = "shah",
 ) -> tuple[handeye.HandEye, np.ndarray]:
     """Local calibrations of each centre (indices or joint vectors) from its N nearest poses.
 
     candidates (indices) restricts the poses that may serve as neighbours (holdout: the non-test poses).
+    solver "shah+refine" refines every observable group (a loop of small least-squares problems).
     Returns the batched HandEye (degenerate groups flagged) and the (M, N) neighbour indices.
     """
+    _check_solver(solver)
     R, S, q = np.asarray(R, dtype=float), np.asarray(S, dtype=float), np.asarray(q, dtype=float)
     pool = np.arange(len(q)) if candidates is None else np.asarray(candidates, dtype=int)
     centres = np.asarray(centres)
@@ -161,7 +164,10 @@ def dense_local(
         idx = neighbours(q, centres, N, exclude_self=True)
     else:
         idx = pool[neighbours(q[pool], qc, N, exclude_self=False)]
-    return handeye.shah(R[idx], S[idx], on_degenerate="flag"), idx
+    he = handeye.shah(R[idx], S[idx], on_degenerate="flag")
+    if solver == "shah+refine":
+        he = _refine_groups(R, S, None, idx, np.ones(idx.shape), he, "linear", 1.0, None)
+    return he, idx
 
 
 @dataclass
@@ -268,6 +274,33 @@ def build_dense_table(
                      end_effector)
 
 
+# A local calibration corrects errors of tenths of a mm and hundredths of a degree: X or Y turned by
+# degrees from the global one, or fit residuals an order of magnitude above the campaign's, is no local
+# correction but a bad group (a wrong pose, a swapped SMR): never used. Translations are looser: along a
+# weakly observed axis (16 neighbours turning little) X and Y shift together by tens of mm and still
+# predict well near the centre (series B: kappa <= 0.8 deg, shifts <= 47 mm among observable fits).
+DEVIATION_MAX_DEG = 5.0
+DEVIATION_MAX_MM = 100.0
+OUTLIER_FACTOR = 10.0
+
+
+def implausible_entries(g: handeye.HandEye, he: handeye.HandEye) -> tuple[np.ndarray, np.ndarray]:
+    """(deviates_from_global, residual_outlier) masks of local solutions he (K) against the global g:
+    kappa_X or kappa_Y (Eq. 9) above DEVIATION_MAX_DEG or Δx, Δy (Eq. 10) above DEVIATION_MAX_MM; rms
+    residuals above OUTLIER_FACTOR times the median entry's (floors 0.01 mm, 1e-5 rad)."""
+    ok = ~np.asarray(he.degenerate, dtype=bool)
+    d = metrics.deviations(he.X, he.Y, g.X, g.Y)
+    dev = ((np.maximum(d["kappa_X_rad"], d["kappa_Y_rad"]) > np.radians(DEVIATION_MAX_DEG))
+           | (np.maximum(d["dx_mm"], d["dy_mm"]) > DEVIATION_MAX_MM)) & ok
+    pos, rot = np.asarray(he.pos_rms_mm, dtype=float), np.asarray(he.rot_rms_rad, dtype=float)
+    if not ok.any():
+        return dev, np.zeros_like(ok)
+    ref_p = max(float(np.median(pos[ok])), 0.01)  # floors: exact (noise-free) data has rms ~0
+    ref_r = max(float(np.median(rot[ok])), 1e-5)
+    out = ((pos > OUTLIER_FACTOR * ref_p) | (rot > OUTLIER_FACTOR * ref_r)) & ok
+    return dev, out
+
+
 def _assemble(poses, model, plate, g, ids, centre_index, members, weights, he, sigma, solver_opts, provenance,
               sigma_threshold_deg, end_effector):
     """Table entries from groups: centre pose (or -1), member poses (K, F) with weights, their solution
@@ -293,6 +326,12 @@ def _assemble(poses, model, plate, g, ids, centre_index, members, weights, he, s
         flags[k].append("no_target_pose")
     for k in np.flatnonzero(sigma > np.radians(sigma_threshold_deg)):
         flags[k].append(f"sigma_above_{sigma_threshold_deg:g}_deg")
+    dev, outlier = implausible_entries(g, he)
+    for k in np.flatnonzero(dev):
+        flags[k].append("deviates_from_global")
+    for k in np.flatnonzero(outlier):
+        flags[k].append("residual_outlier")
+    deg3 = np.asarray(he.degenerate, dtype=bool)[:, None, None]
     return CalibrationTable(
         robot=robot_info(model),
         plate=None if plate is None else plate.to_dict(),
@@ -305,7 +344,9 @@ def _assemble(poses, model, plate, g, ids, centre_index, members, weights, he, s
         target_id=np.asarray(ids, dtype=int),
         q_centre_rad=q_centre,
         S_target=S_t,
-        X=he.X, Y=he.Y,
+        # a degenerate entry stores the global calibration it falls back to: its own solve is unobservable
+        # (translations of kilometres along the lost axis are common) and never used
+        X=np.where(deg3, g.X, he.X), Y=np.where(deg3, g.Y, he.Y),
         domain_lo_rad=lo, domain_hi_rad=hi,
         radius_mm=radius,
         sigma_rad=sigma,

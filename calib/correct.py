@@ -28,6 +28,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
+from calib import correctors, se3
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable
@@ -46,9 +47,15 @@ class Correction:
     T_R: Array  # (..., 4, 4)
     q_rad: Array  # (..., n)
     entry: np.ndarray  # (...,) index into the table's entries, -1 = global
-    in_domain: np.ndarray  # (...,) bool
+    in_domain: np.ndarray  # (...,) in an entry's domain (nearest-local), in the measured region (others)
     ik_ok: np.ndarray  # (...,) bool
     warnings: list[str] = field(default_factory=list)
+    corrector: str = "nearest-local"
+    # predicted errors (NaN for a table without a corrector block) and the fallback to the global one
+    p_pred_mm: Array | None = None
+    eta_pred_rad: Array | None = None
+    bound95_p_mm: Array | None = None
+    fallback: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -141,6 +148,42 @@ def _ik(model: RobotModel, T: Array, seed: Array, **kw: float) -> tuple[Array, A
     return model.ik(T, seed, **kw)
 
 
+# The stage-1 seed: the usable entry nearest in position AND orientation (a wrist turned over is another
+# configuration 100s of mm "away"), 1 deg weighing as 5 mm; where joints are known (q_seed), those.
+SEED_ORIENT_MM_PER_RAD = 5.0 * 180.0 / math.pi
+PATH_STEPS = 8
+_FAR_RAD = math.pi / 2
+
+
+def _seed_entry(prep: _Prepared, T: Array) -> np.ndarray | None:
+    """Index (M,) of the usable entry nearest each pose by position + SEED_ORIENT_MM_PER_RAD x angle."""
+    if not prep.usable.any():
+        return None
+    d2, _ = _cartesian_cost(prep, T, 0.0)
+    c = (np.einsum("mij,kij->mk", T[:, :3, :3], prep.R_t) - 1.0) / 2.0
+    cost = np.sqrt(d2) + SEED_ORIENT_MM_PER_RAD * np.arccos(np.clip(c, -1.0, 1.0))
+    return np.argmin(cost + prep.unusable_inf, axis=1)
+
+
+def _stage1(model: RobotModel, prep: _Prepared, T_R0: Array, T: Array, q_seed: Array | None
+            ) -> tuple[Array, Array, Array]:
+    """Joints of the global solution T_R0 (M, 4, 4): seeded at q_seed or at the seed entry's joints;
+    where Gauss-Newton fails or turns a joint by more than 90 degrees, walked along a path from the seed
+    (kinematics.ik path_steps), so the answer stays in the seed's arm configuration. (q0, ok0, seed)."""
+    M, n = len(T), model.n_joints
+    if q_seed is not None:
+        seed = np.array(np.broadcast_to(q_seed, (M, n)), dtype=float)
+    else:
+        k0 = _seed_entry(prep, T)
+        seed = prep.q_c[k0] if k0 is not None else np.zeros((M, n))
+    q0, ok0 = _ik(model, T_R0, seed, **_STAGE1_IK)
+    redo = ~ok0 | (np.abs(q0 - seed).max(axis=1) > _FAR_RAD)
+    if redo.any():
+        qp, okp = model.ik(T_R0[redo], seed[redo], path_steps=PATH_STEPS, **_STAGE1_IK)
+        q0[redo], ok0[redo] = qp, okp
+    return q0, ok0, seed
+
+
 def correct(
     table: CalibrationTable,
     T_S: ArrayLike,
@@ -152,9 +195,15 @@ def correct(
     domain_margin_deg: float = 1.0,
     ik_tol_mm: float = 1e-6,
     ik_tol_rad: float = 1e-9,
+    corrector: str | None = None,
+    q_seed: ArrayLike | None = None,
 ) -> Correction:
     """Robot-frame flange poses (and joints) for commanded end-effector poses T_S (..., 4, 4) in the
-    sensor/world frame. See the module docstring for how the entry is chosen."""
+    sensor/world frame. See the module docstring for how the entry is chosen.
+
+    corrector: None = the table's default (nearest-local for a table without a corrector block);
+    "auto" = the table's cross-validated choice. q_seed (..., n) or (n,): joints known for the poses
+    (e.g. the robot's current or planned ones): they seed the IK and so choose the arm configuration."""
     if choice not in ("joint", "cartesian"):
         raise ValueError(f"unknown entry choice '{choice}' (choose 'joint' or 'cartesian')")
     table.check_model(model)
@@ -162,7 +211,120 @@ def correct(
     if T_S.shape[-2:] != (4, 4):
         raise ValueError(f"commanded poses must be (..., 4, 4) transforms, got shape {T_S.shape}")
     _check_rigid(T_S)
-    if T_S.ndim == 2 and not orient_weight_mm_per_rad:
+    name = table.default_corrector if corrector is None else corrector
+    state = correctors.state_of(table)
+    if name not in correctors.CHOICES:
+        raise ValueError(f"unknown corrector '{name}' (choose from {', '.join(correctors.CHOICES)})")
+    if name != "nearest-local" and state is None:
+        raise ValueError(f"corrector '{name}' needs a table built with it (localcal build --corrector "
+                         f"{name}); this table holds nearest-local calibrations only")
+    if name == "auto":
+        name = state.auto
+    seed_q = None if q_seed is None else _seed_array(q_seed, T_S.shape[:-2], model.n_joints)
+    if name != "nearest-local":
+        return _correct_state(table, state, name, T_S, model, ik, seed_q, ik_tol_mm, ik_tol_rad)
+    out = _correct_local(table, T_S, model, choice, ik, orient_weight_mm_per_rad, domain_margin_deg,
+                         ik_tol_mm, ik_tol_rad, seed_q)
+    if state is not None:
+        _local_predictions(out, table, state)
+    return out
+
+
+def _seed_array(q_seed: ArrayLike, lead: tuple, n: int) -> Array:
+    q = np.asarray(q_seed, dtype=float)
+    try:
+        q = np.broadcast_to(q, lead + (n,)).reshape(-1, n)
+    except ValueError:
+        raise ValueError(f"q_seed must be ({n},) or one row per pose, got shape {q.shape}") from None
+    if not np.isfinite(q).all():
+        raise ValueError("q_seed contains non-finite joints")
+    return q
+
+
+def _local_predictions(c: Correction, table: CalibrationTable, state: correctors.Fitted) -> None:
+    """Predicted errors of a nearest-local correction: the CV error model at the Eq.-10 distance of the
+    joints to the entry's centre; a fallback is predicted as the global calibration."""
+    q = np.asarray(c.q_rad, dtype=float).reshape(-1, table.n_joints)
+    entry = np.asarray(c.entry).reshape(-1)
+    fb = entry < 0
+    d_c = np.abs(q - table.q_centre_rad[np.maximum(entry, 0)]).sum(-1)
+    near = state.region.nearest(np.nan_to_num(q))
+    em_l, em_g = state.error_models["nearest-local"], state.error_models["global"]
+    pl, el = em_l.predict(np.nan_to_num(d_c))
+    pg, eg = em_g.predict(near)
+    lead = np.shape(c.entry)
+    c.p_pred_mm = np.where(fb, pg, pl).reshape(lead)
+    c.eta_pred_rad = np.where(fb, eg, el).reshape(lead)
+    c.bound95_p_mm = np.where(fb, em_g.c95_p * pg, em_l.c95_p * pl).reshape(lead)
+    c.fallback = fb.reshape(lead)
+    if np.isnan(q).any():  # no joints (ik=False or failed): no distance, no prediction
+        bad = np.isnan(q).any(axis=1).reshape(lead)
+        for a in (c.p_pred_mm, c.eta_pred_rad, c.bound95_p_mm):
+            a[bad] = np.nan
+
+
+FIELD_ITERATIONS = 3
+
+
+def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str, T_S: Array,
+                   model: RobotModel, ik: bool, q_seed: Array | None, tol_mm: float, tol_rad: float
+                   ) -> Correction:
+    """global / field / field-idw: joints by IK of the global solution, then (fields) the fixed point
+    q -> X(q) = X_0 E(q) -> T_R = Y_0 T_S X(q)^-1 -> IK seeded at q, FIELD_ITERATIONS times, batched."""
+    lead = T_S.shape[:-2]
+    T = T_S.reshape(-1, 4, 4)
+    M, n = len(T), model.n_joints
+    prep = _prepare(table)
+    K = len(prep.q_c)
+    warnings: list[str] = []
+    T_R = prep.Y[K] @ T @ prep.X_inv[K]
+    q, ok, _ = _stage1(model, prep, T_R, T, q_seed)
+    if not ok.all():
+        warnings.append(f"{int((~ok).sum())} of {M} poses: IK with the global calibration failed in the "
+                        "seed's arm configuration; global calibration used, no joints")
+    fb = ~ok if name != "global" else np.zeros(M, dtype=bool)
+    p_pred, eta_pred = state.error_models["global"].predict(state.region.nearest(q))
+    c95 = np.full(M, state.error_models["global"].c95_p)
+    if name != "global" and ok.any():
+        idx = np.flatnonzero(ok)
+        qi = q[idx]
+        for _ in range(FIELD_ITERATIONS):
+            Xq, pp, pe, _ = state.predict_field(name, qi)
+            T_R[idx] = state.Y0 @ T[idx] @ se3.inv(Xq)
+            qi, oki = _ik(model, T_R[idx], qi, tol_mm=tol_mm, tol_rad=tol_rad)
+        q[idx], ok[idx] = qi, oki
+        p_pred[idx], eta_pred[idx] = pp, pe
+        c95[idx] = state.error_models[name].c95_p
+    near = state.region.nearest(q)
+    inside = state.region.inside(near)
+    if ik:
+        if name == "global":
+            q, ok = _ik(model, T_R, q, tol_mm=tol_mm, tol_rad=tol_rad)
+        if not ok.all():
+            warnings.append(f"{int((~ok).sum())} of {M} poses: IK did not converge within joint limits in "
+                            "the seed's arm configuration")
+    else:
+        q = np.full((M, n), np.nan)
+        ok_ik = np.zeros(M, dtype=bool)
+    if (~inside).any():
+        warnings.append(f"{int((~inside).sum())} of {M} poses outside the measured region: predicted errors "
+                        "are extrapolated")
+    ik_ok = ok if ik else ok_ik
+    return Correction(
+        T_R=T_R.reshape(lead + (4, 4)), q_rad=q.reshape(lead + (n,)), entry=np.full(lead, -1),
+        in_domain=inside.reshape(lead), ik_ok=ik_ok.reshape(lead), warnings=warnings, corrector=name,
+        p_pred_mm=p_pred.reshape(lead), eta_pred_rad=eta_pred.reshape(lead),
+        bound95_p_mm=(c95 * p_pred).reshape(lead), fallback=fb.reshape(lead),
+    )
+
+
+def _correct_local(
+    table: CalibrationTable, T_S: Array, model: RobotModel, choice: str, ik: bool,
+    orient_weight_mm_per_rad: float, domain_margin_deg: float, ik_tol_mm: float, ik_tol_rad: float,
+    q_seed: Array | None,
+) -> Correction:
+    """The paper's method (see the module docstring)."""
+    if T_S.ndim == 2 and not orient_weight_mm_per_rad and q_seed is None:
         if choice == "cartesian" and not ik:
             return _cartesian_one(_prepare(table), T_S)
         if choice == "joint":
@@ -179,10 +341,8 @@ def correct(
         k, found = _pick(cost, d2 <= prep.r2)
         seed_k = k
     else:
-        # stage 1: joints of the global solution, seeded at the nearest usable entry's joints
-        k0 = np.argmin(cost + prep.unusable_inf, axis=1) if prep.usable.any() else None
-        seed = prep.q_c[k0] if k0 is not None else np.zeros((M, n))
-        q0, ok0 = _ik(model, prep.Y[K] @ T @ prep.X_inv[K], seed, **_STAGE1_IK)
+        # stage 1: joints of the global solution, seeded at q_seed or the nearest usable entry's joints
+        q0, ok0, seed = _stage1(model, prep, prep.Y[K] @ T @ prep.X_inv[K], T, q_seed)
         dist, inside = _joint_domain(prep, q0, np.radians(domain_margin_deg))
         # unconverged joints say nothing about the joint domain: such poses fall back to the global one
         k, found = _pick(dist, inside & ok0[:, None])
@@ -196,6 +356,8 @@ def correct(
             # q0 lies in the chosen entry's joint domain, i.e. in its arm configuration, and is closer to
             # the answer than the entry's target joints; unconverged q0 is no seed: use stage 1's own
             seed = np.where(ok0[:, None], q0, seed)
+        elif q_seed is not None:
+            seed = q_seed
         else:
             k_near = np.argmin(np.where(prep.usable, cost, np.inf), axis=1) if prep.usable.any() else None
             seed = prep.q_c[np.where(seed_k < K, seed_k, k_near)] if k_near is not None else np.zeros((M, n))
@@ -270,10 +432,12 @@ def _joint_one(prep: _Prepared, T: Array, model: RobotModel, ik: bool, margin_ra
     """correct(choice="joint") of one pose without orientation weight: the batched steps on 1-D arrays
     with Python scalars (the runtime hot path; the batched path gives the same result)."""
     K = len(prep.q_c)
-    d = prep.p_c - (T[:3, 3] - prep.centre)
-    cost = np.einsum("ki,ki->k", d, d) + prep.unusable_inf
-    seed = prep.q_c[int(cost.argmin())] if K and prep.usable.any() else np.zeros(model.n_joints)
-    q0, ok0 = model.ik(prep.Y[K].dot(T).dot(prep.X_inv[K]), seed, **_STAGE1_IK)
+    k0 = _seed_entry(prep, T[None])
+    seed = prep.q_c[int(k0[0])] if k0 is not None else np.zeros(model.n_joints)
+    T_R0 = prep.Y[K].dot(T).dot(prep.X_inv[K])
+    q0, ok0 = model.ik(T_R0, seed, **_STAGE1_IK)
+    if not ok0 or np.abs(q0 - seed).max() > _FAR_RAD:
+        q0, ok0 = model.ik(T_R0, seed, path_steps=PATH_STEPS, **_STAGE1_IK)
     # unconverged joints say nothing about the joint domain: such a pose falls back to the global one
     inside = ((q0 >= prep.lo - margin_rad) & (q0 <= prep.hi + margin_rad)).all(axis=1)
     inside &= prep.usable & bool(ok0)

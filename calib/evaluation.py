@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from calib import calibrate, metrics
+from calib import calibrate, correctors, metrics
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -49,18 +49,25 @@ class Comparison:
         return worse & ~self.degenerate
 
     def to_dict(self) -> dict:
-        """Summary in degrees and mm. Local figures are over the non-degenerate targets only: a degenerate
-        local solve is unobservable, its errors are no measure of the method (they are listed per target)."""
+        """Summary in degrees and mm. The local figures are over ALL targets, a degenerate (unobservable)
+        local solve counted with the global calibration it falls back to (n_fallback, as the correction
+        does); the figures over the observable targets only are labelled '_observable' (and the global
+        one on the same targets '_same'). Per-target rows keep the degenerate solve's own errors."""
         deg = np.degrees
         ok = ~self.degenerate
         med = lambda a: float(np.nanmedian(a)) if np.size(a) else None  # noqa: E731
+        eta_fb = np.where(ok, self.eta_local_rad, self.eta_global_rad)
+        p_fb = np.where(ok, self.p_local_mm, self.p_global_mm)
         return {
             "n_targets": len(self.target_ids),
             "eta_global_median_deg": med(deg(self.eta_global_rad)),
             "p_global_median_mm": med(self.p_global_mm),
-            "eta_local_median_deg": med(deg(self.eta_local_rad[ok])),
-            "p_local_median_mm": med(self.p_local_mm[ok]),
-            # the global calibration on the same (observable) targets as the local medians
+            "eta_local_median_deg": med(deg(eta_fb)),
+            "p_local_median_mm": med(p_fb),
+            "n_fallback": int(self.degenerate.sum()),
+            "eta_local_median_observable_deg": med(deg(self.eta_local_rad[ok])),
+            "p_local_median_observable_mm": med(self.p_local_mm[ok]),
+            # the global calibration on the same (observable) targets as the '_observable' medians
             "eta_global_median_same_deg": med(deg(self.eta_global_rad[ok])),
             "p_global_median_same_mm": med(self.p_global_mm[ok]),
             "n_local_worse": int(self.local_worse.sum()),
@@ -164,19 +171,26 @@ class Holdout:
     degenerate: np.ndarray
 
     def to_dict(self) -> dict:
+        """Figures over ALL test poses: a degenerate local fit counts with the global calibration it falls
+        back to (n_fallback); '_observable' figures are over the other poses only, '_same' the global on
+        those."""
         ok = ~self.degenerate
-        med_eta = float(np.degrees(np.median(self.eta_local_rad[ok]))) if ok.any() else None
-        worse = (self.eta_local_rad > self.eta_global_rad) | (self.p_local_mm > self.p_global_mm)
+        eta_fb = np.where(ok, self.eta_local_rad, self.eta_global_rad)
+        p_fb = np.where(ok, self.p_local_mm, self.p_global_mm)
+        worse = (eta_fb > self.eta_global_rad) | (p_fb > self.p_global_mm)
         return {
             "n_test": len(self.test_index),
             "eta_global_median_deg": float(np.degrees(np.median(self.eta_global_rad))),
             "p_global_median_mm": float(np.median(self.p_global_mm)),
-            "eta_local_median_deg": med_eta,
-            "p_local_median_mm": float(np.median(self.p_local_mm[ok])) if ok.any() else None,
-            # the global calibration on the same (observable) poses as the local medians
+            "eta_local_median_deg": float(np.degrees(np.median(eta_fb))),
+            "p_local_median_mm": float(np.median(p_fb)),
+            "n_fallback": int(self.degenerate.sum()),
+            "eta_local_median_observable_deg": _median_or_none(np.degrees(self.eta_local_rad[ok])),
+            "p_local_median_observable_mm": _median_or_none(self.p_local_mm[ok]),
+            # the global calibration on the same (observable) poses as the '_observable' medians
             "eta_global_median_same_deg": _median_or_none(np.degrees(self.eta_global_rad[ok])),
             "p_global_median_same_mm": _median_or_none(self.p_global_mm[ok]),
-            "n_local_worse": int((worse & ok).sum()),
+            "n_local_worse": int(worse.sum()),
             "n_degenerate": int(self.degenerate.sum()),
             "delta_theta_median_deg": float(np.degrees(np.median(self.delta_theta_rad))),
         }
@@ -186,16 +200,23 @@ def _median_or_none(a: Array) -> float | None:
     return float(np.median(a)) if np.size(a) else None
 
 
-def holdout_evaluation(poses: PoseSet, model: RobotModel, H: int, seed: int = 0, N: int = 16) -> Holdout:
-    """H random test poses; global from all others; each test pose's local from its N nearest others."""
-    if not 0 < H <= len(poses) - max(N, 3):
-        raise ValueError(f"holdout of {H} poses needs at least {H + max(N, 3)} poses, have {len(poses)}")
+def holdout_split(n_poses: int, H: int, seed: int, N: int) -> np.ndarray:
+    """The sorted test indices of a hold-out (the one split every hold-out figure uses)."""
+    if not 0 < H <= n_poses - max(N, 3):
+        raise ValueError(f"holdout of {H} poses needs at least {H + max(N, 3)} poses, have {n_poses}")
     rng = np.random.default_rng(seed)
-    test = np.sort(rng.choice(len(poses), size=H, replace=False))
+    return np.sort(rng.choice(n_poses, size=H, replace=False))
+
+
+def holdout_evaluation(poses: PoseSet, model: RobotModel, H: int, seed: int = 0, N: int = 16,
+                       solver: calibrate.Solver = "shah") -> Holdout:
+    """H random test poses; global from all others; each test pose's local from its N nearest others
+    (solver "shah+refine" refines the global and every local solve)."""
+    test = holdout_split(len(poses), H, seed, N)
     train = np.setdiff1d(np.arange(len(poses)), test)
     R = model.fk(poses.q_rad)
-    g = calibrate.global_calibration(R, poses.S, np.isin(np.arange(len(poses)), train))
-    he, nb = calibrate.dense_local(R, poses.S, poses.q_rad, test, N, candidates=train)
+    g = calibrate.global_calibration(R, poses.S, np.isin(np.arange(len(poses)), train), solver)
+    he, nb = calibrate.dense_local(R, poses.S, poses.q_rad, test, N, candidates=train, solver=solver)
     eg, pg = metrics.target_errors(R[test], poses.S[test], g.X, g.Y)
     el, pl = metrics.target_errors(R[test], poses.S[test], he.X, he.Y)
     dth = metrics.delta_theta(poses.q_rad[test], poses.q_rad[nb])
@@ -221,3 +242,21 @@ def table_on_data(table: CalibrationTable, poses: PoseSet, model: RobotModel) ->
         "eta_local_median_deg": float(np.degrees(np.median(el))), "p_local_median_mm": float(np.median(pl)),
         "n_local_worse": int(((el > eg) | (pl > pg)).sum()),
     }
+
+
+# ---- every corrector ------------------------------------------------------------------------------
+def holdout_correctors(poses: PoseSet, model: RobotModel, H: int, seed: int = 0, N: int = 16,
+                       solver: calibrate.Solver = "shah", names: tuple[str, ...] = correctors.CHOICES
+                       ) -> correctors.CorrectorHoldout:
+    """Every corrector on the hold-out split of holdout_evaluation, over all H test poses."""
+    test = holdout_split(len(poses), H, seed, N)
+    return correctors.holdout(poses.q_rad, model.fk(poses.q_rad), poses.S, test, N=N, solver=solver,
+                              names=names, seed=seed)
+
+
+def campaign_correctors(poses: PoseSet, model: RobotModel, solver: calibrate.Solver = "shah", *,
+                        plate: PlateGeometry | None = None, names: tuple[str, ...] = correctors.CHOICES,
+                        sol: calibrate.CampaignSolution | None = None) -> correctors.CorrectorHoldout:
+    """Every corrector at the targets of a campaign, fitted on the fiducials (calib.correctors.campaign)."""
+    sol = sol or calibrate.solve_campaign(poses, model, plate, solver=solver)
+    return correctors.campaign(sol, names=names)

@@ -7,8 +7,12 @@ only, never over poses. Lengths in mm, angles in radians.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
+import os
+import sys
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
@@ -52,20 +56,30 @@ class RobotModel:
     def load(cls, model: str | Path, flange: str | None = None) -> RobotModel:
         """A built-in model by name (see BUILTIN_MODELS) or a URDF file with its flange frame name."""
         path = MODEL_DIR / f"{model}.urdf" if str(model) in MODELS else Path(model)
-        if not path.is_file():
+        if path.suffix.lower() != ".urdf" or not path.is_file():
             raise KinematicsError(
-                f"unknown robot model '{model}': not a built-in ({', '.join(BUILTIN_MODELS)}) nor a URDF file"
+                f"unknown robot model '{model}': not a built-in ({', '.join(BUILTIN_MODELS)}) nor an "
+                "existing *.urdf file"
             )
-        return cls.from_urdf_string(path.read_text(), flange or FLANGE_FRAME, name=path.stem)
+        try:
+            xml = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as exc:
+            why = getattr(exc, "strerror", None) or exc
+            raise KinematicsError(f"cannot read URDF {path}: {why}") from None
+        return cls.from_urdf_string(xml, flange or FLANGE_FRAME, name=path.stem)
 
     @classmethod
     def from_urdf_string(cls, xml: str, flange: str, name: str = "urdf") -> RobotModel:
         import pinocchio as pin  # heavy import kept off the CLI's start-up path
 
-        try:
-            model = pin.buildModelFromXML(xml)
-        except (RuntimeError, ValueError) as exc:
-            raise KinematicsError(f"cannot parse URDF '{name}': {exc}") from exc
+        with _captured_stderr() as said:  # urdfdom prints its parse errors on fd 2: into the message
+            try:
+                model = pin.buildModelFromXML(xml)
+            except (RuntimeError, ValueError) as exc:
+                model, error = None, exc
+        if model is None:
+            why = next((ln.strip()[6:].strip() for ln in said() if ln.strip().startswith("Error:")), "")
+            raise KinematicsError(f"cannot parse URDF '{name}': {error}" + (f" ({why})" if why else ""))
         if not model.existFrame(flange):
             frames = ", ".join(f.name for f in model.frames)
             raise KinematicsError(f"URDF '{name}' has no frame '{flange}' (frames: {frames})")
@@ -74,7 +88,7 @@ class RobotModel:
         for i in range(1, n + 1):
             if model.parents[i] != i - 1:
                 raise KinematicsError(f"URDF '{name}' is not a serial chain at joint {model.names[i]}")
-            if model.nqs[i] != 1:
+            if model.nvs[i] != 1:
                 raise KinematicsError(f"joint {model.names[i]} is not a revolute joint")
             placements.append(model.jointPlacements[i].homogeneous)
             axes.append(_joint_axis(model.joints[i]))
@@ -91,9 +105,13 @@ class RobotModel:
             joint_names=tuple(model.names[1:]),
             placements=P,
             axes=np.array(axes),
-            lower_rad=np.array(model.lowerPositionLimit, dtype=float),
-            upper_rad=np.array(model.upperPositionLimit, dtype=float),
-            velocity_rad_s=np.array(model.velocityLimit, dtype=float),
+            # a continuous joint (nq 2: cos, sin) has no position limit
+            lower_rad=np.array([model.lowerPositionLimit[model.idx_qs[i]] if model.nqs[i] == 1 else -np.inf
+                                for i in range(1, n + 1)], dtype=float),
+            upper_rad=np.array([model.upperPositionLimit[model.idx_qs[i]] if model.nqs[i] == 1 else np.inf
+                                for i in range(1, n + 1)], dtype=float),
+            velocity_rad_s=np.array([model.velocityLimit[model.idx_vs[i]] for i in range(1, n + 1)],
+                                    dtype=float),
         )
 
     # ---- kinematics ---------------------------------------------------------------------
@@ -176,20 +194,37 @@ class RobotModel:
         tol_rad: float = 1e-9,
         max_iter: int = 50,
         rad_weight_mm: float = 1000.0,
+        path_steps: int = 0,
     ) -> tuple[Array, Array]:
         """Joint angles reaching T_target, found by damped Gauss-Newton from `seed` (batched).
 
-        Seeding at a known configuration keeps the solution in that arm configuration. Returns the
-        joints (..., n) and a boolean mask of poses that converged within tolerance and joint limits.
+        The answer is the solution nearest the seed: each joint is taken to the 2*pi-equivalent value
+        nearest the seed's within the model's joint limits (no extra wrist turns). path_steps > 0 walks
+        from the seed's own pose to T_target in that many steps of an SE(3) path, each solved from the
+        last: the solution then stays in the seed's arm configuration even from a far seed, and a pose
+        not reachable in it fails (a path step that does not converge, or a step turning a joint by more
+        than 90 degrees, i.e. a singularity crossed) rather than being answered from another one.
+        Returns the joints (..., n) and a boolean mask of poses that converged within tolerance and
+        joint limits.
         """
         T_target = np.asarray(T_target, dtype=float)
         w2 = np.array([1.0, 1.0, 1.0, rad_weight_mm**2, rad_weight_mm**2, rad_weight_mm**2])
         damp = 1e-6 * rad_weight_mm**2 * np.eye(self.n_joints)
+        if path_steps > 0:
+            return self._ik_path(T_target, seed, path_steps, tol_mm, tol_rad, max_iter, rad_weight_mm)
         if T_target.ndim == 2:
             q = np.array(seed, dtype=float)
             q = q if q.shape == (self.n_joints,) else np.array(np.broadcast_to(q, (self.n_joints,)))
-            return self._ik_one(T_target, q, tol_mm, tol_rad, max_iter, w2, damp)
+            q0 = q
+            q, ok = self._ik_one(T_target, q, tol_mm, tol_rad, max_iter, w2, damp)
+            if not ok or not self._near_one(q, q0):  # a whole turn away, or outside the limits
+                q = self.nearest_turn(q, q0)
+                _, done = _pose_error_one(T_target[:3, 3], T_target[:3, :3], self._frames_one(q)[1], tol_mm,
+                                          tol_rad)
+                ok = np.array(done and self._within_one(q))
+            return q, ok
         q = np.array(np.broadcast_to(seed, T_target.shape[:-2] + (self.n_joints,)), dtype=float)
+        seed0 = q.copy()
         p_t, R_t = T_target[..., :3, 3], T_target[..., :3, :3]
         done = np.zeros(q.shape[:-1], dtype=bool)
         for _ in range(max_iter):
@@ -203,8 +238,52 @@ class RobotModel:
             if done.any():
                 dq[done] = 0.0
             q += dq
+        q = self.nearest_turn(q, seed0)  # the same poses, whole turns nearest the seed inside the limits
         ok = done & self.within_limits(q)
         return q, ok
+
+    def nearest_turn(self, q: ArrayLike, seed: ArrayLike) -> Array:
+        """Each joint of q moved by whole turns to the value nearest the seed's inside the joint limits
+        (the same pose: a revolute joint's 2*pi-equivalents); a joint with no such value is kept."""
+        q, seed = np.asarray(q, dtype=float), np.broadcast_to(np.asarray(seed, dtype=float), np.shape(q))
+        two_pi = 2.0 * np.pi
+        k = np.round((seed - q) / two_pi)
+        best = q + k * two_pi
+        lo, hi = self.lower_rad, self.upper_rad
+        # nearest whole-turn value inside the limits: step one turn towards them when outside
+        best = np.where(best > hi, best - two_pi * np.ceil((best - hi) / two_pi), best)
+        best = np.where(best < lo, best + two_pi * np.ceil((lo - best) / two_pi), best)
+        inside = (best >= lo) & (best <= hi)
+        return np.where(inside, best, q)
+
+    def _near_one(self, q: Array, seed: ArrayLike) -> bool:
+        """Every joint within half a turn of the seed (no whole-turn question), in plain Python."""
+        s = np.broadcast_to(np.asarray(seed, dtype=float), q.shape).tolist()
+        return all(abs(a - b) <= math.pi for a, b in zip(q.tolist(), s, strict=True))
+
+    def _ik_path(self, T_target: Array, seed: ArrayLike, steps: int, tol_mm: float, tol_rad: float,
+                 max_iter: int, rad_weight_mm: float) -> tuple[Array, Array]:
+        """ik(path_steps=steps): continuation from the seed's pose along the SE(3) geodesic, batched."""
+        one = T_target.ndim == 2
+        T = T_target.reshape(-1, 4, 4)
+        q = np.array(np.broadcast_to(seed, (len(T), self.n_joints)), dtype=float)
+        seed0 = q.copy()
+        T0 = self.fk(q)
+        rv = se3.rotvec_of(np.swapaxes(T0[:, :3, :3], -1, -2) @ T[:, :3, :3])
+        dt = T[:, :3, 3] - T0[:, :3, 3]
+        ok = np.ones(len(T), dtype=bool)
+        for i in range(1, steps + 1):
+            s = i / steps
+            Ts = T if i == steps else se3.make(T0[:, :3, :3] @ se3.exp_so3(s * rv), T0[:, :3, 3] + s * dt)
+            last = i == steps
+            q_new, conv = self.ik(Ts, q, tol_mm=tol_mm if last else 1e-3, tol_rad=tol_rad if last else 1e-6,
+                                  max_iter=max_iter if last else 20, rad_weight_mm=rad_weight_mm)
+            ok &= conv & (np.abs(q_new - q).max(axis=-1) <= np.pi / 2)
+            q = q_new
+        q = self.nearest_turn(q, seed0)
+        ok &= self.within_limits(q)
+        return (q[0], np.array(ok[0])) if one else (q.reshape(T_target.shape[:-2] + (-1,)),
+                                                     ok.reshape(T_target.shape[:-2]))
 
     def _ik_one(
         self, T_target: Array, q: Array, tol_mm: float, tol_rad: float, max_iter: int, w2: Array, damp: Array
@@ -275,11 +354,36 @@ def _pose_error_one(p_t: Array, R_t: Array, T: Array, tol_mm: float, tol_rad: fl
 def _joint_axis(joint: object) -> Array:
     kind = joint.shortname()
     fixed = {"JointModelRX": (1, 0, 0), "JointModelRY": (0, 1, 0), "JointModelRZ": (0, 0, 1)}
+    fixed |= {f"JointModelRUB{k}": v for k, v in zip("XYZ", fixed.values(), strict=True)}  # continuous
     if kind in fixed:
         return np.array(fixed[kind], dtype=float)
-    if kind == "JointModelRevoluteUnaligned":
+    if kind in ("JointModelRevoluteUnaligned", "JointModelRevoluteUnboundedUnaligned"):
         return np.asarray(joint.extract().axis, dtype=float)
     raise KinematicsError(f"unsupported joint type {kind}: only revolute joints are handled")
+
+
+@contextlib.contextmanager
+def _captured_stderr() -> Iterator[Callable[[], list[str]]]:
+    """File descriptor 2 into a temporary file for the block (C++ libraries write there, not to
+    sys.stderr); yields a function returning the captured lines."""
+    import tempfile
+
+    lines: list[str] = []
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        try:
+            sys.stderr.flush()
+            saved = os.dup(2)
+        except (OSError, ValueError, AttributeError):  # no fd 2 to capture: let it through
+            yield lambda: lines
+            return
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield lambda: lines
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            lines.extend(tmp.read(65536).decode("utf-8", "replace").splitlines())
 
 
 def joint_distance(qa: ArrayLike, qb: ArrayLike) -> Array:

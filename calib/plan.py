@@ -25,6 +25,14 @@ mm, human-readable JSON::
 A pose is complete when all three holders have been measured at it; `visits` with order "target" visit
 each pose once with holders [1, 2, 3]; with order "holder" (one hand-moved SMR) each target's poses
 are visited three times, holder 1 at all of them, then 2, then 3.
+
+Building (build_plan): poses are numbered in execution order (targets in the optimised order, each
+target first, then its fiducials); fiducial f >= 1 is row f-1 of the pattern. Order "holder" walks a
+target's poses forward for holder 1, backward for holder 2 and forward for holder 3, so a holder change
+costs no motion. Targets are ordered by nearest neighbour + 2-opt on the max-abs joint distance from the
+last pose of one target's group to the first pose of the next: a synchronized joint move takes as long
+as its largest joint change needs (the trapezoid of drivers/sim/cell.py), so that is the cost that
+governs time; `travel` sums the same distance over every move of the plan.
 """
 
 from __future__ import annotations
@@ -33,6 +41,7 @@ import itertools
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -42,12 +51,16 @@ from calib import se3
 from calib.fileio import write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
+from calib.table import robot_info, software_version
 
 PLAN_SCHEMA = "localcal.plan"
 PLAN_SCHEMA_VERSION = 1
 HOLDERS = (1, 2, 3)
 ORDERS = ("target", "holder")
 PAPER_DELTAS_DEG = (2.0, -2.0, 2.0, 3.0, 3.0, 4.0)  # Sect. 4.1: [2, -2, ±2, ±3, ±3, ±4]
+PATTERNS = ("paper", "ur6")  # built-in fiducial patterns; anything else is a pattern file
+DEFAULT_SAMPLE_RATE_HZ = 200.0  # a 115200-baud tracker link (bench/bench_link.py)
+DEFAULT_SMR_MOVE_S = 20.0  # operator time to move one hand-held SMR to the next holder
 
 
 def fiducial_offsets(
@@ -283,10 +296,45 @@ class Plan:
 
 
 def save_plan(plan: Plan, path: str | Path) -> Path:
-    """Write the plan file atomically (indented JSON, one pose per line is not attempted: plain json)."""
+    """Write the plan file atomically: JSON laid out for people (one pose, visit or offset per line,
+    degrees to 1e-9), which any JSON reader reads."""
     path = Path(path)
-    write_atomic(path, json.dumps(plan.to_json(), indent=1, allow_nan=False) + "\n")
+    write_atomic(path, dumps_readable(plan.to_json()) + "\n")
     return path
+
+
+def dumps_readable(obj: object, indent: int = 0) -> str:
+    """JSON with small objects and lists of numbers on one line, everything else indented."""
+    flat = _flat(obj)
+    text = json.dumps(flat, allow_nan=False)
+    pad, inner = " " * indent, " " * (indent + 1)
+    if not isinstance(obj, (dict, list)) or len(text) + indent <= 110 or _is_row(obj):
+        return text
+    if isinstance(obj, dict):
+        items = [f"{inner}{json.dumps(str(k))}: {dumps_readable(v, indent + 1)}" for k, v in obj.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    return "[\n" + ",\n".join(inner + dumps_readable(v, indent + 1) for v in obj) + "\n" + pad + "]"
+
+
+def _is_row(obj: object) -> bool:
+    """A list of numbers or an object whose values are numbers, strings or lists of them: one line."""
+    scalar = (int, float, str, bool, type(None))
+    if isinstance(obj, list):
+        return all(isinstance(v, scalar) for v in obj)
+    return isinstance(obj, dict) and all(
+        isinstance(v, scalar) or (isinstance(v, list) and all(isinstance(x, scalar) for x in v))
+        for v in obj.values())
+
+
+def _flat(obj: object) -> object:
+    """Floats rounded to 9 decimals (3.0000000000000004 deg is 3 deg), recursively."""
+    if isinstance(obj, float):
+        return round(obj, 9)
+    if isinstance(obj, dict):
+        return {k: _flat(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_flat(v) for v in obj]
+    return obj
 
 
 def load_plan(path: str | Path) -> Plan:
@@ -303,6 +351,263 @@ def load_plan(path: str | Path) -> Plan:
     except RecursionError:
         raise ValueError(f"{path}: JSON nested too deeply") from None
     return Plan.from_json(d, str(path))
+
+
+# ---- patterns -------------------------------------------------------------------------------------
+def pattern_offsets(name: str, n_joints: int) -> Array:
+    """A built-in pattern's joint offsets (16, n) in radians: 'paper' (Sect. 4.1: the KUKA LWR's six
+    free joints, joint 3 held) or 'ur6' (the same magnitudes on six joints)."""
+    if name == "paper":
+        if n_joints != 7:
+            raise ValueError(f"pattern 'paper' is for a 7-joint arm with joint 3 held; this robot has "
+                             f"{n_joints} joints (use 'ur6' for six joints, or a pattern file)")
+        return fiducial_offsets(7, 16, fixed_joints=(2,))
+    if name == "ur6":
+        if n_joints != 6:
+            raise ValueError(f"pattern 'ur6' is for six joints; this robot has {n_joints} "
+                             "(use 'paper' for a 7-joint arm, or a pattern file)")
+        return fiducial_offsets(6, 16)
+    raise ValueError(f"unknown pattern {name!r}: use {', '.join(PATTERNS)} or a pattern file")
+
+
+def default_pattern(n_joints: int) -> str:
+    """'paper' for a 7-joint arm, 'ur6' otherwise."""
+    return "paper" if n_joints == 7 else "ur6"
+
+
+# ---- ordering -------------------------------------------------------------------------------------
+def max_abs_distance(qa: ArrayLike, qb: ArrayLike) -> Array:
+    """Largest absolute joint change (radians), broadcast: what a synchronized joint move's time follows."""
+    return np.abs(np.asarray(qa, dtype=float) - np.asarray(qb, dtype=float)).max(axis=-1)
+
+
+def order_path(cost: ArrayLike, start_cost: ArrayLike | None = None, max_rounds: int = 10_000) -> np.ndarray:
+    """An open path through K nodes, short in cost[a, b] (a to b, need not be symmetric): nearest
+    neighbour, then best-improvement 2-opt; from the identity order too, keeping the better, so the
+    result is never longer than the given order. start_cost (K,) is the cost from a fixed start (the
+    robot's current joints) to each node; None fixes node 0 as the first."""
+    C = np.asarray(cost, dtype=float)
+    K = len(C)
+    if K <= 1:
+        return np.arange(K)
+    big = 1e6 * (1.0 + np.abs(C).max())
+    # node 0: the start; node K+1: a sentinel end (zero cost to it), so an open path is a closed formula
+    D = np.zeros((K + 2, K + 2))
+    D[1:K + 1, 1:K + 1] = C
+    if start_cost is None:
+        D[0, 1:K + 1] = big
+        D[0, 1] = 0.0
+    else:
+        D[0, 1:K + 1] = np.asarray(start_cost, dtype=float)
+    best = None
+    for tour in (_nearest_neighbour(D, K), np.arange(K + 1)):
+        tour = _two_opt(D, tour, max_rounds)
+        length = D[tour[:-1], tour[1:]].sum()
+        if best is None or length < best[0] - 1e-12:
+            best = (length, tour)
+    return best[1][1:] - 1
+
+
+def _nearest_neighbour(D: Array, K: int) -> np.ndarray:
+    tour = [0]
+    free = np.ones(K + 1, dtype=bool)
+    free[0] = False
+    for _ in range(K):
+        row = np.where(free, D[tour[-1], :K + 1], np.inf)
+        nxt = int(np.argmin(row))
+        tour.append(nxt)
+        free[nxt] = False
+    return np.array(tour)
+
+
+def _two_opt(D: Array, tour: np.ndarray, max_rounds: int) -> np.ndarray:
+    """Reverse the segment tour[i..j] that shortens the path most, until none does. Asymmetric costs:
+    the reversed segment is charged its backward edges (prefix sums make every candidate O(1))."""
+    K = len(tour) - 1
+    end = len(D) - 1
+    i, j = np.triu_indices(K + 1, 1)
+    keep = i >= 1
+    i, j = i[keep], j[keep]
+    for _ in range(max_rounds):
+        t = np.append(tour, end)
+        fwd = np.concatenate([[0.0], np.cumsum(D[t[:-2], t[1:-1]])])  # fwd[k]: cost of t[0..k]
+        bwd = np.concatenate([[0.0], np.cumsum(D[t[1:-1], t[:-2]])])
+        delta = (D[t[i - 1], t[j]] + D[t[i], t[j + 1]] - D[t[i - 1], t[i]] - D[t[j], t[j + 1]]
+                 + (bwd[j] - bwd[i]) - (fwd[j] - fwd[i]))
+        k = int(np.argmin(delta))
+        if delta[k] >= -1e-12:
+            break
+        tour = tour.copy()
+        tour[i[k]:j[k] + 1] = tour[i[k]:j[k] + 1][::-1]
+    return tour
+
+
+def group_order(offsets_rad: ArrayLike, optimize: bool = True) -> np.ndarray:
+    """Fiducial numbers 0..F in visiting order: the target (0) first, then a short path through the
+    offsets (the same for every target, since distances within a group are offset differences)."""
+    offs = np.concatenate([np.zeros((1, np.shape(offsets_rad)[1])), np.asarray(offsets_rad, dtype=float)])
+    if not optimize or len(offs) <= 2:
+        return np.arange(len(offs))
+    return order_path(max_abs_distance(offs[:, None], offs[None]))
+
+
+def target_order(
+    targets_rad: ArrayLike, last_offset_rad: ArrayLike, start_rad: ArrayLike | None = None
+) -> np.ndarray:
+    """Targets in a short visiting order: cost a -> b from the last pose of a's group (a + last offset)
+    to b's first (b itself), from start_rad if given, else starting at target 0."""
+    t = np.asarray(targets_rad, dtype=float)
+    cost = max_abs_distance(t[:, None] + np.asarray(last_offset_rad, dtype=float), t[None])
+    start = None if start_rad is None else max_abs_distance(np.asarray(start_rad, dtype=float), t)
+    return order_path(cost, start)
+
+
+def travel_rad(q_rad: ArrayLike, start_rad: ArrayLike | None = None) -> float:
+    """Sum of the max-abs joint change over consecutive joint vectors (from start_rad if given)."""
+    q = np.asarray(q_rad, dtype=float)
+    if start_rad is not None:
+        q = np.concatenate([np.asarray(start_rad, dtype=float)[None], q])
+    return float(max_abs_distance(q[1:], q[:-1]).sum()) if len(q) > 1 else 0.0
+
+
+# ---- the motion model and the duration estimate --------------------------------------------------
+def trapezoid_duration(d_rad: ArrayLike, speed_rad_s: float, accel_rad_s2: float) -> Array:
+    """Time (s) of synchronized moves whose largest joint change is d: a symmetric trapezoidal velocity
+    profile, triangular when too short to reach the speed (the same model as drivers/sim/cell.py)."""
+    d = np.asarray(d_rad, dtype=float)
+    v, a = float(speed_rad_s), float(accel_rad_s2)
+    tri = 2.0 * np.sqrt(np.maximum(d, 0.0) / a)
+    return np.where(d <= 0, 0.0, np.where(d >= v * v / a, d / v + v / a, tri))
+
+
+def smr_moves(visit_holders: Sequence[Sequence[int]]) -> int:
+    """How often one hand-moved SMR is placed: every change of holder along the visits, the first too."""
+    seq = [h for hs in visit_holders for h in hs]
+    return int(sum(1 for k, h in enumerate(seq) if k == 0 or h != seq[k - 1]))
+
+
+def estimate(
+    q_rad: ArrayLike, visit_pose: ArrayLike, visit_holders: Sequence[Sequence[int]], *, speed_rad_s: float,
+    accel_rad_s2: float, settle_s: float, samples: int, sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ,
+    smr_move_s: float = DEFAULT_SMR_MOVE_S, start_rad: ArrayLike | None = None,
+) -> dict:
+    """Duration of a plan's visits: each move (trapezoid, governed by the largest joint change) + settle
+    after every move, samples / rate per holder measured, smr_move_s per SMR placement (0 when three
+    SMRs stay in their holders). Without start_rad the way to the first pose is not counted."""
+    q = np.asarray(q_rad, dtype=float)[np.asarray(visit_pose, dtype=int)]
+    if start_rad is not None:
+        q = np.concatenate([np.asarray(start_rad, dtype=float)[None], q])
+    d = max_abs_distance(q[1:], q[:-1]) if len(q) > 1 else np.zeros(0)
+    moving = d > 0
+    motion = float(trapezoid_duration(d, speed_rad_s, accel_rad_s2).sum())
+    settle = float(settle_s * moving.sum())
+    n_meas = sum(len(h) for h in visit_holders)
+    measure = float(n_meas * samples / sample_rate_hz)
+    placements = smr_moves(visit_holders)
+    operator = float(placements * smr_move_s)
+    return {
+        "duration_s": motion + settle + measure + operator, "motion_s": motion, "settle_s": settle,
+        "measure_s": measure, "operator_s": operator, "moves": int(moving.sum()), "measurements": n_meas,
+        "travel_deg": float(np.degrees(d.sum())), "smr_moves": placements,
+        "sample_rate_hz": float(sample_rate_hz), "smr_move_s": float(smr_move_s),
+        "from_start": start_rad is not None,
+    }
+
+
+# ---- building a plan ----------------------------------------------------------------------------
+def visits_for(order: str, groups: Sequence[np.ndarray]) -> tuple[np.ndarray, list[tuple[int, ...]]]:
+    """Visits (pose, holders) of pose groups (pose indices per target, in execution order): order
+    'target' measures 1, 2, 3 at each pose; 'holder' walks each group forward, back, forward."""
+    if order not in ORDERS:
+        raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
+    vp: list[int] = []
+    vh: list[tuple[int, ...]] = []
+    for g in groups:
+        if order == "target":
+            vp.extend(int(p) for p in g)
+            vh.extend([HOLDERS] * len(g))
+            continue
+        for h in HOLDERS:
+            walk = g if h % 2 else g[::-1]
+            vp.extend(int(p) for p in walk)
+            vh.extend([(h,)] * len(g))
+    return np.array(vp, dtype=int), vh
+
+
+def build_plan(
+    model: RobotModel,
+    targets_rad: ArrayLike,
+    target_ids: ArrayLike,
+    offsets_rad: ArrayLike,
+    order: str = "target",
+    *,
+    pattern: str = "custom",
+    speed_rad_s: float = float(np.radians(20.0)),
+    accel_rad_s2: float = float(np.radians(40.0)),
+    settle_s: float = 0.3,
+    samples: int = 50,
+    envelope_margin_rad: float = float(np.radians(2.0)),
+    start_rad: ArrayLike | None = None,
+    optimize: bool = True,
+    sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ,
+    smr_move_s: float = DEFAULT_SMR_MOVE_S,
+    extra: dict | None = None,
+) -> Plan:
+    """The plan of K targets (K, n) with their fiducials (target + offsets, joint space), ordered to
+    shorten joint travel (optimize=False keeps the given order), with its duration estimate.
+
+    The envelope is the box around every pose (and start_rad) plus the margin, clipped to the joint
+    limits. Checks are not run here (calib.plan_checks); plan.checks stays empty."""
+    targets = np.asarray(targets_rad, dtype=float)
+    ids = np.asarray(target_ids, dtype=int).reshape(-1)
+    offs = np.asarray(offsets_rad, dtype=float).reshape(-1, targets.shape[-1] if targets.ndim == 2 else 0)
+    if targets.ndim != 2 or targets.shape[1] != model.n_joints:
+        raise ValueError(f"targets must be (K, {model.n_joints}) joint vectors for {model.name}, "
+                         f"got shape {targets.shape}")
+    if len(targets) == 0 or len(ids) != len(targets):
+        raise ValueError(f"need at least one target and one id per target ({len(ids)} ids, "
+                         f"{len(targets)} targets)")
+    if len(np.unique(ids)) != len(ids):
+        raise ValueError(f"target ids repeat: {sorted({int(i) for i in ids if (ids == i).sum() > 1})}")
+    if not np.all(np.isfinite(targets)) or not np.all(np.isfinite(offs)):
+        raise ValueError("targets and offsets must be finite")
+    if not (speed_rad_s > 0 and accel_rad_s2 > 0 and settle_s >= 0 and samples >= 1 and sample_rate_hz > 0
+            and smr_move_s >= 0 and envelope_margin_rad >= 0):
+        raise ValueError("speed, acceleration and sample rate must be > 0; settle, SMR move time and "
+                         "envelope margin >= 0; samples >= 1")
+    start = None if start_rad is None else np.asarray(start_rad, dtype=float).reshape(model.n_joints)
+    fid_order = group_order(offs, optimize)
+    all_offs = np.concatenate([np.zeros((1, model.n_joints)), offs])
+    t_order = (target_order(targets, all_offs[fid_order[-1]], start) if optimize
+               else np.arange(len(targets)))
+    F1 = len(all_offs)
+    q = (targets[t_order][:, None, :] + all_offs[fid_order][None]).reshape(-1, model.n_joints)
+    tgt = np.repeat(ids[t_order], F1)
+    fid = np.tile(fid_order, len(targets))
+    groups = [np.arange(k * F1, (k + 1) * F1) for k in range(len(targets))]
+    vp, vh = visits_for(order, groups)
+    est = estimate(q, vp, vh, speed_rad_s=speed_rad_s, accel_rad_s2=accel_rad_s2, settle_s=settle_s,
+                   samples=samples, sample_rate_hz=sample_rate_hz, smr_move_s=smr_move_s, start_rad=start)
+    # the same visits with targets and fiducials in the given order: what the ordering saved
+    q0 = (targets[:, None, :] + all_offs[None]).reshape(-1, model.n_joints)
+    vp0, _ = visits_for(order, groups)
+    est["travel_unordered_deg"] = float(np.degrees(travel_rad(q0[vp0], start)))
+    est["travel_saved_deg"] = est["travel_unordered_deg"] - est["travel_deg"]
+    box = q if start is None else np.concatenate([q, start[None]])
+    lo = np.maximum(box.min(axis=0) - envelope_margin_rad, model.lower_rad)
+    hi = np.minimum(box.max(axis=0) + envelope_margin_rad, model.upper_rad)
+    info = {"software_version": software_version(),
+            "created_utc": datetime.now(UTC).isoformat(timespec="seconds"),
+            "target_order": [int(i) for i in ids[t_order]], "fiducial_order": [int(f) for f in fid_order]}
+    if start is not None:
+        info["start_deg"] = np.degrees(start).tolist()
+    return Plan(
+        robot=robot_info(model), pattern=pattern, offsets_rad=offs, order=order,
+        speed_rad_s=float(speed_rad_s), accel_rad_s2=float(accel_rad_s2), settle_s=float(settle_s),
+        samples=int(samples), envelope_lo_rad=lo, envelope_hi_rad=hi, target_id=ids, target_q_rad=targets,
+        q_rad=q, target=tgt, fiducial=fid, visit_pose=vp, visit_holders=vh, checks={}, estimate=est,
+        extra=info | (extra or {}),
+    )
 
 
 class _Check:

@@ -1,33 +1,56 @@
 """The calibration table: one versioned JSON file holding the global and every local calibration.
 
-Schema "localcal.table", schema_version 1. Lengths in mm, angles in degrees. A transform is encoded as
-``{"t_mm": [x, y, z], "rotvec_deg": [rx, ry, rz]}``: the translation and the rotation vector (axis times
-angle, degrees) of the rotation part, so every number is directly readable and exact to round-trip.
+Schema "localcal.table", schema_version 2 (version 1 files, without the optional blocks, still read).
+Lengths in mm, angles in degrees. A transform is encoded as ``{"t_mm": [x, y, z], "rotvec_deg": [rx, ry,
+rz]}``: the translation and the rotation vector (axis times angle, degrees) of the rotation part, so
+every number is directly readable and exact to round-trip.
 
 Top level (all keys required unless marked optional)::
 
     schema          "localcal.table"
-    schema_version  1
-    robot           {"name", "urdf_sha256", "flange" (strings), "joint_names": [n names]}
+    schema_version  2 (an integer)
+    robot           {"name" (a model name, no path), "urdf_sha256" (64 hex digits), "flange" (strings),
+                    "joint_names": [n names]}: all four must match the model the table is used with
     plate           plate geometry (calib.triplet.PlateGeometry.to_dict(), mm) or null
     end_effector    {"definition": text, "tool_mm": [3]}: where the end-effector frame sits on the plate
     solver          {"name": "shah" | "shah+refine", ...options: "loss", "f_scale_mm", "neighbours" (dense
                     tables), "sigma_threshold_deg"}
     provenance      {"source": file or session, "software_version": localcal's version, "created_utc":
                     ISO 8601} (strings; extra keys kept)
-    global          {"X": transform, "Y": transform, "quality": quality}
-    entries         list of K entries, each:
+    global          {"X": transform, "Y": transform, "quality": {"rot_rms_deg", "pos_rms_mm" (numbers >= 0),
+                    "n_poses" (int), "flags": [str]}}
+    entries         list of K >= 1 entries (unique targets), each:
         target          int target id
         q_deg           [n] joint centre (the target's joints)
         target_pose     transform: the target pose in the sensor frame (S_k)
-        X, Y            transforms: local flange -> end effector, sensor -> robot base
+        X, Y            transforms: local flange -> end effector, sensor -> robot base (a degenerate
+                        entry holds the global X, Y it falls back to)
         domain          {"q_min_deg": [n], "q_max_deg": [n], "radius_mm": r}: per-joint min/max over the
                         group's fiducials including fiducial 0, the target itself (dense tables: the
                         centre's neighbours, itself included); radius of their positions around the
                         target (sensor frame)
         quality         {"sigma_deg": sigma_k or null, "rot_rms_deg", "pos_rms_mm", "n_poses",
-                        "flags": [str]}; flags: "degenerate" (never used by the correction),
+                        "flags": [str]}; flags that make an entry unusable (never chosen by the
+                        correction): "degenerate", "deviates_from_global" (its X or Y far from the global
+                        one), "residual_outlier" (its fit residuals far above the campaign's); others:
                         "no_target_pose", "sigma_above_<t>_deg"
+                    or, in a binary table, {"stored_in": "<file>.npz", "count": K, "flags": {"<index>":
+                    [str]}} with the entry arrays in the companion file (below).
+    arrays          optional {"file": "<name>.npz", "sha256": hex digest of that file}: the binary
+                    companion in the same folder (numpy .npz, no pickles), checked on load. Keys
+                    (float64 unless noted): target (K, int64), q_deg, q_min_deg, q_max_deg (K, n),
+                    target_pose, X, Y (K, 6: t_mm then rotvec_deg), radius_mm, sigma_deg (NaN = null),
+                    rot_rms_deg, pos_rms_mm (K), n_poses (K, int64); field_q_deg (J, n), field_t_mm,
+                    field_rotvec_deg (J, 3) when there is a correctors block.
+    inline_arrays   optional, instead of "arrays" for small tables: {"field_q_deg": [[n]...],
+                    "field_t_mm": [[3]...], "field_rotvec_deg": [[3]...]}
+    correctors      optional (calib.correctors.state_to_json): {"default": corrector name, "auto": the
+                    cross-validated choice, "region": {"nearest_max_deg"}, "error_models": {name: {...}},
+                    "cross_validation": {name: figures}, "field": null or {"idw": params, "gp": params}};
+                    the residual field's measured joints and residuals are the field_* arrays.
+
+Plausible ranges are checked on load: rotation vectors <= 180 deg in norm, translations and radii
+<= 1e5 mm, joints within +-3600 deg, integers within 64 bits, quality figures >= 0.
 
 Hand-eye convention: R X = Y S with R the flange pose in the robot base (FK), X flange -> end effector,
 Y sensor -> robot base, S end effector in the sensor frame. A world/sensor pose T_S maps to the robot as
@@ -37,7 +60,12 @@ T_R = Y T_S X^-1. In memory the entries are stacked arrays (radians, mm) so corr
 from __future__ import annotations
 
 import copy
+import hashlib
+import io
 import json
+import os
+import re
+import tempfile
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from functools import cached_property
@@ -47,12 +75,23 @@ from pathlib import Path
 import numpy as np
 
 from calib import se3
-from calib.fileio import write_atomic
+from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
 SCHEMA = "localcal.table"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
+CORRECTOR_NAMES = ("global", "nearest-local", "field-idw", "field")
+CORRECTOR_CHOICES = (*CORRECTOR_NAMES, "auto")
+UNUSABLE_FLAGS = ("degenerate", "deviates_from_global", "residual_outlier")
+BINARY_MIN_ROWS = 1000  # entries (or field poses) from which save() writes the .npz companion
+ROTVEC_LIMIT_DEG = 180.0 * (1.0 + 1e-9)
+INT_LIMIT = 2**63
+_ENTRY_KEYS = {"target": "i", "q_deg": "q", "q_min_deg": "q", "q_max_deg": "q", "target_pose": 6, "X": 6,
+               "Y": 6, "radius_mm": 0, "sigma_deg": 0, "rot_rms_deg": 0, "pos_rms_mm": 0, "n_poses": "i"}
+_RANGE = "is not finite or out of the plausible range"
+_FIELD_KEYS = {"field_q_deg": "q", "field_t_mm": 3, "field_rotvec_deg": 3}
 
 
 def software_version() -> str:
@@ -95,7 +134,10 @@ def provenance_info(source: dict | str) -> dict:
 
 @dataclass
 class CalibrationTable:
-    """Global calibration plus K local entries, stacked: arrays (K, ...) in radians and mm."""
+    """Global calibration plus K local entries, stacked: arrays (K, ...) in radians and mm.
+
+    correctors/arrays: the optional fitted state of the other correctors (calib.correctors) and its
+    arrays (field_q_deg, field_t_mm, field_rotvec_deg), kept in file units."""
 
     robot: dict
     plate: dict | None
@@ -118,6 +160,8 @@ class CalibrationTable:
     pos_rms_mm: Array  # (K,)
     n_poses: np.ndarray  # (K,)
     flags: list[list[str]] = field(default_factory=list)
+    correctors: dict | None = None
+    arrays: dict[str, Array] = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.target_id)
@@ -137,22 +181,58 @@ class CalibrationTable:
 
     @cached_property
     def usable(self) -> np.ndarray:
-        """Entries the correction may choose: degenerate ones are never used."""
-        return np.array(["degenerate" not in f for f in self.flags], dtype=bool)
+        """Entries the correction may choose: degenerate, deviating or outlier ones are never used."""
+        return np.array([not any(u in f for u in UNUSABLE_FLAGS) for f in self.flags], dtype=bool)
+
+    @property
+    def default_corrector(self) -> str:
+        return (self.correctors or {}).get("default", "nearest-local")
 
     def check_model(self, model: RobotModel) -> None:
-        """Raise if the table was built for another robot model or joint count."""
+        """Raise unless the table was built for this robot model: URDF hash, flange frame, joint names."""
         if model.n_joints != self.n_joints:
             raise ValueError(f"table has {self.n_joints} joints, model {model.name} has {model.n_joints}")
-        sha = self.robot.get("urdf_sha256")
-        if sha and sha != model.urdf_sha256:
+        sha = self.robot.get("urdf_sha256") or ""
+        if sha != model.urdf_sha256:
             raise ValueError(
-                f"table was built for robot '{self.robot.get('name')}' (urdf sha256 {sha[:12]}...), "
+                f"table was built for robot '{self.robot.get('name')}' "
+                f"(urdf sha256 {sha[:12] or '(none)'}...), "
                 f"not for '{model.name}' ({model.urdf_sha256[:12]}...)"
             )
+        if self.robot.get("flange") != model.flange:
+            fl = self.robot.get("flange")
+            raise ValueError(f"table was built with flange frame '{fl}', the model uses "
+                             f"'{model.flange}': give --flange {fl}")
+        if list(self.robot.get("joint_names", [])) != list(model.joint_names):
+            raise ValueError(f"table's joint names {self.robot.get('joint_names')} are not the model's "
+                             f"{list(model.joint_names)}")
+
+    # ---- arrays in file units --------------------------------------------------------------------
+    def entry_arrays(self) -> dict[str, Array]:
+        """The entries as the binary companion stores them (degrees, mm)."""
+        deg = np.degrees
+        six = lambda T: np.concatenate([T[:, :3, 3], deg(se3.to_rotvec(T))], axis=1)  # noqa: E731
+        return {"target": np.asarray(self.target_id, dtype=np.int64), "q_deg": deg(self.q_centre_rad),
+                "q_min_deg": deg(self.domain_lo_rad), "q_max_deg": deg(self.domain_hi_rad),
+                "target_pose": six(self.S_target), "X": six(self.X), "Y": six(self.Y),
+                "radius_mm": np.asarray(self.radius_mm, dtype=float), "sigma_deg": deg(self.sigma_rad),
+                "rot_rms_deg": deg(self.rot_rms_rad), "pos_rms_mm": np.asarray(self.pos_rms_mm, dtype=float),
+                "n_poses": np.asarray(self.n_poses, dtype=np.int64)}
 
     # ---- JSON ------------------------------------------------------------------------------------
+    def _head(self) -> dict:
+        d = copy.deepcopy({
+            "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
+            "robot": self.robot, "plate": self.plate, "end_effector": self.end_effector,
+            "solver": self.solver, "provenance": self.provenance,
+            "global": {"X": _tf(self.X0), "Y": _tf(self.Y0), "quality": self.global_quality},
+        })
+        if self.correctors is not None:
+            d["correctors"] = copy.deepcopy(self.correctors)
+        return d
+
     def to_json(self) -> dict:
+        """The whole table as one JSON document (arrays inline): what small tables are saved as."""
         deg = np.degrees
         entries = []
         for k in range(len(self)):
@@ -171,30 +251,42 @@ class CalibrationTable:
                             "pos_rms_mm": float(self.pos_rms_mm[k]),
                             "n_poses": int(self.n_poses[k]), "flags": list(self.flags[k])},
             })
-        # copies: editing the returned document must not change the table
-        return copy.deepcopy({
-            "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
-            "robot": self.robot, "plate": self.plate, "end_effector": self.end_effector,
-            "solver": self.solver, "provenance": self.provenance,
-            "global": {"X": _tf(self.X0), "Y": _tf(self.Y0), "quality": self.global_quality},
-        }) | {"entries": entries}
+        d = self._head() | {"entries": entries}
+        if self.arrays:
+            d["inline_arrays"] = {k: np.asarray(v).tolist() for k, v in self.arrays.items()}
+        return d
+
+    def to_binary(self, npz_name: str) -> tuple[dict, dict[str, Array]]:
+        """The JSON document of a binary table (entries and field arrays in npz_name) and those arrays."""
+        d = self._head()
+        d["entries"] = {"stored_in": npz_name, "count": len(self),
+                        "flags": {str(k): list(f) for k, f in enumerate(self.flags) if f}}
+        return d, self.entry_arrays() | {k: np.asarray(v, dtype=float) for k, v in self.arrays.items()}
 
     @classmethod
-    def from_json(cls, d: object, where: str = "table") -> CalibrationTable:
+    def from_json(cls, d: object, where: str = "table", arrays: dict[str, Array] | None = None
+                  ) -> CalibrationTable:
+        """A validated table from its JSON document (and, for a binary table, its companion's arrays)."""
         v = _Validator(where)
         d = v.obj(d, "")
         if d.get("schema") != SCHEMA:
             raise ValueError(
                 f"{where}: not a localcal table (schema {d.get('schema')!r}, expected {SCHEMA!r})"
             )
-        if d.get("schema_version") != SCHEMA_VERSION:
+        ver = d.get("schema_version")
+        if isinstance(ver, bool) or not isinstance(ver, int) or ver not in READABLE_VERSIONS:
             raise ValueError(
-                f"{where}: unsupported schema_version {d.get('schema_version')!r} (this software reads "
-                f"{SCHEMA_VERSION})"
+                f"{where}: unsupported schema_version {ver!r} (this software reads "
+                f"{', '.join(map(str, READABLE_VERSIONS))})"
             )
         robot = v.obj(v.key(d, "robot", ""), "robot")
         for k in ("name", "urdf_sha256", "flange"):
             v.str(v.key(robot, k, "robot"), f"robot.{k}")
+        if not re.fullmatch(r"[0-9a-f]{64}", robot["urdf_sha256"]):
+            raise v.fail("robot.urdf_sha256", f"must be 64 hex digits, got {robot['urdf_sha256']!r}")
+        name = robot["name"]
+        if not name or "/" in name or "\\" in name or name.startswith(".") or name.lower().endswith(".urdf"):
+            raise v.fail("robot.name", f"must be a model name, not a path: {name!r}")
         names = v.key(robot, "joint_names", "robot")
         if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
             raise ValueError(f"{where}: robot.joint_names must be a non-empty list of strings")
@@ -205,51 +297,50 @@ class CalibrationTable:
         for k in ("source", "software_version", "created_utc"):
             v.str(v.key(provenance, k, "provenance"), f"provenance.{k}")
         g = v.obj(v.key(d, "global", ""), "global")
+        quality = v.quality(v.key(g, "quality", "global"), "global.quality")
         raw = v.key(d, "entries", "")
-        if not isinstance(raw, list):
+        if isinstance(raw, list):
+            a, flags = v.entries(raw, n)
+        elif isinstance(raw, dict) and "stored_in" in raw:
+            if arrays is None:
+                raise v.fail("entries", f"are stored in {_short(raw['stored_in'])} but the table has no "
+                             "arrays block")
+            K = v.int(v.key(raw, "count", "entries"), "entries.count")
+            a = {k: arrays[k] for k in _ENTRY_KEYS}
+            if len(a["target"]) != K:
+                raise v.fail("entries.count", f"is {K} but the arrays hold {len(a['target'])} entries")
+            flags = v.sparse_flags(v.key(raw, "flags", "entries"), K)
+        else:
             raise ValueError(f"{where}: entries must be a list")
-        K = len(raw)
-        q, lo, hi = np.zeros((K, n)), np.zeros((K, n)), np.zeros((K, n))
-        St, X, Y = np.zeros((K, 4, 4)), np.zeros((K, 4, 4)), np.zeros((K, 4, 4))
-        tid, npos = np.zeros(K, dtype=int), np.zeros(K, dtype=int)
-        rad, sig, rr, pr = np.zeros(K), np.zeros(K), np.zeros(K), np.zeros(K)
-        flags: list[list[str]] = []
-        for k, e in enumerate(raw):
-            p = f"entries[{k}]"
-            e = v.obj(e, p)
-            tid[k] = v.int(v.key(e, "target", p), f"{p}.target")
-            q[k] = np.radians(v.vec(v.key(e, "q_deg", p), n, f"{p}.q_deg"))
-            St[k] = v.tf(v.key(e, "target_pose", p), f"{p}.target_pose")
-            X[k] = v.tf(v.key(e, "X", p), f"{p}.X")
-            Y[k] = v.tf(v.key(e, "Y", p), f"{p}.Y")
-            dom = v.obj(v.key(e, "domain", p), f"{p}.domain")
-            lo[k] = np.radians(v.vec(v.key(dom, "q_min_deg", f"{p}.domain"), n, f"{p}.domain.q_min_deg"))
-            hi[k] = np.radians(v.vec(v.key(dom, "q_max_deg", f"{p}.domain"), n, f"{p}.domain.q_max_deg"))
-            rad[k] = v.num(v.key(dom, "radius_mm", f"{p}.domain"), f"{p}.domain.radius_mm")
-            if np.any(lo[k] > hi[k]):
-                raise ValueError(f"{where}: {p}.domain has q_min_deg > q_max_deg")
-            qa = v.obj(v.key(e, "quality", p), f"{p}.quality")
-            s = v.key(qa, "sigma_deg", f"{p}.quality")
-            sig[k] = np.nan if s is None else np.radians(v.num(s, f"{p}.quality.sigma_deg"))
-            rr[k] = np.radians(v.num(v.key(qa, "rot_rms_deg", f"{p}.quality"), f"{p}.quality.rot_rms_deg"))
-            pr[k] = v.num(v.key(qa, "pos_rms_mm", f"{p}.quality"), f"{p}.quality.pos_rms_mm")
-            npos[k] = v.int(v.key(qa, "n_poses", f"{p}.quality"), f"{p}.quality.n_poses")
-            fl = v.key(qa, "flags", f"{p}.quality")
-            if not isinstance(fl, list) or not all(isinstance(x, str) for x in fl):
-                raise ValueError(f"{where}: {p}.quality.flags must be a list of strings")
-            flags.append(list(fl))
+        v.entry_ranges(a, n, "list" if isinstance(raw, list) else "arrays")
         ee = v.obj(v.key(d, "end_effector", ""), "end_effector")
-        v.vec(v.key(ee, "tool_mm", "end_effector"), 3, "end_effector.tool_mm")
+        v.vec(v.key(ee, "tool_mm", "end_effector"), 3, "end_effector.tool_mm", POSITION_LIMIT_MM)
         plate = d.get("plate")
         if plate is not None:
             v.obj(plate, "plate")
+        correctors = d.get("correctors")
+        field_arrays: dict[str, Array] = {}
+        if correctors is not None:
+            correctors = v.correctors(correctors, n)
+            if "inline_arrays" in d:
+                field_arrays = v.inline_arrays(d["inline_arrays"], n)
+            elif arrays is not None and all(k in arrays for k in _FIELD_KEYS):
+                field_arrays = {k: arrays[k] for k in _FIELD_KEYS}
+                v.field_ranges(field_arrays, n)
+            else:
+                raise v.fail("correctors", "needs the field arrays (inline_arrays or the arrays file)")
+        rad = np.radians
         return cls(
             robot=robot, plate=plate, end_effector=ee,
             solver=solver, provenance=provenance,
             X0=v.tf(v.key(g, "X", "global"), "global.X"), Y0=v.tf(v.key(g, "Y", "global"), "global.Y"),
-            global_quality=v.obj(v.key(g, "quality", "global"), "global.quality"),
-            target_id=tid, q_centre_rad=q, S_target=St, X=X, Y=Y, domain_lo_rad=lo, domain_hi_rad=hi,
-            radius_mm=rad, sigma_rad=sig, rot_rms_rad=rr, pos_rms_mm=pr, n_poses=npos, flags=flags,
+            global_quality=quality,
+            target_id=a["target"].astype(int), q_centre_rad=rad(a["q_deg"]),
+            S_target=_from6(a["target_pose"]),
+            X=_from6(a["X"]), Y=_from6(a["Y"]), domain_lo_rad=rad(a["q_min_deg"]),
+            domain_hi_rad=rad(a["q_max_deg"]), radius_mm=a["radius_mm"], sigma_rad=rad(a["sigma_deg"]),
+            rot_rms_rad=rad(a["rot_rms_deg"]), pos_rms_mm=a["pos_rms_mm"], n_poses=a["n_poses"].astype(int),
+            flags=flags, correctors=correctors, arrays=field_arrays,
         )
 
 
@@ -261,8 +352,15 @@ def _tf(T: Array) -> dict:
     return {"t_mm": _list(T[:3, 3]), "rotvec_deg": _list(np.degrees(se3.to_rotvec(T)))}
 
 
+def _from6(a: Array) -> Array:
+    """(K, 6) t_mm + rotvec_deg → (K, 4, 4); empty-safe."""
+    if len(a) == 0:
+        return np.zeros((0, 4, 4))
+    return se3.from_rotvec(np.radians(a[:, 3:]), a[:, :3])
+
+
 class _Validator:
-    """Type checks that name the file and the field in one line."""
+    """Type and range checks that name the file and the field in one line."""
 
     def __init__(self, where: str) -> None:
         self.where = where
@@ -280,43 +378,280 @@ class _Validator:
             raise self.fail(f, f"must be an object, got {type(x).__name__}")
         return x
 
-    def num(self, x: object, f: str) -> float:
-        if isinstance(x, bool) or not isinstance(x, (int, float)) or not np.isfinite(x):
-            raise self.fail(f, f"must be a finite number, got {x!r}")
-        return float(x)
+    def num(self, x: object, f: str, limit: float = np.inf, lo: float = -np.inf) -> float:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise self.fail(f, f"must be a finite number, got {_short(x)}")
+        try:
+            y = float(x)
+        except OverflowError:
+            raise self.fail(f, "is out of range (beyond a 64-bit float)") from None
+        if not np.isfinite(y):
+            raise self.fail(f, f"must be a finite number, got {_short(x)}")
+        if abs(y) > limit or y < lo:
+            raise self.fail(f, f"is out of the plausible range ({y:.6g})")
+        return y
 
     def str(self, x: object, f: str) -> str:
         if not isinstance(x, str):
-            raise self.fail(f, f"must be a string, got {x!r}")
+            raise self.fail(f, f"must be a string, got {_short(x)}")
         return x
 
-    def int(self, x: object, f: str) -> int:
+    def int(self, x: object, f: str, lo: int = -INT_LIMIT) -> int:
         if isinstance(x, bool) or not isinstance(x, int):
-            raise self.fail(f, f"must be an integer, got {x!r}")
+            raise self.fail(f, f"must be an integer, got {_short(x)}")
+        if not lo <= x < INT_LIMIT:
+            raise self.fail(f, f"is out of range (an integer from {lo} to 2^63 - 1), got {_short(x)}")
         return x
 
-    def vec(self, x: object, n: int, f: str) -> Array:
+    def vec(self, x: object, n: int, f: str, limit: float = np.inf) -> Array:
         if not isinstance(x, list) or len(x) != n:
             got = len(x) if isinstance(x, list) else type(x).__name__
             raise self.fail(f, f"must be a list of {n} numbers, got {got}")
-        return np.array([self.num(v, f) for v in x])
+        return np.array([self.num(v, f, limit) for v in x])
+
+    def flags(self, fl: object, f: str) -> list[str]:
+        if not isinstance(fl, list) or not all(isinstance(x, str) for x in fl):
+            raise self.fail(f, "must be a list of strings")
+        return list(fl)
 
     def tf(self, x: object, f: str) -> Array:
-        d = self.obj(x, f)
-        t = self.vec(self.key(d, "t_mm", f), 3, f"{f}.t_mm")
-        rv = self.vec(self.key(d, "rotvec_deg", f), 3, f"{f}.rotvec_deg")
+        t, rv = self.tf6(x, f)
         return se3.from_rotvec(np.radians(rv), t)
 
+    def tf6(self, x: object, f: str) -> tuple[Array, Array]:
+        d = self.obj(x, f)
+        t = self.vec(self.key(d, "t_mm", f), 3, f"{f}.t_mm", POSITION_LIMIT_MM)
+        rv = self.vec(self.key(d, "rotvec_deg", f), 3, f"{f}.rotvec_deg", ROTVEC_LIMIT_DEG)
+        if np.linalg.norm(rv) > ROTVEC_LIMIT_DEG:
+            raise self.fail(f"{f}.rotvec_deg", f"has norm {np.linalg.norm(rv):.6g} deg, above 180 deg")
+        return t, rv
 
-def save(table: CalibrationTable, path: str | Path) -> Path:
-    """Write the table atomically (see write_atomic)."""
+    def quality(self, x: object, f: str) -> dict:
+        q = self.obj(x, f)
+        for k in ("rot_rms_deg", "pos_rms_mm"):
+            self.num(self.key(q, k, f), f"{f}.{k}", POSITION_LIMIT_MM, lo=0.0)
+        self.int(self.key(q, "n_poses", f), f"{f}.n_poses", lo=0)
+        self.flags(self.key(q, "flags", f), f"{f}.flags")
+        return q
+
+    def entries(self, raw: list, n: int) -> tuple[dict[str, Array], list[list[str]]]:
+        """Inline entries → the arrays of the binary form (degrees, mm), type-checked one by one."""
+        K = len(raw)
+        a = {k: np.zeros((K, n) if s == "q" else (K, s) if isinstance(s, int) and s else K,
+                         dtype=np.int64 if s == "i" else float) for k, s in _ENTRY_KEYS.items()}
+        flags: list[list[str]] = []
+        for k, e in enumerate(raw):
+            p = f"entries[{k}]"
+            e = self.obj(e, p)
+            a["target"][k] = self.int(self.key(e, "target", p), f"{p}.target")
+            a["q_deg"][k] = self.vec(self.key(e, "q_deg", p), n, f"{p}.q_deg", JOINT_LIMIT_DEG)
+            for name in ("target_pose", "X", "Y"):
+                t, rv = self.tf6(self.key(e, name, p), f"{p}.{name}")
+                a[name][k] = np.concatenate([t, rv])
+            dom = self.obj(self.key(e, "domain", p), f"{p}.domain")
+            for name in ("q_min_deg", "q_max_deg"):
+                a[name][k] = self.vec(self.key(dom, name, f"{p}.domain"), n, f"{p}.domain.{name}",
+                                      JOINT_LIMIT_DEG)
+            a["radius_mm"][k] = self.num(self.key(dom, "radius_mm", f"{p}.domain"), f"{p}.domain.radius_mm",
+                                         POSITION_LIMIT_MM, lo=0.0)
+            qa = self.obj(self.key(e, "quality", p), f"{p}.quality")
+            s = self.key(qa, "sigma_deg", f"{p}.quality")
+            a["sigma_deg"][k] = np.nan if s is None else self.num(s, f"{p}.quality.sigma_deg", 180.0, lo=0.0)
+            for name in ("rot_rms_deg", "pos_rms_mm"):
+                a[name][k] = self.num(self.key(qa, name, f"{p}.quality"), f"{p}.quality.{name}",
+                                      POSITION_LIMIT_MM, lo=0.0)
+            a["n_poses"][k] = self.int(self.key(qa, "n_poses", f"{p}.quality"), f"{p}.quality.n_poses", lo=0)
+            flags.append(self.flags(self.key(qa, "flags", f"{p}.quality"), f"{p}.quality.flags"))
+        return a, flags
+
+    def sparse_flags(self, x: object, K: int) -> list[list[str]]:
+        d = self.obj(x, "entries.flags")
+        flags: list[list[str]] = [[] for _ in range(K)]
+        for k, fl in d.items():
+            if not k.isdigit() or int(k) >= K:
+                raise self.fail("entries.flags", f"has key {_short(k)}, not an entry index below {K}")
+            flags[int(k)] = self.flags(fl, f"entries.flags.{k}")
+        return flags
+
+    def entry_ranges(self, a: dict[str, Array], n: int, form: str) -> None:
+        """Shapes, dtypes and plausible ranges of the entry arrays, vectorized; names the first bad entry."""
+        K = len(a["target"])
+        if K == 0:
+            raise self.fail("entries", "is empty: a table needs at least one entry")
+        where = (lambda k, f: f"entries[{k}].{f}") if form == "list" else (lambda k, f: f"arrays {f}[{k}]")
+        for name, s in _ENTRY_KEYS.items():
+            x = a[name]
+            want = (K, n) if s == "q" else (K, s) if isinstance(s, int) and s else (K,)
+            kind = "i" if s == "i" else "f"
+            if x.shape != want or x.dtype != (np.int64 if kind == "i" else np.float64):
+                dt = "int64" if kind == "i" else "float64"
+                raise self.fail(f"arrays {name}", f"must be {want} of {dt}, got {x.shape} {x.dtype}")
+        checks = [("q_deg", JOINT_LIMIT_DEG), ("q_min_deg", JOINT_LIMIT_DEG), ("q_max_deg", JOINT_LIMIT_DEG),
+                  ("radius_mm", POSITION_LIMIT_MM), ("rot_rms_deg", POSITION_LIMIT_MM),
+                  ("pos_rms_mm", POSITION_LIMIT_MM)]
+        for name, lim in checks:
+            x = a[name].reshape(K, -1)
+            bad = ~np.isfinite(x).all(1) | (np.abs(x) > lim).any(1)
+            if name in ("radius_mm", "rot_rms_deg", "pos_rms_mm"):
+                bad |= (x < 0).any(1)
+            if bad.any():
+                raise self.fail(where(int(np.argmax(bad)), name), _RANGE)
+        sig = a["sigma_deg"]
+        bad = ~np.isnan(sig) & ((sig < 0) | (sig > 180.0)) | np.isinf(sig)
+        if bad.any():
+            raise self.fail(where(int(np.argmax(bad)), "sigma_deg"), "is out of the plausible range")
+        for name in ("target_pose", "X", "Y"):
+            x = a[name]
+            bad = (~np.isfinite(x).all(1) | (np.abs(x[:, :3]) > POSITION_LIMIT_MM).any(1)
+                   | (np.linalg.norm(np.nan_to_num(x[:, 3:]), axis=1) > ROTVEC_LIMIT_DEG))
+            if bad.any():
+                raise self.fail(where(int(np.argmax(bad)), name), _RANGE)
+        if (a["n_poses"] < 0).any():
+            raise self.fail(where(int(np.argmax(a["n_poses"] < 0)), "n_poses"), "is negative")
+        bad = (a["q_min_deg"] > a["q_max_deg"]).any(1)
+        if bad.any():
+            raise self.fail(where(int(np.argmax(bad)), "domain"), "has q_min_deg > q_max_deg")
+        ids, first, counts = np.unique(a["target"], return_index=True, return_counts=True)
+        if (counts > 1).any():
+            t = int(ids[np.argmax(counts > 1)])
+            raise self.fail("entries", f"has target {t} more than once")
+
+    def correctors(self, x: object, n: int) -> dict:
+        c = self.obj(x, "correctors")
+        for k, choices in (("default", CORRECTOR_CHOICES), ("auto", CORRECTOR_NAMES)):
+            if self.key(c, k, "correctors") not in choices:
+                raise self.fail(f"correctors.{k}", f"must be one of {', '.join(choices)}, got {_short(c[k])}")
+        reg = self.obj(self.key(c, "region", "correctors"), "correctors.region")
+        self.num(self.key(reg, "nearest_max_deg", "correctors.region"), "correctors.region.nearest_max_deg",
+                 JOINT_LIMIT_DEG * n, lo=0.0)
+        em = self.obj(self.key(c, "error_models", "correctors"), "correctors.error_models")
+        for name, m in em.items():
+            p = f"correctors.error_models.{name}"
+            if name not in CORRECTOR_NAMES:
+                raise self.fail(p, "is not a corrector")
+            m = self.obj(m, p)
+            for k in ("a_p_mm2", "b_p_mm2_per_rad", "a_eta_rad2", "b_eta_rad2_per_rad", "c95_p", "c95_eta"):
+                self.num(self.key(m, k, p), f"{p}.{k}", 1e12, lo=0.0)
+            if not isinstance(self.key(m, "from_variance", p), bool):
+                raise self.fail(f"{p}.from_variance", "must be true or false")
+            for k in ("cap_p_mm", "cap_eta_rad", "d_max_rad"):
+                if m.get(k) is not None:
+                    self.num(m[k], f"{p}.{k}", 1e12, lo=0.0)
+        self.obj(c.get("cross_validation", {}), "correctors.cross_validation")
+        fd = self.key(c, "field", "correctors")
+        if fd is not None:
+            fd = self.obj(fd, "correctors.field")
+            for k, method in (("idw", "idw"), ("gp", "gp")):
+                prm = fd.get(k)
+                if prm is not None:
+                    self.field_params(prm, method, n, f"correctors.field.{k}")
+        return c
+
+    def field_params(self, x: object, method: str, n: int, f: str) -> None:
+        p = self.obj(x, f)
+        if self.key(p, "method", f) != method:
+            raise self.fail(f"{f}.method", f"must be {method!r}")
+        self.int(self.key(p, "k", f), f"{f}.k", lo=1)
+        self.num(self.key(p, "idw_power", f), f"{f}.idw_power", 100.0, lo=0.0)
+        if p.get("prior_dist_deg") is not None:
+            self.num(p["prior_dist_deg"], f"{f}.prior_dist_deg", JOINT_LIMIT_DEG * n, lo=0.0)
+        self.vec(self.key(p, "base_rotvec_rad", f), 3, f"{f}.base_rotvec_rad", np.pi)
+        for g in ("gp_translation", "gp_rotation"):
+            gp = p.get(g)
+            if gp is None:
+                if method == "gp":
+                    raise self.fail(f"{f}.{g}", "is missing")
+                continue
+            q = f"{f}.{g}"
+            gp = self.obj(gp, q)
+            if self.key(gp, "kernel", q) not in ("matern32", "matern52", "rbf"):
+                raise self.fail(f"{q}.kernel", f"is not a known kernel: {_short(gp['kernel'])}")
+            ell = self.vec(self.key(gp, "length_scales_deg", q), n, f"{q}.length_scales_deg", 1e9)
+            if (ell <= 0).any():
+                raise self.fail(f"{q}.length_scales_deg", "must be positive")
+            for k in ("signal_var", "noise_var"):
+                if self.num(self.key(gp, k, q), f"{q}.{k}", 1e12, lo=0.0) <= 0:
+                    raise self.fail(f"{q}.{k}", "must be positive")
+            self.vec(self.key(gp, "mean", q), 3, f"{q}.mean", POSITION_LIMIT_MM)
+
+    def inline_arrays(self, x: object, n: int) -> dict[str, Array]:
+        d = self.obj(x, "inline_arrays")
+        out = {}
+        for k, s in _FIELD_KEYS.items():
+            rows = self.key(d, k, "inline_arrays")
+            m = n if s == "q" else s
+            if not isinstance(rows, list):
+                raise self.fail(f"inline_arrays.{k}", "must be a list of rows")
+            out[k] = np.array([self.vec(r, m, f"inline_arrays.{k}[{i}]") for i, r in enumerate(rows)]
+                              ).reshape(len(rows), m)
+        self.field_ranges(out, n)
+        return out
+
+    def field_ranges(self, a: dict[str, Array], n: int) -> None:
+        J = len(a["field_q_deg"])
+        for k, s in _FIELD_KEYS.items():
+            want = (J, n if s == "q" else s)
+            if a[k].shape != want or a[k].dtype != np.float64:
+                raise self.fail(f"arrays {k}", f"must be {want} of float64, got {a[k].shape} {a[k].dtype}")
+            lim = {"field_q_deg": JOINT_LIMIT_DEG, "field_t_mm": POSITION_LIMIT_MM,
+                   "field_rotvec_deg": ROTVEC_LIMIT_DEG}[k]
+            bad = ~np.isfinite(a[k]).all(1) | (np.abs(a[k]) > lim).any(1)
+            if bad.any():
+                raise self.fail(f"arrays {k}[{int(np.argmax(bad))}]", _RANGE)
+        if J < 4:
+            raise self.fail("arrays field_q_deg", f"holds {J} poses; a residual field needs at least 4")
+
+
+def _short(x: object) -> str:
+    """A value for an error message, cut short (a huge integer or string stays one short line)."""
+    big = isinstance(x, int) and not isinstance(x, bool) and abs(x) >= 10**30
+    r = f"an integer of {len(str(abs(x)))} digits" if big else repr(x)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    """write_atomic for bytes (the binary companion)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, path.stat().st_mode & 0o777 if path.exists() else 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save(table: CalibrationTable, path: str | Path, *, binary: bool | None = None) -> Path:
+    """Write the table atomically. Binary (None: when it has >= BINARY_MIN_ROWS entries or field poses):
+    the arrays go to a companion '<stem>.npz' next to it, written first, named and checksummed in the JSON."""
     path = Path(path)
-    write_atomic(path, json.dumps(table.to_json(), indent=1, allow_nan=False) + "\n")
+    rows = max(len(table), len(table.arrays.get("field_q_deg", ())))
+    if binary is None:
+        binary = rows >= BINARY_MIN_ROWS
+    if not binary:
+        write_atomic(path, json.dumps(table.to_json(), indent=1, allow_nan=False) + "\n")
+        return path
+    npz = path.with_suffix(".npz")
+    if npz == path:
+        raise ValueError(f"{path}: a binary table needs a .json name (its arrays go to a .npz beside it)")
+    doc, arrays = table.to_binary(npz.name)
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    data = buf.getvalue()
+    doc["arrays"] = {"file": npz.name, "sha256": hashlib.sha256(data).hexdigest()}
+    _write_bytes_atomic(npz, data)
+    write_atomic(path, json.dumps(doc, indent=1, allow_nan=False) + "\n")
     return path
 
 
 def load(path: str | Path) -> CalibrationTable:
-    """Read and validate a table file; every problem is a one-line ValueError naming file and field."""
+    """Read and validate a table file (and its binary companion); every problem is a one-line ValueError
+    naming file and field."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"calibration table not found: {path}")
@@ -326,4 +661,36 @@ def load(path: str | Path) -> CalibrationTable:
         raise ValueError(f"{path}: not a text file ({exc.reason})") from exc
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from exc
-    return CalibrationTable.from_json(d, str(path))
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply to be a calibration table") from None
+    except ValueError as exc:  # e.g. an integer literal too long to convert
+        raise ValueError(f"{path}: invalid JSON: {str(exc).splitlines()[0][:100]}") from None
+    arrays = _load_arrays(path, d) if isinstance(d, dict) and "arrays" in d else None
+    return CalibrationTable.from_json(d, str(path), arrays)
+
+
+def _load_arrays(path: Path, d: dict) -> dict[str, Array]:
+    """The companion's arrays, after checking its name (a plain file beside the table) and sha256."""
+    v = _Validator(str(path))
+    a = v.obj(d["arrays"], "arrays")
+    name = v.str(v.key(a, "file", "arrays"), "arrays.file")
+    sha = v.str(v.key(a, "sha256", "arrays"), "arrays.sha256")
+    if Path(name).name != name or not name.endswith(".npz"):
+        raise v.fail("arrays.file", f"must be a .npz file name beside the table, got {_short(name)}")
+    npz = path.parent / name
+    if not npz.is_file():
+        raise v.fail("arrays.file", f"names {name}, which is missing")
+    data = npz.read_bytes()
+    if hashlib.sha256(data).hexdigest() != sha:
+        raise v.fail("arrays.sha256", f"does not match {name} (the file was changed or belongs to another "
+                     "table)")
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            out = {k: z[k] for k in z.files}
+    except (ValueError, OSError, EOFError) as exc:
+        why = str(exc).splitlines()[0][:80] if str(exc) else type(exc).__name__
+        raise v.fail("arrays.file", f"{name} is not a readable .npz: {why}") from None
+    missing = [k for k in _ENTRY_KEYS if k not in out]
+    if missing:
+        raise v.fail("arrays.file", f"{name} lacks {', '.join(missing)}")
+    return out

@@ -18,12 +18,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
+from calib.fileio import POSITION_LIMIT_MM
 from calib.rotations import karcher_mean, psi_angles
 from calib.se3 import Array
 
 PAIRS = ((0, 1), (0, 2), (1, 2))
 PAIR_NAMES = ("1-2", "1-3", "2-3")
 PSI_OUTLIER_DEG = 0.015  # the paper's caution level for psi (Sect. 5)
+MIN_SIDE_MM = 1.0  # two SMR centres closer than this are one SMR read twice (the balls are 6-38 mm)
+MIN_HEIGHT_RATIO = 0.01  # a triangle flatter than 1 % of its longest side gives no usable orientation
 
 
 def _points(P: ArrayLike, name: str = "SMR points") -> Array:
@@ -32,7 +35,38 @@ def _points(P: ArrayLike, name: str = "SMR points") -> Array:
         raise ValueError(f"{name} must be (..., 3, 3) (rows SMR 1..3, columns x, y, z mm), got {P.shape}")
     if not np.all(np.isfinite(P)):
         raise ValueError(f"{name} contain non-finite values")
+    if np.any(np.abs(P) > POSITION_LIMIT_MM):
+        raise ValueError(f"{name} contain values beyond ±{POSITION_LIMIT_MM:g} mm "
+                         f"(max |x| {np.abs(P).max():.6g})")
     return P
+
+
+def degenerate_triplets(P: ArrayLike) -> Array:
+    """Mask (J,) of triplets (J, 3, 3) that define no plate frame: two centres (nearly) coincide, or the
+    three are (nearly) collinear; scale-aware, so it means the same at any distance from the tracker.
+    triplet_problem(P[j]) says why."""
+    side, height = _shape(_points(P))
+    return (side.min(axis=-1) < MIN_SIDE_MM) | (height < MIN_HEIGHT_RATIO * side.max(axis=-1))
+
+
+def triplet_problem(p: ArrayLike) -> str:
+    """Why one triplet (3, 3) is degenerate ('' if it is not)."""
+    side, height = _shape(_points(p)[None])
+    side, height, longest = side[0], float(height[0]), float(side[0].max())
+    k = int(np.argmin(side))
+    if side[k] < MIN_SIDE_MM:
+        return f"SMRs {PAIR_NAMES[k]} are {side[k]:.3g} mm apart (the same centre twice?)"
+    if height < MIN_HEIGHT_RATIO * longest:
+        return (f"the three centres are (nearly) collinear (height {height:.3g} mm over a "
+                f"{longest:.4g} mm side)")
+    return ""
+
+
+def _shape(P: Array) -> tuple[Array, Array]:
+    """Side lengths (J, 3) in PAIRS order and the height (J,) over the longest side."""
+    side = np.stack([np.linalg.norm(P[..., b, :] - P[..., a, :], axis=-1) for a, b in PAIRS], axis=-1)
+    area2 = np.linalg.norm(np.cross(P[..., 1, :] - P[..., 0, :], P[..., 2, :] - P[..., 0, :]), axis=-1)
+    return side, area2 / np.maximum(side.max(axis=-1), 1e-300)
 
 
 def plate_frame(P: ArrayLike) -> Array:
@@ -84,7 +118,11 @@ class PlateGeometry:
 
     def __post_init__(self) -> None:
         self.points_mm = _points(self.points_mm, "plate points")
-        self.tool_mm = np.asarray(self.tool_mm, dtype=float).reshape(3)
+        tool = np.asarray(self.tool_mm, dtype=float)
+        if tool.shape != (3,) or not np.all(np.isfinite(tool)) or np.any(np.abs(tool) > POSITION_LIMIT_MM):
+            raise ValueError(f"tool_mm must be three finite numbers within ±{POSITION_LIMIT_MM:g} mm, "
+                             f"got {self.tool_mm!r}")
+        self.tool_mm = tool
 
     @classmethod
     def from_nominal(cls, holders_mm: ArrayLike, tool_mm: ArrayLike | None = None) -> PlateGeometry:

@@ -6,9 +6,12 @@ non-zero exit code; tracebacks are for bugs only (set LOCALCAL_DEBUG=1 to see th
 
 from __future__ import annotations
 
+import errno
 import functools
 import os
 import sys
+import warnings
+from typing import NoReturn
 
 import typer
 
@@ -42,7 +45,23 @@ def _known_errors() -> tuple[type[BaseException], ...]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Console-script entry point: every known failure, usage errors included, is one line and exit 2."""
+    """Console-script entry point: every known failure, usage errors included, is one line and exit 2;
+    Ctrl-C is one line and exit 130; a result that cannot reach stdout (closed, broken pipe) is exit 2."""
+    if sys.stdout is None:  # started with stdout closed (`>&-`): the result would be lost without a word
+        _fail("stdout is closed: the result cannot be printed; redirect it to a file (or /dev/null)")
+    with warnings.catch_warnings():
+        if not os.environ.get("LOCALCAL_DEBUG"):  # numpy/scipy RuntimeWarnings are no message for the user
+            warnings.simplefilter("ignore")
+        code = _run(argv)
+    try:
+        sys.stdout.flush()
+    except (OSError, ValueError) as exc:
+        _stdout_lost(exc)
+    sys.exit(code)
+
+
+def _run(argv: list[str] | None) -> int:
+    """The app under one-line error handling; the exit code."""
     # typer vendors click as typer._click; its usage errors would otherwise print a multi-line panel.
     from typer._click import exceptions as click_errors
 
@@ -50,20 +69,57 @@ def main(argv: list[str] | None = None) -> None:
     try:
         code = app(args=argv, standalone_mode=False)
     except click_errors.NoArgsIsHelpError:  # typer has printed the help already
-        sys.exit(2)
+        return 2
     except click_errors.UsageError as exc:
         hint = f" (see `{exc.ctx.command_path} --help`)" if exc.ctx is not None else ""
-        typer.echo(f"localcal: error: {one_line(exc.format_message())}{hint}", err=True)
-        sys.exit(2)
-    except KeyboardInterrupt:
-        typer.echo("localcal: interrupted; everything measured so far is kept", err=True)
-        sys.exit(130)
+        _fail(f"{one_line(exc.format_message())}{hint}")
+    except KeyboardInterrupt:  # outside typer's own handling (see below)
+        code = INTERRUPTED
     except typer.Abort:  # a confirmation answered no, or end of input at a prompt
         typer.echo("localcal: aborted", err=True)
-        sys.exit(1)
+        return 1
+    except SystemExit as exc:
+        # typer turns a broken pipe on stdout into a bare sys.exit(1) with nothing said
+        if isinstance(exc.__context__, OSError) and exc.__context__.errno == errno.EPIPE:
+            _stdout_lost(exc.__context__)
+        raise
+    except OSError as exc:
+        if exc.errno in (errno.EPIPE, errno.EBADF) and not _stdout_ok():
+            _stdout_lost(exc)
+        _known_error(exc)
     except Exception as exc:
-        if os.environ.get("LOCALCAL_DEBUG") or not isinstance(exc, _known_errors()):
-            raise
-        typer.echo(f"localcal: error: {one_line(exc)}", err=True)
-        sys.exit(2)
-    sys.exit(code if isinstance(code, int) else 0)
+        _known_error(exc)
+    if code == INTERRUPTED:  # typer (standalone_mode=False) turns KeyboardInterrupt into exit code 130
+        typer.echo("localcal: interrupted; everything measured so far is kept", err=True)
+    return code if isinstance(code, int) else 0
+
+
+INTERRUPTED = 130  # 128 + SIGINT, the shell's code for Ctrl-C; no command returns it otherwise
+
+
+def _known_error(exc: BaseException) -> None:
+    if os.environ.get("LOCALCAL_DEBUG") or not isinstance(exc, _known_errors()):
+        raise exc
+    _fail(one_line(exc))
+
+
+def _fail(message: str) -> NoReturn:
+    typer.echo(f"localcal: error: {message}", err=True)
+    sys.exit(2)
+
+
+def _stdout_ok() -> bool:
+    try:
+        sys.stdout.flush()
+        return True
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _stdout_lost(exc: BaseException) -> NoReturn:
+    """stdout went away under us: say so on stderr, exit non-zero, and keep Python's final flush quiet."""
+    try:
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - replaces the dead stream for the interpreter's exit
+    except OSError:
+        pass
+    _fail(f"stdout is closed or a broken pipe ({one_line(exc)}): the output was lost")

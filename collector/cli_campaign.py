@@ -2,8 +2,160 @@
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+from typing import Annotated
+
 import typer
+
+from collector.errors import UserError
+
+session_app = typer.Typer(no_args_is_help=True,
+                          help="Inspect a campaign session folder: info, verify, export-csv.")
+
+SESSION_ARG = typer.Argument(help="session folder (plan.json, session.json, segment-*.mcap)")
+JSON_OPT = typer.Option("--json", help="print the result as JSON, nothing else")
+
+
+def _emit_json(obj: object) -> None:
+    from collector.offline import to_json
+
+    typer.echo(to_json(obj))
+
+
+def run(
+    session: Annotated[Path, SESSION_ARG],
+    robot: Annotated[str, typer.Option(help="robot URL: fake, ur://HOST")],
+    tracker: Annotated[str, typer.Option(help="tracker URL: fake, serial:PORT")],
+    smr: Annotated[str, typer.Option(
+        help="auto: three SMRs on the plate; manual: the operator moves one")] = "auto",
+    samples: Annotated[int | None, typer.Option(min=1, max=100_000, help="tracker samples averaged per SMR "
+                                                "(default: the plan's)")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="continue a stopped campaign at its first "
+                                         "unmeasured pose")] = False,
+    plan: Annotated[Path | None, typer.Option(
+        help="plan file for a new session folder (else SESSION/plan.json; the same file is fine)")] = None,
+    plate: Annotated[Path | None, typer.Option(help="nominal plate (holders_mm) for the per-pose checks; "
+                                               "default: the first complete pose")] = None,
+    cell: Annotated[Path | None, typer.Option(
+        help="cell TOML of a simulated cell (recorded; fake URLs use it)")] = None,
+    retries: Annotated[int, typer.Option(min=0, max=20, help="extra tries of a failed measurement")] = 2,
+    json_out: Annotated[bool, JSON_OPT] = False,
+) -> None:
+    """Run the campaign of SESSION: move, settle, measure every pose; every completed pose is on disk."""
+    from rich.console import Console
+
+    from collector import report
+    from collector.campaign.engine import SMR_MODES, RunOptions
+    from collector.campaign.progress import ProgressDisplay, render_summary
+    from collector.campaign.runner import run_session
+
+    if smr not in SMR_MODES:
+        raise UserError(f"--smr must be one of {', '.join(SMR_MODES)}, got {smr!r}")
+    meta: dict = {}
+    if plate is not None:
+        from collector.campaign.session import plate_file_holders
+
+        meta["plate"] = {"holders_mm": plate_file_holders(plate), "file": str(plate)}
+    if cell is not None:
+        meta["cell"] = str(cell)
+    in_process = None
+    if cell is not None and (robot.startswith("fake") or tracker.startswith("fake")):
+        from drivers.registry import shared_cell
+
+        in_process = shared_cell(cell)
+
+    console = Console(stderr=True)
+
+    def prompt(message: str) -> None:
+        typer.prompt(message, default="", show_default=False, prompt_suffix=" ", err=True)
+
+    options = RunOptions(smr=smr, samples=samples, retries=retries)
+    with ProgressDisplay(console) as display:
+        out = run_session(session, robot, tracker, plan=plan, options=options, resume=resume,
+                          prompt=prompt, subscribers=(display,), cell=in_process, meta=meta)
+    res = out.result
+    if json_out:
+        _emit_json({"session": str(session), "message": out.message, "segment": str(out.segment or ""),
+                    "result": None if res is None else {
+                        "reason": res.reason, "detail": res.detail, "visits_done": res.visits_done,
+                        "poses_complete": res.poses_complete, "poses_planned": res.poses_planned,
+                        "skipped": [{"visit": v, "reason": r} for v, r in sorted(res.skipped.items())],
+                        "faults": res.faults, "timing_s": res.timing}})
+    elif res is not None:
+        report.print_renderable(render_summary(res, str(out.segment)), err=True)
+    if res is None or res.finished:
+        if not json_out:
+            typer.echo(out.message)
+        return
+    typer.echo(f"localcal: {out.message}", err=True)
+    if res.reason in ("interrupted",) or res.reason.startswith("signal"):
+        sys.exit(130)
+    sys.exit(1)
+
+
+@session_app.command("info")
+def session_info(session: Annotated[Path, SESSION_ARG], json_out: Annotated[bool, JSON_OPT] = False) -> None:
+    """Plan summary, segments, poses complete / planned, stop reasons, faults."""
+    from collector.campaign.session import info
+
+    d = info(session)
+    if json_out:
+        _emit_json(d)
+        return
+    p = d["plan"]
+    typer.echo(f"{d['session']}: {d['status']}, {d['poses_complete']} of {d['poses_planned']} poses "
+               f"complete, {d['visits_todo']} visits to do")
+    typer.echo(f"plan: {p['robot']}, {p['targets']} targets, {p['poses']} poses, {p['visits']} visits "
+               f"(order {p['order']}), {p['samples']} samples per SMR")
+    for s in d["segments"]:
+        typer.echo(f"  {s['file']}: {s['records']} records, {s['started_utc'] or '?'} .. "
+                   f"{s['stopped_utc'] or '?'}, stop: {s['stop_reason']}"
+                   + (f" ({s['stop_detail']})" if s["stop_detail"] else "")
+                   + f", faults {s['faults']}, skips {s['skips']}")
+    for s in d["skipped"]:
+        typer.echo(f"  skipped visit {s['visit']} (pose {s['pose']}): {s['reason']}")
+
+
+@session_app.command("verify")
+def session_verify(
+    session: Annotated[Path, SESSION_ARG], json_out: Annotated[bool, JSON_OPT] = False
+) -> None:
+    """Read every recording (truncated ones too): complete poses kept, what was cut and where."""
+    from collector.campaign.session import verify
+
+    d = verify(session)
+    if json_out:
+        _emit_json(d)
+        return
+    for s in d["segments"]:
+        state = "finished" if s["finished"] else s["cut"]
+        typer.echo(f"{s['file']}: {s['records']} complete records ({s['smr_records']} SMR), {state}")
+    typer.echo(f"{d['poses_complete']} of {d['poses_planned']} poses complete"
+               + (f"; partial poses (some holders only): {d['poses_partial']}" if d["poses_partial"] else "")
+               + (f"; {d['duplicates_ignored']} duplicate records ignored" if d["duplicates_ignored"]
+                  else ""))
+
+
+@session_app.command("export-csv")
+def session_export_csv(
+    session: Annotated[Path, SESSION_ARG],
+    out: Annotated[Path, typer.Option("--out", "-o", help="campaign CSV to write (overwritten)")],
+    json_out: Annotated[bool, JSON_OPT] = False,
+) -> None:
+    """The campaign CSV of every complete pose (what import / build / eval read), in plan order."""
+    from collector.campaign.session import read_poses
+    from collector.importers import write_campaign_csv
+
+    poses = read_poses(session)
+    write_campaign_csv(poses, out)
+    if json_out:
+        _emit_json({"session": str(session), "out": str(out), "poses": len(poses)})
+    else:
+        typer.echo(f"{len(poses)} poses written to {out}")
 
 
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the root app."""
+    app.command("run")(run)
+    app.add_typer(session_app, name="session")

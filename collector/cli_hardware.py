@@ -1,22 +1,20 @@
 """`localcal robot ...` and `localcal tracker ...`: operator checks of the hardware, one device at a time.
 
-Each command is a thin wrapper over a plain function returning a dict (tests call those directly).
-Device faults surface as DriverError / UserError; collector/cli.py turns them into one line.
+Thin typer wrappers over collector.hardware, imported inside each command so that `localcal --help`
+does not load numpy, scipy and the drivers.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
+import sys
 from collections.abc import Callable
 
-import numpy as np
 import typer
 
 from collector.errors import UserError
-from drivers.registry import open_robot, open_tracker
 
-# Caps of a hand-commanded move: slow enough to hit the e-stop in time.
+# collector.hardware's caps of a hand-commanded move, repeated for --help (which imports nothing heavy)
 MAX_SPEED_DEG_S = 30.0
 MAX_ACCEL_DEG_S2 = 60.0
 
@@ -29,102 +27,23 @@ def register(app: typer.Typer) -> None:
     app.add_typer(tracker_app, name="tracker")
 
 
-# ---- plain functions ----------------------------------------------------------------------------------
-def parse_joints_deg(text: str, n_joints: int | None = None) -> np.ndarray:
-    """'a,b,c,d,e,f' in degrees -> radians; UserError naming the bad value."""
-    parts = [p.strip() for p in text.split(",")]
-    values = []
-    for i, p in enumerate(parts, start=1):
-        try:
-            v = float(p)
-        except ValueError:
-            msg = f"--joints: value {i} '{p}' is not a number (degrees, e.g. 0,-90,90,-90,-90,0)"
-            raise UserError(msg) from None
-        if not np.isfinite(v):
-            raise UserError(f"--joints: value {i} '{p}' is not a finite number")
-        values.append(v)
-    if n_joints is not None and len(values) != n_joints:
-        raise UserError(f"--joints: got {len(values)} values, the robot has {n_joints} joints")
-    return np.radians(values)
+def confirm_real_robot(yes: bool, question: str) -> Callable[[str], bool]:
+    """The confirmation of a move of a non-loopback robot: --yes, or 'y' typed on a terminal.
 
-
-def robot_status(url: str) -> dict:
-    """Connection, controller mode, safety state and joints (deg). Read-only (a UR gets no control
-    script, its running program is left alone), so no confirmation is asked."""
-    with open_robot(url, read_only=True) as robot:
-        st = robot.status()
-    return {
-        "url": url,
-        "connected": st.connected,
-        "mode": st.mode,
-        "safety": str(st.safety),
-        "moving": st.moving,
-        "joints_deg": None if st.q_rad is None else [round(float(v), 4) for v in np.degrees(st.q_rad)],
-    }
-
-
-def robot_move(
-    url: str,
-    joints_deg: str,
-    speed_deg_s: float = 10.0,
-    accel_deg_s2: float = 20.0,
-    model: str | None = None,
-    confirm: Callable[[str], bool] | None = None,
-) -> dict:
-    """One guarded joint move; returns the joints read back (deg). confirm(host) is asked for a real robot.
-
-    Joint limits: the model's (`model`, or the fake cell's), else the backend's default, which the
-    result names; speed and acceleration are capped at MAX_SPEED_DEG_S / MAX_ACCEL_DEG_S2 on top.
+    A piped or redirected answer is no confirmation (`echo y | localcal robot move ...` is refused), and
+    declining ('n' or end of input) is exit 1 (typer.Abort), like every declined prompt.
     """
-    q = parse_joints_deg(joints_deg)
-    robot = open_robot(url, model=model, confirm=confirm)
-    n = len(robot.limits.lower_rad)
-    if len(q) != n:
-        raise UserError(f"--joints: got {len(q)} values, the robot has {n} joints")
-    robot.limits = dataclasses.replace(  # the hand-move caps replace the backend's default caps
-        robot.limits,
-        max_speed_rad_s=float(np.radians(MAX_SPEED_DEG_S)),
-        max_accel_rad_s2=float(np.radians(MAX_ACCEL_DEG_S2)),
-    )
-    limits = (f"{getattr(robot, 'limits_source', 'backend limits')}; speed <= "
-              f"{np.degrees(robot.limits.max_speed_rad_s):g} deg/s, accel <= "
-              f"{np.degrees(robot.limits.max_accel_rad_s2):g} deg/s^2")
-    with robot:
-        q_back = robot.move_joints(q, float(np.radians(speed_deg_s)), float(np.radians(accel_deg_s2)))
-    return {
-        "url": url,
-        "limits": limits,
-        "target_deg": [round(float(v), 4) for v in np.degrees(q)],
-        "joints_deg": [round(float(v), 4) for v in np.degrees(q_back)],
-    }
+    def confirm(host: str) -> bool:
+        if yes:
+            return True
+        if not sys.stdin.isatty():
+            raise UserError(f"refusing to move the real robot at {host}: stdin is not a terminal, so only "
+                            "--yes confirms (a piped answer is not a confirmation)")
+        if not typer.confirm(question.format(host=host)):
+            raise typer.Abort()
+        return True
 
-
-def tracker_status(url: str) -> dict:
-    with open_tracker(url) as tracker:
-        st = tracker.status()
-    return {
-        "url": url,
-        "connected": st.connected,
-        "state": str(st.state),
-        "identity": st.identity,
-        "temperature_c": st.temperature_c,
-    }
-
-
-def tracker_measure(url: str, holder: int, samples: int) -> dict:
-    if holder not in (1, 2, 3):
-        raise UserError(f"--holder must be 1, 2 or 3, got {holder}")
-    if samples < 1:
-        raise UserError(f"--samples must be >= 1, got {samples}")
-    with open_tracker(url) as tracker:
-        m = tracker.measure(holder, samples)
-    out: dict = {"url": url, "holder": m.holder, "state": str(m.state), "n_samples": m.n_samples}
-    for axis, p, s in zip("xyz", m.point_mm, m.std_mm, strict=True):
-        out[f"{axis}_mm"] = round(float(p), 5)
-        out[f"std_{axis}_mm"] = round(float(s), 5)
-    if m.faults:
-        out["faults"] = list(m.faults)
-    return out
+    return confirm
 
 
 # ---- commands -----------------------------------------------------------------------------------------
@@ -138,6 +57,8 @@ def robot_status_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """Connection, controller mode, safety state and joint angles (deg)."""
+    from collector.hardware import robot_status
+
     d = robot_status(url)
     joints = "-" if d["joints_deg"] is None else ", ".join(f"{v:.3f}" for v in d["joints_deg"])
     _print(d, as_json, [
@@ -162,13 +83,24 @@ def robot_move_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """One guarded joint move (limits, speed and acceleration checked before it is sent)."""
+    from collector.hardware import robot_move
+    from drivers.base import StopSignal
 
-    def confirm(host: str) -> bool:
-        return yes or typer.confirm(f"Move the REAL robot at {host} to [{joints}] deg? Keep the e-stop near")
-
-    d = robot_move(url, joints, speed_deg_s, accel_deg_s2, model, confirm)
-    _print(d, as_json, [f"limits {d['limits']}",
-                        f"moved {url} to joints_deg " + ", ".join(f"{v:.3f}" for v in d["joints_deg"])])
+    question = f"Move the REAL robot at {{host}} to [{joints}] deg? Keep the e-stop near"
+    confirm = confirm_real_robot(yes, question)
+    try:
+        d = robot_move(url, joints, speed_deg_s, accel_deg_s2, model, confirm)
+    except StopSignal as sig:  # SIGTERM / SIGHUP: the arm was stopped on the way out
+        typer.echo(f"localcal: error: {sig}: the arm was stopped", err=True)
+        raise typer.Exit(128 + sig.signum) from None
+    tol = ""
+    if "arrive_tol_deg" in d:  # what "moved" was checked against
+        tol = f" (every joint within {d['arrive_tol_deg']:.3g} deg of the target)"
+    lines = [f"limits {d['limits']}",
+             f"moved {url} to joints_deg " + ", ".join(f"{v:.3f}" for v in d["joints_deg"]) + tol]
+    if "controller" in d:
+        lines.append(f"controller {d['controller']}")
+    _print(d, as_json, lines)
 
 
 @tracker_app.command("status")
@@ -177,6 +109,8 @@ def tracker_status_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """Connection, state, identity and temperature of the tracker."""
+    from collector.hardware import tracker_status
+
     d = tracker_status(url)
     temp = "-" if d["temperature_c"] is None else f"{d['temperature_c']:.2f}"
     _print(d, as_json, [
@@ -196,6 +130,8 @@ def tracker_measure_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """Average N samples of the SMR in one holder: point (mm), per-axis std (mm), state."""
+    from collector.hardware import tracker_measure
+
     d = tracker_measure(url, holder, samples)
     _print(d, as_json, [
         f"holder {d['holder']}  state {d['state']}  n_samples {d['n_samples']}",

@@ -18,12 +18,19 @@ PresetOpt = Annotated[str | None, typer.Option(help="6-DOF column preset, e.g. i
 MappingOpt = Annotated[Path | None, typer.Option(help="6-DOF column mapping TOML file")]
 PlateOpt = Annotated[Path | None, typer.Option(help="nominal plate geometry (JSON/TOML) for SMR data")]
 ToolOpt = Annotated[str | None, typer.Option("--tool-mm", help="tool point 'x,y,z' in the plate frame, mm")]
+SeparatorOpt = Annotated[str | None, typer.Option(
+    help="field separator of a campaign / canonical 6-DOF CSV (default ','; a mapping has its own)")]
+DecimalOpt = Annotated[str | None, typer.Option(
+    help="decimal mark of a campaign / canonical 6-DOF CSV: . or ,")]
 RobotOpt = Annotated[str | None, typer.Option(help="built-in robot model (ur10, ur10e, ur5e, kuka-lwr4p)")]
 UrdfOpt = Annotated[Path | None, typer.Option(help="URDF file of the robot (with --flange)")]
 FlangeOpt = Annotated[str | None, typer.Option(help="flange frame name in the URDF")]
 SolverOpt = Annotated[str, typer.Option(help="shah | shah+refine")]
 SigmaOpt = Annotated[float, typer.Option(min=0.0, help="flag targets whose sigma_k (deg) is above this")]
-NeighboursOpt = Annotated[int, typer.Option(min=3, help="poses per local calibration (dense data)")]
+NeighboursOpt = Annotated[int | None, typer.Option(
+    min=3, help="poses per local calibration (dense data or --holdout; default 16)")]
+CorrectorOpt = Annotated[str, typer.Option(
+    help="global | nearest-local | field-idw | field | auto (eval: also all)")]
 DEFAULT_HOLDOUT = 200  # collector.offline.DEFAULT_HOLDOUT, repeated so that --help imports nothing heavy
 
 
@@ -38,7 +45,8 @@ def _warn(warnings: list[str]) -> None:
         typer.echo(f"localcal: warning: {w}", err=True)
 
 
-OUT_HELP = "overwritten if it exists (written to a temporary file, then renamed)"
+OUT_HELP = ("overwritten if it exists (written to a temporary file, then renamed); never an input, a link, "
+            "a device or a read-only file")
 
 
 # ---- commands -----------------------------------------------------------------------------------
@@ -46,14 +54,14 @@ def cmd_import(
     file: Annotated[Path, typer.Argument(help="measurement file (campaign CSV or 6-DOF CSV)")],
     out: Annotated[Path, typer.Option("-o", "--out", help=f"normalised CSV to write; {OUT_HELP}")],
     fmt: FormatOpt = None, preset: PresetOpt = None, mapping: MappingOpt = None, plate: PlateOpt = None,
-    tool: ToolOpt = None,
+    tool: ToolOpt = None, separator: SeparatorOpt = None, decimal: DecimalOpt = None,
     json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON, nothing else")] = False,
 ) -> None:
     """Check a measurement file and write it in the normalised format; print a one-screen summary."""
     from collector import importers, offline, report
 
-    importers.check_output(out)
-    poses = offline.load_data(file, fmt, preset, mapping, plate, tool)
+    importers.check_output(out, [file, mapping, plate])
+    poses = offline.load_data(file, fmt, preset, mapping, plate, tool, separator, decimal)
     summary = offline.import_data(poses, out)
     if json_out:
         _emit_json(summary)
@@ -68,20 +76,22 @@ def cmd_build(
     robot: RobotOpt = None, urdf: UrdfOpt = None, flange: FlangeOpt = None, solver: SolverOpt = "shah",
     loss: Annotated[str, typer.Option(help="robust loss of shah+refine: linear | soft_l1 | huber | cauchy")]
     = "linear",
-    neighbours: NeighboursOpt = 16, sigma_threshold_deg: SigmaOpt = 0.04,
+    neighbours: NeighboursOpt = None, sigma_threshold_deg: SigmaOpt = 0.04,
+    corrector: CorrectorOpt = "nearest-local",
     fmt: FormatOpt = None, preset: PresetOpt = None, mapping: MappingOpt = None, plate: PlateOpt = None,
-    tool: ToolOpt = None,
+    tool: ToolOpt = None, separator: SeparatorOpt = None, decimal: DecimalOpt = None,
 ) -> None:
     """Build the calibration table (global + local hand-eye calibrations) and write it as JSON."""
     from calib import table as tbl
     from collector import importers, offline, report
 
-    importers.check_output(out)
+    importers.check_output(out, [data, mapping, plate, urdf])
     offline.check_loss(solver, loss)
-    poses = offline.load_data(data, fmt, preset, mapping, plate, tool)
+    poses = offline.load_data(data, fmt, preset, mapping, plate, tool, separator, decimal)
     model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
     table = offline.build(poses, model, solver=solver, loss=loss, neighbours=neighbours,
-                          sigma_threshold_deg=sigma_threshold_deg, provenance={"data": str(data)})
+                          sigma_threshold_deg=sigma_threshold_deg, provenance={"data": str(data)},
+                          corrector=corrector)
     tbl.save(table, out)
     summary = offline.table_summary(table)
     report.print_renderable(report.render_table_summary(summary))
@@ -99,11 +109,12 @@ def cmd_eval(
         min=1, help=f"held-out test poses (dense data: default {DEFAULT_HOLDOUT}; a campaign: use holdout)")]
     = None,
     seed: Annotated[int, typer.Option(help="random seed of the holdout split")] = 0,
-    neighbours: NeighboursOpt = 16, sigma_threshold_deg: SigmaOpt = 0.04, solver: SolverOpt = "shah",
+    neighbours: NeighboursOpt = None, sigma_threshold_deg: SigmaOpt = 0.04, solver: SolverOpt = "shah",
+    corrector: CorrectorOpt = "nearest-local",
     with_data: Annotated[Path | None, typer.Option("--data", help="with a TABLE: data to evaluate it on")]
     = None,
     fmt: FormatOpt = None, preset: PresetOpt = None, mapping: MappingOpt = None, plate: PlateOpt = None,
-    tool: ToolOpt = None,
+    tool: ToolOpt = None, separator: SeparatorOpt = None, decimal: DecimalOpt = None,
 ) -> None:
     """Global vs local calibration errors (the paper's comparison), or a table's stored quality."""
     from collector import offline, report
@@ -112,16 +123,17 @@ def cmd_eval(
         table = offline.load_table(data)
         poses = model = None
         if with_data is not None:
-            poses = offline.load_data(with_data, fmt, preset, mapping, plate, tool)
+            poses = offline.load_data(with_data, fmt, preset, mapping, plate, tool, separator, decimal)
             model = offline.resolve_model(robot, urdf, flange, table.robot.get("name"))
         result = offline.evaluate_table(table, poses, model)
     else:
         if with_data is not None:
             raise UserError(f"--data goes with a calibration table; {data.name} is measurement data")
-        poses = offline.load_data(data, fmt, preset, mapping, plate, tool)
+        poses = offline.load_data(data, fmt, preset, mapping, plate, tool, separator, decimal)
         model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
         result = offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed,
-                                  neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg)
+                                  neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg,
+                                  corrector=corrector)
     _warn(result["warnings"])
     if json_out:
         _emit_json(result)
@@ -144,16 +156,22 @@ def cmd_correct(
     = None,
     json_out: Annotated[bool, typer.Option("--json", help="print results as JSON, nothing else")] = False,
     robot: RobotOpt = None, urdf: UrdfOpt = None, flange: FlangeOpt = None,
+    corrector: Annotated[str | None, typer.Option(
+        help="global | nearest-local | field-idw | field | auto (default: the table's)")] = None,
+    seed_deg: Annotated[str | None, typer.Option(
+        "--seed-deg", help="joints 'q1,...,qn' (deg) in the wanted arm configuration: the IK seed")]
+    = None,
 ) -> None:
     """Turn world/sensor-frame poses into robot-frame poses and joints through the local calibrations."""
     from collector import importers, offline, report
 
     if out is not None:
-        importers.check_output(out)
+        importers.check_output(out, [table_path, poses_path, urdf])
     table = offline.load_table(table_path)
     model = offline.resolve_model(robot, urdf, flange, table.robot.get("name"))
     T_S = importers.read_world_poses(poses_path)
-    result = offline.correct_poses(table, T_S, model, choice=choice, ik=not no_ik)
+    result = offline.correct_poses(table, T_S, model, choice=choice, ik=not no_ik, corrector=corrector,
+                                   q_seed=offline.parse_seed(seed_deg, model))
     if out is not None:
         offline.write_corrections(result, out)
     _warn(result["warnings"])

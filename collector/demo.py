@@ -1,19 +1,28 @@
-"""`localcal demo`: the whole job on the simulated cell, then the offline pipeline on real UR10 data.
+"""`localcal demo`: plan → run → build → eval → corrected job moves on the campaign engine, then real data.
 
 1. Plan: targets in joint space, each with the paper's 16 fiducials (joint offsets of 2-4 deg).
-2. Measure: move the robot to every pose, measure the three SMRs with the tracker.
-3. Build: global and local hand-eye calibrations, the paper's comparison, the calibration table.
-4. Use: for "job" poses near each target (known only in the tracker frame), correct them with the
-   global and with the local calibration, drive the robot there, and measure where it really landed.
+2. Run: the campaign engine (collector.campaign) moves the robot to every pose and measures the three
+   SMRs, recording a session folder (MCAP segments); an unreachable or unmeasurable pose is skipped with
+   its reason. By default through real processes: `localcal sim cell` on a loopback address (the
+   unmodified ur-rtde client) and the tracker on a pseudo-terminal; `--in-process` uses the in-process
+   fakes (instant motion); `--robot/--tracker` take any device URLs.
+3. Build: global and local calibrations from the session, the paper's comparison, the table.
+4. Use: "job" poses near each target, known only in the tracker frame, corrected with the global and
+   with the local calibration and driven to; the tracker measures where the plate really landed. Joints
+   of an unconverged IK are never driven to, and both calibrations are compared on the same poses.
 5. Real data: the hold-out comparison on the shipped ipa-ur10 series B (UR10 + Leica tracker).
-
-The devices are the in-process simulated cell by default; `--robot`/`--tracker` take any device URL
-(ur://127.0.0.N and serial:/dev/pts/N of `localcal sim cell`, or real ones).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import contextlib
+import os
+import random
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -21,80 +30,78 @@ from rich.console import Console
 from rich.table import Table
 
 from calib import correct, evaluation, se3, table, triplet
-from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
-from calib.plan import fiducial_offsets, joint_plan, sample_targets
+from calib.plan import HOLDERS, Plan, fiducial_offsets, joint_plan, sample_targets
+from calib.table import robot_info
 from collector import offline, report
+from collector.campaign.engine import RunOptions
+from collector.campaign.progress import ProgressDisplay
+from collector.campaign.runner import run_session
+from collector.campaign.session import PLAN_FILE, read_poses
 from collector.errors import UserError
-from collector.importers import read_poses, write_campaign_csv
+from collector.importers import read_poses as read_file
+from collector.importers import write_campaign_csv
 from drivers.base import MeasurementFailed, MotionRejected, Robot, Tracker
 from drivers.guard import JointEnvelope
 from drivers.registry import open_robot, open_tracker
 from drivers.sim.cell import Cell, CellConfig
 
 REAL_DATA = Path(__file__).resolve().parents[1] / "tests/data/ipa-ur10/series_B_joint_configurations.csv"
-SPEED_RAD_S = np.radians(20.0)
-ACCEL_RAD_S2 = np.radians(40.0)
-ENVELOPE_MARGIN_DEG = 0.5
+SPEED_DEG_S = 20.0
+ACCEL_DEG_S2 = 40.0
+ENVELOPE_MARGIN_DEG = 2.0
+DEFAULT_TIME_SCALE = 0.005  # accelerated motion of the simulated cell in the real-process demo
 SKIPPABLE = (MeasurementFailed, MotionRejected)  # one pose lost; a protective stop or lost link ends the demo
-
-
-@dataclass
-class Plan:
-    """Joint poses to visit: target k's pose is fiducial 0, then its fiducials."""
-
-    q_rad: np.ndarray  # (P, n)
-    target: np.ndarray  # (P,)
-    fiducial: np.ndarray  # (P,)
-
-
-def plan_campaign(targets_rad: np.ndarray, n_fiducials: int = 16) -> Plan:
-    """Each target followed by its fiducials, offset in joint space (never commanded in Cartesian space)."""
-    return Plan(*joint_plan(targets_rad, fiducial_offsets(targets_rad.shape[1], n_fiducials)))
-
-
-def measure_pose(
-    robot: Robot, tracker: Tracker, q_rad: np.ndarray, n_samples: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Move, then measure the three SMRs: (joints read back (n,), SMR centres (3, 3) mm)."""
-    q_read = robot.move_joints(q_rad, SPEED_RAD_S, ACCEL_RAD_S2)
-    smr = np.array([tracker.measure(h, n_samples).point_mm for h in (1, 2, 3)])
-    return np.asarray(q_read, dtype=float), smr
-
-
-def run_campaign(robot: Robot, tracker: Tracker, plan: Plan, n_samples: int, console: Console) -> PoseSet:
-    """Visit every planned pose; a pose that cannot be reached or measured is skipped with its reason."""
-    q_read, smr, keep = [], [], []
-    with console.status("measuring") as status:
-        for p, q in enumerate(plan.q_rad):
-            status.update(f"pose {p + 1}/{len(plan.q_rad)}: target {plan.target[p]}, fid. {plan.fiducial[p]}")
-            try:
-                qr, s = measure_pose(robot, tracker, q, n_samples)
-            except SKIPPABLE as exc:
-                console.print(f"[yellow]target {plan.target[p]} fiducial {plan.fiducial[p]}: skipped ({exc})")
-                continue
-            q_read.append(qr)
-            smr.append(s)
-            keep.append(p)
-    if len(keep) < 3:
-        raise ValueError(f"only {len(keep)} of {len(plan.q_rad)} planned poses could be measured")
-    P = np.array(smr)
-    plate = triplet.PlateGeometry.from_measurements(P)
-    S, _ = triplet.register(plate, P)
-    idx = np.array(keep)
-    return PoseSet(np.array(q_read), S, plan.target[idx], plan.fiducial[idx], P, source="demo campaign",
-                   meta={"plate": plate})
 
 
 def choose_targets(cell: Cell, n: int, rng: np.random.Generator) -> np.ndarray:
     """Targets are the operator's choice; here: reachable poses whose 17 poses all see the tracker."""
     cand = sample_targets(cell.model, cell.Y[:3, 3], cell.holders_mm, 20 * n, rng,
                           margin_rad=np.radians(5.0), max_view_deg=25.0)
-    plan = plan_campaign(cand)
-    seen = cell.smr_visible(plan.q_rad).all(axis=-1).reshape(len(cand), -1).all(axis=-1)
+    q, _, _ = joint_plan(cand, fiducial_offsets(cand.shape[1]))
+    seen = cell.smr_visible(q).all(axis=-1).reshape(len(cand), -1).all(axis=-1)
     if seen.sum() < n:
         raise ValueError(f"only {int(seen.sum())} of {len(cand)} candidate targets keep all SMRs in sight")
     return cand[seen][:n]
+
+
+def plan_for_targets(
+    model: RobotModel, targets_rad: np.ndarray, *, n_fiducials: int = 16, order: str = "target",
+    samples: int = 10, settle_s: float = 0.0, speed_deg_s: float = SPEED_DEG_S,
+    accel_deg_s2: float = ACCEL_DEG_S2,
+) -> Plan:
+    """A plan in the given target order (no path optimisation, no checks): each target, then its
+    fiducials (joint offsets, never Cartesian); envelope = the poses' box + 2 deg, within the limits."""
+    offs = fiducial_offsets(model.n_joints, n_fiducials)
+    q, tgt, fid = joint_plan(targets_rad, offs)
+    if order == "target":
+        vp, vh = np.arange(len(q)), [HOLDERS] * len(q)
+    else:  # one SMR moved by hand: holder 1 at all of a target's poses, then 2, then 3
+        groups = [np.flatnonzero(tgt == k) for k in range(len(targets_rad))]
+        vp = np.concatenate([g for g in groups for _ in HOLDERS])
+        vh = [(h,) for g in groups for h in HOLDERS for _ in g]
+    m = np.radians(ENVELOPE_MARGIN_DEG)
+    return Plan(
+        robot=robot_info(model), pattern="paper", offsets_rad=offs, order=order,
+        speed_rad_s=float(np.radians(speed_deg_s)), accel_rad_s2=float(np.radians(accel_deg_s2)),
+        settle_s=float(settle_s), samples=int(samples),
+        envelope_lo_rad=np.maximum(q.min(0) - m, model.lower_rad),
+        envelope_hi_rad=np.minimum(q.max(0) + m, model.upper_rad),
+        target_id=np.arange(len(targets_rad)), target_q_rad=np.asarray(targets_rad, dtype=float), q_rad=q,
+        target=tgt, fiducial=fid, visit_pose=vp, visit_holders=vh, extra={"source": "localcal demo"})
+
+
+def demo_plan(cfg: CellConfig, n_targets: int, seed: int, samples: int, settle_s: float) -> Plan:
+    """The planner's sample_plan (collector.campaign.planning) when it is there, else targets chosen here."""
+    try:
+        from collector.campaign.planning import sample_plan
+    except ImportError:
+        sample_plan = None
+    if sample_plan is not None:
+        return sample_plan(cfg, n_targets, seed, samples=samples, settle_s=settle_s,
+                           speed_deg_s=SPEED_DEG_S, accel_deg_s2=ACCEL_DEG_S2, smrs=3)
+    targets = choose_targets(Cell(cfg), n_targets, np.random.default_rng(seed))
+    return plan_for_targets(RobotModel.load(cfg.model), targets, samples=samples, settle_s=settle_s)
 
 
 def job_poses(targets_rad: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -104,20 +111,57 @@ def job_poses(targets_rad: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return targets_rad + rng.uniform(lo, hi, targets_rad.shape)
 
 
+def measure_pose(robot: Robot, tracker: Tracker, q_rad: np.ndarray, n_samples: int,
+                 settle_s: float = 0.0) -> np.ndarray:
+    """Move, settle, then measure the three SMRs: their centres (3, 3) mm."""
+    robot.move_joints(q_rad, np.radians(SPEED_DEG_S), np.radians(ACCEL_DEG_S2))
+    if settle_s > 0:
+        time.sleep(settle_s)
+    return np.array([tracker.measure(h, n_samples).point_mm for h in HOLDERS])
+
+
 def land(robot: Robot, tracker: Tracker, q_rad: np.ndarray, plate: triplet.PlateGeometry, n_samples: int,
-         console: Console, what: str) -> tuple[np.ndarray, np.ndarray]:
+         console: Console, what: str, settle_s: float = 0.0, index0: int = 0
+         ) -> tuple[np.ndarray, np.ndarray]:
     """Drive to each joint vector, measure where the plate landed: (poses (K, 4, 4) in the sensor frame,
     NaN where the pose could not be reached or measured (reported), measured mask (K,))."""
     T = np.full((len(q_rad), 4, 4), np.nan)
     ok = np.zeros(len(q_rad), dtype=bool)
     for i, q in enumerate(q_rad):
         try:
-            smr = measure_pose(robot, tracker, q, n_samples)[1]
+            smr = measure_pose(robot, tracker, q, n_samples, settle_s)
         except SKIPPABLE as exc:
-            console.print(f"[yellow]job pose {i} ({what}): skipped ({exc})")
+            console.print(f"[yellow]job pose {index0 + i} ({what}): skipped ({exc})")
             continue
         T[i], ok[i] = triplet.register(plate, smr[None])[0][0], True
     return T, ok
+
+
+def drive_jobs(robot: Robot, tracker: Tracker, tab: table.CalibrationTable, model: RobotModel,
+               T_cmd: np.ndarray, seeds_rad: np.ndarray, plate: triplet.PlateGeometry, n_samples: int,
+               console: Console, settle_s: float = 0.0) -> dict:
+    """Correct the job poses T_cmd (sensor frame) with the local and the global calibration (IK seeded at
+    the same joints), drive to those whose IK converged through BOTH (each job pose: local, then global,
+    a millimetre apart), measure; compare on the poses measured under both."""
+    local = correct.correct(tab, T_cmd, model, choice="joint", ik=True)
+    q_glob, ok_glob = model.ik(tab.Y0 @ T_cmd @ se3.inv(tab.X0), seeds_rad)
+    solved = local.ik_ok & ok_glob  # joints of an unconverged IK are never driven to
+    for i in np.flatnonzero(~solved):
+        failed = " and ".join(n for n, ok in (("local", local.ik_ok[i]), ("global", ok_glob[i])) if not ok)
+        console.print(f"[yellow]job pose {i}: skipped (IK through the {failed} calibration did not converge)")
+    idx = np.flatnonzero(solved)
+    n = len(idx)
+    T_loc, T_glob = np.full((n, 4, 4), np.nan), np.full((n, 4, 4), np.nan)
+    got_loc, got_glob = np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+    for k, i in enumerate(idx):
+        runs = ((local.q_rad[i], T_loc, got_loc, "local"), (q_glob[i], T_glob, got_glob, "global"))
+        for q, T, got, what in runs:
+            T1, ok1 = land(robot, tracker, q[None], plate, n_samples, console, what, settle_s, int(i))
+            T[k], got[k] = T1[0], ok1[0]
+    got = got_loc & got_glob  # compare both calibrations on the same poses
+    return {"solved": solved, "got": got, "T_want": T_cmd[solved][got], "T_local": T_loc[got],
+            "T_global": T_glob[got], "entries_used": int((local.entry >= 0).sum()),
+            "ik_local": int(local.ik_ok.sum()), "ik_global": int(ok_glob.sum())}
 
 
 def accuracy_rows(T_cmd: np.ndarray, T_got: np.ndarray) -> tuple[float, float, float]:
@@ -127,34 +171,101 @@ def accuracy_rows(T_cmd: np.ndarray, T_got: np.ndarray) -> tuple[float, float, f
     return float(np.median(eta)), float(np.median(p)), float(p.max())
 
 
-def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int = 20,
-             robot_url: str = "fake", tracker_url: str = "fake", console: Console | None = None,
-             cell_config: Path | None = None) -> dict:
-    """The demo; returns its figures (also printed). cell_config: the cell TOML the simulators were
-    started with, so that the demo's truth (job poses, achieved errors) is theirs."""
+@contextlib.contextmanager
+def sim_cell_process(cell_file: Path, timeout_s: float = 30.0) -> Iterator[tuple[str, str, subprocess.Popen]]:
+    """`localcal sim cell` on a random loopback address: yields (robot URL, tracker URL, the process),
+    which is ended on exit, also on error or Ctrl-C."""
+    host = f"127.{random.randint(100, 250)}.{random.randint(0, 255)}.{random.randint(2, 254)}"
+    cmd = [sys.executable, "-m", "collector", "sim", "cell", "--host", host, "--cell", str(cell_file),
+           "--baud", "4000000"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        tracker_url = _read_line(proc, "tracker ", timeout_s)
+        robot_url = _read_line(proc, "robot ", timeout_s)
+        yield robot_url, tracker_url, proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5)
+
+
+def _read_line(proc: subprocess.Popen, prefix: str, timeout_s: float) -> str:
+    import selectors
+
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)  # type: ignore[arg-type]
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if sel.select(timeout=max(deadline - time.monotonic(), 0.01)):
+            line = proc.stdout.readline()  # type: ignore[union-attr]
+            if line.startswith(prefix):
+                return line[len(prefix):].strip()
+            if not line:
+                break
+    err = proc.stderr.read() if proc.poll() is not None else ""  # type: ignore[union-attr]
+    tail = " ".join(err.split())[-300:]
+    raise UserError(f"`localcal sim cell` did not start within {timeout_s:g} s: {tail}")
+
+
+def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int = 10,
+             robot_url: str | None = None, tracker_url: str | None = None, console: Console | None = None,
+             cell_config: Path | None = None, in_process: bool = False,
+             time_scale: float = DEFAULT_TIME_SCALE) -> dict:
+    """The demo; returns its figures (also printed). cell_config: the cell TOML (of the simulators when
+    --robot/--tracker are given), so that the demo's truth (job poses, achieved errors) is theirs."""
     console = console or Console()
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"--out {out_dir}: is a file, not a folder")
+    if (robot_url is None) != (tracker_url is None):
+        raise UserError("give both --robot and --tracker, or neither")
     out_dir.mkdir(parents=True, exist_ok=True)  # before the campaign, not after it
-    cell = Cell(CellConfig.load(cell_config))
-    model = cell.model
-    rng = np.random.default_rng(seed)
-    targets = choose_targets(cell, n_targets, rng)
-    plan = plan_campaign(targets)
-    console.rule(f"[bold]1-2. Campaign on the simulated cell: {n_targets} targets x 17 poses, {model.name}")
-    # No motion outside the plan: every pose (job poses too) lies in the box of the planned joints.
-    envelope = JointEnvelope.around(plan.q_rad, np.radians(ENVELOPE_MARGIN_DEG))
-    with (open_robot(robot_url, cell=cell, envelope=envelope) as robot,
-          open_tracker(tracker_url, cell=cell) as tracker):
-        poses = run_campaign(robot, tracker, plan, n_samples, console)
-        write_campaign_csv(poses, out_dir / "campaign.csv")
-        console.print(f"{len(poses)} of {len(plan.q_rad)} planned poses measured, written to "
-                      f"{out_dir / 'campaign.csv'}")
+    cfg = CellConfig.load(cell_config)
+    external = robot_url is not None
+    if not external and not in_process and cell_config is None:  # accelerated motion for the simulator
+        cfg = cfg.replace(time_scale=time_scale)
+        cell_config = out_dir / "cell.toml"
+        cell_config.write_text(f"# written by localcal demo: the shipped cell, accelerated\n[motion]\n"
+                               f"time_scale = {time_scale!r}\n")
+    if in_process:
+        cfg = cfg.replace(time_scale=0.0)
+    settle = 1.5 * cfg.settle_s * cfg.time_scale + 0.002 if cfg.time_scale > 0 else 0.0
+    plan = demo_plan(cfg, n_targets, seed, n_samples, settle)
+    model = RobotModel.load(cfg.model)
+    session_dir = out_dir / "session"
+    if (session_dir / PLAN_FILE).exists():
+        shutil.rmtree(session_dir)  # the demo's own previous session
+    how = ("in-process fakes" if in_process else f"{robot_url} + {tracker_url}" if external
+           else "`localcal sim cell` (ur-rtde on loopback, tracker on a pty)")
+    console.rule(f"[bold]1-2. Plan and run: {len(plan.target_id)} targets x "
+                 f"{plan.n_poses // max(len(plan.target_id), 1)} poses, {model.name}, {how}")
+    cell = Cell(cfg)  # the truth of the simulated cell (the simulators build the same one from cfg)
+    with contextlib.ExitStack() as stack:
+        if in_process:
+            robot_url, tracker_url = "fake", "fake"
+        elif not external:
+            robot_url, tracker_url, _ = stack.enter_context(sim_cell_process(cell_config))
+        t0 = time.perf_counter()
+        with ProgressDisplay(console) as display:
+            out = run_session(session_dir, robot_url, tracker_url, plan=plan, options=RunOptions(),
+                              subscribers=(display,), cell=cell if in_process else None,
+                              meta={"cell": str(cell_config) if cell_config else None})
+        res = out.result
+        assert res is not None
+        console.print(f"{out.message} in {time.perf_counter() - t0:.1f} s; session {session_dir}")
+        if not res.finished:
+            raise UserError(out.message)
+        poses = read_poses(session_dir)
+        csv_path = out_dir / "campaign.csv"
+        write_campaign_csv(poses, csv_path)
+        console.print(f"{len(poses)} poses exported to {csv_path}")
 
         console.rule("[bold]3. Global vs local hand-eye calibration (the paper's comparison)")
         plate = poses.meta["plate"]
-        csv_path = out_dir / "campaign.csv"
-        tab, comparison = evaluation.build_and_compare(poses, model, plate, provenance=str(csv_path))
+        tab, comparison = evaluation.build_and_compare(poses, model, plate, provenance=str(session_dir))
         table.save(tab, out_dir / "table.json")
         cmp = comparison.to_dict()
         report.print_renderable(report.render_comparison({"mode": "campaign", "robot": model.name, **cmp}),
@@ -163,25 +274,24 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
 
         console.rule("[bold]4. Landing where told: job poses corrected with global vs local calibration")
         truth = cell.truth()
-        q_job = job_poses(targets, rng)
+        targets = plan.target_q_rad
+        q_job = job_poses(targets, np.random.default_rng(seed + 1))
         T_cmd = se3.inv(truth.Y) @ cell.true_flange(q_job) @ truth.X  # where the job wants the plate
-        local = correct.correct(tab, T_cmd, model, choice="joint", ik=True)
-        # the global calibration's IK from the same seeds as the local one (the targets' joints)
-        q_glob, ok_glob = model.ik(tab.Y0 @ T_cmd @ se3.inv(tab.X0), targets)
-        solved = local.ik_ok & ok_glob  # joints of an unconverged IK are never driven to
-        for i in np.flatnonzero(~solved):
-            status = (("local", local.ik_ok[i]), ("global", ok_glob[i]))
-            failed = " and ".join(name for name, ok in status if not ok)
-            console.print(f"[yellow]job pose {i}: skipped (IK through the {failed} calibration did not "
-                          "converge)")
-        T_loc, got_loc = land(robot, tracker, local.q_rad[solved], plate, n_samples, console, "local")
-        T_glob, got_glob = land(robot, tracker, q_glob[solved], plate, n_samples, console, "global")
-    got = got_loc & got_glob  # compare both calibrations on the same poses
-    T_want = T_cmd[solved][got]
-    figures: dict = {"campaign": cmp, "landing": None}
+        envelope = JointEnvelope(plan.envelope_lo_rad, plan.envelope_hi_rad)
+        with (open_robot(robot_url, cell=cell if in_process else None, envelope=envelope) as robot,
+              open_tracker(tracker_url, cell=cell if in_process else None) as tracker):
+            t1 = time.perf_counter()
+            jobs = drive_jobs(robot, tracker, tab, model, T_cmd, targets, plate, n_samples, console,
+                              plan.settle_s)
+            jobs["wall_s"] = time.perf_counter() - t1
+    figures: dict = {"campaign": cmp, "landing": None, "run": {
+        "reason": res.reason, "poses_complete": res.poses_complete, "poses_planned": res.poses_planned,
+        "skipped": len(res.skipped), "timing_s": res.timing}}
+    got = jobs["got"]
     if got.any():
-        rows = {"global": accuracy_rows(T_want, T_glob[got]), "local": accuracy_rows(T_want, T_loc[got])}
-        t = Table(title=f"Achieved vs commanded, {int(got.sum())} of {n_targets} job poses (tracker)",
+        rows = {"global": accuracy_rows(jobs["T_want"], jobs["T_global"]),
+                "local": accuracy_rows(jobs["T_want"], jobs["T_local"])}
+        t = Table(title=f"Achieved vs commanded, {int(got.sum())} of {len(targets)} job poses (tracker)",
                   title_justify="left")
         for c in ("calibration", "median eta_deg", "median p_mm", "max p_mm"):
             t.add_column(c, justify="right")
@@ -192,11 +302,12 @@ def run_demo(out_dir: Path, n_targets: int = 12, seed: int = 7, n_samples: int =
                               for k, v in rows.items()}
     else:
         console.print("[yellow]no job pose could be both corrected and measured: no landing figures")
-    console.print(f"local entries used: {int((local.entry >= 0).sum())} of {n_targets}; "
-                  f"IK converged: local {int(local.ik_ok.sum())}, global {int(ok_glob.sum())} of {n_targets}")
+    console.print(f"local entries used: {jobs['entries_used']} of {len(targets)}; IK converged: local "
+                  f"{jobs['ik_local']}, global {jobs['ik_global']} of {len(targets)}; job moves "
+                  f"{jobs['wall_s']:.1f} s")
     if REAL_DATA.is_file():
         console.rule("[bold]5. Real data: UR10 + laser tracker (ipa-ur10 series B), 200 held-out poses")
-        real = read_poses(REAL_DATA, fmt="6dof", preset="ipa-ur10")
+        real = read_file(REAL_DATA, fmt="6dof", preset="ipa-ur10")
         ev = offline.evaluate(real, RobotModel.load("ur10"), holdout=200, seed=0, neighbours=16)
         report.print_renderable(report.render_comparison(ev), console=console)
         figures["real_holdout"] = ev

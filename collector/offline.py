@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib import calibrate, correct, evaluation, metrics, se3
+from calib import calibrate, correct, correctors, evaluation, fileio, metrics, se3
 from calib import table as tbl
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
@@ -40,16 +40,10 @@ IMPLAUSIBLE_ROT_DEG = 1.0
 
 
 def parse_tool(text: str | None) -> np.ndarray | None:
-    """'x,y,z' in mm → (3,) array."""
+    """'x,y,z' in mm → (3,) array: plain finite numbers within the plausible range."""
     if text is None:
         return None
-    try:
-        v = np.array([float(c) for c in text.split(",")])
-    except ValueError:
-        v = np.array([])
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise UserError(f"--tool-mm {text!r}: expected three numbers 'x,y,z' in mm")
-    return v
+    return importers.parse_numbers(text, 3, "--tool-mm", importers.POS_LIMIT)
 
 
 def resolve_model(
@@ -70,13 +64,19 @@ def resolve_model(
 
 def load_data(
     path: Path, fmt: str | None = None, preset: str | None = None, mapping: Path | None = None,
-    plate: Path | None = None, tool: str | None = None,
+    plate: Path | None = None, tool: str | None = None, separator: str | None = None,
+    decimal: str | None = None,
 ) -> PoseSet:
-    """A measurement file as the command-line options describe it, or a campaign session folder."""
+    """A measurement file as the command-line options describe it, or a campaign session folder.
+    separator/decimal: the layout of a localcal CSV (campaign, canonical 6-DOF) split by another
+    character or written with decimal commas."""
     if Path(path).is_dir():
         return session.read_poses(Path(path))
-    return importers.read_poses(path, fmt=fmt, preset=preset, mapping=mapping, plate=plate,
-                                tool_mm=parse_tool(tool))
+    try:
+        return importers.read_poses(path, fmt=fmt, preset=preset, mapping=mapping, plate=plate,
+                                    tool_mm=parse_tool(tool), separator=separator, decimal=decimal)
+    except np.linalg.LinAlgError as exc:  # readers bound every value, so this is a bug: name the file
+        raise UserError(f"{Path(path).name}: numerical failure while reading the poses ({exc})") from exc
 
 
 def check_joints(poses: PoseSet, model: RobotModel) -> None:
@@ -113,14 +113,20 @@ def fit_warnings(robot: str, p_mm: float | None, eta_deg: float | None) -> list[
 
 
 def import_data(poses: PoseSet, out: Path) -> dict:
-    """Write the normalised file (campaign CSV for SMR data, canonical 6-DOF CSV otherwise); summary."""
+    """Write the normalised file (campaign CSV for SMR data, canonical 6-DOF CSV otherwise); summary.
+    The summary is computed first: a failure there must not have replaced a good output already."""
+    summary = report.data_summary(poses)
     if poses.smr_mm is not None:
         importers.write_campaign_csv(poses, out)
     else:
         importers.write_6dof_csv(poses, out)
-    summary = report.data_summary(poses)
     summary["written"] = str(out)
     return summary
+
+
+def check_solver(solver: str) -> None:
+    if solver not in calibrate.SOLVERS:
+        raise UserError(f"--solver: unknown solver '{solver}' (choose from {', '.join(calibrate.SOLVERS)})")
 
 
 def check_loss(solver: str, loss: str) -> None:
@@ -133,19 +139,29 @@ def check_loss(solver: str, loss: str) -> None:
 
 def build(
     poses: PoseSet, model: RobotModel, *, solver: str = "shah", loss: str = "linear",
-    neighbours: int = 16, sigma_threshold_deg: float = 0.04, provenance: dict | None = None,
+    neighbours: int | None = None, sigma_threshold_deg: float = 0.04, provenance: dict | None = None,
+    corrector: str = "nearest-local",
 ) -> CalibrationTable:
-    """The calibration table: global + one entry per target, or per pose from its N nearest (dense data)."""
+    """The calibration table: global + one entry per target, or per pose from its N nearest (dense data);
+    with a corrector other than nearest-local (or global) its fitted state too (calib.correctors)."""
     check_joints(poses, model)
+    check_solver(solver)
     check_loss(solver, loss)
+    if corrector not in correctors.CHOICES:
+        raise UserError(f"--corrector {corrector!r}: one of {', '.join(correctors.CHOICES)}")
+    N = check_neighbours(poses, neighbours)
     plate = poses.meta.get("plate")
     if not poses.has_targets:
         if loss != "linear":
             raise UserError("dense data: tables use the linear solver only; drop --loss")
-        return calibrate.build_dense_table(poses, model, plate, N=neighbours, solver=solver,
-                                           provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
-    return calibrate.build_table(poses, model, plate, solver=solver, loss=loss,
-                                 provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
+        tab = calibrate.build_dense_table(poses, model, plate, N=N, solver=solver, provenance=provenance,
+                                          sigma_threshold_deg=sigma_threshold_deg)
+    else:
+        tab = calibrate.build_table(poses, model, plate, solver=solver, loss=loss,
+                                    provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
+    if corrector != "nearest-local":
+        correctors.attach(tab, poses, model, corrector, N=N, solver=solver)
+    return tab
 
 
 def table_summary(table: CalibrationTable) -> dict:
@@ -166,25 +182,51 @@ def table_summary(table: CalibrationTable) -> dict:
     }
 
 
+def corrector_names(corrector: str) -> tuple[str, ...]:
+    """--corrector NAME | all → the correctors to evaluate (global always, as the reference)."""
+    if corrector == "all":
+        return correctors.CHOICES
+    if corrector not in correctors.CHOICES:
+        raise UserError(f"--corrector {corrector!r}: one of {', '.join(correctors.CHOICES)}, or all")
+    return ("global", corrector)
+
+
+def check_neighbours(poses: PoseSet, neighbours: int | None, holdout: int | None = None) -> int:
+    """--neighbours N only means something for dense data or a hold-out; given for a target campaign's
+    own comparison (or table) it would be silently unused: an error."""
+    if neighbours is not None and poses.has_targets and holdout is None:
+        raise UserError(f"--neighbours {neighbours}: a target campaign's local calibrations use each "
+                        "target's own fiducials; --neighbours applies to dense data and to --holdout")
+    return 16 if neighbours is None else neighbours
+
+
 def evaluate(
     poses: PoseSet, model: RobotModel, *, solver: str = "shah", holdout: int | None = None, seed: int = 0,
-    neighbours: int = 16, sigma_threshold_deg: float = 0.04,
+    neighbours: int | None = None, sigma_threshold_deg: float = 0.04, corrector: str = "nearest-local",
 ) -> dict:
-    """The paper's comparison: per-target global vs local for campaigns, holdout for dense data.
+    """The paper's comparison: per-target global vs local for campaigns, holdout for dense data, and
+    "correctors": each named corrector's figures over ALL test poses (calib.correctors).
 
     "warnings" lists joint values or a global fit that no robot of this model can produce."""
     check_joints(poses, model)
-    head = {"source": poses.source, "robot": model.name, "solver": solver}
+    check_solver(solver)
+    names = corrector_names(corrector)
+    N = check_neighbours(poses, neighbours, holdout)
+    head = {"source": poses.source, "robot": model.name, "solver": solver, "corrector": corrector}
     if poses.has_targets and holdout is None:
-        c = evaluation.compare(poses, model, solver, sigma_threshold_deg=sigma_threshold_deg,
-                            plate=poses.meta.get("plate"))
+        sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=solver)
+        c = evaluation.comparison_of(sol, sigma_threshold_deg=sigma_threshold_deg)
+        ch = evaluation.campaign_correctors(poses, model, solver, names=names, sol=sol)
         out = {"mode": "campaign", **head, **c.to_dict()}
     else:
         H = DEFAULT_HOLDOUT if holdout is None else holdout
-        h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=neighbours)
-        out = {"mode": "holdout", **head, "seed": seed, "neighbours": neighbours, **h.to_dict()}
+        h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, solver=solver)
+        ch = evaluation.holdout_correctors(poses, model, H, seed=seed, N=N, solver=solver, names=names)
+        out = {"mode": "holdout", **head, "seed": seed, "neighbours": N, **h.to_dict()}
         if poses.smr_mm is not None:
             out["rigid_body"] = metrics.rigid_summary(poses.smr_mm)
+    out["correctors"] = ch.to_dict()
+    out["cross_validation"] = {"auto_choice": ch.auto, "correctors": ch.cv}
     out["warnings"] = joint_warnings(poses, model) + fit_warnings(
         model.name, out["p_global_median_mm"], out["eta_global_median_deg"])
     return out
@@ -205,16 +247,36 @@ def evaluate_table(
     return out
 
 
+def parse_seed(text: str | None, model: RobotModel) -> np.ndarray | None:
+    """--seed-deg 'q1,...,qn' (degrees) → (n,) radians: the arm configuration the poses are wanted in."""
+    if text is None:
+        return None
+    try:
+        v = np.array([float(c) for c in text.split(",")])
+    except ValueError:
+        v = np.array([])
+    if v.shape != (model.n_joints,) or not np.all(np.isfinite(v)) or np.any(np.abs(v) > 3600.0):
+        raise UserError(f"--seed-deg {text!r}: expected {model.n_joints} joint angles in degrees, 'q1,...'")
+    return np.radians(v)
+
+
 def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *, choice: str = "joint",
-                  ik: bool = True) -> dict:
+                  ik: bool = True, corrector: str | None = None, q_seed: np.ndarray | None = None) -> dict:
     """World/sensor-frame poses → robot-frame poses (and joints) through the table.
 
-    Returns {"poses": one dict per pose (x_mm..rz_deg, q*_deg with IK (None where it failed), entry =
-    target id or -1 for the global calibration, in_domain, ik_ok), "warnings": [calib.correct's warnings]}.
-    """
+    Returns {"corrector", "poses": one dict per pose (x_mm..rz_deg, q*_deg with IK (None where it
+    failed), entry = target id or -1 for the global calibration or a field, in_domain (entry domain or
+    measured region), ik_ok, and with a corrector block the predicted p_pred_mm, eta_pred_deg,
+    bound95_p_mm and fallback), "warnings": [calib.correct's warnings]}. q_seed: joints (n,) or (M, n)
+    in the wanted arm configuration (a table may hold the same pose in several)."""
     if choice not in ("joint", "cartesian"):
         raise UserError(f"--choice {choice!r}: joint or cartesian")
-    c = correct.correct(table, T_S, model, choice=choice, ik=ik)
+    if corrector is not None and corrector not in correctors.CHOICES:
+        raise UserError(f"--corrector {corrector!r}: one of {', '.join(correctors.CHOICES)}")
+    if corrector not in (None, "nearest-local") and choice != "joint":
+        raise UserError(f"--choice {choice} selects a nearest-local entry; it does not apply to --corrector "
+                        f"{corrector}")
+    c = correct.correct(table, T_S, model, choice=choice, ik=ik, corrector=corrector, q_seed=q_seed)
     T_R = np.asarray(c.T_R).reshape(-1, 4, 4)
     n = len(T_R)
     rv = np.degrees(se3.to_rotvec(T_R))
@@ -232,8 +294,17 @@ def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *
         row["entry"] = int(ids[entry[i]]) if entry[i] >= 0 else -1
         row["in_domain"] = bool(in_domain[i])
         row["ik_ok"] = bool(ik_ok[i]) if ik else None
+        if c.p_pred_mm is not None:
+            row["p_pred_mm"] = _num_or_none(np.ravel(c.p_pred_mm)[i])
+            row["eta_pred_deg"] = _num_or_none(np.degrees(np.ravel(c.eta_pred_rad)[i]))
+            row["bound95_p_mm"] = _num_or_none(np.ravel(c.bound95_p_mm)[i])
+            row["fallback"] = bool(np.ravel(c.fallback)[i])
         rows.append(row)
-    return {"poses": rows, "warnings": [str(w) for w in c.warnings]}
+    return {"corrector": c.corrector, "poses": rows, "warnings": [str(w) for w in c.warnings]}
+
+
+def _num_or_none(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
 
 
 def write_corrections(result: dict, out: Path) -> None:
@@ -254,8 +325,11 @@ def load_table(path: Path) -> CalibrationTable:
     """A calibration table file (calib.table.load validates it field by field)."""
     if path.is_dir():
         raise UserError(f"{path}: is a folder, not a table file")
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(f"no such table file: {path}")
+    if not path.is_file():  # /dev/null, a FIFO: reading would mislead or block
+        raise UserError(f"{path}: is a {fileio.node_kind(path.stat().st_mode) or 'special file'}, "
+                        "not a table file")
     return tbl.load(path)
 
 

@@ -123,15 +123,18 @@ def render_comparison(s: dict) -> Group:
     t = Table(title=f"Target errors, {s['robot']}, {n} {what}", title_justify="left")
     for c in ("calibration", "median eta_deg", "median p_mm"):
         t.add_column(c, justify="right")
-    nd = s.get("n_degenerate") or 0  # degenerate local calibrations are out of the local medians
-    t.add_row("global" if not nd else f"global (all {n})", _num(s["eta_global_median_deg"], 4),
-              _num(s["p_global_median_mm"], 3))
-    if nd:  # compare like with like: global on the poses whose local calibration is observable
-        t.add_row(f"global ({n - nd} of {n}, same as local)", _num(s["eta_global_median_same_deg"], 4),
-                  _num(s["p_global_median_same_mm"], 3))
-    local = "local" if not nd else f"local ({n - nd} of {n}, not degenerate)"
+    nd = s.get("n_degenerate") or 0  # degenerate local calibrations fall back to the global one
+    t.add_row(f"global (all {n})", _num(s["eta_global_median_deg"], 4), _num(s["p_global_median_mm"], 3))
+    local = f"local (all {n})" if not nd else f"local (all {n}, {nd} fall back to global)"
     t.add_row(local, _num(s["eta_local_median_deg"], 4), _num(s["p_local_median_mm"], 3))
+    if nd and n - nd:  # a subset figure, labelled as one: never the headline
+        t.add_row(f"  subset: global, {n - nd} observable", _num(s["eta_global_median_same_deg"], 4),
+                  _num(s["p_global_median_same_mm"], 3))
+        t.add_row(f"  subset: local, {n - nd} observable", _num(s.get("eta_local_median_observable_deg"), 4),
+                  _num(s.get("p_local_median_observable_mm"), 3))
     parts: list = [t]
+    if s.get("correctors"):
+        parts.append(render_correctors(s["correctors"], what))
     rows = [("local worse than global (eta or p)", f"{s['n_local_worse']} of {n}"),
             ("median joint spread Δθ", _deg(s.get("delta_theta_median_deg")))]
     if s["mode"] == "campaign":
@@ -149,6 +152,22 @@ def render_comparison(s: dict) -> Group:
     if s.get("rigid_body"):
         parts.append(render_rigid_body(s["rigid_body"]))
     return Group(*parts)
+
+
+def render_correctors(c: Mapping, what: str = "test poses") -> Table:
+    """One row per corrector: figures over all test poses, fallbacks counted beside the median."""
+    n = next(iter(c.values()))["n"] if c else 0
+    t = Table(title=f"Correctors over all {n} {what} (medians; worse: eta or p above global's; bound95: "
+              "share within the 95 % bound; pred: median predicted p)", title_justify="left")
+    for col in ("corrector", "eta_deg", "p_mm", "p90_mm", "fallback", "worse", "bound95", "pred p_mm"):
+        t.add_column(col, justify="right")
+    for name, f in c.items():
+        label = f"{name} → {f['chosen']}" if "chosen" in f else name
+        cov = f.get("bound95_coverage")
+        t.add_row(label, _num(f["eta_median_deg"], 4), _num(f["p_median_mm"], 3), _num(f["p_p90_mm"], 3),
+                  str(f["n_fallback"]), f"{f['n_worse_than_global']} of {f['n']}",
+                  "-" if cov is None else f"{100 * cov:.1f}%", _num(f.get("p_pred_median_mm"), 3))
+    return t
 
 
 def render_table_data(d: dict) -> Table:
@@ -199,11 +218,14 @@ def render_corrections(rows: list[dict]) -> Group:
     """Corrected poses (and joints when IK ran): one row per pose."""
     t = Table(title="Corrected poses (robot base frame)", title_justify="left", box=box.SIMPLE)
     cols = ["x_mm", "y_mm", "z_mm", "rx_deg", "ry_deg", "rz_deg"]
-    for c in ["#", *cols, "entry", "in_domain", "ik_ok"]:
+    pred = bool(rows) and "p_pred_mm" in rows[0]
+    extra = ["p_pred_mm", "bound95_p_mm", "fallback"] if pred else []
+    for c in ["#", *cols, "entry", "in_domain", "ik_ok", *extra]:
         t.add_column(c, justify="right", no_wrap=True)
     for i, r in enumerate(rows):
+        more = [_mm(r["p_pred_mm"]), _mm(r["bound95_p_mm"]), str(r["fallback"])] if pred else []
         t.add_row(str(i), *(_mm(r[c]) for c in cols), str(r["entry"]), str(r["in_domain"]),
-                  "-" if r.get("ik_ok") is None else str(r["ik_ok"]))
+                  "-" if r.get("ik_ok") is None else str(r["ik_ok"]), *more)
     parts: list = [t]
     qcols = [c for c in rows[0] if c.startswith("q") and c.endswith("_deg")] if rows else []
     if qcols:

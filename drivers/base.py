@@ -6,11 +6,19 @@ Joint angles in radians, lengths in mm, speeds in rad/s and rad/s^2.
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Protocol, runtime_checkable
 
 import numpy as np
+
+# Below these a move takes so long that its wait bound would be meaningless (1e-300 deg/s passes > 0).
+MIN_SPEED_RAD_S = float(np.radians(0.1))
+MIN_ACCEL_RAD_S2 = float(np.radians(0.1))
 
 
 def one_line(exc: BaseException) -> str:
@@ -68,6 +76,8 @@ class MotionLimits:
     upper_rad: np.ndarray
     max_speed_rad_s: float = 0.5
     max_accel_rad_s2: float = 1.0
+    min_speed_rad_s: float = MIN_SPEED_RAD_S
+    min_accel_rad_s2: float = MIN_ACCEL_RAD_S2
 
 
 @runtime_checkable
@@ -128,3 +138,52 @@ class Tracker(Protocol):
     def measure(self, holder: int, n_samples: int = 50) -> Measurement:
         """Average n_samples valid samples of the SMR in `holder` (1..3); raise MeasurementFailed."""
         ...
+
+
+class StopSignal(KeyboardInterrupt):
+    """SIGTERM / SIGHUP turned into an exception by stop_on_signals.
+
+    A KeyboardInterrupt, not a DriverError: code that skips a failed pose and carries on must not carry on
+    after the operator (or a supervisor) asked the process to end.
+    """
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+        super().__init__(f"stopped by {signal.Signals(signum).name}")
+
+
+def _stop_quietly(robot: Robot) -> None:
+    with contextlib.suppress(Exception):
+        robot.stop()
+
+
+STOP_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+@contextlib.contextmanager
+def stop_on_signals(robot: Robot, signals: tuple[int, ...] = STOP_SIGNALS) -> Iterator[Robot]:
+    """Inside the block SIGTERM / SIGHUP raise StopSignal; any exception leaving it stops the arm first.
+
+    Python's default for SIGTERM is to die at once, leaving a moving arm to finish its move; Ctrl-C already
+    raises KeyboardInterrupt, which this also answers with robot.stop(). Only the first signal raises (a
+    second one while stopping is ignored). Outside the main thread handlers cannot be set: the block then
+    only gets the stop-on-exception part. Handlers are restored on exit.
+    """
+    fired: list[int] = []
+
+    def handler(signum: int, _frame: object) -> None:
+        if not fired:
+            fired.append(signum)
+            raise StopSignal(signum)
+
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = {s: signal.signal(s, handler) for s in signals} if in_main else {}
+    try:
+        yield robot
+    except BaseException:
+        fired.append(0)  # from here on, further signals are ignored until the stop is sent
+        _stop_quietly(robot)
+        raise
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)

@@ -131,7 +131,7 @@ class FakeTracker(_InProcessDevice):
         ident = self.cell.config.identity
         if not self._connected:
             return TrackerStatus(connected=False, state=TrackerState.ERROR, identity=ident)
-        _, state = self.cell.measure(1, 1)
+        _, state = self.cell.measure(1, 1, rng=np.random.default_rng(0))  # a probe: no measurement rank used
         return TrackerStatus(connected=True, state=state, identity=ident, temperature_c=20.0)
 
     def measure(self, holder: int, n_samples: int = 50) -> Measurement:

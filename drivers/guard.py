@@ -76,19 +76,56 @@ def check_box(
         )
 
 
-def check_path(
-    q_from: np.ndarray,
-    q_to: np.ndarray,
-    envelope: JointEnvelope,
-    joint_names: tuple[str, ...] | None = None,
-) -> None:
-    """The straight joint-space path q_from -> q_to stays in the envelope.
+def check_speed_accel(speed_rad_s: float, accel_rad_s2: float, limits: MotionLimits) -> None:
+    """Speed and acceleration finite, positive, within [minimum, cap] of `limits`."""
+    for value, low, cap, what, unit in (
+        (speed_rad_s, limits.min_speed_rad_s, limits.max_speed_rad_s, "speed", "deg/s"),
+        (accel_rad_s2, limits.min_accel_rad_s2, limits.max_accel_rad_s2, "acceleration", "deg/s^2"),
+    ):
+        if not (np.isfinite(value) and value > 0):
+            raise MotionRejected(f"{what} must be a positive number, got {value!r}")
+        if value > cap * (1 + 1e-12):
+            raise MotionRejected(
+                f"{what} {np.degrees(value):.3f} {unit} is over the cap of {np.degrees(cap):.3f} {unit}"
+            )
+        if value < low * (1 - 1e-12):
+            raise MotionRejected(
+                f"{what} {np.degrees(value):.3g} {unit} is under the minimum of {np.degrees(low):.3g} {unit}"
+            )
 
-    A box is convex, so the segment is inside exactly when both ends are: checking the ends is exact
-    (a joint move interpolates every joint linearly in time-scaled form, so it follows that segment).
+
+def check_request(
+    q_target: ArrayLike,
+    speed_rad_s: float,
+    accel_rad_s2: float,
+    limits: MotionLimits,
+    envelope: JointEnvelope | tuple[ArrayLike, ArrayLike] | None = None,
+    joint_names: tuple[str, ...] | None = None,
+) -> np.ndarray:
+    """Every check that needs no robot: run it before connecting, so a refused move opens no link.
+
+    Joint count, finite values, target within the limits and the envelope, speed and acceleration within
+    [minimum, cap]. Returns the target as a float array.
     """
-    check_box(q_from, envelope.lower_rad, envelope.upper_rad, "envelope", joint_names, label="start")
-    check_box(q_to, envelope.lower_rad, envelope.upper_rad, "envelope", joint_names, label="target")
+    n = len(limits.lower_rad)
+    q = check_joints(q_target, n, "target")
+    check_box(q, limits.lower_rad, limits.upper_rad, "joint limits", joint_names)
+    env = JointEnvelope.of(envelope)
+    if env is not None:
+        if env.lower_rad.shape != (n,) or env.upper_rad.shape != (n,):
+            raise MotionRejected(f"the envelope must give {n} lower and {n} upper joint bounds")
+        check_box(q, env.lower_rad, env.upper_rad, "envelope", joint_names)
+    check_speed_accel(speed_rad_s, accel_rad_s2, limits)
+    return q
+
+
+def move_time_s(q_from: ArrayLike, q_to: ArrayLike, speed_rad_s: float, accel_rad_s2: float) -> float:
+    """Duration of a synchronized trapezoidal joint move (the leading joint's), for bounding waits."""
+    d = float(np.max(np.abs(np.asarray(q_to, float) - np.asarray(q_from, float)), initial=0.0))
+    v, a = float(speed_rad_s), float(accel_rad_s2)
+    if d <= 0:
+        return 0.0
+    return d / v + v / a if d >= v * v / a else 2.0 * float(np.sqrt(d / a))
 
 
 def check_motion(
@@ -99,34 +136,16 @@ def check_motion(
     limits: MotionLimits,
     envelope: JointEnvelope | tuple[ArrayLike, ArrayLike] | None = None,
     joint_names: tuple[str, ...] | None = None,
-    check_start: bool = False,
 ) -> None:
     """Refuse (MotionRejected, one line) any joint move that is not entirely safe to send.
 
     Checks: joint count and finite values of target and current joints; target within the joint
-    limits; if an envelope is given, the whole straight path within it (both ends; with
-    check_start=False only the target, for the first move into the envelope from outside); speed
-    and acceleration positive, finite and under the caps of `limits`.
+    limits and the envelope; speed and acceleration positive, finite, at least the minimums and under
+    the caps of `limits`. The envelope is a box and a joint move interpolates every joint linearly, so
+    from a start inside it the whole path stays inside when the target is (convexity); the first move
+    of a plan may come from outside, towards the envelope.
     """
     n = len(limits.lower_rad)
     q = check_joints(q_target, n, "target")
-    q0 = check_joints(q_now, n, "current position")
-    check_box(q, limits.lower_rad, limits.upper_rad, "joint limits", joint_names)
-    env = JointEnvelope.of(envelope)
-    if env is not None:
-        if env.lower_rad.shape != (n,) or env.upper_rad.shape != (n,):
-            raise MotionRejected(f"the envelope must give {n} lower and {n} upper joint bounds")
-        if check_start:
-            check_path(q0, q, env, joint_names)
-        else:
-            check_box(q, env.lower_rad, env.upper_rad, "envelope", joint_names)
-    for value, cap, what, unit in (
-        (speed_rad_s, limits.max_speed_rad_s, "speed", "deg/s"),
-        (accel_rad_s2, limits.max_accel_rad_s2, "acceleration", "deg/s^2"),
-    ):
-        if not (np.isfinite(value) and value > 0):
-            raise MotionRejected(f"{what} must be a positive number, got {value!r}")
-        if value > cap * (1 + 1e-12):
-            raise MotionRejected(
-                f"{what} {np.degrees(value):.3f} {unit} is over the cap of {np.degrees(cap):.3f} {unit}"
-            )
+    check_joints(q_now, n, "current position")
+    check_request(q, speed_rad_s, accel_rad_s2, limits, envelope, joint_names)

@@ -1,9 +1,10 @@
 """Open a robot or a tracker by URL, so the CLI and the campaign engine never name a backend class.
 
 Robots:   fake | fake://[?cell=CONFIG.toml&state=STATE_FILE]   in-process FakeRobot on a Cell
-          ur://HOST[:key=value,...]                          drivers.ur_backend.URRobot (ur-rtde extra)
+          ur://HOST[:key=value,...]                          drivers.ur_backend.URRobot (ur-rtde extra);
+                                                             IPv6: ur://[::1][:key=value,...]
 Trackers: fake | fake://[?cell=...&state=...]                in-process FakeTracker on a Cell
-          serial:PORT_OR_URL                                 SerialTracker (serial:/dev/ttyUSB0,
+          serial:PORT_OR_URL[?baud=B&timeout_s=T&retries=R]  SerialTracker (serial:/dev/ttyUSB0,
                                                              serial:socket://127.0.0.1:7000, serial:spy://...)
           fake-serial[://?cell=...]                          SerialTracker on the in-process emulator
 
@@ -37,6 +38,15 @@ TRACKER_SCHEMES = ("fake", "fake://", "serial:PORT_OR_URL", "fake-serial")
 UR_EXTRA_MISSING = "the ur-rtde extra is not installed: pip install 'localcal[ur]'"
 # URRobot settings a ur:// URL may give; limits, envelope and the like come only from code
 UR_URL_OPTIONS = ("frequency", "reconnect_timeout_s", "arrive_tol_rad", "connect_timeout_s")
+# accepted ranges: a tolerance of 10 rad would call any position "arrived", a 0 s timeout never connects
+UR_OPTION_RANGES = {
+    "frequency": (1.0, 500.0),  # Hz; -1 = the client's default (500 e-Series, 125 CB3)
+    "reconnect_timeout_s": (0.0, 120.0),
+    "arrive_tol_rad": (1e-5, 0.01),  # 0.01 rad = 0.57 deg
+    "connect_timeout_s": (0.5, 120.0),
+}
+# SerialTracker settings a serial: URL may give after '?', with their ranges
+SERIAL_OPTIONS = {"baud": (int, 50, 4_000_000), "timeout_s": (float, 0.05, 60.0), "retries": (int, 0, 20)}
 UR_DEFAULT_LIMITS = "UR default +-360 deg joint limits (no robot model given)"
 log = logging.getLogger("localcal.registry")
 
@@ -81,10 +91,25 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def parse_ur_url(url: str) -> tuple[str, dict[str, object]]:
-    """'ur://HOST[:key=value,...]' -> (host, options): keys from UR_URL_OPTIONS, values numbers."""
-    rest = url[len("ur://") :]
+def _split_host(url: str, rest: str) -> tuple[str, str]:
+    """'HOST:opts' or '[IPv6]:opts' -> (host, opts)."""
+    if rest.startswith("["):
+        host, bracket, tail = rest[1:].partition("]")
+        if not bracket or (tail and not tail.startswith(":")):
+            raise DriverError(f"'{url}': write an IPv6 address in brackets, e.g. ur://[fd00::10]")
+        try:
+            ipaddress.IPv6Address(host)
+        except ValueError:
+            raise DriverError(f"'{url}': '{host}' is not an IPv6 address") from None
+        return host, tail[1:]
     host, _, opts = rest.partition(":")
+    return host, opts
+
+
+def parse_ur_url(url: str) -> tuple[str, dict[str, object]]:
+    """'ur://HOST[:key=value,...]' or 'ur://[IPv6][:...]' -> (host, options): keys from UR_URL_OPTIONS,
+    numbers within UR_OPTION_RANGES."""
+    host, opts = _split_host(url, url[len("ur://") :])
     if not host:
         raise DriverError(f"'{url}' has no host: use ur://HOST, e.g. ur://192.168.1.10")
     options: dict[str, object] = {}
@@ -94,10 +119,46 @@ def parse_ur_url(url: str) -> tuple[str, dict[str, object]]:
             raise DriverError(f"bad option '{item}' in '{url}': use key=value")
         if key not in UR_URL_OPTIONS:
             raise DriverError(f"unknown option '{key}' in '{url}' (known: {', '.join(UR_URL_OPTIONS)})")
-        options[key] = _number(value)
-        if not isinstance(options[key], (int, float)):
+        number = _number(value)
+        if not isinstance(number, (int, float)) or not np.isfinite(number):
             raise DriverError(f"option {key}={value} in '{url}' is not a number")
+        lo, hi = UR_OPTION_RANGES[key]
+        if not (lo <= number <= hi or (key == "frequency" and number == -1)):
+            extra = " or -1 (default)" if key == "frequency" else ""
+            raise DriverError(f"option {key}={value} in '{url}' is outside [{lo:g}, {hi:g}]{extra}")
+        options[key] = number
     return host, options
+
+
+def parse_serial_url(url: str) -> tuple[str, dict[str, float]]:
+    """'serial:PORT[?baud=B&timeout_s=T&retries=R]' -> (port, SerialTracker options), range-checked.
+
+    Other query keys stay on the port when it is a pyserial URL (spy://...?file=..., socket://...?logging=...),
+    and are an error on a device path.
+    """
+    port, _, query = url[len("serial:") :].partition("?")
+    if not port:
+        raise DriverError("'serial:' needs a port or URL, e.g. serial:/dev/ttyUSB0 or serial:socket://HOST:PORT")
+    options: dict[str, float] = {}
+    rest: list[str] = []
+    for item in filter(None, query.split("&")):
+        key, eq, value = item.partition("=")
+        if key not in SERIAL_OPTIONS:
+            if "://" in port:
+                rest.append(item)
+                continue
+            known = ", ".join(SERIAL_OPTIONS)
+            raise DriverError(f"unknown option '{key}' in '{url}' (known: {known})")
+        kind, lo, hi = SERIAL_OPTIONS[key]
+        try:
+            number = kind(value)
+        except ValueError:
+            what = "an integer" if kind is int else "a number"
+            raise DriverError(f"option {key}={value} in '{url}' is not {what}") from None
+        if not (eq and lo <= number <= hi):
+            raise DriverError(f"option {key}={value} in '{url}' is outside [{lo:g}, {hi:g}]")
+        options[key] = number
+    return port + ("?" + "&".join(rest) if rest else ""), options
 
 
 def _number(text: str) -> object:
@@ -178,12 +239,14 @@ def open_tracker(url: str, *, cell: Cell | None = None) -> Tracker:
         tracker.url = url
         return tracker
     if url.startswith("serial:"):
-        port = url[len("serial:") :]
-        if not port:
-            raise DriverError("'serial:' needs a port or URL, e.g. serial:/dev/ttyUSB0 or serial:socket://HOST:PORT")
+        port, options = parse_serial_url(url)
         from drivers.serial_tracker import SerialTracker
 
-        return SerialTracker(port)
+        tracker = SerialTracker(port, baudrate=int(options.get("baud", 115200)),
+                                timeout_s=float(options.get("timeout_s", 1.0)),
+                                retries=int(options.get("retries", 3)))
+        tracker.url = url
+        return tracker
     raise DriverError(f"unknown tracker URL '{url}': use one of {', '.join(TRACKER_SCHEMES)}")
 
 

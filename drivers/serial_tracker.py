@@ -5,6 +5,11 @@ A line that fails framing, CRC or field formats is never data: it is noted in Me
 missing samples are asked for again, at most `retries` times per call. Beam broken / not locked / busy are
 retried after `state_wait_s` (the samples of that burst are dropped: the SMR may have moved); out of range
 is final. Nothing but timeouts on every attempt means the tracker stopped answering: ConnectionLost.
+
+Second guard behind the CRC (which lets about 1 in 65,536 multi-bit corruptions through): a sample farther
+than `plausible_mm` from the median of the call's samples of that SMR (at least 3) is dropped as a fault
+and asked for again, so a corrupted line that passes the CRC moves an average of N samples by less than
+plausible_mm / N.
 """
 
 from __future__ import annotations
@@ -37,6 +42,8 @@ from drivers.tracker_protocol import (
     encode_command,
 )
 
+PLAUSIBLE_MM = 0.5  # a static SMR's samples scatter by tens of um; a corrupted digit moves one by far more
+
 
 class SerialTracker:
     """A laser tracker on a serial line. Use as a context manager, or connect() / close()."""
@@ -48,31 +55,58 @@ class SerialTracker:
         timeout_s: float = 1.0,
         retries: int = 3,
         state_wait_s: float = 0.2,
+        plausible_mm: float = PLAUSIBLE_MM,
     ) -> None:
         if retries < 0:
             raise ValueError(f"retries must be >= 0, got {retries}")
         self.url = url
         self.retries = retries
         self.state_wait_s = state_wait_s
+        self.plausible_mm = plausible_mm
         self.link = SerialAdapter(url, baudrate=baudrate, timeout_s=timeout_s)
         self.identity = ""
         self._seq = 0
+        self._valid_frames = 0  # well-formed frames seen (tells a slow tracker from one speaking garbage)
 
     # ---- lifecycle ----------------------------------------------------------------------------------------
     def connect(self) -> None:
         self.link.open()
+        frames = self._valid_frames
         try:
             ident, _ = self._query("ID", Identity)
         except NoValidReply as e:
+            late = self._valid_frames > frames or self._late_frame(2 * self.link.timeout_s)
             self.link.close()
-            if e.silent:
-                waited = self.link.timeout_s * (self.retries + 1)
-                raise DriverError(
-                    f"no answer from tracker on {self.url} within {waited:g} s "
-                    f"(is it powered, on this port, at {self.link.baudrate} baud?)"
-                ) from None
-            raise DriverError(f"tracker on {self.url} does not speak the protocol: {e}") from None
+            raise self._connect_error(e, late) from None
         self.identity = ident.text
+
+    def _late_frame(self, wait_s: float) -> bool:
+        """After the last try: does a well-formed frame still arrive within wait_s (a slow tracker)?"""
+        deadline = time.monotonic() + wait_s
+        while (left := deadline - time.monotonic()) > 0:
+            raw = self.link.read_line(left)
+            if raw is None:
+                return False
+            try:
+                decode_reply(raw)
+                return True
+            except FrameError:
+                continue
+        return False
+
+    def _connect_error(self, e: NoValidReply, late: bool) -> DriverError:
+        """Silent, slow (valid frames, but late) or foreign (bytes, never a valid frame): each its message."""
+        t = self.link.timeout_s
+        if late:  # it speaks the protocol, only later than we wait
+            return DriverError(
+                f"tracker on {self.url} answers too slowly: no reply within {t:g} s in {self.retries + 1} "
+                f"tries, its replies came late (raise the timeout, e.g. serial:PORT?timeout_s={2 * t:g})")
+        if e.silent:
+            return DriverError(
+                f"no answer from tracker on {self.url} within {t * (self.retries + 1):g} s "
+                f"(is it powered, on this port, at {self.link.baudrate} baud?)")
+        return DriverError(f"tracker on {self.url} does not speak the protocol (or is not at "
+                           f"{self.link.baudrate} baud): {e}")
 
     def close(self) -> None:
         self.link.close()
@@ -99,6 +133,7 @@ class SerialTracker:
 
         def accept(raw: bytes):
             msg, _ = decode_reply(raw)
+            self._valid_frames += 1
             if _garbled_command(msg):
                 raise FrameError(f"tracker could not read {name}: {msg.code} {msg.message}")
             if msg.seq != seqs[-1]:
@@ -130,15 +165,16 @@ class SerialTracker:
         samples: list[tuple[float, float, float]] = []
         faults: list[str] = []
         silent_bursts = 0
+        state = TrackerState.OK
         for attempt in range(self.retries + 1):
-            if attempt and self.state_wait_s > 0 and faults and faults[-1].startswith("state"):
+            if attempt and self.state_wait_s > 0 and state is not TrackerState.OK:
                 time.sleep(self.state_wait_s)
             got, state, silent = self._burst(holder, n_samples - len(samples), faults)
             silent_bursts += silent
             if state is TrackerState.OUT_OF_RANGE or state is TrackerState.ERROR:
-                raise MeasurementFailed(f"tracker: holder {holder}: {faults[-1]}")
+                raise MeasurementFailed(f"tracker: {faults[-1]}")
             if state is TrackerState.OK:
-                samples += got
+                samples = self._plausible(samples + got, holder, faults)
             if len(samples) == n_samples:
                 pts = np.asarray(samples, dtype=float)
                 return Measurement(
@@ -155,10 +191,26 @@ class SerialTracker:
                 f"tracker on {self.url} stopped answering (no bytes in {self.retries + 1} tries of "
                 f"{self.link.timeout_s:g} s) while measuring holder {holder}"
             )
+        last = _text(faults[-1], holder) if faults else "none"
         raise MeasurementFailed(
             f"tracker: holder {holder}: {len(samples)} of {n_samples} valid samples after "
-            f"{self.retries + 1} tries; last fault: {faults[-1] if faults else 'none'}"
+            f"{self.retries + 1} tries; last fault: {last}"
         )
+
+    def _plausible(self, samples: list[tuple[float, float, float]], holder: int,
+                   faults: list[str]) -> list[tuple[float, float, float]]:
+        """Drop samples farther than plausible_mm from the median (needs 3 or more): the guard behind the
+        CRC for a corrupted line whose checksum happens to match."""
+        if len(samples) < 3:
+            return samples
+        pts = np.asarray(samples, dtype=float)
+        off = np.linalg.norm(pts - np.median(pts, axis=0), axis=1)
+        bad = off > self.plausible_mm
+        if not bad.any():
+            return samples
+        faults.append(f"holder {holder}: {int(bad.sum())} implausible sample(s) dropped (up to "
+                      f"{off.max():.4g} mm from the median; limit {self.plausible_mm:g} mm)")
+        return [s for s, b in zip(samples, bad, strict=True) if not b]
 
     def stream(self, holder: int, n_samples: int, rate_hz: int = 1000) -> Measurement:
         """n_samples streamed samples of holder, in time order (e.g. to watch a moving SMR).
@@ -192,7 +244,7 @@ class SerialTracker:
                 if isinstance(msg, Point) and msg.seq == ack.seq and msg.holder == holder:
                     got.append(msg.xyz_mm)
                 elif isinstance(msg, Error):
-                    faults.append(f"state {msg.code}: holder {holder}: {msg.message}")
+                    faults.append(f"holder {holder}: state {msg.code}: {_text(msg.message, holder)}")
         finally:
             if self.link.is_open:
                 try:  # samples still in flight are skipped there: not faults of this data
@@ -248,10 +300,15 @@ class SerialTracker:
                 if state is None:  # our command was garbled on the way: resend
                     faults.append(f"holder {holder}: tracker rejected command: {msg.code} {msg.message}")
                     return [], TrackerState.OK, False
-                faults.append(f"state {state.value}: holder {holder}: {msg.message}")
+                faults.append(f"holder {holder}: state {state.value}: {_text(msg.message, holder)}")
                 return [], state, False
             else:
                 faults.append(f"holder {holder}: unexpected reply skipped: {raw[:48]!r}")
+
+
+def _text(message: str, holder: int) -> str:
+    """A tracker's error message without its own 'holder H: ' prefix (ours names the holder once)."""
+    return message.removeprefix(f"holder {holder}: ")
 
 
 def _garbled_command(msg: object) -> bool:

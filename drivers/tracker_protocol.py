@@ -44,6 +44,7 @@ _SEQ = re.compile(r"\d{3}")
 _IDX = re.compile(r"\d{4}")
 _TEMP = re.compile(r"[+-]\d{2}\.\d{2}")
 _TEXT_BAD = re.compile(r"[^\x20-\x23\x25-\x29\x2b\x2d-\x7e]")  # no `$` `*` `,` or controls in free text
+_MESSAGE_BAD = re.compile(r"[^\x20-\x23\x25-\x29\x2b-\x7e]")  # an ER message (last field) may hold `,`
 
 
 class FrameError(ValueError):
@@ -84,6 +85,12 @@ def unframe(line: bytes) -> tuple[list[str], bool]:
 def clean_text(text: str) -> str:
     """Free text made safe for a field (identity strings, error messages)."""
     return _TEXT_BAD.sub("_", text.encode("ascii", "replace").decode("ascii"))[:120]
+
+
+def clean_message(text: str) -> str:
+    """An error message for the last field of an ER line: like clean_text, but commas are kept (the
+    receiver joins everything after the code)."""
+    return _MESSAGE_BAD.sub("_", text.encode("ascii", "replace").decode("ascii"))[:160]
 
 
 def fmt_mm(v: float) -> str:
@@ -217,7 +224,7 @@ def encode_ack(seq: int, what: str) -> bytes:
 def encode_error(seq: int | None, code: str, message: str) -> bytes:
     if code not in ERROR_CODES:
         raise ValueError(f"unknown error code {code}")
-    return frame(["ER", "---" if seq is None else f"{seq:03d}", code, clean_text(message)])
+    return frame(["ER", "---" if seq is None else f"{seq:03d}", code, clean_message(message)])
 
 
 def _want(ok: bool, what: str) -> None:
@@ -255,6 +262,6 @@ def decode_reply(line: bytes) -> tuple[Reply, bool]:
         _want(n == 1, "ack")
         return Ack(seq, rest[0]), garbage
     if kind == "ER":
-        _want(n == 2 and rest[0] in ERROR_CODES, "error")
-        return Error(seq, rest[0], rest[1]), garbage
+        _want(n >= 2 and rest[0] in ERROR_CODES, "error")
+        return Error(seq, rest[0], ",".join(rest[1:])), garbage
     raise FrameError(f"unknown reply type {kind!r}")

@@ -13,7 +13,7 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from collector import cli, cli_hardware, cli_sim
+from collector import cli, cli_hardware, cli_sim, hardware
 from collector.errors import UserError
 from drivers.base import DriverError
 from drivers.registry import open_robot, open_tracker, shared_cell
@@ -74,7 +74,7 @@ def test_robot_move_then_tracker_sees_it(app: typer.Typer) -> None:
     assert res.exit_code == 0, res.output
     np.testing.assert_allclose(json.loads(res.stdout)["joints_deg"], target, atol=1e-4)
     limits = json.loads(res.stdout)["limits"]
-    assert limits == "ur10 model joint limits; speed <= 30 deg/s, accel <= 60 deg/s^2"
+    assert limits == "ur10 model joint limits; speed 0.1..30 deg/s, accel 0.1..60 deg/s^2"
     after = json.loads(runner.invoke(app, ["tracker", "measure", "fake", "--holder", "1", "--json"]).stdout)
     moved = np.linalg.norm([after[k] - before[k] for k in ("x_mm", "y_mm", "z_mm")])
     assert moved > 5.0
@@ -120,8 +120,9 @@ def test_errors_are_one_line_exit_2(run_main, argv: list[str], message: str) -> 
 def test_real_robot_move_asks_and_refuses_on_no(run_main, monkeypatch: pytest.MonkeyPatch) -> None:
     asked = []
     monkeypatch.setattr(typer, "confirm", lambda text: asked.append(text) or False)
+    monkeypatch.setattr(sys.stdin, "isatty", lambda: True)
     code, _, err = run_main("robot", "move", "ur://192.168.1.10", "--joints", "0,-90,90,-90,-90,0")
-    assert code == 2 and "refusing to drive a real robot at 192.168.1.10 without confirmation" in err
+    assert code == 1 and err == "localcal: aborted\n"  # declined: exit 1, as at end of input
     assert asked and "REAL robot at 192.168.1.10" in asked[0]
 
 
@@ -135,10 +136,10 @@ def test_real_robot_move_with_yes_skips_the_question(monkeypatch: pytest.MonkeyP
         opened.append(confirm("192.168.1.10"))
         raise DriverError("stop here")
 
-    monkeypatch.setattr(cli_hardware, "open_robot", fake_open_robot)
+    monkeypatch.setattr(hardware, "open_robot", fake_open_robot)
     assert registry.open_robot is not fake_open_robot
     with pytest.raises(DriverError, match="stop here"):
-        cli_hardware.robot_move("ur://192.168.1.10", "0,-90,90,-90,-90,0", confirm=lambda h: True)
+        hardware.robot_move("ur://192.168.1.10", "0,-90,90,-90,-90,0", confirm=lambda h: True)
     assert opened == [True]
 
 

@@ -283,12 +283,15 @@ def test_joints_in_radians_warn_and_json_stays_strict(tmp_path: Path, capsys: py
     code, out, err = run(["eval", str(rad), "--robot", "ur10", "--json"], capsys)
     assert code == 0, err
     ev = strict(out)
-    assert ev["eta_local_median_deg"] is None and ev["p_local_median_mm"] is None
-    assert ev["n_degenerate"] == ev["n_targets"] == 8
+    assert ev["eta_local_median_observable_deg"] is None and ev["p_local_median_observable_mm"] is None
+    assert ev["n_degenerate"] == ev["n_targets"] == ev["n_fallback"] == 8
+    # every target falls back: the local figure over all targets is the global one, and says so
+    assert ev["p_local_median_mm"] == ev["p_global_median_mm"]
+    assert ev["correctors"]["nearest-local"]["n_fallback"] == 8
     assert any("radians" in w for w in ev["warnings"]) and any("fits poorly" in w for w in ev["warnings"])
     assert err.count("localcal: warning: ") == len(ev["warnings"])
     code, out, err = run(["eval", str(rad), "--robot", "ur10"], capsys)
-    assert code == 0 and "Traceback" not in err and "local (0 of 8, not degenerate)" in out
+    assert code == 0 and "Traceback" not in err and "local (all 8, 8 fall back to global)" in out
 
 
 def test_degrees_in_a_radian_preset_are_outside_the_joint_limits() -> None:

@@ -192,3 +192,81 @@ def test_garbled_commanded_poses_are_one_line_errors(cell) -> None:
     T[3, 0] = 0.5  # not a homogeneous transform
     with pytest.raises(ValueError, match="last row must be 0 0 0 1"):
         correct.correct(tab, T, model)
+
+
+# ---- issue 8 §3: the configuration the robot was measured in ---------------------------------------
+def test_ik_answers_the_whole_turn_nearest_the_seed_within_the_limits(cell) -> None:
+    _, model, _ = cell
+    rng = np.random.default_rng(4)
+    q = rng.uniform(-2.5, 2.5, (40, 6))
+    q[:, 3], q[:, 5] = rng.uniform(0.1, 2.5, 40), rng.uniform(-2.5, -0.1, 40)
+    T = model.fk(q)
+    # the seed says joint 6 is one turn up, joint 4 one turn down (both inside the UR10's ±360°)
+    seed = q + np.array([0, 0, 0, -2 * np.pi, 0, 2 * np.pi]) + np.radians(rng.uniform(-3, 3, q.shape))
+    qs, ok = model.ik(T, seed)
+    assert ok.mean() > 0.9
+    assert np.abs(qs[ok] - (q[ok] + [0, 0, 0, -2 * np.pi, 0, 2 * np.pi])).max() < 1e-6
+    one, ok1 = model.ik(T[0], seed[0])
+    assert ok1 == ok[0] and np.abs(one - qs[0]).max() < 1e-9
+    # a whole-turn equivalent outside the limits is never answered: the one inside is
+    near = model.nearest_turn(np.array([0, 0, 0, 0, 0, -0.2]), np.array([0, 0, 0, 0, 0, 9.0]))
+    assert np.isclose(near[5], 2 * np.pi - 0.2)  # the whole turn nearest the seed
+    near = model.nearest_turn(np.array([0, 0, 0, 0, 0, 0.2]), np.array([0, 0, 0, 0, 0, 9.0]))
+    assert np.isclose(near[5], 0.2) and model.within_limits(near)
+
+
+def test_path_ik_stays_in_the_seeds_configuration(cell) -> None:
+    """From a far seed (a whole elbow-up arm 40-60° away), plain Gauss-Newton may land anywhere; the
+    path IK answers in the seed's configuration or not at all (never another configuration)."""
+    _, model, _ = cell
+    rng = np.random.default_rng(5)
+    q = np.column_stack([rng.uniform(-1, 1, 60), rng.uniform(-2.0, -1.2, 60), rng.uniform(1.0, 2.0, 60),
+                         rng.uniform(-2, -1, 60), rng.uniform(0.6, 2.0, 60), rng.uniform(-1, 1, 60)])
+    T = model.fk(q)
+    seed = q + np.radians(rng.choice([-1, 1], q.shape) * rng.uniform(20, 30, q.shape))
+    qp, okp = model.ik(T, seed, path_steps=8)
+    assert okp.mean() > 0.8
+    # the same configuration: UR elbow (sign of sin q3) and wrist (sign of sin q5) as the seed's
+    for j in (2, 4):
+        assert np.all(np.sign(np.sin(qp[okp, j])) == np.sign(np.sin(seed[okp, j])))
+    assert np.abs(model.fk(qp[okp]) - T[okp]).max() < 1e-5
+
+
+def test_known_joints_choose_the_configuration(cell) -> None:
+    """The same flange pose in the elbow-down configuration: seeded there (q_seed), correct answers
+    there; seeded by the table alone (elbow up), in the table's configuration."""
+    c, model, tab = cell
+    ti = np.flatnonzero(c.poses.is_target_pose)[:5]
+    q_up = c.poses.q_rad[ti]
+    T_R = model.fk(q_up)
+    # the elbow-flipped solution of the same pose: path IK from a mirrored elbow
+    mirror = q_up.copy()
+    mirror[:, 2] = -q_up[:, 2]
+    q_dn, ok = model.ik(T_R, mirror, path_steps=12)
+    assert ok.any()
+    T_S = se3.inv(tab.Y0) @ model.fk(q_dn[ok]) @ tab.X0
+    cr = correct.correct(tab, T_S, model, q_seed=q_dn[ok])
+    assert cr.ik_ok.all() and np.abs(cr.q_rad - q_dn[ok]).max() < np.radians(2)
+    blind = correct.correct(tab, T_S, model)
+    assert np.all(np.sign(blind.q_rad[blind.ik_ok, 2]) == np.sign(q_up[ok][blind.ik_ok, 2]))
+
+
+def test_the_joint_domain_margin_is_one_degree(cell) -> None:
+    """Stage-1 joints 3° outside an entry's joint domain (and every other) fall back to the global one;
+    0.5° outside is still in (the 1° margin)."""
+    import dataclasses
+
+    c, model, tab = cell
+    k = 3
+    q0 = tab.q_centre_rad[k]
+    for off_deg, inside in ((3.0, False), (0.5, True)):
+        lo = np.full_like(tab.domain_lo_rad, 10.0)
+        hi = np.full_like(tab.domain_hi_rad, 10.0)  # no other entry holds anything
+        lo[k], hi[k] = q0 - np.radians(10), q0 + np.radians(10)
+        hi[k, 1] = q0[1] - np.radians(off_deg)  # q0's joint 2 lies off_deg above the domain
+        t = dataclasses.replace(tab, domain_lo_rad=np.minimum(lo, hi), domain_hi_rad=hi)
+        T_S = se3.inv(tab.Y0) @ model.fk(q0) @ tab.X0  # the global solution of this pose is q0
+        cr = correct.correct(t, T_S[None], model, choice="joint", ik=False)
+        assert bool(cr.in_domain[0]) == inside and (cr.entry[0] == k) == inside
+        one = correct.correct(t, T_S, model, choice="joint", ik=False)
+        assert bool(one.in_domain) == inside

@@ -3,46 +3,93 @@
 from __future__ import annotations
 
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
+import pytest
 from rich.console import Console
 
-from calib import table
-from collector.demo import plan_campaign, run_demo
+from calib import se3, table, triplet
+from calib.kinematics import RobotModel
+from collector.demo import drive_jobs, land, plan_for_targets, run_demo
+from drivers.base import MeasurementFailed
+from drivers.sim.cell import Cell, CellConfig
 
 
 def test_plan_is_in_joint_space_with_the_papers_offsets() -> None:
     targets = np.radians([[10.0, -80, 90, -90, -90, 0], [20, -70, 80, -100, -90, 10]])
-    plan = plan_campaign(targets)
+    plan = plan_for_targets(RobotModel.load("ur10"), targets)
     assert plan.q_rad.shape == (34, 6)
     assert np.array_equal(plan.fiducial[:17], np.arange(17))
     d = np.degrees(plan.q_rad[1:17] - targets[0])
     assert np.allclose(np.abs(d), [2, 2, 2, 3, 3, 4])  # Sect. 4.1: [2, -2, ±2, ±3, ±3, ±4]
     assert np.all(d[:, 0] > 0) and np.all(d[:, 1] < 0)
+    assert np.all(plan.q_rad >= plan.envelope_lo_rad) and np.all(plan.q_rad <= plan.envelope_hi_rad)
 
 
-def test_local_calibration_lands_the_true_robot_where_told(tmp_path: Path) -> None:
-    figures = run_demo(tmp_path, n_targets=5, seed=3, n_samples=10, console=Console(quiet=True))
-    land = figures["landing"]
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("demo")
+    return out, run_demo(out, n_targets=5, seed=3, n_samples=10, console=Console(quiet=True), in_process=True)
+
+
+def test_local_calibration_lands_the_true_robot_where_told(demo) -> None:
+    out, figures = demo
+    land_ = figures["landing"]
     # the simulated UR10 has ~1 mm of hidden kinematic and gravity error: global keeps it, local removes it
-    assert land["global"]["p_median_mm"] > 0.4
-    assert land["local"]["p_median_mm"] < 0.1
-    assert land["local"]["p_median_mm"] < land["global"]["p_median_mm"] / 5
-    assert land["local"]["eta_median_deg"] < land["global"]["eta_median_deg"]
+    assert land_["global"]["p_median_mm"] > 0.4
+    assert land_["local"]["p_median_mm"] < 0.1
+    assert land_["local"]["p_median_mm"] < land_["global"]["p_median_mm"] / 5
+    assert land_["local"]["eta_median_deg"] < land_["global"]["eta_median_deg"]
     camp = figures["campaign"]
     assert camp["p_local_median_mm"] < camp["p_global_median_mm"] / 5
-    assert table.load(tmp_path / "table.json").target_id.tolist() == [0, 1, 2, 3, 4]
-    assert (tmp_path / "campaign.csv").read_text().startswith("target,fiducial,q1_deg")
+    assert sorted(table.load(out / "table.json").target_id.tolist()) == [0, 1, 2, 3, 4]
+    assert (out / "campaign.csv").read_text().startswith("target,fiducial,q1_deg")
+    assert figures["run"]["poses_complete"] == 85 and (out / "session" / "segment-0001.mcap").is_file()
+
+
+def test_jobs_never_drive_to_an_unconverged_ik_and_compare_on_the_same_poses(demo) -> None:
+    """A stub robot records every commanded joint vector; a job pose out of reach is never driven to, and
+    a job pose lost under one calibration is left out of both."""
+    out, _ = demo
+    tab = table.load(out / "table.json")
+    model = RobotModel.load("ur10")
+    cell = Cell(CellConfig.default())
+    truth = cell.truth()
+    seeds = tab.q_centre_rad[:3]
+    T_cmd = se3.inv(truth.Y) @ cell.true_flange(seeds) @ truth.X
+    T_cmd[2, :3, 3] += 1e5  # 100 m away: no IK converges
+    commanded: list[np.ndarray] = []
+    state = {"n": 0}
+
+    def move_joints(q, speed, accel):
+        commanded.append(np.array(q))
+        state["n"] += 1
+        return q
+
+    def measure(holder, n):
+        if state["n"] == 4:  # job pose 1 under the global calibration
+            raise MeasurementFailed("beam broken")
+        T = se3.inv(truth.Y) @ cell.true_flange(commanded[-1])
+        return SimpleNamespace(point_mm=se3.apply(T, cell.holders_mm[holder - 1]))
+
+    robot, tracker = SimpleNamespace(move_joints=move_joints), SimpleNamespace(measure=measure)
+    console = Console(record=True, width=200)
+    plate = triplet.PlateGeometry.from_nominal(cell.holders_mm)
+    jobs = drive_jobs(robot, tracker, tab, model, T_cmd, seeds, plate, 3, console)
+    assert jobs["solved"].tolist() == [True, True, False]
+    assert len(commanded) == 4  # local and global of jobs 0 and 1, nothing for job 2
+    q_bad, ok_bad = model.ik(tab.Y0 @ T_cmd[2:] @ se3.inv(tab.X0), seeds[2:])
+    assert not ok_bad[0] and not any(np.allclose(q, q_bad[0]) for q in commanded)
+    assert jobs["got"].tolist() == [True, False]  # job 1 measured under local only: out of both
+    assert len(jobs["T_local"]) == len(jobs["T_global"]) == len(jobs["T_want"]) == 1
+    text = console.export_text()
+    assert "job pose 2: skipped (IK through the local and global calibration did not converge)" in text
+    assert "job pose 1 (global): skipped (beam broken)" in text
 
 
 def test_an_unmeasurable_job_pose_is_skipped_with_its_reason() -> None:
     """land(): a broken beam at one pose loses that pose (reported), never the others or the demo."""
-    from types import SimpleNamespace
-
-    from calib import se3, triplet
-    from collector.demo import land
-    from drivers.base import MeasurementFailed
-
     holders = np.array([[45.0, 0.0, 40.0], [-25.0, 40.0, 40.0], [-20.0, -45.0, 40.0]])
     plate = triplet.PlateGeometry.from_nominal(holders)
     truth = se3.from_rotvec(np.array([[0.1, 0.2, 0.3], [0.0, 0.0, 0.0], [-0.3, 0.1, 0.0]]),

@@ -327,3 +327,15 @@ def test_bad_inputs_are_clear_errors(ur10):
         shah(R, S, on_degenerate="ignore")
     with pytest.raises(ValueError, match="both smr_mm and plate"):
         refine(R, S, X_TRUE, Y_TRUE, smr_mm=np.zeros((5, 3, 3)))
+
+
+def test_values_near_the_float_range_are_refused_not_solved() -> None:
+    """1e308 mm passes a finiteness check, and LAPACK may never return on it: refused up front."""
+    rng = np.random.default_rng(5)
+    R = se3.from_rotvec(rng.normal(size=(10, 3)), rng.uniform(-900, 900, (10, 3)))
+    S = R.copy()
+    S[3, 0, 3] = 1e308
+    with pytest.raises(ValueError, match="implausible transforms"):
+        shah(R, S)
+    with pytest.raises(ValueError, match="implausible transforms"):
+        refine(R, S, np.eye(4), np.eye(4))

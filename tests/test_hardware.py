@@ -59,7 +59,7 @@ def test_robot_small_guarded_move_and_back(robot_host: str) -> None:
         robot.envelope = env  # the backend refuses anything outside it, whatever this test does
         q1 = q0.copy()
         q1[5] += np.radians(1.0)
-        check_motion(q1, q0, SPEED, ACCEL, robot.limits, env, check_start=True)
+        check_motion(q1, q0, SPEED, ACCEL, robot.limits, env)
         np.testing.assert_allclose(robot.move_joints(q1, SPEED, ACCEL), q1, atol=np.radians(0.01))
         np.testing.assert_allclose(robot.move_joints(q0, SPEED, ACCEL), q0, atol=np.radians(0.01))
 

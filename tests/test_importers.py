@@ -226,3 +226,181 @@ def test_unreadable_file_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyP
     monkeypatch.setattr(Path, "read_text", denied)
     with pytest.raises(UserError, match="locked.csv: cannot read: Permission denied"):
         imp.read_poses(f)
+
+
+# ---- issue 10: numbers, ranges, layouts, optional columns, outputs ------------------------------
+@pytest.mark.parametrize(("cell", "message"), [
+    ("4_5.1", "'4_5.1' is not a number"),  # float() would read 45.1
+    ("\u0664\u0665", "is not a number"),  # Arabic-Indic digits: float() would read 45
+    ("0x10", "is not a number"),
+    ("nan", "is not a finite number"),
+    ("-Infinity", "is not a finite number"),
+    ("1e308", "'1e308' is outside the plausible range ±100000 mm"),
+])
+def test_cells_are_plain_decimal_numbers_in_range(tmp_path: Path, cell: str, message: str) -> None:
+    lines = CAMPAIGN.read_text().splitlines()
+    cells = lines[3].split(",")
+    cells[9] = cell  # smr1_y_mm
+    lines[3] = ",".join(cells)
+    (tmp_path / "c.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(UserError, match=f"c.csv:4: column smr1_y_mm: .*{message}"):
+        imp.read_campaign_csv(tmp_path / "c.csv")
+
+
+def test_ranges_are_in_the_columns_own_unit(tmp_path: Path) -> None:
+    """Series B joints are radians: 60 rad (3438°) passes the ±3600° joint range, 70 rad does not."""
+    rows = [r.split(";") for r in SERIES_B.read_text().splitlines()]
+    j = rows[0].index("elbow_joint")
+    for value, ok in (("60", True), ("70", False)):
+        rows[5][j] = value
+        (tmp_path / "b.csv").write_text("\n".join(";".join(r) for r in rows) + "\n")
+        if ok:
+            imp.read_poses(tmp_path / "b.csv", preset="ipa-ur10")
+        else:
+            with pytest.raises(UserError, match=r"b.csv:6: column elbow_joint: '70' is outside the plausible "
+                                                r"range ±62.83\d* rad"):
+                imp.read_poses(tmp_path / "b.csv", preset="ipa-ur10")
+
+
+def test_campaign_with_semicolons_and_decimal_commas_reads_like_the_original(tmp_path: Path) -> None:
+    text = CAMPAIGN.read_text()
+    (tmp_path / "s.csv").write_text(text.replace(",", ";").replace(".", ","))
+    with pytest.raises(UserError, match="give --separator ';'"):
+        imp.read_poses(tmp_path / "s.csv")
+    clean = imp.read_poses(CAMPAIGN)
+    other = imp.read_poses(tmp_path / "s.csv", separator=";", decimal=",")
+    np.testing.assert_array_equal(other.q_rad, clean.q_rad)
+    np.testing.assert_array_equal(other.smr_mm, clean.smr_mm)
+    with pytest.raises(UserError, match="a preset or mapping gives its own"):
+        imp.read_poses(SERIES_B, preset="ipa-ur10", separator=";")
+
+
+def test_std_columns_of_a_mapping_are_optional(tmp_path: Path) -> None:
+    rows = [r.split(";") for r in SERIES_B.read_text().splitlines()]
+    keep = [i for i, c in enumerate(rows[0]) if "_std_" not in c]
+    (tmp_path / "b.csv").write_text("\n".join(";".join(r[i] for i in keep) for r in rows) + "\n")
+    full = imp.read_poses(SERIES_B, preset="ipa-ur10")
+    bare = imp.read_poses(tmp_path / "b.csv", preset="ipa-ur10")
+    np.testing.assert_array_equal(bare.S, full.S)
+    assert "position_std_mm" in full.meta and "position_std_mm" not in bare.meta
+    half = [i for i, c in enumerate(rows[0]) if c != "measurement_std_y"]
+    (tmp_path / "h.csv").write_text("\n".join(";".join(r[i] for i in half) for r in rows) + "\n")
+    with pytest.raises(UserError, match="missing columns measurement_std_y"):
+        imp.read_poses(tmp_path / "h.csv", preset="ipa-ur10")
+
+
+@pytest.mark.parametrize(("override", "message"), [
+    ({"convention": "5"}, "convention must be a non-empty string, got 5"),
+    ({"separator": "5"}, "separator must be a non-empty string, got 5"),
+    ({"model": "10"}, "model must be a non-empty string, got 10"),
+    ({"name": "[1]"}, "name must be a non-empty string"),
+    ({"std_position": "5"}, r"\[std\] position must be a list of 3 column names, got 5"),
+])
+def test_mapping_value_types_are_checked(tmp_path: Path, override: dict, message: str) -> None:
+    text = (imp.PRESET_DIR / "ipa-ur10.toml").read_text()
+    key, value = next(iter(override.items()))
+    if key == "convention":
+        text = text.replace('convention = "XYZ"', f"convention = {value}")
+    elif key == "std_position":
+        text = text.split("[std]")[0] + f"[std]\nposition = {value}\n"
+    else:
+        kept = [ln for ln in text.splitlines() if not ln.startswith(f"{key} =")]
+        text = f"{key} = {value}\n" + "\n".join(kept)
+    (tmp_path / "m.toml").write_text(text)
+    with pytest.raises(UserError, match=message):
+        imp.load_mapping(tmp_path / "m.toml")
+
+
+def test_canonical_6dof_refuses_unknown_columns(tmp_path: Path) -> None:
+    out = tmp_path / "k.csv"
+    imp.write_6dof_csv(imp.read_poses(SERIES_B, preset="ipa-ur10"), out)
+    lines = out.read_text().splitlines()
+    extra = [lines[0] + ",q0_deg", *(ln + ",1" for ln in lines[1:])]
+    (tmp_path / "x.csv").write_text("\n".join(extra) + "\n")
+    with pytest.raises(UserError, match="x.csv:1: not a canonical 6-DOF CSV header: unexpected columns q0"):
+        imp.read_poses(tmp_path / "x.csv")
+
+
+def test_plate_files_hold_plain_numbers(tmp_path: Path) -> None:
+    from calib.synthetic import default_holders_mm
+
+    good = {"holders_mm": default_holders_mm().tolist()}
+    cases = [
+        ({"holders_mm": [[True, 0, 0], [60, 0, 0], [0, 50, 0]]}, "holders_mm must be three"),
+        ({**good, "tool_mm": [0, 0, "5"]}, "tool_mm must be 3 numbers"),
+        ({**good, "tool_mm": [1e9, 0, 0]}, "tool_mm: 1e\\+09 is outside the plausible range"),
+    ]
+    import json
+
+    for doc, message in cases:
+        (tmp_path / "p.json").write_text(json.dumps(doc))
+        with pytest.raises(UserError, match=f"p.json: {message}"):
+            imp.load_plate(tmp_path / "p.json")
+    (tmp_path / "p.json").write_text('{"holders_mm": [[0, 0, 0], [60, 0, 0], [0, 50, NaN]]}')
+    with pytest.raises(UserError, match="p.json: NaN is not a number JSON allows"):
+        imp.load_plate(tmp_path / "p.json")
+    (tmp_path / "p.json").write_text("[" * 50_000 + "]" * 50_000)
+    with pytest.raises(UserError, match="p.json: nested too deeply"):
+        imp.load_plate(tmp_path / "p.json")
+
+
+def test_a_plate_that_does_not_fit_the_triplets_is_refused(tmp_path: Path) -> None:
+    import json
+
+    from calib.synthetic import default_holders_mm
+
+    for scale, ok in ((1.0, True), (1 / 8, False)):
+        (tmp_path / "p.json").write_text(json.dumps({"holders_mm": (default_holders_mm() * scale).tolist()}))
+        if ok:
+            poses = imp.read_poses(CAMPAIGN, plate=tmp_path / "p.json")
+            assert np.median(poses.meta["register_rms_mm"]) < 0.1
+        else:
+            with pytest.raises(UserError, match="p.json: the nominal holders do not fit the SMR triplets"):
+                imp.read_poses(CAMPAIGN, plate=tmp_path / "p.json")
+
+
+def test_output_paths_that_must_not_be_written(tmp_path: Path) -> None:
+    import os
+
+    from calib.fileio import OutputError, check_output_path
+
+    data = tmp_path / "data.csv"
+    data.write_text("x\n")
+    os.link(data, tmp_path / "alias.csv")
+    (tmp_path / "link.csv").symlink_to(data)
+    os.mkfifo(tmp_path / "fifo")
+    ro = tmp_path / "ro.csv"
+    ro.write_text("old\n")
+    ro.chmod(0o444)
+    refused = {
+        str(data): "is also an input", str(tmp_path / "alias.csv"): "is also an input",
+        str(tmp_path / "." / "data.csv"): "is also an input",
+        str(tmp_path / "link.csv"): "is a symbolic link",
+        str(tmp_path / "fifo"): "is a FIFO", "/dev/null": "is a character device",
+        str(tmp_path): "is a folder",
+        str(ro): r"is read-only \(mode 444\)", str(tmp_path / "no" / "x.csv"): "does not exist",
+    }
+    for out, message in refused.items():
+        with pytest.raises(OutputError, match=message):
+            check_output_path(out, [data, None])
+    assert check_output_path(tmp_path / "new.csv", [data]) == tmp_path / "new.csv"
+    (tmp_path / "old.csv").write_text("previous result\n")
+    assert check_output_path(tmp_path / "old.csv", [data]) == tmp_path / "old.csv"  # overwriting is normal
+
+
+def test_special_files_as_inputs_are_named(tmp_path: Path) -> None:
+    import os
+
+    os.mkfifo(tmp_path / "fifo.csv")
+    with pytest.raises(UserError, match="fifo.csv: is a FIFO"):
+        imp.read_poses(tmp_path / "fifo.csv")
+    with pytest.raises(UserError, match="/dev/null: is a character device"):
+        imp.read_poses("/dev/null")
+
+
+def test_a_field_over_the_csv_limit_is_one_line(tmp_path: Path) -> None:
+    lines = CAMPAIGN.read_text().splitlines()
+    lines[4] = lines[4].replace(",", "," + "9" * 200_000, 1)
+    (tmp_path / "c.csv").write_text("\n".join(lines) + "\n")
+    with pytest.raises(UserError, match="c.csv:5: unreadable CSV: field larger than field limit"):
+        imp.read_poses(tmp_path / "c.csv")

@@ -130,9 +130,10 @@ def test_holdout_evaluation(ur10: RobotModel) -> None:
         evaluation.holdout_evaluation(d.poses, ur10, H=590)
 
 
-def test_degenerate_local_solves_stay_out_of_the_local_figures(ur10: RobotModel) -> None:
-    """Target 0's fiducials turn only the last joint: its local solve is unobservable, flagged, and kept
-    out of the local medians and the local-worse count (its own row says degenerate)."""
+def test_degenerate_local_solves_fall_back_and_are_counted(ur10: RobotModel) -> None:
+    """Target 0's fiducials turn only the last joint: its local solve is unobservable, flagged, counted
+    in the local medians with the global calibration it falls back to (n_fallback), and the figures over
+    the observable targets only are labelled '_observable' (its own row says degenerate)."""
     from calib.dataset import PoseSet
 
     c = synthetic.make_campaign(ur10, n_targets=6, seed=2)
@@ -146,7 +147,16 @@ def test_degenerate_local_solves_stay_out_of_the_local_figures(ur10: RobotModel)
     assert cmp.degenerate.tolist() == [True] + [False] * 5
     d = cmp.to_dict()
     ok = ~cmp.degenerate
-    assert d["eta_local_median_deg"] == pytest.approx(float(np.median(np.degrees(cmp.eta_local_rad[ok]))))
-    assert d["p_local_median_mm"] == pytest.approx(float(np.median(cmp.p_local_mm[ok])))
+    eta_fb = np.where(ok, cmp.eta_local_rad, cmp.eta_global_rad)
+    p_fb = np.where(ok, cmp.p_local_mm, cmp.p_global_mm)
+    assert d["eta_local_median_deg"] == pytest.approx(float(np.median(np.degrees(eta_fb))))
+    assert d["p_local_median_mm"] == pytest.approx(float(np.median(p_fb)))
+    assert d["n_fallback"] == 1 and d["n_targets"] == 6
+    assert d["eta_local_median_observable_deg"] == pytest.approx(
+        float(np.median(np.degrees(cmp.eta_local_rad[ok]))))
+    assert d["p_local_median_observable_mm"] == pytest.approx(float(np.median(cmp.p_local_mm[ok])))
+    # the global on the same observable targets (a mutation of the mask would change it)
+    assert d["p_global_median_same_mm"] == pytest.approx(float(np.median(cmp.p_global_mm[ok])))
+    assert d["p_global_median_same_mm"] != pytest.approx(d["p_global_median_mm"])
     assert d["n_degenerate"] == 1 and d["degenerate_targets"] == [0] and 0 in d["flagged_targets"]
     assert 0 not in d["local_worse_targets"] and d["targets"][0]["degenerate"]

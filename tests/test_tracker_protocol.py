@@ -182,15 +182,13 @@ def expected_protocol(monkeypatch: pytest.MonkeyPatch, pairs: list[tuple[bytes, 
     assert ScriptedPort.script == [], "the host did not send every expected line"
 
 
-ID_PAIR = (encode_command("ID", 1), encode_identity(1, "ACME", "T1", "42", "1.0"))
-
-
-def pts(seq: int, holder: int, rows: list[list[float]]) -> bytes:
-    return CRLF.join(encode_point(seq, holder, i, np.array(r)) for i, r in enumerate(rows))
+# The exchanges below are written out byte for byte (PyMeasure's expected_protocol style), not built with
+# the encoder under test: a change of the wire format or of the CRC fails them. CR LF is added by the helper.
+ID_PAIR = (b"$ID,001*2AB2", b"$ID,001,ACME,T1,42,1.0*67EC")
 
 
 def test_identify_and_status(monkeypatch: pytest.MonkeyPatch) -> None:
-    pairs = [ID_PAIR, (encode_command("ST", 2), encode_status(2, TrackerState.NOT_LOCKED, 21.25))]
+    pairs = [ID_PAIR, (b"$ST,002*820D", b"$ST,002,NLCK,+21.25*6FFF")]
     with expected_protocol(monkeypatch, pairs) as t:
         st = t.status()
     assert st.connected and st.state is TrackerState.NOT_LOCKED and st.temperature_c == 21.25
@@ -198,36 +196,40 @@ def test_identify_and_status(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_measure_averages_the_samples(monkeypatch: pytest.MonkeyPatch) -> None:
-    rows = [[1.0, 2.0, 3.0], [1.2, 2.0, 2.0], [1.4, 2.0, 4.0]]
-    pairs = [ID_PAIR, (encode_command("MS", 2, 3, 3), pts(2, 3, rows) + CRLF + encode_end(2, 3, 3))]
-    with expected_protocol(monkeypatch, pairs) as t:
+    reply = CRLF.join([b"$PT,002,3,0000,+00001.0000,+00002.0000,+00003.0000*C810",
+                       b"$PT,002,3,0001,+00001.0200,+00002.0000,+00002.9000*A040",
+                       b"$PT,002,3,0002,+00001.0400,+00002.0000,+00003.1000*138B",
+                       b"$EN,002,3,0003*8213"])
+    with expected_protocol(monkeypatch, [ID_PAIR, (b"$MS,002,3,3*CFFA", reply)]) as t:
         m = t.measure(3, 3)
-    np.testing.assert_allclose(m.point_mm, [1.2, 2.0, 3.0])
+    rows = [[1.0, 2.0, 3.0], [1.02, 2.0, 2.9], [1.04, 2.0, 3.1]]
+    np.testing.assert_allclose(m.point_mm, [1.02, 2.0, 3.0])
     np.testing.assert_allclose(m.std_mm, np.std(rows, axis=0, ddof=1))
     assert m.n_samples == 3 and m.holder == 3 and m.state is TrackerState.OK and m.faults == ()
 
 
 def test_a_bad_sample_line_is_dropped_and_asked_for_again(monkeypatch: pytest.MonkeyPatch) -> None:
-    good = pts(2, 1, [[1.0, 1.0, 1.0], [3.0, 3.0, 3.0]]).split(CRLF)
-    bad = bytearray(good[1])
-    bad[20] ^= 0x01  # one digit of x changed: the CRC no longer matches
-    burst = CRLF.join([good[0], bytes(bad), encode_end(2, 1, 2)])
-    again = pts(3, 1, [[5.0, 5.0, 5.0]]) + CRLF + encode_end(3, 1, 1)
-    pairs = [ID_PAIR, (encode_command("MS", 2, 1, 2), burst), (encode_command("MS", 3, 1, 1), again)]
+    # sample 1's x changed from 3 to 2 in transit: the CRC (43D3) no longer matches
+    burst = CRLF.join([b"$PT,002,1,0000,+00001.0000,+00001.0000,+00001.0000*DEA5",
+                       b"$PT,002,1,0001,+00002.0000,+00003.0000,+00003.0000*43D3",
+                       b"$EN,002,1,0002*1972"])
+    again = CRLF.join([b"$PT,003,1,0000,+00005.0000,+00005.0000,+00005.0000*4B33", b"$EN,003,1,0001*6EC2"])
+    pairs = [ID_PAIR, (b"$MS,002,1,2*B1BB", burst), (b"$MS,003,1,1*2B89", again)]
     with expected_protocol(monkeypatch, pairs) as t:
         m = t.measure(1, 2)
-    np.testing.assert_allclose(m.point_mm, [3.0, 3.0, 3.0])  # (1 + 5) / 2: the corrupted 3.0±x never counted
+    np.testing.assert_allclose(m.point_mm, [3.0, 3.0, 3.0])  # (1 + 5) / 2: the corrupted line never counted
     assert any("checksum" in f for f in m.faults) and any("lost in transit" in f for f in m.faults)
 
 
 def test_an_unreadable_command_is_resent_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
     """`ER,---,CRC`: the tracker could not read the command (nor its SEQ); it is resent without waiting
     out the timeout, and the resend is what counts."""
-    garbled = encode_error(None, "CRC", "bad command line: checksum mismatch")
-    pairs = [ID_PAIR, (encode_command("ST", 2), garbled),
-             (encode_command("ST", 3), encode_status(3, TrackerState.OK, 20.0)),
-             (encode_command("MS", 4, 1, 1), garbled),
-             (encode_command("MS", 5, 1, 1), pts(5, 1, [[2.0, 2.0, 2.0]]) + CRLF + encode_end(5, 1, 1))]
+    garbled = b"$ER,---,CRC,bad command line: checksum mismatch*A744"
+    pairs = [ID_PAIR, (b"$ST,002*820D", garbled),
+             (b"$ST,003*922C", b"$ST,003,OK,+20.00*85F7"),
+             (b"$MS,004,1,1*4C5D", garbled),
+             (b"$MS,005,1,1*E60C", b"$PT,005,1,0000,+00002.0000,+00002.0000,+00002.0000*CCB3\r\n"
+                                   b"$EN,005,1,0001*EE09")]
     with expected_protocol(monkeypatch, pairs) as t:
         t.link.timeout_s = 2.0  # a skipped `---` reply would cost this twice
         t0 = time.monotonic()
@@ -241,37 +243,39 @@ def test_an_unreadable_command_is_resent_at_once(monkeypatch: pytest.MonkeyPatch
 
 
 def test_stale_replies_are_skipped_by_sequence_number(monkeypatch: pytest.MonkeyPatch) -> None:
-    stale = pts(1, 2, [[9.0, 9.0, 9.0]])  # a late sample of an earlier command, same holder
-    burst = CRLF.join([stale, pts(2, 2, [[1.0, 1.0, 1.0]]), encode_end(2, 2, 1)])
-    with expected_protocol(monkeypatch, [ID_PAIR, (encode_command("MS", 2, 2, 1), burst)]) as t:
+    burst = CRLF.join([b"$PT,001,2,0000,+00009.0000,+00009.0000,+00009.0000*F910",  # late, of command 1
+                       b"$PT,002,2,0000,+00001.0000,+00001.0000,+00001.0000*85F1",
+                       b"$EN,002,2,0001*E7F1"])
+    with expected_protocol(monkeypatch, [ID_PAIR, (b"$MS,002,2,1*D888", burst)]) as t:
         m = t.measure(2, 1)
     np.testing.assert_allclose(m.point_mm, [1.0, 1.0, 1.0])
     assert any("stale" in f for f in m.faults)
 
 
 def test_silence_then_answer_is_a_recorded_retry(monkeypatch: pytest.MonkeyPatch) -> None:
-    answer = encode_identity(2, "A", "B", "C", "D")
-    pairs = [(encode_command("ID", 1), None), (encode_command("ID", 2), answer)]
+    pairs = [(b"$ID,001*2AB2", None), (b"$ID,002*1AD1", b"$ID,002,A,B,C,D*46DF")]
     with expected_protocol(monkeypatch, pairs) as t:
         assert t.identity == "A B s/n C fw D"
 
 
 def test_beam_broken_every_time_fails_naming_the_holder(monkeypatch: pytest.MonkeyPatch) -> None:
-    beam = [(encode_command("MS", s, 2, 5), encode_error(s, "BEAM", "holder 2: beam")) for s in (2, 3, 4)]
+    beam = [(b"$MS,002,2,5*980C", b"$ER,002,BEAM,holder 2: beam*54F9"),
+            (b"$MS,003,2,5*325D", b"$ER,003,BEAM,holder 2: beam*810F"),
+            (b"$MS,004,2,5*5589", b"$ER,004,BEAM,holder 2: beam*888F")]
     with expected_protocol(monkeypatch, [ID_PAIR, *beam]) as t:
         with pytest.raises(MeasurementFailed, match="^tracker: holder 2: 0 of 5 valid samples after 3 tries"):
             t.measure(2, 5)
 
 
 def test_out_of_range_fails_at_once(monkeypatch: pytest.MonkeyPatch) -> None:
-    pairs = [ID_PAIR, (encode_command("MS", 2, 1, 5), encode_error(2, "RNGE", "holder 1: out of range"))]
+    pairs = [ID_PAIR, (b"$MS,002,1,5*C15C", b"$ER,002,RNGE,holder 1: out of range*AB74")]
     with expected_protocol(monkeypatch, pairs) as t:
         with pytest.raises(MeasurementFailed, match="holder 1.*range"):
             t.measure(1, 5)
 
 
 def test_no_answer_at_connect_is_one_line(monkeypatch: pytest.MonkeyPatch) -> None:
-    silence = [(encode_command("ID", s), None) for s in (1, 2, 3)]
+    silence = [(b"$ID,001*2AB2", None), (b"$ID,002*1AD1", None), (b"$ID,003*0AF0", None)]
     with pytest.raises(DriverError, match=r"^no answer from tracker on script:// within 0.15 s"):
         with expected_protocol(monkeypatch, silence):
             pass

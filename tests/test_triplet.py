@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 
 from calib import se3
-from calib.triplet import PlateGeometry, kabsch, plate_frame, register, rigid_body
+from calib.triplet import (
+    PlateGeometry,
+    degenerate_triplets,
+    kabsch,
+    plate_frame,
+    register,
+    rigid_body,
+    triplet_problem,
+)
 
 HOLDERS = np.array([[0.0, 0.0, 0.0], [120.0, 0.0, 0.0], [40.0, 90.0, 0.0]])  # a drawing's plate frame
 
@@ -124,3 +132,32 @@ def test_bad_point_arrays_are_rejected():
         rigid_body(np.zeros((5, 4, 3)))
     with pytest.raises(ValueError, match="non-finite"):
         register(PlateGeometry.from_nominal(HOLDERS), np.full((2, 3, 3), np.nan))
+
+
+# ---- degenerate triplets and implausible values (issue 10) ---------------------------------------
+def test_degenerate_triplets_are_found_at_any_pose_and_named():
+    rng = np.random.default_rng(3)
+    T = _random_poses(rng, 50)
+    P = se3.apply(T[:, None], HOLDERS[None])
+    assert not degenerate_triplets(P).any()
+    collinear = P.copy()
+    collinear[7, 2] = (P[7, 0] + P[7, 1]) / 2 + 0.05  # 50 um off the line of a 120 mm side
+    twice = P.copy()
+    twice[11, 1] = P[11, 0] + [0.2, 0.0, 0.0]
+    assert np.flatnonzero(degenerate_triplets(collinear)).tolist() == [7]
+    assert np.flatnonzero(degenerate_triplets(twice)).tolist() == [11]
+    assert "collinear" in triplet_problem(collinear[7])
+    assert "SMRs 1-2 are 0.2 mm apart" in triplet_problem(twice[11])
+    assert triplet_problem(P[0]) == ""
+
+
+def test_implausible_values_are_refused_before_any_svd():
+    P = se3.apply(se3.from_rotvec([0.1, 0.2, 0.3], [1000.0, 0.0, 0.0]), HOLDERS)[None]
+    huge = P.copy()
+    huge[0, 1, 2] = 1e308
+    with pytest.raises(ValueError, match="beyond"):
+        register(PlateGeometry.from_nominal(HOLDERS), huge)
+    with pytest.raises(ValueError, match="tool_mm"):
+        PlateGeometry(HOLDERS, [np.nan, 0.0, 0.0])
+    with pytest.raises(ValueError, match="tool_mm"):
+        PlateGeometry(HOLDERS, [1e308, 0.0, 0.0])

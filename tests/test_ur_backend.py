@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+import time
 import types
 
 import numpy as np
@@ -169,3 +170,47 @@ def test_missing_extra_is_one_clear_line(monkeypatch: pytest.MonkeyPatch) -> Non
     robot = URRobot("192.0.2.10", LIMITS)  # constructing needs nothing; connecting names the extra
     with pytest.raises(DriverError, match=r"localcal\[ur\]"):
         robot.connect()
+
+
+def test_leaving_the_context_stops_the_arm_first(arm: FakeArm) -> None:
+    """Whatever ends the block (here an exception), stopJ goes out before the links are closed."""
+    with pytest.raises(RuntimeError, match="campaign bug"):
+        with URRobot("192.0.2.10", LIMITS, arrive_tol_rad=1e-9):
+            raise RuntimeError("campaign bug")
+    assert arm.sent == [("stopJ", 2.0), ("stopScript",)]
+
+
+def test_a_10x_controller_keeps_its_program_at_close(arm: FakeArm) -> None:
+    robot = connected()
+    robot.controller_version = (10, 7, 0, 0)  # what the RTDE probe reads from a PolyScope X controller
+    robot.close()
+    assert arm.sent == [] and "left running (PLAYING)" in robot.controller_state()
+
+
+def test_stop_on_signals_turns_sigterm_into_a_stop(arm: FakeArm) -> None:
+    import os
+    import signal
+
+    from drivers.base import StopSignal, stop_on_signals
+
+    robot = connected()
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(StopSignal, match="stopped by SIGTERM") as err:
+        with stop_on_signals(robot):
+            os.kill(os.getpid(), signal.SIGTERM)
+            for _ in range(100):  # the handler runs between bytecodes, within this loop
+                time.sleep(0.01)
+    assert err.value.signum == signal.SIGTERM and isinstance(err.value, KeyboardInterrupt)
+    assert arm.sent == [("stopJ", 2.0)]
+    assert signal.getsignal(signal.SIGTERM) is before  # restored
+
+
+def test_the_controller_refusing_a_target_is_motion_rejected(arm: FakeArm, monkeypatch: pytest.MonkeyPatch
+                                                             ) -> None:
+    """moveJ False with the links up and the script stopped: the controller refused this target."""
+    robot = connected()
+    refused: list[bool] = []
+    monkeypatch.setattr(robot._ctrl, "moveJ", lambda *a: refused.append(True) or False)
+    monkeypatch.setattr(robot._ctrl, "isProgramRunning", lambda: not refused)  # the script faults on it
+    with pytest.raises(MotionRejected, match=r"refused the move to \[5.730, 0.000.*control script stopped"):
+        robot.move_joints(np.array([0.1, 0, 0, 0, 0, 0]), 0.1, 0.1)

@@ -417,13 +417,16 @@ def test_controller_survives_a_burst_of_signals_and_ends_on_sigterm(tmp_path: Pa
 
 
 def test_controller_moves_no_faster_than_a_ur_joint_may() -> None:
-    from drivers.sim.ur_controller import FakeURController
+    from drivers.sim.ur_controller import FakeURController, sim_move_time_s
     from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
 
     cell = Cell(CellConfig.default().replace(time_scale=1.0))
     ctl = FakeURController("127.0.0.1", cell)  # not started: no port is bound
     q = cell.actual_joints() + np.radians([90.0, 0, 0, 0, 0, 0])
     d = np.pi / 2
-    expected = d / UR_MAX_SPEED_RAD_S + UR_MAX_SPEED_RAD_S / UR_MAX_ACCEL_RAD_S2
+    # the UR's caps, stretched so that the smoothstep path of the cell peaks at no more than them
+    v, a = UR_MAX_SPEED_RAD_S, UR_MAX_ACCEL_RAD_S2
+    expected = max(d / v + v / a, 1.5 * d / v)
+    assert expected == pytest.approx(sim_move_time_s(d, v, a))
     assert ctl.command_joints(q, 100.0, 1000.0) == pytest.approx(expected, rel=1e-9)
     cell.halt()

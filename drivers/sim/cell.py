@@ -7,9 +7,15 @@ Physics, in the order it is applied to a commanded joint vector q (encoder readi
   1. gravity compliance: joints deflect by compliance * gravity torque (lumped link masses), dq(q);
   2. hidden kinematic errors: the true arm is `model.perturbed(joint offsets, placement errors)`,
      all drawn from `config.seed`, so two processes built from the same config have the same arm;
-  3. repeatability: a small random flange displacement per move, drawn from (seed, move counter);
+  3. repeatability: a small random flange displacement per move, drawn from (seed, the move's target
+     joints rounded to 1e-9 rad and hashed); set_joints (a teleport for tests) draws from the move counter;
   4. the tracker sees the SMR centres through Y^-1 (Y: tracker frame -> robot base), with a
-     per-measurement error (point noise + ppm of range) and per-sample noise on top.
+     per-measurement error (point noise + ppm of range) and per-sample noise on top, drawn from
+     (seed, the move's key, holder, the how-many-th measurement of that holder since the move).
+
+Measurement determinism: what the tracker reads at a pose depends on the pose and the measurement's rank
+there, never on how many moves or measurements came before, so a campaign resumed in a new process (or
+against a simulator that kept running) records the same values an uninterrupted one does.
 
 API (what the fakes, the UR controller and the tracker emulator use):
   CellConfig.load(path | None) / .default() / .replace(**fields); Cell(config, shared_state=None)
@@ -24,7 +30,8 @@ API (what the fakes, the UR controller and the tracker emulator use):
 Shared state: with `shared_state=path` the dynamic state (joints, motion timing, move counter, stop
 flags) lives in a small memory-mapped file guarded by flock, so two processes see the same arm. An
 existing file of the right size is attached as it is; a missing or foreign one is initialised at home.
-set_beam_blocked() and the measurement counter stay per process.
+set_beam_blocked() and the per-holder measurement counters (reset when the move key changes) stay per
+process.
 Times use time.monotonic(), which is system-wide on Linux. Units: mm and radians inside; the TOML
 file uses mm and degrees (field names say so).
 """
@@ -33,6 +40,7 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
+import hashlib
 import mmap
 import os
 import threading
@@ -257,7 +265,7 @@ def rpy_matrix(rpy_rad: ArrayLike) -> np.ndarray:
 class _State:
     """The dynamic state as a float64 vector, in memory or in a shared memory-mapped file (flock'ed)."""
 
-    HEAD = 8  # magic, n, move_counter, pstop, stop_pending, t_start, duration, settle
+    HEAD = 9  # magic, n, move_counter, pstop, stop_pending, t_start, duration, settle, move key
 
     def __init__(self, n: int, path: Path | None, home: np.ndarray):
         self.n = n
@@ -322,7 +330,15 @@ class _FileLock:
 
 
 # state vector slots
-_MOVES, _PSTOP, _PENDING, _T0, _DUR, _SETTLE = 2, 3, 4, 5, 6, 7
+_MOVES, _PSTOP, _PENDING, _T0, _DUR, _SETTLE, _KEY = 2, 3, 4, 5, 6, 7, 8
+_KEY_BITS = 52  # a key below 2**53 is exact in a float64 slot; set_joints keys are 2**52 + move counter
+
+
+def move_key(q_rad: ArrayLike) -> int:
+    """The key of a commanded move: its target joints rounded to 1e-9 rad, hashed (52 bits)."""
+    q = np.round(np.asarray(q_rad, dtype=float) * 1e9).astype(np.int64)
+    digest = hashlib.blake2b(q.tobytes(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") & ((1 << _KEY_BITS) - 1)
 
 
 class Cell:
@@ -352,7 +368,8 @@ class Cell:
         self.X = plate_frame(self.holders_mm)
         self._state = _State(n, Path(shared_state) if shared_state else None, home)
         self._beam_blocked = False
-        self._n_measures = 0
+        self._measure_move = -1
+        self._n_measures: dict[int, int] = {}  # holder -> measurements since move _measure_move
 
     @property
     def n_joints(self) -> int:
@@ -397,6 +414,7 @@ class Cell:
             self._state.q_start[:] = q_now
             self._state.q_target[:] = q
             buf[_MOVES] = moves
+            buf[_KEY] = float(move_key(q))
             buf[_PENDING] = 1.0 if stops else 0.0
             buf[_T0] = now
             buf[_DUR] = duration * cfg.time_scale
@@ -413,6 +431,7 @@ class Cell:
             self._state.q_start[:] = q
             self._state.q_target[:] = q
             buf[_MOVES] += 1
+            buf[_KEY] = float((1 << _KEY_BITS) + int(buf[_MOVES]))
             buf[_PENDING] = 0.0
             buf[_T0] = time.monotonic()
             buf[_DUR] = 0.0
@@ -508,24 +527,25 @@ class Cell:
         """True flange poses (..., 4, 4) for encoder joints q: hidden errors and compliance."""
         return self.arm.flange(q_rad)
 
-    def _repeat_offset(self, moves: int) -> np.ndarray:
+    def _repeat_offset(self, key: int) -> np.ndarray:
         """The per-move flange displacement: RP = mean + 3 std of |d| gives sigma ~ RP / 3.6 per axis."""
         sigma = self.config.repeatability_mm / 3.6
-        rng = np.random.default_rng([self.config.seed, 1, moves])
+        rng = np.random.default_rng([self.config.seed, 1, key])
         d = rng.normal(0.0, sigma, 3)
         w = rng.normal(0.0, sigma / 500.0, 3)  # the same displacement over a ~0.5 m lever
         return se3.from_rotvec(w, d)
 
-    def _snapshot(self) -> tuple[np.ndarray, int, bool, bool]:
+    def _snapshot(self) -> tuple[np.ndarray, int, int, bool]:
+        """(joints now, key of the current move, move counter, settled)."""
         with self._lock, self._state.lock(False):
             now = time.monotonic()
             buf = self._state.buf
-            return (self._actual_locked(now), int(buf[_MOVES]), now < buf[_T0] + buf[_DUR],
+            return (self._actual_locked(now), int(buf[_KEY]), int(buf[_MOVES]),
                     now >= buf[_T0] + buf[_DUR] + buf[_SETTLE])
 
     def _smr_now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        q, moves, _, _ = self._snapshot()
-        T = self.true_flange(q) @ self._repeat_offset(moves)
+        q, key, _, _ = self._snapshot()
+        T = self.true_flange(q) @ self._repeat_offset(key)
         return q, T, se3.apply(self._Y_inv, se3.apply(T, self.holders_mm)), self.deflection(q)
 
     def smr_visible(self, q_rad: ArrayLike) -> np.ndarray:
@@ -592,16 +612,19 @@ class Cell:
         if n_samples < 1:
             raise ValueError(f"n_samples must be >= 1, got {n_samples!r}")
         cfg = self.config
-        q, moves, _, settled = self._snapshot()
-        with self._lock:
-            self._n_measures += 1
-            k = self._n_measures
-            blocked_by_hook = self._beam_blocked
-        rng = rng or np.random.default_rng([cfg.seed, 2, moves, holder, k])
+        q, key, moves, settled = self._snapshot()
         empty = np.empty((0, 3))
         if not settled:
             return empty, TrackerState.NOT_LOCKED
-        T = self.true_flange(q) @ self._repeat_offset(moves)
+        with self._lock:
+            if self._measure_move != moves:  # a new move (even to where the arm is): counts start again
+                self._measure_move, self._n_measures = moves, {}
+            k = self._n_measures.get(holder, 0)
+            if rng is None:  # a caller's own rng (a status probe) does not use up a rank
+                self._n_measures[holder] = k + 1
+            blocked_by_hook = self._beam_blocked
+        rng = rng or np.random.default_rng([cfg.seed, 2, key, holder, k])
+        T = self.true_flange(q) @ self._repeat_offset(key)
         code = int(self._beam_states(q, T)[holder - 1])
         if code == 2:
             return empty, TrackerState.OUT_OF_RANGE

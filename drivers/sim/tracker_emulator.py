@@ -46,7 +46,6 @@ from drivers.tracker_protocol import (
 
 LINE_FAULTS = ("drop", "garbage", "truncate", "bad_crc", "corrupt")
 COMMAND_FAULTS = ("beam", "latency", "ignore", "disconnect", "silent")
-FAULT_KINDS = LINE_FAULTS + COMMAND_FAULTS
 MAX_BAUD = 4_000_000  # the highest nominal rate the pty server paces (pyserial/termios go up to 4 Mbaud)
 _STATE_TEXT = {
     TrackerState.BEAM_BROKEN: "beam broken (SMR faces away or line of sight blocked)",

@@ -56,6 +56,7 @@ log = logging.getLogger("ur_controller")
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
 LOOPBACK = ipaddress.ip_network("127.0.0.0/8")
 MAX_FREQUENCY_HZ = 500.0
+SNAPSHOT_S = 0.0019  # streams at 500 Hz share one reading of the arm per period
 
 # runtime_state values (RTDE guide)
 STOPPED, PLAYING, PAUSED = 1, 2, 4
@@ -156,6 +157,28 @@ def parse_version(text: str) -> tuple[int, int, int, int]:
     return nums[0], nums[1], nums[2], nums[3]
 
 
+def profile_for_cell(d: float, v: float, a: float) -> tuple[float, float]:
+    """(speed, accel) to give Cell.command_joints so a move of d rad peaks at <= v and <= a.
+
+    The cell follows a smoothstep path over the trapezoid's duration T: its peak speed is 1.5 d / T and its
+    peak acceleration 6 d / T^2, up to 1.5x and 6x a trapezoid's. The move therefore lasts
+    T = max(trapezoid time, 1.5 d / v, sqrt(6 d / a)); the cell is handed the triangular profile of that
+    duration (a' = 4 d / T^2, v' just above its peak 2 d / T).
+    """
+    if d <= 0:
+        return v, a
+    t = sim_move_time_s(d, v, a)
+    return 2.02 * d / t, 4.0 * d / (t * t)
+
+
+def sim_move_time_s(d: float, v: float, a: float) -> float:
+    """How long this controller takes (at time scale 1) for a joint move of d rad at v rad/s, a rad/s^2."""
+    if d <= 0:
+        return 0.0
+    t_trap = d / v + v / a if d >= v * v / a else 2.0 * float(np.sqrt(d / a))
+    return max(t_trap, 1.5 * d / v, float(np.sqrt(6.0 * d / a)))
+
+
 def _recv_exact(sock: socket.socket, n: int) -> bytes:
     buf = bytearray()
     while len(buf) < n:
@@ -186,6 +209,9 @@ class FakeURController:
         if cell.n_joints != 6:
             raise ValueError(f"a UR controller drives 6 joints; the cell's robot model has {cell.n_joints}")
         self.cell = cell
+        from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S  # here: not on the first move
+
+        self._max_speed, self._max_accel = UR_MAX_SPEED_RAD_S, UR_MAX_ACCEL_RAD_S2
         major, minor = self.version[:2]
         self.has_dashboard = major < 10
         self.has_script_port = major in (3, 5) or (major == 10 and minor >= 10)
@@ -203,8 +229,11 @@ class FakeURController:
         self._clients: set[socket.socket] = set()
         self._stopped = threading.Event()
         self.need_tcp = False
+        self.input_owner: dict[str, object] = {}  # RTDE input name -> the session that set it up
+        self.inputs_changed = threading.Event()  # wakes the control script when a command arrives
         if not self.has_script_port:  # 10.0-10.9: the control program was started on the pendant
             self.start_script(offset=0)
+            self._wait_playing()
 
     # ---- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
@@ -276,6 +305,7 @@ class FakeURController:
     def protective_stop(self) -> None:
         """SIGUSR1: the cell goes into protective stop; the arm halts where it is."""
         self.cell.trigger_protective_stop()
+        self.inputs_changed.set()
         log.info("protective stop")
 
     def unlock_protective_stop(self) -> None:
@@ -297,22 +327,45 @@ class FakeURController:
             self._script = _ControlScript(self, offset)
         self._script.start()
 
+    def _wait_playing(self, timeout_s: float = 2.0) -> None:
+        """Block until the control script runs, so the ready line is never ahead of the program."""
+        deadline = time.monotonic() + timeout_s
+        while self.runtime_state != PLAYING and time.monotonic() < deadline:
+            time.sleep(0.001)
+
+    def claim_inputs(self, session: object, names: list[str]) -> list[bool]:
+        """Per name: True when `session` may write it (a real controller gives an input to one client)."""
+        with self._lock:
+            free = [self.input_owner.get(n, session) is session for n in names]
+            if all(free):
+                for n in names:
+                    self.input_owner[n] = session
+            return free
+
+    def release_inputs(self, session: object) -> None:
+        with self._lock:
+            for n in [n for n, owner in self.input_owner.items() if owner is session]:
+                del self.input_owner[n]
+
     def set_runtime_state(self, state: int) -> None:
         with self._lock:
             self.runtime_state = state
 
     def command_joints(self, q: np.ndarray, speed: float, accel: float) -> float:
-        """Start a move at most as fast as a UR joint may go (the controller's own limit, whatever it got)."""
-        from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
-
-        return self.cell.command_joints(q, min(speed, UR_MAX_SPEED_RAD_S), min(accel, UR_MAX_ACCEL_RAD_S2))
+        """Start a move whose peak joint speed and acceleration stay within the commanded ones (and within
+        what a UR joint may do, whatever it got); returns its duration."""
+        v, a = min(speed, self._max_speed), min(accel, self._max_accel)
+        if not (v > 0 and a > 0):
+            return self.cell.command_joints(q, v, a)  # the cell refuses it in one line
+        d = float(np.abs(np.asarray(q, float) - self.cell.actual_joints()).max())
+        return self.cell.command_joints(q, *profile_for_cell(d, v, a))
 
     # ---- state for the RTDE stream -----------------------------------------------------------------
     def snapshot(self) -> _Snapshot:
         now = time.monotonic()
         with self._lock:
             snap = self._snap
-            if snap is not None and now - snap.t - self._t0 < 0.001:
+            if snap is not None and now - snap.t - self._t0 < SNAPSHOT_S:
                 return snap
             q = np.asarray(self.cell.actual_joints(), float)
             t_prev, q_prev = self._prev
@@ -329,6 +382,14 @@ class FakeURController:
 
         T = self.cell.model.fk(q)
         return [*(T[:3, 3] / 1000.0), *se3.rotvec_of(T[:3, :3])]
+
+    def output_getter(self, name: str) -> Callable[[_Snapshot], Any]:
+        """A function snap -> value for one output name, resolved once per recipe (not per package)."""
+        m = _REG.match(name)
+        if m or name not in _GETTERS:
+            return lambda snap: self.output_value(name, snap)
+        getter = _GETTERS[name]
+        return lambda snap: getter(self, snap)
 
     def output_value(self, name: str, snap: _Snapshot) -> Any:
         m = _REG.match(name)
@@ -387,6 +448,7 @@ class _ControlScript(threading.Thread):
     def terminate(self) -> None:
         """End the program (stopped from the dashboard or replaced by an upload): its motion stops too."""
         self._quit.set()
+        self.ctl.inputs_changed.set()
         if self.is_alive() and threading.current_thread() is not self:
             self.join(timeout=2.0)
         self._halt_motion()
@@ -422,7 +484,13 @@ class _ControlScript(threading.Thread):
         self._out_int(0, READY)
         ctl.set_runtime_state(PLAYING)
         executing = False
-        while not self._quit.wait(0.002):
+        while True:
+            # idle, the program waits for a command (woken by the RTDE input that carries it) and looks at
+            # the safety state every 20 ms; busy, it ticks every 2 ms like the real script's loop
+            if ctl.inputs_changed.wait(0.002 if executing or self._async_running else 0.02):
+                ctl.inputs_changed.clear()
+            if self._quit.is_set():
+                break
             if ctl.cell.in_protective_stop:
                 self._paused()
                 return
@@ -465,8 +533,11 @@ class _ControlScript(threading.Thread):
             self.ctl.halt()
             self._async_running = False
             self._async_progress(-1)
-        else:
-            log.info("control-script command %d acknowledged, not emulated", cmd)
+        else:  # e.g. moveL: reporting success without moving would be a false success
+            log.warning("control-script command %d is not emulated: program stopped", cmd)
+            self._halt_motion()
+            self.ctl.set_runtime_state(STOPPED)
+            return False
         self._out_int(0, DONE)
         return True
 
@@ -526,6 +597,7 @@ class _RtdeSession:
                 self._handle(chr(kind), payload)
         finally:
             self._closed.set()
+            self.ctl.release_inputs(self)
 
     def _handle(self, kind: str, payload: bytes) -> None:
         ctl = self.ctl
@@ -549,7 +621,12 @@ class _RtdeSession:
             types = [input_type(n) or "NOT_FOUND" for n in names]
             rid = len(self._inputs) + 1
             if "NOT_FOUND" not in types:
+                free = ctl.claim_inputs(self, names)
+                types = [t if ok else "IN_USE" for t, ok in zip(types, free, strict=True)]
+            if "NOT_FOUND" not in types and "IN_USE" not in types:
                 self._inputs[rid] = list(zip(names, types, strict=True))
+            elif "IN_USE" in types:
+                log.info("RTDE inputs refused: in use by another client")
             self.send("I", struct.pack(">B", rid) + ",".join(types).encode())
         elif kind == "S":
             self.send("S", b"\x01")
@@ -583,21 +660,24 @@ class _RtdeSession:
                     ctl.in_int[int(m.group(3))] = value[0]
                 elif m and m.group(2) == "double":
                     ctl.in_double[int(m.group(3))] = value[0]
+        ctl.inputs_changed.set()
 
     def _stream(self) -> None:
         period = 1.0 / self._frequency
+        getters = [self.ctl.output_getter(n) for n in self._outputs]
+        pack = struct.Struct(self._out_fmt).pack
         next_t = time.monotonic()
         while self._streaming.is_set() and not self._closed.is_set():
             snap = self.ctl.snapshot()
             values: list[Any] = [1]
-            for name in self._outputs:
-                v = self.ctl.output_value(name, snap)
+            for get in getters:
+                v = get(snap)
                 if isinstance(v, list):
                     values.extend(v)
                 else:
                     values.append(v)
             try:
-                self.send("U", struct.pack(self._out_fmt, *values))
+                self.send("U", pack(*values))
             except OSError:
                 return
             next_t += period

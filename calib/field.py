@@ -1,0 +1,303 @@
+"""The residual field: what the global calibration misses, as a function of the joints.
+
+At measured pose j the residual E_j = (R_j X_0)^-1 Y_0 S_j is the end-effector pose as measured, seen
+from where the global calibration puts it (flange/plate frame): the identity for a perfect robot. It is
+stored as a 6-vector (translation mm, rotation vector rad). At a query joint vector q the residual is
+interpolated from the measured poses around q in joint space, and the corrected model is
+Y_0 S = R(q) X_0 E(q), i.e. a per-query X(q) = X_0 E(q) with the global Y_0.
+
+Two interpolators:
+- "idw": inverse-distance weighting of the k nearest poses by the paper's Eq.-10 distance sum |dq|;
+  rotations averaged on SO(3) (weighted Karcher mean); beyond a distance D (4 times the 99th
+  percentile of the poses' nearest-neighbour distances, twice the measured region) the field fades to
+  the identity (the global calibration) by r^4 / (1 + r^4), r = nearest distance / D, instead of
+  copying a far pose's residual.
+- "gp": Gaussian-process regression (kriging) with an anisotropic RBF kernel on the joints, one GP for
+  the translation and one for the rotation (3 components each, isotropic within the group), prior mean
+  the group's mean residual. Length scales, signal and noise variances maximise the log marginal
+  likelihood (analytic gradient, scipy L-BFGS-B) on a subsample of at most `fit_max` poses; prediction
+  is a local GP on the k nearest poses in the kernel's metric, so 12,000 poses stay fast. Rotations
+  live in the tangent space of SO(3) at the residuals' Karcher mean (residuals are ~0.1 deg, where that
+  chart is exact to ~1e-7 rad). The predictive variance (noise included: it is what a measurement of
+  the corrected pose sees) is the predicted error.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.linalg.lapack import dpotrf as _dpotrf
+from scipy.linalg.lapack import dpotri as _dpotri
+from scipy.optimize import minimize
+from scipy.spatial import cKDTree
+
+from calib import rotations, se3
+from calib.se3 import Array
+
+METHODS = ("gp", "idw")
+KERNELS = ("matern32", "matern52", "rbf")
+
+
+def residuals(R: ArrayLike, S: ArrayLike, X0: ArrayLike, Y0: ArrayLike) -> Array:
+    """Residual transforms E_j = (R_j X_0)^-1 Y_0 S_j (J, 4, 4)."""
+    R, S = np.asarray(R, dtype=float), np.asarray(S, dtype=float)
+    return se3.inv(R @ np.asarray(X0, dtype=float)) @ (np.asarray(Y0, dtype=float) @ S)
+
+
+def to_vec(E: Array) -> Array:
+    """(J, 4, 4) → (J, 6): translation mm, rotation vector rad."""
+    return np.concatenate([E[..., :3, 3], se3.rotvec_of(E[..., :3, :3])], axis=-1)
+
+
+def from_vec(v: Array) -> Array:
+    """(J, 6) → (J, 4, 4)."""
+    return se3.make(se3.exp_so3(v[..., 3:]), v[..., :3])
+
+
+@dataclass
+class GroupGP:
+    """One GP over a 3-vector output: kernel s2 exp(-|dq / ell|^2 / 2) + noise2 delta, prior mean."""
+
+    ell_rad: Array  # (n,)
+    signal_var: float
+    noise_var: float
+    mean: Array  # (3,)
+    kernel: str = "matern32"
+
+    def to_dict(self) -> dict:
+        return {"kernel": self.kernel, "length_scales_deg": np.degrees(self.ell_rad).tolist(),
+                "signal_var": self.signal_var, "noise_var": self.noise_var, "mean": self.mean.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> GroupGP:
+        return cls(np.radians(np.asarray(d["length_scales_deg"], dtype=float)), float(d["signal_var"]),
+                   float(d["noise_var"]), np.asarray(d["mean"], dtype=float), str(d["kernel"]))
+
+
+@dataclass
+class FieldPrediction:
+    """Interpolated residuals at M queries and the field's own uncertainty (NaN for idw)."""
+
+    E: Array  # (M, 4, 4)
+    pos_var_mm2: Array  # (M,) predictive variance of the position (sum of the 3 components), noise incl.
+    rot_var_rad2: Array  # (M,)
+    nearest_rad: Array  # (M,) Eq.-10 distance of the nearest measured pose
+
+
+@dataclass
+class ResidualField:
+    """Measured joints (J, n) and residual 6-vectors (J, 6) about the tangent base `base_R`."""
+
+    q_rad: Array
+    v: Array  # (J, 6): translation mm, log(base_R^T R_E) rad
+    base_R: Array  # (3, 3)
+    method: str = "gp"
+    k: int = 48
+    gp_t: GroupGP | None = None
+    gp_r: GroupGP | None = None
+    idw_power: float = 2.0
+    prior_dist_rad: float = np.inf  # idw: D, the distance beyond which the field fades to the identity
+
+    def __post_init__(self) -> None:
+        self._tree_l1 = cKDTree(self.q_rad)
+        self._trees: dict[int, cKDTree] = {}
+
+    def params(self) -> dict:
+        """The fitted parameters (JSON-able); the arrays are q_rad and v."""
+        return {"method": self.method, "k": self.k, "idw_power": self.idw_power,
+                "prior_dist_deg": None if not np.isfinite(self.prior_dist_rad) else
+                float(np.degrees(self.prior_dist_rad)),
+                "base_rotvec_rad": se3.rotvec_of(self.base_R).tolist(),
+                "gp_translation": None if self.gp_t is None else self.gp_t.to_dict(),
+                "gp_rotation": None if self.gp_r is None else self.gp_r.to_dict()}
+
+    @classmethod
+    def from_params(cls, q_rad: Array, v: Array, p: dict) -> ResidualField:
+        gt, gr = p.get("gp_translation"), p.get("gp_rotation")
+        return cls(np.asarray(q_rad, dtype=float), np.asarray(v, dtype=float),
+                   se3.exp_so3(np.asarray(p["base_rotvec_rad"], dtype=float)), p["method"], int(p["k"]),
+                   None if gt is None else GroupGP.from_dict(gt),
+                   None if gr is None else GroupGP.from_dict(gr), float(p["idw_power"]),
+                   np.inf if p.get("prior_dist_deg") is None else float(np.radians(p["prior_dist_deg"])))
+
+    def nearest(self, q: ArrayLike) -> Array:
+        """Eq.-10 distance (rad) of each query to the nearest measured pose."""
+        d, _ = self._tree_l1.query(np.asarray(q, dtype=float).reshape(-1, self.q_rad.shape[1]), k=1, p=1)
+        return np.asarray(d, dtype=float)
+
+    def predict(self, q: ArrayLike, exclude: ArrayLike | None = None) -> FieldPrediction:
+        """Residuals at joints q (M, n); exclude (M,) drops one measured pose per query (leave-one-out)."""
+        q = np.asarray(q, dtype=float).reshape(-1, self.q_rad.shape[1])
+        M = len(q)
+        ex = None if exclude is None else np.asarray(exclude, dtype=int)
+        if self.method == "idw":
+            vt, vr = self._idw(q, ex)
+            pv, rv = np.full(M, np.nan), np.full(M, np.nan)
+        else:
+            vt, pv = self._gp(q, self.gp_t, 0, ex)
+            vr, rv = self._gp(q, self.gp_r, 3, ex)
+        Rr = self.base_R @ se3.exp_so3(vr)
+        E = se3.make(Rr, vt)
+        near = self.nearest(q) if ex is None else self._nearest_excluding(q, ex)
+        return FieldPrediction(E, pv, rv, near)
+
+    def _nearest_excluding(self, q: Array, ex: Array) -> Array:
+        d, i = self._tree_l1.query(q, k=2, p=1)
+        return np.where(i[:, 0] == ex, d[:, 1], d[:, 0])
+
+    def _knn(self, tree: cKDTree, x: Array, k: int, ex: Array | None) -> tuple[Array, np.ndarray]:
+        """k nearest (distances, indices), dropping the excluded pose of each query."""
+        k = min(k, len(self.q_rad) - (ex is not None))
+        kk = k + (ex is not None)
+        d, i = tree.query(x, k=kk)
+        d, i = d.reshape(len(x), kk), i.reshape(len(x), kk)
+        if ex is None:
+            return d, i
+        drop = i == ex[:, None]
+        drop[~drop.any(axis=1), -1] = True
+        keep = ~drop
+        return d[keep].reshape(len(x), k), i[keep].reshape(len(x), k)
+
+    def _idw(self, q: Array, ex: Array | None) -> tuple[Array, Array]:
+        k = min(self.k, 8) if self.k > 8 else self.k
+        k = min(k, len(self.q_rad) - (ex is not None))
+        kk = k + (ex is not None)
+        d, i = self._tree_l1.query(q, k=kk, p=1)
+        d, i = d.reshape(len(q), kk), i.reshape(len(q), kk)
+        if ex is not None:
+            drop = i == ex[:, None]
+            drop[~drop.any(axis=1), -1] = True
+            d, i = d[~drop].reshape(len(q), k), i[~drop].reshape(len(q), k)
+        exact = d < 1e-12
+        w = np.where(exact.any(axis=1, keepdims=True), exact.astype(float),
+                     1.0 / np.maximum(d, 1e-12) ** self.idw_power)
+        w /= w.sum(axis=1, keepdims=True)
+        vt = np.einsum("mk,mka->ma", w, self.v[i, :3])
+        Rm = rotations.karcher_mean(se3.exp_so3(self.v[i, 3:]), w, tol=1e-12, max_iter=5)
+        # far from every measured pose the field fades to the identity residual (the global calibration)
+        # instead of copying a far pose's: by beta = r^4 / (1 + r^4), r = nearest distance / prior_dist
+        r4 = (d[:, 0] / self.prior_dist_rad) ** 4
+        beta = r4 / (1.0 + r4)
+        vt = vt * (1.0 - beta)[:, None]
+        # geodesic from Rm towards the identity (base^T in the base's chart) by beta
+        step = se3.rotvec_of(np.swapaxes(Rm, -1, -2) @ self.base_R.T)
+        Rm = Rm @ se3.exp_so3(beta[:, None] * step)
+        return vt, se3.rotvec_of(Rm)
+
+    def _tree(self, gp: GroupGP) -> cKDTree:
+        key = id(gp)
+        if key not in self._trees:
+            self._trees[key] = cKDTree(self.q_rad / gp.ell_rad)
+        return self._trees[key]
+
+    def _gp(self, q: Array, gp: GroupGP, col: int, ex: Array | None) -> tuple[Array, Array]:
+        """Local GP mean (M, 3) and predictive variance of the 3-vector (M,) from the k nearest poses."""
+        x = q / gp.ell_rad
+        d, i = self._knn(self._tree(gp), x, self.k, ex)
+        Xn = self.q_rad[i] / gp.ell_rad  # (M, k, n)
+        Yn = self.v[i, col : col + 3] - gp.mean  # (M, k, 3)
+        sq = ((Xn[:, :, None, :] - Xn[:, None, :, :]) ** 2).sum(-1)
+        K = gp.signal_var * kernel(sq, gp.kernel)[0]
+        K[:, np.arange(K.shape[1]), np.arange(K.shape[1])] += gp.noise_var
+        ks = gp.signal_var * kernel(d**2, gp.kernel)[0]  # (M, k)
+        sol = np.linalg.solve(K, np.concatenate([Yn, ks[..., None]], axis=-1))
+        mu = gp.mean + np.einsum("mk,mka->ma", ks, sol[..., :3])
+        var = np.maximum(gp.signal_var - np.einsum("mk,mk->m", ks, sol[..., 3]), 0.0) + gp.noise_var
+        return mu, 3.0 * var
+
+
+def kernel(sq: Array, name: str) -> tuple[Array, Array]:
+    """Unit-variance correlation at squared scaled distances sq, and -2 d corr / d sq (for gradients)."""
+    if name == "rbf":
+        c = np.exp(-0.5 * sq)
+        return c, c
+    r = np.sqrt(sq)
+    if name == "matern32":
+        e = np.exp(-np.sqrt(3.0) * r)
+        return (1.0 + np.sqrt(3.0) * r) * e, 3.0 * e
+    if name == "matern52":
+        e = np.exp(-np.sqrt(5.0) * r)
+        return (1.0 + np.sqrt(5.0) * r + 5.0 * sq / 3.0) * e, (5.0 / 3.0) * (1.0 + np.sqrt(5.0) * r) * e
+    raise ValueError(f"unknown kernel '{name}' (choose from {', '.join(KERNELS)})")
+
+
+def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
+    """Negative log marginal likelihood (and gradient) of a GP over the columns of Y (shared kernel).
+
+    theta = [log ell (n), log s2, log noise2]; D0 (J*J, n) the squared joint differences per joint."""
+    n, J = D0.shape[1], len(Y)
+    ell, s2, sn2 = np.exp(theta[:n]), np.exp(theta[n]), np.exp(theta[n + 1])
+    inv2 = 1.0 / ell**2
+    C, dC = kernel((D0 @ inv2).reshape(J, J), kern)
+    K = s2 * C
+    K.flat[:: J + 1] += sn2
+    L, info = _dpotrf(K, lower=1)
+    if info:
+        return 1e25, np.zeros_like(theta)
+    Kinv, _ = _dpotri(L, lower=1)
+    Kinv = np.tril(Kinv) + np.tril(Kinv, -1).T
+    A = Kinv @ Y  # (J, m)
+    m = Y.shape[1]
+    nll = 0.5 * np.sum(Y * A) + m * np.log(np.diag(L)).sum() + 0.5 * m * J * np.log(2 * np.pi)
+    W = m * Kinv - A @ A.T  # d nll = 0.5 tr(W dK)
+    g = np.empty_like(theta)
+    g[:n] = 0.5 * ((W * (s2 * dC)).ravel() @ D0) * inv2  # dK/dlog ell_d = s2 dC D_d
+    g[n] = 0.5 * np.sum(W * (s2 * C))
+    g[n + 1] = 0.5 * sn2 * np.trace(W)
+    return float(nll), g
+
+
+def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, seed: int = 0) -> GroupGP:
+    """Hyper-parameters of one 3-output group by maximum marginal likelihood on <= fit_max poses."""
+    q, Y = np.asarray(q, dtype=float), np.asarray(Y, dtype=float)
+    rng = np.random.default_rng(seed)
+    sub = rng.choice(len(q), size=min(fit_max, len(q)), replace=False)
+    mean = Y.mean(axis=0)
+    Xs, Ys = q[sub], Y[sub] - mean
+    var = float(np.mean(Ys**2)) or 1e-12
+    scale = np.sqrt(var)
+    Ys = Ys / scale
+    n = q.shape[1]
+    spread = np.maximum(q.std(axis=0), 1e-3)
+    theta0 = np.concatenate([np.log(spread), [np.log(0.8), np.log(0.2)]])
+    lo = np.concatenate([np.log(spread * 1e-2), [np.log(1e-4), np.log(1e-6)]])
+    hi = np.concatenate([np.log(spread * 1e2), [np.log(1e2), np.log(2.0)]])
+    D0 = ((Xs[:, None, :] - Xs[None, :, :]) ** 2).reshape(-1, n)
+    res = minimize(_nll, theta0, args=(D0, Ys, kern), jac=True, method="L-BFGS-B",
+                   bounds=list(zip(lo, hi, strict=True)), options={"maxiter": 100})
+    th = res.x
+    return GroupGP(np.exp(th[:n]), float(np.exp(th[n]) * var), float(np.exp(th[n + 1]) * var), mean, kern)
+
+
+def fit(
+    q_rad: ArrayLike, E: ArrayLike, method: str = "gp", *, k: int = 48, fit_max: int = 400, seed: int = 0,
+    kern: str = "matern32",
+) -> ResidualField:
+    """A residual field from measured joints (J, n) and residual transforms E (J, 4, 4)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown field method '{method}' (choose from {', '.join(METHODS)})")
+    q, E = np.asarray(q_rad, dtype=float), np.asarray(E, dtype=float)
+    if len(q) < 4:
+        raise ValueError(f"a residual field needs at least 4 measured poses, got {len(q)}")
+    base = rotations.karcher_mean(E[:, :3, :3])
+    v = np.concatenate([E[:, :3, 3], se3.rotvec_of(base.T @ E[:, :3, :3])], axis=1)
+    gp_t = gp_r = None
+    prior = np.inf
+    if method == "idw":
+        d, _ = cKDTree(q).query(q, k=2, p=1)
+        prior = float(4.0 * np.quantile(d[:, 1], 0.99)) or np.inf  # twice calib.correctors.Region
+    if method == "gp":
+        gp_t = fit_gp(q, v[:, :3], kern=kern, fit_max=fit_max, seed=seed)
+        gp_r = fit_gp(q, v[:, 3:], kern=kern, fit_max=fit_max, seed=seed + 1)
+    return ResidualField(q, v, base, method, k if method == "gp" else 8, gp_t, gp_r, 2.0, prior)
+
+
+def with_data(f: ResidualField, q_rad: ArrayLike, E: ArrayLike) -> ResidualField:
+    """The same interpolator and fitted hyper-parameters over other measured poses (e.g. all poses of a
+    campaign after fitting on its fiducials): no refit."""
+    q, E = np.asarray(q_rad, dtype=float), np.asarray(E, dtype=float)
+    base = rotations.karcher_mean(E[:, :3, :3])
+    v = np.concatenate([E[:, :3, 3], se3.rotvec_of(base.T @ E[:, :3, :3])], axis=1)
+    return ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad)

@@ -1,0 +1,335 @@
+"""The campaign engine: one small interpreter of a plan's visits against the Robot / Tracker protocols.
+
+For every visit not yet recorded (resume = skip what the recordings already hold): check the move
+(drivers.guard, the plan's envelope), move in joint space, settle, measure the visit's holders (N samples
+averaged, std kept; manual mode prompts the operator and waits for beam lock), read the joints back, run
+the per-pose checks, and emit records (collector.campaign.records) to the subscribers, then a checkpoint.
+No typer or rich here: the caller passes a prompt function and subscribers, so tests drive it directly.
+
+Faults, as documented for `localcal run`:
+  MotionRejected (outside envelope / limits)         the visit is skipped, with its reason (an event)
+  MeasurementFailed (beam broken, not locked ...)    retried `retries` times, then the visit is skipped
+  ProtectiveStop, ConnectionLost, other DriverError  the campaign stops (robot stopped, reason recorded)
+  Ctrl-C, SIGTERM, SIGHUP                            the same: stop, record why, exit; --resume goes on
+A visit's records are emitted together once all its holders are measured, so a stop in the middle of a
+visit loses only that visit (done again on resume), never a recorded one.
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calib import triplet
+from calib.kinematics import RobotModel
+from calib.plan import HOLDERS, Plan
+from collector.campaign.records import CHECKPOINT, Record, floats, frame_transform
+from drivers import guard
+from drivers.base import (
+    ConnectionLost,
+    DriverError,
+    Measurement,
+    MeasurementFailed,
+    MotionRejected,
+    ProtectiveStop,
+    Robot,
+    Tracker,
+    TrackerState,
+    one_line,
+    stop_on_signals,
+)
+
+Subscriber = Callable[[Record], None]
+Prompt = Callable[[str], None]  # show the message, return when the operator has acted (Enter)
+SMR_MODES = ("auto", "manual")
+
+
+@dataclass
+class RunOptions:
+    """How `run` measures: SMR handling, samples, retries, check tolerances."""
+
+    smr: str = "auto"  # auto: three SMRs on the plate; manual: one SMR moved by the operator
+    samples: int | None = None  # None: the plan's
+    retries: int = 2  # extra tries of a failed measurement before the visit is skipped
+    joint_tol_deg: float = 0.01  # actual vs commanded joints
+    plate_tol_mm: float = 0.5  # inter-SMR distances vs the plate geometry
+    remeasures: int = 3  # manual mode: re-measure prompts before a misfit visit is skipped
+    lock_timeout_s: float = 60.0  # manual mode: wait this long for beam lock after the prompt
+    move_timeout_s: float = 120.0
+
+
+@dataclass
+class CampaignState:
+    """What is recorded so far (all segments): SMR measurements by (pose, holder), skipped visits."""
+
+    smr: dict[tuple[int, int], dict] = field(default_factory=dict)
+    skipped: dict[int, str] = field(default_factory=dict)  # visit -> reason
+    plate: triplet.PlateGeometry | None = None
+
+    def recorded(self, pose: int) -> list[int]:
+        return [h for h in HOLDERS if (pose, h) in self.smr]
+
+    def complete(self, pose: int) -> bool:
+        return all((pose, h) in self.smr for h in HOLDERS)
+
+    def todo(self, plan: Plan) -> list[int]:
+        """Visits still to do, in plan order: not skipped, some holder not yet recorded."""
+        return [v for v, (p, hs) in enumerate(zip(plan.visit_pose, plan.visit_holders, strict=True))
+                if v not in self.skipped and any((int(p), h) not in self.smr for h in hs)]
+
+
+@dataclass
+class RunResult:
+    reason: str  # finished | interrupted | signal SIGTERM | protective_stop | connection_lost | driver_error
+    detail: str
+    visits_done: int
+    poses_complete: int
+    poses_planned: int
+    skipped: dict[int, str]
+    faults: int
+    timing: dict[str, float]
+
+    @property
+    def finished(self) -> bool:
+        return self.reason == "finished"
+
+
+class _Skip(Exception):
+    """This visit cannot be measured: skip it with the reason."""
+
+
+class Engine:
+    """Interpret a plan's visits; emit records to subscribers (see the module docstring)."""
+
+    def __init__(
+        self,
+        plan: Plan,
+        robot: Robot,
+        tracker: Tracker,
+        subscribers: Sequence[Subscriber] = (),
+        options: RunOptions | None = None,
+        state: CampaignState | None = None,
+        prompt: Prompt | None = None,
+        model: RobotModel | None = None,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        self.plan, self.robot, self.tracker = plan, robot, tracker
+        self.subscribers = list(subscribers)
+        self.options = options or RunOptions()
+        if self.options.smr not in SMR_MODES:
+            raise ValueError(f"--smr must be one of {', '.join(SMR_MODES)}, got {self.options.smr!r}")
+        if self.options.smr == "manual" and prompt is None:
+            raise ValueError("manual SMR mode needs an operator prompt")
+        self.state = state or CampaignState()
+        self.prompt = prompt
+        self.model = model
+        self.sleep = sleep
+        self.samples = int(self.options.samples or plan.samples)
+        self.envelope = guard.JointEnvelope(plan.envelope_lo_rad, plan.envelope_hi_rad)
+        self.faults = 0
+        self.n_complete = sum(self.state.complete(p) for p in range(plan.n_poses))
+        self.last_rms_mm: float | None = None
+        self._smr_in: int | None = None  # manual mode: the holder the one SMR sits in
+        self.timing = {"move_s": 0.0, "settle_s": 0.0, "measure_s": 0.0, "wait_s": 0.0, "total_s": 0.0}
+
+    # ---- records ---------------------------------------------------------------------------------
+    def emit(self, topic: str, data: dict) -> None:
+        rec = Record(topic, data)
+        for sub in self.subscribers:
+            sub(rec)
+
+    def event(self, kind: str, detail: str = "", **fields: object) -> None:
+        if kind in ("fault", "skip", "remeasure"):
+            self.faults += 1
+        self.emit("/event", {"kind": kind, "detail": detail, **fields})
+
+    # ---- the run ---------------------------------------------------------------------------------
+    def run(self) -> RunResult:
+        """Do every visit still to do; stop cleanly on a stop condition. Never raises for device faults."""
+        todo = self.state.todo(self.plan)
+        t0 = time.perf_counter()
+        self.event("start", f"{len(todo)} of {len(self.plan.visit_pose)} visits to do",
+                   visits_todo=len(todo), smr=self.options.smr, samples=self.samples)
+        reason, detail, done = "finished", "", 0
+        error: Exception | None = None
+        try:
+            with stop_on_signals(self.robot):  # SIGTERM/SIGHUP raise; any exit by exception stops the arm
+                for k, v in enumerate(todo):
+                    self._visit(v)
+                    done += 1
+                    self.emit(CHECKPOINT, self._progress(k + 1, len(todo), v, t0))
+        except KeyboardInterrupt as exc:
+            signum = getattr(exc, "signum", None)
+            reason = f"signal {signal.Signals(signum).name}" if signum else "interrupted"
+            detail = "stopped by the operator (Ctrl-C)" if not signum else f"stopped by {reason}"
+        except ProtectiveStop as exc:
+            reason, detail = "protective_stop", one_line(exc)
+        except ConnectionLost as exc:
+            reason, detail = "connection_lost", one_line(exc)
+        except DriverError as exc:
+            reason, detail = "driver_error", one_line(exc)
+        except Exception as exc:  # a bug or an aborted prompt: record why, then let it go on up
+            reason, detail, error = "error", one_line(exc), exc
+        self.timing["total_s"] = time.perf_counter() - t0
+        complete = self.n_complete
+        self.event("stop", detail or "every planned visit done", reason=reason, visits_done=done,
+                   poses_complete=complete, poses_planned=self.plan.n_poses)
+        self.emit(CHECKPOINT, self._progress(done, len(todo), None, t0))
+        if error is not None:
+            raise error
+        return RunResult(reason, detail, done, complete, self.plan.n_poses, dict(self.state.skipped),
+                         self.faults, dict(self.timing))
+
+    def _progress(self, k: int, n: int, visit: int | None, t0: float) -> dict:
+        p = int(self.plan.visit_pose[visit]) if visit is not None else None
+        return {"k": k, "n": n, "visit": visit, "pose": p,
+                "target": int(self.plan.target[p]) if p is not None else None,
+                "fiducial": int(self.plan.fiducial[p]) if p is not None else None,
+                "elapsed_s": time.perf_counter() - t0, "faults": self.faults,
+                "last_rms_mm": self.last_rms_mm, "poses_complete": self.n_complete}
+
+    def _visit(self, v: int) -> None:
+        plan, p = self.plan, int(self.plan.visit_pose[v])
+        holders = [h for h in plan.visit_holders[v] if (p, h) not in self.state.smr]
+        q_cmd = plan.q_rad[p]
+        try:
+            self._move(q_cmd)
+            got: dict[int, Measurement] = {}
+            for h in holders:
+                self._measure_holder(p, h, got)
+        except (_Skip, MotionRejected, MeasurementFailed) as exc:
+            self.state.skipped[v] = one_line(exc)
+            self.event("skip", one_line(exc), visit=v, pose=p, target=int(plan.target[p]),
+                       fiducial=int(plan.fiducial[p]))
+            return
+        self._record(v, p, q_cmd, got)
+
+    def _move(self, q: np.ndarray) -> None:
+        plan = self.plan
+        guard.check_request(q, plan.speed_rad_s, plan.accel_rad_s2, self.robot.limits, self.envelope)
+        t = time.perf_counter()
+        self.robot.move_joints(q, plan.speed_rad_s, plan.accel_rad_s2, timeout_s=self.options.move_timeout_s)
+        t1 = time.perf_counter()
+        self.timing["move_s"] += t1 - t
+        if plan.settle_s > 0:
+            self.sleep(plan.settle_s)
+            self.timing["settle_s"] += time.perf_counter() - t1
+
+    def _measure_holder(self, p: int, h: int, got: dict) -> Measurement:
+        """One holder, with retries; manual mode prompts, waits for lock, re-measures a misfit."""
+        opts = self.options
+        for attempt in range(opts.remeasures + 1):
+            if opts.smr == "manual" and (self._smr_in != h or attempt):
+                self._ask(f"put the SMR in holder {h}, press Enter" if not attempt else
+                          f"re-seat the SMR in holder {h}, press Enter")
+                self._smr_in = h
+                self._wait_lock()
+            m = self._measure_retrying(p, h)
+            misfit = self._misfit(p, h, m.point_mm, got)
+            if misfit is None:
+                got[h] = m
+                return m
+            if opts.smr == "auto":  # three fixed SMRs: record it, flag the pose
+                self.event("fault", f"pose {p} holder {h}: {misfit}", pose=p, holder=h, check="plate")
+                got[h] = m
+                return m
+            self.event("remeasure", f"pose {p} holder {h}: {misfit}; asking for a re-measure", pose=p,
+                       holder=h)
+        raise _Skip(f"holder {h}: the measured point does not fit the plate after {opts.remeasures} "
+                    "re-measures")
+
+    def _measure_retrying(self, p: int, h: int) -> Measurement:
+        last: MeasurementFailed | None = None
+        for attempt in range(self.options.retries + 1):
+            t = time.perf_counter()
+            try:
+                m = self.tracker.measure(h, self.samples)
+                return m
+            except MeasurementFailed as exc:
+                last = exc
+                self.event("fault", f"pose {p} holder {h}: {one_line(exc)} (try {attempt + 1} of "
+                           f"{self.options.retries + 1})", pose=p, holder=h)
+            finally:
+                self.timing["measure_s"] += time.perf_counter() - t
+        assert last is not None
+        raise last
+
+    def _ask(self, message: str) -> None:
+        t = time.perf_counter()
+        assert self.prompt is not None
+        self.prompt(message)
+        self.event("operator", message)
+        self.timing["wait_s"] += time.perf_counter() - t
+
+    def _wait_lock(self) -> None:
+        t = time.perf_counter()
+        deadline = time.monotonic() + self.options.lock_timeout_s
+        while self.tracker.status().state != TrackerState.OK:
+            if time.monotonic() > deadline:
+                raise MeasurementFailed(f"no beam lock within {self.options.lock_timeout_s:g} s")
+            self.sleep(0.05)
+        self.timing["wait_s"] += time.perf_counter() - t
+
+    def _misfit(self, p: int, h: int, point: np.ndarray, got: dict) -> str | None:
+        """Why a point does not fit the plate geometry with the pose's other holders, or None."""
+        plate = self.state.plate
+        if plate is None:
+            return None
+        others = {i: m.point_mm for i, m in got.items() if i != h and m is not None}
+        others.update({i: np.asarray(self.state.smr[(p, i)]["point_mm"]) for i in HOLDERS
+                       if i != h and i not in others and (p, i) in self.state.smr})
+        worst, where = 0.0, ""
+        for i, q in others.items():
+            nominal = np.linalg.norm(plate.points_mm[h - 1] - plate.points_mm[i - 1])
+            d = abs(np.linalg.norm(point - q) - nominal)
+            if d > worst:
+                worst, where = d, f"distance to holder {i} is {d:.3f} mm off the plate's"
+        if worst > self.options.plate_tol_mm:
+            return where + " (wrong holder, or SMR knocked?)"
+        return None
+
+    def _record(self, v: int, p: int, q_cmd: np.ndarray, got: dict[int, Measurement]) -> None:
+        q_act = np.asarray(self.robot.read_joints(), dtype=float)  # after measuring: the arm is still
+        err = np.abs(q_act - q_cmd)
+        if np.degrees(err.max()) > self.options.joint_tol_deg:
+            j = int(err.argmax())
+            self.event("fault", f"pose {p}: joint {j + 1} is {np.degrees(err[j]):.4f} deg from its commanded "
+                       f"value (tolerance {self.options.joint_tol_deg:g})", pose=p, check="joints")
+        cmd, act = floats(np.degrees(q_cmd)), floats(np.degrees(q_act))
+        self.emit("/joints", {"visit": v, "pose": p, "q_cmd_deg": cmd, "q_act_deg": act})
+        for h, m in got.items():
+            self.emit("/samples", {"visit": v, "pose": p, "holder": h, "samples_mm": floats(m.samples_mm)})
+        for h, m in got.items():
+            rec = {"visit": v, "pose": p, "holder": h, "point_mm": floats(m.point_mm),
+                   "std_mm": floats(m.std_mm), "n_samples": int(m.n_samples), "faults": list(m.faults),
+                   "q_cmd_deg": cmd, "q_act_deg": act}
+            self.state.smr.setdefault((p, h), rec)
+            self.emit("/smr", rec)
+        now = time.time_ns()
+        if self.model is not None:
+            self.emit("/tf", frame_transform(self.model.fk(q_act), "base", "flange", now))
+        if self.state.complete(p) and len(got) > 0:
+            self.n_complete += 1
+            self._pose_done(p, now)
+
+    def _pose_done(self, p: int, now: int) -> None:
+        plan = self.plan
+        recs = [self.state.smr[(p, h)] for h in HOLDERS]
+        P = np.array([r["point_mm"] for r in recs])
+        if self.state.plate is None:
+            self.state.plate = triplet.PlateGeometry.from_measurements(P[None])
+            self.event("plate", "plate geometry taken from the first complete pose", pose=p,
+                       holders_mm=floats(self.state.plate.points_mm))
+        S, rms = triplet.register(self.state.plate, P[None], tool=False)
+        self.last_rms_mm = float(rms[0])
+        self.emit("/tf", frame_transform(S[0], "tracker", "plate", now))
+        self.emit("/pose", {
+            "pose": p, "target": int(plan.target[p]), "fiducial": int(plan.fiducial[p]),
+            "q_deg": recs[0]["q_act_deg"], "q_cmd_deg": recs[0]["q_cmd_deg"], "smr_mm": floats(P),
+            "std_mm": [r["std_mm"] for r in recs], "rigid_rms_mm": self.last_rms_mm,
+            "checks": {"plate_rms_mm": self.last_rms_mm, "joint_err_max_deg": float(np.abs(
+                np.subtract(recs[0]["q_act_deg"], recs[0]["q_cmd_deg"])).max())}})

@@ -1,0 +1,465 @@
+"""The services behind `localcal plan | teach`: targets files, patterns, the tracker's setup, the checks,
+writing the plan into a session folder and the dry-run report. No typer here; the demo calls
+`sample_plan` directly. Errors are UserError/ValueError lines naming the file, line and field.
+
+Files (degrees, mm; the unit is in every column name):
+- TARGETS.csv: header ``target,q1_deg,...,qN_deg`` (N = the robot's joints), one target per row; target
+  ids are unique integers. `teach` appends to it (creating it with the header), one row per Enter.
+- Pattern file (--pattern FILE.csv): header ``q1_deg,...,qN_deg``, one fiducial's joint offset from its
+  target per row (at least two rows, none all zero, no repeats). collector/presets/patterns/ has examples.
+- The plan: SESSION/plan.json (calib.plan, schema "localcal.plan").
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tomllib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from calib import plan as cplan
+from calib import plan_checks, se3
+from calib.kinematics import RobotModel
+from calib.plan import Plan
+from calib.visibility import TrackerView
+from collector import importers
+from collector.errors import UserError, one_line
+from drivers.base import MotionLimits
+from drivers.sim.cell import CellConfig
+
+PLAN_FILE = "plan.json"
+PATTERN_DIR = Path(__file__).resolve().parent.parent / "presets" / "patterns"
+_CAPS = MotionLimits(np.zeros(1), np.zeros(1))  # the guard's default speed/acceleration caps
+MAX_SPEED_DEG_S = float(np.degrees(_CAPS.max_speed_rad_s))
+MAX_ACCEL_DEG_S2 = float(np.degrees(_CAPS.max_accel_rad_s2))
+SELECTION_MARGIN_DEG = 2.0  # sample_plan keeps targets visible with this much acceptance angle to spare
+
+
+@dataclass
+class Setup:
+    """Where the tracker is and what it looks at: the inputs of the visibility checks."""
+
+    view: TrackerView | None
+    holders_mm: np.ndarray | None  # (3, 3) holder centres, flange frame
+    facing: np.ndarray  # (3,) SMR aperture axis, flange frame
+    info: dict = field(default_factory=dict)  # provenance for plan.extra
+
+
+@dataclass
+class Options:
+    """Motion, measurement and check settings of a plan (degrees and seconds as named)."""
+
+    order: str = "target"
+    speed_deg_s: float = 20.0
+    accel_deg_s2: float = 40.0
+    settle_s: float = 0.3
+    samples: int = 50
+    sample_rate_hz: float = cplan.DEFAULT_SAMPLE_RATE_HZ
+    smr_move_s: float = cplan.DEFAULT_SMR_MOVE_S
+    smrs: int = 1  # 1: one SMR the operator moves between holders; 3: one in each holder, no moves
+    envelope_margin_deg: float = 2.0
+    link_radius_mm: float = 60.0
+    optimize: bool = True
+    start_deg: list[float] | None = None
+    warnings: list[str] = field(default_factory=list)
+
+    def capped(self) -> Options:
+        """Speed and acceleration within the guard's caps (drivers.base.MotionLimits); a warning if cut."""
+        if self.smrs not in (1, 3):
+            raise UserError(f"smrs must be 1 (one hand-moved SMR, --smr manual) or 3 (one in each holder, "
+                            f"--smr auto), got {self.smrs}")
+        if self.order not in cplan.ORDERS:
+            raise UserError(f"--order must be one of {', '.join(cplan.ORDERS)}, got {self.order!r}")
+        for name, val in (("--speed-deg-s", self.speed_deg_s), ("--accel-deg-s2", self.accel_deg_s2),
+                          ("--sample-rate-hz", self.sample_rate_hz)):
+            if not (np.isfinite(val) and val > 0):
+                raise UserError(f"{name} must be > 0, got {val}")
+        if self.speed_deg_s > MAX_SPEED_DEG_S:
+            self.warnings.append(f"--speed-deg-s {self.speed_deg_s:g} capped to the robot guard's "
+                                 f"{MAX_SPEED_DEG_S:.1f} deg/s")
+            self.speed_deg_s = MAX_SPEED_DEG_S
+        if self.accel_deg_s2 > MAX_ACCEL_DEG_S2:
+            self.warnings.append(f"--accel-deg-s2 {self.accel_deg_s2:g} capped to the robot guard's "
+                                 f"{MAX_ACCEL_DEG_S2:.1f} deg/s²")
+            self.accel_deg_s2 = MAX_ACCEL_DEG_S2
+        return self
+
+
+def smr_count(mode: str) -> int:
+    """--smr manual | auto (the engine's modes) as the number of SMRs on the plate: 1 or 3."""
+    counts = {"manual": 1, "auto": 3}
+    if mode not in counts:
+        raise UserError(f"--smr must be manual or auto, got {mode!r}")
+    return counts[mode]
+
+
+# ---- inputs ---------------------------------------------------------------------------------------
+def joint_header(n: int) -> list[str]:
+    return [f"q{i + 1}_deg" for i in range(n)]
+
+
+def read_targets(path: Path, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
+    """TARGETS.csv → (ids (K,), joints (K, n) rad); a wrong header or value is one line with file:line."""
+    table = importers.read_table(path)
+    want = ["target", *joint_header(n_joints)]
+    if table.header != want:
+        raise UserError(f"{table.where(1)}: header must be {','.join(want)} (joint space, degrees, "
+                        f"{n_joints} joints), got {','.join(table.header)}")
+    ids = table.column("target", integer=True)
+    q = table.columns(joint_header(n_joints))
+    seen: dict[int, int] = {}
+    for i, line in zip(ids, table.lines, strict=True):
+        if int(i) in seen:
+            raise UserError(f"{table.where(line)}: target {int(i)} repeats (first on line {seen[int(i)]})")
+        seen[int(i)] = line
+    return ids.astype(int), np.radians(q)
+
+
+def read_pattern(path: Path, n_joints: int) -> np.ndarray:
+    """A pattern file → offsets (F, n) rad."""
+    table = importers.read_table(path)
+    want = joint_header(n_joints)
+    if table.header != want:
+        raise UserError(f"{table.where(1)}: pattern header must be {','.join(want)} (joint offsets in "
+                        f"degrees, one fiducial per row), got {','.join(table.header)}")
+    offs = table.columns(want)
+    for k, line in enumerate(table.lines):
+        if not np.any(offs[k]):
+            raise UserError(f"{table.where(line)}: an all-zero offset is the target itself (fiducial 0)")
+        if k and np.any(np.all(offs[:k] == offs[k], axis=1)):
+            raise UserError(f"{table.where(line)}: this offset repeats an earlier row")
+    if len(offs) < 2:
+        raise UserError(f"{table.where()}: a pattern needs at least two fiducials (a local calibration "
+                        "needs three poses with the target)")
+    return np.radians(offs)
+
+
+def resolve_pattern(pattern: str | None, n_joints: int) -> tuple[str, np.ndarray]:
+    """(name, offsets rad): a built-in pattern, a shipped pattern name, or a pattern file."""
+    name = pattern or cplan.default_pattern(n_joints)
+    if name in cplan.PATTERNS:
+        try:
+            return name, cplan.pattern_offsets(name, n_joints)
+        except ValueError as exc:
+            raise UserError(f"--pattern {exc}") from None
+    path = Path(name)
+    if not path.exists() and (PATTERN_DIR / f"{name}.csv").is_file():
+        path = PATTERN_DIR / f"{name}.csv"
+    if not path.exists():
+        raise UserError(f"--pattern {name!r}: not {' or '.join(cplan.PATTERNS)} nor a pattern file")
+    return path.name, read_pattern(path, n_joints)
+
+
+def parse_numbers(text: str, n: int, option: str, unit: str) -> np.ndarray:
+    """'a,b,c' → (n,) floats, or a one-line error naming the option."""
+    try:
+        v = np.array([float(c) for c in text.split(",")])
+    except ValueError:
+        v = np.array([])
+    if v.shape != (n,) or not np.all(np.isfinite(v)):
+        raise UserError(f"{option} {text!r}: expected {n} comma-separated numbers ({unit})")
+    return v
+
+
+def read_plate_holders(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """The plate file of the offline commands (JSON or TOML ``holders_mm = [[x, y, z] x 3]``), read as
+    holder centres in the FLANGE frame (for planning the plate's frame is the flange's), and the optional
+    ``smr_facing = [x, y, z]`` (the SMR aperture axis, flange frame; flange z by default)."""
+    path = Path(path)
+    text = importers.read_text(path)
+    try:
+        doc = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
+    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{path.name}: cannot parse plate file: {one_line(exc)}") from None
+    if not isinstance(doc, dict) or "holders_mm" not in doc:
+        raise UserError(f"{path.name}: a plate file for planning needs holders_mm = [[x, y, z], ...] "
+                        "(the three holder centres in the flange frame, mm)")
+    out = []
+    for key, shape in (("holders_mm", (3, 3)), ("smr_facing", (3,))):
+        if key not in doc:
+            out.append(None)
+            continue
+        try:
+            v = np.asarray(doc[key], dtype=float)
+        except (TypeError, ValueError):
+            v = np.full(1, np.nan)
+        if v.shape != shape or not np.all(np.isfinite(v)) or (key == "smr_facing" and not np.any(v)):
+            what = "three [x, y, z] points" if shape == (3, 3) else "a non-zero [x, y, z]"
+            raise UserError(f"{path.name}: {key} must be {what}")
+        out.append(v)
+    return out[0], out[1]
+
+
+def setup_from_cell(cfg: CellConfig, source: str = "cell") -> Setup:
+    """The simulated cell's tracker, acceptance limits and plate."""
+    view = TrackerView(np.asarray(cfg.tracker_position_mm, dtype=float), cfg.acceptance_half_angle_deg,
+                       cfg.min_range_mm, cfg.max_range_mm, cfg.link_radius_mm, cfg.los_clearance_mm)
+    return Setup(view, np.asarray(cfg.holders_mm, dtype=float), np.asarray(cfg.smr_facing, dtype=float),
+                 {"cell": source, "tracker_position_mm": list(map(float, cfg.tracker_position_mm))})
+
+
+def resolve_setup(
+    cell: Path | None = None, tracker_pose: str | None = None, plate: Path | None = None,
+    acceptance_deg: float | None = None, link_radius_mm: float | None = None, default_cell: bool = False,
+) -> Setup:
+    """The tracker setup from --cell or --tracker-pose 'x,y,z,rx,ry,rz' (mm, rotation vector deg, the
+    tracker frame in the robot base; else the shipped cell's if default_cell, else none), and the plate
+    from --plate (else the cell's or the shipped one)."""
+    if cell is not None and tracker_pose is not None:
+        raise UserError("give either --cell or --tracker-pose, not both")
+    if cell is not None or (default_cell and tracker_pose is None):
+        s = setup_from_cell(CellConfig.load(cell), str(cell) if cell else "default cell")
+    else:
+        default = CellConfig.default()
+        s = Setup(None, np.asarray(default.holders_mm, dtype=float), np.array([0.0, 0.0, 1.0]),
+                  {"plate": "shipped default cell's plate"})
+        if tracker_pose is not None:
+            v = parse_numbers(tracker_pose, 6, "--tracker-pose", "x,y,z mm, rx,ry,rz deg")
+            Y = se3.from_rotvec(np.radians(v[3:]), v[:3])
+            s.view = TrackerView(Y[:3, 3])
+            s.info["tracker_pose"] = v.tolist()
+    if plate is not None:
+        s.holders_mm, facing = read_plate_holders(plate)
+        s.facing = s.facing if facing is None else facing
+        s.info["plate"] = str(plate)
+    if s.view is not None and (acceptance_deg is not None or link_radius_mm is not None):
+        v = s.view
+        acc = v.acceptance_half_angle_deg if acceptance_deg is None else acceptance_deg
+        rad = v.link_radius_mm if link_radius_mm is None else link_radius_mm
+        try:
+            s.view = TrackerView(v.tracker_mm, acc, v.min_range_mm, v.max_range_mm, rad, v.los_clearance_mm)
+        except ValueError as exc:
+            raise UserError(f"--acceptance-deg/--link-radius-mm: {exc}") from None
+    return s
+
+
+# ---- building and checking ---------------------------------------------------------------------------
+def checks_for(model: RobotModel, targets_rad: np.ndarray, offsets_rad: np.ndarray, q: np.ndarray,
+               target_index: np.ndarray, fiducial: np.ndarray, setup: Setup, link_radius_mm: float,
+               target_names: np.ndarray | None = None) -> list[plan_checks.CheckResult]:
+    return plan_checks.run_checks(
+        model, targets_rad, q, target_index, fiducial, offsets_rad=offsets_rad, view=setup.view,
+        holders_flange_mm=setup.holders_mm, facing_flange=setup.facing, link_radius_mm=link_radius_mm,
+        target_names=target_names)
+
+
+def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, pattern: str,
+              offsets_rad: np.ndarray, setup: Setup, opts: Options, extra: dict | None = None) -> Plan:
+    """Build the plan, run every check on its poses and record them in plan.checks."""
+    opts.capped()
+    start = None if opts.start_deg is None else np.radians(opts.start_deg)
+    try:
+        plan = cplan.build_plan(
+            model, targets_rad, ids, offsets_rad, opts.order, pattern=pattern,
+            speed_rad_s=np.radians(opts.speed_deg_s), accel_rad_s2=np.radians(opts.accel_deg_s2),
+            settle_s=opts.settle_s, samples=opts.samples,
+            envelope_margin_rad=np.radians(opts.envelope_margin_deg),
+            start_rad=start, optimize=opts.optimize, sample_rate_hz=opts.sample_rate_hz,
+            smr_move_s=opts.smr_move_s if opts.smrs == 1 else 0.0,
+            extra=(extra or {}) | setup.info | {"smr": "manual" if opts.smrs == 1 else "auto"})
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    plan.estimate["smrs"] = opts.smrs
+    plan.estimate["smr"] = "manual" if opts.smrs == 1 else "auto"
+    index = {int(t): k for k, t in enumerate(plan.target_id)}
+    k = np.array([index[int(t)] for t in plan.target])
+    res = checks_for(model, plan.target_q_rad, plan.offsets_rad, plan.q_rad, k, plan.fiducial, setup,
+                     opts.link_radius_mm, plan.target_id)
+    plan.checks = plan_checks.checks_json(res)
+    return plan
+
+
+def failures(plan: Plan) -> list[str]:
+    """One line per failed check: its name and detail (which names the offending poses)."""
+    return [f"{name}: {c.get('detail', '')}" for name, c in plan.checks.items() if not c.get("ok", True)]
+
+
+def plan_from_targets(targets: Path, model: RobotModel, pattern: str | None, setup: Setup,
+                      opts: Options) -> Plan:
+    """`localcal plan TARGETS.csv`: the targets file's targets with the pattern's fiducials."""
+    ids, q = read_targets(targets, model.n_joints)
+    name, offs = resolve_pattern(pattern, model.n_joints)
+    return make_plan(model, ids, q, name, offs, setup, opts, {"targets_file": str(targets)})
+
+
+def sample_plan(
+    cell_config: CellConfig | None, n_targets: int, seed: int = 0, *, pattern: str | None = None,
+    order: str = "target", setup: Setup | None = None, max_rounds: int = 30, **opts: object,
+) -> Plan:
+    """A plan of n_targets random reachable targets whose whole fiducial groups pass every check in the
+    cell, starting from the cell's home joints; seeded. Three SMRs in place unless smrs=1. Targets are
+    kept only if the tracker sees every SMR with SELECTION_MARGIN_DEG of acceptance angle to spare,
+    since the true arm differs from the nominal one the checks use.
+
+    opts: any Options field (speed_deg_s, samples, ...)."""
+    cfg = cell_config or CellConfig.default()
+    if n_targets < 1:
+        raise UserError(f"--sample-targets must be >= 1, got {n_targets}")
+    model = RobotModel.load(cfg.model)
+    setup = setup or setup_from_cell(cfg, "default cell" if cell_config is None else "cell config")
+    if setup.view is None:
+        raise UserError("sampling targets needs a tracker position (give --cell or --tracker-pose)")
+    name, offs = resolve_pattern(pattern, model.n_joints)
+    o = Options(order=order, **({"smrs": 3} | opts))  # type: ignore[arg-type]
+    if o.start_deg is None and cfg.home_deg:
+        o.start_deg = list(map(float, cfg.home_deg))
+    v = setup.view
+    strict = Setup(TrackerView(v.tracker_mm, max(v.acceptance_half_angle_deg - SELECTION_MARGIN_DEG, 1.0),
+                               v.min_range_mm, v.max_range_mm, v.link_radius_mm, v.los_clearance_mm),
+                   setup.holders_mm, setup.facing)
+    rng = np.random.default_rng(seed)
+    fixed = (2,) if model.n_joints == 7 else ()
+    margin = float(np.abs(offs).max()) + np.radians(1.0)
+    found: list[np.ndarray] = []
+    for _ in range(max_rounds):
+        try:
+            cand = cplan.sample_targets(model, v.tracker_mm, setup.holders_mm, max(4 * n_targets, 64), rng,
+                                        margin_rad=margin, fixed_joints=fixed,
+                                        max_view_deg=strict.view.acceptance_half_angle_deg)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        q, k, f = cplan.joint_plan(cand, offs)
+        res = checks_for(model, cand, offs, q, k, f, strict, o.link_radius_mm)
+        good = ~plan_checks.failed(res).reshape(len(cand), -1).any(axis=1)
+        found.extend(cand[good])
+        if len(found) >= n_targets:
+            break
+    else:
+        raise UserError(f"found only {len(found)} of {n_targets} targets whose fiducials pass every check")
+    extra = {"sampled": {"n_targets": n_targets, "seed": seed, "selection_margin_deg": SELECTION_MARGIN_DEG}}
+    return make_plan(model, np.arange(n_targets), np.array(found[:n_targets]), name, offs, setup, o, extra)
+
+
+# ---- the session folder ---------------------------------------------------------------------------
+def write_plan(plan: Plan, session: Path) -> tuple[Path, list[str]]:
+    """SESSION/plan.json (the folder is created). A folder with recordings keeps its plan: one-line error.
+    Returns the path and notes (an overwritten plan)."""
+    session = Path(session)
+    if session.exists() and not session.is_dir():
+        raise UserError(f"{session}: is a file; -o names a session folder")
+    path = session / PLAN_FILE
+    recordings = sorted(session.glob("*.mcap")) if session.is_dir() else []
+    if recordings:
+        more = ", ..." if len(recordings) > 1 else ""
+        raise UserError(f"{session}: has recordings ({recordings[0].name}{more}); its plan is kept: "
+                        "plan into a new session folder")
+    notes = [f"{path}: replaced the previous plan (no recordings yet)"] if path.exists() else []
+    session.mkdir(parents=True, exist_ok=True)
+    cplan.save_plan(plan, path)
+    return path, notes
+
+
+# ---- reports ---------------------------------------------------------------------------------------
+def summary(plan: Plan) -> dict:
+    """What a dry run prints: counts, the duration estimate, travel saved, operator actions, checks."""
+    est = plan.estimate
+    other = "holder" if plan.order == "target" else "target"
+    F1 = len(plan.offsets_rad) + 1
+    groups = [np.arange(k * F1, (k + 1) * F1) for k in range(len(plan.target_id))]
+    _, other_vh = cplan.visits_for(other, groups)
+    moves = est.get("smr_moves", cplan.smr_moves(plan.visit_holders))
+    actions = [f"{moves} SMR placements with one hand-moved SMR (order {plan.order}; "
+               f"order {other}: {cplan.smr_moves(other_vh)})"
+               if est.get("smrs", 1) == 1 else "no SMR moves: three SMRs stay in their holders (--smr auto)"]
+    return {
+        "robot": plan.robot["name"], "pattern": plan.pattern, "order": plan.order,
+        "motion": {"speed_deg_s": float(np.degrees(plan.speed_rad_s)),
+                   "accel_deg_s2": float(np.degrees(plan.accel_rad_s2)), "settle_s": plan.settle_s},
+        "samples": plan.samples,
+        "targets": len(plan.target_id), "poses": plan.n_poses, "visits": len(plan.visit_pose),
+        "measurements": est.get("measurements"), "duration_s": est.get("duration_s"),
+        "duration_h": None if est.get("duration_s") is None else est["duration_s"] / 3600.0,
+        "estimate": est, "travel_deg": est.get("travel_deg"),
+        "travel_unordered_deg": est.get("travel_unordered_deg"),
+        "travel_saved_deg": est.get("travel_saved_deg"),
+        "operator_actions": actions, "smr_moves": moves, "smr_moves_other_order": cplan.smr_moves(other_vh),
+        "checks": {n: {"ok": c["ok"], "poses": c["poses"], "detail": c["detail"],
+                       **({"skipped": True} if c.get("skipped") else {})} for n, c in plan.checks.items()},
+        "ok": not failures(plan),
+        "envelope": {"q_min_deg": np.degrees(plan.envelope_lo_rad).round(3).tolist(),
+                     "q_max_deg": np.degrees(plan.envelope_hi_rad).round(3).tolist()},
+    }
+
+
+def summary_lines(s: dict) -> list[str]:
+    """The dry-run report as plain lines."""
+    est = s["estimate"]
+    pct = 100.0 * s["travel_saved_deg"] / s["travel_unordered_deg"] if s["travel_unordered_deg"] else 0.0
+    out = [
+        f"{s['robot']}: {s['targets']} targets x {s['poses'] // max(s['targets'], 1)} poses "
+        f"({s['pattern']}) = {s['poses']} poses, {s['visits']} visits, {s['measurements']} SMR "
+        f"measurements (order {s['order']})",
+        f"estimated duration {_hms(est['duration_s'])}: motion {_hms(est['motion_s'])}, settle "
+        f"{_hms(est['settle_s'])}, measuring {_hms(est['measure_s'])} ({est['sample_rate_hz']:g} Hz), "
+        f"operator {_hms(est['operator_s'])} ({est['smr_move_s']:g} s per SMR move)",
+        f"joint travel {s['travel_deg']:.0f}° (sum of the largest joint change per move), unordered "
+        f"{s['travel_unordered_deg']:.0f}°: ordering saves {s['travel_saved_deg']:.0f}° ({pct:.0f} %)",
+        *[f"operator: {a}" for a in s["operator_actions"]],
+    ]
+    for name, c in s["checks"].items():
+        mark = "skip" if c.get("skipped") else ("ok" if c["ok"] else "FAIL")
+        out.append(f"check {name:14s} {mark:4s} {c['detail']}")
+    return out
+
+
+def _hms(seconds: float) -> str:
+    s = int(round(seconds))
+    return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
+
+
+# ---- teach -----------------------------------------------------------------------------------------
+def teach(robot: object, targets: Path, prompt: Callable[[str], str],
+          echo: Callable[[str], None]) -> list[dict]:
+    """Append the robot's joints to TARGETS.csv at each Enter (q or end of input ends); every row is
+    fsync'ed before the next prompt, so nothing taught is lost. Returns the rows added
+    ({"target", "q_deg"})."""
+    targets = Path(targets)
+    n = len(np.asarray(robot.read_joints()))  # type: ignore[attr-defined]
+    next_id = 0
+    if targets.exists() and targets.stat().st_size > 0:
+        ids, _ = read_targets(targets, n)
+        next_id = int(ids.max()) + 1
+        with open(targets, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            needs_newline = f.read(1) != b"\n"
+    else:
+        needs_newline = False
+        _append(targets, ",".join(["target", *joint_header(n)]) + "\n")
+        echo(f"created {targets}")
+    if needs_newline:
+        _append(targets, "\n")
+    added: list[dict] = []
+    while True:
+        try:
+            answer = prompt(f"jog the robot with the pendant, Enter to record target {next_id}, q to finish")
+        except EOFError:
+            break
+        if answer.strip().lower() in ("q", "quit", "exit"):
+            break
+        q = np.degrees(np.asarray(robot.read_joints(), dtype=float))  # type: ignore[attr-defined]
+        if q.shape != (n,) or not np.all(np.isfinite(q)):
+            raise UserError(f"the robot reported joints {q!r}: not {n} finite numbers")
+        _append(targets, ",".join([str(next_id), *(f"{v:.6f}" for v in q)]) + "\n")
+        echo(f"target {next_id}: " + ", ".join(f"{v:.3f}" for v in q) + " deg")
+        added.append({"target": next_id, "q_deg": [float(v) for v in q]})
+        next_id += 1
+    return added
+
+
+def _append(path: Path, text: str) -> None:
+    """Append and fsync (a new file's folder entry too)."""
+    new = not path.exists()
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    if new:
+        fd = os.open(path.parent if str(path.parent) else ".", os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)

@@ -1,0 +1,267 @@
+"""The report's figures, the counterparts of the paper's Figs. 4-14: each a function of the report dict
+(collector.report_html.report_data, or a simulation / study result) returning PNG bytes.
+
+matplotlib's object API on the Agg canvas: no pyplot, no global figure state, no display needed.
+Degrees and mm, as in the dict.
+"""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Callable
+
+import matplotlib
+
+matplotlib.use("Agg")  # before anything touches a backend; harmless when already set
+import numpy as np  # noqa: E402
+from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.ticker import NullFormatter  # noqa: E402
+
+DPI = 100
+WIDTH_IN = 8.2  # 820 px: beside a 400 px column of numbers on a 1280 px screen
+GLOBAL, LOCAL, WORSE = "#888888", "#1f5fa8", "#d62728"
+
+
+def _fig(h_in: float, ncols: int = 1, nrows: int = 1, **kw: object) -> tuple[Figure, np.ndarray]:
+    fig = Figure(figsize=(WIDTH_IN, h_in), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
+    return fig, axes.ravel()
+
+
+def png(fig: Figure) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    return buf.getvalue()
+
+
+def _hist(ax: object, values: object, title: str, xlabel: str, bins: int = 40, color: str = LOCAL) -> None:
+    v = np.asarray(values, dtype=float)
+    v = v[np.isfinite(v)]
+    ax.hist(v, bins=bins if len(v) > 1 else 1, color=color, alpha=0.85)
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("count")
+
+
+# ---- Figs. 4-5 ----------------------------------------------------------------------------------
+def targets(d: dict) -> bytes:
+    """Fig. 4: target positions with their z axes; Fig. 5: the axes on the unit sphere."""
+    t = d["targets"]
+    p, z = np.asarray(t["position_mm"]), np.asarray(t["z_axis"])
+    fig = Figure(figsize=(WIDTH_IN, 4.0), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    a = fig.add_subplot(1, 2, 1, projection="3d")
+    a.scatter(*p.T, color=LOCAL, s=12)
+    scale = 0.12 * float(np.ptp(p, axis=0).max() or 100.0)
+    a.quiver(*p.T, *(z * scale).T, color=WORSE, linewidth=0.8)
+    for i in range(len(p)):
+        a.text(*p[i], str(t["target"][i]), fontsize=6)
+    a.set_xlabel("x (mm)")
+    a.set_ylabel("y (mm)")
+    a.set_zlabel("z (mm)")
+    a.set_title("target positions, z axes (sensor frame)", fontsize=10)
+    b = fig.add_subplot(1, 2, 2, projection="3d")
+    u, v = np.mgrid[0 : 2 * np.pi : 30j, 0 : np.pi : 15j]
+    b.plot_wireframe(np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v), color="#dddddd", linewidth=0.5)
+    b.scatter(*z.T, color=LOCAL, s=14)
+    b.set_box_aspect((1, 1, 1))
+    b.set_title("target z axes on the unit sphere", fontsize=10)
+    return png(fig)
+
+
+# ---- Figs. 6-7 ----------------------------------------------------------------------------------
+def distances(d: dict) -> bytes:
+    rb = d["rigid_body"]
+    fig, ax = _fig(2.8, ncols=3)
+    for i, (name, dist) in enumerate(zip(rb["pair_names"], rb["distances_mm"], strict=True)):
+        _hist(ax[i], dist, f"SMR {name}\nstd {rb['distance_std_mm'][i] * 1000:.1f} µm, "
+              f"std/mean {rb['std_over_mean'][i] * 100:.3f}%", "distance (mm)", bins=30)
+    return png(fig)
+
+
+def psi(d: dict) -> bytes:
+    rb = d["rigid_body"]
+    v = np.asarray(rb["psi_deg"])
+    keep = v <= rb["psi_threshold_deg"]
+    fig, ax = _fig(3.0)
+    _hist(ax[0], v[keep], f"ψ_j (Eq. 8): median {rb['psi_median_deg']:.4f}°, {int((~keep).sum())} above "
+          f"{rb['psi_threshold_deg']}° left out", "ψ (°)")
+    ax[0].axvline(rb["psi_median_deg"], color=WORSE, linestyle="--", label="median")
+    ax[0].legend()
+    return png(fig)
+
+
+# ---- Fig. 8 -------------------------------------------------------------------------------------
+def beta(d: dict) -> bytes:
+    b = d["beta"]
+    two = "target_pairs_deg" in b
+    fig, ax = _fig(3.0, ncols=2 if two else 1)
+    _hist(ax[0], b["all_pairs_deg"], f"(a) all {len(b['all_pairs_deg'])} pairs (i, j): std "
+          f"{b['all_pairs_std_deg']:.3f}°", "β (°)", bins=60, color=GLOBAL)
+    if two:
+        _hist(ax[1], b["target_pairs_deg"], f"(b) target-fiducial pairs (k, j): std "
+              f"{b['target_pairs_std_deg']:.3f}°", "β (°)", bins=40)
+    return png(fig)
+
+
+# ---- Fig. 9 -------------------------------------------------------------------------------------
+def errors(d: dict) -> bytes:
+    """η and p per target (or test pose), global vs local, log scale, medians dashed."""
+    ev = d["evaluation"]
+    if d["mode"] == "campaign":
+        rows = ev["targets"]
+        x = np.array([r["target"] for r in rows])
+        eg, el = (np.array([r[k] for r in rows]) for k in ("eta_global_deg", "eta_local_deg"))
+        pg, pl = (np.array([r[k] for r in rows]) for k in ("p_global_mm", "p_local_mm"))
+        bad = np.array([r["degenerate"] for r in rows])
+        xlabel = "target k"
+    else:
+        h = d["holdout"]
+        x = np.arange(len(h["pose"]))
+        eg, el, pg, pl = (np.asarray(h[k]) for k in ("eta_global_deg", "eta_local_deg", "p_global_mm",
+                                                     "p_local_mm"))
+        bad = np.asarray(h["degenerate"])
+        xlabel = "test pose (index in the hold-out)"
+    worse = ((el > eg) | (pl > pg)) & ~bad
+    fig, ax = _fig(4.6, nrows=2, sharex=True)
+    for a, g, lo, unit, name in ((ax[0], eg, el, "°", "η"), (ax[1], pg, pl, "mm", "p")):
+        a.semilogy(x, g, "s", color=GLOBAL, ms=4, label="(1) global")
+        a.semilogy(x[~bad], lo[~bad], "o", color=LOCAL, ms=4, mfc="none", label="(2) local")
+        if worse.any():
+            a.semilogy(x[worse], lo[worse], "o", color=WORSE, ms=6, label="local worse than global")
+        a.axhline(np.median(g), color=GLOBAL, linestyle="--", linewidth=0.8)
+        if (~bad).any():
+            a.axhline(np.median(lo[~bad]), color=LOCAL, linestyle="--", linewidth=0.8)
+        a.set_ylabel(f"{name} ({unit})")
+        a.yaxis.set_minor_formatter(NullFormatter())
+        a.set_title(f"{name}: median global {np.median(g):.3g} {unit}, local "
+                    f"{np.median(lo[~bad]) if (~bad).any() else float('nan'):.3g} {unit}", fontsize=10)
+    ax[0].legend(fontsize=8, ncols=3)
+    ax[1].set_xlabel(xlabel)
+    return png(fig)
+
+
+# ---- Figs. 10-11 --------------------------------------------------------------------------------
+def deviations(d: dict) -> bytes:
+    t = d["targets"]
+    x = t["target"]
+    fig, ax = _fig(4.4, ncols=2, nrows=2, sharex=True)
+    for a, key, label in ((ax[0], "kappa_X_deg", "κ_X (°)  hand"), (ax[1], "kappa_Y_deg", "κ_Y (°)  eye"),
+                          (ax[2], "dx_mm", "Δx (mm)  hand"), (ax[3], "dy_mm", "Δy (mm)  eye")):
+        a.plot(x, t[key], "o-", color=LOCAL, ms=3, linewidth=0.7)
+        a.set_ylabel(label)
+    ax[2].set_xlabel("target k")
+    ax[3].set_xlabel("target k")
+    return png(fig)
+
+
+# ---- Fig. 12 ------------------------------------------------------------------------------------
+def beta_targets(d: dict) -> bytes:
+    per = d["beta"]["per_target"]
+    fig, ax = _fig(3.0)
+    markers = "os^Dv<>"
+    for i, (k, v) in enumerate(per.items()):
+        ax[0].plot(np.arange(1, len(v) + 1), v, markers[i % len(markers)] + "-", ms=4, linewidth=0.7,
+                   label=f"target {k}")
+    ax[0].axhline(0.0, color="#bbbbbb", linewidth=0.7)
+    ax[0].set_xlabel("fiducial j")
+    ax[0].set_ylabel("β_kj (°)")
+    ax[0].legend(fontsize=8)
+    return png(fig)
+
+
+# ---- Fig. 13 ------------------------------------------------------------------------------------
+def sigma(d: dict) -> bytes:
+    ev = d["evaluation"]
+    x = np.array([r["target"] for r in ev["targets"]])
+    s = np.array([np.nan if r["sigma_deg"] is None else r["sigma_deg"] for r in ev["targets"]])
+    thr = ev["sigma_threshold_deg"]
+    fig, ax = _fig(2.8)
+    ax[0].plot(x, s, "o", color=LOCAL, ms=4)
+    hi = s > thr
+    ax[0].plot(x[hi], s[hi], "o", color=WORSE, ms=6)
+    ax[0].axhline(thr, color="k", linestyle="--", linewidth=0.8, label=f"threshold {thr}°")
+    ax[0].set_xlabel("target k")
+    ax[0].set_ylabel("σ_k (°)")
+    ax[0].legend(fontsize=8)
+    return png(fig)
+
+
+# ---- Δϑ (Sect. 4.3, target 48) ------------------------------------------------------------------
+def delta_theta(d: dict) -> bytes:
+    ev = d["evaluation"]
+    if d["mode"] == "campaign":
+        rows = ev["targets"]
+        x = np.array([r["target"] for r in rows])
+        dth = np.array([r["delta_theta_deg"] for r in rows])
+        el, pl = (np.array([r[k] for r in rows]) for k in ("eta_local_deg", "p_local_mm"))
+        xlabel = "target k"
+    else:
+        h = d["holdout"]
+        x = np.arange(len(h["pose"]))
+        dth, el, pl = (np.asarray(h[k]) for k in ("delta_theta_deg", "eta_local_deg", "p_local_mm"))
+        xlabel = "test pose"
+    fig, ax = _fig(3.0, ncols=3)
+    ax[0].plot(x, dth, "o", color=LOCAL, ms=3)
+    ax[0].set_xlabel(xlabel)
+    ax[0].set_ylabel("Δϑ (°)")
+    lo, hi = float(np.nanmin(dth)), float(np.nanmax(dth))
+    span = (lo - 1.0, hi + 1.0) if hi - lo < 1.0 else None  # one pattern everywhere: no offset notation
+    if span:
+        ax[0].set_ylim(*span)
+    ax[0].ticklabel_format(axis="y", useOffset=False)
+    for a, v, lab in ((ax[1], el, "local η (°)"), (ax[2], pl, "local p (mm)")):
+        a.semilogy(dth, v, "o", color=LOCAL, ms=3)
+        a.set_xlabel("Δϑ (°)")
+        a.set_ylabel(lab)
+        a.ticklabel_format(axis="x", useOffset=False)
+        if span:
+            a.set_xlim(*span)
+    return png(fig)
+
+
+# ---- correctors (issue 8) -----------------------------------------------------------------------
+def corrector_holdout(ev: dict) -> tuple[dict, str]:
+    """The correctors' hold-out figures: the cross-validation's where the evaluation has one (a campaign:
+    held-out fiducials), else the correctors' own (a dense hold-out)."""
+    cv = (ev.get("cross_validation") or {}).get("correctors")
+    if cv:
+        return cv, "cross-validation (held-out poses)"
+    return ev["correctors"], "hold-out test poses"
+
+
+def correctors(d: dict) -> bytes:
+    ev = d["evaluation"]
+    cs = ev["correctors"]
+    held, _ = corrector_holdout(ev)
+    names = list(held)
+    fig, ax = _fig(3.2, ncols=2)
+    med = [held[n].get("p_median_mm") or np.nan for n in names]
+    p90 = [held[n].get("p_p90_mm") or np.nan for n in names]
+    y = np.arange(len(names))
+    ax[0].barh(y - 0.2, med, 0.4, color=LOCAL, label="median p")
+    ax[0].barh(y + 0.2, p90, 0.4, color=GLOBAL, label="p90")
+    ax[0].set_yticks(y, names, fontsize=8)
+    ax[0].set_xlabel("hold-out p (mm)")
+    ax[0].legend(fontsize=8)
+    top = 0.0
+    for n in cs:
+        pp = cs[n].get("per_pose") or {}
+        a, p = np.asarray(pp.get("p_mm", []), float), np.asarray(pp.get("p_pred_mm", []), float)
+        if a.size and p.size == a.size:
+            ax[1].loglog(p, a, "o", ms=3, label=n)
+            top = max(top, float(np.nanmax(np.concatenate([a, p]))))
+    ax[1].loglog([top * 1e-3, top], [top * 1e-3, top], "k--", linewidth=0.7)
+    ax[1].set_xlabel("predicted p (mm)")
+    ax[1].set_ylabel("achieved p (mm)")
+    ax[1].legend(fontsize=7)
+    return png(fig)
+
+
+FIGURES: dict[str, Callable[[dict], bytes]] = {
+    "fig04_05_targets": targets, "fig06_distances": distances, "fig07_psi": psi, "fig08_beta": beta,
+    "fig09_errors": errors, "fig10_11_deviations": deviations, "fig12_beta_targets": beta_targets,
+    "fig13_sigma": sigma, "fig_delta_theta": delta_theta, "fig_correctors": correctors,
+}

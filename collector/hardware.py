@@ -1,0 +1,130 @@
+"""The hardware checks behind `localcal robot ...` and `localcal tracker ...`: plain functions returning
+dicts (the CLI in collector.cli_hardware prints them; tests call them directly). Device faults surface as
+DriverError / UserError; collector/cli.py turns them into one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+
+import numpy as np
+
+from collector.errors import UserError
+from drivers.base import stop_on_signals
+from drivers.guard import check_request
+from drivers.registry import open_robot, open_tracker
+
+# Caps of a hand-commanded move: slow enough to hit the e-stop in time.
+MAX_SPEED_DEG_S = 30.0
+MAX_ACCEL_DEG_S2 = 60.0
+
+
+def parse_joints_deg(text: str, n_joints: int | None = None) -> np.ndarray:
+    """'a,b,c,d,e,f' in degrees -> radians; UserError naming the bad value."""
+    parts = [p.strip() for p in text.split(",")]
+    values = []
+    for i, p in enumerate(parts, start=1):
+        try:
+            v = float(p)
+        except ValueError:
+            msg = f"--joints: value {i} '{p}' is not a number (degrees, e.g. 0,-90,90,-90,-90,0)"
+            raise UserError(msg) from None
+        if not np.isfinite(v):
+            raise UserError(f"--joints: value {i} '{p}' is not a finite number")
+        values.append(v)
+    if n_joints is not None and len(values) != n_joints:
+        raise UserError(f"--joints: got {len(values)} values, the robot has {n_joints} joints")
+    return np.radians(values)
+
+
+def robot_status(url: str) -> dict:
+    """Connection, controller mode, safety state and joints (deg). Read-only (a UR gets no control
+    script, its running program is left alone), so no confirmation is asked."""
+    with open_robot(url, read_only=True) as robot:
+        st = robot.status()
+    return {
+        "url": url,
+        "connected": st.connected,
+        "mode": st.mode,
+        "safety": str(st.safety),
+        "moving": st.moving,
+        "joints_deg": None if st.q_rad is None else [round(float(v), 4) for v in np.degrees(st.q_rad)],
+    }
+
+
+def robot_move(
+    url: str,
+    joints_deg: str,
+    speed_deg_s: float = 10.0,
+    accel_deg_s2: float = 20.0,
+    model: str | None = None,
+    confirm: Callable[[str], bool] | None = None,
+) -> dict:
+    """One guarded joint move; returns the joints read back (deg). confirm(host) is asked for a real robot.
+
+    Joint limits: the model's (`model`, or the fake cell's), else the backend's default, which the
+    result names; speed and acceleration are capped at MAX_SPEED_DEG_S / MAX_ACCEL_DEG_S2 on top.
+    """
+    q = parse_joints_deg(joints_deg)
+    robot = open_robot(url, model=model, confirm=confirm)  # not connected: a confirmation comes first
+    n = len(robot.limits.lower_rad)
+    if len(q) != n:
+        raise UserError(f"--joints: got {len(q)} values, the robot has {n} joints")
+    robot.limits = dataclasses.replace(  # the hand-move caps replace the backend's default caps
+        robot.limits,
+        max_speed_rad_s=float(np.radians(MAX_SPEED_DEG_S)),
+        max_accel_rad_s2=float(np.radians(MAX_ACCEL_DEG_S2)),
+    )
+    limits = (f"{getattr(robot, 'limits_source', 'backend limits')}; speed "
+              f"{np.degrees(robot.limits.min_speed_rad_s):g}..{np.degrees(robot.limits.max_speed_rad_s):g} "
+              f"deg/s, accel {np.degrees(robot.limits.min_accel_rad_s2):g}.."
+              f"{np.degrees(robot.limits.max_accel_rad_s2):g} deg/s^2")
+    speed, accel = float(np.radians(speed_deg_s)), float(np.radians(accel_deg_s2))
+    # every check that needs no robot, before any link is opened (a 5.x controller would get a script)
+    names = getattr(robot, "joint_names", None) or getattr(getattr(robot, "cell", None), "model", None)
+    check_request(q, speed, accel, robot.limits, getattr(robot, "envelope", None),
+                  getattr(names, "joint_names", names))
+    with stop_on_signals(robot), robot:
+        q_back = robot.move_joints(q, speed, accel)
+    out = {
+        "url": url,
+        "limits": limits,
+        "target_deg": [round(float(v), 4) for v in np.degrees(q)],
+        "joints_deg": [round(float(v), 4) for v in np.degrees(q_back)],
+    }
+    tol = getattr(robot, "arrive_tol_rad", None)
+    if tol is not None:  # what "arrived" means: every joint read back within this of the target
+        out["arrive_tol_deg"] = round(float(np.degrees(tol)), 6)
+    state = robot.controller_state() if hasattr(robot, "controller_state") else ""
+    if state:
+        out["controller"] = state
+    return out
+
+
+def tracker_status(url: str) -> dict:
+    with open_tracker(url) as tracker:
+        st = tracker.status()
+    return {
+        "url": url,
+        "connected": st.connected,
+        "state": str(st.state),
+        "identity": st.identity,
+        "temperature_c": st.temperature_c,
+    }
+
+
+def tracker_measure(url: str, holder: int, samples: int) -> dict:
+    if holder not in (1, 2, 3):
+        raise UserError(f"--holder must be 1, 2 or 3, got {holder}")
+    if samples < 1:
+        raise UserError(f"--samples must be >= 1, got {samples}")
+    with open_tracker(url) as tracker:
+        m = tracker.measure(holder, samples)
+    out: dict = {"url": url, "holder": m.holder, "state": str(m.state), "n_samples": m.n_samples}
+    for axis, p, s in zip("xyz", m.point_mm, m.std_mm, strict=True):
+        out[f"{axis}_mm"] = round(float(p), 5)
+        out[f"std_{axis}_mm"] = round(float(s), 5)
+    if m.faults:
+        out["faults"] = list(m.faults)
+    return out

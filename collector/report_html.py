@@ -1,0 +1,338 @@
+"""`localcal report`: every number behind the paper's figures (Figs. 4-13) for one data set, and the
+self-contained HTML page that shows them (PNG figures embedded as data URIs, so it opens offline).
+
+One dict holds everything: `evaluation` is verbatim what `localcal eval --json` prints (the same
+service, offline.evaluate), the other keys are the per-target / per-pose arrays the figures draw
+(solved once by calib.calibrate.solve_campaign). The figures (collector.figures) and the --json output
+both read this dict and nothing else. Degrees and mm.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import inspect
+import os
+import tempfile
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from calib import calibrate, evaluation, metrics, se3, triplet
+from calib.dataset import PoseSet
+from calib.fileio import write_atomic
+from calib.kinematics import RobotModel
+from calib.rotations import quaternions
+from collector import figures, offline
+
+# The paper's quoted values (Franaszek & Cheok 2020, Sect. 5), shown beside ours.
+PAPER = {
+    "distance_std_um": [14, 25, 17], "std_over_mean_pct": [0.03, 0.04, 0.02], "psi_median_deg": 0.0027,
+    "psi_outliers_deg": [0.047, 0.12], "beta_all_pairs_std_deg": 0.326, "beta_target_pairs_std_deg": 0.044,
+    "eta_global_median_deg": 0.329, "eta_local_median_deg": 0.029, "p_global_median_mm": 6.13,
+    "p_local_median_mm": 0.22, "sigma_threshold_deg": 0.04, "delta_theta_deg": 16.0, "n_targets": 50,
+    "n_poses": 850,
+}
+
+
+def software_version() -> str:
+    try:
+        return metadata.version("localcal")
+    except metadata.PackageNotFoundError:  # running from a source tree that is not installed
+        return "unknown"
+
+
+def has_correctors() -> bool:
+    """Whether offline.evaluate knows correctors (the corrector issue); the report works either way."""
+    return "corrector" in inspect.signature(offline.evaluate).parameters
+
+
+def _evaluate(poses: PoseSet, model: RobotModel, corrector: str | None, **kw: object) -> dict:
+    """offline.evaluate as `localcal eval` calls it (with --corrector where the engine has correctors)."""
+    if corrector is not None:
+        if not has_correctors():
+            raise ValueError("--corrector: this version of localcal has no correctors")
+        kw["corrector"] = corrector
+    return offline.evaluate(poses, model, **kw)
+
+
+def report_data(
+    poses: PoseSet, model: RobotModel, *, solver: str = "shah", holdout: int | None = None, seed: int = 0,
+    neighbours: int | None = None, sigma_threshold_deg: float = 0.04, beta_targets: list[int] | None = None,
+    session: str = "", corrector: str | None = None,
+) -> dict:
+    """Every number of the report: the eval summary (offline.evaluate) plus the arrays behind each figure.
+    neighbours, corrector: None for eval's defaults (--corrector all compares every corrector)."""
+    ev = _evaluate(poses, model, corrector, solver=solver, holdout=holdout, seed=seed, neighbours=neighbours,
+                   sigma_threshold_deg=sigma_threshold_deg)
+    out: dict = {
+        "session": session or poses.source, "robot": model.name, "solver": solver,
+        "software": {"name": "localcal", "version": software_version()},
+        "n_poses": len(poses), "mode": ev["mode"], "evaluation": ev, "paper": PAPER,
+    }
+    if poses.smr_mm is not None:
+        out["rigid_body"] = _rigid(poses.smr_mm)
+    if ev["mode"] == "campaign":
+        out.update(_campaign_arrays(poses, model, solver, beta_targets, ev))
+        out["not_applicable"] = []
+    else:
+        out.update(_holdout_arrays(poses, model, ev["n_test"], seed, ev["neighbours"], solver))
+        out["not_applicable"] = [
+            "Figs. 4-5 (targets): dense data has no targets", "Fig. 8b, 12, 13 (beta_kj, sigma_k): no "
+            "target-fiducial groups", "Figs. 10-11 (kappa, delta x/y): no per-target local calibrations"]
+    if poses.smr_mm is None:
+        out["not_applicable"].append("Figs. 6-7 (rigid body): 6-DOF data has no SMR triplets")
+    return out
+
+
+def _rigid(smr_mm: np.ndarray) -> dict:
+    rb = triplet.rigid_body(smr_mm)
+    psi = np.degrees(rb.psi_rad)
+    return {
+        "pair_names": list(triplet.PAIR_NAMES), "distances_mm": rb.distances_mm.T.tolist(),
+        "distance_mean_mm": rb.mean_mm.tolist(), "distance_std_mm": rb.std_mm.tolist(),
+        "std_over_mean": rb.ratio.tolist(), "psi_deg": psi.tolist(),
+        "psi_median_deg": float(np.degrees(rb.psi_median_rad)),
+        "psi_threshold_deg": triplet.PSI_OUTLIER_DEG,
+        "psi_outliers": [{"pose": int(i), "psi_deg": float(psi[i])} for i in rb.outliers],
+    }
+
+
+def _campaign_arrays(poses: PoseSet, model: RobotModel, solver: str, beta_targets: list[int] | None,
+                     ev: dict) -> dict:
+    """Per-target arrays of Figs. 4-5 and 8-13 from one solve."""
+    sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=solver)
+    c = evaluation.comparison_of(sol, sigma_threshold_deg=ev["sigma_threshold_deg"])
+    loc = sol.local
+    ti = loc.target_index
+    b_all = metrics.beta_all_pairs_q(sol.q_R[sol.fiducials], sol.q_S[sol.fiducials])
+    b_t = metrics.beta_groups(sol.q_R, sol.q_S, ti, loc.members, loc.weights)
+    S_t = poses.S[ti]
+    ids = loc.target_ids.tolist()
+    sig = np.degrees(c.sigma_rad)
+    if beta_targets is None:  # the paper shows a typical target and the worst one (3 and 48)
+        order = np.argsort(np.where(np.isnan(sig), -np.inf, sig))
+        beta_targets = sorted({ids[order[len(order) // 2]], ids[order[-1]]})
+    missing = [t for t in beta_targets if t not in ids]
+    if missing:
+        raise ValueError(f"--beta-targets: no target {missing[0]} in the data (targets {ids[0]}..{ids[-1]})")
+    deg = np.degrees
+    return {
+        "targets": {
+            "target": ids,
+            "position_mm": S_t[:, :3, 3].tolist(),
+            "z_axis": S_t[:, :3, 2].tolist(),
+            "rotvec_deg": deg(se3.to_rotvec(S_t)).tolist(),
+            "kappa_X_deg": deg(c.kappa_X_rad).tolist(), "kappa_Y_deg": deg(c.kappa_Y_rad).tolist(),
+            "dx_mm": c.dx_mm.tolist(), "dy_mm": c.dy_mm.tolist(),
+        },
+        "beta": {
+            "all_pairs_deg": deg(b_all).tolist(),
+            "target_pairs_deg": deg(b_t[loc.weights > 0]).tolist(),
+            "all_pairs_std_deg": ev["beta_all_pairs_std_deg"],
+            "target_pairs_std_deg": ev["beta_target_pairs_std_deg"],
+            "per_target": {str(t): deg(b_t[ids.index(t)][loc.weights[ids.index(t)] > 0]).tolist()
+                           for t in beta_targets},
+        },
+    }
+
+
+def _holdout_arrays(poses: PoseSet, model: RobotModel, H: int, seed: int, N: int, solver: str) -> dict:
+    """Per test pose arrays of the hold-out (the same split as offline.evaluate) and beta of all pairs."""
+    kw = {"solver": solver} if "solver" in inspect.signature(evaluation.holdout_evaluation).parameters else {}
+    h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, **kw)
+    R = model.fk(poses.q_rad)
+    b_all = metrics.beta_all_pairs_q(quaternions(R), quaternions(poses.S))
+    deg = np.degrees
+    return {
+        "holdout": {
+            "pose": h.test_index.tolist(), "eta_global_deg": deg(h.eta_global_rad).tolist(),
+            "p_global_mm": h.p_global_mm.tolist(), "eta_local_deg": deg(h.eta_local_rad).tolist(),
+            "p_local_mm": h.p_local_mm.tolist(), "delta_theta_deg": deg(h.delta_theta_rad).tolist(),
+            "degenerate": h.degenerate.tolist(),
+        },
+        "beta": {"all_pairs_deg": deg(b_all).tolist(),
+                 "all_pairs_std_deg": float(deg(np.std(b_all, ddof=1))) if len(b_all) > 1 else None},
+    }
+
+
+# ---- the page -----------------------------------------------------------------------------------
+CSS = """
+body{font-family:system-ui,-apple-system,'Segoe UI',sans-serif;margin:0;color:#222;background:#fafafa}
+main{max-width:1240px;margin:0 auto;padding:16px 20px}
+h1{font-size:22px;margin:8px 0} h2{font-size:17px;margin:0 0 6px 0}
+.meta{font-size:13px;color:#555;margin-bottom:12px} .meta code{background:#eee;padding:0 3px}
+section{display:flex;gap:18px;align-items:flex-start;background:#fff;border:1px solid #ddd;
+ border-radius:6px;padding:12px;margin:12px 0}
+section img{width:820px;max-width:100%;height:auto;flex:0 0 auto}
+.nums{flex:1 1 300px;font-size:13px;min-width:280px}
+table{border-collapse:collapse;width:100%} td,th{border-bottom:1px solid #eee;padding:3px 5px;text-align:left}
+th{background:#f3f3f3} .note{color:#666;font-size:12px;margin-top:6px} .na{color:#777;font-size:13px}
+"""
+
+
+def _fmt(v: object, digits: int = 3) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, float):
+        return f"{v:.{digits}g}" if abs(v) < 1e-3 and v != 0 else f"{v:.{digits}f}"
+    if isinstance(v, list):
+        return ", ".join(_fmt(x, digits) for x in v) if v else "none"
+    return html.escape(str(v))
+
+
+def _nums_table(rows: list[tuple[str, object, object]]) -> str:
+    body = "".join(f"<tr><td>{html.escape(k)}</td><td>{_fmt(ours)}</td><td>{_fmt(paper)}</td></tr>"
+                   for k, ours, paper in rows)
+    return f"<table><tr><th>quantity</th><th>this data</th><th>paper</th></tr>{body}</table>"
+
+
+def sections(data: dict) -> list[tuple[str, str, list[tuple[str, object, object]], str]]:
+    """(file stem, title, number rows, note) per figure that applies to this data."""
+    ev, P = data["evaluation"], PAPER
+    out = []
+    if "targets" in data:
+        out.append(("fig04_05_targets", "Target positions and orientations (Figs. 4-5)",
+                    [("targets", ev["n_targets"], P["n_targets"]), ("poses", data["n_poses"], P["n_poses"])],
+                    "Sensor frame; arrows are the end-effector z axes, right: the same axes on the unit "
+                    "sphere."))
+    if "rigid_body" in data:
+        rb = data["rigid_body"]
+        rows = [(f"std {n} (µm)", s * 1000, p) for n, s, p in
+                zip(rb["pair_names"], rb["distance_std_mm"], P["distance_std_um"], strict=True)]
+        rows += [(f"std/mean {n} (%)", r * 100, p) for n, r, p in
+                 zip(rb["pair_names"], rb["std_over_mean"], P["std_over_mean_pct"], strict=True)]
+        out.append(("fig06_distances", "Rigid body: SMR distances (Fig. 6)", rows, ""))
+        outl = [f"pose {o['pose']} ({o['psi_deg']:.3f}°)" for o in rb["psi_outliers"][:12]]
+        more = len(rb["psi_outliers"]) - len(outl)
+        out.append(("fig07_psi", "Rigid body: ψ_j about the Karcher mean (Fig. 7)",
+                    [("median ψ (°)", rb["psi_median_deg"], P["psi_median_deg"]),
+                     (f"outliers > {rb['psi_threshold_deg']}° (count)", len(rb["psi_outliers"]), 2)],
+                    "Outliers (left out of the histogram): " + (", ".join(outl) or "none")
+                    + (f" and {more} more" if more > 0 else "")))
+    b = data["beta"]
+    rows = [("std β all pairs (°)", b["all_pairs_std_deg"], P["beta_all_pairs_std_deg"]),
+            ("pairs", len(b["all_pairs_deg"]), None)]
+    if "target_pairs_deg" in b:
+        rows.append(("std β target pairs (°)", b["target_pairs_std_deg"], P["beta_target_pairs_std_deg"]))
+    out.append(("fig08_beta", "β by both strategies (Fig. 8, Eq. 5)", rows, ""))
+    if ev["mode"] == "campaign":
+        out.append(("fig09_errors", "Target errors, global vs local (Fig. 9)", [
+            ("median η global (°)", ev["eta_global_median_deg"], P["eta_global_median_deg"]),
+            ("median η local (°)", ev["eta_local_median_deg"], P["eta_local_median_deg"]),
+            ("median p global (mm)", ev["p_global_median_mm"], P["p_global_median_mm"]),
+            ("median p local (mm)", ev["p_local_median_mm"], P["p_local_median_mm"]),
+            ("local worse than global", ev["local_worse_targets"], [48]),
+            ("degenerate local fits", ev["degenerate_targets"], None)],
+            "Filled red markers: local worse than global. Degenerate local fits are left out of the "
+            "medians."))
+        t = data["targets"]
+        kx, dx = int(np.argmax(t["kappa_X_deg"])), int(np.argmax(t["dx_mm"]))
+        out.append(("fig10_11_deviations", "Local vs global X and Y (Figs. 10-11, Eqs. 9-10)", [
+            ("median κ_X (°)", ev["kappa_X_median_deg"], None),
+            ("median κ_Y (°)", ev["kappa_Y_median_deg"], None),
+            ("median Δx (mm)", ev["dx_median_mm"], None), ("median Δy (mm)", ev["dy_median_mm"], None),
+            ("largest κ_X (°), target", f"{max(t['kappa_X_deg']):.3f}, #{t['target'][kx]}", "#48"),
+            ("largest Δx (mm), target", f"{max(t['dx_mm']):.3f}, #{t['target'][dx]}", "#48")],
+            "The paper: κ_X and Δx hardly change between targets except #48; κ_Y and Δy vary more."))
+        out.append(("fig12_beta_targets", "β_kj of chosen targets (Fig. 12)",
+                    [(f"σ target {k} (°)", _sigma_of(ev, int(k)), None) for k in b["per_target"]],
+                    "Default: the target of median σ and the one of largest σ (the paper shows #3 and #48)."))
+        out.append(("fig13_sigma", "σ_k per target (Fig. 13)", [
+            ("threshold (°)", ev["sigma_threshold_deg"], P["sigma_threshold_deg"]),
+            ("flagged targets", ev["flagged_targets"], "7 targets")], ""))
+        out.append(("fig_delta_theta", "Δϑ_k and the errors (Sect. 4.3, target 48)", [
+            ("median Δϑ (°)", ev["delta_theta_median_deg"], P["delta_theta_deg"])],
+            "Δϑ_k = mean over fiducials of Σ_n |ϑ_k(n) − ϑ_kj(n)|. Fiducials in the target's configuration "
+            "give the pattern's Δϑ (16° for the paper's); much larger means another arm configuration."))
+    else:
+        out.append(("fig09_errors", "Hold-out errors per test pose, global vs local (cf. Fig. 9)", [
+            ("test poses", ev["n_test"], None), ("neighbours N", ev["neighbours"], 16),
+            ("median η global (°)", ev["eta_global_median_deg"], P["eta_global_median_deg"]),
+            ("median η local (°)", ev["eta_local_median_deg"], P["eta_local_median_deg"]),
+            ("median p global (mm)", ev["p_global_median_mm"], P["p_global_median_mm"]),
+            ("median p local (mm)", ev["p_local_median_mm"], P["p_local_median_mm"]),
+            ("local worse than global", ev["n_local_worse"], None),
+            ("degenerate local fits", ev["n_degenerate"], None)],
+            "Each test pose's local calibration comes from its N nearest other poses in joint space."))
+        out.append(("fig_delta_theta", "Δϑ of the neighbours and the errors", [
+            ("median Δϑ (°)", ev["delta_theta_median_deg"], P["delta_theta_deg"])], ""))
+    if ev.get("correctors"):
+        held, where = figures.corrector_holdout(ev)
+        rows = [(f"{n}: median p / p90 (mm)", f"{_fmt(c.get('p_median_mm'))} / {_fmt(c.get('p_p90_mm'))}",
+                 None) for n, c in held.items()]
+        rows += [(f"{n}: worse than global / bound95 coverage",
+                  f"{c.get('n_worse_than_global')} / {_fmt(c.get('bound95_coverage'))}", None)
+                 for n, c in held.items()]
+        auto = (ev.get("cross_validation") or {}).get("auto_choice")
+        out.append(("fig_correctors", "Correctors: hold-out errors, predicted vs achieved", rows,
+                    f"Left: {where}. Right: each corrector's predicted error against the achieved one at the "
+                    "evaluation's poses." + (f" Cross-validation picks: {auto}." if auto else "")))
+    return out
+
+
+def _sigma_of(ev: dict, k: int) -> float | None:
+    return next((t["sigma_deg"] for t in ev["targets"] if t["target"] == k), None)
+
+
+def render(data: dict) -> dict[str, bytes]:
+    """The PNG of every section that applies: {file stem: PNG bytes}."""
+    return {stem: figures.FIGURES[stem](data) for stem, *_ in sections(data)}
+
+
+def page(data: dict, pngs: dict[str, bytes]) -> str:
+    """The self-contained HTML page (figures as data URIs)."""
+    ev = data["evaluation"]
+    parts = []
+    for stem, title, rows, note in sections(data):
+        uri = "data:image/png;base64," + base64.b64encode(pngs[stem]).decode("ascii")
+        parts.append(f'<section id="{stem}"><img src="{uri}" alt="{html.escape(title)}">'
+                     f'<div class="nums"><h2>{html.escape(title)}</h2>{_nums_table(rows)}'
+                     + (f'<div class="note">{html.escape(note)}</div>' if note else "") + "</div></section>")
+    na = "".join(f"<li>{html.escape(s)}</li>" for s in data["not_applicable"])
+    warn = "".join(f"<li>{html.escape(w)}</li>" for w in ev.get("warnings", []))
+    mode = ("target campaign" if data["mode"] == "campaign"
+            else f"dense data, hold-out of {ev['n_test']} poses (seed {ev['seed']}, N = {ev['neighbours']})")
+    meta = (f"session <code>{html.escape(str(data['session']))}</code> · {data['n_poses']} poses · {mode}"
+            f" · robot model <code>{html.escape(data['robot'])}</code> · solver <code>"
+            f"{html.escape(data['solver'])}</code> · localcal {html.escape(data['software']['version'])}")
+    return (
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+        "<meta name='viewport' content='width=device-width, initial-scale=1'>"
+        f"<title>localcal report: {html.escape(Path(str(data['session'])).name)}</title>"
+        f"<style>{CSS}</style></head><body><main>"
+        "<h1>Local hand-eye calibrations: report</h1>"
+        f"<div class='meta'>{meta}<br>Paper values: Franaszek &amp; Cheok (2020), KUKA LWR 4+, "
+        "50 targets × 17 poses, Leica tracker.</div>"
+        + (f"<div class='na'>Warnings:<ul>{warn}</ul></div>" if warn else "")
+        + "".join(parts)
+        + (f"<div class='na'>Figures that do not apply to this data:<ul>{na}</ul></div>" if na else "")
+        + "</main></body></html>\n"
+    )
+
+
+def write_report(data: dict, out_dir: Path) -> list[Path]:
+    """report.html and one PNG per figure in out_dir (created); every file written atomically."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pngs = render(data)
+    written = []
+    for stem, png in pngs.items():
+        written.append(_write_bytes(out_dir / f"{stem}.png", png))
+    written.append(out_dir / "report.html")
+    write_atomic(written[-1], page(data, pngs))
+    return written
+
+
+def _write_bytes(path: Path, blob: bytes) -> Path:
+    """A binary file written to a temporary file beside it, then renamed (never half-written)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(blob)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

@@ -1,0 +1,230 @@
+"""Every corrector behind one API (calib.correctors): hold-out figures over all test poses, campaigns
+against the known truth inside and between target domains, table state, correction and real data."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib import calibrate, correct, correctors, evaluation, se3, synthetic
+from calib import table as tbl
+from calib.kinematics import RobotModel
+from collector import importers, offline
+
+SERIES_B = Path(__file__).parent / "data" / "ipa-ur10" / "series_B_joint_configurations.csv"
+
+
+@pytest.fixture(scope="module")
+def ur10() -> RobotModel:
+    return RobotModel.load("ur10")
+
+
+@pytest.fixture(scope="module")
+def dense(ur10: RobotModel) -> synthetic.Campaign:
+    return synthetic.make_dense(ur10, 500, seed=4)
+
+
+@pytest.fixture(scope="module")
+def dense_holdout(dense: synthetic.Campaign, ur10: RobotModel) -> correctors.CorrectorHoldout:
+    return evaluation.holdout_correctors(dense.poses, ur10, H=60, seed=1, N=16)
+
+
+def test_holdout_counts_every_test_pose(dense: synthetic.Campaign, ur10: RobotModel, dense_holdout) -> None:
+    h = dense_holdout
+    d = h.to_dict()
+    assert set(d) == set(correctors.CHOICES)
+    ref = evaluation.holdout_evaluation(dense.poses, ur10, H=60, seed=1, N=16)
+    assert np.array_equal(h.test_index, ref.test_index)
+    for name, f in d.items():
+        assert f["n"] == 60 and len(f["per_pose"]["p_mm"]) == 60
+        assert f["p_median_mm"] == pytest.approx(float(np.median(f["per_pose"]["p_mm"])))
+        assert f["p_p90_mm"] == pytest.approx(float(np.quantile(f["per_pose"]["p_mm"], 0.9)))
+        assert set(f["per_pose"]) >= {"p_mm", "eta_deg", "p_pred_mm", "eta_pred_deg", "fallback"}
+        assert f["n_fallback"] == sum(f["per_pose"]["fallback"]), name
+    # nearest-local is the paper's method: the same errors as the plain hold-out, degenerate → global
+    nl = h.errors["nearest-local"]
+    deg = ref.degenerate
+    assert np.allclose(nl.p_mm, np.where(deg, ref.p_global_mm, ref.p_local_mm))
+    assert d["nearest-local"]["n_fallback"] == int(deg.sum())
+    assert np.allclose(h.errors["global"].p_mm, ref.p_global_mm)
+    # worse than global is counted per pose (eta or p)
+    g = h.errors["global"]
+    for name, e in h.errors.items():
+        assert d[name]["n_worse_than_global"] == int(((e.eta_rad > g.eta_rad) | (e.p_mm > g.p_mm)).sum())
+    # auto is the lowest cross-validated median p, and its test figures are that corrector's
+    best = min(correctors.NAMES, key=lambda n: h.cv[n]["p_median_mm"])
+    assert h.auto == best and d["auto"]["chosen"] == best
+    assert d["auto"]["p_median_mm"] == d[best]["p_median_mm"]
+
+
+def test_field_beats_global_against_the_truth_and_its_bound_holds(dense: synthetic.Campaign,
+                                                                   dense_holdout) -> None:
+    d = dense_holdout.to_dict()
+    assert d["field"]["p_median_mm"] < 0.5 * d["global"]["p_median_mm"]
+    assert d["field"]["n_fallback"] == 0
+    for name in correctors.NAMES:
+        assert 0.8 <= d[name]["bound95_coverage"] <= 1.0, name
+
+
+def test_solver_refine_changes_the_holdout(dense: synthetic.Campaign, ur10: RobotModel) -> None:
+    a = evaluation.holdout_evaluation(dense.poses, ur10, H=20, seed=0, N=16)
+    b = evaluation.holdout_evaluation(dense.poses, ur10, H=20, seed=0, N=16, solver="shah+refine")
+    assert not np.allclose(a.p_local_mm, b.p_local_mm) and not np.allclose(a.p_global_mm, b.p_global_mm)
+    # the refinement minimises the residuals: its fits are no worse on their own poses
+    R = ur10.fk(dense.poses.q_rad)
+    train = np.setdiff1d(np.arange(len(dense.poses)), a.test_index)
+    ga = calibrate.global_calibration(R[train], dense.poses.S[train])
+    gb = calibrate.global_calibration(R[train], dense.poses.S[train], solver="shah+refine")
+    assert gb.pos_rms_mm <= ga.pos_rms_mm * (1 + 1e-9)
+
+
+@pytest.fixture(scope="module")
+def cell(ur10: RobotModel) -> tuple[synthetic.Campaign, tbl.CalibrationTable]:
+    c = synthetic.make_campaign(ur10, n_targets=16, seed=3)
+    tab = calibrate.build_table(c.poses, ur10, c.plate)
+    correctors.attach(tab, c.poses, ur10, "field")
+    return c, tab
+
+
+def _reached(c: synthetic.Campaign, q: np.ndarray, T_S: np.ndarray) -> np.ndarray:
+    reached = c.truth.sensor_pose(q)
+    return np.linalg.norm(reached[:, :3, 3] - T_S[:, :3, 3], axis=1)
+
+
+def test_field_against_truth_inside_and_between_target_domains(cell, ur10: RobotModel) -> None:
+    c, tab = cell
+    ti = np.flatnonzero(c.poses.is_target_pose)
+    qt = c.poses.q_rad[ti]
+    rng = np.random.default_rng(0)
+    inside = qt + rng.uniform(-1, 1, qt.shape) * np.radians(1.0)
+    # between: half-way to the nearest other target in joint space
+    d = np.abs(qt[:, None] - qt[None]).sum(-1) + np.diag(np.full(len(qt), np.inf))
+    between = 0.5 * (qt + qt[np.argmin(d, axis=1)])
+    res = {}
+    for label, q in (("inside", inside), ("between", between)):
+        T_S = c.truth.sensor_pose(q)
+        for name in ("global", "nearest-local", "field"):
+            cr = correct.correct(tab, T_S, ur10, corrector=name, q_seed=q)
+            assert cr.ik_ok.mean() > 0.9
+            res[label, name] = float(np.median(_reached(c, cr.q_rad, T_S)[cr.ik_ok]))
+    assert res["inside", "field"] <= res["inside", "nearest-local"]
+    assert res["inside", "nearest-local"] < 0.3 * res["inside", "global"]
+    # measured: inside 0.017 vs 0.18 mm, between 0.13 vs 1.3 mm (nearest-local falls back to global there)
+    assert res["between", "field"] < 0.3 * res["between", "nearest-local"], res
+
+
+def test_campaign_correctors_at_the_targets(cell, ur10: RobotModel) -> None:
+    c, _ = cell
+    h = evaluation.campaign_correctors(c.poses, ur10)
+    d = h.to_dict()
+    cmp = evaluation.compare(c.poses, ur10)
+    assert all(f["n"] == len(cmp.target_ids) for f in d.values())
+    assert np.allclose(h.errors["global"].p_mm, cmp.p_global_mm)
+    assert d["field"]["p_median_mm"] < 0.3 * d["global"]["p_median_mm"]
+
+
+def test_table_with_correctors_round_trips_binary_and_checks_its_companion(cell, ur10: RobotModel,
+                                                                         tmp_path: Path) -> None:
+    c, tab = cell
+    T_S, q5 = c.poses.S[c.poses.is_target_pose][:5], c.poses.q_rad[c.poses.is_target_pose][:5]
+    want = correct.correct(tab, T_S, ur10, corrector="field", q_seed=q5)
+    for binary in (False, True):
+        path = tbl.save(tab, tmp_path / f"t{binary}.json", binary=binary)
+        assert (tmp_path / f"t{binary}.npz").exists() == binary
+        back = tbl.load(path)
+        assert back.correctors["default"] == "field" and back.default_corrector == "field"
+        got = correct.correct(back, T_S, ur10, q_seed=q5)
+        assert got.corrector == "field"
+        assert np.allclose(got.T_R, want.T_R, atol=1e-9) and np.allclose(got.p_pred_mm, want.p_pred_mm)
+    npz = tmp_path / "tTrue.npz"
+    data = bytearray(npz.read_bytes())
+    data[-10] ^= 0xFF
+    npz.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=r"arrays\.sha256 does not match tTrue\.npz"):
+        tbl.load(tmp_path / "tTrue.json")
+    npz.unlink()
+    with pytest.raises(ValueError, match="which is missing"):
+        tbl.load(tmp_path / "tTrue.json")
+    d = json.loads((tmp_path / "tTrue.json").read_text())
+    d["arrays"]["file"] = "../elsewhere.npz"
+    (tmp_path / "tTrue.json").write_text(json.dumps(d))
+    with pytest.raises(ValueError, match="beside the table"):
+        tbl.load(tmp_path / "tTrue.json")
+
+
+def test_a_plain_table_refuses_other_correctors(ur10: RobotModel) -> None:
+    c = synthetic.make_campaign(ur10, n_targets=4, seed=1)
+    tab = calibrate.build_table(c.poses, ur10, c.plate)
+    with pytest.raises(ValueError, match="needs a table built with it"):
+        correct.correct(tab, c.poses.S[:2], ur10, corrector="field")
+    with pytest.raises(ValueError, match="unknown corrector"):
+        correct.correct(tab, c.poses.S[:2], ur10, corrector="kriging")
+
+
+@pytest.fixture(scope="module")
+def series_b() -> tuple:
+    return importers.read_poses(SERIES_B, preset="ipa-ur10"), RobotModel.load("ur10")
+
+
+def test_series_b_every_corrector(series_b: tuple) -> None:
+    """Measured on real data (seed 0, H 200): figures over all 200 poses; the field halves the local error."""
+    poses, model = series_b
+    d = evaluation.holdout_correctors(poses, model, H=200, seed=0, N=16).to_dict()
+    assert d["global"]["n"] == d["field"]["n"] == 200
+    assert d["nearest-local"]["n_fallback"] > 0  # degenerate neighbourhoods exist on this grid data
+    assert d["field"]["p_median_mm"] < 0.75 * d["nearest-local"]["p_median_mm"] < d["global"]["p_median_mm"]
+    assert d["field"]["eta_median_deg"] < d["nearest-local"]["eta_median_deg"]
+    assert d["field"]["n_worse_than_global"] < d["nearest-local"]["n_worse_than_global"]
+    for name in correctors.NAMES:
+        assert 0.85 <= d[name]["bound95_coverage"] <= 0.99, name
+
+
+def test_series_b_correct_lands_where_eval_predicts(series_b: tuple) -> None:
+    """Build on the training poses, correct the held-out measured poses with the joints known roughly
+    (±10°): same arm configuration, no extra turns, and the plate where eval says (within 10 %)."""
+    poses, model = series_b
+    test = evaluation.holdout_split(len(poses), 200, 0, 16)
+    train = poses.subset(~np.isin(np.arange(len(poses)), test))
+    tab = offline.build(train, model, corrector="field-idw")
+    ev = evaluation.holdout_correctors(poses, model, H=200, seed=0, N=16, names=("global", "field-idw"))
+    qm = poses.q_rad[test]
+    seed = qm + np.radians(10.0) * np.random.default_rng(1).uniform(-1, 1, qm.shape)
+    cr = correct.correct(tab, poses.S[test], model, corrector="field-idw", q_seed=seed)
+    assert cr.ik_ok.all()
+    assert np.degrees(np.abs(cr.q_rad - qm)).max() < 5.0  # same configuration, no 360° wraps
+    at = lambda q: (model.fk(q) @ tab.X0)[:, :3, 3]  # noqa: E731  the plate through the nominal model
+    plate = np.linalg.norm(at(cr.q_rad) - at(qm), axis=1)
+    want = ev.to_dict()["field-idw"]["p_median_mm"]
+    assert abs(np.median(plate) - want) <= 0.1 * want
+    # a table that holds the same poses in two elbow configurations: without joints the pose alone
+    # cannot say which, and the answer is one of the table's configurations, never a wound-up wrist
+    blind = correct.correct(tab, poses.S[test], model, corrector="field-idw")
+    dq = np.abs(blind.q_rad - qm)
+    assert not np.any(np.abs(dq[blind.ik_ok] - 2 * np.pi) < np.radians(5))
+
+
+def test_offline_neighbours_on_a_campaign_is_an_error(cell, ur10: RobotModel) -> None:
+    from collector.errors import UserError
+
+    c, _ = cell
+    with pytest.raises(UserError, match="--neighbours"):
+        offline.evaluate(c.poses, ur10, neighbours=8)
+    with pytest.raises(UserError, match="--neighbours"):
+        offline.build(c.poses, ur10, neighbours=8)
+    out = offline.evaluate(c.poses, ur10, holdout=40, neighbours=8, corrector="global")
+    assert out["neighbours"] == 8 and set(out["correctors"]) == {"global"}
+
+
+def test_corrected_pose_is_the_field_transform(cell, ur10: RobotModel) -> None:
+    """T_R = Y_0 T_S (X_0 E(q))^-1 at the returned joints q (the fixed point has converged)."""
+    c, tab = cell
+    ti = np.flatnonzero(c.poses.is_target_pose)[:6]
+    cr = correct.correct(tab, c.poses.S[ti], ur10, corrector="field", q_seed=c.poses.q_rad[ti])
+    st = correctors.state_of(tab)
+    Xq, _, _, _ = st.predict_field("field", cr.q_rad)
+    expect = tab.Y0 @ c.poses.S[ti] @ se3.inv(Xq)
+    assert np.abs(cr.T_R[:, :3, 3] - expect[:, :3, 3]).max() < 1e-3
+    assert np.abs(ur10.fk(cr.q_rad) - cr.T_R).max() < 1e-5

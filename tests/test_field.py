@@ -1,0 +1,128 @@
+"""The residual field (calib.field) against known truth and against brute-force references."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import check_grad
+
+from calib import calibrate, field, rotations, se3, synthetic
+from calib.kinematics import RobotModel
+
+
+def _known_field(q: np.ndarray) -> np.ndarray:
+    """A smooth residual (J, 6): translation up to ~0.5 mm, rotation up to ~0.03 deg, as robots have."""
+    t = 0.3 * np.stack([np.sin(q[:, 0] + q[:, 1]), np.cos(q[:, 1] - 0.5 * q[:, 2]), np.sin(q[:, 2])], 1)
+    r = np.radians(0.02) * np.stack([np.cos(q[:, 0]), np.sin(q[:, 3] + q[:, 1]), np.cos(q[:, 2])], 1)
+    return np.concatenate([t, r], axis=1)
+
+
+@pytest.fixture(scope="module")
+def data() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(7)
+    q = rng.uniform(-1.5, 1.5, (400, 6))
+    qt = rng.uniform(-1.3, 1.3, (80, 6))
+    noise = 0.02
+    v = _known_field(q) + np.concatenate([rng.normal(0, noise, (400, 3)), np.zeros((400, 3))], axis=1)
+    return q, field.from_vec(v), qt, _known_field(qt)
+
+
+def test_residuals_of_exact_data_are_the_identity() -> None:
+    model = RobotModel.load("ur10")
+    c = synthetic.make_dense(model, 40, seed=1, errors=False, noise_mm=0.0)
+    R = model.fk(c.poses.q_rad)
+    E = field.residuals(R, c.poses.S, c.truth.X, c.truth.Y)
+    assert np.abs(E - np.eye(4)).max() < 1e-6
+    assert np.allclose(field.from_vec(field.to_vec(E)), E, atol=1e-9)
+
+
+def test_likelihood_gradient_is_exact() -> None:
+    rng = np.random.default_rng(0)
+    X, Y = rng.normal(size=(60, 6)), rng.normal(size=(60, 3))
+    D0 = ((X[:, None] - X[None]) ** 2).reshape(-1, 6)
+    th = np.r_[rng.normal(0, 0.3, 6), 0.1, -1.0]
+    for kern in field.KERNELS:
+        f = lambda t, k=kern: field._nll(t, D0, Y, k)[0]  # noqa: E731
+        g = lambda t, k=kern: field._nll(t, D0, Y, k)[1]  # noqa: E731
+        assert check_grad(f, g, th) < 1e-4 * np.linalg.norm(g(th))
+
+
+def test_gp_recovers_a_known_field_and_its_noise(data) -> None:
+    q, E, qt, truth = data
+    gp = field.fit(q, E, "gp", k=64, fit_max=300)
+    idw = field.fit(q, E, "idw")
+    pg, pi = gp.predict(qt), idw.predict(qt)
+    err_gp = np.linalg.norm(field.to_vec(pg.E)[:, :3] - truth[:, :3], axis=1)
+    err_idw = np.linalg.norm(field.to_vec(pi.E)[:, :3] - truth[:, :3], axis=1)
+    amp = np.median(np.linalg.norm(truth[:, :3], axis=1))
+    assert np.median(err_gp) < 0.15 * amp and np.median(err_gp) < 0.7 * np.median(err_idw)
+    # the fitted noise is the one put in (0.02 mm per component), within a factor of 2
+    assert 0.01 < np.sqrt(gp.gp_t.noise_var) < 0.04
+    # the predictive sd (noise included) covers the error of a new noisy measurement about 95 % of the time
+    rng = np.random.default_rng(3)
+    meas = truth[:, :3] + rng.normal(0, 0.02, truth[:, :3].shape)
+    e_meas = np.linalg.norm(field.to_vec(pg.E)[:, :3] - meas, axis=1)
+    cover = np.mean(e_meas <= np.sqrt(7.81 / 3 * pg.pos_var_mm2))  # chi2(3) 95 %: 7.81 sigma^2
+    assert 0.85 <= cover <= 1.0
+    ang = se3.relative_angle(pg.E[:, :3, :3], field.from_vec(truth)[:, :3, :3])
+    assert np.degrees(np.median(ang)) < 0.005
+
+
+def test_local_gp_with_every_pose_is_the_exact_gp(data) -> None:
+    q, E, qt, _ = data
+    f = field.fit(q[:120], E[:120], "gp", k=120, fit_max=120)
+    g = f.gp_t
+    Xs, xs = q[:120] / g.ell_rad, qt / g.ell_rad
+    sq = ((Xs[:, None] - Xs[None]) ** 2).sum(-1)
+    K = g.signal_var * field.kernel(sq, g.kernel)[0] + g.noise_var * np.eye(120)
+    ks = g.signal_var * field.kernel(((xs[:, None] - Xs[None]) ** 2).sum(-1), g.kernel)[0]
+    mu = g.mean + ks @ np.linalg.solve(K, f.v[:, :3] - g.mean)
+    var = g.signal_var - np.einsum("mj,jm->m", ks, np.linalg.solve(K, ks.T)) + g.noise_var
+    p = f.predict(qt)
+    assert np.allclose(p.E[:, :3, 3], mu, atol=1e-9)
+    assert np.allclose(p.pos_var_mm2, 3 * var, rtol=1e-7)
+
+
+def test_idw_is_exact_at_the_poses_averages_on_so3_and_fades_far_away(data) -> None:
+    q, E, _, _ = data
+    f = field.fit(q, E, "idw")
+    p = f.predict(q[:10])
+    assert np.allclose(p.E, E[:10], atol=1e-9)
+    # two poses, equal distance: translation mean and the geodesic midpoint of the rotations
+    E2 = np.stack([se3.from_rotvec([0.0, 0.0, 0.02], [1.0, 0, 0]),
+                   se3.from_rotvec([0.0, 0.0, -0.01], [0, 1.0, 0])])
+    q2 = np.array([[0.0] * 6, [0.2] + [0.0] * 5])
+    f2 = field.ResidualField(q2, field.to_vec(E2), np.eye(3), "idw", 2)
+    mid = f2.predict(np.array([[0.1] + [0.0] * 5])).E[0]
+    assert np.allclose(mid[:3, 3], [0.5, 0.5, 0.0]) and np.allclose(se3.to_rotvec(mid), [0, 0, 0.005])
+    assert np.allclose(mid[:3, :3], rotations.karcher_mean(E2[:, :3, :3]), atol=1e-12)
+    far = f.predict(q[:3] + 50.0)
+    assert np.abs(far.E - np.eye(4)).max() < 1e-3 and np.all(far.nearest_rad > 100)
+
+
+def test_leave_one_out_equals_fitting_without_the_pose(data) -> None:
+    q, E, _, _ = data
+    f = field.fit(q, E, "idw")
+    loo = f.predict(q[:5], exclude=np.arange(5))
+    for i in range(5):
+        keep = np.arange(len(q)) != i
+        g = field.ResidualField(q[keep], f.v[keep], f.base_R, "idw", f.k, idw_power=f.idw_power,
+                                prior_dist_rad=f.prior_dist_rad)
+        assert np.allclose(g.predict(q[i : i + 1]).E[0], loo.E[i], atol=1e-12)
+
+
+def test_field_of_a_dense_synthetic_cell_beats_the_global_calibration() -> None:
+    model = RobotModel.load("ur10")
+    c = synthetic.make_dense(model, 500, seed=2)
+    R = model.fk(c.poses.q_rad)
+    g = calibrate.global_calibration(R[:420], c.poses.S[:420])
+    E = field.residuals(R[:420], c.poses.S[:420], g.X, g.Y)
+    f = field.fit(c.poses.q_rad[:420], E, "gp", fit_max=250)
+    X = g.X @ f.predict(c.poses.q_rad[420:]).E
+    # against the truth: the corrected model's prediction of the true end-effector pose
+    true_S = c.truth.sensor_pose(c.poses.q_rad[420:])
+    pred = se3.inv(g.Y) @ R[420:] @ X
+    glob = se3.inv(g.Y) @ R[420:] @ g.X
+    e_f = np.linalg.norm(pred[:, :3, 3] - true_S[:, :3, 3], axis=1)
+    e_g = np.linalg.norm(glob[:, :3, 3] - true_S[:, :3, 3], axis=1)
+    assert np.median(e_f) < 0.5 * np.median(e_g)

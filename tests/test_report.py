@@ -1,0 +1,150 @@
+"""`localcal report`: figures for a simulated campaign and for the shipped real data, the JSON equal to
+`localcal eval`, the numbers against the simulation's truth, and the page rendered by headless Chromium."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from calib import triplet
+from calib.kinematics import RobotModel
+from calib.synthetic import make_campaign
+from collector import figures, offline, report_html
+from collector.cli import main
+
+DATA = Path(__file__).parent / "data"
+CAMPAIGN = DATA / "campaign_small.csv"
+SERIES_B = DATA / "ipa-ur10" / "series_B_joint_configurations.csv"
+CHROMIUM = Path("/usr/bin/chromium")
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def run(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    out = capsys.readouterr()
+    return int(exc.value.code or 0), out.out, out.err
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return make_campaign(RobotModel.load("ur10"), n_targets=6, n_fiducials=16, seed=3)
+
+
+@pytest.fixture(scope="module")
+def sim_data(sim):
+    return report_html.report_data(sim.poses, sim.model)
+
+
+def test_cli_report_json_equals_eval(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    code, out, err = run(["report", str(CAMPAIGN), "--robot", "ur10", "-o", str(tmp_path), "--json"], capsys)
+    assert code == 0, err
+    d = json.loads(out)
+    code, out, _ = run(["eval", str(CAMPAIGN), "--robot", "ur10", "--json"], capsys)
+    assert code == 0
+    assert d["evaluation"] == json.loads(out)  # the same numbers as `localcal eval`, every one
+    ev = d["evaluation"]
+    # the per-target arrays behind Figs. 10-11 give eval's medians
+    assert np.median(d["targets"]["kappa_X_deg"]) == pytest.approx(ev["kappa_X_median_deg"])
+    assert np.median(d["targets"]["dy_mm"]) == pytest.approx(ev["dy_median_mm"])
+    assert np.std(d["beta"]["all_pairs_deg"], ddof=1) == pytest.approx(ev["beta_all_pairs_std_deg"])
+    assert len(d["beta"]["all_pairs_deg"]) == ev["n_pairs_all"]
+    assert d["robot"] == "ur10" and d["solver"] == "shah" and d["software"]["version"] != ""
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert pngs == sorted(f"{s[0]}.png" for s in report_html.sections(d))
+    assert {"fig06_distances.png", "fig09_errors.png", "fig13_sigma.png", "fig12_beta_targets.png"} <= {*pngs}
+    for p in tmp_path.glob("*.png"):
+        assert p.read_bytes()[:8] == PNG_MAGIC
+    page = (tmp_path / "report.html").read_text()
+    assert page.count("data:image/png;base64,") == len(pngs)  # self-contained: every figure embedded
+    assert "src=\"http" not in page and "<script" not in page
+    assert "campaign_small.csv" in page and "ur10" in page and "shah" in page
+
+
+def test_report_numbers_against_the_truth(sim, sim_data) -> None:
+    d = sim_data
+    # rigid body: the SMR distances are the plate's true holder distances, std at the tracker noise level
+    h = sim.holders_flange_mm
+    true = [np.linalg.norm(h[a] - h[b]) for a, b in triplet.PAIRS]
+    assert np.allclose(d["rigid_body"]["distance_mean_mm"], true, atol=0.01)
+    assert all(0.01 < s < 0.06 for s in d["rigid_body"]["distance_std_mm"])  # 25 µm per point
+    # targets: positions are the true sensor-frame poses of the target joints
+    q_t = sim.poses.q_rad[sim.poses.is_target_pose]
+    S_true = sim.truth.sensor_pose(q_t)
+    assert np.abs(np.asarray(d["targets"]["position_mm"]) - S_true[:, :3, 3]).max() < 0.2
+    # the paper's Fig. 8: beta of target-fiducial pairs is much narrower than of all pairs
+    b = d["beta"]
+    assert b["target_pairs_std_deg"] < 0.5 * b["all_pairs_std_deg"]
+    assert d["evaluation"] == offline.evaluate(sim.poses, sim.model)
+    # Fig. 12 defaults to the target of median sigma and the one of largest sigma
+    sig = {t["target"]: t["sigma_deg"] for t in d["evaluation"]["targets"]}
+    assert max(sig, key=sig.get) in map(int, b["per_target"])
+
+
+def test_figures_for_simulated_session(tmp_path: Path, sim_data) -> None:
+    written = report_html.write_report(sim_data, tmp_path)
+    names = {p.stem for p in written}
+    assert names >= {"fig04_05_targets", "fig06_distances", "fig07_psi", "fig08_beta", "fig09_errors",
+                     "fig10_11_deviations", "fig12_beta_targets", "fig13_sigma", "fig_delta_theta", "report"}
+    assert sim_data["not_applicable"] == []
+    assert ("fig_correctors" in names) == bool(sim_data["evaluation"].get("correctors"))
+
+
+def test_report_dense_real_data(tmp_path: Path) -> None:
+    poses = offline.load_data(SERIES_B, preset="ipa-ur10")
+    model = RobotModel.load("ur10")
+    d = report_html.report_data(poses, model, holdout=60, seed=1)
+    assert d["evaluation"] == offline.evaluate(poses, model, holdout=60, seed=1)
+    h = d["holdout"]
+    assert np.median(h["p_global_mm"]) == pytest.approx(d["evaluation"]["p_global_median_mm"])
+    assert len(d["beta"]["all_pairs_deg"]) == len(poses) * (len(poses) - 1) // 2
+    assert any("Figs. 4-5" in s for s in d["not_applicable"])
+    assert any("rigid body" in s for s in d["not_applicable"])  # 6-DOF data: no SMR triplets
+    written = {p.stem for p in report_html.write_report(d, tmp_path)}
+    assert written - {"fig_correctors"} == {"fig08_beta", "fig09_errors", "fig_delta_theta", "report"}
+    assert "do not apply" in (tmp_path / "report.html").read_text()
+
+
+@pytest.mark.skipif(not report_html.has_correctors(), reason="needs the correctors of issue 8")
+def test_corrector_section_side_by_side() -> None:
+    poses = offline.load_data(SERIES_B, preset="ipa-ur10")
+    model = RobotModel.load("ur10")
+    d = report_html.report_data(poses, model, holdout=40, seed=2, corrector="nearest-local")
+    ev = d["evaluation"]
+    assert ev == offline.evaluate(poses, model, holdout=40, seed=2, corrector="nearest-local")
+    sec = {s[0]: s for s in report_html.sections(d)}
+    held, _ = figures.corrector_holdout(ev)
+    rows = [r[0] for r in sec["fig_correctors"][2]]
+    assert set(held) >= {"global", "nearest-local"}
+    assert all(any(r.startswith(f"{n}:") for r in rows) for n in held)  # every corrector side by side
+    assert figures.correctors(d)[:8] == PNG_MAGIC
+
+
+def test_report_bad_option_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    code, out, err = run(["report", str(CAMPAIGN), "--robot", "ur10", "-o", str(tmp_path),
+                          "--beta-targets", "99"], capsys)
+    assert code == 2 and err.startswith("localcal: error: ") and err.count("\n") == 1
+    assert "99" in err
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium for the headless render")
+def test_page_renders_in_headless_chromium(tmp_path: Path, sim_data) -> None:
+    from PIL import Image
+
+    report_html.write_report(sim_data, tmp_path)
+    shot = tmp_path / "shot.png"
+    with tempfile.TemporaryDirectory() as profile:
+        subprocess.run([str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu",
+                        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                        "--no-first-run", f"--user-data-dir={profile}", f"--screenshot={shot}",
+                        "--window-size=1280,1600", (tmp_path / "report.html").as_uri()],
+                       check=True, timeout=60, capture_output=True)
+    img = np.asarray(Image.open(shot).convert("L"), dtype=float)
+    assert img.shape == (1600, 1280)
+    # figures drawn: the figure column holds dark plot pixels, the page is not blank
+    assert (img[:, :850] < 100).mean() > 0.005
