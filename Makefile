@@ -25,6 +25,8 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_calib.py
 	$(BIN)/python bench/bench_link.py
 	$(BIN)/python bench/bench_report.py
+	$(BIN)/python bench/bench_plan.py
+	$(BIN)/python bench/bench_campaign.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

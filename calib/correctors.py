@@ -16,9 +16,9 @@ the rms error against an Eq.-10 joint distance d (the distance to the nearest me
 nearest-local the distance to the local calibration's joint centre), e^2 = a + b d fitted by
 non-negative least squares. The 95 % bound is the prediction times a factor c95, the 95th percentile
 of achieved/predicted in the same cross-validation. A query is outside the measured region when its
-nearest measured pose is farther than REGION_FACTOR times the 99th percentile of the measured poses'
-own nearest-neighbour distances. Everything is fitted on training poses only; evaluation code hands
-test poses to `predict` only.
+nearest measured pose is farther than calib.field.region_radius (REGION_FACTOR times the 99th
+percentile of the measured poses' distances to their (n+1)-th nearest neighbour). Everything is
+fitted on training poses only; evaluation code hands test poses to `predict` only.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from calib.table import CORRECTOR_CHOICES, CORRECTOR_NAMES, CalibrationTable
 NAMES = CORRECTOR_NAMES  # ("global", "nearest-local", "field-idw", "field"), the table's names
 CHOICES = CORRECTOR_CHOICES  # NAMES + "auto"
 CV_MAX = 300  # training poses used for cross-validation
-REGION_FACTOR = 2.0
+REGION_FACTOR = 1.5
 
 
 def check_name(name: str, allow_all: bool = False) -> None:
@@ -195,10 +195,7 @@ class Region:
     @classmethod
     def of(cls, q: Array, factor: float = REGION_FACTOR) -> Region:
         q = np.asarray(q, dtype=float)
-        if len(q) < 2:
-            return cls(q, np.inf)
-        d, _ = cKDTree(q).query(q, k=2, p=1)
-        return cls(q, float(factor * np.quantile(d[:, 1], 0.99)))
+        return cls(q, fld.region_radius(q, factor))
 
     def nearest(self, q: Array) -> Array:
         d, _ = self._tree.query(np.asarray(q, dtype=float).reshape(-1, self.q_rad.shape[1]), k=1, p=1)

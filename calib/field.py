@@ -8,10 +8,9 @@ Y_0 S = R(q) X_0 E(q), i.e. a per-query X(q) = X_0 E(q) with the global Y_0.
 
 Two interpolators:
 - "idw": inverse-distance weighting of the k nearest poses by the paper's Eq.-10 distance sum |dq|;
-  rotations averaged on SO(3) (weighted Karcher mean); beyond a distance D (4 times the 99th
-  percentile of the poses' nearest-neighbour distances, twice the measured region) the field fades to
-  the identity (the global calibration) by r^4 / (1 + r^4), r = nearest distance / D, instead of
-  copying a far pose's residual.
+  rotations averaged on SO(3) (weighted Karcher mean); beyond a distance D (twice the measured
+  region's radius, region_radius) the field fades to the identity (the global calibration) by
+  r^4 / (1 + r^4), r = nearest distance / D, instead of copying a far pose's residual.
 - "gp": Gaussian-process regression (kriging) with an anisotropic RBF kernel on the joints, one GP for
   the translation and one for the rotation (3 components each, isotropic within the group), prior mean
   the group's mean residual. Length scales, signal and noise variances maximise the log marginal
@@ -58,22 +57,40 @@ def from_vec(v: Array) -> Array:
 
 @dataclass
 class GroupGP:
-    """One GP over a 3-vector output: kernel s2 exp(-|dq / ell|^2 / 2) + noise2 delta, prior mean."""
+    """One GP over a 3-vector output, prior mean `mean`, covariance
+    signal_var k(|dq / ell|) + short_var k(|dq / (short_ratio ell)|) + noise_var delta: a long-scale
+    field plus a short-scale one (what varies between poses a few degrees apart, or between repeats of
+    a pose), so that the noise term is the measurement noise, not the structure the long scale misses."""
 
     ell_rad: Array  # (n,)
     signal_var: float
     noise_var: float
     mean: Array  # (3,)
     kernel: str = "matern32"
+    short_var: float = 0.0
+    short_ratio: float = 1.0
+
+    def cov(self, sq: Array) -> Array:
+        """Covariance at squared scaled distances sq = |dq / ell|^2."""
+        c = self.signal_var * kernel(sq, self.kernel)[0]
+        if self.short_var:
+            c = c + self.short_var * kernel(sq / self.short_ratio**2, self.kernel)[0]
+        return c
+
+    @property
+    def prior_var(self) -> float:
+        return self.signal_var + self.short_var
 
     def to_dict(self) -> dict:
         return {"kernel": self.kernel, "length_scales_deg": np.degrees(self.ell_rad).tolist(),
-                "signal_var": self.signal_var, "noise_var": self.noise_var, "mean": self.mean.tolist()}
+                "signal_var": self.signal_var, "noise_var": self.noise_var, "mean": self.mean.tolist(),
+                "short_var": self.short_var, "short_ratio": self.short_ratio}
 
     @classmethod
     def from_dict(cls, d: dict) -> GroupGP:
         return cls(np.radians(np.asarray(d["length_scales_deg"], dtype=float)), float(d["signal_var"]),
-                   float(d["noise_var"]), np.asarray(d["mean"], dtype=float), str(d["kernel"]))
+                   float(d["noise_var"]), np.asarray(d["mean"], dtype=float), str(d["kernel"]),
+                   float(d.get("short_var", 0.0)), float(d.get("short_ratio", 1.0)))
 
 
 @dataclass
@@ -161,8 +178,7 @@ class ResidualField:
         return d[keep].reshape(len(x), k), i[keep].reshape(len(x), k)
 
     def _idw(self, q: Array, ex: Array | None) -> tuple[Array, Array]:
-        k = min(self.k, 8) if self.k > 8 else self.k
-        k = min(k, len(self.q_rad) - (ex is not None))
+        k = min(self.k, len(self.q_rad) - (ex is not None))
         kk = k + (ex is not None)
         d, i = self._tree_l1.query(q, k=kk, p=1)
         d, i = d.reshape(len(q), kk), i.reshape(len(q), kk)
@@ -199,12 +215,12 @@ class ResidualField:
         Xn = self.q_rad[i] / gp.ell_rad  # (M, k, n)
         Yn = self.v[i, col : col + 3] - gp.mean  # (M, k, 3)
         sq = ((Xn[:, :, None, :] - Xn[:, None, :, :]) ** 2).sum(-1)
-        K = gp.signal_var * kernel(sq, gp.kernel)[0]
+        K = gp.cov(sq)
         K[:, np.arange(K.shape[1]), np.arange(K.shape[1])] += gp.noise_var
-        ks = gp.signal_var * kernel(d**2, gp.kernel)[0]  # (M, k)
+        ks = gp.cov(d**2)  # (M, k)
         sol = np.linalg.solve(K, np.concatenate([Yn, ks[..., None]], axis=-1))
         mu = gp.mean + np.einsum("mk,mka->ma", ks, sol[..., :3])
-        var = np.maximum(gp.signal_var - np.einsum("mk,mk->m", ks, sol[..., 3]), 0.0) + gp.noise_var
+        var = np.maximum(gp.prior_var - np.einsum("mk,mk->m", ks, sol[..., 3]), 0.0) + gp.noise_var
         return mu, 3.0 * var
 
 
@@ -226,12 +242,19 @@ def kernel(sq: Array, name: str) -> tuple[Array, Array]:
 def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     """Negative log marginal likelihood (and gradient) of a GP over the columns of Y (shared kernel).
 
-    theta = [log ell (n), log s2, log noise2]; D0 (J*J, n) the squared joint differences per joint."""
+    theta = [log ell (n), log s2, log noise2] and, for the two-scale kernel (GroupGP), also [log
+    short_var, log short_ratio]; D0 (J*J, n) the squared joint differences per joint."""
     n, J = D0.shape[1], len(Y)
     ell, s2, sn2 = np.exp(theta[:n]), np.exp(theta[n]), np.exp(theta[n + 1])
+    two = len(theta) == n + 4
     inv2 = 1.0 / ell**2
-    C, dC = kernel((D0 @ inv2).reshape(J, J), kern)
+    sq = (D0 @ inv2).reshape(J, J)
+    C, dC = kernel(sq, kern)
     K = s2 * C
+    if two:
+        ss, rho2 = np.exp(theta[n + 2]), np.exp(2 * theta[n + 3])
+        Cs, dCs = kernel(sq / rho2, kern)
+        K = K + ss * Cs
     K.flat[:: J + 1] += sn2
     L, info = _dpotrf(K, lower=1)
     if info:
@@ -243,9 +266,13 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     nll = 0.5 * np.sum(Y * A) + m * np.log(np.diag(L)).sum() + 0.5 * m * J * np.log(2 * np.pi)
     W = m * Kinv - A @ A.T  # d nll = 0.5 tr(W dK)
     g = np.empty_like(theta)
-    g[:n] = 0.5 * ((W * (s2 * dC)).ravel() @ D0) * inv2  # dK/dlog ell_d = s2 dC D_d
+    dK = s2 * dC if not two else s2 * dC + (ss / rho2) * dCs
+    g[:n] = 0.5 * ((W * dK).ravel() @ D0) * inv2  # dK/dlog ell_d = s2 dC D_d (+ the short term's)
     g[n] = 0.5 * np.sum(W * (s2 * C))
     g[n + 1] = 0.5 * sn2 * np.trace(W)
+    if two:
+        g[n + 2] = 0.5 * np.sum(W * (ss * Cs))
+        g[n + 3] = 0.5 * np.sum(W * (ss * dCs * (sq / rho2)))  # d(sq/rho^2)/dlog rho = -2 sq/rho^2
     return float(nll), g
 
 
@@ -261,14 +288,17 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
     Ys = Ys / scale
     n = q.shape[1]
     spread = np.maximum(q.std(axis=0), 1e-3)
-    theta0 = np.concatenate([np.log(spread), [np.log(0.8), np.log(0.2)]])
-    lo = np.concatenate([np.log(spread * 1e-2), [np.log(1e-4), np.log(1e-6)]])
-    hi = np.concatenate([np.log(spread * 1e2), [np.log(1e2), np.log(2.0)]])
+    # start: long scales of the joints' spread, a short component a tenth as long; bounds keep the
+    # short one shorter (ratio <= 0.5) so the two never swap
+    theta0 = np.concatenate([np.log(spread), [np.log(0.6), np.log(0.05), np.log(0.3), np.log(0.1)]])
+    lo = np.concatenate([np.log(spread * 1e-2), [np.log(1e-4), np.log(1e-6), np.log(1e-6), np.log(1e-3)]])
+    hi = np.concatenate([np.log(spread * 1e2), [np.log(1e2), np.log(2.0), np.log(1e2), np.log(0.5)]])
     D0 = ((Xs[:, None, :] - Xs[None, :, :]) ** 2).reshape(-1, n)
     res = minimize(_nll, theta0, args=(D0, Ys, kern), jac=True, method="L-BFGS-B",
                    bounds=list(zip(lo, hi, strict=True)), options={"maxiter": 100})
     th = res.x
-    return GroupGP(np.exp(th[:n]), float(np.exp(th[n]) * var), float(np.exp(th[n + 1]) * var), mean, kern)
+    return GroupGP(np.exp(th[:n]), float(np.exp(th[n]) * var), float(np.exp(th[n + 1]) * var), mean, kern,
+                   float(np.exp(th[n + 2]) * var), float(np.exp(th[n + 3])))
 
 
 def fit(
@@ -286,12 +316,25 @@ def fit(
     gp_t = gp_r = None
     prior = np.inf
     if method == "idw":
-        d, _ = cKDTree(q).query(q, k=2, p=1)
-        prior = float(4.0 * np.quantile(d[:, 1], 0.99)) or np.inf  # twice calib.correctors.Region
+        prior = 2.0 * region_radius(q)  # twice the measured region (calib.correctors.Region)
     if method == "gp":
         gp_t = fit_gp(q, v[:, :3], kern=kern, fit_max=fit_max, seed=seed)
         gp_r = fit_gp(q, v[:, 3:], kern=kern, fit_max=fit_max, seed=seed + 1)
     return ResidualField(q, v, base, method, k if method == "gp" else 8, gp_t, gp_r, 2.0, prior)
+
+
+def region_radius(q_rad: ArrayLike, factor: float = 1.5) -> float:
+    """The measured region's radius (Eq.-10 distance, rad): factor x the 99th percentile of the distance
+    from each measured pose to its (n+1)-th nearest other pose. A query whose nearest measured pose is
+    within it lies among the data; n+1 neighbours span the joint space locally, so a target at the centre
+    of its ring of fiducials (the paper's pattern: 4 deg apart, 16 deg from the target) is inside, and a
+    pose half-way to the next target is not."""
+    q = np.asarray(q_rad, dtype=float)
+    k = min(q.shape[1] + 2, len(q))
+    if k < 2:
+        return float("inf")
+    d, _ = cKDTree(q).query(q, k=k, p=1)
+    return float(factor * np.quantile(d[:, -1], 0.99)) or float("inf")
 
 
 def with_data(f: ResidualField, q_rad: ArrayLike, E: ArrayLike) -> ResidualField:

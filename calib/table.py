@@ -573,6 +573,11 @@ class _Validator:
                 if self.num(self.key(gp, k, q), f"{q}.{k}", 1e12, lo=0.0) <= 0:
                     raise self.fail(f"{q}.{k}", "must be positive")
             self.vec(self.key(gp, "mean", q), 3, f"{q}.mean", POSITION_LIMIT_MM)
+            if gp.get("short_var") is not None:
+                self.num(gp["short_var"], f"{q}.short_var", 1e12, lo=0.0)
+            ratio = gp.get("short_ratio")
+            if ratio is not None and not 0 < self.num(ratio, f"{q}.short_ratio", 1.0):
+                raise self.fail(f"{q}.short_ratio", "must be in (0, 1]")
 
     def inline_arrays(self, x: object, n: int) -> dict[str, Array]:
         d = self.obj(x, "inline_arrays")

@@ -149,7 +149,8 @@ def cmd_correct(
     table_path: Annotated[Path, typer.Argument(metavar="TABLE", help="calibration table JSON")],
     poses_path: Annotated[Path, typer.Argument(
         metavar="POSES", help="sensor/world-frame poses: CSV x_mm,y_mm,z_mm,rx_deg,ry_deg,rz_deg (rotation "
-        "vector) or a JSON list of such objects")],
+        "vector) [+ q1_deg..qN_deg: the joints near each pose, in the wanted arm configuration] or a JSON "
+        "list of such objects")],
     choice: Annotated[str, typer.Option(help="entry choice: joint | cartesian")] = "joint",
     no_ik: Annotated[bool, typer.Option("--no-ik", help="skip inverse kinematics (poses only)")] = False,
     out: Annotated[Path | None, typer.Option("-o", "--out", help=f"results, CSV or .json; {OUT_HELP}")]
@@ -169,9 +170,10 @@ def cmd_correct(
         importers.check_output(out, [table_path, poses_path, urdf])
     table = offline.load_table(table_path)
     model = offline.resolve_model(robot, urdf, flange, table.robot.get("name"))
-    T_S = importers.read_world_poses(poses_path)
+    T_S, q_file = importers.read_seeded_poses(poses_path)
+    q_seed = offline.seeds(q_file, offline.parse_seed(seed_deg, model), model)
     result = offline.correct_poses(table, T_S, model, choice=choice, ik=not no_ik, corrector=corrector,
-                                   q_seed=offline.parse_seed(seed_deg, model))
+                                   q_seed=q_seed)
     if out is not None:
         offline.write_corrections(result, out)
     _warn(result["warnings"])

@@ -26,7 +26,7 @@ import numpy as np
 from calib import calibrate, correct, correctors, evaluation, fileio, metrics, se3
 from calib import table as tbl
 from calib.dataset import PoseSet
-from calib.kinematics import RobotModel
+from calib.kinematics import BUILTIN_MODELS, RobotModel
 from calib.table import CalibrationTable
 from collector import importers, report
 from collector.campaign import session
@@ -49,7 +49,9 @@ def parse_tool(text: str | None) -> np.ndarray | None:
 def resolve_model(
     robot: str | None = None, urdf: Path | None = None, flange: str | None = None, default: str | None = None
 ) -> RobotModel:
-    """The robot model from --robot, --urdf/--flange, or a default (preset or table); one is required."""
+    """The robot model from --robot, --urdf/--flange, or a default (preset or table); one is required.
+
+    A default names a built-in model only: a table (or preset) never makes the tool read a file."""
     if robot and urdf:
         raise UserError("give either --robot or --urdf, not both")
     if urdf:
@@ -59,6 +61,9 @@ def resolve_model(
     name = robot or default
     if not name:
         raise UserError("which robot? give --robot MODEL or --urdf FILE --flange FRAME")
+    if not robot and name not in BUILTIN_MODELS:
+        raise UserError(f"the data or table names robot '{name}', which is no built-in model: give --robot "
+                        "MODEL or --urdf FILE --flange FRAME")
     return RobotModel.load(name)
 
 
@@ -179,6 +184,11 @@ def table_summary(table: CalibrationTable) -> dict:
         "pos_rms_median_mm": float(np.median(pos)), "pos_rms_max_mm": float(pos.max()),
         "flagged": flagged,
         "flags": {str(int(t)): list(f) for t, f in zip(table.target_id, table.flags, strict=True) if f},
+        "n_usable": int(np.sum(table.usable)),
+        "corrector": table.default_corrector,
+        "auto_choice": (table.correctors or {}).get("auto"),
+        # the cross-validated figures of every corrector (over the CV poses of the build's data)
+        "cross_validation": (table.correctors or {}).get("cross_validation"),
     }
 
 
@@ -258,6 +268,16 @@ def parse_seed(text: str | None, model: RobotModel) -> np.ndarray | None:
     if v.shape != (model.n_joints,) or not np.all(np.isfinite(v)) or np.any(np.abs(v) > 3600.0):
         raise UserError(f"--seed-deg {text!r}: expected {model.n_joints} joint angles in degrees, 'q1,...'")
     return np.radians(v)
+
+
+def seeds(q_file: np.ndarray | None, q_option: np.ndarray | None, model: RobotModel) -> np.ndarray | None:
+    """The IK seeds of a correction: the POSES file's joints per pose, or --seed-deg for all (not both)."""
+    if q_file is not None and q_option is not None:
+        raise UserError("the poses file has joint columns: drop --seed-deg (or the columns)")
+    if q_file is not None and q_file.shape[1] != model.n_joints:
+        raise UserError(f"the poses file has {q_file.shape[1]} joint columns; robot model {model.name} has "
+                        f"{model.n_joints} joints")
+    return q_file if q_file is not None else q_option
 
 
 def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *, choice: str = "joint",

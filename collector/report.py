@@ -211,6 +211,14 @@ def render_table_summary(s: dict) -> Table:
             ("entry pos rms (median / max)",
              f"{_mm(s['pos_rms_median_mm'])} / {_mm(s['pos_rms_max_mm'])} mm"),
             ("flagged entries", _ids(s["flagged"]))]
+    if s.get("n_usable") is not None:
+        rows.append(("usable entries", f"{s['n_usable']} of {s['entries']}"))
+    if s.get("corrector"):
+        auto = f" (auto: {s['auto_choice']})" if s.get("auto_choice") else ""
+        rows.append(("default corrector", f"{s['corrector']}{auto}"))
+    for name, f in (s.get("cross_validation") or {}).items():
+        rows.append((f"cross-validated {name}: median p / eta",
+                     f"{_mm(f.get('p_median_mm'))} mm / {_deg(f.get('eta_median_deg'))} over {f.get('n')}"))
     return _kv_table("Calibration table", rows)
 
 

@@ -819,7 +819,18 @@ CASES: list[Case] = [
             ),
             "--no-ik",
         ],
-        message="unexpected columns q0_deg",
+        message="joint columns must be q1_deg..qN_deg without gaps, got q0_deg",
+    ),
+    Case(
+        "poses-csv-unknown-column-beside-joints",
+        lambda d, b: [
+            "correct",
+            str(b / "table.json"),
+            str(write(d, "p.csv",
+                      POSES.replace("rz_deg", "rz_deg,q1_deg,speed").replace("102.7138", "102.7138,5,1"))),
+            "--no-ik",
+        ],
+        message="unexpected columns speed",
     ),
     Case(
         "option-neighbours-2",

@@ -319,3 +319,13 @@ def test_cell_measurements_depend_on_the_pose_and_rank_not_on_the_history() -> N
     a.command_joints(q, 0.5, 1.0)  # commanded again (a resume): the ranks start again
     np.testing.assert_array_equal(a.measure(2, 5)[0], first)
     np.testing.assert_array_equal(a.truth().flange_true, b.truth().flange_true)  # same repeatability draw
+
+
+def test_a_plan_for_another_robot_is_refused_before_any_motion(tmp_path: Path) -> None:
+    from calib.kinematics import RobotModel
+
+    kuka = RobotModel.load("kuka-lwr4p")
+    plan = plan_for_targets(kuka, np.zeros((1, 7)) + 0.3, n_fiducials=2)
+    with pytest.raises(UserError, match="the plan is for kuka-lwr4p .7 joints., fake is ur10"):
+        run_session(tmp_path / "s", "fake", "fake", plan=plan, cell=Cell(CFG))
+    assert not list((tmp_path / "s").glob("segment-*"))

@@ -162,7 +162,7 @@ def test_import_6dof_round_trips_through_canonical_csv(tmp_path: Path, capsys: p
          "missing columns smr1_y_mm"),
         (["build", "{nan}", "--robot", "ur10", "-o", "t.json"], "nan.csv:3: column q3_deg: 'nan' is not"),
         (["build", "{empty}", "--robot", "ur10", "-o", "t.json"], "empty.csv: empty file (no header)"),
-        (["build", "{adir}", "--robot", "ur10", "-o", "t.json"], "adir: is a folder, not a file"),
+        (["build", "{adir}", "--robot", "ur10", "-o", "t.json"], "adir: is a folder, not a data file nor a"),
         (["eval", "{trunc}"], "trunc.json: invalid JSON"),
         (["eval", "{table}", "--data", "{campaign}", "--robot", "ur5e"], "table was built for robot 'ur10'"),
         (["correct", "{table}", "{adir}"], "adir: is a folder, not a file"),
@@ -323,3 +323,125 @@ def test_outputs_are_written_whole_or_not_at_all(tmp_path: Path, monkeypatch: py
     umask = os.umask(0)
     os.umask(umask)
     assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # as an ordinary open() makes it
+
+
+# ---- issue 8: correctors on the command line ------------------------------------------------------
+def test_eval_every_corrector_json_and_table(capsys: pytest.CaptureFixture) -> None:
+    argv = ["eval", str(CAMPAIGN), "--robot", "ur10", "--holdout", "40", "--seed", "2", "--neighbours", "12",
+            "--corrector", "all"]
+    code, out, err = run([*argv, "--json"], capsys)
+    assert code == 0, err
+    ev = json.loads(out)
+    assert set(ev["correctors"]) == {"global", "nearest-local", "field-idw", "field", "auto"}
+    for c in ev["correctors"].values():
+        assert {"n", "n_fallback", "eta_median_deg", "p_median_mm", "p_p90_mm", "n_worse_than_global",
+                "bound95_coverage"} <= set(c) and c["n"] == 40
+        assert {"p_mm", "eta_deg", "p_pred_mm", "eta_pred_deg", "fallback"} <= set(c["per_pose"])
+    assert ev["correctors"]["nearest-local"]["p_median_mm"] == pytest.approx(ev["p_local_median_mm"])
+    assert ev["cross_validation"]["auto_choice"] == ev["correctors"]["auto"]["chosen"]
+    code, out, err = run(argv, capsys)
+    assert code == 0, err
+    assert "Correctors over all 40 held-out poses" in out
+    for name in ("global", "nearest-local", "field-idw", "field", "auto"):
+        assert f" {name} " in out or f" {name}\n" in out or f"{name} →" in out
+
+
+def test_solver_refine_is_used_by_the_holdout(capsys: pytest.CaptureFixture) -> None:
+    base = ["eval", str(SERIES_B), "--preset", "ipa-ur10", "--holdout", "30", "--json",
+            "--corrector", "global"]
+    outs = []
+    for solver in ("shah", "shah+refine"):
+        code, out, err = run([*base, "--solver", solver], capsys)
+        assert code == 0, err
+        outs.append(json.loads(out))
+    assert outs[1]["solver"] == "shah+refine"
+    assert outs[0]["p_local_median_mm"] != outs[1]["p_local_median_mm"]
+
+
+def test_neighbours_on_a_campaign_is_an_error(capsys: pytest.CaptureFixture) -> None:
+    code, _, err = run(["eval", str(CAMPAIGN), "--robot", "ur10", "--neighbours", "8"], capsys)
+    assert code == 2 and "--neighbours" in err and err.count("\n") == 1
+    code, _, err = run(["eval", str(CAMPAIGN), "--robot", "ur10", "--neighbours", "8", "--holdout", "20",
+                        "--json", "--corrector", "global"], capsys)
+    assert code == 0, err
+
+
+def test_build_and_correct_with_the_field(tmp_path: Path, capsys: pytest.CaptureFixture, campaign) -> None:
+    table = tmp_path / "t.json"
+    code, out, err = run(["build", str(CAMPAIGN), "--robot", "ur10", "--corrector", "field-idw", "-o",
+                          str(table)], capsys)
+    assert code == 0, err
+    assert json.loads(table.read_text())["correctors"]["default"] == "field-idw"
+    ti = np.flatnonzero(campaign.poses.is_target_pose)[:3]
+    want = campaign.truth.sensor_pose(campaign.poses.q_rad[ti] + np.radians(0.5))
+    rv = np.degrees(se3.to_rotvec(want))
+    poses = tmp_path / "p.json"
+    poses.write_text(json.dumps([dict(zip(("x_mm", "y_mm", "z_mm", "rx_deg", "ry_deg", "rz_deg"),
+                                          [*map(float, T[:3, 3]), *map(float, r)], strict=True))
+                                 for T, r in zip(want, rv, strict=True)]))
+    code, out, err = run(["correct", str(table), str(poses), "--json"], capsys)
+    assert code == 0, err
+    res = json.loads(out)
+    assert res["corrector"] == "field-idw"
+    rows = res["poses"]
+    assert all(r["ik_ok"] and r["p_pred_mm"] > 0 and r["bound95_p_mm"] >= r["p_pred_mm"] for r in rows)
+    q = np.radians([[r[f"q{j}_deg"] for j in range(1, 7)] for r in rows])
+    reached = campaign.truth.sensor_pose(q)
+    assert np.linalg.norm(reached[:, :3, 3] - want[:, :3, 3], axis=1).max() < 0.2  # global: ~1.5 mm
+    # --seed-deg: the configuration wanted; the first pose's own target joints give its own answer
+    seed = ",".join(f"{v:.3f}" for v in np.degrees(campaign.poses.q_rad[ti[0]]))
+    code, out, err = run(["correct", str(table), str(poses), "--json", f"--seed-deg={seed}"], capsys)
+    assert code == 0, err
+    first = json.loads(out)["poses"][0]
+    assert all(abs(first[f"q{j}_deg"] - rows[0][f"q{j}_deg"]) < 1e-6 for j in range(1, 7))
+    code, out, err = run(["correct", str(table), str(poses), "--corrector", "kriging"], capsys)
+    assert code == 2 and "--corrector 'kriging'" in err
+    code, out, err = run(["correct", str(table), str(poses), "--seed-deg", "1,2"], capsys)
+    assert code == 2 and "--seed-deg" in err
+
+
+def test_build_refuses_a_collinear_triplet_as_import_and_eval_do(tmp_path: Path, capsys) -> None:
+    lines = CAMPAIGN.read_text().splitlines()
+    head = lines[0].split(",")
+    row = lines[3].split(",")
+    i = head.index("smr1_x_mm")
+    for k in range(3):  # SMR 3 half-way between SMRs 1 and 2
+        row[i + 6 + k] = f"{(float(row[i + k]) + float(row[i + 3 + k])) / 2:.6f}"
+    bad = tmp_path / "collinear.csv"
+    bad.write_text("\n".join([*lines[:3], ",".join(row), *lines[4:]]) + "\n")
+    for argv in (["import", str(bad), "-o", str(tmp_path / "n.csv")], ["eval", str(bad), "--robot", "ur10"],
+                 ["build", str(bad), "--robot", "ur10", "-o", str(tmp_path / "t.json")]):
+        code, _, err = run(argv, capsys)
+        assert code == 2 and "collinear" in err and err.count("\n") == 1, argv
+    assert not (tmp_path / "t.json").exists()
+
+
+def test_poses_file_joints_seed_each_pose_in_its_configuration(tmp_path: Path, capsys) -> None:
+    """Joint columns in POSES seed each pose's IK: the same answer as --seed-deg pose by pose, and the
+    robot's own joints come back (the measured pose of campaign_small's first target)."""
+    table = tmp_path / "t.json"
+    assert run(["build", str(CAMPAIGN), "--robot", "ur10", "-o", str(table)], capsys)[0] == 0
+    poses = importers.read_poses(CAMPAIGN)
+    first = np.flatnonzero(poses.is_target_pose)[:2]
+    T = poses.S[first]
+    q_deg = np.degrees(poses.q_rad[first])
+    rv = np.degrees(se3.to_rotvec(T))
+    cols = ["x_mm", "y_mm", "z_mm", "rx_deg", "ry_deg", "rz_deg", *(f"q{i}_deg" for i in range(1, 7))]
+    rows = [",".join(f"{v:.9f}" for v in [*T[i, :3, 3], *rv[i], *q_deg[i]]) for i in range(2)]
+    (tmp_path / "p.csv").write_text(",".join(cols) + "\n" + "\n".join(rows) + "\n")
+    code, out, err = run(["correct", str(table), str(tmp_path / "p.csv"), "--json"], capsys)
+    assert code == 0, err
+    got = json.loads(out)["poses"]
+    for i in range(2):
+        q = np.array([got[i][f"q{j}_deg"] for j in range(1, 7)])
+        assert np.abs(q - q_deg[i]).max() < 0.5  # the configuration it was measured in, no extra turns
+        (tmp_path / "one.csv").write_text(",".join(cols[:6]) + "\n" + ",".join(rows[i].split(",")[:6]) + "\n")
+        seed = ",".join(f"{v:.9f}" for v in q_deg[i])
+        argv = ["correct", str(table), str(tmp_path / "one.csv"), "--seed-deg", seed, "--json"]
+        code, out1, err = run(argv, capsys)
+        assert code == 0, err
+        one = json.loads(out1)["poses"][0]
+        assert one.keys() == got[i].keys()
+        assert all(one[k] == pytest.approx(got[i][k], abs=1e-9) for k in one)
+    code, _, err = run(["correct", str(table), str(tmp_path / "p.csv"), "--seed-deg", seed], capsys)
+    assert code == 2 and "drop --seed-deg" in err

@@ -24,7 +24,7 @@ def ur10() -> RobotModel:
 
 @pytest.fixture(scope="module")
 def dense(ur10: RobotModel) -> synthetic.Campaign:
-    return synthetic.make_dense(ur10, 500, seed=4)
+    return synthetic.make_dense(ur10, 360, seed=4)
 
 
 @pytest.fixture(scope="module")

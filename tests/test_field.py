@@ -40,11 +40,13 @@ def test_likelihood_gradient_is_exact() -> None:
     rng = np.random.default_rng(0)
     X, Y = rng.normal(size=(60, 6)), rng.normal(size=(60, 3))
     D0 = ((X[:, None] - X[None]) ** 2).reshape(-1, 6)
-    th = np.r_[rng.normal(0, 0.3, 6), 0.1, -1.0]
-    for kern in field.KERNELS:
-        f = lambda t, k=kern: field._nll(t, D0, Y, k)[0]  # noqa: E731
-        g = lambda t, k=kern: field._nll(t, D0, Y, k)[1]  # noqa: E731
-        assert check_grad(f, g, th) < 1e-4 * np.linalg.norm(g(th))
+    one = np.r_[rng.normal(0, 0.3, 6), 0.1, -1.0]  # one kernel
+    two = np.r_[one, -0.5, np.log(0.2)]  # plus the short-scale component
+    for th in (one, two):
+        for kern in field.KERNELS:
+            f = lambda t, k=kern: field._nll(t, D0, Y, k)[0]  # noqa: E731
+            g = lambda t, k=kern: field._nll(t, D0, Y, k)[1]  # noqa: E731
+            assert check_grad(f, g, th) < 1e-4 * np.linalg.norm(g(th))
 
 
 def test_gp_recovers_a_known_field_and_its_noise(data) -> None:
@@ -74,10 +76,16 @@ def test_local_gp_with_every_pose_is_the_exact_gp(data) -> None:
     g = f.gp_t
     Xs, xs = q[:120] / g.ell_rad, qt / g.ell_rad
     sq = ((Xs[:, None] - Xs[None]) ** 2).sum(-1)
-    K = g.signal_var * field.kernel(sq, g.kernel)[0] + g.noise_var * np.eye(120)
-    ks = g.signal_var * field.kernel(((xs[:, None] - Xs[None]) ** 2).sum(-1), g.kernel)[0]
+    sq_s = ((xs[:, None] - Xs[None]) ** 2).sum(-1)
+
+    def cov(u: np.ndarray) -> np.ndarray:  # the two-scale covariance written out
+        return (g.signal_var * field.kernel(u, g.kernel)[0]
+                + g.short_var * field.kernel(u / g.short_ratio**2, g.kernel)[0])
+
+    K = cov(sq) + g.noise_var * np.eye(120)
+    ks = cov(sq_s)
     mu = g.mean + ks @ np.linalg.solve(K, f.v[:, :3] - g.mean)
-    var = g.signal_var - np.einsum("mj,jm->m", ks, np.linalg.solve(K, ks.T)) + g.noise_var
+    var = g.signal_var + g.short_var - np.einsum("mj,jm->m", ks, np.linalg.solve(K, ks.T)) + g.noise_var
     p = f.predict(qt)
     assert np.allclose(p.E[:, :3, 3], mu, atol=1e-9)
     assert np.allclose(p.pos_var_mm2, 3 * var, rtol=1e-7)

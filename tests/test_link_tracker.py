@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from collector.cli_hardware import tracker_status
+from collector.hardware import tracker_status
 from drivers.base import DriverError, MeasurementFailed, TrackerState
 from drivers.registry import open_tracker, parse_serial_url
 from drivers.serial_tracker import SerialTracker

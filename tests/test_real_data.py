@@ -83,11 +83,17 @@ def test_handeye_file_confirms_the_convention() -> None:
     assert residual["xyz"][0] > 1.0  # the extrinsic reading is degrees off
 
 
-def test_global_is_also_reported_on_the_same_poses_as_local(series_b: tuple) -> None:
-    """Degenerate local fits leave the local median: the global one is then also given on those poses."""
+def test_headline_counts_every_pose_and_the_subset_is_labelled(series_b: tuple) -> None:
+    """Degenerate local fits fall back to the global one and stay in the headline (n_fallback); the
+    figures over the observable poses only are the labelled '_observable' / '_same' subset."""
     poses, model = series_b
-    h = evaluation.holdout_evaluation(poses, model, H=200, seed=0, N=16).to_dict()
+    hd = evaluation.holdout_evaluation(poses, model, H=200, seed=0, N=16)
+    h = hd.to_dict()
     ok = h["n_test"] - h["n_degenerate"]
-    assert 0 < ok < h["n_test"]
+    assert 0 < ok < h["n_test"] and h["n_fallback"] == h["n_degenerate"]
     assert h["eta_global_median_same_deg"] != h["eta_global_median_deg"]
-    assert h["p_local_median_mm"] < 0.6 * h["p_global_median_same_mm"]
+    assert h["p_local_median_observable_mm"] < 0.6 * h["p_global_median_same_mm"]
+    # the headline is over all 200 (measured 0.383 mm) and is worse than the observable subset (0.358)
+    p_all = np.where(hd.degenerate, hd.p_global_mm, hd.p_local_mm)
+    assert h["p_local_median_mm"] == float(np.median(p_all))
+    assert h["p_local_median_mm"] > h["p_local_median_observable_mm"]

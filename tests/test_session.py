@@ -96,3 +96,17 @@ def test_a_corrupt_plan_or_session_file_is_one_line_and_exit_2(small: Path, tmp_
         err = capsys.readouterr().err.strip()
         assert e.value.code == 2 and err.startswith("localcal: error: ") and message in err
         assert "\n" not in err
+
+
+def test_a_plan_changed_after_the_recordings_began_is_refused(small: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from collector.errors import UserError
+
+    d = tmp_path / "s"
+    shutil.copytree(small, d)
+    plan = json.loads((d / "plan.json").read_text())
+    plan["samples"] = 7
+    (d / "plan.json").write_text(json.dumps(plan))
+    with pytest.raises(UserError, match="plan.json: changed since its recordings began"):
+        session.Session.open(d)

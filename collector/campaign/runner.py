@@ -68,6 +68,12 @@ def run_session(
     envelope = JointEnvelope(p.envelope_lo_rad, p.envelope_hi_rad)
     robot = open_robot(robot_url, envelope=envelope, cell=cell, model=p.robot.get("name") if
                        robot_url.startswith("ur://") and model is not None else None)
+    n = len(robot.limits.lower_rad)
+    cell_model = getattr(getattr(robot, "cell", None), "model", None)
+    if n != p.n_joints or (cell_model is not None and cell_model.name != p.robot.get("name")):
+        what = cell_model.name if cell_model is not None else f"a {n}-joint robot"
+        raise UserError(f"{folder}: the plan is for {p.robot.get('name')} ({p.n_joints} joints), "
+                        f"{robot_url} is {what}")
     tracker = open_tracker(tracker_url, cell=cell)
     with contextlib.ExitStack() as stack:
         stack.enter_context(robot)

@@ -16,6 +16,7 @@ joints read back at the visit where holder 1 was measured (in target order: the 
 from __future__ import annotations
 
 import getpass
+import hashlib
 import json
 import re
 from dataclasses import dataclass, field
@@ -69,12 +70,19 @@ class Session:
             raise UserError(f"{folder}: no such session folder")
         plan_path = folder / PLAN_FILE
         if not plan_path.is_file():
-            raise UserError(f"{folder}: not a session folder (no {PLAN_FILE})")
+            raise UserError(f"{folder}: is a folder, not a data file nor a session folder (no {PLAN_FILE})")
         try:
             plan = load_plan(plan_path)
         except (ValueError, OSError) as exc:
             raise UserError(" ".join(str(exc).split())) from None
-        return cls(folder, plan, read_meta(folder / META_FILE, plan))
+        meta = read_meta(folder / META_FILE, plan)
+        digest = hashlib.sha256(plan_path.read_bytes()).hexdigest()
+        recorded = meta.get("plan_sha256")
+        if recorded and recorded != digest and any(SEGMENT_RE.match(p.name) for p in folder.iterdir()):
+            raise UserError(f"{plan_path}: changed since its recordings began (sha256 {digest[:12]}, the "
+                            f"session has {recorded[:12]}); put the new plan in a new session folder")
+        meta.setdefault("plan_sha256", digest)
+        return cls(folder, plan, meta)
 
     @classmethod
     def create(cls, folder: str | Path, plan: Plan | Path, **meta: object) -> Session:

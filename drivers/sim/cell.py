@@ -56,6 +56,7 @@ from calib import se3
 from calib.kinematics import RobotModel
 from calib.triplet import plate_frame  # X is the EE frame of this function on the true holders
 from calib.true_arm import TrueArm
+from calib.visibility import TrackerView, beam_report
 from drivers.base import MotionRejected, ProtectiveStop, TrackerState
 
 DEFAULT_CONFIG = Path(__file__).with_name("default_cell.toml")
@@ -364,6 +365,8 @@ class Cell:
         self.holders_mm = np.asarray(cfg.holders_mm, dtype=float)
         self._facing = np.asarray(cfg.smr_facing, dtype=float) / np.linalg.norm(cfg.smr_facing)
         self.Y = se3.make(rpy_matrix(np.radians(cfg.tracker_rpy_deg)), cfg.tracker_position_mm)
+        self._view = TrackerView(self.Y[:3, 3], cfg.acceptance_half_angle_deg, cfg.min_range_mm,
+                                 cfg.max_range_mm, cfg.link_radius_mm, cfg.los_clearance_mm)
         self._Y_inv = se3.inv(self.Y)
         self.X = plate_frame(self.holders_mm)
         self._state = _State(n, Path(shared_state) if shared_state else None, home)
@@ -557,40 +560,12 @@ class Cell:
         return self._beam_states(q, self.true_flange(q)) == 0
 
     def _beam_states(self, q: np.ndarray, T_flange: np.ndarray) -> np.ndarray:
-        """(..., 3) codes: 0 ok, 1 faces away / blocked, 2 out of range."""
-        cfg = self.config
-        smr = se3.apply(T_flange[..., None, :, :], self.holders_mm)  # (..., 3, 3) base frame
-        tracker = self.Y[:3, 3]
-        beam = tracker - smr
-        rng_mm = np.linalg.norm(beam, axis=-1)
-        u = beam / rng_mm[..., None]
-        facing = np.einsum("...ij,j->...i", T_flange[..., :3, :3], self._facing)
-        cos = np.einsum("...ki,...i->...k", u, facing)
-        faces = cos >= np.cos(np.radians(cfg.acceptance_half_angle_deg))
-        blocked = self._blocked(q, smr, u, rng_mm)
-        code = np.where(faces & ~blocked, 0, 1)
-        return np.where((rng_mm < cfg.min_range_mm) | (rng_mm > cfg.max_range_mm), 2, code)
-
-    def _blocked(self, q: np.ndarray, smr: np.ndarray, u: np.ndarray, rng_mm: np.ndarray) -> np.ndarray:
-        """Line of sight through a link capsule (joint origin to next joint origin), sampled on the beam."""
-        cfg = self.config
-        if cfg.link_radius_mm <= 0:
-            return np.zeros(smr.shape[:-1], dtype=bool)
+        """(..., 3) codes: 0 ok, 1 faces away / blocked, 2 out of range (calib.visibility on the true arm,
+        the same geometry the planner checks on the nominal one)."""
         frames, _ = self.arm.joint_frames(q)
-        a = frames[..., :-1, :3, 3]  # (..., n-1, 3) segment starts
-        b = frames[..., 1:, :3, 3]
-        s = np.linspace(0.0, 1.0, 96)
-        L = np.maximum(rng_mm - cfg.los_clearance_mm, 0.0)  # (..., 3)
-        pts = smr[..., None, :] + u[..., None, :] * (cfg.los_clearance_mm + s[:, None] * L[..., None, None])
-        # pts (..., 3, S, 3) against segments (..., n-1, 3)
-        P = pts[..., :, :, None, :]
-        A = a[..., None, None, :, :]
-        B = b[..., None, None, :, :]
-        AB = B - A
-        den = np.maximum(np.einsum("...i,...i->...", AB, AB), 1e-9)
-        t = np.clip(np.einsum("...i,...i->...", P - A, AB) / den, 0.0, 1.0)
-        d = np.linalg.norm(P - (A + t[..., None] * AB), axis=-1)  # (..., 3, S, n-1)
-        return (d < cfg.link_radius_mm).any(axis=(-1, -2))
+        smr = se3.apply(T_flange[..., None, :, :], self.holders_mm)  # (..., 3, 3) base frame
+        facing = np.einsum("...ij,j->...i", T_flange[..., :3, :3], self._facing)
+        return beam_report(self._view, smr, facing, frames[..., :3, 3]).code
 
     def set_beam_blocked(self, blocked: bool) -> None:
         """Test hook: an obstacle in the beam (every holder reads BEAM_BROKEN until cleared)."""
