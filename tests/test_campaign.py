@@ -282,8 +282,9 @@ def test_the_cli_runs_a_campaign_and_refuses_what_it_documents(tmp_path: Path, c
     assert info["poses_complete"] == 5 and info["segments"][0]["stop_reason"] == "finished"
     assert cli("session", "export-csv", str(d), "-o", str(tmp_path / "c.csv")) == 0
     capsys.readouterr()
-    assert cli("eval", str(d), "--robot", "ur10", "--json") == 0
+    assert cli("eval", str(d), "--json") == 0  # the session's plan names its robot model
     from_session = json.loads(capsys.readouterr().out)
+    assert from_session["robot"] == "ur10"
     assert cli("eval", str(tmp_path / "c.csv"), "--robot", "ur10", "--json") == 0
     from_csv = json.loads(capsys.readouterr().out)
     assert from_session["n_targets"] == from_csv["n_targets"] == 1

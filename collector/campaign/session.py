@@ -145,8 +145,9 @@ class Session:
         plate = triplet.PlateGeometry.from_measurements(P)
         S, rms = triplet.register(plate, P)
         idx = np.array(poses)
-        meta = {"format": "campaign", "register_rms_mm": np.asarray(rms), "plate": plate,
-                "robot": self.plan.robot.get("name")}
+        name = self.plan.robot.get("name")  # the model of the plan: build/eval need no --robot
+        meta = {"format": "campaign", "register_rms_mm": np.asarray(rms), "plate": plate, "robot": name,
+                "model": name}
         return PoseSet(q, S, self.plan.target[idx], self.plan.fiducial[idx], P, source=str(self.folder),
                        meta=meta)
 
