@@ -342,33 +342,9 @@ def holdout(
     cv, models = cross_validate_dense(q[train], R[train], S[train], g, fields, N, solver=solver, seed=seed,
                                       cv_max=cv_max)
     auto = choose_auto(cv)
-    reg = Region.of(q[train])
-    near = reg.nearest(q[test])
-    inside = reg.inside(near)
-    Rt, St = R[test], S[test]
-    err: dict[str, PoseErrors] = {}
-    eg, pg = _errors(Rt, St, g.X, g.Y)
-    gpp, gpe = models["global"].predict(near)
-    err["global"] = _pose_errors(eg, pg, gpp, gpe, models["global"], np.zeros(len(test)), inside)
     he, nb = calibrate.dense_local(R, S, q, test, N, candidates=train, solver=solver)
-    deg = np.asarray(he.degenerate, dtype=bool)
-    el, pl = _errors(Rt, St, np.where(deg[:, None, None], g.X, he.X), np.where(deg[:, None, None], g.Y, he.Y))
-    pp, pe = models["nearest-local"].predict(centre_distance(q[test], q[nb]))
-    err["nearest-local"] = _pose_errors(el, pl, np.where(deg, gpp, pp), np.where(deg, gpe, pe),
-                                        models["nearest-local"], deg, inside)
-    for name, f in zip(("field-idw", "field"), fields, strict=True):
-        if f is None:
-            continue
-        pr = f.predict(q[test])
-        ef, pf = _errors(Rt, St, g.X @ pr.E, g.Y)
-        if name == "field":
-            pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
-        else:
-            pp, pe = models[name].predict(pr.nearest_rad)
-        err[name] = _pose_errors(ef, pf, pp, pe, models[name], np.zeros(len(test)), inside)
-    err["auto"] = err[auto]
-    kept = {n: err[n] for n in CHOICES if n in names or n == "global"}
-    return CorrectorHoldout(test, kept, cv_figures(cv), auto)
+    return _judged(test, q[test], R[test], S[test], g, he.X, he.Y, np.asarray(he.degenerate, dtype=bool),
+                   centre_distance(q[test], q[nb]), fields, models, Region.of(q[train]), cv, auto, names)
 
 
 # ---- a target campaign ------------------------------------------------------------------------------
@@ -384,33 +360,39 @@ def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] = CHOICE
     train = np.flatnonzero(sol.fiducials)
     need_gp = "field" in names or "auto" in names
     fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=need_gp)
-    reg = Region.of(q[train])
     cv, models = cross_validate_campaign(sol, fields, seed=seed, cv_max=cv_max)
-    auto = choose_auto(cv)
-    near = reg.nearest(q[test])
+    dth = centre_distance(q[test], q[loc.members], loc.weights)
+    return _judged(test, q[test], R[test], S[test], g, loc.he.X, loc.he.Y,
+                   np.asarray(loc.he.degenerate, dtype=bool), dth, fields, models, Region.of(q[train]), cv,
+                   choose_auto(cv), names)
+
+
+def _judged(test: np.ndarray, q_t: Array, Rt: Array, St: Array, g: handeye.HandEye, Xl: Array, Yl: Array,
+            deg: np.ndarray, dth: Array, fields: tuple, models: dict[str, ErrorModel], reg: Region,
+            cv: dict[str, PoseErrors], auto: str, names: tuple[str, ...]) -> CorrectorHoldout:
+    """Every corrector's errors and predictions at test poses (joints q_t, flange Rt, sensor St): global,
+    the local calibrations Xl, Yl (degenerate ones fall back to global, counted), the fields."""
+    near = reg.nearest(q_t)
     inside = reg.inside(near)
-    Rt, St = R[test], S[test]
+    none = np.zeros(len(test))
     err: dict[str, PoseErrors] = {}
     eg, pg = _errors(Rt, St, g.X, g.Y)
     gpp, gpe = models["global"].predict(near)
-    err["global"] = _pose_errors(eg, pg, gpp, gpe, models["global"], np.zeros(len(test)), inside)
-    deg = np.asarray(loc.he.degenerate, dtype=bool)
-    el, pl = _errors(Rt, St, np.where(deg[:, None, None], g.X, loc.he.X),
-                     np.where(deg[:, None, None], g.Y, loc.he.Y))
-    dth = centre_distance(q[test], q[loc.members], loc.weights)
+    err["global"] = _pose_errors(eg, pg, gpp, gpe, models["global"], none, inside)
+    el, pl = _errors(Rt, St, np.where(deg[:, None, None], g.X, Xl), np.where(deg[:, None, None], g.Y, Yl))
     pp, pe = models["nearest-local"].predict(dth)
     err["nearest-local"] = _pose_errors(el, pl, np.where(deg, gpp, pp), np.where(deg, gpe, pe),
                                         models["nearest-local"], deg, inside)
     for name, f in zip(("field-idw", "field"), fields, strict=True):
         if f is None:
             continue
-        pr = f.predict(q[test])
+        pr = f.predict(q_t)
         ef, pf = _errors(Rt, St, g.X @ pr.E, g.Y)
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
         else:
             pp, pe = models[name].predict(pr.nearest_rad)
-        err[name] = _pose_errors(ef, pf, pp, pe, models[name], np.zeros(len(test)), inside)
+        err[name] = _pose_errors(ef, pf, pp, pe, models[name], none, inside)
     err["auto"] = err[auto]
     kept = {n: err[n] for n in CHOICES if n in names or n == "global"}
     return CorrectorHoldout(test, kept, cv_figures(cv), auto)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import stat
 import tempfile
@@ -112,3 +113,22 @@ def _same_file(path: Path, st: os.stat_result | None, src: Path) -> bool:
         return path.resolve() == src.resolve()
     except OSError:
         return False
+
+
+def read_json(path: str | Path, what: str) -> object:
+    """A result file's JSON document (table, plan, session metadata); every way it can be unreadable —
+    missing, binary, bad syntax, nesting too deep for the parser, an integer literal too long to convert
+    — is one ValueError (FileNotFoundError when missing) naming the file and what it should be."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} not found: {path}")
+    try:
+        return json.loads(path.read_text())
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file ({exc.reason})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    except RecursionError:
+        raise ValueError(f"{path}: JSON nested too deeply to be a {what}") from None
+    except ValueError as exc:  # e.g. an integer literal too long to convert
+        raise ValueError(f"{path}: invalid JSON: {str(exc).splitlines()[0][:100]}") from None

@@ -48,7 +48,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
-from calib.fileio import write_atomic
+from calib.fileio import read_json, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import robot_info, software_version
@@ -339,18 +339,7 @@ def _flat(obj: object) -> object:
 
 def load_plan(path: str | Path) -> Plan:
     """Read and validate a plan file: a corrupt or foreign file is one ValueError line."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"plan file not found: {path}")
-    try:
-        d = json.loads(path.read_text())
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not a text file ({exc.reason})") from exc
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from exc
-    except RecursionError:
-        raise ValueError(f"{path}: JSON nested too deeply") from None
-    return Plan.from_json(d, str(path))
+    return Plan.from_json(read_json(path, "plan file"), str(path))
 
 
 # ---- patterns -------------------------------------------------------------------------------------

@@ -75,7 +75,7 @@ from pathlib import Path
 import numpy as np
 
 from calib import se3
-from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, write_atomic
+from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, read_json, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -658,18 +658,7 @@ def load(path: str | Path) -> CalibrationTable:
     """Read and validate a table file (and its binary companion); every problem is a one-line ValueError
     naming file and field."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"calibration table not found: {path}")
-    try:
-        d = json.loads(path.read_text())
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not a text file ({exc.reason})") from exc
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from exc
-    except RecursionError:
-        raise ValueError(f"{path}: JSON nested too deeply to be a calibration table") from None
-    except ValueError as exc:  # e.g. an integer literal too long to convert
-        raise ValueError(f"{path}: invalid JSON: {str(exc).splitlines()[0][:100]}") from None
+    d = read_json(path, "calibration table")
     arrays = _load_arrays(path, d) if isinstance(d, dict) and "arrays" in d else None
     return CalibrationTable.from_json(d, str(path), arrays)
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from calib import triplet
 from calib.dataset import PoseSet
-from calib.fileio import write_atomic
+from calib.fileio import read_json, write_atomic
 from calib.plan import HOLDERS, Plan, load_plan, save_plan
 from calib.table import software_version
 from collector.campaign.engine import CampaignState
@@ -186,9 +186,10 @@ def read_meta(path: Path, plan: Plan) -> dict:
     if not path.exists():
         return new_meta(plan)
     try:
-        d = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: not a valid session file ({' '.join(str(exc).split())})") from None
+        d = read_json(path, "session file")
+    except ValueError as exc:
+        why = str(exc).removeprefix(f"{path}: ")
+        raise UserError(f"{path}: not a valid session file ({why})") from None
     if not isinstance(d, dict) or d.get("schema") != SESSION_SCHEMA:
         schema = d.get("schema") if isinstance(d, dict) else None
         raise UserError(f"{path}: not a localcal session file (schema {schema!r})")
