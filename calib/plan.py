@@ -53,6 +53,7 @@ from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import robot_info, software_version
 
+PLAN_FILE = "plan.json"  # a session folder's plan
 PLAN_SCHEMA = "localcal.plan"
 PLAN_SCHEMA_VERSION = 1
 HOLDERS = (1, 2, 3)

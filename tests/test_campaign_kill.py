@@ -99,13 +99,13 @@ def _wait_for_bytes(folder: Path, n_segments: int, min_bytes: int, p: subprocess
 def test_against_sim_cell_protective_stop_dropped_link_and_kill_9_lose_nothing(tmp_path: Path) -> None:
     cell_file = tmp_path / "cell.toml"
     cell_file.write_text("[motion]\ntime_scale = 0.01\n")
-    plan_file = _plan(tmp_path, 1, 8, 4, settle_s=0.01)
+    plan_file = _plan(tmp_path, 1, 16, 4, settle_s=0.01)  # 17 poses: each interruption leaves work to do
     with sim_cell_process(cell_file) as (robot, tracker, sim):
         host = robot[len("ur://"):]
         a, b = tmp_path / "a", tmp_path / "b"
         base = ["--robot", robot, "--tracker", tracker]
         r = _run([str(a), "--plan", str(plan_file), *base])
-        assert r.returncode == 0 and "campaign complete: 9 of 9" in r.stdout, r.stderr[-800:]
+        assert r.returncode == 0 and "campaign complete: 17 of 17" in r.stdout, r.stderr[-800:]
         want = _csv(a, tmp_path / "a.csv")
 
         # protective stop (the controller's SIGUSR1) mid-campaign: the run stops and says how to go on

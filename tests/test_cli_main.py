@@ -9,7 +9,6 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -102,32 +101,22 @@ def test_numpy_warnings_do_not_reach_stderr(monkeypatch: pytest.MonkeyPatch, cap
 
 
 def test_help_does_not_import_the_numerics() -> None:
-    """`localcal --help` must stay fast: no numpy, scipy or pinocchio from the modules of this layer."""
+    """`localcal --help` must stay fast: with every command registered, no numpy, scipy, pinocchio,
+    matplotlib or mcap is imported (the commands import their services when they run). Its time is
+    measured by the before-stop check and quoted in the README, not asserted here."""
     code = (
         "import sys\n"
-        "from collector import cli, cli_offline, errors\n"
-        "cli.app  # the root app\n"
-        "heavy = sorted(m for m in ('numpy', 'scipy', 'pinocchio') if m in sys.modules)\n"
-        "print(','.join(heavy))\n"
+        "from collector import cli\n"
+        "cli._register()\n"
+        "sys.argv = ['localcal', '--help']\n"
+        "try:\n"
+        "    cli.app()\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "heavy = [m for m in ('numpy', 'scipy', 'pinocchio', 'matplotlib', 'mcap') if m in sys.modules]\n"
+        "print('HEAVY=' + ','.join(heavy))\n"
     )
     r = python(code)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == ""
-
-
-def test_help_time_of_this_layer() -> None:
-    """The root app with the offline commands only: well under the 0.3 s budget (median of 3)."""
-    code = (
-        "import sys, typer\n"
-        "from collector import cli, cli_offline\n"
-        "cli_offline.register(cli.app)\n"
-        "sys.argv = ['localcal', '--help']\n"
-        "cli.app()\n"
-    )
-    times = []
-    for _ in range(3):
-        t0 = time.perf_counter()
-        r = python(code)
-        times.append(time.perf_counter() - t0)
-        assert r.returncode == 0 and "import" in r.stdout, r.stderr
-    assert sorted(times)[1] < 0.6  # generous on a loaded 2-core machine; measured ~0.15 s idle
+    assert "run" in r.stdout and "report" in r.stdout  # the help lists the commands
+    assert r.stdout.strip().splitlines()[-1] == "HEAVY="

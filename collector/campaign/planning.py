@@ -24,14 +24,13 @@ import numpy as np
 from calib import plan as cplan
 from calib import plan_checks, se3
 from calib.kinematics import RobotModel
-from calib.plan import Plan
+from calib.plan import PLAN_FILE, Plan
 from calib.visibility import TrackerView
 from collector import importers
 from collector.errors import UserError, one_line
 from drivers.base import MotionLimits
 from drivers.sim.cell import CellConfig
 
-PLAN_FILE = "plan.json"
 PATTERN_DIR = Path(__file__).resolve().parent.parent / "presets" / "patterns"
 _CAPS = MotionLimits(np.zeros(1), np.zeros(1))  # the guard's default speed/acceleration caps
 MAX_SPEED_DEG_S = float(np.degrees(_CAPS.max_speed_rad_s))

@@ -28,7 +28,7 @@ import numpy as np
 from calib import triplet
 from calib.dataset import PoseSet
 from calib.fileio import read_json, write_atomic
-from calib.plan import HOLDERS, Plan, load_plan, save_plan
+from calib.plan import HOLDERS, PLAN_FILE, Plan, load_plan, save_plan
 from calib.table import software_version
 from collector.campaign.engine import CampaignState
 from collector.campaign.mcap_io import Segment, read_segment
@@ -36,7 +36,6 @@ from collector.errors import UserError
 
 SESSION_SCHEMA = "localcal.session"
 SESSION_SCHEMA_VERSION = 1
-PLAN_FILE = "plan.json"
 META_FILE = "session.json"
 SEGMENT_RE = re.compile(r"^segment-(\d{4,})\.mcap$")
 
