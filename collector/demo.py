@@ -35,6 +35,7 @@ from calib.plan import HOLDERS, Plan, fiducial_offsets, joint_plan, sample_targe
 from calib.table import robot_info
 from collector import offline, report
 from collector.campaign.engine import RunOptions
+from collector.campaign.planning import sample_plan
 from collector.campaign.progress import ProgressDisplay
 from collector.campaign.runner import run_session
 from collector.campaign.session import PLAN_FILE, read_poses
@@ -92,16 +93,9 @@ def plan_for_targets(
 
 
 def demo_plan(cfg: CellConfig, n_targets: int, seed: int, samples: int, settle_s: float) -> Plan:
-    """The planner's sample_plan (collector.campaign.planning) when it is there, else targets chosen here."""
-    try:
-        from collector.campaign.planning import sample_plan
-    except ImportError:
-        sample_plan = None
-    if sample_plan is not None:
-        return sample_plan(cfg, n_targets, seed, samples=samples, settle_s=settle_s,
-                           speed_deg_s=SPEED_DEG_S, accel_deg_s2=ACCEL_DEG_S2, smrs=3)
-    targets = choose_targets(Cell(cfg), n_targets, np.random.default_rng(seed))
-    return plan_for_targets(RobotModel.load(cfg.model), targets, samples=samples, settle_s=settle_s)
+    """The planner's sample_plan: N targets of the cell whose fiducials pass every pre-motion check."""
+    return sample_plan(cfg, n_targets, seed, samples=samples, settle_s=settle_s,
+                       speed_deg_s=SPEED_DEG_S, accel_deg_s2=ACCEL_DEG_S2, smrs=3)
 
 
 def job_poses(targets_rad: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -15,6 +15,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from rich.table import Table
 
 from calib import calibrate, handeye, metrics, simulate, synthetic
 from calib.dataset import PoseSet
@@ -22,7 +23,7 @@ from calib.kinematics import RobotModel, joint_distance
 from calib.plan import PAPER_DELTAS_DEG, fiducial_offsets, joint_plan, load_plan, sample_targets
 from calib.se3 import Array
 from calib.true_arm import TrueArm
-from collector import figures
+from collector import figures, offline, report
 from collector.errors import UserError
 
 RULES = ("flip", "home")
@@ -113,10 +114,6 @@ def simulate_section43(
 
 
 def print_simulation(res: dict) -> None:
-    from rich.table import Table
-
-    from collector import report
-
     t = Table(title=f"Sect. 4.3 simulation: {res['robot']}, o = {np.round(res['offset_deg'], 3).tolist()}°, "
               f"rule {res['rule']}" + (", gravity" if res["gravity"] else ""))
     for c in ("target", "IK sol.", "fid. other cfg", "(1) η °", "(1) p mm", "(1) Δϑ °", "(2) η °", "(2) p mm",
@@ -249,8 +246,6 @@ def _nanmed(a: Array) -> list[float | None]:
 def real_curve(path: Path, *, N: int = 16, n_tests: int = 100, seed: int = 0, windows: int = 6) -> dict:
     """Dense real data: each test pose's local calibration from N neighbours ranked r..r+N in joint
     distance (r = 0, N, 2N, 4N, ...), eta and p at the test pose vs the neighbours' mean distance."""
-    from collector import offline
-
     poses = offline.load_data(Path(path), preset="ipa-ur10")
     model = RobotModel.load(poses.meta.get("model") or "ur10")
     rng = np.random.default_rng(seed)
@@ -281,10 +276,6 @@ def real_curve(path: Path, *, N: int = 16, n_tests: int = 100, seed: int = 0, wi
 
 
 def print_domain(res: dict) -> None:
-    from rich.table import Table
-
-    from collector import report
-
     for r in res["rows"]:
         t = Table(title=f"{res['robot']}: {r['fiducials']} fiducials at ±{r['spread_deg']:g}° (pattern Δϑ "
                   f"{r['pattern_delta_theta_deg']:.1f}°), median p mm / η °")

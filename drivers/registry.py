@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike
 
 from calib.kinematics import RobotModel
 from drivers.base import DriverError, MotionLimits, Robot, Tracker
+from drivers.fake import FakeRobot, FakeTracker
 from drivers.guard import JointEnvelope
 from drivers.sim.cell import Cell, CellConfig
 
@@ -189,8 +190,6 @@ def open_robot(
     """
     url = url.strip()
     if _is_fake(url):
-        from drivers.fake import FakeRobot
-
         robot = FakeRobot(_fake_cell(url, cell), limits=limits, envelope=envelope)
         if model is not None and RobotModel.load(model).name != robot.cell.model.name:
             raise DriverError(
@@ -233,8 +232,6 @@ def open_tracker(url: str, *, cell: Cell | None = None) -> Tracker:
     if _is_fake(url, "fake-serial"):
         return _fake_serial(url, cell)
     if _is_fake(url):
-        from drivers.fake import FakeTracker
-
         tracker = FakeTracker(_fake_cell(url, cell))
         tracker.url = url
         return tracker

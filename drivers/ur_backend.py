@@ -46,7 +46,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -61,9 +61,7 @@ from drivers.base import (
     SafetyMode,
     one_line,
 )
-
-if TYPE_CHECKING:
-    from drivers.guard import JointEnvelope
+from drivers.guard import JointEnvelope, check_motion, check_request, move_time_s
 
 # UR joint speed / acceleration range accepted by the control script (ur-rtde checks the same range)
 UR_MAX_SPEED_RAD_S = 3.14
@@ -822,8 +820,6 @@ class URRobot:
     def check(self, q_rad: ArrayLike, speed_rad_s: float, accel_rad_s2: float) -> np.ndarray:
         """Every check of a move that needs no robot (limits, envelope, speed, acceleration): callers run
         it before connect(), so a refused move never opens a link or uploads a control script."""
-        from drivers.guard import check_request
-
         return check_request(q_rad, speed_rad_s, accel_rad_s2, self.limits, self.envelope, self.joint_names)
 
     def move_joints(
@@ -833,8 +829,6 @@ class URRobot:
 
         The wait is bounded by the trapezoidal move time (at the controller's speed scaling) x 1.5 + 2 s,
         and by timeout_s; past it the arm is stopped and the move is an error."""
-        from drivers.guard import check_motion
-
         if self.read_only:
             raise MotionRejected(f"the UR robot at {self.host} was opened read-only (status): no motion")
         q = self.check(q_rad, speed_rad_s, accel_rad_s2)
@@ -861,8 +855,6 @@ class URRobot:
     @staticmethod
     def _wait_bound(st: _RxState, q: np.ndarray, speed: float, accel: float,
                     timeout_s: float) -> tuple[float, float]:
-        from drivers.guard import move_time_s
-
         estimate = move_time_s(st.q, q, speed, accel) / min(max(st.scaling, 0.05), 1.0)
         return min(float(timeout_s), 1.5 * estimate + ARRIVAL_MARGIN_S), estimate
 

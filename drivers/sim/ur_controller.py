@@ -51,6 +51,11 @@ from typing import Any
 
 import numpy as np
 
+from calib import se3
+from drivers.base import MotionRejected, ProtectiveStop
+from drivers.sim.cell import Cell, CellConfig
+from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
+
 log = logging.getLogger("ur_controller")
 
 RTDE_PORT, DASHBOARD_PORT, SCRIPT_PORT = 30004, 29999, 30003
@@ -209,8 +214,6 @@ class FakeURController:
         if cell.n_joints != 6:
             raise ValueError(f"a UR controller drives 6 joints; the cell's robot model has {cell.n_joints}")
         self.cell = cell
-        from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S  # here: not on the first move
-
         self._max_speed, self._max_accel = UR_MAX_SPEED_RAD_S, UR_MAX_ACCEL_RAD_S2
         major, minor = self.version[:2]
         self.has_dashboard = major < 10
@@ -378,8 +381,6 @@ class FakeURController:
 
     def tcp_pose(self, q: np.ndarray) -> list[float]:
         """Nominal flange pose [x, y, z (m), rotation vector (rad)], as actual_TCP_pose with no TCP."""
-        from calib import se3
-
         T = self.cell.model.fk(q)
         return [*(T[:3, 3] / 1000.0), *se3.rotvec_of(T[:3, :3])]
 
@@ -542,8 +543,6 @@ class _ControlScript(threading.Thread):
         return True
 
     def _movej(self) -> bool:
-        from drivers.base import MotionRejected, ProtectiveStop
-
         q = np.array([self._in_double(i) for i in range(6)])
         speed, accel, asynchronous = self._in_double(6), self._in_double(7), self._in_int(1) == 1
         try:
@@ -772,9 +771,7 @@ class _ScriptSession:
         self.ctl.start_script(offset)
 
 
-def _build_cell(cell_config: str | Path | None, state: str | Path | None) -> Any:
-    from drivers.sim.cell import Cell, CellConfig
-
+def _build_cell(cell_config: str | Path | None, state: str | Path | None) -> Cell:
     return Cell(CellConfig.load(Path(cell_config) if cell_config else None),
                 shared_state=Path(state) if state else None)
 
