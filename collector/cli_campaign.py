@@ -84,7 +84,7 @@ def run(
                         "faults": res.faults, "timing_s": res.timing}})
     elif res is not None:
         report.print_renderable(render_summary(res, str(out.segment)), err=True)
-    if res is None or res.finished:
+    if res is None or res.complete:
         if not json_out:
             typer.echo(out.message)
         return

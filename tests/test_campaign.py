@@ -200,7 +200,13 @@ def test_an_unreachable_or_unmeasurable_pose_is_skipped_with_its_reason(tmp_path
     assert res.poses_complete == plan.n_poses - 2
     skips = [r.data for r in recs if r.topic == "/event" and r.data["kind"] == "skip"]
     assert [(s["pose"], s["fiducial"]) for s in skips] == [(3, 3), (11, 11)]
-    assert eng.state.todo(plan) == []  # skipped visits are not retried by a resume
+    assert eng.state.todo(plan) == [] and eng.state.todo(plan, with_skipped=True) == [3, 11]
+    assert res.finished and not res.complete
+    # a resume tries the skipped visits again: the tracker fault was transient, the envelope is not
+    eng2, recs2 = _engine(plan, cell, state=eng.state)
+    res2 = eng2.run()
+    assert res2.finished and sorted(res2.skipped) == [3] and res2.poses_complete == plan.n_poses - 1
+    assert [r.data["pose"] for r in recs2 if r.topic == "/pose"] == [11]
 
 
 class WrongHolderTracker(FakeTracker):

@@ -9,6 +9,8 @@ No typer or rich here: the caller passes a prompt function and subscribers, so t
 Faults, as documented for `localcal run`:
   MotionRejected (outside envelope / limits)         the visit is skipped, with its reason (an event)
   MeasurementFailed (beam broken, not locked ...)    retried `retries` times, then the visit is skipped
+A skip lasts for one run: --resume tries the skipped visits again (a person in the beam, a controller
+that refused a move while reconnecting), so a transient fault never costs a pose.
   ProtectiveStop, ConnectionLost, other DriverError  the campaign stops (robot stopped, reason recorded)
   Ctrl-C, SIGTERM, SIGHUP                            the same: stop, record why, exit; --resume goes on
 A visit's records are emitted together once all its holders are measured, so a stop in the middle of a
@@ -76,10 +78,11 @@ class CampaignState:
     def complete(self, pose: int) -> bool:
         return all((pose, h) in self.smr for h in HOLDERS)
 
-    def todo(self, plan: Plan) -> list[int]:
-        """Visits still to do, in plan order: not skipped, some holder not yet recorded."""
+    def todo(self, plan: Plan, *, with_skipped: bool = False) -> list[int]:
+        """Visits still to do, in plan order: some holder not yet recorded (and not skipped, unless
+        with_skipped: a new run tries the visits an earlier one skipped)."""
         return [v for v, (p, hs) in enumerate(zip(plan.visit_pose, plan.visit_holders, strict=True))
-                if v not in self.skipped and any((int(p), h) not in self.smr for h in hs)]
+                if (with_skipped or v not in self.skipped) and any((int(p), h) not in self.smr for h in hs)]
 
 
 @dataclass
@@ -95,7 +98,13 @@ class RunResult:
 
     @property
     def finished(self) -> bool:
+        """Every visit was tried (some may have been skipped)."""
         return self.reason == "finished"
+
+    @property
+    def complete(self) -> bool:
+        """Every planned pose is measured: nothing left for --resume."""
+        return self.finished and self.poses_complete == self.poses_planned
 
 
 class _Skip(Exception):
@@ -150,10 +159,14 @@ class Engine:
     # ---- the run ---------------------------------------------------------------------------------
     def run(self) -> RunResult:
         """Do every visit still to do; stop cleanly on a stop condition. Never raises for device faults."""
-        todo = self.state.todo(self.plan)
+        todo = self.state.todo(self.plan, with_skipped=True)
+        retried = sorted(set(todo) & set(self.state.skipped))
+        for v in retried:  # this run's own skips are recorded afresh
+            del self.state.skipped[v]
         t0 = time.perf_counter()
-        self.event("start", f"{len(todo)} of {len(self.plan.visit_pose)} visits to do",
-                   visits_todo=len(todo), smr=self.options.smr, samples=self.samples)
+        self.event("start", f"{len(todo)} of {len(self.plan.visit_pose)} visits to do"
+                   + (f" ({len(retried)} skipped before, tried again)" if retried else ""),
+                   visits_todo=len(todo), visits_retried=retried, smr=self.options.smr, samples=self.samples)
         reason, detail, done = "finished", "", 0
         error: Exception | None = None
         try:

@@ -58,11 +58,8 @@ def run_session(
             f"({len(rec.state.smr)} SMR measurements in {len(rec.segments)} segment(s)); continue with "
             f"`localcal run {folder} --robot ... --tracker ... --resume`, or give a new session folder")
     if resume and session.status(rec) == "complete":
-        skipped = len(rec.state.skipped)
-        return RunOutcome(None, session, None,
-                          f"campaign complete: {n_done} of {session.plan.n_poses} poses measured"
-                          + (f", {skipped} visit(s) skipped (see `localcal session info`)" if skipped else "")
-                          + "; nothing to resume")
+        return RunOutcome(None, session, None, f"campaign complete: {n_done} of {session.plan.n_poses} "
+                                               "poses measured; nothing to resume")
     p = session.plan
     model = _model(p)
     envelope = JointEnvelope(p.envelope_lo_rad, p.envelope_hi_rad)
@@ -99,13 +96,16 @@ def run_session(
             entry["stop_reason"] = result.reason if result is not None else "error"
             with contextlib.suppress(OSError):
                 session.save_meta()
-    if result.finished:
-        msg = (f"campaign complete: {result.poses_complete} of {result.poses_planned} poses measured"
-               + (f", {len(result.skipped)} visit(s) skipped" if result.skipped else ""))
+    again = f"`localcal run {folder} --robot {robot_url} --tracker {tracker_url} --resume`"
+    if result.complete:
+        msg = f"campaign complete: {result.poses_complete} of {result.poses_planned} poses measured"
+    elif result.finished:
+        msg = (f"campaign finished with {len(result.skipped)} visit(s) skipped (see `localcal session "
+               f"info`): {result.poses_complete} of {result.poses_planned} poses measured; {again} tries "
+               "them again")
     else:
         msg = (f"campaign stopped ({result.reason}: {result.detail}); {result.poses_complete} of "
-               f"{result.poses_planned} poses are on disk in {folder}; continue with "
-               f"`localcal run {folder} --robot {robot_url} --tracker {tracker_url} --resume`")
+               f"{result.poses_planned} poses are on disk in {folder}; continue with {again}")
     return RunOutcome(result, session, path, msg)
 
 

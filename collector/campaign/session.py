@@ -151,10 +151,10 @@ class Session:
                        meta=meta)
 
     def status(self, rec: Recording) -> str:
-        """empty | partial | complete (nothing left to do: every visit recorded or skipped)."""
+        """empty | partial | complete (every planned pose measured; skipped visits are still to do)."""
         if not rec.state.smr and not rec.state.skipped:
             return "empty"
-        return "complete" if not rec.state.todo(self.plan) else "partial"
+        return "complete" if not rec.state.todo(self.plan, with_skipped=True) else "partial"
 
 
 def merge(segments: list[Segment], n_poses: int, plate: triplet.PlateGeometry | None = None) -> Recording:
