@@ -18,6 +18,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
 
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader
+from mcap.writer import CompressionType, Writer
+
 from collector.campaign.records import CHECKPOINT, JSON_SCHEMAS, SCHEMAS, TOPICS, Record
 
 PROFILE = ""
@@ -28,8 +32,6 @@ class SegmentWriter:
     """A subscriber writing records to one new MCAP file (never reopened): `writer(record)`."""
 
     def __init__(self, path: Path, metadata: dict[str, str] | None = None) -> None:
-        from mcap.writer import CompressionType, Writer
-
         self.path = Path(path)
         self._f = open(self.path, "xb")  # noqa: SIM115 - closed in close(); 'x': never reopen a segment
         self._w = Writer(self._f, use_chunking=False, compression=CompressionType.NONE)
@@ -104,9 +106,6 @@ def read_segment(path: Path) -> Segment:
 
 def read_stream(f: BinaryIO, path: Path, size: int) -> Segment:
     """read_segment on an open binary stream of `size` bytes (a file, or io.BytesIO in tests)."""
-    from mcap.exceptions import McapError
-    from mcap.reader import NonSeekingReader
-
     seg = Segment(Path(path), size=size)
     head = f.read(8)
     f.seek(0)
