@@ -1,4 +1,5 @@
-"""Durable file writing shared by every result file (tables, plans, CSV outputs, sessions' metadata)."""
+"""Result files' I/O shared by tables, plans, session metadata and CSV outputs: durable (atomic) writing,
+output-path checks, plausible-range limits, and reading and checking JSON documents."""
 
 from __future__ import annotations
 
@@ -8,16 +9,20 @@ import stat
 import tempfile
 from pathlib import Path
 
+import numpy as np
+from numpy.typing import NDArray
 
-def write_atomic(path: str | Path, text: str) -> None:
+
+def write_atomic(path: str | Path, data: str | bytes) -> None:
     """A temporary file in the same folder, fsync, rename over path, fsync the folder: a crash leaves the
-    old file or the new one, never half of one. Mode as open() would give (a replaced file keeps its own)."""
+    old file or the new one, never half of one. Mode as open() would give (a replaced file keeps its own).
+    Text is written as is (no newline translation), bytes as bytes (a table's binary companion)."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, _file_mode(path))  # mkstemp makes 0600; results are for the whole cell to read
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
+        with (os.fdopen(fd, "wb") if isinstance(data, bytes) else os.fdopen(fd, "w", newline="")) as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -132,3 +137,70 @@ def read_json(path: str | Path, what: str) -> object:
         raise ValueError(f"{path}: JSON nested too deeply to be a {what}") from None
     except ValueError as exc:  # e.g. an integer literal too long to convert
         raise ValueError(f"{path}: invalid JSON: {str(exc).splitlines()[0][:100]}") from None
+
+
+INT_LIMIT = 2**63  # integers of a document fit 64 bits
+
+
+def short(x: object) -> str:
+    """A value for an error message, cut short (a huge integer or string stays one short line)."""
+    big = isinstance(x, int) and not isinstance(x, bool) and abs(x) >= 10**30
+    r = f"an integer of {len(str(abs(x)))} digits" if big else repr(x)
+    return r if len(r) <= 60 else r[:57] + "..."
+
+
+class DocChecker:
+    """Type and range checks of a JSON document that name the file and the field in one line (tables,
+    plans); subclasses add the checks of their own fields."""
+
+    def __init__(self, where: str) -> None:
+        self.where = where
+
+    def fail(self, field_: str, msg: str) -> ValueError:
+        return ValueError(f"{self.where}: {field_ or 'top level'} {msg}")
+
+    def key(self, d: dict, k: str, parent: str = "") -> object:
+        if k not in d:
+            raise self.fail(f"{parent}.{k}" if parent else k, "is missing")
+        return d[k]
+
+    def obj(self, x: object, f: str) -> dict:
+        if not isinstance(x, dict):
+            raise self.fail(f, f"must be an object, got {type(x).__name__}")
+        return x
+
+    def list(self, x: object, f: str) -> list:
+        if not isinstance(x, list):
+            raise self.fail(f, f"must be a list, got {type(x).__name__}")
+        return x
+
+    def num(self, x: object, f: str, limit: float = np.inf, lo: float = -np.inf) -> float:
+        if isinstance(x, bool) or not isinstance(x, (int, float)):
+            raise self.fail(f, f"must be a finite number, got {short(x)}")
+        try:
+            y = float(x)
+        except OverflowError:
+            raise self.fail(f, "is out of range (beyond a 64-bit float)") from None
+        if not np.isfinite(y):
+            raise self.fail(f, f"must be a finite number, got {short(x)}")
+        if abs(y) > limit or y < lo:
+            raise self.fail(f, f"is out of the plausible range ({y:.6g})")
+        return y
+
+    def str(self, x: object, f: str) -> str:
+        if not isinstance(x, str):
+            raise self.fail(f, f"must be a string, got {short(x)}")
+        return x
+
+    def int(self, x: object, f: str, lo: int = -INT_LIMIT) -> int:
+        if isinstance(x, bool) or not isinstance(x, int):
+            raise self.fail(f, f"must be an integer, got {short(x)}")
+        if not lo <= x < INT_LIMIT:
+            raise self.fail(f, f"is out of range (an integer from {lo} to 2^63 - 1), got {short(x)}")
+        return x
+
+    def vec(self, x: object, n: int, f: str, limit: float = np.inf) -> NDArray[np.float64]:
+        if not isinstance(x, list) or len(x) != n:
+            got = len(x) if isinstance(x, list) else type(x).__name__
+            raise self.fail(f, f"must be a list of {n} numbers, got {got}")
+        return np.array([self.num(v, f, limit) for v in x])

@@ -48,7 +48,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
-from calib.fileio import read_json, write_atomic
+from calib.fileio import DocChecker, read_json, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import robot_info, software_version
@@ -600,56 +600,23 @@ def build_plan(
     )
 
 
-class _Check:
-    """Type checks that name the file and the field in one line."""
+PLAN_LIMIT = 1e9  # no plan value (degrees, seconds, counts) is anywhere near this
 
-    def __init__(self, where: str) -> None:
-        self.where = where
 
-    def fail(self, f: str, msg: str) -> ValueError:
-        return ValueError(f"{self.where}: {f} {msg}")
+class _Check(DocChecker):
+    """DocChecker with the plan's bound on every number, positive values and matrices of joint rows."""
 
-    def key(self, d: dict, k: str, parent: str = "") -> object:
-        if k not in d:
-            raise self.fail(f"{parent}.{k}" if parent else k, "is missing")
-        return d[k]
+    def num(self, x: object, f: str, limit: float = PLAN_LIMIT, lo: float = -np.inf) -> float:
+        return super().num(x, f, limit, lo)
 
-    def obj(self, x: object, f: str) -> dict:
-        if not isinstance(x, dict):
-            raise self.fail(f, f"must be an object, got {type(x).__name__}")
-        return x
-
-    def list(self, x: object, f: str) -> list:
-        if not isinstance(x, list):
-            raise self.fail(f, f"must be a list, got {type(x).__name__}")
-        return x
-
-    def str(self, x: object, f: str) -> str:
-        if not isinstance(x, str):
-            raise self.fail(f, f"must be a string, got {x!r}")
-        return x
-
-    def num(self, x: object, f: str) -> float:
-        if type(x) not in (int, float) or not np.isfinite(x) or abs(x) > 1e9:
-            raise self.fail(f, f"must be a finite number, got {x!r}")
-        return float(x)
+    def vec(self, x: object, n: int, f: str, limit: float = PLAN_LIMIT) -> Array:
+        return super().vec(x, n, f, limit)
 
     def pos(self, x: object, f: str) -> float:
         val = self.num(x, f)
         if val <= 0:
             raise self.fail(f, f"must be > 0, got {x!r}")
         return val
-
-    def int(self, x: object, f: str) -> int:
-        if type(x) is not int or abs(x) > 2**53:
-            raise self.fail(f, f"must be an integer, got {x!r}")
-        return x
-
-    def vec(self, x: object, n: int, f: str) -> Array:
-        if not isinstance(x, list) or len(x) != n:
-            got = len(x) if isinstance(x, list) else type(x).__name__
-            raise self.fail(f, f"must be a list of {n} numbers, got {got}")
-        return np.array([self.num(val, f) for val in x])
 
     def mat(self, x: object, n: int, f: str) -> Array:
         rows = self.list(x, f)

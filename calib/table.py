@@ -63,9 +63,7 @@ import copy
 import hashlib
 import io
 import json
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from functools import cached_property
@@ -75,7 +73,7 @@ from pathlib import Path
 import numpy as np
 
 from calib import se3
-from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, read_json, write_atomic
+from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, DocChecker, read_json, short, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -87,7 +85,6 @@ CORRECTOR_CHOICES = (*CORRECTOR_NAMES, "auto")
 UNUSABLE_FLAGS = ("degenerate", "deviates_from_global", "residual_outlier")
 BINARY_MIN_ROWS = 1000  # entries (or field poses) from which save() writes the .npz companion
 ROTVEC_LIMIT_DEG = 180.0 * (1.0 + 1e-9)
-INT_LIMIT = 2**63
 _ENTRY_KEYS = {"target": "i", "q_deg": "q", "q_min_deg": "q", "q_max_deg": "q", "target_pose": 6, "X": 6,
                "Y": 6, "radius_mm": 0, "sigma_deg": 0, "rot_rms_deg": 0, "pos_rms_mm": 0, "n_poses": "i"}
 _RANGE = "is not finite or out of the plausible range"
@@ -303,7 +300,7 @@ class CalibrationTable:
             a, flags = v.entries(raw, n)
         elif isinstance(raw, dict) and "stored_in" in raw:
             if arrays is None:
-                raise v.fail("entries", f"are stored in {_short(raw['stored_in'])} but the table has no "
+                raise v.fail("entries", f"are stored in {short(raw['stored_in'])} but the table has no "
                              "arrays block")
             K = v.int(v.key(raw, "count", "entries"), "entries.count")
             a = {k: arrays[k] for k in _ENTRY_KEYS}
@@ -359,55 +356,8 @@ def _from6(a: Array) -> Array:
     return se3.from_rotvec(np.radians(a[:, 3:]), a[:, :3])
 
 
-class _Validator:
-    """Type and range checks that name the file and the field in one line."""
-
-    def __init__(self, where: str) -> None:
-        self.where = where
-
-    def fail(self, field_: str, msg: str) -> ValueError:
-        return ValueError(f"{self.where}: {field_ or 'top level'} {msg}")
-
-    def key(self, d: dict, k: str, parent: str) -> object:
-        if k not in d:
-            raise self.fail(f"{parent}.{k}" if parent else k, "is missing")
-        return d[k]
-
-    def obj(self, x: object, f: str) -> dict:
-        if not isinstance(x, dict):
-            raise self.fail(f, f"must be an object, got {type(x).__name__}")
-        return x
-
-    def num(self, x: object, f: str, limit: float = np.inf, lo: float = -np.inf) -> float:
-        if isinstance(x, bool) or not isinstance(x, (int, float)):
-            raise self.fail(f, f"must be a finite number, got {_short(x)}")
-        try:
-            y = float(x)
-        except OverflowError:
-            raise self.fail(f, "is out of range (beyond a 64-bit float)") from None
-        if not np.isfinite(y):
-            raise self.fail(f, f"must be a finite number, got {_short(x)}")
-        if abs(y) > limit or y < lo:
-            raise self.fail(f, f"is out of the plausible range ({y:.6g})")
-        return y
-
-    def str(self, x: object, f: str) -> str:
-        if not isinstance(x, str):
-            raise self.fail(f, f"must be a string, got {_short(x)}")
-        return x
-
-    def int(self, x: object, f: str, lo: int = -INT_LIMIT) -> int:
-        if isinstance(x, bool) or not isinstance(x, int):
-            raise self.fail(f, f"must be an integer, got {_short(x)}")
-        if not lo <= x < INT_LIMIT:
-            raise self.fail(f, f"is out of range (an integer from {lo} to 2^63 - 1), got {_short(x)}")
-        return x
-
-    def vec(self, x: object, n: int, f: str, limit: float = np.inf) -> Array:
-        if not isinstance(x, list) or len(x) != n:
-            got = len(x) if isinstance(x, list) else type(x).__name__
-            raise self.fail(f, f"must be a list of {n} numbers, got {got}")
-        return np.array([self.num(v, f, limit) for v in x])
+class _Validator(DocChecker):
+    """DocChecker plus the table's own fields (transforms, qualities, entries, correctors)."""
 
     def flags(self, fl: object, f: str) -> list[str]:
         if not isinstance(fl, list) or not all(isinstance(x, str) for x in fl):
@@ -469,7 +419,7 @@ class _Validator:
         flags: list[list[str]] = [[] for _ in range(K)]
         for k, fl in d.items():
             if not k.isdigit() or int(k) >= K:
-                raise self.fail("entries.flags", f"has key {_short(k)}, not an entry index below {K}")
+                raise self.fail("entries.flags", f"has key {short(k)}, not an entry index below {K}")
             flags[int(k)] = self.flags(fl, f"entries.flags.{k}")
         return flags
 
@@ -520,7 +470,7 @@ class _Validator:
         c = self.obj(x, "correctors")
         for k, choices in (("default", CORRECTOR_CHOICES), ("auto", CORRECTOR_NAMES)):
             if self.key(c, k, "correctors") not in choices:
-                raise self.fail(f"correctors.{k}", f"must be one of {', '.join(choices)}, got {_short(c[k])}")
+                raise self.fail(f"correctors.{k}", f"must be one of {', '.join(choices)}, got {short(c[k])}")
         reg = self.obj(self.key(c, "region", "correctors"), "correctors.region")
         self.num(self.key(reg, "nearest_max_deg", "correctors.region"), "correctors.region.nearest_max_deg",
                  JOINT_LIMIT_DEG * n, lo=0.0)
@@ -565,7 +515,7 @@ class _Validator:
             q = f"{f}.{g}"
             gp = self.obj(gp, q)
             if self.key(gp, "kernel", q) not in ("matern32", "matern52", "rbf"):
-                raise self.fail(f"{q}.kernel", f"is not a known kernel: {_short(gp['kernel'])}")
+                raise self.fail(f"{q}.kernel", f"is not a known kernel: {short(gp['kernel'])}")
             ell = self.vec(self.key(gp, "length_scales_deg", q), n, f"{q}.length_scales_deg", 1e9)
             if (ell <= 0).any():
                 raise self.fail(f"{q}.length_scales_deg", "must be positive")
@@ -607,30 +557,6 @@ class _Validator:
             raise self.fail("arrays field_q_deg", f"holds {J} poses; a residual field needs at least 4")
 
 
-def _short(x: object) -> str:
-    """A value for an error message, cut short (a huge integer or string stays one short line)."""
-    big = isinstance(x, int) and not isinstance(x, bool) and abs(x) >= 10**30
-    r = f"an integer of {len(str(abs(x)))} digits" if big else repr(x)
-    return r if len(r) <= 60 else r[:57] + "..."
-
-
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    """write_atomic for bytes (the binary companion)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, path.stat().st_mode & 0o777 if path.exists() else 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def save(table: CalibrationTable, path: str | Path, *, binary: bool | None = None) -> Path:
     """Write the table atomically. Binary (None: when it has >= BINARY_MIN_ROWS entries or field poses):
     the arrays go to a companion '<stem>.npz' next to it, written first, named and checksummed in the JSON."""
@@ -649,7 +575,7 @@ def save(table: CalibrationTable, path: str | Path, *, binary: bool | None = Non
     np.savez(buf, **arrays)
     data = buf.getvalue()
     doc["arrays"] = {"file": npz.name, "sha256": hashlib.sha256(data).hexdigest()}
-    _write_bytes_atomic(npz, data)
+    write_atomic(npz, data)
     write_atomic(path, json.dumps(doc, indent=1, allow_nan=False) + "\n")
     return path
 
@@ -670,7 +596,7 @@ def _load_arrays(path: Path, d: dict) -> dict[str, Array]:
     name = v.str(v.key(a, "file", "arrays"), "arrays.file")
     sha = v.str(v.key(a, "sha256", "arrays"), "arrays.sha256")
     if Path(name).name != name or not name.endswith(".npz"):
-        raise v.fail("arrays.file", f"must be a .npz file name beside the table, got {_short(name)}")
+        raise v.fail("arrays.file", f"must be a .npz file name beside the table, got {short(name)}")
     npz = path.parent / name
     if not npz.is_file():
         raise v.fail("arrays.file", f"names {name}, which is missing")
