@@ -279,11 +279,21 @@ def cross_validate_dense(
     pp, pe = np.where(deg, gp_, pp), np.where(deg, ge, pe)  # a fallback is predicted as global
     models["nearest-local"] = em
     out["nearest-local"] = _pose_errors(el, pl, pp, pe, em, deg, reg.inside(near))
+    out.update(_cv_fields(q[cv], R[cv], S[cv], cv, g, fields, models, near, reg.inside(near)))
+    return out, models
+
+
+def _cv_fields(q: Array, R: Array, S: Array, exclude: np.ndarray, g: handeye.HandEye, fields: tuple,
+               models: dict[str, ErrorModel], near: Array, inside: np.ndarray) -> dict[str, PoseErrors]:
+    """The fields' leave-one-out errors at CV poses (each predicted without the poses `exclude`) and
+    their error models (added to `models`): the GP's own variance for "field", a fitted
+    error-vs-distance model for "field-idw"."""
+    out: dict[str, PoseErrors] = {}
     for name, f in zip(("field-idw", "field"), fields, strict=True):
         if f is None:
             continue
-        pr = f.predict(q[cv], exclude=cv)
-        ef, pf = _errors(R[cv], S[cv], g.X @ pr.E, g.Y)
+        pr = f.predict(q, exclude=exclude)
+        ef, pf = _errors(R, S, g.X @ pr.E, g.Y)
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
             em = fit_error_model(near, pf, ef, pp, pe)
@@ -291,8 +301,8 @@ def cross_validate_dense(
             em = fit_error_model(near, pf, ef, cap=models["global"])
             pp, pe = em.predict(near)
         models[name] = em
-        out[name] = _pose_errors(ef, pf, pp, pe, em, np.zeros(len(cv)), reg.inside(near))
-    return out, models
+        out[name] = _pose_errors(ef, pf, pp, pe, em, np.zeros(len(q)), inside)
+    return out
 
 
 def _nearest_excluding(q: Array, idx: Array) -> Array:
@@ -423,19 +433,7 @@ def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: tuple, *, s
     em = fit_error_model(d_cv[ok], pl[ok], el[ok], cap=glob) if ok.sum() >= 3 else glob
     models["nearest-local"] = em
     cv["nearest-local"] = _pose_errors(el, pl, *em.predict(d_cv), em, deg_cv, reg.inside(near_cv))
-    for name, f in zip(("field-idw", "field"), fields, strict=True):
-        if f is None:
-            continue
-        pr = f.predict(q[cvp], exclude=cv_idx)
-        ef, pf = _errors(R[cvp], S[cvp], g.X @ pr.E, g.Y)
-        if name == "field":
-            pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
-            em = fit_error_model(near_cv, pf, ef, pp, pe)
-        else:
-            em = fit_error_model(near_cv, pf, ef, cap=models["global"])
-            pp, pe = em.predict(near_cv)
-        models[name] = em
-        cv[name] = _pose_errors(ef, pf, pp, pe, em, np.zeros(len(cvp)), reg.inside(near_cv))
+    cv.update(_cv_fields(q[cvp], R[cvp], S[cvp], cv_idx, g, fields, models, near_cv, reg.inside(near_cv)))
     return cv, models
 
 
