@@ -145,14 +145,15 @@ def _exit_text(code: int | None) -> str:
 def _recv_message(sock: socket.socket, kind: str) -> bytes:
     """The payload of the next RTDE message of `kind` (others, e.g. text messages, are skipped)."""
     while True:
-        head = _recv_exact(sock, 3)
+        head = recv_exact(sock, 3)
         size, got = struct.unpack(">HB", head)
-        payload = _recv_exact(sock, size - 3) if size > 3 else b""
+        payload = recv_exact(sock, size - 3) if size > 3 else b""
         if chr(got) == kind:
             return payload
 
 
-def _recv_exact(sock: socket.socket, n: int) -> bytes:
+def recv_exact(sock: socket.socket, n: int) -> bytes:
+    """Exactly n bytes of an RTDE stream (also the loopback controller's reader); ConnectionError at EOF."""
     buf = bytearray()
     while len(buf) < n:
         chunk = sock.recv(n - len(buf))

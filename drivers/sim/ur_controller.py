@@ -54,7 +54,7 @@ import numpy as np
 from calib import se3
 from drivers.base import MotionRejected, ProtectiveStop
 from drivers.sim.cell import Cell, CellConfig
-from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
+from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S, recv_exact
 
 log = logging.getLogger("ur_controller")
 
@@ -182,16 +182,6 @@ def sim_move_time_s(d: float, v: float, a: float) -> float:
         return 0.0
     t_trap = d / v + v / a if d >= v * v / a else 2.0 * float(np.sqrt(d / a))
     return max(t_trap, 1.5 * d / v, float(np.sqrt(6.0 * d / a)))
-
-
-def _recv_exact(sock: socket.socket, n: int) -> bytes:
-    buf = bytearray()
-    while len(buf) < n:
-        chunk = sock.recv(n - len(buf))
-        if not chunk:
-            raise ConnectionError("peer closed")
-        buf += chunk
-    return bytes(buf)
 
 
 class _Snapshot:
@@ -591,8 +581,8 @@ class _RtdeSession:
     def run(self) -> None:
         try:
             while True:
-                size, kind = struct.unpack(">HB", _recv_exact(self.sock, 3))
-                payload = _recv_exact(self.sock, size - 3) if size > 3 else b""
+                size, kind = struct.unpack(">HB", recv_exact(self.sock, 3))
+                payload = recv_exact(self.sock, size - 3) if size > 3 else b""
                 self._handle(chr(kind), payload)
         finally:
             self._closed.set()
