@@ -212,7 +212,7 @@ def correct(
         raise ValueError(f"commanded poses must be (..., 4, 4) transforms, got shape {T_S.shape}")
     _check_rigid(T_S)
     name = table.default_corrector if corrector is None else corrector
-    state = correctors.state_of(table)
+    state = correctors.state_of(table, model)
     if name not in correctors.CHOICES:
         raise ValueError(f"unknown corrector '{name}' (choose from {', '.join(correctors.CHOICES)})")
     if name != "nearest-local" and state is None:

@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike
 from scipy.optimize import nnls
 from scipy.spatial import cKDTree
 
-from calib import calibrate, handeye, metrics
+from calib import arm_trend, calibrate, handeye, metrics
 from calib import field as fld
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
@@ -235,11 +235,14 @@ class Fitted:
 
 
 def fit_fields(q: Array, R: Array, S: Array, X0: Array, Y0: Array, *, gp: bool = True, k: int = 48,
-               fit_max: int = 400) -> tuple[fld.ResidualField, fld.ResidualField | None]:
-    """The IDW and (if gp) GP residual fields of training poses about the global calibration."""
+               fit_max: int = 400, model: RobotModel | None = None
+               ) -> tuple[fld.ResidualField, fld.ResidualField | None]:
+    """The IDW and (if gp) GP residual fields of training poses about the global calibration; with the
+    robot model the GP's prior mean is the arm trend (calib.arm_trend)."""
     E = fld.residuals(R, S, X0, Y0)
     idw = fld.fit(q, E, "idw")
-    return idw, (fld.fit(q, E, "gp", k=k, fit_max=fit_max) if gp else None)
+    arm = None if model is None else (model, X0)
+    return idw, (fld.fit(q, E, "gp", k=k, fit_max=fit_max, arm=arm) if gp else None)
 
 
 def _cv_subset(n: int, seed: int, cv_max: int) -> np.ndarray:
@@ -279,20 +282,21 @@ def cross_validate_dense(
     pp, pe = np.where(deg, gp_, pp), np.where(deg, ge, pe)  # a fallback is predicted as global
     models["nearest-local"] = em
     out["nearest-local"] = _pose_errors(el, pl, pp, pe, em, deg, reg.inside(near))
-    out.update(_cv_fields(q[cv], R[cv], S[cv], cv, g, fields, models, near, reg.inside(near)))
+    out.update(_cv_fields(cv, R[cv], S[cv], fld.residuals(R, S, g.X, g.Y), g, fields, models, near,
+                          reg.inside(near)))
     return out, models
 
 
-def _cv_fields(q: Array, R: Array, S: Array, exclude: np.ndarray, g: handeye.HandEye, fields: tuple,
+def _cv_fields(cv: np.ndarray, R: Array, S: Array, E_fit: Array, g: handeye.HandEye, fields: tuple,
                models: dict[str, ErrorModel], near: Array, inside: np.ndarray) -> dict[str, PoseErrors]:
-    """The fields' leave-one-out errors at CV poses (each predicted without the poses `exclude`) and
-    their error models (added to `models`): the GP's own variance for "field", a fitted
-    error-vs-distance model for "field-idw"."""
+    """The fields' cross-validated errors at CV poses (cv: indices into the poses the fields were fitted
+    on, whose residuals are E_fit; R, S: the CV poses') and their error models (added to `models`): the
+    GP's own variance for "field", a fitted error-vs-distance model for "field-idw"."""
     out: dict[str, PoseErrors] = {}
     for name, f in zip(("field-idw", "field"), fields, strict=True):
         if f is None:
             continue
-        pr = f.predict(q, exclude=exclude)
+        pr = fld.cv_predict(f, E_fit, cv)
         ef, pf = _errors(R, S, g.X @ pr.E, g.Y)
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
@@ -301,7 +305,7 @@ def _cv_fields(q: Array, R: Array, S: Array, exclude: np.ndarray, g: handeye.Han
             em = fit_error_model(near, pf, ef, cap=models["global"])
             pp, pe = em.predict(near)
         models[name] = em
-        out[name] = _pose_errors(ef, pf, pp, pe, em, np.zeros(len(q)), inside)
+        out[name] = _pose_errors(ef, pf, pp, pe, em, np.zeros(len(cv)), inside)
     return out
 
 
@@ -341,14 +345,15 @@ class CorrectorHoldout:
 
 def holdout(
     q: Array, R: Array, S: Array, test: np.ndarray, *, N: int = 16, solver: str = "shah",
-    names: tuple[str, ...] = CHOICES, seed: int = 0, cv_max: int = CV_MAX,
+    names: tuple[str, ...] = CHOICES, seed: int = 0, cv_max: int = CV_MAX, model: RobotModel | None = None,
 ) -> CorrectorHoldout:
-    """Every corrector fitted on the non-test poses and judged on ALL test poses (fallbacks counted)."""
+    """Every corrector fitted on the non-test poses and judged on ALL test poses (fallbacks counted);
+    model: the robot's, for the field's arm trend."""
     J = len(q)
     train = np.setdiff1d(np.arange(J), test)
     g = calibrate.global_calibration(R[train], S[train], solver=solver)
     need_gp = "field" in names or "auto" in names
-    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=need_gp)
+    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=need_gp, model=model)
     cv, models = cross_validate_dense(q[train], R[train], S[train], g, fields, N, solver=solver, seed=seed,
                                       cv_max=cv_max)
     auto = choose_auto(cv)
@@ -359,7 +364,7 @@ def holdout(
 
 # ---- a target campaign ------------------------------------------------------------------------------
 def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] = CHOICES, seed: int = 0,
-             cv_max: int = CV_MAX) -> CorrectorHoldout:
+             cv_max: int = CV_MAX, model: RobotModel | None = None) -> CorrectorHoldout:
     """Every corrector at the target poses of a campaign, fitted on the fiducials only (the targets are
     the test poses, as in the paper); nearest-local is each target's own local calibration."""
     poses, R, g, loc = sol.poses, sol.R, sol.g, sol.local
@@ -369,7 +374,7 @@ def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] = CHOICE
     test = loc.target_index
     train = np.flatnonzero(sol.fiducials)
     need_gp = "field" in names or "auto" in names
-    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=need_gp)
+    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=need_gp, model=model)
     cv, models = cross_validate_campaign(sol, fields, seed=seed, cv_max=cv_max)
     dth = centre_distance(q[test], q[loc.members], loc.weights)
     return _judged(test, q[test], R[test], S[test], g, loc.he.X, loc.he.Y,
@@ -433,7 +438,8 @@ def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: tuple, *, s
     em = fit_error_model(d_cv[ok], pl[ok], el[ok], cap=glob) if ok.sum() >= 3 else glob
     models["nearest-local"] = em
     cv["nearest-local"] = _pose_errors(el, pl, *em.predict(d_cv), em, deg_cv, reg.inside(near_cv))
-    cv.update(_cv_fields(q[cvp], R[cvp], S[cvp], cv_idx, g, fields, models, near_cv, reg.inside(near_cv)))
+    cv.update(_cv_fields(cv_idx, R[cvp], S[cvp], fld.residuals(R[train], S[train], g.X, g.Y), g, fields,
+                         models, near_cv, reg.inside(near_cv)))
     return cv, models
 
 
@@ -477,10 +483,10 @@ def fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, *, N: int
     if poses.has_targets:
         sol = calibrate.solve_campaign(poses, model, plate, solver=solver)
         tr = np.flatnonzero(sol.fiducials)
-        fields = fit_fields(q[tr], R[tr], S[tr], sol.g.X, sol.g.Y, gp=gp)
+        fields = fit_fields(q[tr], R[tr], S[tr], sol.g.X, sol.g.Y, gp=gp, model=model)
         cv, models = cross_validate_campaign(sol, fields, seed=seed)
     else:
-        fields = fit_fields(q, R, S, X0, Y0, gp=gp)
+        fields = fit_fields(q, R, S, X0, Y0, gp=gp, model=model)
         cv, models = cross_validate_dense(q, R, S, _Global(X0, Y0), fields, N, solver=solver, seed=seed)
     idw, gpf = (None if f is None else fld.with_data(f, q, E_all) for f in fields)
     return Fitted(np.asarray(X0), np.asarray(Y0), Region.of(q), idw, gpf, models, cv_figures(cv),
@@ -488,8 +494,10 @@ def fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, *, N: int
 
 
 def state_to_json(f: Fitted, default: str) -> tuple[dict, dict[str, Array]]:
-    """The table's "correctors" block and its arrays (joints deg, residual mm / deg, for the npz)."""
-    fd = f.field_gp or f.field_idw
+    """The table's "correctors" block and its arrays (for the npz): the measured joints (deg) and
+    residuals (mm / deg); with an arm trend also the GP's residuals about it and the trend's
+    coefficients and covariance (residual units per parameter, see calib.arm_trend)."""
+    fd = f.field_idw or f.field_gp
     doc = {
         "default": default, "auto": f.auto,
         "region": {"nearest_max_deg": float(np.degrees(f.region.max_rad))},
@@ -502,18 +510,37 @@ def state_to_json(f: Fitted, default: str) -> tuple[dict, dict[str, Array]]:
     arrays = {} if fd is None else {
         "field_q_deg": np.degrees(fd.q_rad), "field_t_mm": fd.v[:, :3],
         "field_rotvec_deg": np.degrees(fd.v[:, 3:])}
+    if f.field_gp is not None and f.field_gp.trend is not None:
+        t = f.field_gp.trend
+        vg = f.field_gp.v
+        arrays |= {"field_gp_t_mm": vg[:, :3], "field_gp_rotvec_deg": np.degrees(vg[:, 3:]),
+                   "field_trend_beta": t.beta, "field_trend_cov": t.cov}
     return doc, arrays
 
 
-def state_from_json(doc: dict, arrays: dict[str, Array], X0: Array, Y0: Array) -> Fitted:
-    """Inverse of state_to_json (the table loader has validated types and shapes)."""
+def state_from_json(doc: dict, arrays: dict[str, Array], X0: Array, Y0: Array,
+                    model: RobotModel | None = None) -> Fitted:
+    """Inverse of state_to_json (the table loader has validated types and shapes); a field with an arm
+    trend needs the robot model."""
     fdoc = doc.get("field")
     idw = gpf = None
     q = np.radians(np.asarray(arrays["field_q_deg"], dtype=float))
     if fdoc is not None:
         v = np.concatenate([arrays["field_t_mm"], np.radians(arrays["field_rotvec_deg"])], axis=1)
         idw = None if fdoc.get("idw") is None else fld.ResidualField.from_params(q, v, fdoc["idw"])
-        gpf = None if fdoc.get("gp") is None else fld.ResidualField.from_params(q, v, fdoc["gp"])
+        gdoc = fdoc.get("gp")
+        if gdoc is not None and gdoc.get("trend") is not None:
+            if model is None:
+                raise ValueError("the table's residual field has an arm trend: the robot model is needed")
+            tp = gdoc["trend"]
+            trend = arm_trend.ArmTrend(np.asarray(arrays["field_trend_beta"], dtype=float),
+                                       np.asarray(arrays["field_trend_cov"], dtype=float),
+                                       int(tp["harmonics"]), float(tp["lambda_rel"]), model, np.asarray(X0),
+                                       int(tp.get("harmonics_used", tp["harmonics"])))
+            vg = np.concatenate([arrays["field_gp_t_mm"], np.radians(arrays["field_gp_rotvec_deg"])], axis=1)
+            gpf = fld.ResidualField.from_params(q, vg, gdoc, trend)
+        elif gdoc is not None:
+            gpf = fld.ResidualField.from_params(q, v, gdoc)
     region = Region(q, float(np.radians(doc["region"]["nearest_max_deg"])))
     models = {n: ErrorModel.from_dict(m) for n, m in doc["error_models"].items()}
     return Fitted(X0, Y0, region, idw, gpf, models, doc.get("cross_validation", {}), doc["auto"])
@@ -531,12 +558,13 @@ def attach(table: CalibrationTable, poses: PoseSet, model: RobotModel, default: 
     return table
 
 
-def state_of(table: CalibrationTable) -> Fitted | None:
-    """The table's fitted corrector state (built once per table object), None for a plain table."""
+def state_of(table: CalibrationTable, model: RobotModel | None = None) -> Fitted | None:
+    """The table's fitted corrector state (built once per table object), None for a plain table; model:
+    the robot's (the table has checked it), which a field with an arm trend evaluates."""
     if table.correctors is None:
         return None
     cached = table.__dict__.get("_fitted")
     if cached is None:
-        cached = state_from_json(table.correctors, table.arrays, table.X0, table.Y0)
+        cached = state_from_json(table.correctors, table.arrays, table.X0, table.Y0, model)
         table.__dict__["_fitted"] = cached
     return cached

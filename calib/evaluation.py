@@ -251,7 +251,7 @@ def holdout_correctors(poses: PoseSet, model: RobotModel, H: int, seed: int = 0,
     """Every corrector on the hold-out split of holdout_evaluation, over all H test poses."""
     test = holdout_split(len(poses), H, seed, N)
     return correctors.holdout(poses.q_rad, model.fk(poses.q_rad), poses.S, test, N=N, solver=solver,
-                              names=names, seed=seed)
+                              names=names, seed=seed, model=model)
 
 
 def campaign_correctors(poses: PoseSet, model: RobotModel, solver: calibrate.Solver = "shah", *,
@@ -259,4 +259,4 @@ def campaign_correctors(poses: PoseSet, model: RobotModel, solver: calibrate.Sol
                         sol: calibrate.CampaignSolution | None = None) -> correctors.CorrectorHoldout:
     """Every corrector at the targets of a campaign, fitted on the fiducials (calib.correctors.campaign)."""
     sol = sol or calibrate.solve_campaign(poses, model, plate, solver=solver)
-    return correctors.campaign(sol, names=names)
+    return correctors.campaign(sol, names=names, model=model)

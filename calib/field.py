@@ -19,10 +19,15 @@ Two interpolators:
   live in the tangent space of SO(3) at the residuals' Karcher mean (residuals are ~0.1 deg, where that
   chart is exact to ~1e-7 rad). The predictive variance (noise included: it is what a measurement of
   the corrected pose sees) is the predicted error.
+  With the arm's model (fit(..., arm=(model, X0))) the GP's prior mean is calib.arm_trend's linear
+  model of the arm's errors (universal kriging): the GP interpolates what that trend leaves, the
+  predicted residual is trend o GP and the trend's coefficient uncertainty adds to the variance. Far
+  from the data the field then falls back to the trend, not to the bare global calibration.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,7 +37,8 @@ from scipy.linalg.lapack import dpotri as _dpotri
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
-from calib import rotations, se3
+from calib import arm_trend, rotations, se3
+from calib.kinematics import RobotModel
 from calib.se3 import Array
 
 METHODS = ("gp", "idw")
@@ -116,6 +122,7 @@ class ResidualField:
     gp_r: GroupGP | None = None
     idw_power: float = 2.0
     prior_dist_rad: float = np.inf  # idw: D, the distance beyond which the field fades to the identity
+    trend: arm_trend.ArmTrend | None = None  # gp: the prior mean; v is then the residual it leaves
 
     def __post_init__(self) -> None:
         self._tree_l1 = cKDTree(self.q_rad)
@@ -128,16 +135,24 @@ class ResidualField:
                 float(np.degrees(self.prior_dist_rad)),
                 "base_rotvec_rad": se3.rotvec_of(self.base_R).tolist(),
                 "gp_translation": None if self.gp_t is None else self.gp_t.to_dict(),
-                "gp_rotation": None if self.gp_r is None else self.gp_r.to_dict()}
+                "gp_rotation": None if self.gp_r is None else self.gp_r.to_dict(),
+                "trend": None if self.trend is None else self.trend.params()}
 
     @classmethod
-    def from_params(cls, q_rad: Array, v: Array, p: dict) -> ResidualField:
+    def from_params(cls, q_rad: Array, v: Array, p: dict, trend: arm_trend.ArmTrend | None = None
+                    ) -> ResidualField:
+        """Inverse of params() with the arrays; a field with a trend needs it (calib.correctors rebuilds it
+        from the table's coefficients and the robot model)."""
+        if p.get("trend") is not None and trend is None:
+            raise ValueError("this residual field has an arm trend: its coefficients and the robot model "
+                             "are needed")
         gt, gr = p.get("gp_translation"), p.get("gp_rotation")
         return cls(np.asarray(q_rad, dtype=float), np.asarray(v, dtype=float),
                    se3.exp_so3(np.asarray(p["base_rotvec_rad"], dtype=float)), p["method"], int(p["k"]),
                    None if gt is None else GroupGP.from_dict(gt),
                    None if gr is None else GroupGP.from_dict(gr), float(p["idw_power"]),
-                   np.inf if p.get("prior_dist_deg") is None else float(np.radians(p["prior_dist_deg"])))
+                   np.inf if p.get("prior_dist_deg") is None else float(np.radians(p["prior_dist_deg"])),
+                   trend if p.get("trend") is not None else None)
 
     def nearest(self, q: ArrayLike) -> Array:
         """Eq.-10 distance (rad) of each query to the nearest measured pose."""
@@ -157,6 +172,11 @@ class ResidualField:
             vr, rv = self._gp(q, self.gp_r, 3, ex)
         Rr = self.base_R @ se3.exp_so3(vr)
         E = se3.make(Rr, vt)
+        if self.trend is not None:
+            H = self.trend.basis(q)
+            E = from_vec(self.trend.mean(q, H)) @ E
+            tv = self.trend.var(q, H)
+            pv, rv = pv + tv[:, :3].sum(1), rv + tv[:, 3:].sum(1)
         near = self.nearest(q) if ex is None else self._nearest_excluding(q, ex)
         return FieldPrediction(E, pv, rv, near)
 
@@ -303,16 +323,20 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
 
 def fit(
     q_rad: ArrayLike, E: ArrayLike, method: str = "gp", *, k: int = 48, fit_max: int = 400, seed: int = 0,
-    kern: str = "matern32",
+    kern: str = "matern32", arm: tuple[RobotModel, Array] | None = None,
 ) -> ResidualField:
-    """A residual field from measured joints (J, n) and residual transforms E (J, 4, 4)."""
+    """A residual field from measured joints (J, n) and residual transforms E (J, 4, 4); arm = (robot
+    model, X_0): the GP's prior mean is the arm trend fitted on the same poses."""
     if method not in METHODS:
         raise ValueError(f"unknown field method '{method}' (choose from {', '.join(METHODS)})")
     q, E = np.asarray(q_rad, dtype=float), np.asarray(E, dtype=float)
     if len(q) < 4:
         raise ValueError(f"a residual field needs at least 4 measured poses, got {len(q)}")
-    base = rotations.karcher_mean(E[:, :3, :3])
-    v = np.concatenate([E[:, :3, 3], se3.rotvec_of(base.T @ E[:, :3, :3])], axis=1)
+    trend = None
+    if method == "gp" and arm is not None:
+        trend = _fit_trend(arm[0], q, E, arm[1])
+        E = _about(trend, q, E, trend.H_fit)
+    base, v = _tangent(E)
     gp_t = gp_r = None
     prior = np.inf
     if method == "idw":
@@ -320,7 +344,56 @@ def fit(
     if method == "gp":
         gp_t = fit_gp(q, v[:, :3], kern=kern, fit_max=fit_max, seed=seed)
         gp_r = fit_gp(q, v[:, 3:], kern=kern, fit_max=fit_max, seed=seed + 1)
-    return ResidualField(q, v, base, method, k if method == "gp" else 8, gp_t, gp_r, 2.0, prior)
+    return ResidualField(q, v, base, method, k if method == "gp" else 8, gp_t, gp_r, 2.0, prior, trend)
+
+
+def _fit_trend(model: RobotModel, q: Array, E: Array, X0: Array) -> arm_trend.ArmTrend:
+    """The arm trend of residuals E, keeping its basis and statistics for the folds of cv_predict."""
+    H = arm_trend.basis(model, q, X0)
+    v = to_vec(E)
+    w = arm_trend.weights(v)
+    st = arm_trend.stats(H, v, w)
+    t = arm_trend.solve(st, w, model, X0)
+    t.H_fit, t.stats_fit, t.w_fit = H, st, w
+    return t
+
+
+def _about(trend: arm_trend.ArmTrend, q: Array, E: Array, H: Array | None = None) -> Array:
+    """Residuals E seen from the trend: what the GP interpolates."""
+    return se3.inv(from_vec(trend.mean(q, H))) @ E
+
+
+def _tangent(E: Array) -> tuple[Array, Array]:
+    """The residuals' Karcher-mean rotation and their 6-vectors about it."""
+    base = rotations.karcher_mean(E[:, :3, :3])
+    return base, np.concatenate([E[:, :3, 3], se3.rotvec_of(base.T @ E[:, :3, :3])], axis=1)
+
+
+def cv_predict(f: ResidualField, E: ArrayLike, idx: ArrayLike, *, folds: int = 5, seed: int = 0
+               ) -> FieldPrediction:
+    """Cross-validated predictions at f's own poses idx, E (J, 4, 4) the residuals f was fitted on: each
+    pose predicted without itself (leave-one-out in the interpolator, hyper-parameters kept) and, with a
+    trend, by the trend refitted without the pose's fold (folds of idx), so that the figure judges
+    what a new pose would get."""
+    idx = np.asarray(idx, dtype=int)
+    if f.trend is None or f.trend.stats_fit is None:
+        return f.predict(f.q_rad[idx], exclude=idx)
+    E = np.asarray(E, dtype=float)
+    t, q = f.trend, f.q_rad
+    part = np.random.default_rng(seed).permutation(len(idx)) % max(1, min(folds, len(idx)))
+    out = FieldPrediction(np.empty((len(idx), 4, 4)), *np.empty((3, len(idx))))
+    for k in np.unique(part):
+        sel = np.flatnonzero(part == k)
+        drop = idx[sel]
+        H_drop = t.H_fit[drop]
+        st = t.stats_fit - arm_trend.stats(H_drop, to_vec(E[drop]), t.w_fit)
+        tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics)
+        base, v = _tangent(_about(tk, q, E, t.H_fit))
+        fk = ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, tk)
+        pr = fk.predict(q[drop], exclude=drop)
+        out.E[sel], out.pos_var_mm2[sel], out.rot_var_rad2[sel], out.nearest_rad[sel] = (
+            pr.E, pr.pos_var_mm2, pr.rot_var_rad2, pr.nearest_rad)
+    return out
 
 
 def region_radius(q_rad: ArrayLike, factor: float = 1.5) -> float:
@@ -338,9 +411,11 @@ def region_radius(q_rad: ArrayLike, factor: float = 1.5) -> float:
 
 
 def with_data(f: ResidualField, q_rad: ArrayLike, E: ArrayLike) -> ResidualField:
-    """The same interpolator and fitted hyper-parameters over other measured poses (e.g. all poses of a
-    campaign after fitting on its fiducials): no refit."""
+    """The same interpolator, fitted hyper-parameters and trend over other measured poses (e.g. all poses
+    of a campaign after fitting on its fiducials): no refit."""
     q, E = np.asarray(q_rad, dtype=float), np.asarray(E, dtype=float)
-    base = rotations.karcher_mean(E[:, :3, :3])
-    v = np.concatenate([E[:, :3, 3], se3.rotvec_of(base.T @ E[:, :3, :3])], axis=1)
-    return ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad)
+    if f.trend is not None:
+        E = _about(f.trend, q, E)
+    base, v = _tangent(E)
+    trend = None if f.trend is None else dataclasses.replace(f.trend, H_fit=None, stats_fit=None, w_fit=None)
+    return ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, trend)

@@ -72,7 +72,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calib import se3
+from calib import arm_trend, se3
 from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, DocChecker, read_json, short, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -89,6 +89,17 @@ _ENTRY_KEYS = {"target": "i", "q_deg": "q", "q_min_deg": "q", "q_max_deg": "q", 
                "Y": 6, "radius_mm": 0, "sigma_deg": 0, "rot_rms_deg": 0, "pos_rms_mm": 0, "n_poses": "i"}
 _RANGE = "is not finite or out of the plausible range"
 _FIELD_KEYS = {"field_q_deg": "q", "field_t_mm": 3, "field_rotvec_deg": 3}
+# present exactly when the GP field has an arm trend (correctors.field.gp.trend): P = its n_params
+_TREND_KEYS = {"field_gp_t_mm": 3, "field_gp_rotvec_deg": 3, "field_trend_beta": "p", "field_trend_cov": "pp"}
+TREND_VALUE_LIMIT = 1e12
+
+
+def _trend_params(correctors: dict) -> int:
+    """The arm trend's parameter count (0: no trend), checked against the robot's joint count later by
+    the corrector that evaluates it."""
+    fd = correctors.get("field") or {}
+    t = (fd.get("gp") or {}).get("trend")
+    return 0 if t is None else int(t["n_params"])
 
 
 def software_version() -> str:
@@ -319,11 +330,16 @@ class CalibrationTable:
         field_arrays: dict[str, Array] = {}
         if correctors is not None:
             correctors = v.correctors(correctors, n)
+            P = _trend_params(correctors)
             if "inline_arrays" in d:
-                field_arrays = v.inline_arrays(d["inline_arrays"], n)
+                field_arrays = v.inline_arrays(d["inline_arrays"], n, P)
             elif arrays is not None and all(k in arrays for k in _FIELD_KEYS):
-                field_arrays = {k: arrays[k] for k in _FIELD_KEYS}
-                v.field_ranges(field_arrays, n)
+                keys = list(_FIELD_KEYS) + (list(_TREND_KEYS) if P else [])
+                missing = [k for k in keys if k not in arrays]
+                if missing:
+                    raise v.fail("arrays.file", f"lacks {', '.join(missing)} (the field's arm trend)")
+                field_arrays = {k: arrays[k] for k in keys}
+                v.field_ranges(field_arrays, n, P)
             else:
                 raise v.fail("correctors", "needs the field arrays (inline_arrays or the arrays file)")
         rad = np.radians
@@ -528,22 +544,44 @@ class _Validator(DocChecker):
             ratio = gp.get("short_ratio")
             if ratio is not None and not 0 < self.num(ratio, f"{q}.short_ratio", 1.0):
                 raise self.fail(f"{q}.short_ratio", "must be in (0, 1]")
+        t = p.get("trend")
+        if t is not None:
+            if method != "gp":
+                raise self.fail(f"{f}.trend", "belongs to the gp field only")
+            q = f"{f}.trend"
+            t = self.obj(t, q)
+            h = self.int(self.key(t, "harmonics", q), f"{q}.harmonics", lo=0)
+            if h > 32:
+                raise self.fail(f"{q}.harmonics", f"must be <= 32, got {h}")
+            want = arm_trend.n_params(n, h)
+            if self.int(self.key(t, "n_params", q), f"{q}.n_params", lo=1) != want:
+                raise self.fail(f"{q}.n_params", f"must be {want} for {n} joints and {h} harmonics")
+            self.num(self.key(t, "lambda_rel", q), f"{q}.lambda_rel", 1e6, lo=0.0)
+            used = t.get("harmonics_used")
+            if used is not None and self.int(used, f"{q}.harmonics_used", lo=0) > h:
+                raise self.fail(f"{q}.harmonics_used", f"must be at most harmonics ({h})")
 
-    def inline_arrays(self, x: object, n: int) -> dict[str, Array]:
+    def inline_arrays(self, x: object, n: int, P: int = 0) -> dict[str, Array]:
         d = self.obj(x, "inline_arrays")
         out = {}
-        for k, s in _FIELD_KEYS.items():
+        keys = _FIELD_KEYS | (_TREND_KEYS if P else {})
+        for k, s in keys.items():
             rows = self.key(d, k, "inline_arrays")
-            m = n if s == "q" else s
+            if s == "p":
+                out[k] = self.vec(rows, P, f"inline_arrays.{k}")
+                continue
+            m = {"q": n, "pp": P}.get(s, s)
             if not isinstance(rows, list):
                 raise self.fail(f"inline_arrays.{k}", "must be a list of rows")
             out[k] = np.array([self.vec(r, m, f"inline_arrays.{k}[{i}]") for i, r in enumerate(rows)]
                               ).reshape(len(rows), m)
-        self.field_ranges(out, n)
+        self.field_ranges(out, n, P)
         return out
 
-    def field_ranges(self, a: dict[str, Array], n: int) -> None:
+    def field_ranges(self, a: dict[str, Array], n: int, P: int = 0) -> None:
         J = len(a["field_q_deg"])
+        if P:
+            self.trend_ranges(a, J, P)
         for k, s in _FIELD_KEYS.items():
             want = (J, n if s == "q" else s)
             if a[k].shape != want or a[k].dtype != np.float64:
@@ -555,6 +593,21 @@ class _Validator(DocChecker):
                 raise self.fail(f"arrays {k}[{int(np.argmax(bad))}]", _RANGE)
         if J < 4:
             raise self.fail("arrays field_q_deg", f"holds {J} poses; a residual field needs at least 4")
+
+    def trend_ranges(self, a: dict[str, Array], J: int, P: int) -> None:
+        """The arm trend's arrays: the GP residuals (J, 3) like the field's, coefficients (P,) and a
+        symmetric covariance (P, P), finite."""
+        for k, s in _TREND_KEYS.items():
+            want = {"p": (P,), "pp": (P, P)}.get(s, (J, s))
+            if a[k].shape != want or a[k].dtype != np.float64:
+                raise self.fail(f"arrays {k}", f"must be {want} of float64, got {a[k].shape} {a[k].dtype}")
+            lim = {"field_gp_t_mm": POSITION_LIMIT_MM, "field_gp_rotvec_deg": ROTVEC_LIMIT_DEG}.get(
+                k, TREND_VALUE_LIMIT)
+            if not np.isfinite(a[k]).all() or (np.abs(a[k]) > lim).any():
+                raise self.fail(f"arrays {k}", _RANGE)
+        cov = a["field_trend_cov"]
+        if not np.allclose(cov, cov.T, rtol=1e-9, atol=0.0):
+            raise self.fail("arrays field_trend_cov", "must be symmetric")
 
 
 def save(table: CalibrationTable, path: str | Path, *, binary: bool | None = None) -> Path:

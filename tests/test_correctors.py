@@ -223,7 +223,7 @@ def test_corrected_pose_is_the_field_transform(cell, ur10: RobotModel) -> None:
     c, tab = cell
     ti = np.flatnonzero(c.poses.is_target_pose)[:6]
     cr = correct.correct(tab, c.poses.S[ti], ur10, corrector="field", q_seed=c.poses.q_rad[ti])
-    st = correctors.state_of(tab)
+    st = correctors.state_of(tab, ur10)
     Xq, _, _, _ = st.predict_field("field", cr.q_rad)
     expect = tab.Y0 @ c.poses.S[ti] @ se3.inv(Xq)
     assert np.abs(cr.T_R[:, :3, 3] - expect[:, :3, 3]).max() < 1e-3

@@ -1,0 +1,204 @@
+"""The residual field's trend: the part of the residuals that a linear model of the arm's errors explains.
+
+What the global calibration misses is mostly the arm itself: placement (link length / twist / offset)
+errors, joints that bend under gravity, and joint-angle errors that repeat with the joint's turn
+(encoder eccentricity, gear run-out). To first order each of them adds a twist to the residual
+E(q) = (R(q) X_0)^-1 Y_0 S, linear in the unknown parameters with a known joint-dependent column:
+
+- a right twist xi of placement k (M_k -> M_k exp(xi)), k = 0..n: Ad((R X_0)^-1 C_k) xi, C_k the frame
+  of placement k (C_0 = M_0 covers the sensor-to-base error, C_n = R covers the flange-to-plate one);
+- a deflection of joint i proportional to the gravity torque of a unit mass at link l >= i (base z up
+  or down; what the masses and compliances are is left to the fit): tau_il(q) Ad((R X_0)^-1 F_i) (0, a_i);
+- joint-angle errors of joint i, sin(m q_i) and cos(m q_i) times the same joint column, m = 1..harmonics.
+
+The parameters are fitted by ridge regression on whitened residual components (translation mm and
+rotation rad divided by their rms); the ridge and how many harmonics (0..HARMONICS) the data support are
+chosen by generalized cross-validation on the fitted poses; the coefficient covariance gives a
+predictive variance. This is a model of what the field should look like, not a
+kinematic re-calibration: the robot's own model is untouched, and the Gaussian process of calib.field
+interpolates whatever this trend leaves (the trend is its prior mean: universal kriging).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from calib import se3
+from calib.kinematics import RobotModel
+from calib.se3 import Array
+
+HARMONICS = 4
+LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
+GRAVITY_DIR = np.array([0.0, 0.0, -1.0])  # in the robot base; a base mounted upside down gives -columns
+
+
+def n_params(n_joints: int, harmonics: int = HARMONICS) -> int:
+    """Columns of the basis: 6 per placement, one per (joint, link at or after it), 2 per harmonic."""
+    n = n_joints
+    return 6 * (n + 1) + n * (n + 1) // 2 + 2 * harmonics * n
+
+
+def _adjoint_apply(G: Array, xi: Array) -> Array:
+    """Ad(G) xi for G (..., 4, 4) and twists xi (..., 6) = (v, w): (R v + p x R w, R w)."""
+    Rw = np.einsum("...ij,...j->...i", G[..., :3, :3], xi[..., 3:])
+    Rv = np.einsum("...ij,...j->...i", G[..., :3, :3], xi[..., :3])
+    return np.concatenate([Rv + np.cross(G[..., :3, 3], Rw), Rw], axis=-1)
+
+
+def _adjoint(G: Array) -> Array:
+    """Ad(G) (..., 6, 6) in (v, w) order."""
+    R, p = G[..., :3, :3], G[..., :3, 3]
+    A = np.zeros(G.shape[:-2] + (6, 6))
+    A[..., :3, :3] = R
+    A[..., :3, 3:] = se3.skew(p) @ R
+    A[..., 3:, 3:] = R
+    return A
+
+
+def basis(model: RobotModel, q: Array, X0: Array, harmonics: int = HARMONICS) -> Array:
+    """The trend's columns at joints q (J, n): (J, 6, P), residual components (mm, rad) per unit parameter."""
+    q = np.asarray(q, dtype=float).reshape(-1, model.n_joints)
+    n = model.n_joints
+    F, T = model.joint_frames(q)  # (J, n, 4, 4), (J, 4, 4)
+    TXinv = se3.inv(T @ np.asarray(X0, dtype=float))[:, None]  # (J, 1, 4, 4)
+    # frame of placement k before joint k turns: C_k = F_k Rot(a_k, q_k)^-1, and C_n = the flange
+    unturn = se3.from_rotvec(-model.axes * q[..., None])  # (J, n, 4, 4)
+    C = np.concatenate([F @ unturn, T[:, None]], axis=1)  # (J, n+1, 4, 4)
+    # per parameter, the residual vector it adds (J, P_i, 6); placements: the columns of Ad
+    place = np.swapaxes(_adjoint(TXinv @ C), -2, -1).reshape(len(q), 6 * (n + 1), 6)
+    # joint columns Ad((R X_0)^-1 F_i) (0, a_i): the residual per radian of joint i
+    a_base = np.einsum("jnab,nb->jna", F[..., :3, :3], model.axes)  # joint axes in the base
+    xi = np.zeros((len(q), n, 6))
+    xi[..., 3:] = model.axes
+    jcol = _adjoint_apply(TXinv @ F, xi)  # (J, n, 6)
+    # gravity torque about joint i of a unit mass at link l (the joint origins after i, then the flange)
+    p = F[..., :3, 3] / 1000.0
+    c = np.concatenate([p[:, 1:], T[:, None, :3, 3] / 1000.0], axis=1)  # (J, n, 3) mass positions, m
+    lever = c[:, None, :, :] - p[:, :, None, :]  # (J, i, l, 3)
+    tau = np.einsum("jia,jila->jil", a_base, np.cross(lever, GRAVITY_DIR))
+    il = np.array([(i, l) for i in range(n) for l in range(i, n)])
+    grav = jcol[:, il[:, 0]] * tau[:, il[:, 0], il[:, 1], None]  # (J, n(n+1)/2, 6)
+    m = np.arange(1, harmonics + 1)
+    ang = q[:, :, None] * m  # (J, n, M)
+    harm = np.stack([np.sin(ang), np.cos(ang)], axis=-1).reshape(len(q), n, 2 * harmonics)
+    harm = (jcol[:, :, None, :] * harm[..., None]).reshape(len(q), n * 2 * harmonics, 6)
+    return np.swapaxes(np.concatenate([place, grav, harm], axis=1), -2, -1)
+
+
+@dataclass
+class Stats:
+    """Sufficient statistics of the whitened least squares: additive over poses (folds subtract)."""
+
+    G: Array  # (P, P) A^T A
+    r: Array  # (P,) A^T b
+    bb: float
+    n_obs: int
+
+    def __sub__(self, o: Stats) -> Stats:
+        return Stats(self.G - o.G, self.r - o.r, self.bb - o.bb, self.n_obs - o.n_obs)
+
+
+def weights(v: Array) -> Array:
+    """Whitening weights (6,): 1 / rms of the translation and of the rotation components."""
+    v = np.asarray(v, dtype=float)
+    wt = 1.0 / max(float(np.sqrt(np.mean(v[:, :3] ** 2))), 1e-12)
+    wr = 1.0 / max(float(np.sqrt(np.mean(v[:, 3:] ** 2))), 1e-15)
+    return np.array([wt] * 3 + [wr] * 3)
+
+
+def stats(H: Array, v: Array, w: Array) -> Stats:
+    """A = W H, b = W v over poses (J, 6, P) / (J, 6)."""
+    A = H * w[None, :, None]
+    b = np.asarray(v, dtype=float) * w
+    A2 = A.reshape(-1, A.shape[-1])
+    return Stats(A2.T @ A2, A2.T @ b.ravel(), float(b.ravel() @ b.ravel()), b.size)
+
+
+@dataclass
+class ArmTrend:
+    """Fitted coefficients (P,) in residual units and their covariance; bound to its model and X_0."""
+
+    beta: Array
+    cov: Array
+    harmonics: int  # of the basis
+    lambda_rel: float
+    model: RobotModel
+    X0: Array
+    harmonics_used: int = HARMONICS  # chosen by GCV; the other harmonics' coefficients are zero
+    # the fit's basis, statistics and weights, kept in memory only: cross-validation folds subtract theirs
+    H_fit: Array | None = field(default=None, repr=False)
+    stats_fit: Stats | None = field(default=None, repr=False)
+    w_fit: Array | None = field(default=None, repr=False)
+
+    def basis(self, q: Array) -> Array:
+        return basis(self.model, q, self.X0, self.harmonics)
+
+    def mean(self, q: Array, H: Array | None = None) -> Array:
+        """Trend residual vectors (M, 6) at joints q (H: their basis, if already computed)."""
+        return (self.basis(q) if H is None else H) @ self.beta
+
+    def var(self, q: Array, H: Array | None = None) -> Array:
+        """Predictive variance (M, 6) of the trend's components (its coefficients' uncertainty)."""
+        H = self.basis(q) if H is None else H
+        return np.einsum("mcp,pq,mcq->mc", H, self.cov, H)
+
+    def params(self) -> dict:
+        return {"harmonics": self.harmonics, "harmonics_used": self.harmonics_used,
+                "n_params": len(self.beta), "lambda_rel": self.lambda_rel,
+                "gravity_dir_base": GRAVITY_DIR.tolist()}
+
+
+def _columns(n: int, harmonics: int, used: int) -> np.ndarray:
+    """Indices of the basis columns of a model with `used` <= harmonics harmonics."""
+    fixed = 6 * (n + 1) + n * (n + 1) // 2
+    per = np.arange(2 * used)
+    return np.concatenate([np.arange(fixed), (fixed + 2 * harmonics * np.arange(n)[:, None] + per).ravel()])
+
+
+def _ridge(s: Stats, cols: np.ndarray) -> tuple[float, Array, Array, float]:
+    """GCV-best ridge on the columns cols: (GCV score, coefficients, covariance, lambda_rel)."""
+    G, r = s.G[np.ix_(cols, cols)], s.r[cols]
+    c = np.sqrt(np.maximum(np.diag(G), 0.0))
+    c[c == 0] = 1.0
+    ev, V = np.linalg.eigh(G / np.outer(c, c))
+    ev = np.maximum(ev, 0.0)
+    g = V.T @ (r / c)  # = S U^T b in SVD terms
+    lam = LAMBDAS_REL * max(float(ev[-1]), 1e-300)
+    d = ev[None, :] + lam[:, None]  # (L, P)
+    rss = s.bb - np.sum(g**2 * (2.0 / d - ev / d**2), axis=1)
+    df = np.sum(ev / d, axis=1)
+    gcv = s.n_obs * np.maximum(rss, 0.0) / np.maximum(s.n_obs - df, 1.0) ** 2
+    i = int(np.argmin(gcv))
+    di = d[i]
+    sigma2 = max(float(rss[i]), 0.0) / max(s.n_obs - float(df[i]), 1.0)
+    # Cov(beta_n) = sigma^2 (G + lam)^-1 G (G + lam)^-1, then the column normalisation undone
+    cov = ((V * (sigma2 * ev / di**2)) @ V.T) / np.outer(c, c)
+    return float(gcv[i]), (V @ (g / di)) / c, cov, float(LAMBDAS_REL[i])
+
+
+def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HARMONICS) -> ArmTrend:
+    """Ridge solution: the number of harmonics (0..harmonics) and the ridge both chosen by generalized
+    cross-validation, on column-normalised normal equations. Coefficients of the columns a model with
+    fewer harmonics leaves out are zero, so every trend uses the same basis."""
+    n = model.n_joints
+    best = None
+    for used in range(harmonics + 1):  # a handful of nested models, not a loop over poses
+        cols = _columns(n, harmonics, used)
+        score, b, cv, lam = _ridge(s, cols)
+        if best is None or score < best[0]:
+            best = (score, cols, b, cv, lam, used)
+    _, cols, b, cv, lam, used = best
+    P = n_params(n, harmonics)
+    beta, cov = np.zeros(P), np.zeros((P, P))
+    beta[cols], cov[np.ix_(cols, cols)] = b, cv
+    cov = 0.5 * (cov + cov.T)
+    return ArmTrend(beta, cov, harmonics, lam, model, np.asarray(X0, dtype=float), used)
+
+
+def fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int = HARMONICS) -> ArmTrend:
+    """The trend of residual vectors v (J, 6: mm, rad) measured at joints q (J, n)."""
+    H = basis(model, q, X0, harmonics)
+    w = weights(v)
+    return solve(stats(H, v, w), w, model, X0, harmonics)

@@ -1,0 +1,132 @@
+"""The residual field's arm trend (calib.arm_trend) against finite differences, known truth and a refit."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from calib import arm_trend, calibrate, correctors, se3, synthetic
+from calib import field as fld
+from calib import table as tbl
+from calib.kinematics import RobotModel
+from calib.true_arm import gravity_torque_nm
+
+
+@pytest.fixture(scope="module")
+def ur10() -> RobotModel:
+    return RobotModel.load("ur10")
+
+
+def test_basis_is_the_derivative_of_the_residual(ur10: RobotModel) -> None:
+    """Placement twists, joint columns and gravity columns equal finite differences of the model."""
+    rng = np.random.default_rng(0)
+    q = rng.uniform(-2.5, 2.5, (30, 6))
+    X0 = se3.from_rotvec(rng.normal(size=3) * 0.5, rng.normal(size=3) * 100)
+    H = arm_trend.basis(ur10, q, X0)
+    assert H.shape == (30, 6, arm_trend.n_params(6))
+    eps = 1e-6
+    T0inv = se3.inv(ur10.fk(q) @ X0)
+    for k in (0, 3, 6):  # base, a middle and the flange placement
+        for c in range(6):
+            err = np.zeros((7, 6))
+            err[k, c] = eps
+            num = fld.to_vec(T0inv @ ur10.perturbed(np.zeros(6), err).fk(q) @ X0) / eps
+            assert np.abs(H[..., 6 * k + c] - num).max() < 1e-5 * (1 + np.abs(num).max())
+    pairs = [(i, l) for i in range(6) for l in range(i, 6)]
+    for i in range(6):
+        dq = np.zeros(6)
+        dq[i] = eps
+        jcol = fld.to_vec(T0inv @ ur10.fk(q + dq) @ X0) / eps
+        cos1 = H[..., 42 + 21 + i * 2 * arm_trend.HARMONICS + 1]  # cos(q_i) times the joint column
+        assert np.abs(cos1 - jcol * np.cos(q[:, i])[:, None]).max() < 1e-4 * (1 + np.abs(jcol).max())
+        for link in (i, 5):
+            masses = np.zeros(6)
+            masses[link] = 1.0 / 9.81
+            tau = gravity_torque_nm(ur10, q, masses)[:, i]
+            col = H[..., 42 + pairs.index((i, link))]
+            assert np.abs(col - jcol * tau[:, None]).max() < 1e-4 * (1 + np.abs(jcol * tau[:, None]).max())
+
+
+def test_trend_recovers_a_true_arm_far_from_its_data(ur10: RobotModel) -> None:
+    """Hidden placement errors and gravity compliance of the simulated arm, exact data: fitted on one
+    half of the joint space, the trend predicts the residual on the other half (extrapolation)."""
+    d = synthetic.make_dense(ur10, 600, seed=4, noise_mm=0.0, repeatability_rad=0.0)
+    q, S = d.poses.q_rad, d.poses.S
+    R = ur10.fk(q)
+    g = calibrate.global_calibration(R, S)
+    v = fld.to_vec(fld.residuals(R, S, g.X, g.Y))
+    fit_on, test = q[:, 0] < np.median(q[:, 0]), q[:, 0] >= np.median(q[:, 0])
+    t = arm_trend.fit(ur10, q[fit_on], v[fit_on], g.X)
+    left = v[test] - t.mean(q[test])
+    rms = lambda a: np.sqrt(np.mean(a**2))  # noqa: E731
+    assert rms(v[test, :3]) > 0.3  # mm: there is something to explain
+    assert rms(left[:, :3]) < 0.05 * rms(v[test, :3]) and rms(left[:, 3:]) < 0.05 * rms(v[test, 3:])
+    # its variance is small where it is sure and is a variance (non-negative)
+    var = t.var(q[test])
+    assert (var >= -1e-18).all() and np.sqrt(var[:, :3].sum(1)).max() < 0.2
+
+
+def test_fold_refit_equals_fitting_without_the_fold(ur10: RobotModel) -> None:
+    """cross-validation's trend (the fit's statistics minus a fold's) is the trend fitted without it."""
+    d = synthetic.make_dense(ur10, 300, seed=2)
+    q, S = d.poses.q_rad, d.poses.S
+    R = ur10.fk(q)
+    g = calibrate.global_calibration(R, S)
+    v = fld.to_vec(fld.residuals(R, S, g.X, g.Y))
+    H = arm_trend.basis(ur10, q, g.X)
+    w = arm_trend.weights(v)
+    fold = np.arange(0, 300, 7)
+    keep = np.setdiff1d(np.arange(300), fold)
+    sub = arm_trend.solve(arm_trend.stats(H, v, w) - arm_trend.stats(H[fold], v[fold], w), w, ur10, g.X)
+    ref = arm_trend.solve(arm_trend.stats(H[keep], v[keep], w), w, ur10, g.X)
+    assert sub.lambda_rel == ref.lambda_rel
+    assert np.allclose(sub.mean(q, H), ref.mean(q, H), atol=1e-9)
+
+
+def test_cross_validation_never_sees_the_pose_it_predicts(ur10: RobotModel) -> None:
+    """A pose measured 2 mm off: the field fitted with it reproduces much of it at its own joints, its
+    cross-validated prediction (trend refitted without the pose's fold, GP leaving it out) does not."""
+    d = synthetic.make_dense(ur10, 300, seed=3)
+    q, S = d.poses.q_rad, d.poses.S.copy()
+    S[17, :3, 3] += 2.0
+    R = ur10.fk(q)
+    g = calibrate.global_calibration(R, S)
+    E = fld.residuals(R, S, g.X, g.Y)
+    f = fld.fit(q, E, "gp", arm=(ur10, g.X), fit_max=150)
+    assert f.trend is not None
+    own = fld.to_vec(f.predict(q[[17]]).E)[0, :3]
+    cv = fld.cv_predict(f, E, np.array([5, 17, 40]))
+    meas = fld.to_vec(E[17])[:3]
+    assert np.linalg.norm(cv.E[1, :3, 3] - meas) > 1.5  # the outlier is not predicted from itself
+    assert np.linalg.norm(own - meas) < np.linalg.norm(cv.E[1, :3, 3] - meas)
+
+
+@pytest.fixture(scope="module")
+def trend_table(ur10: RobotModel) -> tbl.CalibrationTable:
+    c = synthetic.make_campaign(ur10, n_targets=6, seed=5)
+    tab = calibrate.build_table(c.poses, ur10, c.plate)
+    return correctors.attach(tab, c.poses, ur10, "field")
+
+
+def test_a_trend_table_needs_the_robot_and_consistent_arrays(trend_table, ur10: RobotModel) -> None:
+    tab = trend_table
+    assert tab.correctors["field"]["gp"]["trend"]["n_params"] == arm_trend.n_params(6)
+    doc = tab.to_json()
+    back = tbl.CalibrationTable.from_json(copy.deepcopy(doc), "t.json")
+    with pytest.raises(ValueError, match="robot model is needed"):
+        correctors.state_of(back)
+    assert correctors.state_of(back, ur10).field_gp.trend is not None
+    bad = copy.deepcopy(doc)
+    bad["correctors"]["field"]["gp"]["trend"]["n_params"] = 12
+    with pytest.raises(ValueError, match=r"trend\.n_params must be 111 for 6 joints and 4 harmonics"):
+        tbl.CalibrationTable.from_json(bad, "t.json")
+    bad = copy.deepcopy(doc)
+    bad["inline_arrays"]["field_trend_cov"][0][1] += 1.0
+    with pytest.raises(ValueError, match="field_trend_cov must be symmetric"):
+        tbl.CalibrationTable.from_json(bad, "t.json")
+    bad = copy.deepcopy(doc)
+    del bad["inline_arrays"]["field_trend_beta"]
+    with pytest.raises(ValueError, match="field_trend_beta"):
+        tbl.CalibrationTable.from_json(bad, "t.json")
