@@ -47,44 +47,41 @@ def _adjoint_apply(G: Array, xi: Array) -> Array:
     return np.concatenate([Rv + np.cross(G[..., :3, 3], Rw), Rw], axis=-1)
 
 
-def _adjoint(G: Array) -> Array:
-    """Ad(G) (..., 6, 6) in (v, w) order."""
-    R, p = G[..., :3, :3], G[..., :3, 3]
-    A = np.zeros(G.shape[:-2] + (6, 6))
-    A[..., :3, :3] = R
-    A[..., :3, 3:] = se3.skew(p) @ R
-    A[..., 3:, 3:] = R
-    return A
-
-
 def basis(model: RobotModel, q: Array, X0: Array, harmonics: int = HARMONICS) -> Array:
-    """The trend's columns at joints q (J, n): (J, 6, P), residual components (mm, rad) per unit parameter."""
+    """The trend's columns at joints q (J, n): (J, 6, P), residual components (mm, rad) per unit parameter.
+
+    Written block by block into one array (views), since at 12,000 poses the basis is 64 MB."""
     q = np.asarray(q, dtype=float).reshape(-1, model.n_joints)
-    n = model.n_joints
+    J, n = q.shape
+    H = np.empty((J, 6, n_params(n, harmonics)))
     F, T = model.joint_frames(q)  # (J, n, 4, 4), (J, 4, 4)
     TXinv = se3.inv(T @ np.asarray(X0, dtype=float))[:, None]  # (J, 1, 4, 4)
-    # frame of placement k before joint k turns: C_k = F_k Rot(a_k, q_k)^-1, and C_n = the flange
+    # placements: Ad((R X_0)^-1 C_k), C_k = F_k Rot(a_k, q_k)^-1 the frame before joint k turns, C_n = R
     unturn = se3.from_rotvec(-model.axes * q[..., None])  # (J, n, 4, 4)
-    C = np.concatenate([F @ unturn, T[:, None]], axis=1)  # (J, n+1, 4, 4)
-    # per parameter, the residual vector it adds (J, P_i, 6); placements: the columns of Ad
-    place = np.swapaxes(_adjoint(TXinv @ C), -2, -1).reshape(len(q), 6 * (n + 1), 6)
+    G = TXinv @ np.concatenate([F @ unturn, T[:, None]], axis=1)  # (J, n+1, 4, 4)
+    Rg = np.moveaxis(G[..., :3, :3], 1, 2)  # (J, 3, n+1, 3): [res, placement, par]
+    pR = np.moveaxis(se3.skew(G[..., :3, 3]) @ G[..., :3, :3], 1, 2)
+    place = H[:, :, : 6 * (n + 1)].reshape(J, 6, n + 1, 6)  # a view
+    place[:, :3, :, :3], place[:, :3, :, 3:] = Rg, pR
+    place[:, 3:, :, :3], place[:, 3:, :, 3:] = 0.0, Rg
     # joint columns Ad((R X_0)^-1 F_i) (0, a_i): the residual per radian of joint i
-    a_base = np.einsum("jnab,nb->jna", F[..., :3, :3], model.axes)  # joint axes in the base
-    xi = np.zeros((len(q), n, 6))
+    xi = np.zeros((J, n, 6))
     xi[..., 3:] = model.axes
-    jcol = _adjoint_apply(TXinv @ F, xi)  # (J, n, 6)
+    jcol = np.swapaxes(_adjoint_apply(TXinv @ F, xi), 1, 2)  # (J, 6, n)
     # gravity torque about joint i of a unit mass at link l (the joint origins after i, then the flange)
+    a_base = np.einsum("jnab,nb->jna", F[..., :3, :3], model.axes)  # joint axes in the base
     p = F[..., :3, 3] / 1000.0
     c = np.concatenate([p[:, 1:], T[:, None, :3, 3] / 1000.0], axis=1)  # (J, n, 3) mass positions, m
-    lever = c[:, None, :, :] - p[:, :, None, :]  # (J, i, l, 3)
-    tau = np.einsum("jia,jila->jil", a_base, np.cross(lever, GRAVITY_DIR))
-    il = np.array([(i, l) for i in range(n) for l in range(i, n)])
-    grav = jcol[:, il[:, 0]] * tau[:, il[:, 0], il[:, 1], None]  # (J, n(n+1)/2, 6)
-    m = np.arange(1, harmonics + 1)
-    ang = q[:, :, None] * m  # (J, n, M)
-    harm = np.stack([np.sin(ang), np.cos(ang)], axis=-1).reshape(len(q), n, 2 * harmonics)
-    harm = (jcol[:, :, None, :] * harm[..., None]).reshape(len(q), n * 2 * harmonics, 6)
-    return np.swapaxes(np.concatenate([place, grav, harm], axis=1), -2, -1)
+    tau = np.einsum("jia,jila->jil", a_base, np.cross(c[:, None, :, :] - p[:, :, None, :], GRAVITY_DIR))
+    i, link = np.triu_indices(n)  # (i, l), l >= i, in row order
+    g0 = 6 * (n + 1)
+    H[:, :, g0 : g0 + len(i)] = jcol[:, :, i] * tau[:, None, i, link]
+    # joint-angle harmonics: sin(m q_i), cos(m q_i) times joint i's column, per joint (m, sin/cos)
+    ang = q[:, :, None] * np.arange(1, harmonics + 1)  # (J, n, M)
+    sc = np.stack([np.sin(ang), np.cos(ang)], axis=-1).reshape(J, n, 2 * harmonics)
+    h0 = g0 + len(i)
+    H[:, :, h0:].reshape(J, 6, n, 2 * harmonics)[:] = jcol[..., None] * sc[:, None]
+    return H
 
 
 @dataclass

@@ -8,7 +8,8 @@ back to the global calibration:
 - "global": one (X_0, Y_0).
 - "nearest-local": the paper's method; a degenerate local fit falls back to the global one (counted).
 - "field-idw", "field": the global calibration times the residual field E(q) of calib.field, by
-  inverse-distance weighting or by Gaussian-process regression. Never degenerate, defined everywhere.
+  inverse-distance weighting or by Gaussian-process regression whose prior mean is the arm trend of
+  calib.arm_trend (when the robot model is given). Never degenerate, defined everywhere.
 - "auto": the corrector with the lowest cross-validated median position error on the training data.
 
 Predicted errors: the GP's predictive standard deviation ("field"), else a cross-validated model of
@@ -479,16 +480,17 @@ def fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, *, N: int
     hyper-parameters fitted on its fiducials, as its cross-validation), error models and CV figures."""
     q, S = poses.q_rad, poses.S
     R = model.fk(q)
-    E_all = fld.residuals(R, S, X0, Y0)
     if poses.has_targets:
         sol = calibrate.solve_campaign(poses, model, plate, solver=solver)
         tr = np.flatnonzero(sol.fiducials)
         fields = fit_fields(q[tr], R[tr], S[tr], sol.g.X, sol.g.Y, gp=gp, model=model)
         cv, models = cross_validate_campaign(sol, fields, seed=seed)
+        # fitted on the fiducials, the fields interpolate every measured pose (targets included)
+        idw, gpf = (None if f is None else fld.with_data(f, q, fld.residuals(R, S, X0, Y0)) for f in fields)
     else:
         fields = fit_fields(q, R, S, X0, Y0, gp=gp, model=model)
         cv, models = cross_validate_dense(q, R, S, _Global(X0, Y0), fields, N, solver=solver, seed=seed)
-    idw, gpf = (None if f is None else fld.with_data(f, q, E_all) for f in fields)
+        idw, gpf = (None if f is None else fld.frozen(f) for f in fields)
     return Fitted(np.asarray(X0), np.asarray(Y0), Region.of(q), idw, gpf, models, cv_figures(cv),
                   choose_auto(cv))
 

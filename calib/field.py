@@ -29,11 +29,18 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike
+from scipy.linalg.blas import ddot as _ddot
+from scipy.linalg.blas import dgemv as _dgemv
+from scipy.linalg.blas import dsyrk as _dsyrk
+from scipy.linalg.blas import dtrmm as _dtrmm
+from scipy.linalg.lapack import dlauum as _dlauum
 from scipy.linalg.lapack import dpotrf as _dpotrf
-from scipy.linalg.lapack import dpotri as _dpotri
+from scipy.linalg.lapack import dpotrs as _dpotrs
+from scipy.linalg.lapack import dtrtri as _dtrtri
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
@@ -247,52 +254,96 @@ class ResidualField:
 def kernel(sq: Array, name: str) -> tuple[Array, Array]:
     """Unit-variance correlation at squared scaled distances sq, and -2 d corr / d sq (for gradients)."""
     if name == "rbf":
-        c = np.exp(-0.5 * sq)
+        c = np.exp(-0.5 * np.minimum(sq, 120.0))
         return c, c
-    r = np.sqrt(sq)
-    if name == "matern32":
-        e = np.exp(-np.sqrt(3.0) * r)
-        return (1.0 + np.sqrt(3.0) * r) * e, 3.0 * e
-    if name == "matern52":
-        e = np.exp(-np.sqrt(5.0) * r)
-        return (1.0 + np.sqrt(5.0) * r + 5.0 * sq / 3.0) * e, (5.0 / 3.0) * (1.0 + np.sqrt(5.0) * r) * e
+    if name in ("matern32", "matern52"):
+        a = np.sqrt((3.0 if name == "matern32" else 5.0) * sq)  # sqrt(nu') r, one pass fewer than r then a
+        # correlations below e^-60 are kept at that floor: far beyond double precision next to the unit
+        # diagonal, and it keeps the products clear of subnormal numbers (each many times slower)
+        e = np.exp(-np.minimum(a, 60.0))
+        if name == "matern32":
+            return (1.0 + a) * e, 3.0 * e
+        b = (1.0 + a) * e
+        return b + (a * a / 3.0) * e, (5.0 / 3.0) * b
     raise ValueError(f"unknown kernel '{name}' (choose from {', '.join(KERNELS)})")
+
+
+@lru_cache(maxsize=8)
+def _pairs(J: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Strictly-lower pairs (i > j) of a J x J matrix, ordered as they lie in column-major (Fortran)
+    memory: rows i, columns j, and the flat Fortran offsets j*J + i, so that a scatter into / gather from
+    the LAPACK buffer walks memory forwards. Cached: they depend on J only, not on theta."""
+    j, i = np.triu_indices(J, 1)
+    flat = j * J + i
+    for a in (i, j, flat):
+        a.flags.writeable = False
+    return i, j, flat
+
+
+def _tri_inv(L: Array, nb: int = 128) -> Array:
+    """Inverse of a lower-triangular L (Fortran order) by 2 x 2 blocks, [[A, 0], [B, D]]^-1 =
+    [[A^-1, 0], [-D^-1 B A^-1, D^-1]], down to dtrtri at nb: the off-diagonal work is dtrmm (level-3,
+    fast), where OpenBLAS's single-threaded dtrtri at J = 400 takes twice as long."""
+    J = len(L)
+    if J <= nb:
+        return _dtrtri(L, lower=1)[0]
+    h = J // 2
+    A, D = _tri_inv(np.asfortranarray(L[:h, :h]), nb), _tri_inv(np.asfortranarray(L[h:, h:]), nb)
+    out = np.zeros((J, J), order="F")
+    out[:h, :h], out[h:, h:] = A, D
+    out[h:, :h] = _dtrmm(1.0, A, _dtrmm(-1.0, D, L[h:, :h], lower=1), side=1, lower=1, overwrite_b=1)
+    return out
 
 
 def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     """Negative log marginal likelihood (and gradient) of a GP over the columns of Y (shared kernel).
 
     theta = [log ell (n), log s2, log noise2] and, for the two-scale kernel (GroupGP), also [log
-    short_var, log short_ratio]; D0 (J*J, n) the squared joint differences per joint."""
-    n, J = D0.shape[1], len(Y)
+    short_var, log short_ratio]. D0 the squared joint differences per joint: either all pairs (J*J, n)
+    or, faster, only the strictly-lower pairs (J(J-1)/2, n) in the order of _pairs(J) (fit_gp's form).
+    K is symmetric with a unit-correlation diagonal, so the kernel and every tr(W dK) are evaluated on
+    the lower pairs only (sum over all = 2 x lower + diagonal); LAPACK/BLAS read and write only the
+    lower triangles of Fortran buffers, so nothing is symmetrised."""
+    n, J, m = D0.shape[1], len(Y), Y.shape[1]
+    _, _, flat = _pairs(J)
+    if len(D0) == J * J:  # the full form (tests, callers of the old signature): keep the lower pairs
+        D0 = D0[flat]
+    D0 = np.asfortranarray(D0)  # no copy for fit_gp's form; what dgemv takes without copying
     ell, s2, sn2 = np.exp(theta[:n]), np.exp(theta[n]), np.exp(theta[n + 1])
     two = len(theta) == n + 4
     inv2 = 1.0 / ell**2
-    sq = (D0 @ inv2).reshape(J, J)
+    sq = _dgemv(1.0, D0, inv2)  # (P,) lower pairs
     C, dC = kernel(sq, kern)
-    K = s2 * C
+    Kp = s2 * C
+    diag = s2 + sn2  # every kernel is 1 at distance 0
     if two:
         ss, rho2 = np.exp(theta[n + 2]), np.exp(2 * theta[n + 3])
         Cs, dCs = kernel(sq / rho2, kern)
-        K = K + ss * Cs
-    K.flat[:: J + 1] += sn2
-    L, info = _dpotrf(K, lower=1)
+        Kp += ss * Cs
+        diag += ss
+    buf = np.empty(J * J)
+    buf[flat] = Kp
+    buf[:: J + 1] = diag
+    K = buf.reshape(J, J, order="F")  # lower triangle filled; the upper is never read
+    L, info = _dpotrf(K, lower=1, clean=0, overwrite_a=1)
     if info:
         return 1e25, np.zeros_like(theta)
-    Kinv, _ = _dpotri(L, lower=1)
-    Kinv = np.tril(Kinv) + np.tril(Kinv, -1).T
-    A = Kinv @ Y  # (J, m)
-    m = Y.shape[1]
-    nll = 0.5 * np.sum(Y * A) + m * np.log(np.diag(L)).sum() + 0.5 * m * J * np.log(2 * np.pi)
-    W = m * Kinv - A @ A.T  # d nll = 0.5 tr(W dK)
+    A, _ = _dpotrs(L, Y, lower=1)  # K^-1 Y
+    logdet = np.log(L.diagonal()).sum()
+    Kinv, _ = _dlauum(_tri_inv(L), lower=1, overwrite_c=1)  # lower triangle of L^-T L^-1 = K^-1
+    W = _dsyrk(-1.0, A, beta=float(m), c=Kinv, lower=1, overwrite_c=1)  # m K^-1 - A A^T (lower)
+    Wf = W.reshape(-1, order="F")
+    Wp, trW = Wf[flat], Wf[:: J + 1].sum()
+    nll = 0.5 * np.sum(Y * A) + m * logdet + 0.5 * m * J * np.log(2 * np.pi)
+    # d nll = 0.5 tr(W dK) = sum_lower W dK + 0.5 sum_diag W dK; dK/dlog ell_d = dK/dsq * (-2 sq_d)
     g = np.empty_like(theta)
-    dK = s2 * dC if not two else s2 * dC + (ss / rho2) * dCs
-    g[:n] = 0.5 * ((W * dK).ravel() @ D0) * inv2  # dK/dlog ell_d = s2 dC D_d (+ the short term's)
-    g[n] = 0.5 * np.sum(W * (s2 * C))
-    g[n + 1] = 0.5 * sn2 * np.trace(W)
+    wd = Wp * (s2 * dC if not two else s2 * dC + (ss / rho2) * dCs)
+    g[:n] = _dgemv(1.0, D0, wd, trans=1) * inv2  # D0 is 0 on the diagonal
+    g[n] = s2 * (_ddot(Wp, C) + 0.5 * trW)
+    g[n + 1] = 0.5 * sn2 * trW
     if two:
-        g[n + 2] = 0.5 * np.sum(W * (ss * Cs))
-        g[n + 3] = 0.5 * np.sum(W * (ss * dCs * (sq / rho2)))  # d(sq/rho^2)/dlog rho = -2 sq/rho^2
+        g[n + 2] = ss * (_ddot(Wp, Cs) + 0.5 * trW)
+        g[n + 3] = (ss / rho2) * _ddot(Wp * dCs, sq)  # d(sq/rho^2)/dlog rho = -2 sq/rho^2
     return float(nll), g
 
 
@@ -313,9 +364,12 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
     theta0 = np.concatenate([np.log(spread), [np.log(0.6), np.log(0.05), np.log(0.3), np.log(0.1)]])
     lo = np.concatenate([np.log(spread * 1e-2), [np.log(1e-4), np.log(1e-6), np.log(1e-6), np.log(1e-3)]])
     hi = np.concatenate([np.log(spread * 1e2), [np.log(1e2), np.log(2.0), np.log(1e2), np.log(0.5)]])
-    D0 = ((Xs[:, None, :] - Xs[None, :, :]) ** 2).reshape(-1, n)
+    i, j, _ = _pairs(len(Xs))
+    D0 = np.asfortranarray((Xs[i] - Xs[j]) ** 2)  # lower pairs: theta-free, built once per fit
+    # maxcor 20 > len(theta): L-BFGS keeps the whole curvature history; ~20 % fewer evaluations than the
+    # default 10, to an equal or lower optimum
     res = minimize(_nll, theta0, args=(D0, Ys, kern), jac=True, method="L-BFGS-B",
-                   bounds=list(zip(lo, hi, strict=True)), options={"maxiter": 100})
+                   bounds=list(zip(lo, hi, strict=True)), options={"maxiter": 100, "maxcor": 20})
     th = res.x
     return GroupGP(np.exp(th[:n]), float(np.exp(th[n]) * var), float(np.exp(th[n + 1]) * var), mean, kern,
                    float(np.exp(th[n + 2]) * var), float(np.exp(th[n + 3])))
@@ -402,12 +456,28 @@ def region_radius(q_rad: ArrayLike, factor: float = 1.5) -> float:
     within it lies among the data; n+1 neighbours span the joint space locally, so a target at the centre
     of its ring of fiducials (the paper's pattern: 4 deg apart, 16 deg from the target) is inside, and a
     pose half-way to the next target is not."""
-    q = np.asarray(q_rad, dtype=float)
+    q = np.ascontiguousarray(q_rad, dtype=float)
     k = min(q.shape[1] + 2, len(q))
     if k < 2:
         return float("inf")
-    d, _ = cKDTree(q).query(q, k=k, p=1)
-    return float(factor * np.quantile(d[:, -1], 0.99)) or float("inf")
+    return factor * _spacing_p99(q.shape, q.tobytes())
+
+
+@lru_cache(maxsize=4)
+def _spacing_p99(shape: tuple[int, int], raw: bytes) -> float:
+    """99th percentile of the distance to the (n+1)-th nearest other pose; cached by content, since a
+    build asks it of the same poses for the region, the IDW field and the cross-validation."""
+    q = np.frombuffer(raw, dtype=float).reshape(shape)
+    d, _ = cKDTree(q).query(q, k=min(shape[1] + 2, shape[0]), p=1, workers=-1)
+    return float(np.quantile(d[:, -1], 0.99)) or float("inf")
+
+
+def frozen(f: ResidualField) -> ResidualField:
+    """The field without what only its cross-validation needs (the trend's basis at the fitted poses:
+    64 MB at 12,000 poses)."""
+    if f.trend is None or f.trend.H_fit is None:
+        return f
+    return dataclasses.replace(f, trend=dataclasses.replace(f.trend, H_fit=None, stats_fit=None, w_fit=None))
 
 
 def with_data(f: ResidualField, q_rad: ArrayLike, E: ArrayLike) -> ResidualField:
@@ -417,5 +487,5 @@ def with_data(f: ResidualField, q_rad: ArrayLike, E: ArrayLike) -> ResidualField
     if f.trend is not None:
         E = _about(f.trend, q, E)
     base, v = _tangent(E)
-    trend = None if f.trend is None else dataclasses.replace(f.trend, H_fit=None, stats_fit=None, w_fit=None)
-    return ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, trend)
+    return frozen(ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad,
+                                f.trend))

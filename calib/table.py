@@ -41,13 +41,21 @@ Top level (all keys required unless marked optional)::
                     (float64 unless noted): target (K, int64), q_deg, q_min_deg, q_max_deg (K, n),
                     target_pose, X, Y (K, 6: t_mm then rotvec_deg), radius_mm, sigma_deg (NaN = null),
                     rot_rms_deg, pos_rms_mm (K), n_poses (K, int64); field_q_deg (J, n), field_t_mm,
-                    field_rotvec_deg (J, 3) when there is a correctors block.
+                    field_rotvec_deg (J, 3) when there is a correctors block; when the GP field has an
+                    arm trend (correctors.field.gp.trend) also field_gp_t_mm, field_gp_rotvec_deg (J, 3:
+                    the residuals the trend leaves, which the GP interpolates), field_trend_beta (P,)
+                    and field_trend_cov (P, P, symmetric): the trend's coefficients in residual units
+                    (mm, rad) per unit parameter and their covariance, P = trend.n_params.
     inline_arrays   optional, instead of "arrays" for small tables: {"field_q_deg": [[n]...],
-                    "field_t_mm": [[3]...], "field_rotvec_deg": [[3]...]}
+                    "field_t_mm": [[3]...], "field_rotvec_deg": [[3]...]} and the trend's arrays
+                    (field_trend_beta a flat list)
     correctors      optional (calib.correctors.state_to_json): {"default": corrector name, "auto": the
                     cross-validated choice, "region": {"nearest_max_deg"}, "error_models": {name: {...}},
                     "cross_validation": {name: figures}, "field": null or {"idw": params, "gp": params}};
-                    the residual field's measured joints and residuals are the field_* arrays.
+                    the residual field's measured joints and residuals are the field_* arrays; gp
+                    params may hold "trend": {"harmonics" (of the basis), "harmonics_used" (chosen by
+                    GCV), "n_params" (= calib.arm_trend.n_params(n, harmonics)), "lambda_rel",
+                    "gravity_dir_base"}.
 
 Plausible ranges are checked on load: rotation vectors <= 180 deg in norm, translations and radii
 <= 1e5 mm, joints within +-3600 deg, integers within 64 bits, quality figures >= 0.

@@ -182,26 +182,27 @@ def test_series_b_every_corrector(series_b: tuple) -> None:
         assert 0.85 <= d[name]["bound95_coverage"] <= 0.99, name
 
 
-def test_series_b_correct_lands_where_eval_predicts(series_b: tuple) -> None:
+@pytest.mark.parametrize("name", ["field-idw", "field"])
+def test_series_b_correct_lands_where_eval_predicts(series_b: tuple, name: str) -> None:
     """Build on the training poses, correct the held-out measured poses with the joints known roughly
     (±10°): same arm configuration, no extra turns, and the plate where eval says (within 10 %)."""
     poses, model = series_b
     test = evaluation.holdout_split(len(poses), 200, 0, 16)
     train = poses.subset(~np.isin(np.arange(len(poses)), test))
-    tab = offline.build(train, model, corrector="field-idw")
-    ev = evaluation.holdout_correctors(poses, model, H=200, seed=0, N=16, names=("global", "field-idw"))
+    tab = offline.build(train, model, corrector=name)
+    ev = evaluation.holdout_correctors(poses, model, H=200, seed=0, N=16, names=("global", name))
     qm = poses.q_rad[test]
     seed = qm + np.radians(10.0) * np.random.default_rng(1).uniform(-1, 1, qm.shape)
-    cr = correct.correct(tab, poses.S[test], model, corrector="field-idw", q_seed=seed)
+    cr = correct.correct(tab, poses.S[test], model, corrector=name, q_seed=seed)
     assert cr.ik_ok.all()
     assert np.degrees(np.abs(cr.q_rad - qm)).max() < 5.0  # same configuration, no 360° wraps
     at = lambda q: (model.fk(q) @ tab.X0)[:, :3, 3]  # noqa: E731  the plate through the nominal model
     plate = np.linalg.norm(at(cr.q_rad) - at(qm), axis=1)
-    want = ev.to_dict()["field-idw"]["p_median_mm"]
+    want = ev.to_dict()[name]["p_median_mm"]
     assert abs(np.median(plate) - want) <= 0.1 * want
     # a table that holds the same poses in two elbow configurations: without joints the pose alone
     # cannot say which, and the answer is one of the table's configurations, never a wound-up wrist
-    blind = correct.correct(tab, poses.S[test], model, corrector="field-idw")
+    blind = correct.correct(tab, poses.S[test], model, corrector=name)
     dq = np.abs(blind.q_rad - qm)
     assert not np.any(np.abs(dq[blind.ik_ok] - 2 * np.pi) < np.radians(5))
 
