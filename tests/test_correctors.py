@@ -112,8 +112,9 @@ def test_field_against_truth_inside_and_between_target_domains(cell, ur10: Robot
             res[label, name] = float(np.median(_reached(c, cr.q_rad, T_S)[cr.ik_ok]))
     assert res["inside", "field"] <= res["inside", "nearest-local"]
     assert res["inside", "nearest-local"] < 0.3 * res["inside", "global"]
-    # measured: inside 0.017 vs 0.18 mm, between 0.13 vs 1.3 mm (nearest-local falls back to global there)
-    assert res["between", "field"] < 0.3 * res["between", "nearest-local"], res
+    # measured: inside 0.004 vs 0.18 mm, between 0.005 vs 1.3 mm (nearest-local falls back to global
+    # there); the simulated arm's errors lie in the span of the field's arm trend, hence so small
+    assert res["between", "field"] < 0.05 * res["between", "nearest-local"], res
 
 
 def test_campaign_correctors_at_the_targets(cell, ur10: RobotModel) -> None:
@@ -170,9 +171,13 @@ def series_b() -> tuple:
 
 
 def test_series_b_every_corrector(series_b: tuple) -> None:
-    """Measured on real data (seed 0, H 200): figures over all 200 poses; the field halves the local error."""
+    """Measured on real data (seed 0, H 200): figures over all 200 poses; the field halves the local error,
+    and its arm trend earns its place (the GP alone, without the robot model: 0.18 vs 0.13 mm)."""
     poses, model = series_b
     d = evaluation.holdout_correctors(poses, model, H=200, seed=0, N=16).to_dict()
+    test = evaluation.holdout_split(len(poses), 200, 0, 16)
+    bare = correctors.holdout(poses.q_rad, model.fk(poses.q_rad), poses.S, test, names=("global", "field"))
+    assert d["field"]["p_median_mm"] < 0.85 * bare.to_dict()["field"]["p_median_mm"]
     assert d["global"]["n"] == d["field"]["n"] == 200
     assert d["nearest-local"]["n_fallback"] > 0  # degenerate neighbourhoods exist on this grid data
     assert d["field"]["p_median_mm"] < 0.75 * d["nearest-local"]["p_median_mm"] < d["global"]["p_median_mm"]
