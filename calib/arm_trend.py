@@ -31,6 +31,7 @@ from calib.se3 import Array
 
 HARMONICS = 4
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
+DF_MAX_FRACTION = 0.5
 GRAVITY_DIR = np.array([0.0, 0.0, -1.0])  # in the robot base; a base mounted upside down gives -columns
 
 
@@ -167,7 +168,10 @@ def _ridge(s: Stats, cols: np.ndarray) -> tuple[float, Array, Array, float]:
     rss = s.bb - np.sum(g**2 * (2.0 / d - ev / d**2), axis=1)
     df = np.sum(ev / d, axis=1)
     gcv = s.n_obs * np.maximum(rss, 0.0) / np.maximum(s.n_obs - df, 1.0) ** 2
-    i = int(np.argmin(gcv))
+    # GCV is 0/0 where the trend interpolates the data (more columns than observations): a trend may
+    # spend at most half the observations' degrees of freedom, else the strongest ridge of the grid
+    gcv = np.where(df <= DF_MAX_FRACTION * s.n_obs, gcv, np.inf)
+    i = int(np.argmin(gcv)) if np.isfinite(gcv).any() else len(lam) - 1
     di = d[i]
     sigma2 = max(float(rss[i]), 0.0) / max(s.n_obs - float(df[i]), 1.0)
     # Cov(beta_n) = sigma^2 (G + lam)^-1 G (G + lam)^-1, then the column normalisation undone

@@ -490,7 +490,7 @@ def fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, *, N: int
     else:
         fields = fit_fields(q, R, S, X0, Y0, gp=gp, model=model)
         cv, models = cross_validate_dense(q, R, S, _Global(X0, Y0), fields, N, solver=solver, seed=seed)
-        idw, gpf = (None if f is None else fld.frozen(f) for f in fields)
+        idw, gpf = (None if f is None else fld.without_fit_data(f) for f in fields)
     return Fitted(np.asarray(X0), np.asarray(Y0), Region.of(q), idw, gpf, models, cv_figures(cv),
                   choose_auto(cv))
 

@@ -11,11 +11,12 @@ Two interpolators:
   rotations averaged on SO(3) (weighted Karcher mean); beyond a distance D (twice the measured
   region's radius, region_radius) the field fades to the identity (the global calibration) by
   r^4 / (1 + r^4), r = nearest distance / D, instead of copying a far pose's residual.
-- "gp": Gaussian-process regression (kriging) with an anisotropic RBF kernel on the joints, one GP for
-  the translation and one for the rotation (3 components each, isotropic within the group), prior mean
-  the group's mean residual. Length scales, signal and noise variances maximise the log marginal
-  likelihood (analytic gradient, scipy L-BFGS-B) on a subsample of at most `fit_max` poses; prediction
-  is a local GP on the k nearest poses in the kernel's metric, so 12,000 poses stay fast. Rotations
+- "gp": Gaussian-process regression (kriging) with an anisotropic Matern-3/2 kernel (or Matern-5/2,
+  RBF) on the joints, one GP for the translation and one for the rotation (3 components each, isotropic
+  within the group), prior mean the group's mean residual. Length scales, signal and noise variances
+  maximise the log marginal likelihood (analytic gradient, scipy L-BFGS-B) on a subsample of at most
+  `fit_max` poses; prediction is a local GP on the k nearest poses in the kernel's metric, so 12,000
+  poses stay fast. Rotations
   live in the tangent space of SO(3) at the residuals' Karcher mean (residuals are ~0.1 deg, where that
   chart is exact to ~1e-7 rad). The predictive variance (noise included: it is what a measurement of
   the corrected pose sees) is the predicted error.
@@ -453,9 +454,9 @@ def cv_predict(f: ResidualField, E: ArrayLike, idx: ArrayLike, *, folds: int = 5
 def region_radius(q_rad: ArrayLike, factor: float = 1.5) -> float:
     """The measured region's radius (Eq.-10 distance, rad): factor x the 99th percentile of the distance
     from each measured pose to its (n+1)-th nearest other pose. A query whose nearest measured pose is
-    within it lies among the data; n+1 neighbours span the joint space locally, so a target at the centre
-    of its ring of fiducials (the paper's pattern: 4 deg apart, 16 deg from the target) is inside, and a
-    pose half-way to the next target is not."""
+    within it lies among the data; n+1 neighbours span the joint space locally, so a target next to its
+    fiducials (the paper's pattern: 4 deg apart, 16 deg from the target) is inside, and a pose half-way
+    to the next target is not."""
     q = np.ascontiguousarray(q_rad, dtype=float)
     k = min(q.shape[1] + 2, len(q))
     if k < 2:
@@ -472,7 +473,7 @@ def _spacing_p99(shape: tuple[int, int], raw: bytes) -> float:
     return float(np.quantile(d[:, -1], 0.99)) or float("inf")
 
 
-def frozen(f: ResidualField) -> ResidualField:
+def without_fit_data(f: ResidualField) -> ResidualField:
     """The field without what only its cross-validation needs (the trend's basis at the fitted poses:
     64 MB at 12,000 poses)."""
     if f.trend is None or f.trend.H_fit is None:
@@ -487,5 +488,5 @@ def with_data(f: ResidualField, q_rad: ArrayLike, E: ArrayLike) -> ResidualField
     if f.trend is not None:
         E = _about(f.trend, q, E)
     base, v = _tangent(E)
-    return frozen(ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad,
-                                f.trend))
+    return without_fit_data(ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power,
+                                          f.prior_dist_rad, f.trend))

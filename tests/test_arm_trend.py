@@ -130,3 +130,18 @@ def test_a_trend_table_needs_the_robot_and_consistent_arrays(trend_table, ur10: 
     del bad["inline_arrays"]["field_trend_beta"]
     with pytest.raises(ValueError, match="field_trend_beta"):
         tbl.CalibrationTable.from_json(bad, "t.json")
+
+
+def test_few_poses_never_make_an_interpolating_trend(ur10: RobotModel) -> None:
+    """8 poses are 48 numbers for 111 columns: GCV alone would pick no ridge and fit them exactly (0/0);
+    the trend keeps half the degrees of freedom for the noise, so it neither interpolates nor explodes."""
+    d = synthetic.make_dense(ur10, 8, seed=1)
+    q, S = d.poses.q_rad, d.poses.S
+    R = ur10.fk(q)
+    g = calibrate.global_calibration(R, S)
+    v = fld.to_vec(fld.residuals(R, S, g.X, g.Y))
+    t = arm_trend.fit(ur10, q, v, g.X)
+    left = v - t.mean(q)
+    assert np.sqrt(np.mean(left[:, :3] ** 2)) > 0.05 * np.sqrt(np.mean(v[:, :3] ** 2))
+    far = synthetic.make_dense(ur10, 50, seed=2).poses.q_rad
+    assert np.abs(t.mean(far)[:, :3]).max() < 20 * np.abs(v[:, :3]).max()

@@ -125,6 +125,10 @@ def test_campaign_correctors_at_the_targets(cell, ur10: RobotModel) -> None:
     assert all(f["n"] == len(cmp.target_ids) for f in d.values())
     assert np.allclose(h.errors["global"].p_mm, cmp.p_global_mm)
     assert d["field"]["p_median_mm"] < 0.3 * d["global"]["p_median_mm"]
+    # the targets lie outside their fiducials' cloud (the paper's pattern moves joints 1-2 one way only):
+    # the field's bound still holds there, fitted on the fiducials alone
+    assert d["field"]["p_median_mm"] < d["nearest-local"]["p_median_mm"] and d["auto"]["chosen"] == "field"
+    assert d["field"]["bound95_coverage"] >= 0.8, d["field"]
 
 
 def test_table_with_correctors_round_trips_binary_and_checks_its_companion(cell, ur10: RobotModel,
