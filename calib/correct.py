@@ -226,7 +226,7 @@ def correct(
     out = _correct_local(table, T_S, model, choice, ik, orient_weight_mm_per_rad, domain_margin_deg,
                          ik_tol_mm, ik_tol_rad, seed_q)
     if state is not None:
-        _local_predictions(out, table, state)
+        _local_predictions(out, table, state, model)
     return out
 
 
@@ -241,16 +241,24 @@ def _seed_array(q_seed: ArrayLike, lead: tuple, n: int) -> Array:
     return q
 
 
-def _local_predictions(c: Correction, table: CalibrationTable, state: correctors.Fitted) -> None:
-    """Predicted errors of a nearest-local correction: the CV error model at the Eq.-10 distance of the
-    joints to the entry's centre; a fallback is predicted as the global calibration."""
+def _local_predictions(c: Correction, table: CalibrationTable, state: correctors.Fitted,
+                       model: RobotModel) -> None:
+    """Predicted errors of a nearest-local correction: its entry's disagreement with the GP field at the
+    joints plus the field's variance (calib.correctors.local_vs_field) when the table holds the field, else
+    the CV error model at the Eq.-10 distance of the joints to the entry's centre; a fallback is
+    predicted as the global calibration."""
     q = np.asarray(c.q_rad, dtype=float).reshape(-1, table.n_joints)
     entry = np.asarray(c.entry).reshape(-1)
     fb = entry < 0
-    d_c = np.abs(q - table.q_centre_rad[np.maximum(entry, 0)]).sum(-1)
-    near = state.region.nearest(np.nan_to_num(q))
+    k = np.maximum(entry, 0)
+    qn = np.nan_to_num(q)
+    near = state.region.nearest(qn)
     em_l, em_g = state.error_models["nearest-local"], state.error_models["global"]
-    pl, el = em_l.predict(np.nan_to_num(d_c))
+    if em_l.from_field and state.field_gp is not None:
+        Xf, pp, pe, _ = state.predict_field("field", qn)
+        pl, el = correctors.local_vs_field(model.fk(qn), table.X[k], table.Y[k], Xf, state.Y0, pp**2, pe**2)
+    else:
+        pl, el = em_l.predict(np.abs(qn - table.q_centre_rad[k]).sum(-1))
     pg, eg = em_g.predict(near)
     lead = np.shape(c.entry)
     c.p_pred_mm = np.where(fb, pg, pl).reshape(lead)

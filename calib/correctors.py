@@ -12,10 +12,12 @@ back to the global calibration:
   calib.arm_trend (when the robot model is given). Never degenerate, defined everywhere.
 - "auto": the corrector with the lowest cross-validated median position error on the training data.
 
-Predicted errors: the GP's predictive standard deviation ("field"), else a cross-validated model of
-the rms error against an Eq.-10 joint distance d (the distance to the nearest measured pose; for
-nearest-local the distance to the local calibration's joint centre), e^2 = a + b d fitted by
-non-negative least squares. The 95 % bound is the prediction times a factor c95, the 95th percentile
+Predicted errors: the GP's predictive standard deviation ("field"); for nearest-local, when the GP
+field is fitted, the local calibration's disagreement with it plus its variance (local_vs_field: a
+campaign's targets lie outside their fiducials, where leaving a fiducial out never looks); else a
+cross-validated model of the rms error against an Eq.-10 joint distance d (the distance to the nearest
+measured pose; for nearest-local the distance to the local calibration's joint centre), e^2 = a + b d
+fitted by non-negative least squares. The 95 % bound is the prediction times a factor c95, the 95th percentile
 of achieved/predicted in the same cross-validation. A query is outside the measured region when its
 nearest measured pose is farther than calib.field.region_radius (REGION_FACTOR times the 99th
 percentile of the measured poses' distances to their (n+1)-th nearest neighbour). Everything is
@@ -31,7 +33,7 @@ from numpy.typing import ArrayLike
 from scipy.optimize import nnls
 from scipy.spatial import cKDTree
 
-from calib import arm_trend, calibrate, handeye, metrics
+from calib import arm_trend, calibrate, handeye, metrics, se3
 from calib import field as fld
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
@@ -53,7 +55,8 @@ def check_name(name: str, allow_all: bool = False) -> None:
 @dataclass
 class ErrorModel:
     """Predicted rms errors e_p^2 = a_p + b_p d (mm^2), e_eta^2 = a_eta + b_eta d (rad^2) and the 95 %
-    bound factors; from_variance: the predictions come from the corrector's own variance (GP)."""
+    bound factors; from_variance: the predictions come from the corrector's own variance (GP);
+    from_field: nearest-local's come from its disagreement with the GP field (local_vs_field)."""
 
     a_p: float = 0.0
     b_p: float = 0.0
@@ -67,6 +70,7 @@ class ErrorModel:
     cap_p: float = np.inf
     cap_eta: float = np.inf
     d_max: float = np.inf
+    from_field: bool = False
 
     def predict(self, d: ArrayLike) -> tuple[Array, Array]:
         d = np.asarray(d, dtype=float)
@@ -81,15 +85,16 @@ class ErrorModel:
         inf = lambda x: None if not np.isfinite(x) else float(x)  # noqa: E731
         return {"a_p_mm2": self.a_p, "b_p_mm2_per_rad": self.b_p, "a_eta_rad2": self.a_eta,
                 "b_eta_rad2_per_rad": self.b_eta, "c95_p": self.c95_p, "c95_eta": self.c95_eta,
-                "from_variance": self.from_variance, "cap_p_mm": inf(self.cap_p),
-                "cap_eta_rad": inf(self.cap_eta), "d_max_rad": inf(self.d_max)}
+                "from_variance": self.from_variance, "from_field": self.from_field,
+                "cap_p_mm": inf(self.cap_p), "cap_eta_rad": inf(self.cap_eta), "d_max_rad": inf(self.d_max)}
 
     @classmethod
     def from_dict(cls, d: dict) -> ErrorModel:
         opt = lambda k: np.inf if d.get(k) is None else float(d[k])  # noqa: E731
         return cls(float(d["a_p_mm2"]), float(d["b_p_mm2_per_rad"]), float(d["a_eta_rad2"]),
                    float(d["b_eta_rad2_per_rad"]), float(d["c95_p"]), float(d["c95_eta"]),
-                   bool(d["from_variance"]), opt("cap_p_mm"), opt("cap_eta_rad"), opt("d_max_rad"))
+                   bool(d["from_variance"]), opt("cap_p_mm"), opt("cap_eta_rad"), opt("d_max_rad"),
+                   bool(d.get("from_field", False)))
 
 
 def _fit_sq(d: Array, e: Array) -> tuple[float, float]:
@@ -183,6 +188,29 @@ def _pose_errors(eta: Array, p: Array, pred_p: Array, pred_eta: Array, em: Error
                  in_region: Array) -> PoseErrors:
     return PoseErrors(eta, p, pred_eta, pred_p, em.c95_p * pred_p, em.c95_eta * pred_eta,
                       np.asarray(fallback, dtype=bool), np.asarray(in_region, dtype=bool))
+
+
+def local_vs_field(R: Array, Xl: Array, Yl: Array, Xf: Array, Y0: Array, pos_var_mm2: Array,
+                   rot_var_rad2: Array) -> tuple[Array, Array]:
+    """Predicted errors (p mm, eta rad) of local calibrations Xl, Yl (M, 4, 4) at flange poses R (M, 4, 4):
+    how far they put the plate from where the GP field says it is (X_f = X_0 E(q), Y_0), plus the field's
+    own variance. A local calibration is one constant correction, and its fiducials say nothing of how
+    the truth varies beyond them (the paper's pattern leaves the target outside its fiducials); the
+    field, fitted on the same poses, does."""
+    Sf = se3.inv(Y0) @ R @ Xf
+    e, p = _errors(R, Sf, Xl, Yl)
+    return np.sqrt(p**2 + pos_var_mm2), np.sqrt(e**2 + rot_var_rad2)
+
+
+def _local_from_field(el: Array, pl: Array, pred: tuple[Array, Array], deg: np.ndarray, glob: ErrorModel,
+                      near: Array) -> tuple[ErrorModel, Array, Array]:
+    """nearest-local's error model from the field (bound factors over its non-degenerate CV poses) and its
+    CV predictions, a fallback predicted as the global calibration."""
+    pp, pe = pred
+    ok = ~deg
+    em = ErrorModel(c95_p=_c95(pl[ok], pp[ok]), c95_eta=_c95(el[ok], pe[ok]), from_field=True)
+    gp_, ge = glob.predict(near)
+    return em, np.where(deg, gp_, pp), np.where(deg, ge, pe)
 
 
 # ---- the measured region ------------------------------------------------------------------------
@@ -281,25 +309,33 @@ def cross_validate_dense(
     pp, pe = em.predict(dth)
     gp_, ge = models["global"].predict(near)
     pp, pe = np.where(deg, gp_, pp), np.where(deg, ge, pe)  # a fallback is predicted as global
+    fcv, pr = _cv_fields(cv, R[cv], S[cv], fld.residuals(R, S, g.X, g.Y), g, fields, models, near,
+                         reg.inside(near))
+    if pr is not None:
+        pred = local_vs_field(R[cv], Xl, Yl, g.X @ pr.E, g.Y, pr.pos_var_mm2, pr.rot_var_rad2)
+        em, pp, pe = _local_from_field(el, pl, pred, deg, models["global"], near)
     models["nearest-local"] = em
     out["nearest-local"] = _pose_errors(el, pl, pp, pe, em, deg, reg.inside(near))
-    out.update(_cv_fields(cv, R[cv], S[cv], fld.residuals(R, S, g.X, g.Y), g, fields, models, near,
-                          reg.inside(near)))
+    out.update(fcv)
     return out, models
 
 
 def _cv_fields(cv: np.ndarray, R: Array, S: Array, E_fit: Array, g: handeye.HandEye, fields: tuple,
-               models: dict[str, ErrorModel], near: Array, inside: np.ndarray) -> dict[str, PoseErrors]:
+               models: dict[str, ErrorModel], near: Array, inside: np.ndarray
+               ) -> tuple[dict[str, PoseErrors], fld.FieldPrediction | None]:
     """The fields' cross-validated errors at CV poses (cv: indices into the poses the fields were fitted
     on, whose residuals are E_fit; R, S: the CV poses') and their error models (added to `models`): the
-    GP's own variance for "field", a fitted error-vs-distance model for "field-idw"."""
+    GP's own variance for "field", a fitted error-vs-distance model for "field-idw"; and the GP field's
+    CV prediction (None without it)."""
     out: dict[str, PoseErrors] = {}
+    gp_pred = None
     for name, f in zip(("field-idw", "field"), fields, strict=True):
         if f is None:
             continue
         pr = fld.cv_predict(f, E_fit, cv)
         ef, pf = _errors(R, S, g.X @ pr.E, g.Y)
         if name == "field":
+            gp_pred = pr
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
             em = fit_error_model(near, pf, ef, pp, pe)
         else:
@@ -307,7 +343,7 @@ def _cv_fields(cv: np.ndarray, R: Array, S: Array, E_fit: Array, g: handeye.Hand
             pp, pe = em.predict(near)
         models[name] = em
         out[name] = _pose_errors(ef, pf, pp, pe, em, np.zeros(len(cv)), inside)
-    return out
+    return out, gp_pred
 
 
 def _nearest_excluding(q: Array, idx: Array) -> Array:
@@ -395,14 +431,18 @@ def _judged(test: np.ndarray, q_t: Array, Rt: Array, St: Array, g: handeye.HandE
     eg, pg = _errors(Rt, St, g.X, g.Y)
     gpp, gpe = models["global"].predict(near)
     err["global"] = _pose_errors(eg, pg, gpp, gpe, models["global"], none, inside)
-    el, pl = _errors(Rt, St, np.where(deg[:, None, None], g.X, Xl), np.where(deg[:, None, None], g.Y, Yl))
-    pp, pe = models["nearest-local"].predict(dth)
+    Xl, Yl = np.where(deg[:, None, None], g.X, Xl), np.where(deg[:, None, None], g.Y, Yl)
+    el, pl = _errors(Rt, St, Xl, Yl)
+    preds = {name: f.predict(q_t) for name, f in zip(("field-idw", "field"), fields, strict=True)
+             if f is not None}
+    if models["nearest-local"].from_field:
+        pr = preds["field"]
+        pp, pe = local_vs_field(Rt, Xl, Yl, g.X @ pr.E, g.Y, pr.pos_var_mm2, pr.rot_var_rad2)
+    else:
+        pp, pe = models["nearest-local"].predict(dth)
     err["nearest-local"] = _pose_errors(el, pl, np.where(deg, gpp, pp), np.where(deg, gpe, pe),
                                         models["nearest-local"], deg, inside)
-    for name, f in zip(("field-idw", "field"), fields, strict=True):
-        if f is None:
-            continue
-        pr = f.predict(q_t)
+    for name, pr in preds.items():
         ef, pf = _errors(Rt, St, g.X @ pr.E, g.Y)
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
@@ -437,10 +477,17 @@ def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: tuple, *, s
     ok = ~deg_cv
     glob = models["global"]
     em = fit_error_model(d_cv[ok], pl[ok], el[ok], cap=glob) if ok.sum() >= 3 else glob
+    pp, pe = em.predict(d_cv)
+    fcv, pr = _cv_fields(cv_idx, R[cvp], S[cvp], fld.residuals(R[train], S[train], g.X, g.Y), g, fields,
+                         models, near_cv, reg.inside(near_cv))
+    if pr is not None:
+        Xl = np.where(deg_cv[:, None, None], g.X, lofo_X)
+        Yl = np.where(deg_cv[:, None, None], g.Y, lofo_Y)
+        pred = local_vs_field(R[cvp], Xl, Yl, g.X @ pr.E, g.Y, pr.pos_var_mm2, pr.rot_var_rad2)
+        em, pp, pe = _local_from_field(el, pl, pred, deg_cv, glob, near_cv)
     models["nearest-local"] = em
-    cv["nearest-local"] = _pose_errors(el, pl, *em.predict(d_cv), em, deg_cv, reg.inside(near_cv))
-    cv.update(_cv_fields(cv_idx, R[cvp], S[cvp], fld.residuals(R[train], S[train], g.X, g.Y), g, fields,
-                         models, near_cv, reg.inside(near_cv)))
+    cv["nearest-local"] = _pose_errors(el, pl, pp, pe, em, deg_cv, reg.inside(near_cv))
+    cv.update(fcv)
     return cv, models
 
 

@@ -508,6 +508,8 @@ class _Validator(DocChecker):
                 self.num(self.key(m, k, p), f"{p}.{k}", 1e12, lo=0.0)
             if not isinstance(self.key(m, "from_variance", p), bool):
                 raise self.fail(f"{p}.from_variance", "must be true or false")
+            if not isinstance(m.get("from_field", False), bool):
+                raise self.fail(f"{p}.from_field", "must be true or false")
             for k in ("cap_p_mm", "cap_eta_rad", "d_max_rad"):
                 if m.get(k) is not None:
                     self.num(m[k], f"{p}.{k}", 1e12, lo=0.0)
