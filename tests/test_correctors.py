@@ -103,18 +103,21 @@ def test_field_against_truth_inside_and_between_target_domains(cell, ur10: Robot
     # between: half-way to the nearest other target in joint space
     d = np.abs(qt[:, None] - qt[None]).sum(-1) + np.diag(np.full(len(qt), np.inf))
     between = 0.5 * (qt + qt[np.argmin(d, axis=1)])
-    res = {}
+    res, pred = {}, {}
     for label, q in (("inside", inside), ("between", between)):
         T_S = c.truth.sensor_pose(q)
         for name in ("global", "nearest-local", "field"):
             cr = correct.correct(tab, T_S, ur10, corrector=name, q_seed=q)
             assert cr.ik_ok.mean() > 0.9
             res[label, name] = float(np.median(_reached(c, cr.q_rad, T_S)[cr.ik_ok]))
+            pred[label, name] = float(np.median(cr.p_pred_mm[cr.ik_ok]))
     assert res["inside", "field"] <= res["inside", "nearest-local"]
     assert res["inside", "nearest-local"] < 0.3 * res["inside", "global"]
     # measured: inside 0.004 vs 0.18 mm, between 0.005 vs 1.3 mm (nearest-local falls back to global
     # there); the simulated arm's errors lie in the span of the field's arm trend, hence so small
     assert res["between", "field"] < 0.05 * res["between", "nearest-local"], res
+    # what correct predicts for nearest-local (its disagreement with the table's field): 0.181 vs 0.182 mm
+    assert abs(pred["inside", "nearest-local"] / res["inside", "nearest-local"] - 1) < 0.3, (pred, res)
 
 
 def test_campaign_correctors_at_the_targets(cell, ur10: RobotModel) -> None:
