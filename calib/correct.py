@@ -297,7 +297,7 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
         idx = np.flatnonzero(ok)
         qi = q[idx]
         for _ in range(FIELD_ITERATIONS):
-            Xq, pp, pe, _ = state.predict_field(name, qi)
+            Xq, pp, pe, _ = state.predict_field(name, qi, model)
             T_R[idx] = state.Y0 @ T[idx] @ se3.inv(Xq)
             qi, oki = _ik(model, T_R[idx], qi, tol_mm=tol_mm, tol_rad=tol_rad)
         q[idx], ok[idx] = qi, oki

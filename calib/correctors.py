@@ -12,8 +12,8 @@ back to the global calibration:
   calib.arm_trend (when the robot model is given). Never degenerate, defined everywhere.
 - "auto": the corrector with the lowest cross-validated median position error on the training data.
 
-Predicted errors: the GP's predictive standard deviation ("field"); for nearest-local, when the GP
-field is fitted, the local calibration's disagreement with it plus its variance (local_vs_field: a
+Predicted errors: the GP's predictive standard deviation ("field"); for nearest-local and field-idw,
+when the GP field is fitted, their disagreement with it plus its variance (local_vs_field: a
 campaign's targets lie outside their fiducials, where leaving a fiducial out never looks); else a
 cross-validated model of the rms error against an Eq.-10 joint distance d (the distance to the nearest
 measured pose; for nearest-local the distance to the local calibration's joint centre), e^2 = a + b d
@@ -251,16 +251,23 @@ class Fitted:
     cv: dict[str, dict] = field(default_factory=dict)  # name → CV figures
     auto: str = "nearest-local"
 
-    def predict_field(self, name: str, q: Array) -> tuple[Array, Array, Array, Array]:
-        """X(q) = X_0 E(q) (M, 4, 4), predicted p (mm), eta (rad), nearest distance (rad)."""
+    def predict_field(self, name: str, q: Array, model: RobotModel | None = None
+                      ) -> tuple[Array, Array, Array, Array]:
+        """X(q) = X_0 E(q) (M, 4, 4), predicted p (mm), eta (rad), nearest distance (rad); model: the
+        robot's, for a field-idw error model judged against the GP field (from_field)."""
         f = self.field_gp if name == "field" else self.field_idw
         pr = f.predict(q)
         em = self.error_models.get(name, ErrorModel())
+        Xq = self.X0 @ pr.E
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
+        elif em.from_field and self.field_gp is not None and model is not None:
+            g = self.field_gp.predict(q)
+            pp, pe = local_vs_field(model.fk(q), Xq, np.broadcast_to(self.Y0, Xq.shape), self.X0 @ g.E,
+                                    self.Y0, g.pos_var_mm2, g.rot_var_rad2)
         else:
             pp, pe = em.predict(pr.nearest_rad)
-        return self.X0 @ pr.E, pp, pe, pr.nearest_rad
+        return Xq, pp, pe, pr.nearest_rad
 
 
 def fit_fields(q: Array, R: Array, S: Array, X0: Array, Y0: Array, *, gp: bool = True, k: int = 48,
@@ -325,19 +332,25 @@ def _cv_fields(cv: np.ndarray, R: Array, S: Array, E_fit: Array, g: handeye.Hand
                ) -> tuple[dict[str, PoseErrors], fld.FieldPrediction | None]:
     """The fields' cross-validated errors at CV poses (cv: indices into the poses the fields were fitted
     on, whose residuals are E_fit; R, S: the CV poses') and their error models (added to `models`): the
-    GP's own variance for "field", a fitted error-vs-distance model for "field-idw"; and the GP field's
-    CV prediction (None without it)."""
+    GP's own variance for "field"; for "field-idw" its disagreement with the GP field when there is one
+    (local_vs_field), else a fitted error-vs-distance model; and the GP field's CV prediction (None
+    without it)."""
     out: dict[str, PoseErrors] = {}
-    gp_pred = None
-    for name, f in zip(("field-idw", "field"), fields, strict=True):
+    idw, gpf = fields
+    gp_pred = None if gpf is None else fld.cv_predict(gpf, E_fit, cv)
+    for name, f in (("field-idw", idw), ("field", gpf)):
         if f is None:
             continue
-        pr = fld.cv_predict(f, E_fit, cv)
+        pr = gp_pred if name == "field" else fld.cv_predict(f, E_fit, cv)
         ef, pf = _errors(R, S, g.X @ pr.E, g.Y)
         if name == "field":
-            gp_pred = pr
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
             em = fit_error_model(near, pf, ef, pp, pe)
+        elif gp_pred is not None:
+            Xi = g.X @ pr.E
+            pp, pe = local_vs_field(R, Xi, np.broadcast_to(g.Y, Xi.shape), g.X @ gp_pred.E, g.Y,
+                                    gp_pred.pos_var_mm2, gp_pred.rot_var_rad2)
+            em = ErrorModel(c95_p=_c95(pf, pp), c95_eta=_c95(ef, pe), from_field=True)
         else:
             em = fit_error_model(near, pf, ef, cap=models["global"])
             pp, pe = em.predict(near)
@@ -446,6 +459,10 @@ def _judged(test: np.ndarray, q_t: Array, Rt: Array, St: Array, g: handeye.HandE
         ef, pf = _errors(Rt, St, g.X @ pr.E, g.Y)
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
+        elif models[name].from_field:
+            gpr, Xi = preds["field"], g.X @ pr.E
+            pp, pe = local_vs_field(Rt, Xi, np.broadcast_to(g.Y, Xi.shape), g.X @ gpr.E, g.Y, gpr.pos_var_mm2,
+                                    gpr.rot_var_rad2)
         else:
             pp, pe = models[name].predict(pr.nearest_rad)
         err[name] = _pose_errors(ef, pf, pp, pe, models[name], none, inside)
