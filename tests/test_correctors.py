@@ -132,10 +132,11 @@ def test_campaign_correctors_at_the_targets(cell, ur10: RobotModel) -> None:
     # the field's bound still holds there, fitted on the fiducials alone
     assert d["field"]["p_median_mm"] < d["nearest-local"]["p_median_mm"] and d["auto"]["chosen"] == "field"
     assert d["field"]["bound95_coverage"] >= 0.8, d["field"]
-    # nearest-local's prediction is its disagreement with the field: right at the targets too (leaving one
-    # fiducial out, its old error model, predicted half the error there and its bound held at 23-73 %)
-    nl = d["nearest-local"]
-    assert nl["bound95_coverage"] >= 0.85 and abs(nl["p_pred_median_mm"] / nl["p_median_mm"] - 1) < 0.3, nl
+    # nearest-local's and field-idw's predictions are their disagreement with the field: right at the
+    # targets too (leaving one fiducial out predicted half nearest-local's error there: bound at 23-73 %)
+    for name in ("nearest-local", "field-idw"):  # field-idw's distance model held at 75 % here
+        f = d[name]
+        assert f["bound95_coverage"] >= 0.85 and abs(f["p_pred_median_mm"] / f["p_median_mm"] - 1) < 0.3, f
 
 
 def test_table_with_correctors_round_trips_binary_and_checks_its_companion(cell, ur10: RobotModel,
