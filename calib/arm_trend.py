@@ -140,7 +140,7 @@ class ArmTrend:
     def var(self, q: Array, H: Array | None = None) -> Array:
         """Predictive variance (M, 6) of the trend's components (its coefficients' uncertainty)."""
         H = self.basis(q) if H is None else H
-        return np.einsum("mcp,pq,mcq->mc", H, self.cov, H)
+        return np.einsum("mcp,mcp->mc", H @ self.cov, H)
 
     def params(self) -> dict:
         return {"harmonics": self.harmonics, "harmonics_used": self.harmonics_used,

@@ -242,7 +242,9 @@ class ResidualField:
         d, i = self._knn(self._tree(gp), x, self.k, ex)
         Xn = self.q_rad[i] / gp.ell_rad  # (M, k, n)
         Yn = self.v[i, col : col + 3] - gp.mean  # (M, k, 3)
-        sq = ((Xn[:, :, None, :] - Xn[:, None, :, :]) ** 2).sum(-1)
+        # |a - b|^2 = |a|^2 + |b|^2 - 2 a.b: one batched matmul instead of an (M, k, k, n) difference array
+        nrm = np.einsum("mka,mka->mk", Xn, Xn)
+        sq = np.maximum(nrm[:, :, None] + nrm[:, None, :] - 2.0 * Xn @ np.swapaxes(Xn, 1, 2), 0.0)
         K = gp.cov(sq)
         K[:, np.arange(K.shape[1]), np.arange(K.shape[1])] += gp.noise_var
         ks = gp.cov(d**2)  # (M, k)
