@@ -7,16 +7,19 @@ E(q) = (R(q) X_0)^-1 Y_0 S, linear in the unknown parameters with a known joint-
 
 - a right twist xi of placement k (M_k -> M_k exp(xi)), k = 0..n: Ad((R X_0)^-1 C_k) xi, C_k the frame
   of placement k (C_0 = M_0 covers the sensor-to-base error, C_n = R covers the flange-to-plate one);
-- a deflection of joint i proportional to the gravity torque of a unit mass at link l >= i (base z up
-  or down; what the masses and compliances are is left to the fit): tau_il(q) Ad((R X_0)^-1 F_i) (0, a_i);
+- a deflection of joint i proportional to the gravity torque of a unit mass at link l >= i, for
+  gravity along each base axis (the torque is linear in the gravity vector, so any mounting is in the
+  span; what the masses, compliances and the mounting are is left to the fit):
+  tau_ild(q) Ad((R X_0)^-1 F_i) (0, a_i), d = z, x, y;
 - joint-angle errors of joint i, sin(m q_i) and cos(m q_i) times the same joint column, m = 1..harmonics.
 
 The parameters are fitted by ridge regression on whitened residual components (translation mm and
-rotation rad divided by their rms); the ridge and how many harmonics (0..HARMONICS) the data support are
-chosen by generalized cross-validation on the fitted poses; the coefficient covariance gives a
-predictive variance. This is a model of what the field should look like, not a
-kinematic re-calibration: the robot's own model is untouched, and the Gaussian process of calib.field
-interpolates whatever this trend leaves (the trend is its prior mean: universal kriging).
+rotation rad divided by their rms); the ridge, how many harmonics (0..HARMONICS) and whether gravity
+along base x and y (a wall or tilted mount) the data support are chosen by generalized cross-validation
+on the fitted poses; the coefficient covariance gives a predictive variance. This is a model of what
+the field should look like, not a kinematic re-calibration: the robot's own model is untouched, and
+the Gaussian process of calib.field interpolates whatever this trend leaves (the trend is its prior
+mean: universal kriging).
 """
 
 from __future__ import annotations
@@ -32,13 +35,15 @@ from calib.se3 import Array
 HARMONICS = 4
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
 DF_MAX_FRACTION = 0.5
-GRAVITY_DIR = np.array([0.0, 0.0, -1.0])  # in the robot base; a base mounted upside down gives -columns
+# gravity directions of the torque columns, in the robot base: z first (upright or ceiling mount alone)
+GRAVITY_AXES = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
 
 def n_params(n_joints: int, harmonics: int = HARMONICS) -> int:
-    """Columns of the basis: 6 per placement, one per (joint, link at or after it), 2 per harmonic."""
+    """Columns of the basis: 6 per placement, one per (joint, link at or after it, gravity axis), 2 per
+    harmonic and joint."""
     n = n_joints
-    return 6 * (n + 1) + n * (n + 1) // 2 + 2 * harmonics * n
+    return 6 * (n + 1) + len(GRAVITY_AXES) * n * (n + 1) // 2 + 2 * harmonics * n
 
 
 def _adjoint_apply(G: Array, xi: Array) -> Array:
@@ -69,18 +74,21 @@ def basis(model: RobotModel, q: Array, X0: Array, harmonics: int = HARMONICS) ->
     xi = np.zeros((J, n, 6))
     xi[..., 3:] = model.axes
     jcol = np.swapaxes(_adjoint_apply(TXinv @ F, xi), 1, 2)  # (J, 6, n)
-    # gravity torque about joint i of a unit mass at link l (the joint origins after i, then the flange)
+    # gravity torque about joint i of a unit mass at link l (the joint origins after i, then the flange),
+    # gravity along each base axis d
     a_base = np.einsum("jnab,nb->jna", F[..., :3, :3], model.axes)  # joint axes in the base
     p = F[..., :3, 3] / 1000.0
     c = np.concatenate([p[:, 1:], T[:, None, :3, 3] / 1000.0], axis=1)  # (J, n, 3) mass positions, m
-    tau = np.einsum("jia,jila->jil", a_base, np.cross(c[:, None, :, :] - p[:, :, None, :], GRAVITY_DIR))
+    lever = c[:, None, :, :] - p[:, :, None, :]  # (J, i, l, 3)
+    tau = np.einsum("jia,jilda->jdil", a_base, np.cross(lever[:, :, :, None, :], GRAVITY_AXES))
     i, link = np.triu_indices(n)  # (i, l), l >= i, in row order
-    g0 = 6 * (n + 1)
-    H[:, :, g0 : g0 + len(i)] = jcol[:, :, i] * tau[:, None, i, link]
+    g0, ng = 6 * (n + 1), len(i)
+    grav = H[:, :, g0 : g0 + len(GRAVITY_AXES) * ng].reshape(J, 6, len(GRAVITY_AXES), ng)  # a view
+    grav[:] = jcol[:, :, None, i] * tau[:, None, :, i, link]
     # joint-angle harmonics: sin(m q_i), cos(m q_i) times joint i's column, per joint (m, sin/cos)
     ang = q[:, :, None] * np.arange(1, harmonics + 1)  # (J, n, M)
     sc = np.stack([np.sin(ang), np.cos(ang)], axis=-1).reshape(J, n, 2 * harmonics)
-    h0 = g0 + len(i)
+    h0 = g0 + len(GRAVITY_AXES) * ng
     H[:, :, h0:].reshape(J, 6, n, 2 * harmonics)[:] = jcol[..., None] * sc[:, None]
     return H
 
@@ -125,6 +133,7 @@ class ArmTrend:
     model: RobotModel
     X0: Array
     harmonics_used: int = HARMONICS  # chosen by GCV; the other harmonics' coefficients are zero
+    gravity_axes_used: int = len(GRAVITY_AXES)  # 1: z only, 3: x and y too (chosen by GCV)
     # the fit's basis, statistics and weights, kept in memory only: cross-validation folds subtract theirs
     H_fit: Array | None = field(default=None, repr=False)
     stats_fit: Stats | None = field(default=None, repr=False)
@@ -144,15 +153,18 @@ class ArmTrend:
 
     def params(self) -> dict:
         return {"harmonics": self.harmonics, "harmonics_used": self.harmonics_used,
-                "n_params": len(self.beta), "lambda_rel": self.lambda_rel,
-                "gravity_dir_base": GRAVITY_DIR.tolist()}
+                "gravity_axes_used": self.gravity_axes_used, "n_params": len(self.beta),
+                "lambda_rel": self.lambda_rel}
 
 
-def _columns(n: int, harmonics: int, used: int) -> np.ndarray:
-    """Indices of the basis columns of a model with `used` <= harmonics harmonics."""
-    fixed = 6 * (n + 1) + n * (n + 1) // 2
+def _columns(n: int, harmonics: int, used: int, axes: int) -> np.ndarray:
+    """Indices of the basis columns of a model with `used` <= harmonics harmonics and the gravity
+    columns of the first `axes` gravity axes."""
+    place, ng = 6 * (n + 1), n * (n + 1) // 2
+    h0 = place + len(GRAVITY_AXES) * ng
     per = np.arange(2 * used)
-    return np.concatenate([np.arange(fixed), (fixed + 2 * harmonics * np.arange(n)[:, None] + per).ravel()])
+    return np.concatenate([np.arange(place + axes * ng),
+                           (h0 + 2 * harmonics * np.arange(n)[:, None] + per).ravel()])
 
 
 def _ridge(s: Stats, cols: np.ndarray) -> tuple[float, Array, Array, float]:
@@ -180,22 +192,23 @@ def _ridge(s: Stats, cols: np.ndarray) -> tuple[float, Array, Array, float]:
 
 
 def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HARMONICS) -> ArmTrend:
-    """Ridge solution: the number of harmonics (0..harmonics) and the ridge both chosen by generalized
-    cross-validation, on column-normalised normal equations. Coefficients of the columns a model with
-    fewer harmonics leaves out are zero, so every trend uses the same basis."""
+    """Ridge solution: the number of harmonics (0..harmonics), gravity along z only or along every base
+    axis, and the ridge chosen by generalized cross-validation, on column-normalised normal equations.
+    Coefficients of the columns a smaller model leaves out are zero, so every trend uses the same basis."""
     n = model.n_joints
     best = None
-    for used in range(harmonics + 1):  # a handful of nested models, not a loop over poses
-        cols = _columns(n, harmonics, used)
-        score, b, cv, lam = _ridge(s, cols)
-        if best is None or score < best[0]:
-            best = (score, cols, b, cv, lam, used)
-    _, cols, b, cv, lam, used = best
+    for axes in (1, len(GRAVITY_AXES)):  # a handful of nested models, not a loop over poses
+        for used in range(harmonics + 1):
+            cols = _columns(n, harmonics, used, axes)
+            score, b, cv, lam = _ridge(s, cols)
+            if best is None or score < best[0]:
+                best = (score, cols, b, cv, lam, used, axes)
+    _, cols, b, cv, lam, used, axes = best
     P = n_params(n, harmonics)
     beta, cov = np.zeros(P), np.zeros((P, P))
     beta[cols], cov[np.ix_(cols, cols)] = b, cv
     cov = 0.5 * (cov + cov.T)
-    return ArmTrend(beta, cov, harmonics, lam, model, np.asarray(X0, dtype=float), used)
+    return ArmTrend(beta, cov, harmonics, lam, model, np.asarray(X0, dtype=float), used, axes)
 
 
 def fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int = HARMONICS) -> ArmTrend:

@@ -602,7 +602,8 @@ def state_from_json(doc: dict, arrays: dict[str, Array], X0: Array, Y0: Array,
             trend = arm_trend.ArmTrend(np.asarray(arrays["field_trend_beta"], dtype=float),
                                        np.asarray(arrays["field_trend_cov"], dtype=float),
                                        int(tp["harmonics"]), float(tp["lambda_rel"]), model, np.asarray(X0),
-                                       int(tp.get("harmonics_used", tp["harmonics"])))
+                                       int(tp.get("harmonics_used", tp["harmonics"])),
+                                       int(tp.get("gravity_axes_used", len(arm_trend.GRAVITY_AXES))))
             vg = np.concatenate([arrays["field_gp_t_mm"], np.radians(arrays["field_gp_rotvec_deg"])], axis=1)
             gpf = fld.ResidualField.from_params(q, vg, gdoc, trend)
         elif gdoc is not None:

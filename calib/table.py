@@ -53,9 +53,9 @@ Top level (all keys required unless marked optional)::
                     cross-validated choice, "region": {"nearest_max_deg"}, "error_models": {name: {...}},
                     "cross_validation": {name: figures}, "field": null or {"idw": params, "gp": params}};
                     the residual field's measured joints and residuals are the field_* arrays; gp
-                    params may hold "trend": {"harmonics" (of the basis), "harmonics_used" (chosen by
-                    GCV), "n_params" (= calib.arm_trend.n_params(n, harmonics)), "lambda_rel",
-                    "gravity_dir_base"}.
+                    params may hold "trend": {"harmonics" (of the basis), "harmonics_used" and
+                    "gravity_axes_used" (1 or 3, chosen by GCV), "n_params" (=
+                    calib.arm_trend.n_params(n, harmonics)), "lambda_rel"}.
 
 Plausible ranges are checked on load: rotation vectors <= 180 deg in norm, translations and radii
 <= 1e5 mm, joints within +-3600 deg, integers within 64 bits, quality figures >= 0.
@@ -570,6 +570,9 @@ class _Validator(DocChecker):
             used = t.get("harmonics_used")
             if used is not None and self.int(used, f"{q}.harmonics_used", lo=0) > h:
                 raise self.fail(f"{q}.harmonics_used", f"must be at most harmonics ({h})")
+            axes = t.get("gravity_axes_used")
+            if axes is not None and self.int(axes, f"{q}.gravity_axes_used", lo=1) not in (1, 3):
+                raise self.fail(f"{q}.gravity_axes_used", "must be 1 or 3")
 
     def inline_arrays(self, x: object, n: int, P: int = 0) -> dict[str, Array]:
         d = self.obj(x, "inline_arrays")

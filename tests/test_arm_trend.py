@@ -7,7 +7,7 @@ import copy
 import numpy as np
 import pytest
 
-from calib import arm_trend, calibrate, correctors, se3, synthetic
+from calib import arm_trend, calibrate, correctors, se3, synthetic, true_arm
 from calib import field as fld
 from calib import table as tbl
 from calib.kinematics import RobotModel
@@ -19,8 +19,9 @@ def ur10() -> RobotModel:
     return RobotModel.load("ur10")
 
 
-def test_basis_is_the_derivative_of_the_residual(ur10: RobotModel) -> None:
-    """Placement twists, joint columns and gravity columns equal finite differences of the model."""
+def test_basis_is_the_derivative_of_the_residual(ur10: RobotModel, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Placement twists, joint columns and gravity columns (any mount) equal finite differences of the
+    model and the simulator's gravity torques."""
     rng = np.random.default_rng(0)
     q = rng.uniform(-2.5, 2.5, (30, 6))
     X0 = se3.from_rotvec(rng.normal(size=3) * 0.5, rng.normal(size=3) * 100)
@@ -39,14 +40,22 @@ def test_basis_is_the_derivative_of_the_residual(ur10: RobotModel) -> None:
         dq = np.zeros(6)
         dq[i] = eps
         jcol = fld.to_vec(T0inv @ ur10.fk(q + dq) @ X0) / eps
-        cos1 = H[..., 42 + 21 + i * 2 * arm_trend.HARMONICS + 1]  # cos(q_i) times the joint column
+        cos1 = H[..., 42 + 3 * 21 + i * 2 * arm_trend.HARMONICS + 1]  # cos(q_i) times the joint column
         assert np.abs(cos1 - jcol * np.cos(q[:, i])[:, None]).max() < 1e-4 * (1 + np.abs(jcol).max())
         for link in (i, 5):
             masses = np.zeros(6)
             masses[link] = 1.0 / 9.81
-            tau = gravity_torque_nm(ur10, q, masses)[:, i]
+            tau = gravity_torque_nm(ur10, q, masses)[:, i]  # gravity along base -z
             col = H[..., 42 + pairs.index((i, link))]
             assert np.abs(col - jcol * tau[:, None]).max() < 1e-4 * (1 + np.abs(jcol * tau[:, None]).max())
+            # a wall mount: gravity along base -x (then -y), the simulator's torque with its gravity turned
+            for d, g_base in ((1, [-9.81, 0.0, 0.0]), (2, [0.0, -9.81, 0.0])):
+                monkeypatch.setattr(true_arm, "GRAVITY_M_S2", np.array(g_base))
+                tau = gravity_torque_nm(ur10, q, masses)[:, i]
+                want = jcol * tau[:, None]
+                col = H[..., 42 + 21 * d + pairs.index((i, link))]
+                assert np.abs(col - want).max() < 1e-4 * (1 + np.abs(want).max())
+            monkeypatch.undo()
 
 
 def test_trend_recovers_a_true_arm_far_from_its_data(ur10: RobotModel) -> None:
@@ -120,7 +129,7 @@ def test_a_trend_table_needs_the_robot_and_consistent_arrays(trend_table, ur10: 
     assert correctors.state_of(back, ur10).field_gp.trend is not None
     bad = copy.deepcopy(doc)
     bad["correctors"]["field"]["gp"]["trend"]["n_params"] = 12
-    with pytest.raises(ValueError, match=r"trend\.n_params must be 111 for 6 joints and 4 harmonics"):
+    with pytest.raises(ValueError, match=r"trend\.n_params must be 153 for 6 joints and 4 harmonics"):
         tbl.CalibrationTable.from_json(bad, "t.json")
     bad = copy.deepcopy(doc)
     bad["inline_arrays"]["field_trend_cov"][0][1] += 1.0
@@ -133,7 +142,7 @@ def test_a_trend_table_needs_the_robot_and_consistent_arrays(trend_table, ur10: 
 
 
 def test_few_poses_never_make_an_interpolating_trend(ur10: RobotModel) -> None:
-    """8 poses are 48 numbers for 111 columns: GCV alone would pick no ridge and fit them exactly (0/0);
+    """8 poses are 48 numbers for 153 columns: GCV alone would pick no ridge and fit them exactly (0/0);
     the trend keeps half the degrees of freedom for the noise, so it neither interpolates nor explodes."""
     d = synthetic.make_dense(ur10, 8, seed=1)
     q, S = d.poses.q_rad, d.poses.S
