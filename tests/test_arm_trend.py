@@ -58,10 +58,14 @@ def test_basis_is_the_derivative_of_the_residual(ur10: RobotModel, monkeypatch: 
             monkeypatch.undo()
 
 
-def test_trend_recovers_a_true_arm_far_from_its_data(ur10: RobotModel) -> None:
-    """Hidden placement errors and gravity compliance of the simulated arm, exact data: fitted on one
-    half of the joint space, the trend predicts the residual on the other half (extrapolation)."""
-    d = synthetic.make_dense(ur10, 600, seed=4, noise_mm=0.0, repeatability_rad=0.0)
+@pytest.mark.parametrize("gravity", [[0.0, 0.0, -9.81], [-9.81, 0.0, 0.0]], ids=["upright", "wall"])
+def test_trend_recovers_a_true_arm_far_from_its_data(ur10: RobotModel, gravity: list[float],
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """Hidden placement errors and gravity compliance of the simulated arm, exact data, mounted upright or
+    on a wall: fitted on one half of the joint space, the trend predicts the residual on the other half."""
+    monkeypatch.setattr(true_arm, "GRAVITY_M_S2", np.array(gravity))
+    d = synthetic.make_dense(ur10, 600, seed=4, noise_mm=0.0, repeatability_rad=0.0,
+                             compliance_rad_per_nm=2e-5)
     q, S = d.poses.q_rad, d.poses.S
     R = ur10.fk(q)
     g = calibrate.global_calibration(R, S)
