@@ -259,11 +259,12 @@ def _local_predictions(c: Correction, table: CalibrationTable, state: correctors
         pl, el = correctors.local_vs_field(model.fk(qn), table.X[k], table.Y[k], Xf, state.Y0, pp**2, pe**2)
     else:
         pl, el = em_l.predict(np.abs(qn - table.q_centre_rad[k]).sum(-1))
-    pg, eg = em_g.predict(near)
+    pg, eg, bg, _ = em_g.output(*em_g.predict(near))
+    pl, el, bl, _ = em_l.output(pl, el)
     lead = np.shape(c.entry)
     c.p_pred_mm = np.where(fb, pg, pl).reshape(lead)
     c.eta_pred_rad = np.where(fb, eg, el).reshape(lead)
-    c.bound95_p_mm = np.where(fb, em_g.c95_p * pg, em_l.c95_p * pl).reshape(lead)
+    c.bound95_p_mm = np.where(fb, bg, bl).reshape(lead)
     c.fallback = fb.reshape(lead)
     if np.isnan(q).any():  # no joints (ik=False or failed): no distance, no prediction
         bad = np.isnan(q).any(axis=1).reshape(lead)
@@ -291,8 +292,8 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
         warnings.append(f"{int((~ok).sum())} of {M} poses: IK with the global calibration failed in the "
                         "seed's arm configuration; global calibration used, no joints")
     fb = ~ok if name != "global" else np.zeros(M, dtype=bool)
-    p_pred, eta_pred = state.error_models["global"].predict(state.region.nearest(q))
-    c95 = np.full(M, state.error_models["global"].c95_p)
+    p_pred, eta_pred, bound, _ = state.error_models["global"].output(
+        *state.error_models["global"].predict(state.region.nearest(q)))
     if name != "global" and ok.any():
         idx = np.flatnonzero(ok)
         qi = q[idx]
@@ -301,8 +302,7 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
             T_R[idx] = state.Y0 @ T[idx] @ se3.inv(Xq)
             qi, oki = _ik(model, T_R[idx], qi, tol_mm=tol_mm, tol_rad=tol_rad)
         q[idx], ok[idx] = qi, oki
-        p_pred[idx], eta_pred[idx] = pp, pe
-        c95[idx] = state.error_models[name].c95_p
+        p_pred[idx], eta_pred[idx], bound[idx], _ = state.error_models[name].output(pp, pe)
     near = state.region.nearest(q)
     inside = state.region.inside(near)
     if ik:
@@ -322,7 +322,7 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
         T_R=T_R.reshape(lead + (4, 4)), q_rad=q.reshape(lead + (n,)), entry=np.full(lead, -1),
         in_domain=inside.reshape(lead), ik_ok=ik_ok.reshape(lead), warnings=warnings, corrector=name,
         p_pred_mm=p_pred.reshape(lead), eta_pred_rad=eta_pred.reshape(lead),
-        bound95_p_mm=(c95 * p_pred).reshape(lead), fallback=fb.reshape(lead),
+        bound95_p_mm=bound.reshape(lead), fallback=fb.reshape(lead),
     )
 
 

@@ -71,6 +71,10 @@ class ErrorModel:
     cap_eta: float = np.inf
     d_max: float = np.inf
     from_field: bool = False
+    # the median of achieved / predicted in the same cross-validation: what turns a prediction into the
+    # typical error reported (a GP's standard deviation, with the noise in it, is not a median error)
+    c50_p: float = 1.0
+    c50_eta: float = 1.0
 
     def predict(self, d: ArrayLike) -> tuple[Array, Array]:
         d = np.asarray(d, dtype=float)
@@ -81,12 +85,18 @@ class ErrorModel:
         return np.where(far, self.cap_p, np.minimum(p, self.cap_p)), np.where(far, self.cap_eta,
                                                                             np.minimum(e, self.cap_eta))
 
+    def output(self, raw_p: Array, raw_eta: Array) -> tuple[Array, Array, Array, Array]:
+        """(predicted p, predicted eta, 95 % bound on p, on eta) from raw predictions: the cross-validated
+        median and 95th-percentile factors, so the bound is never below the prediction."""
+        return self.c50_p * raw_p, self.c50_eta * raw_eta, self.c95_p * raw_p, self.c95_eta * raw_eta
+
     def to_dict(self) -> dict:
         inf = lambda x: None if not np.isfinite(x) else float(x)  # noqa: E731
         return {"a_p_mm2": self.a_p, "b_p_mm2_per_rad": self.b_p, "a_eta_rad2": self.a_eta,
                 "b_eta_rad2_per_rad": self.b_eta, "c95_p": self.c95_p, "c95_eta": self.c95_eta,
                 "from_variance": self.from_variance, "from_field": self.from_field,
-                "cap_p_mm": inf(self.cap_p), "cap_eta_rad": inf(self.cap_eta), "d_max_rad": inf(self.d_max)}
+                "cap_p_mm": inf(self.cap_p), "cap_eta_rad": inf(self.cap_eta), "d_max_rad": inf(self.d_max),
+                "c50_p": self.c50_p, "c50_eta": self.c50_eta}
 
     @classmethod
     def from_dict(cls, d: dict) -> ErrorModel:
@@ -94,7 +104,7 @@ class ErrorModel:
         return cls(float(d["a_p_mm2"]), float(d["b_p_mm2_per_rad"]), float(d["a_eta_rad2"]),
                    float(d["b_eta_rad2_per_rad"]), float(d["c95_p"]), float(d["c95_eta"]),
                    bool(d["from_variance"]), opt("cap_p_mm"), opt("cap_eta_rad"), opt("d_max_rad"),
-                   bool(d.get("from_field", False)))
+                   bool(d.get("from_field", False)), float(d.get("c50_p", 1.0)), float(d.get("c50_eta", 1.0)))
 
 
 def _fit_sq(d: Array, e: Array) -> tuple[float, float]:
@@ -110,14 +120,20 @@ def _global_model(d: Array, p: Array, eta: Array, reg: Region) -> ErrorModel:
     """The global calibration's error model: its errors hardly depend on the distance to the data, so a
     constant rms (a = mean square, b = 0), with the region's d_max for the models it caps."""
     m = ErrorModel(float(np.mean(p**2)), 0.0, float(np.mean(eta**2)), 0.0, d_max=reg.max_rad)
-    pp, pe = m.predict(d)
-    m.c95_p, m.c95_eta = _c95(p, pp), _c95(eta, pe)
-    return m
+    return _calibrated(m, p, eta, *m.predict(d))
 
 
-def _c95(e: Array, pred: Array) -> float:
+def _factors(e: Array, pred: Array) -> tuple[float, float]:
+    """Median and 95th percentile of achieved / predicted (1 and 2.8 without data)."""
     r = e / np.maximum(pred, 1e-300)
-    return float(np.quantile(r, 0.95)) if len(r) else 2.8
+    return (float(np.median(r)), float(np.quantile(r, 0.95))) if len(r) else (1.0, 2.8)
+
+
+def _calibrated(m: ErrorModel, p: Array, eta: Array, pred_p: Array, pred_eta: Array) -> ErrorModel:
+    """m with its median and 95 % factors from cross-validated errors and their raw predictions."""
+    m.c50_p, m.c95_p = _factors(p, pred_p)
+    m.c50_eta, m.c95_eta = _factors(eta, pred_eta)
+    return m
 
 
 def fit_error_model(d: Array, p: Array, eta: Array, pred_p: Array | None = None,
@@ -126,15 +142,13 @@ def fit_error_model(d: Array, p: Array, eta: Array, pred_p: Array | None = None,
     predictions) only the bound factors are fitted. cap: the global calibration's model, whose rms caps
     this one's predictions (and replaces them beyond its d_max)."""
     if pred_p is not None and pred_eta is not None:
-        return ErrorModel(c95_p=_c95(p, pred_p), c95_eta=_c95(eta, pred_eta), from_variance=True)
+        return _calibrated(ErrorModel(from_variance=True), p, eta, pred_p, pred_eta)
     a_p, b_p = _fit_sq(d, p)
     a_e, b_e = _fit_sq(d, eta)
     m = ErrorModel(a_p, b_p, a_e, b_e)
     if cap is not None:
         m.cap_p, m.cap_eta, m.d_max = np.sqrt(cap.a_p), np.sqrt(cap.a_eta), cap.d_max
-    pp, pe = m.predict(d)
-    m.c95_p, m.c95_eta = _c95(p, pp), _c95(eta, pe)
-    return m
+    return _calibrated(m, p, eta, *m.predict(d))
 
 
 @dataclass
@@ -186,8 +200,9 @@ def _errors(R: Array, S: Array, X: Array, Y: Array) -> tuple[Array, Array]:
 
 def _pose_errors(eta: Array, p: Array, pred_p: Array, pred_eta: Array, em: ErrorModel, fallback: Array,
                  in_region: Array) -> PoseErrors:
-    return PoseErrors(eta, p, pred_eta, pred_p, em.c95_p * pred_p, em.c95_eta * pred_eta,
-                      np.asarray(fallback, dtype=bool), np.asarray(in_region, dtype=bool))
+    pp, pe, bp, be = em.output(pred_p, pred_eta)
+    return PoseErrors(eta, p, pe, pp, bp, be, np.asarray(fallback, dtype=bool),
+                      np.asarray(in_region, dtype=bool))
 
 
 def local_vs_field(R: Array, Xl: Array, Yl: Array, Xf: Array, Y0: Array, pos_var_mm2: Array,
@@ -208,7 +223,7 @@ def _local_from_field(el: Array, pl: Array, pred: tuple[Array, Array], deg: np.n
     CV predictions, a fallback predicted as the global calibration."""
     pp, pe = pred
     ok = ~deg
-    em = ErrorModel(c95_p=_c95(pl[ok], pp[ok]), c95_eta=_c95(el[ok], pe[ok]), from_field=True)
+    em = _calibrated(ErrorModel(from_field=True), pl[ok], el[ok], pp[ok], pe[ok])
     gp_, ge = glob.predict(near)
     return em, np.where(deg, gp_, pp), np.where(deg, ge, pe)
 
@@ -350,7 +365,7 @@ def _cv_fields(cv: np.ndarray, R: Array, S: Array, E_fit: Array, g: handeye.Hand
             Xi = g.X @ pr.E
             pp, pe = local_vs_field(R, Xi, np.broadcast_to(g.Y, Xi.shape), g.X @ gp_pred.E, g.Y,
                                     gp_pred.pos_var_mm2, gp_pred.rot_var_rad2)
-            em = ErrorModel(c95_p=_c95(pf, pp), c95_eta=_c95(ef, pe), from_field=True)
+            em = _calibrated(ErrorModel(from_field=True), pf, ef, pp, pe)
         else:
             em = fit_error_model(near, pf, ef, cap=models["global"])
             pp, pe = em.predict(near)

@@ -510,7 +510,7 @@ class _Validator(DocChecker):
                 raise self.fail(f"{p}.from_variance", "must be true or false")
             if not isinstance(m.get("from_field", False), bool):
                 raise self.fail(f"{p}.from_field", "must be true or false")
-            for k in ("cap_p_mm", "cap_eta_rad", "d_max_rad"):
+            for k in ("cap_p_mm", "cap_eta_rad", "d_max_rad", "c50_p", "c50_eta"):
                 if m.get(k) is not None:
                     self.num(m[k], f"{p}.{k}", 1e12, lo=0.0)
         self.obj(c.get("cross_validation", {}), "correctors.cross_validation")
