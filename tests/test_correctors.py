@@ -134,6 +134,8 @@ def test_campaign_correctors_at_the_targets(cell, ur10: RobotModel) -> None:
     assert d["field"]["bound95_coverage"] >= 0.8, d["field"]
     # nearest-local's and field-idw's predictions are their disagreement with the field: right at the
     # targets too (leaving one fiducial out predicted half nearest-local's error there: bound at 23-73 %)
+    for name, e in h.errors.items():  # a bound is never below its prediction
+        assert (e.bound95_p_mm >= e.p_pred_mm).all() and (e.bound95_eta_rad >= e.eta_pred_rad).all(), name
     for name in ("nearest-local", "field-idw"):  # field-idw's distance model held at 75 % here
         f = d[name]
         assert f["bound95_coverage"] >= 0.85 and abs(f["p_pred_median_mm"] / f["p_median_mm"] - 1) < 0.3, f
