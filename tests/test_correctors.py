@@ -116,7 +116,7 @@ def test_field_against_truth_inside_and_between_target_domains(cell, ur10: Robot
     # measured: inside 0.004 vs 0.18 mm, between 0.005 vs 1.3 mm (nearest-local falls back to global
     # there); the simulated arm's errors lie in the span of the field's arm trend, hence so small
     assert res["between", "field"] < 0.05 * res["between", "nearest-local"], res
-    # what correct predicts for nearest-local (its disagreement with the table's field): 0.181 vs 0.182 mm
+    # what correct predicts for nearest-local (its disagreement with the table's field) against the truth
     assert abs(pred["inside", "nearest-local"] / res["inside", "nearest-local"] - 1) < 0.3, (pred, res)
 
 
