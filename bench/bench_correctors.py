@@ -57,11 +57,7 @@ def campaign_truth() -> Table:
     tab = calibrate.build_table(c.poses, model, c.plate)
     correctors.attach(tab, c.poses, model, "auto")
     ti = np.flatnonzero(c.poses.is_target_pose)
-    qt = c.poses.q_rad[ti]
-    rng = np.random.default_rng(0)
-    inside = qt + rng.uniform(-1, 1, qt.shape) * np.radians(1.0)
-    d = np.abs(qt[:, None] - qt[None]).sum(-1) + np.diag(np.full(len(qt), np.inf))
-    between = 0.5 * (qt + qt[np.argmin(d, axis=1)])
+    inside, between = synthetic.probe_joints(c.poses.q_rad[ti])
     t = Table(title="synthetic campaign (UR10, 30 targets x 17 poses) against the truth: median reached "
               "error, mm / deg", title_justify="left")
     for col in ("corrector", "inside target domains", "between neighbouring targets"):

@@ -194,3 +194,15 @@ def make_dense(
     poses = PoseSet(q, S, none, np.zeros(n_poses, dtype=int), P,
                     source=f"synthetic-dense:{model.name}:seed={seed}", meta={"noise_mm": noise_mm})
     return Campaign(poses, model, truth, plate, holders)
+
+
+def probe_joints(q_targets: ArrayLike, seed: int = 0, spread_deg: float = 1.0) -> tuple[Array, Array]:
+    """Joints (K, n) to judge a correction at, from the target joints: inside the target domains (each
+    target moved by up to spread_deg per joint) and half-way to the nearest other target (Eq.-10
+    distance), where a nearest-local table has no entry."""
+    qt = np.asarray(q_targets, dtype=float)
+    rng = np.random.default_rng(seed)
+    inside = qt + rng.uniform(-1, 1, qt.shape) * np.radians(spread_deg)
+    d = np.abs(qt[:, None] - qt[None]).sum(-1) + np.diag(np.full(len(qt), np.inf))
+    return inside, 0.5 * (qt + qt[np.argmin(d, axis=1)])
+

@@ -7,7 +7,6 @@ from __future__ import annotations
 import os
 import random
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import dashboard
 
 from calib.plan import save_plan
 from collector.campaign import session
@@ -75,15 +75,6 @@ def test_kill_9_at_random_instants_then_resume_equals_an_uninterrupted_run(tmp_p
     assert "complete" in _run(args).stdout  # --resume after a finished campaign says so
 
 
-def _dashboard(host: str, command: str) -> str:
-    with socket.create_connection((host, 29999), timeout=5) as s:
-        f = s.makefile("rw")
-        f.readline()
-        f.write(command + "\n")
-        f.flush()
-        return f.readline().strip()
-
-
 def _wait_for_bytes(folder: Path, n_segments: int, min_bytes: int, p: subprocess.Popen,
                     timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
@@ -115,7 +106,7 @@ def test_against_sim_cell_protective_stop_dropped_link_and_kill_9_lose_nothing(t
         os.kill(sim.pid, signal.SIGUSR1)
         _, err = p.communicate(timeout=30)
         assert p.returncode == 1 and "protective_stop" in err and "--resume" in err, err[-800:]
-        assert _dashboard(host, "unlock protective stop").lower().startswith("protective stop releasing")
+        assert dashboard(host, "unlock protective stop").lower().startswith("protective stop releasing")
 
         # kill -9 mid-campaign, then every connection dropped (SIGUSR2) during the resumed run
         p = subprocess.Popen([*LOCALCAL, "run", str(b), *base, "--resume"], stdout=subprocess.DEVNULL,

@@ -16,25 +16,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import run
 
 from calib import se3
 from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign
 from collector import importers, offline
-from collector.cli import main
 from collector.errors import UserError
 
 DATA = Path(__file__).parent / "data"
 CAMPAIGN = DATA / "campaign_small.csv"
 SERIES_B = DATA / "ipa-ur10" / "series_B_joint_configurations.csv"
-
-
-def run(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
-    """main() as the console script runs it: exit code, stdout, stderr."""
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    out = capsys.readouterr()
-    return int(exc.value.code or 0), out.out, out.err
 
 
 @pytest.fixture(scope="module")

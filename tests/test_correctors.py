@@ -97,12 +97,7 @@ def _reached(c: synthetic.Campaign, q: np.ndarray, T_S: np.ndarray) -> np.ndarra
 def test_field_against_truth_inside_and_between_target_domains(cell, ur10: RobotModel) -> None:
     c, tab = cell
     ti = np.flatnonzero(c.poses.is_target_pose)
-    qt = c.poses.q_rad[ti]
-    rng = np.random.default_rng(0)
-    inside = qt + rng.uniform(-1, 1, qt.shape) * np.radians(1.0)
-    # between: half-way to the nearest other target in joint space
-    d = np.abs(qt[:, None] - qt[None]).sum(-1) + np.diag(np.full(len(qt), np.inf))
-    between = 0.5 * (qt + qt[np.argmin(d, axis=1)])
+    inside, between = synthetic.probe_joints(c.poses.q_rad[ti])  # between: half-way to the nearest target
     res, pred = {}, {}
     for label, q in (("inside", inside), ("between", between)):
         T_S = c.truth.sensor_pose(q)

@@ -10,25 +10,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import run
 
 from calib import triplet
 from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign
 from collector import figures, offline, report_html
-from collector.cli import main
 
 DATA = Path(__file__).parent / "data"
 CAMPAIGN = DATA / "campaign_small.csv"
 SERIES_B = DATA / "ipa-ur10" / "series_B_joint_configurations.csv"
 CHROMIUM = Path("/usr/bin/chromium")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-
-
-def run(argv: list[str], capsys: pytest.CaptureFixture) -> tuple[int, str, str]:
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    out = capsys.readouterr()
-    return int(exc.value.code or 0), out.out, out.err
 
 
 @pytest.fixture(scope="module")

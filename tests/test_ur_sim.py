@@ -24,6 +24,8 @@ import pytest
 
 pytest.importorskip("rtde_control")
 
+from helpers import dashboard  # noqa: E402
+
 from drivers.sim.cell import Cell, CellConfig  # noqa: E402
 
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(60)]
@@ -373,15 +375,6 @@ def test_after_connection_lost_connect_again_and_a_new_robot_move(tmp_path: Path
 
 # ---- read-only status, signal handling, the controller's own speed limit ---------------------------------
 
-def _dashboard(host: str, command: str) -> str:
-    with socket.create_connection((host, 29999), timeout=5) as s:
-        f = s.makefile("rw")
-        f.readline()
-        f.write(command + "\n")
-        f.flush()
-        return f.readline().strip()
-
-
 def test_robot_status_is_read_only_and_leaves_the_running_program_alone(tmp_path: Path) -> None:
     """`robot status` on a UR opens only RTDE receive: the program running on the controller keeps
     running (a control interface would replace it with its own script, and stop it on close)."""
@@ -390,15 +383,15 @@ def test_robot_status_is_read_only_and_leaves_the_running_program_alone(tmp_path
         with socket.create_connection((host, 30003), timeout=5) as s:  # "the operator's program"
             s.sendall(b"def rtde_control():\n  sync()\nend\n")
             deadline = time.monotonic() + 5
-            while _dashboard(host, "programState") != "PLAYING rtde_control" and time.monotonic() < deadline:
+            while dashboard(host, "programState") != "PLAYING rtde_control" and time.monotonic() < deadline:
                 time.sleep(0.05)
-        assert _dashboard(host, "programState") == "PLAYING rtde_control"
+        assert dashboard(host, "programState") == "PLAYING rtde_control"
         proc = client("""
             from collector.hardware import robot_status
             print(json.dumps(robot_status("ur://" + HOST)), flush=True)
         """, host)
         (status,) = results(proc)
-        assert _dashboard(host, "programState") == "PLAYING rtde_control"
+        assert dashboard(host, "programState") == "PLAYING rtde_control"
     assert status["connected"] and status["safety"] == "normal" and len(status["joints_deg"]) == 6
 
 
