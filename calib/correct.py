@@ -255,8 +255,8 @@ def _local_predictions(c: Correction, table: CalibrationTable, state: correctors
     near = state.region.nearest(qn)
     em_l, em_g = state.error_models["nearest-local"], state.error_models["global"]
     if em_l.from_field and state.field_gp is not None:
-        Xf, pp, pe, _ = state.predict_field("field", qn)
-        pl, el = correctors.local_vs_field(model.fk(qn), table.X[k], table.Y[k], Xf, state.Y0, pp**2, pe**2)
+        pl, el = correctors.local_vs_field(model.fk(qn), table.X[k], table.Y[k], state.X0, state.Y0,
+                                           state.field_gp.predict(qn))
     else:
         pl, el = em_l.predict(np.abs(qn - table.q_centre_rad[k]).sum(-1))
     pg, eg, bg, _ = em_g.output(*em_g.predict(near))

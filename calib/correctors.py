@@ -17,11 +17,12 @@ when the GP field is fitted, their disagreement with it plus its variance (local
 campaign's targets lie outside their fiducials, where leaving a fiducial out never looks); else a
 cross-validated model of the rms error against an Eq.-10 joint distance d (the distance to the nearest
 measured pose; for nearest-local the distance to the local calibration's joint centre), e^2 = a + b d
-fitted by non-negative least squares. The 95 % bound is the prediction times a factor c95, the 95th percentile
-of achieved/predicted in the same cross-validation. A query is outside the measured region when its
-nearest measured pose is farther than calib.field.region_radius (REGION_FACTOR times the 99th
-percentile of the measured poses' distances to their (n+1)-th nearest neighbour). Everything is
-fitted on training poses only; evaluation code hands test poses to `predict` only.
+fitted by non-negative least squares. These raw predictions are scaled by two factors of the same
+cross-validation: c50, the median of achieved/raw, gives the predicted error, c95, the 95th percentile,
+the 95 % bound. A query is outside the measured region when its nearest measured pose is farther than
+calib.field.region_radius (REGION_FACTOR times the 99th percentile of the measured poses' distances to
+their (n+1)-th nearest neighbour). Everything is fitted on training poses only; evaluation code hands
+test poses to `predict` only.
 """
 
 from __future__ import annotations
@@ -56,7 +57,8 @@ def check_name(name: str, allow_all: bool = False) -> None:
 class ErrorModel:
     """Predicted rms errors e_p^2 = a_p + b_p d (mm^2), e_eta^2 = a_eta + b_eta d (rad^2) and the 95 %
     bound factors; from_variance: the predictions come from the corrector's own variance (GP);
-    from_field: nearest-local's come from its disagreement with the GP field (local_vs_field)."""
+    from_field: nearest-local's or field-idw's come from their disagreement with the GP field
+    (local_vs_field); c50 and c95 turn raw predictions into the reported ones (output)."""
 
     a_p: float = 0.0
     b_p: float = 0.0
@@ -205,16 +207,16 @@ def _pose_errors(eta: Array, p: Array, pred_p: Array, pred_eta: Array, em: Error
                       np.asarray(in_region, dtype=bool))
 
 
-def local_vs_field(R: Array, Xl: Array, Yl: Array, Xf: Array, Y0: Array, pos_var_mm2: Array,
-                   rot_var_rad2: Array) -> tuple[Array, Array]:
-    """Predicted errors (p mm, eta rad) of local calibrations Xl, Yl (M, 4, 4) at flange poses R (M, 4, 4):
-    how far they put the plate from where the GP field says it is (X_f = X_0 E(q), Y_0), plus the field's
-    own variance. A local calibration is one constant correction, and its fiducials say nothing of how
-    the truth varies beyond them (the paper's pattern leaves the target outside its fiducials); the
-    field, fitted on the same poses, does."""
-    Sf = se3.inv(Y0) @ R @ Xf
+def local_vs_field(R: Array, Xl: Array, Yl: Array, X0: Array, Y0: Array, gp: fld.FieldPrediction
+                   ) -> tuple[Array, Array]:
+    """Raw predicted errors (p mm, eta rad) of calibrations Xl, Yl ((M, 4, 4) or one) at flange poses R
+    (M, 4, 4): how far they put the plate from where the GP field's prediction gp at the same joints says
+    it is (X_0 E(q), Y_0), plus the field's own variance. A local calibration is one constant correction,
+    and its fiducials say nothing of how the truth varies beyond them (the paper's pattern leaves the
+    target outside its fiducials); the field, fitted on the same poses, does."""
+    Sf = se3.inv(Y0) @ R @ (X0 @ gp.E)
     e, p = _errors(R, Sf, Xl, Yl)
-    return np.sqrt(p**2 + pos_var_mm2), np.sqrt(e**2 + rot_var_rad2)
+    return np.sqrt(p**2 + gp.pos_var_mm2), np.sqrt(e**2 + gp.rot_var_rad2)
 
 
 def _local_from_field(el: Array, pl: Array, pred: tuple[Array, Array], deg: np.ndarray, glob: ErrorModel,
@@ -277,9 +279,7 @@ class Fitted:
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
         elif em.from_field and self.field_gp is not None and model is not None:
-            g = self.field_gp.predict(q)
-            pp, pe = local_vs_field(model.fk(q), Xq, np.broadcast_to(self.Y0, Xq.shape), self.X0 @ g.E,
-                                    self.Y0, g.pos_var_mm2, g.rot_var_rad2)
+            pp, pe = local_vs_field(model.fk(q), Xq, self.Y0, self.X0, self.Y0, self.field_gp.predict(q))
         else:
             pp, pe = em.predict(pr.nearest_rad)
         return Xq, pp, pe, pr.nearest_rad
@@ -334,7 +334,7 @@ def cross_validate_dense(
     fcv, pr = _cv_fields(cv, R[cv], S[cv], fld.residuals(R, S, g.X, g.Y), g, fields, models, near,
                          reg.inside(near))
     if pr is not None:
-        pred = local_vs_field(R[cv], Xl, Yl, g.X @ pr.E, g.Y, pr.pos_var_mm2, pr.rot_var_rad2)
+        pred = local_vs_field(R[cv], Xl, Yl, g.X, g.Y, pr)
         em, pp, pe = _local_from_field(el, pl, pred, deg, models["global"], near)
     models["nearest-local"] = em
     out["nearest-local"] = _pose_errors(el, pl, pp, pe, em, deg, reg.inside(near))
@@ -362,9 +362,7 @@ def _cv_fields(cv: np.ndarray, R: Array, S: Array, E_fit: Array, g: handeye.Hand
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
             em = fit_error_model(near, pf, ef, pp, pe)
         elif gp_pred is not None:
-            Xi = g.X @ pr.E
-            pp, pe = local_vs_field(R, Xi, np.broadcast_to(g.Y, Xi.shape), g.X @ gp_pred.E, g.Y,
-                                    gp_pred.pos_var_mm2, gp_pred.rot_var_rad2)
+            pp, pe = local_vs_field(R, g.X @ pr.E, g.Y, g.X, g.Y, gp_pred)
             em = _calibrated(ErrorModel(from_field=True), pf, ef, pp, pe)
         else:
             em = fit_error_model(near, pf, ef, cap=models["global"])
@@ -464,8 +462,7 @@ def _judged(test: np.ndarray, q_t: Array, Rt: Array, St: Array, g: handeye.HandE
     preds = {name: f.predict(q_t) for name, f in zip(("field-idw", "field"), fields, strict=True)
              if f is not None}
     if models["nearest-local"].from_field:
-        pr = preds["field"]
-        pp, pe = local_vs_field(Rt, Xl, Yl, g.X @ pr.E, g.Y, pr.pos_var_mm2, pr.rot_var_rad2)
+        pp, pe = local_vs_field(Rt, Xl, Yl, g.X, g.Y, preds["field"])
     else:
         pp, pe = models["nearest-local"].predict(dth)
     err["nearest-local"] = _pose_errors(el, pl, np.where(deg, gpp, pp), np.where(deg, gpe, pe),
@@ -475,9 +472,7 @@ def _judged(test: np.ndarray, q_t: Array, Rt: Array, St: Array, g: handeye.HandE
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
         elif models[name].from_field:
-            gpr, Xi = preds["field"], g.X @ pr.E
-            pp, pe = local_vs_field(Rt, Xi, np.broadcast_to(g.Y, Xi.shape), g.X @ gpr.E, g.Y, gpr.pos_var_mm2,
-                                    gpr.rot_var_rad2)
+            pp, pe = local_vs_field(Rt, g.X @ pr.E, g.Y, g.X, g.Y, preds["field"])
         else:
             pp, pe = models[name].predict(pr.nearest_rad)
         err[name] = _pose_errors(ef, pf, pp, pe, models[name], none, inside)
@@ -515,7 +510,7 @@ def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: tuple, *, s
     if pr is not None:
         Xl = np.where(deg_cv[:, None, None], g.X, lofo_X)
         Yl = np.where(deg_cv[:, None, None], g.Y, lofo_Y)
-        pred = local_vs_field(R[cvp], Xl, Yl, g.X @ pr.E, g.Y, pr.pos_var_mm2, pr.rot_var_rad2)
+        pred = local_vs_field(R[cvp], Xl, Yl, g.X, g.Y, pr)
         em, pp, pe = _local_from_field(el, pl, pred, deg_cv, glob, near_cv)
     models["nearest-local"] = em
     cv["nearest-local"] = _pose_errors(el, pl, pp, pe, em, deg_cv, reg.inside(near_cv))
