@@ -212,7 +212,11 @@ def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HAR
 
 
 def fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int = HARMONICS) -> ArmTrend:
-    """The trend of residual vectors v (J, 6: mm, rad) measured at joints q (J, n)."""
+    """The trend of residual vectors v (J, 6: mm, rad) measured at joints q (J, n), keeping its basis,
+    statistics and weights for cross-validation folds (calib.field.cv_predict)."""
     H = basis(model, q, X0, harmonics)
     w = weights(v)
-    return solve(stats(H, v, w), w, model, X0, harmonics)
+    st = stats(H, v, w)
+    t = solve(st, w, model, X0, harmonics)
+    t.H_fit, t.stats_fit, t.w_fit = H, st, w
+    return t

@@ -391,7 +391,7 @@ def fit(
         raise ValueError(f"a residual field needs at least 4 measured poses, got {len(q)}")
     trend = None
     if method == "gp" and arm is not None:
-        trend = _fit_trend(arm[0], q, E, arm[1])
+        trend = arm_trend.fit(arm[0], q, to_vec(E), arm[1])
         E = _about(trend, q, E, trend.H_fit)
     base, v = _tangent(E)
     gp_t = gp_r = None
@@ -402,17 +402,6 @@ def fit(
         gp_t = fit_gp(q, v[:, :3], kern=kern, fit_max=fit_max, seed=seed)
         gp_r = fit_gp(q, v[:, 3:], kern=kern, fit_max=fit_max, seed=seed + 1)
     return ResidualField(q, v, base, method, k if method == "gp" else 8, gp_t, gp_r, 2.0, prior, trend)
-
-
-def _fit_trend(model: RobotModel, q: Array, E: Array, X0: Array) -> arm_trend.ArmTrend:
-    """The arm trend of residuals E, keeping its basis and statistics for the folds of cv_predict."""
-    H = arm_trend.basis(model, q, X0)
-    v = to_vec(E)
-    w = arm_trend.weights(v)
-    st = arm_trend.stats(H, v, w)
-    t = arm_trend.solve(st, w, model, X0)
-    t.H_fit, t.stats_fit, t.w_fit = H, st, w
-    return t
 
 
 def _about(trend: arm_trend.ArmTrend, q: Array, E: Array, H: Array | None = None) -> Array:
