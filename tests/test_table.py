@@ -88,13 +88,18 @@ def _write(tmp_path: Path, d: dict) -> Path:
     ],
 )
 def test_bad_files_give_one_line_errors(built, tmp_path: Path, mutate, message: str) -> None:
-    tab, _ = built
-    d = tab.to_json()
+    _load_error(built, tmp_path, mutate, message)
+
+
+def _load_error(built, tmp_path: Path, mutate, message: str) -> str:
+    """The one-line error (naming the file) of loading the built table mutated by `mutate`."""
+    d = built[0].to_json()
     mutate(d)
     path = _write(tmp_path, d)
     with pytest.raises(ValueError, match=message) as exc:
         table.load(path)
     assert str(path) in str(exc.value) and "\n" not in str(exc.value)
+    return str(exc.value)
 
 
 def test_corrupted_json_names_line_and_column(built, tmp_path: Path) -> None:
@@ -149,13 +154,7 @@ def _big(d: dict) -> None:
     ],
 )
 def test_implausible_tables_are_one_line_errors(built, tmp_path: Path, mutate, message: str) -> None:
-    tab, _ = built
-    d = tab.to_json()
-    mutate(d)
-    path = _write(tmp_path, d)
-    with pytest.raises(ValueError, match=message) as exc:
-        table.load(path)
-    assert str(path) in str(exc.value) and "\n" not in str(exc.value) and len(str(exc.value)) < 300
+    assert len(_load_error(built, tmp_path, mutate, message)) < 300
 
 
 def test_hostile_json_is_one_line(built, tmp_path: Path) -> None:
