@@ -38,6 +38,14 @@ class ProtectiveStop(DriverError):
     """The robot is in protective or emergency stop: no further motion until the operator clears it."""
 
 
+class ProgramStopped(DriverError):
+    """The controller's program was stopped by someone else (pendant or dashboard Stop): an operator stop.
+
+    The campaign records "stopped at the controller" and goes on only with --resume; a driver never
+    restarts a program it did not stop itself.
+    """
+
+
 class MotionRejected(DriverError):
     """A motion was refused before it was sent: outside limits or envelope, or speed/accel over caps."""
 
