@@ -90,7 +90,7 @@ def _run(argv: list[str] | None) -> int:
     except Exception as exc:
         _known_error(exc)
     if code == INTERRUPTED:  # typer (standalone_mode=False) turns KeyboardInterrupt into exit code 130
-        typer.echo("localcal: interrupted; everything measured so far is kept", err=True)
+        typer.echo("localcal: interrupted", err=True)  # `run` itself says what is on disk and how to go on
     return code if isinstance(code, int) else 0
 
 

@@ -40,9 +40,16 @@ def run(
     cell: Annotated[Path | None, typer.Option(
         help="cell TOML of a simulated cell (recorded; fake URLs use it)")] = None,
     retries: Annotated[int, typer.Option(min=0, max=20, help="extra tries of a failed measurement")] = 2,
+    yes: Annotated[bool, typer.Option("--yes", help="confirm driving a real (non-loopback) robot without "
+                                      "the question")] = False,
+    force: Annotated[bool, typer.Option("--force", help="run a plan whose checks failed (written with "
+                                        "`plan --force`); its failures are printed and recorded")] = False,
     json_out: Annotated[bool, JSON_OPT] = False,
 ) -> None:
-    """Run the campaign of SESSION: move, settle, measure every pose; every completed pose is on disk."""
+    """Run the campaign of SESSION: move, settle, measure every pose; every completed pose is on disk.
+
+    One run per session (a second one is refused while the first holds it). The plan is checked again
+    before the first move; a real robot is driven only after --yes or 'y' typed at the terminal."""
     from rich.console import Console
 
     from collector import report
@@ -65,15 +72,16 @@ def run(
 
         in_process = shared_cell(cell)
 
-    console = Console(stderr=True)
+    from collector.cli_hardware import confirm_real_robot
 
-    def prompt(message: str) -> None:
-        typer.prompt(message, default="", show_default=False, prompt_suffix=" ", err=True)
-
+    console = Console(stderr=True, soft_wrap=True)
+    confirm = confirm_real_robot(yes, "run the campaign of " + str(session).replace("{", "{{")
+                                 + " on the REAL robot at {host}? The arm moves on its own")
     options = RunOptions(smr=smr, samples=samples, retries=retries)
     with ProgressDisplay(console) as display:
         out = run_session(session, robot, tracker, plan=plan, options=options, resume=resume,
-                          prompt=prompt, subscribers=(display,), cell=in_process, meta=meta)
+                          prompt=display.ask, subscribers=(display,), cell=in_process, meta=meta,
+                          confirm=confirm, force=force)
     res = out.result
     if json_out:
         _emit_json({"session": str(session), "message": out.message, "segment": str(out.segment or ""),
@@ -89,7 +97,7 @@ def run(
             typer.echo(out.message)
         return
     typer.echo(f"localcal: {out.message}", err=True)
-    if res.reason in ("interrupted",) or res.reason.startswith("signal"):
+    if res.interrupted:
         sys.exit(130)
     sys.exit(1)
 

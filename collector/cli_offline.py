@@ -80,6 +80,8 @@ def cmd_build(
     corrector: CorrectorOpt = "nearest-local",
     fmt: FormatOpt = None, preset: PresetOpt = None, mapping: MappingOpt = None, plate: PlateOpt = None,
     tool: ToolOpt = None, separator: SeparatorOpt = None, decimal: DecimalOpt = None,
+    force: Annotated[bool, typer.Option("--force", help="build a session with another --robot than its "
+                                        "plan names")] = False,
 ) -> None:
     """Build the calibration table (global + local hand-eye calibrations) and write it as JSON."""
     from calib import table as tbl
@@ -88,6 +90,10 @@ def cmd_build(
     importers.check_output(out, [data, mapping, plate, urdf])
     offline.check_loss(solver, loss)
     poses = offline.load_data(data, fmt, preset, mapping, plate, tool, separator, decimal)
+    planned = poses.meta.get("model") if data.is_dir() else None
+    if planned and (robot or urdf) and robot != planned and not force:
+        raise UserError(f"{data}: the session was planned and measured for {planned}, not "
+                        f"{robot or urdf}; build it with --robot {planned} (or --force to use another model)")
     model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
     table = offline.build(poses, model, solver=solver, loss=loss, neighbours=neighbours,
                           sigma_threshold_deg=sigma_threshold_deg, provenance={"data": str(data)},

@@ -329,13 +329,14 @@ def _num_or_none(x: float) -> float | None:
 
 def write_corrections(result: dict, out: Path) -> None:
     """JSON (the --json document) for a .json suffix, else CSV: x_mm..rz_deg, q*_deg, entry, in_domain,
-    ik_ok, one row per pose; warnings become '# warning:' comment lines at the top. Written atomically."""
+    ik_ok, one row per pose, the header first (any CSV reader opens it; the warnings are on stderr and in
+    the JSON, never inside the CSV). Written atomically."""
     if out.suffix.lower() == ".json":
         importers.write_atomic(out, to_json(result) + "\n")
         return
     rows = result["poses"]
     cols = list(rows[0])
-    lines = [f"# warning: {w}" for w in result["warnings"]] + [",".join(cols)]
+    lines = [",".join(cols)]
     lines += [",".join("" if r[c] is None else f"{r[c]:.9f}" if isinstance(r[c], float) else str(r[c])
                        for c in cols) for r in rows]
     importers.write_atomic(out, "\n".join(lines) + "\n")

@@ -242,8 +242,10 @@ def test_manual_mode_prompts_waits_for_lock_and_asks_again_for_a_wrong_holder(tm
     assert res.finished and res.poses_complete == plan.n_poses
     re = [r.data for r in recs if r.topic == "/event" and r.data["kind"] == "remeasure"]
     assert len(re) == 1 and re[0]["pose"] == 4 and re[0]["holder"] == 2 and "wrong holder" in re[0]["detail"]
-    assert prompts[:3] == [f"put the SMR in holder {h}, press Enter" for h in HOLDERS]
-    assert "re-seat the SMR in holder 2, press Enter" in prompts
+    assert prompts[:3] == [f"pose 0 (target {plan.target[0]}, fiducial {plan.fiducial[0]}): put the SMR in "
+                           f"holder {h}, press Enter" for h in HOLDERS]
+    assert any(m.startswith("pose 4 (") and m.endswith("re-seat the SMR in holder 2, press Enter")
+               for m in prompts)
     assert len(prompts) == 3 * plan.n_poses + 1  # target order: one SMR move per holder and pose, + 1
     # what was recorded at pose 4 fits the plate: the wrong point was not kept
     P = np.array([eng.state.smr[(4, h)]["point_mm"] for h in HOLDERS])

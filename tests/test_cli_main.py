@@ -17,7 +17,7 @@ from collector.cli import main
 
 ROOT = Path(__file__).parent.parent
 CAMPAIGN = ROOT / "tests" / "data" / "campaign_small.csv"
-INTERRUPTED = "localcal: interrupted; everything measured so far is kept"
+INTERRUPTED = "localcal: interrupted"
 
 
 def python(code: str, **kw: object) -> subprocess.CompletedProcess:

@@ -12,7 +12,10 @@ Faults, as documented for `localcal run`:
 A skip lasts for one run: --resume tries the skipped visits again (a person in the beam, a controller
 that refused a move while reconnecting), so a transient fault never costs a pose.
   ProtectiveStop, ConnectionLost, other DriverError  the campaign stops (robot stopped, reason recorded)
-  Ctrl-C, SIGTERM, SIGHUP                            the same: stop, record why, exit; --resume goes on
+  ProgramStopped (pendant or dashboard Stop)         the same, recorded as "stopped at the controller"
+  Ctrl-C, SIGTERM, SIGHUP, end of input at a prompt  the same: stop, record why, exit; --resume goes on
+Recoverable faults are events too: every tracker line the client retried or discarded ("tracker_fault",
+with its count) and every re-established robot link ("reconnect"), so the summary counts them all.
 A visit's records are emitted together once all its holders are measured, so a stop in the middle of a
 visit loses only that visit (done again on resume), never a recorded one.
 """
@@ -37,6 +40,7 @@ from drivers.base import (
     Measurement,
     MeasurementFailed,
     MotionRejected,
+    ProgramStopped,
     ProtectiveStop,
     Robot,
     Tracker,
@@ -48,6 +52,10 @@ from drivers.base import (
 Subscriber = Callable[[Record], None]
 Prompt = Callable[[str], None]  # show the message, return when the operator has acted (Enter)
 SMR_MODES = ("auto", "manual")
+
+
+class OperatorGone(Exception):
+    """End of input at an operator prompt: nobody can answer, so the campaign stops as on Ctrl-C."""
 
 
 @dataclass
@@ -87,7 +95,9 @@ class CampaignState:
 
 @dataclass
 class RunResult:
-    reason: str  # finished | interrupted | signal SIGTERM | protective_stop | connection_lost | driver_error
+    # finished | interrupted | signal SIGTERM | end_of_input | protective_stop | stopped_at_controller |
+    # connection_lost | driver_error
+    reason: str
     detail: str
     visits_done: int
     poses_complete: int
@@ -95,6 +105,13 @@ class RunResult:
     skipped: dict[int, str]
     faults: int
     timing: dict[str, float]
+    tracker_faults: int = 0  # recoverable tracker-line faults retried by the client
+    reconnects: int = 0  # robot links re-established during the run
+
+    @property
+    def interrupted(self) -> bool:
+        """Stopped by the operator or a supervisor (Ctrl-C, a signal): the shell's 130 exit code."""
+        return self.reason == "interrupted" or self.reason.startswith("signal")
 
     @property
     def finished(self) -> bool:
@@ -140,6 +157,9 @@ class Engine:
         self.samples = int(self.options.samples or plan.samples)
         self.envelope = guard.JointEnvelope(plan.envelope_lo_rad, plan.envelope_hi_rad)
         self.faults = 0
+        self.tracker_faults = 0
+        self.reconnects = 0
+        self._robot_reconnects = self._robot_reconnect_count()
         self.n_complete = sum(self.state.complete(p) for p in range(plan.n_poses))
         self.last_rms_mm: float | None = None
         self._smr_in: int | None = None  # manual mode: the holder the one SMR sits in
@@ -154,6 +174,11 @@ class Engine:
     def event(self, kind: str, detail: str = "", **fields: object) -> None:
         if kind in ("fault", "skip", "remeasure"):
             self.faults += 1
+        elif kind == "tracker_fault":
+            count = fields.get("count", 1)
+            self.tracker_faults += count if isinstance(count, int) else 1
+        elif kind == "reconnect":
+            self.reconnects += 1
         self.emit("/event", {"kind": kind, "detail": detail, **fields})
 
     # ---- the run ---------------------------------------------------------------------------------
@@ -179,8 +204,12 @@ class Engine:
             signum = getattr(exc, "signum", None)
             reason = f"signal {signal.Signals(signum).name}" if signum else "interrupted"
             detail = "stopped by the operator (Ctrl-C)" if not signum else f"stopped by {reason}"
+        except OperatorGone as exc:
+            reason, detail = "end_of_input", one_line(exc)
         except ProtectiveStop as exc:
             reason, detail = "protective_stop", one_line(exc)
+        except ProgramStopped as exc:
+            reason, detail = "stopped_at_controller", f"stopped at the controller: {one_line(exc)}"
         except ConnectionLost as exc:
             reason, detail = "connection_lost", one_line(exc)
         except DriverError as exc:
@@ -195,7 +224,7 @@ class Engine:
         if error is not None:
             raise error
         return RunResult(reason, detail, done, complete, self.plan.n_poses, dict(self.state.skipped),
-                         self.faults, dict(self.timing))
+                         self.faults, dict(self.timing), self.tracker_faults, self.reconnects)
 
     def _progress(self, k: int, n: int, visit: int | None, t0: float) -> dict:
         p = int(self.plan.visit_pose[visit]) if visit is not None else None
@@ -203,6 +232,7 @@ class Engine:
                 "target": int(self.plan.target[p]) if p is not None else None,
                 "fiducial": int(self.plan.fiducial[p]) if p is not None else None,
                 "elapsed_s": time.perf_counter() - t0, "faults": self.faults,
+                "tracker_faults": self.tracker_faults, "reconnects": self.reconnects,
                 "last_rms_mm": self.last_rms_mm, "poses_complete": self.n_complete}
 
     def _visit(self, v: int) -> None:
@@ -225,7 +255,11 @@ class Engine:
         plan = self.plan
         guard.check_request(q, plan.speed_rad_s, plan.accel_rad_s2, self.robot.limits, self.envelope)
         t = time.perf_counter()
-        self.robot.move_joints(q, plan.speed_rad_s, plan.accel_rad_s2, timeout_s=self.options.move_timeout_s)
+        try:
+            self.robot.move_joints(q, plan.speed_rad_s, plan.accel_rad_s2,
+                                   timeout_s=self.options.move_timeout_s)
+        finally:
+            self._note_reconnects()
         t1 = time.perf_counter()
         self.timing["move_s"] += t1 - t
         if plan.settle_s > 0:
@@ -237,8 +271,9 @@ class Engine:
         opts = self.options
         for attempt in range(opts.remeasures + 1):
             if opts.smr == "manual" and (self._smr_in != h or attempt):
-                self._ask(f"put the SMR in holder {h}, press Enter" if not attempt else
-                          f"re-seat the SMR in holder {h}, press Enter")
+                where = f"pose {p} (target {int(self.plan.target[p])}, fiducial {int(self.plan.fiducial[p])})"
+                self._ask(f"{where}: put the SMR in holder {h}, press Enter" if not attempt else
+                          f"{where}: re-seat the SMR in holder {h}, press Enter")
                 self._smr_in = h
                 self._wait_lock()
             m = self._measure_retrying(p, h)
@@ -261,6 +296,10 @@ class Engine:
             t = time.perf_counter()
             try:
                 m = self.tracker.measure(h, self.samples)
+                if m.faults:
+                    self.event("tracker_fault", f"pose {p} holder {h}: {len(m.faults)} tracker line(s) "
+                               f"retried or discarded ({m.faults[0]})", pose=p, holder=h,
+                               count=len(m.faults))
                 return m
             except MeasurementFailed as exc:
                 last = exc
@@ -270,6 +309,16 @@ class Engine:
                 self.timing["measure_s"] += time.perf_counter() - t
         assert last is not None
         raise last
+
+    def _robot_reconnect_count(self) -> int:
+        return int(getattr(self.robot, "reconnects", 0) or 0)
+
+    def _note_reconnects(self) -> None:
+        """One "reconnect" event for each link the robot driver re-established since the last look."""
+        now = self._robot_reconnect_count()
+        for _ in range(now - self._robot_reconnects):
+            self.event("reconnect", "the robot link dropped and was re-established")
+        self._robot_reconnects = now
 
     def _ask(self, message: str) -> None:
         t = time.perf_counter()
