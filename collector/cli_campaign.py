@@ -96,45 +96,71 @@ def run(
 
 @session_app.command("info")
 def session_info(session: Annotated[Path, SESSION_ARG], json_out: Annotated[bool, JSON_OPT] = False) -> None:
-    """Plan summary, segments, poses complete / planned, stop reasons, faults."""
+    """Plan summary, segments, poses complete / planned, stop reasons, faults (read-only)."""
     from collector.campaign.session import info
 
     d = info(session)
+    if d["plan_changed"]:
+        typer.echo(f"localcal: warning: {d['plan_changed']}", err=True)
     if json_out:
         _emit_json(d)
         return
-    p = d["plan"]
-    typer.echo(f"{d['session']}: {d['status']}, {d['poses_complete']} of {d['poses_planned']} poses "
-               f"complete, {d['visits_todo']} visits to do")
+    p, c = d["plan"], d["counts"]
+    running = f"running (pid {d['running_pid']}), " if d["running_pid"] is not None else ""
+    n_skipped = len(d["skipped"])
+    typer.echo(f"{d['session']}: {running}{d['status']}, {d['poses_complete']} of {d['poses_planned']} poses "
+               f"complete, {d['visits_todo']} visits to do"
+               + (f" ({n_skipped} of them skipped: --resume tries them again)" if n_skipped else ""))
     typer.echo(f"plan: {p['robot']}, {p['targets']} targets, {p['poses']} poses, {p['visits']} visits "
                f"(order {p['order']}), {p['samples']} samples per SMR")
+    typer.echo(f"faults {c['faults']}, skipped visits {c['skips']}, tracker faults retried "
+               f"{c['tracker_faults_retried']}, robot reconnects {c['reconnects']}")
     for s in d["segments"]:
+        repaired = s["repaired"]
         typer.echo(f"  {s['file']}: {s['records']} records, {s['started_utc'] or '?'} .. "
                    f"{s['stopped_utc'] or '?'}, stop: {s['stop_reason']}"
                    + (f" ({s['stop_detail']})" if s["stop_detail"] else "")
-                   + f", faults {s['faults']}, skips {s['skips']}")
+                   + (f", repaired {repaired.get('utc', '')} ({repaired.get('bytes_cut')} bytes cut)"
+                      if isinstance(repaired, dict) else "")
+                   + f", faults {s['faults']}, skips {s['skips']}, tracker faults retried "
+                   f"{s['tracker_faults_retried']}, reconnects {s['reconnects']}")
     for s in d["skipped"]:
         typer.echo(f"  skipped visit {s['visit']} (pose {s['pose']}): {s['reason']}")
 
 
 @session_app.command("verify")
 def session_verify(
-    session: Annotated[Path, SESSION_ARG], json_out: Annotated[bool, JSON_OPT] = False
+    session: Annotated[Path, SESSION_ARG], json_out: Annotated[bool, JSON_OPT] = False,
+    repair: Annotated[bool, typer.Option("--repair", help="first rewrite torn segments (kill -9, power cut) "
+                                         "as complete MCAP files, every record kept")] = False,
 ) -> None:
-    """Read every recording (truncated ones too): complete poses kept, what was cut and where."""
-    from collector.campaign.session import verify
+    """Read every recording (truncated ones too): complete poses kept, what was cut and where; exit 1 if
+    anything is wrong (said on stderr)."""
+    from collector.campaign.session import Session, verify
 
+    repaired = Session.open(session).repair_torn_segments() if repair else []
     d = verify(session)
+    if repair:
+        d["repaired"] = repaired
     if json_out:
         _emit_json(d)
-        return
-    for s in d["segments"]:
-        state = "finished" if s["finished"] else s["cut"]
-        typer.echo(f"{s['file']}: {s['records']} complete records ({s['smr_records']} SMR), {state}")
-    typer.echo(f"{d['poses_complete']} of {d['poses_planned']} poses complete"
-               + (f"; partial poses (some holders only): {d['poses_partial']}" if d["poses_partial"] else "")
-               + (f"; {d['duplicates_ignored']} duplicate records ignored" if d["duplicates_ignored"]
-                  else ""))
+    else:
+        for r in repaired:
+            typer.echo(f"{r['file']}: repaired, {r['messages_kept']} messages kept, {r['bytes_cut']} bytes "
+                       "of a partial record cut")
+        for s in d["segments"]:
+            state = (f"being written by pid {s['being_written_by']}" if s["being_written_by"] is not None
+                     else "finished" if s["standard_readable"] else s["cut"] or s["incomplete"])
+            typer.echo(f"{s['file']}: {s['records']} complete records ({s['smr_records']} SMR), {state}")
+        typer.echo(f"{d['poses_complete']} of {d['poses_planned']} poses complete"
+                   + (f"; partial poses (some holders only): {d['poses_partial']}" if d["poses_partial"]
+                      else "")
+                   + (f"; {d['duplicates_ignored']} duplicate records ignored" if d["duplicates_ignored"]
+                      else ""))
+    if not d["ok"]:
+        for p in d["problems"]:
+            typer.echo(f"localcal: verify: {p}", err=True)
+        sys.exit(1)
 
 
 @session_app.command("export-csv")

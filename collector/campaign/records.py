@@ -9,8 +9,16 @@ writer, the progress display, a test's list) receive them in order. Topics and t
            one averaged SMR centre: the unit of the campaign (pose, holder); first one recorded wins
   /pose    pose, target, fiducial, q_deg, q_cmd_deg, smr_mm, std_mm, rigid_rms_mm, checks
            once per pose, when its third holder is recorded (informative: /smr is what is read back)
-  /event   kind, detail, (visit, pose, reason ...)     start, stop, fault, skip, operator, remeasure, plate
-  /tf      foxglove.FrameTransform: flange in robot base, plate in the tracker frame (metres), for Foxglove
+  /event   kind, detail, (visit, pose, reason ...)     start, stop, fault, skip, operator, remeasure, plate,
+           resume, and:
+             tracker_fault  count, (pose, holder)      recoverable tracker-line faults (garbage, timeout)
+                                                       that were retried and recovered: `count` of them
+             reconnect      (device, attempts)         the robot link was lost and re-established
+  /tf      foxglove.FrameTransform (metres) for Foxglove, one tree rooted at "base" (each frame has one
+           parent): base -> flange (the engine, per visit), tracker -> plate (the engine, per pose), and
+           at the start of each segment (the writer, from the plan and the session's calibration):
+           base -> tracker (the tracker frame in the robot base, when the plan knows it) and
+           flange -> plate_calibrated (the calibrated X, when a calibration exists for the session)
 
 `checkpoint` records are not written: they tell the writer to flush + fsync (after every visit) and the
 progress display where the campaign is.
@@ -23,6 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+BASE, FLANGE, TRACKER, PLATE, PLATE_CALIBRATED = "base", "flange", "tracker", "plate", "plate_calibrated"
 TOPICS = ("/joints", "/samples", "/smr", "/pose", "/event", "/tf")
 CHECKPOINT = "checkpoint"
 SCHEMAS = {
@@ -85,3 +94,46 @@ def frame_transform(T: np.ndarray, parent: str, child: str, time_ns: int) -> dic
 def floats(a: object) -> list:
     """A float array as nested lists (JSON keeps every float64 exactly)."""
     return np.asarray(a, dtype=float).tolist()
+
+
+def tracker_in_base(extra: dict) -> np.ndarray | None:
+    """The tracker frame in the robot base (4, 4) mm, from a plan's `extra`, or None when it is not known.
+
+    Accepted, first found wins: "tracker_in_base" {"t_mm", "rotvec_deg"} (the table's transform form);
+    "tracker_pose" [x, y, z mm, rx, ry, rz rotation vector deg] (`localcal plan --tracker-pose`);
+    "tracker_position_mm" with "tracker_rpy_deg" (a cell file's, Rz(yaw) Ry(pitch) Rx(roll)). A
+    position alone is not a pose: None. Malformed values (extra is free-form) are None, never an error.
+    """
+    from scipy.spatial.transform import Rotation
+
+    def vec(x: object, n: int) -> np.ndarray | None:
+        try:
+            v = np.asarray(x, dtype=float)
+        except (TypeError, ValueError):
+            return None
+        return v if v.shape == (n,) and np.all(np.isfinite(v)) else None
+
+    T = np.eye(4)
+    tib = extra.get("tracker_in_base")
+    if isinstance(tib, dict) and (t := vec(tib.get("t_mm"), 3)) is not None \
+            and (r := vec(tib.get("rotvec_deg"), 3)) is not None:
+        T[:3, :3], T[:3, 3] = Rotation.from_rotvec(np.radians(r)).as_matrix(), t
+        return T
+    if (v := vec(extra.get("tracker_pose"), 6)) is not None:
+        T[:3, :3], T[:3, 3] = Rotation.from_rotvec(np.radians(v[3:])).as_matrix(), v[:3]
+        return T
+    t, rpy = vec(extra.get("tracker_position_mm"), 3), vec(extra.get("tracker_rpy_deg"), 3)
+    if t is not None and rpy is not None:
+        T[:3, :3], T[:3, 3] = Rotation.from_euler("ZYX", np.radians(rpy[::-1])).as_matrix(), t
+        return T
+    return None
+
+
+def static_frames(tracker_mm: np.ndarray | None, X_mm: np.ndarray | None, time_ns: int) -> list[dict]:
+    """The /tf messages that join the engine's two trees: base -> tracker and flange -> plate_calibrated."""
+    out = []
+    if tracker_mm is not None:
+        out.append(frame_transform(tracker_mm, BASE, TRACKER, time_ns))
+    if X_mm is not None:
+        out.append(frame_transform(X_mm, FLANGE, PLATE_CALIBRATED, time_ns))
+    return out

@@ -6,19 +6,30 @@
                                 robot and tracker URL and identity, start / stop times and stop reason
     SESSION/segment-NNNN.mcap   one MCAP file per run segment; a resume starts the next one, so no
                                 recording is ever reopened for writing
+    SESSION/run.lock            the pid of the run holding the session (Session.hold: an flock, so the
+                                kernel releases it when that process dies, kill -9 included)
+    SESSION/table.json          optional: the session's calibration table (`localcal build SESSION -o
+                                SESSION/table.json`); its global X is published in the segments' /tf
 
 The recordings are the truth: the campaign is the set of (pose, holder) SMR measurements across the
 segments in order, first one wins; a pose is complete when its three holders are. A segment cut by a
-crash keeps every complete record (collector.campaign.mcap_io). The exported row of a pose takes the
+crash keeps every complete record (collector.campaign.mcap_io), and repair_torn_segments makes it a
+complete MCAP file again (before a resume, or `session verify --repair`). The exported row of a pose takes the
 joints read back at the visit where holder 1 was measured (in target order: the pose's only visit).
 """
 
 from __future__ import annotations
 
+import contextlib
+import errno
+import fcntl
 import getpass
 import hashlib
 import json
+import os
 import re
+import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -31,12 +42,15 @@ from calib.fileio import read_json, write_atomic
 from calib.plan import HOLDERS, PLAN_FILE, Plan, load_plan, save_plan
 from calib.table import software_version
 from collector.campaign.engine import CampaignState
-from collector.campaign.mcap_io import Segment, read_segment
+from collector.campaign.mcap_io import RepairFailed, Segment, incomplete, read_segment, repair_segment
 from collector.errors import UserError
 
 SESSION_SCHEMA = "localcal.session"
 SESSION_SCHEMA_VERSION = 1
 META_FILE = "session.json"
+LOCK_FILE = "run.lock"
+TABLE_FILE = "table.json"
+HOLD_WAIT_S = 0.5  # a refused hold tries again this long: `session info` probes the lock for microseconds
 SEGMENT_RE = re.compile(r"^segment-(\d{4,})\.mcap$")
 
 
@@ -59,11 +73,15 @@ class Session:
 
     def __init__(self, folder: Path, plan: Plan, meta: dict) -> None:
         self.folder, self.plan, self.meta = Path(folder), plan, meta
+        self.plan_changed = ""  # read_only open of a session whose plan.json changed: what to do
+        self._lock_fd: int | None = None
 
     # ---- opening -------------------------------------------------------------------------------------
     @classmethod
-    def open(cls, folder: str | Path) -> Session:
-        """An existing session; a missing, corrupt or foreign plan / session file is one UserError line."""
+    def open(cls, folder: str | Path, *, read_only: bool = False) -> Session:
+        """An existing session; a missing, corrupt or foreign plan / session file is one UserError line.
+        A plan.json changed since the recordings began is refused, unless read_only (for reports): then
+        plan_changed says so and how to recover."""
         folder = Path(folder)
         if not folder.is_dir():
             raise UserError(f"{folder}: no such session folder")
@@ -77,11 +95,18 @@ class Session:
         meta = read_meta(folder / META_FILE, plan)
         digest = hashlib.sha256(plan_path.read_bytes()).hexdigest()
         recorded = meta.get("plan_sha256")
+        changed = ""
         if recorded and recorded != digest and any(SEGMENT_RE.match(p.name) for p in folder.iterdir()):
-            raise UserError(f"{plan_path}: changed since its recordings began (sha256 {digest[:12]}, the "
-                            f"session has {recorded[:12]}); put the new plan in a new session folder")
+            changed = (f"{plan_path}: changed since its recordings began (sha256 {digest[:12]}, the session "
+                       f"has {recorded[:12]}); to go on, restore the original plan file (sha256 "
+                       f"{recorded[:12]}...), or write the new plan into a new session folder (`localcal "
+                       "plan ... -o NEW_SESSION`, with --force if its checks fail) and run that")
+            if not read_only:
+                raise UserError(changed)
         meta.setdefault("plan_sha256", digest)
-        return cls(folder, plan, meta)
+        s = cls(folder, plan, meta)
+        s.plan_changed = changed
+        return s
 
     @classmethod
     def create(cls, folder: str | Path, plan: Plan | Path, **meta: object) -> Session:
@@ -112,7 +137,53 @@ class Session:
         return s
 
     def save_meta(self) -> None:
+        if self.plan_changed:
+            raise UserError(self.plan_changed)  # a read_only session is never written back
         write_atomic(self.folder / META_FILE, json.dumps(self.meta, indent=1, allow_nan=False) + "\n")
+
+    # ---- one run per session -------------------------------------------------------------------------
+    @contextlib.contextmanager
+    def hold(self) -> Iterator[Session]:
+        """Hold the session for this process (an flock on SESSION/run.lock, holding our pid) for the
+        duration; the kernel drops it when the process dies, so kill -9 leaves no stale lock. Held
+        already (by this Session): a no-op. Held by another process: UserError naming its pid."""
+        if self._lock_fd is not None:
+            yield self
+            return
+        fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited (PEP 446)
+        try:
+            deadline = time.monotonic() + HOLD_WAIT_S
+            while True:
+                try:
+                    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                    break
+                except OSError as exc:
+                    if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
+                        raise UserError(f"{self.folder}: cannot lock {LOCK_FILE}: {exc.strerror}") from None
+                    if time.monotonic() > deadline:
+                        pid = _read_lock(fd)[0]
+                        who = f"pid {pid}" if pid else "another process"
+                        raise UserError(f"{self.folder} is being run by {who}; wait for it or stop it") \
+                            from None
+                    time.sleep(0.02)
+            paths = self.segment_paths()
+            last = int(SEGMENT_RE.match(paths[-1].name).group(1)) if paths else 0  # type: ignore[union-attr]
+            os.ftruncate(fd, 0)  # "PID LAST": LAST, the last segment before this run (info: which is live)
+            os.pwrite(fd, f"{os.getpid()} {last}\n".encode(), 0)
+            self._lock_fd = fd
+            try:
+                yield self
+            finally:
+                self._lock_fd = None
+                with contextlib.suppress(OSError):
+                    os.ftruncate(fd, 0)  # no pid left behind once released
+        finally:
+            os.close(fd)  # releases the lock
+
+    def running_pid(self) -> int | None:
+        """The pid of the process holding the session (0 if it has not written it yet), else None."""
+        held = holder(self.folder)
+        return held[0] if held else None
 
     # ---- segments ------------------------------------------------------------------------------------
     def segment_paths(self) -> list[Path]:
@@ -127,6 +198,48 @@ class Session:
     def read(self) -> Recording:
         """All segments merged, in segment order."""
         return merge([read_segment(p) for p in self.segment_paths()], self.plan.n_poses, plate_of(self.meta))
+
+    def repair_torn_segments(self) -> list[dict]:
+        """Rewrite every torn segment (a kill -9, a power cut) as a complete MCAP file with all it held,
+        holding the session (another run's live segment is never touched); each repair is noted in
+        session.json. Returns one dict per repaired segment: file, messages_kept, bytes_cut ..."""
+        done = []
+        with self.hold():
+            for path in self.segment_paths():
+                try:
+                    r = repair_segment(path)
+                except (RepairFailed, OSError) as exc:
+                    raise UserError(f"{path}: repair failed, the original is untouched: {exc}") from None
+                if r is not None:
+                    done.append(r)
+            if done:
+                entries = {m.get("file"): m for m in self.meta.get("segments", []) if isinstance(m, dict)}
+                for r in done:
+                    e = entries.get(r["file"])
+                    if e is None:
+                        e = {"file": r["file"]}
+                        self.meta.setdefault("segments", []).append(e)
+                    e["repaired"] = {"utc": utc_now(), "messages_kept": r["messages_kept"],
+                                     "bytes_cut": r["bytes_cut"]}
+                self.save_meta()
+        return done
+
+    def calibration_mm(self) -> np.ndarray | None:
+        """The session's calibrated X as flange -> plate frame (4, 4) mm, from SESSION/table.json (the
+        global X, the table's tool offset taken off), if there is one for this plan's robot; else None."""
+        path = self.folder / TABLE_FILE
+        if not path.is_file():
+            return None
+        from calib import se3, table
+
+        try:
+            t = table.load(path)
+        except (ValueError, OSError):
+            return None  # a bad table is for `localcal eval` to report; the recording goes on
+        if t.robot.get("urdf_sha256") != self.plan.robot.get("urdf_sha256"):
+            return None
+        tool = np.asarray(t.end_effector.get("tool_mm", [0.0, 0.0, 0.0]), dtype=float)
+        return t.X0 @ se3.make(np.eye(3), -tool)
 
     def complete_poses(self, rec: Recording) -> list[int]:
         return [p for p in range(self.plan.n_poses) if rec.state.complete(p)]
@@ -155,6 +268,39 @@ class Session:
         if not rec.state.smr and not rec.state.skipped:
             return "empty"
         return "complete" if not rec.state.todo(self.plan, with_skipped=True) else "partial"
+
+
+def _read_lock(fd: int) -> tuple[int, int]:
+    """(pid, last segment number before its run) of a lock file; (0, 0) while not written yet."""
+    try:
+        words = os.pread(fd, 64, 0).decode().split()
+        return int(words[0]), int(words[1]) if len(words) > 1 else 0
+    except (OSError, ValueError, UnicodeDecodeError, IndexError):
+        return 0, 0
+
+
+def holder(folder: Path) -> tuple[int, int] | None:
+    """(pid, last segment before its run) of the run holding a session folder (pid 0: held, not written
+    yet), or None: nobody runs it. Probes the lock with a shared flock for an instant (Session.hold waits
+    that out); never creates the lock file."""
+    try:
+        fd = os.open(Path(folder) / LOCK_FILE, os.O_RDONLY)
+    except OSError:
+        return None
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN):
+                return None
+            deadline = time.monotonic() + HOLD_WAIT_S  # the holder writes its pid right after locking
+            while not (got := _read_lock(fd))[0] and time.monotonic() < deadline:
+                time.sleep(0.01)
+            return got
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return None
+    finally:
+        os.close(fd)
 
 
 def merge(segments: list[Segment], n_poses: int, plate: triplet.PlateGeometry | None = None) -> Recording:
@@ -246,52 +392,101 @@ def read_poses(folder: Path) -> PoseSet:
     return Session.open(folder).pose_set()
 
 
+def _count(e: dict) -> int:
+    c = e.get("count", 1)
+    return c if type(c) is int and c >= 0 else 1
+
+
+def event_counts(events: list[dict]) -> dict[str, int]:
+    """What the operator is told about faults: plate/joint/measurement faults (and re-measure asks),
+    skipped visits, tracker-line faults retried and recovered (their `count`), robot reconnects."""
+    kinds = [e.get("kind") for e in events]
+    return {"faults": sum(k in ("fault", "remeasure") for k in kinds),
+            "skips": sum(k == "skip" for k in kinds),
+            "tracker_faults_retried": sum(_count(e) for e in events if e.get("kind") == "tracker_fault"),
+            "reconnects": sum(k == "reconnect" for k in kinds)}
+
+
+REPORTED_KINDS = ("fault", "remeasure", "skip", "tracker_fault", "reconnect")
+
+
 def info(folder: Path) -> dict:
-    """What `session info` prints: plan summary, segments, poses complete / planned, stops, faults."""
-    s = Session.open(folder)
+    """What `session info` prints: plan summary, segments, poses complete / planned, stops, faults.
+    Read-only, so it reports a session whose plan.json was changed too (plan_changed says how to go on)."""
+    s = Session.open(folder, read_only=True)
     rec = s.read()
     plan = s.plan
+    held = holder(folder)
     metas = {m.get("file"): m for m in s.meta.get("segments", []) if isinstance(m, dict)}
     segs = []
     for seg in rec.segments:
         ev = [e for e in rec.events if e["segment"] == seg.path.name]
         stop = next((e for e in reversed(ev) if e.get("kind") == "stop"), None)
         m = metas.get(seg.path.name, {})
+        live = stop is None and _is_live(seg.path, held)
+        reason = stop["reason"] if stop else f"running (pid {held[0]})" if live else "killed (no stop record)"
         segs.append({
             "file": seg.path.name, "bytes": seg.size, "records": len(seg.records), "finished": seg.finished,
             "started_utc": m.get("started_utc"), "stopped_utc": m.get("stopped_utc"),
-            "stop_reason": stop["reason"] if stop else "killed (no stop record)",
-            "stop_detail": stop.get("detail", "") if stop else seg.cut,
+            "stop_reason": reason, "stop_detail": stop.get("detail", "") if stop else "" if live else seg.cut,
+            "repaired": m.get("repaired"),
             "robot": m.get("robot_url"), "tracker": m.get("tracker_url"),
-            "tracker_identity": m.get("tracker_identity"),
-            "faults": sum(e.get("kind") in ("fault", "remeasure") for e in ev),
-            "skips": sum(e.get("kind") == "skip" for e in ev)})
+            "tracker_identity": m.get("tracker_identity"), **event_counts(ev)})
     complete = s.complete_poses(rec)
+    todo = rec.state.todo(plan, with_skipped=True)  # skipped visits are visits to do (--resume tries them)
     return {
-        "session": str(folder), "status": s.status(rec),
+        "session": str(folder), "status": s.status(rec), "running_pid": held[0] if held else None,
+        "plan_changed": s.plan_changed,
         "plan": {"robot": plan.robot.get("name"), "targets": len(plan.target_id), "poses": plan.n_poses,
                  "visits": len(plan.visit_pose), "order": plan.order, "samples": plan.samples,
                  "pattern": plan.pattern},
         "poses_complete": len(complete), "poses_planned": plan.n_poses,
-        "visits_todo": len(rec.state.todo(plan)),
+        "visits_todo": len(todo),
         "skipped": [{"visit": v, "pose": int(plan.visit_pose[v]), "reason": r}
-                    for v, r in sorted(rec.state.skipped.items())],
+                    for v, r in sorted(rec.state.skipped.items()) if v in set(todo)],
+        "counts": event_counts(rec.events),
         "segments": segs,
-        "faults": [{k: e.get(k) for k in ("segment", "kind", "detail", "pose")} for e in rec.events
-                   if e.get("kind") in ("fault", "remeasure", "skip")],
+        "faults": [{k: e.get(k) for k in ("segment", "kind", "detail", "pose", "count") if k in e}
+                   for e in rec.events if e.get("kind") in REPORTED_KINDS],
         "operator": s.meta.get("operator"), "cell": s.meta.get("cell"),
         "software_version": s.meta.get("software_version"),
     }
 
 
+def _is_live(path: Path, held: tuple[int, int] | None) -> bool:
+    """A segment the holding run started (numbered after the last one there when it took the lock)."""
+    m = SEGMENT_RE.match(path.name)
+    return held is not None and m is not None and int(m.group(1)) > held[1]
+
+
 def verify(folder: Path) -> dict:
-    """What `session verify` prints: per segment, complete records kept and what was cut where."""
-    s = Session.open(folder)
+    """What `session verify` prints: per segment, complete records kept, what was cut where, whether
+    standard MCAP readers read it; `problems` says what is wrong (ok: none). The segment a run is
+    writing right now is not finished by nature: reported as such, not a problem."""
+    s = Session.open(folder, read_only=True)
     rec = s.read()
-    segs = [{"file": seg.path.name, "bytes": seg.size, "complete_bytes": seg.complete_bytes,
-             "records": len(seg.records), "finished": seg.finished, "cut": seg.cut,
-             "smr_records": sum(r.topic == "/smr" for r in seg.records)} for seg in rec.segments]
+    held = holder(folder)
+    segs, problems, torn = [], [], 0
+    for seg in rec.segments:
+        live = _is_live(seg.path, held)
+        why = incomplete(seg.path) if not live else ""
+        segs.append({"file": seg.path.name, "bytes": seg.size, "complete_bytes": seg.complete_bytes,
+                     "records": len(seg.records), "finished": seg.finished, "cut": seg.cut,
+                     "standard_readable": not why and not live, "incomplete": why,
+                     "being_written_by": held[0] if live else None,
+                     "smr_records": sum(r.topic == "/smr" for r in seg.records)})
+        if why:
+            problems.append(f"{seg.path.name}: {seg.cut or 'not a complete MCAP file'} ({why})")
+            torn += not seg.cut.endswith("(bad magic)")
+    if torn:
+        problems.append(f"{torn} torn segment(s): `localcal session verify {folder} --repair` (or `localcal "
+                        "run ... --resume`) rewrites them as complete MCAP files, every record kept")
+    if rec.duplicates:
+        problems.append(f"{rec.duplicates} duplicate (pose, holder) records ignored (the first one counts)")
+    if s.plan_changed:
+        problems.append(s.plan_changed)
     partial = [p for p in range(s.plan.n_poses) if rec.state.recorded(p) and not rec.state.complete(p)]
-    return {"session": str(folder), "ok": all(x["finished"] for x in segs) and not rec.duplicates,
+    return {"session": str(folder), "ok": not problems, "problems": problems,
+            "running_pid": held[0] if held else None,
             "segments": segs, "poses_complete": len(s.complete_poses(rec)), "poses_planned": s.plan.n_poses,
             "poses_partial": partial, "duplicates_ignored": rec.duplicates}
