@@ -29,7 +29,6 @@ from collector.campaign.mcap_io import (
     incomplete,
     read_segment,
     repair_segment,
-    standard_messages,
 )
 from collector.campaign.runner import run_session
 from collector.demo import choose_targets, plan_for_targets
@@ -144,8 +143,9 @@ def test_a_run_killed_with_sigkill_is_repaired_by_verify_and_resumes_into_comple
     cell_file = tmp_path / "cell.toml"
     cell_file.write_text("[motion]\ntime_scale = 0.03\n")
     d = tmp_path / "s"
-    args = [str(d), "--plan", str(plan_file), "--robot", "fake", "--tracker", "fake", "--cell", str(cell_file)]
-    p = subprocess.Popen([*LOCALCAL, "run", *args], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    args = [str(d), "--plan", str(plan_file), "--robot", "fake", "--tracker", "fake", "--cell",
+            str(cell_file)]
+    p = subprocess.Popen([*LOCALCAL, "run", *args], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     seg = d / "segment-0001.mcap"
     _wait_for_bytes(seg, 15_000, p, 60)
     p.send_signal(signal.SIGKILL)

@@ -476,7 +476,7 @@ def verify(folder: Path) -> dict:
                      "being_written_by": held[0] if live else None,
                      "smr_records": sum(r.topic == "/smr" for r in seg.records)})
         if why:
-            problems.append(f"{seg.path.name}: {seg.cut or 'not a complete MCAP file'} ({why})")
+            problems.append(seg.cut or f"{seg.path.name}: not a complete MCAP file ({why})")
             torn += not seg.cut.endswith("(bad magic)")
     if torn:
         problems.append(f"{torn} torn segment(s): `localcal session verify {folder} --repair` (or `localcal "
