@@ -18,6 +18,7 @@ from helpers import dashboard
 
 from calib.plan import save_plan
 from collector.campaign import session
+from collector.campaign.mcap_io import incomplete
 from collector.campaign.runner import run_session
 from collector.demo import choose_targets, plan_for_targets, sim_cell_process
 from collector.importers import write_campaign_csv
@@ -73,6 +74,15 @@ def test_kill_9_at_random_instants_then_resume_equals_an_uninterrupted_run(tmp_p
     v = session.verify(d)
     assert v["poses_complete"] == 51 and v["duplicates_ignored"] == 0
     assert "complete" in _run(args).stdout  # --resume after a finished campaign says so
+    # the torn segments (if a resume has not repaired them already): verify says so, --repair mends them
+    torn = [p.name for p in session.Session.open(d).segment_paths() if incomplete(p)]
+    r = subprocess.run([*LOCALCAL, "session", "verify", str(d)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == (1 if torn else 0) and all(f"verify: {name}" in r.stderr for name in torn)
+    r = subprocess.run([*LOCALCAL, "session", "verify", str(d), "--repair"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 0 and [x.split(":")[0] for x in r.stdout.splitlines() if "repaired" in x] == torn
+    assert not [p for p in session.Session.open(d).segment_paths() if incomplete(p)]
+    assert _csv(d, tmp_path / "s2.csv") == want  # the repair lost nothing
 
 
 def _wait_for_bytes(folder: Path, n_segments: int, min_bytes: int, p: subprocess.Popen,

@@ -150,7 +150,11 @@ class Session:
         if self._lock_fd is not None:
             yield self
             return
-        fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited (PEP 446)
+        try:
+            fd = os.open(self.folder / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited (PEP 446)
+        except OSError as exc:
+            raise UserError(f"{self.folder}: cannot open {LOCK_FILE} to hold the session for this run "
+                            f"({exc.strerror})") from None
         try:
             deadline = time.monotonic() + HOLD_WAIT_S
             while True:
@@ -434,6 +438,7 @@ def info(folder: Path) -> dict:
             "tracker_identity": m.get("tracker_identity"), **event_counts(ev)})
     complete = s.complete_poses(rec)
     todo = rec.state.todo(plan, with_skipped=True)  # skipped visits are visits to do (--resume tries them)
+    to_do = set(todo)
     return {
         "session": str(folder), "status": s.status(rec), "running_pid": held[0] if held else None,
         "plan_changed": s.plan_changed,
@@ -443,7 +448,7 @@ def info(folder: Path) -> dict:
         "poses_complete": len(complete), "poses_planned": plan.n_poses,
         "visits_todo": len(todo),
         "skipped": [{"visit": v, "pose": int(plan.visit_pose[v]), "reason": r}
-                    for v, r in sorted(rec.state.skipped.items()) if v in set(todo)],
+                    for v, r in sorted(rec.state.skipped.items()) if v in to_do],
         "counts": event_counts(rec.events),
         "segments": segs,
         "faults": [{k: e.get(k) for k in ("segment", "kind", "detail", "pose", "count") if k in e}
