@@ -97,7 +97,8 @@ def _run_held(session: Session, folder: Path, robot_url: str, tracker_url: str, 
         entry = {"file": path.name, "started_utc": utc_now(), "stopped_utc": None, "stop_reason": None,
                  "robot_url": robot_url, "tracker_url": tracker_url, "tracker_identity": identity,
                  "smr": options.smr, "resume": bool(resume), "forced_checks": "; ".join(forced) or None}
-        writer = SegmentWriter(path, {k: v for k, v in entry.items() if v is not None}, plan=p)
+        writer = SegmentWriter(path, {k: v for k, v in entry.items() if v is not None}, plan=p,
+                               calibration_mm=session.calibration_mm())
         session.meta.setdefault("segments", []).append(entry)
         session.save_meta()
         engine = Engine(p, robot, tracker, (writer, *subscribers), options, rec.state, prompt, model)
