@@ -153,7 +153,9 @@ class SerialAdapter:
 
         accept returns None for a well-formed line that is not the awaited reply (stale, other command):
         it is skipped and noted. A FrameError (corrupt, truncated, bad CRC) or a timeout ends the attempt.
-        Returns (value, faults seen); raises NoValidReply after the last attempt.
+        An attempt lasts at most timeout_s from its command, however many skipped lines keep coming, so a
+        query takes at most (retries + 1) x timeout_s. Returns (value, faults seen, one per skipped or
+        bad line and per timeout); raises NoValidReply after the last attempt.
         """
         faults: list[str] = []
         silent = True
@@ -162,8 +164,10 @@ class SerialAdapter:
                 faults.append("stale input discarded")
             before = self.bytes_in
             self.write_line(make_line(attempt))
+            until = time.monotonic() + self.timeout_s
             while True:
-                raw = self.read_line()
+                left = until - time.monotonic()
+                raw = self.read_line(left) if left > 0 else None
                 if raw is None:
                     faults.append(f"no reply within {self.timeout_s:g} s")
                     break

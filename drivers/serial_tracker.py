@@ -6,6 +6,20 @@ missing samples are asked for again, at most `retries` times per call. Beam brok
 retried after `state_wait_s` (the samples of that burst are dropped: the SMR may have moved); out of range
 is final. Nothing but timeouts on every attempt means the tracker stopped answering: ConnectionLost.
 
+Every measurement has a deadline: deadline_s(n) = n / rate + margin, rate the slower of sample_rate_hz
+and what the link carries (a sample line is POINT_LINE_BYTES at 10 bits a byte), margin = retries x n /
+rate + (retries + 1) x timeout_s + retries x state_wait_s: room for every try the rules above allow (each a
+whole burst and a timeout) and the state waits between them, so the deadline never cuts short a
+measurement the retries would have saved. It bounds what they cannot: a tracker that keeps sending lines
+that are not its reply (noise, frames of another sequence number), so that no read ever times out. At the
+deadline: MeasurementOverdue (a MeasurementFailed) naming what came instead, or ConnectionLost if not one
+byte came. status() and the other single-line queries take at most (retries + 1) x timeout_s.
+
+Measurement.faults has one entry per line received and not used (discarded as not a frame, stale or of
+another sequence, duplicate, unexpected, implausible sample), per line used despite leading garbage, and
+per cause of a re-request (timeout, samples lost in transit, state error, command rejected); the same list
+is on MeasurementOverdue.faults when the deadline passes.
+
 Second guard behind the CRC (which lets about 1 in 65,536 multi-bit corruptions through): a sample farther
 than `plausible_mm` from the median of the call's samples of that SMR (at least 3) is dropped as a fault
 and asked for again, so a corrupted line that passes the CRC moves an average of N samples by less than
@@ -15,6 +29,8 @@ plausible_mm / N.
 from __future__ import annotations
 
 import time
+from collections import Counter
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -30,6 +46,7 @@ from drivers.serial_adapter import NoValidReply, SerialAdapter
 from drivers.tracker_protocol import (
     HOLDERS,
     MAX_SAMPLES,
+    POINT_LINE_BYTES,
     SEQ_MOD,
     Ack,
     End,
@@ -43,6 +60,46 @@ from drivers.tracker_protocol import (
 )
 
 PLAUSIBLE_MM = 0.5  # a static SMR's samples scatter by tens of um; a corrupted digit moves one by far more
+SAMPLE_RATE_HZ = 1000.0  # a laser tracker's usual output rate; the link's own limit is applied on top
+
+
+class MeasurementOverdue(MeasurementFailed):
+    """The measurement's deadline passed first; `faults` lists every line discarded meanwhile."""
+
+    def __init__(self, message: str, faults: tuple[str, ...], deadline_s: float) -> None:
+        super().__init__(message)
+        self.faults = faults
+        self.deadline_s = deadline_s
+
+
+@dataclass
+class _Received:
+    """What one measurement received besides its samples: the 'received instead' of a missed deadline."""
+
+    noise: Counter[str] = field(default_factory=Counter)  # why a line is not a frame -> lines
+    other_seq: Counter[int] = field(default_factory=Counter)  # sequence number of a skipped frame -> frames
+    other: int = 0  # frames of this sequence skipped (duplicate, other holder, unexpected kind)
+
+    def describe(self, want: int) -> str:
+        parts = []
+        if self.noise:
+            why = ", ".join(f"{reason} x{k}" for reason, k in self.noise.most_common(3))
+            parts.append(f"{self.noise.total()} lines of noise ({why})")
+        if self.other_seq:
+            seqs = ", ".join(f"{s:03d}" for s, _ in self.other_seq.most_common(3))
+            parts.append(f"{self.other_seq.total()} well-formed frames of another sequence (seq {seqs}; "
+                         f"last request {want:03d})")
+        if self.other:
+            parts.append(f"{self.other} unexpected frames of this sequence")
+        return "; ".join(parts) or "no line that is not a valid sample"
+
+
+@dataclass(frozen=True)
+class _Burst:
+    samples: list[tuple[float, float, float]]
+    state: TrackerState  # OK: ended (EN), timed out or overdue, keep the samples; else drop them
+    silent: bool  # not one byte came back
+    overdue: bool = False  # the measurement's deadline passed during it
 
 
 class SerialTracker:
@@ -56,9 +113,13 @@ class SerialTracker:
         retries: int = 3,
         state_wait_s: float = 0.2,
         plausible_mm: float = PLAUSIBLE_MM,
+        sample_rate_hz: float = SAMPLE_RATE_HZ,
     ) -> None:
         if retries < 0:
             raise ValueError(f"retries must be >= 0, got {retries}")
+        if not sample_rate_hz > 0:
+            raise ValueError(f"sample_rate_hz must be > 0, got {sample_rate_hz}")
+        self.sample_rate_hz = sample_rate_hz
         self.url = url
         self.retries = retries
         self.state_wait_s = state_wait_s
@@ -123,7 +184,7 @@ class SerialTracker:
         self._seq = (self._seq + 1) % SEQ_MOD
         return self._seq
 
-    def _query(self, name: str, kind: type, *args: int) -> tuple:
+    def _query(self, name: str, kind: type, *args: int, retries: int | None = None) -> tuple:
         """Single-line request/reply; a reply of another kind or sequence is skipped as stale."""
         seqs: list[int] = []
 
@@ -142,7 +203,7 @@ class SerialTracker:
                 raise FrameError(f"tracker refused {name}: {msg.code} {msg.message}")
             return msg if isinstance(msg, kind) else None
 
-        return self.link.query(make, accept, self.retries)
+        return self.link.query(make, accept, self.retries if retries is None else retries)
 
     def status(self) -> TrackerStatus:
         if not self.link.is_open:
@@ -156,25 +217,46 @@ class SerialTracker:
         return TrackerStatus(True, st.state, self.identity, st.temperature_c)
 
     # ---- measurement --------------------------------------------------------------------------------------
+    def rate_hz(self, rate_hz: float | None = None) -> float:
+        """Samples a second the deadline counts on: the slower of the tracker's rate (sample_rate_hz, or a
+        stream's rate_hz) and what the link carries (POINT_LINE_BYTES at 10 bits a byte of the baud)."""
+        return min(self.sample_rate_hz if rate_hz is None else rate_hz,
+                   self.link.baudrate / (10 * POINT_LINE_BYTES))
+
+    def deadline_s(self, n_samples: int, rate_hz: float | None = None) -> float:
+        """The most a measure(h, n_samples) (or stream at rate_hz) may take: n / rate + margin, the margin
+        retries x n / rate + (retries + 1) x timeout_s + retries x state_wait_s (room for every retry)."""
+        burst_s = n_samples / self.rate_hz(rate_hz)
+        return (burst_s + (self.retries * burst_s + (self.retries + 1) * self.link.timeout_s
+                           + self.retries * self.state_wait_s))
+
     def measure(self, holder: int, n_samples: int = 50) -> Measurement:
-        """Average n_samples valid samples of the SMR in `holder` (1..3). Raises MeasurementFailed."""
+        """Average n_samples valid samples of the SMR in `holder` (1..3), within deadline_s(n_samples).
+
+        Raises MeasurementFailed (out of range, instrument error, retries used up; MeasurementOverdue when
+        the deadline passed, naming what came instead of samples), ConnectionLost (no byte came back).
+        """
         if holder not in HOLDERS:
             raise ValueError(f"holder must be one of {HOLDERS}, got {holder}")
         if not 1 <= n_samples <= MAX_SAMPLES:
             raise ValueError(f"n_samples must be 1..{MAX_SAMPLES}, got {n_samples}")
+        limit = self.deadline_s(n_samples)
+        deadline = time.monotonic() + limit
         samples: list[tuple[float, float, float]] = []
         faults: list[str] = []
+        seen = _Received()
         silent_bursts = 0
         state = TrackerState.OK
         for attempt in range(self.retries + 1):
             if attempt and self.state_wait_s > 0 and state is not TrackerState.OK:
-                time.sleep(self.state_wait_s)
-            got, state, silent = self._burst(holder, n_samples - len(samples), faults)
-            silent_bursts += silent
+                time.sleep(max(0.0, min(self.state_wait_s, deadline - time.monotonic())))
+            burst = self._burst(holder, n_samples - len(samples), faults, seen, deadline)
+            state = burst.state
+            silent_bursts += burst.silent
             if state is TrackerState.OUT_OF_RANGE or state is TrackerState.ERROR:
                 raise MeasurementFailed(f"tracker: {faults[-1]}")
             if state is TrackerState.OK:
-                samples = self._plausible(samples + got, holder, faults)
+                samples = self._plausible(samples + burst.samples, holder, faults)
             if len(samples) == n_samples:
                 pts = np.asarray(samples, dtype=float)
                 return Measurement(
@@ -186,16 +268,30 @@ class SerialTracker:
                     samples_mm=pts,
                     faults=tuple(faults),
                 )
-        if silent_bursts == self.retries + 1:
+            if burst.overdue:
+                break
+        if silent_bursts == attempt + 1:
             raise ConnectionLost(
-                f"tracker on {self.url} stopped answering (no bytes in {self.retries + 1} tries of "
+                f"tracker on {self.url} stopped answering (no bytes in {attempt + 1} tries of "
                 f"{self.link.timeout_s:g} s) while measuring holder {holder}"
             )
+        if burst.overdue:
+            raise self._overdue(f"tracker: holder {holder}", limit, n_samples, None, len(samples), seen,
+                                faults)
         last = _text(faults[-1], holder) if faults else "none"
         raise MeasurementFailed(
             f"tracker: holder {holder}: {len(samples)} of {n_samples} valid samples after "
             f"{self.retries + 1} tries; last fault: {last}"
         )
+
+    def _overdue(self, what: str, limit: float, n: int, rate_hz: float | None, valid: int, seen: _Received,
+                 faults: list[str]) -> MeasurementOverdue:
+        rate = self.rate_hz(rate_hz)
+        margin = limit - n / rate
+        return MeasurementOverdue(
+            f"{what}: deadline of {limit:.3g} s passed ({n} samples at {rate:.4g}/s + {margin:.3g} s margin) "
+            f"with {valid} of {n} valid samples; received instead: {seen.describe(self._seq)}",
+            tuple(faults), limit)
 
     def _plausible(self, samples: list[tuple[float, float, float]], holder: int,
                    faults: list[str]) -> list[tuple[float, float, float]]:
@@ -208,28 +304,40 @@ class SerialTracker:
         bad = off > self.plausible_mm
         if not bad.any():
             return samples
-        faults.append(f"holder {holder}: {int(bad.sum())} implausible sample(s) dropped (up to "
-                      f"{off.max():.4g} mm from the median; limit {self.plausible_mm:g} mm)")
+        faults.extend(f"holder {holder}: implausible sample dropped ({d:.4g} mm from the median; limit "
+                      f"{self.plausible_mm:g} mm)" for d in off[bad])  # one entry per discarded line
         return [s for s, b in zip(samples, bad, strict=True) if not b]
 
     def stream(self, holder: int, n_samples: int, rate_hz: int = 1000) -> Measurement:
         """n_samples streamed samples of holder, in time order (e.g. to watch a moving SMR).
 
         Bad lines are skipped and noted; state errors during the stream are noted and the stream goes on;
-        more than `retries` consecutive timeouts end it with MeasurementFailed / ConnectionLost.
+        more than `retries` consecutive timeouts end it with MeasurementFailed / ConnectionLost, and so does
+        deadline_s(n_samples, rate_hz) (MeasurementOverdue; the SX that stops the stream then gets one try,
+        at most timeout_s more).
         """
         if holder not in HOLDERS or not 1 <= rate_hz <= 10_000 or n_samples < 1:
             raise ValueError(f"stream: bad holder {holder}, rate {rate_hz}/s or count {n_samples}")
+        limit = self.deadline_s(n_samples, rate_hz)
+        deadline = time.monotonic() + limit
         try:
             ack, faults = self._query("SS", Ack, holder, rate_hz)
         except NoValidReply as e:
             raise MeasurementFailed(f"tracker: holder {holder}: stream not started: {e}") from None
         got: list[tuple[float, float, float]] = []
+        seen = _Received()
         misses = 0
+        done = False
         try:
             while len(got) < n_samples:
-                raw = self.link.read_line()
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise self._overdue(f"tracker: holder {holder}: stream", limit, n_samples, rate_hz,
+                                        len(got), seen, faults)
+                raw = self.link.read_line(min(self.link.timeout_s, left))
                 if raw is None:
+                    if left < self.link.timeout_s:
+                        continue  # the deadline, not a timeout
                     misses += 1
                     faults.append(f"holder {holder}: stream timeout after {len(got)} samples")
                     if misses > self.retries:
@@ -239,71 +347,101 @@ class SerialTracker:
                 try:
                     msg, _ = decode_reply(raw)
                 except FrameError as e:
+                    seen.noise[_reason(e)] += 1
                     faults.append(f"holder {holder}: discarded line ({e}): {raw[:48]!r}")
                     continue
                 if isinstance(msg, Point) and msg.seq == ack.seq and msg.holder == holder:
                     got.append(msg.xyz_mm)
                 elif isinstance(msg, Error):
                     faults.append(f"holder {holder}: state {msg.code}: {_text(msg.message, holder)}")
+                elif msg.seq != ack.seq:
+                    seen.other_seq[msg.seq] += 1
+                    faults.append(f"holder {holder}: stale reply skipped (seq {msg.seq}, want {ack.seq})")
+                else:
+                    seen.other += 1
+                    faults.append(f"holder {holder}: unexpected reply skipped: {raw[:48]!r}")
+            done = True
         finally:
             if self.link.is_open:
                 try:  # samples still in flight are skipped there: not faults of this data
-                    self._query("SX", Ack)
+                    self._query("SX", Ack, retries=self.retries if done else 0)
                 except NoValidReply as e:
                     faults.append(f"stream stop not acknowledged: {e}")
         pts = np.asarray(got, dtype=float)
         std = pts.std(axis=0, ddof=1) if n_samples > 1 else np.zeros(3)
         return Measurement(pts.mean(axis=0), std, n_samples, TrackerState.OK, holder, pts, tuple(faults))
 
-    def _burst(
-        self, holder: int, k: int, faults: list[str]
-    ) -> tuple[list[tuple[float, float, float]], TrackerState, bool]:
-        """Ask for k samples once; return (valid samples, outcome state, silent?), faults appended.
+    def _burst(self, holder: int, k: int, faults: list[str], seen: _Received, deadline: float) -> _Burst:
+        """Ask for k samples once, until the burst ends or time.monotonic() reaches `deadline`.
 
-        Outcome OK means the burst ended (EN) or timed out: the caller keeps the valid samples and asks
-        again for the missing ones. Any other state means the burst's samples must not be used.
+        Outcome OK means the burst ended (EN), timed out or is overdue: the caller keeps the valid samples
+        and asks again for the missing ones. Any other state means the burst's samples must not be used.
+        Every line not used is noted in `faults` (and tallied in `seen`).
         """
         if self.link.reset_input():
             faults.append("stale input discarded")
         seq = self._next_seq()
         before = self.link.bytes_in
-        self.link.write_line(encode_command("MS", seq, holder, k))
         got: dict[int, tuple[float, float, float]] = {}
+
+        def end(state: TrackerState = TrackerState.OK, overdue: bool = False) -> _Burst:
+            return _Burst(list(got.values()), state, self.link.bytes_in == before, overdue)
+
+        if time.monotonic() >= deadline:
+            return end(overdue=True)
+        self.link.write_line(encode_command("MS", seq, holder, k))
         while True:
-            raw = self.link.read_line()
+            left = deadline - time.monotonic()
+            if left <= 0:
+                faults.append(f"holder {holder}: deadline passed after {len(got)} of {k} samples")
+                return end(overdue=True)
+            raw = self.link.read_line(min(self.link.timeout_s, left))
             if raw is None:
+                if left < self.link.timeout_s:
+                    continue  # the read stopped at the deadline: not a timeout
                 faults.append(f"holder {holder}: timeout after {len(got)} of {k} samples")
-                return list(got.values()), TrackerState.OK, self.link.bytes_in == before
+                return end()
             try:
                 msg, garbage = decode_reply(raw)
             except FrameError as e:
+                seen.noise[_reason(e)] += 1
                 faults.append(f"holder {holder}: discarded line ({e}): {raw[:48]!r}")
                 continue
             if garbage:
                 faults.append(f"holder {holder}: garbage before frame skipped")
             if _garbled_command(msg):  # `---`: our MS arrived unreadable (input was reset before it)
                 faults.append(f"holder {holder}: tracker rejected command: {msg.code} {msg.message}")
-                return [], TrackerState.OK, False
+                got.clear()
+                return end()
             if msg.seq != seq:
+                seen.other_seq[msg.seq] += 1
                 faults.append(f"holder {holder}: stale reply skipped (seq {msg.seq}, want {seq})")
             elif isinstance(msg, Point) and msg.holder == holder and 0 <= msg.index < k:
                 if msg.index in got:
+                    seen.other += 1
                     faults.append(f"holder {holder}: duplicate sample {msg.index} skipped")
                 else:
                     got[msg.index] = msg.xyz_mm
             elif isinstance(msg, End) and msg.holder == holder:
                 if len(got) < k:
                     faults.append(f"holder {holder}: {k - len(got)} of {k} samples lost in transit")
-                return list(got.values()), TrackerState.OK, False
+                return end()
             elif isinstance(msg, Error):
                 state = msg.state
+                got.clear()  # the samples of a burst that ends in an error are not used
                 if state is None:  # our command was garbled on the way: resend
                     faults.append(f"holder {holder}: tracker rejected command: {msg.code} {msg.message}")
-                    return [], TrackerState.OK, False
+                    return end()
                 faults.append(f"holder {holder}: state {state.value}: {_text(msg.message, holder)}")
-                return [], state, False
+                return end(state)
             else:
+                seen.other += 1
                 faults.append(f"holder {holder}: unexpected reply skipped: {raw[:48]!r}")
+
+
+def _reason(e: FrameError) -> str:
+    """Why a line is not a frame, without its details (`line too long (300 bytes)` -> `line too long`)."""
+    return str(e).split(" (")[0]
 
 
 def _text(message: str, holder: int) -> str:

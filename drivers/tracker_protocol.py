@@ -265,3 +265,7 @@ def decode_reply(line: bytes) -> tuple[Reply, bool]:
         _want(n >= 2 and rest[0] in ERROR_CODES, "error")
         return Error(seq, rest[0], ",".join(rest[1:])), garbage
     raise FrameError(f"unknown reply type {kind!r}")
+
+
+# One sample line on the wire (PT frame + CR LF): its byte count sets how many samples a link can carry.
+POINT_LINE_BYTES = len(encode_point(0, 1, 0, np.zeros(3))) + len(TERMINATOR)

@@ -113,4 +113,5 @@ def test_a_corrupted_sample_that_passes_the_crc_is_caught_by_the_plausibility_gu
         m = t.measure(1, 20)
     assert emu.done and m.n_samples == 20 and m.state is TrackerState.OK
     assert np.abs(m.samples_mm - np.median(m.samples_mm, axis=0)).max() < 0.5  # the +5 mm one is gone
-    assert any("1 implausible sample(s) dropped" in f for f in m.faults)
+    dropped = [f for f in m.faults if "implausible sample dropped" in f]
+    assert len(dropped) == 1 and "mm from the median" in dropped[0], m.faults  # one entry per sample

@@ -2,7 +2,8 @@
 
 Layers (after lsst-ts ts_lasertracker's mock_t2sa): TrackerEmulator holds a dispatch table of command
 handlers and physical state (warm-up, busy while streaming, beam) and turns one received line into reply
-bytes: `handle_line(bytes) -> bytes` is the transport-free core, with seeded fault injection (FaultPlan).
+bytes: `handle_line(bytes) -> bytes` is the transport-free core, with seeded fault injection (FaultPlan);
+poll() gives what it sends unasked (stream samples, the flow of a `babble` / `wrong_seq` fault).
 Two transports serve it: PtyServer on a real pseudo-terminal (os.openpty, raw mode, optional byte-time
 pacing so a nominal baud rate means something), and the in-process pyserial URL `simtracker://NAME`
 (importing this module registers it; bind(NAME, emulator) attaches an emulator) for fast unit tests.
@@ -30,6 +31,7 @@ from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 from drivers.base import TrackerState
 from drivers.tracker_protocol import (
     MAX_SAMPLES,
+    SEQ_MOD,
     STATE_TO_CODE,
     TERMINATOR,
     Command,
@@ -45,7 +47,8 @@ from drivers.tracker_protocol import (
 )
 
 LINE_FAULTS = ("drop", "garbage", "truncate", "bad_crc", "corrupt")
-COMMAND_FAULTS = ("beam", "latency", "ignore", "disconnect", "silent")
+COMMAND_FAULTS = ("beam", "latency", "ignore", "disconnect", "silent", "babble", "wrong_seq")
+BABBLE_FAULTS = ("babble", "wrong_seq")  # from that command on it talks without listening, until cleared
 MAX_BAUD = 4_000_000  # the highest nominal rate the pty server paces (pyserial/termios go up to 4 Mbaud)
 _STATE_TEXT = {
     TrackerState.BEAM_BROKEN: "beam broken (SMR faces away or line of sight blocked)",
@@ -72,6 +75,11 @@ class FaultPlan:
     at_command: {command number (0-based): command fault}. 'disconnect' closes the transport (pty master
     closed, URL port raises), 'silent' stops answering for good, 'ignore' drops that one command,
     'beam' breaks the beam partway through that MS burst, 'latency' delays that reply by latency_s.
+    'babble' and 'wrong_seq' replace that command's reply by an endless flow, `babble_bytes_s` bytes a
+    second (the default fills a 115200-baud line), and every later command goes unanswered until
+    TrackerEmulator.clear_faults(): 'babble' is random noise (binary, CR/LF or not, some starting like a
+    frame), 'wrong_seq' well-formed PT/EN frames of the previous sequence number (a tracker replaying an
+    old burst). Lines keep coming, so only a deadline ends the wait for the reply.
     """
 
     seed: int = 0
@@ -84,6 +92,7 @@ class FaultPlan:
     p_latency: float = 0.0
     p_ignore: float = 0.0
     latency_s: float = 0.05
+    babble_bytes_s: float = 11_520.0
     at_line: dict[int, str] = field(default_factory=dict)
     at_command: dict[int, str] = field(default_factory=dict)
 
@@ -97,6 +106,8 @@ class FaultPlan:
                      "p_ignore"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"FaultPlan.{name} must be in [0, 1], got {getattr(self, name)}")
+        if not self.babble_bytes_s > 0:
+            raise ValueError(f"FaultPlan.babble_bytes_s must be > 0, got {self.babble_bytes_s}")
 
 
 @dataclass(frozen=True)
@@ -104,6 +115,17 @@ class Reply:
     data: bytes  # reply bytes with terminators (possibly damaged by faults)
     delay_s: float = 0.0  # how long the instrument takes before the first byte
     disconnect: bool = False  # the transport must drop the link after this
+
+
+@dataclass
+class _Babble:
+    """An endless flow after a `babble` / `wrong_seq` fault: `frames` cycled (wrong_seq) or noise."""
+
+    kind: str
+    t0: float
+    frames: list[bytes]
+    sent: int = 0  # bytes so far (paces the flow at FaultPlan.babble_bytes_s)
+    next: int = 0  # next frame of `frames`
 
 
 @dataclass
@@ -139,6 +161,7 @@ class TrackerEmulator:
         self._clock = clock
         self._ready_t = clock() + warmup_s
         self._stream: _Stream | None = None
+        self._babble: _Babble | None = None
         self.silent = False
         self.commands = 0  # commands received (numbering for at_command)
         self.lines_out = 0  # reply lines produced (numbering for at_line)
@@ -204,9 +227,13 @@ class TrackerEmulator:
     def serve_line(self, line: bytes) -> Reply:
         n = self.commands
         self.commands += 1
-        if self.silent:
+        if self.silent or self._babble is not None:  # a babbling tracker does not listen
             return Reply(b"")
         scheduled = self.faults.at_command.get(n)
+        if scheduled in BABBLE_FAULTS:
+            self.injected.append((n, scheduled))
+            self._babble = self._start_babble(scheduled, line)
+            return Reply(b"")
         if scheduled in ("disconnect", "silent"):
             self.injected.append((n, scheduled))
             self.silent = True
@@ -229,6 +256,55 @@ class TrackerEmulator:
         if self.sample_rate_hz > 0:
             delay += sum(ln.startswith(b"$PT") for ln in lines) / self.sample_rate_hz
         return Reply(self._emit(lines), delay)
+
+    def clear_faults(self) -> None:
+        """The fault is gone (cable fixed, tracker restarted): no more faults, babble or silence."""
+        self.faults = FaultPlan(seed=self.faults.seed)
+        self._babble = None
+        self.silent = False
+
+    def poll(self) -> bytes:
+        """Everything the emulator sends unasked by now: stream samples and babble (transports call it)."""
+        return self.poll_stream() + self._poll_babble()
+
+    def _start_babble(self, kind: str, line: bytes) -> _Babble:
+        frames: list[bytes] = []
+        if kind == "wrong_seq":
+            try:
+                cmd = decode_command(line.rstrip(b"\r"))
+                seq = cmd.seq
+                holder, k = parse_holder_count(cmd, MAX_SAMPLES) if cmd.name == "MS" else (1, 50)
+            except ValueError:  # FrameError included: an unreadable command, replay some old burst anyway
+                seq, holder, k = 0, 1, 50
+            old = (seq - 1) % SEQ_MOD
+            samples, _ = self.cell.measure(holder, min(k, 50))
+            frames = [ln + TERMINATOR for ln in encode_points(old, holder, 0, samples)]
+            frames.append(encode_end(old, holder, len(samples)) + TERMINATOR)
+        return _Babble(kind, self._clock(), frames)
+
+    def _poll_babble(self) -> bytes:
+        b = self._babble
+        if b is None:
+            return b""
+        due = min(int((self._clock() - b.t0) * self.faults.babble_bytes_s) - b.sent, 1 << 16)
+        out = bytearray()
+        while len(out) < due:
+            if b.frames:
+                out += b.frames[b.next]
+                b.next = (b.next + 1) % len(b.frames)
+            else:
+                out += self._noise()
+        b.sent += len(out)
+        return bytes(out)
+
+    def _noise(self) -> bytes:
+        """One burst of line noise: 1-300 random bytes, a quarter of them after a `$PT,` (like a frame
+        start), half of them ending in CR LF (so some lines are short, others run past MAX_LINE)."""
+        rng = self._rng
+        chunk = rng.integers(0, 256, int(rng.integers(1, 301)), dtype=np.uint8).tobytes()
+        if rng.random() < 0.25:
+            chunk = b"$PT," + chunk
+        return chunk + (TERMINATOR if rng.random() < 0.5 else b"")
 
     def poll_stream(self) -> bytes:
         """Stream samples due by now (empty when not streaming)."""
@@ -371,7 +447,7 @@ class PtyServer:
                     if reply.disconnect:
                         self._hang_up()
                         break
-                self._write(self.emulator.poll_stream())
+                self._write(self.emulator.poll())
                 self.cpu_s = time.thread_time() - t_cpu0
         finally:
             self.cpu_s = time.thread_time() - t_cpu0
@@ -471,7 +547,7 @@ class SimTrackerSerial(SerialBase):
         now = time.monotonic()
         while self._pending and self._pending[0][0] <= now:
             self._rx += self._pending.pop(0)[1]
-        self._rx += self._emu.poll_stream()
+        self._rx += self._emu.poll()
 
     @property
     def in_waiting(self) -> int:
