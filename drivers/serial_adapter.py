@@ -165,11 +165,13 @@ class SerialAdapter:
             before = self.bytes_in
             self.write_line(make_line(attempt))
             until = time.monotonic() + self.timeout_s
+            skipped = 0
             while True:
                 left = until - time.monotonic()
                 raw = self.read_line(left) if left > 0 else None
                 if raw is None:
-                    faults.append(f"no reply within {self.timeout_s:g} s")
+                    other = f" ({skipped} other replies skipped)" if skipped else ""
+                    faults.append(f"no {'valid ' if skipped else ''}reply within {self.timeout_s:g} s{other}")
                     break
                 try:
                     value = accept(raw)
@@ -178,6 +180,7 @@ class SerialAdapter:
                     break
                 if value is not None:
                     return value, faults
+                skipped += 1
                 faults.append(f"unexpected reply skipped: {raw[:48]!r}")
             silent = silent and self.bytes_in == before
         raise NoValidReply(f"no valid reply after {retries + 1} attempts ({faults[-1]})", faults, silent)

@@ -78,6 +78,7 @@ class _Received:
 
     noise: Counter[str] = field(default_factory=Counter)  # why a line is not a frame -> lines
     other_seq: Counter[int] = field(default_factory=Counter)  # sequence number of a skipped frame -> frames
+    states: Counter[str] = field(default_factory=Counter)  # state error code -> ER lines
     other: int = 0  # frames of this sequence skipped (duplicate, other holder, unexpected kind)
 
     def describe(self, want: int) -> str:
@@ -89,6 +90,9 @@ class _Received:
             seqs = ", ".join(f"{s:03d}" for s, _ in self.other_seq.most_common(3))
             parts.append(f"{self.other_seq.total()} well-formed frames of another sequence (seq {seqs}; "
                          f"last request {want:03d})")
+        if self.states:
+            codes = ", ".join(f"{code} x{k}" for code, k in self.states.most_common(3))
+            parts.append(f"{self.states.total()} state errors ({codes})")
         if self.other:
             parts.append(f"{self.other} unexpected frames of this sequence")
         return "; ".join(parts) or "no line that is not a valid sample"
@@ -136,8 +140,13 @@ class SerialTracker:
         try:
             ident, _ = self._query("ID", Identity)
         except NoValidReply as e:
-            late = self._valid_frames > frames or self._late_frame(2 * self.link.timeout_s)
+            frames, t = self._valid_frames - frames, self.link.timeout_s
+            late = 0 < frames <= self.retries + 1 or (not frames and self._late_frame(2 * t))
             self.link.close()
+            if frames > self.retries + 1:  # more frames than commands: not late replies, a flow of others
+                raise DriverError(f"tracker on {self.url} keeps sending frames that answer none of its "
+                                  f"{self.retries + 1} ID commands ({frames} frames of other sequence "
+                                  f"numbers or kinds: replaying, or another program talks to it)") from None
             raise self._connect_error(e, late) from None
         self.identity = ident.text
 
@@ -353,6 +362,7 @@ class SerialTracker:
                 if isinstance(msg, Point) and msg.seq == ack.seq and msg.holder == holder:
                     got.append(msg.xyz_mm)
                 elif isinstance(msg, Error):
+                    seen.states[msg.code] += 1
                     faults.append(f"holder {holder}: state {msg.code}: {_text(msg.message, holder)}")
                 elif msg.seq != ack.seq:
                     seen.other_seq[msg.seq] += 1
@@ -432,6 +442,7 @@ class SerialTracker:
                 if state is None:  # our command was garbled on the way: resend
                     faults.append(f"holder {holder}: tracker rejected command: {msg.code} {msg.message}")
                     return end()
+                seen.states[msg.code] += 1
                 faults.append(f"holder {holder}: state {state.value}: {_text(msg.message, holder)}")
                 return end(state)
             else:

@@ -7,9 +7,12 @@ it generated, so "no bad sample accepted" is checked sample by sample, and the a
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,9 +25,10 @@ from drivers.base import (
     Tracker,
     TrackerState,
 )
-from drivers.serial_tracker import SerialTracker
+from drivers.serial_tracker import MeasurementOverdue, SerialTracker
 from drivers.sim.cell import Cell
 from drivers.sim.tracker_emulator import (
+    BABBLE_FAULTS,
     LINE_FAULTS,
     FaultPlan,
     TrackerEmulator,
@@ -32,10 +36,11 @@ from drivers.sim.tracker_emulator import (
     serve_pty,
     unbind,
 )
-from drivers.tracker_protocol import encode_command
+from drivers.tracker_protocol import End, Point, decode_reply, encode_command
 
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(60)]
 
+ROOT = Path(__file__).resolve().parents[1]
 TOL_MM = 0.06  # > 5 sigma of an averaged point: point noise 10 um, 2 ppm at ~1.3 m, 20 um / sqrt(50)
 
 
@@ -135,8 +140,10 @@ def test_disconnect_is_connection_lost(cell: Cell) -> None:
 def test_a_tracker_that_stops_answering_is_connection_lost(cell: Cell) -> None:
     with on_pty(cell, FaultPlan(at_command={2: "silent"}), retries=2) as (t, emu):
         check(t.measure(2, 10), emu, cell, 2, 10)
+        t0 = time.monotonic()
         with pytest.raises(ConnectionLost, match="stopped answering.*holder 2"):
             t.measure(2, 10)
+        assert 3 * 0.1 <= time.monotonic() - t0 < t.deadline_s(10)  # its three timeouts, inside the deadline
 
 
 def test_no_answer_at_all(cell: Cell) -> None:
@@ -215,11 +222,148 @@ def test_streaming_and_busy_transport_free(cell: Cell) -> None:
     assert emu.handle_line(b"garbage").startswith(b"$ER,---,CRC,")
 
 
+# ---- issue 14: a tracker that keeps talking but never answers: every measurement has a deadline ---------
+
+def test_deadline_is_samples_over_rate_plus_room_for_every_retry() -> None:
+    t = SerialTracker("/dev/ttyUSB9", baudrate=115200, timeout_s=0.5, retries=3, state_wait_s=0.2)
+    wire_hz = 115200 / (10 * 57)  # a PT line is 57 bytes with CR LF: the link, not the tracker, is the limit
+    assert t.rate_hz() == pytest.approx(wire_hz) and t.rate_hz(50) == 50
+    burst = 40 / wire_hz
+    assert t.deadline_s(40) == pytest.approx(burst + 3 * burst + 4 * 0.5 + 3 * 0.2)
+    fast = SerialTracker("/dev/ttyUSB9", baudrate=4_000_000, sample_rate_hz=1000, timeout_s=0.5, retries=0,
+                         state_wait_s=0.2)
+    assert fast.deadline_s(1000) == pytest.approx(1.0 + 0.5)  # the tracker's 1000/s is the limit
+
+
+def test_babble_and_wrong_seq_transport_free(cell: Cell) -> None:
+    """At its command the emulator stops listening and talks at babble_bytes_s until clear_faults()."""
+    now = [0.0]
+    plan = FaultPlan(at_command={1: "babble"}, babble_bytes_s=10_000)
+    emu = TrackerEmulator(cell, plan, clock=lambda: now[0])
+    assert emu.handle_line(encode_command("ID", 1)).startswith(b"$ID,001,")
+    assert emu.handle_line(encode_command("MS", 2, 1, 20)) == b"" and emu.poll() == b""
+    now[0] = 0.5
+    noise = emu.poll()
+    assert 5000 <= len(noise) < 5000 + 310 and emu.injected == [(1, "babble")]
+    assert emu.handle_line(encode_command("ST", 3)) == b""  # it does not listen
+    emu.clear_faults()
+    assert emu.poll() == b"" and emu.handle_line(encode_command("ST", 4)).startswith(b"$ST,004,OK")
+    emu.faults = FaultPlan(at_command={4: "wrong_seq"})  # commands are counted from 0: ID, MS, ST, ST, MS
+    assert emu.handle_line(encode_command("MS", 6, 2, 10)) == b""
+    now[0] = 1.5
+    lines = emu.poll().split(b"\r\n")[:-1]
+    msgs = [decode_reply(ln)[0] for ln in lines]  # all well-formed, none of sequence 006
+    assert len(lines) > 100 and {m.seq for m in msgs} == {5}
+    assert {type(m) for m in msgs} == {Point, End} and {m.holder for m in msgs} == {2}
+
+
+@pytest.mark.parametrize(("kind", "instead"), [
+    ("babble", r"received instead: (\d+) lines of noise \("),
+    ("wrong_seq", r"received instead: (\d+) well-formed frames of another sequence \(seq 001; last request "
+                  r"002\)"),
+])
+def test_a_tracker_that_talks_but_never_answers_fails_within_the_deadline(cell: Cell, kind: str,
+                                                                          instead: str) -> None:
+    assert kind in BABBLE_FAULTS
+    with on_pty(cell, FaultPlan(seed=3, at_command={1: kind}), retries=2) as (t, emu):  # ID is command 0
+        deadline = t.deadline_s(20)
+        t0 = time.monotonic()
+        with pytest.raises(MeasurementFailed) as err:
+            t.measure(1, 20)
+        elapsed = time.monotonic() - t0
+        # lines kept coming, so no read timed out: only the deadline ended it, and did so at once
+        assert deadline <= elapsed < deadline + 0.5, (elapsed, deadline)
+        msg = str(err.value)
+        assert "\n" not in msg and msg.startswith(f"tracker: holder 1: deadline of {deadline:.3g} s passed "
+                                                   "(20 samples at 202.1/s + ")
+        assert "with 0 of 20 valid samples" in msg
+        m = re.search(instead, msg)
+        assert m, msg
+        assert isinstance(err.value, MeasurementOverdue) and err.value.deadline_s == deadline
+        what = "discarded line" if kind == "babble" else "stale reply skipped"
+        counted = [f for f in err.value.faults if what in f]
+        assert len(counted) == int(m[1]) > 20  # every line it threw away is one entry (the engine's events)
+        emu.clear_faults()  # the fault is gone: the same link measures again, only real samples
+        check(t.measure(2, 20), emu, cell, 2, 20)
+
+
+class _NeverLocked:
+    """A cell whose SMR never locks: a stream then carries NLCK errors forever (no timeout, no sample)."""
+
+    def measure(self, holder: int, n_samples: int, rng: object = None) -> tuple[np.ndarray, TrackerState]:
+        return np.empty((0, 3)), TrackerState.NOT_LOCKED
+
+
+def test_a_stream_that_never_delivers_ends_at_its_deadline() -> None:
+    with on_pty(_NeverLocked(), retries=1) as (t, emu):
+        deadline = t.deadline_s(50, 200)
+        t0 = time.monotonic()
+        with pytest.raises(MeasurementOverdue, match=r"^tracker: holder 3: stream: deadline of .* with 0 of "
+                                                     r"50 valid samples; received instead: \d+ state errors "
+                                                     r"\(NLCK x\d+\)$"):
+            t.stream(3, 50, rate_hz=200)
+        elapsed = time.monotonic() - t0
+        assert deadline <= elapsed < deadline + t.link.timeout_s + 0.5  # + the one SX that stops it
+        assert emu._stream is None  # and the stream was stopped
+
+
+def test_seventy_percent_damaged_lines_still_measure_within_the_deadline(cell: Cell) -> None:
+    """The deadline leaves room for every retry: heavy but recoverable damage is still a measurement."""
+    plan = FaultPlan(seed=21, **{f"p_{k}": 0.14 for k in LINE_FAULTS})  # 70 % of the lines damaged
+    with on_pty(cell, plan, retries=14) as (t, emu):
+        for h in (1, 3):
+            t0 = time.monotonic()
+            m = t.measure(h, 20)
+            assert time.monotonic() - t0 < t.deadline_s(20)
+            check(m, emu, cell, h, 20)
+            assert len(m.faults) > 20
+
+
+def test_every_discarded_line_is_one_fault_entry(cell: Cell) -> None:
+    """bad_crc and corrupt damage exactly one line each (no CR/LF added or lost): one entry apiece."""
+    plan = FaultPlan(seed=8, p_bad_crc=0.15, p_corrupt=0.15)
+    with on_pty(cell, plan, retries=8) as (t, emu):
+        for h in (1, 2, 3):
+            before = len(emu.injected)
+            m = t.measure(h, 30)
+            check(m, emu, cell, h, 30)
+            damaged = len(emu.injected) - before
+            assert damaged > 0 and sum("discarded line" in f for f in m.faults) == damaged, m.faults
+
+
+@pytest.mark.timeout(90)
+def test_localcal_tracker_measure_against_a_babbling_tracker_is_one_line_within_the_deadline() -> None:
+    """Two real processes: `localcal sim tracker --fault at_command=1:babble` and `localcal tracker measure`
+    (ID is command 0, MS command 1). Before issue 14 the second never returned."""
+    code = "import sys; from collector.cli import main; main(sys.argv[1:])"
+    sim = subprocess.Popen([sys.executable, "-c", code, "sim", "tracker", "--fault", "at_command=1:babble"],
+                           cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        path = sim.stdout.readline().strip()
+        assert path.startswith("/dev/"), sim.stderr.read() if sim.poll() is not None else path
+        deadline = SerialTracker(path, timeout_s=0.2, retries=1).deadline_s(10)
+        t0 = time.monotonic()
+        url = f"serial:{path}?timeout_s=0.2&retries=1"
+        argv = [sys.executable, "-c", code, "tracker", "measure", url, "--holder", "1", "--samples", "10"]
+        res = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=deadline + 60)
+        elapsed = time.monotonic() - t0
+    finally:
+        sim.terminate()
+        sim.wait(timeout=10)
+    assert res.returncode != 0 and res.stdout == ""
+    err = res.stderr.strip()
+    assert "\n" not in err and "Traceback" not in err, err
+    assert f"tracker: holder 1: deadline of {deadline:.3g} s passed" in err and "lines of noise" in err, err
+    assert deadline <= elapsed < deadline + 20  # + two interpreter start-ups on a loaded machine
+
+
 def test_bad_fault_plan_is_named() -> None:
     with pytest.raises(ValueError, match="at_line: unknown fault 'fire'"):
         FaultPlan(at_line={1: "fire"})
     with pytest.raises(ValueError, match="p_drop must be in"):
         FaultPlan(p_drop=2.0)
+    with pytest.raises(ValueError, match="babble_bytes_s must be > 0"):
+        FaultPlan(babble_bytes_s=0)
 
 
 def test_stream_over_the_pty(cell: Cell) -> None:
