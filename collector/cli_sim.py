@@ -40,14 +40,14 @@ def build_cell(cell: Path | None, state: Path | None) -> Cell:
 
 
 def parse_faults(items: list[str]) -> FaultPlan | None:
-    """--fault KEY=VALUE items into a FaultPlan: seed=3, p_drop=0.01, latency_s=0.2,
+    """--fault KEY=VALUE items into a FaultPlan: seed=3, p_drop=0.01, latency_s=0.2, babble_bytes_s=960,
     at_command=N:KIND, at_line=N:KIND (repeatable)."""
     from drivers.sim.tracker_emulator import FaultPlan
 
     if not items:
         return None
     fields = {"seed": int, **{n: float for n in FaultPlan.__dataclass_fields__ if n.startswith("p_")},
-              "latency_s": float}
+              "latency_s": float, "babble_bytes_s": float}
     kwargs: dict[str, object] = {"at_line": {}, "at_command": {}}
     for item in items:
         key, eq, value = item.partition("=")

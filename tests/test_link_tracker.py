@@ -3,6 +3,8 @@ behind the CRC. pyserial against the emulator (in-process simtracker:// and a re
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -67,6 +69,32 @@ def test_a_slow_tracker_is_called_slow_not_foreign(cell: Cell) -> None:
                       retries=1)
     with pytest.raises(DriverError, match="does not speak the protocol"):
         t.connect()
+
+
+@pytest.mark.parametrize(("kind", "message"), [
+    ("babble", "does not speak the protocol"),
+    ("wrong_seq", "keeps sending frames that answer none of its 2 ID commands ("),
+])
+def test_a_talking_tracker_at_connect_is_named_within_the_query_bound(cell: Cell, kind: str,
+                                                                      message: str) -> None:
+    """Lines that keep coming do not hold a query: each try lasts at most timeout_s from its command."""
+    t = SerialTracker(bound(f"talk-{kind}", TrackerEmulator(cell, FaultPlan(at_command={0: kind}))),
+                      timeout_s=0.1, retries=1)
+    t0 = time.monotonic()
+    with pytest.raises(DriverError) as err:
+        t.connect()
+    assert message in str(err.value) and "slow" not in str(err.value)
+    assert time.monotonic() - t0 < 2 * 0.1 + 2 * 0.2 + 0.5  # two tries (+ the late-frame listen), no more
+
+
+def test_status_of_a_tracker_replaying_old_frames_is_bounded_and_says_so(cell: Cell) -> None:
+    emu = TrackerEmulator(cell, FaultPlan(at_command={1: "wrong_seq"}))  # ID answered, then ST replayed
+    with SerialTracker(bound("replay", emu), timeout_s=0.1, retries=2) as t:
+        t0 = time.monotonic()
+        with pytest.raises(DriverError, match=r"status: no valid reply after 3 attempts \(no valid reply "
+                                              r"within 0.1 s \(\d+ other replies skipped\)\)"):
+            t.status()
+        assert 3 * 0.1 <= time.monotonic() - t0 < 3 * 0.1 + 0.5
 
 
 def test_messages_name_the_holder_once_and_keep_commas(cell: Cell) -> None:

@@ -336,7 +336,8 @@ def test_localcal_tracker_measure_against_a_babbling_tracker_is_one_line_within_
     """Two real processes: `localcal sim tracker --fault at_command=1:babble` and `localcal tracker measure`
     (ID is command 0, MS command 1). Before issue 14 the second never returned."""
     code = "import sys; from collector.cli import main; main(sys.argv[1:])"
-    sim = subprocess.Popen([sys.executable, "-c", code, "sim", "tracker", "--fault", "at_command=1:babble"],
+    sim = subprocess.Popen([sys.executable, "-c", code, "sim", "tracker", "--fault", "at_command=1:babble",
+                            "--fault", "babble_bytes_s=20000"],
                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         path = sim.stdout.readline().strip()

@@ -286,7 +286,8 @@ class TrackerEmulator:
         b = self._babble
         if b is None:
             return b""
-        due = min(int((self._clock() - b.t0) * self.faults.babble_bytes_s) - b.sent, 1 << 16)
+        # at most 1 KiB a call: a paced pty (byte_time, low baud) is never more than about 1 s behind
+        due = min(int((self._clock() - b.t0) * self.faults.babble_bytes_s) - b.sent, 1024)
         out = bytearray()
         while len(out) < due:
             if b.frames:
