@@ -233,6 +233,7 @@ def test_deadline_is_samples_over_rate_plus_room_for_every_retry() -> None:
     fast = SerialTracker("/dev/ttyUSB9", baudrate=4_000_000, sample_rate_hz=1000, timeout_s=0.5, retries=0,
                          state_wait_s=0.2)
     assert fast.deadline_s(1000) == pytest.approx(1.0 + 0.5)  # the tracker's 1000/s is the limit
+    assert SerialTracker("/dev/ttyUSB9").deadline_s(50) == pytest.approx(5.59, abs=0.01)  # docs' figure
 
 
 def test_babble_and_wrong_seq_transport_free(cell: Cell) -> None:
