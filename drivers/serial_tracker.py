@@ -95,7 +95,7 @@ class _Received:
             parts.append(f"{self.states.total()} state errors ({codes})")
         if self.other:
             parts.append(f"{self.other} unexpected frames of this sequence")
-        return "; ".join(parts) or "no line that is not a valid sample"
+        return "; ".join(parts) or "nothing but valid samples, too slowly (a tracker slower than the rate?)"
 
 
 @dataclass(frozen=True)
@@ -235,9 +235,8 @@ class SerialTracker:
     def deadline_s(self, n_samples: int, rate_hz: float | None = None) -> float:
         """The most a measure(h, n_samples) (or stream at rate_hz) may take: n / rate + margin, the margin
         retries x n / rate + (retries + 1) x timeout_s + retries x state_wait_s (room for every retry)."""
-        burst_s = n_samples / self.rate_hz(rate_hz)
-        return (burst_s + (self.retries * burst_s + (self.retries + 1) * self.link.timeout_s
-                           + self.retries * self.state_wait_s))
+        burst_s = n_samples / self.rate_hz(rate_hz)  # = (retries + 1) tries of a burst and a timeout
+        return (self.retries + 1) * (burst_s + self.link.timeout_s) + self.retries * self.state_wait_s
 
     def measure(self, holder: int, n_samples: int = 50) -> Measurement:
         """Average n_samples valid samples of the SMR in `holder` (1..3), within deadline_s(n_samples).
