@@ -244,7 +244,15 @@ def test_babble_and_wrong_seq_transport_free(cell: Cell) -> None:
     assert emu.handle_line(encode_command("ID", 1)).startswith(b"$ID,001,")
     assert emu.handle_line(encode_command("MS", 2, 1, 20)) == b"" and emu.poll() == b""
     now[0] = 0.5
-    noise = emu.poll()
+
+    def drain() -> bytes:  # what is due by now, in the (at most 1 KiB) pieces poll() hands out
+        out = b""
+        while chunk := emu.poll():
+            assert len(chunk) < 1024 + 310
+            out += chunk
+        return out
+
+    noise = drain()
     assert 5000 <= len(noise) < 5000 + 310 and emu.injected == [(1, "babble")]
     assert emu.handle_line(encode_command("ST", 3)) == b""  # it does not listen
     emu.clear_faults()
@@ -252,7 +260,7 @@ def test_babble_and_wrong_seq_transport_free(cell: Cell) -> None:
     emu.faults = FaultPlan(at_command={4: "wrong_seq"})  # commands are counted from 0: ID, MS, ST, ST, MS
     assert emu.handle_line(encode_command("MS", 6, 2, 10)) == b""
     now[0] = 1.5
-    lines = emu.poll().split(b"\r\n")[:-1]
+    lines = drain().split(b"\r\n")[:-1]
     msgs = [decode_reply(ln)[0] for ln in lines]  # all well-formed, none of sequence 006
     assert len(lines) > 100 and {m.seq for m in msgs} == {5}
     assert {type(m) for m in msgs} == {Point, End} and {m.holder for m in msgs} == {2}
