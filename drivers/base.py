@@ -54,6 +54,16 @@ class MeasurementFailed(DriverError):
     """The tracker could not give a valid point (beam broken, not locked, out of range, bad replies)."""
 
 
+class MeasurementOverdue(MeasurementFailed):
+    """The measurement's deadline passed first (a tracker talking without answering, or far too slow);
+    `faults` lists every line discarded meanwhile. Retrying rarely helps: the campaign stops after two."""
+
+    def __init__(self, message: str, faults: tuple[str, ...] = (), deadline_s: float = 0.0) -> None:
+        super().__init__(message)
+        self.faults = faults
+        self.deadline_s = deadline_s
+
+
 class SafetyMode(StrEnum):
     NORMAL = "normal"
     REDUCED = "reduced"

@@ -39,6 +39,7 @@ from drivers.base import (
     DriverError,
     Measurement,
     MeasurementFailed,
+    MeasurementOverdue,
     TrackerState,
     TrackerStatus,
 )
@@ -61,15 +62,6 @@ from drivers.tracker_protocol import (
 
 PLAUSIBLE_MM = 0.5  # a static SMR's samples scatter by tens of um; a corrupted digit moves one by far more
 SAMPLE_RATE_HZ = 1000.0  # a laser tracker's usual output rate; the link's own limit is applied on top
-
-
-class MeasurementOverdue(MeasurementFailed):
-    """The measurement's deadline passed first; `faults` lists every line discarded meanwhile."""
-
-    def __init__(self, message: str, faults: tuple[str, ...], deadline_s: float) -> None:
-        super().__init__(message)
-        self.faults = faults
-        self.deadline_s = deadline_s
 
 
 @dataclass

@@ -16,7 +16,7 @@ from calib.plan import save_plan
 from collector.campaign import session
 from collector.campaign.engine import Engine
 from collector.campaign.records import Record
-from drivers.base import Measurement, ProgramStopped
+from drivers.base import Measurement, MeasurementOverdue, ProgramStopped
 from drivers.fake import FakeRobot, FakeTracker
 from drivers.sim.cell import Cell
 
@@ -162,6 +162,27 @@ def test_retried_tracker_lines_and_reconnects_are_events_and_counts() -> None:
     assert res.tracker_faults == 2 * 3 * n_poses
     assert sum(e["kind"] == "tracker_fault" for e in events) == 3 * n_poses
     assert res.reconnects == 1 == sum(e["kind"] == "reconnect" for e in events)
+
+
+class _Babbling(FakeTracker):
+    """Talks without measuring: every measurement misses its deadline."""
+
+    def __init__(self, cell: Cell) -> None:
+        super().__init__(cell)
+        self.calls = 0
+
+    def measure(self, holder: int, n_samples: int = 50) -> Measurement:
+        self.calls += 1
+        raise MeasurementOverdue("tracker: deadline of 1.2 s passed with 0 of 4 valid samples", ("noise",) * 5,
+                                 1.2)
+
+
+def test_a_tracker_missing_its_deadlines_stops_the_campaign_without_retries() -> None:
+    cell = Cell(CFG)
+    tracker = _Babbling(cell)
+    res, events = _run(FakeRobot(cell), tracker)
+    assert res.reason == "tracker_unresponsive" and "2 measurements in a row" in res.detail
+    assert tracker.calls == 2 and list(res.skipped) == [0]  # no retries: visit 0 skipped, visit 1 stops
 
 
 def test_build_of_a_session_with_another_model_needs_force(tmp_path: Path, small_plan: Path) -> None:

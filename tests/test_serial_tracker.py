@@ -22,10 +22,11 @@ from drivers.base import (
     DriverError,
     Measurement,
     MeasurementFailed,
+    MeasurementOverdue,
     Tracker,
     TrackerState,
 )
-from drivers.serial_tracker import MeasurementOverdue, SerialTracker
+from drivers.serial_tracker import SerialTracker
 from drivers.sim.cell import Cell
 from drivers.sim.tracker_emulator import (
     BABBLE_FAULTS,

@@ -9,6 +9,8 @@ No typer or rich here: the caller passes a prompt function and subscribers, so t
 Faults, as documented for `localcal run`:
   MotionRejected (outside envelope / limits)         the visit is skipped, with its reason (an event)
   MeasurementFailed (beam broken, not locked ...)    retried `retries` times, then the visit is skipped
+  MeasurementOverdue (deadline passed)               not retried (a talking tracker stays so); the visit is
+                                                     skipped, and two in a row stop the campaign
 A skip lasts for one run: --resume tries the skipped visits again (a person in the beam, a controller
 that refused a move while reconnecting), so a transient fault never costs a pose.
   ProtectiveStop, ConnectionLost, other DriverError  the campaign stops (robot stopped, reason recorded)
@@ -39,6 +41,7 @@ from drivers.base import (
     DriverError,
     Measurement,
     MeasurementFailed,
+    MeasurementOverdue,
     MotionRejected,
     ProgramStopped,
     ProtectiveStop,
@@ -52,6 +55,13 @@ from drivers.base import (
 Subscriber = Callable[[Record], None]
 Prompt = Callable[[str], None]  # show the message, return when the operator has acted (Enter)
 SMR_MODES = ("auto", "manual")
+
+
+OVERDUE_STOP = 2  # measurements in a row past their deadline: the tracker is not measuring, stop
+
+
+class TrackerUnresponsive(DriverError):
+    """Measurements keep missing their deadline: the campaign stops rather than skip every visit."""
 
 
 class OperatorGone(Exception):
@@ -96,7 +106,7 @@ class CampaignState:
 @dataclass
 class RunResult:
     # finished | interrupted | signal SIGTERM | end_of_input | protective_stop | stopped_at_controller |
-    # connection_lost | driver_error
+    # connection_lost | tracker_unresponsive | driver_error
     reason: str
     detail: str
     visits_done: int
@@ -159,6 +169,7 @@ class Engine:
         self.faults = 0
         self.tracker_faults = 0
         self.reconnects = 0
+        self._overdue = 0
         self._robot_reconnects = self._robot_reconnect_count()
         self.n_complete = sum(self.state.complete(p) for p in range(plan.n_poses))
         self.last_rms_mm: float | None = None
@@ -212,6 +223,8 @@ class Engine:
             reason, detail = "stopped_at_controller", f"stopped at the controller: {one_line(exc)}"
         except ConnectionLost as exc:
             reason, detail = "connection_lost", one_line(exc)
+        except TrackerUnresponsive as exc:
+            reason, detail = "tracker_unresponsive", one_line(exc)
         except DriverError as exc:
             reason, detail = "driver_error", one_line(exc)
         except Exception as exc:  # a bug or an aborted prompt: record why, then let it go on up
@@ -296,11 +309,19 @@ class Engine:
             t = time.perf_counter()
             try:
                 m = self.tracker.measure(h, self.samples)
+                self._overdue = 0
                 if m.faults:
                     self.event("tracker_fault", f"pose {p} holder {h}: {len(m.faults)} tracker line(s) "
                                f"retried or discarded ({m.faults[0]})", pose=p, holder=h,
                                count=len(m.faults))
                 return m
+            except MeasurementOverdue as exc:
+                self._overdue += 1
+                self.event("fault", f"pose {p} holder {h}: {one_line(exc)} (not retried)", pose=p, holder=h)
+                if self._overdue >= OVERDUE_STOP:
+                    raise TrackerUnresponsive(f"{self._overdue} measurements in a row missed their deadline; "
+                                              f"the tracker is not measuring: {one_line(exc)}") from None
+                raise
             except MeasurementFailed as exc:
                 last = exc
                 self.event("fault", f"pose {p} holder {h}: {one_line(exc)} (try {attempt + 1} of "
