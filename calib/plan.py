@@ -19,6 +19,11 @@ mm, human-readable JSON::
     poses        [{"pose": p, "target": id, "fiducial": f, "q_deg": [n]}]   fiducial 0 = the target
     visits       [{"pose": p, "holders": [h, ...]}]  in execution order; holders 1..3 measured there
     checks       {name: {"ok": bool, "poses": [p...], "detail": text}} results of the pre-motion checks
+    check_setup  what the checks ran with, so they can be re-run from the file alone (optional; written
+                 by `localcal plan`): {"tracker": {position_mm, acceptance_half_angle_deg, min_range_mm,
+                 max_range_mm, link_radius_mm, los_clearance_mm} | null, "holders_mm", "smr_facing",
+                 "link_radius_mm", "min_dexterity", "path_step_deg", "envelope_margin_deg",
+                 "start_deg" | null, "planes": [{name, point_mm, normal, clearance_mm, mounting}]}
     estimate     {"duration_s", "travel_deg", "travel_unordered_deg", "smr_moves"} (informative)
     extra        free-form provenance (cell file, tracker pose, seed, software version, created_utc)
 
@@ -189,6 +194,7 @@ class Plan:
     checks: dict = field(default_factory=dict)
     estimate: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
+    check_setup: dict = field(default_factory=dict)
 
     @property
     def n_poses(self) -> int:
@@ -217,7 +223,8 @@ class Plan:
                           zip(self.target, self.fiducial, self.q_rad, strict=True))],
             "visits": [{"pose": int(p), "holders": list(h)}
                        for p, h in zip(self.visit_pose, self.visit_holders, strict=True)],
-            "checks": self.checks, "estimate": self.estimate, "extra": self.extra,
+            "checks": self.checks, **({"check_setup": self.check_setup} if self.check_setup else {}),
+            "estimate": self.estimate, "extra": self.extra,
         }
 
     @classmethod
@@ -293,6 +300,7 @@ class Plan:
             target_q_rad=np.radians(tq), q_rad=np.radians(q), target=tgt, fiducial=fid, visit_pose=vp,
             visit_holders=vh, checks=v.obj(d.get("checks", {}), "checks"),
             estimate=v.obj(d.get("estimate", {}), "estimate"), extra=v.obj(d.get("extra", {}), "extra"),
+            check_setup=v.obj(d.get("check_setup", {}), "check_setup"),
         )
 
 

@@ -11,12 +11,22 @@
   capsule crosses its beam, the range is within limits (calib.visibility, the simulated cell's physics).
 - self_collision: link capsules that are not always in contact (see collision_pairs) keep 2 radii apart;
   the plate is a sphere around its holders.
+- planes: every pose's capsules and plate sphere stay on the free side of every plane (the robot's
+  mounting plane, z = 0 of the base, and the floor, tables and walls a cell declares) by its clearance.
+  The lowest point of a capsule over a plane is one of its ends, so the joint origins (and the flange and
+  the plate's sphere) are what is tested; the base and shoulder (joints 1 and 2), which stand on the
+  mounting plane by construction, are not tested against it.
+- paths: every commanded joint path (start -> visit 0, visit -> visit in the visit order, and target ->
+  fiducial) as the controller moves it (moveJ: a straight line in joint space), sampled every
+  PATH_STEP_DEG at most, free of self-collision and clear of every plane. A bad path marks the pose it
+  moves to; the check's detail names the transit and its end poses.
 
 A check result is {"ok", "poses", "detail"} plus check-specific keys, as a plan file's `checks` holds.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -32,6 +42,9 @@ MIN_DEXTERITY = 0.01  # smallest scaled singular value allowed on a target-to-fi
 PATH_STEPS = 9  # samples on each target-to-fiducial joint path, both ends included
 ALWAYS_IN_CONTACT = 0.95  # capsule pairs touching in this share of random poses are touching by design
 N_SHOWN = 5  # offending poses described in a check's detail
+PATH_STEP_DEG = 1.0  # largest joint step between samples of a commanded joint path
+MOUNT_CLEARANCE_MM = 50.0  # default clearance of the link capsules over the robot's mounting plane
+UR_JOINT_NAMES = ("base", "shoulder", "elbow", "wrist 1", "wrist 2", "wrist 3")
 
 
 @dataclass
@@ -249,32 +262,257 @@ def _radii(n_bodies: int, link_radius_mm: float, plate: bool, plate_radius_mm: f
     return r
 
 
+def _self_hits(model: RobotModel, q: Array, link_radius_mm: float, holders_flange_mm: ArrayLike | None
+               ) -> tuple[Array, Array, Array, Array, Array]:
+    """Capsule pair distances d (..., pairs), hits, pair indices i, j and the body radii."""
+    pc, pr = plate_sphere(holders_flange_mm) if holders_flange_mm is not None else (None, 0.0)
+    i, j = collision_pairs(model, link_radius_mm, pc, pr)
+    a, b = _bodies(model, q, pc)
+    radius = _radii(a.shape[-2], link_radius_mm, pc is not None, pr)
+    d = segment_distance(a[..., i, :], b[..., i, :], a[..., j, :], b[..., j, :])
+    return d, d < radius[i] + radius[j], i, j, radius
+
+
+def _collision_text(model: RobotModel, d: Array, hit: Array, i: Array, j: Array, radius: Array) -> str:
+    """'link 2 and link 4 80 mm apart (need 120)' for the first hit pair of one pose."""
+    n_links = model.n_joints - 1
+
+    def body(x: int) -> str:
+        return "the plate" if x >= n_links else f"link {x + 1}"
+
+    c = int(np.argmax(hit))
+    return (f"{body(int(i[c]))} and {body(int(j[c]))} {d[c]:.0f} mm apart "
+            f"(need {radius[i[c]] + radius[j[c]]:.0f})")
+
+
 def check_self_collision(
     model: RobotModel, q_rad: ArrayLike, link_radius_mm: float = 60.0,
     holders_flange_mm: ArrayLike | None = None, labels: Sequence[str] | None = None,
 ) -> CheckResult:
     """Poses where two link capsules (or the plate's sphere and a link) come closer than their radii."""
     q = np.asarray(q_rad, dtype=float)
-    pc, pr = plate_sphere(holders_flange_mm) if holders_flange_mm is not None else (None, 0.0)
-    i, j = collision_pairs(model, link_radius_mm, pc, pr)
-    a, b = _bodies(model, q, pc)
-    radius = _radii(a.shape[-2], link_radius_mm, pc is not None, pr)
-    d = segment_distance(a[:, i], b[:, i], a[:, j], b[:, j])  # (P, pairs)
-    hit = d < radius[i] + radius[j]
+    d, hit, i, j, radius = _self_hits(model, q, link_radius_mm, holders_flange_mm)
     bad = hit.any(axis=-1)
-    n_links = model.n_joints - 1
-
-    def body(x: int) -> str:
-        return "the plate" if x >= n_links else f"link {x + 1}"
-
-    desc = []
-    for p in np.flatnonzero(bad)[:N_SHOWN]:
-        c = int(np.argmax(hit[p]))
-        desc.append(f"{_label(labels, p)}: {body(int(i[c]))} and {body(int(j[c]))} {d[p, c]:.0f} mm apart "
-                    f"(need {radius[i[c]] + radius[j[c]]:.0f})")
+    desc = [f"{_label(labels, p)}: {_collision_text(model, d[p], hit[p], i, j, radius)}"
+            for p in np.flatnonzero(bad)[:N_SHOWN]]
     return CheckResult("self_collision", bad, _detail("in self-collision", bad, desc,
                                                       f"no self-collision ({len(i)} capsule pairs checked)"),
                        {"link_radius_mm": float(link_radius_mm), "pairs_checked": int(len(i))})
+
+
+# ---- planes: the mounting plane, floors, tables, walls ------------------------------------------------
+@dataclass(frozen=True)
+class Plane:
+    """A plane the robot must stay clear of: a point on it and its normal (towards the robot's free side),
+    in the robot base frame (mm), and the clearance (mm) every capsule surface keeps from it. `mounting`:
+    the robot's own mounting plane, which its base and shoulder stand on (not tested against it)."""
+
+    name: str
+    point_mm: Array
+    normal: Array
+    clearance_mm: float = 0.0
+    mounting: bool = False
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.point_mm, dtype=float).reshape(-1)
+        n = np.asarray(self.normal, dtype=float).reshape(-1)
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ValueError("a plane needs a name")
+        if p.shape != (3,) or n.shape != (3,) or not np.all(np.isfinite(p)) or not np.all(np.isfinite(n)):
+            raise ValueError(f"plane {self.name!r}: point_mm and normal must be three finite numbers")
+        if np.linalg.norm(n) < 1e-9:
+            raise ValueError(f"plane {self.name!r}: the normal must not be zero")
+        if not (np.isfinite(self.clearance_mm) and 0 <= self.clearance_mm <= 1e5):
+            raise ValueError(f"plane {self.name!r}: clearance_mm must be 0..100000, got {self.clearance_mm}")
+        object.__setattr__(self, "point_mm", p)
+        object.__setattr__(self, "normal", n / np.linalg.norm(n))
+        object.__setattr__(self, "clearance_mm", float(self.clearance_mm))
+
+    def height_mm(self, points_mm: ArrayLike) -> Array:
+        """Signed distance (...,) of points (..., 3) from the plane, positive on the free side."""
+        return (np.asarray(points_mm, dtype=float) - self.point_mm) @ self.normal
+
+    def to_json(self) -> dict:
+        return {"name": self.name, "point_mm": self.point_mm.tolist(), "normal": self.normal.tolist(),
+                "clearance_mm": self.clearance_mm, "mounting": bool(self.mounting)}
+
+    @classmethod
+    def from_json(cls, d: object, where: str = "plane") -> Plane:
+        """A plane from {name, point_mm, normal, clearance_mm[, mounting]}; one-line ValueError."""
+        if not isinstance(d, dict):
+            raise ValueError(f"{where}: a plane must be a table/object with name, point_mm, normal, "
+                             "clearance_mm")
+        unknown = sorted(set(d) - {"name", "point_mm", "normal", "clearance_mm", "mounting"})
+        missing = [k for k in ("name", "point_mm", "normal") if k not in d]
+        if unknown or missing:
+            raise ValueError(f"{where}: plane keys are name, point_mm, normal, clearance_mm"
+                             + (f"; unknown {', '.join(unknown)}" if unknown else "")
+                             + (f"; missing {', '.join(missing)}" if missing else ""))
+        clearance = d.get("clearance_mm", 0.0)
+        vals = (d["point_mm"], d["normal"])
+        if (not all(isinstance(v, list) and all(_is_number(x) for x in v) for v in vals)
+                or not _is_number(clearance) or not isinstance(d.get("mounting", False), bool)):
+            raise ValueError(f"{where}: point_mm and normal must be [x, y, z] numbers, clearance_mm a number")
+        try:
+            return cls(d["name"], np.array(vals[0], dtype=float), np.array(vals[1], dtype=float),
+                       float(clearance), bool(d.get("mounting", False)))
+        except ValueError as exc:
+            raise ValueError(f"{where}: {exc}") from None
+
+
+def _is_number(x: object) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def mounting_plane(clearance_mm: float = MOUNT_CLEARANCE_MM) -> Plane:
+    """The robot's mounting plane: z = 0 of the base frame, the robot above it."""
+    return Plane("the mounting plane", np.zeros(3), np.array([0.0, 0.0, 1.0]), clearance_mm, mounting=True)
+
+
+def body_names(n_joints: int) -> list[str]:
+    """Names of the points the plane test uses: the joint origins, the flange, the plate."""
+    joints = list(UR_JOINT_NAMES) if n_joints == 6 else [f"joint {k + 1}" for k in range(n_joints)]
+    return [*joints, "the flange", "the plate"]
+
+
+def _plane_deficit(model: RobotModel, q: Array, planes: Sequence[Plane], link_radius_mm: float,
+                   holders_flange_mm: ArrayLike | None) -> tuple[Array, Array]:
+    """How far (mm) each body's surface comes inside each plane's clearance, (..., L, B) (<= 0: clear;
+    -inf: not tested), and the signed surface height over the plane (..., L, B)."""
+    frames, T = model.joint_frames(q)
+    pts = [frames[..., :3, 3], T[..., None, :3, 3]]
+    radii = [np.full(model.n_joints + 1, float(link_radius_mm))]
+    if holders_flange_mm is not None:
+        c, r = plate_sphere(holders_flange_mm)
+        pts.append(se3.apply(T, c)[..., None, :])
+        radii.append(np.array([r]))
+    P = np.concatenate(pts, axis=-2)  # (..., B, 3)
+    radius = np.concatenate(radii)
+    normals = np.array([p.normal for p in planes]).reshape(-1, 3)
+    offsets = np.array([p.point_mm @ p.normal for p in planes])
+    height = P @ normals.T - offsets - radius[:, None]  # (..., B, L) surface height over each plane
+    height = np.swapaxes(height, -1, -2)
+    deficit = np.array([p.clearance_mm for p in planes])[:, None] - height
+    skip = np.zeros((len(planes), P.shape[-2]), dtype=bool)
+    skip[[k for k, p in enumerate(planes) if p.mounting], :2] = True  # base and shoulder stand on it
+    return np.where(skip, -np.inf, deficit), height
+
+
+def _plane_text(planes: Sequence[Plane], names: Sequence[str], deficit: Array, height: Array) -> str:
+    """'elbow 37 mm below the floor' for the worst body of one pose (deficit (L, B))."""
+    k, b = np.unravel_index(int(np.argmax(deficit)), deficit.shape)
+    h, plane = float(height[k, b]), planes[k]
+    where = f"{-h:.0f} mm below {plane.name}" if h < 0 else f"{h:.0f} mm above {plane.name}"
+    return f"{names[b]} {where} (clearance {plane.clearance_mm:g} mm)"
+
+
+def check_planes(
+    model: RobotModel, q_rad: ArrayLike, planes: Sequence[Plane], link_radius_mm: float = 60.0,
+    holders_flange_mm: ArrayLike | None = None, labels: Sequence[str] | None = None,
+) -> CheckResult:
+    """Poses whose capsules or plate come within a plane's clearance (or cross it)."""
+    q = np.asarray(q_rad, dtype=float)
+    if not planes:
+        return CheckResult("planes", np.zeros(len(q), dtype=bool), "no planes given")
+    deficit, height = _plane_deficit(model, q, planes, link_radius_mm, holders_flange_mm)
+    bad = (deficit > 0).any(axis=(-1, -2))
+    names = body_names(model.n_joints)
+    desc = [f"{_label(labels, p)}: {_plane_text(planes, names, deficit[p], height[p])}"
+            for p in np.flatnonzero(bad)[:N_SHOWN]]
+    what = ", ".join(f"{p.name} ({p.clearance_mm:g} mm)" for p in planes)
+    lowest = float(np.where(np.isfinite(deficit), height, np.inf).min()) if q.size else None
+    return CheckResult("planes", bad, _detail("too near a plane", bad, desc, f"every pose clear of {what}"),
+                       {"planes": [p.name for p in planes], "lowest_mm": lowest})
+
+
+# ---- paths: what the controller moves through -------------------------------------------------------
+@dataclass(frozen=True)
+class Paths:
+    """Straight joint paths q_from -> q_to (M, n); each marks pose `mark` (M,) and has a label."""
+
+    q_from: Array
+    q_to: Array
+    mark: np.ndarray
+    labels: list[str]
+
+
+def plan_paths(
+    targets_rad: ArrayLike, q_rad: ArrayLike, target_index: ArrayLike, fiducial: ArrayLike,
+    visit_pose: ArrayLike, start_rad: ArrayLike | None = None, target_names: ArrayLike | None = None,
+    within_targets: bool = False,
+) -> Paths:
+    """Every joint path of a plan: start -> visit 0 (if a start is known), each visit -> the next one
+    at another pose (within_targets: only between poses of one target), and each target -> its
+    fiducials (the configuration check's path)."""
+    t, q = np.asarray(targets_rad, dtype=float), np.asarray(q_rad, dtype=float)
+    k, f = np.asarray(target_index, dtype=int), np.asarray(fiducial, dtype=int)
+    vp = np.asarray(visit_pose, dtype=int)
+    names = np.arange(len(t)) if target_names is None else np.asarray(target_names)
+    moved = vp[1:] != vp[:-1]
+    if within_targets:
+        moved &= k[vp[1:]] == k[vp[:-1]]
+    v = np.flatnonzero(moved) + 1  # visits reached by a move
+    a, b = vp[v - 1], vp[v]
+    labels = [f"transit visit {i - 1} → {i} (pose {x} → {y})" for i, x, y in zip(v, a, b, strict=True)]
+    fid = np.flatnonzero(f > 0)
+    labels += [f"path target {names[k[p]]} → fiducial {f[p]} (pose {p})" for p in fid]
+    q_from, q_to, mark = [q[a], t[k[fid]]], [q[b], q[fid]], [b, fid]
+    if start_rad is not None and len(vp):
+        labels.insert(0, f"transit start → visit 0 (pose {vp[0]})")
+        q_from.insert(0, np.asarray(start_rad, dtype=float).reshape(1, -1))
+        q_to.insert(0, q[vp[:1]])
+        mark.insert(0, vp[:1])
+    n = q.shape[-1]
+    return Paths(np.concatenate(q_from).reshape(-1, n), np.concatenate(q_to).reshape(-1, n),
+                 np.concatenate(mark).astype(int), labels)
+
+
+def sample_paths(q_from: ArrayLike, q_to: ArrayLike, step_rad: float) -> tuple[Array, np.ndarray, np.ndarray]:
+    """Samples (S, n) along straight joint paths, both ends included, no joint step above step_rad;
+    the path of each sample (S,) and each path's first sample (M,)."""
+    a, b = np.asarray(q_from, dtype=float), np.asarray(q_to, dtype=float)
+    k = np.maximum(np.ceil(np.abs(b - a).max(axis=-1, initial=0.0) / step_rad), 1).astype(int)
+    first = np.concatenate([[0], np.cumsum(k + 1)[:-1]]).astype(int)
+    path = np.repeat(np.arange(len(a)), k + 1)
+    s = (np.arange(len(path)) - first[path]) / k[path]
+    return a[path] + s[:, None] * (b - a)[path], path, first
+
+
+def check_paths(
+    model: RobotModel, paths: Paths, n_poses: int, planes: Sequence[Plane] = (), link_radius_mm: float = 60.0,
+    holders_flange_mm: ArrayLike | None = None, step_deg: float = PATH_STEP_DEG,
+) -> CheckResult:
+    """Paths in self-collision or too near a plane anywhere along them (sampled every step_deg)."""
+    M = len(paths.mark)
+    bad_pose = np.zeros(n_poses, dtype=bool)
+    values = {"paths_checked": M, "path_step_deg": float(step_deg)}
+    if M == 0:
+        return CheckResult("paths", bad_pose, "no joint paths", values | {"samples": 0, "bad_paths": []})
+    qs, _, first = sample_paths(paths.q_from, paths.q_to, np.radians(step_deg))
+    d, hit, i, j, radius = _self_hits(model, qs, link_radius_mm, holders_flange_mm)
+    sample_bad = hit.any(axis=-1)
+    if planes:
+        deficit, height = _plane_deficit(model, qs, planes, link_radius_mm, holders_flange_mm)
+        near = (deficit > 0).any(axis=(-1, -2))
+        sample_bad |= near
+    bad = np.logical_or.reduceat(sample_bad, first)
+    bad_pose[paths.mark[bad]] = True
+    names = body_names(model.n_joints)
+    desc = []
+    count = np.diff(np.append(first, len(qs)))
+    for m in np.flatnonzero(bad)[:N_SHOWN]:
+        s = first[m] + int(np.argmax(sample_bad[first[m]:first[m] + count[m]]))
+        frac = (s - first[m]) / (count[m] - 1)
+        why = (_collision_text(model, d[s], hit[s], i, j, radius) if hit[s].any()
+               else _plane_text(planes, names, deficit[s], height[s]))
+        desc.append(f"{paths.labels[m]}: {why} at {100 * frac:.0f} % of the way")
+    n = int(bad.sum())
+    more = f" (+{n - len(desc)} more)" if n > len(desc) else ""
+    detail = (f"{n} joint path(s) in collision or too near a plane: " + "; ".join(desc) + more if n else
+              f"all {M} joint paths clear ({len(qs)} samples, every {step_deg:g}° or less: no self-collision"
+              + (", clear of every plane)" if planes else ")"))
+    values |= {"samples": int(len(qs)), "bad_paths": [paths.labels[m] for m in np.flatnonzero(bad)]}
+    return CheckResult("paths", bad_pose, detail, values)
 
 
 def run_checks(
@@ -291,11 +529,15 @@ def run_checks(
     link_radius_mm: float = 60.0,
     min_dexterity: float = MIN_DEXTERITY,
     target_names: ArrayLike | None = None,
+    planes: Sequence[Plane] = (),
+    paths: Paths | None = None,
+    path_step_deg: float = PATH_STEP_DEG,
 ) -> list[CheckResult]:
     """Every pre-motion check over the poses (P, n); target_index (P,) indexes targets_rad (K, n).
 
     Without a tracker view the visibility checks are recorded as skipped; without holders the plate is
-    left out of the self-collision check (its sphere needs the holders)."""
+    left out of the self-collision check (its sphere needs the holders). paths: the joint paths to
+    check (plan_paths), by default each target -> its fiducials."""
     q = np.asarray(q_rad, dtype=float)
     cols = None if offsets_rad is None else free_joints(model.n_joints, offsets_rad)
     names = np.arange(len(np.asarray(targets_rad))) if target_names is None else target_names
@@ -309,6 +551,10 @@ def run_checks(
         holders = holders_flange_mm if holders_flange_mm is not None else np.zeros((1, 3))
         out += check_visibility(view, model, q, holders, facing_flange, labels)
     out.append(check_self_collision(model, q, link_radius_mm, holders_flange_mm, labels))
+    out.append(check_planes(model, q, planes, link_radius_mm, holders_flange_mm, labels))
+    if paths is None:
+        paths = plan_paths(targets_rad, q, target_index, fiducial, np.zeros(0, dtype=int), None, names)
+    out.append(check_paths(model, paths, len(q), planes, link_radius_mm, holders_flange_mm, path_step_deg))
     return out
 
 

@@ -94,13 +94,19 @@ def check_joints(poses: PoseSet, model: RobotModel) -> None:
         )
 
 
+def radians_warning(name: str, q_rad: np.ndarray, min_rows: int = 3) -> str | None:
+    """A warning when every joint value of at least min_rows rows is within ±2π 'degrees': joints
+    written in radians into q*_deg columns (shared by build/eval and plan)."""
+    q_deg = np.degrees(np.asarray(q_rad, dtype=float))
+    if len(q_deg) >= min_rows and np.all(np.abs(q_deg) <= 2 * np.pi):  # every |q| <= 6.28 'degrees'
+        return (f"{name}: every joint value is within ±{2 * np.pi:.2f}°: are the joints in radians? "
+                "q*_deg columns are degrees")
+    return None
+
+
 def joint_warnings(poses: PoseSet, model: RobotModel) -> list[str]:
     """Joint values no robot of this model reads back: wrong units (rad vs deg) or wrong model."""
-    out = []
-    q_deg = np.degrees(poses.q_rad)
-    if len(poses) >= 3 and np.all(np.abs(q_deg) <= 2 * np.pi):  # every |q| <= 6.28 'degrees'
-        out.append(f"{Path(poses.source).name}: every joint value is within ±{2 * np.pi:.2f}°: "
-                   "are the joints in radians? q*_deg columns are degrees")
+    out = [w for w in [radians_warning(Path(poses.source).name, poses.q_rad)] if w]
     outside = ~model.within_limits(poses.q_rad)
     if outside.any():
         out.append(f"{Path(poses.source).name}: {int(outside.sum())} of {len(poses)} poses are outside the "

@@ -7,7 +7,8 @@ Files (degrees, mm; the unit is in every column name):
   ids are unique integers. `teach` appends to it (creating it with the header), one row per Enter.
 - Pattern file (--pattern FILE.csv): header ``q1_deg,...,qN_deg``, one fiducial's joint offset from its
   target per row (at least two rows, none all zero, no repeats). collector/presets/patterns/ has examples.
-- The plan: SESSION/plan.json (calib.plan, schema "localcal.plan").
+- The plan: SESSION/plan.json (calib.plan, schema "localcal.plan"), with the inputs of its checks in
+  `check_setup` so that `verify_plan` re-runs every check from the file alone before any motion.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from calib import plan as cplan
 from calib import plan_checks, se3
 from calib.kinematics import RobotModel
 from calib.plan import PLAN_FILE, Plan
+from calib.plan_checks import Plane
 from calib.visibility import TrackerView
 from collector import importers
 from collector.errors import UserError, one_line
@@ -46,6 +48,7 @@ class Setup:
     holders_mm: np.ndarray | None  # (3, 3) holder centres, flange frame
     facing: np.ndarray  # (3,) SMR aperture axis, flange frame
     info: dict = field(default_factory=dict)  # provenance for plan.extra
+    planes: list[Plane] = field(default_factory=list)  # the cell's floor, tables, walls (not the mounting)
 
 
 @dataclass
@@ -62,6 +65,8 @@ class Options:
     smrs: int = 1  # 1: one SMR the operator moves between holders; 3: one in each holder, no moves
     envelope_margin_deg: float = 2.0
     link_radius_mm: float = 60.0
+    mount_clearance_mm: float = plan_checks.MOUNT_CLEARANCE_MM  # capsules over the mounting plane
+    path_step_deg: float = plan_checks.PATH_STEP_DEG
     optimize: bool = True
     start_deg: list[float] | None = None
     warnings: list[str] = field(default_factory=list)
@@ -74,7 +79,7 @@ class Options:
         if self.order not in cplan.ORDERS:
             raise UserError(f"--order must be one of {', '.join(cplan.ORDERS)}, got {self.order!r}")
         for name, val in (("--speed-deg-s", self.speed_deg_s), ("--accel-deg-s2", self.accel_deg_s2),
-                          ("--sample-rate-hz", self.sample_rate_hz)):
+                          ("--sample-rate-hz", self.sample_rate_hz), ("path step", self.path_step_deg)):
             if not (np.isfinite(val) and val > 0):
                 raise UserError(f"{name} must be > 0, got {val}")
         if self.speed_deg_s > MAX_SPEED_DEG_S:
@@ -85,6 +90,8 @@ class Options:
             self.warnings.append(f"--accel-deg-s2 {self.accel_deg_s2:g} capped to the robot guard's "
                                  f"{MAX_ACCEL_DEG_S2:.1f} deg/s²")
             self.accel_deg_s2 = MAX_ACCEL_DEG_S2
+        if not (np.isfinite(self.mount_clearance_mm) and 0 <= self.mount_clearance_mm <= 1e5):
+            raise UserError(f"--mount-clearance-mm must be 0..100000, got {self.mount_clearance_mm}")
         return self
 
 
@@ -101,15 +108,16 @@ def joint_header(n: int) -> list[str]:
     return [f"q{i + 1}_deg" for i in range(n)]
 
 
-def read_targets(path: Path, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
+def read_targets(path: Path, n_joints: int, separator: str = ",", decimal: str = ".",
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """TARGETS.csv → (ids (K,), joints (K, n) rad); a wrong header or value is one line with file:line."""
-    table = importers.read_table(path)
+    table = _read_csv(path, separator, decimal)
     want = ["target", *joint_header(n_joints)]
     if table.header != want:
         raise UserError(f"{table.where(1)}: header must be {','.join(want)} (joint space, degrees, "
                         f"{n_joints} joints), got {','.join(table.header)}")
     ids = table.column("target", integer=True)
-    q = table.columns(joint_header(n_joints))
+    q = table.columns(joint_header(n_joints), decimal)
     seen: dict[int, int] = {}
     for i, line in zip(ids, table.lines, strict=True):
         if int(i) in seen:
@@ -118,14 +126,28 @@ def read_targets(path: Path, n_joints: int) -> tuple[np.ndarray, np.ndarray]:
     return ids.astype(int), np.radians(q)
 
 
-def read_pattern(path: Path, n_joints: int) -> np.ndarray:
+def _read_csv(path: Path, separator: str, decimal: str) -> importers.Table:
+    """A targets or pattern CSV; a header split by another separator says which `plan` option reads it."""
+    importers.check_layout(separator, decimal)
+    path = Path(path)
+    lines = [ln for ln in importers.read_text(path).splitlines()
+             if ln.strip() and not ln.lstrip().startswith("#")]
+    if lines and separator not in lines[0]:
+        other = next((c for c in (";", "\t", ",", "|") if c != separator and c in lines[0]), None)
+        if other is not None:
+            raise UserError(f"{path.name}: the header is split by {other!r}, not by {separator!r}: give "
+                            f"`plan --separator {other!r}` (and --decimal ',' for decimal commas)")
+    return importers.read_table(path, separator)
+
+
+def read_pattern(path: Path, n_joints: int, separator: str = ",", decimal: str = ".") -> np.ndarray:
     """A pattern file → offsets (F, n) rad."""
-    table = importers.read_table(path)
+    table = _read_csv(path, separator, decimal)
     want = joint_header(n_joints)
     if table.header != want:
         raise UserError(f"{table.where(1)}: pattern header must be {','.join(want)} (joint offsets in "
                         f"degrees, one fiducial per row), got {','.join(table.header)}")
-    offs = table.columns(want)
+    offs = table.columns(want, decimal)
     for k, line in enumerate(table.lines):
         if not np.any(offs[k]):
             raise UserError(f"{table.where(line)}: an all-zero offset is the target itself (fiducial 0)")
@@ -137,7 +159,8 @@ def read_pattern(path: Path, n_joints: int) -> np.ndarray:
     return np.radians(offs)
 
 
-def resolve_pattern(pattern: str | None, n_joints: int) -> tuple[str, np.ndarray]:
+def resolve_pattern(pattern: str | None, n_joints: int, separator: str = ",", decimal: str = "."
+                    ) -> tuple[str, np.ndarray]:
     """(name, offsets rad): a built-in pattern, a shipped pattern name, or a pattern file."""
     name = pattern or cplan.default_pattern(n_joints)
     if name in cplan.PATTERNS:
@@ -150,7 +173,7 @@ def resolve_pattern(pattern: str | None, n_joints: int) -> tuple[str, np.ndarray
         path = PATTERN_DIR / f"{name}.csv"
     if not path.exists():
         raise UserError(f"--pattern {name!r}: not {' or '.join(cplan.PATTERNS)} nor a pattern file")
-    return path.name, read_pattern(path, n_joints)
+    return path.name, read_pattern(path, n_joints, separator, decimal)
 
 
 def parse_numbers(text: str, n: int, option: str, unit: str) -> np.ndarray:
@@ -197,8 +220,13 @@ def setup_from_cell(cfg: CellConfig, source: str = "cell") -> Setup:
     """The simulated cell's tracker, acceptance limits and plate."""
     view = TrackerView(np.asarray(cfg.tracker_position_mm, dtype=float), cfg.acceptance_half_angle_deg,
                        cfg.min_range_mm, cfg.max_range_mm, cfg.link_radius_mm, cfg.los_clearance_mm)
+    planes = [Plane.from_json(d, f"{source}: [[planes]] {k + 1}") for k, d in enumerate(cfg.planes)]
+    for pl in planes:
+        if pl.height_mm(view.tracker_mm) <= 0:
+            raise UserError(f"{source}: the tracker at {view.tracker_mm.tolist()} mm is behind plane "
+                            f"{pl.name!r}: its normal must point to the robot's (and the tracker's) side")
     return Setup(view, np.asarray(cfg.holders_mm, dtype=float), np.asarray(cfg.smr_facing, dtype=float),
-                 {"cell": source, "tracker_position_mm": list(map(float, cfg.tracker_position_mm))})
+                 {"cell": source, "tracker_position_mm": list(map(float, cfg.tracker_position_mm))}, planes)
 
 
 def resolve_setup(
@@ -237,18 +265,125 @@ def resolve_setup(
 
 
 # ---- building and checking ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CheckSetup:
+    """Everything the checks of a plan run with; a plan file's `check_setup` (degrees and mm)."""
+
+    view: TrackerView | None
+    holders_mm: np.ndarray | None
+    facing: np.ndarray
+    planes: tuple[Plane, ...]
+    link_radius_mm: float = 60.0
+    min_dexterity: float = plan_checks.MIN_DEXTERITY
+    path_step_deg: float = plan_checks.PATH_STEP_DEG
+    envelope_margin_deg: float = 2.0
+    start_deg: tuple[float, ...] | None = None
+
+    @classmethod
+    def of(cls, setup: Setup, opts: Options) -> CheckSetup:
+        """The checks' inputs of a setup and options: the mounting plane first, then the cell's planes."""
+        planes = (plan_checks.mounting_plane(opts.mount_clearance_mm), *setup.planes)
+        return cls(setup.view, setup.holders_mm, np.asarray(setup.facing, dtype=float), planes,
+                   float(opts.link_radius_mm), plan_checks.MIN_DEXTERITY, float(opts.path_step_deg),
+                   float(opts.envelope_margin_deg), None if opts.start_deg is None else tuple(opts.start_deg))
+
+    @property
+    def start_rad(self) -> np.ndarray | None:
+        return None if self.start_deg is None else np.radians(self.start_deg)
+
+    def to_json(self) -> dict:
+        v = self.view
+        return {
+            "tracker": None if v is None else {
+                "position_mm": v.tracker_mm.tolist(),
+                "acceptance_half_angle_deg": v.acceptance_half_angle_deg,
+                "min_range_mm": v.min_range_mm, "max_range_mm": v.max_range_mm,
+                "link_radius_mm": v.link_radius_mm, "los_clearance_mm": v.los_clearance_mm},
+            "holders_mm": None if self.holders_mm is None else np.asarray(self.holders_mm, float).tolist(),
+            "smr_facing": self.facing.tolist(), "link_radius_mm": self.link_radius_mm,
+            "min_dexterity": self.min_dexterity, "path_step_deg": self.path_step_deg,
+            "envelope_margin_deg": self.envelope_margin_deg,
+            "start_deg": None if self.start_deg is None else list(self.start_deg),
+            "planes": [p.to_json() for p in self.planes],
+        }
+
+    @classmethod
+    def from_json(cls, d: dict, n_joints: int, where: str = "check_setup") -> CheckSetup:
+        """Read a plan's check_setup; anything missing or malformed is one ValueError line."""
+        def num(x: object, what: str, lo: float = 0.0) -> float:
+            if not plan_checks._is_number(x) or x < lo:
+                raise ValueError(f"{where}.{what} must be a number >= {lo:g}, got {x!r}")
+            return float(x)
+
+        def arr(x: object, shape: tuple[int, ...], what: str) -> np.ndarray:
+            try:
+                a = np.asarray(x, dtype=float)
+            except (TypeError, ValueError):
+                a = np.full(1, np.nan)
+            if a.shape != shape or not np.all(np.isfinite(a)):
+                raise ValueError(f"{where}.{what} must be {' x '.join(map(str, shape))} numbers")
+            return a
+
+        need = ("tracker", "holders_mm", "smr_facing", "link_radius_mm", "min_dexterity", "path_step_deg",
+                "envelope_margin_deg", "start_deg", "planes")
+        missing = [k for k in need if k not in d]
+        if missing:
+            raise ValueError(f"{where} lacks {', '.join(missing)}")
+        t = d["tracker"]
+        view = None
+        if t is not None:
+            if not isinstance(t, dict):
+                raise ValueError(f"{where}.tracker must be an object or null")
+            try:
+                view = TrackerView(arr(t.get("position_mm"), (3,), "tracker.position_mm"),
+                                   *(num(t.get(k), f"tracker.{k}") for k in (
+                                       "acceptance_half_angle_deg", "min_range_mm", "max_range_mm",
+                                       "link_radius_mm", "los_clearance_mm")))
+            except ValueError as exc:
+                raise ValueError(exc if str(exc).startswith(where) else f"{where}.tracker: {exc}") from None
+        holders = None if d["holders_mm"] is None else arr(d["holders_mm"], (3, 3), "holders_mm")
+        planes = d["planes"]
+        if not isinstance(planes, list):
+            raise ValueError(f"{where}.planes must be a list")
+        step = num(d["path_step_deg"], "path_step_deg")
+        if not 0 < step <= 10:
+            raise ValueError(f"{where}.path_step_deg must be in (0, 10], got {step:g}")
+        start = (None if d["start_deg"] is None
+                 else tuple(arr(d["start_deg"], (n_joints,), "start_deg").tolist()))
+        return cls(view, holders, arr(d["smr_facing"], (3,), "smr_facing"),
+                   tuple(Plane.from_json(p, f"{where}.planes[{k}]") for k, p in enumerate(planes)),
+                   num(d["link_radius_mm"], "link_radius_mm"), num(d["min_dexterity"], "min_dexterity"), step,
+                   num(d["envelope_margin_deg"], "envelope_margin_deg"), start)
+
+
 def checks_for(model: RobotModel, targets_rad: np.ndarray, offsets_rad: np.ndarray, q: np.ndarray,
-               target_index: np.ndarray, fiducial: np.ndarray, setup: Setup, link_radius_mm: float,
-               target_names: np.ndarray | None = None) -> list[plan_checks.CheckResult]:
+               target_index: np.ndarray, fiducial: np.ndarray, cs: CheckSetup,
+               target_names: np.ndarray | None = None, visit_pose: np.ndarray | None = None,
+               within_targets: bool = False) -> list[plan_checks.CheckResult]:
+    """Every check of poses q with the check setup; the joint paths are the visits' transits (only
+    those within a target's group if within_targets, from the start otherwise) and target -> fiducial."""
+    vp = np.zeros(0, dtype=int) if visit_pose is None else visit_pose
+    start = None if within_targets else cs.start_rad
+    paths = plan_checks.plan_paths(targets_rad, q, target_index, fiducial, vp, start, target_names,
+                                   within_targets=within_targets)
     return plan_checks.run_checks(
-        model, targets_rad, q, target_index, fiducial, offsets_rad=offsets_rad, view=setup.view,
-        holders_flange_mm=setup.holders_mm, facing_flange=setup.facing, link_radius_mm=link_radius_mm,
-        target_names=target_names)
+        model, targets_rad, q, target_index, fiducial, offsets_rad=offsets_rad, view=cs.view,
+        holders_flange_mm=cs.holders_mm, facing_flange=cs.facing, link_radius_mm=cs.link_radius_mm,
+        min_dexterity=cs.min_dexterity, target_names=target_names, planes=cs.planes, paths=paths,
+        path_step_deg=cs.path_step_deg)
+
+
+def plan_checks_of(model: RobotModel, plan: Plan, cs: CheckSetup) -> list[plan_checks.CheckResult]:
+    """Every check of a plan, its visits' transits in their order included."""
+    index = {int(t): k for k, t in enumerate(plan.target_id)}
+    k = np.array([index[int(t)] for t in plan.target])
+    return checks_for(model, plan.target_q_rad, plan.offsets_rad, plan.q_rad, k, plan.fiducial, cs,
+                      plan.target_id, plan.visit_pose)
 
 
 def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, pattern: str,
               offsets_rad: np.ndarray, setup: Setup, opts: Options, extra: dict | None = None) -> Plan:
-    """Build the plan, run every check on its poses and record them in plan.checks."""
+    """Build the plan, run every check on its poses and paths, record them and their inputs in it."""
     opts.capped()
     start = None if opts.start_deg is None else np.radians(opts.start_deg)
     try:
@@ -264,11 +399,9 @@ def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, patte
         raise UserError(str(exc)) from None
     plan.estimate["smrs"] = opts.smrs
     plan.estimate["smr"] = "manual" if opts.smrs == 1 else "auto"
-    index = {int(t): k for k, t in enumerate(plan.target_id)}
-    k = np.array([index[int(t)] for t in plan.target])
-    res = checks_for(model, plan.target_q_rad, plan.offsets_rad, plan.q_rad, k, plan.fiducial, setup,
-                     opts.link_radius_mm, plan.target_id)
-    plan.checks = plan_checks.checks_json(res)
+    cs = CheckSetup.of(setup, opts)
+    plan.check_setup = cs.to_json()
+    plan.checks = plan_checks.checks_json(plan_checks_of(model, plan, cs))
     return plan
 
 
@@ -278,10 +411,15 @@ def failures(plan: Plan) -> list[str]:
 
 
 def plan_from_targets(targets: Path, model: RobotModel, pattern: str | None, setup: Setup,
-                      opts: Options) -> Plan:
+                      opts: Options, separator: str = ",", decimal: str = ".") -> Plan:
     """`localcal plan TARGETS.csv`: the targets file's targets with the pattern's fiducials."""
-    ids, q = read_targets(targets, model.n_joints)
-    name, offs = resolve_pattern(pattern, model.n_joints)
+    from collector.offline import radians_warning
+
+    ids, q = read_targets(targets, model.n_joints, separator, decimal)
+    warning = radians_warning(Path(targets).name, q, min_rows=1)
+    if warning:
+        opts.warnings.append(warning)
+    name, offs = resolve_pattern(pattern, model.n_joints, separator, decimal)
     return make_plan(model, ids, q, name, offs, setup, opts, {"targets_file": str(targets)})
 
 
@@ -289,10 +427,14 @@ def sample_plan(
     cell_config: CellConfig | None, n_targets: int, seed: int = 0, *, pattern: str | None = None,
     order: str = "target", setup: Setup | None = None, max_rounds: int = 30, **opts: object,
 ) -> Plan:
-    """A plan of n_targets random reachable targets whose whole fiducial groups pass every check in the
+    """A plan of n_targets random reachable targets whose poses and joint paths pass every check in the
     cell, starting from the cell's home joints; seeded. Three SMRs in place unless smrs=1. Targets are
     kept only if the tracker sees every SMR with SELECTION_MARGIN_DEG of acceptance angle to spare,
     since the true arm differs from the nominal one the checks use.
+
+    Candidates are checked group by group (poses, target -> fiducial paths, the moves within the group);
+    the moves between groups depend on the order, so the plan is built and checked, and the target a
+    bad move goes to is replaced by a new candidate, for at most max_rounds rounds in all.
 
     opts: any Options field (speed_deg_s, samples, ...)."""
     cfg = cell_config or CellConfig.default()
@@ -309,28 +451,44 @@ def sample_plan(
     v = setup.view
     strict = Setup(TrackerView(v.tracker_mm, max(v.acceptance_half_angle_deg - SELECTION_MARGIN_DEG, 1.0),
                                v.min_range_mm, v.max_range_mm, v.link_radius_mm, v.los_clearance_mm),
-                   setup.holders_mm, setup.facing)
+                   setup.holders_mm, setup.facing, planes=setup.planes)
+    cs = CheckSetup.of(strict, o.capped())
     rng = np.random.default_rng(seed)
     fixed = (2,) if model.n_joints == 7 else ()
     margin = float(np.abs(offs).max()) + np.radians(1.0)
-    found: list[np.ndarray] = []
-    for _ in range(max_rounds):
-        try:
-            cand = cplan.sample_targets(model, v.tracker_mm, setup.holders_mm, max(4 * n_targets, 64), rng,
-                                        margin_rad=margin, fixed_joints=fixed,
-                                        max_view_deg=strict.view.acceptance_half_angle_deg)
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
-        q, k, f = cplan.joint_plan(cand, offs)
-        res = checks_for(model, cand, offs, q, k, f, strict, o.link_radius_mm)
-        good = ~plan_checks.failed(res).reshape(len(cand), -1).any(axis=1)
-        found.extend(cand[good])
-        if len(found) >= n_targets:
-            break
-    else:
-        raise UserError(f"found only {len(found)} of {n_targets} targets whose fiducials pass every check")
+    fid_order = cplan.group_order(offs, o.optimize)
+    F1 = len(offs) + 1
     extra = {"sampled": {"n_targets": n_targets, "seed": seed, "selection_margin_deg": SELECTION_MARGIN_DEG}}
-    return make_plan(model, np.arange(n_targets), np.array(found[:n_targets]), name, offs, setup, o, extra)
+    found: list[np.ndarray] = []
+    dropped = 0
+    for _ in range(max_rounds):
+        if len(found) < n_targets:
+            try:
+                cand = cplan.sample_targets(model, v.tracker_mm, setup.holders_mm, max(4 * n_targets, 64),
+                                            rng, margin_rad=margin, fixed_joints=fixed,
+                                            max_view_deg=strict.view.acceptance_half_angle_deg)
+            except ValueError as exc:
+                raise UserError(str(exc)) from None
+            q, k, f = cplan.joint_plan(cand, offs)
+            vp = (np.arange(len(cand))[:, None] * F1 + fid_order[None]).reshape(-1)
+            res = checks_for(model, cand, offs, q, k, f, cs, visit_pose=vp, within_targets=True)
+            good = ~plan_checks.failed(res).reshape(len(cand), -1).any(axis=1)
+            found.extend(cand[good])
+        if len(found) < n_targets:
+            continue
+        plan = make_plan(model, np.arange(n_targets), np.array(found[:n_targets]), name, offs, setup,
+                         Options(**vars(o) | {"warnings": []}), extra)
+        bad = np.zeros(n_targets, dtype=bool)
+        for c in plan.checks.values():
+            bad[plan.target[c["poses"]]] = True  # ids are 0..n-1: a bad move marks the pose it goes to
+        if not bad.any():
+            return plan
+        dropped += int(bad.sum())
+        found = [t for t, b in zip(found[:n_targets], bad, strict=True) if not b] + found[n_targets:]
+    raise UserError(f"found only {min(len(found), n_targets)} of {n_targets} targets whose poses and joint "
+                    f"paths pass every check in {max_rounds} rounds of sampling ({dropped} dropped for the "
+                    "moves between them): ask for fewer targets, another --seed, or a smaller "
+                    "--mount-clearance-mm")
 
 
 # ---- the session folder ---------------------------------------------------------------------------

@@ -54,6 +54,7 @@ from numpy.typing import ArrayLike
 
 from calib import se3
 from calib.kinematics import RobotModel
+from calib.plan_checks import Plane
 from calib.triplet import plate_frame  # X is the EE frame of this function on the true holders
 from calib.true_arm import TrueArm
 from calib.visibility import TrackerView, beam_report
@@ -101,6 +102,8 @@ class CellConfig:
     settle_s: float = 0.3  # after motion the tracker is NOT_LOCKED this long (scaled by time_scale)
     protective_stop_every: int = 0  # every Nth move stops halfway in protective stop; 0 = never
     protective_stop_probability: float = 0.0  # per-move chance of the same
+    # [[planes]]: floor, tables, walls the arm must keep clear of (calib.plan_checks.Plane, base frame)
+    planes: list[dict] = field(default_factory=list)
 
     @classmethod
     def default(cls) -> CellConfig:
@@ -174,6 +177,8 @@ class CellConfig:
         need(0 <= self.beam_break_probability <= 1, "beam_break_probability must be in [0, 1]")
         need(0 <= self.protective_stop_probability <= 1, "protective_stop_probability must be in [0, 1]")
         need(self.protective_stop_every >= 0, "protective_stop_every must be >= 0")
+        for k, plane in enumerate(self.planes):
+            Plane.from_json(plane, f"{source}: [[planes]] {k + 1}")
 
     def check_robot(self, source: str = "config") -> None:
         """The model exists and the per-joint lists fit it (one-line ValueError naming the file and key)."""
@@ -206,6 +211,9 @@ def _read_flat(path: Path) -> dict[str, object]:
     for section, body in data.items():
         if section == "seed" and not isinstance(body, dict):
             flat["seed"] = body
+            continue
+        if section == "planes" and isinstance(body, list):
+            flat["planes"] = body
             continue
         if section not in _SECTIONS or not isinstance(body, dict):
             raise ValueError(f"{path}: unknown section [{section}] (known: {', '.join(_SECTIONS)})")
