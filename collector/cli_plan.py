@@ -34,8 +34,8 @@ def cmd_plan(
         help="target: each pose measured with holders 1, 2, 3 | holder: one hand-moved SMR, holder 1 at "
         "every pose of a target, then 2, then 3")] = "target",
     smr: Annotated[str, typer.Option(
-        help="manual: one SMR, moved between holders by the operator (--smr-move-s each); auto: three SMRs, "
-        "one in each holder (as `localcal run --smr`)")] = "manual",
+        help="auto: three SMRs, one in each holder; manual: one SMR, moved between holders by the operator "
+        "(--smr-move-s each); as `localcal run --smr`, whose default is also auto")] = "auto",
     speed_deg_s: Annotated[float, typer.Option(help="joint speed (capped by the robot guard)")] = 20.0,
     accel_deg_s2: Annotated[float, typer.Option(help="joint acceleration (capped by the robot guard)")] \
         = 40.0,
@@ -62,14 +62,21 @@ def cmd_plan(
         help="SMR acceptance half angle [default: the cell's, else 30]")] = None,
     link_radius_mm: Annotated[float | None, typer.Option(
         min=0.0, help="link capsule radius [default: the cell's, else 60]")] = None,
+    mount_clearance_mm: Annotated[float, typer.Option(
+        min=0.0, max=1e5, help="clearance of the link capsules and the plate over the robot's mounting "
+        "plane (z = 0 of the base), at every pose and along every joint path")] = 50.0,
+    separator: Annotated[str, typer.Option(help="field separator of TARGETS and a pattern CSV")] = ",",
+    decimal: Annotated[str, typer.Option(help="decimal mark of TARGETS and a pattern CSV: '.' or ','")] \
+        = ".",
     dry_run: Annotated[bool, typer.Option("--dry-run", help="print the plan's summary; write nothing")] \
         = False,
     json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON, nothing else")] = False,
     force: Annotated[bool, typer.Option(
         "--force", help="write the plan although checks fail (the failures are recorded in it)")] = False,
 ) -> None:
-    """Plan a campaign in joint space: fiducials around each target, checks before any motion, an order
-    that shortens joint travel, and the duration estimate; writes SESSION/plan.json."""
+    """Plan a campaign in joint space: fiducials around each target, checks before any motion (poses and
+    every joint path between them), an order that shortens joint travel, and the duration estimate;
+    writes SESSION/plan.json."""
     from calib.kinematics import RobotModel
     from collector import offline
     from collector.campaign import planning
@@ -86,6 +93,7 @@ def cmd_plan(
         order=order, speed_deg_s=speed_deg_s, accel_deg_s2=accel_deg_s2, settle_s=settle_s, samples=samples,
         sample_rate_hz=sample_rate_hz, smr_move_s=smr_move_s, smrs=planning.smr_count(smr),
         envelope_margin_deg=envelope_margin_deg, optimize=not no_optimize,
+        mount_clearance_mm=mount_clearance_mm,
         link_radius_mm=link_radius_mm if link_radius_mm is not None
         else (setup.view.link_radius_mm if setup.view is not None else 60.0))
     opts.capped()
@@ -96,13 +104,13 @@ def cmd_plan(
     if start_deg is not None:
         opts.start_deg = planning.parse_numbers(start_deg, model.n_joints, "--start-deg", "deg").tolist()
     if targets is not None:
-        plan = planning.plan_from_targets(targets, model, pattern, setup, opts)
+        plan = planning.plan_from_targets(targets, model, pattern, setup, opts, separator, decimal)
     else:
         if model.urdf_sha256 != RobotModel.load(cfg.model).urdf_sha256:
             raise UserError(f"--robot {model.name} is not the cell's robot ({cfg.model})")
         fields = {k: getattr(opts, k) for k in (
             "speed_deg_s", "accel_deg_s2", "settle_s", "samples", "sample_rate_hz", "smr_move_s", "smrs",
-            "envelope_margin_deg", "link_radius_mm", "optimize", "start_deg")}
+            "envelope_margin_deg", "link_radius_mm", "optimize", "start_deg", "mount_clearance_mm")}
         plan = planning.sample_plan(cfg, sample_targets, seed, pattern=pattern, order=order, setup=setup,
                                     **fields)
     for w in opts.warnings:

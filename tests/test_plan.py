@@ -327,7 +327,7 @@ def test_sampled_plan_is_visible_to_the_true_cell(cell_plan: cplan.Plan) -> None
     assert len(cell_plan.target_id) == 6 and cell_plan.n_poses == 6 * 17
     assert all(c["ok"] for c in cell_plan.checks.values())
     assert set(cell_plan.checks) == {"joint_limits", "configuration", "range", "incidence", "line_of_sight",
-                                     "self_collision"}
+                                     "self_collision", "planes", "paths"}
     cell = Cell(CellConfig.default())
     assert cell.smr_visible(cell_plan.q_rad).all()  # the true arm, not the nominal model the checks use
     again = planning.sample_plan(None, 6, seed=3)

@@ -227,20 +227,29 @@ def test_teach_appends_what_the_robot_reads(tmp_path: Path) -> None:
 
 
 def test_teach_cli(tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
-    registry.shared_cell().set_joints(np.radians([5.0, -85, 75, -45, 55, 10]))
-    monkeypatch.setattr("sys.stdin", io.StringIO("\n\nq\n"))
+    first, second = [5.0, -85, 75, -45, 55, 10], [8.0, -85, 75, -45, 55, 10]
+    registry.shared_cell().set_joints(np.radians(first))
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n\nq\n"))  # Enter twice without jogging
     path = tmp_path / "T.csv"
     code, out, err = run(["teach", str(path), "--robot", "fake"], capsys)
     assert code == 0, err
     ids, q = planning.read_targets(path, 6)
-    assert list(ids) == [0, 1] and np.allclose(np.degrees(q[1]), [5.0, -85, 75, -45, 55, 10])
-    assert "2 target(s) added" in out
+    assert list(ids) == [0] and np.allclose(np.degrees(q[0]), first)
+    assert "not recorded: the same joints as the last target recorded (target 0)" in out
+    assert "1 target(s) added" in out
     # the file it wrote plans as it is
     code, _, err = run(["plan", str(path), "--robot", "ur10", "--dry-run", "--force"], capsys)
     assert code == 0, err
+    registry.shared_cell().set_joints(np.radians(second))  # jogged: a new target
     monkeypatch.setattr("sys.stdin", io.StringIO("\n"))  # --json: prompts on stderr, JSON on stdout
     code, out, err = run(["teach", str(path), "--robot", "fake", "--json"], capsys)
-    assert code == 0 and json.loads(out)["added"][0]["target"] == 2 and "Enter to record" in err
+    assert code == 0 and json.loads(out)["added"][0]["target"] == 1 and "Enter to record" in err
+    # back at the first target's joints (not the last row): a duplicate of target 0, refused too
+    registry.shared_cell().set_joints(np.radians(first) + np.radians(0.004))  # within the tolerance
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n"))
+    code, out, err = run(["teach", str(path), "--robot", "fake", "--json"], capsys)
+    assert code == 0 and json.loads(out)["added"] == [] and "a duplicate of target 0" in err
+    assert list(planning.read_targets(path, 6)[0]) == [0, 1]
     path.write_text("target,q1_deg\n0,1\n")
     code, _, err = run(["teach", str(path), "--robot", "fake"], capsys)
     assert code == 2 and "header must be" in one_line_error(err)

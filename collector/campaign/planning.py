@@ -491,6 +491,161 @@ def sample_plan(
                     "--mount-clearance-mm")
 
 
+# ---- the re-check before motion ------------------------------------------------------------------
+ENVELOPE_TOL_DEG = 1e-6  # a plan file holds degrees to 1e-9
+POSE_TOL_DEG = 1e-6
+
+
+@dataclass(frozen=True)
+class PlanVerdict:
+    """What re-checking a plan file found. problems: the file is not what `localcal plan` wrote (edited
+    by hand, or inconsistent): never run it. failed_checks: checks that fail when re-run (a plan written
+    with --force): run only when forced."""
+
+    problems: list[str]
+    failed_checks: list[str]
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems and not self.failed_checks
+
+
+def verify_plan(plan: Plan, model: RobotModel | None = None) -> PlanVerdict:
+    """Re-derive and re-run everything a plan claims, from the plan alone: each pose from its target and
+    pattern row, the visits (every pose measured with each holder once), the envelope (the poses' box
+    plus the recorded margin, within the joint limits), and every check with the recorded check_setup,
+    compared with the stored results. model: the robot (default: the built-in model the plan names,
+    which must match its URDF hash)."""
+    problems: list[str] = []
+    model = model or _plan_model(plan, problems)
+    if model is None:
+        return PlanVerdict(problems, [])
+    if tuple(plan.robot.get("joint_names", ())) != tuple(model.joint_names):
+        problems.append(f"the plan's joint names {plan.robot.get('joint_names')} are not {model.name}'s "
+                        f"{list(model.joint_names)}")
+        return PlanVerdict(problems, [])
+    structure, broken = _structure_problems(plan)
+    problems += structure
+    cs = None
+    if not plan.check_setup:
+        problems.append("the plan records no check_setup (the inputs of its checks): it cannot be "
+                        "re-checked; plan it again with `localcal plan`")
+    else:
+        try:
+            cs = CheckSetup.from_json(plan.check_setup, model.n_joints)
+        except ValueError as exc:
+            problems.append(f"check_setup: {exc}")
+    problems += _envelope_problems(plan, model, cs)
+    if cs is None or broken:  # poses that name no target or pattern row: nothing to re-run the checks on
+        return PlanVerdict(problems, [])
+    results = plan_checks_of(model, plan, cs)
+    failed_checks = [f"{r.name}: {r.detail}" for r in results if not r.ok]
+    rerun = plan_checks.checks_json(results)
+    for name in sorted(set(rerun) | set(plan.checks)):
+        stored, now = plan.checks.get(name), rerun.get(name)
+        if stored is None:
+            problems.append(f"check {name} is not recorded in the plan (re-run: {_verdict(now)})")
+        elif now is None:
+            problems.append(f"the plan records a check {name!r} that this localcal does not run")
+        elif (bool(stored.get("ok")) != now["ok"] or list(stored.get("poses", [])) != now["poses"]
+              or bool(stored.get("skipped", False)) != bool(now.get("skipped", False))):
+            problems.append(f"check {name}: the plan records {_verdict(stored)} but re-run it is "
+                            f"{_verdict(now)}")
+    return PlanVerdict(problems, failed_checks)
+
+
+def _verdict(c: dict | None) -> str:
+    if not isinstance(c, dict):
+        return "nothing"
+    poses = list(c.get("poses", []))
+    state = "skipped" if c.get("skipped") else ("ok" if c.get("ok") else "FAIL")
+    return state + (f" at poses {poses[:N_POSES_SHOWN]}{' ...' if len(poses) > N_POSES_SHOWN else ''}"
+                    if poses else "")
+
+
+N_POSES_SHOWN = 8
+
+
+def _plan_model(plan: Plan, problems: list[str]) -> RobotModel | None:
+    name = str(plan.robot.get("name", ""))
+    try:
+        model = RobotModel.load(name)
+    except ValueError:
+        problems.append(f"robot {name!r} is not a built-in model: give its URDF to re-check the plan")
+        return None
+    if model.urdf_sha256 != plan.robot.get("urdf_sha256") or model.flange != plan.robot.get("flange"):
+        problems.append(f"the plan's robot is not the built-in {name} (URDF hash or flange differ)")
+        return None
+    return model
+
+
+def _structure_problems(plan: Plan) -> tuple[list[str], bool]:
+    """Targets, poses and visits that do not fit together, and poses that are not target + pattern row;
+    True when a pose names no listed target or pattern row (the checks cannot be re-run)."""
+    out: list[str] = []
+    ids = [int(t) for t in plan.target_id]
+    if len(set(ids)) != len(ids):
+        out.append("target ids repeat in targets")
+    index = {t: k for k, t in enumerate(ids)}
+    unknown = sorted({int(t) for t in plan.target} - set(index))
+    if unknown:
+        return out + [f"poses name target(s) {unknown[:5]} that targets does not list"], True
+    F1 = len(plan.offsets_rad) + 1
+    if np.any((plan.fiducial < 0) | (plan.fiducial >= F1)):
+        return out + [f"a pose names a fiducial outside 0..{F1 - 1} (the pattern has {F1 - 1} rows)"], True
+    k = np.array([index[int(t)] for t in plan.target])
+    pairs = k * F1 + plan.fiducial
+    if len(np.unique(pairs)) != len(pairs) or len(pairs) != len(ids) * F1:
+        out.append(f"poses are not each target's {F1} poses (target and {F1 - 1} fiducials) exactly once")
+    full = np.concatenate([np.zeros((1, plan.n_joints)), plan.offsets_rad])
+    want = plan.target_q_rad[k] + full[plan.fiducial]
+    off = np.degrees(np.abs(plan.q_rad - want).max(axis=-1))
+    for p in np.flatnonzero(off > POSE_TOL_DEG)[:5]:
+        out.append(f"pose {p} (target {plan.target[p]}, fiducial {plan.fiducial[p]}) differs by "
+                   f"{off[p]:.6g}° from its target + pattern row {plan.fiducial[p]}")
+    if (off > POSE_TOL_DEG).sum() > 5:
+        out.append(f"... {(off > POSE_TOL_DEG).sum()} poses differ from their target + pattern row in all")
+    measured = sorted((int(p), int(h)) for p, hs in zip(plan.visit_pose, plan.visit_holders, strict=True)
+                      for h in hs)
+    if measured != [(p, h) for p in range(plan.n_poses) for h in cplan.HOLDERS]:
+        seen = set(measured)
+        missing = [(p, h) for p in range(plan.n_poses) for h in cplan.HOLDERS if (p, h) not in seen]
+        twice = len(measured) - len(seen)
+        out.append("visits do not measure every pose with each holder exactly once ("
+                   + (f"missing {missing[:3]}{' ...' if len(missing) > 3 else ''}" if missing else "")
+                   + ("; " if missing and twice else "") + (f"{twice} repeated" if twice else "") + ")")
+    return out, False
+
+
+def _envelope_problems(plan: Plan, model: RobotModel, cs: CheckSetup | None) -> list[str]:
+    """The envelope must hold every pose, stay within the joint limits and be no wider than the poses'
+    box (and the start) plus the recorded margin."""
+    out: list[str] = []
+    lo, hi = np.degrees(plan.envelope_lo_rad), np.degrees(plan.envelope_hi_rad)
+    q = np.degrees(plan.q_rad)
+    outside = (q < lo - ENVELOPE_TOL_DEG) | (q > hi + ENVELOPE_TOL_DEG)
+    if outside.any():
+        p, j = np.argwhere(outside)[0]
+        out.append(f"pose {p} joint {j + 1} at {q[p, j]:.3f}° is outside the plan's envelope "
+                   f"[{lo[j]:.3f}, {hi[j]:.3f}]°")
+    beyond = (lo < np.degrees(model.lower_rad) - ENVELOPE_TOL_DEG) | (hi > np.degrees(model.upper_rad)
+                                                                       + ENVELOPE_TOL_DEG)
+    if beyond.any():
+        out.append(f"the envelope leaves the {model.name} joint limits at joint(s) "
+                   f"{[int(j) + 1 for j in np.flatnonzero(beyond)]}")
+    if cs is None:
+        return out
+    box = q if cs.start_deg is None else np.concatenate([q, np.asarray(cs.start_deg)[None]])
+    m = cs.envelope_margin_deg
+    d_lo = np.maximum(box.min(axis=0) - m, np.degrees(model.lower_rad))
+    d_hi = np.minimum(box.max(axis=0) + m, np.degrees(model.upper_rad))
+    wide = (lo < d_lo - ENVELOPE_TOL_DEG) | (hi > d_hi + ENVELOPE_TOL_DEG)
+    for j in np.flatnonzero(wide):
+        out.append(f"the envelope of joint {j + 1} [{lo[j]:.3f}, {hi[j]:.3f}]° is wider than the poses' "
+                   f"box + {m:g}° [{d_lo[j]:.3f}, {d_hi[j]:.3f}]°")
+    return out
+
+
 # ---- the session folder ---------------------------------------------------------------------------
 def write_plan(plan: Plan, session: Path) -> tuple[Path, list[str]]:
     """SESSION/plan.json (the folder is created). A folder with recordings keeps its plan: one-line error.
@@ -569,17 +724,24 @@ def _hms(seconds: float) -> str:
 
 
 # ---- teach -----------------------------------------------------------------------------------------
+DUPLICATE_TOL_DEG = 0.01  # joints this close to a recorded target's are that target again (encoder noise)
+
+
 def teach(robot: object, targets: Path, prompt: Callable[[str], str],
           echo: Callable[[str], None]) -> list[dict]:
     """Append the robot's joints to TARGETS.csv at each Enter (q or end of input ends); every row is
-    fsync'ed before the next prompt, so nothing taught is lost. Returns the rows added
-    ({"target", "q_deg"})."""
+    fsync'ed before the next prompt, so nothing taught is lost. Joints within DUPLICATE_TOL_DEG of a
+    target already in the file (the last one: Enter pressed twice) are refused, saying which. Returns
+    the rows added ({"target", "q_deg"})."""
     targets = Path(targets)
     n = len(np.asarray(robot.read_joints()))  # type: ignore[attr-defined]
     next_id = 0
+    known_ids: list[int] = []
+    known_q = np.zeros((0, n))  # degrees, in file order: the last row is the last target taught
     if targets.exists() and targets.stat().st_size > 0:
-        ids, _ = read_targets(targets, n)
+        ids, q_old = read_targets(targets, n)
         next_id = int(ids.max()) + 1
+        known_ids, known_q = [int(i) for i in ids], np.degrees(q_old)
         with open(targets, "rb") as f:
             f.seek(-1, os.SEEK_END)
             needs_newline = f.read(1) != b"\n"
@@ -600,9 +762,19 @@ def teach(robot: object, targets: Path, prompt: Callable[[str], str],
         q = np.degrees(np.asarray(robot.read_joints(), dtype=float))  # type: ignore[attr-defined]
         if q.shape != (n,) or not np.all(np.isfinite(q)):
             raise UserError(f"the robot reported joints {q!r}: not {n} finite numbers")
+        same = np.flatnonzero(np.abs(known_q - q).max(axis=-1, initial=0.0) < DUPLICATE_TOL_DEG)
+        if len(same):
+            last = same[-1] == len(known_q) - 1
+            what = (f"the same joints as the last target recorded (target {known_ids[same[-1]]})" if last
+                    else f"a duplicate of target {known_ids[same[0]]}")
+            echo(f"not recorded: {what}, within {DUPLICATE_TOL_DEG:g}° on every joint; jog the robot to "
+                 "a new target first")
+            continue
         _append(targets, ",".join([str(next_id), *(f"{v:.6f}" for v in q)]) + "\n")
         echo(f"target {next_id}: " + ", ".join(f"{v:.3f}" for v in q) + " deg")
         added.append({"target": next_id, "q_deg": [float(v) for v in q]})
+        known_ids.append(next_id)
+        known_q = np.concatenate([known_q, q[None]])
         next_id += 1
     return added
 
