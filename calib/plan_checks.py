@@ -471,7 +471,8 @@ def sample_paths(q_from: ArrayLike, q_to: ArrayLike, step_rad: float) -> tuple[A
     """Samples (S, n) along straight joint paths, both ends included, no joint step above step_rad;
     the path of each sample (S,) and each path's first sample (M,)."""
     a, b = np.asarray(q_from, dtype=float), np.asarray(q_to, dtype=float)
-    k = np.maximum(np.ceil(np.abs(b - a).max(axis=-1, initial=0.0) / step_rad), 1).astype(int)
+    # steps of at most step_rad; 1e-9 spares a whole-degree move the extra step of its rounding error
+    k = np.maximum(np.ceil(np.abs(b - a).max(axis=-1, initial=0.0) / step_rad - 1e-9), 1).astype(int)
     first = np.concatenate([[0], np.cumsum(k + 1)[:-1]]).astype(int)
     path = np.repeat(np.arange(len(a)), k + 1)
     s = (np.arange(len(path)) - first[path]) / k[path]
@@ -490,22 +491,30 @@ def check_paths(
         return CheckResult("paths", bad_pose, "no joint paths", values | {"samples": 0, "bad_paths": []})
     qs, _, first = sample_paths(paths.q_from, paths.q_to, np.radians(step_deg))
     d, hit, i, j, radius = _self_hits(model, qs, link_radius_mm, holders_flange_mm)
-    sample_bad = hit.any(axis=-1)
+    collides = hit.any(axis=-1)
+    worst = np.full(len(qs), -np.inf)  # the deepest intrusion into a plane's clearance at each sample
     if planes:
         deficit, height = _plane_deficit(model, qs, planes, link_radius_mm, holders_flange_mm)
-        near = (deficit > 0).any(axis=(-1, -2))
-        sample_bad |= near
-    bad = np.logical_or.reduceat(sample_bad, first)
+        worst = deficit.max(axis=(-1, -2))
+    bad = np.logical_or.reduceat(collides | (worst > 0), first)
     bad_pose[paths.mark[bad]] = True
     names = body_names(model.n_joints)
     desc = []
     count = np.diff(np.append(first, len(qs)))
+
+    def at(s: int, m: int) -> str:
+        return f"at {100 * (s - first[m]) / (count[m] - 1):.0f} % of the way"
+
     for m in np.flatnonzero(bad)[:N_SHOWN]:
-        s = first[m] + int(np.argmax(sample_bad[first[m]:first[m] + count[m]]))
-        frac = (s - first[m]) / (count[m] - 1)
-        why = (_collision_text(model, d[s], hit[s], i, j, radius) if hit[s].any()
-               else _plane_text(planes, names, deficit[s], height[s]))
-        desc.append(f"{paths.labels[m]}: {why} at {100 * frac:.0f} % of the way")
+        span = slice(first[m], first[m] + count[m])
+        why = []
+        if worst[span].max() > 0:  # the deepest point of the move
+            s = first[m] + int(np.argmax(worst[span]))
+            why.append(f"{_plane_text(planes, names, deficit[s], height[s])} {at(s, m)}")
+        if collides[span].any():
+            s = first[m] + int(np.argmax(collides[span]))
+            why.append(f"{_collision_text(model, d[s], hit[s], i, j, radius)} {at(s, m)}")
+        desc.append(f"{paths.labels[m]}: " + ", and ".join(why))
     n = int(bad.sum())
     more = f" (+{n - len(desc)} more)" if n > len(desc) else ""
     detail = (f"{n} joint path(s) in collision or too near a plane: " + "; ".join(desc) + more if n else

@@ -482,6 +482,7 @@ def sample_plan(
         for c in plan.checks.values():
             bad[plan.target[c["poses"]]] = True  # ids are 0..n-1: a bad move marks the pose it goes to
         if not bad.any():
+            plan.extra["sampled"]["replaced"] = dropped
             return plan
         dropped += int(bad.sum())
         found = [t for t, b in zip(found[:n_targets], bad, strict=True) if not b] + found[n_targets:]
@@ -536,6 +537,9 @@ def verify_plan(plan: Plan, model: RobotModel | None = None) -> PlanVerdict:
         except ValueError as exc:
             problems.append(f"check_setup: {exc}")
     problems += _envelope_problems(plan, model, cs)
+    if cs is not None and not any(p.mounting for p in cs.planes):
+        problems.append("check_setup.planes lacks the robot's mounting plane (`localcal plan` always "
+                        "checks it)")
     if cs is None or broken:  # poses that name no target or pattern row: nothing to re-run the checks on
         return PlanVerdict(problems, [])
     results = plan_checks_of(model, plan, cs)
