@@ -253,3 +253,62 @@ def test_teach_cli(tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: p
     path.write_text("target,q1_deg\n0,1\n")
     code, _, err = run(["teach", str(path), "--robot", "fake"], capsys)
     assert code == 2 and "header must be" in one_line_error(err)
+
+
+# ---- defaults and hints ---------------------------------------------------------------------------
+def test_smr_default_is_runs(visible_targets: Path, capsys: pytest.CaptureFixture) -> None:
+    """plan and run default to the same --smr (auto): the dry-run estimate is what a default run does."""
+    import inspect
+
+    from collector.cli_campaign import run as cmd_run
+    from collector.cli_plan import cmd_plan
+
+    run_default = inspect.signature(cmd_run).parameters["smr"].default
+    assert inspect.signature(cmd_plan).parameters["smr"].default == run_default == "auto"
+    code, out, err = run(["plan", str(visible_targets), "--robot", "ur10", "--dry-run", "--json"], capsys)
+    s = json.loads(out)
+    assert code == 0, err
+    assert s["estimate"]["smr"] == "auto" and s["estimate"]["operator_s"] == 0 and "no SMR moves" in \
+        s["operator_actions"][0]
+    code, out, _ = run(["plan", str(visible_targets), "--robot", "ur10", "--dry-run", "--json", "--smr",
+                        "manual"], capsys)
+    assert json.loads(out)["estimate"]["operator_s"] == 3 * 68 * 20.0
+
+
+def test_radians_and_separator_hints(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    path = tmp_path / "T.csv"
+    path.write_text("target,q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg\n1,0.35,-1.22,1.4,-1.05,1.05,0.1\n")
+    code, _, err = run(["plan", str(path), "--robot", "ur10", "--dry-run", "--force"], capsys)
+    assert code == 0 and "T.csv: every joint value is within ±6.28°: are the joints in radians?" in err
+    path.write_text("target,q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg\n1,20,-70,80,-60,60,0\n")
+    code, _, err = run(["plan", str(path), "--robot", "ur10", "--dry-run"], capsys)
+    assert code == 0 and "radians" not in err
+    # a spreadsheet's semicolons and decimal commas: the hint names plan's own options, which read it
+    path.write_text("target;q1_deg;q2_deg;q3_deg;q4_deg;q5_deg;q6_deg\n1;20;-70;80;-60;60,5;0\n")
+    code, _, err = run(["plan", str(path), "--robot", "ur10", "--dry-run"], capsys)
+    line = one_line_error(err)
+    assert code == 2 and "give `plan --separator ';'` (and --decimal ','" in line
+    code, out, err = run(["plan", str(path), "--robot", "ur10", "--dry-run", "--json", "--separator", ";",
+                          "--decimal", ","], capsys)
+    assert code == 0, err
+    assert json.loads(out)["poses"] == 17
+    code, _, err = run(["plan", str(path), "--robot", "ur10", "--dry-run", "--separator", ";;"], capsys)
+    assert code == 2 and "separator" in one_line_error(err)
+
+
+def test_mount_clearance_option(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    path = tmp_path / "T.csv"
+    path.write_text("target,q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg\n1,20,-70,80,-60,60,0\n")
+    code, out, _ = run(["plan", str(path), "--robot", "ur10", "--dry-run", "--json"], capsys)
+    assert code == 0 and json.loads(out)["checks"]["planes"]["ok"]
+    plan = planning.plan_from_targets(path, planning.RobotModel.load("ur10"), None,
+                                      planning.resolve_setup(), planning.Options())
+    low = plan.checks["planes"]["lowest_mm"]
+    code, out, err = run(["plan", str(path), "--robot", "ur10", "--dry-run", "--json",
+                          "--mount-clearance-mm", str(low + 1.0)], capsys)
+    s = json.loads(out)
+    assert code == 2 and not s["checks"]["planes"]["ok"] and f"(clearance {low + 1.0:g} mm)" in \
+        s["checks"]["planes"]["detail"]
+    code, out, _ = run(["plan", str(path), "--robot", "ur10", "--dry-run", "--json",
+                        "--mount-clearance-mm", str(low - 1.0)], capsys)
+    assert code == 0 and json.loads(out)["ok"]
