@@ -217,9 +217,12 @@ def plate_sphere(holders_flange_mm: ArrayLike) -> tuple[Array, float]:
     return c, float(np.linalg.norm(h - c, axis=-1).max() + SMR_DIAMETER_MM)
 
 
-def _bodies(model: RobotModel, q: Array, plate_centre: Array | None) -> tuple[Array, Array]:
+Kin = tuple[Array, Array]  # model.joint_frames(q): joint frames (..., n, 4, 4) and flange (..., 4, 4)
+
+
+def _bodies(kin: Kin, plate_centre: Array | None) -> tuple[Array, Array]:
     """Capsule axes (..., B, 3): the links (joint origin to next), then the plate as a point."""
-    frames, T = model.joint_frames(q)
+    frames, T = kin
     o = frames[..., :3, 3]
     a, b = o[..., :-1, :], o[..., 1:, :]
     if plate_centre is not None:
@@ -245,7 +248,7 @@ def collision_pairs(
         rng = np.random.default_rng(12345)
         lo, hi = np.maximum(model.lower_rad, -np.pi), np.minimum(model.upper_rad, np.pi)
         q = rng.uniform(lo, hi, (n_samples, model.n_joints))
-        a, b = _bodies(model, q, pc)
+        a, b = _bodies(model.joint_frames(q), pc)
         radius = _radii(a.shape[-2], link_radius_mm, pc is not None, plate_radius_mm)
         i, j = np.triu_indices(a.shape[-2], 1)
         d = segment_distance(a[:, i], b[:, i], a[:, j], b[:, j])
@@ -262,12 +265,12 @@ def _radii(n_bodies: int, link_radius_mm: float, plate: bool, plate_radius_mm: f
     return r
 
 
-def _self_hits(model: RobotModel, q: Array, link_radius_mm: float, holders_flange_mm: ArrayLike | None
+def _self_hits(model: RobotModel, kin: Kin, link_radius_mm: float, holders_flange_mm: ArrayLike | None
                ) -> tuple[Array, Array, Array, Array, Array]:
     """Capsule pair distances d (..., pairs), hits, pair indices i, j and the body radii."""
     pc, pr = plate_sphere(holders_flange_mm) if holders_flange_mm is not None else (None, 0.0)
     i, j = collision_pairs(model, link_radius_mm, pc, pr)
-    a, b = _bodies(model, q, pc)
+    a, b = _bodies(kin, pc)
     radius = _radii(a.shape[-2], link_radius_mm, pc is not None, pr)
     d = segment_distance(a[..., i, :], b[..., i, :], a[..., j, :], b[..., j, :])
     return d, d < radius[i] + radius[j], i, j, radius
@@ -291,7 +294,7 @@ def check_self_collision(
 ) -> CheckResult:
     """Poses where two link capsules (or the plate's sphere and a link) come closer than their radii."""
     q = np.asarray(q_rad, dtype=float)
-    d, hit, i, j, radius = _self_hits(model, q, link_radius_mm, holders_flange_mm)
+    d, hit, i, j, radius = _self_hits(model, model.joint_frames(q), link_radius_mm, holders_flange_mm)
     bad = hit.any(axis=-1)
     desc = [f"{_label(labels, p)}: {_collision_text(model, d[p], hit[p], i, j, radius)}"
             for p in np.flatnonzero(bad)[:N_SHOWN]]
@@ -375,11 +378,11 @@ def body_names(n_joints: int) -> list[str]:
     return [*joints, "the flange", "the plate"]
 
 
-def _plane_deficit(model: RobotModel, q: Array, planes: Sequence[Plane], link_radius_mm: float,
+def _plane_deficit(model: RobotModel, kin: Kin, planes: Sequence[Plane], link_radius_mm: float,
                    holders_flange_mm: ArrayLike | None) -> tuple[Array, Array]:
     """How far (mm) each body's surface comes inside each plane's clearance, (..., L, B) (<= 0: clear;
     -inf: not tested), and the signed surface height over the plane (..., L, B)."""
-    frames, T = model.joint_frames(q)
+    frames, T = kin
     pts = [frames[..., :3, 3], T[..., None, :3, 3]]
     radii = [np.full(model.n_joints + 1, float(link_radius_mm))]
     if holders_flange_mm is not None:
@@ -414,7 +417,7 @@ def check_planes(
     q = np.asarray(q_rad, dtype=float)
     if not planes:
         return CheckResult("planes", np.zeros(len(q), dtype=bool), "no planes given")
-    deficit, height = _plane_deficit(model, q, planes, link_radius_mm, holders_flange_mm)
+    deficit, height = _plane_deficit(model, model.joint_frames(q), planes, link_radius_mm, holders_flange_mm)
     bad = (deficit > 0).any(axis=(-1, -2))
     names = body_names(model.n_joints)
     desc = [f"{_label(labels, p)}: {_plane_text(planes, names, deficit[p], height[p])}"
@@ -439,22 +442,23 @@ class Paths:
 def plan_paths(
     targets_rad: ArrayLike, q_rad: ArrayLike, target_index: ArrayLike, fiducial: ArrayLike,
     visit_pose: ArrayLike, start_rad: ArrayLike | None = None, target_names: ArrayLike | None = None,
-    within_targets: bool = False,
+    transits: str = "all", fiducial_paths: bool = True,
 ) -> Paths:
     """Every joint path of a plan: start -> visit 0 (if a start is known), each visit -> the next one
-    at another pose (within_targets: only between poses of one target), and each target -> its
-    fiducials (the configuration check's path)."""
+    at another pose (transits "within": only those between poses of one target; "between": only those
+    from one target's group to another's), and each target -> its fiducials (the configuration check's
+    path) unless fiducial_paths is False."""
     t, q = np.asarray(targets_rad, dtype=float), np.asarray(q_rad, dtype=float)
     k, f = np.asarray(target_index, dtype=int), np.asarray(fiducial, dtype=int)
     vp = np.asarray(visit_pose, dtype=int)
     names = np.arange(len(t)) if target_names is None else np.asarray(target_names)
     moved = vp[1:] != vp[:-1]
-    if within_targets:
-        moved &= k[vp[1:]] == k[vp[:-1]]
+    if transits != "all":
+        moved &= (k[vp[1:]] == k[vp[:-1]]) == (transits == "within")
     v = np.flatnonzero(moved) + 1  # visits reached by a move
     a, b = vp[v - 1], vp[v]
     labels = [f"transit visit {i - 1} → {i} (pose {x} → {y})" for i, x, y in zip(v, a, b, strict=True)]
-    fid = np.flatnonzero(f > 0)
+    fid = np.flatnonzero(f > 0) if fiducial_paths else np.zeros(0, dtype=int)
     labels += [f"path target {names[k[p]]} → fiducial {f[p]} (pose {p})" for p in fid]
     q_from, q_to, mark = [q[a], t[k[fid]]], [q[b], q[fid]], [b, fid]
     if start_rad is not None and len(vp):
@@ -467,16 +471,16 @@ def plan_paths(
                  np.concatenate(mark).astype(int), labels)
 
 
-def sample_paths(q_from: ArrayLike, q_to: ArrayLike, step_rad: float) -> tuple[Array, np.ndarray, np.ndarray]:
-    """Samples (S, n) along straight joint paths, both ends included, no joint step above step_rad;
-    the path of each sample (S,) and each path's first sample (M,)."""
+def sample_paths(q_from: ArrayLike, q_to: ArrayLike, step_rad: float) -> tuple[Array, np.ndarray, Array]:
+    """The inner samples (S, n) of straight joint paths, no joint step above step_rad between them and
+    the ends (the ends are poses, checked as such); each sample's path (S,) and fraction of the way (S,)."""
     a, b = np.asarray(q_from, dtype=float), np.asarray(q_to, dtype=float)
     # steps of at most step_rad; 1e-9 spares a whole-degree move the extra step of its rounding error
     k = np.maximum(np.ceil(np.abs(b - a).max(axis=-1, initial=0.0) / step_rad - 1e-9), 1).astype(int)
-    first = np.concatenate([[0], np.cumsum(k + 1)[:-1]]).astype(int)
-    path = np.repeat(np.arange(len(a)), k + 1)
-    s = (np.arange(len(path)) - first[path]) / k[path]
-    return a[path] + s[:, None] * (b - a)[path], path, first
+    path = np.repeat(np.arange(len(a)), k - 1)
+    first = np.cumsum(k - 1) - (k - 1)
+    s = (np.arange(len(path)) - first[path] + 1) / k[path]
+    return a[path] + s[:, None] * (b - a)[path], path, s
 
 
 def check_paths(
@@ -489,39 +493,39 @@ def check_paths(
     values = {"paths_checked": M, "path_step_deg": float(step_deg)}
     if M == 0:
         return CheckResult("paths", bad_pose, "no joint paths", values | {"samples": 0, "bad_paths": []})
-    qs, _, first = sample_paths(paths.q_from, paths.q_to, np.radians(step_deg))
-    d, hit, i, j, radius = _self_hits(model, qs, link_radius_mm, holders_flange_mm)
+    qs, path, frac = sample_paths(paths.q_from, paths.q_to, np.radians(step_deg))
+    kin = model.joint_frames(qs)
+    d, hit, i, j, radius = _self_hits(model, kin, link_radius_mm, holders_flange_mm)
     collides = hit.any(axis=-1)
     worst = np.full(len(qs), -np.inf)  # the deepest intrusion into a plane's clearance at each sample
     if planes:
-        deficit, height = _plane_deficit(model, qs, planes, link_radius_mm, holders_flange_mm)
+        deficit, height = _plane_deficit(model, kin, planes, link_radius_mm, holders_flange_mm)
         worst = deficit.max(axis=(-1, -2))
-    bad = np.logical_or.reduceat(collides | (worst > 0), first)
+    bad = np.bincount(path[collides | (worst > 0)], minlength=M) > 0
     bad_pose[paths.mark[bad]] = True
     names = body_names(model.n_joints)
     desc = []
-    count = np.diff(np.append(first, len(qs)))
-
-    def at(s: int, m: int) -> str:
-        return f"at {100 * (s - first[m]) / (count[m] - 1):.0f} % of the way"
-
     for m in np.flatnonzero(bad)[:N_SHOWN]:
-        span = slice(first[m], first[m] + count[m])
+        on = np.flatnonzero(path == m)
         why = []
-        if worst[span].max() > 0:  # the deepest point of the move
-            s = first[m] + int(np.argmax(worst[span]))
-            why.append(f"{_plane_text(planes, names, deficit[s], height[s])} {at(s, m)}")
-        if collides[span].any():
-            s = first[m] + int(np.argmax(collides[span]))
-            why.append(f"{_collision_text(model, d[s], hit[s], i, j, radius)} {at(s, m)}")
+        if worst[on].max() > 0:  # the deepest point of the move
+            s = on[int(np.argmax(worst[on]))]
+            why.append(f"{_plane_text(planes, names, deficit[s], height[s])} {_way(frac[s])}")
+        if collides[on].any():
+            s = on[int(np.argmax(collides[on]))]
+            why.append(f"{_collision_text(model, d[s], hit[s], i, j, radius)} {_way(frac[s])}")
         desc.append(f"{paths.labels[m]}: " + ", and ".join(why))
     n = int(bad.sum())
     more = f" (+{n - len(desc)} more)" if n > len(desc) else ""
     detail = (f"{n} joint path(s) in collision or too near a plane: " + "; ".join(desc) + more if n else
-              f"all {M} joint paths clear ({len(qs)} samples, every {step_deg:g}° or less: no self-collision"
-              + (", clear of every plane)" if planes else ")"))
+              f"all {M} joint paths clear ({len(qs)} inner samples, every {step_deg:g}° or less: no "
+              "self-collision" + (", clear of every plane)" if planes else ")"))
     values |= {"samples": int(len(qs)), "bad_paths": [paths.labels[m] for m in np.flatnonzero(bad)]}
     return CheckResult("paths", bad_pose, detail, values)
+
+
+def _way(frac: float) -> str:
+    return f"at {100 * frac:.0f} % of the way"
 
 
 def run_checks(

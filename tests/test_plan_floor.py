@@ -92,7 +92,7 @@ def test_a_transit_the_long_way_round_dips_below_the_floor(ur10: RobotModel) -> 
     r = pc.check_paths(ur10, paths, 3, planes[1:], RADIUS)  # the floor alone: crossed too
     assert list(r.bad) == [False, True, False]
     assert f"{name} {-(z_long[s, b] - RADIUS + 800):.0f} mm below the floor" in r.detail
-    assert r.values["samples"] == (200 + 1) + (160 + 1)  # 1 deg steps, both ends included
+    assert r.values["samples"] == (200 - 1) + (160 - 1)  # 1 deg steps, the ends (the poses) left out
 
 
 def test_a_transit_in_self_collision_between_two_clear_poses(ur10: RobotModel) -> None:
@@ -107,17 +107,17 @@ def test_a_transit_in_self_collision_between_two_clear_poses(ur10: RobotModel) -
     assert list(r.bad) == [False, True] and "link 3 and the plate" in r.detail
     dense = pc.check_self_collision(ur10, dense_path(a, b), RADIUS, HOLDERS)
     assert dense.bad.any()  # brute force agrees: the capsules touch somewhere along the move
-    step = np.degrees(np.abs(b - a).max()) / r.values["samples"]
+    step = np.degrees(np.abs(b - a).max()) / (r.values["samples"] + 1)
     assert step <= 1.0
 
 
 def test_sample_paths_steps() -> None:
     a = np.radians([[0.0, 0, 0], [10.0, 0, 0], [0.0, 0, 0]])
     b = np.radians([[2.5, -1, 0], [10.0, 0, 0], [0.0, 0, 0.5]])
-    qs, path, first = pc.sample_paths(a, b, np.radians(1.0))
-    assert list(np.bincount(path)) == [4, 2, 2] and list(first) == [0, 4, 6]
-    assert np.abs(np.diff(qs[:4], axis=0)).max() <= np.radians(1.0) + 1e-12
-    assert np.allclose(qs[first], a) and np.allclose(qs[np.r_[first[1:], len(qs)] - 1], b)
+    qs, path, frac = pc.sample_paths(a, b, np.radians(1.0))
+    assert list(path) == [0, 0] and np.allclose(frac, [1 / 3, 2 / 3])  # 3 steps; ends are the poses
+    steps = np.diff(np.concatenate([a[:1], qs, b[:1]]), axis=0)
+    assert np.allclose(steps, steps[0]) and np.abs(steps).max() <= np.radians(1.0) + 1e-12
 
 
 def test_the_readme_sampled_plan_is_clear_along_every_move(ur10: RobotModel) -> None:

@@ -365,7 +365,7 @@ def checks_for(model: RobotModel, targets_rad: np.ndarray, offsets_rad: np.ndarr
     vp = np.zeros(0, dtype=int) if visit_pose is None else visit_pose
     start = None if within_targets else cs.start_rad
     paths = plan_checks.plan_paths(targets_rad, q, target_index, fiducial, vp, start, target_names,
-                                   within_targets=within_targets)
+                                   transits="within" if within_targets else "all")
     return plan_checks.run_checks(
         model, targets_rad, q, target_index, fiducial, offsets_rad=offsets_rad, view=cs.view,
         holders_flange_mm=cs.holders_mm, facing_flange=cs.facing, link_radius_mm=cs.link_radius_mm,
@@ -469,6 +469,7 @@ def sample_plan(
                                             max_view_deg=strict.view.acceptance_half_angle_deg)
             except ValueError as exc:
                 raise UserError(str(exc)) from None
+            cand = cand[_cheap_pass(model, cand, offs, cs)]
             q, k, f = cplan.joint_plan(cand, offs)
             vp = (np.arange(len(cand))[:, None] * F1 + fid_order[None]).reshape(-1)
             res = checks_for(model, cand, offs, q, k, f, cs, visit_pose=vp, within_targets=True)
@@ -476,14 +477,15 @@ def sample_plan(
             found.extend(cand[good])
         if len(found) < n_targets:
             continue
-        plan = make_plan(model, np.arange(n_targets), np.array(found[:n_targets]), name, offs, setup,
-                         Options(**vars(o) | {"warnings": []}), extra)
-        bad = np.zeros(n_targets, dtype=bool)
-        for c in plan.checks.values():
-            bad[plan.target[c["poses"]]] = True  # ids are 0..n-1: a bad move marks the pose it goes to
+        bad = _bad_moves_between(model, np.array(found[:n_targets]), offs, o, cs)
         if not bad.any():
-            plan.extra["sampled"]["replaced"] = dropped
-            return plan
+            plan = make_plan(model, np.arange(n_targets), np.array(found[:n_targets]), name, offs, setup, o,
+                             extra | {"sampled": extra["sampled"] | {"replaced": dropped}})
+            if not failures(plan):
+                return plan
+            bad = np.zeros(n_targets, dtype=bool)  # not expected: the groups and moves passed
+            for c in plan.checks.values():
+                bad[plan.target[c["poses"]]] = True
         dropped += int(bad.sum())
         found = [t for t, b in zip(found[:n_targets], bad, strict=True) if not b] + found[n_targets:]
     raise UserError(f"found only {min(len(found), n_targets)} of {n_targets} targets whose poses and joint "
@@ -648,6 +650,28 @@ def _envelope_problems(plan: Plan, model: RobotModel, cs: CheckSetup | None) -> 
         out.append(f"the envelope of joint {j + 1} [{lo[j]:.3f}, {hi[j]:.3f}]° is wider than the poses' "
                    f"box + {m:g}° [{d_lo[j]:.3f}, {d_hi[j]:.3f}]°")
     return out
+
+
+def _cheap_pass(model: RobotModel, targets_rad: np.ndarray, offs: np.ndarray, cs: CheckSetup) -> np.ndarray:
+    """(K,) targets whose poses pass the cheap checks (visibility, planes): the rest need no path checks."""
+    q, _, _ = cplan.joint_plan(targets_rad, offs)
+    res = [plan_checks.check_planes(model, q, cs.planes, cs.link_radius_mm, cs.holders_mm),
+           *plan_checks.check_visibility(cs.view, model, q, cs.holders_mm, cs.facing)]
+    return ~plan_checks.failed(res).reshape(len(targets_rad), -1).any(axis=1)
+
+
+def _bad_moves_between(model: RobotModel, targets_rad: np.ndarray, offs: np.ndarray, o: Options,
+                       cs: CheckSetup) -> np.ndarray:
+    """(K,) targets that a move between groups (or from the start) in the plan's order fails to reach."""
+    p = cplan.build_plan(model, targets_rad, np.arange(len(targets_rad)), offs, o.order,
+                         start_rad=cs.start_rad, optimize=o.optimize)
+    paths = plan_checks.plan_paths(p.target_q_rad, p.q_rad, p.target, p.fiducial, p.visit_pose, cs.start_rad,
+                                   transits="between", fiducial_paths=False)
+    r = plan_checks.check_paths(model, paths, p.n_poses, cs.planes, cs.link_radius_mm, cs.holders_mm,
+                                cs.path_step_deg)
+    bad = np.zeros(len(targets_rad), dtype=bool)
+    bad[p.target[r.bad]] = True
+    return bad
 
 
 # ---- the session folder ---------------------------------------------------------------------------
