@@ -309,7 +309,7 @@ def test_self_collision_check(ur10: RobotModel) -> None:
     assert not r.ok and "apart" in r.detail
     # brute force on the same capsules: the closest checked pair is below the summed radii
     i, j = pc.collision_pairs(ur10, 60.0, *pc.plate_sphere(holders))
-    a, b = pc._bodies(ur10, folded, pc.plate_sphere(holders)[0])
+    a, b = pc._bodies(ur10.joint_frames(folded), pc.plate_sphere(holders)[0])
     radius = pc._radii(a.shape[-2], 60.0, True, pc.plate_sphere(holders)[1])
     s = np.linspace(0, 1, 400)
     gaps = []

@@ -470,6 +470,8 @@ def sample_plan(
             except ValueError as exc:
                 raise UserError(str(exc)) from None
             cand = cand[_cheap_pass(model, cand, offs, cs)]
+            if not len(cand):
+                continue
             q, k, f = cplan.joint_plan(cand, offs)
             vp = (np.arange(len(cand))[:, None] * F1 + fid_order[None]).reshape(-1)
             res = checks_for(model, cand, offs, q, k, f, cs, visit_pose=vp, within_targets=True)
