@@ -133,3 +133,20 @@ def test_verify_changes_nothing(plan_doc: dict) -> None:
     before = json.dumps(plan.to_json())
     assert verify_plan(plan).ok
     assert json.dumps(plan.to_json()) == before
+
+
+def test_a_plan_without_a_tracker_verifies_with_skipped_visibility(tmp_path: Path,
+                                                                    capsys: pytest.CaptureFixture) -> None:
+    targets = tmp_path / "T.csv"
+    targets.write_text("target,q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg\n5,20,-70,80,-60,60,0\n")
+    code, _, err = run(["plan", str(targets), "--robot", "ur10", "--start-deg", "0,-90,90,-90,-90,0",
+                        "-o", str(tmp_path / "s")], capsys)
+    assert code == 0, err
+    plan = cplan.load_plan(tmp_path / "s" / "plan.json")
+    assert plan.checks["line_of_sight"]["skipped"] and plan.check_setup["tracker"] is None
+    assert plan.check_setup["start_deg"] == [0, -90, 90, -90, -90, 0]
+    assert verify_plan(plan).ok
+    plan.check_setup["start_deg"] = [0, 90, 90, -90, -90, 0]  # a start with the upper arm hanging down
+    v = verify_plan(plan)
+    assert any("paths" in p and "re-run it is FAIL" in p for p in v.problems)
+    assert any("transit start → visit 0 (pose 0)" in f for f in v.failed_checks)
