@@ -83,6 +83,11 @@ def test_stored_results_that_differ_from_the_rerun(plan_doc: dict) -> None:
     d = edited(plan_doc)
     del d["checks"]["paths"]
     assert verdict(d).problems == ["check paths is not recorded in the plan (re-run: ok)"]
+    d["checks"]["paths"] = "ok"
+    assert verdict(d).problems == ["check paths is not recorded in the plan (re-run: ok)"]
+    d = edited(plan_doc)
+    d["checks"]["no_such_check"] = {"ok": True, "poses": [], "detail": ""}
+    assert verdict(d).problems == ["the plan records a check 'no_such_check' that this localcal does not run"]
     d = edited(plan_doc)  # the inputs of the checks lose the mounting plane
     d["check_setup"]["planes"] = d["check_setup"]["planes"][1:]
     assert any("lacks the robot's mounting plane" in p for p in verdict(d).problems)

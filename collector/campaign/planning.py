@@ -551,11 +551,11 @@ def verify_plan(plan: Plan, model: RobotModel | None = None) -> PlanVerdict:
     rerun = plan_checks.checks_json(results)
     for name in sorted(set(rerun) | set(plan.checks)):
         stored, now = plan.checks.get(name), rerun.get(name)
-        if stored is None:
+        if not isinstance(stored, dict):
             problems.append(f"check {name} is not recorded in the plan (re-run: {_verdict(now)})")
         elif now is None:
             problems.append(f"the plan records a check {name!r} that this localcal does not run")
-        elif (bool(stored.get("ok")) != now["ok"] or list(stored.get("poses", [])) != now["poses"]
+        elif (stored.get("ok") is not now["ok"] or stored.get("poses", []) != now["poses"]
               or bool(stored.get("skipped", False)) != bool(now.get("skipped", False))):
             problems.append(f"check {name}: the plan records {_verdict(stored)} but re-run it is "
                             f"{_verdict(now)}")
@@ -565,7 +565,8 @@ def verify_plan(plan: Plan, model: RobotModel | None = None) -> PlanVerdict:
 def _verdict(c: dict | None) -> str:
     if not isinstance(c, dict):
         return "nothing"
-    poses = list(c.get("poses", []))
+    poses = c.get("poses", [])
+    poses = poses if isinstance(poses, list) else [poses]
     state = "skipped" if c.get("skipped") else ("ok" if c.get("ok") else "FAIL")
     return state + (f" at poses {poses[:N_POSES_SHOWN]}{' ...' if len(poses) > N_POSES_SHOWN else ''}"
                     if poses else "")
