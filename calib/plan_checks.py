@@ -456,6 +456,10 @@ def plan_paths(
     if transits != "all":
         moved &= (k[vp[1:]] == k[vp[:-1]]) == (transits == "within")
     v = np.flatnonzero(moved) + 1  # visits reached by a move
+    # a move between the same two poses again (order holder walks a group back and forth) is the same
+    # straight joint path: checked once, under its first visit
+    key = np.minimum(vp[v - 1], vp[v]) * (len(q) + 1) + np.maximum(vp[v - 1], vp[v])
+    v = v[np.sort(np.unique(key, return_index=True)[1])]
     a, b = vp[v - 1], vp[v]
     labels = [f"transit visit {i - 1} → {i} (pose {x} → {y})" for i, x, y in zip(v, a, b, strict=True)]
     fid = np.flatnonzero(f > 0) if fiducial_paths else np.zeros(0, dtype=int)

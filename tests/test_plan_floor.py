@@ -170,8 +170,13 @@ def test_plan_paths_cover_the_visits_in_order(ur10: RobotModel) -> None:
     for order in cplan.ORDERS:
         p = cplan.build_plan(ur10, t, [0, 1], offs, order, start_rad=np.zeros(6))
         paths = pc.plan_paths(p.target_q_rad, p.q_rad, p.target, p.fiducial, p.visit_pose, np.zeros(6))
-        moves = [(p.visit_pose[i - 1], p.visit_pose[i]) for i in range(1, len(p.visit_pose))
-                 if p.visit_pose[i] != p.visit_pose[i - 1]]
+        moves, seen = [], set()  # each move once: order holder walks back over the same paths
+        for i in range(1, len(p.visit_pose)):
+            a, b = int(p.visit_pose[i - 1]), int(p.visit_pose[i])
+            if a != b and (min(a, b), max(a, b)) not in seen:
+                seen.add((min(a, b), max(a, b)))
+                moves.append((a, b))
+        assert len(moves) == 2 * 16 + 1  # within the two groups, and from one to the other
         assert len(paths.mark) == 1 + len(moves) + 2 * 16
         assert np.allclose(paths.q_from[0], 0) and paths.mark[0] == p.visit_pose[0]
         assert np.allclose(paths.q_from[1:1 + len(moves)], p.q_rad[[a for a, _ in moves]])
