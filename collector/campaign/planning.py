@@ -4,7 +4,8 @@ writing the plan into a session folder and the dry-run report. No typer here; th
 
 Files (degrees, mm; the unit is in every column name):
 - TARGETS.csv: header ``target,q1_deg,...,qN_deg`` (N = the robot's joints), one target per row; target
-  ids are unique integers. `teach` appends to it (creating it with the header), one row per Enter.
+  ids are unique integers. `teach` appends to it (creating it with the header), one row per Enter,
+  refusing joints within DUPLICATE_TOL_DEG of a row already there.
 - Pattern file (--pattern FILE.csv): header ``q1_deg,...,qN_deg``, one fiducial's joint offset from its
   target per row (at least two rows, none all zero, no repeats). collector/presets/patterns/ has examples.
 - The plan: SESSION/plan.json (calib.plan, schema "localcal.plan"), with the inputs of its checks in
