@@ -3,6 +3,7 @@
   sim tracker  the tracker emulator on a pseudo-terminal (first stdout line: its /dev/pts/N)
   sim ur       the loopback UR controller on 127.0.0.N (ur-rtde talks to it unmodified)
   sim cell     both on one Cell in one process (prints the two URLs to open)
+  sim tpi      a Leica emScon TPI server emulator on 127.0.0.N:700 (the `tpi://` tracker)
 
 Two processes share one arm through --state FILE (the Cell's memory-mapped dynamic state).
 """
@@ -27,6 +28,8 @@ sim_app = typer.Typer(no_args_is_help=True, help="Serve simulated devices: track
 CELL_OPT = typer.Option(None, "--cell", help="cell config TOML (default: the shipped cell)")
 STATE_OPT = typer.Option(None, "--state", help="shared state file: the same arm in another process")
 FAULT_OPT = typer.Option(None, "--fault", help="KEY=VALUE fault setting (repeatable)")
+TPI_FAULTS_OPT = typer.Option(None, "--faults", help="KIND@N (the N-th measurement, from 0) or split: beam, "
+                              "error, stall, drop, garbage, split (repeatable or comma-separated)")
 
 
 def register(app: typer.Typer) -> None:
@@ -157,3 +160,31 @@ def sim_cell(
         ur_controller.serve(host, the_cell, version)
     finally:
         server.close()
+
+
+@sim_app.command("tpi")
+def sim_tpi(
+    host: str = typer.Option(..., "--host", help="loopback address to bind, 127.0.0.N"),
+    port: int = typer.Option(700, "--port", min=1, max=65535, help="TCP port (emScon's is 700)"),
+    cell: Path = CELL_OPT,
+    state: Path = STATE_OPT,
+    faults: list[str] | None = TPI_FAULTS_OPT,
+    init_s: float = typer.Option(0.2, "--init-s", min=0.0, help="how long Initialize takes"),
+) -> None:
+    """Serve an emScon TPI emulator on HOST:PORT until killed (prints a ready line); one client at a time."""
+    from drivers.sim import tpi_emulator
+
+    try:
+        tpi_emulator.check_loopback(host)
+        plan = tpi_emulator.parse_faults(faults or [])
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    emulator = tpi_emulator.TpiEmulator(build_cell(cell, state), plan, init_s=init_s)
+    try:
+        server = tpi_emulator.TpiServer(emulator, host, port)
+    except OSError as exc:
+        raise UserError(f"--host {host} --port {port}: cannot listen there: {exc.strerror or exc}") from None
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _interrupt)
+    typer.echo(f"tpi_emulator: ready on {server.url}")
+    _serve_until_killed(server)  # type: ignore[arg-type]

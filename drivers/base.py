@@ -116,11 +116,21 @@ class TrackerState(StrEnum):
 
 
 @dataclass(frozen=True)
+class Weather:
+    """Air as the tracker reports it (its weather station, or the values it was given)."""
+
+    temperature_c: float
+    pressure_mbar: float
+    humidity_pct: float
+
+
+@dataclass(frozen=True)
 class TrackerStatus:
     connected: bool
     state: TrackerState
     identity: str = ""
     temperature_c: float | None = None
+    weather: Weather | None = None
 
 
 @dataclass(frozen=True)
@@ -134,6 +144,19 @@ class Measurement:
     holder: int
     samples_mm: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))  # raw, for recording
     faults: tuple[str, ...] = ()  # recoverable faults seen (retried lines, etc.), for the record
+    weather: Weather | None = None  # the air the tracker measured in, when it reports it
+
+
+@dataclass(frozen=True)
+class PoseMeasurement:
+    """A 6DoF probe's pose in the tracker frame: 4x4, mm; per-axis std of position (mm) and angles (deg)."""
+
+    pose_mm: np.ndarray
+    std_mm: np.ndarray
+    std_deg: np.ndarray
+    n_samples: int
+    weather: Weather | None = None
+    faults: tuple[str, ...] = ()
 
 
 @runtime_checkable

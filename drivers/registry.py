@@ -7,6 +7,7 @@ Trackers: fake | fake://[?cell=...&state=...]                in-process FakeTrac
           serial:PORT_OR_URL[?baud=B&timeout_s=T&retries=R]  SerialTracker (serial:/dev/ttyUSB0,
                                                              serial:socket://127.0.0.1:7000, serial:spy://...)
           fake-serial[://?cell=...]                          SerialTracker on the in-process emulator
+          tpi://HOST[:PORT][?options]                        drivers.tpi.client.TpiTracker (Leica emScon TPI)
 
 The fakes of one process share one Cell per (config, state) pair, so `open_robot("fake")` and
 `open_tracker("fake")` see the same arm; with `state=FILE` separate processes do too. A UR host outside
@@ -35,7 +36,7 @@ from drivers.guard import JointEnvelope
 from drivers.sim.cell import Cell, CellConfig
 
 ROBOT_SCHEMES = ("fake", "fake://", "ur://HOST")
-TRACKER_SCHEMES = ("fake", "fake://", "serial:PORT_OR_URL", "fake-serial")
+TRACKER_SCHEMES = ("fake", "fake://", "serial:PORT_OR_URL", "fake-serial", "tpi://HOST[:PORT]")
 UR_EXTRA_MISSING = "the ur-rtde extra is not installed: pip install 'localcal[ur]'"
 # URRobot settings a ur:// URL may give; limits, envelope and the like come only from code
 UR_URL_OPTIONS = ("frequency", "reconnect_timeout_s", "arrive_tol_rad", "connect_timeout_s")
@@ -244,6 +245,10 @@ def open_tracker(url: str, *, cell: Cell | None = None) -> Tracker:
                                 retries=int(options.get("retries", 3)))
         tracker.url = url
         return tracker
+    if url.startswith("tpi://"):
+        from drivers.tpi.client import TpiTracker
+
+        return TpiTracker.from_url(url)
     raise DriverError(f"unknown tracker URL '{url}': use one of {', '.join(TRACKER_SCHEMES)}")
 
 
