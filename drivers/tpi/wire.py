@@ -88,14 +88,23 @@ class Status(IntEnum):  # ES_ResultStatus: the values localcal names (any other 
     COMMUNICATION_WITH_SENSOR_FAILED = 10015
 
 
+# The header's spelling of each name above, for messages (ES_RS_ + this).
+STATUS_NAMES = {
+    0: "AllOK", 1: "ServerBusy", 2: "NotImplemented", 3: "WrongParameter", 4: "WrongParameter1",
+    23: "WrongCurrentReflector", 26: "NoTPFound", 27: "NoWeathermonitorFound", 35: "UsageConflict",
+    36: "Unknown", 37: "NoDistanceSet", 38: "NoTrackerConnected", 39: "TrackerNotInitialized",
+    41: "ModuleTimedOut", 57: "MeteoDataOutOfRange", 92: "6DModeNotAllowed", 93: "Bad6DResult",
+    94: "NoTemperatureFromWM", 95: "NoPressureFromWM", 96: "NoHumidityFromWM",
+    10004: "MeasurementStatusNotReady", 10005: "ADMStartUpBusy", 10009: "NoStationaryResult",
+    10010: "SensorNotLeveled", 10011: "MultiConnectionsNotAllowed", 10012: "SensorNotWarmedUp",
+    10013: "SensorNotStable", 10014: "SystemNotReadyForMeasurement", 10015: "CommunicationWithSensorFailed",
+}
+
+
 def status_name(code: int) -> str:
-    """'ES_RS_MeasurementStatusNotReady (10004)' style text for messages; unknown codes by number."""
-    try:
-        name = Status(code).name
-    except ValueError:
-        return f"status {code}"
-    camel = "".join(w.capitalize() if not w[0].isdigit() else w for w in name.split("_"))
-    return f"ES_RS_{camel} ({code})"
+    """'ES_RS_MeasurementStatusNotReady (10004)' for messages; a code localcal does not name by number."""
+    name = STATUS_NAMES.get(int(code))
+    return f"ES_RS_{name} ({code})" if name else f"status {code}"
 
 
 # enum values (ES_LengthUnit, ES_AngleUnit, ES_TemperatureUnit, ES_PressureUnit, ES_HumidityUnit, ...)
@@ -293,12 +302,12 @@ def encode(packet: Packet) -> bytes:
 
 def check_header(size: int, kind: int, from_tracker: bool) -> None:
     """Raise WireError unless (size, type) can start a packet in this direction."""
+    if not HEADER.size <= size <= MAX_PACKET_BYTES:
+        raise WireError(f"packet size {size} outside {HEADER.size}..{MAX_PACKET_BYTES} (type field {kind})")
     try:
         dtype = DataType(kind)
     except ValueError:
-        raise WireError(f"unknown packet type {kind} (size field {size})") from None
-    if not HEADER.size <= size <= MAX_PACKET_BYTES:
-        raise WireError(f"packet size {size} outside {HEADER.size}..{MAX_PACKET_BYTES} (type {kind})")
+        raise WireError(f"unknown packet type {kind} (size {size})") from None
     want = _FIXED_SIZE.get(dtype)
     if want is not None and size != want:
         raise WireError(f"{dtype.name} packet of {size} bytes (it has {want})")
@@ -411,6 +420,8 @@ class Reassembler:
                 head = bytes(self._buf[:16]).hex(" ")
                 at = self.offset
                 self._error = WireError(f"not a TPI packet at stream byte {at}: {exc} (bytes {head})")
+                if out:  # the whole packets before the garbage are good: the error comes with the next feed
+                    return out
                 raise self._error from None
             if len(self._buf) < size:
                 break
