@@ -31,12 +31,15 @@ _hosts = iter(range(10, 250))
 
 
 @contextmanager
-def sim_tpi(tmp_path: Path, *args: str) -> Iterator[tuple[str, Cell]]:
+def sim_tpi(tmp_path: Path, *args: str, cell_file: Path | None = None, state: Path | None = None
+            ) -> Iterator[tuple[str, Cell]]:
     """`localcal sim tpi` on a fresh loopback address, and a Cell on its shared state (the same arm)."""
     host = f"{_NET}.{next(_hosts)}"
-    state = tmp_path / f"{host}.state"
-    cell = Cell(CellConfig.default(), shared_state=state)
+    state = state or tmp_path / f"{host}.state"
+    cell = Cell(CellConfig.load(cell_file), shared_state=state)
     argv = ["sim", "tpi", "--host", host, "--port", str(PORT), "--state", str(state), *args]
+    if cell_file is not None:
+        argv += ["--cell", str(cell_file)]
     proc = subprocess.Popen([sys.executable, "-m", "collector", *argv], cwd=REPO, env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -161,3 +164,56 @@ def test_no_server_and_bad_sim_options_are_one_line_errors(capsys: pytest.Captur
                           ]:
         code, _, err = run(["sim", "tpi", *args], capsys)
         assert code != 0 and message in err and "Traceback" not in err and err.count("\n") == 1, err
+
+
+@pytest.mark.timeout(120)
+def test_a_campaign_through_tpi_records_what_the_fake_tracker_does_despite_a_beam_break_and_a_drop(
+        tmp_path: Path) -> None:
+    """`localcal run --robot ur://… --tracker tpi://…` against `sim ur` + `sim tpi` on one shared arm: a beam
+    break is retried, a dropped socket stops the run cleanly, --resume finishes it, and every SMR centre is
+    the one the in-process fake tracker records for the same plan (the cell is keyed by pose)."""
+    pytest.importorskip("rtde_control")
+    from calib.plan import save_plan
+    from collector.campaign import session
+    from collector.campaign.runner import run_session
+    from collector.demo import choose_targets, plan_for_targets
+
+    cell_file = tmp_path / "cell.toml"
+    cell_file.write_text("[motion]\ntime_scale = 0.01\n")
+    config = CellConfig.load(cell_file)
+    targets = choose_targets(Cell(config), 1, np.random.default_rng(11))
+    plan = plan_for_targets(Cell(config).model, targets, n_fiducials=8, samples=4, settle_s=0.01)
+    plan_file = save_plan(plan, tmp_path / "plan.json")
+    ref = tmp_path / "ref"
+    assert run_session(ref, "fake", "fake", plan=plan_file, cell=Cell(config.replace(time_scale=0.0))
+                       ).result.finished
+    ur_host = f"{_NET}.{next(_hosts)}"
+    state = tmp_path / "arm.state"
+    ur = subprocess.Popen([sys.executable, "-m", "collector", "sim", "ur", "--host", ur_host, "--cell",
+                           str(cell_file), "--state", str(state)], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True)
+    try:
+        assert ur.stdout.readline().startswith("ur_controller: ready"), ur.stderr.read() if ur.poll() else ""
+        faults = ("--faults", "beam@5,drop@14")
+        with sim_tpi(tmp_path, *faults, cell_file=cell_file, state=state) as (tpi_url, _):
+            d = tmp_path / "s"
+            args = [str(d), "--robot", f"ur://{ur_host}", "--tracker", tpi_url]
+            r = subprocess.run([sys.executable, "-m", "collector", "run", *args, "--plan", str(plan_file)],
+                               cwd=REPO, env=ENV, capture_output=True, text=True, timeout=60)
+            assert r.returncode == 1 and "closed the connection" in r.stderr and "--resume" in r.stderr, \
+                r.stderr[-800:]
+            r = subprocess.run([sys.executable, "-m", "collector", "run", *args, "--resume"], cwd=REPO,
+                               env=ENV, capture_output=True, text=True, timeout=60)
+            assert r.returncode == 0 and f"campaign complete: {plan.n_poses} of {plan.n_poses}" in r.stdout, \
+                r.stderr[-800:]
+    finally:
+        ur.send_signal(signal.SIGTERM)
+        try:
+            ur.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            ur.kill()
+            ur.wait(timeout=5)
+    got, want = session.read_poses(d), session.read_poses(ref)
+    np.testing.assert_array_equal(got.smr_mm, want.smr_mm)  # the same draws, carried as exact doubles
+    info = session.info(d)
+    assert [s["stop_reason"] for s in info["segments"]][-1] == "finished" and info["status"] == "complete"
