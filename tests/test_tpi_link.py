@@ -193,9 +193,10 @@ def test_a_campaign_through_tpi_records_what_the_fake_tracker_does_despite_a_bea
                            str(cell_file), "--state", str(state)], cwd=REPO, env=ENV, stdout=subprocess.PIPE,
                           stderr=subprocess.PIPE, text=True)
     try:
-        assert ur.stdout.readline().startswith("ur_controller: ready"), ur.stderr.read() if ur.poll() else ""
         faults = ("--faults", "beam@5,drop@14")
-        with sim_tpi(tmp_path, *faults, cell_file=cell_file, state=state) as (tpi_url, _):
+        with sim_tpi(tmp_path, *faults, cell_file=cell_file, state=state) as (tpi_url, _):  # both starting
+            ready = ur.stdout.readline()
+            assert ready.startswith("ur_controller: ready"), ur.stderr.read() if ur.poll() else ready
             d = tmp_path / "s"
             args = [str(d), "--robot", f"ur://{ur_host}", "--tracker", tpi_url]
             r = subprocess.run([sys.executable, "-m", "collector", "run", *args, "--plan", str(plan_file)],
