@@ -144,6 +144,7 @@ class TpiTracker:
         self._meas_time_ms: int | None = None
         self._relock = False
         self._last_distance_mm: float | None = None
+        self._bound_s = self.timeout_s  # the wait bound of the answer awaited, for the timeout message
 
     @classmethod
     def from_url(cls, url: str) -> TpiTracker:
@@ -273,8 +274,8 @@ class TpiTracker:
                 raise ConnectionLost(f"tracker at {self.where} is not connected")
             if left <= 0:
                 self.close()
-                raise TpiTimeout(f"tracker at {self.where} did not answer {what} in time (connection closed; "
-                                 "resume the session to go on)")
+                raise TpiTimeout(f"tracker at {self.where} did not answer {what} in time "
+                                 f"({self._bound_s:g} s); connection closed")
             sock.settimeout(left)
             try:
                 data = sock.recv(65536)
@@ -297,6 +298,7 @@ class TpiTracker:
 
     def _answer(self, command: int, deadline: float, what: str) -> CommandAnswer:
         """Skip events until the answer to `command`; an error packet or a non-OK status raises."""
+        self._bound_s = round(deadline - time.monotonic(), 3)
         while True:
             pkt = self._next(deadline, what)
             if isinstance(pkt, CommandAnswer) and pkt.command == command:
@@ -357,6 +359,7 @@ class TpiTracker:
         """StartMeasurement and its result packet; failures mapped (a beam break arms the re-lock)."""
         self._send(CommandPacket(Cmd.START_MEASUREMENT))
         deadline = time.monotonic() + self.timeout_s + meas_s
+        self._bound_s = self.timeout_s + meas_s
         what = "StartMeasurement"
         while True:
             pkt = self._next(deadline, what)
