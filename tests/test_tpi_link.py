@@ -218,3 +218,29 @@ def test_a_campaign_through_tpi_records_what_the_fake_tracker_does_despite_a_bea
     np.testing.assert_array_equal(got.smr_mm, want.smr_mm)  # the same draws, carried as exact doubles
     info = session.info(d)
     assert [s["stop_reason"] for s in info["segments"]][-1] == "finished" and info["status"] == "complete"
+
+
+def test_beam_states_from_the_cell_map_to_status_and_failures(tmp_path: Path) -> None:
+    """In-process server (threads) on a Cell whose beam this test blocks: status, the re-lock, settling."""
+    from drivers.sim.tpi_emulator import TpiEmulator, TpiServer
+
+    cell = Cell(CellConfig.default().replace(time_scale=1.0, settle_s=1.0))  # 1.1 s not locked after a move
+    with TpiServer(TpiEmulator(cell, initialized=True), "127.0.0.1", 0) as server, \
+            open_tracker(server.url + "?timeout_s=2") as tracker:
+        tracker.go_birdbath()
+        first = tracker.measure(1, 10)
+        cell.set_beam_blocked(True)
+        assert tracker.status().state is TrackerState.BEAM_BROKEN
+        with pytest.raises(MeasurementFailed, match="ES_RS_MeasurementStatusNotReady"):
+            tracker.measure(2, 10)
+        with pytest.raises(MeasurementFailed, match="FindReflector.*bring the SMR back into the beam"):
+            tracker.measure(2, 10)  # still blocked: the re-lock fails and says what to do
+        cell.set_beam_blocked(False)
+        assert tracker.measure(2, 10).faults[0].startswith("beam re-found by FindReflector")
+        cell.command_joints(cell.actual_joints() + np.radians(0.2), 1.0, 1.0)  # moving, then settling
+        with pytest.raises(MeasurementFailed, match="ES_RS_NoStationaryResult") as err:
+            tracker.measure(1, 10)
+        assert err.value.state is TrackerState.NOT_LOCKED
+        assert cell.wait_until_settled(10)
+        assert tracker.status().state is TrackerState.OK
+        assert np.linalg.norm(tracker.measure(1, 10).point_mm - first.point_mm) > 0.5  # the new pose
