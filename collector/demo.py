@@ -32,10 +32,9 @@ from rich.table import Table
 from calib import correct, evaluation, se3, table, triplet
 from calib.kinematics import RobotModel
 from calib.plan import HOLDERS, Plan, fiducial_offsets, joint_plan, sample_targets
-from calib.table import robot_info
 from collector import offline, report
 from collector.campaign.engine import RunOptions
-from collector.campaign.planning import sample_plan
+from collector.campaign.planning import Options, make_plan, sample_plan, setup_from_cell
 from collector.campaign.progress import ProgressDisplay
 from collector.campaign.runner import run_session
 from collector.campaign.session import PLAN_FILE, read_poses
@@ -56,40 +55,26 @@ SKIPPABLE = (MeasurementFailed, MotionRejected)  # one pose lost; a protective s
 
 
 def choose_targets(cell: Cell, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Targets are the operator's choice; here: reachable poses whose 17 poses all see the tracker."""
-    cand = sample_targets(cell.model, cell.Y[:3, 3], cell.holders_mm, 20 * n, rng,
-                          margin_rad=np.radians(5.0), max_view_deg=25.0)
-    q, _, _ = joint_plan(cand, fiducial_offsets(cand.shape[1]))
-    seen = cell.smr_visible(q).all(axis=-1).reshape(len(cand), -1).all(axis=-1)
-    if seen.sum() < n:
-        raise ValueError(f"only {int(seen.sum())} of {len(cand)} candidate targets keep all SMRs in sight")
-    return cand[seen][:n]
+    """n targets (rad) of the cell whose poses, fiducials and moves pass every plan check (the planner's
+    sample_plan, seeded from rng), in the order of that plan."""
+    seed = int(rng.integers(0, 2**31 - 1))
+    return sample_plan(cell.config, n, seed, samples=4, smrs=3).target_q_rad
 
 
 def plan_for_targets(
     model: RobotModel, targets_rad: np.ndarray, *, n_fiducials: int = 16, order: str = "target",
     samples: int = 10, settle_s: float = 0.0, speed_deg_s: float = SPEED_DEG_S,
-    accel_deg_s2: float = ACCEL_DEG_S2,
+    accel_deg_s2: float = ACCEL_DEG_S2, cell: CellConfig | None = None,
 ) -> Plan:
-    """A plan in the given target order (no path optimisation, no checks): each target, then its
-    fiducials (joint offsets, never Cartesian); envelope = the poses' box + 2 deg, within the limits."""
+    """A plan in the given target order (no path optimisation): each target, then its fiducials (joint
+    offsets, never Cartesian), checked like any plan against the cell's tracker, plate and planes (the
+    shipped cell's by default), so `run` re-checks it as it does a `localcal plan` one."""
     offs = fiducial_offsets(model.n_joints, n_fiducials)
-    q, tgt, fid = joint_plan(targets_rad, offs)
-    if order == "target":
-        vp, vh = np.arange(len(q)), [HOLDERS] * len(q)
-    else:  # one SMR moved by hand: holder 1 at all of a target's poses, then 2, then 3
-        groups = [np.flatnonzero(tgt == k) for k in range(len(targets_rad))]
-        vp = np.concatenate([g for g in groups for _ in HOLDERS])
-        vh = [(h,) for g in groups for h in HOLDERS for _ in g]
-    m = np.radians(ENVELOPE_MARGIN_DEG)
-    return Plan(
-        robot=robot_info(model), pattern="paper", offsets_rad=offs, order=order,
-        speed_rad_s=float(np.radians(speed_deg_s)), accel_rad_s2=float(np.radians(accel_deg_s2)),
-        settle_s=float(settle_s), samples=int(samples),
-        envelope_lo_rad=np.maximum(q.min(0) - m, model.lower_rad),
-        envelope_hi_rad=np.minimum(q.max(0) + m, model.upper_rad),
-        target_id=np.arange(len(targets_rad)), target_q_rad=np.asarray(targets_rad, dtype=float), q_rad=q,
-        target=tgt, fiducial=fid, visit_pose=vp, visit_holders=vh, extra={"source": "localcal demo"})
+    opts = Options(order=order, speed_deg_s=speed_deg_s, accel_deg_s2=accel_deg_s2, settle_s=settle_s,
+                   samples=samples, smrs=3, envelope_margin_deg=ENVELOPE_MARGIN_DEG, optimize=False)
+    setup = setup_from_cell(cell or CellConfig.default(), "default cell" if cell is None else "cell")
+    return make_plan(model, np.arange(len(targets_rad)), np.asarray(targets_rad, dtype=float), "paper", offs,
+                     setup, opts, {"source": "localcal demo"})
 
 
 def demo_plan(cfg: CellConfig, n_targets: int, seed: int, samples: int, settle_s: float) -> Plan:

@@ -335,6 +335,6 @@ def test_a_plan_for_another_robot_is_refused_before_any_motion(tmp_path: Path) -
 
     kuka = RobotModel.load("kuka-lwr4p")
     plan = plan_for_targets(kuka, np.zeros((1, 7)) + 0.3, n_fiducials=2)
-    with pytest.raises(UserError, match="the plan is for kuka-lwr4p .7 joints., fake is ur10"):
-        run_session(tmp_path / "s", "fake", "fake", plan=plan, cell=Cell(CFG))
+    with pytest.raises(UserError, match="the plan is for kuka-lwr4p .7 joints., fake is a 6-joint robot"):
+        run_session(tmp_path / "s", "fake", "fake", plan=plan, cell=Cell(CFG), force=True)
     assert not list((tmp_path / "s").glob("segment-*"))

@@ -71,18 +71,19 @@ def test_off_a_terminal_progress_is_one_plain_line_per_target(tmp_path: Path, sm
 
 
 def test_a_forced_plan_runs_only_with_force_and_says_its_failures(tmp_path: Path) -> None:
-    targets = tmp_path / "targets.csv"  # joint 6 at 358 deg: fiducials of +-4 deg leave its +-360 deg range
+    targets = tmp_path / "targets.csv"
     targets.write_text("target,q1_deg,q2_deg,q3_deg,q4_deg,q5_deg,q6_deg\n"
-                       "0,43.17,-112.63,-23.47,138.21,-44.87,358.0\n")
+                       "0,43.17,-112.63,-23.47,138.21,-44.87,75.92\n")
     d = tmp_path / "s"
-    r = localcal("plan", str(targets), "--robot", "ur10", "-o", str(d))
-    assert r.returncode == 2 and "joint" in r.stderr, r.stderr
-    assert localcal("plan", str(targets), "--robot", "ur10", "-o", str(d), "--force").returncode == 0
+    behind = "--tracker-pose=-2500,-1000,600,0,0,0"  # a tracker behind the plate: every SMR faces away
+    r = localcal("plan", str(targets), "--robot", "ur10", behind, "-o", str(d))
+    assert r.returncode == 2 and "incidence" in r.stderr, r.stderr
+    assert localcal("plan", str(targets), "--robot", "ur10", behind, "-o", str(d), "--force").returncode == 0
     r = localcal("run", str(d), "--robot", "fake", "--tracker", "fake")
     assert r.returncode == 2 and "fails its checks" in r.stderr and "--force" in r.stderr, r.stderr
     assert not list(d.glob("segment-*"))
     r = localcal("run", str(d), "--robot", "fake", "--tracker", "fake", "--force")
-    assert r.returncode in (0, 1), r.stderr  # the guard still refuses every move outside the limits
+    assert r.returncode == 0, r.stderr  # (the simulated tracker sees through the robot)
     assert "warning: run with a failed plan check (--force)" in r.stderr
     assert list(d.glob("segment-*"))
 
@@ -173,8 +174,8 @@ class _Babbling(FakeTracker):
 
     def measure(self, holder: int, n_samples: int = 50) -> Measurement:
         self.calls += 1
-        raise MeasurementOverdue("tracker: deadline of 1.2 s passed with 0 of 4 valid samples", ("noise",) * 5,
-                                 1.2)
+        raise MeasurementOverdue("tracker: deadline of 1.2 s passed with 0 of 4 valid samples",
+                                 ("noise",) * 5, 1.2)
 
 
 def test_a_tracker_missing_its_deadlines_stops_the_campaign_without_retries() -> None:
