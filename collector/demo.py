@@ -31,7 +31,7 @@ from rich.table import Table
 
 from calib import correct, evaluation, se3, table, triplet
 from calib.kinematics import RobotModel
-from calib.plan import HOLDERS, Plan, fiducial_offsets, joint_plan, sample_targets
+from calib.plan import HOLDERS, Plan, fiducial_offsets
 from collector import offline, report
 from collector.campaign.engine import RunOptions
 from collector.campaign.planning import Options, make_plan, sample_plan, setup_from_cell
