@@ -34,6 +34,7 @@ def _register() -> None:
 
     for module in (cli_plan, cli_campaign, cli_offline, cli_report, cli_demo, cli_hardware, cli_sim):
         module.register(app)
+    from collector import cli_validate; cli_validate.register(app)  # noqa: E702, I001 - ISO 9283 test
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:

@@ -265,3 +265,40 @@ FIGURES: dict[str, Callable[[dict], bytes]] = {
     "fig09_errors": errors, "fig10_11_deviations": deviations, "fig12_beta_targets": beta_targets,
     "fig13_sigma": sigma, "fig_delta_theta": delta_theta, "fig_correctors": correctors,
 }
+
+
+# ---- ISO 9283 validation (collector.validate) -------------------------------------------------------
+BLOCK_COLOURS = (GLOBAL, LOCAL, "#2ca02c", "#9467bd")
+
+
+def validation(d: dict) -> bytes:
+    """AP_P and RP_l per pose, one bar per block (few poses: the ISO cube), else histograms of AP_P and the
+    orientation accuracy over all poses, one colour per block (nominal grey)."""
+    blocks = d["blocks"]
+    names = [p["pose"] for p in blocks[0]["poses"]]
+    fig, ax = _fig(3.2, ncols=2)
+    if len(names) <= 12:
+        x = np.arange(len(names))
+        w = 0.8 / len(blocks)
+        for i, b in enumerate(blocks):
+            for a, key in ((ax[0], "AP_P_mm"), (ax[1], "RP_l_mm")):
+                v = [np.nan if p[key] is None else p[key] for p in b["poses"]]
+                a.bar(x + (i - (len(blocks) - 1) / 2) * w, v, w, color=BLOCK_COLOURS[i % 4], label=b["label"])
+        for a, t in ((ax[0], "pose accuracy AP_P (mm)"), (ax[1], "position repeatability RP_l (mm)")):
+            a.set_xticks(x, names)
+            a.set_ylabel(t)
+            a.legend(fontsize=7)
+        return png(fig)
+    for i, b in enumerate(blocks):
+        ap = np.array([p["AP_P_mm"] for p in b["poses"]], dtype=float)
+        ang = np.array([[p[f"AP_{k}_deg"] for k in "abc"] for p in b["poses"]], dtype=float)
+        c = BLOCK_COLOURS[i % 4]
+        ax[0].hist(ap, bins=40, histtype="step", color=c, linewidth=1.5, label=b["label"])
+        ax[1].hist(np.linalg.norm(ang, axis=1), bins=40, histtype="step", color=c, linewidth=1.5,
+                   label=b["label"])
+    ax[0].set_xlabel("AP_P per pose (mm)")
+    ax[1].set_xlabel("|(AP_a, AP_b, AP_c)| per pose (°)")
+    for a in ax:
+        a.set_ylabel("poses")
+        a.legend(fontsize=7)
+    return png(fig)

@@ -336,3 +336,81 @@ def _write_bytes(path: Path, blob: bytes) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return path
+
+
+# ---- the ISO 9283 validation page (collector.validate) ---------------------------------------------
+VALIDATION_ROWS = (
+    ("poses", "n_poses", ""), ("AP_P mean (mm)", "AP_P_mean_mm", ""),
+    ("AP_P median (mm)", "AP_P_median_mm", ""),
+    ("AP_P 95th percentile (mm)", "AP_P_p95_mm", ""), ("AP_P max (mm)", "AP_P_max_mm", ""),
+    ("AP_x std over poses (mm)", "AP_x_std_mm", ""), ("AP_y std over poses (mm)", "AP_y_std_mm", ""),
+    ("AP_z std over poses (mm)", "AP_z_std_mm", ""),
+    ("|AP_a|, |AP_b|, |AP_c| max (°)", "AP_abc_max_deg", ""),
+    ("RP_l max (mm)", "RP_l_max_mm", ""),
+)
+PER_POSE_COLS = ("cycles", "AP_P_mm", "AP_x_mm", "AP_y_mm", "AP_z_mm", "AP_a_deg", "AP_b_deg", "AP_c_deg",
+                 "RP_l_mm", "RP_a_deg", "RP_b_deg", "RP_c_deg")
+
+
+def _reg_text(r: dict) -> str:
+    y = r["Y_sensor_to_base"]
+    return (f"{html.escape(r['method'])}, {r['n_poses']} poses, rms {r['pos_rms_mm']:.3f} mm; "
+            "Y (sensor → base): "
+            f"t = ({y['x_mm']:.2f}, {y['y_mm']:.2f}, {y['z_mm']:.2f}) mm, rotation vector "
+            f"({y['rx_deg']:.4f}, {y['ry_deg']:.4f}, {y['rz_deg']:.4f})°")
+
+
+def validation_page(d: dict, png_bytes: bytes) -> str:
+    """The ISO 9283 page: header, summary side by side, per-pose table (up to 30 poses), registration,
+    formulas and notes; the figure embedded."""
+    blocks = d["blocks"]
+    head = "".join(f"<th>{html.escape(b['label'])}</th>" for b in blocks)
+    body = "".join(f"<tr><td>{html.escape(k)}</td>" + "".join(f"<td>{_fmt(b['summary'].get(key))}</td>"
+                                                            for b in blocks) + "</tr>"
+                   for k, key, _ in VALIDATION_ROWS)
+    summary = f"<table><tr><th>over all poses</th>{head}</tr>{body}</table>"
+    what = "".join(f"<li><b>{html.escape(b['label'])}</b>: {html.escape(b['what'])}. Registration: "
+                   f"{_reg_text(b['registration'])}</li>" for b in blocks)
+    per_pose = ""
+    if len(blocks[0]["poses"]) <= 30:
+        cols = "".join(f"<th>{c}</th>" for c in PER_POSE_COLS)
+        rows = "".join(f"<tr><td>{html.escape(b['label'])}</td><td>{html.escape(str(p['pose']))}</td>"
+                       + "".join(f"<td>{_fmt(p.get(c))}</td>" for c in PER_POSE_COLS) + "</tr>"
+                       for b in blocks for p in b["poses"])
+        per_pose = ("<section><div class='nums'><h2>Per pose</h2><table><tr><th></th><th>pose</th>"
+                    f"{cols}</tr>{rows}</table></div></section>")
+    else:
+        n = len(blocks[0]["poses"])
+        per_pose = f"<div class='na'>{n} poses: the per-pose figures are in the JSON.</div>"
+    formulas = "".join(f"<li><code>{html.escape(k)}</code> = {html.escape(v)}</li>"
+                       for k, v in d["formulas"].items())
+    notes = "".join(f"<li>{html.escape(n)}</li>" for n in d["notes"])
+    uri = "data:image/png;base64," + base64.b64encode(png_bytes).decode("ascii")
+    meta = (f"data <code>{html.escape(str(d['source']))}</code> · {d['n_poses']} poses × "
+            f"{d['cycles']} cycle(s)"
+            f" · robot model <code>{html.escape(d['robot'])}</code> · frame: {html.escape(d['frame'])}"
+            f" · localcal {html.escape(d['software']['version'])}")
+    return (
+        "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
+        "<meta name='viewport' content='width=device-width, initial-scale=1'>"
+        f"<title>localcal validation: {html.escape(Path(str(d['source'])).name)}</title>"
+        f"<style>{CSS}</style></head><body><main><h1>ISO 9283 pose accuracy and repeatability</h1>"
+        f"<div class='meta'>{meta}</div>"
+        + (f"<div class='na'>Notes:<ul>{notes}</ul></div>" if notes else "")
+        + f"<section id='validation'><img src='{uri}' alt='ISO 9283 accuracy'><div class='nums'>"
+        f"<h2>Accuracy (ISO 9283 Sect. 7.2)</h2>{summary}<div class='note'><ul>{what}</ul></div></div>"
+        "</section>"
+        + per_pose
+        + f"<section><div class='nums'><h2>Formulas</h2><ul>{formulas}</ul></div></section>"
+        + "</main></body></html>\n"
+    )
+
+
+def write_validation(d: dict, out_dir: Path) -> list[Path]:
+    """validation.html, validation.png and validation.json in out_dir (created), each written atomically."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    blob = figures.validation(d)
+    written = [_write_bytes(out_dir / "validation.png", blob)]
+    write_atomic(out_dir / "validation.json", offline.to_json(d) + "\n")
+    write_atomic(out_dir / "validation.html", validation_page(d, blob))
+    return written + [out_dir / "validation.json", out_dir / "validation.html"]

@@ -1,0 +1,240 @@
+"""`localcal validate report`: ISO 9283 pose accuracy (and repeatability, given cycles) of measured data,
+offline; and what a calibration table predicts at the same joints. Plain functions; the CLI is
+collector.cli_validate, the page collector.validate_page... (here: `page`).
+
+Data with commanded poses: the ipa-ur10 files (``Goal x … Goal yaw``: the commanded TCP pose in the
+controller's base frame, m and rad roll-pitch-yaw = extrinsic x-y-z; that frame is the DH base turned 180°
+about z) with the joints read back and the probe pose measured in the tracker frame.
+
+Registration (tracker → robot base), stated in every result: the least-squares rigid transform of the
+measured probe positions onto the commanded TCP positions (Kabsch; no scale), and the probe-frame → TCP
+rotation as the chordal mean of the per-pose ones. A best fit on the validation data itself: it takes up
+any constant offset and rotation of the robot's errors, so AP is the error beyond a rigid placement of the
+robot in the cell (the usual practice when the base frame is not measured separately), and the mean
+orientation deviation over all poses is zero by construction (the per-pose AP_a, AP_b, AP_c remain).
+
+The table's prediction ("--table"): where the table says the robot really was at the joints read back,
+C(q) T_cmd with C(q) = Y0 S_pred(q) X0⁻¹ FK(q)⁻¹ the base-frame correction of the flange (S_pred(q) the
+table's predicted sensor pose of its end effector: Y_k⁻¹ FK X_k for nearest-local, Y0⁻¹ FK X0 E(q) for a
+residual field), compared with the measurement through the same kind of registration. This is the
+validation the data allows without commanding corrected joints, and is labelled as such.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from calib import calibrate, correctors, iso9283, se3
+from calib import table as table_mod
+from calib.dataset import PoseSet
+from calib.kinematics import RobotModel
+from calib.se3 import Array
+from calib.table import CalibrationTable
+from collector import importers
+from collector.errors import UserError
+
+GOAL_POS = ("Goal x", "Goal y", "Goal z")
+GOAL_RPY = ("Goal roll", "Goal pitch", "Goal yaw")
+# the ipa-ur10 controller's base frame in the DH base frame (the data's README)
+CONTROLLER_IN_DH = se3.make(Rotation.from_euler("z", 180.0, degrees=True).as_matrix(), np.zeros(3))
+REPEATABILITY_NOTE = ("one cycle per pose: accuracy only; repeatability (RP) needs the same pose attained "
+                      "in repeated cycles")
+
+
+@dataclass(frozen=True)
+class Commanded:
+    """Measured data with the pose each measurement was commanded to (robot base frame, mm)."""
+
+    poses: PoseSet  # joints read back, S = measured probe pose (sensor frame)
+    T_cmd: Array  # (N, 4, 4) commanded TCP pose in the DH base frame
+    source: str
+
+
+@dataclass(frozen=True)
+class Registration:
+    """Sensor (tracker) → robot base Y, probe frame → TCP rotation W (4x4, no translation), fit rms."""
+
+    Y: Array
+    W: Array
+    pos_rms_mm: float
+    n_poses: int
+    method: str
+
+    def to_dict(self) -> dict:
+        return {"method": self.method, "n_poses": self.n_poses, "pos_rms_mm": self.pos_rms_mm,
+                "Y_sensor_to_base": _six(self.Y), "W_probe_to_tcp": _six(self.W)}
+
+
+def _six(T: Array) -> dict:
+    return {**dict(zip(("x_mm", "y_mm", "z_mm"), map(float, T[:3, 3]), strict=True)),
+            **dict(zip(("rx_deg", "ry_deg", "rz_deg"), map(float, np.degrees(se3.to_rotvec(T))),
+                       strict=True))}
+
+
+# ---- reading --------------------------------------------------------------------------------------
+def has_commanded(path: Path) -> bool:
+    """Whether a measurement file carries commanded poses (the ipa-ur10 Goal columns)."""
+    try:
+        with open(path, encoding="utf-8-sig") as f:
+            head = f.readline()
+    except (OSError, UnicodeDecodeError):
+        return False
+    return all(c in head.split(";") for c in GOAL_POS + GOAL_RPY)
+
+
+def read_commanded(path: Path) -> Commanded:
+    """An ipa-ur10 measurement file with its Goal columns; one-line errors for anything else."""
+    path = Path(path)
+    if not has_commanded(path):
+        raise UserError(f"{path.name}: no commanded poses (expected the ipa-ur10 columns "
+                        f"{', '.join(GOAL_POS + GOAL_RPY)}); give a validation SESSION or such a file")
+    poses = importers.read_poses(path, preset="ipa-ur10")
+    t = importers.read_table(path, separator=";")
+    p_mm = 1000.0 * t.columns(list(GOAL_POS), ",")
+    rpy = t.columns(list(GOAL_RPY), ",")
+    if len(p_mm) != len(poses):
+        raise UserError(f"{path.name}: {len(p_mm)} commanded poses for {len(poses)} measurements")
+    G = se3.make(Rotation.from_euler("xyz", rpy).as_matrix(), p_mm)
+    return Commanded(poses, CONTROLLER_IN_DH @ G, str(path))
+
+
+# ---- registration ---------------------------------------------------------------------------------
+def kabsch(src: Array, dst: Array) -> Array:
+    """The rigid transform (4, 4) minimising Σ |T src_j − dst_j|² over points (N, 3) (no scale)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    return se3.make(R, cd - R @ cs)
+
+
+def register(T_ref: Array, S: Array) -> Registration:
+    """Best-fit registration of measured poses S (sensor frame) onto reference poses T_ref (base frame):
+    Y by Kabsch on the positions, W = chordal mean of (Y S_j)ᵀ T_ref_j rotations."""
+    Y = kabsch(S[:, :3, 3], T_ref[:, :3, 3])
+    M = (np.swapaxes((Y @ S)[:, :3, :3], -1, -2) @ T_ref[:, :3, :3]).sum(0)
+    W = se3.make(se3.project_to_so3(M), np.zeros(3))
+    res = se3.apply(Y, S[:, :3, 3]) - T_ref[:, :3, 3]
+    return Registration(Y, W, float(np.sqrt((res ** 2).sum(-1).mean())), len(S),
+                        "best fit on these poses (Kabsch on positions, chordal mean of the tool rotation)")
+
+
+def attained(reg: Registration, S: Array) -> Array:
+    """The measured poses as TCP poses in the base frame: Y S W."""
+    return reg.Y @ S @ reg.W
+
+
+# ---- what a table predicts -----------------------------------------------------------------------
+def table_prediction(table: CalibrationTable, q: Array, model: RobotModel, corrector: str
+                     ) -> tuple[Array, dict]:
+    """C(q) (M, 4, 4): the base-frame correction of the flange pose the table predicts at joints q (the
+    module docstring), and where it comes from (entries / region)."""
+    table.check_model(model)
+    R = model.fk(q)
+    if corrector == "global":
+        return np.broadcast_to(np.eye(4), R.shape).copy(), {"corrector": "global"}
+    if corrector == "nearest-local":
+        usable = np.flatnonzero(table.usable)
+        if usable.size == 0:
+            raise UserError("every entry of the table is degenerate: only its global calibration is usable")
+        near = calibrate.neighbours(np.asarray(table.q_centre_rad)[usable], q, 1, exclude_self=False)
+        k = usable[near[:, 0]]
+        S_pred = se3.inv(np.asarray(table.Y)[k]) @ R @ np.asarray(table.X)[k]
+        d = np.abs(q - np.asarray(table.q_centre_rad)[k]).sum(-1)
+        lo, hi = np.asarray(table.domain_lo_rad)[k], np.asarray(table.domain_hi_rad)[k]
+        inside = ((q >= lo) & (q <= hi)).all(-1)
+        info = {"corrector": corrector, "entry_distance_median_deg": float(np.degrees(np.median(d))),
+                "n_inside": int(inside.sum()), "inside_means": "inside the joint domain of the nearest entry"}
+    else:
+        state = correctors.state_of(table, model)
+        if state is None or (corrector == "field" and state.field_gp is None) or (
+                corrector == "field-idw" and state.field_idw is None):
+            raise UserError(f"--corrector {corrector}: the table holds no state for it (build the table "
+                            f"with --corrector {corrector})")
+        Xq, *_, nearest = state.predict_field(corrector, q, model)
+        S_pred = se3.inv(table.Y0) @ R @ Xq
+        inside = state.region.inside(nearest)
+        info = {"corrector": corrector, "nearest_median_deg": float(np.degrees(np.median(nearest))),
+                "n_inside": int(inside.sum()), "inside_means": "inside the table's measured region "
+                f"(nearest measured pose within {np.degrees(state.region.max_rad):.1f}° of joint distance)"}
+    C = table.Y0 @ S_pred @ table.X0_inv @ se3.inv(R)
+    return C, info
+
+
+def table_corrector(table: CalibrationTable, corrector: str | None) -> str:
+    """The corrector to evaluate: the one asked for, else the table's default (auto → its choice)."""
+    name = corrector or table.default_corrector
+    if name == "auto":
+        name = (table.correctors or {}).get("auto", "nearest-local")
+    if name not in correctors.CHOICES or name == "auto":
+        names = ", ".join(c for c in correctors.CHOICES if c != "auto")
+        raise UserError(f"--corrector {name!r}: one of {names}")
+    return name
+
+
+# ---- the result ------------------------------------------------------------------------------------
+def summary(st: iso9283.PoseStatistics) -> dict:
+    """Over all poses: mean, median, 95th percentile and max of AP_P; mean and std of each component."""
+    ap = st.AP_P_mm
+    abc = np.degrees(st.AP_abc_rad)
+    out = {"n_poses": len(ap), "AP_P_mean_mm": float(ap.mean()), "AP_P_median_mm": float(np.median(ap)),
+           "AP_P_p95_mm": float(np.percentile(ap, 95)), "AP_P_max_mm": float(ap.max())}
+    for m, k in enumerate("xyz"):
+        v = st.AP_xyz_mm[:, m]
+        out[f"AP_{k}_mean_mm"], out[f"AP_{k}_std_mm"] = float(v.mean()), _std(v)
+    for m, k in enumerate("abc"):
+        out[f"AP_{k}_mean_deg"], out[f"AP_{k}_std_deg"] = float(abc[:, m].mean()), _std(abc[:, m])
+    out["AP_abc_max_deg"] = float(np.abs(abc).max())
+    rp = st.RP_l_mm[np.isfinite(st.RP_l_mm)]
+    out["RP_l_max_mm"] = float(rp.max()) if rp.size else None
+    return out
+
+
+def _std(v: Array) -> float | None:
+    return float(np.std(v, ddof=1)) if len(v) > 1 else None
+
+
+def _block(key: str, label: str, T_ref: Array, S: Array, what: str) -> dict:
+    """One column of the result: registration, summary and per-pose figures of one cycle per pose."""
+    reg = register(T_ref, S)
+    st = iso9283.pose_statistics(T_ref, attained(reg, S)[:, None])
+    return {"key": key, "label": label, "what": what, "registration": reg.to_dict(), "summary": summary(st),
+            **st.to_dict([str(i) for i in range(len(S))])}
+
+
+def offline_report(data: Commanded, model: RobotModel, table: CalibrationTable | None = None,
+                   corrector: str | None = None, table_path: str = "") -> dict:
+    """The ISO 9283 figures of measured data as run (nominal) and, with a table, as the table predicts."""
+    poses = data.poses
+    blocks = [_block("nominal", "nominal (as run)", data.T_cmd, poses.S,
+                     "commanded TCP pose vs the measured pose, after the registration stated")]
+    notes = [REPEATABILITY_NOTE]
+    if table is not None:
+        name = table_corrector(table, corrector)
+        C, info = table_prediction(table, poses.q_rad, model, name)
+        blk = _block("table", f"predicted by the table ({name})", C @ data.T_cmd, poses.S,
+                     "where the table says the robot was at the joints read back, vs the measurement, after "
+                     "the same kind of registration: the prediction at the joints as run, not a run with "
+                     "corrected joints")
+        blk.update(table=table_path, **info)
+        blocks.append(blk)
+        out_n = len(poses) - info.get("n_inside", len(poses))
+        if out_n:
+            notes.append(f"{out_n} of {len(poses)} poses are not {info['inside_means']}: there the table's "
+                         "prediction is an extrapolation, not a validation of it")
+    return {"kind": "offline", "source": data.source, "robot": model.name, "n_poses": len(poses), "cycles": 1,
+            "frame": FRAME, "formulas": FORMULAS, "notes": notes, "blocks": blocks,
+            "software": {"name": "localcal", "version": table_mod.software_version()}}
+
+
+FRAME = "robot base (the model's DH base frame); angles about its x, y, z axes"
+FORMULAS = {
+    "AP_P": "sqrt(AP_x² + AP_y² + AP_z²), (AP_x, AP_y, AP_z) = mean attained position − commanded position",
+    "AP_abc": "mean of rotvec(R_attained R_commandedᵀ): small angles about the base x, y, z axes",
+    "RP_l": "l̄ + 3 S_l, l_j = |attained_j − mean attained|, S_l = sqrt(Σ (l_j − l̄)² / (n − 1))",
+    "RP_abc": "± 3 S_a (S_b, S_c): sample standard deviation of the angles over the n cycles",
+}
