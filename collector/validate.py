@@ -1,6 +1,6 @@
 """`localcal validate report`: ISO 9283 pose accuracy (and repeatability, given cycles) of measured data,
-offline; and what a calibration table predicts at the same joints. Plain functions; the CLI is
-collector.cli_validate, the page collector.validate_page... (here: `page`).
+offline, and what a calibration table predicts at the same joints. Plain functions; the CLI is
+collector.cli_validate, the page collector.report_html.validation_page.
 
 Data with commanded poses: the ipa-ur10 files (``Goal x … Goal yaw``: the commanded TCP pose in the
 controller's base frame, m and rad roll-pitch-yaw = extrinsic x-y-z; that frame is the DH base turned 180°
@@ -11,13 +11,16 @@ measured probe positions onto the commanded TCP positions (Kabsch; no scale), an
 rotation as the chordal mean of the per-pose ones. A best fit on the validation data itself: it takes up
 any constant offset and rotation of the robot's errors, so AP is the error beyond a rigid placement of the
 robot in the cell (the usual practice when the base frame is not measured separately), and the mean
-orientation deviation over all poses is zero by construction (the per-pose AP_a, AP_b, AP_c remain).
+orientation deviation over all poses is zero by construction (the per-pose AP_a, AP_b, AP_c remain). The
+probe's origin is taken as the TCP's: a constant offset between them in the tool frame is a constant
+offset in the base frame when the orientation is held (series D), and the fit takes it up.
 
 The table's prediction ("--table"): where the table says the robot really was at the joints read back,
-C(q) T_cmd with C(q) = Y0 S_pred(q) X0⁻¹ FK(q)⁻¹ the base-frame correction of the flange (S_pred(q) the
-table's predicted sensor pose of its end effector: Y_k⁻¹ FK X_k for nearest-local, Y0⁻¹ FK X0 E(q) for a
-residual field), compared with the measurement through the same kind of registration. This is the
-validation the data allows without commanding corrected joints, and is labelled as such.
+C(q) T_cmd with C(q) = FK(q) X(q) X0⁻¹ FK(q)⁻¹ the base-frame displacement of the flange that the table
+predicts (FK X(q) = Y0 S_pred(q): Y0 Y_k⁻¹ FK X_k for nearest-local, FK X0 E(q) for a residual field),
+compared with the measurement through the same kind of registration. It assumes the commanded TCP is the
+table's end effector or near it (series D's TCP: 109 mm out along the flange axis, series B's probe 93 mm).
+This is the validation the data allows without commanding corrected joints, and is labelled as such.
 """
 
 from __future__ import annotations

@@ -1,0 +1,144 @@
+"""`localcal validate report`: series D's ISO 9283 accuracy against an independent computation, and a
+table's prediction judged against the simulated truth."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import run
+from scipy.spatial.transform import Rotation
+
+from calib import synthetic
+from calib.dataset import PoseSet
+from calib.kinematics import RobotModel
+from collector import offline, validate
+
+DATA = Path(__file__).parent / "data" / "ipa-ur10"
+SERIES_D = DATA / "series_D_iso_cubes.csv"
+SERIES_B = DATA / "series_B_joint_configurations.csv"
+
+
+def _independent_series_d() -> tuple[np.ndarray, np.ndarray]:
+    """Per pose AP_P (mm) and orientation deviation (deg), straight from the file and the data's README:
+    goals in m and extrinsic roll-pitch-yaw (rad) in the controller frame (DH base turned 180° about z),
+    probe poses in mm and intrinsic XYZ Euler degrees; best-fit registration by scipy's align_vectors and
+    Rotation.mean, then a loop over poses."""
+    lines = SERIES_D.read_text().replace(",", ".").splitlines()
+    col = {name: i for i, name in enumerate(lines[0].split(";"))}
+    rows = [[float(v) for v in line.split(";")] for line in lines[1:] if line.strip()]
+    flip = Rotation.from_euler("z", np.pi)
+    cmd_p, cmd_R, mes_p, mes_R = [], [], [], []
+    for r in rows:
+        g = np.array([r[col[f"Goal {k}"]] for k in "xyz"]) * 1000.0
+        cmd_p.append(flip.apply(g))
+        rpy = [r[col[f"Goal {k}"]] for k in ("roll", "pitch", "yaw")]
+        cmd_R.append(flip * Rotation.from_euler("xyz", rpy))
+        mes_p.append(np.array([r[col[f"measurement_{k}"]] for k in "xyz"]))
+        mes_R.append(Rotation.from_euler("XYZ", [r[col[f"measurement_r{k}"]] for k in "xyz"], degrees=True))
+    cmd_p, mes_p = np.array(cmd_p), np.array(mes_p)
+    rot, _ = Rotation.align_vectors(cmd_p - cmd_p.mean(0), mes_p - mes_p.mean(0))
+    t = cmd_p.mean(0) - rot.apply(mes_p.mean(0))
+    tool = Rotation.concatenate([(rot * m).inv() * c for m, c in zip(mes_R, cmd_R, strict=True)]).mean()
+    ap, ang = [], []
+    for cp, cR, mp, mR in zip(cmd_p, cmd_R, mes_p, mes_R, strict=True):
+        ap.append(np.linalg.norm(rot.apply(mp) + t - cp))
+        ang.append(np.degrees((rot * mR * tool * cR.inv()).as_rotvec()))
+    return np.array(ap), np.array(ang)
+
+
+@pytest.fixture(scope="module")
+def series_b_table(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("table") / "table.json"
+    poses = offline.load_data(SERIES_B, preset="ipa-ur10")
+    from calib import table as tbl
+
+    tbl.save(offline.build(poses, RobotModel.load("ur10")), path)
+    return path
+
+
+def test_series_d_accuracy_matches_an_independent_computation(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture) -> None:
+    code, out, err = run(["validate", "report", str(SERIES_D), "-o", str(tmp_path), "--json"], capsys)
+    assert code == 0, err
+    d = json.loads(out)
+    assert d == json.loads((tmp_path / "validation.json").read_text())
+    nominal = d["blocks"][0]
+    assert nominal["key"] == "nominal" and len(nominal["poses"]) == d["n_poses"] == 632
+    ap, ang = _independent_series_d()
+    ours = np.array([p["AP_P_mm"] for p in nominal["poses"]])
+    assert np.abs(ours - ap).max() < 1e-6
+    ours_abc = np.array([[p[f"AP_{k}_deg"] for k in "abc"] for p in nominal["poses"]])
+    assert np.abs(ours_abc - ang).max() < 1e-6
+    s = nominal["summary"]
+    assert s["AP_P_mean_mm"] == pytest.approx(ap.mean()) and s["AP_P_max_mm"] == pytest.approx(ap.max())
+    assert s["AP_P_median_mm"] == pytest.approx(np.median(ap))
+    # the figures themselves (measured: mean 1.05 mm, max 2.25 mm; orientation within 0.2 deg)
+    assert 0.5 < s["AP_P_mean_mm"] < 2.0 and s["AP_P_max_mm"] < 4.0 and s["AP_abc_max_deg"] < 0.5
+    # one cycle per pose: no repeatability, and the page says why
+    assert all(p["RP_l_mm"] is None and p["RP_a_deg"] is None for p in nominal["poses"])
+    assert s["RP_l_max_mm"] is None and any("repeatability" in n for n in d["notes"])
+    assert "best fit" in nominal["registration"]["method"]
+    html = (tmp_path / "validation.html").read_text()
+    assert "Registration: best fit" in html and "repeatability (RP) needs" in html and "RP_l" in html
+
+
+def test_series_d_with_a_series_b_table_is_labelled_a_prediction(series_b_table: Path, tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture) -> None:
+    code, out, err = run(["validate", "report", str(SERIES_D), "-o", str(tmp_path), "--table",
+                          str(series_b_table), "--json"], capsys)
+    assert code == 0, err
+    d = json.loads(out)
+    nominal, table = d["blocks"]
+    assert table["key"] == "table" and table["label"] == "predicted by the table (nearest-local)"
+    assert "not a run with corrected joints" in table["what"]
+    # series D's joints are far from series B's (another set-up): the table cannot vouch for them, says so
+    assert table["n_inside"] == 0
+    assert any("632 of 632 poses" in n and "extrapolation" in n for n in d["notes"])
+    assert "predicted by the table" in (tmp_path / "validation.html").read_text()
+
+
+def test_the_global_corrector_predicts_the_nominal_pose(series_b_table: Path) -> None:
+    """C(q) = I for the global calibration: its 'prediction' is the commanded pose, figures identical."""
+    data = validate.read_commanded(SERIES_D)
+    model = RobotModel.load("ur10")
+    d = validate.offline_report(data, model, offline.load_table(series_b_table), "global")
+    a, b = d["blocks"]
+    assert [p["AP_P_mm"] for p in a["poses"]] == pytest.approx([p["AP_P_mm"] for p in b["poses"]], abs=1e-9)
+
+
+def test_a_field_idw_table_predicts_the_true_pose_on_the_simulated_cell(ur10: RobotModel) -> None:
+    """Known truth: poses near a dense training set, commanded with the nominal model and the table's tool
+    (X0, as a controller's TCP would be set); the field's prediction of where the robot was is far closer
+    to the measurement than the commanded pose (measured: 0.03 mm vs 0.9 mm median)."""
+    train = synthetic.make_dense(ur10, 250, seed=5)
+    rng = np.random.default_rng(6)
+    q = train.poses.q_rad[:60] + rng.uniform(-1, 1, (60, 6)) * np.radians(2.0)
+    _, S = synthetic.measure(train.truth, train.plate, train.holders_flange_mm, q, rng)
+    poses = PoseSet(q, S, np.full(60, -1), np.zeros(60, dtype=int), source="sim")
+    table = offline.build(train.poses, ur10, corrector="field-idw")
+    data = validate.Commanded(poses, ur10.fk(q) @ table.X0, "sim")
+    d = validate.offline_report(data, ur10, table, "field-idw")
+    nominal, pred = (b["summary"] for b in d["blocks"])
+    assert nominal["AP_P_median_mm"] > 0.3  # the hidden errors are visible after the rigid registration
+    assert pred["AP_P_median_mm"] < 0.2 * nominal["AP_P_median_mm"]
+    assert d["blocks"][1]["n_inside"] == 60 and len(d["notes"]) == 1
+
+
+@pytest.fixture(scope="module")
+def ur10() -> RobotModel:
+    return RobotModel.load("ur10")
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["validate", "report", str(DATA / "series_B_calibration_handeye.csv"), "-o", "{tmp}"],
+     "no commanded poses"),
+    (["validate", "report", "{tmp}/missing.csv", "-o", "{tmp}"], "no such file"),
+    (["validate", "report", str(SERIES_D), "-o", "{tmp}", "--corrector", "field"], "--corrector applies"),
+])
+def test_bad_input_is_one_line(argv: list[str], message: str, tmp_path: Path,
+                               capsys: pytest.CaptureFixture) -> None:
+    code, out, err = run([a.replace("{tmp}", str(tmp_path)) for a in argv], capsys)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
