@@ -354,8 +354,9 @@ PER_POSE_COLS = ("cycles", "AP_P_mm", "AP_x_mm", "AP_y_mm", "AP_z_mm", "AP_a_deg
 
 def _reg_text(r: dict) -> str:
     y = r["Y_sensor_to_base"]
-    return (f"{html.escape(r['method'])}, {r['n_poses']} poses, rms {r['pos_rms_mm']:.3f} mm; "
-            "Y (sensor → base): "
+    rms = r.get("pos_rms_mm")
+    fit = f", rms {rms:.3f} mm" if rms is not None and np.isfinite(rms) else ""
+    return (f"{html.escape(r['method'])}, {r['n_poses']} poses{fit}; Y (sensor → base): "
             f"t = ({y['x_mm']:.2f}, {y['y_mm']:.2f}, {y['z_mm']:.2f}) mm, rotation vector "
             f"({y['rx_deg']:.4f}, {y['ry_deg']:.4f}, {y['rz_deg']:.4f})°")
 

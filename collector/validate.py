@@ -241,3 +241,186 @@ FORMULAS = {
     "RP_l": "l̄ + 3 S_l, l_j = |attained_j − mean attained|, S_l = sqrt(Σ (l_j − l̄)² / (n − 1))",
     "RP_abc": "± 3 S_a (S_b, S_c): sample standard deviation of the angles over the n cycles",
 }
+
+
+# ---- the test plan (localcal validate plan) --------------------------------------------------------
+PLAN_KIND = "iso9283"
+AUTO_EDGES_MM = (1000.0, 800.0, 600.0, 500.0, 400.0, 300.0, 200.0, 150.0, 100.0)
+
+
+@dataclass(frozen=True)
+class TestPoses:
+    """The five ISO poses: end-effector poses in the base frame of the table's global registration (Y0),
+    the same poses in the sensor (world) frame, and the joints that command them."""
+
+    T_base: Array  # (5, 4, 4)
+    T_world: Array  # (5, 4, 4) = Y0⁻¹ T_base
+    q_rad: Array  # (5, n)
+    ik_ok: np.ndarray  # (5,)
+    mode: str  # nominal | corrected
+    corrector: str  # global for nominal
+
+
+def measured_region(table: CalibrationTable) -> tuple[Array, Array]:
+    """The table's measured end-effector poses in its base frame: positions (K, 3) and their mean
+    orientation (3, 3) (chordal): the default place and orientation of the cube."""
+    T = table.Y0 @ np.asarray(table.S_target)
+    return T[:, :3, 3], se3.project_to_so3(T[:, :3, :3].sum(0))
+
+
+def solve_joints(table: CalibrationTable, model: RobotModel, T_base: Array, corrector: str,
+                 q_seed: Array | None = None) -> TestPoses:
+    """Joints for the poses through the table's corrector ('global': the robot's own model and the global
+    registration), all seeded in one arm configuration: P1's (from q_seed or the table's nearest entry)."""
+    from calib import correct
+
+    T_world = se3.inv(table.Y0) @ T_base
+    first = correct.correct(table, T_world[:1], model, corrector=corrector, ik=True, q_seed=q_seed)
+    seed = np.asarray(first.q_rad)[0]
+    c = correct.correct(table, T_world, model, corrector=corrector, ik=True,
+                        q_seed=np.broadcast_to(seed, (len(T_base), model.n_joints)))
+    return TestPoses(T_base, T_world, np.asarray(c.q_rad), np.asarray(c.ik_ok, dtype=bool),
+                     "nominal" if corrector == "global" else "corrected", corrector)
+
+
+def cycle_plan(model: RobotModel, tp: TestPoses, cycles: int, *, speed_deg_s: float = 20.0,
+               accel_deg_s2: float = 40.0, settle_s: float = 0.3, samples: int = 50,
+               envelope_margin_deg: float = 2.0, extra: dict | None = None) -> object:
+    """The campaign plan of the test: ISO poses P1..P5 as targets 1..5, each cycle of a pose its own plan
+    pose (fiducial = cycle, offset 0: the engine records a pose once), visited cycle by cycle in the ISO
+    order P1, P5, P4, P3, P2, so every pose is approached from the same pose each cycle."""
+    from calib import plan as cplan
+
+    n = model.n_joints
+    plan = cplan.build_plan(
+        model, tp.q_rad, np.arange(1, 6), np.zeros((cycles - 1, n)), "target", pattern="iso9283-cycles",
+        speed_rad_s=np.radians(speed_deg_s), accel_rad_s2=np.radians(accel_deg_s2), settle_s=settle_s,
+        samples=samples, envelope_margin_rad=np.radians(envelope_margin_deg), optimize=False, extra=extra)
+    seq = iso9283.cycle_sequence(cycles)  # ISO pose index per visit
+    cyc = np.repeat(np.arange(cycles), 5)
+    vp = seq * cycles + cyc  # build_plan numbers target k's cycle c as pose k * cycles + c
+    vh = [cplan.HOLDERS] * len(vp)
+    est = cplan.estimate(plan.q_rad, vp, vh, speed_rad_s=plan.speed_rad_s, accel_rad_s2=plan.accel_rad_s2,
+                         settle_s=settle_s, samples=samples, smr_move_s=0.0)
+    from dataclasses import replace
+
+    return replace(plan, visit_pose=vp, visit_holders=vh, estimate=est)
+
+
+def check_plan(plan: object, model: RobotModel, setup: object, link_radius_mm: float) -> dict:
+    """The campaign plan's pre-motion checks (joint limits, configuration, visibility, self-collision) on
+    every pose of the test, as plan.checks."""
+    from calib import plan_checks
+
+    k = np.asarray(plan.target) - 1
+    res = plan_checks.run_checks(model, plan.target_q_rad, plan.q_rad, k, plan.fiducial, view=setup.view,
+                                 holders_flange_mm=setup.holders_mm, facing_flange=setup.facing,
+                                 link_radius_mm=link_radius_mm, target_names=plan.target_id)
+    return plan_checks.checks_json(res)
+
+
+def plan_failures(checks: dict) -> list[str]:
+    return [f"{name}: {c.get('detail', '')}" for name, c in checks.items() if not c.get("ok", True)]
+
+
+def make_test(table: CalibrationTable, model: RobotModel, centre_mm: Array | None, edge_mm: float | None,
+              R: Array | None, plane: str, corrector: str, q_seed: Array | None, setup: object,
+              link_radius_mm: float) -> tuple[TestPoses, float, Array, dict]:
+    """The test poses of a given cube, or (edge None) the largest cube of AUTO_EDGES_MM about the centre
+    (default: the middle of the table's measured poses) whose poses all have joints and pass every check.
+    Returns the poses, the edge, the centre and the checks of one cycle."""
+    pos, R_mean = measured_region(table)
+    centre = np.median(pos, axis=0) if centre_mm is None else np.asarray(centre_mm, dtype=float)
+    R = R_mean if R is None else R
+    for edge in (AUTO_EDGES_MM if edge_mm is None else (edge_mm,)):
+        tp = solve_joints(table, model, iso9283.cube_poses(centre, edge, R, plane), corrector, q_seed)
+        ok = bool(tp.ik_ok.all())
+        checks = check_plan(cycle_plan(model, tp, 1), model, setup, link_radius_mm) if ok else {}
+        if tp.ik_ok.all() and not plan_failures(checks):
+            return tp, edge, centre, checks
+        if edge_mm is not None:
+            return tp, edge, centre, checks
+    raise UserError(f"--cube auto: no cube of {AUTO_EDGES_MM[-1]:g} mm or more about ({centre[0]:.0f}, "
+                    f"{centre[1]:.0f}, {centre[2]:.0f}) mm has joints for all five poses passing every check")
+
+
+def validation_extra(tp: TestPoses, table: CalibrationTable, table_path: str, centre: Array, edge: float,
+                     plane: str, cycles: int) -> dict:
+    """plan.extra["validation"]: what `validate report SESSION` needs (commanded poses, registration)."""
+    six = lambda T: [*map(float, T[:3, 3]), *map(float, np.degrees(se3.to_rotvec(T)))]  # noqa: E731
+    return {"validation": {
+        "kind": PLAN_KIND, "mode": tp.mode, "corrector": tp.corrector, "table": table_path,
+        "cycles": cycles, "cube": {"centre_mm": list(map(float, centre)), "edge_mm": float(edge),
+                                   "plane": plane, "fraction": iso9283.CORNER_FRACTION},
+        "poses_base": [six(T) for T in tp.T_base], "poses_world": [six(T) for T in tp.T_world],
+        "Y0": six(table.Y0), "X0": six(table.X0), "plate": table.plate,
+        "units": "x_mm, y_mm, z_mm, rx_deg, ry_deg, rz_deg (rotation vector); base = the table's Y0 frame",
+    }}
+
+
+# ---- a recorded test (validate report SESSION) -------------------------------------------------------
+def _from_six(v: object) -> Array:
+    a = np.asarray(v, dtype=float).reshape(-1, 6)
+    return se3.from_rotvec(np.radians(a[:, 3:]), a[:, :3])
+
+
+def session_block(folder: Path) -> dict:
+    """One recorded ISO test: per pose P1-P5 over its cycles, attained = Y0 S (the table's registration,
+    the same one that commanded it), S from the SMR triplets on the table's plate geometry."""
+    from calib import triplet
+    from calib.plan import HOLDERS
+    from collector.campaign import session
+
+    s = session.Session.open(folder)
+    v = s.plan.extra.get("validation")
+    if not isinstance(v, dict) or v.get("kind") != PLAN_KIND:
+        raise UserError(f"{folder}: not an ISO 9283 validation session (plan one with `localcal validate "
+                        "plan`)")
+    rec = s.read()
+    poses = s.complete_poses(rec)
+    if not poses:
+        raise UserError(f"{folder}: no complete pose recorded yet (run `localcal run` on it)")
+    P = np.array([[rec.state.smr[(p, h)]["point_mm"] for h in HOLDERS] for p in poses], dtype=float)
+    plate = (triplet.PlateGeometry.from_dict(v["plate"]) if v.get("plate")
+             else triplet.PlateGeometry.from_measurements(P))
+    S, _ = triplet.register(plate, P)
+    cycles = int(v["cycles"])
+    T_att = np.full((5, cycles, 4, 4), np.nan)
+    idx = np.array(poses)
+    T_att[s.plan.target[idx] - 1, s.plan.fiducial[idx]] = _from_six(v["Y0"])[0] @ S
+    T_cmd = _from_six(v["poses_base"])
+    missing = int(np.isnan(T_att[..., 0, 0]).sum())
+    st = iso9283.pose_statistics(T_cmd, T_att)
+    nominal = v["mode"] == "nominal"
+    label = "nominal" if nominal else f"corrected ({v['corrector']})"
+    how = "the robot's model and the global registration" if nominal else f"the table's {v['corrector']}"
+    reg = {"method": "the table's global registration Y0 (not refitted)", "n_poses": len(poses),
+           "pos_rms_mm": float("nan"), "Y_sensor_to_base": _six(_from_six(v["Y0"])[0]),
+           "W_probe_to_tcp": _six(np.eye(4))}
+    return {"key": v["mode"], "label": label, "session": str(folder), "cycles": cycles,
+            "missing_cycles": missing,
+            "what": f"commanded through {how}, {cycles} cycles in the ISO order P1, P5, P4, P3, P2",
+            "registration": reg,
+            "cube": v["cube"], "summary": summary(st), **st.to_dict()}
+
+
+def session_report(folders: list[Path], robot: str) -> dict:
+    """One or more recorded ISO tests side by side (e.g. nominal and corrected on the same cube)."""
+    blocks = [session_block(f) for f in folders]
+    notes = [f"{b['label']}: {b['missing_cycles']} cycle(s) missing (skipped or not yet run)"
+             for b in blocks if b["missing_cycles"]]
+    if any(b["cycles"] < 2 for b in blocks):
+        notes.append(REPEATABILITY_NOTE)
+    cubes = {json_key(b["cube"]) for b in blocks}
+    if len(cubes) > 1:
+        notes.append("the sessions test different cubes: compare their figures with care")
+    return {"kind": "session", "source": ", ".join(str(f) for f in folders), "robot": robot,
+            "n_poses": 5, "cycles": max(b["cycles"] for b in blocks), "frame": "robot base of the table's "
+            "global registration (Y0); angles about its x, y, z axes", "formulas": FORMULAS, "notes": notes,
+            "blocks": blocks, "software": {"name": "localcal", "version": table_mod.software_version()}}
+
+
+def json_key(d: dict) -> str:
+    import json
+
+    return json.dumps(d, sort_keys=True)
