@@ -20,6 +20,8 @@ def cmd_report(
     data: Annotated[Path, typer.Argument(help="validation SESSION folder or measurement file with commanded "
                                               "poses (ipa-ur10 series D)")],
     out: Annotated[Path, typer.Option("-o", "--out", help="folder for validation.html/.json/.png (created)")],
+    more: Annotated[list[Path] | None, typer.Argument(
+        help="more validation sessions, side by side (e.g. nominal and corrected)")] = None,
     robot: Annotated[str | None, typer.Option(help="built-in robot model (default: the data's)")] = None,
     table: Annotated[Path | None, typer.Option(
         help="calibration table: also what it predicts at these joints")] = None,
@@ -31,18 +33,26 @@ def cmd_report(
     """ISO 9283 AP and RP per pose (accuracy only for one cycle per pose), HTML + JSON in OUT."""
     from collector import offline, report_html, validate
 
-    if not data.exists():
-        raise FileNotFoundError(f"no such file or folder: {data}")
+    more = more or []
+    for f in (data, *more):
+        if not f.exists():
+            raise FileNotFoundError(f"no such file or folder: {f}")
     if corrector is not None and table is None:
         raise UserError("--corrector applies to --table; give the table too")
     tab = offline.load_table(table) if table is not None else None
-    if data.is_dir():
-        raise UserError(f"{data}: validation sessions are not supported yet; give a measurement file "
-                                 "with commanded poses")
-    cmd = validate.read_commanded(data)
-    model = offline.resolve_model(robot, None, None, cmd.poses.meta.get("model"))
-    offline.check_joints(cmd.poses, model)
-    d = validate.offline_report(cmd, model, tab, corrector, table_path=str(table or ""))
+    if data.is_dir() or more:
+        folders = [data, *more]
+        if tab is not None:
+            raise UserError("--table applies to a measurement file; a validation session names its table")
+        for f in folders:
+            if not f.is_dir():
+                raise UserError(f"{f}: not a session folder (several DATA must all be validation sessions)")
+        d = validate.session_report(folders, robot or "")
+    else:
+        cmd = validate.read_commanded(data)
+        model = offline.resolve_model(robot, None, None, cmd.poses.meta.get("model"))
+        offline.check_joints(cmd.poses, model)
+        d = validate.offline_report(cmd, model, tab, corrector, table_path=str(table or ""))
     written = report_html.write_validation(d, out)
     if json_out:
         typer.echo(offline.to_json(d))
@@ -51,6 +61,9 @@ def cmd_report(
         typer.echo(f"note: {n}", err=True)
     for b in d["blocks"]:
         s = b["summary"]
+        if d["kind"] == "session":
+            typer.echo(_session_line(b))
+            continue
         typer.echo(f"{b['label']}: AP_P mean {s['AP_P_mean_mm']:.3f} mm, median "
                    f"{s['AP_P_median_mm']:.3f} mm, "
                    f"max {s['AP_P_max_mm']:.3f} mm over {s['n_poses']} poses "
@@ -58,7 +71,121 @@ def cmd_report(
     typer.echo(f"wrote {written[-1]}")
 
 
+def _session_line(b: dict) -> str:
+    parts = [f"{p['pose']} AP_P {p['AP_P_mm']:.3f} mm RP_l "
+             + ("—" if p["RP_l_mm"] is None else f"{p['RP_l_mm']:.3f} mm") for p in b["poses"]]
+    return f"{b['label']} ({b['cycles']} cycles): " + "; ".join(parts)
+
+
+def _parse(text: str | None, n: int, option: str, unit: str) -> object:
+    from collector.campaign import planning
+
+    return None if text is None else planning.parse_numbers(text, n, option, unit)
+
+
+def cmd_plan(
+    out: Annotated[Path | None, typer.Option("-o", "--out", help="session folder for plan.json (created)")]
+    = None,
+    robot: Annotated[str, typer.Option(help="built-in robot model (ur10, ur10e, ur5e, kuka-lwr4p)")] = "",
+    table: Annotated[Path | None, typer.Option(
+        help="calibration table: its global registration places the cube, its corrector the joints")] = None,
+    corrector: Annotated[str | None, typer.Option(help="the table's corrector (default: the table's own)")]
+    = None,
+    nominal: Annotated[bool, typer.Option(
+        "--nominal", help="joints from the robot's own model and the table's global registration")] = False,
+    cube: Annotated[str | None, typer.Option(
+        help="auto: the largest cube (1000..100 mm) about the centre whose poses pass every check")] = None,
+    cube_centre: Annotated[str | None, typer.Option(
+        help="cube centre 'x,y,z' (mm, robot base) [default: the measured target nearest the middle of all]")]
+    = None,
+    cube_size_mm: Annotated[float | None, typer.Option(help="cube edge (mm)")] = None,
+    plane: Annotated[str, typer.Option(help="diagonal plane C1-C2-C7-C8 | C2-C3-C8-C5 | C3-C4-C5-C6 | "
+                                            "C4-C1-C6-C7")] = "C1-C2-C7-C8",
+    orientation: Annotated[str | None, typer.Option(
+        help="tool orientation 'rx,ry,rz' (rotation vector, deg, robot base) [default: that target's]")] \
+        = None,
+    cycles: Annotated[int, typer.Option(min=1, max=1000, help="cycles (ISO 9283: 30)")] = 30,
+    seed_deg: Annotated[str | None, typer.Option(
+        help="joints 'q1,...' (deg) in the wanted configuration [default: that target's]")] = None,
+    cell: Annotated[Path | None, typer.Option(help="simulated cell TOML (tracker for the checks)")] = None,
+    tracker_pose: Annotated[str | None, typer.Option(
+        help="tracker frame in the robot base 'x,y,z,rx,ry,rz' (mm, deg) for the checks")] = None,
+    samples: Annotated[int, typer.Option(min=1, max=100000, help="tracker samples per SMR")] = 50,
+    speed_deg_s: Annotated[float, typer.Option(help="joint speed (capped by the robot guard)")] = 20.0,
+    accel_deg_s2: Annotated[float, typer.Option(help="joint acceleration (capped by the robot guard)")] \
+        = 40.0,
+    settle_s: Annotated[float, typer.Option(min=0.0, help="wait after each move")] = 0.3,
+    force: Annotated[bool, typer.Option("--force", help="write the plan although checks fail")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON, nothing else")] = False,
+) -> None:
+    """Plan the ISO 9283 test: P1-P5 on the cube's diagonal plane, --cycles cycles; SESSION/plan.json for
+    `localcal run`."""
+    import numpy as np
+
+    from calib import iso9283, se3
+    from collector import offline, validate
+    from collector.campaign import planning
+
+    if out is None:
+        raise UserError("give -o SESSION (the session folder to write plan.json into)")
+    if table is None:
+        raise UserError("give --table TABLE: its global registration places the cube and commands it "
+                        "(--nominal) or its corrector does (--corrector)")
+    if nominal and corrector is not None:
+        raise UserError("give either --nominal or --corrector, not both")
+    if cube not in (None, "auto"):
+        raise UserError(f"--cube {cube!r}: only 'auto' (or give --cube-size-mm)")
+    if (cube == "auto") == (cube_size_mm is not None):
+        raise UserError("give either --cube auto or --cube-size-mm L")
+    if cube_size_mm is not None and not cube_size_mm > 0:
+        raise UserError(f"--cube-size-mm must be > 0, got {cube_size_mm}")
+    try:
+        iso9283.check_plane(plane)
+    except ValueError as exc:
+        raise UserError(f"--plane: {exc}") from None
+    tab = offline.load_table(table)
+    model = offline.resolve_model(robot or None, None, None, tab.robot.get("name"))
+    name = "global" if nominal else validate.table_corrector(tab, corrector)
+    centre = _parse(cube_centre, 3, "--cube-centre", "mm")
+    ori = _parse(orientation, 3, "--orientation", "deg")
+    R = None if ori is None else se3.from_rotvec(np.radians(ori))[:3, :3]
+    setup = planning.resolve_setup(cell, tracker_pose)
+    opts = planning.Options(speed_deg_s=speed_deg_s, accel_deg_s2=accel_deg_s2, settle_s=settle_s,
+                            samples=samples).capped()
+    for w in opts.warnings:
+        typer.echo(f"localcal: warning: {w}", err=True)
+    link = setup.view.link_radius_mm if setup.view is not None else 60.0
+    tp, edge, c, _ = validate.make_test(tab, model, centre, cube_size_mm, R, plane, name,
+                                        offline.parse_seed(seed_deg, model), setup, link)
+    if not tp.ik_ok.all():
+        bad = ", ".join(f"P{i + 1}" for i in np.flatnonzero(~tp.ik_ok))
+        raise UserError(f"no joints for {bad} in the seed's arm configuration: choose another cube")
+    extra = validate.validation_extra(tp, tab, str(table), c, edge, plane, cycles) | setup.info
+    plan = validate.cycle_plan(model, tp, cycles, speed_deg_s=opts.speed_deg_s,
+                               accel_deg_s2=opts.accel_deg_s2, settle_s=settle_s, samples=samples,
+                               extra=extra)
+    plan.checks = validate.check_plan(plan, model, setup, link)
+    bad = validate.plan_failures(plan.checks)
+    summary = planning.summary(plan) | {"validation": extra["validation"]}
+    if not bad or force:
+        written, notes = planning.write_plan(plan, out)
+        summary["plan_file"] = str(written)
+        for n in notes:
+            typer.echo(f"localcal: note: {n}", err=True)
+    if json_out:
+        typer.echo(offline.to_json(summary))
+    elif not bad or force:
+        typer.echo(f"ISO 9283 test, {tp.mode} ({name}): cube {edge:g} mm at ({c[0]:.1f}, {c[1]:.1f}, "
+                   f"{c[2]:.1f}) mm, plane {plane}, {cycles} cycles, {plan.n_poses} poses, "
+                   f"about {plan.estimate['duration_s'] / 60:.1f} min")
+        forced = " (checks failed, recorded in the plan: --force)" if bad else ""
+        typer.echo(f"wrote {summary['plan_file']}{forced}")
+    if bad and not force:
+        raise UserError("plan checks failed, nothing written (--force writes it anyway): " + " | ".join(bad))
+
+
 def register(app: typer.Typer) -> None:
     """Add this module's commands to the root app."""
     validate_app.command("report")(cmd_report)
+    validate_app.command("plan")(cmd_plan)
     app.add_typer(validate_app, name="validate")

@@ -259,13 +259,20 @@ class TestPoses:
     ik_ok: np.ndarray  # (5,)
     mode: str  # nominal | corrected
     corrector: str  # global for nominal
+    in_domain: np.ndarray  # (5,) inside an entry's domain (nearest-local) or the measured region (fields)
+    p_pred_mm: Array  # (5,) the corrector's predicted position error (NaN without a corrector block)
+    bound95_p_mm: Array  # (5,) its 95 % bound
 
 
-def measured_region(table: CalibrationTable) -> tuple[Array, Array]:
-    """The table's measured end-effector poses in its base frame: positions (K, 3) and their mean
-    orientation (3, 3) (chordal): the default place and orientation of the cube."""
+def anchor(table: CalibrationTable) -> tuple[Array, Array, Array]:
+    """The default place of the cube: the measured target nearest the middle (median) of all of them, in
+    the table's base frame: its position (3,), orientation (3, 3) and joints (n,) (the seed, so the test
+    runs in the arm configuration the table measured there)."""
     T = table.Y0 @ np.asarray(table.S_target)
-    return T[:, :3, 3], se3.project_to_so3(T[:, :3, :3].sum(0))
+    usable = np.flatnonzero(table.usable) if np.any(table.usable) else np.arange(len(T))
+    p = T[usable, :3, 3]
+    k = usable[np.argmin(np.linalg.norm(p - np.median(p, axis=0), axis=1))]
+    return T[k, :3, 3], T[k, :3, :3], np.asarray(table.q_centre_rad)[k]
 
 
 def solve_joints(table: CalibrationTable, model: RobotModel, T_base: Array, corrector: str,
@@ -280,7 +287,17 @@ def solve_joints(table: CalibrationTable, model: RobotModel, T_base: Array, corr
     c = correct.correct(table, T_world, model, corrector=corrector, ik=True,
                         q_seed=np.broadcast_to(seed, (len(T_base), model.n_joints)))
     return TestPoses(T_base, T_world, np.asarray(c.q_rad), np.asarray(c.ik_ok, dtype=bool),
-                     "nominal" if corrector == "global" else "corrected", corrector)
+                     "nominal" if corrector == "global" else "corrected", corrector,
+                     np.asarray(c.in_domain, dtype=bool).reshape(len(T_base)), _or_nan(c.p_pred_mm, 5),
+                     _or_nan(c.bound95_p_mm, 5))
+
+
+def _num(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _or_nan(a: Array | None, n: int) -> Array:
+    return np.full(n, np.nan) if a is None else np.asarray(a, dtype=float).reshape(n)
 
 
 def cycle_plan(model: RobotModel, tp: TestPoses, cycles: int, *, speed_deg_s: float = 20.0,
@@ -327,11 +344,12 @@ def make_test(table: CalibrationTable, model: RobotModel, centre_mm: Array | Non
               R: Array | None, plane: str, corrector: str, q_seed: Array | None, setup: object,
               link_radius_mm: float) -> tuple[TestPoses, float, Array, dict]:
     """The test poses of a given cube, or (edge None) the largest cube of AUTO_EDGES_MM about the centre
-    (default: the middle of the table's measured poses) whose poses all have joints and pass every check.
+    whose poses all have joints and pass every check; centre, orientation and seed default to anchor's.
     Returns the poses, the edge, the centre and the checks of one cycle."""
-    pos, R_mean = measured_region(table)
-    centre = np.median(pos, axis=0) if centre_mm is None else np.asarray(centre_mm, dtype=float)
-    R = R_mean if R is None else R
+    c0, R0, q0 = anchor(table)
+    centre = c0 if centre_mm is None else np.asarray(centre_mm, dtype=float)
+    R = R0 if R is None else R
+    q_seed = q0 if q_seed is None else q_seed
     for edge in (AUTO_EDGES_MM if edge_mm is None else (edge_mm,)):
         tp = solve_joints(table, model, iso9283.cube_poses(centre, edge, R, plane), corrector, q_seed)
         ok = bool(tp.ik_ok.all())
@@ -353,6 +371,8 @@ def validation_extra(tp: TestPoses, table: CalibrationTable, table_path: str, ce
         "cycles": cycles, "cube": {"centre_mm": list(map(float, centre)), "edge_mm": float(edge),
                                    "plane": plane, "fraction": iso9283.CORNER_FRACTION},
         "poses_base": [six(T) for T in tp.T_base], "poses_world": [six(T) for T in tp.T_world],
+        "in_domain": [bool(x) for x in tp.in_domain],
+        "p_pred_mm": [_num(x) for x in tp.p_pred_mm], "bound95_p_mm": [_num(x) for x in tp.bound95_p_mm],
         "Y0": six(table.Y0), "X0": six(table.X0), "plate": table.plate,
         "units": "x_mm, y_mm, z_mm, rx_deg, ry_deg, rz_deg (rotation vector); base = the table's Y0 frame",
     }}
@@ -401,7 +421,9 @@ def session_block(folder: Path) -> dict:
             "missing_cycles": missing,
             "what": f"commanded through {how}, {cycles} cycles in the ISO order P1, P5, P4, P3, P2",
             "registration": reg,
-            "cube": v["cube"], "summary": summary(st), **st.to_dict()}
+            "cube": v["cube"], "in_domain": v.get("in_domain", [True] * 5), "summary": summary(st),
+            "p_pred_mm": v.get("p_pred_mm"), "bound95_p_mm": v.get("bound95_p_mm"),
+            **st.to_dict()}
 
 
 def session_report(folders: list[Path], robot: str) -> dict:
@@ -409,6 +431,11 @@ def session_report(folders: list[Path], robot: str) -> dict:
     blocks = [session_block(f) for f in folders]
     notes = [f"{b['label']}: {b['missing_cycles']} cycle(s) missing (skipped or not yet run)"
              for b in blocks if b["missing_cycles"]]
+    for b in blocks:
+        out = [f"P{i + 1}" for i, ok in enumerate(b["in_domain"]) if not ok]
+        if out and b["key"] == "corrected":
+            notes.append(f"{b['label']}: {', '.join(out)} outside the table's domain when planned (nearest-"
+                         "local: the global calibration was used there; fields: extrapolated)")
     if any(b["cycles"] < 2 for b in blocks):
         notes.append(REPEATABILITY_NOTE)
     cubes = {json_key(b["cube"]) for b in blocks}

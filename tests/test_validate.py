@@ -142,3 +142,72 @@ def test_bad_input_is_one_line(argv: list[str], message: str, tmp_path: Path,
                                capsys: pytest.CaptureFixture) -> None:
     code, out, err = run([a.replace("{tmp}", str(tmp_path)) for a in argv], capsys)
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+
+
+# ---- plan → run → report on the simulated cell (in-process fakes behind the CLI) -----------------------
+CELL = Path(__file__).parent.parent / "drivers" / "sim" / "default_cell.toml"
+
+
+@pytest.fixture(scope="module")
+def sim_table(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A field table from an 8-target campaign on the simulated cell."""
+    d = tmp_path_factory.mktemp("cal") / "s"
+    assert main_ok(["plan", "--sample-targets", "8", "--seed", "0", "--samples", "4", "--settle-s", "0",
+                    "-o", str(d)])
+    assert main_ok(["run", str(d), "--robot", "fake", "--tracker", "fake", "--smr", "auto"])
+    assert main_ok(["build", str(d), "--corrector", "field", "-o", str(d / "table.json")])
+    return d / "table.json"
+
+
+def main_ok(argv: list[str]) -> bool:
+    from collector.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    return not exc.value.code
+
+
+def test_plan_run_report_nominal_and_corrected(sim_table: Path, tmp_path: Path,
+                                               capsys: pytest.CaptureFixture) -> None:
+    from calib.plan import load_plan
+
+    sessions = {}
+    for mode in (["--nominal"], ["--corrector", "field"]):
+        d = tmp_path / mode[-1].strip("-")
+        code, out, err = run(["validate", "plan", "--table", str(sim_table), *mode, "--cube", "auto",
+                              "--cycles", "3", "--samples", "4", "--settle-s", "0", "--cell", str(CELL),
+                              "-o", str(d)], capsys)
+        assert code == 0, err
+        plan = load_plan(d / "plan.json")
+        v = plan.extra["validation"]
+        assert v["kind"] == "iso9283" and v["cycles"] == 3 and plan.n_poses == 15
+        assert all(c["ok"] for c in plan.checks.values())  # the campaign plan's checks, all passed
+        # ISO order every cycle: P1, P5, P4, P3, P2; each cycle of a pose is its own plan pose
+        assert [int(plan.target[p]) for p in plan.visit_pose] == [1, 5, 4, 3, 2] * 3
+        assert sorted(map(int, plan.visit_pose)) == list(range(15))
+        code, out, err = run(["run", str(d), "--robot", "fake", "--tracker", "fake", "--smr", "auto"], capsys)
+        assert code == 0 and "15 of 15 poses" in out + err, err
+        sessions[mode[-1]] = d
+    # the same cube and poses in the base frame for both
+    vn, vc = (load_plan(sessions[k] / "plan.json").extra["validation"] for k in ("--nominal", "field"))
+    assert vn["cube"] == vc["cube"] and np.allclose(vn["poses_base"], vc["poses_base"])
+    out_dir = tmp_path / "report"
+    code, out, err = run(["validate", "report", str(sessions["--nominal"]), str(sessions["field"]), "-o",
+                          str(out_dir), "--json"], capsys)
+    assert code == 0, err
+    d = json.loads(out)
+    nominal, corrected = d["blocks"]
+    assert nominal["label"] == "nominal" and corrected["label"] == "corrected (field)"
+    assert [p["cycles"] for p in corrected["poses"]] == [3] * 5 and d["cycles"] == 3
+    ap_n = np.array([p["AP_P_mm"] for p in nominal["poses"]])
+    ap_c = np.array([p["AP_P_mm"] for p in corrected["poses"]])
+    # repeatability is defined with 3 cycles (the simulated cell's arrival is repeatable: RP_l near 0)
+    assert all(p["RP_l_mm"] is not None and p["RP_l_mm"] >= 0 for p in corrected["poses"])
+    # corrected AP below nominal by about the factor the table's cross-validation predicts, within its bound
+    cv = json.loads(sim_table.read_text())["correctors"]["cross_validation"]
+    factor = cv["field"]["p_median_mm"] / cv["global"]["p_median_mm"]
+    assert np.median(ap_n) > 0.2
+    assert np.median(ap_c) / np.median(ap_n) < 3 * factor
+    assert np.median(ap_c) <= np.median(corrected["bound95_p_mm"])
+    html = (out_dir / "validation.html").read_text()
+    assert "corrected (field)" in html and "Per pose" in html and "RP_l" in html
