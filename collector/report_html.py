@@ -369,6 +369,11 @@ def validation_page(d: dict, png_bytes: bytes) -> str:
     body = "".join(f"<tr><td>{html.escape(k)}</td>" + "".join(f"<td>{_fmt(b['summary'].get(key))}</td>"
                                                             for b in blocks) + "</tr>"
                    for k, key, _ in VALIDATION_ROWS)
+    if any(b.get("prediction") for b in blocks):
+        for k, key in (("predicted AP_P, median (mm)", "p_pred_median_mm"),
+                       ("95 % bound of AP_P, median (mm)", "bound95_p_median_mm")):
+            body += f"<tr><td>{k}</td>" + "".join(f"<td>{_fmt((b.get('prediction') or {}).get(key))}</td>"
+                                                   for b in blocks) + "</tr>"
     summary = f"<table><tr><th>over all poses</th>{head}</tr>{body}</table>"
     what = "".join(f"<li><b>{html.escape(b['label'])}</b>: {html.escape(b['what'])}. Registration: "
                    f"{_reg_text(b['registration'])}</li>" for b in blocks)

@@ -418,17 +418,29 @@ def session_block(folder: Path) -> dict:
            "pos_rms_mm": float("nan"), "Y_sensor_to_base": _six(_from_six(v["Y0"])[0]),
            "W_probe_to_tcp": _six(np.eye(4))}
     return {"key": v["mode"], "label": label, "session": str(folder), "cycles": cycles,
+            "robot": s.plan.robot.get("name", ""),
             "missing_cycles": missing,
             "what": f"commanded through {how}, {cycles} cycles in the ISO order P1, P5, P4, P3, P2",
             "registration": reg,
             "cube": v["cube"], "in_domain": v.get("in_domain", [True] * 5), "summary": summary(st),
             "p_pred_mm": v.get("p_pred_mm"), "bound95_p_mm": v.get("bound95_p_mm"),
+            "prediction": _prediction(v),
             **st.to_dict()}
+
+
+def _prediction(v: dict) -> dict:
+    """Median predicted position error and 95 % bound over P1-P5 when the plan's corrector gave them."""
+    out = {}
+    for k in ("p_pred_mm", "bound95_p_mm"):
+        x = np.array([np.nan if e is None else e for e in v.get(k) or []], dtype=float)
+        out[f"{k[:-3]}_median_mm"] = float(np.median(x)) if x.size and np.isfinite(x).all() else None
+    return out
 
 
 def session_report(folders: list[Path], robot: str) -> dict:
     """One or more recorded ISO tests side by side (e.g. nominal and corrected on the same cube)."""
     blocks = [session_block(f) for f in folders]
+    robot = robot or blocks[0]["robot"]
     notes = [f"{b['label']}: {b['missing_cycles']} cycle(s) missing (skipped or not yet run)"
              for b in blocks if b["missing_cycles"]]
     for b in blocks:
