@@ -68,6 +68,9 @@ def cmd_report(
     mapping: Annotated[Path | None, typer.Option(help="6-DOF column mapping TOML file")] = None,
     plate: Annotated[Path | None, typer.Option(help="nominal plate geometry (JSON/TOML)")] = None,
     tool: Annotated[str | None, typer.Option("--tool-mm", help="tool point 'x,y,z', mm")] = None,
+    operator: Annotated[str | None, typer.Option(help="who measured (default: the session's record)")] = None,
+    validation: Annotated[list[Path] | None, typer.Option(
+        help="ISO 9283 validation session(s) (localcal validate plan/run) for the summary box")] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """The paper's figures for this data: report.html (self-contained) and PNGs in OUT."""
@@ -78,7 +81,7 @@ def cmd_report(
     d = report_html.report_data(poses, model, solver=solver, holdout=holdout, seed=seed,
                                 neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg,
                                 beta_targets=_ints(beta_targets, "--beta-targets"), session=str(data),
-                                corrector=corrector)
+                                corrector=corrector, operator=operator, validation=validation)
     for w in d["evaluation"]["warnings"]:
         typer.echo(f"localcal: warning: {w}", err=True)
     written = report_html.write_report(d, out)

@@ -73,11 +73,16 @@ def targets(d: dict) -> bytes:
 
 # ---- Figs. 6-7 ----------------------------------------------------------------------------------
 def distances(d: dict) -> bytes:
+    """Fig. 6: each inter-SMR distance about its mean, in µm (an axis in mm would need an offset such as
+    '+1.226e2', which matplotlib draws over the axis label)."""
     rb = d["rigid_body"]
     fig, ax = _fig(2.8, ncols=3)
     for i, (name, dist) in enumerate(zip(rb["pair_names"], rb["distances_mm"], strict=True)):
-        _hist(ax[i], dist, f"SMR {name}\nstd {rb['distance_std_mm'][i] * 1000:.1f} µm, "
-              f"std/mean {rb['std_over_mean'][i] * 100:.3f}%", "distance (mm)", bins=30)
+        mean = rb["distance_mean_mm"][i]
+        dev = (np.asarray(dist, dtype=float) - mean) * 1000.0
+        _hist(ax[i], dev, f"SMR {name}: mean {mean:.3f} mm\nstd {rb['distance_std_mm'][i] * 1000:.1f} µm, "
+              f"std/mean {rb['std_over_mean'][i] * 100:.3f}%", "distance − mean (µm)", bins=30)
+        ax[i].ticklabel_format(axis="x", useOffset=False, style="plain")
     return png(fig)
 
 
@@ -125,12 +130,15 @@ def errors(d: dict) -> bytes:
         bad = np.asarray(h["degenerate"])
         xlabel = "test pose (index in the hold-out)"
     worse = ((el > eg) | (pl > pg)) & ~bad
+    wild = unphysical(pl, pg) & ~bad
     fig, ax = _fig(4.6, nrows=2, sharex=True)
     for a, g, lo, unit, name in ((ax[0], eg, el, "°", "η"), (ax[1], pg, pl, "mm", "p")):
         a.semilogy(x, g, "s", color=GLOBAL, ms=4, label="(1) global")
         a.semilogy(x[~bad], lo[~bad], "o", color=LOCAL, ms=4, mfc="none", label="(2) local")
         if worse.any():
             a.semilogy(x[worse], lo[worse], "o", color=WORSE, ms=6, label="local worse than global")
+        if wild.any():
+            a.semilogy(x[wild], lo[wild], "x", color="k", ms=8, label="unphysical local fit")
         a.axhline(np.median(g), color=GLOBAL, linestyle="--", linewidth=0.8)
         if (~bad).any():
             a.axhline(np.median(lo[~bad]), color=LOCAL, linestyle="--", linewidth=0.8)
@@ -143,6 +151,17 @@ def errors(d: dict) -> bytes:
     return png(fig)
 
 
+UNPHYSICAL_FACTOR = 10.0
+
+
+def unphysical(p_local: object, p_global: object) -> np.ndarray:
+    """Local fits whose position error exceeds UNPHYSICAL_FACTOR times the global calibration's median:
+    no robot error is that large next to its neighbours; the neighbourhood left the fit ill-determined
+    (nearly one rotation axis, short translations) without tripping the degeneracy test."""
+    pl, pg = np.asarray(p_local, dtype=float), np.asarray(p_global, dtype=float)
+    return pl > UNPHYSICAL_FACTOR * np.median(pg)
+
+
 # ---- Figs. 10-11 --------------------------------------------------------------------------------
 def deviations(d: dict) -> bytes:
     t = d["targets"]
@@ -150,7 +169,7 @@ def deviations(d: dict) -> bytes:
     fig, ax = _fig(4.4, ncols=2, nrows=2, sharex=True)
     for a, key, label in ((ax[0], "kappa_X_deg", "κ_X (°)  hand"), (ax[1], "kappa_Y_deg", "κ_Y (°)  eye"),
                           (ax[2], "dx_mm", "Δx (mm)  hand"), (ax[3], "dy_mm", "Δy (mm)  eye")):
-        a.plot(x, t[key], "o-", color=LOCAL, ms=3, linewidth=0.7)
+        a.plot(x, t[key], "o", color=LOCAL, ms=4)  # markers: targets are not a sequence to join
         a.set_ylabel(label)
     ax[2].set_xlabel("target k")
     ax[3].set_xlabel("target k")
@@ -197,12 +216,16 @@ def delta_theta(d: dict) -> bytes:
         x = np.array([r["target"] for r in rows])
         dth = np.array([r["delta_theta_deg"] for r in rows])
         el, pl = (np.array([r[k] for r in rows]) for k in ("eta_local_deg", "p_local_mm"))
+        pg = np.array([r["p_global_mm"] for r in rows])
+        bad = np.array([r["degenerate"] for r in rows], dtype=bool)
         xlabel = "target k"
     else:
         h = d["holdout"]
         x = np.arange(len(h["pose"]))
         dth, el, pl = (np.asarray(h[k]) for k in ("delta_theta_deg", "eta_local_deg", "p_local_mm"))
+        pg, bad = np.asarray(h["p_global_mm"]), np.asarray(h["degenerate"], dtype=bool)
         xlabel = "test pose"
+    mark = bad | unphysical(pl, pg)  # degenerate or unphysical local fits: crosses, never plain points
     fig, ax = _fig(3.0, ncols=3)
     ax[0].plot(x, dth, "o", color=LOCAL, ms=3)
     ax[0].set_xlabel(xlabel)
@@ -213,7 +236,10 @@ def delta_theta(d: dict) -> bytes:
         ax[0].set_ylim(*span)
     ax[0].ticklabel_format(axis="y", useOffset=False)
     for a, v, lab in ((ax[1], el, "local η (°)"), (ax[2], pl, "local p (mm)")):
-        a.semilogy(dth, v, "o", color=LOCAL, ms=3)
+        a.semilogy(dth[~mark], v[~mark], "o", color=LOCAL, ms=3, label="local fit")
+        if mark.any():
+            a.semilogy(dth[mark], v[mark], "x", color="k", ms=6, label="degenerate / unphysical (not used)")
+            a.legend(fontsize=7)
         a.set_xlabel("Δϑ (°)")
         a.set_ylabel(lab)
         a.ticklabel_format(axis="x", useOffset=False)
@@ -224,12 +250,13 @@ def delta_theta(d: dict) -> bytes:
 
 # ---- correctors (issue 8) -----------------------------------------------------------------------
 def corrector_holdout(ev: dict) -> tuple[dict, str]:
-    """The correctors' hold-out figures: the cross-validation's where the evaluation has one (a campaign:
-    held-out fiducials), else the correctors' own (a dense hold-out)."""
+    """The correctors' hold-out figures: a campaign's cross-validation (held-out fiducials); for a dense
+    hold-out the correctors' figures at the same test poses as Fig. 9, so one page has one count of
+    'worse than global' (η or p worse, over every test pose)."""
     cv = (ev.get("cross_validation") or {}).get("correctors")
-    if cv:
-        return cv, "cross-validation (held-out poses)"
-    return ev["correctors"], "hold-out test poses"
+    if cv and ev.get("mode") != "holdout":
+        return cv, "cross-validation (held-out fiducials)"
+    return ev["correctors"], "hold-out test poses (those of Fig. 9)"
 
 
 def correctors(d: dict) -> bytes:

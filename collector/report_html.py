@@ -60,9 +60,11 @@ def _evaluate(poses: PoseSet, model: RobotModel, corrector: str | None, **kw: ob
 def report_data(
     poses: PoseSet, model: RobotModel, *, solver: str = "shah", holdout: int | None = None, seed: int = 0,
     neighbours: int | None = None, sigma_threshold_deg: float = 0.04, beta_targets: list[int] | None = None,
-    session: str = "", corrector: str | None = None,
+    session: str = "", corrector: str | None = None, operator: str | None = None,
+    validation: list[Path] | None = None,
 ) -> dict:
-    """Every number of the report: the eval summary (offline.evaluate) plus the arrays behind each figure.
+    """Every number of the report: the eval summary (offline.evaluate) plus the arrays behind each figure,
+    the header (who, what, when) and the summary box; validation: ISO 9283 sessions to summarise.
     neighbours, corrector: None for eval's defaults (--corrector all compares every corrector)."""
     ev = _evaluate(poses, model, corrector, solver=solver, holdout=holdout, seed=seed, neighbours=neighbours,
                    sigma_threshold_deg=sigma_threshold_deg)
@@ -71,6 +73,12 @@ def report_data(
         "software": {"name": "localcal", "version": software_version()},
         "n_poses": len(poses), "mode": ev["mode"], "evaluation": ev, "paper": PAPER,
     }
+    out["header"] = header(session or poses.source, model.name, solver, ev.get("corrector"), operator)
+    if validation:
+        from collector import validate
+
+        out["validation"] = validate.session_report(list(validation), model.name)
+    out["summary"] = summary_box(ev, out.get("validation"))
     if poses.smr_mm is not None:
         out["rigid_body"] = _rigid(poses.smr_mm)
     if ev["mode"] == "campaign":
@@ -84,6 +92,75 @@ def report_data(
     if poses.smr_mm is None:
         out["not_applicable"].append("Figs. 6-7 (rigid body): 6-DOF data has no SMR triplets")
     return out
+
+
+def header(source: str, robot: str, solver: str, corrector: str | None, operator: str | None) -> dict:
+    """Who measured what, when and with which devices and software: from the session's record where the
+    data is a session folder (segments: times, robot and tracker URLs, the tracker's identity)."""
+    from datetime import UTC, datetime
+
+    h: dict = {"session": str(source), "robot_model": robot, "controller": None, "tracker": None,
+               "measured_utc": None, "operator": operator, "localcal": software_version(), "solver": solver,
+               "corrector": corrector or "nearest-local",
+               "generated_utc": datetime.now(UTC).isoformat(timespec="seconds")}
+    if Path(str(source)).is_dir():
+        try:
+            from collector.campaign import session as sess
+
+            meta = sess.Session.open(Path(str(source))).meta
+        except Exception:  # noqa: BLE001 - the header is informative; the data was read already
+            meta = {}
+        segs = [g for g in meta.get("segments", []) if isinstance(g, dict)]
+        times = [t for g in segs for t in (g.get("started_utc"), g.get("stopped_utc")) if t]
+        if times:
+            h["measured_utc"] = f"{min(times)} – {max(times)}"
+        h["controller"] = ", ".join(sorted({str(g["robot_url"]) for g in segs if g.get("robot_url")})) or None
+        h["tracker"] = ", ".join(sorted({f"{g.get('tracker_identity') or 'identity not reported'} "
+                                         f"({g.get('tracker_url')})" for g in segs})) or None
+        h["operator"] = operator or meta.get("operator") or None
+    return h
+
+
+def summary_box(ev: dict, validation: dict | None) -> list[tuple[str, str]]:
+    """The page's top box: global vs the best corrector (median p at held-out poses), how often the
+    predicted 95 % bound held there, and the validation's AP/RP when given."""
+    rows = [("global calibration, median p / η", f"{_fmt(ev['p_global_median_mm'])} mm / "
+                                                  f"{_fmt(ev['eta_global_median_deg'])}°")]
+    held, where = figures.corrector_holdout(ev) if ev.get("correctors") else ({}, "")
+    others = {n: c for n, c in held.items()
+              if n not in ("global", "auto") and c.get("p_median_mm") is not None}
+    if others:
+        best = min(others, key=lambda n: others[n]["p_median_mm"])
+        c = others[best]
+        rows.append((f"best corrector ({best}), median p / η",
+                     f"{_fmt(c['p_median_mm'])} mm / {_fmt(c.get('eta_median_deg'))}° ({where})"))
+        cover = _fmt(100 * (c.get("bound95_coverage") or 0), 1)
+        rows.append(("predicted 95 % bound held at", f"{cover} % of {c.get('n')} held-out poses"))
+        rows.append(("worse than global (η or p)", f"{c.get('n_worse_than_global')} of {c.get('n')}"))
+    else:
+        rows.append(("local calibrations, median p / η", f"{_fmt(ev['p_local_median_mm'])} mm / "
+                                                          f"{_fmt(ev['eta_local_median_deg'])}°"))
+    for b in (validation or {}).get("blocks", []):
+        s = b["summary"]
+        rows.append((f"ISO 9283 {b['label']}: AP_P median / RP_l max",
+                     f"{_fmt(s['AP_P_median_mm'])} mm / {_fmt(s['RP_l_max_mm'])} mm ({b['cycles']} cycles)"))
+    return rows
+
+
+GLOSSARY = (
+    ("η", "orientation error of a pose: the angle between where the calibration puts the end effector and "
+          "where the tracker measured it (Eq. 4)"),
+    ("p", "position error of a pose, the same comparison in mm (Eq. 4)"),
+    ("β", "relative-angle misalignment of a pair of poses: angle between two measured orientations minus "
+          "the angle between the same two flange orientations (Eq. 5)"),
+    ("σ_k", "spread (std) of β over target k's fiducial pairs; flagged above the threshold (Fig. 13)"),
+    ("κ_X, κ_Y", "rotation angle between a local and the global X (hand) or Y (eye) (Eq. 9)"),
+    ("Δx, Δy", "distance between the translations of a local and the global X or Y (Eq. 10)"),
+    ("ψ", "angle of one SMR triplet's orientation about the Karcher mean of all (rigid-body check, Eq. 8)"),
+    ("Δϑ", "mean over a target's fiducials of the summed absolute joint differences to the target "
+           "(second Eq. 10): large means another arm configuration"),
+    ("AP, RP", "ISO 9283 pose accuracy (mean attained − commanded) and repeatability (l̄ + 3 S_l)"),
+)
 
 
 def _rigid(smr_mm: np.ndarray) -> dict:
@@ -253,11 +330,14 @@ def sections(data: dict) -> list[tuple[str, str, list[tuple[str, object, object]
             ("median η local (°)", ev["eta_local_median_deg"], P["eta_local_median_deg"]),
             ("median p global (mm)", ev["p_global_median_mm"], P["p_global_median_mm"]),
             ("median p local (mm)", ev["p_local_median_mm"], P["p_local_median_mm"]),
-            ("local worse than global", ev["n_local_worse"], None),
+            ("local worse than global (η or p)", ev["n_local_worse"], None),
             ("degenerate local fits", ev["n_degenerate"], None)],
-            "Each test pose's local calibration comes from its N nearest other poses in joint space."))
+            "Each test pose's local calibration comes from its N nearest other poses in joint space. "
+            "Worse than global: η or p larger, over every test pose (a degenerate fit counts as the global "
+            "calibration it falls back to); the correctors' section counts the same way. " + MARKED_NOTE))
         out.append(("fig_delta_theta", "Δϑ of the neighbours and the errors", [
-            ("median Δϑ (°)", ev["delta_theta_median_deg"], P["delta_theta_deg"])], ""))
+            ("median Δϑ (°)", ev["delta_theta_median_deg"], P["delta_theta_deg"]),
+            ("degenerate or unphysical local fits", _n_marked(data), None)], MARKED_NOTE))
     if ev.get("correctors"):
         held, where = figures.corrector_holdout(ev)
         rows = [(f"{n}: median p / p90 (mm)", f"{_fmt(c.get('p_median_mm'))} / {_fmt(c.get('p_p90_mm'))}",
@@ -270,6 +350,17 @@ def sections(data: dict) -> list[tuple[str, str, list[tuple[str, object, object]
                     f"Left: {where}. Right: each corrector's predicted error against the achieved one at the "
                     "evaluation's poses." + (f" Cross-validation picks: {auto}." if auto else "")))
     return out
+
+
+MARKED_NOTE = (f"Crosses: degenerate local fits (the neighbourhood's rotations nearly share one axis; the "
+               f"correction uses the global calibration there) and unphysical ones (p above "
+               f"{figures.UNPHYSICAL_FACTOR:g} × the global median: ill-determined, never a robot error).")
+
+
+def _n_marked(data: dict) -> int:
+    h = data["holdout"]
+    bad = np.asarray(h["degenerate"], dtype=bool)
+    return int((bad | figures.unphysical(h["p_local_mm"], h["p_global_mm"])).sum())
 
 
 def _sigma_of(ev: dict, k: int) -> float | None:
@@ -297,6 +388,7 @@ def page(data: dict, pngs: dict[str, bytes]) -> str:
     meta = (f"session <code>{html.escape(str(data['session']))}</code> · {data['n_poses']} poses · {mode}"
             f" · robot model <code>{html.escape(data['robot'])}</code> · solver <code>"
             f"{html.escape(data['solver'])}</code> · localcal {html.escape(data['software']['version'])}")
+    head = _header_html(data.get("header"), data.get("summary"))
     return (
         "<!DOCTYPE html><html lang='en'><head><meta charset='utf-8'>"
         "<meta name='viewport' content='width=device-width, initial-scale=1'>"
@@ -304,12 +396,35 @@ def page(data: dict, pngs: dict[str, bytes]) -> str:
         f"<style>{CSS}</style></head><body><main>"
         "<h1>Local hand-eye calibrations: report</h1>"
         f"<div class='meta'>{meta}<br>Paper values: Franaszek &amp; Cheok (2020), KUKA LWR 4+, "
-        "50 targets × 17 poses, Leica tracker.</div>"
+        "50 targets × 17 poses, Leica tracker.</div>" + head
         + (f"<div class='na'>Warnings:<ul>{warn}</ul></div>" if warn else "")
         + "".join(parts)
         + (f"<div class='na'>Figures that do not apply to this data:<ul>{na}</ul></div>" if na else "")
-        + "</main></body></html>\n"
+        + _glossary_html() + "</main></body></html>\n"
     )
+
+
+HEADER_ROWS = (("measured (UTC)", "measured_utc"), ("session", "session"), ("robot model", "robot_model"),
+               ("robot controller (connection)", "controller"),
+               ("tracker (identity, connection)", "tracker"), ("operator", "operator"),
+               ("localcal", "localcal"), ("solver", "solver"), ("corrector", "corrector"),
+               ("report generated (UTC)", "generated_utc"))
+
+
+def _header_html(h: dict | None, box: list | None) -> str:
+    """The header (a field the data does not hold says so) beside the summary box."""
+    if not h:
+        return ""
+    rows = "".join(f"<tr><td>{k}</td><td>{html.escape(str(h.get(key) or 'not recorded in the data'))}"
+                   "</td></tr>" for k, key in HEADER_ROWS)
+    summ = "".join(f"<tr><td>{html.escape(k)}</td><td>{html.escape(v)}</td></tr>" for k, v in box or [])
+    return (f"<section id='header'><div class='nums'><h2>Measurement</h2><table>{rows}</table></div>"
+            f"<div class='nums'><h2>Summary</h2><table>{summ}</table></div></section>")
+
+
+def _glossary_html() -> str:
+    rows = "".join(f"<tr><td><b>{html.escape(k)}</b></td><td>{html.escape(v)}</td></tr>" for k, v in GLOSSARY)
+    return f"<section id='glossary'><div class='nums'><h2>Symbols</h2><table>{rows}</table></div></section>"
 
 
 def write_report(data: dict, out_dir: Path) -> list[Path]:
