@@ -73,6 +73,10 @@ def targets(d: dict) -> bytes:
 
 # ---- Figs. 6-7 ----------------------------------------------------------------------------------
 def distances(d: dict) -> bytes:
+    return png(distances_figure(d))
+
+
+def distances_figure(d: dict) -> Figure:
     """Fig. 6: each inter-SMR distance about its mean, in µm (an axis in mm would need an offset such as
     '+1.226e2', which matplotlib draws over the axis label)."""
     rb = d["rigid_body"]
@@ -83,7 +87,7 @@ def distances(d: dict) -> bytes:
         _hist(ax[i], dev, f"SMR {name}: mean {mean:.3f} mm\nstd {rb['distance_std_mm'][i] * 1000:.1f} µm, "
               f"std/mean {rb['std_over_mean'][i] * 100:.3f}%", "distance − mean (µm)", bins=30)
         ax[i].ticklabel_format(axis="x", useOffset=False, style="plain")
-    return png(fig)
+    return fig
 
 
 def psi(d: dict) -> bytes:
@@ -164,6 +168,11 @@ def unphysical(p_local: object, p_global: object) -> np.ndarray:
 
 # ---- Figs. 10-11 --------------------------------------------------------------------------------
 def deviations(d: dict) -> bytes:
+    return png(deviations_figure(d))
+
+
+def deviations_figure(d: dict) -> Figure:
+    """Figs. 10-11: κ_X, κ_Y, Δx, Δy per target, as markers."""
     t = d["targets"]
     x = t["target"]
     fig, ax = _fig(4.4, ncols=2, nrows=2, sharex=True)
@@ -173,7 +182,7 @@ def deviations(d: dict) -> bytes:
         a.set_ylabel(label)
     ax[2].set_xlabel("target k")
     ax[3].set_xlabel("target k")
-    return png(fig)
+    return fig
 
 
 # ---- Fig. 12 ------------------------------------------------------------------------------------

@@ -116,6 +116,17 @@ def test_corrector_section_side_by_side() -> None:
     assert set(held) >= {"global", "nearest-local"}
     assert all(any(r.startswith(f"{n}:") for r in rows) for n in held)  # every corrector side by side
     assert figures.correctors(d)[:8] == PNG_MAGIC
+    # one definition, one count: the correctors' section counts at Fig. 9's test poses
+    fig9 = dict((k, v) for k, v, _ in sec["fig09_errors"][2])
+    worse = dict((k, v) for k, v, _ in sec["fig_correctors"][2])["nearest-local: worse than global / bound95 "
+                                                                 "coverage"]
+    assert int(worse.split(" / ")[0]) == fig9["local worse than global (η or p)"] == ev["n_local_worse"]
+    # degenerate and unphysical local fits are counted and marked, not plotted as results
+    h = d["holdout"]
+    wild = figures.unphysical(h["p_local_mm"], h["p_global_mm"])
+    marked = dict((k, v) for k, v, _ in sec["fig_delta_theta"][2])["degenerate or unphysical local fits"]
+    assert marked == int((np.asarray(h["degenerate"]) | wild).sum()) >= ev["n_degenerate"] > 0
+    assert "Crosses: degenerate local fits" in sec["fig_delta_theta"][3]
 
 
 def test_report_bad_option_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
@@ -141,3 +152,57 @@ def test_page_renders_in_headless_chromium(tmp_path: Path, sim_data) -> None:
     assert img.shape == (1600, 1280)
     # figures drawn: the figure column holds dark plot pixels, the page is not blank
     assert (img[:, :850] < 100).mean() > 0.005
+
+
+# ---- header, summary box, glossary, figure layout (issue 17) -------------------------------------------
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A two-target campaign recorded by the engine on the in-process simulated cell."""
+    from collector.campaign.runner import run_session
+    from collector.demo import choose_targets, plan_for_targets
+    from drivers.sim.cell import Cell, CellConfig
+
+    cell = Cell(CellConfig.default())
+    plan = plan_for_targets(cell.model, choose_targets(cell, 2, np.random.default_rng(5)), samples=4)
+    d = tmp_path_factory.mktemp("rec") / "s"
+    assert run_session(d, "fake", "fake", plan=plan, cell=cell).result.complete
+    return d
+
+
+def test_header_and_summary_of_a_session(recorded: Path, tmp_path: Path) -> None:
+    from collector.campaign import session
+
+    poses = session.read_poses(recorded)
+    d = report_html.report_data(poses, RobotModel.load("ur10"), session=str(recorded), operator="A. Engineer")
+    h = d["header"]
+    seg = session.Session.open(recorded).meta["segments"][0]
+    assert h["measured_utc"] == f"{seg['started_utc']} – {seg['stopped_utc']}"
+    assert seg["tracker_identity"] in h["tracker"] and h["controller"] == "fake"
+    assert h["operator"] == "A. Engineer" and h["solver"] == "shah" and h["robot_model"] == "ur10"
+    assert h["localcal"] == report_html.software_version()
+    box = dict(d["summary"])
+    assert box["global calibration, median p / η"].startswith(f"{d['evaluation']['p_global_median_mm']:.3f}")
+    report_html.write_report(d, tmp_path)
+    page = (tmp_path / "report.html").read_text()
+    assert "A. Engineer" in page and "Summary" in page and "best corrector" in page
+    for symbol, _ in report_html.GLOSSARY:  # every symbol of the page explained on it
+        assert f"<b>{symbol}</b>" in page
+
+
+def test_a_file_says_what_it_does_not_record(sim_data: dict) -> None:
+    page = report_html.page(sim_data, report_html.render(sim_data))
+    assert "measured (UTC)</td><td>not recorded in the data" in page
+    v = {"blocks": [{"label": "corrected (field)", "cycles": 30,
+                     "summary": {"AP_P_median_mm": 0.021, "RP_l_max_mm": 0.004}}]}
+    rows = dict(report_html.summary_box(sim_data["evaluation"], v))
+    assert rows["ISO 9283 corrected (field): AP_P median / RP_l max"] == "0.021 mm / 0.004 mm (30 cycles)"
+
+
+def test_fig6_has_no_axis_offset_and_figs10_11_are_markers(sim_data: dict) -> None:
+    fig = figures.distances_figure(sim_data)
+    fig.canvas.draw()
+    for ax in fig.axes:
+        assert ax.xaxis.get_offset_text().get_text() == "" and "µm" in ax.get_xlabel()
+    fig = figures.deviations_figure(sim_data)
+    lines = [ln for ax in fig.axes for ln in ax.get_lines()]
+    assert len(lines) == 4 and all(ln.get_linestyle() == "None" and ln.get_marker() == "o" for ln in lines)
