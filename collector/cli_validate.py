@@ -154,6 +154,9 @@ def cmd_plan(
                             samples=samples).capped()
     for w in opts.warnings:
         typer.echo(f"localcal: warning: {w}", err=True)
+    if setup.view is None:
+        typer.echo("localcal: note: no tracker position: the visibility checks are skipped (give --cell or "
+                   "--tracker-pose)", err=True)
     link = setup.view.link_radius_mm if setup.view is not None else 60.0
     tp, edge, c, _ = validate.make_test(tab, model, centre, cube_size_mm, R, plane, name,
                                         offline.parse_seed(seed_deg, model), setup, link)

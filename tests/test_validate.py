@@ -137,11 +137,23 @@ def ur10() -> RobotModel:
      "no commanded poses"),
     (["validate", "report", "{tmp}/missing.csv", "-o", "{tmp}"], "no such file"),
     (["validate", "report", str(SERIES_D), "-o", "{tmp}", "--corrector", "field"], "--corrector applies"),
+    (["validate", "report", str(SERIES_D), "{tmp}", "-o", "{tmp}"], "not a session folder"),
+    (["validate", "plan", "--nominal", "--cube", "auto", "-o", "{tmp}/s"], "give --table"),
+    (["validate", "plan", "--table", "{table}", "--nominal", "--corrector", "field", "--cube", "auto", "-o",
+      "{tmp}/s"], "either --nominal or --corrector"),
+    (["validate", "plan", "--table", "{table}", "--nominal", "-o", "{tmp}/s"],
+     "--cube auto or --cube-size-mm"),
+    (["validate", "plan", "--table", "{table}", "--nominal", "--cube-size-mm", "200", "--plane", "C9", "-o",
+      "{tmp}/s"], "diagonal plane 'C9'"),
+    (["validate", "plan", "--table", "{table}", "--nominal", "--cube-size-mm", "200", "--cube-centre", "1,2",
+      "-o", "{tmp}/s"], "--cube-centre"),
 ])
-def test_bad_input_is_one_line(argv: list[str], message: str, tmp_path: Path,
+def test_bad_input_is_one_line(argv: list[str], message: str, tmp_path: Path, series_b_table: Path,
                                capsys: pytest.CaptureFixture) -> None:
-    code, out, err = run([a.replace("{tmp}", str(tmp_path)) for a in argv], capsys)
-    assert code == 2 and message in err and len(err.strip().splitlines()) == 1
+    code, out, err = run([a.replace("{tmp}", str(tmp_path)).replace("{table}", str(series_b_table))
+                          for a in argv], capsys)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "s").exists()  # nothing written
 
 
 # ---- plan → run → report on the simulated cell (in-process fakes behind the CLI) -----------------------
