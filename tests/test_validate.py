@@ -4,6 +4,8 @@ table's prediction judged against the simulated truth."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,7 @@ from calib import synthetic
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from collector import offline, validate
+from collector.demo import sim_cell_process
 
 DATA = Path(__file__).parent / "data" / "ipa-ur10"
 SERIES_D = DATA / "series_D_iso_cubes.csv"
@@ -197,9 +200,15 @@ def test_plan_run_report_nominal_and_corrected(sim_table: Path, tmp_path: Path,
         # ISO order every cycle: P1, P5, P4, P3, P2; each cycle of a pose is its own plan pose
         assert [int(plan.target[p]) for p in plan.visit_pose] == [1, 5, 4, 3, 2] * 3
         assert sorted(map(int, plan.visit_pose)) == list(range(15))
-        code, out, err = run(["run", str(d), "--robot", "fake", "--tracker", "fake", "--smr", "auto"], capsys)
-        assert code == 0 and "15 of 15 poses" in out + err, err
         sessions[mode[-1]] = d
+    # localcal run, a real process, against `localcal sim cell` (ur-rtde on loopback, tracker on a pty): the
+    # same cell as the fakes the table was measured on (both built from the default cell file)
+    with sim_cell_process(CELL) as (robot, tracker, _):
+        for d in sessions.values():
+            argv = ["run", str(d), "--robot", robot, "--tracker", tracker, "--smr", "auto"]
+            r = subprocess.run([sys.executable, "-m", "collector", *argv], capture_output=True, text=True,
+                               timeout=120)
+            assert r.returncode == 0 and "15 of 15 poses" in r.stdout + r.stderr, r.stderr[-800:]
     # the same cube and poses in the base frame for both
     vn, vc = (load_plan(sessions[k] / "plan.json").extra["validation"] for k in ("--nominal", "field"))
     assert vn["cube"] == vc["cube"] and np.allclose(vn["poses_base"], vc["poses_base"])
