@@ -1,6 +1,13 @@
-"""`localcal validate report`: ISO 9283 pose accuracy (and repeatability, given cycles) of measured data,
-offline, and what a calibration table predicts at the same joints. Plain functions; the CLI is
+"""`localcal validate plan | report`: the ISO 9283 pose accuracy and repeatability test (calib.iso9283) on a
+cell, and offline on measured data with commanded poses. Plain functions; the CLI is
 collector.cli_validate, the page collector.report_html.validation_page.
+
+The test on a cell (plan → `localcal run` → report): the ISO cube in the base frame of a table's global
+registration Y0, P1-P5 on its diagonal plane with one orientation, commanded as world poses Y0⁻¹ P_i
+through the table's corrector (or, --nominal, its global calibration) with joints seeded in one arm
+configuration; each cycle of each pose is one plan pose, visited in the ISO order. The report compares the
+attained poses Y0 S (S from the SMR triplets on the table's plate) with P_i: the registration that
+commanded the test judges it, nothing is refitted.
 
 Data with commanded poses: the ipa-ur10 files (``Goal x … Goal yaw``: the commanded TCP pose in the
 controller's base frame, m and rad roll-pitch-yaw = extrinsic x-y-z; that frame is the DH base turned 180°
