@@ -265,7 +265,7 @@ def corrector_holdout(ev: dict) -> tuple[dict, str]:
     cv = (ev.get("cross_validation") or {}).get("correctors")
     if cv and ev.get("mode") != "holdout":
         return cv, "cross-validation (held-out fiducials)"
-    return ev["correctors"], "hold-out test poses (those of Fig. 9)"
+    return ev["correctors"], "hold-out test poses, those of Fig. 9"
 
 
 def correctors(d: dict) -> bytes:
