@@ -83,16 +83,17 @@ def robot_move_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """One guarded joint move (limits, speed and acceleration checked before it is sent)."""
-    from collector.hardware import robot_move
-    from drivers.base import StopSignal
+    from collector.hardware import MoveInterrupted, robot_move
 
     question = f"Move the REAL robot at {{host}} to [{joints}] deg? Keep the e-stop near"
     confirm = confirm_real_robot(yes, question)
     try:
         d = robot_move(url, joints, speed_deg_s, accel_deg_s2, model, confirm)
-    except StopSignal as sig:  # SIGTERM / SIGHUP: the arm was stopped on the way out
-        typer.echo(f"localcal: error: {sig}: the arm was stopped", err=True)
-        raise typer.Exit(128 + sig.signum) from None
+    except MoveInterrupted as stop:  # Ctrl-C, SIGTERM, SIGHUP: says whether the arm was read back at rest
+        typer.echo(f"localcal: error: {stop}", err=True)
+        # SystemExit, not typer.Exit: the CLI answers exit code 130 with "everything measured so far is
+        # kept", which a move that measures nothing must not say
+        raise SystemExit(stop.exit_code) from None
     tol = ""
     if "arrive_tol_deg" in d:  # what "moved" was checked against
         tol = f" (every joint within {d['arrive_tol_deg']:.3g} deg of the target)"

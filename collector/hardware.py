@@ -6,12 +6,13 @@ DriverError / UserError; collector/cli.py turns them into one line.
 from __future__ import annotations
 
 import dataclasses
+import signal
 from collections.abc import Callable
 
 import numpy as np
 
 from collector.errors import UserError
-from drivers.base import stop_on_signals
+from drivers.base import stop_and_confirm, stop_on_signals
 from drivers.guard import check_request
 from drivers.registry import open_robot, open_tracker
 
@@ -36,6 +37,33 @@ def parse_joints_deg(text: str, n_joints: int | None = None) -> np.ndarray:
     if n_joints is not None and len(values) != n_joints:
         raise UserError(f"--joints: got {len(values)} values, the robot has {n_joints} joints")
     return np.radians(values)
+
+
+class MoveInterrupted(Exception):
+    """A hand-commanded move ended by Ctrl-C (signum None), SIGTERM or SIGHUP; says what is known of the arm.
+
+    q_rest_rad: the joints read back at rest after the stop, None when that could not be confirmed (`why`).
+    sent=False: the signal came before the move was sent (while connecting).
+    """
+
+    def __init__(self, signum: int | None, q_rest_rad: np.ndarray | None, why: str, sent: bool = True):
+        self.signum, self.q_rest_rad, self.why, self.sent = signum, q_rest_rad, why, sent
+        super().__init__(self.message())
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + (self.signum or signal.SIGINT)
+
+    def message(self) -> str:
+        what = f"stopped by {signal.Signals(self.signum).name}" if self.signum else "interrupted (Ctrl-C)"
+        if not self.sent:
+            return f"{what} before the move was sent; the arm was not moved"
+        if self.q_rest_rad is not None:
+            joints = ", ".join(f"{v:.3f}" for v in np.degrees(self.q_rest_rad))
+            return f"{what}: the arm was stopped: read back at rest at joints_deg {joints}"
+        return (f"{what}: a stop was sent, but the arm could not be read back at rest ({self.why}); it may "
+                "still be moving: keep clear, watch it from the pendant (e-stop at hand), then check it with "
+                "`localcal robot status`")
 
 
 def robot_status(url: str) -> dict:
@@ -85,8 +113,17 @@ def robot_move(
     names = getattr(robot, "joint_names", None) or getattr(getattr(robot, "cell", None), "model", None)
     check_request(q, speed, accel, robot.limits, getattr(robot, "envelope", None),
                   getattr(names, "joint_names", names))
-    with stop_on_signals(robot), robot:
-        q_back = robot.move_joints(q, speed, accel)
+    try:
+        with stop_on_signals(robot), robot:
+            try:
+                q_back = robot.move_joints(q, speed, accel)
+            except KeyboardInterrupt as exc:  # Ctrl-C, or StopSignal (SIGTERM / SIGHUP): stop, then read
+                q_rest, why = stop_and_confirm(robot)
+                raise MoveInterrupted(getattr(exc, "signum", None), q_rest, why) from None
+    except MoveInterrupted:
+        raise
+    except KeyboardInterrupt as exc:  # while connecting: no move was sent
+        raise MoveInterrupted(getattr(exc, "signum", None), None, "", sent=False) from None
     out = {
         "url": url,
         "limits": limits,

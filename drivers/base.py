@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -195,3 +196,35 @@ def stop_on_signals(robot: Robot, signals: tuple[int, ...] = STOP_SIGNALS) -> It
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+REST_CONFIRM_S = 2.0  # how long a stop may take to be read back at rest before it is called unconfirmed
+
+
+def stop_and_confirm(robot: Robot, within_s: float = REST_CONFIRM_S) -> tuple[np.ndarray | None, str]:
+    """Stop the arm and read it back at rest: (joints, "") or (None, why it could not be confirmed).
+
+    At rest = connected, not moving (every joint speed under the backend's threshold, ~1e-3 rad/s) and
+    the joints unchanged between two readings 20 ms apart. A second Ctrl-C meanwhile does not end the
+    check early (the stop is sent again), so what the operator is told about the arm is what was read.
+    """
+    deadline = time.monotonic() + within_s
+    why, last = "", None
+    while time.monotonic() < deadline:
+        try:
+            robot.stop()
+            st = robot.status()
+            if not st.connected or st.q_rad is None:
+                why, last = "the link to the robot is down", None
+            elif st.moving:
+                why, last = "it was still moving", None
+            elif last is not None and float(np.abs(st.q_rad - last).max()) < 1e-5:
+                return st.q_rad, ""
+            else:
+                last = st.q_rad
+        except DriverError as exc:
+            why, last = one_line(exc), None
+        except KeyboardInterrupt:
+            continue
+        time.sleep(0.02)
+    return None, f"{why or 'no reading'} within {within_s:g} s"

@@ -263,7 +263,7 @@ class _Worker:
                 [sys.executable, "-c", code, str(theirs.fileno()), kind, host, repr(float(frequency)),
                  repr(float(stop_accel))],
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=self._output,
-                stderr=self._output, env=env)
+                stderr=self._output, env=env, start_new_session=True)
         except OSError as exc:
             ours.close()
             self._output.close()
@@ -273,6 +273,7 @@ class _Worker:
         self._sock = ours
         self._rfile = ours.makefile("rb")
         self._lock = threading.Lock()
+        self._seq = 0  # request ids: a reply left unread by an interrupted call is skipped, never taken
         try:
             reply = self._exchange(None, start_timeout_s, f"the RTDE {kind} handshake")
         except BaseException:  # a signal (StopSignal, Ctrl-C) during the handshake: leave no worker behind
@@ -315,11 +316,17 @@ class _Worker:
     def _exchange(self, request: dict | None, timeout_s: float, what: str) -> dict:
         """Send one request (None: only read the start reply) and return the worker's reply."""
         with self._lock:
+            want = None
+            if request is not None:
+                self._seq += 1
+                want = request["id"] = self._seq
             try:
                 if request is not None:
                     self._sock.sendall(json.dumps(request).encode() + b"\n")
                 self._sock.settimeout(timeout_s)
                 line = self._rfile.readline()
+                while line and want is not None and json.loads(line).get("id") != want:
+                    line = self._rfile.readline()  # the reply to a call a signal interrupted (Ctrl-C)
             except TimeoutError:
                 self.kill()
                 raise ConnectionLost(f"the UR controller at {self.host} did not answer {what} within "
@@ -421,18 +428,18 @@ def _serve(iface: Any, kind: str, rfile: Any, reply: Any) -> bool:
     calls = _WORKER_CALLS if kind == "control" else _RECEIVE_CALLS
     for line in rfile:
         request = json.loads(line)
-        name = request.get("call")
+        name, rid = request.get("call"), request.get("id")
         try:
             if name not in calls:
                 raise RuntimeError(f"the {kind} worker does not offer {name!r}")
             if name == "state":
-                reply(result=_rx_state(iface))
+                reply(id=rid, result=_rx_state(iface))
             else:
-                reply(result=getattr(iface, name)(*request.get("args", [])))
+                reply(id=rid, result=getattr(iface, name)(*request.get("args", [])))
         except ValueError as exc:
-            reply(error=_one_line(exc), kind="ValueError")
+            reply(id=rid, error=_one_line(exc), kind="ValueError")
         except Exception as exc:  # noqa: BLE001 - C++ exceptions arrive as assorted Python types
-            reply(error=_one_line(exc), kind="RuntimeError")
+            reply(id=rid, error=_one_line(exc), kind="RuntimeError")
         if name == "disconnect":
             return True
     return False
