@@ -56,6 +56,7 @@ from drivers.base import (
     DriverError,
     MotionLimits,
     MotionRejected,
+    ProgramStopped,
     ProtectiveStop,
     RobotStatus,
     SafetyMode,
@@ -561,6 +562,10 @@ class URRobot:
         self.reconnects = 0  # links re-established after a drop (a move in flight then is re-checked)
         self.controller_version: tuple[int, int, int, int] | None = None
         self.script_stopped = False  # close() stopped localcal's control script (3.x / 5.x)
+        # the program was stopped at the controller (pendant / dashboard Stop): every call raises this
+        # ProgramStopped message until connect(), and nothing re-uploads the control script before that
+        self.operator_stop: str | None = None
+        self._restart_ok = False  # localcal's own command (a refused target) or a safety stop ended it
         self._ctrl: Any = None
         self._rcv: Any = None
         self._watchdog: _Watchdog | None = None
@@ -572,6 +577,7 @@ class URRobot:
     def connect(self) -> None:
         """Open both links (each step bounded by connect_timeout_s); an earlier connection is shut first."""
         self._shutdown()
+        self.operator_stop, self._restart_ok = None, False
         self._modules = import_rtde()
         if self.isolate_control is None:  # stand-in modules (tests) have no file; ur-rtde is compiled
             self.isolate_control = bool(getattr(self._modules[0], "__file__", None))
@@ -605,6 +611,7 @@ class URRobot:
             if self.read_only:
                 self._rcv = rcv
                 return
+            self._refuse_start_in_stop(st)
             if self.polyscope_x and st.runtime != PLAYING:
                 raise DriverError(
                     f"the control program on the PolyScope X controller at {self.host} is not running "
@@ -618,6 +625,19 @@ class URRobot:
         if isinstance(ctrl, _Worker):
             self._watchdog = _Watchdog(rcv, ctrl)
             self._watchdog.start()
+
+    def _refuse_start_in_stop(self, st: _RxState) -> None:
+        """A control script cannot start on an arm in protective or emergency stop (ur-rtde would wait for
+        it and then blame power, brakes and remote control): say which stop it is and how to clear it."""
+        mode = _stop_mode(st)
+        if mode is SafetyMode.EMERGENCY_STOP:
+            raise ProtectiveStop(
+                f"the UR robot at {self.host} is in emergency stop: release the e-stop button, then on the "
+                "pendant reset the stop, power on and release the brakes; then start again")
+        if mode is SafetyMode.PROTECTIVE_STOP:
+            raise ProtectiveStop(
+                f"the UR robot at {self.host} is in protective stop: find its cause, clear it on the pendant "
+                "(Enable / unlock) or with the dashboard command `unlock protective stop`, then start again")
 
     def _open_receive(self, timeout_s: float) -> Any:
         if self.isolate_control:
@@ -684,7 +704,7 @@ class URRobot:
                 rcv.disconnect()
             return
         if ctrl is not None:
-            self._close_control(ctrl, stop_script and not self.polyscope_x)
+            self._close_control(ctrl, stop_script and not self.polyscope_x and self.operator_stop is None)
         if rcv is not None:
             rcv.disconnect(wait=False)
         for link in (ctrl, rcv):
@@ -745,20 +765,35 @@ class URRobot:
             if self._ctrl.isProgramRunning() or _stop_mode(st) is not None:
                 return st
             return self._stop_seen_late()
+        except ProgramStopped:
+            raise
         except (DriverError, RuntimeError):
             pass
         return None
 
     def _stop_seen_late(self, within_s: float = 0.05) -> _RxState | None:
-        """The program stopped: a safety stop explains it, but the receive link may show that stop a
-        package or two after the control interface saw the program end. Look again briefly."""
+        """The program stopped. A safety stop explains it, but the receive link may show that stop a
+        package or two after the control interface saw the program end: look again briefly. A program
+        that ended with no safety stop, the links up, and not on localcal's own command, was stopped at
+        the controller (pendant or dashboard Stop): ProgramStopped, and no script is uploaded again."""
         deadline = time.monotonic() + within_s
         while time.monotonic() < deadline:
             st = self._rcv.state()
             if _stop_mode(st) is not None:
                 return st
+            if st.runtime != PLAYING and st.connected and self._fresh(st) and not self._restart_ok:
+                self._operator_stopped(st)
             time.sleep(0.004)
         return None
+
+    def _operator_stopped(self, st: _RxState) -> None:
+        state = "paused" if st.runtime == 4 else "stopped"  # 4: PAUSED (RTDE runtime_state)
+        then = ("start the control program on the pendant again, then go on with --resume" if self.polyscope_x
+                else "then go on with --resume")
+        self.operator_stop = (
+            f"the program on the UR controller at {self.host} was {state} at the controller (pendant or "
+            f"dashboard Stop), not by localcal: an operator stop; check the cell, {then}")
+        raise ProgramStopped(self.operator_stop)
 
     def _ensure_connected(self) -> _RxState:
         """Reconnect a dropped link within reconnect_timeout_s, else ConnectionLost (and disconnected).
@@ -766,6 +801,8 @@ class URRobot:
         Both old links are shut down (the control worker killed) before fresh ones are opened: the old
         control interface must not reconnect by itself, because it stops the control script it finds.
         """
+        if self.operator_stop is not None:
+            raise ProgramStopped(self.operator_stop)
         if self._rcv is None or (self._ctrl is None and not self.read_only):
             raise DriverError(f"the UR robot at {self.host} is not connected: call connect() first")
         st = self._healthy()
@@ -781,9 +818,13 @@ class URRobot:
                 st = self._healthy()
                 if st is not None:
                     self.reconnects += 1
+                    self._restart_ok = False
                     return st
                 last = "the control script is not running"
                 self._shutdown(graceful=False)
+            except (ProtectiveStop, ProgramStopped):
+                self._shutdown(graceful=False)
+                raise
             except DriverError as exc:
                 last = str(exc)
             if time.monotonic() + 0.1 > deadline:
@@ -819,6 +860,7 @@ class URRobot:
     def _raise_if_stopped(self, st: _RxState, when: str) -> None:
         mode = _stop_mode(st)
         if mode is not None:
+            self._restart_ok = True  # the safety stop ends the program, not the operator's Stop
             what = "emergency stop" if mode is SafetyMode.EMERGENCY_STOP else "protective stop"
             raise ProtectiveStop(
                 f"UR robot at {self.host} is in {what} {when}; clear it on the pendant before moving again"
@@ -880,6 +922,7 @@ class URRobot:
             except (DriverError, RuntimeError):
                 running = None
             if running is False and st.connected and self._fresh(st):
+                self._restart_ok = True  # the script ended on localcal's own command
                 again = ("start the control program on the pendant again" if self.polyscope_x else
                          "the script is uploaded again at the next move")
                 target = ", ".join(f"{v:.3f}" for v in np.degrees(q))

@@ -115,6 +115,11 @@ def wait_until(cond, timeout_s: float, what: str) -> None:
         time.sleep(0.01)
 
 
+def moved_deg(cell: Cell) -> float:
+    """How far joint 1 has gone from HOME_DEG (deg): a move under way, seen on the arm itself."""
+    return abs(float(np.degrees(cell.actual_joints()[0])) - HOME_DEG[0])
+
+
 def workers_of(host: str) -> list[int]:
     """Pids of ur-rtde worker processes (drivers.ur_backend.worker_main) talking to host."""
     pids = []
@@ -261,8 +266,7 @@ def test_a_controller_frozen_mid_move_is_connection_lost_within_its_bound(tmp_pa
                 emit(raised=str(exc), after_s=time.monotonic() - t)
             robot.close()
         """, host)
-        wait_until(cell.is_moving, 15, "the arm to move")
-        time.sleep(0.2)
+        wait_until(lambda: moved_deg(cell) > 1.0, 15, "the arm to move 1 deg")
         ctl.send_signal(signal.SIGSTOP)
         lines, err, code = finish(proc, timeout_s=30)
         ctl.send_signal(signal.SIGCONT)
@@ -312,8 +316,7 @@ def test_sigterm_and_sighup_stop_the_arm(tmp_path: Path, sig: signal.Signals) ->
         proc = start_localcal("robot", "move", f"ur://{host}", "--joints", ",".join(map(str, FAR_DEG)),
                               "--speed-deg-s", "10")
         try:
-            wait_until(cell.is_moving, 15, "the arm to move")
-            time.sleep(1.0)
+            wait_until(lambda: moved_deg(cell) > 5.0, 15, "the arm to move 5 deg")
             proc.send_signal(sig)
             t = time.monotonic()
             out, err = proc.communicate(timeout=10)
@@ -324,7 +327,11 @@ def test_sigterm_and_sighup_stop_the_arm(tmp_path: Path, sig: signal.Signals) ->
         wait_until(lambda: not cell.is_moving(), 0.5, "the arm to stop after the exit")
         q_end = np.degrees(cell.actual_joints())
     assert proc.returncode == 128 + sig and exited_s < 5
-    assert err.strip().splitlines() == [f"localcal: error: stopped by {sig.name}: the arm was stopped"]
+    (line,) = err.strip().splitlines()
+    assert line.startswith(f"localcal: error: stopped by {sig.name}: the arm was stopped: read back at rest "
+                           "at joints_deg "), line
+    np.testing.assert_allclose([float(v) for v in line.rsplit("joints_deg ", 1)[1].split(",")], q_end,
+                               atol=1e-3)  # what it says is what the arm is
     assert HOME_DEG[0] + 1 < q_end[0] < FAR_DEG[0] - 1  # stopped mid-way, not finished
 
 
@@ -341,8 +348,7 @@ def test_sigkill_of_the_client_the_worker_stops_the_arm(tmp_path: Path) -> None:
             emit(step="arrived")
         """, host)
         try:
-            wait_until(cell.is_moving, 15, "the arm to move")
-            time.sleep(1.0)
+            wait_until(lambda: moved_deg(cell) > 5.0, 15, "the arm to move 5 deg")
             proc.kill()
             proc.wait(timeout=5)
             wait_until(lambda: not cell.is_moving(), 3.0, "the worker to stop the arm")
@@ -523,3 +529,87 @@ def test_peak_joint_speed_and_acceleration_stay_within_the_commanded_ones() -> N
     assert ctl.command_joints(q1, 100.0, 1000.0) == pytest.approx(
         sim_move_time_s(np.pi / 2, UR_MAX_SPEED_RAD_S, UR_MAX_ACCEL_RAD_S2), rel=1e-3)
     cell.halt()
+
+
+# ---- a program Stop at the controller is an operator stop (issue 14) -------------------------------------
+
+def _program_state(host: str) -> str:
+    from helpers import dashboard
+
+    return dashboard(host, "programState")
+
+
+def test_a_dashboard_stop_at_rest_is_program_stopped_and_nothing_is_uploaded_again(tmp_path: Path) -> None:
+    host = f"{_NET}.23"
+    go = tmp_path / "go"
+    with controller(host, tmp_path, time_scale=0.0) as (_, cell):
+        proc = python(f"""
+            from pathlib import Path
+            from drivers.base import ProgramStopped
+            robot = URRobot(HOST, MotionLimits(np.full(6, -7.0), np.full(6, 7.0), 1.0, 2.0))
+            robot.connect()
+            robot.move_joints(np.radians({FAR_DEG}), 1.0, 2.0)
+            emit(step="moved")
+            while not Path({str(go)!r}).exists():
+                time.sleep(0.01)
+            for _ in range(2):
+                try:
+                    robot.move_joints(np.radians({HOME_DEG}), 1.0, 2.0)
+                    emit(raised=None)
+                except ProgramStopped as exc:
+                    emit(raised=str(exc), reconnects=robot.reconnects)
+            robot.close()
+        """, host)
+        try:
+            assert json.loads(proc.stdout.readline()) == {"step": "moved"}
+            from helpers import dashboard
+
+            assert dashboard(host, "stop") == "Stopped"
+            go.touch()
+            lines, err, code = finish(proc)
+        finally:
+            finish(proc)
+        state = _program_state(host)
+        moves = cell.move_count
+        q_end = np.degrees(cell.actual_joints())
+    assert code == 0, err
+    want = (f"the program on the UR controller at {host} was stopped at the controller (pendant or dashboard "
+            "Stop), not by localcal: an operator stop; check the cell, then go on with --resume")
+    assert lines == [{"raised": want, "reconnects": 0}] * 2
+    assert state == "STOPPED rtde_control" and moves == 1  # no script uploaded again, the arm never moved
+    np.testing.assert_allclose(q_end, FAR_DEG, atol=1e-6)
+
+
+def test_a_dashboard_stop_mid_move_is_program_stopped_not_a_dropped_link(tmp_path: Path) -> None:
+    host = f"{_NET}.24"
+    with controller(host, tmp_path) as (_, cell):
+        proc = python(f"""
+            from drivers.base import ProgramStopped
+            robot = URRobot(HOST, MotionLimits(np.full(6, -7.0), np.full(6, 7.0), 1.0, 2.0))
+            robot.connect()
+            t = None
+            try:
+                robot.move_joints(np.radians({FAR_DEG}), 0.2, 0.5)
+                emit(raised=None)
+            except ProgramStopped as exc:
+                emit(raised=str(exc), reconnects=robot.reconnects)
+            robot.close()
+        """, host)
+        try:
+            q0 = cell.actual_joints()
+            wait_until(lambda: abs(cell.actual_joints()[0] - q0[0]) > np.radians(2.0), 15, "the arm to move")
+            from helpers import dashboard
+
+            assert dashboard(host, "stop") == "Stopped"
+            lines, err, code = finish(proc)
+        finally:
+            finish(proc)
+        state = _program_state(host)
+        moving = cell.is_moving()
+        q_end = np.degrees(cell.actual_joints())
+    assert code == 0, err
+    assert len(lines) == 1 and lines[0]["reconnects"] == 0, lines
+    assert lines[0]["raised"].startswith(f"the program on the UR controller at {host} was stopped at the "
+                                         "controller (pendant or dashboard Stop)")
+    assert state == "STOPPED rtde_control" and not moving
+    assert HOME_DEG[0] + 1 < q_end[0] < FAR_DEG[0] - 1  # stopped short, and not sent on again

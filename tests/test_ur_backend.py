@@ -9,7 +9,15 @@ import types
 import numpy as np
 import pytest
 
-from drivers.base import DriverError, MotionLimits, MotionRejected, ProtectiveStop, Robot, SafetyMode
+from drivers.base import (
+    DriverError,
+    MotionLimits,
+    MotionRejected,
+    ProgramStopped,
+    ProtectiveStop,
+    Robot,
+    SafetyMode,
+)
 from drivers.guard import JointEnvelope
 from drivers.ur_backend import URRobot, import_rtde
 
@@ -25,18 +33,22 @@ class FakeArm:
         self.safety_mode = 1
         self.protective = False
         self.stop_on_move = False
+        self.runtime = 2  # RTDE runtime_state: 2 PLAYING, 1 STOPPED
+        self.controls = 0  # control interfaces constructed (each one uploads the control script)
 
 
 def fake_modules(arm: FakeArm) -> tuple[types.ModuleType, types.ModuleType]:
     class Control:
         def __init__(self, host: str, frequency: float = -1.0) -> None:
             self.host = host
+            arm.controls += 1
+            arm.runtime = 2  # the constructor uploads and starts the control script
 
         def isConnected(self) -> bool:  # noqa: N802 - ur-rtde names
             return True
 
         def isProgramRunning(self) -> bool:  # noqa: N802
-            return True
+            return arm.runtime == 2
 
         def moveJ(self, q: list, speed: float, accel: float, asynchronous: bool = False) -> bool:  # noqa: N802
             arm.sent.append(("moveJ", tuple(q), speed, accel, asynchronous))
@@ -80,6 +92,9 @@ def fake_modules(arm: FakeArm) -> tuple[types.ModuleType, types.ModuleType]:
 
         def isEmergencyStopped(self) -> bool:  # noqa: N802
             return False
+
+        def getRuntimeState(self) -> int:  # noqa: N802
+            return arm.runtime
 
         def disconnect(self) -> None:
             pass
@@ -198,7 +213,8 @@ def test_stop_on_signals_turns_sigterm_into_a_stop(arm: FakeArm) -> None:
     with pytest.raises(StopSignal, match="stopped by SIGTERM") as err:
         with stop_on_signals(robot):
             os.kill(os.getpid(), signal.SIGTERM)
-            for _ in range(100):  # the handler runs between bytecodes, within this loop
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:  # the handler runs between bytecodes, within this loop
                 time.sleep(0.01)
     assert err.value.signum == signal.SIGTERM and isinstance(err.value, KeyboardInterrupt)
     assert arm.sent == [("stopJ", 2.0)]
@@ -214,3 +230,60 @@ def test_the_controller_refusing_a_target_is_motion_rejected(arm: FakeArm, monke
     monkeypatch.setattr(robot._ctrl, "isProgramRunning", lambda: not refused)  # the script faults on it
     with pytest.raises(MotionRejected, match=r"refused the move to \[5.730, 0.000.*control script stopped"):
         robot.move_joints(np.array([0.1, 0, 0, 0, 0, 0]), 0.1, 0.1)
+
+
+def test_a_program_stopped_at_the_controller_is_program_stopped_and_never_restarted(arm: FakeArm) -> None:
+    """The links up, no safety stop, the script not running, and localcal did not stop it: an operator stop
+    (pendant or dashboard Stop). No reconnect, no new control script, on this call or any later one."""
+    robot = connected()
+    robot.move_joints(np.full(6, 0.1), 0.1, 0.1)
+    arm.runtime = 1  # STOPPED from the pendant
+    want = r"stopped at the controller \(pendant or dashboard Stop\), not by localcal.*then go on with --resume"
+    for _ in range(2):
+        with pytest.raises(ProgramStopped, match=want):
+            robot.move_joints(np.full(6, 0.2), 0.1, 0.1)
+    with pytest.raises(ProgramStopped):
+        robot.read_joints()
+    assert arm.controls == 1 and robot.reconnects == 0
+    assert [c[0] for c in arm.sent] == ["moveJ"]
+    robot.close()
+    assert [c[0] for c in arm.sent] == ["moveJ"]  # not even stopScript: the program is not localcal's now
+    robot.connect()  # an explicit connect (--resume) is the operator's go-ahead: a fresh script
+    assert arm.controls == 2
+    np.testing.assert_allclose(robot.move_joints(np.full(6, 0.2), 0.1, 0.1), 0.2)
+
+
+def test_a_script_the_controller_ended_on_a_refused_target_is_uploaded_again(arm: FakeArm,
+                                                                           monkeypatch: pytest.MonkeyPatch
+                                                                           ) -> None:
+    """localcal's own command ended the script: that is no operator stop, the next move re-uploads it."""
+    robot = connected()
+    ctrl = robot._ctrl
+
+    def refuse(*_: object) -> bool:
+        arm.runtime = 1
+        return False
+
+    monkeypatch.setattr(ctrl, "moveJ", refuse)
+    with pytest.raises(MotionRejected, match="control script stopped on the command"):
+        robot.move_joints(np.full(6, 0.1), 0.1, 0.1)
+    np.testing.assert_allclose(robot.move_joints(np.full(6, 0.2), 0.1, 0.1), 0.2)
+    assert arm.controls == 2 and robot.reconnects == 1
+
+
+@pytest.mark.parametrize("estop", [False, True], ids=["protective", "emergency"])
+def test_a_start_in_a_safety_stop_names_it_at_once(arm: FakeArm, estop: bool,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """No control script is tried on an arm in protective / emergency stop (it would time out and blame
+    power, brakes and remote control): the stop is named with how to clear it, before any upload."""
+    arm.protective, arm.safety_mode = (not estop), (7 if estop else 3)
+    t = time.monotonic()
+    with pytest.raises(ProtectiveStop) as err:
+        connected()
+    msg = str(err.value)
+    assert time.monotonic() - t < 1.0 and arm.controls == 0
+    if estop:
+        assert "is in emergency stop: release the e-stop button" in msg
+    else:
+        assert "is in protective stop" in msg and "`unlock protective stop`" in msg
+    assert "brakes" not in msg or estop
