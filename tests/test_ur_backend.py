@@ -238,7 +238,7 @@ def test_a_program_stopped_at_the_controller_is_program_stopped_and_never_restar
     robot = connected()
     robot.move_joints(np.full(6, 0.1), 0.1, 0.1)
     arm.runtime = 1  # STOPPED from the pendant
-    want = r"stopped at the controller \(pendant or dashboard Stop\), not by localcal.*then go on with --resume"
+    want = r"stopped at the controller \(pendant or dashboard Stop\), not by localcal.*go on with --resume"
     for _ in range(2):
         with pytest.raises(ProgramStopped, match=want):
             robot.move_joints(np.full(6, 0.2), 0.1, 0.1)
