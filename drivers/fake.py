@@ -72,7 +72,12 @@ class FakeRobot(_InProcessDevice):
         self.limits_source = "caller's limits" if limits else f"{cell.model.name} model joint limits"
         self.envelope = JointEnvelope.of(envelope)
         self.url = "fake://"
+        self.reconnects = 0  # an in-process cell never drops its link
         self._connected = False
+
+    def controller_model(self) -> str | None:
+        """The model name of the in-process cell's robot (e.g. "ur10"), None when it has none."""
+        return getattr(getattr(self.cell, "model", None), "name", None) or None
 
     def move_joints(
         self, q_rad: np.ndarray, speed_rad_s: float, accel_rad_s2: float, timeout_s: float = 60.0

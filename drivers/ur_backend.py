@@ -79,6 +79,8 @@ _RECEIVE_FIELDS = ["timestamp", "actual_q", "actual_qd", "target_q", "robot_mode
 _RUNTIME = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
 PLAYING = 2
 RTDE_PORT = 30004
+DASHBOARD_PORT = 29999  # 3.x / 5.x only: PolyScope X (10.x) has no dashboard server
+DASHBOARD_TIMEOUT_S = 2.0
 CALL_TIMEOUT_S = 2.0  # bound on one call to a worker that answers from memory (state, stopJ, ...)
 STALE_S = 1.0  # no new controller timestamp for this long: a frozen controller
 ARRIVAL_MARGIN_S = 2.0  # a move's wait: 1.5 x its trapezoidal time estimate + this
@@ -188,6 +190,25 @@ def probe_rtde(host: str, timeout_s: float) -> tuple[int, int, int, int]:
         reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else _one_line(exc)
         raise DriverError(f"cannot connect to {where}: {reason}; check it is on and the address") from None
     return version  # type: ignore[return-value]
+
+
+def dashboard_query(host: str, command: str, timeout_s: float = DASHBOARD_TIMEOUT_S) -> str:
+    """One command on the controller's dashboard server (port 29999), its one-line answer; the whole
+    exchange (connect, welcome line, answer) bounded by timeout_s. OSError / ConnectionError on failure."""
+    deadline = time.monotonic() + timeout_s
+    with socket.create_connection((host, DASHBOARD_PORT), timeout=timeout_s) as sock:
+        rfile = sock.makefile("rb")
+
+        def line() -> str:
+            sock.settimeout(max(deadline - time.monotonic(), 0.05))
+            raw = rfile.readline()
+            if not raw:
+                raise ConnectionError("the dashboard server closed the connection")
+            return raw.decode(errors="replace").strip()
+
+        line()  # "Connected: Universal Robots Dashboard Server"
+        sock.sendall(command.encode() + b"\n")
+        return line()
 
 
 @dataclass(frozen=True)
@@ -565,6 +586,7 @@ class URRobot:
         # the program was stopped at the controller (pendant / dashboard Stop): every call raises this
         # ProgramStopped message until connect(), and nothing re-uploads the control script before that
         self.operator_stop: str | None = None
+        self._model: str | None | bool = False  # controller_model()'s answer once asked (False: not yet)
         self._restart_ok = False  # localcal's own command (a refused target) or a safety stop ended it
         self._ctrl: Any = None
         self._rcv: Any = None
@@ -597,6 +619,22 @@ class URRobot:
             return ("localcal's rtde_control script was stopped (program STOPPED); load and play your own "
                     "program on the pendant to run it again")
         return "no control script was started (receive link only)" if self.read_only else ""
+
+    def controller_model(self) -> str | None:
+        """The robot model the controller reports (dashboard `get robot model`, e.g. "UR10"), asked once;
+        None where there is no dashboard (PolyScope X 10.x) or it gives no model (old software, no answer)."""
+        if self._model is False:
+            self._model = None
+            if not self.polyscope_x:
+                try:
+                    answer = dashboard_query(self.host, "get robot model")
+                except (OSError, ConnectionError) as exc:
+                    log.debug("dashboard at %s: %s", self.host, _one_line(exc))
+                else:
+                    low = answer.lower()
+                    if answer and not any(w in low for w in ("could not understand", "not allowed", "error")):
+                        self._model = answer
+        return self._model  # type: ignore[return-value]
 
     def _open(self, deadline: float) -> None:
         def left() -> float:

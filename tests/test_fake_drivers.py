@@ -11,9 +11,11 @@ from drivers.base import (
     MeasurementFailed,
     MotionRejected,
     Robot,
+    RobotStatus,
     SafetyMode,
     Tracker,
     TrackerState,
+    stop_and_confirm,
 )
 from drivers.fake import FakeRobot, FakeTracker
 from drivers.guard import JointEnvelope
@@ -185,3 +187,42 @@ def test_fake_serial_tracker_reads_the_same_cell(cell: Cell) -> None:
     assert a.state == TrackerState.OK
     assert np.linalg.norm(a.point_mm - b.point_mm) < 0.08
     assert np.linalg.norm(a.point_mm - cell.truth().smr_true_mm[0]) < 0.06
+
+
+@pytest.mark.parametrize("model", ["ur10", "ur5e"])
+def test_robot_reports_the_cells_model_and_no_reconnects(model: str) -> None:
+    robot = FakeRobot(Cell(CellConfig.default().replace(model=model)))
+    assert robot.controller_model() == model and robot.reconnects == 0
+
+
+def test_stop_and_confirm_reads_a_real_time_move_back_at_rest() -> None:
+    cell = Cell(CellConfig.default().replace(time_scale=1.0, settle_s=0.0))
+    home = cell.actual_joints()
+    with FakeRobot(cell) as robot:
+        cell.command_joints(home + 0.3, 0.5, 1.0)
+        q, why = stop_and_confirm(robot)
+        assert why == "" and not cell.is_moving()
+        np.testing.assert_allclose(q, cell.actual_joints())
+        assert np.all(np.abs(q - home) < 0.3)  # stopped short, read back where it is
+
+
+class _NeverAtRest:
+    """A robot whose stop does nothing it can see: always moving, or its link down."""
+
+    def __init__(self, connected: bool) -> None:
+        self.connected, self.stops = connected, 0
+
+    def stop(self) -> None:
+        self.stops += 1
+
+    def status(self) -> RobotStatus:
+        return RobotStatus(connected=self.connected, moving=self.connected, safety=SafetyMode.NORMAL,
+                           mode="running", q_rad=np.zeros(6) if self.connected else None)
+
+
+@pytest.mark.parametrize("connected, why", [(True, "it was still moving within 0.2 s"),
+                                            (False, "the link to the robot is down within 0.2 s")])
+def test_stop_and_confirm_never_claims_a_rest_it_did_not_read(connected: bool, why: str) -> None:
+    robot = _NeverAtRest(connected)
+    assert stop_and_confirm(robot, within_s=0.2) == (None, why)  # type: ignore[arg-type]
+    assert robot.stops >= 2  # the stop is sent again while it waits

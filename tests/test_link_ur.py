@@ -613,3 +613,20 @@ def test_a_dashboard_stop_mid_move_is_program_stopped_not_a_dropped_link(tmp_pat
                                          "controller (pendant or dashboard Stop)")
     assert state == "STOPPED rtde_control" and not moving
     assert HOME_DEG[0] + 1 < q_end[0] < FAR_DEG[0] - 1  # stopped short, and not sent on again
+
+
+@pytest.mark.parametrize("version, model", [("5.11.0", "UR10"), ("10.7.0", None)], ids=["5.x", "10.x"])
+def test_controller_model_from_the_dashboard(tmp_path: Path, version: str, model: str | None) -> None:
+    """5.x: the dashboard's `get robot model` (the simulated cell is a UR10); PolyScope X has no dashboard."""
+    host = f"{_NET}.{25 + (version != '5.11.0')}"
+    with controller(host, tmp_path, version=version, time_scale=0.0):
+        proc = python("""
+            robot = URRobot(HOST, MotionLimits(np.full(6, -7.0), np.full(6, 7.0), 1.0, 2.0), read_only=True)
+            robot.connect()
+            t = time.monotonic()
+            emit(model=robot.controller_model(), after_s=time.monotonic() - t, reconnects=robot.reconnects)
+            robot.close()
+        """, host)
+        (res,), err, code = finish(proc)
+    assert code == 0, err
+    assert res["model"] == model and res["after_s"] < 2.0 and res["reconnects"] == 0

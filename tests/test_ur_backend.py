@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
+import random
+import socket
 import sys
+import threading
 import time
 import types
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -287,3 +293,54 @@ def test_a_start_in_a_safety_stop_names_it_at_once(arm: FakeArm, estop: bool,
     else:
         assert "is in protective stop" in msg and "`unlock protective stop`" in msg
     assert "brakes" not in msg or estop
+
+
+@contextlib.contextmanager
+def stub_dashboard(answer: str | None) -> Iterator[tuple[str, list[str]]]:
+    """A dashboard server on a loopback address of its own: the welcome line, then `answer` to every
+    command (None: it never answers). Yields (host, the commands it got)."""
+    host = f"127.{10 + os.getpid() % 240}.9.{random.randint(2, 254)}"
+    srv = socket.create_server((host, 29999))
+    got: list[str] = []
+
+    def serve() -> None:
+        while True:
+            try:
+                conn, _ = srv.accept()
+            except OSError:
+                return
+            with conn:
+                conn.sendall(b"Connected: Universal Robots Dashboard Server\n")
+                for raw in conn.makefile("rb"):
+                    got.append(raw.decode().strip())
+                    if answer is None:
+                        conn.recv(1)  # hold the line open, say nothing
+                    conn.sendall(answer.encode() + b"\n")
+
+    threading.Thread(target=serve, daemon=True).start()
+    try:
+        yield host, got
+    finally:
+        srv.close()
+
+
+@pytest.mark.parametrize("answer, model", [("UR10", "UR10"), ("UR5", "UR5"),
+                                           ("could not understand: 'get robot model'", None)])
+def test_controller_model_is_the_dashboards_answer(answer: str, model: str | None) -> None:
+    with stub_dashboard(answer) as (host, got):
+        robot = URRobot(host, LIMITS)
+        assert robot.controller_model() == model
+        assert robot.controller_model() == model  # asked once, kept
+    assert got == ["get robot model"]
+
+
+def test_controller_model_is_none_without_a_dashboard_and_never_hangs() -> None:
+    robot = URRobot("127.0.0.1", LIMITS)
+    robot.controller_version = (10, 7, 0, 0)  # PolyScope X: no dashboard server, not even asked
+    assert robot.controller_model() is None
+    with stub_dashboard(None) as (host, got):  # a dashboard that never answers: None within its bound
+        t = time.monotonic()
+        assert URRobot(host, LIMITS).controller_model() is None
+        assert time.monotonic() - t < 2.0 + 1.0 and got == ["get robot model"]
+    free = f"127.{10 + os.getpid() % 240}.8.1"  # nothing listens there: refused at once
+    assert URRobot(free, LIMITS).controller_model() is None
