@@ -95,6 +95,10 @@ def robot_move(
     result names; speed and acceleration are capped at MAX_SPEED_DEG_S / MAX_ACCEL_DEG_S2 on top.
     """
     q = parse_joints_deg(joints_deg)
+    for option, value, unit in (("--speed-deg-s", speed_deg_s, "deg/s"), ("--accel-deg-s2", accel_deg_s2,
+                                                                           "deg/s^2")):
+        if not (np.isfinite(value) and value > 0):  # in the option's own units, before any conversion
+            raise UserError(f"{option} must be a positive number of {unit}, got {value:g}")
     robot = open_robot(url, model=model, confirm=confirm)  # not connected: a confirmation comes first
     n = len(robot.limits.lower_rad)
     if len(q) != n:

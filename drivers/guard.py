@@ -82,8 +82,8 @@ def check_speed_accel(speed_rad_s: float, accel_rad_s2: float, limits: MotionLim
         (speed_rad_s, limits.min_speed_rad_s, limits.max_speed_rad_s, "speed", "deg/s"),
         (accel_rad_s2, limits.min_accel_rad_s2, limits.max_accel_rad_s2, "acceleration", "deg/s^2"),
     ):
-        if not (np.isfinite(value) and value > 0):
-            raise MotionRejected(f"{what} must be a positive number, got {value!r}")
+        if not (np.isfinite(value) and value > 0):  # said in degrees, like every other guard message
+            raise MotionRejected(f"{what} must be a positive number, got {np.degrees(value):.6g} {unit}")
         if value > cap * (1 + 1e-12):
             raise MotionRejected(
                 f"{what} {np.degrees(value):.3f} {unit} is over the cap of {np.degrees(cap):.3f} {unit}"

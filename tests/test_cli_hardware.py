@@ -103,6 +103,12 @@ def test_tracker_status_text(app: typer.Typer) -> None:
         (["robot", "move", "fake", "--joints", "0,-90,400,-90,-90,0"], "joint 3 (joint3) target 400.000 deg"),
         (["robot", "move", "fake", "--joints", "0,-90,90,-90,-90,0", "--speed-deg-s", "45"],
          "speed 45.000 deg/s is over the cap of 30.000 deg/s"),
+        (["robot", "move", "fake", "--joints", "0,-90,90,-90,-90,0", "--speed-deg-s", "-5"],
+         "--speed-deg-s must be a positive number of deg/s, got -5"),
+        (["robot", "move", "fake", "--joints", "0,-90,90,-90,-90,0", "--accel-deg-s2", "0"],
+         "--accel-deg-s2 must be a positive number of deg/s^2, got 0"),
+        (["robot", "move", "fake", "--joints", "0,-90,90,-90,-90,0", "--speed-deg-s", "0.01"],
+         "speed 0.01 deg/s is under the minimum of 0.1 deg/s"),
         (["robot", "status", "abb://1.2.3.4"], "unknown robot URL 'abb://1.2.3.4'"),
         (["tracker", "measure", "fake", "--holder", "4"], "--holder must be 1, 2 or 3"),
         (["tracker", "status", "serial:/dev/does-not-exist"], "cannot open serial port /dev/does-not-exist"),
@@ -215,3 +221,19 @@ def test_sim_cell_serves_ur_and_tracker_on_one_arm() -> None:
             proc.kill()
             proc.wait(timeout=5)
     assert proc.returncode in (0, -15), proc.stderr.read()
+
+
+@pytest.mark.parametrize("signum, q, start", [
+    (None, np.radians([1.0, 2, 3, 4, 5, 6]),
+     "interrupted (Ctrl-C): the arm was stopped: read back at rest at joints_deg 1.000, 2.000, 3.000, 4.000, "
+     "5.000, 6.000"),
+    (1, None, "stopped by SIGHUP: a stop was sent, but the arm could not be read back at rest (the link to "
+              "the robot is down within 2 s); it may still be moving: keep clear"),
+])
+def test_an_interrupted_move_says_only_what_was_read(signum: int | None, q: np.ndarray | None,
+                                                     start: str) -> None:
+    stop = hardware.MoveInterrupted(signum, q, "the link to the robot is down within 2 s")
+    assert str(stop).startswith(start) and "\n" not in str(stop)
+    assert stop.exit_code == 128 + (signum or 2)
+    assert ("the arm was stopped" in str(stop)) == (q is not None)
+    assert "measured" not in str(stop)

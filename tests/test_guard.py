@@ -46,9 +46,10 @@ def test_out_of_joint_limits() -> None:
     [
         (31.0, 20.0, r"speed 31\.000 deg/s is over the cap of 30\.000 deg/s"),
         (10.0, 61.0, r"acceleration 61\.000 deg/s\^2 is over the cap of 60\.000"),
-        (0.0, 20.0, "speed must be a positive number"),
-        (np.nan, 20.0, "speed must be a positive number"),
-        (10.0, -1.0, "acceleration must be a positive number"),
+        (0.0, 20.0, "speed must be a positive number, got 0 deg/s$"),
+        (np.nan, 20.0, "speed must be a positive number, got nan deg/s$"),
+        (-5.0, 20.0, "speed must be a positive number, got -5 deg/s$"),  # in degrees, as it was given
+        (10.0, -1.0, r"acceleration must be a positive number, got -1 deg/s\^2$"),
     ],
 )
 def test_speed_and_accel_caps(speed_deg: float, accel_deg: float, pattern: str) -> None:
