@@ -630,3 +630,22 @@ def test_controller_model_from_the_dashboard(tmp_path: Path, version: str, model
         (res,), err, code = finish(proc)
     assert code == 0, err
     assert res["model"] == model and res["after_s"] < 2.0 and res["reconnects"] == 0
+
+
+def test_a_start_in_protective_stop_names_it_and_fails_fast(tmp_path: Path) -> None:
+    """Not 6.6 s and "is the robot powered, brakes released, in remote control?": the protective stop is
+    named, with how to clear it, before any control script is uploaded."""
+    host = f"{_NET}.27"
+    with controller(host, tmp_path, time_scale=0.0) as (ctl, cell):
+        ctl.send_signal(signal.SIGUSR1)
+        wait_until(lambda: cell.in_protective_stop, 10, "the protective stop")
+        t = time.monotonic()
+        res = localcal("robot", "move", f"ur://{host}", "--joints", ",".join(map(str, FAR_DEG)))
+        took = time.monotonic() - t
+        state = _program_state(host)
+        moves = cell.move_count
+    assert res.returncode == 2 and took < 1.0 + 5, took  # the RTDE setup, plus interpreter start-up
+    assert res.stderr.strip().splitlines() == [
+        f"localcal: error: the UR robot at {host} is in protective stop: find its cause, clear it on the "
+        "pendant (Enable / unlock) or with the dashboard command `unlock protective stop`, then start again"]
+    assert state == "STOPPED rtde_control" and moves == 0  # no script was started

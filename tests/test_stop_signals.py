@@ -53,6 +53,7 @@ class Terminal:
     """A command on a fresh pseudo-terminal: its own session, process group and controlling tty."""
 
     def __init__(self, argv: list[str]) -> None:
+        self.master: int | None
         self.master, slave = os.openpty()
 
         def take_tty() -> None:  # runs after setsid(): the slave on fd 0 becomes the controlling terminal
@@ -65,7 +66,7 @@ class Terminal:
         self._out = bytearray()
 
     def read_available(self) -> str:
-        while select.select([self.master], [], [], 0)[0]:
+        while self.master is not None and select.select([self.master], [], [], 0)[0]:
             try:
                 chunk = os.read(self.master, 65536)
             except OSError:  # EIO: every process holding the slave has ended
@@ -79,6 +80,9 @@ class Terminal:
         """Exit code and everything printed (the terminal merges stdout and stderr)."""
         deadline = time.monotonic() + timeout_s
         while self.proc.poll() is None and time.monotonic() < deadline:
+            if self.master is None:
+                time.sleep(0.05)  # the terminal is gone: only the exit is left to wait for
+                continue
             select.select([self.master], [], [], 0.05)
             self.read_available()
         if self.proc.poll() is None:
@@ -92,9 +96,15 @@ class Terminal:
             os.killpg(self.pgid, signal.SIGKILL)
             self.proc.wait(timeout=5)
 
+    def hang_up(self) -> None:
+        """Close the terminal (its window closed, the ssh link lost): the kernel hangs up the session."""
+        os.close(self.master)
+        self.master = None
+
     def close(self) -> None:
         self.kill()
-        os.close(self.master)
+        if self.master is not None:
+            os.close(self.master)
 
 
 def listening(host: str, port: int) -> bool:
@@ -176,14 +186,20 @@ def localcal_argv(*args: str) -> list[str]:
 
 # ---- localcal robot move ------------------------------------------------------------------------------
 
+def start_move(robot: str, rcv: object) -> tuple[np.ndarray, Terminal]:
+    """`localcal robot move` of joint 1 by 40 deg at 10 deg/s (4 s) on a terminal; (start joints, it)."""
+    q0 = np.array(rcv.getActualQ())
+    target = ",".join(f"{v:.4f}" for v in np.degrees(q0) + np.array([40.0, 0, 0, 0, 0, 0]))
+    return q0, Terminal(localcal_argv("robot", "move", robot, "--joints", target, "--speed-deg-s", "10",
+                                      "--model", "ur10"))
+
+
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP, signal.SIGTERM], ids=lambda s: s.name)
 def test_a_signal_to_the_whole_group_stops_a_robot_move(tmp_path: Path, sig: signal.Signals) -> None:
+    """Ctrl-C, a hang-up, SIGTERM to the group: at rest within the bound, short of the target, and the one
+    line says so only because the arm was read back at rest."""
     with real_time_cell(tmp_path) as (robot, _, rcv):
-        q0 = np.array(rcv.getActualQ())
-        target = np.degrees(q0) + np.array([40.0, 0, 0, 0, 0, 0])  # 4 s at 10 deg/s
-        joints = ",".join(f"{v:.4f}" for v in target)
-        term = Terminal(localcal_argv("robot", "move", robot, "--joints", joints, "--speed-deg-s", "10",
-                                      "--model", "ur10"))
+        q0, term = start_move(robot, rcv)
         try:
             wait_for(lambda: moving(rcv, q0), 20, "the arm to move")
             os.killpg(term.pgid, sig)
@@ -235,3 +251,19 @@ def test_a_signal_to_the_whole_group_stops_a_run(tmp_path: Path, sig: signal.Sig
     assert rest_s < REST_WITHIN_S, f"at rest {rest_s:.3f} s after {sig.name}"
     assert off.min() > np.radians(0.5), "the arm went on to a planned pose"
     assert code != 0 and "Traceback" not in text, text
+
+
+def test_closing_the_terminal_stops_a_robot_move(tmp_path: Path) -> None:
+    """The terminal itself goes away mid-move: nobody is left to read a message, but the arm stops."""
+    with real_time_cell(tmp_path) as (robot, _, rcv):
+        q0, term = start_move(robot, rcv)
+        try:
+            wait_for(lambda: moving(rcv, q0), 20, "the arm to move")
+            term.hang_up()
+            rest_s, q_end = at_rest_after(rcv, time.monotonic())
+            code, _ = term.finish()
+        finally:
+            term.close()
+    assert rest_s < REST_WITHIN_S, f"at rest {rest_s:.3f} s after the hang-up"
+    assert np.degrees(q_end[0] - q0[0]) < 40.0 - 1.0, "the arm went on to its target"
+    assert code != 0
