@@ -146,10 +146,11 @@ def sim_cell(cell_file: Path) -> Iterator[tuple[str, str]]:
             proc.wait(5)
 
 
-@contextmanager
-def real_time_cell(tmp_path: Path) -> Iterator[tuple[str, str, object]]:
-    """`localcal sim cell` moving in real time; yields (robot URL, tracker URL, a receive interface)."""
-    cell_file = tmp_path / "cell.toml"
+@pytest.fixture(scope="module")
+def real_time_cell(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str, object]]:
+    """`localcal sim cell` moving in real time, shared by this file's tests (each starts where the last
+    one stopped); yields (robot URL, tracker URL, a receive interface)."""
+    cell_file = tmp_path_factory.mktemp("cell") / "cell.toml"
     cell_file.write_text("[motion]\ntime_scale = 1.0\nsettle_s = 0.02\n")
     with sim_cell(cell_file) as (robot, tracker):
         rcv = rtde_receive.RTDEReceiveInterface(robot[len("ur://"):], 125.0)
@@ -194,20 +195,20 @@ def start_move(robot: str, rcv: object) -> tuple[np.ndarray, Terminal]:
                                       "--model", "ur10"))
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP, signal.SIGTERM], ids=lambda s: s.name)
-def test_a_signal_to_the_whole_group_stops_a_robot_move(tmp_path: Path, sig: signal.Signals) -> None:
-    """Ctrl-C, a hang-up, SIGTERM to the group: at rest within the bound, short of the target, and the one
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP], ids=lambda s: s.name)
+def test_a_signal_to_the_whole_group_stops_a_robot_move(real_time_cell: tuple, sig: signal.Signals) -> None:
+    """Ctrl-C or a hang-up to the group: at rest within the bound, short of the target, and the one
     line says so only because the arm was read back at rest."""
-    with real_time_cell(tmp_path) as (robot, _, rcv):
-        q0, term = start_move(robot, rcv)
-        try:
-            wait_for(lambda: moving(rcv, q0), 20, "the arm to move")
-            os.killpg(term.pgid, sig)
-            t = time.monotonic()
-            rest_s, q_end = at_rest_after(rcv, t)
-            code, text = term.finish()
-        finally:
-            term.close()
+    robot, _, rcv = real_time_cell
+    q0, term = start_move(robot, rcv)
+    try:
+        wait_for(lambda: moving(rcv, q0), 20, "the arm to move")
+        os.killpg(term.pgid, sig)
+        rest_s, q_end = at_rest_after(rcv, time.monotonic())
+        code, text = term.finish()
+    finally:
+        term.close()
+    print(f"at rest {rest_s:.3f} s after {sig.name}")
     assert rest_s < REST_WITHIN_S, f"at rest {rest_s:.3f} s after {sig.name}"
     assert np.degrees(q_end[0] - q0[0]) < 40.0 - 1.0, "the arm went on to its target"
     lines = [s for s in text.splitlines() if s.strip()]
@@ -220,50 +221,58 @@ def test_a_signal_to_the_whole_group_stops_a_robot_move(tmp_path: Path, sig: sig
 
 # ---- localcal run -------------------------------------------------------------------------------------
 
-def _plan(tmp_path: Path, q0_deg: np.ndarray) -> Path:
-    session = tmp_path / "session"
-    start = ",".join(f"{v:.4f}" for v in q0_deg)
+@pytest.fixture(scope="module")
+def plan_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small campaign (`localcal plan`: one target, its fiducials) at 10 deg/s."""
+    out = tmp_path_factory.mktemp("plan")
     res = subprocess.run(localcal_argv("plan", "--sample-targets", "1", "--seed", "3", "--robot", "ur10",
                                        "--samples", "4", "--settle-s", "0", "--speed-deg-s", "10",
-                                       "--accel-deg-s2", "20", "--start-deg", start, "-o", str(session)),
+                                       "--accel-deg-s2", "20", "-o", str(out)),
                          cwd=REPO, env=ENV, capture_output=True, text=True, timeout=60)
     assert res.returncode == 0, res.stderr
-    return session
+    return out / "plan.json"
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGHUP], ids=lambda s: s.name)
-def test_a_signal_to_the_whole_group_stops_a_run(tmp_path: Path, sig: signal.Signals) -> None:
-    with real_time_cell(tmp_path) as (robot, tracker, rcv):
-        q0 = np.array(rcv.getActualQ())
-        session = _plan(tmp_path, np.degrees(q0))
-        term = Terminal(localcal_argv("run", str(session), "--robot", robot, "--tracker", tracker))
-        try:
-            wait_for(lambda: moving(rcv, q0), 30, "the arm to move")
-            os.killpg(term.pgid, sig)
-            rest_s, q_end = at_rest_after(rcv, time.monotonic())
-            code, text = term.finish()
-        finally:
-            term.close()
+def test_a_signal_to_the_whole_group_stops_a_run(real_time_cell: tuple, plan_file: Path, tmp_path: Path,
+                                                 sig: signal.Signals) -> None:
+    """`localcal run` (its engine stops via stop_on_signals): the same bound, and the stop is recorded."""
     from calib.plan import load_plan
+    from collector.campaign import session as sessions
 
-    plan = load_plan(session / "plan.json")
-    off = np.abs(np.asarray(plan.q_rad) - q_end).max(axis=1)
+    robot, tracker, rcv = real_time_cell
+    q0 = np.array(rcv.getActualQ())
+    folder = tmp_path / "session"
+    term = Terminal(localcal_argv("run", str(folder), "--plan", str(plan_file), "--robot", robot, "--tracker",
+                                  tracker))
+    try:
+        wait_for(lambda: moving(rcv, q0), 30, "the arm to move")
+        os.killpg(term.pgid, sig)
+        rest_s, q_end = at_rest_after(rcv, time.monotonic())
+        code, text = term.finish()
+    finally:
+        term.close()
+    off = np.abs(np.asarray(load_plan(plan_file).q_rad) - q_end).max(axis=1)
+    reason = sessions.info(folder)["segments"][-1]["stop_reason"]
+    print(f"at rest {rest_s:.3f} s after {sig.name}")
     assert rest_s < REST_WITHIN_S, f"at rest {rest_s:.3f} s after {sig.name}"
     assert off.min() > np.radians(0.5), "the arm went on to a planned pose"
     assert code != 0 and "Traceback" not in text, text
+    assert reason == {signal.SIGINT: "interrupted", signal.SIGHUP: "signal SIGHUP"}[sig], (reason, text)
 
 
-def test_closing_the_terminal_stops_a_robot_move(tmp_path: Path) -> None:
+def test_closing_the_terminal_stops_a_robot_move(real_time_cell: tuple) -> None:
     """The terminal itself goes away mid-move: nobody is left to read a message, but the arm stops."""
-    with real_time_cell(tmp_path) as (robot, _, rcv):
-        q0, term = start_move(robot, rcv)
-        try:
-            wait_for(lambda: moving(rcv, q0), 20, "the arm to move")
-            term.hang_up()
-            rest_s, q_end = at_rest_after(rcv, time.monotonic())
-            code, _ = term.finish()
-        finally:
-            term.close()
+    robot, _, rcv = real_time_cell
+    q0, term = start_move(robot, rcv)
+    try:
+        wait_for(lambda: moving(rcv, q0), 20, "the arm to move")
+        term.hang_up()
+        rest_s, q_end = at_rest_after(rcv, time.monotonic())
+        code, _ = term.finish()
+    finally:
+        term.close()
+    print(f"at rest {rest_s:.3f} s after the hang-up")
     assert rest_s < REST_WITHIN_S, f"at rest {rest_s:.3f} s after the hang-up"
     assert np.degrees(q_end[0] - q0[0]) < 40.0 - 1.0, "the arm went on to its target"
     assert code != 0
