@@ -8,6 +8,13 @@ joint read back is within arrive_tol_rad (default 1e-3 rad, at most 0.01 rad) of
 The ur-rtde modules are imported lazily: without the `ur` extra only connect() fails, with one line.
 Connection faults become one-line DriverError / ConnectionLost messages, never C++ exception text.
 
+Stops by others are the operator's: a connect to an arm in protective or emergency stop is ProtectiveStop at
+once (no control script is tried); a program stopped or paused at the controller (pendant or dashboard
+Stop) with the links up and no safety stop is ProgramStopped, at rest or mid-move, and from then on every
+call raises it and nothing re-uploads the control script until connect() is called again. Only a script
+that ended on localcal's own command (a target the controller refused) or after a reported safety stop is
+uploaded again by the next move. controller_model() asks the dashboard (3.x / 5.x; None on 10.x).
+
 Nothing here can hang. ur-rtde's constructors have no timeout of their own and hold the GIL (a listener on
 30004 that never answers keeps RTDEReceiveInterface() waiting forever), so:
   * every connect starts with a pure-Python RTDE handshake bounded by connect_timeout_s (probe_rtde), which
@@ -26,7 +33,11 @@ started only after the old one has been killed.
 
 Every way out stops the arm: the context manager's exit sends stopJ before closing; the control worker
 sends stopJ itself when its parent dies (PR_SET_PDEATHSIG, or end of file on its socket), SIGKILL of the
-parent included. Only when the worker is killed too does the controller finish the move it runs.
+parent included. The workers run in a session of their own, so what a terminal sends to its whole
+foreground process group (Ctrl-C's SIGINT, a hang-up's SIGHUP) reaches only the parent, which then stops
+the arm through a worker that is still alive; every request carries an id, so a call a signal interrupted
+leaves no stale reply for the stop to read. Only when the worker is killed too (SIGKILL of both) does the
+controller finish the move it runs.
 """
 
 from __future__ import annotations
