@@ -314,7 +314,8 @@ def stub_dashboard(answer: str | None) -> Iterator[tuple[str, list[str]]]:
                 for raw in conn.makefile("rb"):
                     got.append(raw.decode().strip())
                     if answer is None:
-                        conn.recv(1)  # hold the line open, say nothing
+                        conn.recv(1)  # hold the line open, say nothing, until the client gives up
+                        break
                     conn.sendall(answer.encode() + b"\n")
 
     threading.Thread(target=serve, daemon=True).start()
