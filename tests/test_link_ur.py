@@ -378,17 +378,24 @@ def test_10x_moves_again_and_its_program_is_left_running(tmp_path: Path) -> None
 
 def test_a_second_control_client_is_refused_clearly(tmp_path: Path) -> None:
     host = f"{_NET}.18"
+    done = tmp_path / "second-done"  # the first client keeps control until the second one has ended
     with controller(host, tmp_path) as (_, cell):
         first = python(f"""
+            from pathlib import Path
             robot = URRobot(HOST, MotionLimits(np.full(6, -7.0), np.full(6, 7.0), 1.0, 2.0))
             robot.connect()
             q = robot.move_joints(np.radians({FAR_DEG}), 0.5, 1.0)
             emit(q=q.tolist())
+            while not Path({str(done)!r}).exists():
+                time.sleep(0.01)
             robot.close()
             emit(controller=robot.controller_state())
         """, host)
-        wait_until(cell.is_moving, 15, "the first move")
-        second = localcal("robot", "move", f"ur://{host}", "--joints", ",".join(map(str, HOME_DEG)))
+        try:
+            wait_until(cell.is_moving, 15, "the first move")
+            second = localcal("robot", "move", f"ur://{host}", "--joints", ",".join(map(str, HOME_DEG)))
+        finally:
+            done.touch()
         (moved, state), err, code = finish(first)
     assert code == 0, err
     assert second.returncode == 2 and second.stderr.strip().splitlines() == [
