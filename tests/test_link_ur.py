@@ -517,17 +517,26 @@ def test_peak_joint_speed_and_acceleration_stay_within_the_commanded_ones() -> N
     assert duration == pytest.approx(sim_move_time_s(d, v, a), rel=1e-6)
     t0 = time.monotonic()
     ts, qs = [], []
-    while (t := time.monotonic()) < t0 + duration + 0.02:
-        qs.append(cell.actual_joints()[0])
-        ts.append(t)
-        time.sleep(0.001)
+    while (t1 := time.monotonic()) < t0 + duration + 0.02:
+        q1 = cell.actual_joints()[0]
+        t2 = time.monotonic()
+        if t2 - t1 < 1e-3:  # a reading whose time is known to within 1 ms
+            qs.append(q1)
+            ts.append(0.5 * (t1 + t2))
+        time.sleep(0.001)  # the sampling period, not a wait for an event
     ts, qs = np.array(ts), np.array(qs)
     grid = np.arange(ts[0], ts[-1], 0.01)  # 10 ms windows: timing jitter averages out
     q = np.interp(grid, ts, qs)
+    # only windows with readings close around both ends count: across a stall of the sampler (a loaded
+    # machine) the interpolation is a straight chord, whose kinks look like accelerations the arm never made
+    i = np.clip(np.searchsorted(ts, grid), 1, len(ts) - 1)
+    dense = ts[i] - ts[i - 1] < 0.004
     speed = np.diff(q) / 0.01
     accel = np.diff(speed) / 0.01
-    assert 0.8 * v < np.abs(speed).max() <= 1.02 * v
-    assert np.abs(accel).max() <= 1.05 * a
+    ok_v, ok_a = dense[:-1] & dense[1:], dense[:-2] & dense[1:-1] & dense[2:]
+    assert ok_a.mean() > 0.3, f"only {ok_a.mean():.0%} of the windows were sampled densely"
+    assert 0.8 * v < np.abs(speed[ok_v]).max() <= 1.02 * v
+    assert np.abs(accel[ok_a]).max() <= 1.05 * a
     # the controller's own cap, whatever it is sent
     from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
 
