@@ -225,6 +225,7 @@ def stop_and_confirm(robot: Robot, within_s: float = REST_CONFIRM_S) -> tuple[np
         except DriverError as exc:
             why, last = one_line(exc), None
         except KeyboardInterrupt:
-            continue
-        time.sleep(0.02)
+            pass
+        with contextlib.suppress(KeyboardInterrupt):
+            time.sleep(0.02)
     return None, f"{why or 'no reading'} within {within_s:g} s"

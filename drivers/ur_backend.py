@@ -207,8 +207,8 @@ def dashboard_query(host: str, command: str, timeout_s: float = DASHBOARD_TIMEOU
     """One command on the controller's dashboard server (port 29999), its one-line answer; the whole
     exchange (connect, welcome line, answer) bounded by timeout_s. OSError / ConnectionError on failure."""
     deadline = time.monotonic() + timeout_s
-    with socket.create_connection((host, DASHBOARD_PORT), timeout=timeout_s) as sock:
-        rfile = sock.makefile("rb")
+    with socket.create_connection((host, DASHBOARD_PORT), timeout=timeout_s) as sock, \
+            sock.makefile("rb") as rfile:
 
         def line() -> str:
             sock.settimeout(max(deadline - time.monotonic(), 0.05))

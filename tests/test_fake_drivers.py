@@ -226,3 +226,20 @@ def test_stop_and_confirm_never_claims_a_rest_it_did_not_read(connected: bool, w
     robot = _NeverAtRest(connected)
     assert stop_and_confirm(robot, within_s=0.2) == (None, why)  # type: ignore[arg-type]
     assert robot.stops >= 2  # the stop is sent again while it waits
+
+
+def test_a_second_ctrl_c_does_not_end_the_confirmation_early() -> None:
+    cell = Cell(CellConfig.default())
+    with FakeRobot(cell) as robot:
+        real_status, hits = robot.status, []
+
+        def status() -> RobotStatus:
+            if not hits:
+                hits.append(1)
+                raise KeyboardInterrupt  # the operator pressing Ctrl-C again while it is checked
+            return real_status()
+
+        robot.status = status  # type: ignore[method-assign]
+        q, why = stop_and_confirm(robot)
+    assert hits and why == "" and q is not None
+    np.testing.assert_allclose(q, cell.actual_joints())
