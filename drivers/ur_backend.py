@@ -8,6 +8,13 @@ joint read back is within arrive_tol_rad (default 1e-3 rad, at most 0.01 rad) of
 The ur-rtde modules are imported lazily: without the `ur` extra only connect() fails, with one line.
 Connection faults become one-line DriverError / ConnectionLost messages, never C++ exception text.
 
+Stops by others are the operator's: a connect to an arm in protective or emergency stop is ProtectiveStop at
+once (no control script is tried); a program stopped or paused at the controller (pendant or dashboard
+Stop) with the links up and no safety stop is ProgramStopped, at rest or mid-move, and from then on every
+call raises it and nothing re-uploads the control script until connect() is called again. Only a script
+that ended on localcal's own command (a target the controller refused) or after a reported safety stop is
+uploaded again by the next move. controller_model() asks the dashboard (3.x / 5.x; None on 10.x).
+
 Nothing here can hang. ur-rtde's constructors have no timeout of their own and hold the GIL (a listener on
 30004 that never answers keeps RTDEReceiveInterface() waiting forever), so:
   * every connect starts with a pure-Python RTDE handshake bounded by connect_timeout_s (probe_rtde), which
@@ -26,7 +33,11 @@ started only after the old one has been killed.
 
 Every way out stops the arm: the context manager's exit sends stopJ before closing; the control worker
 sends stopJ itself when its parent dies (PR_SET_PDEATHSIG, or end of file on its socket), SIGKILL of the
-parent included. Only when the worker is killed too does the controller finish the move it runs.
+parent included. The workers run in a session of their own, so what a terminal sends to its whole
+foreground process group (Ctrl-C's SIGINT, a hang-up's SIGHUP) reaches only the parent, which then stops
+the arm through a worker that is still alive; every request carries an id, so a call a signal interrupted
+leaves no stale reply for the stop to read. Only when the worker is killed too (SIGKILL of both) does the
+controller finish the move it runs.
 """
 
 from __future__ import annotations
@@ -56,6 +67,7 @@ from drivers.base import (
     DriverError,
     MotionLimits,
     MotionRejected,
+    ProgramStopped,
     ProtectiveStop,
     RobotStatus,
     SafetyMode,
@@ -78,6 +90,8 @@ _RECEIVE_FIELDS = ["timestamp", "actual_q", "actual_qd", "target_q", "robot_mode
 _RUNTIME = {0: "STOPPING", 1: "STOPPED", 2: "PLAYING", 3: "PAUSING", 4: "PAUSED", 5: "RESUMING"}
 PLAYING = 2
 RTDE_PORT = 30004
+DASHBOARD_PORT = 29999  # 3.x / 5.x only: PolyScope X (10.x) has no dashboard server
+DASHBOARD_TIMEOUT_S = 2.0
 CALL_TIMEOUT_S = 2.0  # bound on one call to a worker that answers from memory (state, stopJ, ...)
 STALE_S = 1.0  # no new controller timestamp for this long: a frozen controller
 ARRIVAL_MARGIN_S = 2.0  # a move's wait: 1.5 x its trapezoidal time estimate + this
@@ -189,6 +203,25 @@ def probe_rtde(host: str, timeout_s: float) -> tuple[int, int, int, int]:
     return version  # type: ignore[return-value]
 
 
+def dashboard_query(host: str, command: str, timeout_s: float = DASHBOARD_TIMEOUT_S) -> str:
+    """One command on the controller's dashboard server (port 29999), its one-line answer; the whole
+    exchange (connect, welcome line, answer) bounded by timeout_s. OSError / ConnectionError on failure."""
+    deadline = time.monotonic() + timeout_s
+    with socket.create_connection((host, DASHBOARD_PORT), timeout=timeout_s) as sock, \
+            sock.makefile("rb") as rfile:
+
+        def line() -> str:
+            sock.settimeout(max(deadline - time.monotonic(), 0.05))
+            raw = rfile.readline()
+            if not raw:
+                raise ConnectionError("the dashboard server closed the connection")
+            return raw.decode(errors="replace").strip()
+
+        line()  # "Connected: Universal Robots Dashboard Server"
+        sock.sendall(command.encode() + b"\n")
+        return line()
+
+
 @dataclass(frozen=True)
 class _RxState:
     """One reading of the receive link (what every poll needs, in one round trip)."""
@@ -263,7 +296,7 @@ class _Worker:
                 [sys.executable, "-c", code, str(theirs.fileno()), kind, host, repr(float(frequency)),
                  repr(float(stop_accel))],
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, stdout=self._output,
-                stderr=self._output, env=env)
+                stderr=self._output, env=env, start_new_session=True)
         except OSError as exc:
             ours.close()
             self._output.close()
@@ -273,6 +306,7 @@ class _Worker:
         self._sock = ours
         self._rfile = ours.makefile("rb")
         self._lock = threading.Lock()
+        self._seq = 0  # request ids: a reply left unread by an interrupted call is skipped, never taken
         try:
             reply = self._exchange(None, start_timeout_s, f"the RTDE {kind} handshake")
         except BaseException:  # a signal (StopSignal, Ctrl-C) during the handshake: leave no worker behind
@@ -315,11 +349,17 @@ class _Worker:
     def _exchange(self, request: dict | None, timeout_s: float, what: str) -> dict:
         """Send one request (None: only read the start reply) and return the worker's reply."""
         with self._lock:
+            want = None
+            if request is not None:
+                self._seq += 1
+                want = request["id"] = self._seq
             try:
                 if request is not None:
                     self._sock.sendall(json.dumps(request).encode() + b"\n")
                 self._sock.settimeout(timeout_s)
                 line = self._rfile.readline()
+                while line and want is not None and json.loads(line).get("id") != want:
+                    line = self._rfile.readline()  # the reply to a call a signal interrupted (Ctrl-C)
             except TimeoutError:
                 self.kill()
                 raise ConnectionLost(f"the UR controller at {self.host} did not answer {what} within "
@@ -421,18 +461,18 @@ def _serve(iface: Any, kind: str, rfile: Any, reply: Any) -> bool:
     calls = _WORKER_CALLS if kind == "control" else _RECEIVE_CALLS
     for line in rfile:
         request = json.loads(line)
-        name = request.get("call")
+        name, rid = request.get("call"), request.get("id")
         try:
             if name not in calls:
                 raise RuntimeError(f"the {kind} worker does not offer {name!r}")
             if name == "state":
-                reply(result=_rx_state(iface))
+                reply(id=rid, result=_rx_state(iface))
             else:
-                reply(result=getattr(iface, name)(*request.get("args", [])))
+                reply(id=rid, result=getattr(iface, name)(*request.get("args", [])))
         except ValueError as exc:
-            reply(error=_one_line(exc), kind="ValueError")
+            reply(id=rid, error=_one_line(exc), kind="ValueError")
         except Exception as exc:  # noqa: BLE001 - C++ exceptions arrive as assorted Python types
-            reply(error=_one_line(exc), kind="RuntimeError")
+            reply(id=rid, error=_one_line(exc), kind="RuntimeError")
         if name == "disconnect":
             return True
     return False
@@ -554,6 +594,11 @@ class URRobot:
         self.reconnects = 0  # links re-established after a drop (a move in flight then is re-checked)
         self.controller_version: tuple[int, int, int, int] | None = None
         self.script_stopped = False  # close() stopped localcal's control script (3.x / 5.x)
+        # the program was stopped at the controller (pendant / dashboard Stop): every call raises this
+        # ProgramStopped message until connect(), and nothing re-uploads the control script before that
+        self.operator_stop: str | None = None
+        self._model: str | None | bool = False  # controller_model()'s answer once asked (False: not yet)
+        self._restart_ok = False  # localcal's own command (a refused target) or a safety stop ended it
         self._ctrl: Any = None
         self._rcv: Any = None
         self._watchdog: _Watchdog | None = None
@@ -565,6 +610,7 @@ class URRobot:
     def connect(self) -> None:
         """Open both links (each step bounded by connect_timeout_s); an earlier connection is shut first."""
         self._shutdown()
+        self.operator_stop, self._restart_ok = None, False
         self._modules = import_rtde()
         if self.isolate_control is None:  # stand-in modules (tests) have no file; ur-rtde is compiled
             self.isolate_control = bool(getattr(self._modules[0], "__file__", None))
@@ -585,6 +631,22 @@ class URRobot:
                     "program on the pendant to run it again")
         return "no control script was started (receive link only)" if self.read_only else ""
 
+    def controller_model(self) -> str | None:
+        """The robot model the controller reports (dashboard `get robot model`, e.g. "UR10"), asked once;
+        None where there is no dashboard (PolyScope X 10.x) or it gives no model (old software, no answer)."""
+        if self._model is False:
+            self._model = None
+            if not self.polyscope_x:
+                try:
+                    answer = dashboard_query(self.host, "get robot model")
+                except (OSError, ConnectionError) as exc:
+                    log.debug("dashboard at %s: %s", self.host, _one_line(exc))
+                else:
+                    low = answer.lower()
+                    if answer and not any(w in low for w in ("could not understand", "not allowed", "error")):
+                        self._model = answer
+        return self._model  # type: ignore[return-value]
+
     def _open(self, deadline: float) -> None:
         def left() -> float:
             return max(deadline - time.monotonic(), 0.5)
@@ -598,6 +660,7 @@ class URRobot:
             if self.read_only:
                 self._rcv = rcv
                 return
+            self._refuse_start_in_stop(st)
             if self.polyscope_x and st.runtime != PLAYING:
                 raise DriverError(
                     f"the control program on the PolyScope X controller at {self.host} is not running "
@@ -611,6 +674,19 @@ class URRobot:
         if isinstance(ctrl, _Worker):
             self._watchdog = _Watchdog(rcv, ctrl)
             self._watchdog.start()
+
+    def _refuse_start_in_stop(self, st: _RxState) -> None:
+        """A control script cannot start on an arm in protective or emergency stop (ur-rtde would wait for
+        it and then blame power, brakes and remote control): say which stop it is and how to clear it."""
+        mode = _stop_mode(st)
+        if mode is SafetyMode.EMERGENCY_STOP:
+            raise ProtectiveStop(
+                f"the UR robot at {self.host} is in emergency stop: release the e-stop button, then on the "
+                "pendant reset the stop, power on and release the brakes; then start again")
+        if mode is SafetyMode.PROTECTIVE_STOP:
+            raise ProtectiveStop(
+                f"the UR robot at {self.host} is in protective stop: find its cause, clear it on the pendant "
+                "(Enable / unlock) or with the dashboard command `unlock protective stop`, then start again")
 
     def _open_receive(self, timeout_s: float) -> Any:
         if self.isolate_control:
@@ -677,7 +753,7 @@ class URRobot:
                 rcv.disconnect()
             return
         if ctrl is not None:
-            self._close_control(ctrl, stop_script and not self.polyscope_x)
+            self._close_control(ctrl, stop_script and not self.polyscope_x and self.operator_stop is None)
         if rcv is not None:
             rcv.disconnect(wait=False)
         for link in (ctrl, rcv):
@@ -738,20 +814,35 @@ class URRobot:
             if self._ctrl.isProgramRunning() or _stop_mode(st) is not None:
                 return st
             return self._stop_seen_late()
+        except ProgramStopped:
+            raise
         except (DriverError, RuntimeError):
             pass
         return None
 
     def _stop_seen_late(self, within_s: float = 0.05) -> _RxState | None:
-        """The program stopped: a safety stop explains it, but the receive link may show that stop a
-        package or two after the control interface saw the program end. Look again briefly."""
+        """The program stopped. A safety stop explains it, but the receive link may show that stop a
+        package or two after the control interface saw the program end: look again briefly. A program
+        that ended with no safety stop, the links up, and not on localcal's own command, was stopped at
+        the controller (pendant or dashboard Stop): ProgramStopped, and no script is uploaded again."""
         deadline = time.monotonic() + within_s
         while time.monotonic() < deadline:
             st = self._rcv.state()
             if _stop_mode(st) is not None:
                 return st
+            if st.runtime != PLAYING and st.connected and self._fresh(st) and not self._restart_ok:
+                self._operator_stopped(st)
             time.sleep(0.004)
         return None
+
+    def _operator_stopped(self, st: _RxState) -> None:
+        state = "paused" if st.runtime == 4 else "stopped"  # 4: PAUSED (RTDE runtime_state)
+        then = ("start the control program on the pendant again, then go on with --resume" if self.polyscope_x
+                else "then go on with --resume")
+        self.operator_stop = (
+            f"the program on the UR controller at {self.host} was {state} at the controller (pendant or "
+            f"dashboard Stop), not by localcal: an operator stop; check the cell, {then}")
+        raise ProgramStopped(self.operator_stop)
 
     def _ensure_connected(self) -> _RxState:
         """Reconnect a dropped link within reconnect_timeout_s, else ConnectionLost (and disconnected).
@@ -759,6 +850,8 @@ class URRobot:
         Both old links are shut down (the control worker killed) before fresh ones are opened: the old
         control interface must not reconnect by itself, because it stops the control script it finds.
         """
+        if self.operator_stop is not None:
+            raise ProgramStopped(self.operator_stop)
         if self._rcv is None or (self._ctrl is None and not self.read_only):
             raise DriverError(f"the UR robot at {self.host} is not connected: call connect() first")
         st = self._healthy()
@@ -774,9 +867,13 @@ class URRobot:
                 st = self._healthy()
                 if st is not None:
                     self.reconnects += 1
+                    self._restart_ok = False
                     return st
                 last = "the control script is not running"
                 self._shutdown(graceful=False)
+            except (ProtectiveStop, ProgramStopped):
+                self._shutdown(graceful=False)
+                raise
             except DriverError as exc:
                 last = str(exc)
             if time.monotonic() + 0.1 > deadline:
@@ -812,6 +909,7 @@ class URRobot:
     def _raise_if_stopped(self, st: _RxState, when: str) -> None:
         mode = _stop_mode(st)
         if mode is not None:
+            self._restart_ok = True  # the safety stop ends the program, not the operator's Stop
             what = "emergency stop" if mode is SafetyMode.EMERGENCY_STOP else "protective stop"
             raise ProtectiveStop(
                 f"UR robot at {self.host} is in {what} {when}; clear it on the pendant before moving again"
@@ -873,6 +971,7 @@ class URRobot:
             except (DriverError, RuntimeError):
                 running = None
             if running is False and st.connected and self._fresh(st):
+                self._restart_ok = True  # the script ended on localcal's own command
                 again = ("start the control program on the pendant again" if self.polyscope_x else
                          "the script is uploaded again at the next move")
                 target = ", ".join(f"{v:.3f}" for v in np.degrees(q))
