@@ -17,13 +17,17 @@ from __future__ import annotations
 
 import contextlib
 import os
+import queue
 import random
 import shutil
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 from rich.console import Console
@@ -153,40 +157,52 @@ def accuracy_rows(T_cmd: np.ndarray, T_got: np.ndarray) -> tuple[float, float, f
 @contextlib.contextmanager
 def sim_cell_process(cell_file: Path, timeout_s: float = 30.0) -> Iterator[tuple[str, str, subprocess.Popen]]:
     """`localcal sim cell` on a random loopback address: yields (robot URL, tracker URL, the process),
-    which is ended on exit, also on error or Ctrl-C."""
+    which is ended on exit, also on error or Ctrl-C. Its stdout is read by a thread (a select on a
+    buffered pipe misses lines already read ahead), its stderr goes to a file (a pipe nobody reads fills
+    up and blocks the simulator)."""
     host = f"127.{random.randint(100, 250)}.{random.randint(0, 255)}.{random.randint(2, 254)}"
     cmd = [sys.executable, "-m", "collector", "sim", "cell", "--host", host, "--cell", str(cell_file),
            "--baud", "4000000"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    try:
-        tracker_url = _read_line(proc, "tracker ", timeout_s)
-        robot_url = _read_line(proc, "robot ", timeout_s)
-        yield robot_url, tracker_url, proc
-    finally:
-        proc.terminate()
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        lines: queue.Queue[str] = queue.Queue()
+        threading.Thread(target=_pump, args=(proc.stdout, lines), daemon=True).start()
         try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+            tracker_url = _read_line(proc, lines, err, "tracker ", timeout_s)
+            robot_url = _read_line(proc, lines, err, "robot ", timeout_s)
+            _read_line(proc, lines, err, "ur_controller: ready", timeout_s)  # printed once it listens
+            yield robot_url, tracker_url, proc
+        finally:
+            proc.terminate()
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
 
 
-def _read_line(proc: subprocess.Popen, prefix: str, timeout_s: float) -> str:
-    import selectors
+def _pump(stream: IO[str], lines: queue.Queue[str]) -> None:
+    for line in stream:
+        lines.put(line)
+    lines.put("")  # end of output
 
-    sel = selectors.DefaultSelector()
-    sel.register(proc.stdout, selectors.EVENT_READ)  # type: ignore[arg-type]
+
+def _read_line(proc: subprocess.Popen, lines: queue.Queue[str], err: IO[str], prefix: str,
+               timeout_s: float) -> str:
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if sel.select(timeout=max(deadline - time.monotonic(), 0.01)):
-            line = proc.stdout.readline()  # type: ignore[union-attr]
-            if line.startswith(prefix):
-                return line[len(prefix):].strip()
-            if not line:
-                break
-    err = proc.stderr.read() if proc.poll() is not None else ""  # type: ignore[union-attr]
-    tail = " ".join(err.split())[-300:]
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            line = lines.get(timeout=left)
+        except queue.Empty:
+            break
+        if line.startswith(prefix):
+            return line[len(prefix):].strip()
+        if not line:
+            proc.wait(5)
+            break
+    err.seek(0)
+    tail = " ".join(err.read().split())[-300:]
     raise UserError(f"`localcal sim cell` did not start within {timeout_s:g} s: {tail}")
 
 

@@ -332,15 +332,15 @@ def cycle_plan(model: RobotModel, tp: TestPoses, cycles: int, *, speed_deg_s: fl
 
 
 def check_plan(plan: object, model: RobotModel, setup: object, link_radius_mm: float) -> dict:
-    """The campaign plan's pre-motion checks (joint limits, configuration, visibility, self-collision) on
-    every pose of the test, as plan.checks."""
+    """Every pre-motion check of a campaign plan (joint limits, configuration, visibility, planes,
+    self-collision, the joint paths in visit order) on the test's poses, as plan.checks; the checks'
+    inputs are recorded in the plan (check_setup) so that `run` re-checks it as it does any plan."""
     from calib import plan_checks
+    from collector.campaign import planning
 
-    k = np.asarray(plan.target) - 1
-    res = plan_checks.run_checks(model, plan.target_q_rad, plan.q_rad, k, plan.fiducial, view=setup.view,
-                                 holders_flange_mm=setup.holders_mm, facing_flange=setup.facing,
-                                 link_radius_mm=link_radius_mm, target_names=plan.target_id)
-    return plan_checks.checks_json(res)
+    cs = planning.CheckSetup.of(setup, planning.Options(link_radius_mm=link_radius_mm))
+    plan.check_setup = cs.to_json()
+    return plan_checks.checks_json(planning.plan_checks_of(model, plan, cs))
 
 
 def plan_failures(checks: dict) -> list[str]:
