@@ -20,7 +20,7 @@ from collector.campaign import session
 from collector.campaign.mcap_io import SegmentWriter, read_segment, read_stream
 from collector.campaign.records import CHECKPOINT, Record
 from collector.campaign.runner import run_session
-from collector.demo import demo_plan, sim_cell_process
+from collector.services.demo import demo_plan, sim_cell_process
 from drivers.sim.cell import Cell, CellConfig
 
 

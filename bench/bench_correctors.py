@@ -2,7 +2,7 @@
 
 Run from the repository root: `.venv/bin/python bench/bench_correctors.py [--quick]`.
 
-- series B (tests/data/ipa-ur10, 1,495 real UR10 poses): the `localcal eval --holdout 200 --neighbours 16
+- series B (collector/data/ipa-ur10, 1,495 real UR10 poses): the `localcal eval --holdout 200 --neighbours 16
   --corrector all` figures per corrector, seeds 0-4 (--quick: seed 0), over all 200 test poses;
 - a synthetic campaign with the paper's structure (UR10, 30 targets x 17 poses): per-corrector errors
   against the known truth at poses inside the target domains and half-way between neighbouring targets;
@@ -25,9 +25,10 @@ from rich.table import Table
 from calib import calibrate, correct, correctors, evaluation, synthetic
 from calib import table as tbl
 from calib.kinematics import RobotModel
-from collector import importers
+from collector.data import IPA_UR10
+from collector.formats import importers
 
-SERIES_B = Path(__file__).resolve().parents[1] / "tests/data/ipa-ur10/series_B_joint_configurations.csv"
+SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
 
 
 def series_b(seeds: list[int]) -> Table:

@@ -15,7 +15,8 @@ from pathlib import Path
 
 from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign
-from collector import report_html, studies
+from collector.reporting import report_html
+from collector.services import studies
 
 TARGET_S = 5.0
 

@@ -36,10 +36,11 @@ from calib.dh import FLANGE_FRAME
 from calib.kinematics import MODEL_DIR
 from calib.synthetic import default_holders_mm
 from collector.cli import main
+from collector.data import IPA_UR10
 
 DATA = Path(__file__).parent / "data"
 CAMPAIGN = DATA / "campaign_small.csv"
-SERIES_B = DATA / "ipa-ur10" / "series_B_joint_configurations.csv"
+SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
 HANG_S = 10.0
 ROWS = (
     "traceback",
@@ -115,7 +116,7 @@ def nested(depth: int) -> str:
 
 def mapping_toml(d: Path, **override: str) -> Path:
     """The ipa-ur10 preset with top-level / section keys overridden by raw TOML values."""
-    text = (Path(__file__).parent.parent / "collector" / "presets" / "ipa-ur10.toml").read_text()
+    text = (Path(__file__).parent.parent / "collector" / "formats" / "presets" / "ipa-ur10.toml").read_text()
     out = []
     section = ""
     for ln in text.splitlines():
@@ -998,7 +999,8 @@ def base(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A table built from the shipped campaign and the canonical 6-DOF form of series B."""
     from calib import table as tbl
     from calib.kinematics import RobotModel
-    from collector import importers, offline
+    from collector.formats import importers
+    from collector.services import offline
 
     d = tmp_path_factory.mktemp("bad_inputs_base")
     tbl.save(offline.build(importers.read_poses(CAMPAIGN), RobotModel.load("ur10")), d / "table.json")

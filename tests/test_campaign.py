@@ -14,9 +14,9 @@ from collector.campaign import session
 from collector.campaign.engine import CampaignState, Engine, RunOptions
 from collector.campaign.records import CHECKPOINT, Record
 from collector.campaign.runner import run_session
-from collector.demo import choose_targets, plan_for_targets
 from collector.errors import UserError
-from collector.importers import write_campaign_csv
+from collector.formats.importers import write_campaign_csv
+from collector.services.demo import choose_targets, plan_for_targets
 from drivers.base import ConnectionLost, MeasurementFailed
 from drivers.fake import FakeRobot, FakeTracker
 from drivers.sim.cell import Cell, CellConfig

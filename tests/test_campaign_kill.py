@@ -20,8 +20,8 @@ from calib.plan import save_plan
 from collector.campaign import session
 from collector.campaign.mcap_io import incomplete
 from collector.campaign.runner import run_session
-from collector.demo import choose_targets, plan_for_targets, sim_cell_process
-from collector.importers import write_campaign_csv
+from collector.formats.importers import write_campaign_csv
+from collector.services.demo import choose_targets, plan_for_targets, sim_cell_process
 from drivers.sim.cell import Cell, CellConfig
 
 LOCALCAL = [sys.executable, "-m", "collector"]

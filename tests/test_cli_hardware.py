@@ -13,8 +13,11 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from collector import cli, cli_hardware, cli_sim, hardware
+from collector import cli
+from collector.cli import hardware as cli_hardware
+from collector.cli import sim as cli_sim
 from collector.errors import UserError
+from collector.services import hardware
 from drivers.base import DriverError
 from drivers.registry import open_robot, open_tracker, shared_cell
 from drivers.serial_tracker import SerialTracker

@@ -30,7 +30,7 @@ def test_ctrl_c_inside_a_command_is_one_line_and_exit_130() -> None:
     """typer turns KeyboardInterrupt into a silent exit code 130: main() must still say it."""
     code = (
         "import os, signal\n"
-        "from collector import offline\n"
+        "from collector.services import offline\n"
         "def interrupted(*a, **k):\n"
         "    os.kill(os.getpid(), signal.SIGINT)\n"
         "    raise AssertionError('SIGINT was not delivered')\n"
@@ -45,7 +45,7 @@ def test_ctrl_c_inside_a_command_is_one_line_and_exit_130() -> None:
 
 
 def test_ctrl_c_in_process(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
-    from collector import offline
+    from collector.services import offline
 
     def interrupted(*a: object, **k: object) -> None:
         raise KeyboardInterrupt
@@ -85,7 +85,7 @@ def test_numpy_warnings_do_not_reach_stderr(monkeypatch: pytest.MonkeyPatch, cap
     """A RuntimeWarning inside a command (here a 0/0 forced into the import summary) is not shown."""
     import numpy as np
 
-    from collector import report
+    from collector.reporting import report
 
     real = report.data_summary
 

@@ -21,12 +21,14 @@ from helpers import run
 from calib import se3
 from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign
-from collector import importers, offline
+from collector.data import IPA_UR10
 from collector.errors import UserError
+from collector.formats import importers
+from collector.services import offline
 
 DATA = Path(__file__).parent / "data"
 CAMPAIGN = DATA / "campaign_small.csv"
-SERIES_B = DATA / "ipa-ur10" / "series_B_joint_configurations.csv"
+SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
 
 
 @pytest.fixture(scope="module")

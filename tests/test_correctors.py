@@ -12,9 +12,11 @@ import pytest
 from calib import calibrate, correct, correctors, evaluation, se3, synthetic
 from calib import table as tbl
 from calib.kinematics import RobotModel
-from collector import importers, offline
+from collector.data import IPA_UR10
+from collector.formats import importers
+from collector.services import offline
 
-SERIES_B = Path(__file__).parent / "data" / "ipa-ur10" / "series_B_joint_configurations.csv"
+SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ from rich.console import Console
 
 from calib import se3, table, triplet
 from calib.kinematics import RobotModel
-from collector.demo import drive_jobs, land, plan_for_targets, run_demo
+from collector.services.demo import drive_jobs, land, plan_for_targets, run_demo
 from drivers.base import MeasurementFailed
 from drivers.sim.cell import Cell, CellConfig
 

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
@@ -13,8 +11,9 @@ from calib import se3
 from calib.handeye import DegenerateCalibration, HandEye, refine, residuals, rotation_spread, shah
 from calib.kinematics import RobotModel
 from calib.triplet import PlateGeometry, register
+from collector.data import IPA_UR10
 
-DATA = Path(__file__).parent / "data" / "ipa-ur10" / "series_D_iso_cubes.csv"
+DATA = IPA_UR10 / "series_D_iso_cubes.csv"
 UR_JOINTS = [
     "shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint",
     "wrist_1_joint", "wrist_2_joint", "wrist_3_joint",

@@ -10,11 +10,12 @@ from scipy.spatial.transform import Rotation
 
 from calib import se3
 from calib.dataset import NO_TARGET, PoseSet
-from collector import importers as imp
+from collector.data import IPA_UR10
 from collector.errors import UserError
+from collector.formats import importers as imp
 
 DATA = Path(__file__).parent / "data"
-SERIES_B = DATA / "ipa-ur10" / "series_B_joint_configurations.csv"
+SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
 CAMPAIGN = DATA / "campaign_small.csv"
 
 

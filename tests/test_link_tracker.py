@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from collector.hardware import tracker_status
+from collector.services.hardware import tracker_status
 from drivers.base import DriverError, MeasurementFailed, TrackerState
 from drivers.registry import open_tracker, parse_serial_url
 from drivers.serial_tracker import SerialTracker

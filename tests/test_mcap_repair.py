@@ -31,7 +31,7 @@ from collector.campaign.mcap_io import (
     repair_segment,
 )
 from collector.campaign.runner import run_session
-from collector.demo import choose_targets, plan_for_targets
+from collector.services.demo import choose_targets, plan_for_targets
 from drivers.sim.cell import Cell, CellConfig
 
 LOCALCAL = [sys.executable, "-m", "collector"]

@@ -260,8 +260,8 @@ def test_smr_default_is_runs(visible_targets: Path, capsys: pytest.CaptureFixtur
     """plan and run default to the same --smr (auto): the dry-run estimate is what a default run does."""
     import inspect
 
-    from collector.cli_campaign import run as cmd_run
-    from collector.cli_plan import cmd_plan
+    from collector.cli.campaign import run as cmd_run
+    from collector.cli.plan import cmd_plan
 
     run_default = inspect.signature(cmd_run).parameters["smr"].default
     assert inspect.signature(cmd_plan).parameters["smr"].default == run_default == "auto"

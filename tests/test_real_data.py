@@ -1,4 +1,4 @@
-"""Real UR10 + Leica T-Mac data (ipa-robot-accuracy, MIT licence, see tests/data/ipa-ur10/LICENSE.md).
+"""Real UR10 + Leica T-Mac data (ipa-robot-accuracy, MIT licence, see collector/data/ipa-ur10/LICENSE.md).
 
 The README of the data states: series B's global calibration has a median target position error of
 about 1 mm and orientation about 0.08 deg with the nominal UR10 model; local calibrations from the 16
@@ -9,7 +9,6 @@ angles) is checked independently on the hand-eye file, whose flange poses come f
 from __future__ import annotations
 
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,9 +16,10 @@ from scipy.spatial.transform import Rotation
 
 from calib import evaluation, handeye, se3
 from calib.kinematics import RobotModel
-from collector import importers
+from collector.data import IPA_UR10
+from collector.formats import importers
 
-DATA = Path(__file__).parent / "data" / "ipa-ur10"
+DATA = IPA_UR10
 SERIES_B = DATA / "series_B_joint_configurations.csv"
 HANDEYE = DATA / "series_B_calibration_handeye.csv"
 

@@ -15,11 +15,13 @@ from helpers import run
 from calib import triplet
 from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign
-from collector import figures, offline, report_html
+from collector.data import IPA_UR10
+from collector.reporting import figures, report_html
+from collector.services import offline
 
 DATA = Path(__file__).parent / "data"
 CAMPAIGN = DATA / "campaign_small.csv"
-SERIES_B = DATA / "ipa-ur10" / "series_B_joint_configurations.csv"
+SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
 CHROMIUM = Path("/usr/bin/chromium")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
@@ -159,7 +161,7 @@ def test_page_renders_in_headless_chromium(tmp_path: Path, sim_data) -> None:
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A two-target campaign recorded by the engine on the in-process simulated cell."""
     from collector.campaign.runner import run_session
-    from collector.demo import choose_targets, plan_for_targets
+    from collector.services.demo import choose_targets, plan_for_targets
     from drivers.sim.cell import Cell, CellConfig
 
     cell = Cell(CellConfig.default())

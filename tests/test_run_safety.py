@@ -198,7 +198,7 @@ def test_build_of_a_session_with_another_model_needs_force(tmp_path: Path, small
 
 
 def test_correct_writes_a_csv_that_starts_with_its_header(tmp_path: Path) -> None:
-    from collector.offline import write_corrections
+    from collector.services.offline import write_corrections
 
     out = tmp_path / "c.csv"
     write_corrections({"warnings": ["pose 1 lies outside every local domain"],

@@ -11,7 +11,7 @@ import pytest
 from collector.campaign import session
 from collector.campaign.mcap_io import read_segment, read_stream
 from collector.campaign.runner import run_session
-from collector.demo import choose_targets, plan_for_targets
+from collector.services.demo import choose_targets, plan_for_targets
 from drivers.sim.cell import Cell, CellConfig
 
 

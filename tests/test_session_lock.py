@@ -16,8 +16,8 @@ from helpers import run
 
 from collector.campaign import session
 from collector.campaign.runner import run_session
-from collector.demo import choose_targets, plan_for_targets
 from collector.errors import UserError
+from collector.services.demo import choose_targets, plan_for_targets
 from drivers.sim.cell import Cell, CellConfig
 
 # a run in miniature: hold the session, start the next segment, write a record, say so, wait for stdin

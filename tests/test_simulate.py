@@ -10,8 +10,8 @@ import pytest
 
 from calib import simulate
 from calib.kinematics import RobotModel
-from collector import studies
 from collector.cli import main
+from collector.services import studies
 
 
 def test_all_ik_solutions_reach_the_pose_and_are_distinct() -> None:

@@ -9,10 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from collector import studies
 from collector.cli import main
+from collector.data import IPA_UR10
+from collector.services import studies
 
-SERIES_B = Path(__file__).parent / "data" / "ipa-ur10" / "series_B_joint_configurations.csv"
+SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
 
 
 @pytest.fixture(scope="module")

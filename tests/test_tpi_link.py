@@ -176,7 +176,7 @@ def test_a_campaign_through_tpi_records_what_the_fake_tracker_does_despite_a_bea
     from calib.plan import save_plan
     from collector.campaign import session
     from collector.campaign.runner import run_session
-    from collector.demo import choose_targets, plan_for_targets
+    from collector.services.demo import choose_targets, plan_for_targets
 
     cell_file = tmp_path / "cell.toml"
     cell_file.write_text("[motion]\ntime_scale = 0.01\n")

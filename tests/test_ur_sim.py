@@ -387,7 +387,7 @@ def test_robot_status_is_read_only_and_leaves_the_running_program_alone(tmp_path
                 time.sleep(0.05)
         assert dashboard(host, "programState") == "PLAYING rtde_control"
         proc = client("""
-            from collector.hardware import robot_status
+            from collector.services.hardware import robot_status
             print(json.dumps(robot_status("ur://" + HOST)), flush=True)
         """, host)
         (status,) = results(proc)

@@ -16,10 +16,11 @@ from scipy.spatial.transform import Rotation
 from calib import synthetic
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
-from collector import offline, validate
-from collector.demo import sim_cell_process
+from collector.data import IPA_UR10
+from collector.services import offline, validate
+from collector.services.demo import sim_cell_process
 
-DATA = Path(__file__).parent / "data" / "ipa-ur10"
+DATA = IPA_UR10
 SERIES_D = DATA / "series_D_iso_cubes.csv"
 SERIES_B = DATA / "series_B_joint_configurations.csv"
 

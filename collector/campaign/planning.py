@@ -7,7 +7,8 @@ Files (degrees, mm; the unit is in every column name):
   ids are unique integers. `teach` appends to it (creating it with the header), one row per Enter,
   refusing joints within DUPLICATE_TOL_DEG of a row already there.
 - Pattern file (--pattern FILE.csv): header ``q1_deg,...,qN_deg``, one fiducial's joint offset from its
-  target per row (at least two rows, none all zero, no repeats). collector/presets/patterns/ has examples.
+  target per row (at least two rows, none all zero, no repeats).
+  collector/formats/presets/patterns/ has examples.
 - The plan: SESSION/plan.json (calib.plan, schema "localcal.plan"), with the inputs of its checks in
   `check_setup` so that `verify_plan` re-runs every check from the file alone before any motion.
 """
@@ -29,12 +30,12 @@ from calib.kinematics import RobotModel
 from calib.plan import PLAN_FILE, Plan
 from calib.plan_checks import Plane
 from calib.visibility import TrackerView
-from collector import importers
 from collector.errors import UserError, one_line
+from collector.formats import importers
 from drivers.base import MotionLimits
 from drivers.sim.cell import CellConfig
 
-PATTERN_DIR = Path(__file__).resolve().parent.parent / "presets" / "patterns"
+PATTERN_DIR = Path(__file__).resolve().parent.parent / "formats" / "presets" / "patterns"
 _CAPS = MotionLimits(np.zeros(1), np.zeros(1))  # the guard's default speed/acceleration caps
 MAX_SPEED_DEG_S = float(np.degrees(_CAPS.max_speed_rad_s))
 MAX_ACCEL_DEG_S2 = float(np.degrees(_CAPS.max_accel_rad_s2))
@@ -414,7 +415,7 @@ def failures(plan: Plan) -> list[str]:
 def plan_from_targets(targets: Path, model: RobotModel, pattern: str | None, setup: Setup,
                       opts: Options, separator: str = ",", decimal: str = ".") -> Plan:
     """`localcal plan TARGETS.csv`: the targets file's targets with the pattern's fiducials."""
-    from collector.offline import radians_warning
+    from collector.services.offline import radians_warning
 
     ids, q = read_targets(targets, model.n_joints, separator, decimal)
     warning = radians_warning(Path(targets).name, q, min_rows=1)

@@ -1,5 +1,5 @@
 """The offline services behind `localcal import | build | eval | correct`: plain functions over PoseSets,
-tables and files, which the CLI (collector.cli_offline), the demo, the campaign engine and the tests call
+tables and files, which the CLI (collector.cli.offline), the demo, the campaign engine and the tests call
 directly. No typer here; errors are UserError/ValueError lines that the CLI shows as one line.
 
 Normalised formats:
@@ -11,7 +11,8 @@ Normalised formats:
 - Plate file (--plate, SMR data): JSON or TOML, ``holders_mm = [[x, y, z], [..], [..]]`` (the three holder
   centres in any plate frame, e.g. from the drawing) and optional ``tool_mm = [x, y, z]`` (plate frame);
   without it the plate is the Procrustes mean shape of all measured triplets.
-- Column mapping (--mapping, 6-DOF data): TOML, see collector/presets/ipa-ur10.toml (--preset ipa-ur10).
+- Column mapping (--mapping, 6-DOF data): TOML, see collector/formats/presets/ipa-ur10.toml
+  (--preset ipa-ur10).
 - Poses to correct (POSES) → CSV ``x_mm,y_mm,z_mm,rx_deg,ry_deg,rz_deg`` (rotation vector, sensor/world
   frame) or a JSON list of objects with those keys (or of six-number lists).
 """
@@ -28,9 +29,10 @@ from calib import table as tbl
 from calib.dataset import PoseSet
 from calib.kinematics import BUILTIN_MODELS, RobotModel
 from calib.table import CalibrationTable
-from collector import importers, report
 from collector.campaign import session
 from collector.errors import UserError
+from collector.formats import importers
+from collector.reporting import report
 
 DEFAULT_HOLDOUT = 200
 LOSSES = ("linear", "soft_l1", "huber", "cauchy")

@@ -23,8 +23,9 @@ from calib.kinematics import RobotModel, joint_distance
 from calib.plan import PAPER_DELTAS_DEG, fiducial_offsets, joint_plan, load_plan, sample_targets
 from calib.se3 import Array
 from calib.true_arm import TrueArm
-from collector import figures, offline, report
 from collector.errors import UserError
+from collector.reporting import figures, report
+from collector.services import offline
 
 RULES = ("flip", "home")
 

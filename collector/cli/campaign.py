@@ -18,7 +18,7 @@ JSON_OPT = typer.Option("--json", help="print the result as JSON, nothing else")
 
 
 def _emit_json(obj: object) -> None:
-    from collector.offline import to_json
+    from collector.services.offline import to_json
 
     typer.echo(to_json(obj))
 
@@ -52,10 +52,10 @@ def run(
     before the first move; a real robot is driven only after --yes or 'y' typed at the terminal."""
     from rich.console import Console
 
-    from collector import report
     from collector.campaign.engine import SMR_MODES, RunOptions
     from collector.campaign.progress import ProgressDisplay, render_summary
     from collector.campaign.runner import run_session
+    from collector.reporting import report
 
     if smr not in SMR_MODES:
         raise UserError(f"--smr must be one of {', '.join(SMR_MODES)}, got {smr!r}")
@@ -72,7 +72,7 @@ def run(
 
         in_process = shared_cell(cell)
 
-    from collector.cli_hardware import confirm_real_robot
+    from collector.cli.hardware import confirm_real_robot
 
     console = Console(stderr=True, soft_wrap=True)
     confirm = confirm_real_robot(yes, "run the campaign of " + str(session).replace("{", "{{")
@@ -179,7 +179,7 @@ def session_export_csv(
 ) -> None:
     """The campaign CSV of every complete pose (what import / build / eval read), in plan order."""
     from collector.campaign.session import read_poses
-    from collector.importers import write_campaign_csv
+    from collector.formats.importers import write_campaign_csv
 
     poses = read_poses(session)
     write_campaign_csv(poses, out)

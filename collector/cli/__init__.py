@@ -30,11 +30,18 @@ app = typer.Typer(
 def _register() -> None:
     # Each module adds its commands; imported here so `localcal --help` lists them all. Once only: main()
     # runs many times in one process under the tests, and typer would keep every duplicate.
-    from collector import cli_campaign, cli_demo, cli_hardware, cli_offline, cli_plan, cli_report, cli_sim
+    from collector.cli import campaign as cli_campaign
+    from collector.cli import demo as cli_demo
+    from collector.cli import hardware as cli_hardware
+    from collector.cli import offline as cli_offline
+    from collector.cli import plan as cli_plan
+    from collector.cli import report as cli_report
+    from collector.cli import sim as cli_sim
+    from collector.cli import validate as cli_validate
 
-    for module in (cli_plan, cli_campaign, cli_offline, cli_report, cli_demo, cli_hardware, cli_sim):
+    for module in (cli_plan, cli_campaign, cli_offline, cli_report, cli_validate, cli_demo, cli_hardware,
+                   cli_sim):
         module.register(app)
-    from collector import cli_validate; cli_validate.register(app)  # noqa: E702, I001 - ISO 9283 test
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:

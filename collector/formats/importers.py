@@ -14,7 +14,7 @@ Formats read (every bad cell is reported as ``file:line: column NAME: ...``, nev
       target,fiducial,q1_deg,...,qN_deg,x_mm,y_mm,z_mm,rx_deg,ry_deg,rz_deg
 
   (x,y,z) the end-effector origin in the sensor frame, (rx,ry,rz) its rotation vector in degrees.
-- any other 6-DOF CSV described by a column mapping (TOML, see collector/presets/ipa-ur10.toml):
+- any other 6-DOF CSV described by a column mapping (TOML, see collector/formats/presets/ipa-ur10.toml):
   separator, decimal mark, joint/position/rotation columns with units, Euler convention (scipy
   sequence, upper case = intrinsic), optional target/fiducial and standard-deviation columns.
 
@@ -348,7 +348,7 @@ _MAPPING_KEYS = {
 
 
 def load_mapping(source: str | Path) -> ColumnMapping:
-    """A ColumnMapping from a TOML file, or a shipped preset by name (collector/presets/NAME.toml)."""
+    """A ColumnMapping from a TOML file, or a shipped preset by name (collector/formats/presets/NAME.toml)."""
     path = Path(source)
     if not path.suffix and not path.exists():
         path = PRESET_DIR / f"{source}.toml"

@@ -1,6 +1,6 @@
 """`localcal validate plan | report`: the ISO 9283 pose accuracy and repeatability test (calib.iso9283) on a
 cell, and offline on measured data with commanded poses. Plain functions; the CLI is
-collector.cli_validate, the page collector.report_html.validation_page.
+collector.cli.validate, the page collector.reporting.report_html.validation_page.
 
 The test on a cell (plan → `localcal run` → report): the ISO cube in the base frame of a table's global
 registration Y0, P1-P5 on its diagonal plane with one orientation, commanded as world poses Y0⁻¹ P_i
@@ -44,8 +44,8 @@ from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable
-from collector import importers
 from collector.errors import UserError
+from collector.formats import importers
 
 GOAL_POS = ("Goal x", "Goal y", "Goal z")
 GOAL_RPY = ("Goal roll", "Goal pitch", "Goal yaw")

@@ -36,21 +36,23 @@ from rich.table import Table
 from calib import correct, evaluation, se3, table, triplet
 from calib.kinematics import RobotModel
 from calib.plan import HOLDERS, Plan, fiducial_offsets
-from collector import offline, report
 from collector.campaign.engine import RunOptions
 from collector.campaign.planning import Options, make_plan, sample_plan, setup_from_cell
 from collector.campaign.progress import ProgressDisplay
 from collector.campaign.runner import run_session
 from collector.campaign.session import PLAN_FILE, read_poses
+from collector.data import IPA_UR10
 from collector.errors import UserError
-from collector.importers import read_poses as read_file
-from collector.importers import write_campaign_csv
+from collector.formats.importers import read_poses as read_file
+from collector.formats.importers import write_campaign_csv
+from collector.reporting import report
+from collector.services import offline
 from drivers.base import MeasurementFailed, MotionRejected, Robot, Tracker
 from drivers.guard import JointEnvelope
 from drivers.registry import open_robot, open_tracker
 from drivers.sim.cell import Cell, CellConfig
 
-REAL_DATA = Path(__file__).resolve().parents[1] / "tests/data/ipa-ur10/series_B_joint_configurations.csv"
+REAL_DATA = IPA_UR10 / "series_B_joint_configurations.csv"
 SPEED_DEG_S = 20.0
 ACCEL_DEG_S2 = 40.0
 ENVELOPE_MARGIN_DEG = 2.0

@@ -78,8 +78,8 @@ def cmd_plan(
     every joint path between them), an order that shortens joint travel, and the duration estimate;
     writes SESSION/plan.json."""
     from calib.kinematics import RobotModel
-    from collector import offline
     from collector.campaign import planning
+    from collector.services import offline
 
     if (targets is None) == (sample_targets is None):
         raise UserError("give either TARGETS (a targets CSV) or --sample-targets N")

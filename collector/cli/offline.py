@@ -1,5 +1,5 @@
 """`localcal import | build | eval | correct`: the offline commands, thin typer wrappers over
-collector.offline (the services: file formats are described there and in the README).
+collector.services.offline (the services: file formats are described there and in the README).
 
 Services are imported inside each command: `localcal --help` must not pay for scipy and pinocchio.
 """
@@ -31,11 +31,11 @@ NeighboursOpt = Annotated[int | None, typer.Option(
     min=3, help="poses per local calibration (dense data or --holdout; default 16)")]
 CorrectorOpt = Annotated[str, typer.Option(
     help="global | nearest-local | field-idw | field | auto (eval: also all)")]
-DEFAULT_HOLDOUT = 200  # collector.offline.DEFAULT_HOLDOUT, repeated so that --help imports nothing heavy
+DEFAULT_HOLDOUT = 200  # collector.services.offline.DEFAULT_HOLDOUT, repeated: --help imports nothing heavy
 
 
 def _emit_json(obj: object) -> None:
-    from collector.offline import to_json
+    from collector.services.offline import to_json
 
     typer.echo(to_json(obj))
 
@@ -58,7 +58,9 @@ def cmd_import(
     json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON, nothing else")] = False,
 ) -> None:
     """Check a measurement file and write it in the normalised format; print a one-screen summary."""
-    from collector import importers, offline, report
+    from collector.formats import importers
+    from collector.reporting import report
+    from collector.services import offline
 
     importers.check_output(out, [file, mapping, plate])
     poses = offline.load_data(file, fmt, preset, mapping, plate, tool, separator, decimal)
@@ -85,7 +87,9 @@ def cmd_build(
 ) -> None:
     """Build the calibration table (global + local hand-eye calibrations) and write it as JSON."""
     from calib import table as tbl
-    from collector import importers, offline, report
+    from collector.formats import importers
+    from collector.reporting import report
+    from collector.services import offline
 
     importers.check_output(out, [data, mapping, plate, urdf])
     offline.check_loss(solver, loss)
@@ -123,7 +127,8 @@ def cmd_eval(
     tool: ToolOpt = None, separator: SeparatorOpt = None, decimal: DecimalOpt = None,
 ) -> None:
     """Global vs local calibration errors (the paper's comparison), or a table's stored quality."""
-    from collector import offline, report
+    from collector.reporting import report
+    from collector.services import offline
 
     if offline.is_table(data):
         table = offline.load_table(data)
@@ -170,7 +175,9 @@ def cmd_correct(
     = None,
 ) -> None:
     """Turn world/sensor-frame poses into robot-frame poses and joints through the local calibrations."""
-    from collector import importers, offline, report
+    from collector.formats import importers
+    from collector.reporting import report
+    from collector.services import offline
 
     if out is not None:
         importers.check_output(out, [table_path, poses_path, urdf])

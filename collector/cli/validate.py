@@ -1,6 +1,7 @@
 """`localcal validate report | plan`: the ISO 9283 pose accuracy and repeatability test.
 
-Thin typer wrappers over collector.validate (services imported inside the commands, so `--help` is fast).
+Thin typer wrappers over collector.services.validate (services imported inside the commands, so `--help`
+is fast).
 """
 
 from __future__ import annotations
@@ -31,7 +32,8 @@ def cmd_report(
     = False,
 ) -> None:
     """ISO 9283 AP and RP per pose (accuracy only for one cycle per pose), HTML + JSON in OUT."""
-    from collector import offline, report_html, validate
+    from collector.reporting import report_html
+    from collector.services import offline, validate
 
     more = more or []
     for f in (data, *more):
@@ -123,8 +125,8 @@ def cmd_plan(
     import numpy as np
 
     from calib import iso9283, se3
-    from collector import offline, validate
     from collector.campaign import planning
+    from collector.services import offline, validate
 
     if out is None:
         raise UserError("give -o SESSION (the session folder to write plan.json into)")

@@ -1,7 +1,7 @@
 """`localcal report | simulate | study`: figures, the Sect. 4.3 simulation, domain studies.
 
-Thin typer wrappers; the services (collector.report_html, collector.studies, calib.simulate) are
-imported inside each command so `localcal --help` stays fast.
+Thin typer wrappers; the services (collector.reporting.report_html, collector.services.studies,
+calib.simulate) are imported inside each command so `localcal --help` stays fast.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ def _floats(text: str, name: str) -> list[float]:
 
 
 def _emit_json(obj: object) -> None:
-    from collector.offline import to_json
+    from collector.services.offline import to_json
 
     typer.echo(to_json(obj))
 
@@ -74,7 +74,8 @@ def cmd_report(
     json_out: JsonOpt = False,
 ) -> None:
     """The paper's figures for this data: report.html (self-contained) and PNGs in OUT."""
-    from collector import offline, report_html
+    from collector.reporting import report_html
+    from collector.services import offline
 
     poses = offline.load_data(data, fmt, preset, mapping, plate, tool)
     model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
@@ -107,7 +108,7 @@ def cmd_simulate(
     out: OutOpt = None, json_out: JsonOpt = False,
 ) -> None:
     """Sect. 4.3: all IK solutions, perturbed joints, two scenarios, Fig. 14."""
-    from collector import studies
+    from collector.services import studies
 
     o = None if offset_deg is None else _signed_floats(offset_deg, "--offset-deg")
     res = studies.simulate_section43(plan, robot=robot, targets=_ints(targets, "--targets"), offset_deg=o,
@@ -143,7 +144,7 @@ def cmd_study_domain(
     out: OutOpt = None, json_out: JsonOpt = False,
 ) -> None:
     """How large may a local domain be? Error vs joint distance per fiducial spread, and the answer."""
-    from collector import studies
+    from collector.services import studies
 
     res = studies.domain_study(robot=robot, spreads_deg=_floats(spreads_deg, "--spreads-deg"),
                                fiducials=_ints(fiducials, "--fiducials"), threshold_mm=threshold_mm,

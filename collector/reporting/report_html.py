@@ -3,8 +3,8 @@ self-contained HTML page that shows them (PNG figures embedded as data URIs, so 
 
 One dict holds everything: `evaluation` is verbatim what `localcal eval --json` prints (the same
 service, offline.evaluate), the other keys are the per-target / per-pose arrays the figures draw
-(solved once by calib.calibrate.solve_campaign). The figures (collector.figures) and the --json output
-both read this dict and nothing else. Degrees and mm.
+(solved once by calib.calibrate.solve_campaign). The figures (collector.reporting.figures) and the --json
+output both read this dict and nothing else. Degrees and mm.
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ from calib.dataset import PoseSet
 from calib.fileio import write_atomic
 from calib.kinematics import RobotModel
 from calib.rotations import quaternions
-from collector import figures, offline
+from collector.reporting import figures
+from collector.services import offline
 
 # The paper's quoted values (Franaszek & Cheok 2020, Sect. 5), shown beside ours.
 PAPER = {
@@ -75,7 +76,7 @@ def report_data(
     }
     out["header"] = header(session or poses.source, model.name, solver, ev.get("corrector"), operator)
     if validation:
-        from collector import validate
+        from collector.services import validate
 
         out["validation"] = validate.session_report(list(validation), model.name)
     out["summary"] = summary_box(ev, out.get("validation"))
@@ -453,7 +454,7 @@ def _write_bytes(path: Path, blob: bytes) -> Path:
     return path
 
 
-# ---- the ISO 9283 validation page (collector.validate) ---------------------------------------------
+# ---- the ISO 9283 validation page (collector.services.validate) ---------------------------------
 VALIDATION_ROWS = (
     ("poses", "n_poses", ""), ("AP_P mean (mm)", "AP_P_mean_mm", ""),
     ("AP_P median (mm)", "AP_P_median_mm", ""),

@@ -1,6 +1,6 @@
 """`localcal robot ...` and `localcal tracker ...`: operator checks of the hardware, one device at a time.
 
-Thin typer wrappers over collector.hardware, imported inside each command so that `localcal --help`
+Thin typer wrappers over collector.services.hardware, imported inside each command so that `localcal --help`
 does not load numpy, scipy and the drivers.
 """
 
@@ -14,7 +14,7 @@ import typer
 
 from collector.errors import UserError
 
-# collector.hardware's caps of a hand-commanded move, repeated for --help (which imports nothing heavy)
+# collector.services.hardware's caps of a hand-commanded move, repeated for --help (imports nothing heavy)
 MAX_SPEED_DEG_S = 30.0
 MAX_ACCEL_DEG_S2 = 60.0
 
@@ -57,7 +57,7 @@ def robot_status_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """Connection, controller mode, safety state and joint angles (deg)."""
-    from collector.hardware import robot_status
+    from collector.services.hardware import robot_status
 
     d = robot_status(url)
     joints = "-" if d["joints_deg"] is None else ", ".join(f"{v:.3f}" for v in d["joints_deg"])
@@ -83,7 +83,7 @@ def robot_move_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """One guarded joint move (limits, speed and acceleration checked before it is sent)."""
-    from collector.hardware import MoveInterrupted, robot_move
+    from collector.services.hardware import MoveInterrupted, robot_move
 
     question = f"Move the REAL robot at {{host}} to [{joints}] deg? Keep the e-stop near"
     confirm = confirm_real_robot(yes, question)
@@ -110,7 +110,7 @@ def tracker_status_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """Connection, state, identity and temperature of the tracker."""
-    from collector.hardware import tracker_status
+    from collector.services.hardware import tracker_status
 
     d = tracker_status(url)
     temp = "-" if d["temperature_c"] is None else f"{d['temperature_c']:.2f}"
@@ -131,7 +131,7 @@ def tracker_measure_cmd(
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """Average N samples of the SMR in one holder: point (mm), per-axis std (mm), state."""
-    from collector.hardware import tracker_measure
+    from collector.services.hardware import tracker_measure
 
     d = tracker_measure(url, holder, samples)
     _print(d, as_json, [

@@ -27,7 +27,7 @@ def demo(
                                               "of the started simulator")] = 0.005,
 ) -> None:
     """The whole job: plan, run (through `localcal sim cell` by default), build, eval, corrected moves."""
-    from collector.demo import run_demo
+    from collector.services.demo import run_demo
 
     run_demo(out, n_targets=targets, seed=seed, n_samples=samples, robot_url=robot, tracker_url=tracker,
              cell_config=cell, in_process=in_process, time_scale=time_scale)

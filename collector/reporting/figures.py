@@ -1,5 +1,5 @@
 """The report's figures, the counterparts of the paper's Figs. 4-14: each a function of the report dict
-(collector.report_html.report_data, or a simulation / study result) returning PNG bytes.
+(collector.reporting.report_html.report_data, or a simulation / study result) returning PNG bytes.
 
 matplotlib's object API on the Agg canvas: no pyplot, no global figure state, no display needed.
 Degrees and mm, as in the dict.
@@ -303,7 +303,7 @@ FIGURES: dict[str, Callable[[dict], bytes]] = {
 }
 
 
-# ---- ISO 9283 validation (collector.validate) -------------------------------------------------------
+# ---- ISO 9283 validation (collector.services.validate) ------------------------------------------
 BLOCK_COLOURS = (GLOBAL, LOCAL, "#2ca02c", "#9467bd")
 
 

@@ -1,5 +1,5 @@
 """The hardware checks behind `localcal robot ...` and `localcal tracker ...`: plain functions returning
-dicts (the CLI in collector.cli_hardware prints them; tests call them directly). Device faults surface as
+dicts (the CLI in collector.cli.hardware prints them; tests call them directly). Device faults surface as
 DriverError / UserError; collector/cli.py turns them into one line.
 """
 

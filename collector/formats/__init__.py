@@ -1,0 +1,1 @@
+"""Reading and checking what users give: measurement files, plates, world poses, CLI vectors."""

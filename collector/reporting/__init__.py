@@ -1,0 +1,1 @@
+"""What localcal shows: console tables, the HTML report and its figures."""

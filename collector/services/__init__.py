@@ -1,0 +1,1 @@
+"""The commands' work as plain functions (offline engine, devices, studies, demo, validation): no typer."""
