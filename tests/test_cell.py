@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -154,8 +153,19 @@ def test_line_of_sight_blocked_by_the_arm(cfg: CellConfig) -> None:
     assert blocked.measure(1, 3)[1] == TrackerState.BEAM_BROKEN
 
 
+class FakeClock:
+    """A clock the test moves by hand: what the cell reads then does not depend on the machine's load."""
+
+    def __init__(self, t: float = 1000.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
 def test_motion_takes_time_and_tracker_is_not_locked_meanwhile(cfg: CellConfig) -> None:
-    cell = Cell(cfg.replace(time_scale=1.0, settle_s=0.05))
+    clock = FakeClock()
+    cell = Cell(cfg.replace(time_scale=1.0, settle_s=0.05), clock=clock)
     q0 = cell.actual_joints()
     q1 = q0 + np.radians(3.0)
     dur = cell.command_joints(q1, 1.0, 10.0)
@@ -163,13 +173,90 @@ def test_motion_takes_time_and_tracker_is_not_locked_meanwhile(cfg: CellConfig) 
     assert dur == pytest.approx(2 * np.sqrt(np.radians(3.0) / 10.0), rel=1e-9)
     assert cell.is_moving()
     assert cell.measure(1, 5)[1] == TrackerState.NOT_LOCKED
-    time.sleep(dur / 2)
+    clock.t += dur / 2
     mid = cell.actual_joints()
-    assert np.all((mid > q0) & (mid < q1))
-    assert cell.wait_until_settled(2.0)
+    np.testing.assert_allclose(mid, (q0 + q1) / 2, atol=1e-12)  # a symmetric profile is halfway at T/2
+    clock.t += dur / 2
     assert not cell.is_moving()
     np.testing.assert_allclose(cell.actual_joints(), q1)
+    assert cell.measure(1, 5)[1] == TrackerState.NOT_LOCKED  # still settling
+    clock.t += 0.05
+    assert cell.wait_until_settled(0.0)
     assert cell.measure(1, 5)[1] == TrackerState.OK
+
+
+def test_trapezoid_peaks_at_the_commanded_speed_and_qd_is_its_derivative(cfg: CellConfig) -> None:
+    """Joint space trapezoid: the farthest joint cruises at exactly v, ramps at exactly a; qd, qdd are the
+    exact derivatives of q (central differences of q agree), the other joints in proportion."""
+    clock = FakeClock()
+    cell = Cell(cfg.replace(time_scale=1.0), clock=clock)
+    q0 = cell.actual_joints()
+    step = np.array([0.6, -0.3, 0.2, 0.1, -0.45, 0.5])
+    v, a = 1.0, 4.0
+    dur = cell.command_joints(q0 + step, v, a)
+    assert dur == pytest.approx(0.6 / v + v / a, rel=1e-12)
+    t0, h = clock.t, 1e-6
+    ts = np.linspace(0.0, dur, 401)[1:-1]
+    q, qd, qdd = [], [], []
+    for t in ts:
+        for dt in (-h, 0.0, h):
+            clock.t = t0 + t + dt
+            _, qi, qdi, qddi = cell.motion_state()
+            q.append(qi)
+            if dt == 0.0:
+                qd.append(qdi)
+                qdd.append(qddi)
+    q = np.array(q).reshape(len(ts), 3, 6)
+    qd, qdd = np.array(qd), np.array(qdd)
+    np.testing.assert_allclose((q[:, 2] - q[:, 0]) / (2 * h), qd, atol=1e-6)
+    np.testing.assert_allclose(qd, np.outer(qd[:, 0] / step[0], step), atol=1e-12)  # synchronized
+    speed = qd[:, 0]
+    assert speed.max() == pytest.approx(v, rel=1e-12) and speed.min() > 0
+    cruise = (ts > v / a + 1e-9) & (ts < dur - v / a - 1e-9)
+    np.testing.assert_allclose(speed[cruise], v, rtol=1e-12)
+    np.testing.assert_allclose(qdd[ts < v / a - 1e-9, 0], a, rtol=1e-12)
+    np.testing.assert_allclose(qdd[ts > dur - v / a + 1e-9, 0], -a, rtol=1e-12)
+    np.testing.assert_allclose(qdd[cruise], 0.0, atol=1e-12)
+
+
+def test_halt_with_a_deceleration_brakes_along_the_path_to_rest(cfg: CellConfig) -> None:
+    """A program stop: from the speed it has, the arm brakes at the given rate along the same path and
+    comes to rest short of the target; a move already braking harder keeps its own end."""
+    clock = FakeClock()
+    cell = Cell(cfg.replace(time_scale=1.0), clock=clock)
+    q0 = cell.actual_joints()
+    step = np.array([1.0, 0.5, 0.0, -0.5, 0.2, 0.0])
+    dur = cell.command_joints(q0 + step, 1.0, 2.0)  # 0.5 s ramps, 0.5 s cruise
+    clock.t += 0.75  # cruising at 1 rad/s
+    _, q_stop_cmd, qd_before, _ = cell.motion_state()
+    assert qd_before[0] == pytest.approx(1.0, rel=1e-12)
+    t_rest = cell.halt(4.0)
+    assert t_rest == pytest.approx(0.25, rel=1e-12)  # 1 rad/s down at 4 rad/s^2
+    _, q, qd, qdd = cell.motion_state()
+    np.testing.assert_allclose(q, q_stop_cmd, atol=1e-12)  # no jump in position ...
+    np.testing.assert_allclose(qd, qd_before, atol=1e-12)  # ... nor in speed
+    np.testing.assert_allclose(qdd, -4.0 * step, atol=1e-12)
+    clock.t += 0.125
+    assert cell.motion_state()[2][0] == pytest.approx(0.5, rel=1e-12)
+    clock.t += 0.125 + 1e-9
+    assert not cell.is_moving()
+    np.testing.assert_allclose(cell.actual_joints(), q_stop_cmd + 0.125 * step, atol=1e-9)  # v t_rest / 2
+    np.testing.assert_allclose(cell.target_joints(), cell.actual_joints())
+    assert cell.move_count == 1
+    # a gentler brake than its own 2 rad/s^2 would overshoot the target: the move ends as planned
+    dur = cell.command_joints(q0, 1.0, 2.0)
+    clock.t += 0.75
+    assert cell.halt(0.5) == pytest.approx(dur - 0.75, rel=1e-9)
+    clock.t += dur - 0.75
+    np.testing.assert_allclose(cell.actual_joints(), q0, atol=1e-12)
+    dur = cell.command_joints(q0 + step, 1.0, 2.0)
+    clock.t += dur - 0.2
+    assert cell.halt(0.5) == pytest.approx(0.2, rel=1e-9)
+    clock.t += 0.2
+    np.testing.assert_allclose(cell.actual_joints(), q0 + step, atol=1e-12)
+    assert cell.halt(0.5) == 0.0  # at rest: nothing to brake
+    with pytest.raises(MotionRejected, match="deceleration must be > 0"):
+        cell.halt(0.0)
 
 
 def test_protective_stop_refuses_motion(cfg: CellConfig) -> None:

@@ -20,8 +20,9 @@ against a simulator that kept running) records the same values an uninterrupted 
 API (what the fakes, the UR controller and the tracker emulator use):
   CellConfig.load(path | None) / .default() / .replace(**fields); Cell(config, shared_state=None)
   .model (nominal RobotModel), .true_model, .n_joints, .X, .Y, .holders_mm
-  .command_joints(q, speed, accel) -> wall duration s   .set_joints(q)   .halt()
-  .actual_joints()  .target_joints()  .is_moving()  .wait_until_settled(timeout_s)  .move_count
+  .command_joints(q, speed, accel) -> wall duration s   .set_joints(q)   .halt(decel=None) -> s to rest
+  .actual_joints()  .motion_state() -> (t, q, qd, qdd)  .target_joints()  .is_moving()
+  .wait_until_settled(timeout_s)  .move_count  .wait_for_move(count, timeout_s)
   .trigger_protective_stop()  .clear_protective_stop()  .in_protective_stop
   .measure(holder, n_samples, rng=None) -> (samples_mm (n, 3), TrackerState)   .set_beam_blocked(bool)
   .smr_visible(q (..., n)) -> (..., 3) bool   .deflection(q)   .true_flange(q)   .truth() -> CellTruth
@@ -32,8 +33,11 @@ flags) lives in a small memory-mapped file guarded by flock, so two processes se
 existing file of the right size is attached as it is; a missing or foreign one is initialised at home.
 set_beam_blocked() and the per-holder measurement counters (reset when the move key changes) stay per
 process.
-Times use time.monotonic(), which is system-wide on Linux. Units: mm and radians inside; the TOML
-file uses mm and degrees (field names say so).
+Motion: a synchronized trapezoidal (or triangular) velocity profile along the straight joint-space path,
+peaking at exactly the commanded speed and acceleration on the joint that travels farthest; a
+decelerating halt follows the same path down to rest. qd and qdd are its exact derivatives.
+Times use time.monotonic(), which is system-wide on Linux (a test may hand Cell its own clock). Units:
+mm and radians inside; the TOML file uses mm and degrees (field names say so).
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ import os
 import threading
 import time
 import tomllib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -266,7 +271,9 @@ def rpy_matrix(rpy_rad: ArrayLike) -> np.ndarray:
 class _State:
     """The dynamic state as a float64 vector, in memory or in a shared memory-mapped file (flock'ed)."""
 
-    HEAD = 9  # magic, n, move_counter, pstop, stop_pending, t_start, duration, settle, move key
+    # magic, n, move_counter, pstop, stop_pending, t_start, duration, settle, move key, and the motion's
+    # velocity profile: accel-phase and decel-phase fractions of its duration, initial speed x duration
+    HEAD = 12
 
     def __init__(self, n: int, path: Path | None, home: np.ndarray):
         self.n = n
@@ -331,7 +338,7 @@ class _FileLock:
 
 
 # state vector slots
-_MOVES, _PSTOP, _PENDING, _T0, _DUR, _SETTLE, _KEY = 2, 3, 4, 5, 6, 7, 8
+_MOVES, _PSTOP, _PENDING, _T0, _DUR, _SETTLE, _KEY, _RA, _RD, _W0 = 2, 3, 4, 5, 6, 7, 8, 9, 10, 11
 _KEY_BITS = 52  # a key below 2**53 is exact in a float64 slot; set_joints keys are 2**52 + move counter
 
 
@@ -345,8 +352,10 @@ def move_key(q_rad: ArrayLike) -> int:
 class Cell:
     """The simulated cell (thread-safe; optionally shared between processes through a state file)."""
 
-    def __init__(self, config: CellConfig | None = None, shared_state: str | Path | None = None):
+    def __init__(self, config: CellConfig | None = None, shared_state: str | Path | None = None,
+                 clock: Callable[[], float] = time.monotonic):
         self.config = config or CellConfig.default()
+        self._clock = clock  # seconds; time.monotonic (system-wide) whenever the state file is shared
         cfg = self.config
         self.model = RobotModel.load(cfg.model)
         n = self.model.n_joints
@@ -405,7 +414,7 @@ class Cell:
             buf = self._state.buf
             if self._pstop_locked():
                 raise ProtectiveStop("robot is in protective stop: clear it before moving")
-            now = time.monotonic()
+            now = self._clock()
             q_now = self._actual_locked(now)
             moves = int(buf[_MOVES]) + 1
             stop_rng = np.random.default_rng([cfg.seed, 3, moves])
@@ -413,7 +422,9 @@ class Cell:
                 stop_rng.random() < cfg.protective_stop_probability)
             if stops:
                 q = q_now + 0.5 * (q - q_now)
-            duration = _trapezoid_duration(np.abs(q - q_now).max(), speed_rad_s, accel_rad_s2)
+            d = float(np.abs(q - q_now).max())
+            duration = _trapezoid_duration(d, speed_rad_s, accel_rad_s2)
+            ramp = min(speed_rad_s / accel_rad_s2 / duration, 0.5) if duration > 0 else 0.5
             self._state.q_start[:] = q_now
             self._state.q_target[:] = q
             buf[_MOVES] = moves
@@ -422,6 +433,8 @@ class Cell:
             buf[_T0] = now
             buf[_DUR] = duration * cfg.time_scale
             buf[_SETTLE] = cfg.settle_s * cfg.time_scale
+            buf[_RA] = buf[_RD] = ramp
+            buf[_W0] = 0.0
             return float(buf[_DUR])
 
     def set_joints(self, q_rad: ArrayLike) -> None:
@@ -436,19 +449,35 @@ class Cell:
             buf[_MOVES] += 1
             buf[_KEY] = float((1 << _KEY_BITS) + int(buf[_MOVES]))
             buf[_PENDING] = 0.0
-            buf[_T0] = time.monotonic()
+            buf[_T0] = self._clock()
             buf[_DUR] = 0.0
             buf[_SETTLE] = 0.0
 
-    def halt(self) -> None:
-        """Stop the current motion where the arm is now (a normal stop, not a protective one)."""
+    def halt(self, decel_rad_s2: float | None = None) -> float:
+        """Stop the current motion (a normal stop, not a protective one); the wall seconds until at rest.
+
+        decel None: where the arm is now. Otherwise it decelerates along its path at decel_rad_s2 (on the
+        joint moving fastest), as a controller's program stop or stopj(a) does; a move already braking
+        harder than that keeps its own profile down to its target."""
         with self._lock, self._state.lock(True):
-            self._freeze_locked()
+            if decel_rad_s2 is None:
+                self._freeze_locked()
+                return 0.0
+            if not decel_rad_s2 > 0:
+                raise MotionRejected(f"deceleration must be > 0, got {decel_rad_s2}")
+            return self._brake_locked(self._clock(), float(decel_rad_s2))
 
     def actual_joints(self) -> np.ndarray:
         """Encoder joints (n,) in rad, interpolated along the motion when time_scale > 0."""
         with self._lock, self._state.lock(False):
-            return self._actual_locked(time.monotonic())
+            return self._actual_locked(self._clock())
+
+    def motion_state(self) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+        """(t, q, qd, qdd) at one instant t of the clock: joints (rad) and their exact time derivatives
+        (rad/s, rad/s^2 of wall time) along the simulated profile."""
+        with self._lock, self._state.lock(False):
+            now = self._clock()
+            return (now, *self._motion_locked(now))
 
     def target_joints(self) -> np.ndarray:
         """The joints of the current (or last) motion's end."""
@@ -463,16 +492,25 @@ class Cell:
     def is_moving(self) -> bool:
         with self._lock, self._state.lock(False):
             buf = self._state.buf
-            return bool(time.monotonic() < buf[_T0] + buf[_DUR])
+            return bool(self._clock() < buf[_T0] + buf[_DUR])
+
+    def wait_for_move(self, count: int, timeout_s: float = 30.0) -> bool:
+        """Poll (across processes too) until the move counter reaches count; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while self.move_count < count:
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.002)
+        return True
 
     def wait_until_settled(self, timeout_s: float = 60.0) -> bool:
         """Sleep until the motion has ended and settled; False on timeout."""
-        deadline = time.monotonic() + timeout_s
+        deadline = self._clock() + timeout_s
         while True:
             with self._lock, self._state.lock(False):
                 buf = self._state.buf
                 t_settled = buf[_T0] + buf[_DUR] + buf[_SETTLE]
-            now = time.monotonic()
+            now = self._clock()
             if now >= t_settled:
                 return True
             if now >= deadline:
@@ -499,11 +537,11 @@ class Cell:
 
     def _pstop_locked(self) -> bool:
         buf = self._state.buf
-        return bool(buf[_PSTOP]) or (bool(buf[_PENDING]) and time.monotonic() >= buf[_T0] + buf[_DUR])
+        return bool(buf[_PSTOP]) or (bool(buf[_PENDING]) and self._clock() >= buf[_T0] + buf[_DUR])
 
     def _freeze_locked(self) -> None:
         buf = self._state.buf
-        now = time.monotonic()
+        now = self._clock()
         q = self._actual_locked(now)
         if buf[_PENDING] and now >= buf[_T0] + buf[_DUR]:
             buf[_PSTOP] = 1.0
@@ -512,14 +550,39 @@ class Cell:
         buf[_PENDING] = 0.0
         buf[_T0], buf[_DUR] = now, 0.0
 
+    def _brake_locked(self, now: float, decel: float) -> float:
+        """Replace the motion by a constant deceleration from its current speed to rest along its path."""
+        buf = self._state.buf
+        dur, t0 = float(buf[_DUR]), float(buf[_T0])
+        if dur <= 0 or now >= t0 + dur:
+            return 0.0  # at rest already
+        s, w, _ = _profile((now - t0) / dur, buf[_RA], buf[_RD], buf[_W0])
+        qs, qt = self._state.q_start.copy(), self._state.q_target.copy()
+        speed = float(np.abs(qt - qs).max()) * w / dur  # the fastest joint, rad per wall second
+        # the deceleration is in simulated time; time_scale > 0 here, as the arm moves
+        t_stop = speed * self.config.time_scale**2 / decel
+        ds = (w / dur) * t_stop / 2.0  # path fraction covered while braking
+        if t_stop <= 0 or s + ds >= 1.0:
+            return t0 + dur - now  # at rest already, or braking harder than decel: its own end
+        self._state.q_start[:] = qs + s * (qt - qs)
+        self._state.q_target[:] = qs + (s + ds) * (qt - qs)
+        buf[_PENDING] = 0.0  # the move chosen to end in a protective stop no longer reaches its end
+        buf[_T0], buf[_DUR] = now, t_stop
+        buf[_RA], buf[_RD], buf[_W0] = 0.0, 1.0, 2.0  # all deceleration, from the current speed
+        return t_stop
+
     def _actual_locked(self, now: float) -> np.ndarray:
+        return self._motion_locked(now)[0]
+
+    def _motion_locked(self, now: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(q, qd, qdd) at time now: position along the profile and its exact derivatives."""
         buf = self._state.buf
         qs, qt = self._state.q_start.copy(), self._state.q_target.copy()
-        dur = buf[_DUR]
+        dur = float(buf[_DUR])
         if dur <= 0 or now >= buf[_T0] + dur:
-            return qt
-        s = _trapezoid_fraction(max(now - buf[_T0], 0.0) / dur)
-        return qs + s * (qt - qs)
+            return qt, np.zeros_like(qt), np.zeros_like(qt)
+        s, w, dw = _profile(max(now - buf[_T0], 0.0) / dur, buf[_RA], buf[_RD], buf[_W0])
+        return qs + s * (qt - qs), (qt - qs) * (w / dur), (qt - qs) * (dw / dur**2)
 
     # ---- physics ------------------------------------------------------------------------
     def deflection(self, q_rad: ArrayLike) -> np.ndarray:
@@ -541,7 +604,7 @@ class Cell:
     def _snapshot(self) -> tuple[np.ndarray, int, int, bool]:
         """(joints now, key of the current move, move counter, settled)."""
         with self._lock, self._state.lock(False):
-            now = time.monotonic()
+            now = self._clock()
             buf = self._state.buf
             return (self._actual_locked(now), int(buf[_KEY]), int(buf[_MOVES]),
                     now >= buf[_T0] + buf[_DUR] + buf[_SETTLE])
@@ -629,7 +692,17 @@ def _trapezoid_duration(d: float, v: float, a: float) -> float:
     return d / v + v / a if d >= v * v / a else 2.0 * np.sqrt(d / a)
 
 
-def _trapezoid_fraction(x: float) -> float:
-    """Path fraction at normalized time x in [0, 1] (smoothstep: close enough to a trapezoid for display)."""
+def _profile(x: float, ra: float, rd: float, w0: float) -> tuple[float, float, float]:
+    """(s, ds/dx, d2s/dx2): path fraction s at normalized time x in [0, 1] of a piecewise-linear speed
+    profile that starts at w0 (normalized: path per duration), ramps to a cruise speed over the fraction ra
+    of the duration and down to 0 over the last fraction rd (rd > 0); the cruise speed makes s(1) = 1.
+
+    A move from rest has w0 = 0, ra = rd (0.5: triangular); a brake to rest has ra = 0, rd = 1, w0 = 2."""
     x = min(max(x, 0.0), 1.0)
-    return x * x * (3.0 - 2.0 * x)
+    wc = (1.0 - w0 * ra / 2.0) / (1.0 - ra / 2.0 - rd / 2.0)
+    if x < ra:
+        return w0 * x + (wc - w0) * x * x / (2.0 * ra), w0 + (wc - w0) * x / ra, (wc - w0) / ra
+    if x < 1.0 - rd:
+        return (w0 + wc) * ra / 2.0 + wc * (x - ra), wc, 0.0
+    y = 1.0 - x
+    return 1.0 - wc * y * y / (2.0 * rd), wc * y / rd, -wc / rd

@@ -7,15 +7,21 @@ process deadlocks):
 
 It binds only to 127.0.0.0/8 and serves, on the fixed UR ports of that address:
   * RTDE on 30004 (V v O I S P U): U output packages streamed at the requested frequency (<= 500 Hz) with
-    actual_q etc. read from the simulated Cell; input registers kept for the emulated control script.
+    actual_q, actual_qd (the exact derivative of the Cell's trapezoidal profile, not a finite difference),
+    actual_qdd etc. read from the simulated Cell at one instant, the package's timestamp; input registers
+    kept for the emulated control script.
   * dashboard on 29999 (only for reported major < 10): welcome line, PolyscopeVersion, get serial number,
-    is in remote control, stop, programState, robotmode, safetystatus, running, unlock protective stop,
-    quit...
+    get robot model (the cell's UR family name, e.g. UR10), is in remote control, stop, programState,
+    robotmode, safetystatus, running, unlock protective stop, quit... `stop` ends the program as on a 5.x
+    controller: the arm brakes along its path at its move's acceleration and comes to rest, runtime_state
+    is STOPPED, and only a new upload of the script starts a program again.
   * script upload on 30003 (3.x, 5.x, 10.10+): the `def rtde_control():` program is accepted, runtime_state
     goes to PLAYING and the control script's register protocol is emulated: moveJ (command 1, sync or
-    async) drives cell.command_joints and signals done once the simulated arm has arrived; stopJ (34) halts
-    the arm; stopScript (255) ends the program; other commands are acknowledged without effect. Other
-    programs are logged and ignored.
+    async) drives cell.command_joints and signals done once the simulated arm has arrived; stopJ (34)
+    brakes the arm to rest at its deceleration; stopScript (255) ends the program. Every other command
+    (moveL, servoJ, speedJ and the other real-time ones, the getters) is not emulated: the program stops
+    with a log warning, as a real controller's does on a script fault, so the client gets False or a
+    stopped program, never a success without effect. Other programs are logged and ignored.
   * reported 10.0-10.9: RTDE only, the control script already PLAYING.
 
 Simulation control, across processes (POSIX signals to the controller's pid):
@@ -24,7 +30,7 @@ Simulation control, across processes (POSIX signals to the controller's pid):
     operator would have to press play again; ur-rtde re-uploads it on reconnect / reuploadScript).
   * SIGUSR2: drop every client connection now (listeners stay open, the control script keeps running, an
     async move it runs goes on), the way a pulled network cable looks to the client. As on a real
-    controller, the arm comes to rest when the program ends or is replaced (stopScript, dashboard stop,
+    controller, the arm brakes to rest when the program ends or is replaced (stopScript, dashboard stop,
     the client re-uploading its script after reconnecting).
   * SIGTERM / SIGINT: close everything and exit 0.
 With --state FILE the Cell's dynamic state lives in that shared file, so a tracker emulator built from the
@@ -70,9 +76,12 @@ SAFETY_NORMAL, SAFETY_PROTECTIVE = 1, 3
 ROBOT_RUNNING = 7
 # output_int_register_0 of the control script
 READY, DONE = 1, 2
-# commands of the control script we act on
+# commands of the control script we act on; every other one stops the program (not emulated)
 CMD_NONE, CMD_MOVEJ, CMD_STOPJ, CMD_STOP_SCRIPT = 0, 1, 34, 255
+# the real-time ones (force mode 6, speedJ 9, speedL 10, servoJ 11, servoL 24, ...): the real script runs
+# them while it signals ready, and ur-rtde returns True as soon as one is sent, without waiting for done
 REALTIME_CMDS = frozenset({6, 9, 10, 11, 24, 25, 26, 27, 38, 58, 66, 67, 68, 69, 70, 71})
+SERIAL_NUMBER = "20185500001"
 
 _VEC6 = frozenset(
     "target_q target_qd target_qdd target_current target_moment actual_q actual_qd actual_qdd actual_current "
@@ -162,36 +171,35 @@ def parse_version(text: str) -> tuple[int, int, int, int]:
     return nums[0], nums[1], nums[2], nums[3]
 
 
-def profile_for_cell(d: float, v: float, a: float) -> tuple[float, float]:
-    """(speed, accel) to give Cell.command_joints so a move of d rad peaks at <= v and <= a.
-
-    The cell follows a smoothstep path over the trapezoid's duration T: its peak speed is 1.5 d / T and its
-    peak acceleration 6 d / T^2, up to 1.5x and 6x a trapezoid's. The move therefore lasts
-    T = max(trapezoid time, 1.5 d / v, sqrt(6 d / a)); the cell is handed the triangular profile of that
-    duration (a' = 4 d / T^2, v' just above its peak 2 d / T).
-    """
-    if d <= 0:
-        return v, a
-    t = sim_move_time_s(d, v, a)
-    return 2.02 * d / t, 4.0 * d / (t * t)
-
-
 def sim_move_time_s(d: float, v: float, a: float) -> float:
-    """How long this controller takes (at time scale 1) for a joint move of d rad at v rad/s, a rad/s^2."""
+    """How long this controller takes (at time scale 1) for a joint move of d rad at v rad/s, a rad/s^2:
+    the Cell's trapezoid (triangle when d < v^2 / a), which peaks at exactly v and a."""
     if d <= 0:
         return 0.0
-    t_trap = d / v + v / a if d >= v * v / a else 2.0 * float(np.sqrt(d / a))
-    return max(t_trap, 1.5 * d / v, float(np.sqrt(6.0 * d / a)))
+    return d / v + v / a if d >= v * v / a else 2.0 * float(np.sqrt(d / a))
+
+
+_UR_FAMILY = re.compile(r"(?:^|[^a-z0-9])ur(\d{1,2})e?(?:$|[^a-z0-9])", re.IGNORECASE)
+
+
+def ur_robot_model(model_name: str) -> str | None:
+    """The dashboard's `get robot model` answer for a cell model name: 'ur10' -> 'UR10', 'ur5e' -> 'UR5'.
+
+    The real dashboard server answers the family name, UR3 / UR5 / UR10 / UR16 / UR20 / UR30, with no
+    'e' for an e-Series arm (clients tell e-Series from CB3 by the software version, 5.x vs 3.x), so a
+    UR10e cell answers UR10 as its controller would. None for a model that is not a UR arm."""
+    m = _UR_FAMILY.search(model_name)
+    return f"UR{m.group(1)}" if m else None
 
 
 class _Snapshot:
     """One consistent reading of the simulated arm, shared by all streams for about a millisecond."""
 
-    __slots__ = ("t", "q", "qd", "target_q", "protective", "moving")
+    __slots__ = ("t", "q", "qd", "qdd", "target_q", "protective", "moving")
 
-    def __init__(self, t: float, q: np.ndarray, qd: np.ndarray, target_q: np.ndarray, protective: bool,
-                 moving: bool) -> None:
-        self.t, self.q, self.qd, self.target_q = t, q, qd, target_q
+    def __init__(self, t: float, q: np.ndarray, qd: np.ndarray, qdd: np.ndarray, target_q: np.ndarray,
+                 protective: bool, moving: bool) -> None:
+        self.t, self.q, self.qd, self.qdd, self.target_q = t, q, qd, qdd, target_q
         self.protective, self.moving = protective, moving
 
 
@@ -203,8 +211,14 @@ class FakeURController:
         self.version = parse_version(version)
         if cell.n_joints != 6:
             raise ValueError(f"a UR controller drives 6 joints; the cell's robot model has {cell.n_joints}")
+        model = ur_robot_model(cell.model.name)
+        if model is None:
+            raise ValueError(f"the simulated UR controller needs a UR arm; the cell's robot model "
+                             f"'{cell.model.name}' is not one (ur3, ur5, ur10, ur16, ur20, ur30, or e)")
+        self.robot_model = model
         self.cell = cell
         self._max_speed, self._max_accel = UR_MAX_SPEED_RAD_S, UR_MAX_ACCEL_RAD_S2
+        self._move_accel = UR_MAX_ACCEL_RAD_S2  # the last move's: a program stop brakes at it
         major, minor = self.version[:2]
         self.has_dashboard = major < 10
         self.has_script_port = major in (3, 5) or (major == 10 and minor >= 10)
@@ -217,7 +231,6 @@ class FakeURController:
         self.runtime_state = STOPPED
         self._script: _ControlScript | None = None
         self._snap: _Snapshot | None = None
-        self._prev = (time.monotonic(), np.asarray(cell.actual_joints(), float))
         self._listeners: list[socket.socket] = []
         self._clients: set[socket.socket] = set()
         self._stopped = threading.Event()
@@ -305,12 +318,23 @@ class FakeURController:
         self.cell.clear_protective_stop()
         log.info("protective stop cleared")
 
-    def halt(self) -> None:
-        """Stop the arm where it is now (stopJ, protective stop)."""
+    def halt(self, decel: float | None = None) -> float:
+        """Stop the arm: where it is now (protective stop), or braking along its path at decel rad/s^2
+        (capped at a UR joint's) as stopJ and a program stop do; the seconds until it is at rest."""
         try:
-            self.cell.halt()
+            if decel is None:
+                self.cell.halt()
+                return 0.0
+            return float(self.cell.halt(min(decel, self._max_accel)))
         except Exception as exc:  # noqa: BLE001 - a cell refusing to halt must not kill the server
             log.warning("halt failed: %s", exc)
+            return 0.0
+
+    def brake_to_rest(self) -> None:
+        """A program ends (dashboard stop, stopScript, a new upload): the arm brakes at its move's
+        acceleration and comes to rest (a 5.x controller's stop of a running program)."""
+        if self.cell.is_moving():
+            self.halt(self._move_accel)
 
     # ---- control script ------------------------------------------------------------------------
     def start_script(self, offset: int) -> None:
@@ -348,25 +372,22 @@ class FakeURController:
         """Start a move whose peak joint speed and acceleration stay within the commanded ones (and within
         what a UR joint may do, whatever it got); returns its duration."""
         v, a = min(speed, self._max_speed), min(accel, self._max_accel)
-        if not (v > 0 and a > 0):
-            return self.cell.command_joints(q, v, a)  # the cell refuses it in one line
-        d = float(np.abs(np.asarray(q, float) - self.cell.actual_joints()).max())
-        return self.cell.command_joints(q, *profile_for_cell(d, v, a))
+        duration = self.cell.command_joints(q, v, a)  # refuses v, a <= 0 in one line
+        self._move_accel = a
+        return duration
 
     # ---- state for the RTDE stream -----------------------------------------------------------------
     def snapshot(self) -> _Snapshot:
+        """The arm at one instant: q, qd, qdd from the Cell's profile at the time the timestamp says."""
         now = time.monotonic()
         with self._lock:
             snap = self._snap
             if snap is not None and now - snap.t - self._t0 < SNAPSHOT_S:
                 return snap
-            q = np.asarray(self.cell.actual_joints(), float)
-            t_prev, q_prev = self._prev
-            qd = (q - q_prev) / (now - t_prev) if now - t_prev > 1e-4 else np.zeros(6)
-            self._prev = (now, q)
+            t, q, qd, qdd = self.cell.motion_state()
             protective = bool(self.cell.in_protective_stop)
             target = np.asarray(self.cell.target_joints(), float)
-            self._snap = _Snapshot(now - self._t0, q, qd, target, protective, bool(self.cell.is_moving()))
+            self._snap = _Snapshot(t - self._t0, q, qd, qdd, target, protective, bool(np.any(qd != 0.0)))
             return self._snap
 
     def tcp_pose(self, q: np.ndarray) -> list[float]:
@@ -405,8 +426,10 @@ _GETTERS: dict[str, Callable[[FakeURController, _Snapshot], Any]] = {
     "timestamp": lambda c, s: s.t,
     "actual_q": lambda c, s: list(s.q),
     "actual_qd": lambda c, s: list(s.qd),
+    "actual_qdd": lambda c, s: list(s.qdd),
     "target_q": lambda c, s: list(s.target_q),
-    "target_qd": lambda c, s: list(s.qd),
+    "target_qd": lambda c, s: list(s.qd),  # the simulated arm follows its profile exactly
+    "target_qdd": lambda c, s: list(s.qdd),
     "actual_TCP_pose": lambda c, s: c.tcp_pose(s.q),
     "target_TCP_pose": lambda c, s: c.tcp_pose(s.target_q),
     "robot_mode": lambda c, s: ROBOT_RUNNING,
@@ -445,8 +468,7 @@ class _ControlScript(threading.Thread):
         self._halt_motion()
 
     def _halt_motion(self) -> None:
-        if self.ctl.cell.is_moving():  # a real controller brings the arm to rest when a program ends
-            self.ctl.halt()
+        self.ctl.brake_to_rest()  # a real controller brings the arm to rest when a program ends
 
     # registers, with the upper-range offset the client injected into the script
     def _in_int(self, i: int) -> int:
@@ -489,9 +511,7 @@ class _ControlScript(threading.Thread):
                 self._async_running = False
                 self._async_progress(-1)
             cmd = self._in_int(0)
-            if cmd in REALTIME_CMDS:
-                self._out_int(0, READY)  # real-time commands are taken while ready; none is emulated
-            elif cmd == CMD_NONE:
+            if cmd == CMD_NONE:
                 executing = False
                 self._out_int(0, READY)
             elif not executing:
@@ -521,14 +541,24 @@ class _ControlScript(threading.Thread):
         if cmd == CMD_MOVEJ:
             return self._movej()
         if cmd == CMD_STOPJ:
-            self.ctl.halt()
-            self._async_running = False
-            self._async_progress(-1)
-        else:  # e.g. moveL: reporting success without moving would be a false success
-            log.warning("control-script command %d is not emulated: program stopped", cmd)
-            self._halt_motion()
-            self.ctl.set_runtime_state(STOPPED)
-            return False
+            return self._stopj()
+        # e.g. moveL, servoJ, speedJ: acknowledging them without moving would be a false success
+        kind = "real-time " if cmd in REALTIME_CMDS else ""
+        log.warning("%scontrol-script command %d is not emulated: program stopped", kind, cmd)
+        self._halt_motion()
+        self.ctl.set_runtime_state(STOPPED)
+        return False
+
+    def _stopj(self) -> bool:
+        """stopj(a): brake at a (the real script's deceleration register) and, unless async, signal done
+        once the arm is at rest."""
+        decel, asynchronous = self._in_double(0), self._in_int(1) == 1
+        self.ctl.halt(decel if decel > 0 else self.ctl._move_accel)
+        self._async_running = False
+        self._async_progress(-1)
+        while not asynchronous and self.ctl.cell.is_moving():
+            if self._quit.wait(0.002):
+                return False
         self._out_int(0, DONE)
         return True
 
@@ -701,8 +731,8 @@ class _DashboardSession:
         protective = bool(ctl.cell.in_protective_stop)
         table = {
             "polyscopeversion": f"URSoftware {major}.{minor}.{bugfix}.{build} (Jan 01 2024)",
-            "get serial number": "20185500001",
-            "get robot model": "UR10",
+            "get serial number": SERIAL_NUMBER,
+            "get robot model": ctl.robot_model,
             "is in remote control": "true",
             "stop": "Stopped",
             "pause": "Pausing program",
