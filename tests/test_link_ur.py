@@ -376,7 +376,7 @@ def test_a_second_control_client_is_refused_clearly(tmp_path: Path) -> None:
         first = python(f"""
             robot = URRobot(HOST, MotionLimits(np.full(6, -7.0), np.full(6, 7.0), 1.0, 2.0))
             robot.connect()
-            q = robot.move_joints(np.radians({FAR_DEG}), 0.5, 1.0)
+            q = robot.move_joints(np.radians({FAR_DEG}), 0.3, 1.0)  # 3.8 s: the second one starts meanwhile
             emit(q=q.tolist())
             robot.close()
             emit(controller=robot.controller_state())
@@ -503,18 +503,14 @@ def test_peak_joint_speed_and_acceleration_stay_within_the_commanded_ones() -> N
     duration = ctl.command_joints(q0 + np.array([d, 0, 0, 0, 0, 0]), v, a)
     assert duration == pytest.approx(sim_move_time_s(d, v, a), rel=1e-6)
     t0 = time.monotonic()
-    ts, qs = [], []
-    while (t := time.monotonic()) < t0 + duration + 0.02:
-        qs.append(cell.actual_joints()[0])
-        ts.append(t)
+    speed, accel = [], []
+    while time.monotonic() < t0 + duration + 0.02:  # the cell's exact derivatives, whatever the load
+        _, _, qd, qdd = cell.motion_state()
+        speed.append(qd[0])
+        accel.append(qdd[0])
         time.sleep(0.001)
-    ts, qs = np.array(ts), np.array(qs)
-    grid = np.arange(ts[0], ts[-1], 0.01)  # 10 ms windows: timing jitter averages out
-    q = np.interp(grid, ts, qs)
-    speed = np.diff(q) / 0.01
-    accel = np.diff(speed) / 0.01
-    assert 0.8 * v < np.abs(speed).max() <= 1.02 * v
-    assert np.abs(accel).max() <= 1.05 * a
+    assert 0.8 * v < np.abs(speed).max() <= v * (1 + 1e-12)
+    assert np.abs(accel).max() <= a * (1 + 1e-12)
     # the controller's own cap, whatever it is sent
     from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
 

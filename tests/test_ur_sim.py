@@ -11,11 +11,12 @@ import json
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import textwrap
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -62,6 +63,62 @@ def controller(host: str, tmp_path: Path, version: str = "5.11.0", time_scale: f
             proc.wait(timeout=5)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def wait_until(condition: Callable[[], object], timeout_s: float = 20.0) -> bool:
+    """Poll condition() until it is true or a generous deadline passes: a test waits on events, not sleeps."""
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.002)
+    return True
+
+
+class RtdeStream:
+    """A raw RTDE client in the test process (no ur-rtde here): every output package, in order."""
+
+    _FMT = {"timestamp": "d", "runtime_state": "I", "actual_q": "6d", "actual_qd": "6d", "actual_qdd": "6d"}
+
+    def __init__(self, host: str, names: list[str], frequency_hz: float = 500.0) -> None:
+        self.names = names
+        self.sock = socket.create_connection((host, 30004), timeout=10)
+        self._send("V", struct.pack(">H", 2))
+        self._recv()
+        self._send("O", struct.pack(">d", frequency_hz) + ",".join(names).encode())
+        self._recv()
+        self._unpack = struct.Struct(">B" + "".join(self._FMT[n] for n in names)).unpack
+        self._send("S")
+
+    def _send(self, kind: str, payload: bytes = b"") -> None:
+        self.sock.sendall(struct.pack(">HB", 3 + len(payload), ord(kind)) + payload)
+
+    def _recv(self) -> tuple[str, bytes]:
+        size, kind = struct.unpack(">HB", self.sock.recv(3, socket.MSG_WAITALL))
+        return chr(kind), self.sock.recv(size - 3, socket.MSG_WAITALL) if size > 3 else b""
+
+    def frame(self) -> dict[str, object]:
+        """The next data package as name -> value (6-vectors as arrays)."""
+        while (msg := self._recv())[0] != "U":
+            pass
+        values, out = list(self._unpack(msg[1])[1:]), {}
+        for name in self.names:
+            n = 6 if self._FMT[name] == "6d" else 1
+            out[name] = np.array(values[:n]) if n > 1 else values[0]
+            del values[:n]
+        return out
+
+    def until(self, condition: Callable[[dict], bool], timeout_s: float = 20.0) -> list[dict]:
+        """Frames up to and including the first one meeting condition (AssertionError past the deadline)."""
+        deadline, frames = time.monotonic() + timeout_s, []
+        while time.monotonic() < deadline:
+            frames.append(self.frame())
+            if condition(frames[-1]):
+                return frames
+        raise AssertionError(f"no RTDE frame met the condition within {timeout_s} s: last {frames[-1:]}")
+
+    def close(self) -> None:
+        self.sock.close()
 
 
 def client(code: str, host: str, timeout_s: float = 30.0, stdin: bool = False) -> subprocess.Popen:
@@ -111,14 +168,19 @@ def test_unmodified_client_moves_the_cell_5x(tmp_path: Path) -> None:
             r = rtde_receive.RTDEReceiveInterface(HOST)
             c = rtde_control.RTDEControlInterface(HOST)
             ok = c.moveJ({Q_TARGET}, 1.0, 1.4)
-            time.sleep(0.02)
+            deadline = time.monotonic() + 10  # the receive interface's next package shows the arm there
+            while np.abs(np.subtract(r.getActualQ(), {Q_TARGET})).max() > 1e-9:
+                if time.monotonic() > deadline:
+                    break
+                time.sleep(0.002)
             print(json.dumps(dict(ok=ok, q=r.getActualQ(), safety=r.getSafetyMode(), mode=r.getRobotMode(),
                                   pstop=r.isProtectiveStopped(), running=c.isProgramRunning())), flush=True)
             ok = c.moveJ([0.0] * 6, 1.0, 1.4, True)
-            for _ in range(200):
+            deadline = time.monotonic() + 10
+            while time.monotonic() < deadline:
                 if c.getAsyncOperationProgress() < 0 and max(map(abs, r.getActualQ())) < 1e-9:
                     break
-                time.sleep(0.005)
+                time.sleep(0.002)
             print(json.dumps(dict(ok=ok, q=r.getActualQ())), flush=True)
             c.stopScript()
             print(json.dumps(dict(running=c.isProgramRunning())), flush=True)
@@ -167,9 +229,11 @@ def test_protective_stop_mid_move_is_reported_and_blocks_further_moves(tmp_path:
                 emit(raised=str(exc), q=robot.read_joints().tolist())
             robot.close()
         """, f"{_NET}.22")
+        moves_before, q_home = cell.move_count, cell.actual_joints()
         assert next_json(proc) == {"step": "moving"}
-        moves_before = cell.move_count
-        time.sleep(0.6)
+        # the first move has reached the arm and is under way (seconds long at 1 rad/s): stop it there
+        assert cell.wait_for_move(moves_before + 1, timeout_s=30)
+        assert wait_until(lambda: np.abs(cell.actual_joints() - q_home).max() > 0.05)
         ctl.send_signal(signal.SIGUSR1)
         first, second = results(proc)
         assert cell.move_count == moves_before + 1  # the refused second move never reached the arm
@@ -189,10 +253,9 @@ def test_dropped_connection_receive_reconnects(tmp_path: Path) -> None:
             import rtde_receive
             r = rtde_receive.RTDEReceiveInterface(HOST)
             print(json.dumps(dict(step="dropme", connected=r.isConnected())), flush=True)
-            for _ in range(400):
-                if not r.isConnected():
-                    break
-                time.sleep(0.005)
+            deadline = time.monotonic() + 20
+            while r.isConnected() and time.monotonic() < deadline:
+                time.sleep(0.002)
             dropped = not r.isConnected()
             ok = r.reconnect()
             print(json.dumps(dict(dropped=dropped, reconnected=ok, q=r.getActualQ())), flush=True)
@@ -237,12 +300,13 @@ def test_dashboard_lines(tmp_path: Path) -> None:
             f = s.makefile("rw")
             assert f.readline().startswith("Connected: Universal Robots Dashboard Server")
             replies = {}
-            for cmd in ("PolyscopeVersion", "get serial number", "is in remote control", "stop", "bogus"):
+            for cmd in ("PolyscopeVersion", "get serial number", "get robot model", "is in remote control",
+                        "stop", "bogus"):
                 f.write(cmd + "\n")
                 f.flush()
                 replies[cmd] = f.readline().strip()
     assert replies["PolyscopeVersion"].startswith("URSoftware 5.11.0.")
-    assert replies["get serial number"].isdigit()
+    assert replies["get serial number"].isdigit() and replies["get robot model"] == "UR10"  # the ur10 cell
     assert replies["is in remote control"] == "true" and replies["stop"] == "Stopped"
     assert replies["bogus"].startswith("could not understand")
 
@@ -274,7 +338,8 @@ def test_drop_while_idle_then_move_reconnects(tmp_path: Path, wait_s: float) -> 
             sys.stdin.readline()
             try:
                 q = robot.move_joints(np.zeros(6), 1.0, 2.0)
-                time.sleep(0.5)  # a client stuck in a reconnect loop would stop the script meanwhile
+                # a dwell, not a wait: a client stuck in a reconnect loop would stop the script meanwhile
+                time.sleep(0.5)
                 s = robot.status()
                 emit(q=q.tolist(), reconnects=robot.reconnects, running=robot._ctrl.isProgramRunning(),
                      connected=s.connected, safety=str(s.safety), q_status=s.q_rad.tolist())
@@ -285,7 +350,7 @@ def test_drop_while_idle_then_move_reconnects(tmp_path: Path, wait_s: float) -> 
         assert next_json(proc) == {"step": "dropme"}
         moves = cell.move_count
         ctl.send_signal(signal.SIGUSR2)
-        time.sleep(wait_s)
+        time.sleep(wait_s)  # the scenario's delay between the drop and the next move, not a wait
         proc.stdin.write("\n")
         proc.stdin.flush()
         (res,) = results(proc)
@@ -312,9 +377,11 @@ def test_drop_mid_move_is_connection_lost_or_completion_then_moves_again(tmp_pat
             emit(q=q.tolist(), reconnects=robot.reconnects)
             robot.close()
         """, f"{_NET}.32")
+        moves_before, q_home = cell.move_count, cell.actual_joints()
         assert next_json(proc) == {"step": "moving"}
-        time.sleep(0.6)
-        assert cell.is_moving()
+        assert cell.wait_for_move(moves_before + 1, timeout_s=30)
+        assert wait_until(lambda: np.abs(cell.actual_joints() - q_home).max() > 0.05)
+        assert cell.is_moving()  # seconds from the target at 1 rad/s
         ctl.send_signal(signal.SIGUSR2)
         first, second = results(proc)
         np.testing.assert_allclose(cell.actual_joints(), Q_TARGET, atol=1e-12)
@@ -382,10 +449,7 @@ def test_robot_status_is_read_only_and_leaves_the_running_program_alone(tmp_path
     with controller(host, tmp_path) as _:
         with socket.create_connection((host, 30003), timeout=5) as s:  # "the operator's program"
             s.sendall(b"def rtde_control():\n  sync()\nend\n")
-            deadline = time.monotonic() + 5
-            while dashboard(host, "programState") != "PLAYING rtde_control" and time.monotonic() < deadline:
-                time.sleep(0.05)
-        assert dashboard(host, "programState") == "PLAYING rtde_control"
+            assert wait_until(lambda: dashboard(host, "programState") == "PLAYING rtde_control")
         proc = client("""
             from collector.hardware import robot_status
             print(json.dumps(robot_status("ur://" + HOST)), flush=True)
@@ -401,10 +465,7 @@ def test_controller_survives_a_burst_of_signals_and_ends_on_sigterm(tmp_path: Pa
         for _ in range(300):
             ctl.send_signal(signal.SIGUSR2)
         ctl.send_signal(signal.SIGUSR1)
-        deadline = time.monotonic() + 5
-        while not cell.in_protective_stop and time.monotonic() < deadline:
-            time.sleep(0.01)
-        assert cell.in_protective_stop
+        assert wait_until(lambda: cell.in_protective_stop)
         ctl.send_signal(signal.SIGTERM)
         assert ctl.wait(timeout=5) == 0
 
@@ -417,9 +478,179 @@ def test_controller_moves_no_faster_than_a_ur_joint_may() -> None:
     ctl = FakeURController("127.0.0.1", cell)  # not started: no port is bound
     q = cell.actual_joints() + np.radians([90.0, 0, 0, 0, 0, 0])
     d = np.pi / 2
-    # the UR's caps, stretched so that the smoothstep path of the cell peaks at no more than them
-    v, a = UR_MAX_SPEED_RAD_S, UR_MAX_ACCEL_RAD_S2
-    expected = max(d / v + v / a, 1.5 * d / v)
+    v, a = UR_MAX_SPEED_RAD_S, UR_MAX_ACCEL_RAD_S2  # the UR's caps: the cell's trapezoid peaks at them
+    expected = d / v + v / a
     assert expected == pytest.approx(sim_move_time_s(d, v, a))
     assert ctl.command_joints(q, 100.0, 1000.0) == pytest.approx(expected, rel=1e-9)
     cell.halt()
+
+
+# ---- honesty: what it does not emulate it refuses; speeds are the profile's; a stop is a stop ------------
+
+def test_real_time_commands_it_does_not_emulate_stop_the_program(tmp_path: Path) -> None:
+    """servoJ and speedJ are not emulated: the program stops with a warning and the arm stays put, so the
+    client sees a stopped program and False from then on, never a success without motion. ur-rtde returns
+    True for the real-time command itself (it only sends it); only a new upload runs the program again."""
+    host = f"{_NET}.42"
+    with controller(host, tmp_path) as (ctl, cell):
+        q0 = cell.actual_joints()
+        proc = client(f"""
+            import rtde_control
+            c = rtde_control.RTDEControlInterface(HOST)
+            def wait_running(running):
+                deadline = time.monotonic() + 20
+                while c.isProgramRunning() != running and time.monotonic() < deadline:
+                    time.sleep(0.002)
+                return c.isProgramRunning()
+            def refused(call):
+                sent = call()
+                running = wait_running(False)
+                return dict(sent=sent, running=running, again=call(), movej=c.moveJ({Q_TARGET}, 1.0, 1.4))
+            servo = refused(lambda: c.servoJ({q0.tolist()}, 0.0, 0.0, 0.008, 0.1, 300))
+            reuploaded = c.reuploadScript()
+            running = wait_running(True)
+            print(json.dumps(dict(servo=servo, reuploaded=reuploaded, running=running)), flush=True)
+            speed = refused(lambda: c.speedJ([0.1] * 6, 0.5, 0.008))
+            print(json.dumps(dict(speed=speed)), flush=True)
+            c.disconnect()
+        """, host)
+        first, second = results(proc)
+        moves, q_end = cell.move_count, cell.actual_joints()
+    log = ctl.stderr.read()
+    refused = {"sent": True, "running": False, "again": False, "movej": False}
+    assert first == {"servo": refused, "reuploaded": True, "running": True}
+    assert second == {"speed": refused}
+    assert moves == 0
+    np.testing.assert_array_equal(q_end, q0)
+    assert "real-time control-script command 11 is not emulated: program stopped" in log  # servoJ
+    assert "real-time control-script command 9 is not emulated: program stopped" in log  # speedJ
+
+
+def test_actual_qd_is_the_derivative_of_actual_q_and_cruises_at_the_commanded_speed(tmp_path: Path) -> None:
+    """Consecutive RTDE frames of a moveJ: the finite difference of actual_q is the mean of the two
+    actual_qd (exactly within a phase of the trapezoid), the farthest joint cruises at exactly the
+    commanded speed and ramps at exactly the commanded acceleration, whatever the machine's load."""
+    host = f"{_NET}.43"
+    step, v, a = np.array([0.6, -0.3, 0.2, 0.1, -0.45, 0.5]), 1.0, 4.0  # 0.25 s ramps, 0.35 s cruise
+    target = np.array(Q_TARGET) + step
+    with controller(host, tmp_path, time_scale=1.0) as (_, cell):
+        cell.set_joints(np.array(Q_TARGET))
+        stream = RtdeStream(host, ["timestamp", "actual_q", "actual_qd", "actual_qdd"])
+        try:
+            proc = client(f"""
+                import rtde_control
+                c = rtde_control.RTDEControlInterface(HOST)
+                print(json.dumps(dict(ok=c.moveJ({target.tolist()}, {v}, {a}))), flush=True)
+                c.stopScript()
+                c.disconnect()
+            """, host)
+            frames = stream.until(lambda f: np.abs(f["actual_q"] - target).max() < 1e-12
+                                  and not f["actual_qd"].any(), timeout_s=40)
+        finally:
+            stream.close()
+        (res,) = results(proc)
+    assert res == {"ok": True}
+    t = np.array([f["timestamp"] for f in frames])
+    q, qd, qdd = (np.array([f[k] for f in frames]) for k in ("actual_q", "actual_qd", "actual_qdd"))
+    moving = np.abs(qd).max(axis=1) > 0
+    assert moving.sum() >= 20, moving.sum()
+    np.testing.assert_allclose(qd[moving], np.outer(qd[moving, 0] / step[0], step), atol=1e-12)
+    dt = np.diff(t)
+    ok = (dt > 0) & (moving[1:] | moving[:-1])
+    fd = np.diff(q, axis=0)[ok] / dt[ok, None]
+    mean_qd = (qd[1:] + qd[:-1])[ok] / 2
+    # with a ramp's corner between two frames the two differ by at most a dt / 2; within a phase, not at all
+    bound = (a * np.abs(step) / step.max())[None] * dt[ok, None] / 2 + 1e-9
+    assert np.all(np.abs(fd - mean_qd) <= bound)
+    same_phase = (qdd[1:, 0] == qdd[:-1, 0])[ok]
+    assert same_phase.sum() >= 10
+    np.testing.assert_allclose(fd[same_phase], mean_qd[same_phase], atol=1e-7)
+    cruise = moving & (qdd[:, 0] == 0.0)
+    assert cruise.sum() >= 3, cruise.sum()
+    np.testing.assert_allclose(qd[cruise, 0], v, rtol=1e-12)
+    assert np.abs(qd[:, 0]).max() <= v * (1 + 1e-12)
+    np.testing.assert_allclose(np.abs(qdd[moving & ~cruise, 0]), a, rtol=1e-12)
+
+
+def test_dashboard_stop_ends_the_program_at_rest_and_mid_move(tmp_path: Path) -> None:
+    """`stop` as on a 5.x controller: runtime_state (read over RTDE) goes to STOPPED; mid-move the arm
+    brakes along its path at its move's acceleration and comes to rest short of the target; nothing starts
+    the program again until the client uploads its script again, and a move meanwhile is refused."""
+    host = f"{_NET}.44"
+    playing, stopped = 2, 1
+    with controller(host, tmp_path, time_scale=1.0) as (_, cell):
+        stream = RtdeStream(host, ["timestamp", "runtime_state", "actual_q", "actual_qd", "actual_qdd"])
+        proc = client(f"""
+            import rtde_control
+            c = rtde_control.RTDEControlInterface(HOST)
+            def emit(**kw):
+                print(json.dumps(kw), flush=True)
+            emit(step="idle", running=c.isProgramRunning())
+            sys.stdin.readline()
+            emit(movej=c.moveJ({Q_TARGET}, 1.0, 1.4), running=c.isProgramRunning())
+            reuploaded = c.reuploadScript()
+            deadline = time.monotonic() + 20
+            while not c.isProgramRunning() and time.monotonic() < deadline:
+                time.sleep(0.002)
+            emit(step="moving", reuploaded=reuploaded, movej=c.moveJ({Q_TARGET}, 1.0, 1.4, True))
+            sys.stdin.readline()
+            emit(movej=c.moveJ([0.0] * 6, 1.0, 1.4), running=c.isProgramRunning())
+            c.disconnect()
+        """, host, stdin=True, timeout_s=60)
+        try:
+            # at rest
+            assert next_json(proc) == {"step": "idle", "running": True}
+            stream.until(lambda f: f["runtime_state"] == playing)
+            q_home = cell.actual_joints()
+            assert dashboard(host, "stop") == "Stopped"
+            stream.until(lambda f: f["runtime_state"] == stopped)
+            after = [stream.frame() for _ in range(50)]
+            assert all(f["runtime_state"] == stopped and not f["actual_qd"].any() for f in after)
+            np.testing.assert_array_equal(after[-1]["actual_q"], q_home)
+            proc.stdin.write("\n")
+            proc.stdin.flush()
+            assert next_json(proc) == {"movej": False, "running": False}
+            assert cell.move_count == 0
+            # mid-move: joint 1 has 3.2 rad to go at 1 rad/s; stop it while it cruises
+            assert next_json(proc) == {"step": "moving", "reuploaded": True, "movej": True}
+            stream.until(lambda f: abs(f["actual_qd"][0]) >= 1.0 - 1e-9 and f["runtime_state"] == playing)
+            assert dashboard(host, "stop") == "Stopped"
+            frames = stream.until(lambda f: f["runtime_state"] == stopped and not f["actual_qd"].any())
+            after = [stream.frame() for _ in range(50)]
+            proc.stdin.write("\n")
+            proc.stdin.flush()
+            refused = next_json(proc)
+        finally:
+            stream.close()
+        assert results(proc) == []  # the client ended cleanly
+        moves, q_end = cell.move_count, cell.actual_joints()
+    speed = np.array([abs(f["actual_qd"][0]) for f in frames])
+    braking = (speed > 0) & (speed < 1.0 - 1e-9)
+    assert braking.sum() >= 5, braking.sum()  # ~0.7 s of braking at 1.4 rad/s^2
+    assert np.all(np.diff(speed[np.argmax(speed < 1.0 - 1e-9):]) <= 0)  # slowing down all the way
+    np.testing.assert_allclose([abs(f["actual_qdd"][0]) for f in np.array(frames)[braking]], 1.4, rtol=1e-12)
+    q_rest = frames[-1]["actual_q"]
+    assert not np.allclose(q_rest, Q_TARGET, atol=1e-3)  # came to rest short of the target
+    assert all(f["runtime_state"] == stopped and not f["actual_qd"].any() for f in after)
+    np.testing.assert_array_equal(after[-1]["actual_q"], q_rest)
+    assert refused == {"movej": False, "running": False}
+    assert moves == 1  # the refused move never reached the arm
+    np.testing.assert_array_equal(q_end, q_rest)
+
+
+@pytest.mark.parametrize("model, answer", [("ur10", "UR10"), ("ur10e", "UR10"), ("ur5e", "UR5")])
+def test_dashboard_answers_the_cells_robot_model(model: str, answer: str) -> None:
+    """`get robot model` is the family name, as the real dashboard server answers (no 'e' on e-Series)."""
+    from drivers.sim.ur_controller import SERIAL_NUMBER, FakeURController, _DashboardSession
+
+    ctl = FakeURController("127.0.0.1", Cell(CellConfig.default().replace(model=model)))  # no port bound
+    session = _DashboardSession(ctl, None)
+    assert session.reply("get robot model") == answer
+    assert session.reply("get serial number") == SERIAL_NUMBER
+
+
+def test_ur_robot_model_names() -> None:
+    from drivers.sim.ur_controller import ur_robot_model
+
+    assert [ur_robot_model(n) for n in ("ur3", "UR16e", "cell_ur20_v2", "kuka-lwr4p", "tour10", "ur")] == [
+        "UR3", "UR16", "UR20", None, None, None]

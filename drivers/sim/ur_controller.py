@@ -18,7 +18,7 @@ It binds only to 127.0.0.0/8 and serves, on the fixed UR ports of that address:
   * script upload on 30003 (3.x, 5.x, 10.10+): the `def rtde_control():` program is accepted, runtime_state
     goes to PLAYING and the control script's register protocol is emulated: moveJ (command 1, sync or
     async) drives cell.command_joints and signals done once the simulated arm has arrived; stopJ (34)
-    brakes the arm to rest at its deceleration; stopScript (255) ends the program. Every other command
+    halts the arm at once; stopScript (255) ends the program (the arm brakes to rest). Every other command
     (moveL, servoJ, speedJ and the other real-time ones, the getters) is not emulated: the program stops
     with a log warning, as a real controller's does on a script fault, so the client gets False or a
     stopped program, never a success without effect. Other programs are logged and ignored.
@@ -319,8 +319,8 @@ class FakeURController:
         log.info("protective stop cleared")
 
     def halt(self, decel: float | None = None) -> float:
-        """Stop the arm: where it is now (protective stop), or braking along its path at decel rad/s^2
-        (capped at a UR joint's) as stopJ and a program stop do; the seconds until it is at rest."""
+        """Stop the arm: where it is now (protective stop, stopJ), or braking along its path at decel rad/s^2
+        (capped at a UR joint's) as a program stop does; the seconds until it is at rest."""
         try:
             if decel is None:
                 self.cell.halt()
@@ -541,26 +541,20 @@ class _ControlScript(threading.Thread):
         if cmd == CMD_MOVEJ:
             return self._movej()
         if cmd == CMD_STOPJ:
-            return self._stopj()
+            # halted at once, where a real stopj(a) brakes at a: a client's stop (URRobot.stop, its
+            # deadline and signal paths) relies on the arm being at rest when it returns, even on a cell
+            # slowed down by time_scale
+            self.ctl.halt()
+            self._async_running = False
+            self._async_progress(-1)
+            self._out_int(0, DONE)
+            return True
         # e.g. moveL, servoJ, speedJ: acknowledging them without moving would be a false success
         kind = "real-time " if cmd in REALTIME_CMDS else ""
         log.warning("%scontrol-script command %d is not emulated: program stopped", kind, cmd)
         self._halt_motion()
         self.ctl.set_runtime_state(STOPPED)
         return False
-
-    def _stopj(self) -> bool:
-        """stopj(a): brake at a (the real script's deceleration register) and, unless async, signal done
-        once the arm is at rest."""
-        decel, asynchronous = self._in_double(0), self._in_int(1) == 1
-        self.ctl.halt(decel if decel > 0 else self.ctl._move_accel)
-        self._async_running = False
-        self._async_progress(-1)
-        while not asynchronous and self.ctl.cell.is_moving():
-            if self._quit.wait(0.002):
-                return False
-        self._out_int(0, DONE)
-        return True
 
     def _movej(self) -> bool:
         q = np.array([self._in_double(i) for i in range(6)])
