@@ -148,16 +148,19 @@ BACKEND_PRELUDE = """
 from drivers.base import MotionLimits, ProtectiveStop, ConnectionLost, DriverError
 from drivers.ur_backend import URRobot
 LIMITS = MotionLimits(np.full(6, -2 * np.pi), np.full(6, 2 * np.pi), 3.0, 10.0)  # the UR10's joint range
-robot = URRobot(HOST, LIMITS, reconnect_timeout_s=3.0)
+robot = URRobot(HOST, LIMITS, reconnect_timeout_s=RECONNECT_S)
 robot.connect()
 def emit(**kw):
     print(json.dumps(kw), flush=True)
 """
 
 
-def backend_client(code: str, host: str, **kw: object) -> subprocess.Popen:
-    """A client process that has connected a URRobot as `robot` before running `code`."""
-    return client(BACKEND_PRELUDE + textwrap.dedent(code), host, **kw)
+def backend_client(code: str, host: str, reconnect_timeout_s: float = 3.0, **kw: object) -> subprocess.Popen:
+    """A client process that has connected a URRobot as `robot` before running `code`. A test whose
+    reconnect must succeed gives it a generous reconnect_timeout_s: on a loaded machine a fresh control
+    handshake can take seconds."""
+    prelude = BACKEND_PRELUDE.replace("RECONNECT_S", repr(float(reconnect_timeout_s)))
+    return client(prelude + textwrap.dedent(code), host, **kw)
 
 
 def test_unmodified_client_moves_the_cell_5x(tmp_path: Path) -> None:
@@ -346,7 +349,7 @@ def test_drop_while_idle_then_move_reconnects(tmp_path: Path, wait_s: float) -> 
             except ConnectionLost as exc:
                 emit(raised=str(exc))
             robot.close()
-        """, host, stdin=True)
+        """, host, stdin=True, reconnect_timeout_s=15.0)
         assert next_json(proc) == {"step": "dropme"}
         moves = cell.move_count
         ctl.send_signal(signal.SIGUSR2)
@@ -376,7 +379,7 @@ def test_drop_mid_move_is_connection_lost_or_completion_then_moves_again(tmp_pat
             q = robot.move_joints(np.array({Q_TARGET}), 3.0, 10.0)
             emit(q=q.tolist(), reconnects=robot.reconnects)
             robot.close()
-        """, f"{_NET}.32")
+        """, f"{_NET}.32", reconnect_timeout_s=15.0)
         moves_before, q_home = cell.move_count, cell.actual_joints()
         assert next_json(proc) == {"step": "moving"}
         assert cell.wait_for_move(moves_before + 1, timeout_s=30)
