@@ -40,13 +40,14 @@ _NET = f"127.{10 + os.getpid() % 240}.0"
 @contextmanager
 def controller(host: str, tmp_path: Path, version: str = "5.11.0", time_scale: float = 0.0) -> Iterator[
         tuple[subprocess.Popen, Cell]]:
-    """The fake controller in a subprocess and a Cell on the same shared state (the same arm)."""
+    """The fake controller in a subprocess and a Cell on the same shared state (the same arm). Its log
+    (--verbose: protocol events) is proc.log afterwards, and printed: pytest shows it with a failure."""
     toml = tmp_path / "cell.toml"
     toml.write_text(f"[motion]\ntime_scale = {time_scale}\nsettle_s = 0.05\n")
     state = tmp_path / "cell.state"
     proc = subprocess.Popen(
         [sys.executable, "-m", "collector", "sim", "ur", "--host", host, "--cell", str(toml), "--state",
-         str(state), "--version", version],
+         str(state), "--version", version, "--verbose"],
         cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     try:
@@ -63,6 +64,9 @@ def controller(host: str, tmp_path: Path, version: str = "5.11.0", time_scale: f
             proc.wait(timeout=5)
         except subprocess.TimeoutExpired:
             proc.kill()
+            proc.wait(timeout=5)
+        proc.log = proc.stderr.read()
+        print(f"---- controller {host} log ----\n{proc.log}")
 
 
 def wait_until(condition: Callable[[], object], timeout_s: float = 20.0) -> bool:
@@ -519,7 +523,7 @@ def test_real_time_commands_it_does_not_emulate_stop_the_program(tmp_path: Path)
         """, host)
         first, second = results(proc)
         moves, q_end = cell.move_count, cell.actual_joints()
-    log = ctl.stderr.read()
+    log = ctl.log
     refused = {"sent": True, "running": False, "again": False, "movej": False}
     assert first == {"servo": refused, "reuploaded": True, "running": True}
     assert second == {"speed": refused}

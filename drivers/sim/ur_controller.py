@@ -741,6 +741,8 @@ class _DashboardSession:
             "close safety popup": "closing safety popup",
             "quit": "Disconnected",
         }
+        if low in ("stop", "pause", "unlock protective stop"):
+            log.info("dashboard %s", low)
         if low == "stop" and ctl._script:
             ctl._script.terminate()
             ctl.set_runtime_state(STOPPED)
@@ -763,7 +765,12 @@ class _ScriptSession:
                 chunk = self.sock.recv(65536)
             except TimeoutError:
                 chunk = None
-            if chunk == b"":
+            if chunk == b"":  # the client closed: a program it sent whole still runs, as on a controller
+                if buf.rstrip().endswith(b"\nend"):
+                    log.info("program received whole as the connection closed")
+                    self._program(buf.decode(errors="replace"))
+                elif buf.strip():
+                    log.info("incomplete program (%d bytes) ignored: the connection closed", len(buf))
                 return
             if chunk:
                 buf += chunk
