@@ -34,6 +34,7 @@ def _register() -> None:
 
     for module in (cli_plan, cli_campaign, cli_offline, cli_report, cli_demo, cli_hardware, cli_sim):
         module.register(app)
+    from collector import cli_validate; cli_validate.register(app)  # noqa: E702, I001 - ISO 9283 test
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:
@@ -90,7 +91,7 @@ def _run(argv: list[str] | None) -> int:
     except Exception as exc:
         _known_error(exc)
     if code == INTERRUPTED:  # typer (standalone_mode=False) turns KeyboardInterrupt into exit code 130
-        typer.echo("localcal: interrupted; everything measured so far is kept", err=True)
+        typer.echo("localcal: interrupted", err=True)  # `run` itself says what is on disk and how to go on
     return code if isinstance(code, int) else 0
 
 

@@ -40,9 +40,16 @@ def run(
     cell: Annotated[Path | None, typer.Option(
         help="cell TOML of a simulated cell (recorded; fake URLs use it)")] = None,
     retries: Annotated[int, typer.Option(min=0, max=20, help="extra tries of a failed measurement")] = 2,
+    yes: Annotated[bool, typer.Option("--yes", help="confirm driving a real (non-loopback) robot without "
+                                      "the question")] = False,
+    force: Annotated[bool, typer.Option("--force", help="run a plan whose checks failed (written with "
+                                        "`plan --force`); its failures are printed and recorded")] = False,
     json_out: Annotated[bool, JSON_OPT] = False,
 ) -> None:
-    """Run the campaign of SESSION: move, settle, measure every pose; every completed pose is on disk."""
+    """Run the campaign of SESSION: move, settle, measure every pose; every completed pose is on disk.
+
+    One run per session (a second one is refused while the first holds it). The plan is checked again
+    before the first move; a real robot is driven only after --yes or 'y' typed at the terminal."""
     from rich.console import Console
 
     from collector import report
@@ -65,15 +72,16 @@ def run(
 
         in_process = shared_cell(cell)
 
-    console = Console(stderr=True)
+    from collector.cli_hardware import confirm_real_robot
 
-    def prompt(message: str) -> None:
-        typer.prompt(message, default="", show_default=False, prompt_suffix=" ", err=True)
-
+    console = Console(stderr=True, soft_wrap=True)
+    confirm = confirm_real_robot(yes, "run the campaign of " + str(session).replace("{", "{{")
+                                 + " on the REAL robot at {host}? The arm moves on its own")
     options = RunOptions(smr=smr, samples=samples, retries=retries)
     with ProgressDisplay(console) as display:
         out = run_session(session, robot, tracker, plan=plan, options=options, resume=resume,
-                          prompt=prompt, subscribers=(display,), cell=in_process, meta=meta)
+                          prompt=display.ask, subscribers=(display,), cell=in_process, meta=meta,
+                          confirm=confirm, force=force)
     res = out.result
     if json_out:
         _emit_json({"session": str(session), "message": out.message, "segment": str(out.segment or ""),
@@ -89,52 +97,78 @@ def run(
             typer.echo(out.message)
         return
     typer.echo(f"localcal: {out.message}", err=True)
-    if res.reason in ("interrupted",) or res.reason.startswith("signal"):
+    if res.interrupted:
         sys.exit(130)
     sys.exit(1)
 
 
 @session_app.command("info")
 def session_info(session: Annotated[Path, SESSION_ARG], json_out: Annotated[bool, JSON_OPT] = False) -> None:
-    """Plan summary, segments, poses complete / planned, stop reasons, faults."""
+    """Plan summary, segments, poses complete / planned, stop reasons, faults (read-only)."""
     from collector.campaign.session import info
 
     d = info(session)
+    if d["plan_changed"]:
+        typer.echo(f"localcal: warning: {d['plan_changed']}", err=True)
     if json_out:
         _emit_json(d)
         return
-    p = d["plan"]
-    typer.echo(f"{d['session']}: {d['status']}, {d['poses_complete']} of {d['poses_planned']} poses "
-               f"complete, {d['visits_todo']} visits to do")
+    p, c = d["plan"], d["counts"]
+    running = f"running (pid {d['running_pid']}), " if d["running_pid"] is not None else ""
+    n_skipped = len(d["skipped"])
+    typer.echo(f"{d['session']}: {running}{d['status']}, {d['poses_complete']} of {d['poses_planned']} poses "
+               f"complete, {d['visits_todo']} visits to do"
+               + (f" ({n_skipped} of them skipped: --resume tries them again)" if n_skipped else ""))
     typer.echo(f"plan: {p['robot']}, {p['targets']} targets, {p['poses']} poses, {p['visits']} visits "
                f"(order {p['order']}), {p['samples']} samples per SMR")
+    typer.echo(f"faults {c['faults']}, skipped visits {c['skips']}, tracker faults retried "
+               f"{c['tracker_faults_retried']}, robot reconnects {c['reconnects']}")
     for s in d["segments"]:
+        repaired = s["repaired"]
         typer.echo(f"  {s['file']}: {s['records']} records, {s['started_utc'] or '?'} .. "
                    f"{s['stopped_utc'] or '?'}, stop: {s['stop_reason']}"
                    + (f" ({s['stop_detail']})" if s["stop_detail"] else "")
-                   + f", faults {s['faults']}, skips {s['skips']}")
+                   + (f", repaired {repaired.get('utc', '')} ({repaired.get('bytes_cut')} bytes cut)"
+                      if isinstance(repaired, dict) else "")
+                   + f", faults {s['faults']}, skips {s['skips']}, tracker faults retried "
+                   f"{s['tracker_faults_retried']}, reconnects {s['reconnects']}")
     for s in d["skipped"]:
         typer.echo(f"  skipped visit {s['visit']} (pose {s['pose']}): {s['reason']}")
 
 
 @session_app.command("verify")
 def session_verify(
-    session: Annotated[Path, SESSION_ARG], json_out: Annotated[bool, JSON_OPT] = False
+    session: Annotated[Path, SESSION_ARG], json_out: Annotated[bool, JSON_OPT] = False,
+    repair: Annotated[bool, typer.Option("--repair", help="first rewrite torn segments (kill -9, power cut) "
+                                         "as complete MCAP files, every record kept")] = False,
 ) -> None:
-    """Read every recording (truncated ones too): complete poses kept, what was cut and where."""
-    from collector.campaign.session import verify
+    """Read every recording (truncated ones too): complete poses kept, what was cut and where; exit 1 if
+    anything is wrong (said on stderr)."""
+    from collector.campaign.session import Session, verify
 
+    repaired = Session.open(session).repair_torn_segments() if repair else []
     d = verify(session)
+    if repair:
+        d["repaired"] = repaired
     if json_out:
         _emit_json(d)
-        return
-    for s in d["segments"]:
-        state = "finished" if s["finished"] else s["cut"]
-        typer.echo(f"{s['file']}: {s['records']} complete records ({s['smr_records']} SMR), {state}")
-    typer.echo(f"{d['poses_complete']} of {d['poses_planned']} poses complete"
-               + (f"; partial poses (some holders only): {d['poses_partial']}" if d["poses_partial"] else "")
-               + (f"; {d['duplicates_ignored']} duplicate records ignored" if d["duplicates_ignored"]
-                  else ""))
+    else:
+        for r in repaired:
+            typer.echo(f"{r['file']}: repaired, {r['messages_kept']} messages kept, {r['bytes_cut']} bytes "
+                       "of a partial record cut")
+        for s in d["segments"]:
+            state = (f"being written by pid {s['being_written_by']}" if s["being_written_by"] is not None
+                     else "finished" if s["standard_readable"] else s["cut"] or s["incomplete"])
+            typer.echo(f"{s['file']}: {s['records']} complete records ({s['smr_records']} SMR), {state}")
+        typer.echo(f"{d['poses_complete']} of {d['poses_planned']} poses complete"
+                   + (f"; partial poses (some holders only): {d['poses_partial']}" if d["poses_partial"]
+                      else "")
+                   + (f"; {d['duplicates_ignored']} duplicate records ignored" if d["duplicates_ignored"]
+                      else ""))
+    if not d["ok"]:
+        for p in d["problems"]:
+            typer.echo(f"localcal: verify: {p}", err=True)
+        sys.exit(1)
 
 
 @session_app.command("export-csv")

@@ -94,13 +94,19 @@ def check_joints(poses: PoseSet, model: RobotModel) -> None:
         )
 
 
+def radians_warning(name: str, q_rad: np.ndarray, min_rows: int = 3) -> str | None:
+    """A warning when every joint value of at least min_rows rows is within ±2π 'degrees': joints
+    written in radians into q*_deg columns (shared by build/eval and plan)."""
+    q_deg = np.degrees(np.asarray(q_rad, dtype=float))
+    if len(q_deg) >= min_rows and np.all(np.abs(q_deg) <= 2 * np.pi):  # every |q| <= 6.28 'degrees'
+        return (f"{name}: every joint value is within ±{2 * np.pi:.2f}°: are the joints in radians? "
+                "q*_deg columns are degrees")
+    return None
+
+
 def joint_warnings(poses: PoseSet, model: RobotModel) -> list[str]:
     """Joint values no robot of this model reads back: wrong units (rad vs deg) or wrong model."""
-    out = []
-    q_deg = np.degrees(poses.q_rad)
-    if len(poses) >= 3 and np.all(np.abs(q_deg) <= 2 * np.pi):  # every |q| <= 6.28 'degrees'
-        out.append(f"{Path(poses.source).name}: every joint value is within ±{2 * np.pi:.2f}°: "
-                   "are the joints in radians? q*_deg columns are degrees")
+    out = [w for w in [radians_warning(Path(poses.source).name, poses.q_rad)] if w]
     outside = ~model.within_limits(poses.q_rad)
     if outside.any():
         out.append(f"{Path(poses.source).name}: {int(outside.sum())} of {len(poses)} poses are outside the "
@@ -329,13 +335,14 @@ def _num_or_none(x: float) -> float | None:
 
 def write_corrections(result: dict, out: Path) -> None:
     """JSON (the --json document) for a .json suffix, else CSV: x_mm..rz_deg, q*_deg, entry, in_domain,
-    ik_ok, one row per pose; warnings become '# warning:' comment lines at the top. Written atomically."""
+    ik_ok, one row per pose, the header first (any CSV reader opens it; the warnings are on stderr and in
+    the JSON, never inside the CSV). Written atomically."""
     if out.suffix.lower() == ".json":
         importers.write_atomic(out, to_json(result) + "\n")
         return
     rows = result["poses"]
     cols = list(rows[0])
-    lines = [f"# warning: {w}" for w in result["warnings"]] + [",".join(cols)]
+    lines = [",".join(cols)]
     lines += [",".join("" if r[c] is None else f"{r[c]:.9f}" if isinstance(r[c], float) else str(r[c])
                        for c in cols) for r in rows]
     importers.write_atomic(out, "\n".join(lines) + "\n")

@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -52,6 +53,16 @@ class MotionRejected(DriverError):
 
 class MeasurementFailed(DriverError):
     """The tracker could not give a valid point (beam broken, not locked, out of range, bad replies)."""
+
+
+class MeasurementOverdue(MeasurementFailed):
+    """The measurement's deadline passed first (a tracker talking without answering, or far too slow);
+    `faults` lists every line discarded meanwhile. Retrying rarely helps: the campaign stops after two."""
+
+    def __init__(self, message: str, faults: tuple[str, ...] = (), deadline_s: float = 0.0) -> None:
+        super().__init__(message)
+        self.faults = faults
+        self.deadline_s = deadline_s
 
 
 class SafetyMode(StrEnum):
@@ -116,11 +127,21 @@ class TrackerState(StrEnum):
 
 
 @dataclass(frozen=True)
+class Weather:
+    """Air as the tracker reports it (its weather station, or the values it was given)."""
+
+    temperature_c: float
+    pressure_mbar: float
+    humidity_pct: float
+
+
+@dataclass(frozen=True)
 class TrackerStatus:
     connected: bool
     state: TrackerState
     identity: str = ""
     temperature_c: float | None = None
+    weather: Weather | None = None
 
 
 @dataclass(frozen=True)
@@ -134,6 +155,19 @@ class Measurement:
     holder: int
     samples_mm: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))  # raw, for recording
     faults: tuple[str, ...] = ()  # recoverable faults seen (retried lines, etc.), for the record
+    weather: Weather | None = None  # the air the tracker measured in, when it reports it
+
+
+@dataclass(frozen=True)
+class PoseMeasurement:
+    """A 6DoF probe's pose in the tracker frame: 4x4, mm; per-axis std of position (mm) and angles (deg)."""
+
+    pose_mm: np.ndarray
+    std_mm: np.ndarray
+    std_deg: np.ndarray
+    n_samples: int
+    weather: Weather | None = None
+    faults: tuple[str, ...] = ()
 
 
 @runtime_checkable
@@ -195,3 +229,36 @@ def stop_on_signals(robot: Robot, signals: tuple[int, ...] = STOP_SIGNALS) -> It
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+REST_CONFIRM_S = 2.0  # how long a stop may take to be read back at rest before it is called unconfirmed
+
+
+def stop_and_confirm(robot: Robot, within_s: float = REST_CONFIRM_S) -> tuple[np.ndarray | None, str]:
+    """Stop the arm and read it back at rest: (joints, "") or (None, why it could not be confirmed).
+
+    At rest = connected, not moving (every joint speed under the backend's threshold, ~1e-3 rad/s) and
+    the joints unchanged between two readings 20 ms apart. A second Ctrl-C meanwhile does not end the
+    check early (the stop is sent again), so what the operator is told about the arm is what was read.
+    """
+    deadline = time.monotonic() + within_s
+    why, last = "", None
+    while time.monotonic() < deadline:
+        try:
+            robot.stop()
+            st = robot.status()
+            if not st.connected or st.q_rad is None:
+                why, last = "the link to the robot is down", None
+            elif st.moving:
+                why, last = "it was still moving", None
+            elif last is not None and float(np.abs(st.q_rad - last).max()) < 1e-5:
+                return st.q_rad, ""
+            else:
+                last = st.q_rad
+        except DriverError as exc:
+            why, last = one_line(exc), None
+        except KeyboardInterrupt:
+            pass
+        with contextlib.suppress(KeyboardInterrupt):
+            time.sleep(0.02)
+    return None, f"{why or 'no reading'} within {within_s:g} s"

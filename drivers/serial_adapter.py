@@ -153,7 +153,9 @@ class SerialAdapter:
 
         accept returns None for a well-formed line that is not the awaited reply (stale, other command):
         it is skipped and noted. A FrameError (corrupt, truncated, bad CRC) or a timeout ends the attempt.
-        Returns (value, faults seen); raises NoValidReply after the last attempt.
+        An attempt lasts at most timeout_s from its command, however many skipped lines keep coming, so a
+        query takes at most (retries + 1) x timeout_s. Returns (value, faults seen, one per skipped or
+        bad line and per timeout); raises NoValidReply after the last attempt.
         """
         faults: list[str] = []
         silent = True
@@ -162,10 +164,14 @@ class SerialAdapter:
                 faults.append("stale input discarded")
             before = self.bytes_in
             self.write_line(make_line(attempt))
+            until = time.monotonic() + self.timeout_s
+            skipped = 0
             while True:
-                raw = self.read_line()
+                left = until - time.monotonic()
+                raw = self.read_line(left) if left > 0 else None
                 if raw is None:
-                    faults.append(f"no reply within {self.timeout_s:g} s")
+                    other = f" ({skipped} other replies skipped)" if skipped else ""
+                    faults.append(f"no {'valid ' if skipped else ''}reply within {self.timeout_s:g} s{other}")
                     break
                 try:
                     value = accept(raw)
@@ -174,6 +180,7 @@ class SerialAdapter:
                     break
                 if value is not None:
                     return value, faults
+                skipped += 1
                 faults.append(f"unexpected reply skipped: {raw[:48]!r}")
             silent = silent and self.bytes_in == before
         raise NoValidReply(f"no valid reply after {retries + 1} attempts ({faults[-1]})", faults, silent)

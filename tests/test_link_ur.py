@@ -115,6 +115,11 @@ def wait_until(cond, timeout_s: float, what: str) -> None:
         time.sleep(0.01)
 
 
+def moved_deg(cell: Cell) -> float:
+    """How far joint 1 has gone from HOME_DEG (deg): a move under way, seen on the arm itself."""
+    return abs(float(np.degrees(cell.actual_joints()[0])) - HOME_DEG[0])
+
+
 def workers_of(host: str) -> list[int]:
     """Pids of ur-rtde worker processes (drivers.ur_backend.worker_main) talking to host."""
     pids = []
@@ -261,8 +266,7 @@ def test_a_controller_frozen_mid_move_is_connection_lost_within_its_bound(tmp_pa
                 emit(raised=str(exc), after_s=time.monotonic() - t)
             robot.close()
         """, host)
-        wait_until(cell.is_moving, 15, "the arm to move")
-        time.sleep(0.2)
+        wait_until(lambda: moved_deg(cell) > 1.0, 15, "the arm to move 1 deg")
         ctl.send_signal(signal.SIGSTOP)
         lines, err, code = finish(proc, timeout_s=30)
         ctl.send_signal(signal.SIGCONT)
@@ -312,8 +316,7 @@ def test_sigterm_and_sighup_stop_the_arm(tmp_path: Path, sig: signal.Signals) ->
         proc = start_localcal("robot", "move", f"ur://{host}", "--joints", ",".join(map(str, FAR_DEG)),
                               "--speed-deg-s", "10")
         try:
-            wait_until(cell.is_moving, 15, "the arm to move")
-            time.sleep(1.0)
+            wait_until(lambda: moved_deg(cell) > 5.0, 15, "the arm to move 5 deg")
             proc.send_signal(sig)
             t = time.monotonic()
             out, err = proc.communicate(timeout=10)
@@ -324,7 +327,11 @@ def test_sigterm_and_sighup_stop_the_arm(tmp_path: Path, sig: signal.Signals) ->
         wait_until(lambda: not cell.is_moving(), 0.5, "the arm to stop after the exit")
         q_end = np.degrees(cell.actual_joints())
     assert proc.returncode == 128 + sig and exited_s < 5
-    assert err.strip().splitlines() == [f"localcal: error: stopped by {sig.name}: the arm was stopped"]
+    (line,) = err.strip().splitlines()
+    assert line.startswith(f"localcal: error: stopped by {sig.name}: the arm was stopped: read back at rest "
+                           "at joints_deg "), line
+    np.testing.assert_allclose([float(v) for v in line.rsplit("joints_deg ", 1)[1].split(",")], q_end,
+                               atol=1e-3)  # what it says is what the arm is
     assert HOME_DEG[0] + 1 < q_end[0] < FAR_DEG[0] - 1  # stopped mid-way, not finished
 
 
@@ -341,8 +348,7 @@ def test_sigkill_of_the_client_the_worker_stops_the_arm(tmp_path: Path) -> None:
             emit(step="arrived")
         """, host)
         try:
-            wait_until(cell.is_moving, 15, "the arm to move")
-            time.sleep(1.0)
+            wait_until(lambda: moved_deg(cell) > 5.0, 15, "the arm to move 5 deg")
             proc.kill()
             proc.wait(timeout=5)
             wait_until(lambda: not cell.is_moving(), 3.0, "the worker to stop the arm")
@@ -372,17 +378,24 @@ def test_10x_moves_again_and_its_program_is_left_running(tmp_path: Path) -> None
 
 def test_a_second_control_client_is_refused_clearly(tmp_path: Path) -> None:
     host = f"{_NET}.18"
+    done = tmp_path / "second-done"  # the first client keeps control until the second one has ended
     with controller(host, tmp_path) as (_, cell):
         first = python(f"""
+            from pathlib import Path
             robot = URRobot(HOST, MotionLimits(np.full(6, -7.0), np.full(6, 7.0), 1.0, 2.0))
             robot.connect()
-            q = robot.move_joints(np.radians({FAR_DEG}), 0.3, 1.0)  # 3.8 s: the second one starts meanwhile
+            q = robot.move_joints(np.radians({FAR_DEG}), 0.5, 1.0)
             emit(q=q.tolist())
+            while not Path({str(done)!r}).exists():
+                time.sleep(0.01)
             robot.close()
             emit(controller=robot.controller_state())
         """, host)
-        wait_until(cell.is_moving, 15, "the first move")
-        second = localcal("robot", "move", f"ur://{host}", "--joints", ",".join(map(str, HOME_DEG)))
+        try:
+            wait_until(cell.is_moving, 15, "the first move")
+            second = localcal("robot", "move", f"ur://{host}", "--joints", ",".join(map(str, HOME_DEG)))
+        finally:
+            done.touch()
         (moved, state), err, code = finish(first)
     assert code == 0, err
     assert second.returncode == 2 and second.stderr.strip().splitlines() == [
@@ -519,3 +532,123 @@ def test_peak_joint_speed_and_acceleration_stay_within_the_commanded_ones() -> N
     assert ctl.command_joints(q1, 100.0, 1000.0) == pytest.approx(
         sim_move_time_s(np.pi / 2, UR_MAX_SPEED_RAD_S, UR_MAX_ACCEL_RAD_S2), rel=1e-3)
     cell.halt()
+
+
+# ---- a program Stop at the controller is an operator stop (issue 14) -------------------------------------
+
+def _program_state(host: str) -> str:
+    from helpers import dashboard
+
+    return dashboard(host, "programState")
+
+
+def test_a_dashboard_stop_at_rest_is_program_stopped_and_nothing_is_uploaded_again(tmp_path: Path) -> None:
+    host = f"{_NET}.23"
+    go = tmp_path / "go"
+    with controller(host, tmp_path, time_scale=0.0) as (_, cell):
+        proc = python(f"""
+            from pathlib import Path
+            from drivers.base import ProgramStopped
+            robot = URRobot(HOST, MotionLimits(np.full(6, -7.0), np.full(6, 7.0), 1.0, 2.0))
+            robot.connect()
+            robot.move_joints(np.radians({FAR_DEG}), 1.0, 2.0)
+            emit(step="moved")
+            while not Path({str(go)!r}).exists():
+                time.sleep(0.01)
+            for _ in range(2):
+                try:
+                    robot.move_joints(np.radians({HOME_DEG}), 1.0, 2.0)
+                    emit(raised=None)
+                except ProgramStopped as exc:
+                    emit(raised=str(exc), reconnects=robot.reconnects)
+            robot.close()
+        """, host)
+        try:
+            assert json.loads(proc.stdout.readline()) == {"step": "moved"}
+            from helpers import dashboard
+
+            assert dashboard(host, "stop") == "Stopped"
+            go.touch()
+            lines, err, code = finish(proc)
+        finally:
+            finish(proc)
+        state = _program_state(host)
+        moves = cell.move_count
+        q_end = np.degrees(cell.actual_joints())
+    assert code == 0, err
+    want = (f"the program on the UR controller at {host} was stopped at the controller (pendant or dashboard "
+            "Stop), not by localcal: an operator stop; check the cell, then go on with --resume")
+    assert lines == [{"raised": want, "reconnects": 0}] * 2
+    assert state == "STOPPED rtde_control" and moves == 1  # no script uploaded again, the arm never moved
+    np.testing.assert_allclose(q_end, FAR_DEG, atol=1e-6)
+
+
+def test_a_dashboard_stop_mid_move_is_program_stopped_not_a_dropped_link(tmp_path: Path) -> None:
+    host = f"{_NET}.24"
+    with controller(host, tmp_path) as (_, cell):
+        proc = python(f"""
+            from drivers.base import ProgramStopped
+            robot = URRobot(HOST, MotionLimits(np.full(6, -7.0), np.full(6, 7.0), 1.0, 2.0))
+            robot.connect()
+            t = None
+            try:
+                robot.move_joints(np.radians({FAR_DEG}), 0.2, 0.5)
+                emit(raised=None)
+            except ProgramStopped as exc:
+                emit(raised=str(exc), reconnects=robot.reconnects)
+            robot.close()
+        """, host)
+        try:
+            q0 = cell.actual_joints()
+            wait_until(lambda: abs(cell.actual_joints()[0] - q0[0]) > np.radians(2.0), 15, "the arm to move")
+            from helpers import dashboard
+
+            assert dashboard(host, "stop") == "Stopped"
+            lines, err, code = finish(proc)
+        finally:
+            finish(proc)
+        state = _program_state(host)
+        moving = cell.is_moving()
+        q_end = np.degrees(cell.actual_joints())
+    assert code == 0, err
+    assert len(lines) == 1 and lines[0]["reconnects"] == 0, lines
+    assert lines[0]["raised"].startswith(f"the program on the UR controller at {host} was stopped at the "
+                                         "controller (pendant or dashboard Stop)")
+    assert state == "STOPPED rtde_control" and not moving
+    assert HOME_DEG[0] + 1 < q_end[0] < FAR_DEG[0] - 1  # stopped short, and not sent on again
+
+
+@pytest.mark.parametrize("version, model", [("5.11.0", "UR10"), ("10.7.0", None)], ids=["5.x", "10.x"])
+def test_controller_model_from_the_dashboard(tmp_path: Path, version: str, model: str | None) -> None:
+    """5.x: the dashboard's `get robot model` (the simulated cell is a UR10); PolyScope X has no dashboard."""
+    host = f"{_NET}.{25 + (version != '5.11.0')}"
+    with controller(host, tmp_path, version=version, time_scale=0.0):
+        proc = python("""
+            robot = URRobot(HOST, MotionLimits(np.full(6, -7.0), np.full(6, 7.0), 1.0, 2.0), read_only=True)
+            robot.connect()
+            t = time.monotonic()
+            emit(model=robot.controller_model(), after_s=time.monotonic() - t, reconnects=robot.reconnects)
+            robot.close()
+        """, host)
+        (res,), err, code = finish(proc)
+    assert code == 0, err
+    assert res["model"] == model and res["after_s"] < 2.0 and res["reconnects"] == 0
+
+
+def test_a_start_in_protective_stop_names_it_and_fails_fast(tmp_path: Path) -> None:
+    """Not 6.6 s and "is the robot powered, brakes released, in remote control?": the protective stop is
+    named, with how to clear it, before any control script is uploaded."""
+    host = f"{_NET}.27"
+    with controller(host, tmp_path, time_scale=0.0) as (ctl, cell):
+        ctl.send_signal(signal.SIGUSR1)
+        wait_until(lambda: cell.in_protective_stop, 10, "the protective stop")
+        t = time.monotonic()
+        res = localcal("robot", "move", f"ur://{host}", "--joints", ",".join(map(str, FAR_DEG)))
+        took = time.monotonic() - t
+        state = _program_state(host)
+        moves = cell.move_count
+    assert res.returncode == 2 and took < 1.0 + 5, took  # the RTDE setup, plus interpreter start-up
+    assert res.stderr.strip().splitlines() == [
+        f"localcal: error: the UR robot at {host} is in protective stop: find its cause, clear it on the "
+        "pendant (Enable / unlock) or with the dashboard command `unlock protective stop`, then start again"]
+    assert state == "STOPPED rtde_control" and moves == 0  # no script was started
