@@ -5,8 +5,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import re
+import select
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -16,6 +20,7 @@ from calib.plan import save_plan
 from collector.campaign import session
 from collector.campaign.engine import Engine
 from collector.campaign.records import Record
+from collector.campaign.runner import run_session
 from drivers.base import Measurement, MeasurementOverdue, ProgramStopped
 from drivers.fake import FakeRobot, FakeTracker
 from drivers.sim.cell import Cell
@@ -204,3 +209,62 @@ def test_correct_writes_a_csv_that_starts_with_its_header(tmp_path: Path) -> Non
     write_corrections({"warnings": ["pose 1 lies outside every local domain"],
                        "poses": [{"x_mm": 1.0, "entry": 3}]}, out)
     assert out.read_text().splitlines() == ["x_mm,entry", "1.000000000,3"]
+
+
+def test_a_plan_for_another_model_is_refused_by_what_the_controller_reports(tmp_path: Path) -> None:
+    from test_campaign import targets
+
+    from calib.kinematics import RobotModel
+    from collector.errors import UserError
+    from collector.services.demo import plan_for_targets
+
+    ur5e = RobotModel.load("ur5e")  # six joints, like the UR10 of the cell: only the model tells them apart
+    plan = plan_for_targets(ur5e, targets(1), n_fiducials=2)
+    with pytest.raises(UserError, match="the plan is for ur5e, but the controller at fake reports a ur10"):
+        run_session(tmp_path / "s", "fake", "fake", plan=plan, cell=Cell(CFG), force=True)
+    assert not list((tmp_path / "s").glob("segment-*"))
+
+
+ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]|\r")
+
+
+def test_at_a_terminal_each_prompt_has_its_own_line_and_ctrl_d_stops(tmp_path: Path, small_plan: Path
+                                                                       ) -> None:
+    """--smr manual in a pseudo-terminal: the progress bar pauses for each prompt, which starts a line of its
+    own and names the pose and holder; Enter answers it, Ctrl-D (end of input) stops the campaign."""
+    master, slave = os.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "collector", "run", str(tmp_path / "s"), "--plan",
+                             str(small_plan), "--robot", "fake", "--tracker", "fake", "--smr", "manual"],
+                            cwd=ROOT, stdin=slave, stdout=slave, stderr=slave, start_new_session=True,
+                            env={**os.environ, "COLUMNS": "120"})
+    os.close(slave)
+    out = bytearray()
+
+    def screen_until(pattern: str, timeout_s: float = 60.0) -> str:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            text = ANSI.sub("", out.decode(errors="replace"))
+            if re.search(pattern, text):
+                return text
+            if select.select([master], [], [], 0.1)[0]:
+                try:
+                    out.extend(os.read(master, 65536))
+                except OSError:
+                    break
+        raise AssertionError(f"no {pattern!r} on the terminal: {ANSI.sub('', out.decode(errors='replace'))}")
+
+    try:
+        for h in (1, 2):
+            text = screen_until(rf"(?m)^>>> pose 0 \(target 0, fiducial 0\): put the SMR in holder {h}, "
+                                r"press Enter")
+            os.write(master, b"\n")
+        text = screen_until(r"(?m)^>>> pose 0 \(target 0, fiducial 0\): put the SMR in holder 3")
+        os.write(master, b"\x04")  # Ctrl-D: end of input
+        text = screen_until(r"--resume")
+        assert proc.wait(timeout=30) == 1
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        os.close(master)
+    assert "end of input at the prompt" in text
+    assert session.info(tmp_path / "s")["segments"][-1]["stop_reason"] == "end_of_input"
