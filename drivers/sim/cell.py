@@ -487,6 +487,13 @@ class Cell:
             now = self._clock()
             return (now, *self._motion_locked(now))
 
+    def motion_and_stop(self) -> tuple[float, np.ndarray, np.ndarray, np.ndarray, bool]:
+        """motion_state and whether the arm is in protective stop, read at one instant: read apart, a
+        stop landing between the two reads gives a frame that says "stopped" with the arm still moving."""
+        with self._lock, self._state.lock(False):
+            now = self._clock()
+            return (now, *self._motion_locked(now), self._pstop_locked())
+
     def target_joints(self) -> np.ndarray:
         """The joints of the current (or last) motion's end."""
         with self._lock, self._state.lock(False):

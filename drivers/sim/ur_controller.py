@@ -384,8 +384,7 @@ class FakeURController:
             snap = self._snap
             if snap is not None and now - snap.t - self._t0 < SNAPSHOT_S:
                 return snap
-            t, q, qd, qdd = self.cell.motion_state()
-            protective = bool(self.cell.in_protective_stop)
+            t, q, qd, qdd, protective = self.cell.motion_and_stop()
             target = np.asarray(self.cell.target_joints(), float)
             self._snap = _Snapshot(t - self._t0, q, qd, qdd, target, protective, bool(np.any(qd != 0.0)))
             return self._snap
