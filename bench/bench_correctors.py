@@ -26,13 +26,13 @@ from calib import calibrate, correct, correctors, evaluation, synthetic
 from calib import table as tbl
 from calib.kinematics import RobotModel
 from collector.data import IPA_UR10
-from collector.formats import importers
+from collector.formats import measurements
 
 SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
 
 
 def series_b(seeds: list[int]) -> Table:
-    poses, model = importers.read_poses(SERIES_B, preset="ipa-ur10"), RobotModel.load("ur10")
+    poses, model = measurements.read_poses(SERIES_B, preset="ipa-ur10"), RobotModel.load("ur10")
     runs = [evaluation.holdout_correctors(poses, model, H=200, seed=s, N=16).to_dict(per_pose=False)
             for s in seeds]
     t = Table(title=f"series B, H = 200, N = 16, seeds {seeds}: mean over seeds (min-max)",

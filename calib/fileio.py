@@ -1,11 +1,11 @@
 """Result files' I/O shared by tables, plans, session metadata and CSV outputs: durable (atomic) writing,
-output-path checks, plausible-range limits, and reading and checking JSON documents."""
+plausible-range limits, and reading and checking JSON documents. Whether an output path may be written
+is the input layer's question (collector.formats.output_paths)."""
 
 from __future__ import annotations
 
 import json
 import os
-import stat
 import tempfile
 from pathlib import Path
 
@@ -49,75 +49,13 @@ def _file_mode(path: Path) -> int:
         return 0o666 & ~umask
 
 
-# ---- what an input file may hold, what an output path may be ------------------------------------
+# ---- what an input file may hold ---------------------------------------------------------------
 # Plausible magnitudes of measured values: a laser tracker reads metres, not light years (~80 m range),
 # and an angle or a joint beyond these is a unit or export error. Beyond them the numerics (SVD, IK)
 # would run on garbage, so the readers refuse such a value with its file, line and column.
 POSITION_LIMIT_MM = 1e5
 ANGLE_LIMIT_DEG = 1e4
 JOINT_LIMIT_DEG = 3600.0
-
-
-class OutputError(ValueError):
-    """An output path that must not be written (an input, a device, a link, a read-only file)."""
-
-
-def check_output_path(out: str | Path, inputs: tuple[str | Path | None, ...] | list = ()) -> Path:
-    """The path an output may be written to, checked before anything is read or computed.
-
-    Refused: a folder, a FIFO, a device or a socket (write_atomic would replace the node by a regular
-    file), a symbolic link (the rename would replace the link, not the file it points to), an existing
-    file without write permission bits (checked on the mode, so root is refused too), a missing folder,
-    and any of `inputs` (same file by inode, or the same resolved path): the input would be lost.
-    Overwriting an ordinary file is normal."""
-    path = Path(out)
-    if path.is_symlink():
-        raise OutputError(f"{path}: is a symbolic link (to {os.readlink(path)}); give the file itself as the "
-                          "output, the link would be replaced")
-    try:
-        st = path.stat()
-    except FileNotFoundError:
-        st = None
-    except OSError as exc:
-        raise OutputError(f"{path}: cannot be written: {exc.strerror or exc}") from None
-    if st is not None:
-        kind = node_kind(st.st_mode)
-        if kind == "folder":
-            raise OutputError(f"{path}: is a folder; give a file name to write")
-        if kind:
-            raise OutputError(f"{path}: is a {kind}, not a regular file: refusing to replace it")
-        if not st.st_mode & 0o222:
-            raise OutputError(f"{path}: is read-only (mode {st.st_mode & 0o777:o}): refusing to replace it")
-    if not path.parent.is_dir():
-        raise OutputError(f"{path}: folder {path.parent} does not exist")
-    for src in inputs:
-        if src is not None and _same_file(path, st, Path(src)):
-            raise OutputError(f"{path}: is also an input ({src}); write the output to another file")
-    return path
-
-
-def node_kind(mode: int) -> str:
-    """'' for a regular file, else what the node is."""
-
-    for test, kind in ((stat.S_ISDIR, "folder"), (stat.S_ISFIFO, "FIFO (named pipe)"),
-                       (stat.S_ISCHR, "character device"), (stat.S_ISBLK, "block device"),
-                       (stat.S_ISSOCK, "socket")):
-        if test(mode):
-            return kind
-    return ""
-
-
-def _same_file(path: Path, st: os.stat_result | None, src: Path) -> bool:
-    try:
-        s = src.stat()
-    except OSError:
-        return False
-    if st is not None and (st.st_dev, st.st_ino) == (s.st_dev, s.st_ino):
-        return True
-    try:
-        return path.resolve() == src.resolve()
-    except OSError:
-        return False
 
 
 def read_json(path: str | Path, what: str) -> object:

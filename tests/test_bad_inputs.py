@@ -31,12 +31,12 @@ from pathlib import Path
 
 import pytest
 
-from calib import fileio
 from calib.dh import FLANGE_FRAME
 from calib.kinematics import MODEL_DIR
 from calib.synthetic import default_holders_mm
 from collector.cli import main
 from collector.data import IPA_UR10
+from collector.formats import output_paths
 
 DATA = Path(__file__).parent / "data"
 CAMPAIGN = DATA / "campaign_small.csv"
@@ -999,12 +999,12 @@ def base(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A table built from the shipped campaign and the canonical 6-DOF form of series B."""
     from calib import table as tbl
     from calib.kinematics import RobotModel
-    from collector.formats import importers
+    from collector.formats import measurements, sixdof
     from collector.services import offline
 
     d = tmp_path_factory.mktemp("bad_inputs_base")
-    tbl.save(offline.build(importers.read_poses(CAMPAIGN), RobotModel.load("ur10")), d / "table.json")
-    importers.write_6dof_csv(importers.read_poses(SERIES_B, preset="ipa-ur10"), d / "b6.csv")
+    tbl.save(offline.build(measurements.read_poses(CAMPAIGN), RobotModel.load("ur10")), d / "table.json")
+    sixdof.write_6dof_csv(measurements.read_poses(SERIES_B, preset="ipa-ur10"), d / "b6.csv")
     return d
 
 
@@ -1073,8 +1073,8 @@ def test_bad_input(case: Case, base: Path, tmp_path: Path, capfd: pytest.Capture
     outputs = outputs_of(argv)
     for out in outputs:
         if out == "/dev/null":  # never let a regression replace the real device: the check must refuse it
-            with pytest.raises(fileio.OutputError):
-                fileio.check_output_path(out)
+            with pytest.raises(output_paths.OutputError):
+                output_paths.check_output_path(out)
         elif case.preexisting_out and not Path(out).exists() and Path(out).parent.is_dir():
             Path(out).write_text("a previous good result\n")
     before = snapshot(d)

@@ -15,7 +15,7 @@ from collector.campaign.engine import CampaignState, Engine, RunOptions
 from collector.campaign.records import CHECKPOINT, Record
 from collector.campaign.runner import run_session
 from collector.errors import UserError
-from collector.formats.importers import write_campaign_csv
+from collector.formats.campaign_csv import write_campaign_csv
 from collector.services.demo import choose_targets, plan_for_targets
 from drivers.base import ConnectionLost, MeasurementFailed
 from drivers.fake import FakeRobot, FakeTracker

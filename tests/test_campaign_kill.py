@@ -20,7 +20,7 @@ from calib.plan import save_plan
 from collector.campaign import session
 from collector.campaign.mcap_io import incomplete
 from collector.campaign.runner import run_session
-from collector.formats.importers import write_campaign_csv
+from collector.formats.campaign_csv import write_campaign_csv
 from collector.services.demo import choose_targets, plan_for_targets, sim_cell_process
 from drivers.sim.cell import Cell, CellConfig
 

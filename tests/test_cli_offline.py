@@ -23,7 +23,7 @@ from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign
 from collector.data import IPA_UR10
 from collector.errors import UserError
-from collector.formats import importers
+from collector.formats import campaign_csv, measurements, world_poses
 from collector.services import offline
 
 DATA = Path(__file__).parent / "data"
@@ -42,7 +42,7 @@ def campaign():
 
 def test_campaign_file_is_the_generators_output(campaign) -> None:
     """The committed example is what its generator makes today (else: rerun make_campaign_small.py)."""
-    poses = importers.read_poses(CAMPAIGN)
+    poses = measurements.read_poses(CAMPAIGN)
     np.testing.assert_allclose(poses.q_rad, campaign.poses.q_rad, atol=1e-10)
     np.testing.assert_allclose(poses.smr_mm, campaign.poses.smr_mm, atol=1e-6)
 
@@ -74,9 +74,9 @@ def test_import_build_eval_correct(tmp_path: Path, capsys: pytest.CaptureFixture
 
     pytest.importorskip("calib.correct")
     # ask for the measured target poses: the corrected joints must be the joints that produced them
-    data = importers.read_poses(CAMPAIGN)
+    data = measurements.read_poses(CAMPAIGN)
     t = data.is_target_pose
-    importers.write_world_poses(data.S[t], tmp_path / "want.csv")
+    world_poses.write_world_poses(data.S[t], tmp_path / "want.csv")
     code, out, err = run(["correct", str(table), str(tmp_path / "want.csv"), "--json",
                           "-o", str(tmp_path / "got.csv")], capsys)
     assert code == 0, err
@@ -129,8 +129,8 @@ def test_import_6dof_round_trips_through_canonical_csv(tmp_path: Path, capsys: p
     out_csv = tmp_path / "b.csv"
     code, _, err = run(["import", str(SERIES_B), "--preset", "ipa-ur10", "-o", str(out_csv)], capsys)
     assert code == 0, err
-    raw = importers.read_poses(SERIES_B, preset="ipa-ur10")
-    norm = importers.read_poses(out_csv)
+    raw = measurements.read_poses(SERIES_B, preset="ipa-ur10")
+    norm = measurements.read_poses(out_csv)
     np.testing.assert_allclose(norm.S, raw.S, atol=1e-6)
     np.testing.assert_allclose(norm.q_rad, raw.q_rad, atol=1e-10)
 
@@ -197,7 +197,7 @@ def test_bad_input_is_one_line_and_exit_2(
     if "{table}" in argv or "{trunc}" in argv:
         from calib import table as tbl
 
-        tbl.save(offline.build(importers.read_poses(CAMPAIGN), RobotModel.load("ur10")), table_text)
+        tbl.save(offline.build(measurements.read_poses(CAMPAIGN), RobotModel.load("ur10")), table_text)
         (tmp_path / "trunc.json").write_text(table_text.read_text()[:2000])
     files = {"bad": tmp_path / "bad.csv", "campaign": CAMPAIGN, "missing": tmp_path / "nope.csv",
              "badtable": tmp_path / "badtable.json", "series": SERIES_B, "table": table_text,
@@ -218,7 +218,7 @@ def test_console_script_maps_errors(tmp_path: Path) -> None:
         exe = shutil.which("localcal")
     assert exe, "the localcal console script is not installed in the venv"
     bad = tmp_path / "campaign.csv"
-    bad.write_text(",".join(importers.campaign_header(6)) + "\n")
+    bad.write_text(",".join(campaign_csv.campaign_header(6)) + "\n")
     r = subprocess.run([str(exe), "import", str(bad), "-o", str(tmp_path / "o.csv")], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 2
@@ -233,7 +233,7 @@ def test_nominal_plate_and_tool_point_give_the_true_end_effector_frame(tmp_path:
     plate = tmp_path / "plate.json"
     plate.write_text(json.dumps({"holders_mm": default_holders_mm().tolist()}))
     data = tmp_path / "campaign.csv"
-    importers.write_campaign_csv(campaign.poses, data)
+    campaign_csv.write_campaign_csv(campaign.poses, data)
     poses = offline.load_data(data, plate=plate)
     np.testing.assert_allclose(poses.S, campaign.poses.S, atol=1e-5)
     tooled = offline.load_data(data, plate=plate, tool="0,0,50")
@@ -246,7 +246,7 @@ def test_nominal_plate_and_tool_point_give_the_true_end_effector_frame(tmp_path:
 
 def test_build_warns_when_the_robot_model_cannot_be_right() -> None:
     """campaign_small was measured on a UR10: with a UR5e model the global fit is off by ~0.1 m."""
-    poses = importers.read_poses(CAMPAIGN)
+    poses = measurements.read_poses(CAMPAIGN)
     wrong = offline.table_summary(offline.build(poses, RobotModel.load("ur5e")))["global"]
     right = offline.table_summary(offline.build(poses, RobotModel.load("ur10")))["global"]
     assert offline.fit_warnings("ur10", right["pos_rms_mm"], right["rot_rms_deg"]) == []
@@ -257,7 +257,7 @@ def test_build_warns_when_the_robot_model_cannot_be_right() -> None:
 def test_unreachable_pose_gets_no_joints() -> None:
     """A pose 5 m away: global calibration, flagged, and its failed IK joints are never given as an answer."""
     model = RobotModel.load("ur10")
-    table = offline.build(importers.read_poses(CAMPAIGN), model)
+    table = offline.build(measurements.read_poses(CAMPAIGN), model)
     far = se3.make(np.eye(3), [5000.0, 0.0, 0.0])[None]
     (row,) = offline.correct_poses(table, far, model)["poses"]
     assert row["entry"] == -1 and row["in_domain"] is False and row["ik_ok"] is False
@@ -267,9 +267,9 @@ def test_unreachable_pose_gets_no_joints() -> None:
 def test_joints_in_radians_warn_and_json_stays_strict(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """Radians written into q*_deg columns: every local fit is degenerate (joints hardly move), the figures
     that do not exist are null (never NaN tokens), the text report does not crash, and both say why."""
-    poses = importers.read_poses(CAMPAIGN)
+    poses = measurements.read_poses(CAMPAIGN)
     rad = tmp_path / "rad.csv"
-    importers.write_campaign_csv(replace(poses, q_rad=np.radians(poses.q_rad)), rad)
+    campaign_csv.write_campaign_csv(replace(poses, q_rad=np.radians(poses.q_rad)), rad)
 
     def strict(text: str) -> dict:
         return json.loads(text, parse_constant=lambda c: pytest.fail(f"non-JSON token {c}"))
@@ -289,7 +289,7 @@ def test_joints_in_radians_warn_and_json_stays_strict(tmp_path: Path, capsys: py
 
 
 def test_degrees_in_a_radian_preset_are_outside_the_joint_limits() -> None:
-    poses = importers.read_poses(SERIES_B, preset="ipa-ur10")
+    poses = measurements.read_poses(SERIES_B, preset="ipa-ur10")
     model = RobotModel.load("ur10")
     assert offline.joint_warnings(poses, model) == []
     (warning,) = offline.joint_warnings(replace(poses, q_rad=np.degrees(poses.q_rad)), model)
@@ -313,7 +313,7 @@ def test_outputs_are_written_whole_or_not_at_all(tmp_path: Path, monkeypatch: py
     monkeypatch.undo()
     code, _, err = run(["import", str(CAMPAIGN), "-o", str(out)], capsys)  # -o overwrites, by design
     assert code == 0, err
-    assert importers.read_poses(out).q_rad.shape == (136, 6)
+    assert measurements.read_poses(out).q_rad.shape == (136, 6)
     umask = os.umask(0)
     os.umask(umask)
     assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # as an ordinary open() makes it
@@ -415,7 +415,7 @@ def test_poses_file_joints_seed_each_pose_in_its_configuration(tmp_path: Path, c
     robot's own joints come back (the measured pose of campaign_small's first target)."""
     table = tmp_path / "t.json"
     assert run(["build", str(CAMPAIGN), "--robot", "ur10", "-o", str(table)], capsys)[0] == 0
-    poses = importers.read_poses(CAMPAIGN)
+    poses = measurements.read_poses(CAMPAIGN)
     first = np.flatnonzero(poses.is_target_pose)[:2]
     T = poses.S[first]
     q_deg = np.degrees(poses.q_rad[first])

@@ -13,7 +13,7 @@ from calib import calibrate, correct, correctors, evaluation, se3, synthetic
 from calib import table as tbl
 from calib.kinematics import RobotModel
 from collector.data import IPA_UR10
-from collector.formats import importers
+from collector.formats import measurements
 from collector.services import offline
 
 SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
@@ -176,7 +176,7 @@ def test_a_plain_table_refuses_other_correctors(ur10: RobotModel) -> None:
 
 @pytest.fixture(scope="module")
 def series_b() -> tuple:
-    return importers.read_poses(SERIES_B, preset="ipa-ur10"), RobotModel.load("ur10")
+    return measurements.read_poses(SERIES_B, preset="ipa-ur10"), RobotModel.load("ur10")
 
 
 def test_series_b_every_corrector(series_b: tuple) -> None:
@@ -248,7 +248,7 @@ def test_corrected_pose_is_the_field_transform(cell, ur10: RobotModel) -> None:
 def test_a_bound_is_never_below_its_prediction(ur10: RobotModel) -> None:
     """The shipped campaign's GP field is cautious (its 95 % factor is below 1): the predicted error is
     scaled by the cross-validated median factor, so it never exceeds the 95 % bound."""
-    poses = importers.read_poses(Path(__file__).parent / "data" / "campaign_small.csv")
+    poses = measurements.read_poses(Path(__file__).parent / "data" / "campaign_small.csv")
     tab = offline.build(poses, ur10, corrector="auto")
     ti = np.flatnonzero(poses.is_target_pose)
     for name in correctors.NAMES:

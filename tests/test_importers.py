@@ -12,7 +12,7 @@ from calib import se3
 from calib.dataset import NO_TARGET, PoseSet
 from collector.data import IPA_UR10
 from collector.errors import UserError
-from collector.formats import importers as imp
+from collector.formats import campaign_csv, measurements, plate, sixdof, world_poses
 
 DATA = Path(__file__).parent / "data"
 SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
@@ -34,8 +34,8 @@ def _poses(n: int = 6, J: int = 12, seed: int = 1, smr: bool = True) -> PoseSet:
 def test_canonical_6dof_round_trip(tmp_path: Path) -> None:
     poses = _poses(smr=False)
     out = tmp_path / "six.csv"
-    imp.write_6dof_csv(poses, out)
-    back = imp.read_poses(out)
+    sixdof.write_6dof_csv(poses, out)
+    back = measurements.read_poses(out)
     assert back.meta["format"] == "6dof"
     np.testing.assert_allclose(back.q_rad, poses.q_rad, atol=1e-10)
     np.testing.assert_allclose(back.S, poses.S, atol=1e-6)
@@ -44,7 +44,7 @@ def test_canonical_6dof_round_trip(tmp_path: Path) -> None:
 
 
 def test_ipa_preset_reads_series_b_like_scipy() -> None:
-    poses = imp.read_poses(SERIES_B, preset="ipa-ur10")
+    poses = measurements.read_poses(SERIES_B, preset="ipa-ur10")
     assert len(poses) == 1495 and poses.q_rad.shape == (1495, 6)
     assert not poses.has_targets and poses.meta["model"] == "ur10"
     # row 2 of the file (first data row), decoded by hand from its decimal-comma cells
@@ -67,7 +67,7 @@ def test_mapping_with_groups_and_units(tmp_path: Path) -> None:
     data = tmp_path / "d.tsv"
     data.write_text("tgt\tfid\ta\tb\tpx\tpy\tpz\tr1\tr2\tr3\n0\t0\t90\t-45\t1\t2\t3\t0.1\t0.2\t0.3\n"
                     "0\t1\t10\t20\t0.5\t0\t0\t0\t0\t0\n")
-    poses = imp.read_poses(data, fmt="6dof", mapping=mapping)
+    poses = measurements.read_poses(data, fmt="6dof", mapping=mapping)
     np.testing.assert_allclose(poses.q_rad[0], np.radians([90, -45]))
     np.testing.assert_allclose(poses.S[0, :3, 3], [1000, 2000, 3000])
     np.testing.assert_allclose(poses.S[0, :3, :3], Rotation.from_euler("zyx", [0.1, 0.2, 0.3]).as_matrix())
@@ -91,17 +91,17 @@ def test_bad_mapping_files(tmp_path: Path, toml: str, message: str) -> None:
     path = tmp_path / "bad.toml"
     path.write_text(toml)
     with pytest.raises(UserError, match=None) as err:
-        imp.load_mapping(path)
+        sixdof.load_mapping(path)
     assert message in str(err.value) and "bad.toml" in str(err.value)
 
 
 def test_unknown_preset_lists_known_ones() -> None:
     with pytest.raises(UserError, match="unknown preset 'nope'.*ipa-ur10"):
-        imp.load_mapping("nope")
+        sixdof.load_mapping("nope")
 
 
 # ---- campaign CSV: bad files --------------------------------------------------------------------
-GOOD_HEADER = ",".join(imp.campaign_header(6))
+GOOD_HEADER = ",".join(campaign_csv.campaign_header(6))
 ROW = "0,{f},10,20,30,40,50,60," + ",".join(str(v) for v in range(1, 10))
 
 
@@ -135,7 +135,7 @@ def _write(tmp_path: Path, lines: list[str], name: str = "campaign.csv") -> Path
 def test_bad_campaign_files(tmp_path: Path, lines: list[str], message: str) -> None:
     path = _write(tmp_path, lines)
     with pytest.raises(UserError) as err:
-        imp.read_campaign_csv(path)
+        campaign_csv.read_campaign_csv(path)
     assert message in str(err.value)
     assert "\n" not in str(err.value)
 
@@ -143,9 +143,9 @@ def test_bad_campaign_files(tmp_path: Path, lines: list[str], message: str) -> N
 def test_joint_count_must_match_model(tmp_path: Path) -> None:
     path = _write(tmp_path, [GOOD_HEADER, ROW.format(f=0)])
     with pytest.raises(UserError, match="has 6 joint columns .* robot model has 7 joints"):
-        imp.read_campaign_csv(path, n_joints=7)
+        campaign_csv.read_campaign_csv(path, n_joints=7)
     with pytest.raises(UserError, match="robot model has 7 joints"):
-        imp.read_poses(SERIES_B, preset="ipa-ur10", n_joints=7)
+        measurements.read_poses(SERIES_B, preset="ipa-ur10", n_joints=7)
 
 
 def test_bad_6dof_cells_name_line_and_column(tmp_path: Path) -> None:
@@ -155,37 +155,37 @@ def test_bad_6dof_cells_name_line_and_column(tmp_path: Path) -> None:
     lines[3] = ";".join(cells)
     path = _write(tmp_path, lines, "b.csv")
     with pytest.raises(UserError, match=r"b\.csv:4: column measurement_y: '1,2,3' is not a number"):
-        imp.read_poses(path, preset="ipa-ur10")
+        measurements.read_poses(path, preset="ipa-ur10")
     with pytest.raises(UserError, match="missing columns measurement_rz"):
         _write(tmp_path, [lines[0].replace("measurement_rz;", "rz;"), lines[1]], "c.csv")
-        imp.read_poses(tmp_path / "c.csv", preset="ipa-ur10")
+        measurements.read_poses(tmp_path / "c.csv", preset="ipa-ur10")
 
 
 def test_unknown_header_says_what_to_do(tmp_path: Path) -> None:
     path = _write(tmp_path, ["a,b,c", "1,2,3"], "x.csv")
     with pytest.raises(UserError, match="--format 6dof with --preset or --mapping"):
-        imp.read_poses(path)
+        measurements.read_poses(path)
 
 
 # ---- poses to correct ---------------------------------------------------------------------------
 def test_world_poses_csv_and_json_agree(tmp_path: Path) -> None:
     T = se3.from_rotvec(np.radians([[10.0, -20, 30], [0, 0, 1]]), [[1.0, 2, 3], [-4, 5, 6]])
-    imp.write_world_poses(T, tmp_path / "p.csv")
-    rows = [dict(zip(imp.POSE_COLUMNS, [1, 2, 3, 10, -20, 30], strict=True)), [-4, 5, 6, 0, 0, 1]]
+    world_poses.write_world_poses(T, tmp_path / "p.csv")
+    rows = [dict(zip(sixdof.POSE_COLUMNS, [1, 2, 3, 10, -20, 30], strict=True)), [-4, 5, 6, 0, 0, 1]]
     (tmp_path / "p.json").write_text(__import__("json").dumps(rows))
-    np.testing.assert_allclose(imp.read_world_poses(tmp_path / "p.csv"), T, atol=1e-9)
-    np.testing.assert_allclose(imp.read_world_poses(tmp_path / "p.json"), T, atol=1e-12)
+    np.testing.assert_allclose(world_poses.read_world_poses(tmp_path / "p.csv"), T, atol=1e-9)
+    np.testing.assert_allclose(world_poses.read_world_poses(tmp_path / "p.json"), T, atol=1e-12)
     (tmp_path / "bad.json").write_text('[{"x_mm": 1}]')
     with pytest.raises(UserError, match="bad.json: pose 0: needs x_mm"):
-        imp.read_world_poses(tmp_path / "bad.json")
+        world_poses.read_world_poses(tmp_path / "bad.json")
 
 
 # ---- campaign CSV: good file (needs calib.triplet) -----------------------------------------------
 def test_campaign_round_trip_recovers_poses(tmp_path: Path) -> None:
     poses = _poses()
     out = tmp_path / "c.csv"
-    imp.write_campaign_csv(poses, out)
-    back = imp.read_poses(out)
+    campaign_csv.write_campaign_csv(poses, out)
+    back = measurements.read_poses(out)
     assert back.meta["format"] == "campaign"
     np.testing.assert_allclose(back.smr_mm, poses.smr_mm, atol=1e-6)
     np.testing.assert_allclose(back.q_rad, poses.q_rad, atol=1e-10)
@@ -199,19 +199,19 @@ def test_campaign_round_trip_recovers_poses(tmp_path: Path) -> None:
 def test_group_ids_are_checked(tmp_path: Path) -> None:
     path = _write(tmp_path, [GOOD_HEADER, ROW.format(f=0).replace("0,0,", "-2,0,", 1)])
     with pytest.raises(UserError, match=r"campaign.csv:2: column target: -2 is below -1"):
-        imp.read_campaign_csv(path)
+        campaign_csv.read_campaign_csv(path)
     path = _write(tmp_path, [GOOD_HEADER, ROW.format(f=0).replace("0,0,", "0,-1,", 1)])
     with pytest.raises(UserError, match=r"campaign.csv:2: column fiducial: -1 is negative"):
-        imp.read_campaign_csv(path)
+        campaign_csv.read_campaign_csv(path)
 
 
 def test_bom_crlf_and_trailing_blank_lines_read_like_the_clean_file(tmp_path: Path) -> None:
     """What spreadsheet programs and Windows editors write is the same data."""
-    clean = imp.read_poses(CAMPAIGN)
+    clean = measurements.read_poses(CAMPAIGN)
     text = CAMPAIGN.read_text()
     dirty = tmp_path / "dirty.csv"
     dirty.write_bytes(b"\xef\xbb\xbf" + text.replace("\n", "\r\n").encode() + b"\r\n\r\n\n")
-    poses = imp.read_poses(dirty)
+    poses = measurements.read_poses(dirty)
     np.testing.assert_array_equal(poses.q_rad, clean.q_rad)
     np.testing.assert_array_equal(poses.smr_mm, clean.smr_mm)
 
@@ -226,7 +226,7 @@ def test_unreadable_file_is_one_line(tmp_path: Path, monkeypatch: pytest.MonkeyP
 
     monkeypatch.setattr(Path, "read_text", denied)
     with pytest.raises(UserError, match="locked.csv: cannot read: Permission denied"):
-        imp.read_poses(f)
+        measurements.read_poses(f)
 
 
 # ---- issue 10: numbers, ranges, layouts, optional columns, outputs ------------------------------
@@ -245,7 +245,7 @@ def test_cells_are_plain_decimal_numbers_in_range(tmp_path: Path, cell: str, mes
     lines[3] = ",".join(cells)
     (tmp_path / "c.csv").write_text("\n".join(lines) + "\n")
     with pytest.raises(UserError, match=f"c.csv:4: column smr1_y_mm: .*{message}"):
-        imp.read_campaign_csv(tmp_path / "c.csv")
+        campaign_csv.read_campaign_csv(tmp_path / "c.csv")
 
 
 def test_ranges_are_in_the_columns_own_unit(tmp_path: Path) -> None:
@@ -256,38 +256,38 @@ def test_ranges_are_in_the_columns_own_unit(tmp_path: Path) -> None:
         rows[5][j] = value
         (tmp_path / "b.csv").write_text("\n".join(";".join(r) for r in rows) + "\n")
         if ok:
-            imp.read_poses(tmp_path / "b.csv", preset="ipa-ur10")
+            measurements.read_poses(tmp_path / "b.csv", preset="ipa-ur10")
         else:
             with pytest.raises(UserError, match=r"b.csv:6: column elbow_joint: '70' is outside the plausible "
                                                 r"range ±62.83\d* rad"):
-                imp.read_poses(tmp_path / "b.csv", preset="ipa-ur10")
+                measurements.read_poses(tmp_path / "b.csv", preset="ipa-ur10")
 
 
 def test_campaign_with_semicolons_and_decimal_commas_reads_like_the_original(tmp_path: Path) -> None:
     text = CAMPAIGN.read_text()
     (tmp_path / "s.csv").write_text(text.replace(",", ";").replace(".", ","))
     with pytest.raises(UserError, match="give --separator ';'"):
-        imp.read_poses(tmp_path / "s.csv")
-    clean = imp.read_poses(CAMPAIGN)
-    other = imp.read_poses(tmp_path / "s.csv", separator=";", decimal=",")
+        measurements.read_poses(tmp_path / "s.csv")
+    clean = measurements.read_poses(CAMPAIGN)
+    other = measurements.read_poses(tmp_path / "s.csv", separator=";", decimal=",")
     np.testing.assert_array_equal(other.q_rad, clean.q_rad)
     np.testing.assert_array_equal(other.smr_mm, clean.smr_mm)
     with pytest.raises(UserError, match="a preset or mapping gives its own"):
-        imp.read_poses(SERIES_B, preset="ipa-ur10", separator=";")
+        measurements.read_poses(SERIES_B, preset="ipa-ur10", separator=";")
 
 
 def test_std_columns_of_a_mapping_are_optional(tmp_path: Path) -> None:
     rows = [r.split(";") for r in SERIES_B.read_text().splitlines()]
     keep = [i for i, c in enumerate(rows[0]) if "_std_" not in c]
     (tmp_path / "b.csv").write_text("\n".join(";".join(r[i] for i in keep) for r in rows) + "\n")
-    full = imp.read_poses(SERIES_B, preset="ipa-ur10")
-    bare = imp.read_poses(tmp_path / "b.csv", preset="ipa-ur10")
+    full = measurements.read_poses(SERIES_B, preset="ipa-ur10")
+    bare = measurements.read_poses(tmp_path / "b.csv", preset="ipa-ur10")
     np.testing.assert_array_equal(bare.S, full.S)
     assert "position_std_mm" in full.meta and "position_std_mm" not in bare.meta
     half = [i for i, c in enumerate(rows[0]) if c != "measurement_std_y"]
     (tmp_path / "h.csv").write_text("\n".join(";".join(r[i] for i in half) for r in rows) + "\n")
     with pytest.raises(UserError, match="missing columns measurement_std_y"):
-        imp.read_poses(tmp_path / "h.csv", preset="ipa-ur10")
+        measurements.read_poses(tmp_path / "h.csv", preset="ipa-ur10")
 
 
 @pytest.mark.parametrize(("override", "message"), [
@@ -298,7 +298,7 @@ def test_std_columns_of_a_mapping_are_optional(tmp_path: Path) -> None:
     ({"std_position": "5"}, r"\[std\] position must be a list of 3 column names, got 5"),
 ])
 def test_mapping_value_types_are_checked(tmp_path: Path, override: dict, message: str) -> None:
-    text = (imp.PRESET_DIR / "ipa-ur10.toml").read_text()
+    text = (sixdof.PRESET_DIR / "ipa-ur10.toml").read_text()
     key, value = next(iter(override.items()))
     if key == "convention":
         text = text.replace('convention = "XYZ"', f"convention = {value}")
@@ -309,17 +309,17 @@ def test_mapping_value_types_are_checked(tmp_path: Path, override: dict, message
         text = f"{key} = {value}\n" + "\n".join(kept)
     (tmp_path / "m.toml").write_text(text)
     with pytest.raises(UserError, match=message):
-        imp.load_mapping(tmp_path / "m.toml")
+        sixdof.load_mapping(tmp_path / "m.toml")
 
 
 def test_canonical_6dof_refuses_unknown_columns(tmp_path: Path) -> None:
     out = tmp_path / "k.csv"
-    imp.write_6dof_csv(imp.read_poses(SERIES_B, preset="ipa-ur10"), out)
+    sixdof.write_6dof_csv(measurements.read_poses(SERIES_B, preset="ipa-ur10"), out)
     lines = out.read_text().splitlines()
     extra = [lines[0] + ",q0_deg", *(ln + ",1" for ln in lines[1:])]
     (tmp_path / "x.csv").write_text("\n".join(extra) + "\n")
     with pytest.raises(UserError, match="x.csv:1: not a canonical 6-DOF CSV header: unexpected columns q0"):
-        imp.read_poses(tmp_path / "x.csv")
+        measurements.read_poses(tmp_path / "x.csv")
 
 
 def test_plate_files_hold_plain_numbers(tmp_path: Path) -> None:
@@ -336,13 +336,13 @@ def test_plate_files_hold_plain_numbers(tmp_path: Path) -> None:
     for doc, message in cases:
         (tmp_path / "p.json").write_text(json.dumps(doc))
         with pytest.raises(UserError, match=f"p.json: {message}"):
-            imp.load_plate(tmp_path / "p.json")
+            plate.load_plate(tmp_path / "p.json")
     (tmp_path / "p.json").write_text('{"holders_mm": [[0, 0, 0], [60, 0, 0], [0, 50, NaN]]}')
     with pytest.raises(UserError, match="p.json: NaN is not a number JSON allows"):
-        imp.load_plate(tmp_path / "p.json")
+        plate.load_plate(tmp_path / "p.json")
     (tmp_path / "p.json").write_text("[" * 50_000 + "]" * 50_000)
     with pytest.raises(UserError, match="p.json: nested too deeply"):
-        imp.load_plate(tmp_path / "p.json")
+        plate.load_plate(tmp_path / "p.json")
 
 
 def test_a_plate_that_does_not_fit_the_triplets_is_refused(tmp_path: Path) -> None:
@@ -353,17 +353,17 @@ def test_a_plate_that_does_not_fit_the_triplets_is_refused(tmp_path: Path) -> No
     for scale, ok in ((1.0, True), (1 / 8, False)):
         (tmp_path / "p.json").write_text(json.dumps({"holders_mm": (default_holders_mm() * scale).tolist()}))
         if ok:
-            poses = imp.read_poses(CAMPAIGN, plate=tmp_path / "p.json")
+            poses = measurements.read_poses(CAMPAIGN, plate=tmp_path / "p.json")
             assert np.median(poses.meta["register_rms_mm"]) < 0.1
         else:
             with pytest.raises(UserError, match="p.json: the nominal holders do not fit the SMR triplets"):
-                imp.read_poses(CAMPAIGN, plate=tmp_path / "p.json")
+                measurements.read_poses(CAMPAIGN, plate=tmp_path / "p.json")
 
 
 def test_output_paths_that_must_not_be_written(tmp_path: Path) -> None:
     import os
 
-    from calib.fileio import OutputError, check_output_path
+    from collector.formats.output_paths import OutputError, check_output_path
 
     data = tmp_path / "data.csv"
     data.write_text("x\n")
@@ -394,9 +394,9 @@ def test_special_files_as_inputs_are_named(tmp_path: Path) -> None:
 
     os.mkfifo(tmp_path / "fifo.csv")
     with pytest.raises(UserError, match="fifo.csv: is a FIFO"):
-        imp.read_poses(tmp_path / "fifo.csv")
+        measurements.read_poses(tmp_path / "fifo.csv")
     with pytest.raises(UserError, match="/dev/null: is a character device"):
-        imp.read_poses("/dev/null")
+        measurements.read_poses("/dev/null")
 
 
 def test_a_field_over_the_csv_limit_is_one_line(tmp_path: Path) -> None:
@@ -404,4 +404,4 @@ def test_a_field_over_the_csv_limit_is_one_line(tmp_path: Path) -> None:
     lines[4] = lines[4].replace(",", "," + "9" * 200_000, 1)
     (tmp_path / "c.csv").write_text("\n".join(lines) + "\n")
     with pytest.raises(UserError, match="c.csv:5: unreadable CSV: field larger than field limit"):
-        imp.read_poses(tmp_path / "c.csv")
+        measurements.read_poses(tmp_path / "c.csv")

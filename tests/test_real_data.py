@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from calib import evaluation, handeye, se3
 from calib.kinematics import RobotModel
 from collector.data import IPA_UR10
-from collector.formats import importers
+from collector.formats import measurements, sixdof, tables
 
 DATA = IPA_UR10
 SERIES_B = DATA / "series_B_joint_configurations.csv"
@@ -26,7 +26,7 @@ HANDEYE = DATA / "series_B_calibration_handeye.csv"
 
 @pytest.fixture(scope="module")
 def series_b() -> tuple:
-    return importers.read_poses(SERIES_B, preset="ipa-ur10"), RobotModel.load("ur10")
+    return measurements.read_poses(SERIES_B, preset="ipa-ur10"), RobotModel.load("ur10")
 
 
 @pytest.mark.parametrize("seed", [0, 1])
@@ -54,8 +54,8 @@ def test_series_b_probe_offset_is_physical(series_b: tuple) -> None:
 def test_other_euler_conventions_do_not_fit(series_b: tuple, convention: str) -> None:
     """Guards the preset: a wrong convention gives residuals far above the published ones."""
     _, model = series_b
-    mapping = replace(importers.load_mapping("ipa-ur10"), convention=convention)
-    poses = importers.read_6dof_csv(SERIES_B, mapping)
+    mapping = replace(sixdof.load_mapping("ipa-ur10"), convention=convention)
+    poses = sixdof.read_6dof_csv(SERIES_B, mapping)
     R = model.fk(poses.q_rad)
     he = handeye.shah(R, poses.S, on_degenerate="flag")
     eta, p = handeye.residuals(R, poses.S, he.X, he.Y)
@@ -64,7 +64,7 @@ def test_other_euler_conventions_do_not_fit(series_b: tuple, convention: str) ->
 
 def test_handeye_file_confirms_the_convention() -> None:
     """Controller flange poses (m, quaternion xyzw) + tracker poses: same probe offset, small residuals."""
-    t = importers.read_table(HANDEYE, separator=";")
+    t = tables.read_table(HANDEYE, separator=";")
     assert len(t.rows) == 25
     flange = se3.make(
         Rotation.from_quat(t.columns(["flange_qx", "flange_qy", "flange_qz", "flange_qw"], ",")).as_matrix(),

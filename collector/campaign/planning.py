@@ -15,9 +15,7 @@ Files (degrees, mm; the unit is in every column name):
 
 from __future__ import annotations
 
-import json
 import os
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,8 +28,9 @@ from calib.kinematics import RobotModel
 from calib.plan import PLAN_FILE, Plan
 from calib.plan_checks import Plane
 from calib.visibility import TrackerView
-from collector.errors import UserError, one_line
-from collector.formats import importers
+from collector.errors import UserError
+from collector.formats import numbers, tables, text_files, vectors
+from collector.formats import plate as plate_files
 from drivers.base import MotionLimits
 from drivers.sim.cell import CellConfig
 
@@ -128,18 +127,18 @@ def read_targets(path: Path, n_joints: int, separator: str = ",", decimal: str =
     return ids.astype(int), np.radians(q)
 
 
-def _read_csv(path: Path, separator: str, decimal: str) -> importers.Table:
+def _read_csv(path: Path, separator: str, decimal: str) -> tables.Table:
     """A targets or pattern CSV; a header split by another separator says which `plan` option reads it."""
-    importers.check_layout(separator, decimal)
+    tables.check_layout(separator, decimal)
     path = Path(path)
-    lines = [ln for ln in importers.read_text(path).splitlines()
+    lines = [ln for ln in text_files.read_text(path).splitlines()
              if ln.strip() and not ln.lstrip().startswith("#")]
     if lines and separator not in lines[0]:
         other = next((c for c in (";", "\t", ",", "|") if c != separator and c in lines[0]), None)
         if other is not None:
             raise UserError(f"{path.name}: the header is split by {other!r}, not by {separator!r}: give "
                             f"`plan --separator {other!r}` (and --decimal ',' for decimal commas)")
-    return importers.read_table(path, separator)
+    return tables.read_table(path, separator)
 
 
 def read_pattern(path: Path, n_joints: int, separator: str = ",", decimal: str = ".") -> np.ndarray:
@@ -178,44 +177,20 @@ def resolve_pattern(pattern: str | None, n_joints: int, separator: str = ",", de
     return path.name, read_pattern(path, n_joints, separator, decimal)
 
 
-def parse_numbers(text: str, n: int, option: str, unit: str) -> np.ndarray:
-    """'a,b,c' → (n,) floats, or a one-line error naming the option."""
-    try:
-        v = np.array([float(c) for c in text.split(",")])
-    except ValueError:
-        v = np.array([])
-    if v.shape != (n,) or not np.all(np.isfinite(v)):
-        raise UserError(f"{option} {text!r}: expected {n} comma-separated numbers ({unit})")
-    return v
+def parse_numbers(text: str, n: int, option: str, unit: str,
+                  limit: tuple[float, str] = numbers.POS_LIMIT) -> np.ndarray:
+    """'a,b,c' → (n,) floats through the one CLI vector parser (collector.formats.vectors), or a one-line
+    error naming the option, the count and the unit."""
+    return vectors.parse_vector(text, n, option, unit, limit)
 
 
 def read_plate_holders(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """The plate file of the offline commands (JSON or TOML ``holders_mm = [[x, y, z] x 3]``), read as
-    holder centres in the FLANGE frame (for planning the plate's frame is the flange's), and the optional
-    ``smr_facing = [x, y, z]`` (the SMR aperture axis, flange frame; flange z by default)."""
-    path = Path(path)
-    text = importers.read_text(path)
-    try:
-        doc = tomllib.loads(text) if path.suffix.lower() == ".toml" else json.loads(text)
-    except (tomllib.TOMLDecodeError, json.JSONDecodeError) as exc:
-        raise UserError(f"{path.name}: cannot parse plate file: {one_line(exc)}") from None
-    if not isinstance(doc, dict) or "holders_mm" not in doc:
-        raise UserError(f"{path.name}: a plate file for planning needs holders_mm = [[x, y, z], ...] "
-                        "(the three holder centres in the flange frame, mm)")
-    out = []
-    for key, shape in (("holders_mm", (3, 3)), ("smr_facing", (3,))):
-        if key not in doc:
-            out.append(None)
-            continue
-        try:
-            v = np.asarray(doc[key], dtype=float)
-        except (TypeError, ValueError):
-            v = np.full(1, np.nan)
-        if v.shape != shape or not np.all(np.isfinite(v)) or (key == "smr_facing" and not np.any(v)):
-            what = "three [x, y, z] points" if shape == (3, 3) else "a non-zero [x, y, z]"
-            raise UserError(f"{path.name}: {key} must be {what}")
-        out.append(v)
-    return out[0], out[1]
+    """The plate file of the offline commands (collector.formats.plate: JSON or TOML ``holders_mm``,
+    collinear holders refused), read as holder centres in the FLANGE frame (for planning the plate's frame
+    is the flange's), and the optional ``smr_facing`` (SMR aperture axis, flange frame; flange z by
+    default)."""
+    h = plate_files.read_holders(path, "for planning needs")
+    return h.holders_mm, h.smr_facing
 
 
 def setup_from_cell(cfg: CellConfig, source: str = "cell") -> Setup:
@@ -248,6 +223,7 @@ def resolve_setup(
                   {"plate": "shipped default cell's plate"})
         if tracker_pose is not None:
             v = parse_numbers(tracker_pose, 6, "--tracker-pose", "x,y,z mm, rx,ry,rz deg")
+            numbers.check_range(v[3:], f"--tracker-pose {tracker_pose!r}", numbers.ANGLE_LIMIT)
             Y = se3.from_rotvec(np.radians(v[3:]), v[:3])
             s.view = TrackerView(Y[:3, 3])
             s.info["tracker_pose"] = v.tolist()

@@ -374,21 +374,10 @@ def plate_of(meta: dict) -> triplet.PlateGeometry | None:
 
 
 def plate_file_holders(path: Path) -> list[list[float]]:
-    """holders_mm of a plate file (JSON or TOML, as `import --plate` reads), checked: three [x, y, z]."""
-    import tomllib
+    """holders_mm of a plate file, read and refused as `import --plate` does (collector.formats.plate)."""
+    from collector.formats.plate import read_holders
 
-    try:
-        text = Path(path).read_text()
-        doc = tomllib.loads(text) if Path(path).suffix == ".toml" else json.loads(text)
-        holders = np.asarray(doc["holders_mm"], dtype=float)
-    except FileNotFoundError:
-        raise UserError(f"plate file not found: {path}") from None
-    except (ValueError, KeyError, TypeError, tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        why = " ".join(str(exc).split())
-        raise UserError(f"{path}: needs holders_mm = [[x, y, z] x 3] ({why})") from None
-    if holders.shape != (3, 3) or not np.all(np.isfinite(holders)):
-        raise UserError(f"{path}: holders_mm must be three [x, y, z] points")
-    return holders.tolist()
+    return read_holders(path, "for a campaign needs").holders_mm.tolist()
 
 
 def read_poses(folder: Path) -> PoseSet:

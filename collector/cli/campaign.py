@@ -8,6 +8,7 @@ from typing import Annotated
 
 import typer
 
+from collector.cli.output import emit_json
 from collector.errors import UserError
 
 session_app = typer.Typer(no_args_is_help=True,
@@ -15,12 +16,6 @@ session_app = typer.Typer(no_args_is_help=True,
 
 SESSION_ARG = typer.Argument(help="session folder (plan.json, session.json, segment-*.mcap)")
 JSON_OPT = typer.Option("--json", help="print the result as JSON, nothing else")
-
-
-def _emit_json(obj: object) -> None:
-    from collector.services.offline import to_json
-
-    typer.echo(to_json(obj))
 
 
 def run(
@@ -84,7 +79,7 @@ def run(
                           confirm=confirm, force=force)
     res = out.result
     if json_out:
-        _emit_json({"session": str(session), "message": out.message, "segment": str(out.segment or ""),
+        emit_json({"session": str(session), "message": out.message, "segment": str(out.segment or ""),
                     "result": None if res is None else {
                         "reason": res.reason, "detail": res.detail, "visits_done": res.visits_done,
                         "poses_complete": res.poses_complete, "poses_planned": res.poses_planned,
@@ -111,7 +106,7 @@ def session_info(session: Annotated[Path, SESSION_ARG], json_out: Annotated[bool
     if d["plan_changed"]:
         typer.echo(f"localcal: warning: {d['plan_changed']}", err=True)
     if json_out:
-        _emit_json(d)
+        emit_json(d)
         return
     p, c = d["plan"], d["counts"]
     running = f"running (pid {d['running_pid']}), " if d["running_pid"] is not None else ""
@@ -151,7 +146,7 @@ def session_verify(
     if repair:
         d["repaired"] = repaired
     if json_out:
-        _emit_json(d)
+        emit_json(d)
     else:
         for r in repaired:
             typer.echo(f"{r['file']}: repaired, {r['messages_kept']} messages kept, {r['bytes_cut']} bytes "
@@ -179,12 +174,12 @@ def session_export_csv(
 ) -> None:
     """The campaign CSV of every complete pose (what import / build / eval read), in plan order."""
     from collector.campaign.session import read_poses
-    from collector.formats.importers import write_campaign_csv
+    from collector.formats.campaign_csv import write_campaign_csv
 
     poses = read_poses(session)
     write_campaign_csv(poses, out)
     if json_out:
-        _emit_json({"session": str(session), "out": str(out), "poses": len(poses)})
+        emit_json({"session": str(session), "out": str(out), "poses": len(poses)})
     else:
         typer.echo(f"{len(poses)} poses written to {out}")
 

@@ -11,6 +11,7 @@ from typing import Annotated
 
 import typer
 
+from collector.cli.output import emit_json, warn
 from collector.errors import UserError
 
 FormatOpt = Annotated[str | None, typer.Option("--format", help="campaign | 6dof (default: from the header)")]
@@ -34,17 +35,6 @@ CorrectorOpt = Annotated[str, typer.Option(
 DEFAULT_HOLDOUT = 200  # collector.services.offline.DEFAULT_HOLDOUT, repeated: --help imports nothing heavy
 
 
-def _emit_json(obj: object) -> None:
-    from collector.services.offline import to_json
-
-    typer.echo(to_json(obj))
-
-
-def _warn(warnings: list[str]) -> None:
-    for w in warnings:
-        typer.echo(f"localcal: warning: {w}", err=True)
-
-
 OUT_HELP = ("overwritten if it exists (written to a temporary file, then renamed); never an input, a link, "
             "a device or a read-only file")
 
@@ -58,15 +48,15 @@ def cmd_import(
     json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON, nothing else")] = False,
 ) -> None:
     """Check a measurement file and write it in the normalised format; print a one-screen summary."""
-    from collector.formats import importers
+    from collector.formats import output_paths
     from collector.reporting import report
     from collector.services import offline
 
-    importers.check_output(out, [file, mapping, plate])
+    output_paths.check_output_path(out, [file, mapping, plate])
     poses = offline.load_data(file, fmt, preset, mapping, plate, tool, separator, decimal)
     summary = offline.import_data(poses, out)
     if json_out:
-        _emit_json(summary)
+        emit_json(summary)
     else:
         report.print_renderable(report.render_data_summary(summary))
         typer.echo(f"wrote {out}")
@@ -87,11 +77,11 @@ def cmd_build(
 ) -> None:
     """Build the calibration table (global + local hand-eye calibrations) and write it as JSON."""
     from calib import table as tbl
-    from collector.formats import importers
+    from collector.formats import output_paths
     from collector.reporting import report
     from collector.services import offline
 
-    importers.check_output(out, [data, mapping, plate, urdf])
+    output_paths.check_output_path(out, [data, mapping, plate, urdf])
     offline.check_loss(solver, loss)
     poses = offline.load_data(data, fmt, preset, mapping, plate, tool, separator, decimal)
     planned = poses.meta.get("model") if data.is_dir() else None
@@ -106,7 +96,7 @@ def cmd_build(
     summary = offline.table_summary(table)
     report.print_renderable(report.render_table_summary(summary))
     g = summary["global"]
-    _warn(offline.joint_warnings(poses, model)
+    warn(offline.joint_warnings(poses, model)
           + offline.fit_warnings(model.name, g["pos_rms_mm"], g["rot_rms_deg"]))
     typer.echo(f"wrote {out}")
 
@@ -145,9 +135,9 @@ def cmd_eval(
         result = offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed,
                                   neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg,
                                   corrector=corrector)
-    _warn(result["warnings"])
+    warn(result["warnings"])
     if json_out:
-        _emit_json(result)
+        emit_json(result)
     elif result["mode"] == "table":
         report.print_renderable(report.render_table_summary(result))
         if "data" in result:
@@ -175,23 +165,23 @@ def cmd_correct(
     = None,
 ) -> None:
     """Turn world/sensor-frame poses into robot-frame poses and joints through the local calibrations."""
-    from collector.formats import importers
+    from collector.formats import output_paths, world_poses
     from collector.reporting import report
     from collector.services import offline
 
     if out is not None:
-        importers.check_output(out, [table_path, poses_path, urdf])
+        output_paths.check_output_path(out, [table_path, poses_path, urdf])
     table = offline.load_table(table_path)
     model = offline.resolve_model(robot, urdf, flange, table.robot.get("name"))
-    T_S, q_file = importers.read_seeded_poses(poses_path)
+    T_S, q_file = world_poses.read_seeded_poses(poses_path)
     q_seed = offline.seeds(q_file, offline.parse_seed(seed_deg, model), model)
     result = offline.correct_poses(table, T_S, model, choice=choice, ik=not no_ik, corrector=corrector,
                                    q_seed=q_seed)
     if out is not None:
         offline.write_corrections(result, out)
-    _warn(result["warnings"])
+    warn(result["warnings"])
     if json_out:
-        _emit_json(result)
+        emit_json(result)
         return
     report.print_renderable(report.render_corrections(result["poses"]))
     if out is not None:

@@ -11,7 +11,7 @@ from typing import Annotated
 
 import typer
 
-from collector.errors import UserError
+from collector.cli.output import emit_json, warn
 
 study_app = typer.Typer(no_args_is_help=True, help="Planning studies on the simulated cell and real data.")
 
@@ -20,29 +20,16 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="print every number as JSO
 OutOpt = Annotated[Path | None, typer.Option("-o", "--out", help="folder for the PNG figures (created)")]
 
 
-def _ints(text: str | None, name: str) -> list[int] | None:
-    if text is None:
-        return None
-    try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise UserError(f"{name} {text!r}: expected integers like '0,5,48'") from None
+def _ints(text: str | None, name: str, minimum: int = 0) -> list[int] | None:
+    from collector.formats import vectors
+
+    return None if text is None else vectors.parse_ints(text, name, minimum=minimum)
 
 
 def _floats(text: str, name: str) -> list[float]:
-    try:
-        v = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        v = []
-    if not v or any(x <= 0 for x in v):
-        raise UserError(f"{name} {text!r}: expected positive numbers like '1,2,4'")
-    return v
+    from collector.formats import numbers, vectors
 
-
-def _emit_json(obj: object) -> None:
-    from collector.services.offline import to_json
-
-    typer.echo(to_json(obj))
+    return vectors.parse_vector(text, None, name, "deg", numbers.ANGLE_LIMIT, positive=True).tolist()
 
 
 def cmd_report(
@@ -83,11 +70,10 @@ def cmd_report(
                                 neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg,
                                 beta_targets=_ints(beta_targets, "--beta-targets"), session=str(data),
                                 corrector=corrector, operator=operator, validation=validation)
-    for w in d["evaluation"]["warnings"]:
-        typer.echo(f"localcal: warning: {w}", err=True)
+    warn(d["evaluation"]["warnings"])
     written = report_html.write_report(d, out)
     if json_out:
-        _emit_json(d)
+        emit_json(d)
     else:
         typer.echo(f"wrote {written[-1]} and {len(written) - 1} figures")
 
@@ -116,16 +102,15 @@ def cmd_simulate(
     if out is not None:
         studies.write_pngs(out, {"fig14_simulation": studies.fig14(res)})
     if json_out:
-        _emit_json(res)
+        emit_json(res)
         return
     studies.print_simulation(res)
 
 
 def _signed_floats(text: str, name: str) -> list[float]:
-    try:
-        return [float(x) for x in text.split(",")]
-    except ValueError:
-        raise UserError(f"{name} {text!r}: expected numbers like '0.02,-0.016,0'") from None
+    from collector.formats import numbers, vectors
+
+    return vectors.parse_vector(text, None, name, "deg, one per joint", numbers.ANGLE_LIMIT).tolist()
 
 
 def cmd_study_domain(
@@ -147,13 +132,14 @@ def cmd_study_domain(
     from collector.services import studies
 
     res = studies.domain_study(robot=robot, spreads_deg=_floats(spreads_deg, "--spreads-deg"),
-                               fiducials=_ints(fiducials, "--fiducials"), threshold_mm=threshold_mm,
+                               fiducials=_ints(fiducials, "--fiducials", minimum=1),
+                               threshold_mm=threshold_mm,
                                n_targets=targets, n_tests=tests, error_scale=error_scale,
                                compliance_rad_per_nm=compliance, noise_mm=noise_mm, seed=seed, real=real)
     if out is not None:
         studies.write_pngs(out, studies.domain_figures(res))
     if json_out:
-        _emit_json(res)
+        emit_json(res)
         return
     studies.print_domain(res)
 

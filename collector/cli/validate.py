@@ -80,9 +80,9 @@ def _session_line(b: dict) -> str:
 
 
 def _parse(text: str | None, n: int, option: str, unit: str) -> object:
-    from collector.campaign import planning
+    from collector.formats import numbers, vectors
 
-    return None if text is None else planning.parse_numbers(text, n, option, unit)
+    return None if text is None else vectors.parse_vector(text, n, option, unit, numbers.POS_LIMIT)
 
 
 def cmd_plan(

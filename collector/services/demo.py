@@ -43,8 +43,8 @@ from collector.campaign.runner import run_session
 from collector.campaign.session import PLAN_FILE, read_poses
 from collector.data import IPA_UR10
 from collector.errors import UserError
-from collector.formats.importers import read_poses as read_file
-from collector.formats.importers import write_campaign_csv
+from collector.formats.campaign_csv import write_campaign_csv
+from collector.formats.measurements import read_poses as read_file
 from collector.reporting import report
 from collector.services import offline
 from drivers.base import MeasurementFailed, MotionRejected, Robot, Tracker

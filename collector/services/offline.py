@@ -24,14 +24,14 @@ from pathlib import Path
 
 import numpy as np
 
-from calib import calibrate, correct, correctors, evaluation, fileio, metrics, se3
+from calib import calibrate, correct, correctors, evaluation, metrics, se3
 from calib import table as tbl
 from calib.dataset import PoseSet
 from calib.kinematics import BUILTIN_MODELS, RobotModel
 from calib.table import CalibrationTable
 from collector.campaign import session
 from collector.errors import UserError
-from collector.formats import importers
+from collector.formats import campaign_csv, measurements, numbers, output_paths, sixdof, vectors
 from collector.reporting import report
 
 DEFAULT_HOLDOUT = 200
@@ -45,7 +45,7 @@ def parse_tool(text: str | None) -> np.ndarray | None:
     """'x,y,z' in mm → (3,) array: plain finite numbers within the plausible range."""
     if text is None:
         return None
-    return importers.parse_numbers(text, 3, "--tool-mm", importers.POS_LIMIT)
+    return vectors.parse_vector(text, 3, "--tool-mm", "x,y,z mm", numbers.POS_LIMIT)
 
 
 def resolve_model(
@@ -80,7 +80,7 @@ def load_data(
     if Path(path).is_dir():
         return session.read_poses(Path(path))
     try:
-        return importers.read_poses(path, fmt=fmt, preset=preset, mapping=mapping, plate=plate,
+        return measurements.read_poses(path, fmt=fmt, preset=preset, mapping=mapping, plate=plate,
                                     tool_mm=parse_tool(tool), separator=separator, decimal=decimal)
     except np.linalg.LinAlgError as exc:  # readers bound every value, so this is a bug: name the file
         raise UserError(f"{Path(path).name}: numerical failure while reading the poses ({exc})") from exc
@@ -130,9 +130,9 @@ def import_data(poses: PoseSet, out: Path) -> dict:
     The summary is computed first: a failure there must not have replaced a good output already."""
     summary = report.data_summary(poses)
     if poses.smr_mm is not None:
-        importers.write_campaign_csv(poses, out)
+        campaign_csv.write_campaign_csv(poses, out)
     else:
-        importers.write_6dof_csv(poses, out)
+        sixdof.write_6dof_csv(poses, out)
     summary["written"] = str(out)
     return summary
 
@@ -269,13 +269,8 @@ def parse_seed(text: str | None, model: RobotModel) -> np.ndarray | None:
     """--seed-deg 'q1,...,qn' (degrees) → (n,) radians: the arm configuration the poses are wanted in."""
     if text is None:
         return None
-    try:
-        v = np.array([float(c) for c in text.split(",")])
-    except ValueError:
-        v = np.array([])
-    if v.shape != (model.n_joints,) or not np.all(np.isfinite(v)) or np.any(np.abs(v) > 3600.0):
-        raise UserError(f"--seed-deg {text!r}: expected {model.n_joints} joint angles in degrees, 'q1,...'")
-    return np.radians(v)
+    return np.radians(vectors.parse_vector(text, model.n_joints, "--seed-deg", "joint angles q1,... deg",
+                                           numbers.JOINT_LIMIT))
 
 
 def seeds(q_file: np.ndarray | None, q_option: np.ndarray | None, model: RobotModel) -> np.ndarray | None:
@@ -340,14 +335,14 @@ def write_corrections(result: dict, out: Path) -> None:
     ik_ok, one row per pose, the header first (any CSV reader opens it; the warnings are on stderr and in
     the JSON, never inside the CSV). Written atomically."""
     if out.suffix.lower() == ".json":
-        importers.write_atomic(out, to_json(result) + "\n")
+        output_paths.write_checked(out, to_json(result) + "\n")
         return
     rows = result["poses"]
     cols = list(rows[0])
     lines = [",".join(cols)]
     lines += [",".join("" if r[c] is None else f"{r[c]:.9f}" if isinstance(r[c], float) else str(r[c])
                        for c in cols) for r in rows]
-    importers.write_atomic(out, "\n".join(lines) + "\n")
+    output_paths.write_checked(out, "\n".join(lines) + "\n")
 
 
 def load_table(path: Path) -> CalibrationTable:
@@ -357,7 +352,7 @@ def load_table(path: Path) -> CalibrationTable:
     if not path.exists():
         raise FileNotFoundError(f"no such table file: {path}")
     if not path.is_file():  # /dev/null, a FIFO: reading would mislead or block
-        raise UserError(f"{path}: is a {fileio.node_kind(path.stat().st_mode) or 'special file'}, "
+        raise UserError(f"{path}: is a {output_paths.node_kind(path.stat().st_mode) or 'special file'}, "
                         "not a table file")
     return tbl.load(path)
 

@@ -45,7 +45,7 @@ from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable
 from collector.errors import UserError
-from collector.formats import importers
+from collector.formats import measurements, tables
 
 GOAL_POS = ("Goal x", "Goal y", "Goal z")
 GOAL_RPY = ("Goal roll", "Goal pitch", "Goal yaw")
@@ -102,8 +102,8 @@ def read_commanded(path: Path) -> Commanded:
     if not has_commanded(path):
         raise UserError(f"{path.name}: no commanded poses (expected the ipa-ur10 columns "
                         f"{', '.join(GOAL_POS + GOAL_RPY)}); give a validation SESSION or such a file")
-    poses = importers.read_poses(path, preset="ipa-ur10")
-    t = importers.read_table(path, separator=";")
+    poses = measurements.read_poses(path, preset="ipa-ur10")
+    t = tables.read_table(path, separator=";")
     p_mm = 1000.0 * t.columns(list(GOAL_POS), ",")
     rpy = t.columns(list(GOAL_RPY), ",")
     if len(p_mm) != len(poses):

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign
-from collector.formats.importers import write_campaign_csv
+from collector.formats.campaign_csv import write_campaign_csv
 
 OUT = Path(__file__).parent / "campaign_small.csv"
 N_TARGETS, N_FIDUCIALS, SEED = 8, 16, 7
