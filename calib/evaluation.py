@@ -201,9 +201,14 @@ def _median_or_none(a: Array) -> float | None:
 
 
 def holdout_split(n_poses: int, H: int, seed: int, N: int) -> np.ndarray:
-    """The sorted test indices of a hold-out (the one split every hold-out figure uses)."""
-    if not 0 < H <= n_poses - max(N, 3):
-        raise ValueError(f"holdout of {H} poses needs at least {H + max(N, 3)} poses, have {n_poses}")
+    """The sorted test indices of a hold-out (the one split every hold-out figure uses).
+
+    At most n_poses - N - 1 test poses: each test pose's local fit takes its N nearest training poses,
+    and the correctors' cross-validation leaves one training pose out, so it needs N others."""
+    most = n_poses - max(N, 3) - 1
+    if not 0 < H <= most:
+        raise ValueError(f"holdout of {H} poses: give 1 to {most} ({n_poses} poses, {max(N, 3)} neighbours "
+                         "per local fit, one more left out by the cross-validation)")
     rng = np.random.default_rng(seed)
     return np.sort(rng.choice(n_poses, size=H, replace=False))
 

@@ -167,7 +167,7 @@ def test_import_6dof_round_trips_through_canonical_csv(tmp_path: Path, capsys: p
         # option values
         (["build", "{campaign}", "--robot", "ur10", "--loss", "huber", "-o", "t.json"], "add --solver"),
         (["build", "{campaign}", "--robot", "ur10", "--loss", "l3", "-o", "t.json"], "--loss 'l3': one of"),
-        (["eval", "{series}", "--preset", "ipa-ur10", "--holdout", "5000"], "holdout of 5000 poses needs"),
+        (["eval", "{series}", "--preset", "ipa-ur10", "--holdout", "5000"], "5000 poses: give 1 to 1478"),
         (["eval", "{series}", "--preset", "ipa-ur10", "--holdout", "0"], "Invalid value for '--holdout'"),
         (["eval", "{series}", "--preset", "ipa-ur10", "--neighbours", "2"], "value for '--neighbours'"),
         (["eval", "{campaign}", "--robot", "ur10", "--sigma-threshold-deg", "-1"], "'--sigma-threshold-deg'"),
@@ -439,3 +439,25 @@ def test_poses_file_joints_seed_each_pose_in_its_configuration(tmp_path: Path, c
         assert all(one[k] == pytest.approx(got[i][k], abs=1e-9) for k in one)
     code, _, err = run(["correct", str(table), str(tmp_path / "p.csv"), "--seed-deg", seed], capsys)
     assert code == 2 and "drop --seed-deg" in err
+
+
+def test_eval_holdout_accepts_its_stated_maximum(capsys: pytest.CaptureFixture) -> None:
+    """Series B (1,495 poses), 16 neighbours: the refusal of one too many names the true maximum, poses -
+    16 - 1 (the corrector cross-validation leaves one training pose out), and that maximum evaluates
+    every corrector on all of its test poses."""
+    from collector.data import SERIES_B as series
+
+    poses = measurements.read_poses(series, preset="ipa-ur10")
+    most = len(poses) - 16 - 1
+    assert (len(poses), most) == (1495, 1478)
+    argv = ["eval", str(series), "--preset", "ipa-ur10", "--neighbours", "16", "--corrector", "all"]
+    code, _, err = run([*argv, "--holdout", str(most + 1)], capsys)
+    assert code == 2 and err.strip().splitlines() == [
+        f"localcal: error: holdout of {most + 1} poses: give 1 to {most} (1495 poses, 16 neighbours per "
+        "local fit, one more left out by the cross-validation)"]
+    code, out, err = run([*argv, "--holdout", str(most), "--json"], capsys)
+    assert code == 0, err
+    doc = json.loads(out)
+    assert doc["mode"] == "holdout" and doc["n_test"] == most and doc["neighbours"] == 16
+    assert {k: v["n"] for k, v in doc["correctors"].items()} == dict.fromkeys(
+        ("global", "nearest-local", "field-idw", "field", "auto"), most)
