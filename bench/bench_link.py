@@ -156,7 +156,7 @@ def bench_ur(
 
     from calib.kinematics import RobotModel
     from drivers.base import MotionLimits
-    from drivers.ur_backend import URRobot
+    from drivers.ur.robot import URRobot
 
     repo = Path(__file__).resolve().parents[1]
     with tempfile.TemporaryDirectory() as tmp:

@@ -1,7 +1,8 @@
 """What the campaign engine needs of a robot and a tracker: two small runtime-checkable protocols.
 
-Backends (fake, ur-rtde, serial) implement these; nothing above drivers/ knows which one it has.
-Joint angles in radians, lengths in mm, speeds in rad/s and rad/s^2.
+Backends (fake, ur-rtde, serial, TPI) implement these; nothing above drivers/ knows which one it has, and
+nothing probes a device for undeclared attributes: what a device offers is declared here (tests check every
+backend with isinstance and its info()). Joint angles in radians, lengths in mm, speeds in rad/s and rad/s^2.
 """
 
 from __future__ import annotations
@@ -13,9 +14,12 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from drivers.guard import JointEnvelope
 
 # Below these a move takes so long that its wait bound would be meaningless (1e-300 deg/s passes > 0).
 MIN_SPEED_RAD_S = float(np.radians(0.1))
@@ -99,10 +103,35 @@ class MotionLimits:
     min_accel_rad_s2: float = MIN_ACCEL_RAD_S2
 
 
+@dataclass(frozen=True)
+class RobotInfo:
+    """What a robot backend knows of the arm it drives; None where it does not know (or cannot ask)."""
+
+    backend: str  # e.g. "fake", "ur-rtde"
+    model: str | None = None  # as the controller reports it, e.g. "UR10"
+    serial: str | None = None
+    software_version: str | None = None  # controller software / firmware, e.g. "5.11.0.108"
+    controller_state: str | None = None  # robot mode when connected, e.g. "running", "idle", "power_off"
+
+
 @runtime_checkable
 class Robot(Protocol):
-    limits: MotionLimits
+    """A joint-space robot. The attributes are part of the contract (callers read them, never probe)."""
 
+    limits: MotionLimits  # every move is checked against these before it is sent
+    limits_source: str  # where `limits` came from, in words for the operator ("ur10 model joint limits")
+    envelope: JointEnvelope | None  # the plan's joint envelope, narrower than limits; None = limits only
+    joint_names: tuple[str, ...] | None  # for messages; None when the backend has no model
+    arrive_tol_rad: float | None  # "arrived": every joint within this of the target at rest; None = exact
+    reconnects: int  # links re-established after a drop (a move in flight then is re-checked)
+
+    def controller_model(self) -> str | None:
+        """The robot model the controller reports (e.g. "UR10"); None when it cannot tell."""
+        ...
+    def controller_state(self) -> str:
+        """What the controller runs after close(), in words for the operator; "" when nothing to say."""
+        ...
+    def info(self) -> RobotInfo: ...
     def connect(self) -> None: ...
     def close(self) -> None: ...
     def __enter__(self) -> Robot: ...
@@ -133,6 +162,25 @@ class Weather:
     temperature_c: float
     pressure_mbar: float
     humidity_pct: float
+
+
+class TrackerMode(StrEnum):
+    """What a tracker measures: an SMR's centre (3D point) or a 6DoF probe's pose."""
+
+    POINT_3D = "3d"
+    POSE_6DOF = "6dof"
+
+
+@dataclass(frozen=True)
+class TrackerInfo:
+    """What a tracker backend knows of its instrument; None where it does not know."""
+
+    backend: str  # e.g. "fake", "serial", "emscon-tpi"
+    identity: str = ""  # the one-line identity, as in TrackerStatus
+    model: str | None = None
+    serial: str | None = None
+    software_version: str | None = None  # firmware / server version
+    mode: TrackerMode = TrackerMode.POINT_3D  # what it measures as opened
 
 
 @dataclass(frozen=True)
@@ -172,6 +220,14 @@ class PoseMeasurement:
 
 @runtime_checkable
 class Tracker(Protocol):
+    """A laser tracker. identity is "" until connect() has read it."""
+
+    identity: str
+    modes: tuple[TrackerMode, ...]  # what the backend can measure (a TPI tracker: 3d or 6dof, by URL)
+    mode: TrackerMode  # what it measures as opened: measure() needs POINT_3D
+    has_weather: bool  # its measurements and status carry the air (Weather) it measured in
+
+    def info(self) -> TrackerInfo: ...
     def connect(self) -> None: ...
     def close(self) -> None: ...
     def __enter__(self) -> Tracker: ...

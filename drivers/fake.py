@@ -2,11 +2,18 @@
 
 They implement drivers.base.Robot / Tracker, run every move through drivers.guard first, and report
 faults with the same exceptions the real backends raise.
+
+Scheme `fake` (drivers.registry): `fake` or `fake://[?cell=CONFIG.toml&state=STATE_FILE]`. The fakes of one
+process share one Cell per (config, state) pair, so a robot and a tracker opened by URL see the same arm;
+with `state=FILE` separate processes do too.
 """
 
 from __future__ import annotations
 
-from typing import Self
+import threading
+from pathlib import Path
+from typing import Any, Self
+from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -17,13 +24,71 @@ from drivers.base import (
     MeasurementFailed,
     MotionLimits,
     ProtectiveStop,
+    RobotInfo,
     RobotStatus,
     SafetyMode,
+    TrackerInfo,
+    TrackerMode,
     TrackerState,
     TrackerStatus,
 )
 from drivers.guard import JointEnvelope, check_motion
-from drivers.sim.cell import Cell
+from drivers.sim.cell import Cell, CellConfig
+
+SCHEME = "fake"
+OPTIONS = ("cell", "state")
+
+_cells: dict[tuple[str, str], Cell] = {}
+_cells_lock = threading.Lock()
+
+
+def shared_cell(config: str | Path | None = None, state: str | Path | None = None) -> Cell:
+    """The process-wide Cell for a config file and state file (None = the default cell, in memory)."""
+    key = (str(Path(config).resolve()) if config else "", str(Path(state).resolve()) if state else "")
+    with _cells_lock:
+        if key not in _cells:
+            _cells[key] = Cell(CellConfig.load(config), shared_state=state)
+        return _cells[key]
+
+
+def url_cell(url: str, cell: Cell | None) -> Cell:
+    """The cell a fake:// URL names (its ?cell= and ?state= options), or the given one."""
+    query = parse_qs(urlsplit(url).query) if "?" in url else {}
+    unknown = set(query) - set(OPTIONS)
+    if unknown:
+        raise DriverError(f"unknown option(s) {', '.join(sorted(unknown))} in '{url}' (known: cell, state)")
+    if cell is not None:
+        if query:
+            raise DriverError(f"'{url}': give either a cell object or ?cell=/?state= options, not both")
+        return cell
+    return shared_cell(query.get("cell", [None])[0], query.get("state", [None])[0])
+
+
+def open_robot(
+    url: str,
+    *,
+    limits: MotionLimits | None = None,
+    envelope: JointEnvelope | tuple[ArrayLike, ArrayLike] | None = None,
+    cell: Cell | None = None,
+    model: str | None = None,
+    **_context: Any,
+) -> FakeRobot:
+    """drivers.registry's entry for fake robots; `model` must name the cell's robot (a check, not a choice).
+    A fake needs no confirmation and has no read-only mode (it has no program to leave alone)."""
+    from calib.kinematics import RobotModel
+
+    robot = FakeRobot(url_cell(url, cell), limits=limits, envelope=envelope)
+    if model is not None and RobotModel.load(model).name != robot.cell.model.name:
+        raise DriverError(f"--model {model} does not match the fake cell's robot ({robot.cell.model.name})")
+    robot.url = url
+    return robot
+
+
+def open_tracker(url: str, *, cell: Cell | None = None, **_context: Any) -> FakeTracker:
+    """drivers.registry's entry for fake trackers."""
+    tracker = FakeTracker(url_cell(url, cell))
+    tracker.url = url
+    return tracker
 
 
 def default_limits(cell: Cell, max_speed_rad_s: float = 0.5, max_accel_rad_s2: float = 1.0) -> MotionLimits:
@@ -73,11 +138,23 @@ class FakeRobot(_InProcessDevice):
         self.envelope = JointEnvelope.of(envelope)
         self.url = "fake://"
         self.reconnects = 0  # an in-process cell never drops its link
+        self.arrive_tol_rad: float | None = None  # a move ends when the cell has settled on its target
         self._connected = False
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self.cell.model.joint_names
 
     def controller_model(self) -> str | None:
         """The model name of the in-process cell's robot (e.g. "ur10"), None when it has none."""
-        return getattr(getattr(self.cell, "model", None), "name", None) or None
+        return self.cell.model.name or None
+
+    def controller_state(self) -> str:
+        return ""  # no controller program to leave behind
+
+    def info(self) -> RobotInfo:
+        mode = self.status().mode if self._connected else None
+        return RobotInfo(backend="fake", model=self.controller_model(), controller_state=mode)
 
     def move_joints(
         self, q_rad: np.ndarray, speed_rad_s: float, accel_rad_s2: float, timeout_s: float = 60.0
@@ -125,12 +202,24 @@ class FakeTracker(_InProcessDevice):
     """drivers.base.Tracker on a Cell: averages n samples, keeps them raw, waits briefly for lock."""
 
     kind = "tracker"
+    modes = (TrackerMode.POINT_3D,)
+    mode = TrackerMode.POINT_3D
+    has_weather = False  # status() gives a fixed 20 degC, measurements no weather
 
     def __init__(self, cell: Cell, lock_timeout_s: float = 10.0):
         self.cell = cell
         self.lock_timeout_s = lock_timeout_s
         self.url = "fake://"
         self._connected = False
+
+    @property
+    def identity(self) -> str:
+        return self.cell.config.identity
+
+    def info(self) -> TrackerInfo:
+        parts = [p.strip() or None for p in self.identity.split(",")]  # "VENDOR,MODEL,SERIAL"
+        return TrackerInfo(backend="fake", identity=self.identity, model=parts[1] if len(parts) > 1 else None,
+                           serial=parts[2] if len(parts) > 2 else None)
 
     def status(self) -> TrackerStatus:
         ident = self.cell.config.identity

@@ -1,10 +1,12 @@
 """Checks every motion passes before it is sent to a robot: a refused move never reaches the arm.
 
 All angles in radians inside; messages give degrees and name the joint (1-based, with its name when known).
+is_loopback tells the loopback simulator from a real robot, which needs the operator's confirmation.
 """
 
 from __future__ import annotations
 
+import ipaddress
 from dataclasses import dataclass
 
 import numpy as np
@@ -149,3 +151,13 @@ def check_motion(
     q = check_joints(q_target, n, "target")
     check_joints(q_now, n, "current position")
     check_request(q, speed_rad_s, accel_rad_s2, limits, envelope, joint_names)
+
+
+def is_loopback(host: str) -> bool:
+    """True for localhost and 127.0.0.0/8 (and ::1): the loopback UR controller, never a real arm."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

@@ -24,6 +24,9 @@ Second guard behind the CRC (which lets about 1 in 65,536 multi-bit corruptions 
 than `plausible_mm` from the median of the call's samples of that SMR (at least 3) is dropped as a fault
 and asked for again, so a corrupted line that passes the CRC moves an average of N samples by less than
 plausible_mm / N.
+
+Scheme `serial` (drivers.registry): `serial:PORT_OR_URL[?baud=B&timeout_s=T&retries=R]`, PORT_OR_URL a device
+(serial:/dev/ttyUSB0) or a pyserial URL (serial:socket://127.0.0.1:7000, serial:spy://...).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from __future__ import annotations
 import time
 from collections import Counter
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -40,6 +44,8 @@ from drivers.base import (
     Measurement,
     MeasurementFailed,
     MeasurementOverdue,
+    TrackerInfo,
+    TrackerMode,
     TrackerState,
     TrackerStatus,
 )
@@ -62,6 +68,50 @@ from drivers.tracker_protocol import (
 
 PLAUSIBLE_MM = 0.5  # a static SMR's samples scatter by tens of um; a corrupted digit moves one by far more
 SAMPLE_RATE_HZ = 1000.0  # a laser tracker's usual output rate; the link's own limit is applied on top
+SCHEME = "serial"
+# SerialTracker settings a serial: URL may give after '?', with their ranges
+OPTIONS = {"baud": (int, 50, 4_000_000), "timeout_s": (float, 0.05, 60.0), "retries": (int, 0, 20)}
+
+
+def parse_url(url: str) -> tuple[str, dict[str, float]]:
+    """'serial:PORT[?baud=B&timeout_s=T&retries=R]' -> (port, SerialTracker options), range-checked.
+
+    Other query keys stay on the port when it is a pyserial URL (spy://...?file=..., socket://...?logging=...),
+    and are an error on a device path.
+    """
+    port, _, query = url[len("serial:") :].partition("?")
+    if not port:
+        raise DriverError("'serial:' needs a port or URL, e.g. serial:/dev/ttyUSB0 or serial:socket://HOST:PORT")
+    options: dict[str, float] = {}
+    rest: list[str] = []
+    for item in filter(None, query.split("&")):
+        key, eq, value = item.partition("=")
+        if key not in OPTIONS:
+            if "://" in port:
+                rest.append(item)
+                continue
+            known = ", ".join(OPTIONS)
+            raise DriverError(f"unknown option '{key}' in '{url}' (known: {known})")
+        kind, lo, hi = OPTIONS[key]
+        try:
+            number = kind(value)
+        except ValueError:
+            what = "an integer" if kind is int else "a number"
+            raise DriverError(f"option {key}={value} in '{url}' is not {what}") from None
+        if not (eq and lo <= number <= hi):
+            raise DriverError(f"option {key}={value} in '{url}' is outside [{lo:g}, {hi:g}]")
+        options[key] = number
+    return port + ("?" + "&".join(rest) if rest else ""), options
+
+
+def open_tracker(url: str, **_context: Any) -> SerialTracker:
+    """drivers.registry's entry: a SerialTracker on the URL's port (not yet connected)."""
+    port, options = parse_url(url)
+    tracker = SerialTracker(port, baudrate=int(options.get("baud", 115200)),
+                            timeout_s=float(options.get("timeout_s", 1.0)),
+                            retries=int(options.get("retries", 3)))
+    tracker.url = url
+    return tracker
 
 
 @dataclass
@@ -101,6 +151,10 @@ class _Burst:
 class SerialTracker:
     """A laser tracker on a serial line. Use as a context manager, or connect() / close()."""
 
+    modes = (TrackerMode.POINT_3D,)  # the line protocol has no 6DoF replies
+    mode = TrackerMode.POINT_3D
+    has_weather = False  # ST reports a temperature only
+
     def __init__(
         self,
         url: str,
@@ -122,6 +176,7 @@ class SerialTracker:
         self.plausible_mm = plausible_mm
         self.link = SerialAdapter(url, baudrate=baudrate, timeout_s=timeout_s)
         self.identity = ""
+        self._ident: Identity | None = None  # the ID reply, once connected
         self._seq = 0
         self._valid_frames = 0  # well-formed frames seen (tells a slow tracker from one speaking garbage)
 
@@ -140,7 +195,16 @@ class SerialTracker:
                                   f"{self.retries + 1} ID commands ({frames} frames of other sequence "
                                   f"numbers or kinds: replaying, or another program talks to it)") from None
             raise self._connect_error(e, late) from None
-        self.identity = ident.text
+        self.identity, self._ident = ident.text, ident
+
+    def info(self) -> TrackerInfo:
+        """From the ID reply (vendor, model, serial, firmware); only the backend before connect()."""
+        i = self._ident
+        if i is None:
+            return TrackerInfo(backend="serial")
+        model = f"{i.vendor} {i.model}".strip() or None
+        return TrackerInfo(backend="serial", identity=self.identity, model=model, serial=i.serial or None,
+                           software_version=i.firmware or None)
 
     def _late_frame(self, wait_s: float) -> bool:
         """After the last try: does a well-formed frame still arrive within wait_s (a slow tracker)?"""

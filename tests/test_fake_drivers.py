@@ -18,9 +18,10 @@ from drivers.base import (
     stop_and_confirm,
 )
 from drivers.fake import FakeRobot, FakeTracker
-from drivers.guard import JointEnvelope
-from drivers.registry import is_loopback, open_robot, open_tracker, parse_ur_url, shared_cell
+from drivers.guard import JointEnvelope, is_loopback
+from drivers.registry import open_robot, open_tracker, shared_cell
 from drivers.sim.cell import Cell, CellConfig
+from drivers.ur.url import parse_url as parse_ur_url
 
 
 @pytest.fixture
@@ -142,7 +143,7 @@ def test_registry_real_robot_needs_confirmation() -> None:
 
 def test_registry_ur_limits_come_from_the_model_and_are_named() -> None:
     pytest.importorskip("rtde_control")
-    from drivers.registry import UR_DEFAULT_LIMITS
+    from drivers.ur.url import UR_DEFAULT_LIMITS
 
     plain = open_robot("ur://127.0.0.2")  # not connected: nothing is contacted
     assert plain.limits_source == UR_DEFAULT_LIMITS

@@ -10,8 +10,9 @@ import pytest
 
 from collector.services.hardware import tracker_status
 from drivers.base import DriverError, MeasurementFailed, TrackerState
-from drivers.registry import open_tracker, parse_serial_url
+from drivers.registry import open_tracker
 from drivers.serial_tracker import SerialTracker
+from drivers.serial_tracker import parse_url as parse_serial_url
 from drivers.sim import tracker_emulator
 from drivers.sim.cell import Cell
 from drivers.sim.tracker_emulator import FaultPlan, TrackerEmulator, serve_pty

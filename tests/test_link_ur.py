@@ -27,8 +27,9 @@ import pytest
 
 from collector import cli
 from drivers.base import DriverError
-from drivers.registry import is_loopback, parse_ur_url
+from drivers.guard import is_loopback
 from drivers.sim.cell import Cell, CellConfig
+from drivers.ur.url import parse_url as parse_ur_url
 
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(60)]
 REPO = Path(__file__).resolve().parents[1]
@@ -84,7 +85,7 @@ PRELUDE = """
 import json, sys, time
 import numpy as np
 from drivers.base import MotionLimits, ProtectiveStop, ConnectionLost, DriverError, MotionRejected
-from drivers.ur_backend import URRobot
+from drivers.ur.robot import URRobot
 HOST = sys.argv[1]
 def emit(**kw):
     print(json.dumps(kw), flush=True)
@@ -121,7 +122,7 @@ def moved_deg(cell: Cell) -> float:
 
 
 def workers_of(host: str) -> list[int]:
-    """Pids of ur-rtde worker processes (drivers.ur_backend.worker_main) talking to host."""
+    """Pids of ur-rtde worker processes (drivers.ur.worker.worker_main) talking to host."""
     pids = []
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
@@ -538,7 +539,7 @@ def test_peak_joint_speed_and_acceleration_stay_within_the_commanded_ones() -> N
     assert 0.8 * v < np.abs(speed[ok_v]).max() <= 1.02 * v
     assert np.abs(accel[ok_a]).max() <= 1.05 * a
     # the controller's own cap, whatever it is sent
-    from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
+    from drivers.ur.wire import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
 
     q1 = cell.target_joints() + np.radians([90.0, 0, 0, 0, 0, 0])
     cell.halt()

@@ -99,7 +99,7 @@ def test_a_degenerate_entry_is_never_chosen(table_with_a_degenerate_entry, choic
 
 # ---- "arrived" means within the tolerance AND at rest -----------------------------------------------
 def test_a_move_is_not_arrived_while_the_arm_still_moves(arm: FakeArm, monkeypatch) -> None:  # noqa: F811
-    import drivers.ur_backend as ub
+    import drivers.ur.worker as ub
 
     robot = connected()
     moving = np.full(6, 0.05)  # at the target, but passing through it at 0.05 rad/s

@@ -25,7 +25,8 @@ from drivers.base import (
     SafetyMode,
 )
 from drivers.guard import JointEnvelope
-from drivers.ur_backend import URRobot, import_rtde
+from drivers.ur.robot import URRobot
+from drivers.ur.worker import import_rtde
 
 LIMITS = MotionLimits(np.full(6, -np.pi), np.full(6, np.pi), max_speed_rad_s=0.5, max_accel_rad_s2=1.0)
 

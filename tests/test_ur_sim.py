@@ -1,4 +1,4 @@
-"""The unmodified ur-rtde client and drivers.ur_backend.URRobot against the fake UR controller.
+"""The unmodified ur-rtde client and drivers.ur.robot.URRobot against the fake UR controller.
 
 Both sides run in their own processes (the ur-rtde constructors hold the GIL), each test on its own
 loopback address, every process bounded by a timeout. The controller and the test share the Cell's state
@@ -89,7 +89,7 @@ def next_json(proc: subprocess.Popen) -> dict:
 
 BACKEND_PRELUDE = """
 from drivers.base import MotionLimits, ProtectiveStop, ConnectionLost, DriverError
-from drivers.ur_backend import URRobot
+from drivers.ur.robot import URRobot
 LIMITS = MotionLimits(np.full(6, -2 * np.pi), np.full(6, 2 * np.pi), 3.0, 10.0)  # the UR10's joint range
 robot = URRobot(HOST, LIMITS, reconnect_timeout_s=3.0)
 robot.connect()
@@ -261,7 +261,7 @@ def test_controller_refuses_bad_arguments_in_one_line(args: list[str], message: 
 
 # ---- dropped connections (SIGUSR2 closes every socket; the controller and its control script stay up) ----
 # ur-rtde 1.6.5's control interface segfaults in its own receive thread after such a drop (see
-# drivers/ur_backend.py), so these tests check the client's exit code: -11 / 139 would fail them.
+# drivers/ur/worker.py), so these tests check the client's exit code: -11 / 139 would fail them.
 
 @pytest.mark.parametrize("wait_s", [0.0, 0.5], ids=["move-at-once", "move-later"])
 def test_drop_while_idle_then_move_reconnects(tmp_path: Path, wait_s: float) -> None:
@@ -411,7 +411,7 @@ def test_controller_survives_a_burst_of_signals_and_ends_on_sigterm(tmp_path: Pa
 
 def test_controller_moves_no_faster_than_a_ur_joint_may() -> None:
     from drivers.sim.ur_controller import FakeURController, sim_move_time_s
-    from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
+    from drivers.ur.wire import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S
 
     cell = Cell(CellConfig.default().replace(time_scale=1.0))
     ctl = FakeURController("127.0.0.1", cell)  # not started: no port is bound

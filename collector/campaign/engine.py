@@ -332,7 +332,7 @@ class Engine:
         raise last
 
     def _robot_reconnect_count(self) -> int:
-        return int(getattr(self.robot, "reconnects", 0) or 0)
+        return self.robot.reconnects
 
     def _note_reconnects(self) -> None:
         """One "reconnect" event for each link the robot driver re-established since the last look."""

@@ -155,7 +155,7 @@ def _family(name: str) -> str:
 
 def _check_model(folder: Path, plan: Plan, robot: Robot, robot_url: str) -> None:
     """Refuse a plan made for another robot model than the controller reports (before the first move)."""
-    reported = robot.controller_model() if hasattr(robot, "controller_model") else None
+    reported = robot.controller_model()
     wanted = str(plan.robot.get("name", ""))
     if reported and wanted and _family(reported) != _family(wanted):
         raise UserError(f"{folder}: the plan is for {wanted}, but the controller at {robot_url} reports a "

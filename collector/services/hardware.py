@@ -108,15 +108,13 @@ def robot_move(
         max_speed_rad_s=float(np.radians(MAX_SPEED_DEG_S)),
         max_accel_rad_s2=float(np.radians(MAX_ACCEL_DEG_S2)),
     )
-    limits = (f"{getattr(robot, 'limits_source', 'backend limits')}; speed "
+    limits = (f"{robot.limits_source}; speed "
               f"{np.degrees(robot.limits.min_speed_rad_s):g}..{np.degrees(robot.limits.max_speed_rad_s):g} "
               f"deg/s, accel {np.degrees(robot.limits.min_accel_rad_s2):g}.."
               f"{np.degrees(robot.limits.max_accel_rad_s2):g} deg/s^2")
     speed, accel = float(np.radians(speed_deg_s)), float(np.radians(accel_deg_s2))
     # every check that needs no robot, before any link is opened (a 5.x controller would get a script)
-    names = getattr(robot, "joint_names", None) or getattr(getattr(robot, "cell", None), "model", None)
-    check_request(q, speed, accel, robot.limits, getattr(robot, "envelope", None),
-                  getattr(names, "joint_names", names))
+    check_request(q, speed, accel, robot.limits, robot.envelope, robot.joint_names)
     try:
         with stop_on_signals(robot), robot:
             try:
@@ -134,10 +132,9 @@ def robot_move(
         "target_deg": [round(float(v), 4) for v in np.degrees(q)],
         "joints_deg": [round(float(v), 4) for v in np.degrees(q_back)],
     }
-    tol = getattr(robot, "arrive_tol_rad", None)
-    if tol is not None:  # what "arrived" means: every joint read back within this of the target
-        out["arrive_tol_deg"] = round(float(np.degrees(tol)), 6)
-    state = robot.controller_state() if hasattr(robot, "controller_state") else ""
+    if robot.arrive_tol_rad is not None:  # what "arrived" means: every joint read back within this of it
+        out["arrive_tol_deg"] = round(float(np.degrees(robot.arrive_tol_rad)), 6)
+    state = robot.controller_state()
     if state:
         out["controller"] = state
     return out

@@ -54,7 +54,7 @@ import numpy as np
 from calib import se3
 from drivers.base import MotionRejected, ProtectiveStop
 from drivers.sim.cell import Cell, CellConfig
-from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S, recv_exact
+from drivers.ur.wire import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S, recv_exact
 
 log = logging.getLogger("ur_controller")
 

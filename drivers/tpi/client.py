@@ -27,6 +27,7 @@ from __future__ import annotations
 import math
 import socket
 import time
+from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
@@ -37,6 +38,8 @@ from drivers.base import (
     Measurement,
     MeasurementFailed,
     PoseMeasurement,
+    TrackerInfo,
+    TrackerMode,
     TrackerState,
     TrackerStatus,
     Weather,
@@ -44,6 +47,7 @@ from drivers.base import (
 from drivers.tpi import wire
 from drivers.tpi.wire import Cmd, CommandAnswer, CommandPacket, ErrorPacket, Status
 
+SCHEME = "tpi"
 DEFAULT_PORT = 700
 INIT_TIMEOUT_S = 90.0  # MuffinSpawn/Leica CESAPI/command.py waits 90 s for Initialize, 5 s for the others
 HOLDERS = (1, 2, 3)
@@ -72,6 +76,15 @@ class TpiTimeout(ConnectionLost):
 
 class TpiGarbage(ConnectionLost):
     """The tracker sent bytes that are not TPI packets; the connection was closed."""
+
+
+class TrackerInUse(DriverError):
+    """The emScon server refused us: it takes one client and another program is connected."""
+
+
+def open_tracker(url: str, **_context: Any) -> TpiTracker:
+    """drivers.registry's entry: a TpiTracker for the URL (not yet connected)."""
+    return TpiTracker.from_url(url)
 
 
 def parse_tpi_url(url: str) -> tuple[str, int, dict[str, object]]:
@@ -114,7 +127,7 @@ def _failure(what: str, status: int, holder: int | None = None) -> DriverError:
         exc.state = RETRYABLE[Status(status)]  # type: ignore[attr-defined]
         return exc
     if status == Status.MULTI_CONNECTIONS_NOT_ALLOWED:
-        return DriverError(f"{text}: another program is connected to the tracker (it takes one client): "
+        return TrackerInUse(f"{text}: another program is connected to the tracker (it takes one client): "
                            "close it, then try again")
     return DriverError(text)
 
@@ -122,13 +135,17 @@ def _failure(what: str, status: int, holder: int | None = None) -> DriverError:
 class TpiTracker:
     """A Leica tracker through emScon TPI. Use as a context manager, or connect() / close()."""
 
+    modes = (TrackerMode.POINT_3D, TrackerMode.POSE_6DOF)  # chosen when opened: ?mode=3d|6dof
+    has_weather = True  # every result and status carries the air it was measured in
+
     def __init__(self, host: str, port: int = DEFAULT_PORT, timeout_s: float = 5.0, mode: str = "3d",
                  reflector: int | None = None, temperature_c: float | None = None,
                  pressure_mbar: float | None = None, humidity_pct: float | None = None,
                  sample_rate_hz: float = 200.0, init_timeout_s: float = INIT_TIMEOUT_S) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        self.host, self.port, self.timeout_s, self.mode = host, int(port), float(timeout_s), mode
+        self.host, self.port, self.timeout_s = host, int(port), float(timeout_s)
+        self.mode = TrackerMode(mode)
         self.reflector = reflector
         self.environment = {"temperature_c": temperature_c, "pressure_mbar": pressure_mbar,
                             "humidity_pct": humidity_pct}
@@ -136,6 +153,8 @@ class TpiTracker:
         self.init_timeout_s = float(init_timeout_s)
         self.url = f"tpi://{host}:{self.port}"
         self.identity = ""
+        self._serial: str | None = None  # from GetSystemStatus, once connected
+        self._version: str | None = None
         self.reflectors: dict[int, str] = {}
         self.weather: Weather | None = None
         self._sock: socket.socket | None = None
@@ -153,6 +172,11 @@ class TpiTracker:
         tracker.url = url
         return tracker
 
+    def info(self) -> TrackerInfo:
+        """Serial number and emScon version from GetSystemStatus (None before connect())."""
+        return TrackerInfo(backend="emscon-tpi", identity=self.identity, model=None, serial=self._serial,
+                           software_version=self._version, mode=self.mode)
+
     @property
     def where(self) -> str:
         return f"{self.host}:{self.port}"
@@ -165,8 +189,8 @@ class TpiTracker:
         while True:
             try:
                 return self._connect_once()
-            except DriverError as exc:
-                if "MultiConnectionsNotAllowed" not in str(exc) or time.monotonic() > deadline:
+            except TrackerInUse:
+                if time.monotonic() > deadline:
                     raise
                 time.sleep(0.1)
 
@@ -195,6 +219,7 @@ class TpiTracker:
         major, minor, build, serial = (st.values[4], st.values[5], st.values[6], st.values[9]) if st.values \
             else (0, 0, 0, 0)
         self.identity = f"Leica emScon {major}.{minor}.{build}, tracker serial {serial}"
+        self._serial, self._version = (str(serial), f"{major}.{minor}.{build}") if st.values else (None, None)
         if not self._initialized():
             self._command(Cmd.INITIALIZE, timeout_s=self.init_timeout_s, what="Initialize")
         self._command(Cmd.SET_UNITS, (wire.LENGTH_MM, wire.ANGLE_DEG, wire.TEMPERATURE_C, wire.PRESSURE_MBAR,
