@@ -25,6 +25,14 @@ from drivers.base import (
     SafetyMode,
 )
 from drivers.guard import JointEnvelope
+from drivers.ur import wire
+from drivers.ur.errors import (
+    ControlInUse,
+    ControlNotStarted,
+    HandshakeTimeout,
+    ScriptNotRunning,
+    Unreachable,
+)
 from drivers.ur.robot import URRobot
 from drivers.ur.worker import import_rtde
 
@@ -42,11 +50,14 @@ class FakeArm:
         self.stop_on_move = False
         self.runtime = 2  # RTDE runtime_state: 2 PLAYING, 1 STOPPED
         self.controls = 0  # control interfaces constructed (each one uploads the control script)
+        self.control_error: str | None = None  # the control constructor raises this, as ur-rtde's C++ does
 
 
 def fake_modules(arm: FakeArm) -> tuple[types.ModuleType, types.ModuleType]:
     class Control:
         def __init__(self, host: str, frequency: float = -1.0) -> None:
+            if arm.control_error is not None:
+                raise RuntimeError(arm.control_error)
             self.host = host
             arm.controls += 1
             arm.runtime = 2  # the constructor uploads and starts the control script
@@ -346,3 +357,42 @@ def test_controller_model_is_none_without_a_dashboard_and_never_hangs() -> None:
         assert time.monotonic() - t < 2.0 + 1.0 and got == ["get robot model"]
     free = f"127.{10 + os.getpid() % 240}.8.1"  # nothing listens there: refused at once
     assert URRobot(free, LIMITS).controller_model() is None
+
+
+# ---- typed faults: raised where the condition is known, each still a drivers.base error ----------------
+@pytest.mark.parametrize("cxx, kind, message", [
+    ("One of the RTDE input registers are already in use! Currently you must disable the EtherNet/IP adapter",
+     ControlInUse, "another client already controls the UR controller at 192.0.2.10 (its RTDE input "
+                   "registers are in use): one control client at a time; end the other one first"),
+    ("RTDE control script is not running!", ControlNotStarted,
+     "cannot start control of the UR controller at 192.0.2.10: RTDE control script is not running! (is the "
+     "robot powered, brakes released, in remote control?)"),
+])
+def test_a_control_interface_that_does_not_start_is_typed(arm: FakeArm, cxx: str, kind: type,
+                                                          message: str) -> None:
+    arm.control_error = cxx
+    with pytest.raises(kind) as err:
+        connected()
+    assert isinstance(err.value, DriverError) and str(err.value) == message
+
+
+def test_a_move_the_running_script_does_not_run_is_script_not_running(arm: FakeArm,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    robot = connected()
+    monkeypatch.setattr(robot._ctrl, "moveJ", lambda *a: False)  # refused, the script still running
+    with pytest.raises(ScriptNotRunning, match="did not run the move \\(control script not running\\)"):
+        robot.move_joints(np.full(6, 0.1), 0.1, 0.1)
+    assert robot.reconnects == 0
+
+
+def test_the_rtde_probe_tells_a_silent_listener_from_nothing_there() -> None:
+    host = f"127.{10 + os.getpid() % 240}.8.{random.randint(2, 254)}"
+    with socket.create_server((host, wire.RTDE_PORT)) as srv:  # accepts (backlog), never answers
+        t = time.monotonic()
+        with pytest.raises(HandshakeTimeout, match="did not answer the RTDE handshake within 0.3 s"):
+            wire.probe_rtde(host, 0.3)
+        assert time.monotonic() - t < 0.3 + 1.0
+        srv.close()
+    with pytest.raises(Unreachable, match=f"cannot connect to the UR controller at {host} .*refused"):
+        wire.probe_rtde(host, 0.3)
+
