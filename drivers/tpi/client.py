@@ -124,7 +124,7 @@ def _failure(what: str, status: int, holder: int | None = None) -> DriverError:
     text = f"tracker: {where}{what}: {wire.status_name(status)}"
     if status in RETRYABLE:
         exc = MeasurementFailed(text)
-        exc.state = RETRYABLE[Status(status)]  # type: ignore[attr-defined]
+        exc.state = RETRYABLE[Status(status)]
         return exc
     if status == Status.MULTI_CONNECTIONS_NOT_ALLOWED:
         return TrackerInUse(f"{text}: another program is connected to the tracker (it takes one client): "
@@ -401,7 +401,7 @@ class TpiTracker:
 
     def _failed(self, what: str, status: int, holder: int | None) -> DriverError:
         exc = _failure(what, status, holder)
-        if getattr(exc, "state", None) is TrackerState.BEAM_BROKEN:
+        if isinstance(exc, MeasurementFailed) and exc.state is TrackerState.BEAM_BROKEN:
             self._relock = True
         return exc
 

@@ -242,7 +242,7 @@ class URRobot:
                 raise ReceiveSilent(str(exc)) from None
             except DriverError as exc:
                 raise DriverError(f"cannot connect to the UR controller at {self.host}: {exc}") from None
-        _, rtde_receive = self._modules  # type: ignore[misc]
+        _, rtde_receive = self._modules or import_rtde()
         try:
             with native_output_to_log():
                 rcv = rtde_receive.RTDEReceiveInterface(self.host, self.frequency, RECEIVE_FIELDS)
@@ -272,7 +272,7 @@ class URRobot:
         try:
             if self.isolate_control:
                 return Worker("control", self.host, self.frequency, timeout_s, self._stop_accel())
-            rtde_control, _ = self._modules  # type: ignore[misc]
+            rtde_control, _ = self._modules or import_rtde()
             return construct_control(rtde_control, self.host, self.frequency)
         except DriverError as exc:
             raise self._control_failed(exc) from None
