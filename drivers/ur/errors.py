@@ -1,13 +1,14 @@
 """The UR backend's faults, typed where the condition is known (no caller reads a message to classify it).
 
-All are drivers.base errors, so code that catches DriverError / ConnectionLost keeps working. The worker
-process (drivers.ur.worker) sends the class name with the message; the parent raises the same class.
+All are drivers.base.DriverError subclasses (connect-time faults, as before the split), so code that catches
+DriverError keeps working. A worker process (drivers.ur.worker) sends the class name of its setup failure
+with the message; the parent raises the same class.
 ur-rtde reports its own faults only as C++ exception text: classify_rtde() is the one place that reads it.
 """
 
 from __future__ import annotations
 
-from drivers.base import ConnectionLost, DriverError
+from drivers.base import DriverError
 
 
 class HandshakeTimeout(DriverError):
@@ -34,10 +35,9 @@ class ScriptNotRunning(DriverError):
     """The controller did not run a move: its control script is not running (and no reconnect helped)."""
 
 
+# what a worker's setup can fail with, by name (it cannot pickle exceptions across its JSON line)
 WORKER_ERRORS: dict[str, type[DriverError]] = {
-    cls.__name__: cls
-    for cls in (HandshakeTimeout, Unreachable, ReceiveSilent, ControlInUse, ControlNotStarted, ConnectionLost)
-}
+    cls.__name__: cls for cls in (ReceiveSilent, ControlInUse, ControlNotStarted)}
 
 
 def from_worker(kind: str | None, message: str) -> DriverError:
