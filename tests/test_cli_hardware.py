@@ -101,7 +101,9 @@ def test_tracker_status_text(app: typer.Typer) -> None:
 @pytest.mark.parametrize(
     ("argv", "message"),
     [
-        (["robot", "move", "fake", "--joints", "0,-90,x,-90,-90,0"], "--joints: value 3 'x' is not a number"),
+        (["robot", "move", "fake", "--joints", "0,-90,x,-90,-90,0"],
+         "--joints '0,-90,x,-90,-90,0': expected one or more numbers"),
+        (["robot", "move", "fake", "--joints", "1_0,-90,90,-90,-90,0"], "--joints '1_0,-90,90,-90,-90,0'"),
         (["robot", "move", "fake", "--joints", "0,-90,90"], "got 3 values, the robot has 6 joints"),
         (["robot", "move", "fake", "--joints", "0,-90,400,-90,-90,0"], "joint 3 (joint3) target 400.000 deg"),
         (["robot", "move", "fake", "--joints", "0,-90,90,-90,-90,0", "--speed-deg-s", "45"],

@@ -22,18 +22,11 @@ MAX_ACCEL_DEG_S2 = 60.0
 
 
 def parse_joints_deg(text: str, n_joints: int | None = None) -> np.ndarray:
-    """'a,b,c,d,e,f' in degrees -> radians; UserError naming the bad value."""
-    parts = [p.strip() for p in text.split(",")]
-    values = []
-    for i, p in enumerate(parts, start=1):
-        try:
-            v = float(p)
-        except ValueError:
-            msg = f"--joints: value {i} '{p}' is not a number (degrees, e.g. 0,-90,90,-90,-90,0)"
-            raise UserError(msg) from None
-        if not np.isfinite(v):
-            raise UserError(f"--joints: value {i} '{p}' is not a finite number")
-        values.append(v)
+    """'a,b,c,d,e,f' in degrees -> radians, through the one strict number parser; UserError naming the
+    bad value (a hand-commanded move takes no '1_0' for 10 and no non-ASCII digits)."""
+    from collector.formats import numbers, vectors
+
+    values = vectors.parse_vector(text, None, "--joints", "deg", numbers.JOINT_LIMIT)
     if n_joints is not None and len(values) != n_joints:
         raise UserError(f"--joints: got {len(values)} values, the robot has {n_joints} joints")
     return np.radians(values)
