@@ -101,13 +101,16 @@ def test_against_sim_cell_protective_stop_dropped_link_and_kill_9_lose_nothing(t
     cell_file = tmp_path / "cell.toml"
     cell_file.write_text("[motion]\ntime_scale = 0.01\n")
     plan_file = _plan(tmp_path, 1, 16, 4, settle_s=0.01)  # 17 poses: each interruption leaves work to do
+    a, b = tmp_path / "a", tmp_path / "b"
+    # the reference on a simulator of its own: a second run on the same one would be every pose's second
+    # arrival, which draws its own repeatability (as a real arm does)
+    with sim_cell_process(cell_file) as (robot, tracker, _):
+        r = _run([str(a), "--plan", str(plan_file), "--robot", robot, "--tracker", tracker])
+        assert r.returncode == 0 and "campaign complete: 17 of 17" in r.stdout, r.stderr[-800:]
+    want = _csv(a, tmp_path / "a.csv")
     with sim_cell_process(cell_file) as (robot, tracker, sim):
         host = robot[len("ur://"):]
-        a, b = tmp_path / "a", tmp_path / "b"
         base = ["--robot", robot, "--tracker", tracker]
-        r = _run([str(a), "--plan", str(plan_file), *base])
-        assert r.returncode == 0 and "campaign complete: 17 of 17" in r.stdout, r.stderr[-800:]
-        want = _csv(a, tmp_path / "a.csv")
 
         # protective stop (the controller's SIGUSR1) mid-campaign: the run stops and says how to go on
         p = subprocess.Popen([*LOCALCAL, "run", str(b), "--plan", str(plan_file), *base],

@@ -120,6 +120,38 @@ def test_repeatability_matches_iso_9283_figure(cfg: CellConfig) -> None:
     assert 0.035 < rp < 0.065, rp  # configured 0.05 mm
 
 
+def test_each_arrival_at_a_pose_draws_its_own_repeatability(cfg: CellConfig) -> None:
+    """ISO 9283 cycles on the cell: every return to a pose lands elsewhere (RP_l near the configured
+    figure), re-commanding the pose the arm is at does not move it, and the same history lands the same."""
+    from calib import iso9283
+
+    cells = [Cell(cfg.replace(compliance_deg_per_nm=0.0)) for _ in range(2)]
+    p, other = cells[0].actual_joints(), cells[0].actual_joints() + np.radians(3.0)
+    landed = []
+    for cycle in range(60):
+        for c in cells:
+            c.command_joints(other, 0.5, 1.0)
+            c.command_joints(p, 0.5, 1.0)
+        T = cells[0].truth().flange_true
+        assert np.array_equal(T, cells[1].truth().flange_true)  # reproducible for a given history
+        if cycle % 7 == 0:  # a resume re-commands the pose the arm is at: the same landing
+            cells[0].command_joints(p, 0.5, 1.0)
+            assert np.array_equal(cells[0].truth().flange_true, T)
+        landed.append(T)
+    landed = np.array(landed)
+    assert len({tuple(np.round(T[:3, 3], 9)) for T in landed}) == 60  # every arrival its own draw
+    st = iso9283.pose_statistics(landed.mean(axis=0)[None], landed[None])
+    assert 0.035 < st.RP_l_mm[0] < 0.065, st.RP_l_mm  # configured 0.05 mm
+    # a stop short of the pose does not use up an arrival: the move that gets there lands as it would have
+    a, b = (Cell(cfg) for _ in range(2))
+    for c in (a, b):
+        c.command_joints(other, 0.5, 1.0)
+    a.command_joints(p, 0.5, 1.0)
+    b.command_joints(p + 0.5 * (other - p), 0.5, 1.0)  # stopped halfway
+    b.command_joints(p, 0.5, 1.0)
+    np.testing.assert_array_equal(a.truth().flange_true, b.truth().flange_true)
+
+
 def test_beam_states(cfg: CellConfig) -> None:
     cell = Cell(cfg)
     assert cell.measure(1, 3)[1] == TrackerState.OK

@@ -159,18 +159,12 @@ def cmd_plan(
     if setup.view is None:
         typer.echo("localcal: note: no tracker position: the visibility checks are skipped (give --cell or "
                    "--tracker-pose)", err=True)
-    link = setup.view.link_radius_mm if setup.view is not None else 60.0
-    tp, edge, c, _ = validate.make_test(tab, model, centre, cube_size_mm, R, plane, name,
-                                        offline.parse_seed(seed_deg, model), setup, link)
-    if not tp.ik_ok.all():
-        bad = ", ".join(f"P{i + 1}" for i in np.flatnonzero(~tp.ik_ok))
-        raise UserError(f"no joints for {bad} in the seed's arm configuration: choose another cube")
-    extra = validate.validation_extra(tp, tab, str(table), c, edge, plane, cycles) | setup.info
-    plan = validate.cycle_plan(model, tp, cycles, speed_deg_s=opts.speed_deg_s,
-                               accel_deg_s2=opts.accel_deg_s2, settle_s=settle_s, samples=samples,
-                               extra=extra)
-    plan.checks = validate.check_plan(plan, model, setup, link)
-    bad = validate.plan_failures(plan.checks)
+    t = validate.plan_test(tab, model, name, setup, cycles=cycles, table_path=str(table), centre_mm=centre,
+                           edge_mm=cube_size_mm, R=R, plane=plane, q_seed=offline.parse_seed(seed_deg, model),
+                           speed_deg_s=opts.speed_deg_s, accel_deg_s2=opts.accel_deg_s2, settle_s=settle_s,
+                           samples=samples)
+    plan, tp, edge, c, bad = t.plan, t.poses, t.edge_mm, t.centre_mm, t.failures
+    extra = plan.extra
     summary = planning.summary(plan) | {"validation": extra["validation"]}
     if not bad or force:
         written, notes = planning.write_plan(plan, out)

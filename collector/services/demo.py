@@ -10,7 +10,10 @@
 4. Use: "job" poses near each target, known only in the tracker frame, corrected with the global and
    with the local calibration and driven to; the tracker measures where the plate really landed. Joints
    of an unconverged IK are never driven to, and both calibrations are compared on the same poses.
-5. Real data: the hold-out comparison on the shipped ipa-ur10 series B (UR10 + Leica tracker).
+5. Prove it: the ISO 9283 test (collector.services.validate) on the same cell and processes, nominal
+   (the robot's model and the global registration) vs corrected (the table's field corrector): P1-P5 on
+   the largest cube that passes every check, a few cycles, AP and RP of each.
+6. Real data: the hold-out comparison on the shipped ipa-ur10 series B (UR10 + Leica tracker).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from calib import correct, evaluation, se3, table, triplet
+from calib import correct, correctors, evaluation, se3, table, triplet
 from calib.kinematics import RobotModel
 from calib.plan import HOLDERS, Plan, fiducial_offsets
 from collector.campaign.engine import RunOptions
@@ -46,7 +49,7 @@ from collector.errors import UserError
 from collector.formats.importers import read_poses as read_file
 from collector.formats.importers import write_campaign_csv
 from collector.reporting import report
-from collector.services import offline
+from collector.services import offline, validate
 from drivers.base import MeasurementFailed, MotionRejected, Robot, Tracker
 from drivers.guard import JointEnvelope
 from drivers.registry import open_robot, open_tracker
@@ -58,6 +61,16 @@ ACCEL_DEG_S2 = 40.0
 ENVELOPE_MARGIN_DEG = 2.0
 DEFAULT_TIME_SCALE = 0.005  # accelerated motion of the simulated cell in the real-process demo
 SKIPPABLE = (MeasurementFailed, MotionRejected)  # one pose lost; a protective stop or lost link ends the demo
+ISO_CYCLES = 3  # ISO 9283 asks for 30; a few keep the demo short and already give RP
+ISO_CORRECTOR = "field"
+LANDING_COLUMNS = ("eta_deg: orientation error, the angle between the commanded and the measured plate "
+                   "orientation; p_mm: position error, the distance between the commanded and the measured "
+                   "plate origin (medians and max over the job poses, in the tracker frame)")
+ISO_COLUMNS = ("AP_P_mm: pose accuracy, the distance from the commanded position to the mean of the "
+               "positions attained over the cycles; AP_abc_deg: the largest of the mean orientation "
+               "deviations about the base x, y, z axes; RP_l_mm: position repeatability, mean + 3 std of "
+               "the attained positions' distances to their mean (ISO 9283 Sect. 7.2, robot base frame of "
+               "the global registration)")
 
 
 def choose_targets(cell: Cell, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -281,6 +294,9 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
             jobs = drive_jobs(robot, tracker, tab, model, T_cmd, targets, plate, n_samples, console,
                               plan.settle_s)
             jobs["wall_s"] = time.perf_counter() - t1
+        console.rule(f"[bold]5. ISO 9283 test: nominal vs corrected ({ISO_CORRECTOR}), {ISO_CYCLES} cycles")
+        iso = iso_test(out_dir, tab, poses, model, cfg, robot_url, tracker_url, cell if in_process else None,
+                       n_samples, plan.settle_s, console)
     figures: dict = {"campaign": cmp, "landing": None, "run": {
         "reason": res.reason, "poses_complete": res.poses_complete, "poses_planned": res.poses_planned,
         "skipped": len(res.skipped), "timing_s": res.timing}}
@@ -295,6 +311,7 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
         for name, (e, p, pmax) in rows.items():
             t.add_row(name, f"{e:.4f}", f"{p:.3f}", f"{pmax:.3f}")
         console.print(t)
+        console.print(f"[dim]{LANDING_COLUMNS}")
         figures["landing"] = {k: dict(zip(("eta_median_deg", "p_median_mm", "p_max_mm"), v, strict=True))
                               for k, v in rows.items()}
     else:
@@ -302,10 +319,78 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
     console.print(f"local entries used: {jobs['entries_used']} of {len(targets)}; IK converged: local "
                   f"{jobs['ik_local']}, global {jobs['ik_global']} of {len(targets)}; job moves "
                   f"{jobs['wall_s']:.1f} s")
+    print_iso(iso, console)
+    figures["iso9283"] = iso
     if REAL_DATA.is_file():
-        console.rule("[bold]5. Real data: UR10 + laser tracker (ipa-ur10 series B), 200 held-out poses")
+        console.rule("[bold]6. Real data: UR10 + laser tracker (ipa-ur10 series B), 200 held-out poses")
         real = read_file(REAL_DATA, fmt="6dof", preset="ipa-ur10")
         ev = offline.evaluate(real, RobotModel.load("ur10"), holdout=200, seed=0, neighbours=16)
         report.print_renderable(report.render_comparison(ev), console=console)
         figures["real_holdout"] = ev
     return figures
+
+
+def iso_test(out_dir: Path, tab: table.CalibrationTable, poses: object, model: RobotModel, cfg: CellConfig,
+             robot_url: str, tracker_url: str, cell: Cell | None, n_samples: int, settle_s: float,
+             console: Console) -> dict:
+    """Plan the ISO test with the validate service (the cube that passes every check for the corrected
+    joints, the same cube for the nominal ones), run both through the same devices as the campaign, and
+    report them side by side (validate.session_report; validation.html in OUT/iso9283)."""
+    path = out_dir / "table.json"
+    correctors.attach(tab, poses, model, ISO_CORRECTOR)  # the table's field corrector, fitted on the campaign
+    table.save(tab, path)
+    setup = setup_from_cell(cfg, "cell")
+    kw = {"cycles": ISO_CYCLES, "table_path": str(path), "samples": n_samples, "settle_s": settle_s,
+          "speed_deg_s": SPEED_DEG_S, "accel_deg_s2": ACCEL_DEG_S2}
+    corr = validate.plan_test(tab, model, ISO_CORRECTOR, setup, **kw)
+    nom = validate.plan_test(tab, model, "global", setup, centre_mm=corr.centre_mm, edge_mm=corr.edge_mm,
+                             **kw)
+    folders = []
+    for name, t in (("nominal", nom), ("corrected", corr)):
+        if t.failures:
+            raise UserError(f"ISO 9283 test ({name}): plan checks failed: {' | '.join(t.failures)}")
+        folder = out_dir / f"iso-{name}"
+        if (folder / PLAN_FILE).exists():
+            shutil.rmtree(folder)  # the demo's own previous test
+        with ProgressDisplay(console) as display:
+            out = run_session(folder, robot_url, tracker_url, plan=t.plan, options=RunOptions(),
+                              subscribers=(display,), cell=cell)
+        console.print(f"{name}: {out.message}")
+        if out.result is None or not out.result.finished:
+            raise UserError(f"ISO 9283 test ({name}): {out.message}")
+        folders.append(folder)
+    from collector.reporting import report_html
+
+    d = validate.session_report(folders, model.name)
+    written = report_html.write_validation(d, out_dir / "iso9283")
+    c = d["blocks"][0]["cube"]
+    console.print(f"cube {c['edge_mm']:g} mm at ({', '.join(f'{x:.0f}' for x in c['centre_mm'])}) mm, plane "
+                  f"{c['plane']}; page {written[-1]}")
+    return d
+
+
+def print_iso(d: dict, console: Console) -> None:
+    """AP and RP per pose, nominal beside corrected, then the columns in words."""
+    blocks = d["blocks"]
+    t = Table(title=f"ISO 9283 pose accuracy and repeatability, {d['cycles']} cycles per pose (tracker, "
+              "robot base)", title_justify="left")
+    t.add_column("pose", justify="right")
+    for b in blocks:
+        for c in ("AP_P_mm", "AP_abc_deg", "RP_l_mm"):
+            t.add_column(f"{b['key']} {c}", justify="right")
+    for i in range(len(blocks[0]["poses"])):
+        row = [blocks[0]["poses"][i]["pose"]]
+        for b in blocks:
+            p = b["poses"][i]
+            abc = max(abs(p[f"AP_{k}_deg"]) for k in "abc")
+            rp = "-" if p["RP_l_mm"] is None else f"{p['RP_l_mm']:.3f}"
+            row += [f"{p['AP_P_mm']:.3f}", f"{abc:.4f}", rp]
+        t.add_row(*row)
+    console.print(t)
+    console.print(f"[dim]{ISO_COLUMNS}; nominal: commanded through the robot's own model and the global "
+                  f"hand-eye registration; corrected: through the table's {ISO_CORRECTOR} corrector.")
+    for b in blocks:
+        s = b["summary"]
+        rp = "-" if s["RP_l_max_mm"] is None else f"{s['RP_l_max_mm']:.3f} mm"
+        console.print(f"{b['label']}: AP_P median {s['AP_P_median_mm']:.3f} mm, max "
+                      f"{s['AP_P_max_mm']:.3f} mm; RP_l max {rp}")

@@ -7,15 +7,21 @@ Physics, in the order it is applied to a commanded joint vector q (encoder readi
   1. gravity compliance: joints deflect by compliance * gravity torque (lumped link masses), dq(q);
   2. hidden kinematic errors: the true arm is `model.perturbed(joint offsets, placement errors)`,
      all drawn from `config.seed`, so two processes built from the same config have the same arm;
-  3. repeatability: a small random flange displacement per move, drawn from (seed, the move's target
-     joints rounded to 1e-9 rad and hashed); set_joints (a teleport for tests) draws from the move counter;
+  3. repeatability: a small random flange displacement per arrival, drawn from (seed, the move's target
+     joints rounded to 1e-9 rad and hashed, how many times the arm has arrived there and left before), so
+     each cycle of an ISO 9283 test lands elsewhere; a command to the target the arm is at or heading to
+     continues that arrival (same draw), as does one after a stop short of it (it never arrived);
+     set_joints (a teleport for tests) draws from the move counter. The arrival counts live in the
+     commanding process (a fresh simulator starts them at zero);
   4. the tracker sees the SMR centres through Y^-1 (Y: tracker frame -> robot base), with a
      per-measurement error (point noise + ppm of range) and per-sample noise on top, drawn from
      (seed, the move's key, holder, the how-many-th measurement of that holder since the move).
 
-Measurement determinism: what the tracker reads at a pose depends on the pose and the measurement's rank
-there, never on how many moves or measurements came before, so a campaign resumed in a new process (or
-against a simulator that kept running) records the same values an uninterrupted one does.
+Measurement determinism: what the tracker reads at a pose depends on the pose, how many times the arm
+arrived there before, and the measurement's rank there, never on how many moves or measurements came
+before, so a campaign resumed in a new process (or against a simulator that kept running) records the same
+values an uninterrupted one does (a campaign visits each pose once; a test that revisits poses, as the ISO
+cycles do, is reproduced when resumed against the simulator that kept running).
 
 API (what the fakes, the UR controller and the tracker emulator use):
   CellConfig.load(path | None) / .default() / .replace(**fields); Cell(config, shared_state=None)
@@ -357,6 +363,16 @@ def move_key(q_rad: ArrayLike) -> int:
     return int.from_bytes(digest, "little") & ((1 << _KEY_BITS) - 1)
 
 
+def arrival_key(target_key: int, arrivals_before: int) -> int:
+    """The key of an arrival at a target: the target's move_key for the first, then hashed with how many
+    arrivals there came before (52 bits, below the set_joints keys)."""
+    if arrivals_before == 0:
+        return target_key
+    digest = hashlib.blake2b(np.array([target_key, arrivals_before], dtype=np.int64).tobytes(),
+                             digest_size=8).digest()
+    return int.from_bytes(digest, "little") & ((1 << _KEY_BITS) - 1)
+
+
 class Cell:
     """The simulated cell (thread-safe; optionally shared between processes through a state file)."""
 
@@ -390,6 +406,7 @@ class Cell:
         self._beam_blocked = False
         self._measure_move = -1
         self._n_measures: dict[int, int] = {}  # holder -> measurements since move _measure_move
+        self._arrivals: dict[int, int] = {}  # target move_key -> arrivals there the arm has left
 
     @property
     def n_joints(self) -> int:
@@ -433,10 +450,11 @@ class Cell:
             d = float(np.abs(q - q_now).max())
             duration = _trapezoid_duration(d, speed_rad_s, accel_rad_s2)
             ramp = min(speed_rad_s / accel_rad_s2 / duration, 0.5) if duration > 0 else 0.5
+            key = self._arrival_locked(q, now)  # before the state below is replaced
             self._state.q_start[:] = q_now
             self._state.q_target[:] = q
             buf[_MOVES] = moves
-            buf[_KEY] = float(move_key(q))
+            buf[_KEY] = float(key)
             buf[_PENDING] = 1.0 if stops else 0.0
             buf[_T0] = now
             buf[_DUR] = duration * cfg.time_scale
@@ -444,6 +462,20 @@ class Cell:
             buf[_RA] = buf[_RD] = ramp
             buf[_W0] = 0.0
             return float(buf[_DUR])
+
+    def _arrival_locked(self, q: np.ndarray, now: float) -> int:
+        """The repeatability key of a move to q: the current one when q is where the arm is or is heading
+        (no new arrival); else a new arrival, after counting the one the arm leaves (if it got there)."""
+        buf = self._state.buf
+        target = move_key(q)
+        here = move_key(self._state.q_target)
+        key = int(buf[_KEY])
+        commanded = buf[_MOVES] > 0 and key < (1 << _KEY_BITS)  # the arm is where a command took it
+        if commanded and here == target:
+            return key  # re-commanded (a resume): the same landing
+        if commanded and now >= buf[_T0] + buf[_DUR]:
+            self._arrivals[here] = self._arrivals.get(here, 0) + 1  # arrived there (or stopped there)
+        return arrival_key(target, self._arrivals.get(target, 0))
 
     def set_joints(self, q_rad: ArrayLike) -> None:
         """Put the arm at q instantly (tests, initial state); counts as a move for repeatability noise."""
