@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -11,7 +12,7 @@ from rich.console import Console
 
 from calib import se3, table, triplet
 from calib.kinematics import RobotModel
-from collector.services.demo import drive_jobs, land, plan_for_targets, run_demo
+from collector.services.demo import ISO_CYCLES, drive_jobs, land, plan_for_targets, run_demo
 from drivers.base import MeasurementFailed
 from drivers.sim.cell import Cell, CellConfig
 
@@ -30,7 +31,33 @@ def test_plan_is_in_joint_space_with_the_papers_offsets() -> None:
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("demo")
-    return out, run_demo(out, n_targets=5, seed=3, n_samples=10, console=Console(quiet=True), in_process=True)
+    console = Console(file=io.StringIO(), width=140)
+    figures = run_demo(out, n_targets=5, seed=3, n_samples=10, console=console, in_process=True)
+    return out, figures | {"printed": console.file.getvalue()}
+
+
+def test_the_demo_ends_with_an_iso_test_nominal_vs_corrected(demo) -> None:
+    """Section 5: the ISO 9283 test planned by the validate service and recorded as sessions; the corrected
+    joints land far closer than the nominal ones, both repeat at the cell's configured repeatability."""
+    out, figures = demo
+    iso = figures["iso9283"]
+    nominal, corrected = iso["blocks"]
+    assert (nominal["key"], corrected["key"]) == ("nominal", "corrected") and iso["cycles"] == ISO_CYCLES
+    assert [p["cycles"] for b in (nominal, corrected) for p in b["poses"]] == [ISO_CYCLES] * 10
+    for b in (nominal, corrected):  # recorded sessions, reportable by `localcal validate report`
+        folder = out / f"iso-{b['key']}"
+        assert b["session"] == str(folder) and (folder / "plan.json").is_file()
+    assert (out / "iso9283" / "validation.html").is_file()
+    ap_n, ap_c = (np.median([p["AP_P_mm"] for p in b["poses"]]) for b in (nominal, corrected))
+    assert ap_n > 0.2 and ap_c < ap_n / 4  # the simulated UR10's ~1 mm of hidden error, corrected
+    # every cycle lands elsewhere: RP_l near the cell's 0.05 mm (3 cycles: a rough estimate)
+    rp = [p["RP_l_mm"] for b in (nominal, corrected) for p in b["poses"]]
+    assert all(r > 0.005 for r in rp) and 0.02 < np.median(rp) < 0.1, rp
+    text = figures["printed"]
+    assert "ISO 9283 pose accuracy and repeatability" in text and "corrected RP_l_mm" in text
+    for words in ("AP_P_mm: pose accuracy", "RP_l_mm: position repeatability", "p_mm: position error",
+                  "eta_deg: orientation error"):  # every printed table says what its columns are
+        assert words in " ".join(text.split()), words
 
 
 def test_local_calibration_lands_the_true_robot_where_told(demo) -> None:

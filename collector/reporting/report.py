@@ -112,6 +112,14 @@ def render_rigid_body(rb: dict) -> Table:
 
 
 # ---- the calibration comparison (localcal eval) -------------------------------------------------
+ERRORS_CAPTION = ("eta_deg: orientation error, the angle between where the calibration puts the end "
+                  "effector and where the tracker measured it; p_mm: position error, the distance between "
+                  "the two (Eq. 4)")
+CORRECTORS_CAPTION = ("fallback: poses where the corrector used the global calibration; worse: poses where "
+                      "eta or p is above global's; bound95: share of poses within the corrector's predicted "
+                      "95 % bound; pred p_mm: its median predicted position error")
+
+
 def render_comparison(s: dict) -> Group:
     """Global vs local target errors (medians), local-worse count, flags, beta, kappa and rigid body.
 
@@ -120,7 +128,8 @@ def render_comparison(s: dict) -> Group:
     """
     n = s["n_targets"] if s["mode"] == "campaign" else s["n_test"]
     what = "targets" if s["mode"] == "campaign" else "held-out poses"
-    t = Table(title=f"Target errors, {s['robot']}, {n} {what}", title_justify="left")
+    t = Table(title=f"Target errors, {s['robot']}, {n} {what}", title_justify="left",
+              caption=ERRORS_CAPTION, caption_justify="left")
     for c in ("calibration", "median eta_deg", "median p_mm"):
         t.add_column(c, justify="right")
     nd = s.get("n_degenerate") or 0  # degenerate local calibrations fall back to the global one
@@ -157,8 +166,8 @@ def render_comparison(s: dict) -> Group:
 def render_correctors(c: Mapping, what: str = "test poses") -> Table:
     """One row per corrector: figures over all test poses, fallbacks counted beside the median."""
     n = next(iter(c.values()))["n"] if c else 0
-    t = Table(title=f"Correctors over all {n} {what} (medians; worse: eta or p above global's; bound95: "
-              "share within the 95 % bound; pred: median predicted p)", title_justify="left")
+    t = Table(title=f"Correctors over all {n} {what} (medians of eta_deg, p_mm; p90: 90th percentile)",
+              title_justify="left", caption=CORRECTORS_CAPTION, caption_justify="left")
     for col in ("corrector", "eta_deg", "p_mm", "p90_mm", "fallback", "worse", "bound95", "pred p_mm"):
         t.add_column(col, justify="right")
     for name, f in c.items():

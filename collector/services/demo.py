@@ -294,33 +294,14 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
             jobs = drive_jobs(robot, tracker, tab, model, T_cmd, targets, plate, n_samples, console,
                               plan.settle_s)
             jobs["wall_s"] = time.perf_counter() - t1
+        landing = print_landing(jobs, len(targets), console)
         console.rule(f"[bold]5. ISO 9283 test: nominal vs corrected ({ISO_CORRECTOR}), {ISO_CYCLES} cycles")
         iso = iso_test(out_dir, tab, poses, model, cfg, robot_url, tracker_url, cell if in_process else None,
                        n_samples, plan.settle_s, console)
-    figures: dict = {"campaign": cmp, "landing": None, "run": {
+        print_iso(iso, console)
+    figures: dict = {"campaign": cmp, "landing": landing, "iso9283": iso, "run": {
         "reason": res.reason, "poses_complete": res.poses_complete, "poses_planned": res.poses_planned,
         "skipped": len(res.skipped), "timing_s": res.timing}}
-    got = jobs["got"]
-    if got.any():
-        rows = {"global": accuracy_rows(jobs["T_want"], jobs["T_global"]),
-                "local": accuracy_rows(jobs["T_want"], jobs["T_local"])}
-        t = Table(title=f"Achieved vs commanded, {int(got.sum())} of {len(targets)} job poses (tracker)",
-                  title_justify="left")
-        for c in ("calibration", "median eta_deg", "median p_mm", "max p_mm"):
-            t.add_column(c, justify="right")
-        for name, (e, p, pmax) in rows.items():
-            t.add_row(name, f"{e:.4f}", f"{p:.3f}", f"{pmax:.3f}")
-        console.print(t)
-        console.print(f"[dim]{LANDING_COLUMNS}")
-        figures["landing"] = {k: dict(zip(("eta_median_deg", "p_median_mm", "p_max_mm"), v, strict=True))
-                              for k, v in rows.items()}
-    else:
-        console.print("[yellow]no job pose could be both corrected and measured: no landing figures")
-    console.print(f"local entries used: {jobs['entries_used']} of {len(targets)}; IK converged: local "
-                  f"{jobs['ik_local']}, global {jobs['ik_global']} of {len(targets)}; job moves "
-                  f"{jobs['wall_s']:.1f} s")
-    print_iso(iso, console)
-    figures["iso9283"] = iso
     if REAL_DATA.is_file():
         console.rule("[bold]6. Real data: UR10 + laser tracker (ipa-ur10 series B), 200 held-out poses")
         real = read_file(REAL_DATA, fmt="6dof", preset="ipa-ur10")
@@ -328,6 +309,31 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
         report.print_renderable(report.render_comparison(ev), console=console)
         figures["real_holdout"] = ev
     return figures
+
+
+def print_landing(jobs: dict, n_jobs: int, console: Console) -> dict | None:
+    """The job poses' landing errors, global vs local, then the columns in words; the figures."""
+    landing = None
+    got = jobs["got"]
+    if got.any():
+        rows = {"global": accuracy_rows(jobs["T_want"], jobs["T_global"]),
+                "local": accuracy_rows(jobs["T_want"], jobs["T_local"])}
+        t = Table(title=f"Achieved vs commanded, {int(got.sum())} of {n_jobs} job poses (tracker)",
+                  title_justify="left")
+        for c in ("calibration", "median eta_deg", "median p_mm", "max p_mm"):
+            t.add_column(c, justify="right")
+        for name, (e, p, pmax) in rows.items():
+            t.add_row(name, f"{e:.4f}", f"{p:.3f}", f"{pmax:.3f}")
+        console.print(t)
+        console.print(f"[dim]{LANDING_COLUMNS}")
+        landing = {k: dict(zip(("eta_median_deg", "p_median_mm", "p_max_mm"), v, strict=True))
+                   for k, v in rows.items()}
+    else:
+        console.print("[yellow]no job pose could be both corrected and measured: no landing figures")
+    console.print(f"local entries used: {jobs['entries_used']} of {n_jobs}; IK converged: local "
+                  f"{jobs['ik_local']}, global {jobs['ik_global']} of {n_jobs}; job moves "
+                  f"{jobs['wall_s']:.1f} s")
+    return landing
 
 
 def iso_test(out_dir: Path, tab: table.CalibrationTable, poses: object, model: RobotModel, cfg: CellConfig,
@@ -352,10 +358,9 @@ def iso_test(out_dir: Path, tab: table.CalibrationTable, poses: object, model: R
         folder = out_dir / f"iso-{name}"
         if (folder / PLAN_FILE).exists():
             shutil.rmtree(folder)  # the demo's own previous test
-        with ProgressDisplay(console) as display:
-            out = run_session(folder, robot_url, tracker_url, plan=t.plan, options=RunOptions(),
-                              subscribers=(display,), cell=cell)
-        console.print(f"{name}: {out.message}")
+        t0 = time.perf_counter()
+        out = run_session(folder, robot_url, tracker_url, plan=t.plan, options=RunOptions(), cell=cell)
+        console.print(f"{name}: {out.message} in {time.perf_counter() - t0:.1f} s; session {folder}")
         if out.result is None or not out.result.finished:
             raise UserError(f"ISO 9283 test ({name}): {out.message}")
         folders.append(folder)
