@@ -179,7 +179,10 @@ def test_header_and_summary_of_a_session(recorded: Path, tmp_path: Path) -> None
     h = d["header"]
     seg = session.Session.open(recorded).meta["segments"][0]
     assert h["measured_utc"] == f"{seg['started_utc']} – {seg['stopped_utc']}"
-    assert seg["tracker_identity"] in h["tracker"] and h["controller"] == "fake"
+    assert seg["tracker_identity"] in h["tracker"]
+    # the runner recorded what the robot reports of its controller (the fake: its model, no version)
+    assert seg["robot_controller_model"] == "ur10" and seg["robot_controller_version"] is None
+    assert h["controller"] == "ur10, version not reported (fake)"
     assert h["operator"] == "A. Engineer" and h["solver"] == "shah" and h["robot_model"] == "ur10"
     assert h["localcal"] == report_html.software_version()
     box = dict(d["summary"])
@@ -187,6 +190,7 @@ def test_header_and_summary_of_a_session(recorded: Path, tmp_path: Path) -> None
     report_html.write_report(d, tmp_path)
     page = (tmp_path / "report.html").read_text()
     assert "A. Engineer" in page and "Summary" in page and "best corrector" in page
+    assert "ur10, version not reported (fake)" in page
     for symbol, _ in report_html.GLOSSARY:  # every symbol of the page explained on it
         assert f"<b>{symbol}</b>" in page
 

@@ -95,7 +95,8 @@ def _run_held(session: Session, folder: Path, robot_url: str, tracker_url: str, 
         identity = _identity(tracker)
         path = session.next_segment_path()
         entry = {"file": path.name, "started_utc": utc_now(), "stopped_utc": None, "stop_reason": None,
-                 "robot_url": robot_url, "tracker_url": tracker_url, "tracker_identity": identity,
+                 "robot_url": robot_url, **_controller(robot), "tracker_url": tracker_url,
+                 "tracker_identity": identity,
                  "smr": options.smr, "resume": bool(resume), "forced_checks": "; ".join(forced) or None}
         writer = SegmentWriter(path, {k: v for k, v in entry.items() if v is not None}, plan=p,
                                calibration_mm=session.calibration_mm())
@@ -169,6 +170,20 @@ def _model(plan: Plan) -> RobotModel | None:
     except Exception:  # noqa: BLE001 - a custom URDF: no flange transforms, nothing else lost
         return None
     return m if m.urdf_sha256 == plan.robot.get("urdf_sha256") else None
+
+
+def _controller(robot: object) -> dict[str, str | None]:
+    """The robot controller's model and software version where the robot reports them (None where not):
+    the header of a report names them."""
+    try:
+        model = robot.controller_model() if hasattr(robot, "controller_model") else None
+    except Exception:  # noqa: BLE001 - informative; the plan's model was checked by _check_model already
+        model = None
+    version = getattr(robot, "controller_version", None)
+    if isinstance(version, (tuple, list)):
+        version = ".".join(str(v) for v in version)
+    return {"robot_controller_model": str(model) if model else None,
+            "robot_controller_version": str(version) if version else None}
 
 
 def _identity(tracker: object) -> str:

@@ -115,11 +115,19 @@ def header(source: str, robot: str, solver: str, corrector: str | None, operator
         times = [t for g in segs for t in (g.get("started_utc"), g.get("stopped_utc")) if t]
         if times:
             h["measured_utc"] = f"{min(times)} – {max(times)}"
-        h["controller"] = ", ".join(sorted({str(g["robot_url"]) for g in segs if g.get("robot_url")})) or None
+        h["controller"] = ", ".join(sorted({_controller_text(g) for g in segs if g.get("robot_url")})) or None
         h["tracker"] = ", ".join(sorted({f"{g.get('tracker_identity') or 'identity not reported'} "
                                          f"({g.get('tracker_url')})" for g in segs})) or None
         h["operator"] = operator or meta.get("operator") or None
     return h
+
+
+def _controller_text(seg: dict) -> str:
+    """'UR10, software 5.11.1.0 (ur://10.0.0.2)': what the segment recorded of the robot controller."""
+    model, version = seg.get("robot_controller_model"), seg.get("robot_controller_version")
+    parts = [str(model) if model else "model not reported"]
+    parts.append(f"software {version}" if version else "version not reported")
+    return f"{', '.join(parts)} ({seg['robot_url']})"
 
 
 def summary_box(ev: dict, validation: dict | None) -> list[tuple[str, str]]:
@@ -406,7 +414,7 @@ def page(data: dict, pngs: dict[str, bytes]) -> str:
 
 
 HEADER_ROWS = (("measured (UTC)", "measured_utc"), ("session", "session"), ("robot model", "robot_model"),
-               ("robot controller (connection)", "controller"),
+               ("robot controller (model, software, connection)", "controller"),
                ("tracker (identity, connection)", "tracker"), ("operator", "operator"),
                ("localcal", "localcal"), ("solver", "solver"), ("corrector", "corrector"),
                ("report generated (UTC)", "generated_utc"))

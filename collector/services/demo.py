@@ -11,8 +11,10 @@
    with the local calibration and driven to; the tracker measures where the plate really landed. Joints
    of an unconverged IK are never driven to, and both calibrations are compared on the same poses.
 5. Prove it: the ISO 9283 test (collector.services.validate) on the same cell and processes, nominal
-   (the robot's model and the global registration) vs corrected (the table's field corrector): P1-P5 on
-   the largest cube that passes every check, a few cycles, AP and RP of each.
+   (the robot's model and the global registration) vs corrected (the field corrector: a Gaussian process
+   with the arm trend), both through a table built from a spread of 12 of the campaign's targets (the GP's
+   fit grows with the cube of its poses): P1-P5 on the largest cube that passes every check, a few cycles,
+   AP and RP of each.
 6. Real data: the hold-out comparison on the shipped ipa-ur10 series B (UR10 + Leica tracker).
 """
 
@@ -36,7 +38,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from calib import correct, correctors, evaluation, se3, table, triplet
+from calib import correct, evaluation, se3, table, triplet
+from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.plan import HOLDERS, Plan, fiducial_offsets
 from collector.campaign.engine import RunOptions
@@ -63,6 +66,7 @@ DEFAULT_TIME_SCALE = 0.005  # accelerated motion of the simulated cell in the re
 SKIPPABLE = (MeasurementFailed, MotionRejected)  # one pose lost; a protective stop or lost link ends the demo
 ISO_CYCLES = 3  # ISO 9283 asks for 30; a few keep the demo short and already give RP
 ISO_CORRECTOR = "field"
+ISO_FIELD_TARGETS = 12  # the field corrector is fitted on this many of the campaign's targets
 LANDING_COLUMNS = ("eta_deg: orientation error, the angle between the commanded and the measured plate "
                    "orientation; p_mm: position error, the distance between the commanded and the measured "
                    "plate origin (medians and max over the job poses, in the tracker frame)")
@@ -296,7 +300,7 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
             jobs["wall_s"] = time.perf_counter() - t1
         landing = print_landing(jobs, len(targets), console)
         console.rule(f"[bold]5. ISO 9283 test: nominal vs corrected ({ISO_CORRECTOR}), {ISO_CYCLES} cycles")
-        iso = iso_test(out_dir, tab, poses, model, cfg, robot_url, tracker_url, cell if in_process else None,
+        iso = iso_test(out_dir, poses, model, cfg, robot_url, tracker_url, cell if in_process else None,
                        n_samples, plan.settle_s, console)
         print_iso(iso, console)
     figures: dict = {"campaign": cmp, "landing": landing, "iso9283": iso, "run": {
@@ -336,14 +340,17 @@ def print_landing(jobs: dict, n_jobs: int, console: Console) -> dict | None:
     return landing
 
 
-def iso_test(out_dir: Path, tab: table.CalibrationTable, poses: object, model: RobotModel, cfg: CellConfig,
+def iso_test(out_dir: Path, poses: PoseSet, model: RobotModel, cfg: CellConfig,
              robot_url: str, tracker_url: str, cell: Cell | None, n_samples: int, settle_s: float,
              console: Console) -> dict:
-    """Plan the ISO test with the validate service (the cube that passes every check for the corrected
-    joints, the same cube for the nominal ones), run both through the same devices as the campaign, and
-    report them side by side (validate.session_report; validation.html in OUT/iso9283)."""
-    path = out_dir / "table.json"
-    correctors.attach(tab, poses, model, ISO_CORRECTOR)  # the table's field corrector, fitted on the campaign
+    """Build the test's table (field corrector, from field_poses; OUT/iso9283/table.json), plan the ISO
+    test with the validate service (the cube that passes every check for the corrected joints, the same
+    cube for the nominal ones), run both through the same devices as the campaign, and report them side
+    by side (validate.session_report; validation.html in OUT/iso9283)."""
+    path = out_dir / "iso9283" / "table.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tab = offline.build(field_poses(poses), model, corrector=ISO_CORRECTOR,
+                        provenance={"session": str(out_dir / "session"), "targets": ISO_FIELD_TARGETS})
     table.save(tab, path)
     setup = setup_from_cell(cfg, "cell")
     kw = {"cycles": ISO_CYCLES, "table_path": str(path), "samples": n_samples, "settle_s": settle_s,
@@ -374,6 +381,15 @@ def iso_test(out_dir: Path, tab: table.CalibrationTable, poses: object, model: R
     return d
 
 
+def field_poses(poses: PoseSet) -> PoseSet:
+    """The campaign's poses of ISO_FIELD_TARGETS targets spread over all of them (every k-th): the table of
+    the ISO test (a GP field's fit grows with the cube of its poses; its arm trend needs poses all over
+    the arm's range)."""
+    ids = poses.target_ids
+    keep = ids[np.linspace(0, len(ids) - 1, min(ISO_FIELD_TARGETS, len(ids))).round().astype(int)]
+    return poses.subset(np.isin(poses.target, keep))
+
+
 def print_iso(d: dict, console: Console) -> None:
     """AP and RP per pose, nominal beside corrected, then the columns in words."""
     blocks = d["blocks"]
@@ -393,7 +409,8 @@ def print_iso(d: dict, console: Console) -> None:
         t.add_row(*row)
     console.print(t)
     console.print(f"[dim]{ISO_COLUMNS}; nominal: commanded through the robot's own model and the global "
-                  f"hand-eye registration; corrected: through the table's {ISO_CORRECTOR} corrector.")
+                  f"hand-eye registration; corrected: through the {ISO_CORRECTOR} corrector of a table built "
+                  f"from {ISO_FIELD_TARGETS} of the campaign's targets.")
     for b in blocks:
         s = b["summary"]
         rp = "-" if s["RP_l_max_mm"] is None else f"{s['RP_l_max_mm']:.3f} mm"
