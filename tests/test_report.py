@@ -3,9 +3,9 @@
 
 from __future__ import annotations
 
+import html
 import json
-import subprocess
-import tempfile
+import re
 from pathlib import Path
 
 import numpy as np
@@ -16,13 +16,13 @@ from calib import triplet
 from calib.kinematics import RobotModel
 from calib.synthetic import make_campaign
 from collector.data import IPA_UR10
-from collector.reporting import figures, report_html
-from collector.services import offline
+from collector.reporting import browser, figures, report_html
+from collector.services import offline, validate
 
 DATA = Path(__file__).parent / "data"
 CAMPAIGN = DATA / "campaign_small.csv"
 SERIES_B = IPA_UR10 / "series_B_joint_configurations.csv"
-CHROMIUM = Path("/usr/bin/chromium")
+SERIES_D = IPA_UR10 / "series_D_iso_cubes.csv"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -138,22 +138,79 @@ def test_report_bad_option_is_one_line(tmp_path: Path, capsys: pytest.CaptureFix
     assert "99" in err
 
 
-@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium for the headless render")
+NO_CHROMIUM = "no Chromium on this machine: `make browser` installs Debian's chromium (as root)"
+needs_chromium = pytest.mark.skipif(browser.find() is None, reason=NO_CHROMIUM)
+# appended to a copy of a page (the pages themselves carry no script): after load, every image decoded with
+# a size, and the document no wider than the 1280 px window, written into the DOM that --dump-dom prints
+PROBE = """<script>window.addEventListener('load', () => {
+  const imgs = [...document.images];
+  const r = {images: imgs.length, broken: imgs.filter(i => !i.complete || i.naturalWidth === 0).length,
+             scroll_width: document.documentElement.scrollWidth, window_width: window.innerWidth,
+             wide: [...document.querySelectorAll('body *')].filter(e => e.getBoundingClientRect().right >
+                   window.innerWidth + 0.5).map(e => e.tagName + (e.id ? '#' + e.id : '')).slice(0, 5)};
+  const pre = document.createElement('pre'); pre.id = 'probe'; pre.textContent = JSON.stringify(r);
+  document.body.appendChild(pre);
+});</script>"""
+
+
+def probe(page: Path, tmp_path: Path) -> dict:
+    """Load the page (with PROBE) in headless Chromium at 1280 px; what PROBE found."""
+    copy = tmp_path / f"probe-{page.name}"
+    copy.write_text(page.read_text().replace("</body>", PROBE + "</body>"))
+    r = browser.run(browser.find(), ["--window-size=1280,1600", "--virtual-time-budget=10000", "--dump-dom",
+                                     copy.as_uri()], timeout_s=120)
+    found = re.search(r'<pre id="probe">(.*?)</pre>', r.stdout, re.S)
+    assert found, r.stdout[-500:]
+    return json.loads(html.unescape(found.group(1)))
+
+
+@needs_chromium
 def test_page_renders_in_headless_chromium(tmp_path: Path, sim_data) -> None:
+    """The screenshot shows the figures; every figure loaded and nothing wider than 1280 px, on the report
+    page and the validation page; the probe itself sees a broken image and an overflow (it can fail)."""
     from PIL import Image
 
     report_html.write_report(sim_data, tmp_path)
     shot = tmp_path / "shot.png"
-    with tempfile.TemporaryDirectory() as profile:
-        subprocess.run([str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu",
-                        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                        "--no-first-run", f"--user-data-dir={profile}", f"--screenshot={shot}",
-                        "--window-size=1280,1600", (tmp_path / "report.html").as_uri()],
-                       check=True, timeout=60, capture_output=True)
+    browser.run(browser.find(), [f"--screenshot={shot}", "--window-size=1280,1600",
+                                 (tmp_path / "report.html").as_uri()], timeout_s=120)
     img = np.asarray(Image.open(shot).convert("L"), dtype=float)
     assert img.shape == (1600, 1280)
     # figures drawn: the figure column holds dark plot pixels, the page is not blank
     assert (img[:, :850] < 100).mean() > 0.005
+    n_fig = len(report_html.sections(sim_data))
+    r = probe(tmp_path / "report.html", tmp_path)
+    assert r["images"] == n_fig and r["broken"] == 0, r
+    assert r["scroll_width"] <= r["window_width"] == 1280 and not r["wide"], r
+    val = tmp_path / "validation"
+    report_html.write_validation(validate.offline_report(validate.read_commanded(SERIES_D),
+                                                         RobotModel.load("ur10")), val)
+    r = probe(val / "validation.html", tmp_path)
+    assert r["images"] == 1 and r["broken"] == 0 and r["scroll_width"] <= 1280 and not r["wide"], r
+    bad = tmp_path / "bad.html"
+    bad.write_text((tmp_path / "report.html").read_text().replace(
+        "<main>", "<main><img src='data:image/png;base64,AAAA'><div style='width:2000px'>wide</div>"))
+    r = probe(bad, tmp_path)
+    assert r["broken"] == 1 and r["scroll_width"] > 1280 and "DIV" in r["wide"], r
+
+
+@needs_chromium
+def test_report_pdf_is_the_page_printed(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    code, out, err = run(["report", str(CAMPAIGN), "--robot", "ur10", "-o", str(tmp_path), "--pdf"], capsys)
+    assert code == 0, err
+    pdf = (tmp_path / "report.pdf").read_bytes()
+    assert pdf[:5] == b"%PDF-" and len(pdf) > 100_000  # the figures are in it
+    assert "report.pdf" in out and not list(tmp_path.glob(".*.tmp"))
+
+
+def test_report_pdf_without_chromium_says_how_to_get_it(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "bin").mkdir()
+    monkeypatch.setenv("PATH", str(tmp_path / "bin"))
+    code, out, err = run(["report", str(CAMPAIGN), "--robot", "ur10", "-o", str(tmp_path / "r"), "--pdf"],
+                         capsys)
+    assert code == 2 and err.count("\n") == 1 and "apt-get install chromium" in err, err
+    assert not (tmp_path / "r").exists()  # said before any work
 
 
 # ---- header, summary box, glossary, figure layout (issue 17) -------------------------------------------

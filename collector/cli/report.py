@@ -71,11 +71,14 @@ def cmd_report(
     operator: Annotated[str | None, typer.Option(help="who measured (default: the session's record)")] = None,
     validation: Annotated[list[Path] | None, typer.Option(
         help="ISO 9283 validation session(s) (localcal validate plan/run) for the summary box")] = None,
+    pdf: Annotated[bool, typer.Option("--pdf", help="also report.pdf, printed by headless Chromium")] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """The paper's figures for this data: report.html (self-contained) and PNGs in OUT."""
-    from collector.reporting import report_html
+    from collector.reporting import browser, report_html
     from collector.services import offline
+
+    exe = browser.require() if pdf else None  # before the work: say at once how to get Chromium
 
     poses = offline.load_data(data, fmt, preset, mapping, plate, tool)
     model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
@@ -86,10 +89,13 @@ def cmd_report(
     for w in d["evaluation"]["warnings"]:
         typer.echo(f"localcal: warning: {w}", err=True)
     written = report_html.write_report(d, out)
+    if exe is not None:
+        browser.print_pdf(written[-1], out / "report.pdf", exe)
     if json_out:
         _emit_json(d)
     else:
-        typer.echo(f"wrote {written[-1]} and {len(written) - 1} figures")
+        also = f" and {out / 'report.pdf'}" if exe is not None else ""
+        typer.echo(f"wrote {written[-1]} and {len(written) - 1} figures{also}")
 
 
 def cmd_simulate(

@@ -255,6 +255,9 @@ section img{width:820px;max-width:100%;height:auto;flex:0 0 auto}
 .nums{flex:1 1 300px;font-size:13px;min-width:280px}
 table{border-collapse:collapse;width:100%} td,th{border-bottom:1px solid #eee;padding:3px 5px;text-align:left}
 th{background:#f3f3f3} .note{color:#666;font-size:12px;margin-top:6px} .na{color:#777;font-size:13px}
+@page{size:A4;margin:12mm}
+@media print{body{background:#fff} main{max-width:none;padding:0} section{display:block;break-inside:avoid}
+ section img{width:100%} .nums{min-width:0}}
 """
 
 
