@@ -223,8 +223,17 @@ def test_plan_run_report_nominal_and_corrected(sim_table: Path, tmp_path: Path,
     assert [p["cycles"] for p in corrected["poses"]] == [3] * 5 and d["cycles"] == 3
     ap_n = np.array([p["AP_P_mm"] for p in nominal["poses"]])
     ap_c = np.array([p["AP_P_mm"] for p in corrected["poses"]])
-    # repeatability is defined with 3 cycles (the simulated cell's arrival is repeatable: RP_l near 0)
-    assert all(p["RP_l_mm"] is not None and p["RP_l_mm"] >= 0 for p in corrected["poses"])
+    # every cycle lands elsewhere on the simulated cell: RP_l > 0, about its configured 0.05 mm (3 cycles
+    # per pose make each figure a rough estimate)
+    rp = [p["RP_l_mm"] for b in (nominal, corrected) for p in b["poses"]]
+    assert all(r is not None and r > 0.005 for r in rp) and 0.02 < np.median(rp) < 0.1, rp
+    # the runner recorded what the UR controller reports; the report's header names it
+    from collector.reporting import report_html
+
+    seg = json.loads((sessions["field"] / "session.json").read_text())["segments"][0]
+    assert seg["robot_controller_model"] == "UR10" and seg["robot_controller_version"].startswith("5.")
+    h = report_html.header(str(sessions["field"]), "ur10", "shah", None, None)
+    assert h["controller"].startswith(f"UR10, software {seg['robot_controller_version']} (ur://127.")
     # corrected AP below nominal by about the factor the table's cross-validation predicts, within its bound
     cv = json.loads(sim_table.read_text())["correctors"]["cross_validation"]
     factor = cv["field"]["p_median_mm"] / cv["global"]["p_median_mm"]
