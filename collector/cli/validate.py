@@ -28,12 +28,16 @@ def cmd_report(
         help="calibration table: also what it predicts at these joints")] = None,
     corrector: Annotated[str | None, typer.Option(help="the table's corrector (default: the table's own)")]
     = None,
+    pdf: Annotated[bool, typer.Option("--pdf", help="also validation.pdf, printed by headless Chromium")]
+    = False,
     json_out: Annotated[bool, typer.Option("--json", help="print every number as JSON, nothing else")]
     = False,
 ) -> None:
     """ISO 9283 AP and RP per pose (accuracy only for one cycle per pose), HTML + JSON in OUT."""
-    from collector.reporting import report_html
+    from collector.reporting import browser, report_html
     from collector.services import offline, validate
+
+    exe = browser.require() if pdf else None  # before the work: say at once how to get Chromium
 
     more = more or []
     for f in (data, *more):
@@ -56,6 +60,8 @@ def cmd_report(
         offline.check_joints(cmd.poses, model)
         d = validate.offline_report(cmd, model, tab, corrector, table_path=str(table or ""))
     written = report_html.write_validation(d, out)
+    if exe is not None:
+        written.append(browser.print_pdf(written[-1], out / "validation.pdf", exe))
     if json_out:
         typer.echo(offline.to_json(d))
         return
@@ -70,7 +76,7 @@ def cmd_report(
                    f"{s['AP_P_median_mm']:.3f} mm, "
                    f"max {s['AP_P_max_mm']:.3f} mm over {s['n_poses']} poses "
                    f"(registration rms {b['registration']['pos_rms_mm']:.3f} mm)")
-    typer.echo(f"wrote {written[-1]}")
+    typer.echo("wrote " + " and ".join(str(w) for w in written if w.suffix in (".html", ".pdf")))
 
 
 def _session_line(b: dict) -> str:
