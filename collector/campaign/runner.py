@@ -173,13 +173,19 @@ def _model(plan: Plan) -> RobotModel | None:
 
 
 def _controller(robot: object) -> dict[str, str | None]:
-    """The robot controller's model and software version where the robot reports them (None where not):
-    the header of a report names them."""
+    """The robot controller's model and software version where the robot reports them (None where not),
+    from its info() where it has one, else controller_model() and controller_version: the report's header
+    names them."""
+    model = version = None
     try:
-        model = robot.controller_model() if hasattr(robot, "controller_model") else None
+        if hasattr(robot, "info"):
+            info = robot.info()
+            model, version = getattr(info, "model", None), getattr(info, "software_version", None)
+        else:
+            model = robot.controller_model() if hasattr(robot, "controller_model") else None
+            version = getattr(robot, "controller_version", None)
     except Exception:  # noqa: BLE001 - informative; the plan's model was checked by _check_model already
-        model = None
-    version = getattr(robot, "controller_version", None)
+        pass
     if isinstance(version, (tuple, list)):
         version = ".".join(str(v) for v in version)
     return {"robot_controller_model": str(model) if model else None,
