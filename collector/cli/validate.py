@@ -28,12 +28,16 @@ def cmd_report(
         help="calibration table: also what it predicts at these joints")] = None,
     corrector: Annotated[str | None, typer.Option(help="the table's corrector (default: the table's own)")]
     = None,
+    pdf: Annotated[bool, typer.Option("--pdf", help="also validation.pdf, printed by headless Chromium")]
+    = False,
     json_out: Annotated[bool, typer.Option("--json", help="print every number as JSON, nothing else")]
     = False,
 ) -> None:
     """ISO 9283 AP and RP per pose (accuracy only for one cycle per pose), HTML + JSON in OUT."""
-    from collector.reporting import report_html
+    from collector.reporting import browser, report_html
     from collector.services import offline, validate
+
+    exe = browser.require() if pdf else None  # before the work: say at once how to get Chromium
 
     more = more or []
     for f in (data, *more):
@@ -56,6 +60,8 @@ def cmd_report(
         offline.check_joints(cmd.poses, model)
         d = validate.offline_report(cmd, model, tab, corrector, table_path=str(table or ""))
     written = report_html.write_validation(d, out)
+    if exe is not None:
+        written.append(browser.print_pdf(written[-1], out / "validation.pdf", exe))
     if json_out:
         typer.echo(offline.to_json(d))
         return
@@ -70,7 +76,7 @@ def cmd_report(
                    f"{s['AP_P_median_mm']:.3f} mm, "
                    f"max {s['AP_P_max_mm']:.3f} mm over {s['n_poses']} poses "
                    f"(registration rms {b['registration']['pos_rms_mm']:.3f} mm)")
-    typer.echo(f"wrote {written[-1]}")
+    typer.echo("wrote " + " and ".join(str(w) for w in written if w.suffix in (".html", ".pdf")))
 
 
 def _session_line(b: dict) -> str:
@@ -159,18 +165,12 @@ def cmd_plan(
     if setup.view is None:
         typer.echo("localcal: note: no tracker position: the visibility checks are skipped (give --cell or "
                    "--tracker-pose)", err=True)
-    link = setup.view.link_radius_mm if setup.view is not None else 60.0
-    tp, edge, c, _ = validate.make_test(tab, model, centre, cube_size_mm, R, plane, name,
-                                        offline.parse_seed(seed_deg, model), setup, link)
-    if not tp.ik_ok.all():
-        bad = ", ".join(f"P{i + 1}" for i in np.flatnonzero(~tp.ik_ok))
-        raise UserError(f"no joints for {bad} in the seed's arm configuration: choose another cube")
-    extra = validate.validation_extra(tp, tab, str(table), c, edge, plane, cycles) | setup.info
-    plan = validate.cycle_plan(model, tp, cycles, speed_deg_s=opts.speed_deg_s,
-                               accel_deg_s2=opts.accel_deg_s2, settle_s=settle_s, samples=samples,
-                               extra=extra)
-    plan.checks = validate.check_plan(plan, model, setup, link)
-    bad = validate.plan_failures(plan.checks)
+    t = validate.plan_test(tab, model, name, setup, cycles=cycles, table_path=str(table), centre_mm=centre,
+                           edge_mm=cube_size_mm, R=R, plane=plane, q_seed=offline.parse_seed(seed_deg, model),
+                           speed_deg_s=opts.speed_deg_s, accel_deg_s2=opts.accel_deg_s2, settle_s=settle_s,
+                           samples=samples)
+    plan, tp, edge, c, bad = t.plan, t.poses, t.edge_mm, t.centre_mm, t.failures
+    extra = plan.extra
     summary = planning.summary(plan) | {"validation": extra["validation"]}
     if not bad or force:
         written, notes = planning.write_plan(plan, out)

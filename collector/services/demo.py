@@ -10,7 +10,12 @@
 4. Use: "job" poses near each target, known only in the tracker frame, corrected with the global and
    with the local calibration and driven to; the tracker measures where the plate really landed. Joints
    of an unconverged IK are never driven to, and both calibrations are compared on the same poses.
-5. Real data: the hold-out comparison on the shipped ipa-ur10 series B (UR10 + Leica tracker).
+5. Prove it: the ISO 9283 test (collector.services.validate) on the same cell and processes, nominal
+   (the robot's model and the global registration) vs corrected (the field corrector: a Gaussian process
+   with the arm trend), both through a table built from a spread of 12 of the campaign's targets (the GP's
+   fit grows with the cube of its poses): P1-P5 on the largest cube that passes every check, a few cycles,
+   AP and RP of each.
+6. Real data: the hold-out comparison on the shipped ipa-ur10 series B (UR10 + Leica tracker).
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from rich.console import Console
 from rich.table import Table
 
 from calib import correct, evaluation, se3, table, triplet
+from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.plan import HOLDERS, Plan, fiducial_offsets
 from collector.campaign.engine import RunOptions
@@ -46,7 +52,7 @@ from collector.errors import UserError
 from collector.formats.campaign_csv import write_campaign_csv
 from collector.formats.measurements import read_poses as read_file
 from collector.reporting import report
-from collector.services import offline
+from collector.services import offline, validate
 from drivers.base import MeasurementFailed, MotionRejected, Robot, Tracker
 from drivers.guard import JointEnvelope
 from drivers.registry import open_robot, open_tracker
@@ -58,6 +64,17 @@ ACCEL_DEG_S2 = 40.0
 ENVELOPE_MARGIN_DEG = 2.0
 DEFAULT_TIME_SCALE = 0.005  # accelerated motion of the simulated cell in the real-process demo
 SKIPPABLE = (MeasurementFailed, MotionRejected)  # one pose lost; a protective stop or lost link ends the demo
+ISO_CYCLES = 3  # ISO 9283 asks for 30; a few keep the demo short and already give RP
+ISO_CORRECTOR = "field"
+ISO_FIELD_TARGETS = 12  # the field corrector is fitted on this many of the campaign's targets
+LANDING_COLUMNS = ("eta_deg: orientation error, the angle between the commanded and the measured plate "
+                   "orientation; p_mm: position error, the distance between the commanded and the measured "
+                   "plate origin (medians and max over the job poses, in the tracker frame)")
+ISO_COLUMNS = ("AP_P_mm: pose accuracy, the distance from the commanded position to the mean of the "
+               "positions attained over the cycles; AP_abc_deg: the largest of the mean orientation "
+               "deviations about the base x, y, z axes; RP_l_mm: position repeatability, mean + 3 std of "
+               "the attained positions' distances to their mean (ISO 9283 Sect. 7.2, robot base frame of "
+               "the global registration)")
 
 
 def choose_targets(cell: Cell, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -281,31 +298,121 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
             jobs = drive_jobs(robot, tracker, tab, model, T_cmd, targets, plate, n_samples, console,
                               plan.settle_s)
             jobs["wall_s"] = time.perf_counter() - t1
-    figures: dict = {"campaign": cmp, "landing": None, "run": {
+        landing = print_landing(jobs, len(targets), console)
+        console.rule(f"[bold]5. ISO 9283 test: nominal vs corrected ({ISO_CORRECTOR}), {ISO_CYCLES} cycles")
+        iso = iso_test(out_dir, poses, model, cfg, robot_url, tracker_url, cell if in_process else None,
+                       n_samples, plan.settle_s, console)
+        print_iso(iso, console)
+    figures: dict = {"campaign": cmp, "landing": landing, "iso9283": iso, "run": {
         "reason": res.reason, "poses_complete": res.poses_complete, "poses_planned": res.poses_planned,
         "skipped": len(res.skipped), "timing_s": res.timing}}
+    if REAL_DATA.is_file():
+        console.rule("[bold]6. Real data: UR10 + laser tracker (ipa-ur10 series B), 200 held-out poses")
+        real = read_file(REAL_DATA, fmt="6dof", preset="ipa-ur10")
+        ev = offline.evaluate(real, RobotModel.load("ur10"), holdout=200, seed=0, neighbours=16)
+        report.print_renderable(report.render_comparison(ev), console=console)
+        figures["real_holdout"] = ev
+    return figures
+
+
+def print_landing(jobs: dict, n_jobs: int, console: Console) -> dict | None:
+    """The job poses' landing errors, global vs local, then the columns in words; the figures."""
+    landing = None
     got = jobs["got"]
     if got.any():
         rows = {"global": accuracy_rows(jobs["T_want"], jobs["T_global"]),
                 "local": accuracy_rows(jobs["T_want"], jobs["T_local"])}
-        t = Table(title=f"Achieved vs commanded, {int(got.sum())} of {len(targets)} job poses (tracker)",
+        t = Table(title=f"Achieved vs commanded, {int(got.sum())} of {n_jobs} job poses (tracker)",
                   title_justify="left")
         for c in ("calibration", "median eta_deg", "median p_mm", "max p_mm"):
             t.add_column(c, justify="right")
         for name, (e, p, pmax) in rows.items():
             t.add_row(name, f"{e:.4f}", f"{p:.3f}", f"{pmax:.3f}")
         console.print(t)
-        figures["landing"] = {k: dict(zip(("eta_median_deg", "p_median_mm", "p_max_mm"), v, strict=True))
-                              for k, v in rows.items()}
+        console.print(f"[dim]{LANDING_COLUMNS}")
+        landing = {k: dict(zip(("eta_median_deg", "p_median_mm", "p_max_mm"), v, strict=True))
+                   for k, v in rows.items()}
     else:
         console.print("[yellow]no job pose could be both corrected and measured: no landing figures")
-    console.print(f"local entries used: {jobs['entries_used']} of {len(targets)}; IK converged: local "
-                  f"{jobs['ik_local']}, global {jobs['ik_global']} of {len(targets)}; job moves "
+    console.print(f"local entries used: {jobs['entries_used']} of {n_jobs}; IK converged: local "
+                  f"{jobs['ik_local']}, global {jobs['ik_global']} of {n_jobs}; job moves "
                   f"{jobs['wall_s']:.1f} s")
-    if REAL_DATA.is_file():
-        console.rule("[bold]5. Real data: UR10 + laser tracker (ipa-ur10 series B), 200 held-out poses")
-        real = read_file(REAL_DATA, fmt="6dof", preset="ipa-ur10")
-        ev = offline.evaluate(real, RobotModel.load("ur10"), holdout=200, seed=0, neighbours=16)
-        report.print_renderable(report.render_comparison(ev), console=console)
-        figures["real_holdout"] = ev
-    return figures
+    return landing
+
+
+def iso_test(out_dir: Path, poses: PoseSet, model: RobotModel, cfg: CellConfig,
+             robot_url: str, tracker_url: str, cell: Cell | None, n_samples: int, settle_s: float,
+             console: Console) -> dict:
+    """Build the test's table (field corrector, from field_poses; OUT/iso9283/table.json), plan the ISO
+    test with the validate service (the cube that passes every check for the corrected joints, the same
+    cube for the nominal ones), run both through the same devices as the campaign, and report them side
+    by side (validate.session_report; validation.html in OUT/iso9283)."""
+    path = out_dir / "iso9283" / "table.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tab = offline.build(field_poses(poses), model, corrector=ISO_CORRECTOR,
+                        provenance={"session": str(out_dir / "session"), "targets": ISO_FIELD_TARGETS})
+    table.save(tab, path)
+    setup = setup_from_cell(cfg, "cell")
+    kw = {"cycles": ISO_CYCLES, "table_path": str(path), "samples": n_samples, "settle_s": settle_s,
+          "speed_deg_s": SPEED_DEG_S, "accel_deg_s2": ACCEL_DEG_S2}
+    corr = validate.plan_test(tab, model, ISO_CORRECTOR, setup, **kw)
+    nom = validate.plan_test(tab, model, "global", setup, centre_mm=corr.centre_mm, edge_mm=corr.edge_mm,
+                             **kw)
+    folders = []
+    for name, t in (("nominal", nom), ("corrected", corr)):
+        if t.failures:
+            raise UserError(f"ISO 9283 test ({name}): plan checks failed: {' | '.join(t.failures)}")
+        folder = out_dir / f"iso-{name}"
+        if (folder / PLAN_FILE).exists():
+            shutil.rmtree(folder)  # the demo's own previous test
+        t0 = time.perf_counter()
+        out = run_session(folder, robot_url, tracker_url, plan=t.plan, options=RunOptions(), cell=cell)
+        console.print(f"{name}: {out.message} in {time.perf_counter() - t0:.1f} s; session {folder}")
+        if out.result is None or not out.result.finished:
+            raise UserError(f"ISO 9283 test ({name}): {out.message}")
+        folders.append(folder)
+    from collector.reporting import report_html
+
+    d = validate.session_report(folders, model.name)
+    written = report_html.write_validation(d, out_dir / "iso9283")
+    c = d["blocks"][0]["cube"]
+    console.print(f"cube {c['edge_mm']:g} mm at ({', '.join(f'{x:.0f}' for x in c['centre_mm'])}) mm, plane "
+                  f"{c['plane']}; page {written[-1]}")
+    return d
+
+
+def field_poses(poses: PoseSet) -> PoseSet:
+    """The campaign's poses of ISO_FIELD_TARGETS targets spread over all of them (every k-th): the table of
+    the ISO test (a GP field's fit grows with the cube of its poses; its arm trend needs poses all over
+    the arm's range)."""
+    ids = poses.target_ids
+    keep = ids[np.linspace(0, len(ids) - 1, min(ISO_FIELD_TARGETS, len(ids))).round().astype(int)]
+    return poses.subset(np.isin(poses.target, keep))
+
+
+def print_iso(d: dict, console: Console) -> None:
+    """AP and RP per pose, nominal beside corrected, then the columns in words."""
+    blocks = d["blocks"]
+    t = Table(title=f"ISO 9283 pose accuracy and repeatability, {d['cycles']} cycles per pose (tracker, "
+              "robot base)", title_justify="left")
+    t.add_column("pose", justify="right")
+    for b in blocks:
+        for c in ("AP_P_mm", "AP_abc_deg", "RP_l_mm"):
+            t.add_column(f"{b['key']} {c}", justify="right")
+    for i in range(len(blocks[0]["poses"])):
+        row = [blocks[0]["poses"][i]["pose"]]
+        for b in blocks:
+            p = b["poses"][i]
+            abc = max(abs(p[f"AP_{k}_deg"]) for k in "abc")
+            rp = "-" if p["RP_l_mm"] is None else f"{p['RP_l_mm']:.3f}"
+            row += [f"{p['AP_P_mm']:.3f}", f"{abc:.4f}", rp]
+        t.add_row(*row)
+    console.print(t)
+    console.print(f"[dim]{ISO_COLUMNS}; nominal: commanded through the robot's own model and the global "
+                  f"hand-eye registration; corrected: through the {ISO_CORRECTOR} corrector of a table built "
+                  f"from {ISO_FIELD_TARGETS} of the campaign's targets.")
+    for b in blocks:
+        s = b["summary"]
+        rp = "-" if s["RP_l_max_mm"] is None else f"{s['RP_l_max_mm']:.3f} mm"
+        console.print(f"{b['label']}: AP_P median {s['AP_P_median_mm']:.3f} mm, max "
+                      f"{s['AP_P_max_mm']:.3f} mm; RP_l max {rp}")
