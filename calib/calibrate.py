@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 
 from calib import handeye, metrics, rotations, se3
 from calib.dataset import NO_TARGET, PoseSet, group_members
+from calib.errors import DataError, InputError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable, end_effector_info, provenance_info, robot_info
@@ -27,7 +28,7 @@ SOLVERS = ("shah", "shah+refine")
 
 def _check_solver(solver: str) -> None:
     if solver not in SOLVERS:
-        raise ValueError(f"unknown solver '{solver}' (choose from {', '.join(SOLVERS)})")
+        raise InputError(f"unknown solver '{solver}' (choose from {', '.join(SOLVERS)})")
 
 
 def global_calibration(
@@ -46,7 +47,7 @@ def global_calibration(
     R, S = np.asarray(R, dtype=float), np.asarray(S, dtype=float)
     m = np.ones(len(R), dtype=bool) if fiducial_mask is None else np.asarray(fiducial_mask, dtype=bool)
     if m.sum() < 3:
-        raise ValueError(f"a global calibration needs at least 3 poses, got {int(m.sum())}")
+        raise DataError(f"a global calibration needs at least 3 poses, got {int(m.sum())}")
     he = handeye.shah(R[m], S[m], on_degenerate="raise")
     if solver == "shah+refine":
         smr = None if smr_mm is None or plate is None else np.asarray(smr_mm)[m]
@@ -83,7 +84,7 @@ def local_calibrations(
     ids, tgt, members, weights = group_members(poses)
     if np.any(weights.sum(axis=1) < min_poses):
         bad = ids[weights.sum(axis=1) < min_poses]
-        raise ValueError(f"targets {bad.tolist()} have fewer than {min_poses} fiducials")
+        raise DataError(f"targets {bad.tolist()} have fewer than {min_poses} fiducials")
     he = handeye.shah(R[members], S[members], weights=weights, on_degenerate="flag")
     if solver == "shah+refine":
         he = _refine_groups(R, S, poses, members, weights, he, loss, f_scale, plate)
@@ -125,7 +126,7 @@ def neighbours(
     drop = exclude_self and by_index
     k = N + int(drop)
     if k > len(q):
-        raise ValueError(f"asked for {N} neighbours among {len(q) - int(drop)} poses")
+        raise DataError(f"asked for {N} neighbours among {len(q) - int(drop)} poses")
     _, idx = cKDTree(q).query(qq, k=k, p=1)
     idx = idx.reshape(len(qq), k)
     if not drop:
@@ -262,7 +263,7 @@ def build_dense_table(
     """A table from dense data (no targets): one entry per centre pose (all poses by default) from its N
     nearest poses by the Eq.-10 joint distance (the centre included); entry ids are pose indices."""
     if solver != "shah":
-        raise ValueError(f"dense tables support solver 'shah' only, got '{solver}'")
+        raise InputError(f"dense tables support solver 'shah' only, got '{solver}'")
     R = model.fk(poses.q_rad)
     g = global_calibration(R, poses.S)
     c = np.arange(len(poses)) if centres is None else np.asarray(centres, dtype=int)

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calib.errors import DataError
 from calib.se3 import Array
 
 NO_TARGET = -1
@@ -72,7 +73,7 @@ def group_members(poses: PoseSet) -> tuple[np.ndarray, np.ndarray, np.ndarray, A
     """Per target: ids (K,), target pose index (K,), fiducial indices padded to (K, F), weights (K, F)."""
     ids = poses.target_ids
     if len(ids) == 0:
-        raise ValueError(f"pose set '{poses.source}' has no targets (dense data: use dense_local)")
+        raise DataError(f"pose set '{poses.source}' has no targets (dense data: use dense_local)")
     fid = (poses.target != NO_TARGET) & (poses.fiducial > 0)
     k_of = np.searchsorted(np.sort(ids), poses.target)  # row of each pose's target in sorted ids
     order = np.argsort(ids)

@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from calib.errors import InputError
+
 
 def write_atomic(path: str | Path, data: str | bytes) -> None:
     """A temporary file in the same folder, fsync, rename over path, fsync the folder: a crash leaves the
@@ -58,7 +60,7 @@ ANGLE_LIMIT_DEG = 1e4
 JOINT_LIMIT_DEG = 3600.0
 
 
-class OutputError(ValueError):
+class OutputError(InputError):
     """An output path that must not be written (an input, a device, a link, a read-only file)."""
 
 
@@ -130,13 +132,13 @@ def read_json(path: str | Path, what: str) -> object:
     try:
         return json.loads(path.read_text())
     except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not a text file ({exc.reason})") from None
+        raise InputError(f"{path}: not a text file ({exc.reason})") from None
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+        raise InputError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
     except RecursionError:
-        raise ValueError(f"{path}: JSON nested too deeply to be a {what}") from None
+        raise InputError(f"{path}: JSON nested too deeply to be a {what}") from None
     except ValueError as exc:  # e.g. an integer literal too long to convert
-        raise ValueError(f"{path}: invalid JSON: {str(exc).splitlines()[0][:100]}") from None
+        raise InputError(f"{path}: invalid JSON: {str(exc).splitlines()[0][:100]}") from None
 
 
 INT_LIMIT = 2**63  # integers of a document fit 64 bits
@@ -156,8 +158,8 @@ class DocChecker:
     def __init__(self, where: str) -> None:
         self.where = where
 
-    def fail(self, field_: str, msg: str) -> ValueError:
-        return ValueError(f"{self.where}: {field_ or 'top level'} {msg}")
+    def fail(self, field_: str, msg: str) -> InputError:
+        return InputError(f"{self.where}: {field_ or 'top level'} {msg}")
 
     def key(self, d: dict, k: str, parent: str = "") -> object:
         if k not in d:

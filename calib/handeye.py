@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike
 from scipy.optimize import least_squares
 
 from calib import se3
+from calib.errors import DataError
 from calib.rotations import chordal_mean
 from calib.se3 import Array
 from calib.triplet import PlateGeometry
@@ -38,7 +39,7 @@ MAX_TRANSLATION_MM = 1e6  # 10x the readers' plausible range (calib.fileio.POSIT
 MIN_ROTATION_DEG = 0.5  # rms relative rotation below which no rotation is observable
 
 
-class DegenerateCalibration(ValueError):
+class DegenerateCalibration(DataError):
     """The poses cannot determine X and Y; `direction` is the unobservable axis (flange frame) if known."""
 
     def __init__(self, message: str, direction: ArrayLike | None = None) -> None:
@@ -68,13 +69,13 @@ def _inputs(R: ArrayLike, S: ArrayLike, weights: ArrayLike | None) -> tuple[Arra
     if R.ndim < 3 or R.shape[-2:] != (4, 4) or S.shape != R.shape:
         raise ValueError(f"R and S must both be (..., J, 4, 4); got R {R.shape}, S {S.shape}")
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(S))):
-        raise ValueError("R and S contain non-finite values")
+        raise DataError("R and S contain non-finite values")
     # LAPACK's eigh/SVD may never return on values near the float range: bound them (mm, a tracker reads
     # up to ~80 m; the rotation blocks are near-orthonormal, |entry| <= 1 + noise)
     for name, A in (("R", R), ("S", S)):
         t, M = np.abs(A[..., :3, 3]), np.abs(A[..., :3, :3])
         if (t.size and t.max() > MAX_TRANSLATION_MM) or (M.size and M.max() > 1.5):
-            raise ValueError(f"{name} holds implausible transforms (|t| up to {t.max():.3g} mm, rotation "
+            raise DataError(f"{name} holds implausible transforms (|t| up to {t.max():.3g} mm, rotation "
                              f"entries up to {M.max():.3g}): translations must be within "
                              f"±{MAX_TRANSLATION_MM:g} mm")
     w = np.ones(R.shape[:-2]) if weights is None else np.asarray(weights, dtype=float)

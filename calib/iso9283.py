@@ -35,6 +35,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
+from calib.errors import DataError, InputError
 from calib.se3 import Array
 
 # ISO 9283 Sect. 6.2.3: the corners of each diagonal plane (indices into cube_corners).
@@ -101,7 +102,7 @@ def pose_statistics(T_cmd: ArrayLike, T_att: ArrayLike) -> PoseStatistics:
     ok = np.isfinite(T_att).all(axis=(-1, -2))  # (P, n)
     n = ok.sum(axis=1)
     if (n == 0).any():
-        raise ValueError(f"pose {int(np.argmin(n)) + 1} has no attained cycle")
+        raise DataError(f"pose {int(np.argmin(n)) + 1} has no attained cycle")
     a = np.where(ok[..., None], T_att[..., :3, 3], 0.0)  # (P, n, 3)
     x_bar = a.sum(axis=1) / n[:, None]
     ap_xyz = x_bar - T_cmd[:, :3, 3]
@@ -128,7 +129,7 @@ def cube_corners(centre_mm: ArrayLike, edge_mm: float) -> Array:
 
 def check_plane(plane: str) -> tuple[int, int, int, int]:
     if plane not in DIAGONAL_PLANES:
-        raise ValueError(f"diagonal plane {plane!r}: one of {', '.join(DIAGONAL_PLANES)}")
+        raise InputError(f"diagonal plane {plane!r}: one of {', '.join(DIAGONAL_PLANES)}")
     return DIAGONAL_PLANES[plane]
 
 
@@ -137,9 +138,9 @@ def cube_positions(centre_mm: ArrayLike, edge_mm: float, plane: str = DEFAULT_PL
     """(5, 3) mm: P1 at the centre, P2..P5 on the plane's diagonals at `fraction` of the diagonal's length
     from the corners: P_i = C_i + fraction (C_opposite − C_i) = P1 + (1 − 2 fraction)(C_i − P1)."""
     if not 0.0 <= fraction < 0.5:
-        raise ValueError(f"corner fraction {fraction}: expected 0 <= fraction < 0.5")
+        raise InputError(f"corner fraction {fraction}: expected 0 <= fraction < 0.5")
     if not edge_mm > 0:
-        raise ValueError(f"cube edge {edge_mm} mm: expected a positive length")
+        raise InputError(f"cube edge {edge_mm} mm: expected a positive length")
     c = np.asarray(centre_mm, dtype=float)
     corners = cube_corners(c, edge_mm)[list(check_plane(plane))]
     return np.vstack([c, c + (1.0 - 2.0 * fraction) * (corners - c)])
@@ -157,5 +158,5 @@ def cycle_sequence(cycles: int) -> np.ndarray:
     """(5 cycles,) pose indices of the ISO visiting order P1, P5, P4, P3, P2 repeated: every pose is
     approached from the same pose (hence the same direction) in every cycle."""
     if cycles < 1:
-        raise ValueError(f"cycles {cycles}: expected at least 1")
+        raise InputError(f"cycles {cycles}: expected at least 1")
     return np.tile(np.array(CYCLE_ORDER), cycles)

@@ -23,13 +23,14 @@ from scipy.linalg.lapack import dposv as _dposv
 
 from calib import se3
 from calib.dh import FLANGE_FRAME, MODELS
+from calib.errors import DataError
 from calib.se3 import Array
 
 MODEL_DIR = Path(__file__).parent / "models"
 BUILTIN_MODELS = tuple(sorted(MODELS))
 
 
-class KinematicsError(ValueError):
+class KinematicsError(DataError):
     """A model cannot be loaded or used as asked (unknown name, missing frame, non-serial chain)."""
 
 

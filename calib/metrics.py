@@ -12,6 +12,7 @@ from numpy.typing import ArrayLike
 
 from calib import handeye, se3, triplet
 from calib.dataset import PoseSet, group_members
+from calib.errors import DataError
 from calib.kinematics import joint_distance
 from calib.rotations import quat_angle, quaternions
 from calib.se3 import Array
@@ -80,7 +81,7 @@ def beta_target_pairs(R: ArrayLike, S: ArrayLike, poses: PoseSet) -> tuple[Array
     """Strategy 2: beta_kj (K, F) of each target with its own fiducials, their weights (K, F), and ids."""
     ids, tgt, members, weights = group_members(poses)
     if np.any(tgt < 0):
-        raise ValueError(f"targets {ids[tgt < 0].tolist()} have no target pose (fiducial 0)")
+        raise DataError(f"targets {ids[tgt < 0].tolist()} have no target pose (fiducial 0)")
     return beta_groups(quaternions(R), quaternions(S), tgt, members, weights), weights, ids
 
 

@@ -53,6 +53,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
+from calib.errors import DataError, InputError
 from calib.fileio import DocChecker, read_json, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -88,11 +89,11 @@ def fiducial_offsets(
         deltas_deg = (PAPER_DELTAS_DEG + (4.0,) * m)[:m]
     d = np.asarray(deltas_deg, dtype=float)
     if d.shape != (m,):
-        raise ValueError(f"deltas_deg needs {m} values (free joints {free}), got {d.shape[0]}")
+        raise InputError(f"deltas_deg needs {m} values (free joints {free}), got {d.shape[0]}")
     n_var = m - n_fixed_sign
     combos = np.array(list(itertools.product((1.0, -1.0), repeat=n_var))).reshape(-1, n_var)
     if n_fiducials > len(combos):
-        raise ValueError(f"{n_fiducials} fiducials asked but only {len(combos)} sign patterns exist")
+        raise InputError(f"{n_fiducials} fiducials asked but only {len(combos)} sign patterns exist")
     signs = np.concatenate([np.ones((n_fiducials, n_fixed_sign)), combos[:n_fiducials]], axis=1)
     out = np.zeros((n_fiducials, n_joints))
     out[:, free] = np.radians(signs * d)
@@ -129,7 +130,7 @@ def sample_targets(
     lo = np.maximum(model.lower_rad + margin_rad, -np.pi)
     hi = np.minimum(model.upper_rad - margin_rad, np.pi)
     if np.any(lo >= hi):
-        raise ValueError("joint limits too narrow for the fiducial pattern")
+        raise InputError("joint limits too narrow for the fiducial pattern")
     reach = np.linalg.norm(model.placements[:, :3, 3], axis=-1).sum()
     tracker = np.asarray(tracker_mm, dtype=float)
     out: list[Array] = []
@@ -155,7 +156,7 @@ def sample_targets(
             return np.array(out[:n])
         rate = max(ok.mean(), 1e-3)
         batch = int(min(max(2000, 1.3 * (n - len(out)) / rate), 200_000))
-    raise ValueError(f"could not find {n} reachable, tracker-visible targets for {model.name}")
+    raise DataError(f"could not find {n} reachable, tracker-visible targets for {model.name}")
 
 
 def _dexterity(model: RobotModel, q: Array, reach_mm: float) -> Array:
@@ -233,15 +234,15 @@ class Plan:
         v = _Check(where)
         d = v.obj(d, "top level")
         if d.get("schema") != PLAN_SCHEMA:
-            raise ValueError(
+            raise InputError(
                 f"{where}: not a localcal plan (schema {d.get('schema')!r}, expected {PLAN_SCHEMA!r})")
         if type(d.get("schema_version")) is not int or d["schema_version"] != PLAN_SCHEMA_VERSION:
-            raise ValueError(f"{where}: unsupported schema_version {d.get('schema_version')!r} "
+            raise InputError(f"{where}: unsupported schema_version {d.get('schema_version')!r} "
                              f"(this software reads {PLAN_SCHEMA_VERSION})")
         robot = v.obj(v.key(d, "robot"), "robot")
         names = v.key(robot, "joint_names", "robot")
         if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
-            raise ValueError(f"{where}: robot.joint_names must be a non-empty list of strings")
+            raise InputError(f"{where}: robot.joint_names must be a non-empty list of strings")
         for k in ("name", "urdf_sha256", "flange"):
             v.str(v.key(robot, k, "robot"), f"robot.{k}")
         n = len(names)
@@ -249,19 +250,19 @@ class Plan:
         offs = v.mat(v.key(pat, "offsets_deg", "pattern"), n, "pattern.offsets_deg")
         order = v.str(v.key(d, "order"), "order")
         if order not in ORDERS:
-            raise ValueError(f"{where}: order must be one of {', '.join(ORDERS)}, got {order!r}")
+            raise InputError(f"{where}: order must be one of {', '.join(ORDERS)}, got {order!r}")
         mo = v.obj(v.key(d, "motion"), "motion")
         speed = v.pos(v.key(mo, "speed_deg_s", "motion"), "motion.speed_deg_s")
         accel = v.pos(v.key(mo, "accel_deg_s2", "motion"), "motion.accel_deg_s2")
         settle = v.num(v.key(mo, "settle_s", "motion"), "motion.settle_s")
         samples = v.int(v.key(d, "samples"), "samples")
         if not 1 <= samples <= 100_000 or settle < 0:
-            raise ValueError(f"{where}: samples must be 1..100000 and motion.settle_s >= 0")
+            raise InputError(f"{where}: samples must be 1..100000 and motion.settle_s >= 0")
         env = v.obj(v.key(d, "envelope"), "envelope")
         lo = v.vec(v.key(env, "q_min_deg", "envelope"), n, "envelope.q_min_deg")
         hi = v.vec(v.key(env, "q_max_deg", "envelope"), n, "envelope.q_max_deg")
         if np.any(lo > hi):
-            raise ValueError(f"{where}: envelope has q_min_deg > q_max_deg")
+            raise InputError(f"{where}: envelope has q_min_deg > q_max_deg")
         targets = v.list(v.key(d, "targets"), "targets")
         tid = np.array([v.int(v.key(v.obj(t, f"targets[{i}]"), "target", f"targets[{i}]"),
                               f"targets[{i}].target") for i, t in enumerate(targets)], dtype=int)
@@ -269,14 +270,14 @@ class Plan:
                        for i, t in enumerate(targets)]).reshape(-1, n)
         poses = v.list(v.key(d, "poses"), "poses")
         if not poses:
-            raise ValueError(f"{where}: poses is empty")
+            raise InputError(f"{where}: poses is empty")
         P = len(poses)
         tgt, fid, q = np.zeros(P, dtype=int), np.zeros(P, dtype=int), np.zeros((P, n))
         for p, e in enumerate(poses):
             w = f"poses[{p}]"
             e = v.obj(e, w)
             if v.int(v.key(e, "pose", w), f"{w}.pose") != p:
-                raise ValueError(f"{where}: {w}.pose must be {p} (poses are numbered in order)")
+                raise InputError(f"{where}: {w}.pose must be {p} (poses are numbered in order)")
             tgt[p] = v.int(v.key(e, "target", w), f"{w}.target")
             fid[p] = v.int(v.key(e, "fiducial", w), f"{w}.fiducial")
             q[p] = v.vec(v.key(e, "q_deg", w), n, f"{w}.q_deg")
@@ -288,10 +289,10 @@ class Plan:
             vp[i] = v.int(v.key(e, "pose", w), f"{w}.pose")
             hs = v.list(v.key(e, "holders", w), f"{w}.holders")
             if not hs or any(type(h) is not int or h not in HOLDERS for h in hs) or len(set(hs)) != len(hs):
-                raise ValueError(f"{where}: {w}.holders must be distinct holders among 1, 2, 3")
+                raise InputError(f"{where}: {w}.holders must be distinct holders among 1, 2, 3")
             vh.append(tuple(hs))
         if np.any((vp < 0) | (vp >= len(poses))):
-            raise ValueError(f"{where}: a visit names a pose that does not exist")
+            raise InputError(f"{where}: a visit names a pose that does not exist")
         return cls(
             robot=robot, pattern=v.str(v.key(pat, "name", "pattern"), "pattern.name"),
             offsets_rad=np.radians(offs), order=order, speed_rad_s=float(np.radians(speed)),
@@ -357,15 +358,15 @@ def pattern_offsets(name: str, n_joints: int) -> Array:
     free joints, joint 3 held) or 'ur6' (the same magnitudes on six joints)."""
     if name == "paper":
         if n_joints != 7:
-            raise ValueError(f"pattern 'paper' is for a 7-joint arm with joint 3 held; this robot has "
+            raise InputError(f"pattern 'paper' is for a 7-joint arm with joint 3 held; this robot has "
                              f"{n_joints} joints (use 'ur6' for six joints, or a pattern file)")
         return fiducial_offsets(7, 16, fixed_joints=(2,))
     if name == "ur6":
         if n_joints != 6:
-            raise ValueError(f"pattern 'ur6' is for six joints; this robot has {n_joints} "
+            raise InputError(f"pattern 'ur6' is for six joints; this robot has {n_joints} "
                              "(use 'paper' for a 7-joint arm, or a pattern file)")
         return fiducial_offsets(6, 16)
-    raise ValueError(f"unknown pattern {name!r}: use {', '.join(PATTERNS)} or a pattern file")
+    raise InputError(f"unknown pattern {name!r}: use {', '.join(PATTERNS)} or a pattern file")
 
 
 def default_pattern(n_joints: int) -> str:
@@ -517,7 +518,7 @@ def visits_for(order: str, groups: Sequence[np.ndarray]) -> tuple[np.ndarray, li
     """Visits (pose, holders) of pose groups (pose indices per target, in execution order): order
     'target' measures 1, 2, 3 at each pose; 'holder' walks each group forward, back, forward."""
     if order not in ORDERS:
-        raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
+        raise InputError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
     vp: list[int] = []
     vh: list[tuple[int, ...]] = []
     for g in groups:
@@ -560,18 +561,18 @@ def build_plan(
     ids = np.asarray(target_ids, dtype=int).reshape(-1)
     offs = np.asarray(offsets_rad, dtype=float).reshape(-1, targets.shape[-1] if targets.ndim == 2 else 0)
     if targets.ndim != 2 or targets.shape[1] != model.n_joints:
-        raise ValueError(f"targets must be (K, {model.n_joints}) joint vectors for {model.name}, "
+        raise InputError(f"targets must be (K, {model.n_joints}) joint vectors for {model.name}, "
                          f"got shape {targets.shape}")
     if len(targets) == 0 or len(ids) != len(targets):
-        raise ValueError(f"need at least one target and one id per target ({len(ids)} ids, "
+        raise InputError(f"need at least one target and one id per target ({len(ids)} ids, "
                          f"{len(targets)} targets)")
     if len(np.unique(ids)) != len(ids):
-        raise ValueError(f"target ids repeat: {sorted({int(i) for i in ids if (ids == i).sum() > 1})}")
+        raise InputError(f"target ids repeat: {sorted({int(i) for i in ids if (ids == i).sum() > 1})}")
     if not np.all(np.isfinite(targets)) or not np.all(np.isfinite(offs)):
-        raise ValueError("targets and offsets must be finite")
+        raise InputError("targets and offsets must be finite")
     if not (speed_rad_s > 0 and accel_rad_s2 > 0 and settle_s >= 0 and samples >= 1 and sample_rate_hz > 0
             and smr_move_s >= 0 and envelope_margin_rad >= 0):
-        raise ValueError("speed, acceleration and sample rate must be > 0; settle, SMR move time and "
+        raise InputError("speed, acceleration and sample rate must be > 0; settle, SMR move time and "
                          "envelope margin >= 0; samples >= 1")
     start = None if start_rad is None else np.asarray(start_rad, dtype=float).reshape(model.n_joints)
     fid_order = group_order(offs, optimize)

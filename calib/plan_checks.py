@@ -34,6 +34,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
+from calib.errors import InputError
 from calib.kinematics import RobotModel, joint_distance
 from calib.se3 import Array
 from calib.visibility import SMR_DIAMETER_MM, TrackerView, plate_beams, segment_distance
@@ -320,13 +321,13 @@ class Plane:
         p = np.asarray(self.point_mm, dtype=float).reshape(-1)
         n = np.asarray(self.normal, dtype=float).reshape(-1)
         if not isinstance(self.name, str) or not self.name.strip():
-            raise ValueError("a plane needs a name")
+            raise InputError("a plane needs a name")
         if p.shape != (3,) or n.shape != (3,) or not np.all(np.isfinite(p)) or not np.all(np.isfinite(n)):
-            raise ValueError(f"plane {self.name!r}: point_mm and normal must be three finite numbers")
+            raise InputError(f"plane {self.name!r}: point_mm and normal must be three finite numbers")
         if np.linalg.norm(n) < 1e-9:
-            raise ValueError(f"plane {self.name!r}: the normal must not be zero")
+            raise InputError(f"plane {self.name!r}: the normal must not be zero")
         if not (np.isfinite(self.clearance_mm) and 0 <= self.clearance_mm <= 1e5):
-            raise ValueError(f"plane {self.name!r}: clearance_mm must be 0..100000, got {self.clearance_mm}")
+            raise InputError(f"plane {self.name!r}: clearance_mm must be 0..100000, got {self.clearance_mm}")
         object.__setattr__(self, "point_mm", p)
         object.__setattr__(self, "normal", n / np.linalg.norm(n))
         object.__setattr__(self, "clearance_mm", float(self.clearance_mm))
@@ -343,24 +344,24 @@ class Plane:
     def from_json(cls, d: object, where: str = "plane") -> Plane:
         """A plane from {name, point_mm, normal, clearance_mm[, mounting]}; one-line ValueError."""
         if not isinstance(d, dict):
-            raise ValueError(f"{where}: a plane must be a table/object with name, point_mm, normal, "
+            raise InputError(f"{where}: a plane must be a table/object with name, point_mm, normal, "
                              "clearance_mm")
         unknown = sorted(set(d) - {"name", "point_mm", "normal", "clearance_mm", "mounting"})
         missing = [k for k in ("name", "point_mm", "normal") if k not in d]
         if unknown or missing:
-            raise ValueError(f"{where}: plane keys are name, point_mm, normal, clearance_mm"
+            raise InputError(f"{where}: plane keys are name, point_mm, normal, clearance_mm"
                              + (f"; unknown {', '.join(unknown)}" if unknown else "")
                              + (f"; missing {', '.join(missing)}" if missing else ""))
         clearance = d.get("clearance_mm", 0.0)
         vals = (d["point_mm"], d["normal"])
         if (not all(isinstance(v, list) and all(_is_number(x) for x in v) for v in vals)
                 or not _is_number(clearance) or not isinstance(d.get("mounting", False), bool)):
-            raise ValueError(f"{where}: point_mm and normal must be [x, y, z] numbers, clearance_mm a number")
+            raise InputError(f"{where}: point_mm and normal must be [x, y, z] numbers, clearance_mm a number")
         try:
             return cls(d["name"], np.array(vals[0], dtype=float), np.array(vals[1], dtype=float),
                        float(clearance), bool(d.get("mounting", False)))
         except ValueError as exc:
-            raise ValueError(f"{where}: {exc}") from None
+            raise InputError(f"{where}: {exc}") from None
 
 
 def _is_number(x: object) -> bool:

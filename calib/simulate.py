@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import handeye, metrics, se3
+from calib.errors import InputError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.true_arm import TrueArm
@@ -34,7 +35,7 @@ def paper_offset_rad(n_joints: int) -> Array:
         return o
     if n_joints == 6:
         return np.delete(o, 2)
-    raise ValueError(f"the paper's offset is defined for 6 or 7 joints, not {n_joints}: give one per joint")
+    raise InputError(f"the paper's offset is defined for 6 or 7 joints, not {n_joints}: give one per joint")
 
 
 def fix_joints(model: RobotModel, fixed: tuple[int, ...]) -> RobotModel:

@@ -18,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
+from calib.errors import DataError, InputError
 from calib.fileio import POSITION_LIMIT_MM
 from calib.rotations import karcher_mean, psi_angles
 from calib.se3 import Array
@@ -34,9 +35,9 @@ def _points(P: ArrayLike, name: str = "SMR points") -> Array:
     if P.shape[-2:] != (3, 3):
         raise ValueError(f"{name} must be (..., 3, 3) (rows SMR 1..3, columns x, y, z mm), got {P.shape}")
     if not np.all(np.isfinite(P)):
-        raise ValueError(f"{name} contain non-finite values")
+        raise InputError(f"{name} contain non-finite values")
     if np.any(np.abs(P) > POSITION_LIMIT_MM):
-        raise ValueError(f"{name} contain values beyond ±{POSITION_LIMIT_MM:g} mm "
+        raise InputError(f"{name} contain values beyond ±{POSITION_LIMIT_MM:g} mm "
                          f"(max |x| {np.abs(P).max():.6g})")
     return P
 
@@ -78,7 +79,7 @@ def plate_frame(P: ArrayLike) -> Array:
     nz = np.linalg.norm(z, axis=-1)
     if np.any(nz <= 1e-9 * np.maximum(n1, 1.0) ** 2):
         bad = np.flatnonzero((nz <= 1e-9 * np.maximum(n1, 1.0) ** 2).ravel())[0]
-        raise ValueError(f"SMR triplet {bad} is degenerate: the three centres are (nearly) collinear")
+        raise DataError(f"SMR triplet {bad} is degenerate: the three centres are (nearly) collinear")
     x = e1 / n1[..., None]
     z = z / nz[..., None]
     y = np.cross(z, x)
@@ -120,7 +121,7 @@ class PlateGeometry:
         self.points_mm = _points(self.points_mm, "plate points")
         tool = np.asarray(self.tool_mm, dtype=float)
         if tool.shape != (3,) or not np.all(np.isfinite(tool)) or np.any(np.abs(tool) > POSITION_LIMIT_MM):
-            raise ValueError(f"tool_mm must be three finite numbers within ±{POSITION_LIMIT_MM:g} mm, "
+            raise InputError(f"tool_mm must be three finite numbers within ±{POSITION_LIMIT_MM:g} mm, "
                              f"got {self.tool_mm!r}")
         self.tool_mm = tool
 
@@ -161,9 +162,9 @@ class PlateGeometry:
             pts = [[float(p[k]) for k in ("x_mm", "y_mm", "z_mm")] for p in d["points_mm"]]
             tool = [float(d.get("tool_mm", {}).get(k, 0.0)) for k in ("x_mm", "y_mm", "z_mm")]
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"plate geometry: bad or missing field {exc}") from exc
+            raise InputError(f"plate geometry: bad or missing field {exc}") from exc
         if len(pts) != 3:
-            raise ValueError(f"plate geometry: points_mm needs 3 SMR holders, got {len(pts)}")
+            raise InputError(f"plate geometry: points_mm needs 3 SMR holders, got {len(pts)}")
         return cls(np.array(pts), np.array(tool))
 
 

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from calib.errors import InputError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -57,7 +58,7 @@ class TrueArm:
         perr = np.asarray(placement_errors, dtype=float).reshape(n + 1, 6)
         masses = np.asarray(masses_kg, dtype=float)
         if masses.shape != (n,):
-            raise ValueError(f"masses_kg has {masses.size} values, the {nominal.name} has {n} links")
+            raise InputError(f"masses_kg has {masses.size} values, the {nominal.name} has {n} links")
         return cls(nominal, nominal.perturbed(off, perr), off, perr, masses,
                    np.broadcast_to(np.asarray(compliance_rad_per_nm, dtype=float), (n,)).copy())
 

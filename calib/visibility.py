@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
+from calib.errors import InputError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -41,14 +42,14 @@ class TrackerView:
         t = np.asarray(self.tracker_mm, dtype=float).reshape(3)
         object.__setattr__(self, "tracker_mm", t)
         if not np.all(np.isfinite(t)):
-            raise ValueError("tracker position must be three finite numbers (mm)")
+            raise InputError("tracker position must be three finite numbers (mm)")
         if not 0 < self.acceptance_half_angle_deg <= 90:
-            raise ValueError(
+            raise InputError(
                 f"acceptance half angle must be in (0, 90] deg, got {self.acceptance_half_angle_deg}")
         if not 0 <= self.min_range_mm < self.max_range_mm:
-            raise ValueError(f"need 0 <= min range < max range, got {self.min_range_mm}, {self.max_range_mm}")
+            raise InputError(f"need 0 <= min range < max range, got {self.min_range_mm}, {self.max_range_mm}")
         if self.link_radius_mm < 0 or self.los_clearance_mm < 0:
-            raise ValueError("link radius and line-of-sight clearance must be >= 0")
+            raise InputError("link radius and line-of-sight clearance must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -17,17 +17,14 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from calib.errors import DeviceError, one_line
+
 # Below these a move takes so long that its wait bound would be meaningless (1e-300 deg/s passes > 0).
 MIN_SPEED_RAD_S = float(np.radians(0.1))
 MIN_ACCEL_RAD_S2 = float(np.radians(0.1))
 
 
-def one_line(exc: BaseException) -> str:
-    """An exception's message folded to one line (its class name when it has no message)."""
-    return " ".join(str(exc).split()) or type(exc).__name__
-
-
-class DriverError(RuntimeError):
+class DriverError(DeviceError):
     """A device fault the operator must see: the message is one line and says what to do."""
 
 

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from calib.errors import InputError
 from drivers.base import (
     ConnectionLost,
     DriverError,
@@ -112,9 +113,9 @@ class SerialTracker:
         sample_rate_hz: float = SAMPLE_RATE_HZ,
     ) -> None:
         if retries < 0:
-            raise ValueError(f"retries must be >= 0, got {retries}")
+            raise InputError(f"retries must be >= 0, got {retries}")
         if not sample_rate_hz > 0:
-            raise ValueError(f"sample_rate_hz must be > 0, got {sample_rate_hz}")
+            raise InputError(f"sample_rate_hz must be > 0, got {sample_rate_hz}")
         self.sample_rate_hz = sample_rate_hz
         self.url = url
         self.retries = retries
@@ -237,9 +238,9 @@ class SerialTracker:
         the deadline passed, naming what came instead of samples), ConnectionLost (no byte came back).
         """
         if holder not in HOLDERS:
-            raise ValueError(f"holder must be one of {HOLDERS}, got {holder}")
+            raise InputError(f"holder must be one of {HOLDERS}, got {holder}")
         if not 1 <= n_samples <= MAX_SAMPLES:
-            raise ValueError(f"n_samples must be 1..{MAX_SAMPLES}, got {n_samples}")
+            raise InputError(f"n_samples must be 1..{MAX_SAMPLES}, got {n_samples}")
         limit = self.deadline_s(n_samples)
         deadline = time.monotonic() + limit
         samples: list[tuple[float, float, float]] = []
@@ -317,7 +318,7 @@ class SerialTracker:
         at most timeout_s more).
         """
         if holder not in HOLDERS or not 1 <= rate_hz <= 10_000 or n_samples < 1:
-            raise ValueError(f"stream: bad holder {holder}, rate {rate_hz}/s or count {n_samples}")
+            raise InputError(f"stream: bad holder {holder}, rate {rate_hz}/s or count {n_samples}")
         limit = self.deadline_s(n_samples, rate_hz)
         deadline = time.monotonic() + limit
         try:

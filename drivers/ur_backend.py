@@ -62,6 +62,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from calib.errors import InputError
 from drivers.base import (
     ConnectionLost,
     DriverError,
@@ -575,9 +576,9 @@ class URRobot:
         limits_source: str = "caller's limits",
     ) -> None:
         if not 0 < arrive_tol_rad <= 0.01:
-            raise ValueError(f"arrive_tol_rad must be in (0, 0.01] rad, got {arrive_tol_rad!r}")
+            raise InputError(f"arrive_tol_rad must be in (0, 0.01] rad, got {arrive_tol_rad!r}")
         if not (connect_timeout_s > 0 and reconnect_timeout_s >= 0):
-            raise ValueError("connect_timeout_s must be > 0 and reconnect_timeout_s >= 0, got "
+            raise InputError("connect_timeout_s must be > 0 and reconnect_timeout_s >= 0, got "
                              f"{connect_timeout_s!r}, {reconnect_timeout_s!r}")
         self.host = host
         self.limits = limits

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib import triplet
+from calib.errors import InputError
 from calib.kinematics import RobotModel
 from calib.plan import HOLDERS, Plan
 from collector.campaign.records import CHECKPOINT, Record, floats, frame_transform
@@ -157,9 +158,9 @@ class Engine:
         self.subscribers = list(subscribers)
         self.options = options or RunOptions()
         if self.options.smr not in SMR_MODES:
-            raise ValueError(f"--smr must be one of {', '.join(SMR_MODES)}, got {self.options.smr!r}")
+            raise InputError(f"--smr must be one of {', '.join(SMR_MODES)}, got {self.options.smr!r}")
         if self.options.smr == "manual" and prompt is None:
-            raise ValueError("manual SMR mode needs an operator prompt")
+            raise InputError("manual SMR mode needs an operator prompt")
         self.state = state or CampaignState()
         self.prompt = prompt
         self.model = model

@@ -26,6 +26,7 @@ import numpy as np
 
 from calib import plan as cplan
 from calib import plan_checks, se3
+from calib.errors import InputError
 from calib.kinematics import RobotModel
 from calib.plan import PLAN_FILE, Plan
 from calib.plan_checks import Plane
@@ -314,7 +315,7 @@ class CheckSetup:
         """Read a plan's check_setup; anything missing or malformed is one ValueError line."""
         def num(x: object, what: str, lo: float = 0.0) -> float:
             if not plan_checks._is_number(x) or x < lo:
-                raise ValueError(f"{where}.{what} must be a number >= {lo:g}, got {x!r}")
+                raise InputError(f"{where}.{what} must be a number >= {lo:g}, got {x!r}")
             return float(x)
 
         def arr(x: object, shape: tuple[int, ...], what: str) -> np.ndarray:
@@ -323,33 +324,33 @@ class CheckSetup:
             except (TypeError, ValueError):
                 a = np.full(1, np.nan)
             if a.shape != shape or not np.all(np.isfinite(a)):
-                raise ValueError(f"{where}.{what} must be {' x '.join(map(str, shape))} numbers")
+                raise InputError(f"{where}.{what} must be {' x '.join(map(str, shape))} numbers")
             return a
 
         need = ("tracker", "holders_mm", "smr_facing", "link_radius_mm", "min_dexterity", "path_step_deg",
                 "envelope_margin_deg", "start_deg", "planes")
         missing = [k for k in need if k not in d]
         if missing:
-            raise ValueError(f"{where} lacks {', '.join(missing)}")
+            raise InputError(f"{where} lacks {', '.join(missing)}")
         t = d["tracker"]
         view = None
         if t is not None:
             if not isinstance(t, dict):
-                raise ValueError(f"{where}.tracker must be an object or null")
+                raise InputError(f"{where}.tracker must be an object or null")
             try:
                 view = TrackerView(arr(t.get("position_mm"), (3,), "tracker.position_mm"),
                                    *(num(t.get(k), f"tracker.{k}") for k in (
                                        "acceptance_half_angle_deg", "min_range_mm", "max_range_mm",
                                        "link_radius_mm", "los_clearance_mm")))
             except ValueError as exc:
-                raise ValueError(exc if str(exc).startswith(where) else f"{where}.tracker: {exc}") from None
+                raise InputError(exc if str(exc).startswith(where) else f"{where}.tracker: {exc}") from None
         holders = None if d["holders_mm"] is None else arr(d["holders_mm"], (3, 3), "holders_mm")
         planes = d["planes"]
         if not isinstance(planes, list):
-            raise ValueError(f"{where}.planes must be a list")
+            raise InputError(f"{where}.planes must be a list")
         step = num(d["path_step_deg"], "path_step_deg")
         if not 0 < step <= 10:
-            raise ValueError(f"{where}.path_step_deg must be in (0, 10], got {step:g}")
+            raise InputError(f"{where}.path_step_deg must be in (0, 10], got {step:g}")
         start = (None if d["start_deg"] is None
                  else tuple(arr(d["start_deg"], (n_joints,), "start_deg").tolist()))
         return cls(view, holders, arr(d["smr_facing"], (3,), "smr_facing"),

@@ -1,7 +1,8 @@
 """The `localcal` command line: one root app, sub-apps per noun, each command a thin wrapper.
 
-Every known failure (bad file, degenerate data, device fault) ends as one line on stderr and a
-non-zero exit code; tracebacks are for bugs only (set LOCALCAL_DEBUG=1 to see them for any error).
+Every known failure (a LocalcalError: bad input, degenerate data, device fault; or an OSError) ends as one
+line on stderr and exit 2; anything else is a bug: its traceback and one line asking for a report, exit 1
+(set LOCALCAL_DEBUG=1 to see the traceback of any error).
 """
 
 from __future__ import annotations
@@ -10,12 +11,13 @@ import errno
 import functools
 import os
 import sys
+import traceback
 import warnings
 from typing import NoReturn
 
 import typer
 
-from collector.errors import UserError, one_line
+from collector.errors import LocalcalError, one_line
 
 app = typer.Typer(
     name="localcal",
@@ -45,11 +47,31 @@ def _register() -> None:
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:
-    from calib.kinematics import KinematicsError
-    from drivers.base import DriverError
-
     # OSError: unreadable/unwritable paths (permission, directory, disk full) are the user's to fix.
-    return (UserError, DriverError, KinematicsError, OSError, ValueError)
+    return (LocalcalError, OSError)
+
+
+# Modules being rewritten by the corrector work (issue 18) still raise bare ValueError for bad input or
+# degenerate data; until they raise InputError/DataError, a ValueError raised *in* one of them is one line.
+_PENDING_MODULES = frozenset({"calib.correctors", "calib.field", "calib.arm_trend", "calib.evaluation",
+                              "calib.table", "calib.correct"})
+
+
+def _is_known(exc: BaseException) -> bool:
+    """A failure the user can act on (one line, exit 2), not a bug."""
+    return isinstance(exc, _known_errors()) or _pending_value_error(exc)
+
+
+def _pending_value_error(exc: BaseException) -> bool:
+    tb = exc.__traceback__
+    if type(exc) is not ValueError or tb is None:
+        return False
+    while tb.tb_next is not None:
+        tb = tb.tb_next
+    return tb.tb_frame.f_globals.get("__name__") in _PENDING_MODULES
+
+
+BUG_LINE = "this is a bug in localcal; please report it with the command line on the project's issue tracker"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -96,6 +118,8 @@ def _run(argv: list[str] | None) -> int:
             _stdout_lost(exc)
         _known_error(exc)
     except Exception as exc:
+        if not _is_known(exc):
+            return _bug(exc)
         _known_error(exc)
     if code == INTERRUPTED:  # typer (standalone_mode=False) turns KeyboardInterrupt into exit code 130
         typer.echo("localcal: interrupted", err=True)  # `run` itself says what is on disk and how to go on
@@ -106,9 +130,18 @@ INTERRUPTED = 130  # 128 + SIGINT, the shell's code for Ctrl-C; no command retur
 
 
 def _known_error(exc: BaseException) -> None:
-    if os.environ.get("LOCALCAL_DEBUG") or not isinstance(exc, _known_errors()):
+    if os.environ.get("LOCALCAL_DEBUG") or not _is_known(exc):
         raise exc
     _fail(one_line(exc))
+
+
+def _bug(exc: BaseException) -> int:
+    """Not a failure we know: the traceback (for the report) and one line saying it is ours; exit 1."""
+    if os.environ.get("LOCALCAL_DEBUG"):
+        raise exc
+    traceback.print_exception(exc, file=sys.stderr)
+    typer.echo(f"localcal: {BUG_LINE}", err=True)
+    return 1
 
 
 def _fail(message: str) -> NoReturn:

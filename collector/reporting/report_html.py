@@ -21,6 +21,7 @@ import numpy as np
 
 from calib import calibrate, evaluation, metrics, se3, triplet
 from calib.dataset import PoseSet
+from calib.errors import InputError
 from calib.fileio import write_atomic
 from calib.kinematics import RobotModel
 from calib.rotations import quaternions
@@ -53,7 +54,7 @@ def _evaluate(poses: PoseSet, model: RobotModel, corrector: str | None, **kw: ob
     """offline.evaluate as `localcal eval` calls it (with --corrector where the engine has correctors)."""
     if corrector is not None:
         if not has_correctors():
-            raise ValueError("--corrector: this version of localcal has no correctors")
+            raise InputError("--corrector: this version of localcal has no correctors")
         kw["corrector"] = corrector
     return offline.evaluate(poses, model, **kw)
 
@@ -194,7 +195,7 @@ def _campaign_arrays(poses: PoseSet, model: RobotModel, solver: str, beta_target
         beta_targets = sorted({ids[order[len(order) // 2]], ids[order[-1]]})
     missing = [t for t in beta_targets if t not in ids]
     if missing:
-        raise ValueError(f"--beta-targets: no target {missing[0]} in the data (targets {ids[0]}..{ids[-1]})")
+        raise InputError(f"--beta-targets: no target {missing[0]} in the data (targets {ids[0]}..{ids[-1]})")
     deg = np.degrees
     return {
         "targets": {

@@ -53,6 +53,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
+from calib.errors import InputError
 from calib.kinematics import RobotModel
 from calib.plan_checks import Plane
 from calib.triplet import plate_frame  # X is the EE frame of this function on the true holders
@@ -133,7 +134,7 @@ class CellConfig:
         for name, value in values.items():
             default = getattr(cfg, name, None)
             if name not in _FIELDS:
-                raise ValueError(f"{source}: unknown cell setting '{name}'")
+                raise InputError(f"{source}: unknown cell setting '{name}'")
             if isinstance(default, bool) or isinstance(default, str):
                 ok = isinstance(value, type(default))
             elif isinstance(default, int):
@@ -144,7 +145,7 @@ class CellConfig:
             else:
                 ok = isinstance(value, list)
             if not ok:
-                raise ValueError(f"{source}: {_key(name)} = {value!r} has the wrong type")
+                raise InputError(f"{source}: {_key(name)} = {value!r} has the wrong type")
             setattr(cfg, name, value)
         cfg.validate(source)
         cfg.check_robot(source)
@@ -153,7 +154,7 @@ class CellConfig:
     def validate(self, source: str = "config") -> None:
         def need(cond: bool, what: str) -> None:
             if not cond:
-                raise ValueError(f"{source}: {what}")
+                raise InputError(f"{source}: {what}")
 
         for name in ("link_masses_kg", "home_deg", "holders_mm", "smr_facing", "tracker_position_mm",
                      "tracker_rpy_deg"):
@@ -185,11 +186,11 @@ class CellConfig:
         try:
             n = RobotModel.load(self.model).n_joints
         except Exception as exc:  # noqa: BLE001 - KinematicsError, URDF parse errors: one line either way
-            raise ValueError(f"{source}: [robot] model: {' '.join(str(exc).split())}") from None
+            raise InputError(f"{source}: [robot] model: {' '.join(str(exc).split())}") from None
         for name in ("link_masses_kg", "home_deg"):
             k = len(getattr(self, name))
             if k not in (0, n):
-                raise ValueError(f"{source}: [robot] {name} has {k} values, the {self.model} has {n} joints")
+                raise InputError(f"{source}: [robot] {name} has {k} values, the {self.model} has {n} joints")
 
     def replace(self, **changes: object) -> CellConfig:
         """A copy with some fields changed (validated)."""
@@ -206,7 +207,7 @@ def _read_flat(path: Path) -> dict[str, object]:
     except FileNotFoundError:
         raise FileNotFoundError(f"cell config {path} not found") from None
     except tomllib.TOMLDecodeError as exc:
-        raise ValueError(f"{path}: not valid TOML: {exc}") from None
+        raise InputError(f"{path}: not valid TOML: {exc}") from None
     flat: dict[str, object] = {}
     for section, body in data.items():
         if section == "seed" and not isinstance(body, dict):
@@ -216,10 +217,10 @@ def _read_flat(path: Path) -> dict[str, object]:
             flat["planes"] = body
             continue
         if section not in _SECTIONS or not isinstance(body, dict):
-            raise ValueError(f"{path}: unknown section [{section}] (known: {', '.join(_SECTIONS)})")
+            raise InputError(f"{path}: unknown section [{section}] (known: {', '.join(_SECTIONS)})")
         for key, value in body.items():
             if key not in _SECTIONS[section]:
-                raise ValueError(f"{path}: [{section}] has no key '{key}'")
+                raise InputError(f"{path}: [{section}] has no key '{key}'")
             flat[_tracker_key(key) if section == "tracker" else key] = value
     return flat
 
@@ -369,7 +370,7 @@ class Cell:
         self.true_model = self.arm.model
         home = np.radians(cfg.home_deg) if cfg.home_deg else np.zeros(n)
         if home.shape != (n,):
-            raise ValueError(f"home_deg has {home.size} values, the {cfg.model} has {n} joints")
+            raise InputError(f"home_deg has {home.size} values, the {cfg.model} has {n} joints")
         self.holders_mm = np.asarray(cfg.holders_mm, dtype=float)
         self._facing = np.asarray(cfg.smr_facing, dtype=float) / np.linalg.norm(cfg.smr_facing)
         self.Y = se3.make(rpy_matrix(np.radians(cfg.tracker_rpy_deg)), cfg.tracker_position_mm)

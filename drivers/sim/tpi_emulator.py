@@ -38,6 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from calib import se3
+from calib.errors import InputError
 from drivers.base import TrackerState
 from drivers.sim.cell import Cell, move_key
 from drivers.tpi import wire
@@ -66,10 +67,10 @@ def check_loopback(host: str) -> str:
     try:
         addr = ipaddress.ip_address(host)
     except ValueError:
-        raise ValueError(f"--host {host}: the TPI emulator binds to 127.0.0.0/8 only ('{host}' is not an IP "
+        raise InputError(f"--host {host}: the TPI emulator binds to 127.0.0.0/8 only ('{host}' is not an IP "
                          "address)") from None
     if addr not in ipaddress.ip_network("127.0.0.0/8"):
-        raise ValueError(f"--host {host}: the TPI emulator binds to 127.0.0.0/8 only ({host} is not "
+        raise InputError(f"--host {host}: the TPI emulator binds to 127.0.0.0/8 only ({host} is not "
                          "loopback)")
     return str(addr)
 
@@ -90,15 +91,15 @@ def parse_faults(items: list[str]) -> TpiFaults:
             continue
         kind, at, n = item.partition("@")
         if kind not in FAULT_KINDS:
-            raise ValueError(f"--faults {item}: unknown fault '{kind}' (known: {', '.join(FAULT_KINDS)})")
+            raise InputError(f"--faults {item}: unknown fault '{kind}' (known: {', '.join(FAULT_KINDS)})")
         if not at:
             if kind != "split":
-                raise ValueError(f"--faults {item}: say which measurement, e.g. {kind}@3 (only split applies "
+                raise InputError(f"--faults {item}: say which measurement, e.g. {kind}@3 (only split applies "
                                  "to every packet)")
             faults.split_all = True
             continue
         if not n.isdigit():
-            raise ValueError(f"--faults {item}: N in {kind}@N must be a measurement number 0, 1, 2, ...")
+            raise InputError(f"--faults {item}: N in {kind}@N must be a measurement number 0, 1, 2, ...")
         faults.at[int(n)] = kind
     return faults
 

@@ -28,6 +28,7 @@ import numpy as np
 import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
+from calib.errors import InputError
 from drivers.base import TrackerState
 from drivers.tracker_protocol import (
     MAX_SAMPLES,
@@ -101,13 +102,13 @@ class FaultPlan:
                                                                               self.at_command)):
             bad = [k for k in table.values() if k not in kinds]
             if bad:
-                raise ValueError(f"FaultPlan.{where}: unknown fault {bad[0]!r} (known: {', '.join(kinds)})")
+                raise InputError(f"FaultPlan.{where}: unknown fault {bad[0]!r} (known: {', '.join(kinds)})")
         for name in ("p_drop", "p_garbage", "p_truncate", "p_bad_crc", "p_corrupt", "p_beam", "p_latency",
                      "p_ignore"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ValueError(f"FaultPlan.{name} must be in [0, 1], got {getattr(self, name)}")
+                raise InputError(f"FaultPlan.{name} must be in [0, 1], got {getattr(self, name)}")
         if not self.babble_bytes_s > 0:
-            raise ValueError(f"FaultPlan.babble_bytes_s must be > 0, got {self.babble_bytes_s}")
+            raise InputError(f"FaultPlan.babble_bytes_s must be > 0, got {self.babble_bytes_s}")
 
 
 @dataclass(frozen=True)
@@ -396,7 +397,7 @@ class PtyServer:
 
     def __init__(self, emulator: TrackerEmulator, baud: int = 115200, byte_time: bool = False) -> None:
         if not 0 < baud <= MAX_BAUD:
-            raise ValueError(f"baud must be 1..{MAX_BAUD}, got {baud}")
+            raise InputError(f"baud must be 1..{MAX_BAUD}, got {baud}")
         self.emulator = emulator
         self.baud = baud
         self.byte_time = byte_time

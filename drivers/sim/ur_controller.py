@@ -52,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from calib import se3
+from calib.errors import InputError
 from drivers.base import MotionRejected, ProtectiveStop
 from drivers.sim.cell import Cell, CellConfig
 from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S, recv_exact
@@ -140,9 +141,9 @@ def check_loopback(host: str) -> str:
     try:
         addr = ipaddress.ip_address(host)
     except ValueError:
-        raise ValueError(f"--host {host}: {_ONLY_LOOPBACK} ('{host}' is not an IP address)") from None
+        raise InputError(f"--host {host}: {_ONLY_LOOPBACK} ('{host}' is not an IP address)") from None
     if addr not in LOOPBACK:
-        raise ValueError(f"--host {host}: {_ONLY_LOOPBACK} ({host} is not a loopback address)")
+        raise InputError(f"--host {host}: {_ONLY_LOOPBACK} ({host} is not a loopback address)")
     return str(addr)
 
 
@@ -154,7 +155,7 @@ def parse_version(text: str) -> tuple[int, int, int, int]:
     except ValueError:
         nums = []
     if not 2 <= len(nums) <= 4 or nums[0] not in (3, 5, 10):
-        raise ValueError(f"--version '{text}' is not a UR software version like 5.11.0 or 10.7.0 "
+        raise InputError(f"--version '{text}' is not a UR software version like 5.11.0 or 10.7.0 "
                          "(major 3, 5 or 10)")
     nums += [0] * (4 - len(nums))
     if nums[3] == 0:
@@ -202,7 +203,7 @@ class FakeURController:
         self.host = check_loopback(host)
         self.version = parse_version(version)
         if cell.n_joints != 6:
-            raise ValueError(f"a UR controller drives 6 joints; the cell's robot model has {cell.n_joints}")
+            raise InputError(f"a UR controller drives 6 joints; the cell's robot model has {cell.n_joints}")
         self.cell = cell
         self._max_speed, self._max_accel = UR_MAX_SPEED_RAD_S, UR_MAX_ACCEL_RAD_S2
         major, minor = self.version[:2]

@@ -31,6 +31,7 @@ from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
+from calib.errors import InputError
 from drivers.base import (
     ConnectionLost,
     DriverError,
@@ -127,7 +128,7 @@ class TpiTracker:
                  pressure_mbar: float | None = None, humidity_pct: float | None = None,
                  sample_rate_hz: float = 200.0, init_timeout_s: float = INIT_TIMEOUT_S) -> None:
         if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+            raise InputError(f"mode must be one of {MODES}, got {mode!r}")
         self.host, self.port, self.timeout_s, self.mode = host, int(port), float(timeout_s), mode
         self.reflector = reflector
         self.environment = {"temperature_c": temperature_c, "pressure_mbar": pressure_mbar,
@@ -341,7 +342,7 @@ class TpiTracker:
     def _prepare(self, n_samples: int, faults: list[str]) -> float:
         """Stationary time for n samples (sent when it changes) and a re-lock after a beam break."""
         if n_samples < 1:
-            raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+            raise InputError(f"n_samples must be >= 1, got {n_samples}")
         ms = max(1, round(1000.0 * n_samples / self.sample_rate_hz))
         if ms != self._meas_time_ms:
             self._command(Cmd.SET_STATIONARY_MODE_PARAMS, (ms, 0))
@@ -383,7 +384,7 @@ class TpiTracker:
     def measure(self, holder: int, n_samples: int = 50) -> Measurement:
         """The SMR the beam is on, labelled `holder`: one stationary point over n_samples / rate."""
         if holder not in HOLDERS:
-            raise ValueError(f"holder must be one of {HOLDERS}, got {holder}")
+            raise InputError(f"holder must be one of {HOLDERS}, got {holder}")
         if self.mode != "3d":
             raise DriverError(f"{self.url} measures a 6DoF probe (mode=6dof): use measure_pose")
         faults: list[str] = []
