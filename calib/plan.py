@@ -47,6 +47,7 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,7 @@ from calib import se3
 from calib.errors import DataError, InputError
 from calib.fileio import DocChecker, read_json, write_atomic
 from calib.kinematics import RobotModel
+from calib.motion import trapezoid_time_s
 from calib.se3 import Array
 from calib.table import robot_info, software_version
 
@@ -63,7 +65,17 @@ PLAN_FILE = "plan.json"  # a session folder's plan
 PLAN_SCHEMA = "localcal.plan"
 PLAN_SCHEMA_VERSION = 1
 HOLDERS = (1, 2, 3)
-ORDERS = ("target", "holder")
+
+
+class VisitOrder(StrEnum):
+    """target: each pose once, its three holders there (three SMRs); holder: one hand-moved SMR, each
+    target's poses visited once per holder."""
+
+    TARGET = "target"
+    HOLDER = "holder"
+
+
+ORDERS = tuple(VisitOrder)
 PAPER_DELTAS_DEG = (2.0, -2.0, 2.0, 3.0, 3.0, 4.0)  # Sect. 4.1: [2, -2, ±2, ±3, ±3, ±4]
 PATTERNS = ("paper", "ur6")  # built-in fiducial patterns; anything else is a pattern file
 DEFAULT_SAMPLE_RATE_HZ = 200.0  # a 115200-baud tracker link (bench/bench_link.py)
@@ -178,7 +190,7 @@ class Plan:
     robot: dict
     pattern: str
     offsets_rad: Array  # (F, n)
-    order: str
+    order: VisitOrder
     speed_rad_s: float
     accel_rad_s2: float
     settle_s: float
@@ -295,7 +307,7 @@ class Plan:
             raise InputError(f"{where}: a visit names a pose that does not exist")
         return cls(
             robot=robot, pattern=v.str(v.key(pat, "name", "pattern"), "pattern.name"),
-            offsets_rad=np.radians(offs), order=order, speed_rad_s=float(np.radians(speed)),
+            offsets_rad=np.radians(offs), order=VisitOrder(order), speed_rad_s=float(np.radians(speed)),
             accel_rad_s2=float(np.radians(accel)), settle_s=settle, samples=samples,
             envelope_lo_rad=np.radians(lo), envelope_hi_rad=np.radians(hi), target_id=tid,
             target_q_rad=np.radians(tq), q_rad=np.radians(q), target=tgt, fiducial=fid, visit_pose=vp,
@@ -470,13 +482,7 @@ def travel_rad(q_rad: ArrayLike, start_rad: ArrayLike | None = None) -> float:
 
 
 # ---- the motion model and the duration estimate --------------------------------------------------
-def trapezoid_duration(d_rad: ArrayLike, speed_rad_s: float, accel_rad_s2: float) -> Array:
-    """Time (s) of synchronized moves whose largest joint change is d: a symmetric trapezoidal velocity
-    profile, triangular when too short to reach the speed (the same model as drivers/sim/cell.py)."""
-    d = np.asarray(d_rad, dtype=float)
-    v, a = float(speed_rad_s), float(accel_rad_s2)
-    tri = 2.0 * np.sqrt(np.maximum(d, 0.0) / a)
-    return np.where(d <= 0, 0.0, np.where(d >= v * v / a, d / v + v / a, tri))
+trapezoid_duration = trapezoid_time_s  # the one motion-time model (calib.motion), under its planner name
 
 
 def smr_moves(visit_holders: Sequence[Sequence[int]]) -> int:
@@ -522,7 +528,7 @@ def visits_for(order: str, groups: Sequence[np.ndarray]) -> tuple[np.ndarray, li
     vp: list[int] = []
     vh: list[tuple[int, ...]] = []
     for g in groups:
-        if order == "target":
+        if order == VisitOrder.TARGET:
             vp.extend(int(p) for p in g)
             vh.extend([HOLDERS] * len(g))
             continue
@@ -601,7 +607,7 @@ def build_plan(
     if start is not None:
         info["start_deg"] = np.degrees(start).tolist()
     return Plan(
-        robot=robot_info(model), pattern=pattern, offsets_rad=offs, order=order,
+        robot=robot_info(model), pattern=pattern, offsets_rad=offs, order=VisitOrder(order),
         speed_rad_s=float(speed_rad_s), accel_rad_s2=float(accel_rad_s2), settle_s=float(settle_s),
         samples=int(samples), envelope_lo_rad=lo, envelope_hi_rad=hi, target_id=ids, target_q_rad=targets,
         q_rad=q, target=tgt, fiducial=fid, visit_pose=vp, visit_holders=vh, checks={}, estimate=est,

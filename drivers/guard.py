@@ -10,6 +10,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from calib.motion import trapezoid_time_s
 from drivers.base import MotionLimits, MotionRejected
 
 
@@ -122,10 +123,7 @@ def check_request(
 def move_time_s(q_from: ArrayLike, q_to: ArrayLike, speed_rad_s: float, accel_rad_s2: float) -> float:
     """Duration of a synchronized trapezoidal joint move (the leading joint's), for bounding waits."""
     d = float(np.max(np.abs(np.asarray(q_to, float) - np.asarray(q_from, float)), initial=0.0))
-    v, a = float(speed_rad_s), float(accel_rad_s2)
-    if d <= 0:
-        return 0.0
-    return d / v + v / a if d >= v * v / a else 2.0 * float(np.sqrt(d / a))
+    return float(trapezoid_time_s(d, speed_rad_s, accel_rad_s2))
 
 
 def check_motion(

@@ -28,6 +28,7 @@ import signal
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
@@ -55,7 +56,41 @@ from drivers.base import (
 
 Subscriber = Callable[[Record], None]
 Prompt = Callable[[str], None]  # show the message, return when the operator has acted (Enter)
-SMR_MODES = ("auto", "manual")
+
+
+class SmrMode(StrEnum):
+    """auto: three SMRs on the plate; manual: one SMR moved by the operator at a prompt."""
+
+    AUTO = "auto"
+    MANUAL = "manual"
+
+
+SMR_MODES = tuple(SmrMode)
+
+
+class StopReason(StrEnum):
+    """Why a run ended: the value is what the session files and `--json` record."""
+
+    FINISHED = "finished"
+    INTERRUPTED = "interrupted"  # Ctrl-C
+    SIGNAL_SIGTERM = "signal SIGTERM"  # a supervisor's signal (drivers.base.STOP_SIGNALS)
+    SIGNAL_SIGHUP = "signal SIGHUP"
+    END_OF_INPUT = "end_of_input"
+    PROTECTIVE_STOP = "protective_stop"
+    STOPPED_AT_CONTROLLER = "stopped_at_controller"
+    CONNECTION_LOST = "connection_lost"
+    TRACKER_UNRESPONSIVE = "tracker_unresponsive"
+    DRIVER_ERROR = "driver_error"
+    ERROR = "error"  # a bug or an aborted prompt: recorded, then raised
+
+    @classmethod
+    def signal(cls, signum: int) -> StopReason:
+        return cls(f"signal {signal.Signals(signum).name}")
+
+    @property
+    def interrupted(self) -> bool:
+        """Stopped by the operator or a supervisor (Ctrl-C, a signal)."""
+        return self is StopReason.INTERRUPTED or self.value.startswith("signal ")
 
 
 OVERDUE_STOP = 2  # measurements in a row past their deadline: the tracker is not measuring, stop
@@ -73,7 +108,7 @@ class OperatorGone(Exception):
 class RunOptions:
     """How `run` measures: SMR handling, samples, retries, check tolerances."""
 
-    smr: str = "auto"  # auto: three SMRs on the plate; manual: one SMR moved by the operator
+    smr: str = SmrMode.AUTO  # auto: three SMRs on the plate; manual: one SMR moved by the operator
     samples: int | None = None  # None: the plan's
     retries: int = 2  # extra tries of a failed measurement before the visit is skipped
     joint_tol_deg: float = 0.01  # actual vs commanded joints
@@ -106,9 +141,7 @@ class CampaignState:
 
 @dataclass
 class RunResult:
-    # finished | interrupted | signal SIGTERM | end_of_input | protective_stop | stopped_at_controller |
-    # connection_lost | tracker_unresponsive | driver_error
-    reason: str
+    reason: StopReason
     detail: str
     visits_done: int
     poses_complete: int
@@ -122,12 +155,12 @@ class RunResult:
     @property
     def interrupted(self) -> bool:
         """Stopped by the operator or a supervisor (Ctrl-C, a signal): the shell's 130 exit code."""
-        return self.reason == "interrupted" or self.reason.startswith("signal")
+        return self.reason.interrupted
 
     @property
     def finished(self) -> bool:
         """Every visit was tried (some may have been skipped)."""
-        return self.reason == "finished"
+        return self.reason is StopReason.FINISHED
 
     @property
     def complete(self) -> bool:
@@ -159,7 +192,7 @@ class Engine:
         self.options = options or RunOptions()
         if self.options.smr not in SMR_MODES:
             raise InputError(f"--smr must be one of {', '.join(SMR_MODES)}, got {self.options.smr!r}")
-        if self.options.smr == "manual" and prompt is None:
+        if self.options.smr == SmrMode.MANUAL and prompt is None:
             raise InputError("manual SMR mode needs an operator prompt")
         self.state = state or CampaignState()
         self.prompt = prompt
@@ -204,7 +237,7 @@ class Engine:
         self.event("start", f"{len(todo)} of {len(self.plan.visit_pose)} visits to do"
                    + (f" ({len(retried)} skipped before, tried again)" if retried else ""),
                    visits_todo=len(todo), visits_retried=retried, smr=self.options.smr, samples=self.samples)
-        reason, detail, done = "finished", "", 0
+        reason, detail, done = StopReason.FINISHED, "", 0
         error: Exception | None = None
         try:
             with stop_on_signals(self.robot):  # SIGTERM/SIGHUP raise; any exit by exception stops the arm
@@ -214,22 +247,22 @@ class Engine:
                     self.emit(CHECKPOINT, self._progress(k + 1, len(todo), v, t0))
         except KeyboardInterrupt as exc:
             signum = getattr(exc, "signum", None)
-            reason = f"signal {signal.Signals(signum).name}" if signum else "interrupted"
+            reason = StopReason.signal(signum) if signum else StopReason.INTERRUPTED
             detail = "stopped by the operator (Ctrl-C)" if not signum else f"stopped by {reason}"
         except OperatorGone as exc:
-            reason, detail = "end_of_input", one_line(exc)
+            reason, detail = StopReason.END_OF_INPUT, one_line(exc)
         except ProtectiveStop as exc:
-            reason, detail = "protective_stop", one_line(exc)
+            reason, detail = StopReason.PROTECTIVE_STOP, one_line(exc)
         except ProgramStopped as exc:
-            reason, detail = "stopped_at_controller", f"stopped at the controller: {one_line(exc)}"
+            reason, detail = StopReason.STOPPED_AT_CONTROLLER, f"stopped at the controller: {one_line(exc)}"
         except ConnectionLost as exc:
-            reason, detail = "connection_lost", one_line(exc)
+            reason, detail = StopReason.CONNECTION_LOST, one_line(exc)
         except TrackerUnresponsive as exc:
-            reason, detail = "tracker_unresponsive", one_line(exc)
+            reason, detail = StopReason.TRACKER_UNRESPONSIVE, one_line(exc)
         except DriverError as exc:
-            reason, detail = "driver_error", one_line(exc)
+            reason, detail = StopReason.DRIVER_ERROR, one_line(exc)
         except Exception as exc:  # a bug or an aborted prompt: record why, then let it go on up
-            reason, detail, error = "error", one_line(exc), exc
+            reason, detail, error = StopReason.ERROR, one_line(exc), exc
         self.timing["total_s"] = time.perf_counter() - t0
         complete = self.n_complete
         self.event("stop", detail or "every planned visit done", reason=reason, visits_done=done,
@@ -284,7 +317,7 @@ class Engine:
         """One holder, with retries; manual mode prompts, waits for lock, re-measures a misfit."""
         opts = self.options
         for attempt in range(opts.remeasures + 1):
-            if opts.smr == "manual" and (self._smr_in != h or attempt):
+            if opts.smr == SmrMode.MANUAL and (self._smr_in != h or attempt):
                 where = f"pose {p} (target {int(self.plan.target[p])}, fiducial {int(self.plan.fiducial[p])})"
                 self._ask(f"{where}: put the SMR in holder {h}, press Enter" if not attempt else
                           f"{where}: re-seat the SMR in holder {h}, press Enter")
@@ -295,7 +328,7 @@ class Engine:
             if misfit is None:
                 got[h] = m
                 return m
-            if opts.smr == "auto":  # three fixed SMRs: record it, flag the pose
+            if opts.smr == SmrMode.AUTO:  # three fixed SMRs: record it, flag the pose
                 self.event("fault", f"pose {p} holder {h}: {misfit}", pose=p, holder=h, check="plate")
                 got[h] = m
                 return m

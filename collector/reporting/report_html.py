@@ -14,12 +14,12 @@ import html
 import inspect
 import os
 import tempfile
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
 from calib import calibrate, evaluation, metrics, se3, triplet
+from calib import table as calib_table
 from calib.dataset import PoseSet
 from calib.errors import InputError
 from calib.fileio import write_atomic
@@ -38,11 +38,7 @@ PAPER = {
 }
 
 
-def software_version() -> str:
-    try:
-        return metadata.version("localcal")
-    except metadata.PackageNotFoundError:  # running from a source tree that is not installed
-        return "unknown"
+software_version = calib_table.software_version  # the one place it is read (also in tables, plans, sessions)
 
 
 def has_correctors() -> bool:

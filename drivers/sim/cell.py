@@ -55,6 +55,7 @@ from numpy.typing import ArrayLike
 from calib import se3
 from calib.errors import InputError
 from calib.kinematics import RobotModel
+from calib.motion import trapezoid_time_s
 from calib.plan_checks import Plane
 from calib.triplet import plate_frame  # X is the EE frame of this function on the true holders
 from calib.true_arm import TrueArm
@@ -632,10 +633,8 @@ class Cell:
 
 
 def _trapezoid_duration(d: float, v: float, a: float) -> float:
-    """Time to travel d with a symmetric trapezoidal (or triangular) velocity profile."""
-    if d <= 0:
-        return 0.0
-    return d / v + v / a if d >= v * v / a else 2.0 * np.sqrt(d / a)
+    """Time to travel d with a symmetric trapezoidal (or triangular) velocity profile (calib.motion)."""
+    return float(trapezoid_time_s(d, v, a))
 
 
 def _trapezoid_fraction(x: float) -> float:

@@ -53,6 +53,7 @@ import numpy as np
 
 from calib import se3
 from calib.errors import InputError
+from calib.motion import trapezoid_time_s
 from drivers.base import MotionRejected, ProtectiveStop
 from drivers.sim.cell import Cell, CellConfig
 from drivers.ur_backend import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S, recv_exact
@@ -181,7 +182,7 @@ def sim_move_time_s(d: float, v: float, a: float) -> float:
     """How long this controller takes (at time scale 1) for a joint move of d rad at v rad/s, a rad/s^2."""
     if d <= 0:
         return 0.0
-    t_trap = d / v + v / a if d >= v * v / a else 2.0 * float(np.sqrt(d / a))
+    t_trap = float(trapezoid_time_s(d, v, a))
     return max(t_trap, 1.5 * d / v, float(np.sqrt(6.0 * d / a)))
 
 
