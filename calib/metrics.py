@@ -16,6 +16,7 @@ from calib.errors import DataError
 from calib.kinematics import joint_distance
 from calib.rotations import quat_angle, quaternions
 from calib.se3 import Array
+from calib.summaries import RigidBodySummary
 
 SIGMA_THRESHOLD_DEG = 0.04  # Fig. 13 of the paper
 
@@ -130,7 +131,7 @@ def deviations(X_k: ArrayLike, Y_k: ArrayLike, X0: ArrayLike, Y0: ArrayLike) -> 
 
 
 
-def rigid_summary(smr_mm: ArrayLike) -> dict:
+def rigid_summary(smr_mm: ArrayLike) -> RigidBodySummary:
     """Rigid-body check of the SMR triplets (Figs. 6-7) in report units."""
     rb = triplet.rigid_body(smr_mm)
     return {

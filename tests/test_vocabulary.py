@@ -96,3 +96,19 @@ def test_one_line_and_software_version_are_one_function() -> None:
     except metadata.PackageNotFoundError:
         installed = "unknown"
     assert calib_table.software_version() == installed
+
+
+def test_the_summary_types_name_every_key_the_evaluation_writes() -> None:
+    """calib.summaries names the keys of evaluate()'s summaries (what report, figures and JSON read)."""
+    from calib import evaluation, synthetic
+    from calib.summaries import ComparisonSummary, HoldoutSummary, RigidBodySummary, TargetRow
+
+    model = RobotModel.load("ur10")
+    camp = synthetic.make_campaign(model, n_targets=4, n_fiducials=6, seed=2)
+    d = evaluation.compare(camp.poses, model, plate=camp.plate).to_dict()
+    assert set(d) == ComparisonSummary.__required_keys__
+    assert set(d["targets"][0]) == TargetRow.__required_keys__
+    assert set(d["rigid_body"]) == RigidBodySummary.__required_keys__  # a plate campaign: SMR triplets
+    dense = synthetic.make_dense(model, 40, seed=1)
+    h = evaluation.holdout_evaluation(dense.poses, model, H=5, seed=0, N=16).to_dict()
+    assert set(h) == HoldoutSummary.__required_keys__
