@@ -8,10 +8,10 @@ data without targets: each centre's N nearest poses by the Eq.-10 joint distance
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from calib import handeye, metrics, rotations, se3
@@ -91,7 +91,9 @@ def local_calibrations(
     return LocalCalibrations(ids, tgt, members, weights, he)
 
 
-def _refine_groups(R, S, poses, members, weights, he, loss, f_scale, plate) -> handeye.HandEye:
+def _refine_groups(R: Array, S: Array, poses: PoseSet | None, members: NDArray[np.intp], weights: Array,
+                   he: handeye.HandEye, loss: str, f_scale: float,
+                   plate: PlateGeometry | None) -> handeye.HandEye:
     """Per-group nonlinear refinement (a loop over K groups, each a small least-squares problem)."""
     X, Y = he.X.copy(), he.Y.copy()
     rot, pos = np.array(he.rot_rms_rad, dtype=float), np.array(he.pos_rms_mm, dtype=float)
@@ -112,7 +114,7 @@ def neighbours(
     query: ArrayLike,
     N: int = 16,
     exclude_self: bool = True,
-) -> np.ndarray:
+) -> NDArray[np.intp]:
     """(M, N) indices into q of the N nearest poses by the Eq.-10 distance sum_n |dq_n|, nearest first.
 
     query is either integer indices into q (M,) or joint vectors (M, n); exclude_self drops the query pose
@@ -127,8 +129,8 @@ def neighbours(
     k = N + int(drop)
     if k > len(q):
         raise DataError(f"asked for {N} neighbours among {len(q) - int(drop)} poses")
-    _, idx = cKDTree(q).query(qq, k=k, p=1)
-    idx = idx.reshape(len(qq), k)
+    _, found = cKDTree(q).query(qq, k=k, p=1)
+    idx = np.asarray(found, dtype=np.intp).reshape(len(qq), k)
     if not drop:
         return idx
     is_self = idx == query.reshape(-1)[:, None]
@@ -136,7 +138,7 @@ def neighbours(
     is_self[~is_self.any(axis=1), -1] = True
     keep = ~is_self
     keep[keep.sum(axis=1) > N, -1] = False  # duplicate self hits (identical joints) keep N entries
-    return idx[keep].reshape(len(qq), N)
+    return np.asarray(idx[keep], dtype=np.intp).reshape(len(qq), N)
 
 
 def dense_local(
@@ -186,7 +188,7 @@ class CampaignSolution:
     q_R: Array
     q_S: Array
     sigma_rad: Array  # (K,)
-    solver_opts: dict
+    solver_opts: dict[str, Any]  # the table's "solver" block (name, loss, neighbours, ...)
 
 
 def solve_campaign(
@@ -215,7 +217,7 @@ def table_of(
     model: RobotModel,
     plate: PlateGeometry | None = None,
     *,
-    provenance: dict | str | None = None,
+    provenance: dict[str, Any] | str | None = None,
     sigma_threshold_deg: float = 0.04,
     end_effector: str = "",
 ) -> CalibrationTable:
@@ -234,7 +236,7 @@ def build_table(
     solver: Solver = "shah",
     loss: str = "linear",
     f_scale: float = 1.0,
-    provenance: dict | str | None = None,
+    provenance: dict[str, Any] | str | None = None,
     sigma_threshold_deg: float = 0.04,
     end_effector: str = "",
 ) -> CalibrationTable:
@@ -256,7 +258,7 @@ def build_dense_table(
     N: int = 16,
     centres: ArrayLike | None = None,
     solver: Solver = "shah",
-    provenance: dict | str | None = None,
+    provenance: dict[str, Any] | str | None = None,
     sigma_threshold_deg: float = 0.04,
     end_effector: str = "",
 ) -> CalibrationTable:
@@ -302,8 +304,11 @@ def implausible_entries(g: handeye.HandEye, he: handeye.HandEye) -> tuple[np.nda
     return dev, out
 
 
-def _assemble(poses, model, plate, g, ids, centre_index, members, weights, he, sigma, solver_opts, provenance,
-              sigma_threshold_deg, end_effector):
+def _assemble(poses: PoseSet, model: RobotModel, plate: PlateGeometry | None, g: handeye.HandEye,
+              ids: NDArray[np.int64], centre_index: NDArray[np.intp], members: NDArray[np.intp],
+              weights: Array, he: handeye.HandEye, sigma: Array, solver_opts: dict[str, Any],
+              provenance: dict[str, Any] | str | None, sigma_threshold_deg: float,
+              end_effector: str) -> CalibrationTable:
     """Table entries from groups: centre pose (or -1), member poses (K, F) with weights, their solution
     and sigma_k (metrics.group_sigma)."""
     K = len(ids)

@@ -7,8 +7,10 @@ targets). Importers and session readers produce it; the engine consumes it. mm a
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from calib.errors import DataError
 from calib.se3 import Array
@@ -29,11 +31,11 @@ class PoseSet:
 
     q_rad: Array
     S: Array
-    target: np.ndarray
-    fiducial: np.ndarray
+    target: NDArray[np.int64]
+    fiducial: NDArray[np.int64]
     smr_mm: Array | None = None
     source: str = ""
-    meta: dict = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)  # free-form provenance (model, units, mapping, ...)
 
     def __post_init__(self) -> None:
         J = len(self.q_rad)
@@ -52,15 +54,15 @@ class PoseSet:
         return bool(np.any(self.target != NO_TARGET))
 
     @property
-    def target_ids(self) -> np.ndarray:
+    def target_ids(self) -> NDArray[np.int64]:
         """Distinct target ids in order of first appearance."""
         t = self.target[self.target != NO_TARGET]
         _, first = np.unique(t, return_index=True)
-        return t[np.sort(first)]
+        return np.asarray(t[np.sort(first)], dtype=np.int64)
 
     @property
-    def is_target_pose(self) -> np.ndarray:
-        return (self.fiducial == 0) & (self.target != NO_TARGET)
+    def is_target_pose(self) -> NDArray[np.bool_]:
+        return np.asarray((self.fiducial == 0) & (self.target != NO_TARGET), dtype=np.bool_)
 
     def subset(self, mask: np.ndarray) -> PoseSet:
         return PoseSet(

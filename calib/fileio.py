@@ -3,11 +3,14 @@ output-path checks, plausible-range limits, and reading and checking JSON docume
 
 from __future__ import annotations
 
+import builtins
 import json
 import os
 import stat
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
+from typing import IO, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -23,7 +26,9 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, _file_mode(path))  # mkstemp makes 0600; results are for the whole cell to read
-        with (os.fdopen(fd, "wb") if isinstance(data, bytes) else os.fdopen(fd, "w", newline="")) as f:
+        # IO[Any]: bytes go to a binary stream, str to a text one
+        stream: IO[Any] = os.fdopen(fd, "wb") if isinstance(data, bytes) else os.fdopen(fd, "w", newline="")
+        with stream as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -64,7 +69,7 @@ class OutputError(InputError):
     """An output path that must not be written (an input, a device, a link, a read-only file)."""
 
 
-def check_output_path(out: str | Path, inputs: tuple[str | Path | None, ...] | list = ()) -> Path:
+def check_output_path(out: str | Path, inputs: Sequence[str | Path | None] = ()) -> Path:
     """The path an output may be written to, checked before anything is read or computed.
 
     Refused: a folder, a FIFO, a device or a socket (write_atomic would replace the node by a regular
@@ -147,7 +152,7 @@ INT_LIMIT = 2**63  # integers of a document fit 64 bits
 def short(x: object) -> str:
     """A value for an error message, cut short (a huge integer or string stays one short line)."""
     big = isinstance(x, int) and not isinstance(x, bool) and abs(x) >= 10**30
-    r = f"an integer of {len(str(abs(x)))} digits" if big else repr(x)
+    r = f"an integer of {len(str(x).lstrip('-'))} digits" if big else repr(x)
     return r if len(r) <= 60 else r[:57] + "..."
 
 
@@ -161,17 +166,17 @@ class DocChecker:
     def fail(self, field_: str, msg: str) -> InputError:
         return InputError(f"{self.where}: {field_ or 'top level'} {msg}")
 
-    def key(self, d: dict, k: str, parent: str = "") -> object:
+    def key(self, d: dict[str, object], k: str, parent: str = "") -> object:
         if k not in d:
             raise self.fail(f"{parent}.{k}" if parent else k, "is missing")
         return d[k]
 
-    def obj(self, x: object, f: str) -> dict:
+    def obj(self, x: object, f: str) -> dict[str, object]:
         if not isinstance(x, dict):
             raise self.fail(f, f"must be an object, got {type(x).__name__}")
         return x
 
-    def list(self, x: object, f: str) -> list:
+    def list(self, x: object, f: str) -> list[object]:
         if not isinstance(x, list):
             raise self.fail(f, f"must be a list, got {type(x).__name__}")
         return x
@@ -194,14 +199,14 @@ class DocChecker:
             raise self.fail(f, f"must be a string, got {short(x)}")
         return x
 
-    def int(self, x: object, f: str, lo: int = -INT_LIMIT) -> int:
+    def int(self, x: object, f: builtins.str, lo: int = -INT_LIMIT) -> int:
         if isinstance(x, bool) or not isinstance(x, int):
             raise self.fail(f, f"must be an integer, got {short(x)}")
         if not lo <= x < INT_LIMIT:
             raise self.fail(f, f"is out of range (an integer from {lo} to 2^63 - 1), got {short(x)}")
         return x
 
-    def vec(self, x: object, n: int, f: str, limit: float = np.inf) -> NDArray[np.float64]:
+    def vec(self, x: object, n: builtins.int, f: builtins.str, limit: float = np.inf) -> NDArray[np.float64]:
         if not isinstance(x, list) or len(x) != n:
             got = len(x) if isinstance(x, list) else type(x).__name__
             raise self.fail(f, f"must be a list of {n} numbers, got {got}")

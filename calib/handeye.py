@@ -247,10 +247,10 @@ def shah(
                 " the tool"
             )
     if on_degenerate == "raise" and degenerate.any():
-        b = int(np.flatnonzero(degenerate)[0])
-        where = f"problem {b}: " if B > 1 or lead else ""
-        d = None if np.isnan(directions[b, 0]) else directions[b]
-        raise DegenerateCalibration(f"degenerate hand-eye calibration: {where}{reasons[b]}", d)
+        first = int(np.flatnonzero(degenerate)[0])
+        where = f"problem {first}: " if B > 1 or lead else ""
+        d = None if np.isnan(directions[first, 0]) else directions[first]
+        raise DegenerateCalibration(f"degenerate hand-eye calibration: {where}{reasons[first]}", d)
 
     eta, p = residuals(R, S, X, Y)
     Wsafe = np.maximum(W, 1e-300)
@@ -290,7 +290,7 @@ def _angle_between(A: Array, B: Array) -> Array:
         for i, k in ((1, 2), (2, 0), (0, 1))
     ]
     s = np.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2) / 2.0
-    return np.arctan2(s, c)
+    return se3.floats(np.arctan2(s, c))
 
 
 # ---- joint nonlinear refinement --------------------------------------------------------------------
@@ -306,8 +306,8 @@ def _left_jacobian(w: Array) -> Array:
     th = float(np.linalg.norm(w))
     K = se3.skew(w)
     if th < 1e-8:
-        return np.eye(3) + 0.5 * K
-    return np.eye(3) + (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * (K @ K)
+        return se3.floats(np.eye(3) + 0.5 * K)
+    return se3.floats(np.eye(3) + (1 - np.cos(th)) / th**2 * K + (th - np.sin(th)) / th**3 * (K @ K))
 
 
 class _Problem:
@@ -320,7 +320,7 @@ class _Problem:
 
     def fun(self, z: Array) -> Array:
         X, Y = _unpack(z, self.X0, self.Y0)
-        if self.P is not None:
+        if self.P is not None and self.g is not None:  # SMR points: both or neither (refine checks)
             T = _lmul(se3.inv(Y), _rmul(self.R, X))  # predicted S_j
             r = se3.apply(T[:, None], self.g) - self.P
             return (r * self.sw[:, None, None]).ravel()
@@ -334,7 +334,7 @@ class _Problem:
         Jx, Jy = _left_jacobian(z[0:3]), _left_jacobian(z[6:9])
         Rr, Yr = self.R[:, :3, :3], Y[:3, :3]
         n = len(Rr)
-        if self.P is not None:
+        if self.P is not None and self.g is not None:
             m = len(self.g)
             Xg = self.g @ X[:3, :3].T  # (m, 3)
             u = np.einsum("jab,ib->jia", Rr, Xg + X[:3, 3]) + (self.R[:, None, :3, 3] - Y[:3, 3])
@@ -401,7 +401,7 @@ def refine(
     if (smr_mm is None) != (plate is None):
         raise ValueError("refine on SMR points needs both smr_mm and plate")
     P = g = None
-    if smr_mm is not None:
+    if smr_mm is not None and plate is not None:  # both or neither (checked above)
         P = np.asarray(smr_mm, dtype=float)
         if P.shape != (len(R), 3, 3):
             raise ValueError(f"smr_mm must be ({len(R)}, 3, 3), got {P.shape}")

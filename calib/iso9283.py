@@ -30,6 +30,7 @@ P2..P5 lie near the plane's corners in that order.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -64,7 +65,7 @@ class PoseStatistics:
     S_l_mm: Array  # (P,)
     cycles: np.ndarray  # (P,) attained cycles counted per pose
 
-    def to_dict(self, names: list[str] | None = None) -> dict:
+    def to_dict(self, names: list[str] | None = None) -> dict[str, Any]:
         """Degrees and mm, one entry per pose (names default to P1, P2, ...)."""
         names = names or [f"P{i + 1}" for i in range(len(self.AP_P_mm))]
         ap, rp = np.degrees(self.AP_abc_rad), np.degrees(self.RP_abc_rad)

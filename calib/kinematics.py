@@ -16,6 +16,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -24,7 +25,7 @@ from scipy.linalg.lapack import dposv as _dposv
 from calib import se3
 from calib.dh import FLANGE_FRAME, MODELS
 from calib.errors import DataError
-from calib.se3 import Array
+from calib.se3 import Array, Mask
 
 MODEL_DIR = Path(__file__).parent / "models"
 BUILTIN_MODELS = tuple(sorted(MODELS))
@@ -141,8 +142,8 @@ class RobotModel:
         """Frames of every joint (..., n, 4, 4) after its rotation, and the flange (..., 4, 4)."""
         q = self._q(q)
         if q.ndim == 1:
-            F, T = self._frames_one(q)
-            return np.array(F), T
+            frames, flange = self._frames_one(q)
+            return np.array(frames), flange
         PK, PK2 = self._rodrigues_terms
         # every joint's local transform at once (Rodrigues), then the chain product: n small matmuls
         A = self.placements[:-1] + np.sin(q)[..., None, None] * PK + (1.0 - np.cos(q))[..., None, None] * PK2
@@ -196,7 +197,7 @@ class RobotModel:
         max_iter: int = 50,
         rad_weight_mm: float = 1000.0,
         path_steps: int = 0,
-    ) -> tuple[Array, Array]:
+    ) -> tuple[Array, Mask]:
         """Joint angles reaching T_target, found by damped Gauss-Newton from `seed` (batched).
 
         The answer is the solution nearest the seed: each joint is taken to the 2*pi-equivalent value
@@ -220,9 +221,9 @@ class RobotModel:
             q, ok = self._ik_one(T_target, q, tol_mm, tol_rad, max_iter, w2, damp)
             if not ok or not self._near_one(q, q0):  # a whole turn away, or outside the limits
                 q = self.nearest_turn(q, q0)
-                _, done = _pose_error_one(T_target[:3, 3], T_target[:3, :3], self._frames_one(q)[1], tol_mm,
-                                          tol_rad)
-                ok = np.array(done and self._within_one(q))
+                _, hit = _pose_error_one(T_target[:3, 3], T_target[:3, :3], self._frames_one(q)[1], tol_mm,
+                                         tol_rad)
+                ok = np.array(hit and self._within_one(q))
             return q, ok
         q = np.array(np.broadcast_to(seed, T_target.shape[:-2] + (self.n_joints,)), dtype=float)
         seed0 = q.copy()
@@ -263,7 +264,7 @@ class RobotModel:
         return all(abs(a - b) <= math.pi for a, b in zip(q.tolist(), s, strict=True))
 
     def _ik_path(self, T_target: Array, seed: ArrayLike, steps: int, tol_mm: float, tol_rad: float,
-                 max_iter: int, rad_weight_mm: float) -> tuple[Array, Array]:
+                 max_iter: int, rad_weight_mm: float) -> tuple[Array, Mask]:
         """ik(path_steps=steps): continuation from the seed's pose along the SE(3) geodesic, batched."""
         one = T_target.ndim == 2
         T = T_target.reshape(-1, 4, 4)
@@ -288,7 +289,7 @@ class RobotModel:
 
     def _ik_one(
         self, T_target: Array, q: Array, tol_mm: float, tol_rad: float, max_iter: int, w2: Array, damp: Array
-    ) -> tuple[Array, Array]:
+    ) -> tuple[Array, Mask]:
         """ik of one pose: the same damped Gauss-Newton steps with numpy's per-call overhead cut (scalar
         error, a Cholesky solve of the normal equations straight through LAPACK)."""
         p_t, R_t = T_target[:3, 3], T_target[:3, :3]
@@ -313,10 +314,11 @@ class RobotModel:
     def _limits(self) -> tuple[list[float], list[float]]:
         return self.lower_rad.tolist(), self.upper_rad.tolist()
 
-    def within_limits(self, q: ArrayLike, margin_rad: float = 0.0) -> Array:
+    def within_limits(self, q: ArrayLike, margin_rad: float = 0.0) -> Mask:
         """True where every joint is inside the model's limits, shrunk by margin_rad."""
         q = np.asarray(q, dtype=float)
-        return np.all((q >= self.lower_rad + margin_rad) & (q <= self.upper_rad - margin_rad), axis=-1)
+        inside = (q >= self.lower_rad + margin_rad) & (q <= self.upper_rad - margin_rad)
+        return se3.bools(np.all(inside, axis=-1))
 
     def perturbed(self, joint_offsets_rad: ArrayLike, placement_errors: ArrayLike) -> RobotModel:
         """A 'true' robot: joint zero offsets and small errors of every placement, as a plain model.
@@ -333,7 +335,7 @@ class RobotModel:
         return replace(self, name=f"{self.name}+errors", placements=self.placements @ dT @ zero)
 
 
-def _pose_error(p_t: Array, R_t: Array, T: Array, tol_mm: float, tol_rad: float) -> tuple[Array, Array]:
+def _pose_error(p_t: Array, R_t: Array, T: Array, tol_mm: float, tol_rad: float) -> tuple[Array, Mask]:
     """IK error (..., 6): position (mm) then rotation vector of R_t R^T (rad), and the converged mask."""
     M = R_t @ np.swapaxes(T[..., :3, :3], -1, -2)
     e = np.concatenate([p_t - T[..., :3, 3], se3.rotvec_of(M)], axis=-1)
@@ -352,14 +354,14 @@ def _pose_error_one(p_t: Array, R_t: Array, T: Array, tol_mm: float, tol_rad: fl
     return np.array([ex, ey, ez, wx * k, wy * k, wz * k]), ok
 
 
-def _joint_axis(joint: object) -> Array:
+def _joint_axis(joint: Any) -> Array:  # a pinocchio JointModel (pinocchio has no type stubs)
     kind = joint.shortname()
     fixed = {"JointModelRX": (1, 0, 0), "JointModelRY": (0, 1, 0), "JointModelRZ": (0, 0, 1)}
     fixed |= {f"JointModelRUB{k}": v for k, v in zip("XYZ", fixed.values(), strict=True)}  # continuous
     if kind in fixed:
         return np.array(fixed[kind], dtype=float)
     if kind in ("JointModelRevoluteUnaligned", "JointModelRevoluteUnboundedUnaligned"):
-        return np.asarray(joint.extract().axis, dtype=float)
+        return np.asarray(joint.extract().axis, dtype=np.float64)
     raise KinematicsError(f"unsupported joint type {kind}: only revolute joints are handled")
 
 
@@ -389,4 +391,4 @@ def _captured_stderr() -> Iterator[Callable[[], list[str]]]:
 
 def joint_distance(qa: ArrayLike, qb: ArrayLike) -> Array:
     """Sum of absolute joint differences (radians), the paper's Eq. 10 measure, broadcast."""
-    return np.abs(np.asarray(qa, dtype=float) - np.asarray(qb, dtype=float)).sum(axis=-1)
+    return se3.floats(np.abs(np.asarray(qa, dtype=float) - np.asarray(qb, dtype=float)).sum(axis=-1))

@@ -149,4 +149,4 @@ def delta_theta(q_centre: ArrayLike, q_members: ArrayLike, weights: ArrayLike | 
     fiducials; dividing by the actual count keeps groups with fewer fiducials comparable."""
     d = joint_distance(q_members, np.asarray(q_centre, dtype=float)[..., None, :])
     w = np.ones(d.shape) if weights is None else np.asarray(weights, dtype=float)
-    return (d * w).sum(-1) / w.sum(-1)
+    return se3.floats((d * w).sum(-1) / w.sum(-1))

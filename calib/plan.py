@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -175,19 +176,19 @@ def _dexterity(model: RobotModel, q: Array, reach_mm: float) -> Array:
     """Smallest singular value of the Jacobian with rotation rows scaled by the reach, over the reach."""
     _, J = model.jacobian(q)
     J[..., 3:, :] *= reach_mm
-    return np.linalg.svd(J, compute_uv=False)[..., -1] / reach_mm
+    return se3.floats(np.linalg.svd(J, compute_uv=False)[..., -1] / reach_mm)
 
 
 def unit(v: Array) -> Array:
     """Unit vectors along the last axis."""
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return se3.floats(v / np.linalg.norm(v, axis=-1, keepdims=True))
 
 
 @dataclass
 class Plan:
     """A campaign plan in memory (radians; the file is in degrees). See the module docstring."""
 
-    robot: dict
+    robot: dict[str, Any]  # calib.table.robot_info: name, urdf_sha256, flange, joint_names
     pattern: str
     offsets_rad: Array  # (F, n)
     order: VisitOrder
@@ -204,10 +205,10 @@ class Plan:
     fiducial: np.ndarray  # (P,)
     visit_pose: np.ndarray  # (V,) pose index of each visit, in execution order
     visit_holders: list[tuple[int, ...]]  # (V,) holders measured at each visit
-    checks: dict = field(default_factory=dict)
-    estimate: dict = field(default_factory=dict)
-    extra: dict = field(default_factory=dict)
-    check_setup: dict = field(default_factory=dict)
+    checks: dict[str, Any] = field(default_factory=dict)
+    estimate: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+    check_setup: dict[str, Any] = field(default_factory=dict)
 
     @property
     def n_poses(self) -> int:
@@ -215,9 +216,9 @@ class Plan:
 
     @property
     def n_joints(self) -> int:
-        return self.q_rad.shape[1]
+        return int(self.q_rad.shape[1])
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         deg = np.degrees
         return {
             "schema": PLAN_SCHEMA, "schema_version": PLAN_SCHEMA_VERSION,
@@ -278,8 +279,8 @@ class Plan:
         targets = v.list(v.key(d, "targets"), "targets")
         tid = np.array([v.int(v.key(v.obj(t, f"targets[{i}]"), "target", f"targets[{i}]"),
                               f"targets[{i}].target") for i, t in enumerate(targets)], dtype=int)
-        tq = np.array([v.vec(v.key(t, "q_deg", f"targets[{i}]"), n, f"targets[{i}].q_deg")
-                       for i, t in enumerate(targets)]).reshape(-1, n)
+        tq = np.array([v.vec(v.key(v.obj(t, f"targets[{i}]"), "q_deg", f"targets[{i}]"), n,
+                             f"targets[{i}].q_deg") for i, t in enumerate(targets)]).reshape(-1, n)
         poses = v.list(v.key(d, "poses"), "poses")
         if not poses:
             raise InputError(f"{where}: poses is empty")
@@ -294,7 +295,7 @@ class Plan:
             fid[p] = v.int(v.key(e, "fiducial", w), f"{w}.fiducial")
             q[p] = v.vec(v.key(e, "q_deg", w), n, f"{w}.q_deg")
         visits = v.list(v.key(d, "visits"), "visits")
-        vp, vh = np.zeros(len(visits), dtype=int), []
+        vp, vh = np.zeros(len(visits), dtype=int), list[tuple[int, ...]]()
         for i, e in enumerate(visits):
             w = f"visits[{i}]"
             e = v.obj(e, w)
@@ -302,7 +303,7 @@ class Plan:
             hs = v.list(v.key(e, "holders", w), f"{w}.holders")
             if not hs or any(type(h) is not int or h not in HOLDERS for h in hs) or len(set(hs)) != len(hs):
                 raise InputError(f"{where}: {w}.holders must be distinct holders among 1, 2, 3")
-            vh.append(tuple(hs))
+            vh.append(tuple(h for h in hs if isinstance(h, int)))  # all are: checked just above
         if np.any((vp < 0) | (vp >= len(poses))):
             raise InputError(f"{where}: a visit names a pose that does not exist")
         return cls(
@@ -389,7 +390,7 @@ def default_pattern(n_joints: int) -> str:
 # ---- ordering -------------------------------------------------------------------------------------
 def max_abs_distance(qa: ArrayLike, qb: ArrayLike) -> Array:
     """Largest absolute joint change (radians), broadcast: what a synchronized joint move's time follows."""
-    return np.abs(np.asarray(qa, dtype=float) - np.asarray(qb, dtype=float)).max(axis=-1)
+    return se3.floats(np.abs(np.asarray(qa, dtype=float) - np.asarray(qb, dtype=float)).max(axis=-1))
 
 
 def order_path(cost: ArrayLike, start_cost: ArrayLike | None = None, max_rounds: int = 10_000) -> np.ndarray:
@@ -410,13 +411,10 @@ def order_path(cost: ArrayLike, start_cost: ArrayLike | None = None, max_rounds:
         D[0, 1] = 0.0
     else:
         D[0, 1:K + 1] = np.asarray(start_cost, dtype=float)
-    best = None
-    for tour in (_nearest_neighbour(D, K), np.arange(K + 1)):
-        tour = _two_opt(D, tour, max_rounds)
-        length = D[tour[:-1], tour[1:]].sum()
-        if best is None or length < best[0] - 1e-12:
-            best = (length, tour)
-    return best[1][1:] - 1
+    tours = [_two_opt(D, tour, max_rounds) for tour in (_nearest_neighbour(D, K), np.arange(K + 1))]
+    nn, identity = (float(D[t[:-1], t[1:]].sum()) for t in tours)
+    best = tours[1] if identity < nn - 1e-12 else tours[0]  # the identity only when strictly shorter
+    return best[1:] - 1
 
 
 def _nearest_neighbour(D: Array, K: int) -> np.ndarray:
@@ -495,7 +493,7 @@ def estimate(
     q_rad: ArrayLike, visit_pose: ArrayLike, visit_holders: Sequence[Sequence[int]], *, speed_rad_s: float,
     accel_rad_s2: float, settle_s: float, samples: int, sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ,
     smr_move_s: float = DEFAULT_SMR_MOVE_S, start_rad: ArrayLike | None = None,
-) -> dict:
+) -> dict[str, Any]:
     """Duration of a plan's visits: each move (trapezoid, governed by the largest joint change) + settle
     after every move, samples / rate per holder measured, smr_move_s per SMR placement (0 when three
     SMRs stay in their holders). Without start_rad the way to the first pose is not counted."""
@@ -556,7 +554,7 @@ def build_plan(
     optimize: bool = True,
     sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ,
     smr_move_s: float = DEFAULT_SMR_MOVE_S,
-    extra: dict | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> Plan:
     """The plan of K targets (K, n) with their fiducials (target + offsets, joint space), ordered to
     shorten joint travel (optimize=False keeps the given order), with its duration estimate.

@@ -27,8 +27,9 @@ A check result is {"ok", "poses", "detail"} plus check-specific keys, as a plan 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -53,16 +54,16 @@ class CheckResult:
     """One check over P poses: which are bad, a one-line detail, extra values for the plan file."""
 
     name: str
-    bad: np.ndarray  # (P,) bool
+    bad: se3.Mask  # (P,)
     detail: str
-    values: dict = field(default_factory=dict)
+    values: dict[str, Any] = field(default_factory=dict)  # JSON-ready: numbers, strings, lists
     skipped: bool = False
 
     @property
     def ok(self) -> bool:
         return not bool(self.bad.any())
 
-    def to_json(self, pose_numbers: ArrayLike | None = None) -> dict:
+    def to_json(self, pose_numbers: ArrayLike | None = None) -> dict[str, Any]:
         nums = np.arange(len(self.bad)) if pose_numbers is None else np.asarray(pose_numbers)
         out = {"ok": self.ok, "poses": [int(p) for p in nums[self.bad]], "detail": self.detail}
         if self.skipped:
@@ -80,7 +81,7 @@ def pose_labels(target_names: ArrayLike, target_index: ArrayLike, fiducial: Arra
     return [f"pose {p} (target {names[k[p]]}, fiducial {f[p]})" for p in range(len(k))]
 
 
-def _detail(what: str, bad: np.ndarray, describe: list[str], ok_text: str) -> str:
+def _detail(what: str, bad: se3.Mask, describe: list[str], ok_text: str) -> str:
     n = int(bad.sum())
     if not n:
         return ok_text
@@ -94,7 +95,7 @@ def check_joint_limits(model: RobotModel, q_rad: ArrayLike, margin_rad: float = 
     q = np.asarray(q_rad, dtype=float)
     lo, hi = model.lower_rad + margin_rad, model.upper_rad - margin_rad
     out = (q < lo) | (q > hi)
-    bad = out.any(axis=-1)
+    bad = se3.bools(out.any(axis=-1))
     desc = []
     for p in np.flatnonzero(bad)[:N_SHOWN]:
         j = int(np.argmax(out[p]))
@@ -122,7 +123,7 @@ def dexterity(
     J[..., 3:, :] *= reach
     sv = np.linalg.svd(J, compute_uv=False)[..., -1] / reach
     sign = np.sign(np.linalg.det(J)) if J.shape[-1] == J.shape[-2] else np.zeros(sv.shape)
-    return sign, sv
+    return se3.floats(sign), se3.floats(sv)
 
 
 def free_joints(n_joints: int, offsets_rad: ArrayLike) -> list[int]:
@@ -189,7 +190,8 @@ def check_visibility(
         return f"{_label(labels, p)} holder {h}"
 
     span = f"[{view.min_range_mm:.0f}, {view.max_range_mm:.0f}] mm"
-    for name, bad_h, what, fmt, ok_text in (
+    # (check, bad (P, H), what, describe(pose, holder), text when none is bad)
+    checks: list[tuple[str, se3.Mask, str, Callable[[int, int], str], str]] = [
         ("range", ~rep.in_range, "out of tracker range",
          lambda p, h: f"{at(p, h)} at {rep.range_mm[p, h - 1]:.0f} mm", f"every SMR within range {span}"),
         ("incidence", rep.in_range & ~rep.faces, "with an SMR facing away",
@@ -197,8 +199,9 @@ def check_visibility(
          f"every SMR within {lim:g}° of the line to the tracker"),
         ("line_of_sight", rep.in_range & rep.blocked, "with a link in the beam",
          lambda p, h: f"{at(p, h)} blocked", "no link capsule in any beam"),
-    ):
-        bad = bad_h.any(axis=-1)
+    ]
+    for name, bad_h, what, fmt, ok_text in checks:
+        bad = se3.bools(bad_h.any(axis=-1))
         desc = [fmt(p, int(np.argmax(bad_h[p])) + 1) for p in np.flatnonzero(bad)[:N_SHOWN]]
         values = {"worst_incidence_deg": float(rep.incidence_deg.max())} if name == "incidence" else {}
         out.append(CheckResult(name, bad, _detail(what, bad, desc, ok_text), values))
@@ -232,7 +235,7 @@ def _bodies(kin: Kin, plate_centre: Array | None) -> tuple[Array, Array]:
     return a, b
 
 
-_PAIRS: dict[tuple, tuple[Array, Array]] = {}
+_PAIRS: dict[tuple[Any, ...], tuple[Array, Array]] = {}  # collision_pairs' cache, keyed by its arguments
 
 
 def collision_pairs(
@@ -296,7 +299,7 @@ def check_self_collision(
     """Poses where two link capsules (or the plate's sphere and a link) come closer than their radii."""
     q = np.asarray(q_rad, dtype=float)
     d, hit, i, j, radius = _self_hits(model, model.joint_frames(q), link_radius_mm, holders_flange_mm)
-    bad = hit.any(axis=-1)
+    bad = se3.bools(hit.any(axis=-1))
     desc = [f"{_label(labels, p)}: {_collision_text(model, d[p], hit[p], i, j, radius)}"
             for p in np.flatnonzero(bad)[:N_SHOWN]]
     return CheckResult("self_collision", bad, _detail("in self-collision", bad, desc,
@@ -336,7 +339,7 @@ class Plane:
         """Signed distance (...,) of points (..., 3) from the plane, positive on the free side."""
         return (np.asarray(points_mm, dtype=float) - self.point_mm) @ self.normal
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         return {"name": self.name, "point_mm": self.point_mm.tolist(), "normal": self.normal.tolist(),
                 "clearance_mm": self.clearance_mm, "mounting": bool(self.mounting)}
 
@@ -404,7 +407,7 @@ def _plane_deficit(model: RobotModel, kin: Kin, planes: Sequence[Plane], link_ra
 
 def _plane_text(planes: Sequence[Plane], names: Sequence[str], deficit: Array, height: Array) -> str:
     """'elbow 37 mm below the floor' for the worst body of one pose (deficit (L, B))."""
-    k, b = np.unravel_index(int(np.argmax(deficit)), deficit.shape)
+    k, b = (int(i) for i in np.unravel_index(int(np.argmax(deficit)), deficit.shape))
     h, plane = float(height[k, b]), planes[k]
     where = f"{-h:.0f} mm below {plane.name}" if h < 0 else f"{h:.0f} mm above {plane.name}"
     return f"{names[b]} {where} (clearance {plane.clearance_mm:g} mm)"
@@ -419,7 +422,7 @@ def check_planes(
     if not planes:
         return CheckResult("planes", np.zeros(len(q), dtype=bool), "no planes given")
     deficit, height = _plane_deficit(model, model.joint_frames(q), planes, link_radius_mm, holders_flange_mm)
-    bad = (deficit > 0).any(axis=(-1, -2))
+    bad = se3.bools((deficit > 0).any(axis=(-1, -2)))
     names = body_names(model.n_joints)
     desc = [f"{_label(labels, p)}: {_plane_text(planes, names, deficit[p], height[p])}"
             for p in np.flatnonzero(bad)[:N_SHOWN]]
@@ -495,13 +498,13 @@ def check_paths(
     """Paths in self-collision or too near a plane anywhere along them (sampled every step_deg)."""
     M = len(paths.mark)
     bad_pose = np.zeros(n_poses, dtype=bool)
-    values = {"paths_checked": M, "path_step_deg": float(step_deg)}
+    values: dict[str, Any] = {"paths_checked": M, "path_step_deg": float(step_deg)}
     if M == 0:
         return CheckResult("paths", bad_pose, "no joint paths", values | {"samples": 0, "bad_paths": []})
     qs, path, frac = sample_paths(paths.q_from, paths.q_to, np.radians(step_deg))
     kin = model.joint_frames(qs)
     d, hit, i, j, radius = _self_hits(model, kin, link_radius_mm, holders_flange_mm)
-    collides = hit.any(axis=-1)
+    collides = se3.bools(hit.any(axis=-1))
     worst = np.full(len(qs), -np.inf)  # the deepest intrusion into a plane's clearance at each sample
     if planes:
         deficit, height = _plane_deficit(model, kin, planes, link_radius_mm, holders_flange_mm)
@@ -576,11 +579,11 @@ def run_checks(
     return out
 
 
-def checks_json(results: Sequence[CheckResult], pose_numbers: ArrayLike | None = None) -> dict:
+def checks_json(results: Sequence[CheckResult], pose_numbers: ArrayLike | None = None) -> dict[str, Any]:
     """The plan file's `checks` object."""
     return {r.name: r.to_json(pose_numbers) for r in results}
 
 
-def failed(results: Sequence[CheckResult]) -> np.ndarray:
+def failed(results: Sequence[CheckResult]) -> se3.Mask:
     """(P,) poses that fail any check."""
-    return np.any([r.bad for r in results], axis=0)
+    return se3.bools(np.any([r.bad for r in results], axis=0))

@@ -85,7 +85,7 @@ def quaternions(T: ArrayLike) -> Array:
     ], axis=-2)  # (..., 4, 4): candidate k has 4 q_k^2 (times a common factor) at position k
     k = np.argmax(np.stack([m["00"], m["11"], m["22"], tr], axis=-1), axis=-1)
     q = np.take_along_axis(cand, k[..., None, None], axis=-2)[..., 0, :]
-    return q / np.linalg.norm(q, axis=-1, keepdims=True)
+    return se3.floats(q / np.linalg.norm(q, axis=-1, keepdims=True))
 
 
 def quat_angle(qa: ArrayLike, qb: ArrayLike) -> Array:
@@ -93,4 +93,5 @@ def quat_angle(qa: ArrayLike, qb: ArrayLike) -> Array:
     chosen on a's side: exact near zero, where 2 acos(|a.b|) loses half the digits."""
     qa, qb = np.asarray(qa, dtype=float), np.asarray(qb, dtype=float)
     s = np.where(np.einsum("...i,...i->...", qa, qb) < 0.0, -1.0, 1.0)[..., None]
-    return 4.0 * np.arctan2(np.linalg.norm(qa - s * qb, axis=-1), np.linalg.norm(qa + s * qb, axis=-1))
+    angle = 4.0 * np.arctan2(np.linalg.norm(qa - s * qb, axis=-1), np.linalg.norm(qa + s * qb, axis=-1))
+    return se3.floats(angle)

@@ -10,6 +10,17 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 Array = NDArray[np.float64]
+Mask = NDArray[np.bool_]
+
+
+def floats(x: ArrayLike) -> Array:
+    """x as a float64 array (no copy when it is one): the typed result of numpy expressions."""
+    return np.asarray(x, dtype=np.float64)
+
+
+def bools(x: ArrayLike) -> Mask:
+    """x as a bool array (no copy when it is one)."""
+    return np.asarray(x, dtype=np.bool_)
 
 
 def make(R: ArrayLike, t: ArrayLike) -> Array:
@@ -39,7 +50,7 @@ def inv(T: ArrayLike) -> Array:
 def apply(T: ArrayLike, p: ArrayLike) -> Array:
     """Apply transforms (..., 4, 4) to points (..., 3)."""
     T = np.asarray(T, dtype=float)
-    return np.einsum("...ij,...j->...i", T[..., :3, :3], np.asarray(p, dtype=float)) + T[..., :3, 3]
+    return floats(np.einsum("...ij,...j->...i", T[..., :3, :3], np.asarray(p, dtype=float)) + T[..., :3, 3])
 
 
 def rotation_angle(R: ArrayLike) -> Array:
@@ -54,7 +65,7 @@ def rotation_angle(R: ArrayLike) -> Array:
         [R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], axis=-1
     )
     s = np.linalg.norm(w, axis=-1) / 2.0
-    return np.arctan2(s, c)
+    return floats(np.arctan2(s, c))
 
 
 def relative_angle(Ra: ArrayLike, Rb: ArrayLike) -> Array:
@@ -70,7 +81,7 @@ def project_to_so3(M: ArrayLike) -> Array:
     d = np.sign(np.linalg.det(U @ Vt))
     D = np.ones(U.shape[:-1])
     D[..., -1] = d
-    return (U * D[..., None, :]) @ Vt
+    return floats((U * D[..., None, :]) @ Vt)
 
 
 def from_rotvec(rotvec: ArrayLike, t: ArrayLike | None = None) -> Array:
@@ -84,7 +95,7 @@ def to_rotvec(T: ArrayLike) -> Array:
     """Rotation vectors (..., 3) in radians of the rotation parts of transforms or rotation matrices."""
     T = np.asarray(T, dtype=float)
     R = T[..., :3, :3]
-    return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,))
+    return floats(Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(R.shape[:-2] + (3,)))
 
 
 def exp_so3(w: ArrayLike) -> Array:
@@ -99,7 +110,7 @@ def exp_so3(w: ArrayLike) -> Array:
     th_safe = np.where(small, 1.0, th)
     a = np.where(small, 1.0 - th**2 / 6.0, np.sin(th_safe) / th_safe)
     b = np.where(small, 0.5 - th**2 / 24.0, (1.0 - np.cos(th_safe)) / th_safe**2)
-    return np.eye(3) + a * K + b * (K @ K)
+    return floats(np.eye(3) + a * K + b * (K @ K))
 
 
 def skew(w: ArrayLike) -> Array:

@@ -127,7 +127,7 @@ def _approach(model: RobotModel, T: Array, q: Array, iters: int, max_step_rad: f
 
 
 def nearest(sol: Solutions, q_ref: ArrayLike, *, other: bool = False, same_tol_rad: float = np.radians(30.0)
-            ) -> tuple[Array, np.ndarray]:
+            ) -> tuple[Array, se3.Mask]:
     """Per pose, the solution nearest q_ref (K, n) by the Eq.-10 distance, or with other=True the nearest
     one in another arm configuration (farther than same_tol_rad in some joint). Returns (K, n) joints
     and a mask of poses that have such a solution (where not, q_ref's nearest is returned)."""
@@ -136,15 +136,15 @@ def nearest(sol: Solutions, q_ref: ArrayLike, *, other: bool = False, same_tol_r
     dist = np.where(np.isnan(diff).any(-1), np.inf, np.nan_to_num(diff, nan=np.inf).sum(-1))
     if other:
         dist_other = np.where(np.nan_to_num(diff, nan=0.0).max(-1) > same_tol_rad, dist, np.inf)
-        has = np.isfinite(dist_other).any(1)
+        has = se3.bools(np.isfinite(dist_other).any(1))
         dist = np.where(has[:, None], dist_other, dist)
     else:
-        has = np.isfinite(dist).any(1)
+        has = se3.bools(np.isfinite(dist).any(1))
     i = np.argmin(dist, axis=1)
     q = sol.q[np.arange(len(i)), i]
     near_ref = q_ref + wrap(q - q_ref)  # the same angles, unwrapped next to q_ref where the limits allow
-    sol_model_ok = np.isfinite(near_ref).all(-1)
-    return np.where(sol_model_ok[:, None], near_ref, q), has
+    sol_model_ok = se3.bools(np.isfinite(near_ref).all(-1))
+    return se3.floats(np.where(sol_model_ok[:, None], near_ref, q)), has
 
 
 def measure(model: RobotModel, q: ArrayLike, o: ArrayLike, X: ArrayLike, Y: ArrayLike,

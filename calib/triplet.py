@@ -13,6 +13,7 @@ z along (P2-P1) x (P3-P1), y = z x x. A declared tool point moves the origin of 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -42,23 +43,23 @@ def _points(P: ArrayLike, name: str = "SMR points") -> Array:
     return P
 
 
-def degenerate_triplets(P: ArrayLike) -> Array:
+def degenerate_triplets(P: ArrayLike) -> se3.Mask:
     """Mask (J,) of triplets (J, 3, 3) that define no plate frame: two centres (nearly) coincide, or the
     three are (nearly) collinear; scale-aware, so it means the same at any distance from the tracker.
     triplet_problem(P[j]) says why."""
     side, height = _shape(_points(P))
-    return (side.min(axis=-1) < MIN_SIDE_MM) | (height < MIN_HEIGHT_RATIO * side.max(axis=-1))
+    return se3.bools((side.min(axis=-1) < MIN_SIDE_MM) | (height < MIN_HEIGHT_RATIO * side.max(axis=-1)))
 
 
 def triplet_problem(p: ArrayLike) -> str:
     """Why one triplet (3, 3) is degenerate ('' if it is not)."""
     side, height = _shape(_points(p)[None])
-    side, height, longest = side[0], float(height[0]), float(side[0].max())
-    k = int(np.argmin(side))
-    if side[k] < MIN_SIDE_MM:
-        return f"SMRs {PAIR_NAMES[k]} are {side[k]:.3g} mm apart (the same centre twice?)"
-    if height < MIN_HEIGHT_RATIO * longest:
-        return (f"the three centres are (nearly) collinear (height {height:.3g} mm over a "
+    sides, h, longest = side[0], float(height[0]), float(side[0].max())
+    k = int(np.argmin(sides))
+    if sides[k] < MIN_SIDE_MM:
+        return f"SMRs {PAIR_NAMES[k]} are {sides[k]:.3g} mm apart (the same centre twice?)"
+    if h < MIN_HEIGHT_RATIO * longest:
+        return (f"the three centres are (nearly) collinear (height {h:.3g} mm over a "
                 f"{longest:.4g} mm side)")
     return ""
 
@@ -130,7 +131,7 @@ class PlateGeometry:
         """Geometry from holder centres given in any plate frame (e.g. a drawing); tool_mm in the EE frame."""
         H = _points(holders_mm, "holder centres")
         F = plate_frame(H)
-        return cls(se3.apply(se3.inv(F), H), np.zeros(3) if tool_mm is None else tool_mm)
+        return cls(se3.apply(se3.inv(F), H), np.zeros(3) if tool_mm is None else se3.floats(tool_mm))
 
     @classmethod
     def from_measurements(
@@ -149,14 +150,14 @@ class PlateGeometry:
             ref = new
             if done:
                 break
-        return cls(ref, np.zeros(3) if tool_mm is None else tool_mm)
+        return cls(ref, np.zeros(3) if tool_mm is None else se3.floats(tool_mm))
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """JSON form (mm, unit-suffixed keys) for the calibration table."""
         return {"points_mm": [_xyz(p) for p in self.points_mm], "tool_mm": _xyz(self.tool_mm)}
 
     @classmethod
-    def from_dict(cls, d: dict) -> PlateGeometry:
+    def from_dict(cls, d: dict[str, Any]) -> PlateGeometry:
         """Inverse of to_dict; a bad or missing field is a one-line ValueError naming it."""
         try:
             pts = [[float(p[k]) for k in ("x_mm", "y_mm", "z_mm")] for p in d["points_mm"]]
@@ -168,7 +169,7 @@ class PlateGeometry:
         return cls(np.array(pts), np.array(tool))
 
 
-def _xyz(p: Array) -> dict:
+def _xyz(p: Array) -> dict[str, float]:
     return {"x_mm": float(p[0]), "y_mm": float(p[1]), "z_mm": float(p[2])}
 
 

@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from calib import se3
 from calib.errors import InputError
@@ -58,12 +58,12 @@ class BeamReport:
 
     incidence_deg: Array  # angle between the SMR aperture axis and the line to the tracker
     range_mm: Array
-    blocked: Array  # bool
-    faces: Array  # bool: incidence within the acceptance half angle
-    in_range: Array  # bool
+    blocked: se3.Mask
+    faces: se3.Mask  # incidence within the acceptance half angle
+    in_range: se3.Mask
 
     @property
-    def code(self) -> Array:
+    def code(self) -> NDArray[np.int64]:
         """0 ok, 1 faces away or blocked, 2 out of range (the simulated cell's beam states)."""
         return np.where(~self.in_range, 2, np.where(self.faces & ~self.blocked, 0, 1))
 
@@ -95,7 +95,7 @@ def segment_distance(p1: ArrayLike, q1: ArrayLike, p2: ArrayLike, q2: ArrayLike)
     s = np.where(e_ok, s, np.where(a_ok, np.clip(-c / a_s, 0.0, 1.0), 0.0))
     t = np.where(e_ok, t, 0.0)
     gap = (p1 + s[..., None] * d1) - (p2 + t[..., None] * d2)
-    return np.linalg.norm(gap, axis=-1)
+    return se3.floats(np.linalg.norm(gap, axis=-1))
 
 
 def link_segments(joint_origins_mm: ArrayLike) -> tuple[Array, Array]:
@@ -125,10 +125,10 @@ def beam_report(
         end = np.broadcast_to(view.tracker_mm, smr.shape)
         d = segment_distance(start[..., :, None, :], end[..., :, None, :],
                              a[..., None, :, :], b[..., None, :, :])  # (..., H, L)
-        blocked = (d < view.link_radius_mm).any(axis=-1)
+        blocked = se3.bools((d < view.link_radius_mm).any(axis=-1))
     else:
         blocked = np.zeros(rng_mm.shape, dtype=bool)
-    return BeamReport(np.degrees(np.arccos(cos)), rng_mm, blocked, faces, in_range)
+    return BeamReport(np.degrees(np.arccos(cos)), rng_mm, blocked, se3.bools(faces), se3.bools(in_range))
 
 
 def plate_beams(
