@@ -72,7 +72,7 @@ class SerialAdapter:
             self._port = serial.serial_for_url(
                 self.url, baudrate=self.baudrate, timeout=self.poll_s, write_timeout=self.timeout_s
             )
-        except (*PORT_ERRORS, ValueError) as e:
+        except PORT_ERRORS + (ValueError,) as e:
             raise DriverError(f"cannot open serial port {self.url}: {one_line(e)}") from None
         self._buf.clear()
         log.debug("opened %s at %d baud", self.url, self.baudrate)

@@ -402,7 +402,7 @@ class Engine:
         worst, where = 0.0, ""
         for i, q in others.items():
             nominal = np.linalg.norm(plate.points_mm[h - 1] - plate.points_mm[i - 1])
-            d = abs(np.linalg.norm(point - q) - nominal)
+            d = float(abs(np.linalg.norm(point - q) - nominal))
             if d > worst:
                 worst, where = d, f"distance to holder {i} is {d:.3f} mm off the plate's"
         if worst > self.options.plate_tol_mm:

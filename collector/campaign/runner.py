@@ -9,6 +9,7 @@ import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from calib.kinematics import RobotModel
 from calib.plan import Plan
@@ -17,9 +18,12 @@ from collector.campaign.mcap_io import SegmentWriter
 from collector.campaign.planning import verify_plan
 from collector.campaign.session import Session, utc_now
 from collector.errors import UserError
-from drivers.base import Robot, one_line
+from drivers.base import Robot, Tracker, one_line
 from drivers.guard import JointEnvelope
 from drivers.registry import open_robot, open_tracker
+
+if TYPE_CHECKING:
+    from drivers.sim.cell import Cell
 
 
 @dataclass
@@ -40,7 +44,7 @@ def run_session(
     resume: bool = False,
     prompt: Prompt | None = None,
     subscribers: tuple[Subscriber, ...] = (),
-    cell: object | None = None,
+    cell: Cell | None = None,
     meta: dict | None = None,
     confirm: Callable[[str], bool] | None = None,
     force: bool = False,
@@ -62,7 +66,7 @@ def run_session(
 
 
 def _run_held(session: Session, folder: Path, robot_url: str, tracker_url: str, options: RunOptions,
-              resume: bool, prompt: Prompt | None, subscribers: tuple[Subscriber, ...], cell: object | None,
+              resume: bool, prompt: Prompt | None, subscribers: tuple[Subscriber, ...], cell: Cell | None,
               confirm: Callable[[str], bool] | None, force: bool) -> RunOutcome:
     rec = session.read()
     n_done = len(session.complete_poses(rec))
@@ -171,8 +175,8 @@ def _model(plan: Plan) -> RobotModel | None:
     return m if m.urdf_sha256 == plan.robot.get("urdf_sha256") else None
 
 
-def _identity(tracker: object) -> str:
+def _identity(tracker: Tracker) -> str:
     try:
-        return tracker.status().identity  # type: ignore[attr-defined]
+        return tracker.status().identity
     except Exception as exc:  # noqa: BLE001 - identity is informative; a dead link shows at measure()
         return f"unknown ({one_line(exc)})"

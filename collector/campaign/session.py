@@ -428,7 +428,8 @@ def info(folder: Path) -> dict:
         stop = next((e for e in reversed(ev) if e.get("kind") == "stop"), None)
         m = metas.get(seg.path.name, {})
         live = stop is None and _is_live(seg.path, held)
-        reason = stop["reason"] if stop else f"running (pid {held[0]})" if live else "killed (no stop record)"
+        running = f"running (pid {held[0]})" if live and held is not None else "killed (no stop record)"
+        reason = stop["reason"] if stop else running
         segs.append({
             "file": seg.path.name, "bytes": seg.size, "records": len(seg.records), "finished": seg.finished,
             "started_utc": m.get("started_utc"), "stopped_utc": m.get("stopped_utc"),
@@ -478,7 +479,7 @@ def verify(folder: Path) -> dict:
         segs.append({"file": seg.path.name, "bytes": seg.size, "complete_bytes": seg.complete_bytes,
                      "records": len(seg.records), "finished": seg.finished, "cut": seg.cut,
                      "standard_readable": not why and not live, "incomplete": why,
-                     "being_written_by": held[0] if live else None,
+                     "being_written_by": held[0] if live and held is not None else None,
                      "smr_records": sum(r.topic == "/smr" for r in seg.records)})
         if why:
             problems.append(seg.cut or f"{seg.path.name}: not a complete MCAP file ({why})")

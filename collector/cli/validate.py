@@ -7,11 +7,14 @@ is fast).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from collector.errors import UserError
+
+if TYPE_CHECKING:  # numpy is imported by the commands, not by `localcal --help`
+    import numpy as np
 
 validate_app = typer.Typer(no_args_is_help=True,
                            help="ISO 9283 pose accuracy and repeatability: plan the test, report it.")
@@ -79,7 +82,7 @@ def _session_line(b: dict) -> str:
     return f"{b['label']} ({b['cycles']} cycles): " + "; ".join(parts)
 
 
-def _parse(text: str | None, n: int, option: str, unit: str) -> object:
+def _parse(text: str | None, n: int, option: str, unit: str) -> np.ndarray | None:
     from collector.campaign import planning
 
     return None if text is None else planning.parse_numbers(text, n, option, unit)
@@ -163,8 +166,8 @@ def cmd_plan(
     tp, edge, c, _ = validate.make_test(tab, model, centre, cube_size_mm, R, plane, name,
                                         offline.parse_seed(seed_deg, model), setup, link)
     if not tp.ik_ok.all():
-        bad = ", ".join(f"P{i + 1}" for i in np.flatnonzero(~tp.ik_ok))
-        raise UserError(f"no joints for {bad} in the seed's arm configuration: choose another cube")
+        unreached = ", ".join(f"P{i + 1}" for i in np.flatnonzero(~tp.ik_ok))
+        raise UserError(f"no joints for {unreached} in the seed's arm configuration: choose another cube")
     extra = validate.validation_extra(tp, tab, str(table), c, edge, plane, cycles) | setup.info
     plan = validate.cycle_plan(model, tp, cycles, speed_deg_s=opts.speed_deg_s,
                                accel_deg_s2=opts.accel_deg_s2, settle_s=settle_s, samples=samples,

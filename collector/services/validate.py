@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -46,6 +47,10 @@ from calib.se3 import Array
 from calib.table import CalibrationTable
 from collector.errors import UserError
 from collector.formats import importers
+
+if TYPE_CHECKING:  # imported where used: the validation commands load them only when they plan
+    from calib.plan import Plan
+    from collector.campaign.planning import Setup
 
 GOAL_POS = ("Goal x", "Goal y", "Goal z")
 GOAL_RPY = ("Goal roll", "Goal pitch", "Goal yaw")
@@ -191,6 +196,7 @@ def summary(st: iso9283.PoseStatistics) -> dict:
     """Over all poses: mean, median, 95th percentile and max of AP_P; mean and std of each component."""
     ap = st.AP_P_mm
     abc = np.degrees(st.AP_abc_rad)
+    out: dict[str, float | None]
     out = {"n_poses": len(ap), "AP_P_mean_mm": float(ap.mean()), "AP_P_median_mm": float(np.median(ap)),
            "AP_P_p95_mm": float(np.percentile(ap, 95)), "AP_P_max_mm": float(ap.max())}
     for m, k in enumerate("xyz"):
@@ -309,7 +315,7 @@ def _or_nan(a: Array | None, n: int) -> Array:
 
 def cycle_plan(model: RobotModel, tp: TestPoses, cycles: int, *, speed_deg_s: float = 20.0,
                accel_deg_s2: float = 40.0, settle_s: float = 0.3, samples: int = 50,
-               envelope_margin_deg: float = 2.0, extra: dict | None = None) -> object:
+               envelope_margin_deg: float = 2.0, extra: dict | None = None) -> Plan:
     """The campaign plan of the test: ISO poses P1..P5 as targets 1..5, each cycle of a pose its own plan
     pose (fiducial = cycle, offset 0: the engine records a pose once), visited cycle by cycle in the ISO
     order P1, P5, P4, P3, P2, so every pose is approached from the same pose each cycle."""
@@ -323,7 +329,7 @@ def cycle_plan(model: RobotModel, tp: TestPoses, cycles: int, *, speed_deg_s: fl
     seq = iso9283.cycle_sequence(cycles)  # ISO pose index per visit
     cyc = np.repeat(np.arange(cycles), 5)
     vp = seq * cycles + cyc  # build_plan numbers target k's cycle c as pose k * cycles + c
-    vh = [cplan.HOLDERS] * len(vp)
+    vh: list[tuple[int, ...]] = [cplan.HOLDERS] * len(vp)
     est = cplan.estimate(plan.q_rad, vp, vh, speed_rad_s=plan.speed_rad_s, accel_rad_s2=plan.accel_rad_s2,
                          settle_s=settle_s, samples=samples, smr_move_s=0.0)
     from dataclasses import replace
@@ -331,7 +337,7 @@ def cycle_plan(model: RobotModel, tp: TestPoses, cycles: int, *, speed_deg_s: fl
     return replace(plan, visit_pose=vp, visit_holders=vh, estimate=est)
 
 
-def check_plan(plan: object, model: RobotModel, setup: object, link_radius_mm: float) -> dict:
+def check_plan(plan: Plan, model: RobotModel, setup: Setup, link_radius_mm: float) -> dict:
     """Every pre-motion check of a campaign plan (joint limits, configuration, visibility, planes,
     self-collision, the joint paths in visit order) on the test's poses, as plan.checks; the checks'
     inputs are recorded in the plan (check_setup) so that `run` re-checks it as it does any plan."""
@@ -348,7 +354,7 @@ def plan_failures(checks: dict) -> list[str]:
 
 
 def make_test(table: CalibrationTable, model: RobotModel, centre_mm: Array | None, edge_mm: float | None,
-              R: Array | None, plane: str, corrector: str, q_seed: Array | None, setup: object,
+              R: Array | None, plane: str, corrector: str, q_seed: Array | None, setup: Setup,
               link_radius_mm: float) -> tuple[TestPoses, float, Array, dict]:
     """The test poses of a given cube, or (edge None) the largest cube of AUTO_EDGES_MM about the centre
     whose poses all have joints and pass every check; centre, orientation and seed default to anchor's.
