@@ -86,7 +86,7 @@ DEFAULT_SMR_MOVE_S = 20.0  # operator time to move one hand-held SMR to the next
 def fiducial_offsets(
     n_joints: int,
     n_fiducials: int = 16,
-    deltas_deg: Sequence[float] | None = None,
+    deltas_deg: ArrayLike | None = None,
     fixed_joints: Sequence[int] = (),
     n_fixed_sign: int = 2,
 ) -> Array:

@@ -7,7 +7,7 @@ calib.simulate) are imported inside each command so `localcal --help` stays fast
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, overload
 
 import typer
 
@@ -20,6 +20,10 @@ JsonOpt = Annotated[bool, typer.Option("--json", help="print every number as JSO
 OutOpt = Annotated[Path | None, typer.Option("-o", "--out", help="folder for the PNG figures (created)")]
 
 
+@overload
+def _ints(text: str, name: str) -> list[int]: ...
+@overload
+def _ints(text: None, name: str) -> None: ...
 def _ints(text: str | None, name: str) -> list[int] | None:
     if text is None:
         return None

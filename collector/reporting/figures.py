@@ -9,21 +9,24 @@ from __future__ import annotations
 
 import io
 from collections.abc import Callable
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")  # before anything touches a backend; harmless when already set
 import numpy as np  # noqa: E402
+from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import NullFormatter  # noqa: E402
+from numpy.typing import ArrayLike  # noqa: E402
 
 DPI = 100
 WIDTH_IN = 8.2  # 820 px: beside a 400 px column of numbers on a 1280 px screen
 GLOBAL, LOCAL, WORSE = "#888888", "#1f5fa8", "#d62728"
 
 
-def _fig(h_in: float, ncols: int = 1, nrows: int = 1, **kw: object) -> tuple[Figure, np.ndarray]:
+def _fig(h_in: float, ncols: int = 1, nrows: int = 1, **kw: Any) -> tuple[Figure, np.ndarray]:
     fig = Figure(figsize=(WIDTH_IN, h_in), dpi=DPI, layout="constrained")
     FigureCanvasAgg(fig)
     axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
@@ -36,7 +39,7 @@ def png(fig: Figure) -> bytes:
     return buf.getvalue()
 
 
-def _hist(ax: object, values: object, title: str, xlabel: str, bins: int = 40, color: str = LOCAL) -> None:
+def _hist(ax: Axes, values: ArrayLike, title: str, xlabel: str, bins: int = 40, color: str = LOCAL) -> None:
     v = np.asarray(values, dtype=float)
     v = v[np.isfinite(v)]
     ax.hist(v, bins=bins if len(v) > 1 else 1, color=color, alpha=0.85)
@@ -63,7 +66,7 @@ def targets(d: dict) -> bytes:
     a.set_zlabel("z (mm)")
     a.set_title("target positions, z axes (sensor frame)", fontsize=10)
     b = fig.add_subplot(1, 2, 2, projection="3d")
-    u, v = np.mgrid[0 : 2 * np.pi : 30j, 0 : np.pi : 15j]
+    u, v = np.mgrid[0 : 2 * np.pi : 30j, 0 : np.pi : 15j]  # type: ignore[misc]  # numpy's stubs refuse mgrid's complex (count) steps
     b.plot_wireframe(np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v), color="#dddddd", linewidth=0.5)
     b.scatter(*z.T, color=LOCAL, s=14)
     b.set_box_aspect((1, 1, 1))

@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import signal
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -128,7 +129,7 @@ def robot_move(
         raise
     except KeyboardInterrupt as exc:  # while connecting: no move was sent
         raise MoveInterrupted(getattr(exc, "signum", None), None, "", sent=False) from None
-    out = {
+    out: dict[str, Any] = {
         "url": url,
         "limits": limits,
         "target_deg": [round(float(v), 4) for v in np.degrees(q)],

@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from rich.table import Table
@@ -152,7 +154,8 @@ DISTANCES_DEG = (0.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # Eq.-10 joint distance 
 
 
 def domain_study(
-    *, robot: str = "ur10", spreads_deg: list[float] = (1, 2, 4, 8, 15), fiducials: list[int] = (8, 16),
+    *, robot: str = "ur10", spreads_deg: Sequence[float] = (1, 2, 4, 8, 15),
+    fiducials: Sequence[int] = (8, 16),
     threshold_mm: float = 0.1, n_targets: int = 6, n_tests: int = 6, distances_deg: tuple = DISTANCES_DEG,
     error_scale: float = 1.0, compliance_rad_per_nm: float = 5e-6, noise_mm: float = 0.025, seed: int = 0,
     real: Path | None = None, real_tests: int = 100, real_neighbours: int = 16,
@@ -205,14 +208,14 @@ def domain_study(
                 "other_local": metrics.target_errors(R_test, S_test, he.X[other], he.Y[other]),
             }
             good = (ok & ~np.asarray(he.degenerate)[:, None, None]).reshape(-1)
-            row = {"spread_deg": float(sp), "fiducials": int(F),
+            row: dict[str, Any] = {"spread_deg": float(sp), "fiducials": int(F),
                    "pattern_delta_theta_deg": float(np.degrees(np.abs(offs).sum(-1).mean())),
                    "n_degenerate": int(np.sum(he.degenerate)),
                    "distance_deg": list(map(float, distances_deg))}
             for name, (eta, p) in errs.items():
-                e = np.where(good, eta, np.nan).reshape(n_targets, len(d), n_tests)
+                ee = np.where(good, eta, np.nan).reshape(n_targets, len(d), n_tests)
                 pp = np.where(good, p, np.nan).reshape(n_targets, len(d), n_tests)
-                row[f"{name}_eta_median_deg"] = _nanmed(np.degrees(e))
+                row[f"{name}_eta_median_deg"] = _nanmed(np.degrees(ee))
                 row[f"{name}_p_median_mm"] = _nanmed(pp)
             pl = np.array([np.inf if v is None else v for v in row["local_p_median_mm"]])
             within = np.cumprod(pl <= threshold_mm).astype(bool)  # every distance up to this one keeps it
