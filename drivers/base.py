@@ -51,6 +51,8 @@ class MotionRejected(DriverError):
 class MeasurementFailed(DriverError):
     """The tracker could not give a valid point (beam broken, not locked, out of range, bad replies)."""
 
+    state: TrackerState | None = None  # the tracker's state when the driver knows it (a retry may succeed)
+
 
 class MeasurementOverdue(MeasurementFailed):
     """The measurement's deadline passed first (a tracker talking without answering, or far too slow);

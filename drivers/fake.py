@@ -148,7 +148,7 @@ class FakeTracker(_InProcessDevice):
             samples, state = self.cell.measure(holder, n_samples)
         if state != TrackerState.OK:
             exc = MeasurementFailed(f"holder {holder}: tracker reports {state.value}")
-            exc.state = state  # type: ignore[attr-defined]
+            exc.state = state
             raise exc
         std = samples.std(axis=0, ddof=1) if len(samples) > 1 else np.zeros(3)
         return Measurement(

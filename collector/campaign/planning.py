@@ -33,7 +33,7 @@ from calib.plan_checks import Plane
 from calib.visibility import TrackerView
 from collector.errors import UserError, one_line
 from collector.formats import importers
-from drivers.base import MotionLimits
+from drivers.base import MotionLimits, Robot
 from drivers.sim.cell import CellConfig
 
 PATTERN_DIR = Path(__file__).resolve().parent.parent / "formats" / "presets" / "patterns"
@@ -448,7 +448,7 @@ def sample_plan(
     if setup.view is None:
         raise UserError("sampling targets needs a tracker position (give --cell or --tracker-pose)")
     name, offs = resolve_pattern(pattern, model.n_joints)
-    o = Options(order=order, **({"smrs": 3} | opts))  # type: ignore[arg-type]
+    o = Options(order=order, **({"smrs": 3} | opts))  # type: ignore[arg-type]  # opts: Options' own fields
     if o.start_deg is None and cfg.home_deg:
         o.start_deg = list(map(float, cfg.home_deg))
     v = setup.view
@@ -761,14 +761,14 @@ def _hms(seconds: float) -> str:
 DUPLICATE_TOL_DEG = 0.01  # joints this close to a recorded target's are that target again (encoder noise)
 
 
-def teach(robot: object, targets: Path, prompt: Callable[[str], str],
+def teach(robot: Robot, targets: Path, prompt: Callable[[str], str],
           echo: Callable[[str], None]) -> list[dict]:
     """Append the robot's joints to TARGETS.csv at each Enter (q or end of input ends); every row is
     fsync'ed before the next prompt, so nothing taught is lost. Joints within DUPLICATE_TOL_DEG of a
     target already in the file (the last one: Enter pressed twice) are refused, saying which. Returns
     the rows added ({"target", "q_deg"})."""
     targets = Path(targets)
-    n = len(np.asarray(robot.read_joints()))  # type: ignore[attr-defined]
+    n = len(np.asarray(robot.read_joints()))
     next_id = 0
     known_ids: list[int] = []
     known_q = np.zeros((0, n))  # degrees, in file order: the last row is the last target taught
@@ -793,7 +793,7 @@ def teach(robot: object, targets: Path, prompt: Callable[[str], str],
             break
         if answer.strip().lower() in ("q", "quit", "exit"):
             break
-        q = np.degrees(np.asarray(robot.read_joints(), dtype=float))  # type: ignore[attr-defined]
+        q = np.degrees(np.asarray(robot.read_joints(), dtype=float))
         if q.shape != (n,) or not np.all(np.isfinite(q)):
             raise UserError(f"the robot reported joints {q!r}: not {n} finite numbers")
         same = np.flatnonzero(np.abs(known_q - q).max(axis=-1, initial=0.0) < DUPLICATE_TOL_DEG)

@@ -170,8 +170,7 @@ class Session:
                         raise UserError(f"{self.folder} is being run by {who}; wait for it or stop it") \
                             from None
                     time.sleep(0.02)
-            paths = self.segment_paths()
-            last = int(SEGMENT_RE.match(paths[-1].name).group(1)) if paths else 0  # type: ignore[union-attr]
+            last = self.last_segment_number()
             os.ftruncate(fd, 0)  # "PID LAST": LAST, the last segment before this run (info: which is live)
             os.pwrite(fd, f"{os.getpid()} {last}\n".encode(), 0)
             self._lock_fd = fd
@@ -194,10 +193,13 @@ class Session:
         found = [(int(m.group(1)), p) for p in self.folder.iterdir() if (m := SEGMENT_RE.match(p.name))]
         return [p for _, p in sorted(found)]
 
+    def last_segment_number(self) -> int:
+        """The highest segment number in the folder (0 when there is none yet)."""
+        return max((int(m.group(1)) for p in self.folder.iterdir() if (m := SEGMENT_RE.match(p.name))),
+                   default=0)
+
     def next_segment_path(self) -> Path:
-        paths = self.segment_paths()
-        n = int(SEGMENT_RE.match(paths[-1].name).group(1)) + 1 if paths else 1  # type: ignore[union-attr]
-        return self.folder / f"segment-{n:04d}.mcap"
+        return self.folder / f"segment-{self.last_segment_number() + 1:04d}.mcap"
 
     def read(self) -> Recording:
         """All segments merged, in segment order."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 import signal
 import threading
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol
 
 import typer
 
@@ -21,7 +21,7 @@ from collector.errors import UserError
 
 if TYPE_CHECKING:
     from drivers.sim.cell import Cell
-    from drivers.sim.tracker_emulator import FaultPlan, PtyServer
+    from drivers.sim.tracker_emulator import FaultPlan
 
 sim_app = typer.Typer(no_args_is_help=True, help="Serve simulated devices: tracker on a pty, UR on loopback.")
 
@@ -51,7 +51,7 @@ def parse_faults(items: list[str]) -> FaultPlan | None:
         return None
     fields = {"seed": int, **{n: float for n in FaultPlan.__dataclass_fields__ if n.startswith("p_")},
               "latency_s": float, "babble_bytes_s": float}
-    kwargs: dict[str, object] = {"at_line": {}, "at_command": {}}
+    kwargs: dict[str, Any] = {"at_line": {}, "at_command": {}}  # FaultPlan's fields, of mixed types
     for item in items:
         key, eq, value = item.partition("=")
         try:
@@ -59,7 +59,7 @@ def parse_faults(items: list[str]) -> FaultPlan | None:
                 raise ValueError
             if key in ("at_line", "at_command"):
                 n, _, kind = value.partition(":")
-                kwargs[key][int(n)] = kind  # type: ignore[index]
+                kwargs[key][int(n)] = kind
             elif key in fields:
                 kwargs[key] = fields[key](value)
             else:
@@ -87,7 +87,14 @@ def _interrupt(*_: object) -> None:
     raise KeyboardInterrupt  # leave serve_forever() cleanly; closing its fds under select() would crash it
 
 
-def _serve_until_killed(server: PtyServer) -> None:
+class _Server(Protocol):
+    """What a simulator's server offers here (the tracker's PtyServer, the TPI emulator's server)."""
+
+    def serve_forever(self) -> None: ...
+    def close(self) -> None: ...
+
+
+def _serve_until_killed(server: _Server) -> None:
     """Run server.serve_forever() in this thread; SIGTERM/SIGINT end it and close the server."""
     try:
         server.serve_forever()
@@ -187,4 +194,4 @@ def sim_tpi(
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGTERM, _interrupt)
     typer.echo(f"tpi_emulator: ready on {server.url}")
-    _serve_until_killed(server)  # type: ignore[arg-type]
+    _serve_until_killed(server)

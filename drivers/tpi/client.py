@@ -112,7 +112,7 @@ def _failure(what: str, status: int, holder: int | None = None) -> DriverError:
     text = f"tracker: {where}{what}: {wire.status_name(status)}"
     if status in RETRYABLE:
         exc = MeasurementFailed(text)
-        exc.state = RETRYABLE[Status(status)]  # type: ignore[attr-defined]
+        exc.state = RETRYABLE[Status(status)]
         return exc
     if status == Status.MULTI_CONNECTIONS_NOT_ALLOWED:
         return DriverError(f"{text}: another program is connected to the tracker (it takes one client): "
@@ -150,7 +150,7 @@ class TpiTracker:
     @classmethod
     def from_url(cls, url: str) -> TpiTracker:
         host, port, options = parse_tpi_url(url)
-        tracker = cls(host, port, **options)  # type: ignore[arg-type]
+        tracker = cls(host, port, **options)  # type: ignore[arg-type]  # options: parse_tpi_url checked each
         tracker.url = url
         return tracker
 
