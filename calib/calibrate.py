@@ -8,14 +8,15 @@ data without targets: each centre's N nearest poses by the Eq.-10 joint distance
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
 from calib import handeye, metrics, rotations, se3
 from calib.dataset import NO_TARGET, PoseSet, group_members
+from calib.errors import DataError, InputError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable, end_effector_info, provenance_info, robot_info
@@ -27,7 +28,7 @@ SOLVERS = ("shah", "shah+refine")
 
 def _check_solver(solver: str) -> None:
     if solver not in SOLVERS:
-        raise ValueError(f"unknown solver '{solver}' (choose from {', '.join(SOLVERS)})")
+        raise InputError(f"unknown solver '{solver}' (choose from {', '.join(SOLVERS)})")
 
 
 def global_calibration(
@@ -46,7 +47,7 @@ def global_calibration(
     R, S = np.asarray(R, dtype=float), np.asarray(S, dtype=float)
     m = np.ones(len(R), dtype=bool) if fiducial_mask is None else np.asarray(fiducial_mask, dtype=bool)
     if m.sum() < 3:
-        raise ValueError(f"a global calibration needs at least 3 poses, got {int(m.sum())}")
+        raise DataError(f"a global calibration needs at least 3 poses, got {int(m.sum())}")
     he = handeye.shah(R[m], S[m], on_degenerate="raise")
     if solver == "shah+refine":
         smr = None if smr_mm is None or plate is None else np.asarray(smr_mm)[m]
@@ -83,14 +84,16 @@ def local_calibrations(
     ids, tgt, members, weights = group_members(poses)
     if np.any(weights.sum(axis=1) < min_poses):
         bad = ids[weights.sum(axis=1) < min_poses]
-        raise ValueError(f"targets {bad.tolist()} have fewer than {min_poses} fiducials")
+        raise DataError(f"targets {bad.tolist()} have fewer than {min_poses} fiducials")
     he = handeye.shah(R[members], S[members], weights=weights, on_degenerate="flag")
     if solver == "shah+refine":
         he = _refine_groups(R, S, poses, members, weights, he, loss, f_scale, plate)
     return LocalCalibrations(ids, tgt, members, weights, he)
 
 
-def _refine_groups(R, S, poses, members, weights, he, loss, f_scale, plate) -> handeye.HandEye:
+def _refine_groups(R: Array, S: Array, poses: PoseSet | None, members: NDArray[np.intp], weights: Array,
+                   he: handeye.HandEye, loss: str, f_scale: float,
+                   plate: PlateGeometry | None) -> handeye.HandEye:
     """Per-group nonlinear refinement (a loop over K groups, each a small least-squares problem)."""
     X, Y = he.X.copy(), he.Y.copy()
     rot, pos = np.array(he.rot_rms_rad, dtype=float), np.array(he.pos_rms_mm, dtype=float)
@@ -111,7 +114,7 @@ def neighbours(
     query: ArrayLike,
     N: int = 16,
     exclude_self: bool = True,
-) -> np.ndarray:
+) -> NDArray[np.intp]:
     """(M, N) indices into q of the N nearest poses by the Eq.-10 distance sum_n |dq_n|, nearest first.
 
     query is either integer indices into q (M,) or joint vectors (M, n); exclude_self drops the query pose
@@ -125,9 +128,9 @@ def neighbours(
     drop = exclude_self and by_index
     k = N + int(drop)
     if k > len(q):
-        raise ValueError(f"asked for {N} neighbours among {len(q) - int(drop)} poses")
-    _, idx = cKDTree(q).query(qq, k=k, p=1)
-    idx = idx.reshape(len(qq), k)
+        raise DataError(f"asked for {N} neighbours among {len(q) - int(drop)} poses")
+    _, found = cKDTree(q).query(qq, k=k, p=1)
+    idx = np.asarray(found, dtype=np.intp).reshape(len(qq), k)
     if not drop:
         return idx
     is_self = idx == query.reshape(-1)[:, None]
@@ -135,7 +138,7 @@ def neighbours(
     is_self[~is_self.any(axis=1), -1] = True
     keep = ~is_self
     keep[keep.sum(axis=1) > N, -1] = False  # duplicate self hits (identical joints) keep N entries
-    return idx[keep].reshape(len(qq), N)
+    return np.asarray(idx[keep], dtype=np.intp).reshape(len(qq), N)
 
 
 def dense_local(
@@ -185,7 +188,7 @@ class CampaignSolution:
     q_R: Array
     q_S: Array
     sigma_rad: Array  # (K,)
-    solver_opts: dict
+    solver_opts: dict[str, Any]  # the table's "solver" block (name, loss, neighbours, ...)
 
 
 def solve_campaign(
@@ -214,7 +217,7 @@ def table_of(
     model: RobotModel,
     plate: PlateGeometry | None = None,
     *,
-    provenance: dict | str | None = None,
+    provenance: dict[str, Any] | str | None = None,
     sigma_threshold_deg: float = 0.04,
     end_effector: str = "",
 ) -> CalibrationTable:
@@ -233,7 +236,7 @@ def build_table(
     solver: Solver = "shah",
     loss: str = "linear",
     f_scale: float = 1.0,
-    provenance: dict | str | None = None,
+    provenance: dict[str, Any] | str | None = None,
     sigma_threshold_deg: float = 0.04,
     end_effector: str = "",
 ) -> CalibrationTable:
@@ -255,14 +258,14 @@ def build_dense_table(
     N: int = 16,
     centres: ArrayLike | None = None,
     solver: Solver = "shah",
-    provenance: dict | str | None = None,
+    provenance: dict[str, Any] | str | None = None,
     sigma_threshold_deg: float = 0.04,
     end_effector: str = "",
 ) -> CalibrationTable:
     """A table from dense data (no targets): one entry per centre pose (all poses by default) from its N
     nearest poses by the Eq.-10 joint distance (the centre included); entry ids are pose indices."""
     if solver != "shah":
-        raise ValueError(f"dense tables support solver 'shah' only, got '{solver}'")
+        raise InputError(f"dense tables support solver 'shah' only, got '{solver}'")
     R = model.fk(poses.q_rad)
     g = global_calibration(R, poses.S)
     c = np.arange(len(poses)) if centres is None else np.asarray(centres, dtype=int)
@@ -301,8 +304,11 @@ def implausible_entries(g: handeye.HandEye, he: handeye.HandEye) -> tuple[np.nda
     return dev, out
 
 
-def _assemble(poses, model, plate, g, ids, centre_index, members, weights, he, sigma, solver_opts, provenance,
-              sigma_threshold_deg, end_effector):
+def _assemble(poses: PoseSet, model: RobotModel, plate: PlateGeometry | None, g: handeye.HandEye,
+              ids: NDArray[np.int64], centre_index: NDArray[np.intp], members: NDArray[np.intp],
+              weights: Array, he: handeye.HandEye, sigma: Array, solver_opts: dict[str, Any],
+              provenance: dict[str, Any] | str | None, sigma_threshold_deg: float,
+              end_effector: str) -> CalibrationTable:
     """Table entries from groups: centre pose (or -1), member poses (K, F) with weights, their solution
     and sigma_k (metrics.group_sigma)."""
     K = len(ids)

@@ -4,13 +4,17 @@ is the input layer's question (collector.formats.output_paths)."""
 
 from __future__ import annotations
 
+import builtins
 import json
 import os
 import tempfile
 from pathlib import Path
+from typing import IO, Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from calib.errors import InputError
 
 
 def write_atomic(path: str | Path, data: str | bytes) -> None:
@@ -21,7 +25,9 @@ def write_atomic(path: str | Path, data: str | bytes) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         os.fchmod(fd, _file_mode(path))  # mkstemp makes 0600; results are for the whole cell to read
-        with (os.fdopen(fd, "wb") if isinstance(data, bytes) else os.fdopen(fd, "w", newline="")) as f:
+        # IO[Any]: bytes go to a binary stream, str to a text one
+        stream: IO[Any] = os.fdopen(fd, "wb") if isinstance(data, bytes) else os.fdopen(fd, "w", newline="")
+        with stream as f:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -68,13 +74,13 @@ def read_json(path: str | Path, what: str) -> object:
     try:
         return json.loads(path.read_text())
     except UnicodeDecodeError as exc:
-        raise ValueError(f"{path}: not a text file ({exc.reason})") from None
+        raise InputError(f"{path}: not a text file ({exc.reason})") from None
     except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+        raise InputError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
     except RecursionError:
-        raise ValueError(f"{path}: JSON nested too deeply to be a {what}") from None
+        raise InputError(f"{path}: JSON nested too deeply to be a {what}") from None
     except ValueError as exc:  # e.g. an integer literal too long to convert
-        raise ValueError(f"{path}: invalid JSON: {str(exc).splitlines()[0][:100]}") from None
+        raise InputError(f"{path}: invalid JSON: {str(exc).splitlines()[0][:100]}") from None
 
 
 INT_LIMIT = 2**63  # integers of a document fit 64 bits
@@ -83,7 +89,7 @@ INT_LIMIT = 2**63  # integers of a document fit 64 bits
 def short(x: object) -> str:
     """A value for an error message, cut short (a huge integer or string stays one short line)."""
     big = isinstance(x, int) and not isinstance(x, bool) and abs(x) >= 10**30
-    r = f"an integer of {len(str(abs(x)))} digits" if big else repr(x)
+    r = f"an integer of {len(str(x).lstrip('-'))} digits" if big else repr(x)
     return r if len(r) <= 60 else r[:57] + "..."
 
 
@@ -94,20 +100,20 @@ class DocChecker:
     def __init__(self, where: str) -> None:
         self.where = where
 
-    def fail(self, field_: str, msg: str) -> ValueError:
-        return ValueError(f"{self.where}: {field_ or 'top level'} {msg}")
+    def fail(self, field_: str, msg: str) -> InputError:
+        return InputError(f"{self.where}: {field_ or 'top level'} {msg}")
 
-    def key(self, d: dict, k: str, parent: str = "") -> object:
+    def key(self, d: dict[str, object], k: str, parent: str = "") -> object:
         if k not in d:
             raise self.fail(f"{parent}.{k}" if parent else k, "is missing")
         return d[k]
 
-    def obj(self, x: object, f: str) -> dict:
+    def obj(self, x: object, f: str) -> dict[str, object]:
         if not isinstance(x, dict):
             raise self.fail(f, f"must be an object, got {type(x).__name__}")
         return x
 
-    def list(self, x: object, f: str) -> list:
+    def list(self, x: object, f: str) -> list[object]:
         if not isinstance(x, list):
             raise self.fail(f, f"must be a list, got {type(x).__name__}")
         return x
@@ -130,14 +136,14 @@ class DocChecker:
             raise self.fail(f, f"must be a string, got {short(x)}")
         return x
 
-    def int(self, x: object, f: str, lo: int = -INT_LIMIT) -> int:
+    def int(self, x: object, f: builtins.str, lo: int = -INT_LIMIT) -> int:
         if isinstance(x, bool) or not isinstance(x, int):
             raise self.fail(f, f"must be an integer, got {short(x)}")
         if not lo <= x < INT_LIMIT:
             raise self.fail(f, f"is out of range (an integer from {lo} to 2^63 - 1), got {short(x)}")
         return x
 
-    def vec(self, x: object, n: int, f: str, limit: float = np.inf) -> NDArray[np.float64]:
+    def vec(self, x: object, n: builtins.int, f: builtins.str, limit: float = np.inf) -> NDArray[np.float64]:
         if not isinstance(x, list) or len(x) != n:
             got = len(x) if isinstance(x, list) else type(x).__name__
             raise self.fail(f, f"must be a list of {n} numbers, got {got}")

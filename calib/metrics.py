@@ -12,9 +12,11 @@ from numpy.typing import ArrayLike
 
 from calib import handeye, se3, triplet
 from calib.dataset import PoseSet, group_members
+from calib.errors import DataError
 from calib.kinematics import joint_distance
 from calib.rotations import quat_angle, quaternions
 from calib.se3 import Array
+from calib.summaries import RigidBodySummary
 
 SIGMA_THRESHOLD_DEG = 0.04  # Fig. 13 of the paper
 
@@ -80,7 +82,7 @@ def beta_target_pairs(R: ArrayLike, S: ArrayLike, poses: PoseSet) -> tuple[Array
     """Strategy 2: beta_kj (K, F) of each target with its own fiducials, their weights (K, F), and ids."""
     ids, tgt, members, weights = group_members(poses)
     if np.any(tgt < 0):
-        raise ValueError(f"targets {ids[tgt < 0].tolist()} have no target pose (fiducial 0)")
+        raise DataError(f"targets {ids[tgt < 0].tolist()} have no target pose (fiducial 0)")
     return beta_groups(quaternions(R), quaternions(S), tgt, members, weights), weights, ids
 
 
@@ -129,7 +131,7 @@ def deviations(X_k: ArrayLike, Y_k: ArrayLike, X0: ArrayLike, Y0: ArrayLike) -> 
 
 
 
-def rigid_summary(smr_mm: ArrayLike) -> dict:
+def rigid_summary(smr_mm: ArrayLike) -> RigidBodySummary:
     """Rigid-body check of the SMR triplets (Figs. 6-7) in report units."""
     rb = triplet.rigid_body(smr_mm)
     return {
@@ -147,4 +149,4 @@ def delta_theta(q_centre: ArrayLike, q_members: ArrayLike, weights: ArrayLike | 
     fiducials; dividing by the actual count keeps groups with fewer fiducials comparable."""
     d = joint_distance(q_members, np.asarray(q_centre, dtype=float)[..., None, :])
     w = np.ones(d.shape) if weights is None else np.asarray(weights, dtype=float)
-    return (d * w).sum(-1) / w.sum(-1)
+    return se3.floats((d * w).sum(-1) / w.sum(-1))

@@ -47,14 +47,18 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
+from calib.errors import DataError, InputError
 from calib.fileio import DocChecker, read_json, write_atomic
 from calib.kinematics import RobotModel
+from calib.motion import trapezoid_time_s
 from calib.se3 import Array
 from calib.table import robot_info, software_version
 
@@ -62,7 +66,17 @@ PLAN_FILE = "plan.json"  # a session folder's plan
 PLAN_SCHEMA = "localcal.plan"
 PLAN_SCHEMA_VERSION = 1
 HOLDERS = (1, 2, 3)
-ORDERS = ("target", "holder")
+
+
+class VisitOrder(StrEnum):
+    """target: each pose once, its three holders there (three SMRs); holder: one hand-moved SMR, each
+    target's poses visited once per holder."""
+
+    TARGET = "target"
+    HOLDER = "holder"
+
+
+ORDERS = tuple(VisitOrder)
 PAPER_DELTAS_DEG = (2.0, -2.0, 2.0, 3.0, 3.0, 4.0)  # Sect. 4.1: [2, -2, ±2, ±3, ±3, ±4]
 PATTERNS = ("paper", "ur6")  # built-in fiducial patterns; anything else is a pattern file
 DEFAULT_SAMPLE_RATE_HZ = 200.0  # a 115200-baud tracker link (bench/bench_link.py)
@@ -72,7 +86,7 @@ DEFAULT_SMR_MOVE_S = 20.0  # operator time to move one hand-held SMR to the next
 def fiducial_offsets(
     n_joints: int,
     n_fiducials: int = 16,
-    deltas_deg: Sequence[float] | None = None,
+    deltas_deg: ArrayLike | None = None,
     fixed_joints: Sequence[int] = (),
     n_fixed_sign: int = 2,
 ) -> Array:
@@ -88,11 +102,11 @@ def fiducial_offsets(
         deltas_deg = (PAPER_DELTAS_DEG + (4.0,) * m)[:m]
     d = np.asarray(deltas_deg, dtype=float)
     if d.shape != (m,):
-        raise ValueError(f"deltas_deg needs {m} values (free joints {free}), got {d.shape[0]}")
+        raise InputError(f"deltas_deg needs {m} values (free joints {free}), got {d.shape[0]}")
     n_var = m - n_fixed_sign
     combos = np.array(list(itertools.product((1.0, -1.0), repeat=n_var))).reshape(-1, n_var)
     if n_fiducials > len(combos):
-        raise ValueError(f"{n_fiducials} fiducials asked but only {len(combos)} sign patterns exist")
+        raise InputError(f"{n_fiducials} fiducials asked but only {len(combos)} sign patterns exist")
     signs = np.concatenate([np.ones((n_fiducials, n_fixed_sign)), combos[:n_fiducials]], axis=1)
     out = np.zeros((n_fiducials, n_joints))
     out[:, free] = np.radians(signs * d)
@@ -129,7 +143,7 @@ def sample_targets(
     lo = np.maximum(model.lower_rad + margin_rad, -np.pi)
     hi = np.minimum(model.upper_rad - margin_rad, np.pi)
     if np.any(lo >= hi):
-        raise ValueError("joint limits too narrow for the fiducial pattern")
+        raise InputError("joint limits too narrow for the fiducial pattern")
     reach = np.linalg.norm(model.placements[:, :3, 3], axis=-1).sum()
     tracker = np.asarray(tracker_mm, dtype=float)
     out: list[Array] = []
@@ -155,29 +169,29 @@ def sample_targets(
             return np.array(out[:n])
         rate = max(ok.mean(), 1e-3)
         batch = int(min(max(2000, 1.3 * (n - len(out)) / rate), 200_000))
-    raise ValueError(f"could not find {n} reachable, tracker-visible targets for {model.name}")
+    raise DataError(f"could not find {n} reachable, tracker-visible targets for {model.name}")
 
 
 def _dexterity(model: RobotModel, q: Array, reach_mm: float) -> Array:
     """Smallest singular value of the Jacobian with rotation rows scaled by the reach, over the reach."""
     _, J = model.jacobian(q)
     J[..., 3:, :] *= reach_mm
-    return np.linalg.svd(J, compute_uv=False)[..., -1] / reach_mm
+    return se3.floats(np.linalg.svd(J, compute_uv=False)[..., -1] / reach_mm)
 
 
 def unit(v: Array) -> Array:
     """Unit vectors along the last axis."""
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return se3.floats(v / np.linalg.norm(v, axis=-1, keepdims=True))
 
 
 @dataclass
 class Plan:
     """A campaign plan in memory (radians; the file is in degrees). See the module docstring."""
 
-    robot: dict
+    robot: dict[str, Any]  # calib.table.robot_info: name, urdf_sha256, flange, joint_names
     pattern: str
     offsets_rad: Array  # (F, n)
-    order: str
+    order: VisitOrder
     speed_rad_s: float
     accel_rad_s2: float
     settle_s: float
@@ -191,10 +205,10 @@ class Plan:
     fiducial: np.ndarray  # (P,)
     visit_pose: np.ndarray  # (V,) pose index of each visit, in execution order
     visit_holders: list[tuple[int, ...]]  # (V,) holders measured at each visit
-    checks: dict = field(default_factory=dict)
-    estimate: dict = field(default_factory=dict)
-    extra: dict = field(default_factory=dict)
-    check_setup: dict = field(default_factory=dict)
+    checks: dict[str, Any] = field(default_factory=dict)
+    estimate: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+    check_setup: dict[str, Any] = field(default_factory=dict)
 
     @property
     def n_poses(self) -> int:
@@ -202,9 +216,9 @@ class Plan:
 
     @property
     def n_joints(self) -> int:
-        return self.q_rad.shape[1]
+        return int(self.q_rad.shape[1])
 
-    def to_json(self) -> dict:
+    def to_json(self) -> dict[str, Any]:
         deg = np.degrees
         return {
             "schema": PLAN_SCHEMA, "schema_version": PLAN_SCHEMA_VERSION,
@@ -233,15 +247,15 @@ class Plan:
         v = _Check(where)
         d = v.obj(d, "top level")
         if d.get("schema") != PLAN_SCHEMA:
-            raise ValueError(
+            raise InputError(
                 f"{where}: not a localcal plan (schema {d.get('schema')!r}, expected {PLAN_SCHEMA!r})")
         if type(d.get("schema_version")) is not int or d["schema_version"] != PLAN_SCHEMA_VERSION:
-            raise ValueError(f"{where}: unsupported schema_version {d.get('schema_version')!r} "
+            raise InputError(f"{where}: unsupported schema_version {d.get('schema_version')!r} "
                              f"(this software reads {PLAN_SCHEMA_VERSION})")
         robot = v.obj(v.key(d, "robot"), "robot")
         names = v.key(robot, "joint_names", "robot")
         if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
-            raise ValueError(f"{where}: robot.joint_names must be a non-empty list of strings")
+            raise InputError(f"{where}: robot.joint_names must be a non-empty list of strings")
         for k in ("name", "urdf_sha256", "flange"):
             v.str(v.key(robot, k, "robot"), f"robot.{k}")
         n = len(names)
@@ -249,52 +263,52 @@ class Plan:
         offs = v.mat(v.key(pat, "offsets_deg", "pattern"), n, "pattern.offsets_deg")
         order = v.str(v.key(d, "order"), "order")
         if order not in ORDERS:
-            raise ValueError(f"{where}: order must be one of {', '.join(ORDERS)}, got {order!r}")
+            raise InputError(f"{where}: order must be one of {', '.join(ORDERS)}, got {order!r}")
         mo = v.obj(v.key(d, "motion"), "motion")
         speed = v.pos(v.key(mo, "speed_deg_s", "motion"), "motion.speed_deg_s")
         accel = v.pos(v.key(mo, "accel_deg_s2", "motion"), "motion.accel_deg_s2")
         settle = v.num(v.key(mo, "settle_s", "motion"), "motion.settle_s")
         samples = v.int(v.key(d, "samples"), "samples")
         if not 1 <= samples <= 100_000 or settle < 0:
-            raise ValueError(f"{where}: samples must be 1..100000 and motion.settle_s >= 0")
+            raise InputError(f"{where}: samples must be 1..100000 and motion.settle_s >= 0")
         env = v.obj(v.key(d, "envelope"), "envelope")
         lo = v.vec(v.key(env, "q_min_deg", "envelope"), n, "envelope.q_min_deg")
         hi = v.vec(v.key(env, "q_max_deg", "envelope"), n, "envelope.q_max_deg")
         if np.any(lo > hi):
-            raise ValueError(f"{where}: envelope has q_min_deg > q_max_deg")
+            raise InputError(f"{where}: envelope has q_min_deg > q_max_deg")
         targets = v.list(v.key(d, "targets"), "targets")
         tid = np.array([v.int(v.key(v.obj(t, f"targets[{i}]"), "target", f"targets[{i}]"),
                               f"targets[{i}].target") for i, t in enumerate(targets)], dtype=int)
-        tq = np.array([v.vec(v.key(t, "q_deg", f"targets[{i}]"), n, f"targets[{i}].q_deg")
-                       for i, t in enumerate(targets)]).reshape(-1, n)
+        tq = np.array([v.vec(v.key(v.obj(t, f"targets[{i}]"), "q_deg", f"targets[{i}]"), n,
+                             f"targets[{i}].q_deg") for i, t in enumerate(targets)]).reshape(-1, n)
         poses = v.list(v.key(d, "poses"), "poses")
         if not poses:
-            raise ValueError(f"{where}: poses is empty")
+            raise InputError(f"{where}: poses is empty")
         P = len(poses)
         tgt, fid, q = np.zeros(P, dtype=int), np.zeros(P, dtype=int), np.zeros((P, n))
         for p, e in enumerate(poses):
             w = f"poses[{p}]"
             e = v.obj(e, w)
             if v.int(v.key(e, "pose", w), f"{w}.pose") != p:
-                raise ValueError(f"{where}: {w}.pose must be {p} (poses are numbered in order)")
+                raise InputError(f"{where}: {w}.pose must be {p} (poses are numbered in order)")
             tgt[p] = v.int(v.key(e, "target", w), f"{w}.target")
             fid[p] = v.int(v.key(e, "fiducial", w), f"{w}.fiducial")
             q[p] = v.vec(v.key(e, "q_deg", w), n, f"{w}.q_deg")
         visits = v.list(v.key(d, "visits"), "visits")
-        vp, vh = np.zeros(len(visits), dtype=int), []
+        vp, vh = np.zeros(len(visits), dtype=int), list[tuple[int, ...]]()
         for i, e in enumerate(visits):
             w = f"visits[{i}]"
             e = v.obj(e, w)
             vp[i] = v.int(v.key(e, "pose", w), f"{w}.pose")
             hs = v.list(v.key(e, "holders", w), f"{w}.holders")
             if not hs or any(type(h) is not int or h not in HOLDERS for h in hs) or len(set(hs)) != len(hs):
-                raise ValueError(f"{where}: {w}.holders must be distinct holders among 1, 2, 3")
-            vh.append(tuple(hs))
+                raise InputError(f"{where}: {w}.holders must be distinct holders among 1, 2, 3")
+            vh.append(tuple(h for h in hs if isinstance(h, int)))  # all are: checked just above
         if np.any((vp < 0) | (vp >= len(poses))):
-            raise ValueError(f"{where}: a visit names a pose that does not exist")
+            raise InputError(f"{where}: a visit names a pose that does not exist")
         return cls(
             robot=robot, pattern=v.str(v.key(pat, "name", "pattern"), "pattern.name"),
-            offsets_rad=np.radians(offs), order=order, speed_rad_s=float(np.radians(speed)),
+            offsets_rad=np.radians(offs), order=VisitOrder(order), speed_rad_s=float(np.radians(speed)),
             accel_rad_s2=float(np.radians(accel)), settle_s=settle, samples=samples,
             envelope_lo_rad=np.radians(lo), envelope_hi_rad=np.radians(hi), target_id=tid,
             target_q_rad=np.radians(tq), q_rad=np.radians(q), target=tgt, fiducial=fid, visit_pose=vp,
@@ -357,15 +371,15 @@ def pattern_offsets(name: str, n_joints: int) -> Array:
     free joints, joint 3 held) or 'ur6' (the same magnitudes on six joints)."""
     if name == "paper":
         if n_joints != 7:
-            raise ValueError(f"pattern 'paper' is for a 7-joint arm with joint 3 held; this robot has "
+            raise InputError(f"pattern 'paper' is for a 7-joint arm with joint 3 held; this robot has "
                              f"{n_joints} joints (use 'ur6' for six joints, or a pattern file)")
         return fiducial_offsets(7, 16, fixed_joints=(2,))
     if name == "ur6":
         if n_joints != 6:
-            raise ValueError(f"pattern 'ur6' is for six joints; this robot has {n_joints} "
+            raise InputError(f"pattern 'ur6' is for six joints; this robot has {n_joints} "
                              "(use 'paper' for a 7-joint arm, or a pattern file)")
         return fiducial_offsets(6, 16)
-    raise ValueError(f"unknown pattern {name!r}: use {', '.join(PATTERNS)} or a pattern file")
+    raise InputError(f"unknown pattern {name!r}: use {', '.join(PATTERNS)} or a pattern file")
 
 
 def default_pattern(n_joints: int) -> str:
@@ -376,7 +390,7 @@ def default_pattern(n_joints: int) -> str:
 # ---- ordering -------------------------------------------------------------------------------------
 def max_abs_distance(qa: ArrayLike, qb: ArrayLike) -> Array:
     """Largest absolute joint change (radians), broadcast: what a synchronized joint move's time follows."""
-    return np.abs(np.asarray(qa, dtype=float) - np.asarray(qb, dtype=float)).max(axis=-1)
+    return se3.floats(np.abs(np.asarray(qa, dtype=float) - np.asarray(qb, dtype=float)).max(axis=-1))
 
 
 def order_path(cost: ArrayLike, start_cost: ArrayLike | None = None, max_rounds: int = 10_000) -> np.ndarray:
@@ -397,13 +411,10 @@ def order_path(cost: ArrayLike, start_cost: ArrayLike | None = None, max_rounds:
         D[0, 1] = 0.0
     else:
         D[0, 1:K + 1] = np.asarray(start_cost, dtype=float)
-    best = None
-    for tour in (_nearest_neighbour(D, K), np.arange(K + 1)):
-        tour = _two_opt(D, tour, max_rounds)
-        length = D[tour[:-1], tour[1:]].sum()
-        if best is None or length < best[0] - 1e-12:
-            best = (length, tour)
-    return best[1][1:] - 1
+    tours = [_two_opt(D, tour, max_rounds) for tour in (_nearest_neighbour(D, K), np.arange(K + 1))]
+    nn, identity = (float(D[t[:-1], t[1:]].sum()) for t in tours)
+    best = tours[1] if identity < nn - 1e-12 else tours[0]  # the identity only when strictly shorter
+    return best[1:] - 1
 
 
 def _nearest_neighbour(D: Array, K: int) -> np.ndarray:
@@ -469,13 +480,7 @@ def travel_rad(q_rad: ArrayLike, start_rad: ArrayLike | None = None) -> float:
 
 
 # ---- the motion model and the duration estimate --------------------------------------------------
-def trapezoid_duration(d_rad: ArrayLike, speed_rad_s: float, accel_rad_s2: float) -> Array:
-    """Time (s) of synchronized moves whose largest joint change is d: a symmetric trapezoidal velocity
-    profile, triangular when too short to reach the speed (the same model as drivers/sim/cell.py)."""
-    d = np.asarray(d_rad, dtype=float)
-    v, a = float(speed_rad_s), float(accel_rad_s2)
-    tri = 2.0 * np.sqrt(np.maximum(d, 0.0) / a)
-    return np.where(d <= 0, 0.0, np.where(d >= v * v / a, d / v + v / a, tri))
+trapezoid_duration = trapezoid_time_s  # the one motion-time model (calib.motion), under its planner name
 
 
 def smr_moves(visit_holders: Sequence[Sequence[int]]) -> int:
@@ -488,7 +493,7 @@ def estimate(
     q_rad: ArrayLike, visit_pose: ArrayLike, visit_holders: Sequence[Sequence[int]], *, speed_rad_s: float,
     accel_rad_s2: float, settle_s: float, samples: int, sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ,
     smr_move_s: float = DEFAULT_SMR_MOVE_S, start_rad: ArrayLike | None = None,
-) -> dict:
+) -> dict[str, Any]:
     """Duration of a plan's visits: each move (trapezoid, governed by the largest joint change) + settle
     after every move, samples / rate per holder measured, smr_move_s per SMR placement (0 when three
     SMRs stay in their holders). Without start_rad the way to the first pose is not counted."""
@@ -517,11 +522,11 @@ def visits_for(order: str, groups: Sequence[np.ndarray]) -> tuple[np.ndarray, li
     """Visits (pose, holders) of pose groups (pose indices per target, in execution order): order
     'target' measures 1, 2, 3 at each pose; 'holder' walks each group forward, back, forward."""
     if order not in ORDERS:
-        raise ValueError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
+        raise InputError(f"order must be one of {', '.join(ORDERS)}, got {order!r}")
     vp: list[int] = []
     vh: list[tuple[int, ...]] = []
     for g in groups:
-        if order == "target":
+        if order == VisitOrder.TARGET:
             vp.extend(int(p) for p in g)
             vh.extend([HOLDERS] * len(g))
             continue
@@ -549,7 +554,7 @@ def build_plan(
     optimize: bool = True,
     sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ,
     smr_move_s: float = DEFAULT_SMR_MOVE_S,
-    extra: dict | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> Plan:
     """The plan of K targets (K, n) with their fiducials (target + offsets, joint space), ordered to
     shorten joint travel (optimize=False keeps the given order), with its duration estimate.
@@ -560,18 +565,18 @@ def build_plan(
     ids = np.asarray(target_ids, dtype=int).reshape(-1)
     offs = np.asarray(offsets_rad, dtype=float).reshape(-1, targets.shape[-1] if targets.ndim == 2 else 0)
     if targets.ndim != 2 or targets.shape[1] != model.n_joints:
-        raise ValueError(f"targets must be (K, {model.n_joints}) joint vectors for {model.name}, "
+        raise InputError(f"targets must be (K, {model.n_joints}) joint vectors for {model.name}, "
                          f"got shape {targets.shape}")
     if len(targets) == 0 or len(ids) != len(targets):
-        raise ValueError(f"need at least one target and one id per target ({len(ids)} ids, "
+        raise InputError(f"need at least one target and one id per target ({len(ids)} ids, "
                          f"{len(targets)} targets)")
     if len(np.unique(ids)) != len(ids):
-        raise ValueError(f"target ids repeat: {sorted({int(i) for i in ids if (ids == i).sum() > 1})}")
+        raise InputError(f"target ids repeat: {sorted({int(i) for i in ids if (ids == i).sum() > 1})}")
     if not np.all(np.isfinite(targets)) or not np.all(np.isfinite(offs)):
-        raise ValueError("targets and offsets must be finite")
+        raise InputError("targets and offsets must be finite")
     if not (speed_rad_s > 0 and accel_rad_s2 > 0 and settle_s >= 0 and samples >= 1 and sample_rate_hz > 0
             and smr_move_s >= 0 and envelope_margin_rad >= 0):
-        raise ValueError("speed, acceleration and sample rate must be > 0; settle, SMR move time and "
+        raise InputError("speed, acceleration and sample rate must be > 0; settle, SMR move time and "
                          "envelope margin >= 0; samples >= 1")
     start = None if start_rad is None else np.asarray(start_rad, dtype=float).reshape(model.n_joints)
     fid_order = group_order(offs, optimize)
@@ -600,7 +605,7 @@ def build_plan(
     if start is not None:
         info["start_deg"] = np.degrees(start).tolist()
     return Plan(
-        robot=robot_info(model), pattern=pattern, offsets_rad=offs, order=order,
+        robot=robot_info(model), pattern=pattern, offsets_rad=offs, order=VisitOrder(order),
         speed_rad_s=float(speed_rad_s), accel_rad_s2=float(accel_rad_s2), settle_s=float(settle_s),
         samples=int(samples), envelope_lo_rad=lo, envelope_hi_rad=hi, target_id=ids, target_q_rad=targets,
         q_rad=q, target=tgt, fiducial=fid, visit_pose=vp, visit_holders=vh, checks={}, estimate=est,

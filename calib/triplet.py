@@ -13,11 +13,13 @@ z along (P2-P1) x (P3-P1), y = z x x. A declared tool point moves the origin of 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import se3
+from calib.errors import DataError, InputError
 from calib.fileio import POSITION_LIMIT_MM
 from calib.rotations import karcher_mean, psi_angles
 from calib.se3 import Array
@@ -34,30 +36,30 @@ def _points(P: ArrayLike, name: str = "SMR points") -> Array:
     if P.shape[-2:] != (3, 3):
         raise ValueError(f"{name} must be (..., 3, 3) (rows SMR 1..3, columns x, y, z mm), got {P.shape}")
     if not np.all(np.isfinite(P)):
-        raise ValueError(f"{name} contain non-finite values")
+        raise InputError(f"{name} contain non-finite values")
     if np.any(np.abs(P) > POSITION_LIMIT_MM):
-        raise ValueError(f"{name} contain values beyond ±{POSITION_LIMIT_MM:g} mm "
+        raise InputError(f"{name} contain values beyond ±{POSITION_LIMIT_MM:g} mm "
                          f"(max |x| {np.abs(P).max():.6g})")
     return P
 
 
-def degenerate_triplets(P: ArrayLike) -> Array:
+def degenerate_triplets(P: ArrayLike) -> se3.Mask:
     """Mask (J,) of triplets (J, 3, 3) that define no plate frame: two centres (nearly) coincide, or the
     three are (nearly) collinear; scale-aware, so it means the same at any distance from the tracker.
     triplet_problem(P[j]) says why."""
     side, height = _shape(_points(P))
-    return (side.min(axis=-1) < MIN_SIDE_MM) | (height < MIN_HEIGHT_RATIO * side.max(axis=-1))
+    return se3.bools((side.min(axis=-1) < MIN_SIDE_MM) | (height < MIN_HEIGHT_RATIO * side.max(axis=-1)))
 
 
 def triplet_problem(p: ArrayLike) -> str:
     """Why one triplet (3, 3) is degenerate ('' if it is not)."""
     side, height = _shape(_points(p)[None])
-    side, height, longest = side[0], float(height[0]), float(side[0].max())
-    k = int(np.argmin(side))
-    if side[k] < MIN_SIDE_MM:
-        return f"SMRs {PAIR_NAMES[k]} are {side[k]:.3g} mm apart (the same centre twice?)"
-    if height < MIN_HEIGHT_RATIO * longest:
-        return (f"the three centres are (nearly) collinear (height {height:.3g} mm over a "
+    sides, h, longest = side[0], float(height[0]), float(side[0].max())
+    k = int(np.argmin(sides))
+    if sides[k] < MIN_SIDE_MM:
+        return f"SMRs {PAIR_NAMES[k]} are {sides[k]:.3g} mm apart (the same centre twice?)"
+    if h < MIN_HEIGHT_RATIO * longest:
+        return (f"the three centres are (nearly) collinear (height {h:.3g} mm over a "
                 f"{longest:.4g} mm side)")
     return ""
 
@@ -78,7 +80,7 @@ def plate_frame(P: ArrayLike) -> Array:
     nz = np.linalg.norm(z, axis=-1)
     if np.any(nz <= 1e-9 * np.maximum(n1, 1.0) ** 2):
         bad = np.flatnonzero((nz <= 1e-9 * np.maximum(n1, 1.0) ** 2).ravel())[0]
-        raise ValueError(f"SMR triplet {bad} is degenerate: the three centres are (nearly) collinear")
+        raise DataError(f"SMR triplet {bad} is degenerate: the three centres are (nearly) collinear")
     x = e1 / n1[..., None]
     z = z / nz[..., None]
     y = np.cross(z, x)
@@ -120,7 +122,7 @@ class PlateGeometry:
         self.points_mm = _points(self.points_mm, "plate points")
         tool = np.asarray(self.tool_mm, dtype=float)
         if tool.shape != (3,) or not np.all(np.isfinite(tool)) or np.any(np.abs(tool) > POSITION_LIMIT_MM):
-            raise ValueError(f"tool_mm must be three finite numbers within ±{POSITION_LIMIT_MM:g} mm, "
+            raise InputError(f"tool_mm must be three finite numbers within ±{POSITION_LIMIT_MM:g} mm, "
                              f"got {self.tool_mm!r}")
         self.tool_mm = tool
 
@@ -129,7 +131,7 @@ class PlateGeometry:
         """Geometry from holder centres given in any plate frame (e.g. a drawing); tool_mm in the EE frame."""
         H = _points(holders_mm, "holder centres")
         F = plate_frame(H)
-        return cls(se3.apply(se3.inv(F), H), np.zeros(3) if tool_mm is None else tool_mm)
+        return cls(se3.apply(se3.inv(F), H), np.zeros(3) if tool_mm is None else se3.floats(tool_mm))
 
     @classmethod
     def from_measurements(
@@ -148,26 +150,26 @@ class PlateGeometry:
             ref = new
             if done:
                 break
-        return cls(ref, np.zeros(3) if tool_mm is None else tool_mm)
+        return cls(ref, np.zeros(3) if tool_mm is None else se3.floats(tool_mm))
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         """JSON form (mm, unit-suffixed keys) for the calibration table."""
         return {"points_mm": [_xyz(p) for p in self.points_mm], "tool_mm": _xyz(self.tool_mm)}
 
     @classmethod
-    def from_dict(cls, d: dict) -> PlateGeometry:
+    def from_dict(cls, d: dict[str, Any]) -> PlateGeometry:
         """Inverse of to_dict; a bad or missing field is a one-line ValueError naming it."""
         try:
             pts = [[float(p[k]) for k in ("x_mm", "y_mm", "z_mm")] for p in d["points_mm"]]
             tool = [float(d.get("tool_mm", {}).get(k, 0.0)) for k in ("x_mm", "y_mm", "z_mm")]
         except (KeyError, TypeError, ValueError) as exc:
-            raise ValueError(f"plate geometry: bad or missing field {exc}") from exc
+            raise InputError(f"plate geometry: bad or missing field {exc}") from exc
         if len(pts) != 3:
-            raise ValueError(f"plate geometry: points_mm needs 3 SMR holders, got {len(pts)}")
+            raise InputError(f"plate geometry: points_mm needs 3 SMR holders, got {len(pts)}")
         return cls(np.array(pts), np.array(tool))
 
 
-def _xyz(p: Array) -> dict:
+def _xyz(p: Array) -> dict[str, float]:
     return {"x_mm": float(p[0]), "y_mm": float(p[1]), "z_mm": float(p[2])}
 
 

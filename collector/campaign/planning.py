@@ -24,6 +24,7 @@ import numpy as np
 
 from calib import plan as cplan
 from calib import plan_checks, se3
+from calib.errors import InputError
 from calib.kinematics import RobotModel
 from calib.plan import PLAN_FILE, Plan
 from calib.plan_checks import Plane
@@ -31,7 +32,7 @@ from calib.visibility import TrackerView
 from collector.errors import UserError
 from collector.formats import numbers, tables, text_files, vectors
 from collector.formats import plate as plate_files
-from drivers.base import MotionLimits
+from drivers.base import MotionLimits, Robot
 from drivers.sim.cell import CellConfig
 
 PATTERN_DIR = Path(__file__).resolve().parent.parent / "formats" / "presets" / "patterns"
@@ -290,7 +291,7 @@ class CheckSetup:
         """Read a plan's check_setup; anything missing or malformed is one ValueError line."""
         def num(x: object, what: str, lo: float = 0.0) -> float:
             if not plan_checks._is_number(x) or x < lo:
-                raise ValueError(f"{where}.{what} must be a number >= {lo:g}, got {x!r}")
+                raise InputError(f"{where}.{what} must be a number >= {lo:g}, got {x!r}")
             return float(x)
 
         def arr(x: object, shape: tuple[int, ...], what: str) -> np.ndarray:
@@ -299,33 +300,33 @@ class CheckSetup:
             except (TypeError, ValueError):
                 a = np.full(1, np.nan)
             if a.shape != shape or not np.all(np.isfinite(a)):
-                raise ValueError(f"{where}.{what} must be {' x '.join(map(str, shape))} numbers")
+                raise InputError(f"{where}.{what} must be {' x '.join(map(str, shape))} numbers")
             return a
 
         need = ("tracker", "holders_mm", "smr_facing", "link_radius_mm", "min_dexterity", "path_step_deg",
                 "envelope_margin_deg", "start_deg", "planes")
         missing = [k for k in need if k not in d]
         if missing:
-            raise ValueError(f"{where} lacks {', '.join(missing)}")
+            raise InputError(f"{where} lacks {', '.join(missing)}")
         t = d["tracker"]
         view = None
         if t is not None:
             if not isinstance(t, dict):
-                raise ValueError(f"{where}.tracker must be an object or null")
+                raise InputError(f"{where}.tracker must be an object or null")
             try:
                 view = TrackerView(arr(t.get("position_mm"), (3,), "tracker.position_mm"),
                                    *(num(t.get(k), f"tracker.{k}") for k in (
                                        "acceptance_half_angle_deg", "min_range_mm", "max_range_mm",
                                        "link_radius_mm", "los_clearance_mm")))
             except ValueError as exc:
-                raise ValueError(exc if str(exc).startswith(where) else f"{where}.tracker: {exc}") from None
+                raise InputError(exc if str(exc).startswith(where) else f"{where}.tracker: {exc}") from None
         holders = None if d["holders_mm"] is None else arr(d["holders_mm"], (3, 3), "holders_mm")
         planes = d["planes"]
         if not isinstance(planes, list):
-            raise ValueError(f"{where}.planes must be a list")
+            raise InputError(f"{where}.planes must be a list")
         step = num(d["path_step_deg"], "path_step_deg")
         if not 0 < step <= 10:
-            raise ValueError(f"{where}.path_step_deg must be in (0, 10], got {step:g}")
+            raise InputError(f"{where}.path_step_deg must be in (0, 10], got {step:g}")
         start = (None if d["start_deg"] is None
                  else tuple(arr(d["start_deg"], (n_joints,), "start_deg").tolist()))
         return cls(view, holders, arr(d["smr_facing"], (3,), "smr_facing"),
@@ -423,7 +424,7 @@ def sample_plan(
     if setup.view is None:
         raise UserError("sampling targets needs a tracker position (give --cell or --tracker-pose)")
     name, offs = resolve_pattern(pattern, model.n_joints)
-    o = Options(order=order, **({"smrs": 3} | opts))  # type: ignore[arg-type]
+    o = Options(order=order, **({"smrs": 3} | opts))  # type: ignore[arg-type]  # opts: Options' own fields
     if o.start_deg is None and cfg.home_deg:
         o.start_deg = list(map(float, cfg.home_deg))
     v = setup.view
@@ -736,14 +737,14 @@ def _hms(seconds: float) -> str:
 DUPLICATE_TOL_DEG = 0.01  # joints this close to a recorded target's are that target again (encoder noise)
 
 
-def teach(robot: object, targets: Path, prompt: Callable[[str], str],
+def teach(robot: Robot, targets: Path, prompt: Callable[[str], str],
           echo: Callable[[str], None]) -> list[dict]:
     """Append the robot's joints to TARGETS.csv at each Enter (q or end of input ends); every row is
     fsync'ed before the next prompt, so nothing taught is lost. Joints within DUPLICATE_TOL_DEG of a
     target already in the file (the last one: Enter pressed twice) are refused, saying which. Returns
     the rows added ({"target", "q_deg"})."""
     targets = Path(targets)
-    n = len(np.asarray(robot.read_joints()))  # type: ignore[attr-defined]
+    n = len(np.asarray(robot.read_joints()))
     next_id = 0
     known_ids: list[int] = []
     known_q = np.zeros((0, n))  # degrees, in file order: the last row is the last target taught
@@ -768,7 +769,7 @@ def teach(robot: object, targets: Path, prompt: Callable[[str], str],
             break
         if answer.strip().lower() in ("q", "quit", "exit"):
             break
-        q = np.degrees(np.asarray(robot.read_joints(), dtype=float))  # type: ignore[attr-defined]
+        q = np.degrees(np.asarray(robot.read_joints(), dtype=float))
         if q.shape != (n,) or not np.all(np.isfinite(q)):
             raise UserError(f"the robot reported joints {q!r}: not {n} finite numbers")
         same = np.flatnonzero(np.abs(known_q - q).max(axis=-1, initial=0.0) < DUPLICATE_TOL_DEG)

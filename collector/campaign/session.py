@@ -170,8 +170,7 @@ class Session:
                         raise UserError(f"{self.folder} is being run by {who}; wait for it or stop it") \
                             from None
                     time.sleep(0.02)
-            paths = self.segment_paths()
-            last = int(SEGMENT_RE.match(paths[-1].name).group(1)) if paths else 0  # type: ignore[union-attr]
+            last = self.last_segment_number()
             os.ftruncate(fd, 0)  # "PID LAST": LAST, the last segment before this run (info: which is live)
             os.pwrite(fd, f"{os.getpid()} {last}\n".encode(), 0)
             self._lock_fd = fd
@@ -194,10 +193,13 @@ class Session:
         found = [(int(m.group(1)), p) for p in self.folder.iterdir() if (m := SEGMENT_RE.match(p.name))]
         return [p for _, p in sorted(found)]
 
+    def last_segment_number(self) -> int:
+        """The highest segment number in the folder (0 when there is none yet)."""
+        return max((int(m.group(1)) for p in self.folder.iterdir() if (m := SEGMENT_RE.match(p.name))),
+                   default=0)
+
     def next_segment_path(self) -> Path:
-        paths = self.segment_paths()
-        n = int(SEGMENT_RE.match(paths[-1].name).group(1)) + 1 if paths else 1  # type: ignore[union-attr]
-        return self.folder / f"segment-{n:04d}.mcap"
+        return self.folder / f"segment-{self.last_segment_number() + 1:04d}.mcap"
 
     def read(self) -> Recording:
         """All segments merged, in segment order."""
@@ -417,7 +419,8 @@ def info(folder: Path) -> dict:
         stop = next((e for e in reversed(ev) if e.get("kind") == "stop"), None)
         m = metas.get(seg.path.name, {})
         live = stop is None and _is_live(seg.path, held)
-        reason = stop["reason"] if stop else f"running (pid {held[0]})" if live else "killed (no stop record)"
+        running = f"running (pid {held[0]})" if live and held is not None else "killed (no stop record)"
+        reason = stop["reason"] if stop else running
         segs.append({
             "file": seg.path.name, "bytes": seg.size, "records": len(seg.records), "finished": seg.finished,
             "started_utc": m.get("started_utc"), "stopped_utc": m.get("stopped_utc"),
@@ -467,7 +470,7 @@ def verify(folder: Path) -> dict:
         segs.append({"file": seg.path.name, "bytes": seg.size, "complete_bytes": seg.complete_bytes,
                      "records": len(seg.records), "finished": seg.finished, "cut": seg.cut,
                      "standard_readable": not why and not live, "incomplete": why,
-                     "being_written_by": held[0] if live else None,
+                     "being_written_by": held[0] if live and held is not None else None,
                      "smr_records": sum(r.topic == "/smr" for r in seg.records)})
         if why:
             problems.append(seg.cut or f"{seg.path.name}: not a complete MCAP file ({why})")

@@ -7,11 +7,14 @@ is fast).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from collector.errors import UserError
+
+if TYPE_CHECKING:  # numpy is imported by the commands, not by `localcal --help`
+    pass
 
 validate_app = typer.Typer(no_args_is_help=True,
                            help="ISO 9283 pose accuracy and repeatability: plan the test, report it.")

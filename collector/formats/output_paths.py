@@ -10,9 +10,10 @@ import stat
 from pathlib import Path
 
 from calib import fileio
+from calib.errors import InputError
 
 
-class OutputError(ValueError):
+class OutputError(InputError):
     """An output path that must not be written (an input, a device, a link, a read-only file)."""
 
 

@@ -14,13 +14,14 @@ import html
 import inspect
 import os
 import tempfile
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
 from calib import calibrate, evaluation, metrics, se3, triplet
+from calib import table as calib_table
 from calib.dataset import PoseSet
+from calib.errors import InputError
 from calib.fileio import write_atomic
 from calib.kinematics import RobotModel
 from calib.rotations import quaternions
@@ -37,11 +38,7 @@ PAPER = {
 }
 
 
-def software_version() -> str:
-    try:
-        return metadata.version("localcal")
-    except metadata.PackageNotFoundError:  # running from a source tree that is not installed
-        return "unknown"
+software_version = calib_table.software_version  # the one place it is read (also in tables, plans, sessions)
 
 
 def has_correctors() -> bool:
@@ -53,7 +50,7 @@ def _evaluate(poses: PoseSet, model: RobotModel, corrector: str | None, **kw: ob
     """offline.evaluate as `localcal eval` calls it (with --corrector where the engine has correctors)."""
     if corrector is not None:
         if not has_correctors():
-            raise ValueError("--corrector: this version of localcal has no correctors")
+            raise InputError("--corrector: this version of localcal has no correctors")
         kw["corrector"] = corrector
     return offline.evaluate(poses, model, **kw)
 
@@ -202,7 +199,7 @@ def _campaign_arrays(poses: PoseSet, model: RobotModel, solver: str, beta_target
         beta_targets = sorted({ids[order[len(order) // 2]], ids[order[-1]]})
     missing = [t for t in beta_targets if t not in ids]
     if missing:
-        raise ValueError(f"--beta-targets: no target {missing[0]} in the data (targets {ids[0]}..{ids[-1]})")
+        raise InputError(f"--beta-targets: no target {missing[0]} in the data (targets {ids[0]}..{ids[-1]})")
     deg = np.degrees
     return {
         "targets": {

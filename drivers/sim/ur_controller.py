@@ -58,6 +58,8 @@ from typing import Any
 import numpy as np
 
 from calib import se3
+from calib.errors import InputError
+from calib.motion import trapezoid_time_s
 from drivers.base import MotionRejected, ProtectiveStop
 from drivers.sim.cell import Cell, CellConfig
 from drivers.ur.wire import UR_MAX_ACCEL_RAD_S2, UR_MAX_SPEED_RAD_S, recv_exact
@@ -149,9 +151,9 @@ def check_loopback(host: str) -> str:
     try:
         addr = ipaddress.ip_address(host)
     except ValueError:
-        raise ValueError(f"--host {host}: {_ONLY_LOOPBACK} ('{host}' is not an IP address)") from None
+        raise InputError(f"--host {host}: {_ONLY_LOOPBACK} ('{host}' is not an IP address)") from None
     if addr not in LOOPBACK:
-        raise ValueError(f"--host {host}: {_ONLY_LOOPBACK} ({host} is not a loopback address)")
+        raise InputError(f"--host {host}: {_ONLY_LOOPBACK} ({host} is not a loopback address)")
     return str(addr)
 
 
@@ -163,7 +165,7 @@ def parse_version(text: str) -> tuple[int, int, int, int]:
     except ValueError:
         nums = []
     if not 2 <= len(nums) <= 4 or nums[0] not in (3, 5, 10):
-        raise ValueError(f"--version '{text}' is not a UR software version like 5.11.0 or 10.7.0 "
+        raise InputError(f"--version '{text}' is not a UR software version like 5.11.0 or 10.7.0 "
                          "(major 3, 5 or 10)")
     nums += [0] * (4 - len(nums))
     if nums[3] == 0:
@@ -176,7 +178,7 @@ def sim_move_time_s(d: float, v: float, a: float) -> float:
     the Cell's trapezoid (triangle when d < v^2 / a), which peaks at exactly v and a."""
     if d <= 0:
         return 0.0
-    return d / v + v / a if d >= v * v / a else 2.0 * float(np.sqrt(d / a))
+    return float(trapezoid_time_s(d, v, a))
 
 
 _UR_FAMILY = re.compile(r"(?:^|[^a-z0-9])ur(\d{1,2})e?(?:$|[^a-z0-9])", re.IGNORECASE)
@@ -210,10 +212,10 @@ class FakeURController:
         self.host = check_loopback(host)
         self.version = parse_version(version)
         if cell.n_joints != 6:
-            raise ValueError(f"a UR controller drives 6 joints; the cell's robot model has {cell.n_joints}")
+            raise InputError(f"a UR controller drives 6 joints; the cell's robot model has {cell.n_joints}")
         model = ur_robot_model(cell.model.name)
         if model is None:
-            raise ValueError(f"the simulated UR controller needs a UR arm; the cell's robot model "
+            raise InputError(f"the simulated UR controller needs a UR arm; the cell's robot model "
                              f"'{cell.model.name}' is not one (ur3, ur5, ur10, ur16, ur20, ur30, or e)")
         self.robot_model = model
         self.cell = cell
