@@ -18,6 +18,13 @@ mm, human-readable JSON::
     targets      [{"target": id, "q_deg": [n]}]
     poses        [{"pose": p, "target": id, "fiducial": f, "q_deg": [n]}]   fiducial 0 = the target
     visits       [{"pose": p, "holders": [h, ...]}]  in execution order; holders 1..3 measured there
+                 (a 6DoF probe plan: holders [], one probe measurement per visit)
+    probe        optional {"kind": "6dof", "tool_mm": [x, y, z mm, rx, ry, rz rotation vector deg]}: a
+                 6DoF probe (T-Mac style) measured once per pose, its frame the end-effector frame, the
+                 optional tool offset (probe frame -> end-effector frame) applied on export; absent = SMRs
+    drift        optional drift checks: {"every": "N-targets" | "M-min", "q_deg": [n] reference pose,
+                 "before_visits": [v, ...] (reference visit k is done before visit v; V = at the end),
+                 "tol_rms_mm", "tol_max_mm"}: the reference pose measured again, compared with its first
     checks       {name: {"ok": bool, "poses": [p...], "detail": text}} results of the pre-motion checks
     check_setup  what the checks ran with, so they can be re-run from the file alone (optional; written
                  by `localcal plan`): {"tracker": {position_mm, acceptance_half_angle_deg, min_range_mm,
@@ -42,6 +49,7 @@ governs time; `travel` sums the same distance over every move of the plan.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import json
 from collections.abc import Sequence
@@ -195,6 +203,13 @@ class Plan:
     estimate: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
     check_setup: dict = field(default_factory=dict)
+    probe: dict = field(default_factory=dict)  # {} = three SMRs; {"kind": "6dof", "tool_mm": [6]}
+    drift: dict = field(default_factory=dict)  # {} = no drift checks (see the module docstring)
+
+    @property
+    def sixdof(self) -> bool:
+        """A 6DoF probe plan: one pose measurement per visit, no holders."""
+        return self.probe.get("kind") == "6dof"
 
     @property
     def n_poses(self) -> int:
@@ -225,6 +240,7 @@ class Plan:
                        for p, h in zip(self.visit_pose, self.visit_holders, strict=True)],
             "checks": self.checks, **({"check_setup": self.check_setup} if self.check_setup else {}),
             "estimate": self.estimate, "extra": self.extra,
+            **({"probe": self.probe} if self.probe else {}), **({"drift": self.drift} if self.drift else {}),
         }
 
     @classmethod
@@ -280,6 +296,7 @@ class Plan:
             tgt[p] = v.int(v.key(e, "target", w), f"{w}.target")
             fid[p] = v.int(v.key(e, "fiducial", w), f"{w}.fiducial")
             q[p] = v.vec(v.key(e, "q_deg", w), n, f"{w}.q_deg")
+        probe = _probe(v.obj(d.get("probe", {}), "probe"), where)
         visits = v.list(v.key(d, "visits"), "visits")
         vp, vh = np.zeros(len(visits), dtype=int), []
         for i, e in enumerate(visits):
@@ -287,9 +304,13 @@ class Plan:
             e = v.obj(e, w)
             vp[i] = v.int(v.key(e, "pose", w), f"{w}.pose")
             hs = v.list(v.key(e, "holders", w), f"{w}.holders")
-            if not hs or any(type(h) is not int or h not in HOLDERS for h in hs) or len(set(hs)) != len(hs):
+            if probe:
+                if hs:
+                    raise ValueError(f"{where}: {w}.holders must be [] in a 6DoF probe plan")
+            elif not hs or any(type(h) is not int or h not in HOLDERS for h in hs) or len(set(hs)) != len(hs):
                 raise ValueError(f"{where}: {w}.holders must be distinct holders among 1, 2, 3")
             vh.append(tuple(hs))
+        drift = _drift(v, v.obj(d.get("drift", {}), "drift"), n, len(visits), where)
         if np.any((vp < 0) | (vp >= len(poses))):
             raise ValueError(f"{where}: a visit names a pose that does not exist")
         return cls(
@@ -300,8 +321,39 @@ class Plan:
             target_q_rad=np.radians(tq), q_rad=np.radians(q), target=tgt, fiducial=fid, visit_pose=vp,
             visit_holders=vh, checks=v.obj(d.get("checks", {}), "checks"),
             estimate=v.obj(d.get("estimate", {}), "estimate"), extra=v.obj(d.get("extra", {}), "extra"),
-            check_setup=v.obj(d.get("check_setup", {}), "check_setup"),
+            check_setup=v.obj(d.get("check_setup", {}), "check_setup"), probe=probe, drift=drift,
         )
+
+
+def _probe(d: dict, where: str) -> dict:
+    """The plan's probe entry, checked: {} or {"kind": "6dof", "tool_mm": [6 finite numbers]?}."""
+    if not d:
+        return {}
+    if d.get("kind") != "6dof":
+        raise ValueError(f"{where}: probe.kind must be \"6dof\", got {d.get('kind')!r}")
+    tool = d.get("tool_mm")
+    if tool is not None:
+        t = np.asarray(tool, dtype=float) if isinstance(tool, list) and all(
+            isinstance(x, int | float) and not isinstance(x, bool) for x in tool) else np.zeros(0)
+        if t.shape != (6,) or not np.all(np.isfinite(t)):
+            raise ValueError(f"{where}: probe.tool_mm must be [x, y, z, rx, ry, rz] (mm, rotvec deg)")
+    return dict(d)
+
+
+def _drift(v: DocChecker, d: dict, n: int, n_visits: int, where: str) -> dict:
+    """The plan's drift entry, checked (see the module docstring); {} when absent."""
+    if not d:
+        return {}
+    v.vec(v.key(d, "q_deg", "drift"), n, "drift.q_deg")
+    v.str(v.key(d, "every", "drift"), "drift.every")
+    before = v.list(v.key(d, "before_visits", "drift"), "drift.before_visits")
+    if not before or any(type(b) is not int or not 0 <= b <= n_visits for b in before) \
+            or before != sorted(before):
+        raise ValueError(f"{where}: drift.before_visits must be visit numbers 0..{n_visits}, ascending")
+    for k in ("tol_rms_mm", "tol_max_mm"):
+        if v.num(v.key(d, k, "drift"), f"drift.{k}") <= 0:
+            raise ValueError(f"{where}: drift.{k} must be > 0")
+    return dict(d)
 
 
 def save_plan(plan: Plan, path: str | Path) -> Path:
@@ -499,7 +551,7 @@ def estimate(
     moving = d > 0
     motion = float(trapezoid_duration(d, speed_rad_s, accel_rad_s2).sum())
     settle = float(settle_s * moving.sum())
-    n_meas = sum(len(h) for h in visit_holders)
+    n_meas = sum(len(h) or 1 for h in visit_holders)  # a 6DoF visit (no holders) is one measurement
     measure = float(n_meas * samples / sample_rate_hz)
     placements = smr_moves(visit_holders)
     operator = float(placements * smr_move_s)
@@ -550,6 +602,7 @@ def build_plan(
     sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ,
     smr_move_s: float = DEFAULT_SMR_MOVE_S,
     extra: dict | None = None,
+    probe: dict | None = None,
 ) -> Plan:
     """The plan of K targets (K, n) with their fiducials (target + offsets, joint space), ordered to
     shorten joint travel (optimize=False keeps the given order), with its duration estimate.
@@ -584,6 +637,8 @@ def build_plan(
     fid = np.tile(fid_order, len(targets))
     groups = [np.arange(k * F1, (k + 1) * F1) for k in range(len(targets))]
     vp, vh = visits_for(order, groups)
+    if probe:  # a 6DoF probe: each pose once, one measurement, no holders
+        vp, vh = np.concatenate(groups).astype(int), [()] * sum(len(g) for g in groups)
     est = estimate(q, vp, vh, speed_rad_s=speed_rad_s, accel_rad_s2=accel_rad_s2, settle_s=settle_s,
                    samples=samples, sample_rate_hz=sample_rate_hz, smr_move_s=smr_move_s, start_rad=start)
     # the same visits with targets and fiducials in the given order: what the ordering saved
@@ -604,8 +659,93 @@ def build_plan(
         speed_rad_s=float(speed_rad_s), accel_rad_s2=float(accel_rad_s2), settle_s=float(settle_s),
         samples=int(samples), envelope_lo_rad=lo, envelope_hi_rad=hi, target_id=ids, target_q_rad=targets,
         q_rad=q, target=tgt, fiducial=fid, visit_pose=vp, visit_holders=vh, checks={}, estimate=est,
-        extra=info | (extra or {}),
+        extra=info | (extra or {}), probe=dict(probe or {}),
     )
+
+
+DRIFT_TOL_RMS_MM = 0.050  # the usual metrology-software defaults for a reference re-measure
+DRIFT_TOL_MAX_MM = 0.100
+
+
+def parse_drift_every(text: str) -> tuple[int, str]:
+    """'every:N-targets' | 'every:M-min' -> (N or M, "targets" | "min"); one-line ValueError."""
+    body = text.removeprefix("every:")
+    count, _, unit = body.partition("-")
+    if not text.startswith("every:") or unit not in ("targets", "min") or not count.isdigit() \
+            or int(count) < 1:
+        raise ValueError(f"--drift-check {text}: use every:N-targets or every:M-min (N, M >= 1)")
+    return int(count), unit
+
+
+def reference_slots(plan: Plan, count: int, unit: str, sample_rate_hz: float = DEFAULT_SAMPLE_RATE_HZ
+                    ) -> list[int]:
+    """Before which visits the reference visits go: the first one (the baseline), then after every
+    `count` targets (before a new target's first visit) or `count` minutes of the plan's estimated time,
+    and one at the end (len(visits))."""
+    V = len(plan.visit_pose)
+    slots = [0]
+    tgt = plan.target[plan.visit_pose]
+    if unit == "targets":
+        starts = [v for v in range(1, V) if tgt[v] != tgt[v - 1]]
+        slots += starts[count - 1::count]
+    else:
+        q = plan.q_rad[plan.visit_pose]
+        d = np.concatenate([[0.0], max_abs_distance(q[1:], q[:-1])])
+        measure_s = np.array([(len(h) or 1) * plan.samples / sample_rate_hz for h in plan.visit_holders])
+        t = np.cumsum(trapezoid_duration(d, plan.speed_rad_s, plan.accel_rad_s2) + plan.settle_s * (d > 0)
+                      + measure_s)  # estimated end of each visit, s
+        last = 0.0
+        for v in range(1, V):
+            if t[v - 1] - last >= 60.0 * count:
+                slots.append(v)
+                last = t[v - 1]
+    if slots[-1] != V:
+        slots.append(V)
+    return slots
+
+
+def with_drift_checks(plan: Plan, every: str, q_ref_rad: ArrayLike | None = None,
+                      tol_rms_mm: float = DRIFT_TOL_RMS_MM, tol_max_mm: float = DRIFT_TOL_MAX_MM,
+                      model: RobotModel | None = None) -> Plan:
+    """The plan with reference visits (drift checks) of q_ref (default: its first pose); the envelope
+    grows to hold q_ref (within the model's limits) and the estimate counts the reference visits."""
+    count, unit = parse_drift_every(every)
+    q_ref = plan.q_rad[int(plan.visit_pose[0])] if q_ref_rad is None else np.asarray(q_ref_rad, dtype=float)
+    if q_ref.shape != (plan.n_joints,) or not np.all(np.isfinite(q_ref)):
+        raise ValueError(f"--reference-pose needs {plan.n_joints} finite joint angles")
+    if model is not None and np.any((q_ref < model.lower_rad) | (q_ref > model.upper_rad)):
+        raise ValueError(f"--reference-pose is outside the {model.name} joint limits")
+    if not (tol_rms_mm > 0 and tol_max_mm > 0):
+        raise ValueError("--drift-tol-mm must be > 0")
+    slots = reference_slots(plan, count, unit)
+    margin = float(np.radians(plan.check_setup.get("envelope_margin_deg", 2.0)))
+    lo = np.minimum(plan.envelope_lo_rad, q_ref - margin)
+    hi = np.maximum(plan.envelope_hi_rad, q_ref + margin)
+    if model is not None:
+        lo, hi = np.maximum(lo, model.lower_rad), np.minimum(hi, model.upper_rad)
+    est = dict(plan.estimate)
+    if plan.estimate:  # the estimate with the reference visits in their places (pose P = the reference)
+        q_all = np.concatenate([plan.q_rad, q_ref[None]])
+        seq: list[int] = []
+        holders: list[tuple[int, ...]] = []
+        for v in range(len(plan.visit_pose) + 1):
+            seq += [plan.n_poses] * slots.count(v)
+            holders += [() if plan.sixdof else HOLDERS] * slots.count(v)
+            if v < len(plan.visit_pose):
+                seq.append(int(plan.visit_pose[v]))
+                holders.append(plan.visit_holders[v])
+        start = plan.extra.get("start_deg")
+        new = estimate(q_all, seq, holders, speed_rad_s=plan.speed_rad_s, accel_rad_s2=plan.accel_rad_s2,
+                       settle_s=plan.settle_s, samples=plan.samples,
+                       sample_rate_hz=plan.estimate.get("sample_rate_hz", DEFAULT_SAMPLE_RATE_HZ),
+                       smr_move_s=0.0, start_rad=None if start is None else np.radians(start))
+        est.update({k: new[k] for k in ("motion_s", "settle_s", "measure_s", "moves", "measurements",
+                                         "travel_deg")})
+        est["duration_s"] = new["motion_s"] + new["settle_s"] + new["measure_s"] + est.get("operator_s", 0.0)
+        est["reference_visits"] = len(slots)
+    drift = {"every": f"{count}-{unit}", "q_deg": np.degrees(q_ref).tolist(), "before_visits": slots,
+             "tol_rms_mm": float(tol_rms_mm), "tol_max_mm": float(tol_max_mm)}
+    return dataclasses.replace(plan, envelope_lo_rad=lo, envelope_hi_rad=hi, estimate=est, drift=drift)
 
 
 PLAN_LIMIT = 1e9  # no plan value (degrees, seconds, counts) is anywhere near this

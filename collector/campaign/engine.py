@@ -34,7 +34,17 @@ import numpy as np
 from calib import triplet
 from calib.kinematics import RobotModel
 from calib.plan import HOLDERS, Plan
-from collector.campaign.records import CHECKPOINT, Record, floats, frame_transform
+from collector.campaign.records import (
+    BASE,
+    CHECKPOINT,
+    FLANGE,
+    PROBE,
+    TRACKER,
+    Record,
+    floats,
+    frame_transform,
+    probe_fields,
+)
 from drivers import guard
 from drivers.base import (
     ConnectionLost,
@@ -43,11 +53,13 @@ from drivers.base import (
     MeasurementFailed,
     MeasurementOverdue,
     MotionRejected,
+    PoseMeasurement,
     ProgramStopped,
     ProtectiveStop,
     Robot,
     Tracker,
     TrackerState,
+    Weather,
     one_line,
     stop_on_signals,
 )
@@ -55,6 +67,7 @@ from drivers.base import (
 Subscriber = Callable[[Record], None]
 Prompt = Callable[[str], None]  # show the message, return when the operator has acted (Enter)
 SMR_MODES = ("auto", "manual")
+ON_DRIFT = ("record", "pause", "stop")
 
 
 OVERDUE_STOP = 2  # measurements in a row past their deadline: the tracker is not measuring, stop
@@ -62,6 +75,10 @@ OVERDUE_STOP = 2  # measurements in a row past their deadline: the tracker is no
 
 class TrackerUnresponsive(DriverError):
     """Measurements keep missing their deadline: the campaign stops rather than skip every visit."""
+
+
+class DriftStop(Exception):
+    """A drift check was out of tolerance and --on-drift stop: the campaign stops (resume goes on)."""
 
 
 class OperatorGone(Exception):
@@ -80,27 +97,45 @@ class RunOptions:
     remeasures: int = 3  # manual mode: re-measure prompts before a misfit visit is skipped
     lock_timeout_s: float = 60.0  # manual mode: wait this long for beam lock after the prompt
     move_timeout_s: float = 120.0
+    on_drift: str = "record"  # a drift check out of tolerance: record (an event), pause (ask), stop
 
 
 @dataclass
 class CampaignState:
-    """What is recorded so far (all segments): SMR measurements by (pose, holder), skipped visits."""
+    """What is recorded so far (all segments): SMR measurements by (pose, holder), 6DoF probe poses by
+    pose, drift reference visits by their number, skipped visits."""
 
     smr: dict[tuple[int, int], dict] = field(default_factory=dict)
     skipped: dict[int, str] = field(default_factory=dict)  # visit -> reason
     plate: triplet.PlateGeometry | None = None
+    probe: dict[int, dict] = field(default_factory=dict)  # pose -> its /pose record (6DoF plans)
+    drift: dict[int, dict] = field(default_factory=dict)  # reference visit k -> its /drift record
+
+    @property
+    def measured(self) -> bool:
+        """Anything recorded at all (a new run on it must be a resume)."""
+        return bool(self.smr or self.probe)
 
     def recorded(self, pose: int) -> list[int]:
         return [h for h in HOLDERS if (pose, h) in self.smr]
 
     def complete(self, pose: int) -> bool:
-        return all((pose, h) in self.smr for h in HOLDERS)
+        return pose in self.probe or all((pose, h) in self.smr for h in HOLDERS)
 
     def todo(self, plan: Plan, *, with_skipped: bool = False) -> list[int]:
-        """Visits still to do, in plan order: some holder not yet recorded (and not skipped, unless
-        with_skipped: a new run tries the visits an earlier one skipped)."""
+        """Visits still to do, in plan order: some holder not yet recorded, or a 6DoF pose not yet (and
+        not skipped, unless with_skipped: a new run tries the visits an earlier one skipped)."""
         return [v for v, (p, hs) in enumerate(zip(plan.visit_pose, plan.visit_holders, strict=True))
-                if (with_skipped or v not in self.skipped) and any((int(p), h) not in self.smr for h in hs)]
+                if (with_skipped or v not in self.skipped)
+                and (int(p) not in self.probe if not hs else any((int(p), h) not in self.smr for h in hs))]
+
+    def references_todo(self, plan: Plan) -> list[int]:
+        """Reference visits (drift checks) not yet recorded."""
+        return [k for k in range(len(plan.drift.get("before_visits", []))) if k not in self.drift]
+
+    def baseline(self) -> dict | None:
+        """The first recorded reference visit: what the others are compared with."""
+        return self.drift[min(self.drift)] if self.drift else None
 
 
 @dataclass
@@ -160,6 +195,13 @@ class Engine:
             raise ValueError(f"--smr must be one of {', '.join(SMR_MODES)}, got {self.options.smr!r}")
         if self.options.smr == "manual" and prompt is None:
             raise ValueError("manual SMR mode needs an operator prompt")
+        if self.options.on_drift not in ON_DRIFT:
+            raise ValueError(f"--on-drift must be one of {', '.join(ON_DRIFT)}, got "
+                             f"{self.options.on_drift!r}")
+        if self.options.on_drift == "pause" and prompt is None:
+            raise ValueError("--on-drift pause needs an operator prompt")
+        if plan.sixdof and self.options.smr == "manual":
+            raise ValueError("a 6DoF probe plan has no SMRs to move: --smr manual does not apply")
         self.state = state or CampaignState()
         self.prompt = prompt
         self.model = model
@@ -200,23 +242,33 @@ class Engine:
         for v in retried:  # this run's own skips are recorded afresh
             del self.state.skipped[v]
         t0 = time.perf_counter()
+        refs = self.state.references_todo(self.plan)
         self.event("start", f"{len(todo)} of {len(self.plan.visit_pose)} visits to do"
-                   + (f" ({len(retried)} skipped before, tried again)" if retried else ""),
-                   visits_todo=len(todo), visits_retried=retried, smr=self.options.smr, samples=self.samples)
+                   + (f" ({len(retried)} skipped before, tried again)" if retried else "")
+                   + (f", {len(refs)} reference visits (drift checks)" if refs else ""),
+                   visits_todo=len(todo), visits_retried=retried, smr=self.options.smr, samples=self.samples,
+                   probe="6dof" if self.plan.sixdof else "3d")
         reason, detail, done = "finished", "", 0
         error: Exception | None = None
+        steps = self._steps(todo, refs)
         try:
             with stop_on_signals(self.robot):  # SIGTERM/SIGHUP raise; any exit by exception stops the arm
-                for k, v in enumerate(todo):
+                for k, (kind, v) in enumerate(steps):
+                    if kind == "reference":
+                        self._reference(v)
+                        self.emit(CHECKPOINT, self._progress(k + 1, len(steps), None, t0))
+                        continue
                     self._visit(v)
                     done += 1
-                    self.emit(CHECKPOINT, self._progress(k + 1, len(todo), v, t0))
+                    self.emit(CHECKPOINT, self._progress(k + 1, len(steps), v, t0))
         except KeyboardInterrupt as exc:
             signum = getattr(exc, "signum", None)
             reason = f"signal {signal.Signals(signum).name}" if signum else "interrupted"
             detail = "stopped by the operator (Ctrl-C)" if not signum else f"stopped by {reason}"
         except OperatorGone as exc:
             reason, detail = "end_of_input", one_line(exc)
+        except DriftStop as exc:
+            reason, detail = "drift", one_line(exc)
         except ProtectiveStop as exc:
             reason, detail = "protective_stop", one_line(exc)
         except ProgramStopped as exc:
@@ -248,7 +300,22 @@ class Engine:
                 "tracker_faults": self.tracker_faults, "reconnects": self.reconnects,
                 "last_rms_mm": self.last_rms_mm, "poses_complete": self.n_complete}
 
+    def _steps(self, todo: list[int], refs: list[int]) -> list[tuple[str, int]]:
+        """The visits to do in order, with the reference visits still to do before their visit (one whose
+        visit is done already goes where the run starts: it is a check of now)."""
+        before = self.plan.drift.get("before_visits", [])
+        out: list[tuple[str, int]] = []
+        pending = sorted(refs)
+        for v in todo:
+            while pending and before[pending[0]] <= v:
+                out.append(("reference", pending.pop(0)))
+            out.append(("visit", v))
+        out += [("reference", k) for k in pending]
+        return out
+
     def _visit(self, v: int) -> None:
+        if self.plan.sixdof:
+            return self._visit_probe(v)
         plan, p = self.plan, int(self.plan.visit_pose[v])
         holders = [h for h in plan.visit_holders[v] if (p, h) not in self.state.smr]
         q_cmd = plan.q_rad[p]
@@ -303,33 +370,142 @@ class Engine:
         raise _Skip(f"holder {h}: the measured point does not fit the plate after {opts.remeasures} "
                     "re-measures")
 
-    def _measure_retrying(self, p: int, h: int) -> Measurement:
+    def _measure_retrying(self, p: int, h: int | None) -> Measurement:
+        """One measurement of holder h (None: the 6DoF probe's pose), retried after a MeasurementFailed."""
         last: MeasurementFailed | None = None
+        where = f"holder {h}" if h is not None else "probe"
         for attempt in range(self.options.retries + 1):
             t = time.perf_counter()
             try:
-                m = self.tracker.measure(h, self.samples)
+                m = self.tracker.measure(h, self.samples) if h is not None else self._measure_pose()
                 self._overdue = 0
                 if m.faults:
-                    self.event("tracker_fault", f"pose {p} holder {h}: {len(m.faults)} tracker line(s) "
+                    self.event("tracker_fault", f"pose {p} {where}: {len(m.faults)} tracker line(s) "
                                f"retried or discarded ({m.faults[0]})", pose=p, holder=h,
                                count=len(m.faults))
                 return m
             except MeasurementOverdue as exc:
                 self._overdue += 1
-                self.event("fault", f"pose {p} holder {h}: {one_line(exc)} (not retried)", pose=p, holder=h)
+                self.event("fault", f"pose {p} {where}: {one_line(exc)} (not retried)", pose=p, holder=h)
                 if self._overdue >= OVERDUE_STOP:
                     raise TrackerUnresponsive(f"{self._overdue} measurements in a row missed their deadline; "
                                               f"the tracker is not measuring: {one_line(exc)}") from None
                 raise
             except MeasurementFailed as exc:
                 last = exc
-                self.event("fault", f"pose {p} holder {h}: {one_line(exc)} (try {attempt + 1} of "
+                self.event("fault", f"pose {p} {where}: {one_line(exc)} (try {attempt + 1} of "
                            f"{self.options.retries + 1})", pose=p, holder=h)
             finally:
                 self.timing["measure_s"] += time.perf_counter() - t
         assert last is not None
         raise last
+
+    def _measure_pose(self) -> PoseMeasurement:
+        measure_pose = getattr(self.tracker, "measure_pose", None)
+        if measure_pose is None:
+            raise DriverError("this tracker measures SMRs only: a 6DoF probe plan needs a 6DoF tracker "
+                              "(tpi://HOST?mode=6dof)")
+        return measure_pose(self.samples)
+
+    # ---- 6DoF probe visits ---------------------------------------------------------------------------
+    def _visit_probe(self, v: int) -> None:
+        """Move, measure the probe's pose once (retried), record it: /joints, /pose, /tf, /env."""
+        plan, p = self.plan, int(self.plan.visit_pose[v])
+        q_cmd = plan.q_rad[p]
+        try:
+            self._move(q_cmd)
+            m = self._measure_retrying(p, None)
+        except (_Skip, MotionRejected, MeasurementFailed) as exc:
+            self.state.skipped[v] = one_line(exc)
+            self.event("skip", one_line(exc), visit=v, pose=p, target=int(plan.target[p]),
+                       fiducial=int(plan.fiducial[p]))
+            return
+        q_act = self._joints_checked(p, q_cmd)
+        cmd, act = floats(np.degrees(q_cmd)), floats(np.degrees(q_act))
+        self.emit("/joints", {"visit": v, "pose": p, "q_cmd_deg": cmd, "q_act_deg": act})
+        rec = {"visit": v, "pose": p, "target": int(plan.target[p]), "fiducial": int(plan.fiducial[p]),
+               "q_deg": act, "q_cmd_deg": cmd, **probe_fields(m)}
+        self.state.probe.setdefault(p, rec)
+        now = time.time_ns()
+        self.emit("/pose", rec)
+        if self.model is not None:
+            self.emit("/tf", frame_transform(self.model.fk(q_act), BASE, FLANGE, now))
+        self.emit("/tf", frame_transform(m.pose_mm, TRACKER, PROBE, now))
+        self._env(v, p, [m.weather])
+        self.n_complete += 1
+
+    # ---- weather -------------------------------------------------------------------------------------
+    def _env(self, v: int | None, p: int, weathers: list[Weather | None], **fields: object) -> None:
+        """One /env record per visit: the air as the tracker reported it with the measurements, else the
+        temperature of its status (a tracker without a weather station); nothing when it reports none."""
+        w = next((x for x in weathers if x is not None), None)
+        if w is not None:
+            rec = {"temperature_c": w.temperature_c, "pressure_mbar": w.pressure_mbar,
+                   "humidity_pct": w.humidity_pct, "source": "measurement"}
+        else:
+            try:
+                st = self.tracker.status()
+            except DriverError:
+                return  # the weather is informative: a status that fails now costs no visit
+            w = st.weather
+            if w is None and st.temperature_c is None:
+                return
+            rec = {"temperature_c": w.temperature_c if w else st.temperature_c,
+                   "pressure_mbar": w.pressure_mbar if w else None,
+                   "humidity_pct": w.humidity_pct if w else None, "source": "status"}
+        self.emit("/env", {"visit": v, "pose": p, **fields, **rec})
+
+    # ---- drift checks --------------------------------------------------------------------------------
+    def _reference(self, k: int) -> None:
+        """Reference visit k: the reference pose measured again and compared with the first (drift)."""
+        drift = self.plan.drift
+        q = np.radians(np.asarray(drift["q_deg"], dtype=float))
+        where = f"reference visit {k}"
+        try:
+            self._move(q)
+            if self.plan.sixdof:
+                m = self._measure_retrying(-1, None)
+                points, weathers, extra = m.pose_mm[None, :3, 3], [m.weather], probe_fields(m)
+            else:
+                got = [self._measure_retrying(-1, h) for h in HOLDERS]
+                points, weathers = np.array([g.point_mm for g in got]), [g.weather for g in got]
+                extra = {"std_mm": [floats(g.std_mm) for g in got]}
+        except (MotionRejected, MeasurementFailed) as exc:
+            self.event("skip", f"{where}: {one_line(exc)}", reference=k)
+            return
+        q_act = np.asarray(self.robot.read_joints(), dtype=float)
+        base = self.state.baseline()
+        now = time.time_ns()
+        rec: dict = {"k": k, "before_visit": int(drift["before_visits"][k]), "points_mm": floats(points),
+                     "q_deg": floats(np.degrees(q_act)), "time_ns": now, **extra}
+        if base is None:
+            rec |= {"baseline": True, "d_mm": floats(np.zeros(points.shape)), "rms_mm": 0.0, "max_mm": 0.0,
+                    "ok": True}
+        else:
+            d = points - np.asarray(base["points_mm"], dtype=float)
+            dist = np.linalg.norm(d, axis=-1)
+            rms, worst = float(np.sqrt(np.mean(dist ** 2))), float(dist.max())
+            ok = rms <= drift["tol_rms_mm"] and worst <= drift["tol_max_mm"]
+            rec |= {"baseline": False, "baseline_k": int(base["k"]), "d_mm": floats(d),
+                    "dt_s": (now - int(base["time_ns"])) / 1e9, "rms_mm": rms, "max_mm": worst, "ok": ok}
+        self.state.drift[k] = rec
+        self.emit("/drift", rec)
+        self._env(None, -1, weathers, reference=k)
+        if not rec["ok"]:
+            self._drifted(k, rec)
+
+    def _drifted(self, k: int, rec: dict) -> None:
+        """Out of tolerance: a drift event, then per --on-drift go on, ask the operator, or stop."""
+        tol = self.plan.drift
+        text = (f"reference visit {k}: drift {rec['rms_mm']:.3f} mm RMS, {rec['max_mm']:.3f} mm max since "
+                f"reference visit {rec['baseline_k']} ({rec['dt_s']:.0f} s); tolerance "
+                f"{tol['tol_rms_mm']:g} mm RMS, {tol['tol_max_mm']:g} mm max")
+        self.event("drift", text, reference=k, rms_mm=rec["rms_mm"], max_mm=rec["max_mm"],
+                   action=self.options.on_drift)
+        if self.options.on_drift == "pause":
+            self._ask(f"{text}: check the tracker (warm-up, re-home, re-register), press Enter to go on")
+        elif self.options.on_drift == "stop":
+            raise DriftStop(f"{text} (--on-drift stop)")
 
     def _robot_reconnect_count(self) -> int:
         return int(getattr(self.robot, "reconnects", 0) or 0)
@@ -375,13 +551,18 @@ class Engine:
             return where + " (wrong holder, or SMR knocked?)"
         return None
 
-    def _record(self, v: int, p: int, q_cmd: np.ndarray, got: dict[int, Measurement]) -> None:
-        q_act = np.asarray(self.robot.read_joints(), dtype=float)  # after measuring: the arm is still
+    def _joints_checked(self, p: int, q_cmd: np.ndarray) -> np.ndarray:
+        """The joints read back (after measuring: the arm is still), a fault event when off the command."""
+        q_act = np.asarray(self.robot.read_joints(), dtype=float)
         err = np.abs(q_act - q_cmd)
         if np.degrees(err.max()) > self.options.joint_tol_deg:
             j = int(err.argmax())
             self.event("fault", f"pose {p}: joint {j + 1} is {np.degrees(err[j]):.4f} deg from its commanded "
                        f"value (tolerance {self.options.joint_tol_deg:g})", pose=p, check="joints")
+        return q_act
+
+    def _record(self, v: int, p: int, q_cmd: np.ndarray, got: dict[int, Measurement]) -> None:
+        q_act = self._joints_checked(p, q_cmd)
         cmd, act = floats(np.degrees(q_cmd)), floats(np.degrees(q_act))
         self.emit("/joints", {"visit": v, "pose": p, "q_cmd_deg": cmd, "q_act_deg": act})
         for h, m in got.items():
@@ -395,6 +576,8 @@ class Engine:
         now = time.time_ns()
         if self.model is not None:
             self.emit("/tf", frame_transform(self.model.fk(q_act), "base", "flange", now))
+        if got:
+            self._env(v, p, [m.weather for m in got.values()])
         if self.state.complete(p) and len(got) > 0:
             self.n_complete += 1
             self._pose_done(p, now)

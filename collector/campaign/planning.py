@@ -39,6 +39,7 @@ PATTERN_DIR = Path(__file__).resolve().parent.parent / "formats" / "presets" / "
 _CAPS = MotionLimits(np.zeros(1), np.zeros(1))  # the guard's default speed/acceleration caps
 MAX_SPEED_DEG_S = float(np.degrees(_CAPS.max_speed_rad_s))
 MAX_ACCEL_DEG_S2 = float(np.degrees(_CAPS.max_accel_rad_s2))
+PROBES = ("3d", "6dof")
 SELECTION_MARGIN_DEG = 2.0  # sample_plan keeps targets visible with this much acceptance angle to spare
 
 
@@ -71,6 +72,12 @@ class Options:
     path_step_deg: float = plan_checks.PATH_STEP_DEG
     optimize: bool = True
     start_deg: list[float] | None = None
+    probe: str = "3d"  # 3d: SMRs in the plate's holders; 6dof: a 6DoF probe, one measurement per pose
+    tool_mm: list[float] | None = None  # 6dof: probe frame -> end-effector frame [x, y, z, rx, ry, rz deg]
+    drift_check: str | None = None  # every:N-targets | every:M-min
+    reference_deg: list[float] | None = None  # the drift checks' reference pose (default: the first pose)
+    drift_tol_rms_mm: float = cplan.DRIFT_TOL_RMS_MM
+    drift_tol_max_mm: float = cplan.DRIFT_TOL_MAX_MM
     warnings: list[str] = field(default_factory=list)
 
     def capped(self) -> Options:
@@ -94,7 +101,29 @@ class Options:
             self.accel_deg_s2 = MAX_ACCEL_DEG_S2
         if not (np.isfinite(self.mount_clearance_mm) and 0 <= self.mount_clearance_mm <= 1e5):
             raise UserError(f"--mount-clearance-mm must be 0..100000, got {self.mount_clearance_mm}")
+        if self.probe not in PROBES:
+            raise UserError(f"--probe must be one of {', '.join(PROBES)}, got {self.probe!r}")
+        if self.tool_mm is not None and self.probe != "6dof":
+            raise UserError("--tool-mm declares a 6DoF probe's tool offset: give it with --probe 6dof")
+        if self.probe == "6dof" and self.order != "target":
+            raise UserError("--order holder moves one SMR between holders: a 6DoF probe plan has no holders")
+        if self.drift_check is not None:
+            try:
+                cplan.parse_drift_every(self.drift_check)
+            except ValueError as exc:
+                raise UserError(str(exc)) from None
+            if self.probe == "3d" and self.smrs == 1:
+                raise UserError("drift checks re-measure the three SMRs at the reference pose: they need "
+                                "--smr auto (or --probe 6dof)")
+        if not (self.drift_tol_rms_mm > 0 and self.drift_tol_max_mm > 0):
+            raise UserError("--drift-tol-mm must be > 0")
         return self
+
+    def probe_entry(self) -> dict:
+        """The plan's `probe` entry: {} for SMRs."""
+        if self.probe != "6dof":
+            return {}
+        return {"kind": "6dof", **({"tool_mm": list(map(float, self.tool_mm))} if self.tool_mm else {})}
 
 
 def smr_count(mode: str) -> int:
@@ -396,7 +425,8 @@ def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, patte
             envelope_margin_rad=np.radians(opts.envelope_margin_deg),
             start_rad=start, optimize=opts.optimize, sample_rate_hz=opts.sample_rate_hz,
             smr_move_s=opts.smr_move_s if opts.smrs == 1 else 0.0,
-            extra=(extra or {}) | setup.info | {"smr": "manual" if opts.smrs == 1 else "auto"})
+            extra=(extra or {}) | setup.info | {"smr": "manual" if opts.smrs == 1 else "auto"},
+            probe=opts.probe_entry())
     except ValueError as exc:
         raise UserError(str(exc)) from None
     plan.estimate["smrs"] = opts.smrs
@@ -404,6 +434,13 @@ def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, patte
     cs = CheckSetup.of(setup, opts)
     plan.check_setup = cs.to_json()
     plan.checks = plan_checks.checks_json(plan_checks_of(model, plan, cs))
+    if opts.drift_check is not None:
+        q_ref = None if opts.reference_deg is None else np.radians(opts.reference_deg)
+        try:
+            plan = cplan.with_drift_checks(plan, opts.drift_check, q_ref, opts.drift_tol_rms_mm,
+                                           opts.drift_tol_max_mm, model)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
     return plan
 
 
@@ -616,6 +653,10 @@ def _structure_problems(plan: Plan) -> tuple[list[str], bool]:
                    f"{off[p]:.6g}° from its target + pattern row {plan.fiducial[p]}")
     if (off > POSE_TOL_DEG).sum() > 5:
         out.append(f"... {(off > POSE_TOL_DEG).sum()} poses differ from their target + pattern row in all")
+    if plan.sixdof:
+        if sorted(int(p) for p in plan.visit_pose) != list(range(plan.n_poses)):
+            out.append("visits do not measure every pose of the 6DoF probe plan exactly once")
+        return out, False
     measured = sorted((int(p), int(h)) for p, hs in zip(plan.visit_pose, plan.visit_holders, strict=True)
                       for h in hs)
     if measured != [(p, h) for p in range(plan.n_poses) for h in cplan.HOLDERS]:
@@ -647,6 +688,8 @@ def _envelope_problems(plan: Plan, model: RobotModel, cs: CheckSetup | None) -> 
     if cs is None:
         return out
     box = q if cs.start_deg is None else np.concatenate([q, np.asarray(cs.start_deg)[None]])
+    if plan.drift:  # the reference pose of the drift checks is visited too
+        box = np.concatenate([box, np.asarray(plan.drift["q_deg"], dtype=float)[None]])
     m = cs.envelope_margin_deg
     d_lo = np.maximum(box.min(axis=0) - m, np.degrees(model.lower_rad))
     d_hi = np.minimum(box.max(axis=0) + m, np.degrees(model.upper_rad))
@@ -707,11 +750,21 @@ def summary(plan: Plan) -> dict:
     groups = [np.arange(k * F1, (k + 1) * F1) for k in range(len(plan.target_id))]
     _, other_vh = cplan.visits_for(other, groups)
     moves = est.get("smr_moves", cplan.smr_moves(plan.visit_holders))
-    actions = [f"{moves} SMR placements with one hand-moved SMR (order {plan.order}; "
+    if plan.sixdof:
+        moves = 0
+    actions = ["no SMR moves: a 6DoF probe on the flange, one measurement per pose"] if plan.sixdof else [
+        f"{moves} SMR placements with one hand-moved SMR (order {plan.order}; "
                f"order {other}: {cplan.smr_moves(other_vh)})"
                if est.get("smrs", 1) == 1 else "no SMR moves: three SMRs stay in their holders (--smr auto)"]
+    if plan.drift:
+        d = plan.drift
+        actions.append(f"{len(d['before_visits'])} reference visits (drift check every {d['every']}, "
+                       f"tolerance {d['tol_rms_mm']:g} mm RMS, {d['tol_max_mm']:g} mm max)")
     return {
         "robot": plan.robot["name"], "pattern": plan.pattern, "order": plan.order,
+        "probe": "6dof" if plan.sixdof else "3d", **({"tool_mm": plan.probe["tool_mm"]}
+                                                     if "tool_mm" in plan.probe else {}),
+        "drift": plan.drift or None,
         "motion": {"speed_deg_s": float(np.degrees(plan.speed_rad_s)),
                    "accel_deg_s2": float(np.degrees(plan.accel_rad_s2)), "settle_s": plan.settle_s},
         "samples": plan.samples,
@@ -736,8 +789,8 @@ def summary_lines(s: dict) -> list[str]:
     pct = 100.0 * s["travel_saved_deg"] / s["travel_unordered_deg"] if s["travel_unordered_deg"] else 0.0
     out = [
         f"{s['robot']}: {s['targets']} targets x {s['poses'] // max(s['targets'], 1)} poses "
-        f"({s['pattern']}) = {s['poses']} poses, {s['visits']} visits, {s['measurements']} SMR "
-        f"measurements (order {s['order']})",
+        f"({s['pattern']}) = {s['poses']} poses, {s['visits']} visits, {s['measurements']} "
+        f"{'6DoF probe' if s['probe'] == '6dof' else 'SMR'} measurements (order {s['order']})",
         f"estimated duration {_hms(est['duration_s'])}: motion {_hms(est['motion_s'])}, settle "
         f"{_hms(est['settle_s'])}, measuring {_hms(est['measure_s'])} ({est['sample_rate_hz']:g} Hz), "
         f"operator {_hms(est['operator_s'])} ({est['smr_move_s']:g} s per SMR move)",

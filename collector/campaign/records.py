@@ -9,11 +9,21 @@ writer, the progress display, a test's list) receive them in order. Topics and t
            one averaged SMR centre: the unit of the campaign (pose, holder); first one recorded wins
   /pose    pose, target, fiducial, q_deg, q_cmd_deg, smr_mm, std_mm, rigid_rms_mm, checks
            once per pose, when its third holder is recorded (informative: /smr is what is read back)
+           a 6DoF probe plan: once per visit, the unit of the campaign (first one recorded wins):
+           visit, pose, target, fiducial, q_deg, q_cmd_deg, position_mm, quaternion (w, x, y, z),
+           rotvec_deg, std_mm, std_deg (the tracker's, per axis), n_samples, faults
+  /env     visit, pose, temperature_c, pressure_mbar, humidity_pct, source, (reference)
+           the air at each visit as the tracker reported it: source "measurement" (with the result,
+           a weather station) or "status" (the tracker's status temperature; pressure, humidity null)
+  /drift   k, before_visit, points_mm, q_deg, time_ns, baseline, d_mm, rms_mm, max_mm, ok, (dt_s,
+           baseline_k, std_mm | the probe fields)   a reference visit (drift check): the reference pose's
+           points (three SMRs, or the probe origin) and their displacement from the first reference visit
   /event   kind, detail, (visit, pose, reason ...)     start, stop, fault, skip, operator, remeasure, plate,
            resume, and:
              tracker_fault  count, (pose, holder)      recoverable tracker-line faults (garbage, timeout)
                                                        that were retried and recovered: `count` of them
              reconnect      (device, attempts)         the robot link was lost and re-established
+             drift          reference, rms_mm, max_mm, action   a drift check out of tolerance
   /tf      foxglove.FrameTransform (metres) for Foxglove, one tree rooted at "base" (each frame has one
            parent): base -> flange (the engine, per visit), tracker -> plate (the engine, per pose), and
            at the start of each segment (the writer, from the plan and the session's calibration):
@@ -32,11 +42,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 BASE, FLANGE, TRACKER, PLATE, PLATE_CALIBRATED = "base", "flange", "tracker", "plate", "plate_calibrated"
-TOPICS = ("/joints", "/samples", "/smr", "/pose", "/event", "/tf")
+PROBE = "probe"
+TOPICS = ("/joints", "/samples", "/smr", "/pose", "/env", "/drift", "/event", "/tf")
 CHECKPOINT = "checkpoint"
 SCHEMAS = {
     "/joints": "localcal.Joints", "/samples": "localcal.Samples", "/smr": "localcal.SmrPoint",
-    "/pose": "localcal.Pose", "/event": "localcal.Event", "/tf": "foxglove.FrameTransform",
+    "/pose": "localcal.Pose", "/env": "localcal.Environment", "/drift": "localcal.DriftCheck",
+    "/event": "localcal.Event", "/tf": "foxglove.FrameTransform",
 }
 _VEC3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
 _NUMS = {"type": "array", "items": {"type": "number"}}
@@ -53,8 +65,23 @@ JSON_SCHEMAS: dict[str, dict] = {
     "/pose": {"type": "object", "properties": {
         "pose": {"type": "integer"}, "target": {"type": "integer"}, "fiducial": {"type": "integer"},
         "q_deg": _NUMS, "q_cmd_deg": _NUMS, "smr_mm": {"type": "array", "items": _VEC3},
-        "std_mm": {"type": "array", "items": _VEC3}, "rigid_rms_mm": {"type": ["number", "null"]},
-        "checks": {"type": "object"}}},
+        "std_mm": {"oneOf": [{"type": "array", "items": _VEC3}, _VEC3]},
+        "rigid_rms_mm": {"type": ["number", "null"]}, "checks": {"type": "object"},
+        "visit": {"type": "integer"}, "position_mm": _VEC3,
+        "quaternion": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
+        "rotvec_deg": _VEC3, "std_deg": _VEC3, "n_samples": {"type": "integer"},
+        "faults": {"type": "array", "items": {"type": "string"}}}},
+    "/env": {"type": "object", "properties": {
+        "visit": {"type": ["integer", "null"]}, "pose": {"type": "integer"},
+        "temperature_c": {"type": ["number", "null"]}, "pressure_mbar": {"type": ["number", "null"]},
+        "humidity_pct": {"type": ["number", "null"]}, "source": {"enum": ["measurement", "status"]},
+        "reference": {"type": "integer"}}},
+    "/drift": {"type": "object", "properties": {
+        "k": {"type": "integer"}, "before_visit": {"type": "integer"},
+        "points_mm": {"type": "array", "items": _VEC3}, "q_deg": _NUMS, "time_ns": {"type": "integer"},
+        "baseline": {"type": "boolean"}, "d_mm": {"type": "array", "items": _VEC3},
+        "rms_mm": {"type": "number"}, "max_mm": {"type": "number"}, "ok": {"type": "boolean"},
+        "dt_s": {"type": "number"}, "baseline_k": {"type": "integer"}}},
     "/event": {"type": "object", "properties": {"kind": {"type": "string"}, "detail": {"type": "string"}}},
     "/tf": {
         "title": "foxglove.FrameTransform", "type": "object",
@@ -89,6 +116,31 @@ def frame_transform(T: np.ndarray, parent: str, child: str, time_ns: int) -> dic
         "translation": {"x": float(t[0]), "y": float(t[1]), "z": float(t[2])},
         "rotation": {"x": float(x), "y": float(y), "z": float(z), "w": float(w)},
     }
+
+
+def probe_fields(m: object) -> dict:
+    """The /pose fields of a 6DoF PoseMeasurement (drivers.base): position, quaternion (w, x, y, z),
+    rotation vector (deg), std (mm, deg), samples, faults."""
+    from scipy.spatial.transform import Rotation
+
+    T = np.asarray(m.pose_mm, dtype=float)  # type: ignore[attr-defined]
+    rot = Rotation.from_matrix(T[:3, :3])
+    x, y, z, w = rot.as_quat()
+    return {"position_mm": floats(T[:3, 3]), "quaternion": [float(w), float(x), float(y), float(z)],
+            "rotvec_deg": floats(np.degrees(rot.as_rotvec())), "std_mm": floats(m.std_mm),  # type: ignore
+            "std_deg": floats(m.std_deg), "n_samples": int(m.n_samples),  # type: ignore[attr-defined]
+            "faults": list(m.faults)}  # type: ignore[attr-defined]
+
+
+def probe_pose(rec: dict) -> np.ndarray:
+    """The probe's pose (4, 4) mm in the tracker frame from a 6DoF /pose record."""
+    from scipy.spatial.transform import Rotation
+
+    w, x, y, z = rec["quaternion"]
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([x, y, z, w]).as_matrix()
+    T[:3, 3] = rec["position_mm"]
+    return T
 
 
 def floats(a: object) -> list:

@@ -66,7 +66,7 @@ def _run_held(session: Session, folder: Path, robot_url: str, tracker_url: str, 
               confirm: Callable[[str], bool] | None, force: bool) -> RunOutcome:
     rec = session.read()
     n_done = len(session.complete_poses(rec))
-    if rec.state.smr and not resume:
+    if rec.state.measured and not resume:
         raise UserError(
             f"{folder}: already holds {n_done} of {session.plan.n_poses} poses complete "
             f"({len(rec.state.smr)} SMR measurements in {len(rec.segments)} segment(s)); continue with "

@@ -36,13 +36,15 @@ from pathlib import Path
 
 import numpy as np
 
-from calib import triplet
+from calib import drift as cdrift
+from calib import se3, triplet
 from calib.dataset import PoseSet
 from calib.fileio import read_json, write_atomic
 from calib.plan import HOLDERS, PLAN_FILE, Plan, load_plan, save_plan
 from calib.table import software_version
 from collector.campaign.engine import CampaignState
 from collector.campaign.mcap_io import RepairFailed, Segment, incomplete, read_segment, repair_segment
+from collector.campaign.records import probe_pose
 from collector.errors import UserError
 
 SESSION_SCHEMA = "localcal.session"
@@ -66,6 +68,7 @@ class Recording:
     segments: list[Segment]
     events: list[dict] = field(default_factory=list)  # with "segment": file name
     duplicates: int = 0  # (pose, holder) records seen again after the first (ignored)
+    env: list[dict] = field(default_factory=list)  # every /env record (the weather at each visit)
 
 
 class Session:
@@ -249,27 +252,55 @@ class Session:
         return [p for p in range(self.plan.n_poses) if rec.state.complete(p)]
 
     # ---- products ------------------------------------------------------------------------------------
-    def pose_set(self, rec: Recording | None = None) -> PoseSet:
-        """Every complete pose, in plan order, as read_campaign_csv would give it (Procrustes plate)."""
+    def pose_set(self, rec: Recording | None = None, *, drift_correct: bool = False) -> PoseSet:
+        """Every complete pose, in plan order, as read_campaign_csv (SMRs: Procrustes plate) or
+        read_6dof_csv (a 6DoF probe: its pose, the plan's tool offset applied) would give it.
+        drift_correct: remove the drift measured by the reference visits, linear in time between them
+        (calib.drift); meta["drift"] says what was removed. Without reference visits it is an error."""
         rec = rec or self.read()
         poses = self.complete_poses(rec)
         if not poses:
             raise UserError(f"{self.folder}: no complete pose recorded yet (run `localcal run` on it)")
+        idx = np.array(poses)
+        name = self.plan.robot.get("name")  # the model of the plan: build/eval need no --robot
+        drift = drift_info(rec.state, self.plan)
+        if drift_correct and drift is None:
+            raise UserError(f"{self.folder}: --drift-correct needs reference visits (plan --drift-check), "
+                            "at least two of them recorded")
+        if self.plan.sixdof:
+            recs = [rec.state.probe[p] for p in poses]
+            q = np.radians([r["q_deg"] for r in recs])
+            S = np.array([probe_pose(r) for r in recs])
+            if drift_correct:
+                t = np.array([r.get("time_ns", 0) for r in recs], dtype=float) / 1e9
+                S[:, :3, 3] = cdrift.remove(S[:, :3, 3], t, drift["t_s"], drift["offset_mm"])
+            tool = self.plan.probe.get("tool_mm")
+            if tool is not None:
+                S = S @ se3.from_rotvec(np.radians(tool[3:]), tool[:3])
+            meta = {"format": "6dof", "robot": name, "model": name, "probe": dict(self.plan.probe)}
+            if drift is not None:
+                meta["drift"] = drift | {"corrected": bool(drift_correct)}
+            return PoseSet(q, S, self.plan.target[idx], self.plan.fiducial[idx], source=str(self.folder),
+                           meta=meta)
         smr = rec.state.smr
         q = np.radians([smr[(p, 1)]["q_act_deg"] for p in poses])
         P = np.array([[smr[(p, h)]["point_mm"] for h in HOLDERS] for p in poses], dtype=float)
+        if drift_correct:
+            t = np.array([[smr[(p, h)].get("time_ns", 0) for h in HOLDERS] for p in poses],
+                         dtype=float) / 1e9
+            P = cdrift.remove(P, t, drift["t_s"], drift["offset_mm"])
         plate = triplet.PlateGeometry.from_measurements(P)
         S, rms = triplet.register(plate, P)
-        idx = np.array(poses)
-        name = self.plan.robot.get("name")  # the model of the plan: build/eval need no --robot
         meta = {"format": "campaign", "register_rms_mm": np.asarray(rms), "plate": plate, "robot": name,
                 "model": name}
+        if drift is not None:
+            meta["drift"] = drift | {"corrected": bool(drift_correct)}
         return PoseSet(q, S, self.plan.target[idx], self.plan.fiducial[idx], P, source=str(self.folder),
                        meta=meta)
 
     def status(self, rec: Recording) -> str:
         """empty | partial | complete (every planned pose measured; skipped visits are still to do)."""
-        if not rec.state.smr and not rec.state.skipped:
+        if not rec.state.measured and not rec.state.skipped:
             return "empty"
         return "complete" if not rec.state.todo(self.plan, with_skipped=True) else "partial"
 
@@ -320,7 +351,19 @@ def merge(segments: list[Segment], n_poses: int, plate: triplet.PlateGeometry | 
                 if key in state.smr:
                     rec.duplicates += 1
                 else:
-                    state.smr[key] = r.data
+                    state.smr[key] = {**r.data, "time_ns": r.time_ns}
+            elif r.topic == "/pose" and "position_mm" in r.data:  # a 6DoF probe pose: the unit record
+                p = r.data.get("pose")
+                if not (isinstance(p, int) and 0 <= p < n_poses):
+                    continue
+                if p in state.probe:
+                    rec.duplicates += 1
+                else:
+                    state.probe[p] = {**r.data, "time_ns": r.time_ns}
+            elif r.topic == "/drift" and isinstance(r.data.get("k"), int):
+                state.drift.setdefault(int(r.data["k"]), r.data)
+            elif r.topic == "/env":
+                rec.env.append(r.data)
             elif r.topic == "/event":
                 rec.events.append({**r.data, "segment": seg.path.name})
                 if r.data.get("kind") == "skip" and isinstance(r.data.get("visit"), int):
@@ -391,9 +434,45 @@ def plate_file_holders(path: Path) -> list[list[float]]:
     return holders.tolist()
 
 
-def read_poses(folder: Path) -> PoseSet:
-    """Every complete pose recorded in a session folder, as the engine's PoseSet."""
-    return Session.open(folder).pose_set()
+def read_poses(folder: Path, drift_correct: bool = False) -> PoseSet:
+    """Every complete pose recorded in a session folder, as the engine's PoseSet (drift removed on ask)."""
+    return Session.open(folder).pose_set(drift_correct=drift_correct)
+
+
+def drift_info(state: CampaignState, plan: Plan) -> dict | None:
+    """The drift the reference visits measured, for correction and reports: per reference visit its time
+    (s since the first), mean offset of its points from the first (mm), RMS and max; None with fewer
+    than two recorded."""
+    if len(state.drift) < 2:
+        return None
+    recs = [state.drift[k] for k in sorted(state.drift)]
+    t0 = int(recs[0]["time_ns"])
+    t = np.array([(int(r["time_ns"]) - t0) / 1e9 for r in recs])
+    base = np.asarray(recs[0]["points_mm"], dtype=float)
+    offsets = np.array([np.asarray(r["points_mm"], dtype=float) - base for r in recs])  # (R, m, 3)
+    mean = offsets.mean(axis=1)
+    dist = np.linalg.norm(offsets, axis=-1)
+    return {"t0_ns": t0, "t_s": t + t0 / 1e9, "offset_mm": mean,
+            "reference_visits": [{"k": int(r["k"]), "t_s": float(ti), "offset_mm": floats_of(m),
+                                  "rms_mm": float(np.sqrt(np.mean(d ** 2))), "max_mm": float(d.max()),
+                                  "ok": bool(r.get("ok", True))}
+                                 for r, ti, m, d in zip(recs, t, mean, dist, strict=True)],
+            "max_offset_mm": float(np.linalg.norm(mean, axis=-1).max()),
+            "tolerance_mm": {"rms": plan.drift.get("tol_rms_mm"), "max": plan.drift.get("tol_max_mm")}}
+
+
+def floats_of(a: np.ndarray) -> list[float]:
+    return [float(x) for x in np.asarray(a, dtype=float).reshape(-1)]
+
+
+def env_range(env: list[dict]) -> dict:
+    """The range of the weather over the campaign's /env records: {quantity: {min, max, n}} (null when
+    never reported)."""
+    out: dict = {}
+    for key in ("temperature_c", "pressure_mbar", "humidity_pct"):
+        vals = [float(e[key]) for e in env if isinstance(e.get(key), int | float)]
+        out[key] = {"min": min(vals), "max": max(vals), "n": len(vals)} if vals else None
+    return out
 
 
 def _count(e: dict) -> int:
@@ -450,12 +529,27 @@ def info(folder: Path) -> dict:
         "skipped": [{"visit": v, "pose": int(plan.visit_pose[v]), "reason": r}
                     for v, r in sorted(rec.state.skipped.items()) if v in to_do],
         "counts": event_counts(rec.events),
+        "probe": "6dof" if plan.sixdof else "3d",
+        "env": env_range(rec.env),
+        "drift": _drift_summary(rec.state, plan),
         "segments": segs,
         "faults": [{k: e.get(k) for k in ("segment", "kind", "detail", "pose", "count") if k in e}
                    for e in rec.events if e.get("kind") in REPORTED_KINDS],
         "operator": s.meta.get("operator"), "cell": s.meta.get("cell"),
         "software_version": s.meta.get("software_version"),
     }
+
+
+def _drift_summary(state: CampaignState, plan: Plan) -> dict | None:
+    """session info's drift: reference visits planned / recorded, out of tolerance, the largest offset."""
+    if not plan.drift:
+        return None
+    d = drift_info(state, plan)
+    return {"every": plan.drift.get("every"), "planned": len(plan.drift.get("before_visits", [])),
+            "recorded": len(state.drift), "out_of_tolerance": sum(not r.get("ok", True)
+                                                                  for r in state.drift.values()),
+            "max_rms_mm": max((float(r.get("rms_mm", 0.0)) for r in state.drift.values()), default=None),
+            "max_offset_mm": d["max_offset_mm"] if d else None}
 
 
 def _is_live(path: Path, held: tuple[int, int] | None) -> bool:

@@ -26,7 +26,8 @@ def _emit_json(obj: object) -> None:
 def run(
     session: Annotated[Path, SESSION_ARG],
     robot: Annotated[str, typer.Option(help="robot URL: fake, ur://HOST")],
-    tracker: Annotated[str, typer.Option(help="tracker URL: fake, serial:PORT")],
+    tracker: Annotated[str, typer.Option(help="tracker URL: fake, serial:PORT, tpi://HOST[:PORT] (a Leica "
+                                         "emScon server; a 6DoF probe plan opens it with mode=6dof)")],
     smr: Annotated[str, typer.Option(
         help="auto: three SMRs on the plate; manual: the operator moves one")] = "auto",
     samples: Annotated[int | None, typer.Option(min=1, max=100_000, help="tracker samples averaged per SMR "
@@ -44,6 +45,9 @@ def run(
                                       "the question")] = False,
     force: Annotated[bool, typer.Option("--force", help="run a plan whose checks failed (written with "
                                         "`plan --force`); its failures are printed and recorded")] = False,
+    on_drift: Annotated[str, typer.Option(
+        help="a drift check (plan --drift-check) out of tolerance: record (an event, go on) | pause (ask "
+        "the operator: re-home, re-register) | stop (resume goes on)")] = "record",
     json_out: Annotated[bool, JSON_OPT] = False,
 ) -> None:
     """Run the campaign of SESSION: move, settle, measure every pose; every completed pose is on disk.
@@ -52,13 +56,16 @@ def run(
     before the first move; a real robot is driven only after --yes or 'y' typed at the terminal."""
     from rich.console import Console
 
-    from collector.campaign.engine import SMR_MODES, RunOptions
+    from collector.campaign.engine import ON_DRIFT, SMR_MODES, RunOptions
     from collector.campaign.progress import ProgressDisplay, render_summary
     from collector.campaign.runner import run_session
     from collector.reporting import report
 
     if smr not in SMR_MODES:
         raise UserError(f"--smr must be one of {', '.join(SMR_MODES)}, got {smr!r}")
+    if on_drift not in ON_DRIFT:
+        raise UserError(f"--on-drift must be one of {', '.join(ON_DRIFT)}, got {on_drift!r}")
+    tracker = tracker_for_plan(tracker, session, plan)
     meta: dict = {}
     if plate is not None:
         from collector.campaign.session import plate_file_holders
@@ -77,7 +84,7 @@ def run(
     console = Console(stderr=True, soft_wrap=True)
     confirm = confirm_real_robot(yes, "run the campaign of " + str(session).replace("{", "{{")
                                  + " on the REAL robot at {host}? The arm moves on its own")
-    options = RunOptions(smr=smr, samples=samples, retries=retries)
+    options = RunOptions(smr=smr, samples=samples, retries=retries, on_drift=on_drift)
     with ProgressDisplay(console) as display:
         out = run_session(session, robot, tracker, plan=plan, options=options, resume=resume,
                           prompt=display.ask, subscribers=(display,), cell=in_process, meta=meta,
@@ -100,6 +107,21 @@ def run(
     if res.interrupted:
         sys.exit(130)
     sys.exit(1)
+
+
+def tracker_for_plan(tracker: str, session: Path, plan: Path | None) -> str:
+    """A tpi:// URL without mode= opens in 3d: for a 6DoF probe plan, mode=6dof is added."""
+    if not tracker.startswith("tpi://") or "mode=" in tracker:
+        return tracker
+    from calib.plan import PLAN_FILE, load_plan
+
+    try:
+        sixdof = load_plan(plan or session / PLAN_FILE).sixdof
+    except (OSError, ValueError):
+        return tracker  # the run reports the plan's problem itself
+    if not sixdof:
+        return tracker
+    return tracker + ("&" if "?" in tracker else "?") + "mode=6dof"
 
 
 @session_app.command("info")
@@ -134,6 +156,28 @@ def session_info(session: Annotated[Path, SESSION_ARG], json_out: Annotated[bool
                    f"{s['tracker_faults_retried']}, reconnects {s['reconnects']}")
     for s in d["skipped"]:
         typer.echo(f"  skipped visit {s['visit']} (pose {s['pose']}): {s['reason']}")
+    for line in env_lines(d["env"]) + drift_lines(d["drift"]):
+        typer.echo(line)
+
+
+def env_lines(env: dict) -> list[str]:
+    """The weather's range over the campaign, one line (nothing when the tracker reported none)."""
+    parts = [f"{name} {v['min']:.{dec}f}..{v['max']:.{dec}f} {unit}"
+             for key, name, unit, dec in (("temperature_c", "air", "°C", 2), ("pressure_mbar", "pressure",
+                                                                              "mbar", 1),
+                                          ("humidity_pct", "humidity", "%RH", 0))
+             if (v := env.get(key))]
+    n = max((v["n"] for v in env.values() if v), default=0)
+    return [f"weather over {n} visits: " + ", ".join(parts)] if parts else []
+
+
+def drift_lines(drift: dict | None) -> list[str]:
+    if not drift:
+        return []
+    worst = drift["max_rms_mm"]
+    return [f"drift checks every {drift['every']}: {drift['recorded']} of {drift['planned']} reference "
+            f"visits, {drift['out_of_tolerance']} out of tolerance"
+            + (f", largest {worst:.3f} mm RMS" if worst is not None else "")]
 
 
 @session_app.command("verify")
@@ -177,12 +221,13 @@ def session_export_csv(
     out: Annotated[Path, typer.Option("--out", "-o", help="campaign CSV to write (overwritten)")],
     json_out: Annotated[bool, JSON_OPT] = False,
 ) -> None:
-    """The campaign CSV of every complete pose (what import / build / eval read), in plan order."""
+    """The campaign CSV of every complete pose (what import / build / eval read), in plan order; a 6DoF
+    probe session: the canonical 6-DOF CSV (the plan's tool offset applied)."""
     from collector.campaign.session import read_poses
-    from collector.formats.importers import write_campaign_csv
+    from collector.formats.importers import write_6dof_csv, write_campaign_csv
 
     poses = read_poses(session)
-    write_campaign_csv(poses, out)
+    (write_campaign_csv if poses.smr_mm is not None else write_6dof_csv)(poses, out)
     if json_out:
         _emit_json({"session": str(session), "out": str(out), "poses": len(poses)})
     else:

@@ -18,7 +18,9 @@ def demo(
     robot: Annotated[str | None, typer.Option(
         help="robot URL (with --tracker): devices already running, e.g. ur://127.0.0.N of `sim cell`"
     )] = None,
-    tracker: Annotated[str | None, typer.Option(help="tracker URL, e.g. serial:/dev/pts/N")] = None,
+    tracker: Annotated[str | None, typer.Option(
+        help="tracker URL, e.g. serial:/dev/pts/N; or tpi alone: the started `sim cell` serves the emScon "
+        "TPI emulator and the demo measures through the tpi:// client")] = None,
     cell: Annotated[Path | None, typer.Option(
         help="cell TOML (the one `localcal sim` was started with)")] = None,
     in_process: Annotated[bool, typer.Option("--in-process", help="in-process fakes, instant motion "
@@ -29,8 +31,10 @@ def demo(
     """The whole job: plan, run (through `localcal sim cell` by default), build, eval, corrected moves."""
     from collector.services.demo import run_demo
 
-    run_demo(out, n_targets=targets, seed=seed, n_samples=samples, robot_url=robot, tracker_url=tracker,
-             cell_config=cell, in_process=in_process, time_scale=time_scale)
+    sim_tracker = "tpi" if tracker == "tpi" else "serial"
+    run_demo(out, n_targets=targets, seed=seed, n_samples=samples, robot_url=robot,
+             tracker_url=None if tracker == "tpi" else tracker, cell_config=cell, in_process=in_process,
+             time_scale=time_scale, sim_tracker=sim_tracker)
 
 
 def register(app: typer.Typer) -> None:

@@ -65,6 +65,19 @@ def cmd_plan(
     mount_clearance_mm: Annotated[float, typer.Option(
         min=0.0, max=1e5, help="clearance of the link capsules and the plate over the robot's mounting "
         "plane (z = 0 of the base), at every pose and along every joint path")] = 50.0,
+    probe: Annotated[str, typer.Option(
+        help="3d: SMRs in the plate's holders | 6dof: a 6DoF probe (T-Mac style) on the flange, one "
+        "measurement per pose, its frame the end-effector frame")] = "3d",
+    tool_mm: Annotated[str | None, typer.Option(
+        help="--probe 6dof: declared tool offset probe frame -> end-effector frame 'x,y,z,rx,ry,rz' (mm, "
+        "rotation vector deg)")] = None,
+    drift_check: Annotated[str | None, typer.Option(
+        help="every:N-targets | every:M-min: reference visits (the reference pose measured again, compared "
+        "with its first measurement), first at the start, last at the end")] = None,
+    reference_pose: Annotated[str | None, typer.Option(
+        help="the drift checks' reference pose 'q1,...,qN' (deg) [default: the plan's first pose]")] = None,
+    drift_tol_mm: Annotated[str, typer.Option(
+        help="drift tolerance 'RMS,MAX' (mm) over the reference points")] = "0.050,0.1",
     separator: Annotated[str, typer.Option(help="field separator of TARGETS and a pattern CSV")] = ",",
     decimal: Annotated[str, typer.Option(help="decimal mark of TARGETS and a pattern CSV: '.' or ','")] \
         = ".",
@@ -93,9 +106,13 @@ def cmd_plan(
         order=order, speed_deg_s=speed_deg_s, accel_deg_s2=accel_deg_s2, settle_s=settle_s, samples=samples,
         sample_rate_hz=sample_rate_hz, smr_move_s=smr_move_s, smrs=planning.smr_count(smr),
         envelope_margin_deg=envelope_margin_deg, optimize=not no_optimize,
-        mount_clearance_mm=mount_clearance_mm,
+        mount_clearance_mm=mount_clearance_mm, probe=probe, drift_check=drift_check,
         link_radius_mm=link_radius_mm if link_radius_mm is not None
         else (setup.view.link_radius_mm if setup.view is not None else 60.0))
+    tol = planning.parse_numbers(drift_tol_mm, 2, "--drift-tol-mm", "mm")
+    opts.drift_tol_rms_mm, opts.drift_tol_max_mm = float(tol[0]), float(tol[1])
+    if tool_mm is not None:
+        opts.tool_mm = planning.parse_numbers(tool_mm, 6, "--tool-mm", "mm, deg").tolist()
     opts.capped()
     from drivers.sim.cell import CellConfig
 
@@ -103,6 +120,11 @@ def cmd_plan(
     model = offline.resolve_model(robot, urdf, flange, cfg.model if cfg else None)
     if start_deg is not None:
         opts.start_deg = planning.parse_numbers(start_deg, model.n_joints, "--start-deg", "deg").tolist()
+    if reference_pose is not None:
+        if drift_check is None:
+            raise UserError("--reference-pose is the drift checks' pose: give --drift-check too")
+        opts.reference_deg = planning.parse_numbers(reference_pose, model.n_joints, "--reference-pose",
+                                                    "deg").tolist()
     if targets is not None:
         plan = planning.plan_from_targets(targets, model, pattern, setup, opts, separator, decimal)
     else:
@@ -110,7 +132,8 @@ def cmd_plan(
             raise UserError(f"--robot {model.name} is not the cell's robot ({cfg.model})")
         fields = {k: getattr(opts, k) for k in (
             "speed_deg_s", "accel_deg_s2", "settle_s", "samples", "sample_rate_hz", "smr_move_s", "smrs",
-            "envelope_margin_deg", "link_radius_mm", "optimize", "start_deg", "mount_clearance_mm")}
+            "envelope_margin_deg", "link_radius_mm", "optimize", "start_deg", "mount_clearance_mm", "probe",
+            "tool_mm", "drift_check", "reference_deg", "drift_tol_rms_mm", "drift_tol_max_mm")}
         plan = planning.sample_plan(cfg, sample_targets, seed, pattern=pattern, order=order, setup=setup,
                                     **fields)
     for w in opts.warnings:

@@ -2,7 +2,8 @@
 
   sim tracker  the tracker emulator on a pseudo-terminal (first stdout line: its /dev/pts/N)
   sim ur       the loopback UR controller on 127.0.0.N (ur-rtde talks to it unmodified)
-  sim cell     both on one Cell in one process (prints the two URLs to open)
+  sim cell     both on one Cell in one process (prints the two URLs to open); --tracker tpi serves the
+               TPI emulator in place of the serial tracker
   sim tpi      a Leica emScon TPI server emulator on 127.0.0.N:700 (the `tpi://` tracker)
 
 Two processes share one arm through --state FILE (the Cell's memory-mapped dynamic state).
@@ -146,20 +147,36 @@ def sim_cell(
     cell: Path = CELL_OPT,
     version: str = typer.Option("5.11.0", "--version", help="reported UR software version"),
     baud: int = typer.Option(115200, "--baud", help="nominal baud rate of the tracker pty"),
+    tracker: str = typer.Option("serial", "--tracker", help="serial: the serial tracker on a pty | tpi: "
+                                "the emScon TPI emulator on HOST:--tpi-port (3D SMRs and a 6DoF probe)"),
+    tpi_port: int = typer.Option(700, "--tpi-port", min=1, max=65535, help="TCP port of --tracker tpi"),
 ) -> None:
-    """Both devices on one Cell: prints `tracker serial:/dev/pts/N`, `robot ur://HOST`, serves till killed."""
-    from drivers.sim import ur_controller
+    """Both devices on one Cell: prints `tracker serial:/dev/pts/N` (or `tracker tpi://HOST:PORT`),
+    `robot ur://HOST`, serves till killed."""
+    from drivers.sim import tpi_emulator, ur_controller
     from drivers.sim.tracker_emulator import serve_pty
 
+    if tracker not in ("serial", "tpi"):
+        raise UserError(f"--tracker {tracker}: serial or tpi")
     check_host(host)
     the_cell = build_cell(cell, None)
-    server = serve_pty(the_cell, baud=baud).start()
+    if tracker == "tpi":
+        try:
+            emulator = tpi_emulator.TpiEmulator(the_cell)
+            server: object = tpi_emulator.TpiServer(emulator, host, tpi_port).start()
+        except OSError as exc:
+            raise UserError(f"--host {host} --tpi-port {tpi_port}: cannot listen there: "
+                            f"{exc.strerror or exc}") from None
+        url = server.url  # type: ignore[attr-defined]
+    else:
+        server = serve_pty(the_cell, baud=baud).start()
+        url = f"serial:{server.path}"  # type: ignore[attr-defined]
     try:
-        typer.echo(f"tracker serial:{server.path}")
+        typer.echo(f"tracker {url}")
         typer.echo(f"robot ur://{host}")
         ur_controller.serve(host, the_cell, version)
     finally:
-        server.close()
+        server.close()  # type: ignore[attr-defined]
 
 
 @sim_app.command("tpi")

@@ -157,14 +157,18 @@ def accuracy_rows(T_cmd: np.ndarray, T_got: np.ndarray) -> tuple[float, float, f
 
 
 @contextlib.contextmanager
-def sim_cell_process(cell_file: Path, timeout_s: float = 30.0) -> Iterator[tuple[str, str, subprocess.Popen]]:
+def sim_cell_process(cell_file: Path, timeout_s: float = 30.0, tracker: str = "serial"
+                     ) -> Iterator[tuple[str, str, subprocess.Popen]]:
     """`localcal sim cell` on a random loopback address: yields (robot URL, tracker URL, the process),
+    tracker "serial" (a pty) or "tpi" (the emScon TPI emulator on a random port of the same address),
     which is ended on exit, also on error or Ctrl-C. Its stdout is read by a thread (a select on a
     buffered pipe misses lines already read ahead), its stderr goes to a file (a pipe nobody reads fills
     up and blocks the simulator)."""
     host = f"127.{random.randint(100, 250)}.{random.randint(0, 255)}.{random.randint(2, 254)}"
     cmd = [sys.executable, "-m", "collector", "sim", "cell", "--host", host, "--cell", str(cell_file),
-           "--baud", "4000000"]
+           "--baud", "4000000", "--tracker", tracker]
+    if tracker == "tpi":
+        cmd += ["--tpi-port", str(random.randint(7000, 7999))]
     with tempfile.TemporaryFile("w+") as err:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
                                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -211,9 +215,11 @@ def _read_line(proc: subprocess.Popen, lines: queue.Queue[str], err: IO[str], pr
 def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int = 10,
              robot_url: str | None = None, tracker_url: str | None = None, console: Console | None = None,
              cell_config: Path | None = None, in_process: bool = False,
-             time_scale: float = DEFAULT_TIME_SCALE) -> dict:
+             time_scale: float = DEFAULT_TIME_SCALE, sim_tracker: str = "serial") -> dict:
     """The demo; returns its figures (also printed). cell_config: the cell TOML (of the simulators when
-    --robot/--tracker are given), so that the demo's truth (job poses, achieved errors) is theirs."""
+    --robot/--tracker are given), so that the demo's truth (job poses, achieved errors) is theirs.
+    sim_tracker: the tracker `localcal sim cell` serves, "serial" (a pty) or "tpi" (the emScon TPI
+    emulator, measured through the tpi:// client)."""
     console = console or Console()
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"--out {out_dir}: is a file, not a folder")
@@ -235,8 +241,14 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
     session_dir = out_dir / "session"
     if (session_dir / PLAN_FILE).exists():
         shutil.rmtree(session_dir)  # the demo's own previous session
+    if sim_tracker not in ("serial", "tpi"):
+        raise UserError(f"--tracker {sim_tracker}: a tracker URL, or tpi (the simulated cell's TPI emulator)")
+    if sim_tracker == "tpi" and (in_process or external):
+        raise UserError("--tracker tpi starts `localcal sim cell --tracker tpi`: not with --in-process or "
+                        "--robot")
     how = ("in-process fakes" if in_process else f"{robot_url} + {tracker_url}" if external
-           else "`localcal sim cell` (ur-rtde on loopback, tracker on a pty)")
+           else "`localcal sim cell` (ur-rtde on loopback, tracker on a pty)" if sim_tracker == "serial"
+           else "`localcal sim cell --tracker tpi` (ur-rtde on loopback, tracker over emScon TPI)")
     console.rule(f"[bold]1-2. Plan and run: {len(plan.target_id)} targets x "
                  f"{plan.n_poses // max(len(plan.target_id), 1)} poses, {model.name}, {how}")
     cell = Cell(cfg)  # the truth of the simulated cell (the simulators build the same one from cfg)
@@ -244,7 +256,8 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
         if in_process:
             robot_url, tracker_url = "fake", "fake"
         elif not external:
-            robot_url, tracker_url, _ = stack.enter_context(sim_cell_process(cell_config))
+            robot_url, tracker_url, _ = stack.enter_context(sim_cell_process(cell_config,
+                                                                             tracker=sim_tracker))
         t0 = time.perf_counter()
         with ProgressDisplay(console) as display:
             out = run_session(session_dir, robot_url, tracker_url, plan=plan, options=RunOptions(),

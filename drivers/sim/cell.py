@@ -11,7 +11,10 @@ Physics, in the order it is applied to a commanded joint vector q (encoder readi
      joints rounded to 1e-9 rad and hashed); set_joints (a teleport for tests) draws from the move counter;
   4. the tracker sees the SMR centres through Y^-1 (Y: tracker frame -> robot base), with a
      per-measurement error (point noise + ppm of range) and per-sample noise on top, drawn from
-     (seed, the move's key, holder, the how-many-th measurement of that holder since the move).
+     (seed, the move's key, holder, the how-many-th measurement of that holder since the move);
+  5. tracker drift: `[tracker] drift_mm_per_h` [x, y, z] (tracker frame) times the elapsed simulated
+     time (sim_time_s: wall time / time_scale since the state was made, or with time_scale 0 the sum
+     of the simulated move and settle times) is added to every measurement (drift_mm()).
 
 Measurement determinism: what the tracker reads at a pose depends on the pose and the measurement's rank
 there, never on how many moves or measurements came before, so a campaign resumed in a new process (or
@@ -102,6 +105,7 @@ class CellConfig:
     los_clearance_mm: float = 150.0  # the first part of the beam (near the plate) is not checked
     beam_break_probability: float = 0.0  # random beam breaks per measurement
     identity: str = "SIMTRACKER,localcal-sim,0001"
+    drift_mm_per_h: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # tracker frame drift
     # [motion]
     time_scale: float = 0.0  # wall seconds per simulated second; 0 = instantaneous
     settle_s: float = 0.3  # after motion the tracker is NOT_LOCKED this long (scaled by time_scale)
@@ -161,7 +165,7 @@ class CellConfig:
                 raise ValueError(f"{source}: {what}")
 
         for name in ("link_masses_kg", "home_deg", "holders_mm", "smr_facing", "tracker_position_mm",
-                     "tracker_rpy_deg"):
+                     "tracker_rpy_deg", "drift_mm_per_h"):
             try:
                 values = np.asarray(getattr(self, name), dtype=float)
             except (TypeError, ValueError):
@@ -172,6 +176,7 @@ class CellConfig:
         need(len(self.smr_facing) == 3 and np.linalg.norm(self.smr_facing) > 0, "bad smr_facing")
         need(len(self.tracker_position_mm) == 3, "tracker position_mm must be [x, y, z]")
         need(len(self.tracker_rpy_deg) == 3, "tracker rpy_deg must be [roll, pitch, yaw]")
+        need(len(self.drift_mm_per_h) == 3, "[tracker] drift_mm_per_h must be [x, y, z] (mm per hour)")
         need(all(m >= 0 for m in self.link_masses_kg), "[robot] link_masses_kg must be >= 0")
         for name in ("joint_offset_std_deg", "link_length_std_mm", "twist_std_deg", "compliance_deg_per_nm",
                      "repeatability_mm", "point_noise_mm", "ppm", "sample_noise_mm", "time_scale", "settle_s",
@@ -236,7 +241,7 @@ _SECTIONS = {
     "plate": {"holders_mm", "smr_facing"},
     "tracker": {"position_mm", "rpy_deg", "point_noise_mm", "ppm", "sample_noise_mm",
                 "acceptance_half_angle_deg", "min_range_mm", "max_range_mm", "link_radius_mm",
-                "los_clearance_mm", "beam_break_probability", "identity"},
+                "los_clearance_mm", "beam_break_probability", "identity", "drift_mm_per_h"},
     "motion": {"time_scale", "settle_s", "protective_stop_every", "protective_stop_probability"},
 }
 
@@ -280,11 +285,13 @@ class _State:
     """The dynamic state as a float64 vector, in memory or in a shared memory-mapped file (flock'ed)."""
 
     # magic, n, move_counter, pstop, stop_pending, t_start, duration, settle, move key, and the motion's
-    # velocity profile: accel-phase and decel-phase fractions of its duration, initial speed x duration
-    HEAD = 12
+    # velocity profile: accel-phase and decel-phase fractions of its duration, initial speed x duration;
+    # the clock when the state was made, the simulated seconds of motion and settling so far
+    HEAD = 14
 
-    def __init__(self, n: int, path: Path | None, home: np.ndarray):
+    def __init__(self, n: int, path: Path | None, home: np.ndarray, now: float = 0.0):
         self.n = n
+        self.now = now
         size = self.HEAD + 2 * n
         self._fd: int | None = None
         if path is None:
@@ -310,6 +317,7 @@ class _State:
         self.buf[self.HEAD : self.HEAD + self.n] = home
         self.buf[self.HEAD + self.n :] = home
         self.buf[1] = self.n
+        self.buf[_ORIGIN] = self.now
         self.buf[0] = _MAGIC
 
     def lock(self, exclusive: bool) -> _FileLock:
@@ -347,6 +355,7 @@ class _FileLock:
 
 # state vector slots
 _MOVES, _PSTOP, _PENDING, _T0, _DUR, _SETTLE, _KEY, _RA, _RD, _W0 = 2, 3, 4, 5, 6, 7, 8, 9, 10, 11
+_ORIGIN, _SIM_S = 12, 13
 _KEY_BITS = 52  # a key below 2**53 is exact in a float64 slot; set_joints keys are 2**52 + move counter
 
 
@@ -386,7 +395,8 @@ class Cell:
                                  cfg.max_range_mm, cfg.link_radius_mm, cfg.los_clearance_mm)
         self._Y_inv = se3.inv(self.Y)
         self.X = plate_frame(self.holders_mm)
-        self._state = _State(n, Path(shared_state) if shared_state else None, home)
+        self._state = _State(n, Path(shared_state) if shared_state else None, home, clock())
+        self._drift_rate = np.asarray(cfg.drift_mm_per_h, dtype=float) / 3600.0  # mm per simulated s
         self._beam_blocked = False
         self._measure_move = -1
         self._n_measures: dict[int, int] = {}  # holder -> measurements since move _measure_move
@@ -441,6 +451,7 @@ class Cell:
             buf[_T0] = now
             buf[_DUR] = duration * cfg.time_scale
             buf[_SETTLE] = cfg.settle_s * cfg.time_scale
+            buf[_SIM_S] += duration + cfg.settle_s
             buf[_RA] = buf[_RD] = ramp
             buf[_W0] = 0.0
             return float(buf[_DUR])
@@ -644,6 +655,21 @@ class Cell:
             self._beam_blocked = bool(blocked)
 
     # ---- tracker ------------------------------------------------------------------------
+    def sim_time_s(self) -> float:
+        """Simulated seconds since the (shared) state was made: wall time / time_scale, or with time_scale
+        0 (instant motion) the simulated durations of every move and settle so far."""
+        with self._lock, self._state.lock(False):
+            buf = self._state.buf
+            if self.config.time_scale > 0:
+                return max(0.0, (self._clock() - float(buf[_ORIGIN])) / self.config.time_scale)
+            return float(buf[_SIM_S])
+
+    def drift_mm(self) -> np.ndarray:
+        """The tracker's drift now (3,) mm in its frame: drift_mm_per_h x the simulated time."""
+        if not np.any(self._drift_rate):
+            return np.zeros(3)
+        return self._drift_rate * self.sim_time_s()
+
     def measure(
         self, holder: int, n_samples: int, rng: np.random.Generator | None = None
     ) -> tuple[np.ndarray, TrackerState]:
@@ -679,7 +705,7 @@ class Cell:
         p = se3.apply(self._Y_inv, se3.apply(T, self.holders_mm[holder - 1]))
         r = np.linalg.norm(p)
         bias = rng.normal(0.0, cfg.point_noise_mm, 3) + (p / r) * rng.normal(0.0, cfg.ppm * 1e-6 * r)
-        samples = p + bias + rng.normal(0.0, cfg.sample_noise_mm, (n_samples, 3))
+        samples = p + bias + self.drift_mm() + rng.normal(0.0, cfg.sample_noise_mm, (n_samples, 3))
         return samples, TrackerState.OK
 
     # ---- truth --------------------------------------------------------------------------

@@ -14,7 +14,8 @@ process measures what the UR simulator moved to:
   samples of Cell.measure: the result is their mean and per-sample std, as FakeTracker gives.
 - 6DoF: a probe whose frame is the plate's end-effector frame (Cell.X): pose = Y^-1 T_flange X, from the
   true flange (hidden errors, compliance, repeatability), seen when the plate's holder-1 SMR is; noise
-  per result: point_noise + sample_noise / sqrt(samples) on the position, angle_noise_deg on the rotation.
+  per result: point_noise + sample_noise / sqrt(samples) on the position, angle_noise_deg on the rotation,
+  and the cell's tracker drift (Cell.drift_mm) on the position, as on every 3D point.
 - the weather: 20 C, 1013.25 mbar, 50 %RH until SetEnvironmentParams changes it.
 
 Faults (`--faults`, parse_faults): KIND@N acts on the N-th StartMeasurement (0-based, counted over the
@@ -314,7 +315,7 @@ class TpiEmulator:
         truth = self.cell.truth()
         pose = se3.inv(truth.Y) @ truth.flange_true @ truth.X
         noise = math.hypot(cfg.point_noise_mm, cfg.sample_noise_mm / math.sqrt(k))
-        position = pose[:3, 3] + rng.normal(0.0, noise, 3)
+        position = pose[:3, 3] + rng.normal(0.0, noise, 3) + self.cell.drift_mm()
         R = pose[:3, :3] @ se3.exp_so3(rng.normal(0.0, np.radians(self.angle_noise_deg), 3))
         sp = (cfg.sample_noise_mm,) * 3
         sr = (self.angle_noise_deg,) * 3
