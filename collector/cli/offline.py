@@ -84,6 +84,10 @@ def cmd_build(
     tool: ToolOpt = None, separator: SeparatorOpt = None, decimal: DecimalOpt = None,
     force: Annotated[bool, typer.Option("--force", help="build a session with another --robot than its "
                                         "plan names")] = False,
+    drift_correct: Annotated[bool, typer.Option(
+        "--drift-correct", help="a session with drift checks: remove the tracker drift its reference visits "
+        "measured, linear in time between them, from every measurement (off by default; its effect is "
+        "printed)")] = False,
 ) -> None:
     """Build the calibration table (global + local hand-eye calibrations) and write it as JSON."""
     from calib import table as tbl
@@ -93,14 +97,24 @@ def cmd_build(
 
     importers.check_output(out, [data, mapping, plate, urdf])
     offline.check_loss(solver, loss)
-    poses = offline.load_data(data, fmt, preset, mapping, plate, tool, separator, decimal)
+    poses = offline.load_data(data, fmt, preset, mapping, plate, tool, separator, decimal,
+                              drift_correct=drift_correct)
     planned = poses.meta.get("model") if data.is_dir() else None
     if planned and (robot or urdf) and robot != planned and not force:
         raise UserError(f"{data}: the session was planned and measured for {planned}, not "
                         f"{robot or urdf}; build it with --robot {planned} (or --force to use another model)")
     model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
+    provenance: dict = {"data": str(data)}
+    if drift_correct:
+        effect = offline.drift_effect(offline.load_data(data), poses, model)
+        provenance["drift_correct"] = effect
+        b, a = effect["global_before"], effect["global_after"]
+        typer.echo(f"drift removed: up to {effect['max_drift_removed_mm']:.3f} mm (from "
+                   f"{effect['reference_visits']} reference visits, linear in time between them); global "
+                   f"residual {b['pos_rms_mm']:.4f} mm / {b['rot_rms_deg']:.5f}° before, "
+                   f"{a['pos_rms_mm']:.4f} mm / {a['rot_rms_deg']:.5f}° after")
     table = offline.build(poses, model, solver=solver, loss=loss, neighbours=neighbours,
-                          sigma_threshold_deg=sigma_threshold_deg, provenance={"data": str(data)},
+                          sigma_threshold_deg=sigma_threshold_deg, provenance=provenance,
                           corrector=corrector)
     tbl.save(table, out)
     summary = offline.table_summary(table)
@@ -125,8 +139,12 @@ def cmd_eval(
     = None,
     fmt: FormatOpt = None, preset: PresetOpt = None, mapping: MappingOpt = None, plate: PlateOpt = None,
     tool: ToolOpt = None, separator: SeparatorOpt = None, decimal: DecimalOpt = None,
+    drift_correct: Annotated[bool, typer.Option(
+        "--drift-correct", help="a session with drift checks: evaluate with its drift removed (as build)")]
+    = False,
 ) -> None:
-    """Global vs local calibration errors (the paper's comparison), or a table's stored quality."""
+    """Global vs local calibration errors (the paper's comparison), or a table's stored quality; a session
+    with drift checks adds its drift against time."""
     from collector.reporting import report
     from collector.services import offline
 
@@ -140,7 +158,8 @@ def cmd_eval(
     else:
         if with_data is not None:
             raise UserError(f"--data goes with a calibration table; {data.name} is measurement data")
-        poses = offline.load_data(data, fmt, preset, mapping, plate, tool, separator, decimal)
+        poses = offline.load_data(data, fmt, preset, mapping, plate, tool, separator, decimal,
+                                  drift_correct=drift_correct)
         model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
         result = offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed,
                                   neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg,

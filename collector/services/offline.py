@@ -72,13 +72,17 @@ def resolve_model(
 def load_data(
     path: Path, fmt: str | None = None, preset: str | None = None, mapping: Path | None = None,
     plate: Path | None = None, tool: str | None = None, separator: str | None = None,
-    decimal: str | None = None,
+    decimal: str | None = None, drift_correct: bool = False,
 ) -> PoseSet:
     """A measurement file as the command-line options describe it, or a campaign session folder.
     separator/decimal: the layout of a localcal CSV (campaign, canonical 6-DOF) split by another
-    character or written with decimal commas."""
+    character or written with decimal commas. drift_correct: a session's drift (its reference visits)
+    removed, linear in time between them."""
     if Path(path).is_dir():
-        return session.read_poses(Path(path))
+        return session.read_poses(Path(path), drift_correct=drift_correct)
+    if drift_correct:
+        raise UserError(f"{Path(path).name}: --drift-correct needs a session folder (its reference visits "
+                        "and measurement times); a CSV has neither")
     try:
         return importers.read_poses(path, fmt=fmt, preset=preset, mapping=mapping, plate=plate,
                                     tool_mm=parse_tool(tool), separator=separator, decimal=decimal)
@@ -177,6 +181,31 @@ def build(
     return tab
 
 
+def global_residual(poses: PoseSet, model: RobotModel) -> dict:
+    """The global calibration's fit over all poses: position and rotation RMS (mm, deg)."""
+    he = calibrate.global_calibration(model.fk(poses.q_rad), poses.S)
+    return {"pos_rms_mm": float(he.pos_rms_mm), "rot_rms_deg": float(np.degrees(he.rot_rms_rad))}
+
+
+def drift_effect(raw: PoseSet, corrected: PoseSet, model: RobotModel) -> dict:
+    """What --drift-correct did: the drift it removed (largest offset of a reference visit, mm) and the
+    global calibration's residual before and after."""
+    d = corrected.meta.get("drift") or {}
+    return {"max_drift_removed_mm": d.get("max_offset_mm"), "reference_visits": len(d.get("reference_visits",
+                                                                                              [])),
+            "global_before": global_residual(raw, model), "global_after": global_residual(corrected, model)}
+
+
+def drift_report(poses: PoseSet) -> dict | None:
+    """Drift against time for eval's JSON, when the data has reference visits (a session with drift
+    checks): per reference visit its time (s from the first), mean offset (mm), RMS, max, in tolerance."""
+    d = poses.meta.get("drift")
+    if not d:
+        return None
+    return {"corrected": bool(d.get("corrected")), "tolerance_mm": d.get("tolerance_mm"),
+            "max_offset_mm": d.get("max_offset_mm"), "reference_visits": d.get("reference_visits")}
+
+
 def table_summary(table: CalibrationTable) -> dict:
     """A table's stored quality: global rms, per-entry rms (median/max), flagged entries."""
     rot = np.degrees(np.asarray(table.rot_rms_rad))
@@ -247,6 +276,8 @@ def evaluate(
     out["cross_validation"] = {"auto_choice": ch.auto, "correctors": ch.cv}
     out["warnings"] = joint_warnings(poses, model) + fit_warnings(
         model.name, out["p_global_median_mm"], out["eta_global_median_deg"])
+    if (drift := drift_report(poses)) is not None:
+        out["drift"] = drift
     return out
 
 

@@ -1,0 +1,160 @@
+"""Drift checks: `plan --drift-check` inserts reference visits, the simulated tracker drifts (cell TOML
+[tracker] drift_mm_per_h), `run` catches it (a drift event; --on-drift record | pause | stop), `session
+info` and `eval --json` show it, and `build --drift-correct` gives the drift-free calibration back."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import run
+
+from calib import drift, se3, table
+from calib.plan import load_plan, parse_drift_every
+from collector.campaign.engine import Engine, RunOptions
+from collector.campaign.session import Session
+from drivers.fake import FakeRobot, FakeTracker
+from drivers.sim.cell import Cell, CellConfig
+
+pytestmark = [pytest.mark.sim, pytest.mark.timeout(180)]
+RATE_MM_PER_H = np.array([3.0, -2.0, 1.5])
+MOTION = "[motion]\ntime_scale = 0.01\nsettle_s = 0.0\n"  # simulated time = wall time / 0.01
+
+
+def test_drift_at_is_linear_between_reference_visits_and_held_outside() -> None:
+    t_ref = np.array([0.0, 10.0, 30.0])
+    off = np.array([[0.0, 0.0, 0.0], [1.0, -2.0, 0.5], [1.0, 2.0, 0.5]])
+    got = drift.drift_at([-5.0, 0.0, 5.0, 10.0, 20.0, 30.0, 99.0], t_ref, off)
+    want = [[0, 0, 0], [0, 0, 0], [0.5, -1, 0.25], [1, -2, 0.5], [1, 0, 0.5], [1, 2, 0.5], [1, 2, 0.5]]
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    P = np.ones((2, 3, 3))
+    np.testing.assert_allclose(drift.remove(P, np.full((2, 3), 5.0), t_ref, off)[0, 0], [0.5, 2.0, 0.75])
+    with pytest.raises(ValueError):
+        drift.drift_at([1.0], [2.0, 1.0], off[:2])
+
+
+@pytest.mark.parametrize(("text", "want"), [("every:2-targets", (2, "targets")),
+                                           ("every:15-min", (15, "min"))])
+def test_drift_every_parses(text: str, want: tuple) -> None:
+    assert parse_drift_every(text) == want
+
+
+@pytest.mark.parametrize("argv", [["--drift-check", "every:0-targets"], ["--drift-check", "2-targets"],
+                                  ["--drift-check", "every:3-hours"], ["--reference-pose", "1,2,3,4,5,6"],
+                                  ["--drift-check", "every:1-targets", "--reference-pose", "1,2"],
+                                  ["--drift-check", "every:1-targets", "--smr", "manual"],
+                                  ["--drift-check", "every:1-targets", "--drift-tol-mm", "0,0.1"]])
+def test_bad_drift_options_are_one_line(argv: list[str], capsys: pytest.CaptureFixture) -> None:
+    code, _, err = run(["plan", "--sample-targets", "1", "--dry-run", *argv], capsys)
+    assert code != 0 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+
+
+def _plans(tmp_path: Path, capsys: pytest.CaptureFixture) -> tuple[Path, Path]:
+    """One plan with drift checks after every target, in two session folders (drifting, drift-free)."""
+    a = tmp_path / "drifting"
+    code, out, err = run(["plan", "--sample-targets", "2", "--seed", "3", "--samples", "2", "--settle-s", "0",
+                          "--drift-check", "every:1-targets", "-o", str(a)], capsys)
+    assert code == 0, err
+    assert "3 reference visits (drift check every 1-targets, tolerance 0.05 mm RMS, 0.1 mm max)" in out
+    plan = load_plan(a / "plan.json")
+    assert plan.drift["before_visits"] == [0, 17, 34]
+    assert np.allclose(plan.drift["q_deg"], np.degrees(plan.q_rad[0]))  # default: the first pose
+    b = tmp_path / "free"
+    b.mkdir()
+    shutil.copy(a / "plan.json", b / "plan.json")
+    return a, b
+
+
+def test_a_drifting_tracker_is_caught_and_drift_correct_gives_the_drift_free_calibration(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    drifting, free = _plans(tmp_path, capsys)
+    cell_d, cell_f = tmp_path / "drift.toml", tmp_path / "free.toml"
+    cell_d.write_text(f"[tracker]\ndrift_mm_per_h = {RATE_MM_PER_H.tolist()}\n{MOTION}")
+    cell_f.write_text(MOTION)
+    for folder, cell in ((drifting, cell_d), (free, cell_f)):
+        code, out, err = run(["run", str(folder), "--robot", "fake", "--tracker", "fake", "--cell", str(cell),
+                              "--json"], capsys)
+        assert code == 0 and json.loads(out)["result"]["poses_complete"] == 34, err
+
+    rec = Session.open(drifting).read()
+    assert sorted(rec.state.drift) == [0, 1, 2]
+    events = [e for e in rec.events if e["kind"] == "drift"]
+    assert len(events) >= 1 and "tolerance 0.05 mm RMS, 0.1 mm max" in events[0]["detail"]
+    assert all(not rec.state.drift[e["reference"]]["ok"] for e in events)
+    last = rec.state.drift[2]
+    moved = np.asarray(last["d_mm"]).mean(axis=0)  # the three SMRs moved together, along the drift rate
+    cos = moved @ RATE_MM_PER_H / np.linalg.norm(moved) / np.linalg.norm(RATE_MM_PER_H)
+    assert cos > 0.999 and last["rms_mm"] > 0.05
+    # drift-free: no difference at all (the simulated tracker reads a pose the same at every visit)
+    assert all(Session.open(free).read().state.drift[k]["rms_mm"] < 1e-9 for k in (1, 2))
+
+    code, out, _ = run(["session", "info", str(drifting), "--json"], capsys)
+    info = json.loads(out)["drift"]
+    assert info["planned"] == info["recorded"] == 3 and info["out_of_tolerance"] == len(events)
+
+    tabs = {}
+    for name, folder, extra in (("free", free, []), ("raw", drifting, []),
+                                ("corrected", drifting, ["--drift-correct"])):
+        code, out, err = run(["build", str(folder), "-o", str(tmp_path / f"{name}.json"), *extra], capsys)
+        assert code == 0, err
+        tabs[name] = table.load(tmp_path / f"{name}.json")
+        if extra:
+            assert "drift removed: up to" in out and "global residual" in out and " after" in out
+    X_free, Y_free = tabs["free"].X0, tabs["free"].Y0
+    raw, cor = tabs["raw"], tabs["corrected"]
+    dX = lambda t: float(np.linalg.norm(t.X0[:3, 3] - X_free[:3, 3]))  # noqa: E731
+    assert dX(raw) > 0.03  # the drift distorts the calibration ...
+    assert dX(cor) < 0.01  # ... and removing it gives the drift-free X back (noise ~0.01 mm per point)
+    assert np.degrees(se3.relative_angle(cor.X0[:3, :3], X_free[:3, :3])) < 1e-3
+    # Y may keep a constant shift: the drift before the first reference visit (a tracker placed elsewhere),
+    # along the drift rate in the tracker frame; across it, Y is the drift-free one
+    dY = cor.Y0[:3, 3] - Y_free[:3, 3]
+    axis = Y_free[:3, :3] @ RATE_MM_PER_H / np.linalg.norm(RATE_MM_PER_H)
+    assert np.linalg.norm(dY - (dY @ axis) * axis) < 0.01
+    assert np.degrees(se3.relative_angle(cor.Y0[:3, :3], Y_free[:3, :3])) < 1e-3
+
+    code, out, err = run(["eval", str(drifting), "--json"], capsys)
+    assert code == 0, err
+    d = json.loads(out)["drift"]
+    times = [r["t_s"] for r in d["reference_visits"]]
+    sizes = [np.linalg.norm(r["offset_mm"]) for r in d["reference_visits"]]
+    assert times == sorted(times) and times[0] == 0 and sizes[0] == 0 and sizes[2] > sizes[1] > 0
+    assert not d["corrected"]
+
+    csv = tmp_path / "drifting.csv"  # a CSV has no reference visits nor times: one line, no table
+    assert run(["session", "export-csv", str(drifting), "-o", str(csv)], capsys)[0] == 0
+    code, _, err = run(["build", str(csv), "-o", str(tmp_path / "x.json"), "--drift-correct"], capsys)
+    assert code != 0 and "needs a session folder" in err and not (tmp_path / "x.json").exists()
+
+
+def test_on_drift_stop_stops_and_resume_goes_on(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    drifting, _ = _plans(tmp_path, capsys)
+    cell = tmp_path / "drift.toml"
+    cell.write_text(f"[tracker]\ndrift_mm_per_h = {(RATE_MM_PER_H * 3).tolist()}\n{MOTION}")
+    base = ["run", str(drifting), "--robot", "fake", "--tracker", "fake", "--cell", str(cell)]
+    code, out, err = run([*base, "--on-drift", "stop", "--json"], capsys)
+    res = json.loads(out)["result"]
+    assert code == 1 and res["reason"] == "drift" and "--on-drift stop" in res["detail"]
+    assert res["poses_complete"] == 17  # stopped at the reference visit after the first target
+    code, out, err = run([*base, "--resume", "--json"], capsys)  # default --on-drift record: goes on
+    assert code == 0 and json.loads(out)["result"]["poses_complete"] == 34, err
+    code, _, err = run([*base, "--resume", "--on-drift", "wait"], capsys)
+    assert code != 0 and "--on-drift" in err and "Traceback" not in err
+
+
+def test_on_drift_pause_asks_the_operator(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    drifting, _ = _plans(tmp_path, capsys)
+    plan = load_plan(drifting / "plan.json")
+    cell = Cell(CellConfig.default().replace(drift_mm_per_h=(RATE_MM_PER_H * 20).tolist()))
+    asked: list[str] = []
+    recs: list = []
+    with FakeRobot(cell) as robot, FakeTracker(cell) as tracker:
+        res = Engine(plan, robot, tracker, (recs.append,), RunOptions(on_drift="pause"),
+                     prompt=asked.append, model=cell.model).run()
+    assert res.complete  # time_scale 0: simulated time is the sum of the moves and settles
+    kinds = [r.data["kind"] for r in recs if r.topic == "/event"]
+    assert kinds.count("drift") == len(asked) >= 1
+    assert "press Enter to go on" in asked[0] and "drift" in asked[0]
