@@ -88,3 +88,57 @@ def test_a_6dof_campaign_through_tpi_builds_the_cells_x_and_y(tmp_path: Path,
     info = json.loads(out)
     assert info["probe"] == "6dof" and info["status"] == "complete"
     assert info["env"]["temperature_c"] == {"min": 20.0, "max": 20.0, "n": plan.n_poses}
+
+
+def test_the_demo_runs_through_the_tpi_emulator(tmp_path: Path) -> None:
+    """`localcal demo --tracker tpi`: `sim cell --tracker tpi`, the campaign and the job moves measured
+    through the tpi:// client."""
+    from rich.console import Console
+
+    from collector.services.demo import run_demo
+
+    console = Console(file=open(tmp_path / "demo.txt", "w"), width=120)  # noqa: SIM115 - closed below
+    try:
+        figures = run_demo(tmp_path / "demo", n_targets=2, n_samples=2, console=console, sim_tracker="tpi")
+    finally:
+        console.file.close()
+    assert figures["run"]["poses_complete"] == figures["run"]["poses_planned"] == 34
+    assert figures["landing"] is not None
+    assert figures["landing"]["local"]["p_median_mm"] < figures["landing"]["global"]["p_median_mm"]
+    meta = json.loads((tmp_path / "demo" / "session" / "session.json").read_text())
+    assert meta["segments"][0]["tracker_url"].startswith("tpi://127.")
+    assert "--tracker tpi" in (tmp_path / "demo.txt").read_text()
+
+
+def test_the_declared_tool_offset_is_applied_on_export(tmp_path: Path) -> None:
+    """plan --tool-mm: the exported end-effector pose is the probe's pose times the tool offset (the engine
+    on the fake robot, the tpi:// client on an in-process TPI server, both on one cell)."""
+    from collector.campaign.engine import Engine
+    from collector.campaign.mcap_io import SegmentWriter
+    from collector.campaign.planning import Options, make_plan, setup_from_cell
+    from collector.services.demo import choose_targets
+    from drivers.fake import FakeRobot
+    from drivers.sim.tpi_emulator import TpiEmulator, TpiServer
+    from drivers.tpi.client import TpiTracker
+
+    cell = Cell(CellConfig.default())
+    tool = [1.0, -2.0, 30.0, 0.0, 0.0, 90.0]
+    opts = Options(probe="6dof", tool_mm=tool, samples=2, settle_s=0.0, smrs=3, optimize=False)
+    targets = choose_targets(cell, 1, np.random.default_rng(1))
+    offs = np.radians([[2, 0, 0, 0, 0, 0], [0, -2, 2, 0, 0, 0], [0, 0, 0, 3, 3, 4]])
+    plan = make_plan(cell.model, np.arange(1), targets, "custom", offs, setup_from_cell(cell.config), opts)
+    assert plan.probe == {"kind": "6dof", "tool_mm": tool}
+    s = Session.create(tmp_path / "s", plan)
+    with (TpiServer(TpiEmulator(cell, init_s=0.0), "127.0.0.1", 0) as server, FakeRobot(cell) as robot,
+          TpiTracker.from_url(server.url + "?mode=6dof") as tracker):
+        w = SegmentWriter(s.next_segment_path(), {"file": "segment-0001.mcap"}, plan=plan)
+        try:
+            assert Engine(plan, robot, tracker, (w,), model=cell.model).run().complete
+        finally:
+            w.close()
+    poses = Session.open(tmp_path / "s").pose_set()
+    assert poses.smr_mm is None and len(poses) == 4
+    T_tool = se3.from_rotvec(np.radians(tool[3:]), tool[:3])
+    want = se3.inv(cell.Y) @ cell.true_flange(poses.q_rad) @ cell.X @ T_tool
+    assert np.abs(poses.S[:, :3, 3] - want[:, :3, 3]).max() < 0.1
+    assert np.degrees(se3.relative_angle(poses.S[:, :3, :3], want[:, :3, :3])).max() < 0.01
