@@ -46,7 +46,8 @@ def test_drift_every_parses(text: str, want: tuple) -> None:
                                   ["--drift-check", "every:3-hours"], ["--reference-pose", "1,2,3,4,5,6"],
                                   ["--drift-check", "every:1-targets", "--reference-pose", "1,2"],
                                   ["--drift-check", "every:1-targets", "--smr", "manual"],
-                                  ["--drift-check", "every:1-targets", "--drift-tol-mm", "0,0.1"]])
+                                  ["--drift-check", "every:1-targets", "--drift-tol-mm", "0,0.1"],
+                                  ["--drift-check", "every:1-targets", "--reference-pose", "0,-90,0,0,0,0"]])
 def test_bad_drift_options_are_one_line(argv: list[str], capsys: pytest.CaptureFixture) -> None:
     code, _, err = run(["plan", "--sample-targets", "1", "--dry-run", *argv], capsys)
     assert code != 0 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
@@ -61,6 +62,7 @@ def _plans(tmp_path: Path, capsys: pytest.CaptureFixture) -> tuple[Path, Path]:
     assert "3 reference visits (drift check every 1-targets, tolerance 0.05 mm RMS, 0.1 mm max)" in out
     plan = load_plan(a / "plan.json")
     assert plan.drift["before_visits"] == [0, 17, 34]
+    assert plan.checks["reference_paths"]["ok"] and plan.checks["reference_pose"]["ok"]
     assert np.allclose(plan.drift["q_deg"], np.degrees(plan.q_rad[0]))  # default: the first pose
     b = tmp_path / "free"
     b.mkdir()

@@ -15,6 +15,7 @@ Files (degrees, mm; the unit is in every column name):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tomllib
@@ -408,8 +409,48 @@ def plan_checks_of(model: RobotModel, plan: Plan, cs: CheckSetup) -> list[plan_c
     """Every check of a plan, its visits' transits in their order included."""
     index = {int(t): k for k, t in enumerate(plan.target_id)}
     k = np.array([index[int(t)] for t in plan.target])
-    return checks_for(model, plan.target_q_rad, plan.offsets_rad, plan.q_rad, k, plan.fiducial, cs,
-                      plan.target_id, plan.visit_pose)
+    results = checks_for(model, plan.target_q_rad, plan.offsets_rad, plan.q_rad, k, plan.fiducial, cs,
+                         plan.target_id, plan.visit_pose)
+    return results + (reference_checks(model, plan, cs) if plan.drift else [])
+
+
+def reference_checks(model: RobotModel, plan: Plan, cs: CheckSetup) -> list[plan_checks.CheckResult]:
+    """The drift checks' reference pose and the moves to and from it: clear of every plane and of
+    self-collision, the SMRs (or the probe) seen by the tracker. A failure marks the plan poses the
+    reference visits sit between."""
+    q_ref = np.radians(np.asarray(plan.drift["q_deg"], dtype=float))
+    V = len(plan.visit_pose)
+    q_from, q_to, mark, labels = [], [], [], []
+    for k, v in enumerate(plan.drift["before_visits"]):
+        before = int(plan.visit_pose[v - 1]) if v > 0 else None
+        after = int(plan.visit_pose[v]) if v < V else None
+        came = plan.q_rad[before] if before is not None else cs.start_rad
+        if came is not None:
+            q_from.append(came)
+            q_to.append(q_ref)
+            mark.append(before if before is not None else after)
+            labels.append(f"reference visit {k}: move in")
+        if after is not None:
+            q_from.append(q_ref)
+            q_to.append(plan.q_rad[after])
+            mark.append(after)
+            labels.append(f"reference visit {k}: move out")
+    n = plan.n_joints
+    paths = plan_checks.Paths(np.reshape(q_from, (-1, n)), np.reshape(q_to, (-1, n)),
+                              np.asarray(mark, dtype=int), labels)
+    r = plan_checks.check_paths(model, paths, plan.n_poses, cs.planes, cs.link_radius_mm, cs.holders_mm,
+                                cs.path_step_deg)
+    out = [dataclasses.replace(r, name="reference_paths")]
+    pose = [plan_checks.check_planes(model, q_ref[None], cs.planes, cs.link_radius_mm, cs.holders_mm)]
+    if cs.view is not None and cs.holders_mm is not None:
+        pose += plan_checks.check_visibility(cs.view, model, q_ref[None], cs.holders_mm, cs.facing)
+    bad = [c for c in pose if not c.ok]
+    flag = np.zeros(plan.n_poses, dtype=bool)
+    if bad:
+        flag[int(plan.visit_pose[0])] = True  # the plan's first visit follows the first reference visit
+    detail = ("the reference pose fails: " + "; ".join(f"{c.name}: {c.detail}" for c in bad)) if bad \
+        else "the reference pose is clear of every plane and seen by the tracker"
+    return [*out, plan_checks.CheckResult("reference_pose", flag, detail)]
 
 
 def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, pattern: str,
@@ -433,7 +474,6 @@ def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, patte
     plan.estimate["smr"] = "manual" if opts.smrs == 1 else "auto"
     cs = CheckSetup.of(setup, opts)
     plan.check_setup = cs.to_json()
-    plan.checks = plan_checks.checks_json(plan_checks_of(model, plan, cs))
     if opts.drift_check is not None:
         q_ref = None if opts.reference_deg is None else np.radians(opts.reference_deg)
         try:
@@ -441,6 +481,7 @@ def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, patte
                                            opts.drift_tol_max_mm, model)
         except ValueError as exc:
             raise UserError(str(exc)) from None
+    plan.checks = plan_checks.checks_json(plan_checks_of(model, plan, cs))
     return plan
 
 
@@ -524,6 +565,9 @@ def sample_plan(
                              extra | {"sampled": extra["sampled"] | {"replaced": dropped}})
             if not failures(plan):
                 return plan
+            ref = plan.checks.get("reference_pose", {})
+            if not ref.get("ok", True):  # no choice of targets mends the reference pose itself
+                raise UserError(f"--reference-pose: {ref.get('detail', '')}")
             bad = np.zeros(n_targets, dtype=bool)  # not expected: the groups and moves passed
             for c in plan.checks.values():
                 bad[plan.target[c["poses"]]] = True
