@@ -6,6 +6,13 @@ averaged, std kept; manual mode prompts the operator and waits for beam lock), r
 the per-pose checks, and emit records (collector.campaign.records) to the subscribers, then a checkpoint.
 No typer or rich here: the caller passes a prompt function and subscribers, so tests drive it directly.
 
+A 6DoF probe plan (plan.sixdof) measures the probe's pose once per visit (tracker.measure_pose, retried
+like a holder) and records it on /pose. Every visit records the weather (/env) as the tracker reported it
+with the measurement, else its status temperature. Reference visits (plan.drift) go before their visit:
+the reference pose measured again (three SMRs or the probe), compared with the first reference visit
+(/drift); out of tolerance is a "drift" event and, per RunOptions.on_drift, the run goes on (record), asks
+the operator (pause) or stops (reason "drift"; --resume goes on with the next reference visit).
+
 Faults, as documented for `localcal run`:
   MotionRejected (outside envelope / limits)         the visit is skipped, with its reason (an event)
   MeasurementFailed (beam broken, not locked ...)    retried `retries` times, then the visit is skipped

@@ -16,6 +16,9 @@ segments in order, first one wins; a pose is complete when its three holders are
 crash keeps every complete record (collector.campaign.mcap_io), and repair_torn_segments makes it a
 complete MCAP file again (before a resume, or `session verify --repair`). The exported row of a pose takes the
 joints read back at the visit where holder 1 was measured (in target order: the pose's only visit).
+A 6DoF probe session's unit is the pose's /pose record (first one wins) and it exports as the canonical
+6-DOF CSV (the plan's tool offset applied). Reference visits (/drift) are kept apart: they never enter
+the pose set, but give `session info` its drift line and `--drift-correct` its drift (calib.drift).
 """
 
 from __future__ import annotations
