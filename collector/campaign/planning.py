@@ -15,6 +15,7 @@ Files (degrees, mm; the unit is in every column name):
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -39,6 +40,7 @@ PATTERN_DIR = Path(__file__).resolve().parent.parent / "formats" / "presets" / "
 _CAPS = MotionLimits(np.zeros(1), np.zeros(1))  # the guard's default speed/acceleration caps
 MAX_SPEED_DEG_S = float(np.degrees(_CAPS.max_speed_rad_s))
 MAX_ACCEL_DEG_S2 = float(np.degrees(_CAPS.max_accel_rad_s2))
+PROBES = ("3d", "6dof")
 SELECTION_MARGIN_DEG = 2.0  # sample_plan keeps targets visible with this much acceptance angle to spare
 
 
@@ -71,6 +73,12 @@ class Options:
     path_step_deg: float = plan_checks.PATH_STEP_DEG
     optimize: bool = True
     start_deg: list[float] | None = None
+    probe: str = "3d"  # 3d: SMRs in the plate's holders; 6dof: a 6DoF probe, one measurement per pose
+    tool_mm: list[float] | None = None  # 6dof: probe frame -> end-effector frame [x, y, z, rx, ry, rz deg]
+    drift_check: str | None = None  # every:N-targets | every:M-min
+    reference_deg: list[float] | None = None  # the drift checks' reference pose (default: the first pose)
+    drift_tol_rms_mm: float = cplan.DRIFT_TOL_RMS_MM
+    drift_tol_max_mm: float = cplan.DRIFT_TOL_MAX_MM
     warnings: list[str] = field(default_factory=list)
 
     def capped(self) -> Options:
@@ -94,7 +102,29 @@ class Options:
             self.accel_deg_s2 = MAX_ACCEL_DEG_S2
         if not (np.isfinite(self.mount_clearance_mm) and 0 <= self.mount_clearance_mm <= 1e5):
             raise UserError(f"--mount-clearance-mm must be 0..100000, got {self.mount_clearance_mm}")
+        if self.probe not in PROBES:
+            raise UserError(f"--probe must be one of {', '.join(PROBES)}, got {self.probe!r}")
+        if self.tool_mm is not None and self.probe != "6dof":
+            raise UserError("--tool-mm declares a 6DoF probe's tool offset: give it with --probe 6dof")
+        if self.probe == "6dof" and self.order != "target":
+            raise UserError("--order holder moves one SMR between holders: a 6DoF probe plan has no holders")
+        if self.drift_check is not None:
+            try:
+                cplan.parse_drift_every(self.drift_check)
+            except ValueError as exc:
+                raise UserError(str(exc)) from None
+            if self.probe == "3d" and self.smrs == 1:
+                raise UserError("drift checks re-measure the three SMRs at the reference pose: they need "
+                                "--smr auto (or --probe 6dof)")
+        if not (self.drift_tol_rms_mm > 0 and self.drift_tol_max_mm > 0):
+            raise UserError("--drift-tol-mm must be > 0")
         return self
+
+    def probe_entry(self) -> dict:
+        """The plan's `probe` entry: {} for SMRs."""
+        if self.probe != "6dof":
+            return {}
+        return {"kind": "6dof", **({"tool_mm": list(map(float, self.tool_mm))} if self.tool_mm else {})}
 
 
 def smr_count(mode: str) -> int:
@@ -356,8 +386,48 @@ def plan_checks_of(model: RobotModel, plan: Plan, cs: CheckSetup) -> list[plan_c
     """Every check of a plan, its visits' transits in their order included."""
     index = {int(t): k for k, t in enumerate(plan.target_id)}
     k = np.array([index[int(t)] for t in plan.target])
-    return checks_for(model, plan.target_q_rad, plan.offsets_rad, plan.q_rad, k, plan.fiducial, cs,
-                      plan.target_id, plan.visit_pose)
+    results = checks_for(model, plan.target_q_rad, plan.offsets_rad, plan.q_rad, k, plan.fiducial, cs,
+                         plan.target_id, plan.visit_pose)
+    return results + (reference_checks(model, plan, cs) if plan.drift else [])
+
+
+def reference_checks(model: RobotModel, plan: Plan, cs: CheckSetup) -> list[plan_checks.CheckResult]:
+    """The drift checks' reference pose and the moves to and from it: clear of every plane and of
+    self-collision, the SMRs (or the probe) seen by the tracker. A failure marks the plan poses the
+    reference visits sit between."""
+    q_ref = np.radians(np.asarray(plan.drift["q_deg"], dtype=float))
+    V = len(plan.visit_pose)
+    q_from, q_to, mark, labels = [], [], [], []
+    for k, v in enumerate(plan.drift["before_visits"]):
+        before = int(plan.visit_pose[v - 1]) if v > 0 else None
+        after = int(plan.visit_pose[v]) if v < V else None
+        came = plan.q_rad[before] if before is not None else cs.start_rad
+        if came is not None:
+            q_from.append(came)
+            q_to.append(q_ref)
+            mark.append(before if before is not None else after)
+            labels.append(f"reference visit {k}: move in")
+        if after is not None:
+            q_from.append(q_ref)
+            q_to.append(plan.q_rad[after])
+            mark.append(after)
+            labels.append(f"reference visit {k}: move out")
+    n = plan.n_joints
+    paths = plan_checks.Paths(np.reshape(q_from, (-1, n)), np.reshape(q_to, (-1, n)),
+                              np.asarray(mark, dtype=int), labels)
+    r = plan_checks.check_paths(model, paths, plan.n_poses, cs.planes, cs.link_radius_mm, cs.holders_mm,
+                                cs.path_step_deg)
+    out = [dataclasses.replace(r, name="reference_paths")]
+    pose = [plan_checks.check_planes(model, q_ref[None], cs.planes, cs.link_radius_mm, cs.holders_mm)]
+    if cs.view is not None and cs.holders_mm is not None:
+        pose += plan_checks.check_visibility(cs.view, model, q_ref[None], cs.holders_mm, cs.facing)
+    bad = [c for c in pose if not c.ok]
+    flag = np.zeros(plan.n_poses, dtype=bool)
+    if bad:
+        flag[int(plan.visit_pose[0])] = True  # the plan's first visit follows the first reference visit
+    detail = ("the reference pose fails: " + "; ".join(f"{c.name}: {c.detail}" for c in bad)) if bad \
+        else "the reference pose is clear of every plane and seen by the tracker"
+    return [*out, plan_checks.CheckResult("reference_pose", flag, detail)]
 
 
 def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, pattern: str,
@@ -373,13 +443,21 @@ def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, patte
             envelope_margin_rad=np.radians(opts.envelope_margin_deg),
             start_rad=start, optimize=opts.optimize, sample_rate_hz=opts.sample_rate_hz,
             smr_move_s=opts.smr_move_s if opts.smrs == 1 else 0.0,
-            extra=(extra or {}) | setup.info | {"smr": "manual" if opts.smrs == 1 else "auto"})
+            extra=(extra or {}) | setup.info | {"smr": "manual" if opts.smrs == 1 else "auto"},
+            probe=opts.probe_entry())
     except ValueError as exc:
         raise UserError(str(exc)) from None
     plan.estimate["smrs"] = opts.smrs
     plan.estimate["smr"] = "manual" if opts.smrs == 1 else "auto"
     cs = CheckSetup.of(setup, opts)
     plan.check_setup = cs.to_json()
+    if opts.drift_check is not None:
+        q_ref = None if opts.reference_deg is None else np.radians(opts.reference_deg)
+        try:
+            plan = cplan.with_drift_checks(plan, opts.drift_check, q_ref, opts.drift_tol_rms_mm,
+                                           opts.drift_tol_max_mm, model)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
     plan.checks = plan_checks.checks_json(plan_checks_of(model, plan, cs))
     return plan
 
@@ -464,6 +542,9 @@ def sample_plan(
                              extra | {"sampled": extra["sampled"] | {"replaced": dropped}})
             if not failures(plan):
                 return plan
+            ref = plan.checks.get("reference_pose", {})
+            if not ref.get("ok", True):  # no choice of targets mends the reference pose itself
+                raise UserError(f"--reference-pose: {ref.get('detail', '')}")
             bad = np.zeros(n_targets, dtype=bool)  # not expected: the groups and moves passed
             for c in plan.checks.values():
                 bad[plan.target[c["poses"]]] = True
@@ -593,6 +674,10 @@ def _structure_problems(plan: Plan) -> tuple[list[str], bool]:
                    f"{off[p]:.6g}° from its target + pattern row {plan.fiducial[p]}")
     if (off > POSE_TOL_DEG).sum() > 5:
         out.append(f"... {(off > POSE_TOL_DEG).sum()} poses differ from their target + pattern row in all")
+    if plan.sixdof:
+        if sorted(int(p) for p in plan.visit_pose) != list(range(plan.n_poses)):
+            out.append("visits do not measure every pose of the 6DoF probe plan exactly once")
+        return out, False
     measured = sorted((int(p), int(h)) for p, hs in zip(plan.visit_pose, plan.visit_holders, strict=True)
                       for h in hs)
     if measured != [(p, h) for p in range(plan.n_poses) for h in cplan.HOLDERS]:
@@ -624,6 +709,8 @@ def _envelope_problems(plan: Plan, model: RobotModel, cs: CheckSetup | None) -> 
     if cs is None:
         return out
     box = q if cs.start_deg is None else np.concatenate([q, np.asarray(cs.start_deg)[None]])
+    if plan.drift:  # the reference pose of the drift checks is visited too
+        box = np.concatenate([box, np.asarray(plan.drift["q_deg"], dtype=float)[None]])
     m = cs.envelope_margin_deg
     d_lo = np.maximum(box.min(axis=0) - m, np.degrees(model.lower_rad))
     d_hi = np.minimum(box.max(axis=0) + m, np.degrees(model.upper_rad))
@@ -684,11 +771,21 @@ def summary(plan: Plan) -> dict:
     groups = [np.arange(k * F1, (k + 1) * F1) for k in range(len(plan.target_id))]
     _, other_vh = cplan.visits_for(other, groups)
     moves = est.get("smr_moves", cplan.smr_moves(plan.visit_holders))
-    actions = [f"{moves} SMR placements with one hand-moved SMR (order {plan.order}; "
+    if plan.sixdof:
+        moves = 0
+    actions = ["no SMR moves: a 6DoF probe on the flange, one measurement per pose"] if plan.sixdof else [
+        f"{moves} SMR placements with one hand-moved SMR (order {plan.order}; "
                f"order {other}: {cplan.smr_moves(other_vh)})"
                if est.get("smrs", 1) == 1 else "no SMR moves: three SMRs stay in their holders (--smr auto)"]
+    if plan.drift:
+        d = plan.drift
+        actions.append(f"{len(d['before_visits'])} reference visits (drift check every {d['every']}, "
+                       f"tolerance {d['tol_rms_mm']:g} mm RMS, {d['tol_max_mm']:g} mm max)")
     return {
         "robot": plan.robot["name"], "pattern": plan.pattern, "order": plan.order,
+        "probe": "6dof" if plan.sixdof else "3d", **({"tool_mm": plan.probe["tool_mm"]}
+                                                     if "tool_mm" in plan.probe else {}),
+        "drift": plan.drift or None,
         "motion": {"speed_deg_s": float(np.degrees(plan.speed_rad_s)),
                    "accel_deg_s2": float(np.degrees(plan.accel_rad_s2)), "settle_s": plan.settle_s},
         "samples": plan.samples,
@@ -713,8 +810,8 @@ def summary_lines(s: dict) -> list[str]:
     pct = 100.0 * s["travel_saved_deg"] / s["travel_unordered_deg"] if s["travel_unordered_deg"] else 0.0
     out = [
         f"{s['robot']}: {s['targets']} targets x {s['poses'] // max(s['targets'], 1)} poses "
-        f"({s['pattern']}) = {s['poses']} poses, {s['visits']} visits, {s['measurements']} SMR "
-        f"measurements (order {s['order']})",
+        f"({s['pattern']}) = {s['poses']} poses, {s['visits']} visits, {s['measurements']} "
+        f"{'6DoF probe' if s['probe'] == '6dof' else 'SMR'} measurements (order {s['order']})",
         f"estimated duration {_hms(est['duration_s'])}: motion {_hms(est['motion_s'])}, settle "
         f"{_hms(est['settle_s'])}, measuring {_hms(est['measure_s'])} ({est['sample_rate_hz']:g} Hz), "
         f"operator {_hms(est['operator_s'])} ({est['smr_move_s']:g} s per SMR move)",
