@@ -20,7 +20,7 @@ from drivers.fake import FakeRobot, FakeTracker
 from drivers.sim.cell import Cell, CellConfig
 
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(180)]
-RATE_MM_PER_H = np.array([3.0, -2.0, 1.5])
+RATE_MM_PER_H = np.array([12.0, -8.0, 6.0])
 MOTION = "[motion]\ntime_scale = 0.01\nsettle_s = 0.0\n"  # simulated time = wall time / 0.01
 
 
@@ -56,8 +56,8 @@ def test_bad_drift_options_are_one_line(argv: list[str], capsys: pytest.CaptureF
 def _plans(tmp_path: Path, capsys: pytest.CaptureFixture) -> tuple[Path, Path]:
     """One plan with drift checks after every target, in two session folders (drifting, drift-free)."""
     a = tmp_path / "drifting"
-    code, out, err = run(["plan", "--sample-targets", "2", "--seed", "3", "--samples", "2", "--settle-s", "0",
-                          "--drift-check", "every:1-targets", "-o", str(a)], capsys)
+    code, out, err = run(["plan", "--sample-targets", "2", "--seed", "3", "--samples", "50", "--settle-s",
+                          "0", "--drift-check", "every:1-targets", "-o", str(a)], capsys)
     assert code == 0, err
     assert "3 reference visits (drift check every 1-targets, tolerance 0.05 mm RMS, 0.1 mm max)" in out
     plan = load_plan(a / "plan.json")
@@ -74,8 +74,11 @@ def test_a_drifting_tracker_is_caught_and_drift_correct_gives_the_drift_free_cal
         tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     drifting, free = _plans(tmp_path, capsys)
     cell_d, cell_f = tmp_path / "drift.toml", tmp_path / "free.toml"
-    cell_d.write_text(f"[tracker]\ndrift_mm_per_h = {RATE_MM_PER_H.tolist()}\n{MOTION}")
-    cell_f.write_text(MOTION)
+    # no repeatability draw: each arrival at the reference pose lands the same, so what a reference visit
+    # sees is the tracker's drift alone (a real arm adds its RP, ~0.05 mm, to every comparison)
+    still = "[robot]\nrepeatability_mm = 0.0\n"
+    cell_d.write_text(f"{still}[tracker]\ndrift_mm_per_h = {RATE_MM_PER_H.tolist()}\n{MOTION}")
+    cell_f.write_text(still + MOTION)
     for folder, cell in ((drifting, cell_d), (free, cell_f)):
         code, out, err = run(["run", str(folder), "--robot", "fake", "--tracker", "fake", "--cell", str(cell),
                               "--json"], capsys)
@@ -89,9 +92,10 @@ def test_a_drifting_tracker_is_caught_and_drift_correct_gives_the_drift_free_cal
     last = rec.state.drift[2]
     moved = np.asarray(last["d_mm"]).mean(axis=0)  # the three SMRs moved together, along the drift rate
     cos = moved @ RATE_MM_PER_H / np.linalg.norm(moved) / np.linalg.norm(RATE_MM_PER_H)
-    assert cos > 0.999 and last["rms_mm"] > 0.05
-    # drift-free: no difference at all (the simulated tracker reads a pose the same at every visit)
-    assert all(Session.open(free).read().state.drift[k]["rms_mm"] < 1e-9 for k in (1, 2))
+    assert cos > 0.99 and last["rms_mm"] > 0.05  # along the drift (point noise ~0.01 mm tilts it a little)
+    # drift-free: within the tracker's noise (each arrival draws its own), never out of tolerance
+    free_drift = Session.open(free).read().state.drift
+    assert all(free_drift[k]["rms_mm"] < 0.04 and free_drift[k]["ok"] for k in (1, 2))
 
     code, out, _ = run(["session", "info", str(drifting), "--json"], capsys)
     info = json.loads(out)["drift"]
@@ -108,8 +112,10 @@ def test_a_drifting_tracker_is_caught_and_drift_correct_gives_the_drift_free_cal
     X_free, Y_free = tabs["free"].X0, tabs["free"].Y0
     raw, cor = tabs["raw"], tabs["corrected"]
     dX = lambda t: float(np.linalg.norm(t.X0[:3, 3] - X_free[:3, 3]))  # noqa: E731
-    assert dX(raw) > 0.03  # the drift distorts the calibration ...
-    assert dX(cor) < 0.01  # ... and removing it gives the drift-free X back (noise ~0.01 mm per point)
+    assert dX(raw) > 0.1  # the drift distorts the calibration ...
+    # ... and removing it gives the drift-free X back, within the noise of the reference visits the
+    # correction is interpolated from (~0.01 mm per point, each arrival its own draw)
+    assert dX(cor) < 0.02 and dX(cor) < dX(raw) / 5
     assert np.degrees(se3.relative_angle(cor.X0[:3, :3], X_free[:3, :3])) < 1e-3
     # Y may keep a constant shift: the drift before the first reference visit (a tracker placed elsewhere),
     # along the drift rate in the tracker frame; across it, Y is the drift-free one

@@ -42,7 +42,8 @@ def test_backends_are_imported_only_when_a_url_asks_for_them() -> None:
     bare = imported_after("import drivers.registry")
     backends = ("drivers.sim", "drivers.fake", "drivers.ur", "drivers.serial", "drivers.tpi", "calib", "rtde",
                 "serial")
-    assert not {m for m in bare if m.startswith(backends)}, bare
+    shared = {"calib", "calib.errors", "calib.motion"}  # the error base and the motion-time model: no backend
+    assert not {m for m in bare if m.startswith(backends)} - shared, bare
     serial = imported_after("from drivers.registry import open_tracker; open_tracker('serial:/dev/null')")
     assert "drivers.serial_tracker" in serial and not any(m.startswith("drivers.sim") for m in serial)
     ur = imported_after("from drivers.registry import open_robot; open_robot('ur://127.0.0.2')")

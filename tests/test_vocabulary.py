@@ -25,7 +25,7 @@ from drivers.sim import ur_controller
 # the strings session files, `run --json` and plan.json have always held: the enums must not change them
 STOP_REASONS = {"finished", "interrupted", "signal SIGTERM", "signal SIGHUP", "end_of_input",
                 "protective_stop", "stopped_at_controller", "connection_lost", "tracker_unresponsive",
-                "driver_error", "error"}
+                "drift", "driver_error", "error"}
 
 
 def test_stop_reasons_are_the_recorded_strings() -> None:
@@ -67,11 +67,8 @@ def test_the_motion_time_model_is_one_function_everywhere() -> None:
         expected = float(motion.trapezoid_time_s(abs(x), v, a))
         assert guard.move_time_s(q0, q0 + [0, 0, x, 0, 0, 0], v, a) == pytest.approx(expected)
         assert sim_cell._trapezoid_duration(float(x), v, a) == pytest.approx(t)
-        # the simulated UR controller is never faster than the trapezoid, and equal where its smoothstep
-        # path's peaks (1.5 d/T, 6 d/T²) stay within v and a
-        assert ur_controller.sim_move_time_s(float(x), v, a) >= t - 1e-12
-    long = 20.0  # long moves: cruise dominates, 1.5 d / v binds for the controller's smoothstep
-    assert ur_controller.sim_move_time_s(long, v, a) == pytest.approx(max(long / v + v / a, 1.5 * long / v))
+        # the simulated UR controller moves the cell's true trapezoid: the same time
+        assert ur_controller.sim_move_time_s(abs(float(x)), v, a) == pytest.approx(t)
 
 
 def test_the_simulated_cell_moves_for_the_model_time() -> None:

@@ -313,9 +313,13 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
             jobs["wall_s"] = time.perf_counter() - t1
         landing = print_landing(jobs, len(targets), console)
         console.rule(f"[bold]5. ISO 9283 test: nominal vs corrected ({ISO_CORRECTOR}), {ISO_CYCLES} cycles")
-        iso = iso_test(out_dir, poses, model, cfg, robot_url, tracker_url, cell if in_process else None,
-                       n_samples, plan.settle_s, console)
-        print_iso(iso, console)
+        try:
+            iso = iso_test(out_dir, poses, model, cfg, robot_url, tracker_url, cell if in_process else None,
+                           n_samples, plan.settle_s, console)
+            print_iso(iso, console)
+        except UserError as exc:  # a campaign too small or too cramped for a cube: the rest still stands
+            iso = None
+            console.print(f"[yellow]ISO 9283 test skipped: {exc} (a larger campaign, --targets 12 or more)")
     figures: dict = {"campaign": cmp, "landing": landing, "iso9283": iso, "run": {
         "reason": res.reason, "poses_complete": res.poses_complete, "poses_planned": res.poses_planned,
         "skipped": len(res.skipped), "timing_s": res.timing}}
