@@ -339,7 +339,7 @@ class Plan:
         )
 
 
-def _probe(d: dict, where: str) -> dict:
+def _probe(d: dict[str, object], where: str) -> dict[str, Any]:
     """The plan's probe entry, checked: {} or {"kind": "6dof", "tool_mm": [6 finite numbers]?}."""
     if not d:
         return {}
@@ -354,15 +354,16 @@ def _probe(d: dict, where: str) -> dict:
     return dict(d)
 
 
-def _drift(v: DocChecker, d: dict, n: int, n_visits: int, where: str) -> dict:
+def _drift(v: DocChecker, d: dict[str, object], n: int, n_visits: int, where: str) -> dict[str, Any]:
     """The plan's drift entry, checked (see the module docstring); {} when absent."""
     if not d:
         return {}
     v.vec(v.key(d, "q_deg", "drift"), n, "drift.q_deg")
     v.str(v.key(d, "every", "drift"), "drift.every")
     before = v.list(v.key(d, "before_visits", "drift"), "drift.before_visits")
-    if not before or any(type(b) is not int or not 0 <= b <= n_visits for b in before) \
-            or before != sorted(before):
+    visits = [b for b in before if type(b) is int]  # bool is an int subclass: refused, as before
+    if not before or len(visits) != len(before) or any(not 0 <= b <= n_visits for b in visits) \
+            or visits != sorted(visits):
         raise InputError(f"{where}: drift.before_visits must be visit numbers 0..{n_visits}, ascending")
     for k in ("tol_rms_mm", "tol_max_mm"):
         if v.num(v.key(d, k, "drift"), f"drift.{k}") <= 0:

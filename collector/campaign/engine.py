@@ -36,6 +36,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Protocol, overload, runtime_checkable
 
 import numpy as np
 
@@ -75,6 +76,13 @@ from drivers.base import (
 
 Subscriber = Callable[[Record], None]
 Prompt = Callable[[str], None]  # show the message, return when the operator has acted (Enter)
+
+
+@runtime_checkable
+class PoseTracker(Protocol):
+    """A tracker that also measures a 6DoF probe's pose (drivers.tpi.client with mode=6dof)."""
+
+    def measure_pose(self, n_samples: int = 50) -> PoseMeasurement: ...
 
 
 class SmrMode(StrEnum):
@@ -414,14 +422,20 @@ class Engine:
         raise _Skip(f"holder {h}: the measured point does not fit the plate after {opts.remeasures} "
                     "re-measures")
 
-    def _measure_retrying(self, p: int, h: int | None) -> Measurement:
+    @overload
+    def _measure_retrying(self, p: int, h: int) -> Measurement: ...
+    @overload
+    def _measure_retrying(self, p: int, h: None) -> PoseMeasurement: ...
+
+    def _measure_retrying(self, p: int, h: int | None) -> Measurement | PoseMeasurement:
         """One measurement of holder h (None: the 6DoF probe's pose), retried after a MeasurementFailed."""
         last: MeasurementFailed | None = None
         where = f"holder {h}" if h is not None else "probe"
         for attempt in range(self.options.retries + 1):
             t = time.perf_counter()
             try:
-                m = self.tracker.measure(h, self.samples) if h is not None else self._measure_pose()
+                m: Measurement | PoseMeasurement = (
+                    self.tracker.measure(h, self.samples) if h is not None else self._measure_pose())
                 self._overdue = 0
                 if m.faults:
                     self.event("tracker_fault", f"pose {p} {where}: {len(m.faults)} tracker line(s) "
@@ -445,11 +459,11 @@ class Engine:
         raise last
 
     def _measure_pose(self) -> PoseMeasurement:
-        measure_pose = getattr(self.tracker, "measure_pose", None)
-        if measure_pose is None:
+        tracker = self.tracker
+        if not isinstance(tracker, PoseTracker):
             raise DriverError("this tracker measures SMRs only: a 6DoF probe plan needs a 6DoF tracker "
                               "(tpi://HOST?mode=6dof)")
-        return measure_pose(self.samples)
+        return tracker.measure_pose(self.samples)
 
     # ---- 6DoF probe visits ---------------------------------------------------------------------------
     def _visit_probe(self, v: int) -> None:

@@ -38,8 +38,12 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:  # for the annotation only: the records stay importable without the drivers
+    from drivers.base import PoseMeasurement
 
 BASE, FLANGE, TRACKER, PLATE, PLATE_CALIBRATED = "base", "flange", "tracker", "plate", "plate_calibrated"
 PROBE = "probe"
@@ -118,18 +122,17 @@ def frame_transform(T: np.ndarray, parent: str, child: str, time_ns: int) -> dic
     }
 
 
-def probe_fields(m: object) -> dict:
+def probe_fields(m: PoseMeasurement) -> dict:
     """The /pose fields of a 6DoF PoseMeasurement (drivers.base): position, quaternion (w, x, y, z),
     rotation vector (deg), std (mm, deg), samples, faults."""
     from scipy.spatial.transform import Rotation
 
-    T = np.asarray(m.pose_mm, dtype=float)  # type: ignore[attr-defined]
+    T = np.asarray(m.pose_mm, dtype=float)
     rot = Rotation.from_matrix(T[:3, :3])
     x, y, z, w = rot.as_quat()
     return {"position_mm": floats(T[:3, 3]), "quaternion": [float(w), float(x), float(y), float(z)],
-            "rotvec_deg": floats(np.degrees(rot.as_rotvec())), "std_mm": floats(m.std_mm),  # type: ignore
-            "std_deg": floats(m.std_deg), "n_samples": int(m.n_samples),  # type: ignore[attr-defined]
-            "faults": list(m.faults)}  # type: ignore[attr-defined]
+            "rotvec_deg": floats(np.degrees(rot.as_rotvec())), "std_mm": floats(m.std_mm),
+            "std_deg": floats(m.std_deg), "n_samples": int(m.n_samples), "faults": list(m.faults)}
 
 
 def probe_pose(rec: dict) -> np.ndarray:

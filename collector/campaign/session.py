@@ -269,16 +269,17 @@ class Session:
         idx = np.array(poses)
         name = self.plan.robot.get("name")  # the model of the plan: build/eval need no --robot
         drift = drift_info(rec.state, self.plan)
-        if drift_correct and drift is None:
+        correction = drift if drift_correct else None  # the drift to remove
+        if drift_correct and correction is None:
             raise UserError(f"{self.folder}: --drift-correct needs reference visits (plan --drift-check), "
                             "at least two of them recorded")
         if self.plan.sixdof:
             recs = [rec.state.probe[p] for p in poses]
             q = np.radians([r["q_deg"] for r in recs])
             S = np.array([probe_pose(r) for r in recs])
-            if drift_correct:
+            if correction is not None:
                 t = np.array([r.get("time_ns", 0) for r in recs], dtype=float) / 1e9
-                S[:, :3, 3] = cdrift.remove(S[:, :3, 3], t, drift["t_s"], drift["offset_mm"])
+                S[:, :3, 3] = cdrift.remove(S[:, :3, 3], t, correction["t_s"], correction["offset_mm"])
             tool = self.plan.probe.get("tool_mm")
             if tool is not None:
                 S = S @ se3.from_rotvec(np.radians(tool[3:]), tool[:3])
@@ -290,10 +291,10 @@ class Session:
         smr = rec.state.smr
         q = np.radians([smr[(p, 1)]["q_act_deg"] for p in poses])
         P = np.array([[smr[(p, h)]["point_mm"] for h in HOLDERS] for p in poses], dtype=float)
-        if drift_correct:
+        if correction is not None:
             t = np.array([[smr[(p, h)].get("time_ns", 0) for h in HOLDERS] for p in poses],
                          dtype=float) / 1e9
-            P = cdrift.remove(P, t, drift["t_s"], drift["offset_mm"])
+            P = cdrift.remove(P, t, correction["t_s"], correction["offset_mm"])
         plate = triplet.PlateGeometry.from_measurements(P)
         S, rms = triplet.register(plate, P)
         meta = {"format": "campaign", "register_rms_mm": np.asarray(rms), "plate": plate, "robot": name,

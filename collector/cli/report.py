@@ -7,7 +7,7 @@ calib.simulate) are imported inside each command so `localcal --help` stays fast
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, overload
 
 import typer
 
@@ -18,6 +18,12 @@ study_app = typer.Typer(no_args_is_help=True, help="Planning studies on the simu
 RobotOpt = Annotated[str | None, typer.Option(help="built-in robot model (ur10, ur10e, ur5e, kuka-lwr4p)")]
 JsonOpt = Annotated[bool, typer.Option("--json", help="print every number as JSON, nothing else")]
 OutOpt = Annotated[Path | None, typer.Option("-o", "--out", help="folder for the PNG figures (created)")]
+
+
+@overload
+def _ints(text: str, name: str, minimum: int = 0) -> list[int]: ...
+@overload
+def _ints(text: str | None, name: str, minimum: int = 0) -> list[int] | None: ...
 
 
 def _ints(text: str | None, name: str, minimum: int = 0) -> list[int] | None:

@@ -161,7 +161,7 @@ def sim_cell(
     """Both devices on one Cell: prints `tracker serial:/dev/pts/N` (or `tracker tpi://HOST:PORT`),
     `robot ur://HOST`, serves till killed."""
     from drivers.sim import tpi_emulator, ur_controller
-    from drivers.sim.tracker_emulator import serve_pty
+    from drivers.sim.tracker_emulator import PtyServer, serve_pty
 
     if tracker not in ("serial", "tpi"):
         raise UserError(f"--tracker {tracker}: serial or tpi")
@@ -170,20 +170,21 @@ def sim_cell(
     if tracker == "tpi":
         try:
             emulator = tpi_emulator.TpiEmulator(the_cell)
-            server: object = tpi_emulator.TpiServer(emulator, host, tpi_port).start()
+            tpi = tpi_emulator.TpiServer(emulator, host, tpi_port).start()
         except OSError as exc:
             raise UserError(f"--host {host} --tpi-port {tpi_port}: cannot listen there: "
                             f"{exc.strerror or exc}") from None
-        url = server.url  # type: ignore[attr-defined]
+        server: tpi_emulator.TpiServer | PtyServer = tpi
+        url = tpi.url
     else:
-        server = serve_pty(the_cell, baud=baud).start()
-        url = f"serial:{server.path}"  # type: ignore[attr-defined]
+        pty = serve_pty(the_cell, baud=baud).start()
+        server, url = pty, f"serial:{pty.path}"
     try:
         typer.echo(f"tracker {url}")
         typer.echo(f"robot ur://{host}")
         ur_controller.serve(host, the_cell, version)
     finally:
-        server.close()  # type: ignore[attr-defined]
+        server.close()
 
 
 @sim_app.command("tpi")

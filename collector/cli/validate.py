@@ -14,7 +14,7 @@ import typer
 from collector.errors import UserError
 
 if TYPE_CHECKING:  # numpy is imported by the commands, not by `localcal --help`
-    pass
+    import numpy as np
 
 validate_app = typer.Typer(no_args_is_help=True,
                            help="ISO 9283 pose accuracy and repeatability: plan the test, report it.")
@@ -88,7 +88,7 @@ def _session_line(b: dict) -> str:
     return f"{b['label']} ({b['cycles']} cycles): " + "; ".join(parts)
 
 
-def _parse(text: str | None, n: int, option: str, unit: str) -> object:
+def _parse(text: str | None, n: int, option: str, unit: str) -> np.ndarray | None:
     from collector.formats import numbers, vectors
 
     return None if text is None else vectors.parse_vector(text, n, option, unit, numbers.POS_LIMIT)

@@ -40,7 +40,7 @@ def read_campaign_csv(
     path: str | Path,
     *,
     n_joints: int | None = None,
-    plate: object | None = None,
+    plate: triplet.PlateGeometry | None = None,
     tool_mm: np.ndarray | None = None,
     separator: str = ",",
     decimal: str = ".",

@@ -51,7 +51,8 @@ def read_poses(
         raise UserError(f"unknown format '{fmt}' (campaign or 6dof)")
     if preset and mapping:
         raise UserError("give either a preset or a mapping file, not both")
-    if preset or mapping:
+    source = preset or mapping
+    if source:
         if fmt == "campaign":
             raise UserError("a column mapping/preset describes 6-DOF data, not a campaign CSV: for a "
                             "campaign CSV with another layout give --separator and --decimal")
@@ -60,7 +61,7 @@ def read_poses(
         if separator is not None or decimal is not None:
             raise UserError("--separator and --decimal describe a localcal CSV; a preset or mapping gives "
                             "its own (separator, decimal keys)")
-        return read_6dof_csv(path, load_mapping(preset or mapping), n_joints=n_joints)
+        return read_6dof_csv(path, load_mapping(source), n_joints=n_joints)
     sep, dec = separator or ",", decimal or "."
     check_layout(sep, dec)
     kind = sniff_format(path, sep)

@@ -13,6 +13,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import overload
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -98,6 +99,11 @@ def mapping_from_dict(doc: dict, where: str = "mapping") -> ColumnMapping:
         if "columns" not in doc.get(section, {}):
             raise UserError(f"{where}: [{section}] columns is required")
 
+    @overload
+    def text(section: str, key: str, default: str) -> str: ...
+    @overload
+    def text(section: str, key: str, default: None) -> str | None: ...
+
     def text(section: str, key: str, default: str | None) -> str | None:
         part = doc.get(section, {}) if section else doc
         v = part.get(key, default)
@@ -112,6 +118,10 @@ def mapping_from_dict(doc: dict, where: str = "mapping") -> ColumnMapping:
             raise UserError(f"{where}: {_key(section, key)} must be a list of {n or 'N'} column names, "
                             f"got {c!r}")
         return tuple(c)
+
+    def xyz(section: str, key: str) -> tuple[str, str, str]:
+        x, y, z = cols(section, key, 3)
+        return x, y, z
 
     def unit(section: str, default: str, allowed: tuple[str, ...]) -> str:
         u = text(section, "unit", default)
@@ -135,8 +145,8 @@ def mapping_from_dict(doc: dict, where: str = "mapping") -> ColumnMapping:
         raise UserError(f"{where}: {exc}") from None
     std = doc.get("std", {})
     return ColumnMapping(
-        joints=cols("joints", "columns", None), position=cols("position", "columns", 3),
-        rotation=cols("rotation", "columns", 3),
+        joints=cols("joints", "columns", None), position=xyz("position", "columns"),
+        rotation=xyz("rotation", "columns"),
         joint_unit=unit("joints", "rad", ("rad", "deg")), position_unit=unit("position", "mm", ("mm", "m")),
         rotation_unit=unit("rotation", "deg", ("rad", "deg")), convention=convention,
         separator=separator, decimal=decimal, target=text("groups", "target", None),
@@ -164,9 +174,11 @@ def read_6dof_csv(path: str | Path, mapping: ColumnMapping, *, n_joints: int | N
     if strict:
         check_header(table, needed, f"{mapping.name} 6-DOF CSV")
     missing = [c for c in needed if c not in table.header]
-    std = {}
+    std: dict[str, tuple[str, ...]] = {}
     for key, columns in (("position", mapping.position_std), ("rotation", mapping.rotation_std)):
-        present = [c for c in columns or () if c in table.header]
+        if columns is None:
+            continue
+        present = [c for c in columns if c in table.header]
         if present and len(present) != len(columns):
             missing += [c for c in columns if c not in table.header]
         elif present:

@@ -10,6 +10,7 @@ import re
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,6 +20,9 @@ from collector.errors import UserError, one_line
 from collector.formats import numbers
 from collector.formats.output_paths import write_checked
 from collector.formats.text_files import read_text
+
+if TYPE_CHECKING:
+    from _csv import Reader as CsvReader  # what csv.reader returns (csv.pyi does not re-export it)
 
 Q_COLUMN = re.compile(r"^q(\d+)_deg$")
 
@@ -105,7 +109,7 @@ def read_table(path: str | Path, separator: str = ",") -> Table:
     return Table(path, header, rows, lines)
 
 
-def _rows(reader: csv.Reader, path: Path) -> Iterator[list[str]]:
+def _rows(reader: CsvReader, path: Path) -> Iterator[list[str]]:
     """The reader's rows; a csv-level failure (a field over the csv module's size limit) is one line."""
     while True:
         try:
@@ -179,14 +183,14 @@ def groups(table: Table, target_col: str | None, fiducial_col: str | None) -> tu
     grouped = target != NO_TARGET
     if grouped.any():
         seen: dict[tuple[int, int], int] = {}
-        for i in np.flatnonzero(grouped):
-            key = (int(target[i]), int(fiducial[i]))
+        for r in np.flatnonzero(grouped):
+            key = (int(target[r]), int(fiducial[r]))
             if key in seen:
                 raise UserError(
-                    f"{table.where(table.lines[i])}: duplicate (target {key[0]}, fiducial {key[1]}), "
+                    f"{table.where(table.lines[r])}: duplicate (target {key[0]}, fiducial {key[1]}), "
                     f"first on line {seen[key]}"
                 )
-            seen[key] = table.lines[i]
+            seen[key] = table.lines[r]
         ids = np.unique(target[grouped])
         has_zero = np.isin(ids, target[grouped & (fiducial == 0)])
         if not has_zero.all():

@@ -59,12 +59,13 @@ def read_seeded_poses(path: str | Path) -> tuple[Array, Array | None]:
                                     f"±{lim[0]:g} {lim[1]}")
             rows.append(v)
         pose = np.array(rows)
-        if all(sd is None for sd in seeds):
+        given = [sd for sd in seeds if sd is not None]
+        if not given:
             q = None
-        elif any(sd is None for sd in seeds) or len({len(sd) for sd in seeds}) != 1:
+        elif len(given) != len(seeds) or len({len(sd) for sd in given}) != 1:
             raise UserError(f"{path.name}: give the same joints q1_deg..qN_deg for every pose or for none")
         else:
-            q = np.deg2rad(np.array(seeds))
+            q = np.deg2rad(np.array(given))
     else:
         table = read_table(path)
         joints = _seed_columns(table.header, table.where(1))

@@ -379,14 +379,14 @@ def make_test(table: CalibrationTable, model: RobotModel, centre_mm: Array | Non
 class TestPlan:
     """A planned ISO test: the campaign plan (checks attached), its poses, cube edge and centre."""
 
-    plan: object
+    plan: Plan
     poses: TestPoses
     edge_mm: float
     centre_mm: Array
     failures: list[str]
 
 
-def plan_test(table: CalibrationTable, model: RobotModel, corrector: str, setup: object, *, cycles: int,
+def plan_test(table: CalibrationTable, model: RobotModel, corrector: str, setup: Setup, *, cycles: int,
               table_path: str = "", centre_mm: Array | None = None, edge_mm: float | None = None,
               R: Array | None = None, plane: str = iso9283.DEFAULT_PLANE, q_seed: Array | None = None,
               speed_deg_s: float = 20.0, accel_deg_s2: float = 40.0, settle_s: float = 0.3,
@@ -394,13 +394,12 @@ def plan_test(table: CalibrationTable, model: RobotModel, corrector: str, setup:
     """The ISO test's plan ('global': nominal): the cube (auto when edge_mm is None), its poses through the
     corrector, `cycles` cycles in the ISO order, every campaign check run and recorded (failures listed;
     the caller decides whether to write it). One-line error when a pose has no joints."""
-    view = getattr(setup, "view", None)
-    link = view.link_radius_mm if view is not None else 60.0
+    link = setup.view.link_radius_mm if setup.view is not None else 60.0
     tp, edge, c, _ = make_test(table, model, centre_mm, edge_mm, R, plane, corrector, q_seed, setup, link)
     if not tp.ik_ok.all():
         bad = ", ".join(f"P{i + 1}" for i in np.flatnonzero(~tp.ik_ok))
         raise UserError(f"no joints for {bad} in the seed's arm configuration: choose another cube")
-    extra = validation_extra(tp, table, table_path, c, edge, plane, cycles) | getattr(setup, "info", {})
+    extra = validation_extra(tp, table, table_path, c, edge, plane, cycles) | setup.info
     plan = cycle_plan(model, tp, cycles, speed_deg_s=speed_deg_s, accel_deg_s2=accel_deg_s2,
                       settle_s=settle_s, samples=samples, extra=extra)
     plan.checks = check_plan(plan, model, setup, link)

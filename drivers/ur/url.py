@@ -13,7 +13,7 @@ import importlib.util
 import ipaddress
 import logging
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal, TypedDict, TypeGuard, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -27,7 +27,19 @@ if TYPE_CHECKING:
 SCHEME = "ur"
 UR_EXTRA_MISSING = "the ur-rtde extra is not installed: pip install 'localcal[ur]'"
 # URRobot settings a ur:// URL may give
-OPTIONS = ("frequency", "reconnect_timeout_s", "arrive_tol_rad", "connect_timeout_s")
+Option = Literal["frequency", "reconnect_timeout_s", "arrive_tol_rad", "connect_timeout_s"]
+OPTIONS: tuple[Option, ...] = get_args(Option)
+
+
+class UROptions(TypedDict, total=False):
+    """The URRobot keyword arguments a ur:// URL gives (OPTIONS), checked against OPTION_RANGES."""
+
+    frequency: float
+    reconnect_timeout_s: float
+    arrive_tol_rad: float
+    connect_timeout_s: float
+
+
 # accepted ranges: a tolerance of 10 rad would call any position "arrived", a 0 s timeout never connects
 OPTION_RANGES = {
     "frequency": (1.0, 500.0),  # Hz; -1 = the client's default (500 e-Series, 125 CB3)
@@ -54,6 +66,10 @@ def _split_host(url: str, rest: str) -> tuple[str, str]:
     return host, opts
 
 
+def _is_option(key: str) -> TypeGuard[Option]:
+    return key in OPTIONS
+
+
 def _number(text: str) -> object:
     for kind in (int, float):
         try:
@@ -63,18 +79,18 @@ def _number(text: str) -> object:
     return text
 
 
-def parse_url(url: str) -> tuple[str, dict[str, object]]:
+def parse_url(url: str) -> tuple[str, UROptions]:
     """'ur://HOST[:key=value,...]' or 'ur://[IPv6][:...]' -> (host, options): keys from OPTIONS, numbers
     within OPTION_RANGES."""
     host, opts = _split_host(url, url[len("ur://") :])
     if not host:
         raise DriverError(f"'{url}' has no host: use ur://HOST, e.g. ur://192.168.1.10")
-    options: dict[str, object] = {}
+    options: UROptions = {}
     for item in filter(None, opts.split(",")):
         key, eq, value = item.partition("=")
         if not eq or not key:
             raise DriverError(f"bad option '{item}' in '{url}': use key=value")
-        if key not in OPTIONS:
+        if not _is_option(key):
             raise DriverError(f"unknown option '{key}' in '{url}' (known: {', '.join(OPTIONS)})")
         number = _number(value)
         if not isinstance(number, (int, float)) or not np.isfinite(number):
