@@ -45,6 +45,10 @@ NAMES = CORRECTOR_NAMES  # ("global", "nearest-local", "field-idw", "field"), th
 CHOICES = CORRECTOR_CHOICES  # NAMES + "auto"
 CV_MAX = 300  # training poses used for cross-validation
 REGION_FACTOR = 1.5
+# bands of Eq.-10 distance to the nearest training pose (deg) for coverage_by_distance: a repeat of a
+# measured pose, then < 20, 20-40 and > 40 deg from every measured pose
+REPEAT_DEG = 0.03
+BAND_EDGES_DEG = (0.0, REPEAT_DEG, 20.0, 40.0, None)
 
 
 def check_name(name: str, allow_all: bool = False) -> None:
@@ -165,6 +169,23 @@ class PoseErrors:
     bound95_eta_rad: Array
     fallback: np.ndarray
     in_region: np.ndarray
+    nearest_rad: Array | None = None  # Eq.-10 distance of each pose to the nearest training pose
+
+    def coverage_by_distance(self) -> list[dict]:
+        """The 95 % bounds' coverage (p, eta) and median p per band of distance to the nearest training
+        pose (BAND_EDGES_DEG): a bound must hold far from the data too, not only on average."""
+        d = np.degrees(np.asarray(self.nearest_rad, dtype=float))
+        out = []
+        for lo, hi in zip(BAND_EDGES_DEG[:-1], BAND_EDGES_DEG[1:], strict=True):
+            sel = (d >= lo) & (d < (np.inf if hi is None else hi))
+            n = int(sel.sum())
+            out.append({
+                "from_deg": lo, "to_deg": hi, "n": n,
+                "bound95_coverage": float(np.mean(self.p_mm[sel] <= self.bound95_p_mm[sel])) if n else None,
+                "eta_bound95_coverage": float(np.mean(self.eta_rad[sel] <= self.bound95_eta_rad[sel]))
+                if n else None,
+                "p_median_mm": float(np.median(self.p_mm[sel])) if n else None})
+        return out
 
     def summary(self, glob: PoseErrors | None, per_pose: bool = True) -> dict:
         """Figures over ALL poses (fallbacks included and counted)."""
@@ -182,6 +203,13 @@ class PoseErrors:
             "p_pred_median_mm": float(np.median(self.p_pred_mm)) if n else None,
             "n_outside_region": int((~self.in_region).sum()),
         }
+        if self.nearest_rad is not None:
+            far = np.degrees(self.nearest_rad) >= REPEAT_DEG  # no repeat of a training pose
+            out |= {"n_no_repeat": int(far.sum()),
+                    "p_median_no_repeat_mm": float(np.median(self.p_mm[far])) if far.any() else None,
+                    "eta_median_no_repeat_deg": float(np.degrees(np.median(self.eta_rad[far])))
+                    if far.any() else None,
+                    "coverage_by_distance": self.coverage_by_distance()}
         if per_pose:
             out["per_pose"] = {
                 "p_mm": self.p_mm.tolist(), "eta_deg": np.degrees(self.eta_rad).tolist(),
@@ -415,7 +443,9 @@ def holdout(
     J = len(q)
     train = np.setdiff1d(np.arange(J), test)
     g = calibrate.global_calibration(R[train], S[train], solver=solver)
-    need_gp = "field" in names or "auto" in names
+    # nearest-local's and field-idw's error models are their disagreement with the GP field: fitted
+    # whichever correctors are asked for, so a corrector's bounds never depend on the others asked
+    need_gp = any(n != "global" for n in names)
     fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=need_gp, model=model)
     cv, models = cross_validate_dense(q[train], R[train], S[train], g, fields, N, solver=solver, seed=seed,
                                       cv_max=cv_max)
@@ -436,7 +466,9 @@ def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] = CHOICE
     q, S = poses.q_rad, poses.S
     test = loc.target_index
     train = np.flatnonzero(sol.fiducials)
-    need_gp = "field" in names or "auto" in names
+    # nearest-local's and field-idw's error models are their disagreement with the GP field: fitted
+    # whichever correctors are asked for, so a corrector's bounds never depend on the others asked
+    need_gp = any(n != "global" for n in names)
     fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=need_gp, model=model)
     cv, models = cross_validate_campaign(sol, fields, seed=seed, cv_max=cv_max)
     dth = centre_distance(q[test], q[loc.members], loc.weights)
@@ -476,6 +508,8 @@ def _judged(test: np.ndarray, q_t: Array, Rt: Array, St: Array, g: handeye.HandE
         else:
             pp, pe = models[name].predict(pr.nearest_rad)
         err[name] = _pose_errors(ef, pf, pp, pe, models[name], none, inside)
+    for e in err.values():
+        e.nearest_rad = near
     err["auto"] = err[auto]
     kept = {n: err[n] for n in CHOICES if n in names or n == "global"}
     return CorrectorHoldout(test, kept, cv_figures(cv), auto)

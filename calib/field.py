@@ -131,10 +131,12 @@ class ResidualField:
     idw_power: float = 2.0
     prior_dist_rad: float = np.inf  # idw: D, the distance beyond which the field fades to the identity
     trend: arm_trend.ArmTrend | None = None  # gp: the prior mean; v is then the residual it leaves
+    periodic: bool = False  # gp: kernel distance per joint 2 sin(dq/2) (q and q + 2 pi the same state)
 
     def __post_init__(self) -> None:
         self._tree_l1 = cKDTree(self.q_rad)
         self._trees: dict[int, cKDTree] = {}
+        self._x_fit = embed(self.q_rad, self.periodic)
 
     def params(self) -> dict:
         """The fitted parameters (JSON-able); the arrays are q_rad and v."""
@@ -144,7 +146,7 @@ class ResidualField:
                 "base_rotvec_rad": se3.rotvec_of(self.base_R).tolist(),
                 "gp_translation": None if self.gp_t is None else self.gp_t.to_dict(),
                 "gp_rotation": None if self.gp_r is None else self.gp_r.to_dict(),
-                "trend": None if self.trend is None else self.trend.params()}
+                "trend": None if self.trend is None else self.trend.params(), "periodic": self.periodic}
 
     @classmethod
     def from_params(cls, q_rad: Array, v: Array, p: dict, trend: arm_trend.ArmTrend | None = None
@@ -160,7 +162,7 @@ class ResidualField:
                    None if gt is None else GroupGP.from_dict(gt),
                    None if gr is None else GroupGP.from_dict(gr), float(p["idw_power"]),
                    np.inf if p.get("prior_dist_deg") is None else float(np.radians(p["prior_dist_deg"])),
-                   trend if p.get("trend") is not None else None)
+                   trend if p.get("trend") is not None else None, bool(p.get("periodic", False)))
 
     def nearest(self, q: ArrayLike) -> Array:
         """Eq.-10 distance (rad) of each query to the nearest measured pose."""
@@ -233,14 +235,19 @@ class ResidualField:
     def _tree(self, gp: GroupGP) -> cKDTree:
         key = id(gp)
         if key not in self._trees:
-            self._trees[key] = cKDTree(self.q_rad / gp.ell_rad)
+            self._trees[key] = cKDTree(self._x_fit / self._ell(gp))
         return self._trees[key]
+
+    def _ell(self, gp: GroupGP) -> Array:
+        """Length scales in the kernel's input space (sin and cos of a joint share its scale)."""
+        return np.tile(gp.ell_rad, 2) if self.periodic else gp.ell_rad
 
     def _gp(self, q: Array, gp: GroupGP, col: int, ex: Array | None) -> tuple[Array, Array]:
         """Local GP mean (M, 3) and predictive variance of the 3-vector (M,) from the k nearest poses."""
-        x = q / gp.ell_rad
+        ell = self._ell(gp)
+        x = embed(q, self.periodic) / ell
         d, i = self._knn(self._tree(gp), x, self.k, ex)
-        Xn = self.q_rad[i] / gp.ell_rad  # (M, k, n)
+        Xn = self._x_fit[i] / ell  # (M, k, n or 2n)
         Yn = self.v[i, col : col + 3] - gp.mean  # (M, k, 3)
         # |a - b|^2 = |a|^2 + |b|^2 - 2 a.b: one batched matmul instead of an (M, k, k, n) difference array
         nrm = np.einsum("mka,mka->mk", Xn, Xn)
@@ -252,6 +259,13 @@ class ResidualField:
         mu = gp.mean + np.einsum("mk,mka->ma", ks, sol[..., :3])
         var = np.maximum(gp.prior_var - np.einsum("mk,mk->m", ks, sol[..., 3]), 0.0) + gp.noise_var
         return mu, 3.0 * var
+
+
+def embed(q: Array, periodic: bool) -> Array:
+    """The GP's input: the joints, or (sin q, cos q) for the periodic kernel, whose squared distance per
+    joint, 4 sin^2(dq/2), is dq^2 near the data and the same for q and q + 2 pi."""
+    q = np.asarray(q, dtype=float)
+    return np.concatenate([np.sin(q), np.cos(q)], axis=-1) if periodic else q
 
 
 def kernel(sq: Array, name: str) -> tuple[Array, Array]:
@@ -350,7 +364,8 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     return float(nll), g
 
 
-def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, seed: int = 0) -> GroupGP:
+def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, seed: int = 0,
+           periodic: bool = False) -> GroupGP:
     """Hyper-parameters of one 3-output group by maximum marginal likelihood on <= fit_max poses."""
     q, Y = np.asarray(q, dtype=float), np.asarray(Y, dtype=float)
     rng = np.random.default_rng(seed)
@@ -368,7 +383,9 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
     lo = np.concatenate([np.log(spread * 1e-2), [np.log(1e-4), np.log(1e-6), np.log(1e-6), np.log(1e-3)]])
     hi = np.concatenate([np.log(spread * 1e2), [np.log(1e2), np.log(2.0), np.log(1e2), np.log(0.5)]])
     i, j, _ = _pairs(len(Xs))
-    D0 = np.asfortranarray((Xs[i] - Xs[j]) ** 2)  # lower pairs: theta-free, built once per fit
+    dq = Xs[i] - Xs[j]
+    # lower pairs: theta-free, built once per fit
+    D0 = np.asfortranarray(4.0 * np.sin(0.5 * dq) ** 2 if periodic else dq**2)
     # maxcor 20 > len(theta): L-BFGS keeps the whole curvature history; ~20 % fewer evaluations than the
     # default 10, to an equal or lower optimum
     res = minimize(_nll, theta0, args=(D0, Ys, kern), jac=True, method="L-BFGS-B",
@@ -380,7 +397,7 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
 
 def fit(
     q_rad: ArrayLike, E: ArrayLike, method: str = "gp", *, k: int = 48, fit_max: int = 400, seed: int = 0,
-    kern: str = "matern32", arm: tuple[RobotModel, Array] | None = None,
+    kern: str = "matern32", arm: tuple[RobotModel, Array] | None = None, periodic: bool = False,
 ) -> ResidualField:
     """A residual field from measured joints (J, n) and residual transforms E (J, 4, 4); arm = (robot
     model, X_0): the GP's prior mean is the arm trend fitted on the same poses."""
@@ -399,9 +416,10 @@ def fit(
     if method == "idw":
         prior = 2.0 * region_radius(q)  # twice the measured region (calib.correctors.Region)
     if method == "gp":
-        gp_t = fit_gp(q, v[:, :3], kern=kern, fit_max=fit_max, seed=seed)
-        gp_r = fit_gp(q, v[:, 3:], kern=kern, fit_max=fit_max, seed=seed + 1)
-    return ResidualField(q, v, base, method, k if method == "gp" else 8, gp_t, gp_r, 2.0, prior, trend)
+        gp_t = fit_gp(q, v[:, :3], kern=kern, fit_max=fit_max, seed=seed, periodic=periodic)
+        gp_r = fit_gp(q, v[:, 3:], kern=kern, fit_max=fit_max, seed=seed + 1, periodic=periodic)
+    return ResidualField(q, v, base, method, k if method == "gp" else 8, gp_t, gp_r, 2.0, prior, trend,
+                         periodic and method == "gp")
 
 
 def _about(trend: arm_trend.ArmTrend, q: Array, E: Array, H: Array | None = None) -> Array:
@@ -435,7 +453,8 @@ def cv_predict(f: ResidualField, E: ArrayLike, idx: ArrayLike, *, folds: int = 5
         st = t.stats_fit - arm_trend.stats(H_drop, to_vec(E[drop]), t.w_fit)
         tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics)
         base, v = _tangent(_about(tk, q, E, t.H_fit))
-        fk = ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, tk)
+        fk = ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, tk,
+                           f.periodic)
         pr = fk.predict(q[drop], exclude=drop)
         out.E[sel], out.pos_var_mm2[sel], out.rot_var_rad2[sel], out.nearest_rad[sel] = (
             pr.E, pr.pos_var_mm2, pr.rot_var_rad2, pr.nearest_rad)
@@ -480,4 +499,4 @@ def with_data(f: ResidualField, q_rad: ArrayLike, E: ArrayLike) -> ResidualField
         E = _about(f.trend, q, E)
     base, v = _tangent(E)
     return without_fit_data(ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power,
-                                          f.prior_dist_rad, f.trend))
+                                          f.prior_dist_rad, f.trend, f.periodic))

@@ -253,3 +253,29 @@ def test_a_bound_is_never_below_its_prediction(ur10: RobotModel) -> None:
         cr = correct.correct(tab, poses.S[ti], ur10, corrector=name, q_seed=poses.q_rad[ti])
         ok = np.isfinite(cr.p_pred_mm)
         assert ok.all() and (cr.bound95_p_mm >= cr.p_pred_mm).all(), name
+
+
+def test_coverage_by_distance_bands_partition_the_test_poses(dense_holdout) -> None:
+    d = dense_holdout.to_dict(per_pose=False)
+    for name, f in d.items():
+        bands = f["coverage_by_distance"]
+        assert [b["from_deg"] for b in bands] == [0.0, correctors.REPEAT_DEG, 20.0, 40.0]
+        assert sum(b["n"] for b in bands) == f["n"], name
+        e = dense_holdout.errors[name]
+        far = np.degrees(e.nearest_rad) >= correctors.REPEAT_DEG
+        assert f["n_no_repeat"] == int(far.sum())
+        for b in bands:
+            hi = np.inf if b["to_deg"] is None else b["to_deg"]
+            sel = (np.degrees(e.nearest_rad) >= b["from_deg"]) & (np.degrees(e.nearest_rad) < hi)
+            assert b["n"] == int(sel.sum())
+            if b["n"]:
+                cov = float(np.mean(e.p_mm[sel] <= e.bound95_p_mm[sel]))
+                assert b["bound95_coverage"] == pytest.approx(cov)
+
+
+def test_a_correctors_bounds_do_not_depend_on_the_others_asked_for(dense: synthetic.Campaign,
+                                                                  ur10: RobotModel, dense_holdout) -> None:
+    for name in ("nearest-local", "field-idw"):
+        alone = evaluation.holdout_correctors(dense.poses, ur10, H=60, seed=1, N=16, names=(name,))
+        assert np.array_equal(alone.errors[name].bound95_p_mm, dense_holdout.errors[name].bound95_p_mm)
+        assert np.array_equal(alone.errors[name].p_mm, dense_holdout.errors[name].p_mm)

@@ -134,3 +134,19 @@ def test_field_of_a_dense_synthetic_cell_beats_the_global_calibration() -> None:
     e_f = np.linalg.norm(pred[:, :3, 3] - true_S[:, :3, 3], axis=1)
     e_g = np.linalg.norm(glob[:, :3, 3] - true_S[:, :3, 3], axis=1)
     assert np.median(e_f) < 0.5 * np.median(e_g)
+
+
+def test_periodic_kernel_sees_a_whole_turn_as_the_same_state(data) -> None:
+    q, E, qt, truth = data
+    f = field.fit(q, E, "gp", periodic=True)
+    a = f.predict(qt)
+    turned = qt.copy()
+    turned[:, 5] += 2 * np.pi  # a whole turn of the wrist: the same arm state
+    b = f.predict(turned)
+    assert np.allclose(a.E, b.E, atol=1e-9) and np.allclose(a.pos_var_mm2, b.pos_var_mm2)
+    err = np.linalg.norm(field.to_vec(a.E)[:, :3] - truth[:, :3], axis=1)
+    assert np.median(err) < 0.05  # it still interpolates the known field (0.3 mm amplitude)
+    back = field.ResidualField.from_params(f.q_rad, f.v, f.params())
+    assert back.periodic and np.allclose(back.predict(qt).E, a.E)
+    plain = field.fit(q, E, "gp")
+    assert not plain.periodic and not np.allclose(plain.predict(turned).E, a.E, atol=1e-6)
