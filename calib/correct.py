@@ -298,11 +298,12 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
         idx = np.flatnonzero(ok)
         qi = q[idx]
         for _ in range(FIELD_ITERATIONS):
-            Xq, pp, pe, _ = state.predict_field(name, qi, model)
+            Xq, out, fbi = state.field_correction(name, qi, model)
             T_R[idx] = state.Y0 @ T[idx] @ se3.inv(Xq)
             qi, oki = _ik(model, T_R[idx], qi, tol_mm=tol_mm, tol_rad=tol_rad)
         q[idx], ok[idx] = qi, oki
-        p_pred[idx], eta_pred[idx], bound[idx], _ = state.error_models[name].output(pp, pe)
+        p_pred[idx], eta_pred[idx], bound[idx], _ = out
+        fb[idx] |= fbi
     near = state.region.nearest(q)
     inside = state.region.inside(near)
     if ik:

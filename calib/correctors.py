@@ -298,8 +298,8 @@ class Fitted:
 
     def predict_field(self, name: str, q: Array, model: RobotModel | None = None
                       ) -> tuple[Array, Array, Array, Array]:
-        """X(q) = X_0 E(q) (M, 4, 4), predicted p (mm), eta (rad), nearest distance (rad); model: the
-        robot's, for a field-idw error model judged against the GP field (from_field)."""
+        """X(q) = X_0 E(q) (M, 4, 4), raw predicted p (mm), eta (rad), nearest distance (rad); model: the
+        robot's, for a field-idw error model judged against the GP field (from_field). No fallback."""
         f = self.field_gp if name == "field" else self.field_idw
         pr = f.predict(q)
         em = self.error_models.get(name, ErrorModel())
@@ -311,6 +311,36 @@ class Fitted:
         else:
             pp, pe = em.predict(pr.nearest_rad)
         return Xq, pp, pe, pr.nearest_rad
+
+    def field_correction(self, name: str, q: Array, model: RobotModel | None = None
+                         ) -> tuple[Array, tuple[Array, Array, Array, Array], np.ndarray]:
+        """X(q) (M, 4, 4) with the field's per-component fallback (component_fallback), the reported
+        (predicted p, predicted eta, bound p, bound eta) and the fallback flags."""
+        Xq, pp, pe, near = self.predict_field(name, q, model)
+        out = self.error_models.get(name, ErrorModel()).output(pp, pe)
+        if name != "field":
+            return Xq, out, np.zeros(len(Xq), dtype=bool)
+        glob = self.error_models["global"]
+        E, out, fb = component_fallback(se3.inv(self.X0) @ Xq, out, glob.output(*glob.predict(near)))
+        return self.X0 @ E, out, fb
+
+
+def component_fallback(E: Array, out: tuple[Array, Array, Array, Array],
+                       out_global: tuple[Array, Array, Array, Array]
+                       ) -> tuple[Array, tuple[Array, Array, Array, Array], np.ndarray]:
+    """The field's residual E (M, 4, 4) with each component that it predicts worse than the global
+    calibration does dropped: its rotation where its predicted eta exceeds the global one's, its
+    translation where its predicted p does (the plate's origin does not move with E's rotation, so the
+    two are independent). Far from the data the field's rotation is an extrapolation of the trend that
+    is worse than none at a third of such poses; its own variance says where. out, out_global: (predicted
+    p, predicted eta, bound p, bound eta); returns E, the reported figures and whether any component
+    fell back (n_fallback)."""
+    fb_p, fb_e = out[0] > out_global[0], out[1] > out_global[1]
+    E = np.array(E, dtype=float)
+    E[fb_e, :3, :3] = np.eye(3)
+    E[fb_p, :3, 3] = 0.0
+    pick = lambda i, fb: np.where(fb, out_global[i], out[i])  # noqa: E731
+    return E, (pick(0, fb_p), pick(1, fb_e), pick(2, fb_p), pick(3, fb_e)), fb_p | fb_e
 
 
 def fit_fields(q: Array, R: Array, S: Array, X0: Array, Y0: Array, *, gp: bool = True, k: int = 48,
@@ -388,7 +418,13 @@ def _cv_fields(cv: np.ndarray, R: Array, S: Array, E_fit: Array, g: handeye.Hand
         ef, pf = _errors(R, S, g.X @ pr.E, g.Y)
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
-            em = fit_error_model(near, pf, ef, pp, pe)
+            models[name] = em = fit_error_model(near, pf, ef, pp, pe)
+            # the factors are fitted on the field's own errors; the figures are those of what it returns
+            glob = models["global"]
+            E, o, fb = component_fallback(pr.E, em.output(pp, pe), glob.output(*glob.predict(near)))
+            ef, pf = _errors(R, S, g.X @ E, g.Y)
+            out[name] = PoseErrors(ef, pf, o[1], o[0], o[2], o[3], fb, np.asarray(inside, dtype=bool))
+            continue
         elif gp_pred is not None:
             pp, pe = local_vs_field(R, g.X @ pr.E, g.Y, g.X, g.Y, gp_pred)
             em = _calibrated(ErrorModel(from_field=True), pf, ef, pp, pe)
@@ -499,11 +535,16 @@ def _judged(test: np.ndarray, q_t: Array, Rt: Array, St: Array, g: handeye.HandE
         pp, pe = models["nearest-local"].predict(dth)
     err["nearest-local"] = _pose_errors(el, pl, np.where(deg, gpp, pp), np.where(deg, gpe, pe),
                                         models["nearest-local"], deg, inside)
+    glob_out = models["global"].output(gpp, gpe)
     for name, pr in preds.items():
-        ef, pf = _errors(Rt, St, g.X @ pr.E, g.Y)
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
-        elif models[name].from_field:
+            E, out, fb = component_fallback(pr.E, models[name].output(pp, pe), glob_out)
+            ef, pf = _errors(Rt, St, g.X @ E, g.Y)
+            err[name] = PoseErrors(ef, pf, out[1], out[0], out[2], out[3], fb, np.asarray(inside, dtype=bool))
+            continue
+        ef, pf = _errors(Rt, St, g.X @ pr.E, g.Y)
+        if models[name].from_field:
             pp, pe = local_vs_field(Rt, g.X @ pr.E, g.Y, g.X, g.Y, preds["field"])
         else:
             pp, pe = models[name].predict(pr.nearest_rad)

@@ -237,7 +237,7 @@ def test_corrected_pose_is_the_field_transform(cell, ur10: RobotModel) -> None:
     ti = np.flatnonzero(c.poses.is_target_pose)[:6]
     cr = correct.correct(tab, c.poses.S[ti], ur10, corrector="field", q_seed=c.poses.q_rad[ti])
     st = correctors.state_of(tab, ur10)
-    Xq, _, _, _ = st.predict_field("field", cr.q_rad)
+    Xq, _, _ = st.field_correction("field", cr.q_rad)
     expect = tab.Y0 @ c.poses.S[ti] @ se3.inv(Xq)
     assert np.abs(cr.T_R[:, :3, 3] - expect[:, :3, 3]).max() < 1e-3
     assert np.abs(ur10.fk(cr.q_rad) - cr.T_R).max() < 1e-5
@@ -279,3 +279,19 @@ def test_a_correctors_bounds_do_not_depend_on_the_others_asked_for(dense: synthe
         alone = evaluation.holdout_correctors(dense.poses, ur10, H=60, seed=1, N=16, names=(name,))
         assert np.array_equal(alone.errors[name].bound95_p_mm, dense_holdout.errors[name].bound95_p_mm)
         assert np.array_equal(alone.errors[name].p_mm, dense_holdout.errors[name].p_mm)
+
+
+def test_field_drops_each_component_it_predicts_worse_than_global() -> None:
+    rng = np.random.default_rng(3)
+    E = correctors.fld.from_vec(np.concatenate([rng.normal(0, 0.3, (4, 3)), rng.normal(0, 1e-3, (4, 3))], 1))
+    glob = (np.full(4, 1.0), np.full(4, 1e-3), np.full(4, 3.0), np.full(4, 3e-3))
+    mine = (np.array([0.2, 2.0, 0.2, 2.0]), np.array([1e-4, 1e-4, 5e-3, 5e-3]), np.full(4, 0.5),
+            np.full(4, 4e-4))
+    E2, out, fb = correctors.component_fallback(E, mine, glob)
+    assert fb.tolist() == [False, True, True, True]
+    assert np.allclose(E2[[0, 2], :3, 3], E[[0, 2], :3, 3]) and np.allclose(E2[[1, 3], :3, 3], 0.0)
+    assert np.allclose(E2[[0, 1], :3, :3], E[[0, 1], :3, :3]) and np.allclose(E2[[2, 3], :3, :3], np.eye(3))
+    # what is reported for a dropped component is the global calibration's prediction and bound
+    assert out[0].tolist() == [0.2, 1.0, 0.2, 1.0] and out[2].tolist() == [0.5, 3.0, 0.5, 3.0]
+    assert out[1].tolist() == [1e-4, 1e-4, 1e-3, 1e-3] and out[3].tolist() == [4e-4, 4e-4, 3e-3, 3e-3]
+
