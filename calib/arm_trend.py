@@ -32,7 +32,10 @@ from calib import se3
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
-HARMONICS = 4
+HARMONICS = 32
+# the nested numbers of harmonics GCV chooses among: a gear's transmission error repeats many times per
+# turn of its joint (series B's UR10: CV error 0.27 mm with 4 harmonics, 0.084 mm with 32)
+HARMONIC_STEPS = (0, 2, 4, 8, 12, 16, 24, 32)
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
 DF_MAX_FRACTION = 0.5
 # gravity directions of the torque columns, in the robot base: z first (upright or ceiling mount alone)
@@ -191,18 +194,30 @@ def _ridge(s: Stats, cols: np.ndarray) -> tuple[float, Array, Array, float]:
     return float(gcv[i]), (V @ (g / di)) / c, cov, float(LAMBDAS_REL[i])
 
 
-def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HARMONICS) -> ArmTrend:
-    """Ridge solution: the number of harmonics (0..harmonics), gravity along z only or along every base
-    axis, and the ridge chosen by generalized cross-validation, on column-normalised normal equations.
-    Coefficients of the columns a smaller model leaves out are zero, so every trend uses the same basis."""
+def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HARMONICS,
+          like: ArmTrend | None = None) -> ArmTrend:
+    """Ridge solution: the number of harmonics (HARMONIC_STEPS up to harmonics), gravity along z only or
+    along every base axis, and the ridge chosen by generalized cross-validation, on column-normalised
+    normal equations. Coefficients of the columns a smaller model leaves out are zero, so every trend
+    uses the same basis. like: keep that trend's harmonics and gravity axes (cross-validation folds
+    refit the ridge only)."""
     n = model.n_joints
     best = None
-    for axes in (1, len(GRAVITY_AXES)):  # a handful of nested models, not a loop over poses
-        for used in range(harmonics + 1):
-            cols = _columns(n, harmonics, used, axes)
-            score, b, cv, lam = _ridge(s, cols)
-            if best is None or score < best[0]:
-                best = (score, cols, b, cv, lam, used, axes)
+
+    def consider(used: int, axes: int) -> None:
+        nonlocal best
+        cols = _columns(n, harmonics, used, axes)
+        score, b, cv, lam = _ridge(s, cols)
+        if best is None or score < best[0]:
+            best = (score, cols, b, cv, lam, used, axes)
+
+    if like is not None:
+        consider(like.harmonics_used, like.gravity_axes_used)
+    else:  # a handful of nested models, not a loop over poses: harmonics with every gravity axis, then
+        # gravity along z only at the chosen harmonics
+        for used in sorted({h for h in HARMONIC_STEPS if h <= harmonics} | {harmonics}):
+            consider(used, len(GRAVITY_AXES))
+        consider(best[5], 1)
     _, cols, b, cv, lam, used, axes = best
     P = n_params(n, harmonics)
     beta, cov = np.zeros(P), np.zeros((P, P))

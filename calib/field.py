@@ -451,7 +451,7 @@ def cv_predict(f: ResidualField, E: ArrayLike, idx: ArrayLike, *, folds: int = 5
         drop = idx[sel]
         H_drop = t.H_fit[drop]
         st = t.stats_fit - arm_trend.stats(H_drop, to_vec(E[drop]), t.w_fit)
-        tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics)
+        tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics, like=t)
         base, v = _tangent(_about(tk, q, E, t.H_fit))
         fk = ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, tk,
                            f.periodic)
