@@ -133,7 +133,9 @@ def test_a_trend_table_needs_the_robot_and_consistent_arrays(trend_table, ur10: 
     assert correctors.state_of(back, ur10).field_gp.trend is not None
     bad = copy.deepcopy(doc)
     bad["correctors"]["field"]["gp"]["trend"]["n_params"] = 12
-    with pytest.raises(ValueError, match=r"trend\.n_params must be 153 for 6 joints and 4 harmonics"):
+    h = arm_trend.HARMONICS
+    want = rf"trend\.n_params must be {arm_trend.n_params(6, h)} for 6 joints and {h} harmonics"
+    with pytest.raises(ValueError, match=want):
         tbl.CalibrationTable.from_json(bad, "t.json")
     bad = copy.deepcopy(doc)
     bad["inline_arrays"]["field_trend_cov"][0][1] += 1.0
