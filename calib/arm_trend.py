@@ -11,10 +11,12 @@ E(q) = (R(q) X_0)^-1 Y_0 S, linear in the unknown parameters with a known joint-
   gravity along each base axis (the torque is linear in the gravity vector, so any mounting is in the
   span; what the masses, compliances and the mounting are is left to the fit):
   tau_ild(q) Ad((R X_0)^-1 F_i) (0, a_i), d = z, x, y;
-- joint-angle errors of joint i, sin(m q_i) and cos(m q_i) times the same joint column, m = 1..harmonics.
+- joint-angle errors of joint i, sin(m q_i) and cos(m q_i) times the same joint column, m = 1..harmonics
+  (periodic in the joint, additive over joints: encoder eccentricity at m = 1, a gear's transmission
+  error at many cycles per turn; up to 32, which series B's UR10 needs).
 
 The parameters are fitted by ridge regression on whitened residual components (translation mm and
-rotation rad divided by their rms); the ridge, how many harmonics (0..HARMONICS) and whether gravity
+rotation rad divided by their rms); the ridge, how many harmonics (HARMONIC_STEPS) and whether gravity
 along base x and y (a wall or tilted mount) the data support are chosen by generalized cross-validation
 on the fitted poses; the coefficient covariance gives a predictive variance. This is a model of what
 the field should look like, not a kinematic re-calibration: the robot's own model is untouched, and
