@@ -701,12 +701,10 @@ def state_from_json(doc: dict, arrays: dict[str, Array], X0: Array, Y0: Array,
 def attach(table: CalibrationTable, poses: PoseSet, model: RobotModel, default: str, *, N: int = 16,
            solver: str = "shah", seed: int = 0) -> CalibrationTable:
     """Fit every corrector's state on the table's poses and store it in the table, `default` being the
-    corrector `correct` uses unless told otherwise. The GP field when field or auto needs it, and on a
-    target campaign always: a target lies outside its fiducials, where only the field's disagreement
-    gives nearest-local a bound that holds (leaving a fiducial out predicts half the error there)."""
+    corrector `correct` uses unless told otherwise (the GP only when field or auto needs it)."""
     check_name(default)
     f = fit_state(poses, model, table.X0, table.Y0, N=N, solver=solver, seed=seed,
-                  plate=poses.meta.get("plate"), gp=default in ("field", "auto") or poses.has_targets)
+                  plate=poses.meta.get("plate"), gp=default in ("field", "auto"))
     table.correctors, table.arrays = state_to_json(f, default)
     table.__dict__.pop("_fitted", None)
     return table

@@ -147,9 +147,8 @@ def build(
     neighbours: int | None = None, sigma_threshold_deg: float = 0.04, provenance: dict | None = None,
     corrector: str = "nearest-local",
 ) -> CalibrationTable:
-    """The calibration table: global + one entry per target, or per pose from its N nearest (dense data),
-    and the correctors' fitted state (calib.correctors): the cross-validated error models that give every
-    correction its predicted error and bound (the GP field only when field or auto needs it)."""
+    """The calibration table: global + one entry per target, or per pose from its N nearest (dense data);
+    with a corrector other than nearest-local (or global) its fitted state too (calib.correctors)."""
     check_joints(poses, model)
     check_solver(solver)
     check_loss(solver, loss)
@@ -165,7 +164,8 @@ def build(
     else:
         tab = calibrate.build_table(poses, model, plate, solver=solver, loss=loss,
                                     provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
-    correctors.attach(tab, poses, model, corrector, N=N, solver=solver)
+    if corrector != "nearest-local":
+        correctors.attach(tab, poses, model, corrector, N=N, solver=solver)
     return tab
 
 

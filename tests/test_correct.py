@@ -270,21 +270,3 @@ def test_the_joint_domain_margin_is_one_degree(cell) -> None:
         assert bool(cr.in_domain[0]) == inside and (cr.entry[0] == k) == inside
         one = correct.correct(t, T_S, model, choice="joint", ik=False)
         assert bool(one.in_domain) == inside
-
-
-def test_a_default_built_table_predicts_every_correction(cell) -> None:
-    """`build` without --corrector stores the CV error models: `correct` gives every pose a predicted error
-    and a bound, and the truth lands within the bound at most poses."""
-    from collector import offline
-
-    c, model, _ = cell
-    tab = offline.build(c.poses, model)
-    assert tab.default_corrector == "nearest-local"
-    ti = np.flatnonzero(c.poses.is_target_pose)
-    T_S = c.truth.sensor_pose(c.poses.q_rad[ti] + np.radians(0.3))
-    out = offline.correct_poses(tab, T_S, model, q_seed=c.poses.q_rad[ti])
-    rows = out["poses"]
-    assert all(r["p_pred_mm"] is not None and r["bound95_p_mm"] >= r["p_pred_mm"] > 0 for r in rows)
-    q = np.radians([[r[f"q{j + 1}_deg"] for j in range(model.n_joints)] for r in rows])
-    p, _ = _reached_error(c, q, T_S)
-    assert np.mean(p <= np.array([r["bound95_p_mm"] for r in rows])) >= 0.8
