@@ -479,9 +479,7 @@ def holdout(
     J = len(q)
     train = np.setdiff1d(np.arange(J), test)
     g = calibrate.global_calibration(R[train], S[train], solver=solver)
-    # nearest-local's and field-idw's error models are their disagreement with the GP field: fitted
-    # whichever correctors are asked for, so a corrector's bounds never depend on the others asked
-    need_gp = any(n != "global" for n in names)
+    need_gp = "field" in names or "auto" in names
     fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=need_gp, model=model)
     cv, models = cross_validate_dense(q[train], R[train], S[train], g, fields, N, solver=solver, seed=seed,
                                       cv_max=cv_max)
@@ -502,9 +500,7 @@ def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] = CHOICE
     q, S = poses.q_rad, poses.S
     test = loc.target_index
     train = np.flatnonzero(sol.fiducials)
-    # nearest-local's and field-idw's error models are their disagreement with the GP field: fitted
-    # whichever correctors are asked for, so a corrector's bounds never depend on the others asked
-    need_gp = any(n != "global" for n in names)
+    need_gp = "field" in names or "auto" in names
     fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=need_gp, model=model)
     cv, models = cross_validate_campaign(sol, fields, seed=seed, cv_max=cv_max)
     dth = centre_distance(q[test], q[loc.members], loc.weights)

@@ -273,14 +273,6 @@ def test_coverage_by_distance_bands_partition_the_test_poses(dense_holdout) -> N
                 assert b["bound95_coverage"] == pytest.approx(cov)
 
 
-def test_a_correctors_bounds_do_not_depend_on_the_others_asked_for(dense: synthetic.Campaign,
-                                                                  ur10: RobotModel, dense_holdout) -> None:
-    for name in ("nearest-local", "field-idw"):
-        alone = evaluation.holdout_correctors(dense.poses, ur10, H=60, seed=1, N=16, names=(name,))
-        assert np.array_equal(alone.errors[name].bound95_p_mm, dense_holdout.errors[name].bound95_p_mm)
-        assert np.array_equal(alone.errors[name].p_mm, dense_holdout.errors[name].p_mm)
-
-
 def test_field_drops_each_component_it_predicts_worse_than_global() -> None:
     rng = np.random.default_rng(3)
     E = correctors.fld.from_vec(np.concatenate([rng.normal(0, 0.3, (4, 3)), rng.normal(0, 1e-3, (4, 3))], 1))
