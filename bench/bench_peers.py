@@ -15,9 +15,10 @@ Data:
   Eq.-10 distance), and a far split: the 200 poses farthest from every other (Eq.-10 nearest distance);
 - simulated UR10 cells (calib.synthetic): random poses over the tracker-visible workspace and a grid of
   joint configurations, each with the synthetic arm's errors (placement + gravity compliance, which lie in
-  the arm trend's span) and with errors outside it ("+ unmodelled": joint-angle harmonics 5-8, a
-  coupled elbow-wrist term and a quadratic gravity sag, of the size that keeps the real arm's trend
-  residual), random split and far split.
+  the arm trend's span) and with more ("+ unmodelled": joint-angle harmonics 5-8, inside the trend's
+  32 harmonics, and outside its span a coupled elbow-wrist term and a quadratic gravity sag), random
+  split and far split. The simulated errors are smaller and simpler than series B's: the real arm is
+  the figure to plan with.
 
 Per corrector: median p and eta, p90, the share of test poses worse than the global calibration in p and
 in eta (counted separately), the 95 % bound's coverage (p, eta), fallbacks, and the ratio of its median p
