@@ -45,6 +45,10 @@ NAMES = CORRECTOR_NAMES  # ("global", "nearest-local", "field-idw", "field"), th
 CHOICES = CORRECTOR_CHOICES  # NAMES + "auto"
 CV_MAX = 300  # training poses used for cross-validation
 REGION_FACTOR = 1.5
+# bands of Eq.-10 distance to the nearest training pose (deg) for coverage_by_distance: a repeat of a
+# measured pose, then < 20, 20-40 and > 40 deg from every measured pose
+REPEAT_DEG = 0.03
+BAND_EDGES_DEG = (0.0, REPEAT_DEG, 20.0, 40.0, None)
 
 
 def check_name(name: str, allow_all: bool = False) -> None:
@@ -165,6 +169,23 @@ class PoseErrors:
     bound95_eta_rad: Array
     fallback: np.ndarray
     in_region: np.ndarray
+    nearest_rad: Array | None = None  # Eq.-10 distance of each pose to the nearest training pose
+
+    def coverage_by_distance(self) -> list[dict]:
+        """The 95 % bounds' coverage (p, eta) and median p per band of distance to the nearest training
+        pose (BAND_EDGES_DEG): a bound must hold far from the data too, not only on average."""
+        d = np.degrees(np.asarray(self.nearest_rad, dtype=float))
+        out = []
+        for lo, hi in zip(BAND_EDGES_DEG[:-1], BAND_EDGES_DEG[1:], strict=True):
+            sel = (d >= lo) & (d < (np.inf if hi is None else hi))
+            n = int(sel.sum())
+            out.append({
+                "from_deg": lo, "to_deg": hi, "n": n,
+                "bound95_coverage": float(np.mean(self.p_mm[sel] <= self.bound95_p_mm[sel])) if n else None,
+                "eta_bound95_coverage": float(np.mean(self.eta_rad[sel] <= self.bound95_eta_rad[sel]))
+                if n else None,
+                "p_median_mm": float(np.median(self.p_mm[sel])) if n else None})
+        return out
 
     def summary(self, glob: PoseErrors | None, per_pose: bool = True) -> dict:
         """Figures over ALL poses (fallbacks included and counted)."""
@@ -182,6 +203,13 @@ class PoseErrors:
             "p_pred_median_mm": float(np.median(self.p_pred_mm)) if n else None,
             "n_outside_region": int((~self.in_region).sum()),
         }
+        if self.nearest_rad is not None:
+            far = np.degrees(self.nearest_rad) >= REPEAT_DEG  # no repeat of a training pose
+            out |= {"n_no_repeat": int(far.sum()),
+                    "p_median_no_repeat_mm": float(np.median(self.p_mm[far])) if far.any() else None,
+                    "eta_median_no_repeat_deg": float(np.degrees(np.median(self.eta_rad[far])))
+                    if far.any() else None,
+                    "coverage_by_distance": self.coverage_by_distance()}
         if per_pose:
             out["per_pose"] = {
                 "p_mm": self.p_mm.tolist(), "eta_deg": np.degrees(self.eta_rad).tolist(),
@@ -270,8 +298,8 @@ class Fitted:
 
     def predict_field(self, name: str, q: Array, model: RobotModel | None = None
                       ) -> tuple[Array, Array, Array, Array]:
-        """X(q) = X_0 E(q) (M, 4, 4), predicted p (mm), eta (rad), nearest distance (rad); model: the
-        robot's, for a field-idw error model judged against the GP field (from_field)."""
+        """X(q) = X_0 E(q) (M, 4, 4), raw predicted p (mm), eta (rad), nearest distance (rad); model: the
+        robot's, for a field-idw error model judged against the GP field (from_field). No fallback."""
         f = self.field_gp if name == "field" else self.field_idw
         pr = f.predict(q)
         em = self.error_models.get(name, ErrorModel())
@@ -283,6 +311,36 @@ class Fitted:
         else:
             pp, pe = em.predict(pr.nearest_rad)
         return Xq, pp, pe, pr.nearest_rad
+
+    def field_correction(self, name: str, q: Array, model: RobotModel | None = None
+                         ) -> tuple[Array, tuple[Array, Array, Array, Array], np.ndarray]:
+        """X(q) (M, 4, 4) with the field's per-component fallback (component_fallback), the reported
+        (predicted p, predicted eta, bound p, bound eta) and the fallback flags."""
+        Xq, pp, pe, near = self.predict_field(name, q, model)
+        out = self.error_models.get(name, ErrorModel()).output(pp, pe)
+        if name != "field":
+            return Xq, out, np.zeros(len(Xq), dtype=bool)
+        glob = self.error_models["global"]
+        E, out, fb = component_fallback(se3.inv(self.X0) @ Xq, out, glob.output(*glob.predict(near)))
+        return self.X0 @ E, out, fb
+
+
+def component_fallback(E: Array, out: tuple[Array, Array, Array, Array],
+                       out_global: tuple[Array, Array, Array, Array]
+                       ) -> tuple[Array, tuple[Array, Array, Array, Array], np.ndarray]:
+    """The field's residual E (M, 4, 4) with each component that it predicts worse than the global
+    calibration does dropped: its rotation where its predicted eta exceeds the global one's, its
+    translation where its predicted p does (the plate's origin does not move with E's rotation, so the
+    two are independent). Far from the data the field's rotation is an extrapolation of the trend that
+    is worse than none at a third of such poses; its own variance says where. out, out_global: (predicted
+    p, predicted eta, bound p, bound eta); returns E, the reported figures and whether any component
+    fell back (n_fallback)."""
+    fb_p, fb_e = out[0] > out_global[0], out[1] > out_global[1]
+    E = np.array(E, dtype=float)
+    E[fb_e, :3, :3] = np.eye(3)
+    E[fb_p, :3, 3] = 0.0
+    pick = lambda i, fb: np.where(fb, out_global[i], out[i])  # noqa: E731
+    return E, (pick(0, fb_p), pick(1, fb_e), pick(2, fb_p), pick(3, fb_e)), fb_p | fb_e
 
 
 def fit_fields(q: Array, R: Array, S: Array, X0: Array, Y0: Array, *, gp: bool = True, k: int = 48,
@@ -360,7 +418,13 @@ def _cv_fields(cv: np.ndarray, R: Array, S: Array, E_fit: Array, g: handeye.Hand
         ef, pf = _errors(R, S, g.X @ pr.E, g.Y)
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
-            em = fit_error_model(near, pf, ef, pp, pe)
+            models[name] = em = fit_error_model(near, pf, ef, pp, pe)
+            # the factors are fitted on the field's own errors; the figures are those of what it returns
+            glob = models["global"]
+            E, o, fb = component_fallback(pr.E, em.output(pp, pe), glob.output(*glob.predict(near)))
+            ef, pf = _errors(R, S, g.X @ E, g.Y)
+            out[name] = PoseErrors(ef, pf, o[1], o[0], o[2], o[3], fb, np.asarray(inside, dtype=bool))
+            continue
         elif gp_pred is not None:
             pp, pe = local_vs_field(R, g.X @ pr.E, g.Y, g.X, g.Y, gp_pred)
             em = _calibrated(ErrorModel(from_field=True), pf, ef, pp, pe)
@@ -467,15 +531,22 @@ def _judged(test: np.ndarray, q_t: Array, Rt: Array, St: Array, g: handeye.HandE
         pp, pe = models["nearest-local"].predict(dth)
     err["nearest-local"] = _pose_errors(el, pl, np.where(deg, gpp, pp), np.where(deg, gpe, pe),
                                         models["nearest-local"], deg, inside)
+    glob_out = models["global"].output(gpp, gpe)
     for name, pr in preds.items():
-        ef, pf = _errors(Rt, St, g.X @ pr.E, g.Y)
         if name == "field":
             pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
-        elif models[name].from_field:
+            E, out, fb = component_fallback(pr.E, models[name].output(pp, pe), glob_out)
+            ef, pf = _errors(Rt, St, g.X @ E, g.Y)
+            err[name] = PoseErrors(ef, pf, out[1], out[0], out[2], out[3], fb, np.asarray(inside, dtype=bool))
+            continue
+        ef, pf = _errors(Rt, St, g.X @ pr.E, g.Y)
+        if models[name].from_field:
             pp, pe = local_vs_field(Rt, g.X @ pr.E, g.Y, g.X, g.Y, preds["field"])
         else:
             pp, pe = models[name].predict(pr.nearest_rad)
         err[name] = _pose_errors(ef, pf, pp, pe, models[name], none, inside)
+    for e in err.values():
+        e.nearest_rad = near
     err["auto"] = err[auto]
     kept = {n: err[n] for n in CHOICES if n in names or n == "global"}
     return CorrectorHoldout(test, kept, cv_figures(cv), auto)

@@ -239,7 +239,7 @@ def test_corrected_pose_is_the_field_transform(cell, ur10: RobotModel) -> None:
     ti = np.flatnonzero(c.poses.is_target_pose)[:6]
     cr = correct.correct(tab, c.poses.S[ti], ur10, corrector="field", q_seed=c.poses.q_rad[ti])
     st = correctors.state_of(tab, ur10)
-    Xq, _, _, _ = st.predict_field("field", cr.q_rad)
+    Xq, _, _ = st.field_correction("field", cr.q_rad)
     expect = tab.Y0 @ c.poses.S[ti] @ se3.inv(Xq)
     assert np.abs(cr.T_R[:, :3, 3] - expect[:, :3, 3]).max() < 1e-3
     assert np.abs(ur10.fk(cr.q_rad) - cr.T_R).max() < 1e-5
@@ -255,3 +255,37 @@ def test_a_bound_is_never_below_its_prediction(ur10: RobotModel) -> None:
         cr = correct.correct(tab, poses.S[ti], ur10, corrector=name, q_seed=poses.q_rad[ti])
         ok = np.isfinite(cr.p_pred_mm)
         assert ok.all() and (cr.bound95_p_mm >= cr.p_pred_mm).all(), name
+
+
+def test_coverage_by_distance_bands_partition_the_test_poses(dense_holdout) -> None:
+    d = dense_holdout.to_dict(per_pose=False)
+    for name, f in d.items():
+        bands = f["coverage_by_distance"]
+        assert [b["from_deg"] for b in bands] == [0.0, correctors.REPEAT_DEG, 20.0, 40.0]
+        assert sum(b["n"] for b in bands) == f["n"], name
+        e = dense_holdout.errors[name]
+        far = np.degrees(e.nearest_rad) >= correctors.REPEAT_DEG
+        assert f["n_no_repeat"] == int(far.sum())
+        for b in bands:
+            hi = np.inf if b["to_deg"] is None else b["to_deg"]
+            sel = (np.degrees(e.nearest_rad) >= b["from_deg"]) & (np.degrees(e.nearest_rad) < hi)
+            assert b["n"] == int(sel.sum())
+            if b["n"]:
+                cov = float(np.mean(e.p_mm[sel] <= e.bound95_p_mm[sel]))
+                assert b["bound95_coverage"] == pytest.approx(cov)
+
+
+def test_field_drops_each_component_it_predicts_worse_than_global() -> None:
+    rng = np.random.default_rng(3)
+    E = correctors.fld.from_vec(np.concatenate([rng.normal(0, 0.3, (4, 3)), rng.normal(0, 1e-3, (4, 3))], 1))
+    glob = (np.full(4, 1.0), np.full(4, 1e-3), np.full(4, 3.0), np.full(4, 3e-3))
+    mine = (np.array([0.2, 2.0, 0.2, 2.0]), np.array([1e-4, 1e-4, 5e-3, 5e-3]), np.full(4, 0.5),
+            np.full(4, 4e-4))
+    E2, out, fb = correctors.component_fallback(E, mine, glob)
+    assert fb.tolist() == [False, True, True, True]
+    assert np.allclose(E2[[0, 2], :3, 3], E[[0, 2], :3, 3]) and np.allclose(E2[[1, 3], :3, 3], 0.0)
+    assert np.allclose(E2[[0, 1], :3, :3], E[[0, 1], :3, :3]) and np.allclose(E2[[2, 3], :3, :3], np.eye(3))
+    # what is reported for a dropped component is the global calibration's prediction and bound
+    assert out[0].tolist() == [0.2, 1.0, 0.2, 1.0] and out[2].tolist() == [0.5, 3.0, 0.5, 3.0]
+    assert out[1].tolist() == [1e-4, 1e-4, 1e-3, 1e-3] and out[3].tolist() == [4e-4, 4e-4, 3e-3, 3e-3]
+
