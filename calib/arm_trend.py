@@ -34,9 +34,14 @@ from calib import se3
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
-HARMONICS = 32
-# the nested numbers of harmonics GCV chooses among: a gear's transmission error repeats many times per
-# turn of its joint (series B's UR10: CV error 0.27 mm with 4 harmonics, 0.084 mm with 32)
+# Harmonics per joint, by default. A gear's transmission error repeats many times per turn of its joint,
+# and on dense data higher orders pay (series B's UR10: CV error 0.27 mm with 4 harmonics, 0.084 mm with
+# 32; fit(..., harmonics=32) gives them), but GCV picks them on sparse campaigns too, where the fiducials
+# of a few targets cannot pin 32 cycles per turn and the trend then extrapolates badly between targets
+# (the simulated cell's ISO test: 0.37 mm corrected with 32, 0.028 mm with 4). Until the order is chosen
+# by a cross-validation that leaves whole targets out, the default stays 4.
+HARMONICS = 4
+# the nested numbers of harmonics GCV chooses among (those up to the fit's `harmonics`)
 HARMONIC_STEPS = (0, 2, 4, 8, 12, 16, 24, 32)
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
 DF_MAX_FRACTION = 0.5

@@ -188,9 +188,10 @@ def test_plan_run_report_nominal_and_corrected(sim_table: Path, tmp_path: Path,
     from calib.plan import load_plan
 
     sessions = {}
-    for mode in (["--nominal"], ["--corrector", "field"]):
+    cube = ["--cube", "auto"]  # the corrected test picks the cube; the nominal one is asked for the same
+    for mode in (["--corrector", "field"], ["--nominal"]):
         d = tmp_path / mode[-1].strip("-")
-        code, out, err = run(["validate", "plan", "--table", str(sim_table), *mode, "--cube", "auto",
+        code, out, err = run(["validate", "plan", "--table", str(sim_table), *mode, *cube,
                               "--cycles", "3", "--samples", "4", "--settle-s", "0", "--cell", str(CELL),
                               "-o", str(d)], capsys)
         assert code == 0, err
@@ -202,6 +203,9 @@ def test_plan_run_report_nominal_and_corrected(sim_table: Path, tmp_path: Path,
         assert [int(plan.target[p]) for p in plan.visit_pose] == [1, 5, 4, 3, 2] * 3
         assert sorted(map(int, plan.visit_pose)) == list(range(15))
         sessions[mode[-1]] = d
+        c = v["cube"]
+        cube = ["--cube-centre", ",".join(repr(float(x)) for x in c["centre_mm"]), "--cube-size-mm",
+                repr(float(c["edge_mm"]))]
     # localcal run, a real process, against `localcal sim cell` (ur-rtde on loopback, tracker on a pty): the
     # same cell as the fakes the table was measured on (both built from the default cell file)
     with sim_cell_process(CELL) as (robot, tracker, _):

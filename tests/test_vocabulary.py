@@ -68,7 +68,7 @@ def test_the_motion_time_model_is_one_function_everywhere() -> None:
         assert guard.move_time_s(q0, q0 + [0, 0, x, 0, 0, 0], v, a) == pytest.approx(expected)
         assert sim_cell._trapezoid_duration(float(x), v, a) == pytest.approx(t)
         # the simulated UR controller moves the cell's true trapezoid: the same time
-        assert ur_controller.sim_move_time_s(abs(float(x)), v, a) == pytest.approx(t)
+        assert ur_controller.sim_move_time_s(float(x), v, a) == pytest.approx(t)
 
 
 def test_the_simulated_cell_moves_for_the_model_time() -> None:
