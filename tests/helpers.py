@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+from pathlib import Path
 
 import pytest
 
@@ -25,3 +26,20 @@ def dashboard(host: str, command: str) -> str:
         f.write(command + "\n")
         f.flush()
         return f.readline().strip()
+
+
+def small_session(folder: Path) -> Path:
+    """A finished campaign of 4 poses (1 target, 3 fiducials), 2 samples per SMR, on the fakes of a fresh
+    default cell, in folder (created)."""
+    import numpy as np
+
+    from collector.campaign.runner import run_session
+    from collector.services.demo import choose_targets, plan_for_targets
+    from drivers.sim.cell import Cell, CellConfig
+
+    cell = Cell(CellConfig.default())
+    plan = plan_for_targets(cell.model, choose_targets(cell, 1, np.random.default_rng(2)), n_fiducials=3,
+                            samples=2)
+    assert run_session(folder, "fake", "fake", plan=plan, cell=cell).result.finished
+    return folder
+

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import run
+from helpers import run, small_session
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
 
@@ -40,12 +40,7 @@ LOCALCAL = [sys.executable, "-m", "collector"]
 @pytest.fixture(scope="module")
 def small(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A finished session of 4 poses (1 target, 3 fiducials), 2 samples per SMR."""
-    cell = Cell(CellConfig.default())
-    plan = plan_for_targets(cell.model, choose_targets(cell, 1, np.random.default_rng(2)), n_fiducials=3,
-                            samples=2)
-    d = tmp_path_factory.mktemp("small") / "s"
-    assert run_session(d, "fake", "fake", plan=plan, cell=cell).result.finished
-    return d
+    return small_session(tmp_path_factory.mktemp("small") / "s")
 
 
 def _stream(path: Path) -> list[tuple]:

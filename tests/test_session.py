@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+from helpers import small_session
 
 from collector.campaign import session
 from collector.campaign.mcap_io import read_segment, read_stream
@@ -18,14 +19,7 @@ from drivers.sim.cell import Cell, CellConfig
 @pytest.fixture(scope="module")
 def small(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A finished session of 4 poses (1 target, 3 fiducials), 2 samples per SMR."""
-    import numpy as np
-
-    cell = Cell(CellConfig.default())
-    plan = plan_for_targets(cell.model, choose_targets(cell, 1, np.random.default_rng(2)), n_fiducials=3,
-                            samples=2)
-    d = tmp_path_factory.mktemp("small") / "s"
-    assert run_session(d, "fake", "fake", plan=plan, cell=cell).result.finished
-    return d
+    return small_session(tmp_path_factory.mktemp("small") / "s")
 
 
 def test_a_recording_cut_at_every_byte_of_its_last_pose_keeps_all_earlier_poses(small: Path) -> None:

@@ -10,15 +10,11 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
-from helpers import run
+from helpers import run, small_session
 
 from collector.campaign import session
-from collector.campaign.runner import run_session
 from collector.errors import UserError
-from collector.services.demo import choose_targets, plan_for_targets
-from drivers.sim.cell import Cell, CellConfig
 
 # a run in miniature: hold the session, start the next segment, write a record, say so, wait for stdin
 HOLDER = """
@@ -38,12 +34,8 @@ with s.hold():
 
 @pytest.fixture(scope="module")
 def small(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    cell = Cell(CellConfig.default())
-    plan = plan_for_targets(cell.model, choose_targets(cell, 1, np.random.default_rng(2)), n_fiducials=3,
-                            samples=2)
-    d = tmp_path_factory.mktemp("small") / "s"
-    assert run_session(d, "fake", "fake", plan=plan, cell=cell).result.finished
-    return d
+    """A finished session of 4 poses (1 target, 3 fiducials), 2 samples per SMR."""
+    return small_session(tmp_path_factory.mktemp("small") / "s")
 
 
 def _holder(d: Path) -> subprocess.Popen:
