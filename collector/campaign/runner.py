@@ -18,7 +18,7 @@ from collector.campaign.mcap_io import SegmentWriter
 from collector.campaign.planning import verify_plan
 from collector.campaign.session import Session, utc_now
 from collector.errors import UserError
-from drivers.base import Robot, Tracker, one_line
+from drivers.base import DriverError, Robot, Tracker, one_line
 from drivers.guard import JointEnvelope
 from drivers.registry import open_robot, open_tracker
 
@@ -176,24 +176,14 @@ def _model(plan: Plan) -> RobotModel | None:
     return m if m.urdf_sha256 == plan.robot.get("urdf_sha256") else None
 
 
-def _controller(robot: object) -> dict[str, str | None]:
+def _controller(robot: Robot) -> dict[str, str | None]:
     """The robot controller's model and software version where the robot reports them (None where not),
-    from its info() where it has one, else controller_model() and controller_version: the report's header
-    names them."""
-    model = version = None
+    for the segment record and the report's header."""
     try:
-        if hasattr(robot, "info"):
-            info = robot.info()
-            model, version = getattr(info, "model", None), getattr(info, "software_version", None)
-        else:
-            model = robot.controller_model() if hasattr(robot, "controller_model") else None
-            version = getattr(robot, "controller_version", None)
-    except Exception:  # noqa: BLE001 - informative; the plan's model was checked by _check_model already
-        pass
-    if isinstance(version, (tuple, list)):
-        version = ".".join(str(v) for v in version)
-    return {"robot_controller_model": str(model) if model else None,
-            "robot_controller_version": str(version) if version else None}
+        info = robot.info()
+    except DriverError:  # informative only; the plan's model was checked by _check_model already
+        return {"robot_controller_model": None, "robot_controller_version": None}
+    return {"robot_controller_model": info.model, "robot_controller_version": info.software_version}
 
 
 def _identity(tracker: Tracker) -> str:
