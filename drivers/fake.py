@@ -13,7 +13,6 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 from typing import Any, Self
-from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -34,9 +33,10 @@ from drivers.base import (
 )
 from drivers.guard import JointEnvelope, check_motion
 from drivers.sim.cell import Cell, CellConfig
+from drivers.url_options import Text, parse_options, split_items, split_scheme
 
 SCHEME = "fake"
-OPTIONS = ("cell", "state")
+OPTIONS = {"cell": Text(), "state": Text()}  # file paths
 
 _cells: dict[tuple[str, str], Cell] = {}
 _cells_lock = threading.Lock()
@@ -51,17 +51,19 @@ def shared_cell(config: str | Path | None = None, state: str | Path | None = Non
         return _cells[key]
 
 
-def url_cell(url: str, cell: Cell | None) -> Cell:
-    """The cell a fake:// URL names (its ?cell= and ?state= options), or the given one."""
-    query = parse_qs(urlsplit(url).query) if "?" in url else {}
-    unknown = set(query) - set(OPTIONS)
-    if unknown:
-        raise DriverError(f"unknown option(s) {', '.join(sorted(unknown))} in '{url}' (known: cell, state)")
+def url_cell(url: str, cell: Cell | None, scheme: str = SCHEME) -> Cell:
+    """The cell a fake URL (`scheme` or `scheme://?cell=...&state=...`) names, or the given one."""
+    rest = "" if url == scheme else split_scheme(url, scheme)
+    where, _, query = rest.partition("?")
+    if where:
+        raise DriverError(f"'{url}': a fake has no host: use {scheme} or {scheme}://?cell=CONFIG.toml&state=FILE")
+    options, _ = parse_options(url, split_items(url, query, "&"), OPTIONS)
+    paths = {key: str(value) for key, value in options.items()}  # Text options: str already
     if cell is not None:
-        if query:
+        if paths:
             raise DriverError(f"'{url}': give either a cell object or ?cell=/?state= options, not both")
         return cell
-    return shared_cell(query.get("cell", [None])[0], query.get("state", [None])[0])
+    return shared_cell(paths.get("cell"), paths.get("state"))
 
 
 def open_robot(

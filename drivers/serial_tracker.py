@@ -34,7 +34,7 @@ from __future__ import annotations
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -66,43 +66,29 @@ from drivers.tracker_protocol import (
     decode_reply,
     encode_command,
 )
+from drivers.url_options import Number, parse_options, split_items, split_scheme
 
 PLAUSIBLE_MM = 0.5  # a static SMR's samples scatter by tens of um; a corrupted digit moves one by far more
 SAMPLE_RATE_HZ = 1000.0  # a laser tracker's usual output rate; the link's own limit is applied on top
 SCHEME = "serial"
 # SerialTracker settings a serial: URL may give after '?', with their ranges
-OPTIONS = {"baud": (int, 50, 4_000_000), "timeout_s": (float, 0.05, 60.0), "retries": (int, 0, 20)}
+OPTIONS = {"baud": Number(int, 50, 4_000_000), "timeout_s": Number(float, 0.05, 60.0),
+           "retries": Number(int, 0, 20)}
 
 
-def parse_url(url: str) -> tuple[str, dict[str, float]]:
-    """'serial:PORT[?baud=B&timeout_s=T&retries=R]' -> (port, SerialTracker options), range-checked.
+def parse_url(url: str) -> tuple[str, dict[str, int | float]]:
+    """'serial:PORT[?baud=B&timeout_s=T&retries=R]' -> (port, the SerialTracker options given), each a plain
+    number in range, given once (drivers.url_options).
 
     Other query keys stay on the port when it is a pyserial URL (spy://...?file=..., socket://...?logging=...),
     and are an error on a device path.
     """
-    port, _, query = url[len("serial:") :].partition("?")
+    port, _, query = split_scheme(url, SCHEME, ":").partition("?")
     if not port:
         raise DriverError("'serial:' needs a port or URL, e.g. serial:/dev/ttyUSB0 or serial:socket://HOST:PORT")
-    options: dict[str, float] = {}
-    rest: list[str] = []
-    for item in filter(None, query.split("&")):
-        key, eq, value = item.partition("=")
-        if key not in OPTIONS:
-            if "://" in port:
-                rest.append(item)
-                continue
-            known = ", ".join(OPTIONS)
-            raise DriverError(f"unknown option '{key}' in '{url}' (known: {known})")
-        kind, lo, hi = OPTIONS[key]
-        try:
-            number = kind(value)
-        except ValueError:
-            what = "an integer" if kind is int else "a number"
-            raise DriverError(f"option {key}={value} in '{url}' is not {what}") from None
-        if not (eq and lo <= number <= hi):
-            raise DriverError(f"option {key}={value} in '{url}' is outside [{lo:g}, {hi:g}]")
-        options[key] = number
-    return port + ("?" + "&".join(rest) if rest else ""), options
+    parsed, rest = parse_options(url, split_items(url, query, "&"), OPTIONS, passthrough="://" in port)
+    options = {key: value for key, value in parsed.items() if not isinstance(value, str)}  # Numbers only
+    return port + ("?" + "&".join(f"{k}={v}" for k, v in rest) if rest else ""), options
 
 
 def open_tracker(url: str, **_context: Any) -> SerialTracker:
@@ -516,7 +502,7 @@ def _text(message: str, holder: int) -> str:
     return message.removeprefix(f"holder {holder}: ")
 
 
-def _garbled_command(msg: object) -> bool:
+def _garbled_command(msg: object) -> TypeGuard[Error]:
     """An `ER,---` reply: the tracker could not read the command's sequence number, so it cannot echo it.
 
     Input is discarded before every command and host and tracker take turns, so it answers the command

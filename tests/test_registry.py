@@ -92,7 +92,7 @@ def test_robot_urls_refused_in_one_line(url: str, message: str) -> None:
     ("serial:/dev/ttyUSB0?parity=E", r"unknown option 'parity' in .* \(known: baud, timeout_s, retries\)"),
     ("tpi://10.0.0.1?mode=2d", "use mode=3d or mode=6dof"),
     ("tpi://", "has no host"),
-    ("fake-serial://?speed=1", r"unknown option\(s\) speed"),
+    ("fake-serial://?speed=1", r"unknown option 'speed' in 'fake-serial://\?speed=1' \(known: cell, state\)"),
     ("tpi", "unknown tracker URL 'tpi': use one of fake, fake://, serial:PORT_OR_URL, fake-serial, "
             r"tpi://HOST\[:PORT\]$"),
 ])

@@ -23,7 +23,7 @@ _n_bound = 0  # emulators bound to simtracker://fake-serial-N
 def open_tracker(url: str, *, cell: Cell | None = None, **_context: Any) -> SerialTracker:
     """drivers.registry's entry: a SerialTracker on a fresh emulator of the URL's (or the given) cell."""
     global _n_bound
-    the_cell = url_cell(url.replace("fake-serial", "fake", 1), cell)
+    the_cell = url_cell(url, cell, SCHEME)
     with _lock:
         _n_bound += 1
         name = f"fake-serial-{_n_bound}"

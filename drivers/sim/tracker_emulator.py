@@ -156,7 +156,9 @@ class TrackerEmulator:
         self._rng = np.random.default_rng([self.faults.seed, 7])
         self.sample_rate_hz = sample_rate_hz
         self.temperature_c = temperature_c
-        ident = identity or getattr(getattr(cell, "config", None), "identity", "SIMTRACKER,localcal-sim,0001")
+        # a drivers.sim.cell.Cell's config names its tracker; a MeasuredCell stand-in need not have one
+        configured: str | None = getattr(getattr(cell, "config", None), "identity", None)
+        ident = identity or configured or "SIMTRACKER,localcal-sim,0001"
         parts = (ident.split(",") + ["", "", ""])[:3]
         self.identity = (*parts, "emu-1.0")
         self._clock = clock
@@ -495,10 +497,13 @@ class PtyServer:
 
 def serve_pty(
     cell: MeasuredCell, faults: FaultPlan | None = None, baud: int = 115200, byte_time: bool = False,
-    **emulator_options: object,
+    *, warmup_s: float = 0.0, sample_rate_hz: float = 0.0, temperature_c: float = 20.0,
+    identity: str | None = None,
 ) -> PtyServer:
-    """A PtyServer (not yet started) serving a new TrackerEmulator on `cell`."""
-    return PtyServer(TrackerEmulator(cell, faults, **emulator_options), baud=baud, byte_time=byte_time)
+    """A PtyServer (not yet started) serving a new TrackerEmulator (TrackerEmulator's options) on `cell`."""
+    emulator = TrackerEmulator(cell, faults, warmup_s=warmup_s, sample_rate_hz=sample_rate_hz,
+                               temperature_c=temperature_c, identity=identity)
+    return PtyServer(emulator, baud=baud, byte_time=byte_time)
 
 
 # ---- transport 2: in-process pyserial URL simtracker://NAME -----------------------------------------------

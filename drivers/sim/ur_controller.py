@@ -53,7 +53,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -205,6 +205,14 @@ class _Snapshot:
         self.protective, self.moving = protective, moving
 
 
+class _Session(Protocol):
+    def run(self) -> None: ...
+
+
+# a port's session class: one is built per accepted client, its run() serves the client until it leaves
+SessionFactory = Callable[["FakeURController", socket.socket], _Session]
+
+
 class FakeURController:
     """Serves RTDE / dashboard / script ports for one Cell on one loopback address (threads inside)."""
 
@@ -245,7 +253,7 @@ class FakeURController:
 
     # ---- lifecycle -----------------------------------------------------------------------------
     def start(self) -> None:
-        ports = [(RTDE_PORT, _RtdeSession)]
+        ports: list[tuple[int, SessionFactory]] = [(RTDE_PORT, _RtdeSession)]
         if self.has_dashboard:
             ports.append((DASHBOARD_PORT, _DashboardSession))
         if self.has_script_port:
@@ -275,7 +283,7 @@ class FakeURController:
     def stopped(self) -> bool:
         return self._stopped.is_set()
 
-    def _accept(self, srv: socket.socket, session: Callable[[FakeURController, socket.socket], Any]) -> None:
+    def _accept(self, srv: socket.socket, session: SessionFactory) -> None:
         while not self._stopped.is_set():
             try:
                 conn, _ = srv.accept()
@@ -286,8 +294,7 @@ class FakeURController:
                 self._clients.add(conn)
             threading.Thread(target=self._serve_client, args=(session, conn), daemon=True).start()
 
-    def _serve_client(self, session: Callable[[FakeURController, socket.socket], Any],
-                      conn: socket.socket) -> None:
+    def _serve_client(self, session: SessionFactory, conn: socket.socket) -> None:
         try:
             session(self, conn).run()
         except (OSError, ConnectionError, struct.error):
@@ -408,8 +415,9 @@ class FakeURController:
         m = _REG.match(name)
         if m:
             io, kind, i = m.group(1), m.group(2), int(m.group(3))
-            regs = {("output", "int"): self.out_int, ("output", "double"): self.out_double,
-                    ("input", "int"): self.in_int, ("input", "double"): self.in_double}.get((io, kind))
+            regs: list[int] | list[float] | None = {
+                ("output", "int"): self.out_int, ("output", "double"): self.out_double,
+                ("input", "int"): self.in_int, ("input", "double"): self.in_double}.get((io, kind))
             return regs[i] if regs is not None else False
         getter = _GETTERS.get(name)
         if getter is not None:

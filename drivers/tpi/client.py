@@ -24,11 +24,9 @@ is closed, since a late answer could be taken for the next one's); bytes that ar
 
 from __future__ import annotations
 
-import math
 import socket
 import time
 from typing import Any
-from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
@@ -47,6 +45,15 @@ from drivers.base import (
 )
 from drivers.tpi import wire
 from drivers.tpi.wire import Cmd, CommandAnswer, CommandPacket, ErrorPacket, Status
+from drivers.url_options import (
+    Choice,
+    Number,
+    parse_options,
+    parse_port,
+    split_host,
+    split_items,
+    split_scheme,
+)
 
 SCHEME = "tpi"
 DEFAULT_PORT = 700
@@ -89,34 +96,19 @@ def open_tracker(url: str, **_context: Any) -> TpiTracker:
 
 
 def parse_tpi_url(url: str) -> tuple[str, int, dict[str, object]]:
-    """'tpi://HOST[:PORT][?key=value&...]' -> (host, port, options), range-checked, one-line DriverError."""
-    parts = urlsplit(url)
-    try:
-        host, port = parts.hostname, parts.port or DEFAULT_PORT
-    except ValueError:
-        raise DriverError(f"'{url}': the port must be a number 1..65535") from None
-    if parts.scheme != "tpi" or not host:
-        raise DriverError(f"'{url}' has no host: use tpi://HOST[:PORT], e.g. tpi://192.168.0.1")
-    options: dict[str, object] = {}
-    for key, values in parse_qs(parts.query, keep_blank_values=True).items():
-        value = values[-1]
-        if key == "mode":
-            if value not in MODES:
-                raise DriverError(f"option mode={value} in '{url}': use mode=3d or mode=6dof")
-            options[key] = value
-            continue
-        if key not in OPTIONS:
-            raise DriverError(f"unknown option '{key}' in '{url}' (known: mode, {', '.join(OPTIONS)})")
-        kind, lo, hi = OPTIONS[key]
-        try:
-            number = kind(value)
-        except ValueError:
-            what = "an integer" if kind is int else "a number"
-            raise DriverError(f"option {key}={value} in '{url}' is not {what}") from None
-        if not (math.isfinite(number) and lo <= number <= hi):
-            raise DriverError(f"option {key}={value} in '{url}' is outside [{lo:g}, {hi:g}]")
-        options[key] = number
-    return host, port, options
+    """'tpi://HOST[:PORT][?key=value&...]' -> (host, port, options): mode one of TrackerMode, numbers plain
+    and in OPTIONS' ranges, each given once (drivers.url_options); one-line DriverError."""
+    spec: dict[str, Choice | Number] = {"mode": Choice(tuple(TrackerMode))}
+    spec.update({key: Number(kind, lo, hi) for key, (kind, lo, hi) in OPTIONS.items()})
+    host, tail = split_host(url, split_scheme(url, SCHEME), "tpi://192.168.0.1")
+    where, _, query = tail.partition("?")
+    port = DEFAULT_PORT
+    if where.startswith(":"):
+        port = parse_port(url, where[1:])
+    elif where:
+        raise DriverError(f"'{url}': use tpi://HOST[:PORT][?options], e.g. tpi://192.168.0.1:700?mode=3d")
+    options, _ = parse_options(url, split_items(url, query, "&"), spec)
+    return host, port, {key: TrackerMode(v) if key == "mode" else v for key, v in options.items()}
 
 
 def _failure(what: str, status: int, holder: int | None = None) -> DriverError:

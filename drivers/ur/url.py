@@ -1,7 +1,8 @@
 """Scheme `ur` (drivers.registry): ur://HOST[:key=value,...], or ur://[IPv6][:key=value,...].
 
 Options (URRobot settings; limits, envelope and the like come only from code): frequency (Hz, 1..500, or -1
-for the client's default: 500 e-Series, 125 CB3), reconnect_timeout_s, arrive_tol_rad, connect_timeout_s.
+for the client's default: 500 e-Series, 125 CB3), reconnect_timeout_s, arrive_tol_rad, connect_timeout_s;
+plain numbers only, each once (drivers.url_options).
 A host outside 127.0.0.0/8 is a real robot: it is opened for motion only when a confirmation callback
 returned True (read_only=True, for status, needs none). Moves are checked against the joint limits of
 `model` when one is given, else +-360 deg; `robot.limits_source` says which.
@@ -10,29 +11,26 @@ returned True (read_only=True, for status, needs none). Moves are checked agains
 from __future__ import annotations
 
 import importlib.util
-import ipaddress
 import logging
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Literal, TypedDict, TypeGuard, get_args
+from typing import TYPE_CHECKING, Any, Literal, TypedDict
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from drivers.base import DriverError, MotionLimits
 from drivers.guard import JointEnvelope, is_loopback
+from drivers.url_options import Number, parse_options, split_host, split_items, split_scheme
 
 if TYPE_CHECKING:
     from drivers.ur.robot import URRobot
 
 SCHEME = "ur"
 UR_EXTRA_MISSING = "the ur-rtde extra is not installed: pip install 'localcal[ur]'"
-# URRobot settings a ur:// URL may give
-Option = Literal["frequency", "reconnect_timeout_s", "arrive_tol_rad", "connect_timeout_s"]
-OPTIONS: tuple[Option, ...] = get_args(Option)
 
 
 class UROptions(TypedDict, total=False):
-    """The URRobot keyword arguments a ur:// URL gives (OPTIONS), checked against OPTION_RANGES."""
+    """The URRobot keyword arguments a ur:// URL gives (OPTIONS)."""
 
     frequency: float
     reconnect_timeout_s: float
@@ -40,66 +38,30 @@ class UROptions(TypedDict, total=False):
     connect_timeout_s: float
 
 
-# accepted ranges: a tolerance of 10 rad would call any position "arrived", a 0 s timeout never connects
-OPTION_RANGES = {
-    "frequency": (1.0, 500.0),  # Hz; -1 = the client's default (500 e-Series, 125 CB3)
-    "reconnect_timeout_s": (0.0, 120.0),
-    "arrive_tol_rad": (1e-5, 0.01),  # 0.01 rad = 0.57 deg
-    "connect_timeout_s": (0.5, 120.0),
+Option = Literal["frequency", "reconnect_timeout_s", "arrive_tol_rad", "connect_timeout_s"]
+# URRobot settings a ur:// URL may give, with their ranges (limits, envelope and the like come only from
+# code): a tolerance of 10 rad would call any position "arrived", a 0 s timeout never connects
+OPTIONS: dict[Option, Number] = {
+    "frequency": Number(float, 1.0, 500.0, special=(-1.0,), special_note="-1 (default)"),  # Hz
+    "reconnect_timeout_s": Number(float, 0.0, 120.0),
+    "arrive_tol_rad": Number(float, 1e-5, 0.01),  # 0.01 rad = 0.57 deg
+    "connect_timeout_s": Number(float, 0.5, 120.0),
 }
 UR_DEFAULT_LIMITS = "UR default +-360 deg joint limits (no robot model given)"
 log = logging.getLogger("localcal.registry")
 
 
-def _split_host(url: str, rest: str) -> tuple[str, str]:
-    """'HOST:opts' or '[IPv6]:opts' -> (host, opts)."""
-    if rest.startswith("["):
-        host, bracket, tail = rest[1:].partition("]")
-        if not bracket or (tail and not tail.startswith(":")):
-            raise DriverError(f"'{url}': write an IPv6 address in brackets, e.g. ur://[fd00::10]")
-        try:
-            ipaddress.IPv6Address(host)
-        except ValueError:
-            raise DriverError(f"'{url}': '{host}' is not an IPv6 address") from None
-        return host, tail[1:]
-    host, _, opts = rest.partition(":")
-    return host, opts
-
-
-def _is_option(key: str) -> TypeGuard[Option]:
-    return key in OPTIONS
-
-
-def _number(text: str) -> object:
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text
-
-
 def parse_url(url: str) -> tuple[str, UROptions]:
-    """'ur://HOST[:key=value,...]' or 'ur://[IPv6][:...]' -> (host, options): keys from OPTIONS, numbers
-    within OPTION_RANGES."""
-    host, opts = _split_host(url, url[len("ur://") :])
-    if not host:
-        raise DriverError(f"'{url}' has no host: use ur://HOST, e.g. ur://192.168.1.10")
+    """'ur://HOST[:key=value,...]' or 'ur://[IPv6][:...]' -> (host, options): keys from OPTIONS, plain
+    numbers within their ranges (drivers.url_options)."""
+    host, tail = split_host(url, split_scheme(url, SCHEME), "ur://192.168.1.10")
+    if tail and not tail.startswith(":"):
+        raise DriverError(f"'{url}': options follow the host after ':', e.g. ur://HOST:frequency=125")
+    parsed, _ = parse_options(url, split_items(url, tail[1:], ","), OPTIONS)
     options: UROptions = {}
-    for item in filter(None, opts.split(",")):
-        key, eq, value = item.partition("=")
-        if not eq or not key:
-            raise DriverError(f"bad option '{item}' in '{url}': use key=value")
-        if not _is_option(key):
-            raise DriverError(f"unknown option '{key}' in '{url}' (known: {', '.join(OPTIONS)})")
-        number = _number(value)
-        if not isinstance(number, (int, float)) or not np.isfinite(number):
-            raise DriverError(f"option {key}={value} in '{url}' is not a number")
-        lo, hi = OPTION_RANGES[key]
-        if not (lo <= number <= hi or (key == "frequency" and number == -1)):
-            extra = " or -1 (default)" if key == "frequency" else ""
-            raise DriverError(f"option {key}={value} in '{url}' is outside [{lo:g}, {hi:g}]{extra}")
-        options[key] = number
+    for key in OPTIONS:
+        if key in parsed:
+            options[key] = float(parsed[key])
     return host, options
 
 
