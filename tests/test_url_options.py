@@ -102,3 +102,15 @@ def test_special_values_are_allowed_beside_the_range() -> None:
     assert frequency.parse("-1") == -1.0 and frequency.parse("500") == 500.0
     with pytest.raises(ValueError, match=r"outside \[1, 500\] or -1 \(default\)"):
         frequency.parse("-2")
+
+
+def test_the_ur_option_names_agree_with_urrobot_keywords() -> None:
+    import inspect
+    from typing import get_args
+
+    pytest.importorskip("rtde_control")
+    from drivers.ur.robot import URRobot
+    from drivers.ur.url import OPTIONS, Option, UROptions
+
+    assert set(get_args(Option)) == set(OPTIONS) == set(UROptions.__annotations__)
+    assert set(OPTIONS) <= set(inspect.signature(URRobot).parameters)

@@ -6,12 +6,12 @@ does not load numpy, scipy and the drivers.
 
 from __future__ import annotations
 
-import json
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 
 import typer
 
+from collector.cli.output import emit_json
 from collector.errors import UserError
 
 # collector.services.hardware's caps of a hand-commanded move, repeated for --help (imports nothing heavy)
@@ -47,8 +47,23 @@ def confirm_real_robot(yes: bool, question: str) -> Callable[[str], bool]:
 
 
 # ---- commands -----------------------------------------------------------------------------------------
-def _print(data: dict, as_json: bool, lines: list[str]) -> None:
-    typer.echo(json.dumps(data) if as_json else "\n".join(lines))
+def _show(report: Mapping[str, object], as_json: bool, lines: Iterable[str]) -> None:
+    """A command's result: the report as one JSON object (--json), else its lines of text."""
+    if as_json:
+        emit_json(report)
+    else:
+        typer.echo("\n".join(lines))
+
+
+def _table(rows: Iterable[tuple[str, object]]) -> list[str]:
+    """'label value' lines, the values aligned one column after the longest label."""
+    rows = list(rows)
+    width = max(len(label) for label, _ in rows) + 1
+    return [f"{label:<{width}}{value}" for label, value in rows]
+
+
+def _deg(values: Iterable[float] | None) -> str:
+    return "-" if values is None else ", ".join(f"{v:.3f}" for v in values)
 
 
 @robot_app.command("status")
@@ -60,14 +75,9 @@ def robot_status_cmd(
     from collector.services.hardware import robot_status
 
     d = robot_status(url)
-    joints = "-" if d["joints_deg"] is None else ", ".join(f"{v:.3f}" for v in d["joints_deg"])
-    _print(d, as_json, [
-        f"robot      {url}",
-        f"connected  {d['connected']}",
-        f"mode       {d['mode']}{' (moving)' if d['moving'] else ''}",
-        f"safety     {d['safety']}",
-        f"joints_deg {joints}",
-    ])
+    _show(d, as_json, _table([("robot", url), ("connected", d["connected"]),
+                              ("mode", f"{d['mode']}{' (moving)' if d['moving'] else ''}"),
+                              ("safety", d["safety"]), ("joints_deg", _deg(d["joints_deg"]))]))
 
 
 @robot_app.command("move")
@@ -97,16 +107,15 @@ def robot_move_cmd(
     tol = ""
     if "arrive_tol_deg" in d:  # what "moved" was checked against
         tol = f" (every joint within {d['arrive_tol_deg']:.3g} deg of the target)"
-    lines = [f"limits {d['limits']}",
-             f"moved {url} to joints_deg " + ", ".join(f"{v:.3f}" for v in d["joints_deg"]) + tol]
+    lines = [f"limits {d['limits']}", f"moved {url} to joints_deg {_deg(d['joints_deg'])}{tol}"]
     if "controller" in d:
         lines.append(f"controller {d['controller']}")
-    _print(d, as_json, lines)
+    _show(d, as_json, lines)
 
 
 @tracker_app.command("status")
 def tracker_status_cmd(
-    url: str = typer.Argument(..., help="fake | serial:PORT_OR_URL | fake-serial"),
+    url: str = typer.Argument(..., help="fake | serial:PORT_OR_URL | fake-serial | tpi://HOST"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
 ) -> None:
     """Connection, state, identity and temperature of the tracker."""
@@ -114,18 +123,13 @@ def tracker_status_cmd(
 
     d = tracker_status(url)
     temp = "-" if d["temperature_c"] is None else f"{d['temperature_c']:.2f}"
-    _print(d, as_json, [
-        f"tracker       {url}",
-        f"connected     {d['connected']}",
-        f"state         {d['state']}",
-        f"identity      {d['identity']}",
-        f"temperature_c {temp}",
-    ])
+    _show(d, as_json, _table([("tracker", url), ("connected", d["connected"]), ("state", d["state"]),
+                              ("identity", d["identity"]), ("temperature_c", temp)]))
 
 
 @tracker_app.command("measure")
 def tracker_measure_cmd(
-    url: str = typer.Argument(..., help="fake | serial:PORT_OR_URL | fake-serial"),
+    url: str = typer.Argument(..., help="fake | serial:PORT_OR_URL | fake-serial | tpi://HOST"),
     holder: int = typer.Option(..., "--holder", help="SMR holder 1, 2 or 3"),
     samples: int = typer.Option(50, "--samples", help="samples to average"),
     as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
@@ -134,7 +138,7 @@ def tracker_measure_cmd(
     from collector.services.hardware import tracker_measure
 
     d = tracker_measure(url, holder, samples)
-    _print(d, as_json, [
+    _show(d, as_json, [
         f"holder {d['holder']}  state {d['state']}  n_samples {d['n_samples']}",
         f"x_mm {d['x_mm']:.4f}  y_mm {d['y_mm']:.4f}  z_mm {d['z_mm']:.4f}",
         f"std_mm {d['std_x_mm']:.4f} {d['std_y_mm']:.4f} {d['std_z_mm']:.4f}",

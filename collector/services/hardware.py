@@ -1,6 +1,6 @@
 """The hardware checks behind `localcal robot ...` and `localcal tracker ...`: plain functions returning
-dicts (the CLI in collector.cli.hardware prints them; tests call them directly). Device faults surface as
-DriverError / UserError; collector/cli.py turns them into one line.
+typed reports, plain JSON values with the unit in every key (the CLI in collector.cli.hardware prints them;
+tests call them directly). Device faults surface as DriverError / UserError; the CLI turns them into one line.
 """
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 import signal
 from collections.abc import Callable
-from typing import Any
+from typing import NotRequired, TypedDict
 
 import numpy as np
 
@@ -20,6 +20,50 @@ from drivers.registry import open_robot, open_tracker
 # Caps of a hand-commanded move: slow enough to hit the e-stop in time.
 MAX_SPEED_DEG_S = 30.0
 MAX_ACCEL_DEG_S2 = 60.0
+
+
+class RobotStatusReport(TypedDict):
+    url: str
+    connected: bool
+    mode: str  # the controller's robot mode, e.g. "running", "idle", "power_off"
+    safety: str  # a drivers.base.SafetyMode value
+    moving: bool
+    joints_deg: list[float] | None
+
+
+class MoveReport(TypedDict):
+    url: str
+    limits: str  # what the move was checked against, in words
+    target_deg: list[float]
+    joints_deg: list[float]  # read back at rest
+    arrive_tol_deg: NotRequired[float]  # what "arrived" means, when the backend has a tolerance
+    controller: NotRequired[str]  # what the controller runs now, when there is something to say
+
+
+class TrackerStatusReport(TypedDict):
+    url: str
+    connected: bool
+    state: str  # a drivers.base.TrackerState value
+    identity: str
+    temperature_c: float | None
+
+
+class MeasureReport(TypedDict):
+    url: str
+    holder: int
+    state: str  # a drivers.base.TrackerState value
+    n_samples: int
+    x_mm: float
+    y_mm: float
+    z_mm: float
+    std_x_mm: float
+    std_y_mm: float
+    std_z_mm: float
+    faults: NotRequired[list[str]]  # the recoverable faults seen (retried lines, ...)
+
+
+def _deg(q_rad: np.ndarray) -> list[float]:
+    return [round(float(v), 4) for v in np.degrees(q_rad)]
 
 
 def parse_joints_deg(text: str, n_joints: int | None = None) -> np.ndarray:
@@ -60,7 +104,7 @@ class MoveInterrupted(Exception):
                 "`localcal robot status`")
 
 
-def robot_status(url: str) -> dict:
+def robot_status(url: str) -> RobotStatusReport:
     """Connection, controller mode, safety state and joints (deg). Read-only (a UR gets no control
     script, its running program is left alone), so no confirmation is asked."""
     with open_robot(url, read_only=True) as robot:
@@ -71,7 +115,7 @@ def robot_status(url: str) -> dict:
         "mode": st.mode,
         "safety": str(st.safety),
         "moving": st.moving,
-        "joints_deg": None if st.q_rad is None else [round(float(v), 4) for v in np.degrees(st.q_rad)],
+        "joints_deg": None if st.q_rad is None else _deg(st.q_rad),
     }
 
 
@@ -82,7 +126,7 @@ def robot_move(
     accel_deg_s2: float = 20.0,
     model: str | None = None,
     confirm: Callable[[str], bool] | None = None,
-) -> dict:
+) -> MoveReport:
     """One guarded joint move; returns the joints read back (deg). confirm(host) is asked for a real robot.
 
     Joint limits: the model's (`model`, or the fake cell's), else the backend's default, which the
@@ -120,12 +164,7 @@ def robot_move(
         raise
     except KeyboardInterrupt as exc:  # while connecting: no move was sent
         raise MoveInterrupted(getattr(exc, "signum", None), None, "", sent=False) from None
-    out: dict[str, Any] = {
-        "url": url,
-        "limits": limits,
-        "target_deg": [round(float(v), 4) for v in np.degrees(q)],
-        "joints_deg": [round(float(v), 4) for v in np.degrees(q_back)],
-    }
+    out: MoveReport = {"url": url, "limits": limits, "target_deg": _deg(q), "joints_deg": _deg(q_back)}
     if robot.arrive_tol_rad is not None:  # what "arrived" means: every joint read back within this of it
         out["arrive_tol_deg"] = round(float(np.degrees(robot.arrive_tol_rad)), 6)
     state = robot.controller_state()
@@ -134,7 +173,8 @@ def robot_move(
     return out
 
 
-def tracker_status(url: str) -> dict:
+def tracker_status(url: str) -> TrackerStatusReport:
+    """Connection, state, identity and temperature of the tracker at url."""
     with open_tracker(url) as tracker:
         st = tracker.status()
     return {
@@ -146,17 +186,18 @@ def tracker_status(url: str) -> dict:
     }
 
 
-def tracker_measure(url: str, holder: int, samples: int) -> dict:
+def tracker_measure(url: str, holder: int, samples: int) -> MeasureReport:
+    """One averaged measurement of the SMR in holder (1..3): point and per-axis std (mm, 5 decimals)."""
     if holder not in (1, 2, 3):
         raise UserError(f"--holder must be 1, 2 or 3, got {holder}")
     if samples < 1:
         raise UserError(f"--samples must be >= 1, got {samples}")
     with open_tracker(url) as tracker:
         m = tracker.measure(holder, samples)
-    out: dict = {"url": url, "holder": m.holder, "state": str(m.state), "n_samples": m.n_samples}
-    for axis, p, s in zip("xyz", m.point_mm, m.std_mm, strict=True):
-        out[f"{axis}_mm"] = round(float(p), 5)
-        out[f"std_{axis}_mm"] = round(float(s), 5)
+    x, y, z = (round(float(v), 5) for v in m.point_mm)
+    sx, sy, sz = (round(float(v), 5) for v in m.std_mm)
+    out: MeasureReport = {"url": url, "holder": m.holder, "state": str(m.state), "n_samples": m.n_samples,
+                          "x_mm": x, "y_mm": y, "z_mm": z, "std_x_mm": sx, "std_y_mm": sy, "std_z_mm": sz}
     if m.faults:
         out["faults"] = list(m.faults)
     return out

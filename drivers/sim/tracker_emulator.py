@@ -21,6 +21,7 @@ import time
 import tty
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Protocol
 from urllib.parse import urlsplit
 
@@ -47,9 +48,33 @@ from drivers.tracker_protocol import (
     parse_holder_count,
 )
 
-LINE_FAULTS = ("drop", "garbage", "truncate", "bad_crc", "corrupt")
-COMMAND_FAULTS = ("beam", "latency", "ignore", "disconnect", "silent", "babble", "wrong_seq")
-BABBLE_FAULTS = ("babble", "wrong_seq")  # from that command on it talks without listening, until cleared
+
+class LineFault(StrEnum):
+    """What a fault does to one reply line (FaultPlan.at_line, p_*)."""
+
+    DROP = "drop"
+    GARBAGE = "garbage"
+    TRUNCATE = "truncate"
+    BAD_CRC = "bad_crc"
+    CORRUPT = "corrupt"
+
+
+class CommandFault(StrEnum):
+    """What a fault does to one command or its whole reply (FaultPlan.at_command, p_*)."""
+
+    BEAM = "beam"
+    LATENCY = "latency"
+    IGNORE = "ignore"
+    DISCONNECT = "disconnect"
+    SILENT = "silent"
+    BABBLE = "babble"
+    WRONG_SEQ = "wrong_seq"
+
+
+LINE_FAULTS = tuple(LineFault)  # in the order of FaultPlan's p_* line probabilities
+COMMAND_FAULTS = tuple(CommandFault)
+# from that command on it talks without listening, until cleared
+BABBLE_FAULTS = (CommandFault.BABBLE, CommandFault.WRONG_SEQ)
 MAX_BAUD = 4_000_000  # the highest nominal rate the pty server paces (pyserial/termios go up to 4 Mbaud)
 _STATE_TEXT = {
     TrackerState.BEAM_BROKEN: "beam broken (SMR faces away or line of sight blocked)",
@@ -94,8 +119,8 @@ class FaultPlan:
     p_ignore: float = 0.0
     latency_s: float = 0.05
     babble_bytes_s: float = 11_520.0
-    at_line: dict[int, str] = field(default_factory=dict)
-    at_command: dict[int, str] = field(default_factory=dict)
+    at_line: dict[int, LineFault] = field(default_factory=dict)  # names (str) are taken too
+    at_command: dict[int, CommandFault] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         for where, kinds, table in (("at_line", LINE_FAULTS, self.at_line), ("at_command", COMMAND_FAULTS,
@@ -103,6 +128,9 @@ class FaultPlan:
             bad = [k for k in table.values() if k not in kinds]
             if bad:
                 raise InputError(f"FaultPlan.{where}: unknown fault {bad[0]!r} (known: {', '.join(kinds)})")
+        # the names as their enum members (a StrEnum member is its name as str, so both spellings compare)
+        self.at_line = {n: LineFault(k) for n, k in self.at_line.items()}
+        self.at_command = {n: CommandFault(k) for n, k in self.at_command.items()}
         for name in ("p_drop", "p_garbage", "p_truncate", "p_bad_crc", "p_corrupt", "p_beam", "p_latency",
                      "p_ignore"):
             if not 0.0 <= getattr(self, name) <= 1.0:
@@ -122,7 +150,7 @@ class Reply:
 class _Babble:
     """An endless flow after a `babble` / `wrong_seq` fault: `frames` cycled (wrong_seq) or noise."""
 
-    kind: str
+    kind: CommandFault
     t0: float
     frames: list[bytes]
     sent: int = 0  # bytes so far (paces the flow at FaultPlan.babble_bytes_s)
@@ -168,7 +196,7 @@ class TrackerEmulator:
         self.silent = False
         self.commands = 0  # commands received (numbering for at_command)
         self.lines_out = 0  # reply lines produced (numbering for at_line)
-        self.injected: list[tuple[int, str]] = []  # (command number, fault) of every fault injected
+        self.injected: list[tuple[int, LineFault | CommandFault]] = []  # (command number, fault) injected
         self.generated: list[np.ndarray] = []  # every sample produced (as rounded on the wire), before damage
         self._handlers: dict[str, Callable[[Command], list[bytes]]] = {
             "ID": self._on_id, "ST": self._on_st, "MS": self._on_ms, "SS": self._on_ss, "SX": self._on_sx,
@@ -205,7 +233,7 @@ class TrackerEmulator:
         if state is not TrackerState.OK:
             return [encode_error(cmd.seq, STATE_TO_CODE[state], f"holder {holder}: {_STATE_TEXT[state]}")]
         lines = encode_points(cmd.seq, holder, 0, samples)
-        if self._command_fault("beam", self.faults.p_beam):
+        if self._command_fault(CommandFault.BEAM, self.faults.p_beam):
             cut = int(self._rng.integers(0, k))
             return lines[:cut] + [encode_error(cmd.seq, "BEAM", f"holder {holder}: beam broken mid-burst")]
         return lines + [encode_end(cmd.seq, holder, k)]
@@ -237,11 +265,11 @@ class TrackerEmulator:
             self.injected.append((n, scheduled))
             self._babble = self._start_babble(scheduled, line)
             return Reply(b"")
-        if scheduled in ("disconnect", "silent"):
+        if scheduled in (CommandFault.DISCONNECT, CommandFault.SILENT):
             self.injected.append((n, scheduled))
             self.silent = True
-            return Reply(b"", disconnect=scheduled == "disconnect")
-        if self._command_fault("ignore", self.faults.p_ignore):
+            return Reply(b"", disconnect=scheduled == CommandFault.DISCONNECT)
+        if self._command_fault(CommandFault.IGNORE, self.faults.p_ignore):
             return Reply(b"")
         cmd = None
         try:
@@ -254,7 +282,7 @@ class TrackerEmulator:
             seq = cmd.seq if cmd is not None else None
             lines = [encode_error(seq, code if code in ("SYNT", "ARG") else "SYNT", text or str(e))]
         delay = 0.0
-        if self._command_fault("latency", self.faults.p_latency):
+        if self._command_fault(CommandFault.LATENCY, self.faults.p_latency):
             delay = self.faults.latency_s
         if self.sample_rate_hz > 0:
             delay += sum(ln.startswith(b"$PT") for ln in lines) / self.sample_rate_hz
@@ -270,9 +298,9 @@ class TrackerEmulator:
         """Everything the emulator sends unasked by now: stream samples and babble (transports call it)."""
         return self.poll_stream() + self._poll_babble()
 
-    def _start_babble(self, kind: str, line: bytes) -> _Babble:
+    def _start_babble(self, kind: CommandFault, line: bytes) -> _Babble:
         frames: list[bytes] = []
-        if kind == "wrong_seq":
+        if kind == CommandFault.WRONG_SEQ:
             try:
                 cmd = decode_command(line.rstrip(b"\r"))
                 seq = cmd.seq
@@ -329,7 +357,7 @@ class TrackerEmulator:
         s.index += due
         return self._emit(lines)
 
-    def _command_fault(self, kind: str, p: float) -> bool:
+    def _command_fault(self, kind: CommandFault, p: float) -> bool:
         hit = self.faults.at_command.get(self.commands - 1) == kind or (p > 0 and self._rng.random() < p)
         if hit:
             self.injected.append((self.commands - 1, kind))
@@ -356,18 +384,18 @@ class TrackerEmulator:
             out += self._damage(line, kind)
         return bytes(out)
 
-    def _damage(self, line: bytes, kind: str) -> bytes:
+    def _damage(self, line: bytes, kind: LineFault) -> bytes:
         rng = self._rng
-        if kind == "drop":
+        if kind == LineFault.DROP:
             return b""
-        if kind == "garbage":  # noise bytes somewhere in the line (may include CR/LF, `$`, anything)
+        if kind == LineFault.GARBAGE:  # noise bytes somewhere in the line (may include CR/LF, `$`, anything)
             at = int(rng.integers(0, len(line) + 1))
             noise = rng.integers(0, 256, int(rng.integers(1, 9)), dtype=np.uint8).tobytes()
             return line[:at] + noise + line[at:] + TERMINATOR
-        if kind == "truncate":  # cut short; half the time the terminator is lost too (glues to the next)
+        if kind == LineFault.TRUNCATE:  # cut short; half the time without terminator (glues to the next)
             cut = line[: int(rng.integers(1, len(line)))]
             return cut + (TERMINATOR if rng.random() < 0.5 else b"")
-        if kind == "bad_crc":
+        if kind == LineFault.BAD_CRC:
             crc = int(line[-4:], 16) ^ int(rng.integers(1, 0x10000))
             return line[:-4] + b"%04X" % crc + TERMINATOR
         # corrupt: one bit flipped in one byte of the body

@@ -415,9 +415,10 @@ class FakeURController:
         m = _REG.match(name)
         if m:
             io, kind, i = m.group(1), m.group(2), int(m.group(3))
-            regs: list[int] | list[float] | None = {
+            registers: dict[tuple[str, str], list[int] | list[float]] = {
                 ("output", "int"): self.out_int, ("output", "double"): self.out_double,
-                ("input", "int"): self.in_int, ("input", "double"): self.in_double}.get((io, kind))
+                ("input", "int"): self.in_int, ("input", "double"): self.in_double}
+            regs = registers.get((io, kind))
             return regs[i] if regs is not None else False
         getter = _GETTERS.get(name)
         if getter is not None:

@@ -108,7 +108,7 @@ def parse_tpi_url(url: str) -> tuple[str, int, dict[str, object]]:
     elif where:
         raise DriverError(f"'{url}': use tpi://HOST[:PORT][?options], e.g. tpi://192.168.0.1:700?mode=3d")
     options, _ = parse_options(url, split_items(url, query, "&"), spec)
-    return host, port, {key: TrackerMode(v) if key == "mode" else v for key, v in options.items()}
+    return host, port, {key: TrackerMode(str(v)) if key == "mode" else v for key, v in options.items()}
 
 
 def _failure(what: str, status: int, holder: int | None = None) -> DriverError:

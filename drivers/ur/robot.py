@@ -70,6 +70,7 @@ from drivers.ur.worker import (
     RxState,
     Watchdog,
     Worker,
+    WorkerKind,
     construct_control,
     import_rtde,
     native_output_to_log,
@@ -235,7 +236,7 @@ class URRobot:
     def _open_receive(self, timeout_s: float) -> Any:
         if self.isolate_control:
             try:
-                return Worker("receive", self.host, self.frequency, timeout_s)
+                return Worker(WorkerKind.RECEIVE, self.host, self.frequency, timeout_s)
             except HandshakeTimeout:
                 raise HandshakeTimeout(f"the UR controller at {self.host} did not complete the RTDE receive "
                                        f"setup within {timeout_s:.3g} s; check it is on") from None
@@ -272,7 +273,7 @@ class URRobot:
     def _open_control(self, timeout_s: float) -> Any:
         try:
             if self.isolate_control:
-                return Worker("control", self.host, self.frequency, timeout_s, self._stop_accel())
+                return Worker(WorkerKind.CONTROL, self.host, self.frequency, timeout_s, self._stop_accel())
             rtde_control, _ = self._modules or import_rtde()
             return construct_control(rtde_control, self.host, self.frequency)
         except DriverError as exc:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import importlib.util
 import logging
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, Literal, TypedDict
+from typing import TYPE_CHECKING, Any, Literal, TypedDict, TypeGuard
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -41,7 +41,7 @@ class UROptions(TypedDict, total=False):
 Option = Literal["frequency", "reconnect_timeout_s", "arrive_tol_rad", "connect_timeout_s"]
 # URRobot settings a ur:// URL may give, with their ranges (limits, envelope and the like come only from
 # code): a tolerance of 10 rad would call any position "arrived", a 0 s timeout never connects
-OPTIONS: dict[Option, Number] = {
+OPTIONS: dict[str, Number] = {  # keys: Option
     "frequency": Number(float, 1.0, 500.0, special=(-1.0,), special_note="-1 (default)"),  # Hz
     "reconnect_timeout_s": Number(float, 0.0, 120.0),
     "arrive_tol_rad": Number(float, 1e-5, 0.01),  # 0.01 rad = 0.57 deg
@@ -59,10 +59,14 @@ def parse_url(url: str) -> tuple[str, UROptions]:
         raise DriverError(f"'{url}': options follow the host after ':', e.g. ur://HOST:frequency=125")
     parsed, _ = parse_options(url, split_items(url, tail[1:], ","), OPTIONS)
     options: UROptions = {}
-    for key in OPTIONS:
-        if key in parsed:
-            options[key] = float(parsed[key])
+    for key, value in parsed.items():
+        if _is_option(key):  # every key of OPTIONS is
+            options[key] = float(value)
     return host, options
+
+
+def _is_option(key: str) -> TypeGuard[Option]:
+    return key in OPTIONS
 
 
 def _limits(model: str | None,

@@ -40,6 +40,7 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -58,6 +59,13 @@ _RECEIVE_CALLS = frozenset({"state", "isConnected", "disconnect"})
 _ROOT = str(Path(__file__).resolve().parents[2])
 
 log = logging.getLogger("localcal.ur")
+
+
+class WorkerKind(StrEnum):
+    """The ur-rtde interface a worker process holds (its value crosses the command line to the child)."""
+
+    CONTROL = "control"  # RTDEControlInterface: uploads the control script, moves and stops the arm
+    RECEIVE = "receive"  # RTDEReceiveInterface: the arm's state, read-only
 
 
 @contextlib.contextmanager
@@ -162,14 +170,14 @@ class LocalReceive:
 
 
 class Worker:
-    """A ur-rtde interface (kind "control" or "receive") in a child process, driven over a socket pair.
+    """A ur-rtde interface (a WorkerKind) in a child process, driven over a socket pair.
 
     Every call, the constructor included, is bounded: a worker that does not answer in time is killed
     (SIGKILL: its C++ threads may be looping) and the call is ConnectionLost. The worker's stdout and
     stderr (ur-rtde's C++ chatter) go to a file that ends in the debug log, never on the terminal.
     """
 
-    def __init__(self, kind: str, host: str, frequency: float, start_timeout_s: float,
+    def __init__(self, kind: WorkerKind, host: str, frequency: float, start_timeout_s: float,
                  stop_accel: float = 2.0) -> None:
         self.kind, self.host = kind, host
         ours, theirs = socket.socketpair()
@@ -331,21 +339,21 @@ def _die_with_parent() -> None:
         os._exit(1)
 
 
-def _orphaned(iface: Any, kind: str, stop_accel: float) -> None:
+def _orphaned(iface: Any, kind: WorkerKind, stop_accel: float) -> None:
     """The parent died without disconnecting (SIGKILL, crash): stop the arm, then end, within 3 s."""
     signal.signal(signal.SIGTERM, signal.SIG_IGN)  # end of file and PR_SET_PDEATHSIG both come: act once
     timer = threading.Timer(3.0, os._exit, (1,))
     timer.daemon = True
     timer.start()
-    if kind == "control":
+    if kind is WorkerKind.CONTROL:
         with contextlib.suppress(Exception, _ParentGone):
             iface.stopJ(stop_accel, False)
     os._exit(1)
 
 
-def _serve(iface: Any, kind: str, rfile: Any, reply: Any) -> bool:
+def _serve(iface: Any, kind: WorkerKind, rfile: Any, reply: Any) -> bool:
     """Answer calls until EOF; True when the parent asked for the disconnect."""
-    calls = _WORKER_CALLS if kind == "control" else _RECEIVE_CALLS
+    calls = _WORKER_CALLS if kind is WorkerKind.CONTROL else _RECEIVE_CALLS
     for line in rfile:
         request = json.loads(line)
         name, rid = request.get("call"), request.get("id")
@@ -373,9 +381,9 @@ def construct_control(rtde_control: Any, host: str, frequency: float) -> Any:
         raise classify_rtde(exc, ur_one_line(exc)) from None
 
 
-def _construct(kind: str, host: str, frequency: float) -> Any:
+def _construct(kind: WorkerKind, host: str, frequency: float) -> Any:
     """The ur-rtde interface, or a drivers.ur.errors exception (other exceptions: ur-rtde's own)."""
-    if kind == "control":
+    if kind is WorkerKind.CONTROL:
         import rtde_control
 
         return construct_control(rtde_control, host, frequency)
@@ -389,7 +397,7 @@ def _construct(kind: str, host: str, frequency: float) -> Any:
 
 def worker_main(argv: list[str]) -> int:
     """A worker: FD KIND HOST FREQUENCY STOP_ACCEL. Builds the interface, then serves calls until EOF."""
-    fd, kind, host, frequency = int(argv[0]), argv[1], argv[2], float(argv[3])
+    fd, kind, host, frequency = int(argv[0]), WorkerKind(argv[1]), argv[2], float(argv[3])
     stop_accel = float(argv[4]) if len(argv) > 4 else 2.0
     _die_with_parent()
     sock = socket.socket(fileno=fd)
