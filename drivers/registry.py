@@ -9,8 +9,9 @@ Trackers: fake | fake://[?cell=...&state=...]                in-process FakeTrac
           fake-serial[://?cell=...]                          SerialTracker on the in-process emulator
           tpi://HOST[:PORT][?options]                        drivers.tpi.client.TpiTracker (Leica emScon TPI)
 
-A scheme table, as pyserial's URL handlers: each backend module declares its SCHEME and parses and refuses
-its own URL options (one-line DriverError); this module only maps a URL's prefix to the module, imported
+A scheme table, as pyserial's URL handlers: each backend module declares its SCHEME and its URL options and
+parses them with drivers.url_options (one grammar: plain finite numbers in range, each option once, unknown
+ones refused by name; one-line DriverError); this module only maps a URL's prefix to the module, imported
 when a URL asks for it (so a serial tracker never imports a simulator, a fake never imports ur-rtde).
 A robot backend module offers `open_robot(url, **context)`, a tracker backend `open_tracker(url, **context)`;
 context: limits, envelope, cell, confirm, model, read_only (robots), cell (trackers); a backend ignores what

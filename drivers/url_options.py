@@ -44,7 +44,7 @@ class Number:
             raise ValueError("is not an integer (plain ASCII digits)")
         if not _NUMBER.match(text):
             raise ValueError("is not a number (a plain finite decimal, e.g. 2.5)")
-        if self.kind is int and len(text.lstrip("+-")) > 18:  # int() refuses past 4300 digits, saying so
+        if self.kind is int and len(text.lstrip("+-").lstrip("0")) > 18:  # int() refuses 4300+ digits itself
             raise ValueError(f"is outside [{self.lo:g}, {self.hi:g}]")
         number: int | float = int(text) if self.kind is int else float(text)
         if not math.isfinite(number):
