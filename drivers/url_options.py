@@ -7,8 +7,8 @@ and Text and parses its URL with these functions, so every scheme refuses the sa
     (= inf); an integer option takes no '1.0' and no '1e3';
   * an empty value, an item without '=', an option given twice, and an unknown option (the message names
     the known ones) are errors.
-The rules are collector.formats.numbers' (the collector's parser of files and CLI options), which drivers/
-cannot import; the option names carry their units (timeout_s, temperature_c, ...), as every field does.
+The number grammar is calib.number_text, shared with collector.formats.numbers (the parser of files and
+CLI options); the option names carry their units (timeout_s, temperature_c, ...), as every field does.
 """
 
 from __future__ import annotations
@@ -20,10 +20,8 @@ from dataclasses import dataclass
 from ipaddress import IPv6Address
 from urllib.parse import unquote
 
+from calib.number_text import NUMBER, is_integer
 from drivers.base import DriverError
-
-_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?\Z")
-_INTEGER = re.compile(r"[+-]?[0-9]+\Z")
 
 OptionValue = int | float | str
 
@@ -40,9 +38,9 @@ class Number:
 
     def parse(self, text: str) -> int | float:
         """text as self.kind; ValueError saying why when it is not a plain number in range."""
-        if self.kind is int and not _INTEGER.match(text):
+        if self.kind is int and not is_integer(text):
             raise ValueError("is not an integer (plain ASCII digits)")
-        if not _NUMBER.match(text):
+        if not NUMBER.match(text):
             raise ValueError("is not a number (a plain finite decimal, e.g. 2.5)")
         if self.kind is int and len(text.lstrip("+-").lstrip("0")) > 18:  # int() refuses 4300+ digits itself
             raise ValueError(f"is outside [{self.lo:g}, {self.hi:g}]")

@@ -8,12 +8,11 @@ it came from. JSON documents go through `array`: numbers only (not true/false, n
 from __future__ import annotations
 
 import json
-import math
-import re
 
 import numpy as np
 
 from calib.fileio import ANGLE_LIMIT_DEG, JOINT_LIMIT_DEG, POSITION_LIMIT_MM
+from calib.number_text import is_integer, number_problem
 from collector.errors import UserError, one_line
 
 # (value, unit): the plausible ranges of calib.fileio, beyond which a value is a unit or export error
@@ -21,20 +20,6 @@ POS_LIMIT = (POSITION_LIMIT_MM, "mm")
 ANGLE_LIMIT = (ANGLE_LIMIT_DEG, "deg")
 JOINT_LIMIT = (JOINT_LIMIT_DEG, "deg")
 INT_LIMIT = 2**31 - 1  # target / fiducial ids, option integers
-
-_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?\Z")
-_INTEGER = re.compile(r"[+-]?[0-9]+\Z")
-_NONFINITE = re.compile(r"[+-]?(?:nan|inf|infinity)\Z", re.IGNORECASE)
-
-
-def number_problem(text: str) -> str:
-    """'' when text (stripped by the caller) is a plain finite decimal, else why it is not a number."""
-    if not _NUMBER.match(text):
-        return "is not a finite number" if _NONFINITE.match(text) else "is not a number"
-    if not math.isfinite(float(text)):
-        return "is not a finite number (beyond a 64-bit float)"
-    return ""
-
 
 def parse_float(text: str, where: str) -> float:
     """One plain finite decimal ('12', '-1.5', '2e-3'); anything else raises `where: 'text' <why>`."""
@@ -48,7 +33,7 @@ def parse_float(text: str, where: str) -> float:
 def parse_int(text: str, where: str) -> int:
     """One plain integer ('0', '-1', '48'; no '1_0', no '1.0'), |value| <= INT_LIMIT."""
     cell = text.strip()
-    if not _INTEGER.match(cell) or abs(int(cell)) > INT_LIMIT:
+    if not is_integer(cell) or abs(int(cell)) > INT_LIMIT:
         raise UserError(f"{where}: {text!r} is not an integer (|id| <= {INT_LIMIT})")
     return int(cell)
 
