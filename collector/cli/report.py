@@ -137,17 +137,22 @@ def cmd_study_domain(
     noise_mm: Annotated[float, typer.Option(min=0.0, help="tracker noise per SMR (mm)")] = 0.025,
     real: Annotated[Path | None, typer.Option(help="dense real data (ipa-ur10 series B) for the same curve")]
     = None,
-    seed: Annotated[int, typer.Option(help="random seed")] = 0,
+    seed: Annotated[int, typer.Option(min=0, help="first seed of the simulated cells")] = 0,
+    seeds: Annotated[int, typer.Option(min=1, help="simulated cells (seeds SEED..SEED+N-1) the answer is "
+                                               "pooled over, with a bootstrap interval")] = 20,
     out: OutOpt = None, json_out: JsonOpt = False,
 ) -> None:
-    """How large may a local domain be? Error vs joint distance per fiducial spread, and the answer."""
+    """How large may a local domain be? Error vs joint distance per fiducial pattern (F fiducials at
+    ±spread) on simulated cells whose truth is known, pooled over seeds, and the answer with its interval.
+    The patterns are a set: their order or repeats change nothing, nor which other patterns are listed."""
     from collector.services import studies
 
     res = studies.domain_study(robot=robot, spreads_deg=_floats(spreads_deg, "--spreads-deg"),
                                fiducials=_ints(fiducials, "--fiducials", minimum=1),
                                threshold_mm=threshold_mm,
                                n_targets=targets, n_tests=tests, error_scale=error_scale,
-                               compliance_rad_per_nm=compliance, noise_mm=noise_mm, seed=seed, real=real)
+                               compliance_rad_per_nm=compliance, noise_mm=noise_mm, seed=seed, seeds=seeds,
+                               real=real)
     if out is not None:
         studies.write_pngs(out, studies.domain_figures(res))
     if json_out:

@@ -10,8 +10,10 @@ solution nearest its target's joints (the same configuration).
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -151,26 +153,50 @@ def fig14(res: dict) -> bytes:
 
 # ---- the domain study -----------------------------------------------------------------------------
 DISTANCES_DEG = (0.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0)  # Eq.-10 joint distance of test poses from a target
+MAX_SPREAD_DEG = 30.0  # the targets keep this margin to the joint limits, whatever spreads are asked for
+DEFAULT_SEEDS = 20  # the best pattern's domain to about ±1° (seeds 0-19 vs 20-39, 40-59, ...)
+MEASURES = (
+    "The paper (Sect. 6) leaves open how large a local domain may be: its fiducials deviate 2-4° from the "
+    "target, and a larger domain needs fewer campaigns but is less accurate near its edge. Here, on a "
+    "simulated cell whose truth is known (hidden kinematic errors, gravity compliance, tracker noise on "
+    "the campaign), each pattern (F fiducials at ±spread, the paper's pattern scaled) calibrates every "
+    "target locally; test poses at growing Eq.-10 joint distance Σ|Δq| from the target (random "
+    "directions) are scored against their true pose. The domain is the joint distance up to which the "
+    "local calibration's median position error p stays within the threshold (interpolated between the "
+    "distances tried), of the median p over every seed's test poses (each seed a new cell: errors, "
+    "targets, test poses, noise), with a 90 % bootstrap interval over the seeds.")
+RULE = ("the pattern with the largest domain (of the median p pooled over the seeds; ties: fewer fiducials, "
+        "then the smaller spread); patterns whose domain reaches the lower end of its 90 % interval are "
+        "named beside it (not distinguishable from it at this many seeds)")
 
 
-def domain_study(
-    *, robot: str = "ur10", spreads_deg: Sequence[float] = (1, 2, 4, 8, 15),
-    fiducials: Sequence[int] = (8, 16),
-    threshold_mm: float = 0.1, n_targets: int = 6, n_tests: int = 6, distances_deg: tuple = DISTANCES_DEG,
-    error_scale: float = 1.0, compliance_rad_per_nm: float = 5e-6, noise_mm: float = 0.025, seed: int = 0,
-    real: Path | None = None, real_tests: int = 100, real_neighbours: int = 16,
-) -> dict:
-    """Per (spread, F): a campaign with the paper's pattern scaled to ±spread, test poses at growing joint
-    distance from each target (random directions), median eta and p with the target's local, the global
-    and the nearest other target's local calibration; and the largest domain keeping median p <= thr."""
-    model = RobotModel.load(robot)
+@dataclasses.dataclass(frozen=True)
+class _Cell:
+    """One seed's simulated cell: the truth, the targets and the test poses with their true poses."""
+
+    truth: synthetic.Truth
+    plate: Any
+    holders: Array
+    fixed: tuple[int, ...]
+    free: list[int]
+    q_k: Array  # (K, n) targets
+    R_test: Array  # (K*D*T, 4, 4) model forward kinematics of the test poses
+    S_test: Array  # their true tracker poses (noise-free: the simulation knows them)
+    own: np.ndarray  # target of each test pose
+    other: np.ndarray  # nearest other target (joint space) of each test pose
+    ok: np.ndarray  # (K, D, T) test pose within the joint limits
+
+
+def _cell(model: RobotModel, seed: int, n_targets: int, n_tests: int, distances_deg: Sequence[float],
+          error_scale: float, compliance_rad_per_nm: float) -> _Cell:
+    """The cell of one seed; it depends on nothing the spreads or fiducial counts say."""
     n = model.n_joints
     fixed = (2,) if n == 7 else ()
     free = [i for i in range(n) if i not in fixed]
-    rng = np.random.default_rng(seed)
+    rng = np.random.default_rng([seed, 0])
     truth, plate, holders = synthetic.make_truth(model, rng, error_scale=error_scale,
                                                  compliance_rad_per_nm=compliance_rad_per_nm)
-    margin = np.radians(max(max(spreads_deg), max(distances_deg) / len(free)) + 1.0)
+    margin = np.radians(max(MAX_SPREAD_DEG, max(distances_deg) / len(free)) + 1.0)
     q_k = sample_targets(model, truth.Y[:3, 3], holders, n_targets, rng, margin_rad=margin,
                          fixed_joints=fixed)
     # test poses: q_k + d u, u random with sum |u| = 1 over the free joints (so the Eq.-10 distance is d)
@@ -179,66 +205,159 @@ def domain_study(
     u /= np.abs(u).sum(-1, keepdims=True)
     d = np.radians(np.asarray(distances_deg, dtype=float))
     q_test = q_k[:, None, None] + d[None, :, None, None] * u[:, None]  # (K, D, T, n)
-    ok = model.within_limits(q_test)
     flat = q_test.reshape(-1, n)
-    _, S_test = synthetic.measure(truth, plate, holders, flat, rng, noise_mm=noise_mm)
-    R_test = model.fk(flat)
-    own = np.repeat(np.arange(n_targets), len(d) * n_tests)
-    # the nearest other target (joint space) of each test pose
+    _, S_test = synthetic.measure(truth, plate, holders, flat, rng, noise_mm=0.0)
     dist = joint_distance(flat[:, None], q_k[None])
+    own = np.repeat(np.arange(n_targets), len(d) * n_tests)
     dist[np.arange(len(flat)), own] = np.inf
-    other = np.argmin(dist, axis=1)
-    scale = max(PAPER_DELTAS_DEG)
-    rows = []
-    for F in fiducials:
-        for sp in spreads_deg:
-            try:
-                offs = fiducial_offsets(n, F, np.asarray(PAPER_DELTAS_DEG)[: len(free)] * sp / scale
-                                        if len(free) <= len(PAPER_DELTAS_DEG) else None, fixed)
-            except ValueError as e:
-                raise UserError(f"--fiducials {F}: {e}") from None
-            q, tgt, fid = joint_plan(q_k, offs)
-            P, S = synthetic.measure(truth, plate, holders, q, rng, noise_mm=noise_mm)
-            poses = PoseSet(q, S, tgt, fid, P, source="domain-study")
-            sol = calibrate.solve_campaign(poses, model)
-            he = sol.local.he
-            errs = {
-                "local": metrics.target_errors(R_test, S_test, he.X[own], he.Y[own]),
-                "global": metrics.target_errors(R_test, S_test, sol.g.X, sol.g.Y),
-                "other_local": metrics.target_errors(R_test, S_test, he.X[other], he.Y[other]),
-            }
-            good = (ok & ~np.asarray(he.degenerate)[:, None, None]).reshape(-1)
-            row: dict[str, Any] = {"spread_deg": float(sp), "fiducials": int(F),
-                   "pattern_delta_theta_deg": float(np.degrees(np.abs(offs).sum(-1).mean())),
-                   "n_degenerate": int(np.sum(he.degenerate)),
-                   "distance_deg": list(map(float, distances_deg))}
-            for name, (eta, p) in errs.items():
-                ee = np.where(good, eta, np.nan).reshape(n_targets, len(d), n_tests)
-                pp = np.where(good, p, np.nan).reshape(n_targets, len(d), n_tests)
-                row[f"{name}_eta_median_deg"] = _nanmed(np.degrees(ee))
-                row[f"{name}_p_median_mm"] = _nanmed(pp)
-            pl = np.array([np.inf if v is None else v for v in row["local_p_median_mm"]])
-            within = np.cumprod(pl <= threshold_mm).astype(bool)  # every distance up to this one keeps it
-            row["max_distance_deg"] = float(np.asarray(distances_deg)[within].max()) if within.any() else None
-            rows.append(row)
-    best = [r for r in rows if r["max_distance_deg"] is not None]
-    best.sort(key=lambda r: (-r["max_distance_deg"], r["fiducials"], -r["spread_deg"]))
-    out = {
-        "robot": model.name, "seed": seed, "threshold_mm": threshold_mm, "n_targets": n_targets,
-        "n_tests_per_distance": n_tests, "error_scale": error_scale,
+    return _Cell(truth, plate, holders, fixed, free, q_k, model.fk(flat), S_test, own,
+                 np.argmin(dist, axis=1), model.within_limits(q_test))
+
+
+def _pattern(model: RobotModel, cell: _Cell, spread_deg: float, n_fiducials: int) -> Array:
+    """Fiducial offsets (F, n): the paper's pattern scaled so that its largest offset is spread_deg."""
+    deltas = (np.asarray(PAPER_DELTAS_DEG)[: len(cell.free)] * spread_deg / max(PAPER_DELTAS_DEG)
+              if len(cell.free) <= len(PAPER_DELTAS_DEG) else None)
+    try:
+        return fiducial_offsets(model.n_joints, n_fiducials, deltas, cell.fixed)
+    except ValueError as e:
+        raise UserError(f"--fiducials {n_fiducials}: {e}") from None
+
+
+def _one_campaign(model: RobotModel, cell: _Cell, seed: int, spread_deg: float, n_fiducials: int,
+                  noise_mm: float) -> tuple[float, int, dict[str, tuple[Array, Array]]]:
+    """One pattern on one seed's cell: its pattern Δϑ (deg), degenerate local calibrations, and eta (deg)
+    and p (mm) at every test pose (K, D, T; NaN where unusable) for the target's local, the global and
+    the nearest other target's local calibration. Its measurement noise comes from (seed, F, spread)
+    alone, so a pattern's answer does not depend on which other patterns are studied."""
+    offs = _pattern(model, cell, spread_deg, n_fiducials)
+    rng = np.random.default_rng([seed, 1, n_fiducials, round(spread_deg * 1000)])
+    q, tgt, fid = joint_plan(cell.q_k, offs)
+    P, S = synthetic.measure(cell.truth, cell.plate, cell.holders, q, rng, noise_mm=noise_mm)
+    sol = calibrate.solve_campaign(PoseSet(q, S, tgt, fid, P, source="domain-study"), model)
+    he = sol.local.he
+    errs = {
+        "local": metrics.target_errors(cell.R_test, cell.S_test, he.X[cell.own], he.Y[cell.own]),
+        "global": metrics.target_errors(cell.R_test, cell.S_test, sol.g.X, sol.g.Y),
+        "other_local": metrics.target_errors(cell.R_test, cell.S_test, he.X[cell.other], he.Y[cell.other]),
+    }
+    good = (cell.ok & ~np.asarray(he.degenerate)[:, None, None]).reshape(-1)
+    shape = cell.ok.shape
+    out = {name: (np.degrees(np.where(good, eta, np.nan)).reshape(shape),
+                  np.where(good, p, np.nan).reshape(shape)) for name, (eta, p) in errs.items()}
+    return float(np.degrees(np.abs(offs).sum(-1).mean())), int(np.sum(he.degenerate)), out
+
+
+def domain_of(distances_deg: Sequence[float], p_mm: Sequence[float | None], threshold_mm: float) -> float:
+    """The joint distance up to which the error curve p(d) stays <= threshold: 0 if it does not even at
+    the first distance, the last distance if it does everywhere, else interpolated (log p linear in d)
+    between the last distance that keeps it and the first that does not."""
+    d = np.asarray(distances_deg, dtype=float)
+    p = np.array([np.inf if v is None else v for v in p_mm], dtype=float)
+    over = np.flatnonzero(~(p <= threshold_mm))  # NaN (nothing left) counts as over
+    if over.size == 0:
+        return float(d[-1])
+    i = int(over[0])
+    if i == 0:
+        return 0.0
+    if not np.isfinite(p[i]):
+        return float(d[i - 1])
+    lo, hi = np.log(max(p[i - 1], 1e-12)), np.log(p[i])
+    return float(d[i - 1] + (d[i] - d[i - 1]) * (np.log(threshold_mm) - lo) / (hi - lo))
+
+
+def domain_study(
+    *, robot: str = "ur10", spreads_deg: Sequence[float] = (1, 2, 4, 8, 15),
+    fiducials: Sequence[int] = (8, 16),
+    threshold_mm: float = 0.1, n_targets: int = 6, n_tests: int = 6,
+    distances_deg: Sequence[float] = DISTANCES_DEG,
+    error_scale: float = 1.0, compliance_rad_per_nm: float = 5e-6, noise_mm: float = 0.025, seed: int = 0,
+    seeds: int = DEFAULT_SEEDS, real: Path | None = None, real_tests: int = 100, real_neighbours: int = 16,
+) -> dict:
+    """Per pattern (spread, F), on the cells of seeds seed..seed+seeds-1: a campaign with the paper's
+    pattern scaled to ±spread, test poses at growing joint distance from each target, median eta and p
+    (pooled over seeds) with the target's local, the global and the nearest other target's local
+    calibration, the domain with its bootstrap interval, and the answer by RULE. The patterns are a set:
+    order and repeats in spreads_deg / fiducials change nothing."""
+    if seeds < 1 or seed < 0:
+        raise UserError(f"--seeds {seeds} --seed {seed}: at least one seed, seeds >= 0")
+    sp_list = sorted({float(s) for s in spreads_deg})
+    f_list = sorted({int(f) for f in fiducials})
+    if not sp_list or not f_list:
+        raise UserError("--spreads-deg / --fiducials: at least one value each")
+    if sp_list[0] <= 0 or sp_list[-1] > MAX_SPREAD_DEG:
+        raise UserError(f"--spreads-deg: each in (0, {MAX_SPREAD_DEG:g}]°")
+    dist = sorted({float(x) for x in distances_deg})
+    model = RobotModel.load(robot)
+    seed_list = list(range(seed, seed + seeds))
+    configs = [(F, sp) for F in f_list for sp in sp_list]
+    runs = []  # runs[s][c]: seed s, pattern c
+    for s in seed_list:
+        cell = _cell(model, s, n_targets, n_tests, dist, error_scale, compliance_rad_per_nm)
+        runs.append([_one_campaign(model, cell, s, sp, F, noise_mm) for F, sp in configs])
+    # the bootstrap resamples whole seeds (cells), the same draws for every pattern; they depend on the
+    # number of seeds alone
+    draws = np.random.default_rng(BOOTSTRAP_SEED).integers(0, seeds, size=(BOOTSTRAP_N, seeds))
+    rows = [_pattern_row([r[c] for r in runs], F, sp, dist, threshold_mm, draws)
+            for c, (F, sp) in enumerate(configs)]
+    out: dict[str, Any] = {
+        "robot": model.name, "seed": seed, "seeds": seed_list, "threshold_mm": threshold_mm,
+        "n_targets": n_targets, "n_tests_per_distance": n_tests, "error_scale": error_scale,
         "compliance_rad_per_nm": compliance_rad_per_nm, "noise_mm": noise_mm,
-        "distance_measure": "Eq. 10: sum over joints of |q - q_target| (deg)", "rows": rows,
-        "answer": None if not best else {
-            "spread_deg": best[0]["spread_deg"], "fiducials": best[0]["fiducials"],
-            "max_distance_deg": best[0]["max_distance_deg"],
-            "text": (f"median p <= {threshold_mm} mm up to a joint distance of "
-                     f"{best[0]['max_distance_deg']:g}° "
-                     f"(sum |dq|) from the target, with {best[0]['fiducials']} fiducials at ±"
-                     f"{best[0]['spread_deg']:g}°")},
+        "distance_measure": "Eq. 10: sum over joints of |q - q_target| (deg)", "measures": MEASURES,
+        "rule": RULE, "rows": rows, "answer": _answer(rows, threshold_mm),
     }
     if real is not None:
         out["real"] = real_curve(real, N=real_neighbours, n_tests=real_tests, seed=seed)
     return out
+
+
+BOOTSTRAP_N = 400
+BOOTSTRAP_SEED = 20200  # fixed: the interval of a configuration is the same however it is asked for
+
+
+def _pattern_row(per_seed: list[tuple[float, int, dict[str, tuple[Array, Array]]]], F: int, sp: float,
+                 dist: list[float], threshold_mm: float, draws: np.ndarray) -> dict:
+    """One pattern's row: medians pooled over seeds' test poses, the local p curve's and the domain's
+    bootstrap 90 % interval (over seeds), and each seed's own curve and domain."""
+    row: dict[str, Any] = {"spread_deg": sp, "fiducials": F, "pattern_delta_theta_deg": per_seed[0][0],
+                           "n_degenerate": sum(r[1] for r in per_seed), "distance_deg": dist}
+    for name in ("local", "global", "other_local"):
+        for i, key in ((0, f"{name}_eta_median_deg"), (1, f"{name}_p_median_mm")):
+            row[key] = _nanmed(np.concatenate([r[2][name][i] for r in per_seed]))
+    p = np.stack([r[2]["local"][1] for r in per_seed])  # (seeds, K, D, T)
+    boot = np.moveaxis(p[draws], 3, 1).reshape(len(draws), len(dist), -1)  # (B, D, seeds*K*T)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN columns: nothing left at that distance
+        curves = np.nanmedian(boot, axis=-1)  # (B, D)
+        lo, hi = np.nanpercentile(curves, [5, 95], axis=0)
+    row["local_p_lo_mm"] = [None if np.isnan(v) else float(v) for v in lo]
+    row["local_p_hi_mm"] = [None if np.isnan(v) else float(v) for v in hi]
+    dom = domain_of(dist, row["local_p_median_mm"], threshold_mm)
+    d_lo, d_hi = np.percentile([domain_of(dist, c, threshold_mm) for c in curves], [5, 95])
+    row.update(domain_deg=dom, domain_lo_deg=float(d_lo), domain_hi_deg=float(d_hi),
+               domain_is_lower_bound=bool(dom >= dist[-1]))
+    row["per_seed"] = [{"local_p_median_mm": c, "domain_deg": domain_of(dist, c, threshold_mm)}
+                       for c in (_nanmed(r[2]["local"][1]) for r in per_seed)]
+    return row
+
+
+def _answer(rows: list[dict], threshold_mm: float) -> dict | None:
+    """The pattern RULE chooses and the others inside its interval; None if no pattern keeps the
+    threshold even at the target."""
+    cost = lambda r: (r["fiducials"], r["spread_deg"])  # noqa: E731
+    best = max(sorted(rows, key=cost), key=lambda r: r["domain_deg"])  # max keeps the first of equals
+    if best["domain_deg"] <= 0.0:
+        return None
+    close = [r for r in sorted(rows, key=cost) if r is not best and r["domain_deg"] >= best["domain_lo_deg"]]
+    keys = ("spread_deg", "fiducials", "domain_deg", "domain_lo_deg", "domain_hi_deg")
+    at_least = "at least " if best["domain_is_lower_bound"] else ""
+    also = ", ".join(f"{r['fiducials']} at ±{r['spread_deg']:g}° ({r['domain_deg']:.1f}°)" for r in close)
+    return {**{k: best[k] for k in keys}, "within_interval": [{k: r[k] for k in keys} for r in close],
+            "text": (f"median p <= {threshold_mm:g} mm up to a joint distance Σ|Δq| of {at_least}"
+                     f"{best['domain_deg']:.1f}° (90 % interval {best['domain_lo_deg']:.1f}-"
+                     f"{best['domain_hi_deg']:.1f}°) from the target, with {best['fiducials']} fiducials "
+                     f"at ±{best['spread_deg']:g}°" + (f"; within its interval: {also}" if close else ""))}
 
 
 def _nanmed(a: Array) -> list[float | None]:
@@ -280,16 +399,31 @@ def real_curve(path: Path, *, N: int = 16, n_tests: int = 100, seed: int = 0, wi
 
 
 def print_domain(res: dict) -> None:
+    n = len(res["seeds"])
+    seeds = f"seed {res['seeds'][0]}" if n == 1 else f"seeds {res['seeds'][0]}-{res['seeds'][-1]}"
+    print(f"what this measures: {res['measures']}")
     for r in res["rows"]:
         t = Table(title=f"{res['robot']}: {r['fiducials']} fiducials at ±{r['spread_deg']:g}° (pattern Δϑ "
-                  f"{r['pattern_delta_theta_deg']:.1f}°), median p mm / η °")
+                  f"{r['pattern_delta_theta_deg']:.1f}°), median p mm / η °, {seeds}")
         t.add_column("distance °", justify="right")
-        for c in ("local", "global", "other local"):
+        for c in ("local", "local p 90 % interval", "global", "other local"):
             t.add_column(c, justify="right")
         for i, dd in enumerate(r["distance_deg"]):
-            t.add_row(f"{dd:g}", *(f"{_s(r[k + '_p_median_mm'][i], 3)} / {_s(r[k + '_eta_median_deg'][i], 4)}"
-                                   for k in ("local", "global", "other_local")))
+            t.add_row(f"{dd:g}",
+                      f"{_s(r['local_p_median_mm'][i], 3)} / {_s(r['local_eta_median_deg'][i], 4)}",
+                      f"{_s(r['local_p_lo_mm'][i], 3)}-{_s(r['local_p_hi_mm'][i], 3)}",
+                      *(f"{_s(r[k + '_p_median_mm'][i], 3)} / {_s(r[k + '_eta_median_deg'][i], 4)}"
+                        for k in ("global", "other_local")))
         report.print_renderable(t)
+    t = Table(title=f"domain: joint distance keeping median p <= {res['threshold_mm']:g} mm, {seeds}")
+    for c in ("fiducials", "spread °", "p at target mm", "domain °", "90 % interval °", "seeds min-max °"):
+        t.add_column(c, justify="right")
+    for r in res["rows"]:
+        t.add_row(str(r["fiducials"]), f"{r['spread_deg']:g}", _s(r["local_p_median_mm"][0], 3),
+                  ("≥" if r["domain_is_lower_bound"] else "") + f"{r['domain_deg']:.1f}",
+                  f"{r['domain_lo_deg']:.1f}-{r['domain_hi_deg']:.1f}",
+                  "-".join(f"{f([x['domain_deg'] for x in r['per_seed']]):.1f}" for f in (min, max)))
+    report.print_renderable(t)
     if "real" in res:
         rl = res["real"]
         t = Table(title=f"real data {Path(rl['source']).name}: local calibration of {rl['neighbours']} "
@@ -301,8 +435,9 @@ def print_domain(res: dict) -> None:
                       f"{_s(w['p_median_mm'], 3)} / {_s(w['eta_median_deg'], 4)}",
                       f"{rl['global_p_median_mm']:.3f} / {rl['global_eta_median_deg']:.4f}")
         report.print_renderable(t)
+    print(f"rule: {res['rule']}")
     a = res["answer"]
-    print(f"answer: {a['text']}" if a else f"answer: no spread keeps median p <= {res['threshold_mm']} mm "
+    print(f"answer: {a['text']}" if a else f"answer: no pattern keeps median p <= {res['threshold_mm']:g} mm "
           "even at the target")
 
 
@@ -324,6 +459,10 @@ def domain_figures(res: dict) -> dict[str, bytes]:
             for i, (key, unit_) in enumerate((("p_median_mm", "mm"), ("eta_median_deg", "°"))):
                 y = [np.nan if v is None else v for v in r["local_" + key]]
                 ax[i, j].loglog(x, y, "o-", color=c, ms=3, label=f"local ±{r['spread_deg']:g}°")
+                if i == 0:  # the bootstrap 90 % interval over the seeds
+                    lo, hi = ([np.nan if v is None else v for v in r[k]] for k in ("local_p_lo_mm",
+                                                                                    "local_p_hi_mm"))
+                    ax[i, j].fill_between(x, lo, hi, color=c, alpha=0.2, linewidth=0)
                 if r["spread_deg"] == spreads[-1]:
                     ax[i, j].loglog(x, [np.nan if v is None else v for v in r["global_" + key]], "k--",
                                     label="global")
