@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import io
+import os
+import subprocess
+import sys
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -15,6 +18,8 @@ from calib.kinematics import RobotModel
 from collector.services.demo import ISO_CYCLES, drive_jobs, land, plan_for_targets, run_demo
 from drivers.base import MeasurementFailed
 from drivers.sim.cell import Cell, CellConfig
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def test_plan_is_in_joint_space_with_the_papers_offsets() -> None:
@@ -140,3 +145,24 @@ def test_an_unmeasurable_job_pose_is_skipped_with_its_reason() -> None:
     assert np.isnan(T[1]).all()
     np.testing.assert_allclose(T[[0, 2]], truth[[0, 2]], atol=1e-9)
     assert "job pose 1 (local): skipped (beam broken)" in console.export_text()
+
+
+def test_piped_demo_output_keeps_long_lines_whole(tmp_path: Path) -> None:
+    """Off a terminal (a pipe, a log) the demo soft-wraps: a long message stays one line, not hard-wrapped
+    at rich's default of 80 columns; tables stay within the piped width."""
+    from collector.cli.output import PIPED_WIDTH
+
+    env = {k: v for k, v in os.environ.items() if k not in ("COLUMNS", "FORCE_COLOR", "TTY_COMPATIBLE")}
+    proc = subprocess.run([sys.executable, "-m", "collector", "demo", "--in-process", "--targets", "2",
+                           "--samples", "1", "-o", str(tmp_path / "demo")], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = proc.stdout.splitlines()
+    # two targets are too few for the ISO cube: its reason, longer than 80 columns, is one line
+    skipped = [s for s in lines if s.startswith("ISO 9283 test skipped:")]
+    assert len(skipped) == 1 and skipped[0].endswith("(a larger campaign, --targets 12 or more)")
+    assert len(skipped[0]) > 100
+    legend = [s for s in lines if s.startswith("eta_deg: orientation error, the angle between the commanded")]
+    assert len(legend) == 1 and legend[0].endswith("in the tracker frame)")
+    boxes = [s for s in lines if s[:1] in "┏┃┡│└┌"]
+    assert boxes and max(map(len, boxes)) <= PIPED_WIDTH

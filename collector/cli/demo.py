@@ -29,12 +29,13 @@ def demo(
                                               "of the started simulator")] = 0.005,
 ) -> None:
     """The whole job: plan, run (through `localcal sim cell` by default), build, eval, corrected moves."""
+    from collector.cli.output import readable_console
     from collector.services.demo import run_demo
 
     sim_tracker = "tpi" if tracker == "tpi" else "serial"
     run_demo(out, n_targets=targets, seed=seed, n_samples=samples, robot_url=robot,
              tracker_url=None if tracker == "tpi" else tracker, cell_config=cell, in_process=in_process,
-             time_scale=time_scale, sim_tracker=sim_tracker)
+             time_scale=time_scale, sim_tracker=sim_tracker, console=readable_console())
 
 
 def register(app: typer.Typer) -> None:
