@@ -12,15 +12,11 @@ from __future__ import annotations
 
 import fcntl
 import os
-import queue
-import random
 import select
 import signal
-import socket
 import subprocess
 import sys
 import termios
-import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -28,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
+from collector.services.demo import sim_cell_process
 
 rtde_receive = pytest.importorskip("rtde_receive")
 
@@ -107,43 +105,16 @@ class Terminal:
             os.close(self.master)
 
 
-def listening(host: str, port: int) -> bool:
-    try:
-        socket.create_connection((host, port), timeout=1.0).close()
-    except OSError:
-        return False
-    return True
+STARTUP_S = 60.0  # generous for a loaded machine, and inside this module's 90-s test timeout
 
 
 @contextmanager
 def sim_cell(cell_file: Path) -> Iterator[tuple[str, str]]:
-    """`localcal sim cell` on a loopback address of its own; yields (robot URL, tracker URL). Its two
-    start lines are read by a thread (one buffered read may hold both: select() then never wakes)."""
-    host = f"127.{100 + os.getpid() % 150}.{random.randint(0, 255)}.{random.randint(2, 254)}"
-    proc = subprocess.Popen(localcal_argv("sim", "cell", "--host", host, "--cell", str(cell_file), "--baud",
-                                          "4000000"), cwd=REPO, env=ENV, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    lines: queue.Queue[str] = queue.Queue()
-    threading.Thread(target=lambda: [lines.put(s) for s in proc.stdout], daemon=True).start()
-    try:
-        urls = {}
-        deadline = time.monotonic() + 30
-        while len(urls) < 2:
-            try:
-                line = lines.get(timeout=max(deadline - time.monotonic(), 0.01))
-            except queue.Empty:
-                raise AssertionError(f"`localcal sim cell` did not start: {proc.poll()}") from None
-            kind, _, url = line.strip().partition(" ")
-            urls[kind] = url
-        wait_for(lambda: listening(host, 30004), 30, "the controller to listen")  # it prints the URL first
-        yield urls["robot"], urls["tracker"]
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(5)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(5)
+    """`localcal sim cell` started as the demo starts it (collector.services.demo.sim_cell_process: on a
+    loopback address of its own, waited on until its controller says it is ready, a clear error if it
+    exits or is not ready within STARTUP_S); yields (robot URL, tracker URL)."""
+    with sim_cell_process(cell_file, timeout_s=STARTUP_S) as (robot, tracker, _proc):
+        yield robot, tracker
 
 
 @pytest.fixture(scope="module")

@@ -173,14 +173,19 @@ def accuracy_rows(T_cmd: np.ndarray, T_got: np.ndarray) -> tuple[float, float, f
     return float(np.median(eta)), float(np.median(p)), float(p.max())
 
 
+SIM_START_S = 120.0  # generous: on a loaded machine the simulator's imports alone can take tens of seconds
+
+
 @contextlib.contextmanager
-def sim_cell_process(cell_file: Path, timeout_s: float = 30.0, tracker: str = "serial"
-                     ) -> Iterator[tuple[str, str, subprocess.Popen]]:
-    """`localcal sim cell` on a random loopback address: yields (robot URL, tracker URL, the process),
-    tracker "serial" (a pty) or "tpi" (the emScon TPI emulator on a random port of the same address),
-    which is ended on exit, also on error or Ctrl-C. Its stdout is read by a thread (a select on a
-    buffered pipe misses lines already read ahead), its stderr goes to a file (a pipe nobody reads fills
-    up and blocks the simulator)."""
+def sim_cell_process(cell_file: Path, timeout_s: float = SIM_START_S, tracker: str = "serial"
+                     ) -> Iterator[tuple[str, str, subprocess.Popen[str]]]:
+    """`localcal sim cell` on a random loopback address: yields (robot URL, tracker URL, the process)
+    once it is ready (its controller prints `ur_controller: ready` when every port listens), tracker
+    "serial" (a pty) or "tpi" (the emScon TPI emulator on a random port of the same address). It is
+    ended on exit, also on error or Ctrl-C. One deadline, timeout_s, for the whole start; a process that
+    exits first fails at once. Its stdout is read by a thread (a select on a buffered pipe misses lines
+    already read ahead), its stderr goes to a file (a pipe nobody reads fills up and blocks the
+    simulator)."""
     host = f"127.{random.randint(100, 250)}.{random.randint(0, 255)}.{random.randint(2, 254)}"
     cmd = [sys.executable, "-m", "collector", "sim", "cell", "--host", host, "--cell", str(cell_file),
            "--baud", "4000000", "--tracker", tracker]
@@ -190,11 +195,13 @@ def sim_cell_process(cell_file: Path, timeout_s: float = 30.0, tracker: str = "s
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True,
                                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
         lines: queue.Queue[str] = queue.Queue()
+        assert proc.stdout is not None  # stdout=PIPE
         threading.Thread(target=_pump, args=(proc.stdout, lines), daemon=True).start()
+        deadline = time.monotonic() + timeout_s
         try:
-            tracker_url = _read_line(proc, lines, err, "tracker ", timeout_s)
-            robot_url = _read_line(proc, lines, err, "robot ", timeout_s)
-            _read_line(proc, lines, err, "ur_controller: ready", timeout_s)  # printed once it listens
+            tracker_url = _read_line(proc, lines, err, "tracker ", deadline, timeout_s)
+            robot_url = _read_line(proc, lines, err, "robot ", deadline, timeout_s)
+            _read_line(proc, lines, err, "ur_controller: ready", deadline, timeout_s)
             yield robot_url, tracker_url, proc
         finally:
             proc.terminate()
@@ -211,9 +218,10 @@ def _pump(stream: IO[str], lines: queue.Queue[str]) -> None:
     lines.put("")  # end of output
 
 
-def _read_line(proc: subprocess.Popen, lines: queue.Queue[str], err: IO[str], prefix: str,
-               timeout_s: float) -> str:
-    deadline = time.monotonic() + timeout_s
+def _read_line(proc: subprocess.Popen[str], lines: queue.Queue[str], err: IO[str], prefix: str,
+               deadline: float, timeout_s: float) -> str:
+    """The rest of the next line starting with prefix; UserError if the process ends first or the
+    deadline passes, with what it printed on stderr."""
     while (left := deadline - time.monotonic()) > 0:
         try:
             line = lines.get(timeout=left)
@@ -221,12 +229,20 @@ def _read_line(proc: subprocess.Popen, lines: queue.Queue[str], err: IO[str], pr
             break
         if line.startswith(prefix):
             return line[len(prefix):].strip()
-        if not line:
-            proc.wait(5)
-            break
+        if not line:  # its stdout closed: it has ended or is ending
+            try:
+                code: int | None = proc.wait(5)
+            except subprocess.TimeoutExpired:
+                code = None
+            raise UserError(f"`localcal sim cell` exited (code {code}) before `{prefix.strip()}`: "
+                            f"{_tail(err)}")
+    raise UserError(f"`localcal sim cell` not ready within {timeout_s:g} s (no `{prefix.strip()}` line; "
+                    f"a heavily loaded machine?): {_tail(err)}")
+
+
+def _tail(err: IO[str]) -> str:
     err.seek(0)
-    tail = " ".join(err.read().split())[-300:]
-    raise UserError(f"`localcal sim cell` did not start within {timeout_s:g} s: {tail}")
+    return " ".join(err.read().split())[-300:] or "nothing on stderr"
 
 
 def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int = 10,
@@ -271,13 +287,15 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
     cell = Cell(cfg)  # the truth of the simulated cell (the simulators build the same one from cfg)
     with contextlib.ExitStack() as stack:
         if in_process:
-            robot_url, tracker_url = "fake", "fake"
-        elif not external:
-            robot_url, tracker_url, _ = stack.enter_context(sim_cell_process(cell_config,
-                                                                             tracker=sim_tracker))
+            robot_at, tracker_at = "fake", "fake"
+        elif robot_url is not None and tracker_url is not None:  # devices already running
+            robot_at, tracker_at = robot_url, tracker_url
+        else:
+            assert cell_config is not None  # the accelerated cell written above, or the one given
+            robot_at, tracker_at, _ = stack.enter_context(sim_cell_process(cell_config, tracker=sim_tracker))
         t0 = time.perf_counter()
         with ProgressDisplay(console) as display:
-            out = run_session(session_dir, robot_url, tracker_url, plan=plan, options=RunOptions(),
+            out = run_session(session_dir, robot_at, tracker_at, plan=plan, options=RunOptions(),
                               subscribers=(display,), cell=cell if in_process else None,
                               meta={"cell": str(cell_config) if cell_config else None})
         res = out.result
@@ -305,8 +323,8 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
         q_job = job_poses(targets, np.random.default_rng(seed + 1))
         T_cmd = se3.inv(truth.Y) @ cell.true_flange(q_job) @ truth.X  # where the job wants the plate
         envelope = JointEnvelope(plan.envelope_lo_rad, plan.envelope_hi_rad)
-        with (open_robot(robot_url, cell=cell if in_process else None, envelope=envelope) as robot,
-              open_tracker(tracker_url, cell=cell if in_process else None) as tracker):
+        with (open_robot(robot_at, cell=cell if in_process else None, envelope=envelope) as robot,
+              open_tracker(tracker_at, cell=cell if in_process else None) as tracker):
             t1 = time.perf_counter()
             jobs = drive_jobs(robot, tracker, tab, model, T_cmd, targets, plate, n_samples, console,
                               plan.settle_s)
@@ -314,7 +332,7 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
         landing = print_landing(jobs, len(targets), console)
         console.rule(f"[bold]5. ISO 9283 test: nominal vs corrected ({ISO_CORRECTOR}), {ISO_CYCLES} cycles")
         try:
-            iso = iso_test(out_dir, poses, model, cfg, robot_url, tracker_url, cell if in_process else None,
+            iso = iso_test(out_dir, poses, model, cfg, robot_at, tracker_at, cell if in_process else None,
                            n_samples, plan.settle_s, console)
             print_iso(iso, console)
         except UserError as exc:  # a campaign too small or too cramped for a cube: the rest still stands
@@ -370,11 +388,15 @@ def iso_test(out_dir: Path, poses: PoseSet, model: RobotModel, cfg: CellConfig,
                         provenance={"session": str(out_dir / "session"), "targets": ISO_FIELD_TARGETS})
     table.save(tab, path)
     setup = setup_from_cell(cfg, "cell")
-    kw = {"cycles": ISO_CYCLES, "table_path": str(path), "samples": n_samples, "settle_s": settle_s,
-          "speed_deg_s": SPEED_DEG_S, "accel_deg_s2": ACCEL_DEG_S2}
-    corr = validate.plan_test(tab, model, ISO_CORRECTOR, setup, **kw)
-    nom = validate.plan_test(tab, model, "global", setup, centre_mm=corr.centre_mm, edge_mm=corr.edge_mm,
-                             **kw)
+
+    def plan(corrector: str, centre_mm: np.ndarray | None = None, edge_mm: float | None = None
+             ) -> validate.TestPlan:
+        return validate.plan_test(tab, model, corrector, setup, cycles=ISO_CYCLES, table_path=str(path),
+                                  centre_mm=centre_mm, edge_mm=edge_mm, samples=n_samples, settle_s=settle_s,
+                                  speed_deg_s=SPEED_DEG_S, accel_deg_s2=ACCEL_DEG_S2)
+
+    corr = plan(ISO_CORRECTOR)
+    nom = plan("global", corr.centre_mm, corr.edge_mm)  # the same cube, nominal joints
     folders = []
     for name, t in (("nominal", nom), ("corrected", corr)):
         if t.failures:
