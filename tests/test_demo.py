@@ -6,6 +6,7 @@ import io
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -15,7 +16,16 @@ from rich.console import Console
 
 from calib import se3, table, triplet
 from calib.kinematics import RobotModel
-from collector.services.demo import ISO_CYCLES, drive_jobs, land, plan_for_targets, run_demo
+from collector.errors import UserError
+from collector.services.demo import (
+    ISO_CYCLES,
+    SIM_START_S,
+    drive_jobs,
+    land,
+    plan_for_targets,
+    run_demo,
+    sim_cell_process,
+)
 from drivers.base import MeasurementFailed
 from drivers.sim.cell import Cell, CellConfig
 
@@ -166,3 +176,16 @@ def test_piped_demo_output_keeps_long_lines_whole(tmp_path: Path) -> None:
     assert len(legend) == 1 and legend[0].endswith("in the tracker frame)")
     boxes = [s for s in lines if s[:1] in "┏┃┡│└┌"]
     assert boxes and max(map(len, boxes)) <= PIPED_WIDTH
+
+
+def test_a_sim_cell_that_cannot_start_fails_at_once_with_its_reason(tmp_path: Path) -> None:
+    """sim_cell_process waits for the cell's ready line with a generous deadline, but a simulator that
+    exits first is reported at once, with what it said on stderr."""
+    bad = tmp_path / "cell.toml"
+    bad.write_text("[motion\n")
+    t0 = time.monotonic()
+    with (pytest.raises(UserError, match=r"`localcal sim cell` exited \(code 2\) before `tracker`: "
+                        r"localcal: error: .*cell\.toml: not valid TOML"),
+          sim_cell_process(bad, timeout_s=SIM_START_S)):
+        pass
+    assert time.monotonic() - t0 < SIM_START_S / 2  # not the deadline: the exit
