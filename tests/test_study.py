@@ -63,11 +63,13 @@ def test_answer_is_consistent_with_the_curves() -> None:
         nxt = d[d > r["domain_deg"]]
         assert nxt.size == 0 or p[d == nxt[0]][0] > thr  # and ends where the curve crosses it
         assert r["domain_lo_deg"] <= r["domain_deg"] <= r["domain_hi_deg"]
-    best = max(res["rows"], key=lambda r: r["domain_deg"])
     a = res["answer"]
-    assert (a["fiducials"], a["spread_deg"], a["domain_deg"]) == (best["fiducials"], best["spread_deg"],
-                                                                   best["domain_deg"])
-    assert f"{a['domain_deg']:.1f}°" in a["text"] and "largest domain" in res["rule"]
+    # the rule: the largest lower bound of the domain's interval, the pattern's median domain reported
+    assert a["domain_lo_deg"] == max(r["domain_lo_deg"] for r in res["rows"])
+    chosen = [r for r in res["rows"] if (r["fiducials"], r["spread_deg"]) == (a["fiducials"],
+                                                                               a["spread_deg"])]
+    assert a["domain_deg"] == chosen[0]["domain_deg"] > 0
+    assert f"{a['domain_deg']:.1f}°" in a["text"] and "largest lower 90 % bound" in res["rule"]
 
 
 def test_equal_configurations_give_equal_answers() -> None:
@@ -151,4 +153,5 @@ def test_cli_two_spellings_of_the_default_print_the_same(capsys: pytest.CaptureF
     assert implicit[0] == 0 and implicit == explicit
     out = implicit[1]
     assert out.startswith("what this measures: The paper (Sect. 6)") and "seeds 0-1" in out
-    assert "\nrule: the pattern with the largest domain" in out and "\nanswer: median p <= 0.1 mm" in out
+    assert "\nrule: the pattern whose domain has the largest lower 90 % bound" in out
+    assert "\nanswer: median p <= 0.1 mm" in out

@@ -165,9 +165,9 @@ MEASURES = (
     "local calibration's median position error p stays within the threshold (interpolated between the "
     "distances tried), of the median p over every seed's test poses (each seed a new cell: errors, "
     "targets, test poses, noise), with a 90 % bootstrap interval over the seeds.")
-RULE = ("the pattern with the largest domain (of the median p pooled over the seeds; ties: fewer fiducials, "
-        "then the smaller spread); patterns whose domain reaches the lower end of its 90 % interval are "
-        "named beside it (not distinguishable from it at this many seeds)")
+RULE = ("the pattern whose domain has the largest lower 90 % bound (the domain it keeps on 95 % of cells "
+        "like these; ties: the larger domain, then fewer fiducials, then the smaller spread); patterns whose "
+        "domain reaches that bound are named beside it (not distinguishable from it at this many seeds)")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -343,21 +343,23 @@ def _pattern_row(per_seed: list[tuple[float, int, dict[str, tuple[Array, Array]]
 
 
 def _answer(rows: list[dict], threshold_mm: float) -> dict | None:
-    """The pattern RULE chooses and the others inside its interval; None if no pattern keeps the
+    """The pattern RULE chooses and the others that reach its lower bound; None if no pattern keeps the
     threshold even at the target."""
-    cost = lambda r: (r["fiducials"], r["spread_deg"])  # noqa: E731
-    best = max(sorted(rows, key=cost), key=lambda r: r["domain_deg"])  # max keeps the first of equals
+    # the largest lower bound; ties: the larger median, then fewer fiducials, then the smaller spread
+    best = min(rows, key=lambda r: (-r["domain_lo_deg"], -r["domain_deg"], r["fiducials"], r["spread_deg"]))
     if best["domain_deg"] <= 0.0:
         return None
-    close = [r for r in sorted(rows, key=cost) if r is not best and r["domain_deg"] >= best["domain_lo_deg"]]
+    close = [r for r in rows if r is not best and r["domain_deg"] > 0.0
+             and r["domain_deg"] >= best["domain_lo_deg"]]
     keys = ("spread_deg", "fiducials", "domain_deg", "domain_lo_deg", "domain_hi_deg")
     at_least = "at least " if best["domain_is_lower_bound"] else ""
     also = ", ".join(f"{r['fiducials']} at ±{r['spread_deg']:g}° ({r['domain_deg']:.1f}°)" for r in close)
-    return {**{k: best[k] for k in keys}, "within_interval": [{k: r[k] for k in keys} for r in close],
+    return {**{k: best[k] for k in keys}, "reaching_lower_bound": [{k: r[k] for k in keys} for r in close],
             "text": (f"median p <= {threshold_mm:g} mm up to a joint distance Σ|Δq| of {at_least}"
                      f"{best['domain_deg']:.1f}° (90 % interval {best['domain_lo_deg']:.1f}-"
                      f"{best['domain_hi_deg']:.1f}°) from the target, with {best['fiducials']} fiducials "
-                     f"at ±{best['spread_deg']:g}°" + (f"; within its interval: {also}" if close else ""))}
+                     f"at ±{best['spread_deg']:g}°"
+                     + (f"; reaching its lower bound too: {also}" if close else ""))}
 
 
 def _nanmed(a: Array) -> list[float | None]:
