@@ -15,6 +15,7 @@ import inspect
 import os
 import tempfile
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -28,8 +29,27 @@ from calib.rotations import quaternions
 from collector.reporting import figures
 from collector.services import offline
 
-# The paper's quoted values (Franaszek & Cheok 2020, Sect. 5), shown beside ours.
-PAPER = {
+
+class PaperValues(TypedDict):
+    """The paper's quoted values (Franaszek & Cheok 2020, Sect. 5), shown beside ours."""
+
+    distance_std_um: list[int]
+    std_over_mean_pct: list[float]
+    psi_median_deg: float
+    psi_outliers_deg: list[float]
+    beta_all_pairs_std_deg: float
+    beta_target_pairs_std_deg: float
+    eta_global_median_deg: float
+    eta_local_median_deg: float
+    p_global_median_mm: float
+    p_local_median_mm: float
+    sigma_threshold_deg: float
+    delta_theta_deg: float
+    n_targets: int
+    n_poses: int
+
+
+PAPER: PaperValues = {
     "distance_std_um": [14, 25, 17], "std_over_mean_pct": [0.03, 0.04, 0.02], "psi_median_deg": 0.0027,
     "psi_outliers_deg": [0.047, 0.12], "beta_all_pairs_std_deg": 0.326, "beta_target_pairs_std_deg": 0.044,
     "eta_global_median_deg": 0.329, "eta_local_median_deg": 0.029, "p_global_median_mm": 6.13,
@@ -46,13 +66,25 @@ def has_correctors() -> bool:
     return "corrector" in inspect.signature(offline.evaluate).parameters
 
 
-def _evaluate(poses: PoseSet, model: RobotModel, corrector: str | None, **kw: object) -> dict:
+def _evaluate(poses: PoseSet, model: RobotModel, corrector: str | None, *, solver: str, holdout: int | None,
+              seed: int, neighbours: int | None, sigma_threshold_deg: float) -> dict:
     """offline.evaluate as `localcal eval` calls it (with --corrector where the engine has correctors)."""
-    if corrector is not None:
-        if not has_correctors():
-            raise InputError("--corrector: this version of localcal has no correctors")
-        kw["corrector"] = corrector
-    return offline.evaluate(poses, model, **kw)
+    if corrector is None:
+        return offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed,
+                                neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg)
+    if not has_correctors():
+        raise InputError("--corrector: this version of localcal has no correctors")
+    return offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed, neighbours=neighbours,
+                            sigma_threshold_deg=sigma_threshold_deg, corrector=corrector)
+
+
+def _solver(solver: str) -> calibrate.Solver:
+    """--solver as calib's literal type; offline.evaluate has refused any other name already."""
+    if solver == "shah+refine":
+        return "shah+refine"
+    if solver == "shah":
+        return "shah"
+    raise InputError(f"--solver: unknown solver '{solver}' (choose from {', '.join(calibrate.SOLVERS)})")
 
 
 def report_data(
@@ -185,7 +217,7 @@ def _rigid(smr_mm: np.ndarray) -> dict:
 def _campaign_arrays(poses: PoseSet, model: RobotModel, solver: str, beta_targets: list[int] | None,
                      ev: dict) -> dict:
     """Per-target arrays of Figs. 4-5 and 8-13 from one solve."""
-    sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=solver)
+    sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=_solver(solver))
     c = evaluation.comparison_of(sol, sigma_threshold_deg=ev["sigma_threshold_deg"])
     loc = sol.local
     ti = loc.target_index
@@ -223,8 +255,7 @@ def _campaign_arrays(poses: PoseSet, model: RobotModel, solver: str, beta_target
 
 def _holdout_arrays(poses: PoseSet, model: RobotModel, H: int, seed: int, N: int, solver: str) -> dict:
     """Per test pose arrays of the hold-out (the same split as offline.evaluate) and beta of all pairs."""
-    kw = {"solver": solver} if "solver" in inspect.signature(evaluation.holdout_evaluation).parameters else {}
-    h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, **kw)
+    h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, solver=_solver(solver))
     R = model.fk(poses.q_rad)
     b_all = metrics.beta_all_pairs_q(quaternions(R), quaternions(poses.S))
     deg = np.degrees
@@ -268,16 +299,21 @@ def _fmt(v: object, digits: int = 3) -> str:
     return html.escape(str(v))
 
 
-def _nums_table(rows: list[tuple[str, object, object]]) -> str:
+Row = tuple[str, object, object]  # quantity, this data's value, the paper's (None: not in the paper)
+Section = tuple[str, str, list[Row], str]  # file stem, title, number rows, note
+
+
+def _nums_table(rows: list[Row]) -> str:
     body = "".join(f"<tr><td>{html.escape(k)}</td><td>{_fmt(ours)}</td><td>{_fmt(paper)}</td></tr>"
                    for k, ours, paper in rows)
     return f"<table><tr><th>quantity</th><th>this data</th><th>paper</th></tr>{body}</table>"
 
 
-def sections(data: dict) -> list[tuple[str, str, list[tuple[str, object, object]], str]]:
+def sections(data: dict) -> list[Section]:
     """(file stem, title, number rows, note) per figure that applies to this data."""
     ev, P = data["evaluation"], PAPER
-    out = []
+    out: list[Section] = []
+    rows: list[Row]
     if "targets" in data:
         out.append(("fig04_05_targets", "Target positions and orientations (Figs. 4-5)",
                     [("targets", ev["n_targets"], P["n_targets"]), ("poses", data["n_poses"], P["n_poses"])],
