@@ -135,7 +135,7 @@ def cmd_eval(
 ) -> None:
     """Global vs local calibration errors (the paper's comparison), or a table's stored quality; a session
     with drift checks adds its drift against time."""
-    from collector.reporting import report
+    from collector.reporting import environment, report
     from collector.services import offline
 
     if offline.is_table(data):
@@ -145,6 +145,7 @@ def cmd_eval(
             poses = offline.load_data(with_data, fmt, preset, mapping, plate, tool, separator, decimal)
             model = offline.resolve_model(robot, urdf, flange, table.robot.get("name"))
         result = offline.evaluate_table(table, poses, model)
+        result["environment"] = environment.for_table(table.provenance, data)  # drift correction, weather
     else:
         if with_data is not None:
             raise UserError(f"--data goes with a calibration table; {data.name} is measurement data")
@@ -163,6 +164,8 @@ def cmd_eval(
             report.print_renderable(report.render_table_data(result["data"]))
     else:
         report.print_renderable(report.render_comparison(result))
+    if not json_out:
+        report.print_renderable(environment.render(result.get("environment")))
 
 
 def cmd_correct(

@@ -65,15 +65,19 @@ def cmd_report(
     validation: Annotated[list[Path] | None, typer.Option(
         help="ISO 9283 validation session(s) (localcal validate plan/run) for the summary box")] = None,
     pdf: Annotated[bool, typer.Option("--pdf", help="also report.pdf, printed by headless Chromium")] = False,
+    drift_correct: Annotated[bool, typer.Option(
+        "--drift-correct", help="a session with drift checks: report it with its drift removed (as build)")]
+    = False,
     json_out: JsonOpt = False,
 ) -> None:
-    """The paper's figures for this data: report.html (self-contained) and PNGs in OUT."""
-    from collector.reporting import browser, report_html
+    """The paper's figures for this data: report.html (self-contained) and PNGs in OUT; a session adds its
+    weather and drift checks against run time (printed too)."""
+    from collector.reporting import browser, environment, report, report_html
     from collector.services import offline
 
     exe = browser.require() if pdf else None  # before the work: say at once how to get Chromium
 
-    poses = offline.load_data(data, fmt, preset, mapping, plate, tool)
+    poses = offline.load_data(data, fmt, preset, mapping, plate, tool, drift_correct=drift_correct)
     model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
     d = report_html.report_data(poses, model, solver=solver, holdout=holdout, seed=seed,
                                 neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg,
@@ -86,6 +90,7 @@ def cmd_report(
     if json_out:
         emit_json(d)
     else:
+        report.print_renderable(environment.render(d.get("environment")))
         also = f" and {out / 'report.pdf'}" if exe is not None else ""
         typer.echo(f"wrote {written[-1]} and {len(written) - 1} figures{also}")
 

@@ -306,6 +306,93 @@ FIGURES: dict[str, Callable[[dict], bytes]] = {
 }
 
 
+# ---- the campaign's weather and drift (collector.reporting.environment) --------------------------
+def _run_time(t_s: ArrayLike) -> tuple[np.ndarray, str]:
+    """Run time in minutes, or hours for a campaign longer than two."""
+    t = np.asarray(t_s, dtype=float)
+    return (t / 3600.0, "run time (h)") if len(t) and t.max() > 7200 else (t / 60.0, "run time (min)")
+
+
+def weather(d: dict) -> bytes:
+    """Air temperature, pressure and humidity against run time; the band of the refraction rule around the
+    first reported value, visits outside it in red."""
+    w = d["environment"]["weather"]
+    s = w["series"]
+    t, xlabel = _run_time(s["t_s"])
+    flagged = np.asarray(s["flagged"], dtype=bool)
+    fig, ax = _fig(4.6, nrows=3, sharex=True)
+    for a, (key, name, unit), lim in zip(ax, (("temperature_c", "air temperature", "°C"),
+                                              ("pressure_mbar", "pressure", "mbar = hPa"),
+                                              ("humidity_pct", "humidity", "%RH")),
+                                         (w["rule"]["temperature_c"], w["rule"]["pressure_mbar"], None),
+                                         strict=True):
+        v = np.array([np.nan if x is None else x for x in s[key]], dtype=float)
+        a.set_ylabel(f"{name}\n({unit})", fontsize=8)
+        if not np.isfinite(v).any():
+            a.text(0.5, 0.5, "not reported by the tracker", transform=a.transAxes, ha="center", va="center",
+                   color=GLOBAL)
+            continue
+        a.plot(t, v, ".-", color=LOCAL, markersize=3, linewidth=0.8)
+        if lim is not None:
+            v0 = v[np.isfinite(v)][0]
+            a.axhspan(v0 - lim, v0 + lim, color=GLOBAL, alpha=0.12, linewidth=0)
+            bad = flagged & np.isfinite(v)
+            a.plot(t[bad], v[bad], "o", color=WORSE, markersize=4, label=f"beyond ±{lim:g} {unit.split()[0]}")
+            if bad.any():
+                a.legend(fontsize=7, loc="best")
+        a.ticklabel_format(axis="y", useOffset=False, style="plain")
+    ax[0].set_title(f"weather at each visit ({w['flagged_visits']} of {w['visits']} visits beyond the "
+                    "refraction rule ±1 °C / ±3 hPa, grey band)", fontsize=10)
+    ax[-1].set_xlabel(xlabel)
+    return png(fig)
+
+
+def drift(d: dict) -> bytes:
+    """Left: each drift check's RMS and max deviation (mm) with the tolerance lines, out-of-tolerance checks
+    in red with the operator's action. Right: the mean offset per tracker axis and the fitted line."""
+    dr = d["environment"]["drift"]
+    checks = dr["reference_visits"]
+    t, xlabel = _run_time([c["t_s"] for c in checks])
+    rms = np.array([c["drift_rms_mm"] for c in checks])
+    mx = np.array([c["drift_max_mm"] for c in checks])
+    bad = np.array([not c["ok"] for c in checks])
+    fig, ax = _fig(3.4, ncols=2)
+    a = ax[0]
+    a.plot(t, rms, "o-", color=LOCAL, markersize=4, label="RMS")
+    a.plot(t, mx, "s--", color=GLOBAL, markersize=4, label="max")
+    tol = dr.get("tolerance_mm") or {}
+    for key, style in (("rms", "-"), ("max", "--")):
+        if tol.get(key) is not None:
+            a.axhline(tol[key], color=WORSE, linestyle=style, linewidth=0.9,
+                      label=f"tolerance {key} {tol[key]:g}")
+    a.plot(t[bad], rms[bad], "o", color=WORSE, markersize=7, fillstyle="none")
+    for ti, r, c in zip(t[bad], rms[bad], [c for c in checks if not c["ok"]], strict=True):
+        a.annotate(c["action"], (ti, r), textcoords="offset points", xytext=(4, 4), fontsize=7, color=WORSE)
+    a.set_xlabel(xlabel)
+    a.set_ylabel("deviation from the first reference visit (mm)")
+    a.set_title(f"drift checks: {dr['out_of_tolerance']} of {dr['checks']} out of tolerance", fontsize=10)
+    a.legend(fontsize=7)
+    b = ax[1]
+    off = np.array([c["offset_mm"] for c in checks])
+    slope = dr.get("drift_slope_xyz_mm_per_h")
+    for i, (axis, colour) in enumerate(zip("xyz", (LOCAL, WORSE, "#2ca02c"), strict=True)):
+        b.plot(t, off[:, i], "o", color=colour, markersize=4, label=axis)
+        if slope is not None:
+            hours = np.asarray([c["t_s"] for c in checks]) / 3600.0
+            fit = np.polyfit(hours, off[:, i], 1)
+            b.plot(t, np.polyval(fit, hours), "-", color=colour, linewidth=0.8)
+    rate = dr.get("drift_slope_mm_per_h")
+    b.set_title("mean offset per tracker axis" + ("" if rate is None else f": {rate:.3g} mm/h linear"),
+                fontsize=10)
+    b.set_xlabel(xlabel)
+    b.set_ylabel("offset (mm)")
+    b.legend(fontsize=7)
+    return png(fig)
+
+
+FIGURES |= {"fig_weather": weather, "fig_drift": drift}
+
+
 # ---- ISO 9283 validation (collector.services.validate) ------------------------------------------
 BLOCK_COLOURS = (GLOBAL, LOCAL, "#2ca02c", "#9467bd")
 

@@ -26,7 +26,7 @@ from calib.errors import InputError
 from calib.fileio import write_atomic
 from calib.kinematics import RobotModel
 from calib.rotations import quaternions
-from collector.reporting import figures
+from collector.reporting import environment, figures
 from collector.services import offline
 
 
@@ -121,7 +121,25 @@ def report_data(
             "target-fiducial groups", "Figs. 10-11 (kappa, delta x/y): no per-target local calibrations"]
     if poses.smr_mm is None:
         out["not_applicable"].append("Figs. 6-7 (rigid body): 6-DOF data has no SMR triplets")
+    env, na = _environment(session or poses.source, poses)
+    out["not_applicable"] += na
+    if env is not None:
+        out["environment"] = env
     return out
+
+
+def _environment(source: str, poses: PoseSet) -> tuple[dict | None, list[str]]:
+    """The session's weather and drift (collector.reporting.environment), and what of them does not apply:
+    a file has neither, an older recording no /env, a plan without drift checks no /drift."""
+    if not environment.is_session(source):
+        return None, (["Weather and drift: the data is a file, not a session folder (no weather nor "
+                       "reference visits recorded with it)"] if Path(str(source)).is_file() else [])
+    env = environment.of_session(source, series=True)
+    env["drift"]["corrected_in_report"] = bool((poses.meta.get("drift") or {}).get("corrected"))
+    na = [] if env["weather"]["recorded"] else [f"Weather: {env['weather']['note']}"]
+    if not env["drift"].get("reference_visits"):
+        na.append(f"Drift: {env['drift']['note']}")
+    return env, na
 
 
 def header(source: str, robot: str, solver: str, corrector: str | None, operator: str | None) -> dict:
@@ -383,6 +401,7 @@ def sections(data: dict) -> list[Section]:
         out.append(("fig_delta_theta", "Δϑ of the neighbours and the errors", [
             ("median Δϑ (°)", ev["delta_theta_median_deg"], P["delta_theta_deg"]),
             ("degenerate or unphysical local fits", _n_marked(data), None)], MARKED_NOTE))
+    out += _environment_sections(data.get("environment"))
     if ev.get("correctors"):
         held, where = figures.corrector_holdout(ev)
         rows = [(f"{n}: median p / p90 (mm)", f"{_fmt(c.get('p_median_mm'))} / {_fmt(c.get('p_p90_mm'))}",
@@ -394,6 +413,31 @@ def sections(data: dict) -> list[Section]:
         out.append(("fig_correctors", "Correctors: hold-out errors, predicted vs achieved", rows,
                     f"Left: {where}. Right: each corrector's predicted error against the achieved one at the "
                     "evaluation's poses." + (f" Cross-validation picks: {auto}." if auto else "")))
+    return out
+
+
+def _environment_sections(env: dict | None) -> list[Section]:
+    """The weather and drift sections of a session (figures.weather, figures.drift)."""
+    if not env:
+        return []
+    out: list[Section] = []
+    w, dr = env["weather"], env["drift"]
+    if w.get("recorded"):
+        out.append(("fig_weather", "Weather over the campaign", [(k, v, None) for k, v in
+                                                                 environment.weather_rows(w)],
+                    "The air as the tracker reported it at each visit (a weather station with the "
+                    "measurement, else its status temperature). " + environment.RULE_TEXT + "."))
+    if dr.get("reference_visits"):
+        rows: list[Row] = [(k, v, None) for k, v in environment.drift_rows(dr)]
+        rows.append(("this report's data", "drift removed (--drift-correct)" if dr.get("corrected_in_report")
+                     else "as measured (no --drift-correct)", None))
+        out.append(("fig_drift", "Drift checks against run time", rows,
+                    "Each reference visit measures the reference pose again; its deviation from the first "
+                    "is the drift of the tracker frame (and of the arm's repeatability). Red: out of "
+                    "tolerance, labelled with the operator's action (record: go on, pause: asked, stop: "
+                    "stopped). Right: the mean offset per tracker axis with the least-squares line, whose "
+                    "slope is the drift rate in mm per hour of recorded time. `build --drift-correct` "
+                    "removes the drift linear in time between reference visits."))
     return out
 
 

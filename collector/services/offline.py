@@ -32,7 +32,7 @@ from calib.table import CalibrationTable
 from collector.campaign import session
 from collector.errors import UserError
 from collector.formats import campaign_csv, measurements, numbers, output_paths, sixdof, vectors
-from collector.reporting import report
+from collector.reporting import environment, report
 
 DEFAULT_HOLDOUT = 200
 LOSSES = ("linear", "soft_l1", "huber", "cauchy")
@@ -278,6 +278,8 @@ def evaluate(
         model.name, out["p_global_median_mm"], out["eta_global_median_deg"])
     if (drift := drift_report(poses)) is not None:
         out["drift"] = drift
+    if (env := environment.for_data(poses.source)) is not None:  # a session: its weather and drift checks
+        out["environment"] = env
     return out
 
 
