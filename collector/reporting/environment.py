@@ -70,7 +70,7 @@ def weather(rec: Recording, t0: int | None, series: bool = False) -> dict:
     out: dict = {"visits": len(envs), "rule": {"temperature_c": RULE["temperature_c"],
                                                "pressure_mbar": RULE["pressure_mbar"], "text": RULE_TEXT}}
     if not envs:
-        return out | {"recorded": False, "note": NO_WEATHER}
+        return out | {"recorded": False, "note": NO_WEATHER, **env_range([])}
     t = np.array([(tn - (t0 or envs[0][0])) / 1e9 for tn, _ in envs])
     vals = {k: np.array([_num(e.get(k)) for _, e in envs]) for k, *_ in QUANTITIES}
     change = {k: vals[k] - _first(vals[k]) for k in RULE}  # NaN where not reported

@@ -308,9 +308,12 @@ FIGURES: dict[str, Callable[[dict], bytes]] = {
 
 # ---- the campaign's weather and drift (collector.reporting.environment) --------------------------
 def _run_time(t_s: ArrayLike) -> tuple[np.ndarray, str]:
-    """Run time in minutes, or hours for a campaign longer than two."""
+    """Run time in seconds, minutes (from 2 min) or hours (from 2 h)."""
     t = np.asarray(t_s, dtype=float)
-    return (t / 3600.0, "run time (h)") if len(t) and t.max() > 7200 else (t / 60.0, "run time (min)")
+    end = float(t.max()) if len(t) else 0.0
+    if end > 7200:
+        return t / 3600.0, "run time (h)"
+    return (t / 60.0, "run time (min)") if end > 120 else (t, "run time (s)")
 
 
 def weather(d: dict) -> bytes:
@@ -331,6 +334,7 @@ def weather(d: dict) -> bytes:
         if not np.isfinite(v).any():
             a.text(0.5, 0.5, "not reported by the tracker", transform=a.transAxes, ha="center", va="center",
                    color=GLOBAL)
+            a.set_yticks([])
             continue
         a.plot(t, v, ".-", color=LOCAL, markersize=3, linewidth=0.8)
         if lim is not None:
@@ -382,7 +386,7 @@ def drift(d: dict) -> bytes:
             fit = np.polyfit(hours, off[:, i], 1)
             b.plot(t, np.polyval(fit, hours), "-", color=colour, linewidth=0.8)
     rate = dr.get("drift_slope_mm_per_h")
-    b.set_title("mean offset per tracker axis" + ("" if rate is None else f": {rate:.3g} mm/h linear"),
+    b.set_title("mean offset per tracker axis" + ("" if rate is None else f", {rate:.3g} mm/h"),
                 fontsize=10)
     b.set_xlabel(xlabel)
     b.set_ylabel("offset (mm)")
