@@ -106,6 +106,12 @@ def test_eval_and_report_show_the_drift_rate_and_the_weather(drifting: Path, tmp
     assert [c["action"] for c in d["reference_visits"]][1:] == ["record", "record"]
     assert env["weather"]["temperature_c"]["max"] == 20.9 and env["weather"]["pressure_mbar"]["min"] == 996.5
     assert d["corrected_in_table"] is None  # no SESSION/table.json yet
+    code, out, _ = run(["session", "info", str(drifting), "--json"], capsys)
+    info = json.loads(out)
+    assert info["drift"]["drift_rate_mm_per_h"] == pytest.approx(d["drift_slope_mm_per_h"])
+    assert info["env"]["pressure_mbar"]["min"] == 996.5
+    code, out, _ = run(["session", "info", str(drifting)], capsys)
+    assert f"rate {d['drift_slope_mm_per_h']:.3f} mm/h" in out and "pressure 996.5..1002.9 mbar" in out
 
     code, out, err = run(["eval", str(drifting)], capsys)
     assert code == 0, err

@@ -545,7 +545,27 @@ def _drift_summary(state: CampaignState, plan: Plan) -> dict | None:
             "recorded": len(state.drift), "out_of_tolerance": sum(not r.get("ok", True)
                                                                   for r in state.drift.values()),
             "max_rms_mm": max((float(r.get("rms_mm", 0.0)) for r in state.drift.values()), default=None),
-            "max_offset_mm": d["max_offset_mm"] if d else None}
+            "max_offset_mm": d["max_offset_mm"] if d else None,
+            "drift_rate_mm_per_h": _rate_norm(d)}
+
+
+def drift_rate(t_s: np.ndarray, offset_mm: np.ndarray) -> tuple[np.ndarray, float | None] | None:
+    """The least-squares line through reference offsets (R, 3) mm at times t_s (R,): its slope (3,) mm per
+    hour and the RMS of its residuals (mm; None with two points, the line is exact); None with fewer than
+    two distinct times."""
+    t = np.asarray(t_s, dtype=float)
+    if len(t) < 2 or np.ptp(t) <= 0:
+        return None
+    A = np.stack([(t - t.mean()) / 3600.0, np.ones_like(t)], axis=1)  # centred: epoch times stay exact
+    off = np.asarray(offset_mm, dtype=float)
+    coef, *_ = np.linalg.lstsq(A, off, rcond=None)
+    res = off - A @ coef
+    return coef[0], float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))) if len(t) > 2 else None
+
+
+def _rate_norm(d: dict | None) -> float | None:
+    rate = drift_rate(d["t_s"], d["offset_mm"]) if d else None
+    return None if rate is None else float(np.linalg.norm(rate[0]))
 
 
 def _is_live(path: Path, held: tuple[int, int] | None) -> bool:

@@ -172,7 +172,8 @@ def drift_lines(drift: dict | None) -> list[str]:
     worst = drift["max_rms_mm"]
     return [f"drift checks every {drift['every']}: {drift['recorded']} of {drift['planned']} reference "
             f"visits, {drift['out_of_tolerance']} out of tolerance"
-            + (f", largest {worst:.3f} mm RMS" if worst is not None else "")]
+            + (f", largest {worst:.3f} mm RMS" if worst is not None else "")
+            + (f", rate {rate:.3f} mm/h" if (rate := drift.get("drift_rate_mm_per_h")) is not None else "")]
 
 
 @session_app.command("verify")

@@ -26,7 +26,7 @@ from rich.console import Group
 from rich.table import Table
 
 from calib.plan import PLAN_FILE
-from collector.campaign.session import Recording, Session, env_range
+from collector.campaign.session import Recording, Session, drift_rate, env_range
 
 QUANTITIES = (("temperature_c", "air temperature", "°C"), ("pressure_mbar", "pressure", "mbar = hPa"),
               ("humidity_pct", "humidity", "%RH"))
@@ -117,7 +117,7 @@ def drift(s: Session, rec: Recording, t0: int | None) -> dict:
                "action": None if r.get("ok", True) else actions.get(int(r["k"]), "record")}
               for r, ti, off in zip(recs, t, offset, strict=True)]
     bad = [c for c in checks if not c["ok"]]
-    rate = linear_rate(t, offset)
+    rate = drift_rate(t, offset)
     return out | {
         "out_of_tolerance": len(bad),
         "max_drift_rms_mm": max(c["drift_rms_mm"] for c in checks),
@@ -127,20 +127,6 @@ def drift(s: Session, rec: Recording, t0: int | None) -> dict:
         "drift_slope_xyz_mm_per_h": None if rate is None else rate[0].tolist(),
         "linear_fit_rms_mm": None if rate is None else rate[1],
         "reference_visits": checks}
-
-
-def linear_rate(t_s: np.ndarray, offset_mm: np.ndarray) -> tuple[np.ndarray, float | None] | None:
-    """The least-squares line through offsets (R, 3) mm at times t_s (R,): its slope (3,) mm per hour and
-    the RMS of the residuals (mm, None with two points: the line is exact); None with fewer than two
-    distinct times."""
-    t = np.asarray(t_s, dtype=float)
-    if len(t) < 2 or np.ptp(t) <= 0:
-        return None
-    A = np.stack([t / 3600.0, np.ones_like(t)], axis=1)
-    coef, *_ = np.linalg.lstsq(A, np.asarray(offset_mm, dtype=float), rcond=None)
-    res = np.asarray(offset_mm) - A @ coef
-    rms = float(np.sqrt(np.mean(np.sum(res ** 2, axis=1)))) if len(t) > 2 else None
-    return coef[0], rms
 
 
 def table_drift_correct(folder: Path) -> dict | None:
