@@ -50,6 +50,8 @@ def test_cli_report_json_equals_eval(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert np.std(d["beta"]["all_pairs_deg"], ddof=1) == pytest.approx(ev["beta_all_pairs_std_deg"])
     assert len(d["beta"]["all_pairs_deg"]) == ev["n_pairs_all"]
     assert d["robot"] == "ur10" and d["solver"] == "shah" and d["software"]["version"] != ""
+    assert "environment" not in d and "environment" not in d["evaluation"]  # a CSV has no weather, no drift
+    assert any(s.startswith("Weather and drift: the data is a file") for s in d["not_applicable"])
     pngs = sorted(p.name for p in tmp_path.glob("*.png"))
     assert pngs == sorted(f"{s[0]}.png" for s in report_html.sections(d))
     assert {"fig06_distances.png", "fig09_errors.png", "fig13_sigma.png", "fig12_beta_targets.png"} <= {*pngs}

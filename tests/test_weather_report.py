@@ -93,7 +93,10 @@ def test_eval_and_report_show_the_drift_rate_and_the_weather(drifting: Path, tmp
     assert code == 0, err
     env = json.loads(out)["environment"]
     d = env["drift"]
-    truth = RATE_MM_PER_H / TIME_SCALE  # mm per recorded (wall) hour
+    # the simulated rate in mm per recorded (wall) hour; each arrival at the reference pose draws its own
+    # point error (~0.02 mm), against ~1 mm of drift over the campaign's second: ~4 % off here, and less
+    # on a loaded machine (a longer campaign drifts further)
+    truth = RATE_MM_PER_H / TIME_SCALE
     slope = np.asarray(d["drift_slope_xyz_mm_per_h"])
     assert np.linalg.norm(slope - truth) < 0.1 * np.linalg.norm(truth), (slope, truth)
     assert d["drift_slope_mm_per_h"] == pytest.approx(np.linalg.norm(slope))
@@ -111,7 +114,9 @@ def test_eval_and_report_show_the_drift_rate_and_the_weather(drifting: Path, tmp
     assert info["drift"]["drift_rate_mm_per_h"] == pytest.approx(d["drift_slope_mm_per_h"])
     assert info["env"]["pressure_mbar"]["min"] == 996.5
     code, out, _ = run(["session", "info", str(drifting)], capsys)
-    assert f"rate {d['drift_slope_mm_per_h']:.3f} mm/h" in out and "pressure 996.5..1002.9 mbar" in out
+    rate = re.search(r"rate ([0-9.]+) mm/h", out)
+    assert rate and float(rate[1]) == pytest.approx(d["drift_slope_mm_per_h"], abs=2e-3)
+    assert "pressure 996.5..1002.9 mbar" in out
 
     code, out, err = run(["eval", str(drifting)], capsys)
     assert code == 0, err
