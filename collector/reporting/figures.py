@@ -340,7 +340,7 @@ def weather(d: dict) -> bytes:
         if lim is not None:
             v0 = v[np.isfinite(v)][0]
             a.axhspan(v0 - lim, v0 + lim, color=GLOBAL, alpha=0.12, linewidth=0)
-            bad = flagged & np.isfinite(v)
+            bad = flagged & (np.abs(v - v0) >= lim - 1e-9)  # the visits this quantity flagged
             a.plot(t[bad], v[bad], "o", color=WORSE, markersize=4, label=f"beyond ±{lim:g} {unit.split()[0]}")
             if bad.any():
                 a.legend(fontsize=7, loc="best")
