@@ -15,6 +15,7 @@ import inspect
 import os
 import tempfile
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -25,11 +26,30 @@ from calib.errors import InputError
 from calib.fileio import write_atomic
 from calib.kinematics import RobotModel
 from calib.rotations import quaternions
-from collector.reporting import figures
+from collector.reporting import environment, figures
 from collector.services import offline
 
-# The paper's quoted values (Franaszek & Cheok 2020, Sect. 5), shown beside ours.
-PAPER = {
+
+class PaperValues(TypedDict):
+    """The paper's quoted values (Franaszek & Cheok 2020, Sect. 5), shown beside ours."""
+
+    distance_std_um: list[int]
+    std_over_mean_pct: list[float]
+    psi_median_deg: float
+    psi_outliers_deg: list[float]
+    beta_all_pairs_std_deg: float
+    beta_target_pairs_std_deg: float
+    eta_global_median_deg: float
+    eta_local_median_deg: float
+    p_global_median_mm: float
+    p_local_median_mm: float
+    sigma_threshold_deg: float
+    delta_theta_deg: float
+    n_targets: int
+    n_poses: int
+
+
+PAPER: PaperValues = {
     "distance_std_um": [14, 25, 17], "std_over_mean_pct": [0.03, 0.04, 0.02], "psi_median_deg": 0.0027,
     "psi_outliers_deg": [0.047, 0.12], "beta_all_pairs_std_deg": 0.326, "beta_target_pairs_std_deg": 0.044,
     "eta_global_median_deg": 0.329, "eta_local_median_deg": 0.029, "p_global_median_mm": 6.13,
@@ -46,13 +66,25 @@ def has_correctors() -> bool:
     return "corrector" in inspect.signature(offline.evaluate).parameters
 
 
-def _evaluate(poses: PoseSet, model: RobotModel, corrector: str | None, **kw: object) -> dict:
+def _evaluate(poses: PoseSet, model: RobotModel, corrector: str | None, *, solver: str, holdout: int | None,
+              seed: int, neighbours: int | None, sigma_threshold_deg: float) -> dict:
     """offline.evaluate as `localcal eval` calls it (with --corrector where the engine has correctors)."""
-    if corrector is not None:
-        if not has_correctors():
-            raise InputError("--corrector: this version of localcal has no correctors")
-        kw["corrector"] = corrector
-    return offline.evaluate(poses, model, **kw)
+    if corrector is None:
+        return offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed,
+                                neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg)
+    if not has_correctors():
+        raise InputError("--corrector: this version of localcal has no correctors")
+    return offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed, neighbours=neighbours,
+                            sigma_threshold_deg=sigma_threshold_deg, corrector=corrector)
+
+
+def _solver(solver: str) -> calibrate.Solver:
+    """--solver as calib's literal type; offline.evaluate has refused any other name already."""
+    if solver == "shah+refine":
+        return "shah+refine"
+    if solver == "shah":
+        return "shah"
+    raise InputError(f"--solver: unknown solver '{solver}' (choose from {', '.join(calibrate.SOLVERS)})")
 
 
 def report_data(
@@ -89,7 +121,25 @@ def report_data(
             "target-fiducial groups", "Figs. 10-11 (kappa, delta x/y): no per-target local calibrations"]
     if poses.smr_mm is None:
         out["not_applicable"].append("Figs. 6-7 (rigid body): 6-DOF data has no SMR triplets")
+    env, na = _environment(session or poses.source, poses)
+    out["not_applicable"] += na
+    if env is not None:
+        out["environment"] = env
     return out
+
+
+def _environment(source: str, poses: PoseSet) -> tuple[dict | None, list[str]]:
+    """The session's weather and drift (collector.reporting.environment), and what of them does not apply:
+    a file has neither, an older recording no /env, a plan without drift checks no /drift."""
+    if not environment.is_session(source):
+        return None, (["Weather and drift: the data is a file, not a session folder (no weather nor "
+                       "reference visits recorded with it)"] if Path(str(source)).is_file() else [])
+    env = environment.of_session(source, series=True)
+    env["drift"]["corrected_in_report"] = bool((poses.meta.get("drift") or {}).get("corrected"))
+    na = [] if env["weather"]["recorded"] else [f"Weather: {env['weather']['note']}"]
+    if not env["drift"].get("reference_visits"):
+        na.append(f"Drift: {env['drift']['note']}")
+    return env, na
 
 
 def header(source: str, robot: str, solver: str, corrector: str | None, operator: str | None) -> dict:
@@ -185,7 +235,7 @@ def _rigid(smr_mm: np.ndarray) -> dict:
 def _campaign_arrays(poses: PoseSet, model: RobotModel, solver: str, beta_targets: list[int] | None,
                      ev: dict) -> dict:
     """Per-target arrays of Figs. 4-5 and 8-13 from one solve."""
-    sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=solver)
+    sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=_solver(solver))
     c = evaluation.comparison_of(sol, sigma_threshold_deg=ev["sigma_threshold_deg"])
     loc = sol.local
     ti = loc.target_index
@@ -223,8 +273,7 @@ def _campaign_arrays(poses: PoseSet, model: RobotModel, solver: str, beta_target
 
 def _holdout_arrays(poses: PoseSet, model: RobotModel, H: int, seed: int, N: int, solver: str) -> dict:
     """Per test pose arrays of the hold-out (the same split as offline.evaluate) and beta of all pairs."""
-    kw = {"solver": solver} if "solver" in inspect.signature(evaluation.holdout_evaluation).parameters else {}
-    h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, **kw)
+    h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, solver=_solver(solver))
     R = model.fk(poses.q_rad)
     b_all = metrics.beta_all_pairs_q(quaternions(R), quaternions(poses.S))
     deg = np.degrees
@@ -268,16 +317,21 @@ def _fmt(v: object, digits: int = 3) -> str:
     return html.escape(str(v))
 
 
-def _nums_table(rows: list[tuple[str, object, object]]) -> str:
+Row = tuple[str, object, object]  # quantity, this data's value, the paper's (None: not in the paper)
+Section = tuple[str, str, list[Row], str]  # file stem, title, number rows, note
+
+
+def _nums_table(rows: list[Row]) -> str:
     body = "".join(f"<tr><td>{html.escape(k)}</td><td>{_fmt(ours)}</td><td>{_fmt(paper)}</td></tr>"
                    for k, ours, paper in rows)
     return f"<table><tr><th>quantity</th><th>this data</th><th>paper</th></tr>{body}</table>"
 
 
-def sections(data: dict) -> list[tuple[str, str, list[tuple[str, object, object]], str]]:
+def sections(data: dict) -> list[Section]:
     """(file stem, title, number rows, note) per figure that applies to this data."""
     ev, P = data["evaluation"], PAPER
-    out = []
+    out: list[Section] = []
+    rows: list[Row]
     if "targets" in data:
         out.append(("fig04_05_targets", "Target positions and orientations (Figs. 4-5)",
                     [("targets", ev["n_targets"], P["n_targets"]), ("poses", data["n_poses"], P["n_poses"])],
@@ -347,6 +401,7 @@ def sections(data: dict) -> list[tuple[str, str, list[tuple[str, object, object]
         out.append(("fig_delta_theta", "Δϑ of the neighbours and the errors", [
             ("median Δϑ (°)", ev["delta_theta_median_deg"], P["delta_theta_deg"]),
             ("degenerate or unphysical local fits", _n_marked(data), None)], MARKED_NOTE))
+    out += _environment_sections(data.get("environment"))
     if ev.get("correctors"):
         held, where = figures.corrector_holdout(ev)
         rows = [(f"{n}: median p / p90 (mm)", f"{_fmt(c.get('p_median_mm'))} / {_fmt(c.get('p_p90_mm'))}",
@@ -358,6 +413,31 @@ def sections(data: dict) -> list[tuple[str, str, list[tuple[str, object, object]
         out.append(("fig_correctors", "Correctors: hold-out errors, predicted vs achieved", rows,
                     f"Left: {where}. Right: each corrector's predicted error against the achieved one at the "
                     "evaluation's poses." + (f" Cross-validation picks: {auto}." if auto else "")))
+    return out
+
+
+def _environment_sections(env: dict | None) -> list[Section]:
+    """The weather and drift sections of a session (figures.weather, figures.drift)."""
+    if not env:
+        return []
+    out: list[Section] = []
+    w, dr = env["weather"], env["drift"]
+    if w.get("recorded"):
+        out.append(("fig_weather", "Weather over the campaign", [(k, v, None) for k, v in
+                                                                 environment.weather_rows(w)],
+                    "The air as the tracker reported it at each visit (a weather station with the "
+                    "measurement, else its status temperature). " + environment.RULE_TEXT + "."))
+    if dr.get("reference_visits"):
+        rows: list[Row] = [(k, v, None) for k, v in environment.drift_rows(dr)]
+        rows.append(("this report's data", "drift removed (--drift-correct)" if dr.get("corrected_in_report")
+                     else "as measured (no --drift-correct)", None))
+        out.append(("fig_drift", "Drift checks against run time", rows,
+                    "Each reference visit measures the reference pose again; its deviation from the first "
+                    "is the drift of the tracker frame (and of the arm's repeatability). Red: out of "
+                    "tolerance, labelled with the operator's action (record: go on, pause: asked, stop: "
+                    "stopped). Right: the mean offset per tracker axis with the least-squares line, whose "
+                    "slope is the drift rate in mm per hour of recorded time. `build --drift-correct` "
+                    "removes the drift linear in time between reference visits."))
     return out
 
 
