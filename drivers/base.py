@@ -191,6 +191,19 @@ class TrackerStatus:
     weather: Weather | None = None
 
 
+NEST_HOLDER = 0  # the label of a fixed nest SMR's measurement (plate holders are 1..3)
+AIM_RADIUS_MM = 25.0  # default search radius about an aim: under half the plate's holder spacing
+
+
+@dataclass(frozen=True)
+class Aim:
+    """Where the campaign predicts the reflector to measure: a point in the tracker frame (mm) and the
+    radius (mm) about it within which the tracker may search for it."""
+
+    point_mm: np.ndarray
+    radius_mm: float = AIM_RADIUS_MM
+
+
 @dataclass(frozen=True)
 class Measurement:
     """An averaged SMR centre (mm) with its per-axis std (mm), over n_samples valid samples."""
@@ -225,6 +238,7 @@ class Tracker(Protocol):
     modes: tuple[TrackerMode, ...]  # what the backend can measure (a TPI tracker: 3d or 6dof, by URL)
     mode: TrackerMode  # what it measures as opened: measure() needs POINT_3D
     has_weather: bool  # its measurements and status carry the air (Weather) it measured in
+    aims: bool  # measure() points the beam at its Aim and searches there; False: the aim is ignored
 
     def info(self) -> TrackerInfo: ...
     def connect(self) -> None: ...
@@ -232,8 +246,10 @@ class Tracker(Protocol):
     def __enter__(self) -> Tracker: ...
     def __exit__(self, *exc: object) -> None: ...
     def status(self) -> TrackerStatus: ...
-    def measure(self, holder: int, n_samples: int = 50) -> Measurement:
-        """Average n_samples valid samples of the SMR in `holder` (1..3); raise MeasurementFailed."""
+    def measure(self, holder: int, n_samples: int = 50, aim: Aim | None = None) -> Measurement:
+        """Average n_samples valid samples of the SMR in `holder` (1..3; NEST_HOLDER: a fixed nest, which
+        needs an aim); raise MeasurementFailed. An aiming tracker first points its beam at `aim` and
+        searches within its radius ("reflector not found" -> MeasurementFailed); others ignore it."""
         ...
 
 

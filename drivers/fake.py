@@ -3,9 +3,10 @@
 They implement drivers.base.Robot / Tracker, run every move through drivers.guard first, and report
 faults with the same exceptions the real backends raise.
 
-Scheme `fake` (drivers.registry): `fake` or `fake://[?cell=CONFIG.toml&state=STATE_FILE]`. The fakes of one
-process share one Cell per (config, state) pair, so a robot and a tracker opened by URL see the same arm;
-with `state=FILE` separate processes do too.
+Scheme `fake` (drivers.registry): `fake` or `fake://[?cell=CONFIG.toml&state=STATE_FILE&aim=1]`. The fakes of
+one process share one Cell per (config, state) pair, so a robot and a tracker opened by URL see the same
+arm; with `state=FILE` separate processes do too. `aim=1` makes the tracker an aiming one (as tpi://): it
+measures the reflector it finds within the aim's radius (Cell.locate), a nest SMR included.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from drivers.base import (
+    NEST_HOLDER,
+    Aim,
     DriverError,
     Measurement,
     MeasurementFailed,
@@ -36,7 +39,7 @@ from drivers.guard import JointEnvelope, check_motion
 from drivers.sim.cell import Cell, CellConfig
 
 SCHEME = "fake"
-OPTIONS = ("cell", "state")
+OPTIONS = ("cell", "state", "aim")
 
 _cells: dict[tuple[str, str], Cell] = {}
 _cells_lock = threading.Lock()
@@ -56,7 +59,9 @@ def url_cell(url: str, cell: Cell | None) -> Cell:
     query = parse_qs(urlsplit(url).query) if "?" in url else {}
     unknown = set(query) - set(OPTIONS)
     if unknown:
-        raise DriverError(f"unknown option(s) {', '.join(sorted(unknown))} in '{url}' (known: cell, state)")
+        raise DriverError(f"unknown option(s) {', '.join(sorted(unknown))} in '{url}' (known: cell, state, "
+                          "aim)")
+    query.pop("aim", None)  # the tracker's option (open_tracker), not the cell's
     if cell is not None:
         if query:
             raise DriverError(f"'{url}': give either a cell object or ?cell=/?state= options, not both")
@@ -86,7 +91,11 @@ def open_robot(
 
 def open_tracker(url: str, *, cell: Cell | None = None, **_context: Any) -> FakeTracker:
     """drivers.registry's entry for fake trackers."""
-    tracker = FakeTracker(url_cell(url, cell))
+    query = parse_qs(urlsplit(url).query) if "?" in url else {}
+    aim = query.get("aim", ["0"])[-1]
+    if aim not in ("0", "1"):
+        raise DriverError(f"option aim={aim} in '{url}': use aim=1 (an aiming tracker) or aim=0")
+    tracker = FakeTracker(url_cell(url, cell), aims=aim == "1")
     tracker.url = url
     return tracker
 
@@ -206,9 +215,10 @@ class FakeTracker(_InProcessDevice):
     mode = TrackerMode.POINT_3D
     has_weather = False  # status() gives a fixed 20 degC, measurements no weather
 
-    def __init__(self, cell: Cell, lock_timeout_s: float = 10.0):
+    def __init__(self, cell: Cell, lock_timeout_s: float = 10.0, aims: bool = False):
         self.cell = cell
         self.lock_timeout_s = lock_timeout_s
+        self.aims = aims  # True: measure() locates the reflector about its Aim (Cell.locate)
         self.url = "fake://"
         self._connected = False
 
@@ -228,13 +238,18 @@ class FakeTracker(_InProcessDevice):
         _, state = self.cell.measure(1, 1, rng=np.random.default_rng(0))  # a probe: no measurement rank used
         return TrackerStatus(connected=True, state=state, identity=ident, temperature_c=20.0)
 
-    def measure(self, holder: int, n_samples: int = 50) -> Measurement:
+    def measure(self, holder: int, n_samples: int = 50, aim: Aim | None = None) -> Measurement:
         self._need_connection()
         faults: tuple[str, ...] = ()
-        samples, state = self.cell.measure(holder, n_samples)
-        if state == TrackerState.NOT_LOCKED and self.cell.wait_until_settled(self.lock_timeout_s):
+        target = self._locate(holder, aim) if self.aims else holder
+        if target == NEST_HOLDER:
+            samples, state = self.cell.measure_nest(n_samples)
+        else:
+            samples, state = self.cell.measure(target, n_samples)
+        if target != NEST_HOLDER and state == TrackerState.NOT_LOCKED \
+                and self.cell.wait_until_settled(self.lock_timeout_s):
             faults = ("not_locked: waited for the arm to settle",)
-            samples, state = self.cell.measure(holder, n_samples)
+            samples, state = self.cell.measure(target, n_samples)
         if state != TrackerState.OK:
             exc = MeasurementFailed(f"holder {holder}: tracker reports {state.value}")
             exc.state = state
@@ -244,3 +259,20 @@ class FakeTracker(_InProcessDevice):
             point_mm=samples.mean(axis=0), std_mm=std, n_samples=len(samples), state=state, holder=holder,
             samples_mm=samples, faults=faults,
         )
+
+    def _locate(self, holder: int, aim: Aim | None) -> int:
+        """The reflector the beam finds about the aim (any of the plate's, or the nest); without an aim the
+        labelled holder (a nest cannot be found without one)."""
+        if aim is None:
+            if holder == NEST_HOLDER:
+                raise DriverError("a nest SMR is measured only with an aim (its position)")
+            return holder
+        self.cell.wait_until_settled(self.lock_timeout_s)  # the search sees where the SMRs come to rest
+        found = self.cell.locate(aim.point_mm, aim.radius_mm)
+        if found is None:
+            where = ", ".join(f"{v:.1f}" for v in np.asarray(aim.point_mm, dtype=float))
+            exc = MeasurementFailed(f"holder {holder}: reflector not found within {aim.radius_mm:g} mm of "
+                                    f"the aim ({where}) mm")
+            exc.state = TrackerState.NOT_LOCKED
+            raise exc
+        return found

@@ -40,6 +40,7 @@ import numpy as np
 
 from calib.errors import InputError
 from drivers.base import (
+    Aim,
     ConnectionLost,
     DriverError,
     Measurement,
@@ -155,6 +156,7 @@ class SerialTracker:
     modes = (TrackerMode.POINT_3D,)  # the line protocol has no 6DoF replies
     mode = TrackerMode.POINT_3D
     has_weather = False  # ST reports a temperature only
+    aims = False  # labelled holders: the line protocol has no pointing command; an Aim is ignored
 
     def __init__(
         self,
@@ -295,8 +297,9 @@ class SerialTracker:
         burst_s = n_samples / self.rate_hz(rate_hz)  # = (retries + 1) tries of a burst and a timeout
         return (self.retries + 1) * (burst_s + self.link.timeout_s) + self.retries * self.state_wait_s
 
-    def measure(self, holder: int, n_samples: int = 50) -> Measurement:
+    def measure(self, holder: int, n_samples: int = 50, aim: Aim | None = None) -> Measurement:
         """Average n_samples valid samples of the SMR in `holder` (1..3), within deadline_s(n_samples).
+        The line protocol labels holders itself: `aim` is accepted and ignored.
 
         Raises MeasurementFailed (out of range, instrument error, retries used up; MeasurementOverdue when
         the deadline passed, naming what came instead of samples), ConnectionLost (no byte came back).

@@ -19,6 +19,10 @@ Physics, in the order it is applied to a commanded joint vector q (encoder readi
   5. tracker drift: `[tracker] drift_mm_per_h` [x, y, z] (tracker frame) times the elapsed simulated
      time (sim_time_s: wall time / time_scale since the state was made, or with time_scale 0 the sum
      of the simulated move and settle times) is added to every measurement (drift_mm()).
+  6. an optional fixed nest SMR, `[tracker] nest_mm` [x, y, z] (tracker frame, off the arm): measured with
+     the tracker's point and sample noise and its drift (measure_nest), for drift checks that do not move
+     the robot. locate(aim, radius) says which reflector (a holder 1..3, NEST 0) an aiming tracker finds
+     within `radius` of where it pointed, as a real tracker's search does.
 
 Measurement determinism: what the tracker reads at a pose depends on the pose, how many times the arm
 arrived there before, and the measurement's rank there, never on how many moves or measurements came
@@ -34,6 +38,7 @@ API (what the fakes, the UR controller and the tracker emulator use):
   .wait_until_settled(timeout_s)  .move_count  .wait_for_move(count, timeout_s)
   .trigger_protective_stop()  .clear_protective_stop()  .in_protective_stop
   .measure(holder, n_samples, rng=None) -> (samples_mm (n, 3), TrackerState)   .set_beam_blocked(bool)
+  .locate(aim_mm, radius_mm) -> holder 1..3 | NEST | None   .measure_nest(n_samples, rng=None)
   .smr_visible(q (..., n)) -> (..., 3) bool   .deflection(q)   .true_flange(q)   .truth() -> CellTruth
   .close()
 
@@ -74,9 +79,10 @@ from calib.plan_checks import Plane
 from calib.triplet import plate_frame  # X is the EE frame of this function on the true holders
 from calib.true_arm import TrueArm
 from calib.visibility import TrackerView, beam_report
-from drivers.base import MotionRejected, ProtectiveStop, TrackerState
+from drivers.base import NEST_HOLDER, MotionRejected, ProtectiveStop, TrackerState
 
 DEFAULT_CONFIG = Path(__file__).with_name("default_cell.toml")
+NEST = NEST_HOLDER  # the reflector id of the fixed nest SMR (holders are 1..3)
 _MAGIC = float(0x10CA1CE11)
 
 
@@ -114,6 +120,7 @@ class CellConfig:
     beam_break_probability: float = 0.0  # random beam breaks per measurement
     identity: str = "SIMTRACKER,localcal-sim,0001"
     drift_mm_per_h: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])  # tracker frame drift
+    nest_mm: list[float] = field(default_factory=list)  # a fixed nest SMR, tracker frame; [] = none
     # [motion]
     time_scale: float = 0.0  # wall seconds per simulated second; 0 = instantaneous
     settle_s: float = 0.3  # after motion the tracker is NOT_LOCKED this long (scaled by time_scale)
@@ -173,7 +180,7 @@ class CellConfig:
                 raise InputError(f"{source}: {what}")
 
         for name in ("link_masses_kg", "home_deg", "holders_mm", "smr_facing", "tracker_position_mm",
-                     "tracker_rpy_deg", "drift_mm_per_h"):
+                     "tracker_rpy_deg", "drift_mm_per_h", "nest_mm"):
             try:
                 values = np.asarray(getattr(self, name), dtype=float)
             except (TypeError, ValueError):
@@ -185,6 +192,7 @@ class CellConfig:
         need(len(self.tracker_position_mm) == 3, "tracker position_mm must be [x, y, z]")
         need(len(self.tracker_rpy_deg) == 3, "tracker rpy_deg must be [roll, pitch, yaw]")
         need(len(self.drift_mm_per_h) == 3, "[tracker] drift_mm_per_h must be [x, y, z] (mm per hour)")
+        need(len(self.nest_mm) in (0, 3), "[tracker] nest_mm must be [x, y, z] (mm, tracker frame)")
         need(all(m >= 0 for m in self.link_masses_kg), "[robot] link_masses_kg must be >= 0")
         for name in ("joint_offset_std_deg", "link_length_std_mm", "twist_std_deg", "compliance_deg_per_nm",
                      "repeatability_mm", "point_noise_mm", "ppm", "sample_noise_mm", "time_scale", "settle_s",
@@ -249,7 +257,8 @@ _SECTIONS = {
     "plate": {"holders_mm", "smr_facing"},
     "tracker": {"position_mm", "rpy_deg", "point_noise_mm", "ppm", "sample_noise_mm",
                 "acceptance_half_angle_deg", "min_range_mm", "max_range_mm", "link_radius_mm",
-                "los_clearance_mm", "beam_break_probability", "identity", "drift_mm_per_h"},
+                "los_clearance_mm", "beam_break_probability", "identity", "drift_mm_per_h",
+                "nest_mm"},
     "motion": {"time_scale", "settle_s", "protective_stop_every", "protective_stop_probability"},
 }
 
@@ -418,6 +427,8 @@ class Cell:
         self._beam_blocked = False
         self._measure_move = -1
         self._n_measures: dict[int, int] = {}  # holder -> measurements since move _measure_move
+        self._nest = np.asarray(cfg.nest_mm, dtype=float) if cfg.nest_mm else None
+        self._nest_count = 0  # nest measurements so far (its noise draws)
         self._arrivals: dict[int, int] = {}  # target move_key -> arrivals there the arm has left
 
     @property
@@ -748,6 +759,40 @@ class Cell:
         bias = rng.normal(0.0, cfg.point_noise_mm, 3) + (p / r) * rng.normal(0.0, cfg.ppm * 1e-6 * r)
         samples = p + bias + self.drift_mm() + rng.normal(0.0, cfg.sample_noise_mm, (n_samples, 3))
         return samples, TrackerState.OK
+
+    def reflectors_mm(self) -> dict[int, np.ndarray]:
+        """Where each reflector is now (true, tracker frame, mm): holders 1..3 and the nest (NEST) if any."""
+        _, _, smr, _ = self._smr_now()
+        out = {h: smr[h - 1] for h in (1, 2, 3)}
+        if self._nest is not None:
+            out[NEST] = self._nest.copy()
+        return out
+
+    def locate(self, aim_mm: ArrayLike, radius_mm: float) -> int | None:
+        """The reflector a tracker pointed at aim_mm (tracker frame) finds searching within radius_mm: the
+        nearest one there (a holder 1..3 or NEST), None when none is (the tracker's "reflector not found")."""
+        aim = np.asarray(aim_mm, dtype=float)
+        found = [(float(np.linalg.norm(p - aim)), k) for k, p in self.reflectors_mm().items()]
+        near = [(d, k) for d, k in found if d <= radius_mm]
+        return min(near)[1] if near else None
+
+    def measure_nest(self, n_samples: int, rng: np.random.Generator | None = None
+                     ) -> tuple[np.ndarray, TrackerState]:
+        """The nest SMR (samples (n, 3) mm, tracker frame) with the tracker's noise and drift; the arm does
+        not matter. NOT_LOCKED (no samples) when the cell has no nest."""
+        if self._nest is None:
+            return np.empty((0, 3)), TrackerState.NOT_LOCKED
+        cfg = self.config
+        with self._lock:
+            k = self._nest_count
+            if rng is None:
+                self._nest_count += 1
+        rng = rng or np.random.default_rng([cfg.seed, 7, k])
+        p = self._nest
+        r = float(np.linalg.norm(p))
+        bias = rng.normal(0.0, cfg.point_noise_mm, 3) + (p / r) * rng.normal(0.0, cfg.ppm * 1e-6 * r)
+        return p + bias + self.drift_mm() + rng.normal(0.0, cfg.sample_noise_mm, (n_samples, 3)), \
+            TrackerState.OK
 
     # ---- truth --------------------------------------------------------------------------
     def truth(self) -> CellTruth:

@@ -7,11 +7,16 @@ goes away (or is dropped) the next one is served.
 
 Physics come from drivers.sim.cell.Cell, shared with `localcal sim ur` through --state FILE, so a separate
 process measures what the UR simulator moved to:
-- 3D: the beam is on one plate SMR. TPI has no notion of holders, so the emulator stands in for the
-  operator (or the cell's own aiming) who puts the beam on the SMR the campaign measures next: after every
-  arm move it is on holder 1, and it goes on to the next holder after each successful measurement (1, 2,
-  3, then 1 again); a failed one stays on its SMR. StartMeasurement averages round(lMeasTime x 200 Hz)
-  samples of Cell.measure: the result is their mean and per-sample std, as FakeTracker gives.
+- 3D, aimed (a client that sends GoPosition): GoPosition points the beam at a point (tracker frame, mm);
+  FindReflector then locks onto the nearest reflector within the search radius (SetSearchParams; 5 mm
+  until set) of that point, a plate SMR or the cell's nest SMR (Cell.locate), if its beam is clear; none
+  there is "reflector not found" (FindReflector answered ES_RS_MeasurementStatusNotReady, ReflectorFound
+  clear) and StartMeasurement fails until a search succeeds. The lock holds through arm moves (a tracker
+  follows its SMR). The nest is measured with the tracker's noise and drift (Cell.measure_nest).
+- 3D, not aimed: TPI has no notion of holders, so the emulator stands in for the operator who puts the
+  beam on the SMR the campaign measures next: after every arm move it is on holder 1, and it goes on to the
+  next holder after each successful measurement (1, 2, 3, then 1 again); a failed one stays on its SMR.
+  StartMeasurement averages round(lMeasTime x 200 Hz) samples of Cell.measure: the result is their mean and per-sample std, as FakeTracker gives.
 - 6DoF: a probe whose frame is the plate's end-effector frame (Cell.X): pose = Y^-1 T_flange X, from the
   true flange (hidden errors, compliance, repeatability), seen when the plate's holder-1 SMR is; noise
   per result: point_noise + sample_noise / sqrt(samples) on the position, angle_noise_deg on the rotation,
@@ -19,7 +24,9 @@ process measures what the UR simulator moved to:
 - the weather: 20 C, 1013.25 mbar, 50 %RH until SetEnvironmentParams changes it.
 
 Faults (`--faults`, parse_faults): KIND@N acts on the N-th StartMeasurement (0-based, counted over the
-emulator's life); `split` alone splits every packet sent. Kinds: beam (beam broken: an error packet
+emulator's life), except lost@N, which acts on the N-th GoPosition: the search after it finds nothing (the
+SMR is not where it was aimed: knocked off its holder, or a wrong prediction); `split` alone splits every
+packet sent. Kinds: beam (beam broken: an error packet
 instead of the result), error (the command answered ES_RS_CommunicationWithSensorFailed), stall (never
 answered), drop (the connection closed instead of answering), garbage (non-TPI bytes before the answer),
 split (every packet of the answer sent in pieces, 15 ms apart).
@@ -41,7 +48,7 @@ import numpy as np
 from calib import se3
 from calib.errors import InputError
 from drivers.base import TrackerState
-from drivers.sim.cell import Cell, move_key
+from drivers.sim.cell import NEST, Cell, move_key
 from drivers.tpi import wire
 from drivers.tpi.wire import (
     Cmd,
@@ -54,7 +61,7 @@ from drivers.tpi.wire import (
     StatusChange,
 )
 
-FAULT_KINDS = ("beam", "error", "stall", "drop", "garbage", "split")
+FAULT_KINDS = ("beam", "error", "stall", "drop", "garbage", "split", "lost")
 GARBAGE = b"\xff\xff\xff\xffHTTP/1.1 400 not a tracker\r\n"  # size field -1: never a packet start
 REFLECTORS = {1: (5, "RRR 1.5in", 0.0), 2: (6, "RRR 0.5in", 0.0), 3: (1, "CCR 7/8in", 0.0)}
 SSC_UNITS, SSC_COORDINATES, SSC_MODE, SSC_REFLECTOR, SSC_ENVIRONMENT = 6, 12, 17, 7, 2
@@ -78,10 +85,12 @@ def check_loopback(host: str) -> str:
 
 @dataclass
 class TpiFaults:
-    """at: {StartMeasurement number (0-based, emulator life): fault kind}; split_all splits every packet."""
+    """at: {StartMeasurement number (0-based, emulator life): fault kind}; split_all splits every packet;
+    lost: the GoPosition numbers after which the search finds nothing."""
 
     at: dict[int, str] = field(default_factory=dict)
     split_all: bool = False
+    lost: set[int] = field(default_factory=set)  # GoPosition numbers whose search finds nothing
 
 
 def parse_faults(items: list[str]) -> TpiFaults:
@@ -101,7 +110,10 @@ def parse_faults(items: list[str]) -> TpiFaults:
             continue
         if not n.isdigit():
             raise InputError(f"--faults {item}: N in {kind}@N must be a measurement number 0, 1, 2, ...")
-        faults.at[int(n)] = kind
+        if kind == "lost":
+            faults.lost.add(int(n))
+        else:
+            faults.at[int(n)] = kind
     return faults
 
 
@@ -135,6 +147,11 @@ class TpiEmulator:
         self._pose_moves = -1
         self._done: set[int] = set()  # holders measured since the arm's last move
         self._probe_count = 0
+        self.search_radius_mm = 5.0  # SetSearchParams changes it (*assumed* default: the header gives none)
+        self.aims = 0  # GoPosition commands received (lost@N numbering)
+        self._aim: np.ndarray | None = None  # where the beam was last pointed; None: never (not aimed)
+        self._locked: int | None = None  # the reflector the last search locked onto (holder 1..3 or NEST)
+        self._lost = False  # the search after this aim finds nothing (lost@N)
         serial = "".join(c for c in cell.config.identity.split(",")[-1] if c.isdigit())
         self.serial = int(serial or 1)
 
@@ -152,7 +169,17 @@ class TpiEmulator:
 
     def _beam_state(self) -> TrackerState:
         """Is the beam locked now (a probe: uses up no measurement rank)?"""
+        if self._aim is not None:
+            return self._state_of(self._locked)
         return self.cell.measure(self._holder(), 1, rng=np.random.default_rng(0))[1]
+
+    def _state_of(self, reflector: int | None) -> TrackerState:
+        """The beam's state on one reflector (None: not locked on any)."""
+        if reflector is None:
+            return TrackerState.NOT_LOCKED
+        if reflector == NEST:
+            return self.cell.measure_nest(1, rng=np.random.default_rng(0))[1]
+        return self.cell.measure(reflector, 1, rng=np.random.default_rng(0))[1]
 
     # ---- the core --------------------------------------------------------------------------------------
     def handle(self, packet: wire.Packet) -> Reply:
@@ -234,8 +261,31 @@ class TpiEmulator:
         return Status.ALL_OK, self.weather, ()
 
     def _on_find_reflector(self, _args: tuple) -> tuple:
+        if self._aim is not None:  # search about where the beam points
+            self.cell.wait_until_settled(30.0)
+            found = None if self._lost else self.cell.locate(self._aim, self.search_radius_mm)
+            self._locked = found if self._state_of(found) is TrackerState.OK else None
+            got = "nothing" if self._locked is None else f"reflector {self._locked}"
+            log.info("FindReflector about %s within %g mm: %s", np.round(self._aim, 1).tolist(),
+                     self.search_radius_mm, got)
         ok = self._beam_state() is TrackerState.OK
         return (Status.ALL_OK if ok else Status.MEASUREMENT_STATUS_NOT_READY), (), ()
+
+    def _on_search_params(self, args: tuple) -> tuple:
+        radius, timeout_ms = args
+        if not (radius > 0 and math.isfinite(radius)) or timeout_ms < 0:
+            return Status.WRONG_PARAMETER1, (), ()
+        self.search_radius_mm = float(radius)
+        return Status.ALL_OK, (), ()
+
+    def _on_go_position(self, args: tuple) -> tuple:
+        point = np.array(args[:3], dtype=float)
+        if not np.all(np.isfinite(point)):
+            return Status.WRONG_PARAMETER1, (), ()
+        self._aim, self._locked = point, None  # the beam leaves the reflector it was on
+        self._lost = self.aims in self.faults.lost
+        self.aims += 1
+        return Status.ALL_OK, (), ()
 
     def _on_birdbath(self, _args: tuple) -> tuple:
         return Status.ALL_OK, (), ()
@@ -247,7 +297,8 @@ class TpiEmulator:
         Cmd.SET_STATIONARY_MODE_PARAMS: _on_stationary, Cmd.SET_REFLECTOR: _on_set_reflector,
         Cmd.GET_REFLECTOR: _on_get_reflector, Cmd.SET_ENVIRONMENT_PARAMS: _on_set_environment,
         Cmd.GET_ENVIRONMENT_PARAMS: _on_get_environment, Cmd.FIND_REFLECTOR: _on_find_reflector,
-        Cmd.GO_BIRD_BATH: _on_birdbath,
+        Cmd.GO_BIRD_BATH: _on_birdbath, Cmd.SET_SEARCH_PARAMS: _on_search_params,
+        Cmd.GO_POSITION: _on_go_position,
     }
 
     def reflector_answers(self) -> list[bytes]:
@@ -291,8 +342,10 @@ class TpiEmulator:
         return Reply([wire.encode(p) for p in out], delay_s=delay, garbage=kind == "garbage", split=split)
 
     def _smr_result(self, k: int) -> tuple[SingleMeasResult | None, TrackerState]:
-        h = self._holder()
-        samples, state = self.cell.measure(h, k)
+        h = self._holder() if self._aim is None else self._locked
+        if h is None:
+            return None, TrackerState.NOT_LOCKED
+        samples, state = self.cell.measure_nest(k) if h == NEST else self.cell.measure(h, k)
         if state is not TrackerState.OK:
             return None, state
         self._done.add(h)

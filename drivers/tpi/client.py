@@ -14,8 +14,12 @@ GetEnvironmentParams when the URL gives none (the weather station's reading).
 
 measure(holder, n): one stationary measurement averaged by the tracker over n / sample_rate_hz seconds
 (SetStationaryModeParams when n changes): the SMR centre (mm, tracker frame) with the tracker's std.
-The tracker measures the reflector its beam is locked on: the holder is the caller's label (see the docs).
-After a beam break the next measurement first asks FindReflector at the last distance. measure_pose(n):
+With an Aim (where the campaign predicts the SMR, tracker frame) the beam is pointed there first:
+SetSearchParams (the aim's radius, when it changes), GoPosition to the point, FindReflector at its
+distance, then GetMeasurementStatusInfo must say ReflectorFound, and the result must lie within the radius
+of the aim; else MeasurementFailed "reflector not found". Without an aim the tracker measures the
+reflector its beam is locked on (the holder is the caller's label) and after a beam break the next
+measurement first asks FindReflector at the last distance. measure_pose(n):
 the 6DoF probe's pose (mode=6dof). Errors: a status or error packet that means "no valid point now"
 (beam broken, not locked, busy) -> MeasurementFailed with the tracker's reason; other refusals ->
 DriverError; socket loss -> ConnectionLost; no answer in time -> TpiTimeout (a ConnectionLost: the link
@@ -34,6 +38,8 @@ import numpy as np
 
 from calib.errors import InputError
 from drivers.base import (
+    NEST_HOLDER,
+    Aim,
     ConnectionLost,
     DriverError,
     Measurement,
@@ -138,6 +144,7 @@ class TpiTracker:
 
     modes = (TrackerMode.POINT_3D, TrackerMode.POSE_6DOF)  # chosen when opened: ?mode=3d|6dof
     has_weather = True  # every result and status carries the air it was measured in
+    aims = True  # measure() points the beam at an Aim (GoPosition, FindReflector) before measuring
 
     def __init__(self, host: str, port: int = DEFAULT_PORT, timeout_s: float = 5.0, mode: str = "3d",
                  reflector: int | None = None, temperature_c: float | None = None,
@@ -164,6 +171,7 @@ class TpiTracker:
         self._meas_time_ms: int | None = None
         self._relock = False
         self._last_distance_mm: float | None = None
+        self._search_radius_mm: float | None = None  # as last sent by SetSearchParams
         self._bound_s = self.timeout_s  # the wait bound of the answer awaited, for the timeout message
 
     @classmethod
@@ -206,6 +214,7 @@ class TpiTracker:
                               "(is the emScon server running, on this port?)") from None
         self._sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._rx, self._queue, self._meas_time_ms = wire.Reassembler(from_tracker=True), [], None
+        self._search_radius_mm = None
         try:
             self._set_up()
         except ConnectionLost as exc:
@@ -363,6 +372,33 @@ class TpiTracker:
         """Search a reflector about distance_mm away along the current pointing direction."""
         self._command(Cmd.FIND_REFLECTOR, (float(distance_mm),), timeout_s=max(self.timeout_s, 30.0))
 
+    def point_at(self, aim: Aim, holder: int) -> None:
+        """Point the beam at the aim and search there for a reflector; MeasurementFailed when none is
+        found within the aim's radius (the tracker's FindReflector fails or ReflectorFound stays clear)."""
+        point = np.asarray(aim.point_mm, dtype=float)
+        where = ", ".join(f"{v:.1f}" for v in point)
+        lost = (f"tracker: holder {holder}: reflector not found within {aim.radius_mm:g} mm of the aim "
+                f"({where}) mm")
+        if aim.radius_mm != self._search_radius_mm:
+            self._command(Cmd.SET_SEARCH_PARAMS, (float(aim.radius_mm), round(1000 * self.timeout_s)))
+            self._search_radius_mm = aim.radius_mm
+        slow = max(self.timeout_s, 30.0)  # the head turns: seconds, not the answer bound of a query
+        self._command(Cmd.GO_POSITION, (*map(float, point), 0), timeout_s=slow)
+        try:
+            self._command(Cmd.FIND_REFLECTOR, (float(np.linalg.norm(point)),), timeout_s=slow)
+        except MeasurementFailed as exc:
+            raise self._not_found(f"{lost}: {exc}") from None
+        info = self._command(Cmd.GET_MEASUREMENT_STATUS_INFO).values
+        if info and not info[1] & wire.MSI_REFLECTOR_FOUND:
+            raise self._not_found(f"{lost} (ReflectorFound clear)")
+        self._relock = False
+
+    @staticmethod
+    def _not_found(text: str) -> MeasurementFailed:
+        exc = MeasurementFailed(text)
+        exc.state = TrackerState.NOT_LOCKED
+        return exc
+
     # ---- measurement --------------------------------------------------------------------------------------
     def _prepare(self, n_samples: int, faults: list[str]) -> float:
         """Stationary time for n samples (sent when it changes) and a re-lock after a beam break."""
@@ -406,13 +442,18 @@ class TpiTracker:
             self._relock = True
         return exc
 
-    def measure(self, holder: int, n_samples: int = 50) -> Measurement:
-        """The SMR the beam is on, labelled `holder`: one stationary point over n_samples / rate."""
-        if holder not in HOLDERS:
-            raise InputError(f"holder must be one of {HOLDERS}, got {holder}")
+    def measure(self, holder: int, n_samples: int = 50, aim: Aim | None = None) -> Measurement:
+        """One stationary point over n_samples / rate of the SMR about `aim` (pointed at first), or without
+        an aim of the SMR the beam is on, labelled `holder` (NEST_HOLDER: a nest, which needs an aim)."""
+        if holder not in (*HOLDERS, NEST_HOLDER):
+            raise InputError(f"holder must be one of {HOLDERS} (or {NEST_HOLDER}, a nest), got {holder}")
+        if holder == NEST_HOLDER and aim is None:
+            raise InputError("a nest SMR is measured with an aim (its position in the tracker frame)")
         if self.mode != "3d":
             raise DriverError(f"{self.url} measures a 6DoF probe (mode=6dof): use measure_pose")
         faults: list[str] = []
+        if aim is not None:
+            self.point_at(aim, holder)
         meas_s = self._prepare(n_samples, faults)
         r = self._start(holder, meas_s)
         if not isinstance(r, wire.SingleMeasResult):
@@ -420,6 +461,9 @@ class TpiTracker:
         xyz = np.array(r.xyz, dtype=float)
         if not np.all(np.isfinite(xyz)) or not np.all(np.isfinite(r.std)):
             raise MeasurementFailed(f"tracker: holder {holder}: result is not finite: {r.xyz}")
+        if aim is not None and (off := float(np.linalg.norm(xyz - aim.point_mm))) > aim.radius_mm:
+            raise self._not_found(f"tracker: holder {holder}: locked onto a reflector {off:.1f} mm from the "
+                                  f"aim (search radius {aim.radius_mm:g} mm): not the one aimed at")
         self._last_distance_mm = float(np.linalg.norm(xyz))
         weather = Weather(r.temperature, r.pressure, r.humidity)
         return Measurement(point_mm=xyz, std_mm=np.array(r.std, dtype=float), n_samples=n_samples,

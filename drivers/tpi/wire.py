@@ -9,9 +9,12 @@ packet is depends on the direction, so decoding takes `from_tracker`.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import IntEnum
+from typing import Any, ClassVar
 
 HEADER = struct.Struct("<ii")  # lPacketSize ('long': 4 bytes on the Windows ABI emScon uses), ES_DataType
 MAX_PACKET_BYTES = 1 << 20  # none of the packets used here comes near; a larger size field is garbage
@@ -50,7 +53,10 @@ class Cmd(IntEnum):  # ES_Command: the ones localcal sends (and a few the emulat
     GET_REFLECTOR = 41
     GET_REFLECTORS = 42
     START_MEASUREMENT = 49
+    SET_SEARCH_PARAMS = 43
     GO_BIRD_BATH = 54
+    GO_POSITION = 55
+    POINT_LASER = 58
     FIND_REFLECTOR = 63
     UNKNOWN = 64
     GET_MEASUREMENT_STATUS_INFO = 122
@@ -129,6 +135,9 @@ COMMAND_ARGS: dict[int, struct.Struct] = {
     Cmd.SET_STATIONARY_MODE_PARAMS: struct.Struct("<ii"),  # lMeasTime (ms), bUseADM
     Cmd.SET_REFLECTOR: struct.Struct("<i"),  # iInternalReflectorId
     Cmd.FIND_REFLECTOR: struct.Struct("<d"),  # dAproxDistance
+    Cmd.SET_SEARCH_PARAMS: struct.Struct("<di"),  # SearchParamsDataT: dSearchRadius, lTimeOut (ms)
+    Cmd.GO_POSITION: struct.Struct("<3di"),  # dVal1..3 (the coordinate system set: x, y, z), bUseADM
+    Cmd.POINT_LASER: struct.Struct("<3d"),  # dVal1..3
 }
 # Values after the 16-byte BasicCommandRT of an answer, per command (none for the others).
 ANSWER_VALUES: dict[int, struct.Struct] = {
@@ -144,11 +153,11 @@ ANSWER_VALUES: dict[int, struct.Struct] = {
 }
 _CMD_HEAD = struct.Struct("<i")  # command
 _ANSWER_HEAD = struct.Struct("<ii")  # command, status
-_ERROR = struct.Struct("<ii")  # command, status
-_SSC = struct.Struct("<i")  # systemStatusChange
-_REFLECTOR_POS = struct.Struct("<i3d")  # status, dVal1..3
-_SINGLE = struct.Struct("<3i17d")  # status, measMode, bIsTryMode, 17 doubles
-_PROBE = struct.Struct("<10i41d")  # status, 9 ints, 41 doubles
+
+
+def _f(fmt: str) -> Any:
+    """A packet field and its struct code ('i', 'd', '3d': a tuple of 3): the one declaration of a layout."""
+    return field(metadata={"fmt": fmt})
 
 
 @dataclass(frozen=True)
@@ -156,7 +165,7 @@ class CommandPacket:
     """A command, host -> tracker: ES_Command number and its arguments (COMMAND_ARGS)."""
 
     command: int
-    args: tuple = ()
+    args: tuple[Any, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -165,82 +174,87 @@ class CommandAnswer:
 
     command: int
     status: int
-    values: tuple = ()
+    values: tuple[Any, ...] = ()
 
 
 @dataclass(frozen=True)
 class ErrorPacket:
     """ErrorResponseT: a command failed, or an unsolicited error (e.g. a beam break)."""
 
-    command: int
-    status: int
+    KIND: ClassVar[DataType] = DataType.ERROR
+    command: int = _f("i")
+    status: int = _f("i")
 
 
 @dataclass(frozen=True)
 class StatusChange:
     """SystemStatusChangeT: an event (units changed, measurement status ready / not ready, ...)."""
 
-    change: int
+    KIND: ClassVar[DataType] = DataType.SYSTEM_STATUS_CHANGE
+    change: int = _f("i")
 
 
 @dataclass(frozen=True)
 class SingleMeasResult:
     """SingleMeasResultT: one stationary 3D point (units as set; x, y, z with RHR coordinates)."""
 
-    status: int
-    meas_mode: int
-    try_mode: int
-    xyz: tuple[float, float, float]
-    std: tuple[float, float, float]
-    std_total: float
-    pointing_error: tuple[float, float, float]
-    apriori_std: tuple[float, float, float]
-    apriori_std_total: float
-    temperature: float
-    pressure: float
-    humidity: float
+    KIND: ClassVar[DataType] = DataType.SINGLE_MEAS
+    status: int = _f("i")
+    meas_mode: int = _f("i")
+    try_mode: int = _f("i")
+    xyz: tuple[float, float, float] = _f("3d")
+    std: tuple[float, float, float] = _f("3d")
+    std_total: float = _f("d")
+    pointing_error: tuple[float, float, float] = _f("3d")
+    apriori_std: tuple[float, float, float] = _f("3d")
+    apriori_std_total: float = _f("d")
+    temperature: float = _f("d")
+    pressure: float = _f("d")
+    humidity: float = _f("d")
 
 
 @dataclass(frozen=True)
 class ProbeStationaryResult:
     """ProbeStationaryResultT: one stationary 6DoF probe pose (position, quaternion q0 = scalar part)."""
 
-    status: int
-    meas_mode: int
-    try_mode: int
-    trigger_status: int
-    rotation_status: int
-    probe_id: int
-    field_number: int
-    tip_status: int
-    tip_adapter_id: int
-    tip_adapter_interface: int
-    position: tuple[float, float, float]
-    std_position: tuple[float, float, float]
-    std_position_total: float
-    covar_position: tuple[float, float, float]  # 12, 13, 23
-    apriori_std_position: tuple[float, float, float]
-    apriori_std_position_total: float
-    apriori_covar_position: tuple[float, float, float]
-    quaternion: tuple[float, float, float, float]  # q0 (scalar), q1, q2, q3
-    rotation_angles: tuple[float, float, float]  # X, Y, Z
-    std_rotation: tuple[float, float, float]
-    std_rotation_total: float
-    covar_rotation: tuple[float, float, float]  # XY, XZ, YZ
-    apriori_std_rotation: tuple[float, float, float]
-    apriori_std_rotation_total: float
-    apriori_covar_rotation: tuple[float, float, float]
-    temperature: float
-    pressure: float
-    humidity: float
+    KIND: ClassVar[DataType] = DataType.PROBE_STATIONARY
+    status: int = _f("i")
+    meas_mode: int = _f("i")
+    try_mode: int = _f("i")
+    trigger_status: int = _f("i")
+    rotation_status: int = _f("i")
+    probe_id: int = _f("i")
+    field_number: int = _f("i")
+    tip_status: int = _f("i")
+    tip_adapter_id: int = _f("i")
+    tip_adapter_interface: int = _f("i")
+    position: tuple[float, float, float] = _f("3d")
+    std_position: tuple[float, float, float] = _f("3d")
+    std_position_total: float = _f("d")
+    covar_position: tuple[float, float, float] = _f("3d")  # 12, 13, 23
+    apriori_std_position: tuple[float, float, float] = _f("3d")
+    apriori_std_position_total: float = _f("d")
+    apriori_covar_position: tuple[float, float, float] = _f("3d")
+    quaternion: tuple[float, float, float, float] = _f("4d")  # q0 (scalar), q1, q2, q3
+    rotation_angles: tuple[float, float, float] = _f("3d")  # X, Y, Z
+    std_rotation: tuple[float, float, float] = _f("3d")
+    std_rotation_total: float = _f("d")
+    covar_rotation: tuple[float, float, float] = _f("3d")  # XY, XZ, YZ
+    apriori_std_rotation: tuple[float, float, float] = _f("3d")
+    apriori_std_rotation_total: float = _f("d")
+    apriori_covar_rotation: tuple[float, float, float] = _f("3d")
+    temperature: float = _f("d")
+    pressure: float = _f("d")
+    humidity: float = _f("d")
 
 
 @dataclass(frozen=True)
 class ReflectorPos:
     """ReflectorPosResultT: the locked reflector's position, sent at up to 10 Hz when switched on."""
 
-    status: int
-    xyz: tuple[float, float, float]
+    KIND: ClassVar[DataType] = DataType.REFLECTOR_POS
+    status: int = _f("i")
+    xyz: tuple[float, float, float] = _f("3d")
 
 
 @dataclass(frozen=True)
@@ -253,9 +267,41 @@ class OtherPacket:
 
 Packet = (CommandPacket | CommandAnswer | ErrorPacket | StatusChange | SingleMeasResult
           | ProbeStationaryResult | ReflectorPos | OtherPacket)
-_FIXED_SIZE = {kind: HEADER.size + body.size for kind, body in (
-    (DataType.ERROR, _ERROR), (DataType.SYSTEM_STATUS_CHANGE, _SSC), (DataType.REFLECTOR_POS, _REFLECTOR_POS),
-    (DataType.SINGLE_MEAS, _SINGLE), (DataType.PROBE_STATIONARY, _PROBE))}
+Fixed = ErrorPacket | StatusChange | SingleMeasResult | ProbeStationaryResult | ReflectorPos
+FIXED: dict[DataType, type[Fixed]] = {c.KIND: c for c in (ErrorPacket, StatusChange, SingleMeasResult,
+                                                          ProbeStationaryResult, ReflectorPos)}
+
+
+@functools.cache
+def _layout(cls: type[Fixed]) -> tuple[struct.Struct, tuple[tuple[str, int], ...]]:
+    """The struct of a fixed packet's body and its fields as (name, count; 0 = a scalar), from the fields."""
+    fs = dataclasses.fields(cls)
+    codes = [f.metadata["fmt"] for f in fs]
+    counts = tuple((f.name, int(c[:-1]) if len(c) > 1 else 0) for f, c in zip(fs, codes, strict=True))
+    return struct.Struct("<" + "".join(codes)), counts
+
+
+def _pack_fixed(p: Fixed) -> bytes:
+    body, names = _layout(type(p))
+    flat: list[Any] = []
+    for name, count in names:
+        value = getattr(p, name)
+        flat += list(value) if count else [value]
+    return body.pack(*flat)
+
+
+def _unpack_fixed(cls: type[Fixed], body: bytes) -> Fixed:
+    fmt, names = _layout(cls)
+    flat = fmt.unpack(body)
+    values: dict[str, Any] = {}
+    at = 0
+    for name, count in names:
+        values[name] = tuple(flat[at:at + count]) if count else flat[at]
+        at += count or 1
+    return cls(**values)
+
+
+_FIXED_SIZE = {kind: HEADER.size + _layout(cls)[0].size for kind, cls in FIXED.items()}
 
 
 def _pack(kind: int, body: bytes) -> bytes:
@@ -274,29 +320,10 @@ def encode(packet: Packet) -> bytes:
         fmt = ANSWER_VALUES.get(packet.command)
         values = fmt.pack(*packet.values) if fmt and packet.values else b""
         return _pack(DataType.COMMAND, _ANSWER_HEAD.pack(packet.command, packet.status) + values)
-    if isinstance(packet, ErrorPacket):
-        return _pack(DataType.ERROR, _ERROR.pack(packet.command, packet.status))
-    if isinstance(packet, StatusChange):
-        return _pack(DataType.SYSTEM_STATUS_CHANGE, _SSC.pack(packet.change))
-    if isinstance(packet, ReflectorPos):
-        return _pack(DataType.REFLECTOR_POS, _REFLECTOR_POS.pack(packet.status, *packet.xyz))
-    if isinstance(packet, SingleMeasResult):
-        p = packet
-        return _pack(DataType.SINGLE_MEAS, _SINGLE.pack(
-            p.status, p.meas_mode, p.try_mode, *p.xyz, *p.std, p.std_total, *p.pointing_error,
-            *p.apriori_std, p.apriori_std_total, p.temperature, p.pressure, p.humidity))
-    if isinstance(packet, ProbeStationaryResult):
-        p = packet
-        return _pack(DataType.PROBE_STATIONARY, _PROBE.pack(
-            p.status, p.meas_mode, p.try_mode, p.trigger_status, p.rotation_status, p.probe_id,
-            p.field_number, p.tip_status, p.tip_adapter_id, p.tip_adapter_interface, *p.position,
-            *p.std_position,
-            p.std_position_total, *p.covar_position, *p.apriori_std_position, p.apriori_std_position_total,
-            *p.apriori_covar_position, *p.quaternion, *p.rotation_angles, *p.std_rotation,
-            p.std_rotation_total, *p.covar_rotation, *p.apriori_std_rotation, p.apriori_std_rotation_total,
-            *p.apriori_covar_rotation, p.temperature, p.pressure, p.humidity))
     if isinstance(packet, OtherPacket):
         return _pack(packet.type, packet.body)
+    if isinstance(packet, Fixed):
+        return _pack(packet.KIND, _pack_fixed(packet))
     raise TypeError(f"not a TPI packet: {packet!r}")
 
 
@@ -331,29 +358,8 @@ def decode(data: bytes, from_tracker: bool) -> Packet:
     dtype = DataType(kind)
     if dtype is DataType.COMMAND:
         return _decode_answer(body) if from_tracker else _decode_command(body)
-    if dtype is DataType.ERROR:
-        return ErrorPacket(*_ERROR.unpack(body))
-    if dtype is DataType.SYSTEM_STATUS_CHANGE:
-        return StatusChange(*_SSC.unpack(body))
-    if dtype is DataType.REFLECTOR_POS:
-        st, *xyz = _REFLECTOR_POS.unpack(body)
-        return ReflectorPos(st, tuple(xyz))
-    if dtype is DataType.SINGLE_MEAS:
-        st, mode, trying, *d = _SINGLE.unpack(body)
-        return SingleMeasResult(st, mode, trying, tuple(d[0:3]), tuple(d[3:6]), d[6], tuple(d[7:10]),
-                                tuple(d[10:13]), d[13], d[14], d[15], d[16])
-    if dtype is DataType.PROBE_STATIONARY:
-        v = _PROBE.unpack(body)
-        i, d = v[:10], v[10:]
-        return ProbeStationaryResult(
-            *i, position=tuple(d[0:3]), std_position=tuple(d[3:6]), std_position_total=d[6],
-            covar_position=tuple(d[7:10]), apriori_std_position=tuple(d[10:13]),
-            apriori_std_position_total=d[13], apriori_covar_position=tuple(d[14:17]),
-            quaternion=tuple(d[17:21]), rotation_angles=tuple(d[21:24]), std_rotation=tuple(d[24:27]),
-            std_rotation_total=d[27], covar_rotation=tuple(d[28:31]), apriori_std_rotation=tuple(d[31:34]),
-            apriori_std_rotation_total=d[34], apriori_covar_rotation=tuple(d[35:38]), temperature=d[38],
-            pressure=d[39], humidity=d[40])
-    return OtherPacket(kind, bytes(body))
+    cls = FIXED.get(dtype)
+    return _unpack_fixed(cls, body) if cls is not None else OtherPacket(kind, bytes(body))
 
 
 def _decode_command(body: bytes) -> CommandPacket:
