@@ -22,9 +22,11 @@ mm, human-readable JSON::
     probe        optional {"kind": "6dof", "tool_mm": [x, y, z mm, rx, ry, rz rotation vector deg]}: a
                  6DoF probe (T-Mac style) measured once per pose, its frame the end-effector frame, the
                  optional tool offset (probe frame -> end-effector frame) applied on export; absent = SMRs
-    drift        optional drift checks: {"every": "N-targets" | "M-min", "q_deg": [n] reference pose,
-                 "before_visits": [v, ...] (reference visit k is done before visit v; V = at the end),
-                 "tol_rms_mm", "tol_max_mm"}: the reference pose measured again, compared with its first
+    drift        optional drift checks: {"every": "N-targets" | "M-min", "q_deg": [n] reference pose, or
+                 "nest_mm": [x, y, z] a fixed nest SMR (tracker frame; the robot does not move for it),
+                 "before_visits": [v, ...] (reference visit k is done before visit v; V = at the end;
+                 every:M-min: the estimate's places, the run goes by its clock), "tol_rms_mm",
+                 "tol_max_mm"}: the reference pose (or nest) measured again, compared with its first
     checks       {name: {"ok": bool, "poses": [p...], "detail": text}} results of the pre-motion checks
     check_setup  what the checks ran with, so they can be re-run from the file alone (optional; written
                  by `localcal plan`): {"tracker": {position_mm, acceptance_half_angle_deg, min_range_mm,
@@ -358,7 +360,12 @@ def _drift(v: DocChecker, d: dict[str, object], n: int, n_visits: int, where: st
     """The plan's drift entry, checked (see the module docstring); {} when absent."""
     if not d:
         return {}
-    v.vec(v.key(d, "q_deg", "drift"), n, "drift.q_deg")
+    if "nest_mm" in d:
+        v.vec(d["nest_mm"], 3, "drift.nest_mm")
+        if "q_deg" in d:
+            raise InputError(f"{where}: drift has both nest_mm and q_deg: one reference, not two")
+    else:
+        v.vec(v.key(d, "q_deg", "drift"), n, "drift.q_deg")
     v.str(v.key(d, "every", "drift"), "drift.every")
     before = v.list(v.key(d, "before_visits", "drift"), "drift.before_visits")
     visits = [b for b in before if type(b) is int]  # bool is an int subclass: refused, as before
@@ -712,10 +719,13 @@ def reference_slots(plan: Plan, count: int, unit: str, sample_rate_hz: float = D
 
 def with_drift_checks(plan: Plan, every: str, q_ref_rad: ArrayLike | None = None,
                       tol_rms_mm: float = DRIFT_TOL_RMS_MM, tol_max_mm: float = DRIFT_TOL_MAX_MM,
-                      model: RobotModel | None = None) -> Plan:
-    """The plan with reference visits (drift checks) of q_ref (default: its first pose); the envelope
+                      model: RobotModel | None = None, nest_mm: ArrayLike | None = None) -> Plan:
+    """The plan with reference visits (drift checks) of q_ref (default: its first pose), or of a fixed
+    nest SMR at nest_mm (tracker frame: no motion, the estimate adds its measurements only); the envelope
     grows to hold q_ref (within the model's limits) and the estimate counts the reference visits."""
     count, unit = parse_drift_every(every)
+    if nest_mm is not None:
+        return _with_nest_checks(plan, count, unit, np.asarray(nest_mm, dtype=float), tol_rms_mm, tol_max_mm)
     q_ref = plan.q_rad[int(plan.visit_pose[0])] if q_ref_rad is None else np.asarray(q_ref_rad, dtype=float)
     if q_ref.shape != (plan.n_joints,) or not np.all(np.isfinite(q_ref)):
         raise InputError(f"--reference-pose needs {plan.n_joints} finite joint angles")
@@ -752,6 +762,29 @@ def with_drift_checks(plan: Plan, every: str, q_ref_rad: ArrayLike | None = None
     drift = {"every": f"{count}-{unit}", "q_deg": np.degrees(q_ref).tolist(), "before_visits": slots,
              "tol_rms_mm": float(tol_rms_mm), "tol_max_mm": float(tol_max_mm)}
     return dataclasses.replace(plan, envelope_lo_rad=lo, envelope_hi_rad=hi, estimate=est, drift=drift)
+
+
+def _with_nest_checks(plan: Plan, count: int, unit: str, nest: Array, tol_rms_mm: float,
+                      tol_max_mm: float) -> Plan:
+    if nest.shape != (3,) or not np.all(np.isfinite(nest)) or float(np.linalg.norm(nest)) == 0.0:
+        raise InputError("--drift-nest needs a nest position x,y,z (mm, tracker frame) away from its origin")
+    if plan.sixdof:
+        raise InputError("--drift-nest measures an SMR in a nest: a 6DoF probe plan re-measures the probe "
+                         "(--reference-pose)")
+    if not (tol_rms_mm > 0 and tol_max_mm > 0):
+        raise InputError("--drift-tol-mm must be > 0")
+    slots = reference_slots(plan, count, unit)
+    est = dict(plan.estimate)
+    if est:
+        rate = est.get("sample_rate_hz", DEFAULT_SAMPLE_RATE_HZ)
+        extra_s = len(slots) * plan.samples / rate
+        est["measure_s"] = est.get("measure_s", 0.0) + extra_s
+        est["duration_s"] = est.get("duration_s", 0.0) + extra_s
+        est["measurements"] = est.get("measurements", 0) + len(slots)
+        est["reference_visits"] = len(slots)
+    drift = {"every": f"{count}-{unit}", "nest_mm": nest.tolist(), "before_visits": slots,
+             "tol_rms_mm": float(tol_rms_mm), "tol_max_mm": float(tol_max_mm)}
+    return dataclasses.replace(plan, estimate=est, drift=drift)
 
 
 PLAN_LIMIT = 1e9  # no plan value (degrees, seconds, counts) is anywhere near this

@@ -9,9 +9,19 @@ No typer or rich here: the caller passes a prompt function and subscribers, so t
 A 6DoF probe plan (plan.sixdof) measures the probe's pose once per visit (tracker.measure_pose, retried
 like a holder) and records it on /pose. Every visit records the weather (/env) as the tracker reported it
 with the measurement, else its status temperature. Reference visits (plan.drift) go before their visit:
-the reference pose measured again (three SMRs or the probe), compared with the first reference visit
+the reference pose measured again (three SMRs or the probe), or a fixed nest SMR (plan.drift.nest_mm,
+tracker frame: the robot does not move; an aiming tracker only), compared with the first reference visit
 (/drift); out of tolerance is a "drift" event and, per RunOptions.on_drift, the run goes on (record), asks
-the operator (pause) or stops (reason "drift"; --resume goes on with the next reference visit).
+the operator (pause) or stops (reason "drift"; --resume goes on with the next reference visit). Checks
+every:N-targets go where the plan put them; every:M-min ones come by the run clock (Engine's `clock`,
+wall time): before a visit when M minutes have passed since the last recorded one (at once after a resume
+if overdue), and one at the end.
+
+Aiming: an aiming tracker (tracker.aims) gets an Aim for every SMR, where it should be in the tracker frame
+by the plan's tracker pose (plan.extra.tracker_pose), its plate (check_setup.holders_mm, flange frame) and
+the robot model's forward kinematics, searched within RunOptions.aim_radius_mm; "reflector not found" is a
+MeasurementFailed like any other (retried, then the visit skipped). A plan without a tracker pose sends no
+aims.
 
 Faults, as documented for `localcal run`:
   MotionRejected (outside envelope / limits)         the visit is skipped, with its reason (an event)
@@ -40,7 +50,7 @@ from typing import Protocol, overload, runtime_checkable
 
 import numpy as np
 
-from calib import triplet
+from calib import se3, triplet
 from calib.errors import InputError
 from calib.kinematics import RobotModel
 from calib.plan import HOLDERS, Plan
@@ -57,6 +67,9 @@ from collector.campaign.records import (
 )
 from drivers import guard
 from drivers.base import (
+    AIM_RADIUS_MM,
+    NEST_HOLDER,
+    Aim,
     ConnectionLost,
     DriverError,
     Measurement,
@@ -152,6 +165,7 @@ class RunOptions:
     lock_timeout_s: float = 60.0  # manual mode: wait this long for beam lock after the prompt
     move_timeout_s: float = 120.0
     on_drift: str = "record"  # a drift check out of tolerance: record (an event), pause (ask), stop
+    aim_radius_mm: float = AIM_RADIUS_MM  # an aiming tracker searches this far about each predicted SMR
 
 
 @dataclass
@@ -225,6 +239,31 @@ class _Skip(Exception):
     """This visit cannot be measured: skip it with the reason."""
 
 
+@dataclass(frozen=True)
+class Aimer:
+    """Where each plate SMR should be in the tracker frame: Y^-1 FK(q) holder, from the plan."""
+
+    Y_inv: np.ndarray  # (4, 4) robot base -> tracker frame
+    holders_mm: np.ndarray  # (3, 3) flange frame
+    model: RobotModel
+    radius_mm: float
+
+    @classmethod
+    def of(cls, plan: Plan, model: RobotModel | None, radius_mm: float) -> Aimer | None:
+        """None when the plan has no tracker pose or plate, or the robot model is not known."""
+        pose = plan.extra.get("tracker_pose")
+        holders = plan.check_setup.get("holders_mm")
+        if model is None or pose is None or holders is None:
+            return None
+        v = np.asarray(pose, dtype=float)
+        Y = se3.from_rotvec(np.radians(v[3:]), v[:3])
+        return cls(se3.inv(Y), np.asarray(holders, dtype=float), model, float(radius_mm))
+
+    def smr(self, q_rad: np.ndarray, holder: int) -> Aim:
+        point = se3.apply(self.Y_inv, se3.apply(self.model.fk(q_rad), self.holders_mm[holder - 1]))
+        return Aim(np.asarray(point, dtype=float), self.radius_mm)
+
+
 class Engine:
     """Interpret a plan's visits; emit records to subscribers (see the module docstring)."""
 
@@ -239,6 +278,7 @@ class Engine:
         prompt: Prompt | None = None,
         model: RobotModel | None = None,
         sleep: Callable[[float], None] = time.sleep,
+        clock: Callable[[], float] = time.time,
     ) -> None:
         self.plan, self.robot, self.tracker = plan, robot, tracker
         self.subscribers = list(subscribers)
@@ -254,10 +294,18 @@ class Engine:
             raise InputError("--on-drift pause needs an operator prompt")
         if plan.sixdof and self.options.smr == SmrMode.MANUAL:
             raise InputError("a 6DoF probe plan has no SMRs to move: --smr manual does not apply")
+        nest = plan.drift.get("nest_mm")
+        if nest is not None and not tracker.aims:
+            raise InputError("the plan's drift checks measure a nest SMR (plan --drift-nest): this tracker "
+                             "cannot aim at it (serial trackers measure labelled holders); use tpi://HOST")
         self.state = state or CampaignState()
         self.prompt = prompt
         self.model = model
         self.sleep = sleep
+        self.clock = clock  # wall seconds: every:M-min drift checks and the reference visits' time_ns
+        every = str(plan.drift.get("every", ""))
+        self._every_s = 60.0 * int(every.split("-")[0]) if every.endswith("-min") else None
+        self.aimer = Aimer.of(plan, model, self.options.aim_radius_mm) if tracker.aims else None
         self.samples = int(self.options.samples or plan.samples)
         self.envelope = guard.JointEnvelope(plan.envelope_lo_rad, plan.envelope_hi_rad)
         self.faults = 0
@@ -294,7 +342,7 @@ class Engine:
         for v in retried:  # this run's own skips are recorded afresh
             del self.state.skipped[v]
         t0 = time.perf_counter()
-        refs = self.state.references_todo(self.plan)
+        refs = self.state.references_todo(self.plan) if self._every_s is None else []
         self.event("start", f"{len(todo)} of {len(self.plan.visit_pose)} visits to do"
                    + (f" ({len(retried)} skipped before, tried again)" if retried else "")
                    + (f", {len(refs)} reference visits (drift checks)" if refs else ""),
@@ -307,12 +355,16 @@ class Engine:
             with stop_on_signals(self.robot):  # SIGTERM/SIGHUP raise; any exit by exception stops the arm
                 for k, (kind, v) in enumerate(steps):
                     if kind == "reference":
-                        self._reference(v)
+                        self._reference(v, int(self.plan.drift["before_visits"][v]))
                         self.emit(CHECKPOINT, self._progress(k + 1, len(steps), None, t0))
                         continue
+                    if self._reference_due():
+                        self._reference(self._next_reference(), v)
                     self._visit(v)
                     done += 1
                     self.emit(CHECKPOINT, self._progress(k + 1, len(steps), v, t0))
+                if self._every_s is not None and steps:  # by the clock: the last check at the end
+                    self._reference(self._next_reference(), len(self.plan.visit_pose))
         except KeyboardInterrupt as exc:
             signum = getattr(exc, "signum", None)
             reason = StopReason.signal(signum) if signum else StopReason.INTERRUPTED
@@ -365,6 +417,18 @@ class Engine:
         out += [("reference", k) for k in pending]
         return out
 
+    def _reference_due(self) -> bool:
+        """every:M-min: M minutes of the run clock since the last recorded reference visit (or none yet)."""
+        if self._every_s is None:
+            return False
+        if not self.state.drift:
+            return True
+        last_s = max(int(r["time_ns"]) for r in self.state.drift.values()) / 1e9
+        return self.clock() - last_s >= self._every_s
+
+    def _next_reference(self) -> int:
+        return max(self.state.drift, default=-1) + 1
+
     def _visit(self, v: int) -> None:
         if self.plan.sixdof:
             return self._visit_probe(v)
@@ -408,7 +472,8 @@ class Engine:
                           f"{where}: re-seat the SMR in holder {h}, press Enter")
                 self._smr_in = h
                 self._wait_lock()
-            m = self._measure_retrying(p, h)
+            aim = self.aimer.smr(self.plan.q_rad[p], h) if self.aimer is not None else None
+            m = self._measure_retrying(p, h, aim)
             misfit = self._misfit(p, h, m.point_mm, got)
             if misfit is None:
                 got[h] = m
@@ -423,19 +488,26 @@ class Engine:
                     "re-measures")
 
     @overload
-    def _measure_retrying(self, p: int, h: int) -> Measurement: ...
+    def _measure_retrying(self, p: int, h: int, aim: Aim | None = None) -> Measurement: ...
     @overload
-    def _measure_retrying(self, p: int, h: None) -> PoseMeasurement: ...
+    def _measure_retrying(self, p: int, h: None, aim: Aim | None = None) -> PoseMeasurement: ...
 
-    def _measure_retrying(self, p: int, h: int | None) -> Measurement | PoseMeasurement:
-        """One measurement of holder h (None: the 6DoF probe's pose), retried after a MeasurementFailed."""
+    def _measure_retrying(self, p: int, h: int | None, aim: Aim | None = None
+                          ) -> Measurement | PoseMeasurement:
+        """One measurement of holder h (None: the 6DoF probe's pose; NEST_HOLDER: the nest), aimed when an
+        aim is given (an aiming tracker), retried after a MeasurementFailed."""
         last: MeasurementFailed | None = None
-        where = f"holder {h}" if h is not None else "probe"
+        where = {None: "probe", NEST_HOLDER: "nest"}.get(h, f"holder {h}")
         for attempt in range(self.options.retries + 1):
             t = time.perf_counter()
             try:
-                m: Measurement | PoseMeasurement = (
-                    self.tracker.measure(h, self.samples) if h is not None else self._measure_pose())
+                m: Measurement | PoseMeasurement
+                if h is None:
+                    m = self._measure_pose()
+                elif aim is not None:
+                    m = self.tracker.measure(h, self.samples, aim)
+                else:
+                    m = self.tracker.measure(h, self.samples)
                 self._overdue = 0
                 if m.faults:
                     self.event("tracker_fault", f"pose {p} {where}: {len(m.faults)} tracker line(s) "
@@ -514,27 +586,36 @@ class Engine:
         self.emit("/env", {"visit": v, "pose": p, **fields, **rec})
 
     # ---- drift checks --------------------------------------------------------------------------------
-    def _reference(self, k: int) -> None:
-        """Reference visit k: the reference pose measured again and compared with the first (drift)."""
+    def _reference(self, k: int, before_visit: int) -> None:
+        """Reference visit k (before visit `before_visit`): the reference pose measured again, or the nest
+        SMR (the robot stays where it is), compared with the first reference visit (drift)."""
         drift = self.plan.drift
-        q = np.radians(np.asarray(drift["q_deg"], dtype=float))
         where = f"reference visit {k}"
+        nest = drift.get("nest_mm")
         try:
-            self._move(q)
-            if self.plan.sixdof:
-                m = self._measure_retrying(-1, None)
-                points, weathers, extra = m.pose_mm[None, :3, 3], [m.weather], probe_fields(m)
+            if nest is not None:
+                m0 = self._measure_retrying(-1, NEST_HOLDER, Aim(np.asarray(nest, dtype=float),
+                                                                 self.options.aim_radius_mm))
+                points, weathers = m0.point_mm[None], [m0.weather]
+                extra: dict = {"std_mm": [floats(m0.std_mm)], "nest_mm": list(map(float, nest))}
             else:
-                got = [self._measure_retrying(-1, h) for h in HOLDERS]
-                points, weathers = np.array([g.point_mm for g in got]), [g.weather for g in got]
-                extra = {"std_mm": [floats(g.std_mm) for g in got]}
+                q = np.radians(np.asarray(drift["q_deg"], dtype=float))
+                self._move(q)
+                if self.plan.sixdof:
+                    m = self._measure_retrying(-1, None)
+                    points, weathers, extra = m.pose_mm[None, :3, 3], [m.weather], probe_fields(m)
+                else:
+                    aims = [self.aimer.smr(q, h) if self.aimer is not None else None for h in HOLDERS]
+                    got = [self._measure_retrying(-1, h, a) for h, a in zip(HOLDERS, aims, strict=True)]
+                    points, weathers = np.array([g.point_mm for g in got]), [g.weather for g in got]
+                    extra = {"std_mm": [floats(g.std_mm) for g in got]}
         except (MotionRejected, MeasurementFailed) as exc:
             self.event("skip", f"{where}: {one_line(exc)}", reference=k)
             return
         q_act = np.asarray(self.robot.read_joints(), dtype=float)
         base = self.state.baseline()
-        now = time.time_ns()
-        rec: dict = {"k": k, "before_visit": int(drift["before_visits"][k]), "points_mm": floats(points),
+        now = int(self.clock() * 1e9)
+        rec: dict = {"k": k, "before_visit": before_visit, "points_mm": floats(points),
                      "q_deg": floats(np.degrees(q_act)), "time_ns": now, **extra}
         if base is None:
             rec |= {"baseline": True, "d_mm": floats(np.zeros(points.shape)), "rms_mm": 0.0, "max_mm": 0.0,

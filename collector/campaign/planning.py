@@ -34,7 +34,7 @@ from collector.errors import UserError
 from collector.formats import numbers, tables, text_files, vectors
 from collector.formats import plate as plate_files
 from drivers.base import MotionLimits, Robot
-from drivers.sim.cell import CellConfig
+from drivers.sim.cell import CellConfig, rpy_matrix
 
 PATTERN_DIR = Path(__file__).resolve().parent.parent / "formats" / "presets" / "patterns"
 _CAPS = MotionLimits(np.zeros(1), np.zeros(1))  # the guard's default speed/acceleration caps
@@ -77,6 +77,7 @@ class Options:
     tool_mm: list[float] | None = None  # 6dof: probe frame -> end-effector frame [x, y, z, rx, ry, rz deg]
     drift_check: str | None = None  # every:N-targets | every:M-min
     reference_deg: list[float] | None = None  # the drift checks' reference pose (default: the first pose)
+    drift_nest_mm: list[float] | None = None  # or a fixed nest SMR (tracker frame): no motion for it
     drift_tol_rms_mm: float = cplan.DRIFT_TOL_RMS_MM
     drift_tol_max_mm: float = cplan.DRIFT_TOL_MAX_MM
     warnings: list[str] = field(default_factory=list)
@@ -113,9 +114,12 @@ class Options:
                 cplan.parse_drift_every(self.drift_check)
             except ValueError as exc:
                 raise UserError(str(exc)) from None
-            if self.probe == "3d" and self.smrs == 1:
+            if self.probe == "3d" and self.smrs == 1 and self.drift_nest_mm is None:
                 raise UserError("drift checks re-measure the three SMRs at the reference pose: they need "
-                                "--smr auto (or --probe 6dof)")
+                                "--smr auto (or --probe 6dof, or a nest: --drift-nest)")
+        if self.drift_nest_mm is not None and (self.drift_check is None or self.reference_deg is not None):
+            raise UserError("--drift-nest is the drift checks' reference: give it with --drift-check, "
+                            "instead of --reference-pose")
         if not (self.drift_tol_rms_mm > 0 and self.drift_tol_max_mm > 0):
             raise UserError("--drift-tol-mm must be > 0")
         return self
@@ -233,8 +237,11 @@ def setup_from_cell(cfg: CellConfig, source: str = "cell") -> Setup:
         if pl.height_mm(view.tracker_mm) <= 0:
             raise UserError(f"{source}: the tracker at {view.tracker_mm.tolist()} mm is behind plane "
                             f"{pl.name!r}: its normal must point to the robot's (and the tracker's) side")
+    R = rpy_matrix(np.radians(cfg.tracker_rpy_deg))  # the tracker pose as --tracker-pose gives it
+    pose = [*map(float, cfg.tracker_position_mm), *np.degrees(se3.rotvec_of(R)).tolist()]
     return Setup(view, np.asarray(cfg.holders_mm, dtype=float), np.asarray(cfg.smr_facing, dtype=float),
-                 {"cell": source, "tracker_position_mm": list(map(float, cfg.tracker_position_mm))}, planes)
+                 {"cell": source, "tracker_position_mm": list(map(float, cfg.tracker_position_mm)),
+                  "tracker_pose": pose}, planes)
 
 
 def resolve_setup(
@@ -388,7 +395,7 @@ def plan_checks_of(model: RobotModel, plan: Plan, cs: CheckSetup) -> list[plan_c
     k = np.array([index[int(t)] for t in plan.target])
     results = checks_for(model, plan.target_q_rad, plan.offsets_rad, plan.q_rad, k, plan.fiducial, cs,
                          plan.target_id, plan.visit_pose)
-    return results + (reference_checks(model, plan, cs) if plan.drift else [])
+    return results + (reference_checks(model, plan, cs) if plan.drift.get("q_deg") is not None else [])
 
 
 def reference_checks(model: RobotModel, plan: Plan, cs: CheckSetup) -> list[plan_checks.CheckResult]:
@@ -455,7 +462,7 @@ def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, patte
         q_ref = None if opts.reference_deg is None else np.radians(opts.reference_deg)
         try:
             plan = cplan.with_drift_checks(plan, opts.drift_check, q_ref, opts.drift_tol_rms_mm,
-                                           opts.drift_tol_max_mm, model)
+                                           opts.drift_tol_max_mm, model, nest_mm=opts.drift_nest_mm)
         except ValueError as exc:
             raise UserError(str(exc)) from None
     plan.checks = plan_checks.checks_json(plan_checks_of(model, plan, cs))
@@ -709,7 +716,7 @@ def _envelope_problems(plan: Plan, model: RobotModel, cs: CheckSetup | None) -> 
     if cs is None:
         return out
     box = q if cs.start_deg is None else np.concatenate([q, np.asarray(cs.start_deg)[None]])
-    if plan.drift:  # the reference pose of the drift checks is visited too
+    if plan.drift.get("q_deg") is not None:  # the reference pose of the drift checks is visited too
         box = np.concatenate([box, np.asarray(plan.drift["q_deg"], dtype=float)[None]])
     m = cs.envelope_margin_deg
     d_lo = np.maximum(box.min(axis=0) - m, np.degrees(model.lower_rad))
@@ -779,7 +786,8 @@ def summary(plan: Plan) -> dict:
                if est.get("smrs", 1) == 1 else "no SMR moves: three SMRs stay in their holders (--smr auto)"]
     if plan.drift:
         d = plan.drift
-        actions.append(f"{len(d['before_visits'])} reference visits (drift check every {d['every']}, "
+        what = f"nest at {d['nest_mm']} mm, " if "nest_mm" in d else ""
+        actions.append(f"{len(d['before_visits'])} reference visits ({what}drift check every {d['every']}, "
                        f"tolerance {d['tol_rms_mm']:g} mm RMS, {d['tol_max_mm']:g} mm max)")
     return {
         "robot": plan.robot["name"], "pattern": plan.pattern, "order": plan.order,

@@ -6,6 +6,7 @@ The CLI passes the prompt and the progress subscriber; tests and the demo call r
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -48,6 +49,7 @@ def run_session(
     meta: dict | None = None,
     confirm: Callable[[str], bool] | None = None,
     force: bool = False,
+    clock: Callable[[], float] | None = None,
 ) -> RunOutcome:
     """Run (or resume) the campaign of a session folder; every completed visit is on disk before the next.
 
@@ -57,17 +59,18 @@ def run_session(
     process (a second run is refused, naming the pid) and the plan is checked again: a plan edited after
     planning is refused, one whose checks fail (written with `plan --force`) runs only with force=True.
     Running on a session that already holds measurements needs resume=True; a complete one is not rerun.
+    clock: the engine's wall clock (every:M-min drift checks), time.time unless a test drives it.
     """
     folder = Path(folder)
     session = Session.create(folder, plan, **(meta or {})) if plan is not None else Session.open(folder)
     with session.hold():
         return _run_held(session, folder, robot_url, tracker_url, options or RunOptions(), resume, prompt,
-                         subscribers, cell, confirm, force)
+                         subscribers, cell, confirm, force, clock or time.time)
 
 
 def _run_held(session: Session, folder: Path, robot_url: str, tracker_url: str, options: RunOptions,
               resume: bool, prompt: Prompt | None, subscribers: tuple[Subscriber, ...], cell: Cell | None,
-              confirm: Callable[[str], bool] | None, force: bool) -> RunOutcome:
+              confirm: Callable[[str], bool] | None, force: bool, clock: Callable[[], float]) -> RunOutcome:
     rec = session.read()
     n_done = len(session.complete_poses(rec))
     if rec.state.measured and not resume:
@@ -80,6 +83,11 @@ def _run_held(session: Session, folder: Path, robot_url: str, tracker_url: str, 
                                                "poses measured; nothing to resume")
     p = session.plan
     forced = _check_plan(folder, p, force)
+    tracker = open_tracker(tracker_url, cell=cell)
+    if p.drift.get("nest_mm") is not None and not tracker.aims:
+        raise UserError(f"{folder}: the plan's drift checks measure a nest SMR (plan --drift-nest), which "
+                        f"{tracker_url} cannot aim at (it measures labelled holders): run it with an aiming "
+                        "tracker (tpi://HOST), or plan with --reference-pose")
     if resume:
         session.repair_torn_segments()  # every earlier segment a complete MCAP file before a new one
     model = _model(p)
@@ -91,7 +99,6 @@ def _run_held(session: Session, folder: Path, robot_url: str, tracker_url: str, 
     if n != p.n_joints:
         raise UserError(f"{folder}: the plan is for {p.robot.get('name')} ({p.n_joints} joints), "
                         f"{robot_url} is a {n}-joint robot")
-    tracker = open_tracker(tracker_url, cell=cell)
     with contextlib.ExitStack() as stack:
         stack.enter_context(robot)
         _check_model(folder, p, robot, robot_url)
@@ -106,7 +113,8 @@ def _run_held(session: Session, folder: Path, robot_url: str, tracker_url: str, 
                                calibration_mm=session.calibration_mm())
         session.meta.setdefault("segments", []).append(entry)
         session.save_meta()
-        engine = Engine(p, robot, tracker, (writer, *subscribers), options, rec.state, prompt, model)
+        engine = Engine(p, robot, tracker, (writer, *subscribers), options, rec.state, prompt, model,
+                        clock=clock)
         result: RunResult | None = None
         try:
             if resume and rec.segments:

@@ -43,6 +43,9 @@ def run(
     on_drift: Annotated[str, typer.Option(
         help="a drift check (plan --drift-check) out of tolerance: record (an event, go on) | pause (ask "
         "the operator: re-home, re-register) | stop (resume goes on)")] = "record",
+    aim_radius_mm: Annotated[float, typer.Option(
+        min=0.1, max=1000.0, help="an aiming tracker (tpi://) points its beam at each SMR where the plan's "
+        "tracker pose and the robot model put it, and searches this far about it")] = 25.0,
     json_out: Annotated[bool, JSON_OPT] = False,
 ) -> None:
     """Run the campaign of SESSION: move, settle, measure every pose; every completed pose is on disk.
@@ -79,7 +82,8 @@ def run(
     console = Console(stderr=True, soft_wrap=True)
     confirm = confirm_real_robot(yes, "run the campaign of " + str(session).replace("{", "{{")
                                  + " on the REAL robot at {host}? The arm moves on its own")
-    options = RunOptions(smr=smr, samples=samples, retries=retries, on_drift=on_drift)
+    options = RunOptions(smr=smr, samples=samples, retries=retries, on_drift=on_drift,
+                         aim_radius_mm=aim_radius_mm)
     with ProgressDisplay(console) as display:
         out = run_session(session, robot, tracker, plan=plan, options=options, resume=resume,
                           prompt=display.ask, subscribers=(display,), cell=in_process, meta=meta,

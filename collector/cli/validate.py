@@ -11,6 +11,18 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
+from collector.cli.plan import (
+    AccelOpt,
+    CellOpt,
+    ForceOpt,
+    JsonOpt,
+    OutOpt,
+    RobotOpt,
+    SamplesOpt,
+    SettleOpt,
+    SpeedOpt,
+    TrackerPoseOpt,
+)
 from collector.errors import UserError
 
 if TYPE_CHECKING:  # numpy is imported by the commands, not by `localcal --help`
@@ -95,9 +107,8 @@ def _parse(text: str | None, n: int, option: str, unit: str) -> np.ndarray | Non
 
 
 def cmd_plan(
-    out: Annotated[Path | None, typer.Option("-o", "--out", help="session folder for plan.json (created)")]
-    = None,
-    robot: Annotated[str, typer.Option(help="built-in robot model (ur10, ur10e, ur5e, kuka-lwr4p)")] = "",
+    out: OutOpt = None,
+    robot: RobotOpt = None,
     table: Annotated[Path | None, typer.Option(
         help="calibration table: its global registration places the cube, its corrector the joints")] = None,
     corrector: Annotated[str | None, typer.Option(help="the table's corrector (default: the table's own)")]
@@ -118,16 +129,14 @@ def cmd_plan(
     cycles: Annotated[int, typer.Option(min=1, max=1000, help="cycles (ISO 9283: 30)")] = 30,
     seed_deg: Annotated[str | None, typer.Option(
         help="joints 'q1,...' (deg) in the wanted configuration [default: that target's]")] = None,
-    cell: Annotated[Path | None, typer.Option(help="simulated cell TOML (tracker for the checks)")] = None,
-    tracker_pose: Annotated[str | None, typer.Option(
-        help="tracker frame in the robot base 'x,y,z,rx,ry,rz' (mm, deg) for the checks")] = None,
-    samples: Annotated[int, typer.Option(min=1, max=100000, help="tracker samples per SMR")] = 50,
-    speed_deg_s: Annotated[float, typer.Option(help="joint speed (capped by the robot guard)")] = 20.0,
-    accel_deg_s2: Annotated[float, typer.Option(help="joint acceleration (capped by the robot guard)")] \
-        = 40.0,
-    settle_s: Annotated[float, typer.Option(min=0.0, help="wait after each move")] = 0.3,
-    force: Annotated[bool, typer.Option("--force", help="write the plan although checks fail")] = False,
-    json_out: Annotated[bool, typer.Option("--json", help="print the summary as JSON, nothing else")] = False,
+    cell: CellOpt = None,
+    tracker_pose: TrackerPoseOpt = None,
+    samples: SamplesOpt = 50,
+    speed_deg_s: SpeedOpt = 20.0,
+    accel_deg_s2: AccelOpt = 40.0,
+    settle_s: SettleOpt = 0.3,
+    force: ForceOpt = False,
+    json_out: JsonOpt = False,
 ) -> None:
     """Plan the ISO 9283 test: P1-P5 on the cube's diagonal plane, --cycles cycles; SESSION/plan.json for
     `localcal run`."""

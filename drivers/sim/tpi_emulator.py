@@ -16,7 +16,8 @@ process measures what the UR simulator moved to:
 - 3D, not aimed: TPI has no notion of holders, so the emulator stands in for the operator who puts the
   beam on the SMR the campaign measures next: after every arm move it is on holder 1, and it goes on to the
   next holder after each successful measurement (1, 2, 3, then 1 again); a failed one stays on its SMR.
-  StartMeasurement averages round(lMeasTime x 200 Hz) samples of Cell.measure: the result is their mean and per-sample std, as FakeTracker gives.
+  StartMeasurement averages round(lMeasTime x 200 Hz) samples of Cell.measure: the result is their mean
+  and per-sample std, as FakeTracker gives.
 - 6DoF: a probe whose frame is the plate's end-effector frame (Cell.X): pose = Y^-1 T_flange X, from the
   true flange (hidden errors, compliance, repeatability), seen when the plate's holder-1 SMR is; noise
   per result: point_noise + sample_noise / sqrt(samples) on the position, angle_noise_deg on the rotation,
