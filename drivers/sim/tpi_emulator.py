@@ -11,8 +11,9 @@ process measures what the UR simulator moved to:
   FindReflector then locks onto the nearest reflector within the search radius (SetSearchParams; 5 mm
   until set) of that point, a plate SMR or the cell's nest SMR (Cell.locate), if its beam is clear; none
   there is "reflector not found" (FindReflector answered ES_RS_MeasurementStatusNotReady, ReflectorFound
-  clear) and StartMeasurement fails until a search succeeds. The lock holds through arm moves (a tracker
-  follows its SMR). The nest is measured with the tracker's noise and drift (Cell.measure_nest).
+  clear) and StartMeasurement fails until a search succeeds. The nest is measured with the tracker's
+  noise and drift (Cell.measure_nest). A StartMeasurement with no GoPosition since the previous one is
+  not aimed (below): someone else put the beam on an SMR.
 - 3D, not aimed: TPI has no notion of holders, so the emulator stands in for the operator who puts the
   beam on the SMR the campaign measures next: after every arm move it is on holder 1, and it goes on to the
   next holder after each successful measurement (1, 2, 3, then 1 again); a failed one stays on its SMR.
@@ -153,6 +154,7 @@ class TpiEmulator:
         self._aim: np.ndarray | None = None  # where the beam was last pointed; None: never (not aimed)
         self._locked: int | None = None  # the reflector the last search locked onto (holder 1..3 or NEST)
         self._lost = False  # the search after this aim finds nothing (lost@N)
+        self._aimed = False  # a GoPosition came since the last StartMeasurement: measure what it found
         serial = "".join(c for c in cell.config.identity.split(",")[-1] if c.isdigit())
         self.serial = int(serial or 1)
 
@@ -170,7 +172,7 @@ class TpiEmulator:
 
     def _beam_state(self) -> TrackerState:
         """Is the beam locked now (a probe: uses up no measurement rank)?"""
-        if self._aim is not None:
+        if self._aimed:
             return self._state_of(self._locked)
         return self.cell.measure(self._holder(), 1, rng=np.random.default_rng(0))[1]
 
@@ -262,7 +264,7 @@ class TpiEmulator:
         return Status.ALL_OK, self.weather, ()
 
     def _on_find_reflector(self, _args: tuple) -> tuple:
-        if self._aim is not None:  # search about where the beam points
+        if self._aimed and self._aim is not None:  # search about where the beam was pointed
             self.cell.wait_until_settled(30.0)
             found = None if self._lost else self.cell.locate(self._aim, self.search_radius_mm)
             self._locked = found if self._state_of(found) is TrackerState.OK else None
@@ -283,7 +285,7 @@ class TpiEmulator:
         point = np.array(args[:3], dtype=float)
         if not np.all(np.isfinite(point)):
             return Status.WRONG_PARAMETER1, (), ()
-        self._aim, self._locked = point, None  # the beam leaves the reflector it was on
+        self._aim, self._locked, self._aimed = point, None, True  # the beam leaves the one it was on
         self._lost = self.aims in self.faults.lost
         self.aims += 1
         return Status.ALL_OK, (), ()
@@ -343,7 +345,8 @@ class TpiEmulator:
         return Reply([wire.encode(p) for p in out], delay_s=delay, garbage=kind == "garbage", split=split)
 
     def _smr_result(self, k: int) -> tuple[SingleMeasResult | None, TrackerState]:
-        h = self._holder() if self._aim is None else self._locked
+        h = self._locked if self._aimed else self._holder()
+        self._aimed = False
         if h is None:
             return None, TrackerState.NOT_LOCKED
         samples, state = self.cell.measure_nest(k) if h == NEST else self.cell.measure(h, k)
