@@ -52,6 +52,11 @@ COMMANDS = [
     (CommandPacket(20, (20.0, 1013.25, 50.0)), h("24000000", "00000000", "14000000", D20, D1013_25, D50)),
     # SetReflector (40): id 3
     (CommandPacket(40, (3,)), h("10000000", "00000000", "28000000", "03000000")),
+    # GoPosition (55 = 0x37): x 1000, y -250.5, z 0.125 (mm, RHR), bUseADM 0: 12 + 24 + 4 = 40 bytes
+    (CommandPacket(55, (1000.0, -250.5, 0.125, 0)), h("28000000", "00000000", "37000000", D1000, DM250_5,
+                                                      D0_125, "00000000")),
+    # SetSearchParams (43 = 0x2b): dSearchRadius 20 mm, lTimeOut 5000 ms (0x1388): 12 + 8 + 4 = 24 bytes
+    (CommandPacket(43, (20.0, 5000)), h("18000000", "00000000", "2b000000", D20, "88130000")),
 ]
 FROM_TRACKER = [
     # BasicCommandRT: StartMeasurement (49) answered OK
