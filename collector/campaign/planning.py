@@ -20,6 +20,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -270,11 +271,12 @@ def resolve_setup(
         s.facing = s.facing if facing is None else facing
         s.info["plate"] = str(plate)
     if s.view is not None and (acceptance_deg is not None or link_radius_mm is not None):
-        v = s.view
-        acc = v.acceptance_half_angle_deg if acceptance_deg is None else acceptance_deg
-        rad = v.link_radius_mm if link_radius_mm is None else link_radius_mm
+        tv = s.view
+        acc = tv.acceptance_half_angle_deg if acceptance_deg is None else acceptance_deg
+        rad = tv.link_radius_mm if link_radius_mm is None else link_radius_mm
         try:
-            s.view = TrackerView(v.tracker_mm, acc, v.min_range_mm, v.max_range_mm, rad, v.los_clearance_mm)
+            s.view = TrackerView(tv.tracker_mm, acc, tv.min_range_mm, tv.max_range_mm, rad,
+                                 tv.los_clearance_mm)
         except ValueError as exc:
             raise UserError(f"--acceptance-deg/--link-radius-mm: {exc}") from None
     return s
@@ -326,7 +328,7 @@ class CheckSetup:
     @classmethod
     def from_json(cls, d: dict, n_joints: int, where: str = "check_setup") -> CheckSetup:
         """Read a plan's check_setup; anything missing or malformed is one ValueError line."""
-        def num(x: object, what: str, lo: float = 0.0) -> float:
+        def num(x: Any, what: str, lo: float = 0.0) -> float:  # checked here: any JSON value may come
             if not plan_checks._is_number(x) or x < lo:
                 raise InputError(f"{where}.{what} must be a number >= {lo:g}, got {x!r}")
             return float(x)
@@ -512,10 +514,12 @@ def sample_plan(
     o = Options(order=order, **({"smrs": 3} | opts))  # type: ignore[arg-type]  # opts: Options' own fields
     if o.start_deg is None and cfg.home_deg:
         o.start_deg = list(map(float, cfg.home_deg))
-    v = setup.view
-    strict = Setup(TrackerView(v.tracker_mm, max(v.acceptance_half_angle_deg - SELECTION_MARGIN_DEG, 1.0),
-                               v.min_range_mm, v.max_range_mm, v.link_radius_mm, v.los_clearance_mm),
-                   setup.holders_mm, setup.facing, planes=setup.planes)
+    v, holders = setup.view, setup.holders_mm
+    if holders is None:
+        raise UserError("sampling targets needs the plate's holders (give --cell or --plate)")
+    strict_view = TrackerView(v.tracker_mm, max(v.acceptance_half_angle_deg - SELECTION_MARGIN_DEG, 1.0),
+                              v.min_range_mm, v.max_range_mm, v.link_radius_mm, v.los_clearance_mm)
+    strict = Setup(strict_view, holders, setup.facing, planes=setup.planes)
     cs = CheckSetup.of(strict, o.capped())
     rng = np.random.default_rng(seed)
     fixed = (2,) if model.n_joints == 7 else ()
@@ -528,9 +532,9 @@ def sample_plan(
     for _ in range(max_rounds):
         if len(found) < n_targets:
             try:
-                cand = cplan.sample_targets(model, v.tracker_mm, setup.holders_mm, max(4 * n_targets, 64),
+                cand = cplan.sample_targets(model, v.tracker_mm, holders, max(4 * n_targets, 64),
                                             rng, margin_rad=margin, fixed_joints=fixed,
-                                            max_view_deg=strict.view.acceptance_half_angle_deg)
+                                            max_view_deg=strict_view.acceptance_half_angle_deg)
             except ValueError as exc:
                 raise UserError(str(exc)) from None
             cand = cand[_cheap_pass(model, cand, offs, cs)]
@@ -731,9 +735,10 @@ def _envelope_problems(plan: Plan, model: RobotModel, cs: CheckSetup | None) -> 
 def _cheap_pass(model: RobotModel, targets_rad: np.ndarray, offs: np.ndarray, cs: CheckSetup) -> np.ndarray:
     """(K,) targets whose poses pass the cheap checks (visibility, planes): the rest need no path checks."""
     q, _, _ = cplan.joint_plan(targets_rad, offs)
-    res = [plan_checks.check_planes(model, q, cs.planes, cs.link_radius_mm, cs.holders_mm),
-           *plan_checks.check_visibility(cs.view, model, q, cs.holders_mm, cs.facing)]
-    return ~plan_checks.failed(res).reshape(len(targets_rad), -1).any(axis=1)
+    res = [plan_checks.check_planes(model, q, cs.planes, cs.link_radius_mm, cs.holders_mm)]
+    if cs.view is not None and cs.holders_mm is not None:
+        res += plan_checks.check_visibility(cs.view, model, q, cs.holders_mm, cs.facing)
+    return np.asarray(~plan_checks.failed(res).reshape(len(targets_rad), -1).any(axis=1), dtype=bool)
 
 
 def _bad_moves_between(model: RobotModel, targets_rad: np.ndarray, offs: np.ndarray, o: Options,

@@ -105,11 +105,12 @@ def _run_held(session: Session, folder: Path, robot_url: str, tracker_url: str, 
         stack.enter_context(tracker)
         identity = _identity(tracker)
         path = session.next_segment_path()
-        entry = {"file": path.name, "started_utc": utc_now(), "stopped_utc": None, "stop_reason": None,
+        entry: dict[str, object] = {
+                 "file": path.name, "started_utc": utc_now(), "stopped_utc": None, "stop_reason": None,
                  "robot_url": robot_url, **_controller(robot), "tracker_url": tracker_url,
                  "tracker_identity": identity,
                  "smr": options.smr, "resume": bool(resume), "forced_checks": "; ".join(forced) or None}
-        writer = SegmentWriter(path, {k: v for k, v in entry.items() if v is not None}, plan=p,
+        writer = SegmentWriter(path, {k: str(v) for k, v in entry.items() if v is not None}, plan=p,
                                calibration_mm=session.calibration_mm())
         session.meta.setdefault("segments", []).append(entry)
         session.save_meta()

@@ -110,24 +110,24 @@ def cmd_plan(
     from collector.services import offline
     from collector.services.planning import PlanRequest, plan_campaign
 
-    out = plan_campaign(PlanRequest(**given))
-    for w in out.warnings:
+    result = plan_campaign(PlanRequest(**given))
+    for w in result.warnings:
         typer.echo(f"localcal: warning: {w}", err=True)
-    for n in out.notes:
+    for n in result.notes:
         typer.echo(f"localcal: note: {n}", err=True)
     if json_out:
-        typer.echo(offline.to_json(out.summary))
+        typer.echo(offline.to_json(result.summary))
     else:
         from collector.campaign import planning
 
-        for line in planning.summary_lines(out.summary):
+        for line in planning.summary_lines(result.summary):
             typer.echo(line)
-        if out.written is not None:
-            forced = " (checks failed, recorded in the plan: --force)" if out.failures else ""
-            typer.echo(f"wrote {out.written}{forced}")
-    if out.failures and not force:
+        if result.written is not None:
+            forced = " (checks failed, recorded in the plan: --force)" if result.failures else ""
+            typer.echo(f"wrote {result.written}{forced}")
+    if result.failures and not force:
         raise UserError("plan checks failed, nothing written (--force writes it anyway): "
-                        + " | ".join(out.failures))
+                        + " | ".join(result.failures))
 
 
 def cmd_teach(

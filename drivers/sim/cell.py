@@ -67,6 +67,7 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -164,7 +165,7 @@ class CellConfig:
                 ok = isinstance(value, int) and not isinstance(value, bool)
             elif isinstance(default, float):
                 ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-                value = float(value) if ok else value
+                value = float(value) if isinstance(value, (int, float)) and ok else value
             else:
                 ok = isinstance(value, list)
             if not ok:
@@ -188,7 +189,7 @@ class CellConfig:
             need(bool(np.all(np.isfinite(values))), f"{_key(name)} must hold numbers only")
         need(self.seed >= 0, f"seed must be >= 0, got {self.seed}")
         need(np.shape(self.holders_mm) == (3, 3), f"holders_mm must be 3 [x, y, z] points: {self.holders_mm}")
-        need(len(self.smr_facing) == 3 and np.linalg.norm(self.smr_facing) > 0, "bad smr_facing")
+        need(len(self.smr_facing) == 3 and bool(np.linalg.norm(self.smr_facing) > 0), "bad smr_facing")
         need(len(self.tracker_position_mm) == 3, "tracker position_mm must be [x, y, z]")
         need(len(self.tracker_rpy_deg) == 3, "tracker rpy_deg must be [roll, pitch, yaw]")
         need(len(self.drift_mm_per_h) == 3, "[tracker] drift_mm_per_h must be [x, y, z] (mm per hour)")
@@ -217,8 +218,8 @@ class CellConfig:
             if k not in (0, n):
                 raise InputError(f"{source}: [robot] {name} has {k} values, the {self.model} has {n} joints")
 
-    def replace(self, **changes: object) -> CellConfig:
-        """A copy with some fields changed (validated)."""
+    def replace(self, **changes: Any) -> CellConfig:
+        """A copy with some fields changed (validated: the values are the caller's, checked here)."""
         cfg = dataclasses.replace(self, **changes)
         cfg.validate("replace()")
         cfg.check_robot("replace()")

@@ -43,7 +43,9 @@ import math
 import select
 import socket
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -68,6 +70,7 @@ GARBAGE = b"\xff\xff\xff\xffHTTP/1.1 400 not a tracker\r\n"  # size field -1: ne
 REFLECTORS = {1: (5, "RRR 1.5in", 0.0), 2: (6, "RRR 0.5in", 0.0), 3: (1, "CCR 7/8in", 0.0)}
 SSC_UNITS, SSC_COORDINATES, SSC_MODE, SSC_REFLECTOR, SSC_ENVIRONMENT = 6, 12, 17, 7, 2
 SAMPLE_RATE_HZ = 200.0
+Handler = Callable[["TpiEmulator", tuple[Any, ...]], tuple[Any, ...]]  # (status, values, events)
 log = logging.getLogger("localcal.tpi_emulator")
 
 
@@ -293,7 +296,7 @@ class TpiEmulator:
     def _on_birdbath(self, _args: tuple) -> tuple:
         return Status.ALL_OK, (), ()
 
-    _HANDLERS = {
+    _HANDLERS: ClassVar[dict[int, Handler]] = {
         Cmd.GET_SYSTEM_STATUS: _on_system_status, Cmd.GET_MEASUREMENT_STATUS_INFO: _on_status_info,
         Cmd.GET_TRACKER_STATUS: _on_tracker_status, Cmd.INITIALIZE: _on_initialize, Cmd.SET_UNITS: _on_units,
         Cmd.SET_COORDINATE_SYSTEM_TYPE: _on_coordinates, Cmd.SET_MEASUREMENT_MODE: _on_mode,
@@ -328,19 +331,21 @@ class TpiEmulator:
             return Reply([wire.encode(CommandAnswer(cmd, Status.TRACKER_NOT_INITIALIZED))], split=split)
         delay = self.meas_ms / 1000.0 * self.cell.config.time_scale
         k = max(1, round(self.meas_ms * SAMPLE_RATE_HZ / 1000.0))
+        result: SingleMeasResult | ProbeStationaryResult | None
         if kind == "beam":
             result, state = None, TrackerState.BEAM_BROKEN
         elif self.mode == wire.MODE_6D_STATIONARY:
             result, state = self._probe_result(k)
         else:
             result, state = self._smr_result(k)
-        if state is TrackerState.NOT_LOCKED:
+        out: list[wire.Packet]
+        if result is not None and state is TrackerState.OK:
+            out = [CommandAnswer(cmd, Status.ALL_OK), result]
+        elif state in (TrackerState.NOT_LOCKED, TrackerState.OK):
             out = [CommandAnswer(cmd, Status.NO_STATIONARY_RESULT)]
-        elif state is not TrackerState.OK:  # beam broken, blocked or out of range: the unsolicited error
+        else:  # beam broken, blocked or out of range: the unsolicited error
             out = [CommandAnswer(cmd, Status.ALL_OK), StatusChange(wire.SSC_MEAS_NOT_READY),
                    ErrorPacket(cmd, Status.MEASUREMENT_STATUS_NOT_READY)]
-        else:
-            out = [CommandAnswer(cmd, Status.ALL_OK), result]
         log.info("StartMeasurement %d: %s", n, state.value)
         return Reply([wire.encode(p) for p in out], delay_s=delay, garbage=kind == "garbage", split=split)
 
@@ -400,14 +405,14 @@ def matrix_quaternion(R: np.ndarray) -> np.ndarray:
     i = int(np.argmax(cands))
     s = 2.0 * math.sqrt(cands[i])
     if i == 0:
-        q = [s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+        v = [s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
     elif i == 1:
-        q = [(m[2, 1] - m[1, 2]) / s, s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+        v = [(m[2, 1] - m[1, 2]) / s, s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
     elif i == 2:
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s]
+        v = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s]
     else:
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4]
-    q = np.array(q)
+        v = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4]
+    q = np.array(v)
     return -q if q[0] < 0 else q
 
 

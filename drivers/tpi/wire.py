@@ -10,7 +10,6 @@ packet is depends on the direction, so decoding takes `from_tracker`.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import struct
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -272,8 +271,10 @@ FIXED: dict[DataType, type[Fixed]] = {c.KIND: c for c in (ErrorPacket, StatusCha
                                                           ProbeStationaryResult, ReflectorPos)}
 
 
-@functools.cache
-def _layout(cls: type[Fixed]) -> tuple[struct.Struct, tuple[tuple[str, int], ...]]:
+Layout = tuple[struct.Struct, tuple[tuple[str, int], ...]]
+
+
+def _layout(cls: type[Fixed]) -> Layout:
     """The struct of a fixed packet's body and its fields as (name, count; 0 = a scalar), from the fields."""
     fs = dataclasses.fields(cls)
     codes = [f.metadata["fmt"] for f in fs]
@@ -281,8 +282,11 @@ def _layout(cls: type[Fixed]) -> tuple[struct.Struct, tuple[tuple[str, int], ...
     return struct.Struct("<" + "".join(codes)), counts
 
 
+_LAYOUTS: dict[type, Layout] = {cls: _layout(cls) for cls in FIXED.values()}
+
+
 def _pack_fixed(p: Fixed) -> bytes:
-    body, names = _layout(type(p))
+    body, names = _LAYOUTS[type(p)]
     flat: list[Any] = []
     for name, count in names:
         value = getattr(p, name)
@@ -291,7 +295,7 @@ def _pack_fixed(p: Fixed) -> bytes:
 
 
 def _unpack_fixed(cls: type[Fixed], body: bytes) -> Fixed:
-    fmt, names = _layout(cls)
+    fmt, names = _LAYOUTS[cls]
     flat = fmt.unpack(body)
     values: dict[str, Any] = {}
     at = 0
@@ -301,7 +305,7 @@ def _unpack_fixed(cls: type[Fixed], body: bytes) -> Fixed:
     return cls(**values)
 
 
-_FIXED_SIZE = {kind: HEADER.size + _layout(cls)[0].size for kind, cls in FIXED.items()}
+_FIXED_SIZE = {kind: HEADER.size + _LAYOUTS[cls][0].size for kind, cls in FIXED.items()}
 
 
 def _pack(kind: int, body: bytes) -> bytes:
