@@ -47,7 +47,12 @@ def test_drift_every_parses(text: str, want: tuple) -> None:
                                   ["--drift-check", "every:1-targets", "--reference-pose", "1,2"],
                                   ["--drift-check", "every:1-targets", "--smr", "manual"],
                                   ["--drift-check", "every:1-targets", "--drift-tol-mm", "0,0.1"],
-                                  ["--drift-check", "every:1-targets", "--reference-pose", "0,-90,0,0,0,0"]])
+                                  ["--drift-check", "every:1-targets", "--reference-pose", "0,-90,0,0,0,0"],
+                                  ["--drift-nest", "600,0,-300"],
+                                  ["--drift-check", "every:1-targets", "--drift-nest", "600,0"],
+                                  ["--drift-check", "every:1-targets", "--drift-nest", "600,0,-300",
+                                   "--reference-pose", "0,-90,0,0,0,0"],
+                                  ["--drift-check", "every:1-targets", "--drift-nest", "0,0,0"]])
 def test_bad_drift_options_are_one_line(argv: list[str], capsys: pytest.CaptureFixture) -> None:
     code, _, err = run(["plan", "--sample-targets", "1", "--dry-run", *argv], capsys)
     assert code != 0 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err

@@ -58,6 +58,20 @@ def test_the_emulator_locks_only_onto_a_reflector_within_the_search_radius() -> 
     assert cell.locate(truth[1] + 50.0, 25.0) is None
 
 
+def test_the_serial_tracker_accepts_and_ignores_an_aim() -> None:
+    from drivers.serial_tracker import SerialTracker
+    from drivers.sim import tracker_emulator
+
+    cell = Cell(CellConfig.default())
+    cell.set_joints(sample_plan(cell.config, 1, 4, samples=2).q_rad[0])
+    url = tracker_emulator.bind("aim-ignored", tracker_emulator.TrackerEmulator(cell))
+    with SerialTracker(url, timeout_s=0.5) as t:
+        assert not t.aims
+        far = Aim(np.array([1e4, 0.0, 0.0]), 1.0)  # nowhere near an SMR: a labelled holder is measured
+        m = t.measure(2, 10, far)
+    assert np.linalg.norm(m.point_mm - cell.reflectors_mm()[2]) < 0.3
+
+
 def _clocked_engine(plan: object, cell: Cell, state: CampaignState, now: list[float],
                     stop_after: int | None = None) -> Engine:
     """An engine on the aiming fakes whose clock advances 50 s with every visit done (a checkpoint)."""
@@ -98,7 +112,7 @@ def test_every_m_min_checks_come_by_the_run_clock_and_at_once_after_an_overdue_r
 
 
 def test_a_nest_needs_an_aiming_tracker_and_catches_a_drifting_one_without_moving_the_robot(
-        tmp_path: Path) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     rate = np.array([30.0, -20.0, 10.0])  # mm/h; simulated time runs with the moves (time_scale 0)
     cfg = CellConfig.default().replace(nest_mm=NEST_MM, drift_mm_per_h=rate.tolist())
     plan = sample_plan(cfg, 2, 5, samples=2, settle_s=0.0, drift_check="every:1-targets",
@@ -107,6 +121,8 @@ def test_a_nest_needs_an_aiming_tracker_and_catches_a_drifting_one_without_movin
     with pytest.raises(UserError, match="nest SMR .*cannot aim"):
         run_session(tmp_path / "serial", "fake", "fake", plan=plan, cell=Cell(cfg))
     assert not list((tmp_path / "serial").glob("segment-*"))  # refused before anything was opened
+    code, _, err = run(["run", str(tmp_path / "serial"), "--robot", "fake", "--tracker", "fake"], capsys)
+    assert code == 2 and "cannot aim at" in err and len(err.strip().splitlines()) == 1, err  # bad input
     cell = Cell(cfg)
     out = run_session(tmp_path / "s", "fake", "fake://?aim=1", plan=plan, cell=cell)
     assert out.result.finished and out.result.poses_complete == plan.n_poses
