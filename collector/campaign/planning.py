@@ -792,8 +792,11 @@ def summary(plan: Plan) -> dict:
     if plan.drift:
         d = plan.drift
         what = f"nest at {d['nest_mm']} mm, " if "nest_mm" in d else ""
-        actions.append(f"{len(d['before_visits'])} reference visits ({what}drift check every {d['every']}, "
-                       f"tolerance {d['tol_rms_mm']:g} mm RMS, {d['tol_max_mm']:g} mm max)")
+        timed = str(d["every"]).endswith("-min")
+        every = f"{str(d['every']).removesuffix('-min')} min of run time" if timed else d["every"]
+        actions.append(f"{'about ' if timed else ''}{len(d['before_visits'])} reference visits ({what}drift "
+                       f"check every {every}, tolerance {d['tol_rms_mm']:g} mm RMS, {d['tol_max_mm']:g} mm "
+                       "max)")
     return {
         "robot": plan.robot["name"], "pattern": plan.pattern, "order": plan.order,
         "probe": "6dof" if plan.sixdof else "3d", **({"tool_mm": plan.probe["tool_mm"]}
