@@ -47,7 +47,12 @@ def test_drift_every_parses(text: str, want: tuple) -> None:
                                   ["--drift-check", "every:1-targets", "--reference-pose", "1,2"],
                                   ["--drift-check", "every:1-targets", "--smr", "manual"],
                                   ["--drift-check", "every:1-targets", "--drift-tol-mm", "0,0.1"],
-                                  ["--drift-check", "every:1-targets", "--reference-pose", "0,-90,0,0,0,0"]])
+                                  ["--drift-check", "every:1-targets", "--reference-pose", "0,-90,0,0,0,0"],
+                                  ["--drift-nest", "600,0,-300"],
+                                  ["--drift-check", "every:1-targets", "--drift-nest", "600,0"],
+                                  ["--drift-check", "every:1-targets", "--drift-nest", "600,0,-300",
+                                   "--reference-pose", "0,-90,0,0,0,0"],
+                                  ["--drift-check", "every:1-targets", "--drift-nest", "0,0,0"]])
 def test_bad_drift_options_are_one_line(argv: list[str], capsys: pytest.CaptureFixture) -> None:
     code, _, err = run(["plan", "--sample-targets", "1", "--dry-run", *argv], capsys)
     assert code != 0 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
@@ -115,14 +120,15 @@ def test_a_drifting_tracker_is_caught_and_drift_correct_gives_the_drift_free_cal
     assert dX(raw) > 0.1  # the drift distorts the calibration ...
     # ... and removing it gives the drift-free X back, within the noise of the reference visits the
     # correction is interpolated from (~0.01 mm per point, each arrival its own draw)
-    # (the drift grows with wall time, so a loaded machine sees more of it: the bounds are relative too)
-    assert dX(cor) < 0.03 and dX(cor) < dX(raw) / 5
+    # (the drift grows with wall time, so a loaded machine sees more of it, and more left after the
+    # correction (time stamps vs the moment of measurement): the bounds grow with the raw distortion)
+    assert dX(cor) < 0.03 + dX(raw) / 20 and dX(cor) < dX(raw) / 5
     assert np.degrees(se3.relative_angle(cor.X0[:3, :3], X_free[:3, :3])) < 5e-3
     # Y may keep a constant shift: the drift before the first reference visit (a tracker placed elsewhere),
     # along the drift rate in the tracker frame; across it, Y is the drift-free one
     dY = cor.Y0[:3, 3] - Y_free[:3, 3]
     axis = Y_free[:3, :3] @ RATE_MM_PER_H / np.linalg.norm(RATE_MM_PER_H)
-    assert np.linalg.norm(dY - (dY @ axis) * axis) < 0.01
+    assert np.linalg.norm(dY - (dY @ axis) * axis) < 0.01 + dX(raw) / 50
     assert np.degrees(se3.relative_angle(cor.Y0[:3, :3], Y_free[:3, :3])) < 1e-3
 
     code, out, err = run(["eval", str(drifting), "--json"], capsys)

@@ -20,6 +20,7 @@ import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -34,7 +35,7 @@ from collector.errors import UserError
 from collector.formats import numbers, tables, text_files, vectors
 from collector.formats import plate as plate_files
 from drivers.base import MotionLimits, Robot
-from drivers.sim.cell import CellConfig
+from drivers.sim.cell import CellConfig, rpy_matrix
 
 PATTERN_DIR = Path(__file__).resolve().parent.parent / "formats" / "presets" / "patterns"
 _CAPS = MotionLimits(np.zeros(1), np.zeros(1))  # the guard's default speed/acceleration caps
@@ -77,6 +78,7 @@ class Options:
     tool_mm: list[float] | None = None  # 6dof: probe frame -> end-effector frame [x, y, z, rx, ry, rz deg]
     drift_check: str | None = None  # every:N-targets | every:M-min
     reference_deg: list[float] | None = None  # the drift checks' reference pose (default: the first pose)
+    drift_nest_mm: list[float] | None = None  # or a fixed nest SMR (tracker frame): no motion for it
     drift_tol_rms_mm: float = cplan.DRIFT_TOL_RMS_MM
     drift_tol_max_mm: float = cplan.DRIFT_TOL_MAX_MM
     warnings: list[str] = field(default_factory=list)
@@ -113,9 +115,12 @@ class Options:
                 cplan.parse_drift_every(self.drift_check)
             except ValueError as exc:
                 raise UserError(str(exc)) from None
-            if self.probe == "3d" and self.smrs == 1:
+            if self.probe == "3d" and self.smrs == 1 and self.drift_nest_mm is None:
                 raise UserError("drift checks re-measure the three SMRs at the reference pose: they need "
-                                "--smr auto (or --probe 6dof)")
+                                "--smr auto (or --probe 6dof, or a nest: --drift-nest)")
+        if self.drift_nest_mm is not None and (self.drift_check is None or self.reference_deg is not None):
+            raise UserError("--drift-nest is the drift checks' reference: give it with --drift-check, "
+                            "instead of --reference-pose")
         if not (self.drift_tol_rms_mm > 0 and self.drift_tol_max_mm > 0):
             raise UserError("--drift-tol-mm must be > 0")
         return self
@@ -233,8 +238,11 @@ def setup_from_cell(cfg: CellConfig, source: str = "cell") -> Setup:
         if pl.height_mm(view.tracker_mm) <= 0:
             raise UserError(f"{source}: the tracker at {view.tracker_mm.tolist()} mm is behind plane "
                             f"{pl.name!r}: its normal must point to the robot's (and the tracker's) side")
+    R = rpy_matrix(np.radians(cfg.tracker_rpy_deg))  # the tracker pose as --tracker-pose gives it
+    pose = [*map(float, cfg.tracker_position_mm), *np.degrees(se3.rotvec_of(R)).tolist()]
     return Setup(view, np.asarray(cfg.holders_mm, dtype=float), np.asarray(cfg.smr_facing, dtype=float),
-                 {"cell": source, "tracker_position_mm": list(map(float, cfg.tracker_position_mm))}, planes)
+                 {"cell": source, "tracker_position_mm": list(map(float, cfg.tracker_position_mm)),
+                  "tracker_pose": pose}, planes)
 
 
 def resolve_setup(
@@ -263,11 +271,12 @@ def resolve_setup(
         s.facing = s.facing if facing is None else facing
         s.info["plate"] = str(plate)
     if s.view is not None and (acceptance_deg is not None or link_radius_mm is not None):
-        v = s.view
-        acc = v.acceptance_half_angle_deg if acceptance_deg is None else acceptance_deg
-        rad = v.link_radius_mm if link_radius_mm is None else link_radius_mm
+        tv = s.view
+        acc = tv.acceptance_half_angle_deg if acceptance_deg is None else acceptance_deg
+        rad = tv.link_radius_mm if link_radius_mm is None else link_radius_mm
         try:
-            s.view = TrackerView(v.tracker_mm, acc, v.min_range_mm, v.max_range_mm, rad, v.los_clearance_mm)
+            s.view = TrackerView(tv.tracker_mm, acc, tv.min_range_mm, tv.max_range_mm, rad,
+                                 tv.los_clearance_mm)
         except ValueError as exc:
             raise UserError(f"--acceptance-deg/--link-radius-mm: {exc}") from None
     return s
@@ -319,7 +328,7 @@ class CheckSetup:
     @classmethod
     def from_json(cls, d: dict, n_joints: int, where: str = "check_setup") -> CheckSetup:
         """Read a plan's check_setup; anything missing or malformed is one ValueError line."""
-        def num(x: object, what: str, lo: float = 0.0) -> float:
+        def num(x: Any, what: str, lo: float = 0.0) -> float:  # checked here: any JSON value may come
             if not plan_checks._is_number(x) or x < lo:
                 raise InputError(f"{where}.{what} must be a number >= {lo:g}, got {x!r}")
             return float(x)
@@ -388,7 +397,7 @@ def plan_checks_of(model: RobotModel, plan: Plan, cs: CheckSetup) -> list[plan_c
     k = np.array([index[int(t)] for t in plan.target])
     results = checks_for(model, plan.target_q_rad, plan.offsets_rad, plan.q_rad, k, plan.fiducial, cs,
                          plan.target_id, plan.visit_pose)
-    return results + (reference_checks(model, plan, cs) if plan.drift else [])
+    return results + (reference_checks(model, plan, cs) if plan.drift.get("q_deg") is not None else [])
 
 
 def reference_checks(model: RobotModel, plan: Plan, cs: CheckSetup) -> list[plan_checks.CheckResult]:
@@ -455,7 +464,7 @@ def make_plan(model: RobotModel, ids: np.ndarray, targets_rad: np.ndarray, patte
         q_ref = None if opts.reference_deg is None else np.radians(opts.reference_deg)
         try:
             plan = cplan.with_drift_checks(plan, opts.drift_check, q_ref, opts.drift_tol_rms_mm,
-                                           opts.drift_tol_max_mm, model)
+                                           opts.drift_tol_max_mm, model, nest_mm=opts.drift_nest_mm)
         except ValueError as exc:
             raise UserError(str(exc)) from None
     plan.checks = plan_checks.checks_json(plan_checks_of(model, plan, cs))
@@ -505,10 +514,12 @@ def sample_plan(
     o = Options(order=order, **({"smrs": 3} | opts))  # type: ignore[arg-type]  # opts: Options' own fields
     if o.start_deg is None and cfg.home_deg:
         o.start_deg = list(map(float, cfg.home_deg))
-    v = setup.view
-    strict = Setup(TrackerView(v.tracker_mm, max(v.acceptance_half_angle_deg - SELECTION_MARGIN_DEG, 1.0),
-                               v.min_range_mm, v.max_range_mm, v.link_radius_mm, v.los_clearance_mm),
-                   setup.holders_mm, setup.facing, planes=setup.planes)
+    v, holders = setup.view, setup.holders_mm
+    if holders is None:
+        raise UserError("sampling targets needs the plate's holders (give --cell or --plate)")
+    strict_view = TrackerView(v.tracker_mm, max(v.acceptance_half_angle_deg - SELECTION_MARGIN_DEG, 1.0),
+                              v.min_range_mm, v.max_range_mm, v.link_radius_mm, v.los_clearance_mm)
+    strict = Setup(strict_view, holders, setup.facing, planes=setup.planes)
     cs = CheckSetup.of(strict, o.capped())
     rng = np.random.default_rng(seed)
     fixed = (2,) if model.n_joints == 7 else ()
@@ -521,9 +532,9 @@ def sample_plan(
     for _ in range(max_rounds):
         if len(found) < n_targets:
             try:
-                cand = cplan.sample_targets(model, v.tracker_mm, setup.holders_mm, max(4 * n_targets, 64),
+                cand = cplan.sample_targets(model, v.tracker_mm, holders, max(4 * n_targets, 64),
                                             rng, margin_rad=margin, fixed_joints=fixed,
-                                            max_view_deg=strict.view.acceptance_half_angle_deg)
+                                            max_view_deg=strict_view.acceptance_half_angle_deg)
             except ValueError as exc:
                 raise UserError(str(exc)) from None
             cand = cand[_cheap_pass(model, cand, offs, cs)]
@@ -709,7 +720,7 @@ def _envelope_problems(plan: Plan, model: RobotModel, cs: CheckSetup | None) -> 
     if cs is None:
         return out
     box = q if cs.start_deg is None else np.concatenate([q, np.asarray(cs.start_deg)[None]])
-    if plan.drift:  # the reference pose of the drift checks is visited too
+    if plan.drift.get("q_deg") is not None:  # the reference pose of the drift checks is visited too
         box = np.concatenate([box, np.asarray(plan.drift["q_deg"], dtype=float)[None]])
     m = cs.envelope_margin_deg
     d_lo = np.maximum(box.min(axis=0) - m, np.degrees(model.lower_rad))
@@ -724,9 +735,10 @@ def _envelope_problems(plan: Plan, model: RobotModel, cs: CheckSetup | None) -> 
 def _cheap_pass(model: RobotModel, targets_rad: np.ndarray, offs: np.ndarray, cs: CheckSetup) -> np.ndarray:
     """(K,) targets whose poses pass the cheap checks (visibility, planes): the rest need no path checks."""
     q, _, _ = cplan.joint_plan(targets_rad, offs)
-    res = [plan_checks.check_planes(model, q, cs.planes, cs.link_radius_mm, cs.holders_mm),
-           *plan_checks.check_visibility(cs.view, model, q, cs.holders_mm, cs.facing)]
-    return ~plan_checks.failed(res).reshape(len(targets_rad), -1).any(axis=1)
+    res = [plan_checks.check_planes(model, q, cs.planes, cs.link_radius_mm, cs.holders_mm)]
+    if cs.view is not None and cs.holders_mm is not None:
+        res += plan_checks.check_visibility(cs.view, model, q, cs.holders_mm, cs.facing)
+    return np.asarray(~plan_checks.failed(res).reshape(len(targets_rad), -1).any(axis=1), dtype=bool)
 
 
 def _bad_moves_between(model: RobotModel, targets_rad: np.ndarray, offs: np.ndarray, o: Options,
@@ -779,8 +791,12 @@ def summary(plan: Plan) -> dict:
                if est.get("smrs", 1) == 1 else "no SMR moves: three SMRs stay in their holders (--smr auto)"]
     if plan.drift:
         d = plan.drift
-        actions.append(f"{len(d['before_visits'])} reference visits (drift check every {d['every']}, "
-                       f"tolerance {d['tol_rms_mm']:g} mm RMS, {d['tol_max_mm']:g} mm max)")
+        what = f"nest at {d['nest_mm']} mm, " if "nest_mm" in d else ""
+        timed = str(d["every"]).endswith("-min")
+        every = f"{str(d['every']).removesuffix('-min')} min of run time" if timed else d["every"]
+        actions.append(f"{'about ' if timed else ''}{len(d['before_visits'])} reference visits ({what}drift "
+                       f"check every {every}, tolerance {d['tol_rms_mm']:g} mm RMS, {d['tol_max_mm']:g} mm "
+                       "max)")
     return {
         "robot": plan.robot["name"], "pattern": plan.pattern, "order": plan.order,
         "probe": "6dof" if plan.sixdof else "3d", **({"tool_mm": plan.probe["tool_mm"]}

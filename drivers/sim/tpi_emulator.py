@@ -7,11 +7,18 @@ goes away (or is dropped) the next one is served.
 
 Physics come from drivers.sim.cell.Cell, shared with `localcal sim ur` through --state FILE, so a separate
 process measures what the UR simulator moved to:
-- 3D: the beam is on one plate SMR. TPI has no notion of holders, so the emulator stands in for the
-  operator (or the cell's own aiming) who puts the beam on the SMR the campaign measures next: after every
-  arm move it is on holder 1, and it goes on to the next holder after each successful measurement (1, 2,
-  3, then 1 again); a failed one stays on its SMR. StartMeasurement averages round(lMeasTime x 200 Hz)
-  samples of Cell.measure: the result is their mean and per-sample std, as FakeTracker gives.
+- 3D, aimed (a client that sends GoPosition): GoPosition points the beam at a point (tracker frame, mm);
+  FindReflector then locks onto the nearest reflector within the search radius (SetSearchParams; 5 mm
+  until set) of that point, a plate SMR or the cell's nest SMR (Cell.locate), if its beam is clear; none
+  there is "reflector not found" (FindReflector answered ES_RS_MeasurementStatusNotReady, ReflectorFound
+  clear) and StartMeasurement fails until a search succeeds. The nest is measured with the tracker's
+  noise and drift (Cell.measure_nest). A StartMeasurement with no GoPosition since the previous one is
+  not aimed (below): someone else put the beam on an SMR.
+- 3D, not aimed: TPI has no notion of holders, so the emulator stands in for the operator who puts the
+  beam on the SMR the campaign measures next: after every arm move it is on holder 1, and it goes on to the
+  next holder after each successful measurement (1, 2, 3, then 1 again); a failed one stays on its SMR.
+  StartMeasurement averages round(lMeasTime x 200 Hz) samples of Cell.measure: the result is their mean
+  and per-sample std, as FakeTracker gives.
 - 6DoF: a probe whose frame is the plate's end-effector frame (Cell.X): pose = Y^-1 T_flange X, from the
   true flange (hidden errors, compliance, repeatability), seen when the plate's holder-1 SMR is; noise
   per result: point_noise + sample_noise / sqrt(samples) on the position, angle_noise_deg on the rotation,
@@ -19,7 +26,9 @@ process measures what the UR simulator moved to:
 - the weather: 20 C, 1013.25 mbar, 50 %RH until SetEnvironmentParams changes it.
 
 Faults (`--faults`, parse_faults): KIND@N acts on the N-th StartMeasurement (0-based, counted over the
-emulator's life); `split` alone splits every packet sent. Kinds: beam (beam broken: an error packet
+emulator's life), except lost@N, which acts on the N-th GoPosition: the search after it finds nothing (the
+SMR is not where it was aimed: knocked off its holder, or a wrong prediction); `split` alone splits every
+packet sent. Kinds: beam (beam broken: an error packet
 instead of the result), error (the command answered ES_RS_CommunicationWithSensorFailed), stall (never
 answered), drop (the connection closed instead of answering), garbage (non-TPI bytes before the answer),
 split (every packet of the answer sent in pieces, 15 ms apart).
@@ -34,14 +43,16 @@ import math
 import select
 import socket
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any, ClassVar
 
 import numpy as np
 
 from calib import se3
 from calib.errors import InputError
 from drivers.base import TrackerState
-from drivers.sim.cell import Cell, move_key
+from drivers.sim.cell import NEST, Cell, move_key
 from drivers.tpi import wire
 from drivers.tpi.wire import (
     Cmd,
@@ -54,11 +65,12 @@ from drivers.tpi.wire import (
     StatusChange,
 )
 
-FAULT_KINDS = ("beam", "error", "stall", "drop", "garbage", "split")
+FAULT_KINDS = ("beam", "error", "stall", "drop", "garbage", "split", "lost")
 GARBAGE = b"\xff\xff\xff\xffHTTP/1.1 400 not a tracker\r\n"  # size field -1: never a packet start
 REFLECTORS = {1: (5, "RRR 1.5in", 0.0), 2: (6, "RRR 0.5in", 0.0), 3: (1, "CCR 7/8in", 0.0)}
 SSC_UNITS, SSC_COORDINATES, SSC_MODE, SSC_REFLECTOR, SSC_ENVIRONMENT = 6, 12, 17, 7, 2
 SAMPLE_RATE_HZ = 200.0
+Handler = Callable[["TpiEmulator", tuple[Any, ...]], tuple[Any, ...]]  # (status, values, events)
 log = logging.getLogger("localcal.tpi_emulator")
 
 
@@ -78,10 +90,12 @@ def check_loopback(host: str) -> str:
 
 @dataclass
 class TpiFaults:
-    """at: {StartMeasurement number (0-based, emulator life): fault kind}; split_all splits every packet."""
+    """at: {StartMeasurement number (0-based, emulator life): fault kind}; split_all splits every packet;
+    lost: the GoPosition numbers after which the search finds nothing."""
 
     at: dict[int, str] = field(default_factory=dict)
     split_all: bool = False
+    lost: set[int] = field(default_factory=set)  # GoPosition numbers whose search finds nothing
 
 
 def parse_faults(items: list[str]) -> TpiFaults:
@@ -101,7 +115,10 @@ def parse_faults(items: list[str]) -> TpiFaults:
             continue
         if not n.isdigit():
             raise InputError(f"--faults {item}: N in {kind}@N must be a measurement number 0, 1, 2, ...")
-        faults.at[int(n)] = kind
+        if kind == "lost":
+            faults.lost.add(int(n))
+        else:
+            faults.at[int(n)] = kind
     return faults
 
 
@@ -135,6 +152,12 @@ class TpiEmulator:
         self._pose_moves = -1
         self._done: set[int] = set()  # holders measured since the arm's last move
         self._probe_count = 0
+        self.search_radius_mm = 5.0  # SetSearchParams changes it (*assumed* default: the header gives none)
+        self.aims = 0  # GoPosition commands received (lost@N numbering)
+        self._aim: np.ndarray | None = None  # where the beam was last pointed; None: never (not aimed)
+        self._locked: int | None = None  # the reflector the last search locked onto (holder 1..3 or NEST)
+        self._lost = False  # the search after this aim finds nothing (lost@N)
+        self._aimed = False  # a GoPosition came since the last StartMeasurement: measure what it found
         serial = "".join(c for c in cell.config.identity.split(",")[-1] if c.isdigit())
         self.serial = int(serial or 1)
 
@@ -152,7 +175,17 @@ class TpiEmulator:
 
     def _beam_state(self) -> TrackerState:
         """Is the beam locked now (a probe: uses up no measurement rank)?"""
+        if self._aimed:
+            return self._state_of(self._locked)
         return self.cell.measure(self._holder(), 1, rng=np.random.default_rng(0))[1]
+
+    def _state_of(self, reflector: int | None) -> TrackerState:
+        """The beam's state on one reflector (None: not locked on any)."""
+        if reflector is None:
+            return TrackerState.NOT_LOCKED
+        if reflector == NEST:
+            return self.cell.measure_nest(1, rng=np.random.default_rng(0))[1]
+        return self.cell.measure(reflector, 1, rng=np.random.default_rng(0))[1]
 
     # ---- the core --------------------------------------------------------------------------------------
     def handle(self, packet: wire.Packet) -> Reply:
@@ -234,20 +267,44 @@ class TpiEmulator:
         return Status.ALL_OK, self.weather, ()
 
     def _on_find_reflector(self, _args: tuple) -> tuple:
+        if self._aimed and self._aim is not None:  # search about where the beam was pointed
+            self.cell.wait_until_settled(30.0)
+            found = None if self._lost else self.cell.locate(self._aim, self.search_radius_mm)
+            self._locked = found if self._state_of(found) is TrackerState.OK else None
+            got = "nothing" if self._locked is None else f"reflector {self._locked}"
+            log.info("FindReflector about %s within %g mm: %s", np.round(self._aim, 1).tolist(),
+                     self.search_radius_mm, got)
         ok = self._beam_state() is TrackerState.OK
         return (Status.ALL_OK if ok else Status.MEASUREMENT_STATUS_NOT_READY), (), ()
+
+    def _on_search_params(self, args: tuple) -> tuple:
+        radius, timeout_ms = args
+        if not (radius > 0 and math.isfinite(radius)) or timeout_ms < 0:
+            return Status.WRONG_PARAMETER1, (), ()
+        self.search_radius_mm = float(radius)
+        return Status.ALL_OK, (), ()
+
+    def _on_go_position(self, args: tuple) -> tuple:
+        point = np.array(args[:3], dtype=float)
+        if not np.all(np.isfinite(point)):
+            return Status.WRONG_PARAMETER1, (), ()
+        self._aim, self._locked, self._aimed = point, None, True  # the beam leaves the one it was on
+        self._lost = self.aims in self.faults.lost
+        self.aims += 1
+        return Status.ALL_OK, (), ()
 
     def _on_birdbath(self, _args: tuple) -> tuple:
         return Status.ALL_OK, (), ()
 
-    _HANDLERS = {
+    _HANDLERS: ClassVar[dict[int, Handler]] = {
         Cmd.GET_SYSTEM_STATUS: _on_system_status, Cmd.GET_MEASUREMENT_STATUS_INFO: _on_status_info,
         Cmd.GET_TRACKER_STATUS: _on_tracker_status, Cmd.INITIALIZE: _on_initialize, Cmd.SET_UNITS: _on_units,
         Cmd.SET_COORDINATE_SYSTEM_TYPE: _on_coordinates, Cmd.SET_MEASUREMENT_MODE: _on_mode,
         Cmd.SET_STATIONARY_MODE_PARAMS: _on_stationary, Cmd.SET_REFLECTOR: _on_set_reflector,
         Cmd.GET_REFLECTOR: _on_get_reflector, Cmd.SET_ENVIRONMENT_PARAMS: _on_set_environment,
         Cmd.GET_ENVIRONMENT_PARAMS: _on_get_environment, Cmd.FIND_REFLECTOR: _on_find_reflector,
-        Cmd.GO_BIRD_BATH: _on_birdbath,
+        Cmd.GO_BIRD_BATH: _on_birdbath, Cmd.SET_SEARCH_PARAMS: _on_search_params,
+        Cmd.GO_POSITION: _on_go_position,
     }
 
     def reflector_answers(self) -> list[bytes]:
@@ -274,25 +331,30 @@ class TpiEmulator:
             return Reply([wire.encode(CommandAnswer(cmd, Status.TRACKER_NOT_INITIALIZED))], split=split)
         delay = self.meas_ms / 1000.0 * self.cell.config.time_scale
         k = max(1, round(self.meas_ms * SAMPLE_RATE_HZ / 1000.0))
+        result: SingleMeasResult | ProbeStationaryResult | None
         if kind == "beam":
             result, state = None, TrackerState.BEAM_BROKEN
         elif self.mode == wire.MODE_6D_STATIONARY:
             result, state = self._probe_result(k)
         else:
             result, state = self._smr_result(k)
-        if state is TrackerState.NOT_LOCKED:
+        out: list[wire.Packet]
+        if result is not None and state is TrackerState.OK:
+            out = [CommandAnswer(cmd, Status.ALL_OK), result]
+        elif state in (TrackerState.NOT_LOCKED, TrackerState.OK):
             out = [CommandAnswer(cmd, Status.NO_STATIONARY_RESULT)]
-        elif state is not TrackerState.OK:  # beam broken, blocked or out of range: the unsolicited error
+        else:  # beam broken, blocked or out of range: the unsolicited error
             out = [CommandAnswer(cmd, Status.ALL_OK), StatusChange(wire.SSC_MEAS_NOT_READY),
                    ErrorPacket(cmd, Status.MEASUREMENT_STATUS_NOT_READY)]
-        else:
-            out = [CommandAnswer(cmd, Status.ALL_OK), result]
         log.info("StartMeasurement %d: %s", n, state.value)
         return Reply([wire.encode(p) for p in out], delay_s=delay, garbage=kind == "garbage", split=split)
 
     def _smr_result(self, k: int) -> tuple[SingleMeasResult | None, TrackerState]:
-        h = self._holder()
-        samples, state = self.cell.measure(h, k)
+        h = self._locked if self._aimed else self._holder()
+        self._aimed = False
+        if h is None:
+            return None, TrackerState.NOT_LOCKED
+        samples, state = self.cell.measure_nest(k) if h == NEST else self.cell.measure(h, k)
         if state is not TrackerState.OK:
             return None, state
         self._done.add(h)
@@ -343,14 +405,14 @@ def matrix_quaternion(R: np.ndarray) -> np.ndarray:
     i = int(np.argmax(cands))
     s = 2.0 * math.sqrt(cands[i])
     if i == 0:
-        q = [s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+        v = [s / 4, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
     elif i == 1:
-        q = [(m[2, 1] - m[1, 2]) / s, s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+        v = [(m[2, 1] - m[1, 2]) / s, s / 4, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
     elif i == 2:
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s]
+        v = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, s / 4, (m[1, 2] + m[2, 1]) / s]
     else:
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4]
-    q = np.array(q)
+        v = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, s / 4]
+    q = np.array(v)
     return -q if q[0] < 0 else q
 
 
