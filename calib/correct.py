@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import correctors, se3
+from calib.correctors import registry
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable
@@ -51,11 +52,13 @@ class Correction:
     ik_ok: np.ndarray  # (...,) bool
     warnings: list[str] = field(default_factory=list)
     corrector: str = "nearest-local"
-    # predicted errors (NaN for a table without a corrector block) and the fallback to the global one
+    # predicted errors and 95 % bounds (None for a table without a corrector block, NaN where a pose has
+    # no joints) and the fallback to the global one
     p_pred_mm: Array | None = None
     eta_pred_rad: Array | None = None
     bound95_p_mm: Array | None = None
     fallback: np.ndarray | None = None
+    bound95_eta_rad: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -213,15 +216,16 @@ def correct(
     _check_rigid(T_S)
     name = table.default_corrector if corrector is None else corrector
     state = correctors.state_of(table, model)
-    if name not in correctors.CHOICES:
-        raise ValueError(f"unknown corrector '{name}' (choose from {', '.join(correctors.CHOICES)})")
-    if name != "nearest-local" and state is None:
+    registry.check_name(name)
+    if state is None and (name == registry.AUTO or not registry.get(name).uses_entries):
         raise ValueError(f"corrector '{name}' needs a table built with it (localcal build --corrector "
-                         f"{name}); this table holds nearest-local calibrations only")
-    if name == "auto":
+                         f"{name}); this table holds {registry.DEFAULT} calibrations only")
+    if name == registry.AUTO:
+        assert state is not None
         name = state.auto
     seed_q = None if q_seed is None else _seed_array(q_seed, T_S.shape[:-2], model.n_joints)
-    if name != "nearest-local":
+    if not registry.get(name).uses_entries:
+        assert state is not None
         return _correct_state(table, state, name, T_S, model, ik, seed_q, ik_tol_mm, ik_tol_rad)
     out = _correct_local(table, T_S, model, choice, ik, orient_weight_mm_per_rad, domain_margin_deg,
                          ik_tol_mm, ik_tol_rad, seed_q)
@@ -253,22 +257,23 @@ def _local_predictions(c: Correction, table: CalibrationTable, state: correctors
     k = np.maximum(entry, 0)
     qn = np.nan_to_num(q)
     near = state.region.nearest(qn)
-    em_l, em_g = state.error_models["nearest-local"], state.error_models["global"]
+    em_l, em_g = state.error_models["nearest-local"], state.error_models[registry.GLOBAL]
     if em_l.from_field and state.field_gp is not None:
         pl, el = correctors.local_vs_field(model.fk(qn), table.X[k], table.Y[k], state.X0, state.Y0,
                                            state.field_gp.predict(qn))
     else:
         pl, el = em_l.predict(np.abs(qn - table.q_centre_rad[k]).sum(-1))
-    pg, eg, bg, _ = em_g.output(*em_g.predict(near))
-    pl, el, bl, _ = em_l.output(pl, el)
+    pg, eg, bg, beg = em_g.output(*em_g.predict(near))
+    pl, el, bl, bel = em_l.output(pl, el)
     lead = np.shape(c.entry)
     c.p_pred_mm = np.where(fb, pg, pl).reshape(lead)
     c.eta_pred_rad = np.where(fb, eg, el).reshape(lead)
     c.bound95_p_mm = np.where(fb, bg, bl).reshape(lead)
+    c.bound95_eta_rad = np.where(fb, beg, bel).reshape(lead)
     c.fallback = fb.reshape(lead)
     if np.isnan(q).any():  # no joints (ik=False or failed): no distance, no prediction
         bad = np.isnan(q).any(axis=1).reshape(lead)
-        for a in (c.p_pred_mm, c.eta_pred_rad, c.bound95_p_mm):
+        for a in (c.p_pred_mm, c.eta_pred_rad, c.bound95_p_mm, c.bound95_eta_rad):
             a[bad] = np.nan
 
 
@@ -291,23 +296,24 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
     if not ok.all():
         warnings.append(f"{int((~ok).sum())} of {M} poses: IK with the global calibration failed in the "
                         "seed's arm configuration; global calibration used, no joints")
-    fb = ~ok if name != "global" else np.zeros(M, dtype=bool)
-    p_pred, eta_pred, bound, _ = state.error_models["global"].output(
-        *state.error_models["global"].predict(state.region.nearest(q)))
-    if name != "global" and ok.any():
+    varies = registry.get(name).varies
+    fb = ~ok if varies else np.zeros(M, dtype=bool)
+    glob = state.error_models[registry.GLOBAL]
+    p_pred, eta_pred, bound, bound_eta = glob.output(*glob.predict(state.region.nearest(q)))
+    if varies and ok.any():
         idx = np.flatnonzero(ok)
         qi = q[idx]
         for _ in range(FIELD_ITERATIONS):
-            Xq, out, fbi = state.field_correction(name, qi, model)
-            T_R[idx] = state.Y0 @ T[idx] @ se3.inv(Xq)
+            at = state.correction(name, qi, model)
+            T_R[idx] = at.Y @ T[idx] @ se3.inv(at.X)
             qi, oki = _ik(model, T_R[idx], qi, tol_mm=tol_mm, tol_rad=tol_rad)
         q[idx], ok[idx] = qi, oki
-        p_pred[idx], eta_pred[idx], bound[idx], _ = out
-        fb[idx] |= fbi
+        p_pred[idx], eta_pred[idx], bound[idx], bound_eta[idx] = at.out
+        fb[idx] |= at.fallback
     near = state.region.nearest(q)
     inside = state.region.inside(near)
     if ik:
-        if name == "global":
+        if not varies:
             q, ok = _ik(model, T_R, q, tol_mm=tol_mm, tol_rad=tol_rad)
         if not ok.all():
             warnings.append(f"{int((~ok).sum())} of {M} poses: IK did not converge within joint limits in "
@@ -323,7 +329,7 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
         T_R=T_R.reshape(lead + (4, 4)), q_rad=q.reshape(lead + (n,)), entry=np.full(lead, -1),
         in_domain=inside.reshape(lead), ik_ok=ik_ok.reshape(lead), warnings=warnings, corrector=name,
         p_pred_mm=p_pred.reshape(lead), eta_pred_rad=eta_pred.reshape(lead),
-        bound95_p_mm=bound.reshape(lead), fallback=fb.reshape(lead),
+        bound95_p_mm=bound.reshape(lead), fallback=fb.reshape(lead), bound95_eta_rad=bound_eta.reshape(lead),
     )
 
 

@@ -75,3 +75,55 @@ class HoldoutSummary(_Medians):
     """calib.evaluation.Holdout.to_dict: global vs local at H held-out poses of dense data."""
 
     n_test: int
+
+
+# ---- the correctors (calib.correctors) ----------------------------------------------------------------
+class BandCoverage(TypedDict):
+    """One band of Eq.-10 distance to the nearest training pose (calib.correctors.coverage): how often the
+    95 % bounds held there and the median position error; None where the band is empty."""
+
+    from_deg: float
+    to_deg: float | None
+    n: int
+    bound95_coverage: float | None
+    eta_bound95_coverage: float | None
+    p_median_mm: float | None
+
+
+class PerPose(TypedDict):
+    """A corrector's per-pose errors and predictions at its test poses (degrees and mm)."""
+
+    p_mm: list[float]
+    eta_deg: list[float]
+    p_pred_mm: list[float]
+    eta_pred_deg: list[float]
+    bound95_p_mm: list[float]
+    fallback: list[bool]
+    in_region: list[bool]
+
+
+class _CorrectorCore(TypedDict):
+    n: int
+    n_fallback: int
+    eta_median_deg: float | None
+    p_median_mm: float | None
+    p_p90_mm: float | None
+    n_worse_than_global: int
+    bound95_coverage: float | None
+    eta_bound95_coverage: float | None
+    p_pred_median_mm: float | None
+    n_outside_region: int
+
+
+class CorrectorSummary(_CorrectorCore, total=False):
+    """calib.correctors.PoseErrors.summary: one corrector over ALL its test (or CV) poses, fallbacks
+    included and counted. With the distances to the training poses: the same medians over the poses
+    without a repeat in training (no training pose within REPEAT_DEG) and the coverage per distance band;
+    'chosen': auto's pick; per_pose on request."""
+
+    n_no_repeat: int
+    p_median_no_repeat_mm: float | None
+    eta_median_no_repeat_deg: float | None
+    coverage_by_distance: list[BandCoverage]
+    chosen: str
+    per_pose: PerPose

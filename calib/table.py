@@ -51,7 +51,9 @@ Top level (all keys required unless marked optional)::
                     (field_trend_beta a flat list)
     correctors      optional (calib.correctors.state_to_json): {"default": corrector name, "auto": the
                     cross-validated choice, "region": {"nearest_max_deg"}, "error_models": {name: {...}},
-                    "cross_validation": {name: figures}, "field": null or {"idw": params, "gp": params}};
+                    "cross_validation": {name: figures}, "field": null or {"idw": params, "gp": params},
+                    optional "parts": {name: the own state of a corrector that has one}}; names are
+                    those of calib.correctors.registry, each corrector checks its own part;
                     the residual field's measured joints and residuals are the field_* arrays; gp
                     params may hold "trend": {"harmonics" (of the basis), "harmonics_used" and
                     "gravity_axes_used" (1 or 3, chosen by GCV), "n_params" (=
@@ -77,19 +79,21 @@ from datetime import UTC, datetime
 from functools import cached_property
 from importlib import metadata
 from pathlib import Path
+from typing import TYPE_CHECKING, cast
 
 import numpy as np
 
-from calib import arm_trend, se3
+from calib import se3
 from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, DocChecker, read_json, short, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
+if TYPE_CHECKING:
+    from calib.correctors.state import CorrectorsDoc
+
 SCHEMA = "localcal.table"
 SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
-CORRECTOR_NAMES = ("global", "nearest-local", "field-idw", "field")
-CORRECTOR_CHOICES = (*CORRECTOR_NAMES, "auto")
 UNUSABLE_FLAGS = ("degenerate", "deviates_from_global", "residual_outlier")
 BINARY_MIN_ROWS = 1000  # entries (or field poses) from which save() writes the .npz companion
 ROTVEC_LIMIT_DEG = 180.0 * (1.0 + 1e-9)
@@ -202,7 +206,9 @@ class CalibrationTable:
 
     @property
     def default_corrector(self) -> str:
-        return (self.correctors or {}).get("default", "nearest-local")
+        from calib.correctors import registry
+
+        return registry.DEFAULT if self.correctors is None else self.correctors["default"]
 
     def check_model(self, model: RobotModel) -> None:
         """Raise unless the table was built for this robot model: URDF hash, flange frame, joint names."""
@@ -490,9 +496,13 @@ class _Validator(DocChecker):
             t = int(ids[np.argmax(counts > 1)])
             raise self.fail("entries", f"has target {t} more than once")
 
-    def correctors(self, x: object, n: int) -> dict:
+    def correctors(self, x: object, n: int) -> CorrectorsDoc:
+        """The correctors block: names from the registry, the shared error models and region, then each
+        registered corrector's own part (calib.correctors: its `validate`)."""
+        from calib.correctors import registry  # calib.correctors imports calib.table's users
+
         c = self.obj(x, "correctors")
-        for k, choices in (("default", CORRECTOR_CHOICES), ("auto", CORRECTOR_NAMES)):
+        for k, choices in (("default", registry.choices()), ("auto", registry.names())):
             if self.key(c, k, "correctors") not in choices:
                 raise self.fail(f"correctors.{k}", f"must be one of {', '.join(choices)}, got {short(c[k])}")
         reg = self.obj(self.key(c, "region", "correctors"), "correctors.region")
@@ -501,78 +511,33 @@ class _Validator(DocChecker):
         em = self.obj(self.key(c, "error_models", "correctors"), "correctors.error_models")
         for name, m in em.items():
             p = f"correctors.error_models.{name}"
-            if name not in CORRECTOR_NAMES:
+            if name not in registry.REGISTRY:
                 raise self.fail(p, "is not a corrector")
-            m = self.obj(m, p)
-            for k in ("a_p_mm2", "b_p_mm2_per_rad", "a_eta_rad2", "b_eta_rad2_per_rad", "c95_p", "c95_eta"):
-                self.num(self.key(m, k, p), f"{p}.{k}", 1e12, lo=0.0)
-            if not isinstance(self.key(m, "from_variance", p), bool):
-                raise self.fail(f"{p}.from_variance", "must be true or false")
-            if not isinstance(m.get("from_field", False), bool):
-                raise self.fail(f"{p}.from_field", "must be true or false")
-            for k in ("cap_p_mm", "cap_eta_rad", "d_max_rad", "c50_p", "c50_eta"):
-                if m.get(k) is not None:
-                    self.num(m[k], f"{p}.{k}", 1e12, lo=0.0)
+            self.error_model(m, p)
         self.obj(c.get("cross_validation", {}), "correctors.cross_validation")
         fd = self.key(c, "field", "correctors")
         if fd is not None:
-            fd = self.obj(fd, "correctors.field")
-            for k, method in (("idw", "idw"), ("gp", "gp")):
-                prm = fd.get(k)
-                if prm is not None:
-                    self.field_params(prm, method, n, f"correctors.field.{k}")
-        return c
+            self.obj(fd, "correctors.field")
+        parts = self.obj(c.get("parts", {}), "correctors.parts")
+        for name in parts:
+            if name not in registry.REGISTRY:
+                raise self.fail(f"correctors.parts.{name}", "is not a corrector")
+            self.obj(parts[name], f"correctors.parts.{name}")
+        for corrector in registry.REGISTRY.values():
+            corrector.validate(self, c, n)
+        return cast("CorrectorsDoc", c)
 
-    def field_params(self, x: object, method: str, n: int, f: str) -> None:
-        p = self.obj(x, f)
-        if self.key(p, "method", f) != method:
-            raise self.fail(f"{f}.method", f"must be {method!r}")
-        self.int(self.key(p, "k", f), f"{f}.k", lo=1)
-        self.num(self.key(p, "idw_power", f), f"{f}.idw_power", 100.0, lo=0.0)
-        if p.get("prior_dist_deg") is not None:
-            self.num(p["prior_dist_deg"], f"{f}.prior_dist_deg", JOINT_LIMIT_DEG * n, lo=0.0)
-        self.vec(self.key(p, "base_rotvec_rad", f), 3, f"{f}.base_rotvec_rad", np.pi)
-        for g in ("gp_translation", "gp_rotation"):
-            gp = p.get(g)
-            if gp is None:
-                if method == "gp":
-                    raise self.fail(f"{f}.{g}", "is missing")
-                continue
-            q = f"{f}.{g}"
-            gp = self.obj(gp, q)
-            if self.key(gp, "kernel", q) not in ("matern32", "matern52", "rbf"):
-                raise self.fail(f"{q}.kernel", f"is not a known kernel: {short(gp['kernel'])}")
-            ell = self.vec(self.key(gp, "length_scales_deg", q), n, f"{q}.length_scales_deg", 1e9)
-            if (ell <= 0).any():
-                raise self.fail(f"{q}.length_scales_deg", "must be positive")
-            for k in ("signal_var", "noise_var"):
-                if self.num(self.key(gp, k, q), f"{q}.{k}", 1e12, lo=0.0) <= 0:
-                    raise self.fail(f"{q}.{k}", "must be positive")
-            self.vec(self.key(gp, "mean", q), 3, f"{q}.mean", POSITION_LIMIT_MM)
-            if gp.get("short_var") is not None:
-                self.num(gp["short_var"], f"{q}.short_var", 1e12, lo=0.0)
-            ratio = gp.get("short_ratio")
-            if ratio is not None and not 0 < self.num(ratio, f"{q}.short_ratio", 1.0):
-                raise self.fail(f"{q}.short_ratio", "must be in (0, 1]")
-        t = p.get("trend")
-        if t is not None:
-            if method != "gp":
-                raise self.fail(f"{f}.trend", "belongs to the gp field only")
-            q = f"{f}.trend"
-            t = self.obj(t, q)
-            h = self.int(self.key(t, "harmonics", q), f"{q}.harmonics", lo=0)
-            if h > 32:
-                raise self.fail(f"{q}.harmonics", f"must be <= 32, got {h}")
-            want = arm_trend.n_params(n, h)
-            if self.int(self.key(t, "n_params", q), f"{q}.n_params", lo=1) != want:
-                raise self.fail(f"{q}.n_params", f"must be {want} for {n} joints and {h} harmonics")
-            self.num(self.key(t, "lambda_rel", q), f"{q}.lambda_rel", 1e6, lo=0.0)
-            used = t.get("harmonics_used")
-            if used is not None and self.int(used, f"{q}.harmonics_used", lo=0) > h:
-                raise self.fail(f"{q}.harmonics_used", f"must be at most harmonics ({h})")
-            axes = t.get("gravity_axes_used")
-            if axes is not None and self.int(axes, f"{q}.gravity_axes_used", lo=1) not in (1, 3):
-                raise self.fail(f"{q}.gravity_axes_used", "must be 1 or 3")
+    def error_model(self, x: object, p: str) -> None:
+        m = self.obj(x, p)
+        for k in ("a_p_mm2", "b_p_mm2_per_rad", "a_eta_rad2", "b_eta_rad2_per_rad", "c95_p", "c95_eta"):
+            self.num(self.key(m, k, p), f"{p}.{k}", 1e12, lo=0.0)
+        if not isinstance(self.key(m, "from_variance", p), bool):
+            raise self.fail(f"{p}.from_variance", "must be true or false")
+        if not isinstance(m.get("from_field", False), bool):
+            raise self.fail(f"{p}.from_field", "must be true or false")
+        for k in ("cap_p_mm", "cap_eta_rad", "d_max_rad", "c50_p", "c50_eta"):
+            if m.get(k) is not None:
+                self.num(m[k], f"{p}.{k}", 1e12, lo=0.0)
 
     def inline_arrays(self, x: object, n: int, P: int = 0) -> dict[str, Array]:
         d = self.obj(x, "inline_arrays")

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from calib import calibrate, correct, correctors, evaluation, se3, synthetic
+from calib import calibrate, correct, correctors, evaluation, field, se3, synthetic
 from calib import table as tbl
 from calib.kinematics import RobotModel
 from collector.data import IPA_UR10
@@ -239,7 +239,7 @@ def test_corrected_pose_is_the_field_transform(cell, ur10: RobotModel) -> None:
     ti = np.flatnonzero(c.poses.is_target_pose)[:6]
     cr = correct.correct(tab, c.poses.S[ti], ur10, corrector="field", q_seed=c.poses.q_rad[ti])
     st = correctors.state_of(tab, ur10)
-    Xq, _, _ = st.field_correction("field", cr.q_rad)
+    Xq = st.correction("field", cr.q_rad).X
     expect = tab.Y0 @ c.poses.S[ti] @ se3.inv(Xq)
     assert np.abs(cr.T_R[:, :3, 3] - expect[:, :3, 3]).max() < 1e-3
     assert np.abs(ur10.fk(cr.q_rad) - cr.T_R).max() < 1e-5
@@ -277,7 +277,7 @@ def test_coverage_by_distance_bands_partition_the_test_poses(dense_holdout) -> N
 
 def test_field_drops_each_component_it_predicts_worse_than_global() -> None:
     rng = np.random.default_rng(3)
-    E = correctors.fld.from_vec(np.concatenate([rng.normal(0, 0.3, (4, 3)), rng.normal(0, 1e-3, (4, 3))], 1))
+    E = field.from_vec(np.concatenate([rng.normal(0, 0.3, (4, 3)), rng.normal(0, 1e-3, (4, 3))], 1))
     glob = (np.full(4, 1.0), np.full(4, 1e-3), np.full(4, 3.0), np.full(4, 3e-3))
     mine = (np.array([0.2, 2.0, 0.2, 2.0]), np.array([1e-4, 1e-4, 5e-3, 5e-3]), np.full(4, 0.5),
             np.full(4, 4e-4))

@@ -1,0 +1,77 @@
+"""Cross-validation of every registered corrector on training poses: each CV pose predicted without
+itself, the error models fitted on what that gives (global first: its rms caps the others'). The
+registry's order is the order of the figures; auto's choice is made on them."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from calib import calibrate, handeye
+from calib import field as fld
+from calib.correctors.base import CVData, Fields, Pair
+from calib.correctors.coverage import PoseErrors
+from calib.correctors.error_model import ErrorModel
+from calib.correctors.region import Region, nearest_excluding
+from calib.correctors.registry import REGISTRY
+from calib.se3 import Array
+from calib.summaries import CorrectorSummary
+
+CV_MAX = 300  # training poses used for cross-validation
+
+
+def available(fields: Fields) -> tuple[str, ...]:
+    """The correctors whose fields are fitted, in registry order."""
+    have = {k for k, f in (("idw", fields.idw), ("gp", fields.gp)) if f is not None}
+    return tuple(n for n, c in REGISTRY.items() if c.needs <= have)
+
+
+def cv_subset(n: int, seed: int, cv_max: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.sort(rng.choice(n, size=min(cv_max, n), replace=False))
+
+
+def _run(data: CVData, parts: dict[str, object]) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
+    out = {n: REGISTRY[n].cross_validate(data, parts.get(n)) for n in available(data.fields)}
+    return out, data.models
+
+
+def cross_validate_dense(
+    q: Array, R: Array, S: Array, g: handeye.HandEye | Pair, fields: Fields, N: int, *, solver: str = "shah",
+    seed: int = 0, cv_max: int = CV_MAX, parts: dict[str, object] | None = None,
+) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
+    """Cross-validated errors of every corrector on training poses (dense data) and their error models.
+
+    CV poses are a random subset; each is predicted without itself: global refitted without the CV
+    poses, nearest-local from its N nearest other poses, fields leave-one-out."""
+    cv = cv_subset(len(q), seed, cv_max)
+    reg = Region.of(q)
+    near = nearest_excluding(q, cv)
+    E_fit = fld.residuals(R, S, g.X, g.Y)
+    gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
+    data = CVData("dense", q, R, S, cv, Pair(g.X, g.Y), fields, reg, near, reg.inside(near), E_fit, gp_pred,
+                  N=N, solver=solver)
+    return _run(data, parts or {})
+
+
+def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, seed: int = 0,
+                            cv_max: int = CV_MAX, parts: dict[str, object] | None = None
+                            ) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
+    """Cross-validated errors on a campaign's fiducials: global as fitted (its leave-one-out change is
+    negligible), nearest-local refitted without the fiducial (its own target's), fields leave-one-out;
+    fields are those fitted on the fiducials."""
+    q, S, R, g = sol.poses.q_rad, sol.poses.S, sol.R, sol.g
+    train = np.flatnonzero(sol.fiducials)
+    reg = Region.of(q[train])
+    cv = cv_subset(len(train), seed, cv_max)
+    near = nearest_excluding(q[train], cv)
+    E_fit = fld.residuals(R[train], S[train], g.X, g.Y)
+    gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
+    data = CVData("campaign", q[train], R[train], S[train], cv, Pair(g.X, g.Y), fields, reg, near,
+                  reg.inside(near), E_fit, gp_pred, sol=sol, train=train)
+    return _run(data, parts or {})
+
+
+def cv_figures(cv: dict[str, PoseErrors]) -> dict[str, CorrectorSummary]:
+    """The CV figures a table stores and eval shows (no per-pose arrays)."""
+    glob = cv.get("global")
+    return {n: e.summary(glob, per_pose=False) for n, e in cv.items()}
