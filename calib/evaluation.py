@@ -251,16 +251,17 @@ def table_on_data(table: CalibrationTable, poses: PoseSet, model: RobotModel) ->
 
 # ---- every corrector ------------------------------------------------------------------------------
 def holdout_correctors(poses: PoseSet, model: RobotModel, H: int, seed: int = 0, N: int = 16,
-                       solver: calibrate.Solver = "shah", names: tuple[str, ...] = correctors.CHOICES
+                       solver: calibrate.Solver = "shah", names: tuple[str, ...] | None = None
                        ) -> correctors.CorrectorHoldout:
-    """Every corrector on the hold-out split of holdout_evaluation, over all H test poses."""
+    """Every corrector on the hold-out split of holdout_evaluation, over all H test poses (names: those
+    reported, None: every registered one and auto)."""
     test = holdout_split(len(poses), H, seed, N)
     return correctors.holdout(poses.q_rad, model.fk(poses.q_rad), poses.S, test, N=N, solver=solver,
                               names=names, seed=seed, model=model)
 
 
 def campaign_correctors(poses: PoseSet, model: RobotModel, solver: calibrate.Solver = "shah", *,
-                        plate: PlateGeometry | None = None, names: tuple[str, ...] = correctors.CHOICES,
+                        plate: PlateGeometry | None = None, names: tuple[str, ...] | None = None,
                         sol: calibrate.CampaignSolution | None = None) -> correctors.CorrectorHoldout:
     """Every corrector at the targets of a campaign, fitted on the fiducials (calib.correctors.campaign)."""
     sol = sol or calibrate.solve_campaign(poses, model, plate, solver=solver)

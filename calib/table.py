@@ -84,6 +84,7 @@ from typing import TYPE_CHECKING, cast
 import numpy as np
 
 from calib import se3
+from calib.correctors import registry
 from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, DocChecker, read_json, short, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -206,8 +207,6 @@ class CalibrationTable:
 
     @property
     def default_corrector(self) -> str:
-        from calib.correctors import registry
-
         return registry.DEFAULT if self.correctors is None else self.correctors["default"]
 
     def check_model(self, model: RobotModel) -> None:
@@ -499,8 +498,6 @@ class _Validator(DocChecker):
     def correctors(self, x: object, n: int) -> CorrectorsDoc:
         """The correctors block: names from the registry, the shared error models and region, then each
         registered corrector's own part (calib.correctors: its `validate`)."""
-        from calib.correctors import registry  # calib.correctors imports calib.table's users
-
         c = self.obj(x, "correctors")
         for k, choices in (("default", registry.choices()), ("auto", registry.names())):
             if self.key(c, k, "correctors") not in choices:

@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from calib.correctors import registry
 from calib.correctors.coverage import PoseErrors
 
-NAME = "auto"
+NAME = registry.AUTO
 
 
 def choose(cv: dict[str, PoseErrors]) -> str:

@@ -136,12 +136,14 @@ class Corrector(Protocol):
     """One way of turning measured poses into a correction (a module of this package, one registry line).
 
     name: its name in tables, `build/eval/correct --corrector`; needs: the shared fields it uses (fitted
-    for it); bound_needs: the fields its predicted error uses when they are there; varies: its correction
+    for it); bound_needs: the fields its predicted error uses when they are there (an evaluation fits
+    them too, so its coverage does not depend on which other correctors are evaluated); varies: its correction
     depends on the joints (False: one constant pair, no fixed-point iteration in `correct`);
     uses_entries: it corrects through the table's local entries (nearest-local), not `at`."""
 
     name: ClassVar[str]
     needs: ClassVar[frozenset[FieldName]]
+    bound_needs: ClassVar[frozenset[FieldName]]
     varies: ClassVar[bool]
     uses_entries: ClassVar[bool]
 

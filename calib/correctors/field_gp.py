@@ -34,6 +34,7 @@ if TYPE_CHECKING:
 class FieldGP(FieldBased):
     name: ClassVar[str] = "field"
     needs: ClassVar[frozenset[FieldName]] = frozenset({"gp"})
+    bound_needs: ClassVar[frozenset[FieldName]] = frozenset()
     varies: ClassVar[bool] = True
     uses_entries: ClassVar[bool] = False
 

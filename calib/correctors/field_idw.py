@@ -34,6 +34,7 @@ if TYPE_CHECKING:
 class FieldIDW(FieldBased):
     name: ClassVar[str] = "field-idw"
     needs: ClassVar[frozenset[FieldName]] = frozenset({"idw"})
+    bound_needs: ClassVar[frozenset[FieldName]] = frozenset({"gp"})
     varies: ClassVar[bool] = True
     uses_entries: ClassVar[bool] = False
 

@@ -23,6 +23,7 @@ if TYPE_CHECKING:
 class Global(NoPart):
     name: ClassVar[str] = "global"
     needs: ClassVar[frozenset[FieldName]] = frozenset()
+    bound_needs: ClassVar[frozenset[FieldName]] = frozenset()
     varies: ClassVar[bool] = False
     uses_entries: ClassVar[bool] = False
 

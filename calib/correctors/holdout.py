@@ -40,9 +40,14 @@ class CorrectorHoldout:
         return out
 
 
-def needs_gp(names: tuple[str, ...]) -> bool:
-    """Whether the GP field is fitted for these correctors (auto: for every one)."""
-    return auto_.NAME in names or any("gp" in REGISTRY[n].needs for n in names if n in REGISTRY)
+def needs_gp(names: tuple[str, ...], bounds: bool = False) -> bool:
+    """Whether the GP field is fitted for these correctors (auto: for every one); bounds: also where only
+    their predicted error uses it (an evaluation: a corrector's coverage must not depend on which
+    others are evaluated beside it)."""
+    if auto_.NAME in names:
+        return True
+    cs = [REGISTRY[n] for n in names if n in REGISTRY]
+    return any("gp" in c.needs or (bounds and "gp" in c.bound_needs) for c in cs)
 
 
 def fit_parts(data: FitData) -> dict[str, object]:
@@ -61,7 +66,7 @@ def holdout(
     names = choices() if names is None else names
     train = np.setdiff1d(np.arange(len(q)), test)
     g = calibrate.global_calibration(R[train], S[train], solver=solver)
-    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names), model=model)
+    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names, bounds=True), model=model)
     parts = fit_parts(FitData(q[train], R[train], S[train], Pair(g.X, g.Y), fields, model))
     cv, models = cross_validate_dense(q[train], R[train], S[train], g, fields, N, solver=solver, seed=seed,
                                       cv_max=cv_max, parts=parts)
@@ -83,7 +88,7 @@ def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] | None =
     q, S = poses.q_rad, poses.S
     test = loc.target_index
     train = np.flatnonzero(sol.fiducials)
-    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names), model=model)
+    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names, bounds=True), model=model)
     parts = fit_parts(FitData(q[train], R[train], S[train], Pair(g.X, g.Y), fields, model))
     cv, models = cross_validate_campaign(sol, fields, seed=seed, cv_max=cv_max, parts=parts)
     dth = centre_distance(q[test], q[loc.members], loc.weights)

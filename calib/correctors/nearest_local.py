@@ -59,6 +59,7 @@ def leave_fiducial_out(sol: calibrate.CampaignSolution, cvp: np.ndarray
 class NearestLocal(NoPart):
     name: ClassVar[str] = "nearest-local"
     needs: ClassVar[frozenset[FieldName]] = frozenset()
+    bound_needs: ClassVar[frozenset[FieldName]] = frozenset({"gp"})
     varies: ClassVar[bool] = True
     uses_entries: ClassVar[bool] = True
 

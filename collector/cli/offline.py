@@ -11,6 +11,7 @@ from typing import Annotated
 
 import typer
 
+from calib.correctors import registry
 from collector.cli.output import emit_json, warn
 from collector.errors import UserError
 
@@ -30,8 +31,8 @@ SolverOpt = Annotated[str, typer.Option(help="shah | shah+refine")]
 SigmaOpt = Annotated[float, typer.Option(min=0.0, help="flag targets whose sigma_k (deg) is above this")]
 NeighboursOpt = Annotated[int | None, typer.Option(
     min=3, help="poses per local calibration (dense data or --holdout; default 16)")]
-CorrectorOpt = Annotated[str, typer.Option(
-    help="global | nearest-local | field-idw | field | auto (eval: also all)")]
+_CORRECTORS = " | ".join(registry.choices())  # the registry's names (light: no numerics imported)
+CorrectorOpt = Annotated[str, typer.Option(help=f"{_CORRECTORS} (eval: also {registry.ALL})")]
 DEFAULT_HOLDOUT = 200  # collector.services.offline.DEFAULT_HOLDOUT, repeated: --help imports nothing heavy
 
 
@@ -69,7 +70,7 @@ def cmd_build(
     loss: Annotated[str, typer.Option(help="robust loss of shah+refine: linear | soft_l1 | huber | cauchy")]
     = "linear",
     neighbours: NeighboursOpt = None, sigma_threshold_deg: SigmaOpt = 0.04,
-    corrector: CorrectorOpt = "nearest-local",
+    corrector: CorrectorOpt = registry.DEFAULT,
     fmt: FormatOpt = None, preset: PresetOpt = None, mapping: MappingOpt = None, plate: PlateOpt = None,
     tool: ToolOpt = None, separator: SeparatorOpt = None, decimal: DecimalOpt = None,
     force: Annotated[bool, typer.Option("--force", help="build a session with another --robot than its "
@@ -124,7 +125,7 @@ def cmd_eval(
     = None,
     seed: Annotated[int, typer.Option(help="random seed of the holdout split")] = 0,
     neighbours: NeighboursOpt = None, sigma_threshold_deg: SigmaOpt = 0.04, solver: SolverOpt = "shah",
-    corrector: CorrectorOpt = "nearest-local",
+    corrector: CorrectorOpt = registry.DEFAULT,
     with_data: Annotated[Path | None, typer.Option("--data", help="with a TABLE: data to evaluate it on")]
     = None,
     fmt: FormatOpt = None, preset: PresetOpt = None, mapping: MappingOpt = None, plate: PlateOpt = None,
@@ -178,7 +179,7 @@ def cmd_correct(
     json_out: Annotated[bool, typer.Option("--json", help="print results as JSON, nothing else")] = False,
     robot: RobotOpt = None, urdf: UrdfOpt = None, flange: FlangeOpt = None,
     corrector: Annotated[str | None, typer.Option(
-        help="global | nearest-local | field-idw | field | auto (default: the table's)")] = None,
+        help=f"{_CORRECTORS} (default: the table's)")] = None,
     seed_deg: Annotated[str | None, typer.Option(
         "--seed-deg", help="joints 'q1,...,qn' (deg) in the wanted arm configuration: the IK seed")]
     = None,

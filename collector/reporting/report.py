@@ -16,6 +16,7 @@ from rich.console import Console, Group
 from rich.table import Table
 
 from calib import metrics
+from calib.correctors.coverage import REPEAT_DEG
 from calib.dataset import NO_TARGET, PoseSet
 from calib.triplet import PAIR_NAMES, PSI_OUTLIER_DEG
 
@@ -120,6 +121,9 @@ CORRECTORS_CAPTION = ("fallback: poses where the corrector used the global calib
                       "95 % bound; pred p_mm: its median predicted position error")
 
 
+NO_REPEAT_COLUMNS = ("eta_deg no-rep", "p_mm no-rep")
+
+
 def render_comparison(s: dict) -> Group:
     """Global vs local target errors (medians), local-worse count, flags, beta, kappa and rigid body.
 
@@ -128,19 +132,26 @@ def render_comparison(s: dict) -> Group:
     """
     n = s["n_targets"] if s["mode"] == "campaign" else s["n_test"]
     what = "targets" if s["mode"] == "campaign" else "held-out poses"
-    t = Table(title=f"Target errors, {s['robot']}, {n} {what}", title_justify="left",
-              caption=ERRORS_CAPTION, caption_justify="left")
-    for c in ("calibration", "median eta_deg", "median p_mm"):
+    nr = s.get("no_repeat")  # the same medians over the test poses without a repeat in training
+    title = f"Target errors, {s['robot']}, {n} {what}"
+    if nr is not None:
+        title += (f"; no-rep: the {nr['n_no_repeat']} of {n} without a training pose within "
+                  f"{nr['repeat_deg']:g}°")
+    t = Table(title=title, title_justify="left", caption=ERRORS_CAPTION, caption_justify="left")
+    for c in ("calibration", "median eta_deg", "median p_mm", *(NO_REPEAT_COLUMNS if nr else ())):
         t.add_column(c, justify="right")
     nd = s.get("n_degenerate") or 0  # degenerate local calibrations fall back to the global one
-    t.add_row(f"global (all {n})", _num(s["eta_global_median_deg"], 4), _num(s["p_global_median_mm"], 3))
+    t.add_row(f"global (all {n})", _num(s["eta_global_median_deg"], 4), _num(s["p_global_median_mm"], 3),
+              *_pair_cells(nr, "eta_global_median_deg", "p_global_median_mm"))
     local = f"local (all {n})" if not nd else f"local (all {n}, {nd} fall back to global)"
-    t.add_row(local, _num(s["eta_local_median_deg"], 4), _num(s["p_local_median_mm"], 3))
+    t.add_row(local, _num(s["eta_local_median_deg"], 4), _num(s["p_local_median_mm"], 3),
+              *_pair_cells(nr, "eta_local_median_deg", "p_local_median_mm"))
     if nd and n - nd:  # a subset figure, labelled as one: never the headline
+        blank = ("", "") if nr else ()
         t.add_row(f"  subset: global, {n - nd} observable", _num(s["eta_global_median_same_deg"], 4),
-                  _num(s["p_global_median_same_mm"], 3))
+                  _num(s["p_global_median_same_mm"], 3), *blank)
         t.add_row(f"  subset: local, {n - nd} observable", _num(s.get("eta_local_median_observable_deg"), 4),
-                  _num(s.get("p_local_median_observable_mm"), 3))
+                  _num(s.get("p_local_median_observable_mm"), 3), *blank)
     parts: list = [t]
     if s.get("correctors"):
         parts.append(render_correctors(s["correctors"], what))
@@ -165,18 +176,31 @@ def render_comparison(s: dict) -> Group:
 
 def render_correctors(c: Mapping, what: str = "test poses") -> Table:
     """One row per corrector: figures over all test poses, fallbacks counted beside the median."""
-    n = next(iter(c.values()))["n"] if c else 0
-    t = Table(title=f"Correctors over all {n} {what} (medians of eta_deg, p_mm; p90: 90th percentile)",
-              title_justify="left", caption=CORRECTORS_CAPTION, caption_justify="left")
-    for col in ("corrector", "eta_deg", "p_mm", "p90_mm", "fallback", "worse", "bound95", "pred p_mm"):
+    first = next(iter(c.values())) if c else {}
+    n = first.get("n", 0)
+    nr = "n_no_repeat" in first  # the same medians over the test poses without a repeat in training
+    title = f"Correctors over all {n} {what} (medians of eta_deg, p_mm; p90: 90th percentile)"
+    if nr:
+        k = first["n_no_repeat"]
+        title += f"; no-rep: the {k} of {n} with no training pose within {REPEAT_DEG:g}°"
+    t = Table(title=title, title_justify="left", caption=CORRECTORS_CAPTION, caption_justify="left")
+    for col in ("corrector", "eta_deg", "p_mm", *(NO_REPEAT_COLUMNS if nr else ()), "p90_mm", "fallback",
+                "worse", "bound95", "pred p_mm"):
         t.add_column(col, justify="right")
     for name, f in c.items():
         label = f"{name} → {f['chosen']}" if "chosen" in f else name
         cov = f.get("bound95_coverage")
-        t.add_row(label, _num(f["eta_median_deg"], 4), _num(f["p_median_mm"], 3), _num(f["p_p90_mm"], 3),
+        norep = _pair_cells(f if nr else None, "eta_median_no_repeat_deg", "p_median_no_repeat_mm")
+        t.add_row(label, _num(f["eta_median_deg"], 4), _num(f["p_median_mm"], 3), *norep,
+                  _num(f["p_p90_mm"], 3),
                   str(f["n_fallback"]), f"{f['n_worse_than_global']} of {f['n']}",
                   "-" if cov is None else f"{100 * cov:.1f}%", _num(f.get("p_pred_median_mm"), 3))
     return t
+
+
+def _pair_cells(d: Mapping | None, eta_key: str, p_key: str) -> tuple[str, ...]:
+    """(eta, p) cells of the no-repeat columns; none when d is None (no such columns)."""
+    return () if d is None else (_num(d.get(eta_key), 4), _num(d.get(p_key), 3))
 
 
 def render_table_data(d: dict) -> Table:
@@ -236,11 +260,12 @@ def render_corrections(rows: list[dict]) -> Group:
     t = Table(title="Corrected poses (robot base frame)", title_justify="left", box=box.SIMPLE)
     cols = ["x_mm", "y_mm", "z_mm", "rx_deg", "ry_deg", "rz_deg"]
     pred = bool(rows) and "p_pred_mm" in rows[0]
-    extra = ["p_pred_mm", "bound95_p_mm", "fallback"] if pred else []
+    extra = ["p_pred_mm", "bound95_p_mm", "eta_pred_deg", "bound95_eta_deg", "fallback"] if pred else []
     for c in ["#", *cols, "entry", "in_domain", "ik_ok", *extra]:
         t.add_column(c, justify="right", no_wrap=True)
     for i, r in enumerate(rows):
-        more = [_mm(r["p_pred_mm"]), _mm(r["bound95_p_mm"]), str(r["fallback"])] if pred else []
+        more = [_mm(r["p_pred_mm"]), _mm(r["bound95_p_mm"]), _num(r["eta_pred_deg"], 4),
+                _num(r.get("bound95_eta_deg"), 4), str(r["fallback"])] if pred else []
         t.add_row(str(i), *(_mm(r[c]) for c in cols), str(r["entry"]), str(r["in_domain"]),
                   "-" if r.get("ik_ok") is None else str(r["ik_ok"]), *more)
     parts: list = [t]

@@ -20,14 +20,17 @@ Normalised formats:
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from calib import calibrate, correct, correctors, evaluation, metrics, se3
 from calib import table as tbl
+from calib.correctors import registry
 from calib.dataset import PoseSet
 from calib.kinematics import BUILTIN_MODELS, RobotModel
+from calib.summaries import CorrectorSummary
 from calib.table import CalibrationTable
 from collector.campaign import session
 from collector.errors import UserError
@@ -157,15 +160,16 @@ def check_loss(solver: str, loss: str) -> None:
 def build(
     poses: PoseSet, model: RobotModel, *, solver: str = "shah", loss: str = "linear",
     neighbours: int | None = None, sigma_threshold_deg: float = 0.04, provenance: dict | None = None,
-    corrector: str = "nearest-local",
+    corrector: str = registry.DEFAULT,
 ) -> CalibrationTable:
-    """The calibration table: global + one entry per target, or per pose from its N nearest (dense data);
-    with a corrector other than nearest-local (or global) its fitted state too (calib.correctors)."""
+    """The calibration table: global + one entry per target, or per pose from its N nearest (dense data),
+    and every corrector's fitted state (calib.correctors), so `correct` predicts an error and a bound
+    whatever the corrector; the GP field only when `corrector` needs it (field, auto)."""
     check_joints(poses, model)
     check_solver(solver)
     check_loss(solver, loss)
-    if corrector not in correctors.CHOICES:
-        raise UserError(f"--corrector {corrector!r}: one of {', '.join(correctors.CHOICES)}")
+    if corrector not in registry.choices():
+        raise UserError(f"--corrector {corrector!r}: one of {', '.join(registry.choices())}")
     N = check_neighbours(poses, neighbours)
     plate = poses.meta.get("plate")
     if not poses.has_targets:
@@ -176,8 +180,7 @@ def build(
     else:
         tab = calibrate.build_table(poses, model, plate, solver=solver, loss=loss,
                                     provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
-    if corrector != "nearest-local":
-        correctors.attach(tab, poses, model, corrector, N=N, solver=solver)
+    correctors.attach(tab, poses, model, corrector, N=N, solver=solver)
     return tab
 
 
@@ -231,11 +234,12 @@ def table_summary(table: CalibrationTable) -> dict:
 
 def corrector_names(corrector: str) -> tuple[str, ...]:
     """--corrector NAME | all → the correctors to evaluate (global always, as the reference)."""
-    if corrector == "all":
-        return correctors.CHOICES
-    if corrector not in correctors.CHOICES:
-        raise UserError(f"--corrector {corrector!r}: one of {', '.join(correctors.CHOICES)}, or all")
-    return ("global", corrector)
+    if corrector == registry.ALL:
+        return registry.choices()
+    if corrector not in registry.choices():
+        raise UserError(f"--corrector {corrector!r}: one of {', '.join(registry.choices())}, or "
+                        f"{registry.ALL}")
+    return (registry.GLOBAL, corrector)
 
 
 def check_neighbours(poses: PoseSet, neighbours: int | None, holdout: int | None = None) -> int:
@@ -273,12 +277,29 @@ def evaluate(
         if poses.smr_mm is not None:
             out["rigid_body"] = metrics.rigid_summary(poses.smr_mm)
     out["correctors"] = ch.to_dict()
+    out["no_repeat"] = no_repeat_figures(out["correctors"])
     out["cross_validation"] = {"auto_choice": ch.auto, "correctors": ch.cv}
     out["warnings"] = joint_warnings(poses, model) + fit_warnings(
         model.name, out["p_global_median_mm"], out["eta_global_median_deg"])
     if (drift := drift_report(poses)) is not None:
         out["drift"] = drift
     return out
+
+
+def no_repeat_figures(figures: dict[str, CorrectorSummary]) -> dict:
+    """The headline medians over the test poses without a repeat in training (no training pose within
+    REPEAT_DEG, Eq.-10 distance) beside how many there are: a repeat of a measured pose flatters every
+    corrector (global from its "global" figures, local from nearest-local's, None where not evaluated)."""
+    def medians(name: str) -> tuple[float | None, float | None]:
+        f = figures.get(name)
+        if f is None:
+            return None, None
+        return f.get("eta_median_no_repeat_deg"), f.get("p_median_no_repeat_mm")
+    glob = figures[registry.GLOBAL]
+    (eg, pg), (el, pl) = medians(registry.GLOBAL), medians(registry.DEFAULT)
+    return {"repeat_deg": correctors.REPEAT_DEG, "n": glob["n"], "n_no_repeat": glob.get("n_no_repeat"),
+            "eta_global_median_deg": eg, "p_global_median_mm": pg, "eta_local_median_deg": el,
+            "p_local_median_mm": pl}
 
 
 def evaluate_table(
@@ -320,14 +341,17 @@ def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *
 
     Returns {"corrector", "poses": one dict per pose (x_mm..rz_deg, q*_deg with IK (None where it
     failed), entry = target id or -1 for the global calibration or a field, in_domain (entry domain or
-    measured region), ik_ok, and with a corrector block the predicted p_pred_mm, eta_pred_deg,
-    bound95_p_mm and fallback), "warnings": [calib.correct's warnings]}. q_seed: joints (n,) or (M, n)
-    in the wanted arm configuration (a table may hold the same pose in several)."""
+    measured region), ik_ok, and with a corrector block (every table `build` writes) the predicted
+    p_pred_mm, eta_pred_deg, their 95 % bounds bound95_p_mm, bound95_eta_deg and fallback), "warnings":
+    [calib.correct's warnings]}.
+    q_seed: joints (n,) or (M, n) in the wanted arm configuration (a table may hold the same pose in
+    several)."""
     if choice not in ("joint", "cartesian"):
         raise UserError(f"--choice {choice!r}: joint or cartesian")
-    if corrector is not None and corrector not in correctors.CHOICES:
-        raise UserError(f"--corrector {corrector!r}: one of {', '.join(correctors.CHOICES)}")
-    if corrector not in (None, "nearest-local") and choice != "joint":
+    if corrector is not None and corrector not in registry.choices():
+        raise UserError(f"--corrector {corrector!r}: one of {', '.join(registry.choices())}")
+    if corrector is not None and (corrector == registry.AUTO or not registry.get(corrector).uses_entries) \
+            and choice != "joint":
         raise UserError(f"--choice {choice} selects a nearest-local entry; it does not apply to --corrector "
                         f"{corrector}")
     c = correct.correct(table, T_S, model, choice=choice, ik=ik, corrector=corrector, q_seed=q_seed)
@@ -339,6 +363,7 @@ def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *
     q = np.degrees(np.asarray(c.q_rad).reshape(n, -1))
     ik_ok = np.asarray(c.ik_ok).reshape(n)
     ids = np.asarray(table.target_id)
+    pred = _Predictions.of(c, n)
     rows = []
     for i in range(n):
         row = dict(zip(("x_mm", "y_mm", "z_mm"), map(float, T_R[i, :3, 3]), strict=True))
@@ -348,13 +373,33 @@ def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *
         row["entry"] = int(ids[entry[i]]) if entry[i] >= 0 else -1
         row["in_domain"] = bool(in_domain[i])
         row["ik_ok"] = bool(ik_ok[i]) if ik else None
-        if c.p_pred_mm is not None:
-            row["p_pred_mm"] = _num_or_none(np.ravel(c.p_pred_mm)[i])
-            row["eta_pred_deg"] = _num_or_none(np.degrees(np.ravel(c.eta_pred_rad)[i]))
-            row["bound95_p_mm"] = _num_or_none(np.ravel(c.bound95_p_mm)[i])
-            row["fallback"] = bool(np.ravel(c.fallback)[i])
+        if pred is not None:
+            row["p_pred_mm"] = _num_or_none(pred.p_mm[i])
+            row["eta_pred_deg"] = _num_or_none(pred.eta_deg[i])
+            row["bound95_p_mm"] = _num_or_none(pred.bound_p_mm[i])
+            row["bound95_eta_deg"] = _num_or_none(pred.bound_eta_deg[i])
+            row["fallback"] = bool(pred.fallback[i])
         rows.append(row)
     return {"corrector": c.corrector, "poses": rows, "warnings": [str(w) for w in c.warnings]}
+
+
+@dataclass
+class _Predictions:
+    """A correction's predicted errors and 95 % bounds per pose (mm, deg), flat."""
+
+    p_mm: np.ndarray
+    eta_deg: np.ndarray
+    bound_p_mm: np.ndarray
+    bound_eta_deg: np.ndarray
+    fallback: np.ndarray
+
+    @classmethod
+    def of(cls, c: correct.Correction, n: int) -> _Predictions | None:
+        if c.p_pred_mm is None or c.eta_pred_rad is None or c.bound95_p_mm is None or c.fallback is None:
+            return None
+        be = np.full(n, np.nan) if c.bound95_eta_rad is None else np.ravel(c.bound95_eta_rad)
+        return cls(np.ravel(c.p_pred_mm), np.degrees(np.ravel(c.eta_pred_rad)), np.ravel(c.bound95_p_mm),
+                   np.degrees(be), np.ravel(c.fallback))
 
 
 def _num_or_none(x: float) -> float | None:
