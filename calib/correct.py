@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, TypedDict, Unpack
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -82,7 +82,7 @@ class _Prepared:
 
 def _prepare(table: CalibrationTable) -> _Prepared:
     cached = table.__dict__.get("_correct_prepared")
-    if cached is not None:
+    if isinstance(cached, _Prepared):
         return cached
     p = table.S_target[:, :3, 3]
     centre = p.mean(axis=0) if len(p) else np.zeros(3)
@@ -111,23 +111,23 @@ def _cartesian_cost(prep: _Prepared, T: Array, orient_weight_mm_per_rad: float) 
     return d2, (np.sqrt(d2) + orient_weight_mm_per_rad * ang) ** 2
 
 
-def _pick(cost: Array, inside: Array) -> tuple[np.ndarray, np.ndarray]:
+def _pick(cost: Array, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Best entry among those whose domain holds the pose; K (= global) where none does."""
     K = cost.shape[1]
     masked = np.where(inside, cost, np.inf)
     k = np.argmin(masked, axis=1) if K else np.zeros(len(cost), dtype=int)
     found = inside.any(axis=1) if K else np.zeros(len(cost), dtype=bool)
-    return np.where(found, k, K), found
+    return np.asarray(np.where(found, k, K)), np.asarray(found)
 
 
-def _joint_domain(prep: _Prepared, q: Array, margin_rad: float) -> tuple[Array, Array]:
+def _joint_domain(prep: _Prepared, q: Array, margin_rad: float) -> tuple[Array, np.ndarray]:
     """Eq.-10 distances (M, K) of joints q to every entry centre, and whether q lies in each domain."""
     M, K = len(q), len(prep.q_c)
     if M * K * q.shape[1] < 1_000_000:  # small batches: one (M, K, n) pass
         qm = q[:, None, :]
         dist = np.abs(qm - prep.q_c).sum(axis=-1)
         inside = ((qm >= prep.lo - margin_rad) & (qm <= prep.hi + margin_rad)).all(axis=-1) & prep.usable
-        return dist, inside
+        return np.asarray(dist, dtype=float), np.asarray(inside)
     dist = np.zeros((M, K))
     inside = np.broadcast_to(prep.usable, (M, K)).copy()
     for j in range(q.shape[1]):  # loop over joints keeps the temporaries at (M, K)
@@ -140,15 +140,22 @@ def _joint_domain(prep: _Prepared, q: Array, margin_rad: float) -> tuple[Array, 
 # Stage 1 only decides which joint domain (widened by domain_margin_deg) holds the pose: 0.01 mm and
 # 1e-5 rad put q within ~1e-5 rad, far inside any margin, and spare the Gauss-Newton step a tighter
 # tolerance would cost; the final IK (ik_tol_mm, ik_tol_rad) starts from there.
-_STAGE1_IK = {"tol_mm": 1e-2, "tol_rad": 1e-5, "max_iter": 20}
+class _IKOptions(TypedDict, total=False):
+    tol_mm: float
+    tol_rad: float
+    max_iter: int
 
 
-def _ik(model: RobotModel, T: Array, seed: Array, **kw: float) -> tuple[Array, Array]:
+_STAGE1_IK: _IKOptions = {"tol_mm": 1e-2, "tol_rad": 1e-5, "max_iter": 20}
+
+
+def _ik(model: RobotModel, T: Array, seed: Array, **kw: Unpack[_IKOptions]) -> tuple[Array, np.ndarray]:
     """Batched IK; a single pose goes through the model's unbatched fast path."""
     if len(T) == 1:
         q, ok = model.ik(T[0], seed[0], **kw)
-        return q[None], ok.reshape(1)
-    return model.ik(T, seed, **kw)
+        return q[None], np.asarray(ok).reshape(1)
+    q, ok = model.ik(T, seed, **kw)
+    return q, np.asarray(ok)
 
 
 # The stage-1 seed: the usable entry nearest in position AND orientation (a wrist turned over is another
@@ -165,11 +172,11 @@ def _seed_entry(prep: _Prepared, T: Array) -> np.ndarray | None:
     d2, _ = _cartesian_cost(prep, T, 0.0)
     c = (np.einsum("mij,kij->mk", T[:, :3, :3], prep.R_t) - 1.0) / 2.0
     cost = np.sqrt(d2) + SEED_ORIENT_MM_PER_RAD * np.arccos(np.clip(c, -1.0, 1.0))
-    return np.argmin(cost + prep.unusable_inf, axis=1)
+    return np.asarray(np.argmin(cost + prep.unusable_inf, axis=1))
 
 
 def _stage1(model: RobotModel, prep: _Prepared, T_R0: Array, T: Array, q_seed: Array | None
-            ) -> tuple[Array, Array, Array]:
+            ) -> tuple[Array, np.ndarray, Array]:
     """Joints of the global solution T_R0 (M, 4, 4): seeded at q_seed or at the seed entry's joints;
     where Gauss-Newton fails or turns a joint by more than 90 degrees, walked along a path from the seed
     (kinematics.ik path_steps), so the answer stays in the seed's arm configuration. (q0, ok0, seed)."""
@@ -234,7 +241,7 @@ def correct(
     return out
 
 
-def _seed_array(q_seed: ArrayLike, lead: tuple, n: int) -> Array:
+def _seed_array(q_seed: ArrayLike, lead: tuple[int, ...], n: int) -> Array:
     q = np.asarray(q_seed, dtype=float)
     try:
         q = np.broadcast_to(q, lead + (n,)).reshape(-1, n)
@@ -297,7 +304,7 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
         warnings.append(f"{int((~ok).sum())} of {M} poses: IK with the global calibration failed in the "
                         "seed's arm configuration; global calibration used, no joints")
     varies = registry.get(name).varies
-    fb = ~ok if varies else np.zeros(M, dtype=bool)
+    fb = np.asarray(~ok if varies else np.zeros(M, dtype=bool))
     glob = state.error_models[registry.GLOBAL]
     p_pred, eta_pred, bound, bound_eta = glob.output(*glob.predict(state.region.nearest(q)))
     if varies and ok.any():
@@ -352,6 +359,7 @@ def _correct_local(
     K = len(prep.q_c)
     warnings: list[str] = []
     d2, cost = _cartesian_cost(prep, T, orient_weight_mm_per_rad)
+    seed_k: np.ndarray | None = None
     if choice == "cartesian":
         k, found = _pick(cost, d2 <= prep.r2)
         seed_k = k
@@ -361,7 +369,6 @@ def _correct_local(
         dist, inside = _joint_domain(prep, q0, np.radians(domain_margin_deg))
         # unconverged joints say nothing about the joint domain: such poses fall back to the global one
         k, found = _pick(dist, inside & ok0[:, None])
-        seed_k = None
         if not ok0.all():
             warnings.append(f"{int((~ok0).sum())} of {M} poses: IK with the global calibration failed;"
                             " no joint-space entry chosen, global calibration used")
@@ -375,6 +382,7 @@ def _correct_local(
             seed = q_seed
         else:
             k_near = np.argmin(np.where(prep.usable, cost, np.inf), axis=1) if prep.usable.any() else None
+            assert seed_k is not None  # the cartesian choice
             seed = prep.q_c[np.where(seed_k < K, seed_k, k_near)] if k_near is not None else np.zeros((M, n))
         q, ik_ok = _ik(model, T_R, seed, tol_mm=ik_tol_mm, tol_rad=ik_tol_rad)
         if not ik_ok.all():

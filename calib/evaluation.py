@@ -12,6 +12,7 @@ from calib import calibrate, correctors, metrics
 from calib.dataset import PoseSet
 from calib.kinematics import RobotModel
 from calib.se3 import Array
+from calib.summaries import ComparisonSummary, HoldoutSummary, RigidBodySummary, TableOnData
 from calib.table import CalibrationTable
 from calib.triplet import PlateGeometry
 
@@ -36,26 +37,28 @@ class Comparison:
     beta_target_std_rad: float
     n_pairs_all: int
     degenerate: np.ndarray
-    rigid: dict | None = None
+    rigid: RigidBodySummary | None = None
 
     @property
     def flagged(self) -> np.ndarray:
-        return (self.sigma_rad > self.sigma_threshold_rad) | self.degenerate
+        return np.asarray((self.sigma_rad > self.sigma_threshold_rad) | self.degenerate)
 
     @property
     def local_worse(self) -> np.ndarray:
         """Targets whose (observable) local calibration does worse than the global one in eta or p."""
         worse = (self.eta_local_rad > self.eta_global_rad) | (self.p_local_mm > self.p_global_mm)
-        return worse & ~self.degenerate
+        return np.asarray(worse & ~self.degenerate)
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> ComparisonSummary:
         """Summary in degrees and mm. The local figures are over ALL targets, a degenerate (unobservable)
         local solve counted with the global calibration it falls back to (n_fallback, as the correction
         does); the figures over the observable targets only are labelled '_observable' (and the global
         one on the same targets '_same'). Per-target rows keep the degenerate solve's own errors."""
         deg = np.degrees
         ok = ~self.degenerate
-        med = lambda a: float(np.nanmedian(a)) if np.size(a) else None  # noqa: E731
+
+        def med(a: Array) -> float | None:
+            return float(np.nanmedian(a)) if np.size(a) else None
         eta_fb = np.where(ok, self.eta_local_rad, self.eta_global_rad)
         p_fb = np.where(ok, self.p_local_mm, self.p_global_mm)
         return {
@@ -119,7 +122,7 @@ def build_and_compare(
     solver: calibrate.Solver = "shah",
     loss: str = "linear",
     f_scale: float = 1.0,
-    provenance: dict | str | None = None,
+    provenance: dict[str, object] | str | None = None,
     sigma_threshold_deg: float = metrics.SIGMA_THRESHOLD_DEG,
     end_effector: str = "",
 ) -> tuple[CalibrationTable, Comparison]:
@@ -170,7 +173,7 @@ class Holdout:
     delta_theta_rad: Array
     degenerate: np.ndarray
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> HoldoutSummary:
         """Figures over ALL test poses: a degenerate local fit counts with the global calibration it falls
         back to (n_fallback); '_observable' figures are over the other poses only, '_same' the global on
         those."""
@@ -228,7 +231,7 @@ def holdout_evaluation(poses: PoseSet, model: RobotModel, H: int, seed: int = 0,
     return Holdout(test, eg, pg, el, pl, dth, np.asarray(he.degenerate, dtype=bool))
 
 
-def table_on_data(table: CalibrationTable, poses: PoseSet, model: RobotModel) -> dict:
+def table_on_data(table: CalibrationTable, poses: PoseSet, model: RobotModel) -> TableOnData:
     """A stored table's errors on measured data: each pose through the global (X0, Y0) and through the
     usable (not degenerate) entry nearest in joint space (the runtime's 'joint' choice, with the measured
     joints): eta and p of Eq. 4. Raises ValueError when no entry is usable."""

@@ -661,7 +661,7 @@ def build_plan(
     if start is not None:
         info["start_deg"] = np.degrees(start).tolist()
     return Plan(
-        robot=robot_info(model), pattern=pattern, offsets_rad=offs, order=VisitOrder(order),
+        robot=dict(robot_info(model)), pattern=pattern, offsets_rad=offs, order=VisitOrder(order),
         speed_rad_s=float(speed_rad_s), accel_rad_s2=float(accel_rad_s2), settle_s=float(settle_s),
         samples=int(samples), envelope_lo_rad=lo, envelope_hi_rad=hi, target_id=ids, target_q_rad=targets,
         q_rad=q, target=tgt, fiducial=fid, visit_pose=vp, visit_holders=vh, checks={}, estimate=est,

@@ -1,8 +1,9 @@
 """The typed shapes of the result summaries that `evaluate()`, the report, the figures and the JSON share
 (degrees and mm, as written). The dicts themselves are unchanged: these name their keys and types.
 
-calib.evaluation (being rewritten, issue 18) returns ComparisonSummary and HoldoutSummary from its
-to_dict methods; tests/test_vocabulary.py checks the keys agree.
+calib.evaluation returns ComparisonSummary and HoldoutSummary from its to_dict methods and TableOnData
+from table_on_data; calib.correctors' PoseErrors.summary a CorrectorSummary. tests/test_vocabulary.py
+checks the keys agree.
 """
 
 from __future__ import annotations
@@ -75,6 +76,18 @@ class HoldoutSummary(_Medians):
     """calib.evaluation.Holdout.to_dict: global vs local at H held-out poses of dense data."""
 
     n_test: int
+
+
+class TableOnData(TypedDict):
+    """calib.evaluation.table_on_data: a stored table's global and nearest-entry errors on data."""
+
+    source: str
+    n_poses: int
+    eta_global_median_deg: float
+    p_global_median_mm: float
+    eta_local_median_deg: float
+    p_local_median_mm: float
+    n_local_worse: int
 
 
 # ---- the correctors (calib.correctors) ----------------------------------------------------------------

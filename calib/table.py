@@ -79,7 +79,7 @@ from datetime import UTC, datetime
 from functools import cached_property
 from importlib import metadata
 from pathlib import Path
-from typing import TYPE_CHECKING, cast
+from typing import TYPE_CHECKING, TypedDict, cast
 
 import numpy as np
 
@@ -98,21 +98,41 @@ READABLE_VERSIONS = (1, 2)
 UNUSABLE_FLAGS = ("degenerate", "deviates_from_global", "residual_outlier")
 BINARY_MIN_ROWS = 1000  # entries (or field poses) from which save() writes the .npz companion
 ROTVEC_LIMIT_DEG = 180.0 * (1.0 + 1e-9)
-_ENTRY_KEYS = {"target": "i", "q_deg": "q", "q_min_deg": "q", "q_max_deg": "q", "target_pose": 6, "X": 6,
+_ENTRY_KEYS: dict[str, str | int] = {"target": "i", "q_deg": "q", "q_min_deg": "q", "q_max_deg": "q", "target_pose": 6, "X": 6,
                "Y": 6, "radius_mm": 0, "sigma_deg": 0, "rot_rms_deg": 0, "pos_rms_mm": 0, "n_poses": "i"}
 _RANGE = "is not finite or out of the plausible range"
-_FIELD_KEYS = {"field_q_deg": "q", "field_t_mm": 3, "field_rotvec_deg": 3}
+_FIELD_KEYS: dict[str, str | int] = {"field_q_deg": "q", "field_t_mm": 3, "field_rotvec_deg": 3}
 # present exactly when the GP field has an arm trend (correctors.field.gp.trend): P = its n_params
-_TREND_KEYS = {"field_gp_t_mm": 3, "field_gp_rotvec_deg": 3, "field_trend_beta": "p", "field_trend_cov": "pp"}
+_TREND_KEYS: dict[str, str | int] = {"field_gp_t_mm": 3, "field_gp_rotvec_deg": 3, "field_trend_beta": "p", "field_trend_cov": "pp"}
 TREND_VALUE_LIMIT = 1e12
+JSONObj = dict[str, object]  # a JSON object as read (checked by _Validator before use)
 
 
-def _trend_params(correctors: dict) -> int:
+class RobotDoc(TypedDict):
+    """The table's robot block: all four must match the model the table is used with."""
+
+    name: str
+    urdf_sha256: str
+    flange: str
+    joint_names: list[str]
+
+
+class QualityDoc(TypedDict):
+    """A fit's quality (global.quality): rms errors over its poses and its flags."""
+
+    rot_rms_deg: float
+    pos_rms_mm: float
+    n_poses: int
+    flags: list[str]
+
+
+def _trend_params(correctors: CorrectorsDoc) -> int:
     """The arm trend's parameter count (0: no trend), checked against the robot's joint count later by
     the corrector that evaluates it."""
-    fd = correctors.get("field") or {}
-    t = (fd.get("gp") or {}).get("trend")
-    return 0 if t is None else int(t["n_params"])
+    fd = correctors.get("field")
+    gp = None if fd is None else fd.get("gp")
+    t = None if gp is None else gp.get("trend")
+    return 0 if not isinstance(t, dict) else int(t["n_params"])
 
 
 def software_version() -> str:
@@ -123,13 +143,13 @@ def software_version() -> str:
         return "unknown"
 
 
-def robot_info(model: RobotModel) -> dict:
+def robot_info(model: RobotModel) -> RobotDoc:
     """The table's robot block: the model's name, URDF hash, flange frame and joint names."""
     return {"name": model.name, "urdf_sha256": model.urdf_sha256, "flange": model.flange,
             "joint_names": list(model.joint_names)}
 
 
-def end_effector_info(plate: object | None, definition: str = "") -> dict:
+def end_effector_info(plate: object | None, definition: str = "") -> JSONObj:
     """Where the end-effector frame sits: a text definition and the tool point (mm) on the plate."""
     tool = getattr(plate, "tool_mm", np.zeros(3))
     if definition:
@@ -141,8 +161,9 @@ def end_effector_info(plate: object | None, definition: str = "") -> dict:
     return {"definition": text, "tool_mm": [float(v) for v in np.asarray(tool, dtype=float)]}
 
 
-def provenance_info(source: dict | str) -> dict:
+def provenance_info(source: JSONObj | str) -> JSONObj:
     """Provenance of a table: source file or session, software version and creation time (UTC)."""
+    out: JSONObj
     if isinstance(source, dict):
         out = dict(source)
     else:
@@ -160,14 +181,14 @@ class CalibrationTable:
     correctors/arrays: the optional fitted state of the other correctors (calib.correctors) and its
     arrays (field_q_deg, field_t_mm, field_rotvec_deg), kept in file units."""
 
-    robot: dict
-    plate: dict | None
-    end_effector: dict
-    solver: dict
-    provenance: dict
+    robot: RobotDoc
+    plate: JSONObj | None
+    end_effector: JSONObj
+    solver: JSONObj
+    provenance: JSONObj
     X0: Array
     Y0: Array
-    global_quality: dict
+    global_quality: QualityDoc
     target_id: np.ndarray  # (K,)
     q_centre_rad: Array  # (K, n)
     S_target: Array  # (K, 4, 4)
@@ -181,7 +202,7 @@ class CalibrationTable:
     pos_rms_mm: Array  # (K,)
     n_poses: np.ndarray  # (K,)
     flags: list[list[str]] = field(default_factory=list)
-    correctors: dict | None = None
+    correctors: CorrectorsDoc | None = None
     arrays: dict[str, Array] = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -189,7 +210,7 @@ class CalibrationTable:
 
     @property
     def n_joints(self) -> int:
-        return self.q_centre_rad.shape[1]
+        return int(self.q_centre_rad.shape[1])
 
     # precomputed for correction (built once per loaded table)
     @cached_property
@@ -232,7 +253,9 @@ class CalibrationTable:
     def entry_arrays(self) -> dict[str, Array]:
         """The entries as the binary companion stores them (degrees, mm)."""
         deg = np.degrees
-        six = lambda T: np.concatenate([T[:, :3, 3], deg(se3.to_rotvec(T))], axis=1)  # noqa: E731
+
+        def six(T: Array) -> Array:
+            return np.concatenate([T[:, :3, 3], deg(se3.to_rotvec(T))], axis=1)
         return {"target": np.asarray(self.target_id, dtype=np.int64), "q_deg": deg(self.q_centre_rad),
                 "q_min_deg": deg(self.domain_lo_rad), "q_max_deg": deg(self.domain_hi_rad),
                 "target_pose": six(self.S_target), "X": six(self.X), "Y": six(self.Y),
@@ -241,8 +264,8 @@ class CalibrationTable:
                 "n_poses": np.asarray(self.n_poses, dtype=np.int64)}
 
     # ---- JSON ------------------------------------------------------------------------------------
-    def _head(self) -> dict:
-        d = copy.deepcopy({
+    def _head(self) -> JSONObj:
+        d: JSONObj = copy.deepcopy({
             "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
             "robot": self.robot, "plate": self.plate, "end_effector": self.end_effector,
             "solver": self.solver, "provenance": self.provenance,
@@ -252,7 +275,7 @@ class CalibrationTable:
             d["correctors"] = copy.deepcopy(self.correctors)
         return d
 
-    def to_json(self) -> dict:
+    def to_json(self) -> JSONObj:
         """The whole table as one JSON document (arrays inline): what small tables are saved as."""
         deg = np.degrees
         entries = []
@@ -277,7 +300,7 @@ class CalibrationTable:
             d["inline_arrays"] = {k: np.asarray(v).tolist() for k, v in self.arrays.items()}
         return d
 
-    def to_binary(self, npz_name: str) -> tuple[dict, dict[str, Array]]:
+    def to_binary(self, npz_name: str) -> tuple[JSONObj, dict[str, Array]]:
         """The JSON document of a binary table (entries and field arrays in npz_name) and those arrays."""
         d = self._head()
         d["entries"] = {"stored_in": npz_name, "count": len(self),
@@ -301,11 +324,10 @@ class CalibrationTable:
                 f"{', '.join(map(str, READABLE_VERSIONS))})"
             )
         robot = v.obj(v.key(d, "robot", ""), "robot")
-        for k in ("name", "urdf_sha256", "flange"):
-            v.str(v.key(robot, k, "robot"), f"robot.{k}")
-        if not re.fullmatch(r"[0-9a-f]{64}", robot["urdf_sha256"]):
-            raise v.fail("robot.urdf_sha256", f"must be 64 hex digits, got {robot['urdf_sha256']!r}")
-        name = robot["name"]
+        name, sha, _ = (v.str(v.key(robot, k, "robot"), f"robot.{k}")
+                        for k in ("name", "urdf_sha256", "flange"))
+        if not re.fullmatch(r"[0-9a-f]{64}", sha):
+            raise v.fail("robot.urdf_sha256", f"must be 64 hex digits, got {sha!r}")
         if not name or "/" in name or "\\" in name or name.startswith(".") or name.lower().endswith(".urdf"):
             raise v.fail("robot.name", f"must be a model name, not a path: {name!r}")
         names = v.key(robot, "joint_names", "robot")
@@ -357,7 +379,8 @@ class CalibrationTable:
                 raise v.fail("correctors", "needs the field arrays (inline_arrays or the arrays file)")
         rad = np.radians
         return cls(
-            robot=robot, plate=plate, end_effector=ee,
+            robot=cast(RobotDoc, robot), plate=None if plate is None else v.obj(plate, "plate"),
+            end_effector=ee,
             solver=solver, provenance=provenance,
             X0=v.tf(v.key(g, "X", "global"), "global.X"), Y0=v.tf(v.key(g, "Y", "global"), "global.Y"),
             global_quality=quality,
@@ -374,7 +397,7 @@ def _list(a: Array) -> list[float]:
     return [float(x) for x in np.asarray(a).ravel()]
 
 
-def _tf(T: Array) -> dict:
+def _tf(T: Array) -> JSONObj:
     return {"t_mm": _list(T[:3, 3]), "rotvec_deg": _list(np.degrees(se3.to_rotvec(T)))}
 
 
@@ -405,15 +428,15 @@ class _Validator(DocChecker):
             raise self.fail(f"{f}.rotvec_deg", f"has norm {np.linalg.norm(rv):.6g} deg, above 180 deg")
         return t, rv
 
-    def quality(self, x: object, f: str) -> dict:
+    def quality(self, x: object, f: str) -> QualityDoc:
         q = self.obj(x, f)
         for k in ("rot_rms_deg", "pos_rms_mm"):
             self.num(self.key(q, k, f), f"{f}.{k}", POSITION_LIMIT_MM, lo=0.0)
         self.int(self.key(q, "n_poses", f), f"{f}.n_poses", lo=0)
         self.flags(self.key(q, "flags", f), f"{f}.flags")
-        return q
+        return cast(QualityDoc, q)
 
-    def entries(self, raw: list, n: int) -> tuple[dict[str, Array], list[list[str]]]:
+    def entries(self, raw: list[object], n: int) -> tuple[dict[str, Array], list[list[str]]]:
         """Inline entries → the arrays of the binary form (degrees, mm), type-checked one by one."""
         K = len(raw)
         a = {k: np.zeros((K, n) if s == "q" else (K, s) if isinstance(s, int) and s else K,
@@ -457,7 +480,8 @@ class _Validator(DocChecker):
         K = len(a["target"])
         if K == 0:
             raise self.fail("entries", "is empty: a table needs at least one entry")
-        where = (lambda k, f: f"entries[{k}].{f}") if form == "list" else (lambda k, f: f"arrays {f}[{k}]")
+        def where(k: int, f: str) -> str:
+            return f"entries[{k}].{f}" if form == "list" else f"arrays {f}[{k}]"
         for name, s in _ENTRY_KEYS.items():
             x = a[name]
             want = (K, n) if s == "q" else (K, s) if isinstance(s, int) and s else (K,)
@@ -538,14 +562,14 @@ class _Validator(DocChecker):
 
     def inline_arrays(self, x: object, n: int, P: int = 0) -> dict[str, Array]:
         d = self.obj(x, "inline_arrays")
-        out = {}
+        out: dict[str, Array] = {}
         keys = _FIELD_KEYS | (_TREND_KEYS if P else {})
         for k, s in keys.items():
             rows = self.key(d, k, "inline_arrays")
             if s == "p":
                 out[k] = self.vec(rows, P, f"inline_arrays.{k}")
                 continue
-            m = {"q": n, "pp": P}.get(s, s)
+            m = n if s == "q" else P if s == "pp" else int(s)
             if not isinstance(rows, list):
                 raise self.fail(f"inline_arrays.{k}", "must be a list of rows")
             out[k] = np.array([self.vec(r, m, f"inline_arrays.{k}[{i}]") for i, r in enumerate(rows)]
@@ -573,7 +597,7 @@ class _Validator(DocChecker):
         """The arm trend's arrays: the GP residuals (J, 3) like the field's, coefficients (P,) and a
         symmetric covariance (P, P), finite."""
         for k, s in _TREND_KEYS.items():
-            want = {"p": (P,), "pp": (P, P)}.get(s, (J, s))
+            want = (P,) if s == "p" else (P, P) if s == "pp" else (J, int(s))
             if a[k].shape != want or a[k].dtype != np.float64:
                 raise self.fail(f"arrays {k}", f"must be {want} of float64, got {a[k].shape} {a[k].dtype}")
             lim = {"field_gp_t_mm": POSITION_LIMIT_MM, "field_gp_rotvec_deg": ROTVEC_LIMIT_DEG}.get(
@@ -600,7 +624,7 @@ def save(table: CalibrationTable, path: str | Path, *, binary: bool | None = Non
         raise ValueError(f"{path}: a binary table needs a .json name (its arrays go to a .npz beside it)")
     doc, arrays = table.to_binary(npz.name)
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    np.savez(buf, allow_pickle=False, **arrays)
     data = buf.getvalue()
     doc["arrays"] = {"file": npz.name, "sha256": hashlib.sha256(data).hexdigest()}
     write_atomic(npz, data)
@@ -617,7 +641,7 @@ def load(path: str | Path) -> CalibrationTable:
     return CalibrationTable.from_json(d, str(path), arrays)
 
 
-def _load_arrays(path: Path, d: dict) -> dict[str, Array]:
+def _load_arrays(path: Path, d: JSONObj) -> dict[str, Array]:
     """The companion's arrays, after checking its name (a plain file beside the table) and sha256."""
     v = _Validator(str(path))
     a = v.obj(d["arrays"], "arrays")

@@ -11,7 +11,7 @@ one registry (calib.correctors.registry; the names are its keys).
   data.
 
 Shared pieces: base (the Corrector protocol, the data it sees, helpers), error_model (predicted error
-and 95 % bound), region (the measured region), fields (the residual fields), crossval, holdout
+and 95 % bound), region (the measured region), fields (the residual fields), crossval, holdout_eval
 (evaluation on held-out poses), coverage (per-pose errors, coverage_by_distance), state (what a table
 stores). A new corrector: a module with a class implementing base.Corrector, and one line in
 registry.BUILTIN (or registry.register at run time).
@@ -33,7 +33,7 @@ if TYPE_CHECKING:
     from calib.correctors.crossval import CV_MAX
     from calib.correctors.error_model import ErrorModel, fit_error_model
     from calib.correctors.fields import fit_fields
-    from calib.correctors.holdout import CorrectorHoldout, campaign, holdout
+    from calib.correctors.holdout_eval import CorrectorHoldout, campaign, holdout
     from calib.correctors.nearest_local import centre_distance
     from calib.correctors.region import REGION_FACTOR, Region
     from calib.correctors.state import Fitted, attach, state_from_json, state_of, state_to_json
@@ -44,7 +44,7 @@ _LAZY = {
     "calib.correctors.crossval": ("CV_MAX",),
     "calib.correctors.error_model": ("ErrorModel", "fit_error_model"),
     "calib.correctors.fields": ("fit_fields",),
-    "calib.correctors.holdout": ("CorrectorHoldout", "campaign", "holdout"),
+    "calib.correctors.holdout_eval": ("CorrectorHoldout", "campaign", "holdout"),
     "calib.correctors.nearest_local": ("centre_distance",),
     "calib.correctors.region": ("REGION_FACTOR", "Region"),
     "calib.correctors.state": ("Fitted", "attach", "state_from_json", "state_of", "state_to_json"),

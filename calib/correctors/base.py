@@ -82,18 +82,18 @@ class CVData:
     E_fit: Array
     gp_pred: fld.FieldPrediction | None
     N: int = 16
-    solver: str = "shah"
+    solver: calibrate.Solver = "shah"
     sol: calibrate.CampaignSolution | None = None
     train: np.ndarray | None = None
     models: dict[str, ErrorModel] = field(default_factory=dict)
 
     @property
     def R_cv(self) -> Array:
-        return self.R[self.cv]
+        return np.asarray(self.R[self.cv], dtype=float)
 
     @property
     def S_cv(self) -> Array:
-        return self.S[self.cv]
+        return np.asarray(self.S[self.cv], dtype=float)
 
 
 @dataclass

@@ -36,7 +36,8 @@ def _run(data: CVData, parts: dict[str, object]) -> tuple[dict[str, PoseErrors],
 
 
 def cross_validate_dense(
-    q: Array, R: Array, S: Array, g: handeye.HandEye | Pair, fields: Fields, N: int, *, solver: str = "shah",
+    q: Array, R: Array, S: Array, g: handeye.HandEye | Pair, fields: Fields, N: int, *,
+    solver: calibrate.Solver = "shah",
     seed: int = 0, cv_max: int = CV_MAX, parts: dict[str, object] | None = None,
 ) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
     """Cross-validated errors of every corrector on training poses (dense data) and their error models.

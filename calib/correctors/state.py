@@ -16,7 +16,7 @@ from calib.correctors.base import AtJoints, FieldBased, FitData, Pair
 from calib.correctors.crossval import cross_validate_campaign, cross_validate_dense, cv_figures
 from calib.correctors.error_model import ErrorModel, ErrorModelDoc
 from calib.correctors.fields import fit_fields
-from calib.correctors.holdout import fit_parts
+from calib.correctors.holdout_eval import fit_parts
 from calib.correctors.region import Region
 from calib.dataset import PoseSet
 from calib.errors import InputError
@@ -83,7 +83,8 @@ class Fitted:
         return c.raw(self, q, model)
 
 
-def fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, *, N: int = 16, solver: str = "shah",
+def fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, *, N: int = 16,
+              solver: calibrate.Solver = "shah",
               seed: int = 0, plate: PlateGeometry | None = None, gp: bool = True) -> Fitted:
     """Every corrector's run-time state from measured poses: fields over all poses (a campaign's GP
     hyper-parameters fitted on its fiducials, as its cross-validation), error models and CV figures."""
@@ -168,10 +169,10 @@ def state_from_json(doc: CorrectorsDoc, arrays: dict[str, Array], X0: Array, Y0:
 
 
 def attach(table: CalibrationTable, poses: PoseSet, model: RobotModel, default: str, *, N: int = 16,
-           solver: str = "shah", seed: int = 0) -> CalibrationTable:
+           solver: calibrate.Solver = "shah", seed: int = 0) -> CalibrationTable:
     """Fit every corrector's state on the table's poses and store it in the table, `default` being the
     corrector `correct` uses unless told otherwise (the GP only when the default or auto needs it)."""
-    from calib.correctors.holdout import needs_gp
+    from calib.correctors.holdout_eval import needs_gp
     registry.check_name(default)
     f = fit_state(poses, model, table.X0, table.Y0, N=N, solver=solver, seed=seed,
                   plate=poses.meta.get("plate"), gp=needs_gp((default,)))

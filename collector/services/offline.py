@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -144,9 +145,18 @@ def import_data(poses: PoseSet, out: Path) -> dict:
     return summary
 
 
-def check_solver(solver: str) -> None:
+def check_solver(solver: str) -> calibrate.Solver:
+    """--solver, checked: one of calib.calibrate.SOLVERS."""
     if solver not in calibrate.SOLVERS:
         raise UserError(f"--solver: unknown solver '{solver}' (choose from {', '.join(calibrate.SOLVERS)})")
+    return cast(calibrate.Solver, solver)
+
+
+def check_choice(choice: str) -> correct.Choice:
+    """--choice, checked: the entry choice of nearest-local (calib.correct)."""
+    if choice not in ("joint", "cartesian"):
+        raise UserError(f"--choice {choice!r}: joint or cartesian")
+    return cast(correct.Choice, choice)
 
 
 def check_loss(solver: str, loss: str) -> None:
@@ -166,7 +176,7 @@ def build(
     and every corrector's fitted state (calib.correctors), so `correct` predicts an error and a bound
     whatever the corrector; the GP field only when `corrector` needs it (field, auto)."""
     check_joints(poses, model)
-    check_solver(solver)
+    sv = check_solver(solver)
     check_loss(solver, loss)
     if corrector not in registry.choices():
         raise UserError(f"--corrector {corrector!r}: one of {', '.join(registry.choices())}")
@@ -175,12 +185,12 @@ def build(
     if not poses.has_targets:
         if loss != "linear":
             raise UserError("dense data: tables use the linear solver only; drop --loss")
-        tab = calibrate.build_dense_table(poses, model, plate, N=N, solver=solver, provenance=provenance,
+        tab = calibrate.build_dense_table(poses, model, plate, N=N, solver=sv, provenance=provenance,
                                           sigma_threshold_deg=sigma_threshold_deg)
     else:
-        tab = calibrate.build_table(poses, model, plate, solver=solver, loss=loss,
+        tab = calibrate.build_table(poses, model, plate, solver=sv, loss=loss,
                                     provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
-    correctors.attach(tab, poses, model, corrector, N=N, solver=solver)
+    correctors.attach(tab, poses, model, corrector, N=N, solver=sv)
     return tab
 
 
@@ -226,9 +236,9 @@ def table_summary(table: CalibrationTable) -> dict:
         "flags": {str(int(t)): list(f) for t, f in zip(table.target_id, table.flags, strict=True) if f},
         "n_usable": int(np.sum(table.usable)),
         "corrector": table.default_corrector,
-        "auto_choice": (table.correctors or {}).get("auto"),
+        "auto_choice": None if table.correctors is None else table.correctors["auto"],
         # the cross-validated figures of every corrector (over the CV poses of the build's data)
-        "cross_validation": (table.correctors or {}).get("cross_validation"),
+        "cross_validation": None if table.correctors is None else table.correctors.get("cross_validation"),
     }
 
 
@@ -260,33 +270,34 @@ def evaluate(
 
     "warnings" lists joint values or a global fit that no robot of this model can produce."""
     check_joints(poses, model)
-    check_solver(solver)
+    sv = check_solver(solver)
     names = corrector_names(corrector)
     N = check_neighbours(poses, neighbours, holdout)
     head = {"source": poses.source, "robot": model.name, "solver": solver, "corrector": corrector}
     if poses.has_targets and holdout is None:
-        sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=solver)
-        c = evaluation.comparison_of(sol, sigma_threshold_deg=sigma_threshold_deg)
-        ch = evaluation.campaign_correctors(poses, model, solver, names=names, sol=sol)
-        out = {"mode": "campaign", **head, **c.to_dict()}
+        sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=sv)
+        c = evaluation.comparison_of(sol, sigma_threshold_deg=sigma_threshold_deg).to_dict()
+        ch = evaluation.campaign_correctors(poses, model, sv, names=names, sol=sol)
+        glob = (c["p_global_median_mm"], c["eta_global_median_deg"])
+        out: dict[str, object] = {"mode": "campaign", **head, **c}
     else:
         H = DEFAULT_HOLDOUT if holdout is None else holdout
-        h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, solver=solver)
-        ch = evaluation.holdout_correctors(poses, model, H, seed=seed, N=N, solver=solver, names=names)
-        out = {"mode": "holdout", **head, "seed": seed, "neighbours": N, **h.to_dict()}
+        h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, solver=sv).to_dict()
+        ch = evaluation.holdout_correctors(poses, model, H, seed=seed, N=N, solver=sv, names=names)
+        glob = (h["p_global_median_mm"], h["eta_global_median_deg"])
+        out = {"mode": "holdout", **head, "seed": seed, "neighbours": N, **h}
         if poses.smr_mm is not None:
             out["rigid_body"] = metrics.rigid_summary(poses.smr_mm)
-    out["correctors"] = ch.to_dict()
-    out["no_repeat"] = no_repeat_figures(out["correctors"])
+    out["correctors"] = figures = ch.to_dict()
+    out["no_repeat"] = no_repeat_figures(figures)
     out["cross_validation"] = {"auto_choice": ch.auto, "correctors": ch.cv}
-    out["warnings"] = joint_warnings(poses, model) + fit_warnings(
-        model.name, out["p_global_median_mm"], out["eta_global_median_deg"])
+    out["warnings"] = joint_warnings(poses, model) + fit_warnings(model.name, *glob)
     if (drift := drift_report(poses)) is not None:
         out["drift"] = drift
     return out
 
 
-def no_repeat_figures(figures: dict[str, CorrectorSummary]) -> dict:
+def no_repeat_figures(figures: dict[str, CorrectorSummary]) -> dict[str, object]:
     """The headline medians over the test poses without a repeat in training (no training pose within
     REPEAT_DEG, Eq.-10 distance) beside how many there are: a repeat of a measured pose flatters every
     corrector (global from its "global" figures, local from nearest-local's, None where not evaluated)."""
@@ -310,6 +321,8 @@ def evaluate_table(
     out = {"mode": "table", **table_summary(table), "warnings": []}
     if poses is None:
         return out
+    if model is None:
+        raise UserError("evaluating a table on data needs the robot model")
     check_joints(poses, model)
     out["data"] = d = evaluation.table_on_data(table, poses, model)
     out["warnings"] = joint_warnings(poses, model) + fit_warnings(
@@ -346,15 +359,14 @@ def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *
     [calib.correct's warnings]}.
     q_seed: joints (n,) or (M, n) in the wanted arm configuration (a table may hold the same pose in
     several)."""
-    if choice not in ("joint", "cartesian"):
-        raise UserError(f"--choice {choice!r}: joint or cartesian")
+    ch = check_choice(choice)
     if corrector is not None and corrector not in registry.choices():
         raise UserError(f"--corrector {corrector!r}: one of {', '.join(registry.choices())}")
     if corrector is not None and (corrector == registry.AUTO or not registry.get(corrector).uses_entries) \
             and choice != "joint":
         raise UserError(f"--choice {choice} selects a nearest-local entry; it does not apply to --corrector "
                         f"{corrector}")
-    c = correct.correct(table, T_S, model, choice=choice, ik=ik, corrector=corrector, q_seed=q_seed)
+    c = correct.correct(table, T_S, model, choice=ch, ik=ik, corrector=corrector, q_seed=q_seed)
     T_R = np.asarray(c.T_R).reshape(-1, 4, 4)
     n = len(T_R)
     rv = np.degrees(se3.to_rotvec(T_R))
@@ -366,7 +378,8 @@ def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *
     pred = _Predictions.of(c, n)
     rows = []
     for i in range(n):
-        row = dict(zip(("x_mm", "y_mm", "z_mm"), map(float, T_R[i, :3, 3]), strict=True))
+        row: dict[str, float | int | bool | None] = dict(zip(("x_mm", "y_mm", "z_mm"), map(float, T_R[i, :3, 3]),
+                                                             strict=True))
         row.update(zip(("rx_deg", "ry_deg", "rz_deg"), map(float, rv[i]), strict=True))
         if ik:  # joints of a failed IK are no answer: left empty, never printed as one
             row.update({f"q{j + 1}_deg": float(v) if ik_ok[i] else None for j, v in enumerate(q[i])})

@@ -184,7 +184,7 @@ def table_corrector(table: CalibrationTable, corrector: str | None) -> str:
     """The corrector to evaluate: the one asked for, else the table's default (auto → its choice)."""
     name = corrector or table.default_corrector
     if name == "auto":
-        name = (table.correctors or {}).get("auto", "nearest-local")
+        name = table.correctors["auto"] if table.correctors else "nearest-local"
     if name not in correctors.CHOICES or name == "auto":
         names = ", ".join(c for c in correctors.CHOICES if c != "auto")
         raise UserError(f"--corrector {name!r}: one of {names}")

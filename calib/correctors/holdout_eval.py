@@ -57,7 +57,7 @@ def fit_parts(data: FitData) -> dict[str, object]:
 
 
 def holdout(
-    q: Array, R: Array, S: Array, test: np.ndarray, *, N: int = 16, solver: str = "shah",
+    q: Array, R: Array, S: Array, test: np.ndarray, *, N: int = 16, solver: calibrate.Solver = "shah",
     names: tuple[str, ...] | None = None, seed: int = 0, cv_max: int = CV_MAX,
     model: RobotModel | None = None,
 ) -> CorrectorHoldout:
