@@ -98,12 +98,15 @@ READABLE_VERSIONS = (1, 2)
 UNUSABLE_FLAGS = ("degenerate", "deviates_from_global", "residual_outlier")
 BINARY_MIN_ROWS = 1000  # entries (or field poses) from which save() writes the .npz companion
 ROTVEC_LIMIT_DEG = 180.0 * (1.0 + 1e-9)
-_ENTRY_KEYS: dict[str, str | int] = {"target": "i", "q_deg": "q", "q_min_deg": "q", "q_max_deg": "q", "target_pose": 6, "X": 6,
-               "Y": 6, "radius_mm": 0, "sigma_deg": 0, "rot_rms_deg": 0, "pos_rms_mm": 0, "n_poses": "i"}
+KeyShape = str | int  # "i" int64, "q" joints, "p"/"pp" trend params, k columns (0: a vector)
+_ENTRY_KEYS: dict[str, KeyShape] = {
+    "target": "i", "q_deg": "q", "q_min_deg": "q", "q_max_deg": "q", "target_pose": 6, "X": 6, "Y": 6,
+    "radius_mm": 0, "sigma_deg": 0, "rot_rms_deg": 0, "pos_rms_mm": 0, "n_poses": "i"}
 _RANGE = "is not finite or out of the plausible range"
-_FIELD_KEYS: dict[str, str | int] = {"field_q_deg": "q", "field_t_mm": 3, "field_rotvec_deg": 3}
+_FIELD_KEYS: dict[str, KeyShape] = {"field_q_deg": "q", "field_t_mm": 3, "field_rotvec_deg": 3}
 # present exactly when the GP field has an arm trend (correctors.field.gp.trend): P = its n_params
-_TREND_KEYS: dict[str, str | int] = {"field_gp_t_mm": 3, "field_gp_rotvec_deg": 3, "field_trend_beta": "p", "field_trend_cov": "pp"}
+_TREND_KEYS: dict[str, KeyShape] = {"field_gp_t_mm": 3, "field_gp_rotvec_deg": 3, "field_trend_beta": "p",
+                                    "field_trend_cov": "pp"}
 TREND_VALUE_LIMIT = 1e12
 JSONObj = dict[str, object]  # a JSON object as read (checked by _Validator before use)
 

@@ -378,8 +378,8 @@ def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *
     pred = _Predictions.of(c, n)
     rows = []
     for i in range(n):
-        row: dict[str, float | int | bool | None] = dict(zip(("x_mm", "y_mm", "z_mm"), map(float, T_R[i, :3, 3]),
-                                                             strict=True))
+        row: dict[str, float | int | bool | None] = dict(
+            zip(("x_mm", "y_mm", "z_mm"), map(float, T_R[i, :3, 3]), strict=True))
         row.update(zip(("rx_deg", "ry_deg", "rz_deg"), map(float, rv[i]), strict=True))
         if ik:  # joints of a failed IK are no answer: left empty, never printed as one
             row.update({f"q{j + 1}_deg": float(v) if ik_ok[i] else None for j, v in enumerate(q[i])})
