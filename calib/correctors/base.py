@@ -1,5 +1,5 @@
 """The Corrector protocol and what every corrector shares: the data it is fitted, cross-validated and
-judged on (FitData, CVData, TestData), its correction at joints (AtJoints) and the helpers all use.
+judged on (FitData, CVData, HeldOutData), its correction at joints (AtJoints) and the helpers all use.
 
 A corrector fitted on measured poses gives, at joints q, the calibration pair (X(q), Y(q)) for which
 Y(q) S = R(q) X(q) (so a commanded sensor pose T_S maps to the flange pose Y(q) T_S X(q)^-1), a
@@ -67,7 +67,10 @@ class CVData:
     whether that is within the region. kind "dense": every pose predicted without itself; "campaign":
     a target campaign's fiducials (sol, train: their indices among sol's poses). Correctors run in
     registry order and add their error model to `models` (global first: it caps the others) and may
-    read the GP field's CV prediction (gp_pred)."""
+    read the GP field's CV prediction (gp_pred). field_bounds: whether the other correctors' predicted
+    errors may use it (bound_pred): a table's state, fitted once, yes; an evaluation no, so that a
+    corrector's figures do not depend on which others are evaluated beside it (the GP is fitted only
+    for field and auto)."""
 
     kind: Literal["dense", "campaign"]
     q: Array
@@ -86,6 +89,12 @@ class CVData:
     sol: calibrate.CampaignSolution | None = None
     train: np.ndarray | None = None
     models: dict[str, ErrorModel] = field(default_factory=dict)
+    field_bounds: bool = True
+
+    @property
+    def bound_pred(self) -> fld.FieldPrediction | None:
+        """The GP field's CV prediction where another corrector's predicted error may use it."""
+        return self.gp_pred if self.field_bounds else None
 
     @property
     def R_cv(self) -> Array:
@@ -97,7 +106,7 @@ class CVData:
 
 
 @dataclass
-class TestData:
+class HeldOutData:
     """Held-out test poses (joints q, flange R, sensor S) and what the training gave: the global
     calibration g, the local calibrations of the test poses (Xl, Yl; deg: degenerate ones, which fall
     back to g; dth: the distance to their joint centre), the fields and their predictions at q
@@ -136,14 +145,12 @@ class Corrector(Protocol):
     """One way of turning measured poses into a correction (a module of this package, one registry line).
 
     name: its name in tables, `build/eval/correct --corrector`; needs: the shared fields it uses (fitted
-    for it); bound_needs: the fields its predicted error uses when they are there (an evaluation fits
-    them too, so its coverage does not depend on which other correctors are evaluated); varies: its correction
+    for it); varies: its correction
     depends on the joints (False: one constant pair, no fixed-point iteration in `correct`);
     uses_entries: it corrects through the table's local entries (nearest-local), not `at`."""
 
     name: ClassVar[str]
     needs: ClassVar[frozenset[FieldName]]
-    bound_needs: ClassVar[frozenset[FieldName]]
     varies: ClassVar[bool]
     uses_entries: ClassVar[bool]
 
@@ -156,7 +163,7 @@ class Corrector(Protocol):
         model to data.models."""
         ...
 
-    def judge(self, data: TestData) -> PoseErrors:
+    def judge(self, data: HeldOutData) -> PoseErrors:
         """Its achieved errors and predictions at held-out test poses."""
         ...
 

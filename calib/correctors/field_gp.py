@@ -17,7 +17,7 @@ from calib.correctors.base import (
     CVData,
     FieldBased,
     FieldName,
-    TestData,
+    HeldOutData,
     component_fallback,
     errors,
 )
@@ -34,7 +34,6 @@ if TYPE_CHECKING:
 class FieldGP(FieldBased):
     name: ClassVar[str] = "field"
     needs: ClassVar[frozenset[FieldName]] = frozenset({"gp"})
-    bound_needs: ClassVar[frozenset[FieldName]] = frozenset()
     varies: ClassVar[bool] = True
     uses_entries: ClassVar[bool] = False
 
@@ -51,7 +50,7 @@ class FieldGP(FieldBased):
         ef, pf = errors(data.R_cv, data.S_cv, g.X @ E, g.Y)
         return PoseErrors(ef, pf, o[1], o[0], o[2], o[3], fb, np.asarray(data.inside, dtype=bool))
 
-    def judge(self, data: TestData) -> PoseErrors:
+    def judge(self, data: HeldOutData) -> PoseErrors:
         pr, glob = data.preds["gp"], data.models["global"]
         pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
         E, out, fb = component_fallback(pr.E, data.models[self.name].output(pp, pe),

@@ -16,7 +16,7 @@ from calib.correctors.base import (
     CVData,
     FieldBased,
     FieldName,
-    TestData,
+    HeldOutData,
     errors,
     local_vs_field,
     pose_errors,
@@ -34,7 +34,6 @@ if TYPE_CHECKING:
 class FieldIDW(FieldBased):
     name: ClassVar[str] = "field-idw"
     needs: ClassVar[frozenset[FieldName]] = frozenset({"idw"})
-    bound_needs: ClassVar[frozenset[FieldName]] = frozenset({"gp"})
     varies: ClassVar[bool] = True
     uses_entries: ClassVar[bool] = False
 
@@ -43,8 +42,8 @@ class FieldIDW(FieldBased):
         g = data.g
         pr = fld.cv_predict(data.fields.idw, data.E_fit, data.cv)
         ef, pf = errors(data.R_cv, data.S_cv, g.X @ pr.E, g.Y)
-        if data.gp_pred is not None:
-            pp, pe = local_vs_field(data.R_cv, g.X @ pr.E, g.Y, g.X, g.Y, data.gp_pred)
+        if data.bound_pred is not None:
+            pp, pe = local_vs_field(data.R_cv, g.X @ pr.E, g.Y, g.X, g.Y, data.bound_pred)
             em = calibrated(ErrorModel(from_field=True), pf, ef, pp, pe)
         else:
             em = fit_error_model(data.near, pf, ef, cap=data.models["global"])
@@ -52,7 +51,7 @@ class FieldIDW(FieldBased):
         data.models[self.name] = em
         return pose_errors(ef, pf, pp, pe, em, np.zeros(len(data.cv)), data.inside)
 
-    def judge(self, data: TestData) -> PoseErrors:
+    def judge(self, data: HeldOutData) -> PoseErrors:
         g, em, pr = data.g, data.models[self.name], data.preds["idw"]
         ef, pf = errors(data.R, data.S, g.X @ pr.E, g.Y)
         if em.from_field:

@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, ClassVar
 import numpy as np
 
 from calib import calibrate
-from calib.correctors.base import AtJoints, CVData, FieldName, NoPart, Pair, TestData, errors, pose_errors
+from calib.correctors.base import AtJoints, CVData, FieldName, HeldOutData, NoPart, Pair, errors, pose_errors
 from calib.correctors.coverage import PoseErrors
 from calib.correctors.error_model import global_model
 from calib.fileio import DocChecker
@@ -23,7 +23,6 @@ if TYPE_CHECKING:
 class Global(NoPart):
     name: ClassVar[str] = "global"
     needs: ClassVar[frozenset[FieldName]] = frozenset()
-    bound_needs: ClassVar[frozenset[FieldName]] = frozenset()
     varies: ClassVar[bool] = False
     uses_entries: ClassVar[bool] = False
 
@@ -41,7 +40,7 @@ class Global(NoPart):
         return pose_errors(eg, pg, *em.predict(data.near), em, np.zeros(len(data.cv)),
                            data.region.inside(data.near))
 
-    def judge(self, data: TestData) -> PoseErrors:
+    def judge(self, data: HeldOutData) -> PoseErrors:
         eg, pg = errors(data.R, data.S, data.g.X, data.g.Y)
         em = data.models[self.name]
         return pose_errors(eg, pg, *em.predict(data.near), em, np.zeros(len(data.q)), data.inside)

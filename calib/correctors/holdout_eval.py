@@ -10,7 +10,7 @@ import numpy as np
 
 from calib import calibrate
 from calib.correctors import auto as auto_
-from calib.correctors.base import Fields, FitData, Pair, TestData
+from calib.correctors.base import Fields, FitData, HeldOutData, Pair
 from calib.correctors.coverage import PoseErrors
 from calib.correctors.crossval import CV_MAX, cross_validate_campaign, cross_validate_dense, cv_figures
 from calib.correctors.error_model import ErrorModel
@@ -40,14 +40,9 @@ class CorrectorHoldout:
         return out
 
 
-def needs_gp(names: tuple[str, ...], bounds: bool = False) -> bool:
-    """Whether the GP field is fitted for these correctors (auto: for every one); bounds: also where only
-    their predicted error uses it (an evaluation: a corrector's coverage must not depend on which
-    others are evaluated beside it)."""
-    if auto_.NAME in names:
-        return True
-    cs = [REGISTRY[n] for n in names if n in REGISTRY]
-    return any("gp" in c.needs or (bounds and "gp" in c.bound_needs) for c in cs)
+def needs_gp(names: tuple[str, ...]) -> bool:
+    """Whether the GP field is fitted for these correctors (auto: for every one)."""
+    return auto_.NAME in names or any("gp" in REGISTRY[n].needs for n in names if n in REGISTRY)
 
 
 def fit_parts(data: FitData) -> dict[str, object]:
@@ -66,10 +61,10 @@ def holdout(
     names = choices() if names is None else names
     train = np.setdiff1d(np.arange(len(q)), test)
     g = calibrate.global_calibration(R[train], S[train], solver=solver)
-    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names, bounds=True), model=model)
+    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names), model=model)
     parts = fit_parts(FitData(q[train], R[train], S[train], Pair(g.X, g.Y), fields, model))
     cv, models = cross_validate_dense(q[train], R[train], S[train], g, fields, N, solver=solver, seed=seed,
-                                      cv_max=cv_max, parts=parts)
+                                      cv_max=cv_max, parts=parts, field_bounds=False)
     he, nb = calibrate.dense_local(R, S, q, test, N, candidates=train, solver=solver)
     data = _test_data(q[test], R[test], S[test], Pair(g.X, g.Y), he.X, he.Y,
                       np.asarray(he.degenerate, dtype=bool), centre_distance(q[test], q[nb]), fields, models,
@@ -88,9 +83,10 @@ def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] | None =
     q, S = poses.q_rad, poses.S
     test = loc.target_index
     train = np.flatnonzero(sol.fiducials)
-    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names, bounds=True), model=model)
+    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names), model=model)
     parts = fit_parts(FitData(q[train], R[train], S[train], Pair(g.X, g.Y), fields, model))
-    cv, models = cross_validate_campaign(sol, fields, seed=seed, cv_max=cv_max, parts=parts)
+    cv, models = cross_validate_campaign(sol, fields, seed=seed, cv_max=cv_max, parts=parts,
+                                         field_bounds=False)
     dth = centre_distance(q[test], q[loc.members], loc.weights)
     data = _test_data(q[test], R[test], S[test], Pair(g.X, g.Y), loc.he.X, loc.he.Y,
                       np.asarray(loc.he.degenerate, dtype=bool), dth, fields, models, Region.of(q[train]),
@@ -100,14 +96,14 @@ def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] | None =
 
 def _test_data(q_t: Array, Rt: Array, St: Array, g: Pair, Xl: Array, Yl: Array, deg: np.ndarray, dth: Array,
                fields: Fields, models: dict[str, ErrorModel], reg: Region, parts: dict[str, object],
-               model: RobotModel | None) -> TestData:
+               model: RobotModel | None) -> HeldOutData:
     near = reg.nearest(q_t)
     preds = {k: f.predict(q_t) for k, f in (("idw", fields.idw), ("gp", fields.gp)) if f is not None}
-    return TestData(q_t, Rt, St, g, Xl, Yl, deg, dth, fields, preds, models, near, reg.inside(near), parts,
+    return HeldOutData(q_t, Rt, St, g, Xl, Yl, deg, dth, fields, preds, models, near, reg.inside(near), parts,
                     model)
 
 
-def _judged(test: np.ndarray, data: TestData, cv: dict[str, PoseErrors], names: tuple[str, ...]
+def _judged(test: np.ndarray, data: HeldOutData, cv: dict[str, PoseErrors], names: tuple[str, ...]
             ) -> CorrectorHoldout:
     """Every cross-validated corrector's errors and predictions at the test poses; those named kept
     (global always, the reference), auto as its choice."""

@@ -17,8 +17,8 @@ from calib.correctors.base import (
     AtJoints,
     CVData,
     FieldName,
+    HeldOutData,
     NoPart,
-    TestData,
     errors,
     local_vs_field,
     pose_errors,
@@ -59,7 +59,6 @@ def leave_fiducial_out(sol: calibrate.CampaignSolution, cvp: np.ndarray
 class NearestLocal(NoPart):
     name: ClassVar[str] = "nearest-local"
     needs: ClassVar[frozenset[FieldName]] = frozenset()
-    bound_needs: ClassVar[frozenset[FieldName]] = frozenset({"gp"})
     varies: ClassVar[bool] = True
     uses_entries: ClassVar[bool] = True
 
@@ -84,13 +83,13 @@ class NearestLocal(NoPart):
         if data.kind == "dense":  # a fallback is predicted as global
             gp_, ge = glob.predict(data.near)
             pp, pe = np.where(deg, gp_, pp), np.where(deg, ge, pe)
-        if data.gp_pred is not None:
-            pred = local_vs_field(data.R_cv, Xl, Yl, g.X, g.Y, data.gp_pred)
+        if data.bound_pred is not None:
+            pred = local_vs_field(data.R_cv, Xl, Yl, g.X, g.Y, data.bound_pred)
             em, pp, pe = _from_field(el, pl, pred, deg, glob, data.near)
         data.models[self.name] = em
         return pose_errors(el, pl, pp, pe, em, deg, data.region.inside(data.near))
 
-    def judge(self, data: TestData) -> PoseErrors:
+    def judge(self, data: HeldOutData) -> PoseErrors:
         g, em = data.g, data.models[self.name]
         Xl = np.where(data.deg[:, None, None], g.X, data.Xl)
         Yl = np.where(data.deg[:, None, None], g.Y, data.Yl)

@@ -255,20 +255,28 @@ def render_table_summary(s: dict) -> Table:
     return _kv_table("Calibration table", rows)
 
 
+PREDICTION_COLUMNS = ("#", "p_pred_mm", "bound95_p_mm", "eta_pred_deg", "bound95_eta_deg", "fallback")
+
+
 def render_corrections(rows: list[dict]) -> Group:
     """Corrected poses (and joints when IK ran): one row per pose."""
     t = Table(title="Corrected poses (robot base frame)", title_justify="left", box=box.SIMPLE)
     cols = ["x_mm", "y_mm", "z_mm", "rx_deg", "ry_deg", "rz_deg"]
-    pred = bool(rows) and "p_pred_mm" in rows[0]
-    extra = ["p_pred_mm", "bound95_p_mm", "eta_pred_deg", "bound95_eta_deg", "fallback"] if pred else []
-    for c in ["#", *cols, "entry", "in_domain", "ik_ok", *extra]:
+    for c in ["#", *cols, "entry", "in_domain", "ik_ok"]:
         t.add_column(c, justify="right", no_wrap=True)
     for i, r in enumerate(rows):
-        more = [_mm(r["p_pred_mm"]), _mm(r["bound95_p_mm"]), _num(r["eta_pred_deg"], 4),
-                _num(r.get("bound95_eta_deg"), 4), str(r["fallback"])] if pred else []
         t.add_row(str(i), *(_mm(r[c]) for c in cols), str(r["entry"]), str(r["in_domain"]),
-                  "-" if r.get("ik_ok") is None else str(r["ik_ok"]), *more)
+                  "-" if r.get("ik_ok") is None else str(r["ik_ok"]))
     parts: list = [t]
+    if rows and "p_pred_mm" in rows[0]:  # a table with a corrector block (every table build writes)
+        pt = Table(title="Predicted errors and 95 % bounds (fallback: the global calibration used)",
+                   title_justify="left", box=box.SIMPLE)
+        for c in PREDICTION_COLUMNS:
+            pt.add_column(c, justify="right", no_wrap=True)
+        for i, r in enumerate(rows):
+            pt.add_row(str(i), _mm(r["p_pred_mm"]), _mm(r["bound95_p_mm"]), _num(r["eta_pred_deg"], 4),
+                       _num(r.get("bound95_eta_deg"), 4), str(r["fallback"]))
+        parts.append(pt)
     qcols = [c for c in rows[0] if c.startswith("q") and c.endswith("_deg")] if rows else []
     if qcols:
         jt = Table(title="Joints (deg)", title_justify="left", box=box.SIMPLE)
