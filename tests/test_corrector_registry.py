@@ -26,7 +26,6 @@ from calib.correctors.state import Fitted
 from calib.fileio import DocChecker
 from calib.kinematics import RobotModel
 from calib.se3 import Array
-from collector.formats import measurements
 from collector.services import offline
 
 DATA = Path(__file__).parent / "data"
@@ -185,9 +184,10 @@ def test_default_table_correct_predicts_error_and_bounds(tmp_path: Path, capsys,
 
 
 def test_a_correctors_coverage_does_not_depend_on_the_others(ur10) -> None:
-    """item 5: nearest-local's (and field-idw's) figures are the same alone as with every corrector."""
-    poses = measurements.read_poses(CAMPAIGN)
-    sol = calibrate.solve_campaign(poses, ur10, poses.meta.get("plate"))
+    """item 5: nearest-local's (and field-idw's) figures are the same alone as with every corrector (the
+    GP field fitted for field and auto beside them)."""
+    c = synthetic.make_campaign(ur10, n_targets=5, n_fiducials=9, seed=1)
+    sol = calibrate.solve_campaign(c.poses, ur10, c.plate)
     every = campaign_holdout(sol, model=ur10).to_dict(per_pose=True)
     for name in ("nearest-local", "field-idw"):
         alone = campaign_holdout(sol, names=(registry.GLOBAL, name), model=ur10).to_dict(per_pose=True)
@@ -203,7 +203,7 @@ def test_eval_gives_the_no_repeat_medians_beside_all_pose_ones(ur10, capsys, tmp
     p = d.poses
     poses = replace(p, q_rad=np.concatenate([p.q_rad, p.q_rad[dup]]), S=np.concatenate([p.S, p.S[dup]]),
                     target=np.concatenate([p.target, p.target[dup]]),
-                    fiducial=np.concatenate([p.fiducial, p.fiducial[dup]]))
+                    fiducial=np.concatenate([p.fiducial, p.fiducial[dup]]), smr_mm=None)
     ev = offline.evaluate(poses, ur10, holdout=40, neighbours=8)
     nr, cs = ev["no_repeat"], ev["correctors"]
     test = offline.evaluation.holdout_split(len(poses), 40, 0, 8)
