@@ -67,10 +67,8 @@ class CVData:
     whether that is within the region. kind "dense": every pose predicted without itself; "campaign":
     a target campaign's fiducials (sol, train: their indices among sol's poses). Correctors run in
     registry order and add their error model to `models` (global first: it caps the others) and may
-    read the GP field's CV prediction (gp_pred). field_bounds: whether the other correctors' predicted
-    errors may use it (bound_pred): a table's state, fitted once, yes; an evaluation no, so that a
-    corrector's figures do not depend on which others are evaluated beside it (the GP is fitted only
-    for field and auto)."""
+    read the GP field's CV prediction (gp_pred, None where the GP is not fitted: only for field and
+    auto, so nearest-local's and field-idw's predicted errors differ with and without them)."""
 
     kind: Literal["dense", "campaign"]
     q: Array
@@ -89,12 +87,6 @@ class CVData:
     sol: calibrate.CampaignSolution | None = None
     train: np.ndarray | None = None
     models: dict[str, ErrorModel] = field(default_factory=dict)
-    field_bounds: bool = True
-
-    @property
-    def bound_pred(self) -> fld.FieldPrediction | None:
-        """The GP field's CV prediction where another corrector's predicted error may use it."""
-        return self.gp_pred if self.field_bounds else None
 
     @property
     def R_cv(self) -> Array:

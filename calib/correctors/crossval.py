@@ -38,7 +38,7 @@ def _run(data: CVData, parts: dict[str, object]) -> tuple[dict[str, PoseErrors],
 def cross_validate_dense(
     q: Array, R: Array, S: Array, g: handeye.HandEye | Pair, fields: Fields, N: int, *,
     solver: calibrate.Solver = "shah",
-    seed: int = 0, cv_max: int = CV_MAX, parts: dict[str, object] | None = None, field_bounds: bool = True,
+    seed: int = 0, cv_max: int = CV_MAX, parts: dict[str, object] | None = None,
 ) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
     """Cross-validated errors of every corrector on training poses (dense data) and their error models.
 
@@ -50,13 +50,13 @@ def cross_validate_dense(
     E_fit = fld.residuals(R, S, g.X, g.Y)
     gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
     data = CVData("dense", q, R, S, cv, Pair(g.X, g.Y), fields, reg, near, reg.inside(near), E_fit, gp_pred,
-                  N=N, solver=solver, field_bounds=field_bounds)
+                  N=N, solver=solver)
     return _run(data, parts or {})
 
 
 def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, seed: int = 0,
-                            cv_max: int = CV_MAX, parts: dict[str, object] | None = None,
-                            field_bounds: bool = True) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
+                            cv_max: int = CV_MAX, parts: dict[str, object] | None = None
+                            ) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
     """Cross-validated errors on a campaign's fiducials: global as fitted (its leave-one-out change is
     negligible), nearest-local refitted without the fiducial (its own target's), fields leave-one-out;
     fields are those fitted on the fiducials."""
@@ -68,7 +68,7 @@ def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, 
     E_fit = fld.residuals(R[train], S[train], g.X, g.Y)
     gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
     data = CVData("campaign", q[train], R[train], S[train], cv, Pair(g.X, g.Y), fields, reg, near,
-                  reg.inside(near), E_fit, gp_pred, sol=sol, train=train, field_bounds=field_bounds)
+                  reg.inside(near), E_fit, gp_pred, sol=sol, train=train)
     return _run(data, parts or {})
 
 

@@ -42,8 +42,8 @@ class FieldIDW(FieldBased):
         g = data.g
         pr = fld.cv_predict(data.fields.idw, data.E_fit, data.cv)
         ef, pf = errors(data.R_cv, data.S_cv, g.X @ pr.E, g.Y)
-        if data.bound_pred is not None:
-            pp, pe = local_vs_field(data.R_cv, g.X @ pr.E, g.Y, g.X, g.Y, data.bound_pred)
+        if data.gp_pred is not None:
+            pp, pe = local_vs_field(data.R_cv, g.X @ pr.E, g.Y, g.X, g.Y, data.gp_pred)
             em = calibrated(ErrorModel(from_field=True), pf, ef, pp, pe)
         else:
             em = fit_error_model(data.near, pf, ef, cap=data.models["global"])

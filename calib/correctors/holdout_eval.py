@@ -64,7 +64,7 @@ def holdout(
     fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names), model=model)
     parts = fit_parts(FitData(q[train], R[train], S[train], Pair(g.X, g.Y), fields, model))
     cv, models = cross_validate_dense(q[train], R[train], S[train], g, fields, N, solver=solver, seed=seed,
-                                      cv_max=cv_max, parts=parts, field_bounds=False)
+                                      cv_max=cv_max, parts=parts)
     he, nb = calibrate.dense_local(R, S, q, test, N, candidates=train, solver=solver)
     data = _test_data(q[test], R[test], S[test], Pair(g.X, g.Y), he.X, he.Y,
                       np.asarray(he.degenerate, dtype=bool), centre_distance(q[test], q[nb]), fields, models,
@@ -85,8 +85,7 @@ def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] | None =
     train = np.flatnonzero(sol.fiducials)
     fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names), model=model)
     parts = fit_parts(FitData(q[train], R[train], S[train], Pair(g.X, g.Y), fields, model))
-    cv, models = cross_validate_campaign(sol, fields, seed=seed, cv_max=cv_max, parts=parts,
-                                         field_bounds=False)
+    cv, models = cross_validate_campaign(sol, fields, seed=seed, cv_max=cv_max, parts=parts)
     dth = centre_distance(q[test], q[loc.members], loc.weights)
     data = _test_data(q[test], R[test], S[test], Pair(g.X, g.Y), loc.he.X, loc.he.Y,
                       np.asarray(loc.he.degenerate, dtype=bool), dth, fields, models, Region.of(q[train]),

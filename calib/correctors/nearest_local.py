@@ -83,8 +83,8 @@ class NearestLocal(NoPart):
         if data.kind == "dense":  # a fallback is predicted as global
             gp_, ge = glob.predict(data.near)
             pp, pe = np.where(deg, gp_, pp), np.where(deg, ge, pe)
-        if data.bound_pred is not None:
-            pred = local_vs_field(data.R_cv, Xl, Yl, g.X, g.Y, data.bound_pred)
+        if data.gp_pred is not None:
+            pred = local_vs_field(data.R_cv, Xl, Yl, g.X, g.Y, data.gp_pred)
             em, pp, pe = _from_field(el, pl, pred, deg, glob, data.near)
         data.models[self.name] = em
         return pose_errors(el, pl, pp, pe, em, deg, data.region.inside(data.near))
