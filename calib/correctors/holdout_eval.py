@@ -18,6 +18,7 @@ from calib.correctors.fields import fit_fields
 from calib.correctors.nearest_local import centre_distance
 from calib.correctors.region import Region
 from calib.correctors.registry import REGISTRY, choices
+from calib.errors import DataError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.summaries import CorrectorSummary
@@ -79,7 +80,7 @@ def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] | None =
     names = choices() if names is None else names
     poses, R, g, loc = sol.poses, sol.R, sol.g, sol.local
     if np.any(loc.target_index < 0):
-        raise ValueError(f"targets {loc.target_ids[loc.target_index < 0].tolist()} have no target pose")
+        raise DataError(f"targets {loc.target_ids[loc.target_index < 0].tolist()} have no target pose")
     q, S = poses.q_rad, poses.S
     test = loc.target_index
     train = np.flatnonzero(sol.fiducials)
