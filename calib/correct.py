@@ -23,12 +23,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, TypedDict, Unpack
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from calib import correctors, se3
+from calib.correctors import registry
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable
@@ -51,11 +52,13 @@ class Correction:
     ik_ok: np.ndarray  # (...,) bool
     warnings: list[str] = field(default_factory=list)
     corrector: str = "nearest-local"
-    # predicted errors (NaN for a table without a corrector block) and the fallback to the global one
+    # predicted errors and 95 % bounds (None for a table without a corrector block, NaN where a pose has
+    # no joints) and the fallback to the global one
     p_pred_mm: Array | None = None
     eta_pred_rad: Array | None = None
     bound95_p_mm: Array | None = None
     fallback: np.ndarray | None = None
+    bound95_eta_rad: Array | None = None
 
 
 @dataclass(frozen=True)
@@ -79,7 +82,7 @@ class _Prepared:
 
 def _prepare(table: CalibrationTable) -> _Prepared:
     cached = table.__dict__.get("_correct_prepared")
-    if cached is not None:
+    if isinstance(cached, _Prepared):
         return cached
     p = table.S_target[:, :3, 3]
     centre = p.mean(axis=0) if len(p) else np.zeros(3)
@@ -108,23 +111,23 @@ def _cartesian_cost(prep: _Prepared, T: Array, orient_weight_mm_per_rad: float) 
     return d2, (np.sqrt(d2) + orient_weight_mm_per_rad * ang) ** 2
 
 
-def _pick(cost: Array, inside: Array) -> tuple[np.ndarray, np.ndarray]:
+def _pick(cost: Array, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Best entry among those whose domain holds the pose; K (= global) where none does."""
     K = cost.shape[1]
     masked = np.where(inside, cost, np.inf)
     k = np.argmin(masked, axis=1) if K else np.zeros(len(cost), dtype=int)
     found = inside.any(axis=1) if K else np.zeros(len(cost), dtype=bool)
-    return np.where(found, k, K), found
+    return np.asarray(np.where(found, k, K)), np.asarray(found)
 
 
-def _joint_domain(prep: _Prepared, q: Array, margin_rad: float) -> tuple[Array, Array]:
+def _joint_domain(prep: _Prepared, q: Array, margin_rad: float) -> tuple[Array, np.ndarray]:
     """Eq.-10 distances (M, K) of joints q to every entry centre, and whether q lies in each domain."""
     M, K = len(q), len(prep.q_c)
     if M * K * q.shape[1] < 1_000_000:  # small batches: one (M, K, n) pass
         qm = q[:, None, :]
         dist = np.abs(qm - prep.q_c).sum(axis=-1)
         inside = ((qm >= prep.lo - margin_rad) & (qm <= prep.hi + margin_rad)).all(axis=-1) & prep.usable
-        return dist, inside
+        return np.asarray(dist, dtype=float), np.asarray(inside)
     dist = np.zeros((M, K))
     inside = np.broadcast_to(prep.usable, (M, K)).copy()
     for j in range(q.shape[1]):  # loop over joints keeps the temporaries at (M, K)
@@ -137,15 +140,22 @@ def _joint_domain(prep: _Prepared, q: Array, margin_rad: float) -> tuple[Array, 
 # Stage 1 only decides which joint domain (widened by domain_margin_deg) holds the pose: 0.01 mm and
 # 1e-5 rad put q within ~1e-5 rad, far inside any margin, and spare the Gauss-Newton step a tighter
 # tolerance would cost; the final IK (ik_tol_mm, ik_tol_rad) starts from there.
-_STAGE1_IK = {"tol_mm": 1e-2, "tol_rad": 1e-5, "max_iter": 20}
+class _IKOptions(TypedDict, total=False):
+    tol_mm: float
+    tol_rad: float
+    max_iter: int
 
 
-def _ik(model: RobotModel, T: Array, seed: Array, **kw: float) -> tuple[Array, Array]:
+_STAGE1_IK: _IKOptions = {"tol_mm": 1e-2, "tol_rad": 1e-5, "max_iter": 20}
+
+
+def _ik(model: RobotModel, T: Array, seed: Array, **kw: Unpack[_IKOptions]) -> tuple[Array, np.ndarray]:
     """Batched IK; a single pose goes through the model's unbatched fast path."""
     if len(T) == 1:
         q, ok = model.ik(T[0], seed[0], **kw)
-        return q[None], ok.reshape(1)
-    return model.ik(T, seed, **kw)
+        return q[None], np.asarray(ok).reshape(1)
+    q, ok = model.ik(T, seed, **kw)
+    return q, np.asarray(ok)
 
 
 # The stage-1 seed: the usable entry nearest in position AND orientation (a wrist turned over is another
@@ -162,11 +172,11 @@ def _seed_entry(prep: _Prepared, T: Array) -> np.ndarray | None:
     d2, _ = _cartesian_cost(prep, T, 0.0)
     c = (np.einsum("mij,kij->mk", T[:, :3, :3], prep.R_t) - 1.0) / 2.0
     cost = np.sqrt(d2) + SEED_ORIENT_MM_PER_RAD * np.arccos(np.clip(c, -1.0, 1.0))
-    return np.argmin(cost + prep.unusable_inf, axis=1)
+    return np.asarray(np.argmin(cost + prep.unusable_inf, axis=1))
 
 
 def _stage1(model: RobotModel, prep: _Prepared, T_R0: Array, T: Array, q_seed: Array | None
-            ) -> tuple[Array, Array, Array]:
+            ) -> tuple[Array, np.ndarray, Array]:
     """Joints of the global solution T_R0 (M, 4, 4): seeded at q_seed or at the seed entry's joints;
     where Gauss-Newton fails or turns a joint by more than 90 degrees, walked along a path from the seed
     (kinematics.ik path_steps), so the answer stays in the seed's arm configuration. (q0, ok0, seed)."""
@@ -213,15 +223,16 @@ def correct(
     _check_rigid(T_S)
     name = table.default_corrector if corrector is None else corrector
     state = correctors.state_of(table, model)
-    if name not in correctors.CHOICES:
-        raise ValueError(f"unknown corrector '{name}' (choose from {', '.join(correctors.CHOICES)})")
-    if name != "nearest-local" and state is None:
+    registry.check_name(name)
+    if state is None and (name == registry.AUTO or not registry.get(name).uses_entries):
         raise ValueError(f"corrector '{name}' needs a table built with it (localcal build --corrector "
-                         f"{name}); this table holds nearest-local calibrations only")
-    if name == "auto":
+                         f"{name}); this table holds {registry.DEFAULT} calibrations only")
+    if name == registry.AUTO:
+        assert state is not None
         name = state.auto
     seed_q = None if q_seed is None else _seed_array(q_seed, T_S.shape[:-2], model.n_joints)
-    if name != "nearest-local":
+    if not registry.get(name).uses_entries:
+        assert state is not None
         return _correct_state(table, state, name, T_S, model, ik, seed_q, ik_tol_mm, ik_tol_rad)
     out = _correct_local(table, T_S, model, choice, ik, orient_weight_mm_per_rad, domain_margin_deg,
                          ik_tol_mm, ik_tol_rad, seed_q)
@@ -230,7 +241,7 @@ def correct(
     return out
 
 
-def _seed_array(q_seed: ArrayLike, lead: tuple, n: int) -> Array:
+def _seed_array(q_seed: ArrayLike, lead: tuple[int, ...], n: int) -> Array:
     q = np.asarray(q_seed, dtype=float)
     try:
         q = np.broadcast_to(q, lead + (n,)).reshape(-1, n)
@@ -253,22 +264,23 @@ def _local_predictions(c: Correction, table: CalibrationTable, state: correctors
     k = np.maximum(entry, 0)
     qn = np.nan_to_num(q)
     near = state.region.nearest(qn)
-    em_l, em_g = state.error_models["nearest-local"], state.error_models["global"]
+    em_l, em_g = state.error_models["nearest-local"], state.error_models[registry.GLOBAL]
     if em_l.from_field and state.field_gp is not None:
         pl, el = correctors.local_vs_field(model.fk(qn), table.X[k], table.Y[k], state.X0, state.Y0,
                                            state.field_gp.predict(qn))
     else:
         pl, el = em_l.predict(np.abs(qn - table.q_centre_rad[k]).sum(-1))
-    pg, eg, bg, _ = em_g.output(*em_g.predict(near))
-    pl, el, bl, _ = em_l.output(pl, el)
+    pg, eg, bg, beg = em_g.output(*em_g.predict(near))
+    pl, el, bl, bel = em_l.output(pl, el)
     lead = np.shape(c.entry)
     c.p_pred_mm = np.where(fb, pg, pl).reshape(lead)
     c.eta_pred_rad = np.where(fb, eg, el).reshape(lead)
     c.bound95_p_mm = np.where(fb, bg, bl).reshape(lead)
+    c.bound95_eta_rad = np.where(fb, beg, bel).reshape(lead)
     c.fallback = fb.reshape(lead)
     if np.isnan(q).any():  # no joints (ik=False or failed): no distance, no prediction
         bad = np.isnan(q).any(axis=1).reshape(lead)
-        for a in (c.p_pred_mm, c.eta_pred_rad, c.bound95_p_mm):
+        for a in (c.p_pred_mm, c.eta_pred_rad, c.bound95_p_mm, c.bound95_eta_rad):
             a[bad] = np.nan
 
 
@@ -291,23 +303,24 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
     if not ok.all():
         warnings.append(f"{int((~ok).sum())} of {M} poses: IK with the global calibration failed in the "
                         "seed's arm configuration; global calibration used, no joints")
-    fb = ~ok if name != "global" else np.zeros(M, dtype=bool)
-    p_pred, eta_pred, bound, _ = state.error_models["global"].output(
-        *state.error_models["global"].predict(state.region.nearest(q)))
-    if name != "global" and ok.any():
+    varies = registry.get(name).varies
+    fb = np.asarray(~ok if varies else np.zeros(M, dtype=bool))
+    glob = state.error_models[registry.GLOBAL]
+    p_pred, eta_pred, bound, bound_eta = glob.output(*glob.predict(state.region.nearest(q)))
+    if varies and ok.any():
         idx = np.flatnonzero(ok)
         qi = q[idx]
         for _ in range(FIELD_ITERATIONS):
-            Xq, out, fbi = state.field_correction(name, qi, model)
-            T_R[idx] = state.Y0 @ T[idx] @ se3.inv(Xq)
+            at = state.correction(name, qi, model)
+            T_R[idx] = at.Y @ T[idx] @ se3.inv(at.X)
             qi, oki = _ik(model, T_R[idx], qi, tol_mm=tol_mm, tol_rad=tol_rad)
         q[idx], ok[idx] = qi, oki
-        p_pred[idx], eta_pred[idx], bound[idx], _ = out
-        fb[idx] |= fbi
+        p_pred[idx], eta_pred[idx], bound[idx], bound_eta[idx] = at.out
+        fb[idx] |= at.fallback
     near = state.region.nearest(q)
     inside = state.region.inside(near)
     if ik:
-        if name == "global":
+        if not varies:
             q, ok = _ik(model, T_R, q, tol_mm=tol_mm, tol_rad=tol_rad)
         if not ok.all():
             warnings.append(f"{int((~ok).sum())} of {M} poses: IK did not converge within joint limits in "
@@ -323,7 +336,7 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
         T_R=T_R.reshape(lead + (4, 4)), q_rad=q.reshape(lead + (n,)), entry=np.full(lead, -1),
         in_domain=inside.reshape(lead), ik_ok=ik_ok.reshape(lead), warnings=warnings, corrector=name,
         p_pred_mm=p_pred.reshape(lead), eta_pred_rad=eta_pred.reshape(lead),
-        bound95_p_mm=bound.reshape(lead), fallback=fb.reshape(lead),
+        bound95_p_mm=bound.reshape(lead), fallback=fb.reshape(lead), bound95_eta_rad=bound_eta.reshape(lead),
     )
 
 
@@ -346,6 +359,7 @@ def _correct_local(
     K = len(prep.q_c)
     warnings: list[str] = []
     d2, cost = _cartesian_cost(prep, T, orient_weight_mm_per_rad)
+    seed_k: np.ndarray | None = None
     if choice == "cartesian":
         k, found = _pick(cost, d2 <= prep.r2)
         seed_k = k
@@ -355,7 +369,6 @@ def _correct_local(
         dist, inside = _joint_domain(prep, q0, np.radians(domain_margin_deg))
         # unconverged joints say nothing about the joint domain: such poses fall back to the global one
         k, found = _pick(dist, inside & ok0[:, None])
-        seed_k = None
         if not ok0.all():
             warnings.append(f"{int((~ok0).sum())} of {M} poses: IK with the global calibration failed;"
                             " no joint-space entry chosen, global calibration used")
@@ -369,6 +382,7 @@ def _correct_local(
             seed = q_seed
         else:
             k_near = np.argmin(np.where(prep.usable, cost, np.inf), axis=1) if prep.usable.any() else None
+            assert seed_k is not None  # the cartesian choice
             seed = prep.q_c[np.where(seed_k < K, seed_k, k_near)] if k_near is not None else np.zeros((M, n))
         q, ik_ok = _ik(model, T_R, seed, tol_mm=ik_tol_mm, tol_rad=ik_tol_rad)
         if not ik_ok.all():

@@ -51,7 +51,9 @@ Top level (all keys required unless marked optional)::
                     (field_trend_beta a flat list)
     correctors      optional (calib.correctors.state_to_json): {"default": corrector name, "auto": the
                     cross-validated choice, "region": {"nearest_max_deg"}, "error_models": {name: {...}},
-                    "cross_validation": {name: figures}, "field": null or {"idw": params, "gp": params}};
+                    "cross_validation": {name: figures}, "field": null or {"idw": params, "gp": params},
+                    optional "parts": {name: the own state of a corrector that has one}}; names are
+                    those of calib.correctors.registry, each corrector checks its own part;
                     the residual field's measured joints and residuals are the field_* arrays; gp
                     params may hold "trend": {"harmonics" (of the basis), "harmonics_used" and
                     "gravity_axes_used" (1 or 3, chosen by GCV), "n_params" (=
@@ -77,37 +79,63 @@ from datetime import UTC, datetime
 from functools import cached_property
 from importlib import metadata
 from pathlib import Path
+from typing import TYPE_CHECKING, TypedDict, cast
 
 import numpy as np
 
-from calib import arm_trend, se3
+from calib import se3
+from calib.correctors import registry
 from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, DocChecker, read_json, short, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
+if TYPE_CHECKING:
+    from calib.correctors.state import CorrectorsDoc
+
 SCHEMA = "localcal.table"
 SCHEMA_VERSION = 2
 READABLE_VERSIONS = (1, 2)
-CORRECTOR_NAMES = ("global", "nearest-local", "field-idw", "field")
-CORRECTOR_CHOICES = (*CORRECTOR_NAMES, "auto")
 UNUSABLE_FLAGS = ("degenerate", "deviates_from_global", "residual_outlier")
 BINARY_MIN_ROWS = 1000  # entries (or field poses) from which save() writes the .npz companion
 ROTVEC_LIMIT_DEG = 180.0 * (1.0 + 1e-9)
-_ENTRY_KEYS = {"target": "i", "q_deg": "q", "q_min_deg": "q", "q_max_deg": "q", "target_pose": 6, "X": 6,
-               "Y": 6, "radius_mm": 0, "sigma_deg": 0, "rot_rms_deg": 0, "pos_rms_mm": 0, "n_poses": "i"}
+KeyShape = str | int  # "i" int64, "q" joints, "p"/"pp" trend params, k columns (0: a vector)
+_ENTRY_KEYS: dict[str, KeyShape] = {
+    "target": "i", "q_deg": "q", "q_min_deg": "q", "q_max_deg": "q", "target_pose": 6, "X": 6, "Y": 6,
+    "radius_mm": 0, "sigma_deg": 0, "rot_rms_deg": 0, "pos_rms_mm": 0, "n_poses": "i"}
 _RANGE = "is not finite or out of the plausible range"
-_FIELD_KEYS = {"field_q_deg": "q", "field_t_mm": 3, "field_rotvec_deg": 3}
+_FIELD_KEYS: dict[str, KeyShape] = {"field_q_deg": "q", "field_t_mm": 3, "field_rotvec_deg": 3}
 # present exactly when the GP field has an arm trend (correctors.field.gp.trend): P = its n_params
-_TREND_KEYS = {"field_gp_t_mm": 3, "field_gp_rotvec_deg": 3, "field_trend_beta": "p", "field_trend_cov": "pp"}
+_TREND_KEYS: dict[str, KeyShape] = {"field_gp_t_mm": 3, "field_gp_rotvec_deg": 3, "field_trend_beta": "p",
+                                    "field_trend_cov": "pp"}
 TREND_VALUE_LIMIT = 1e12
+JSONObj = dict[str, object]  # a JSON object as read (checked by _Validator before use)
 
 
-def _trend_params(correctors: dict) -> int:
+class RobotDoc(TypedDict):
+    """The table's robot block: all four must match the model the table is used with."""
+
+    name: str
+    urdf_sha256: str
+    flange: str
+    joint_names: list[str]
+
+
+class QualityDoc(TypedDict):
+    """A fit's quality (global.quality): rms errors over its poses and its flags."""
+
+    rot_rms_deg: float
+    pos_rms_mm: float
+    n_poses: int
+    flags: list[str]
+
+
+def _trend_params(correctors: CorrectorsDoc) -> int:
     """The arm trend's parameter count (0: no trend), checked against the robot's joint count later by
     the corrector that evaluates it."""
-    fd = correctors.get("field") or {}
-    t = (fd.get("gp") or {}).get("trend")
-    return 0 if t is None else int(t["n_params"])
+    fd = correctors.get("field")
+    gp = None if fd is None else fd.get("gp")
+    t = None if gp is None else gp.get("trend")
+    return 0 if not isinstance(t, dict) else int(t["n_params"])
 
 
 def software_version() -> str:
@@ -118,13 +146,13 @@ def software_version() -> str:
         return "unknown"
 
 
-def robot_info(model: RobotModel) -> dict:
+def robot_info(model: RobotModel) -> RobotDoc:
     """The table's robot block: the model's name, URDF hash, flange frame and joint names."""
     return {"name": model.name, "urdf_sha256": model.urdf_sha256, "flange": model.flange,
             "joint_names": list(model.joint_names)}
 
 
-def end_effector_info(plate: object | None, definition: str = "") -> dict:
+def end_effector_info(plate: object | None, definition: str = "") -> JSONObj:
     """Where the end-effector frame sits: a text definition and the tool point (mm) on the plate."""
     tool = getattr(plate, "tool_mm", np.zeros(3))
     if definition:
@@ -136,8 +164,9 @@ def end_effector_info(plate: object | None, definition: str = "") -> dict:
     return {"definition": text, "tool_mm": [float(v) for v in np.asarray(tool, dtype=float)]}
 
 
-def provenance_info(source: dict | str) -> dict:
+def provenance_info(source: JSONObj | str) -> JSONObj:
     """Provenance of a table: source file or session, software version and creation time (UTC)."""
+    out: JSONObj
     if isinstance(source, dict):
         out = dict(source)
     else:
@@ -155,14 +184,14 @@ class CalibrationTable:
     correctors/arrays: the optional fitted state of the other correctors (calib.correctors) and its
     arrays (field_q_deg, field_t_mm, field_rotvec_deg), kept in file units."""
 
-    robot: dict
-    plate: dict | None
-    end_effector: dict
-    solver: dict
-    provenance: dict
+    robot: RobotDoc
+    plate: JSONObj | None
+    end_effector: JSONObj
+    solver: JSONObj
+    provenance: JSONObj
     X0: Array
     Y0: Array
-    global_quality: dict
+    global_quality: QualityDoc
     target_id: np.ndarray  # (K,)
     q_centre_rad: Array  # (K, n)
     S_target: Array  # (K, 4, 4)
@@ -176,7 +205,7 @@ class CalibrationTable:
     pos_rms_mm: Array  # (K,)
     n_poses: np.ndarray  # (K,)
     flags: list[list[str]] = field(default_factory=list)
-    correctors: dict | None = None
+    correctors: CorrectorsDoc | None = None
     arrays: dict[str, Array] = field(default_factory=dict)
 
     def __len__(self) -> int:
@@ -184,7 +213,7 @@ class CalibrationTable:
 
     @property
     def n_joints(self) -> int:
-        return self.q_centre_rad.shape[1]
+        return int(self.q_centre_rad.shape[1])
 
     # precomputed for correction (built once per loaded table)
     @cached_property
@@ -202,7 +231,7 @@ class CalibrationTable:
 
     @property
     def default_corrector(self) -> str:
-        return (self.correctors or {}).get("default", "nearest-local")
+        return registry.DEFAULT if self.correctors is None else self.correctors["default"]
 
     def check_model(self, model: RobotModel) -> None:
         """Raise unless the table was built for this robot model: URDF hash, flange frame, joint names."""
@@ -227,7 +256,9 @@ class CalibrationTable:
     def entry_arrays(self) -> dict[str, Array]:
         """The entries as the binary companion stores them (degrees, mm)."""
         deg = np.degrees
-        six = lambda T: np.concatenate([T[:, :3, 3], deg(se3.to_rotvec(T))], axis=1)  # noqa: E731
+
+        def six(T: Array) -> Array:
+            return np.concatenate([T[:, :3, 3], deg(se3.to_rotvec(T))], axis=1)
         return {"target": np.asarray(self.target_id, dtype=np.int64), "q_deg": deg(self.q_centre_rad),
                 "q_min_deg": deg(self.domain_lo_rad), "q_max_deg": deg(self.domain_hi_rad),
                 "target_pose": six(self.S_target), "X": six(self.X), "Y": six(self.Y),
@@ -236,8 +267,8 @@ class CalibrationTable:
                 "n_poses": np.asarray(self.n_poses, dtype=np.int64)}
 
     # ---- JSON ------------------------------------------------------------------------------------
-    def _head(self) -> dict:
-        d = copy.deepcopy({
+    def _head(self) -> JSONObj:
+        d: JSONObj = copy.deepcopy({
             "schema": SCHEMA, "schema_version": SCHEMA_VERSION,
             "robot": self.robot, "plate": self.plate, "end_effector": self.end_effector,
             "solver": self.solver, "provenance": self.provenance,
@@ -247,7 +278,7 @@ class CalibrationTable:
             d["correctors"] = copy.deepcopy(self.correctors)
         return d
 
-    def to_json(self) -> dict:
+    def to_json(self) -> JSONObj:
         """The whole table as one JSON document (arrays inline): what small tables are saved as."""
         deg = np.degrees
         entries = []
@@ -272,7 +303,7 @@ class CalibrationTable:
             d["inline_arrays"] = {k: np.asarray(v).tolist() for k, v in self.arrays.items()}
         return d
 
-    def to_binary(self, npz_name: str) -> tuple[dict, dict[str, Array]]:
+    def to_binary(self, npz_name: str) -> tuple[JSONObj, dict[str, Array]]:
         """The JSON document of a binary table (entries and field arrays in npz_name) and those arrays."""
         d = self._head()
         d["entries"] = {"stored_in": npz_name, "count": len(self),
@@ -296,11 +327,10 @@ class CalibrationTable:
                 f"{', '.join(map(str, READABLE_VERSIONS))})"
             )
         robot = v.obj(v.key(d, "robot", ""), "robot")
-        for k in ("name", "urdf_sha256", "flange"):
-            v.str(v.key(robot, k, "robot"), f"robot.{k}")
-        if not re.fullmatch(r"[0-9a-f]{64}", robot["urdf_sha256"]):
-            raise v.fail("robot.urdf_sha256", f"must be 64 hex digits, got {robot['urdf_sha256']!r}")
-        name = robot["name"]
+        name, sha, _ = (v.str(v.key(robot, k, "robot"), f"robot.{k}")
+                        for k in ("name", "urdf_sha256", "flange"))
+        if not re.fullmatch(r"[0-9a-f]{64}", sha):
+            raise v.fail("robot.urdf_sha256", f"must be 64 hex digits, got {sha!r}")
         if not name or "/" in name or "\\" in name or name.startswith(".") or name.lower().endswith(".urdf"):
             raise v.fail("robot.name", f"must be a model name, not a path: {name!r}")
         names = v.key(robot, "joint_names", "robot")
@@ -352,7 +382,8 @@ class CalibrationTable:
                 raise v.fail("correctors", "needs the field arrays (inline_arrays or the arrays file)")
         rad = np.radians
         return cls(
-            robot=robot, plate=plate, end_effector=ee,
+            robot=cast(RobotDoc, robot), plate=None if plate is None else v.obj(plate, "plate"),
+            end_effector=ee,
             solver=solver, provenance=provenance,
             X0=v.tf(v.key(g, "X", "global"), "global.X"), Y0=v.tf(v.key(g, "Y", "global"), "global.Y"),
             global_quality=quality,
@@ -369,7 +400,7 @@ def _list(a: Array) -> list[float]:
     return [float(x) for x in np.asarray(a).ravel()]
 
 
-def _tf(T: Array) -> dict:
+def _tf(T: Array) -> JSONObj:
     return {"t_mm": _list(T[:3, 3]), "rotvec_deg": _list(np.degrees(se3.to_rotvec(T)))}
 
 
@@ -400,15 +431,15 @@ class _Validator(DocChecker):
             raise self.fail(f"{f}.rotvec_deg", f"has norm {np.linalg.norm(rv):.6g} deg, above 180 deg")
         return t, rv
 
-    def quality(self, x: object, f: str) -> dict:
+    def quality(self, x: object, f: str) -> QualityDoc:
         q = self.obj(x, f)
         for k in ("rot_rms_deg", "pos_rms_mm"):
             self.num(self.key(q, k, f), f"{f}.{k}", POSITION_LIMIT_MM, lo=0.0)
         self.int(self.key(q, "n_poses", f), f"{f}.n_poses", lo=0)
         self.flags(self.key(q, "flags", f), f"{f}.flags")
-        return q
+        return cast(QualityDoc, q)
 
-    def entries(self, raw: list, n: int) -> tuple[dict[str, Array], list[list[str]]]:
+    def entries(self, raw: list[object], n: int) -> tuple[dict[str, Array], list[list[str]]]:
         """Inline entries → the arrays of the binary form (degrees, mm), type-checked one by one."""
         K = len(raw)
         a = {k: np.zeros((K, n) if s == "q" else (K, s) if isinstance(s, int) and s else K,
@@ -452,7 +483,8 @@ class _Validator(DocChecker):
         K = len(a["target"])
         if K == 0:
             raise self.fail("entries", "is empty: a table needs at least one entry")
-        where = (lambda k, f: f"entries[{k}].{f}") if form == "list" else (lambda k, f: f"arrays {f}[{k}]")
+        def where(k: int, f: str) -> str:
+            return f"entries[{k}].{f}" if form == "list" else f"arrays {f}[{k}]"
         for name, s in _ENTRY_KEYS.items():
             x = a[name]
             want = (K, n) if s == "q" else (K, s) if isinstance(s, int) and s else (K,)
@@ -490,9 +522,11 @@ class _Validator(DocChecker):
             t = int(ids[np.argmax(counts > 1)])
             raise self.fail("entries", f"has target {t} more than once")
 
-    def correctors(self, x: object, n: int) -> dict:
+    def correctors(self, x: object, n: int) -> CorrectorsDoc:
+        """The correctors block: names from the registry, the shared error models and region, then each
+        registered corrector's own part (calib.correctors: its `validate`)."""
         c = self.obj(x, "correctors")
-        for k, choices in (("default", CORRECTOR_CHOICES), ("auto", CORRECTOR_NAMES)):
+        for k, choices in (("default", registry.choices()), ("auto", registry.names())):
             if self.key(c, k, "correctors") not in choices:
                 raise self.fail(f"correctors.{k}", f"must be one of {', '.join(choices)}, got {short(c[k])}")
         reg = self.obj(self.key(c, "region", "correctors"), "correctors.region")
@@ -501,89 +535,44 @@ class _Validator(DocChecker):
         em = self.obj(self.key(c, "error_models", "correctors"), "correctors.error_models")
         for name, m in em.items():
             p = f"correctors.error_models.{name}"
-            if name not in CORRECTOR_NAMES:
+            if name not in registry.REGISTRY:
                 raise self.fail(p, "is not a corrector")
-            m = self.obj(m, p)
-            for k in ("a_p_mm2", "b_p_mm2_per_rad", "a_eta_rad2", "b_eta_rad2_per_rad", "c95_p", "c95_eta"):
-                self.num(self.key(m, k, p), f"{p}.{k}", 1e12, lo=0.0)
-            if not isinstance(self.key(m, "from_variance", p), bool):
-                raise self.fail(f"{p}.from_variance", "must be true or false")
-            if not isinstance(m.get("from_field", False), bool):
-                raise self.fail(f"{p}.from_field", "must be true or false")
-            for k in ("cap_p_mm", "cap_eta_rad", "d_max_rad", "c50_p", "c50_eta"):
-                if m.get(k) is not None:
-                    self.num(m[k], f"{p}.{k}", 1e12, lo=0.0)
+            self.error_model(m, p)
         self.obj(c.get("cross_validation", {}), "correctors.cross_validation")
         fd = self.key(c, "field", "correctors")
         if fd is not None:
-            fd = self.obj(fd, "correctors.field")
-            for k, method in (("idw", "idw"), ("gp", "gp")):
-                prm = fd.get(k)
-                if prm is not None:
-                    self.field_params(prm, method, n, f"correctors.field.{k}")
-        return c
+            self.obj(fd, "correctors.field")
+        parts = self.obj(c.get("parts", {}), "correctors.parts")
+        for name in parts:
+            if name not in registry.REGISTRY:
+                raise self.fail(f"correctors.parts.{name}", "is not a corrector")
+            self.obj(parts[name], f"correctors.parts.{name}")
+        for corrector in registry.REGISTRY.values():
+            corrector.validate(self, c, n)
+        return cast("CorrectorsDoc", c)
 
-    def field_params(self, x: object, method: str, n: int, f: str) -> None:
-        p = self.obj(x, f)
-        if self.key(p, "method", f) != method:
-            raise self.fail(f"{f}.method", f"must be {method!r}")
-        self.int(self.key(p, "k", f), f"{f}.k", lo=1)
-        self.num(self.key(p, "idw_power", f), f"{f}.idw_power", 100.0, lo=0.0)
-        if p.get("prior_dist_deg") is not None:
-            self.num(p["prior_dist_deg"], f"{f}.prior_dist_deg", JOINT_LIMIT_DEG * n, lo=0.0)
-        self.vec(self.key(p, "base_rotvec_rad", f), 3, f"{f}.base_rotvec_rad", np.pi)
-        for g in ("gp_translation", "gp_rotation"):
-            gp = p.get(g)
-            if gp is None:
-                if method == "gp":
-                    raise self.fail(f"{f}.{g}", "is missing")
-                continue
-            q = f"{f}.{g}"
-            gp = self.obj(gp, q)
-            if self.key(gp, "kernel", q) not in ("matern32", "matern52", "rbf"):
-                raise self.fail(f"{q}.kernel", f"is not a known kernel: {short(gp['kernel'])}")
-            ell = self.vec(self.key(gp, "length_scales_deg", q), n, f"{q}.length_scales_deg", 1e9)
-            if (ell <= 0).any():
-                raise self.fail(f"{q}.length_scales_deg", "must be positive")
-            for k in ("signal_var", "noise_var"):
-                if self.num(self.key(gp, k, q), f"{q}.{k}", 1e12, lo=0.0) <= 0:
-                    raise self.fail(f"{q}.{k}", "must be positive")
-            self.vec(self.key(gp, "mean", q), 3, f"{q}.mean", POSITION_LIMIT_MM)
-            if gp.get("short_var") is not None:
-                self.num(gp["short_var"], f"{q}.short_var", 1e12, lo=0.0)
-            ratio = gp.get("short_ratio")
-            if ratio is not None and not 0 < self.num(ratio, f"{q}.short_ratio", 1.0):
-                raise self.fail(f"{q}.short_ratio", "must be in (0, 1]")
-        t = p.get("trend")
-        if t is not None:
-            if method != "gp":
-                raise self.fail(f"{f}.trend", "belongs to the gp field only")
-            q = f"{f}.trend"
-            t = self.obj(t, q)
-            h = self.int(self.key(t, "harmonics", q), f"{q}.harmonics", lo=0)
-            if h > 32:
-                raise self.fail(f"{q}.harmonics", f"must be <= 32, got {h}")
-            want = arm_trend.n_params(n, h)
-            if self.int(self.key(t, "n_params", q), f"{q}.n_params", lo=1) != want:
-                raise self.fail(f"{q}.n_params", f"must be {want} for {n} joints and {h} harmonics")
-            self.num(self.key(t, "lambda_rel", q), f"{q}.lambda_rel", 1e6, lo=0.0)
-            used = t.get("harmonics_used")
-            if used is not None and self.int(used, f"{q}.harmonics_used", lo=0) > h:
-                raise self.fail(f"{q}.harmonics_used", f"must be at most harmonics ({h})")
-            axes = t.get("gravity_axes_used")
-            if axes is not None and self.int(axes, f"{q}.gravity_axes_used", lo=1) not in (1, 3):
-                raise self.fail(f"{q}.gravity_axes_used", "must be 1 or 3")
+    def error_model(self, x: object, p: str) -> None:
+        m = self.obj(x, p)
+        for k in ("a_p_mm2", "b_p_mm2_per_rad", "a_eta_rad2", "b_eta_rad2_per_rad", "c95_p", "c95_eta"):
+            self.num(self.key(m, k, p), f"{p}.{k}", 1e12, lo=0.0)
+        if not isinstance(self.key(m, "from_variance", p), bool):
+            raise self.fail(f"{p}.from_variance", "must be true or false")
+        if not isinstance(m.get("from_field", False), bool):
+            raise self.fail(f"{p}.from_field", "must be true or false")
+        for k in ("cap_p_mm", "cap_eta_rad", "d_max_rad", "c50_p", "c50_eta"):
+            if m.get(k) is not None:
+                self.num(m[k], f"{p}.{k}", 1e12, lo=0.0)
 
     def inline_arrays(self, x: object, n: int, P: int = 0) -> dict[str, Array]:
         d = self.obj(x, "inline_arrays")
-        out = {}
+        out: dict[str, Array] = {}
         keys = _FIELD_KEYS | (_TREND_KEYS if P else {})
         for k, s in keys.items():
             rows = self.key(d, k, "inline_arrays")
             if s == "p":
                 out[k] = self.vec(rows, P, f"inline_arrays.{k}")
                 continue
-            m = {"q": n, "pp": P}.get(s, s)
+            m = n if s == "q" else P if s == "pp" else int(s)
             if not isinstance(rows, list):
                 raise self.fail(f"inline_arrays.{k}", "must be a list of rows")
             out[k] = np.array([self.vec(r, m, f"inline_arrays.{k}[{i}]") for i, r in enumerate(rows)]
@@ -611,7 +600,7 @@ class _Validator(DocChecker):
         """The arm trend's arrays: the GP residuals (J, 3) like the field's, coefficients (P,) and a
         symmetric covariance (P, P), finite."""
         for k, s in _TREND_KEYS.items():
-            want = {"p": (P,), "pp": (P, P)}.get(s, (J, s))
+            want = (P,) if s == "p" else (P, P) if s == "pp" else (J, int(s))
             if a[k].shape != want or a[k].dtype != np.float64:
                 raise self.fail(f"arrays {k}", f"must be {want} of float64, got {a[k].shape} {a[k].dtype}")
             lim = {"field_gp_t_mm": POSITION_LIMIT_MM, "field_gp_rotvec_deg": ROTVEC_LIMIT_DEG}.get(
@@ -638,7 +627,7 @@ def save(table: CalibrationTable, path: str | Path, *, binary: bool | None = Non
         raise ValueError(f"{path}: a binary table needs a .json name (its arrays go to a .npz beside it)")
     doc, arrays = table.to_binary(npz.name)
     buf = io.BytesIO()
-    np.savez(buf, **arrays)
+    np.savez(buf, allow_pickle=False, **arrays)
     data = buf.getvalue()
     doc["arrays"] = {"file": npz.name, "sha256": hashlib.sha256(data).hexdigest()}
     write_atomic(npz, data)
@@ -655,7 +644,7 @@ def load(path: str | Path) -> CalibrationTable:
     return CalibrationTable.from_json(d, str(path), arrays)
 
 
-def _load_arrays(path: Path, d: dict) -> dict[str, Array]:
+def _load_arrays(path: Path, d: JSONObj) -> dict[str, Array]:
     """The companion's arrays, after checking its name (a plain file beside the table) and sha256."""
     v = _Validator(str(path))
     a = v.obj(d["arrays"], "arrays")

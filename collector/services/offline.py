@@ -20,14 +20,18 @@ Normalised formats:
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
 from calib import calibrate, correct, correctors, evaluation, metrics, se3
 from calib import table as tbl
+from calib.correctors import registry
 from calib.dataset import PoseSet
 from calib.kinematics import BUILTIN_MODELS, RobotModel
+from calib.summaries import CorrectorSummary
 from calib.table import CalibrationTable
 from collector.campaign import session
 from collector.errors import UserError
@@ -141,9 +145,18 @@ def import_data(poses: PoseSet, out: Path) -> dict:
     return summary
 
 
-def check_solver(solver: str) -> None:
+def check_solver(solver: str) -> calibrate.Solver:
+    """--solver, checked: one of calib.calibrate.SOLVERS."""
     if solver not in calibrate.SOLVERS:
         raise UserError(f"--solver: unknown solver '{solver}' (choose from {', '.join(calibrate.SOLVERS)})")
+    return cast(calibrate.Solver, solver)
+
+
+def check_choice(choice: str) -> correct.Choice:
+    """--choice, checked: the entry choice of nearest-local (calib.correct)."""
+    if choice not in ("joint", "cartesian"):
+        raise UserError(f"--choice {choice!r}: joint or cartesian")
+    return cast(correct.Choice, choice)
 
 
 def check_loss(solver: str, loss: str) -> None:
@@ -157,27 +170,27 @@ def check_loss(solver: str, loss: str) -> None:
 def build(
     poses: PoseSet, model: RobotModel, *, solver: str = "shah", loss: str = "linear",
     neighbours: int | None = None, sigma_threshold_deg: float = 0.04, provenance: dict | None = None,
-    corrector: str = "nearest-local",
+    corrector: str = registry.DEFAULT,
 ) -> CalibrationTable:
-    """The calibration table: global + one entry per target, or per pose from its N nearest (dense data);
-    with a corrector other than nearest-local (or global) its fitted state too (calib.correctors)."""
+    """The calibration table: global + one entry per target, or per pose from its N nearest (dense data),
+    and every corrector's fitted state (calib.correctors), so `correct` predicts an error and a bound
+    whatever the corrector; the GP field only when `corrector` needs it (field, auto)."""
     check_joints(poses, model)
-    check_solver(solver)
+    sv = check_solver(solver)
     check_loss(solver, loss)
-    if corrector not in correctors.CHOICES:
-        raise UserError(f"--corrector {corrector!r}: one of {', '.join(correctors.CHOICES)}")
+    if corrector not in registry.choices():
+        raise UserError(f"--corrector {corrector!r}: one of {', '.join(registry.choices())}")
     N = check_neighbours(poses, neighbours)
     plate = poses.meta.get("plate")
     if not poses.has_targets:
         if loss != "linear":
             raise UserError("dense data: tables use the linear solver only; drop --loss")
-        tab = calibrate.build_dense_table(poses, model, plate, N=N, solver=solver, provenance=provenance,
+        tab = calibrate.build_dense_table(poses, model, plate, N=N, solver=sv, provenance=provenance,
                                           sigma_threshold_deg=sigma_threshold_deg)
     else:
-        tab = calibrate.build_table(poses, model, plate, solver=solver, loss=loss,
+        tab = calibrate.build_table(poses, model, plate, solver=sv, loss=loss,
                                     provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
-    if corrector != "nearest-local":
-        correctors.attach(tab, poses, model, corrector, N=N, solver=solver)
+    correctors.attach(tab, poses, model, corrector, N=N, solver=sv)
     return tab
 
 
@@ -223,19 +236,20 @@ def table_summary(table: CalibrationTable) -> dict:
         "flags": {str(int(t)): list(f) for t, f in zip(table.target_id, table.flags, strict=True) if f},
         "n_usable": int(np.sum(table.usable)),
         "corrector": table.default_corrector,
-        "auto_choice": (table.correctors or {}).get("auto"),
+        "auto_choice": None if table.correctors is None else table.correctors["auto"],
         # the cross-validated figures of every corrector (over the CV poses of the build's data)
-        "cross_validation": (table.correctors or {}).get("cross_validation"),
+        "cross_validation": None if table.correctors is None else table.correctors.get("cross_validation"),
     }
 
 
 def corrector_names(corrector: str) -> tuple[str, ...]:
     """--corrector NAME | all → the correctors to evaluate (global always, as the reference)."""
-    if corrector == "all":
-        return correctors.CHOICES
-    if corrector not in correctors.CHOICES:
-        raise UserError(f"--corrector {corrector!r}: one of {', '.join(correctors.CHOICES)}, or all")
-    return ("global", corrector)
+    if corrector == registry.ALL:
+        return registry.choices()
+    if corrector not in registry.choices():
+        raise UserError(f"--corrector {corrector!r}: one of {', '.join(registry.choices())}, or "
+                        f"{registry.ALL}")
+    return (registry.GLOBAL, corrector)
 
 
 def check_neighbours(poses: PoseSet, neighbours: int | None, holdout: int | None = None) -> int:
@@ -256,31 +270,49 @@ def evaluate(
 
     "warnings" lists joint values or a global fit that no robot of this model can produce."""
     check_joints(poses, model)
-    check_solver(solver)
+    sv = check_solver(solver)
     names = corrector_names(corrector)
     N = check_neighbours(poses, neighbours, holdout)
     head = {"source": poses.source, "robot": model.name, "solver": solver, "corrector": corrector}
     if poses.has_targets and holdout is None:
-        sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=solver)
-        c = evaluation.comparison_of(sol, sigma_threshold_deg=sigma_threshold_deg)
-        ch = evaluation.campaign_correctors(poses, model, solver, names=names, sol=sol)
-        out = {"mode": "campaign", **head, **c.to_dict()}
+        sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=sv)
+        c = evaluation.comparison_of(sol, sigma_threshold_deg=sigma_threshold_deg).to_dict()
+        ch = evaluation.campaign_correctors(poses, model, sv, names=names, sol=sol)
+        glob = (c["p_global_median_mm"], c["eta_global_median_deg"])
+        out: dict[str, object] = {"mode": "campaign", **head, **c}
     else:
         H = DEFAULT_HOLDOUT if holdout is None else holdout
-        h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, solver=solver)
-        ch = evaluation.holdout_correctors(poses, model, H, seed=seed, N=N, solver=solver, names=names)
-        out = {"mode": "holdout", **head, "seed": seed, "neighbours": N, **h.to_dict()}
+        h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, solver=sv).to_dict()
+        ch = evaluation.holdout_correctors(poses, model, H, seed=seed, N=N, solver=sv, names=names)
+        glob = (h["p_global_median_mm"], h["eta_global_median_deg"])
+        out = {"mode": "holdout", **head, "seed": seed, "neighbours": N, **h}
         if poses.smr_mm is not None:
             out["rigid_body"] = metrics.rigid_summary(poses.smr_mm)
-    out["correctors"] = ch.to_dict()
+    out["correctors"] = figures = ch.to_dict()
+    out["no_repeat"] = no_repeat_figures(figures)
     out["cross_validation"] = {"auto_choice": ch.auto, "correctors": ch.cv}
-    out["warnings"] = joint_warnings(poses, model) + fit_warnings(
-        model.name, out["p_global_median_mm"], out["eta_global_median_deg"])
+    out["warnings"] = joint_warnings(poses, model) + fit_warnings(model.name, *glob)
     if (drift := drift_report(poses)) is not None:
         out["drift"] = drift
     if (env := environment.for_data(poses.source)) is not None:  # a session: its weather and drift checks
         out["environment"] = env
     return out
+
+
+def no_repeat_figures(figures: dict[str, CorrectorSummary]) -> dict[str, object]:
+    """The headline medians over the test poses without a repeat in training (no training pose within
+    REPEAT_DEG, Eq.-10 distance) beside how many there are: a repeat of a measured pose flatters every
+    corrector (global from its "global" figures, local from nearest-local's, None where not evaluated)."""
+    def medians(name: str) -> tuple[float | None, float | None]:
+        f = figures.get(name)
+        if f is None:
+            return None, None
+        return f.get("eta_median_no_repeat_deg"), f.get("p_median_no_repeat_mm")
+    glob = figures[registry.GLOBAL]
+    (eg, pg), (el, pl) = medians(registry.GLOBAL), medians(registry.DEFAULT)
+    return {"repeat_deg": correctors.REPEAT_DEG, "n": glob["n"], "n_no_repeat": glob.get("n_no_repeat"),
+            "eta_global_median_deg": eg, "p_global_median_mm": pg, "eta_local_median_deg": el,
+            "p_local_median_mm": pl}
 
 
 def evaluate_table(
@@ -291,6 +323,8 @@ def evaluate_table(
     out = {"mode": "table", **table_summary(table), "warnings": []}
     if poses is None:
         return out
+    if model is None:
+        raise UserError("evaluating a table on data needs the robot model")
     check_joints(poses, model)
     out["data"] = d = evaluation.table_on_data(table, poses, model)
     out["warnings"] = joint_warnings(poses, model) + fit_warnings(
@@ -322,17 +356,19 @@ def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *
 
     Returns {"corrector", "poses": one dict per pose (x_mm..rz_deg, q*_deg with IK (None where it
     failed), entry = target id or -1 for the global calibration or a field, in_domain (entry domain or
-    measured region), ik_ok, and with a corrector block the predicted p_pred_mm, eta_pred_deg,
-    bound95_p_mm and fallback), "warnings": [calib.correct's warnings]}. q_seed: joints (n,) or (M, n)
-    in the wanted arm configuration (a table may hold the same pose in several)."""
-    if choice not in ("joint", "cartesian"):
-        raise UserError(f"--choice {choice!r}: joint or cartesian")
-    if corrector is not None and corrector not in correctors.CHOICES:
-        raise UserError(f"--corrector {corrector!r}: one of {', '.join(correctors.CHOICES)}")
-    if corrector not in (None, "nearest-local") and choice != "joint":
+    measured region), ik_ok, and with a corrector block (every table `build` writes) the predicted
+    p_pred_mm, eta_pred_deg, their 95 % bounds bound95_p_mm, bound95_eta_deg and fallback), "warnings":
+    [calib.correct's warnings]}.
+    q_seed: joints (n,) or (M, n) in the wanted arm configuration (a table may hold the same pose in
+    several)."""
+    ch = check_choice(choice)
+    if corrector is not None and corrector not in registry.choices():
+        raise UserError(f"--corrector {corrector!r}: one of {', '.join(registry.choices())}")
+    if corrector is not None and (corrector == registry.AUTO or not registry.get(corrector).uses_entries) \
+            and choice != "joint":
         raise UserError(f"--choice {choice} selects a nearest-local entry; it does not apply to --corrector "
                         f"{corrector}")
-    c = correct.correct(table, T_S, model, choice=choice, ik=ik, corrector=corrector, q_seed=q_seed)
+    c = correct.correct(table, T_S, model, choice=ch, ik=ik, corrector=corrector, q_seed=q_seed)
     T_R = np.asarray(c.T_R).reshape(-1, 4, 4)
     n = len(T_R)
     rv = np.degrees(se3.to_rotvec(T_R))
@@ -341,22 +377,44 @@ def correct_poses(table: CalibrationTable, T_S: np.ndarray, model: RobotModel, *
     q = np.degrees(np.asarray(c.q_rad).reshape(n, -1))
     ik_ok = np.asarray(c.ik_ok).reshape(n)
     ids = np.asarray(table.target_id)
+    pred = _Predictions.of(c, n)
     rows = []
     for i in range(n):
-        row = dict(zip(("x_mm", "y_mm", "z_mm"), map(float, T_R[i, :3, 3]), strict=True))
+        row: dict[str, float | int | bool | None] = dict(
+            zip(("x_mm", "y_mm", "z_mm"), map(float, T_R[i, :3, 3]), strict=True))
         row.update(zip(("rx_deg", "ry_deg", "rz_deg"), map(float, rv[i]), strict=True))
         if ik:  # joints of a failed IK are no answer: left empty, never printed as one
             row.update({f"q{j + 1}_deg": float(v) if ik_ok[i] else None for j, v in enumerate(q[i])})
         row["entry"] = int(ids[entry[i]]) if entry[i] >= 0 else -1
         row["in_domain"] = bool(in_domain[i])
         row["ik_ok"] = bool(ik_ok[i]) if ik else None
-        if c.p_pred_mm is not None:
-            row["p_pred_mm"] = _num_or_none(np.ravel(c.p_pred_mm)[i])
-            row["eta_pred_deg"] = _num_or_none(np.degrees(np.ravel(c.eta_pred_rad)[i]))
-            row["bound95_p_mm"] = _num_or_none(np.ravel(c.bound95_p_mm)[i])
-            row["fallback"] = bool(np.ravel(c.fallback)[i])
+        if pred is not None:
+            row["p_pred_mm"] = _num_or_none(pred.p_mm[i])
+            row["eta_pred_deg"] = _num_or_none(pred.eta_deg[i])
+            row["bound95_p_mm"] = _num_or_none(pred.bound_p_mm[i])
+            row["bound95_eta_deg"] = _num_or_none(pred.bound_eta_deg[i])
+            row["fallback"] = bool(pred.fallback[i])
         rows.append(row)
     return {"corrector": c.corrector, "poses": rows, "warnings": [str(w) for w in c.warnings]}
+
+
+@dataclass
+class _Predictions:
+    """A correction's predicted errors and 95 % bounds per pose (mm, deg), flat."""
+
+    p_mm: np.ndarray
+    eta_deg: np.ndarray
+    bound_p_mm: np.ndarray
+    bound_eta_deg: np.ndarray
+    fallback: np.ndarray
+
+    @classmethod
+    def of(cls, c: correct.Correction, n: int) -> _Predictions | None:
+        if c.p_pred_mm is None or c.eta_pred_rad is None or c.bound95_p_mm is None or c.fallback is None:
+            return None
+        be = np.full(n, np.nan) if c.bound95_eta_rad is None else np.ravel(c.bound95_eta_rad)
+        return cls(np.ravel(c.p_pred_mm), np.degrees(np.ravel(c.eta_pred_rad)), np.ravel(c.bound95_p_mm),
+                   np.degrees(be), np.ravel(c.fallback))
 
 
 def _num_or_none(x: float) -> float | None:
