@@ -10,7 +10,7 @@ scored with Eq. 4 like every corrector. The peer is fitted on exactly the traini
 calibration of `localcal eval --holdout` (calib.correctors.holdout), so only the corrections differ.
 
 Data:
-- series B (tests/data/ipa-ur10, 1,495 real UR10 poses), hold-out H = 200, seeds 0-4 (--quick: 0), over
+- series B (collector/data/ipa-ur10, 1,495 real UR10 poses), hold-out H = 200, seeds 0-4 (--quick: 0), over
   all test poses and over the no-repeat subset (test poses without a training pose within 0.03 deg,
   Eq.-10 distance), and a far split: the 200 poses farthest from every other (Eq.-10 nearest distance);
 - simulated UR10 cells (calib.synthetic): random poses over the tracker-visible workspace and a grid of
@@ -43,10 +43,10 @@ from calib import field as fld
 from calib.kinematics import RobotModel
 from calib.plan import unit
 from calib.true_arm import TrueArm
-from collector import importers
+from collector.data import SERIES_B
+from collector.formats import measurements
 
 ROOT = Path(__file__).resolve().parents[1]
-SERIES_B = ROOT / "tests/data/ipa-ur10/series_B_joint_configurations.csv"
 NAMES = ("global", "nearest-local", "field-idw", "field")
 REPEAT_DEG = 0.03
 BANDS_DEG = (REPEAT_DEG, 20.0, 40.0)  # repeat, < 20, 20-40, > 40
@@ -236,7 +236,7 @@ def datasets(quick: bool) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray,
     """(label, q, R, S, model, [(split label, test indices, seed)])."""
     model = RobotModel.load("ur10")
     out = []
-    b = importers.read_poses(SERIES_B, preset="ipa-ur10")
+    b = measurements.read_poses(SERIES_B, preset="ipa-ur10")
     qb = b.q_rad
     seeds = [0] if quick else [0, 1, 2, 3, 4]
     out.append(("series B", qb, model.fk(qb), b.S, model,

@@ -16,33 +16,43 @@ E(q) = (R(q) X_0)^-1 Y_0 S, linear in the unknown parameters with a known joint-
   error at many cycles per turn; up to 32, which series B's UR10 needs).
 
 The parameters are fitted by ridge regression on whitened residual components (translation mm and
-rotation rad divided by their rms); the ridge, how many harmonics (HARMONIC_STEPS) and whether gravity
-along base x and y (a wall or tilted mount) the data support are chosen by generalized cross-validation
-on the fitted poses; the coefficient covariance gives a predictive variance. This is a model of what
-the field should look like, not a kinematic re-calibration: the robot's own model is untouched, and
-the Gaussian process of calib.field interpolates whatever this trend leaves (the trend is its prior
-mean: universal kriging).
+rotation rad divided by their rms). The ridge, how many harmonics (HARMONIC_STEPS, one order for every
+joint) and whether gravity along base x and y (a wall or tilted mount) the data support are chosen by a
+cross-validation that leaves whole groups of poses out (`groups`): clusters of the poses in joint space,
+so that the chosen model is the one that predicts away from the poses it was fitted on. A campaign
+target's fiducials are one tight cluster and stay in one group (a few targets cannot pin 32 cycles per
+turn: the CV then picks a low order); spread data is cut into BLOCKS spatial blocks by k-means on the
+periodic embedding (sin q, cos q) (series B's UR10 then gets its high orders). Leaving a group out
+subtracts its normal matrix (Stats), no refit. The coefficient covariance gives a predictive variance.
+This is a model of what the field should look like, not a kinematic re-calibration: the robot's own
+model is untouched, and the Gaussian process of calib.field interpolates whatever this trend leaves (the
+trend is its prior mean: universal kriging).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
 
 from calib import se3
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
-# Harmonics per joint, by default. A gear's transmission error repeats many times per turn of its joint,
-# and on dense data higher orders pay (series B's UR10: CV error 0.27 mm with 4 harmonics, 0.084 mm with
-# 32; fit(..., harmonics=32) gives them), but GCV picks them on sparse campaigns too, where the fiducials
-# of a few targets cannot pin 32 cycles per turn and the trend then extrapolates badly between targets
-# (the simulated cell's ISO test: 0.37 mm corrected with 32, 0.028 mm with 4). Until the order is chosen
-# by a cross-validation that leaves whole targets out, the default stays 4.
-HARMONICS = 4
-# the nested numbers of harmonics GCV chooses among (those up to the fit's `harmonics`)
+# The largest number of harmonics per joint: a gear's transmission error repeats many times per turn of
+# its joint, and on dense data high orders pay (series B's UR10: CV error 0.27 mm with 4 harmonics,
+# 0.084 mm with 32). The group cross-validation picks the order among HARMONIC_STEPS up to it; sparse
+# campaigns get low ones (with 32 on the simulated cell's 8 targets the ISO test lands at 0.37 mm, with
+# 4 at 0.028 mm).
+HARMONICS = 32
 HARMONIC_STEPS = (0, 2, 4, 8, 12, 16, 24, 32)
+BLOCKS = 8  # spatial blocks of the group cross-validation on spread data
+# poses within LINK_RAD (chord of the periodic embedding) are linked; a linked cluster no wider than
+# TIGHT_RAD (a target and its fiducials, a pose and its repeats) is never split between groups
+LINK_RAD, TIGHT_RAD = np.radians(10.0), np.radians(20.0)
+MIN_GROUPS = 3  # fewer groups than this: the ridge and the model are chosen by GCV
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
 DF_MAX_FRACTION = 0.5
 # gravity directions of the torque columns, in the robot base: z first (upright or ceiling mount alone)
@@ -115,6 +125,13 @@ class Stats:
     def __sub__(self, o: Stats) -> Stats:
         return Stats(self.G - o.G, self.r - o.r, self.bb - o.bb, self.n_obs - o.n_obs)
 
+    def __add__(self, o: Stats) -> Stats:
+        return Stats(self.G + o.G, self.r + o.r, self.bb + o.bb, self.n_obs + o.n_obs)
+
+    def take(self, cols: NDArray[np.intp]) -> Stats:
+        """The statistics of the columns cols only."""
+        return Stats(self.G[np.ix_(cols, cols)], self.r[cols], self.bb, self.n_obs)
+
 
 def weights(v: Array) -> Array:
     """Whitening weights (6,): 1 / rms of the translation and of the rotation components."""
@@ -132,6 +149,64 @@ def stats(H: Array, v: Array, w: Array) -> Stats:
     return Stats(A2.T @ A2, A2.T @ b.ravel(), float(b.ravel() @ b.ravel()), b.size)
 
 
+def group_stats(H: Array, v: Array, w: Array, groups: NDArray[np.intp]) -> list[Stats]:
+    """Stats of each group (labels 0..G-1): their sum is the whole fit's, at the cost of one."""
+    return [stats(H[groups == g], v[groups == g], w) for g in range(int(groups.max()) + 1)]
+
+
+def _kmeans(x: Array, k: int, seed: int, iters: int = 12) -> NDArray[np.intp]:
+    """Labels (J,) of k-means on the rows of x: k-means++ seeding, a few Lloyd steps (vectorized over
+    poses; loops over the k centres and the steps only)."""
+    rng = np.random.default_rng(seed)
+    c = [x[rng.integers(len(x))]]
+    d2 = np.sum((x - c[0]) ** 2, axis=1)
+    for _ in range(1, k):
+        p = d2 / d2.sum() if d2.sum() > 0 else None
+        c.append(x[rng.choice(len(x), p=p)])
+        d2 = np.minimum(d2, np.sum((x - c[-1]) ** 2, axis=1))
+    C = np.array(c)
+    lab = np.zeros(len(x), dtype=np.intp)
+    for _ in range(iters):
+        lab = np.argmin(np.sum(x * x, 1)[:, None] - 2.0 * x @ C.T + np.sum(C * C, 1), axis=1)
+        cnt = np.bincount(lab, minlength=k)
+        s = np.zeros_like(C)
+        np.add.at(s, lab, x)
+        C = np.where(cnt[:, None] > 0, s / np.maximum(cnt, 1)[:, None], C)
+    return lab
+
+
+def groups_of(q: Array, k: int = BLOCKS, seed: int = 0) -> NDArray[np.intp]:
+    """Cross-validation groups (J,), labels 0..G-1: k-means blocks of the periodic embedding (sin q,
+    cos q) (its chord per joint is 2 sin(dq/2): q and q + 2 pi one state), with every tight cluster (a
+    target and its fiducials, a pose and its repeats: linked within LINK_RAD, no wider than TIGHT_RAD)
+    kept whole in the block most of it fell in."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    q = np.asarray(q, dtype=float)
+    J = len(q)
+    x = np.concatenate([np.sin(q), np.cos(q)], axis=1)
+    k = min(k, J)
+    if k < 2:
+        return np.zeros(J, dtype=np.intp)
+    lab = _kmeans(x, k, seed)
+    pairs = cKDTree(x).query_pairs(2.0 * np.sin(LINK_RAD / 2), output_type="ndarray")
+    adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(J, J))
+    nc, comp = connected_components(adj, directed=False)
+    cnt = np.bincount(comp, minlength=nc)
+    cent = np.zeros((nc, x.shape[1]))
+    np.add.at(cent, comp, x)
+    cent /= cnt[:, None]
+    width = np.zeros(nc)
+    np.maximum.at(width, comp, np.linalg.norm(x - cent[comp], axis=1))
+    votes = np.zeros((nc, k))
+    np.add.at(votes, (comp, lab), 1.0)
+    tight = width[comp] <= 2.0 * np.sin(TIGHT_RAD / 2)
+    lab = np.where(tight, np.argmax(votes, axis=1)[comp], lab)
+    return np.unique(lab, return_inverse=True)[1].astype(np.intp)
+
+
 @dataclass
 class ArmTrend:
     """Fitted coefficients (P,) in residual units and their covariance; bound to its model and X_0."""
@@ -142,8 +217,10 @@ class ArmTrend:
     lambda_rel: float
     model: RobotModel
     X0: Array
-    harmonics_used: int = HARMONICS  # chosen by GCV; the other harmonics' coefficients are zero
-    gravity_axes_used: int = len(GRAVITY_AXES)  # 1: z only, 3: x and y too (chosen by GCV)
+    harmonics_used: int = HARMONICS  # chosen by the cross-validation; the other harmonics' coefficients are 0
+    gravity_axes_used: int = len(GRAVITY_AXES)  # 1: z only, 3: x and y too (chosen by the cross-validation)
+    selection: str = "gcv"  # how the model was chosen: "group-cv" (n_groups groups), "gcv" or "fixed"
+    n_groups: int = 0
     # the fit's basis, statistics and weights, kept in memory only: cross-validation folds subtract theirs
     H_fit: Array | None = field(default=None, repr=False)
     stats_fit: Stats | None = field(default=None, repr=False)
@@ -154,67 +231,119 @@ class ArmTrend:
 
     def mean(self, q: Array, H: Array | None = None) -> Array:
         """Trend residual vectors (M, 6) at joints q (H: their basis, if already computed)."""
-        return (self.basis(q) if H is None else H) @ self.beta
+        return np.asarray((self.basis(q) if H is None else H) @ self.beta)
 
     def var(self, q: Array, H: Array | None = None) -> Array:
         """Predictive variance (M, 6) of the trend's components (its coefficients' uncertainty)."""
         H = self.basis(q) if H is None else H
         return np.einsum("mcp,mcp->mc", H @ self.cov, H)
 
-    def params(self) -> dict:
+    def params(self) -> dict[str, Any]:
         return {"harmonics": self.harmonics, "harmonics_used": self.harmonics_used,
                 "gravity_axes_used": self.gravity_axes_used, "n_params": len(self.beta),
-                "lambda_rel": self.lambda_rel}
+                "lambda_rel": self.lambda_rel, "selection": self.selection, "n_groups": self.n_groups}
 
 
-def _columns(n: int, harmonics: int, used: int, axes: int) -> np.ndarray:
+def _columns(n: int, harmonics: int, used: int, axes: int) -> NDArray[np.intp]:
     """Indices of the basis columns of a model with `used` <= harmonics harmonics and the gravity
     columns of the first `axes` gravity axes."""
     place, ng = 6 * (n + 1), n * (n + 1) // 2
     h0 = place + len(GRAVITY_AXES) * ng
     per = np.arange(2 * used)
     return np.concatenate([np.arange(place + axes * ng),
-                           (h0 + 2 * harmonics * np.arange(n)[:, None] + per).ravel()])
+                           (h0 + 2 * harmonics * np.arange(n)[:, None] + per).ravel()]).astype(np.intp)
 
 
-def _ridge(s: Stats, cols: np.ndarray) -> tuple[float, Array, Array, float]:
-    """GCV-best ridge on the columns cols: (GCV score, coefficients, covariance, lambda_rel)."""
-    G, r = s.G[np.ix_(cols, cols)], s.r[cols]
+@dataclass
+class _Eig:
+    """The column-normalised normal matrix of one model's columns in its eigenbasis."""
+
+    c: Array  # (P,) column norms
+    ev: Array  # (P,) eigenvalues
+    V: Array  # (P, P) eigenvectors
+    g: Array  # (P,) V^T (r / c)
+
+    @classmethod
+    def of(cls, G: Array, r: Array, c: Array) -> _Eig:
+        ev, V = np.linalg.eigh(G / np.outer(c, c))
+        return cls(c, np.maximum(ev, 0.0), V, V.T @ (r / c))
+
+    def betas(self, lam: Array) -> Array:
+        """Ridge coefficients (L, P) at each ridge lam (L,)."""
+        return np.asarray(((self.g / (self.ev[None, :] + lam[:, None])) @ self.V.T) / self.c)
+
+
+def _norms(G: Array) -> Array:
     c = np.sqrt(np.maximum(np.diag(G), 0.0))
     c[c == 0] = 1.0
-    ev, V = np.linalg.eigh(G / np.outer(c, c))
-    ev = np.maximum(ev, 0.0)
-    g = V.T @ (r / c)  # = S U^T b in SVD terms
-    lam = LAMBDAS_REL * max(float(ev[-1]), 1e-300)
-    d = ev[None, :] + lam[:, None]  # (L, P)
-    rss = s.bb - np.sum(g**2 * (2.0 / d - ev / d**2), axis=1)
-    df = np.sum(ev / d, axis=1)
+    return c
+
+
+def _gcv_scores(s: Stats, e: _Eig, lam: Array) -> tuple[Array, Array, Array]:
+    """GCV score, residual sum of squares and degrees of freedom at each ridge (L,)."""
+    d = e.ev[None, :] + lam[:, None]  # (L, P)
+    rss = s.bb - np.sum(e.g**2 * (2.0 / d - e.ev / d**2), axis=1)
+    df = np.sum(e.ev / d, axis=1)
     gcv = s.n_obs * np.maximum(rss, 0.0) / np.maximum(s.n_obs - df, 1.0) ** 2
+    return gcv, rss, df
+
+
+def _cv_sse(s: Stats, folds: list[Stats], cols: NDArray[np.intp], c: Array, lam: Array) -> Array:
+    """Group cross-validation: the whitened squared error (L,) at each ridge of the left-out groups,
+    each predicted by the trend fitted on the others (the whole fit's statistics minus the group's: a
+    downdate, no refit). One eigendecomposition per group serves every ridge."""
+    sse = np.zeros(len(lam))
+    for f in folds:  # a handful of groups, not poses
+        Gf, rf = f.G[np.ix_(cols, cols)], f.r[cols]
+        B = _Eig.of(s.G[np.ix_(cols, cols)] - Gf, s.r[cols] - rf, c).betas(lam)
+        sse += f.bb - 2.0 * B @ rf + np.einsum("lp,lp->l", B @ Gf, B)
+    return sse
+
+
+def _solution(s: Stats, e: _Eig, lam: float) -> tuple[Array, Array]:
+    """Coefficients and their covariance at ridge lam: Cov(beta_n) = sigma^2 (G + lam)^-1 G (G + lam)^-1,
+    the column normalisation undone."""
+    _, rss, df = _gcv_scores(s, e, np.array([lam]))
+    sigma2 = max(float(rss[0]), 0.0) / max(s.n_obs - float(df[0]), 1.0)
+    di = e.ev + lam
+    cov = ((e.V * (sigma2 * e.ev / di**2)) @ e.V.T) / np.outer(e.c, e.c)
+    return (e.V @ (e.g / di)) / e.c, cov
+
+
+def _choose(s: Stats, cols: NDArray[np.intp], folds: list[Stats] | None, lam_rel: Array
+            ) -> tuple[float, Array, Array, float]:
+    """Best ridge of the grid lam_rel on the columns cols, by the group cross-validation's error (folds)
+    or else GCV: (score, coefficients, covariance, lambda_rel)."""
+    G = s.G[np.ix_(cols, cols)]
+    c = _norms(G)
+    e = _Eig.of(G, s.r[cols], c)
+    lam = lam_rel * max(float(e.ev[-1]), 1e-300)
+    score, _, df = _gcv_scores(s, e, lam)
+    if folds:
+        score = _cv_sse(s, folds, cols, c, lam)
     # GCV is 0/0 where the trend interpolates the data (more columns than observations): a trend may
     # spend at most half the observations' degrees of freedom, else the strongest ridge of the grid
-    gcv = np.where(df <= DF_MAX_FRACTION * s.n_obs, gcv, np.inf)
-    i = int(np.argmin(gcv)) if np.isfinite(gcv).any() else len(lam) - 1
-    di = d[i]
-    sigma2 = max(float(rss[i]), 0.0) / max(s.n_obs - float(df[i]), 1.0)
-    # Cov(beta_n) = sigma^2 (G + lam)^-1 G (G + lam)^-1, then the column normalisation undone
-    cov = ((V * (sigma2 * ev / di**2)) @ V.T) / np.outer(c, c)
-    return float(gcv[i]), (V @ (g / di)) / c, cov, float(LAMBDAS_REL[i])
+    score = np.where(df <= DF_MAX_FRACTION * s.n_obs, score, np.inf)
+    i = int(np.argmin(score)) if np.isfinite(score).any() else len(lam) - 1
+    b, cov = _solution(s, e, float(lam[i]))
+    return float(score[i]), b, cov, float(lam_rel[i])
 
 
 def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HARMONICS,
-          like: ArmTrend | None = None) -> ArmTrend:
-    """Ridge solution: the number of harmonics (HARMONIC_STEPS up to harmonics), gravity along z only or
-    along every base axis, and the ridge chosen by generalized cross-validation, on column-normalised
-    normal equations. Coefficients of the columns a smaller model leaves out are zero, so every trend
-    uses the same basis. like: keep that trend's harmonics and gravity axes (cross-validation folds
-    refit the ridge only)."""
+          like: ArmTrend | None = None, folds: list[Stats] | None = None, fixed: bool = False) -> ArmTrend:
+    """Ridge solution on column-normalised normal equations: the number of harmonics (HARMONIC_STEPS up
+    to harmonics; all of them if fixed), gravity along z only or along every base axis, and the ridge
+    chosen by the group cross-validation (folds: the left-out groups' statistics, see group_stats) or,
+    without folds, by generalized cross-validation. Coefficients of the columns a smaller model leaves
+    out are zero, so every trend uses the same basis. like: keep that trend's harmonics, gravity axes
+    and selection (cross-validation folds refit the ridge only, by GCV)."""
     n = model.n_joints
-    best = None
+    best: tuple[float, NDArray[np.intp], Array, Array, float, int, int] | None = None
 
-    def consider(used: int, axes: int) -> None:
+    def consider(used: int, axes: int, lam_rel: Array = LAMBDAS_REL) -> None:
         nonlocal best
         cols = _columns(n, harmonics, used, axes)
-        score, b, cv, lam = _ridge(s, cols)
+        score, b, cv, lam = _choose(s, cols, folds, lam_rel)
         if best is None or score < best[0]:
             best = (score, cols, b, cv, lam, used, axes)
 
@@ -222,23 +351,41 @@ def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HAR
         consider(like.harmonics_used, like.gravity_axes_used)
     else:  # a handful of nested models, not a loop over poses: harmonics with every gravity axis, then
         # gravity along z only at the chosen harmonics
-        for used in sorted({h for h in HARMONIC_STEPS if h <= harmonics} | {harmonics}):
+        steps = [harmonics] if fixed else sorted({h for h in HARMONIC_STEPS if h <= harmonics} | {harmonics})
+        for used in steps:
             consider(used, len(GRAVITY_AXES))
+        assert best is not None
         consider(best[5], 1)
+    assert best is not None
     _, cols, b, cv, lam, used, axes = best
     P = n_params(n, harmonics)
     beta, cov = np.zeros(P), np.zeros((P, P))
     beta[cols], cov[np.ix_(cols, cols)] = b, cv
     cov = 0.5 * (cov + cov.T)
-    return ArmTrend(beta, cov, harmonics, lam, model, np.asarray(X0, dtype=float), used, axes)
+    how = like.selection if like is not None else "fixed" if fixed else "group-cv" if folds else "gcv"
+    return ArmTrend(beta, cov, harmonics, lam, model, np.asarray(X0, dtype=float), used, axes, how,
+                    len(folds or ()) if like is None else like.n_groups)
 
 
-def fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int = HARMONICS) -> ArmTrend:
+def fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None = None,
+        groups: ArrayLike | None = None) -> ArmTrend:
     """The trend of residual vectors v (J, 6: mm, rad) measured at joints q (J, n), keeping its basis,
-    statistics and weights for cross-validation folds (calib.field.cv_predict)."""
-    H = basis(model, q, X0, harmonics)
+    statistics and weights (of the chosen order) for cross-validation folds (calib.field.cv_predict).
+
+    harmonics None: the order (up to HARMONICS), the gravity axes and the ridge are chosen by the group
+    cross-validation, groups (J,) the poses' group labels (e.g. campaign targets), by default
+    groups_of(q); an int fixes the order (the gravity axes and ridge are still chosen)."""
+    q, v = np.asarray(q, dtype=float).reshape(-1, model.n_joints), np.asarray(v, dtype=float)
+    top = HARMONICS if harmonics is None else int(harmonics)
+    H = basis(model, q, X0, top)
     w = weights(v)
-    st = stats(H, v, w)
-    t = solve(st, w, model, X0, harmonics)
-    t.H_fit, t.stats_fit, t.w_fit = H, st, w
+    lab = groups_of(q) if groups is None else np.unique(np.asarray(groups), return_inverse=True)[1]
+    folds = group_stats(H, v, w, lab.astype(np.intp).ravel()) if lab.max() + 1 >= MIN_GROUPS else None
+    st = stats(H, v, w) if folds is None else sum(folds[1:], folds[0])
+    t = solve(st, w, model, X0, top, folds=folds, fixed=harmonics is not None)
+    # keep the basis of the chosen order only: smaller tables, faster queries, the same predictions
+    keep = _columns(model.n_joints, top, t.harmonics_used, len(GRAVITY_AXES))
+    t = ArmTrend(t.beta[keep], t.cov[np.ix_(keep, keep)], t.harmonics_used, t.lambda_rel, model, t.X0,
+                 t.harmonics_used, t.gravity_axes_used, t.selection, t.n_groups)
+    t.H_fit, t.stats_fit, t.w_fit = H[..., keep], st.take(keep), w
     return t
