@@ -52,6 +52,9 @@ BLOCKS = 8  # spatial blocks of the group cross-validation on spread data
 # poses within LINK_RAD (chord of the periodic embedding) are linked; a linked cluster no wider than
 # TIGHT_RAD (a target and its fiducials, a pose and its repeats) is never split between groups
 LINK_RAD, TIGHT_RAD = np.radians(10.0), np.radians(20.0)
+LINK_NEIGHBOURS = 8
+PATIENCE = 2  # orders in a row that do not improve the cross-validated error end the search
+SELECT_MAX = 3000  # poses the model is chosen on (the choice needs no more; the fit uses all)
 MIN_GROUPS = 3  # fewer groups than this: the ridge and the model are chosen by GCV
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
 DF_MAX_FRACTION = 0.5
@@ -100,16 +103,20 @@ def basis(model: RobotModel, q: Array, X0: Array, harmonics: int = HARMONICS) ->
     p = F[..., :3, 3] / 1000.0
     c = np.concatenate([p[:, 1:], T[:, None, :3, 3] / 1000.0], axis=1)  # (J, n, 3) mass positions, m
     lever = c[:, None, :, :] - p[:, :, None, :]  # (J, i, l, 3)
-    tau = np.einsum("jia,jilda->jdil", a_base, np.cross(lever[:, :, :, None, :], GRAVITY_AXES))
+    # a_i . (lever x g) = g . (a_i x lever): one cross product per (i, l), then one per gravity axis
+    tau = np.moveaxis(np.cross(a_base[:, :, None, :], lever) @ GRAVITY_AXES.T, 3, 1)  # (J, d, i, l)
     i, link = np.triu_indices(n)  # (i, l), l >= i, in row order
     g0, ng = 6 * (n + 1), len(i)
     grav = H[:, :, g0 : g0 + len(GRAVITY_AXES) * ng].reshape(J, 6, len(GRAVITY_AXES), ng)  # a view
     grav[:] = jcol[:, :, None, i] * tau[:, None, :, i, link]
     # joint-angle harmonics: sin(m q_i), cos(m q_i) times joint i's column, per joint (m, sin/cos)
-    ang = q[:, :, None] * np.arange(1, harmonics + 1)  # (J, n, M)
-    sc = np.stack([np.sin(ang), np.cos(ang)], axis=-1).reshape(J, n, 2 * harmonics)
+    # sin(m q) + i cos(m q) = i conj(e^{i q})^m: powers by a running product (32 sin/cos of every joint
+    # would cost more than the rest of the basis), read as (sin, cos) pairs
+    z = np.broadcast_to(np.exp(-1j * q)[:, :, None], (J, n, harmonics))
+    sc = (1j * np.cumprod(z, axis=-1)).view(float).reshape(J, n, 2 * harmonics)
     h0 = g0 + len(GRAVITY_AXES) * ng
-    H[:, :, h0:].reshape(J, 6, n, 2 * harmonics)[:] = jcol[..., None] * sc[:, None]
+    # into the view: a (J, 6, n, 2 harmonics) temporary would cost ten times the product
+    np.multiply(jcol[..., None], sc[:, None], out=H[:, :, h0:].reshape(J, 6, n, 2 * harmonics))
     return H
 
 
@@ -150,8 +157,16 @@ def stats(H: Array, v: Array, w: Array) -> Stats:
 
 
 def group_stats(H: Array, v: Array, w: Array, groups: NDArray[np.intp]) -> list[Stats]:
-    """Stats of each group (labels 0..G-1): their sum is the whole fit's, at the cost of one."""
-    return [stats(H[groups == g], v[groups == g], w) for g in range(int(groups.max()) + 1)]
+    """Stats of each group (labels 0..G-1): their sum is the whole fit's, at the cost of one (each group's
+    whitened basis is one copy of its rows, never the whole fit's)."""
+    out = []
+    for g in range(int(groups.max()) + 1):  # a handful of groups, not poses
+        A = H[groups == g]
+        A *= w[None, :, None]
+        b = (np.asarray(v, dtype=float)[groups == g] * w).ravel()
+        A2 = A.reshape(-1, A.shape[-1])
+        out.append(Stats(A2.T @ A2, A2.T @ b, float(b @ b), b.size))
+    return out
 
 
 def _kmeans(x: Array, k: int, seed: int, iters: int = 12) -> NDArray[np.intp]:
@@ -191,8 +206,13 @@ def groups_of(q: Array, k: int = BLOCKS, seed: int = 0) -> NDArray[np.intp]:
     if k < 2:
         return np.zeros(J, dtype=np.intp)
     lab = _kmeans(x, k, seed)
-    pairs = cKDTree(x).query_pairs(2.0 * np.sin(LINK_RAD / 2), output_type="ndarray")
-    adj = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(J, J))
+    # links to the nearest few within LINK_RAD (bounded work on dense data; a target's fiducials chain)
+    kn = min(LINK_NEIGHBOURS + 1, J)
+    d, nb = cKDTree(x).query(x, k=kn, distance_upper_bound=2.0 * np.sin(LINK_RAD / 2))
+    d, nb = d.reshape(J, kn), nb.reshape(J, kn)
+    ok = np.isfinite(d)
+    rows = np.broadcast_to(np.arange(J)[:, None], nb.shape)
+    adj = coo_matrix((np.ones(int(ok.sum())), (rows[ok], nb[ok])), shape=(J, J))
     nc, comp = connected_components(adj, directed=False)
     cnt = np.bincount(comp, minlength=nc)
     cent = np.zeros((nc, x.shape[1]))
@@ -352,8 +372,13 @@ def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HAR
     else:  # a handful of nested models, not a loop over poses: harmonics with every gravity axis, then
         # gravity along z only at the chosen harmonics
         steps = [harmonics] if fixed else sorted({h for h in HARMONIC_STEPS if h <= harmonics} | {harmonics})
-        for used in steps:
+        worse = 0
+        for used in steps:  # increasing orders, until PATIENCE of them in a row do not improve on the best
+            before = best
             consider(used, len(GRAVITY_AXES))
+            worse = 0 if best is not before else worse + 1
+            if worse >= PATIENCE:
+                break
         assert best is not None
         consider(best[5], 1)
     assert best is not None
@@ -368,24 +393,41 @@ def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HAR
 
 
 def fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None = None,
-        groups: ArrayLike | None = None) -> ArmTrend:
+        groups: ArrayLike | None = None, seed: int = 0) -> ArmTrend:
     """The trend of residual vectors v (J, 6: mm, rad) measured at joints q (J, n), keeping its basis,
     statistics and weights (of the chosen order) for cross-validation folds (calib.field.cv_predict).
 
     harmonics None: the order (up to HARMONICS), the gravity axes and the ridge are chosen by the group
     cross-validation, groups (J,) the poses' group labels (e.g. campaign targets), by default
-    groups_of(q); an int fixes the order (the gravity axes and ridge are still chosen)."""
+    groups_of(q); an int fixes the order (the gravity axes and ridge are still chosen). Beyond
+    SELECT_MAX poses the choice is made on a random SELECT_MAX of them (their groups), then the chosen
+    model is fitted on all."""
     q, v = np.asarray(q, dtype=float).reshape(-1, model.n_joints), np.asarray(v, dtype=float)
+    J, n = q.shape
     top = HARMONICS if harmonics is None else int(harmonics)
-    H = basis(model, q, X0, top)
     w = weights(v)
-    lab = groups_of(q) if groups is None else np.unique(np.asarray(groups), return_inverse=True)[1]
-    folds = group_stats(H, v, w, lab.astype(np.intp).ravel()) if lab.max() + 1 >= MIN_GROUPS else None
-    st = stats(H, v, w) if folds is None else sum(folds[1:], folds[0])
+    lab = None if groups is None else np.unique(np.asarray(groups).ravel(), return_inverse=True)[1]
+    sub = np.arange(J) if J <= SELECT_MAX else np.sort(
+        np.random.default_rng(seed).choice(J, SELECT_MAX, replace=False))
+    lab_s = groups_of(q[sub]) if lab is None else np.unique(lab[sub], return_inverse=True)[1]
+    H = basis(model, q[sub], X0, top)
+    folds = group_stats(H, v[sub], w, lab_s.astype(np.intp)) if lab_s.max() + 1 >= MIN_GROUPS else None
+    st = stats(H, v[sub], w) if folds is None else sum(folds[1:], folds[0])
     t = solve(st, w, model, X0, top, folds=folds, fixed=harmonics is not None)
     # keep the basis of the chosen order only: smaller tables, faster queries, the same predictions
-    keep = _columns(model.n_joints, top, t.harmonics_used, len(GRAVITY_AXES))
-    t = ArmTrend(t.beta[keep], t.cov[np.ix_(keep, keep)], t.harmonics_used, t.lambda_rel, model, t.X0,
-                 t.harmonics_used, t.gravity_axes_used, t.selection, t.n_groups)
-    t.H_fit, t.stats_fit, t.w_fit = H[..., keep], st.take(keep), w
-    return t
+    keep = _columns(n, top, t.harmonics_used, len(GRAVITY_AXES))
+    if len(sub) == J:
+        H, st = H[..., keep], st.take(keep)
+        beta, cov = t.beta[keep], t.cov[np.ix_(keep, keep)]
+    else:  # the chosen model and ridge on every pose
+        del H, folds
+        H = basis(model, q, X0, t.harmonics_used)
+        st = stats(H, v, w)
+        cols = _columns(n, t.harmonics_used, t.harmonics_used, t.gravity_axes_used)
+        _, b, cv, _ = _choose(st, cols, None, np.array([t.lambda_rel]))
+        beta, cov = np.zeros(len(keep)), np.zeros((len(keep), len(keep)))
+        beta[cols], cov[np.ix_(cols, cols)] = b, 0.5 * (cv + cv.T)
+    out = ArmTrend(beta, cov, t.harmonics_used, t.lambda_rel, model, t.X0, t.harmonics_used,
+                   t.gravity_axes_used, t.selection, t.n_groups)
+    out.H_fit, out.stats_fit, out.w_fit = H, st, w
+    return out

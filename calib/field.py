@@ -29,6 +29,7 @@ Two interpolators:
 from __future__ import annotations
 
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -51,6 +52,7 @@ from calib.se3 import Array
 
 METHODS = ("gp", "idw")
 KERNELS = ("matern32", "matern52", "rbf")
+ELL_MAX_RAD = float(np.radians(30.0))  # the longest length scale of the GP (see fit_gp)
 
 
 def residuals(R: ArrayLike, S: ArrayLike, X0: ArrayLike, Y0: ArrayLike) -> Array:
@@ -379,9 +381,15 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
     spread = np.maximum(q.std(axis=0), 1e-3)
     # start: long scales of the joints' spread, a short component a tenth as long; bounds keep the
     # short one shorter (ratio <= 0.5) so the two never swap
-    theta0 = np.concatenate([np.log(spread), [np.log(0.6), np.log(0.05), np.log(0.3), np.log(0.1)]])
-    lo = np.concatenate([np.log(spread * 1e-2), [np.log(1e-4), np.log(1e-6), np.log(1e-6), np.log(1e-3)]])
-    hi = np.concatenate([np.log(spread * 1e2), [np.log(1e2), np.log(2.0), np.log(1e2), np.log(0.5)]])
+    # length scales at most ELL_MAX_RAD: what the arm trend leaves is local, and a longer scale on a joint
+    # would let a pose 40 deg away along it count as a neighbour (the field then copies it instead of
+    # falling back on the trend, its prior mean)
+    ell_hi = np.minimum(spread * 1e2, ELL_MAX_RAD)
+    ell_lo = np.minimum(spread * 1e-2, 0.5 * ell_hi)
+    theta0 = np.concatenate([np.log(np.clip(spread, ell_lo, ell_hi)),
+                             [np.log(0.6), np.log(0.05), np.log(0.3), np.log(0.1)]])
+    lo = np.concatenate([np.log(ell_lo), [np.log(1e-4), np.log(1e-6), np.log(1e-6), np.log(1e-3)]])
+    hi = np.concatenate([np.log(ell_hi), [np.log(1e2), np.log(2.0), np.log(1e2), np.log(0.5)]])
     i, j, _ = _pairs(len(Xs))
     dq = Xs[i] - Xs[j]
     # lower pairs: theta-free, built once per fit
@@ -415,9 +423,11 @@ def fit(
     prior = np.inf
     if method == "idw":
         prior = 2.0 * region_radius(q)  # twice the measured region (calib.correctors.Region)
-    if method == "gp":
-        gp_t = fit_gp(q, v[:, :3], kern=kern, fit_max=fit_max, seed=seed, periodic=periodic)
-        gp_r = fit_gp(q, v[:, 3:], kern=kern, fit_max=fit_max, seed=seed + 1, periodic=periodic)
+    if method == "gp":  # the two groups' fits are independent: one thread each (LAPACK frees the GIL)
+        with ThreadPoolExecutor(max_workers=2) as ex:
+            ft = ex.submit(fit_gp, q, v[:, :3], kern=kern, fit_max=fit_max, seed=seed, periodic=periodic)
+            fr = ex.submit(fit_gp, q, v[:, 3:], kern=kern, fit_max=fit_max, seed=seed + 1, periodic=periodic)
+            gp_t, gp_r = ft.result(), fr.result()
     return ResidualField(q, v, base, method, k if method == "gp" else 8, gp_t, gp_r, 2.0, prior, trend,
                          periodic and method == "gp")
 

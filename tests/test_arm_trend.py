@@ -40,8 +40,11 @@ def test_basis_is_the_derivative_of_the_residual(ur10: RobotModel, monkeypatch: 
         dq = np.zeros(6)
         dq[i] = eps
         jcol = fld.to_vec(T0inv @ ur10.fk(q + dq) @ X0) / eps
-        cos1 = H[..., 42 + 3 * 21 + i * 2 * arm_trend.HARMONICS + 1]  # cos(q_i) times the joint column
-        assert np.abs(cos1 - jcol * np.cos(q[:, i])[:, None]).max() < 1e-4 * (1 + np.abs(jcol).max())
+        h0 = 42 + 3 * 21 + i * 2 * arm_trend.HARMONICS
+        for m in (1, 3, arm_trend.HARMONICS):  # sin(m q_i), cos(m q_i) times the joint column
+            for k, f in ((0, np.sin), (1, np.cos)):
+                want = jcol * f(m * q[:, i])[:, None]
+                assert np.abs(H[..., h0 + 2 * (m - 1) + k] - want).max() < 1e-4 * (1 + np.abs(jcol).max())
         for link in (i, 5):
             masses = np.zeros(6)
             masses[link] = 1.0 / 9.81
@@ -125,7 +128,8 @@ def trend_table(ur10: RobotModel) -> tbl.CalibrationTable:
 
 def test_a_trend_table_needs_the_robot_and_consistent_arrays(trend_table, ur10: RobotModel) -> None:
     tab = trend_table
-    assert tab.correctors["field"]["gp"]["trend"]["n_params"] == arm_trend.n_params(6)
+    h = tab.correctors["field"]["gp"]["trend"]["harmonics"]  # the order the group cross-validation chose
+    assert tab.correctors["field"]["gp"]["trend"]["n_params"] == arm_trend.n_params(6, h)
     doc = tab.to_json()
     back = tbl.CalibrationTable.from_json(copy.deepcopy(doc), "t.json")
     with pytest.raises(ValueError, match="robot model is needed"):
@@ -133,7 +137,6 @@ def test_a_trend_table_needs_the_robot_and_consistent_arrays(trend_table, ur10: 
     assert correctors.state_of(back, ur10).field_gp.trend is not None
     bad = copy.deepcopy(doc)
     bad["correctors"]["field"]["gp"]["trend"]["n_params"] = 12
-    h = arm_trend.HARMONICS
     want = rf"trend\.n_params must be {arm_trend.n_params(6, h)} for 6 joints and {h} harmonics"
     with pytest.raises(ValueError, match=want):
         tbl.CalibrationTable.from_json(bad, "t.json")
