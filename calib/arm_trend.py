@@ -53,7 +53,6 @@ BLOCKS = 8  # spatial blocks of the group cross-validation on spread data
 # TIGHT_RAD (a target and its fiducials, a pose and its repeats) is never split between groups
 LINK_RAD, TIGHT_RAD = np.radians(10.0), np.radians(20.0)
 LINK_NEIGHBOURS = 8
-PATIENCE = 2  # orders in a row that do not improve the cross-validated error end the search
 SELECT_MAX = 3000  # poses the model is chosen on (the choice needs no more; the fit uses all)
 MIN_GROUPS = 3  # fewer groups than this: the ridge and the model are chosen by GCV
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
@@ -256,7 +255,7 @@ class ArmTrend:
     def var(self, q: Array, H: Array | None = None) -> Array:
         """Predictive variance (M, 6) of the trend's components (its coefficients' uncertainty)."""
         H = self.basis(q) if H is None else H
-        return np.einsum("mcp,mcp->mc", H @ self.cov, H)
+        return np.asarray(np.einsum("mcp,mcp->mc", H @ self.cov, H))
 
     def params(self) -> dict[str, Any]:
         return {"harmonics": self.harmonics, "harmonics_used": self.harmonics_used,
@@ -355,8 +354,8 @@ def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HAR
     to harmonics; all of them if fixed), gravity along z only or along every base axis, and the ridge
     chosen by the group cross-validation (folds: the left-out groups' statistics, see group_stats) or,
     without folds, by generalized cross-validation. Coefficients of the columns a smaller model leaves
-    out are zero, so every trend uses the same basis. like: keep that trend's harmonics, gravity axes
-    and selection (cross-validation folds refit the ridge only, by GCV)."""
+    out are zero, so every trend uses the same basis. like: keep that trend's harmonics, gravity axes,
+    ridge and selection (cross-validation folds refit the coefficients only)."""
     n = model.n_joints
     best: tuple[float, NDArray[np.intp], Array, Array, float, int, int] | None = None
 
@@ -368,17 +367,12 @@ def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HAR
             best = (score, cols, b, cv, lam, used, axes)
 
     if like is not None:
-        consider(like.harmonics_used, like.gravity_axes_used)
+        consider(like.harmonics_used, like.gravity_axes_used, np.array([like.lambda_rel]))
     else:  # a handful of nested models, not a loop over poses: harmonics with every gravity axis, then
         # gravity along z only at the chosen harmonics
         steps = [harmonics] if fixed else sorted({h for h in HARMONIC_STEPS if h <= harmonics} | {harmonics})
-        worse = 0
-        for used in steps:  # increasing orders, until PATIENCE of them in a row do not improve on the best
-            before = best
+        for used in steps:  # every step: a gear's error lives at its own order, not below it
             consider(used, len(GRAVITY_AXES))
-            worse = 0 if best is not before else worse + 1
-            if worse >= PATIENCE:
-                break
         assert best is not None
         consider(best[5], 1)
     assert best is not None

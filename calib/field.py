@@ -32,6 +32,7 @@ import dataclasses
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -58,7 +59,7 @@ ELL_MAX_RAD = float(np.radians(30.0))  # the longest length scale of the GP (see
 def residuals(R: ArrayLike, S: ArrayLike, X0: ArrayLike, Y0: ArrayLike) -> Array:
     """Residual transforms E_j = (R_j X_0)^-1 Y_0 S_j (J, 4, 4)."""
     R, S = np.asarray(R, dtype=float), np.asarray(S, dtype=float)
-    return se3.inv(R @ np.asarray(X0, dtype=float)) @ (np.asarray(Y0, dtype=float) @ S)
+    return np.asarray(se3.inv(R @ np.asarray(X0, dtype=float)) @ (np.asarray(Y0, dtype=float) @ S))
 
 
 def to_vec(E: Array) -> Array:
@@ -97,13 +98,13 @@ class GroupGP:
     def prior_var(self) -> float:
         return self.signal_var + self.short_var
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"kernel": self.kernel, "length_scales_deg": np.degrees(self.ell_rad).tolist(),
                 "signal_var": self.signal_var, "noise_var": self.noise_var, "mean": self.mean.tolist(),
                 "short_var": self.short_var, "short_ratio": self.short_ratio}
 
     @classmethod
-    def from_dict(cls, d: dict) -> GroupGP:
+    def from_dict(cls, d: dict[str, Any]) -> GroupGP:
         return cls(np.radians(np.asarray(d["length_scales_deg"], dtype=float)), float(d["signal_var"]),
                    float(d["noise_var"]), np.asarray(d["mean"], dtype=float), str(d["kernel"]),
                    float(d.get("short_var", 0.0)), float(d.get("short_ratio", 1.0)))
@@ -140,7 +141,7 @@ class ResidualField:
         self._trees: dict[int, cKDTree] = {}
         self._x_fit = embed(self.q_rad, self.periodic)
 
-    def params(self) -> dict:
+    def params(self) -> dict[str, Any]:
         """The fitted parameters (JSON-able); the arrays are q_rad and v."""
         return {"method": self.method, "k": self.k, "idw_power": self.idw_power,
                 "prior_dist_deg": None if not np.isfinite(self.prior_dist_rad) else
@@ -151,7 +152,7 @@ class ResidualField:
                 "trend": None if self.trend is None else self.trend.params(), "periodic": self.periodic}
 
     @classmethod
-    def from_params(cls, q_rad: Array, v: Array, p: dict, trend: arm_trend.ArmTrend | None = None
+    def from_params(cls, q_rad: Array, v: Array, p: dict[str, Any], trend: arm_trend.ArmTrend | None = None
                     ) -> ResidualField:
         """Inverse of params() with the arrays; a field with a trend needs it (calib.correctors rebuilds it
         from the table's coefficients and the robot model)."""
@@ -180,6 +181,8 @@ class ResidualField:
             vt, vr = self._idw(q, ex)
             pv, rv = np.full(M, np.nan), np.full(M, np.nan)
         else:
+            if self.gp_t is None or self.gp_r is None:
+                raise ValueError("a gp residual field needs both groups' hyper-parameters")
             vt, pv = self._gp(q, self.gp_t, 0, ex)
             vr, rv = self._gp(q, self.gp_r, 3, ex)
         Rr = self.base_R @ se3.exp_so3(vr)
@@ -194,7 +197,7 @@ class ResidualField:
 
     def _nearest_excluding(self, q: Array, ex: Array) -> Array:
         d, i = self._tree_l1.query(q, k=2, p=1)
-        return np.where(i[:, 0] == ex, d[:, 1], d[:, 0])
+        return np.asarray(np.where(i[:, 0] == ex, d[:, 1], d[:, 0]), dtype=float)
 
     def _knn(self, tree: cKDTree, x: Array, k: int, ex: Array | None) -> tuple[Array, np.ndarray]:
         """k nearest (distances, indices), dropping the excluded pose of each query."""
@@ -305,7 +308,7 @@ def _tri_inv(L: Array, nb: int = 128) -> Array:
     fast), where OpenBLAS's single-threaded dtrtri at J = 400 takes twice as long."""
     J = len(L)
     if J <= nb:
-        return _dtrtri(L, lower=1)[0]
+        return np.asarray(_dtrtri(L, lower=1)[0])
     h = J // 2
     A, D = _tri_inv(np.asfortranarray(L[:h, :h]), nb), _tri_inv(np.asfortranarray(L[h:, h:]), nb)
     out = np.zeros((J, J), order="F")
@@ -450,19 +453,19 @@ def cv_predict(f: ResidualField, E: ArrayLike, idx: ArrayLike, *, folds: int = 5
     trend, by the trend refitted without the pose's fold (folds of idx), so that the figure judges
     what a new pose would get."""
     idx = np.asarray(idx, dtype=int)
-    if f.trend is None or f.trend.stats_fit is None:
+    t = f.trend
+    if t is None or t.stats_fit is None or t.H_fit is None or t.w_fit is None:
         return f.predict(f.q_rad[idx], exclude=idx)
     E = np.asarray(E, dtype=float)
-    t, q = f.trend, f.q_rad
+    q, H_fit, st_fit, w_fit = f.q_rad, t.H_fit, t.stats_fit, t.w_fit
     part = np.random.default_rng(seed).permutation(len(idx)) % max(1, min(folds, len(idx)))
     out = FieldPrediction(np.empty((len(idx), 4, 4)), *np.empty((3, len(idx))))
     for k in np.unique(part):
         sel = np.flatnonzero(part == k)
         drop = idx[sel]
-        H_drop = t.H_fit[drop]
-        st = t.stats_fit - arm_trend.stats(H_drop, to_vec(E[drop]), t.w_fit)
-        tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics, like=t)
-        base, v = _tangent(_about(tk, q, E, t.H_fit))
+        st = st_fit - arm_trend.stats(H_fit[drop], to_vec(E[drop]), w_fit)
+        tk = arm_trend.solve(st, w_fit, t.model, t.X0, t.harmonics, like=t)
+        base, v = _tangent(_about(tk, q, E, H_fit))
         fk = ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, tk,
                            f.periodic)
         pr = fk.predict(q[drop], exclude=drop)

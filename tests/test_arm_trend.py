@@ -163,3 +163,76 @@ def test_few_poses_never_make_an_interpolating_trend(ur10: RobotModel) -> None:
     assert np.sqrt(np.mean(left[:, :3] ** 2)) > 0.05 * np.sqrt(np.mean(v[:, :3] ** 2))
     far = synthetic.make_dense(ur10, 50, seed=2).poses.q_rad
     assert np.abs(t.mean(far)[:, :3]).max() < 20 * np.abs(v[:, :3]).max()
+
+
+def _with_gear_errors(model: RobotModel, q: np.ndarray, S: np.ndarray, seed: int
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals of a simulated arm plus gear errors of 12 and 20 cycles per turn in joints 0 and 3
+    (0.02 deg: ~0.17 mm rms at the flange, what series B's UR10 shows): (v, X_0, the gear errors'
+    coefficients in the trend's basis, R)."""
+    R = model.fk(q)
+    g = calibrate.global_calibration(R, S)
+    rng = np.random.default_rng(seed)
+    amp = np.zeros((6, arm_trend.HARMONICS, 2))
+    amp[0, 11], amp[3, 19] = rng.choice([-1.0, 1.0], (2, 2)) * np.radians(0.02)
+    coef = np.zeros(arm_trend.n_params(6))
+    coef[42 + 3 * 21:] = amp.ravel()
+    v = fld.to_vec(fld.residuals(R, S, g.X, g.Y)) + arm_trend.basis(model, q, g.X) @ coef
+    return v, g.X, coef, R
+
+
+def test_group_cv_picks_high_orders_on_dense_data_with_gear_errors(ur10: RobotModel) -> None:
+    """1,200 spread poses of a simulated arm with gear errors at 12 and 20 cycles per turn: the order the
+    spatial-block cross-validation keeps reaches them, and the trend predicts new poses better than with
+    the old default of 4 harmonics."""
+    d = synthetic.make_dense(ur10, 1400, seed=6)
+    q, S = d.poses.q_rad, d.poses.S
+    v, X0, coef, _ = _with_gear_errors(ur10, q, S, seed=1)
+    fit_on, new = np.arange(1200), np.arange(1200, 1400)
+    t = arm_trend.fit(ur10, q[fit_on], v[fit_on], X0)
+    assert t.selection == "group-cv" and t.n_groups >= 6
+    assert t.harmonics_used >= 20
+    low = arm_trend.fit(ur10, q[fit_on], v[fit_on], X0, harmonics=4)
+    assert low.harmonics_used == 4 and low.selection == "fixed"
+    err = lambda tr: np.median(np.linalg.norm((v[new] - tr.mean(q[new]))[:, :3], axis=1))  # noqa: E731
+    assert err(t) < 0.6 * err(low)
+
+
+def test_group_cv_picks_a_low_order_on_a_sparse_campaign(ur10: RobotModel) -> None:
+    """8 targets x 17 poses (fiducials within a few degrees) with the same gear errors: leaving whole
+    targets out shows that the fiducials cannot pin 12-20 cycles per turn, so the order stays low and
+    the trend between targets is better than with every harmonic the basis has."""
+    c = synthetic.make_campaign(ur10, n_targets=8, seed=3)
+    q, S = c.poses.q_rad, c.poses.S
+    v, X0, coef, _ = _with_gear_errors(ur10, q, S, seed=1)
+    groups = arm_trend.groups_of(q)
+    for k in np.unique(c.poses.target):  # every target's fiducials in one group, 8 groups
+        assert len(np.unique(groups[c.poses.target == k])) == 1
+    assert groups.max() + 1 == 8
+    t = arm_trend.fit(ur10, q, v, X0)
+    assert t.selection == "group-cv" and t.harmonics_used <= 4
+    ti = np.flatnonzero(c.poses.is_target_pose)
+    _, between = synthetic.probe_joints(q[ti])
+    R_b = ur10.fk(between)
+    v_b = fld.to_vec(fld.residuals(R_b, c.truth.sensor_pose(between), *_global(ur10, q, S))) + \
+        arm_trend.basis(ur10, between, X0) @ coef
+    high = arm_trend.fit(ur10, q, v, X0, harmonics=32)
+    err = lambda tr: np.median(np.linalg.norm((v_b - tr.mean(between))[:, :3], axis=1))  # noqa: E731
+    assert err(t) < err(high)
+
+
+def _global(model: RobotModel, q: np.ndarray, S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    g = calibrate.global_calibration(model.fk(q), S)
+    return g.X, g.Y
+
+
+def test_a_whole_turn_is_the_same_state_for_the_groups(ur10: RobotModel) -> None:
+    """Groups are built on (sin q, cos q): the same poses with a joint turned by 2 pi fall in the same
+    groups, and a pose and its repeat are never split."""
+    d = synthetic.make_dense(ur10, 300, seed=2)
+    q = np.concatenate([d.poses.q_rad, d.poses.q_rad[:50] + 1e-5])  # 50 repeats
+    g = arm_trend.groups_of(q)
+    turned = q.copy()
+    turned[::2, 0] += 2 * np.pi
+    assert np.array_equal(arm_trend.groups_of(turned), g)
+    assert np.array_equal(g[:50], g[300:])

@@ -150,3 +150,37 @@ def test_periodic_kernel_sees_a_whole_turn_as_the_same_state(data) -> None:
     assert back.periodic and np.allclose(back.predict(qt).E, a.E)
     plain = field.fit(q, E, "gp")
     assert not plain.periodic and not np.allclose(plain.predict(turned).E, a.E, atol=1e-6)
+
+
+def test_far_from_every_measured_pose_the_field_is_the_arm_trend() -> None:
+    """Series B (real UR10), fitted without its 200 loneliest poses: at those of them 40 deg or more
+    (Eq. 10) from every fitted pose the field is its prior mean, the arm trend, not a copy of a
+    neighbour 40 deg away (the GP's length scales are capped); at the fitted poses it is not."""
+    from scipy.spatial import cKDTree
+
+    from collector.data import SERIES_B
+    from collector.formats import measurements
+
+    model = RobotModel.load("ur10")
+    b = measurements.read_poses(SERIES_B, preset="ipa-ur10")
+    q, S = b.q_rad, b.S
+    d, _ = cKDTree(q).query(q, k=2, p=1)
+    lonely = np.argsort(d[:, 1])[-200:]
+    fit_on = np.setdiff1d(np.arange(len(q)), lonely)
+    R = model.fk(q)
+    g = calibrate.global_calibration(R[fit_on], S[fit_on])
+    f = field.fit(q[fit_on], field.residuals(R[fit_on], S[fit_on], g.X, g.Y), "gp", arm=(model, g.X))
+    assert f.trend is not None
+    rms = np.sqrt(np.mean(f.v**2, axis=0))
+
+    def gp_part(qq: np.ndarray) -> np.ndarray:
+        """What the GP adds to the trend, per component, in units of the residual's rms."""
+        pr = f.predict(qq)
+        assert f.trend is not None
+        return np.abs(field.to_vec(np.linalg.inv(field.from_vec(f.trend.mean(qq))) @ pr.E)) / rms
+
+    far = lonely[np.degrees(f.nearest(q[lonely])) >= 40.0]
+    assert len(far) >= 50
+    part = gp_part(q[far]).max(axis=1)  # the largest component of each pose (uncapped: 0.21, 0.78)
+    assert np.median(part) < 0.02 and np.quantile(part, 0.9) < 0.2
+    assert np.median(gp_part(q[fit_on[:200]]).max(axis=1)) > 0.2  # among the data the GP does work
