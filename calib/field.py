@@ -31,7 +31,7 @@ from __future__ import annotations
 import dataclasses
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
 from typing import Any
 
 import numpy as np
@@ -53,7 +53,7 @@ from calib.se3 import Array
 
 METHODS = ("gp", "idw")
 KERNELS = ("matern32", "matern52", "rbf")
-ELL_MAX_RAD = float(np.radians(30.0))  # the longest length scale of the GP (see fit_gp)
+ELL_MAX_RAD = float(np.radians(30.0))  # the longest length scale of a GP about the arm trend (see fit)
 
 
 def residuals(R: ArrayLike, S: ArrayLike, X0: ArrayLike, Y0: ArrayLike) -> Array:
@@ -370,8 +370,9 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
 
 
 def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, seed: int = 0,
-           periodic: bool = False) -> GroupGP:
-    """Hyper-parameters of one 3-output group by maximum marginal likelihood on <= fit_max poses."""
+           periodic: bool = False, ell_max: float = np.inf) -> GroupGP:
+    """Hyper-parameters of one 3-output group by maximum marginal likelihood on <= fit_max poses; length
+    scales at most ell_max (rad)."""
     q, Y = np.asarray(q, dtype=float), np.asarray(Y, dtype=float)
     rng = np.random.default_rng(seed)
     sub = rng.choice(len(q), size=min(fit_max, len(q)), replace=False)
@@ -384,10 +385,7 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
     spread = np.maximum(q.std(axis=0), 1e-3)
     # start: long scales of the joints' spread, a short component a tenth as long; bounds keep the
     # short one shorter (ratio <= 0.5) so the two never swap
-    # length scales at most ELL_MAX_RAD: what the arm trend leaves is local, and a longer scale on a joint
-    # would let a pose 40 deg away along it count as a neighbour (the field then copies it instead of
-    # falling back on the trend, its prior mean)
-    ell_hi = np.minimum(spread * 1e2, ELL_MAX_RAD)
+    ell_hi = np.minimum(spread * 1e2, ell_max)
     ell_lo = np.minimum(spread * 1e-2, 0.5 * ell_hi)
     theta0 = np.concatenate([np.log(np.clip(spread, ell_lo, ell_hi)),
                              [np.log(0.6), np.log(0.05), np.log(0.3), np.log(0.1)]])
@@ -427,9 +425,13 @@ def fit(
     if method == "idw":
         prior = 2.0 * region_radius(q)  # twice the measured region (calib.correctors.Region)
     if method == "gp":  # the two groups' fits are independent: one thread each (LAPACK frees the GIL)
+        # with a trend, length scales at most ELL_MAX_RAD: what the trend leaves is local, and a longer
+        # scale on a joint would let a pose 40 deg away along it count as a neighbour (the field would
+        # copy it instead of falling back on the trend, its prior mean)
+        one = partial(fit_gp, kern=kern, fit_max=fit_max, periodic=periodic,
+                      ell_max=ELL_MAX_RAD if trend is not None else np.inf)
         with ThreadPoolExecutor(max_workers=2) as ex:
-            ft = ex.submit(fit_gp, q, v[:, :3], kern=kern, fit_max=fit_max, seed=seed, periodic=periodic)
-            fr = ex.submit(fit_gp, q, v[:, 3:], kern=kern, fit_max=fit_max, seed=seed + 1, periodic=periodic)
+            ft, fr = ex.submit(one, q, v[:, :3], seed=seed), ex.submit(one, q, v[:, 3:], seed=seed + 1)
             gp_t, gp_r = ft.result(), fr.result()
     return ResidualField(q, v, base, method, k if method == "gp" else 8, gp_t, gp_r, 2.0, prior, trend,
                          periodic and method == "gp")
