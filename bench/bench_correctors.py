@@ -6,8 +6,8 @@ Run from the repository root: `.venv/bin/python bench/bench_correctors.py [--qui
   --corrector all` figures per corrector, seeds 0-4 (--quick: seed 0), over all 200 test poses;
 - a synthetic campaign with the paper's structure (UR10, 30 targets x 17 poses): per-corrector errors
   against the known truth at poses inside the target domains and half-way between neighbouring targets;
-- build time per corrector (table + corrector state) for 1,500 and 12,000 synthetic dense poses, the
-  table's size on disk (JSON + .npz) and its load time;
+- build time per corrector (table + corrector state, and the corrector state alone) for 1,500 and 12,000
+  synthetic dense poses, the table's size on disk (JSON + .npz) and its load time;
 - correction latency: one pose (joint choice with IK) and 200 poses batched, from the 12,000-pose table.
 """
 
@@ -90,8 +90,8 @@ def timed(fn, repeat: int = 1) -> tuple[float, object]:
 def scaling(sizes: list[int]) -> Table:
     model = RobotModel.load("ur10")
     t = Table(title="build, table size, load, correct (synthetic dense UR10 data)", title_justify="left")
-    for col in ("poses", "corrector", "build s", "save s", "JSON + npz", "load ms", "correct 1 pose ms",
-                "correct 200 poses s"):
+    for col in ("poses", "corrector", "build s", "of it corrector s", "save s", "JSON + npz", "load ms",
+                "correct 1 pose ms", "correct 200 poses s"):
         t.add_column(col, justify="right")
     for J in sizes:
         d = synthetic.make_dense(model, J, seed=1)
@@ -99,10 +99,15 @@ def scaling(sizes: list[int]) -> Table:
         pick = rng.choice(J, 200, replace=False)
         T_S = d.truth.sensor_pose(d.poses.q_rad[pick] + np.radians(0.2))
         for name in ("nearest-local", "field-idw", "field"):
-            def build(name: str = name, d: synthetic.Campaign = d) -> tbl.CalibrationTable:
+            attach_s: list[float] = []
+
+            def build(name: str = name, d: synthetic.Campaign = d,
+                      attach_s: list[float] = attach_s) -> tbl.CalibrationTable:
                 tab = calibrate.build_dense_table(d.poses, model, N=16)
-                if name != "nearest-local":
+                if name != "nearest-local":  # the corrector's own state (fields, trend, cross-validation)
+                    t0 = time.perf_counter()
                     correctors.attach(tab, d.poses, model, name)
+                    attach_s.append(time.perf_counter() - t0)
                 return tab
             tb, tab = timed(build)
             with tempfile.TemporaryDirectory() as tmp:
@@ -113,7 +118,8 @@ def scaling(sizes: list[int]) -> Table:
             correct.correct(back, T_S[:1], model)  # per-table constants
             t1, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S[0], model), 5)
             tm, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S, model), 2)
-            t.add_row(str(J), name, f"{tb:.2f}", f"{ts:.2f}", f"{size / 1e6:.1f} MB", f"{tl * 1000:.0f}",
+            ta = f"{attach_s[-1]:.2f}" if attach_s else "–"
+            t.add_row(str(J), name, f"{tb:.2f}", ta, f"{ts:.2f}", f"{size / 1e6:.1f} MB", f"{tl * 1000:.0f}",
                       f"{t1 * 1000:.1f}", f"{tm:.2f}")
     return t
 
@@ -128,7 +134,7 @@ def main() -> None:
               "95 % coverage 90-99 %")
     con.print(campaign_truth())
     con.print(scaling([1500] if a.quick else [1500, 12000]))
-    con.print("targets (12,000 poses): build <= 2 s, load <= 100 ms, correct of 200 poses <= 0.5 s")
+    con.print("targets (12,000 poses): field build <= 2 s, load <= 100 ms, correct of 200 poses <= 0.3 s")
 
 
 if __name__ == "__main__":

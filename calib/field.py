@@ -137,9 +137,19 @@ class ResidualField:
     periodic: bool = False  # gp: kernel distance per joint 2 sin(dq/2) (q and q + 2 pi the same state)
 
     def __post_init__(self) -> None:
-        self._tree_l1 = cKDTree(self.q_rad)
+        self._l1: cKDTree | None = None  # built on first use; cv_predict's folds share their parent's
         self._trees: dict[int, cKDTree] = {}
         self._x_fit = embed(self.q_rad, self.periodic)
+
+    @property
+    def _tree_l1(self) -> cKDTree:
+        if self._l1 is None:
+            self._l1 = cKDTree(self.q_rad)
+        return self._l1
+
+    def _share_trees(self, other: ResidualField) -> None:
+        """Use other's search trees (the same poses and hyper-parameters: a cross-validation fold)."""
+        self._l1, self._trees = other._tree_l1, other._trees
 
     def params(self) -> dict[str, Any]:
         """The fitted parameters (JSON-able); the arrays are q_rad and v."""
@@ -470,6 +480,7 @@ def cv_predict(f: ResidualField, E: ArrayLike, idx: ArrayLike, *, folds: int = 5
         base, v = _tangent(_about(tk, q, E, H_fit))
         fk = ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, tk,
                            f.periodic)
+        fk._share_trees(f)  # the trees depend on the poses and the length scales only
         pr = fk.predict(q[drop], exclude=drop)
         out.E[sel], out.pos_var_mm2[sel], out.rot_var_rad2[sel], out.nearest_rad[sel] = (
             pr.E, pr.pos_var_mm2, pr.rot_var_rad2, pr.nearest_rad)
