@@ -1,7 +1,7 @@
 """Peer benchmark (not a test): localcal's correctors beside a generic boosted-tree compensator.
 
 Run from the repository root: `pip install -e '.[bench]'` once, then
-`nice -n 15 .venv/bin/python bench/bench_peers.py [--quick] [--json OUT.json]`.
+`nice -n 15 .venv/bin/python bench/bench_peers.py [--quick] [--only series-b|sim] [--json OUT.json]`.
 
 The peer (issue 18): gradient-boosted trees (xgboost, 600 trees, depth 5, learning rate 0.05, subsample
 0.8, no tuning) regressing the six components of the global calibration's residual
@@ -232,17 +232,19 @@ def grid_joints(model: RobotModel, c: synthetic.Campaign, n_levels: int = 6) -> 
     return g[ok]
 
 
-def datasets(quick: bool) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, RobotModel, list]]:
-    """(label, q, R, S, model, [(split label, test indices, seed)])."""
+def datasets(quick: bool, only: str | None = None
+             ) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray, RobotModel, list]]:
+    """(label, q, R, S, model, [(split label, test indices, seed)]); only: "series-b" or "sim"."""
     model = RobotModel.load("ur10")
     out = []
     b = measurements.read_poses(SERIES_B, preset="ipa-ur10")
     qb = b.q_rad
     seeds = [0] if quick else [0, 1, 2, 3, 4]
-    out.append(("series B", qb, model.fk(qb), b.S, model,
-                [("random", evaluation.holdout_split(len(qb), 200, s, 16), s) for s in seeds]
-                + [("far", far_split(qb), 0)]))
-    sim_seeds = [3] if quick else [3, 4]
+    if only != "sim":
+        out.append(("series B", qb, model.fk(qb), b.S, model,
+                    [("random", evaluation.holdout_split(len(qb), 200, s, 16), s) for s in seeds]
+                    + [("far", far_split(qb), 0)]))
+    sim_seeds = [] if only == "series-b" else [3] if quick else [3, 4]
     for s in sim_seeds:
         c = synthetic.make_dense(model, 2800, seed=s)
         q = c.poses.q_rad
@@ -260,6 +262,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="series B seed 0 and one simulated cell")
     ap.add_argument("--json", type=Path, help="write every figure to this JSON file")
+    ap.add_argument("--only", choices=("series-b", "sim"), help="one part only (to run the two side by side)")
     a = ap.parse_args()
     try:
         import xgboost  # noqa: F401
@@ -267,7 +270,7 @@ def main() -> None:
         sys.exit("bench_peers: the peer needs xgboost: pip install -e '.[bench]'")
     con = Console(width=160)
     doc: dict = {}
-    for label, q, R, S, model, splits in datasets(a.quick):
+    for label, q, R, S, model, splits in datasets(a.quick, a.only):
         by: dict[str, list[Split]] = {}
         t0 = time.perf_counter()
         for split, test, seed in splits:
