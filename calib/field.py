@@ -29,8 +29,10 @@ Two interpolators:
 from __future__ import annotations
 
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import lru_cache, partial
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -51,12 +53,13 @@ from calib.se3 import Array
 
 METHODS = ("gp", "idw")
 KERNELS = ("matern32", "matern52", "rbf")
+ELL_MAX_RAD = float(np.radians(30.0))  # the longest length scale of a GP about the arm trend (see fit)
 
 
 def residuals(R: ArrayLike, S: ArrayLike, X0: ArrayLike, Y0: ArrayLike) -> Array:
     """Residual transforms E_j = (R_j X_0)^-1 Y_0 S_j (J, 4, 4)."""
     R, S = np.asarray(R, dtype=float), np.asarray(S, dtype=float)
-    return se3.inv(R @ np.asarray(X0, dtype=float)) @ (np.asarray(Y0, dtype=float) @ S)
+    return np.asarray(se3.inv(R @ np.asarray(X0, dtype=float)) @ (np.asarray(Y0, dtype=float) @ S))
 
 
 def to_vec(E: Array) -> Array:
@@ -95,13 +98,13 @@ class GroupGP:
     def prior_var(self) -> float:
         return self.signal_var + self.short_var
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"kernel": self.kernel, "length_scales_deg": np.degrees(self.ell_rad).tolist(),
                 "signal_var": self.signal_var, "noise_var": self.noise_var, "mean": self.mean.tolist(),
                 "short_var": self.short_var, "short_ratio": self.short_ratio}
 
     @classmethod
-    def from_dict(cls, d: dict) -> GroupGP:
+    def from_dict(cls, d: dict[str, Any]) -> GroupGP:
         return cls(np.radians(np.asarray(d["length_scales_deg"], dtype=float)), float(d["signal_var"]),
                    float(d["noise_var"]), np.asarray(d["mean"], dtype=float), str(d["kernel"]),
                    float(d.get("short_var", 0.0)), float(d.get("short_ratio", 1.0)))
@@ -134,11 +137,21 @@ class ResidualField:
     periodic: bool = False  # gp: kernel distance per joint 2 sin(dq/2) (q and q + 2 pi the same state)
 
     def __post_init__(self) -> None:
-        self._tree_l1 = cKDTree(self.q_rad)
+        self._l1: cKDTree | None = None  # built on first use; cv_predict's folds share their parent's
         self._trees: dict[int, cKDTree] = {}
         self._x_fit = embed(self.q_rad, self.periodic)
 
-    def params(self) -> dict:
+    @property
+    def _tree_l1(self) -> cKDTree:
+        if self._l1 is None:
+            self._l1 = cKDTree(self.q_rad)
+        return self._l1
+
+    def _share_trees(self, other: ResidualField) -> None:
+        """Use other's search trees (the same poses and hyper-parameters: a cross-validation fold)."""
+        self._l1, self._trees = other._tree_l1, other._trees
+
+    def params(self) -> dict[str, Any]:
         """The fitted parameters (JSON-able); the arrays are q_rad and v."""
         return {"method": self.method, "k": self.k, "idw_power": self.idw_power,
                 "prior_dist_deg": None if not np.isfinite(self.prior_dist_rad) else
@@ -149,7 +162,7 @@ class ResidualField:
                 "trend": None if self.trend is None else self.trend.params(), "periodic": self.periodic}
 
     @classmethod
-    def from_params(cls, q_rad: Array, v: Array, p: dict, trend: arm_trend.ArmTrend | None = None
+    def from_params(cls, q_rad: Array, v: Array, p: dict[str, Any], trend: arm_trend.ArmTrend | None = None
                     ) -> ResidualField:
         """Inverse of params() with the arrays; a field with a trend needs it (calib.correctors rebuilds it
         from the table's coefficients and the robot model)."""
@@ -178,6 +191,8 @@ class ResidualField:
             vt, vr = self._idw(q, ex)
             pv, rv = np.full(M, np.nan), np.full(M, np.nan)
         else:
+            if self.gp_t is None or self.gp_r is None:
+                raise ValueError("a gp residual field needs both groups' hyper-parameters")
             vt, pv = self._gp(q, self.gp_t, 0, ex)
             vr, rv = self._gp(q, self.gp_r, 3, ex)
         Rr = self.base_R @ se3.exp_so3(vr)
@@ -192,7 +207,7 @@ class ResidualField:
 
     def _nearest_excluding(self, q: Array, ex: Array) -> Array:
         d, i = self._tree_l1.query(q, k=2, p=1)
-        return np.where(i[:, 0] == ex, d[:, 1], d[:, 0])
+        return np.asarray(np.where(i[:, 0] == ex, d[:, 1], d[:, 0]), dtype=float)
 
     def _knn(self, tree: cKDTree, x: Array, k: int, ex: Array | None) -> tuple[Array, np.ndarray]:
         """k nearest (distances, indices), dropping the excluded pose of each query."""
@@ -303,7 +318,7 @@ def _tri_inv(L: Array, nb: int = 128) -> Array:
     fast), where OpenBLAS's single-threaded dtrtri at J = 400 takes twice as long."""
     J = len(L)
     if J <= nb:
-        return _dtrtri(L, lower=1)[0]
+        return np.asarray(_dtrtri(L, lower=1)[0])
     h = J // 2
     A, D = _tri_inv(np.asfortranarray(L[:h, :h]), nb), _tri_inv(np.asfortranarray(L[h:, h:]), nb)
     out = np.zeros((J, J), order="F")
@@ -365,8 +380,9 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
 
 
 def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, seed: int = 0,
-           periodic: bool = False) -> GroupGP:
-    """Hyper-parameters of one 3-output group by maximum marginal likelihood on <= fit_max poses."""
+           periodic: bool = False, ell_max: float = np.inf) -> GroupGP:
+    """Hyper-parameters of one 3-output group by maximum marginal likelihood on <= fit_max poses; length
+    scales at most ell_max (rad)."""
     q, Y = np.asarray(q, dtype=float), np.asarray(Y, dtype=float)
     rng = np.random.default_rng(seed)
     sub = rng.choice(len(q), size=min(fit_max, len(q)), replace=False)
@@ -379,9 +395,12 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
     spread = np.maximum(q.std(axis=0), 1e-3)
     # start: long scales of the joints' spread, a short component a tenth as long; bounds keep the
     # short one shorter (ratio <= 0.5) so the two never swap
-    theta0 = np.concatenate([np.log(spread), [np.log(0.6), np.log(0.05), np.log(0.3), np.log(0.1)]])
-    lo = np.concatenate([np.log(spread * 1e-2), [np.log(1e-4), np.log(1e-6), np.log(1e-6), np.log(1e-3)]])
-    hi = np.concatenate([np.log(spread * 1e2), [np.log(1e2), np.log(2.0), np.log(1e2), np.log(0.5)]])
+    ell_hi = np.minimum(spread * 1e2, ell_max)
+    ell_lo = np.minimum(spread * 1e-2, 0.5 * ell_hi)
+    theta0 = np.concatenate([np.log(np.clip(spread, ell_lo, ell_hi)),
+                             [np.log(0.6), np.log(0.05), np.log(0.3), np.log(0.1)]])
+    lo = np.concatenate([np.log(ell_lo), [np.log(1e-4), np.log(1e-6), np.log(1e-6), np.log(1e-3)]])
+    hi = np.concatenate([np.log(ell_hi), [np.log(1e2), np.log(2.0), np.log(1e2), np.log(0.5)]])
     i, j, _ = _pairs(len(Xs))
     dq = Xs[i] - Xs[j]
     # lower pairs: theta-free, built once per fit
@@ -415,9 +434,15 @@ def fit(
     prior = np.inf
     if method == "idw":
         prior = 2.0 * region_radius(q)  # twice the measured region (calib.correctors.Region)
-    if method == "gp":
-        gp_t = fit_gp(q, v[:, :3], kern=kern, fit_max=fit_max, seed=seed, periodic=periodic)
-        gp_r = fit_gp(q, v[:, 3:], kern=kern, fit_max=fit_max, seed=seed + 1, periodic=periodic)
+    if method == "gp":  # the two groups' fits are independent: one thread each (LAPACK frees the GIL)
+        # with a trend, length scales at most ELL_MAX_RAD: what the trend leaves is local, and a longer
+        # scale on a joint would let a pose 40 deg away along it count as a neighbour (the field would
+        # copy it instead of falling back on the trend, its prior mean)
+        one = partial(fit_gp, kern=kern, fit_max=fit_max, periodic=periodic,
+                      ell_max=ELL_MAX_RAD if trend is not None else np.inf)
+        with ThreadPoolExecutor(max_workers=2) as ex:
+            ft, fr = ex.submit(one, q, v[:, :3], seed=seed), ex.submit(one, q, v[:, 3:], seed=seed + 1)
+            gp_t, gp_r = ft.result(), fr.result()
     return ResidualField(q, v, base, method, k if method == "gp" else 8, gp_t, gp_r, 2.0, prior, trend,
                          periodic and method == "gp")
 
@@ -440,21 +465,22 @@ def cv_predict(f: ResidualField, E: ArrayLike, idx: ArrayLike, *, folds: int = 5
     trend, by the trend refitted without the pose's fold (folds of idx), so that the figure judges
     what a new pose would get."""
     idx = np.asarray(idx, dtype=int)
-    if f.trend is None or f.trend.stats_fit is None:
+    t = f.trend
+    if t is None or t.stats_fit is None or t.H_fit is None or t.w_fit is None:
         return f.predict(f.q_rad[idx], exclude=idx)
     E = np.asarray(E, dtype=float)
-    t, q = f.trend, f.q_rad
+    q, H_fit, st_fit, w_fit = f.q_rad, t.H_fit, t.stats_fit, t.w_fit
     part = np.random.default_rng(seed).permutation(len(idx)) % max(1, min(folds, len(idx)))
     out = FieldPrediction(np.empty((len(idx), 4, 4)), *np.empty((3, len(idx))))
     for k in np.unique(part):
         sel = np.flatnonzero(part == k)
         drop = idx[sel]
-        H_drop = t.H_fit[drop]
-        st = t.stats_fit - arm_trend.stats(H_drop, to_vec(E[drop]), t.w_fit)
-        tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics, like=t)
-        base, v = _tangent(_about(tk, q, E, t.H_fit))
+        st = st_fit - arm_trend.stats(H_fit[drop], to_vec(E[drop]), w_fit)
+        tk = arm_trend.solve(st, w_fit, t.model, t.X0, t.harmonics, like=t)
+        base, v = _tangent(_about(tk, q, E, H_fit))
         fk = ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, tk,
                            f.periodic)
+        fk._share_trees(f)  # the trees depend on the poses and the length scales only
         pr = fk.predict(q[drop], exclude=drop)
         out.E[sel], out.pos_var_mm2[sel], out.rot_var_rad2[sel], out.nearest_rad[sel] = (
             pr.E, pr.pos_var_mm2, pr.rot_var_rad2, pr.nearest_rad)
