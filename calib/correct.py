@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike
 
 from calib import correctors, se3
 from calib.correctors import registry
+from calib.errors import InputError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable
@@ -215,17 +216,17 @@ def correct(
     "auto" = the table's cross-validated choice. q_seed (..., n) or (n,): joints known for the poses
     (e.g. the robot's current or planned ones): they seed the IK and so choose the arm configuration."""
     if choice not in ("joint", "cartesian"):
-        raise ValueError(f"unknown entry choice '{choice}' (choose 'joint' or 'cartesian')")
+        raise InputError(f"unknown entry choice '{choice}' (choose 'joint' or 'cartesian')")
     table.check_model(model)
     T_S = np.asarray(T_S, dtype=float)
     if T_S.shape[-2:] != (4, 4):
-        raise ValueError(f"commanded poses must be (..., 4, 4) transforms, got shape {T_S.shape}")
+        raise InputError(f"commanded poses must be (..., 4, 4) transforms, got shape {T_S.shape}")
     _check_rigid(T_S)
     name = table.default_corrector if corrector is None else corrector
     state = correctors.state_of(table, model)
     registry.check_name(name)
     if state is None and (name == registry.AUTO or not registry.get(name).uses_entries):
-        raise ValueError(f"corrector '{name}' needs a table built with it (localcal build --corrector "
+        raise InputError(f"corrector '{name}' needs a table built with it (localcal build --corrector "
                          f"{name}); this table holds {registry.DEFAULT} calibrations only")
     if name == registry.AUTO:
         assert state is not None
@@ -246,9 +247,9 @@ def _seed_array(q_seed: ArrayLike, lead: tuple[int, ...], n: int) -> Array:
     try:
         q = np.broadcast_to(q, lead + (n,)).reshape(-1, n)
     except ValueError:
-        raise ValueError(f"q_seed must be ({n},) or one row per pose, got shape {q.shape}") from None
+        raise InputError(f"q_seed must be ({n},) or one row per pose, got shape {q.shape}") from None
     if not np.isfinite(q).all():
-        raise ValueError("q_seed contains non-finite joints")
+        raise InputError("q_seed contains non-finite joints")
     return q
 
 
@@ -425,13 +426,13 @@ def _check_rigid(T: Array) -> None:
     flat = T.reshape(-1, 16)
     finite = np.isfinite(flat).all(axis=1)
     if not finite.all():
-        raise ValueError(f"commanded pose {int(np.argmin(finite))} contains non-finite values")
+        raise InputError(f"commanded pose {int(np.argmin(finite))} contains non-finite values")
     R = T.reshape(-1, 4, 4)[:, :3, :3]
     err = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(1, 2))
     bad = (err > _RIGID_TOL) | np.any(flat[:, 12:] != [0.0, 0.0, 0.0, 1.0], axis=1)
     if bad.any():
         b = int(np.argmax(bad))
-        raise ValueError(f"commanded pose {b} is not a rigid transform (|R R^T - I| = {err[b]:.1e},"
+        raise InputError(f"commanded pose {b} is not a rigid transform (|R R^T - I| = {err[b]:.1e},"
                          " last row must be 0 0 0 1)")
 
 

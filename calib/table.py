@@ -85,6 +85,7 @@ import numpy as np
 
 from calib import se3
 from calib.correctors import registry
+from calib.errors import InputError
 from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, DocChecker, read_json, short, write_atomic
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -236,20 +237,20 @@ class CalibrationTable:
     def check_model(self, model: RobotModel) -> None:
         """Raise unless the table was built for this robot model: URDF hash, flange frame, joint names."""
         if model.n_joints != self.n_joints:
-            raise ValueError(f"table has {self.n_joints} joints, model {model.name} has {model.n_joints}")
+            raise InputError(f"table has {self.n_joints} joints, model {model.name} has {model.n_joints}")
         sha = self.robot.get("urdf_sha256") or ""
         if sha != model.urdf_sha256:
-            raise ValueError(
+            raise InputError(
                 f"table was built for robot '{self.robot.get('name')}' "
                 f"(urdf sha256 {sha[:12] or '(none)'}...), "
                 f"not for '{model.name}' ({model.urdf_sha256[:12]}...)"
             )
         if self.robot.get("flange") != model.flange:
             fl = self.robot.get("flange")
-            raise ValueError(f"table was built with flange frame '{fl}', the model uses "
+            raise InputError(f"table was built with flange frame '{fl}', the model uses "
                              f"'{model.flange}': give --flange {fl}")
         if list(self.robot.get("joint_names", [])) != list(model.joint_names):
-            raise ValueError(f"table's joint names {self.robot.get('joint_names')} are not the model's "
+            raise InputError(f"table's joint names {self.robot.get('joint_names')} are not the model's "
                              f"{list(model.joint_names)}")
 
     # ---- arrays in file units --------------------------------------------------------------------
@@ -317,12 +318,12 @@ class CalibrationTable:
         v = _Validator(where)
         d = v.obj(d, "")
         if d.get("schema") != SCHEMA:
-            raise ValueError(
+            raise InputError(
                 f"{where}: not a localcal table (schema {d.get('schema')!r}, expected {SCHEMA!r})"
             )
         ver = d.get("schema_version")
         if isinstance(ver, bool) or not isinstance(ver, int) or ver not in READABLE_VERSIONS:
-            raise ValueError(
+            raise InputError(
                 f"{where}: unsupported schema_version {ver!r} (this software reads "
                 f"{', '.join(map(str, READABLE_VERSIONS))})"
             )
@@ -335,7 +336,7 @@ class CalibrationTable:
             raise v.fail("robot.name", f"must be a model name, not a path: {name!r}")
         names = v.key(robot, "joint_names", "robot")
         if not isinstance(names, list) or not names or not all(isinstance(x, str) for x in names):
-            raise ValueError(f"{where}: robot.joint_names must be a non-empty list of strings")
+            raise InputError(f"{where}: robot.joint_names must be a non-empty list of strings")
         n = len(names)
         solver = v.obj(v.key(d, "solver", ""), "solver")
         v.str(v.key(solver, "name", "solver"), "solver.name")
@@ -357,7 +358,7 @@ class CalibrationTable:
                 raise v.fail("entries.count", f"is {K} but the arrays hold {len(a['target'])} entries")
             flags = v.sparse_flags(v.key(raw, "flags", "entries"), K)
         else:
-            raise ValueError(f"{where}: entries must be a list")
+            raise InputError(f"{where}: entries must be a list")
         v.entry_ranges(a, n, "list" if isinstance(raw, list) else "arrays")
         ee = v.obj(v.key(d, "end_effector", ""), "end_effector")
         v.vec(v.key(ee, "tool_mm", "end_effector"), 3, "end_effector.tool_mm", POSITION_LIMIT_MM)
@@ -624,7 +625,7 @@ def save(table: CalibrationTable, path: str | Path, *, binary: bool | None = Non
         return path
     npz = path.with_suffix(".npz")
     if npz == path:
-        raise ValueError(f"{path}: a binary table needs a .json name (its arrays go to a .npz beside it)")
+        raise InputError(f"{path}: a binary table needs a .json name (its arrays go to a .npz beside it)")
     doc, arrays = table.to_binary(npz.name)
     buf = io.BytesIO()
     np.savez(buf, allow_pickle=False, **arrays)

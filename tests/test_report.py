@@ -107,7 +107,6 @@ def test_report_dense_real_data(tmp_path: Path) -> None:
     assert "do not apply" in (tmp_path / "report.html").read_text()
 
 
-@pytest.mark.skipif(not report_html.has_correctors(), reason="needs the correctors of issue 8")
 def test_corrector_section_side_by_side() -> None:
     poses = offline.load_data(SERIES_B, preset="ipa-ur10")
     model = RobotModel.load("ur10")

@@ -145,28 +145,30 @@ def cmd_eval(
         if with_data is not None:
             poses = offline.load_data(with_data, fmt, preset, mapping, plate, tool, separator, decimal)
             model = offline.resolve_model(robot, urdf, flange, table.robot.get("name"))
-        result = offline.evaluate_table(table, poses, model)
-        result["environment"] = environment.for_table(table.provenance, data)  # drift correction, weather
-    else:
-        if with_data is not None:
-            raise UserError(f"--data goes with a calibration table; {data.name} is measurement data")
-        poses = offline.load_data(data, fmt, preset, mapping, plate, tool, separator, decimal,
-                                  drift_correct=drift_correct)
-        model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
-        result = offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed,
-                                  neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg,
-                                  corrector=corrector)
+        doc = offline.evaluate_table(table, poses, model)
+        doc["environment"] = environment.for_table(table.provenance, data)  # drift correction, weather
+        warn(doc["warnings"])
+        if json_out:
+            emit_json(doc)
+            return
+        report.print_renderable(report.render_table_summary(doc))
+        if "data" in doc:
+            report.print_renderable(report.render_table_data(doc["data"]))
+        report.print_renderable(environment.render(doc.get("environment")))
+        return
+    if with_data is not None:
+        raise UserError(f"--data goes with a calibration table; {data.name} is measurement data")
+    poses = offline.load_data(data, fmt, preset, mapping, plate, tool, separator, decimal,
+                              drift_correct=drift_correct)
+    model = offline.resolve_model(robot, urdf, flange, poses.meta.get("model"))
+    result = offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed, neighbours=neighbours,
+                              sigma_threshold_deg=sigma_threshold_deg, corrector=corrector)
     warn(result["warnings"])
     if json_out:
         emit_json(result)
-    elif result["mode"] == "table":
-        report.print_renderable(report.render_table_summary(result))
-        if "data" in result:
-            report.print_renderable(report.render_table_data(result["data"]))
-    else:
-        report.print_renderable(report.render_comparison(result))
-    if not json_out:
-        report.print_renderable(environment.render(result.get("environment")))
+        return
+    report.print_renderable(report.render_comparison(result))
+    report.print_renderable(environment.render(result.get("environment")))
 
 
 def cmd_correct(

@@ -21,6 +21,9 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import NullFormatter  # noqa: E402
 from numpy.typing import ArrayLike  # noqa: E402
 
+from calib.summaries import CorrectorSummary  # noqa: E402
+from collector.reporting.evaluation_docs import Evaluation  # noqa: E402
+
 DPI = 100
 WIDTH_IN = 8.2  # 820 px: beside a 400 px column of numbers on a 1280 px screen
 GLOBAL, LOCAL, WORSE = "#888888", "#1f5fa8", "#d62728"
@@ -261,12 +264,12 @@ def delta_theta(d: dict) -> bytes:
 
 
 # ---- correctors (issue 8) -----------------------------------------------------------------------
-def corrector_holdout(ev: dict) -> tuple[dict, str]:
+def corrector_holdout(ev: Evaluation) -> tuple[dict[str, CorrectorSummary], str]:
     """The correctors' hold-out figures: a campaign's cross-validation (held-out fiducials); for a dense
     hold-out the correctors' figures at the same test poses as Fig. 9, so one page has one count of
     'worse than global' (η or p worse, over every test pose)."""
-    cv = (ev.get("cross_validation") or {}).get("correctors")
-    if cv and ev.get("mode") != "holdout":
+    cv = ev["cross_validation"]["correctors"]
+    if cv and ev["mode"] != "holdout":
         return cv, "cross-validation (held-out fiducials)"
     return ev["correctors"], "hold-out test poses, those of Fig. 9"
 

@@ -18,7 +18,9 @@ from rich.table import Table
 from calib import metrics
 from calib.correctors.coverage import REPEAT_DEG
 from calib.dataset import NO_TARGET, PoseSet
+from calib.summaries import RigidBodySummary
 from calib.triplet import PAIR_NAMES, PSI_OUTLIER_DEG
+from collector.reporting.evaluation_docs import CampaignComparison, Evaluation
 
 
 # ---- JSON ---------------------------------------------------------------------------------------
@@ -98,7 +100,7 @@ def render_data_summary(s: dict) -> Group:
     return Group(*parts)
 
 
-def render_rigid_body(rb: dict) -> Table:
+def render_rigid_body(rb: RigidBodySummary) -> Table:
     """metrics.rigid_summary: inter-SMR distances (mean, std, std/mean) and the psi angles of Eq. 8."""
     psi = _deg(rb["psi_median_deg"])
     caption = f"median psi {psi}, {rb['n_psi_outliers']} with psi > {PSI_OUTLIER_DEG:g}°"
@@ -124,7 +126,7 @@ CORRECTORS_CAPTION = ("fallback: poses where the corrector used the global calib
 NO_REPEAT_COLUMNS = ("eta_deg no-rep", "p_mm no-rep")
 
 
-def render_comparison(s: dict) -> Group:
+def render_comparison(s: Evaluation | CampaignComparison) -> Group:
     """Global vs local target errors (medians), local-worse count, flags, beta, kappa and rigid body.
 
     s is evaluation.Comparison.to_dict() (mode 'campaign') or evaluation.Holdout.to_dict() (mode 'holdout')
@@ -153,8 +155,8 @@ def render_comparison(s: dict) -> Group:
         t.add_row(f"  subset: local, {n - nd} observable", _num(s.get("eta_local_median_observable_deg"), 4),
                   _num(s.get("p_local_median_observable_mm"), 3), *blank)
     parts: list = [t]
-    if s.get("correctors"):
-        parts.append(render_correctors(s["correctors"], what))
+    if cs := s.get("correctors"):
+        parts.append(render_correctors(cs, what))
     rows = [("local worse than global (eta or p)", f"{s['n_local_worse']} of {n}"),
             ("median joint spread Δθ", _deg(s.get("delta_theta_median_deg")))]
     if s["mode"] == "campaign":
@@ -169,8 +171,8 @@ def render_comparison(s: dict) -> Group:
         rows.append(("holdout seed / neighbours per local", f"{s['seed']} / {s['neighbours']}"))
         rows.append(("degenerate local calibrations", str(s["n_degenerate"])))
     parts.append(_kv_table("Comparison", rows))
-    if s.get("rigid_body"):
-        parts.append(render_rigid_body(s["rigid_body"]))
+    if rb := s.get("rigid_body"):
+        parts.append(render_rigid_body(rb))
     return Group(*parts)
 
 

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import base64
 import html
-import inspect
 import os
 import tempfile
 from pathlib import Path
@@ -27,6 +26,7 @@ from calib.fileio import write_atomic
 from calib.kinematics import RobotModel
 from calib.rotations import quaternions
 from collector.reporting import environment, figures
+from collector.reporting.evaluation_docs import CampaignEvaluation, Evaluation
 from collector.services import offline
 
 
@@ -61,19 +61,12 @@ PAPER: PaperValues = {
 software_version = calib_table.software_version  # the one place it is read (also in tables, plans, sessions)
 
 
-def has_correctors() -> bool:
-    """Whether offline.evaluate knows correctors (the corrector issue); the report works either way."""
-    return "corrector" in inspect.signature(offline.evaluate).parameters
-
-
 def _evaluate(poses: PoseSet, model: RobotModel, corrector: str | None, *, solver: str, holdout: int | None,
-              seed: int, neighbours: int | None, sigma_threshold_deg: float) -> dict:
-    """offline.evaluate as `localcal eval` calls it (with --corrector where the engine has correctors)."""
+              seed: int, neighbours: int | None, sigma_threshold_deg: float) -> Evaluation:
+    """offline.evaluate as `localcal eval` calls it."""
     if corrector is None:
         return offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed,
                                 neighbours=neighbours, sigma_threshold_deg=sigma_threshold_deg)
-    if not has_correctors():
-        raise InputError("--corrector: this version of localcal has no correctors")
     return offline.evaluate(poses, model, solver=solver, holdout=holdout, seed=seed, neighbours=neighbours,
                             sigma_threshold_deg=sigma_threshold_deg, corrector=corrector)
 
@@ -177,7 +170,7 @@ def _controller_text(seg: dict) -> str:
     return f"{', '.join(parts)} ({seg['robot_url']})"
 
 
-def summary_box(ev: dict, validation: dict | None) -> list[tuple[str, str]]:
+def summary_box(ev: Evaluation, validation: dict | None) -> list[tuple[str, str]]:
     """The page's top box: global vs the best corrector (median p at held-out poses), how often the
     predicted 95 % bound held there, and the validation's AP/RP when given."""
     rows = [("global calibration, median p / η", f"{_fmt(ev['p_global_median_mm'])} mm / "
@@ -186,7 +179,7 @@ def summary_box(ev: dict, validation: dict | None) -> list[tuple[str, str]]:
     others = {n: c for n, c in held.items()
               if n not in ("global", "auto") and c.get("p_median_mm") is not None}
     if others:
-        best = min(others, key=lambda n: others[n]["p_median_mm"])
+        best = min(others, key=lambda n: others[n]["p_median_mm"] or np.inf)  # None filtered out above
         c = others[best]
         rows.append((f"best corrector ({best}), median p / η",
                      f"{_fmt(c['p_median_mm'])} mm / {_fmt(c.get('eta_median_deg'))}° ({where})"))
@@ -233,7 +226,7 @@ def _rigid(smr_mm: np.ndarray) -> dict:
 
 
 def _campaign_arrays(poses: PoseSet, model: RobotModel, solver: str, beta_targets: list[int] | None,
-                     ev: dict) -> dict:
+                     ev: CampaignEvaluation) -> dict:
     """Per-target arrays of Figs. 4-5 and 8-13 from one solve."""
     sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=_solver(solver))
     c = evaluation.comparison_of(sol, sigma_threshold_deg=ev["sigma_threshold_deg"])

@@ -52,6 +52,7 @@ from collector.errors import UserError
 from collector.formats.campaign_csv import write_campaign_csv
 from collector.formats.measurements import read_poses as read_file
 from collector.reporting import report
+from collector.reporting.evaluation_docs import CampaignComparison
 from collector.services import offline, validate
 from drivers.base import MeasurementFailed, MotionRejected, Robot, Tracker
 from drivers.guard import JointEnvelope
@@ -313,8 +314,8 @@ def run_demo(out_dir: Path, n_targets: int = 50, seed: int = 7, n_samples: int =
         tab, comparison = evaluation.build_and_compare(poses, model, plate, provenance=str(session_dir))
         table.save(tab, out_dir / "table.json")
         cmp = comparison.to_dict()
-        report.print_renderable(report.render_comparison({"mode": "campaign", "robot": model.name, **cmp}),
-                                console=console)
+        shown = CampaignComparison(mode="campaign", robot=model.name, **cmp)
+        report.print_renderable(report.render_comparison(shown), console=console)
         console.print(f"table written to {out_dir / 'table.json'}")
 
         console.rule("[bold]4. Landing where told: job poses corrected with global vs local calibration")

@@ -37,6 +37,14 @@ from collector.campaign import session
 from collector.errors import UserError
 from collector.formats import campaign_csv, measurements, numbers, output_paths, sixdof, vectors
 from collector.reporting import environment, report
+from collector.reporting.evaluation_docs import (
+    CampaignEvaluation,
+    CrossValidation,
+    Evaluation,
+    EvaluationHead,
+    HoldoutEvaluation,
+    NoRepeat,
+)
 
 DEFAULT_HOLDOUT = 200
 LOSSES = ("linear", "soft_l1", "huber", "cauchy")
@@ -264,7 +272,7 @@ def check_neighbours(poses: PoseSet, neighbours: int | None, holdout: int | None
 def evaluate(
     poses: PoseSet, model: RobotModel, *, solver: str = "shah", holdout: int | None = None, seed: int = 0,
     neighbours: int | None = None, sigma_threshold_deg: float = 0.04, corrector: str = "nearest-local",
-) -> dict:
+) -> Evaluation:
     """The paper's comparison: per-target global vs local for campaigns, holdout for dense data, and
     "correctors": each named corrector's figures over ALL test poses (calib.correctors).
 
@@ -273,25 +281,26 @@ def evaluate(
     sv = check_solver(solver)
     names = corrector_names(corrector)
     N = check_neighbours(poses, neighbours, holdout)
-    head = {"source": poses.source, "robot": model.name, "solver": solver, "corrector": corrector}
+    out: Evaluation
     if poses.has_targets and holdout is None:
         sol = calibrate.solve_campaign(poses, model, poses.meta.get("plate"), solver=sv)
         c = evaluation.comparison_of(sol, sigma_threshold_deg=sigma_threshold_deg).to_dict()
         ch = evaluation.campaign_correctors(poses, model, sv, names=names, sol=sol)
         glob = (c["p_global_median_mm"], c["eta_global_median_deg"])
-        out: dict[str, object] = {"mode": "campaign", **head, **c}
+        figures = ch.to_dict()
+        out = CampaignEvaluation(
+            mode="campaign", **_head(poses, model, solver, corrector, figures, ch.auto, ch.cv, glob), **c)
     else:
         H = DEFAULT_HOLDOUT if holdout is None else holdout
         h = evaluation.holdout_evaluation(poses, model, H, seed=seed, N=N, solver=sv).to_dict()
         ch = evaluation.holdout_correctors(poses, model, H, seed=seed, N=N, solver=sv, names=names)
         glob = (h["p_global_median_mm"], h["eta_global_median_deg"])
-        out = {"mode": "holdout", **head, "seed": seed, "neighbours": N, **h}
+        figures = ch.to_dict()
+        out = HoldoutEvaluation(
+            mode="holdout", seed=seed, neighbours=N,
+            **_head(poses, model, solver, corrector, figures, ch.auto, ch.cv, glob), **h)
         if poses.smr_mm is not None:
             out["rigid_body"] = metrics.rigid_summary(poses.smr_mm)
-    out["correctors"] = figures = ch.to_dict()
-    out["no_repeat"] = no_repeat_figures(figures)
-    out["cross_validation"] = {"auto_choice": ch.auto, "correctors": ch.cv}
-    out["warnings"] = joint_warnings(poses, model) + fit_warnings(model.name, *glob)
     if (drift := drift_report(poses)) is not None:
         out["drift"] = drift
     if (env := environment.for_data(poses.source)) is not None:  # a session: its weather and drift checks
@@ -299,7 +308,17 @@ def evaluate(
     return out
 
 
-def no_repeat_figures(figures: dict[str, CorrectorSummary]) -> dict[str, object]:
+def _head(poses: PoseSet, model: RobotModel, solver: str, corrector: str,
+          figures: dict[str, CorrectorSummary], auto: str, cv: dict[str, CorrectorSummary],
+          glob: tuple[float | None, float | None]) -> EvaluationHead:
+    """What every evaluation holds beside its comparison or hold-out figures."""
+    return EvaluationHead(source=poses.source, robot=model.name, solver=solver, corrector=corrector,
+                 correctors=figures, no_repeat=no_repeat_figures(figures),
+                 cross_validation=CrossValidation(auto_choice=auto, correctors=cv),
+                 warnings=joint_warnings(poses, model) + fit_warnings(model.name, *glob))
+
+
+def no_repeat_figures(figures: dict[str, CorrectorSummary]) -> NoRepeat:
     """The headline medians over the test poses without a repeat in training (no training pose within
     REPEAT_DEG, Eq.-10 distance) beside how many there are: a repeat of a measured pose flatters every
     corrector (global from its "global" figures, local from nearest-local's, None where not evaluated)."""
@@ -310,9 +329,9 @@ def no_repeat_figures(figures: dict[str, CorrectorSummary]) -> dict[str, object]
         return f.get("eta_median_no_repeat_deg"), f.get("p_median_no_repeat_mm")
     glob = figures[registry.GLOBAL]
     (eg, pg), (el, pl) = medians(registry.GLOBAL), medians(registry.DEFAULT)
-    return {"repeat_deg": correctors.REPEAT_DEG, "n": glob["n"], "n_no_repeat": glob.get("n_no_repeat"),
-            "eta_global_median_deg": eg, "p_global_median_mm": pg, "eta_local_median_deg": el,
-            "p_local_median_mm": pl}
+    return NoRepeat(repeat_deg=correctors.REPEAT_DEG, n=glob["n"], n_no_repeat=glob.get("n_no_repeat"),
+                    eta_global_median_deg=eg, p_global_median_mm=pg, eta_local_median_deg=el,
+                    p_local_median_mm=pl)
 
 
 def evaluate_table(
