@@ -21,7 +21,11 @@ Aiming: an aiming tracker (tracker.aims) gets an Aim for every SMR, where it sho
 by the plan's tracker pose (plan.extra.tracker_pose), its plate (check_setup.holders_mm, flange frame) and
 the robot model's forward kinematics, searched within RunOptions.aim_radius_mm; "reflector not found" is a
 MeasurementFailed like any other (retried, then the visit skipped). A plan without a tracker pose sends no
-aims.
+aims. The tracker pose is learnt as the SMRs come (Aimer.refit): once three non-collinear SMRs are
+measured (one plate), every aim uses the rigid fit of all measured centres (this run's and the earlier
+segments') to their FK-predicted positions, so a roughly registered tracker (off by more than the search
+radius) costs only the visits before the first plate; a fit whose worst residual exceeds the radius is
+refused (the planned pose again). Both are "aim" events with the fitted pose.
 
 Faults, as documented for `localcal run`:
   MotionRejected (outside envelope / limits)         the visit is skipped, with its reason (an event)
@@ -49,6 +53,7 @@ from enum import StrEnum
 from typing import Protocol, overload, runtime_checkable
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from calib import se3, triplet
 from calib.errors import InputError
@@ -239,14 +244,57 @@ class _Skip(Exception):
     """This visit cannot be measured: skip it with the reason."""
 
 
-@dataclass(frozen=True)
-class Aimer:
-    """Where each plate SMR should be in the tracker frame: Y^-1 FK(q) holder, from the plan."""
+MIN_SPREAD_MM = 5.0  # the points' second principal spread (RMS): below it they are (nearly) collinear
 
-    Y_inv: np.ndarray  # (4, 4) robot base -> tracker frame
+
+@dataclass(frozen=True)
+class PoseFit:
+    """A rigid fit of the tracker pose Y (tracker -> robot base) to measured SMR centres."""
+
+    Y: np.ndarray  # (4, 4)
+    residual_mm: np.ndarray  # (n,) |Y p_tracker - FK(q) holder| of every point
+    n: int
+
+    @property
+    def rms_mm(self) -> float:
+        return float(np.sqrt(np.mean(self.residual_mm ** 2)))
+
+    @property
+    def max_mm(self) -> float:
+        return float(self.residual_mm.max())
+
+
+def fit_tracker_pose(tracker_mm: np.ndarray, base_mm: np.ndarray) -> PoseFit | None:
+    """The least-squares rigid Y with base ~ Y tracker (Kabsch, scipy's align_vectors on the centred
+    points); None with fewer than 3 points or (nearly) collinear ones (the rotation about them is free)."""
+    P, B = np.asarray(tracker_mm, dtype=float), np.asarray(base_mm, dtype=float)
+    if len(P) < 3:
+        return None
+    cp, cb = P.mean(axis=0), B.mean(axis=0)
+    spread = np.linalg.svd(P - cp, compute_uv=False)
+    if spread[1] / np.sqrt(len(P)) < MIN_SPREAD_MM:
+        return None
+    R = Rotation.align_vectors(B - cb, P - cp)[0].as_matrix()
+    Y = se3.make(R, cb - R @ cp)
+    return PoseFit(Y, np.linalg.norm(P @ R.T + Y[:3, 3] - B, axis=1), len(P))
+
+
+@dataclass
+class Aimer:
+    """Where each plate SMR should be in the tracker frame: Y^-1 FK(q) holder. Y starts as the plan's
+    tracker pose and is refined from the SMRs measured so far (refit): a roughly registered tracker is
+    learnt after the first plate (three non-collinear SMRs), so the search radius can stay small."""
+
+    Y_planned: np.ndarray  # (4, 4) tracker -> robot base, as planned
     holders_mm: np.ndarray  # (3, 3) flange frame
     model: RobotModel
     radius_mm: float
+    fit: PoseFit | None = None  # the refined pose in use; None: the planned one
+    _tracker: list[np.ndarray] = field(default_factory=list)  # measured centres (n, 3) per add
+    _base: list[np.ndarray] = field(default_factory=list)  # their FK-predicted positions
+
+    def __post_init__(self) -> None:
+        self.Y_inv = se3.inv(self.Y_planned)
 
     @classmethod
     def of(cls, plan: Plan, model: RobotModel | None, radius_mm: float) -> Aimer | None:
@@ -257,7 +305,39 @@ class Aimer:
             return None
         v = np.asarray(pose, dtype=float)
         Y = se3.from_rotvec(np.radians(v[3:]), v[:3])
-        return cls(se3.inv(Y), np.asarray(holders, dtype=float), model, float(radius_mm))
+        return cls(Y, np.asarray(holders, dtype=float), model, float(radius_mm))
+
+    @property
+    def Y(self) -> np.ndarray:
+        return self.fit.Y if self.fit is not None else self.Y_planned
+
+    @property
+    def n_points(self) -> int:
+        return sum(len(p) for p in self._tracker)
+
+    def predict(self, q_rad: np.ndarray, holders: np.ndarray) -> np.ndarray:
+        """(n, 3) base-frame SMR centres by the robot model: FK(q_i) holder_i, vectorized."""
+        T = self.model.fk(np.asarray(q_rad, dtype=float))
+        H = self.holders_mm[np.asarray(holders, dtype=int) - 1]
+        return (T[..., :3, :3] @ H[..., None])[..., 0] + T[..., :3, 3]
+
+    def add(self, points_mm: np.ndarray, q_rad: np.ndarray, holders: np.ndarray) -> None:
+        """Measured SMR centres (n, 3, tracker frame) with the joints read back (n, J) and their holders."""
+        if len(points_mm):
+            self._tracker.append(np.asarray(points_mm, dtype=float).reshape(-1, 3))
+            self._base.append(self.predict(q_rad, holders))
+
+    def refit(self) -> PoseFit | None:
+        """Fit Y to every point added so far; adopt it when its worst residual is within the search radius
+        (else aim by the planned pose again: a mislabelled point or a wrong plate). The fit, or None."""
+        if not self._tracker:
+            return None
+        f = fit_tracker_pose(np.concatenate(self._tracker), np.concatenate(self._base))
+        if f is None:
+            return None
+        self.fit = f if f.max_mm <= self.radius_mm else None
+        self.Y_inv = se3.inv(self.Y)
+        return f
 
     def smr(self, q_rad: np.ndarray, holder: int) -> Aim:
         point = se3.apply(self.Y_inv, se3.apply(self.model.fk(q_rad), self.holders_mm[holder - 1]))
@@ -306,6 +386,7 @@ class Engine:
         every = str(plan.drift.get("every", ""))
         self._every_s = 60.0 * int(every.split("-")[0]) if every.endswith("-min") else None
         self.aimer = Aimer.of(plan, model, self.options.aim_radius_mm) if tracker.aims else None
+        self._aim_logged: tuple[bool, int] | None = None  # the last aim event: (adopted, points)
         self.samples = int(self.options.samples or plan.samples)
         self.envelope = guard.JointEnvelope(plan.envelope_lo_rad, plan.envelope_hi_rad)
         self.faults = 0
@@ -351,6 +432,7 @@ class Engine:
         reason, detail, done = StopReason.FINISHED, "", 0
         error: Exception | None = None
         steps = self._steps(todo, refs)
+        self._learn_recorded()
         try:
             with stop_on_signals(self.robot):  # SIGTERM/SIGHUP raise; any exit by exception stops the arm
                 for k, (kind, v) in enumerate(steps):
@@ -717,9 +799,54 @@ class Engine:
             self.emit("/tf", frame_transform(self.model.fk(q_act), "base", "flange", now))
         if got:
             self._env(v, p, [m.weather for m in got.values()])
+            if self.aimer is not None:
+                hs = np.array(list(got))
+                points = np.array([m.point_mm for m in got.values()])
+                self._learn_aim(points, np.tile(q_act, (len(hs), 1)), hs)
         if self.state.complete(p) and len(got) > 0:
             self.n_complete += 1
             self._pose_done(p, now)
+
+    # ---- the aim, learnt --------------------------------------------------------------------------------
+    def _learn_recorded(self) -> None:
+        """A resumed run aims from every SMR the earlier segments measured."""
+        if self.aimer is None or not self.state.smr:
+            return
+        recs = list(self.state.smr.values())
+        self._learn_aim(np.array([r["point_mm"] for r in recs], dtype=float),
+                        np.radians(np.array([r["q_act_deg"] for r in recs], dtype=float)),
+                        np.array([r["holder"] for r in recs], dtype=int))
+
+    def _learn_aim(self, points_mm: np.ndarray, q_rad: np.ndarray, holders: np.ndarray) -> None:
+        """Refit the tracker pose with new SMRs; an "aim" event when the fit is first adopted or refused,
+        and each time the points it rests on have doubled since the last event."""
+        aimer = self.aimer
+        assert aimer is not None
+        aimer.add(points_mm, q_rad, holders)
+        fit = aimer.refit()
+        if fit is None:
+            return
+        adopted = aimer.fit is not None
+        last = self._aim_logged
+        if last is not None and last[0] == adopted and (not adopted or fit.n < 2 * last[1]):
+            return
+        self._aim_logged = (adopted, fit.n)
+        t, rv = fit.Y[:3, 3], np.degrees(se3.rotvec_of(fit.Y[:3, :3]))
+        dY = se3.inv(aimer.Y_planned) @ fit.Y
+        shift = float(np.linalg.norm(t - aimer.Y_planned[:3, 3]))
+        turn = float(np.degrees(np.linalg.norm(se3.rotvec_of(dY[:3, :3]))))
+        pose = ", ".join(f"{x:.2f}" for x in t) + " mm, " + ", ".join(f"{x:.3f}" for x in rv) + " deg"
+        fields = {"position_mm": floats(t), "rotvec_deg": floats(rv), "rms_mm": fit.rms_mm,
+                  "max_mm": fit.max_mm, "points": fit.n, "shift_mm": shift, "turn_deg": turn,
+                  "adopted": adopted}
+        if adopted:
+            self.event("aim", f"tracker pose refined from {fit.n} SMRs: {pose} (fit {fit.rms_mm:.3f} mm RMS, "
+                       f"{fit.max_mm:.3f} mm worst; {shift:.1f} mm, {turn:.2f} deg from the planned pose)",
+                       **fields)
+        else:
+            self.event("aim", f"tracker pose fit from {fit.n} SMRs refused: its worst residual "
+                       f"{fit.max_mm:.1f} mm exceeds the search radius {aimer.radius_mm:g} mm (a wrong plate "
+                       "or a mislabelled SMR?); aiming by the planned pose", **fields)
 
     def _pose_done(self, p: int, now: int) -> None:
         plan = self.plan
