@@ -76,7 +76,7 @@ def test_one_plate_teaches_the_aim_every_smr_of_the_campaign_against_the_cells_t
     # the nominal model's fit takes up the arm's hidden errors near the targets: a few mm from the truth
     shift, turn = _pose_error(fit.Y, cell.Y)
     assert shift < 5.0 and turn < 0.3, (shift, turn)
-    # from the true flange poses (hidden errors, deflection) and plate, the same fit is the cell's tracker pose
+    # from the true flange poses (hidden errors, deflection) and plate: the fit is the cell's tracker pose
     f = fit_tracker_pose(T.reshape(-1, 3), np.concatenate(base_true))
     assert f is not None and f.max_mm < 1e-6
     shift, turn = _pose_error(f.Y, cell.Y)
