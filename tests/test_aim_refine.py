@@ -5,12 +5,19 @@ the simulated cell's truth; a fit that does not fit is refused; a resume learns 
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import run
 
 from calib import se3
 from calib.plan import HOLDERS, Plan
+from collector.campaign import session
 from collector.campaign.engine import Aimer, CampaignState, Engine, RunOptions, fit_tracker_pose
 from collector.campaign.planning import sample_plan
 from collector.campaign.records import CHECKPOINT, Record
@@ -18,6 +25,8 @@ from drivers.fake import FakeRobot, FakeTracker
 from drivers.sim.cell import Cell, CellConfig
 
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(120)]
+REPO = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(REPO)}
 
 
 def _off(plan: Plan, Y: np.ndarray, shift_mm: float = 40.0) -> Plan:
@@ -144,3 +153,73 @@ def test_a_campaign_registered_40_mm_off_completes_at_20_mm_after_one_wide_visit
     shift, turn = _pose_error(Y, cell.Y)
     assert shift < 5.0 and turn < 0.3 and aims[-1]["max_mm"] < 2.0
     assert not [x for x in events if x["kind"] in ("skip", "fault")]
+
+
+def _start(argv: list[str], ready: str) -> subprocess.Popen:
+    proc = subprocess.Popen([sys.executable, "-m", "collector", *argv], cwd=REPO, env=ENV,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    assert line.startswith(ready), proc.stderr.read() if proc.poll() is not None and proc.stderr else line
+    return proc
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=5)
+
+
+def test_a_real_run_registered_40_mm_off_learns_the_tracker_from_its_first_visit(
+        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """`localcal run --tracker tpi://…` against `sim ur` + `sim tpi` (one arm): a plan whose tracker pose is
+    40 mm off; the first visit searched wide (80 mm), then the socket drops (drop@3: the next visit's first
+    measurement); --resume with a 20 mm radius, which the planned pose misses everywhere, aims from the
+    first segment's plate and measures every other visit, the refined pose recorded as "aim" events."""
+    pytest.importorskip("rtde_control")
+    cell_file = tmp_path / "cell.toml"
+    cell_file.write_text("[motion]\ntime_scale = 0.01\nsettle_s = 0.0\n")
+    cfg = CellConfig.load(cell_file)
+    plan_a = sample_plan(cfg, 1, 2, samples=2, settle_s=0.0)
+    W = _off(plan_a, Cell(cfg).Y).extra["tracker_pose"]
+    targets = tmp_path / "targets.csv"
+    targets.write_text("target," + ",".join(f"q{i + 1}_deg" for i in range(6)) + "\n" + "\n".join(
+        f"{int(t)}," + ",".join(f"{v:.9f}" for v in np.degrees(q))
+        for t, q in zip(plan_a.target_id, plan_a.target_q_rad, strict=True)) + "\n")
+    d = tmp_path / "s"
+    code, _, err = run(["plan", str(targets), "--robot", "ur10", "--tracker-pose", ",".join(map(str, W)),
+                        "--samples", "4", "--settle-s", "0", "-o", str(d)], capsys)
+    assert code == 0, err
+    plan = session.Session.open(d).plan
+    host = f"127.{40 + os.getpid() % 200}.11.{9 + os.getpid() % 200}"
+    state = tmp_path / "arm.state"
+    ur = _start(["sim", "ur", "--host", host, "--cell", str(cell_file), "--state", str(state)],
+                "ur_controller: ready")
+    try:
+        tpi = _start(["sim", "tpi", "--host", host, "--port", "7702", "--cell", str(cell_file), "--state",
+                      str(state), "--faults", "drop@3"], "tpi_emulator: ready")
+        try:
+            args = [str(d), "--robot", f"ur://{host}", "--tracker", f"tpi://{host}:7702"]
+            r = subprocess.run([sys.executable, "-m", "collector", "run", *args, "--aim-radius-mm", "80"],
+                               cwd=REPO, env=ENV, capture_output=True, text=True, timeout=60)
+            assert r.returncode == 1 and "closed the connection" in r.stderr, r.stderr[-800:]
+            assert len(session.Session.open(d).read().state.smr) == 3  # the first visit, searched wide
+            r = subprocess.run([sys.executable, "-m", "collector", "run", *args, "--aim-radius-mm", "20",
+                                "--resume"], cwd=REPO, env=ENV, capture_output=True, text=True, timeout=60)
+            assert r.returncode == 0 and f"campaign complete: {plan.n_poses} of" in r.stdout, r.stderr[-800:]
+        finally:
+            _stop(tpi)
+    finally:
+        _stop(ur)
+    events = session.Session.open(d).read().events
+    second = [e for e in events if e["segment"] == "segment-0002.mcap"]
+    assert not [e for e in second if e["kind"] in ("skip", "fault")], second
+    aims = [e for e in second if e["kind"] == "aim"]
+    assert aims[0]["points"] == 3 and all(e["adopted"] for e in aims)
+    assert aims[0]["shift_mm"] == pytest.approx(40.0, abs=5.0)  # the planned pose was 40 mm off
+    Y = se3.from_rotvec(np.radians(aims[-1]["rotvec_deg"]), aims[-1]["position_mm"])
+    shift, turn = _pose_error(Y, Cell(cfg).Y)
+    assert shift < 5.0 and turn < 0.3 and aims[-1]["max_mm"] < 2.0, (shift, turn, aims[-1])
