@@ -15,7 +15,8 @@ tracker frame: the robot does not move; an aiming tracker only), compared with t
 the operator (pause) or stops (reason "drift"; --resume goes on with the next reference visit). Checks
 every:N-targets go where the plan put them; every:M-min ones come by the run clock (Engine's `clock`,
 wall time): before a visit when M minutes have passed since the last recorded one (at once after a resume
-if overdue), and one at the end.
+if overdue), and one at the end: a campaign is done (CampaignState.done, session status "complete") only
+with that closing check after its last visit, so a run stopped before it leaves it to the resume.
 
 Aiming: an aiming tracker (tracker.aims) gets an Aim for every SMR, where it should be in the tracker frame
 by the plan's tracker pose (plan.extra.tracker_pose), its plate (check_setup.holders_mm, flange frame) and
@@ -183,6 +184,7 @@ class CampaignState:
     plate: triplet.PlateGeometry | None = None
     probe: dict[int, dict] = field(default_factory=dict)  # pose -> its /pose record (6DoF plans)
     drift: dict[int, dict] = field(default_factory=dict)  # reference visit k -> its /drift record
+    closed: bool = False  # a closing reference visit (before visit V: the end) is after the last visit record
 
     @property
     def measured(self) -> bool:
@@ -206,6 +208,15 @@ class CampaignState:
         """Reference visits (drift checks) not yet recorded."""
         return [k for k in range(len(plan.drift.get("before_visits", []))) if k not in self.drift]
 
+    def done(self, plan: Plan) -> bool:
+        """Nothing left for a resume: every visit recorded and every drift check done, an every:M-min
+        plan's closing check (by the clock) after the last visit recorded."""
+        if self.todo(plan, with_skipped=True):
+            return False
+        if str(plan.drift.get("every", "")).endswith("-min"):
+            return self.closed
+        return not self.references_todo(plan)
+
     def baseline(self) -> dict | None:
         """The first recorded reference visit: what the others are compared with."""
         return self.drift[min(self.drift)] if self.drift else None
@@ -223,6 +234,7 @@ class RunResult:
     timing: dict[str, float]
     tracker_faults: int = 0  # recoverable tracker-line faults retried by the client
     reconnects: int = 0  # robot links re-established during the run
+    checks_done: bool = True  # every drift check done (an every:M-min plan's closing one included)
 
     @property
     def interrupted(self) -> bool:
@@ -236,8 +248,8 @@ class RunResult:
 
     @property
     def complete(self) -> bool:
-        """Every planned pose is measured: nothing left for --resume."""
-        return self.finished and self.poses_complete == self.poses_planned
+        """Every planned pose is measured and every drift check done: nothing left for --resume."""
+        return self.finished and self.poses_complete == self.poses_planned and self.checks_done
 
 
 class _Skip(Exception):
@@ -445,8 +457,8 @@ class Engine:
                     self._visit(v)
                     done += 1
                     self.emit(CHECKPOINT, self._progress(k + 1, len(steps), v, t0))
-                if self._every_s is not None and steps:  # by the clock: the last check at the end
-                    self._reference(self._next_reference(), len(self.plan.visit_pose))
+                if self._every_s is not None and (steps or not self.state.closed):  # by the clock: the
+                    self._reference(self._next_reference(), len(self.plan.visit_pose))  # last one at the end
         except KeyboardInterrupt as exc:
             signum = getattr(exc, "signum", None)
             reason = StopReason.signal(signum) if signum else StopReason.INTERRUPTED
@@ -474,8 +486,9 @@ class Engine:
         self.emit(CHECKPOINT, self._progress(done, len(todo), None, t0))
         if error is not None:
             raise error
+        checks = self.state.done(self.plan) or bool(self.state.todo(self.plan, with_skipped=True))
         return RunResult(reason, detail, done, complete, self.plan.n_poses, dict(self.state.skipped),
-                         self.faults, dict(self.timing), self.tracker_faults, self.reconnects)
+                         self.faults, dict(self.timing), self.tracker_faults, self.reconnects, checks)
 
     def _progress(self, k: int, n: int, visit: int | None, t0: float) -> dict:
         p = int(self.plan.visit_pose[visit]) if visit is not None else None
@@ -638,6 +651,7 @@ class Engine:
         rec = {"visit": v, "pose": p, "target": int(plan.target[p]), "fiducial": int(plan.fiducial[p]),
                "q_deg": act, "q_cmd_deg": cmd, **probe_fields(m)}
         self.state.probe.setdefault(p, rec)
+        self.state.closed = False
         now = time.time_ns()
         self.emit("/pose", rec)
         if self.model is not None:
@@ -710,6 +724,7 @@ class Engine:
             rec |= {"baseline": False, "baseline_k": int(base["k"]), "d_mm": floats(d),
                     "dt_s": (now - int(base["time_ns"])) / 1e9, "rms_mm": rms, "max_mm": worst, "ok": ok}
         self.state.drift[k] = rec
+        self.state.closed = before_visit >= len(self.plan.visit_pose)
         self.emit("/drift", rec)
         self._env(None, -1, weathers, reference=k)
         if not rec["ok"]:
@@ -793,6 +808,7 @@ class Engine:
                    "std_mm": floats(m.std_mm), "n_samples": int(m.n_samples), "faults": list(m.faults),
                    "q_cmd_deg": cmd, "q_act_deg": act}
             self.state.smr.setdefault((p, h), rec)
+            self.state.closed = False
             self.emit("/smr", rec)
         now = time.time_ns()
         if self.model is not None:

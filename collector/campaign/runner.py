@@ -137,6 +137,9 @@ def _outcome_message(result: RunResult, folder: Path, robot_url: str, tracker_ur
     again = f"`localcal run {folder} --robot {robot_url} --tracker {tracker_url} --resume`"
     if result.complete:
         return f"campaign complete: {result.poses_complete} of {result.poses_planned} poses measured"
+    if result.finished and not result.skipped and not result.checks_done:
+        return (f"campaign finished with drift check(s) not done (see `localcal session info`): "
+                f"{result.poses_complete} of {result.poses_planned} poses measured; {again} does them")
     if result.finished:
         return (f"campaign finished with {len(result.skipped)} visit(s) skipped (see `localcal session "
                 f"info`): {result.poses_complete} of {result.poses_planned} poses measured; {again} tries "

@@ -209,7 +209,8 @@ class Session:
 
     def read(self) -> Recording:
         """All segments merged, in segment order."""
-        return merge([read_segment(p) for p in self.segment_paths()], self.plan.n_poses, plate_of(self.meta))
+        return merge([read_segment(p) for p in self.segment_paths()], self.plan.n_poses, plate_of(self.meta),
+                     n_visits=len(self.plan.visit_pose))
 
     def repair_torn_segments(self) -> list[dict]:
         """Rewrite every torn segment (a kill -9, a power cut) as a complete MCAP file with all it held,
@@ -308,7 +309,7 @@ class Session:
         """empty | partial | complete (every planned pose measured; skipped visits are still to do)."""
         if not rec.state.measured and not rec.state.skipped:
             return "empty"
-        return "complete" if not rec.state.todo(self.plan, with_skipped=True) else "partial"
+        return "complete" if rec.state.done(self.plan) else "partial"
 
 
 def _read_lock(fd: int) -> tuple[int, int]:
@@ -344,8 +345,10 @@ def holder(folder: Path) -> tuple[int, int] | None:
         os.close(fd)
 
 
-def merge(segments: list[Segment], n_poses: int, plate: triplet.PlateGeometry | None = None) -> Recording:
-    """The campaign held by segments in order: first (pose, holder) SMR record wins; skips, plate."""
+def merge(segments: list[Segment], n_poses: int, plate: triplet.PlateGeometry | None = None,
+          n_visits: int | None = None) -> Recording:
+    """The campaign held by segments in order: first (pose, holder) SMR record wins; skips, plate; whether
+    a closing reference visit (before visit n_visits) came after the last visit record (state.closed)."""
     state = CampaignState(plate=plate)
     rec = Recording(state, list(segments))
     for seg in segments:
@@ -358,6 +361,7 @@ def merge(segments: list[Segment], n_poses: int, plate: triplet.PlateGeometry | 
                     rec.duplicates += 1
                 else:
                     state.smr[key] = {**r.data, "time_ns": r.time_ns}
+                state.closed = False
             elif r.topic == "/pose" and "position_mm" in r.data:  # a 6DoF probe pose: the unit record
                 p = r.data.get("pose")
                 if not (isinstance(p, int) and 0 <= p < n_poses):
@@ -366,8 +370,11 @@ def merge(segments: list[Segment], n_poses: int, plate: triplet.PlateGeometry | 
                     rec.duplicates += 1
                 else:
                     state.probe[p] = {**r.data, "time_ns": r.time_ns}
+                state.closed = False
             elif r.topic == "/drift" and isinstance(r.data.get("k"), int):
                 state.drift.setdefault(int(r.data["k"]), r.data)
+                before = r.data.get("before_visit")
+                state.closed = n_visits is not None and isinstance(before, int) and before >= n_visits
             elif r.topic == "/env":
                 rec.env.append(r.data)
             elif r.topic == "/event":
@@ -542,8 +549,8 @@ def _drift_summary(state: CampaignState, plan: Plan) -> dict | None:
         return None
     d = drift_info(state, plan)
     return {"every": plan.drift.get("every"), "planned": len(plan.drift.get("before_visits", [])),
-            "recorded": len(state.drift), "out_of_tolerance": sum(not r.get("ok", True)
-                                                                  for r in state.drift.values()),
+            "recorded": len(state.drift), "closing_check_done": state.closed,
+            "out_of_tolerance": sum(not r.get("ok", True) for r in state.drift.values()),
             "max_rms_mm": max((float(r.get("rms_mm", 0.0)) for r in state.drift.values()), default=None),
             "max_offset_mm": d["max_offset_mm"] if d else None,
             "drift_rate_mm_per_h": _rate_norm(d)}
