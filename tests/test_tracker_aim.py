@@ -111,6 +111,40 @@ def test_every_m_min_checks_come_by_the_run_clock_and_at_once_after_an_overdue_r
     assert times[2] - times[1] == pytest.approx(700.0)  # visits 3, 4 done, then the 10-minute wait
 
 
+def test_a_timed_campaign_stopped_before_its_closing_check_is_not_complete_until_a_resume_does_it(
+        tmp_path: Path) -> None:
+    """Stopped (injected Ctrl-C) right after its last visit was recorded: the session is partial with no
+    visit left, the resume does the closing drift check only, and only then is the campaign complete."""
+    cell = Cell(CellConfig.default())
+    plan = sample_plan(cell.config, 1, 4, samples=2, settle_s=0.0, drift_check="every:2-min")
+    V = len(plan.visit_pose)
+    now = [1.7e9]
+
+    def tick(rec: Record) -> None:
+        if rec.topic == CHECKPOINT and rec.data.get("visit") is not None:
+            now[0] += 50.0
+            if rec.data["visit"] == V - 1 and now[0] < 2e9:
+                now[0] = 2e9
+                raise KeyboardInterrupt  # after the last visit is on disk, before the closing check
+
+    d = tmp_path / "s"
+    out = run_session(d, "fake", "fake", plan=plan, cell=cell, subscribers=(tick,), clock=lambda: now[0])
+    assert out.result is not None and out.result.interrupted and out.result.poses_complete == plan.n_poses
+    info = session.info(d)
+    assert info["status"] == "partial" and info["visits_todo"] == 0
+    assert not info["drift"]["closing_check_done"]
+    assert V not in [r["before_visit"] for r in session.Session.open(d).read().state.drift.values()]
+    out = run_session(d, "fake", "fake", cell=cell, resume=True, subscribers=(tick,), clock=lambda: now[0])
+    assert out.result is not None and out.result.complete and out.result.visits_done == 0, out.message
+    drift = session.Session.open(d).read().state.drift
+    last = drift[max(drift)]
+    assert last["before_visit"] == V and last["time_ns"] == 2e18  # the check of now, by the run clock
+    info = session.info(d)
+    assert info["status"] == "complete" and info["drift"]["closing_check_done"]
+    out = run_session(d, "fake", "fake", cell=cell, resume=True, clock=lambda: now[0])
+    assert out.result is None and "nothing to resume" in out.message
+
+
 def test_a_nest_needs_an_aiming_tracker_and_catches_a_drifting_one_without_moving_the_robot(
         tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     rate = np.array([30.0, -20.0, 10.0])  # mm/h; simulated time runs with the moves (time_scale 0)
