@@ -77,12 +77,28 @@ class SafetyMode(StrEnum):
     UNKNOWN = "unknown"
 
 
+class RobotMode(StrEnum):
+    """The controller's robot mode (the RTDE guide's robot_mode, by name); UNKNOWN for a value outside it."""
+
+    NO_CONTROLLER = "no_controller"
+    DISCONNECTED = "disconnected"
+    CONFIRM_SAFETY = "confirm_safety"
+    BOOTING = "booting"
+    POWER_OFF = "power_off"
+    POWER_ON = "power_on"
+    IDLE = "idle"
+    BACKDRIVE = "backdrive"
+    RUNNING = "running"
+    UPDATING_FIRMWARE = "updating_firmware"
+    UNKNOWN = "unknown"
+
+
 @dataclass(frozen=True)
 class RobotStatus:
     connected: bool
     moving: bool
     safety: SafetyMode
-    mode: str  # controller's robot mode, e.g. "running", "idle", "power_off"
+    mode: RobotMode  # the controller's robot mode (running, idle, power_off ...)
     q_rad: np.ndarray | None = None
 
     @property
@@ -110,7 +126,7 @@ class RobotInfo:
     model: str | None = None  # as the controller reports it, e.g. "UR10"
     serial: str | None = None
     software_version: str | None = None  # controller software / firmware, e.g. "5.11.0.108"
-    controller_state: str | None = None  # robot mode when connected, e.g. "running", "idle", "power_off"
+    controller_state: RobotMode | None = None  # the robot mode when connected (running, idle, power_off ...)
 
 
 @runtime_checkable

@@ -27,6 +27,7 @@ from drivers.base import (
     MotionLimits,
     ProtectiveStop,
     RobotInfo,
+    RobotMode,
     RobotStatus,
     SafetyMode,
     TrackerInfo,
@@ -192,14 +193,15 @@ class FakeRobot(_InProcessDevice):
 
     def status(self) -> RobotStatus:
         if not self._connected:
-            return RobotStatus(connected=False, moving=False, safety=SafetyMode.UNKNOWN, mode="disconnected")
+            return RobotStatus(connected=False, moving=False, safety=SafetyMode.UNKNOWN,
+                               mode=RobotMode.DISCONNECTED)
         stopped = self.cell.in_protective_stop
         moving = self.cell.is_moving()
         return RobotStatus(
             connected=True,
             moving=moving,
             safety=SafetyMode.PROTECTIVE_STOP if stopped else SafetyMode.NORMAL,
-            mode="running" if moving else "idle",
+            mode=RobotMode.RUNNING if moving else RobotMode.IDLE,
             q_rad=self.cell.actual_joints(),
         )
 

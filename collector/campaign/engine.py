@@ -87,6 +87,7 @@ from drivers.base import (
     ProtectiveStop,
     Robot,
     Tracker,
+    TrackerMode,
     TrackerState,
     Weather,
     one_line,
@@ -440,7 +441,7 @@ class Engine:
                    + (f" ({len(retried)} skipped before, tried again)" if retried else "")
                    + (f", {len(refs)} reference visits (drift checks)" if refs else ""),
                    visits_todo=len(todo), visits_retried=retried, smr=self.options.smr, samples=self.samples,
-                   probe="6dof" if self.plan.sixdof else "3d")
+                   probe=TrackerMode.POSE_6DOF if self.plan.sixdof else TrackerMode.POINT_3D)
         reason, detail, done = StopReason.FINISHED, "", 0
         error: Exception | None = None
         steps = self._steps(todo, refs)

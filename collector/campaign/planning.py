@@ -34,14 +34,14 @@ from calib.visibility import TrackerView
 from collector.errors import UserError
 from collector.formats import numbers, tables, text_files, vectors
 from collector.formats import plate as plate_files
-from drivers.base import MotionLimits, Robot
+from drivers.base import MotionLimits, Robot, TrackerMode
 from drivers.sim.cell import CellConfig, rpy_matrix
 
 PATTERN_DIR = Path(__file__).resolve().parent.parent / "formats" / "presets" / "patterns"
 _CAPS = MotionLimits(np.zeros(1), np.zeros(1))  # the guard's default speed/acceleration caps
 MAX_SPEED_DEG_S = float(np.degrees(_CAPS.max_speed_rad_s))
 MAX_ACCEL_DEG_S2 = float(np.degrees(_CAPS.max_accel_rad_s2))
-PROBES = ("3d", "6dof")
+PROBES = tuple(TrackerMode)  # --probe: what the tracker measures (3d SMRs, a 6dof probe)
 SELECTION_MARGIN_DEG = 2.0  # sample_plan keeps targets visible with this much acceptance angle to spare
 
 
@@ -74,7 +74,8 @@ class Options:
     path_step_deg: float = plan_checks.PATH_STEP_DEG
     optimize: bool = True
     start_deg: list[float] | None = None
-    probe: str = "3d"  # 3d: SMRs in the plate's holders; 6dof: a 6DoF probe, one measurement per pose
+    probe: TrackerMode | str = TrackerMode.POINT_3D  # 3d: SMRs in the holders; 6dof: a probe, one per pose
+                                                     # (a word from the CLI: capped() makes it a TrackerMode)
     tool_mm: list[float] | None = None  # 6dof: probe frame -> end-effector frame [x, y, z, rx, ry, rz deg]
     drift_check: str | None = None  # every:N-targets | every:M-min
     reference_deg: list[float] | None = None  # the drift checks' reference pose (default: the first pose)
@@ -106,16 +107,17 @@ class Options:
             raise UserError(f"--mount-clearance-mm must be 0..100000, got {self.mount_clearance_mm}")
         if self.probe not in PROBES:
             raise UserError(f"--probe must be one of {', '.join(PROBES)}, got {self.probe!r}")
-        if self.tool_mm is not None and self.probe != "6dof":
+        self.probe = TrackerMode(self.probe)
+        if self.tool_mm is not None and self.probe is not TrackerMode.POSE_6DOF:
             raise UserError("--tool-mm declares a 6DoF probe's tool offset: give it with --probe 6dof")
-        if self.probe == "6dof" and self.order != "target":
+        if self.probe is TrackerMode.POSE_6DOF and self.order != "target":
             raise UserError("--order holder moves one SMR between holders: a 6DoF probe plan has no holders")
         if self.drift_check is not None:
             try:
                 cplan.parse_drift_every(self.drift_check)
             except ValueError as exc:
                 raise UserError(str(exc)) from None
-            if self.probe == "3d" and self.smrs == 1 and self.drift_nest_mm is None:
+            if self.probe is TrackerMode.POINT_3D and self.smrs == 1 and self.drift_nest_mm is None:
                 raise UserError("drift checks re-measure the three SMRs at the reference pose: they need "
                                 "--smr auto (or --probe 6dof, or a nest: --drift-nest)")
         if self.drift_nest_mm is not None and (self.drift_check is None or self.reference_deg is not None):
@@ -127,9 +129,10 @@ class Options:
 
     def probe_entry(self) -> dict:
         """The plan's `probe` entry: {} for SMRs."""
-        if self.probe != "6dof":
+        if self.probe != TrackerMode.POSE_6DOF:
             return {}
-        return {"kind": "6dof", **({"tool_mm": list(map(float, self.tool_mm))} if self.tool_mm else {})}
+        tool = {"tool_mm": list(map(float, self.tool_mm))} if self.tool_mm else {}
+        return {"kind": TrackerMode.POSE_6DOF.value, **tool}
 
 
 def smr_count(mode: str) -> int:
@@ -799,8 +802,8 @@ def summary(plan: Plan) -> dict:
                        "max)")
     return {
         "robot": plan.robot["name"], "pattern": plan.pattern, "order": plan.order,
-        "probe": "6dof" if plan.sixdof else "3d", **({"tool_mm": plan.probe["tool_mm"]}
-                                                     if "tool_mm" in plan.probe else {}),
+        "probe": TrackerMode.POSE_6DOF if plan.sixdof else TrackerMode.POINT_3D,
+        **({"tool_mm": plan.probe["tool_mm"]} if "tool_mm" in plan.probe else {}),
         "drift": plan.drift or None,
         "motion": {"speed_deg_s": float(np.degrees(plan.speed_rad_s)),
                    "accel_deg_s2": float(np.degrees(plan.accel_rad_s2)), "settle_s": plan.settle_s},
@@ -827,7 +830,7 @@ def summary_lines(s: dict) -> list[str]:
     out = [
         f"{s['robot']}: {s['targets']} targets x {s['poses'] // max(s['targets'], 1)} poses "
         f"({s['pattern']}) = {s['poses']} poses, {s['visits']} visits, {s['measurements']} "
-        f"{'6DoF probe' if s['probe'] == '6dof' else 'SMR'} measurements (order {s['order']})",
+        f"{'6DoF probe' if s['probe'] == TrackerMode.POSE_6DOF else 'SMR'} measurements (order {s['order']})",
         f"estimated duration {_hms(est['duration_s'])}: motion {_hms(est['motion_s'])}, settle "
         f"{_hms(est['settle_s'])}, measuring {_hms(est['measure_s'])} ({est['sample_rate_hz']:g} Hz), "
         f"operator {_hms(est['operator_s'])} ({est['smr_move_s']:g} s per SMR move)",

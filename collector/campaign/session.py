@@ -49,6 +49,7 @@ from collector.campaign.engine import CampaignState
 from collector.campaign.mcap_io import RepairFailed, Segment, incomplete, read_segment, repair_segment
 from collector.campaign.records import probe_pose
 from collector.errors import UserError
+from drivers.base import TrackerMode
 
 SESSION_SCHEMA = "localcal.session"
 SESSION_SCHEMA_VERSION = 1
@@ -532,7 +533,7 @@ def info(folder: Path) -> dict:
         "skipped": [{"visit": v, "pose": int(plan.visit_pose[v]), "reason": r}
                     for v, r in sorted(rec.state.skipped.items()) if v in to_do],
         "counts": event_counts(rec.events),
-        "probe": "6dof" if plan.sixdof else "3d",
+        "probe": TrackerMode.POSE_6DOF if plan.sixdof else TrackerMode.POINT_3D,
         "env": env_range(rec.env),
         "drift": _drift_summary(rec.state, plan),
         "segments": segs,

@@ -71,7 +71,7 @@ OPTIONS = {"timeout_s": (float, 0.1, 120.0), "reflector": (int, 0, 1_000_000),
            "temperature_c": (float, -40.0, 80.0), "pressure_mbar": (float, 300.0, 1200.0),
            "humidity_pct": (float, 0.0, 100.0), "sample_rate_hz": (float, 1.0, 10_000.0),
            "init_timeout_s": (float, 1.0, 600.0)}
-MODES = ("3d", "6dof")
+MODES = tuple(TrackerMode)
 # "No valid point now": the campaign retries these and skips the visit after its retries.
 RETRYABLE = {
     Status.SERVER_BUSY: TrackerState.BUSY,
@@ -138,12 +138,13 @@ class TpiTracker:
     has_weather = True  # every result and status carries the air it was measured in
     aims = True  # measure() points the beam at an Aim (GoPosition, FindReflector) before measuring
 
-    def __init__(self, host: str, port: int = DEFAULT_PORT, timeout_s: float = 5.0, mode: str = "3d",
-                 reflector: int | None = None, temperature_c: float | None = None,
+    def __init__(self, host: str, port: int = DEFAULT_PORT, timeout_s: float = 5.0,
+                 mode: TrackerMode | str = TrackerMode.POINT_3D, reflector: int | None = None,
+                 temperature_c: float | None = None,
                  pressure_mbar: float | None = None, humidity_pct: float | None = None,
                  sample_rate_hz: float = 200.0, init_timeout_s: float = INIT_TIMEOUT_S) -> None:
         if mode not in MODES:
-            raise InputError(f"mode must be one of {MODES}, got {mode!r}")
+            raise InputError(f"mode must be one of {', '.join(MODES)}, got {mode!r}")
         self.host, self.port, self.timeout_s = host, int(port), float(timeout_s)
         self.mode = TrackerMode(mode)
         self.reflector = reflector
@@ -227,7 +228,7 @@ class TpiTracker:
         self._command(Cmd.SET_UNITS, (wire.LENGTH_MM, wire.ANGLE_DEG, wire.TEMPERATURE_C, wire.PRESSURE_MBAR,
                                       wire.HUMIDITY_RH))
         self._command(Cmd.SET_COORDINATE_SYSTEM_TYPE, (wire.COORDINATES_RHR,))
-        mode = wire.MODE_6D_STATIONARY if self.mode == "6dof" else wire.MODE_STATIONARY
+        mode = wire.MODE_6D_STATIONARY if self.mode is TrackerMode.POSE_6DOF else wire.MODE_STATIONARY
         self._command(Cmd.SET_MEASUREMENT_MODE, (mode,))
         self.reflectors = self._reflectors()
         if self.reflector is not None:
@@ -441,7 +442,7 @@ class TpiTracker:
             raise InputError(f"holder must be one of {HOLDERS} (or {NEST_HOLDER}, a nest), got {holder}")
         if holder == NEST_HOLDER and aim is None:
             raise InputError("a nest SMR is measured with an aim (its position in the tracker frame)")
-        if self.mode != "3d":
+        if self.mode is not TrackerMode.POINT_3D:
             raise DriverError(f"{self.url} measures a 6DoF probe (mode=6dof): use measure_pose")
         faults: list[str] = []
         if aim is not None:
@@ -464,7 +465,7 @@ class TpiTracker:
 
     def measure_pose(self, n_samples: int = 50) -> PoseMeasurement:
         """The 6DoF probe's pose in the tracker frame (mm), from its position and quaternion."""
-        if self.mode != "6dof":
+        if self.mode is not TrackerMode.POSE_6DOF:
             raise DriverError(f"{self.url} measures SMRs (mode=3d): open it with ?mode=6dof for a probe")
         faults: list[str] = []
         meas_s = self._prepare(n_samples, faults)

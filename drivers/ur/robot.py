@@ -41,6 +41,7 @@ from drivers.base import (
     ProgramStopped,
     ProtectiveStop,
     RobotInfo,
+    RobotMode,
     RobotStatus,
     SafetyMode,
 )
@@ -436,12 +437,13 @@ class URRobot:
                 st = None
         if st is None or not st.connected or not self._fresh(st) or (
                 not self.read_only and (self._ctrl is None or not self._ctrl.isConnected())):
-            return RobotStatus(connected=False, moving=False, safety=SafetyMode.UNKNOWN, mode="disconnected")
+            return RobotStatus(connected=False, moving=False, safety=SafetyMode.UNKNOWN,
+                               mode=RobotMode.DISCONNECTED)
         return RobotStatus(
             connected=True,
             moving=bool(np.abs(st.qd).max() > 1e-3),
             safety=_stop_mode(st) or SAFETY_MODES.get(st.safety, SafetyMode.UNKNOWN),
-            mode=ROBOT_MODES.get(st.mode, "unknown"),
+            mode=_robot_mode(st.mode),
             q_rad=st.q,
         )
 
@@ -568,6 +570,11 @@ class URRobot:
         except RuntimeError as exc:
             raise DriverError(
                 f"stopJ failed on the UR controller at {self.host}: {ur_one_line(exc)}") from None
+
+
+def _robot_mode(value: int) -> RobotMode:
+    """The RTDE robot_mode number by name (wire.ROBOT_MODES); UNKNOWN for one outside the RTDE guide's."""
+    return RobotMode(ROBOT_MODES.get(value, RobotMode.UNKNOWN))
 
 
 def _stop_mode(st: RxState) -> SafetyMode | None:
