@@ -302,9 +302,10 @@ class Aimer:
     holders_mm: np.ndarray  # (3, 3) flange frame
     model: RobotModel
     radius_mm: float
-    fit: PoseFit | None = None  # the refined pose in use; None: the planned one
-    _tracker: list[np.ndarray] = field(default_factory=list)  # measured centres (n, 3) per add
-    _base: list[np.ndarray] = field(default_factory=list)  # their FK-predicted positions
+    fit: PoseFit | None = field(default=None, init=False)  # the refined pose in use; None: the planned one
+    Y_inv: np.ndarray = field(init=False)  # (4, 4) robot base -> tracker frame, the pose aimed with
+    _tracker: list[np.ndarray] = field(default_factory=list, init=False)  # measured centres (n, 3) per add
+    _base: list[np.ndarray] = field(default_factory=list, init=False)  # their FK-predicted positions
 
     def __post_init__(self) -> None:
         self.Y_inv = se3.inv(self.Y_planned)
@@ -445,8 +446,8 @@ class Engine:
         reason, detail, done = StopReason.FINISHED, "", 0
         error: Exception | None = None
         steps = self._steps(todo, refs)
-        self._learn_recorded()
         try:
+            self._learn_recorded()
             with stop_on_signals(self.robot):  # SIGTERM/SIGHUP raise; any exit by exception stops the arm
                 for k, (kind, v) in enumerate(steps):
                     if kind == "reference":
