@@ -15,13 +15,18 @@ tracker frame: the robot does not move; an aiming tracker only), compared with t
 the operator (pause) or stops (reason "drift"; --resume goes on with the next reference visit). Checks
 every:N-targets go where the plan put them; every:M-min ones come by the run clock (Engine's `clock`,
 wall time): before a visit when M minutes have passed since the last recorded one (at once after a resume
-if overdue), and one at the end.
+if overdue), and one at the end: a campaign is done (CampaignState.done, session status "complete") only
+with that closing check after its last visit, so a run stopped before it leaves it to the resume.
 
 Aiming: an aiming tracker (tracker.aims) gets an Aim for every SMR, where it should be in the tracker frame
 by the plan's tracker pose (plan.extra.tracker_pose), its plate (check_setup.holders_mm, flange frame) and
 the robot model's forward kinematics, searched within RunOptions.aim_radius_mm; "reflector not found" is a
 MeasurementFailed like any other (retried, then the visit skipped). A plan without a tracker pose sends no
-aims.
+aims. The tracker pose is learnt as the SMRs come (Aimer.refit): once three non-collinear SMRs are
+measured (one plate), every aim uses the rigid fit of all measured centres (this run's and the earlier
+segments') to their FK-predicted positions, so a roughly registered tracker (off by more than the search
+radius) costs only the visits before the first plate; a fit whose worst residual exceeds the radius is
+refused (the planned pose again). Both are "aim" events with the fitted pose.
 
 Faults, as documented for `localcal run`:
   MotionRejected (outside envelope / limits)         the visit is skipped, with its reason (an event)
@@ -49,6 +54,7 @@ from enum import StrEnum
 from typing import Protocol, overload, runtime_checkable
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from calib import se3, triplet
 from calib.errors import InputError
@@ -81,6 +87,7 @@ from drivers.base import (
     ProtectiveStop,
     Robot,
     Tracker,
+    TrackerMode,
     TrackerState,
     Weather,
     one_line,
@@ -178,6 +185,7 @@ class CampaignState:
     plate: triplet.PlateGeometry | None = None
     probe: dict[int, dict] = field(default_factory=dict)  # pose -> its /pose record (6DoF plans)
     drift: dict[int, dict] = field(default_factory=dict)  # reference visit k -> its /drift record
+    closed: bool = False  # a closing reference visit (before visit V: the end) is after the last visit record
 
     @property
     def measured(self) -> bool:
@@ -201,6 +209,15 @@ class CampaignState:
         """Reference visits (drift checks) not yet recorded."""
         return [k for k in range(len(plan.drift.get("before_visits", []))) if k not in self.drift]
 
+    def done(self, plan: Plan) -> bool:
+        """Nothing left for a resume: every visit recorded and every drift check done, an every:M-min
+        plan's closing check (by the clock) after the last visit recorded."""
+        if self.todo(plan, with_skipped=True):
+            return False
+        if str(plan.drift.get("every", "")).endswith("-min"):
+            return self.closed
+        return not self.references_todo(plan)
+
     def baseline(self) -> dict | None:
         """The first recorded reference visit: what the others are compared with."""
         return self.drift[min(self.drift)] if self.drift else None
@@ -218,6 +235,7 @@ class RunResult:
     timing: dict[str, float]
     tracker_faults: int = 0  # recoverable tracker-line faults retried by the client
     reconnects: int = 0  # robot links re-established during the run
+    checks_done: bool = True  # every drift check done (an every:M-min plan's closing one included)
 
     @property
     def interrupted(self) -> bool:
@@ -231,22 +249,66 @@ class RunResult:
 
     @property
     def complete(self) -> bool:
-        """Every planned pose is measured: nothing left for --resume."""
-        return self.finished and self.poses_complete == self.poses_planned
+        """Every planned pose is measured and every drift check done: nothing left for --resume."""
+        return self.finished and self.poses_complete == self.poses_planned and self.checks_done
 
 
 class _Skip(Exception):
     """This visit cannot be measured: skip it with the reason."""
 
 
-@dataclass(frozen=True)
-class Aimer:
-    """Where each plate SMR should be in the tracker frame: Y^-1 FK(q) holder, from the plan."""
+MIN_SPREAD_MM = 5.0  # the points' second principal spread (RMS): below it they are (nearly) collinear
 
-    Y_inv: np.ndarray  # (4, 4) robot base -> tracker frame
+
+@dataclass(frozen=True)
+class PoseFit:
+    """A rigid fit of the tracker pose Y (tracker -> robot base) to measured SMR centres."""
+
+    Y: np.ndarray  # (4, 4)
+    residual_mm: np.ndarray  # (n,) |Y p_tracker - FK(q) holder| of every point
+    n: int
+
+    @property
+    def rms_mm(self) -> float:
+        return float(np.sqrt(np.mean(self.residual_mm ** 2)))
+
+    @property
+    def max_mm(self) -> float:
+        return float(self.residual_mm.max())
+
+
+def fit_tracker_pose(tracker_mm: np.ndarray, base_mm: np.ndarray) -> PoseFit | None:
+    """The least-squares rigid Y with base ~ Y tracker (Kabsch, scipy's align_vectors on the centred
+    points); None with fewer than 3 points or (nearly) collinear ones (the rotation about them is free)."""
+    P, B = np.asarray(tracker_mm, dtype=float), np.asarray(base_mm, dtype=float)
+    if len(P) < 3:
+        return None
+    cp, cb = P.mean(axis=0), B.mean(axis=0)
+    spread = np.linalg.svd(P - cp, compute_uv=False)
+    if spread[1] / np.sqrt(len(P)) < MIN_SPREAD_MM:
+        return None
+    R = Rotation.align_vectors(B - cb, P - cp)[0].as_matrix()
+    Y = se3.make(R, cb - R @ cp)
+    return PoseFit(Y, np.linalg.norm(P @ R.T + Y[:3, 3] - B, axis=1), len(P))
+
+
+@dataclass
+class Aimer:
+    """Where each plate SMR should be in the tracker frame: Y^-1 FK(q) holder. Y starts as the plan's
+    tracker pose and is refined from the SMRs measured so far (refit): a roughly registered tracker is
+    learnt after the first plate (three non-collinear SMRs), so the search radius can stay small."""
+
+    Y_planned: np.ndarray  # (4, 4) tracker -> robot base, as planned
     holders_mm: np.ndarray  # (3, 3) flange frame
     model: RobotModel
     radius_mm: float
+    fit: PoseFit | None = field(default=None, init=False)  # the refined pose in use; None: the planned one
+    Y_inv: np.ndarray = field(init=False)  # (4, 4) robot base -> tracker frame, the pose aimed with
+    _tracker: list[np.ndarray] = field(default_factory=list, init=False)  # measured centres (n, 3) per add
+    _base: list[np.ndarray] = field(default_factory=list, init=False)  # their FK-predicted positions
+
+    def __post_init__(self) -> None:
+        self.Y_inv = se3.inv(self.Y_planned)
 
     @classmethod
     def of(cls, plan: Plan, model: RobotModel | None, radius_mm: float) -> Aimer | None:
@@ -257,7 +319,39 @@ class Aimer:
             return None
         v = np.asarray(pose, dtype=float)
         Y = se3.from_rotvec(np.radians(v[3:]), v[:3])
-        return cls(se3.inv(Y), np.asarray(holders, dtype=float), model, float(radius_mm))
+        return cls(Y, np.asarray(holders, dtype=float), model, float(radius_mm))
+
+    @property
+    def Y(self) -> np.ndarray:
+        return self.fit.Y if self.fit is not None else self.Y_planned
+
+    @property
+    def n_points(self) -> int:
+        return sum(len(p) for p in self._tracker)
+
+    def predict(self, q_rad: np.ndarray, holders: np.ndarray) -> np.ndarray:
+        """(n, 3) base-frame SMR centres by the robot model: FK(q_i) holder_i, vectorized."""
+        T = self.model.fk(np.asarray(q_rad, dtype=float))
+        H = self.holders_mm[np.asarray(holders, dtype=int) - 1]
+        return (T[..., :3, :3] @ H[..., None])[..., 0] + T[..., :3, 3]
+
+    def add(self, points_mm: np.ndarray, q_rad: np.ndarray, holders: np.ndarray) -> None:
+        """Measured SMR centres (n, 3, tracker frame) with the joints read back (n, J) and their holders."""
+        if len(points_mm):
+            self._tracker.append(np.asarray(points_mm, dtype=float).reshape(-1, 3))
+            self._base.append(self.predict(q_rad, holders))
+
+    def refit(self) -> PoseFit | None:
+        """Fit Y to every point added so far; adopt it when its worst residual is within the search radius
+        (else aim by the planned pose again: a mislabelled point or a wrong plate). The fit, or None."""
+        if not self._tracker:
+            return None
+        f = fit_tracker_pose(np.concatenate(self._tracker), np.concatenate(self._base))
+        if f is None:
+            return None
+        self.fit = f if f.max_mm <= self.radius_mm else None
+        self.Y_inv = se3.inv(self.Y)
+        return f
 
     def smr(self, q_rad: np.ndarray, holder: int) -> Aim:
         point = se3.apply(self.Y_inv, se3.apply(self.model.fk(q_rad), self.holders_mm[holder - 1]))
@@ -306,6 +400,7 @@ class Engine:
         every = str(plan.drift.get("every", ""))
         self._every_s = 60.0 * int(every.split("-")[0]) if every.endswith("-min") else None
         self.aimer = Aimer.of(plan, model, self.options.aim_radius_mm) if tracker.aims else None
+        self._aim_logged: tuple[bool, int] | None = None  # the last aim event: (adopted, points)
         self.samples = int(self.options.samples or plan.samples)
         self.envelope = guard.JointEnvelope(plan.envelope_lo_rad, plan.envelope_hi_rad)
         self.faults = 0
@@ -347,11 +442,12 @@ class Engine:
                    + (f" ({len(retried)} skipped before, tried again)" if retried else "")
                    + (f", {len(refs)} reference visits (drift checks)" if refs else ""),
                    visits_todo=len(todo), visits_retried=retried, smr=self.options.smr, samples=self.samples,
-                   probe="6dof" if self.plan.sixdof else "3d")
+                   probe=TrackerMode.POSE_6DOF if self.plan.sixdof else TrackerMode.POINT_3D)
         reason, detail, done = StopReason.FINISHED, "", 0
         error: Exception | None = None
         steps = self._steps(todo, refs)
         try:
+            self._learn_recorded()
             with stop_on_signals(self.robot):  # SIGTERM/SIGHUP raise; any exit by exception stops the arm
                 for k, (kind, v) in enumerate(steps):
                     if kind == "reference":
@@ -363,8 +459,8 @@ class Engine:
                     self._visit(v)
                     done += 1
                     self.emit(CHECKPOINT, self._progress(k + 1, len(steps), v, t0))
-                if self._every_s is not None and steps:  # by the clock: the last check at the end
-                    self._reference(self._next_reference(), len(self.plan.visit_pose))
+                if self._every_s is not None and (steps or not self.state.closed):  # by the clock: the
+                    self._reference(self._next_reference(), len(self.plan.visit_pose))  # last one at the end
         except KeyboardInterrupt as exc:
             signum = getattr(exc, "signum", None)
             reason = StopReason.signal(signum) if signum else StopReason.INTERRUPTED
@@ -392,8 +488,9 @@ class Engine:
         self.emit(CHECKPOINT, self._progress(done, len(todo), None, t0))
         if error is not None:
             raise error
+        checks = self.state.done(self.plan) or bool(self.state.todo(self.plan, with_skipped=True))
         return RunResult(reason, detail, done, complete, self.plan.n_poses, dict(self.state.skipped),
-                         self.faults, dict(self.timing), self.tracker_faults, self.reconnects)
+                         self.faults, dict(self.timing), self.tracker_faults, self.reconnects, checks)
 
     def _progress(self, k: int, n: int, visit: int | None, t0: float) -> dict:
         p = int(self.plan.visit_pose[visit]) if visit is not None else None
@@ -556,6 +653,7 @@ class Engine:
         rec = {"visit": v, "pose": p, "target": int(plan.target[p]), "fiducial": int(plan.fiducial[p]),
                "q_deg": act, "q_cmd_deg": cmd, **probe_fields(m)}
         self.state.probe.setdefault(p, rec)
+        self.state.closed = False
         now = time.time_ns()
         self.emit("/pose", rec)
         if self.model is not None:
@@ -628,6 +726,7 @@ class Engine:
             rec |= {"baseline": False, "baseline_k": int(base["k"]), "d_mm": floats(d),
                     "dt_s": (now - int(base["time_ns"])) / 1e9, "rms_mm": rms, "max_mm": worst, "ok": ok}
         self.state.drift[k] = rec
+        self.state.closed = before_visit >= len(self.plan.visit_pose)
         self.emit("/drift", rec)
         self._env(None, -1, weathers, reference=k)
         if not rec["ok"]:
@@ -711,15 +810,61 @@ class Engine:
                    "std_mm": floats(m.std_mm), "n_samples": int(m.n_samples), "faults": list(m.faults),
                    "q_cmd_deg": cmd, "q_act_deg": act}
             self.state.smr.setdefault((p, h), rec)
+            self.state.closed = False
             self.emit("/smr", rec)
         now = time.time_ns()
         if self.model is not None:
             self.emit("/tf", frame_transform(self.model.fk(q_act), "base", "flange", now))
         if got:
             self._env(v, p, [m.weather for m in got.values()])
+            if self.aimer is not None:
+                hs = np.array(list(got))
+                points = np.array([m.point_mm for m in got.values()])
+                self._learn_aim(points, np.tile(q_act, (len(hs), 1)), hs)
         if self.state.complete(p) and len(got) > 0:
             self.n_complete += 1
             self._pose_done(p, now)
+
+    # ---- the aim, learnt --------------------------------------------------------------------------------
+    def _learn_recorded(self) -> None:
+        """A resumed run aims from every SMR the earlier segments measured."""
+        if self.aimer is None or not self.state.smr:
+            return
+        recs = list(self.state.smr.values())
+        self._learn_aim(np.array([r["point_mm"] for r in recs], dtype=float),
+                        np.radians(np.array([r["q_act_deg"] for r in recs], dtype=float)),
+                        np.array([r["holder"] for r in recs], dtype=int))
+
+    def _learn_aim(self, points_mm: np.ndarray, q_rad: np.ndarray, holders: np.ndarray) -> None:
+        """Refit the tracker pose with new SMRs; an "aim" event when the fit is first adopted or refused,
+        and each time the points it rests on have doubled since the last event."""
+        aimer = self.aimer
+        assert aimer is not None
+        aimer.add(points_mm, q_rad, holders)
+        fit = aimer.refit()
+        if fit is None:
+            return
+        adopted = aimer.fit is not None
+        last = self._aim_logged
+        if last is not None and last[0] == adopted and (not adopted or fit.n < 2 * last[1]):
+            return
+        self._aim_logged = (adopted, fit.n)
+        t, rv = fit.Y[:3, 3], np.degrees(se3.rotvec_of(fit.Y[:3, :3]))
+        dY = se3.inv(aimer.Y_planned) @ fit.Y
+        shift = float(np.linalg.norm(t - aimer.Y_planned[:3, 3]))
+        turn = float(np.degrees(np.linalg.norm(se3.rotvec_of(dY[:3, :3]))))
+        pose = ", ".join(f"{x:.2f}" for x in t) + " mm, " + ", ".join(f"{x:.3f}" for x in rv) + " deg"
+        fields = {"position_mm": floats(t), "rotvec_deg": floats(rv), "rms_mm": fit.rms_mm,
+                  "max_mm": fit.max_mm, "points": fit.n, "shift_mm": shift, "turn_deg": turn,
+                  "adopted": adopted}
+        if adopted:
+            self.event("aim", f"tracker pose refined from {fit.n} SMRs: {pose} (fit {fit.rms_mm:.3f} mm RMS, "
+                       f"{fit.max_mm:.3f} mm worst; {shift:.1f} mm, {turn:.2f} deg from the planned pose)",
+                       **fields)
+        else:
+            self.event("aim", f"tracker pose fit from {fit.n} SMRs refused: its worst residual "
+                       f"{fit.max_mm:.1f} mm exceeds the search radius {aimer.radius_mm:g} mm (a wrong plate "
+                       "or a mislabelled SMR?); aiming by the planned pose", **fields)
 
     def _pose_done(self, p: int, now: int) -> None:
         plan = self.plan
