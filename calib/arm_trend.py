@@ -31,13 +31,14 @@ trend is its prior mean: universal kriging).
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from calib import se3
+from calib import blas, se3
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -57,6 +58,7 @@ SELECT_MAX = 3000  # poses the model is chosen on (the choice needs no more; the
 MIN_GROUPS = 3  # fewer groups than this: the ridge and the model are chosen by GCV
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
 DF_MAX_FRACTION = 0.5
+THREADS = 2  # the cross-validation's eigendecompositions in parallel (a 2-core machine's)
 # gravity directions of the torque columns, in the robot base: z first (upright or ceiling mount alone)
 GRAVITY_AXES = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
@@ -101,13 +103,17 @@ def basis(model: RobotModel, q: Array, X0: Array, harmonics: int = HARMONICS) ->
     a_base = np.einsum("jnab,nb->jna", F[..., :3, :3], model.axes)  # joint axes in the base
     p = F[..., :3, 3] / 1000.0
     c = np.concatenate([p[:, 1:], T[:, None, :3, 3] / 1000.0], axis=1)  # (J, n, 3) mass positions, m
-    lever = c[:, None, :, :] - p[:, :, None, :]  # (J, i, l, 3)
-    # a_i . (lever x g) = g . (a_i x lever): one cross product per (i, l), then one per gravity axis
-    tau = np.moveaxis(np.cross(a_base[:, :, None, :], lever) @ GRAVITY_AXES.T, 3, 1)  # (J, d, i, l)
     i, link = np.triu_indices(n)  # (i, l), l >= i, in row order
+    lever = c[:, link] - p[:, i]  # (J, pairs, 3)
+    # a_i . (lever x g) = g . (a_i x lever): one cross product per (i, l), then one per gravity axis
+    ax = a_base[:, i]
+    cr = np.stack([ax[..., 1] * lever[..., 2] - ax[..., 2] * lever[..., 1],
+                   ax[..., 2] * lever[..., 0] - ax[..., 0] * lever[..., 2],
+                   ax[..., 0] * lever[..., 1] - ax[..., 1] * lever[..., 0]], axis=1)  # (J, 3, pairs)
+    tau = np.einsum("dk,jkp->jdp", GRAVITY_AXES, cr)  # (J, d, pairs)
     g0, ng = 6 * (n + 1), len(i)
     grav = H[:, :, g0 : g0 + len(GRAVITY_AXES) * ng].reshape(J, 6, len(GRAVITY_AXES), ng)  # a view
-    grav[:] = jcol[:, :, None, i] * tau[:, None, :, i, link]
+    np.multiply(jcol[:, :, None, i], tau[:, None], out=grav)
     # joint-angle harmonics: sin(m q_i), cos(m q_i) times joint i's column, per joint (m, sin/cos)
     # sin(m q) + i cos(m q) = i conj(e^{i q})^m: powers by a running product (32 sin/cos of every joint
     # would cost more than the rest of the basis), read as (sin, cos) pairs
@@ -157,15 +163,20 @@ def stats(H: Array, v: Array, w: Array) -> Stats:
 
 def group_stats(H: Array, v: Array, w: Array, groups: NDArray[np.intp]) -> list[Stats]:
     """Stats of each group (labels 0..G-1): their sum is the whole fit's, at the cost of one (each group's
-    whitened basis is one copy of its rows, never the whole fit's)."""
-    out = []
-    for g in range(int(groups.max()) + 1):  # a handful of groups, not poses
-        A = H[groups == g]
+    whitened basis is one copy of its rows, never the whole fit's); the groups in THREADS threads (the
+    products free the GIL)."""
+    v = np.asarray(v, dtype=float)
+
+    def one(g: int) -> Stats:
+        sel = groups == g
+        A = H[sel]
         A *= w[None, :, None]
-        b = (np.asarray(v, dtype=float)[groups == g] * w).ravel()
+        b = (v[sel] * w).ravel()
         A2 = A.reshape(-1, A.shape[-1])
-        out.append(Stats(A2.T @ A2, A2.T @ b, float(b @ b), b.size))
-    return out
+        return Stats(A2.T @ A2, A2.T @ b, float(b @ b), b.size)
+
+    with ThreadPoolExecutor(max_workers=THREADS) as ex:  # a handful of groups, not poses
+        return list(ex.map(one, range(int(groups.max()) + 1)))
 
 
 def _kmeans(x: Array, k: int, seed: int, iters: int = 12) -> NDArray[np.intp]:
@@ -307,16 +318,20 @@ def _gcv_scores(s: Stats, e: _Eig, lam: Array) -> tuple[Array, Array, Array]:
     return gcv, rss, df
 
 
-def _cv_sse(s: Stats, folds: list[Stats], cols: NDArray[np.intp], c: Array, lam: Array) -> Array:
-    """Group cross-validation: the whitened squared error (L,) at each ridge of the left-out groups,
-    each predicted by the trend fitted on the others (the whole fit's statistics minus the group's: a
-    downdate, no refit). One eigendecomposition per group serves every ridge."""
-    sse = np.zeros(len(lam))
-    for f in folds:  # a handful of groups, not poses
-        Gf, rf = f.G[np.ix_(cols, cols)], f.r[cols]
-        B = _Eig.of(s.G[np.ix_(cols, cols)] - Gf, s.r[cols] - rf, c).betas(lam)
-        sse += f.bb - 2.0 * B @ rf + np.einsum("lp,lp->l", B @ Gf, B)
-    return sse
+def _ridges(e: _Eig, lam_rel: Array) -> Array:
+    """The ridge grid of a model: lam_rel relative to the largest eigenvalue of its normal matrix."""
+    return np.asarray(lam_rel * max(float(e.ev[-1]), 1e-300))
+
+
+def _fold_sse(s: Stats, f: Stats, cols: NDArray[np.intp], c: Array, whole: Future[_Eig], lam_rel: Array
+              ) -> Array:
+    """The whitened squared error (L,) at each ridge of the left-out group f, predicted by the trend
+    fitted on the others (the whole fit's statistics minus the group's: a downdate, no refit). One
+    eigendecomposition serves every ridge (whole: the whole fit's, which sets the ridges)."""
+    Gf, rf = f.G[np.ix_(cols, cols)], f.r[cols]
+    e = _Eig.of(s.G[np.ix_(cols, cols)] - Gf, s.r[cols] - rf, c)
+    B = e.betas(_ridges(whole.result(), lam_rel))
+    return np.asarray(f.bb - 2.0 * B @ rf + np.einsum("lp,lp->l", B @ Gf, B))
 
 
 def _solution(s: Stats, e: _Eig, lam: float) -> tuple[Array, Array]:
@@ -329,23 +344,35 @@ def _solution(s: Stats, e: _Eig, lam: float) -> tuple[Array, Array]:
     return (e.V @ (e.g / di)) / e.c, cov
 
 
-def _choose(s: Stats, cols: NDArray[np.intp], folds: list[Stats] | None, lam_rel: Array
-            ) -> tuple[float, Array, Array, float]:
-    """Best ridge of the grid lam_rel on the columns cols, by the group cross-validation's error (folds)
-    or else GCV: (score, coefficients, covariance, lambda_rel)."""
-    G = s.G[np.ix_(cols, cols)]
-    c = _norms(G)
-    e = _Eig.of(G, s.r[cols], c)
-    lam = lam_rel * max(float(e.ev[-1]), 1e-300)
-    score, _, df = _gcv_scores(s, e, lam)
-    if folds:
-        score = _cv_sse(s, folds, cols, c, lam)
-    # GCV is 0/0 where the trend interpolates the data (more columns than observations): a trend may
-    # spend at most half the observations' degrees of freedom, else the strongest ridge of the grid
-    score = np.where(df <= DF_MAX_FRACTION * s.n_obs, score, np.inf)
-    i = int(np.argmin(score)) if np.isfinite(score).any() else len(lam) - 1
-    b, cov = _solution(s, e, float(lam[i]))
-    return float(score[i]), b, cov, float(lam_rel[i])
+def _choose(s: Stats, models: list[NDArray[np.intp]], folds: list[Stats] | None, lam_rel: Array
+            ) -> list[tuple[float, _Eig, float, float]]:
+    """Best ridge of the grid lam_rel for each model (its columns), by the group cross-validation's error
+    (folds) or else GCV: (score, eigendecomposition, ridge, lambda_rel) per model (see _solution).
+
+    Every model's and every fold's eigendecomposition is one task of THREADS threads (LAPACK frees the
+    GIL; calib.blas keeps BLAS to one thread meanwhile), the largest first so that the threads finish
+    together; each fold's waits for its model's whole fit (its ridge grid) only after its own
+    eigendecomposition, and the whole fits are queued first, so none waits for a task not started."""
+    Gs = [s.G[np.ix_(cols, cols)] for cols in models]
+    cs = [_norms(G) for G in Gs]
+    order = sorted(range(len(models)), key=lambda m: -len(models[m]))
+    with ThreadPoolExecutor(max_workers=THREADS) as ex:
+        eig = {m: ex.submit(_Eig.of, Gs[m], s.r[models[m]], cs[m]) for m in order}
+        sse = {(m, k): ex.submit(_fold_sse, s, f, models[m], cs[m], eig[m], lam_rel)
+               for m in order for k, f in enumerate(folds or ())}
+        out = []
+        for m in range(len(models)):  # a handful of models, not poses
+            e = eig[m].result()
+            lm = _ridges(e, lam_rel)
+            score, _, df = _gcv_scores(s, e, lm)
+            if folds:
+                score = np.sum([sse[m, k].result() for k in range(len(folds))], axis=0)
+            # GCV is 0/0 where the trend interpolates the data (more columns than observations): a trend
+            # may spend at most half the observations' degrees of freedom, else the strongest ridge
+            score = np.where(df <= DF_MAX_FRACTION * s.n_obs, score, np.inf)
+            i = int(np.argmin(score)) if np.isfinite(score).any() else len(lm) - 1
+            out.append((float(score[i]), e, float(lm[i]), float(lam_rel[i])))
+    return out
 
 
 def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HARMONICS,
@@ -357,26 +384,28 @@ def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HAR
     out are zero, so every trend uses the same basis. like: keep that trend's harmonics, gravity axes,
     ridge and selection (cross-validation folds refit the coefficients only)."""
     n = model.n_joints
-    best: tuple[float, NDArray[np.intp], Array, Array, float, int, int] | None = None
+    best: tuple[float, NDArray[np.intp], _Eig, float, float, int, int] | None = None
 
-    def consider(used: int, axes: int, lam_rel: Array = LAMBDAS_REL) -> None:
+    def consider(cands: list[tuple[int, int]], lam_rel: Array = LAMBDAS_REL) -> None:
         nonlocal best
-        cols = _columns(n, harmonics, used, axes)
-        score, b, cv, lam = _choose(s, cols, folds, lam_rel)
-        if best is None or score < best[0]:
-            best = (score, cols, b, cv, lam, used, axes)
+        models = [_columns(n, harmonics, used, axes) for used, axes in cands]
+        for (score, e, lam, lr), cols, (used, axes) in zip(_choose(s, models, folds, lam_rel), models, cands,
+                                                           strict=True):
+            if best is None or score < best[0]:  # ties: the first (the smaller model)
+                best = (score, cols, e, lam, lr, used, axes)
 
     if like is not None:
-        consider(like.harmonics_used, like.gravity_axes_used, np.array([like.lambda_rel]))
+        consider([(like.harmonics_used, like.gravity_axes_used)], np.array([like.lambda_rel]))
     else:  # a handful of nested models, not a loop over poses: harmonics with every gravity axis, then
         # gravity along z only at the chosen harmonics
         steps = [harmonics] if fixed else sorted({h for h in HARMONIC_STEPS if h <= harmonics} | {harmonics})
-        for used in steps:  # every step: a gear's error lives at its own order, not below it
-            consider(used, len(GRAVITY_AXES))
+        # every step: a gear's error lives at its own order, not below it
+        consider([(used, len(GRAVITY_AXES)) for used in steps])
         assert best is not None
-        consider(best[5], 1)
+        consider([(best[5], 1)])
     assert best is not None
-    _, cols, b, cv, lam, used, axes = best
+    _, cols, e, lam_abs, lam, used, axes = best
+    b, cv = _solution(s, e, lam_abs)
     P = n_params(n, harmonics)
     beta, cov = np.zeros(P), np.zeros((P, P))
     beta[cols], cov[np.ix_(cols, cols)] = b, cv
@@ -396,6 +425,12 @@ def fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None 
     groups_of(q); an int fixes the order (the gravity axes and ridge are still chosen). Beyond
     SELECT_MAX poses the choice is made on a random SELECT_MAX of them (their groups), then the chosen
     model is fitted on all."""
+    with blas.single_thread():  # the cross-validation runs its own threads (see calib.blas)
+        return _fit(model, q, v, X0, harmonics, groups, seed)
+
+
+def _fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None, groups: ArrayLike | None,
+         seed: int) -> ArmTrend:
     q, v = np.asarray(q, dtype=float).reshape(-1, model.n_joints), np.asarray(v, dtype=float)
     J, n = q.shape
     top = HARMONICS if harmonics is None else int(harmonics)
@@ -418,7 +453,8 @@ def fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None 
         H = basis(model, q, X0, t.harmonics_used)
         st = stats(H, v, w)
         cols = _columns(n, t.harmonics_used, t.harmonics_used, t.gravity_axes_used)
-        _, b, cv, _ = _choose(st, cols, None, np.array([t.lambda_rel]))
+        _, e, lam_abs, _ = _choose(st, [cols], None, np.array([t.lambda_rel]))[0]
+        b, cv = _solution(st, e, lam_abs)
         beta, cov = np.zeros(len(keep)), np.zeros((len(keep), len(keep)))
         beta[cols], cov[np.ix_(cols, cols)] = b, 0.5 * (cv + cv.T)
     out = ArmTrend(beta, cov, t.harmonics_used, t.lambda_rel, model, t.X0, t.harmonics_used,

@@ -47,7 +47,7 @@ from scipy.linalg.lapack import dtrtri as _dtrtri
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
-from calib import arm_trend, rotations, se3
+from calib import arm_trend, blas, rotations, se3
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -425,6 +425,12 @@ def fit(
     q, E = np.asarray(q_rad, dtype=float), np.asarray(E, dtype=float)
     if len(q) < 4:
         raise ValueError(f"a residual field needs at least 4 measured poses, got {len(q)}")
+    with blas.single_thread():  # the build runs its own threads (see calib.blas)
+        return _fit(q, E, method, k, fit_max, seed, kern, arm, periodic)
+
+
+def _fit(q: Array, E: Array, method: str, k: int, fit_max: int, seed: int, kern: str,
+         arm: tuple[RobotModel, Array] | None, periodic: bool) -> ResidualField:
     trend = None
     if method == "gp" and arm is not None:
         trend = arm_trend.fit(arm[0], q, to_vec(E), arm[1])
