@@ -77,13 +77,15 @@ def _adjoint_apply(G: Array, xi: Array) -> Array:
     return np.concatenate([Rv + np.cross(G[..., :3, 3], Rw), Rw], axis=-1)
 
 
-def basis(model: RobotModel, q: Array, X0: Array, harmonics: int = HARMONICS) -> Array:
+def basis(model: RobotModel, q: Array, X0: Array, harmonics: int = HARMONICS, out: Array | None = None
+          ) -> Array:
     """The trend's columns at joints q (J, n): (J, 6, P), residual components (mm, rad) per unit parameter.
 
-    Written block by block into one array (views), since at 12,000 poses the basis is 64 MB."""
+    Written block by block into one array (views; out, if given), since at 12,000 poses the basis is
+    60 MB (280 MB with 32 harmonics)."""
     q = np.asarray(q, dtype=float).reshape(-1, model.n_joints)
     J, n = q.shape
-    H = np.empty((J, 6, n_params(n, harmonics)))
+    H = np.empty((J, 6, n_params(n, harmonics))) if out is None else out
     F, T = model.joint_frames(q)  # (J, n, 4, 4), (J, 4, 4)
     TXinv = se3.inv(T @ np.asarray(X0, dtype=float))[:, None]  # (J, 1, 4, 4)
     # placements: Ad((R X_0)^-1 C_k), C_k = F_k Rot(a_k, q_k)^-1 the frame before joint k turns, C_n = R
@@ -122,6 +124,17 @@ def basis(model: RobotModel, q: Array, X0: Array, harmonics: int = HARMONICS) ->
     h0 = g0 + len(GRAVITY_AXES) * ng
     # into the view: a (J, 6, n, 2 harmonics) temporary would cost ten times the product
     np.multiply(jcol[..., None], sc[:, None], out=H[:, :, h0:].reshape(J, 6, n, 2 * harmonics))
+    return H
+
+
+def _basis_threads(model: RobotModel, q: Array, X0: Array, harmonics: int) -> Array:
+    """basis(model, q, X0, harmonics) by THREADS chunks of poses in parallel (numpy's array operations
+    free the GIL; each pose's columns are the same as in one piece)."""
+    J, n = len(q), model.n_joints
+    H = np.empty((J, 6, n_params(n, harmonics)))
+    cut = np.linspace(0, J, THREADS + 1).astype(int)
+    with ThreadPoolExecutor(max_workers=THREADS) as ex:  # a few chunks, not poses
+        list(ex.map(lambda a, b: basis(model, q[a:b], X0, harmonics, out=H[a:b]), cut[:-1], cut[1:]))
     return H
 
 
@@ -439,7 +452,7 @@ def _fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None
     sub = np.arange(J) if J <= SELECT_MAX else np.sort(
         np.random.default_rng(seed).choice(J, SELECT_MAX, replace=False))
     lab_s = groups_of(q[sub]) if lab is None else np.unique(lab[sub], return_inverse=True)[1]
-    H = basis(model, q[sub], X0, top)
+    H = _basis_threads(model, q[sub], X0, top)
     folds = group_stats(H, v[sub], w, lab_s.astype(np.intp)) if lab_s.max() + 1 >= MIN_GROUPS else None
     st = stats(H, v[sub], w) if folds is None else sum(folds[1:], folds[0])
     t = solve(st, w, model, X0, top, folds=folds, fixed=harmonics is not None)
@@ -450,8 +463,9 @@ def _fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None
         beta, cov = t.beta[keep], t.cov[np.ix_(keep, keep)]
     else:  # the chosen model and ridge on every pose
         del H, folds
-        H = basis(model, q, X0, t.harmonics_used)
-        st = stats(H, v, w)
+        H = _basis_threads(model, q, X0, t.harmonics_used)
+        st = stats(H, v, w)  # in one piece: a sum in another order changes the last bits of an
+        # ill-conditioned fit's covariance
         cols = _columns(n, t.harmonics_used, t.harmonics_used, t.gravity_axes_used)
         _, e, lam_abs, _ = _choose(st, [cols], None, np.array([t.lambda_rel]))[0]
         b, cv = _solution(st, e, lam_abs)
