@@ -289,14 +289,27 @@ def kernel(sq: Array, name: str) -> tuple[Array, Array]:
         c = np.exp(-0.5 * np.minimum(sq, 120.0))
         return c, c
     if name in ("matern32", "matern52"):
-        a = np.sqrt((3.0 if name == "matern32" else 5.0) * sq)  # sqrt(nu') r, one pass fewer than r then a
+        # sqrt(nu') r, one pass fewer than r then a; in place: the GP fit evaluates this on every pair of
+        # its poses at every step, where each temporary array costs as much as the arithmetic
+        a = np.multiply(sq, 3.0 if name == "matern32" else 5.0, out=np.empty(np.shape(sq)))
+        np.sqrt(a, out=a)
         # correlations below e^-60 are kept at that floor: far beyond double precision next to the unit
         # diagonal, and it keeps the products clear of subnormal numbers (each many times slower)
-        e = np.exp(-np.minimum(a, 60.0))
-        if name == "matern32":
-            return (1.0 + a) * e, 3.0 * e
-        b = (1.0 + a) * e
-        return b + (a * a / 3.0) * e, (5.0 / 3.0) * b
+        e = np.minimum(a, 60.0, out=np.empty_like(a))
+        np.exp(np.negative(e, out=e), out=e)
+        if name == "matern32":  # (1 + a) e, 3 e
+            a += 1.0
+            a *= e
+            e *= 3.0
+            return a, e
+        b = a + 1.0
+        b *= e  # (1 + a) e
+        a *= a
+        a /= 3.0
+        a *= e
+        a += b  # (1 + a + a^2 / 3) e
+        b *= 5.0 / 3.0
+        return a, b
     raise ValueError(f"unknown kernel '{name}' (choose from {', '.join(KERNELS)})")
 
 
@@ -369,7 +382,10 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     nll = 0.5 * np.sum(Y * A) + m * logdet + 0.5 * m * J * np.log(2 * np.pi)
     # d nll = 0.5 tr(W dK) = sum_lower W dK + 0.5 sum_diag W dK; dK/dlog ell_d = dK/dsq * (-2 sq_d)
     g = np.empty_like(theta)
-    wd = Wp * (s2 * dC if not two else s2 * dC + (ss / rho2) * dCs)
+    wd = np.multiply(dC, s2, out=dC)  # in place (dC is not needed after): Wp (s2 dC + ss / rho^2 dCs)
+    if two:
+        wd += (ss / rho2) * dCs
+    wd *= Wp
     g[:n] = _dgemv(1.0, D0, wd, trans=1) * inv2  # D0 is 0 on the diagonal
     g[n] = s2 * (_ddot(Wp, C) + 0.5 * trW)
     g[n + 1] = 0.5 * sn2 * trW
