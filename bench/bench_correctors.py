@@ -1,13 +1,15 @@
 """Corrector benchmark (not a test): prints the figures of issue 8 against their targets.
 
-Run from the repository root: `.venv/bin/python bench/bench_correctors.py [--quick]`.
+Run from the repository root: `.venv/bin/python bench/bench_correctors.py [--quick]`; the build alone:
+`.venv/bin/python bench/bench_correctors.py --scaling 12000` (the field corrector at 12,000 poses).
 
 - series B (collector/data/ipa-ur10, 1,495 real UR10 poses): the `localcal eval --holdout 200 --neighbours 16
   --corrector all` figures per corrector, seeds 0-4 (--quick: seed 0), over all 200 test poses;
 - a synthetic campaign with the paper's structure (UR10, 30 targets x 17 poses): per-corrector errors
   against the known truth at poses inside the target domains and half-way between neighbouring targets;
-- build time per corrector (table + corrector state, and the corrector state alone) for 1,500 and 12,000
-  synthetic dense poses, the table's size on disk (JSON + .npz) and its load time;
+- build time per corrector (table + corrector state; its parts: the nearest-local table, the corrector
+  state, in it the arm trend and the two GP fits), wall and CPU, for 1,500 and 12,000 synthetic dense
+  poses, the table's size on disk (JSON + .npz) and its load time;
 - correction latency: one pose (joint choice with IK) and 200 poses batched, from the 12,000-pose table.
 """
 
@@ -22,7 +24,8 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from calib import calibrate, correct, correctors, evaluation, synthetic
+from calib import arm_trend, calibrate, correct, correctors, evaluation, synthetic
+from calib import field as fld
 from calib import table as tbl
 from calib.kinematics import RobotModel
 from collector.data import IPA_UR10
@@ -87,29 +90,81 @@ def timed(fn, repeat: int = 1) -> tuple[float, object]:
     return best, out
 
 
-def scaling(sizes: list[int]) -> Table:
+class Clock:
+    """Wall and CPU time (every thread of the process) of one step."""
+
+    def __init__(self) -> None:
+        self.wall, self.cpu = time.perf_counter(), time.process_time()
+
+    def stop(self) -> tuple[float, float]:
+        return time.perf_counter() - self.wall, time.process_time() - self.cpu
+
+
+class Parts:
+    """The field build's parts, timed by wrapping calib's functions: the arm trend (wall, CPU of the
+    process meanwhile) and the two GP fits (they run side by side: wall from the first start to the last
+    end, CPU the sum of the fitting threads' own)."""
+
+    def __init__(self) -> None:
+        self.trend = (0.0, 0.0)
+        self.gp_span: list[float] = []
+        self.gp_cpu = 0.0
+        self._orig = (arm_trend.fit, fld.fit_gp)
+
+    def __enter__(self) -> Parts:
+        trend_fit, fit_gp = self._orig
+
+        def trend(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
+            c = Clock()
+            out = trend_fit(*a, **k)
+            self.trend = c.stop()
+            return out
+
+        def gp(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
+            t0, c0 = time.perf_counter(), time.thread_time()
+            out = fit_gp(*a, **k)
+            self.gp_span += [t0, time.perf_counter()]
+            self.gp_cpu += time.thread_time() - c0
+            return out
+
+        arm_trend.fit, fld.fit_gp = trend, gp
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        arm_trend.fit, fld.fit_gp = self._orig
+
+    def gp(self) -> tuple[float, float]:
+        return (max(self.gp_span) - min(self.gp_span), self.gp_cpu) if self.gp_span else (0.0, 0.0)
+
+
+def wc(t: tuple[float, float]) -> str:
+    return f"{t[0]:.2f} / {t[1]:.2f}"
+
+
+def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-idw", "field")) -> Table:
     model = RobotModel.load("ur10")
-    t = Table(title="build, table size, load, correct (synthetic dense UR10 data)", title_justify="left")
-    for col in ("poses", "corrector", "build s", "of it corrector s", "save s", "JSON + npz", "load ms",
-                "correct 1 pose ms", "correct 200 poses s"):
+    t = Table(title="build, table size, load, correct (synthetic dense UR10 data); build times wall / CPU "
+              "s (CPU: every thread; on a loaded machine quote CPU, on 2 free cores wall)",
+              title_justify="left")
+    for col in ("poses", "corrector", "build", "of it table", "corrector", "trend", "GP fits", "save s",
+                "JSON + npz", "load ms", "correct 1 pose ms", "correct 200 poses s"):
         t.add_column(col, justify="right")
     for J in sizes:
         d = synthetic.make_dense(model, J, seed=1)
         rng = np.random.default_rng(2)
         pick = rng.choice(J, 200, replace=False)
         T_S = d.truth.sensor_pose(d.poses.q_rad[pick] + np.radians(0.2))
-        for name in ("nearest-local", "field-idw", "field"):
-            attach_s: list[float] = []
-
-            def build(name: str = name, d: synthetic.Campaign = d,
-                      attach_s: list[float] = attach_s) -> tbl.CalibrationTable:
-                tab = calibrate.build_dense_table(d.poses, model, N=16)
-                if name != "nearest-local":  # the corrector's own state (fields, trend, cross-validation)
-                    t0 = time.perf_counter()
+        for name in names:
+            c = Clock()
+            tab = calibrate.build_dense_table(d.poses, model, N=16)
+            table_t = c.stop()
+            attach_t, parts = (0.0, 0.0), Parts()
+            if name != "nearest-local":  # the corrector's own state (fields, trend, cross-validation)
+                ca = Clock()
+                with parts:
                     correctors.attach(tab, d.poses, model, name)
-                    attach_s.append(time.perf_counter() - t0)
-                return tab
-            tb, tab = timed(build)
+                attach_t = ca.stop()
+            build_t = c.stop()
             with tempfile.TemporaryDirectory() as tmp:
                 path = Path(tmp) / "t.json"
                 ts, _ = timed(lambda tab=tab, path=path: tbl.save(tab, path))
@@ -118,22 +173,29 @@ def scaling(sizes: list[int]) -> Table:
             correct.correct(back, T_S[:1], model)  # per-table constants
             t1, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S[0], model), 5)
             tm, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S, model), 2)
-            ta = f"{attach_s[-1]:.2f}" if attach_s else "–"
-            t.add_row(str(J), name, f"{tb:.2f}", ta, f"{ts:.2f}", f"{size / 1e6:.1f} MB", f"{tl * 1000:.0f}",
-                      f"{t1 * 1000:.1f}", f"{tm:.2f}")
+            dash = "–" if name == "nearest-local" else None
+            t.add_row(str(J), name, wc(build_t), wc(table_t), dash or wc(attach_t),
+                      "–" if parts.trend == (0.0, 0.0) else wc(parts.trend),
+                      "–" if not parts.gp_span else wc(parts.gp()), f"{ts:.2f}", f"{size / 1e6:.1f} MB",
+                      f"{tl * 1000:.0f}", f"{t1 * 1000:.1f}", f"{tm:.2f}")
     return t
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true", help="seed 0 only, 1,500 poses only")
+    ap.add_argument("--scaling", type=int, nargs="+", metavar="POSES",
+                    help="only the build / load / correct table, at these pose counts, the field alone")
     a = ap.parse_args()
-    con = Console(width=140)
-    con.print(series_b([0] if a.quick else [0, 1, 2, 3, 4]))
-    con.print("targets: best median p <= 0.15 mm, eta <= 0.02 deg, <= 5 % worse than global, "
-              "95 % coverage 90-99 %")
-    con.print(campaign_truth())
-    con.print(scaling([1500] if a.quick else [1500, 12000]))
+    con = Console(width=160)
+    if a.scaling:
+        con.print(scaling(a.scaling, ("field",)))
+    else:
+        con.print(series_b([0] if a.quick else [0, 1, 2, 3, 4]))
+        con.print("targets: best median p <= 0.15 mm, eta <= 0.02 deg, <= 5 % worse than global, "
+                  "95 % coverage 90-99 %")
+        con.print(campaign_truth())
+        con.print(scaling([1500] if a.quick else [1500, 12000]))
     con.print("targets (12,000 poses): field build <= 2 s, load <= 100 ms, correct of 200 poses <= 0.3 s")
 
 

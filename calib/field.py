@@ -382,7 +382,7 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     nll = 0.5 * np.sum(Y * A) + m * logdet + 0.5 * m * J * np.log(2 * np.pi)
     # d nll = 0.5 tr(W dK) = sum_lower W dK + 0.5 sum_diag W dK; dK/dlog ell_d = dK/dsq * (-2 sq_d)
     g = np.empty_like(theta)
-    wd = np.multiply(dC, s2, out=dC)  # in place (dC is not needed after): Wp (s2 dC + ss / rho^2 dCs)
+    wd = s2 * dC  # Wp (s2 dC + ss / rho^2 dCs), then in place (dC may be C itself: rbf)
     if two:
         wd += (ss / rho2) * dCs
     wd *= Wp
