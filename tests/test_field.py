@@ -184,3 +184,33 @@ def test_far_from_every_measured_pose_the_field_is_the_arm_trend() -> None:
     part = gp_part(q[far]).max(axis=1)  # the largest component of each pose (uncapped: 0.21, 0.78)
     assert np.median(part) < 0.02 and np.quantile(part, 0.9) < 0.2
     assert np.median(gp_part(q[fit_on[:200]]).max(axis=1)) > 0.2  # among the data the GP does work
+
+
+def test_the_fit_runs_blas_on_one_thread_and_gives_the_count_back(data, monkeypatch) -> None:
+    """The fit's own threads (trend folds, the two GP fits) each see one BLAS thread, whatever the
+    process had, and the process gets its count back (calib.blas)."""
+    from calib import blas
+
+    libs = blas._openblas()
+    if not libs:
+        pytest.skip("no OpenBLAS with a thread setter loaded")
+    before = [int(g()) for _, g in libs]
+    seen: list[list[int]] = []
+    fit_gp = field.fit_gp
+
+    def spy(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
+        seen.append([int(g()) for _, g in libs])
+        return fit_gp(*a, **k)
+
+    monkeypatch.setattr(field, "fit_gp", spy)
+    q, E, _, _ = data
+    try:
+        for s, _ in libs:
+            s(2)  # a multi-threaded BLAS, as a 2-core machine has by default
+        field.fit(q[:60], E[:60], "gp", fit_max=60)
+        after = [int(g()) for _, g in libs]
+    finally:
+        for (s, _), n in zip(libs, before, strict=True):
+            s(n)
+    assert len(seen) == 2 and all(n == 1 for s in seen for n in s)
+    assert after == [2] * len(libs)
