@@ -325,6 +325,17 @@ def _pairs(J: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return i, j, flat
 
 
+@lru_cache(maxsize=8)
+def _lower(J: int) -> np.ndarray:
+    """The strictly-lower pairs of _pairs(J) as a mask over the Fortran buffer: flat is increasing, so
+    buf[mask] walks the same elements in the same order, and a masked scatter / gather is about twice
+    as fast as an indexed one."""
+    mask = np.zeros(J * J, dtype=bool)
+    mask[_pairs(J)[2]] = True
+    mask.flags.writeable = False
+    return mask
+
+
 def _tri_inv(L: Array, nb: int = 128) -> Array:
     """Inverse of a lower-triangular L (Fortran order) by 2 x 2 blocks, [[A, 0], [B, D]]^-1 =
     [[A^-1, 0], [-D^-1 B A^-1, D^-1]], down to dtrtri at nb: the off-diagonal work is dtrmm (level-3,
@@ -367,7 +378,8 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
         Kp += ss * Cs
         diag += ss
     buf = np.empty(J * J)
-    buf[flat] = Kp
+    low = _lower(J)
+    buf[low] = Kp
     buf[:: J + 1] = diag
     K = buf.reshape(J, J, order="F")  # lower triangle filled; the upper is never read
     L, info = _dpotrf(K, lower=1, clean=0, overwrite_a=1)
@@ -378,7 +390,7 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     Kinv, _ = _dlauum(_tri_inv(L), lower=1, overwrite_c=1)  # lower triangle of L^-T L^-1 = K^-1
     W = _dsyrk(-1.0, A, beta=float(m), c=Kinv, lower=1, overwrite_c=1)  # m K^-1 - A A^T (lower)
     Wf = W.reshape(-1, order="F")
-    Wp, trW = Wf[flat], Wf[:: J + 1].sum()
+    Wp, trW = Wf[low], Wf[:: J + 1].sum()
     nll = 0.5 * np.sum(Y * A) + m * logdet + 0.5 * m * J * np.log(2 * np.pi)
     # d nll = 0.5 tr(W dK) = sum_lower W dK + 0.5 sum_diag W dK; dK/dlog ell_d = dK/dsq * (-2 sq_d)
     g = np.empty_like(theta)
