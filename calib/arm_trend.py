@@ -31,6 +31,7 @@ trend is its prior mean: universal kriging).
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -58,7 +59,10 @@ SELECT_MAX = 3000  # poses the model is chosen on (the choice needs no more; the
 MIN_GROUPS = 3  # fewer groups than this: the ridge and the model are chosen by GCV
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
 DF_MAX_FRACTION = 0.5
-THREADS = 2  # the cross-validation's eigendecompositions in parallel (a 2-core machine's)
+# threads of the cross-validation's eigendecompositions, group statistics and basis: the cores this
+# process may use (2 on a 2-core machine), BLAS on one thread meanwhile (calib.blas)
+_CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+THREADS = max(1, min(8, _CORES))
 # gravity directions of the torque columns, in the robot base: z first (upright or ceiling mount alone)
 GRAVITY_AXES = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 

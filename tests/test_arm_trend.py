@@ -236,3 +236,22 @@ def test_a_whole_turn_is_the_same_state_for_the_groups(ur10: RobotModel) -> None
     turned[::2, 0] += 2 * np.pi
     assert np.array_equal(arm_trend.groups_of(turned), g)
     assert np.array_equal(g[:50], g[300:])
+
+
+def test_the_fit_does_not_depend_on_its_threads(ur10: RobotModel, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The cross-validation's eigendecompositions, group statistics and basis chunks run in THREADS
+    threads: one thread or three (uneven chunks of poses), the same model, ridge and coefficients, bit
+    for bit (the choice on a subsample, then the fit on all: both paths)."""
+    c = synthetic.make_dense(ur10, 500, seed=4)
+    q = c.poses.q_rad
+    tab = calibrate.build_dense_table(c.poses, ur10, N=16)
+    v = fld.to_vec(fld.residuals(ur10.fk(q), c.poses.S, tab.X0, tab.Y0))
+    monkeypatch.setattr(arm_trend, "SELECT_MAX", 400)
+    fits = []
+    for threads in (1, 3):
+        monkeypatch.setattr(arm_trend, "THREADS", threads)
+        fits.append(arm_trend.fit(ur10, q, v, tab.X0))
+    a, b = fits
+    assert a.params() == b.params() and a.n_groups == 8
+    assert np.array_equal(a.beta, b.beta) and np.array_equal(a.cov, b.cov)
+    assert a.H_fit is not None and b.H_fit is not None and np.array_equal(a.H_fit, b.H_fit)
