@@ -102,29 +102,33 @@ class Clock:
 
 class Parts:
     """The field build's parts, timed by wrapping calib's functions: the arm trend (wall, CPU of the
-    process meanwhile) and the two GP fits (they run side by side: wall from the first start to the last
-    end, CPU the sum of the fitting threads' own)."""
+    process meanwhile, CPU of the calling thread alone: its serial part) and the two GP fits (they run
+    side by side: wall from the first start to the last end, CPU the sum of the fitting threads' own,
+    and each thread's)."""
 
     def __init__(self) -> None:
         self.trend = (0.0, 0.0)
+        self.trend_serial = 0.0
         self.gp_span: list[float] = []
         self.gp_cpu = 0.0
+        self.gp_each: list[float] = []
         self._orig = (arm_trend.fit, fld.fit_gp)
 
     def __enter__(self) -> Parts:
         trend_fit, fit_gp = self._orig
 
         def trend(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
-            c = Clock()
+            c, c0 = Clock(), time.thread_time()
             out = trend_fit(*a, **k)
-            self.trend = c.stop()
+            self.trend, self.trend_serial = c.stop(), time.thread_time() - c0
             return out
 
         def gp(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
             t0, c0 = time.perf_counter(), time.thread_time()
             out = fit_gp(*a, **k)
             self.gp_span += [t0, time.perf_counter()]
-            self.gp_cpu += time.thread_time() - c0
+            self.gp_each.append(time.thread_time() - c0)
+            self.gp_cpu += self.gp_each[-1]
             return out
 
         arm_trend.fit, fld.fit_gp = trend, gp
@@ -136,6 +140,13 @@ class Parts:
     def gp(self) -> tuple[float, float]:
         return (max(self.gp_span) - min(self.gp_span), self.gp_cpu) if self.gp_span else (0.0, 0.0)
 
+    def two_cores(self, build_cpu: float, threads: int = 2) -> float:
+        """A model of the build's wall time on `threads` free cores, from CPU times (a loaded machine's
+        wall says nothing of it): everything serial but the trend's threaded part (spread evenly) and the
+        GP fits (side by side: the longer one)."""
+        par = self.trend[1] - self.trend_serial
+        return build_cpu - par + par / threads - self.gp_cpu + max(self.gp_each, default=0.0)
+
 
 def wc(t: tuple[float, float]) -> str:
     return f"{t[0]:.2f} / {t[1]:.2f}"
@@ -146,8 +157,8 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
     t = Table(title="build, table size, load, correct (synthetic dense UR10 data); build times wall / CPU "
               "s (CPU: every thread; on a loaded machine quote CPU, on 2 free cores wall)",
               title_justify="left")
-    for col in ("poses", "corrector", "build", "of it table", "corrector", "trend", "GP fits", "save s",
-                "JSON + npz", "load ms", "correct 1 pose ms", "correct 200 poses s"):
+    for col in ("poses", "corrector", "build", "2 free cores (model)", "of it table", "corrector", "trend",
+                "GP fits", "save s", "JSON + npz", "load ms", "correct 1 pose ms", "correct 200 poses s"):
         t.add_column(col, justify="right")
     for J in sizes:
         d = synthetic.make_dense(model, J, seed=1)
@@ -174,7 +185,8 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
             t1, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S[0], model), 5)
             tm, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S, model), 2)
             dash = "–" if name == "nearest-local" else None
-            t.add_row(str(J), name, wc(build_t), wc(table_t), dash or wc(attach_t),
+            t.add_row(str(J), name, wc(build_t), f"{parts.two_cores(build_t[1]):.2f}", wc(table_t),
+                      dash or wc(attach_t),
                       "–" if parts.trend == (0.0, 0.0) else wc(parts.trend),
                       "–" if not parts.gp_span else wc(parts.gp()), f"{ts:.2f}", f"{size / 1e6:.1f} MB",
                       f"{tl * 1000:.0f}", f"{t1 * 1000:.1f}", f"{tm:.2f}")
@@ -187,7 +199,7 @@ def main() -> None:
     ap.add_argument("--scaling", type=int, nargs="+", metavar="POSES",
                     help="only the build / load / correct table, at these pose counts, the field alone")
     a = ap.parse_args()
-    con = Console(width=160)
+    con = Console(width=190)
     if a.scaling:
         con.print(scaling(a.scaling, ("field",)))
     else:
@@ -196,7 +208,9 @@ def main() -> None:
                   "95 % coverage 90-99 %")
         con.print(campaign_truth())
         con.print(scaling([1500] if a.quick else [1500, 12000]))
-    con.print("targets (12,000 poses): field build <= 2 s, load <= 100 ms, correct of 200 poses <= 0.3 s")
+    con.print("targets (12,000 poses): field build <= 2 s, load <= 100 ms, correct of 200 poses <= 0.3 s; "
+              "'2 free cores (model)': the build's CPU with the trend's threaded part halved and the two GP "
+              "fits side by side (the longer one), a model, not a measurement")
 
 
 if __name__ == "__main__":
