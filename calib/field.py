@@ -47,7 +47,7 @@ from scipy.linalg.lapack import dtrtri as _dtrtri
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
-from calib import arm_trend, rotations, se3
+from calib import arm_trend, blas, rotations, se3
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -289,14 +289,27 @@ def kernel(sq: Array, name: str) -> tuple[Array, Array]:
         c = np.exp(-0.5 * np.minimum(sq, 120.0))
         return c, c
     if name in ("matern32", "matern52"):
-        a = np.sqrt((3.0 if name == "matern32" else 5.0) * sq)  # sqrt(nu') r, one pass fewer than r then a
+        # sqrt(nu') r, one pass fewer than r then a; in place: the GP fit evaluates this on every pair of
+        # its poses at every step, where each temporary array costs as much as the arithmetic
+        a = np.multiply(sq, 3.0 if name == "matern32" else 5.0, out=np.empty(np.shape(sq)))
+        np.sqrt(a, out=a)
         # correlations below e^-60 are kept at that floor: far beyond double precision next to the unit
         # diagonal, and it keeps the products clear of subnormal numbers (each many times slower)
-        e = np.exp(-np.minimum(a, 60.0))
-        if name == "matern32":
-            return (1.0 + a) * e, 3.0 * e
-        b = (1.0 + a) * e
-        return b + (a * a / 3.0) * e, (5.0 / 3.0) * b
+        e = np.minimum(a, 60.0, out=np.empty_like(a))
+        np.exp(np.negative(e, out=e), out=e)
+        if name == "matern32":  # (1 + a) e, 3 e
+            a += 1.0
+            a *= e
+            e *= 3.0
+            return a, e
+        b = a + 1.0
+        b *= e  # (1 + a) e
+        a *= a
+        a /= 3.0
+        a *= e
+        a += b  # (1 + a + a^2 / 3) e
+        b *= 5.0 / 3.0
+        return a, b
     raise ValueError(f"unknown kernel '{name}' (choose from {', '.join(KERNELS)})")
 
 
@@ -310,6 +323,17 @@ def _pairs(J: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     for a in (i, j, flat):
         a.flags.writeable = False
     return i, j, flat
+
+
+@lru_cache(maxsize=8)
+def _lower(J: int) -> np.ndarray:
+    """The strictly-lower pairs of _pairs(J) as a mask over the Fortran buffer: flat is increasing, so
+    buf[mask] walks the same elements in the same order, and a masked scatter / gather is about twice
+    as fast as an indexed one."""
+    mask = np.zeros(J * J, dtype=bool)
+    mask[_pairs(J)[2]] = True
+    mask.flags.writeable = False
+    return mask
 
 
 def _tri_inv(L: Array, nb: int = 128) -> Array:
@@ -354,7 +378,8 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
         Kp += ss * Cs
         diag += ss
     buf = np.empty(J * J)
-    buf[flat] = Kp
+    low = _lower(J)
+    buf[low] = Kp
     buf[:: J + 1] = diag
     K = buf.reshape(J, J, order="F")  # lower triangle filled; the upper is never read
     L, info = _dpotrf(K, lower=1, clean=0, overwrite_a=1)
@@ -365,11 +390,14 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     Kinv, _ = _dlauum(_tri_inv(L), lower=1, overwrite_c=1)  # lower triangle of L^-T L^-1 = K^-1
     W = _dsyrk(-1.0, A, beta=float(m), c=Kinv, lower=1, overwrite_c=1)  # m K^-1 - A A^T (lower)
     Wf = W.reshape(-1, order="F")
-    Wp, trW = Wf[flat], Wf[:: J + 1].sum()
+    Wp, trW = Wf[low], Wf[:: J + 1].sum()
     nll = 0.5 * np.sum(Y * A) + m * logdet + 0.5 * m * J * np.log(2 * np.pi)
     # d nll = 0.5 tr(W dK) = sum_lower W dK + 0.5 sum_diag W dK; dK/dlog ell_d = dK/dsq * (-2 sq_d)
     g = np.empty_like(theta)
-    wd = Wp * (s2 * dC if not two else s2 * dC + (ss / rho2) * dCs)
+    wd = s2 * dC  # Wp (s2 dC + ss / rho^2 dCs), then in place (dC may be C itself: rbf)
+    if two:
+        wd += (ss / rho2) * dCs
+    wd *= Wp
     g[:n] = _dgemv(1.0, D0, wd, trans=1) * inv2  # D0 is 0 on the diagonal
     g[n] = s2 * (_ddot(Wp, C) + 0.5 * trW)
     g[n + 1] = 0.5 * sn2 * trW
@@ -425,6 +453,12 @@ def fit(
     q, E = np.asarray(q_rad, dtype=float), np.asarray(E, dtype=float)
     if len(q) < 4:
         raise ValueError(f"a residual field needs at least 4 measured poses, got {len(q)}")
+    with blas.single_thread():  # the build runs its own threads (see calib.blas)
+        return _fit(q, E, method, k, fit_max, seed, kern, arm, periodic)
+
+
+def _fit(q: Array, E: Array, method: str, k: int, fit_max: int, seed: int, kern: str,
+         arm: tuple[RobotModel, Array] | None, periodic: bool) -> ResidualField:
     trend = None
     if method == "gp" and arm is not None:
         trend = arm_trend.fit(arm[0], q, to_vec(E), arm[1])
