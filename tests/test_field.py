@@ -189,28 +189,24 @@ def test_far_from_every_measured_pose_the_field_is_the_arm_trend() -> None:
 def test_the_fit_runs_blas_on_one_thread_and_gives_the_count_back(data, monkeypatch) -> None:
     """The fit's own threads (trend folds, the two GP fits) each see one BLAS thread, whatever the
     process had, and the process gets its count back (calib.blas)."""
-    from calib import blas
+    from threadpoolctl import threadpool_info, threadpool_limits
 
-    libs = blas._openblas()
-    if not libs:
-        pytest.skip("no OpenBLAS with a thread setter loaded")
-    before = [int(g()) for _, g in libs]
+    def blas_threads() -> list[int]:
+        return [int(p["num_threads"]) for p in threadpool_info() if p["user_api"] == "blas"]
+
+    if not blas_threads():
+        pytest.skip("no BLAS that threadpoolctl can control")
     seen: list[list[int]] = []
     fit_gp = field.fit_gp
 
     def spy(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
-        seen.append([int(g()) for _, g in libs])
+        seen.append(blas_threads())
         return fit_gp(*a, **k)
 
     monkeypatch.setattr(field, "fit_gp", spy)
     q, E, _, _ = data
-    try:
-        for s, _ in libs:
-            s(2)  # a multi-threaded BLAS, as a 2-core machine has by default
+    with threadpool_limits(limits=2, user_api="blas"):  # a multi-threaded BLAS, as a 2-core machine has
         field.fit(q[:60], E[:60], "gp", fit_max=60)
-        after = [int(g()) for _, g in libs]
-    finally:
-        for (s, _), n in zip(libs, before, strict=True):
-            s(n)
+        after = blas_threads()
     assert len(seen) == 2 and all(n == 1 for s in seen for n in s)
-    assert after == [2] * len(libs)
+    assert after == [2] * len(after)
