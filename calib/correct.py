@@ -100,6 +100,12 @@ def _prepare(table: CalibrationTable) -> _Prepared:
     return prep
 
 
+def _trace_products(R: Array, R_t: Array) -> Array:
+    """tr(R_k^T R_m) for every pair (M, K): one matrix product of the flattened rotations (einsum's
+    generic loop took ~0.06 s of a 200-pose correction against a 1,000-entry table)."""
+    return np.asarray(R.reshape(len(R), 9) @ R_t.reshape(len(R_t), 9).T)
+
+
 def _cartesian_cost(prep: _Prepared, T: Array, orient_weight_mm_per_rad: float) -> tuple[Array, Array]:
     """Squared distances (M, K) of the poses to every target, and the cost used for the choice."""
     p = T[:, :3, 3] - prep.centre
@@ -107,7 +113,7 @@ def _cartesian_cost(prep: _Prepared, T: Array, orient_weight_mm_per_rad: float) 
     if not orient_weight_mm_per_rad:
         return d2, d2
     # angle between orientations from tr(R_k^T R) = sum of elementwise products
-    c = (np.einsum("mij,kij->mk", T[:, :3, :3], prep.R_t) - 1.0) / 2.0
+    c = (_trace_products(T[:, :3, :3], prep.R_t) - 1.0) / 2.0
     ang = np.arccos(np.clip(c, -1.0, 1.0))
     return d2, (np.sqrt(d2) + orient_weight_mm_per_rad * ang) ** 2
 
@@ -171,7 +177,7 @@ def _seed_entry(prep: _Prepared, T: Array) -> np.ndarray | None:
     if not prep.usable.any():
         return None
     d2, _ = _cartesian_cost(prep, T, 0.0)
-    c = (np.einsum("mij,kij->mk", T[:, :3, :3], prep.R_t) - 1.0) / 2.0
+    c = (_trace_products(T[:, :3, :3], prep.R_t) - 1.0) / 2.0
     cost = np.sqrt(d2) + SEED_ORIENT_MM_PER_RAD * np.arccos(np.clip(c, -1.0, 1.0))
     return np.asarray(np.argmin(cost + prep.unusable_inf, axis=1))
 
