@@ -48,6 +48,7 @@ from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
 from calib import arm_trend, blas, rotations, se3
+from calib.errors import DataError, InputError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -167,7 +168,7 @@ class ResidualField:
         """Inverse of params() with the arrays; a field with a trend needs it (calib.correctors rebuilds it
         from the table's coefficients and the robot model)."""
         if p.get("trend") is not None and trend is None:
-            raise ValueError("this residual field has an arm trend: its coefficients and the robot model "
+            raise InputError("this residual field has an arm trend: its coefficients and the robot model "
                              "are needed")
         gt, gr = p.get("gp_translation"), p.get("gp_rotation")
         return cls(np.asarray(q_rad, dtype=float), np.asarray(v, dtype=float),
@@ -192,7 +193,7 @@ class ResidualField:
             pv, rv = np.full(M, np.nan), np.full(M, np.nan)
         else:
             if self.gp_t is None or self.gp_r is None:
-                raise ValueError("a gp residual field needs both groups' hyper-parameters")
+                raise InputError("a gp residual field needs both groups' hyper-parameters")
             vt, pv = self._gp(q, self.gp_t, 0, ex)
             vr, rv = self._gp(q, self.gp_r, 3, ex)
         Rr = self.base_R @ se3.exp_so3(vr)
@@ -310,7 +311,7 @@ def kernel(sq: Array, name: str) -> tuple[Array, Array]:
         a += b  # (1 + a + a^2 / 3) e
         b *= 5.0 / 3.0
         return a, b
-    raise ValueError(f"unknown kernel '{name}' (choose from {', '.join(KERNELS)})")
+    raise InputError(f"unknown kernel '{name}' (choose from {', '.join(KERNELS)})")
 
 
 @lru_cache(maxsize=8)
@@ -449,10 +450,10 @@ def fit(
     """A residual field from measured joints (J, n) and residual transforms E (J, 4, 4); arm = (robot
     model, X_0): the GP's prior mean is the arm trend fitted on the same poses."""
     if method not in METHODS:
-        raise ValueError(f"unknown field method '{method}' (choose from {', '.join(METHODS)})")
+        raise InputError(f"unknown field method '{method}' (choose from {', '.join(METHODS)})")
     q, E = np.asarray(q_rad, dtype=float), np.asarray(E, dtype=float)
     if len(q) < 4:
-        raise ValueError(f"a residual field needs at least 4 measured poses, got {len(q)}")
+        raise DataError(f"a residual field needs at least 4 measured poses, got {len(q)}")
     with blas.single_thread():  # the build runs its own threads (see calib.blas)
         return _fit(q, E, method, k, fit_max, seed, kern, arm, periodic)
 
