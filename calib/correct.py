@@ -270,8 +270,8 @@ def _local_predictions(c: Correction, table: CalibrationTable, state: correctors
                                            state.field_gp.predict(qn))
     else:
         pl, el = em_l.predict(np.abs(qn - table.q_centre_rad[k]).sum(-1))
-    pg, eg, bg, beg = em_g.output(*em_g.predict(near))
-    pl, el, bl, bel = em_l.output(pl, el)
+    pg, eg, bg, beg = em_g.output(*em_g.predict(near), near)
+    pl, el, bl, bel = em_l.output(pl, el, near)
     lead = np.shape(c.entry)
     c.p_pred_mm = np.where(fb, pg, pl).reshape(lead)
     c.eta_pred_rad = np.where(fb, eg, el).reshape(lead)
@@ -306,7 +306,8 @@ def _correct_state(table: CalibrationTable, state: correctors.Fitted, name: str,
     varies = registry.get(name).varies
     fb = np.asarray(~ok if varies else np.zeros(M, dtype=bool))
     glob = state.error_models[registry.GLOBAL]
-    p_pred, eta_pred, bound, bound_eta = glob.output(*glob.predict(state.region.nearest(q)))
+    near = state.region.nearest(q)
+    p_pred, eta_pred, bound, bound_eta = glob.output(*glob.predict(near), near)
     if varies and ok.any():
         idx = np.flatnonzero(ok)
         qi = q[idx]

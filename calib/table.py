@@ -559,9 +559,18 @@ class _Validator(DocChecker):
             raise self.fail(f"{p}.from_variance", "must be true or false")
         if not isinstance(m.get("from_field", False), bool):
             raise self.fail(f"{p}.from_field", "must be true or false")
-        for k in ("cap_p_mm", "cap_eta_rad", "d_max_rad", "c50_p", "c50_eta"):
+        for k in ("cap_p_mm", "cap_eta_rad", "d_max_rad", "c50_p", "c50_eta", "snr_p", "snr_eta"):
             if m.get(k) is not None:
                 self.num(m[k], f"{p}.{k}", 1e12, lo=0.0)
+        if m.get("by_distance") is not None:  # the factors by distance (calib.correctors.error_model)
+            bd, f = self.obj(m["by_distance"], f"{p}.by_distance"), f"{p}.by_distance"
+            d = self.key(bd, "d_rad", f)
+            n = len(d) if isinstance(d, list) and d else 0
+            if not n:
+                raise self.fail(f"{f}.d_rad", "must be a non-empty list of numbers")
+            for k in ("d_rad", "c50_p", "c95_p", "c50_eta", "c95_eta"):
+                if (self.vec(self.key(bd, k, f), n, f"{f}.{k}", 1e12) < 0).any():
+                    raise self.fail(f"{f}.{k}", "must not be negative")
 
     def inline_arrays(self, x: object, n: int, P: int = 0) -> dict[str, Array]:
         d = self.obj(x, "inline_arrays")

@@ -183,13 +183,9 @@ def test_default_table_correct_predicts_error_and_bounds(tmp_path: Path, capsys,
     assert len(shown) == len(ti) and all(len(r.split()) == 6 for r in shown)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 18 item 5 open: nearest-local's and field-idw's predicted "
-                   "errors use the GP field when field or auto is evaluated beside them; fitting it for them "
-                   "alone costs 2.5-4 s CPU on a small campaign (bad-input suite's 10 s hang limit), and "
-                   "never using it drops their campaign coverage from 97-100 % to 40-63 %")
 def test_a_correctors_coverage_does_not_depend_on_the_others(ur10) -> None:
-    """item 5: nearest-local's (and field-idw's) figures are the same alone as with every corrector (the
-    GP field fitted for field and auto beside them)."""
+    """item 4: nearest-local's (and field-idw's) figures are the same alone as with every corrector (the
+    GP field, whose disagreement with them is their predicted error, is fitted for them too)."""
     c = synthetic.make_campaign(ur10, n_targets=5, n_fiducials=9, seed=1)
     sol = calibrate.solve_campaign(c.poses, ur10, c.plate)
     every = campaign_holdout(sol, model=ur10).to_dict(per_pose=True)

@@ -23,6 +23,7 @@ from calib.kinematics import RobotModel
 from calib.se3 import Array
 
 if TYPE_CHECKING:
+    from calib.correctors.group_cv import FarCV
     from calib.correctors.state import Fitted
     from calib.fileio import DocChecker
 
@@ -87,6 +88,7 @@ class CVData:
     sol: calibrate.CampaignSolution | None = None
     train: np.ndarray | None = None
     models: dict[str, ErrorModel] = field(default_factory=dict)
+    far: FarCV | None = None  # the far cross-validation (whole groups left out), None: too few groups
 
     @property
     def R_cv(self) -> Array:
@@ -189,9 +191,10 @@ def errors(R: Array, S: Array, X: Array, Y: Array) -> tuple[Array, Array]:
 
 
 def pose_errors(eta: Array, p: Array, pred_p: Array, pred_eta: Array, em: ErrorModel, fallback: Array,
-                in_region: Array) -> PoseErrors:
-    """PoseErrors from achieved errors and raw predictions, reported through the error model."""
-    pp, pe, bp, be = em.output(pred_p, pred_eta)
+                in_region: Array, near: Array | None = None) -> PoseErrors:
+    """PoseErrors from achieved errors and raw predictions, reported through the error model (near: the
+    poses' distance to the nearest training pose, for factors by distance)."""
+    pp, pe, bp, be = em.output(pred_p, pred_eta, near)
     return PoseErrors(eta, p, pe, pp, bp, be, np.asarray(fallback, dtype=bool),
                       np.asarray(in_region, dtype=bool))
 
@@ -208,15 +211,27 @@ def local_vs_field(R: Array, Xl: Array, Yl: Array, X0: Array, Y0: Array, gp: fld
     return np.sqrt(p**2 + gp.pos_var_mm2), np.sqrt(e**2 + gp.rot_var_rad2)
 
 
-def component_fallback(E: Array, out: Output, out_global: Output) -> tuple[Array, Output, np.ndarray]:
+def residual_size(E: Array) -> tuple[Array, Array]:
+    """The size of residuals E (M, 4, 4): translation norm (mm: the global calibration's p where E is
+    the truth) and rotation angle (rad, its eta)."""
+    Ea = np.asarray(E, dtype=float)
+    return np.linalg.norm(Ea[:, :3, 3], axis=-1), np.linalg.norm(se3.rotvec_of(Ea[:, :3, :3]), axis=-1)
+
+
+def component_fallback(E: Array, out: Output, out_global: Output, snr: tuple[float, float] = (0.0, 0.0)
+                       ) -> tuple[Array, Output, np.ndarray]:
     """The field's residual E (M, 4, 4) with each component that it predicts worse than the global
     calibration does dropped: its rotation where its predicted eta exceeds the global one's, its
     translation where its predicted p does (the plate's origin does not move with E's rotation, so the
     two are independent). Far from the data the field's rotation is an extrapolation of the trend that
     is worse than none at a third of such poses; its own variance says where. out, out_global: (predicted
     p, predicted eta, bound p, bound eta); returns E, the reported figures and whether any component
-    fell back (n_fallback)."""
-    fb_p, fb_e = out[0] > out_global[0], out[1] > out_global[1]
+    fell back (n_fallback). snr (p, eta): a component also falls back where the residual it predicts is
+    smaller than snr times its predicted error: there correcting is as likely to hurt as to help (the
+    global calibration's error is that residual's size)."""
+    size_p, size_e = residual_size(E)
+    fb_p = (out[0] > out_global[0]) | (size_p < snr[0] * out[0])
+    fb_e = (out[1] > out_global[1]) | (size_e < snr[1] * out[1])
     Ea = np.array(E, dtype=float)
     Ea[fb_e, :3, :3] = np.eye(3)
     Ea[fb_p, :3, 3] = 0.0

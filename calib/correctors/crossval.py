@@ -11,6 +11,7 @@ from calib import field as fld
 from calib.correctors.base import CVData, Fields, Pair
 from calib.correctors.coverage import PoseErrors
 from calib.correctors.error_model import ErrorModel
+from calib.correctors.group_cv import far_cv
 from calib.correctors.region import Region, nearest_excluding
 from calib.correctors.registry import REGISTRY
 from calib.se3 import Array
@@ -43,14 +44,15 @@ def cross_validate_dense(
     """Cross-validated errors of every corrector on training poses (dense data) and their error models.
 
     CV poses are a random subset; each is predicted without itself: global refitted without the CV
-    poses, nearest-local from its N nearest other poses, fields leave-one-out."""
+    poses, nearest-local from its N nearest other poses, fields leave-one-out; and the far
+    cross-validation (calib.correctors.group_cv) leaves whole groups out."""
     cv = cv_subset(len(q), seed, cv_max)
     reg = Region.of(q)
     near = nearest_excluding(q, cv)
     E_fit = fld.residuals(R, S, g.X, g.Y)
     gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
     data = CVData("dense", q, R, S, cv, Pair(g.X, g.Y), fields, reg, near, reg.inside(near), E_fit, gp_pred,
-                  N=N, solver=solver)
+                  N=N, solver=solver, far=far_cv(q, E_fit, fields.gp, seed=seed))
     return _run(data, parts or {})
 
 
@@ -68,7 +70,8 @@ def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, 
     E_fit = fld.residuals(R[train], S[train], g.X, g.Y)
     gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
     data = CVData("campaign", q[train], R[train], S[train], cv, Pair(g.X, g.Y), fields, reg, near,
-                  reg.inside(near), E_fit, gp_pred, sol=sol, train=train)
+                  reg.inside(near), E_fit, gp_pred, sol=sol, train=train,
+                  far=far_cv(q[train], E_fit, fields.gp, seed=seed))
     return _run(data, parts or {})
 
 

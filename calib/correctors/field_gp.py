@@ -6,6 +6,7 @@ each component (rotation, translation) it predicts worse than the global calibra
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
@@ -20,9 +21,10 @@ from calib.correctors.base import (
     HeldOutData,
     component_fallback,
     errors,
+    residual_size,
 )
 from calib.correctors.coverage import PoseErrors
-from calib.correctors.error_model import ErrorModel, fit_error_model
+from calib.correctors.error_model import ErrorModel, fit_error_model, with_distance
 from calib.fileio import DocChecker
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -38,23 +40,36 @@ class FieldGP(FieldBased):
     uses_entries: ClassVar[bool] = False
 
     def cross_validate(self, data: CVData, part: object | None) -> PoseErrors:
-        """The bound factors are fitted on the field's own errors; the figures are those of what it
-        returns (after the component fallback)."""
+        """The bound factors are fitted on the field's own errors, by distance with the far
+        cross-validation; the fallback's signal-to-noise rule on both; the figures are those of what it
+        returns (after the component fallback) at the ordinary CV poses."""
         pr, g = data.gp_pred, data.g
         assert pr is not None
         ef, pf = errors(data.R_cv, data.S_cv, g.X @ pr.E, g.Y)
         pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
         data.models[self.name] = em = fit_error_model(data.near, pf, ef, pp, pe)
         glob = data.models["global"]
-        E, o, fb = component_fallback(pr.E, em.output(pp, pe), glob.output(*glob.predict(data.near)))
+        sets: list[tuple[Array | np.ndarray, ...]] = [(pr.E, data.near, data.cv, ef, pf, pp, pe)]
+        far = data.far
+        if far is not None and far.gp is not None:
+            fp = far.gp
+            eff, pff = errors(data.R[far.idx], data.S[far.idx], g.X @ fp.E, g.Y)
+            ppf, pef = np.sqrt(fp.pos_var_mm2), np.sqrt(fp.rot_var_rad2)
+            sets += [(fp.E[m], far.near[m], far.idx[m], eff[m], pff[m], ppf[m], pef[m]) for m in far.sets()]
+            with_distance(em, [(data.near, pf, ef, pp, pe)]
+                          + [(far.near[m], pff[m], eff[m], ppf[m], pef[m]) for m in far.sets()])
+            em.snr_p, em.snr_eta = choose_snr(sets, em, glob, data)
+        og = glob.output(*glob.predict(data.near), data.near)
+        E, o, fb = component_fallback(pr.E, em.output(pp, pe, data.near), og, (em.snr_p, em.snr_eta))
         ef, pf = errors(data.R_cv, data.S_cv, g.X @ E, g.Y)
         return PoseErrors(ef, pf, o[1], o[0], o[2], o[3], fb, np.asarray(data.inside, dtype=bool))
 
     def judge(self, data: HeldOutData) -> PoseErrors:
-        pr, glob = data.preds["gp"], data.models["global"]
+        pr, glob, em = data.preds["gp"], data.models["global"], data.models[self.name]
         pp, pe = np.sqrt(pr.pos_var_mm2), np.sqrt(pr.rot_var_rad2)
-        E, out, fb = component_fallback(pr.E, data.models[self.name].output(pp, pe),
-                                        glob.output(*glob.predict(data.near)))
+        d = pr.nearest_rad
+        og = glob.output(*glob.predict(data.near), data.near)
+        E, out, fb = component_fallback(pr.E, em.output(pp, pe, d), og, (em.snr_p, em.snr_eta))
         ef, pf = errors(data.R, data.S, data.g.X @ E, data.g.Y)
         return PoseErrors(ef, pf, out[1], out[0], out[2], out[3], fb, np.asarray(data.inside, dtype=bool))
 
@@ -66,10 +81,36 @@ class FieldGP(FieldBased):
     def at(self, state: Fitted, q: Array, model: RobotModel | None) -> AtJoints:
         """With the per-component fallback to the global calibration (component_fallback)."""
         Xq, pp, pe, near = self.raw(state, q, model)
-        out = state.error_models.get(self.name, ErrorModel()).output(pp, pe)
+        em = state.error_models.get(self.name, ErrorModel())
+        out = em.output(pp, pe, near)
         glob = state.error_models["global"]
-        E, out, fb = component_fallback(se3.inv(state.X0) @ Xq, out, glob.output(*glob.predict(near)))
+        E, out, fb = component_fallback(se3.inv(state.X0) @ Xq, out, glob.output(*glob.predict(near), near),
+                                        (em.snr_p, em.snr_eta))
         return AtJoints(state.X0 @ E, state.Y0, out, fb)
 
     def validate(self, v: DocChecker, correctors: dict[str, object], n: int) -> None:
         fields.check_params(v, correctors, "gp", n)
+
+
+SNR_GRID = np.arange(0.0, 3.01, 0.25)
+WORSE_MAX = 0.025  # share of CV poses (each CV apart) a component may leave worse than global
+
+
+def choose_snr(sets: Sequence[tuple[Array | np.ndarray, ...]], em: ErrorModel, glob: ErrorModel, data: CVData
+               ) -> tuple[float, float]:
+    """The smallest signal-to-noise thresholds (p, eta; SNR_GRID) for which, in the ordinary and in the
+    far cross-validation each, at most WORSE_MAX of the poses are left worse than the global
+    calibration in that component (component_fallback's rule with them)."""
+    out: list[float] = []
+    for comp in (0, 1):  # p, eta
+        ok = np.ones(len(SNR_GRID), dtype=bool)
+        for E, d, idx, e_f, p_f, pp, pe in sets:
+            eg, pg = errors(data.R[idx], data.S[idx], data.g.X, data.g.Y)
+            o, og = em.output(pp, pe, d), glob.output(*glob.predict(d), d)
+            size = residual_size(E)[comp]
+            mine, ref = (p_f, pg) if comp == 0 else (e_f, eg)
+            base = o[comp] > og[comp]
+            fb = base[None, :] | (size[None, :] < SNR_GRID[:, None] * o[comp][None, :])
+            ok &= np.mean(~fb & (mine > ref)[None, :], axis=1) <= WORSE_MAX
+        out.append(float(SNR_GRID[np.argmax(ok)]) if ok.any() else float(SNR_GRID[-1]))
+    return out[0], out[1]

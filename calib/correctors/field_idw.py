@@ -22,7 +22,7 @@ from calib.correctors.base import (
     pose_errors,
 )
 from calib.correctors.coverage import PoseErrors
-from calib.correctors.error_model import ErrorModel, calibrated, fit_error_model
+from calib.correctors.error_model import ErrorModel, calibrated, fit_error_model, with_distance
 from calib.fileio import DocChecker
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -45,11 +45,22 @@ class FieldIDW(FieldBased):
         if data.gp_pred is not None:
             pp, pe = local_vs_field(data.R_cv, g.X @ pr.E, g.Y, g.X, g.Y, data.gp_pred)
             em = calibrated(ErrorModel(from_field=True), pf, ef, pp, pe)
+            f = data.far
+            if f is not None and f.gp is not None:  # factors by distance on both CVs
+                Ef = np.empty((len(f.idx), 4, 4))
+                for grp in np.unique(f.group):
+                    sel, keep = np.flatnonzero(f.group == grp), f.kept(int(grp))
+                    Ef[sel] = fld.fit(data.q[keep], data.E_fit[keep], "idw").predict(data.q[f.idx[sel]]).E
+                Rf, Sf = data.R[f.idx], data.S[f.idx]
+                eff, pff = errors(Rf, Sf, g.X @ Ef, g.Y)
+                ppf, pef = local_vs_field(Rf, g.X @ Ef, g.Y, g.X, g.Y, f.gp)
+                with_distance(em, [(data.near, pf, ef, pp, pe)]
+                              + [(f.near[m], pff[m], eff[m], ppf[m], pef[m]) for m in f.sets()])
         else:
             em = fit_error_model(data.near, pf, ef, cap=data.models["global"])
             pp, pe = em.predict(data.near)
         data.models[self.name] = em
-        return pose_errors(ef, pf, pp, pe, em, np.zeros(len(data.cv)), data.inside)
+        return pose_errors(ef, pf, pp, pe, em, np.zeros(len(data.cv)), data.inside, data.near)
 
     def judge(self, data: HeldOutData) -> PoseErrors:
         g, em, pr = data.g, data.models[self.name], data.preds["idw"]
@@ -58,7 +69,7 @@ class FieldIDW(FieldBased):
             pp, pe = local_vs_field(data.R, g.X @ pr.E, g.Y, g.X, g.Y, data.preds["gp"])
         else:
             pp, pe = em.predict(pr.nearest_rad)
-        return pose_errors(ef, pf, pp, pe, em, np.zeros(len(data.q)), data.inside)
+        return pose_errors(ef, pf, pp, pe, em, np.zeros(len(data.q)), data.inside, pr.nearest_rad)
 
     def raw(self, state: Fitted, q: Array, model: RobotModel | None) -> tuple[Array, Array, Array, Array]:
         """model: the robot's, for an error model judged against the GP field (from_field)."""
@@ -73,9 +84,9 @@ class FieldIDW(FieldBased):
         return Xq, pp, pe, pr.nearest_rad
 
     def at(self, state: Fitted, q: Array, model: RobotModel | None) -> AtJoints:
-        Xq, pp, pe, _ = self.raw(state, q, model)
+        Xq, pp, pe, near = self.raw(state, q, model)
         em = state.error_models.get(self.name, ErrorModel())
-        return AtJoints(Xq, state.Y0, em.output(pp, pe), np.zeros(len(Xq), dtype=bool))
+        return AtJoints(Xq, state.Y0, em.output(pp, pe, near), np.zeros(len(Xq), dtype=bool))
 
     def validate(self, v: DocChecker, correctors: dict[str, object], n: int) -> None:
         fields.check_params(v, correctors, "idw", n)

@@ -11,7 +11,7 @@ import numpy as np
 from calib import calibrate
 from calib.correctors.base import AtJoints, CVData, FieldName, HeldOutData, NoPart, Pair, errors, pose_errors
 from calib.correctors.coverage import PoseErrors
-from calib.correctors.error_model import global_model
+from calib.correctors.error_model import global_model, with_distance
 from calib.fileio import DocChecker
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -37,18 +37,24 @@ class Global(NoPart):
                 g = Pair(he.X, he.Y)
         eg, pg = errors(data.R_cv, data.S_cv, g.X, g.Y)
         data.models[self.name] = em = global_model(data.near, pg, eg, data.region.max_rad)
+        if data.far is not None:  # its errors far from the data are larger (a pose's own residual)
+            f = data.far
+            egf, pgf = errors(data.R[f.idx], data.S[f.idx], data.g.X, data.g.Y)
+            with_distance(em, [(data.near, pg, eg, *em.predict(data.near))]
+                          + [(f.near[m], pgf[m], egf[m], *em.predict(f.near[m])) for m in f.sets()])
         return pose_errors(eg, pg, *em.predict(data.near), em, np.zeros(len(data.cv)),
-                           data.region.inside(data.near))
+                           data.region.inside(data.near), data.near)
 
     def judge(self, data: HeldOutData) -> PoseErrors:
         eg, pg = errors(data.R, data.S, data.g.X, data.g.Y)
         em = data.models[self.name]
-        return pose_errors(eg, pg, *em.predict(data.near), em, np.zeros(len(data.q)), data.inside)
+        return pose_errors(eg, pg, *em.predict(data.near), em, np.zeros(len(data.q)), data.inside, data.near)
 
     def at(self, state: Fitted, q: Array, model: RobotModel | None) -> AtJoints:
         em = state.error_models[self.name]
         X = np.broadcast_to(state.X0, (len(q), 4, 4))
-        return AtJoints(X, state.Y0, em.output(*em.predict(state.region.nearest(q))),
+        near = state.region.nearest(q)
+        return AtJoints(X, state.Y0, em.output(*em.predict(near), near),
                         np.zeros(len(q), dtype=bool))
 
     def validate(self, v: DocChecker, correctors: dict[str, object], n: int) -> None:

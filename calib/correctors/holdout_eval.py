@@ -17,7 +17,7 @@ from calib.correctors.error_model import ErrorModel
 from calib.correctors.fields import fit_fields
 from calib.correctors.nearest_local import centre_distance
 from calib.correctors.region import Region
-from calib.correctors.registry import REGISTRY, choices
+from calib.correctors.registry import GLOBAL, REGISTRY, choices
 from calib.errors import DataError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -42,8 +42,10 @@ class CorrectorHoldout:
 
 
 def needs_gp(names: tuple[str, ...]) -> bool:
-    """Whether the GP field is fitted for these correctors (auto: for every one)."""
-    return auto_.NAME in names or any("gp" in REGISTRY[n].needs for n in names if n in REGISTRY)
+    """Whether the GP field is fitted for these correctors: for any but the global calibration (the
+    others' predicted errors are their disagreement with it), so that a corrector's figures do not
+    depend on which others are evaluated beside it."""
+    return any(n != GLOBAL for n in names)
 
 
 def fit_parts(data: FitData) -> dict[str, object]:

@@ -24,7 +24,7 @@ from calib.correctors.base import (
     pose_errors,
 )
 from calib.correctors.coverage import PoseErrors
-from calib.correctors.error_model import ErrorModel, calibrated, fit_error_model
+from calib.correctors.error_model import ErrorModel, calibrated, fit_error_model, with_distance
 from calib.fileio import DocChecker
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -86,8 +86,15 @@ class NearestLocal(NoPart):
         if data.gp_pred is not None:
             pred = local_vs_field(data.R_cv, Xl, Yl, g.X, g.Y, data.gp_pred)
             em, pp, pe = _from_field(el, pl, pred, deg, glob, data.near)
+            far = _far(data) if data.kind == "dense" else None
+            if far is not None and data.far is not None:  # factors by distance (non-degenerate poses)
+                sets = [(data.near[ok], pl[ok], el[ok], pred[0][ok], pred[1][ok])]
+                for m in data.far.sets():
+                    k = m & ~far[4]
+                    sets.append((far[0][k], far[1][k], far[2][k], far[3][0][k], far[3][1][k]))
+                with_distance(em, sets)
         data.models[self.name] = em
-        return pose_errors(el, pl, pp, pe, em, deg, data.region.inside(data.near))
+        return pose_errors(el, pl, pp, pe, em, deg, data.region.inside(data.near), data.near)
 
     def judge(self, data: HeldOutData) -> PoseErrors:
         g, em = data.g, data.models[self.name]
@@ -98,9 +105,14 @@ class NearestLocal(NoPart):
             pp, pe = local_vs_field(data.R, Xl, Yl, g.X, g.Y, data.preds["gp"])
         else:
             pp, pe = em.predict(data.dth)
-        gpp, gpe = data.models["global"].predict(data.near)
-        return pose_errors(el, pl, np.where(data.deg, gpp, pp), np.where(data.deg, gpe, pe), em, data.deg,
-                           data.inside)
+        glob = data.models["global"]
+        gpp, gpe = glob.predict(data.near)
+        out = pose_errors(el, pl, pp, pe, em, data.deg, data.inside, data.near)
+        og = glob.output(gpp, gpe, data.near)  # a fallback is predicted as global
+        for a, b in ((out.p_pred_mm, og[0]), (out.eta_pred_rad, og[1]), (out.bound95_p_mm, og[2]),
+                     (out.bound95_eta_rad, og[3])):
+            a[data.deg] = b[data.deg]
+        return out
 
     def at(self, state: Fitted, q: Array, model: RobotModel | None) -> AtJoints:
         raise TypeError("nearest-local corrects through the table's entries (calib.correct)")
@@ -118,3 +130,30 @@ def _from_field(el: Array, pl: Array, pred: tuple[Array, Array], deg: np.ndarray
     em = calibrated(ErrorModel(from_field=True), pl[ok], el[ok], pp[ok], pe[ok])
     gp_, ge = glob.predict(near)
     return em, np.where(deg, gp_, pp), np.where(deg, ge, pe)
+
+
+def _far(data: CVData) -> tuple[Array, Array, Array, tuple[Array, Array], np.ndarray] | None:
+    """The far cross-validation of dense data: each left-out group's poses from their N nearest poses
+    outside the group; (distance to the nearest such pose, p, eta, raw predictions from the GP field
+    without the group, degenerate)."""
+    f = data.far
+    if f is None or f.gp is None:
+        return None
+    p, eta = np.empty(len(f.idx)), np.empty(len(f.idx))
+    X, Y = np.empty((len(f.idx), 4, 4)), np.empty((len(f.idx), 4, 4))
+    deg = np.zeros(len(f.idx), dtype=bool)
+    for grp in np.unique(f.group):
+        sel = np.flatnonzero(f.group == grp)
+        keep = f.kept(int(grp))
+        if len(keep) < data.N:
+            deg[sel] = True
+            X[sel], Y[sel] = data.g.X, data.g.Y
+            continue
+        he, _ = calibrate.dense_local(data.R, data.S, data.q, f.idx[sel], data.N, candidates=keep,
+                                      solver=data.solver)
+        X[sel], Y[sel], deg[sel] = he.X, he.Y, np.asarray(he.degenerate, dtype=bool)
+    X = np.where(deg[:, None, None], data.g.X, X)
+    Y = np.where(deg[:, None, None], data.g.Y, Y)
+    eta, p = errors(data.R[f.idx], data.S[f.idx], X, Y)
+    pred = local_vs_field(data.R[f.idx], X, Y, data.g.X, data.g.Y, f.gp)
+    return f.near, p, eta, pred, deg

@@ -1,0 +1,119 @@
+"""The far cross-validation: whole groups of training poses left out (calib.arm_trend.groups_of: k-means
+blocks of (sin q, cos q), a target with its fiducials or a pose with its repeats kept whole), each
+group's poses predicted from the others. Leaving one pose out only ever asks about a query next to the
+data; a left-out block's poses are 20-100 deg from the rest (series B), where test poses far from the
+data are too. The error models' factors as functions of that distance and the fallback rule are
+fitted on this and the ordinary cross-validation together."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from calib import arm_trend, se3
+from calib import field as fld
+from calib.se3 import Array
+
+PER_GROUP = 40  # poses predicted per left-out group (the figures need no more; the cost is per pose)
+MIN_KEEP = 8  # a group leaving fewer poses than this is not left out
+
+
+@dataclass
+class FarCV:
+    """Far cross-validation at poses idx (indices among the CV data's poses q): group (their fold),
+    keep (each fold's predicting poses), near (the Eq.-10 distance to the nearest of them) and the GP
+    field's prediction from them (None without the GP)."""
+
+    idx: np.ndarray
+    group: np.ndarray
+    keep: list[np.ndarray]
+    near: Array
+    gp: fld.FieldPrediction | None
+    isolated: np.ndarray  # (len(idx),) the pose is of the isolated fold
+
+    def sets(self) -> list[np.ndarray]:
+        """Masks of idx: the left-out groups' poses, the isolated fold's (two kinds of far query)."""
+        return [m for m in (~self.isolated, self.isolated) if m.any()]
+
+    def kept(self, g: int) -> np.ndarray:
+        """Indices of the poses fold g predicts from."""
+        return self.keep[g]
+
+
+ISOLATED = 1 / 8  # share of the poses, the most isolated ones, left out together as one more fold
+
+
+def far_cv(q: Array, E_fit: Array, gp: fld.ResidualField | None, *, seed: int = 0,
+           per_group: int = PER_GROUP) -> FarCV | None:
+    """Every group left out in turn, and the most isolated poses (largest distance to their nearest
+    other pose: where the arm trend extrapolates, as at a test pose far from every measured one) left
+    out together; None: fewer than 2 groups. The GP field's hyper-parameters kept, its arm trend
+    refitted without the fold, its interpolation over the other poses only."""
+    q = np.asarray(q, dtype=float)
+    labels = arm_trend.groups_of(q, seed=seed)
+    G = int(labels.max()) + 1 if len(labels) else 0
+    if G < 2:
+        return None
+    rng = np.random.default_rng(seed)
+    iso = np.argsort(cKDTree(q).query(q, k=2, p=1)[0][:, 1])[-max(1, int(ISOLATED * len(q))):]
+    folds = [np.flatnonzero(labels == g) for g in range(G)] + [np.sort(iso)]
+    idx_l: list[np.ndarray] = []
+    grp_l: list[np.ndarray] = []
+    keep: list[np.ndarray] = []
+    i_of: list[int] = []
+    for i, members in enumerate(folds):
+        rest = np.setdiff1d(np.arange(len(q)), members)
+        if len(rest) < MIN_KEEP:
+            continue
+        if len(members) > per_group and i < G:  # the isolated fold: every pose of it
+            members = np.sort(rng.choice(members, per_group, replace=False))
+        idx_l.append(members)
+        i_of.append(i)
+        grp_l.append(np.full(len(members), len(keep)))
+        keep.append(rest)
+    if not idx_l:
+        return None
+    idx, group = np.concatenate(idx_l), np.concatenate(grp_l)
+    near = np.empty(len(idx))
+    for g, rest in enumerate(keep):
+        sel = group == g
+        near[sel] = cKDTree(q[rest]).query(q[idx[sel]], k=1, p=1)[0]
+    pred = None if gp is None else _gp_without(gp, np.asarray(E_fit, dtype=float), keep, idx, group)
+    iso_fold = [g for g, members in enumerate(idx_l) if i_of[g] == G]
+    return FarCV(idx, group, keep, near, pred, np.isin(group, iso_fold))
+
+
+def _gp_without(f: fld.ResidualField, E: Array, keep: list[np.ndarray], idx: np.ndarray, group: np.ndarray
+                ) -> fld.FieldPrediction:
+    """f's prediction at poses idx, each from f refitted (hyper-parameters kept) on its fold's poses."""
+    q = f.q_rad
+    t = f.trend
+    out = fld.FieldPrediction(np.empty((len(idx), 4, 4)), *np.empty((3, len(idx))))
+    for g in np.unique(group):
+        sel = np.flatnonzero(group == g)
+        kp = keep[int(g)]
+        Ek = E[kp]
+        tk = None
+        if t is not None and t.stats_fit is not None and t.H_fit is not None and t.w_fit is not None:
+            drop = np.setdiff1d(np.arange(len(q)), kp)
+            st = t.stats_fit - arm_trend.stats(t.H_fit[drop], fld.to_vec(E[drop]), t.w_fit)
+            tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics, like=t)
+            Ek = se3.inv(fld.from_vec(tk.mean(q[kp], t.H_fit[kp]))) @ Ek
+        elif t is not None:
+            tk = t  # no fit statistics: the trend as fitted (it saw the group)
+            Ek = se3.inv(fld.from_vec(tk.mean(q[kp]))) @ Ek
+        base = _karcher(Ek[:, :3, :3])
+        v = np.concatenate([Ek[:, :3, 3], se3.rotvec_of(base.T @ Ek[:, :3, :3])], axis=1)
+        fk = fld.ResidualField(q[kp], v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad,
+                               tk, f.periodic)
+        pr = fk.predict(q[idx[sel]])
+        out.E[sel], out.pos_var_mm2[sel], out.rot_var_rad2[sel], out.nearest_rad[sel] = (
+            pr.E, pr.pos_var_mm2, pr.rot_var_rad2, pr.nearest_rad)
+    return out
+
+
+def _karcher(Rs: Array) -> Array:
+    from calib import rotations
+    return np.asarray(rotations.karcher_mean(Rs))
