@@ -289,3 +289,58 @@ def test_field_drops_each_component_it_predicts_worse_than_global() -> None:
     assert out[0].tolist() == [0.2, 1.0, 0.2, 1.0] and out[2].tolist() == [0.5, 3.0, 0.5, 3.0]
     assert out[1].tolist() == [1e-4, 1e-4, 1e-3, 1e-3] and out[3].tolist() == [4e-4, 4e-4, 3e-3, 3e-3]
 
+
+
+def test_bound_factors_grow_with_the_distance_and_each_kind_of_query_counts() -> None:
+    """item 4: the factors by distance are the largest of each CV set's (ordinary, left-out groups,
+    isolated poses), never tighten away from the data, and a far set says nothing next to it."""
+    from calib.correctors.error_model import DistanceFactors, ErrorModel, with_distance
+
+    rng = np.random.default_rng(0)
+    near = (rng.uniform(0, 0.1, 200), np.abs(rng.normal(0, 1, 200)), np.abs(rng.normal(0, 1e-3, 200)),
+            np.ones(200), np.full(200, 1e-3))
+    d_far = rng.uniform(0.5, 1.5, 200)  # errors growing with the distance, raw predictions not
+    far = (d_far, np.abs(rng.normal(0, 1, 200)) * 4 * d_far, np.abs(rng.normal(0, 1e-3, 200)), np.ones(200),
+           np.full(200, 1e-3))
+    m = with_distance(ErrorModel(from_variance=True), [near, far])
+    bd = m.by_distance
+    assert bd is not None and (np.diff(bd.d_rad) >= 0).all()
+    for c in (bd.c50_p, bd.c95_p, bd.c50_eta, bd.c95_eta):
+        assert (np.diff(c) >= 0).all()
+    # next to the data the ordinary CV's factor (|N(0, 1)|: 95th percentile ~1.96), far away the far set's
+    assert bd.at(np.array([0.05]))[1][0] == pytest.approx(1.96, abs=0.4)
+    assert bd.at(np.array([1.4]))[1][0] > 8.0
+    _, _, bound, _ = m.output(np.ones(2), np.full(2, 1e-3), np.array([0.05, 1.4]))
+    assert bound[1] > 4 * bound[0]
+    assert m.c95_p == pytest.approx(float(bd.c95_p[-1]))  # no distance known: the safe side
+    back = ErrorModel.from_dict(m.to_dict())
+    assert isinstance(back.by_distance, DistanceFactors) and np.allclose(back.by_distance.c95_p, bd.c95_p)
+
+
+def test_the_far_cross_validation_leaves_whole_groups_out(dense: synthetic.Campaign) -> None:
+    from calib.correctors.group_cv import far_cv
+
+    q = dense.poses.q_rad
+    f = far_cv(q, np.broadcast_to(np.eye(4), (len(q), 4, 4)), None)
+    assert f is not None and f.isolated.any() and (~f.isolated).any()
+    for g in np.unique(f.group):
+        sel = f.group == g
+        kept = f.kept(int(g))
+        assert not np.isin(f.idx[sel], kept).any()  # no pose predicted from itself or its group
+        d = np.abs(q[f.idx[sel]][:, None] - q[kept][None]).sum(-1).min(1)
+        assert np.allclose(f.near[sel], d)
+    # the far queries are farther from their data than a left-out single pose is from its neighbours
+    one = np.sort(np.abs(q[:, None] - q[None]).sum(-1), axis=1)[:, 1]
+    assert np.median(f.near) > 1.3 * np.median(one)
+
+
+def test_a_table_refuses_a_bad_factor_by_distance(cell, tmp_path: Path) -> None:
+    _, tab = cell
+    path = tbl.save(tab, tmp_path / "t.json")
+    doc = json.loads(path.read_text())
+    em = doc["correctors"]["error_models"]["field"]
+    assert em["by_distance"] is not None
+    em["by_distance"]["c95_eta"][0] = -1.0
+    path.write_text(json.dumps(doc))
+    with pytest.raises(ValueError, match=r"error_models\.field\.by_distance\.c95_eta"):
+        tbl.load(path)

@@ -93,7 +93,7 @@ class FieldGP(FieldBased):
 
 
 SNR_GRID = np.arange(0.0, 3.01, 0.25)
-WORSE_MAX = 0.025  # share of CV poses (each CV apart) a component may leave worse than global
+WORSE_MAX = 0.05  # share of CV poses (each kind of CV apart) a component may leave worse than global
 
 
 def choose_snr(sets: Sequence[tuple[Array | np.ndarray, ...]], em: ErrorModel, glob: ErrorModel, data: CVData

@@ -262,13 +262,34 @@ def delta_theta(d: dict) -> bytes:
 
 # ---- correctors (issue 8) -----------------------------------------------------------------------
 def corrector_holdout(ev: dict) -> tuple[dict, str]:
-    """The correctors' hold-out figures: a campaign's cross-validation (held-out fiducials); for a dense
-    hold-out the correctors' figures at the same test poses as Fig. 9, so one page has one count of
-    'worse than global' (η or p worse, over every test pose)."""
-    cv = (ev.get("cross_validation") or {}).get("correctors")
-    if cv and ev.get("mode") != "holdout":
-        return cv, "cross-validation (held-out fiducials)"
-    return ev["correctors"], "hold-out test poses, those of Fig. 9"
+    """The correctors' figures at held-out poses only (never their cross-validation, on whose poses the
+    bound factors are fitted: its coverage is 95 % by construction): a campaign's target poses (fitted
+    on the fiducials), a dense hold-out's test poses, the same as Fig. 9's, so one page has one count
+    of 'worse than global' (η or p worse, over every test pose)."""
+    if ev.get("mode") == "holdout":
+        return ev["correctors"], "hold-out test poses, those of Fig. 9"
+    return ev["correctors"], "held-out target poses (fitted on the fiducials)"
+
+
+def coverage_rows(held: dict) -> list[tuple[str, str]]:
+    """One row per corrector: how often its 95 % bounds (p / η) held per band of distance to the
+    nearest training pose (coverage_by_distance), at held-out poses."""
+    out = []
+    for n, c in held.items():
+        bands = c.get("coverage_by_distance")
+        if n == "auto" or not bands:
+            continue
+        cells = []
+        for b in bands:
+            if not b.get("n"):
+                continue
+            hi = "" if b.get("to_deg") is None else f"{b['to_deg']:g}"
+            lo = f"{b['from_deg']:g}"
+            where = f"≥ {lo}°" if not hi else f"{lo}-{hi}°"
+            cells.append(f"{where}: {100 * (b.get('bound95_coverage') or 0):.0f} / "
+                         f"{100 * (b.get('eta_bound95_coverage') or 0):.0f} % of {b['n']}")
+        out.append((f"{n}: 95 % bound held (p / η) by distance to the data", "; ".join(cells)))
+    return out
 
 
 def correctors(d: dict) -> bytes:

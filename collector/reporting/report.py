@@ -155,6 +155,8 @@ def render_comparison(s: dict) -> Group:
     parts: list = [t]
     if s.get("correctors"):
         parts.append(render_correctors(s["correctors"], what))
+        if any(f.get("coverage_by_distance") for f in s["correctors"].values()):
+            parts.append(render_coverage(s["correctors"], what))
     rows = [("local worse than global (eta or p)", f"{s['n_local_worse']} of {n}"),
             ("median joint spread Δθ", _deg(s.get("delta_theta_median_deg")))]
     if s["mode"] == "campaign":
@@ -195,6 +197,28 @@ def render_correctors(c: Mapping, what: str = "test poses") -> Table:
                   _num(f["p_p90_mm"], 3),
                   str(f["n_fallback"]), f"{f['n_worse_than_global']} of {f['n']}",
                   "-" if cov is None else f"{100 * cov:.1f}%", _num(f.get("p_pred_median_mm"), 3))
+    return t
+
+
+def render_coverage(c: Mapping, what: str = "test poses") -> Table:
+    """The 95 % bounds' coverage (p / eta) per band of distance to the nearest training pose, at the
+    held-out poses (coverage_by_distance): a bound must hold far from the data too."""
+    t = Table(title=f"95 % bound held (p / eta) at {what}, by Eq.-10 distance to the nearest training pose",
+              title_justify="left")
+    t.add_column("corrector")
+    bands: list = next((f["coverage_by_distance"] for f in c.values() if f.get("coverage_by_distance")), [])
+    for b in bands:
+        hi = b.get("to_deg")
+        head = (f"repeat (< {hi:g}°)" if b["from_deg"] == 0 else f"> {b['from_deg']:g}°" if hi is None
+                else f"{b['from_deg']:g}-{hi:g}°")
+        t.add_column(head, justify="right")
+    for name, f in c.items():
+        cb = f.get("coverage_by_distance")
+        if name == "auto" or not cb:
+            continue
+        t.add_row(name, *("-" if not b["n"] else
+                          f"{100 * b['bound95_coverage']:.0f} / {100 * b['eta_bound95_coverage']:.0f}% "
+                          f"of {b['n']}" for b in cb))
     return t
 
 

@@ -191,7 +191,9 @@ def summary_box(ev: dict, validation: dict | None) -> list[tuple[str, str]]:
         rows.append((f"best corrector ({best}), median p / η",
                      f"{_fmt(c['p_median_mm'])} mm / {_fmt(c.get('eta_median_deg'))}° ({where})"))
         cover = _fmt(100 * (c.get("bound95_coverage") or 0), 1)
-        rows.append(("predicted 95 % bound held at", f"{cover} % of {c.get('n')} held-out poses"))
+        cover_eta = _fmt(100 * (c.get("eta_bound95_coverage") or 0), 1)
+        rows.append(("predicted 95 % bound held at (p / η)",
+                     f"{cover} / {cover_eta} % of {c.get('n')} held-out poses"))
         rows.append(("worse than global (η or p)", f"{c.get('n_worse_than_global')} of {c.get('n')}"))
     else:
         rows.append(("local calibrations, median p / η", f"{_fmt(ev['p_local_median_mm'])} mm / "
@@ -409,6 +411,7 @@ def sections(data: dict) -> list[Section]:
         rows += [(f"{n}: worse than global / bound95 coverage",
                   f"{c.get('n_worse_than_global')} / {_fmt(c.get('bound95_coverage'))}", None)
                  for n, c in held.items()]
+        rows += [(k, v, None) for k, v in figures.coverage_rows(held)]
         auto = (ev.get("cross_validation") or {}).get("auto_choice")
         out.append(("fig_correctors", "Correctors: hold-out errors, predicted vs achieved", rows,
                     f"Left: {where}. Right: each corrector's predicted error against the achieved one at the "
