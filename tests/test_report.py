@@ -133,6 +133,30 @@ def test_corrector_section_side_by_side() -> None:
     assert "Crosses: degenerate local fits" in sec["fig_delta_theta"][3]
 
 
+@pytest.mark.skipif(not report_html.has_correctors(), reason="needs the correctors of issue 8")
+def test_report_coverage_is_at_held_out_poses_only(sim_data) -> None:
+    """issue 18 item 4: a campaign's corrector figures and bound coverage are those at its target poses
+    (fitted on the fiducials), never the cross-validation on whose poses the bound factors are fitted;
+    the coverage per band of distance to the data is shown beside them."""
+    ev = sim_data["evaluation"]
+    assert ev["mode"] == "campaign" and ev.get("cross_validation", {}).get("correctors")
+    held, where = figures.corrector_holdout(ev)
+    assert held is ev["correctors"] and "target poses" in where
+    box = dict(report_html.summary_box(ev, None))
+    best = min((n for n in held if n not in ("global", "auto")), key=lambda n: held[n]["p_median_mm"])
+    cover = box["predicted 95 % bound held at (p / η)"]
+    assert cover.startswith(f"{100 * held[best]['bound95_coverage']:.1f} / "
+                            f"{100 * held[best]['eta_bound95_coverage']:.1f} % of {held[best]['n']}")
+    sec = {s[0]: s for s in report_html.sections(sim_data)}
+    rows = dict((k, v) for k, v, _ in sec["fig_correctors"][2])
+    for n in held:
+        if n == "auto":
+            continue
+        bands = [b for b in held[n]["coverage_by_distance"] if b["n"]]
+        cell = rows[f"{n}: 95 % bound held (p / η) by distance to the data"]
+        assert cell.count(" of ") == len(bands) and sum(b["n"] for b in bands) == held[n]["n"], n
+
+
 def test_report_bad_option_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     code, out, err = run(["report", str(CAMPAIGN), "--robot", "ur10", "-o", str(tmp_path),
                           "--beta-targets", "99"], capsys)
