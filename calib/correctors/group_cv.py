@@ -100,7 +100,7 @@ def _gp_without(f: fld.ResidualField, E: Array, keep: list[np.ndarray], idx: np.
             drop = np.setdiff1d(np.arange(len(q)), kp)
             st = t.stats_fit - arm_trend.stats(t.H_fit[drop], fld.to_vec(E[drop]), t.w_fit)
             tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics, like=t)
-            Ek = se3.inv(fld.from_vec(tk.mean(q[kp], t.H_fit[kp]))) @ Ek
+            Ek = se3.inv(fld.from_vec(np.asarray(t.H_fit @ tk.beta)[kp])) @ Ek  # no copy of the basis
         elif t is not None:
             tk = t  # no fit statistics: the trend as fitted (it saw the group)
             Ek = se3.inv(fld.from_vec(tk.mean(q[kp]))) @ Ek
