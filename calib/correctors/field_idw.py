@@ -1,7 +1,8 @@
 """"field-idw": the global calibration times the residual field E(q) of calib.field interpolated by
 inverse-distance weighting; never degenerate, defined everywhere (it fades to the identity far from the
-data). Predicted error: with the GP field, its disagreement with it plus its variance; else a
-cross-validated model of the rms error against the distance to the nearest measured pose."""
+data). Predicted error: on a campaign, its disagreement with the GP field plus its variance (the GP is
+fitted for it); on dense data a cross-validated model of the rms error against the distance to the
+nearest measured pose, its bound factors by distance from the far cross-validation."""
 
 from __future__ import annotations
 
@@ -42,23 +43,21 @@ class FieldIDW(FieldBased):
         g = data.g
         pr = fld.cv_predict(data.fields.idw, data.E_fit, data.cv)
         ef, pf = errors(data.R_cv, data.S_cv, g.X @ pr.E, g.Y)
-        if data.gp_pred is not None:
+        if data.kind == "campaign" and data.gp_pred is not None:
             pp, pe = local_vs_field(data.R_cv, g.X @ pr.E, g.Y, g.X, g.Y, data.gp_pred)
             em = calibrated(ErrorModel(from_field=True), pf, ef, pp, pe)
+        else:
+            em = fit_error_model(data.near, pf, ef, cap=data.models["global"])
+            pp, pe = em.predict(data.near)
             f = data.far
-            if f is not None and f.gp is not None:  # factors by distance on both CVs
+            if f is not None:  # factors by distance on both CVs
                 Ef = np.empty((len(f.idx), 4, 4))
                 for grp in np.unique(f.group):
                     sel, keep = np.flatnonzero(f.group == grp), f.kept(int(grp))
                     Ef[sel] = fld.fit(data.q[keep], data.E_fit[keep], "idw").predict(data.q[f.idx[sel]]).E
-                Rf, Sf = data.R[f.idx], data.S[f.idx]
-                eff, pff = errors(Rf, Sf, g.X @ Ef, g.Y)
-                ppf, pef = local_vs_field(Rf, g.X @ Ef, g.Y, g.X, g.Y, f.gp)
+                eff, pff = errors(data.R[f.idx], data.S[f.idx], g.X @ Ef, g.Y)
                 with_distance(em, [(data.near, pf, ef, pp, pe)]
-                              + [(f.near[m], pff[m], eff[m], ppf[m], pef[m]) for m in f.sets()])
-        else:
-            em = fit_error_model(data.near, pf, ef, cap=data.models["global"])
-            pp, pe = em.predict(data.near)
+                              + [(f.near[m], pff[m], eff[m], *em.predict(f.near[m])) for m in f.sets()])
         data.models[self.name] = em
         return pose_errors(ef, pf, pp, pe, em, np.zeros(len(data.cv)), data.inside, data.near)
 

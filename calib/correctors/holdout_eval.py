@@ -41,11 +41,14 @@ class CorrectorHoldout:
         return out
 
 
-def needs_gp(names: tuple[str, ...]) -> bool:
-    """Whether the GP field is fitted for these correctors: for any but the global calibration (the
-    others' predicted errors are their disagreement with it), so that a corrector's figures do not
-    depend on which others are evaluated beside it."""
-    return any(n != GLOBAL for n in names)
+def needs_gp(names: tuple[str, ...], campaign: bool = False) -> bool:
+    """Whether the GP field is fitted for these correctors: for those that need it (auto: for every
+    one) and, on a campaign, for any but the global calibration (nearest-local's and field-idw's
+    predicted errors at targets are their disagreement with it). So a corrector's figures do not depend
+    on which others are evaluated beside it; on dense data they never use the GP."""
+    if campaign:
+        return any(n != GLOBAL for n in names)
+    return auto_.NAME in names or any("gp" in REGISTRY[n].needs for n in names if n in REGISTRY)
 
 
 def fit_parts(data: FitData) -> dict[str, object]:
@@ -86,7 +89,8 @@ def campaign(sol: calibrate.CampaignSolution, *, names: tuple[str, ...] | None =
     q, S = poses.q_rad, poses.S
     test = loc.target_index
     train = np.flatnonzero(sol.fiducials)
-    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names), model=model)
+    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names, campaign=True),
+                        model=model)
     parts = fit_parts(FitData(q[train], R[train], S[train], Pair(g.X, g.Y), fields, model))
     cv, models = cross_validate_campaign(sol, fields, seed=seed, cv_max=cv_max, parts=parts)
     dth = centre_distance(q[test], q[loc.members], loc.weights)

@@ -1,10 +1,12 @@
 """"nearest-local": the paper's method, the table's local calibration nearest in joint space; a
 degenerate local fit falls back to the global one (counted).
 
-Predicted error: with the GP field, its disagreement with the field plus the field's variance
+Predicted error: on a campaign, its disagreement with the GP field plus the field's variance
 (local_vs_field: a campaign's targets lie outside their fiducials, where leaving a fiducial out never
-looks); else a cross-validated model of the rms error against the Eq.-10 distance to the local
-calibration's joint centre. The correction itself is calib.correct's entry choice (uses_entries)."""
+looks; the GP is fitted for it); on dense data a cross-validated model of the rms error against the
+Eq.-10 distance to the local calibration's joint centre, its bound factors by distance to the data
+from the far cross-validation (calib.correctors.group_cv). The correction itself is calib.correct's
+entry choice (uses_entries)."""
 
 from __future__ import annotations
 
@@ -83,16 +85,16 @@ class NearestLocal(NoPart):
         if data.kind == "dense":  # a fallback is predicted as global
             gp_, ge = glob.predict(data.near)
             pp, pe = np.where(deg, gp_, pp), np.where(deg, ge, pe)
-        if data.gp_pred is not None:
+        if data.kind == "campaign" and data.gp_pred is not None:
             pred = local_vs_field(data.R_cv, Xl, Yl, g.X, g.Y, data.gp_pred)
             em, pp, pe = _from_field(el, pl, pred, deg, glob, data.near)
-            far = _far(data) if data.kind == "dense" else None
-            if far is not None and data.far is not None:  # factors by distance (non-degenerate poses)
-                sets = [(data.near[ok], pl[ok], el[ok], pred[0][ok], pred[1][ok])]
-                for m in data.far.sets():
-                    k = m & ~far[4]
-                    sets.append((far[0][k], far[1][k], far[2][k], far[3][0][k], far[3][1][k]))
-                with_distance(em, sets)
+        far = _far(data) if data.kind == "dense" and em is not glob else None
+        if far is not None and data.far is not None:  # factors by distance (non-degenerate poses)
+            sets = [(data.near[ok], pl[ok], el[ok], *em.predict(d[ok]))]
+            for m in data.far.sets():
+                k = m & ~far[4]
+                sets.append((far[0][k], far[1][k], far[2][k], *em.predict(far[3][k])))
+            with_distance(em, sets)
         data.models[self.name] = em
         return pose_errors(el, pl, pp, pe, em, deg, data.region.inside(data.near), data.near)
 
@@ -132,16 +134,16 @@ def _from_field(el: Array, pl: Array, pred: tuple[Array, Array], deg: np.ndarray
     return em, np.where(deg, gp_, pp), np.where(deg, ge, pe)
 
 
-def _far(data: CVData) -> tuple[Array, Array, Array, tuple[Array, Array], np.ndarray] | None:
+def _far(data: CVData) -> tuple[Array, Array, Array, Array, np.ndarray] | None:
     """The far cross-validation of dense data: each left-out group's poses from their N nearest poses
-    outside the group; (distance to the nearest such pose, p, eta, raw predictions from the GP field
-    without the group, degenerate)."""
+    outside the group; (distance to the nearest such pose, p, eta, distance to the local calibration's
+    joint centre, degenerate)."""
     f = data.far
-    if f is None or f.gp is None:
+    if f is None:
         return None
-    p, eta = np.empty(len(f.idx)), np.empty(len(f.idx))
     X, Y = np.empty((len(f.idx), 4, 4)), np.empty((len(f.idx), 4, 4))
     deg = np.zeros(len(f.idx), dtype=bool)
+    dc = np.zeros(len(f.idx))
     for grp in np.unique(f.group):
         sel = np.flatnonzero(f.group == grp)
         keep = f.kept(int(grp))
@@ -149,11 +151,11 @@ def _far(data: CVData) -> tuple[Array, Array, Array, tuple[Array, Array], np.nda
             deg[sel] = True
             X[sel], Y[sel] = data.g.X, data.g.Y
             continue
-        he, _ = calibrate.dense_local(data.R, data.S, data.q, f.idx[sel], data.N, candidates=keep,
-                                      solver=data.solver)
+        he, nb = calibrate.dense_local(data.R, data.S, data.q, f.idx[sel], data.N, candidates=keep,
+                                       solver=data.solver)
         X[sel], Y[sel], deg[sel] = he.X, he.Y, np.asarray(he.degenerate, dtype=bool)
+        dc[sel] = centre_distance(data.q[f.idx[sel]], data.q[nb])
     X = np.where(deg[:, None, None], data.g.X, X)
     Y = np.where(deg[:, None, None], data.g.Y, Y)
     eta, p = errors(data.R[f.idx], data.S[f.idx], X, Y)
-    pred = local_vs_field(data.R[f.idx], X, Y, data.g.X, data.g.Y, f.gp)
-    return f.near, p, eta, pred, deg
+    return f.near, p, eta, dc, deg

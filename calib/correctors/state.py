@@ -175,7 +175,7 @@ def attach(table: CalibrationTable, poses: PoseSet, model: RobotModel, default: 
     from calib.correctors.holdout_eval import needs_gp
     registry.check_name(default)
     f = fit_state(poses, model, table.X0, table.Y0, N=N, solver=solver, seed=seed,
-                  plate=poses.meta.get("plate"), gp=needs_gp((default,)))
+                  plate=poses.meta.get("plate"), gp=needs_gp((default,), poses.has_targets))
     table.correctors, table.arrays = state_to_json(f, default)
     table.__dict__.pop("_fitted", None)
     return table
