@@ -1,7 +1,8 @@
 """"field-idw": the global calibration times the residual field E(q) of calib.field interpolated by
 inverse-distance weighting; never degenerate, defined everywhere (it fades to the identity far from the
-data). Predicted error: with the GP field, its disagreement with it plus its variance; else a
-cross-validated model of the rms error against the distance to the nearest measured pose."""
+data). Predicted error: on a campaign, its disagreement with the GP field plus its variance (the GP is
+fitted for it); on dense data a cross-validated model of the rms error against the distance to the
+nearest measured pose, its bound factors by distance from the far cross-validation."""
 
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from calib.correctors.base import (
     pose_errors,
 )
 from calib.correctors.coverage import PoseErrors
-from calib.correctors.error_model import ErrorModel, calibrated, fit_error_model
+from calib.correctors.error_model import ErrorModel, calibrated, fit_error_model, with_distance
 from calib.fileio import DocChecker
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -42,14 +43,23 @@ class FieldIDW(FieldBased):
         g = data.g
         pr = fld.cv_predict(data.fields.idw, data.E_fit, data.cv)
         ef, pf = errors(data.R_cv, data.S_cv, g.X @ pr.E, g.Y)
-        if data.gp_pred is not None:
+        if data.kind == "campaign" and data.gp_pred is not None:
             pp, pe = local_vs_field(data.R_cv, g.X @ pr.E, g.Y, g.X, g.Y, data.gp_pred)
             em = calibrated(ErrorModel(from_field=True), pf, ef, pp, pe)
         else:
             em = fit_error_model(data.near, pf, ef, cap=data.models["global"])
             pp, pe = em.predict(data.near)
+            f = data.far
+            if f is not None:  # factors by distance on both CVs
+                Ef = np.empty((len(f.idx), 4, 4))
+                for grp in np.unique(f.group):
+                    sel, keep = np.flatnonzero(f.group == grp), f.kept(int(grp))
+                    Ef[sel] = fld.fit(data.q[keep], data.E_fit[keep], "idw").predict(data.q[f.idx[sel]]).E
+                eff, pff = errors(data.R[f.idx], data.S[f.idx], g.X @ Ef, g.Y)
+                with_distance(em, [(data.near, pf, ef, pp, pe)]
+                              + [(f.near[m], pff[m], eff[m], *em.predict(f.near[m])) for m in f.sets()])
         data.models[self.name] = em
-        return pose_errors(ef, pf, pp, pe, em, np.zeros(len(data.cv)), data.inside)
+        return pose_errors(ef, pf, pp, pe, em, np.zeros(len(data.cv)), data.inside, data.near)
 
     def judge(self, data: HeldOutData) -> PoseErrors:
         g, em, pr = data.g, data.models[self.name], data.preds["idw"]
@@ -58,7 +68,7 @@ class FieldIDW(FieldBased):
             pp, pe = local_vs_field(data.R, g.X @ pr.E, g.Y, g.X, g.Y, data.preds["gp"])
         else:
             pp, pe = em.predict(pr.nearest_rad)
-        return pose_errors(ef, pf, pp, pe, em, np.zeros(len(data.q)), data.inside)
+        return pose_errors(ef, pf, pp, pe, em, np.zeros(len(data.q)), data.inside, pr.nearest_rad)
 
     def raw(self, state: Fitted, q: Array, model: RobotModel | None) -> tuple[Array, Array, Array, Array]:
         """model: the robot's, for an error model judged against the GP field (from_field)."""
@@ -73,9 +83,9 @@ class FieldIDW(FieldBased):
         return Xq, pp, pe, pr.nearest_rad
 
     def at(self, state: Fitted, q: Array, model: RobotModel | None) -> AtJoints:
-        Xq, pp, pe, _ = self.raw(state, q, model)
+        Xq, pp, pe, near = self.raw(state, q, model)
         em = state.error_models.get(self.name, ErrorModel())
-        return AtJoints(Xq, state.Y0, em.output(pp, pe), np.zeros(len(Xq), dtype=bool))
+        return AtJoints(Xq, state.Y0, em.output(pp, pe, near), np.zeros(len(Xq), dtype=bool))
 
     def validate(self, v: DocChecker, correctors: dict[str, object], n: int) -> None:
         fields.check_params(v, correctors, "idw", n)
