@@ -132,7 +132,6 @@ def test_corrector_section_side_by_side() -> None:
     assert "Crosses: degenerate local fits" in sec["fig_delta_theta"][3]
 
 
-@pytest.mark.skipif(not report_html.has_correctors(), reason="needs the correctors of issue 8")
 def test_report_coverage_is_at_held_out_poses_only(sim_data) -> None:
     """issue 18 item 4: a campaign's corrector figures and bound coverage are those at its target poses
     (fitted on the fiducials), never the cross-validation on whose poses the bound factors are fitted;
