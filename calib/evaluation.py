@@ -10,6 +10,7 @@ import numpy as np
 
 from calib import calibrate, correctors, metrics
 from calib.dataset import PoseSet
+from calib.errors import DataError, InputError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.summaries import ComparisonSummary, HoldoutSummary, RigidBodySummary, TableOnData
@@ -138,7 +139,7 @@ def comparison_of(sol: calibrate.CampaignSolution, *, sigma_threshold_deg: float
     """The comparison of Sect. 5 from an already solved campaign."""
     poses, R, g, loc = sol.poses, sol.R, sol.g, sol.local
     if np.any(loc.target_index < 0):
-        raise ValueError(f"targets {loc.target_ids[loc.target_index < 0].tolist()} have no target pose")
+        raise DataError(f"targets {loc.target_ids[loc.target_index < 0].tolist()} have no target pose")
     ti = loc.target_index
     eg, pg = metrics.target_errors(R[ti], poses.S[ti], g.X, g.Y)
     el, pl = metrics.target_errors(R[ti], poses.S[ti], loc.he.X, loc.he.Y)
@@ -210,7 +211,7 @@ def holdout_split(n_poses: int, H: int, seed: int, N: int) -> np.ndarray:
     and the correctors' cross-validation leaves one training pose out, so it needs N others."""
     most = n_poses - max(N, 3) - 1
     if not 0 < H <= most:
-        raise ValueError(f"holdout of {H} poses: give 1 to {most} ({n_poses} poses, {max(N, 3)} neighbours "
+        raise InputError(f"holdout of {H} poses: give 1 to {most} ({n_poses} poses, {max(N, 3)} neighbours "
                          "per local fit, one more left out by the cross-validation)")
     rng = np.random.default_rng(seed)
     return np.sort(rng.choice(n_poses, size=H, replace=False))
@@ -239,7 +240,7 @@ def table_on_data(table: CalibrationTable, poses: PoseSet, model: RobotModel) ->
     R = model.fk(poses.q_rad)
     usable = np.flatnonzero(table.usable)  # degenerate entries are never used, as in the correction
     if usable.size == 0:
-        raise ValueError("every entry of the table is degenerate: only its global calibration is usable")
+        raise DataError("every entry of the table is degenerate: only its global calibration is usable")
     near = calibrate.neighbours(np.asarray(table.q_centre_rad)[usable], poses.q_rad, 1, exclude_self=False)
     k = usable[near[:, 0]]
     eg, pg = metrics.target_errors(R, poses.S, table.X0, table.Y0)

@@ -51,24 +51,9 @@ def _known_errors() -> tuple[type[BaseException], ...]:
     return (LocalcalError, OSError)
 
 
-# Modules being rewritten by the corrector work (issue 18) still raise bare ValueError for bad input or
-# degenerate data; until they raise InputError/DataError, a ValueError raised *in* one of them is one line.
-_PENDING_MODULES = frozenset({"calib.correctors", "calib.field", "calib.arm_trend", "calib.evaluation",
-                              "calib.table", "calib.correct"})
-
-
 def _is_known(exc: BaseException) -> bool:
     """A failure the user can act on (one line, exit 2), not a bug."""
-    return isinstance(exc, _known_errors()) or _pending_value_error(exc)
-
-
-def _pending_value_error(exc: BaseException) -> bool:
-    tb = exc.__traceback__
-    if type(exc) is not ValueError or tb is None:
-        return False
-    while tb.tb_next is not None:
-        tb = tb.tb_next
-    return tb.tb_frame.f_globals.get("__name__") in _PENDING_MODULES
+    return isinstance(exc, _known_errors())
 
 
 BUG_LINE = "this is a bug in localcal; please report it with the command line on the project's issue tracker"
