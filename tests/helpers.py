@@ -5,8 +5,10 @@ from __future__ import annotations
 import socket
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from calib.plan import Plan
 from collector.cli import main
 
 
@@ -43,3 +45,13 @@ def small_session(folder: Path) -> Path:
     assert run_session(folder, "fake", "fake", plan=plan, cell=cell).result.finished
     return folder
 
+
+
+def write_targets(path: Path, plan: Plan) -> Path:
+    """A targets CSV (target,q1_deg,...) of a plan's targets, at full precision: re-planning from it
+    gives the same targets."""
+    ids, q = plan.target_id, np.degrees(plan.target_q_rad)
+    header = "target," + ",".join(f"q{i + 1}_deg" for i in range(q.shape[1]))
+    rows = [f"{int(t)}," + ",".join(f"{v:.9f}" for v in row) for t, row in zip(ids, q, strict=True)]
+    path.write_text("\n".join([header, *rows]) + "\n")
+    return path

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import run
+from helpers import run, write_targets
 
 from calib import se3
 from calib.plan import HOLDERS, Plan
@@ -186,9 +186,7 @@ def test_a_real_run_registered_40_mm_off_learns_the_tracker_from_its_first_visit
     plan_a = sample_plan(cfg, 1, 2, samples=2, settle_s=0.0)
     W = _off(plan_a, Cell(cfg).Y).extra["tracker_pose"]
     targets = tmp_path / "targets.csv"
-    targets.write_text("target," + ",".join(f"q{i + 1}_deg" for i in range(6)) + "\n" + "\n".join(
-        f"{int(t)}," + ",".join(f"{v:.9f}" for v in np.degrees(q))
-        for t, q in zip(plan_a.target_id, plan_a.target_q_rad, strict=True)) + "\n")
+    write_targets(targets, plan_a)
     d = tmp_path / "s"
     code, _, err = run(["plan", str(targets), "--robot", "ur10", "--tracker-pose", ",".join(map(str, W)),
                         "--samples", "4", "--settle-s", "0", "-o", str(d)], capsys)

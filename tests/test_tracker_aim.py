@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import run
+from helpers import run, write_targets
 
 from calib import se3
 from collector.campaign import session
@@ -202,9 +202,7 @@ def test_a_campaign_through_sim_cell_aims_catches_nest_drift_and_records_a_wrong
     pose = [*Y[:3, 3], *np.degrees(se3.rotvec_of(Y[:3, :3]))]
     targets = tmp_path / "targets.csv"
     plan_a = session.Session.open(a).plan
-    targets.write_text("target," + ",".join(f"q{i + 1}_deg" for i in range(6)) + "\n" + "\n".join(
-        f"{int(t)}," + ",".join(f"{v:.9f}" for v in np.degrees(q))
-        for t, q in zip(plan_a.target_id, plan_a.target_q_rad, strict=True)) + "\n")
+    write_targets(targets, plan_a)
     b = tmp_path / "wrong"
     code, _, err = run(["plan", str(targets), "--robot", "ur10", "--tracker-pose", ",".join(map(str, pose)),
                         "--samples", "4", "--settle-s", "0", "-o", str(b)], capsys)

@@ -27,6 +27,7 @@ from rich.table import Table
 
 from calib.plan import PLAN_FILE
 from collector.campaign.session import Recording, Session, drift_rate, env_range
+from collector.reporting.report import kv_table
 
 QUANTITIES = (("temperature_c", "air temperature", "°C"), ("pressure_mbar", "pressure", "mbar = hPa"),
               ("humidity_pct", "humidity", "%RH"))
@@ -184,19 +185,10 @@ def render(env: dict | None) -> Group:
         parts.append(_drift_table(env["drift"]))
     dc = env.get("drift_correct")
     if dc is not None:
-        parts.append(_kv("Drift correction (build --drift-correct)", _correction_rows(dc)))
+        parts.append(kv_table("Drift correction (build --drift-correct)", _correction_rows(dc)))
     if env.get("note"):
-        parts.append(_kv("Environment", [("note", env["note"])]))
+        parts.append(kv_table("Environment", [("note", env["note"])]))
     return Group(*parts)
-
-
-def _kv(title: str, rows: list[tuple[str, str]]) -> Table:
-    t = Table(title=title, show_header=False, title_justify="left")
-    t.add_column(style="bold")
-    t.add_column()
-    for k, v in rows:
-        t.add_row(k, v)
-    return t
 
 
 def weather_rows(w: dict) -> list[tuple[str, str]]:
@@ -251,11 +243,11 @@ def _correction_text(dc: dict) -> str:
 
 
 def _weather_table(w: dict) -> Table:
-    return _kv("Weather over the campaign", weather_rows(w))
+    return kv_table("Weather over the campaign", weather_rows(w))
 
 
 def _drift_table(d: dict) -> Table:
-    return _kv("Drift checks", drift_rows(d))
+    return kv_table("Drift checks", drift_rows(d))
 
 
 def _g(v: object, fmt: str = "g") -> str:

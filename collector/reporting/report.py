@@ -68,7 +68,8 @@ def data_summary(poses: PoseSet) -> dict:
     return out
 
 
-def _kv_table(title: str, rows: Iterable[tuple[str, str]]) -> Table:
+def kv_table(title: str, rows: Iterable[tuple[str, str]]) -> Table:
+    """A two-column table of (label, value) rows, labels bold."""
     t = Table(title=title, show_header=False, title_justify="left")
     t.add_column(style="bold")
     t.add_column()
@@ -88,7 +89,7 @@ def render_data_summary(s: dict) -> Group:
         rows.append(("poses without target", str(s["dense_poses"])))
     if "register_rms_median_mm" in s:
         rows.append(("plate fit rms (median)", f"{s['register_rms_median_mm'] * 1000:.1f} µm"))
-    parts: list = [_kv_table("Data", rows)]
+    parts: list = [kv_table("Data", rows)]
     jt = Table(title="Joint ranges", title_justify="left")
     for c in ("joint", "min_deg", "max_deg"):
         jt.add_column(c, justify="right")
@@ -172,7 +173,7 @@ def render_comparison(s: Evaluation | CampaignComparison) -> Group:
     else:
         rows.append(("holdout seed / neighbours per local", f"{s['seed']} / {s['neighbours']}"))
         rows.append(("degenerate local calibrations", str(s["n_degenerate"])))
-    parts.append(_kv_table("Comparison", rows))
+    parts.append(kv_table("Comparison", rows))
     if rb := s.get("rigid_body"):
         parts.append(render_rigid_body(rb))
     return Group(*parts)
@@ -234,7 +235,7 @@ def render_table_data(d: dict) -> Table:
             ("median eta global / local", _pair(d["eta_global_median_deg"], d["eta_local_median_deg"])),
             ("median p global / local", f"{_mm(d['p_global_median_mm'])} / {_mm(d['p_local_median_mm'])} mm"),
             ("local worse than global", f"{d['n_local_worse']} of {d['n_poses']}")]
-    return _kv_table("Table on data", rows)
+    return kv_table("Table on data", rows)
 
 
 def _pair(a: float | None, b: float | None) -> str:
@@ -278,7 +279,7 @@ def render_table_summary(s: dict) -> Table:
     for name, f in (s.get("cross_validation") or {}).items():
         rows.append((f"cross-validated {name}: median p / eta",
                      f"{_mm(f.get('p_median_mm'))} mm / {_deg(f.get('eta_median_deg'))} over {f.get('n')}"))
-    return _kv_table("Calibration table", rows)
+    return kv_table("Calibration table", rows)
 
 
 PREDICTION_COLUMNS = ("#", "p_pred_mm", "bound95_p_mm", "eta_pred_deg", "bound95_eta_deg", "fallback")
