@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import signal
 import socket
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -55,3 +57,13 @@ def write_targets(path: Path, plan: Plan) -> Path:
     rows = [f"{int(t)}," + ",".join(f"{v:.9f}" for v in row) for t, row in zip(ids, q, strict=True)]
     path.write_text("\n".join([header, *rows]) + "\n")
     return path
+
+
+def stop_process(proc: subprocess.Popen) -> None:
+    """SIGTERM a simulator process and reap it; SIGKILL if it has not ended within 10 s."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=10)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=5)

@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import run, write_targets
+from helpers import run, stop_process, write_targets
 
 from calib import se3
 from calib.plan import HOLDERS, Plan
@@ -164,15 +163,6 @@ def _start(argv: list[str], ready: str) -> subprocess.Popen:
     return proc
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    proc.send_signal(signal.SIGTERM)
-    try:
-        proc.wait(timeout=10)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait(timeout=5)
-
-
 def test_a_real_run_registered_40_mm_off_learns_the_tracker_from_its_first_visit(
         tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """`localcal run --tracker tpi://…` against `sim ur` + `sim tpi` (one arm): a plan whose tracker pose is
@@ -209,9 +199,9 @@ def test_a_real_run_registered_40_mm_off_learns_the_tracker_from_its_first_visit
                                 "--resume"], cwd=REPO, env=ENV, capture_output=True, text=True, timeout=60)
             assert r.returncode == 0 and f"campaign complete: {plan.n_poses} of" in r.stdout, r.stderr[-800:]
         finally:
-            _stop(tpi)
+            stop_process(tpi)
     finally:
-        _stop(ur)
+        stop_process(ur)
     events = session.Session.open(d).read().events
     second = [e for e in events if e["segment"] == "segment-0002.mcap"]
     assert not [e for e in second if e["kind"] in ("skip", "fault")], second

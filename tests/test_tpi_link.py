@@ -4,7 +4,6 @@ cell's truth, and each injected fault mapped to the driver error the campaign ex
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -14,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import run
+from helpers import run, stop_process
 
 from calib import se3
 from drivers.base import ConnectionLost, DriverError, MeasurementFailed, TrackerState
@@ -48,12 +47,7 @@ def sim_tpi(tmp_path: Path, *args: str, cell_file: Path | None = None, state: Pa
         yield f"tpi://{host}:{PORT}", cell
     finally:
         cell.close()
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+        stop_process(proc)
 
 
 def truth_pose(cell: Cell) -> np.ndarray:
@@ -208,12 +202,7 @@ def test_a_campaign_through_tpi_records_what_the_fake_tracker_does_despite_a_bea
             assert r.returncode == 0 and f"campaign complete: {plan.n_poses} of {plan.n_poses}" in r.stdout, \
                 r.stderr[-800:]
     finally:
-        ur.send_signal(signal.SIGTERM)
-        try:
-            ur.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            ur.kill()
-            ur.wait(timeout=5)
+        stop_process(ur)
     got, want = session.read_poses(d), session.read_poses(ref)
     np.testing.assert_array_equal(got.smr_mm, want.smr_mm)  # the same draws, carried as exact doubles
     info = session.info(d)

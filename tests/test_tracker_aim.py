@@ -6,14 +6,13 @@ every:M-min checks by the run clock (a clock the test drives)."""
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import run, write_targets
+from helpers import run, stop_process, write_targets
 
 from calib import se3
 from collector.campaign import session
@@ -223,12 +222,7 @@ def test_a_campaign_through_sim_cell_aims_catches_nest_drift_and_records_a_wrong
                             "--resume"], cwd=REPO, env=ENV, capture_output=True, text=True, timeout=90)
         assert r.returncode == 0 and "campaign complete" in r.stdout, r.stderr[-800:]
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=5)
+        stop_process(proc)
     skips = [e for e in session.Session.open(b).read().events if e.get("kind") == "skip"
              and e.get("segment", "").startswith("segment-0")]
     assert len(skips) == len(plan_a.visit_pose) and all("reflector not found within 20 mm" in e["detail"]
