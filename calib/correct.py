@@ -52,7 +52,7 @@ class Correction:
     in_domain: np.ndarray  # (...,) in an entry's domain (nearest-local), in the measured region (others)
     ik_ok: np.ndarray  # (...,) bool
     warnings: list[str] = field(default_factory=list)
-    corrector: str = "nearest-local"
+    corrector: str = registry.DEFAULT
     # predicted errors and 95 % bounds (None for a table without a corrector block, NaN where a pose has
     # no joints) and the fallback to the global one
     p_pred_mm: Array | None = None
@@ -271,7 +271,7 @@ def _local_predictions(c: Correction, table: CalibrationTable, state: correctors
     k = np.maximum(entry, 0)
     qn = np.nan_to_num(q)
     near = state.region.nearest(qn)
-    em_l, em_g = state.error_models["nearest-local"], state.error_models[registry.GLOBAL]
+    em_l, em_g = state.error_models[registry.DEFAULT], state.error_models[registry.GLOBAL]
     if em_l.from_field and state.field_gp is not None:
         pl, el = correctors.local_vs_field(model.fk(qn), table.X[k], table.Y[k], state.X0, state.Y0,
                                            state.field_gp.predict(qn))

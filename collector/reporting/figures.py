@@ -21,6 +21,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.ticker import NullFormatter  # noqa: E402
 from numpy.typing import ArrayLike  # noqa: E402
 
+from calib.correctors import registry  # noqa: E402
 from calib.summaries import CorrectorSummary  # noqa: E402
 from collector.reporting.evaluation_docs import Evaluation  # noqa: E402
 
@@ -280,7 +281,7 @@ def coverage_rows(held: dict[str, CorrectorSummary]) -> list[tuple[str, str]]:
     out = []
     for n, c in held.items():
         bands = c.get("coverage_by_distance")
-        if n == "auto" or not bands:
+        if n == registry.AUTO or not bands:
             continue
         cells = []
         for b in bands:

@@ -16,6 +16,7 @@ from rich.console import Console, Group
 from rich.table import Table
 
 from calib import metrics
+from calib.correctors import registry
 from calib.correctors.coverage import REPEAT_DEG
 from calib.dataset import NO_TARGET, PoseSet
 from calib.summaries import RigidBodySummary
@@ -217,7 +218,7 @@ def render_coverage(c: Mapping, what: str = "test poses") -> Table:
         t.add_column(head, justify="right")
     for name, f in c.items():
         cb = f.get("coverage_by_distance")
-        if name == "auto" or not cb:
+        if name == registry.AUTO or not cb:
             continue
         t.add_row(name, *("-" if not b["n"] else
                           f"{100 * b['bound95_coverage']:.0f} / {100 * b['eta_bound95_coverage']:.0f}% "

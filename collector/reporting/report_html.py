@@ -20,6 +20,7 @@ import numpy as np
 
 from calib import calibrate, evaluation, metrics, se3, triplet
 from calib import table as calib_table
+from calib.correctors import registry
 from calib.dataset import PoseSet
 from calib.errors import InputError
 from calib.fileio import write_atomic
@@ -142,7 +143,7 @@ def header(source: str, robot: str, solver: str, corrector: str | None, operator
 
     h: dict = {"session": str(source), "robot_model": robot, "controller": None, "tracker": None,
                "measured_utc": None, "operator": operator, "localcal": software_version(), "solver": solver,
-               "corrector": corrector or "nearest-local",
+               "corrector": corrector or registry.DEFAULT,
                "generated_utc": datetime.now(UTC).isoformat(timespec="seconds")}
     if Path(str(source)).is_dir():
         try:
@@ -177,7 +178,7 @@ def summary_box(ev: Evaluation, validation: dict | None) -> list[tuple[str, str]
                                                   f"{_fmt(ev['eta_global_median_deg'])}°")]
     held, where = figures.corrector_holdout(ev) if ev.get("correctors") else ({}, "")
     others = {n: c for n, c in held.items()
-              if n not in ("global", "auto") and c.get("p_median_mm") is not None}
+              if n not in (registry.GLOBAL, registry.AUTO) and c.get("p_median_mm") is not None}
     if others:
         best = min(others, key=lambda n: others[n]["p_median_mm"] or np.inf)  # None filtered out above
         c = others[best]
