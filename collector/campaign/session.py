@@ -47,7 +47,7 @@ from calib.plan import HOLDERS, PLAN_FILE, Plan, load_plan, save_plan
 from calib.table import software_version
 from collector.campaign.engine import CampaignState
 from collector.campaign.mcap_io import RepairFailed, Segment, incomplete, read_segment, repair_segment
-from collector.campaign.records import probe_pose
+from collector.campaign.records import Record, probe_pose
 from collector.errors import UserError
 from drivers.base import TrackerMode
 
@@ -356,22 +356,12 @@ def merge(segments: list[Segment], n_poses: int, plate: triplet.PlateGeometry | 
         for r in seg.records:
             if r.topic == "/smr":
                 key = (int(r.data["pose"]), int(r.data["holder"]))
-                if not (0 <= key[0] < n_poses and key[1] in HOLDERS):
-                    continue
-                if key in state.smr:
-                    rec.duplicates += 1
-                else:
-                    state.smr[key] = {**r.data, "time_ns": r.time_ns}
-                state.closed = False
+                if 0 <= key[0] < n_poses and key[1] in HOLDERS:
+                    _first_wins(rec, state.smr, key, r)
             elif r.topic == "/pose" and "position_mm" in r.data:  # a 6DoF probe pose: the unit record
                 p = r.data.get("pose")
-                if not (isinstance(p, int) and 0 <= p < n_poses):
-                    continue
-                if p in state.probe:
-                    rec.duplicates += 1
-                else:
-                    state.probe[p] = {**r.data, "time_ns": r.time_ns}
-                state.closed = False
+                if isinstance(p, int) and 0 <= p < n_poses:
+                    _first_wins(rec, state.probe, p, r)
             elif r.topic == "/drift" and isinstance(r.data.get("k"), int):
                 state.drift.setdefault(int(r.data["k"]), r.data)
                 before = r.data.get("before_visit")
@@ -385,6 +375,16 @@ def merge(segments: list[Segment], n_poses: int, plate: triplet.PlateGeometry | 
                 if r.data.get("kind") == "plate" and state.plate is None:
                     state.plate = triplet.PlateGeometry(np.asarray(r.data["holders_mm"], dtype=float))
     return rec
+
+
+def _first_wins(rec: Recording, store: dict, key: object, r: Record) -> None:
+    """A measured unit record (an SMR or a probe pose): the first of its key wins, later ones are counted
+    as duplicates; any visit record after a closing reference visit reopens the campaign."""
+    if key in store:
+        rec.duplicates += 1
+    else:
+        store[key] = {**r.data, "time_ns": r.time_ns}
+    rec.state.closed = False
 
 
 def read_meta(path: Path, plan: Plan) -> dict:
