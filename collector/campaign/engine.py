@@ -303,12 +303,8 @@ class Aimer:
     model: RobotModel
     radius_mm: float
     fit: PoseFit | None = field(default=None, init=False)  # the refined pose in use; None: the planned one
-    Y_inv: np.ndarray = field(init=False)  # (4, 4) robot base -> tracker frame, the pose aimed with
     _tracker: list[np.ndarray] = field(default_factory=list, init=False)  # measured centres (n, 3) per add
     _base: list[np.ndarray] = field(default_factory=list, init=False)  # their FK-predicted positions
-
-    def __post_init__(self) -> None:
-        self.Y_inv = se3.inv(self.Y_planned)
 
     @classmethod
     def of(cls, plan: Plan, model: RobotModel | None, radius_mm: float) -> Aimer | None:
@@ -323,6 +319,7 @@ class Aimer:
 
     @property
     def Y(self) -> np.ndarray:
+        """Tracker -> robot base, the pose aimed with: the adopted fit, else the planned pose."""
         return self.fit.Y if self.fit is not None else self.Y_planned
 
     @property
@@ -350,11 +347,10 @@ class Aimer:
         if f is None:
             return None
         self.fit = f if f.max_mm <= self.radius_mm else None
-        self.Y_inv = se3.inv(self.Y)
         return f
 
     def smr(self, q_rad: np.ndarray, holder: int) -> Aim:
-        point = se3.apply(self.Y_inv, se3.apply(self.model.fk(q_rad), self.holders_mm[holder - 1]))
+        point = se3.apply(se3.inv(self.Y), self.predict(np.asarray(q_rad)[None], np.array([holder]))[0])
         return Aim(np.asarray(point, dtype=float), self.radius_mm)
 
 
