@@ -352,12 +352,15 @@ def _fold_sse(s: Stats, f: Stats, cols: NDArray[np.intp], c: Array, whole: Futur
 
 
 def _solution(s: Stats, e: _Eig, lam: float) -> tuple[Array, Array]:
-    """Coefficients and their covariance at ridge lam: Cov(beta_n) = sigma^2 (G + lam)^-1 G (G + lam)^-1,
-    the column normalisation undone."""
+    """Coefficients and their posterior covariance at ridge lam, Cov(beta_n) = sigma^2 (G + lam)^-1 (the
+    ridge is a Gaussian prior of variance sigma^2 / lam), the column normalisation undone. Not the
+    sampling covariance sigma^2 (G + lam)^-1 G (G + lam)^-1, which vanishes where the data excite no
+    column: it called the trend certain in a joint range never measured (series B's far split: wrist
+    angles 3-10 deg beyond every training one, the bound held for 48 % of them; with the prior 100 %)."""
     _, rss, df = _gcv_scores(s, e, np.array([lam]))
     sigma2 = max(float(rss[0]), 0.0) / max(s.n_obs - float(df[0]), 1.0)
     di = e.ev + lam
-    cov = ((e.V * (sigma2 * e.ev / di**2)) @ e.V.T) / np.outer(e.c, e.c)
+    cov = ((e.V * (sigma2 / di)) @ e.V.T) / np.outer(e.c, e.c)
     return (e.V @ (e.g / di)) / e.c, cov
 
 

@@ -47,7 +47,9 @@ def test_plan_is_in_joint_space_with_the_papers_offsets() -> None:
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("demo")
     console = Console(file=io.StringIO(), width=140)
-    figures = run_demo(out, n_targets=5, seed=3, n_samples=10, console=console, in_process=True)
+    # 6 targets: with 5 the ISO cube's poses lie 20-48 deg from every fiducial, the arm trend is pinned by 5
+    # clusters only and the field rightly keeps the global orientation at 4 of the 5 (AP 0.75 -> 0.19 mm)
+    figures = run_demo(out, n_targets=6, seed=3, n_samples=10, console=console, in_process=True)
     return out, figures | {"printed": console.file.getvalue()}
 
 
@@ -85,9 +87,9 @@ def test_local_calibration_lands_the_true_robot_where_told(demo) -> None:
     assert land_["local"]["eta_median_deg"] < land_["global"]["eta_median_deg"]
     camp = figures["campaign"]
     assert camp["p_local_median_mm"] < camp["p_global_median_mm"] / 5
-    assert sorted(table.load(out / "table.json").target_id.tolist()) == [0, 1, 2, 3, 4]
+    assert sorted(table.load(out / "table.json").target_id.tolist()) == [0, 1, 2, 3, 4, 5]
     assert (out / "campaign.csv").read_text().startswith("target,fiducial,q1_deg")
-    assert figures["run"]["poses_complete"] == 85 and (out / "session" / "segment-0001.mcap").is_file()
+    assert figures["run"]["poses_complete"] == 102 and (out / "session" / "segment-0001.mcap").is_file()
 
 
 def test_jobs_never_drive_to_an_unconverged_ik_and_compare_on_the_same_poses(demo) -> None:

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
+from scipy.stats import norm
 
 from calib import se3
 from calib.correctors import fields
@@ -59,6 +60,8 @@ class FieldGP(FieldBased):
             with_distance(em, [(data.near, pf, ef, pp, pe)]
                           + [(far.near[m], pff[m], eff[m], ppf[m], pef[m]) for m in far.sets()])
             em.snr_p, em.snr_eta = choose_snr(sets, em, glob, data)
+        else:
+            em.snr_p = em.snr_eta = SNR_MIN
         og = glob.output(*glob.predict(data.near), data.near)
         E, o, fb = component_fallback(pr.E, em.output(pp, pe, data.near), og, (em.snr_p, em.snr_eta))
         ef, pf = errors(data.R_cv, data.S_cv, g.X @ E, g.Y)
@@ -92,14 +95,20 @@ class FieldGP(FieldBased):
         fields.check_params(v, correctors, "gp", n)
 
 
-SNR_GRID = np.arange(0.0, 3.01, 0.25)
-WORSE_MAX = 0.05  # share of CV poses (each kind of CV apart) a component may leave worse than global
+WORSE_MAX = 0.05  # share of poses (each kind of CV apart) a component may leave worse than global
+# A correction r_hat with an isotropic error e of rms s (s / sqrt 3 per component) leaves a pose worse
+# than none when |r_hat + e| < |e|... i.e. when e's component along r_hat is below -|r_hat| / 2: with
+# probability Phi(-(|r_hat| / s) sqrt(3) / 2). Below SNR_MIN that exceeds WORSE_MAX, whatever the CV
+# saw: a query unlike every CV query (far split, a joint range never measured) is held to it too.
+SNR_MIN = float(2.0 * norm.ppf(1.0 - WORSE_MAX) / np.sqrt(3.0))
+SNR_GRID = np.unique(np.concatenate([[SNR_MIN], np.arange(0.0, 3.01, 0.25)]))
+SNR_GRID = SNR_GRID[SNR_GRID >= SNR_MIN]
 
 
 def choose_snr(sets: Sequence[tuple[Array | np.ndarray, ...]], em: ErrorModel, glob: ErrorModel, data: CVData
                ) -> tuple[float, float]:
-    """The smallest signal-to-noise thresholds (p, eta; SNR_GRID) for which, in the ordinary and in the
-    far cross-validation each, at most WORSE_MAX of the poses are left worse than the global
+    """The smallest signal-to-noise thresholds (p, eta; SNR_GRID, from SNR_MIN) for which, in the ordinary
+    and in the far cross-validation each, at most WORSE_MAX of the poses are left worse than the global
     calibration in that component (component_fallback's rule with them)."""
     out: list[float] = []
     for comp in (0, 1):  # p, eta
