@@ -27,10 +27,11 @@ browser:
 	      || echo "could not install chromium: the browser check of the report will be skipped"; \
 	  else echo "no chromium and no root: the browser check of the report will be skipped"; fi; }
 
+# pytest on two workers (pytest-xdist): many tests wait on simulator processes and terminals
 test: $(STAMP) browser
 	$(BIN)/ruff check .
 	$(BIN)/mypy
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_calib.py
