@@ -255,3 +255,29 @@ def test_the_fit_does_not_depend_on_its_threads(ur10: RobotModel, monkeypatch: p
     assert a.params() == b.params() and a.n_groups == 8
     assert np.array_equal(a.beta, b.beta) and np.array_equal(a.cov, b.cov)
     assert a.H_fit is not None and b.H_fit is not None and np.array_equal(a.H_fit, b.H_fit)
+
+
+def test_the_trend_is_uncertain_in_a_joint_range_never_measured(ur10: RobotModel) -> None:
+    """Fitted where the wrist's last joint stayed within its middle 40 % (a gear error of 8 cycles per turn
+    in it), the trend's own variance covers its error at wrist angles 20 deg and more beyond every measured
+    one: the ridge's prior says how little the data pin there (the sampling covariance called the trend
+    sure there and held for half of such poses)."""
+    d = synthetic.make_dense(ur10, 1400, seed=6)
+    q, S = d.poses.q_rad, d.poses.S
+    R = ur10.fk(q)
+    g = calibrate.global_calibration(R, S)
+    amp = np.zeros((6, arm_trend.HARMONICS, 2))
+    amp[5, 7] = np.radians(0.02) * np.array([1.0, -1.0])
+    coef = np.zeros(arm_trend.n_params(6))
+    coef[42 + 3 * 21:] = amp.ravel()
+    v = fld.to_vec(fld.residuals(R, S, g.X, g.Y)) + arm_trend.basis(ur10, q, g.X) @ coef
+    w = q[:, 5]
+    lo, hi = np.quantile(w, [0.3, 0.7])
+    inside = (w > lo) & (w < hi)
+    t = arm_trend.fit(ur10, q[inside], v[inside], g.X)
+    beyond = ~inside & (np.minimum(np.abs(w - lo), np.abs(w - hi)) > np.radians(20.0))
+    err = np.linalg.norm((v[beyond] - t.mean(q[beyond]))[:, 3:], axis=1)
+    sd = np.sqrt(t.var(q[beyond])[:, 3:].sum(axis=1))
+    assert beyond.sum() > 300 and np.mean(err <= 2.8 * sd) > 0.9
+    sd_in = np.sqrt(t.var(q[inside])[:, 3:].sum(axis=1))
+    assert np.median(sd) > 3 * np.median(sd_in)

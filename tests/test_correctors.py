@@ -291,6 +291,26 @@ def test_field_drops_each_component_it_predicts_worse_than_global() -> None:
 
 
 
+def test_a_correction_below_snr_min_is_worse_than_none_at_5_percent_of_poses() -> None:
+    """item 3: the field's smallest signal-to-noise threshold is where a correction with an isotropic
+    error of its predicted size leaves a pose worse than no correction with probability WORSE_MAX (Monte
+    Carlo), and component_fallback keeps only what is above it."""
+    from calib.correctors.field_gp import SNR_MIN, WORSE_MAX
+
+    rng = np.random.default_rng(5)
+    for snr, want in ((SNR_MIN, WORSE_MAX), (1.0, 0.193)):
+        r_hat = np.array([snr, 0.0, 0.0])
+        e = rng.normal(0.0, 1.0 / np.sqrt(3.0), (200_000, 3))  # rms 1
+        worse = np.linalg.norm(e, axis=1) > np.linalg.norm(r_hat - e, axis=1)
+        assert worse.mean() == pytest.approx(want, abs=0.004), snr
+    E = field.from_vec(np.array([[1.0, 0, 0, 0, 0, 0], [3.0, 0, 0, 0, 0, 0]]))
+    mine = (np.full(2, 1.0), np.full(2, 1e-4), np.full(2, 2.0), np.full(2, 2e-4))
+    glob = (np.full(2, 5.0), np.full(2, 1e-3), np.full(2, 9.0), np.full(2, 2e-3))
+    E2, _, fb = correctors.component_fallback(E, mine, glob, (SNR_MIN, SNR_MIN))
+    assert fb.tolist() == [True, True]  # the first's translation, both rotations (zero: nothing to apply)
+    assert np.allclose(E2[0, :3, 3], 0.0) and np.allclose(E2[1, :3, 3], [3.0, 0, 0])
+
+
 def test_bound_factors_grow_with_the_distance_and_each_kind_of_query_counts() -> None:
     """item 4: the factors by distance are the largest of each CV set's (ordinary, left-out groups,
     isolated poses), never tighten away from the data, and a far set says nothing next to it."""

@@ -1,7 +1,8 @@
 """"field": the global calibration times the residual field E(q) of calib.field by Gaussian-process
 regression whose prior mean is the arm trend of calib.arm_trend (when the robot model is given). Its
 predicted error is the GP's own predictive standard deviation (bound factors from cross-validation);
-each component (rotation, translation) it predicts worse than the global calibration falls back to it
+each component (rotation, translation) it predicts worse than the global calibration, or whose correction
+is too small against its predicted error to help at 95 % of poses (SNR_MIN), falls back to it
 (component_fallback, counted)."""
 
 from __future__ import annotations
@@ -96,13 +97,14 @@ class FieldGP(FieldBased):
 
 
 WORSE_MAX = 0.05  # share of poses (each kind of CV apart) a component may leave worse than global
-# A correction r_hat with an isotropic error e of rms s (s / sqrt 3 per component) leaves a pose worse
-# than none when |r_hat + e| < |e|... i.e. when e's component along r_hat is below -|r_hat| / 2: with
-# probability Phi(-(|r_hat| / s) sqrt(3) / 2). Below SNR_MIN that exceeds WORSE_MAX, whatever the CV
-# saw: a query unlike every CV query (far split, a joint range never measured) is held to it too.
+# A correction r_hat of a true residual r_hat - e, e its error as a measurement sees it (isotropic, rms s:
+# s / sqrt 3 per component):
+# corrected, a pose is off by |e|, uncorrected by |r_hat - e|; the former is the larger when e's component
+# along r_hat exceeds |r_hat| / 2, with probability Phi(-(|r_hat| / s) sqrt(3) / 2). Below SNR_MIN that
+# exceeds WORSE_MAX, whatever the CV saw: a query unlike every CV query (the far split, a joint range
+# never measured) is held to it too.
 SNR_MIN = float(2.0 * norm.ppf(1.0 - WORSE_MAX) / np.sqrt(3.0))
-SNR_GRID = np.unique(np.concatenate([[SNR_MIN], np.arange(0.0, 3.01, 0.25)]))
-SNR_GRID = SNR_GRID[SNR_GRID >= SNR_MIN]
+SNR_GRID = np.concatenate([[SNR_MIN], np.arange(2.0, 3.01, 0.25)])
 
 
 def choose_snr(sets: Sequence[tuple[Array | np.ndarray, ...]], em: ErrorModel, glob: ErrorModel, data: CVData
