@@ -16,8 +16,10 @@ Data:
 - simulated UR10 cells (calib.synthetic): random poses over the tracker-visible workspace and a grid of
   joint configurations, each with the synthetic arm's errors (placement + gravity compliance, which lie in
   the arm trend's span) and with more ("+ unmodelled": joint-angle harmonics 5-8, inside the trend's
-  32 harmonics, and outside its span a coupled elbow-wrist term and a quadratic gravity sag), random
-  split and far split. The simulated errors are smaller and simpler than series B's: the real arm is
+  32 harmonics, and outside its span a coupled elbow-wrist term and a quadratic gravity sag; "+ gears":
+  random poses with gear transmission errors of 12, 20 and 28 cycles per turn in the first three joints
+  besides, 0.01 deg each, the kind of error series B's UR10 needs 32 harmonics for), random split and far
+  split. The simulated errors are smaller and simpler than series B's: the real arm is
   the figure to plan with.
 
 Per corrector: median p and eta, p90, the share of test poses worse than the global calibration in p and
@@ -50,6 +52,7 @@ ROOT = Path(__file__).resolve().parents[1]
 NAMES = ("global", "nearest-local", "field-idw", "field")
 REPEAT_DEG = 0.03
 BANDS_DEG = (REPEAT_DEG, 20.0, 40.0)  # repeat, < 20, 20-40, > 40
+GEAR_CYCLES = (12, 20, 28)  # the simulated gears' cycles per joint turn
 
 
 # ---- the peer ---------------------------------------------------------------------------------------
@@ -190,23 +193,31 @@ class UnmodelledArm(TrueArm):
     harm: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((6, 4, 2)))
     couple_rad: float = 0.0
     sag_rad_per_nm2: float = 0.0
+    gear: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((6, len(GEAR_CYCLES), 2)))
 
     def joints(self, q):  # noqa: ANN001, ANN201 - TrueArm's signature
         q = np.asarray(q, dtype=float)
         m = np.arange(5, 9)
         ang = q[..., :, None] * m
         extra = (self.harm[..., 0] * np.sin(ang) + self.harm[..., 1] * np.cos(ang)).sum(-1)
+        ang = q[..., :, None] * np.asarray(GEAR_CYCLES)
+        extra += (self.gear[..., 0] * np.sin(ang) + self.gear[..., 1] * np.cos(ang)).sum(-1)
         extra[..., 2] += self.couple_rad * np.sin(q[..., 2] + q[..., 4]) * np.cos(q[..., 3])
         tau = self.deflection(q) / self.compliance_rad_per_nm
         return q + self.deflection(q) + extra + self.sag_rad_per_nm2 * tau * np.abs(tau)
 
 
-def unmodelled(c: synthetic.Campaign, seed: int) -> synthetic.Truth:
+def unmodelled(c: synthetic.Campaign, seed: int, gears: bool = False) -> synthetic.Truth:
+    """gears: also gear transmission errors of GEAR_CYCLES cycles per turn in the first three joints
+    (0.01 deg each: what series B's UR10 needs 32 harmonics for)."""
     rng = np.random.default_rng(1000 + seed)
     a = c.truth.arm
+    gear = np.zeros((6, len(GEAR_CYCLES), 2))
+    if gears:
+        gear[:3] = np.radians(0.01) * rng.choice([-1.0, 1.0], (3, len(GEAR_CYCLES), 2))
     arm = UnmodelledArm(a.nominal, a.model, a.joint_offsets_rad, a.placement_errors, a.masses_kg,
                         a.compliance_rad_per_nm, harm=np.radians(rng.uniform(-0.004, 0.004, (6, 4, 2))),
-                        couple_rad=np.radians(0.01), sag_rad_per_nm2=5e-9)
+                        couple_rad=np.radians(0.01), sag_rad_per_nm2=5e-9, gear=gear)
     return dataclasses.replace(c.truth, arm=arm)
 
 
@@ -251,6 +262,7 @@ def datasets(quick: bool, only: str | None = None
         truth = unmodelled(c, s)
         qg = grid_joints(model, c)
         for label, qq, tr in (("sim random", q, c.truth), ("sim random + unmodelled", q, truth),
+                              ("sim random + unmodelled + gears", q, unmodelled(c, s, gears=True)),
                               ("sim grid + unmodelled", qg, truth)):
             S = c.poses.S if tr is c.truth and qq is q else remeasure(c, tr, qq, s)
             splits = [("random", evaluation.holdout_split(len(qq), 200, s, 16), s), ("far", far_split(qq), s)]
