@@ -446,20 +446,22 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
 def fit(
     q_rad: ArrayLike, E: ArrayLike, method: str = "gp", *, k: int = 48, fit_max: int = 400, seed: int = 0,
     kern: str = "matern32", arm: tuple[RobotModel, Array] | None = None, periodic: bool = False,
+    prior_dist_rad: float | None = None,
 ) -> ResidualField:
     """A residual field from measured joints (J, n) and residual transforms E (J, 4, 4); arm = (robot
-    model, X_0): the GP's prior mean is the arm trend fitted on the same poses."""
+    model, X_0): the GP's prior mean is the arm trend fitted on the same poses. prior_dist_rad: idw's
+    fade distance D if already known (2 region_radius(q), e.g. from region_radii), else computed."""
     if method not in METHODS:
         raise InputError(f"unknown field method '{method}' (choose from {', '.join(METHODS)})")
     q, E = np.asarray(q_rad, dtype=float), np.asarray(E, dtype=float)
     if len(q) < 4:
         raise DataError(f"a residual field needs at least 4 measured poses, got {len(q)}")
     with blas.single_thread():  # the build runs its own threads (see calib.blas)
-        return _fit(q, E, method, k, fit_max, seed, kern, arm, periodic)
+        return _fit(q, E, method, k, fit_max, seed, kern, arm, periodic, prior_dist_rad)
 
 
 def _fit(q: Array, E: Array, method: str, k: int, fit_max: int, seed: int, kern: str,
-         arm: tuple[RobotModel, Array] | None, periodic: bool) -> ResidualField:
+         arm: tuple[RobotModel, Array] | None, periodic: bool, prior_dist_rad: float | None) -> ResidualField:
     trend = None
     if method == "gp" and arm is not None:
         trend = arm_trend.fit(arm[0], q, to_vec(E), arm[1])
@@ -467,8 +469,8 @@ def _fit(q: Array, E: Array, method: str, k: int, fit_max: int, seed: int, kern:
     base, v = _tangent(E)
     gp_t = gp_r = None
     prior = np.inf
-    if method == "idw":
-        prior = 2.0 * region_radius(q)  # twice the measured region (calib.correctors.Region)
+    if method == "idw":  # twice the measured region (calib.correctors.Region)
+        prior = 2.0 * region_radius(q) if prior_dist_rad is None else prior_dist_rad
     if method == "gp":  # the two groups' fits are independent: one thread each (LAPACK frees the GIL)
         # with a trend, length scales at most ELL_MAX_RAD: what the trend leaves is local, and a longer
         # scale on a joint would let a pose 40 deg away along it count as a neighbour (the field would
@@ -541,7 +543,47 @@ def _spacing_p99(shape: tuple[int, int], raw: bytes) -> float:
     build asks it of the same poses for the region, the IDW field and the cross-validation."""
     q = np.frombuffer(raw, dtype=float).reshape(shape)
     d, _ = cKDTree(q).query(q, k=min(shape[1] + 2, shape[0]), p=1, workers=-1)
-    return float(np.quantile(d[:, -1], 0.99)) or float("inf")
+    return _p99(d[:, -1])
+
+
+def _p99(d: Array) -> float:
+    return float(np.quantile(d, 0.99)) or float("inf")
+
+
+def region_radii(q_rad: ArrayLike, keeps: list[np.ndarray], factor: float = 1.5, spare: int = 8
+                 ) -> list[float]:
+    """region_radius(q_rad[keep], factor) for each keep (indices of poses), the same numbers from one
+    neighbour search of all poses (a cross-validation's folds: most of the poses each time).
+
+    Each kept pose's neighbours among the kept ones are its neighbours among all poses with the others
+    struck out, in the same order and at the same distances: of its n + 2 + spare nearest, the (n+2)-th
+    kept one is the kept set's (n+2)-th; a pose with fewer kept among them (next to what a fold leaves
+    out) is searched again among the kept poses alone."""
+    q = np.ascontiguousarray(q_rad, dtype=float)
+    J, n = q.shape
+    tree = cKDTree(q)
+    kb = min(n + 2 + spare, J)
+    d, i = tree.query(q, k=kb, p=1, workers=-1)
+    d, i = d.reshape(J, kb), i.reshape(J, kb)
+    out = []
+    for keep in keeps:  # a handful of folds, not poses
+        keep = np.asarray(keep, dtype=np.intp)
+        k = min(n + 2, len(keep))
+        if k < 2:
+            out.append(float("inf"))
+            continue
+        kept = np.zeros(J, dtype=bool)
+        kept[keep] = True
+        count = np.cumsum(kept[i[keep]], axis=1)  # kept neighbours so far, self included
+        found = count[:, -1] >= k
+        col = np.argmax(count >= k, axis=1)
+        dk = d[keep, col]
+        if not found.all():
+            lost = keep[~found]
+            dl, _ = cKDTree(q[keep]).query(q[lost], k=k, p=1, workers=-1)
+            dk[~found] = dl.reshape(len(lost), k)[:, -1]
+        out.append(factor * _p99(dk))
+    return out
 
 
 def without_fit_data(f: ResidualField) -> ResidualField:

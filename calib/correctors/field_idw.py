@@ -52,9 +52,13 @@ class FieldIDW(FieldBased):
             f = data.far
             if f is not None:  # factors by distance on both CVs
                 Ef = np.empty((len(f.idx), 4, 4))
-                for grp in np.unique(f.group):
+                grps = np.unique(f.group)
+                # each fold's fade distance as its own fit would find it, from one neighbour search
+                radii = fld.region_radii(data.q, [f.kept(int(g)) for g in grps])
+                for grp, r in zip(grps, radii, strict=True):
                     sel, keep = np.flatnonzero(f.group == grp), f.kept(int(grp))
-                    Ef[sel] = fld.fit(data.q[keep], data.E_fit[keep], "idw").predict(data.q[f.idx[sel]]).E
+                    fk = fld.fit(data.q[keep], data.E_fit[keep], "idw", prior_dist_rad=2.0 * r)
+                    Ef[sel] = fk.predict(data.q[f.idx[sel]]).E
                 eff, pff = errors(data.R[f.idx], data.S[f.idx], g.X @ Ef, g.Y)
                 with_distance(em, [(data.near, pf, ef, pp, pe)]
                               + [(f.near[m], pff[m], eff[m], *em.predict(f.near[m])) for m in f.sets()])
