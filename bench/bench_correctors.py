@@ -7,9 +7,10 @@ Run from the repository root: `.venv/bin/python bench/bench_correctors.py [--qui
   --corrector all` figures per corrector, seeds 0-4 (--quick: seed 0), over all 200 test poses;
 - a synthetic campaign with the paper's structure (UR10, 30 targets x 17 poses): per-corrector errors
   against the known truth at poses inside the target domains and half-way between neighbouring targets;
-- build time per corrector (table + corrector state; its parts: the nearest-local table, the corrector
-  state, in it the arm trend and the two GP fits), wall and CPU, for 1,500 and 12,000 synthetic dense
-  poses, the table's size on disk (JSON + .npz) and its load time;
+- build time per corrector (calib.correctors.state.build_dense: the nearest-local table in a thread
+  beside the corrector state; its parts: the table's thread, the corrector state (the build's CPU but
+  the table's), in it the arm trend and the two GP fits), wall and CPU, for 1,500 and 12,000 synthetic
+  dense poses, the table's size on disk (JSON + .npz) and its load time;
 - correction latency: one pose (joint choice with IK) and 200 poses batched, from the 12,000-pose table.
 """
 
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -27,6 +29,7 @@ from rich.table import Table
 from calib import arm_trend, calibrate, correct, correctors, evaluation, synthetic
 from calib import field as fld
 from calib import table as tbl
+from calib.correctors.state import build_dense
 from calib.kinematics import RobotModel
 from collector.data import IPA_UR10
 from collector.formats import measurements
@@ -101,26 +104,39 @@ class Clock:
 
 
 class Parts:
-    """The field build's parts, timed by wrapping calib's functions: the arm trend (wall, CPU of the
-    process meanwhile, CPU of the calling thread alone: its serial part) and the two GP fits (they run
-    side by side: wall from the first start to the last end, CPU the sum of the fitting threads' own,
-    and each thread's)."""
+    """The field build's parts, timed by wrapping calib's functions: the nearest-local table (its own
+    thread beside the corrector state: wall, that thread's CPU), the arm trend (wall, CPU of the process
+    meanwhile, CPU of the calling thread alone: its serial part) and the two GP fits (they run side by
+    side: wall from the first start to the last end, CPU the sum of the fitting threads' own, and each
+    thread's)."""
 
     def __init__(self) -> None:
+        self.table = (0.0, 0.0)
+        self._table_clock: int | None = None  # the table thread's CPU clock while it runs
         self.trend = (0.0, 0.0)
         self.trend_serial = 0.0
         self.gp_span: list[float] = []
         self.gp_cpu = 0.0
         self.gp_each: list[float] = []
-        self._orig = (arm_trend.fit, fld.fit_gp)
+        self._orig = (arm_trend.fit, fld.fit_gp, calibrate.dense_table_of)
 
     def __enter__(self) -> Parts:
-        trend_fit, fit_gp = self._orig
+        trend_fit, fit_gp, table_of = self._orig
+
+        def table(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
+            t0, c0 = time.perf_counter(), time.thread_time()
+            self._table_clock = time.pthread_getcpuclockid(threading.get_ident())
+            out = table_of(*a, **k)
+            self.table = time.perf_counter() - t0, time.thread_time() - c0
+            self._table_clock = None
+            return out
 
         def trend(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
-            c, c0 = Clock(), time.thread_time()
+            c, c0, t0 = Clock(), time.thread_time(), self._table_cpu()
             out = trend_fit(*a, **k)
-            self.trend, self.trend_serial = c.stop(), time.thread_time() - c0
+            wall, cpu = c.stop()
+            # the process's CPU meanwhile but the table thread's beside it
+            self.trend, self.trend_serial = (wall, cpu - (self._table_cpu() - t0)), time.thread_time() - c0
             return out
 
         def gp(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
@@ -131,21 +147,35 @@ class Parts:
             self.gp_cpu += self.gp_each[-1]
             return out
 
-        arm_trend.fit, fld.fit_gp = trend, gp
+        arm_trend.fit, fld.fit_gp, calibrate.dense_table_of = trend, gp, table
         return self
 
     def __exit__(self, *exc: object) -> None:
-        arm_trend.fit, fld.fit_gp = self._orig
+        arm_trend.fit, fld.fit_gp, calibrate.dense_table_of = self._orig
+
+    def _table_cpu(self) -> float:
+        """The table thread's CPU time so far (its total once it has ended)."""
+        clk = self._table_clock
+        if clk is not None:
+            try:
+                return time.clock_gettime(clk)
+            except OSError:  # it has just ended
+                pass
+        return self.table[1]
 
     def gp(self) -> tuple[float, float]:
         return (max(self.gp_span) - min(self.gp_span), self.gp_cpu) if self.gp_span else (0.0, 0.0)
 
     def two_cores(self, build_cpu: float, threads: int = 2) -> float:
         """A model of the build's wall time on `threads` free cores, from CPU times (a loaded machine's
-        wall says nothing of it): everything serial but the trend's threaded part (spread evenly) and the
-        GP fits (side by side: the longer one)."""
+        wall says nothing of it): the corrector state serial but the trend's threaded part (spread
+        evenly) and the GP fits (side by side: the longer one); the table beside it fills the other
+        cores' idle time, what exceeds that spread over all of them."""
         par = self.trend[1] - self.trend_serial
-        return build_cpu - par + par / threads - self.gp_cpu + max(self.gp_each, default=0.0)
+        state = build_cpu - self.table[1]
+        wall = state - par + par / threads - self.gp_cpu + max(self.gp_each, default=0.0)
+        idle = threads * wall - state
+        return wall + max(self.table[1] - idle, 0.0) / threads
 
 
 def wc(t: tuple[float, float]) -> str:
@@ -157,7 +187,7 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
     t = Table(title="build, table size, load, correct (synthetic dense UR10 data); build times wall / CPU "
               "s (CPU: every thread; on a loaded machine quote CPU, on 2 free cores wall)",
               title_justify="left")
-    for col in ("poses", "corrector", "build", "2 free cores (model)", "of it table", "corrector", "trend",
+    for col in ("poses", "corrector", "build", "2 free cores (model)", "table (beside)", "corrector", "trend",
                 "GP fits", "save s", "JSON + npz", "load ms", "correct 1 pose ms", "correct 200 poses s"):
         t.add_column(col, justify="right")
     for J in sizes:
@@ -166,16 +196,16 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
         pick = rng.choice(J, 200, replace=False)
         T_S = d.truth.sensor_pose(d.poses.q_rad[pick] + np.radians(0.2))
         for name in names:
-            c = Clock()
-            tab = calibrate.build_dense_table(d.poses, model, N=16)
-            table_t = c.stop()
-            attach_t, parts = (0.0, 0.0), Parts()
-            if name != "nearest-local":  # the corrector's own state (fields, trend, cross-validation)
-                ca = Clock()
+            c, parts = Clock(), Parts()
+            if name == "nearest-local":
+                tab = calibrate.build_dense_table(d.poses, model, N=16)
+                parts.table = c.stop()
+            else:  # the table and, beside it, the corrector's own state (fields, trend, cross-validation)
                 with parts:
-                    correctors.attach(tab, d.poses, model, name)
-                attach_t = ca.stop()
+                    tab = build_dense(d.poses, model, name, N=16)
             build_t = c.stop()
+            table_t = parts.table
+            attach_t = (build_t[0], build_t[1] - table_t[1])  # the state: all but the table's thread
             with tempfile.TemporaryDirectory() as tmp:
                 path = Path(tmp) / "t.json"
                 ts, _ = timed(lambda tab=tab, path=path: tbl.save(tab, path))

@@ -267,7 +267,27 @@ def build_dense_table(
     if solver != "shah":
         raise InputError(f"dense tables support solver 'shah' only, got '{solver}'")
     R = model.fk(poses.q_rad)
-    g = global_calibration(R, poses.S)
+    return dense_table_of(poses, model, R, global_calibration(R, poses.S), plate, N=N, centres=centres,
+                          solver=solver, provenance=provenance, sigma_threshold_deg=sigma_threshold_deg,
+                          end_effector=end_effector)
+
+
+def dense_table_of(
+    poses: PoseSet,
+    model: RobotModel,
+    R: Array,
+    g: handeye.HandEye,
+    plate: PlateGeometry | None = None,
+    *,
+    N: int = 16,
+    centres: ArrayLike | None = None,
+    solver: Solver = "shah",
+    provenance: dict[str, Any] | str | None = None,
+    sigma_threshold_deg: float = 0.04,
+    end_effector: str = "",
+) -> CalibrationTable:
+    """build_dense_table's table from the flange poses R (model.fk of the joints) and the global
+    calibration g already solved (a build fitting the correctors' state meanwhile: calib.correctors)."""
     c = np.arange(len(poses)) if centres is None else np.asarray(centres, dtype=int)
     he, nb = dense_local(R, poses.S, poses.q_rad, c, N)
     w = np.ones(nb.shape)

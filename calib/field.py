@@ -55,6 +55,8 @@ from calib.se3 import Array
 METHODS = ("gp", "idw")
 KERNELS = ("matern32", "matern52", "rbf")
 ELL_MAX_RAD = float(np.radians(30.0))  # the longest length scale of a GP about the arm trend (see fit)
+PARALLEL_MIN = 64  # queries from which a GP prediction runs its two groups in two threads
+GP_BLOCK = 64  # queries per block of a local GP prediction
 
 
 def residuals(R: ArrayLike, S: ArrayLike, X0: ArrayLike, Y0: ArrayLike) -> Array:
@@ -90,9 +92,12 @@ class GroupGP:
 
     def cov(self, sq: Array) -> Array:
         """Covariance at squared scaled distances sq = |dq / ell|^2."""
-        c = self.signal_var * kernel(sq, self.kernel)[0]
+        c = kernel(sq, self.kernel)[0]
+        c *= self.signal_var  # in place: the local GP's blocks evaluate this on every pair
         if self.short_var:
-            c = c + self.short_var * kernel(sq / self.short_ratio**2, self.kernel)[0]
+            s = kernel(sq / self.short_ratio**2, self.kernel)[0]
+            s *= self.short_var
+            c += s
         return c
 
     @property
@@ -194,8 +199,14 @@ class ResidualField:
         else:
             if self.gp_t is None or self.gp_r is None:
                 raise InputError("a gp residual field needs both groups' hyper-parameters")
-            vt, pv = self._gp(q, self.gp_t, 0, ex)
-            vr, rv = self._gp(q, self.gp_r, 3, ex)
+            gp_t, gp_r = self.gp_t, self.gp_r
+            if M < PARALLEL_MIN:
+                (vt, pv), (vr, rv) = self._gp(q, gp_t, 0, ex), self._gp(q, gp_r, 3, ex)
+            else:  # the two groups side by side (their products and solves free the GIL)
+                with ThreadPoolExecutor(max_workers=1) as pool:
+                    tr = pool.submit(self._gp, q, gp_t, 0, ex)
+                    vr, rv = self._gp(q, gp_r, 3, ex)
+                    vt, pv = tr.result()
         Rr = self.base_R @ se3.exp_so3(vr)
         E = se3.make(Rr, vt)
         if self.trend is not None:
@@ -263,6 +274,17 @@ class ResidualField:
         ell = self._ell(gp)
         x = embed(q, self.periodic) / ell
         d, i = self._knn(self._tree(gp), x, self.k, ex)
+        mu, var = np.empty((len(q), 3)), np.empty(len(q))
+        # by blocks of queries: each block's (block, k, k) arrays stay in the cache and are reused, where
+        # one (M, k, k) array per step costs its page faults and memory traffic (each query's arithmetic
+        # is the same)
+        for a in range(0, len(q), GP_BLOCK):  # a few blocks, not poses
+            b = slice(a, a + GP_BLOCK)
+            mu[b], var[b] = self._gp_block(gp, col, d[b], i[b], ell)
+        return mu, 3.0 * var
+
+    def _gp_block(self, gp: GroupGP, col: int, d: Array, i: np.ndarray, ell: Array) -> tuple[Array, Array]:
+        """_gp's mean and per-component variance at queries with k nearest distances d, indices i."""
         Xn = self._x_fit[i] / ell  # (M, k, n or 2n)
         Yn = self.v[i, col : col + 3] - gp.mean  # (M, k, 3)
         # |a - b|^2 = |a|^2 + |b|^2 - 2 a.b: one batched matmul instead of an (M, k, k, n) difference array
@@ -274,7 +296,7 @@ class ResidualField:
         sol = np.linalg.solve(K, np.concatenate([Yn, ks[..., None]], axis=-1))
         mu = gp.mean + np.einsum("mk,mka->ma", ks, sol[..., :3])
         var = np.maximum(gp.prior_var - np.einsum("mk,mk->m", ks, sol[..., 3]), 0.0) + gp.noise_var
-        return mu, 3.0 * var
+        return mu, var
 
 
 def embed(q: Array, periodic: bool) -> Array:

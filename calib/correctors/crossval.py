@@ -4,16 +4,19 @@ registry's order is the order of the figures; auto's choice is made on them."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 from calib import calibrate, handeye
 from calib import field as fld
+from calib.arm_trend import THREADS
 from calib.correctors.base import CVData, Fields, Pair
 from calib.correctors.coverage import PoseErrors
 from calib.correctors.error_model import ErrorModel
 from calib.correctors.group_cv import far_cv
 from calib.correctors.region import Region, nearest_excluding
-from calib.correctors.registry import REGISTRY
+from calib.correctors.registry import GLOBAL, REGISTRY
 from calib.se3 import Array
 from calib.summaries import CorrectorSummary
 
@@ -32,8 +35,20 @@ def cv_subset(n: int, seed: int, cv_max: int) -> np.ndarray:
 
 
 def _run(data: CVData, parts: dict[str, object]) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
-    out = {n: REGISTRY[n].cross_validate(data, parts.get(n)) for n in available(data.fields)}
-    return out, data.models
+    """Global first (its error model caps the others'), then the others side by side: each reads
+    global's model only and adds its own (numpy, LAPACK and the k-d trees free the GIL); figures and
+    models in registry order."""
+    names = available(data.fields)
+    first = [n for n in names if n == GLOBAL]
+    out = {n: REGISTRY[n].cross_validate(data, parts.get(n)) for n in first}
+    rest = [n for n in names if n not in out]
+    with ThreadPoolExecutor(max_workers=THREADS) as ex:  # a handful of correctors, not poses
+        done = dict(zip(rest, ex.map(lambda n: REGISTRY[n].cross_validate(data, parts.get(n)), rest),
+                        strict=True))
+    models = {n: data.models[n] for n in names if n in data.models}
+    data.models.clear()
+    data.models.update(models | data.models)
+    return {n: out[n] if n in out else done[n] for n in names}, data.models
 
 
 def cross_validate_dense(
@@ -47,12 +62,14 @@ def cross_validate_dense(
     poses, nearest-local from its N nearest other poses, fields leave-one-out; and the far
     cross-validation (calib.correctors.group_cv) leaves whole groups out."""
     cv = cv_subset(len(q), seed, cv_max)
-    reg = Region.of(q)
-    near = nearest_excluding(q, cv)
     E_fit = fld.residuals(R, S, g.X, g.Y)
-    gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
-    data = CVData("dense", q, R, S, cv, Pair(g.X, g.Y), fields, reg, near, reg.inside(near), E_fit, gp_pred,
-                  N=N, solver=solver, far=far_cv(q, E_fit, fields.gp, seed=seed))
+    with ThreadPoolExecutor(max_workers=1) as ex:  # the far CV beside the rest (they share nothing)
+        far = ex.submit(far_cv, q, E_fit, fields.gp, seed=seed)
+        reg = Region.of(q)
+        near = nearest_excluding(q, cv)
+        gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
+        data = CVData("dense", q, R, S, cv, Pair(g.X, g.Y), fields, reg, near, reg.inside(near), E_fit,
+                      gp_pred, N=N, solver=solver, far=far.result())
     return _run(data, parts or {})
 
 
@@ -64,14 +81,15 @@ def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, 
     fields are those fitted on the fiducials."""
     q, S, R, g = sol.poses.q_rad, sol.poses.S, sol.R, sol.g
     train = np.flatnonzero(sol.fiducials)
-    reg = Region.of(q[train])
     cv = cv_subset(len(train), seed, cv_max)
-    near = nearest_excluding(q[train], cv)
     E_fit = fld.residuals(R[train], S[train], g.X, g.Y)
-    gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
-    data = CVData("campaign", q[train], R[train], S[train], cv, Pair(g.X, g.Y), fields, reg, near,
-                  reg.inside(near), E_fit, gp_pred, sol=sol, train=train,
-                  far=far_cv(q[train], E_fit, fields.gp, seed=seed))
+    with ThreadPoolExecutor(max_workers=1) as ex:  # the far CV beside the rest (they share nothing)
+        far = ex.submit(far_cv, q[train], E_fit, fields.gp, seed=seed)
+        reg = Region.of(q[train])
+        near = nearest_excluding(q[train], cv)
+        gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
+        data = CVData("campaign", q[train], R[train], S[train], cv, Pair(g.X, g.Y), fields, reg, near,
+                      reg.inside(near), E_fit, gp_pred, sol=sol, train=train, far=far.result())
     return _run(data, parts or {})
 
 

@@ -4,9 +4,11 @@ field corrector checking its own params block."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
-from calib import arm_trend
+from calib import arm_trend, blas
 from calib import field as fld
 from calib.correctors.base import Fields
 from calib.fileio import JOINT_LIMIT_DEG, POSITION_LIMIT_MM, DocChecker, short
@@ -19,9 +21,11 @@ def fit_fields(q: Array, R: Array, S: Array, X0: Array, Y0: Array, *, gp: bool =
     """The IDW and (if gp) GP residual fields of training poses about the global calibration; with the
     robot model the GP's prior mean is the arm trend (calib.arm_trend)."""
     E = fld.residuals(R, S, X0, Y0)
-    idw = fld.fit(q, E, "idw")
     arm = None if model is None else (model, X0)
-    return Fields(idw, fld.fit(q, E, "gp", k=k, fit_max=fit_max, arm=arm) if gp else None)
+    with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:  # the IDW field beside the GP
+        idw = ex.submit(fld.fit, q, E, "idw")
+        gpf = fld.fit(q, E, "gp", k=k, fit_max=fit_max, arm=arm) if gp else None
+        return Fields(idw.result(), gpf)
 
 
 def check_params(v: DocChecker, correctors: dict[str, object], key: str, n: int) -> None:

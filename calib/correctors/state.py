@@ -4,12 +4,13 @@ corrector's error model, cross-validated figures and own part, auto's choice; to
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, TypedDict, cast
+from typing import TYPE_CHECKING, Any, TypedDict, cast
 
 import numpy as np
 
-from calib import arm_trend, calibrate
+from calib import arm_trend, blas, calibrate
 from calib import field as fld
 from calib.correctors import registry
 from calib.correctors.base import AtJoints, FieldBased, FitData, Pair
@@ -88,6 +89,12 @@ def fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, *, N: int
               seed: int = 0, plate: PlateGeometry | None = None, gp: bool = True) -> Fitted:
     """Every corrector's run-time state from measured poses: fields over all poses (a campaign's GP
     hyper-parameters fitted on its fiducials, as its cross-validation), error models and CV figures."""
+    with blas.single_thread():  # the fit runs its own threads (calib.blas)
+        return _fit_state(poses, model, X0, Y0, N, solver, seed, plate, gp)
+
+
+def _fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, N: int, solver: calibrate.Solver,
+               seed: int, plate: PlateGeometry | None, gp: bool) -> Fitted:
     q, S = poses.q_rad, poses.S
     R = model.fk(q)
     if poses.has_targets:
@@ -179,6 +186,30 @@ def attach(table: CalibrationTable, poses: PoseSet, model: RobotModel, default: 
     table.correctors, table.arrays = state_to_json(f, default)
     table.__dict__.pop("_fitted", None)
     return table
+
+
+def build_dense(poses: PoseSet, model: RobotModel, default: str, *, N: int = 16,
+                solver: calibrate.Solver = "shah", seed: int = 0, **table_opts: Any) -> CalibrationTable:
+    """calibrate.build_dense_table(poses, model, N=N, solver=solver, **table_opts) then attach(..., default,
+    N=N, solver=solver, seed=seed): the same table, its local calibrations solved in a thread beside the
+    correctors' state (both need only the global calibration; numpy, LAPACK and the k-d trees free the
+    GIL, so on 2 cores the table fills the state's serial stretches)."""
+    from calib.correctors.holdout_eval import needs_gp
+    registry.check_name(default)
+    if poses.has_targets:
+        raise InputError("a target campaign: calibrate.build_table, then attach")
+    if solver != "shah":
+        raise InputError(f"dense tables support solver 'shah' only, got '{solver}'")
+    R = model.fk(poses.q_rad)
+    g = calibrate.global_calibration(R, poses.S)
+    # one BLAS thread in both threads, set before they start (calib.blas)
+    with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:
+        table = ex.submit(calibrate.dense_table_of, poses, model, R, g, N=N, solver=solver, **table_opts)
+        f = fit_state(poses, model, g.X, g.Y, N=N, solver=solver, seed=seed,
+                      gp=needs_gp((default,), poses.has_targets))
+        tab = table.result()
+    tab.correctors, tab.arrays = state_to_json(f, default)
+    return tab
 
 
 def state_of(table: CalibrationTable, model: RobotModel | None = None) -> Fitted | None:
