@@ -178,6 +178,16 @@ def stats(H: Array, v: Array, w: Array) -> Stats:
     return Stats(A2.T @ A2, A2.T @ b.ravel(), float(b.ravel() @ b.ravel()), b.size)
 
 
+def rows_stats(H: Array, rows: NDArray[np.intp], v: Array, w: Array) -> Stats:
+    """stats(H[rows], v, w), the same numbers, whitening the one copy of the rows in place (a fold of
+    a cross-validation: its statistics are subtracted from the fit's)."""
+    A = H[rows]
+    A *= w[None, :, None]
+    b = np.asarray(v, dtype=float) * w
+    A2 = A.reshape(-1, A.shape[-1])
+    return Stats(A2.T @ A2, A2.T @ b.ravel(), float(b.ravel() @ b.ravel()), b.size)
+
+
 def group_stats(H: Array, v: Array, w: Array, groups: NDArray[np.intp]) -> list[Stats]:
     """Stats of each group (labels 0..G-1): their sum is the whole fit's, at the cost of one (each group's
     whitened basis is one copy of its rows, never the whole fit's); the groups in THREADS threads (the

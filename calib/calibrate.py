@@ -129,7 +129,7 @@ def neighbours(
     k = N + int(drop)
     if k > len(q):
         raise DataError(f"asked for {N} neighbours among {len(q) - int(drop)} poses")
-    _, found = cKDTree(q).query(qq, k=k, p=1)
+    _, found = cKDTree(q).query(qq, k=k, p=1, workers=-1)  # the same answer, on every core
     idx = np.asarray(found, dtype=np.intp).reshape(len(qq), k)
     if not drop:
         return idx

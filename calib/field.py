@@ -55,7 +55,7 @@ from calib.se3 import Array
 METHODS = ("gp", "idw")
 KERNELS = ("matern32", "matern52", "rbf")
 ELL_MAX_RAD = float(np.radians(30.0))  # the longest length scale of a GP about the arm trend (see fit)
-PARALLEL_MIN = 64  # queries from which a GP prediction runs its two groups in two threads
+PARALLEL_MIN = 32  # queries from which a GP prediction runs its two groups in two threads
 GP_BLOCK = 64  # queries per block of a local GP prediction
 
 
@@ -530,17 +530,61 @@ def cv_predict(f: ResidualField, E: ArrayLike, idx: ArrayLike, *, folds: int = 5
     E = np.asarray(E, dtype=float)
     q, H_fit, st_fit, w_fit = f.q_rad, t.H_fit, t.stats_fit, t.w_fit
     part = np.random.default_rng(seed).permutation(len(idx)) % max(1, min(folds, len(idx)))
-    out = FieldPrediction(np.empty((len(idx), 4, 4)), *np.empty((3, len(idx))))
-    for k in np.unique(part):
-        sel = np.flatnonzero(part == k)
+    f._share_trees(f)  # the search trees built once, before the folds share them
+    for gp in (f.gp_t, f.gp_r):
+        if gp is not None:
+            f._tree(gp)
+
+    def one(sel: np.ndarray) -> FieldPrediction:
         drop = idx[sel]
-        st = st_fit - arm_trend.stats(H_fit[drop], to_vec(E[drop]), w_fit)
+        st = st_fit - arm_trend.rows_stats(H_fit, drop, to_vec(E[drop]), w_fit)
         tk = arm_trend.solve(st, w_fit, t.model, t.X0, t.harmonics, like=t)
         base, v = _tangent(_about(tk, q, E, H_fit))
         fk = ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, tk,
                            f.periodic)
         fk._share_trees(f)  # the trees depend on the poses and the length scales only
-        pr = fk.predict(q[drop], exclude=drop)
+        return fk.predict(q[drop], exclude=drop)
+
+    return _by_folds(one, [np.flatnonzero(part == k) for k in np.unique(part)], len(idx))
+
+
+def predict_without(f: ResidualField, E: ArrayLike, keep: list[np.ndarray], idx: ArrayLike,
+                    group: ArrayLike) -> FieldPrediction:
+    """f's predictions at its poses idx (a far cross-validation), each from f refitted on its group's
+    poses keep[group] only: hyper-parameters kept, the trend (if it kept its fit statistics) refitted
+    without the other poses (else as fitted), the interpolation over those poses; E (J, 4, 4) the
+    residuals f was fitted on. The groups side by side (calib.arm_trend.THREADS threads)."""
+    E, idx, group = np.asarray(E, dtype=float), np.asarray(idx, dtype=int), np.asarray(group)
+    q, t = f.q_rad, f.trend
+
+    def one(sel: np.ndarray, kp: np.ndarray) -> FieldPrediction:
+        Ek = E[kp]
+        tk = None
+        if t is not None and t.stats_fit is not None and t.H_fit is not None and t.w_fit is not None:
+            drop = np.setdiff1d(np.arange(len(q)), kp)
+            st = t.stats_fit - arm_trend.rows_stats(t.H_fit, drop, to_vec(E[drop]), t.w_fit)
+            tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics, like=t)
+            Ek = se3.inv(from_vec(np.asarray(t.H_fit @ tk.beta)[kp])) @ Ek  # no copy of the basis
+        elif t is not None:
+            tk = t  # no fit statistics: the trend as fitted (it saw the group)
+            Ek = se3.inv(from_vec(tk.mean(q[kp]))) @ Ek
+        base, v = _tangent(Ek)
+        fk = ResidualField(q[kp], v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad,
+                           tk, f.periodic)
+        return fk.predict(q[idx[sel]])
+
+    groups = np.unique(group)
+    return _by_folds(lambda sel, g: one(sel, keep[int(g)]),
+                     [np.flatnonzero(group == g) for g in groups], len(idx), groups)
+
+
+def _by_folds(one: Any, sels: list[np.ndarray], M: int, args: Any = None) -> FieldPrediction:
+    """The predictions one(sel[, arg]) of folds sels (indices of M queries) in THREADS threads, put
+    together in query order."""
+    out = FieldPrediction(np.empty((M, 4, 4)), *np.empty((3, M)))
+    with ThreadPoolExecutor(max_workers=arm_trend.THREADS) as ex:  # a handful of folds, not poses
+        preds = list(ex.map(one, sels) if args is None else ex.map(one, sels, args))
+    for sel, pr in zip(sels, preds, strict=True):
         out.E[sel], out.pos_var_mm2[sel], out.rot_var_rad2[sel], out.nearest_rad[sel] = (
             pr.E, pr.pos_var_mm2, pr.rot_var_rad2, pr.nearest_rad)
     return out

@@ -55,17 +55,19 @@ def cross_validate_dense(
     q: Array, R: Array, S: Array, g: handeye.HandEye | Pair, fields: Fields, N: int, *,
     solver: calibrate.Solver = "shah",
     seed: int = 0, cv_max: int = CV_MAX, parts: dict[str, object] | None = None,
+    E_fit: Array | None = None, region: Region | None = None,
 ) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
     """Cross-validated errors of every corrector on training poses (dense data) and their error models.
 
     CV poses are a random subset; each is predicted without itself: global refitted without the CV
     poses, nearest-local from its N nearest other poses, fields leave-one-out; and the far
-    cross-validation (calib.correctors.group_cv) leaves whole groups out."""
+    cross-validation (calib.correctors.group_cv) leaves whole groups out. E_fit, region: the residuals
+    about g and Region.of(q), if the caller has them."""
     cv = cv_subset(len(q), seed, cv_max)
-    E_fit = fld.residuals(R, S, g.X, g.Y)
+    E_fit = fld.residuals(R, S, g.X, g.Y) if E_fit is None else E_fit
     with ThreadPoolExecutor(max_workers=1) as ex:  # the far CV beside the rest (they share nothing)
         far = ex.submit(far_cv, q, E_fit, fields.gp, seed=seed)
-        reg = Region.of(q)
+        reg = Region.of(q) if region is None else region
         near = nearest_excluding(q, cv)
         gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
         data = CVData("dense", q, R, S, cv, Pair(g.X, g.Y), fields, reg, near, reg.inside(near), E_fit,

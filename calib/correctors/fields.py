@@ -17,10 +17,11 @@ from calib.se3 import Array
 
 
 def fit_fields(q: Array, R: Array, S: Array, X0: Array, Y0: Array, *, gp: bool = True, k: int = 48,
-               fit_max: int = 400, model: RobotModel | None = None) -> Fields:
+               fit_max: int = 400, model: RobotModel | None = None, E: Array | None = None) -> Fields:
     """The IDW and (if gp) GP residual fields of training poses about the global calibration; with the
-    robot model the GP's prior mean is the arm trend (calib.arm_trend)."""
-    E = fld.residuals(R, S, X0, Y0)
+    robot model the GP's prior mean is the arm trend (calib.arm_trend). E: the residuals
+    fld.residuals(R, S, X0, Y0) if the caller has them."""
+    E = fld.residuals(R, S, X0, Y0) if E is None else E
     arm = None if model is None else (model, X0)
     with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:  # the IDW field beside the GP
         idw = ex.submit(fld.fit, q, E, "idw")

@@ -86,17 +86,20 @@ class Fitted:
 
 def fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, *, N: int = 16,
               solver: calibrate.Solver = "shah",
-              seed: int = 0, plate: PlateGeometry | None = None, gp: bool = True) -> Fitted:
+              seed: int = 0, plate: PlateGeometry | None = None, gp: bool = True, R: Array | None = None
+              ) -> Fitted:
     """Every corrector's run-time state from measured poses: fields over all poses (a campaign's GP
-    hyper-parameters fitted on its fiducials, as its cross-validation), error models and CV figures."""
+    hyper-parameters fitted on its fiducials, as its cross-validation), error models and CV figures.
+    R: the flange poses model.fk(poses.q_rad), if the caller has them."""
     with blas.single_thread():  # the fit runs its own threads (calib.blas)
-        return _fit_state(poses, model, X0, Y0, N, solver, seed, plate, gp)
+        return _fit_state(poses, model, X0, Y0, N, solver, seed, plate, gp,
+                          model.fk(poses.q_rad) if R is None else R)
 
 
 def _fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, N: int, solver: calibrate.Solver,
-               seed: int, plate: PlateGeometry | None, gp: bool) -> Fitted:
+               seed: int, plate: PlateGeometry | None, gp: bool, R: Array) -> Fitted:
     q, S = poses.q_rad, poses.S
-    R = model.fk(q)
+    region = Region.of(q)
     if poses.has_targets:
         sol = calibrate.solve_campaign(poses, model, plate, solver=solver)
         tr = np.flatnonzero(sol.fiducials)
@@ -107,13 +110,14 @@ def _fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, N: int, 
         E = fld.residuals(R, S, X0, Y0)
         idw, gpf = (None if f is None else fld.with_data(f, q, E) for f in (fields.idw, fields.gp))
     else:
-        fields = fit_fields(q, R, S, X0, Y0, gp=gp, model=model)
+        E = fld.residuals(R, S, X0, Y0)  # the fields' and their cross-validation's
+        fields = fit_fields(q, R, S, X0, Y0, gp=gp, model=model, E=E)
         parts = fit_parts(FitData(q, R, S, Pair(X0, Y0), fields, model))
         cv, models = cross_validate_dense(q, R, S, Pair(X0, Y0), fields, N, solver=solver, seed=seed,
-                                          parts=parts)
+                                          parts=parts, E_fit=E, region=region)
         idw, gpf = (None if f is None else fld.without_fit_data(f) for f in (fields.idw, fields.gp))
     from calib.correctors import auto
-    return Fitted(np.asarray(X0), np.asarray(Y0), Region.of(q), idw, gpf, models, cv_figures(cv),
+    return Fitted(np.asarray(X0), np.asarray(Y0), region, idw, gpf, models, cv_figures(cv),
                   auto.choose(cv), parts)
 
 
@@ -206,7 +210,7 @@ def build_dense(poses: PoseSet, model: RobotModel, default: str, *, N: int = 16,
     with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:
         table = ex.submit(calibrate.dense_table_of, poses, model, R, g, N=N, solver=solver, **table_opts)
         f = fit_state(poses, model, g.X, g.Y, N=N, solver=solver, seed=seed,
-                      gp=needs_gp((default,), poses.has_targets))
+                      gp=needs_gp((default,), poses.has_targets), R=R)
         tab = table.result()
     tab.correctors, tab.arrays = state_to_json(f, default)
     return tab
