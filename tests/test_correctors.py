@@ -11,6 +11,7 @@ import pytest
 
 from calib import calibrate, correct, correctors, evaluation, field, se3, synthetic
 from calib import table as tbl
+from calib.errors import InputError
 from calib.kinematics import RobotModel
 from collector.data import IPA_UR10
 from collector.formats import measurements
@@ -344,3 +345,23 @@ def test_a_table_refuses_a_bad_factor_by_distance(cell, tmp_path: Path) -> None:
     path.write_text(json.dumps(doc))
     with pytest.raises(ValueError, match=r"error_models\.field\.by_distance\.c95_eta"):
         tbl.load(path)
+
+
+def test_build_dense_is_the_table_then_its_correctors(dense: synthetic.Campaign, ur10: RobotModel) -> None:
+    """build_dense (the table's local calibrations in a thread beside the corrector state) builds what
+    build_dense_table then attach build, to the bit."""
+    import dataclasses
+
+    from calib.correctors.state import build_dense
+
+    a = correctors.attach(calibrate.build_dense_table(dense.poses, ur10, N=16), dense.poses, ur10, "field")
+    b = build_dense(dense.poses, ur10, "field", N=16)
+    assert json.dumps(a.correctors, sort_keys=True) == json.dumps(b.correctors, sort_keys=True)
+    assert a.arrays.keys() == b.arrays.keys()
+    assert all(np.array_equal(a.arrays[k], b.arrays[k]) for k in a.arrays)
+    for f in dataclasses.fields(a):
+        if f.name not in ("correctors", "arrays", "provenance"):  # provenance: the build's time
+            x, y = getattr(a, f.name), getattr(b, f.name)
+            assert np.array_equal(x, y) if isinstance(x, np.ndarray) else x == y, f.name
+    with pytest.raises(InputError, match="campaign"):
+        build_dense(synthetic.make_campaign(ur10, n_targets=3, seed=1).poses, ur10, "field")

@@ -210,3 +210,48 @@ def test_the_fit_runs_blas_on_one_thread_and_gives_the_count_back(data, monkeypa
         after = blas_threads()
     assert len(seen) == 2 and all(n == 1 for s in seen for n in s)
     assert after == [2] * len(after)
+
+
+def test_region_radii_of_folds_are_each_folds_own() -> None:
+    """region_radii, from one neighbour search of all poses, is region_radius of each fold's poses
+    alone: folds leaving out a block (its edge poses lose neighbours), most of a tight cluster (the
+    rest of it must be searched again), a random half, a tiny fold."""
+    rng = np.random.default_rng(3)
+    q = np.concatenate([rng.uniform(-1.5, 1.5, (300, 6)), rng.normal(0.5, 0.01, (40, 6))])
+    keeps = [np.flatnonzero(q[:, 0] > 0), np.flatnonzero(np.abs(q[:, 1]) > 0.3), np.arange(305),
+             np.sort(rng.choice(340, 170, replace=False)), np.arange(3), np.arange(1)]
+    assert field.region_radii(q, keeps) == [field.region_radius(q[k]) for k in keeps]
+
+
+def test_predict_without_a_group_is_the_field_refitted_on_the_others() -> None:
+    """The far cross-validation's predictions: at each left-out group's poses, the field over the other
+    poses only, its trend refitted on them (statistics summed directly here, not subtracted) and the
+    hyper-parameters kept."""
+    import dataclasses
+
+    from calib import arm_trend
+
+    model = RobotModel.load("ur10")
+    d = synthetic.make_dense(model, 300, seed=2)
+    q, S = d.poses.q_rad, d.poses.S
+    R = model.fk(q)
+    g = calibrate.global_calibration(R, S)
+    E = field.residuals(R, S, g.X, g.Y)
+    f = field.fit(q, E, "gp", arm=(model, g.X))
+    t = f.trend
+    assert t is not None and t.H_fit is not None and t.w_fit is not None
+    out = [np.flatnonzero(q[:, 0] < np.quantile(q[:, 0], 0.2)),
+           np.flatnonzero(q[:, 1] > np.quantile(q[:, 1], 0.8))]
+    keep = [np.setdiff1d(np.arange(len(q)), m) for m in out]
+    idx = np.concatenate([m[:12] for m in out])
+    group = np.repeat([0, 1], 12)
+    pr = field.predict_without(f, E, keep, idx, group)
+    for k, kp in enumerate(keep):
+        st = arm_trend.stats(t.H_fit[kp], field.to_vec(E[kp]), t.w_fit)
+        tk = arm_trend.solve(st, t.w_fit, model, g.X, t.harmonics, like=t)
+        ref = field.with_data(dataclasses.replace(f, trend=tk), q[kp], E[kp]).predict(q[idx[group == k]])
+        sel = group == k
+        assert np.allclose(pr.E[sel], ref.E, rtol=0, atol=1e-9)
+        assert np.allclose(pr.pos_var_mm2[sel], ref.pos_var_mm2, rtol=1e-6)
+        assert np.allclose(pr.rot_var_rad2[sel], ref.rot_var_rad2, rtol=1e-6)
+        assert np.array_equal(pr.nearest_rad[sel], ref.nearest_rad)  # to the other poses
