@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from calib import handeye, metrics, rotations, se3
 from calib.dataset import NO_TARGET, PoseSet, group_members
 from calib.errors import DataError, InputError
+from calib.field import knn_l1
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable, end_effector_info, provenance_info, robot_info
@@ -129,7 +130,10 @@ def neighbours(
     k = N + int(drop)
     if k > len(q):
         raise DataError(f"asked for {N} neighbours among {len(q) - int(drop)} poses")
-    _, found = cKDTree(q).query(qq, k=k, p=1, workers=-1)  # the same answer, on every core
+    if by_index and not drop and np.array_equal(query.reshape(-1), np.arange(len(q))):
+        found = knn_l1(q, k)[1]  # every pose's: the search the region and the field's folds share
+    else:
+        _, found = cKDTree(q).query(qq, k=k, p=1, workers=-1)  # the same answer, on every core
     idx = np.asarray(found, dtype=np.intp).reshape(len(qq), k)
     if not drop:
         return idx

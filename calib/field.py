@@ -29,6 +29,7 @@ Two interpolators:
 from __future__ import annotations
 
 import dataclasses
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache, partial
@@ -600,23 +601,44 @@ def region_radius(q_rad: ArrayLike, factor: float = 1.5) -> float:
     k = min(q.shape[1] + 2, len(q))
     if k < 2:
         return float("inf")
-    return factor * _spacing_p99(q.shape, q.tobytes())
+    # the (n+2)-th nearest, self included, of the shared search (knn_l1: the same distances)
+    return factor * _p99(knn_l1(q, q.shape[1] + 2 + SPARE)[0][:, k - 1])
 
 
-@lru_cache(maxsize=4)
-def _spacing_p99(shape: tuple[int, int], raw: bytes) -> float:
-    """99th percentile of the distance to the (n+1)-th nearest other pose; cached by content, since a
-    build asks it of the same poses for the region, the IDW field and the cross-validation."""
-    q = np.frombuffer(raw, dtype=float).reshape(shape)
-    d, _ = cKDTree(q).query(q, k=min(shape[1] + 2, shape[0]), p=1, workers=-1)
-    return _p99(d[:, -1])
+SPARE = 8  # neighbours beyond region_radius's n + 2 in its search: region_radii's (16 for 6 joints, the
+# dense table's N, whose search it then shares)
+_KNN_MAX = 2
+_knn_lock = threading.Lock()
+_knn: dict[tuple[tuple[int, ...], int, bytes], tuple[Array, np.ndarray]] = {}
+
+
+def knn_l1(q_rad: ArrayLike, k: int) -> tuple[Array, np.ndarray]:
+    """Each pose's k nearest poses (itself among them) by the Eq.-10 distance: (J, k) distances and
+    indices (read-only), those of cKDTree(q).query(q, k, p=1). Cached by content (the last two sets of
+    poses): a dense build asks it of the same poses for the table's neighbourhoods, the region and the
+    cross-validation's folds, from two threads (the second waits for the first's answer)."""
+    q = np.ascontiguousarray(q_rad, dtype=float)
+    J = len(q)
+    k = min(k, J)
+    key = (q.shape, k, q.tobytes())
+    with _knn_lock:
+        hit = _knn.get(key)
+        if hit is None:
+            d, i = cKDTree(q).query(q, k=k, p=1, workers=-1)
+            hit = np.asarray(d, dtype=float).reshape(J, k), np.asarray(i).reshape(J, k)
+            for a in hit:
+                a.flags.writeable = False
+            if len(_knn) >= _KNN_MAX:
+                _knn.pop(next(iter(_knn)))
+            _knn[key] = hit
+        return hit
 
 
 def _p99(d: Array) -> float:
     return float(np.quantile(d, 0.99)) or float("inf")
 
 
-def region_radii(q_rad: ArrayLike, keeps: list[np.ndarray], factor: float = 1.5, spare: int = 8
+def region_radii(q_rad: ArrayLike, keeps: list[np.ndarray], factor: float = 1.5, spare: int = SPARE
                  ) -> list[float]:
     """region_radius(q_rad[keep], factor) for each keep (indices of poses), the same numbers from one
     neighbour search of all poses (a cross-validation's folds: most of the poses each time).
@@ -627,10 +649,7 @@ def region_radii(q_rad: ArrayLike, keeps: list[np.ndarray], factor: float = 1.5,
     out) is searched again among the kept poses alone."""
     q = np.ascontiguousarray(q_rad, dtype=float)
     J, n = q.shape
-    tree = cKDTree(q)
-    kb = min(n + 2 + spare, J)
-    d, i = tree.query(q, k=kb, p=1, workers=-1)
-    d, i = d.reshape(J, kb), i.reshape(J, kb)
+    d, i = knn_l1(q, n + 2 + spare)
     out = []
     for keep in keeps:  # a handful of folds, not poses
         keep = np.asarray(keep, dtype=np.intp)

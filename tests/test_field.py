@@ -221,6 +221,13 @@ def test_region_radii_of_folds_are_each_folds_own() -> None:
     keeps = [np.flatnonzero(q[:, 0] > 0), np.flatnonzero(np.abs(q[:, 1]) > 0.3), np.arange(305),
              np.sort(rng.choice(340, 170, replace=False)), np.arange(3), np.arange(1)]
     assert field.region_radii(q, keeps) == [field.region_radius(q[k]) for k in keeps]
+    # the shared neighbour search is the plain one, and nobody can change it
+    from scipy.spatial import cKDTree
+
+    d, i = field.knn_l1(q, 16)
+    d0, i0 = cKDTree(q).query(q, k=16, p=1)
+    assert np.array_equal(d, d0) and np.array_equal(i, i0) and not d.flags.writeable
+    assert np.array_equal(calibrate.neighbours(q, np.arange(len(q)), 16, exclude_self=False), i0)
 
 
 def test_predict_without_a_group_is_the_field_refitted_on_the_others() -> None:
