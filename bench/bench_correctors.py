@@ -17,6 +17,7 @@ Run from the repository root: `.venv/bin/python bench/bench_correctors.py [--qui
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
 import threading
 import time
@@ -103,6 +104,48 @@ class Clock:
         return time.perf_counter() - self.wall, time.process_time() - self.cpu
 
 
+class Cores:
+    """The build's wall time on `cores` free cores, measured on a loaded machine (where its own wall
+    says nothing): every dt s a sampler thread counts the process's runnable threads (Linux
+    /proc/self/task/*/stat state R, itself excluded; a thread waiting for the GIL or a lock sleeps and
+    is not counted) and the CPU they used meanwhile; free cores would have run that CPU on min(runnable,
+    cores) of them, so the wall is the sum of each stretch's CPU over that."""
+
+    def __init__(self, cores: int = 2, dt: float = 0.004) -> None:
+        self.cores, self.dt, self.wall = cores, dt, 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Cores:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _runnable(self, me: int) -> int:
+        n = 0
+        for tid in os.listdir("/proc/self/task"):
+            if int(tid) == me:
+                continue
+            try:
+                with open(f"/proc/self/task/{tid}/stat") as f:
+                    n += f.read().rpartition(")")[2].split()[0] == "R"
+            except OSError:  # the thread has just ended
+                pass
+        return n
+
+    def _run(self) -> None:
+        me = threading.get_native_id()
+        last = time.process_time() - time.thread_time()  # the others' CPU
+        while not self._stop.wait(self.dt):
+            n = self._runnable(me)
+            now = time.process_time() - time.thread_time()
+            self.wall += (now - last) / min(max(n, 1), self.cores)
+            last = now
+
+
 class Parts:
     """The field build's parts, timed by wrapping calib's functions: the nearest-local table (its own
     thread beside the corrector state: wall, that thread's CPU), the arm trend (wall, CPU of the process
@@ -187,8 +230,9 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
     t = Table(title="build, table size, load, correct (synthetic dense UR10 data); build times wall / CPU "
               "s (CPU: every thread; on a loaded machine quote CPU, on 2 free cores wall)",
               title_justify="left")
-    for col in ("poses", "corrector", "build", "2 free cores (model)", "table (beside)", "corrector", "trend",
-                "GP fits", "save s", "JSON + npz", "load ms", "correct 1 pose ms", "correct 200 poses s"):
+    for col in ("poses", "corrector", "build", "2 free cores: model / sampled", "table (beside)",
+                "corrector", "trend", "GP fits", "save s", "JSON + npz", "load ms", "correct 1 pose ms",
+                "correct 200 poses s"):
         t.add_column(col, justify="right")
     for J in sizes:
         d = synthetic.make_dense(model, J, seed=1)
@@ -196,14 +240,15 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
         pick = rng.choice(J, 200, replace=False)
         T_S = d.truth.sensor_pose(d.poses.q_rad[pick] + np.radians(0.2))
         for name in names:
-            c, parts = Clock(), Parts()
-            if name == "nearest-local":
-                tab = calibrate.build_dense_table(d.poses, model, N=16)
-                parts.table = c.stop()
-            else:  # the table and, beside it, the corrector's own state (fields, trend, cross-validation)
-                with parts:
-                    tab = build_dense(d.poses, model, name, N=16)
-            build_t = c.stop()
+            c, parts, cores = Clock(), Parts(), Cores()
+            with cores:
+                if name == "nearest-local":
+                    tab = calibrate.build_dense_table(d.poses, model, N=16)
+                    parts.table = c.stop()
+                else:  # the table and, beside it, the corrector's own state (fields, trend, CV)
+                    with parts:
+                        tab = build_dense(d.poses, model, name, N=16)
+                build_t = c.stop()
             table_t = parts.table
             attach_t = (build_t[0], build_t[1] - table_t[1])  # the state: all but the table's thread
             with tempfile.TemporaryDirectory() as tmp:
@@ -215,8 +260,8 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
             t1, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S[0], model), 5)
             tm, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S, model), 2)
             dash = "–" if name == "nearest-local" else None
-            t.add_row(str(J), name, wc(build_t), f"{parts.two_cores(build_t[1]):.2f}", wc(table_t),
-                      dash or wc(attach_t),
+            t.add_row(str(J), name, wc(build_t), f"{parts.two_cores(build_t[1]):.2f} / {cores.wall:.2f}",
+                      wc(table_t), dash or wc(attach_t),
                       "–" if parts.trend == (0.0, 0.0) else wc(parts.trend),
                       "–" if not parts.gp_span else wc(parts.gp()), f"{ts:.2f}", f"{size / 1e6:.1f} MB",
                       f"{tl * 1000:.0f}", f"{t1 * 1000:.1f}", f"{tm:.2f}")
@@ -239,8 +284,9 @@ def main() -> None:
         con.print(campaign_truth())
         con.print(scaling([1500] if a.quick else [1500, 12000]))
     con.print("targets (12,000 poses): field build <= 2 s, load <= 100 ms, correct of 200 poses <= 0.3 s; "
-              "'2 free cores (model)': the build's CPU with the trend's threaded part halved and the two GP "
-              "fits side by side (the longer one), a model, not a measurement")
+              "'2 free cores': the model (the state's CPU with the trend's threaded part halved, the two GP "
+              "fits side by side, the table in the idle time left; a model, not a measurement) / sampled "
+              "(each stretch's CPU over min(runnable threads, 2), see Cores: measured on a loaded machine)")
 
 
 if __name__ == "__main__":
