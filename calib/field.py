@@ -580,11 +580,14 @@ def predict_without(f: ResidualField, E: ArrayLike, keep: list[np.ndarray], idx:
 
 
 def _by_folds(one: Any, sels: list[np.ndarray], M: int, args: Any = None) -> FieldPrediction:
-    """The predictions one(sel[, arg]) of folds sels (indices of M queries) in THREADS threads, put
-    together in query order."""
+    """The predictions one(sel[, arg]) of folds sels (indices of M queries) in THREADS threads, the
+    largest first (the threads finish together), put together in query order."""
     out = FieldPrediction(np.empty((M, 4, 4)), *np.empty((3, M)))
-    with ThreadPoolExecutor(max_workers=arm_trend.THREADS) as ex:  # a handful of folds, not poses
-        preds = list(ex.map(one, sels) if args is None else ex.map(one, sels, args))
+    order = sorted(range(len(sels)), key=lambda k: -len(sels[k]))
+    # a handful of folds, not poses; one BLAS thread in each (calib.blas)
+    with blas.single_thread(), ThreadPoolExecutor(max_workers=arm_trend.THREADS) as ex:
+        futs = {k: ex.submit(one, sels[k], *(() if args is None else (args[k],))) for k in order}
+        preds = [futs[k].result() for k in range(len(sels))]
     for sel, pr in zip(sels, preds, strict=True):
         out.E[sel], out.pos_var_mm2[sel], out.rot_var_rad2[sel], out.nearest_rad[sel] = (
             pr.E, pr.pos_var_mm2, pr.rot_var_rad2, pr.nearest_rad)

@@ -8,7 +8,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from calib import calibrate, handeye
+from calib import blas, calibrate, handeye
 from calib import field as fld
 from calib.arm_trend import THREADS
 from calib.correctors.base import CVData, Fields, Pair
@@ -65,14 +65,15 @@ def cross_validate_dense(
     about g and Region.of(q), if the caller has them."""
     cv = cv_subset(len(q), seed, cv_max)
     E_fit = fld.residuals(R, S, g.X, g.Y) if E_fit is None else E_fit
-    with ThreadPoolExecutor(max_workers=1) as ex:  # the far CV beside the rest (they share nothing)
+    # the far CV beside the rest (they share nothing); one BLAS thread in every thread (calib.blas)
+    with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:
         far = ex.submit(far_cv, q, E_fit, fields.gp, seed=seed)
         reg = Region.of(q) if region is None else region
         near = nearest_excluding(q, cv)
         gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
         data = CVData("dense", q, R, S, cv, Pair(g.X, g.Y), fields, reg, near, reg.inside(near), E_fit,
                       gp_pred, N=N, solver=solver, far=far.result())
-    return _run(data, parts or {})
+        return _run(data, parts or {})
 
 
 def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, seed: int = 0,
@@ -85,14 +86,15 @@ def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, 
     train = np.flatnonzero(sol.fiducials)
     cv = cv_subset(len(train), seed, cv_max)
     E_fit = fld.residuals(R[train], S[train], g.X, g.Y)
-    with ThreadPoolExecutor(max_workers=1) as ex:  # the far CV beside the rest (they share nothing)
+    # the far CV beside the rest (they share nothing); one BLAS thread in every thread (calib.blas)
+    with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:
         far = ex.submit(far_cv, q[train], E_fit, fields.gp, seed=seed)
         reg = Region.of(q[train])
         near = nearest_excluding(q[train], cv)
         gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
         data = CVData("campaign", q[train], R[train], S[train], cv, Pair(g.X, g.Y), fields, reg, near,
                       reg.inside(near), E_fit, gp_pred, sol=sol, train=train, far=far.result())
-    return _run(data, parts or {})
+        return _run(data, parts or {})
 
 
 def cv_figures(cv: dict[str, PoseErrors]) -> dict[str, CorrectorSummary]:
