@@ -111,8 +111,9 @@ class Cores:
     is not counted) and the CPU they used meanwhile; free cores would have run that CPU on min(runnable,
     cores) of them, so the wall is the sum of each stretch's CPU over that."""
 
-    def __init__(self, cores: int = 2, dt: float = 0.004) -> None:
+    def __init__(self, cores: int = 2, dt: float = 0.01) -> None:
         self.cores, self.dt, self.wall = cores, dt, 0.0
+        self.own_cpu = 0.0  # the sampler's own CPU (the process's CPU counts it: subtract it)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -144,6 +145,7 @@ class Cores:
             now = time.process_time() - time.thread_time()
             self.wall += (now - last) / min(max(n, 1), self.cores)
             last = now
+        self.own_cpu = time.thread_time()
 
 
 class Parts:
@@ -249,6 +251,7 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
                     with parts:
                         tab = build_dense(d.poses, model, name, N=16)
                 build_t = c.stop()
+            build_t = (build_t[0], build_t[1] - cores.own_cpu)
             table_t = parts.table
             attach_t = (build_t[0], build_t[1] - table_t[1])  # the state: all but the table's thread
             with tempfile.TemporaryDirectory() as tmp:
