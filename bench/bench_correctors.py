@@ -253,6 +253,7 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
                 build_t = c.stop()
             build_t = (build_t[0], build_t[1] - cores.own_cpu)
             table_t = parts.table
+            model_t = build_t[1] if name == "nearest-local" else parts.two_cores(build_t[1])  # alone: serial
             attach_t = (build_t[0], build_t[1] - table_t[1])  # the state: all but the table's thread
             with tempfile.TemporaryDirectory() as tmp:
                 path = Path(tmp) / "t.json"
@@ -263,7 +264,7 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
             t1, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S[0], model), 5)
             tm, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S, model), 2)
             dash = "–" if name == "nearest-local" else None
-            t.add_row(str(J), name, wc(build_t), f"{parts.two_cores(build_t[1]):.2f} / {cores.wall:.2f}",
+            t.add_row(str(J), name, wc(build_t), f"{model_t:.2f} / {cores.wall:.2f}",
                       wc(table_t), dash or wc(attach_t),
                       "–" if parts.trend == (0.0, 0.0) else wc(parts.trend),
                       "–" if not parts.gp_span else wc(parts.gp()), f"{ts:.2f}", f"{size / 1e6:.1f} MB",
