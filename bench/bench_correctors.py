@@ -7,16 +7,19 @@ Run from the repository root: `.venv/bin/python bench/bench_correctors.py [--qui
   --corrector all` figures per corrector, seeds 0-4 (--quick: seed 0), over all 200 test poses;
 - a synthetic campaign with the paper's structure (UR10, 30 targets x 17 poses): per-corrector errors
   against the known truth at poses inside the target domains and half-way between neighbouring targets;
-- build time per corrector (table + corrector state; its parts: the nearest-local table, the corrector
-  state, in it the arm trend and the two GP fits), wall and CPU, for 1,500 and 12,000 synthetic dense
-  poses, the table's size on disk (JSON + .npz) and its load time;
+- build time per corrector (calib.correctors.state.build_dense: the nearest-local table in a thread
+  beside the corrector state; its parts: the table's thread, the corrector state (the build's CPU but
+  the table's), in it the arm trend and the two GP fits), wall and CPU, for 1,500 and 12,000 synthetic
+  dense poses, the table's size on disk (JSON + .npz) and its load time;
 - correction latency: one pose (joint choice with IK) and 200 poses batched, from the 12,000-pose table.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -27,6 +30,7 @@ from rich.table import Table
 from calib import arm_trend, calibrate, correct, correctors, evaluation, synthetic
 from calib import field as fld
 from calib import table as tbl
+from calib.correctors.state import build_dense
 from calib.kinematics import RobotModel
 from collector.data import IPA_UR10
 from collector.formats import measurements
@@ -100,27 +104,84 @@ class Clock:
         return time.perf_counter() - self.wall, time.process_time() - self.cpu
 
 
+class Cores:
+    """The build's wall time on `cores` free cores, measured on a loaded machine (where its own wall
+    says nothing): every dt s a sampler thread counts the process's runnable threads (Linux
+    /proc/self/task/*/stat state R, itself excluded; a thread waiting for the GIL or a lock sleeps and
+    is not counted) and the CPU they used meanwhile; free cores would have run that CPU on min(runnable,
+    cores) of them, so the wall is the sum of each stretch's CPU over that."""
+
+    def __init__(self, cores: int = 2, dt: float = 0.01) -> None:
+        self.cores, self.dt, self.wall = cores, dt, 0.0
+        self.own_cpu = 0.0  # the sampler's own CPU (the process's CPU counts it: subtract it)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> Cores:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def _runnable(self, me: int) -> int:
+        n = 0
+        for tid in os.listdir("/proc/self/task"):
+            if int(tid) == me:
+                continue
+            try:
+                with open(f"/proc/self/task/{tid}/stat") as f:
+                    n += f.read().rpartition(")")[2].split()[0] == "R"
+            except OSError:  # the thread has just ended
+                pass
+        return n
+
+    def _run(self) -> None:
+        me = threading.get_native_id()
+        last = time.process_time() - time.thread_time()  # the others' CPU
+        while not self._stop.wait(self.dt):
+            n = self._runnable(me)
+            now = time.process_time() - time.thread_time()
+            self.wall += (now - last) / min(max(n, 1), self.cores)
+            last = now
+        self.own_cpu = time.thread_time()
+
+
 class Parts:
-    """The field build's parts, timed by wrapping calib's functions: the arm trend (wall, CPU of the
-    process meanwhile, CPU of the calling thread alone: its serial part) and the two GP fits (they run
-    side by side: wall from the first start to the last end, CPU the sum of the fitting threads' own,
-    and each thread's)."""
+    """The field build's parts, timed by wrapping calib's functions: the nearest-local table (its own
+    thread beside the corrector state: wall, that thread's CPU), the arm trend (wall, CPU of the process
+    meanwhile, CPU of the calling thread alone: its serial part) and the two GP fits (they run side by
+    side: wall from the first start to the last end, CPU the sum of the fitting threads' own, and each
+    thread's)."""
 
     def __init__(self) -> None:
+        self.table = (0.0, 0.0)
+        self._table_clock: int | None = None  # the table thread's CPU clock while it runs
         self.trend = (0.0, 0.0)
         self.trend_serial = 0.0
         self.gp_span: list[float] = []
         self.gp_cpu = 0.0
         self.gp_each: list[float] = []
-        self._orig = (arm_trend.fit, fld.fit_gp)
+        self._orig = (arm_trend.fit, fld.fit_gp, calibrate.dense_table_of)
 
     def __enter__(self) -> Parts:
-        trend_fit, fit_gp = self._orig
+        trend_fit, fit_gp, table_of = self._orig
+
+        def table(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
+            t0, c0 = time.perf_counter(), time.thread_time()
+            self._table_clock = time.pthread_getcpuclockid(threading.get_ident())
+            out = table_of(*a, **k)
+            self.table = time.perf_counter() - t0, time.thread_time() - c0
+            self._table_clock = None
+            return out
 
         def trend(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
-            c, c0 = Clock(), time.thread_time()
+            c, c0, t0 = Clock(), time.thread_time(), self._table_cpu()
             out = trend_fit(*a, **k)
-            self.trend, self.trend_serial = c.stop(), time.thread_time() - c0
+            wall, cpu = c.stop()
+            # the process's CPU meanwhile but the table thread's beside it
+            self.trend, self.trend_serial = (wall, cpu - (self._table_cpu() - t0)), time.thread_time() - c0
             return out
 
         def gp(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
@@ -131,21 +192,35 @@ class Parts:
             self.gp_cpu += self.gp_each[-1]
             return out
 
-        arm_trend.fit, fld.fit_gp = trend, gp
+        arm_trend.fit, fld.fit_gp, calibrate.dense_table_of = trend, gp, table
         return self
 
     def __exit__(self, *exc: object) -> None:
-        arm_trend.fit, fld.fit_gp = self._orig
+        arm_trend.fit, fld.fit_gp, calibrate.dense_table_of = self._orig
+
+    def _table_cpu(self) -> float:
+        """The table thread's CPU time so far (its total once it has ended)."""
+        clk = self._table_clock
+        if clk is not None:
+            try:
+                return time.clock_gettime(clk)
+            except OSError:  # it has just ended
+                pass
+        return self.table[1]
 
     def gp(self) -> tuple[float, float]:
         return (max(self.gp_span) - min(self.gp_span), self.gp_cpu) if self.gp_span else (0.0, 0.0)
 
     def two_cores(self, build_cpu: float, threads: int = 2) -> float:
         """A model of the build's wall time on `threads` free cores, from CPU times (a loaded machine's
-        wall says nothing of it): everything serial but the trend's threaded part (spread evenly) and the
-        GP fits (side by side: the longer one)."""
+        wall says nothing of it): the corrector state serial but the trend's threaded part (spread
+        evenly) and the GP fits (side by side: the longer one); the table beside it fills the other
+        cores' idle time, what exceeds that spread over all of them."""
         par = self.trend[1] - self.trend_serial
-        return build_cpu - par + par / threads - self.gp_cpu + max(self.gp_each, default=0.0)
+        state = build_cpu - self.table[1]
+        wall = state - par + par / threads - self.gp_cpu + max(self.gp_each, default=0.0)
+        idle = threads * wall - state
+        return wall + max(self.table[1] - idle, 0.0) / threads
 
 
 def wc(t: tuple[float, float]) -> str:
@@ -157,8 +232,9 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
     t = Table(title="build, table size, load, correct (synthetic dense UR10 data); build times wall / CPU "
               "s (CPU: every thread; on a loaded machine quote CPU, on 2 free cores wall)",
               title_justify="left")
-    for col in ("poses", "corrector", "build", "2 free cores (model)", "of it table", "corrector", "trend",
-                "GP fits", "save s", "JSON + npz", "load ms", "correct 1 pose ms", "correct 200 poses s"):
+    for col in ("poses", "corrector", "build", "2 free cores: model / sampled", "table (beside)",
+                "corrector", "trend", "GP fits", "save s", "JSON + npz", "load ms", "correct 1 pose ms",
+                "correct 200 poses s"):
         t.add_column(col, justify="right")
     for J in sizes:
         d = synthetic.make_dense(model, J, seed=1)
@@ -166,16 +242,19 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
         pick = rng.choice(J, 200, replace=False)
         T_S = d.truth.sensor_pose(d.poses.q_rad[pick] + np.radians(0.2))
         for name in names:
-            c = Clock()
-            tab = calibrate.build_dense_table(d.poses, model, N=16)
-            table_t = c.stop()
-            attach_t, parts = (0.0, 0.0), Parts()
-            if name != "nearest-local":  # the corrector's own state (fields, trend, cross-validation)
-                ca = Clock()
-                with parts:
-                    correctors.attach(tab, d.poses, model, name)
-                attach_t = ca.stop()
-            build_t = c.stop()
+            c, parts, cores = Clock(), Parts(), Cores()
+            with cores:
+                if name == "nearest-local":
+                    tab = calibrate.build_dense_table(d.poses, model, N=16)
+                    parts.table = c.stop()
+                else:  # the table and, beside it, the corrector's own state (fields, trend, CV)
+                    with parts:
+                        tab = build_dense(d.poses, model, name, N=16)
+                build_t = c.stop()
+            build_t = (build_t[0], build_t[1] - cores.own_cpu)
+            table_t = parts.table
+            model_t = build_t[1] if name == "nearest-local" else parts.two_cores(build_t[1])  # alone: serial
+            attach_t = (build_t[0], build_t[1] - table_t[1])  # the state: all but the table's thread
             with tempfile.TemporaryDirectory() as tmp:
                 path = Path(tmp) / "t.json"
                 ts, _ = timed(lambda tab=tab, path=path: tbl.save(tab, path))
@@ -185,8 +264,8 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
             t1, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S[0], model), 5)
             tm, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S, model), 2)
             dash = "–" if name == "nearest-local" else None
-            t.add_row(str(J), name, wc(build_t), f"{parts.two_cores(build_t[1]):.2f}", wc(table_t),
-                      dash or wc(attach_t),
+            t.add_row(str(J), name, wc(build_t), f"{model_t:.2f} / {cores.wall:.2f}",
+                      wc(table_t), dash or wc(attach_t),
                       "–" if parts.trend == (0.0, 0.0) else wc(parts.trend),
                       "–" if not parts.gp_span else wc(parts.gp()), f"{ts:.2f}", f"{size / 1e6:.1f} MB",
                       f"{tl * 1000:.0f}", f"{t1 * 1000:.1f}", f"{tm:.2f}")
@@ -209,8 +288,9 @@ def main() -> None:
         con.print(campaign_truth())
         con.print(scaling([1500] if a.quick else [1500, 12000]))
     con.print("targets (12,000 poses): field build <= 2 s, load <= 100 ms, correct of 200 poses <= 0.3 s; "
-              "'2 free cores (model)': the build's CPU with the trend's threaded part halved and the two GP "
-              "fits side by side (the longer one), a model, not a measurement")
+              "'2 free cores': the model (the state's CPU with the trend's threaded part halved, the two GP "
+              "fits side by side, the table in the idle time left; a model, not a measurement) / sampled "
+              "(each stretch's CPU over min(runnable threads, 2), see Cores: measured on a loaded machine)")
 
 
 if __name__ == "__main__":

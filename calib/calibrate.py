@@ -17,6 +17,7 @@ from scipy.spatial import cKDTree
 from calib import handeye, metrics, rotations, se3
 from calib.dataset import NO_TARGET, PoseSet, group_members
 from calib.errors import DataError, InputError
+from calib.field import knn_l1
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.table import CalibrationTable, end_effector_info, provenance_info, robot_info
@@ -129,7 +130,10 @@ def neighbours(
     k = N + int(drop)
     if k > len(q):
         raise DataError(f"asked for {N} neighbours among {len(q) - int(drop)} poses")
-    _, found = cKDTree(q).query(qq, k=k, p=1)
+    if by_index and not drop and np.array_equal(query.reshape(-1), np.arange(len(q))):
+        found = knn_l1(q, k)[1]  # every pose's: the search the region and the field's folds share
+    else:
+        _, found = cKDTree(q).query(qq, k=k, p=1, workers=-1)  # the same answer, on every core
     idx = np.asarray(found, dtype=np.intp).reshape(len(qq), k)
     if not drop:
         return idx
@@ -267,7 +271,27 @@ def build_dense_table(
     if solver != "shah":
         raise InputError(f"dense tables support solver 'shah' only, got '{solver}'")
     R = model.fk(poses.q_rad)
-    g = global_calibration(R, poses.S)
+    return dense_table_of(poses, model, R, global_calibration(R, poses.S), plate, N=N, centres=centres,
+                          solver=solver, provenance=provenance, sigma_threshold_deg=sigma_threshold_deg,
+                          end_effector=end_effector)
+
+
+def dense_table_of(
+    poses: PoseSet,
+    model: RobotModel,
+    R: Array,
+    g: handeye.HandEye,
+    plate: PlateGeometry | None = None,
+    *,
+    N: int = 16,
+    centres: ArrayLike | None = None,
+    solver: Solver = "shah",
+    provenance: dict[str, Any] | str | None = None,
+    sigma_threshold_deg: float = 0.04,
+    end_effector: str = "",
+) -> CalibrationTable:
+    """build_dense_table's table from the flange poses R (model.fk of the joints) and the global
+    calibration g already solved (a build fitting the correctors' state meanwhile: calib.correctors)."""
     c = np.arange(len(poses)) if centres is None else np.asarray(centres, dtype=int)
     he, nb = dense_local(R, poses.S, poses.q_rad, c, N)
     w = np.ones(nb.shape)

@@ -29,6 +29,7 @@ Two interpolators:
 from __future__ import annotations
 
 import dataclasses
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache, partial
@@ -55,6 +56,8 @@ from calib.se3 import Array
 METHODS = ("gp", "idw")
 KERNELS = ("matern32", "matern52", "rbf")
 ELL_MAX_RAD = float(np.radians(30.0))  # the longest length scale of a GP about the arm trend (see fit)
+PARALLEL_MIN = 32  # queries from which a GP prediction runs its two groups in two threads
+GP_BLOCK = 64  # queries per block of a local GP prediction
 
 
 def residuals(R: ArrayLike, S: ArrayLike, X0: ArrayLike, Y0: ArrayLike) -> Array:
@@ -90,9 +93,12 @@ class GroupGP:
 
     def cov(self, sq: Array) -> Array:
         """Covariance at squared scaled distances sq = |dq / ell|^2."""
-        c = self.signal_var * kernel(sq, self.kernel)[0]
+        c = kernel(sq, self.kernel)[0]
+        c *= self.signal_var  # in place: the local GP's blocks evaluate this on every pair
         if self.short_var:
-            c = c + self.short_var * kernel(sq / self.short_ratio**2, self.kernel)[0]
+            s = kernel(sq / self.short_ratio**2, self.kernel)[0]
+            s *= self.short_var
+            c += s
         return c
 
     @property
@@ -194,8 +200,14 @@ class ResidualField:
         else:
             if self.gp_t is None or self.gp_r is None:
                 raise InputError("a gp residual field needs both groups' hyper-parameters")
-            vt, pv = self._gp(q, self.gp_t, 0, ex)
-            vr, rv = self._gp(q, self.gp_r, 3, ex)
+            gp_t, gp_r = self.gp_t, self.gp_r
+            if M < PARALLEL_MIN:
+                (vt, pv), (vr, rv) = self._gp(q, gp_t, 0, ex), self._gp(q, gp_r, 3, ex)
+            else:  # the two groups side by side (their products and solves free the GIL)
+                with ThreadPoolExecutor(max_workers=1) as pool:
+                    tr = pool.submit(self._gp, q, gp_t, 0, ex)
+                    vr, rv = self._gp(q, gp_r, 3, ex)
+                    vt, pv = tr.result()
         Rr = self.base_R @ se3.exp_so3(vr)
         E = se3.make(Rr, vt)
         if self.trend is not None:
@@ -263,6 +275,17 @@ class ResidualField:
         ell = self._ell(gp)
         x = embed(q, self.periodic) / ell
         d, i = self._knn(self._tree(gp), x, self.k, ex)
+        mu, var = np.empty((len(q), 3)), np.empty(len(q))
+        # by blocks of queries: each block's (block, k, k) arrays stay in the cache and are reused, where
+        # one (M, k, k) array per step costs its page faults and memory traffic (each query's arithmetic
+        # is the same)
+        for a in range(0, len(q), GP_BLOCK):  # a few blocks, not poses
+            b = slice(a, a + GP_BLOCK)
+            mu[b], var[b] = self._gp_block(gp, col, d[b], i[b], ell)
+        return mu, 3.0 * var
+
+    def _gp_block(self, gp: GroupGP, col: int, d: Array, i: np.ndarray, ell: Array) -> tuple[Array, Array]:
+        """_gp's mean and per-component variance at queries with k nearest distances d, indices i."""
         Xn = self._x_fit[i] / ell  # (M, k, n or 2n)
         Yn = self.v[i, col : col + 3] - gp.mean  # (M, k, 3)
         # |a - b|^2 = |a|^2 + |b|^2 - 2 a.b: one batched matmul instead of an (M, k, k, n) difference array
@@ -274,7 +297,7 @@ class ResidualField:
         sol = np.linalg.solve(K, np.concatenate([Yn, ks[..., None]], axis=-1))
         mu = gp.mean + np.einsum("mk,mka->ma", ks, sol[..., :3])
         var = np.maximum(gp.prior_var - np.einsum("mk,mk->m", ks, sol[..., 3]), 0.0) + gp.noise_var
-        return mu, 3.0 * var
+        return mu, var
 
 
 def embed(q: Array, periodic: bool) -> Array:
@@ -446,20 +469,22 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
 def fit(
     q_rad: ArrayLike, E: ArrayLike, method: str = "gp", *, k: int = 48, fit_max: int = 400, seed: int = 0,
     kern: str = "matern32", arm: tuple[RobotModel, Array] | None = None, periodic: bool = False,
+    prior_dist_rad: float | None = None,
 ) -> ResidualField:
     """A residual field from measured joints (J, n) and residual transforms E (J, 4, 4); arm = (robot
-    model, X_0): the GP's prior mean is the arm trend fitted on the same poses."""
+    model, X_0): the GP's prior mean is the arm trend fitted on the same poses. prior_dist_rad: idw's
+    fade distance D if already known (2 region_radius(q), e.g. from region_radii), else computed."""
     if method not in METHODS:
         raise InputError(f"unknown field method '{method}' (choose from {', '.join(METHODS)})")
     q, E = np.asarray(q_rad, dtype=float), np.asarray(E, dtype=float)
     if len(q) < 4:
         raise DataError(f"a residual field needs at least 4 measured poses, got {len(q)}")
     with blas.single_thread():  # the build runs its own threads (see calib.blas)
-        return _fit(q, E, method, k, fit_max, seed, kern, arm, periodic)
+        return _fit(q, E, method, k, fit_max, seed, kern, arm, periodic, prior_dist_rad)
 
 
 def _fit(q: Array, E: Array, method: str, k: int, fit_max: int, seed: int, kern: str,
-         arm: tuple[RobotModel, Array] | None, periodic: bool) -> ResidualField:
+         arm: tuple[RobotModel, Array] | None, periodic: bool, prior_dist_rad: float | None) -> ResidualField:
     trend = None
     if method == "gp" and arm is not None:
         trend = arm_trend.fit(arm[0], q, to_vec(E), arm[1])
@@ -467,8 +492,8 @@ def _fit(q: Array, E: Array, method: str, k: int, fit_max: int, seed: int, kern:
     base, v = _tangent(E)
     gp_t = gp_r = None
     prior = np.inf
-    if method == "idw":
-        prior = 2.0 * region_radius(q)  # twice the measured region (calib.correctors.Region)
+    if method == "idw":  # twice the measured region (calib.correctors.Region)
+        prior = 2.0 * region_radius(q) if prior_dist_rad is None else prior_dist_rad
     if method == "gp":  # the two groups' fits are independent: one thread each (LAPACK frees the GIL)
         # with a trend, length scales at most ELL_MAX_RAD: what the trend leaves is local, and a longer
         # scale on a joint would let a pose 40 deg away along it count as a neighbour (the field would
@@ -506,17 +531,64 @@ def cv_predict(f: ResidualField, E: ArrayLike, idx: ArrayLike, *, folds: int = 5
     E = np.asarray(E, dtype=float)
     q, H_fit, st_fit, w_fit = f.q_rad, t.H_fit, t.stats_fit, t.w_fit
     part = np.random.default_rng(seed).permutation(len(idx)) % max(1, min(folds, len(idx)))
-    out = FieldPrediction(np.empty((len(idx), 4, 4)), *np.empty((3, len(idx))))
-    for k in np.unique(part):
-        sel = np.flatnonzero(part == k)
+    f._share_trees(f)  # the search trees built once, before the folds share them
+    for gp in (f.gp_t, f.gp_r):
+        if gp is not None:
+            f._tree(gp)
+
+    def one(sel: np.ndarray) -> FieldPrediction:
         drop = idx[sel]
-        st = st_fit - arm_trend.stats(H_fit[drop], to_vec(E[drop]), w_fit)
+        st = st_fit - arm_trend.rows_stats(H_fit, drop, to_vec(E[drop]), w_fit)
         tk = arm_trend.solve(st, w_fit, t.model, t.X0, t.harmonics, like=t)
         base, v = _tangent(_about(tk, q, E, H_fit))
         fk = ResidualField(q, v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad, tk,
                            f.periodic)
         fk._share_trees(f)  # the trees depend on the poses and the length scales only
-        pr = fk.predict(q[drop], exclude=drop)
+        return fk.predict(q[drop], exclude=drop)
+
+    return _by_folds(one, [np.flatnonzero(part == k) for k in np.unique(part)], len(idx))
+
+
+def predict_without(f: ResidualField, E: ArrayLike, keep: list[np.ndarray], idx: ArrayLike,
+                    group: ArrayLike) -> FieldPrediction:
+    """f's predictions at its poses idx (a far cross-validation), each from f refitted on its group's
+    poses keep[group] only: hyper-parameters kept, the trend (if it kept its fit statistics) refitted
+    without the other poses (else as fitted), the interpolation over those poses; E (J, 4, 4) the
+    residuals f was fitted on. The groups side by side (calib.arm_trend.THREADS threads)."""
+    E, idx, group = np.asarray(E, dtype=float), np.asarray(idx, dtype=int), np.asarray(group)
+    q, t = f.q_rad, f.trend
+
+    def one(sel: np.ndarray, kp: np.ndarray) -> FieldPrediction:
+        Ek = E[kp]
+        tk = None
+        if t is not None and t.stats_fit is not None and t.H_fit is not None and t.w_fit is not None:
+            drop = np.setdiff1d(np.arange(len(q)), kp)
+            st = t.stats_fit - arm_trend.rows_stats(t.H_fit, drop, to_vec(E[drop]), t.w_fit)
+            tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics, like=t)
+            Ek = se3.inv(from_vec(np.asarray(t.H_fit @ tk.beta)[kp])) @ Ek  # no copy of the basis
+        elif t is not None:
+            tk = t  # no fit statistics: the trend as fitted (it saw the group)
+            Ek = se3.inv(from_vec(tk.mean(q[kp]))) @ Ek
+        base, v = _tangent(Ek)
+        fk = ResidualField(q[kp], v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad,
+                           tk, f.periodic)
+        return fk.predict(q[idx[sel]])
+
+    groups = np.unique(group)
+    return _by_folds(lambda sel, g: one(sel, keep[int(g)]),
+                     [np.flatnonzero(group == g) for g in groups], len(idx), groups)
+
+
+def _by_folds(one: Any, sels: list[np.ndarray], M: int, args: Any = None) -> FieldPrediction:
+    """The predictions one(sel[, arg]) of folds sels (indices of M queries) in THREADS threads, the
+    largest first (the threads finish together), put together in query order."""
+    out = FieldPrediction(np.empty((M, 4, 4)), *np.empty((3, M)))
+    order = sorted(range(len(sels)), key=lambda k: -len(sels[k]))
+    # a handful of folds, not poses; one BLAS thread in each (calib.blas)
+    with blas.single_thread(), ThreadPoolExecutor(max_workers=arm_trend.THREADS) as ex:
+        futs = {k: ex.submit(one, sels[k], *(() if args is None else (args[k],))) for k in order}
+        preds = [futs[k].result() for k in range(len(sels))]
+    for sel, pr in zip(sels, preds, strict=True):
         out.E[sel], out.pos_var_mm2[sel], out.rot_var_rad2[sel], out.nearest_rad[sel] = (
             pr.E, pr.pos_var_mm2, pr.rot_var_rad2, pr.nearest_rad)
     return out
@@ -532,16 +604,74 @@ def region_radius(q_rad: ArrayLike, factor: float = 1.5) -> float:
     k = min(q.shape[1] + 2, len(q))
     if k < 2:
         return float("inf")
-    return factor * _spacing_p99(q.shape, q.tobytes())
+    # the (n+2)-th nearest, self included, of the shared search (knn_l1: the same distances)
+    return factor * _p99(knn_l1(q, q.shape[1] + 2 + SPARE)[0][:, k - 1])
 
 
-@lru_cache(maxsize=4)
-def _spacing_p99(shape: tuple[int, int], raw: bytes) -> float:
-    """99th percentile of the distance to the (n+1)-th nearest other pose; cached by content, since a
-    build asks it of the same poses for the region, the IDW field and the cross-validation."""
-    q = np.frombuffer(raw, dtype=float).reshape(shape)
-    d, _ = cKDTree(q).query(q, k=min(shape[1] + 2, shape[0]), p=1, workers=-1)
-    return float(np.quantile(d[:, -1], 0.99)) or float("inf")
+SPARE = 8  # neighbours beyond region_radius's n + 2 in its search: region_radii's (16 for 6 joints, the
+# dense table's N, whose search it then shares)
+_KNN_MAX = 2
+_knn_lock = threading.Lock()
+_knn: dict[tuple[tuple[int, ...], int, bytes], tuple[Array, np.ndarray]] = {}
+
+
+def knn_l1(q_rad: ArrayLike, k: int) -> tuple[Array, np.ndarray]:
+    """Each pose's k nearest poses (itself among them) by the Eq.-10 distance: (J, k) distances and
+    indices (read-only), those of cKDTree(q).query(q, k, p=1). Cached by content (the last two sets of
+    poses): a dense build asks it of the same poses for the table's neighbourhoods, the region and the
+    cross-validation's folds, from two threads (the second waits for the first's answer)."""
+    q = np.ascontiguousarray(q_rad, dtype=float)
+    J = len(q)
+    k = min(k, J)
+    key = (q.shape, k, q.tobytes())
+    with _knn_lock:
+        hit = _knn.get(key)
+        if hit is None:
+            d, i = cKDTree(q).query(q, k=k, p=1, workers=-1)
+            hit = np.asarray(d, dtype=float).reshape(J, k), np.asarray(i).reshape(J, k)
+            for a in hit:
+                a.flags.writeable = False
+            if len(_knn) >= _KNN_MAX:
+                _knn.pop(next(iter(_knn)))
+            _knn[key] = hit
+        return hit
+
+
+def _p99(d: Array) -> float:
+    return float(np.quantile(d, 0.99)) or float("inf")
+
+
+def region_radii(q_rad: ArrayLike, keeps: list[np.ndarray], factor: float = 1.5, spare: int = SPARE
+                 ) -> list[float]:
+    """region_radius(q_rad[keep], factor) for each keep (indices of poses), the same numbers from one
+    neighbour search of all poses (a cross-validation's folds: most of the poses each time).
+
+    Each kept pose's neighbours among the kept ones are its neighbours among all poses with the others
+    struck out, in the same order and at the same distances: of its n + 2 + spare nearest, the (n+2)-th
+    kept one is the kept set's (n+2)-th; a pose with fewer kept among them (next to what a fold leaves
+    out) is searched again among the kept poses alone."""
+    q = np.ascontiguousarray(q_rad, dtype=float)
+    J, n = q.shape
+    d, i = knn_l1(q, n + 2 + spare)
+    out = []
+    for keep in keeps:  # a handful of folds, not poses
+        keep = np.asarray(keep, dtype=np.intp)
+        k = min(n + 2, len(keep))
+        if k < 2:
+            out.append(float("inf"))
+            continue
+        kept = np.zeros(J, dtype=bool)
+        kept[keep] = True
+        count = np.cumsum(kept[i[keep]], axis=1)  # kept neighbours so far, self included
+        found = count[:, -1] >= k
+        col = np.argmax(count >= k, axis=1)
+        dk = d[keep, col]
+        if not found.all():
+            lost = keep[~found]
+            dl, _ = cKDTree(q[keep]).query(q[lost], k=k, p=1, workers=-1)
+            dk[~found] = dl.reshape(len(lost), k)[:, -1]
+        out.append(factor * _p99(dk))
+    return out
 
 
 def without_fit_data(f: ResidualField) -> ResidualField:
