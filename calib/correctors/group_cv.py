@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from calib import arm_trend, se3
+from calib import arm_trend
 from calib import field as fld
 from calib.se3 import Array
 
@@ -87,33 +87,6 @@ def far_cv(q: Array, E_fit: Array, gp: fld.ResidualField | None, *, seed: int = 
 
 def _gp_without(f: fld.ResidualField, E: Array, keep: list[np.ndarray], idx: np.ndarray, group: np.ndarray
                 ) -> fld.FieldPrediction:
-    """f's prediction at poses idx, each from f refitted (hyper-parameters kept) on its fold's poses."""
-    q = f.q_rad
-    t = f.trend
-    out = fld.FieldPrediction(np.empty((len(idx), 4, 4)), *np.empty((3, len(idx))))
-    for g in np.unique(group):
-        sel = np.flatnonzero(group == g)
-        kp = keep[int(g)]
-        Ek = E[kp]
-        tk = None
-        if t is not None and t.stats_fit is not None and t.H_fit is not None and t.w_fit is not None:
-            drop = np.setdiff1d(np.arange(len(q)), kp)
-            st = t.stats_fit - arm_trend.stats(t.H_fit[drop], fld.to_vec(E[drop]), t.w_fit)
-            tk = arm_trend.solve(st, t.w_fit, t.model, t.X0, t.harmonics, like=t)
-            Ek = se3.inv(fld.from_vec(np.asarray(t.H_fit @ tk.beta)[kp])) @ Ek  # no copy of the basis
-        elif t is not None:
-            tk = t  # no fit statistics: the trend as fitted (it saw the group)
-            Ek = se3.inv(fld.from_vec(tk.mean(q[kp]))) @ Ek
-        base = _karcher(Ek[:, :3, :3])
-        v = np.concatenate([Ek[:, :3, 3], se3.rotvec_of(base.T @ Ek[:, :3, :3])], axis=1)
-        fk = fld.ResidualField(q[kp], v, base, f.method, f.k, f.gp_t, f.gp_r, f.idw_power, f.prior_dist_rad,
-                               tk, f.periodic)
-        pr = fk.predict(q[idx[sel]])
-        out.E[sel], out.pos_var_mm2[sel], out.rot_var_rad2[sel], out.nearest_rad[sel] = (
-            pr.E, pr.pos_var_mm2, pr.rot_var_rad2, pr.nearest_rad)
-    return out
-
-
-def _karcher(Rs: Array) -> Array:
-    from calib import rotations
-    return np.asarray(rotations.karcher_mean(Rs))
+    """f's prediction at poses idx, each from f refitted (hyper-parameters kept) on its fold's poses
+    (calib.field.predict_without: the folds side by side)."""
+    return fld.predict_without(f, E, keep, idx, group)

@@ -29,6 +29,7 @@ import numpy as np
 from calib import calibrate, correct, correctors, evaluation, metrics, se3
 from calib import table as tbl
 from calib.correctors import registry
+from calib.correctors.state import build_dense
 from calib.dataset import PoseSet
 from calib.kinematics import BUILTIN_MODELS, RobotModel
 from calib.summaries import CorrectorSummary
@@ -193,11 +194,12 @@ def build(
     if not poses.has_targets:
         if loss != "linear":
             raise UserError("dense data: tables use the linear solver only; drop --loss")
-        tab = calibrate.build_dense_table(poses, model, plate, N=N, solver=sv, provenance=provenance,
-                                          sigma_threshold_deg=sigma_threshold_deg)
-    else:
-        tab = calibrate.build_table(poses, model, plate, solver=sv, loss=loss,
-                                    provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
+        # the table's local calibrations in a thread beside the correctors' state (the same table as
+        # build_dense_table then attach)
+        return build_dense(poses, model, corrector, plate=plate, N=N, solver=sv, provenance=provenance,
+                           sigma_threshold_deg=sigma_threshold_deg)
+    tab = calibrate.build_table(poses, model, plate, solver=sv, loss=loss,
+                                provenance=provenance, sigma_threshold_deg=sigma_threshold_deg)
     correctors.attach(tab, poses, model, corrector, N=N, solver=sv)
     return tab
 
