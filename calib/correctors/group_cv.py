@@ -14,6 +14,7 @@ from scipy.spatial import cKDTree
 
 from calib import arm_trend
 from calib import field as fld
+from calib.correctors.error_model import BAND_MIN, BANDS_MAX
 from calib.se3 import Array
 
 PER_GROUP = 40  # poses predicted per left-out group (the figures need no more; the cost is per pose)
@@ -43,6 +44,9 @@ class FarCV:
 
 
 ISOLATED = 1 / 8  # share of the poses, the most isolated ones, left out together as one more fold
+# the isolated fold's poses predicted at most: as many as the error models' distance bands can use
+# (series B's 162 all); all of the fold is left out, whatever its size
+ISOLATED_MAX = BANDS_MAX * BAND_MIN
 
 
 def far_cv(q: Array, E_fit: Array, gp: fld.ResidualField | None, *, seed: int = 0,
@@ -67,8 +71,9 @@ def far_cv(q: Array, E_fit: Array, gp: fld.ResidualField | None, *, seed: int = 
         rest = np.setdiff1d(np.arange(len(q)), members)
         if len(rest) < MIN_KEEP:
             continue
-        if len(members) > per_group and i < G:  # the isolated fold: every pose of it
-            members = np.sort(rng.choice(members, per_group, replace=False))
+        cap = per_group if i < G else ISOLATED_MAX
+        if len(members) > cap:
+            members = np.sort(rng.choice(members, cap, replace=False))
         idx_l.append(members)
         i_of.append(i)
         grp_l.append(np.full(len(members), len(keep)))
