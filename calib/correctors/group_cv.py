@@ -85,13 +85,8 @@ def far_cv(q: Array, E_fit: Array, gp: fld.ResidualField | None, *, seed: int = 
     for g, rest in enumerate(keep):
         sel = group == g
         near[sel] = cKDTree(q[rest]).query(q[idx[sel]], k=1, p=1)[0]
-    pred = None if gp is None else _gp_without(gp, np.asarray(E_fit, dtype=float), keep, idx, group)
+    # each fold's from the GP refitted (hyper-parameters kept) on the fold's kept poses, side by side
+    pred = None if gp is None else fld.predict_without(gp, np.asarray(E_fit, dtype=float), keep, idx, group)
     iso_fold = [g for g, members in enumerate(idx_l) if i_of[g] == G]
     return FarCV(idx, group, keep, near, pred, np.isin(group, iso_fold))
 
-
-def _gp_without(f: fld.ResidualField, E: Array, keep: list[np.ndarray], idx: np.ndarray, group: np.ndarray
-                ) -> fld.FieldPrediction:
-    """f's prediction at poses idx, each from f refitted (hyper-parameters kept) on its fold's poses
-    (calib.field.predict_without: the folds side by side)."""
-    return fld.predict_without(f, E, keep, idx, group)
