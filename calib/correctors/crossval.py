@@ -5,6 +5,7 @@ registry's order is the order of the figures; auto's choice is made on them."""
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+from typing import Literal
 
 import numpy as np
 
@@ -65,15 +66,8 @@ def cross_validate_dense(
     about g and Region.of(q), if the caller has them."""
     cv = cv_subset(len(q), seed, cv_max)
     E_fit = fld.residuals(R, S, g.X, g.Y) if E_fit is None else E_fit
-    # the far CV beside the rest (they share nothing); one BLAS thread in every thread (calib.blas)
-    with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:
-        far = ex.submit(far_cv, q, E_fit, fields.gp, seed=seed)
-        reg = Region.of(q) if region is None else region
-        near = nearest_excluding(q, cv)
-        gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
-        data = CVData("dense", q, R, S, cv, Pair(g.X, g.Y), fields, reg, near, reg.inside(near), E_fit,
-                      gp_pred, N=N, solver=solver, far=far.result())
-        return _run(data, parts or {})
+    return _cross_validate("dense", q, R, S, cv, Pair(g.X, g.Y), fields, E_fit, region, seed, parts,
+                           N=N, solver=solver)
 
 
 def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, seed: int = 0,
@@ -86,14 +80,25 @@ def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, 
     train = np.flatnonzero(sol.fiducials)
     cv = cv_subset(len(train), seed, cv_max)
     E_fit = fld.residuals(R[train], S[train], g.X, g.Y)
-    # the far CV beside the rest (they share nothing); one BLAS thread in every thread (calib.blas)
+    return _cross_validate("campaign", q[train], R[train], S[train], cv, Pair(g.X, g.Y), fields, E_fit, None,
+                           seed, parts, sol=sol, train=train)
+
+
+def _cross_validate(kind: Literal["dense", "campaign"], q: Array, R: Array, S: Array, cv: np.ndarray, g: Pair,
+                    fields: Fields, E_fit: Array, region: Region | None, seed: int,
+                    parts: dict[str, object] | None, *, N: int = 16, solver: calibrate.Solver = "shah",
+                    sol: calibrate.CampaignSolution | None = None, train: np.ndarray | None = None
+                    ) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
+    """The CV data of training poses q, R, S (CV poses cv, residuals E_fit about g; region: Region.of(q)
+    if the caller has it; N, solver, sol, train: CVData's) and every corrector's CV on it, the far CV
+    beside the rest (they share nothing; one BLAS thread in every thread, calib.blas)."""
     with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:
-        far = ex.submit(far_cv, q[train], E_fit, fields.gp, seed=seed)
-        reg = Region.of(q[train])
-        near = nearest_excluding(q[train], cv)
+        far = ex.submit(far_cv, q, E_fit, fields.gp, seed=seed)
+        reg = Region.of(q) if region is None else region
+        near = nearest_excluding(q, cv)
         gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
-        data = CVData("campaign", q[train], R[train], S[train], cv, Pair(g.X, g.Y), fields, reg, near,
-                      reg.inside(near), E_fit, gp_pred, sol=sol, train=train, far=far.result())
+        data = CVData(kind, q, R, S, cv, g, fields, reg, near, reg.inside(near), E_fit, gp_pred,
+                      N=N, solver=solver, sol=sol, train=train, far=far.result())
         return _run(data, parts or {})
 
 
