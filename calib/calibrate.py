@@ -254,6 +254,12 @@ def build_table(
                     end_effector=end_effector)
 
 
+def check_dense_solver(solver: str) -> None:
+    """A dense table's local calibrations are batched Shah solves: any other solver is refused."""
+    if solver != "shah":
+        raise InputError(f"dense tables support solver 'shah' only, got '{solver}'")
+
+
 def build_dense_table(
     poses: PoseSet,
     model: RobotModel,
@@ -268,8 +274,7 @@ def build_dense_table(
 ) -> CalibrationTable:
     """A table from dense data (no targets): one entry per centre pose (all poses by default) from its N
     nearest poses by the Eq.-10 joint distance (the centre included); entry ids are pose indices."""
-    if solver != "shah":
-        raise InputError(f"dense tables support solver 'shah' only, got '{solver}'")
+    check_dense_solver(solver)
     R = model.fk(poses.q_rad)
     return dense_table_of(poses, model, R, global_calibration(R, poses.S), plate, N=N, centres=centres,
                           solver=solver, provenance=provenance, sigma_threshold_deg=sigma_threshold_deg,

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache, partial
@@ -579,7 +580,8 @@ def predict_without(f: ResidualField, E: ArrayLike, keep: list[np.ndarray], idx:
                      [np.flatnonzero(group == g) for g in groups], len(idx), groups)
 
 
-def _by_folds(one: Any, sels: list[np.ndarray], M: int, args: Any = None) -> FieldPrediction:
+def _by_folds(one: Callable[..., FieldPrediction], sels: list[np.ndarray], M: int, args: Any = None
+              ) -> FieldPrediction:
     """The predictions one(sel[, arg]) of folds sels (indices of M queries) in THREADS threads, the
     largest first (the threads finish together), put together in query order."""
     out = FieldPrediction(np.empty((M, 4, 4)), *np.empty((3, M)))

@@ -202,8 +202,7 @@ def build_dense(poses: PoseSet, model: RobotModel, default: str, *, N: int = 16,
     registry.check_name(default)
     if poses.has_targets:
         raise InputError("a target campaign: calibrate.build_table, then attach")
-    if solver != "shah":
-        raise InputError(f"dense tables support solver 'shah' only, got '{solver}'")
+    calibrate.check_dense_solver(solver)
     R = model.fk(poses.q_rad)
     g = calibrate.global_calibration(R, poses.S)
     # one BLAS thread in both threads, set before they start (calib.blas)
