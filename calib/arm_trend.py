@@ -172,10 +172,7 @@ def weights(v: Array) -> Array:
 
 def stats(H: Array, v: Array, w: Array) -> Stats:
     """A = W H, b = W v over poses (J, 6, P) / (J, 6)."""
-    A = H * w[None, :, None]
-    b = np.asarray(v, dtype=float) * w
-    A2 = A.reshape(-1, A.shape[-1])
-    return Stats(A2.T @ A2, A2.T @ b.ravel(), float(b.ravel() @ b.ravel()), b.size)
+    return _whitened(H * w[None, :, None], v, w)
 
 
 def rows_stats(H: Array, rows: NDArray[np.intp], v: Array, w: Array) -> Stats:
@@ -183,6 +180,11 @@ def rows_stats(H: Array, rows: NDArray[np.intp], v: Array, w: Array) -> Stats:
     a cross-validation: its statistics are subtracted from the fit's)."""
     A = H[rows]
     A *= w[None, :, None]
+    return _whitened(A, v, w)
+
+
+def _whitened(A: Array, v: Array, w: Array) -> Stats:
+    """The statistics of the whitened basis A = W H and the residuals v (whitened here)."""
     b = np.asarray(v, dtype=float) * w
     A2 = A.reshape(-1, A.shape[-1])
     return Stats(A2.T @ A2, A2.T @ b.ravel(), float(b.ravel() @ b.ravel()), b.size)
@@ -195,12 +197,8 @@ def group_stats(H: Array, v: Array, w: Array, groups: NDArray[np.intp]) -> list[
     v = np.asarray(v, dtype=float)
 
     def one(g: int) -> Stats:
-        sel = groups == g
-        A = H[sel]
-        A *= w[None, :, None]
-        b = (v[sel] * w).ravel()
-        A2 = A.reshape(-1, A.shape[-1])
-        return Stats(A2.T @ A2, A2.T @ b, float(b @ b), b.size)
+        rows = np.flatnonzero(groups == g)
+        return rows_stats(H, rows, v[rows], w)
 
     with ThreadPoolExecutor(max_workers=THREADS) as ex:  # a handful of groups, not poses
         return list(ex.map(one, range(int(groups.max()) + 1)))
