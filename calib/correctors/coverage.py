@@ -35,7 +35,7 @@ def coverage_by_distance(nearest_rad: Array, p_mm: Array, bound95_p_mm: Array, e
             "from_deg": lo_f, "to_deg": hi, "n": n,
             "bound95_coverage": float(np.mean(p_mm[sel] <= bound95_p_mm[sel])) if n else None,
             "eta_bound95_coverage": float(np.mean(eta_rad[sel] <= bound95_eta_rad[sel])) if n else None,
-            "p_median_mm": float(np.median(p_mm[sel])) if n else None})
+            "p_median_mm": _median(p_mm[sel])})
     return out
 
 

@@ -104,5 +104,5 @@ def _cross_validate(kind: Literal["dense", "campaign"], q: Array, R: Array, S: A
 
 def cv_figures(cv: dict[str, PoseErrors]) -> dict[str, CorrectorSummary]:
     """The CV figures a table stores and eval shows (no per-pose arrays)."""
-    glob = cv.get("global")
+    glob = cv.get(GLOBAL)
     return {n: e.summary(glob, per_pose=False) for n, e in cv.items()}

@@ -34,7 +34,7 @@ class CorrectorHoldout:
     auto: str
 
     def to_dict(self, per_pose: bool = True) -> dict[str, CorrectorSummary]:
-        glob = self.errors["global"]
+        glob = self.errors[GLOBAL]
         out = {n: e.summary(glob, per_pose) for n, e in self.errors.items()}
         if auto_.NAME in out:
             out[auto_.NAME]["chosen"] = self.auto
@@ -118,5 +118,5 @@ def _judged(test: np.ndarray, data: HeldOutData, cv: dict[str, PoseErrors], name
         e.nearest_rad = data.near
     chosen = auto_.choose(cv)
     err[auto_.NAME] = err[chosen]
-    kept = {n: err[n] for n in choices() if n in names or n == "global"}
+    kept = {n: err[n] for n in choices() if n in names or n == GLOBAL}
     return CorrectorHoldout(test, kept, cv_figures(cv), chosen)
