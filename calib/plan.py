@@ -228,6 +228,14 @@ class Plan:
         return self.probe.get("kind") == "6dof"
 
     @property
+    def drift_minutes(self) -> int | None:
+        """M of drift checks every:M-min (by the run clock), None for every:N-targets or none."""
+        if not self.drift:
+            return None
+        count, unit = parse_drift_every(f"every:{self.drift['every']}")
+        return count if unit == "min" else None
+
+    @property
     def n_poses(self) -> int:
         return len(self.q_rad)
 
@@ -366,7 +374,11 @@ def _drift(v: DocChecker, d: dict[str, object], n: int, n_visits: int, where: st
             raise InputError(f"{where}: drift has both nest_mm and q_deg: one reference, not two")
     else:
         v.vec(v.key(d, "q_deg", "drift"), n, "drift.q_deg")
-    v.str(v.key(d, "every", "drift"), "drift.every")
+    every = v.str(v.key(d, "every", "drift"), "drift.every")
+    try:
+        parse_drift_every(f"every:{every}")
+    except InputError:
+        raise v.fail("drift.every", "must be N-targets or M-min (N, M >= 1)") from None
     before = v.list(v.key(d, "before_visits", "drift"), "drift.before_visits")
     visits = [b for b in before if type(b) is int]  # bool is an int subclass: refused, as before
     if not before or len(visits) != len(before) or any(not 0 <= b <= n_visits for b in visits) \

@@ -13,6 +13,7 @@ import pytest
 from helpers import run
 
 from calib import drift, se3, table
+from calib.errors import InputError
 from calib.plan import load_plan, parse_drift_every
 from collector.campaign.engine import Engine, RunOptions
 from collector.campaign.session import Session
@@ -73,6 +74,25 @@ def _plans(tmp_path: Path, capsys: pytest.CaptureFixture) -> tuple[Path, Path]:
     b.mkdir()
     shutil.copy(a / "plan.json", b / "plan.json")
     return a, b
+
+
+def test_an_edited_drift_schedule_is_read_or_refused_at_load(tmp_path: Path, capsys: pytest.CaptureFixture
+                                                             ) -> None:
+    """plan.json's drift.every is the planner's N-targets or M-min: an edited M-min plan runs by the clock
+    (Plan.drift_minutes), anything else is refused in one line when the plan is loaded, before a run."""
+    a, _ = _plans(tmp_path, capsys)
+    assert load_plan(a / "plan.json").drift_minutes is None  # every 1-targets
+    doc = json.loads((a / "plan.json").read_text())
+    doc["drift"]["every"] = "15-min"
+    (a / "plan.json").write_text(json.dumps(doc))
+    assert load_plan(a / "plan.json").drift_minutes == 15
+    for bad in ("3-hours", "x-min", "0-targets"):
+        doc["drift"]["every"] = bad
+        (a / "plan.json").write_text(json.dumps(doc))
+        with pytest.raises(InputError, match=r"drift\.every must be N-targets or M-min"):
+            load_plan(a / "plan.json")
+        code, _, err = run(["session", "info", str(a)], capsys)
+        assert code != 0 and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_a_drifting_tracker_is_caught_and_drift_correct_gives_the_drift_free_calibration(

@@ -214,7 +214,7 @@ class CampaignState:
         plan's closing check (by the clock) after the last visit recorded."""
         if self.todo(plan, with_skipped=True):
             return False
-        if str(plan.drift.get("every", "")).endswith("-min"):
+        if plan.drift_minutes is not None:
             return self.closed
         return not self.references_todo(plan)
 
@@ -393,8 +393,8 @@ class Engine:
         self.model = model
         self.sleep = sleep
         self.clock = clock  # wall seconds: every:M-min drift checks and the reference visits' time_ns
-        every = str(plan.drift.get("every", ""))
-        self._every_s = 60.0 * int(every.split("-")[0]) if every.endswith("-min") else None
+        minutes = plan.drift_minutes
+        self._every_s = None if minutes is None else 60.0 * minutes
         self.aimer = Aimer.of(plan, model, self.options.aim_radius_mm) if tracker.aims else None
         self._aim_logged: tuple[bool, int] | None = None  # the last aim event: (adopted, points)
         self.samples = int(self.options.samples or plan.samples)

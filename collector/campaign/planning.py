@@ -795,8 +795,8 @@ def summary(plan: Plan) -> dict:
     if plan.drift:
         d = plan.drift
         what = f"nest at {d['nest_mm']} mm, " if "nest_mm" in d else ""
-        timed = str(d["every"]).endswith("-min")
-        every = f"{str(d['every']).removesuffix('-min')} min of run time" if timed else d["every"]
+        timed = plan.drift_minutes is not None
+        every = f"{plan.drift_minutes} min of run time" if timed else d["every"]
         actions.append(f"{'about ' if timed else ''}{len(d['before_visits'])} reference visits ({what}drift "
                        f"check every {every}, tolerance {d['tol_rms_mm']:g} mm RMS, {d['tol_max_mm']:g} mm "
                        "max)")
