@@ -1,23 +1,25 @@
 """Cross-validation of every registered corrector on training poses: each CV pose predicted without
 itself, the error models fitted on what that gives (global first: its rms caps the others'). The
-registry's order is the order of the figures; auto's choice is made on them."""
+registry's order is the order of the figures; auto's choice is made on them. On dense data the fit of
+the fields and the cross-validation run as one pipeline (fit_and_cross_validate_dense): the correctors
+without a GP field are cross-validated beside the GP's fit, the build's longest stretch."""
 
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from typing import Literal
 
 import numpy as np
 
-from calib import blas, calibrate, handeye
+from calib import blas, calibrate
 from calib import field as fld
 from calib.arm_trend import THREADS
-from calib.correctors.base import CVData, Fields, Pair
+from calib.correctors.base import CVData, Fields, FitData, Pair
 from calib.correctors.coverage import PoseErrors
 from calib.correctors.error_model import ErrorModel
-from calib.correctors.group_cv import far_cv
+from calib.correctors.group_cv import far_cv, far_folds, with_gp
 from calib.correctors.region import Region, nearest_excluding
 from calib.correctors.registry import GLOBAL, REGISTRY
+from calib.kinematics import RobotModel
 from calib.se3 import Array
 from calib.summaries import CorrectorSummary
 
@@ -35,39 +37,92 @@ def cv_subset(n: int, seed: int, cv_max: int) -> np.ndarray:
     return np.sort(rng.choice(n, size=min(cv_max, n), replace=False))
 
 
-def _run(data: CVData, parts: dict[str, object]) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
+def fit_parts(data: FitData, names: tuple[str, ...] | None = None) -> dict[str, object]:
+    """The own state beyond the shared fields of every corrector (or of those named; most have none)."""
+    parts = {n: REGISTRY[n].fit(data) for n in (REGISTRY if names is None else names)}
+    return {n: p for n, p in parts.items() if p is not None}
+
+
+def _needs_gp(name: str) -> bool:
+    return "gp" in REGISTRY[name].needs
+
+
+def _run(data: CVData, parts: dict[str, object], names: tuple[str, ...] | None = None
+         ) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
     """Global first (its error model caps the others'), then the others side by side: each reads
-    global's model only and adds its own (numpy, LAPACK and the k-d trees free the GIL); figures and
+    global's model only and adds its own (numpy, LAPACK and the k-d trees free the GIL); names: those
+    run (default: every available one; global, if not among them, already run on data); figures and
     models in registry order."""
-    names = available(data.fields)
+    names = available(data.fields) if names is None else names
     first = [n for n in names if n == GLOBAL]
     out = {n: REGISTRY[n].cross_validate(data, parts.get(n)) for n in first}
     rest = [n for n in names if n not in out]
     with ThreadPoolExecutor(max_workers=THREADS) as ex:  # a handful of correctors, not poses
         done = dict(zip(rest, ex.map(lambda n: REGISTRY[n].cross_validate(data, parts.get(n)), rest),
                         strict=True))
-    models = {n: data.models[n] for n in names if n in data.models}
-    data.models.clear()
-    data.models.update(models | data.models)
+    _in_registry_order(data.models)
     return {n: out[n] if n in out else done[n] for n in names}, data.models
 
 
-def cross_validate_dense(
-    q: Array, R: Array, S: Array, g: handeye.HandEye | Pair, fields: Fields, N: int, *,
-    solver: calibrate.Solver = "shah",
-    seed: int = 0, cv_max: int = CV_MAX, parts: dict[str, object] | None = None,
-    E_fit: Array | None = None, region: Region | None = None,
-) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
-    """Cross-validated errors of every corrector on training poses (dense data) and their error models.
+def _in_registry_order(models: dict[str, ErrorModel]) -> None:
+    ordered = {n: models[n] for n in REGISTRY if n in models}
+    rest = {n: m for n, m in models.items() if n not in ordered}
+    models.clear()
+    models.update(ordered | rest)
+
+
+def fit_and_cross_validate_dense(
+    q: Array, R: Array, S: Array, g: Pair, N: int, *, gp: bool = True, model: RobotModel | None = None,
+    solver: calibrate.Solver = "shah", seed: int = 0, cv_max: int = CV_MAX, E_fit: Array | None = None,
+    region: Region | None = None,
+) -> tuple[Fields, dict[str, object], dict[str, PoseErrors], dict[str, ErrorModel]]:
+    """The fields (calib.correctors.fields.fit_fields), the parts (fit_parts) and the cross-validated
+    errors and error models of every corrector on dense training poses.
 
     CV poses are a random subset; each is predicted without itself: global refitted without the CV
     poses, nearest-local from its N nearest other poses, fields leave-one-out; and the far
     cross-validation (calib.correctors.group_cv) leaves whole groups out. E_fit, region: the residuals
-    about g and Region.of(q), if the caller has them."""
-    cv = cv_subset(len(q), seed, cv_max)
+    about g and Region.of(q), if the caller has them.
+
+    The GP field's fit (its arm trend, then its two hyper-parameter fits) is the longest stretch; the
+    correctors that need no GP field (global, nearest-local, field-idw) need nothing of it on dense
+    data, so the IDW field, their parts, the far CV's folds and their cross-validations run in a
+    thread beside it; then the GP field's leave-one-out and far predictions side by side, and the
+    correctors that need it."""
     E_fit = fld.residuals(R, S, g.X, g.Y) if E_fit is None else E_fit
-    return _cross_validate("dense", q, R, S, cv, Pair(g.X, g.Y), fields, E_fit, region, seed, parts,
-                           N=N, solver=solver)
+    cv = cv_subset(len(q), seed, cv_max)
+    with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:
+        early = ex.submit(_without_gp, q, R, S, cv, g, E_fit, region, seed, N, solver, model)
+        gpf = fld.fit(q, E_fit, "gp", arm=None if model is None else (model, g.X)) if gp else None
+        data, errs, parts = early.result()
+        if gpf is None:
+            return data.fields, parts, errs, data.models
+        data.fields = Fields(data.fields.idw, gpf)
+        later = tuple(n for n in available(data.fields) if n not in errs)
+        parts |= fit_parts(FitData(q, R, S, g, data.fields, model), later)
+        far = None if data.far is None else ex.submit(with_gp, data.far, gpf, E_fit)
+        data.gp_pred = fld.cv_predict(gpf, E_fit, cv)
+        data.far = None if far is None else far.result()
+    more, models = _run(data, parts, later)
+    errs |= more
+    return data.fields, parts, {n: errs[n] for n in REGISTRY if n in errs}, models
+
+
+def _without_gp(q: Array, R: Array, S: Array, cv: np.ndarray, g: Pair, E_fit: Array, region: Region | None,
+                seed: int, N: int, solver: calibrate.Solver, model: RobotModel | None
+                ) -> tuple[CVData, dict[str, PoseErrors], dict[str, object]]:
+    """fit_and_cross_validate_dense's part without the GP field: the IDW field, the CV data (no GP
+    prediction, the far folds without the GP's), the parts and cross-validations of the correctors that
+    need no GP."""
+    fields = Fields(fld.fit(q, E_fit, "idw"), None)
+    reg = Region.of(q) if region is None else region
+    near = nearest_excluding(q, cv)
+    data = CVData("dense", q, R, S, cv, g, fields, reg, near, reg.inside(near), E_fit, None, N=N,
+                  solver=solver, far=far_folds(q, seed=seed))
+    names = tuple(n for n in available(fields) if not _needs_gp(n))
+    parts = fit_parts(FitData(q, R, S, g, fields, model), names)
+    errs, _ = _run(data, parts, names)
+    return data, errs, parts
 
 
 def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, seed: int = 0,
@@ -80,25 +135,14 @@ def cross_validate_campaign(sol: calibrate.CampaignSolution, fields: Fields, *, 
     train = np.flatnonzero(sol.fiducials)
     cv = cv_subset(len(train), seed, cv_max)
     E_fit = fld.residuals(R[train], S[train], g.X, g.Y)
-    return _cross_validate("campaign", q[train], R[train], S[train], cv, Pair(g.X, g.Y), fields, E_fit, None,
-                           seed, parts, sol=sol, train=train)
-
-
-def _cross_validate(kind: Literal["dense", "campaign"], q: Array, R: Array, S: Array, cv: np.ndarray, g: Pair,
-                    fields: Fields, E_fit: Array, region: Region | None, seed: int,
-                    parts: dict[str, object] | None, *, N: int = 16, solver: calibrate.Solver = "shah",
-                    sol: calibrate.CampaignSolution | None = None, train: np.ndarray | None = None
-                    ) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
-    """The CV data of training poses q, R, S (CV poses cv, residuals E_fit about g; region: Region.of(q)
-    if the caller has it; N, solver, sol, train: CVData's) and every corrector's CV on it, the far CV
-    beside the rest (they share nothing; one BLAS thread in every thread, calib.blas)."""
-    with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:
+    q, R, S = q[train], R[train], S[train]
+    with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:  # the far CV beside the rest
         far = ex.submit(far_cv, q, E_fit, fields.gp, seed=seed)
-        reg = Region.of(q) if region is None else region
+        reg = Region.of(q)
         near = nearest_excluding(q, cv)
         gp_pred = None if fields.gp is None else fld.cv_predict(fields.gp, E_fit, cv)
-        data = CVData(kind, q, R, S, cv, g, fields, reg, near, reg.inside(near), E_fit, gp_pred,
-                      N=N, solver=solver, sol=sol, train=train, far=far.result())
+        data = CVData("campaign", q, R, S, cv, Pair(g.X, g.Y), fields, reg, near, reg.inside(near), E_fit,
+                      gp_pred, sol=sol, train=train, far=far.result())
         return _run(data, parts or {})
 
 

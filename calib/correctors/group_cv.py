@@ -7,6 +7,7 @@ fitted on this and the ordinary cross-validation together."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,7 +55,14 @@ def far_cv(q: Array, E_fit: Array, gp: fld.ResidualField | None, *, seed: int = 
     """Every group left out in turn, and the most isolated poses (largest distance to their nearest
     other pose: where the arm trend extrapolates, as at a test pose far from every measured one) left
     out together; None: fewer than 2 groups. The GP field's hyper-parameters kept, its arm trend
-    refitted without the fold, its interpolation over the other poses only."""
+    refitted without the fold, its interpolation over the other poses only: far_folds, then with_gp."""
+    f = far_folds(q, seed=seed, per_group=per_group)
+    return f if f is None or gp is None else with_gp(f, gp, E_fit)
+
+
+def far_folds(q: Array, *, seed: int = 0, per_group: int = PER_GROUP) -> FarCV | None:
+    """far_cv's folds, their query poses and distances, without the GP's predictions (gp None): what
+    the correctors without a GP field need, ready before the GP is fitted."""
     q = np.asarray(q, dtype=float)
     labels = arm_trend.groups_of(q, seed=seed)
     G = int(labels.max()) + 1 if len(labels) else 0
@@ -85,8 +93,14 @@ def far_cv(q: Array, E_fit: Array, gp: fld.ResidualField | None, *, seed: int = 
     for g, rest in enumerate(keep):
         sel = group == g
         near[sel] = cKDTree(q[rest]).query(q[idx[sel]], k=1, p=1)[0]
-    # each fold's from the GP refitted (hyper-parameters kept) on the fold's kept poses, side by side
-    pred = None if gp is None else fld.predict_without(gp, np.asarray(E_fit, dtype=float), keep, idx, group)
     iso_fold = [g for g, members in enumerate(idx_l) if i_of[g] == G]
-    return FarCV(idx, group, keep, near, pred, np.isin(group, iso_fold))
+    return FarCV(idx, group, keep, near, None, np.isin(group, iso_fold))
+
+
+def with_gp(f: FarCV, gp: fld.ResidualField, E_fit: Array) -> FarCV:
+    """The folds f with the GP field's predictions at their queries, each fold's from the GP refitted
+    (hyper-parameters kept) on the fold's kept poses, side by side; E_fit the residuals gp was fitted
+    on."""
+    return dataclasses.replace(f, gp=fld.predict_without(gp, np.asarray(E_fit, dtype=float), f.keep, f.idx,
+                                                         f.group))
 

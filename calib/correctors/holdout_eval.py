@@ -12,7 +12,13 @@ from calib import calibrate
 from calib.correctors import auto as auto_
 from calib.correctors.base import Fields, FitData, HeldOutData, Pair
 from calib.correctors.coverage import PoseErrors
-from calib.correctors.crossval import CV_MAX, cross_validate_campaign, cross_validate_dense, cv_figures
+from calib.correctors.crossval import (
+    CV_MAX,
+    cross_validate_campaign,
+    cv_figures,
+    fit_and_cross_validate_dense,
+    fit_parts,
+)
 from calib.correctors.error_model import ErrorModel
 from calib.correctors.fields import fit_fields
 from calib.correctors.nearest_local import centre_distance
@@ -51,12 +57,6 @@ def needs_gp(names: tuple[str, ...], campaign: bool = False) -> bool:
     return auto_.NAME in names or any("gp" in REGISTRY[n].needs for n in names if n in REGISTRY)
 
 
-def fit_parts(data: FitData) -> dict[str, object]:
-    """Every corrector's own state beyond the shared fields (most have none)."""
-    parts = {n: c.fit(data) for n, c in REGISTRY.items()}
-    return {n: p for n, p in parts.items() if p is not None}
-
-
 def holdout(
     q: Array, R: Array, S: Array, test: np.ndarray, *, N: int = 16, solver: calibrate.Solver = "shah",
     names: tuple[str, ...] | None = None, seed: int = 0, cv_max: int = CV_MAX,
@@ -67,10 +67,9 @@ def holdout(
     names = choices() if names is None else names
     train = np.setdiff1d(np.arange(len(q)), test)
     g = calibrate.global_calibration(R[train], S[train], solver=solver)
-    fields = fit_fields(q[train], R[train], S[train], g.X, g.Y, gp=needs_gp(names), model=model)
-    parts = fit_parts(FitData(q[train], R[train], S[train], Pair(g.X, g.Y), fields, model))
-    cv, models = cross_validate_dense(q[train], R[train], S[train], g, fields, N, solver=solver, seed=seed,
-                                      cv_max=cv_max, parts=parts)
+    fields, parts, cv, models = fit_and_cross_validate_dense(
+        q[train], R[train], S[train], Pair(g.X, g.Y), N, gp=needs_gp(names), model=model, solver=solver,
+        seed=seed, cv_max=cv_max)
     he, nb = calibrate.dense_local(R, S, q, test, N, candidates=train, solver=solver)
     data = _test_data(q[test], R[test], S[test], Pair(g.X, g.Y), he.X, he.Y,
                       np.asarray(he.degenerate, dtype=bool), centre_distance(q[test], q[nb]), fields, models,

@@ -14,10 +14,14 @@ from calib import arm_trend, blas, calibrate
 from calib import field as fld
 from calib.correctors import registry
 from calib.correctors.base import AtJoints, FieldBased, FitData, Pair
-from calib.correctors.crossval import cross_validate_campaign, cross_validate_dense, cv_figures
+from calib.correctors.crossval import (
+    cross_validate_campaign,
+    cv_figures,
+    fit_and_cross_validate_dense,
+    fit_parts,
+)
 from calib.correctors.error_model import ErrorModel, ErrorModelDoc
 from calib.correctors.fields import fit_fields
-from calib.correctors.holdout_eval import fit_parts
 from calib.correctors.region import Region
 from calib.dataset import PoseSet
 from calib.errors import InputError
@@ -110,11 +114,9 @@ def _fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, N: int, 
         E = fld.residuals(R, S, X0, Y0)
         idw, gpf = (None if f is None else fld.with_data(f, q, E) for f in (fields.idw, fields.gp))
     else:
-        E = fld.residuals(R, S, X0, Y0)  # the fields' and their cross-validation's
-        fields = fit_fields(q, R, S, X0, Y0, gp=gp, model=model, E=E)
-        parts = fit_parts(FitData(q, R, S, Pair(X0, Y0), fields, model))
-        cv, models = cross_validate_dense(q, R, S, Pair(X0, Y0), fields, N, solver=solver, seed=seed,
-                                          parts=parts, E_fit=E, region=region)
+        fields, parts, cv, models = fit_and_cross_validate_dense(
+            q, R, S, Pair(X0, Y0), N, gp=gp, model=model, solver=solver, seed=seed, region=region,
+            E_fit=fld.residuals(R, S, X0, Y0))
         idw, gpf = (None if f is None else fld.without_fit_data(f) for f in (fields.idw, fields.gp))
     from calib.correctors import auto
     return Fitted(np.asarray(X0), np.asarray(Y0), region, idw, gpf, models, cv_figures(cv),
