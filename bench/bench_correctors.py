@@ -9,8 +9,9 @@ Run from the repository root: `.venv/bin/python bench/bench_correctors.py [--qui
   against the known truth at poses inside the target domains and half-way between neighbouring targets;
 - build time per corrector (calib.correctors.state.build_dense: the nearest-local table in a thread
   beside the corrector state; its parts: the table's thread, the corrector state (the build's CPU but
-  the table's), in it the arm trend and the two GP fits), wall and CPU, for 1,500 and 12,000 synthetic
-  dense poses, the table's size on disk (JSON + .npz) and its load time;
+  the table's), in it the arm trend and the two GP fits), wall and CPU (the field's: the median of
+  --repeat builds), for 1,500 and 12,000 synthetic dense poses, the table's size on disk (JSON + .npz)
+  and its load time;
 - correction latency: one pose (joint choice with IK) and 200 poses batched, from the 12,000-pose table.
 """
 
@@ -150,19 +151,17 @@ class Cores:
 
 class Parts:
     """The field build's parts, timed by wrapping calib's functions: the nearest-local table (its own
-    thread beside the corrector state: wall, that thread's CPU), the arm trend (wall, CPU of the process
-    meanwhile, CPU of the calling thread alone: its serial part) and the two GP fits (they run side by
-    side: wall from the first start to the last end, CPU the sum of the fitting threads' own, and each
-    thread's)."""
+    thread beside the corrector state: wall, that thread's CPU), the arm trend (wall: the correctors
+    without a GP are cross-validated beside it, so the process's CPU meanwhile is not its own) and the
+    two GP fits (they run side by side: wall from the first start to the last end, CPU the sum of the
+    fitting threads' own)."""
 
     def __init__(self) -> None:
         self.table = (0.0, 0.0)
         self._table_clock: int | None = None  # the table thread's CPU clock while it runs
-        self.trend = (0.0, 0.0)
-        self.trend_serial = 0.0
+        self.trend_wall = 0.0
         self.gp_span: list[float] = []
         self.gp_cpu = 0.0
-        self.gp_each: list[float] = []
         self._orig = (arm_trend.fit, fld.fit_gp, calibrate.dense_table_of)
 
     def __enter__(self) -> Parts:
@@ -177,19 +176,16 @@ class Parts:
             return out
 
         def trend(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
-            c, c0, t0 = Clock(), time.thread_time(), self._table_cpu()
+            t0 = time.perf_counter()
             out = trend_fit(*a, **k)
-            wall, cpu = c.stop()
-            # the process's CPU meanwhile but the table thread's beside it
-            self.trend, self.trend_serial = (wall, cpu - (self._table_cpu() - t0)), time.thread_time() - c0
+            self.trend_wall = time.perf_counter() - t0
             return out
 
         def gp(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
             t0, c0 = time.perf_counter(), time.thread_time()
             out = fit_gp(*a, **k)
             self.gp_span += [t0, time.perf_counter()]
-            self.gp_each.append(time.thread_time() - c0)
-            self.gp_cpu += self.gp_each[-1]
+            self.gp_cpu += time.thread_time() - c0
             return out
 
         arm_trend.fit, fld.fit_gp, calibrate.dense_table_of = trend, gp, table
@@ -211,29 +207,35 @@ class Parts:
     def gp(self) -> tuple[float, float]:
         return (max(self.gp_span) - min(self.gp_span), self.gp_cpu) if self.gp_span else (0.0, 0.0)
 
-    def two_cores(self, build_cpu: float, threads: int = 2) -> float:
-        """A model of the build's wall time on `threads` free cores, from CPU times (a loaded machine's
-        wall says nothing of it): the corrector state serial but the trend's threaded part (spread
-        evenly) and the GP fits (side by side: the longer one); the table beside it fills the other
-        cores' idle time, what exceeds that spread over all of them."""
-        par = self.trend[1] - self.trend_serial
-        state = build_cpu - self.table[1]
-        wall = state - par + par / threads - self.gp_cpu + max(self.gp_each, default=0.0)
-        idle = threads * wall - state
-        return wall + max(self.table[1] - idle, 0.0) / threads
-
 
 def wc(t: tuple[float, float]) -> str:
     return f"{t[0]:.2f} / {t[1]:.2f}"
 
 
-def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-idw", "field")) -> Table:
+def _build(d: synthetic.Campaign, model: RobotModel, name: str
+           ) -> tuple[tbl.CalibrationTable, tuple[float, float], Parts, Cores]:
+    """One timed build of corrector `name`'s table: the table, (wall, CPU) s, its parts, the sampler."""
+    c, parts, cores = Clock(), Parts(), Cores()
+    with cores:
+        if name == "nearest-local":
+            tab = calibrate.build_dense_table(d.poses, model, N=16)
+            parts.table = c.stop()
+        else:  # the table and, beside it, the corrector's own state (fields, trend, CV)
+            with parts:
+                tab = build_dense(d.poses, model, name, N=16)
+        build_t = c.stop()
+    return tab, (build_t[0], build_t[1] - cores.own_cpu), parts, cores
+
+
+def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-idw", "field"),
+            repeat: int = 3) -> Table:
     model = RobotModel.load("ur10")
     t = Table(title="build, table size, load, correct (synthetic dense UR10 data); build times wall / CPU "
-              "s (CPU: every thread; on a loaded machine quote CPU, on 2 free cores wall)",
+              f"s (CPU: every thread; on a loaded machine quote CPU, on 2 free cores wall; field: the median "
+              f"of {repeat} builds)",
               title_justify="left")
-    for col in ("poses", "corrector", "build", "2 free cores: model / sampled", "table (beside)",
-                "corrector", "trend", "GP fits", "save s", "JSON + npz", "load ms", "correct 1 pose ms",
+    for col in ("poses", "corrector", "build", "2 free cores (sampled)", "table (beside)",
+                "corrector", "trend wall", "GP fits", "save s", "JSON + npz", "load ms", "correct 1 pose ms",
                 "correct 200 poses s"):
         t.add_column(col, justify="right")
     for J in sizes:
@@ -242,18 +244,9 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
         pick = rng.choice(J, 200, replace=False)
         T_S = d.truth.sensor_pose(d.poses.q_rad[pick] + np.radians(0.2))
         for name in names:
-            c, parts, cores = Clock(), Parts(), Cores()
-            with cores:
-                if name == "nearest-local":
-                    tab = calibrate.build_dense_table(d.poses, model, N=16)
-                    parts.table = c.stop()
-                else:  # the table and, beside it, the corrector's own state (fields, trend, CV)
-                    with parts:
-                        tab = build_dense(d.poses, model, name, N=16)
-                build_t = c.stop()
-            build_t = (build_t[0], build_t[1] - cores.own_cpu)
+            runs = [_build(d, model, name) for _ in range(repeat if name == "field" else 1)]
+            tab, build_t, parts, cores = sorted(runs, key=lambda r: r[1][0])[len(runs) // 2]  # the median
             table_t = parts.table
-            model_t = build_t[1] if name == "nearest-local" else parts.two_cores(build_t[1])  # alone: serial
             attach_t = (build_t[0], build_t[1] - table_t[1])  # the state: all but the table's thread
             with tempfile.TemporaryDirectory() as tmp:
                 path = Path(tmp) / "t.json"
@@ -264,9 +257,9 @@ def scaling(sizes: list[int], names: tuple[str, ...] = ("nearest-local", "field-
             t1, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S[0], model), 5)
             tm, _ = timed(lambda back=back, T_S=T_S: correct.correct(back, T_S, model), 2)
             dash = "–" if name == "nearest-local" else None
-            t.add_row(str(J), name, wc(build_t), f"{model_t:.2f} / {cores.wall:.2f}",
+            t.add_row(str(J), name, wc(build_t), f"{cores.wall:.2f}",
                       wc(table_t), dash or wc(attach_t),
-                      "–" if parts.trend == (0.0, 0.0) else wc(parts.trend),
+                      "–" if not parts.trend_wall else f"{parts.trend_wall:.2f}",
                       "–" if not parts.gp_span else wc(parts.gp()), f"{ts:.2f}", f"{size / 1e6:.1f} MB",
                       f"{tl * 1000:.0f}", f"{t1 * 1000:.1f}", f"{tm:.2f}")
     return t
@@ -277,20 +270,20 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="seed 0 only, 1,500 poses only")
     ap.add_argument("--scaling", type=int, nargs="+", metavar="POSES",
                     help="only the build / load / correct table, at these pose counts, the field alone")
+    ap.add_argument("--repeat", type=int, default=3, help="the field's builds per size (the median is shown)")
     a = ap.parse_args()
     con = Console(width=190)
     if a.scaling:
-        con.print(scaling(a.scaling, ("field",)))
+        con.print(scaling(a.scaling, ("field",), a.repeat))
     else:
         con.print(series_b([0] if a.quick else [0, 1, 2, 3, 4]))
         con.print("targets: best median p <= 0.15 mm, eta <= 0.02 deg, <= 5 % worse than global, "
                   "95 % coverage 90-99 %")
         con.print(campaign_truth())
-        con.print(scaling([1500] if a.quick else [1500, 12000]))
+        con.print(scaling([1500] if a.quick else [1500, 12000], repeat=a.repeat))
     con.print("targets (12,000 poses): field build <= 2 s, load <= 100 ms, correct of 200 poses <= 0.3 s; "
-              "'2 free cores': the model (the state's CPU with the trend's threaded part halved, the two GP "
-              "fits side by side, the table in the idle time left; a model, not a measurement) / sampled "
-              "(each stretch's CPU over min(runnable threads, 2), see Cores: measured on a loaded machine)")
+              "'2 free cores (sampled)': each stretch's CPU over min(runnable threads, 2) (see Cores), the "
+              "wall the build would take on 2 free cores, measured on a loaded machine")
 
 
 if __name__ == "__main__":
