@@ -385,6 +385,33 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     K is symmetric with a unit-correlation diagonal, so the kernel and every tr(W dK) are evaluated on
     the lower pairs only (sum over all = 2 x lower + diagonal); LAPACK/BLAS read and write only the
     lower triangles of Fortran buffers, so nothing is symmetrised."""
+    f, g, _ = _lik(theta, D0, Y, kern, False)
+    return f, g
+
+
+def _nll_profiled(z: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
+    """_nll with the signal variance profiled out (exact): z is _nll's theta without log s2, the noise
+    and short-scale variances as ratios to s2 (log noise2 / s2, log short_var / s2). Given the rest, the
+    nll is least at s2 = y^T K~^-1 y / (m J) (K~ = K / s2, over the m columns' J values), where it is
+    _nll's at that s2 (_profiled_theta) and its gradient _nll's without the s2 component (the
+    derivative at fixed s2 is the total one there). Without s2, L-BFGS does not crawl along the valley
+    where the signal variance trades against the noise and short-scale ones."""
+    n = D0.shape[1]
+    f, g, _ = _lik(np.insert(z, n, 0.0), D0, Y, kern, True)
+    return f, np.delete(g, n)
+
+
+def _profiled_theta(z: Array, D0: Array, Y: Array, kern: str) -> Array:
+    """_nll's theta at the profiled optimum of the signal variance (_nll_profiled's z)."""
+    n = D0.shape[1]
+    th = np.insert(np.asarray(z, dtype=float), n, 0.0)
+    th[n : n + 2 + (len(th) == n + 4)] += _lik(th, D0, Y, kern, True)[2]  # s2, noise and short variance
+    return th
+
+
+def _lik(theta: Array, D0: Array, Y: Array, kern: str, profile: bool) -> tuple[float, Array, float]:
+    """_nll's nll and gradient, and log s2 of the profiled form (0 if not): with profile, the variances
+    of theta are relative to s2 = y^T K^-1 y / (m J) (theta's log s2 is 0)."""
     n, J, m = D0.shape[1], len(Y), Y.shape[1]
     _, _, flat = _pairs(J)
     if len(D0) == J * J:  # the full form (tests, callers of the old signature): keep the lower pairs
@@ -409,14 +436,18 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     K = buf.reshape(J, J, order="F")  # lower triangle filled; the upper is never read
     L, info = _dpotrf(K, lower=1, clean=0, overwrite_a=1)
     if info:
-        return 1e25, np.zeros_like(theta)
+        return 1e25, np.zeros_like(theta), 0.0
     A, _ = _dpotrs(L, Y, lower=1)  # K^-1 Y
     logdet = np.log(L.diagonal()).sum()
+    quad = float(np.sum(Y * A))
+    # profiled: K = s2 K~ with K~ the K above; the nll and 0.5 tr(W dK) at s2 are those of K~ with A A^T
+    # / s2p in W and log det + J log s2p / 2 (the quadratic term is m J / 2)
+    s2p = max(quad / (m * J), 1e-300) if profile else 1.0
     Kinv, _ = _dlauum(_tri_inv(L), lower=1, overwrite_c=1)  # lower triangle of L^-T L^-1 = K^-1
-    W = _dsyrk(-1.0, A, beta=float(m), c=Kinv, lower=1, overwrite_c=1)  # m K^-1 - A A^T (lower)
+    W = _dsyrk(-1.0 / s2p, A, beta=float(m), c=Kinv, lower=1, overwrite_c=1)  # m K^-1 - A A^T / s2 (lower)
     Wf = W.reshape(-1, order="F")
     Wp, trW = Wf[low], Wf[:: J + 1].sum()
-    nll = 0.5 * np.sum(Y * A) + m * logdet + 0.5 * m * J * np.log(2 * np.pi)
+    nll = 0.5 * quad / s2p + m * logdet + 0.5 * m * J * np.log(2 * np.pi * s2p)
     # d nll = 0.5 tr(W dK) = sum_lower W dK + 0.5 sum_diag W dK; dK/dlog ell_d = dK/dsq * (-2 sq_d)
     g = np.empty_like(theta)
     wd = s2 * dC  # Wp (s2 dC + ss / rho^2 dCs), then in place (dC may be C itself: rbf)
@@ -429,7 +460,13 @@ def _nll(theta: Array, D0: Array, Y: Array, kern: str) -> tuple[float, Array]:
     if two:
         g[n + 2] = ss * (_ddot(Wp, Cs) + 0.5 * trW)
         g[n + 3] = (ss / rho2) * _ddot(Wp * dCs, sq)  # d(sq/rho^2)/dlog rho = -2 sq/rho^2
-    return float(nll), g
+    return float(nll), g, float(np.log(s2p))
+
+
+# fit_gp's variables are _STEP x log-parameters: L-BFGS-B's first step has unit length, and a unit step
+# in log space (all length scales / e, the noise ratio x e) can land where every correlation is below the
+# kernel's floor: the white-noise model, a plateau of zero gradient that L-BFGS takes for the optimum
+_STEP = 10.0
 
 
 def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, seed: int = 0,
@@ -450,19 +487,28 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
     # short one shorter (ratio <= 0.5) so the two never swap
     ell_hi = np.minimum(spread * 1e2, ell_max)
     ell_lo = np.minimum(spread * 1e-2, 0.5 * ell_hi)
-    theta0 = np.concatenate([np.log(np.clip(spread, ell_lo, ell_hi)),
-                             [np.log(0.6), np.log(0.05), np.log(0.3), np.log(0.1)]])
-    lo = np.concatenate([np.log(ell_lo), [np.log(1e-4), np.log(1e-6), np.log(1e-6), np.log(1e-3)]])
-    hi = np.concatenate([np.log(ell_hi), [np.log(1e2), np.log(2.0), np.log(1e2), np.log(0.5)]])
+    # the signal variance profiled out (_nll_profiled): z = [log ell, log noise / s2, log short / s2, log
+    # short_ratio]; ratio bounds spanning the old absolute ones (s2 in [1e-4, 1e2], noise in [1e-6, 2],
+    # short in [1e-6, 1e2] of the data's variance)
+    z0 = np.concatenate([np.log(np.clip(spread, ell_lo, ell_hi)), [np.log(0.05 / 0.6), np.log(0.3 / 0.6),
+                                                                    np.log(0.1)]])
+    lo = np.concatenate([np.log(ell_lo), [np.log(1e-6), np.log(1e-6), np.log(1e-3)]])
+    hi = np.concatenate([np.log(ell_hi), [np.log(2e4), np.log(1e6), np.log(0.5)]])
     i, j, _ = _pairs(len(Xs))
     dq = Xs[i] - Xs[j]
     # lower pairs: theta-free, built once per fit
     D0 = np.asfortranarray(4.0 * np.sin(0.5 * dq) ** 2 if periodic else dq**2)
-    # maxcor 20 > len(theta): L-BFGS keeps the whole curvature history; ~20 % fewer evaluations than the
+
+    def nll(w: Array) -> tuple[float, Array]:
+        f, g = _nll_profiled(w / _STEP, D0, Ys, kern)
+        return f, g / _STEP
+
+    # maxcor 20 > len(z): L-BFGS keeps the whole curvature history; ~20 % fewer evaluations than the
     # default 10, to an equal or lower optimum
-    res = minimize(_nll, theta0, args=(D0, Ys, kern), jac=True, method="L-BFGS-B",
-                   bounds=list(zip(lo, hi, strict=True)), options={"maxiter": 100, "maxcor": 20})
-    th = res.x
+    bounds = list(zip(lo * _STEP, hi * _STEP, strict=True))
+    res = minimize(nll, z0 * _STEP, jac=True, method="L-BFGS-B", bounds=bounds,
+                   options={"maxiter": 100, "maxcor": 20})
+    th = _profiled_theta(res.x / _STEP, D0, Ys, kern)
     return GroupGP(np.exp(th[:n]), float(np.exp(th[n]) * var), float(np.exp(th[n + 1]) * var), mean, kern,
                    float(np.exp(th[n + 2]) * var), float(np.exp(th[n + 3])))
 
