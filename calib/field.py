@@ -503,8 +503,8 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
         f, g = _nll_profiled(w / _STEP, D0, Ys, kern)
         return f, g / _STEP
 
-    # maxcor 20 > len(z): L-BFGS keeps the whole curvature history; ~20 % fewer evaluations than the
-    # default 10, to an equal or lower optimum
+    # maxcor 20 > len(z): L-BFGS keeps the whole curvature history; as many evaluations as the default
+    # 10, to equal or lower optima (series B's hold-outs: 3 of 14 fits lower by 1-9 nats)
     bounds = list(zip(lo * _STEP, hi * _STEP, strict=True))
     res = minimize(nll, z0 * _STEP, jac=True, method="L-BFGS-B", bounds=bounds,
                    options={"maxiter": 100, "maxcor": 20})

@@ -49,6 +49,30 @@ def test_likelihood_gradient_is_exact() -> None:
             assert check_grad(f, g, th) < 1e-4 * np.linalg.norm(g(th))
 
 
+def test_profiled_likelihood_is_the_likelihood_at_its_best_signal_variance() -> None:
+    """fit_gp's objective, the signal variance profiled out: _nll at the variance that minimises it
+    along the overall scale (noise and short-scale variances in proportion), with an exact gradient."""
+    rng = np.random.default_rng(1)
+    X, Y = rng.normal(size=(60, 6)), rng.normal(0, 3.0, size=(60, 3))
+    D0 = ((X[:, None] - X[None]) ** 2).reshape(-1, 6)
+    one = np.r_[rng.normal(0, 0.3, 6), -1.5]  # log ell, log noise / s2
+    for z in (one, np.r_[one, -0.5, np.log(0.2)]):  # plus log short_var / s2, log short_ratio
+        for kern in field.KERNELS:
+            f, _ = field._nll_profiled(z, D0, Y, kern)
+            th = field._profiled_theta(z, D0, Y, kern)
+            assert np.isclose(f, field._nll(th, D0, Y, kern)[0], rtol=1e-12)
+            two = len(z) == 9
+            var = [6, 7, 8] if two else [6, 7]  # s2, noise and short-scale variance: z's ratios times s2
+            assert np.allclose(th[var[1:]] - th[6], z[6 : 6 + len(var) - 1]) and np.allclose(th[9:], z[8:])
+            for du in (-0.05, 0.05):  # the overall scale's optimum
+                scaled = th.copy()
+                scaled[var] += du
+                assert field._nll(scaled, D0, Y, kern)[0] > f + 1e-3
+            fz = lambda t, k=kern: field._nll_profiled(t, D0, Y, k)[0]  # noqa: E731
+            gz = lambda t, k=kern: field._nll_profiled(t, D0, Y, k)[1]  # noqa: E731
+            assert check_grad(fz, gz, z) < 1e-4 * np.linalg.norm(gz(z))
+
+
 def test_gp_recovers_a_known_field_and_its_noise(data) -> None:
     q, E, qt, truth = data
     gp = field.fit(q, E, "gp", k=64, fit_max=300)
