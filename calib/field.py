@@ -504,7 +504,7 @@ def fit_gp(q: Array, Y: Array, *, kern: str = "matern32", fit_max: int = 400, se
         return f, g / _STEP
 
     # maxcor 20 > len(z): L-BFGS keeps the whole curvature history; as many evaluations as the default
-    # 10, to equal or lower optima (series B's hold-outs: 3 of 14 fits lower by 1-9 nats)
+    # 10 (1 % more), to equal or lower optima (series B and its hold-outs: 4 of 14 fits lower by 0.7-9 nats)
     bounds = list(zip(lo * _STEP, hi * _STEP, strict=True))
     res = minimize(nll, z0 * _STEP, jac=True, method="L-BFGS-B", bounds=bounds,
                    options={"maxiter": 100, "maxcor": 20})
