@@ -38,6 +38,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dormqr as _dormqr
+from scipy.linalg.lapack import dptsv as _dptsv
+from scipy.linalg.lapack import dsytrd as _dsytrd
+from scipy.linalg.lapack import dsytrd_lwork as _dsytrd_lwork
 
 from calib import blas, se3
 from calib.kinematics import RobotModel
@@ -348,14 +352,58 @@ def _ridges(e: _Eig, lam_rel: Array) -> Array:
     return np.asarray(lam_rel * max(float(e.ev[-1]), 1e-300))
 
 
-def _fold_sse(s: Stats, f: Stats, cols: NDArray[np.intp], c: Array, whole: Future[_Eig], lam_rel: Array
-              ) -> Array:
+@dataclass
+class _Tridiagonal:
+    """A symmetric matrix G = Q T Q^T by one Householder tridiagonalisation (LAPACK dsytrd, about a
+    third of an eigendecomposition's work: no eigenvectors): ridge solutions at many ridges for one
+    tridiagonal solve each and one back-transform of them all."""
+
+    refl: Array  # (P-1, P-1) the reflectors of Q = H_1 ... H_{P-1} (below the diagonal)
+    tau: Array  # (P-1,)
+    d: Array  # (P,) T's diagonal
+    e: Array  # (P-1,) T's subdiagonal
+
+    @classmethod
+    def of(cls, G: Array) -> _Tridiagonal | None:
+        """G (P, P) symmetric, P >= 2, overwritten; None if LAPACK fails."""
+        lw = max(1, int(_dsytrd_lwork(len(G), lower=1)[0]))
+        a, d, e, tau, info = _dsytrd(G.T, lower=1, lwork=lw, overwrite_a=1)  # G.T: Fortran order, no copy
+        # (LAPACK dormtr for the lower triangle is dormqr on the trailing rows: Q's first row and
+        # column are e_1)
+        return None if info != 0 else cls(a[1:, :-1], tau, d, e)
+
+    def betas(self, g: Array, lam: Array) -> Array | None:
+        """(G + lam_k)^-1 g (L, P) at every ridge lam (L,); None where some T + lam_k is not numerically
+        positive definite (its Cholesky fails): the caller falls back on the eigendecomposition, which
+        clamps negative eigenvalues to 0."""
+        lw = max(1, 64 * len(lam))
+        z = np.array(g, dtype=float)[:, None]
+        z[1:] = _dormqr("L", "T", self.refl, self.tau, z[1:], lw)[0]
+        Y = np.empty((len(g), len(lam)), order="F")
+        for k, lk in enumerate(lam):  # the grid's ridges, not poses: O(P) each
+            _, _, y, info = _dptsv(self.d + lk, self.e, z)
+            if info != 0:
+                return None
+            Y[:, k] = y[:, 0]
+        Y[1:] = _dormqr("L", "N", self.refl, self.tau, Y[1:], lw)[0]
+        return np.asarray(Y.T)
+
+
+def _fold_sse(s: Stats, f: Stats, cols: NDArray[np.intp], Gm: Array, c: Array, whole: Future[_Eig],
+              lam_rel: Array) -> Array:
     """The whitened squared error (L,) at each ridge of the left-out group f, predicted by the trend
-    fitted on the others (the whole fit's statistics minus the group's: a downdate, no refit). One
-    eigendecomposition serves every ridge (whole: the whole fit's, which sets the ridges)."""
+    fitted on the others (the whole fit's statistics minus the group's: a downdate, no refit; Gm the
+    whole fit's normal matrix of the model's columns cols). One tridiagonalisation serves every ridge
+    (whole: the whole fit's eigendecomposition, which sets the ridges); where it cannot (a ridge too
+    small for the matrix's rounding), one eigendecomposition."""
     Gf, rf = f.G[np.ix_(cols, cols)], f.r[cols]
-    e = _Eig.of(s.G[np.ix_(cols, cols)] - Gf, s.r[cols] - rf, c)
-    B = e.betas(_ridges(whole.result(), lam_rel))
+    r = s.r[cols] - rf
+    Gn = Gm - Gf
+    Gn /= np.outer(c, c)
+    tri = _Tridiagonal.of(Gn) if len(cols) > 1 else None
+    lam = _ridges(whole.result(), lam_rel)  # after the tridiagonalisation: the whole fit is done by then
+    Bn = None if tri is None else tri.betas(r / c, lam)
+    B = _Eig.of(Gm - Gf, r, c).betas(lam) if Bn is None else Bn / c
     return np.asarray(f.bb - 2.0 * B @ rf + np.einsum("lp,lp->l", B @ Gf, B))
 
 
@@ -386,7 +434,7 @@ def _choose(s: Stats, models: list[NDArray[np.intp]], folds: list[Stats] | None,
     order = sorted(range(len(models)), key=lambda m: -len(models[m]))
     with ThreadPoolExecutor(max_workers=THREADS) as ex:
         eig = {m: ex.submit(_Eig.of, Gs[m], s.r[models[m]], cs[m]) for m in order}
-        sse = {(m, k): ex.submit(_fold_sse, s, f, models[m], cs[m], eig[m], lam_rel)
+        sse = {(m, k): ex.submit(_fold_sse, s, f, models[m], Gs[m], cs[m], eig[m], lam_rel)
                for m in order for k, f in enumerate(folds or ())}
         out = []
         for m in range(len(models)):  # a handful of models, not poses
