@@ -347,9 +347,15 @@ def _gcv_scores(s: Stats, e: _Eig, lam: Array) -> tuple[Array, Array, Array]:
     return gcv, rss, df
 
 
-def _ridges(e: _Eig, lam_rel: Array) -> Array:
-    """The ridge grid of a model: lam_rel relative to the largest eigenvalue of its normal matrix."""
-    return np.asarray(lam_rel * max(float(e.ev[-1]), 1e-300))
+def _ridges(ev: Array, lam_rel: Array) -> Array:
+    """The ridge grid of a model: lam_rel relative to the largest eigenvalue ev[-1] of its normal matrix."""
+    return np.asarray(lam_rel * max(float(ev[-1]), 1e-300))
+
+
+def _spectrum(G: Array, c: Array) -> Array:
+    """The eigenvalues (ascending, clamped to 0) of the column-normalised G, as in _Eig.of: without the
+    eigenvectors, about a third of the work (LAPACK dsterf on the tridiagonal form)."""
+    return np.asarray(np.maximum(np.linalg.eigvalsh(G / np.outer(c, c)), 0.0))
 
 
 @dataclass
@@ -389,12 +395,12 @@ class _Tridiagonal:
         return np.asarray(Y.T)
 
 
-def _fold_sse(s: Stats, f: Stats, cols: NDArray[np.intp], Gm: Array, c: Array, whole: Future[_Eig],
+def _fold_sse(s: Stats, f: Stats, cols: NDArray[np.intp], Gm: Array, c: Array, whole: Future[Array],
               lam_rel: Array) -> Array:
     """The whitened squared error (L,) at each ridge of the left-out group f, predicted by the trend
     fitted on the others (the whole fit's statistics minus the group's: a downdate, no refit; Gm the
     whole fit's normal matrix of the model's columns cols). One tridiagonalisation serves every ridge
-    (whole: the whole fit's eigendecomposition, which sets the ridges); where it cannot (a ridge too
+    (whole: the whole fit's eigenvalues, which set the ridges); where it cannot (a ridge too
     small for the matrix's rounding), one eigendecomposition."""
     Gf, rf = f.G[np.ix_(cols, cols)], f.r[cols]
     r = s.r[cols] - rf
@@ -421,28 +427,38 @@ def _solution(s: Stats, e: _Eig, lam: float) -> tuple[Array, Array]:
 
 
 def _choose(s: Stats, models: list[NDArray[np.intp]], folds: list[Stats] | None, lam_rel: Array
-            ) -> list[tuple[float, _Eig, float, float]]:
+            ) -> list[tuple[float, _Eig | None, float, float]]:
     """Best ridge of the grid lam_rel for each model (its columns), by the group cross-validation's error
-    (folds) or else GCV: (score, eigendecomposition, ridge, lambda_rel) per model (see _solution).
+    (folds) or else GCV: (score, eigendecomposition, ridge, lambda_rel) per model (see _solution). With
+    folds the models' eigenvalues are enough (the ridge grid, the degrees of freedom): no
+    eigendecomposition (None; _chosen makes the chosen model's).
 
-    Every model's and every fold's eigendecomposition is one task of THREADS threads (LAPACK frees the
-    GIL; calib.blas keeps BLAS to one thread meanwhile), the largest first so that the threads finish
-    together; each fold's waits for its model's whole fit (its ridge grid) only after its own
-    eigendecomposition, and the whole fits are queued first, so none waits for a task not started."""
+    Every model's spectrum and every fold's tridiagonalisation is one task of THREADS threads (LAPACK
+    frees the GIL; calib.blas keeps BLAS to one thread meanwhile), the largest first so that the threads
+    finish together; each fold's waits for its model's whole fit (its ridge grid) only after its own
+    tridiagonalisation, and the whole fits are queued first, so none waits for a task not started."""
     Gs = [s.G[np.ix_(cols, cols)] for cols in models]
     cs = [_norms(G) for G in Gs]
     order = sorted(range(len(models)), key=lambda m: -len(models[m]))
     with ThreadPoolExecutor(max_workers=THREADS) as ex:
-        eig = {m: ex.submit(_Eig.of, Gs[m], s.r[models[m]], cs[m]) for m in order}
-        sse = {(m, k): ex.submit(_fold_sse, s, f, models[m], Gs[m], cs[m], eig[m], lam_rel)
-               for m in order for k, f in enumerate(folds or ())}
-        out = []
+        if folds:
+            spec = {m: ex.submit(_spectrum, Gs[m], cs[m]) for m in order}
+            sse = {(m, k): ex.submit(_fold_sse, s, f, models[m], Gs[m], cs[m], spec[m], lam_rel)
+                   for m in order for k, f in enumerate(folds)}
+        else:
+            eig = {m: ex.submit(_Eig.of, Gs[m], s.r[models[m]], cs[m]) for m in order}
+        out: list[tuple[float, _Eig | None, float, float]] = []
         for m in range(len(models)):  # a handful of models, not poses
-            e = eig[m].result()
-            lm = _ridges(e, lam_rel)
-            score, _, df = _gcv_scores(s, e, lm)
+            e = None
             if folds:
+                ev = spec[m].result()
+                lm = _ridges(ev, lam_rel)
+                df = np.sum(ev / (ev[None, :] + lm[:, None]), axis=1)
                 score = np.sum([sse[m, k].result() for k in range(len(folds))], axis=0)
+            else:
+                e = eig[m].result()
+                lm = _ridges(e.ev, lam_rel)
+                score, _, df = _gcv_scores(s, e, lm)
             # GCV is 0/0 where the trend interpolates the data (more columns than observations): a trend
             # may spend at most half the observations' degrees of freedom, else the strongest ridge
             score = np.where(df <= DF_MAX_FRACTION * s.n_obs, score, np.inf)
@@ -451,16 +467,32 @@ def _choose(s: Stats, models: list[NDArray[np.intp]], folds: list[Stats] | None,
     return out
 
 
-def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HARMONICS,
-          like: ArmTrend | None = None, folds: list[Stats] | None = None, fixed: bool = False) -> ArmTrend:
-    """Ridge solution on column-normalised normal equations: the number of harmonics (HARMONIC_STEPS up
-    to harmonics; all of them if fixed), gravity along z only or along every base axis, and the ridge
-    chosen by the group cross-validation (folds: the left-out groups' statistics, see group_stats) or,
-    without folds, by generalized cross-validation. Coefficients of the columns a smaller model leaves
-    out are zero, so every trend uses the same basis. like: keep that trend's harmonics, gravity axes,
-    ridge and selection (cross-validation folds refit the coefficients only)."""
-    n = model.n_joints
-    best: tuple[float, NDArray[np.intp], _Eig, float, float, int, int] | None = None
+@dataclass
+class _Chosen:
+    """A model chosen by the cross-validation: its columns, harmonics, gravity axes and ridge."""
+
+    cols: NDArray[np.intp]
+    used: int
+    axes: int
+    lam_rel: float
+    selection: str
+    n_groups: int
+    e: _Eig | None  # its eigendecomposition, if _choose made it
+    lam: float  # the absolute ridge (of e's grid, if e)
+
+    def solution(self, s: Stats) -> tuple[_Eig, float]:
+        """The eigendecomposition and absolute ridge of the chosen model on s (its statistics)."""
+        if self.e is not None:
+            return self.e, self.lam
+        G = s.G[np.ix_(self.cols, self.cols)]
+        e = _Eig.of(G, s.r[self.cols], _norms(G))  # as _choose makes it: the same ridge as its GCV
+        return e, float(_ridges(e.ev, np.array([self.lam_rel]))[0])
+
+
+def _select(s: Stats, n: int, harmonics: int, like: ArmTrend | None, folds: list[Stats] | None,
+            fixed: bool) -> _Chosen:
+    """The model and ridge of solve (see there), without the solution."""
+    best: tuple[float, NDArray[np.intp], _Eig | None, float, float, int, int] | None = None
 
     def consider(cands: list[tuple[int, int]], lam_rel: Array = LAMBDAS_REL) -> None:
         nonlocal best
@@ -481,14 +513,28 @@ def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HAR
         consider([(best[5], 1)])
     assert best is not None
     _, cols, e, lam_abs, lam, used, axes = best
-    b, cv = _solution(s, e, lam_abs)
+    how = like.selection if like is not None else "fixed" if fixed else "group-cv" if folds else "gcv"
+    n_groups = len(folds or ()) if like is None else like.n_groups
+    return _Chosen(cols, used, axes, lam, how, n_groups, e, lam_abs)
+
+
+def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HARMONICS,
+          like: ArmTrend | None = None, folds: list[Stats] | None = None, fixed: bool = False) -> ArmTrend:
+    """Ridge solution on column-normalised normal equations: the number of harmonics (HARMONIC_STEPS up
+    to harmonics; all of them if fixed), gravity along z only or along every base axis, and the ridge
+    chosen by the group cross-validation (folds: the left-out groups' statistics, see group_stats) or,
+    without folds, by generalized cross-validation. Coefficients of the columns a smaller model leaves
+    out are zero, so every trend uses the same basis. like: keep that trend's harmonics, gravity axes,
+    ridge and selection (cross-validation folds refit the coefficients only)."""
+    n = model.n_joints
+    ch = _select(s, n, harmonics, like, folds, fixed)
+    b, cv = _solution(s, *ch.solution(s))
     P = n_params(n, harmonics)
     beta, cov = np.zeros(P), np.zeros((P, P))
-    beta[cols], cov[np.ix_(cols, cols)] = b, cv
+    beta[ch.cols], cov[np.ix_(ch.cols, ch.cols)] = b, cv
     cov = 0.5 * (cov + cov.T)
-    how = like.selection if like is not None else "fixed" if fixed else "group-cv" if folds else "gcv"
-    return ArmTrend(beta, cov, harmonics, lam, model, np.asarray(X0, dtype=float), used, axes, how,
-                    len(folds or ()) if like is None else like.n_groups)
+    return ArmTrend(beta, cov, harmonics, ch.lam_rel, model, np.asarray(X0, dtype=float), ch.used, ch.axes,
+                    ch.selection, ch.n_groups)
 
 
 def fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None = None,
@@ -518,23 +564,28 @@ def _fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None
     H = _basis_threads(model, q[sub], X0, top)
     folds = group_stats(H, v[sub], w, lab_s.astype(np.intp)) if lab_s.max() + 1 >= MIN_GROUPS else None
     st = stats(H, v[sub], w) if folds is None else sum(folds[1:], folds[0])
-    t = solve(st, w, model, X0, top, folds=folds, fixed=harmonics is not None)
-    # keep the basis of the chosen order only: smaller tables, faster queries, the same predictions
-    keep = _columns(n, top, t.harmonics_used, len(GRAVITY_AXES))
     if len(sub) == J:
+        t = solve(st, w, model, X0, top, folds=folds, fixed=harmonics is not None)
+        used, axes, lam_rel = t.harmonics_used, t.gravity_axes_used, t.lambda_rel
+        how, n_groups = t.selection, t.n_groups
+        # keep the basis of the chosen order only: smaller tables, faster queries, the same predictions
+        keep = _columns(n, top, used, len(GRAVITY_AXES))
         H, st = H[..., keep], st.take(keep)
         beta, cov = t.beta[keep], t.cov[np.ix_(keep, keep)]
-    else:  # the chosen model and ridge on every pose
+    else:  # the chosen model and ridge on every pose (the choice's own solution is not needed)
+        ch = _select(st, n, top, None, folds, harmonics is not None)
+        used, axes, lam_rel, how, n_groups = ch.used, ch.axes, ch.lam_rel, ch.selection, ch.n_groups
+        keep = _columns(n, top, used, len(GRAVITY_AXES))
         del H, folds
-        H = _basis_threads(model, q, X0, t.harmonics_used)
+        H = _basis_threads(model, q, X0, used)
         st = stats(H, v, w)  # in one piece: a sum in another order changes the last bits of an
         # ill-conditioned fit's covariance
-        cols = _columns(n, t.harmonics_used, t.harmonics_used, t.gravity_axes_used)
-        _, e, lam_abs, _ = _choose(st, [cols], None, np.array([t.lambda_rel]))[0]
+        cols = _columns(n, used, used, axes)
+        _, e, lam_abs, _ = _choose(st, [cols], None, np.array([lam_rel]))[0]
+        assert e is not None
         b, cv = _solution(st, e, lam_abs)
         beta, cov = np.zeros(len(keep)), np.zeros((len(keep), len(keep)))
         beta[cols], cov[np.ix_(cols, cols)] = b, 0.5 * (cv + cv.T)
-    out = ArmTrend(beta, cov, t.harmonics_used, t.lambda_rel, model, t.X0, t.harmonics_used,
-                   t.gravity_axes_used, t.selection, t.n_groups)
+    out = ArmTrend(beta, cov, used, lam_rel, model, np.asarray(X0, dtype=float), used, axes, how, n_groups)
     out.H_fit, out.stats_fit, out.w_fit = H, st, w
     return out
