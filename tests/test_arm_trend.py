@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+from concurrent.futures import Future
 
 import numpy as np
 import pytest
@@ -281,3 +282,38 @@ def test_the_trend_is_uncertain_in_a_joint_range_never_measured(ur10: RobotModel
     assert beyond.sum() > 300 and np.mean(err <= 2.8 * sd) > 0.9
     sd_in = np.sqrt(t.var(q[inside])[:, 3:].sum(axis=1))
     assert np.median(sd) > 3 * np.median(sd_in)
+
+
+def test_fold_scores_by_tridiagonal_solves_equal_those_by_eigendecomposition() -> None:
+    """Each left-out group's squared error at every ridge of the grid, from one tridiagonalisation and a
+    tridiagonal solve per ridge, equals that from the downdated matrix's eigendecomposition (eigenvalues
+    clamped to 0), with an exact null direction (two proportional columns) and columns of very different
+    scales; a matrix whose shifted tridiagonal form is indefinite has no tridiagonal solution (the fold
+    then falls back on the eigendecomposition)."""
+    rng = np.random.default_rng(3)
+    J, P = 400, 40
+    A = rng.normal(size=(J, P)) * np.logspace(0, 2, P)
+    A[:, 5] = 2.0 * A[:, 7]
+    b = A @ rng.normal(size=P) * 0.01 + rng.normal(size=J)
+    grp = rng.integers(0, 5, J)
+
+    def stats_of(rows: np.ndarray) -> arm_trend.Stats:
+        return arm_trend.Stats(A[rows].T @ A[rows], A[rows].T @ b[rows], float(b[rows] @ b[rows]), len(rows))
+
+    folds = [stats_of(np.flatnonzero(grp == k)) for k in range(5)]
+    s = sum(folds[1:], folds[0])
+    cols, c = np.arange(P), arm_trend._norms(s.G)
+    spectrum: Future[np.ndarray] = Future()
+    spectrum.set_result(arm_trend._spectrum(s.G, c))
+    lam = arm_trend._ridges(spectrum.result(), arm_trend.LAMBDAS_REL)
+    for f in folds:
+        got = arm_trend._fold_sse(s, f, cols, s.G, c, spectrum, arm_trend.LAMBDAS_REL)
+        B = arm_trend._Eig.of(s.G - f.G, s.r - f.r, c).betas(lam)
+        want = f.bb - 2.0 * B @ f.r + np.einsum("lp,lp->l", B @ f.G, B)
+        assert got.shape == (len(lam),) and np.all(np.isfinite(got))
+        assert np.allclose(got, want, rtol=1e-9, atol=0.0)
+    M = np.diag([1.0, -1.0, 2.0]) + 0.1
+    tri = arm_trend._Tridiagonal.of(M.copy())
+    assert tri is not None and tri.betas(np.ones(3), np.array([0.0, 1e-9])) is None
+    x = tri.betas(np.ones(3), np.array([3.0]))
+    assert x is not None and np.allclose(x[0], np.linalg.solve(M + 3.0 * np.eye(3), np.ones(3)), rtol=1e-12)
