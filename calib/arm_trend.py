@@ -332,6 +332,11 @@ class _Eig:
         return np.asarray(((self.g / (self.ev[None, :] + lam[:, None])) @ self.V.T) / self.c)
 
 
+def _block(G: Array, cols: NDArray[np.intp]) -> Array:
+    """G's rows and columns cols (distinct, sorted): G itself (no copy; read only) if that is all of them."""
+    return G if len(cols) == len(G) else G[np.ix_(cols, cols)]
+
+
 def _norms(G: Array) -> Array:
     c = np.sqrt(np.maximum(np.diag(G), 0.0))
     c[c == 0] = 1.0
@@ -395,17 +400,17 @@ class _Tridiagonal:
         return np.asarray(Y.T)
 
 
-def _fold_sse(s: Stats, f: Stats, cols: NDArray[np.intp], Gm: Array, c: Array, whole: Future[Array],
-              lam_rel: Array) -> Array:
+def _fold_sse(s: Stats, f: Stats, cols: NDArray[np.intp], Gm: Array, c: Array, cc: Array,
+              whole: Future[Array], lam_rel: Array) -> Array:
     """The whitened squared error (L,) at each ridge of the left-out group f, predicted by the trend
     fitted on the others (the whole fit's statistics minus the group's: a downdate, no refit; Gm the
-    whole fit's normal matrix of the model's columns cols). One tridiagonalisation serves every ridge
-    (whole: the whole fit's eigenvalues, which set the ridges); where it cannot (a ridge too
-    small for the matrix's rounding), one eigendecomposition."""
-    Gf, rf = f.G[np.ix_(cols, cols)], f.r[cols]
+    whole fit's normal matrix of the model's columns cols, c their norms, cc = c c^T). One
+    tridiagonalisation serves every ridge (whole: the whole fit's eigenvalues, which set the ridges);
+    where it cannot (a ridge too small for the matrix's rounding), one eigendecomposition."""
+    Gf, rf = _block(f.G, cols), f.r[cols]
     r = s.r[cols] - rf
     Gn = Gm - Gf
-    Gn /= np.outer(c, c)
+    Gn /= cc
     tri = _Tridiagonal.of(Gn) if len(cols) > 1 else None
     lam = _ridges(whole.result(), lam_rel)  # after the tridiagonalisation: the whole fit is done by then
     Bn = None if tri is None else tri.betas(r / c, lam)
@@ -437,13 +442,14 @@ def _choose(s: Stats, models: list[NDArray[np.intp]], folds: list[Stats] | None,
     frees the GIL; calib.blas keeps BLAS to one thread meanwhile), the largest first so that the threads
     finish together; each fold's waits for its model's whole fit (its ridge grid) only after its own
     tridiagonalisation, and the whole fits are queued first, so none waits for a task not started."""
-    Gs = [s.G[np.ix_(cols, cols)] for cols in models]
+    Gs = [_block(s.G, cols) for cols in models]
     cs = [_norms(G) for G in Gs]
+    ccs = [np.outer(c, c) for c in cs] if folds else []
     order = sorted(range(len(models)), key=lambda m: -len(models[m]))
     with ThreadPoolExecutor(max_workers=THREADS) as ex:
         if folds:
             spec = {m: ex.submit(_spectrum, Gs[m], cs[m]) for m in order}
-            sse = {(m, k): ex.submit(_fold_sse, s, f, models[m], Gs[m], cs[m], spec[m], lam_rel)
+            sse = {(m, k): ex.submit(_fold_sse, s, f, models[m], Gs[m], cs[m], ccs[m], spec[m], lam_rel)
                    for m in order for k, f in enumerate(folds)}
         else:
             eig = {m: ex.submit(_Eig.of, Gs[m], s.r[models[m]], cs[m]) for m in order}
@@ -484,7 +490,7 @@ class _Chosen:
         """The eigendecomposition and absolute ridge of the chosen model on s (its statistics)."""
         if self.e is not None:
             return self.e, self.lam
-        G = s.G[np.ix_(self.cols, self.cols)]
+        G = _block(s.G, self.cols)
         e = _Eig.of(G, s.r[self.cols], _norms(G))  # as _choose makes it: the same ridge as its GCV
         return e, float(_ridges(e.ev, np.array([self.lam_rel]))[0])
 

@@ -307,7 +307,7 @@ def test_fold_scores_by_tridiagonal_solves_equal_those_by_eigendecomposition() -
     spectrum.set_result(arm_trend._spectrum(s.G, c))
     lam = arm_trend._ridges(spectrum.result(), arm_trend.LAMBDAS_REL)
     for f in folds:
-        got = arm_trend._fold_sse(s, f, cols, s.G, c, spectrum, arm_trend.LAMBDAS_REL)
+        got = arm_trend._fold_sse(s, f, cols, s.G, c, np.outer(c, c), spectrum, arm_trend.LAMBDAS_REL)
         B = arm_trend._Eig.of(s.G - f.G, s.r - f.r, c).betas(lam)
         want = f.bb - 2.0 * B @ f.r + np.einsum("lp,lp->l", B @ f.G, B)
         assert got.shape == (len(lam),) and np.all(np.isfinite(got))
