@@ -208,6 +208,26 @@ def group_stats(H: Array, v: Array, w: Array, groups: NDArray[np.intp]) -> list[
         return list(ex.map(one, range(int(groups.max()) + 1)))
 
 
+def _basis_group_stats(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int, w: Array,
+                       groups: NDArray[np.intp]) -> list[Stats]:
+    """group_stats(basis(model, q, X0, harmonics), v, w, groups), the same numbers (a pose's columns do
+    not depend on the poses beside it), with each group's basis made and whitened in place: no basis of
+    every pose, no copy of its rows. The groups in THREADS threads, the largest first."""
+    v = np.asarray(v, dtype=float)
+
+    def one(g: int) -> Stats:
+        rows = np.flatnonzero(groups == g)
+        A = basis(model, q[rows], X0, harmonics)
+        A *= w[None, :, None]
+        return _whitened(A, v[rows], w)
+
+    n_groups = int(groups.max()) + 1
+    order = np.argsort(-np.bincount(groups, minlength=n_groups), kind="stable")
+    with ThreadPoolExecutor(max_workers=THREADS) as ex:  # a handful of groups, not poses
+        futs = {int(g): ex.submit(one, int(g)) for g in order}
+        return [futs[g].result() for g in range(n_groups)]
+
+
 def _kmeans(x: Array, k: int, seed: int, iters: int = 12) -> NDArray[np.intp]:
     """Labels (J,) of k-means on the rows of x: k-means++ seeding, a few Lloyd steps (vectorized over
     poses; loops over the k centres and the steps only)."""
@@ -567,8 +587,14 @@ def _fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None
     sub = np.arange(J) if J <= SELECT_MAX else np.sort(
         np.random.default_rng(seed).choice(J, SELECT_MAX, replace=False))
     lab_s = groups_of(q[sub]) if lab is None else np.unique(lab[sub], return_inverse=True)[1]
-    H = _basis_threads(model, q[sub], X0, top)
-    folds = group_stats(H, v[sub], w, lab_s.astype(np.intp)) if lab_s.max() + 1 >= MIN_GROUPS else None
+    lab_s = lab_s.astype(np.intp)
+    grouped = bool(lab_s.max() + 1 >= MIN_GROUPS)
+    if len(sub) < J and grouped:  # the subset's basis is not kept: the groups' statistics only
+        H = np.empty((0, 6, 0))  # (not needed)
+        folds: list[Stats] | None = _basis_group_stats(model, q[sub], v[sub], X0, top, w, lab_s)
+    else:
+        H = _basis_threads(model, q[sub], X0, top)
+        folds = group_stats(H, v[sub], w, lab_s) if grouped else None
     st = stats(H, v[sub], w) if folds is None else sum(folds[1:], folds[0])
     if len(sub) == J:
         t = solve(st, w, model, X0, top, folds=folds, fixed=harmonics is not None)
