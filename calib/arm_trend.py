@@ -410,12 +410,15 @@ class _Tridiagonal:
         lw = max(1, 64 * len(lam))
         z = np.array(g, dtype=float)[:, None]
         z[1:] = _dormqr("L", "T", self.refl, self.tau, z[1:], lw)[0]
-        Y = np.empty((len(g), len(lam)), order="F")
-        for k, lk in enumerate(lam):  # the grid's ridges, not poses: O(P) each
-            _, _, y, info = _dptsv(self.d + lk, self.e, z)
-            if info != 0:
-                return None
-            Y[:, k] = y[:, 0]
+        # every ridge's T + lam_k in one block-diagonal tridiagonal system (the blocks uncoupled by zero
+        # subdiagonal entries: each block's LDL^T and solution are those of its own, one call for all)
+        P, L = len(g), len(lam)
+        e = np.zeros((L, P))
+        e[:, :-1] = self.e
+        _, _, y, info = _dptsv((self.d[None, :] + lam[:, None]).ravel(), e.ravel()[:-1], np.tile(z[:, 0], L))
+        if info != 0:
+            return None
+        Y = np.asfortranarray(y.reshape(L, P).T)
         Y[1:] = _dormqr("L", "N", self.refl, self.tau, Y[1:], lw)[0]
         return np.asarray(Y.T)
 
