@@ -63,7 +63,7 @@ SELECT_MAX = 3000  # poses the model is chosen on (the choice needs no more; the
 MIN_GROUPS = 3  # fewer groups than this: the ridge and the model are chosen by GCV
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
 DF_MAX_FRACTION = 0.5
-# threads of the cross-validation's eigendecompositions, group statistics and basis: the cores this
+# threads of the cross-validation's folds and spectra, group statistics and basis: the cores this
 # process may use (2 on a 2-core machine), BLAS on one thread meanwhile (calib.blas)
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 THREADS = max(1, min(8, _CORES))
@@ -379,7 +379,7 @@ def _ridges(ev: Array, lam_rel: Array) -> Array:
 
 def _spectrum(G: Array, c: Array) -> Array:
     """The eigenvalues (ascending, clamped to 0) of the column-normalised G, as in _Eig.of: without the
-    eigenvectors, about a third of the work (LAPACK dsterf on the tridiagonal form)."""
+    eigenvectors, less than half the work (LAPACK dsterf on the tridiagonal form)."""
     return np.asarray(np.maximum(np.linalg.eigvalsh(G / np.outer(c, c)), 0.0))
 
 
@@ -459,12 +459,14 @@ def _choose(s: Stats, models: list[NDArray[np.intp]], folds: list[Stats] | None,
     """Best ridge of the grid lam_rel for each model (its columns), by the group cross-validation's error
     (folds) or else GCV: (score, eigendecomposition, ridge, lambda_rel) per model (see _solution). With
     folds the models' eigenvalues are enough (the ridge grid, the degrees of freedom): no
-    eigendecomposition (None; _chosen makes the chosen model's).
+    eigendecomposition (None; _Chosen.solution makes the chosen model's).
 
-    Every model's spectrum and every fold's tridiagonalisation is one task of THREADS threads (LAPACK
-    frees the GIL; calib.blas keeps BLAS to one thread meanwhile), the largest first so that the threads
-    finish together; each fold's waits for its model's whole fit (its ridge grid) only after its own
-    tridiagonalisation, and the whole fits are queued first, so none waits for a task not started."""
+    Every model's spectrum (or eigendecomposition) and every fold's scores is one task of THREADS threads
+    (calib.blas keeps BLAS to one thread meanwhile), the largest first so that the threads finish
+    together; each fold's waits for its model's whole fit (its ridge grid) only after its own
+    tridiagonalisation, and the whole fits are queued first, so none waits for a task not started.
+    numpy's eigvalsh / eigh and LAPACK dormqr free the GIL; scipy's dsytrd wrapper holds it (measured),
+    so two folds' tridiagonalisations take turns, each beside the other's back-transform and products."""
     Gs = [_block(s.G, cols) for cols in models]
     cs = [_norms(G) for G in Gs]
     ccs = [np.outer(c, c) for c in cs] if folds else []
@@ -514,7 +516,7 @@ class _Chosen:
         if self.e is not None:
             return self.e, self.lam
         G = _block(s.G, self.cols)
-        e = _Eig.of(G, s.r[self.cols], _norms(G))  # as _choose makes it: the same ridge as its GCV
+        e = _Eig.of(G, s.r[self.cols], _norms(G))  # as _choose's GCV makes it, bit for bit, and its ridge
         return e, float(_ridges(e.ev, np.array([self.lam_rel]))[0])
 
 
