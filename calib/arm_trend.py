@@ -38,6 +38,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg.lapack import dormqr as _dormqr
+from scipy.linalg.lapack import dptsv as _dptsv
+from scipy.linalg.lapack import dsytrd as _dsytrd
+from scipy.linalg.lapack import dsytrd_lwork as _dsytrd_lwork
 
 from calib import blas, se3
 from calib.kinematics import RobotModel
@@ -59,7 +63,7 @@ SELECT_MAX = 3000  # poses the model is chosen on (the choice needs no more; the
 MIN_GROUPS = 3  # fewer groups than this: the ridge and the model are chosen by GCV
 LAMBDAS_REL = np.logspace(-12, 0, 49)  # ridge grid, relative to the largest eigenvalue of the normal matrix
 DF_MAX_FRACTION = 0.5
-# threads of the cross-validation's eigendecompositions, group statistics and basis: the cores this
+# threads of the cross-validation's folds and spectra, group statistics and basis: the cores this
 # process may use (2 on a 2-core machine), BLAS on one thread meanwhile (calib.blas)
 _CORES = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
 THREADS = max(1, min(8, _CORES))
@@ -204,6 +208,26 @@ def group_stats(H: Array, v: Array, w: Array, groups: NDArray[np.intp]) -> list[
         return list(ex.map(one, range(int(groups.max()) + 1)))
 
 
+def _basis_group_stats(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int, w: Array,
+                       groups: NDArray[np.intp]) -> list[Stats]:
+    """group_stats(basis(model, q, X0, harmonics), v, w, groups), the same numbers (a pose's columns do
+    not depend on the poses beside it), with each group's basis made and whitened in place: no basis of
+    every pose, no copy of its rows. The groups in THREADS threads, the largest first."""
+    v = np.asarray(v, dtype=float)
+
+    def one(g: int) -> Stats:
+        rows = np.flatnonzero(groups == g)
+        A = basis(model, q[rows], X0, harmonics)
+        A *= w[None, :, None]
+        return _whitened(A, v[rows], w)
+
+    n_groups = int(groups.max()) + 1
+    order = np.argsort(-np.bincount(groups, minlength=n_groups), kind="stable")
+    with ThreadPoolExecutor(max_workers=THREADS) as ex:  # a handful of groups, not poses
+        futs = {int(g): ex.submit(one, int(g)) for g in order}
+        return [futs[g].result() for g in range(n_groups)]
+
+
 def _kmeans(x: Array, k: int, seed: int, iters: int = 12) -> NDArray[np.intp]:
     """Labels (J,) of k-means on the rows of x: k-means++ seeding, a few Lloyd steps (vectorized over
     poses; loops over the k centres and the steps only)."""
@@ -328,6 +352,11 @@ class _Eig:
         return np.asarray(((self.g / (self.ev[None, :] + lam[:, None])) @ self.V.T) / self.c)
 
 
+def _block(G: Array, cols: NDArray[np.intp]) -> Array:
+    """G's rows and columns cols (distinct, sorted): G itself (no copy; read only) if that is all of them."""
+    return G if len(cols) == len(G) else G[np.ix_(cols, cols)]
+
+
 def _norms(G: Array) -> Array:
     c = np.sqrt(np.maximum(np.diag(G), 0.0))
     c[c == 0] = 1.0
@@ -343,19 +372,72 @@ def _gcv_scores(s: Stats, e: _Eig, lam: Array) -> tuple[Array, Array, Array]:
     return gcv, rss, df
 
 
-def _ridges(e: _Eig, lam_rel: Array) -> Array:
-    """The ridge grid of a model: lam_rel relative to the largest eigenvalue of its normal matrix."""
-    return np.asarray(lam_rel * max(float(e.ev[-1]), 1e-300))
+def _ridges(ev: Array, lam_rel: Array) -> Array:
+    """The ridge grid of a model: lam_rel relative to the largest eigenvalue ev[-1] of its normal matrix."""
+    return np.asarray(lam_rel * max(float(ev[-1]), 1e-300))
 
 
-def _fold_sse(s: Stats, f: Stats, cols: NDArray[np.intp], c: Array, whole: Future[_Eig], lam_rel: Array
-              ) -> Array:
+def _spectrum(G: Array, c: Array) -> Array:
+    """The eigenvalues (ascending, clamped to 0) of the column-normalised G, as in _Eig.of: without the
+    eigenvectors, less than half the work (LAPACK dsterf on the tridiagonal form)."""
+    return np.asarray(np.maximum(np.linalg.eigvalsh(G / np.outer(c, c)), 0.0))
+
+
+@dataclass
+class _Tridiagonal:
+    """A symmetric matrix G = Q T Q^T by one Householder tridiagonalisation (LAPACK dsytrd, about a
+    third of an eigendecomposition's work: no eigenvectors): ridge solutions at many ridges for one
+    tridiagonal solve each and one back-transform of them all."""
+
+    refl: Array  # (P-1, P-1) the reflectors of Q = H_1 ... H_{P-1} (below the diagonal)
+    tau: Array  # (P-1,)
+    d: Array  # (P,) T's diagonal
+    e: Array  # (P-1,) T's subdiagonal
+
+    @classmethod
+    def of(cls, G: Array) -> _Tridiagonal | None:
+        """G (P, P) symmetric, P >= 2, overwritten; None if LAPACK fails."""
+        lw = max(1, int(_dsytrd_lwork(len(G), lower=1)[0]))
+        a, d, e, tau, info = _dsytrd(G.T, lower=1, lwork=lw, overwrite_a=1)  # G.T: Fortran order, no copy
+        # (LAPACK dormtr for the lower triangle is dormqr on the trailing rows: Q's first row and
+        # column are e_1)
+        return None if info != 0 else cls(a[1:, :-1], tau, d, e)
+
+    def betas(self, g: Array, lam: Array) -> Array | None:
+        """(G + lam_k)^-1 g (L, P) at every ridge lam (L,); None where some T + lam_k is not numerically
+        positive definite (its Cholesky fails): the caller falls back on the eigendecomposition, which
+        clamps negative eigenvalues to 0."""
+        lw = max(1, 64 * len(lam))
+        z = np.array(g, dtype=float)[:, None]
+        z[1:] = _dormqr("L", "T", self.refl, self.tau, z[1:], lw)[0]
+        # every ridge's T + lam_k in one block-diagonal tridiagonal system (the blocks uncoupled by zero
+        # subdiagonal entries: each block's LDL^T and solution are those of its own, one call for all)
+        P, L = len(g), len(lam)
+        e = np.zeros((L, P))
+        e[:, :-1] = self.e
+        _, _, y, info = _dptsv((self.d[None, :] + lam[:, None]).ravel(), e.ravel()[:-1], np.tile(z[:, 0], L))
+        if info != 0:
+            return None
+        Y = np.asfortranarray(y.reshape(L, P).T)
+        Y[1:] = _dormqr("L", "N", self.refl, self.tau, Y[1:], lw)[0]
+        return np.asarray(Y.T)
+
+
+def _fold_sse(s: Stats, f: Stats, cols: NDArray[np.intp], Gm: Array, c: Array, cc: Array,
+              whole: Future[Array], lam_rel: Array) -> Array:
     """The whitened squared error (L,) at each ridge of the left-out group f, predicted by the trend
-    fitted on the others (the whole fit's statistics minus the group's: a downdate, no refit). One
-    eigendecomposition serves every ridge (whole: the whole fit's, which sets the ridges)."""
-    Gf, rf = f.G[np.ix_(cols, cols)], f.r[cols]
-    e = _Eig.of(s.G[np.ix_(cols, cols)] - Gf, s.r[cols] - rf, c)
-    B = e.betas(_ridges(whole.result(), lam_rel))
+    fitted on the others (the whole fit's statistics minus the group's: a downdate, no refit; Gm the
+    whole fit's normal matrix of the model's columns cols, c their norms, cc = c c^T). One
+    tridiagonalisation serves every ridge (whole: the whole fit's eigenvalues, which set the ridges);
+    where it cannot (a ridge too small for the matrix's rounding), one eigendecomposition."""
+    Gf, rf = _block(f.G, cols), f.r[cols]
+    r = s.r[cols] - rf
+    Gn = Gm - Gf
+    Gn /= cc
+    tri = _Tridiagonal.of(Gn) if len(cols) > 1 else None
+    lam = _ridges(whole.result(), lam_rel)  # after the tridiagonalisation: the whole fit is done by then
+    Bn = None if tri is None else tri.betas(r / c, lam)
+    B = _Eig.of(Gm - Gf, r, c).betas(lam) if Bn is None else Bn / c
     return np.asarray(f.bb - 2.0 * B @ rf + np.einsum("lp,lp->l", B @ Gf, B))
 
 
@@ -373,28 +455,41 @@ def _solution(s: Stats, e: _Eig, lam: float) -> tuple[Array, Array]:
 
 
 def _choose(s: Stats, models: list[NDArray[np.intp]], folds: list[Stats] | None, lam_rel: Array
-            ) -> list[tuple[float, _Eig, float, float]]:
+            ) -> list[tuple[float, _Eig | None, float, float]]:
     """Best ridge of the grid lam_rel for each model (its columns), by the group cross-validation's error
-    (folds) or else GCV: (score, eigendecomposition, ridge, lambda_rel) per model (see _solution).
+    (folds) or else GCV: (score, eigendecomposition, ridge, lambda_rel) per model (see _solution). With
+    folds the models' eigenvalues are enough (the ridge grid, the degrees of freedom): no
+    eigendecomposition (None; _Chosen.solution makes the chosen model's).
 
-    Every model's and every fold's eigendecomposition is one task of THREADS threads (LAPACK frees the
-    GIL; calib.blas keeps BLAS to one thread meanwhile), the largest first so that the threads finish
+    Every model's spectrum (or eigendecomposition) and every fold's scores is one task of THREADS threads
+    (calib.blas keeps BLAS to one thread meanwhile), the largest first so that the threads finish
     together; each fold's waits for its model's whole fit (its ridge grid) only after its own
-    eigendecomposition, and the whole fits are queued first, so none waits for a task not started."""
-    Gs = [s.G[np.ix_(cols, cols)] for cols in models]
+    tridiagonalisation, and the whole fits are queued first, so none waits for a task not started.
+    numpy's eigvalsh / eigh and LAPACK dormqr free the GIL; scipy's dsytrd wrapper holds it (measured),
+    so two folds' tridiagonalisations take turns, each beside the other's back-transform and products."""
+    Gs = [_block(s.G, cols) for cols in models]
     cs = [_norms(G) for G in Gs]
+    ccs = [np.outer(c, c) for c in cs] if folds else []
     order = sorted(range(len(models)), key=lambda m: -len(models[m]))
     with ThreadPoolExecutor(max_workers=THREADS) as ex:
-        eig = {m: ex.submit(_Eig.of, Gs[m], s.r[models[m]], cs[m]) for m in order}
-        sse = {(m, k): ex.submit(_fold_sse, s, f, models[m], cs[m], eig[m], lam_rel)
-               for m in order for k, f in enumerate(folds or ())}
-        out = []
+        if folds:
+            spec = {m: ex.submit(_spectrum, Gs[m], cs[m]) for m in order}
+            sse = {(m, k): ex.submit(_fold_sse, s, f, models[m], Gs[m], cs[m], ccs[m], spec[m], lam_rel)
+                   for m in order for k, f in enumerate(folds)}
+        else:
+            eig = {m: ex.submit(_Eig.of, Gs[m], s.r[models[m]], cs[m]) for m in order}
+        out: list[tuple[float, _Eig | None, float, float]] = []
         for m in range(len(models)):  # a handful of models, not poses
-            e = eig[m].result()
-            lm = _ridges(e, lam_rel)
-            score, _, df = _gcv_scores(s, e, lm)
+            e = None
             if folds:
+                ev = spec[m].result()
+                lm = _ridges(ev, lam_rel)
+                df = np.sum(ev / (ev[None, :] + lm[:, None]), axis=1)
                 score = np.sum([sse[m, k].result() for k in range(len(folds))], axis=0)
+            else:
+                e = eig[m].result()
+                lm = _ridges(e.ev, lam_rel)
+                score, _, df = _gcv_scores(s, e, lm)
             # GCV is 0/0 where the trend interpolates the data (more columns than observations): a trend
             # may spend at most half the observations' degrees of freedom, else the strongest ridge
             score = np.where(df <= DF_MAX_FRACTION * s.n_obs, score, np.inf)
@@ -403,16 +498,32 @@ def _choose(s: Stats, models: list[NDArray[np.intp]], folds: list[Stats] | None,
     return out
 
 
-def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HARMONICS,
-          like: ArmTrend | None = None, folds: list[Stats] | None = None, fixed: bool = False) -> ArmTrend:
-    """Ridge solution on column-normalised normal equations: the number of harmonics (HARMONIC_STEPS up
-    to harmonics; all of them if fixed), gravity along z only or along every base axis, and the ridge
-    chosen by the group cross-validation (folds: the left-out groups' statistics, see group_stats) or,
-    without folds, by generalized cross-validation. Coefficients of the columns a smaller model leaves
-    out are zero, so every trend uses the same basis. like: keep that trend's harmonics, gravity axes,
-    ridge and selection (cross-validation folds refit the coefficients only)."""
-    n = model.n_joints
-    best: tuple[float, NDArray[np.intp], _Eig, float, float, int, int] | None = None
+@dataclass
+class _Chosen:
+    """A model chosen by the cross-validation: its columns, harmonics, gravity axes and ridge."""
+
+    cols: NDArray[np.intp]
+    used: int
+    axes: int
+    lam_rel: float
+    selection: str
+    n_groups: int
+    e: _Eig | None  # its eigendecomposition, if _choose made it
+    lam: float  # the absolute ridge (of e's grid, if e)
+
+    def solution(self, s: Stats) -> tuple[_Eig, float]:
+        """The eigendecomposition and absolute ridge of the chosen model on s (its statistics)."""
+        if self.e is not None:
+            return self.e, self.lam
+        G = _block(s.G, self.cols)
+        e = _Eig.of(G, s.r[self.cols], _norms(G))  # as _choose's GCV makes it, bit for bit, and its ridge
+        return e, float(_ridges(e.ev, np.array([self.lam_rel]))[0])
+
+
+def _select(s: Stats, n: int, harmonics: int, like: ArmTrend | None, folds: list[Stats] | None,
+            fixed: bool) -> _Chosen:
+    """The model and ridge of solve (see there), without the solution."""
+    best: tuple[float, NDArray[np.intp], _Eig | None, float, float, int, int] | None = None
 
     def consider(cands: list[tuple[int, int]], lam_rel: Array = LAMBDAS_REL) -> None:
         nonlocal best
@@ -433,14 +544,28 @@ def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HAR
         consider([(best[5], 1)])
     assert best is not None
     _, cols, e, lam_abs, lam, used, axes = best
-    b, cv = _solution(s, e, lam_abs)
+    how = like.selection if like is not None else "fixed" if fixed else "group-cv" if folds else "gcv"
+    n_groups = len(folds or ()) if like is None else like.n_groups
+    return _Chosen(cols, used, axes, lam, how, n_groups, e, lam_abs)
+
+
+def solve(s: Stats, w: Array, model: RobotModel, X0: Array, harmonics: int = HARMONICS,
+          like: ArmTrend | None = None, folds: list[Stats] | None = None, fixed: bool = False) -> ArmTrend:
+    """Ridge solution on column-normalised normal equations: the number of harmonics (HARMONIC_STEPS up
+    to harmonics; all of them if fixed), gravity along z only or along every base axis, and the ridge
+    chosen by the group cross-validation (folds: the left-out groups' statistics, see group_stats) or,
+    without folds, by generalized cross-validation. Coefficients of the columns a smaller model leaves
+    out are zero, so every trend uses the same basis. like: keep that trend's harmonics, gravity axes,
+    ridge and selection (cross-validation folds refit the coefficients only)."""
+    n = model.n_joints
+    ch = _select(s, n, harmonics, like, folds, fixed)
+    b, cv = _solution(s, *ch.solution(s))
     P = n_params(n, harmonics)
     beta, cov = np.zeros(P), np.zeros((P, P))
-    beta[cols], cov[np.ix_(cols, cols)] = b, cv
+    beta[ch.cols], cov[np.ix_(ch.cols, ch.cols)] = b, cv
     cov = 0.5 * (cov + cov.T)
-    how = like.selection if like is not None else "fixed" if fixed else "group-cv" if folds else "gcv"
-    return ArmTrend(beta, cov, harmonics, lam, model, np.asarray(X0, dtype=float), used, axes, how,
-                    len(folds or ()) if like is None else like.n_groups)
+    return ArmTrend(beta, cov, harmonics, ch.lam_rel, model, np.asarray(X0, dtype=float), ch.used, ch.axes,
+                    ch.selection, ch.n_groups)
 
 
 def fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None = None,
@@ -467,26 +592,37 @@ def _fit(model: RobotModel, q: Array, v: Array, X0: Array, harmonics: int | None
     sub = np.arange(J) if J <= SELECT_MAX else np.sort(
         np.random.default_rng(seed).choice(J, SELECT_MAX, replace=False))
     lab_s = groups_of(q[sub]) if lab is None else np.unique(lab[sub], return_inverse=True)[1]
-    H = _basis_threads(model, q[sub], X0, top)
-    folds = group_stats(H, v[sub], w, lab_s.astype(np.intp)) if lab_s.max() + 1 >= MIN_GROUPS else None
+    lab_s = lab_s.astype(np.intp)
+    grouped = bool(lab_s.max() + 1 >= MIN_GROUPS)
+    if len(sub) < J and grouped:  # the subset's basis is not kept: the groups' statistics only
+        H = np.empty((0, 6, 0))  # (not needed)
+        folds: list[Stats] | None = _basis_group_stats(model, q[sub], v[sub], X0, top, w, lab_s)
+    else:
+        H = _basis_threads(model, q[sub], X0, top)
+        folds = group_stats(H, v[sub], w, lab_s) if grouped else None
     st = stats(H, v[sub], w) if folds is None else sum(folds[1:], folds[0])
-    t = solve(st, w, model, X0, top, folds=folds, fixed=harmonics is not None)
-    # keep the basis of the chosen order only: smaller tables, faster queries, the same predictions
-    keep = _columns(n, top, t.harmonics_used, len(GRAVITY_AXES))
     if len(sub) == J:
+        t = solve(st, w, model, X0, top, folds=folds, fixed=harmonics is not None)
+        used, axes, lam_rel = t.harmonics_used, t.gravity_axes_used, t.lambda_rel
+        how, n_groups = t.selection, t.n_groups
+        # keep the basis of the chosen order only: smaller tables, faster queries, the same predictions
+        keep = _columns(n, top, used, len(GRAVITY_AXES))
         H, st = H[..., keep], st.take(keep)
         beta, cov = t.beta[keep], t.cov[np.ix_(keep, keep)]
-    else:  # the chosen model and ridge on every pose
+    else:  # the chosen model and ridge on every pose (the choice's own solution is not needed)
+        ch = _select(st, n, top, None, folds, harmonics is not None)
+        used, axes, lam_rel, how, n_groups = ch.used, ch.axes, ch.lam_rel, ch.selection, ch.n_groups
+        keep = _columns(n, top, used, len(GRAVITY_AXES))
         del H, folds
-        H = _basis_threads(model, q, X0, t.harmonics_used)
+        H = _basis_threads(model, q, X0, used)
         st = stats(H, v, w)  # in one piece: a sum in another order changes the last bits of an
         # ill-conditioned fit's covariance
-        cols = _columns(n, t.harmonics_used, t.harmonics_used, t.gravity_axes_used)
-        _, e, lam_abs, _ = _choose(st, [cols], None, np.array([t.lambda_rel]))[0]
+        cols = _columns(n, used, used, axes)
+        _, e, lam_abs, _ = _choose(st, [cols], None, np.array([lam_rel]))[0]
+        assert e is not None
         b, cv = _solution(st, e, lam_abs)
         beta, cov = np.zeros(len(keep)), np.zeros((len(keep), len(keep)))
         beta[cols], cov[np.ix_(cols, cols)] = b, 0.5 * (cv + cv.T)
-    out = ArmTrend(beta, cov, t.harmonics_used, t.lambda_rel, model, t.X0, t.harmonics_used,
-                   t.gravity_axes_used, t.selection, t.n_groups)
+    out = ArmTrend(beta, cov, used, lam_rel, model, np.asarray(X0, dtype=float), used, axes, how, n_groups)
     out.H_fit, out.stats_fit, out.w_fit = H, st, w
     return out
