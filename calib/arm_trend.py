@@ -39,11 +39,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.linalg.lapack import dormqr as _dormqr
-from scipy.linalg.lapack import dptsv as _dptsv
-from scipy.linalg.lapack import dsytrd as _dsytrd
-from scipy.linalg.lapack import dsytrd_lwork as _dsytrd_lwork
 
-from calib import blas, se3
+from calib import blas, lapack, se3
 from calib.kinematics import RobotModel
 from calib.se3 import Array
 
@@ -397,8 +394,7 @@ class _Tridiagonal:
     @classmethod
     def of(cls, G: Array) -> _Tridiagonal | None:
         """G (P, P) symmetric, P >= 2, overwritten; None if LAPACK fails."""
-        lw = max(1, int(_dsytrd_lwork(len(G), lower=1)[0]))
-        a, d, e, tau, info = _dsytrd(G.T, lower=1, lwork=lw, overwrite_a=1)  # G.T: Fortran order, no copy
+        a, d, e, tau, info = lapack.dsytrd_lower(G.T)  # G.T: Fortran order, no copy
         # (LAPACK dormtr for the lower triangle is dormqr on the trailing rows: Q's first row and
         # column are e_1)
         return None if info != 0 else cls(a[1:, :-1], tau, d, e)
@@ -415,7 +411,7 @@ class _Tridiagonal:
         P, L = len(g), len(lam)
         e = np.zeros((L, P))
         e[:, :-1] = self.e
-        _, _, y, info = _dptsv((self.d[None, :] + lam[:, None]).ravel(), e.ravel()[:-1], np.tile(z[:, 0], L))
+        y, info = lapack.dptsv((self.d[None, :] + lam[:, None]).ravel(), e.ravel()[:-1], np.tile(z[:, 0], L))
         if info != 0:
             return None
         Y = np.asfortranarray(y.reshape(L, P).T)
@@ -465,8 +461,7 @@ def _choose(s: Stats, models: list[NDArray[np.intp]], folds: list[Stats] | None,
     (calib.blas keeps BLAS to one thread meanwhile), the largest first so that the threads finish
     together; each fold's waits for its model's whole fit (its ridge grid) only after its own
     tridiagonalisation, and the whole fits are queued first, so none waits for a task not started.
-    numpy's eigvalsh / eigh and LAPACK dormqr free the GIL; scipy's dsytrd wrapper holds it (measured),
-    so two folds' tridiagonalisations take turns, each beside the other's back-transform and products."""
+    numpy's eigvalsh / eigh, LAPACK dormqr and calib.lapack's dsytrd and dptsv free the GIL."""
     Gs = [_block(s.G, cols) for cols in models]
     cs = [_norms(G) for G in Gs]
     ccs = [np.outer(c, c) for c in cs] if folds else []

@@ -38,18 +38,10 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.linalg.blas import ddot as _ddot
-from scipy.linalg.blas import dgemv as _dgemv
-from scipy.linalg.blas import dsyrk as _dsyrk
-from scipy.linalg.blas import dtrmm as _dtrmm
-from scipy.linalg.lapack import dlauum as _dlauum
-from scipy.linalg.lapack import dpotrf as _dpotrf
-from scipy.linalg.lapack import dpotrs as _dpotrs
-from scipy.linalg.lapack import dtrtri as _dtrtri
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
-from calib import arm_trend, blas, rotations, se3
+from calib import arm_trend, blas, lapack, rotations, se3
 from calib.errors import DataError, InputError
 from calib.kinematics import RobotModel
 from calib.se3 import Array
@@ -367,12 +359,13 @@ def _tri_inv(L: Array, nb: int = 128) -> Array:
     fast), where OpenBLAS's single-threaded dtrtri at J = 400 takes twice as long."""
     J = len(L)
     if J <= nb:
-        return np.asarray(_dtrtri(L, lower=1)[0])
+        return lapack.dtrtri_lower(L)[0]
     h = J // 2
     A, D = _tri_inv(np.asfortranarray(L[:h, :h]), nb), _tri_inv(np.asfortranarray(L[h:, h:]), nb)
     out = np.zeros((J, J), order="F")
     out[:h, :h], out[h:, h:] = A, D
-    out[h:, :h] = _dtrmm(1.0, A, _dtrmm(-1.0, D, L[h:, :h], lower=1), side=1, lower=1, overwrite_b=1)
+    B = lapack.dtrmm_lower(-1.0, D, np.asfortranarray(L[h:, :h]))
+    out[h:, :h] = lapack.dtrmm_lower(1.0, A, B, right=True)
     return out
 
 
@@ -420,7 +413,7 @@ def _lik(theta: Array, D0: Array, Y: Array, kern: str, profile: bool) -> tuple[f
     ell, s2, sn2 = np.exp(theta[:n]), np.exp(theta[n]), np.exp(theta[n + 1])
     two = len(theta) == n + 4
     inv2 = 1.0 / ell**2
-    sq = _dgemv(1.0, D0, inv2)  # (P,) lower pairs
+    sq = lapack.dgemv(D0, inv2)  # (P,) lower pairs
     C, dC = kernel(sq, kern)
     Kp = s2 * C
     diag = s2 + sn2  # every kernel is 1 at distance 0
@@ -434,17 +427,17 @@ def _lik(theta: Array, D0: Array, Y: Array, kern: str, profile: bool) -> tuple[f
     buf[low] = Kp
     buf[:: J + 1] = diag
     K = buf.reshape(J, J, order="F")  # lower triangle filled; the upper is never read
-    L, info = _dpotrf(K, lower=1, clean=0, overwrite_a=1)
+    L, info = lapack.dpotrf_lower(K)
     if info:
         return 1e25, np.zeros_like(theta), 0.0
-    A, _ = _dpotrs(L, Y, lower=1)  # K^-1 Y
+    A, _ = lapack.dpotrs_lower(L, Y)  # K^-1 Y
     logdet = np.log(L.diagonal()).sum()
     quad = float(np.sum(Y * A))
     # profiled: K = s2 K~ with K~ the K above; the nll and 0.5 tr(W dK) at s2 are those of K~ with A A^T
     # / s2p in W and log det + J log s2p / 2 (the quadratic term is m J / 2)
     s2p = max(quad / (m * J), 1e-300) if profile else 1.0
-    Kinv, _ = _dlauum(_tri_inv(L), lower=1, overwrite_c=1)  # lower triangle of L^-T L^-1 = K^-1
-    W = _dsyrk(-1.0 / s2p, A, beta=float(m), c=Kinv, lower=1, overwrite_c=1)  # m K^-1 - A A^T / s2 (lower)
+    Kinv, _ = lapack.dlauum_lower(_tri_inv(L))  # lower triangle of L^-T L^-1 = K^-1
+    W = lapack.dsyrk_lower(-1.0 / s2p, A, float(m), Kinv)  # m K^-1 - A A^T / s2 (lower)
     Wf = W.reshape(-1, order="F")
     Wp, trW = Wf[low], Wf[:: J + 1].sum()
     nll = 0.5 * quad / s2p + m * logdet + 0.5 * m * J * np.log(2 * np.pi * s2p)
@@ -454,12 +447,12 @@ def _lik(theta: Array, D0: Array, Y: Array, kern: str, profile: bool) -> tuple[f
     if two:
         wd += (ss / rho2) * dCs
     wd *= Wp
-    g[:n] = _dgemv(1.0, D0, wd, trans=1) * inv2  # D0 is 0 on the diagonal
-    g[n] = s2 * (_ddot(Wp, C) + 0.5 * trW)
+    g[:n] = lapack.dgemv(D0, wd, trans=True) * inv2  # D0 is 0 on the diagonal
+    g[n] = s2 * (lapack.ddot(Wp, C) + 0.5 * trW)
     g[n + 1] = 0.5 * sn2 * trW
     if two:
-        g[n + 2] = ss * (_ddot(Wp, Cs) + 0.5 * trW)
-        g[n + 3] = (ss / rho2) * _ddot(Wp * dCs, sq)  # d(sq/rho^2)/dlog rho = -2 sq/rho^2
+        g[n + 2] = ss * (lapack.ddot(Wp, Cs) + 0.5 * trW)
+        g[n + 3] = (ss / rho2) * lapack.ddot(Wp * dCs, sq)  # d(sq/rho^2)/dlog rho = -2 sq/rho^2
     return float(nll), g, float(np.log(s2p))
 
 
