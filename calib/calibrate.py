@@ -167,8 +167,9 @@ def dense_local(
     pool = np.arange(len(q)) if candidates is None else np.asarray(candidates, dtype=int)
     centres = np.asarray(centres)
     qc = q[centres] if np.issubdtype(centres.dtype, np.integer) else centres
-    if exclude_self and candidates is None and np.issubdtype(centres.dtype, np.integer):
-        idx = neighbours(q, centres, N, exclude_self=True)
+    if candidates is None and np.issubdtype(centres.dtype, np.integer):
+        # by index: every pose's search is knn_l1's, shared with the region of a dense build (the same answer)
+        idx = neighbours(q, centres, N, exclude_self=exclude_self)
     else:
         idx = pool[neighbours(q[pool], qc, N, exclude_self=False)]
     he = handeye.shah(R[idx], S[idx], on_degenerate="flag")

@@ -68,15 +68,15 @@ def _inputs(R: ArrayLike, S: ArrayLike, weights: ArrayLike | None) -> tuple[Arra
     S = np.asarray(S, dtype=float)
     if R.ndim < 3 or R.shape[-2:] != (4, 4) or S.shape != R.shape:
         raise ValueError(f"R and S must both be (..., J, 4, 4); got R {R.shape}, S {S.shape}")
-    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(S))):
+    bounds = [_abs_max(R), _abs_max(S)]  # (translation, rotation entry) each; NaN/inf propagate
+    if not np.all(np.isfinite(bounds)):
         raise DataError("R and S contain non-finite values")
     # LAPACK's eigh/SVD may never return on values near the float range: bound them (mm, a tracker reads
     # up to ~80 m; the rotation blocks are near-orthonormal, |entry| <= 1 + noise)
-    for name, A in (("R", R), ("S", S)):
-        t, M = np.abs(A[..., :3, 3]), np.abs(A[..., :3, :3])
-        if (t.size and t.max() > MAX_TRANSLATION_MM) or (M.size and M.max() > 1.5):
-            raise DataError(f"{name} holds implausible transforms (|t| up to {t.max():.3g} mm, rotation "
-                             f"entries up to {M.max():.3g}): translations must be within "
+    for name, (t, M) in zip(("R", "S"), bounds, strict=True):
+        if t > MAX_TRANSLATION_MM or M > 1.5:
+            raise DataError(f"{name} holds implausible transforms (|t| up to {t:.3g} mm, rotation "
+                             f"entries up to {M:.3g}): translations must be within "
                              f"±{MAX_TRANSLATION_MM:g} mm")
     w = np.ones(R.shape[:-2]) if weights is None else np.asarray(weights, dtype=float)
     if w.shape != R.shape[:-2]:
@@ -84,6 +84,19 @@ def _inputs(R: ArrayLike, S: ArrayLike, weights: ArrayLike | None) -> tuple[Arra
     if np.any(w < 0) or not np.all(np.isfinite(w)):
         raise ValueError("weights must be finite and non-negative")
     return R, S, w
+
+
+def _abs_max(T: Array) -> tuple[float, float]:
+    """max |t| and max |rotation entry| of transforms (..., 4, 4) (0 when empty; NaN if any entry is).
+
+    Column maxima and minima of the (n, 16) rows: reductions over many short strided blocks are slow."""
+    if T.size == 0:
+        return 0.0, 0.0
+    flat = T.reshape(-1, 16)
+    m = np.maximum(flat.max(axis=0), -flat.min(axis=0)).reshape(4, 4)
+    if not np.isfinite(m).all():  # NaN or inf anywhere (the homogeneous row included)
+        return float("nan"), float("nan")
+    return float(m[:3, 3].max()), float(m[:3, :3].max())
 
 
 def _rmul(A: Array, M: Array) -> Array:
@@ -177,24 +190,20 @@ def shah(
     Xm = E[:, :, -1].reshape(B, 3, 3).transpose(0, 2, 1)  # un-vec (column-major)
     det = np.linalg.det(Xm)
     Xm = Xm * (np.sign(det) / np.cbrt(np.maximum(np.abs(det), 1e-300)))[:, None, None]
-    Xr = se3.project_to_so3(Xm)
+    Xr = _project(Xm)
     # Y: orthogonal Procrustes fit of sum_j w_j R_j X S_j^T (the sum as one (3, 3J) @ (3J, 3) product)
     A = w[..., None, None] * _rmul(Rr, Xr)
-    Yr = se3.project_to_so3(
+    Yr = _project(
         A.transpose(0, 2, 1, 3).reshape(B, 3, 3 * J) @ Sr.transpose(0, 1, 3, 2).reshape(B, 3 * J, 3)
     )
 
     # translations: [R_j, -I] [x; y] = Y s_j - r_j, normal equations per problem
-    rhs = np.einsum("bac,bjc->bja", Yr, S[..., :3, 3]) - R[..., :3, 3]
-    sumRt = np.einsum("bj,bjca->bac", w, Rr)  # sum w R_j^T
+    sumRt, g = _translation_sums(Rr, R[..., :3, 3], S[..., :3, 3], Yr, w)
     N = np.zeros((B, 6, 6))
     N[:, :3, :3] = W[:, None, None] * np.eye(3)
     N[:, 3:, 3:] = W[:, None, None] * np.eye(3)
     N[:, :3, 3:] = -sumRt
     N[:, 3:, :3] = -np.swapaxes(sumRt, -1, -2)
-    g = np.concatenate(
-        [np.einsum("bj,bjca,bjc->ba", w, Rr, rhs), -np.einsum("bj,bja->ba", w, rhs)], axis=-1
-    )
     lam, V = np.linalg.eigh(N)  # ascending
     lmax = np.maximum(lam[:, -1], 1e-300)
     keep = lam > translation_rcond * lmax[:, None]
@@ -267,6 +276,45 @@ def shah(
     )
 
 
+def _translation_sums(Rr: Array, r: Array, s: Array, Yr: Array, w: Array) -> tuple[Array, Array]:
+    """sum_j w_j R_j^T (B, 3, 3) and the right-hand side g (B, 6) of the translation normal equations,
+    rhs_j = Y s_j - r_j, for Rr (B, J, 3, 3), r, s (B, J, 3), Yr (B, 3, 3), w (B, J).
+
+    Elementwise on (entry, pose, problem) components, summed over the poses in order: the sums einsum
+    made of "bac,bjc->bja", "bj,bjca->bac", "bj,bjca,bjc->ba" and "bj,bja->ba", bit for bit, without its
+    slow loops over tiny blocks."""
+    B, J = w.shape
+    if B == 1:  # one problem (a global calibration): its sums over the poses stay einsum's (sequential;
+        # the components' sum over a lone pose axis would be numpy's pairwise one, other digits)
+        rhs1 = np.einsum("bac,bjc->bja", Yr, s) - r
+        g1 = [np.einsum("bj,bjca,bjc->ba", w, Rr, rhs1), -np.einsum("bj,bja->ba", w, rhs1)]
+        return np.einsum("bj,bjca->bac", w, Rr), np.concatenate(g1, axis=-1)
+    # contiguous (entry, pose, problem) copies: a reduction's order follows its operands' memory layout
+    wT = np.ascontiguousarray(w.T)[None]  # (1, J, B)
+    sT, rT = (np.ascontiguousarray(t.transpose(2, 1, 0)) for t in (s, r))  # (3, J, B)
+    Yc = Yr.transpose(1, 2, 0)[:, :, None]  # (3, 3, 1, B)
+    rhs = np.stack([((Yc[a, 0] * sT[0] + Yc[a, 1] * sT[1]) + Yc[a, 2] * sT[2]) - rT[a] for a in range(3)])
+    wR = wT[None] * np.ascontiguousarray(Rr.transpose(2, 3, 1, 0))  # (c, a, J, B): w_j R_j[c, a]
+    sumRt = wR.sum(axis=2).transpose(2, 1, 0)
+    # g_x[a] = sum_j sum_c w_j R_j[c, a] rhs_j[c], accumulated pose by pose, c fastest
+    g_x = (wR * rhs[:, None]).transpose(2, 0, 1, 3).reshape(3 * J, 3, B).sum(axis=0)
+    g_y = -(wT * rhs).sum(axis=1)
+    return sumRt, np.concatenate([g_x, g_y]).T
+
+
+def _project(M: Array) -> Array:
+    """se3.project_to_so3 with one product U V^T where det(U V^T) > 0 (nearly always): the same values."""
+    U, _, Vt = np.linalg.svd(M)
+    P = U @ Vt
+    d = np.sign(np.linalg.det(P))
+    flip = d != 1.0
+    if flip.any():
+        D = np.ones(U.shape[:-1])
+        D[..., -1] = d
+        P[flip] = (U[flip] * D[flip][..., None, :]) @ Vt[flip]
+    return P
+
+
 # ---- errors of Eq. 4 -------------------------------------------------------------------------------
 def residuals(R: ArrayLike, S: ArrayLike, X: ArrayLike, Y: ArrayLike) -> tuple[Array, Array]:
     """Per-pose orientation error eta (..., J) rad (Eq. 4a) and position error p (..., J) mm (Eq. 4b).
@@ -275,22 +323,29 @@ def residuals(R: ArrayLike, S: ArrayLike, X: ArrayLike, Y: ArrayLike) -> tuple[A
     """
     R = np.asarray(R, dtype=float)
     S = np.asarray(S, dtype=float)
-    RX = _rmul(R, np.asarray(X, dtype=float))
-    YS = _lmul(np.asarray(Y, dtype=float), S)
-    eta = _angle_between(YS[..., :3, :3], RX[..., :3, :3])
-    p = np.linalg.norm(RX[..., :3, 3] - YS[..., :3, 3], axis=-1)
-    return eta, p
+    RX = _components(_rmul(R, np.asarray(X, dtype=float)))
+    YS = _components(_lmul(np.asarray(Y, dtype=float), S))
+    eta = _angle_between(YS[:3, :3], RX[:3, :3])
+    d = RX[:3, 3] - YS[:3, 3]
+    return eta, se3.floats(np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]))
+
+
+def _components(T: Array) -> Array:
+    """T (..., a, b) as a contiguous (a, b, ...): elementwise work on whole entries, not tiny blocks."""
+    return np.moveaxis(T, (-2, -1), (0, 1)).copy()
 
 
 def _angle_between(A: Array, B: Array) -> Array:
-    """Rotation angle of A B^T without forming the products (trace and vee part elementwise)."""
-    c = (np.sum(A * B, axis=(-1, -2)) - 1.0) / 2.0
-    w = [
-        np.sum(B[..., i, :] * A[..., k, :] - B[..., k, :] * A[..., i, :], axis=-1)
-        for i, k in ((1, 2), (2, 0), (0, 1))
-    ]
+    """Rotation angle of A B^T from components A, B (3, 3, ...) without forming the products: trace and
+    vee part elementwise (the sums in numpy's order for a (..., 3, 3) block: its results, bit for bit)."""
+    P = A * B
+    tr = (((P[0, 0] + P[0, 1]) + (P[0, 2] + P[1, 0])) + ((P[1, 1] + P[1, 2]) + (P[2, 0] + P[2, 1]))) + P[2, 2]
+    w = []
+    for i, k in ((1, 2), (2, 0), (0, 1)):
+        e = B[i] * A[k] - B[k] * A[i]
+        w.append((e[0] + e[1]) + e[2])
     s = np.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2) / 2.0
-    return se3.floats(np.arctan2(s, c))
+    return se3.floats(np.arctan2(s, (tr - 1.0) / 2.0))
 
 
 # ---- joint nonlinear refinement --------------------------------------------------------------------
