@@ -30,6 +30,7 @@ from scipy.optimize import least_squares
 
 from calib import se3
 from calib.errors import DataError
+from calib.rotations import _weights as _chordal_weights
 from calib.rotations import chordal_mean
 from calib.se3 import Array
 from calib.triplet import PlateGeometry
@@ -89,11 +90,14 @@ def _inputs(R: ArrayLike, S: ArrayLike, weights: ArrayLike | None) -> tuple[Arra
 def _abs_max(T: Array) -> tuple[float, float]:
     """max |t| and max |rotation entry| of transforms (..., 4, 4) (0 when empty; NaN if any entry is).
 
-    Column maxima and minima of the (n, 16) rows: reductions over many short strided blocks are slow."""
+    Column maxima and minima of rows of k transforms (k up to 16, as divides their number), folded to
+    16: reductions over many short blocks are slow."""
     if T.size == 0:
         return 0.0, 0.0
-    flat = T.reshape(-1, 16)
-    m = np.maximum(flat.max(axis=0), -flat.min(axis=0)).reshape(4, 4)
+    n = T.size // 16
+    k = next(k for k in (16, 8, 4, 2, 1) if n % k == 0)
+    flat = T.reshape(-1, 16 * k)
+    m = np.maximum(flat.max(axis=0), -flat.min(axis=0)).reshape(k, 16).max(axis=0).reshape(4, 4)
     if not np.isfinite(m).all():  # NaN or inf anywhere (the homogeneous row included)
         return float("nan"), float("nan")
     return float(m[:3, 3].max()), float(m[:3, :3].max())
@@ -132,14 +136,34 @@ def _spread(R: ArrayLike, weights: ArrayLike | None = None) -> tuple[Array, Arra
     R = np.asarray(R, dtype=float)[..., :3, :3]
     w = np.ones(R.shape[:-2]) if weights is None else np.asarray(weights, dtype=float)
     W = np.maximum(w.sum(axis=-1), 1e-300)
-    M = chordal_mean(R, w)
-    v = se3.rotvec_of(_lmul(np.swapaxes(M, -1, -2), R))
-    C = np.einsum("...j,...ja,...jb->...ab", w, v, v) / W[..., None, None]
-    lam, vec = np.linalg.eigh(C)
+    if R.ndim == 4 and R.shape[1] <= R.shape[0]:  # many small groups: see _grouped_scatter
+        M, C = _grouped_scatter(R, w)
+    else:
+        M = chordal_mean(R, w)
+        v = se3.rotvec_of(_lmul(np.swapaxes(M, -1, -2), R))
+        C = np.einsum("...j,...ja,...jb->...ab", w, v, v)
+    lam, vec = np.linalg.eigh(C / W[..., None, None])
     lam = np.maximum(lam, 0.0)
     rms = np.sqrt(lam.sum(axis=-1))
     spread = np.arctan2(np.sqrt(lam[..., 1]), np.sqrt(lam[..., 2]))
     return rms, spread, _canonical(vec[..., :, 2]), M
+
+
+def _grouped_scatter(R: Array, w: Array) -> tuple[Array, Array]:
+    """chordal_mean M (B, 3, 3) of R (B, J, 3, 3) and the scatter sum_j w_j v_j v_j^T of v_j = log(M^T R_j)
+    (se3.rotvec_of), on (entry, problem, pose) components summed pose by pose: einsum's values, bit for
+    bit, without its loops over tiny blocks."""
+    wn = _chordal_weights(R, w)
+    M = _project(_sum_poses(wn * _components(R)).transpose(2, 0, 1))
+    Q = _components(_lmul(np.swapaxes(M, -1, -2), R))  # (3, 3, B, J)
+    u = [Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]]
+    s = np.sqrt((u[0] * u[0] + u[1] * u[1]) + u[2] * u[2]) / 2.0
+    th = np.arctan2(s, (((Q[0, 0] + Q[1, 1]) + Q[2, 2]) - 1.0) / 2.0)
+    small = s < 1e-12
+    scale = np.where(small, 0.5, th / np.where(small, 1.0, 2.0 * s))
+    v = np.stack([c * scale for c in u])  # (3, B, J)
+    C = _sum_poses((w * v)[:, None] * v[None])  # (3, 3, B)
+    return M, C.transpose(2, 0, 1)
 
 
 def _canonical(axis: Array) -> Array:
@@ -280,26 +304,34 @@ def _translation_sums(Rr: Array, r: Array, s: Array, Yr: Array, w: Array) -> tup
     """sum_j w_j R_j^T (B, 3, 3) and the right-hand side g (B, 6) of the translation normal equations,
     rhs_j = Y s_j - r_j, for Rr (B, J, 3, 3), r, s (B, J, 3), Yr (B, 3, 3), w (B, J).
 
-    Elementwise on (entry, pose, problem) components, summed over the poses in order: the sums einsum
-    made of "bac,bjc->bja", "bj,bjca->bac", "bj,bjca,bjc->ba" and "bj,bja->ba", bit for bit, without its
-    slow loops over tiny blocks."""
+    Many small groups: elementwise on (entry, problem, pose) components, summed pose by pose as einsum
+    sums "bac,bjc->bja", "bj,bjca->bac", "bj,bjca,bjc->ba" and "bj,bja->ba" (the same values, bit for
+    bit), without its slow loops over tiny blocks; few large groups (a global calibration): einsum."""
     B, J = w.shape
-    if B == 1:  # one problem (a global calibration): its sums over the poses stay einsum's (sequential;
-        # the components' sum over a lone pose axis would be numpy's pairwise one, other digits)
+    if J > B:
         rhs1 = np.einsum("bac,bjc->bja", Yr, s) - r
         g1 = [np.einsum("bj,bjca,bjc->ba", w, Rr, rhs1), -np.einsum("bj,bja->ba", w, rhs1)]
         return np.einsum("bj,bjca->bac", w, Rr), np.concatenate(g1, axis=-1)
-    # contiguous (entry, pose, problem) copies: a reduction's order follows its operands' memory layout
-    wT = np.ascontiguousarray(w.T)[None]  # (1, J, B)
-    sT, rT = (np.ascontiguousarray(t.transpose(2, 1, 0)) for t in (s, r))  # (3, J, B)
-    Yc = Yr.transpose(1, 2, 0)[:, :, None]  # (3, 3, 1, B)
-    rhs = np.stack([((Yc[a, 0] * sT[0] + Yc[a, 1] * sT[1]) + Yc[a, 2] * sT[2]) - rT[a] for a in range(3)])
-    wR = wT[None] * np.ascontiguousarray(Rr.transpose(2, 3, 1, 0))  # (c, a, J, B): w_j R_j[c, a]
-    sumRt = wR.sum(axis=2).transpose(2, 1, 0)
-    # g_x[a] = sum_j sum_c w_j R_j[c, a] rhs_j[c], accumulated pose by pose, c fastest
-    g_x = (wR * rhs[:, None]).transpose(2, 0, 1, 3).reshape(3 * J, 3, B).sum(axis=0)
-    g_y = -(wT * rhs).sum(axis=1)
+    sc, rc = np.moveaxis(s, -1, 0), np.moveaxis(r, -1, 0)  # (3, B, J)
+    Yc = np.moveaxis(Yr, (-2, -1), (0, 1))[..., None]  # (3, 3, B, 1)
+    rhs = np.stack([((Yc[a, 0] * sc[0] + Yc[a, 1] * sc[1]) + Yc[a, 2] * sc[2]) - rc[a] for a in range(3)])
+    wR = w * _components(Rr)  # (c, a, B, J): w_j R_j[c, a]
+    sumRt = np.moveaxis(_sum_poses(wR), (0, 1), (-1, -2))
+    wRr = wR * rhs[:, None]
+    g_x = np.zeros((3, B))  # sum_j sum_c w_j R_j[c, a] rhs_j[c], pose by pose, c fastest
+    for j in range(J):  # a loop over a group's members, not over poses
+        for c in range(3):
+            g_x = g_x + wRr[c, :, :, j]
+    g_y = -_sum_poses(w * rhs)
     return sumRt, np.concatenate([g_x, g_y]).T
+
+
+def _sum_poses(P: Array) -> Array:
+    """P (..., J) summed over its last (pose) axis in order from 0, as einsum sums (numpy's sum pairs)."""
+    acc = np.zeros(P.shape[:-1])
+    for j in range(P.shape[-1]):  # a group's members, not poses
+        acc = acc + P[..., j]
+    return acc
 
 
 def _project(M: Array) -> Array:
