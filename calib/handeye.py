@@ -150,19 +150,19 @@ def _spread(R: ArrayLike, weights: ArrayLike | None = None) -> tuple[Array, Arra
 
 
 def _grouped_scatter(R: Array, w: Array) -> tuple[Array, Array]:
-    """chordal_mean M (B, 3, 3) of R (B, J, 3, 3) and the scatter sum_j w_j v_j v_j^T of v_j = log(M^T R_j)
-    (se3.rotvec_of), on (entry, problem, pose) components summed pose by pose: einsum's values, bit for
-    bit, without its loops over tiny blocks."""
-    wn = _chordal_weights(R, w)
+    """chordal_mean M (B, 3, 3) of R (B, J, 3, 3) and the scatter sum_j w_j v_j v_j^T (B, 3, 3) of
+    v_j = log(M^T R_j) (se3.rotvec_of), on components summed pose by pose: einsum's values, bit for bit."""
+    wT = np.ascontiguousarray(w.T)  # (J, B)
+    wn = np.ascontiguousarray(_chordal_weights(R, w).T)
     M = _project(_sum_poses(wn * _components(R)).transpose(2, 0, 1))
-    Q = _components(_lmul(np.swapaxes(M, -1, -2), R))  # (3, 3, B, J)
+    Q = _components(_lmul(np.swapaxes(M, -1, -2), R))  # (3, 3, J, B)
     u = [Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]]
     s = np.sqrt((u[0] * u[0] + u[1] * u[1]) + u[2] * u[2]) / 2.0
     th = np.arctan2(s, (((Q[0, 0] + Q[1, 1]) + Q[2, 2]) - 1.0) / 2.0)
     small = s < 1e-12
     scale = np.where(small, 0.5, th / np.where(small, 1.0, 2.0 * s))
-    v = np.stack([c * scale for c in u])  # (3, B, J)
-    C = _sum_poses((w * v)[:, None] * v[None])  # (3, 3, B)
+    v = np.stack([c * scale for c in u])  # (3, J, B)
+    C = _sum_poses((wT * v)[:, None] * v[None])  # (3, 3, B)
     return M, C.transpose(2, 0, 1)
 
 
@@ -304,33 +304,35 @@ def _translation_sums(Rr: Array, r: Array, s: Array, Yr: Array, w: Array) -> tup
     """sum_j w_j R_j^T (B, 3, 3) and the right-hand side g (B, 6) of the translation normal equations,
     rhs_j = Y s_j - r_j, for Rr (B, J, 3, 3), r, s (B, J, 3), Yr (B, 3, 3), w (B, J).
 
-    Many small groups: elementwise on (entry, problem, pose) components, summed pose by pose as einsum
-    sums "bac,bjc->bja", "bj,bjca->bac", "bj,bjca,bjc->ba" and "bj,bja->ba" (the same values, bit for
-    bit), without its slow loops over tiny blocks; few large groups (a global calibration): einsum."""
+    Many small groups: on components summed pose by pose as einsum sums "bac,bjc->bja", "bj,bjca->bac",
+    "bj,bjca,bjc->ba" and "bj,bja->ba" (the same values, bit for bit), without its slow loops over tiny
+    blocks; few large groups (a global calibration): einsum."""
     B, J = w.shape
     if J > B:
         rhs1 = np.einsum("bac,bjc->bja", Yr, s) - r
         g1 = [np.einsum("bj,bjca,bjc->ba", w, Rr, rhs1), -np.einsum("bj,bja->ba", w, rhs1)]
         return np.einsum("bj,bjca->bac", w, Rr), np.concatenate(g1, axis=-1)
-    sc, rc = np.moveaxis(s, -1, 0), np.moveaxis(r, -1, 0)  # (3, B, J)
-    Yc = np.moveaxis(Yr, (-2, -1), (0, 1))[..., None]  # (3, 3, B, 1)
+    wT = np.ascontiguousarray(w.T)  # (J, B)
+    sc, rc = _components(s[..., None])[:, 0], _components(r[..., None])[:, 0]  # (3, J, B)
+    Yc = Yr.transpose(1, 2, 0)[:, :, None]  # (3, 3, 1, B)
     rhs = np.stack([((Yc[a, 0] * sc[0] + Yc[a, 1] * sc[1]) + Yc[a, 2] * sc[2]) - rc[a] for a in range(3)])
-    wR = w * _components(Rr)  # (c, a, B, J): w_j R_j[c, a]
-    sumRt = np.moveaxis(_sum_poses(wR), (0, 1), (-1, -2))
+    wR = wT * _components(Rr)  # (c, a, J, B): w_j R_j[c, a]
+    sumRt = _sum_poses(wR).transpose(2, 1, 0)
     wRr = wR * rhs[:, None]
     g_x = np.zeros((3, B))  # sum_j sum_c w_j R_j[c, a] rhs_j[c], pose by pose, c fastest
     for j in range(J):  # a loop over a group's members, not over poses
         for c in range(3):
-            g_x = g_x + wRr[c, :, :, j]
-    g_y = -_sum_poses(w * rhs)
+            g_x = g_x + wRr[c, :, j]
+    g_y = -_sum_poses(wT * rhs)
     return sumRt, np.concatenate([g_x, g_y]).T
 
 
 def _sum_poses(P: Array) -> Array:
-    """P (..., J) summed over its last (pose) axis in order from 0, as einsum sums (numpy's sum pairs)."""
-    acc = np.zeros(P.shape[:-1])
-    for j in range(P.shape[-1]):  # a group's members, not poses
-        acc = acc + P[..., j]
+    """P (..., J, B) summed over its pose axis J in order from 0, as einsum sums (numpy's sum would pair
+    them, other digits)."""
+    acc = np.zeros(P.shape[:-2] + P.shape[-1:])
+    for j in range(P.shape[-2]):  # a group's members, not poses
+        acc = acc + P[..., j, :]
     return acc
 
 
@@ -355,16 +357,25 @@ def residuals(R: ArrayLike, S: ArrayLike, X: ArrayLike, Y: ArrayLike) -> tuple[A
     """
     R = np.asarray(R, dtype=float)
     S = np.asarray(S, dtype=float)
-    RX = _components(_rmul(R, np.asarray(X, dtype=float)))
-    YS = _components(_lmul(np.asarray(Y, dtype=float), S))
-    eta = _angle_between(YS[:3, :3], RX[:3, :3])
-    d = RX[:3, 3] - YS[:3, 3]
-    return eta, se3.floats(np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]))
+    RX, YS = np.broadcast_arrays(_rmul(R, np.asarray(X, dtype=float)), _lmul(np.asarray(Y, dtype=float), S))
+    shape = RX.shape[:-2]
+    RX, YS = _components(RX[..., :3, :]), _components(YS[..., :3, :])
+    eta = _angle_between(YS[:, :3], RX[:, :3])
+    d = RX[:, 3] - YS[:, 3]
+    p = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])
+    return (np.ascontiguousarray(eta.T).reshape(shape), np.ascontiguousarray(p.T).reshape(shape))
 
 
 def _components(T: Array) -> Array:
-    """T (..., a, b) as a contiguous (a, b, ...): elementwise work on whole entries, not tiny blocks."""
-    return np.moveaxis(T, (-2, -1), (0, 1)).copy()
+    """T (..., J, a, b) as a contiguous (a, b, J, L), L the leading axes flattened: elementwise work on
+    whole entries, not on tiny strided blocks. Transposed by blocks that stay in cache."""
+    T = T.reshape((-1,) + T.shape[-3:]) if T.ndim >= 3 else T[None, None]
+    J, a, b = T.shape[-3:]
+    out = np.empty((a, b, J, len(T)))
+    step = max(1, 4096 // max(J, 1))
+    for i in range(0, len(T), step):  # blocks of problems, not poses
+        out[..., i : i + step] = T[i : i + step].transpose(2, 3, 1, 0)
+    return out
 
 
 def _angle_between(A: Array, B: Array) -> Array:
