@@ -346,27 +346,28 @@ def _assemble(poses: PoseSet, model: RobotModel, plate: PlateGeometry | None, g:
     ti = np.where(has_t, centre_index, members[:, 0])
     qm = poses.q_rad[members]  # (K, F, n)
     w = weights > 0
-    q_centre = np.where(has_t[:, None], poses.q_rad[ti], (qm * w[..., None]).sum(1) / w.sum(1)[:, None])
+    everyone = bool(w.all())  # dense groups: no padding to mask out
+    q_centre = poses.q_rad[ti]
+    if not has_t.all():
+        mean = (qm * w[..., None]).sum(1) / w.sum(1)[:, None]
+        q_centre = np.where(has_t[:, None], q_centre, mean)
     S_t = poses.S[ti]
     if not has_t.all():  # a target without its own measurement: its sensor pose by the local calibration
         m = ~has_t
         S_t[m] = se3.inv(he.Y[m]) @ model.fk(q_centre[m]) @ he.X[m]
-    lo = np.minimum(np.where(w[..., None], qm, np.inf).min(1), q_centre)
-    hi = np.maximum(np.where(w[..., None], qm, -np.inf).max(1), q_centre)
-    Sm = poses.S[members]
-    radius = np.where(w, np.linalg.norm(Sm[..., :3, 3] - S_t[:, None, :3, 3], axis=-1), 0.0).max(1)
-    flags: list[list[str]] = [[] for _ in range(K)]
-    for k in np.flatnonzero(he.degenerate):
-        flags[k].append("degenerate")
-    for k in np.flatnonzero(~has_t):
-        flags[k].append("no_target_pose")
-    for k in np.flatnonzero(sigma > np.radians(sigma_threshold_deg)):
-        flags[k].append(f"sigma_above_{sigma_threshold_deg:g}_deg")
+    lo = np.minimum((qm if everyone else np.where(w[..., None], qm, np.inf)).min(1), q_centre)
+    hi = np.maximum((qm if everyone else np.where(w[..., None], qm, -np.inf)).max(1), q_centre)
+    t_m = poses.S[:, :3, 3][members]  # (K, F, 3): the members' positions only, not their transforms
+    d = np.linalg.norm(t_m - S_t[:, None, :3, 3], axis=-1)
+    radius = (d if everyone else np.where(w, d, 0.0)).max(1)
     dev, outlier = implausible_entries(g, he)
-    for k in np.flatnonzero(dev):
-        flags[k].append("deviates_from_global")
-    for k in np.flatnonzero(outlier):
-        flags[k].append("residual_outlier")
+    flags = _flag_lists(K, [
+        ("degenerate", np.asarray(he.degenerate, dtype=bool)),
+        ("no_target_pose", ~has_t),
+        (f"sigma_above_{sigma_threshold_deg:g}_deg", sigma > np.radians(sigma_threshold_deg)),
+        ("deviates_from_global", dev),
+        ("residual_outlier", outlier),
+    ])
     deg3 = np.asarray(he.degenerate, dtype=bool)[:, None, None]
     return CalibrationTable(
         robot=robot_info(model),
@@ -391,3 +392,13 @@ def _assemble(poses: PoseSet, model: RobotModel, plate: PlateGeometry | None, g:
         n_poses=np.asarray(he.n_poses, dtype=int),
         flags=flags,
     )
+
+
+def _flag_lists(K: int, tags: list[tuple[str, np.ndarray]]) -> list[list[str]]:
+    """Each entry's flags, in the order of tags (name, (K,) mask): one list per entry built from the few
+    distinct combinations, not appended flag by flag."""
+    code = np.zeros(K, dtype=np.int64)
+    for i, (_, m) in enumerate(tags):
+        code |= np.asarray(m, dtype=np.int64) << i
+    names = {int(c): [t for i, (t, _) in enumerate(tags) if c >> i & 1] for c in np.unique(code)}
+    return [list(names[c]) for c in code.tolist()]

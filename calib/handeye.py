@@ -131,13 +131,14 @@ def rotation_spread(R: ArrayLike, weights: ArrayLike | None = None) -> tuple[Arr
     return rms, spread, axis
 
 
-def _spread(R: ArrayLike, weights: ArrayLike | None = None) -> tuple[Array, Array, Array, Array]:
-    """rotation_spread and the chordal mean M it is measured from."""
+def _spread(R: ArrayLike, weights: ArrayLike | None = None, Rc: Array | None = None
+            ) -> tuple[Array, Array, Array, Array]:
+    """rotation_spread and the chordal mean M it is measured from (Rc: R's _components if at hand)."""
     R = np.asarray(R, dtype=float)[..., :3, :3]
     w = np.ones(R.shape[:-2]) if weights is None else np.asarray(weights, dtype=float)
     W = np.maximum(w.sum(axis=-1), 1e-300)
     if R.ndim == 4 and R.shape[1] <= R.shape[0]:  # many small groups: see _grouped_scatter
-        M, C = _grouped_scatter(R, w)
+        M, C = _grouped_scatter(R, w, _components(R) if Rc is None else Rc)
     else:
         M = chordal_mean(R, w)
         v = se3.rotvec_of(_lmul(np.swapaxes(M, -1, -2), R))
@@ -149,12 +150,13 @@ def _spread(R: ArrayLike, weights: ArrayLike | None = None) -> tuple[Array, Arra
     return rms, spread, _canonical(vec[..., :, 2]), M
 
 
-def _grouped_scatter(R: Array, w: Array) -> tuple[Array, Array]:
-    """chordal_mean M (B, 3, 3) of R (B, J, 3, 3) and the scatter sum_j w_j v_j v_j^T (B, 3, 3) of
-    v_j = log(M^T R_j) (se3.rotvec_of), on components summed pose by pose: einsum's values, bit for bit."""
+def _grouped_scatter(R: Array, w: Array, Rc: Array) -> tuple[Array, Array]:
+    """chordal_mean M (B, 3, 3) of R (B, J, 3, 3) (Rc: its _components) and the scatter
+    sum_j w_j v_j v_j^T (B, 3, 3) of v_j = log(M^T R_j) (se3.rotvec_of), on components summed pose by
+    pose: einsum's values, bit for bit."""
     wT = np.ascontiguousarray(w.T)  # (J, B)
     wn = np.ascontiguousarray(_chordal_weights(R, w).T)
-    M = _project(_sum_poses(wn * _components(R)).transpose(2, 0, 1))
+    M = _project(_sum_poses(wn * Rc).transpose(2, 0, 1))
     Q = _components(_lmul(np.swapaxes(M, -1, -2), R))  # (3, 3, J, B)
     u = [Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]]
     s = np.sqrt((u[0] * u[0] + u[1] * u[1]) + u[2] * u[2]) / 2.0
@@ -207,7 +209,8 @@ def shah(
 
     # rotations: K vec(X) = W vec(Y) with K = sum_j w_j S_j ⊗ R_j (column-major vec)
     # (a stacked matmul over the pose axis, then the Kronecker index order (a, c), (b, d))
-    K = np.swapaxes((w[..., None] * Sr.reshape(B, J, 9)), -1, -2) @ Rr.reshape(B, J, 9)
+    Rrc, Src = np.ascontiguousarray(Rr), np.ascontiguousarray(Sr)  # the copies the reshapes would make
+    K = np.swapaxes((w[..., None] * Src.reshape(B, J, 9)), -1, -2) @ Rrc.reshape(B, J, 9)
     K = K.reshape(B, 3, 3, 3, 3).transpose(0, 1, 3, 2, 4).reshape(B, 9, 9)
     # leading right singular vector = top eigenvector of K^T K (a 9x9 eigh is much cheaper than an SVD)
     _, E = np.linalg.eigh(np.swapaxes(K, -1, -2) @ K)
@@ -216,13 +219,15 @@ def shah(
     Xm = Xm * (np.sign(det) / np.cbrt(np.maximum(np.abs(det), 1e-300)))[:, None, None]
     Xr = _project(Xm)
     # Y: orthogonal Procrustes fit of sum_j w_j R_j X S_j^T (the sum as one (3, 3J) @ (3J, 3) product)
-    A = w[..., None, None] * _rmul(Rr, Xr)
+    A = w[..., None, None] * _rmul(Rrc, Xr)
     Yr = _project(
         A.transpose(0, 2, 1, 3).reshape(B, 3, 3 * J) @ Sr.transpose(0, 1, 3, 2).reshape(B, 3 * J, 3)
     )
 
     # translations: [R_j, -I] [x; y] = Y s_j - r_j, normal equations per problem
-    sumRt, g = _translation_sums(Rr, R[..., :3, 3], S[..., :3, 3], Yr, w)
+    # many small groups: the flange poses' rotation and translation entries, each contiguous (see _components)
+    Rc = _components(R[..., :3, :]) if J <= B else None
+    sumRt, g = _translation_sums(Rr, R[..., :3, 3], S[..., :3, 3], Yr, w, Rc)
     N = np.zeros((B, 6, 6))
     N[:, :3, :3] = W[:, None, None] * np.eye(3)
     N[:, 3:, 3:] = W[:, None, None] * np.eye(3)
@@ -241,7 +246,7 @@ def shah(
 
     # rotations about one axis a: the translation along (a, M a) is (nearly) free; put x · a = 0 rather
     # than fitting noise (that is what sends the tool hundreds of metres away on real data)
-    rms, spread, axis, M = _spread(Rr, w)
+    rms, spread, axis, M = _spread(Rr, w, None if Rc is None else Rc[:, :3])
     min_spread = np.deg2rad(min_axis_spread_deg)
     one_axis = (spread < min_spread) & ~lost
     c = np.where(one_axis, -np.einsum("ba,ba->b", sol[:, :3], axis), 0.0)
@@ -300,23 +305,25 @@ def shah(
     )
 
 
-def _translation_sums(Rr: Array, r: Array, s: Array, Yr: Array, w: Array) -> tuple[Array, Array]:
+def _translation_sums(Rr: Array, r: Array, s: Array, Yr: Array, w: Array, Rc: Array | None
+                      ) -> tuple[Array, Array]:
     """sum_j w_j R_j^T (B, 3, 3) and the right-hand side g (B, 6) of the translation normal equations,
-    rhs_j = Y s_j - r_j, for Rr (B, J, 3, 3), r, s (B, J, 3), Yr (B, 3, 3), w (B, J).
+    rhs_j = Y s_j - r_j, for Rr (B, J, 3, 3), r, s (B, J, 3), Yr (B, 3, 3), w (B, J); Rc: the
+    _components (3, 4, J, B) of [Rr r] for many small groups, None for the einsum path.
 
     Many small groups: on components summed pose by pose as einsum sums "bac,bjc->bja", "bj,bjca->bac",
     "bj,bjca,bjc->ba" and "bj,bja->ba" (the same values, bit for bit), without its slow loops over tiny
     blocks; few large groups (a global calibration): einsum."""
     B, J = w.shape
-    if J > B:
+    if Rc is None:
         rhs1 = np.einsum("bac,bjc->bja", Yr, s) - r
         g1 = [np.einsum("bj,bjca,bjc->ba", w, Rr, rhs1), -np.einsum("bj,bja->ba", w, rhs1)]
         return np.einsum("bj,bjca->bac", w, Rr), np.concatenate(g1, axis=-1)
     wT = np.ascontiguousarray(w.T)  # (J, B)
-    sc, rc = _components(s[..., None])[:, 0], _components(r[..., None])[:, 0]  # (3, J, B)
+    sc, rc = _components(s[..., None])[:, 0], Rc[:, 3]  # (3, J, B)
     Yc = Yr.transpose(1, 2, 0)[:, :, None]  # (3, 3, 1, B)
     rhs = np.stack([((Yc[a, 0] * sc[0] + Yc[a, 1] * sc[1]) + Yc[a, 2] * sc[2]) - rc[a] for a in range(3)])
-    wR = wT * _components(Rr)  # (c, a, J, B): w_j R_j[c, a]
+    wR = wT * Rc[:, :3]  # (c, a, J, B): w_j R_j[c, a]
     sumRt = _sum_poses(wR).transpose(2, 1, 0)
     wRr = wR * rhs[:, None]
     g_x = np.zeros((3, B))  # sum_j sum_c w_j R_j[c, a] rhs_j[c], pose by pose, c fastest

@@ -101,7 +101,7 @@ def group_sigma(qR: Array, qS: Array, centre: np.ndarray, members: np.ndarray, w
     has_c = centre >= 0
     c = np.where(has_c, centre, members[:, 0])
     pw = (weights > 0) & (members != c[:, None])
-    b = _beta_q(qR, qS, np.broadcast_to(c[:, None], members.shape), members)
+    b = _beta_q(qR, qS, c[:, None], members)  # the centre's quaternions broadcast, not gathered F times
     n = pw.sum(1)
     mean = np.where(pw, b, 0.0).sum(1) / np.maximum(n, 1)
     var = np.where(pw, (b - mean[:, None]) ** 2, 0.0).sum(1) / np.maximum(n - 1, 1)
