@@ -210,7 +210,9 @@ def shah(
     # rotations: K vec(X) = W vec(Y) with K = sum_j w_j S_j ⊗ R_j (column-major vec)
     # (a stacked matmul over the pose axis, then the Kronecker index order (a, c), (b, d))
     Rrc, Src = np.ascontiguousarray(Rr), np.ascontiguousarray(Sr)  # the copies the reshapes would make
-    K = np.swapaxes((w[..., None] * Src.reshape(B, J, 9)), -1, -2) @ Rrc.reshape(B, J, 9)
+    unit = weights is None  # every weight 1: the products by w would change no value
+    wS = Src if unit else w[..., None, None] * Src
+    K = np.swapaxes(wS.reshape(B, J, 9), -1, -2) @ Rrc.reshape(B, J, 9)
     K = K.reshape(B, 3, 3, 3, 3).transpose(0, 1, 3, 2, 4).reshape(B, 9, 9)
     # leading right singular vector = top eigenvector of K^T K (a 9x9 eigh is much cheaper than an SVD)
     _, E = np.linalg.eigh(np.swapaxes(K, -1, -2) @ K)
@@ -219,7 +221,7 @@ def shah(
     Xm = Xm * (np.sign(det) / np.cbrt(np.maximum(np.abs(det), 1e-300)))[:, None, None]
     Xr = _project(Xm)
     # Y: orthogonal Procrustes fit of sum_j w_j R_j X S_j^T (the sum as one (3, 3J) @ (3J, 3) product)
-    A = w[..., None, None] * _rmul(Rrc, Xr)
+    A = _rmul(Rrc, Xr) if unit else w[..., None, None] * _rmul(Rrc, Xr)
     Yr = _project(
         A.transpose(0, 2, 1, 3).reshape(B, 3, 3 * J) @ Sr.transpose(0, 1, 3, 2).reshape(B, 3 * J, 3)
     )
