@@ -355,7 +355,7 @@ def _project(M: Array) -> Array:
         D = np.ones(U.shape[:-1])
         D[..., -1] = d
         P[flip] = (U[flip] * D[flip][..., None, :]) @ Vt[flip]
-    return P
+    return se3.floats(P)
 
 
 # ---- errors of Eq. 4 -------------------------------------------------------------------------------
