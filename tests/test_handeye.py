@@ -87,6 +87,26 @@ def test_shah_batched_with_padding_equals_one_by_one(ur10):
         assert one.pos_rms_mm == pytest.approx(h.pos_rms_mm[b], rel=1e-9)
 
 
+def test_many_small_groups_and_one_at_a_time_give_the_same_bits(ur10):
+    """Many small groups are summed on contiguous components, one group by einsum: the same values,
+    bit for bit (a dense table is its groups' solutions, whichever way they were batched)."""
+    rng = np.random.default_rng(5)
+    R, S = _poses(ur10, rng, (24, 16), spread=0.3)
+    S = _noisy(S, rng, 2e-4, 0.05)
+    w = rng.uniform(0.5, 2.0, size=(24, 16)) * (rng.uniform(size=(24, 16)) > 0.2)
+    for weights in (None, w):
+        h = shah(R, S, weights=weights, on_degenerate="flag")
+        for b in range(24):
+            one = shah(R[b:b + 1], S[b:b + 1], weights=None if weights is None else weights[b:b + 1],
+                       on_degenerate="flag")
+            for field in ("X", "Y", "rot_rms_rad", "pos_rms_mm", "degenerate"):
+                assert np.array_equal(getattr(one, field)[0], getattr(h, field)[b]), (b, field)
+    rms, spread, axis = rotation_spread(R[..., :3, :3], w)
+    for b in range(24):
+        assert [np.array_equal(a[b], c[0]) for a, c in zip((rms, spread, axis), rotation_spread(
+            R[b:b + 1, :, :3, :3], w[b:b + 1]), strict=True)] == [True] * 3
+
+
 def test_paper_style_local_groups_are_observable(ur10):
     # 16 fiducials around each target: joints changed by [2, -2, ±2, ±3, ±3, ±4] deg (paper Sect. 4.1)
     signs = np.array(np.meshgrid(*[[1, -1]] * 4)).reshape(4, -1).T
