@@ -357,8 +357,9 @@ def _assemble(poses: PoseSet, model: RobotModel, plate: PlateGeometry | None, g:
         S_t[m] = se3.inv(he.Y[m]) @ model.fk(q_centre[m]) @ he.X[m]
     lo = np.minimum((qm if everyone else np.where(w[..., None], qm, np.inf)).min(1), q_centre)
     hi = np.maximum((qm if everyone else np.where(w[..., None], qm, -np.inf)).max(1), q_centre)
-    t_m = poses.S[:, :3, 3][members]  # (K, F, 3): the members' positions only, not their transforms
-    d = np.linalg.norm(t_m - S_t[:, None, :3, 3], axis=-1)
+    # the members' positions only, as components (3, K, F); |.| summed in numpy's norm's order
+    t_m = np.ascontiguousarray(poses.S[:, :3, 3].T)[:, members] - S_t[:, :3, 3].T[:, :, None]
+    d = np.sqrt((t_m[0] * t_m[0] + t_m[1] * t_m[1]) + t_m[2] * t_m[2])
     radius = (d if everyone else np.where(w, d, 0.0)).max(1)
     dev, outlier = implausible_entries(g, he)
     flags = _flag_lists(K, [

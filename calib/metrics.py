@@ -36,7 +36,20 @@ def target_errors(R_t: ArrayLike, S_t: ArrayLike, X: ArrayLike, Y: ArrayLike) ->
 def _beta_q(qR: Array, qS: Array, i: ArrayLike, j: ArrayLike) -> Array:
     """beta_ij from the quaternions of the flange and sensor poses."""
     i, j = np.asarray(i), np.asarray(j)
-    return quat_angle(qS[i], qS[j]) - quat_angle(qR[i], qR[j])
+    return _quat_angle_at(qS, i, j) - _quat_angle_at(qR, i, j)
+
+
+def _quat_angle_at(q: Array, i: np.ndarray, j: np.ndarray) -> Array:
+    """quat_angle(q[i], q[j]) (i, j broadcast), bit for bit, on the components of the quaternions: its
+    norms over 4 numbers, summed in order as numpy's norm sums them, without the slow tiny reductions."""
+    qa, qb = q[i], q[j]
+    s = np.where(np.einsum("...i,...i->...", qa, qb) < 0.0, -1.0, 1.0)  # its sign choice, as it makes it
+    qT = np.ascontiguousarray(q.T)
+    a, b = qT[:, i], s * qT[:, j]
+    d, e = a - b, a + b
+    nd = np.sqrt(((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2]) + d[3] * d[3])
+    ne = np.sqrt(((e[0] * e[0] + e[1] * e[1]) + e[2] * e[2]) + e[3] * e[3])
+    return se3.floats(4.0 * np.arctan2(nd, ne))
 
 
 def beta_all_pairs(R: ArrayLike, S: ArrayLike, block_pairs: int = 32_768) -> Array:

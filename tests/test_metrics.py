@@ -35,6 +35,21 @@ def test_quat_angle_is_exact_for_tiny_and_large_angles() -> None:
         assert np.allclose(got, scale, rtol=1e-6, atol=1e-15)
 
 
+def test_group_betas_are_quat_angles_bit_for_bit() -> None:
+    """beta_groups works on quaternion components: the same values as quat_angle, to the last bit, on
+    either side of the sign choice (q and -q are one rotation)."""
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=(200, 4))
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    q[::3] *= -1.0
+    qS = rotations.quaternions(se3.from_rotvec(rng.normal(scale=0.01, size=(200, 3))))
+    centre, members = rng.integers(0, 200, 40), rng.integers(0, 200, (40, 16))
+    b = metrics.beta_groups(q, qS, centre, members, np.ones((40, 16)))
+    want = rotations.quat_angle(qS[centre][:, None], qS[members]) - rotations.quat_angle(
+        q[centre][:, None], q[members])
+    assert np.array_equal(b, want)
+
+
 def test_beta_all_pairs_equals_double_loop(campaign: synthetic.Campaign, ur10: RobotModel) -> None:
     P = campaign.poses.subset(np.arange(20))
     R = ur10.fk(P.q_rad)
