@@ -172,7 +172,7 @@ def dense_local(
         idx = neighbours(q, centres, N, exclude_self=exclude_self)
     else:
         idx = pool[neighbours(q[pool], qc, N, exclude_self=False)]
-    he = handeye.shah(R[idx], S[idx], on_degenerate="flag")
+    he = handeye.shah_groups(R, S, idx, on_degenerate="flag")
     if solver == "shah+refine":
         he = _refine_groups(R, S, None, idx, np.ones(idx.shape), he, "linear", 1.0, None)
     return he, idx

@@ -192,9 +192,44 @@ def shah(
     first degenerate problem; "flag" returns every solution with degenerate/reasons set (the translation
     along an unobservable axis is then set so that the tool offset has no component along it).
     """
+    _check_mode(on_degenerate)
+    R, S, w = _inputs(R, S, weights)
+    return _shah(R, S, w, weights is None, on_degenerate, min_axis_spread_deg, min_rotation_deg,
+                 translation_rcond)
+
+
+def shah_groups(
+    R: ArrayLike,
+    S: ArrayLike,
+    members: ArrayLike,
+    on_degenerate: Literal["raise", "flag"] = "raise",
+    min_axis_spread_deg: float = 2.0,
+    *,
+    min_rotation_deg: float = MIN_ROTATION_DEG,
+    translation_rcond: float = TRANSLATION_RCOND,
+) -> HandEye:
+    """shah(R[members], S[members]) for poses R, S (n, 4, 4) and groups members (..., J) of indices into
+    them (dense tables: every pose in ~16 groups), the poses in a group checked once, not once per group."""
+    _check_mode(on_degenerate)
+    R, S = np.asarray(R, dtype=float), np.asarray(S, dtype=float)
+    if R.ndim != 3 or S.shape != R.shape:
+        raise ValueError(f"shah_groups takes one set of poses R, S (n, 4, 4), got R {R.shape}, S {S.shape}")
+    idx = np.asarray(members, dtype=np.intp)
+    used = np.zeros(len(R), dtype=bool)
+    used[idx] = True
+    _inputs(R[used], S[used], None)
+    return _shah(R[idx], S[idx], np.ones(idx.shape), True, on_degenerate, min_axis_spread_deg,
+                 min_rotation_deg, translation_rcond)
+
+
+def _check_mode(on_degenerate: str) -> None:
     if on_degenerate not in ("raise", "flag"):
         raise ValueError(f"on_degenerate must be 'raise' or 'flag', got {on_degenerate!r}")
-    R, S, w = _inputs(R, S, weights)
+
+
+def _shah(R: Array, S: Array, w: Array, unit: bool, on_degenerate: str, min_axis_spread_deg: float,
+          min_rotation_deg: float, translation_rcond: float) -> HandEye:
+    """shah on checked inputs; unit: every weight is 1."""
     lead = R.shape[:-3]
     J = R.shape[-3]
     if J == 0 or 0 in lead:
@@ -210,8 +245,7 @@ def shah(
     # rotations: K vec(X) = W vec(Y) with K = sum_j w_j S_j ⊗ R_j (column-major vec)
     # (a stacked matmul over the pose axis, then the Kronecker index order (a, c), (b, d))
     Rrc, Src = np.ascontiguousarray(Rr), np.ascontiguousarray(Sr)  # the copies the reshapes would make
-    unit = weights is None  # every weight 1: the products by w would change no value
-    wS = Src if unit else w[..., None, None] * Src
+    wS = Src if unit else w[..., None, None] * Src  # unit weights: the products would change no value
     K = np.swapaxes(wS.reshape(B, J, 9), -1, -2) @ Rrc.reshape(B, J, 9)
     K = K.reshape(B, 3, 3, 3, 3).transpose(0, 1, 3, 2, 4).reshape(B, 9, 9)
     # leading right singular vector = top eigenvector of K^T K (a 9x9 eigh is much cheaper than an SVD)

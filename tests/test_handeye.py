@@ -8,7 +8,16 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib import se3
-from calib.handeye import DegenerateCalibration, HandEye, refine, residuals, rotation_spread, shah
+from calib.errors import DataError
+from calib.handeye import (
+    DegenerateCalibration,
+    HandEye,
+    refine,
+    residuals,
+    rotation_spread,
+    shah,
+    shah_groups,
+)
 from calib.kinematics import RobotModel
 from calib.triplet import PlateGeometry, register
 from collector.data import IPA_UR10
@@ -105,6 +114,22 @@ def test_many_small_groups_and_one_at_a_time_give_the_same_bits(ur10):
     for b in range(24):
         assert [np.array_equal(a[b], c[0]) for a, c in zip((rms, spread, axis), rotation_spread(
             R[b:b + 1, :, :3, :3], w[b:b + 1]), strict=True)] == [True] * 3
+
+
+def test_shah_groups_is_shah_of_the_gathered_groups(ur10):
+    """Groups given as indices into one set of poses: the same solutions as shah on the gathered groups, bit
+    for bit; only the poses in some group are checked."""
+    rng = np.random.default_rng(6)
+    R, S = _poses(ur10, rng, (300,), spread=1.0)
+    S = _noisy(S, rng, 2e-4, 0.05)
+    idx = rng.integers(0, 299, size=(40, 16))  # pose 299 in no group
+    h, want = shah_groups(R, S, idx, on_degenerate="flag"), shah(R[idx], S[idx], on_degenerate="flag")
+    for field in ("X", "Y", "rot_rms_rad", "pos_rms_mm", "degenerate", "n_poses"):
+        assert np.array_equal(getattr(h, field), getattr(want, field)), field
+    R[299, 0, 3] = np.nan
+    assert np.array_equal(shah_groups(R, S, idx, on_degenerate="flag").X, h.X)
+    with pytest.raises(DataError, match="non-finite"):
+        shah_groups(R, S, np.vstack([idx, np.full((1, 16), 299)]), on_degenerate="flag")
 
 
 def test_paper_style_local_groups_are_observable(ur10):
