@@ -30,6 +30,7 @@ from scipy.optimize import least_squares
 
 from calib import se3
 from calib.errors import DataError
+from calib.rotations import _weights as _chordal_weights
 from calib.rotations import chordal_mean
 from calib.se3 import Array
 from calib.triplet import PlateGeometry
@@ -68,15 +69,15 @@ def _inputs(R: ArrayLike, S: ArrayLike, weights: ArrayLike | None) -> tuple[Arra
     S = np.asarray(S, dtype=float)
     if R.ndim < 3 or R.shape[-2:] != (4, 4) or S.shape != R.shape:
         raise ValueError(f"R and S must both be (..., J, 4, 4); got R {R.shape}, S {S.shape}")
-    if not (np.all(np.isfinite(R)) and np.all(np.isfinite(S))):
+    bounds = [_abs_max(R), _abs_max(S)]  # (translation, rotation entry) each; NaN/inf propagate
+    if not np.all(np.isfinite(bounds)):
         raise DataError("R and S contain non-finite values")
     # LAPACK's eigh/SVD may never return on values near the float range: bound them (mm, a tracker reads
     # up to ~80 m; the rotation blocks are near-orthonormal, |entry| <= 1 + noise)
-    for name, A in (("R", R), ("S", S)):
-        t, M = np.abs(A[..., :3, 3]), np.abs(A[..., :3, :3])
-        if (t.size and t.max() > MAX_TRANSLATION_MM) or (M.size and M.max() > 1.5):
-            raise DataError(f"{name} holds implausible transforms (|t| up to {t.max():.3g} mm, rotation "
-                             f"entries up to {M.max():.3g}): translations must be within "
+    for name, (t, M) in zip(("R", "S"), bounds, strict=True):
+        if t > MAX_TRANSLATION_MM or M > 1.5:
+            raise DataError(f"{name} holds implausible transforms (|t| up to {t:.3g} mm, rotation "
+                             f"entries up to {M:.3g}): translations must be within "
                              f"±{MAX_TRANSLATION_MM:g} mm")
     w = np.ones(R.shape[:-2]) if weights is None else np.asarray(weights, dtype=float)
     if w.shape != R.shape[:-2]:
@@ -84,6 +85,22 @@ def _inputs(R: ArrayLike, S: ArrayLike, weights: ArrayLike | None) -> tuple[Arra
     if np.any(w < 0) or not np.all(np.isfinite(w)):
         raise ValueError("weights must be finite and non-negative")
     return R, S, w
+
+
+def _abs_max(T: Array) -> tuple[float, float]:
+    """max |t| and max |rotation entry| of transforms (..., 4, 4) (0 when empty; NaN if any entry is).
+
+    Column maxima and minima of rows of k transforms (k up to 16, as divides their number), folded to
+    16: reductions over many short blocks are slow."""
+    if T.size == 0:
+        return 0.0, 0.0
+    n = T.size // 16
+    k = next(k for k in (16, 8, 4, 2, 1) if n % k == 0)
+    flat = T.reshape(-1, 16 * k)
+    m = np.maximum(flat.max(axis=0), -flat.min(axis=0)).reshape(k, 16).max(axis=0).reshape(4, 4)
+    if not np.isfinite(m).all():  # NaN or inf anywhere (the homogeneous row included)
+        return float("nan"), float("nan")
+    return float(m[:3, 3].max()), float(m[:3, :3].max())
 
 
 def _rmul(A: Array, M: Array) -> Array:
@@ -114,19 +131,41 @@ def rotation_spread(R: ArrayLike, weights: ArrayLike | None = None) -> tuple[Arr
     return rms, spread, axis
 
 
-def _spread(R: ArrayLike, weights: ArrayLike | None = None) -> tuple[Array, Array, Array, Array]:
-    """rotation_spread and the chordal mean M it is measured from."""
+def _spread(R: ArrayLike, weights: ArrayLike | None = None, Rc: Array | None = None
+            ) -> tuple[Array, Array, Array, Array]:
+    """rotation_spread and the chordal mean M it is measured from (Rc: R's _components if at hand)."""
     R = np.asarray(R, dtype=float)[..., :3, :3]
     w = np.ones(R.shape[:-2]) if weights is None else np.asarray(weights, dtype=float)
     W = np.maximum(w.sum(axis=-1), 1e-300)
-    M = chordal_mean(R, w)
-    v = se3.rotvec_of(_lmul(np.swapaxes(M, -1, -2), R))
-    C = np.einsum("...j,...ja,...jb->...ab", w, v, v) / W[..., None, None]
-    lam, vec = np.linalg.eigh(C)
+    if R.ndim == 4 and R.shape[1] <= R.shape[0]:  # many small groups: see _grouped_scatter
+        M, C = _grouped_scatter(R, w, _components(R) if Rc is None else Rc)
+    else:
+        M = chordal_mean(R, w)
+        v = se3.rotvec_of(_lmul(np.swapaxes(M, -1, -2), R))
+        C = np.einsum("...j,...ja,...jb->...ab", w, v, v)
+    lam, vec = np.linalg.eigh(C / W[..., None, None])
     lam = np.maximum(lam, 0.0)
     rms = np.sqrt(lam.sum(axis=-1))
     spread = np.arctan2(np.sqrt(lam[..., 1]), np.sqrt(lam[..., 2]))
     return rms, spread, _canonical(vec[..., :, 2]), M
+
+
+def _grouped_scatter(R: Array, w: Array, Rc: Array) -> tuple[Array, Array]:
+    """chordal_mean M (B, 3, 3) of R (B, J, 3, 3) (Rc: its _components) and the scatter
+    sum_j w_j v_j v_j^T (B, 3, 3) of v_j = log(M^T R_j) (se3.rotvec_of), on components summed pose by
+    pose: einsum's values, bit for bit."""
+    wT = np.ascontiguousarray(w.T)  # (J, B)
+    wn = np.ascontiguousarray(_chordal_weights(R, w).T)
+    M = _project(_sum_poses(wn * Rc).transpose(2, 0, 1))
+    Q = _components(_lmul(np.swapaxes(M, -1, -2), R))  # (3, 3, J, B)
+    u = [Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]]
+    s = np.sqrt((u[0] * u[0] + u[1] * u[1]) + u[2] * u[2]) / 2.0
+    th = np.arctan2(s, (((Q[0, 0] + Q[1, 1]) + Q[2, 2]) - 1.0) / 2.0)
+    small = s < 1e-12
+    scale = np.where(small, 0.5, th / np.where(small, 1.0, 2.0 * s))
+    v = np.stack([c * scale for c in u])  # (3, J, B)
+    C = _sum_poses((wT * v)[:, None] * v[None])  # (3, 3, B)
+    return M, C.transpose(2, 0, 1)
 
 
 def _canonical(axis: Array) -> Array:
@@ -153,9 +192,44 @@ def shah(
     first degenerate problem; "flag" returns every solution with degenerate/reasons set (the translation
     along an unobservable axis is then set so that the tool offset has no component along it).
     """
+    _check_mode(on_degenerate)
+    R, S, w = _inputs(R, S, weights)
+    return _shah(R, S, w, weights is None, on_degenerate, min_axis_spread_deg, min_rotation_deg,
+                 translation_rcond)
+
+
+def shah_groups(
+    R: ArrayLike,
+    S: ArrayLike,
+    members: ArrayLike,
+    on_degenerate: Literal["raise", "flag"] = "raise",
+    min_axis_spread_deg: float = 2.0,
+    *,
+    min_rotation_deg: float = MIN_ROTATION_DEG,
+    translation_rcond: float = TRANSLATION_RCOND,
+) -> HandEye:
+    """shah(R[members], S[members]) for poses R, S (n, 4, 4) and groups members (..., J) of indices into
+    them (dense tables: every pose in ~16 groups), the poses in a group checked once, not once per group."""
+    _check_mode(on_degenerate)
+    R, S = np.asarray(R, dtype=float), np.asarray(S, dtype=float)
+    if R.ndim != 3 or S.shape != R.shape:
+        raise ValueError(f"shah_groups takes one set of poses R, S (n, 4, 4), got R {R.shape}, S {S.shape}")
+    idx = np.asarray(members, dtype=np.intp)
+    used = np.zeros(len(R), dtype=bool)
+    used[idx] = True
+    _inputs(R[used], S[used], None)
+    return _shah(R[idx], S[idx], np.ones(idx.shape), True, on_degenerate, min_axis_spread_deg,
+                 min_rotation_deg, translation_rcond)
+
+
+def _check_mode(on_degenerate: str) -> None:
     if on_degenerate not in ("raise", "flag"):
         raise ValueError(f"on_degenerate must be 'raise' or 'flag', got {on_degenerate!r}")
-    R, S, w = _inputs(R, S, weights)
+
+
+def _shah(R: Array, S: Array, w: Array, unit: bool, on_degenerate: str, min_axis_spread_deg: float,
+          min_rotation_deg: float, translation_rcond: float) -> HandEye:
+    """shah on checked inputs; unit: every weight is 1."""
     lead = R.shape[:-3]
     J = R.shape[-3]
     if J == 0 or 0 in lead:
@@ -170,31 +244,31 @@ def shah(
 
     # rotations: K vec(X) = W vec(Y) with K = sum_j w_j S_j ⊗ R_j (column-major vec)
     # (a stacked matmul over the pose axis, then the Kronecker index order (a, c), (b, d))
-    K = np.swapaxes((w[..., None] * Sr.reshape(B, J, 9)), -1, -2) @ Rr.reshape(B, J, 9)
+    Rrc, Src = np.ascontiguousarray(Rr), np.ascontiguousarray(Sr)  # the copies the reshapes would make
+    wS = Src if unit else w[..., None, None] * Src  # unit weights: the products would change no value
+    K = np.swapaxes(wS.reshape(B, J, 9), -1, -2) @ Rrc.reshape(B, J, 9)
     K = K.reshape(B, 3, 3, 3, 3).transpose(0, 1, 3, 2, 4).reshape(B, 9, 9)
     # leading right singular vector = top eigenvector of K^T K (a 9x9 eigh is much cheaper than an SVD)
     _, E = np.linalg.eigh(np.swapaxes(K, -1, -2) @ K)
     Xm = E[:, :, -1].reshape(B, 3, 3).transpose(0, 2, 1)  # un-vec (column-major)
     det = np.linalg.det(Xm)
     Xm = Xm * (np.sign(det) / np.cbrt(np.maximum(np.abs(det), 1e-300)))[:, None, None]
-    Xr = se3.project_to_so3(Xm)
+    Xr = _project(Xm)
     # Y: orthogonal Procrustes fit of sum_j w_j R_j X S_j^T (the sum as one (3, 3J) @ (3J, 3) product)
-    A = w[..., None, None] * _rmul(Rr, Xr)
-    Yr = se3.project_to_so3(
+    A = _rmul(Rrc, Xr) if unit else w[..., None, None] * _rmul(Rrc, Xr)
+    Yr = _project(
         A.transpose(0, 2, 1, 3).reshape(B, 3, 3 * J) @ Sr.transpose(0, 1, 3, 2).reshape(B, 3 * J, 3)
     )
 
     # translations: [R_j, -I] [x; y] = Y s_j - r_j, normal equations per problem
-    rhs = np.einsum("bac,bjc->bja", Yr, S[..., :3, 3]) - R[..., :3, 3]
-    sumRt = np.einsum("bj,bjca->bac", w, Rr)  # sum w R_j^T
+    # many small groups: the flange poses' rotation and translation entries, each contiguous (see _components)
+    Rc = _components(R[..., :3, :]) if J <= B else None
+    sumRt, g = _translation_sums(Rr, R[..., :3, 3], S[..., :3, 3], Yr, w, Rc)
     N = np.zeros((B, 6, 6))
     N[:, :3, :3] = W[:, None, None] * np.eye(3)
     N[:, 3:, 3:] = W[:, None, None] * np.eye(3)
     N[:, :3, 3:] = -sumRt
     N[:, 3:, :3] = -np.swapaxes(sumRt, -1, -2)
-    g = np.concatenate(
-        [np.einsum("bj,bjca,bjc->ba", w, Rr, rhs), -np.einsum("bj,bja->ba", w, rhs)], axis=-1
-    )
     lam, V = np.linalg.eigh(N)  # ascending
     lmax = np.maximum(lam[:, -1], 1e-300)
     keep = lam > translation_rcond * lmax[:, None]
@@ -208,7 +282,7 @@ def shah(
 
     # rotations about one axis a: the translation along (a, M a) is (nearly) free; put x · a = 0 rather
     # than fitting noise (that is what sends the tool hundreds of metres away on real data)
-    rms, spread, axis, M = _spread(Rr, w)
+    rms, spread, axis, M = _spread(Rr, w, None if Rc is None else Rc[:, :3])
     min_spread = np.deg2rad(min_axis_spread_deg)
     one_axis = (spread < min_spread) & ~lost
     c = np.where(one_axis, -np.einsum("ba,ba->b", sol[:, :3], axis), 0.0)
@@ -267,6 +341,57 @@ def shah(
     )
 
 
+def _translation_sums(Rr: Array, r: Array, s: Array, Yr: Array, w: Array, Rc: Array | None
+                      ) -> tuple[Array, Array]:
+    """sum_j w_j R_j^T (B, 3, 3) and the right-hand side g (B, 6) of the translation normal equations,
+    rhs_j = Y s_j - r_j, for Rr (B, J, 3, 3), r, s (B, J, 3), Yr (B, 3, 3), w (B, J); Rc: the
+    _components (3, 4, J, B) of [Rr r] for many small groups, None for the einsum path.
+
+    Many small groups: on components summed pose by pose as einsum sums "bac,bjc->bja", "bj,bjca->bac",
+    "bj,bjca,bjc->ba" and "bj,bja->ba" (the same values, bit for bit), without its slow loops over tiny
+    blocks; few large groups (a global calibration): einsum."""
+    B, J = w.shape
+    if Rc is None:
+        rhs1 = np.einsum("bac,bjc->bja", Yr, s) - r
+        g1 = [np.einsum("bj,bjca,bjc->ba", w, Rr, rhs1), -np.einsum("bj,bja->ba", w, rhs1)]
+        return np.einsum("bj,bjca->bac", w, Rr), np.concatenate(g1, axis=-1)
+    wT = np.ascontiguousarray(w.T)  # (J, B)
+    sc, rc = _components(s[..., None])[:, 0], Rc[:, 3]  # (3, J, B)
+    Yc = Yr.transpose(1, 2, 0)[:, :, None]  # (3, 3, 1, B)
+    rhs = np.stack([((Yc[a, 0] * sc[0] + Yc[a, 1] * sc[1]) + Yc[a, 2] * sc[2]) - rc[a] for a in range(3)])
+    wR = wT * Rc[:, :3]  # (c, a, J, B): w_j R_j[c, a]
+    sumRt = _sum_poses(wR).transpose(2, 1, 0)
+    wRr = wR * rhs[:, None]
+    g_x = np.zeros((3, B))  # sum_j sum_c w_j R_j[c, a] rhs_j[c], pose by pose, c fastest
+    for j in range(J):  # a loop over a group's members, not over poses
+        for c in range(3):
+            g_x = g_x + wRr[c, :, j]
+    g_y = -_sum_poses(wT * rhs)
+    return sumRt, np.concatenate([g_x, g_y]).T
+
+
+def _sum_poses(P: Array) -> Array:
+    """P (..., J, B) summed over its pose axis J in order from 0, as einsum sums (numpy's sum would pair
+    them, other digits)."""
+    acc = np.zeros(P.shape[:-2] + P.shape[-1:])
+    for j in range(P.shape[-2]):  # a group's members, not poses
+        acc = acc + P[..., j, :]
+    return acc
+
+
+def _project(M: Array) -> Array:
+    """se3.project_to_so3 with one product U V^T where det(U V^T) > 0 (nearly always): the same values."""
+    U, _, Vt = np.linalg.svd(M)
+    P = U @ Vt
+    d = np.sign(np.linalg.det(P))
+    flip = d != 1.0
+    if flip.any():
+        D = np.ones(U.shape[:-1])
+        D[..., -1] = d
+        P[flip] = (U[flip] * D[flip][..., None, :]) @ Vt[flip]
+    return se3.floats(P)
+
+
 # ---- errors of Eq. 4 -------------------------------------------------------------------------------
 def residuals(R: ArrayLike, S: ArrayLike, X: ArrayLike, Y: ArrayLike) -> tuple[Array, Array]:
     """Per-pose orientation error eta (..., J) rad (Eq. 4a) and position error p (..., J) mm (Eq. 4b).
@@ -275,22 +400,38 @@ def residuals(R: ArrayLike, S: ArrayLike, X: ArrayLike, Y: ArrayLike) -> tuple[A
     """
     R = np.asarray(R, dtype=float)
     S = np.asarray(S, dtype=float)
-    RX = _rmul(R, np.asarray(X, dtype=float))
-    YS = _lmul(np.asarray(Y, dtype=float), S)
-    eta = _angle_between(YS[..., :3, :3], RX[..., :3, :3])
-    p = np.linalg.norm(RX[..., :3, 3] - YS[..., :3, 3], axis=-1)
-    return eta, p
+    RX, YS = np.broadcast_arrays(_rmul(R, np.asarray(X, dtype=float)), _lmul(np.asarray(Y, dtype=float), S))
+    shape = RX.shape[:-2]
+    RX, YS = _components(RX[..., :3, :]), _components(YS[..., :3, :])
+    eta = _angle_between(YS[:, :3], RX[:, :3])
+    d = RX[:, 3] - YS[:, 3]
+    p = np.sqrt((d[0] * d[0] + d[1] * d[1]) + d[2] * d[2])
+    return (np.ascontiguousarray(eta.T).reshape(shape), np.ascontiguousarray(p.T).reshape(shape))
+
+
+def _components(T: Array) -> Array:
+    """T (..., J, a, b) as a contiguous (a, b, J, L), L the leading axes flattened: elementwise work on
+    whole entries, not on tiny strided blocks. Transposed by blocks that stay in cache."""
+    T = T.reshape((-1,) + T.shape[-3:]) if T.ndim >= 3 else T[None, None]
+    J, a, b = T.shape[-3:]
+    out = np.empty((a, b, J, len(T)))
+    step = max(1, 4096 // max(J, 1))
+    for i in range(0, len(T), step):  # blocks of problems, not poses
+        out[..., i : i + step] = T[i : i + step].transpose(2, 3, 1, 0)
+    return out
 
 
 def _angle_between(A: Array, B: Array) -> Array:
-    """Rotation angle of A B^T without forming the products (trace and vee part elementwise)."""
-    c = (np.sum(A * B, axis=(-1, -2)) - 1.0) / 2.0
-    w = [
-        np.sum(B[..., i, :] * A[..., k, :] - B[..., k, :] * A[..., i, :], axis=-1)
-        for i, k in ((1, 2), (2, 0), (0, 1))
-    ]
+    """Rotation angle of A B^T from components A, B (3, 3, ...) without forming the products: trace and
+    vee part elementwise (the sums in numpy's order for a (..., 3, 3) block: its results, bit for bit)."""
+    P = A * B
+    tr = (((P[0, 0] + P[0, 1]) + (P[0, 2] + P[1, 0])) + ((P[1, 1] + P[1, 2]) + (P[2, 0] + P[2, 1]))) + P[2, 2]
+    w = []
+    for i, k in ((1, 2), (2, 0), (0, 1)):
+        e = B[i] * A[k] - B[k] * A[i]
+        w.append((e[0] + e[1]) + e[2])
     s = np.sqrt(w[0] ** 2 + w[1] ** 2 + w[2] ** 2) / 2.0
-    return se3.floats(np.arctan2(s, c))
+    return se3.floats(np.arctan2(s, (tr - 1.0) / 2.0))
 
 
 # ---- joint nonlinear refinement --------------------------------------------------------------------

@@ -8,7 +8,16 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from calib import se3
-from calib.handeye import DegenerateCalibration, HandEye, refine, residuals, rotation_spread, shah
+from calib.errors import DataError
+from calib.handeye import (
+    DegenerateCalibration,
+    HandEye,
+    refine,
+    residuals,
+    rotation_spread,
+    shah,
+    shah_groups,
+)
 from calib.kinematics import RobotModel
 from calib.triplet import PlateGeometry, register
 from collector.data import IPA_UR10
@@ -85,6 +94,42 @@ def test_shah_batched_with_padding_equals_one_by_one(ur10):
         one = shah(R[b][keep], S[b][keep])
         assert np.abs(one.X - h.X[b]).max() < 1e-9 and np.abs(one.Y - h.Y[b]).max() < 1e-7
         assert one.pos_rms_mm == pytest.approx(h.pos_rms_mm[b], rel=1e-9)
+
+
+def test_many_small_groups_and_one_at_a_time_give_the_same_bits(ur10):
+    """Many small groups are summed on contiguous components, one group by einsum: the same values,
+    bit for bit (a dense table is its groups' solutions, whichever way they were batched)."""
+    rng = np.random.default_rng(5)
+    R, S = _poses(ur10, rng, (24, 16), spread=0.3)
+    S = _noisy(S, rng, 2e-4, 0.05)
+    w = rng.uniform(0.5, 2.0, size=(24, 16)) * (rng.uniform(size=(24, 16)) > 0.2)
+    for weights in (None, w):
+        h = shah(R, S, weights=weights, on_degenerate="flag")
+        for b in range(24):
+            one = shah(R[b:b + 1], S[b:b + 1], weights=None if weights is None else weights[b:b + 1],
+                       on_degenerate="flag")
+            for field in ("X", "Y", "rot_rms_rad", "pos_rms_mm", "degenerate"):
+                assert np.array_equal(getattr(one, field)[0], getattr(h, field)[b]), (b, field)
+    rms, spread, axis = rotation_spread(R[..., :3, :3], w)
+    for b in range(24):
+        assert [np.array_equal(a[b], c[0]) for a, c in zip((rms, spread, axis), rotation_spread(
+            R[b:b + 1, :, :3, :3], w[b:b + 1]), strict=True)] == [True] * 3
+
+
+def test_shah_groups_is_shah_of_the_gathered_groups(ur10):
+    """Groups given as indices into one set of poses: the same solutions as shah on the gathered groups, bit
+    for bit; only the poses in some group are checked."""
+    rng = np.random.default_rng(6)
+    R, S = _poses(ur10, rng, (300,), spread=1.0)
+    S = _noisy(S, rng, 2e-4, 0.05)
+    idx = rng.integers(0, 299, size=(40, 16))  # pose 299 in no group
+    h, want = shah_groups(R, S, idx, on_degenerate="flag"), shah(R[idx], S[idx], on_degenerate="flag")
+    for field in ("X", "Y", "rot_rms_rad", "pos_rms_mm", "degenerate", "n_poses"):
+        assert np.array_equal(getattr(h, field), getattr(want, field)), field
+    R[299, 0, 3] = np.nan
+    assert np.array_equal(shah_groups(R, S, idx, on_degenerate="flag").X, h.X)
+    with pytest.raises(DataError, match="non-finite"):
+        shah_groups(R, S, np.vstack([idx, np.full((1, 16), 299)]), on_degenerate="flag")
 
 
 def test_paper_style_local_groups_are_observable(ur10):
