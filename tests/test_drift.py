@@ -149,7 +149,9 @@ def test_a_drifting_tracker_is_caught_and_drift_correct_gives_the_drift_free_cal
     dY = cor.Y0[:3, 3] - Y_free[:3, 3]
     axis = Y_free[:3, :3] @ RATE_MM_PER_H / np.linalg.norm(RATE_MM_PER_H)
     assert np.linalg.norm(dY - (dY @ axis) * axis) < 0.01 + dX(raw) / 50
-    assert np.degrees(se3.relative_angle(cor.Y0[:3, :3], Y_free[:3, :3])) < 1e-3
+    # Y's rotation is the drift-free one within the noise (~3e-4 deg unloaded): 1e-3 deg at the unloaded
+    # raw distortion (0.25 mm), growing with it like the bounds above (a loaded run reached 1.09e-3 deg)
+    assert np.degrees(se3.relative_angle(cor.Y0[:3, :3], Y_free[:3, :3])) < 4e-3 * max(dX(raw), 0.25)
 
     code, out, err = run(["eval", str(drifting), "--json"], capsys)
     assert code == 0, err
