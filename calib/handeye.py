@@ -30,8 +30,7 @@ from scipy.optimize import least_squares
 
 from calib import se3
 from calib.errors import DataError
-from calib.rotations import _weights as _chordal_weights
-from calib.rotations import chordal_mean
+from calib.rotations import chordal_mean, mean_weights
 from calib.se3 import Array
 from calib.triplet import PlateGeometry
 
@@ -155,7 +154,7 @@ def _grouped_scatter(R: Array, w: Array, Rc: Array) -> tuple[Array, Array]:
     sum_j w_j v_j v_j^T (B, 3, 3) of v_j = log(M^T R_j) (se3.rotvec_of), on components summed pose by
     pose: einsum's values, bit for bit."""
     wT = np.ascontiguousarray(w.T)  # (J, B)
-    wn = np.ascontiguousarray(_chordal_weights(R, w).T)
+    wn = np.ascontiguousarray(mean_weights(R, w).T)
     M = _project(_sum_poses(wn * Rc).transpose(2, 0, 1))
     Q = _components(_lmul(np.swapaxes(M, -1, -2), R))  # (3, 3, J, B)
     u = [Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]]

@@ -20,7 +20,7 @@ from calib.se3 import Array
 def chordal_mean(R: ArrayLike, weights: ArrayLike | None = None) -> Array:
     """Projected arithmetic mean of rotations (..., J, 3, 3): the nearest rotation to sum_j w_j R_j."""
     R = np.asarray(R, dtype=float)
-    return _chordal(R, _weights(R, weights))
+    return _chordal(R, mean_weights(R, weights))
 
 
 def _chordal(R: Array, w: Array) -> Array:
@@ -37,7 +37,7 @@ def karcher_mean(
     all gets the identity. tol is the norm (radians) of the last update at which iteration stops.
     """
     R = np.asarray(R, dtype=float)
-    w = _weights(R, weights)
+    w = mean_weights(R, weights)
     M = _chordal(R, w)
     for _ in range(max_iter):
         # log(M^T R_j) in the tangent space at M; weighted mean is the Newton step of Moakher's Eq. (3.12)
@@ -55,8 +55,9 @@ def psi_angles(R: ArrayLike, mean: ArrayLike) -> Array:
     return se3.rotation_angle(R @ np.swapaxes(np.asarray(mean, dtype=float), -1, -2)[..., None, :, :])
 
 
-def _weights(R: Array, weights: ArrayLike | None) -> Array:
-    """Weights normalised to sum 1 per group; all-zero groups become uniform zeros (identity mean)."""
+def mean_weights(R: Array, weights: ArrayLike | None) -> Array:
+    """The weights of chordal_mean and karcher_mean: normalised to sum 1 per group; all-zero groups become
+    uniform zeros (identity mean)."""
     if R.shape[-2:] != (3, 3):
         raise ValueError(f"rotations must be (..., J, 3, 3), got shape {R.shape}")
     shape = R.shape[:-2]
