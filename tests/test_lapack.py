@@ -23,7 +23,11 @@ def test_the_c_interface_is_there() -> None:
     assert nogil.NOGIL  # SciPy's cython_lapack / cython_blas: else every routine holds the GIL
 
 
-def test_each_routine_gives_the_f2py_wrappers_numbers(spd: np.ndarray) -> None:
+@pytest.mark.parametrize("c_interface", [True, False], ids=["c-interface", "f2py-fallback"])
+def test_each_routine_gives_the_f2py_wrappers_numbers(spd: np.ndarray, c_interface: bool,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    if not c_interface:  # another Python without SciPy's C interface: every routine through f2py
+        monkeypatch.setattr(nogil, "_C", dict.fromkeys(nogil._C))
     rng = np.random.default_rng(1)
     L_ref, info_ref = lapack.dpotrf(spd.copy(order="F"), lower=1, clean=0)
     L, info = nogil.dpotrf_lower(spd.copy(order="F"))
