@@ -43,10 +43,6 @@ def fit_parts(data: FitData, names: tuple[str, ...] | None = None) -> dict[str, 
     return {n: p for n, p in parts.items() if p is not None}
 
 
-def _needs_gp(name: str) -> bool:
-    return "gp" in REGISTRY[name].needs
-
-
 def _run(data: CVData, parts: dict[str, object], names: tuple[str, ...] | None = None
          ) -> tuple[dict[str, PoseErrors], dict[str, ErrorModel]]:
     """Global first (its error model caps the others'), then the others side by side: each reads
@@ -119,7 +115,7 @@ def _without_gp(q: Array, R: Array, S: Array, cv: np.ndarray, g: Pair, E_fit: Ar
     near = nearest_excluding(q, cv)
     data = CVData("dense", q, R, S, cv, g, fields, reg, near, reg.inside(near), E_fit, None, N=N,
                   solver=solver, far=far_folds(q, seed=seed))
-    names = tuple(n for n in available(fields) if not _needs_gp(n))
+    names = available(fields)  # the GP not fitted: those that need none
     parts = fit_parts(FitData(q, R, S, g, fields, model), names)
     errs, _ = _run(data, parts, names)
     return data, errs, parts
