@@ -158,7 +158,6 @@ class Parts:
 
     def __init__(self) -> None:
         self.table = (0.0, 0.0)
-        self._table_clock: int | None = None  # the table thread's CPU clock while it runs
         self.trend_wall = 0.0
         self.gp_span: list[float] = []
         self.gp_cpu = 0.0
@@ -169,10 +168,8 @@ class Parts:
 
         def table(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
             t0, c0 = time.perf_counter(), time.thread_time()
-            self._table_clock = time.pthread_getcpuclockid(threading.get_ident())
             out = table_of(*a, **k)
             self.table = time.perf_counter() - t0, time.thread_time() - c0
-            self._table_clock = None
             return out
 
         def trend(*a, **k):  # noqa: ANN002, ANN003, ANN202 - a pass-through
@@ -193,16 +190,6 @@ class Parts:
 
     def __exit__(self, *exc: object) -> None:
         arm_trend.fit, fld.fit_gp, calibrate.dense_table_of = self._orig
-
-    def _table_cpu(self) -> float:
-        """The table thread's CPU time so far (its total once it has ended)."""
-        clk = self._table_clock
-        if clk is not None:
-            try:
-                return time.clock_gettime(clk)
-            except OSError:  # it has just ended
-                pass
-        return self.table[1]
 
     def gp(self) -> tuple[float, float]:
         return (max(self.gp_span) - min(self.gp_span), self.gp_cpu) if self.gp_span else (0.0, 0.0)
