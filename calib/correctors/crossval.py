@@ -16,6 +16,7 @@ from calib.arm_trend import THREADS
 from calib.correctors.base import CVData, Fields, FitData, Pair
 from calib.correctors.coverage import PoseErrors
 from calib.correctors.error_model import ErrorModel
+from calib.correctors.fields import gp_field, idw_field
 from calib.correctors.group_cv import far_cv, far_folds, with_gp
 from calib.correctors.region import Region, nearest_excluding
 from calib.correctors.registry import GLOBAL, REGISTRY
@@ -72,7 +73,7 @@ def fit_and_cross_validate_dense(
     solver: calibrate.Solver = "shah", seed: int = 0, cv_max: int = CV_MAX, E_fit: Array | None = None,
     region: Region | None = None,
 ) -> tuple[Fields, dict[str, object], dict[str, PoseErrors], dict[str, ErrorModel]]:
-    """The fields (calib.correctors.fields.fit_fields), the parts (fit_parts) and the cross-validated
+    """The fields (those of calib.correctors.fields.fit_fields), the parts (fit_parts) and the cross-validated
     errors and error models of every corrector on dense training poses.
 
     CV poses are a random subset; each is predicted without itself: global refitted without the CV
@@ -89,7 +90,7 @@ def fit_and_cross_validate_dense(
     cv = cv_subset(len(q), seed, cv_max)
     with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:
         early = ex.submit(_without_gp, q, R, S, cv, g, E_fit, region, seed, N, solver, model)
-        gpf = fld.fit(q, E_fit, "gp", arm=None if model is None else (model, g.X)) if gp else None
+        gpf = gp_field(q, E_fit, g.X, model) if gp else None
         data, errs, parts = early.result()
         if gpf is None:
             return data.fields, parts, errs, data.models
@@ -110,7 +111,7 @@ def _without_gp(q: Array, R: Array, S: Array, cv: np.ndarray, g: Pair, E_fit: Ar
     """fit_and_cross_validate_dense's part without the GP field: the IDW field, the CV data (no GP
     prediction, the far folds without the GP's), the parts and cross-validations of the correctors that
     need no GP."""
-    fields = Fields(fld.fit(q, E_fit, "idw"), None)
+    fields = Fields(idw_field(q, E_fit), None)
     reg = Region.of(q) if region is None else region
     near = nearest_excluding(q, cv)
     data = CVData("dense", q, R, S, cv, g, fields, reg, near, reg.inside(near), E_fit, None, N=N,

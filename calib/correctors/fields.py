@@ -16,17 +16,27 @@ from calib.kinematics import RobotModel
 from calib.se3 import Array
 
 
-def fit_fields(q: Array, R: Array, S: Array, X0: Array, Y0: Array, *, gp: bool = True, k: int = 48,
-               fit_max: int = 400, model: RobotModel | None = None, E: Array | None = None) -> Fields:
+def fit_fields(q: Array, R: Array, S: Array, X0: Array, Y0: Array, *, gp: bool = True,
+               model: RobotModel | None = None) -> Fields:
     """The IDW and (if gp) GP residual fields of training poses about the global calibration; with the
-    robot model the GP's prior mean is the arm trend (calib.arm_trend). E: the residuals
-    fld.residuals(R, S, X0, Y0) if the caller has them."""
-    E = fld.residuals(R, S, X0, Y0) if E is None else E
-    arm = None if model is None else (model, X0)
+    robot model the GP's prior mean is the arm trend (calib.arm_trend)."""
+    E = fld.residuals(R, S, X0, Y0)
     with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:  # the IDW field beside the GP
-        idw = ex.submit(fld.fit, q, E, "idw")
-        gpf = fld.fit(q, E, "gp", k=k, fit_max=fit_max, arm=arm) if gp else None
+        idw = ex.submit(idw_field, q, E)
+        gpf = gp_field(q, E, X0, model) if gp else None
         return Fields(idw.result(), gpf)
+
+
+def idw_field(q: Array, E: Array) -> fld.ResidualField:
+    """The IDW field of residuals E (J, 4, 4) at joints q."""
+    return fld.fit(q, E, "idw")
+
+
+def gp_field(q: Array, E: Array, X0: Array, model: RobotModel | None, k: int = 48, fit_max: int = 400
+             ) -> fld.ResidualField:
+    """The GP field of residuals E (J, 4, 4) about X0 at joints q: k neighbours per prediction, its
+    hyper-parameters fitted on fit_max poses, its prior mean the arm trend with the robot model."""
+    return fld.fit(q, E, "gp", k=k, fit_max=fit_max, arm=None if model is None else (model, X0))
 
 
 def check_params(v: DocChecker, correctors: dict[str, object], key: str, n: int) -> None:
