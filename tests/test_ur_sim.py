@@ -15,6 +15,7 @@ import struct
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -50,10 +51,15 @@ def controller(host: str, tmp_path: Path, version: str = "5.11.0", time_scale: f
          str(state), "--version", version, "--verbose"],
         cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
+    proc.log_lines = []  # the log so far, read as it comes (wait_logged waits on it)
+    reader = threading.Thread(target=lambda: proc.log_lines.extend(proc.stderr), daemon=True)
+    reader.start()
     try:
         line = proc.stdout.readline()  # the ready line (or EOF if it failed)
         ready = line.startswith("ur_controller: ready")
-        assert ready, proc.stderr.read() if proc.poll() is not None else line
+        if not ready and proc.poll() is not None:
+            reader.join(timeout=5)
+        assert ready, "".join(proc.log_lines) if proc.poll() is not None else line
         cell = Cell(CellConfig.load(toml), shared_state=state)
         yield proc, cell
         cell.close()
@@ -65,8 +71,16 @@ def controller(host: str, tmp_path: Path, version: str = "5.11.0", time_scale: f
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=5)
-        proc.log = proc.stderr.read()
+        reader.join(timeout=5)
+        proc.log = "".join(proc.log_lines)
         print(f"---- controller {host} log ----\n{proc.log}")
+
+
+def wait_logged(ctl: subprocess.Popen, text: str, after: int = 0, timeout_s: float = 20.0) -> int:
+    """Wait until a controller log line from index `after` on contains text; the number of lines then."""
+    assert wait_until(lambda: any(text in s for s in ctl.log_lines[after:]), timeout_s), (
+        f"the controller never logged {text!r}: {''.join(ctl.log_lines)}")
+    return len(ctl.log_lines)
 
 
 def wait_until(condition: Callable[[], object], timeout_s: float = 20.0) -> bool:
@@ -355,8 +369,9 @@ def test_drop_while_idle_then_move_reconnects(tmp_path: Path, wait_s: float) -> 
             robot.close()
         """, host, stdin=True, reconnect_timeout_s=15.0)
         assert next_json(proc) == {"step": "dropme"}
-        moves = cell.move_count
+        moves, logged = cell.move_count, len(ctl.log_lines)
         ctl.send_signal(signal.SIGUSR2)
+        wait_logged(ctl, "dropped", logged)  # idle: the links are down before the move is asked for
         time.sleep(wait_s)  # the scenario's delay between the drop and the next move, not a wait
         proc.stdin.write("\n")
         proc.stdin.flush()

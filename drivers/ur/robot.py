@@ -486,7 +486,9 @@ class URRobot:
             try:
                 ok = self._ctrl.moveJ(q.tolist(), speed, accel, True)
             except ConnectionLost:
-                ok = False  # the link dropped while sending: the control script is replaced on reconnect
+                # the link dropped while sending: the control script is replaced on reconnect, and the move
+                # sent again (it may have reached the arm already; q is absolute, so the arm ends at q)
+                ok = False
             except (RuntimeError, ValueError) as exc:  # range_error from the client maps to ValueError
                 raise MotionRejected(f"ur-rtde refused the move: {ur_one_line(exc)}") from None
             if ok:
