@@ -51,8 +51,13 @@ def controller(host: str, tmp_path: Path, version: str = "5.11.0", time_scale: f
          str(state), "--version", version, "--verbose"],
         cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
-    proc.log_lines = []  # the log so far, read as it comes (wait_logged waits on it)
-    reader = threading.Thread(target=lambda: proc.log_lines.extend(proc.stderr), daemon=True)
+    proc.log_lines = []  # the log so far, one line at a time as it comes (wait_logged waits on it)
+
+    def read_log() -> None:
+        for log_line in proc.stderr:
+            proc.log_lines.append(log_line)
+
+    reader = threading.Thread(target=read_log, daemon=True)
     reader.start()
     try:
         line = proc.stdout.readline()  # the ready line (or EOF if it failed)
@@ -76,11 +81,10 @@ def controller(host: str, tmp_path: Path, version: str = "5.11.0", time_scale: f
         print(f"---- controller {host} log ----\n{proc.log}")
 
 
-def wait_logged(ctl: subprocess.Popen, text: str, after: int = 0, timeout_s: float = 20.0) -> int:
-    """Wait until a controller log line from index `after` on contains text; the number of lines then."""
+def wait_logged(ctl: subprocess.Popen, text: str, after: int = 0, timeout_s: float = 20.0) -> None:
+    """Wait until a controller log line from index `after` on contains text."""
     assert wait_until(lambda: any(text in s for s in ctl.log_lines[after:]), timeout_s), (
         f"the controller never logged {text!r}: {''.join(ctl.log_lines)}")
-    return len(ctl.log_lines)
 
 
 def wait_until(condition: Callable[[], object], timeout_s: float = 20.0) -> bool:
