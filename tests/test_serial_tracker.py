@@ -320,7 +320,10 @@ def test_a_stream_that_never_delivers_ends_at_its_deadline() -> None:
 def test_seventy_percent_damaged_lines_still_measure_within_the_deadline(cell: Cell) -> None:
     """The deadline leaves room for every retry: heavy but recoverable damage is still a measurement."""
     plan = FaultPlan(seed=21, **{f"p_{k}": 0.14 for k in LINE_FAULTS})  # 70 % of the lines damaged
-    with on_pty(cell, plan, retries=14) as (t, emu):
+    # unloaded, the worse holder takes 13 tries (most end in a 0.1 s timeout: a damaged EN line). The spare
+    # ones are for a loaded machine, where a stalled emulator thread ends a burst early: with 14 retries
+    # (2 spare) the test failed once in a loaded suite run
+    with on_pty(cell, plan, retries=20) as (t, emu):
         for h in (1, 3):
             t0 = time.monotonic()
             m = t.measure(h, 20)
