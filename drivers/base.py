@@ -232,6 +232,9 @@ class Measurement:
     samples_mm: np.ndarray = field(default_factory=lambda: np.empty((0, 3)))  # raw, for recording
     faults: tuple[str, ...] = ()  # recoverable faults seen (retried lines, etc.), for the record
     weather: Weather | None = None  # the air the tracker measured in, when it reports it
+    # when the samples were in (wall clock, ns since the epoch): stamped by the backend as it makes the
+    # result, not when the collector records it later, so drift correction places the point in time
+    measured_ns: int = field(default_factory=time.time_ns)
 
 
 @dataclass(frozen=True)
@@ -244,6 +247,7 @@ class PoseMeasurement:
     n_samples: int
     weather: Weather | None = None
     faults: tuple[str, ...] = ()
+    measured_ns: int = field(default_factory=time.time_ns)  # as Measurement.measured_ns
 
 
 @runtime_checkable

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,14 +16,26 @@ from helpers import run
 from calib import drift, se3, table
 from calib.errors import InputError
 from calib.plan import load_plan, parse_drift_every
-from collector.campaign.engine import Engine, RunOptions
-from collector.campaign.session import Session
+from collector.campaign.engine import CampaignState, Engine, RunOptions
+from collector.campaign.session import Session, drift_clock, unit_time_s
 from drivers.fake import FakeRobot, FakeTracker
 from drivers.sim.cell import Cell, CellConfig
 
 pytestmark = [pytest.mark.sim, pytest.mark.timeout(180)]
 RATE_MM_PER_H = np.array([12.0, -8.0, 6.0])
 MOTION = "[motion]\ntime_scale = 0.01\nsettle_s = 0.0\n"  # simulated time = wall time / 0.01
+
+
+def test_drift_is_placed_by_the_measurement_stamps_and_older_sessions_by_the_log_time() -> None:
+    """Every reference visit stamped: measured_ns is the drift clock, and a unit without one (recorded by
+    an older localcal before a resume) falls back on its log time; one visit unstamped: the log time."""
+    state = CampaignState(drift={0: {"time_ns": 10, "measured_ns": 7}, 1: {"time_ns": 20, "measured_ns": 17}})
+    assert drift_clock(state) == "measured_ns"
+    assert unit_time_s({"time_ns": 5_000_000_000, "measured_ns": 4_000_000_000}, "measured_ns") == 4.0
+    assert unit_time_s({"time_ns": 5_000_000_000}, "measured_ns") == 5.0
+    del state.drift[1]["measured_ns"]
+    assert drift_clock(state) == "time_ns"
+    assert unit_time_s({"time_ns": 5_000_000_000, "measured_ns": 4_000_000_000}, "time_ns") == 5.0
 
 
 def test_drift_at_is_linear_between_reference_visits_and_held_outside() -> None:
@@ -96,7 +109,18 @@ def test_an_edited_drift_schedule_is_read_or_refused_at_load(tmp_path: Path, cap
 
 
 def test_a_drifting_tracker_is_caught_and_drift_correct_gives_the_drift_free_calibration(
-        tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Drift is placed in time by each measurement's own stamp (Measurement.measured_ns), not by when it was
+    recorded: a recorder 20 ms late with every SMR (a loaded machine, a slow disk) changes nothing. Placed
+    by the log time, that lag tilted the corrected Y by 3.6e-3 deg and shifted it 0.06 mm here."""
+    emit = Engine.emit
+
+    def late(self: Engine, topic: str, data: dict) -> None:
+        if topic == "/smr":
+            time.sleep(0.02)  # the scenario's slow recorder, not a wait
+        emit(self, topic, data)
+
+    monkeypatch.setattr(Engine, "emit", late)
     drifting, free = _plans(tmp_path, capsys)
     cell_d, cell_f = tmp_path / "drift.toml", tmp_path / "free.toml"
     # no repeatability draw: each arrival at the reference pose lands the same, so what a reference visit
@@ -139,19 +163,17 @@ def test_a_drifting_tracker_is_caught_and_drift_correct_gives_the_drift_free_cal
     dX = lambda t: float(np.linalg.norm(t.X0[:3, 3] - X_free[:3, 3]))  # noqa: E731
     assert dX(raw) > 0.1  # the drift distorts the calibration ...
     # ... and removing it gives the drift-free X back, within the noise of the reference visits the
-    # correction is interpolated from (~0.01 mm per point, each arrival its own draw)
-    # (the drift grows with wall time, so a loaded machine sees more of it, and more left after the
-    # correction (time stamps vs the moment of measurement): the bounds grow with the raw distortion)
-    assert dX(cor) < 0.03 + dX(raw) / 20 and dX(cor) < dX(raw) / 5
-    assert np.degrees(se3.relative_angle(cor.X0[:3, :3], X_free[:3, :3])) < 5e-3
+    # correction is interpolated from (~0.01 mm per point, each arrival its own draw): 0.013-0.016 mm
+    # measured with the recorder 0-50 ms late, while the raw distortion grew 0.4 -> 4.6 mm with the run's
+    # wall time (the simulated drift runs on it)
+    assert dX(cor) < 0.03 and dX(cor) < dX(raw) / 5
+    assert np.degrees(se3.relative_angle(cor.X0[:3, :3], X_free[:3, :3])) < 1e-3  # measured < 1.5e-4
     # Y may keep a constant shift: the drift before the first reference visit (a tracker placed elsewhere),
-    # along the drift rate in the tracker frame; across it, Y is the drift-free one
+    # along the drift rate in the tracker frame; across it, Y is the drift-free one (0.008-0.0095 mm)
     dY = cor.Y0[:3, 3] - Y_free[:3, 3]
     axis = Y_free[:3, :3] @ RATE_MM_PER_H / np.linalg.norm(RATE_MM_PER_H)
-    assert np.linalg.norm(dY - (dY @ axis) * axis) < 0.01 + dX(raw) / 50
-    # Y's rotation is the drift-free one within the noise (~3e-4 deg unloaded): 1e-3 deg at the unloaded
-    # raw distortion (0.25 mm), growing with it like the bounds above (a loaded run reached 1.09e-3 deg)
-    assert np.degrees(se3.relative_angle(cor.Y0[:3, :3], Y_free[:3, :3])) < 4e-3 * max(dX(raw), 0.25)
+    assert np.linalg.norm(dY - (dY @ axis) * axis) < 0.02
+    assert np.degrees(se3.relative_angle(cor.Y0[:3, :3], Y_free[:3, :3])) < 1e-3  # measured < 1e-4
 
     code, out, err = run(["eval", str(drifting), "--json"], capsys)
     assert code == 0, err

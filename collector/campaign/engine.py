@@ -691,7 +691,8 @@ class Engine:
                 m0 = self._measure_retrying(-1, NEST_HOLDER, Aim(np.asarray(nest, dtype=float),
                                                                  self.options.aim_radius_mm))
                 points, weathers = m0.point_mm[None], [m0.weather]
-                extra: dict = {"std_mm": [floats(m0.std_mm)], "nest_mm": list(map(float, nest))}
+                extra: dict = {"std_mm": [floats(m0.std_mm)], "nest_mm": list(map(float, nest)),
+                               "measured_ns": m0.measured_ns}
             else:
                 q = np.radians(np.asarray(drift["q_deg"], dtype=float))
                 self._move(q)
@@ -702,7 +703,8 @@ class Engine:
                     aims = [self.aimer.smr(q, h) if self.aimer is not None else None for h in HOLDERS]
                     got = [self._measure_retrying(-1, h, a) for h, a in zip(HOLDERS, aims, strict=True)]
                     points, weathers = np.array([g.point_mm for g in got]), [g.weather for g in got]
-                    extra = {"std_mm": [floats(g.std_mm) for g in got]}
+                    extra = {"std_mm": [floats(g.std_mm) for g in got],  # the points' mean at their mean time
+                             "measured_ns": sum(g.measured_ns for g in got) // len(got)}
         except (MotionRejected, MeasurementFailed) as exc:
             self.event("skip", f"{where}: {one_line(exc)}", reference=k)
             return
@@ -804,7 +806,7 @@ class Engine:
         for h, m in got.items():
             rec = {"visit": v, "pose": p, "holder": h, "point_mm": floats(m.point_mm),
                    "std_mm": floats(m.std_mm), "n_samples": int(m.n_samples), "faults": list(m.faults),
-                   "q_cmd_deg": cmd, "q_act_deg": act}
+                   "q_cmd_deg": cmd, "q_act_deg": act, "measured_ns": m.measured_ns}
             self.state.smr.setdefault((p, h), rec)
             self.state.closed = False
             self.emit("/smr", rec)

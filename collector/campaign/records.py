@@ -5,19 +5,21 @@ writer, the progress display, a test's list) receive them in order. Topics and t
 
   /joints  visit, pose, q_cmd_deg, q_act_deg           joints commanded and read back at a visit
   /samples visit, pose, holder, samples_mm [[x,y,z]]   raw tracker samples of one SMR measurement
-  /smr     visit, pose, holder, point_mm, std_mm, n_samples, faults, q_cmd_deg, q_act_deg
-           one averaged SMR centre: the unit of the campaign (pose, holder); first one recorded wins
+  /smr     visit, pose, holder, point_mm, std_mm, n_samples, faults, q_cmd_deg, q_act_deg, measured_ns
+           one averaged SMR centre: the unit of the campaign (pose, holder); first one recorded wins;
+           measured_ns: when the tracker backend had the samples (the message's log time comes later)
   /pose    pose, target, fiducial, q_deg, q_cmd_deg, smr_mm, std_mm, rigid_rms_mm, checks
            once per pose, when its third holder is recorded (informative: /smr is what is read back)
            a 6DoF probe plan: once per visit, the unit of the campaign (first one recorded wins):
            visit, pose, target, fiducial, q_deg, q_cmd_deg, position_mm, quaternion (w, x, y, z),
-           rotvec_deg, std_mm, std_deg (the tracker's, per axis), n_samples, faults
+           rotvec_deg, std_mm, std_deg (the tracker's, per axis), n_samples, faults, measured_ns
   /env     visit, pose, temperature_c, pressure_mbar, humidity_pct, source, (reference)
            the air at each visit as the tracker reported it: source "measurement" (with the result,
            a weather station) or "status" (the tracker's status temperature; pressure, humidity null)
-  /drift   k, before_visit, points_mm, q_deg, time_ns, baseline, d_mm, rms_mm, max_mm, ok, (dt_s,
-           baseline_k, std_mm | the probe fields)   a reference visit (drift check): the reference pose's
-           points (three SMRs, or the probe origin) and their displacement from the first reference visit
+  /drift   k, before_visit, points_mm, q_deg, time_ns, measured_ns, baseline, d_mm, rms_mm, max_mm, ok,
+           (dt_s, baseline_k, std_mm | the probe fields)   a reference visit (drift check): the reference
+           pose's points (three SMRs, or the probe origin) and their displacement from the first reference
+           visit; time_ns is the run clock's (drift-check schedule), measured_ns the points' mean stamp
   /event   kind, detail, (visit, pose, reason ...)     start, stop, fault, skip, operator, remeasure, plate,
            resume, and:
              tracker_fault  count, (pose, holder)      recoverable tracker-line faults (garbage, timeout)
@@ -65,7 +67,8 @@ JSON_SCHEMAS: dict[str, dict] = {
     "/smr": {"type": "object", "properties": {
         "visit": {"type": "integer"}, "pose": {"type": "integer"}, "holder": {"type": "integer"},
         "point_mm": _VEC3, "std_mm": _VEC3, "n_samples": {"type": "integer"},
-        "faults": {"type": "array", "items": {"type": "string"}}, "q_cmd_deg": _NUMS, "q_act_deg": _NUMS}},
+        "faults": {"type": "array", "items": {"type": "string"}}, "q_cmd_deg": _NUMS, "q_act_deg": _NUMS,
+        "measured_ns": {"type": "integer"}}},
     "/pose": {"type": "object", "properties": {
         "pose": {"type": "integer"}, "target": {"type": "integer"}, "fiducial": {"type": "integer"},
         "q_deg": _NUMS, "q_cmd_deg": _NUMS, "smr_mm": {"type": "array", "items": _VEC3},
@@ -74,7 +77,7 @@ JSON_SCHEMAS: dict[str, dict] = {
         "visit": {"type": "integer"}, "position_mm": _VEC3,
         "quaternion": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
         "rotvec_deg": _VEC3, "std_deg": _VEC3, "n_samples": {"type": "integer"},
-        "faults": {"type": "array", "items": {"type": "string"}}}},
+        "faults": {"type": "array", "items": {"type": "string"}}, "measured_ns": {"type": "integer"}}},
     "/env": {"type": "object", "properties": {
         "visit": {"type": ["integer", "null"]}, "pose": {"type": "integer"},
         "temperature_c": {"type": ["number", "null"]}, "pressure_mbar": {"type": ["number", "null"]},
@@ -83,7 +86,8 @@ JSON_SCHEMAS: dict[str, dict] = {
     "/drift": {"type": "object", "properties": {
         "k": {"type": "integer"}, "before_visit": {"type": "integer"},
         "points_mm": {"type": "array", "items": _VEC3}, "q_deg": _NUMS, "time_ns": {"type": "integer"},
-        "baseline": {"type": "boolean"}, "d_mm": {"type": "array", "items": _VEC3},
+        "measured_ns": {"type": "integer"}, "baseline": {"type": "boolean"},
+        "d_mm": {"type": "array", "items": _VEC3},
         "rms_mm": {"type": "number"}, "max_mm": {"type": "number"}, "ok": {"type": "boolean"},
         "dt_s": {"type": "number"}, "baseline_k": {"type": "integer"}}},
     "/event": {"type": "object", "properties": {"kind": {"type": "string"}, "detail": {"type": "string"}}},
@@ -132,7 +136,8 @@ def probe_fields(m: PoseMeasurement) -> dict:
     x, y, z, w = rot.as_quat()
     return {"position_mm": floats(T[:3, 3]), "quaternion": [float(w), float(x), float(y), float(z)],
             "rotvec_deg": floats(np.degrees(rot.as_rotvec())), "std_mm": floats(m.std_mm),
-            "std_deg": floats(m.std_deg), "n_samples": int(m.n_samples), "faults": list(m.faults)}
+            "std_deg": floats(m.std_deg), "n_samples": int(m.n_samples), "faults": list(m.faults),
+            "measured_ns": int(m.measured_ns)}
 
 
 def probe_pose(rec: dict) -> np.ndarray:

@@ -280,7 +280,7 @@ class Session:
             q = np.radians([r["q_deg"] for r in recs])
             S = np.array([probe_pose(r) for r in recs])
             if correction is not None:
-                t = np.array([r.get("time_ns", 0) for r in recs], dtype=float) / 1e9
+                t = np.array([unit_time_s(r, correction["clock"]) for r in recs])
                 S[:, :3, 3] = cdrift.remove(S[:, :3, 3], t, correction["t_s"], correction["offset_mm"])
             tool = self.plan.probe.get("tool_mm")
             if tool is not None:
@@ -294,8 +294,7 @@ class Session:
         q = np.radians([smr[(p, 1)]["q_act_deg"] for p in poses])
         P = np.array([[smr[(p, h)]["point_mm"] for h in HOLDERS] for p in poses], dtype=float)
         if correction is not None:
-            t = np.array([[smr[(p, h)].get("time_ns", 0) for h in HOLDERS] for p in poses],
-                         dtype=float) / 1e9
+            t = np.array([[unit_time_s(smr[(p, h)], correction["clock"]) for h in HOLDERS] for p in poses])
             P = cdrift.remove(P, t, correction["t_s"], correction["offset_mm"])
         plate = triplet.PlateGeometry.from_measurements(P)
         S, rms = triplet.register(plate, P)
@@ -449,19 +448,32 @@ def drift_info(state: CampaignState, plan: Plan) -> dict | None:
     if len(state.drift) < 2:
         return None
     recs = [state.drift[k] for k in sorted(state.drift)]
-    t0 = int(recs[0]["time_ns"])
-    t = np.array([(int(r["time_ns"]) - t0) / 1e9 for r in recs])
+    clock = drift_clock(state)
+    t0 = int(recs[0][clock])
+    t = np.array([(int(r[clock]) - t0) / 1e9 for r in recs])
     base = np.asarray(recs[0]["points_mm"], dtype=float)
     offsets = np.array([np.asarray(r["points_mm"], dtype=float) - base for r in recs])  # (R, m, 3)
     mean = offsets.mean(axis=1)
     dist = np.linalg.norm(offsets, axis=-1)
-    return {"t0_ns": t0, "t_s": t + t0 / 1e9, "offset_mm": mean,
+    return {"t0_ns": t0, "t_s": t + t0 / 1e9, "offset_mm": mean, "clock": clock,
             "reference_visits": [{"k": int(r["k"]), "t_s": float(ti), "offset_mm": floats_of(m),
                                   "rms_mm": float(np.sqrt(np.mean(d ** 2))), "max_mm": float(d.max()),
                                   "ok": bool(r.get("ok", True))}
                                  for r, ti, m, d in zip(recs, t, mean, dist, strict=True)],
             "max_offset_mm": float(np.linalg.norm(mean, axis=-1).max()),
             "tolerance_mm": {"rms": plan.drift.get("tol_rms_mm"), "max": plan.drift.get("tol_max_mm")}}
+
+
+def drift_clock(state: CampaignState) -> str:
+    """The time stamp drift is placed by: "measured_ns" (when the tracker backend had the samples) where every
+    reference visit has it, else "time_ns" (the log time, a few ms to a fault's retries later: sessions
+    recorded before measured_ns). A measured unit without the chosen stamp falls back on its log time."""
+    return "measured_ns" if all("measured_ns" in r for r in state.drift.values()) else "time_ns"
+
+
+def unit_time_s(rec: dict, clock: str) -> float:
+    """A measured unit's (an SMR's, a probe pose's) time on the drift clock, s since the epoch."""
+    return int(rec.get(clock, rec.get("time_ns", 0))) / 1e9
 
 
 def floats_of(a: np.ndarray) -> list[float]:

@@ -26,7 +26,7 @@ from rich.console import Group
 from rich.table import Table
 
 from calib.plan import PLAN_FILE
-from collector.campaign.session import Recording, Session, drift_rate, env_range
+from collector.campaign.session import Recording, Session, drift_clock, drift_rate, env_range
 from collector.reporting.report import kv_table
 
 QUANTITIES = (("temperature_c", "air temperature", "°C"), ("pressure_mbar", "pressure", "mbar = hPa"),
@@ -108,7 +108,8 @@ def drift(s: Session, rec: Recording, t0: int | None) -> dict:
     actions = {e.get("reference"): str(e.get("action", "record"))
                for e in rec.events if e.get("kind") == "drift"}
     recs = [rec.state.drift[k] for k in sorted(rec.state.drift)]
-    tns = np.array([int(r["time_ns"]) for r in recs], dtype=float)
+    clock = drift_clock(rec.state)  # the same time stamps as session info's rate and --drift-correct
+    tns = np.array([int(r[clock]) for r in recs], dtype=float)
     t = (tns - float(t0 if t0 is not None else tns[0])) / 1e9
     base = np.asarray(recs[0]["points_mm"], dtype=float)
     offset = np.array([(np.asarray(r["points_mm"], dtype=float) - base).mean(axis=0) for r in recs])
