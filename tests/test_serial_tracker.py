@@ -111,7 +111,9 @@ def test_a_scheduled_line_fault_is_reported_and_recovered(cell: Cell, kind: str)
 @pytest.mark.parametrize(("kind", "expect"), [("beam", "beam_broken"), ("latency", "timeout"),
                                               ("ignore", "timeout")])
 def test_command_faults_are_reported_and_recovered(cell: Cell, kind: str, expect: str) -> None:
-    with on_pty(cell, FaultPlan(at_command={1: kind}, latency_s=0.3)) as (t, emu):
+    # a 0.3 s latency costs three 0.1 s tries (the fourth reads the late replies as stale, then its own):
+    # 4 of the default 5 tries, so two stalls on a loaded machine failed it once; 9 leave room
+    with on_pty(cell, FaultPlan(at_command={1: kind}, latency_s=0.3), retries=8) as (t, emu):
         m = t.measure(3, 50)
         check(m, emu, cell, 3, 50)
         assert any(expect in f for f in m.faults), m.faults
