@@ -271,6 +271,28 @@ def test_a_program_stopped_at_the_controller_is_program_stopped_and_never_restar
     np.testing.assert_allclose(robot.move_joints(np.full(6, 0.2), 0.1, 0.1), 0.2)
 
 
+def test_a_pause_shown_before_the_protective_stop_behind_it_is_a_protective_stop(
+        arm: FakeArm, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The receive link may show the program paused before it shows the safety stop that paused it (a
+    transitional package, a client behind on a loaded machine): that is a protective stop, not the
+    operator's. Before, the first such package was called an operator stop (a loaded suite run saw it)."""
+    robot = connected()
+    robot.move_joints(np.full(6, 0.1), 0.1, 0.1)
+    arm.runtime = 4  # PAUSED, and for two more packages no safety stop in sight
+    reads, state = [], robot._rcv.state
+
+    def late_stop() -> object:
+        reads.append(1)
+        if len(reads) == 3:
+            arm.protective, arm.safety_mode = True, 3
+        return state()
+
+    monkeypatch.setattr(robot._rcv, "state", late_stop)
+    with pytest.raises(ProtectiveStop, match="protective stop before the move"):
+        robot.move_joints(np.full(6, 0.2), 0.1, 0.1)
+    assert robot.operator_stop is None and [c[0] for c in arm.sent] == ["moveJ"]
+
+
 def test_a_script_the_controller_ended_on_a_refused_target_is_uploaded_again(arm: FakeArm,
                                                                            monkeypatch: pytest.MonkeyPatch
                                                                            ) -> None:

@@ -364,17 +364,24 @@ class URRobot:
         return None
 
     def _stop_seen_late(self, within_s: float = 0.05) -> RxState | None:
-        """The program stopped. A safety stop explains it, but the receive link may show that stop a
-        package or two after the control interface saw the program end: look again briefly. A program
-        that ended with no safety stop, the links up, and not on localcal's own command, was stopped at
-        the controller (pendant or dashboard Stop): ProgramStopped, and no script is uploaded again."""
+        """The program stopped. A safety stop explains it, but the receive link may show that stop some
+        packages after the control interface saw the program end, and may show the program paused before
+        it shows the stop that paused it: look for within_s of wall time for the receive link to show the
+        program ended, then for within_s of controller time beyond that for a safety stop. A program that
+        ended with no safety stop, the links up, and not on localcal's own command, was stopped at the
+        controller (pendant or dashboard Stop): ProgramStopped, and no script is uploaded again."""
         deadline = time.monotonic() + within_s
+        ended_t: float | None = None  # controller time of the first package showing the program ended
         while time.monotonic() < deadline:
             st = self._rcv.state()
             if _stop_mode(st) is not None:
                 return st
             if st.runtime != PLAYING and st.connected and self._fresh(st) and not self._restart_ok:
-                self._operator_stopped(st)
+                if ended_t is None:
+                    ended_t = st.t
+                    deadline = time.monotonic() + self.stale_s  # bounded, should the clock stop
+                elif st.t - ended_t >= within_s:
+                    self._operator_stopped(st)
             time.sleep(0.004)
         return None
 
