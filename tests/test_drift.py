@@ -164,10 +164,10 @@ def test_a_drifting_tracker_is_caught_and_drift_correct_gives_the_drift_free_cal
     assert dX(raw) > 0.1  # the drift distorts the calibration ...
     # ... and removing it gives the drift-free X back, within the noise of the reference visits the
     # correction is interpolated from (~0.01 mm per point, each arrival its own draw): 0.013-0.016 mm
-    # measured with the recorder 0-50 ms late, while the raw distortion grew 0.4 -> 4.6 mm with the run's
+    # measured with the recorder 0-50 ms late, while the raw distortion grew 0.27 -> 4.6 mm with the run's
     # wall time (the simulated drift runs on it)
     assert dX(cor) < 0.03 and dX(cor) < dX(raw) / 5
-    assert np.degrees(se3.relative_angle(cor.X0[:3, :3], X_free[:3, :3])) < 1e-3  # measured < 1.5e-4
+    assert np.degrees(se3.relative_angle(cor.X0[:3, :3], X_free[:3, :3])) < 1e-3  # measured < 4e-5
     # Y may keep a constant shift: the drift before the first reference visit (a tracker placed elsewhere),
     # along the drift rate in the tracker frame; across it, Y is the drift-free one (0.008-0.0095 mm)
     dY = cor.Y0[:3, 3] - Y_free[:3, 3]
