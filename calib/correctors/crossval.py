@@ -70,23 +70,22 @@ def _in_registry_order(models: dict[str, ErrorModel]) -> None:
 
 def fit_and_cross_validate_dense(
     q: Array, R: Array, S: Array, g: Pair, N: int, *, gp: bool = True, model: RobotModel | None = None,
-    solver: calibrate.Solver = "shah", seed: int = 0, cv_max: int = CV_MAX, E_fit: Array | None = None,
-    region: Region | None = None,
+    solver: calibrate.Solver = "shah", seed: int = 0, cv_max: int = CV_MAX, region: Region | None = None,
 ) -> tuple[Fields, dict[str, object], dict[str, PoseErrors], dict[str, ErrorModel]]:
     """The fields (those of calib.correctors.fields.fit_fields), the parts (fit_parts) and the cross-validated
     errors and error models of every corrector on dense training poses.
 
     CV poses are a random subset; each is predicted without itself: global refitted without the CV
     poses, nearest-local from its N nearest other poses, fields leave-one-out; and the far
-    cross-validation (calib.correctors.group_cv) leaves whole groups out. E_fit, region: the residuals
-    about g and Region.of(q), if the caller has them.
+    cross-validation (calib.correctors.group_cv) leaves whole groups out. region: Region.of(q), if the
+    caller has it.
 
     The GP field's fit (its arm trend, then its two hyper-parameter fits) is the longest stretch; the
     correctors that need no GP field (global, nearest-local, field-idw) need nothing of it on dense
     data, so the IDW field, their parts, the far CV's folds and their cross-validations run in a
     thread beside it; then the GP field's leave-one-out and far predictions side by side, and the
     correctors that need it."""
-    E_fit = fld.residuals(R, S, g.X, g.Y) if E_fit is None else E_fit
+    E_fit = fld.residuals(R, S, g.X, g.Y)
     cv = cv_subset(len(q), seed, cv_max)
     with blas.single_thread(), ThreadPoolExecutor(max_workers=1) as ex:
         early = ex.submit(_without_gp, q, R, S, cv, g, E_fit, region, seed, N, solver, model)

@@ -115,8 +115,7 @@ def _fit_state(poses: PoseSet, model: RobotModel, X0: Array, Y0: Array, N: int, 
         idw, gpf = (None if f is None else fld.with_data(f, q, E) for f in (fields.idw, fields.gp))
     else:
         fields, parts, cv, models = fit_and_cross_validate_dense(
-            q, R, S, Pair(X0, Y0), N, gp=gp, model=model, solver=solver, seed=seed, region=region,
-            E_fit=fld.residuals(R, S, X0, Y0))
+            q, R, S, Pair(X0, Y0), N, gp=gp, model=model, solver=solver, seed=seed, region=region)
         idw, gpf = (None if f is None else fld.without_fit_data(f) for f in (fields.idw, fields.gp))
     from calib.correctors import auto
     return Fitted(np.asarray(X0), np.asarray(Y0), region, idw, gpf, models, cv_figures(cv),
